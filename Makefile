@@ -1,0 +1,33 @@
+# nsjax: every target installs what it needs first, so a fresh clone needs no manual step.
+PYTHON ?= python3
+VENV := .venv
+PY := $(VENV)/bin/python
+STAMP := $(VENV)/.installed
+WORKDIR ?= runs/default
+CONFIG ?= experiments/default.py
+
+.PHONY: setup test train eval bench clean
+
+setup: $(STAMP)
+
+# nuscenes-devkit pins numpy<2 but works on numpy 2 for what we use: it is
+# installed with --no-deps and its real dependencies are in pyproject.toml.
+$(STAMP): pyproject.toml requirements/no-deps.txt
+	$(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install --quiet --upgrade pip
+	$(PY) -m pip install --quiet -e ".[dev]"
+	$(PY) -m pip install --quiet --no-deps -r requirements/no-deps.txt
+	$(PY) -c "import jax, flax, optax, orbax.checkpoint, clingo, grain, array_record, nuscenes; print('nsjax setup: installed into $(VENV)/')"
+	touch $@
+
+test: setup
+	$(PY) -m pytest -q tests
+
+train: setup
+	$(VENV)/bin/nsjax train --config $(CONFIG) --workdir $(WORKDIR)
+
+eval: setup
+	$(VENV)/bin/nsjax eval --config $(CONFIG) --workdir $(WORKDIR)
+
+clean:
+	rm -rf $(VENV) build *.egg-info .pytest_cache

@@ -1,0 +1,52 @@
+"""The `nsjax` command line. Each subcommand lives in the part it drives and
+is imported only when run, so `nsjax --help` stays instant."""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+# name -> (module defining add_arguments(parser) and run(args) -> int, help)
+SUBCOMMANDS: dict[str, tuple[str, str]] = {
+    "data": ("nsjax.data.commands", "convert sources into the sample store"),
+    "decide": ("nsjax.reasoning.commands_decide", "decide one scene with the reasoning engine"),
+    "reason": ("nsjax.reasoning.commands", "precompute decisions for a store"),
+    "train": ("nsjax.train.commands", "train the planner"),
+    "eval": ("nsjax.evaluate.commands", "evaluate a trained planner"),
+    "explain": ("nsjax.evaluate.commands_explain", "explain one frame end to end"),
+}
+
+
+def _available() -> dict[str, tuple[str, str]]:
+    return {n: v for n, v in SUBCOMMANDS.items() if importlib.util.find_spec(v[0].rsplit(".", 1)[0]) is not None}
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="nsjax", description="Neuro-symbolic trajectory planning in JAX.")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for name, (module, help_) in _available().items():
+        sub.add_parser(name, help=help_, add_help=False)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    parser = build_parser()
+    if not argv or argv[0] not in _available():
+        parser.parse_args(argv or ["--help"])
+        return 2
+    name, rest = argv[0], argv[1:]
+    module_name, help_ = _available()[name]
+    try:
+        module = importlib.import_module(module_name)
+    except ModuleNotFoundError as e:
+        print(f"nsjax {name}: not available in this build ({e})", file=sys.stderr)
+        return 2
+    sub = argparse.ArgumentParser(prog=f"nsjax {name}", description=help_)
+    module.add_arguments(sub)
+    return int(module.run(sub.parse_args(rest)) or 0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

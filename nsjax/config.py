@@ -1,0 +1,88 @@
+"""One config system for all of nsjax.
+
+Config files are Python files in `experiments/` that define `get_config()`
+returning an `ml_collections.ConfigDict` (the big_vision / Flax-examples
+convention). Loaded configs are locked: assigning a key that does not exist
+raises, so a typo on the command line fails instead of being ignored.
+Overrides are `dotted.key=value` strings; values are parsed as Python
+literals and must keep the type of the default (ints may widen to floats).
+"""
+
+from __future__ import annotations
+
+import ast
+import importlib.util
+import pathlib
+from collections.abc import Sequence
+
+import ml_collections
+
+
+class ConfigError(ValueError):
+    """A config file or override is malformed; the message names it."""
+
+
+def load_config_file(path: str | pathlib.Path) -> ml_collections.ConfigDict:
+    """Runs `get_config()` of the Python config file at `path`."""
+    path = pathlib.Path(path)
+    if not path.is_file():
+        raise ConfigError(f"config file not found: {path}")
+    spec = importlib.util.spec_from_file_location(f"nsjax_config_{path.stem}", path)
+    module = importlib.util.module_from_spec(spec)
+    try:
+        spec.loader.exec_module(module)
+    except Exception as e:  # surface the file at fault, keep the cause
+        raise ConfigError(f"{path}: failed to execute config file: {e}") from e
+    if not hasattr(module, "get_config"):
+        raise ConfigError(f"{path}: defines no get_config()")
+    config = module.get_config()
+    if not isinstance(config, ml_collections.ConfigDict):
+        raise ConfigError(f"{path}: get_config() returned {type(config).__name__}, expected ConfigDict")
+    return config
+
+
+def _parse_value(raw: str):
+    try:
+        return ast.literal_eval(raw)
+    except (ValueError, SyntaxError):
+        return raw  # a bare word is a string
+
+
+def apply_overrides(config: ml_collections.ConfigDict, overrides: Sequence[str]) -> ml_collections.ConfigDict:
+    """Applies `key.sub=value` overrides in place; unknown keys or wrong types raise ConfigError."""
+    config.lock()
+    for item in overrides:
+        if "=" not in item:
+            raise ConfigError(f"override {item!r} is not of the form key=value")
+        key, raw = item.split("=", 1)
+        key = key.strip().removeprefix("--").removeprefix("config.")
+        *parents, leaf = key.split(".")
+        node = config
+        for i, part in enumerate(parents):
+            if part not in node:
+                raise ConfigError(f"override {item!r}: unknown key {'.'.join(parents[: i + 1])!r}")
+            node = node[part]
+        if leaf not in node:
+            known = ", ".join(sorted(node.keys()))
+            raise ConfigError(f"override {item!r}: unknown key {key!r} (known here: {known})")
+        value = _parse_value(raw)
+        old = node[leaf]
+        if isinstance(old, bool) and not isinstance(value, bool):
+            raise ConfigError(f"override {item!r}: {key} must be a bool (True/False)")
+        if isinstance(old, float) and isinstance(value, int) and not isinstance(value, bool):
+            value = float(value)
+        if isinstance(old, tuple) and isinstance(value, list):
+            value = tuple(value)
+        if old is not None and not isinstance(value, type(old)):
+            raise ConfigError(f"override {item!r}: {key} expects {type(old).__name__}, got {type(value).__name__}")
+        try:
+            node[leaf] = value
+        except (TypeError, AttributeError, KeyError) as e:
+            raise ConfigError(f"override {item!r}: {e}") from e
+    return config
+
+
+def load_config(path: str | pathlib.Path, overrides: Sequence[str] = ()) -> ml_collections.ConfigDict:
+    """Loads a config file, applies overrides and returns it locked."""
+    config = load_config_file(path)
+    return apply_overrides(config, overrides)

@@ -1,0 +1,60 @@
+"""Small building blocks shared by the encoder, the embedder and the heads."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from flax import nnx
+
+# Output layers of the regression heads start small, so an untrained planner
+# predicts near-zero controls / residuals / displacements instead of noise.
+SMALL_INIT = nnx.initializers.variance_scaling(0.01, "fan_in", "truncated_normal")
+
+
+class MLP(nnx.Module):
+    """Linear -> ReLU -> ... -> Linear over the last axis."""
+
+    def __init__(self, features: list[int] | tuple[int, ...], *, rngs: nnx.Rngs, out_init=None):
+        layers = []
+        for i, (fan_in, fan_out) in enumerate(zip(features[:-1], features[1:])):
+            last = i == len(features) - 2
+            kwargs = {"kernel_init": out_init} if (last and out_init is not None) else {}
+            layers.append(nnx.Linear(fan_in, fan_out, rngs=rngs, **kwargs))
+        self.layers = nnx.List(layers)
+
+    def __call__(self, x: jnp.ndarray) -> jnp.ndarray:
+        for i, layer in enumerate(self.layers):
+            x = layer(x)
+            if i < len(self.layers) - 1:
+                x = jax.nn.relu(x)
+        return x
+
+
+class FeedForward(nnx.Module):
+    def __init__(self, d: int, hidden: int, dropout: float, *, rngs: nnx.Rngs):
+        self.norm = nnx.LayerNorm(d, rngs=rngs)
+        self.up = nnx.Linear(d, hidden, rngs=rngs)
+        self.down = nnx.Linear(hidden, d, rngs=rngs)
+        self.drop = nnx.Dropout(dropout, rngs=rngs)
+
+    def __call__(self, x, *, deterministic: bool):
+        h = self.down(jax.nn.gelu(self.up(self.norm(x))))
+        return x + self.drop(h, deterministic=deterministic)
+
+
+class Attention(nnx.Module):
+    """Pre-norm residual multi-head attention; keys masked by `key_valid`."""
+
+    def __init__(self, d: int, num_heads: int, dropout: float, *, cross: bool, rngs: nnx.Rngs):
+        self.norm_q = nnx.LayerNorm(d, rngs=rngs)
+        self.norm_kv = nnx.LayerNorm(d, rngs=rngs) if cross else None
+        self.attn = nnx.MultiHeadAttention(num_heads, d, dropout_rate=dropout, decode=False, rngs=rngs)
+
+    def __call__(self, q, kv, key_valid, *, deterministic: bool):
+        """q (B, Q, D), kv (B, K, D) (None: self-attention), key_valid (B, K) bool -> (B, Q, D).
+
+        Every row needs one valid key (the ego token is always valid)."""
+        qn = self.norm_q(q)
+        kvn = qn if self.norm_kv is None else self.norm_kv(kv)
+        mask = nnx.make_attention_mask(jnp.ones(q.shape[:-1], bool), key_valid)
+        return q + self.attn(qn, kvn, mask=mask, deterministic=deterministic)

@@ -1,0 +1,96 @@
+"""The decisions store: one arbitrated decision per sample token.
+
+Layout of a decisions directory:
+  decisions.npz   token (N,) str, action / speed / tier (N,) int32 codes of
+                  `nsjax.vocab`, sorted by token for binary search.
+  manifest.json   what produced it (extractor, source store, counts).
+  traces.jsonl    optional, one reasoning trace per line (written by precompute).
+Writes are atomic: files are written under a temporary name and renamed, so a
+reader never sees a half-written store.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import pathlib
+
+import numpy as np
+
+from nsjax import vocab
+
+DECISIONS_FILE = "decisions.npz"
+MANIFEST_FILE = "manifest.json"
+
+
+class DecisionStoreError(ValueError):
+    """A decisions store is missing, malformed, or lacks a requested token."""
+
+
+def _atomic_write_bytes(path: pathlib.Path, write) -> None:
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    with open(tmp, "wb") as f:
+        write(f)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def write_decisions(out_dir, tokens, action, speed, tier, manifest: dict | None = None) -> pathlib.Path:
+    """Writes a decisions store; returns the path of decisions.npz."""
+    out_dir = pathlib.Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    tokens = np.asarray(tokens, dtype=str)
+    arrays = {k: np.asarray(v, dtype=np.int32) for k, v in (("action", action), ("speed", speed), ("tier", tier))}
+    for k, v in arrays.items():
+        if v.shape != tokens.shape:
+            raise DecisionStoreError(f"{k} has shape {v.shape}, tokens {tokens.shape}")
+    for k, table in (("action", vocab.ACTIONS), ("speed", vocab.SPEEDS), ("tier", vocab.RULE_TYPES)):
+        bad = (arrays[k] < 0) | (arrays[k] >= len(table))
+        if bad.any():
+            raise DecisionStoreError(f"{k} code {arrays[k][bad][0]} out of range for token {tokens[bad][0]!r}")
+    if len(np.unique(tokens)) != len(tokens):
+        raise DecisionStoreError("duplicate sample tokens in decisions")
+    order = np.argsort(tokens)
+    path = out_dir / DECISIONS_FILE
+    _atomic_write_bytes(path, lambda f: np.savez(f, token=tokens[order], **{k: v[order] for k, v in arrays.items()}))
+    info = {"count": int(len(tokens)), "vocab": {"actions": vocab.ACTIONS, "speeds": vocab.SPEEDS, "rule_types": vocab.RULE_TYPES}}
+    info.update(manifest or {})
+    _atomic_write_bytes(out_dir / MANIFEST_FILE, lambda f: f.write(json.dumps(info, indent=2).encode()))
+    return path
+
+
+@dataclasses.dataclass(frozen=True)
+class DecisionTable:
+    """Decisions by token. Arrays (N,), sorted by token."""
+
+    tokens: np.ndarray
+    action: np.ndarray
+    speed: np.ndarray
+    tier: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.tokens)
+
+    def lookup(self, tokens) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """(action, speed, tier, found) for each token; missing tokens get found=False and zeros."""
+        tokens = np.asarray(tokens, dtype=str)
+        pos = np.searchsorted(self.tokens, tokens)
+        pos_c = np.minimum(pos, max(len(self.tokens) - 1, 0))
+        found = (len(self.tokens) > 0) & (self.tokens[pos_c] == tokens) if len(self.tokens) else np.zeros(tokens.shape, bool)
+        pick = lambda a: np.where(found, a[pos_c], 0).astype(np.int32) if len(a) else np.zeros(tokens.shape, np.int32)
+        return pick(self.action), pick(self.speed), pick(self.tier), found
+
+
+def load_decisions(store_dir) -> DecisionTable:
+    """Reads a decisions store written by `write_decisions`."""
+    path = pathlib.Path(store_dir) / DECISIONS_FILE
+    if not path.is_file():
+        raise DecisionStoreError(f"decisions store not found: {path}")
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            table = DecisionTable(tokens=z["token"], action=z["action"], speed=z["speed"], tier=z["tier"])
+    except (KeyError, ValueError, OSError) as e:
+        raise DecisionStoreError(f"{path}: malformed decisions store ({e})") from e
+    return table

@@ -1,0 +1,67 @@
+"""Vocabulary, config loading and the command line."""
+
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from nsjax import cli, config as config_lib, configs, types, vocab
+from tests.conftest import REPO_ROOT
+
+
+def test_vocabulary_codes_follow_design_order():
+    assert vocab.ACTIONS[0] == "keep_lane" and vocab.ACTIONS[-1] == "emergency_stop" and vocab.NUM_ACTIONS == 9
+    assert vocab.SPEEDS == ("current", "zero", "creep", "slow", "normal", "fast")
+    assert vocab.COMMANDS == ("left", "right", "straight")
+    assert vocab.RULE_TYPES == ("emergency", "safety", "legal", "efficiency", "comfort")
+    assert vocab.code("action", "yield") == 7
+    assert vocab.name("speed", 3) == "slow"
+    with pytest.raises(ValueError, match="unknown action 'fly'"):
+        vocab.code("action", "fly")
+    with pytest.raises(ValueError, match="out of range"):
+        vocab.name("command", 3)
+
+
+def test_command_rule_thresholds():
+    y = np.array([2.0, 1.99, -2.0, -1.99, 0.0, 7.5])
+    np.testing.assert_array_equal(vocab.command_from_lateral_offset(y), [0, 2, 1, 2, 2, 0])
+
+
+def test_config_overrides_are_typo_safe(tmp_path):
+    path = REPO_ROOT / "experiments" / "default.py"
+    c = config_lib.load_config(path, ["kbm.substeps=2", "kbm.a_max=5", "seed=3"])
+    assert c.kbm.substeps == 2 and c.kbm.a_max == 5.0 and isinstance(c.kbm.a_max, float) and c.seed == 3
+    with pytest.raises(config_lib.ConfigError, match="unknown key 'kbm.a_maxx'"):
+        config_lib.load_config(path, ["kbm.a_maxx=5"])
+    with pytest.raises(config_lib.ConfigError, match="expects int"):
+        config_lib.load_config(path, ["kbm.substeps=two"])
+    with pytest.raises(config_lib.ConfigError, match="not of the form"):
+        config_lib.load_config(path, ["seed"])
+    with pytest.raises(config_lib.ConfigError, match="config file not found"):
+        config_lib.load_config(tmp_path / "nope.py")
+    bad = tmp_path / "bad.py"
+    bad.write_text("x = 1\n")
+    with pytest.raises(config_lib.ConfigError, match="defines no get_config"):
+        config_lib.load_config(bad)
+
+
+def test_default_config_has_every_section():
+    c = configs.default()
+    for key in configs.SECTIONS:
+        assert key in c
+
+
+def test_cli_help_lists_subcommands():
+    out = subprocess.run([sys.executable, "-m", "nsjax.cli", "--help"], capture_output=True, text=True, cwd=REPO_ROOT)
+    assert out.returncode == 0, out.stderr
+    for name in cli._available():
+        assert name in out.stdout
+
+
+def test_types_validate_names_the_bad_field():
+    traj = types.Trajectory(xy=np.zeros((6, 2)), yaw=np.zeros(5), valid=np.ones(6, bool))
+    with pytest.raises(ValueError, match="Trajectory: yaw shape"):
+        traj.validate()
+    boxes = types.Boxes.from_array(np.arange(10.0).reshape(2, 5), np.ones(2, bool))
+    np.testing.assert_array_equal(boxes.as_array(), np.arange(10.0).reshape(2, 5))
