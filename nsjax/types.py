@@ -240,17 +240,27 @@ class Sample:
 
 @struct.dataclass
 class Plan:
-    """The planner's output.
+    """The planner's output (`nsjax.model.Planner`).
+
+    Mode m belongs to command m // K (K = M / 3 modes per command, commands
+    in `vocab.COMMANDS` order), the layout of the k-means anchors.
 
     Attributes:
-      modes: (..., M, T, 2) m, every mode's trajectory (M = modes x commands).
+      modes: (..., M, T, 2) m, every mode's trajectory, baseline + residual.
       mode_logits: (..., M) unnormalised mode scores.
-      controls: Controls (..., M, T), bounded controls (zeros without the KBM).
-      baseline: (..., M, T, 2) physics baseline before the residual.
-      residual: (..., M, T, 2) bounded residual added to the baseline.
-      chosen: (..., T, 2) m, the selected trajectory.
+      controls: Controls (..., M, T), bounded KBM controls (zeros without the KBM).
+      baseline: (..., M, T, 2) m, KBM rollout of the controls (without the
+        KBM: the directly regressed trajectory).
+      residual: (..., M, T, 2) m, lambda * tanh(r) added to the baseline
+        (zeros without the KBM).
+      chosen: (..., T, 2) m, the selected trajectory: the highest-scoring
+        mode among the sample's command's modes.
       chosen_mode: (...) int32 index into M.
-      action_logits: (..., NUM_ACTIONS) auxiliary action classification.
+      action_logits: (..., NUM_ACTIONS) auxiliary action classification,
+        predicted from the scene before the decision is added.
+      initial_speed: (...) m/s, v0' = v0 + b_v the KBM started from.
+      velocity_bias: (...) m/s, b_v from the decision (0 without ASP or
+        where the decision is invalid).
     """
 
     modes: jnp.ndarray
@@ -261,3 +271,19 @@ class Plan:
     chosen: jnp.ndarray
     chosen_mode: jnp.ndarray
     action_logits: jnp.ndarray
+    initial_speed: jnp.ndarray
+    velocity_bias: jnp.ndarray
+
+    @property
+    def num_modes(self) -> int:
+        return _shape(self.mode_logits)[-1]
+
+    def validate(self) -> None:
+        m = _shape(self.mode_logits)
+        batch, t = m[:-1], _shape(self.chosen)[-2]
+        for f in ("modes", "baseline", "residual"):
+            _expect(_shape(getattr(self, f)) == m + (t, 2), "Plan", f"{f} shape {_shape(getattr(self, f))} != {m} + ({t}, 2)")
+        _expect(_shape(self.controls.acceleration) == m + (t,), "Plan", f"controls shape {_shape(self.controls.acceleration)} != {m} + ({t},)")
+        _expect(_shape(self.chosen) == batch + (t, 2), "Plan", f"chosen shape {_shape(self.chosen)} != {batch} + ({t}, 2)")
+        for f in ("chosen_mode", "initial_speed", "velocity_bias"):
+            _expect(_shape(getattr(self, f)) == batch, "Plan", f"{f} shape {_shape(getattr(self, f))} != {batch}")

@@ -135,7 +135,10 @@ class SceneLog:
             raise DataError(f"{self.source}: scene {self.scene_name!r} sample {self.sample_tokens[i]}: non-finite ego status")
         n = len(self.box_frame)
         for name in ("box_xy", "box_size", "box_yaw", "box_velocity"):
-            arr = np.asarray(getattr(self, name), np.float64).reshape(n, -1)
+            arr = np.asarray(getattr(self, name), np.float64)
+            if arr.shape[:1] != (n,):
+                raise DataError(f"{self.source}: scene {self.scene_name!r}: {name} has {arr.shape[:1]} rows, box_frame {n}")
+            arr = arr.reshape(n, -1) if n else arr.reshape(0, 1)
             bad = ~np.isfinite(arr).all(axis=1)
             if bad.any():
                 j = int(np.argmax(bad))

@@ -31,7 +31,7 @@ class DataError(ValueError):
 def encode(record: dict[str, np.ndarray]) -> bytes:
     header, chunks, offset = [], [], 0
     for key in sorted(record):
-        arr = np.ascontiguousarray(record[key])
+        arr = np.asarray(record[key], order="C")  # ascontiguousarray would make 0-d arrays 1-d
         data = arr.tobytes()
         header.append([key, arr.dtype.str, list(arr.shape), offset, len(data)])
         chunks.append(data)
@@ -46,7 +46,7 @@ def decode(blob: bytes) -> dict[str, np.ndarray]:
     base = 8 + n
     out = {}
     for key, dtype, shape, offset, nbytes in header:
-        out[key] = np.frombuffer(blob, dtype=np.dtype(dtype), count=int(np.prod(shape, dtype=np.int64)), offset=base + offset).reshape(shape)
+        out[key] = np.frombuffer(blob, dtype=np.dtype(dtype), count=int(np.prod(shape, dtype=np.int64)), offset=base + offset).reshape(tuple(shape))
     return out
 
 

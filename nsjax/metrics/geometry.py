@@ -11,6 +11,7 @@ radians counter-clockwise from +x (the ego frame: x forward, y left).
 from __future__ import annotations
 
 import functools
+import math
 
 import jax
 import jax.numpy as jnp
@@ -160,6 +161,23 @@ def trajectory_collisions(
     xp = _xp(traj, agent_boxes, agent_valid)
     ego = ego_boxes(
         traj, length=length, width=width, forward_offset=forward_offset, stationary_distance=stationary_distance
-    )
-    hit = boxes_intersect(ego[..., None, :], agent_boxes, tolerance=tolerance)
-    return xp.any(hit & agent_valid, axis=-1)
+    )[..., None, :]
+    if xp is jnp:
+        hit = boxes_intersect(ego, agent_boxes, tolerance=tolerance)
+        return xp.any(hit & agent_valid, axis=-1)
+    # numpy: boxes whose circumscribed circles are apart cannot touch, so the
+    # exact test runs only on the few pairs that pass this cheap bound.
+    shape = np.broadcast_shapes(ego.shape[:-1], agent_boxes.shape[:-1], agent_valid.shape)
+    la, wa = agent_boxes[..., 2], agent_boxes[..., 3]
+    # The 1 um margin keeps the bound conservative against round-off in sqrt.
+    reach = 0.5 * (math.hypot(length, width) + np.sqrt(la * la + wa * wa)) + tolerance + 1e-6
+    dx = agent_boxes[..., 0] - ego[..., 0]
+    dy = agent_boxes[..., 1] - ego[..., 1]
+    near = np.broadcast_to(agent_valid, shape) & (dx * dx + dy * dy <= reach * reach)
+    if near.size and near.mean() > 0.25:  # crowded: gathering the pairs costs more than testing them all
+        return np.any(boxes_intersect(ego, agent_boxes, tolerance=tolerance) & near, axis=-1)
+    idx = np.nonzero(near)
+    pick = lambda x: np.broadcast_to(x, shape + (5,))[idx]  # noqa: E731
+    hit = np.zeros(shape, dtype=bool)
+    hit[idx] = boxes_intersect(pick(ego), pick(agent_boxes), tolerance=tolerance)
+    return hit.any(axis=-1)

@@ -31,7 +31,7 @@ this sample's plan and a previous plan, aggregated like L2:
   one step (previous step k+1 and current step k are the same instant,
   consecutive samples being dt apart), so only T-1 steps overlap: "@H s"
   averages the overlapping steps below H, and a "uniad" value at step T-1
-  is NaN. Samples without a predecessor are left out of the TPC mean.
+  is NaN (and so is the "uniad" tpc_avg that includes it). Samples without a predecessor are left out of the TPC mean.
 "Avg" is the mean of the "@H s" values for H in `avg_seconds` (1, 2, 3).
 """
 
@@ -107,17 +107,19 @@ def _validate(pred, gt, gt_valid, agent_boxes, agent_valid, scene_index, ego_pos
     )
     _check(bool(np.all(np.isfinite(pred))), "pred: non-finite values")
     _check(bool(np.all(np.isfinite(gt[gt_valid]))), "gt: non-finite values at valid steps")
-    live = agent_boxes[agent_valid]
-    _check(bool(np.all(np.isfinite(live))), "agent_boxes: non-finite values in valid boxes")
-    _check(bool(np.all(live[:, 2:4] > 0)), "agent_boxes: valid boxes need positive length and width")
+    finite = np.isfinite(agent_boxes).all(axis=-1)
+    _check(bool(np.all(finite | ~agent_valid)), "agent_boxes: non-finite values in valid boxes")
+    positive = (agent_boxes[..., 2] > 0) & (agent_boxes[..., 3] > 0)
+    _check(bool(np.all(positive | ~agent_valid)), "agent_boxes: valid boxes need positive length and width")
     if ego_pose is not None:
         ego_pose = _as_float("ego_pose", ego_pose, 2, 3)
         _check(ego_pose.shape == (n, 3), f"ego_pose: shape {ego_pose.shape}, expected ({n}, 3)")
         _check(bool(np.all(np.isfinite(ego_pose))), "ego_pose: non-finite values")
     if agent_category is not None:
         agent_category = np.asarray(agent_category)
-        _check(agent_category.shape == (n, t, a), f"agent_category: shape {agent_category.shape}, expected {(n, t, a)}")
-        _check(np.issubdtype(agent_category.dtype, np.integer), f"agent_category: dtype {agent_category.dtype}, expected integer")
+        shape, dtype = agent_category.shape, agent_category.dtype
+        _check(shape == (n, t, a), f"agent_category: shape {shape}, expected {(n, t, a)}")
+        _check(np.issubdtype(dtype, np.integer), f"agent_category: dtype {dtype}, expected integer")
     return pred, gt, gt_valid, agent_boxes, agent_valid, scene.astype(np.int64), starts, ego_pose, agent_category
 
 
@@ -290,11 +292,11 @@ def evaluate_planning(
             stationary_distance=stationary_distance,
         )
         rows = np.flatnonzero(evaluated)
+        both = np.stack([pred[rows], hold_last_valid(gt[rows], gt_valid[rows])])  # (2, n_eval, T, 2)
+        hits = geometry.trajectory_collisions(both, agent_boxes[rows], obstacles[rows], **box_kw)
         pred_col = np.zeros((n, t), dtype=bool)
         gt_col = np.zeros((n, t), dtype=bool)
-        pred_col[rows] = geometry.trajectory_collisions(pred[rows], agent_boxes[rows], obstacles[rows], **box_kw)
-        gt_xy = hold_last_valid(gt[rows], gt_valid[rows])
-        gt_col[rows] = geometry.trajectory_collisions(gt_xy, agent_boxes[rows], obstacles[rows], **box_kw)
+        pred_col[rows], gt_col[rows] = hits[0], hits[1]
         collided = pred_col & ~gt_col
 
         tpc, tpc_mask, tpc_members = _tpc_terms(pred, evaluated, step_mask, starts, ego_pose, tpc_mode)

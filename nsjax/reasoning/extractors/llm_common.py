@@ -38,9 +38,10 @@ FORMAT_FILES = {"json": PROMPTS_DIR / "format_json.txt", "dsl": PROMPTS_DIR / "f
 SCHEMA_FILE = PROMPTS_DIR / "rules.schema.json"
 GRAMMAR_FILE = PROMPTS_DIR / "rules.gbnf"
 
-# Placeholder for a condition's own variable; each use gets a fresh name so
-# two conditions never join by accident and no axiom variable is captured.
-VAR_PLACEHOLDER = "{V}"
+# Placeholders `{V}`, `{D}`, ... stand for a condition's own variables; each
+# use gets a fresh name (`LlmV1`) so two conditions never join by accident
+# and no axiom variable is captured.
+_PLACEHOLDER_RE = re.compile(r"\{([A-Z])\}")
 _NAME_RE = re.compile(r"^[a-z][a-z0-9_]*$")
 # Body text a condition may contain: atoms, `not`, comparisons, integers.
 _ASP_CHARS_RE = re.compile(r"^[A-Za-z0-9_(),<>=!{}\s-]+$")
@@ -61,8 +62,8 @@ class Condition:
 
     Attributes:
       name: identifier the model writes, e.g. "pedestrian_in_path".
-      asp: ASP body (one or more literals) over fact predicates; may use the
-        placeholder `{V}` for a variable local to this condition.
+      asp: ASP body (one or more literals) over fact predicates; may use
+        placeholders `{V}`, `{D}`, ... for variables local to this condition.
       description: one line for the prompt.
     """
 
@@ -89,7 +90,7 @@ class ParseResult:
       specs: well-formed, de-duplicated rules in answer order.
       dropped: `{"item", "reason"}` for each attempted rule that was not usable.
       format: "json", "dsl" or "none" (nothing recognisable).
-      truncated: the JSON was cut off (max_tokens) and rules were salvaged.
+      truncated: the answer was cut off (max_tokens); the complete rules were kept.
     """
 
     specs: list[RuleSpec]
@@ -132,7 +133,7 @@ def load_conditions(path: str | pathlib.Path | None = None) -> tuple[Condition, 
             not isinstance(asp, str)
             or not asp.strip()
             or not _ASP_CHARS_RE.match(asp)
-            or re.search(r"[{}]", asp.replace(VAR_PLACEHOLDER, ""))
+            or re.search(r"[{}]", _PLACEHOLDER_RE.sub("", asp))
         ):
             raise LLMConfigError(f"{where} ({name}): asp {asp!r} has characters outside plain body literals")
         if not isinstance(desc, str) or not desc.strip() or "\n" in desc:
@@ -142,18 +143,23 @@ def load_conditions(path: str | pathlib.Path | None = None) -> tuple[Condition, 
     return tuple(out)
 
 
+def object_literals(condition: Condition) -> int:
+    """How many `object(...)` literals a condition's body holds."""
+    return len(re.findall(r"(?<![a-z_])object\(", condition.asp))
+
+
 def condition_table(conditions) -> dict[str, Condition]:
     return {c.name: c for c in conditions}
 
 
-def compile_rule(spec: RuleSpec, table: dict[str, Condition], *, var_prefix: str = "LlmV") -> str:
+def compile_rule(spec: RuleSpec, table: dict[str, Condition], *, var_prefix: str = "Llm") -> str:
     """ASP text of one rule: `suggestion(a,s,t) :- body1, body2.` (a fact without conditions)."""
     head = f"suggestion({spec.action},{spec.speed},{spec.type})"
     if not spec.conditions:
         return head + "."
     bodies = []
     for k, name in enumerate(spec.conditions, start=1):
-        bodies.append(table[name].asp.replace(VAR_PLACEHOLDER, f"{var_prefix}{k}"))
+        bodies.append(_PLACEHOLDER_RE.sub(lambda m, k=k: f"{var_prefix}{m.group(1)}{k}", table[name].asp))
     return f"{head} :- {', '.join(bodies)}."
 
 
@@ -170,9 +176,11 @@ class Limits:
     """How many rules per answer and conditions per rule the format allows."""
 
     min_rules: int = 1
-    max_rules: int = 6
+    max_rules: int = 4
     min_conditions: int = 1
     max_conditions: int = 3
+    # `object/8` literals per rule; the validator rejects more (joins explode grounding).
+    max_object_literals: int = 2
 
     def __post_init__(self):
         if not 1 <= self.min_rules <= self.max_rules:
@@ -266,6 +274,9 @@ def _check_item(action, speed, type_, conds, table, limits: Limits) -> tuple[Rul
     conds = tuple(dict.fromkeys(conds))  # repeated condition: same rule
     if not limits.min_conditions <= len(conds) <= limits.max_conditions:
         return None, f"{len(conds)} conditions, allowed {limits.min_conditions}..{limits.max_conditions}"
+    n_obj = sum(object_literals(table[c]) for c in conds)
+    if n_obj > limits.max_object_literals:
+        return None, f"{n_obj} object literals, allowed {limits.max_object_literals}"
     return RuleSpec(action, speed, type_, conds), None
 
 
@@ -329,20 +340,24 @@ def parse_rules(text: str, table: dict[str, Condition], limits: Limits = Limits(
                 keep(spec, reason, item)
             return ParseResult(specs, dropped, "json", truncated)
     if expect in ("dsl", "any"):
-        found = False
-        for line in text.splitlines():
+        found, truncated = False, False
+        lines = [ln for ln in text.splitlines() if ln.strip()]
+        for i, line in enumerate(lines):
             if "suggestion" not in line:
                 continue
             found = True
             m = _DSL_RE.search(line)
             if not m:
+                if i == len(lines) - 1 and not line.rstrip().endswith("."):
+                    truncated = True  # cut off by max_tokens, not a malformed rule
+                    continue
                 keep(None, "not of the form suggestion(A, S, T) :- cond, ... .", line.strip())
                 continue
             conds = [c.strip() for c in (m.group(4) or "").split(",") if c.strip()]
             spec, reason = _check_item(m.group(1), m.group(2), m.group(3), conds, table, limits)
             keep(spec, reason, line.strip())
         if found:
-            return ParseResult(specs, dropped, "dsl")
+            return ParseResult(specs, dropped, "dsl", truncated)
     return ParseResult([], [], "none")
 
 

@@ -1,0 +1,10 @@
+"""Ablation: the full neuro-symbolic planner (bicycle model + ASP decision), trained from scratch."""
+
+from nsjax import configs
+
+
+def get_config():
+    c = configs.default()
+    c.model.use_kbm = True
+    c.model.use_asp = True
+    return c

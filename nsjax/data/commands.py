@@ -1,0 +1,110 @@
+"""`nsjax data ...`: convert sources into the sample store, generate synthetic data, inspect a store.
+
+  nsjax data convert --source nuscenes --dataroot DATA/nuscenes --version v1.0-trainval --split val --out stores/val
+  nsjax data convert --source scenarionet --input ../shared/data/nuscenes-mini-scenarionet --out stores/sn-mini
+  nsjax data convert --source ego-trajectories --input ../shared/data/nuscenes-ego-trajectories --split val --out stores/ego-val
+  nsjax data convert --source synthetic --num-scenes 200 --seed 0 --out stores/synth
+  nsjax data generate --num-scenes 200 --seed 0 --out data/synth-nuscenes
+  nsjax data info stores/synth
+Conversion is resumable (rerun the same command) and shardable: run
+`--shard I/N` for I = 0..N-1 in parallel; the last to finish writes the index.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import pathlib
+import sys
+
+
+def _shard(text: str) -> tuple[int, int]:
+    try:
+        i, n = (int(v) for v in text.split("/"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--shard expects I/N (e.g. 0/4), got {text!r}") from None
+    if n < 1 or not 0 <= i < n:
+        raise argparse.ArgumentTypeError(f"--shard {text}: need 0 <= I < N")
+    return i, n
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    sub = parser.add_subparsers(dest="action", required=True)
+    c = sub.add_parser("convert", help="convert a source into a sample store")
+    c.add_argument("--source", required=True, choices=("nuscenes", "scenarionet", "ego-trajectories", "synthetic"))
+    c.add_argument("--out", required=True, help="store directory")
+    c.add_argument("--dataroot", help="nuScenes root (nuscenes source), or where synthetic data is written")
+    c.add_argument("--version", help="nuScenes version, e.g. v1.0-mini, v1.0-trainval")
+    c.add_argument("--split", help="split: all, train, val, mini_train, mini_val, ...")
+    c.add_argument("--input", help="ScenarioNet .pkl file/folder, or ego-trajectories JSON file/folder")
+    c.add_argument("--num-scenes", type=int, help="synthetic: number of scenes")
+    c.add_argument("--seed", type=int, help="synthetic: seed")
+    c.add_argument("--seconds", type=float, help="synthetic: seconds per scene")
+    c.add_argument("--num-future", type=int, choices=(6, 12), help="future keyframes T (6 -> 3 s, 12 -> 6 s)")
+    c.add_argument("--shard", type=_shard, default=(0, 1), metavar="I/N", help="do conversion units u with u %% N == I")
+    c.add_argument("--overwrite", action="store_true", help="replace a different complete store in --out")
+    c.add_argument("--no-progress", action="store_true")
+    c.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="data config overrides, e.g. max_agents=32")
+    g = sub.add_parser("generate", help="write a synthetic nuScenes-format dataset")
+    g.add_argument("--out", required=True)
+    g.add_argument("--num-scenes", type=int, default=24)
+    g.add_argument("--seed", type=int, default=0)
+    g.add_argument("--seconds", type=float, default=20.0)
+    i = sub.add_parser("info", help="print a store's manifest")
+    i.add_argument("store")
+
+
+def _config(args):
+    from nsjax.config import apply_overrides
+    from nsjax.data import config as data_config
+
+    config = data_config.get_section()
+    for key, value in (("version", args.version), ("split", args.split), ("num_future", args.num_future)):
+        if value is not None:
+            config[key] = value
+    if args.dataroot and args.source == "nuscenes":
+        config.dataroot = args.dataroot
+    return apply_overrides(config, args.set)
+
+
+def run(args) -> int:
+    from nsjax.data.schema import DataError
+
+    try:
+        if args.action == "generate":
+            from nsjax.data import synthetic
+
+            synthetic.generate(args.out, num_scenes=args.num_scenes, seed=args.seed, seconds=args.seconds, progress=True)
+            return 0
+        if args.action == "info":
+            from nsjax.data.store import open_store
+
+            store = open_store(args.store)
+            print(json.dumps({k: v for k, v in store.manifest.items() if k not in ("units", "unit_counts")}, indent=1))
+            return 0
+        return _convert(args)
+    except (DataError, ValueError) as e:
+        print(f"nsjax data {args.action}: error: {e}", file=sys.stderr)
+        return 1
+
+
+def _convert(args) -> int:
+    from nsjax.data import convert, synthetic
+
+    config = _config(args)
+    progress = not args.no_progress
+    input_path = args.input
+    if args.source == "synthetic":
+        raw = pathlib.Path(args.dataroot) if args.dataroot else pathlib.Path(args.out).with_name(pathlib.Path(args.out).name + "-nuscenes")
+        params = dict(num_scenes=args.num_scenes or config.synthetic_scenes, seed=config.synthetic_seed if args.seed is None else args.seed,
+                      seconds=args.seconds or config.synthetic_seconds)  # fmt: skip
+        if not synthetic.is_complete(raw, **params, val_every=5, families=synthetic.FAMILIES):
+            synthetic.generate(raw, progress=progress, **params)
+        config.version = synthetic.VERSION
+        input_path = raw
+    manifest = convert.convert_source(args.source, args.out, config=config, input_path=input_path, shard=args.shard,
+                                      overwrite=args.overwrite, progress=progress)  # fmt: skip
+    if manifest is not None:
+        print(f"store {args.out}: {manifest['count']} samples, {manifest['num_scenes']} scenes "
+              f"(source {manifest['source']['name']}, split {manifest['source'].get('split')})")  # fmt: skip
+    return 0

@@ -1,0 +1,92 @@
+"""Source -> store conversion, shared by the CLI and `make train`."""
+
+from __future__ import annotations
+
+import pathlib
+
+from nsjax.data import config as data_config
+from nsjax.data.scene import Shapes
+from nsjax.data.schema import DataError
+
+SOURCES = ("nuscenes", "scenarionet", "ego-trajectories", "synthetic")
+
+
+def scenes_for(source: str, config, input_path=None) -> tuple[list, dict]:
+    """(scene (key, loader) list, manifest description) of a source under `config` (data section)."""
+    V, L = config.points_per_polyline, config.map_chunk_length
+    if source in ("nuscenes", "synthetic"):
+        from nsjax.data import nuscenes_source
+
+        root = pathlib.Path(input_path or config.dataroot)
+        if not str(root):
+            raise DataError("nuscenes source needs --dataroot (or config data.dataroot)")
+        scenes = nuscenes_source.iter_scenes(root, config.version, config.split, points_per_polyline=V, chunk_length=L,
+                                             use_map=config.use_map, use_can_bus=config.use_can_bus)  # fmt: skip
+        desc = {"name": source, "dataroot": root.name, "version": config.version, "split": config.split,
+                "map": config.use_map and (root / "maps" / "expansion").is_dir(),
+                "can_bus": config.use_can_bus and (root / "can_bus").is_dir()}  # fmt: skip
+        marker = root / config.version / "generator.json"
+        if marker.is_file():  # a synthetic dataset: its parameters identify the conversion
+            import json
+
+            desc["generator"] = json.loads(marker.read_text())
+    elif source == "scenarionet":
+        from nsjax.data import scenarionet
+
+        if input_path is None:
+            raise DataError("scenarionet source needs --input (a .pkl file or a folder of them)")
+        scenes = list(scenarionet.iter_scenes(input_path, points_per_polyline=V, chunk_length=L, use_map=config.use_map))
+        if config.split != "all":
+            from nuscenes.utils.splits import create_splits_scenes
+
+            splits = create_splits_scenes(verbose=False)
+            if config.split not in splits:
+                raise DataError(f"unknown split {config.split!r}; known: {sorted(splits)}")
+            wanted = set(splits[config.split])
+            scenes = [(k, f) for k, f in scenes if k.rsplit("_", 1)[-1] in wanted]
+        desc = {"name": source, "input": pathlib.Path(input_path).name, "split": config.split, "keyframe_every": 5}
+    elif source == "ego-trajectories":
+        from nsjax.data import ego_trajectories
+
+        if input_path is None:
+            raise DataError("ego-trajectories source needs --input (the JSON file or its folder)")
+        split = config.split if config.split != "all" else "val"
+        path = ego_trajectories.default_file(input_path, split)
+        scenes = ego_trajectories.iter_scenes(path)
+        desc = {"name": source, "input": path.name, "split": split, "ego_only": True}
+    else:
+        raise DataError(f"unknown source {source!r}; expected one of {SOURCES}")
+    return scenes, desc
+
+
+def convert_source(source: str, out_dir, *, config=None, input_path=None, shard=(0, 1), overwrite=False, progress=True):
+    """Converts one source into a store at `out_dir`; returns the manifest (None while shards remain)."""
+    from nsjax.data import store
+
+    config = config if config is not None else data_config.get_section()
+    scenes, desc = scenes_for(source, config, input_path)
+    return store.convert(out_dir, scenes, shapes=Shapes.from_config(config), source=desc, scenes_per_shard=config.scenes_per_shard,
+                         shard=shard, overwrite=overwrite, progress=progress)  # fmt: skip
+
+
+def synthetic_store(out_dir, *, num_scenes: int | None = None, seed: int | None = None, seconds: float | None = None,
+                    config=None, progress: bool = True) -> pathlib.Path:  # fmt: skip
+    """Synthetic scenes -> nuScenes-format dataset (out_dir/nuscenes) -> store (out_dir/store); returns the store dir.
+
+    Both steps are skipped when already complete with the same parameters,
+    so `make train` can call this every time.
+    """
+    from nsjax.data import synthetic
+
+    config = (config if config is not None else data_config.get_section()).copy_and_resolve_references()
+    params = dict(num_scenes=num_scenes if num_scenes is not None else config.synthetic_scenes,
+                  seed=seed if seed is not None else config.synthetic_seed,
+                  seconds=seconds if seconds is not None else config.synthetic_seconds)  # fmt: skip
+    out = pathlib.Path(out_dir)
+    raw = out / "nuscenes"
+    full = dict(params, val_every=5, families=synthetic.FAMILIES)
+    if not synthetic.is_complete(raw, **full):
+        synthetic.generate(raw, progress=progress, **params)
+    config.version = synthetic.VERSION
+    convert_source("synthetic", out / "store", config=config, input_path=raw, progress=progress, overwrite=True)
+    return out / "store"

@@ -1,0 +1,111 @@
+"""grain input pipelines over a sample store.
+
+    ds = make_dataset(store_dir, decisions_dir=..., batch_size=32, seed=0)
+    it = iter(ds)              # a grain DatasetIterator
+    batch = next(it)           # Batch(sample=Sample, decision=Decision), numpy leaves
+
+The dataset is a `grain.MapDataset`: store positions, shuffled with `seed`
+(a fresh permutation each epoch when repeating), read from the ArrayRecord
+shards, batched with fixed shapes (`drop_remainder=True` keeps every batch
+at `batch_size`), and joined with precomputed decisions by sample token.
+A token missing from the decisions store raises `MissingDecisionError`
+unless `allow_missing_decisions=True`, in which case its Decision has
+valid=False and zero codes. Without `decisions_dir` every Decision is
+invalid.
+
+Checkpointing the input position with the model (orbax):
+    import grain, orbax.checkpoint as ocp
+    mngr = ocp.CheckpointManager(dir, item_names=("state", "data"))
+    mngr.save(step, args=ocp.args.Composite(state=ocp.args.StandardSave(state),
+                                             data=grain.checkpoint.CheckpointSave(it)))
+    mngr.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore(state),
+                                               data=grain.checkpoint.CheckpointRestore(it)))
+`it.get_state()` / `it.set_state(state)` give the same state as a dict.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from flax import struct
+
+from nsjax import types
+from nsjax.data import schema
+from nsjax.data.schema import DataError
+from nsjax.data.store import open_store
+
+
+class MissingDecisionError(DataError):
+    """A sample token has no precomputed decision and defaults are not allowed."""
+
+
+@struct.dataclass
+class Batch:
+    """One training batch (numpy leaves, leading dim B).
+
+    Attributes:
+      sample: Sample (B, ...); `sample.index` is the store position, so
+        `store.tokens[sample.index]` recovers the sample tokens.
+      decision: Decision (B,); valid False where no decision was found.
+    """
+
+    sample: types.Sample
+    decision: types.Decision
+
+
+class _Join:
+    """Batch of records -> Batch, joining decisions by token (picklable for grain workers)."""
+
+    def __init__(self, table, allow_missing: bool, decisions_dir):
+        self.table, self.allow_missing, self.decisions_dir = table, allow_missing, decisions_dir
+
+    def __call__(self, records: list[dict]) -> Batch:
+        arrays = schema.stack(records)
+        tokens = arrays.pop("token")
+        index = arrays.pop("_index")
+        n = len(tokens)
+        if self.table is None:
+            action = speed = tier = np.zeros(n, np.int32)
+            found = np.zeros(n, bool)
+        else:
+            action, speed, tier, found = self.table.lookup(tokens)
+            if not self.allow_missing and not found.all():
+                missing = tokens[~found]
+                raise MissingDecisionError(
+                    f"{self.decisions_dir}: no decision for sample token {str(missing[0])!r} "
+                    f"({len(missing)} of {n} in this batch); precompute decisions or set allow_missing_decisions"
+                )
+        decision = types.Decision(action=action, speed=speed, tier=tier, valid=found)
+        return Batch(sample=schema.sample_from_arrays(arrays, index), decision=decision)
+
+
+class _Read:
+    def __init__(self, store):
+        self.store = store
+
+    def __call__(self, i) -> dict:
+        r = self.store.record(int(i))
+        r["_index"] = np.asarray(i, np.int32)
+        return r
+
+
+def make_dataset(store_dir, *, decisions_dir=None, batch_size: int, seed: int, shuffle: bool = True, repeat: bool = True,
+                 allow_missing_decisions: bool = False, drop_remainder: bool = True):  # fmt: skip
+    """A grain MapDataset of `Batch`es over the store at `store_dir` (see the module docstring)."""
+    import grain
+
+    from nsjax.reasoning.store import load_decisions
+
+    if batch_size < 1:
+        raise ValueError(f"batch_size must be >= 1, got {batch_size}")
+    store = open_store(store_dir)
+    if len(store) < batch_size and drop_remainder:
+        raise DataError(f"{store_dir}: {len(store)} samples < batch_size {batch_size} with drop_remainder")
+    table = load_decisions(decisions_dir) if decisions_dir is not None else None
+    ds = grain.MapDataset.range(len(store))
+    if shuffle:
+        ds = ds.shuffle(seed=seed)
+    ds = ds.map(_Read(store))
+    ds = ds.batch(batch_size, drop_remainder=drop_remainder, batch_fn=_Join(table, allow_missing_decisions, decisions_dir))
+    if repeat:
+        ds = ds.repeat()
+    return ds

@@ -1,0 +1,277 @@
+"""The sample store: ArrayRecord shards, an index by sample token, a manifest.
+
+Layout of a store directory:
+  part-00000.array_record ...  one file per conversion unit (a group of
+                               scenes), one encoded record per sample
+                               (`nsjax.data.schema`), time-ordered per scene.
+  part-00000.json ...          the unit's sidecar: fingerprint, tokens, scene
+                               tokens, counts. A unit is complete iff its
+                               sidecar exists with the current fingerprint.
+  index.npz                    token / scene_token (N,) in store order, the
+                               unit of each sample, and `order`, the argsort
+                               of tokens, for lookup by token.
+  manifest.json                written last: source, version, split, schema,
+                               shapes, counts. A directory without it is an
+                               incomplete store and is never opened.
+Every file is written under a temporary name and renamed. Conversion is
+resumable (complete units are skipped) and shardable (`shard=(i, n)` does
+units u with u % n == i; whichever process finds every unit complete writes
+the index and the manifest).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import os
+import pathlib
+import time
+from collections.abc import Callable, Sequence
+
+import numpy as np
+
+from nsjax import types, vocab
+from nsjax.data import schema
+from nsjax.data.scene import SceneLog, Shapes, scene_records
+from nsjax.data.schema import DataError
+
+MANIFEST_FILE = "manifest.json"
+INDEX_FILE = "index.npz"
+WRITER_OPTIONS = "group_size:1,zstd:1"  # one record per group: fast random access
+
+
+class StoreError(DataError):
+    """A store directory is missing, incomplete, or inconsistent."""
+
+
+def _atomic_write(path: pathlib.Path, write: Callable) -> None:
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    try:
+        with open(tmp, "wb") as f:
+            write(f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+
+
+def _write_json(path: pathlib.Path, obj) -> None:
+    _atomic_write(path, lambda f: f.write(json.dumps(obj, indent=1).encode()))
+
+
+def _part(out: pathlib.Path, unit: int, ext: str) -> pathlib.Path:
+    return out / f"part-{unit:05d}.{ext}"
+
+
+def fingerprint(settings: dict) -> str:
+    return hashlib.sha256(json.dumps(settings, sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+
+def _read_sidecar(path: pathlib.Path) -> dict | None:
+    try:
+        return json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None
+
+
+def _write_unit(out: pathlib.Path, unit: int, records: list[dict], fp: str, scene_keys: list[str]) -> None:
+    from array_record.python.array_record_module import ArrayRecordWriter
+
+    final = _part(out, unit, "array_record")
+    tmp = final.with_name(f".{final.name}.tmp-{os.getpid()}")
+    try:
+        writer = ArrayRecordWriter(str(tmp), WRITER_OPTIONS)
+        for r in records:
+            writer.write(schema.encode(r))
+        writer.close()
+        os.replace(tmp, final)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+    _write_json(
+        _part(out, unit, "json"),
+        {
+            "fingerprint": fp,
+            "unit": unit,
+            "count": len(records),
+            "scenes": scene_keys,
+            "tokens": [str(r["token"]) for r in records],
+            "scene_tokens": [str(r["scene_token"]) for r in records],
+        },
+    )
+
+
+def convert(
+    out_dir,
+    scenes: Sequence[tuple[str, Callable[[], SceneLog]]],
+    *,
+    shapes: Shapes,
+    source: dict,
+    scenes_per_shard: int = 8,
+    shard: tuple[int, int] = (0, 1),
+    overwrite: bool = False,
+    progress: bool = True,
+) -> dict | None:
+    """Converts `scenes` ((key, loader) pairs, in order) into a store at `out_dir`.
+
+    `source` describes the input (name, version, split, paths) for the
+    manifest and the fingerprint. Returns the manifest once the store is
+    complete, or None when other shards still have units to write.
+    """
+    from tqdm.auto import tqdm
+
+    out = pathlib.Path(out_dir)
+    i_shard, n_shard = shard
+    if not 0 <= i_shard < n_shard:
+        raise DataError(f"shard {i_shard}/{n_shard}: index must lie in [0, {n_shard})")
+    keys = [k for k, _ in scenes]
+    if not keys:
+        raise DataError(f"no scenes to convert from {source}")
+    if len(set(keys)) != len(keys):
+        raise DataError(f"duplicate scene keys in {source}")
+    settings = {"source": source, "shapes": dataclasses.asdict(shapes), "scenes": keys, "schema": schema.SCHEMA_VERSION,
+                "scenes_per_shard": scenes_per_shard}  # fmt: skip
+    fp = fingerprint(settings)
+    out.mkdir(parents=True, exist_ok=True)
+    manifest_path = out / MANIFEST_FILE
+    if manifest_path.exists():
+        old = _read_sidecar(manifest_path) or {}
+        if old.get("fingerprint") == fp:
+            print(f"store already complete: {out} ({old.get('count')} samples)")
+            return old
+        if not overwrite:
+            raise StoreError(f"{out} holds a different complete store ({old.get('source')}); choose another --out or pass --overwrite")
+        manifest_path.unlink()
+        (out / INDEX_FILE).unlink(missing_ok=True)
+
+    units = [list(range(s, min(s + scenes_per_shard, len(keys)))) for s in range(0, len(keys), scenes_per_shard)]
+    mine = [u for u in range(len(units)) if u % n_shard == i_shard]
+    todo = [u for u in mine if (_read_sidecar(_part(out, u, "json")) or {}).get("fingerprint") != fp]
+    if len(todo) < len(mine):
+        print(f"resuming: {len(mine) - len(todo)} of {len(mine)} units already written in {out}")
+    bar = tqdm(total=sum(len(units[u]) for u in todo), desc=f"convert {source.get('name')}", unit="scene", disable=not progress)
+    t0 = time.perf_counter()
+    for u in todo:
+        records = []
+        for si in units[u]:
+            scene = scenes[si][1]()
+            for r in scene_records(scene, si, shapes):
+                schema.check_record(r, shapes, f"{scene.source}: sample {r['token']}")
+                records.append(r)
+            bar.update(1)
+        _write_unit(out, u, records, fp, [keys[si] for si in units[u]])
+    bar.close()
+    elapsed = time.perf_counter() - t0
+    sidecars = [_read_sidecar(_part(out, u, "json")) for u in range(len(units))]
+    if any(s is None or s.get("fingerprint") != fp for s in sidecars):
+        done = sum(s is not None and s.get("fingerprint") == fp for s in sidecars)
+        print(f"wrote {len(todo)} units to {out}; {done}/{len(units)} complete, waiting for other shards")
+        return None
+    return _finalize(out, sidecars, fp, settings, shapes, elapsed)
+
+
+def _finalize(out: pathlib.Path, sidecars: list[dict], fp: str, settings: dict, shapes: Shapes, elapsed: float) -> dict:
+    tokens = np.asarray([t for s in sidecars for t in s["tokens"]], dtype=str)
+    scene_tokens = np.asarray([t for s in sidecars for t in s["scene_tokens"]], dtype=str)
+    unit = np.asarray([s["unit"] for s in sidecars for _ in s["tokens"]], np.int32)
+    order = np.argsort(tokens, kind="stable")
+    dup = tokens[order][1:] == tokens[order][:-1]
+    if dup.any():
+        raise StoreError(f"{out}: duplicate sample token {tokens[order][1:][dup][0]!r}")
+    for stale in sorted(out.glob("part-*.*")):  # units left by an earlier, larger conversion
+        if int(stale.name[5:10]) >= len(sidecars):
+            stale.unlink()
+    _atomic_write(out / INDEX_FILE, lambda f: np.savez(f, token=tokens, scene_token=scene_tokens, unit=unit, order=order))
+    manifest = {
+        "fingerprint": fp,
+        "source": settings["source"],
+        "schema": settings["schema"],
+        "shapes": settings["shapes"],
+        "count": int(len(tokens)),
+        "num_scenes": len(settings["scenes"]),
+        "num_units": len(sidecars),
+        "units": [f"part-{s['unit']:05d}.array_record" for s in sidecars],
+        "unit_counts": [s["count"] for s in sidecars],
+        "vocab": {"categories": vocab.CATEGORIES, "map_kinds": vocab.MAP_KINDS, "commands": vocab.COMMANDS},
+        "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+        "last_convert_seconds": round(elapsed, 3),
+    }
+    _write_json(out / MANIFEST_FILE, manifest)
+    print(f"wrote store {out}: {manifest['count']} samples from {manifest['num_scenes']} scenes in {len(sidecars)} units")
+    return manifest
+
+
+class SampleStore:
+    """Read access to a complete store (random access by position or token)."""
+
+    def __init__(self, path):
+        import grain
+
+        self.path = pathlib.Path(path)
+        manifest_path = self.path / MANIFEST_FILE
+        if not manifest_path.is_file():
+            hint = " (conversion incomplete: run it again to resume)" if any(self.path.glob("part-*.json")) else ""
+            raise StoreError(f"not a complete sample store: {manifest_path} missing{hint}")
+        try:
+            self.manifest = json.loads(manifest_path.read_text())
+        except ValueError as e:
+            raise StoreError(f"{manifest_path}: malformed JSON ({e})") from e
+        if self.manifest.get("schema") != schema.SCHEMA_VERSION:
+            raise StoreError(f"{manifest_path}: schema {self.manifest.get('schema')} != supported {schema.SCHEMA_VERSION}")
+        try:
+            with np.load(self.path / INDEX_FILE, allow_pickle=False) as z:
+                self.tokens, self.scene_tokens, self._order = z["token"], z["scene_token"], z["order"]
+        except (OSError, KeyError, ValueError) as e:
+            raise StoreError(f"{self.path / INDEX_FILE}: unreadable index ({e})") from e
+        files = [self.path / u for u in self.manifest["units"]]
+        for f in files:
+            if not f.is_file():
+                raise StoreError(f"{self.path}: shard {f.name} listed in the manifest is missing")
+        self._source = grain.sources.ArrayRecordDataSource([str(f) for f in files])
+        if len(self._source) != len(self.tokens):
+            raise StoreError(f"{self.path}: shards hold {len(self._source)} records, index {len(self.tokens)}")
+        self.shapes = Shapes(**self.manifest["shapes"])
+
+    def __len__(self) -> int:
+        return len(self.tokens)
+
+    def index_of(self, tokens) -> np.ndarray:
+        """Store positions of sample tokens; an unknown token raises StoreError."""
+        tokens = np.atleast_1d(np.asarray(tokens, dtype=str))
+        sorted_tokens = self.tokens[self._order]
+        pos = np.clip(np.searchsorted(sorted_tokens, tokens), 0, len(sorted_tokens) - 1)
+        bad = sorted_tokens[pos] != tokens
+        if bad.any():
+            raise StoreError(f"{self.path}: unknown sample token {tokens[bad][0]!r}")
+        return self._order[pos]
+
+    def record(self, i: int) -> dict[str, np.ndarray]:
+        i = int(i)
+        if not 0 <= i < len(self):
+            raise IndexError(f"sample {i} out of range [0, {len(self)})")
+        return schema.decode(self._source[i])
+
+    def records(self, indices) -> list[dict[str, np.ndarray]]:
+        return [schema.decode(b) for b in self._source.__getitems__([int(i) for i in indices])]
+
+    def sample(self, i: int) -> types.Sample:
+        return schema.sample_from_arrays(self.record(i), i)
+
+    def samples(self, indices) -> types.Sample:
+        indices = np.asarray(indices, np.int64)
+        return schema.sample_from_arrays(schema.stack(self.records(indices)), indices)
+
+    # grain RandomAccessDataSource protocol: raw records.
+    def __getitem__(self, i: int) -> dict[str, np.ndarray]:
+        return self.record(i)
+
+    def __repr__(self) -> str:
+        return f"SampleStore({self.path}, {len(self)} samples, source={self.manifest['source'].get('name')})"
+
+
+def open_store(path) -> SampleStore:
+    """Opens a complete store written by `convert`."""
+    return SampleStore(path)

@@ -1,0 +1,1 @@
+"""Evaluation of a trained planner on the nuScenes open-loop protocol."""

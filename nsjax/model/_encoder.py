@@ -1,0 +1,201 @@
+"""Perception encoder: a sample's vector scene -> the planning query Q_plan.
+
+Scene tokens: one ego token (ego history, optionally ego status), one token
+per agent box and one per map polyline (a PointNet over its vertices). A few
+self-attention blocks mix them. The M = 3 * K mode queries start from a
+learned per-mode embedding plus an embedding of the mode's k-means anchor
+plus the ego token, and attend to each other and to the scene tokens.
+
+Any module with `__call__(sample, *, deterministic) -> (B, 1, M, D)` and an
+`anchors` attribute can replace `VectorEncoder` in `Planner` (e.g. a camera
+backbone with SparseDrive's instance decoder): the rest of the planner only
+sees Q_plan.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import ml_collections
+from flax import nnx
+
+from nsjax import types, vocab
+from nsjax.model._layers import MLP, Attention, FeedForward
+
+AGENT_FEATURES = 2 + 2 + 2 + 2 + vocab.NUM_CATEGORIES  # centre, size, (cos, sin) yaw, velocity, category
+VERTEX_FEATURES = 2 + 2 + 1  # position, step to the next vertex, valid
+EGO_STATUS_FEATURES = 4  # speed, acceleration, yaw rate, valid
+_NEG = -1e9  # masked max-pool fill; finite so gradients stay finite
+
+
+class ModeAnchors(nnx.Variable):
+    """(M, T, 2) m, fixed k-means anchors: state, not trained (not an nnx.Param)."""
+
+
+class _Block(nnx.Module):
+    """Self-attention [+ cross-attention] + feed-forward, pre-norm."""
+
+    def __init__(self, d: int, num_heads: int, hidden: int, dropout: float, *, cross: bool, rngs: nnx.Rngs):
+        self.self_attn = Attention(d, num_heads, dropout, cross=False, rngs=rngs)
+        self.cross_attn = Attention(d, num_heads, dropout, cross=True, rngs=rngs) if cross else None
+        self.ffn = FeedForward(d, hidden, dropout, rngs=rngs)
+
+    def __call__(self, x, x_valid, memory=None, memory_valid=None, *, deterministic: bool):
+        x = self.self_attn(x, None, x_valid, deterministic=deterministic)
+        if self.cross_attn is not None:
+            x = self.cross_attn(x, memory, memory_valid, deterministic=deterministic)
+        return self.ffn(x, deterministic=deterministic)
+
+
+def agent_features(agents: types.Agents, *, position_scale: float, size_scale: float, velocity_scale: float) -> jnp.ndarray:
+    """(B, A, AGENT_FEATURES), zero where the agent is invalid."""
+    b = agents.boxes
+    feats = jnp.concatenate(
+        [
+            b.center / position_scale,
+            b.size / size_scale,
+            jnp.stack([jnp.cos(b.yaw), jnp.sin(b.yaw)], axis=-1),
+            agents.velocity / velocity_scale,
+            jax.nn.one_hot(agents.category, vocab.NUM_CATEGORIES),
+        ],
+        axis=-1,
+    )
+    return jnp.where(agents.valid[..., None], feats, 0.0)
+
+
+def vertex_features(polylines: types.Polylines, *, position_scale: float, size_scale: float) -> jnp.ndarray:
+    """(B, P, V, VERTEX_FEATURES), zero at invalid vertices."""
+    pts, valid = polylines.points, polylines.valid
+    step = jnp.concatenate([pts[..., 1:, :] - pts[..., :-1, :], jnp.zeros_like(pts[..., :1, :])], axis=-2)
+    step_valid = jnp.concatenate([valid[..., 1:] & valid[..., :-1], jnp.zeros_like(valid[..., :1])], axis=-1)
+    feats = jnp.concatenate(
+        [pts / position_scale, jnp.where(step_valid[..., None], step / size_scale, 0.0), valid[..., None].astype(pts.dtype)],
+        axis=-1,
+    )
+    return jnp.where(valid[..., None], feats, 0.0)
+
+
+def ego_features(
+    history: types.Trajectory,
+    ego_state: types.EgoState,
+    *,
+    use_ego_status: bool,
+    position_scale: float,
+    velocity_scale: float,
+    acceleration_scale: float,
+) -> jnp.ndarray:
+    """(B, H * 5 [+ 4]): history positions, (cos, sin) yaw, valid [, ego status]."""
+    v = history.valid[..., None]
+    per_step = jnp.concatenate(
+        [history.xy / position_scale, jnp.stack([jnp.cos(history.yaw), jnp.sin(history.yaw)], -1), v.astype(jnp.float32)],
+        axis=-1,
+    )
+    per_step = jnp.where(v, per_step, 0.0)
+    feats = [per_step.reshape(per_step.shape[:-2] + (-1,))]
+    if use_ego_status:
+        status = jnp.stack(
+            [
+                ego_state.speed / velocity_scale,
+                ego_state.acceleration / acceleration_scale,
+                ego_state.yaw_rate,
+                ego_state.valid.astype(jnp.float32),
+            ],
+            axis=-1,
+        )
+        feats.append(jnp.where(ego_state.valid[..., None], status, 0.0))
+    return jnp.concatenate(feats, axis=-1).astype(jnp.float32)
+
+
+class VectorEncoder(nnx.Module):
+    """Agents, map polylines and ego history -> Q_plan (B, 1, M, D).
+
+    Args:
+      config: the `model` config section.
+      anchors: (M, T, 2) m, k-means mode anchors (`fit_mode_anchors`).
+    """
+
+    def __init__(self, config: ml_collections.ConfigDict, anchors, *, rngs: nnx.Rngs):
+        d = config.d_model
+        hidden = config.mlp_ratio * d
+        anchors = jnp.asarray(anchors, jnp.float32)
+        self.num_modes, self.horizon = anchors.shape[0], anchors.shape[1]
+        self.history_steps = config.history_steps
+        self.use_ego_status = config.use_ego_status
+        self.scales = dict(
+            position_scale=config.position_scale,
+            size_scale=config.size_scale,
+            velocity_scale=config.velocity_scale,
+        )
+        self.acceleration_scale = config.acceleration_scale
+        ego_in = 5 * config.history_steps + (EGO_STATUS_FEATURES if config.use_ego_status else 0)
+        self.ego_mlp = MLP([ego_in, d, d], rngs=rngs)
+        self.agent_mlp = MLP([AGENT_FEATURES, d, d], rngs=rngs)
+        self.vertex_mlp = MLP([VERTEX_FEATURES, d // 2, d], rngs=rngs)
+        self.map_kind = nnx.Embed(vocab.NUM_MAP_KINDS, d, rngs=rngs)
+        self.map_out = nnx.Linear(d, d, rngs=rngs)
+        self.token_type = nnx.Embed(3, d, rngs=rngs)  # ego, agent, map
+        self.scene_blocks = nnx.List(
+            [_Block(d, config.num_heads, hidden, config.dropout, cross=False, rngs=rngs) for _ in range(config.scene_layers)]
+        )
+        self.anchors = ModeAnchors(anchors)
+        self.anchor_mlp = MLP([self.horizon * 2, d, d], rngs=rngs)
+        self.mode_embed = nnx.Param(nnx.initializers.normal(0.02)(rngs.params(), (self.num_modes, d)))
+        self.decoder_blocks = nnx.List(
+            [_Block(d, config.num_heads, hidden, config.dropout, cross=True, rngs=rngs) for _ in range(config.decoder_layers)]
+        )
+        self.out_norm = nnx.LayerNorm(d, rngs=rngs)
+
+    def _check(self, sample: types.Sample) -> None:
+        h = sample.ego_history.valid.shape[-1]
+        if h != self.history_steps:
+            raise ValueError(f"Sample.ego_history has {h} steps; model.history_steps is {self.history_steps}")
+        if sample.agents.velocity.shape[-1:] != (2,):
+            raise ValueError(f"Sample.agents.velocity must be (B, A, 2); got {sample.agents.velocity.shape}")
+        if sample.map.points.ndim != 4:
+            raise ValueError(f"Sample.map.points must be (B, P, V, 2); got {sample.map.points.shape}")
+
+    def scene_tokens(self, sample: types.Sample, *, deterministic: bool) -> tuple[jnp.ndarray, jnp.ndarray, jnp.ndarray]:
+        """-> ego token (B, D), scene tokens (B, 1 + A + P, D) and their valid mask."""
+        self._check(sample)
+        ego = self.ego_mlp(
+            ego_features(
+                sample.ego_history,
+                sample.ego_state,
+                use_ego_status=self.use_ego_status,
+                position_scale=self.scales["position_scale"],
+                velocity_scale=self.scales["velocity_scale"],
+                acceleration_scale=self.acceleration_scale,
+            )
+        )
+        agents = self.agent_mlp(agent_features(sample.agents, **self.scales))
+        vert = self.vertex_mlp(
+            vertex_features(sample.map, position_scale=self.scales["position_scale"], size_scale=self.scales["size_scale"])
+        )
+        poly_valid = jnp.any(sample.map.valid, axis=-1)
+        pooled = jnp.max(jnp.where(sample.map.valid[..., None], vert, _NEG), axis=-2)
+        pooled = jnp.where(poly_valid[..., None], pooled, 0.0)
+        polys = self.map_out(jax.nn.relu(pooled + self.map_kind(jnp.clip(sample.map.kind, 0, vocab.NUM_MAP_KINDS - 1))))
+        tokens = jnp.concatenate(
+            [
+                ego[:, None, :] + self.token_type(jnp.zeros((1,), jnp.int32)),
+                agents + self.token_type(jnp.ones((1,), jnp.int32)),
+                polys + self.token_type(jnp.full((1,), 2, jnp.int32)),
+            ],
+            axis=1,
+        )
+        valid = jnp.concatenate([jnp.ones(ego.shape[:1] + (1,), bool), sample.agents.valid, poly_valid], axis=1)
+        for block in self.scene_blocks:
+            tokens = block(tokens, valid, deterministic=deterministic)
+        return ego, tokens, valid
+
+    def __call__(self, sample: types.Sample, *, deterministic: bool) -> jnp.ndarray:
+        """sample with batch dims (B,) -> Q_plan (B, 1, M, D)."""
+        with jax.named_scope("vector_encoder"):
+            ego, tokens, valid = self.scene_tokens(sample, deterministic=deterministic)
+            anchors = self.anchors.get_value() / self.scales["position_scale"]
+            q = self.mode_embed[...] + self.anchor_mlp(anchors.reshape(self.num_modes, -1))
+            q = q[None] + ego[:, None, :]
+            q_valid = jnp.ones(q.shape[:2], bool)
+            for block in self.decoder_blocks:
+                q = block(q, q_valid, tokens, valid, deterministic=deterministic)
+            return self.out_norm(q)[:, None]

@@ -1,0 +1,90 @@
+% Physical safety axioms. Inputs are the encoder's integer facts (see
+% nsjax/reasoning/facts.py: object/8 is split per slot into o_cat, o_dist,
+% o_speed, o_head, o_pos, o_attr, o_ttc). Thresholds are #const values the
+% engine sets from the `reasoning` config (k_<name>), at the facts' resolution:
+% distances in m, TTC and headway in deciseconds.
+% Every axiom derives fired(Name) and one acand(Name, Action, Speed, Type);
+% caps derive cap(Name, Rank) and only lower a decision's speed.
+
+hazard(S) :- in_path(S).
+hazard(S) :- entering_path(S).
+
+% A1 emergency braking: an object in or entering the path closes in under
+% ttc_emergency (none, a constant, never compares below an integer).
+fired(emergency_brake) :- hazard(S), o_ttc(S,T), T < k_ttc_emergency.
+acand(emergency_brake, emergency_stop, zero, emergency) :- fired(emergency_brake).
+
+% A2 standstill gap: something in the path closer than min_gap: hold still.
+fired(standstill_gap) :- in_path(S), o_dist(S,D), D < k_min_gap.
+acand(standstill_gap, yield, zero, safety) :- fired(standstill_gap).
+
+% A3 vulnerable road users in or entering the path within stopping distance:
+% creep behind them, and stop when closer than vru_stop.
+vru_hazard(S) :- hazard(S), o_cat(S,C), vru(C), within_stop(S).
+fired(yield_vru) :- vru_hazard(S).
+acand(yield_vru, yield, creep, safety) :- fired(yield_vru).
+fired(yield_vru_stop) :- vru_hazard(S), o_dist(S,D), D < k_vru_stop.
+acand(yield_vru_stop, yield, zero, safety) :- fired(yield_vru_stop).
+
+% A4 TTC warning: closing in under ttc_safety: slow down before it is an emergency.
+fired(ttc_warning) :- hazard(S), o_ttc(S,T), T < k_ttc_safety.
+acand(ttc_warning, keep_lane, slow, safety) :- fired(ttc_warning).
+
+% A5 safe following: time headway to the lead vehicle under headway_min.
+fired(safe_following) :- lead(S), headway(H), H < k_headway_min.
+acand(safe_following, keep_lane, slow, safety) :- fired(safe_following).
+
+% A6 queueing behind a stopped vehicle in the path: approach at creep within
+% the stopping distance, stop inside queue_gap. Vehicles are not nudged around.
+stopped_vehicle(S) :- in_path(S), o_cat(S,vehicle), o_attr(S,stopped).
+fired(queue_approach) :- stopped_vehicle(S), within_stop(S).
+acand(queue_approach, yield, creep, safety) :- fired(queue_approach).
+fired(queue_stop) :- stopped_vehicle(S), o_dist(S,D), D < k_queue_gap.
+acand(queue_stop, yield, zero, safety) :- fired(queue_stop).
+
+% A7 static obstacles (barrier, cone, non-moving other) in the path within
+% static_detect or the stopping distance: nudge around on a side where every
+% such obstacle is passable and the side band is clear (left preferred),
+% otherwise stop for it.
+near_path(S) :- in_path(S), o_dist(S,D), D < k_static_detect.
+near_path(S) :- in_path(S), within_stop(S).
+obstacle(S) :- near_path(S), o_cat(S,C), static_cat(C), not o_attr(S,moving).
+has_obstacle :- obstacle(S).
+side_blocked(L) :- obstacle(S), side(L), not passable(S,L).
+side_blocked(L) :- has_obstacle, side(L), not side_clear(L).
+fired(nudge_left) :- has_obstacle, not side_blocked(left).
+acand(nudge_left, nudge_left, slow, safety) :- fired(nudge_left).
+fired(nudge_right) :- has_obstacle, side_blocked(left), not side_blocked(right).
+acand(nudge_right, nudge_right, slow, safety) :- fired(nudge_right).
+fired(stop_for_obstacle) :- has_obstacle, side_blocked(left), side_blocked(right).
+acand(stop_for_obstacle, yield, zero, safety) :- fired(stop_for_obstacle).
+
+% A8 turning per command (route following is an efficiency matter); turns
+% are driven at `slow`: lateral acceleration v^2/R <= 2.5 m/s^2 on a ~7 m radius.
+fired(turn_left) :- command(left).
+acand(turn_left, turn_left, slow, efficiency) :- fired(turn_left).
+fired(turn_right) :- command(right).
+acand(turn_right, turn_right, slow, efficiency) :- fired(turn_right).
+
+% A9 cruise: straight on with nothing in the path within free_path.
+path_busy :- in_path(S), o_dist(S,D), D < k_free_path.
+path_busy :- entering_path(S).
+fired(cruise) :- command(straight), not path_busy.
+acand(cruise, keep_lane, normal, efficiency) :- fired(cruise).
+
+% A10 default: always available, never forbidden.
+fired(default).
+acand(default, keep_lane, current, comfort).
+
+% Caps (legal / safety): they lower the decided speed, never veto a suggestion.
+cap(speed_limit, R) :- limit_class(C), crank(C,R).
+cap(vru_near, 2) :- o_cat(S,C), vru(C), o_dist(S,D), D < k_vru_near, o_pos(S,P), beside_or_ahead(P).
+fired(N) :- cap(N,_).
+cap_tier(speed_limit, legal).
+cap_tier(vru_near, safety).
+
+% Vetoes: a lane change needs a free lane, a nudge a clear side band.
+forbid(change_lane_left) :- not left_lane_free.
+forbid(change_lane_right) :- not right_lane_free.
+forbid(nudge_left) :- not side_clear(left).
+forbid(nudge_right) :- not side_clear(right).

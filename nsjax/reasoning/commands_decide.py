@@ -1,0 +1,57 @@
+"""`nsjax decide SCENE.json [--rules FILE.lp] [--extractor NAME] [--json]`."""
+
+from __future__ import annotations
+
+import json
+import pathlib
+import sys
+
+
+def add_arguments(parser) -> None:
+    parser.add_argument("scene", help="scene JSON file (the scene contract of nsjax.reasoning.scene)")
+    parser.add_argument("--rules", help="extra ASP rules file, validated like extracted rules")
+    parser.add_argument("--extractor", default="template",
+                        help="rule extractor: template (default), openai, llamacpp, or none")
+    parser.add_argument("--json", action="store_true", help="print {action, speed, tier, trace} as JSON")
+
+
+def run(args) -> int:
+    from nsjax.reasoning import api, extractors, scene as scene_mod
+
+    try:
+        scene = scene_mod.load_scene(args.scene)
+    except scene_mod.SceneError as e:
+        print(f"nsjax decide: malformed scene: {e}", file=sys.stderr)
+        return 2
+    rules = None
+    if args.rules:
+        try:
+            rules = pathlib.Path(args.rules).read_text()
+        except OSError as e:
+            print(f"nsjax decide: cannot read rules file {args.rules}: {e.strerror}", file=sys.stderr)
+            return 2
+    extractor = None if args.extractor == "none" else args.extractor
+    try:
+        decision = api.Reasoner(None, extractor).decide(scene, rules, validated=True)
+    except extractors.ExtractorError as e:
+        print(f"nsjax decide: {e}", file=sys.stderr)
+        return 2
+    t = decision.trace
+    if args.json:
+        print(json.dumps(decision.to_json(), indent=1))
+    else:
+        w = t["winner"]
+        print(f"final_decision({decision.action}, {decision.speed})  tier={decision.tier}  by {w['source']}")
+        print(f"fired axioms: {', '.join(t['fired_axioms'])}")
+        if t["lowered_by"]:
+            print(f"speed lowered by: {', '.join(t['lowered_by'])}")
+        ex = t["extractor"]
+        if ex:
+            print(f"extractor: {ex['source']} ({ex['rules']} rules)" + (f"; fallback: {ex['fallback']}" if ex["fallback"] else ""))
+        for d in t["demoted_rules"]:
+            print(f"demoted ({d['claimed']} -> {d['type']}): {d['rule']}")
+        timing = t["timing_ms"]
+        print(f"timing ms: encode {timing['encode']:.3f}, ground {timing['ground']:.3f}, solve {timing['solve']:.3f}")
+    for r in t["rejected_rules"]:
+        print(f"rejected rule: {r['rule']!r}: {r['reason']}", file=sys.stderr)
+    return 0

@@ -1,0 +1,77 @@
+"""Default configuration of the reasoning engine (config key `reasoning`).
+
+Every threshold is a physical quantity with its unit and the reasoning that
+sets it. The encoder turns the scene into integer facts with these; the
+axioms (`axioms/*.lp`) receive the integer thresholds as `#const`s.
+"""
+
+from __future__ import annotations
+
+import ml_collections
+
+from nsjax.reasoning.extractors.llm_config import get_llm_section
+
+
+def get_section() -> ml_collections.ConfigDict:
+    c = ml_collections.ConfigDict()
+
+    # --- ego geometry (nuScenes Renault Zoe, as in the collision metric) ---
+    c.ego_length = 4.084  # m
+    c.ego_width = 1.85  # m
+    c.ego_center_x = 0.5  # m: the ego box centre lies 0.5 m ahead of the frame origin (as in the collision metric)
+
+    # --- which objects can matter ---
+    c.max_objects = 8  # slots in the facts; the most relevant objects are kept (in path first, then nearest)
+    c.range_front = 60.0  # m ahead: 60 m is > the stopping distance from 17 m/s (~61 km/h) with 1 s reaction
+    c.range_rear = 10.0  # m behind: only close followers can matter for lane changes
+    c.range_lateral = 12.0  # m either side: about three lanes
+    c.path_margin = 0.3  # m added to the ego half width: the swept corridor keeps a 30 cm buffer
+    c.path_length = 60.0  # m: in-path tests look this far along the (straight) corridor
+
+    # --- motion classes ---
+    c.moving_speed = 0.5  # m/s: slower than walking pace is "stopped" (annotation velocity noise ~0.2 m/s)
+
+    # --- time-to-collision and headway ---
+    c.ttc_emergency = 1.5  # s: below 1 s reaction + ~0.5 s to build full braking nothing but braking avoids contact
+    c.ttc_safety = 3.0  # s: the usual forward-collision-warning threshold; slow down before it becomes an emergency
+    c.headway_min = 1.5  # s: time gap to the lead vehicle; under 1.5 s (urban "2-second rule" relaxed) keep back
+    c.entering_horizon = 3.0  # s: a crossing object counts as entering the path if it gets there within this
+    c.min_gap = 2.0  # m: standstill gap to anything in the path; closer than this the ego must hold still
+    c.queue_gap = 5.0  # m: behind a stopped vehicle closer than this, stop (queueing distance)
+
+    # --- stopping distance d = v * reaction + v^2 / (2 * decel) + margin ---
+    c.reaction_time = 1.0  # s: human-like perception-to-brake delay used for planning margins
+    c.comfort_decel = 3.0  # m/s^2: firm but comfortable braking (emergency braking is ~7-8 m/s^2)
+    c.stop_margin = 3.0  # m: extra distance kept on top of the stopping distance
+
+    # --- vulnerable road users and static obstacles ---
+    c.vru_stop_distance = 8.0  # m: a pedestrian/cyclist in the path closer than this: stop, do not creep
+    c.vru_near_distance = 10.0  # m: any VRU this close ahead or beside caps the speed at `slow`
+    c.static_detect_distance = 15.0  # m: react to static obstacles in the path from this far (or the stopping distance)
+    c.nudge_max = 1.0  # m: the largest lateral shift a nudge makes inside the lane
+    c.side_clear_length = 20.0  # m: a nudge side is clear if no object is in that side band over this length ahead
+    c.free_path_distance = 30.0  # m: no in-path object this close -> cruise at `normal`
+
+    # --- speed classes: nominal speeds (m/s) for caps and for naming the ego's current speed ---
+    # zero 0, creep walking pace, slow residential 15 km/h, normal urban 30 km/h, fast arterial 50 km/h.
+    c.speed_creep = 1.5  # m/s
+    c.speed_slow = 4.0  # m/s
+    c.speed_normal = 8.3  # m/s (30 km/h)
+    c.speed_fast = 13.9  # m/s (50 km/h)
+
+    # --- rule extraction and validation ---
+    c.extractor = "template"  # registry name: template | openai | llamacpp
+    c.fallback_extractor = "template"  # used, and recorded, when the configured extractor fails
+    c.llm_every = 1  # frames: dual-rate mode, rules refreshed every K frames of a scene (Clingo every frame)
+    c.max_rules = 8  # rules per frame; more are rejected with a reason
+    c.max_rule_chars = 400  # characters per rule
+    c.max_body_literals = 8  # literals in a rule body
+    c.max_object_literals = 2  # `object/8` literals in one body (joins over more explode grounding)
+    c.max_ground_estimate = 20000  # ground instances a rule may produce (estimated); more is rejected
+
+    # --- engine ---
+    c.rebuild_parts = 256  # rule sets grounded into one Clingo control before it is rebuilt (bounds memory)
+
+    # --- LLM extractors: the `llm` sub-section (owned by nsjax.reasoning.extractors.llm_config) ---
+    c.llm = get_llm_section()
+    return c

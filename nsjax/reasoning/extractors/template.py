@@ -1,0 +1,106 @@
+"""The `template` extractor: deterministic, offline, the default.
+
+It writes 3-6 scene-adaptive rules: which rules appear depends on what the
+facts contain (vulnerable road users, a slower lead vehicle with a free lane
+beside it, stopped traffic ahead, a turn command with traffic on that side,
+cones or barriers beside the path), and their thresholds are instantiated
+from the frame (the ego's stopping distance, rounded up to 5 m so that equal
+situations give equal rule texts and the engine reuses their grounding).
+The rules go through the same validation as an LLM's.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+
+from nsjax.reasoning.extractors.base import Extraction
+
+TEMPLATE_VERSION = "template-v1"  # part of the cache key: bump when the rules change
+
+
+def _bucket(x: float, step: int = 5, lo: int = 10, hi: int = 60) -> int:
+    return int(min(max(step * math.ceil(x / step), lo), hi))
+
+
+def _parse_objects(facts_text: str):
+    """(slot, category, distance, speed, rel_pos, attribute) of each object/8 fact line."""
+    out = []
+    for line in facts_text.splitlines():
+        if line.startswith("object("):
+            a = line[7:-2].split(",")
+            out.append((int(a[0]), a[1], int(a[2]), int(a[3]), a[5], a[6]))
+    return out
+
+
+def _scalar(facts_text: str, name: str):
+    key = name + "("
+    for line in facts_text.splitlines():
+        if line.startswith(key):
+            v = line[len(key):-2]
+            return int(v) if v.lstrip("-").isdigit() else v
+    return None
+
+
+def template_rules(scene: dict, facts_text: str) -> list[str]:
+    """The rule texts for one frame (pure function of the scene and its facts)."""
+    objs = _parse_objects(facts_text)
+    flags = set(facts_text.splitlines())
+    ego_v = float(scene["ego"]["speed"])
+    stop = _scalar(facts_text, "stop_distance") or 0
+    lead = _scalar(facts_text, "lead")
+    command = scene["ego"]["command"]
+    near = _bucket(stop + 5)
+    rules = []
+    cats = {o[1] for o in objs}
+    for cat in ("pedestrian", "cyclist"):
+        if cat in cats:
+            rules.append(f"suggestion(keep_lane, slow, safety) :- object(I, {cat}, D, _, _, _, moving, _), D < {near}.")
+    lead_obj = next((o for o in objs if o[0] == lead), None)
+    if lead_obj is not None:
+        if lead_obj[3] + 2 < ego_v:
+            for side in ("left", "right"):
+                if f"{side}_lane_free." in flags:
+                    rules.append(f"suggestion(change_lane_{side}, normal, efficiency) :- lead(I), object(I, vehicle, _, V, _, _, _, _), "
+                                 f"ego_speed(E), V + 2 < E, {side}_lane_free.")
+                    break
+        if lead_obj[5] == "stopped":
+            rules.append(f"suggestion(keep_lane, slow, efficiency) :- lead(I), object(I, vehicle, D, _, _, _, stopped, _), D < {_bucket(2 * stop + 10)}.")
+        rules.append("suggestion(keep_lane, slow, safety) :- lead(I), headway(H), H < 20.")
+    if command in ("left", "right"):
+        sector = f"front_{command}"
+        if any(o[1] in ("vehicle", "cyclist", "pedestrian") and o[4] in (sector, "front") for o in objs):
+            rules.append(f"suggestion(turn_{command}, creep, safety) :- command({command}), object(I, C, D, _, _, {sector}, moving, _), D < 20, C != barrier.")
+    if any(o[1] in ("barrier", "traffic_cone") and o[4] in ("front_left", "front_right", "left", "right") and o[2] < 10 for o in objs):
+        rules.append("suggestion(keep_lane, slow, comfort) :- object(I, C, D, _, _, P, static, _), D < 10, P != front.")
+    generic = [
+        "suggestion(keep_lane, normal, efficiency) :- command(straight), not lead(_), not entering_path(_).",
+        "suggestion(keep_lane, creep, safety) :- in_path(I), within_stop(I).",
+        "suggestion(keep_lane, current, comfort) :- current_speed(normal), not in_path(_).",
+    ]
+    for g in generic:
+        if len(rules) >= 3:
+            break
+        rules.append(g)
+    return rules[:6]
+
+
+class TemplateExtractor:
+    """Deterministic rules from the facts (see the module docstring)."""
+
+    name = "template"
+    model = TEMPLATE_VERSION
+    prompt_hash = TEMPLATE_VERSION
+
+    def __init__(self, config=None):
+        self.config = config
+
+    @classmethod
+    def from_config(cls, config) -> "TemplateExtractor":
+        return cls(config)
+
+    def extract(self, scene: dict, facts: str) -> Extraction:
+        t0 = time.perf_counter()
+        rules = template_rules(scene, facts)
+        return Extraction(rules=rules, source="template", elapsed_ms=(time.perf_counter() - t0) * 1e3,
+                          meta={"model": TEMPLATE_VERSION})

@@ -1,0 +1,224 @@
+"""The scene contract: one JSON form for the Python API, the CLI and the precompute.
+
+A scene is in the current ego frame (x forward, y left, metres, m/s, rad):
+
+    {"ego": {"speed": 6.9, "command": "straight"},
+     "objects": [{"id": "p1", "category": "pedestrian", "x": 4.5, "y": 0.3,
+                  "vx": 0.0, "vy": -1.2, "length": 0.7, "width": 0.7, "yaw": -1.57}],
+     "map": {"left_lane_free": true, "right_lane_free": false, "speed_limit": 13.9}}
+
+Required: `ego.speed` (m/s), `ego.command` (`vocab.COMMANDS`), and for each
+object `category` (`vocab.CATEGORIES`), `x`, `y`. Optional: `objects`
+(default none), object `id` (default its index), `vx`, `vy` (default 0,
+absolute velocity in ego axes), `length`, `width` (default a typical size of
+the category), `yaw` (default the direction of motion, else 0); `map` and
+each of its fields (`left_lane_free`, `right_lane_free`: bool, unknown means
+not free; `speed_limit`: m/s); top-level `token` (sample token). Unknown
+fields are errors, so a typo never passes silently.
+
+Categories from nuScenes classes (`nsjax.data.categories` implements it):
+vehicle.{car,truck,bus.*,construction,emergency.*,trailer} -> vehicle;
+vehicle.{bicycle,motorcycle} -> cyclist; human.pedestrian.* -> pedestrian;
+movable_object.barrier -> barrier; movable_object.trafficcone -> traffic_cone;
+animal, debris, pushable_pullable, bicycle_rack and anything else -> other.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import pathlib
+
+import numpy as np
+
+from nsjax import vocab
+
+
+class SceneError(ValueError):
+    """A scene does not follow the contract; the message names the field."""
+
+
+# Typical footprint (length, width) in m when a scene omits the size.
+DEFAULT_SIZE = {
+    "vehicle": (4.6, 1.9),
+    "pedestrian": (0.7, 0.7),
+    "cyclist": (1.8, 0.7),
+    "barrier": (2.0, 0.5),
+    "traffic_cone": (0.4, 0.4),
+    "other": (1.0, 1.0),
+}
+_EGO_FIELDS = {"speed", "command"}
+_OBJECT_FIELDS = {"id", "category", "x", "y", "vx", "vy", "length", "width", "yaw"}
+_MAP_FIELDS = {"left_lane_free", "right_lane_free", "speed_limit"}
+_TOP_FIELDS = {"ego", "objects", "map", "token"}
+
+
+def _number(value, where: str, *, positive: bool = False) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise SceneError(f"{where} must be a number, got {type(value).__name__} {value!r}")
+    v = float(value)
+    if not math.isfinite(v):
+        raise SceneError(f"{where} must be finite, got {value!r}")
+    if positive and v <= 0:
+        raise SceneError(f"{where} must be > 0, got {value!r}")
+    return v
+
+
+def _unknown(d: dict, allowed: set, where: str) -> None:
+    extra = sorted(set(d) - allowed)
+    if extra:
+        raise SceneError(f"{where}: unknown field {extra[0]!r} (allowed: {', '.join(sorted(allowed))})")
+
+
+def _choice(value, table, where: str) -> str:
+    if value not in table:
+        raise SceneError(f"{where} must be one of {list(table)}, got {value!r}")
+    return value
+
+
+def validate_scene(scene) -> dict:
+    """Checks a scene against the contract and returns it normalised (defaults filled, floats)."""
+    if not isinstance(scene, dict):
+        raise SceneError(f"scene must be a JSON object, got {type(scene).__name__}")
+    _unknown(scene, _TOP_FIELDS, "scene")
+    ego = scene.get("ego")
+    if not isinstance(ego, dict):
+        raise SceneError("ego: required object with 'speed' and 'command'")
+    _unknown(ego, _EGO_FIELDS, "ego")
+    for f in ("speed", "command"):
+        if f not in ego:
+            raise SceneError(f"ego.{f} is required")
+    out_ego = {"speed": _number(ego["speed"], "ego.speed"), "command": _choice(ego["command"], vocab.COMMANDS, "ego.command")}
+
+    objects = scene.get("objects", [])
+    if not isinstance(objects, list):
+        raise SceneError(f"objects must be a list, got {type(objects).__name__}")
+    out_objects, seen = [], set()
+    for i, o in enumerate(objects):
+        where = f"objects[{i}]"
+        if not isinstance(o, dict):
+            raise SceneError(f"{where} must be an object, got {type(o).__name__}")
+        _unknown(o, _OBJECT_FIELDS, where)
+        for f in ("category", "x", "y"):
+            if f not in o:
+                raise SceneError(f"{where}.{f} is required")
+        cat = _choice(o["category"], vocab.CATEGORIES, f"{where}.category")
+        oid = o.get("id", str(i))
+        if isinstance(oid, bool) or not isinstance(oid, (str, int)):
+            raise SceneError(f"{where}.id must be a string or integer, got {oid!r}")
+        oid = str(oid)
+        if oid in seen:
+            raise SceneError(f"{where}.id {oid!r} is not unique")
+        seen.add(oid)
+        rec = {"id": oid, "category": cat}
+        for f in ("x", "y"):
+            rec[f] = _number(o[f], f"{where}.{f}")
+        for f in ("vx", "vy"):
+            rec[f] = _number(o.get(f, 0.0), f"{where}.{f}")
+        dl, dw = DEFAULT_SIZE[cat]
+        rec["length"] = _number(o.get("length", dl), f"{where}.length", positive=True)
+        rec["width"] = _number(o.get("width", dw), f"{where}.width", positive=True)
+        if "yaw" in o:
+            rec["yaw"] = _number(o["yaw"], f"{where}.yaw")
+        else:
+            rec["yaw"] = math.atan2(rec["vy"], rec["vx"]) if math.hypot(rec["vx"], rec["vy"]) > 0 else 0.0
+        out_objects.append(rec)
+
+    m = scene.get("map", {})
+    if m is None:
+        m = {}
+    if not isinstance(m, dict):
+        raise SceneError(f"map must be an object, got {type(m).__name__}")
+    _unknown(m, _MAP_FIELDS, "map")
+    out_map = {}
+    for f in ("left_lane_free", "right_lane_free"):
+        if f in m:
+            if not isinstance(m[f], bool):
+                raise SceneError(f"map.{f} must be true or false, got {m[f]!r}")
+            out_map[f] = m[f]
+    if "speed_limit" in m and m["speed_limit"] is not None:
+        out_map["speed_limit"] = _number(m["speed_limit"], "map.speed_limit", positive=True)
+    out = {"ego": out_ego, "objects": out_objects, "map": out_map}
+    if "token" in scene:
+        if not isinstance(scene["token"], str):
+            raise SceneError(f"token must be a string, got {scene['token']!r}")
+        out["token"] = scene["token"]
+    return out
+
+
+def load_scene(path) -> dict:
+    """Reads and validates a scene JSON file; errors name the file."""
+    path = pathlib.Path(path)
+    try:
+        raw = json.loads(path.read_text())
+    except OSError as e:
+        raise SceneError(f"{path}: cannot read ({e.strerror})") from e
+    except ValueError as e:
+        raise SceneError(f"{path}: not valid JSON ({e})") from e
+    try:
+        return validate_scene(raw)
+    except SceneError as e:
+        raise SceneError(f"{path}: {e}") from e
+
+
+# --- from a store sample -------------------------------------------------------
+
+LANE_BAND = (1.8, 5.4)  # m: |y| band of the adjacent lane (3.6 m lanes) for lane-free tests
+LANE_FREE_SPAN = (-10.0, 30.0)  # m: x span that must be empty for the adjacent lane to count as free
+
+
+def _lane_present(points: np.ndarray, valid: np.ndarray, kind: np.ndarray, side: float) -> bool:
+    """Whether a lane centreline runs beside the ego on `side` (+1 left, -1 right)."""
+    centre = kind == vocab.MAP_KINDS.index("lane_centerline")
+    pts = points[centre][valid[centre]]
+    if len(pts) == 0:
+        return False
+    y = pts[:, 1] * side
+    near = (pts[:, 0] > -5.0) & (pts[:, 0] < 15.0) & (y > 2.5) & (y < 5.0)
+    return bool(near.any())
+
+
+def scene_from_sample(sample) -> dict:
+    """The scene contract for one store sample (`nsjax.types.Sample`, numpy leaves, no batch dims).
+
+    Objects are the sample's valid agents. The map part is derived: an
+    adjacent lane is free when a lane centreline runs beside the ego on that
+    side (3.6 m lanes: 2.5-5 m off, from 5 m behind to 15 m ahead) and no
+    agent occupies that lane band from 10 m behind to 30 m ahead. nuScenes
+    has no speed limits, so `speed_limit` is left out.
+    """
+    a = sample.agents
+    valid = np.asarray(a.valid, bool)
+    if valid.ndim != 1:
+        raise SceneError(f"scene_from_sample takes one sample; agents.valid has shape {valid.shape}")
+    centre = np.asarray(a.boxes.center, np.float64)[valid]
+    size = np.asarray(a.boxes.size, np.float64)[valid]
+    yaw = np.asarray(a.boxes.yaw, np.float64)[valid]
+    vel = np.asarray(a.velocity, np.float64)[valid]
+    cat = np.asarray(a.category)[valid]
+    objects = []
+    for j in range(len(centre)):
+        objects.append({
+            "id": str(int(np.flatnonzero(valid)[j])),
+            "category": vocab.CATEGORIES[int(cat[j])] if 0 <= int(cat[j]) < len(vocab.CATEGORIES) else "other",
+            "x": float(centre[j, 0]), "y": float(centre[j, 1]),
+            "vx": float(vel[j, 0]), "vy": float(vel[j, 1]),
+            "length": float(max(size[j, 0], 0.1)), "width": float(max(size[j, 1], 0.1)),
+            "yaw": float(yaw[j]),
+        })
+    speed = float(np.asarray(sample.ego_state.speed)) if bool(np.asarray(sample.ego_state.valid)) else 0.0
+    if not math.isfinite(speed):
+        speed = 0.0
+    mp = sample.map
+    points, pvalid, kind = np.asarray(mp.points), np.asarray(mp.valid, bool), np.asarray(mp.kind)
+    in_x = (centre[:, 0] > LANE_FREE_SPAN[0]) & (centre[:, 0] < LANE_FREE_SPAN[1]) if len(centre) else np.zeros(0, bool)
+    free = {}
+    for name, side in (("left_lane_free", 1.0), ("right_lane_free", -1.0)):
+        y = centre[:, 1] * side if len(centre) else np.zeros(0)
+        occupied = bool((in_x & (y > LANE_BAND[0]) & (y < LANE_BAND[1])).any())
+        free[name] = _lane_present(points, pvalid, kind, side) and not occupied
+    return validate_scene({
+        "ego": {"speed": speed, "command": vocab.COMMANDS[int(np.asarray(sample.command))]},
+        "objects": objects,
+        "map": free,
+    })

@@ -1,0 +1,23 @@
+"""`nsjax train --config FILE --workdir DIR [key=value ...]`."""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--config", required=True, help="experiment config file (experiments/*.py)")
+    parser.add_argument("--workdir", required=True, help="run directory: checkpoints, logs, evaluation; resumed if present")
+    parser.add_argument("--no-eval", action="store_true", help="skip the evaluation after training")
+    parser.add_argument("overrides", nargs="*", help="config overrides, e.g. train.num_steps=100 model.use_asp=False")
+
+
+def run(args: argparse.Namespace) -> int:
+    from nsjax import config as config_lib
+    from nsjax.train import loop
+
+    config = config_lib.load_config(args.config, args.overrides)
+    result = loop.train(config, args.workdir) if args.no_eval else loop.train_and_evaluate(config, args.workdir)
+    print(json.dumps({k: v for k, v in result.items() if k != "eval"}, indent=2, default=str))
+    return 0

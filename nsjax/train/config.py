@@ -1,0 +1,30 @@
+"""Defaults of training (config key `train`)."""
+
+from __future__ import annotations
+
+import ml_collections
+
+
+def get_section() -> ml_collections.ConfigDict:
+    c = ml_collections.ConfigDict()
+    c.batch_size = 32  # global batch, split evenly over the devices of the mesh
+    c.num_steps = 3000
+    # optax AdamW with linear warm-up then cosine decay to end_lr_factor * peak.
+    c.learning_rate = 5e-4  # peak
+    c.warmup_steps = 150
+    c.end_lr_factor = 0.05
+    c.weight_decay = 1e-4
+    c.b1 = 0.9
+    c.b2 = 0.999
+    c.grad_clip_norm = 1.0  # global L2 norm clip
+    c.log_every = 50  # steps between host pulls of metrics (and the NaN check)
+    c.checkpoint_every = 500
+    c.keep_checkpoints = 2
+    # Stage 2 of the paper: start from a stage-1 checkpoint directory ("" = scratch).
+    c.init_from = ""
+    c.num_devices = 0  # 0: every local device; otherwise the first N
+    # Multi-host: when set, jax.distributed.initialize is called with these.
+    c.coordinator_address = ""
+    c.num_processes = 1
+    c.process_id = 0
+    return c

@@ -1,0 +1,157 @@
+"""`train_and_evaluate(config, workdir)`: the whole training job, resumable.
+
+Inputs are prepared on first use (see `nsjax.train.inputs`), the train step
+is compiled once, metrics are pulled to the host only every `log_every`
+steps, and a checkpoint (model, optimiser, step, grain iterator) is written
+every `checkpoint_every` steps and at the end. Re-running with the same
+workdir resumes from the latest checkpoint and continues the same run.
+"""
+
+from __future__ import annotations
+
+import json
+import pathlib
+import time
+
+import jax
+import ml_collections
+import numpy as np
+from flax import nnx
+
+from nsjax import losses, model as model_lib
+from nsjax.data import pipeline, store as store_lib
+from nsjax.train import checkpoint, inputs as inputs_lib, logs, optim, step as step_lib
+
+ANCHOR_SAMPLES = 20000  # at most this many training futures feed the k-means anchors
+
+
+def maybe_initialize_distributed(config: ml_collections.ConfigDict) -> None:
+    if config.train.coordinator_address:
+        jax.distributed.initialize(
+            coordinator_address=config.train.coordinator_address,
+            num_processes=config.train.num_processes,
+            process_id=config.train.process_id,
+        )
+
+
+def fit_anchors(config: ml_collections.ConfigDict, store_dir) -> np.ndarray:
+    """Mode anchors from k-means over the training GT futures, per command."""
+    store = store_lib.open_store(store_dir)
+    n = len(store)
+    idx = np.arange(n) if n <= ANCHOR_SAMPLES else np.random.default_rng(config.seed).choice(n, ANCHOR_SAMPLES, replace=False)
+    samples = store.samples(np.sort(idx))
+    return model_lib.fit_mode_anchors(
+        np.asarray(samples.future.xy),
+        np.asarray(samples.future.valid),
+        np.asarray(samples.command),
+        modes_per_command=config.model.modes_per_command,
+        seed=config.seed,
+    )
+
+
+def build_model(config: ml_collections.ConfigDict, anchors) -> nnx.Module:
+    return model_lib.Planner(config.model, anchors, rngs=nnx.Rngs(config.seed))
+
+
+def make_loss_fn(config: ml_collections.ConfigDict):
+    def loss_fn(model, batch):
+        plan = model(batch.sample, batch.decision, deterministic=False)
+        return losses.total_loss(plan, batch.sample, batch.decision, config.loss)
+
+    return loss_fn
+
+
+def make_data_iterator(config: ml_collections.ConfigDict, prepared: inputs_lib.Inputs):
+    local_batch = config.train.batch_size // jax.process_count()
+    dataset = pipeline.make_dataset(
+        prepared.train_store,
+        decisions_dir=prepared.train_decisions,
+        batch_size=local_batch,
+        seed=config.seed + jax.process_index(),
+        shuffle=True,
+        repeat=True,
+        allow_missing_decisions=False,
+    )
+    return iter(dataset)
+
+
+def _save_config(config, workdir: pathlib.Path) -> None:
+    (workdir / "config.json").write_text(config.to_json_best_effort(indent=2))
+
+
+def train(config: ml_collections.ConfigDict, workdir, *, progress: bool = True) -> dict:
+    """Trains to `config.train.num_steps`; returns the last logged scalars and paths."""
+    workdir = pathlib.Path(workdir)
+    workdir.mkdir(parents=True, exist_ok=True)
+    maybe_initialize_distributed(config)
+    is_main = jax.process_index() == 0
+    prepared = inputs_lib.prepare(config, workdir)
+    mesh = step_lib.make_mesh(config.train.num_devices)
+    if config.train.batch_size % mesh.devices.size:
+        raise ValueError(f"train.batch_size={config.train.batch_size} does not split over {mesh.devices.size} devices")
+
+    anchors = fit_anchors(config, prepared.train_store)
+    model = build_model(config, anchors)
+    tx = optim.make_optimizer(config.train)
+    graphdef, state = step_lib.init_state(model, tx)
+    state = jax.device_put(state, step_lib.replicated(mesh))
+    data_iter = make_data_iterator(config, prepared)
+
+    manager = checkpoint.make_manager(workdir, keep=config.train.keep_checkpoints)
+    if manager.latest_step() is not None:
+        state = checkpoint.restore(manager, state, data_iter)
+        print(f"nsjax train: resumed from {manager.directory} at step {int(state.step)}")
+    elif config.train.init_from:
+        state = checkpoint.restore_params_from(config.train.init_from, state)
+        state = jax.device_put(state, step_lib.replicated(mesh))
+        print(f"nsjax train: initialised parameters from {config.train.init_from}")
+    if is_main:
+        _save_config(config, workdir)
+        np.save(workdir / "anchors.npy", np.asarray(anchors))
+
+    train_step = step_lib.make_train_step(graphdef, tx, make_loss_fn(config), mesh, schedule=optim.learning_rate_schedule(config.train))
+    key = jax.random.PRNGKey(config.seed)
+    logger = logs.MetricsLogger(workdir, enabled=is_main)
+    start, total = int(state.step), config.train.num_steps
+    bar = _progress(start, total, enabled=progress and is_main)
+    pending, last, t0, seen = [], {}, time.perf_counter(), 0
+    for step in range(start, total):
+        batch = step_lib.shard_batch(next(data_iter), mesh)
+        state, metrics = train_step(state, batch, key)
+        pending.append(metrics)
+        seen += config.train.batch_size
+        done = step + 1
+        if done % config.train.log_every == 0 or done == total:
+            host = jax.device_get(pending)  # the only host pull: every log_every steps
+            last = {k: float(np.mean([m[k] for m in host])) for k in host[-1]}
+            logs.check_finite(done, last)
+            elapsed = time.perf_counter() - t0
+            last["throughput/samples_per_s"] = seen / elapsed
+            logger.write(done, last)
+            bar.set_postfix(loss=f"{last['loss']:.3f}", sps=f"{last['throughput/samples_per_s']:.0f}")
+            pending, t0, seen = [], time.perf_counter(), 0
+        if done % config.train.checkpoint_every == 0 or done == total:
+            checkpoint.save(manager, state, data_iter)
+        bar.update(1)
+    bar.close()
+    logger.close()
+    if train_step._cache_size() > 1:  # compile-once contract
+        raise RuntimeError(f"train step compiled {train_step._cache_size()} times; shapes or dtypes changed between steps")
+    if is_main:
+        print(f"nsjax train: checkpoints in {manager.directory} (step {int(state.step)}), logs in {logger.path}")
+    return {"step": int(state.step), "metrics": last, "checkpoint_dir": str(manager.directory), "log": str(logger.path)}
+
+
+def _progress(start: int, total: int, *, enabled: bool):
+    from tqdm import tqdm
+
+    return tqdm(total=total, initial=start, desc="train", disable=not enabled, unit="step", dynamic_ncols=True)
+
+
+def train_and_evaluate(config: ml_collections.ConfigDict, workdir) -> dict:
+    """Trains, then evaluates the final checkpoint on the validation inputs."""
+    from nsjax.evaluate import run as evaluate_run
+
+    result = train(config, workdir)
+    result["eval"] = evaluate_run.evaluate(config, workdir)
+    return result

@@ -1,0 +1,119 @@
+"""The data-parallel train step.
+
+Global-view code under `jax.jit`: the batch is sharded over the mesh axis
+"data", parameters and optimiser state are replicated, and XLA inserts the
+gradient all-reduce (the mean over the global batch), which is what a
+pmapped step with `lax.pmean` of the gradients computes. One step per call,
+no host round-trips inside; metrics stay on device until the loop pulls them.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from flax import nnx, struct
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+DATA_AXIS = "data"
+
+# loss_fn(model, batch) -> (scalar loss, {term name: scalar})
+LossFn = Callable[[nnx.Module, object], tuple[jnp.ndarray, dict]]
+
+
+@struct.dataclass
+class TrainState:
+    """Everything the optimisation carries between steps.
+
+    Attributes:
+      step: () int32, number of updates applied.
+      params: nnx.State of the model's `nnx.Param` variables.
+      rest: nnx.State of the model's other variables (RNG streams, constants
+        such as mode anchors); not optimised.
+      opt_state: optax state of `params`.
+    """
+
+    step: jnp.ndarray
+    params: nnx.State
+    rest: nnx.State
+    opt_state: optax.OptState
+
+
+def init_state(model: nnx.Module, tx: optax.GradientTransformation) -> tuple[nnx.GraphDef, TrainState]:
+    graphdef, params, rest = nnx.split(model, nnx.Param, ...)
+    return graphdef, TrainState(step=jnp.zeros((), jnp.int32), params=params, rest=rest, opt_state=tx.init(params))
+
+
+def make_mesh(num_devices: int = 0) -> Mesh:
+    """A 1-D mesh over the first `num_devices` devices (0: all)."""
+    devices = jax.devices()
+    if num_devices:
+        if num_devices > len(devices):
+            raise ValueError(f"train.num_devices={num_devices} but only {len(devices)} devices are visible")
+        devices = devices[:num_devices]
+    return Mesh(np.asarray(devices), (DATA_AXIS,))
+
+
+def replicated(mesh: Mesh) -> NamedSharding:
+    return NamedSharding(mesh, PartitionSpec())
+
+
+def batch_sharded(mesh: Mesh) -> NamedSharding:
+    return NamedSharding(mesh, PartitionSpec(DATA_AXIS))
+
+
+def shard_batch(batch, mesh: Mesh):
+    """Places a host batch (numpy leaves, leading batch axis) on the mesh, split over "data".
+
+    Each process passes its local part; the result is the global batch.
+    """
+    sharding = batch_sharded(mesh)
+    n = mesh.devices.size // jax.process_count()
+
+    def put(x):
+        x = np.asarray(x)
+        if x.shape[0] % n:
+            raise ValueError(f"local batch of {x.shape[0]} does not split over {n} local devices")
+        return jax.make_array_from_process_local_data(sharding, x)
+
+    return jax.tree.map(put, batch)
+
+
+def _global_norm(tree) -> jnp.ndarray:
+    return optax.global_norm(jax.tree.leaves(tree))
+
+
+def make_train_step(graphdef: nnx.GraphDef, tx: optax.GradientTransformation, loss_fn: LossFn, mesh: Mesh, *, schedule=None):
+    """Returns jitted `train_step(state, batch, key) -> (state, metrics)`.
+
+    The dropout stream is reseeded with fold_in(key, step) every step, so a
+    resumed run draws the same randomness as an uninterrupted one.
+    """
+
+    def train_step(state: TrainState, batch, key):
+        rng = jax.random.fold_in(key, state.step)
+
+        def loss_of(params):
+            model = nnx.merge(graphdef, params, state.rest)
+            nnx.reseed(model, dropout=rng)
+            return loss_fn(model, batch)
+
+        (loss, terms), grads = jax.value_and_grad(loss_of, has_aux=True)(state.params)
+        updates, opt_state = tx.update(grads, state.opt_state, state.params)
+        params = optax.apply_updates(state.params, updates)
+        metrics = {
+            "loss": loss,
+            **{f"loss/{k}": v for k, v in terms.items()},
+            "norm/grad": _global_norm(grads),
+            "norm/param": _global_norm(params),
+            "norm/update": _global_norm(updates),
+        }
+        if schedule is not None:
+            metrics["learning_rate"] = schedule(state.step)
+        return state.replace(step=state.step + 1, params=params, opt_state=opt_state), metrics
+
+    rep = replicated(mesh)
+    return jax.jit(train_step, out_shardings=(rep, rep), donate_argnums=(0,))

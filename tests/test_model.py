@@ -1,0 +1,310 @@
+"""nsjax.model: shapes over batch dims, jit, flags, decision paths, KBM decoding and its gradients."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from flax import nnx
+from jax.test_util import check_grads
+
+from nsjax import kbm, model, types, vocab
+
+T, H, A, P, V, G, K = 6, 4, 5, 4, 3, 3, 6
+M = 3 * K
+
+
+def small_config(**overrides):
+    c = model.get_section()
+    c.d_model, c.num_heads, c.mlp_ratio = 32, 4, 2
+    c.dropout = 0.0
+    for key, value in overrides.items():
+        c[key] = value
+    return c
+
+
+def random_sample(seed: int, batch: tuple[int, ...]) -> types.Sample:
+    """A random but physically shaped Sample: ego driving ~5 m/s along +x, agents and polylines partly valid."""
+    rng = np.random.default_rng(seed)
+    f = lambda *s: rng.normal(size=batch + s).astype(np.float32)  # noqa: E731
+    b = lambda *s, p=0.8: rng.random(batch + s) < p  # noqa: E731
+    speed = (3.0 + 4.0 * rng.random(batch)).astype(np.float32)
+    times = -0.5 * np.arange(H, 0, -1, dtype=np.float32)  # -2.0 ... -0.5 s, oldest first
+    hist = np.stack([speed[..., None] * times, 0.05 * f(H)], axis=-1)
+    agent_valid = b(A)
+    return types.Sample(
+        index=np.zeros(batch, np.int32),
+        scene_index=np.zeros(batch, np.int32),
+        frame_index=np.zeros(batch, np.int32),
+        timestamp=np.zeros(batch, np.float32),
+        ego_pose=f(3),
+        ego_history=types.Trajectory(xy=hist, yaw=0.02 * f(H), valid=np.ones(batch + (H,), bool)),
+        ego_state=types.EgoState(speed=speed, acceleration=f(), yaw_rate=0.1 * f(), valid=b()),
+        future=types.Trajectory(
+            xy=np.cumsum(np.stack([np.abs(3 + f(T)), 0.3 * f(T)], -1), axis=-2), yaw=0.1 * f(T), valid=b(T, p=0.9)
+        ),
+        command=rng.integers(0, vocab.NUM_COMMANDS, batch).astype(np.int32),
+        agents=types.Agents(
+            boxes=types.Boxes(center=20 * f(A, 2), size=np.abs(f(A, 2)) + 1, yaw=f(A), valid=agent_valid),
+            velocity=3 * f(A, 2),
+            category=rng.integers(0, vocab.NUM_CATEGORIES, batch + (A,)).astype(np.int32),
+            valid=agent_valid,
+        ),
+        future_boxes=types.Boxes(center=10 * f(T, G, 2), size=np.abs(f(T, G, 2)) + 1, yaw=f(T, G), valid=b(T, G)),
+        map=types.Polylines(
+            points=30 * f(P, V, 2), kind=rng.integers(0, vocab.NUM_MAP_KINDS, batch + (P,)).astype(np.int32), valid=b(P, V)
+        ),
+    )
+
+
+def random_decision(seed: int, batch: tuple[int, ...], valid_p: float = 1.0) -> types.Decision:
+    rng = np.random.default_rng(seed)
+    return types.Decision(
+        action=rng.integers(0, vocab.NUM_ACTIONS, batch).astype(np.int32),
+        speed=rng.integers(0, vocab.NUM_SPEEDS, batch).astype(np.int32),
+        tier=rng.integers(0, vocab.NUM_RULE_TYPES, batch).astype(np.int32),
+        valid=rng.random(batch) < valid_p,
+    )
+
+
+def anchors(seed: int = 0) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    return np.cumsum(np.abs(rng.normal(size=(M, T, 2))) * [3.0, 0.5], axis=1).astype(np.float32)
+
+
+def planner(seed: int = 0, **overrides) -> model.Planner:
+    return model.Planner(small_config(**overrides), anchors(), rngs=nnx.Rngs(seed))
+
+
+@nnx.jit(static_argnames="deterministic")
+def forward(m, sample, decision, deterministic=True):
+    return m(sample, decision, deterministic=deterministic)
+
+
+def test_default_planner_builds_and_emits_q_plan_of_b_1_m_256():
+    config = model.get_section()
+    m = model.Planner(config, anchors(), rngs=nnx.Rngs(0))
+    q = m.encoder(random_sample(0, (2,)), deterministic=True)
+    assert q.shape == (2, 1, 18, 256)
+    assert config.d_model == 256 and 3 * config.modes_per_command == 18
+
+
+@pytest.mark.parametrize("batch", [(), (2, 3)])
+def test_plan_shapes_and_batch_dims_match_per_sample(batch):
+    m = planner()
+    sample, decision = random_sample(1, batch), random_decision(1, batch)
+    plan = forward(m, sample, decision)
+    plan.validate()
+    assert plan.modes.shape == batch + (M, T, 2)
+    assert plan.action_logits.shape == batch + (vocab.NUM_ACTIONS,)
+    assert plan.chosen_mode.dtype == jnp.int32
+    # Each sample is planned independently of the others in its batch.
+    flat_s = jax.tree.map(lambda x: np.reshape(x, (-1,) + np.shape(x)[len(batch):]), sample)
+    flat_d = jax.tree.map(lambda x: np.reshape(x, (-1,) + np.shape(x)[len(batch):]), decision)
+    flat_plan = jax.tree.map(lambda x: np.reshape(x, (-1,) + np.shape(x)[len(batch):]), plan)
+    for i in range(flat_s.command.shape[0]):
+        one = forward(m, jax.tree.map(lambda x: x[i], flat_s), jax.tree.map(lambda x: x[i], flat_d))
+        np.testing.assert_allclose(one.modes, flat_plan.modes[i], rtol=2e-5, atol=2e-5)
+        assert int(one.chosen_mode) == int(flat_plan.chosen_mode[i])
+
+
+def test_jit_matches_eager():
+    m = planner()
+    sample, decision = random_sample(2, (3,)), random_decision(2, (3,))
+    eager = m(sample, decision, deterministic=True)
+    jitted = forward(m, sample, decision)
+    for a, b in zip(jax.tree.leaves(eager), jax.tree.leaves(jitted)):
+        np.testing.assert_allclose(a, b, rtol=2e-5, atol=2e-5)
+
+
+def test_kbm_plan_is_rollout_of_bounded_controls_plus_bounded_residual():
+    c = small_config()
+    m = model.Planner(c, anchors(), rngs=nnx.Rngs(3))
+    sample = random_sample(3, (4,))
+    plan = forward(m, sample, random_decision(3, (4,)))
+    ctrl = plan.controls.as_array()
+    assert np.all(np.abs(ctrl[..., 0]) <= c.a_max) and np.all(np.abs(ctrl[..., 1]) <= c.delta_max)
+    assert np.all(np.abs(plan.residual) <= c.residual_scale)
+    v0 = np.broadcast_to(np.asarray(plan.initial_speed)[:, None], (4, M))
+    state0 = np.stack([np.zeros_like(v0), np.zeros_like(v0), v0, np.zeros_like(v0)], -1)
+    states = kbm.rollout(jnp.asarray(state0), ctrl, dt=c.dt, wheelbase=c.wheelbase, substeps=c.kbm_substeps)
+    np.testing.assert_allclose(plan.baseline, states[..., :2], rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(plan.modes, plan.baseline + plan.residual, rtol=1e-6, atol=1e-6)
+    # Inference: the chosen mode is the command's highest-scoring mode.
+    for i in range(4):
+        cmd = int(sample.command[i])
+        own = np.asarray(plan.mode_logits[i, cmd * K : (cmd + 1) * K])
+        assert int(plan.chosen_mode[i]) == cmd * K + int(np.argmax(own))
+        np.testing.assert_array_equal(plan.chosen[i], plan.modes[i, int(plan.chosen_mode[i])])
+
+
+def test_initial_speed_from_history_is_second_order_exact():
+    # x(t) = v t + a t^2 / 2 with v = 6 m/s, a = -2 m/s^2: the estimate is exact.
+    v, a, dt = 6.0, -2.0, 0.5
+    t = -dt * np.arange(H, 0, -1)
+    xy = np.stack([v * t + 0.5 * a * t**2, np.zeros(H)], -1).astype(np.float32)
+    full = types.Trajectory(xy=xy, yaw=np.zeros(H, np.float32), valid=np.ones(H, bool))
+    est = jax.jit(lambda h: model.estimate_initial_speed(h, dt=dt))
+    np.testing.assert_allclose(est(full), v, rtol=1e-6)
+    # Only the last pose valid: the mean speed of the last interval, (0 - x(-dt)) / dt = 6.5.
+    last = full.replace(valid=np.array([False, False, False, True]))
+    np.testing.assert_allclose(est(last), -(v * -dt + 0.5 * a * dt**2) / dt, rtol=1e-6)
+    assert float(est(full.replace(valid=np.zeros(H, bool)))) == 0.0
+
+
+def test_ego_status_flag_switches_v0_source():
+    sample = random_sample(4, (5,))
+    sample = sample.replace(ego_state=sample.ego_state.replace(valid=np.array([True, False, True, False, True])))
+    from_history = model.initial_speed(sample, dt=0.5, use_ego_status=False)
+    with_status = model.initial_speed(sample, dt=0.5, use_ego_status=True)
+    np.testing.assert_allclose(from_history, sample.ego_state.speed, rtol=1e-4)  # history drawn at that speed
+    expect = np.where(sample.ego_state.valid, sample.ego_state.speed, from_history)
+    np.testing.assert_allclose(with_status, expect, rtol=1e-6)
+    m = planner(use_ego_status=True)
+    forward(m, sample, random_decision(4, (5,))).validate()
+
+
+def test_velocity_bias_hand_values():
+    targets = model.speed_target_table(model.SPEED_TARGETS)
+    s = {name: vocab.code("speed", name) for name in vocab.SPEEDS}
+    speed = jnp.array([s["zero"], s["creep"], s["current"], s["fast"], s["zero"]])
+    v0 = jnp.array([6.0, 1.0, 5.0, 10.0, 6.0])
+    valid = jnp.array([True, True, True, True, False])
+    gate = jnp.zeros(5)  # sigmoid(0) = 1/2
+    b = jax.jit(lambda g, sp, v, ok: model.velocity_bias(g, sp, v, ok, targets=targets, max_bias=4.0))(gate, speed, v0, valid)
+    # zero: clip(0 - 6) = -4 -> -2; creep: (1.5 - 1) / 2; current: 0; fast: (12 - 10) / 2; invalid: 0.
+    np.testing.assert_allclose(b, [-2.0, 0.25, 0.0, 1.0, 0.0], rtol=1e-6)
+    with pytest.raises(ValueError, match="speed_targets"):
+        model.speed_target_table({"zero": 0.0})
+
+
+def test_use_asp_flag_conditions_both_paths():
+    sample = random_sample(5, (4,))
+    d1, d2 = random_decision(5, (4,)), random_decision(6, (4,))
+    d2 = d2.replace(speed=np.full(4, vocab.code("speed", "zero"), np.int32))
+    with_asp = planner(use_asp=True)
+    p1, p2 = forward(with_asp, sample, d1), forward(with_asp, sample, d2)
+    assert not np.allclose(p1.modes, p2.modes)
+    assert np.all(np.asarray(p2.velocity_bias) < 0)  # "zero" pulls v0 down for a moving ego
+    np.testing.assert_allclose(p2.initial_speed, model.initial_speed(sample, dt=0.5, use_ego_status=False) + p2.velocity_bias, rtol=1e-6)
+    # Invalid decisions carry no information: the codes behind them do not matter.
+    i1, i2 = forward(with_asp, sample, d1.replace(valid=np.zeros(4, bool))), forward(with_asp, sample, d2.replace(valid=np.zeros(4, bool)))
+    np.testing.assert_allclose(i1.modes, i2.modes, rtol=1e-6, atol=1e-6)
+    assert np.all(np.asarray(i1.velocity_bias) == 0.0)
+    # The auxiliary action head sees the scene only, never the decision.
+    np.testing.assert_allclose(p1.action_logits, i1.action_logits, rtol=1e-6, atol=1e-6)
+    without = planner(use_asp=False)
+    assert "decision_embedder" not in dict(nnx.graph.iter_graph(without)).__repr__()
+    n1, n2 = forward(without, sample, d1), forward(without, sample, None)
+    np.testing.assert_allclose(n1.modes, n2.modes, rtol=1e-6)
+    assert np.all(np.asarray(n1.velocity_bias) == 0.0)
+    with pytest.raises(ValueError, match="no Decision"):
+        with_asp(sample, None, deterministic=True)
+
+
+def test_concat_fusion_runs_and_differs_from_add():
+    sample, decision = random_sample(7, (2,)), random_decision(7, (2,))
+    add, cat = planner(decision_fusion="add"), planner(decision_fusion="concat")
+    assert not np.allclose(forward(add, sample, decision).modes, forward(cat, sample, decision).modes)
+    with pytest.raises(ValueError, match="decision_fusion"):
+        planner(decision_fusion="mul")
+
+
+def test_use_kbm_false_is_displacement_regression_baseline():
+    m = planner(use_kbm=False)
+    plan = forward(m, random_sample(8, (3,)), random_decision(8, (3,)))
+    assert not hasattr(m.heads, "controls") and hasattr(m.heads, "displacement")
+    assert np.all(np.asarray(plan.controls.as_array()) == 0.0) and np.all(np.asarray(plan.residual) == 0.0)
+    np.testing.assert_array_equal(plan.modes, plan.baseline)
+    q = jnp.ones((1, M, 32))
+    direct = m.heads.displacement(q).reshape(1, M, T, 2)
+    out = m.heads(q, jnp.zeros(1), jnp.zeros(1, jnp.int32), action_logits=jnp.zeros((1, 9)), velocity_bias=jnp.zeros(1))
+    np.testing.assert_allclose(out.modes, np.cumsum(direct, axis=-2), rtol=1e-6)
+    n_kbm = sum(x.size for x in jax.tree.leaves(nnx.state(planner(), nnx.Param)))
+    n_base = sum(x.size for x in jax.tree.leaves(nnx.state(m, nnx.Param)))
+    assert n_base < n_kbm  # one regression head instead of controls + residual heads
+
+
+def test_dropout_only_when_not_deterministic():
+    m = planner(dropout=0.5)
+    sample, decision = random_sample(9, (2,)), random_decision(9, (2,))
+    a, b = forward(m, sample, decision, deterministic=False), forward(m, sample, decision, deterministic=False)
+    assert not np.allclose(a.modes, b.modes)  # the dropout stream advances
+    c, d = forward(m, sample, decision, deterministic=True), forward(m, sample, decision, deterministic=True)
+    np.testing.assert_array_equal(c.modes, d.modes)
+
+
+def test_anchors_are_state_not_params():
+    m = planner()
+    params = nnx.state(m, nnx.Param)
+    anchor_state = nnx.state(m, model.ModeAnchors)
+    np.testing.assert_array_equal(jax.tree.leaves(anchor_state)[0], anchors())
+    assert all(x.shape != (M, T, 2) for x in jax.tree.leaves(params))
+
+
+def test_bad_inputs_raise_clear_errors():
+    with pytest.raises(ValueError, match="anchors shape"):
+        model.Planner(small_config(), anchors()[:5], rngs=nnx.Rngs(0))
+    with pytest.raises(ValueError, match="num_heads"):
+        model.Planner(small_config(num_heads=5), anchors(), rngs=nnx.Rngs(0))
+    m = planner()
+    s = random_sample(0, (2,))
+    short = s.replace(ego_history=jax.tree.map(lambda x: x[:, 1:], s.ego_history))
+    with pytest.raises(ValueError, match="ego_history has 3 steps"):
+        m(short, random_decision(0, (2,)), deterministic=True)
+    with pytest.raises(ValueError, match="Decision batch dims"):
+        m(s, random_decision(0, (3,)), deterministic=True)
+
+
+def test_camera_style_encoder_can_be_swapped_in():
+    class ConstantQuery(nnx.Module):
+        """Stands in for a camera backbone: any module emitting (B, 1, M, D)."""
+
+        def __init__(self, *, rngs):
+            self.q = nnx.Param(jax.random.normal(rngs.params(), (M, 32)))
+
+        def __call__(self, sample, *, deterministic):
+            return jnp.broadcast_to(self.q[...], (sample.command.shape[0], 1, M, 32))
+
+    m = model.Planner(small_config(), anchors(), rngs=nnx.Rngs(0), encoder=ConstantQuery(rngs=nnx.Rngs(1)))
+    plan = forward(m, random_sample(0, (2,)), random_decision(0, (2,)))
+    plan.validate()
+
+    class WrongShape(ConstantQuery):
+        def __call__(self, sample, *, deterministic):
+            return jnp.zeros((sample.command.shape[0], M, 32))
+
+    bad = model.Planner(small_config(), anchors(), rngs=nnx.Rngs(0), encoder=WrongShape(rngs=nnx.Rngs(1)))
+    with pytest.raises(ValueError, match=r"expected \(B, 1, M, D\)"):
+        bad(random_sample(0, (2,)), random_decision(0, (2,)), deterministic=True)
+
+
+def test_gradients_through_whole_decoder_are_correct():
+    """check_grads (float64) on decision embedding -> fusion -> heads -> KBM -> residual, w.r.t.
+    Q_plan, v0 and every decoder parameter."""
+    with jax.enable_x64(True):
+        c = small_config(d_model=8, num_heads=2, modes_per_command=1, horizon=4, decision_fusion="concat")
+        anc = np.cumsum(np.ones((3, 4, 2)), axis=1)
+        m = model.Planner(c, anc, rngs=nnx.Rngs(0))
+        graphdef, params, rest = nnx.split(m, nnx.Param, ...)
+        params = jax.tree.map(lambda x: jnp.asarray(x, jnp.float64), params)
+        decoder_params = {k: params[k] for k in ("action_head", "decision_embedder", "fuse", "heads")}
+        rng = np.random.default_rng(0)
+        q = jnp.asarray(rng.normal(size=(2, 1, 3, 8)))
+        v0 = jnp.array([4.0, 7.5])
+        command = jnp.array([0, 2])
+        decision = types.Decision(
+            action=jnp.array([3, 5]), speed=jnp.array([vocab.code("speed", "slow"), vocab.code("speed", "fast")]),
+            tier=jnp.zeros(2, jnp.int32), valid=jnp.array([True, True]),
+        )
+
+        def decode(q, v0, dp):
+            p = nnx.merge(graphdef, nnx.State.merge(params, nnx.State(dp)), rest)
+            plan = p.decode(q, v0, command, decision)
+            return plan.modes, plan.action_logits, plan.mode_logits
+
+        out = decode(q, v0, decoder_params)
+        assert out[0].dtype == jnp.float64
+        check_grads(decode, (q, v0, decoder_params), order=1, modes=["rev"], atol=1e-6, rtol=1e-6)
+        check_grads(jax.jit(decode), (q, v0, decoder_params), order=1, modes=["fwd"], atol=1e-6, rtol=1e-6)
