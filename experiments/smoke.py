@@ -16,4 +16,5 @@ def get_config():
     c.train.warmup_steps = 5
     c.train.log_every = 5
     c.train.checkpoint_every = 10
+    c.train.allow_pooled_anchors = True  # 3 scenes need not contain every command
     return c

@@ -17,8 +17,11 @@ SECTIONS: dict[str, str] = {
     "data": "nsjax.data.config",
     "metrics": "nsjax.metrics.config",
     "model": "nsjax.model.config",
+    "loss": "nsjax.losses.config",
+    "reasoning": "nsjax.reasoning.config",
     "train": "nsjax.train.config",
     "inputs": "nsjax.train.inputs",
+    "eval": "nsjax.evaluate.config",
 }
 
 

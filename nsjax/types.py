@@ -196,6 +196,8 @@ class Sample:
 
     String identifiers (sample / scene tokens) live beside the arrays in the
     store; in a batch a sample is addressed by `index` into the store.
+    Dtypes, units, padding and how each source fills every field:
+    nsjax/data/README.md.
 
     Attributes:
       index: (...) int32, position in the store.

@@ -29,6 +29,7 @@ from nsjax import vocab
 from nsjax.reasoning import config as rconfig
 from nsjax.reasoning import facts as rfacts
 from nsjax.reasoning import scene as rscene
+from nsjax.reasoning import validate as rvalidate
 from nsjax.reasoning.extractors import llm_common as lc
 from nsjax.reasoning.extractors import llm_config
 from nsjax.reasoning.extractors import openai as oa
@@ -37,7 +38,7 @@ from nsjax.reasoning.extractors.base import Extraction
 HAVE_LLAMA = importlib.util.find_spec("llama_cpp") is not None
 needs_llama = pytest.mark.skipif(not HAVE_LLAMA, reason="llama-cpp-python (the llm extra) is not installed")
 SERVER_START_TIMEOUT = 120.0  # s: model load is ~1 s, but 2 shared cores can be slow
-LLM_MAX_TOKENS = 40  # keeps each real generation ~1 s at ~45 tokens/s
+LLM_MAX_TOKENS = 48  # bounds a real generation (~1 s at ~45 tokens/s); one rule needs ~20 (line) to ~35 (JSON)
 # A short prompt for the real-model tests: the packaged one is ~1,200 tokens
 # (~5 s of prompt processing on 2 free cores, much more on shared ones).
 SMALL_CONDITIONS = ("pedestrian_in_path", "ttc_below_3s", "path_clear", "left_lane_free", "right_lane_free",
@@ -80,7 +81,7 @@ def encode(scene: dict) -> str:
 
 
 class FixedRules:
-    """A real (trivial) extractor standing in for `template` where it is not importable."""
+    """A trivial real extractor: makes the fallback's rules recognisable in assertions."""
 
     name = "fixed"
 
@@ -89,12 +90,9 @@ class FixedRules:
 
 
 def fallback_extractor():
-    try:
-        from nsjax.reasoning import extractors as registry
+    from nsjax.reasoning import extractors as registry
 
-        return registry.make("template")
-    except Exception:  # the template extractor lives in another part; plumbing is what is tested here
-        return FixedRules()
+    return registry.create("template")
 
 
 def ground_atoms(program: str) -> set[str]:
@@ -224,6 +222,19 @@ def test_compiled_conditions_fire_on_encoded_facts():
             "objects": [{"id": "v", "category": "vehicle", "x": 15.0, "y": 0.0, "vx": 3.0, "vy": 0.0}]}
     assert fires(lead, "lead_vehicle_slower", "vehicle_in_path")
     assert not fires(lead, "lead_vehicle_stopped")
+
+
+def test_every_condition_passes_the_engine_validator():
+    table = lc.condition_table(lc.load_conditions())
+    cfg = rconfig.get_section()
+    for name in table:
+        rule = lc.compile_rule(lc.RuleSpec("yield", "slow", "safety", (name,)), table)
+        v = rvalidate.validate_rules([rule], cfg)
+        assert v.rejected == [] and len(v.rules) == 1, (name, v.rejected)
+    # Compiled rules of a typical multi-condition pick are accepted too.
+    pick = lc.compile_rule(lc.RuleSpec("emergency_stop", "zero", "emergency",
+                                       ("pedestrian_in_path", "ttc_below_1_5s", "left_lane_blocked")), table)
+    assert rvalidate.validate_rules([pick], cfg).rejected == []
 
 
 def test_shipped_schema_and_grammar_match_the_vocabulary():
@@ -477,14 +488,14 @@ def small_prompt(tmp_path_factory) -> dict:
     (d / "conditions.json").write_text(json.dumps({"conditions": entries}))
     (d / "system.txt").write_text(SMALL_SYSTEM)
     return {"conditions_file": str(d / "conditions.json"), "system_prompt_file": str(d / "system.txt"),
-            "limits": lc.Limits(max_rules=2), "max_tokens": LLM_MAX_TOKENS}
+            "limits": lc.Limits(max_rules=1), "max_tokens": LLM_MAX_TOKENS}
 
 
 def assert_constrained_parse(parse: dict, fmt: str) -> None:
-    """Constrained output: every complete rule parsed; only repeats (greedy decoding) are dropped."""
+    """Constrained output (one rule asked for): it parsed."""
     assert parse["format"] == fmt
     assert parse["parsed"] >= 1
-    assert all(d["reason"] in ("duplicate rule", "more than max_rules=2") for d in parse["dropped"]), parse
+    assert parse["dropped"] == [], parse
 
 
 @pytest.fixture(scope="module")
@@ -519,15 +530,6 @@ def llm_server():
         log.close()
 
 
-def validator():
-    """The reasoning engine's rule validator, where that part provides one."""
-    try:
-        from nsjax.reasoning import validate
-    except ImportError:
-        return None
-    return getattr(validate, "validate_rules", None)
-
-
 @pytest.mark.parametrize("constraint, server", [("json_schema", "llama_cpp_python"), ("grammar", "llamacpp")])
 def test_real_server_constrained_rules_parse_and_ground(llm_server, small_prompt, constraint, server):
     ex = oa.OpenAIExtractor(base_url=llm_server, model="smollm2", server=server, constraint=constraint,
@@ -535,14 +537,16 @@ def test_real_server_constrained_rules_parse_and_ground(llm_server, small_prompt
     facts = encode(PEDESTRIAN_SCENE)
     out = ex.extract(PEDESTRIAN_SCENE, facts)
     assert out.fallback is None, out.meta
-    assert out.source == "openai:smollm2" and 1 <= len(out.rules) <= 2
+    assert out.source == "openai:smollm2" and len(out.rules) == 1
     assert_constrained_parse(out.meta["parse"], "json" if constraint == "json_schema" else "dsl")
     for rule in out.rules:
         assert re.fullmatch(r"suggestion\((\w+),(\w+),(\w+)\)( :- .+)?\.", rule)
     ground_atoms(facts + "\n" + "\n".join(out.rules))  # grounds and solves with the real facts
-    validate_rules = validator()
-    if validate_rules is not None:
-        validate_rules(out.rules)  # senseless or not, the validator must take them without crashing
+    # Senseless or not, compiled rules are in the validator's subset (the small table's
+    # conditions all stay under its ground-size cap in any combination).
+    v = rvalidate.validate_rules(out.rules, rconfig.get_section(), source=out.source)
+    assert v.rejected == [] and len(v.rules) == len(out.rules)
+    assert out.meta["parse"]["validator_rejected"] == []
 
 
 def test_real_server_unconstrained_never_raises(llm_server, small_prompt):
@@ -572,7 +576,7 @@ def test_llamacpp_in_process_grammar(small_prompt):
     assert out.fallback is None, out.meta
     assert out.source == "llamacpp:SmolLM2-135M-Instruct.Q4_1"
     assert_constrained_parse(out.meta["parse"], "dsl")
-    assert 1 <= len(out.rules) <= 2
+    assert len(out.rules) == 1
     ground_atoms(facts + "\n" + "\n".join(out.rules))
     again = ex.extract(PEDESTRIAN_SCENE, facts)  # greedy decoding: same prompt, same rules
     assert again.rules == out.rules and again.meta["prompt_hash"] == out.meta["prompt_hash"]

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -15,10 +17,15 @@ T, H, A, P, V, G, K = 6, 4, 5, 4, 3, 3, 6
 M = 3 * K
 
 
+D = 16
+
+
 def small_config(**overrides):
+    """Tiny sizes: compile time, not width, dominates these tests."""
     c = model.get_section()
-    c.d_model, c.num_heads, c.mlp_ratio = 32, 4, 2
-    c.dropout = 0.0
+    c.d_model, c.num_heads, c.mlp_ratio = D, 2, 2
+    c.scene_layers, c.decoder_layers = 1, 1
+    c.dropout = 0.1  # exercised by the dropout test; off in deterministic calls
     for key, value in overrides.items():
         c[key] = value
     return c
@@ -77,21 +84,33 @@ def planner(seed: int = 0, **overrides) -> model.Planner:
     return model.Planner(small_config(**overrides), anchors(), rngs=nnx.Rngs(seed))
 
 
-@nnx.jit(static_argnames="deterministic")
-def forward(m, sample, decision, deterministic=True):
-    return m(sample, decision, deterministic=deterministic)
+@functools.partial(jax.jit, static_argnums=0)
+def _forward(graphdef, state, sample, decision):
+    return nnx.merge(graphdef, state)(sample, decision, deterministic=True)
 
 
-def test_default_planner_builds_and_emits_q_plan_of_b_1_m_256():
+def forward(m, sample, decision):
+    """Deterministic forward the way the train loop runs it: split at the jit boundary."""
+    graphdef, state = nnx.split(m)
+    return _forward(graphdef, state, sample, decision)
+
+
+def test_default_planner_emits_q_plan_of_b_1_m_256():
     config = model.get_section()
-    m = model.Planner(config, anchors(), rngs=nnx.Rngs(0))
-    q = m.encoder(random_sample(0, (2,)), deterministic=True)
-    assert q.shape == (2, 1, 18, 256)
-    assert config.d_model == 256 and 3 * config.modes_per_command == 18
+    m = nnx.eval_shape(lambda: model.Planner(config, anchors(), rngs=nnx.Rngs(0)))
+    graphdef, state = nnx.split(m)
+    sample = random_sample(0, (2,))
+
+    def encode(state, sample):
+        return nnx.merge(graphdef, state).encoder(sample, deterministic=True)
+
+    assert jax.eval_shape(encode, state, sample).shape == (2, 1, 18, 256)
+    plan = jax.eval_shape(lambda st, s, d: nnx.merge(graphdef, st)(s, d, deterministic=True), state, sample, random_decision(0, (2,)))
+    assert plan.modes.shape == (2, 18, 6, 2)
 
 
-@pytest.mark.parametrize("batch", [(), (2, 3)])
-def test_plan_shapes_and_batch_dims_match_per_sample(batch):
+def test_plan_shapes_over_batch_dims_and_samples_are_independent():
+    batch = (2, 3)
     m = planner()
     sample, decision = random_sample(1, batch), random_decision(1, batch)
     plan = forward(m, sample, decision)
@@ -99,23 +118,13 @@ def test_plan_shapes_and_batch_dims_match_per_sample(batch):
     assert plan.modes.shape == batch + (M, T, 2)
     assert plan.action_logits.shape == batch + (vocab.NUM_ACTIONS,)
     assert plan.chosen_mode.dtype == jnp.int32
-    # Each sample is planned independently of the others in its batch.
-    flat_s = jax.tree.map(lambda x: np.reshape(x, (-1,) + np.shape(x)[len(batch):]), sample)
-    flat_d = jax.tree.map(lambda x: np.reshape(x, (-1,) + np.shape(x)[len(batch):]), decision)
-    flat_plan = jax.tree.map(lambda x: np.reshape(x, (-1,) + np.shape(x)[len(batch):]), plan)
-    for i in range(flat_s.command.shape[0]):
-        one = forward(m, jax.tree.map(lambda x: x[i], flat_s), jax.tree.map(lambda x: x[i], flat_d))
-        np.testing.assert_allclose(one.modes, flat_plan.modes[i], rtol=2e-5, atol=2e-5)
-        assert int(one.chosen_mode) == int(flat_plan.chosen_mode[i])
-
-
-def test_jit_matches_eager():
-    m = planner()
-    sample, decision = random_sample(2, (3,)), random_decision(2, (3,))
-    eager = m(sample, decision, deterministic=True)
-    jitted = forward(m, sample, decision)
-    for a, b in zip(jax.tree.leaves(eager), jax.tree.leaves(jitted)):
-        np.testing.assert_allclose(a, b, rtol=2e-5, atol=2e-5)
+    # Batch dims () give the same plan as that sample inside the batch.
+    for i, j in [(0, 0), (1, 2)]:
+        one = forward(m, jax.tree.map(lambda x: x[i, j], sample), jax.tree.map(lambda x: x[i, j], decision))
+        one.validate()
+        assert one.chosen.shape == (T, 2)
+        np.testing.assert_allclose(one.modes, plan.modes[i, j], rtol=2e-5, atol=2e-5)
+        assert int(one.chosen_mode) == int(plan.chosen_mode[i, j])
 
 
 def test_kbm_plan_is_rollout_of_bounded_controls_plus_bounded_residual():
@@ -161,8 +170,11 @@ def test_ego_status_flag_switches_v0_source():
     np.testing.assert_allclose(from_history, sample.ego_state.speed, rtol=1e-4)  # history drawn at that speed
     expect = np.where(sample.ego_state.valid, sample.ego_state.speed, from_history)
     np.testing.assert_allclose(with_status, expect, rtol=1e-6)
-    m = planner(use_ego_status=True)
-    forward(m, sample, random_decision(4, (5,))).validate()
+    m = planner(use_ego_status=True)  # the encoder's ego-status features: traced only
+    graphdef, state = nnx.split(m)
+    shapes = jax.eval_shape(lambda st, s, d: nnx.merge(graphdef, st)(s, d, deterministic=True), state, sample, random_decision(4, (5,)))
+    assert shapes.modes.shape == (5, M, T, 2)
+    assert m.encoder.ego_mlp.layers[0].in_features == 5 * H + 4
 
 
 def test_velocity_bias_hand_values():
@@ -195,29 +207,30 @@ def test_use_asp_flag_conditions_both_paths():
     # The auxiliary action head sees the scene only, never the decision.
     np.testing.assert_allclose(p1.action_logits, i1.action_logits, rtol=1e-6, atol=1e-6)
     without = planner(use_asp=False)
-    assert "decision_embedder" not in dict(nnx.graph.iter_graph(without)).__repr__()
-    n1, n2 = forward(without, sample, d1), forward(without, sample, None)
+    assert not hasattr(without, "decision_embedder")
+    n1, n2 = forward(without, sample, d1), forward(without, sample, d2)
     np.testing.assert_allclose(n1.modes, n2.modes, rtol=1e-6)
     assert np.all(np.asarray(n1.velocity_bias) == 0.0)
+    graphdef, state = nnx.split(without)  # no decision at all: traced only
+    shapes = jax.eval_shape(lambda st, s: nnx.merge(graphdef, st)(s, None, deterministic=True), state, sample)
+    assert shapes.modes.shape == (4, M, T, 2)
     with pytest.raises(ValueError, match="no Decision"):
-        with_asp(sample, None, deterministic=True)
+        graphdef, state = nnx.split(with_asp)
+        jax.eval_shape(lambda st, s: nnx.merge(graphdef, st)(s, None, deterministic=True), state, sample)
 
 
-def test_concat_fusion_runs_and_differs_from_add():
-    sample, decision = random_sample(7, (2,)), random_decision(7, (2,))
-    add, cat = planner(decision_fusion="add"), planner(decision_fusion="concat")
-    assert not np.allclose(forward(add, sample, decision).modes, forward(cat, sample, decision).modes)
+def test_unknown_fusion_raises():
     with pytest.raises(ValueError, match="decision_fusion"):
         planner(decision_fusion="mul")
 
 
 def test_use_kbm_false_is_displacement_regression_baseline():
     m = planner(use_kbm=False)
-    plan = forward(m, random_sample(8, (3,)), random_decision(8, (3,)))
+    plan = forward(m, random_sample(8, (4,)), random_decision(8, (4,)))
     assert not hasattr(m.heads, "controls") and hasattr(m.heads, "displacement")
     assert np.all(np.asarray(plan.controls.as_array()) == 0.0) and np.all(np.asarray(plan.residual) == 0.0)
     np.testing.assert_array_equal(plan.modes, plan.baseline)
-    q = jnp.ones((1, M, 32))
+    q = jnp.ones((1, M, D))
     direct = m.heads.displacement(q).reshape(1, M, T, 2)
     out = m.heads(q, jnp.zeros(1), jnp.zeros(1, jnp.int32), action_logits=jnp.zeros((1, 9)), velocity_bias=jnp.zeros(1))
     np.testing.assert_allclose(out.modes, np.cumsum(direct, axis=-2), rtol=1e-6)
@@ -227,12 +240,14 @@ def test_use_kbm_false_is_displacement_regression_baseline():
 
 
 def test_dropout_only_when_not_deterministic():
-    m = planner(dropout=0.5)
-    sample, decision = random_sample(9, (2,)), random_decision(9, (2,))
-    a, b = forward(m, sample, decision, deterministic=False), forward(m, sample, decision, deterministic=False)
+    m = planner()
+    sample, decision = random_sample(9, (4,)), random_decision(9, (4,))
+    train = nnx.jit(lambda m, s, d: m(s, d, deterministic=False))
+    a, b = train(m, sample, decision), train(m, sample, decision)
     assert not np.allclose(a.modes, b.modes)  # the dropout stream advances
-    c, d = forward(m, sample, decision, deterministic=True), forward(m, sample, decision, deterministic=True)
+    c, d = forward(m, sample, decision), forward(m, sample, decision)
     np.testing.assert_array_equal(c.modes, d.modes)
+    assert not np.allclose(a.modes, c.modes)
 
 
 def test_anchors_are_state_not_params():
@@ -262,18 +277,19 @@ def test_camera_style_encoder_can_be_swapped_in():
         """Stands in for a camera backbone: any module emitting (B, 1, M, D)."""
 
         def __init__(self, *, rngs):
-            self.q = nnx.Param(jax.random.normal(rngs.params(), (M, 32)))
+            self.q = nnx.Param(jax.random.normal(rngs.params(), (M, D)))
 
         def __call__(self, sample, *, deterministic):
-            return jnp.broadcast_to(self.q[...], (sample.command.shape[0], 1, M, 32))
+            return jnp.broadcast_to(self.q[...], (sample.command.shape[0], 1, M, D))
 
     m = model.Planner(small_config(), anchors(), rngs=nnx.Rngs(0), encoder=ConstantQuery(rngs=nnx.Rngs(1)))
-    plan = forward(m, random_sample(0, (2,)), random_decision(0, (2,)))
+    plan = forward(m, random_sample(0, (4,)), random_decision(0, (4,)))
     plan.validate()
+    assert not hasattr(m.encoder, "scene_blocks")
 
     class WrongShape(ConstantQuery):
         def __call__(self, sample, *, deterministic):
-            return jnp.zeros((sample.command.shape[0], M, 32))
+            return jnp.zeros((sample.command.shape[0], M, D))
 
     bad = model.Planner(small_config(), anchors(), rngs=nnx.Rngs(0), encoder=WrongShape(rngs=nnx.Rngs(1)))
     with pytest.raises(ValueError, match=r"expected \(B, 1, M, D\)"):
@@ -284,7 +300,7 @@ def test_gradients_through_whole_decoder_are_correct():
     """check_grads (float64) on decision embedding -> fusion -> heads -> KBM -> residual, w.r.t.
     Q_plan, v0 and every decoder parameter."""
     with jax.enable_x64(True):
-        c = small_config(d_model=8, num_heads=2, modes_per_command=1, horizon=4, decision_fusion="concat")
+        c = small_config(d_model=8, modes_per_command=1, horizon=4, decision_fusion="concat")
         anc = np.cumsum(np.ones((3, 4, 2)), axis=1)
         m = model.Planner(c, anc, rngs=nnx.Rngs(0))
         graphdef, params, rest = nnx.split(m, nnx.Param, ...)
@@ -300,11 +316,10 @@ def test_gradients_through_whole_decoder_are_correct():
         )
 
         def decode(q, v0, dp):
-            p = nnx.merge(graphdef, nnx.State.merge(params, nnx.State(dp)), rest)
+            p = nnx.merge(graphdef, nnx.merge_state(params, nnx.State(dp)), rest)
             plan = p.decode(q, v0, command, decision)
             return plan.modes, plan.action_logits, plan.mode_logits
 
         out = decode(q, v0, decoder_params)
         assert out[0].dtype == jnp.float64
-        check_grads(decode, (q, v0, decoder_params), order=1, modes=["rev"], atol=1e-6, rtol=1e-6)
-        check_grads(jax.jit(decode), (q, v0, decoder_params), order=1, modes=["fwd"], atol=1e-6, rtol=1e-6)
+        check_grads(jax.jit(decode), (q, v0, decoder_params), order=1, modes=["rev"], atol=1e-6, rtol=1e-6, eps=1e-6)

@@ -42,6 +42,8 @@ def scene_from_entry(entry: dict, *, map_name: str, where: str) -> SceneLog:
             raise DataError(f"{where}: scene entry in {map_name!r} lacks field {key!r}")
     name = str(entry["scene_name"])
     ts = np.asarray(entry["timestamps"], np.float64) * 1e-6  # µs -> s
+    if len(ts) == 0:
+        raise DataError(f"{where}: scene {name} ({entry['scene_token']}) has no keyframes")
     xyz = np.asarray(entry["trajectory"], np.float64)
     if xyz.ndim != 2 or xyz.shape[1] < 2 or len(xyz) != len(ts):
         raise DataError(f"{where}: scene {name}: trajectory shape {xyz.shape} does not match {len(ts)} timestamps")

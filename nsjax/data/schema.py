@@ -12,6 +12,7 @@ Encoding (no pickle): 8-byte little-endian header length, a JSON header
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import struct as _struct
 import typing
@@ -40,14 +41,19 @@ def encode(record: dict[str, np.ndarray]) -> bytes:
     return _struct.pack("<Q", len(head)) + head + b"".join(chunks)
 
 
+@functools.lru_cache(maxsize=256)
+def _parse_header(head: bytes) -> tuple:
+    # Records of one store share a header (same keys, dtypes, shapes), so it is parsed once.
+    return tuple((k, np.dtype(dt), int(np.prod(shape, dtype=np.int64)), tuple(shape), off) for k, dt, shape, off, _ in json.loads(head))
+
+
 def decode(blob: bytes) -> dict[str, np.ndarray]:
     (n,) = _struct.unpack_from("<Q", blob, 0)
-    header = json.loads(blob[8 : 8 + n])
     base = 8 + n
-    out = {}
-    for key, dtype, shape, offset, nbytes in header:
-        out[key] = np.frombuffer(blob, dtype=np.dtype(dtype), count=int(np.prod(shape, dtype=np.int64)), offset=base + offset).reshape(tuple(shape))
-    return out
+    return {
+        key: np.frombuffer(blob, dtype=dtype, count=count, offset=base + offset).reshape(shape)
+        for key, dtype, count, shape, offset in _parse_header(bytes(blob[8:base]))
+    }
 
 
 def _leaf_paths(cls, prefix: str = "") -> list[tuple[str, tuple[str, ...]]]:

@@ -50,6 +50,7 @@ LANE_WIDTH = 3.5  # m
 ARM = 250.0  # m, length of each road arm from the intersection centre
 BOX = 12.0  # m, half-size of the intersection box (stop lines at +-BOX)
 ROAD_HALF = 2 * LANE_WIDTH  # m, half-width of a road (2 lanes per direction)
+SIDEWALK = ROAD_HALF + 2.5  # m from the road centre to the sidewalk's first walking strip
 SCENE_SPACING = 1000.0  # m between scene origins on the shared map
 SPEED_LIMIT = 13.9  # m/s (50 km/h)
 A_MAX = 2.0  # m/s^2, IDM acceleration
@@ -57,6 +58,7 @@ B_COMFORT = 3.0  # m/s^2, IDM comfortable deceleration
 A_EMERGENCY = 8.0  # m/s^2, hardest braking allowed (tyre limit)
 A_LAT_MAX = 2.5  # m/s^2, ego lateral acceleration budget in curves
 HEADWAY = 1.5  # s, IDM time headway
+GAP_ACCEPT = 4.5  # s, smallest time gap to oncoming traffic the ego accepts for a left turn
 MIN_GAP = 2.5  # m, IDM standstill gap
 LIDAR_RANGE = 70.0  # m, boxes farther than this get no lidar points
 LIDAR_TRANSLATION = [0.943713, 0.0, 1.84023]  # m, LIDAR_TOP in the ego frame (as nuScenes)
@@ -210,6 +212,15 @@ class Actor:
         return self.xy, self.yaw
 
 
+def _spaced(values, gap: float) -> list:
+    """Sorted values with those closer than `gap` to the previous kept one dropped."""
+    out = []
+    for v in values:
+        if not out or v - out[-1] >= gap:
+            out.append(float(v))
+    return out
+
+
 def _smooth(u):
     u = np.clip(u, 0.0, 1.0)
     return u * u * (3 - 2 * u)
@@ -253,10 +264,15 @@ class Scene:
     def _setup(self):
         r, fam = self.rng, self.family
         kind = {"turn_left": "left", "turn_right": "right"}.get(fam, "straight")
-        lane = "outer" if fam in ("stopped_lane_change", "cut_in", "turn_right", "stopped_nudge") else ("inner" if kind == "left" else str(r.choice(["inner", "outer"])))
+        if fam in ("stopped_lane_change", "cut_in", "turn_right", "stopped_nudge"):
+            lane = "outer"  # the event needs the outer lane (a free lane to the left, the shoulder, the right turn)
+        elif kind == "left":
+            lane = "inner"
+        else:
+            lane = str(r.choice(["inner", "outer"]))
         self.route = route(kind, lane)
         v_init = r.uniform(7.0, 12.0)
-        t_event = r.uniform(6.0, 10.0)  # s, when the family's event should meet the ego
+        t_event = r.uniform(0.3, 0.5) * self.seconds  # s, when the family's event should meet the ego
         if kind == "straight":
             s0 = r.uniform(10.0, 40.0)
         else:  # reach the intersection around t_event
@@ -269,30 +285,38 @@ class Scene:
         # Background: oncoming traffic, queues on the cross road, sidewalk pedestrians, parked cars.
         for ln in ("inner", "outer"):
             p = lane_path(2, ln)
-            for s in np.sort(r.uniform(0, ARM * 2 - 20, size=int(r.integers(1, 4)))):
+            n_oncoming = 0 if fam == "turn_left" else int(r.integers(1, 4))  # turn_left places its own
+            for s in _spaced(np.sort(r.uniform(0, ARM * 2 - 20, size=n_oncoming)), 15.0):
                 self._car(p, s, r.uniform(6, 12))
+        if r.random() < 0.5:  # an oncoming cyclist near the kerb
+            bike = Actor("vehicle", "vehicle.bicycle", (1.8, 0.6, 1.7), path=lane_path(2, "outer"), s=r.uniform(0, ARM), v=4.0,
+                         v0=r.uniform(3.5, 5.5), d=-1.0)  # fmt: skip
+            self.actors.append(bike)
         for rot in (1, 3):
             for ln in ("inner", "outer"):
                 p = lane_path(rot, ln, through=False)
-                for q in range(int(r.integers(0, 3))):  # stopped at a red light, queued back from the stop line
-                    self._car(p, p.length - 3.0 - 7.5 * q, 0.0, v0=0.0)
-        for _ in range(int(r.integers(2, 5))):
+                back = 2.0  # m behind the stop line: waiting at a red light, queued
+                for _ in range(int(r.integers(0, 3))):
+                    car = self._car(p, 0.0, 0.0, v0=0.0)
+                    car.s = p.length - back - car.size[0] / 2
+                    back += car.size[0] + 2.0
+        for q in range(int(r.integers(2, 5))):  # each walker keeps its own strip of the sidewalk
             side = r.choice([-1.0, 1.0])
             x0 = r.uniform(-ARM, ARM * 0.3)
             v = r.uniform(0.8, 1.5) * r.choice([-1.0, 1.0])
-            self.actors.append(Actor("pedestrian", "human.pedestrian.adult", PED_SIZE, xy=np.array([x0, side * (ROAD_HALF + 2.0)]),
+            self.actors.append(Actor("pedestrian", "human.pedestrian.adult", PED_SIZE, xy=np.array([x0, side * (SIDEWALK + 0.8 * q)]),
                                      yaw=0.0 if v > 0 else math.pi, vel=np.array([v, 0.0])))  # fmt: skip
-        for _ in range(int(r.integers(0, 3))):
-            x0 = r.uniform(-ARM + 10, -BOX - 30)
-            self._static("vehicle.car", CAR_SIZES[0], (x0, ROAD_HALF + 1.2))
+        for x0 in _spaced(np.sort(r.uniform(-ARM + 10, -BOX - 30, size=int(r.integers(0, 3)))), 8.0):
+            self._static("vehicle.car", CAR_SIZES[0], (x0, ROAD_HALF + 1.1))  # parked at the far kerb
         if fam in ("cruise", "turn_left", "turn_right"):
             if r.random() < 0.6 and kind == "straight":
                 self._car(ego_lane_path, s0 + r.uniform(40, 80), v_init, v0=SPEED_LIMIT * 0.95)
             if fam == "turn_left":  # oncoming traffic the ego must yield to
-                self._car(lane_path(2, "inner"), r.uniform(ARM - BOX - 60, ARM - BOX - 20), r.uniform(8, 12))
+                v = r.uniform(8, 12)  # reaches the intersection 1-3 s before the ego: the ego may have to wait
+                self._car(lane_path(2, "inner"), ARM - BOX - v * max(0.5, t_event - r.uniform(1.0, 3.0)), v, v0=v)
         elif fam == "follow_brake":
             lead = self._car(ego_lane_path, s0 + r.uniform(18, 30), v_init, v0=v_init)
-            lead.brake = (r.uniform(4.0, 9.0), r.uniform(3.0, 6.0), r.uniform(1.5, 3.5))
+            lead.brake = (max(1.0, t_event + r.uniform(-2.0, 1.0)), r.uniform(3.0, 6.0), r.uniform(1.5, 3.5))  # (start s, m/s^2, s)
         elif fam in ("stopped_lane_change", "stopped_nudge"):
             l, w, h = CAR_SIZES[0]
             if fam == "stopped_lane_change":
@@ -309,9 +333,10 @@ class Scene:
             self.crosswalks.append(np.array([[xc - 2.0, -ROAD_HALF], [xc + 2.0, ROAD_HALF]]))
             v = r.uniform(1.0, 1.6)
             t_walk = max(0.0, t_event - 4.0)
-            self.actors.append(Actor("pedestrian", "human.pedestrian.adult", PED_SIZE, xy=np.array([xc, -ROAD_HALF - 2.0]),
+            # Kerb to kerb, 1 m beyond each road edge and clear of the sidewalk strips.
+            self.actors.append(Actor("pedestrian", "human.pedestrian.adult", PED_SIZE, xy=np.array([xc, -ROAD_HALF - 1.0]),
                                      yaw=math.pi / 2, vel=np.array([0.0, v]), walk_from=t_walk,
-                                     walk_until=t_walk + (2 * ROAD_HALF + 4.0) / v))  # fmt: skip
+                                     walk_until=t_walk + (2 * ROAD_HALF + 2.0) / v))  # fmt: skip
         elif fam == "cut_in":
             c = self._car(lane_path(0, other_lane), s0 + r.uniform(6, 14), v_init + r.uniform(1, 3), v0=SPEED_LIMIT)
             c.lane_shift = (r.uniform(2.0, 6.0), r.uniform(2.0, 3.5), OUTER - INNER)
@@ -356,35 +381,43 @@ class Scene:
         """Desired speed: the limit, and no faster than can brake comfortably to each curve's speed ahead."""
         p, s = self.route, self.ego.s
         ahead = (p.s >= s) & (p.s <= s + 80.0)
-        v_curve = np.sqrt(A_LAT_MAX / np.maximum(np.abs(p.kappa[ahead]), 1e-4))
-        v_ok = np.sqrt(v_curve**2 + 2.0 * B_COMFORT * (p.s[ahead] - s))
+        # Aim 10 % under the curve speed and plan with 60 % of the comfortable deceleration: IDM lags its v0.
+        v_curve = 0.9 * np.sqrt(A_LAT_MAX / np.maximum(np.abs(p.kappa[ahead]), 1e-4))
+        v_ok = np.sqrt(v_curve**2 + 2.0 * 0.6 * B_COMFORT * np.maximum(p.s[ahead] - s - self.ego.size[0] / 2, 0.0))
         return float(min(SPEED_LIMIT, v_ok.min() if ahead.any() else SPEED_LIMIT))
 
-    def _stop_points(self):
-        """Arc lengths where the ego must stop: crosswalks with a pedestrian, left-turn yield line."""
-        ego, p = self.ego, self.route
+    def _crosswalk_stops(self, me: Actor, path: Path) -> list[float]:
+        """Arc lengths (along `path`) where `me` must stop for a pedestrian on a crosswalk ahead."""
         stops = []
-        lane_d = 0.0
+        peds = [o for o in self.actors if o.kind == "pedestrian" and o.history and o.history[-1] is not None]
+        if not peds:
+            return stops
         for cw in self.crosswalks:
             (x0, y0), (x1, y1) = cw.min(0), cw.max(0)
             corners = np.array([[x0, y0], [x1, y1], [x0, y1], [x1, y0]])
-            sc, dc = p.project(corners, ego.s - 10.0, ego.s + 150.0)
+            sc, dc = path.project(corners, me.s - 10.0, me.s + 150.0)
             if (np.abs(dc) > 12).all():
-                continue
+                continue  # a crosswalk of another road
             s_near = float(sc.min())
-            if s_near - ego.s < ego.size[0] / 2:
+            if s_near - me.s < me.size[0] / 2:
                 continue  # already on or past it
-            for o in self.actors:
-                if o.kind != "pedestrian" or not o.history or o.history[-1] is None:
-                    continue
+            for o in peds:
                 x, y = o.history[-1][:2]
-                if x0 - 1 <= x <= x1 + 1 and y0 - 1.5 <= y <= y1 + 1.5:
-                    so, do = p.project([[x, y]], ego.s - 10.0, ego.s + 150.0)
-                    # Yield until the pedestrian is 3 m past the ego's lane, in its walking direction.
-                    walking_left = o.vel is not None and (o.vel @ np.array([-math.sin(float(np.interp(so[0], p.s, p.yaw))), math.cos(float(np.interp(so[0], p.s, p.yaw)))])) > 0
-                    past = (do[0] - lane_d > 3.0) if walking_left else (do[0] - lane_d < -3.0)
-                    if not past:
-                        stops.append(s_near - 1.0)
+                if not (x0 - 1 <= x <= x1 + 1 and y0 - 1.5 <= y <= y1 + 1.5):
+                    continue
+                so, do = path.project([[x, y]], me.s - 10.0, me.s + 150.0)
+                heading = float(np.interp(so[0], path.s, path.yaw))
+                walking_left = o.vel is not None and (o.vel @ np.array([-math.sin(heading), math.cos(heading)])) > 0
+                # Yield until the pedestrian is 3 m past our lane, in its walking direction.
+                past = (do[0] - me.d > 3.0) if walking_left else (do[0] - me.d < -3.0)
+                if not past:
+                    stops.append(s_near - 1.0)
+        return stops
+
+    def _stop_points(self):
+        """Arc lengths where the ego must stop: crosswalks with a pedestrian, left-turn yield line."""
+        ego = self.ego
+        stops = self._crosswalk_stops(ego, self.route)
         if self.family == "turn_left":
             s_line = ARM - BOX
             if ego.s < s_line - 0.5:
@@ -393,8 +426,9 @@ class Scene:
                         if not o.history or o.history[-1] is None:
                             continue
                         x = o.history[-1][0]
-                        t_clear = (x + BOX) / max(o.v, 0.1)  # time until it has left the conflict area
-                        if -BOX - 2 < x and t_clear < 7.0:
+                        in_box = -BOX - 2.0 < x <= BOX
+                        t_arrive = (x - BOX) / max(o.v, 0.1)
+                        if in_box or (x > BOX and t_arrive < GAP_ACCEPT):  # gap too short to turn across
                             stops.append(s_line)
         return stops
 
@@ -408,7 +442,7 @@ class Scene:
                 continue
             s_o, d_o = self.route.project(o.xy[None])
             ahead = float(s_o[0]) - ego.s
-            if not (0 < ahead < max(45.0, 3.0 * ego.v + 15)):
+            if not (0 < ahead < max(60.0, 4.0 * ego.v + 15)):
                 continue
             if abs(float(d_o[0])) > ego.size[1] / 2 + o.size[1] / 2:
                 continue
@@ -418,9 +452,12 @@ class Scene:
             for a in self.actors:
                 if a.kind == "vehicle" and a.history and a.history[-1] is not None:
                     sa, da = self.route.project([a.history[-1][:2]])
-                    if abs(float(da[0]) - delta) < 2.5 and -20.0 < float(sa[0]) - ego.s < 30.0:
+                    ds = float(sa[0]) - ego.s
+                    # Blocked by a vehicle beside us, or one ahead in the target lane that is slower than us.
+                    if abs(float(da[0]) - delta) < 2.5 and (-20.0 < ds < 10.0 or (10.0 <= ds < 35.0 and a.v < ego.v)):
                         return
-            ramp = max(20.0, 2.2 * ego.v) if nudge else max(30.0, 3.0 * ego.v)
+            # Ramp length for the speed limit, so the lateral acceleration stays < A_LAT_MAX even if the ego speeds up.
+            ramp = 2.2 * SPEED_LIMIT if nudge else 3.0 * SPEED_LIMIT
             s1 = ego.s + max(0.0, ahead - ramp - 8.0)
             s_end = float(s_o[0]) + o.size[0] / 2 + 4.0 if nudge else None
             self.ego_offset = (s1, ramp, delta, s_end)
@@ -476,6 +513,9 @@ class Scene:
                 continue
             off = (lambda s, a=a: a.d)
             g, vl = self._corridor_gap(a, a.path, off, present)
+            for s_stop in self._crosswalk_stops(a, a.path):  # every driver yields at crosswalks
+                if s_stop - a.s - a.size[0] / 2 < g:
+                    g, vl = s_stop - a.s - a.size[0] / 2, 0.0
             acc[id(a)] = idm_accel(a.v, a.v0, g, a.v - vl)
         for a in self.actors:
             s_old, d_old = a.s, a.d

@@ -22,7 +22,7 @@ import ml_collections
 from flax import nnx
 
 from nsjax import types, vocab
-from nsjax.model._layers import MLP
+from nsjax.model._layers import MLP, Embedding
 
 _CURRENT = vocab.code("speed", "current")
 
@@ -41,7 +41,7 @@ def speed_target_table(speed_targets) -> tuple[float, ...]:
 @jax.named_scope("velocity_bias")
 def velocity_bias(gate_logit, speed, v0, valid, *, targets: tuple[float, ...], max_bias: float) -> jnp.ndarray:
     """b_v (...) m/s = sigmoid(gate_logit) * clip(target[speed] - v0, +-max_bias); 0 for "current" or invalid."""
-    table = jnp.asarray(targets, jnp.float32)
+    table = jnp.asarray(targets, jnp.result_type(v0, jnp.float32))
     speed = jnp.clip(speed, 0, len(targets) - 1)
     pull = jnp.clip(table[speed] - v0, -max_bias, max_bias)
     bias = jax.nn.sigmoid(gate_logit) * pull
@@ -55,8 +55,8 @@ class DecisionEmbedder(nnx.Module):
         d = config.d_model
         self.targets = speed_target_table(config.speed_targets)
         self.max_bias = float(config.max_velocity_bias)
-        self.action = nnx.Embed(vocab.NUM_ACTIONS, d, rngs=rngs)
-        self.speed = nnx.Embed(vocab.NUM_SPEEDS, d, rngs=rngs)
+        self.action = Embedding(vocab.NUM_ACTIONS, d, rngs=rngs)
+        self.speed = Embedding(vocab.NUM_SPEEDS, d, rngs=rngs)
         self.mlp = MLP([d, d, d], rngs=rngs)
         self.gate = nnx.Linear(d, 1, rngs=rngs)
 

@@ -20,7 +20,7 @@ import ml_collections
 from flax import nnx
 
 from nsjax import types, vocab
-from nsjax.model._layers import MLP, Attention, FeedForward
+from nsjax.model._layers import MLP, Attention, Embedding, FeedForward
 
 AGENT_FEATURES = 2 + 2 + 2 + 2 + vocab.NUM_CATEGORIES  # centre, size, (cos, sin) yaw, velocity, category
 VERTEX_FEATURES = 2 + 2 + 1  # position, step to the next vertex, valid
@@ -121,19 +121,17 @@ class VectorEncoder(nnx.Module):
         self.num_modes, self.horizon = anchors.shape[0], anchors.shape[1]
         self.history_steps = config.history_steps
         self.use_ego_status = config.use_ego_status
-        self.scales = dict(
-            position_scale=config.position_scale,
-            size_scale=config.size_scale,
-            velocity_scale=config.velocity_scale,
-        )
-        self.acceleration_scale = config.acceleration_scale
+        self.position_scale = float(config.position_scale)
+        self.size_scale = float(config.size_scale)
+        self.velocity_scale = float(config.velocity_scale)
+        self.acceleration_scale = float(config.acceleration_scale)
         ego_in = 5 * config.history_steps + (EGO_STATUS_FEATURES if config.use_ego_status else 0)
         self.ego_mlp = MLP([ego_in, d, d], rngs=rngs)
         self.agent_mlp = MLP([AGENT_FEATURES, d, d], rngs=rngs)
         self.vertex_mlp = MLP([VERTEX_FEATURES, d // 2, d], rngs=rngs)
-        self.map_kind = nnx.Embed(vocab.NUM_MAP_KINDS, d, rngs=rngs)
+        self.map_kind = Embedding(vocab.NUM_MAP_KINDS, d, rngs=rngs)
         self.map_out = nnx.Linear(d, d, rngs=rngs)
-        self.token_type = nnx.Embed(3, d, rngs=rngs)  # ego, agent, map
+        self.token_type = Embedding(3, d, rngs=rngs)  # ego, agent, map
         self.scene_blocks = nnx.List(
             [_Block(d, config.num_heads, hidden, config.dropout, cross=False, rngs=rngs) for _ in range(config.scene_layers)]
         )
@@ -162,14 +160,16 @@ class VectorEncoder(nnx.Module):
                 sample.ego_history,
                 sample.ego_state,
                 use_ego_status=self.use_ego_status,
-                position_scale=self.scales["position_scale"],
-                velocity_scale=self.scales["velocity_scale"],
+                position_scale=self.position_scale,
+                velocity_scale=self.velocity_scale,
                 acceleration_scale=self.acceleration_scale,
             )
         )
-        agents = self.agent_mlp(agent_features(sample.agents, **self.scales))
+        agents = self.agent_mlp(agent_features(
+                sample.agents, position_scale=self.position_scale, size_scale=self.size_scale, velocity_scale=self.velocity_scale
+            ))
         vert = self.vertex_mlp(
-            vertex_features(sample.map, position_scale=self.scales["position_scale"], size_scale=self.scales["size_scale"])
+            vertex_features(sample.map, position_scale=self.position_scale, size_scale=self.size_scale)
         )
         poly_valid = jnp.any(sample.map.valid, axis=-1)
         pooled = jnp.max(jnp.where(sample.map.valid[..., None], vert, _NEG), axis=-2)
@@ -192,7 +192,7 @@ class VectorEncoder(nnx.Module):
         """sample with batch dims (B,) -> Q_plan (B, 1, M, D)."""
         with jax.named_scope("vector_encoder"):
             ego, tokens, valid = self.scene_tokens(sample, deterministic=deterministic)
-            anchors = self.anchors.get_value() / self.scales["position_scale"]
+            anchors = self.anchors.get_value() / self.position_scale
             q = self.mode_embed[...] + self.anchor_mlp(anchors.reshape(self.num_modes, -1))
             q = q[None] + ego[:, None, :]
             q_valid = jnp.ones(q.shape[:2], bool)

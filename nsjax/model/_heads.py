@@ -74,13 +74,14 @@ class PlanHeads(nnx.Module):
         d, t = config.d_model, config.horizon
         self.horizon = t
         self.use_kbm = config.use_kbm
-        self.kbm_kwargs = dict(
-            a_max=float(config.a_max),
-            delta_max=float(config.delta_max),
-            residual_scale=float(config.residual_scale),
-            dt=float(config.dt),
-            wheelbase=float(config.wheelbase),
-            substeps=int(config.kbm_substeps),
+        # A tuple, not a dict: module attributes end up in the (hashable) graphdef.
+        self.kbm_kwargs = (
+            ("a_max", float(config.a_max)),
+            ("delta_max", float(config.delta_max)),
+            ("residual_scale", float(config.residual_scale)),
+            ("dt", float(config.dt)),
+            ("wheelbase", float(config.wheelbase)),
+            ("substeps", int(config.kbm_substeps)),
         )
         if config.use_kbm:
             self.controls = MLP([d, d, t * 2], out_init=SMALL_INIT, rngs=rngs)
@@ -96,7 +97,7 @@ class PlanHeads(nnx.Module):
             logits = self.score(q)[..., 0]
             if self.use_kbm:
                 controls, baseline, residual = kbm_trajectories(
-                    self.controls(q).reshape(shape), self.residual(q).reshape(shape), v0, **self.kbm_kwargs
+                    self.controls(q).reshape(shape), self.residual(q).reshape(shape), v0, **dict(self.kbm_kwargs)
                 )
             else:
                 # Per-step displacements summed into positions (SparseDrive's plan_reg).

@@ -58,3 +58,13 @@ class Attention(nnx.Module):
         kvn = qn if self.norm_kv is None else self.norm_kv(kv)
         mask = nnx.make_attention_mask(jnp.ones(q.shape[:-1], bool), key_valid)
         return q + self.attn(qn, kvn, mask=mask, deterministic=deterministic)
+
+
+class Embedding(nnx.Module):
+    """Lookup table (num, d); lookups keep the table's dtype (float64 under x64 gradient checks)."""
+
+    def __init__(self, num: int, d: int, *, rngs: nnx.Rngs):
+        self.table = nnx.Param(nnx.initializers.normal(1.0)(rngs.params(), (num, d)))
+
+    def __call__(self, codes: jnp.ndarray) -> jnp.ndarray:
+        return jnp.take(self.table[...], codes, axis=0)

@@ -62,6 +62,7 @@ class Reasoner:
     def __init__(self, config=None, extractor="template"):
         self.config = config if config is not None else get_section()
         self.engine = engine_mod.Engine(self.config)
+        self._validated: dict = {}
         self.fallback = extractors.create(str(self.config.fallback_extractor), self.config)
         self.build_error = None
         if isinstance(extractor, str):
@@ -76,7 +77,10 @@ class Reasoner:
             self.extractor = extractor
             self.extractor_name = getattr(extractor, "name", None) if extractor is not None else None
 
-    def encode(self, scene) -> tuple[dict, facts_mod.Facts, float]:
+    def encode(self, scene, *, validated: bool = False) -> tuple[dict, facts_mod.Facts, float]:
+        """(validated scene, facts, encode ms)."""
+        if not validated:
+            scene = validate_scene(scene)
         t0 = time.perf_counter()
         facts = facts_mod.encode(scene, self.config)
         return scene, facts, (time.perf_counter() - t0) * 1e3
@@ -86,26 +90,41 @@ class Reasoner:
             return None
         return extract_with_fallback(self.extractor, self.fallback, scene, facts.program(), build_error=self.build_error)
 
+    def _validate_cached(self, rules, source: str, start: int) -> validate_mod.Validation:
+        # Validation is a pure function of (rules, source, start, config): memoise it, rules repeat across frames.
+        key = (tuple(rules) if not isinstance(rules, str) else rules, source, start)
+        hit = self._validated.get(key)
+        if hit is None:
+            if len(self._validated) >= 4096:
+                self._validated.clear()
+            hit = self._validated[key] = validate_mod.validate_rules(rules, self.config, source=source, start=start)
+        return hit
+
     def validate(self, extraction: Extraction | None, user_rules=None) -> validate_mod.Validation:
         out = validate_mod.Validation(rules=[], rejected=[], demoted=[])
         for rules, source in ((extraction.rules if extraction else None, extraction.source if extraction else None),
                               (user_rules, "user")):
             if rules is None:
                 continue
-            v = validate_mod.validate_rules(rules, self.config, source=source, start=len(out.rules) + 1)
+            try:
+                v = self._validate_cached(rules, source, len(out.rules) + 1)
+            except TypeError:  # unhashable rule entries: validate directly (they are rejected with a reason)
+                v = validate_mod.validate_rules(rules, self.config, source=source, start=len(out.rules) + 1)
             out.rules += v.rules
             out.rejected += [dict(r, source=source) for r in v.rejected]
             out.demoted += [dict(d, source=source) for d in v.demoted]
         return out
 
     def decide(self, scene, rules=None, *, extraction: Extraction | None = None, validated: bool = False,
-               use_extractor: bool = True, trace_facts: bool = True) -> Decision:
-        """One frame. `extraction` reuses earlier extracted rules (dual-rate mode)."""
+               use_extractor: bool = True, trace_facts: bool = True, facts: facts_mod.Facts | None = None,
+               encode_ms: float = 0.0) -> Decision:
+        """One frame. `extraction` reuses earlier extracted rules (dual-rate mode); `facts` reuses an encoding."""
         t0 = time.perf_counter()
         if not validated:
             scene = validate_scene(scene)
         t1 = time.perf_counter()
-        facts = facts_mod.encode(scene, self.config)
+        if facts is None:
+            facts = facts_mod.encode(scene, self.config)
         t2 = time.perf_counter()
         if extraction is None and use_extractor:
             extraction = self.extract(scene, facts)
@@ -113,7 +132,7 @@ class Reasoner:
         validation = self.validate(extraction, rules)
         t4 = time.perf_counter()
         out = self.engine.decide(facts.atoms, validation.compiled())
-        timing = {"validate_scene": (t1 - t0) * 1e3, "encode": (t2 - t1) * 1e3, "extract": (t3 - t2) * 1e3,
+        timing = {"validate_scene": (t1 - t0) * 1e3, "encode": (t2 - t1) * 1e3 + encode_ms, "extract": (t3 - t2) * 1e3,
                   "validate_rules": (t4 - t3) * 1e3, **out.timing_ms}
         trace = build_trace(facts, extraction, validation, out, timing, trace_facts=trace_facts)
         return Decision(action=out.action, speed=out.speed, tier=out.tier, trace=trace)

@@ -70,7 +70,11 @@ def get_section() -> ml_collections.ConfigDict:
     c.max_ground_estimate = 20000  # ground instances a rule may produce (estimated); more is rejected
 
     # --- engine ---
-    c.rebuild_parts = 256  # rule sets grounded into one Clingo control before it is rebuilt (bounds memory)
+    # Each distinct rule is grounded once into the engine's pool and switched per frame; the arbitration is
+    # regrounded (a small copy) when the pool grows. Solving slows with everything ever grounded, so the
+    # Control is rebuilt (~10 ms CPU) past these sizes; that also bounds Clingo's memory.
+    c.rebuild_rules = 256  # distinct rules in the pool
+    c.rebuild_parts = 64  # arbitration copies
 
     # --- LLM extractors: the `llm` sub-section (owned by nsjax.reasoning.extractors.llm_config) ---
     c.llm = get_llm_section()

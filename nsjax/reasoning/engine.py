@@ -5,15 +5,21 @@ solving, dominate a fresh Clingo run per frame (~2-5 ms). So one `Control`
 holds the base (`axioms/*.lp`) grounded once over `#external` declarations of
 every input atom the encoder can emit (finite integer domains); a frame only
 flips the truth of its input atoms (`assign_external` on program literals)
-and solves (~0.1 ms). Each distinct set of extracted rules is compiled into
-its own program part `k` together with a copy of the arbitration
-(`arbitrate(k)`), grounded once, and selected by the external `on(k)`; rules
-change at the extractor's rate, not per frame (the paper's dual-rate idea).
-After `rebuild_parts` rule sets the Control is rebuilt, which bounds memory.
+and solves. Each distinct extracted rule is compiled once into the rule pool
+(`xs(G, Action, Speed, Type) :- use(G), Body.`, `#external use(G)`) and
+switched on for the frames that carry it; when the pool grows, a fresh copy
+of the arbitration (`arbitrate(k)`, selected by `#external on(k)`) is
+grounded over it and the old copy released. Rules thus change at the
+extractor's rate, not per frame (the paper's dual-rate idea). Clingo's solve
+time grows with everything ever grounded into a Control (measured ~0.3 us
+per ground rule per solve), so past `rebuild_rules` pool rules or
+`rebuild_parts` arbitration copies the Control is rebuilt (~10 ms CPU; the
+external literals are reused), which also bounds Clingo's memory.
 """
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import importlib.resources
 import time
@@ -23,7 +29,7 @@ import clingo
 from nsjax import vocab
 from nsjax.reasoning import facts as facts_mod
 
-AXIOM_FILES = ("vocabulary.lp", "safety.lp")
+AXIOM_FILES = ("vocabulary.lp", "safety.lp", "arbitration_base.lp")
 ARBITRATION_FILE = "arbitration.lp"
 
 
@@ -66,7 +72,7 @@ def base_program(config) -> str:
 
 
 SHOW = (
-    "#show fired/1. #show acand/4. #show cap/2. #show forbid/1. #show cand/6. #show blocked/6.\n"
+    "#show fired/1. #show acand/4. #show cap/2. #show ablocked/4. #show xs/4. #show rblocked/5.\n"
     "#show win/6. #show lowered_by/2. #show final_decision/3. #show final_tier/2.\n"
 )
 
@@ -107,6 +113,7 @@ class Engine:
         self.config = config
         self._extra_base = extra_base
         self.rebuilds = 0
+        self._lits_cache = None
         self._build()
 
     # --- control lifecycle ---
@@ -116,42 +123,73 @@ class Engine:
         ctl.add("base", [], base_program(self.config) + SHOW + self._extra_base)
         ctl.add("arbitrate", ["k"], read_axiom(ARBITRATION_FILE))
         ctl.ground([("base", [])])
-        lits = {}
-        for sa in ctl.symbolic_atoms:
-            if sa.is_external:
-                sym = sa.symbol
-                lits[(sym.name, *(_py(a) for a in sym.arguments))] = sa.literal
+        lits = self._lits_cache
+        if lits is None or not self._lits_match(ctl, lits):
+            lits = {}
+            for sa in ctl.symbolic_atoms:
+                if sa.is_external:
+                    sym = sa.symbol
+                    lits[(sym.name, *(_py(a) for a in sym.arguments))] = sa.literal
+            self._lits_cache = lits
         self._ctl = ctl
-        self._lits = lits
+        self._lits = dict(lits)
         self._true: set[int] = set()
-        self._parts: dict[tuple, int] = {}
-        self._on: dict[int, int] = {}
-        self._active: int | None = None
+        self._pool: dict[tuple[str, str], int] = {}  # (head, body) -> global rule number g
+        self._copies = 0  # arbitration copies grounded into this Control
+        self._arb: int | None = None  # literal of on(k) of the live arbitration copy
+        self._ensure_arbitration()
         self.build_ms = (time.perf_counter() - t0) * 1e3
         self.rebuilds += 1
 
-    @property
-    def num_parts(self) -> int:
-        return len(self._parts)
+    @staticmethod
+    def _lits_match(ctl, lits) -> bool:
+        """Grounding the same base gives the same literals; check a spread of them to be sure."""
+        items = list(lits.items())
+        for key, lit in items[:: max(1, len(items) // 16)]:
+            sym = clingo.Function(key[0], [clingo.Number(a) if isinstance(a, int) else clingo.Function(a) for a in key[1:]])
+            sa = ctl.symbolic_atoms[sym]
+            if sa is None or sa.literal != lit:
+                return False
+        return True
 
-    def _part(self, rules: tuple) -> tuple[int, float]:
-        """Part id of a compiled rule set, grounding it if new; (k, ground ms)."""
-        k = self._parts.get(rules)
-        if k is not None:
-            return k, 0.0
-        if len(self._parts) >= int(self.config.rebuild_parts):
-            self._build()
+    @property
+    def num_rules(self) -> int:
+        """Distinct rules grounded into the current Control."""
+        return len(self._pool)
+
+    def _ensure_arbitration(self, new_parts: list | None = None) -> None:
+        """Grounds new rules (each once, guarded by #external use(g)) and a fresh arbitration copy over the pool."""
+        k = self._copies
+        self._copies += 1
+        parts = list(new_parts or []) + [("arbitrate", [clingo.Number(k)])]
+        self._ctl.ground(parts)
+        if self._arb is not None:
+            self._ctl.release_external(self._arb)  # the old copy no longer sees every rule
+        self._arb = self._ctl.symbolic_atoms[clingo.Function("on", [clingo.Number(k)])].literal
+        self._ctl.assign_external(self._arb, True)
+        self._arb_k = k
+
+    def _rule_numbers(self, rules: tuple) -> tuple[list[int], float]:
+        """Global numbers of the rules, grounding the unseen ones; (numbers, ground ms)."""
+        missing = [(h, b) for _, h, b in rules if (h, b) not in self._pool]
+        if not missing:
+            return [self._pool[(h, b)] for _, h, b in rules], 0.0
         t0 = time.perf_counter()
-        k = len(self._parts)
-        text = [f"#external on({k})."]
-        for rid, head, body in rules:
-            text.append(f"xs({k},{rid},{head}) :- on({k}){', ' + body if body else ''}.")
-        name = f"rules_{k}"
+        if len(self._pool) + len(missing) > int(self.config.rebuild_rules) or self._copies >= int(self.config.rebuild_parts):
+            self._build()
+            missing = [(h, b) for _, h, b in rules]
+        text = []
+        for h, b in dict.fromkeys(missing):
+            g = len(self._pool)
+            self._pool[(h, b)] = g
+            text.append(f"#external use({g}).\nxs({g},{h}) :- use({g}){', ' + b if b else ''}.")
+        name = f"rules_{self._copies}"
         self._ctl.add(name, [], "\n".join(text))
-        self._ctl.ground([(name, []), ("arbitrate", [clingo.Number(k)])])
-        self._on[k] = self._ctl.symbolic_atoms[clingo.Function("on", [clingo.Number(k)])].literal
-        self._parts[rules] = k
-        return k, (time.perf_counter() - t0) * 1e3
+        self._ensure_arbitration([(name, [])])
+        for h, b in dict.fromkeys(missing):
+            g = self._pool[(h, b)]
+            self._lits[("use", g)] = self._ctl.symbolic_atoms[clingo.Function("use", [clingo.Number(g)])].literal
+        return [self._pool[(h, b)] for _, h, b in rules], (time.perf_counter() - t0) * 1e3
 
     def literal(self, atom: tuple) -> int:
         try:
@@ -161,34 +199,31 @@ class Engine:
 
     # --- per frame ---
     def decide(self, atoms, rules: tuple = ()) -> Outcome:
-        """Solves one frame: `atoms` are Facts.atoms, `rules` a compiled rule set."""
+        """Solves one frame: `atoms` are Facts.atoms, `rules` a compiled rule set ((rule id, head, body), ...)."""
         t0 = time.perf_counter()
-        k, ground_ms = self._part(tuple(rules))
+        numbers, ground_ms = self._rule_numbers(tuple(rules))
         t1 = time.perf_counter()
         ctl = self._ctl
         new = {self.literal(a) for a in atoms}
+        new.update(self._lits[("use", g)] for g in numbers)
         for lit in self._true - new:
             ctl.assign_external(lit, False)
         for lit in new - self._true:
             ctl.assign_external(lit, True)
         self._true = new
-        if self._active != k:
-            if self._active is not None:
-                ctl.assign_external(self._on[self._active], False)
-            ctl.assign_external(self._on[k], True)
-            self._active = k
         t2 = time.perf_counter()
         shown = []
         result = ctl.solve(on_model=lambda m: shown.extend(map(str, m.symbols(shown=True))))
         t3 = time.perf_counter()
         if not result.satisfiable:
             raise EngineError("the base program became unsatisfiable: this is a bug in the axioms")
-        out = self._read(shown, k)
+        local = {str(g): rid for g, (rid, _, _) in zip(numbers, rules)}
+        out = self._read(shown, self._arb_k, local)
         out.timing_ms = {"ground": ground_ms + (t2 - t1) * 1e3, "solve": (t3 - t2) * 1e3}
         return out
 
     @staticmethod
-    def _read(shown, k: int) -> Outcome:
+    def _read(shown, k: int, local: dict) -> Outcome:
         fired, asug, rsug, blocked, winners, caps, lowered = [], [], [], [], [], [], []
         final, tier = [], None
         kk = str(k)
@@ -201,17 +236,17 @@ class Engine:
                 asug.append(tuple(args))
             elif n == "cap":
                 caps.append(tuple(args))
-            elif n == "forbid":
-                continue
+            elif n == "ablocked":
+                blocked.append(("axiom", *args))
+            elif n == "xs":
+                rsug.append((local.get(str(args[0]), f"g{args[0]}"), *args[1:]))
             elif str(args[0]) != kk:
                 continue
-            elif n == "cand":
-                if args[1] == "rule":
-                    rsug.append(tuple(args[2:]))
-            elif n == "blocked":
-                blocked.append(tuple(args[1:]))
+            elif n == "rblocked":
+                blocked.append(("rule", local.get(str(args[1]), f"g{args[1]}"), *args[2:]))
             elif n == "win":
-                winners.append(tuple(args[1:]))
+                src = args[1]
+                winners.append((src, local.get(str(args[2]), f"g{args[2]}") if src == "rule" else args[2], *args[3:]))
             elif n == "lowered_by":
                 lowered.append(args[1])
             elif n == "final_decision":

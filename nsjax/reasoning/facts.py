@@ -221,7 +221,8 @@ def _select(g: dict, k: int) -> np.ndarray:
 
 
 def _clip_int(x: float, hi: int) -> int:
-    return int(min(max(math.floor(x), 0), hi))
+    # floor with a 1e-6 tolerance: 4.9999999 (float noise of an exact 5) reads 5
+    return int(min(max(math.floor(x + 1e-6), 0), hi))
 
 
 def encode(scene: dict, config) -> Facts:
@@ -243,7 +244,7 @@ def encode(scene: dict, config) -> Facts:
         pos = REL_POS[int(g["rel"][j])]
         attr = ATTRIBUTES[int(g["attr"][j])]
         t = float(g["ttc"][j]) * 10.0
-        ttc = _clip_int(t, MAX_TTC) if t <= MAX_TTC else "none"
+        ttc = _clip_int(t, MAX_TTC) if t < MAX_TTC + 1 else "none"
         atoms += [("o_cat", s, cat), ("o_dist", s, dist), ("o_speed", s, spd), ("o_head", s, head),
                   ("o_pos", s, pos), ("o_attr", s, attr), ("o_ttc", s, ttc)]
         text.append(f"object({s},{cat},{dist},{spd},{head},{pos},{attr},{ttc}).")
@@ -260,7 +261,7 @@ def encode(scene: dict, config) -> Facts:
     if lead_slot is not None:
         atoms.append(("lead", lead_slot))
         text.append(f"lead({lead_slot}).")
-        if moving_ego and lead_gap / v * 10.0 <= MAX_HEADWAY:
+        if moving_ego and lead_gap / v * 10.0 < MAX_HEADWAY + 1:
             h = _clip_int(lead_gap / v * 10.0, MAX_HEADWAY)
             atoms.append(("headway", h))
             text.append(f"headway({h}).")

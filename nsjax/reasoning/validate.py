@@ -191,8 +191,15 @@ def _split_plain(text: str) -> list[str]:
             if i + 1 < len(text) and text[i + 1] == ".":
                 i += 2
                 continue
-            out.append(text[start:i + 1].strip())
-            start = i + 1
+            end = i + 1
+            rest = text[end:].lstrip()
+            if rest.startswith("["):  # weak-constraint / heuristic weights belong to the statement
+                close = text.find("]", end)
+                end = close + 1 if close >= 0 else len(text)
+            out.append(text[start:end].strip())
+            start = end
+            i = end
+            continue
         i += 1
     tail = text[start:].strip()
     if tail:
@@ -342,8 +349,6 @@ def parse_rule(text: str, config) -> tuple[str, str, str, str, str]:
     for kind, v in toks:
         if kind == "dir":
             raise RuleError(_DIRECTIVE_REASONS.get(v, f"directive {v} is not allowed"))
-        if kind == "bad" or v in ('"', "?", "!", "&", "^", "~", "@", "[", "]", "\\", "/"):
-            raise RuleError(f"unexpected character {v!r}")
     first = toks[0][1]
     if first == ":-":
         raise RuleError("integrity constraints (rules without a head) are not allowed: they can make a frame unsatisfiable")
@@ -351,6 +356,9 @@ def parse_rule(text: str, config) -> tuple[str, str, str, str, str]:
         raise RuleError("weak constraints (optimisation statements) are not allowed")
     if first == "{" or any(v in ("{", "}") for _, v in toks):
         raise RuleError("choice rules and aggregates are not allowed")
+    for kind, v in toks:
+        if kind == "bad" or v in ('"', "?", "!", "&", "^", "~", "@", "[", "]", "\\", "/"):
+            raise RuleError(f"unexpected character {v!r}")
     if toks[-1][1] != ".":
         raise RuleError("rule does not end with '.'")
     if any(v == ".." for _, v in toks):

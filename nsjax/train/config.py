@@ -22,6 +22,8 @@ def get_section() -> ml_collections.ConfigDict:
     c.keep_checkpoints = 2
     # Stage 2 of the paper: start from a stage-1 checkpoint directory ("" = scratch).
     c.init_from = ""
+    # Tiny data sets may lack a command's futures: True clusters all commands' futures for it.
+    c.allow_pooled_anchors = False
     c.num_devices = 0  # 0: every local device; otherwise the first N
     # Multi-host: when set, jax.distributed.initialize is called with these.
     c.coordinator_address = ""

@@ -39,3 +39,41 @@ def get_section() -> ml_collections.ConfigDict:
     c.val_decisions = ""
     c.extractor = "template"  # rule extractor used to precompute decisions
     return c
+
+
+def _decisions(config: ml_collections.ConfigDict, store_dir: pathlib.Path, out_dir: pathlib.Path) -> pathlib.Path:
+    from nsjax.reasoning import precompute, store as decisions_store
+
+    if (out_dir / decisions_store.DECISIONS_FILE).is_file():
+        return out_dir
+    precompute.precompute(store_dir, out_dir, config=config.reasoning, extractor=config.inputs.extractor)
+    return out_dir
+
+
+def prepare(config: ml_collections.ConfigDict, workdir) -> Inputs:
+    """Makes (or finds) the train/val stores and their decisions; prints where they are."""
+    c = config.inputs
+    if c.source == "store":
+        missing = [k for k in ("train_store", "val_store", "train_decisions", "val_decisions") if not c[k]]
+        if missing:
+            raise ValueError(f"inputs.source='store' needs inputs.{', inputs.'.join(missing)}")
+        return Inputs(*(pathlib.Path(c[k]) for k in ("train_store", "val_store", "train_decisions", "val_decisions")))
+    if c.source != "synthetic":
+        raise ValueError(f"inputs.source must be 'synthetic' or 'store', got {c.source!r}")
+
+    from nsjax.data import convert
+
+    data_dir = pathlib.Path(c.data_dir) if c.data_dir else pathlib.Path(workdir) / "data"
+    stores = {}
+    for split, scenes, seed in (("train", c.train_scenes, config.seed), ("val", c.val_scenes, config.seed + c.val_seed_offset)):
+        stores[split] = convert.synthetic_store(
+            data_dir / split, num_scenes=scenes, seed=seed, seconds=config.data.synthetic_seconds, config=config.data
+        )
+    prepared = Inputs(
+        train_store=stores["train"],
+        val_store=stores["val"],
+        train_decisions=_decisions(config, stores["train"], data_dir / "train" / "decisions"),
+        val_decisions=_decisions(config, stores["val"], data_dir / "val" / "decisions"),
+    )
+    print(f"nsjax inputs: train store {prepared.train_store}, val store {prepared.val_store}, decisions beside them")
+    return prepared

@@ -46,11 +46,13 @@ def fit_anchors(config: ml_collections.ConfigDict, store_dir) -> np.ndarray:
         np.asarray(samples.command),
         modes_per_command=config.model.modes_per_command,
         seed=config.seed,
+        allow_pooled=config.train.allow_pooled_anchors,
     )
 
 
 def build_model(config: ml_collections.ConfigDict, anchors) -> nnx.Module:
-    return model_lib.Planner(config.model, anchors, rngs=nnx.Rngs(config.seed))
+    # Separate streams: parameters from `seed`, dropout reseeded every step by the train step.
+    return model_lib.Planner(config.model, anchors, rngs=nnx.Rngs(params=config.seed, dropout=config.seed + 1))
 
 
 def make_loss_fn(config: ml_collections.ConfigDict):

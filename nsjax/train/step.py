@@ -94,14 +94,12 @@ def make_train_step(graphdef: nnx.GraphDef, tx: optax.GradientTransformation, lo
     """
 
     def train_step(state: TrainState, batch, key):
-        rng = jax.random.fold_in(key, state.step)
-
-        def loss_of(params):
-            model = nnx.merge(graphdef, params, state.rest)
-            nnx.reseed(model, dropout=rng)
-            return loss_fn(model, batch)
-
-        (loss, terms), grads = jax.value_and_grad(loss_of, has_aux=True)(state.params)
+        # Merge once at the jit level (NNX variables may only be mutated at the
+        # trace level that created them), then differentiate w.r.t. the Params.
+        model = nnx.merge(graphdef, state.params, state.rest)
+        nnx.reseed(model, dropout=jax.random.fold_in(key, state.step))
+        grad_fn = nnx.value_and_grad(loss_fn, argnums=nnx.DiffState(0, nnx.Param), has_aux=True)
+        (loss, terms), grads = grad_fn(model, batch)
         updates, opt_state = tx.update(grads, state.opt_state, state.params)
         params = optax.apply_updates(state.params, updates)
         metrics = {

@@ -1,30 +1,43 @@
-% Five-level categorical arbitration for one rule set k (a parametrised
-% program, grounded once per distinct rule set; #external on(k) selects it).
-% Order: tier (emergency > safety > legal > efficiency > comfort), then
-% source (an axiom beats an extracted rule of the same tier: rules never
-% outrank axioms), then caution (the action order below), then the slower
-% speed, then the speed code. The key is a total order on (tier, source,
-% action, speed), and the default is always a candidate, so exactly one
-% final_decision(k, Action, Speed) exists whenever on(k) holds.
+% Five-level categorical arbitration over the engine's rule pool (a
+% parametrised program: copy k is grounded whenever new rules join the pool
+% and selected by #external on(k)). Extracted rules only add candidates
+% xs(G, Action, Speed, Type); rule G is switched on for a frame by
+% #external use(G). Stratified lexicographic choice, level by level (no
+% #min over large keys, which grounds quadratically):
+%   1. tier: emergency > safety > legal > efficiency > comfort;
+%   2. source: an axiom beats an extracted rule of the same tier
+%      (extracted rules never outrank axioms);
+%   3. caution: the action order of vocabulary.lp;
+%   4. speed: the slower rank, then the lower speed code.
+% Each level keeps the candidates with the least value among the previous
+% level's survivors; the last level's value determines (Action, Speed). The
+% default axiom is never forbidden, so every level is non-empty and exactly
+% one final_decision(k, A, S) holds whenever on(k) does.
 #external on(k).
-cand(k,axiom,N,A,S,T) :- on(k), acand(N,A,S,T).
-cand(k,rule,R,A,S,T) :- xs(k,R,A,S,T).
-blocked(k,Src,N,A,S,T) :- cand(k,Src,N,A,S,T), forbid(A).
-key(k,Src,N,A,S,T,TR*10000+SR*1000+AR*100+R*10+SC) :-
-    cand(k,Src,N,A,S,T), not blocked(k,Src,N,A,S,T),
-    tier(T,TR), src(Src,SR), caution(A,AR), rank(S,R), scode(S,SC).
-best(k,M) :- on(k), M = #min{ K : key(k,_,_,_,_,_,K) }.
-win(k,Src,N,A,S,T) :- best(k,M), key(k,Src,N,A,S,T,M).
+c0(k,axiom,N,A,S,T) :- on(k), acand(N,A,S,T), not forbid(A).
+c0(k,rule,R,A,S,T) :- on(k), xs(R,A,S,T), not forbid(A).
+rblocked(k,R,A,S,T) :- on(k), xs(R,A,S,T), forbid(A).
 
-% Speed allowance: caps, and every emergency/safety/legal axiom suggestion,
-% bound the decided speed; a faster winner is lowered to the bound.
-lim(k,R,N) :- on(k), cap(N,R).
-lim(k,R,N) :- on(k), acand(N,_,S,T), tier(T,TR), TR <= 2, rank(S,R).
-wrank(k,R) :- best(k,M), key(k,_,_,_,S,_,M), rank(S,R).
-minlim(k,M) :- on(k), M = #min{ R : lim(k,R,_) }.
-lowto(k,M) :- wrank(k,R), minlim(k,M), M < R.
+v1(k,TR) :- c0(k,_,_,_,_,T), tier(T,TR).
+x1(k,V) :- v1(k,V), v1(k,V2), V2 < V.
+c1(k,Src,N,A,S,T) :- c0(k,Src,N,A,S,T), tier(T,V), v1(k,V), not x1(k,V).
+
+v2(k,V) :- c1(k,Src,_,_,_,_), src(Src,V).
+x2(k,V) :- v2(k,V), v2(k,V2), V2 < V.
+c2(k,Src,N,A,S,T) :- c1(k,Src,N,A,S,T), src(Src,V), v2(k,V), not x2(k,V).
+
+v3(k,V) :- c2(k,_,_,A,_,_), caution(A,V).
+x3(k,V) :- v3(k,V), v3(k,V2), V2 < V.
+c3(k,Src,N,A,S,T) :- c2(k,Src,N,A,S,T), caution(A,V), v3(k,V), not x3(k,V).
+
+v4(k,R*10+SC) :- c3(k,_,_,_,S,_), rank(S,R), scode(S,SC).
+x4(k,V) :- v4(k,V), v4(k,V2), V2 < V.
+win(k,Src,N,A,S,T) :- c3(k,Src,N,A,S,T), rank(S,R), scode(S,SC), v4(k,R*10+SC), not x4(k,R*10+SC).
+
+wspeed(k,A,S,T) :- win(k,_,_,A,S,T).
+lowto(k,M) :- wspeed(k,_,S,_), rank(S,R), aminlim(M), M < R.
 lowered(k) :- lowto(k,_).
-lowered_by(k,N) :- lowto(k,R), lim(k,R,N).
-final_decision(k,A,S) :- best(k,M), key(k,_,_,A,S,_,M), not lowered(k).
-final_decision(k,A,C) :- best(k,M), key(k,_,_,A,_,_,M), lowto(k,R), crank(C,R).
-final_tier(k,T) :- best(k,M), key(k,_,_,_,_,T,M).
+lowered_by(k,N) :- lowto(k,R), alim(R,N).
+final_decision(k,A,S) :- wspeed(k,A,S,_), not lowered(k).
+final_decision(k,A,C) :- wspeed(k,A,_,_), lowto(k,R), crank(C,R).
+final_tier(k,T) :- wspeed(k,_,_,T).

@@ -380,7 +380,7 @@ def resolve_fallback(fallback):
         return fallback
     from nsjax.reasoning import extractors as registry
 
-    return registry.make(fallback)
+    return registry.create(fallback)
 
 
 def finish_with_fallback(extractor, scene, facts, reason: str, meta: dict, t0: float) -> Extraction:
@@ -410,6 +410,27 @@ def finish_with_fallback(extractor, scene, facts, reason: str, meta: dict, t0: f
     )
 
 
+def prevalidate(rules: list[str]) -> list[dict] | None:
+    """The reasoning engine's validator verdict on compiled rules (default caps): rejected [{rule, reason}].
+
+    All rules are still passed on (the engine validates again and reports
+    rejections in the trace); this only decides whether the LLM gave anything
+    usable at all. None when the validator is not importable.
+    """
+    try:
+        from nsjax.reasoning import config as rconfig
+        from nsjax.reasoning import validate
+    except ImportError:
+        return None
+    global _VALIDATION_CONFIG
+    if _VALIDATION_CONFIG is None:
+        _VALIDATION_CONFIG = rconfig.get_section()
+    return list(validate.validate_rules(rules, _VALIDATION_CONFIG, source="llm").rejected)
+
+
+_VALIDATION_CONFIG = None
+
+
 def finish_parsed(extractor, scene, facts, text: str, meta: dict, t0: float) -> Extraction:
     """Parses a model answer; no usable rule means a recorded fallback."""
     parsed = lc.parse_rules(text, extractor.table, extractor.limits, expect="any")
@@ -423,8 +444,14 @@ def finish_parsed(extractor, scene, facts, text: str, meta: dict, t0: float) -> 
     if not parsed.specs:
         why = "no rule found" if parsed.format == "none" else f"0 of {parsed.attempted} rules usable"
         return finish_with_fallback(extractor, scene, facts, f"unparseable output: {why}", meta, t0)
+    rules = lc.compile_rules(parsed.specs, extractor.table)
+    rejected = prevalidate(rules)
+    meta["parse"]["validator_rejected"] = rejected
+    if rejected is not None and len(rejected) == len(rules):
+        why = "; ".join(sorted({r["reason"] for r in rejected}))[:300]
+        return finish_with_fallback(extractor, scene, facts, f"no rule passed validation: {why}", meta, t0)
     return Extraction(
-        rules=lc.compile_rules(parsed.specs, extractor.table),
+        rules=rules,
         source=extractor.source,
         fallback=None,
         elapsed_ms=(time.perf_counter() - t0) * 1e3,

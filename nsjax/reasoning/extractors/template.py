@@ -4,7 +4,7 @@ It writes 3-6 scene-adaptive rules: which rules appear depends on what the
 facts contain (vulnerable road users, a slower lead vehicle with a free lane
 beside it, stopped traffic ahead, a turn command with traffic on that side,
 cones or barriers beside the path), and their thresholds are instantiated
-from the frame (the ego's stopping distance, rounded up to 5 m so that equal
+from the frame (the ego's stopping distance, rounded up to 10 m so that similar
 situations give equal rule texts and the engine reuses their grounding).
 The rules go through the same validation as an LLM's.
 """
@@ -19,7 +19,7 @@ from nsjax.reasoning.extractors.base import Extraction
 TEMPLATE_VERSION = "template-v1"  # part of the cache key: bump when the rules change
 
 
-def _bucket(x: float, step: int = 5, lo: int = 10, hi: int = 60) -> int:
+def _bucket(x: float, step: int = 10, lo: int = 10, hi: int = 60) -> int:
     return int(min(max(step * math.ceil(x / step), lo), hi))
 
 
@@ -59,10 +59,11 @@ def template_rules(scene: dict, facts_text: str) -> list[str]:
     lead_obj = next((o for o in objs if o[0] == lead), None)
     if lead_obj is not None:
         if lead_obj[3] + 2 < ego_v:
+            slower = 4 * int((ego_v - 2) // 4)  # m/s, a multiple of 4: the lead is ~2+ m/s slower than the ego
             for side in ("left", "right"):
                 if f"{side}_lane_free." in flags:
-                    rules.append(f"suggestion(change_lane_{side}, normal, efficiency) :- lead(I), object(I, vehicle, _, V, _, _, _, _), "
-                                 f"ego_speed(E), V + 2 < E, {side}_lane_free.")
+                    rules.append(f"suggestion(change_lane_{side}, normal, efficiency) :- lead(I), "
+                                 f"object(I, vehicle, _, V, _, _, moving, _), V < {slower}, {side}_lane_free.")
                     break
         if lead_obj[5] == "stopped":
             rules.append(f"suggestion(keep_lane, slow, efficiency) :- lead(I), object(I, vehicle, D, _, _, _, stopped, _), D < {_bucket(2 * stop + 10)}.")

@@ -1,0 +1,52 @@
+"""`nsjax reason precompute --store DIR --out DIR [--extractor NAME] [--llm-every K] [--workers N] [--shard I/N]`."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+
+def _shard(text: str) -> tuple[int, int]:
+    try:
+        i, n = (int(v) for v in text.split("/"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--shard expects I/N (e.g. 0/4), got {text!r}") from None
+    if n < 1 or not 0 <= i < n:
+        raise argparse.ArgumentTypeError(f"--shard {text}: need 0 <= I < N")
+    return i, n
+
+
+def add_arguments(parser) -> None:
+    sub = parser.add_subparsers(dest="action", metavar="ACTION", required=True)
+    p = sub.add_parser("precompute", help="decide every sample of a store into a decisions store")
+    p.add_argument("--store", required=True, help="sample store directory (nsjax data convert)")
+    p.add_argument("--out", required=True, help="decisions directory (decisions.npz, traces.jsonl, cache/)")
+    p.add_argument("--extractor", default="template", help="rule extractor: template (default), openai, llamacpp")
+    p.add_argument("--llm-every", type=int, default=None, metavar="K",
+                   help="dual-rate mode: refresh rules every K frames of a scene (Clingo runs every frame)")
+    p.add_argument("--workers", type=int, default=1, help="processes (each with its own Clingo engine)")
+    p.add_argument("--shard", type=_shard, default=(0, 1), metavar="I/N", help="do work units u with u %% N == I")
+    p.add_argument("--no-traces", action="store_true", help="skip traces.jsonl")
+    p.add_argument("--cache", choices=("auto", "on", "off"), default="auto",
+                   help="extractor output cache (auto: on for every extractor but template)")
+    p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="reasoning config overrides, e.g. ttc_emergency=2.0")
+
+
+def run(args) -> int:
+    from nsjax.config import ConfigError, apply_overrides
+    from nsjax.reasoning import extractors
+    from nsjax.reasoning.config import get_section
+    from nsjax.reasoning.precompute import PrecomputeError, precompute
+
+    try:
+        config = apply_overrides(get_section(), args.set)
+        from nsjax.data.store import StoreError
+
+        precompute(args.store, args.out, config=config, extractor=args.extractor, llm_every=args.llm_every,
+                   workers=args.workers, shard=args.shard, traces=not args.no_traces,
+                   cache={"auto": None, "on": True, "off": False}[args.cache], progress=not args.no_progress)
+    except (ConfigError, PrecomputeError, StoreError, extractors.ExtractorError) as e:
+        print(f"nsjax reason precompute: {e}", file=sys.stderr)
+        return 2
+    return 0

@@ -1,0 +1,196 @@
+"""nsjax.evaluate.explain: every field of the chain, its values, its validation and the decision embedding's outputs."""
+
+from __future__ import annotations
+
+import copy
+import json
+import math
+
+import jax
+import numpy as np
+import pytest
+from flax import nnx
+
+from nsjax import model, types, vocab
+from nsjax.evaluate import explain
+from nsjax.reasoning import Reasoner, scene_from_sample
+from test_viz_frames import ACCEL, B_V, CHOSEN, DT, M, STEER, T, V0, make_plan, make_sample
+
+
+@pytest.fixture(scope="module")
+def frame():
+    s, p = make_sample(), make_plan()
+    trace = Reasoner().decide(scene_from_sample(s)).trace
+    return s, p, trace
+
+
+def _build(frame, **extras):
+    s, p, trace = frame
+    ex = {"dt": DT, "checkpoint_step": 1234, "query_offset": {"query_offset_norm": 2.0, "query_norm": 8.0}}
+    ex.update(extras)
+    return explain.build_explanation(s, trace, p, token="tok-7", extras=ex)
+
+
+def test_every_field_and_value(frame):
+    s, p, trace = frame
+    d = _build(frame)
+    assert json.loads(json.dumps(d, allow_nan=False)) == d  # strict JSON
+    for path in explain.REQUIRED_FIELDS:
+        explain._get(d, path)
+    assert d["schema"] == explain.SCHEMA_VERSION and d["token"] == "tok-7"
+    assert d["frame"] == {"index": 7, "scene_index": 2, "frame_index": 11, "timestamp": 1532402927.5,
+                          "command": "straight", "ego_speed": V0, "dt": DT}
+    # Perception: the trace's facts, and the valid agents in the scene contract.
+    assert d["perception"]["facts"] == trace["facts"] and any(f.startswith("in_path(") for f in trace["facts"])
+    assert [a["category"] for a in d["perception"]["agents"]] == ["pedestrian", "vehicle", "traffic_cone"]
+    # Reasoning and arbitration as the engine traced them: the pedestrian 9 m ahead at 5 m/s forces a stop.
+    assert d["reasoning"]["fired_axioms"] == trace["fired_axioms"] and "emergency_brake" in trace["fired_axioms"]
+    assert d["reasoning"]["suggestions"] == trace["suggestions"]
+    assert d["arbitration"]["winner"] == trace["winner"] == {
+        "source": "axiom:emergency_brake", "action": "emergency_stop", "speed": "zero", "tier": "emergency"}
+    assert d["arbitration"]["overridden"] == trace["overridden"] and len(trace["overridden"]) >= 1
+    assert d["arbitration"]["decision"] == {"action": "emergency_stop", "speed": "zero", "tier": "emergency", "valid": True}
+    # Decision embedding: b_v reported as given; v0 = v0' - b_v; the query offset and its share.
+    e = d["decision_embedding"]
+    assert e["used"] is True
+    assert e["velocity_bias"] == pytest.approx(B_V) and e["initial_speed"] == pytest.approx(V0 + B_V)
+    assert e["measured_initial_speed"] == pytest.approx(V0)
+    assert (e["query_offset_norm"], e["query_norm"], e["relative_query_offset"]) == (2.0, 8.0, 0.25)
+    # Controls of the chosen mode and their summary.
+    c = d["controls"]
+    assert c["mode"] == d["modes"]["chosen"] == CHOSEN and c["has_kbm"] is True
+    np.testing.assert_allclose(c["acceleration"], ACCEL)
+    np.testing.assert_allclose(c["steering"], STEER)
+    assert (c["min_acceleration"], c["max_acceleration"], c["max_abs_steering"]) == (-1.0, 1.0, pytest.approx(0.1))
+    assert c["final_speed"] == pytest.approx(V0 + B_V + ACCEL.sum() * DT)
+    # The final trajectory is baseline + residual of the chosen mode, and Plan.chosen.
+    np.testing.assert_allclose(d["trajectory"], np.asarray(d["baseline"]) + np.asarray(d["residual"]["xy"]))
+    np.testing.assert_allclose(d["trajectory"], p.chosen)
+    np.testing.assert_allclose(d["baseline"], p.baseline[CHOSEN])
+    assert d["residual"]["max_norm"] == pytest.approx(0.6) and d["residual"]["mean_norm"] == pytest.approx(0.35)
+    # Modes: softmax of the logits (chosen 3, mode 0 5, others 0), all trajectories.
+    z = 16 + math.exp(3) + math.exp(5)
+    assert d["modes"]["probabilities"][CHOSEN] == pytest.approx(math.exp(3) / z)
+    assert np.shape(d["modes"]["trajectories"]) == (M, T, 2) and d["modes"]["command"] == "straight"
+    # GT: L2 per valid step, None where invalid.
+    l2 = d["ground_truth"]["l2"]
+    assert l2[-1] is None and d["ground_truth"]["valid"] == [True] * 5 + [False]
+    np.testing.assert_allclose(l2[:5], np.linalg.norm(p.chosen[:5] - s.future.xy[:5], axis=-1))
+    assert d["action_prediction"]["action"] == "yield"
+    assert sum(d["action_prediction"]["probabilities"].values()) == pytest.approx(1.0)
+    assert d["provenance"] == {"checkpoint_step": 1234}
+
+
+def test_decision_from_extras_and_no_asp(frame):
+    d = _build(frame, decision={"action": 7, "speed": 2, "tier": 1, "valid": False}, query_offset=None, use_asp=False)
+    assert d["arbitration"]["decision"] == {"action": "yield", "speed": "creep", "tier": "safety", "valid": False}
+    e = d["decision_embedding"]
+    assert e["used"] is False and e["query_offset_norm"] is None and e["relative_query_offset"] is None
+    text = "\n".join(explain.describe(d))
+    assert "not used (model.use_asp off)" in text and "(invalid: not used)" in text
+    with pytest.raises(ValueError, match="unknown speed 'warp'"):
+        _build(frame, decision={"action": "yield", "speed": "warp", "tier": "safety"})
+
+
+def test_no_ego_status_and_describe(frame):
+    s, p, trace = frame
+    s2 = s.replace(ego_state=s.ego_state.replace(valid=np.bool_(False)))
+    d = explain.build_explanation(s2, trace, p, token="t", extras={})
+    assert d["frame"]["ego_speed"] is None and d["frame"]["dt"] == 0.5
+    lines = explain.describe(d)
+    assert "ego speed unknown" in lines[0]
+    assert any("pedestrian 6 m front" in x and "TTC" in x for x in lines)  # object facts in words
+    assert any(x.startswith("4. WINNER: axiom:emergency_brake -> emergency_stop/zero [emergency]") for x in lines)
+    assert sum(x.strip().startswith("overrode ") for x in lines) == len(trace["overridden"])
+
+
+def test_validate_names_every_missing_field(frame):
+    d = _build(frame)
+    for path in explain.REQUIRED_FIELDS:
+        broken = copy.deepcopy(d)
+        *head, last = path.split(".")
+        node = broken
+        for part in head:
+            node = node[part]
+        del node[last]
+        with pytest.raises(explain.ExplanationError, match=f"lacks field '{path}'"):
+            explain.validate_explanation(broken)
+
+
+def test_validate_types_and_consistency(frame):
+    d = _build(frame)
+    bad = copy.deepcopy(d)
+    bad["decision_embedding"]["velocity_bias"] = "fast"
+    with pytest.raises(explain.ExplanationError, match="'decision_embedding.velocity_bias' must be float or int"):
+        explain.validate_explanation(bad)
+    bad = copy.deepcopy(d)
+    bad["controls"]["has_kbm"] = 1
+    with pytest.raises(explain.ExplanationError, match="'controls.has_kbm' must be bool"):
+        explain.validate_explanation(bad)
+    bad = copy.deepcopy(d)
+    bad["trajectory"][2][1] += 0.5
+    with pytest.raises(explain.ExplanationError, match="'trajectory' is not baseline"):
+        explain.validate_explanation(bad)
+    bad = copy.deepcopy(d)
+    bad["arbitration"]["winner"]["tier"] = "urgent"
+    with pytest.raises(explain.ExplanationError, match="'arbitration.winner.tier'"):
+        explain.validate_explanation(bad)
+    bad = copy.deepcopy(d)
+    bad["controls"]["steering"] = bad["controls"]["steering"][:-1]
+    with pytest.raises(explain.ExplanationError, match="'controls.steering' has 5 entries; expected T=6"):
+        explain.validate_explanation(bad)
+
+
+def test_bad_inputs(frame):
+    s, p, trace = frame
+    no_facts = {k: v for k, v in trace.items() if k != "facts"}
+    with pytest.raises(explain.ExplanationError, match="lacks field 'facts'.*trace_facts=True"):
+        explain.build_explanation(s, no_facts, p, token="t", extras={})
+    broken = p.replace(chosen=p.chosen + 0.01)
+    with pytest.raises(explain.ExplanationError, match=f"baseline \\+ residual of mode {CHOSEN}"):
+        explain.build_explanation(s, trace, broken, token="t", extras={})
+    batch = jax.tree.map(lambda x: np.asarray(x)[None], s)
+    with pytest.raises(explain.ExplanationError, match="explain one frame"):
+        explain.build_explanation(batch, trace, p, token="t", extras={})
+    with pytest.raises(explain.ExplanationError, match="not JSON-ready"):
+        explain.build_explanation(s, trace, p, token="t", extras={"callback": print})
+
+
+def _tiny_planner(**overrides):
+    c = model.get_section()
+    c.d_model, c.num_heads, c.mlp_ratio, c.scene_layers, c.decoder_layers, c.dropout = 16, 2, 2, 1, 1, 0.0
+    for k, v in overrides.items():
+        c[k] = v
+    rng = np.random.default_rng(0)
+    anchors = np.cumsum(np.abs(rng.normal(size=(M, T, 2))) * [3.0, 0.5], axis=1).astype(np.float32)
+    return model.Planner(c, anchors, rngs=nnx.Rngs(0))
+
+
+def test_decision_embedding_outputs_match_the_planner(frame):
+    s, _, trace = frame
+    batch = jax.tree.map(lambda x: np.stack([np.asarray(x)] * 2), s)
+    speed = vocab.code("speed", "zero")
+    decision = types.Decision(action=np.array([8, 0], np.int32), speed=np.array([speed, speed], np.int32),
+                              tier=np.zeros(2, np.int32), valid=np.array([True, False]))
+    planner = _tiny_planner()
+    out = explain.decision_embedding_outputs(planner, batch, decision)
+    # The hand history is 5 m/s exactly, so v0 = V0 (model.use_ego_status is off); the embedder run eagerly
+    # gives the reference d and b_v.
+    d, b_v = planner.decision_embedder(decision, np.full(2, V0, np.float32))
+    np.testing.assert_allclose(out["velocity_bias"], np.asarray(b_v), atol=1e-6)
+    assert out["velocity_bias"][0] < 0 and out["velocity_bias"][1] == 0  # "zero" pulls 5 m/s down; invalid: none
+    # "add" fusion: the query offset is the embedding d, the same for every mode; 0 for an invalid decision.
+    np.testing.assert_allclose(out["query_offset_norm"][0], np.full(M, np.linalg.norm(d[0])), rtol=1e-5)
+    np.testing.assert_allclose(out["query_offset_norm"][1], 0.0)
+    assert out["query_offset_norm"].shape == out["query_norm"].shape == (2, M) and (out["query_norm"] > 0).all()
+    # Wired into an explanation of frame 0.
+    p0 = make_plan()
+    p0 = p0.replace(velocity_bias=np.float32(out["velocity_bias"][0]), initial_speed=np.float32(V0 + out["velocity_bias"][0]))
+    q = explain.frame_query_offset(out, 0, int(p0.chosen_mode))
+    ex = explain.build_explanation(s, trace, p0, token="t", extras={"query_offset": q})
+    e = ex["decision_embedding"]
+    assert e["velocity_bias"] == pytest.approx(float(out["velocity_bias"][0]), abs=1e-6)
+    assert e["measured_initial_speed"] == pytest.approx(V0, abs=1e-5)
+    assert e["query_offset_norm"] == pytest.approx(float(np.linalg.norm(d[0])), rel=1e-5)
+    with pytest.raises(explain.ExplanationError, match="use_asp = False"):
+        explain.decision_embedding_outputs(_tiny_planner(use_asp=False), batch, decision)

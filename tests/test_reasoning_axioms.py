@@ -1,0 +1,186 @@
+"""Each axiom on constructed scenes; uniqueness and the never-faster property proved with Clingo."""
+
+from __future__ import annotations
+
+import clingo
+import numpy as np
+import pytest
+
+from nsjax import vocab
+from nsjax.reasoning import Reasoner, engine
+from nsjax.reasoning import config as rconfig
+from nsjax.reasoning import facts as F
+from nsjax.reasoning.scene import validate_scene
+from reasoning_helpers import obj, scene
+
+CFG = rconfig.get_section()
+
+
+@pytest.fixture(scope="module")
+def axioms_only():
+    return Reasoner(CFG, extractor=None)
+
+
+def decide(r, s, rules=None):
+    d = r.decide(s, rules)
+    return (d.action, d.speed, d.tier), d.trace
+
+
+@pytest.mark.parametrize("name, s, expected, fired", [
+    # TTC = 5 m / 10 m/s = 0.5 s < 1.5 s
+    ("emergency_brake", scene(10.0, [obj("vehicle", 5.0)]), ("emergency_stop", "zero", "emergency"), {"emergency_brake", "ttc_warning"}),
+    # ego still, something 1.5 m ahead in the path: hold (standstill gap 2 m, queue gap 5 m)
+    ("standstill_gap", scene(0.0, [obj("vehicle", 1.5)]), ("yield", "zero", "safety"), {"standstill_gap", "queue_stop"}),
+    # pedestrian 20 m ahead, ego 8 m/s: stop distance 8 + 64/6 + 3 = 21.7 m >= 20 (within); TTC 2.5 s < 3 s
+    ("yield_vru", scene(8.0, [obj("pedestrian", 20.0)]), ("yield", "creep", "safety"), {"yield_vru", "ttc_warning"}),
+    # pedestrian 5 m ahead, ego 2 m/s: within 2 + 4/6 + 3 = 5.7 m and closer than 8 m: stop
+    ("yield_vru_stop", scene(2.0, [obj("pedestrian", 5.0)]), ("yield", "zero", "safety"), {"yield_vru", "yield_vru_stop"}),
+    # pedestrian entering from the left (see test_reasoning_facts): TTC 1.67 s, within stop distance
+    ("yield_vru_entering", scene(6.0, [obj("pedestrian", 10.0, 4.0, vy=-1.5)]), ("yield", "creep", "safety"), {"yield_vru", "ttc_warning"}),
+    # lead at the ego's speed 12 m ahead at 10 m/s: headway 1.2 s < 1.5 s, no closing speed
+    ("safe_following", scene(10.0, [obj("vehicle", 12.0, vx=10.0)]), ("keep_lane", "slow", "safety"), {"safe_following"}),
+    # stopped car 10 m ahead, ego 5 m/s: within 5 + 25/6 + 3 = 12.2 m: approach at creep
+    ("queue_approach", scene(5.0, [obj("vehicle", 10.0)]), ("yield", "creep", "safety"), {"queue_approach", "ttc_warning"}),
+    # cone in the right half of the corridor 12 m ahead: pass on the left (0.525 m shift <= 1 m)
+    ("nudge_left", scene(5.0, [obj("traffic_cone", 12.0, -0.9)]), ("nudge_left", "slow", "safety"), {"nudge_left", "ttc_warning"}),
+    ("nudge_right", scene(5.0, [obj("traffic_cone", 12.0, 0.9)]), ("nudge_right", "slow", "safety"), {"nudge_right", "ttc_warning"}),
+    # a 2 m barrier across the lane centre cannot be nudged around: stop
+    ("stop_for_obstacle", scene(5.0, [obj("barrier", 12.0, yaw=np.pi / 2)]), ("yield", "zero", "safety"), {"stop_for_obstacle"}),
+    # the left band is taken by a car beside the ego: the left pass is blocked, the right impossible: stop
+    ("side_blocked", scene(5.0, [obj("traffic_cone", 12.0, -0.9), obj("vehicle", 0.0, 2.6)]), ("yield", "zero", "safety"), {"stop_for_obstacle"}),
+    ("turn_left", scene(5.0, command="left"), ("turn_left", "slow", "efficiency"), {"turn_left"}),
+    ("turn_right", scene(5.0, command="right"), ("turn_right", "slow", "efficiency"), {"turn_right"}),
+    ("cruise", scene(5.0), ("keep_lane", "normal", "efficiency"), {"cruise"}),
+    # a lead 25 m ahead at the ego's speed: nothing to react to, but the path is not free: the default
+    ("default", scene(5.0, [obj("vehicle", 25.0, vx=5.0)]), ("keep_lane", "current", "comfort"), {"default"}),
+    # caps lower a suggestion's speed: limit 5 m/s -> slow (4.0 m/s nominal); cruise normal -> slow
+    ("speed_limit", scene(5.0, speed_limit=5.0), ("keep_lane", "slow", "efficiency"), {"cruise", "speed_limit"}),
+    # a pedestrian standing 5 m ahead-left (not in the path) caps at slow
+    ("vru_near", scene(5.0, [obj("pedestrian", 5.0, 3.0)]), ("keep_lane", "slow", "efficiency"), {"cruise", "vru_near"}),
+])
+def test_axiom(axioms_only, name, s, expected, fired):
+    got, trace = decide(axioms_only, s)
+    assert got == expected, trace
+    assert fired <= set(trace["fired_axioms"]), trace["fired_axioms"]
+    assert "default" in trace["fired_axioms"]
+
+
+def test_caps_record_what_lowered_the_speed(axioms_only):
+    _, trace = decide(axioms_only, scene(5.0, speed_limit=5.0))
+    assert trace["lowered_by"] == ["speed_limit"]
+    assert trace["winner"]["speed"] == "normal"  # the suggestion kept its action, only its speed was lowered
+
+
+def test_lane_change_vetoed_unless_lane_free(axioms_only):
+    busy = [obj("vehicle", 25.0, vx=5.0)]
+    rule = "suggestion(change_lane_left, normal, efficiency)."
+    got, trace = decide(axioms_only, scene(5.0, busy, left_lane_free=True), rule)
+    assert got == ("change_lane_left", "normal", "efficiency")
+    got, trace = decide(axioms_only, scene(5.0, busy, left_lane_free=False), rule)
+    assert got == ("keep_lane", "current", "comfort")
+    lost = [o for o in trace["overridden"] if o["suggestion"]["source"] == "rule:r1"]
+    assert lost and lost[0]["reason"].startswith("forbidden")
+
+
+def test_rules_never_outrank_axioms_of_their_tier(axioms_only):
+    # ttc_warning (safety, keep_lane slow) vs a cautious extracted safety rule yield creep: the axiom wins its tier
+    s = scene(10.0, [obj("vehicle", 22.0)])  # TTC 2.2 s
+    got, trace = decide(axioms_only, s, "suggestion(yield, creep, safety).")
+    assert got[2] == "safety" and trace["winner"]["source"].startswith("axiom:")
+    # a cautious emergency rule is a higher tier and may win, at zero speed
+    got, _ = decide(axioms_only, s, "suggestion(yield, zero, emergency) :- lead(I), object(I, vehicle, D, _, _, _, _, _), D < 30.")
+    assert got == ("yield", "zero", "emergency")
+
+
+def test_rule_never_faster_than_the_axioms_allow(axioms_only):
+    s = scene(10.0, [obj("vehicle", 22.0)], left_lane_free=True)  # stopped car within the stopping distance
+    alone, _ = decide(axioms_only, s)
+    assert alone == ("yield", "creep", "safety")
+    for rule in ("suggestion(keep_lane, fast, emergency).", "suggestion(change_lane_left, fast, safety).",
+                 "suggestion(keep_lane, fast, legal)."):
+        got, trace = decide(axioms_only, s, rule)
+        assert got == alone, (rule, trace)
+        assert trace["demoted_rules"] and trace["demoted_rules"][0]["type"] == "efficiency"
+
+
+def _proof_control(check: str) -> clingo.Control:
+    """Base + arbitration with EVERY input atom free, and every possible extracted suggestion free too."""
+    acts, spd, typ = (";".join(t) for t in (vocab.ACTIONS, vocab.SPEEDS, vocab.RULE_TYPES))
+    ctl = clingo.Control(["--warn=none"])
+    ctl.add("base", [], engine.base_program(CFG) + f"#external xs(G,A,S,T) : G=(0;1), A=({acts}), S=({spd}), T=({typ}).\n")
+    ctl.add("arbitrate", ["k"], engine.read_axiom(engine.ARBITRATION_FILE))
+    ctl.add("check", [], check)
+    ctl.ground([("base", []), ("arbitrate", [clingo.Number(0)]), ("check", [])])
+    n = 0
+    for sa in ctl.symbolic_atoms:
+        if sa.is_external:
+            ctl.assign_external(sa.literal, None)  # free: the solver may pick any truth value
+            n += 1
+    assert n > 2000
+    ctl.assign_external(clingo.Function("on", [clingo.Number(0)]), True)
+    return ctl
+
+
+@pytest.mark.parametrize("violation", [
+    # not exactly one final decision
+    "one :- 1 = #count{ A,S : final_decision(0,A,S) }. :- one.",
+    # not exactly one final tier
+    "one :- 1 = #count{ T : final_tier(0,T) }. :- one.",
+    # a final speed above the allowance of the caps and the emergency/safety/legal axioms
+    "bad :- final_decision(0,_,S), rank(S,R), aminlim(M), R > M. :- not bad.",
+    # an extracted rule winning against an axiom of the same or a higher tier
+    "bad :- win(0,rule,_,_,_,T), tier(T,TR), c0(0,axiom,_,_,_,T2), tier(T2,TR2), TR2 <= TR. :- not bad.",
+    # a winner that is forbidden
+    "bad :- win(0,_,_,A,_,_), forbid(A). :- not bad.",
+])
+def test_no_input_violates_the_arbitration(violation):
+    # Clingo searches all 2^n input assignments (and all extracted suggestions) for a counterexample.
+    assert _proof_control(violation).solve().unsatisfiable
+
+
+def test_proof_harness_can_find_models():
+    # the same harness finds inputs with a rule winning and with a lowered speed: the proofs are not vacuous
+    for check in ("ok :- win(0,rule,_,_,_,_). :- not ok.", "ok :- lowered(0). :- not ok.",
+                  "ok :- final_decision(0,emergency_stop,zero). :- not ok."):
+        assert _proof_control(check).solve().satisfiable
+
+
+def test_random_scenes_always_one_decision():
+    rng = np.random.default_rng(0)
+    r = Reasoner(CFG)  # template rules included
+    seen = set()
+    for _ in range(150):
+        n = int(rng.integers(0, 40))
+        objs = [{"category": str(rng.choice(vocab.CATEGORIES)), "x": float(rng.uniform(-12, 65)), "y": float(rng.uniform(-13, 13)),
+                 "vx": float(rng.normal(0, 5)), "vy": float(rng.normal(0, 1.5)), "length": float(rng.uniform(0.3, 6)),
+                 "width": float(rng.uniform(0.3, 2.6)), "yaw": float(rng.uniform(-3.2, 3.2))} for _ in range(n)]
+        m = {k: bool(rng.random() < 0.5) for k in ("left_lane_free", "right_lane_free")}
+        if rng.random() < 0.5:
+            m["speed_limit"] = float(rng.uniform(2, 30))
+        d = r.decide({"ego": {"speed": float(rng.uniform(0, 20)), "command": str(rng.choice(vocab.COMMANDS))}, "objects": objs, "map": m})
+        assert d.action in vocab.ACTIONS and d.speed in vocab.SPEEDS and d.tier in vocab.RULE_TYPES
+        seen.add(d.action)
+    assert len(seen) >= 4  # the random scenes exercise several axioms
+
+
+def test_exhaustive_frame_level_combinations(axioms_only):
+    # Every combination of the frame-level inputs (command, current speed, lanes, sides, limit class), no objects.
+    eng = axioms_only.engine
+    count = 0
+    for cmd in vocab.COMMANDS:
+        for cur in F.SPEED_CLASSES:
+            for lanes in range(4):
+                for sides in range(4):
+                    for lim in (None, *F.SPEED_CLASSES):
+                        atoms = [("command", cmd), ("current_speed", cur), ("ego_speed", 5), ("stop_distance", 10)]
+                        atoms += [("left_lane_free",)] * (lanes & 1) + [("right_lane_free",)] * (lanes >> 1)
+                        atoms += [("side_clear", "left")] * (sides & 1) + [("side_clear", "right")] * (sides >> 1)
+                        if lim:
+                            atoms += [("limit_class", lim), ("speed_limit", 10)]
+                        out = eng.decide(atoms)
+                        expected_action = {"left": "turn_left", "right": "turn_right", "straight": "keep_lane"}[cmd]
+                        assert out.action == expected_action
+                        if lim is not None:
+                            assert F.SPEED_CLASSES.index(out.speed if out.speed != "current" else cur) <= F.SPEED_CLASSES.index(lim)
+                        count += 1
+    assert count == 3 * 5 * 4 * 4 * 6

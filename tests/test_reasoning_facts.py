@@ -1,0 +1,104 @@
+"""Scene contract and facts encoder, checked against hand-derived numbers."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+
+from nsjax.reasoning import config as rconfig
+from nsjax.reasoning import facts as F
+from nsjax.reasoning.scene import SceneError, validate_scene
+from reasoning_helpers import EGO_FRONT, obj, scene
+
+CFG = rconfig.get_section()
+
+
+def encode(s):
+    return F.encode(validate_scene(s), CFG)
+
+
+def test_contract_example_validates_and_fills_defaults():
+    s = validate_scene({"ego": {"speed": 6.9, "command": "straight"},
+                        "objects": [{"id": "p1", "category": "pedestrian", "x": 4.5, "y": 0.3, "vx": 0.0, "vy": -1.2}],
+                        "map": {"left_lane_free": True, "right_lane_free": False, "speed_limit": 13.9}})
+    o = s["objects"][0]
+    assert (o["length"], o["width"]) == (0.7, 0.7)  # category default size
+    assert o["yaw"] == pytest.approx(-math.pi / 2)  # direction of motion
+    assert s["map"] == {"left_lane_free": True, "right_lane_free": False, "speed_limit": 13.9}
+
+
+@pytest.mark.parametrize("bad, field", [
+    ({"objects": []}, "ego"),
+    ({"ego": {"speed": 1.0}}, "ego.command"),
+    ({"ego": {"speed": "fast", "command": "straight"}}, "ego.speed"),
+    ({"ego": {"speed": 1.0, "command": "up"}}, "ego.command"),
+    ({"ego": {"speed": 1.0, "command": "left"}, "objects": [{"category": "car", "x": 1, "y": 0}]}, "objects[0].category"),
+    ({"ego": {"speed": 1.0, "command": "left"}, "objects": [{"category": "vehicle", "y": 0}]}, "objects[0].x"),
+    ({"ego": {"speed": 1.0, "command": "left"}, "objects": [{"category": "vehicle", "x": 1, "y": 0, "vel": 2}]}, "objects[0]: unknown field 'vel'"),
+    ({"ego": {"speed": 1.0, "command": "left"}, "objects": [{"category": "vehicle", "x": 1, "y": 0, "width": -1}]}, "objects[0].width"),
+    ({"ego": {"speed": 1.0, "command": "left"}, "objects": [{"category": "vehicle", "x": float("nan"), "y": 0}]}, "objects[0].x"),
+    ({"ego": {"speed": 1.0, "command": "left"}, "map": {"speed_limit": 0}}, "map.speed_limit"),
+    ({"ego": {"speed": 1.0, "command": "left"}, "map": {"left_lane_free": "yes"}}, "map.left_lane_free"),
+    ({"ego": {"speed": 1.0, "command": "left"}, "map": {"lanes": 2}}, "map: unknown field 'lanes'"),
+    ({"ego": {"speed": 1.0, "command": "left"}, "objects": [{"id": "a", "category": "vehicle", "x": 1, "y": 0},
+                                                            {"id": "a", "category": "vehicle", "x": 2, "y": 0}]}, "objects[1].id"),
+])
+def test_malformed_scene_names_the_field(bad, field):
+    with pytest.raises(SceneError, match=field.replace("[", r"\[").replace("]", r"\]")):
+        validate_scene(bad)
+
+
+def test_gap_ttc_and_in_path_hand_derived():
+    # Stopped car whose rear is 5.0 m ahead of the bumper, ego at 10 m/s: TTC = 5 / 10 = 0.5 s = 5 ds.
+    f = encode(scene(10.0, [obj("vehicle", 5.0)]))
+    assert "object(1,vehicle,5,0,0,front,stopped,5)." in f.text
+    assert "in_path(1)." in f.text and "lead(1)." in f.text
+    # stopping distance 10 * 1.0 + 100 / 6 = 26.67 m -> 26; headway 5 / 10 = 0.5 s = 5 ds
+    assert "stop_distance(26)." in f.text and "headway(5)." in f.text
+    assert "current_speed(normal)." in f.text  # 10 m/s is below the normal/fast midpoint (8.3 + 13.9) / 2 = 11.1
+
+def test_current_speed_classes():
+    # midpoints: 0.75, 2.75, 6.15, 11.1 m/s
+    for v, name in ((0.0, "zero"), (0.7, "zero"), (1.0, "creep"), (3.0, "slow"), (6.9, "normal"), (11.2, "fast")):
+        assert F.speed_class(v, CFG) == name
+    assert F.limit_class(13.9, CFG) == "fast" and F.limit_class(8.33, CFG) == "normal" and F.limit_class(5.0, CFG) == "slow"
+
+
+def test_lateral_gap_relative_position_and_entering():
+    # Pedestrian 10 m ahead, 4 m left, walking right at 1.5 m/s; ego at 6 m/s.
+    f = encode(scene(6.0, [obj("pedestrian", 10.0, 4.0, vy=-1.5)]))
+    # gap_y = 4 - 0.35 - 0.925 = 2.725, distance = hypot(10, 2.725) = 10.36 -> 10; heading -90 deg
+    assert "object(1,pedestrian,10,2,-90,front_left,moving,16)." in f.text  # speed 1.5 rounds to 2
+    # t_enter = (3.65 - 1.225) / 1.5 = 1.617 s <= 3 s; gap 10 <= max(12, 18): entering. TTC = max(1.617, 10/6) = 1.667 s
+    assert "entering_path(1)." in f.text and "in_path(1)." not in f.text
+    assert "within_stop(1)." in f.text  # 10 <= 6 + 36/6 + 3 = 15
+
+
+def test_objects_far_or_behind_are_dropped_and_slots_ranked():
+    objs = [obj("vehicle", 70.0, id="far"), obj("vehicle", 20.0, 6.0, id="side"), obj("pedestrian", 8.0, id="ped"),
+            {"id": "behind", "category": "vehicle", "x": -30.0, "y": 0.0}]
+    f = encode(scene(5.0, objs))
+    assert f.slots == ["ped", "side"]  # in path first, then by distance; 70 m ahead and 30 m behind are out of range
+
+
+def test_keeps_at_most_max_objects_in_path_first():
+    objs = [obj("vehicle", 3.0 + i, 8.0) for i in range(12)] + [obj("barrier", 30.0, id="block")]
+    f = encode(scene(5.0, objs))
+    assert len(f.slots) == CFG.max_objects and f.slots[0] == "block"
+
+
+def test_passable_sides_of_a_cone():
+    f = encode(scene(5.0, [obj("traffic_cone", 12.0, -0.9)]))
+    # cone spans y in [-1.1, -0.7]: left pass needs -0.7 + 1.225 = 0.525 m <= 1 m; right needs 2.325 m
+    assert "passable(1,left)." in f.text and "passable(1,right)." not in f.text
+
+
+def test_every_emitted_atom_is_declared():
+    from nsjax.reasoning.engine import Engine
+
+    eng = Engine(CFG)
+    f = encode(scene(45.0, [obj("vehicle", 0.0, vx=-20.0), obj("cyclist", 59.0, 11.0, vx=35.0)], speed_limit=50.0))
+    for atom in f.atoms:
+        eng.literal(atom)  # raises EngineError when outside the declared domains
+    assert ("ego_speed", F.MAX_SPEED) in f.atoms and ("speed_limit", F.MAX_SPEED) in f.atoms
