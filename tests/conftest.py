@@ -16,3 +16,16 @@ def shared_data() -> pathlib.Path:
     if not SHARED_DATA.is_dir():
         pytest.skip(f"shared data folder ../shared/data is absent beside the checkout")
     return SHARED_DATA
+
+
+def pytest_configure(config):
+    # Identical programs (the same train step built again for a resumed run, or in
+    # a subprocess) compile once per test session: JAX's persistent cache.
+    import os
+    import tempfile
+
+    import jax
+
+    cache = os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", os.path.join(tempfile.gettempdir(), "nsjax-test-jax-cache"))
+    jax.config.update("jax_compilation_cache_dir", cache)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)

@@ -57,6 +57,11 @@ def test_cut_and_resample():
     assert len(pieces) == 3
     np.testing.assert_allclose([p[-1, 0] for p in pieces], [50 / 3, 100 / 3, 50])
     np.testing.assert_allclose(geometry.resample([[0, 0], [10, 0], [10, 10]], 3), [[0, 0], [10, 0], [10, 10]])
+    line = np.array([[0, 0], [30, 0], [30, 25], [12, 25]], float)
+    fast = geometry.cut_and_resample(line, 20.0, 7)
+    slow = np.stack([geometry.resample(p, 7) for p in geometry.cut_polyline(line, 20.0)])
+    np.testing.assert_allclose(fast, slow, atol=1e-9)
+    assert fast.shape == (4, 7, 2)  # 73 m in pieces of <= 20 m
 
 
 def test_quaternion_roundtrip():

@@ -260,8 +260,10 @@ def test_scenarionet_frame_by_hand(sn_store, shared_data):
     ego = sc["tracks"]["ego"]["state"]
     j, step = 10, 50  # keyframe 10 = 10 Hz step 50
     r = st.record(st.index_of([f"{sc['metadata']['scenario_token']}-{j:03d}"])[0])
-    p, h = ego["position"][:, :2], ego["heading"]
+    h = ego["heading"]
+    p = ego["position"][:, :2] + 0.943713 * np.stack([np.cos(h), np.sin(h)], -1)  # LIDAR_TOP, 0.94 m ahead of the ego pose
     want = np.stack([_rot(p[step + 5 * k] - p[step], h[step]) for k in range(1, 7)])
+    np.testing.assert_allclose(r["ego_pose"][:2], p[step], atol=1e-6)
     np.testing.assert_allclose(r["future.xy"], want, atol=1e-4)
     speed = np.linalg.norm(ego["velocity"][step])
     assert r["ego_state.speed"] == pytest.approx(speed, rel=1e-3)
@@ -295,7 +297,8 @@ def test_scenarionet_future_boxes_by_hand(shared_data):
     log = scenarionet.scene_from_scenario(sc, where=str(path), use_map=False)
     shapes = Shapes(max_polylines=1)
     r = scene_records(log, 0, shapes)[12]
-    p, h = sc["tracks"]["ego"]["state"]["position"][:, :2], sc["tracks"]["ego"]["state"]["heading"]
+    h = sc["tracks"]["ego"]["state"]["heading"]
+    p = sc["tracks"]["ego"]["state"]["position"][:, :2] + 0.943713 * np.stack([np.cos(h), np.sin(h)], -1)
     for t in range(6):
         step = 5 * (12 + t + 1)
         ego_t = _rot(p[step] - p[60], h[60])
@@ -361,6 +364,11 @@ def test_synthetic_expert_never_collides(synth):
                 box = rect(*b.future_boxes.center[i, t, g], b.future_boxes.yaw[i, t, g], *b.future_boxes.size[i, t, g])
                 assert not ego.intersects(box), (str(st.tokens[i]), t, g)
                 checked += 1
+        # Nor do the other road users overlap one another (IDM gaps, spaced spawns, crosswalk yielding).
+        agents = [rect(*b.agents.boxes.center[i, a], b.agents.boxes.yaw[i, a], *b.agents.boxes.size[i, a]) for a in np.nonzero(b.agents.valid[i])[0]]
+        for a in range(len(agents)):
+            for c in range(a + 1, len(agents)):
+                assert not agents[a].intersects(agents[c]), (str(st.tokens[i]), a, c)
     assert checked > 1000
 
 

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 from flax import nnx
 
-from nsjax import model, types, vocab
+from nsjax import model, types, viz, vocab
 from nsjax.evaluate import explain
 from nsjax.reasoning import Reasoner, scene_from_sample
 from test_viz_frames import ACCEL, B_V, CHOSEN, DT, M, STEER, T, V0, make_plan, make_sample
@@ -88,7 +88,7 @@ def test_decision_from_extras_and_no_asp(frame):
     assert e["used"] is False and e["query_offset_norm"] is None and e["relative_query_offset"] is None
     text = "\n".join(explain.describe(d))
     assert "not used (model.use_asp off)" in text and "(invalid: not used)" in text
-    with pytest.raises(ValueError, match="unknown speed 'warp'"):
+    with pytest.raises(explain.ExplanationError, match="extras.decision.speed: unknown speed 'warp'"):
         _build(frame, decision={"action": "yield", "speed": "warp", "tier": "safety"})
 
 
@@ -156,6 +156,22 @@ def test_bad_inputs(frame):
         explain.build_explanation(s, trace, p, token="t", extras={"callback": print})
 
 
+class _HistoryEncoder(nnx.Module):
+    """A light stand-in for the scene encoder (Planner's `encoder=` hook): Q_plan from the ego history.
+
+    Parameters come from numpy, so building it compiles nothing; the encoder is not what these tests are about.
+    """
+
+    def __init__(self, d: int):
+        rng = np.random.default_rng(1)
+        self.base = nnx.Param(rng.normal(size=(M, d)).astype(np.float32))
+        self.w = nnx.Param(rng.normal(size=(2, d)).astype(np.float32) / 5.0)
+
+    def __call__(self, sample, *, deterministic):
+        feat = sample.ego_history.xy[:, -1, :]  # (B, 2) the pose at -dt
+        return (self.base[None] + (feat @ self.w)[:, None, :])[:, None]  # (B, 1, M, D)
+
+
 def _tiny_planner(**overrides):
     c = model.get_section()
     c.d_model, c.num_heads, c.mlp_ratio, c.scene_layers, c.decoder_layers, c.dropout = 16, 2, 2, 1, 1, 0.0
@@ -163,16 +179,22 @@ def _tiny_planner(**overrides):
         c[k] = v
     rng = np.random.default_rng(0)
     anchors = np.cumsum(np.abs(rng.normal(size=(M, T, 2))) * [3.0, 0.5], axis=1).astype(np.float32)
-    return model.Planner(c, anchors, rngs=nnx.Rngs(0))
+    return model.Planner(c, anchors, rngs=nnx.Rngs(0), encoder=_HistoryEncoder(c.d_model))
 
 
-def test_decision_embedding_outputs_match_the_planner(frame):
+@pytest.fixture(scope="module")
+def tiny_planner():
+    # Eager parameter initialisation (one XLA compile per shape) dominates: build one planner for the module.
+    return _tiny_planner()
+
+
+def test_decision_embedding_outputs_match_the_planner(frame, tiny_planner):
     s, _, trace = frame
     batch = jax.tree.map(lambda x: np.stack([np.asarray(x)] * 2), s)
     speed = vocab.code("speed", "zero")
     decision = types.Decision(action=np.array([8, 0], np.int32), speed=np.array([speed, speed], np.int32),
                               tier=np.zeros(2, np.int32), valid=np.array([True, False]))
-    planner = _tiny_planner()
+    planner = tiny_planner
     out = explain.decision_embedding_outputs(planner, batch, decision)
     # The hand history is 5 m/s exactly, so v0 = V0 (model.use_ego_status is off); the embedder run eagerly
     # gives the reference d and b_v.
@@ -194,3 +216,63 @@ def test_decision_embedding_outputs_match_the_planner(frame):
     assert e["query_offset_norm"] == pytest.approx(float(np.linalg.norm(d[0])), rel=1e-5)
     with pytest.raises(explain.ExplanationError, match="use_asp = False"):
         explain.decision_embedding_outputs(_tiny_planner(use_asp=False), batch, decision)
+
+
+def _trace(winner, fired, suggestions, overridden, rejected=()):
+    return {"fired_axioms": fired, "suggestions": suggestions, "winner": winner, "overridden": overridden,
+            "rejected_rules": list(rejected), "demoted_rules": []}
+
+
+def test_rule_report_hand_counts(frame):
+    brake = {"source": "axiom:emergency_brake", "action": "emergency_stop", "speed": "zero", "tier": "emergency"}
+    default = {"source": "axiom:default", "action": "keep_lane", "speed": "current", "tier": "comfort"}
+    r1 = {"source": "rule:r1", "action": "keep_lane", "speed": "slow", "tier": "safety", "origin": "template"}
+    r2 = {"source": "rule:r2", "action": "keep_lane", "speed": "slow", "tier": "comfort", "origin": "template"}
+    t1 = _trace(brake, ["default", "emergency_brake"], [default, brake, r1, r2],
+                [{"suggestion": s, "lost_to": brake["source"], "reason": "lower tier"} for s in (default, r1, r2)],
+                rejected=[{"rule": "x :- y.", "reason": "head", "source": "template"}])
+    t2 = _trace(r1, ["default"], [default, r1], [{"suggestion": default, "lost_to": "rule:r1", "reason": "lower tier"}])
+    rep = explain.rule_report([t1, t2, frame[2]])
+    assert rep["frames"] == 3
+    real = frame[2]  # the real trace of the hand frame: emergency_brake wins there too
+    assert rep["axioms"]["emergency_brake"] == {"fired": 2, "suggested": 2, "won": 2, "overridden": 0}
+    assert rep["axioms"]["default"]["fired"] == 3 and rep["axioms"]["default"]["overridden"] == 3
+    # Two template rules overridden in t1 count once for that frame.
+    tmpl = rep["extracted_rules"]["template"]
+    n_real_over = int(any(o["suggestion"]["source"].startswith("rule:") for o in real["overridden"]))
+    assert tmpl["won"] == 1 and tmpl["rejected"] == 1 and tmpl["overridden"] == 1 + n_real_over
+    assert rep["winners"] == {"axiom:emergency_brake": 2, "rule:template": 1}
+    assert rep["winner_tiers"]["emergency"] == 2 and rep["winner_tiers"]["safety"] == 1
+    assert json.loads(json.dumps(rep)) == rep
+    with pytest.raises(explain.ExplanationError, match="trace 0 lacks field 'winner'"):
+        explain.rule_report([{"fired_axioms": [], "suggestions": [], "overridden": []}])
+
+
+def test_use_kbm_extra(frame):
+    d = _build(frame, use_kbm=False)
+    assert d["controls"]["has_kbm"] is False
+    assert any("none (model.use_kbm off" in x for x in explain.describe(d))
+
+
+def test_explain_frame_and_write(frame, tiny_planner, tmp_path, capsys):
+    s, _, trace = frame
+    planner = tiny_planner
+    ex, plan = explain.explain_frame(planner, s, trace, token="tok-7", extras={"checkpoint_step": 5})
+    plan.validate()
+    assert np.shape(plan.chosen) == (T, 2)
+    e = ex["decision_embedding"]
+    assert e["used"] and e["velocity_bias"] == pytest.approx(float(plan.velocity_bias), abs=1e-6)
+    # The winner was "emergency_stop/zero": the bias pulls the 5 m/s ego toward 0.
+    assert e["velocity_bias"] < 0 and e["measured_initial_speed"] == pytest.approx(V0, abs=1e-5)
+    assert e["query_offset_norm"] > 0 and e["query_norm"] > 0
+    assert ex["arbitration"]["decision"] == {"action": "emergency_stop", "speed": "zero", "tier": "emergency",
+                                             "valid": True}
+    np.testing.assert_allclose(ex["trajectory"], plan.chosen, atol=1e-6)
+    assert ex["controls"]["has_kbm"] is True and ex["provenance"] == {"checkpoint_step": 5}
+    cfg = viz.get_section()
+    cfg.dpi = 40
+    paths = explain.write_explanation(ex, s, plan, tmp_path / "out", config=cfg)
+    out = capsys.readouterr().out
+    assert f"wrote {paths['json']}" in out and f"wrote {paths['png']} (720 x 360 px" in out
+    assert explain.validate_explanation(json.loads(paths["json"].read_text())) == ex
+    assert paths["png"].name == "explain_tok-7.png" and paths["png"].stat().st_size > 10_000

@@ -260,6 +260,8 @@ def test_grammar_repetition_bounds():
     assert '" :- " cond (", " cond)? "."' in g
     g0 = lc.rule_grammar(conditions, lc.Limits(min_rules=1, max_rules=1, min_conditions=0, max_conditions=1))
     assert "root ::= rule\n" in g0 and '(" :- " cond)? "."' in g0
+    assert 'head ::= "emergency_stop, zero" | action ", " speed' in g
+    assert '"emergency_stop"' not in g.split("action ::=")[1].split("\n")[0]
 
 
 @needs_llama
@@ -301,6 +303,7 @@ def test_parse_dsl_lines():
         "suggestion(yield, slow, safety) :- pedestrian_in_path, ego_fast.\n"
         "suggestion(keep_lane, normal, comfort) :- path_clear.\n"
         "suggestion(keep_lane, warp, comfort) :- path_clear.\n"
+        "suggestion(emergency_stop, slow, emergency) :- ttc_below_1_5s.\n"
         "suggestion(keep_lane normal comfort)\n"
         "suggestion(turn_left, fast, safety) :- command_"  # cut off by max_tokens
     )
@@ -309,8 +312,9 @@ def test_parse_dsl_lines():
     assert r.specs == [lc.RuleSpec("yield", "slow", "safety", ("pedestrian_in_path", "ego_fast")),
                        lc.RuleSpec("keep_lane", "normal", "comfort", ("path_clear",))]
     assert [d["reason"] for d in r.dropped] == [
-        "unknown speed 'warp'", "not of the form suggestion(A, S, T) :- cond, ... ."]
-    assert r.truncated and r.attempted == 4
+        "unknown speed 'warp'", "emergency_stop must have speed zero, not slow",
+        "not of the form suggestion(A, S, T) :- cond, ... ."]
+    assert r.truncated and r.attempted == 5
     assert lc.parse_rules("I cannot help with that.", table).format == "none"
 
 
@@ -406,6 +410,44 @@ def test_from_config_and_config_errors():
         oa.OpenAIExtractor.from_config(cfg)
     with pytest.raises(lc.LLMConfigError, match="timeout_s > 0"):
         oa.OpenAIExtractor(timeout_s=0)
+
+
+def test_extractor_prompt_hash_for_the_precompute_cache(tmp_path):
+    a = oa.OpenAIExtractor(model="m", fallback=None)
+    assert a.prompt_hash == oa.OpenAIExtractor(model="m", fallback=None).prompt_hash
+    other = tmp_path / "system.txt"
+    other.write_text(lc.SYSTEM_FILE.read_text().replace("careful", "cautious"))
+    variants = [oa.OpenAIExtractor(model="m", constraint="grammar", fallback=None),
+                oa.OpenAIExtractor(model="m2", fallback=None),
+                oa.OpenAIExtractor(model="m", max_tokens=7, fallback=None),
+                oa.OpenAIExtractor(model="m", system_prompt_file=str(other), fallback=None),
+                oa.OpenAIExtractor(model="m", limits=lc.Limits(max_rules=2), fallback=None)]
+    assert len({a.prompt_hash} | {v.prompt_hash for v in variants}) == 1 + len(variants)
+
+
+def test_bad_prompt_template_fails_at_construction(tmp_path):
+    bad = tmp_path / "system.txt"
+    bad.write_text("rules for $nothing")
+    with pytest.raises(lc.LLMConfigError, match=r"system.txt: unknown placeholder \$nothing"):
+        oa.OpenAIExtractor(system_prompt_file=str(bad))
+
+
+def test_decide_through_the_registry_with_the_server_down():
+    """nsjax.reasoning.decide(extractor="openai"): the frame is decided, the fallback is in the trace."""
+    from nsjax import reasoning
+    from nsjax.reasoning import extractors as registry
+
+    cfg = rconfig.get_section()
+    cfg.llm.openai.base_url = f"http://127.0.0.1:{free_port()}/v1"
+    cfg.llm.openai.model = "m"
+    cfg.llm.openai.max_retries = 0
+    ex = registry.create("openai", cfg)
+    assert isinstance(ex, oa.OpenAIExtractor) and ex.base_url == cfg.llm.openai.base_url
+    d = reasoning.decide(PEDESTRIAN_SCENE, extractor="openai", config=cfg)
+    template = reasoning.decide(PEDESTRIAN_SCENE, extractor="template", config=cfg)
+    assert d.trace["extractor"]["fallback"].startswith("server failed: connection refused")
+    assert d.trace["extractor"]["source"] == template.trace["extractor"]["source"]
+    assert (d.action, d.speed, d.tier) == (template.action, template.speed, template.tier)
 
 
 # --------------------------------------------------------------------------

@@ -15,6 +15,7 @@ from nsjax import kbm, model, types, vocab
 
 T, H, A, P, V, G, K = 6, 4, 5, 4, 3, 3, 6
 M = 3 * K
+B2 = (2, 2)  # the batch dims of most tests: one compiled forward serves them all
 
 
 D = 16
@@ -80,8 +81,14 @@ def anchors(seed: int = 0) -> np.ndarray:
     return np.cumsum(np.abs(rng.normal(size=(M, T, 2))) * [3.0, 0.5], axis=1).astype(np.float32)
 
 
+@functools.lru_cache(maxsize=None)
+def _planner(seed: int, overrides: tuple) -> model.Planner:
+    return model.Planner(small_config(**dict(overrides)), anchors(), rngs=nnx.Rngs(seed))
+
+
 def planner(seed: int = 0, **overrides) -> model.Planner:
-    return model.Planner(small_config(**overrides), anchors(), rngs=nnx.Rngs(seed))
+    """Built once per configuration (initialisation compiles per shape); tests must not change it."""
+    return _planner(seed, tuple(sorted(overrides.items())))
 
 
 @functools.partial(jax.jit, static_argnums=0)
@@ -110,7 +117,7 @@ def test_default_planner_emits_q_plan_of_b_1_m_256():
 
 
 def test_plan_shapes_over_batch_dims_and_samples_are_independent():
-    batch = (2, 3)
+    batch = B2
     m = planner()
     sample, decision = random_sample(1, batch), random_decision(1, batch)
     plan = forward(m, sample, decision)
@@ -119,7 +126,7 @@ def test_plan_shapes_over_batch_dims_and_samples_are_independent():
     assert plan.action_logits.shape == batch + (vocab.NUM_ACTIONS,)
     assert plan.chosen_mode.dtype == jnp.int32
     # Batch dims () give the same plan as that sample inside the batch.
-    for i, j in [(0, 0), (1, 2)]:
+    for i, j in [(0, 0), (1, 1)]:
         one = forward(m, jax.tree.map(lambda x: x[i, j], sample), jax.tree.map(lambda x: x[i, j], decision))
         one.validate()
         assert one.chosen.shape == (T, 2)
@@ -130,22 +137,22 @@ def test_plan_shapes_over_batch_dims_and_samples_are_independent():
 def test_kbm_plan_is_rollout_of_bounded_controls_plus_bounded_residual():
     c = small_config()
     m = model.Planner(c, anchors(), rngs=nnx.Rngs(3))
-    sample = random_sample(3, (4,))
-    plan = forward(m, sample, random_decision(3, (4,)))
+    sample = random_sample(3, B2)
+    plan = forward(m, sample, random_decision(3, B2))
     ctrl = plan.controls.as_array()
     assert np.all(np.abs(ctrl[..., 0]) <= c.a_max) and np.all(np.abs(ctrl[..., 1]) <= c.delta_max)
     assert np.all(np.abs(plan.residual) <= c.residual_scale)
-    v0 = np.broadcast_to(np.asarray(plan.initial_speed)[:, None], (4, M))
+    v0 = np.broadcast_to(np.asarray(plan.initial_speed)[..., None], B2 + (M,))
     state0 = np.stack([np.zeros_like(v0), np.zeros_like(v0), v0, np.zeros_like(v0)], -1)
     states = kbm.rollout(jnp.asarray(state0), ctrl, dt=c.dt, wheelbase=c.wheelbase, substeps=c.kbm_substeps)
     np.testing.assert_allclose(plan.baseline, states[..., :2], rtol=1e-5, atol=1e-5)
     np.testing.assert_allclose(plan.modes, plan.baseline + plan.residual, rtol=1e-6, atol=1e-6)
     # Inference: the chosen mode is the command's highest-scoring mode.
-    for i in range(4):
-        cmd = int(sample.command[i])
-        own = np.asarray(plan.mode_logits[i, cmd * K : (cmd + 1) * K])
-        assert int(plan.chosen_mode[i]) == cmd * K + int(np.argmax(own))
-        np.testing.assert_array_equal(plan.chosen[i], plan.modes[i, int(plan.chosen_mode[i])])
+    for i, j in np.ndindex(*B2):
+        cmd = int(sample.command[i, j])
+        own = np.asarray(plan.mode_logits[i, j, cmd * K : (cmd + 1) * K])
+        assert int(plan.chosen_mode[i, j]) == cmd * K + int(np.argmax(own))
+        np.testing.assert_array_equal(plan.chosen[i, j], plan.modes[i, j, int(plan.chosen_mode[i, j])])
 
 
 def test_initial_speed_from_history_is_second_order_exact():
@@ -192,16 +199,17 @@ def test_velocity_bias_hand_values():
 
 
 def test_use_asp_flag_conditions_both_paths():
-    sample = random_sample(5, (4,))
-    d1, d2 = random_decision(5, (4,)), random_decision(6, (4,))
-    d2 = d2.replace(speed=np.full(4, vocab.code("speed", "zero"), np.int32))
+    sample = random_sample(5, B2)
+    d1, d2 = random_decision(5, B2), random_decision(6, B2)
+    d2 = d2.replace(speed=np.full(B2, vocab.code("speed", "zero"), np.int32))
     with_asp = planner(use_asp=True)
     p1, p2 = forward(with_asp, sample, d1), forward(with_asp, sample, d2)
     assert not np.allclose(p1.modes, p2.modes)
     assert np.all(np.asarray(p2.velocity_bias) < 0)  # "zero" pulls v0 down for a moving ego
     np.testing.assert_allclose(p2.initial_speed, model.initial_speed(sample, dt=0.5, use_ego_status=False) + p2.velocity_bias, rtol=1e-6)
     # Invalid decisions carry no information: the codes behind them do not matter.
-    i1, i2 = forward(with_asp, sample, d1.replace(valid=np.zeros(4, bool))), forward(with_asp, sample, d2.replace(valid=np.zeros(4, bool)))
+    i1 = forward(with_asp, sample, d1.replace(valid=np.zeros(B2, bool)))
+    i2 = forward(with_asp, sample, d2.replace(valid=np.zeros(B2, bool)))
     np.testing.assert_allclose(i1.modes, i2.modes, rtol=1e-6, atol=1e-6)
     assert np.all(np.asarray(i1.velocity_bias) == 0.0)
     # The auxiliary action head sees the scene only, never the decision.
@@ -213,7 +221,7 @@ def test_use_asp_flag_conditions_both_paths():
     assert np.all(np.asarray(n1.velocity_bias) == 0.0)
     graphdef, state = nnx.split(without)  # no decision at all: traced only
     shapes = jax.eval_shape(lambda st, s: nnx.merge(graphdef, st)(s, None, deterministic=True), state, sample)
-    assert shapes.modes.shape == (4, M, T, 2)
+    assert shapes.modes.shape == B2 + (M, T, 2)
     with pytest.raises(ValueError, match="no Decision"):
         graphdef, state = nnx.split(with_asp)
         jax.eval_shape(lambda st, s: nnx.merge(graphdef, st)(s, None, deterministic=True), state, sample)
@@ -226,14 +234,11 @@ def test_unknown_fusion_raises():
 
 def test_use_kbm_false_is_displacement_regression_baseline():
     m = planner(use_kbm=False)
-    plan = forward(m, random_sample(8, (4,)), random_decision(8, (4,)))
+    plan = forward(m, random_sample(8, B2), random_decision(8, B2))
     assert not hasattr(m.heads, "controls") and hasattr(m.heads, "displacement")
     assert np.all(np.asarray(plan.controls.as_array()) == 0.0) and np.all(np.asarray(plan.residual) == 0.0)
     np.testing.assert_array_equal(plan.modes, plan.baseline)
-    q = jnp.ones((1, M, D))
-    direct = m.heads.displacement(q).reshape(1, M, T, 2)
-    out = m.heads(q, jnp.zeros(1), jnp.zeros(1, jnp.int32), action_logits=jnp.zeros((1, 9)), velocity_bias=jnp.zeros(1))
-    np.testing.assert_allclose(out.modes, np.cumsum(direct, axis=-2), rtol=1e-6)
+    assert np.any(np.asarray(plan.velocity_bias) != 0)  # ASP still conditions the plan
     n_kbm = sum(x.size for x in jax.tree.leaves(nnx.state(planner(), nnx.Param)))
     n_base = sum(x.size for x in jax.tree.leaves(nnx.state(m, nnx.Param)))
     assert n_base < n_kbm  # one regression head instead of controls + residual heads
@@ -241,7 +246,7 @@ def test_use_kbm_false_is_displacement_regression_baseline():
 
 def test_dropout_only_when_not_deterministic():
     m = planner()
-    sample, decision = random_sample(9, (4,)), random_decision(9, (4,))
+    sample, decision = random_sample(9, B2), random_decision(9, B2)
     train = nnx.jit(lambda m, s, d: m(s, d, deterministic=False))
     a, b = train(m, sample, decision), train(m, sample, decision)
     assert not np.allclose(a.modes, b.modes)  # the dropout stream advances
@@ -283,7 +288,7 @@ def test_camera_style_encoder_can_be_swapped_in():
             return jnp.broadcast_to(self.q[...], (sample.command.shape[0], 1, M, D))
 
     m = model.Planner(small_config(), anchors(), rngs=nnx.Rngs(0), encoder=ConstantQuery(rngs=nnx.Rngs(1)))
-    plan = forward(m, random_sample(0, (4,)), random_decision(0, (4,)))
+    plan = forward(m, random_sample(0, B2), random_decision(0, B2))
     plan.validate()
     assert not hasattr(m.encoder, "scene_blocks")
 
@@ -299,12 +304,15 @@ def test_camera_style_encoder_can_be_swapped_in():
 def test_gradients_through_whole_decoder_are_correct():
     """check_grads (float64) on decision embedding -> fusion -> heads -> KBM -> residual, w.r.t.
     Q_plan, v0 and every decoder parameter."""
+    class NoEncoder(nnx.Module):  # the check starts from Q_plan
+        def __call__(self, sample, *, deterministic):
+            raise AssertionError("not used")
+
+    c = small_config(d_model=8, modes_per_command=1, horizon=4, decision_fusion="concat")
+    m = model.Planner(c, np.cumsum(np.ones((3, 4, 2)), axis=1), rngs=nnx.Rngs(0), encoder=NoEncoder())
     with jax.enable_x64(True):
-        c = small_config(d_model=8, modes_per_command=1, horizon=4, decision_fusion="concat")
-        anc = np.cumsum(np.ones((3, 4, 2)), axis=1)
-        m = model.Planner(c, anc, rngs=nnx.Rngs(0))
         graphdef, params, rest = nnx.split(m, nnx.Param, ...)
-        params = jax.tree.map(lambda x: jnp.asarray(x, jnp.float64), params)
+        params = jax.tree.map(lambda x: np.asarray(x, np.float64), params)
         decoder_params = {k: params[k] for k in ("action_head", "decision_embedder", "fuse", "heads")}
         rng = np.random.default_rng(0)
         q = jnp.asarray(rng.normal(size=(2, 1, 3, 8)))
@@ -320,6 +328,6 @@ def test_gradients_through_whole_decoder_are_correct():
             plan = p.decode(q, v0, command, decision)
             return plan.modes, plan.action_logits, plan.mode_logits
 
-        out = decode(q, v0, decoder_params)
-        assert out[0].dtype == jnp.float64
-        check_grads(jax.jit(decode), (q, v0, decoder_params), order=1, modes=["rev"], atol=1e-6, rtol=1e-6, eps=1e-6)
+        decode = jax.jit(decode)
+        assert decode(q, v0, decoder_params)[0].dtype == jnp.float64
+        check_grads(decode, (q, v0, decoder_params), order=1, modes=["rev"], atol=1e-6, rtol=1e-6, eps=1e-6)

@@ -66,6 +66,11 @@ def test_bev_draws_forward_up_and_left_left():
     assert "other" not in labels  # the invalid agent is not drawn
     # Agents (3 valid) + GT boxes at one step (3) + the ego: two patches each (fill, edge).
     assert len(ax.patches) == 2 * (3 + 3 + 1)
+    # Without a plan: the scene and the GT only.
+    ax2 = fig.add_subplot(2, 2, 4)
+    viz.plot_bev(ax2, s, None, legend=False)
+    assert not any(l.get_label().startswith(("plan", "other modes")) for l in ax2.lines)
+    assert len(ax2.patches) == 2 * (3 + 1)
 
 
 def test_bev_rejects_batches_and_bad_step():
@@ -184,3 +189,15 @@ def test_metric_bars_and_figure(tmp_path):
     np.testing.assert_allclose(heights, [0.2, 0.4, 0.6, 0.4])
     path = viz.save_figure(viz.metrics_figure(results, dpi=40), tmp_path / "ablation.png", quiet=True)
     _png_checks(path, (int(14 * 40), int(7.5 * 40)))
+
+
+def test_plot_rule_report():
+    report = {"frames": 4, "axioms": {"default": {"fired": 4, "suggested": 4, "won": 1, "overridden": 3},
+                                      "emergency_brake": {"fired": 1, "suggested": 1, "won": 1, "overridden": 0}}}
+    ax = Figure().add_subplot()
+    drawn = viz.plot_rule_report(ax, report)
+    assert [b.get_width() for b in drawn["fired"]] == [100.0, 25.0]
+    assert [b.get_width() for b in drawn["overridden"]] == [75.0, 0.0]
+    assert [t.get_text() for t in ax.get_yticklabels()] == ["default", "emergency_brake"]
+    with pytest.raises(viz.MetricsTableError, match="lacks field 'axioms'"):
+        viz.plot_rule_report(ax, {"frames": 1})

@@ -100,7 +100,6 @@ def _convert(args) -> int:
                       seconds=args.seconds or config.synthetic_seconds)  # fmt: skip
         if not synthetic.is_complete(raw, **params, val_every=5, families=synthetic.FAMILIES):
             synthetic.generate(raw, progress=progress, **params)
-        config.version = synthetic.VERSION
         input_path = raw
     manifest = convert.convert_source(args.source, args.out, config=config, input_path=input_path, shard=args.shard,
                                       overwrite=args.overwrite, progress=progress)  # fmt: skip

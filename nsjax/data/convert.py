@@ -17,15 +17,18 @@ def scenes_for(source: str, config, input_path=None) -> tuple[list, dict]:
     if source in ("nuscenes", "synthetic"):
         from nsjax.data import nuscenes_source
 
+        from nsjax.data import synthetic
+
+        if not (input_path or config.dataroot):
+            raise DataError(f"{source} source needs --dataroot (or config data.dataroot)")
         root = pathlib.Path(input_path or config.dataroot)
-        if not str(root):
-            raise DataError("nuscenes source needs --dataroot (or config data.dataroot)")
-        scenes = nuscenes_source.iter_scenes(root, config.version, config.split, points_per_polyline=V, chunk_length=L,
+        version = config.version if source == "nuscenes" else synthetic.VERSION
+        scenes = nuscenes_source.iter_scenes(root, version, config.split, points_per_polyline=V, chunk_length=L,
                                              use_map=config.use_map, use_can_bus=config.use_can_bus)  # fmt: skip
-        desc = {"name": source, "dataroot": root.name, "version": config.version, "split": config.split,
+        desc = {"name": source, "dataroot": root.name, "version": version, "split": config.split,
                 "map": config.use_map and (root / "maps" / "expansion").is_dir(),
                 "can_bus": config.use_can_bus and (root / "can_bus").is_dir()}  # fmt: skip
-        marker = root / config.version / "generator.json"
+        marker = root / version / synthetic.GENERATOR_FILE
         if marker.is_file():  # a synthetic dataset: its parameters identify the conversion
             import json
 
@@ -78,7 +81,7 @@ def synthetic_store(out_dir, *, num_scenes: int | None = None, seed: int | None 
     """
     from nsjax.data import synthetic
 
-    config = (config if config is not None else data_config.get_section()).copy_and_resolve_references()
+    config = config if config is not None else data_config.get_section()
     params = dict(num_scenes=num_scenes if num_scenes is not None else config.synthetic_scenes,
                   seed=seed if seed is not None else config.synthetic_seed,
                   seconds=seconds if seconds is not None else config.synthetic_seconds)  # fmt: skip
@@ -87,6 +90,5 @@ def synthetic_store(out_dir, *, num_scenes: int | None = None, seed: int | None 
     full = dict(params, val_every=5, families=synthetic.FAMILIES)
     if not synthetic.is_complete(raw, **full):
         synthetic.generate(raw, progress=progress, **params)
-    config.version = synthetic.VERSION
     convert_source("synthetic", out / "store", config=config, input_path=raw, progress=progress, overwrite=True)
     return out / "store"

@@ -107,3 +107,21 @@ def cut_polyline(points, max_length: float) -> list[np.ndarray]:
         ts = np.concatenate([[a], s[inner], [b]])
         pieces.append(np.stack([np.interp(ts, s, points[:, 0]), np.interp(ts, s, points[:, 1])], axis=-1))
     return pieces
+
+
+def cut_and_resample(points, max_length: float, num: int) -> np.ndarray:
+    """(n, num, 2): a (N, 2) polyline cut into n pieces <= max_length m, each resampled to `num` points.
+
+    Same result as `resample` over each piece of `cut_polyline`, in one
+    vectorised interpolation along the whole line.
+    """
+    points = np.asarray(points, np.float64)[:, :2]
+    keep = np.concatenate([[True], np.linalg.norm(np.diff(points, axis=0), axis=-1) > 1e-6])
+    points = points[keep]
+    if len(points) < 2:
+        return np.zeros((0, num, 2))
+    s = polyline_lengths(points)
+    n = max(1, int(np.ceil(s[-1] / max_length)))
+    edges = np.linspace(0.0, s[-1], n + 1)
+    t = edges[:-1, None] + (edges[1:] - edges[:-1])[:, None] * np.linspace(0.0, 1.0, num)[None]
+    return np.stack([np.interp(t, s, points[:, 0]), np.interp(t, s, points[:, 1])], axis=-1)

@@ -5,8 +5,9 @@ read with `SafeUnpickler`, which rebuilds numpy arrays and builtin
 containers and rejects every other global with an error naming the file and
 the global. Tracks are at 10 Hz; nuScenes keyframes are every 5th step from
 step 0 (`keyframe_every`). The ego track is `metadata["sdc_id"]`; its
-position/heading define the planning frame (ScenarioNet stores the nuScenes
-ego pose). Ego status comes from the 10 Hz track by backward differences
+heading and position define the planning frame. For nuScenes scenarios the
+origin is moved 0.94 m forward to LIDAR_TOP (ScenarioNet stores the ego pose),
+matching the devkit path. Ego status comes from the 10 Hz track by backward differences
 (speed = velocity along the heading). Sample tokens are
 "<scenario token>-<keyframe index:03d>" (ScenarioNet keeps no per-keyframe
 nuScenes tokens). Map features: LANE_* -> lane_centerline; ROAD_LINE_BROKEN_*
@@ -45,6 +46,7 @@ ALLOWED_GLOBALS = frozenset(
     }
 )
 STEP_DT = 0.1  # s between ScenarioNet nuScenes track steps (10 Hz)
+NUSCENES_LIDAR_FORWARD = 0.943713  # m, LIDAR_TOP ahead of the nuScenes ego pose (calibrated_sensor, all logs ~equal)
 
 
 class UnsafePickleError(DataError):
@@ -158,6 +160,9 @@ def scene_from_scenario(
         bad = ~np.isfinite(arr.reshape(len(arr), -1)[steps]).all(axis=1)
         if bad.any():
             raise DataError(f"{where}: sample {tokens[int(np.argmax(bad))]}: non-finite ego {fname}")
+    if str(meta.get("dataset", "")).lower() == "nuscenes":
+        # Planning frame at LIDAR_TOP, as for the devkit path: ScenarioNet keeps the ego pose (rear axle).
+        pos = pos + NUSCENES_LIDAR_FORWARD * np.stack([np.cos(heading), np.sin(heading)], axis=-1)
     speed = vel[:, 0] * np.cos(heading) + vel[:, 1] * np.sin(heading)
     accel = np.concatenate([[0.0], np.diff(speed) / STEP_DT])
     yaw_rate = np.concatenate([[0.0], geometry.wrap_angle(np.diff(heading)) / STEP_DT])

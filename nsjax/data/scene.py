@@ -47,12 +47,12 @@ class MapChunks:
             line = np.asarray(line, np.float64)[:, :2]
             if not np.isfinite(line).all():
                 raise DataError(f"map polyline of kind {kind_name!r} has non-finite vertices")
-            for piece in geometry.cut_polyline(line, chunk_length):
-                pts.append(geometry.resample(piece, points_per_polyline))
-                kinds.append(vocab.code("map_kind", kind_name))
-        if not pts:
+            pieces = geometry.cut_and_resample(line, chunk_length, points_per_polyline)
+            pts.append(pieces)
+            kinds += [vocab.code("map_kind", kind_name)] * len(pieces)
+        if not kinds:
             return cls.empty(points_per_polyline)
-        points = np.stack(pts)
+        points = np.concatenate(pts)
         center = points.mean(axis=1)
         radius = np.linalg.norm(points - center[:, None], axis=-1).max(axis=1)
         return cls(points=points, kind=np.asarray(kinds, np.int32), center=center, radius=radius)

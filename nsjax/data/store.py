@@ -58,8 +58,9 @@ def _atomic_write(path: pathlib.Path, write: Callable) -> None:
             tmp.unlink()
 
 
-def _write_json(path: pathlib.Path, obj) -> None:
-    _atomic_write(path, lambda f: f.write(json.dumps(obj, indent=1).encode()))
+def _write_json(path: pathlib.Path, obj, indent: int | None = 1) -> None:
+    seps = None if indent is not None else (",", ":")
+    _atomic_write(path, lambda f: f.write(json.dumps(obj, indent=indent, separators=seps).encode()))
 
 
 def _part(out: pathlib.Path, unit: int, ext: str) -> pathlib.Path:
@@ -143,7 +144,9 @@ def convert(
             print(f"store already complete: {out} ({old.get('count')} samples)")
             return old
         if not overwrite:
-            raise StoreError(f"{out} holds a different complete store ({old.get('source')}); choose another --out or pass --overwrite")
+            was = {k: v for k, v in (old.get("source") or {}).items() if k in ("name", "version", "split", "dataroot", "input")}
+            raise StoreError(f"{out} holds a different complete store ({was}, {old.get('count')} samples, other settings); "
+                             "choose another --out or pass --overwrite")  # fmt: skip
         manifest_path.unlink()
         (out / INDEX_FILE).unlink(missing_ok=True)
 

@@ -283,15 +283,17 @@ class Scene:
         other_lane = "inner" if lane == "outer" else "outer"
         ego_lane_path = lane_path(0, lane)
         # Background: oncoming traffic, queues on the cross road, sidewalk pedestrians, parked cars.
+        bike_s = r.uniform(0, ARM) if r.random() < 0.5 else None  # an oncoming cyclist near the kerb
         for ln in ("inner", "outer"):
             p = lane_path(2, ln)
             n_oncoming = 0 if fam == "turn_left" else int(r.integers(1, 4))  # turn_left places its own
             for s in _spaced(np.sort(r.uniform(0, ARM * 2 - 20, size=n_oncoming)), 15.0):
+                if ln == "outer" and bike_s is not None and abs(s - bike_s) < 15.0:
+                    continue
                 self._car(p, s, r.uniform(6, 12))
-        if r.random() < 0.5:  # an oncoming cyclist near the kerb
-            bike = Actor("vehicle", "vehicle.bicycle", (1.8, 0.6, 1.7), path=lane_path(2, "outer"), s=r.uniform(0, ARM), v=4.0,
-                         v0=r.uniform(3.5, 5.5), d=-1.0)  # fmt: skip
-            self.actors.append(bike)
+        if bike_s is not None:
+            self.actors.append(Actor("vehicle", "vehicle.bicycle", (1.8, 0.6, 1.7), path=lane_path(2, "outer"), s=bike_s, v=4.0,
+                                     v0=r.uniform(3.5, 5.5), d=-1.0))  # fmt: skip
         for rot in (1, 3):
             for ln in ("inner", "outer"):
                 p = lane_path(rot, ln, through=False)
@@ -386,14 +388,21 @@ class Scene:
         v_ok = np.sqrt(v_curve**2 + 2.0 * 0.6 * B_COMFORT * np.maximum(p.s[ahead] - s - self.ego.size[0] / 2, 0.0))
         return float(min(SPEED_LIMIT, v_ok.min() if ahead.any() else SPEED_LIMIT))
 
+    def _occupied_crosswalks(self):
+        """(bounds, pedestrians on it) for each crosswalk with someone on it now (computed once per step)."""
+        peds = [o for o in self.actors if o.kind == "pedestrian" and o.history and o.history[-1] is not None]
+        out = []
+        for cw in self.crosswalks:
+            (x0, y0), (x1, y1) = cw.min(0), cw.max(0)
+            on = [o for o in peds if x0 - 1 <= o.history[-1][0] <= x1 + 1 and y0 - 1.5 <= o.history[-1][1] <= y1 + 1.5]
+            if on:
+                out.append(((x0, y0, x1, y1), on))
+        return out
+
     def _crosswalk_stops(self, me: Actor, path: Path) -> list[float]:
         """Arc lengths (along `path`) where `me` must stop for a pedestrian on a crosswalk ahead."""
         stops = []
-        peds = [o for o in self.actors if o.kind == "pedestrian" and o.history and o.history[-1] is not None]
-        if not peds:
-            return stops
-        for cw in self.crosswalks:
-            (x0, y0), (x1, y1) = cw.min(0), cw.max(0)
+        for (x0, y0, x1, y1), peds in self._occupied:
             corners = np.array([[x0, y0], [x1, y1], [x0, y1], [x1, y0]])
             sc, dc = path.project(corners, me.s - 10.0, me.s + 150.0)
             if (np.abs(dc) > 12).all():
@@ -402,10 +411,7 @@ class Scene:
             if s_near - me.s < me.size[0] / 2:
                 continue  # already on or past it
             for o in peds:
-                x, y = o.history[-1][:2]
-                if not (x0 - 1 <= x <= x1 + 1 and y0 - 1.5 <= y <= y1 + 1.5):
-                    continue
-                so, do = path.project([[x, y]], me.s - 10.0, me.s + 150.0)
+                so, do = path.project([o.history[-1][:2]], me.s - 10.0, me.s + 150.0)
                 heading = float(np.interp(so[0], path.s, path.yaw))
                 walking_left = o.vel is not None and (o.vel @ np.array([-math.sin(heading), math.cos(heading)])) > 0
                 # Yield until the pedestrian is 3 m past our lane, in its walking direction.
@@ -490,12 +496,13 @@ class Scene:
     def step(self):
         dt, t = SIM_DT, self.t
         ego = self.ego
-        if getattr(self, "emergency_pending", False) and t >= self.obstacle_time:
+        if self.emergency_pending and t >= self.obstacle_time:
             self._spawn_obstacle()
             self.emergency_pending = False
         self._plan_passing()
         # Ego longitudinal: IDM against the corridor leader and virtual stop points.
         present = self._present()
+        self._occupied = self._occupied_crosswalks()
         gap, v_lead = self._corridor_gap(ego, self.route, self._ego_offset, present)
         for s_stop in self._stop_points():
             g = s_stop - ego.s - ego.size[0] / 2
@@ -720,7 +727,7 @@ def generate(out_dir, *, num_scenes: int = 24, seed: int = 0, seconds: float = 2
             can.append({"utime": base_us + int(round(st * SIM_DT * 1e6)), "pos": [x + origin[0], y + origin[1], 0.0],
                         "orientation": geometry.quaternion_from_yaw(yaw), "vel": [v, 0.0, 0.0], "accel": [a, 0.0, 9.81],
                         "rotation_rate": [0.0, 0.0, yr]})  # fmt: skip
-        _write_json(out / "can_bus" / f"{name}_pose.json", can)
+        _write_json(out / "can_bus" / f"{name}_pose.json", can, indent=None)
         inst_anns = {}
         for i, st in enumerate(keysteps):
             T["sample"].append({"token": sample_toks[i], "timestamp": ts[i], "prev": sample_toks[i - 1] if i else "",
@@ -758,9 +765,9 @@ def generate(out_dir, *, num_scenes: int = 24, seed: int = 0, seconds: float = 2
                      "filename": f"maps/{LOCATION}.png"})  # fmt: skip
     _write_mask_png(out / "maps" / f"{LOCATION}.png")
     for name, rows in T.items():
-        _write_json(table_dir / f"{name}.json", rows)
+        _write_json(table_dir / f"{name}.json", rows, indent=None)
     _write_json(table_dir / "splits.json", splits)
-    _write_json(out / "maps" / "expansion" / f"{LOCATION}.json", mw.to_json((1000.0 + num_scenes * SCENE_SPACING, 1000.0 + ARM * 2)))
+    _write_json(out / "maps" / "expansion" / f"{LOCATION}.json", mw.to_json((1000.0 + num_scenes * SCENE_SPACING, 1000.0 + ARM * 2)), indent=None)
     # Written last: a dataset without it is incomplete and is regenerated.
     _write_json(table_dir / GENERATOR_FILE, generator_params(num_scenes=num_scenes, seed=seed, seconds=seconds, val_every=val_every, families=families))
     print(f"wrote synthetic nuScenes-format dataset {out} ({num_scenes} scenes, version {VERSION})")

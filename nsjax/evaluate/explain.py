@@ -1,5 +1,10 @@
 """The explanation of one planned frame: the whole chain from perception to trajectory, JSON-ready.
 
+    ex, plan = explain_frame(planner, sample, decision.trace, token=token, extras={"checkpoint_step": step})
+    write_explanation(ex, sample, plan, out_dir)     # <stem>.json + <stem>.png, atomic, printed
+    print("\n".join(describe(ex)))                  # the chain in words
+    rule_report(traces)                              # per-axiom fired / won / overridden counts
+
 `build_explanation(sample, decision_trace, plan, token=..., extras=...)`
 returns a dict of plain Python values (str, int, float, bool, None, lists,
 dicts; NaN becomes None) with this schema (`SCHEMA_VERSION`); units are ego
@@ -252,7 +257,7 @@ def _check_trace(trace) -> None:
             raise ExplanationError(f"decision_trace.winner lacks field {f!r}")
 
 
-def _frame(sample: types.Sample, token: str, dt: float) -> dict:
+def _frame(sample: types.Sample, dt: float) -> dict:
     ego_valid = bool(np.asarray(sample.ego_state.valid))
     return {
         "index": int(np.asarray(sample.index)),
@@ -286,8 +291,11 @@ def _decision(extras: dict, winner: dict) -> dict:
         if f not in d:
             raise ExplanationError(f"extras.decision lacks field {f!r}")
         v = d[f]
-        out[f] = vocab.name(kind, int(v)) if isinstance(v, (int, np.integer)) else str(v)
-        vocab.code(kind, out[f])  # raises on an unknown name
+        try:
+            out[f] = vocab.name(kind, int(v)) if isinstance(v, (int, np.integer)) else str(v)
+            vocab.code(kind, out[f])  # an unknown name raises
+        except ValueError as e:
+            raise ExplanationError(f"extras.decision.{f}: {e}") from None
     out["valid"] = bool(d.get("valid", True))
     return out
 
@@ -344,7 +352,7 @@ def build_explanation(sample: types.Sample, decision_trace: dict, plan: types.Pl
     out = {
         "schema": SCHEMA_VERSION,
         "token": str(token),
-        "frame": _frame(sample, token, dt),
+        "frame": _frame(sample, dt),
         "perception": _perception(sample, decision_trace),
         "reasoning": {
             "fired_axioms": decision_trace["fired_axioms"],
@@ -605,3 +613,71 @@ def rule_report(traces) -> dict:
         tiers[trace["winner"]["tier"]] = tiers.get(trace["winner"]["tier"], 0) + 1
     return {"frames": n, "axioms": dict(sorted(axioms.items())), "extracted_rules": dict(sorted(rules.items())),
             "winners": dict(sorted(winners.items(), key=lambda kv: -kv[1])), "winner_tiers": tiers}
+
+
+# --- one frame end to end, and writing it ------------------------------------------------------
+
+
+def decision_from_trace(trace: dict) -> types.Decision:
+    """The arbitrated Decision (no batch dims) of a trace's winner, in `vocab` codes."""
+    w = trace["winner"]
+    return types.Decision(action=np.int32(vocab.code("action", w["action"])), speed=np.int32(vocab.code("speed", w["speed"])),
+                          tier=np.int32(vocab.code("rule_type", w["tier"])), valid=np.bool_(True))
+
+
+def explain_frame(planner, sample: types.Sample, decision_trace: dict, *, token: str,
+                  decision: types.Decision | None = None, extras: dict | None = None) -> tuple[dict, types.Plan]:
+    """Plans one frame with `planner` and explains it: (explanation, Plan with numpy leaves, no batch dims).
+
+    `decision` defaults to the trace's winner (`decision_from_trace`); with
+    model.use_asp the decision embedding's outputs are measured by
+    `decision_embedding_outputs`. `extras` are passed on (provenance etc.).
+    """
+    from flax import nnx
+
+    _check_trace(decision_trace)
+    decision = decision if decision is not None else decision_from_trace(decision_trace)
+    batch = jax.tree.map(lambda x: np.asarray(x)[None], sample)
+    dec = jax.tree.map(lambda x: np.asarray(x)[None], decision)
+    graphdef, state = nnx.split(planner)
+    plan = jax.jit(lambda st, s, d: nnx.merge(graphdef, st)(s, d, deterministic=True))(state, batch, dec)
+    plan = jax.tree.map(lambda x: np.asarray(x)[0], jax.device_get(plan))
+    use_asp = bool(getattr(planner, "use_asp", False))
+    extras = dict(extras or {})
+    extras.setdefault("dt", float(planner.dt))
+    extras.setdefault("use_asp", use_asp)
+    extras.setdefault("use_kbm", bool(planner.heads.use_kbm))
+    extras.setdefault("decision", {"action": int(decision.action), "speed": int(decision.speed),
+                                   "tier": int(decision.tier), "valid": bool(decision.valid)})
+    if use_asp:
+        out = decision_embedding_outputs(planner, batch, dec)
+        extras.setdefault("query_offset", frame_query_offset(out, 0, int(plan.chosen_mode)))
+    return build_explanation(sample, decision_trace, plan, token=token, extras=extras), plan
+
+
+def write_explanation(explanation: dict, sample: types.Sample, plan: types.Plan, out_dir, *, stem: str | None = None,
+                      config=None) -> dict:
+    """Writes `<stem>.json` and `<stem>.png` (the explanation figure) atomically; prints and returns their paths."""
+    import json
+    import os
+    import pathlib
+
+    from nsjax import viz
+
+    validate_explanation(explanation)
+    out_dir = pathlib.Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    # A token becomes part of a file name: keep it to safe characters.
+    stem = stem or "explain_" + re.sub(r"[^A-Za-z0-9._-]", "_", explanation["token"])
+    json_path = out_dir / f"{stem}.json"
+    tmp = json_path.with_name(f".{json_path.name}.tmp-{os.getpid()}")
+    try:
+        tmp.write_text(json.dumps(explanation, indent=1, allow_nan=False) + "\n")
+        os.replace(tmp, json_path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+    print(f"wrote {json_path} (explanation of {explanation['token']}, schema {explanation['schema']})")
+    fig = viz.explanation_figure(explanation, sample, plan, config=config)
+    png_path = viz.save_figure(fig, out_dir / f"{stem}.png")
+    return {"json": json_path, "png": png_path}

@@ -128,9 +128,10 @@ class VectorEncoder(nnx.Module):
         ego_in = 5 * config.history_steps + (EGO_STATUS_FEATURES if config.use_ego_status else 0)
         self.ego_mlp = MLP([ego_in, d, d], rngs=rngs)
         self.agent_mlp = MLP([AGENT_FEATURES, d, d], rngs=rngs)
-        self.vertex_mlp = MLP([VERTEX_FEATURES, d // 2, d], rngs=rngs)
-        self.map_kind = Embedding(vocab.NUM_MAP_KINDS, d, rngs=rngs)
-        self.map_out = nnx.Linear(d, d, rngs=rngs)
+        # Per-vertex work dominates the encoder (P * V vertices): keep it at width D / 2, widen after pooling.
+        self.vertex_mlp = MLP([VERTEX_FEATURES, d // 2, d // 2], rngs=rngs)
+        self.map_kind = Embedding(vocab.NUM_MAP_KINDS, d // 2, rngs=rngs)
+        self.map_out = nnx.Linear(d // 2, d, rngs=rngs)
         self.token_type = Embedding(3, d, rngs=rngs)  # ego, agent, map
         self.scene_blocks = nnx.List(
             [_Block(d, config.num_heads, hidden, config.dropout, cross=False, rngs=rngs) for _ in range(config.scene_layers)]

@@ -73,7 +73,7 @@ def get_section() -> ml_collections.ConfigDict:
     # Each distinct rule is grounded once into the engine's pool and switched per frame; the arbitration is
     # regrounded (a small copy) when the pool grows. Solving slows with everything ever grounded, so the
     # Control is rebuilt (~10 ms CPU) past these sizes; that also bounds Clingo's memory.
-    c.rebuild_rules = 256  # distinct rules in the pool
+    c.rebuild_rules = 64  # distinct rules in the pool
     c.rebuild_parts = 64  # arbitration copies
 
     # --- LLM extractors: the `llm` sub-section (owned by nsjax.reasoning.extractors.llm_config) ---

@@ -26,9 +26,22 @@ import time
 
 import clingo
 
+try:  # the C entry point behind Control.assign_external: ~5x less overhead per call on hot paths
+    from clingo._internal import _handle_error, _lib
+
+    def _assign(ctl, lit: int, truth: bool) -> None:
+        _handle_error(_lib.clingo_control_assign_external(
+            ctl._rep, lit, _lib.clingo_external_type_true if truth else _lib.clingo_external_type_false))
+except ImportError:  # another clingo build: the public API
+    def _assign(ctl, lit: int, truth: bool) -> None:
+        ctl.assign_external(lit, truth)
+
 from nsjax import vocab
 from nsjax.reasoning import facts as facts_mod
 
+# Forget learnt lemmas and heuristic scores between solve calls: otherwise every frame's lemmas pile up,
+# and each later solve (and Clingo's memory) grows with them. Frames are independent problems.
+CLASP_OPTIONS = ("--forget-on-step=varScores,signs,lemmaScores,lemmas",)
 AXIOM_FILES = ("vocabulary.lp", "safety.lp", "arbitration_base.lp")
 ARBITRATION_FILE = "arbitration.lp"
 
@@ -119,7 +132,7 @@ class Engine:
     # --- control lifecycle ---
     def _build(self) -> None:
         t0 = time.perf_counter()
-        ctl = clingo.Control(["--warn=none"])
+        ctl = clingo.Control(["--warn=none", *CLASP_OPTIONS])
         ctl.add("base", [], base_program(self.config) + SHOW + self._extra_base)
         ctl.add("arbitrate", ["k"], read_axiom(ARBITRATION_FILE))
         ctl.ground([("base", [])])
@@ -207,9 +220,9 @@ class Engine:
         new = {self.literal(a) for a in atoms}
         new.update(self._lits[("use", g)] for g in numbers)
         for lit in self._true - new:
-            ctl.assign_external(lit, False)
+            _assign(ctl, lit, False)
         for lit in new - self._true:
-            ctl.assign_external(lit, True)
+            _assign(ctl, lit, True)
         self._true = new
         t2 = time.perf_counter()
         shown = []

@@ -104,8 +104,19 @@ class Facts:
         return "\n".join(self.text)
 
 
+_PARAMS: dict = {}
+
+
 def _cfg(config, key):
-    return float(config[key])
+    # ConfigDict lookups are slow on the per-frame path: read each config's floats once
+    # (keyed by the config's id and its JSON, so a changed config is re-read).
+    cache = _PARAMS.get(id(config))
+    if cache is None or cache[0] is not config:
+        cache = _PARAMS[id(config)] = (config, {})
+    vals = cache[1]
+    if key not in vals:
+        vals[key] = float(config[key])
+    return vals[key]
 
 
 def speed_class(v: float, config) -> str:
@@ -185,7 +196,7 @@ def geometry(scene: dict, config) -> dict:
     entering = ~in_path & (xmax > ego_front) & (t_enter <= horizon) & (gap_x <= reach)
     ttc = np.where(in_path, ttc, np.where(entering, np.maximum(t_enter, ttc), np.inf))
     within_stop = (in_path | entering) & (gap_x <= d_stop + _cfg(config, "stop_margin"))
-    is_static_cat = np.isin(o["cat"], _STATIC_CODES)
+    is_static_cat = (o["cat"] == _STATIC_CODES[0]) | (o["cat"] == _STATIC_CODES[1])
     moving = (speed >= _cfg(config, "moving_speed")) & ~is_static_cat
     attr = np.where(is_static_cat, 2, np.where(moving, 0, 1))
     lat = np.where(left, 1, np.where(right, 2, 0))
@@ -228,12 +239,12 @@ def _clip_int(x: float, hi: int) -> int:
 def encode(scene: dict, config) -> Facts:
     """Facts of a *validated* scene (`scene.validate_scene`)."""
     g = geometry(scene, config)
-    keep = _select(g, int(config.max_objects))
+    keep = _select(g, int(_cfg(config, "max_objects")))
     v = g["v"]
     command = scene["ego"]["command"]
     cur = speed_class(v, config)
     atoms, text, slots = [], [], []
-    moving_ego = v >= float(config.moving_speed)
+    moving_ego = v >= _cfg(config, "moving_speed")
     lead_slot, lead_gap = None, math.inf
     for s, j in enumerate(keep, start=1):
         slots.append(scene["objects"][j]["id"])

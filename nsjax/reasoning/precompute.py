@@ -248,9 +248,8 @@ def precompute(store, out_dir, *, config=None, extractor: str = "template", llm_
 
         if not hasattr(store, "path"):
             raise PrecomputeError("workers > 1 needs a store opened from a path")
-        # fork starts in ms (spawn re-imports jax/grain: seconds per worker); workers only run numpy and
-        # Clingo and open their own store, and the parent has started no JAX computation here.
-        ctx = mp.get_context("fork" if "fork" in mp.get_all_start_methods() else "spawn")
+        # spawn, not fork: forked workers deadlock on locks the parent's store readers / JAX hold.
+        ctx = mp.get_context("spawn")
         args = (str(store.path), config.to_json(), settings, str(units_dir), str(cache_dir))
         with ctx.Pool(workers, initializer=_worker_init, initargs=args) as pool:
             for _, n in pool.imap_unordered(_worker_unit, [(u, *units[u]) for u in todo]):

@@ -19,5 +19,5 @@ def run(args: argparse.Namespace) -> int:
 
     config = config_lib.load_config(args.config, args.overrides)
     result = loop.train(config, args.workdir) if args.no_eval else loop.train_and_evaluate(config, args.workdir)
-    print(json.dumps({k: v for k, v in result.items() if k != "eval"}, indent=2, default=str))
+    print(json.dumps({k: v for k, v in result.items() if k not in ("eval", "state")}, indent=2, default=str))
     return 0

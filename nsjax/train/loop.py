@@ -141,7 +141,7 @@ def train(config: ml_collections.ConfigDict, workdir, *, progress: bool = True) 
         raise RuntimeError(f"train step compiled {train_step._cache_size()} times; shapes or dtypes changed between steps")
     if is_main:
         print(f"nsjax train: checkpoints in {manager.directory} (step {int(state.step)}), logs in {logger.path}")
-    return {"step": int(state.step), "metrics": last, "checkpoint_dir": str(manager.directory), "log": str(logger.path)}
+    return {"step": int(state.step), "metrics": last, "checkpoint_dir": str(manager.directory), "log": str(logger.path), "state": state}
 
 
 def _progress(start: int, total: int, *, enabled: bool):

@@ -1,4 +1,9 @@
-"""Figures (matplotlib, Agg backend, no screen): bird's-eye views, profiles, explanations, ablation metrics.
+"""Figures: bird's-eye views, profiles, explanations, ablation metrics.
+
+Every function builds a `matplotlib.figure.Figure` directly, never through
+pyplot, so no GUI backend or screen is ever touched: PNGs are rendered by
+Agg, and the process-wide backend (e.g. a notebook's inline one) is left alone.
+A notebook shows a returned Figure by evaluating it in a cell.
 
     from nsjax import viz
     fig = viz.explanation_figure(explanation, sample, plan)   # one frame, no batch dims

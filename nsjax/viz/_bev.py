@@ -8,10 +8,6 @@ ego-frame metres.
 
 from __future__ import annotations
 
-import matplotlib
-
-matplotlib.use("Agg")  # no screen: figures are only ever written to files
-
 import numpy as np
 from matplotlib import patches
 

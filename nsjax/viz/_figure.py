@@ -6,10 +6,6 @@ import os
 import pathlib
 import textwrap
 
-import matplotlib
-
-matplotlib.use("Agg")
-
 from matplotlib.figure import Figure
 
 from nsjax import types

@@ -7,10 +7,6 @@ middle of their interval, (k + 1/2) dt.
 
 from __future__ import annotations
 
-import matplotlib
-
-matplotlib.use("Agg")
-
 import numpy as np
 
 from nsjax import kbm, types

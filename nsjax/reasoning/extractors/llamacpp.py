@@ -36,6 +36,7 @@ _MAX_RAW_CHARS = 4000
 # One loaded model per (path, n_ctx, n_threads): loading costs ~0.3 s and 100+ MB.
 _MODELS: dict = {}
 _MODELS_LOCK = threading.Lock()
+_GENERATE_LOCK = threading.Lock()  # a Llama object is not re-entrant, and extractors share them
 
 
 def smollm2_model_path() -> pathlib.Path:
@@ -110,8 +111,9 @@ class LlamaCppExtractor:
         n_ctx: int = 4096,
         n_threads: int = 0,
         constraint: str = "grammar",
-        max_tokens: int = 160,
+        max_tokens: int = 128,
         temperature: float = 0.0,
+        presence_penalty: float = 0.0,
         seed: int = 0,
         limits: lc.Limits = lc.Limits(),
         conditions_file: str = "",
@@ -132,6 +134,7 @@ class LlamaCppExtractor:
         self.constraint = constraint
         self.max_tokens = int(max_tokens)
         self.temperature = float(temperature)
+        self.presence_penalty = float(presence_penalty)
         self.seed = int(seed)
         self.limits = limits
         self.max_fact_lines = int(max_fact_lines)
@@ -141,14 +144,14 @@ class LlamaCppExtractor:
         self.table = lc.condition_table(self.conditions)
         self.schema, self.grammar = oa.load_constraints(self.conditions, limits, schema_file, grammar_file)
         self.output_format = "json" if constraint == "json_schema" else "dsl"
+        oa.check_prompt_files(self)
         self.fallback = fallback
         self._llama_cpp = _import_llama_cpp()
         self._grammar_obj = None
-        self._lock = threading.Lock()  # a Llama object is not re-entrant
 
     @classmethod
-    def from_config(cls, llm, *, fallback="template") -> "LlamaCppExtractor":
-        """From the `llm` config section (`llm_config.get_llm_section()`)."""
+    def from_config(cls, llm, *, fallback=oa.FROM_CONFIG) -> "LlamaCppExtractor":
+        """From the `llm` config section (`llm_config.get_llm_section()`); fallback default: `llm.fallback`."""
         l = llm.llamacpp
         return cls(
             model_path=l.model_path,
@@ -158,14 +161,34 @@ class LlamaCppExtractor:
             schema_file=l.schema_file,
             grammar_file=l.grammar_file,
             **oa.common_kwargs(llm),
-            fallback=fallback if fallback != "template" else llm.fallback,
+            fallback=llm.fallback if fallback is oa.FROM_CONFIG else fallback,
         )
 
     @property
     def source(self) -> str:
         return f"llamacpp:{self.model_path.stem}"
 
-    def model(self):
+    @property
+    def model(self) -> str:
+        """Model id for cache keys: the GGUF file name."""
+        return self.model_path.name
+
+    @property
+    def prompt_hash(self) -> str:
+        """Hash of everything but the frame that shapes an answer (precompute's cache key, with `model`)."""
+        params = {"max_tokens": self.max_tokens, "temperature": self.temperature,
+                  "presence_penalty": self.presence_penalty, "seed": self.seed, **self._constraint_params()}
+        return oa.static_prompt_hash(self, params, self.model)
+
+    def _constraint_params(self) -> dict:
+        if self.constraint == "grammar":
+            return {"grammar": self.grammar}
+        if self.constraint == "json_schema":
+            return {"schema": self.schema}
+        return {}
+
+    def llm(self):
+        """The loaded llama_cpp.Llama (shared per process)."""
         return load_model(self.model_path, n_ctx=self.n_ctx, n_threads=self.n_threads, seed=self.seed)
 
     def _constraint_kwargs(self) -> dict:
@@ -190,7 +213,9 @@ class LlamaCppExtractor:
             user_file=self.user_prompt_file,
             max_fact_lines=self.max_fact_lines,
         )
-        params = {"max_tokens": self.max_tokens, "temperature": self.temperature, "seed": self.seed}
+        params = {"max_tokens": self.max_tokens, "temperature": self.temperature,
+                  "presence_penalty": self.presence_penalty, "seed": self.seed,
+                  "conditions": lc.conditions_digest(self.conditions)}
         constraint_text = self.grammar if self.constraint == "grammar" else json.dumps(self.schema, sort_keys=True)
         meta = {
             "model": self.model_path.name,
@@ -198,13 +223,14 @@ class LlamaCppExtractor:
             "prompt_hash": lc.prompt_hash(messages, f"{self.constraint}:{constraint_text}", self.model_path.name, params),
         }
         try:
-            with self._lock:
-                llm = self.model()
+            with _GENERATE_LOCK:
+                llm = self.llm()
                 t1 = time.perf_counter()
                 answer = llm.create_chat_completion(
                     messages=messages,
                     max_tokens=self.max_tokens,
                     temperature=self.temperature,
+                    presence_penalty=self.presence_penalty,
                     seed=self.seed,
                     **self._constraint_kwargs(),
                 )

@@ -17,13 +17,16 @@ def get_llm_section() -> ml_collections.ConfigDict:
     c.conditions_file = ""  # named ASP body literals the model may pick (conditions.json)
     # Shape of an answer (also bounds the grammar / schema).
     c.min_rules = 1  # rules per frame, at least
-    c.max_rules = 4  # rules per frame, at most (the paper writes 3-6)
+    c.max_rules = 3  # rules per frame, at most (the paper writes 3-6; each line costs ~40 tokens)
     c.min_conditions = 1  # conditions per rule: an unconditional LLM rule is not scene-specific
     c.max_conditions = 3  # conditions per rule; also bounds grounding cost (no 4-way joins)
     c.max_fact_lines = 80  # facts lines in the prompt; prompt time ~4 ms/token on 2 cores (135M model)
     # Sampling.
-    c.max_tokens = 160  # per answer; a grammar line is ~20 tokens, a JSON rule ~35
+    c.max_tokens = 128  # per answer; SmolLM2 writes a grammar line in ~25-40 tokens, a JSON rule in ~35-50
     c.temperature = 0.0  # greedy: same prompt, same rules (the cache relies on it)
+    # OpenAI-style presence penalty (logit units): greedy small models repeat the same rule line;
+    # a penalty on tokens already written steers later lines to other picks. 0 = off.
+    c.presence_penalty = 0.0
     c.seed = 0
     # Extractor used, and recorded in the trace, when the LLM fails or answers nothing usable.
     c.fallback = "template"

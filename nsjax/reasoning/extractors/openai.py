@@ -26,6 +26,7 @@ from __future__ import annotations
 import dataclasses
 import ipaddress
 import json
+import os
 import socket
 import time
 import urllib.error
@@ -40,6 +41,7 @@ CONSTRAINTS = ("json_schema", "grammar", "none")
 _RETRY_STATUS = frozenset({408, 429, 500, 502, 503, 504})
 _MAX_RAW_CHARS = 4000  # of the model's answer kept in the trace
 _MAX_BACKOFF_S = 8.0  # s, cap on one backoff sleep
+FROM_CONFIG = object()  # from_config(): take the fallback named in the config
 
 
 class ServerError(Exception):
@@ -132,11 +134,13 @@ def message_text(answer: dict) -> str:
         message = answer["choices"][0]["message"]
     except (KeyError, IndexError, TypeError):
         raise ServerError(f"answer has no choices[0].message: {str(answer)[:120]!r}", retryable=False) from None
-    content = message.get("content") if isinstance(message, dict) else None
-    if content is None:
-        content = message.get("reasoning_content") if isinstance(message, dict) else None
+    if not isinstance(message, dict):
+        raise ServerError("answer message is not an object", retryable=False)
+    content = message.get("content")
+    if content is None:  # e.g. max_tokens spent inside a reasoning model's thinking
+        return ""
     if not isinstance(content, str):
-        raise ServerError("answer message has no text content", retryable=False)
+        raise ServerError("answer message content is not text", retryable=False)
     return content
 
 
@@ -159,8 +163,9 @@ class OpenAIExtractor:
         timeout_s: float = 30.0,
         max_retries: int = 2,
         backoff_s: float = 0.5,
-        max_tokens: int = 192,
+        max_tokens: int = 128,
         temperature: float = 0.0,
+        presence_penalty: float = 0.0,
         seed: int = 0,
         api_key_env: str = "",
         extra_body: dict | None = None,
@@ -187,6 +192,7 @@ class OpenAIExtractor:
         self.backoff_s = float(backoff_s)
         self.max_tokens = int(max_tokens)
         self.temperature = float(temperature)
+        self.presence_penalty = float(presence_penalty)
         self.seed = int(seed)
         self.api_key_env = api_key_env
         self.extra_body = dict(extra_body or {})
@@ -199,12 +205,13 @@ class OpenAIExtractor:
         self.schema, self.grammar = load_constraints(self.conditions, limits, schema_file, grammar_file)
         self.output_format = "json" if constraint == "json_schema" else "dsl"
         self.fields = constraint_fields(server, constraint, schema=self.schema, grammar=self.grammar)
+        check_prompt_files(self)
         self.fallback = fallback
         self._resolved_model: str | None = model or None
 
     @classmethod
-    def from_config(cls, llm, *, fallback="template") -> "OpenAIExtractor":
-        """From the `llm` config section (`llm_config.get_llm_section()`)."""
+    def from_config(cls, llm, *, fallback=FROM_CONFIG) -> "OpenAIExtractor":
+        """From the `llm` config section (`llm_config.get_llm_section()`); fallback default: `llm.fallback`."""
         o = llm.openai
         return cls(
             base_url=o.base_url,
@@ -219,18 +226,23 @@ class OpenAIExtractor:
             schema_file=o.schema_file,
             grammar_file=o.grammar_file,
             **common_kwargs(llm),
-            fallback=fallback if fallback != "template" else llm.fallback,
+            fallback=llm.fallback if fallback is FROM_CONFIG else fallback,
         )
 
     @property
     def source(self) -> str:
         return f"openai:{self._resolved_model or self.model or 'unknown'}"
 
+    @property
+    def prompt_hash(self) -> str:
+        """Hash of everything but the frame that shapes an answer (precompute's cache key, with `model`)."""
+        params = {k: v for k, v in self.request_body([], self.model).items() if k not in ("messages", "model")}
+        model = self.model or f"first model of {self.base_url}"
+        return static_prompt_hash(self, params, model)
+
     # -- requests ---------------------------------------------------------
 
     def _headers(self) -> dict:
-        import os
-
         key = os.environ.get(self.api_key_env, "") if self.api_key_env else ""
         return {"Authorization": f"Bearer {key}"} if key else {}
 
@@ -269,6 +281,7 @@ class OpenAIExtractor:
             "messages": messages,
             "max_tokens": self.max_tokens,
             "temperature": self.temperature,
+            "presence_penalty": self.presence_penalty,
             "seed": self.seed,
             "stream": False,
         }
@@ -296,6 +309,7 @@ class OpenAIExtractor:
             model = self._model_name(attempts)
             body = self.request_body(messages, model)
             params = {k: v for k, v in body.items() if k not in ("messages", "model")}
+            params["conditions"] = lc.conditions_digest(self.conditions)
             meta.update(model=model, prompt_hash=lc.prompt_hash(messages, self.constraint, model, params))
             answer = self._with_retries(
                 lambda: http_json(
@@ -320,6 +334,7 @@ def common_kwargs(llm) -> dict:
     return dict(
         max_tokens=llm.max_tokens,
         temperature=llm.temperature,
+        presence_penalty=llm.presence_penalty,
         seed=llm.seed,
         limits=lc.Limits(
             min_rules=llm.min_rules,
@@ -331,6 +346,30 @@ def common_kwargs(llm) -> dict:
         system_prompt_file=llm.system_prompt_file,
         user_prompt_file=llm.user_prompt_file,
         max_fact_lines=llm.max_fact_lines,
+    )
+
+
+def static_prompt_hash(extractor, params: dict, model: str) -> str:
+    """Content hash of the constant prompt parts, constraint, sampling and condition table."""
+    system = lc.build_messages(
+        {}, "", extractor.conditions, output_format=extractor.output_format, limits=extractor.limits,
+        system_file=extractor.system_prompt_file, user_file=extractor.user_prompt_file,
+    )[0]
+    user_template = {"role": "user-template", "content": lc.read_prompt_file(extractor.user_prompt_file)}
+    params = dict(params, conditions=lc.conditions_digest(extractor.conditions), max_fact_lines=extractor.max_fact_lines)
+    return lc.prompt_hash([system, user_template], extractor.constraint, model, params)
+
+
+def check_prompt_files(extractor) -> None:
+    """Builds one prompt so that a bad template fails at construction, not on every frame."""
+    lc.build_messages(
+        {},
+        "",
+        extractor.conditions,
+        output_format=extractor.output_format,
+        limits=extractor.limits,
+        system_file=extractor.system_prompt_file,
+        user_file=extractor.user_prompt_file,
     )
 
 

@@ -4,8 +4,9 @@ It writes 3-6 scene-adaptive rules: which rules appear depends on what the
 facts contain (vulnerable road users, a slower lead vehicle with a free lane
 beside it, stopped traffic ahead, a turn command with traffic on that side,
 cones or barriers beside the path), and their thresholds are instantiated
-from the frame (the ego's stopping distance, rounded up to 10 m so that similar
-situations give equal rule texts and the engine reuses their grounding).
+from the frame (the ego's stopping distance and speed, snapped up to a few
+levels so that similar situations give equal rule texts and the engine
+reuses their grounding).
 The rules go through the same validation as an LLM's.
 """
 
@@ -16,11 +17,21 @@ import time
 
 from nsjax.reasoning.extractors.base import Extraction
 
-TEMPLATE_VERSION = "template-v1"  # part of the cache key: bump when the rules change
+TEMPLATE_VERSION = "template-v2"  # part of the cache key: bump when the rules change
 
 
-def _bucket(x: float, step: int = 10, lo: int = 10, hi: int = 60) -> int:
-    return int(min(max(step * math.ceil(x / step), lo), hi))
+def _bucket(x: float, levels: tuple[int, ...]) -> int:
+    """The smallest level >= x (the largest if none): few distinct thresholds, so rules repeat across
+    frames and the engine grounds each once (every distinct rule costs every later solve a little)."""
+    for level in levels:
+        if x <= level:
+            return level
+    return levels[-1]
+
+
+NEAR_LEVELS = (15, 30, 45)  # m
+SLOWER_LEVELS = (4, 8, 12)  # m/s
+STOPPED_LEVELS = (20, 40, 60)  # m
 
 
 def _parse_objects(facts_text: str):
@@ -50,7 +61,7 @@ def template_rules(scene: dict, facts_text: str) -> list[str]:
     stop = _scalar(facts_text, "stop_distance") or 0
     lead = _scalar(facts_text, "lead")
     command = scene["ego"]["command"]
-    near = _bucket(stop + 5)
+    near = _bucket(stop + 5, NEAR_LEVELS)
     rules = []
     cats = {o[1] for o in objs}
     for cat in ("pedestrian", "cyclist"):
@@ -59,14 +70,14 @@ def template_rules(scene: dict, facts_text: str) -> list[str]:
     lead_obj = next((o for o in objs if o[0] == lead), None)
     if lead_obj is not None:
         if lead_obj[3] + 2 < ego_v:
-            slower = 4 * int((ego_v - 2) // 4)  # m/s, a multiple of 4: the lead is ~2+ m/s slower than the ego
+            slower = _bucket(ego_v - 2, SLOWER_LEVELS)  # m/s: the lead is ~2+ m/s slower than the ego
             for side in ("left", "right"):
                 if f"{side}_lane_free." in flags:
                     rules.append(f"suggestion(change_lane_{side}, normal, efficiency) :- lead(I), "
                                  f"object(I, vehicle, _, V, _, _, moving, _), V < {slower}, {side}_lane_free.")
                     break
         if lead_obj[5] == "stopped":
-            rules.append(f"suggestion(keep_lane, slow, efficiency) :- lead(I), object(I, vehicle, D, _, _, _, stopped, _), D < {_bucket(2 * stop + 10)}.")
+            rules.append(f"suggestion(keep_lane, slow, efficiency) :- lead(I), object(I, vehicle, D, _, _, _, stopped, _), D < {_bucket(2 * stop + 10, STOPPED_LEVELS)}.")
         rules.append("suggestion(keep_lane, slow, safety) :- lead(I), headway(H), H < 20.")
     if command in ("left", "right"):
         sector = f"front_{command}"

@@ -1,0 +1,197 @@
+"""Benchmark of the reasoning engine: per-frame latency, precompute throughput, memory over many frames.
+
+  .venv/bin/python benchmarks/bench_reasoning.py                      # all three, defaults
+  .venv/bin/python benchmarks/bench_reasoning.py --latency 2000 --precompute 34149 --memory 100000
+
+1. Latency: random scenes with 20-60 objects (seeded). Per frame, facts
+   encoding + grounding (new rules, external switching) + solving, three ways:
+   axioms only; a fixed extracted rule set (the dual-rate steady state); the
+   template extractor's rules every frame (plus its extraction + validation).
+   Wall-clock and CPU (thread) time, because a shared machine's wall clock
+   includes waiting for a core.
+2. Precompute: the template extractor over real samples (the nuScenes-mini
+   ScenarioNet store built from ../shared/data, or --store), cycled with
+   unique tokens up to --precompute frames, traces on; frames/s.
+3. Memory: RSS every 10 % of --memory frames of the template path on random
+   scenes (Clingo is known to grow in long processes).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import pathlib
+import resource
+import sys
+import tempfile
+import time
+
+import numpy as np
+
+REPO = pathlib.Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+from nsjax import vocab  # noqa: E402
+from nsjax.reasoning import Reasoner  # noqa: E402
+from nsjax.reasoning import config as rconfig  # noqa: E402
+from nsjax.reasoning import facts as F  # noqa: E402
+from nsjax.reasoning.scene import validate_scene  # noqa: E402
+
+FIXED_RULES = """
+suggestion(keep_lane, slow, safety) :- object(I, pedestrian, D, _, _, _, moving, _), D < 20.
+suggestion(change_lane_left, normal, efficiency) :- lead(I), object(I, vehicle, _, V, _, _, moving, _), V < 4, left_lane_free.
+suggestion(yield, creep, safety) :- in_path(I), within_stop(I).
+suggestion(keep_lane, normal, efficiency) :- command(straight), not lead(_), not entering_path(_).
+"""
+
+
+def random_scene(rng, n: int) -> dict:
+    objs = []
+    for i in range(n):
+        objs.append({"id": f"o{i}", "category": str(rng.choice(vocab.CATEGORIES)), "x": float(rng.uniform(-15, 70)),
+                     "y": float(rng.uniform(-15, 15)), "vx": float(rng.normal(0, 4)), "vy": float(rng.normal(0, 1)),
+                     "length": float(rng.uniform(0.4, 5)), "width": float(rng.uniform(0.4, 2.5)), "yaw": float(rng.uniform(-3, 3))})
+    return {"ego": {"speed": float(rng.uniform(0, 15)), "command": str(rng.choice(vocab.COMMANDS))}, "objects": objs,
+            "map": {"left_lane_free": bool(rng.random() < 0.5), "right_lane_free": bool(rng.random() < 0.5),
+                    "speed_limit": float(rng.uniform(5, 20))}}
+
+
+def pct(a) -> dict:
+    a = np.asarray(a) * 1e3
+    return {"p50": round(float(np.median(a)), 3), "p90": round(float(np.percentile(a, 90)), 3),
+            "p99": round(float(np.percentile(a, 99)), 3), "max": round(float(a.max()), 3), "mean": round(float(a.mean()), 3)}
+
+
+def bench_latency(n_frames: int, seed: int) -> dict:
+    rng = np.random.default_rng(seed)
+    cfg = rconfig.get_section()
+    scenes = [validate_scene(random_scene(rng, int(rng.integers(20, 61)))) for _ in range(n_frames)]
+    out = {}
+    for mode in ("axioms_only", "fixed_rules", "template_every_frame"):
+        r = Reasoner(cfg, "template" if mode == "template_every_frame" else None)
+        fixed = r.validate(None, FIXED_RULES).compiled() if mode == "fixed_rules" else ()
+        warm = scenes[: min(50, n_frames)]
+        for s in warm:  # warm-up: first groundings of the rule pool
+            f = F.encode(s, cfg)
+            rules = r.validate(r.extract(s, f)).compiled() if mode == "template_every_frame" else fixed
+            r.engine.decide(f.atoms, rules)
+        wall, cpu = [], []
+        for s in scenes:
+            w0, c0 = time.perf_counter(), time.thread_time()
+            f = F.encode(s, cfg)
+            rules = r.validate(r.extract(s, f)).compiled() if mode == "template_every_frame" else fixed
+            r.engine.decide(f.atoms, rules)
+            wall.append(time.perf_counter() - w0)
+            cpu.append(time.thread_time() - c0)
+        out[mode] = {"wall_ms": pct(wall), "cpu_ms": pct(cpu), "rebuilds": r.engine.rebuilds, "pool_rules": r.engine.num_rules}
+        print(f"latency {mode:22s} wall p50 {out[mode]['wall_ms']['p50']:.3f} p99 {out[mode]['wall_ms']['p99']:.3f} ms | "
+              f"cpu p50 {out[mode]['cpu_ms']['p50']:.3f} p99 {out[mode]['cpu_ms']['p99']:.3f} ms")
+    return out
+
+
+class Cycled:
+    """A store cycled to n samples with unique tokens (the same scenes repeated as new ones)."""
+
+    def __init__(self, store, n: int):
+        m = len(store)
+        idx = np.arange(n) % m
+        rep = np.arange(n) // m
+        self.store, self.idx = store, idx
+        self.tokens = np.array([f"{t}-c{r}" for t, r in zip(np.asarray(store.tokens)[idx], rep)])
+        self.scene_tokens = np.array([f"{t}-c{r}" for t, r in zip(np.asarray(store.scene_tokens)[idx], rep)])
+        self.path = f"{store.path}#cycled{n}"
+
+    def __len__(self):
+        return len(self.tokens)
+
+    def sample(self, i):
+        return self.store.sample(int(self.idx[i]))
+
+
+def open_real_store(path: str | None):
+    from nsjax.data.store import open_store
+
+    if path:
+        return open_store(path)
+    src = REPO.parent / "shared" / "data" / "nuscenes-mini-scenarionet"
+    if not src.is_dir():
+        raise SystemExit("no --store given and ../shared/data/nuscenes-mini-scenarionet is absent")
+    from nsjax.data.convert import convert_source
+
+    out = pathlib.Path(tempfile.mkdtemp(prefix="bench_reasoning_")) / "store"
+    convert_source("scenarionet", out, input_path=src, progress=False)
+    return open_store(out)
+
+
+def bench_precompute(n_frames: int, store_path: str | None, workers: int) -> dict:
+    from nsjax.reasoning.precompute import precompute
+
+    store = open_real_store(store_path)
+    view = Cycled(store, n_frames) if n_frames != len(store) or workers == 1 else store
+    with tempfile.TemporaryDirectory() as tmp:
+        t0 = time.perf_counter()
+        if workers > 1:
+            precompute(store, tmp, extractor="template", workers=workers, progress=False)
+            n = len(store)
+        else:
+            precompute(view, tmp, extractor="template", progress=False)
+            n = len(view)
+        dt = time.perf_counter() - t0
+        size = sum(p.stat().st_size for p in pathlib.Path(tmp).glob("*"))
+    out = {"frames": n, "seconds": round(dt, 2), "frames_per_s": round(n / dt, 1), "workers": workers,
+           "extrapolated_34149_s": round(34149 / (n / dt), 1), "output_bytes": size, "source": str(store.path)}
+    print(f"precompute template: {n} frames in {dt:.1f} s = {n / dt:.0f} frames/s (workers {workers}); "
+          f"34,149 frames -> {34149 / (n / dt):.0f} s")
+    return out
+
+
+def rss_mb() -> float:
+    with open("/proc/self/status") as f:
+        for line in f:
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) / 1024
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+
+
+def bench_memory(n_frames: int, seed: int) -> dict:
+    rng = np.random.default_rng(seed + 1)
+    cfg = rconfig.get_section()
+    pool = [validate_scene(random_scene(rng, int(rng.integers(20, 61)))) for _ in range(1000)]
+    r = Reasoner(cfg, "template")
+    marks, t0 = [], time.perf_counter()
+    step = max(1, n_frames // 10)
+    for i in range(n_frames):
+        r.decide(pool[i % len(pool)], validated=True)
+        if (i + 1) % step == 0 or i == 0:
+            marks.append({"frame": i + 1, "rss_mb": round(rss_mb(), 1), "rebuilds": r.engine.rebuilds})
+            print(f"memory: frame {i + 1:7d} rss {marks[-1]['rss_mb']:.1f} MB rebuilds {r.engine.rebuilds}")
+    dt = time.perf_counter() - t0
+    return {"frames": n_frames, "seconds": round(dt, 1), "marks": marks,
+            "growth_mb_after_first_10pct": round(marks[-1]["rss_mb"] - marks[1]["rss_mb"], 1) if len(marks) > 1 else 0.0}
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--latency", type=int, default=1000, help="frames for the latency benchmark (0: skip)")
+    p.add_argument("--precompute", type=int, default=2000, help="frames for the precompute benchmark (0: skip)")
+    p.add_argument("--memory", type=int, default=20000, help="frames for the memory benchmark (0: skip)")
+    p.add_argument("--store", help="sample store for the precompute benchmark (default: nuScenes-mini from ../shared/data)")
+    p.add_argument("--workers", type=int, default=1, help="precompute workers (>1 runs the whole store, not cycled)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", help="write the results as JSON here")
+    args = p.parse_args()
+    res = {}
+    if args.latency:
+        res["latency"] = bench_latency(args.latency, args.seed)
+    if args.precompute:
+        res["precompute"] = bench_precompute(args.precompute, args.store, args.workers)
+    if args.memory:
+        res["memory"] = bench_memory(args.memory, args.seed)
+    if args.out:
+        pathlib.Path(args.out).write_text(json.dumps(res, indent=1))
+        print(f"wrote {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

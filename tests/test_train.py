@@ -1,0 +1,146 @@
+"""Training: schedule, one end-to-end run on the smoke config, resume after a crash,
+1-vs-2-device equality, and the evaluation it ends with."""
+
+import json
+import os
+import subprocess
+import sys
+import textwrap
+
+import jax
+import numpy as np
+import pytest
+
+from nsjax import config as config_lib
+from nsjax.train import checkpoint, logs, loop, optim
+from tests.conftest import REPO_ROOT
+
+SMOKE = REPO_ROOT / "experiments" / "smoke.py"
+
+
+@pytest.fixture(scope="module")
+def data_dir(tmp_path_factory):
+    return tmp_path_factory.mktemp("smoke-data")
+
+
+def smoke_config(data_dir, *overrides):
+    return config_lib.load_config(SMOKE, [f"inputs.data_dir={str(data_dir)!r}", "train.log_every=1", *overrides])
+
+
+def test_schedule_warms_up_then_decays_to_the_floor():
+    c = config_lib.load_config(SMOKE, ["train.num_steps=100", "train.warmup_steps=10", "train.learning_rate=1e-3", "train.end_lr_factor=0.1"])
+    lr = optim.learning_rate_schedule(c.train)
+    np.testing.assert_allclose([lr(0), lr(5), lr(10), lr(100)], [0.0, 5e-4, 1e-3, 1e-4], rtol=1e-5)
+    # Cosine half-way through the decay: floor + (peak - floor) / 2.
+    np.testing.assert_allclose(lr(55), 1e-4 + 0.5 * (1e-3 - 1e-4), rtol=1e-4)
+
+
+def test_nan_guard_names_the_metric():
+    with pytest.raises(logs.TrainingDiverged, match=r"step 7.*loss/trajectory"):
+        logs.check_finite(7, {"loss": 1.0, "loss/trajectory": float("nan")})
+
+
+class _Crash(RuntimeError):
+    pass
+
+
+def test_train_resume_after_crash_continues_the_same_run(tmp_path, data_dir, monkeypatch):
+    overrides = ("train.num_steps=4", "train.checkpoint_every=2")
+    straight = loop.train(smoke_config(data_dir, *overrides), tmp_path / "straight", progress=False)
+    assert straight["step"] == 4
+
+    # Every logged line has every loss term, finite, and the learning rate.
+    lines = [json.loads(l) for l in open(straight["log"])]
+    assert [l["step"] for l in lines] == [1, 2, 3, 4]
+    for term in ("trajectory", "mode_cls", "residual", "smoothness", "action_cls"):
+        assert all(np.isfinite(l[f"loss/{term}"]) for l in lines), term
+    assert lines[0]["learning_rate"] == 0.0 and lines[1]["learning_rate"] > 0.0
+    assert os.listdir(tmp_path / "straight" / "tensorboard")
+
+    real_save = checkpoint.save
+
+    def save_then_crash(manager, state, it, **kw):
+        real_save(manager, state, it, **kw)
+        if int(state.step) == 2:
+            raise _Crash("simulated kill after the step-2 checkpoint")
+
+    monkeypatch.setattr(checkpoint, "save", save_then_crash)
+    with pytest.raises(_Crash):
+        loop.train(smoke_config(data_dir, *overrides), tmp_path / "crashed", progress=False)
+    monkeypatch.setattr(checkpoint, "save", real_save)
+    resumed = loop.train(smoke_config(data_dir, *overrides), tmp_path / "crashed", progress=False)
+    assert resumed["step"] == 4
+    # Same data order (grain iterator restored) and the same dropout (fold_in by step).
+    jax.tree.map(
+        lambda a, b: np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=2e-5, atol=2e-6),
+        straight["state"].params,
+        resumed["state"].params,
+    )
+    np.testing.assert_allclose(resumed["metrics"]["loss"], straight["metrics"]["loss"], rtol=1e-5)
+
+
+def test_evaluation_writes_metrics_and_table(tmp_path, data_dir, capsys):
+    from nsjax.evaluate import run
+
+    c = smoke_config(data_dir, "train.num_steps=2")
+    loop.train(c, tmp_path, progress=False)
+    result = run.evaluate(c, tmp_path)
+    written = json.loads((tmp_path / "eval" / "metrics.json").read_text())
+    for key in ("l2_1s", "l2_avg", "col_3s", "tpc_avg", "tpc_scene_1s", "uniad_l2_3s", "feasibility", "provenance"):
+        assert key in written, key
+    assert written["provenance"]["checkpoint_step"] == 2
+    assert written["provenance"]["stp3"]["protocol"] == "stp3"
+    assert 0.0 <= written["l2_1s"] <= written["l2_3s"] < 50.0  # a trained-for-2-steps planner, still finite metres
+    preds = np.load(tmp_path / "eval" / "predictions.npz")
+    assert preds["chosen"].shape[0] == result["throughput"]["frames"]
+    out = capsys.readouterr().out
+    assert "L2 (m)" in out and "TPC (m)" in out and str(tmp_path / "eval" / "metrics.json") in out
+
+
+TWO_DEVICE_SCRIPT = textwrap.dedent(
+    """
+    import json, sys
+    import jax, numpy as np
+    from nsjax import config as config_lib
+    from nsjax.data import pipeline
+    from nsjax.train import inputs, loop, optim, step as step_lib
+
+    assert jax.device_count() == 2, jax.devices()
+    config = config_lib.load_config(sys.argv[1], [f"inputs.data_dir={sys.argv[2]!r}"])
+    prepared = inputs.prepare(config, sys.argv[2])
+    anchors = loop.fit_anchors(config, prepared.train_store)
+    it = iter(pipeline.make_dataset(prepared.train_store, decisions_dir=prepared.train_decisions,
+                                    batch_size=config.train.batch_size, seed=0))
+    batches = [next(it) for _ in range(2)]
+    tx = optim.make_optimizer(config.train)
+    out = {}
+    for n in (1, 2):
+        mesh = step_lib.make_mesh(n)
+        graphdef, state = step_lib.init_state(loop.build_model(config, anchors), tx)
+        state = jax.device_put(state, step_lib.replicated(mesh))
+        train_step = step_lib.make_train_step(graphdef, tx, loop.make_loss_fn(config), mesh)
+        losses = []
+        for b in batches:
+            state, m = train_step(state, step_lib.shard_batch(b, mesh), jax.random.PRNGKey(0))
+            losses.append({k: float(v) for k, v in m.items()})
+        out[n] = {"losses": losses, "compiles": train_step._cache_size(),
+                  "params": [float(np.sum(np.abs(np.asarray(x)))) for x in jax.tree.leaves(state.params)]}
+    print("RESULT " + json.dumps(out))
+    """
+)
+
+
+def test_one_and_two_devices_give_the_same_losses(data_dir, tmp_path):
+    script = tmp_path / "two_devices.py"
+    script.write_text(TWO_DEVICE_SCRIPT)
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2", JAX_PLATFORMS="cpu")
+    proc = subprocess.run([sys.executable, str(script), str(SMOKE), str(data_dir)], capture_output=True, text=True,
+                          cwd=REPO_ROOT, env=env, timeout=600)  # fmt: skip
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    result = json.loads(proc.stdout.split("RESULT ", 1)[1])
+    one, two = result["1"], result["2"]
+    assert one["compiles"] == 1 and two["compiles"] == 1  # compiled once, never retraced
+    for a, b in zip(one["losses"], two["losses"]):
+        for k in a:
+            np.testing.assert_allclose(a[k], b[k], rtol=1e-4, atol=1e-5, err_msg=k)
+    np.testing.assert_allclose(one["params"], two["params"], rtol=1e-4, atol=1e-5)
