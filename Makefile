@@ -15,7 +15,7 @@ setup: $(STAMP)
 $(STAMP): pyproject.toml requirements/no-deps.txt
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
-	$(PY) -m pip install --quiet -e ".[dev]"
+	$(PY) -m pip install --quiet -e ".[dev,llm,bench]"
 	$(PY) -m pip install --quiet --no-deps -r requirements/no-deps.txt
 	$(PY) -c "import jax, flax, optax, orbax.checkpoint, clingo, grain, array_record, nuscenes; print('nsjax setup: installed into $(VENV)/')"
 	touch $@
@@ -28,6 +28,10 @@ train: setup
 
 eval: setup
 	$(VENV)/bin/nsjax eval --config $(CONFIG) --workdir $(WORKDIR)
+
+# QUICK=1: the routine subset, under 3 minutes.
+bench: setup
+	$(PY) benchmarks/run.py $(if $(QUICK),--quick)
 
 clean:
 	rm -rf $(VENV) build *.egg-info .pytest_cache

@@ -22,6 +22,7 @@ SECTIONS: dict[str, str] = {
     "train": "nsjax.train.config",
     "inputs": "nsjax.train.inputs",
     "eval": "nsjax.evaluate.config",
+    "viz": "nsjax.viz.config",
 }
 
 

@@ -331,3 +331,22 @@ def test_gradients_through_whole_decoder_are_correct():
         decode = jax.jit(decode)
         assert decode(q, v0, decoder_params)[0].dtype == jnp.float64
         check_grads(decode, (q, v0, decoder_params), order=1, modes=["rev"], atol=1e-6, rtol=1e-6, eps=1e-6)
+
+
+def test_every_parameter_learns_from_the_total_loss():
+    from nsjax import losses
+
+    m = planner()
+    sample, decision = random_sample(10, B2), random_decision(10, B2)
+    graphdef, params, rest = nnx.split(m, nnx.Param, ...)
+
+    @jax.jit
+    def loss(params, sample, decision):
+        plan = nnx.merge(graphdef, params, rest)(sample, decision, deterministic=True)
+        return losses.total_loss(plan, sample, decision, losses.get_section())
+
+    (total, terms), grads = jax.value_and_grad(loss, has_aux=True)(params, sample, decision)
+    assert np.isfinite(float(total)) and set(terms) == {"trajectory", "mode_cls", "residual", "smoothness", "action_cls", "total"}
+    flat = jax.tree_util.tree_flatten_with_path(grads)[0]
+    dead = [jax.tree_util.keystr(path) for path, g in flat if not np.any(np.asarray(g) != 0)]
+    assert not dead, f"parameters without gradient: {dead}"

@@ -10,7 +10,6 @@ from nsjax import vocab
 from nsjax.reasoning import Reasoner, engine
 from nsjax.reasoning import config as rconfig
 from nsjax.reasoning import facts as F
-from nsjax.reasoning.scene import validate_scene
 from reasoning_helpers import obj, scene
 
 CFG = rconfig.get_section()

@@ -9,7 +9,7 @@ import pytest
 from nsjax.reasoning import config as rconfig
 from nsjax.reasoning import facts as F
 from nsjax.reasoning.scene import SceneError, validate_scene
-from reasoning_helpers import EGO_FRONT, obj, scene
+from reasoning_helpers import obj, scene
 
 CFG = rconfig.get_section()
 

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from nsjax import cli, vocab
-from nsjax.reasoning import Reasoner, extractors, scene_from_sample
+from nsjax.reasoning import Reasoner, extractors, scene_from_sample, validate_scene
 from nsjax.reasoning import config as rconfig
 from nsjax.reasoning.extractors.base import Extraction
 from nsjax.reasoning.precompute import ExtractionCache, plan_units, precompute
@@ -65,6 +65,7 @@ def test_plan_units_never_splits_a_scene():
 def test_scene_from_sample_is_a_valid_scene(mini_store):
     s = mini_store.sample(10)
     sc = scene_from_sample(s)
+    assert validate_scene(sc) == sc  # already in the contract's normalised form
     assert len(sc["objects"]) == int(np.asarray(s.agents.valid).sum())
     assert sc["ego"]["command"] == vocab.COMMANDS[int(s.command)]
     assert sc["ego"]["speed"] == pytest.approx(float(s.ego_state.speed))

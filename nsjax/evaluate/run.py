@@ -1,10 +1,18 @@
 """`evaluate(config, workdir)`: plan every sample of a split and score it.
 
-Writes `WORKDIR/eval/metrics.json` (the "stp3" protocol with both TPC modes,
-the "uniad" L2 and collision values, kinematic feasibility, provenance) and
-`WORKDIR/eval/predictions.npz` (every sample's token, chosen plan, chosen
-mode and decision), and prints the table in the layout of the paper's
-Table 1.
+Writes under `WORKDIR/eval/` (or `out_dir`):
+  metrics.json      the "stp3" protocol with both TPC modes, the "uniad" L2 and
+                    collision values, kinematic feasibility, inference
+                    throughput (planner alone, and with the reasoning engine
+                    deciding each frame first), provenance; with
+                    `disable_axiom`, a `counterfactual` entry.
+  predictions.npz   per frame: token, scene token, chosen plan (N, T, 2) m,
+                    chosen mode, GT (N, T, 2) m and its mask, per-step L2
+                    (N, T) m, and the decision it was conditioned on
+                    (action / speed / tier codes of `nsjax.vocab`, found).
+  rule_report.json  how often each axiom fired, won, was overridden (from the
+                    decisions' traces.jsonl, when present).
+and prints the table in the layout of the paper's Table 1.
 """
 
 from __future__ import annotations
@@ -14,14 +22,18 @@ import os
 import pathlib
 import time
 
+import jax
 import numpy as np
 
-from nsjax import metrics, vocab
-from nsjax.data import pipeline, store as store_lib
+from nsjax import metrics, types
+from nsjax.data import store as store_lib
 from nsjax.evaluate import predict
-from nsjax.train import inputs as inputs_lib
 
-HORIZONS = (1, 2, 3)
+HORIZONS = (1, 2, 3)  # s, the columns of Table 1
+
+
+class EvaluationError(ValueError):
+    """Inputs of an evaluation are missing or disagree; the message names the file or field."""
 
 
 def _atomic_write_text(path: pathlib.Path, text: str) -> None:
@@ -30,13 +42,10 @@ def _atomic_write_text(path: pathlib.Path, text: str) -> None:
     os.replace(tmp, path)
 
 
-def _ordered_batches(store_dir, decisions_dir, batch_size: int):
-    dataset = pipeline.make_dataset(
-        store_dir, decisions_dir=decisions_dir, batch_size=batch_size, seed=0, shuffle=False, repeat=False,
-        drop_remainder=False,
-    )
-    for batch in dataset:
-        yield batch.sample, batch.decision
+def _atomic_savez(path: pathlib.Path, **arrays) -> None:
+    tmp = path.with_name(f".{path.stem}.tmp-{os.getpid()}.npz")
+    np.savez(tmp, **arrays)
+    os.replace(tmp, path)
 
 
 def table1(result: dict, *, tpc_key: str = "tpc") -> str:
@@ -49,63 +58,211 @@ def table1(result: dict, *, tpc_key: str = "tpc") -> str:
     return "\n".join(rows)
 
 
-def evaluate(config, workdir, *, split: str | None = None) -> dict:
+# --- decisions -------------------------------------------------------------------------------
+
+
+def load_decisions(tokens, decisions_dir, *, allow_missing: bool = False) -> types.Decision:
+    """The precomputed Decision (N,) of each token (numpy leaves); EvaluationError naming a missing token."""
+    from nsjax.reasoning.store import load_decisions as load_table
+
+    action, speed, tier, found = load_table(decisions_dir).lookup(np.asarray(tokens, dtype=str))
+    if not allow_missing and not found.all():
+        missing = np.asarray(tokens)[~found]
+        raise EvaluationError(f"{decisions_dir}: no decision for sample token {str(missing[0])!r} "
+                              f"({len(missing)} of {len(found)}); run nsjax reason precompute for this store")
+    return types.Decision(action=action, speed=speed, tier=tier, valid=found)
+
+
+def decisions_from_codes(codes) -> types.Decision:
+    """(3, N) action / speed / tier codes -> Decision (N,), all valid."""
+    codes = np.asarray(codes, np.int32)
+    return types.Decision(action=codes[0], speed=codes[1], tier=codes[2], valid=np.ones(codes.shape[1], bool))
+
+
+def read_traces(decisions_dir) -> dict[str, dict] | None:
+    """token -> trace from `decisions_dir/traces.jsonl`, or None when there is none."""
+    path = pathlib.Path(decisions_dir) / "traces.jsonl"
+    if not path.is_file():
+        return None
+    out = {}
+    with open(path) as f:
+        for lineno, line in enumerate(f, 1):
+            try:
+                row = json.loads(line)
+                out[row["token"]] = row["trace"]
+            except (ValueError, KeyError) as e:
+                raise EvaluationError(f"{path}:{lineno}: not a trace line ({e})") from None
+    return out
+
+
+# --- planning and scoring --------------------------------------------------------------------
+
+
+def _take(tree, idx):
+    return jax.tree.map(lambda x: np.asarray(x)[idx], tree)
+
+
+def plan_all(model, samples: types.Sample, decisions: types.Decision, *, batch_size: int) -> tuple[dict, float]:
+    """Plans every frame in order: ({chosen (N, T, 2), chosen_mode (N,), velocity_bias (N,)}, warm seconds).
+
+    The first batch is planned once before the clock starts, so the time is
+    inference, not compilation.
+    """
+    n = int(np.shape(samples.command)[0])
+    starts = range(0, n, batch_size)
+    batches = [(_take(samples, slice(s, s + batch_size)), _take(decisions, slice(s, s + batch_size))) for s in starts]
+    for _ in predict.plan_batches(model, batches[:1], batch_size=batch_size):  # compile
+        pass
+    out = {"chosen": [], "chosen_mode": [], "velocity_bias": []}
+    t0 = time.perf_counter()
+    for plan, _ in predict.plan_batches(model, batches, batch_size=batch_size):
+        out["chosen"].append(plan.chosen)
+        out["chosen_mode"].append(plan.chosen_mode)
+        out["velocity_bias"].append(plan.velocity_bias)
+    seconds = time.perf_counter() - t0
+    return {k: np.concatenate(v) for k, v in out.items()}, seconds
+
+
+def score(config, samples: types.Sample, pred) -> dict:
+    """Every metric of metrics.json for plans `pred` (N, T, 2) of `samples` (N,), in store order."""
+    boxes = samples.future_boxes
+    common = dict(
+        pred=np.asarray(pred), gt=np.asarray(samples.future.xy), gt_valid=np.asarray(samples.future.valid),
+        agent_boxes=np.asarray(boxes.as_array()), agent_valid=np.asarray(boxes.valid),
+        scene_index=np.asarray(samples.scene_index), ego_pose=np.asarray(samples.ego_pose),
+    )  # fmt: skip
+    # Future GT boxes carry no class: every box counts, as the protocol asks ("all classes").
+    kwargs = {k: v for k, v in config.metrics.planning.to_dict().items() if k not in ("protocol", "tpc_mode", "classes")}
+    stp3_momad = metrics.evaluate_planning(**common, **kwargs, protocol="stp3", tpc_mode="momad")
+    stp3_scene = metrics.evaluate_planning(**common, **kwargs, protocol="stp3", tpc_mode="scene")
+    uniad = metrics.evaluate_planning(**common, **kwargs, protocol="uniad", tpc_mode="momad")
+    result = {k: v for k, v in stp3_momad.items() if isinstance(v, float)}
+    result.update({f"tpc_scene_{k[4:]}": v for k, v in stp3_scene.items() if k.startswith("tpc_")})
+    result.update({f"uniad_{k}": v for k, v in uniad.items() if k.startswith(("l2_", "col_"))})
+    result["feasibility"] = metrics.kinematic_feasibility(np.asarray(pred), config.data.dt, **config.metrics.feasibility.to_dict())
+    result["_provenance"] = {"stp3": stp3_momad["provenance"], "stp3_scene_tpc": stp3_scene["provenance"],
+                             "uniad": uniad["provenance"]}
+    return result
+
+
+def reasoning_throughput(config, model, store, *, frames: int, batch_size: int) -> dict:
+    """Frames/s of the whole online loop on the first `frames` frames: decide each frame, then plan the batch.
+
+    The reasoner (config.reasoning, extractor config.inputs.extractor) is
+    built and warmed up on one frame before the clock starts; the planner's
+    compile is outside the clock too.
+    """
+    from nsjax.reasoning import Reasoner, scene_from_sample
+
+    n = min(int(frames), len(store))
+    if n == 0:
+        raise EvaluationError("reasoning_throughput: the store is empty")
+    reasoner = Reasoner(config.reasoning, config.inputs.extractor)
+    samples = store.samples(np.arange(n))
+    reasoner.decide(scene_from_sample(store.sample(0)), trace_facts=False)
+    dummy = types.Decision(*(np.zeros(n, np.int32),) * 3, valid=np.ones(n, bool))
+    plan_all(model, _take(samples, slice(0, min(n, batch_size))), _take(dummy, slice(0, min(n, batch_size))),
+             batch_size=batch_size)  # compile outside the clock
+    reason_s = plan_s = 0.0
+    for s in range(0, n, batch_size):
+        idx = np.arange(s, min(s + batch_size, n))
+        t0 = time.perf_counter()
+        codes = np.array([reasoner.decide(scene_from_sample(store.sample(int(i))), trace_facts=False).codes for i in idx],
+                         np.int32).T
+        t1 = time.perf_counter()
+        for _ in predict.plan_batches(model, [(_take(samples, idx), decisions_from_codes(codes))], batch_size=batch_size):
+            pass
+        plan_s += time.perf_counter() - t1
+        reason_s += t1 - t0
+    return {"frames": n, "reasoning_frames_per_s": n / reason_s, "planner_in_loop_frames_per_s": n / plan_s,
+            "with_reasoning_frames_per_s": n / (reason_s + plan_s), "reasoning_ms_per_frame": 1e3 * reason_s / n,
+            "extractor": config.inputs.extractor}
+
+
+# --- evaluation ------------------------------------------------------------------------------
+
+
+def evaluate_store(config, workdir, *, store_dir, decisions_dir, out_dir=None, split: str = "val",
+                   disable_axiom: str | None = None, model=None, step: int | None = None,
+                   measure_reasoning: bool = True, verbose: bool = True) -> dict:
+    """Plans and scores every sample of the store at `store_dir` with the decisions in `decisions_dir`.
+
+    `model`/`step` default to the latest checkpoint of `workdir`. Writes the
+    files of the module docstring under `out_dir` (default WORKDIR/eval) and
+    returns the metrics.json dict.
+    """
+    from nsjax.evaluate import explain
+
     workdir = pathlib.Path(workdir)
+    if model is None:
+        model, step = predict.load_planner(config, workdir)
+    store = store_lib.open_store(store_dir)
+    if len(store) == 0:
+        raise EvaluationError(f"{store_dir}: the store has no samples")
+    samples = store.samples(np.arange(len(store)))
+    decisions = load_decisions(store.tokens, decisions_dir)
+    bs = int(config.eval.batch_size)
+    plans, plan_seconds = plan_all(model, samples, decisions, batch_size=bs)
+    result = score(config, samples, plans["chosen"])
+    prov = result.pop("_provenance")
+    result["throughput"] = {"planner_frames_per_s": len(store) / plan_seconds, "frames": len(store), "batch_size": bs,
+                            "devices": [str(d) for d in jax.devices()]}
+    if measure_reasoning and int(config.eval.throughput_frames) > 0:
+        result["throughput"].update(reasoning_throughput(config, model, store, frames=config.eval.throughput_frames,
+                                                         batch_size=bs))
+    result["provenance"] = {
+        "checkpoint_step": step, "workdir": str(workdir), "split": split, "store": str(store_dir),
+        "decisions": str(decisions_dir), "data_manifest": store.manifest, **prov,
+        "model": {"use_kbm": bool(config.model.use_kbm), "use_asp": bool(config.model.use_asp)},
+    }
+    out = pathlib.Path(out_dir) if out_dir is not None else workdir / "eval"
+    out.mkdir(parents=True, exist_ok=True)
+    traces = read_traces(decisions_dir)
+    if traces is not None:
+        report = explain.rule_report(traces[str(t)] for t in store.tokens if str(t) in traces)
+        _atomic_write_text(out / "rule_report.json", json.dumps(report, indent=1) + "\n")
+        result["rule_report"] = str(out / "rule_report.json")
+    if disable_axiom:
+        from nsjax.evaluate import counterfactual as cf
+
+        result["counterfactual"] = cf.evaluate_disabled(config, model, store, samples, decisions, plans, traces,
+                                                        axiom=disable_axiom, out_dir=out, batch_size=bs, base=result)
+    gt_valid = np.asarray(samples.future.valid)
+    l2 = np.where(gt_valid, np.linalg.norm(plans["chosen"] - np.asarray(samples.future.xy), axis=-1), np.nan)
+    _atomic_write_text(out / "metrics.json", json.dumps(result, indent=2, default=str) + "\n")
+    _atomic_savez(out / "predictions.npz", token=np.asarray(store.tokens, str), scene_token=np.asarray(store.scene_tokens, str),
+                  chosen=plans["chosen"], chosen_mode=plans["chosen_mode"], velocity_bias=plans["velocity_bias"],
+                  gt=np.asarray(samples.future.xy), gt_valid=gt_valid, l2=l2, command=np.asarray(samples.command),
+                  action=decisions.action, speed=decisions.speed, tier=decisions.tier, decision_found=decisions.valid)
+    if verbose:
+        print(f"nsjax eval: {len(store)} {split} frames, checkpoint step {step} (stp3 protocol, TPC mode momad)")
+        print(table1(result))
+        t = result["throughput"]
+        line = f"nsjax eval: planner {t['planner_frames_per_s']:.0f} frames/s"
+        if "with_reasoning_frames_per_s" in t:
+            line += (f", with the reasoning engine {t['with_reasoning_frames_per_s']:.0f} frames/s "
+                     f"({t['reasoning_ms_per_frame']:.2f} ms/frame reasoning, {t['frames']} frames)")
+        print(line)
+        print(f"nsjax eval: wrote {out / 'metrics.json'}, {out / 'predictions.npz'}"
+              + (f", {out / 'rule_report.json'}" if traces is not None else ""))
+    return result
+
+
+def evaluate(config, workdir, *, split: str | None = None, disable_axiom: str | None = None) -> dict:
+    """Evaluates the latest checkpoint of `workdir` on the prepared `split` ("val" | "train")."""
+    from nsjax.train import inputs as inputs_lib
+
     split = split or config.eval.split
+    if split not in ("val", "train"):
+        raise EvaluationError(f"eval.split must be 'val' or 'train', got {split!r}")
     prepared = inputs_lib.prepare(config, workdir)
     store_dir, decisions_dir = {
         "val": (prepared.val_store, prepared.val_decisions),
         "train": (prepared.train_store, prepared.train_decisions),
     }[split]
-    model, step = predict.load_planner(config, workdir)
-    store = store_lib.open_store(store_dir)
+    return evaluate_store(config, workdir, store_dir=store_dir, decisions_dir=decisions_dir, split=split,
+                          disable_axiom=disable_axiom or config.eval.disable_axiom or None)
 
-    t0 = time.perf_counter()
-    chosen, modes, actions, speeds = [], [], [], []
-    for plan, _ in predict.plan_batches(model, _ordered_batches(store_dir, decisions_dir, config.eval.batch_size),
-                                        batch_size=config.eval.batch_size):  # fmt: skip
-        chosen.append(plan.chosen)
-        modes.append(plan.chosen_mode)
-    plan_seconds = time.perf_counter() - t0
-    pred = np.concatenate(chosen)
-    everything = store.samples(np.arange(len(store)))
-    gt = np.asarray(everything.future.xy)
-    boxes = everything.future_boxes
-    common = dict(
-        pred=pred, gt=gt, gt_valid=np.asarray(everything.future.valid),
-        agent_boxes=np.asarray(boxes.as_array()), agent_valid=np.asarray(boxes.valid),
-        scene_index=np.asarray(everything.scene_index), ego_pose=np.asarray(everything.ego_pose),
-    )  # fmt: skip
-    # Future GT boxes carry no class: every box counts, as the protocol asks ("all classes").
-    protocol_kwargs = {k: v for k, v in config.metrics.planning.to_dict().items() if k not in ("protocol", "tpc_mode", "classes")}
-    common.update(protocol_kwargs)
-    stp3_momad = metrics.evaluate_planning(**common, protocol="stp3", tpc_mode="momad")
-    stp3_scene = metrics.evaluate_planning(**common, protocol="stp3", tpc_mode="scene")
-    uniad = metrics.evaluate_planning(**common, protocol="uniad", tpc_mode="momad")
-    feasibility = metrics.kinematic_feasibility(pred, config.data.dt, **config.metrics.feasibility.to_dict())
-    result = {k: v for k, v in stp3_momad.items() if isinstance(v, float)}
-    result.update({f"tpc_scene_{k[4:]}": v for k, v in stp3_scene.items() if k.startswith("tpc_")})
-    result.update({f"uniad_{k}": v for k, v in uniad.items() if k.startswith(("l2_", "col_"))})
-    result["feasibility"] = feasibility
-    result["throughput"] = {"planner_frames_per_s": len(pred) / plan_seconds, "frames": len(pred)}
-    result["provenance"] = {
-        "checkpoint_step": step,
-        "workdir": str(workdir),
-        "split": split,
-        "store": str(store_dir),
-        "data_manifest": store.manifest,
-        "stp3": stp3_momad["provenance"],
-        "stp3_scene_tpc": stp3_scene["provenance"],
-        "uniad": uniad["provenance"],
-        "model": {"use_kbm": config.model.use_kbm, "use_asp": config.model.use_asp},
-    }
-    out = workdir / "eval"
-    out.mkdir(parents=True, exist_ok=True)
-    _atomic_write_text(out / "metrics.json", json.dumps(result, indent=2, default=str))
-    tmp = out / f".predictions.tmp-{os.getpid()}.npz"
-    np.savez(tmp, token=store.tokens, chosen=pred, chosen_mode=np.concatenate(modes))
-    os.replace(tmp, out / "predictions.npz")
-    print(f"nsjax eval: {len(pred)} {split} frames, checkpoint step {step} (stp3 protocol, TPC mode momad)")
-    print(table1(result))
-    print(f"nsjax eval: wrote {out / 'metrics.json'} and {out / 'predictions.npz'}")
-    return result
+
+__all__ = ["EvaluationError", "decisions_from_codes", "evaluate", "evaluate_store", "load_decisions", "plan_all",
+           "read_traces", "reasoning_throughput", "score", "table1"]

@@ -19,7 +19,6 @@ external literals are reused), which also bounds Clingo's memory.
 
 from __future__ import annotations
 
-import collections
 import dataclasses
 import importlib.resources
 import time

@@ -191,34 +191,32 @@ def scene_from_sample(sample) -> dict:
     valid = np.asarray(a.valid, bool)
     if valid.ndim != 1:
         raise SceneError(f"scene_from_sample takes one sample; agents.valid has shape {valid.shape}")
-    centre = np.asarray(a.boxes.center, np.float64)[valid]
-    size = np.asarray(a.boxes.size, np.float64)[valid]
-    yaw = np.asarray(a.boxes.yaw, np.float64)[valid]
-    vel = np.asarray(a.velocity, np.float64)[valid]
-    cat = np.asarray(a.category)[valid]
-    objects = []
-    for j in range(len(centre)):
-        objects.append({
-            "id": str(int(np.flatnonzero(valid)[j])),
-            "category": vocab.CATEGORIES[int(cat[j])] if 0 <= int(cat[j]) < len(vocab.CATEGORIES) else "other",
-            "x": float(centre[j, 0]), "y": float(centre[j, 1]),
-            "vx": float(vel[j, 0]), "vy": float(vel[j, 1]),
-            "length": float(max(size[j, 0], 0.1)), "width": float(max(size[j, 1], 0.1)),
-            "yaw": float(yaw[j]),
-        })
+    centre = np.asarray(a.boxes.center, np.float64)
+    size = np.asarray(a.boxes.size, np.float64)
+    yaw = np.asarray(a.boxes.yaw, np.float64)
+    vel = np.asarray(a.velocity, np.float64)
+    cat = np.asarray(a.category)
+    # an agent with any non-finite field is dropped rather than failing the frame
+    valid = valid & np.isfinite(centre).all(-1) & np.isfinite(size).all(-1) & np.isfinite(yaw) & np.isfinite(vel).all(-1)
+    idx = np.flatnonzero(valid)
+    centre, size, yaw, vel, cat = centre[idx], np.maximum(size[idx], 0.1), yaw[idx], vel[idx], cat[idx]
+    names = [vocab.CATEGORIES[int(c)] if 0 <= int(c) < len(vocab.CATEGORIES) else "other" for c in cat]
+    table = np.concatenate([centre, vel, size, yaw[:, None]], axis=1).tolist()
+    # Built directly in the normalised form of validate_scene (every value is a finite float by construction).
+    objects = [{"id": str(int(j)), "category": n, "x": r[0], "y": r[1], "vx": r[2], "vy": r[3], "length": r[4],
+                "width": r[5], "yaw": r[6]} for j, n, r in zip(idx, names, table)]
     speed = float(np.asarray(sample.ego_state.speed)) if bool(np.asarray(sample.ego_state.valid)) else 0.0
     if not math.isfinite(speed):
         speed = 0.0
     mp = sample.map
     points, pvalid, kind = np.asarray(mp.points), np.asarray(mp.valid, bool), np.asarray(mp.kind)
-    in_x = (centre[:, 0] > LANE_FREE_SPAN[0]) & (centre[:, 0] < LANE_FREE_SPAN[1]) if len(centre) else np.zeros(0, bool)
+    in_x = (centre[:, 0] > LANE_FREE_SPAN[0]) & (centre[:, 0] < LANE_FREE_SPAN[1])
     free = {}
     for name, side in (("left_lane_free", 1.0), ("right_lane_free", -1.0)):
-        y = centre[:, 1] * side if len(centre) else np.zeros(0)
+        y = centre[:, 1] * side
         occupied = bool((in_x & (y > LANE_BAND[0]) & (y < LANE_BAND[1])).any())
         free[name] = _lane_present(points, pvalid, kind, side) and not occupied
-    return validate_scene({
-        "ego": {"speed": speed, "command": vocab.COMMANDS[int(np.asarray(sample.command))]},
-        "objects": objects,
-        "map": free,
-    })
+    command = int(np.asarray(sample.command))
+    if not 0 <= command < len(vocab.COMMANDS):
+        raise SceneError(f"sample command code {command} out of range")
+    return {"ego": {"speed": speed, "command": vocab.COMMANDS[command]}, "objects": objects, "map": free}

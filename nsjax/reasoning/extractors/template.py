@@ -12,12 +12,11 @@ The rules go through the same validation as an LLM's.
 
 from __future__ import annotations
 
-import math
 import time
 
 from nsjax.reasoning.extractors.base import Extraction
 
-TEMPLATE_VERSION = "template-v2"  # part of the cache key: bump when the rules change
+TEMPLATE_VERSION = "template-v3"  # part of the cache key: bump when the rules change
 
 
 def _bucket(x: float, levels: tuple[int, ...]) -> int:
@@ -54,7 +53,12 @@ def _scalar(facts_text: str, name: str):
 
 
 def template_rules(scene: dict, facts_text: str) -> list[str]:
-    """The rule texts for one frame (pure function of the scene and its facts)."""
+    """The rule texts for one frame (pure function of the scene and its facts).
+
+    Each rule keeps its ground size small (one object literal, at most one
+    integer compared, thresholds from a few levels): every distinct rule
+    stays in the engine's pool and costs every later solve a little.
+    """
     objs = _parse_objects(facts_text)
     flags = set(facts_text.splitlines())
     ego_v = float(scene["ego"]["speed"])
@@ -63,13 +67,12 @@ def template_rules(scene: dict, facts_text: str) -> list[str]:
     command = scene["ego"]["command"]
     near = _bucket(stop + 5, NEAR_LEVELS)
     rules = []
-    cats = {o[1] for o in objs}
     for cat in ("pedestrian", "cyclist"):
-        if cat in cats:
+        if any(o[1] == cat and o[5] == "moving" and o[2] < near for o in objs):
             rules.append(f"suggestion(keep_lane, slow, safety) :- object(I, {cat}, D, _, _, _, moving, _), D < {near}.")
     lead_obj = next((o for o in objs if o[0] == lead), None)
     if lead_obj is not None:
-        if lead_obj[3] + 2 < ego_v:
+        if lead_obj[3] + 2 < ego_v and lead_obj[5] == "moving":
             slower = _bucket(ego_v - 2, SLOWER_LEVELS)  # m/s: the lead is ~2+ m/s slower than the ego
             for side in ("left", "right"):
                 if f"{side}_lane_free." in flags:
@@ -77,14 +80,18 @@ def template_rules(scene: dict, facts_text: str) -> list[str]:
                                  f"object(I, vehicle, _, V, _, _, moving, _), V < {slower}, {side}_lane_free.")
                     break
         if lead_obj[5] == "stopped":
-            rules.append(f"suggestion(keep_lane, slow, efficiency) :- lead(I), object(I, vehicle, D, _, _, _, stopped, _), D < {_bucket(2 * stop + 10, STOPPED_LEVELS)}.")
+            rules.append("suggestion(keep_lane, slow, efficiency) :- lead(I), object(I, vehicle, _, _, _, _, stopped, _).")
         rules.append("suggestion(keep_lane, slow, safety) :- lead(I), headway(H), H < 20.")
     if command in ("left", "right"):
         sector = f"front_{command}"
-        if any(o[1] in ("vehicle", "cyclist", "pedestrian") and o[4] in (sector, "front") for o in objs):
-            rules.append(f"suggestion(turn_{command}, creep, safety) :- command({command}), object(I, C, D, _, _, {sector}, moving, _), D < 20, C != barrier.")
-    if any(o[1] in ("barrier", "traffic_cone") and o[4] in ("front_left", "front_right", "left", "right") and o[2] < 10 for o in objs):
-        rules.append("suggestion(keep_lane, slow, comfort) :- object(I, C, D, _, _, P, static, _), D < 10, P != front.")
+        for cat in ("vehicle", "cyclist", "pedestrian"):
+            if any(o[1] == cat and o[4] == sector and o[5] == "moving" and o[2] < 20 for o in objs):
+                rules.append(f"suggestion(turn_{command}, creep, safety) :- command({command}), "
+                             f"object(I, {cat}, D, _, _, {sector}, moving, _), D < 20.")
+    for cat in ("barrier", "traffic_cone"):
+        for side in ("front_left", "front_right"):
+            if any(o[1] == cat and o[4] == side and o[2] < 10 for o in objs):
+                rules.append(f"suggestion(keep_lane, slow, comfort) :- object(I, {cat}, D, _, _, {side}, _, _), D < 10.")
     generic = [
         "suggestion(keep_lane, normal, efficiency) :- command(straight), not lead(_), not entering_path(_).",
         "suggestion(keep_lane, creep, safety) :- in_path(I), within_stop(I).",

@@ -1,0 +1,125 @@
+"""Shared pieces of the benchmark suite: result rows, timing, the machine, prepared inputs.
+
+Every figure is a `row`: a name, a value with its unit, and the two things
+compared (measured side by side in the same run), plus details. Prepared
+inputs (a small synthetic store with template decisions, the real 6,019-frame
+ego-only val store with its decisions) are cached under runs/bench/ so a
+rerun does no conversion twice.
+"""
+
+from __future__ import annotations
+
+import os
+import pathlib
+import platform
+import sys
+import time
+
+import numpy as np
+
+REPO = pathlib.Path(__file__).resolve().parents[1]
+SHARED = REPO.parent / "shared" / "data"
+WORK = REPO / "runs" / "bench"  # git-ignored cache of prepared inputs
+EGO_VAL_JSON = SHARED / "nuscenes-ego-trajectories" / "ego_trajectories_val.json"
+SYNTH_SCENES = 4  # synthetic scenes of the train/inference benchmarks (164 keyframes)
+SYNTH_SECONDS = 20.0  # s per synthetic scene
+
+
+def row(name: str, value: float, unit: str, *, a: str, b: str, **detail) -> dict:
+    """One named figure: `value` (unit) compares `a` against `b` (a / b for ratios)."""
+    return {"name": name, "value": float(value), "unit": unit, "a": a, "b": b, **detail}
+
+
+def machine() -> dict:
+    import jax
+
+    info = {"cpu": platform.processor() or platform.machine(), "cores": os.cpu_count(), "python": platform.python_version(),
+            "jax": jax.__version__, "jax_backend": jax.default_backend(), "system": platform.platform()}  # fmt: skip
+    try:
+        for line in pathlib.Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                info["cpu"] = line.split(":", 1)[1].strip()
+                break
+        info["memory_gib"] = round(os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES") / 2**30, 1)
+        info["load_average_1m"] = round(os.getloadavg()[0], 2)
+    except (OSError, ValueError, AttributeError):
+        pass
+    try:
+        import torch
+
+        info["torch"] = torch.__version__
+    except ImportError:
+        pass
+    return info
+
+
+def machine_label(m: dict) -> str:
+    return f"{m.get('cpu', '?')}, {m.get('cores', '?')} cores, {m.get('memory_gib', '?')} GiB, {m.get('jax_backend', '?')}"
+
+
+def times(fn, *, repeats: int, warmup: int = 1) -> np.ndarray:
+    """Wall seconds of `repeats` calls of fn() after `warmup` untimed calls; fn must block until done."""
+    for _ in range(warmup):
+        fn()
+    out = np.empty(repeats)
+    for i in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        out[i] = time.perf_counter() - t0
+    return out
+
+
+def pct_ms(seconds) -> dict:
+    a = np.asarray(seconds) * 1e3
+    return {"p50_ms": round(float(np.median(a)), 4), "p99_ms": round(float(np.percentile(a, 99)), 4),
+            "mean_ms": round(float(a.mean()), 4), "n": int(a.size)}  # fmt: skip
+
+
+def log(msg: str) -> None:
+    print(f"[bench] {msg}", file=sys.stderr, flush=True)
+
+
+def bench_config(*, tiny: bool = False):
+    """The default config (what `make train` runs); `tiny` shrinks the model for the rot test."""
+    from nsjax import configs
+
+    c = configs.default()
+    c.train.allow_pooled_anchors = True  # a few synthetic scenes need not hold 6 futures of every command
+    if tiny:
+        c.model.d_model, c.model.num_heads, c.model.decoder_layers, c.model.mlp_ratio = 32, 2, 1, 2
+        c.data.max_agents, c.data.max_polylines = 16, 16
+    return c
+
+
+def synthetic_inputs(work: pathlib.Path = WORK, *, scenes: int = SYNTH_SCENES, seconds: float = SYNTH_SECONDS,
+                     config=None) -> tuple[pathlib.Path, pathlib.Path]:  # fmt: skip
+    """(store dir, decisions dir) of a small synthetic set with template decisions; cached under `work`."""
+    from nsjax.data import convert
+    from nsjax.reasoning import precompute, store as dstore
+
+    config = config if config is not None else bench_config()
+    root = pathlib.Path(work) / f"synth-{scenes}x{seconds:g}s-a{config.data.max_agents}-p{config.data.max_polylines}"
+    store = convert.synthetic_store(root, num_scenes=scenes, seed=0, seconds=seconds, config=config.data, progress=False)
+    decisions = root / "decisions"
+    if not (decisions / dstore.DECISIONS_FILE).is_file():
+        precompute.precompute(store, decisions, config=config.reasoning, progress=False)
+    return store, decisions
+
+
+def ego_val_inputs(work: pathlib.Path = WORK) -> tuple[pathlib.Path, pathlib.Path]:
+    """(store, decisions) of the real nuScenes val ego keyframes (6,019, no agents or map); cached."""
+    from nsjax.data import config as data_config, convert, store as store_lib
+    from nsjax.reasoning import precompute, store as dstore
+
+    if not EGO_VAL_JSON.is_file():
+        raise FileNotFoundError(f"{EGO_VAL_JSON} is absent: the 6,019-frame benchmarks need ../shared/data")
+    store, decisions = pathlib.Path(work) / "ego-val" / "store", pathlib.Path(work) / "ego-val" / "decisions"
+    try:
+        store_lib.open_store(store)
+    except Exception:  # absent or incomplete: (re)convert
+        cfg = data_config.get_section()
+        cfg.split = "val"
+        convert.convert_source("ego-trajectories", store, config=cfg, input_path=EGO_VAL_JSON, progress=False, overwrite=True)
+    if not (decisions / dstore.DECISIONS_FILE).is_file():
+        precompute.precompute(store, decisions, progress=False)
+    return store, decisions

@@ -1,0 +1,47 @@
+"""`nsjax eval --config FILE --workdir DIR [--split val] [--disable-axiom NAME] [key=value ...]`.
+
+Loads the latest checkpoint of DIR, plans every sample of the split and
+writes DIR/eval/ (metrics.json, predictions.npz, rule_report.json; see
+`nsjax.evaluate.run`). `--disable-axiom NAME` adds the counterfactual
+evaluation: the split re-decided and re-planned without that axiom, and the
+change of each metric on the frames where it mattered. `--store S
+--decisions D` evaluate another store (e.g. a real nuScenes conversion)
+than the prepared split; `--out` writes elsewhere than DIR/eval.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--config", required=True, help="experiment config file (experiments/*.py)")
+    parser.add_argument("--workdir", required=True, help="run directory with checkpoints (nsjax train)")
+    parser.add_argument("--split", choices=("val", "train"), help="prepared split to evaluate (default eval.split)")
+    parser.add_argument("--disable-axiom", metavar="NAME", help="counterfactual: re-decide without this axiom")
+    parser.add_argument("--store", help="evaluate this sample store instead of the prepared split")
+    parser.add_argument("--decisions", help="decisions directory of --store (nsjax reason precompute)")
+    parser.add_argument("--out", help="output directory (default WORKDIR/eval)")
+    parser.add_argument("overrides", nargs="*", help="config overrides, e.g. eval.batch_size=32")
+
+
+def run(args: argparse.Namespace) -> int:
+    from nsjax import config as config_lib
+    from nsjax.evaluate import run as run_lib
+
+    try:
+        config = config_lib.load_config(args.config, args.overrides)
+        if bool(args.store) != bool(args.decisions):
+            raise run_lib.EvaluationError("--store and --decisions go together")
+        if args.store:
+            run_lib.evaluate_store(config, args.workdir, store_dir=args.store, decisions_dir=args.decisions,
+                                   out_dir=args.out, split=args.split or "store", disable_axiom=args.disable_axiom)
+        elif args.out:
+            raise run_lib.EvaluationError("--out needs --store (the prepared split always writes WORKDIR/eval)")
+        else:
+            run_lib.evaluate(config, args.workdir, split=args.split, disable_axiom=args.disable_axiom)
+    except (ValueError, FileNotFoundError) as e:
+        print(f"nsjax eval: error: {e}", file=sys.stderr)
+        return 1
+    return 0

@@ -1,0 +1,230 @@
+"""Counterfactual reasoning: re-decide frames with one safety axiom removed.
+
+    reasoner = ablated_reasoner(config.reasoning, "emergency_brake")   # a nsjax.reasoning.Reasoner
+    codes, traces = redecide(store, reasoner)                           # (3, N) action/speed/tier codes
+
+An axiom of `nsjax/reasoning/axioms/*.lp` is a set of rules whose heads are
+`fired(Name)`, `acand(Name, ...)` (its suggestion) or `cap(Name, ...)` (a
+speed cap). Removing exactly those rules from the static base removes the
+axiom everywhere it acts: it no longer fires, suggests, bounds the speed
+allowance, or appears in the trace; everything else (the other axioms, the
+arbitration, the extracted rules' validation) is untouched. The rules are
+filtered on clingo's own AST, not on text, so formatting cannot fool it.
+
+The reasoning engine has no switch for this (see the final report of the
+evaluation helper): `AblatedEngine` swaps the base program the engine
+grounds, and `ablated_reasoner` installs it into a stock `Reasoner`.
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+import os
+import pathlib
+import time
+
+import numpy as np
+
+from clingo import ast as clingo_ast
+
+from nsjax import vocab
+from nsjax.evaluate import explain
+from nsjax.reasoning import engine as engine_mod
+
+AXIOM_HEADS = ("fired", "acand", "cap")  # predicates whose first argument names the axiom
+# The default axiom keeps every arbitration level non-empty (arbitration.lp): it cannot go.
+PROTECTED_AXIOMS = ("default",)
+
+
+class AxiomError(ValueError):
+    """An axiom name that the base program does not define, or one that cannot be disabled."""
+
+
+def _head_axiom(stmt) -> str | None:
+    """The axiom a rule belongs to (first argument of a fired/acand/cap head), or None."""
+    if stmt.ast_type != clingo_ast.ASTType.Rule:
+        return None
+    head = stmt.head
+    if head.ast_type != clingo_ast.ASTType.Literal or head.atom.ast_type != clingo_ast.ASTType.SymbolicAtom:
+        return None
+    sym = head.atom.symbol
+    if sym.ast_type != clingo_ast.ASTType.Function or sym.name not in AXIOM_HEADS or not sym.arguments:
+        return None
+    first = sym.arguments[0]
+    if first.ast_type == clingo_ast.ASTType.Variable:
+        return None  # a generic rule (e.g. fired(N) :- cap(N, _)) belongs to no single axiom
+    return str(first)
+
+
+def _statements(program: str) -> list:
+    out: list = []
+    clingo_ast.parse_string(program, out.append)
+    return out
+
+
+@functools.lru_cache(maxsize=4)
+def _axiom_names_of(program: str) -> tuple[str, ...]:
+    return tuple(sorted({a for a in map(_head_axiom, _statements(program)) if a is not None}))
+
+
+def axiom_names(config) -> tuple[str, ...]:
+    """Every axiom the static base defines under the `reasoning` config (sorted)."""
+    return _axiom_names_of(engine_mod.base_program(config))
+
+
+def ablate_program(program: str, disabled) -> str:
+    """`program` without the rules of the `disabled` axioms; AxiomError for an unknown or protected name."""
+    disabled = tuple(disabled)
+    known = _axiom_names_of(program)
+    for name in disabled:
+        if name in PROTECTED_AXIOMS:
+            raise AxiomError(f"axiom {name!r} cannot be disabled: the arbitration needs it to always have a candidate")
+        if name not in known:
+            raise AxiomError(f"unknown axiom {name!r}; the base defines: {', '.join(known)}")
+    kept = [str(s) for s in _statements(program) if _head_axiom(s) not in disabled]
+    return "\n".join(kept) + "\n"
+
+
+class AblatedEngine(engine_mod.Engine):
+    """`nsjax.reasoning.engine.Engine` whose static base lacks the `disabled` axioms."""
+
+    def __init__(self, config, *, disabled, extra_base: str = ""):
+        self.disabled = tuple(disabled)
+        ablate_program(engine_mod.base_program(config), self.disabled)  # fail early, before any grounding
+        super().__init__(config, extra_base=extra_base)
+
+    def _build(self) -> None:
+        # Engine._build grounds engine_mod.base_program(config); every (re)build goes through here.
+        original = engine_mod.base_program
+        engine_mod.base_program = lambda config: ablate_program(original(config), self.disabled)
+        try:
+            super()._build()
+        finally:
+            engine_mod.base_program = original
+
+
+def ablated_reasoner(config, disabled, extractor: str = "template"):
+    """A `nsjax.reasoning.Reasoner` deciding without the `disabled` axiom(s) (a name or a sequence)."""
+    from nsjax.reasoning import Reasoner
+
+    disabled = (disabled,) if isinstance(disabled, str) else tuple(disabled)
+    reasoner = Reasoner(config, extractor)
+    reasoner.engine = AblatedEngine(reasoner.config, disabled=disabled)
+    return reasoner
+
+
+def redecide(store, reasoner, *, extractor: str = "template", progress: bool = True):
+    """Decides every sample of `store` with `reasoner`: ((3, N) int32 action/speed/tier codes, [N] traces)."""
+    from tqdm.auto import tqdm
+
+    from nsjax.reasoning import precompute
+
+    settings = precompute.Settings(extractor=extractor, traces=True)
+    with tqdm(total=len(store), desc="counterfactual decide", unit="frame", disable=not progress) as bar:
+        codes, lines = precompute.run_unit(store, reasoner, 0, len(store), settings, None, on_frame=lambda: bar.update(1))
+    return codes, [json.loads(line)["trace"] for line in lines]
+
+
+
+
+# --- counterfactual evaluation ------------------------------------------------------------------
+
+_COMPARED = ("l2_1s", "l2_2s", "l2_3s", "l2_avg", "col_1s", "col_2s", "col_3s", "col_avg")  # per-frame metrics
+_SPLIT_WIDE = _COMPARED + ("tpc_1s", "tpc_2s", "tpc_3s", "tpc_avg", "tpc_scene_avg", "uniad_l2_3s", "uniad_col_3s")
+
+
+def _subset_metrics(config, samples, pred, mask) -> dict | None:
+    """L2 / collision (stp3) on the frames of `mask`; None where none of them has a fully valid GT future.
+
+    TPC is left out: it compares consecutive frames, which a subset does not have.
+    """
+    from nsjax.evaluate.run import _take, score
+
+    idx = np.flatnonzero(mask)
+    if len(idx) == 0 or not np.asarray(samples.future.valid)[idx].all(axis=1).any():
+        return None
+    s = _take(samples, idx)
+    r = score(config, s, np.asarray(pred)[idx])
+    return {k: r[k] for k in _COMPARED}
+
+
+def _delta(after: dict | None, before: dict | None, keys) -> dict | None:
+    if after is None or before is None:
+        return None
+    return {k: after[k] - before[k] for k in keys}
+
+
+def evaluate_disabled(config, model, store, samples, decisions, plans, traces, *, axiom: str, out_dir, batch_size: int,
+                      base: dict) -> dict:
+    """Re-decides the split without `axiom`, re-plans it, and compares with the original decisions' plans.
+
+    "Mattered" frames are those whose decision (action or speed) changed
+    without the axiom; the metrics are compared there (L2 and collision
+    per frame) and over the whole split (every metric, TPC included).
+    Writes `out_dir/counterfactual-<axiom>/` (decisions store with traces,
+    predictions.npz) and returns the JSON-ready summary.
+    """
+    from nsjax.evaluate.run import decisions_from_codes, plan_all, score
+    from nsjax.reasoning import store as dstore
+
+    extractor = str(config.inputs.extractor)
+    reasoner = ablated_reasoner(config.reasoning, axiom, extractor)
+    t0 = time.perf_counter()
+    codes, cf_traces = redecide(store, reasoner, extractor=extractor)
+    decide_s = time.perf_counter() - t0
+    cf = decisions_from_codes(codes)
+    cf_plans, _ = plan_all(model, samples, cf, batch_size=batch_size)
+    before, after = np.asarray(plans["chosen"]), np.asarray(cf_plans["chosen"])
+    changed = (codes[0] != np.asarray(decisions.action)) | (codes[1] != np.asarray(decisions.speed))
+    moved = np.abs(after - before).max(axis=(1, 2))  # m, largest change of each frame's plan
+    tokens = [str(t) for t in store.tokens]
+    fired = won = None
+    if traces is not None:
+        fired = np.array([axiom in traces.get(t, {}).get("fired_axioms", []) for t in tokens])
+        won = np.array([traces.get(t, {}).get("winner", {}).get("source") == f"axiom:{axiom}" for t in tokens])
+    transitions: dict = {}
+    for i in np.flatnonzero(changed):
+        key = (f"{vocab.ACTIONS[decisions.action[i]]}/{vocab.SPEEDS[decisions.speed[i]]} -> "
+               f"{vocab.ACTIONS[codes[0, i]]}/{vocab.SPEEDS[codes[1, i]]}")
+        transitions[key] = transitions.get(key, 0) + 1
+    full_after = score(config, samples, after)
+    full_after.pop("_provenance")
+    sub_before = _subset_metrics(config, samples, before, changed)
+    sub_after = _subset_metrics(config, samples, after, changed)
+    out = pathlib.Path(out_dir) / f"counterfactual-{axiom}"
+    dstore.write_decisions(out / "decisions", tokens, codes[0], codes[1], codes[2],
+                           manifest={"disabled_axiom": axiom, "extractor": extractor, "traces": "traces.jsonl"})
+    tmp = out / "decisions" / f".traces.jsonl.tmp-{os.getpid()}"
+    tmp.write_text("".join(json.dumps({"token": t, "trace": tr}, separators=(",", ":")) + "\n" for t, tr in zip(tokens, cf_traces)))
+    os.replace(tmp, out / "decisions" / "traces.jsonl")
+    tmp = out / f".predictions.tmp-{os.getpid()}.npz"
+    np.savez(tmp, token=np.asarray(tokens, str), chosen=after, chosen_mode=cf_plans["chosen_mode"], action=codes[0],
+             speed=codes[1], tier=codes[2], changed=changed, plan_change_m=moved)
+    os.replace(tmp, out / "predictions.npz")
+    summary = {
+        "axiom": axiom,
+        "frames": len(tokens),
+        "fired_frames": None if fired is None else int(fired.sum()),
+        "won_frames": None if won is None else int(won.sum()),
+        "mattered_frames": int(changed.sum()),  # the decision changed without the axiom
+        "plan_changed_frames": int((moved > 1e-6).sum()),
+        "mean_plan_change_m": float(moved[changed].mean()) if changed.any() else 0.0,
+        "decision_transitions": dict(sorted(transitions.items(), key=lambda kv: -kv[1])),
+        "on_mattered_frames": {"with_axiom": sub_before, "without_axiom": sub_after,
+                               "change": _delta(sub_after, sub_before, _COMPARED)},
+        "split": {"without_axiom": {k: full_after[k] for k in _SPLIT_WIDE},
+                  "change": _delta(full_after, base, _SPLIT_WIDE)},
+        "rule_report_without_axiom": explain.rule_report(cf_traces),
+        "decide_seconds": decide_s,
+        "uses_decisions": bool(config.model.use_asp),
+        "written": str(out),
+    }
+    print(f"nsjax eval: without axiom {axiom!r}: decision changed on {summary['mattered_frames']} of {len(tokens)} frames "
+          f"(fired on {summary['fired_frames']}), plans changed on {summary['plan_changed_frames']}; wrote {out}")
+    ch = summary["on_mattered_frames"]["change"]
+    if ch is not None:
+        print("  change on those frames: " + ", ".join(f"{k} {v:+.3f}" for k, v in ch.items()))
+    return summary
+
+__all__ = ["AXIOM_HEADS", "AblatedEngine", "AxiomError", "ablate_program", "ablated_reasoner", "axiom_names", "evaluate_disabled", "redecide"]
