@@ -29,6 +29,18 @@ def _timed_convert(source, out, **kw):
     return m["count"], dt
 
 
+def pipeline_batches_per_s(store_dir, *, batch_size: int, batches: int, decisions_dir=None) -> float:
+    """grain batches/s of `pipeline.make_dataset` over `batches` batches, after one warm-up batch."""
+    from nsjax.data import pipeline
+
+    it = iter(pipeline.make_dataset(store_dir, decisions_dir=decisions_dir, batch_size=batch_size, seed=0))
+    next(it)  # warm-up
+    t0 = time.perf_counter()
+    for _ in range(batches):
+        next(it)
+    return batches / (time.perf_counter() - t0)
+
+
 def main() -> None:
     p = argparse.ArgumentParser()
     p.add_argument("--synthetic-scenes", type=int, default=24)
@@ -60,15 +72,9 @@ def main() -> None:
         for r in results:
             print(json.dumps(r))
         for name in ["st-synth"] + (["st-sn"] if SHARED.is_dir() else []):
-            ds = pipeline.make_dataset(tmp / name, batch_size=args.batch_size, seed=0)
-            it = iter(ds)
-            next(it)  # warm-up
-            t0 = time.perf_counter()
-            for _ in range(args.batches):
-                next(it)
-            dt = time.perf_counter() - t0
+            rate = pipeline_batches_per_s(tmp / name, batch_size=args.batch_size, batches=args.batches)
             print(json.dumps({"pipeline": name, "batch_size": args.batch_size, "batches": args.batches,
-                              "batches_per_s": round(args.batches / dt, 2), "samples_per_s": round(args.batches * args.batch_size / dt, 1)}))  # fmt: skip
+                              "batches_per_s": round(rate, 2), "samples_per_s": round(rate * args.batch_size, 1)}))  # fmt: skip
 
 
 if __name__ == "__main__":

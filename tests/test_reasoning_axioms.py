@@ -183,3 +183,21 @@ def test_exhaustive_frame_level_combinations(axioms_only):
                             assert F.SPEED_CLASSES.index(out.speed if out.speed != "current" else cur) <= F.SPEED_CLASSES.index(lim)
                         count += 1
     assert count == 3 * 5 * 4 * 4 * 6
+
+
+def test_engine_rebuilds_give_identical_decisions():
+    # Tiny rebuild limits force every rebuild path (pool kept under one copy; pool dropped) on a rule stream.
+    small = rconfig.get_section()
+    small.rebuild_parts, small.rebuild_rules = 2, 3
+    a, b = Reasoner(CFG, extractor=None), Reasoner(small, extractor=None)
+    rules = [f"suggestion(yield, creep, safety) :- lead(I), object(I, vehicle, D, _, _, _, _, _), D < {d}." for d in (10, 20, 30, 40)]
+    rules += ["suggestion(change_lane_left, normal, efficiency) :- left_lane_free.", "suggestion(keep_lane, fast, comfort)."]
+    rng = np.random.default_rng(1)
+    for i in range(40):
+        s = scene(float(rng.uniform(0, 12)), [obj("vehicle", float(rng.uniform(3, 45)), vx=float(rng.uniform(0, 8)))],
+                  left_lane_free=bool(i % 2))
+        pick = [rules[j] for j in rng.choice(len(rules), size=int(rng.integers(0, 4)), replace=False)]
+        da, db = a.decide(s, pick), b.decide(s, pick)
+        assert (da.action, da.speed, da.tier) == (db.action, db.speed, db.tier)
+        assert da.trace["winner"] == db.trace["winner"]
+    assert b.engine.rebuilds > 3 and a.engine.rebuilds == 1

@@ -144,3 +144,13 @@ def test_one_and_two_devices_give_the_same_losses(data_dir, tmp_path):
         for k in a:
             np.testing.assert_allclose(a[k], b[k], rtol=1e-4, atol=1e-5, err_msg=k)
     np.testing.assert_allclose(one["params"], two["params"], rtol=1e-4, atol=1e-5)
+
+
+def test_stage2_starts_from_stage1_parameters(tmp_path, data_dir):
+    stage1 = loop.train(smoke_config(data_dir, "train.num_steps=2", "model.use_asp=False"), tmp_path / "s1", progress=False)
+    c2 = smoke_config(data_dir, "train.num_steps=1", "train.learning_rate=0.0", f"train.init_from={str(tmp_path / 's1')!r}")
+    stage2 = loop.train(c2, tmp_path / "s2", progress=False)
+    assert "decision_embedder" in stage2["state"].params and "decision_embedder" not in stage1["state"].params
+    # With a zero learning rate the shared parameters are exactly stage 1's.
+    shared = stage1["state"].params["heads"]
+    jax.tree.map(lambda a, b: np.testing.assert_array_equal(np.asarray(a), np.asarray(b)), shared, stage2["state"].params["heads"])

@@ -156,7 +156,7 @@ def _delta(after: dict | None, before: dict | None, keys) -> dict | None:
 
 
 def evaluate_disabled(config, model, store, samples, decisions, plans, traces, *, axiom: str, out_dir, batch_size: int,
-                      base: dict) -> dict:
+                      base: dict, forward=None) -> dict:
     """Re-decides the split without `axiom`, re-plans it, and compares with the original decisions' plans.
 
     "Mattered" frames are those whose decision (action or speed) changed
@@ -174,7 +174,7 @@ def evaluate_disabled(config, model, store, samples, decisions, plans, traces, *
     codes, cf_traces = redecide(store, reasoner, extractor=extractor)
     decide_s = time.perf_counter() - t0
     cf = decisions_from_codes(codes)
-    cf_plans, _ = plan_all(model, samples, cf, batch_size=batch_size)
+    cf_plans, _ = plan_all(model, samples, cf, batch_size=batch_size, forward=forward)
     before, after = np.asarray(plans["chosen"]), np.asarray(cf_plans["chosen"])
     changed = (codes[0] != np.asarray(decisions.action)) | (codes[1] != np.asarray(decisions.speed))
     moved = np.abs(after - before).max(axis=(1, 2))  # m, largest change of each frame's plan

@@ -102,7 +102,7 @@ def _take(tree, idx):
     return jax.tree.map(lambda x: np.asarray(x)[idx], tree)
 
 
-def plan_all(model, samples: types.Sample, decisions: types.Decision, *, batch_size: int) -> tuple[dict, float]:
+def plan_all(model, samples: types.Sample, decisions: types.Decision, *, batch_size: int, forward=None) -> tuple[dict, float]:
     """Plans every frame in order: ({chosen (N, T, 2), chosen_mode (N,), velocity_bias (N,)}, warm seconds).
 
     The first batch is planned once before the clock starts, so the time is
@@ -111,11 +111,12 @@ def plan_all(model, samples: types.Sample, decisions: types.Decision, *, batch_s
     n = int(np.shape(samples.command)[0])
     starts = range(0, n, batch_size)
     batches = [(_take(samples, slice(s, s + batch_size)), _take(decisions, slice(s, s + batch_size))) for s in starts]
-    for _ in predict.plan_batches(model, batches[:1], batch_size=batch_size):  # compile
+    forward = forward if forward is not None else predict.make_forward(model)
+    for _ in predict.plan_batches(model, batches[:1], batch_size=batch_size, forward=forward):  # compile
         pass
     out = {"chosen": [], "chosen_mode": [], "velocity_bias": []}
     t0 = time.perf_counter()
-    for plan, _ in predict.plan_batches(model, batches, batch_size=batch_size):
+    for plan, _ in predict.plan_batches(model, batches, batch_size=batch_size, forward=forward):
         out["chosen"].append(plan.chosen)
         out["chosen_mode"].append(plan.chosen_mode)
         out["velocity_bias"].append(plan.velocity_bias)
@@ -145,7 +146,7 @@ def score(config, samples: types.Sample, pred) -> dict:
     return result
 
 
-def reasoning_throughput(config, model, store, *, frames: int, batch_size: int) -> dict:
+def reasoning_throughput(config, model, store, *, frames: int, batch_size: int, forward=None) -> dict:
     """Frames/s of the whole online loop on the first `frames` frames: decide each frame, then plan the batch.
 
     The reasoner (config.reasoning, extractor config.inputs.extractor) is
@@ -160,9 +161,10 @@ def reasoning_throughput(config, model, store, *, frames: int, batch_size: int) 
     reasoner = Reasoner(config.reasoning, config.inputs.extractor)
     samples = store.samples(np.arange(n))
     reasoner.decide(scene_from_sample(store.sample(0)), trace_facts=False)
+    forward = forward if forward is not None else predict.make_forward(model)
     dummy = types.Decision(*(np.zeros(n, np.int32),) * 3, valid=np.ones(n, bool))
     plan_all(model, _take(samples, slice(0, min(n, batch_size))), _take(dummy, slice(0, min(n, batch_size))),
-             batch_size=batch_size)  # compile outside the clock
+             batch_size=batch_size, forward=forward)  # compile outside the clock
     reason_s = plan_s = 0.0
     for s in range(0, n, batch_size):
         idx = np.arange(s, min(s + batch_size, n))
@@ -170,7 +172,8 @@ def reasoning_throughput(config, model, store, *, frames: int, batch_size: int) 
         codes = np.array([reasoner.decide(scene_from_sample(store.sample(int(i))), trace_facts=False).codes for i in idx],
                          np.int32).T
         t1 = time.perf_counter()
-        for _ in predict.plan_batches(model, [(_take(samples, idx), decisions_from_codes(codes))], batch_size=batch_size):
+        for _ in predict.plan_batches(model, [(_take(samples, idx), decisions_from_codes(codes))], batch_size=batch_size,
+                                      forward=forward):
             pass
         plan_s += time.perf_counter() - t1
         reason_s += t1 - t0
@@ -202,14 +205,15 @@ def evaluate_store(config, workdir, *, store_dir, decisions_dir, out_dir=None, s
     samples = store.samples(np.arange(len(store)))
     decisions = load_decisions(store.tokens, decisions_dir)
     bs = int(config.eval.batch_size)
-    plans, plan_seconds = plan_all(model, samples, decisions, batch_size=bs)
+    forward = predict.make_forward(model)
+    plans, plan_seconds = plan_all(model, samples, decisions, batch_size=bs, forward=forward)
     result = score(config, samples, plans["chosen"])
     prov = result.pop("_provenance")
     result["throughput"] = {"planner_frames_per_s": len(store) / plan_seconds, "frames": len(store), "batch_size": bs,
                             "devices": [str(d) for d in jax.devices()]}
     if measure_reasoning and int(config.eval.throughput_frames) > 0:
         result["throughput"].update(reasoning_throughput(config, model, store, frames=config.eval.throughput_frames,
-                                                         batch_size=bs))
+                                                         batch_size=bs, forward=forward))
     result["provenance"] = {
         "checkpoint_step": step, "workdir": str(workdir), "split": split, "store": str(store_dir),
         "decisions": str(decisions_dir), "data_manifest": store.manifest, **prov,
@@ -226,7 +230,8 @@ def evaluate_store(config, workdir, *, store_dir, decisions_dir, out_dir=None, s
         from nsjax.evaluate import counterfactual as cf
 
         result["counterfactual"] = cf.evaluate_disabled(config, model, store, samples, decisions, plans, traces,
-                                                        axiom=disable_axiom, out_dir=out, batch_size=bs, base=result)
+                                                        axiom=disable_axiom, out_dir=out, batch_size=bs, base=result,
+                                                        forward=forward)
     gt_valid = np.asarray(samples.future.valid)
     l2 = np.where(gt_valid, np.linalg.norm(plans["chosen"] - np.asarray(samples.future.xy), axis=-1), np.nan)
     _atomic_write_text(out / "metrics.json", json.dumps(result, indent=2, default=str) + "\n")

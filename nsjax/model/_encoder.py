@@ -6,10 +6,10 @@ self-attention blocks mix them. The M = 3 * K mode queries start from a
 learned per-mode embedding plus an embedding of the mode's k-means anchor
 plus the ego token, and attend to each other and to the scene tokens.
 
-Any module with `__call__(sample, *, deterministic) -> (B, 1, M, D)` and an
-`anchors` attribute can replace `VectorEncoder` in `Planner` (e.g. a camera
-backbone with SparseDrive's instance decoder): the rest of the planner only
-sees Q_plan.
+Any module with `__call__(sample, *, deterministic) -> (B, 1, M, D)` can
+replace `VectorEncoder` in `Planner(..., encoder=...)` (e.g. a camera
+backbone with SparseDrive's instance decoder, seeding its mode queries from
+the same anchors): the rest of the planner only sees Q_plan.
 """
 
 from __future__ import annotations

@@ -174,6 +174,7 @@ def build_trace(facts, extraction, validation, out: engine_mod.Outcome, timing: 
         "facts": facts.text if trace_facts else None,
         "objects": {str(i + 1): oid for i, oid in enumerate(facts.slots)},
         "fired_axioms": out.fired,
+        "rules": [{"id": r.rule_id, "rule": r.text, "tier": r.tier, "origin": r.source} for r in validation.rules],
         "suggestions": suggestions,
         "winner": winner,
         "caps": [{"axiom": n, "max_speed": facts_mod.SPEED_CLASSES[r]} for n, r in out.caps],

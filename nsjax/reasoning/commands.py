@@ -21,7 +21,7 @@ def add_arguments(parser) -> None:
     p = sub.add_parser("precompute", help="decide every sample of a store into a decisions store")
     p.add_argument("--store", required=True, help="sample store directory (nsjax data convert)")
     p.add_argument("--out", required=True, help="decisions directory (decisions.npz, traces.jsonl, cache/)")
-    p.add_argument("--extractor", default="template", help="rule extractor: template (default), openai, llamacpp")
+    p.add_argument("--extractor", default=None, help="rule extractor: template, openai, llamacpp (default: the config's, template)")
     p.add_argument("--llm-every", type=int, default=None, metavar="K",
                    help="dual-rate mode: refresh rules every K frames of a scene (Clingo runs every frame)")
     p.add_argument("--workers", type=int, default=1, help="processes (each with its own Clingo engine)")
@@ -43,7 +43,7 @@ def run(args) -> int:
         config = apply_overrides(get_section(), args.set)
         from nsjax.data.store import StoreError
 
-        precompute(args.store, args.out, config=config, extractor=args.extractor, llm_every=args.llm_every,
+        precompute(args.store, args.out, config=config, extractor=args.extractor or str(config.extractor), llm_every=args.llm_every,
                    workers=args.workers, shard=args.shard, traces=not args.no_traces,
                    cache={"auto": None, "on": True, "off": False}[args.cache], progress=not args.no_progress)
     except (ConfigError, PrecomputeError, StoreError, extractors.ExtractorError) as e:

@@ -10,8 +10,8 @@ import sys
 def add_arguments(parser) -> None:
     parser.add_argument("scene", help="scene JSON file (the scene contract of nsjax.reasoning.scene)")
     parser.add_argument("--rules", help="extra ASP rules file, validated like extracted rules")
-    parser.add_argument("--extractor", default="template",
-                        help="rule extractor: template (default), openai, llamacpp, or none")
+    parser.add_argument("--extractor", default=None,
+                        help="rule extractor: template, openai, llamacpp, or none (default: the config's, template)")
     parser.add_argument("--json", action="store_true", help="print {action, speed, tier, trace} as JSON")
 
 
@@ -30,9 +30,13 @@ def run(args) -> int:
         except OSError as e:
             print(f"nsjax decide: cannot read rules file {args.rules}: {e.strerror}", file=sys.stderr)
             return 2
-    extractor = None if args.extractor == "none" else args.extractor
+    from nsjax.reasoning.config import get_section
+
+    config = get_section()
+    name = args.extractor or str(config.extractor)
+    extractor = None if name == "none" else name
     try:
-        decision = api.Reasoner(None, extractor).decide(scene, rules, validated=True)
+        decision = api.Reasoner(config, extractor).decide(scene, rules, validated=True)
     except extractors.ExtractorError as e:
         print(f"nsjax decide: {e}", file=sys.stderr)
         return 2

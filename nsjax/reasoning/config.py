@@ -2,7 +2,9 @@
 
 Every threshold is a physical quantity with its unit and the reasoning that
 sets it. The encoder turns the scene into integer facts with these; the
-axioms (`axioms/*.lp`) receive the integer thresholds as `#const`s.
+axioms (`axioms/*.lp`) receive the integer thresholds as `#const`s. Values
+are read when a Reasoner / Engine is built (and cached per config object on
+the per-frame path): set them before building one.
 """
 
 from __future__ import annotations
@@ -71,10 +73,10 @@ def get_section() -> ml_collections.ConfigDict:
 
     # --- engine ---
     # Each distinct rule is grounded once into the engine's pool and switched per frame; the arbitration is
-    # regrounded (a small copy) when the pool grows. Solving slows with everything ever grounded, so the
-    # Control is rebuilt (~10 ms CPU) past these sizes; that also bounds Clingo's memory.
-    c.rebuild_rules = 64  # distinct rules in the pool
-    c.rebuild_parts = 64  # arbitration copies
+    # regrounded (a small copy) when the pool grows. Solving slows with everything ever grounded (released
+    # copies included), so the Control is rebuilt (~10 ms CPU) past these sizes; that also bounds memory.
+    c.rebuild_rules = 64  # distinct rules in the pool; past it, rebuild with the current frame's rules only
+    c.rebuild_parts = 8  # arbitration copies; past it, rebuild with the whole pool under one copy
 
     # --- LLM extractors: the `llm` sub-section (owned by nsjax.reasoning.extractors.llm_config) ---
     c.llm = get_llm_section()

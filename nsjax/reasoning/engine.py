@@ -129,7 +129,8 @@ class Engine:
         self._build()
 
     # --- control lifecycle ---
-    def _build(self) -> None:
+    def _build(self, keep=()) -> None:
+        """A fresh Control: the base, then the rules in `keep` ((head, body) pairs) under one arbitration copy."""
         t0 = time.perf_counter()
         ctl = clingo.Control(["--warn=none", *CLASP_OPTIONS])
         ctl.add("base", [], base_program(self.config) + SHOW + self._extra_base)
@@ -149,7 +150,7 @@ class Engine:
         self._pool: dict[tuple[str, str], int] = {}  # (head, body) -> global rule number g
         self._copies = 0  # arbitration copies grounded into this Control
         self._arb: int | None = None  # literal of on(k) of the live arbitration copy
-        self._ensure_arbitration()
+        self._add_rules(list(dict.fromkeys(keep)))
         self.build_ms = (time.perf_counter() - t0) * 1e3
         self.rebuilds += 1
 
@@ -181,26 +182,40 @@ class Engine:
         self._ctl.assign_external(self._arb, True)
         self._arb_k = k
 
-    def _rule_numbers(self, rules: tuple) -> tuple[list[int], float]:
-        """Global numbers of the rules, grounding the unseen ones; (numbers, ground ms)."""
-        missing = [(h, b) for _, h, b in rules if (h, b) not in self._pool]
-        if not missing:
-            return [self._pool[(h, b)] for _, h, b in rules], 0.0
-        t0 = time.perf_counter()
-        if len(self._pool) + len(missing) > int(self.config.rebuild_rules) or self._copies >= int(self.config.rebuild_parts):
-            self._build()
-            missing = [(h, b) for _, h, b in rules]
+    def _add_rules(self, missing: list) -> None:
+        """Grounds unseen rules into the pool (each once, guarded by #external use(g)) and a new arbitration copy."""
         text = []
-        for h, b in dict.fromkeys(missing):
+        for h, b in missing:
             g = len(self._pool)
             self._pool[(h, b)] = g
             text.append(f"#external use({g}).\nxs({g},{h}) :- use({g}){', ' + b if b else ''}.")
-        name = f"rules_{self._copies}"
-        self._ctl.add(name, [], "\n".join(text))
-        self._ensure_arbitration([(name, [])])
-        for h, b in dict.fromkeys(missing):
+        parts = []
+        if text:
+            name = f"rules_{self._copies}"
+            self._ctl.add(name, [], "\n".join(text))
+            parts.append((name, []))
+        self._ensure_arbitration(parts)
+        for h, b in missing:
             g = self._pool[(h, b)]
             self._lits[("use", g)] = self._ctl.symbolic_atoms[clingo.Function("use", [clingo.Number(g)])].literal
+
+    def _rule_numbers(self, rules: tuple) -> tuple[list[int], float]:
+        """Global numbers of the rules, grounding the unseen ones; (numbers, ground ms).
+
+        A released arbitration copy still slows every solve, so once `rebuild_parts`
+        copies exist the Control is rebuilt with the whole pool under a single copy;
+        past `rebuild_rules` pool rules it is rebuilt with the current rules only.
+        """
+        missing = list(dict.fromkeys((h, b) for _, h, b in rules if (h, b) not in self._pool))
+        if not missing:
+            return [self._pool[(h, b)] for _, h, b in rules], 0.0
+        t0 = time.perf_counter()
+        if len(self._pool) + len(missing) > int(self.config.rebuild_rules):
+            self._build(keep=[(h, b) for _, h, b in rules])
+        elif self._copies >= int(self.config.rebuild_parts):
+            self._build(keep=list(self._pool) + missing)
+        else:
+            self._add_rules(missing)
         return [self._pool[(h, b)] for _, h, b in rules], (time.perf_counter() - t0) * 1e3
 
     def literal(self, atom: tuple) -> int:

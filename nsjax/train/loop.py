@@ -25,6 +25,18 @@ from nsjax.train import checkpoint, inputs as inputs_lib, logs, optim, step as s
 ANCHOR_SAMPLES = 20000  # at most this many training futures feed the k-means anchors
 
 
+def check_consistency(config: ml_collections.ConfigDict) -> None:
+    """Sections that repeat a quantity must agree (a 12-step model on 6-step data fails here, not mid-run)."""
+    pairs = [
+        ("model.horizon", config.model.horizon, "data.num_future", config.data.num_future),
+        ("model.history_steps", config.model.history_steps, "data.num_history", config.data.num_history),
+        ("model.dt", config.model.dt, "data.dt", config.data.dt),
+    ]
+    for a, va, b, vb in pairs:
+        if va != vb:
+            raise ValueError(f"config mismatch: {a}={va} but {b}={vb}; set both")
+
+
 def maybe_initialize_distributed(config: ml_collections.ConfigDict) -> None:
     if config.train.coordinator_address:
         jax.distributed.initialize(
@@ -85,6 +97,7 @@ def train(config: ml_collections.ConfigDict, workdir, *, progress: bool = True) 
     """Trains to `config.train.num_steps`; returns the last logged scalars and paths."""
     workdir = pathlib.Path(workdir)
     workdir.mkdir(parents=True, exist_ok=True)
+    check_consistency(config)
     maybe_initialize_distributed(config)
     is_main = jax.process_index() == 0
     prepared = inputs_lib.prepare(config, workdir)

@@ -12,7 +12,10 @@
 % Each level keeps the candidates with the least value among the previous
 % level's survivors; the last level's value determines (Action, Speed). The
 % default axiom is never forbidden, so every level is non-empty and exactly
-% one final_decision(k, A, S) holds whenever on(k) does.
+% one final_decision(k, A, S) holds whenever on(k) does. Base and arbitration
+% are stratified (negation only over inputs and lower strata; no constraints,
+% choices or disjunction), so every input has exactly one answer set; the
+% tests ask Clingo for a counterexample over all inputs at once and get none.
 #external on(k).
 c0(k,axiom,N,A,S,T) :- on(k), acand(N,A,S,T), not forbid(A).
 c0(k,rule,R,A,S,T) :- on(k), xs(R,A,S,T), not forbid(A).

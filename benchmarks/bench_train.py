@@ -1,0 +1,264 @@
+"""Train-step benchmarks: JAX vs PyTorch, 1 vs 2 devices, achieved FLOP/s, input pipeline headroom.
+
+    .venv/bin/python benchmarks/bench_train.py [--steps 12] [--tiny]
+
+All on the default config (batch 32, D 256, 64 agents, 96 polylines x 20
+vertices) and the same host batches (a synthetic store with template
+decisions, prefetched so that only the step is timed):
+- the jit-compiled nsjax train step (`make_train_step`: forward, losses,
+  grads, clipped AdamW) in samples/s, against `torch_planner` (the same
+  planner and losses in PyTorch, same parameter count and same loss on the
+  same batch asserted), eager and `torch.compile`d, with AdamW + clipping;
+- a 2-device data-parallel mesh against a 1-device one, both in one child
+  process with XLA_FLAGS=--xla_force_host_platform_device_count=2;
+- the step's FLOPs (XLA cost analysis of the compiled step) per second as a
+  fraction of this machine's measured float32 matmul FLOP/s;
+- grain batches/s of the training pipeline (read, shuffle, decision join,
+  batch) against the batches/s the train step consumes.
+"""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+import json
+import os
+import pathlib
+import subprocess
+import sys
+import time
+
+import numpy as np
+
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
+
+import _common as C  # noqa: E402
+
+MATMUL_N = 1024  # square float32 matmul used as the machine's FLOP/s ceiling
+
+
+def host_batches(store, decisions, *, batch_size: int, count: int) -> list:
+    from nsjax.data import pipeline
+
+    it = iter(pipeline.make_dataset(store, decisions_dir=decisions, batch_size=batch_size, seed=0))
+    return [next(it) for _ in range(count)]
+
+
+def _cost_flops(compiled) -> float:
+    cost = compiled.cost_analysis()
+    if isinstance(cost, (list, tuple)):  # older jax: one dict per computation
+        cost = cost[0] if cost else {}
+    return float((cost or {}).get("flops", float("nan")))
+
+
+def jax_train_rate(config, anchors, batches, *, steps: int, num_devices: int = 1) -> dict:
+    """samples/s of `make_train_step` over `steps` steps (after a compile + warm-up step), and its FLOPs."""
+    import jax
+
+    from nsjax.train import loop, optim, step as step_lib
+
+    mesh = step_lib.make_mesh(num_devices)
+    model = loop.build_model(config, anchors)
+    tx = optim.make_optimizer(config.train)
+    graphdef, state = step_lib.init_state(model, tx)
+    state = jax.device_put(state, step_lib.replicated(mesh))
+    train_step = step_lib.make_train_step(graphdef, tx, loop.make_loss_fn(config), mesh)
+    device_batches = [step_lib.shard_batch(b, mesh) for b in batches]
+    key = jax.random.PRNGKey(0)
+    t0 = time.perf_counter()
+    compiled = train_step.lower(state, device_batches[0], key).compile()
+    compile_s = time.perf_counter() - t0
+    flops = _cost_flops(compiled)
+    state, m = train_step(state, device_batches[0], key)  # warm-up
+    jax.block_until_ready(m)
+    cycle = itertools.cycle(device_batches)
+    t0 = time.perf_counter()
+    for _ in range(steps):
+        state, m = train_step(state, next(cycle), key)
+    jax.block_until_ready((state, m))
+    dt = time.perf_counter() - t0
+    if not np.isfinite(float(m["loss"])):
+        raise RuntimeError(f"JAX train step produced a non-finite loss {float(m['loss'])}")
+    b = int(np.shape(batches[0].sample.command)[0])
+    return {"samples_per_s": steps * b / dt, "step_s": dt / steps, "compile_s": compile_s, "flops_per_step": flops}
+
+
+def check_torch_port(config, anchors, batch) -> dict:
+    """Same parameter count and same deterministic loss as the Flax planner on one batch (asserted)."""
+    import jax
+    import torch
+    from flax import nnx
+
+    import torch_planner as tp
+    from nsjax import losses
+    from nsjax.train import loop
+
+    model = loop.build_model(config, anchors)
+    _, params, _ = nnx.split(model, nnx.Param, ...)
+    n_jax = int(sum(x.size for x in jax.tree.leaves(params)))
+    tm = tp.TorchPlanner(config.model, anchors)
+    n_torch = tp.num_params(tm)
+    if n_jax != n_torch:
+        raise AssertionError(f"parameter counts differ: flax {n_jax}, torch {n_torch}")
+    tp.load_nnx_params(tm, params.to_pure_dict())
+    tm.eval()
+
+    @nnx.jit
+    def jax_loss(model, batch):
+        plan = model(batch.sample, batch.decision, deterministic=True)
+        return losses.total_loss(plan, batch.sample, batch.decision, config.loss)[0]
+
+    want = float(jax_loss(model, batch))
+    b = tp.batch_tensors(batch)
+    with torch.no_grad():
+        got = float(tp.total_loss(tm(b), b, config.loss, tm.k)[0])
+    if not np.isclose(got, want, rtol=1e-4, atol=1e-5):
+        raise AssertionError(f"torch loss {got} != flax loss {want} on the same batch and parameters")
+    return {"params": n_jax, "loss_flax": want, "loss_torch": got}
+
+
+def torch_train_rate(config, anchors, batches, *, steps: int, compiled: bool) -> dict:
+    """samples/s of a PyTorch train step (forward, losses, backward, clip, AdamW)."""
+    import torch
+
+    import torch_planner as tp
+
+    torch.manual_seed(0)
+    model = tp.TorchPlanner(config.model, anchors)
+    model.train()
+    c = config.train
+    opt = torch.optim.AdamW(model.parameters(), lr=c.learning_rate, betas=(c.b1, c.b2), weight_decay=c.weight_decay)
+    tensors = [tp.batch_tensors(b) for b in batches]
+
+    def loss_of(b):
+        return tp.total_loss(model(b), b, config.loss, model.k)[0]
+
+    fn = torch.compile(loss_of) if compiled else loss_of
+
+    def step(b):
+        opt.zero_grad(set_to_none=True)
+        loss = fn(b)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(model.parameters(), c.grad_clip_norm)
+        opt.step()
+        return loss
+
+    t0 = time.perf_counter()
+    step(tensors[0])  # warm-up (and the compile)
+    compile_s = time.perf_counter() - t0
+    cycle = itertools.cycle(tensors)
+    t0 = time.perf_counter()
+    for _ in range(steps):
+        loss = step(next(cycle))
+    dt = time.perf_counter() - t0
+    if not torch.isfinite(loss):
+        raise RuntimeError("torch train step produced a non-finite loss")
+    b = int(tensors[0]["command"].shape[0])
+    return {"samples_per_s": steps * b / dt, "step_s": dt / steps, "first_step_s": compile_s, "threads": torch.get_num_threads()}
+
+
+def matmul_flops(n: int = MATMUL_N, repeats: int = 10) -> float:
+    """This machine's float32 matmul FLOP/s through XLA (best of `repeats`)."""
+    import jax
+    import jax.numpy as jnp
+
+    a = jax.random.normal(jax.random.PRNGKey(0), (n, n), jnp.float32)
+    f = jax.jit(lambda x, y: x @ y)
+    t = C.times(lambda: f(a, a).block_until_ready(), repeats=repeats, warmup=2)
+    return 2.0 * n**3 / float(t.min())
+
+
+def pipeline_rate(store, decisions, *, batch_size: int, batches: int) -> float:
+    from bench_data import pipeline_batches_per_s
+
+    return pipeline_batches_per_s(store, batch_size=batch_size, batches=batches, decisions_dir=decisions)
+
+
+def devices_rates(*, steps: int, tiny: bool, timeout: float = 900) -> dict:
+    """1- vs 2-device mesh samples/s, both measured in one child with 2 forced host devices."""
+    env = dict(os.environ, XLA_FLAGS=(os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2").strip())
+    cmd = [sys.executable, str(pathlib.Path(__file__).resolve()), "--devices-child", "--steps", str(steps)] + (["--tiny"] if tiny else [])
+    out = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=timeout, cwd=C.REPO)
+    if out.returncode:
+        raise RuntimeError(f"devices child failed ({out.returncode}):\n{out.stderr[-3000:]}")
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def _inputs(config, *, tiny: bool, count: int):
+    from nsjax.train import loop
+
+    store, decisions = C.synthetic_inputs(scenes=2 if tiny else C.SYNTH_SCENES, seconds=12.0 if tiny else C.SYNTH_SECONDS,
+                                          config=config)  # fmt: skip
+    anchors = loop.fit_anchors(config, store)
+    return store, decisions, anchors, host_batches(store, decisions, batch_size=config.train.batch_size, count=count)
+
+
+def _devices_child(args) -> int:
+    config = C.bench_config(tiny=args.tiny)
+    if args.tiny:
+        config.train.batch_size = 8
+    _, _, anchors, batches = _inputs(config, tiny=args.tiny, count=4)
+    out = {f"devices_{n}": jax_train_rate(config, anchors, batches, steps=args.steps, num_devices=n) for n in (1, 2)}
+    print(json.dumps(out))
+    return 0
+
+
+def run(*, quick: bool = False, tiny: bool = False) -> list[dict]:
+    """Rows of the train-step, devices, FLOP/s and pipeline figures."""
+    steps = 2 if tiny else (6 if quick else 20)
+    config = C.bench_config(tiny=tiny)
+    if tiny:
+        config.train.batch_size = 8
+    bs = config.train.batch_size
+    store, decisions, anchors, batches = _inputs(config, tiny=tiny, count=4)
+    C.log(f"train: batch {bs}, {steps} timed steps per contender")
+    check = check_torch_port(config, anchors, batches[0])
+    jx = jax_train_rate(config, anchors, batches, steps=steps)
+    C.log(f"train: jax {jx['samples_per_s']:.1f} samples/s (compile {jx['compile_s']:.1f} s)")
+    te = torch_train_rate(config, anchors, batches, steps=steps, compiled=False)
+    C.log(f"train: torch eager {te['samples_per_s']:.1f} samples/s")
+    tc = torch_train_rate(config, anchors, batches, steps=steps, compiled=True)
+    C.log(f"train: torch.compile {tc['samples_per_s']:.1f} samples/s (first step {tc['first_step_s']:.1f} s)")
+    dev = devices_rates(steps=steps, tiny=tiny)
+    C.log(f"train: 2 devices {dev['devices_2']['samples_per_s']:.1f} vs 1 device {dev['devices_1']['samples_per_s']:.1f} samples/s")
+    peak = matmul_flops(256 if tiny else MATMUL_N)
+    achieved = jx["flops_per_step"] / jx["step_s"]
+    pipe = pipeline_rate(store, decisions, batch_size=bs, batches=4 if tiny else (20 if quick else 60))
+    consume = jx["samples_per_s"] / bs
+    shape = f"batch {bs}, D {config.model.d_model}, A {config.data.max_agents}, P {config.data.max_polylines}"
+    return [
+        C.row("train_step_jax_vs_torch_eager", jx["samples_per_s"] / te["samples_per_s"], "x",
+              a="nsjax jit train step (samples/s)", b="PyTorch eager train step (samples/s)",
+              a_value=jx["samples_per_s"], b_value=te["samples_per_s"], unit_ab="samples/s", shape=shape, **check),
+        C.row("train_step_jax_vs_torch_compile", jx["samples_per_s"] / tc["samples_per_s"], "x",
+              a="nsjax jit train step (samples/s)", b="PyTorch torch.compile train step (samples/s)",
+              a_value=jx["samples_per_s"], b_value=tc["samples_per_s"], unit_ab="samples/s",
+              compile_s_jax=jx["compile_s"], first_step_s_torch_compile=tc["first_step_s"], torch_threads=tc["threads"]),
+        C.row("train_step_2_vs_1_devices", dev["devices_2"]["samples_per_s"] / dev["devices_1"]["samples_per_s"], "x",
+              a="2 forced CPU devices, data-parallel mesh (samples/s)", b="1 device (samples/s)",
+              a_value=dev["devices_2"]["samples_per_s"], b_value=dev["devices_1"]["samples_per_s"], unit_ab="samples/s"),
+        C.row("train_step_flops_fraction", achieved / peak, "fraction",
+              a="train step achieved FLOP/s (XLA cost analysis / step time)", b=f"measured {MATMUL_N}^2 f32 matmul FLOP/s",
+              a_value=achieved, b_value=peak, unit_ab="FLOP/s", flops_per_step=jx["flops_per_step"]),
+        C.row("pipeline_vs_train_step", pipe / consume, "x",
+              a="grain pipeline batches/s (read, shuffle, decision join, batch)", b="batches/s the train step consumes",
+              a_value=pipe, b_value=consume, unit_ab="batches/s"),
+    ]  # fmt: skip
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--quick", action="store_true")
+    p.add_argument("--tiny", action="store_true", help="tiny model and data (the rot test)")
+    p.add_argument("--steps", type=int, default=6, help="timed steps (devices child)")
+    p.add_argument("--devices-child", action="store_true", help=argparse.SUPPRESS)
+    args = p.parse_args()
+    if args.devices_child:
+        return _devices_child(args)
+    for r in run(quick=args.quick, tiny=args.tiny):
+        print(json.dumps(r))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
