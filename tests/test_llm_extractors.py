@@ -592,8 +592,9 @@ def test_real_server_constrained_rules_parse_and_ground(llm_server, small_prompt
 
 
 def test_real_server_unconstrained_never_raises(llm_server, small_prompt):
+    # Free text runs to max_tokens (no grammar ends it): keep it short, the outcome is what is tested.
     ex = oa.OpenAIExtractor(base_url=llm_server, model="smollm2", server="llama_cpp_python", constraint="none",
-                            timeout_s=120.0, fallback=FixedRules(), **small_prompt)
+                            timeout_s=120.0, fallback=FixedRules(), **dict(small_prompt, max_tokens=16))
     out = ex.extract(PEDESTRIAN_SCENE, encode(PEDESTRIAN_SCENE))
     if out.fallback is None:
         assert out.rules and out.source == "openai:smollm2"

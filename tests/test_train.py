@@ -154,3 +154,9 @@ def test_stage2_starts_from_stage1_parameters(tmp_path, data_dir):
     # With a zero learning rate the shared parameters are exactly stage 1's.
     shared = stage1["state"].params["heads"]
     jax.tree.map(lambda a, b: np.testing.assert_array_equal(np.asarray(a), np.asarray(b)), shared, stage2["state"].params["heads"])
+
+
+def test_sections_that_repeat_a_quantity_must_agree(tmp_path):
+    c = config_lib.load_config(SMOKE, ["model.horizon=12"])
+    with pytest.raises(ValueError, match=r"model.horizon=12 but data.num_future=6"):
+        loop.train(c, tmp_path, progress=False)

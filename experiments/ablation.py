@@ -1,0 +1,288 @@
+"""The ablation study of RESULTS.md: constant velocity, baseline, KBM only, KBM + ASP, over several seeds.
+
+    python experiments/ablation.py --budget small --out runs/ablation        # the RESULTS.md run (~35 min here)
+    python experiments/ablation.py --budget tiny --out runs/ablation-tiny    # a minute-scale check
+
+Three settings (each variant trained with seeds `--seeds`; mean and sample
+std over seeds are reported):
+  synthetic  train on synthetic scenes of data seed 0, test on a held-out
+             set generated with data seed 20000 (other scenes, other seeds);
+  ego        the real nuScenes ego trajectories: train on the 28,130 train
+             keyframes, test on the 6,019 validation keyframes (no agents:
+             L2 and TPC; collisions are 0 by construction);
+  mini       the 10 real nuScenes-mini scenes (real agents and lanes, 404
+             keyframes): zero-shot transfer of the models trained in the two
+             settings above, evaluated on all 10 scenes (too few scenes to
+             train on; no frame of them is ever trained on).
+Stores are converted from `--shared` (default ../shared/data) into
+`--stores` on first use and their decisions precomputed (template
+extractor). Writes OUT/results.json (every seed's metrics, the summaries,
+timings, the machine) and OUT/tables.md, and prints the tables.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import pathlib
+import platform
+import sys
+import time
+
+import numpy as np
+
+# Budgets: model and training sizes. "small" is the RESULTS.md configuration for 2 shared CPU cores.
+BUDGETS = {
+    "tiny": {"steps": 2, "batch": 8, "d_model": 16, "heads": 2, "synth_train": 2, "synth_test": 1, "seconds": 12.0,
+             "seeds": (0,), "throughput_frames": 16},
+    "small": {"steps": 400, "batch": 32, "d_model": 64, "heads": 4, "synth_train": 16, "synth_test": 6, "seconds": 20.0,
+              "seeds": (0, 1, 2), "throughput_frames": 256},
+}
+VARIANTS = {  # name -> (use_kbm, use_asp); "cv" is the constant-velocity physics baseline (no training)
+    "baseline": (False, False),
+    "kbm": (True, False),
+    "kbm_asp": (True, True),
+}
+SYNTH_TEST_SEED = 20_000  # data seed of the held-out synthetic test set (training data uses seed 0)
+TABLE_KEYS = ("l2_1s", "l2_2s", "l2_3s", "l2_avg", "col_1s", "col_2s", "col_3s", "col_avg",
+              "tpc_1s", "tpc_2s", "tpc_3s", "tpc_avg", "tpc_scene_avg")
+
+
+def _atomic_write(path: pathlib.Path, text: str) -> None:
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
+def base_config(budget: dict):
+    """The default config at the budget's model / training size (the experiments' meaning is unchanged)."""
+    from nsjax import configs
+
+    c = configs.default()
+    c.model.d_model = budget["d_model"]
+    c.model.num_heads = budget["heads"]
+    c.model.decoder_layers = 1
+    c.train.batch_size = budget["batch"]
+    c.train.num_steps = budget["steps"]
+    c.train.warmup_steps = max(1, budget["steps"] // 20)
+    c.train.log_every = max(1, min(50, budget["steps"]))
+    c.train.checkpoint_every = budget["steps"]
+    c.train.keep_checkpoints = 1
+    c.train.allow_pooled_anchors = True  # small synthetic sets need not hold every command's futures
+    c.eval.batch_size = 128
+    return c
+
+
+# --- data -------------------------------------------------------------------------------------
+
+
+def _decisions(config, store_dir: pathlib.Path) -> pathlib.Path:
+    from nsjax.reasoning import precompute, store as dstore
+
+    out = store_dir.with_name(store_dir.name + "-decisions")
+    if not (out / dstore.DECISIONS_FILE).is_file():
+        precompute.precompute(store_dir, out, config=config.reasoning, extractor=config.inputs.extractor, progress=False)
+    return out
+
+
+def _real_store(config, stores: pathlib.Path, name: str, source: str, input_path, split: str | None) -> pathlib.Path:
+    from nsjax.data import convert, store as store_lib
+
+    out = stores / name
+    try:
+        store_lib.open_store(out)
+    except Exception:  # not there or incomplete: (re)convert, resumably
+        data = config.data.copy_and_resolve_references()
+        if split:
+            data.split = split
+        convert.convert_source(source, out, config=data, input_path=input_path, progress=False)
+    return out
+
+
+def prepare_data(config, budget: dict, *, stores: pathlib.Path, shared: pathlib.Path, parts) -> dict:
+    """{setting: (train_store, train_decisions, test_store, test_decisions)}, converting what is missing."""
+    from nsjax.data import convert
+
+    stores.mkdir(parents=True, exist_ok=True)
+    data: dict = {}
+    if "synthetic" in parts or "mini" in parts:
+        tag = f"synth-{budget['synth_train']}x{budget['seconds']:g}s"
+        train = convert.synthetic_store(stores / f"{tag}-train-s0", num_scenes=budget["synth_train"], seed=0,
+                                        seconds=budget["seconds"], config=config.data, progress=False)
+        test = convert.synthetic_store(stores / f"synth-{budget['synth_test']}x{budget['seconds']:g}s-test-s{SYNTH_TEST_SEED}",
+                                       num_scenes=budget["synth_test"], seed=SYNTH_TEST_SEED, seconds=budget["seconds"],
+                                       config=config.data, progress=False)
+        data["synthetic"] = (train, _decisions(config, train), test, _decisions(config, test))
+    if "ego" in parts or "mini" in parts:
+        ego = shared / "nuscenes-ego-trajectories"
+        train = _real_store(config, stores, "ego-train", "ego-trajectories", ego, "train")
+        test = _real_store(config, stores, "ego-val", "ego-trajectories", ego, "val")
+        data["ego"] = (train, _decisions(config, train), test, _decisions(config, test))
+    if "mini" in parts:
+        mini = _real_store(config, stores, "sn-mini", "scenarionet", shared / "nuscenes-mini-scenarionet", None)
+        data["mini"] = (None, None, mini, _decisions(config, mini))
+    return data
+
+
+# --- runs -------------------------------------------------------------------------------------
+
+
+def constant_velocity(samples, *, dt: float, horizon: int) -> np.ndarray:
+    """(N, T, 2) m: straight ahead at v0, the KBM's initial speed estimated from the ego history."""
+    from nsjax.model import initial_speed
+
+    v0 = np.asarray(initial_speed(samples, dt=dt, use_ego_status=False))
+    t = dt * np.arange(1, horizon + 1)
+    return np.stack([v0[:, None] * t[None], np.zeros((len(v0), horizon))], axis=-1)
+
+
+def run_config(base, variant: str, seed: int, train_store, train_decisions, test_store, test_decisions):
+    c = base.copy_and_resolve_references()
+    c.model.use_kbm, c.model.use_asp = VARIANTS[variant]
+    c.seed = seed
+    c.inputs.source = "store"
+    c.inputs.train_store, c.inputs.train_decisions = str(train_store), str(train_decisions)
+    c.inputs.val_store, c.inputs.val_decisions = str(test_store), str(test_decisions)
+    return c
+
+
+def train_variant(config, workdir: pathlib.Path) -> dict:
+    from nsjax.train import loop
+
+    t0 = time.perf_counter()
+    result = loop.train(config, workdir, progress=False)
+    return {"step": result["step"], "seconds": time.perf_counter() - t0, "final_loss": result["metrics"].get("loss")}
+
+
+def evaluate_on(config, workdir, store, decisions, out_dir, *, throughput: bool) -> dict:
+    from nsjax.evaluate import run as run_lib
+
+    c = config.copy_and_resolve_references()
+    if not throughput:
+        c.eval.throughput_frames = 0
+    r = run_lib.evaluate_store(c, workdir, store_dir=store, decisions_dir=decisions, out_dir=out_dir,
+                               split=pathlib.Path(store).name, measure_reasoning=throughput, verbose=False)
+    keep = {k: r[k] for k in TABLE_KEYS if k in r}
+    keep["feasible_fraction"] = r["feasibility"].get("feasible_fraction") if isinstance(r["feasibility"], dict) else None
+    keep["throughput"] = r["throughput"]
+    keep["frames"] = r["provenance"]["stp3"]["samples_evaluated"]
+    return keep
+
+
+def evaluate_cv(config, store) -> dict:
+    from nsjax.data import store as store_lib
+    from nsjax.evaluate import run as run_lib
+
+    s = store_lib.open_store(store)
+    samples = s.samples(np.arange(len(s)))
+    pred = constant_velocity(samples, dt=config.data.dt, horizon=int(config.model.horizon))
+    r = run_lib.score(config, samples, pred)
+    keep = {k: r[k] for k in TABLE_KEYS if k in r}
+    keep["frames"] = r["_provenance"]["stp3"]["samples_evaluated"]
+    return keep
+
+
+# --- tables -----------------------------------------------------------------------------------
+
+
+def _fmt(vals) -> str:
+    v = np.asarray([np.nan if x is None else x for x in vals], float)
+    if not np.isfinite(v).all():
+        return "n/a"
+    return f"{v.mean():.3f}" if len(v) == 1 else f"{v.mean():.3f} ± {v.std(ddof=1):.3f}"
+
+
+def markdown_table(rows: dict, keys=TABLE_KEYS) -> str:
+    """rows: {variant: [metrics per seed]} -> a markdown table of mean ± sample std over seeds."""
+    head = "| variant (seeds) | " + " | ".join(keys) + " |"
+    lines = [head, "|" + "---|" * (len(keys) + 1)]
+    for name, runs in rows.items():
+        lines.append(f"| {name} ({len(runs)}) | " + " | ".join(_fmt([r.get(k) for r in runs]) for k in keys) + " |")
+    return "\n".join(lines)
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--budget", choices=sorted(BUDGETS), default="small")
+    p.add_argument("--out", default="runs/ablation")
+    p.add_argument("--stores", default="runs/stores", help="where converted stores live (created on first use)")
+    p.add_argument("--shared", default="../shared/data", help="the real data folder")
+    p.add_argument("--parts", default="synthetic,ego,mini")
+    p.add_argument("--seeds", help="comma-separated training seeds (default: the budget's)")
+    p.add_argument("--steps", type=int, help="override the budget's training steps")
+    args = p.parse_args(argv)
+
+    budget = dict(BUDGETS[args.budget])
+    if args.seeds:
+        budget["seeds"] = tuple(int(s) for s in args.seeds.split(","))
+    if args.steps:
+        budget["steps"] = args.steps
+    parts = [x for x in args.parts.split(",") if x]
+    out = pathlib.Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    base = base_config(budget)
+    base.eval.throughput_frames = budget["throughput_frames"]
+    t_start = time.perf_counter()
+    data = prepare_data(base, budget, stores=pathlib.Path(args.stores), shared=pathlib.Path(args.shared), parts=parts)
+    print(f"ablation: data ready in {time.perf_counter() - t_start:.0f} s: "
+          + ", ".join(f"{k}: test {v[2]}" for k, v in data.items()), flush=True)
+    results_path = out / "results.json"
+    results = json.loads(results_path.read_text()) if results_path.is_file() else {}
+    results.update({"budget": {k: list(v) if isinstance(v, tuple) else v for k, v in budget.items()}, "budget_name": args.budget,
+                    "machine": {"platform": platform.platform(), "processor": platform.processor() or platform.machine(),
+                                "cpus": os.cpu_count(), "python": sys.version.split()[0]}})
+    tables = results.setdefault("tables", {})
+
+    def save():
+        results["elapsed_s"] = time.perf_counter() - t_start
+        _atomic_write(results_path, json.dumps(results, indent=1, default=str) + "\n")
+
+    trained = [s for s in ("synthetic", "ego") if s in parts or ("mini" in parts and s in data)]
+    for setting in trained:
+        train_store, train_dec, test_store, test_dec = data[setting]
+        table = tables.setdefault(setting, {})
+        if setting in parts:
+            table["cv"] = [evaluate_cv(base, test_store)]
+        for variant in VARIANTS:
+            for seed in budget["seeds"]:
+                key = f"{variant}/seed{seed}"
+                wd = out / setting / variant / f"seed{seed}"
+                if key in results.setdefault("runs", {}).get(setting, {}):
+                    continue  # resumed: already trained and evaluated
+                c = run_config(base, variant, seed, train_store, train_dec, test_store, test_dec)
+                info = train_variant(c, wd)
+                first = seed == budget["seeds"][0]
+                if setting in parts:
+                    info["test"] = evaluate_on(c, wd, test_store, test_dec, wd / "eval-test", throughput=first)
+                if "mini" in parts:
+                    info["mini"] = evaluate_on(c, wd, data["mini"][2], data["mini"][3], wd / "eval-mini", throughput=False)
+                results["runs"].setdefault(setting, {})[key] = info
+                print(f"ablation: {setting} {key}: trained {info['seconds']:.0f} s, loss {info['final_loss']:.3f}"
+                      + (f", test L2 avg {info['test']['l2_avg']:.3f} m" if "test" in info else "")
+                      + (f", mini L2 avg {info['mini']['l2_avg']:.3f} m col avg {info['mini']['col_avg']:.3f} %" if "mini" in info else ""),
+                      flush=True)  # fmt: skip
+                save()
+        runs = results["runs"][setting]
+        if setting in parts:
+            for variant in VARIANTS:
+                table[variant] = [runs[f"{variant}/seed{s}"]["test"] for s in budget["seeds"]]
+        if "mini" in parts:
+            mini = tables.setdefault("mini", {})
+            mini.setdefault("cv", [evaluate_cv(base, data["mini"][2])])
+            for variant in VARIANTS:
+                mini[f"{variant} (from {setting})"] = [runs[f"{variant}/seed{s}"]["mini"] for s in budget["seeds"]]
+        save()
+
+    md = [f"Budget `{args.budget}`: {json.dumps(results['budget'])}; elapsed {time.perf_counter() - t_start:.0f} s.\n"]
+    for setting, table in tables.items():
+        md += [f"### {setting}\n", markdown_table(table), ""]
+    _atomic_write(out / "tables.md", "\n".join(md) + "\n")
+    save()
+    print("\n".join(md))
+    print(f"ablation: wrote {results_path} and {out / 'tables.md'}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
