@@ -4,7 +4,7 @@ from nsjax import configs
 
 
 def get_config():
-    c = configs.default()
+    c = configs.cpu_budget()
     c.model.use_kbm = True
     c.model.use_asp = False
     return c

@@ -8,11 +8,11 @@ from nsjax import configs
 
 
 def get_config():
-    c = configs.default()
+    c = configs.cpu_budget()
     c.model.use_kbm = True
     c.model.use_asp = True
     c.train.init_from = "runs/stage1"
-    c.train.num_steps = 1000
+    c.train.num_steps = 400
     c.train.learning_rate = 2e-4
     c.train.warmup_steps = 50
     return c

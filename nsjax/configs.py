@@ -2,7 +2,9 @@
 
 Each part of nsjax defines its own defaults in `nsjax/<part>/config.py` as
 `get_section() -> ConfigDict`; experiment files in `experiments/` start from
-`default()` and change what they study.
+`default()` and change what they study. `default()` holds the paper's sizes
+(D = 256, 3,000 steps: a GPU budget); `cpu_budget()` is what `make train`
+and the ablation configs run on a 2-core CPU in about 10 minutes.
 """
 
 from __future__ import annotations
@@ -32,3 +34,19 @@ def default() -> ml_collections.ConfigDict:
     for key, module in SECTIONS.items():
         config[key] = importlib.import_module(module).get_section()
     return config
+
+
+def cpu_budget(config: ml_collections.ConfigDict | None = None) -> ml_collections.ConfigDict:
+    """`config` (default: `default()`) at the size `make train` trains in ~10 min on 2 CPU cores.
+
+    Measured here (2 cores, shared): D = 256 runs ~3 samples/s, D = 128
+    ~25-50 samples/s; 800 steps of 32 samples are ~13 epochs of 48 scenes.
+    """
+    c = default() if config is None else config
+    c.model.d_model = 128
+    c.model.num_heads = 4
+    c.inputs.train_scenes = 48
+    c.train.num_steps = 800
+    c.train.warmup_steps = 50
+    c.train.checkpoint_every = 200
+    return c

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import argparse
 import json
+import pathlib
+import sys
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -15,9 +17,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from nsjax import config as config_lib
-    from nsjax.train import loop
+    from nsjax.train import logs, loop
 
-    config = config_lib.load_config(args.config, args.overrides)
-    result = loop.train(config, args.workdir) if args.no_eval else loop.train_and_evaluate(config, args.workdir)
-    print(json.dumps({k: v for k, v in result.items() if k not in ("eval", "state")}, indent=2, default=str))
+    try:
+        config = config_lib.load_config(args.config, args.overrides)
+        result = loop.train(config, args.workdir) if args.no_eval else loop.train_and_evaluate(config, args.workdir)
+    except (ValueError, FileNotFoundError, logs.TrainingDiverged) as e:  # ConfigError is a ValueError
+        print(f"nsjax train: error: {e}", file=sys.stderr)
+        return 1
+    last = {k: round(float(v), 4) for k, v in result["metrics"].items()}
+    print(f"nsjax train: final step {result['step']}: {json.dumps(last)}")
+    print(f"nsjax train: checkpoint {result['checkpoint_dir']}, log {result['log']}")
+    if "eval" in result:
+        print(f"nsjax train: metrics {pathlib.Path(args.workdir) / 'eval' / 'metrics.json'}")
     return 0
