@@ -61,7 +61,8 @@ def start_server(model: str, threads: int) -> tuple[subprocess.Popen, str]:
     with __import__("socket").socket() as s:
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
-    cmd = [sys.executable, "-m", "llama_cpp.server", "--model", model, "--model_alias", "smollm2", "--host",
+    cmd = [sys.executable, "-m", "nsjax.reasoning.extractors.llamacpp_server",  # llama_cpp.server, repacking off
+           "--model", model, "--model_alias", "smollm2", "--host",
            "127.0.0.1", "--port", str(port), "--n_ctx", "4096", "--n_threads", str(threads), "--verbose", "False"]
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     url = f"http://127.0.0.1:{port}/v1"

@@ -107,6 +107,9 @@ class Cycled:
     def sample(self, i):
         return self.store.sample(int(self.idx[i]))
 
+    def record(self, i):
+        return self.store.record(int(self.idx[i]))
+
 
 def open_real_store(path: str | None):
     from nsjax.data.store import open_store
@@ -123,21 +126,24 @@ def open_real_store(path: str | None):
     return open_store(out)
 
 
-def bench_precompute(n_frames: int, store_path: str | None, workers: int) -> dict:
-    from nsjax.reasoning.precompute import precompute
+def bench_precompute(n_frames: int, store_path: str | None, workers: int, shard=(0, 1), out_dir: str | None = None) -> dict:
+    from nsjax.reasoning.precompute import plan_units, precompute
 
     store = open_real_store(store_path)
     view = Cycled(store, n_frames) if n_frames != len(store) or workers == 1 else store
     with tempfile.TemporaryDirectory() as tmp:
+        tmp = out_dir or tmp
         t0 = time.perf_counter()
         if workers > 1:
             precompute(store, tmp, extractor="template", workers=workers, progress=False)
             n = len(store)
         else:
-            precompute(view, tmp, extractor="template", progress=False)
-            n = len(view)
+            # with --shard, run I = 0..N-1 as parallel processes on the same --precompute-out
+            precompute(view, tmp, extractor="template", progress=False, shard=shard)
+            units = plan_units(view.scene_tokens)
+            n = sum(b - a for u, (a, b) in enumerate(units) if u % shard[1] == shard[0])
         dt = time.perf_counter() - t0
-        size = sum(p.stat().st_size for p in pathlib.Path(tmp).glob("*"))
+        size = sum(p.stat().st_size for p in pathlib.Path(tmp).glob("*") if p.is_file())
     out = {"frames": n, "seconds": round(dt, 2), "frames_per_s": round(n / dt, 1), "workers": workers,
            "extrapolated_34149_s": round(34149 / (n / dt), 1), "output_bytes": size, "source": str(store.path)}
     print(f"precompute template: {n} frames in {dt:.1f} s = {n / dt:.0f} frames/s (workers {workers}); "
@@ -157,6 +163,7 @@ def bench_memory(n_frames: int, seed: int) -> dict:
     rng = np.random.default_rng(seed + 1)
     cfg = rconfig.get_section()
     pool = [validate_scene(random_scene(rng, int(rng.integers(20, 61)))) for _ in range(1000)]
+    rss_start = rss_mb()  # before the engine exists
     r = Reasoner(cfg, "template")
     marks, t0 = [], time.perf_counter()
     step = max(1, n_frames // 10)
@@ -166,7 +173,9 @@ def bench_memory(n_frames: int, seed: int) -> dict:
             marks.append({"frame": i + 1, "rss_mb": round(rss_mb(), 1), "rebuilds": r.engine.rebuilds})
             print(f"memory: frame {i + 1:7d} rss {marks[-1]['rss_mb']:.1f} MB rebuilds {r.engine.rebuilds}")
     dt = time.perf_counter() - t0
-    return {"frames": n_frames, "seconds": round(dt, 1), "marks": marks,
+    print(f"memory: {n_frames} frames in {dt:.0f} s; rss {rss_start:.1f} MB before the engine, "
+          f"{marks[0]['rss_mb']:.1f} MB after frame 1, {marks[-1]['rss_mb']:.1f} MB after frame {n_frames}")
+    return {"frames": n_frames, "seconds": round(dt, 1), "rss_start_mb": round(rss_start, 1), "marks": marks,
             "growth_mb_after_first_10pct": round(marks[-1]["rss_mb"] - marks[1]["rss_mb"], 1) if len(marks) > 1 else 0.0}
 
 
@@ -177,6 +186,8 @@ def main() -> int:
     p.add_argument("--memory", type=int, default=20000, help="frames for the memory benchmark (0: skip)")
     p.add_argument("--store", help="sample store for the precompute benchmark (default: nuScenes-mini from ../shared/data)")
     p.add_argument("--workers", type=int, default=1, help="precompute workers (>1 runs the whole store, not cycled)")
+    p.add_argument("--shard", default="0/1", metavar="I/N", help="precompute only this shard (run I = 0..N-1 in parallel)")
+    p.add_argument("--precompute-out", help="precompute output directory (needed to run shards in parallel)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", help="write the results as JSON here")
     args = p.parse_args()
@@ -184,7 +195,8 @@ def main() -> int:
     if args.latency:
         res["latency"] = bench_latency(args.latency, args.seed)
     if args.precompute:
-        res["precompute"] = bench_precompute(args.precompute, args.store, args.workers)
+        shard = tuple(int(v) for v in args.shard.split("/"))
+        res["precompute"] = bench_precompute(args.precompute, args.store, args.workers, shard, args.precompute_out)
     if args.memory:
         res["memory"] = bench_memory(args.memory, args.seed)
     if args.out:

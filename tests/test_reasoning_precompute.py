@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from nsjax import cli, vocab
-from nsjax.reasoning import Reasoner, extractors, scene_from_sample, validate_scene
+from nsjax.reasoning import Reasoner, SceneError, extractors, scene_from_sample, validate_scene
 from nsjax.reasoning import config as rconfig
 from nsjax.reasoning.extractors.base import Extraction
 from nsjax.reasoning.precompute import ExtractionCache, plan_units, precompute
@@ -71,6 +71,10 @@ def test_scene_from_sample_is_a_valid_scene(mini_store):
     assert sc["ego"]["speed"] == pytest.approx(float(s.ego_state.speed))
     o, j = sc["objects"][0], int(sc["objects"][0]["id"])
     assert (o["x"], o["y"]) == pytest.approx(tuple(np.asarray(s.agents.boxes.center)[j]))
+    # the store's raw record (the precompute's fast path) gives the same scene
+    assert scene_from_sample(mini_store.record(10)) == sc
+    with pytest.raises(SceneError, match="agents.valid"):
+        scene_from_sample({"command": np.int32(0)})
 
 
 def test_precompute_writes_every_sample(full_run, mini_store):

@@ -74,13 +74,18 @@ SAMPLE_KEYS: tuple[str, ...] = tuple(k for k, _ in _leaf_paths(types.Sample))
 ARRAY_KEYS: tuple[str, ...] = tuple(k for k in SAMPLE_KEYS if k != "index")
 
 
-def _build(cls, values: dict[str, np.ndarray], prefix: str = ""):
+@functools.cache
+def _field_types(cls) -> tuple[tuple[str, type], ...]:
+    # typing.get_type_hints costs ~0.25 ms a call: resolved once per class, not per sample.
     hints = typing.get_type_hints(cls)
+    return tuple((f.name, hints[f.name]) for f in dataclasses.fields(cls))
+
+
+def _build(cls, values: dict[str, np.ndarray], prefix: str = ""):
     kwargs = {}
-    for f in dataclasses.fields(cls):
-        t = hints[f.name]
-        key = f"{prefix}{f.name}"
-        kwargs[f.name] = _build(t, values, key + ".") if dataclasses.is_dataclass(t) else values[key]
+    for name, t in _field_types(cls):
+        key = f"{prefix}{name}"
+        kwargs[name] = _build(t, values, key + ".") if dataclasses.is_dataclass(t) else values[key]
     return cls(**kwargs)
 
 

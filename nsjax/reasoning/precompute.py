@@ -147,7 +147,7 @@ def run_unit(store, reasoner, start: int, stop: int, settings: Settings, cache, 
         scene_token = str(store.scene_tokens[i])
         frame_in_scene = frame_in_scene + 1 if scene_token == last_scene else 0
         last_scene = scene_token
-        scene = scene_from_sample(store.sample(i))
+        scene = scene_from_sample(store.record(i) if hasattr(store, "record") else store.sample(i))
         _, facts, encode_ms = reasoner.encode(scene, validated=True)
         refresh = frame_in_scene % k == 0 or extraction is None
         if refresh:

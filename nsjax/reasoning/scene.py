@@ -178,24 +178,44 @@ def _lane_present(points: np.ndarray, valid: np.ndarray, kind: np.ndarray, side:
     return bool(near.any())
 
 
+def _leaves(sample):
+    """Getter of a sample's leaves by dotted key: an `nsjax.types.Sample`, or a store record dict of them."""
+    if isinstance(sample, dict):
+        def get(key):
+            try:
+                return sample[key]
+            except KeyError:
+                raise SceneError(f"store record lacks field {key!r}") from None
+        return get
+
+    def get(key):
+        v = sample
+        for part in key.split("."):
+            v = getattr(v, part)
+        return v
+    return get
+
+
 def scene_from_sample(sample) -> dict:
     """The scene contract for one store sample (`nsjax.types.Sample`, numpy leaves, no batch dims).
 
-    Objects are the sample's valid agents. The map part is derived: an
+    `sample` may also be the store's raw record (`SampleStore.record(i)`, a
+    dict keyed "agents.valid", ...), which skips building the dataclass (the
+    precompute's hot path). Objects are the sample's valid agents. The map part is derived: an
     adjacent lane is free when a lane centreline runs beside the ego on that
     side (3.6 m lanes: 2.5-5 m off, from 5 m behind to 15 m ahead) and no
     agent occupies that lane band from 10 m behind to 30 m ahead. nuScenes
     has no speed limits, so `speed_limit` is left out.
     """
-    a = sample.agents
-    valid = np.asarray(a.valid, bool)
+    get = _leaves(sample)
+    valid = np.asarray(get("agents.valid"), bool)
     if valid.ndim != 1:
         raise SceneError(f"scene_from_sample takes one sample; agents.valid has shape {valid.shape}")
-    centre = np.asarray(a.boxes.center, np.float64)
-    size = np.asarray(a.boxes.size, np.float64)
-    yaw = np.asarray(a.boxes.yaw, np.float64)
-    vel = np.asarray(a.velocity, np.float64)
-    cat = np.asarray(a.category)
+    centre = np.asarray(get("agents.boxes.center"), np.float64)
+    size = np.asarray(get("agents.boxes.size"), np.float64)
+    yaw = np.asarray(get("agents.boxes.yaw"), np.float64)
+    vel = np.asarray(get("agents.velocity"), np.float64)
+    cat = np.asarray(get("agents.category"))
     # an agent with any non-finite field is dropped rather than failing the frame
     valid = valid & np.isfinite(centre).all(-1) & np.isfinite(size).all(-1) & np.isfinite(yaw) & np.isfinite(vel).all(-1)
     idx = np.flatnonzero(valid)
@@ -205,18 +225,17 @@ def scene_from_sample(sample) -> dict:
     # Built directly in the normalised form of validate_scene (every value is a finite float by construction).
     objects = [{"id": str(int(j)), "category": n, "x": r[0], "y": r[1], "vx": r[2], "vy": r[3], "length": r[4],
                 "width": r[5], "yaw": r[6]} for j, n, r in zip(idx, names, table)]
-    speed = float(np.asarray(sample.ego_state.speed)) if bool(np.asarray(sample.ego_state.valid)) else 0.0
+    speed = float(np.asarray(get("ego_state.speed"))) if bool(np.asarray(get("ego_state.valid"))) else 0.0
     if not math.isfinite(speed):
         speed = 0.0
-    mp = sample.map
-    points, pvalid, kind = np.asarray(mp.points), np.asarray(mp.valid, bool), np.asarray(mp.kind)
+    points, pvalid, kind = np.asarray(get("map.points")), np.asarray(get("map.valid"), bool), np.asarray(get("map.kind"))
     in_x = (centre[:, 0] > LANE_FREE_SPAN[0]) & (centre[:, 0] < LANE_FREE_SPAN[1])
     free = {}
     for name, side in (("left_lane_free", 1.0), ("right_lane_free", -1.0)):
         y = centre[:, 1] * side
         occupied = bool((in_x & (y > LANE_BAND[0]) & (y < LANE_BAND[1])).any())
         free[name] = _lane_present(points, pvalid, kind, side) and not occupied
-    command = int(np.asarray(sample.command))
+    command = int(np.asarray(get("command")))
     if not 0 <= command < len(vocab.COMMANDS):
         raise SceneError(f"sample command code {command} out of range")
     return {"ego": {"speed": speed, "command": vocab.COMMANDS[command]}, "objects": objects, "map": free}

@@ -66,6 +66,51 @@ def _import_llama_cpp():
     return llama_cpp
 
 
+_DEFAULT_PARAMS_LOCK = threading.Lock()
+
+
+@contextlib.contextmanager
+def _no_weight_repacking(llama_cpp):
+    """Load with llama.cpp's "extra buffer types" (runtime weight repacking) off.
+
+    The CPU repack kernels of llama-cpp-python 0.3.38 crash with SIGSEGV on
+    this project's test machines (AVX-512/AMX CPUs) as soon as a batch holds
+    more than ~3 tokens, i.e. on any real prompt (one- and two-token prompts,
+    or n_batch=1, run); with repacking off, prompts of hundreds of tokens
+    decode. `llama.Llama` exposes no argument for it, so its source of
+    default model parameters is wrapped for the duration of the load.
+    """
+    low = llama_cpp.llama_cpp
+    with _DEFAULT_PARAMS_LOCK:
+        orig = low.llama_model_default_params
+        low.llama_model_default_params = _without_repacking(orig)
+        try:
+            yield
+        finally:
+            low.llama_model_default_params = orig
+
+
+def _without_repacking(default_params):
+    """`default_params` with `use_extra_bufts` (weight repacking) switched off."""
+    if getattr(default_params, "_nsjax_no_repack", False):
+        return default_params
+
+    def params():
+        p = default_params()
+        if hasattr(p, "use_extra_bufts"):
+            p.use_extra_bufts = False
+        return p
+
+    params._nsjax_no_repack = True
+    return params
+
+
+def disable_weight_repacking() -> None:
+    """Process-wide `_no_weight_repacking` (for llama_cpp.server, see `llamacpp_server`)."""
+    low = _import_llama_cpp().llama_cpp
+    low.llama_model_default_params = _without_repacking(low.llama_model_default_params)
+
+
 @contextlib.contextmanager
 def _quiet_stderr():
     """llama.cpp's C code logs model loading to fd 2; keep the console readable."""
@@ -92,7 +137,7 @@ def load_model(model_path: str | pathlib.Path, *, n_ctx: int, n_threads: int, se
     key = (str(path.resolve()), int(n_ctx), int(n_threads))
     with _MODELS_LOCK:
         if key not in _MODELS:
-            with _quiet_stderr():
+            with _quiet_stderr(), _no_weight_repacking(llama_cpp):
                 _MODELS[key] = llama_cpp.Llama(
                     model_path=str(path), n_ctx=n_ctx, n_threads=n_threads, seed=seed, verbose=False
                 )
