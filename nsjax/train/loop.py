@@ -64,7 +64,12 @@ def fit_anchors(config: ml_collections.ConfigDict, store_dir) -> np.ndarray:
 
 def build_model(config: ml_collections.ConfigDict, anchors) -> nnx.Module:
     # Separate streams: parameters from `seed`, dropout reseeded every step by the train step.
-    return model_lib.Planner(config.model, anchors, rngs=nnx.Rngs(params=config.seed, dropout=config.seed + 1))
+    # Built under jit: one compilation instead of one per initializer op (~40, seconds each on 2 busy cores).
+    @nnx.jit
+    def create():
+        return model_lib.Planner(config.model, anchors, rngs=nnx.Rngs(params=config.seed, dropout=config.seed + 1))
+
+    return create()
 
 
 def make_loss_fn(config: ml_collections.ConfigDict):

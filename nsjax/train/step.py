@@ -44,7 +44,7 @@ class TrainState:
 
 def init_state(model: nnx.Module, tx: optax.GradientTransformation) -> tuple[nnx.GraphDef, TrainState]:
     graphdef, params, rest = nnx.split(model, nnx.Param, ...)
-    return graphdef, TrainState(step=jnp.zeros((), jnp.int32), params=params, rest=rest, opt_state=tx.init(params))
+    return graphdef, TrainState(step=jnp.zeros((), jnp.int32), params=params, rest=rest, opt_state=jax.jit(tx.init)(params))
 
 
 def make_mesh(num_devices: int = 0) -> Mesh:
