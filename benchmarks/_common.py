@@ -23,6 +23,25 @@ WORK = REPO / "runs" / "bench"  # git-ignored cache of prepared inputs
 EGO_VAL_JSON = SHARED / "nuscenes-ego-trajectories" / "ego_trajectories_val.json"
 SYNTH_SCENES = 4  # synthetic scenes of the train/inference benchmarks (164 keyframes)
 SYNTH_SECONDS = 20.0  # s per synthetic scene
+FORCE_2_DEVICES = "--xla_force_host_platform_device_count=2"  # run.py sets it before jax starts
+
+
+def force_two_devices() -> None:
+    """Adds FORCE_2_DEVICES to XLA_FLAGS for this process (before jax is imported: it reads them once)."""
+    flags = os.environ.get("XLA_FLAGS", "")
+    if "xla_force_host_platform_device_count" not in flags:
+        os.environ["XLA_FLAGS"] = f"{flags} {FORCE_2_DEVICES}".strip()
+
+
+def plain_env() -> dict:
+    """os.environ without the forced device count: for children that stand for what users run (`nsjax train`)."""
+    env = dict(os.environ)
+    flags = " ".join(f for f in env.get("XLA_FLAGS", "").split() if not f.startswith("--xla_force_host_platform_device_count"))
+    if flags:
+        env["XLA_FLAGS"] = flags
+    else:
+        env.pop("XLA_FLAGS", None)
+    return env
 
 
 def row(name: str, value: float, unit: str, *, a: str, b: str, **detail) -> dict:
@@ -75,15 +94,19 @@ def pct_ms(seconds) -> dict:
             "mean_ms": round(float(a.mean()), 4), "n": int(a.size)}  # fmt: skip
 
 
+_T0 = time.perf_counter()
+
+
 def log(msg: str) -> None:
-    print(f"[bench] {msg}", file=sys.stderr, flush=True)
+    """A progress line on stderr, stamped with the seconds since the benchmarks started."""
+    print(f"[bench {time.perf_counter() - _T0:6.1f} s] {msg}", file=sys.stderr, flush=True)
 
 
 def bench_config(*, tiny: bool = False):
     """The default config (what `make train` runs); `tiny` shrinks the model for the rot test."""
     from nsjax import configs
 
-    c = configs.default()
+    c = configs.cpu_budget()  # experiments/default.py, what `make train` runs
     c.train.allow_pooled_anchors = True  # a few synthetic scenes need not hold 6 futures of every command
     if tiny:
         c.model.d_model, c.model.num_heads, c.model.decoder_layers, c.model.mlp_ratio = 32, 2, 1, 2

@@ -30,12 +30,18 @@ def _timed_convert(source, out, **kw):
 
 
 def pipeline_batches_per_s(store_dir, *, batch_size: int, batches: int, decisions_dir=None) -> float:
-    """grain batches/s of `pipeline.make_dataset` over `batches` batches, after one warm-up batch."""
+    """grain batches/s of `pipeline.make_dataset`: `batches` batches, timed from the iterator's creation.
+
+    The clock starts before the iterator exists, so its start-up is included
+    and read-ahead buffers cannot hide work (timing after a warm-up batch
+    measured the buffer: tens of thousands of batches/s); a lower bound of
+    the steady rate.
+    """
     from nsjax.data import pipeline
 
-    it = iter(pipeline.make_dataset(store_dir, decisions_dir=decisions_dir, batch_size=batch_size, seed=0))
-    next(it)  # warm-up
+    dataset = pipeline.make_dataset(store_dir, decisions_dir=decisions_dir, batch_size=batch_size, seed=0)
     t0 = time.perf_counter()
+    it = iter(dataset)
     for _ in range(batches):
         next(it)
     return batches / (time.perf_counter() - t0)

@@ -2,15 +2,16 @@
 
     .venv/bin/python benchmarks/bench_train.py [--steps 12] [--tiny]
 
-All on the default config (batch 32, D 256, 64 agents, 96 polylines x 20
-vertices) and the same host batches (a synthetic store with template
+All on `make train`'s config (`configs.cpu_budget`: batch 32, D 128, 64
+agents, 96 polylines x 20 vertices) and the same host batches (a synthetic store with template
 decisions, prefetched so that only the step is timed):
 - the jit-compiled nsjax train step (`make_train_step`: forward, losses,
   grads, clipped AdamW) in samples/s, against `torch_planner` (the same
   planner and losses in PyTorch, same parameter count and same loss on the
-  same batch asserted), eager and `torch.compile`d, with AdamW + clipping;
-- a 2-device data-parallel mesh against a 1-device one, both in one child
-  process with XLA_FLAGS=--xla_force_host_platform_device_count=2;
+  same batch asserted), eager and `torch.compile`d, with AdamW + clipping,
+  the JAX step timed in blocks on either side of each PyTorch contender;
+- a 2-device data-parallel mesh against a 1-device one, in alternating
+  blocks on 2 forced host devices (XLA_FLAGS=--xla_force_host_platform_device_count=2);
 - the step's FLOPs (XLA cost analysis of the compiled step) per second as a
   fraction of this machine's measured float32 matmul FLOP/s;
 - grain batches/s of the training pipeline (read, shuffle, decision join,
@@ -51,36 +52,78 @@ def _cost_flops(compiled) -> float:
     return float((cost or {}).get("flops", float("nan")))
 
 
+class JaxTrainer:
+    """The jit-compiled nsjax train step on a `num_devices` mesh, compiled once and timed in blocks.
+
+    Timing in blocks lets the run interleave contenders (JAX, then PyTorch,
+    then JAX again; 1 device, 2 devices, 1, 2) so that both sides of a ratio
+    see the same machine load.
+    """
+
+    def __init__(self, config, anchors, batches, *, num_devices: int = 1):
+        import jax
+
+        from nsjax.train import loop, optim, step as step_lib
+
+        mesh = step_lib.make_mesh(num_devices)
+        model = loop.build_model(config, anchors)
+        tx = optim.make_optimizer(config.train)
+        graphdef, state = step_lib.init_state(model, tx)
+        self.state = jax.device_put(state, step_lib.replicated(mesh))
+        train_step = step_lib.make_train_step(graphdef, tx, loop.make_loss_fn(config), mesh)
+        self.batches = itertools.cycle([step_lib.shard_batch(b, mesh) for b in batches])
+        self.batch_size = int(np.shape(batches[0].sample.command)[0])
+        self.key = jax.random.PRNGKey(0)
+        t0 = time.perf_counter()
+        self.step = train_step.lower(self.state, next(self.batches), self.key).compile()  # the executable, called below
+        self.compile_s = time.perf_counter() - t0
+        self.flops_per_step = _cost_flops(self.step)
+        self.seconds, self.steps = 0.0, 0
+        self.run(1)  # warm-up
+
+    def run(self, steps: int) -> float:
+        """Wall seconds of `steps` train steps (blocking); a non-finite loss raises."""
+        import jax
+
+        t0 = time.perf_counter()
+        for _ in range(steps):
+            self.state, m = self.step(self.state, next(self.batches), self.key)
+        jax.block_until_ready((self.state, m))
+        dt = time.perf_counter() - t0
+        if not np.isfinite(float(m["loss"])):
+            raise RuntimeError(f"JAX train step produced a non-finite loss {float(m['loss'])}")
+        return dt
+
+    def timed(self, steps: int) -> float:
+        """`run` whose time counts toward `rate()`."""
+        dt = self.run(steps)
+        self.seconds, self.steps = self.seconds + dt, self.steps + steps
+        return dt
+
+    def rate(self, blocks: list[float] | None = None, steps_per_block: int | None = None) -> dict:
+        """samples/s over all timed blocks, or over the given `blocks` of `steps_per_block` steps."""
+        seconds, steps = (self.seconds, self.steps) if blocks is None else (sum(blocks), steps_per_block * len(blocks))
+        return {"samples_per_s": steps * self.batch_size / seconds, "step_s": seconds / steps, "compile_s": self.compile_s,
+                "flops_per_step": self.flops_per_step}  # fmt: skip
+
+
+def interleaved_devices(config, anchors, batches, *, steps: int, one: JaxTrainer | None = None) -> dict:
+    """1- vs 2-device samples/s, timed in alternating blocks (1, 2, 1, 2) on 2 host devices."""
+    one = one or JaxTrainer(config, anchors, batches, num_devices=1)
+    two = JaxTrainer(config, anchors, batches, num_devices=2)
+    half = max(1, steps // 2)
+    a, b = [], []
+    for _ in range(2):
+        a.append(one.run(half))
+        b.append(two.run(half))
+    return {"devices_1": one.rate(a, half), "devices_2": two.rate(b, half)}
+
+
 def jax_train_rate(config, anchors, batches, *, steps: int, num_devices: int = 1) -> dict:
-    """samples/s of `make_train_step` over `steps` steps (after a compile + warm-up step), and its FLOPs."""
-    import jax
-
-    from nsjax.train import loop, optim, step as step_lib
-
-    mesh = step_lib.make_mesh(num_devices)
-    model = loop.build_model(config, anchors)
-    tx = optim.make_optimizer(config.train)
-    graphdef, state = step_lib.init_state(model, tx)
-    state = jax.device_put(state, step_lib.replicated(mesh))
-    train_step = step_lib.make_train_step(graphdef, tx, loop.make_loss_fn(config), mesh)
-    device_batches = [step_lib.shard_batch(b, mesh) for b in batches]
-    key = jax.random.PRNGKey(0)
-    t0 = time.perf_counter()
-    compiled = train_step.lower(state, device_batches[0], key).compile()
-    compile_s = time.perf_counter() - t0
-    flops = _cost_flops(compiled)
-    state, m = train_step(state, device_batches[0], key)  # warm-up
-    jax.block_until_ready(m)
-    cycle = itertools.cycle(device_batches)
-    t0 = time.perf_counter()
-    for _ in range(steps):
-        state, m = train_step(state, next(cycle), key)
-    jax.block_until_ready((state, m))
-    dt = time.perf_counter() - t0
-    if not np.isfinite(float(m["loss"])):
-        raise RuntimeError(f"JAX train step produced a non-finite loss {float(m['loss'])}")
-    b = int(np.shape(batches[0].sample.command)[0])
-    return {"samples_per_s": steps * b / dt, "step_s": dt / steps, "compile_s": compile_s, "flops_per_step": flops}
+    """samples/s of `make_train_step` over `steps` steps (after the compile and a warm-up step), and its FLOPs."""
+    t = JaxTrainer(config, anchors, batches, num_devices=num_devices)
+    t.timed(steps)
+    return t.rate()
 
 
 def check_torch_port(config, anchors, batch) -> dict:
@@ -174,14 +217,25 @@ def pipeline_rate(store, decisions, *, batch_size: int, batches: int) -> float:
     return pipeline_batches_per_s(store, batch_size=batch_size, batches=batches, decisions_dir=decisions)
 
 
-def devices_rates(*, steps: int, tiny: bool, timeout: float = 900) -> dict:
-    """1- vs 2-device mesh samples/s, both measured in one child with 2 forced host devices."""
-    env = dict(os.environ, XLA_FLAGS=(os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2").strip())
+def devices_rates(config, anchors, batches, *, steps: int, tiny: bool, one: JaxTrainer, timeout: float = 900) -> dict:
+    """1- vs 2-device mesh samples/s on 2 forced host devices (`interleaved_devices`).
+
+    `run.py` forces 2 host devices for the whole benchmark process (a
+    1-device program on device 0 runs as it would alone), so both meshes are
+    timed here, `one` being this process's 1-device trainer. Where this
+    process has a single device (imported elsewhere, jax already started)
+    both are measured in one child with XLA_FLAGS=--xla_force_host_platform_device_count=2.
+    """
+    import jax
+
+    if jax.device_count() >= 2:
+        return {**interleaved_devices(config, anchors, batches, steps=steps, one=one), "where": "this process"}
+    env = dict(os.environ, XLA_FLAGS=(os.environ.get("XLA_FLAGS", "") + " " + C.FORCE_2_DEVICES).strip())
     cmd = [sys.executable, str(pathlib.Path(__file__).resolve()), "--devices-child", "--steps", str(steps)] + (["--tiny"] if tiny else [])
     out = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=timeout, cwd=C.REPO)
     if out.returncode:
         raise RuntimeError(f"devices child failed ({out.returncode}):\n{out.stderr[-3000:]}")
-    return json.loads(out.stdout.strip().splitlines()[-1])
+    return {**json.loads(out.stdout.strip().splitlines()[-1]), "where": "a child process"}
 
 
 def _inputs(config, *, tiny: bool, count: int):
@@ -198,48 +252,75 @@ def _devices_child(args) -> int:
     if args.tiny:
         config.train.batch_size = 8
     _, _, anchors, batches = _inputs(config, tiny=args.tiny, count=4)
-    out = {f"devices_{n}": jax_train_rate(config, anchors, batches, steps=args.steps, num_devices=n) for n in (1, 2)}
-    print(json.dumps(out))
+    print(json.dumps(interleaved_devices(config, anchors, batches, steps=args.steps)))
     return 0
 
 
-def run(*, quick: bool = False, tiny: bool = False) -> list[dict]:
-    """Rows of the train-step, devices, FLOP/s and pipeline figures."""
+def run(*, quick: bool = False, tiny: bool = False, torch_compile: bool | None = None, devices: bool = True) -> list[dict]:
+    """Rows of the train-step, devices, FLOP/s and pipeline figures (torch.compile: default only in full runs).
+
+    The JAX step is timed in blocks of `steps // 2` on either side of each
+    contender (JAX, PyTorch eager, JAX, torch.compile, JAX), and each ratio
+    uses the two blocks around its contender, so both sides share the load.
+    """
     steps = 2 if tiny else (6 if quick else 20)
+    torch_steps = steps if tiny else (3 if quick else 10)  # PyTorch eager is the slow contender: seconds per step
+    half = max(1, steps // 2)
+    if torch_compile is None:
+        torch_compile = not (quick or tiny)  # its first step compiles for minutes on 2 cores
     config = C.bench_config(tiny=tiny)
     if tiny:
         config.train.batch_size = 8
     bs = config.train.batch_size
     store, decisions, anchors, batches = _inputs(config, tiny=tiny, count=4)
-    C.log(f"train: batch {bs}, {steps} timed steps per contender")
+    C.log(f"train: batch {bs}, JAX blocks of {half} steps, {torch_steps} PyTorch steps; checking the torch port")
     check = check_torch_port(config, anchors, batches[0])
-    jx = jax_train_rate(config, anchors, batches, steps=steps)
-    C.log(f"train: jax {jx['samples_per_s']:.1f} samples/s (compile {jx['compile_s']:.1f} s)")
-    te = torch_train_rate(config, anchors, batches, steps=steps, compiled=False)
-    C.log(f"train: torch eager {te['samples_per_s']:.1f} samples/s")
-    tc = torch_train_rate(config, anchors, batches, steps=steps, compiled=True)
-    C.log(f"train: torch.compile {tc['samples_per_s']:.1f} samples/s (first step {tc['first_step_s']:.1f} s)")
-    dev = devices_rates(steps=steps, tiny=tiny)
-    C.log(f"train: 2 devices {dev['devices_2']['samples_per_s']:.1f} vs 1 device {dev['devices_1']['samples_per_s']:.1f} samples/s")
-    peak = matmul_flops(256 if tiny else MATMUL_N)
-    achieved = jx["flops_per_step"] / jx["step_s"]
+    jx = JaxTrainer(config, anchors, batches)
+    blocks = [jx.timed(half)]
+    C.log(f"train: jax {jx.rate()['samples_per_s']:.1f} samples/s (compile {jx.compile_s:.1f} s)")
+    te = torch_train_rate(config, anchors, batches, steps=torch_steps, compiled=False)
+    blocks.append(jx.timed(half))
+    jax_eager = jx.rate(blocks[0:2], half)
+    C.log(f"train: torch eager {te['samples_per_s']:.1f} samples/s; jax around it {jax_eager['samples_per_s']:.1f}")
+    if torch_compile:
+        tc = torch_train_rate(config, anchors, batches, steps=torch_steps, compiled=True)
+        blocks.append(jx.timed(half))
+        jax_compile = jx.rate(blocks[1:3], half)
+        C.log(f"train: torch.compile {tc['samples_per_s']:.1f} samples/s (first step {tc['first_step_s']:.1f} s); "
+              f"jax around it {jax_compile['samples_per_s']:.1f}")  # fmt: skip
+    else:
+        jax_compile = jx.rate()
+        tc = {"samples_per_s": float("nan"), "first_step_s": float("nan"), "threads": te["threads"],
+              "skipped": "quick/tiny mode: torch.compile's first step compiles for minutes on 2 cores"}  # fmt: skip
+        C.log("train: torch.compile skipped (quick/tiny mode)")
+    n = 256 if tiny else MATMUL_N
+    peak = matmul_flops(n)
+    blocks.append(jx.timed(half))  # the FLOP/s figure: the block right after the matmul ceiling
+    achieved = jx.flops_per_step * half / blocks[-1]
     pipe = pipeline_rate(store, decisions, batch_size=bs, batches=4 if tiny else (20 if quick else 60))
-    consume = jx["samples_per_s"] / bs
+    consume = jx.rate([jx.run(half)], half)["samples_per_s"] / bs  # the step right after the pipeline
+    nan = {"samples_per_s": float("nan")}
+    dev = devices_rates(config, anchors, batches, steps=steps, tiny=tiny, one=jx) if devices else \
+        {"devices_1": nan, "devices_2": nan, "where": "skipped"}  # fmt: skip
+    C.log(f"train: 2 devices {dev['devices_2']['samples_per_s']:.1f} vs 1 device {dev['devices_1']['samples_per_s']:.1f} samples/s")
     shape = f"batch {bs}, D {config.model.d_model}, A {config.data.max_agents}, P {config.data.max_polylines}"
     return [
-        C.row("train_step_jax_vs_torch_eager", jx["samples_per_s"] / te["samples_per_s"], "x",
+        C.row("train_step_jax_vs_torch_eager", jax_eager["samples_per_s"] / te["samples_per_s"], "x",
               a="nsjax jit train step (samples/s)", b="PyTorch eager train step (samples/s)",
-              a_value=jx["samples_per_s"], b_value=te["samples_per_s"], unit_ab="samples/s", shape=shape, **check),
-        C.row("train_step_jax_vs_torch_compile", jx["samples_per_s"] / tc["samples_per_s"], "x",
+              a_value=jax_eager["samples_per_s"], b_value=te["samples_per_s"], unit_ab="samples/s", shape=shape,
+              compile_s_jax=jx.compile_s, torch_threads=te["threads"], **check),
+        C.row("train_step_jax_vs_torch_compile", jax_compile["samples_per_s"] / tc["samples_per_s"], "x",
               a="nsjax jit train step (samples/s)", b="PyTorch torch.compile train step (samples/s)",
-              a_value=jx["samples_per_s"], b_value=tc["samples_per_s"], unit_ab="samples/s",
-              compile_s_jax=jx["compile_s"], first_step_s_torch_compile=tc["first_step_s"], torch_threads=tc["threads"]),
+              a_value=jax_compile["samples_per_s"], b_value=tc["samples_per_s"], unit_ab="samples/s",
+              compile_s_jax=jx.compile_s, first_step_s_torch_compile=tc["first_step_s"], torch_threads=tc["threads"],
+              **({"skipped": tc["skipped"]} if "skipped" in tc else {})),
         C.row("train_step_2_vs_1_devices", dev["devices_2"]["samples_per_s"] / dev["devices_1"]["samples_per_s"], "x",
               a="2 forced CPU devices, data-parallel mesh (samples/s)", b="1 device (samples/s)",
-              a_value=dev["devices_2"]["samples_per_s"], b_value=dev["devices_1"]["samples_per_s"], unit_ab="samples/s"),
+              a_value=dev["devices_2"]["samples_per_s"], b_value=dev["devices_1"]["samples_per_s"], unit_ab="samples/s",
+              measured_in=dev["where"], timing="alternating blocks 1, 2, 1, 2"),
         C.row("train_step_flops_fraction", achieved / peak, "fraction",
-              a="train step achieved FLOP/s (XLA cost analysis / step time)", b=f"measured {MATMUL_N}^2 f32 matmul FLOP/s",
-              a_value=achieved, b_value=peak, unit_ab="FLOP/s", flops_per_step=jx["flops_per_step"]),
+              a="train step achieved FLOP/s (XLA cost analysis / step time)", b=f"measured {n}^2 f32 matmul FLOP/s",
+              a_value=achieved, b_value=peak, unit_ab="FLOP/s", flops_per_step=jx.flops_per_step),
         C.row("pipeline_vs_train_step", pipe / consume, "x",
               a="grain pipeline batches/s (read, shuffle, decision join, batch)", b="batches/s the train step consumes",
               a_value=pipe, b_value=consume, unit_ab="batches/s"),
@@ -255,6 +336,7 @@ def main() -> int:
     args = p.parse_args()
     if args.devices_child:
         return _devices_child(args)
+    C.force_two_devices()
     for r in run(quick=args.quick, tiny=args.tiny):
         print(json.dumps(r))
     return 0

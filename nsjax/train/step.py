@@ -83,7 +83,7 @@ def shard_batch(batch, mesh: Mesh):
 
 
 def _global_norm(tree) -> jnp.ndarray:
-    return optax.global_norm(jax.tree.leaves(tree))
+    return optax.tree.norm(tree)
 
 
 def make_train_step(graphdef: nnx.GraphDef, tx: optax.GradientTransformation, loss_fn: LossFn, mesh: Mesh, *, schedule=None):

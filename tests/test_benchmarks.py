@@ -1,0 +1,98 @@
+"""The benchmark suite cannot rot: one tiny case of every section of `benchmarks/run.py`.
+
+`run.py --tiny` runs each section at tiny sizes (a 32-wide planner on 16
+agents and polylines, a few steps and frames, a few hundred val frames for
+the metrics) in one child process, exactly as `make bench` runs them at full
+size: the same code paths, including the assertions each benchmark makes
+before it times anything (the PyTorch port's parameter count and loss equal
+the Flax planner's, `evaluate_planning` equals the Shapely loop, the scan
+and unrolled rollouts agree). A failed assertion or exception becomes an
+error row and a non-zero exit, which fails these tests. The tests then
+check that every row is a well-formed figure comparing two named things,
+with a finite, positive value, and spot-check values that follow from
+the rows' own parts (a ratio is a_value / b_value, a headroom is the
+budget over the p99).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import subprocess
+import sys
+
+import pytest
+
+from conftest import REPO_ROOT
+
+SECTIONS = ("metrics", "train", "inference", "reasoning", "kbm", "memory")
+# Rows measured at every size; the tiny run skips only what takes minutes by
+# nature (torch.compile's first step; the LLM extractor at seconds per frame).
+EXPECTED = {
+    "metrics": {"metrics_vectorised_vs_shapely_loop"},
+    "train": {"train_step_jax_vs_torch_eager", "train_step_jax_vs_torch_compile", "train_step_2_vs_1_devices",
+              "train_step_flops_fraction", "pipeline_vs_train_step"},
+    "inference": {"inference_planner_headroom_10fps", "inference_planner_headroom_2hz",
+                  "inference_decide_plan_headroom_10fps", "inference_decide_plan_headroom_2hz",
+                  "inference_decide_plan_vs_planner"},
+    "reasoning": {"reasoning_fixed_rules_vs_paper_5ms", "reasoning_template_every_frame_vs_paper_5ms",
+                  "precompute_template_vs_2hz"},
+    "kbm": {"kbm_unrolled_vs_scan"},
+    "memory": {"memory_train_peak_vs_floor", "memory_eval_peak_vs_floor"},
+}  # fmt: skip
+SKIPPED_WHEN_TINY = {"train_step_jax_vs_torch_compile"}
+
+
+@pytest.fixture(scope="module")
+def tiny_run(tmp_path_factory, shared_data):
+    out = tmp_path_factory.mktemp("bench") / "results-tiny.json"
+    proc = subprocess.run([sys.executable, str(REPO_ROOT / "benchmarks" / "run.py"), "--tiny", "--out", str(out)],
+                          cwd=REPO_ROOT, capture_output=True, text=True, timeout=900)  # fmt: skip
+    if proc.returncode:
+        pytest.fail(f"benchmarks/run.py --tiny failed ({proc.returncode}):\n{proc.stdout[-3000:]}\n{proc.stderr[-5000:]}")
+    return json.loads(out.read_text())
+
+
+def _rows(doc, section):
+    return {r["name"]: r for r in doc["rows"] if r["section"] == section}
+
+
+def test_tiny_run_covers_every_section(tiny_run):
+    assert tiny_run["mode"] == "tiny"
+    assert set(tiny_run["seconds"]) == set(SECTIONS)
+    assert not [r for r in tiny_run["rows"] if "error" in r]
+    for section in SECTIONS:
+        assert set(_rows(tiny_run, section)) == EXPECTED[section], section
+
+
+@pytest.mark.parametrize("section", SECTIONS)
+def test_rows_are_well_formed_finite_and_positive(tiny_run, section):
+    for name, r in _rows(tiny_run, section).items():
+        for key in ("value", "unit", "a", "b", "machine"):
+            assert key in r, (name, key)
+        assert r["a"] and r["b"] and r["a"] != r["b"], name
+        assert r["machine"] == tiny_run["rows"][0]["machine"] and "cores" in r["machine"]
+        if name in SKIPPED_WHEN_TINY:
+            assert r.get("skipped") and r["value"] is None, name  # NaN, written as JSON null
+            continue
+        assert math.isfinite(r["value"]) and r["value"] > 0, (name, r["value"])
+        for key in ("a_value", "b_value", "p50_ms", "p99_ms"):
+            if key in r:
+                assert math.isfinite(r[key]) and r[key] > 0, (name, key, r[key])
+
+
+def test_ratios_follow_from_their_parts(tiny_run):
+    rows = {r["name"]: r for r in tiny_run["rows"]}
+    for name, r in rows.items():
+        if "a_value" in r and r["unit"] in ("x", "fraction") and "skipped" not in r:
+            assert r["value"] == pytest.approx(r["a_value"] / r["b_value"], rel=1e-9), name
+    for what in ("planner", "decide_plan"):
+        p99 = rows[f"inference_{what}_headroom_10fps"]["p99_ms"]
+        assert rows[f"inference_{what}_headroom_10fps"]["value"] == pytest.approx(100.0 / p99)
+        assert rows[f"inference_{what}_headroom_2hz"]["value"] == pytest.approx(500.0 / p99)
+        assert rows[f"inference_{what}_headroom_2hz"]["p50_ms"] <= p99
+    # the benchmarks' own checks, recorded on the rows
+    train = rows["train_step_jax_vs_torch_eager"]
+    assert train["params"] > 0 and train["loss_torch"] == pytest.approx(train["loss_flax"], rel=1e-4, abs=1e-5)
+    assert rows["metrics_vectorised_vs_shapely_loop"]["agreed_on"] >= 10
+    assert rows["train_step_flops_fraction"]["value"] < 1.5  # a step cannot beat the measured matmul ceiling by much
