@@ -146,3 +146,16 @@ def ego_val_inputs(work: pathlib.Path = WORK) -> tuple[pathlib.Path, pathlib.Pat
     if not (decisions / dstore.DECISIONS_FILE).is_file():
         precompute.precompute(store, decisions, progress=False)
     return store, decisions
+
+
+def section_main(run, doc: str) -> int:
+    """A section module run as a script: its rows as JSON lines (`--quick` for the routine sizes)."""
+    import argparse
+    import json
+
+    p = argparse.ArgumentParser(description=doc.splitlines()[0])
+    p.add_argument("--quick", action="store_true")
+    args = p.parse_args()
+    for r in run(quick=args.quick):
+        print(json.dumps(r))
+    return 0

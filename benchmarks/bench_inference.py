@@ -14,8 +14,6 @@ budgets: nuScenes keyframes arrive at 2 Hz (500 ms), the paper reports
 
 from __future__ import annotations
 
-import argparse
-import json
 import pathlib
 import sys
 import time
@@ -103,14 +101,5 @@ def run(*, quick: bool = False, tiny: bool = False) -> list[dict]:
     return rows
 
 
-def main() -> int:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--quick", action="store_true")
-    args = p.parse_args()
-    for r in run(quick=args.quick):
-        print(json.dumps(r))
-    return 0
-
-
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(C.section_main(run, __doc__))

@@ -15,8 +15,6 @@ Evaluation: the trained checkpoint planning and scoring the real
 
 from __future__ import annotations
 
-import argparse
-import json
 import os
 import pathlib
 import shutil
@@ -112,14 +110,5 @@ def run(*, quick: bool = False, tiny: bool = False, timeout: float = 1200) -> li
     ]  # fmt: skip
 
 
-def main() -> int:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--quick", action="store_true")
-    args = p.parse_args()
-    for r in run(quick=args.quick):
-        print(json.dumps(r))
-    return 0
-
-
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(C.section_main(run, __doc__))
