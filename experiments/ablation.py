@@ -1,6 +1,6 @@
 """The ablation study of RESULTS.md: constant velocity, baseline, KBM only, KBM + ASP, over several seeds.
 
-    python experiments/ablation.py --budget small --out runs/ablation        # the RESULTS.md run (~35 min here)
+    python experiments/ablation.py --budget small --out runs/ablation        # the RESULTS.md run (~45 min on 2 shared cores)
     python experiments/ablation.py --budget tiny --out runs/ablation-tiny    # a minute-scale check
 
 Three settings (each variant trained with seeds `--seeds`; mean and sample
@@ -13,7 +13,10 @@ std over seeds are reported):
   mini       the 10 real nuScenes-mini scenes (real agents and lanes, 404
              keyframes): zero-shot transfer of the models trained in the two
              settings above, evaluated on all 10 scenes (too few scenes to
-             train on; no frame of them is ever trained on).
+             train on). No mini frame is trained on with its agents, but 6 of
+             the 10 scenes are nuScenes train scenes whose ego trajectories the
+             ego setting trains on: the table `mini_unseen` repeats the
+             evaluation on the other 4 (nuScenes val) scenes only.
 Stores are converted from `--shared` (default ../shared/data) into
 `--stores` on first use and their decisions precomputed (template
 extractor). Writes OUT/results.json (every seed's metrics, the summaries,
@@ -36,7 +39,10 @@ import numpy as np
 BUDGETS = {
     "tiny": {"steps": 2, "batch": 8, "d_model": 16, "heads": 2, "synth_train": 2, "synth_test": 1, "seconds": 12.0,
              "seeds": (0,), "throughput_frames": 16},
-    "small": {"steps": 400, "batch": 32, "d_model": 64, "heads": 4, "synth_train": 16, "synth_test": 6, "seconds": 20.0,
+    # "medium": more training on the real ego data (run with --parts ego,mini --transfer-from ego).
+    "medium": {"steps": 500, "batch": 32, "d_model": 32, "heads": 2, "synth_train": 16, "synth_test": 6, "seconds": 20.0,
+               "seeds": (0, 1, 2), "throughput_frames": 256},
+    "small": {"steps": 150, "batch": 16, "d_model": 32, "heads": 2, "synth_train": 16, "synth_test": 6, "seconds": 20.0,
               "seeds": (0, 1, 2), "throughput_frames": 256},
 }
 VARIANTS = {  # name -> (use_kbm, use_asp); "cv" is the constant-velocity physics baseline (no training)
@@ -100,13 +106,14 @@ def _real_store(config, stores: pathlib.Path, name: str, source: str, input_path
     return out
 
 
-def prepare_data(config, budget: dict, *, stores: pathlib.Path, shared: pathlib.Path, parts) -> dict:
+def prepare_data(config, budget: dict, *, stores: pathlib.Path, shared: pathlib.Path, parts,
+                 transfer=("synthetic", "ego")) -> dict:
     """{setting: (train_store, train_decisions, test_store, test_decisions)}, converting what is missing."""
     from nsjax.data import convert
 
     stores.mkdir(parents=True, exist_ok=True)
     data: dict = {}
-    if "synthetic" in parts or "mini" in parts:
+    if "synthetic" in parts or ("mini" in parts and "synthetic" in transfer):
         tag = f"synth-{budget['synth_train']}x{budget['seconds']:g}s"
         train = convert.synthetic_store(stores / f"{tag}-train-s0", num_scenes=budget["synth_train"], seed=0,
                                         seconds=budget["seconds"], config=config.data, progress=False)
@@ -114,7 +121,7 @@ def prepare_data(config, budget: dict, *, stores: pathlib.Path, shared: pathlib.
                                        num_scenes=budget["synth_test"], seed=SYNTH_TEST_SEED, seconds=budget["seconds"],
                                        config=config.data, progress=False)
         data["synthetic"] = (train, _decisions(config, train), test, _decisions(config, test))
-    if "ego" in parts or "mini" in parts:
+    if "ego" in parts or ("mini" in parts and "ego" in transfer):
         ego = shared / "nuscenes-ego-trajectories"
         train = _real_store(config, stores, "ego-train", "ego-trajectories", ego, "train")
         test = _real_store(config, stores, "ego-val", "ego-trajectories", ego, "val")
@@ -183,6 +190,57 @@ def evaluate_cv(config, store) -> dict:
     return keep
 
 
+def ego_train_scene_tokens(shared: pathlib.Path) -> set[str]:
+    """Scene tokens of the 700 nuScenes train scenes (the ego setting's training data)."""
+    from nsjax.data import ego_trajectories
+
+    path = ego_trajectories.default_file(shared / "nuscenes-ego-trajectories", "train")
+    return {e["scene_token"] for entries in ego_trajectories.load_json(path)["scenes"].values() for e in entries}
+
+
+def score_subset(config, store_dir, pred, keep) -> dict:
+    """TABLE_KEYS of plans `pred` (N, T, 2) on the frames `keep` (N,) bool of the store (scenes stay contiguous)."""
+    from nsjax.data import store as store_lib
+    from nsjax.evaluate import run as run_lib
+
+    s = store_lib.open_store(store_dir)
+    idx = np.flatnonzero(keep)
+    samples = s.samples(idx)
+    r = run_lib.score(config, samples, np.asarray(pred)[idx])
+    out = {k: r[k] for k in TABLE_KEYS if k in r}
+    out["frames"] = r["_provenance"]["stp3"]["samples_evaluated"]
+    return out
+
+
+def mini_unseen_table(base, results: dict, data: dict, out: pathlib.Path, shared: pathlib.Path, seeds) -> dict | None:
+    """The mini scenes whose ego trajectories are not in the ego setting's training split (nuScenes val scenes)."""
+    from nsjax.data import store as store_lib
+
+    if "mini" not in data:
+        return None
+    mini_dir = data["mini"][2]
+    s = store_lib.open_store(mini_dir)
+    keep = ~np.isin(np.asarray(s.scene_tokens, str), sorted(ego_train_scene_tokens(shared)))
+    if not keep.any():
+        return None
+    samples = s.samples(np.arange(len(s)))
+    table = {"cv": [score_subset(base, mini_dir, constant_velocity(samples, dt=base.data.dt,
+                                                                    horizon=int(base.model.horizon)), keep)]}
+    for setting in ("synthetic", "ego"):
+        runs = results.get("runs", {}).get(setting, {})
+        for variant in VARIANTS:
+            rows = []
+            for seed in seeds:
+                path = out / setting / variant / f"seed{seed}" / "eval-mini" / "predictions.npz"
+                if f"{variant}/seed{seed}" in runs and path.is_file():
+                    rows.append(score_subset(base, mini_dir, np.load(path)["chosen"], keep))
+            if rows:
+                table[f"{variant} (from {setting})"] = rows
+    n_scenes = len(np.unique(np.asarray(s.scene_tokens, str)[keep]))
+    results["mini_unseen_scenes"] = n_scenes
+    return table
+
+
 # --- tables -----------------------------------------------------------------------------------
 
 
@@ -211,7 +269,16 @@ def main(argv=None) -> int:
     p.add_argument("--parts", default="synthetic,ego,mini")
     p.add_argument("--seeds", help="comma-separated training seeds (default: the budget's)")
     p.add_argument("--steps", type=int, help="override the budget's training steps")
+    p.add_argument("--transfer-from", default="synthetic,ego",
+                   help="settings whose models the mini part evaluates (each is trained when mini is in --parts)")
+    p.add_argument("--jax-cache", default="runs/jax-cache",
+                   help="persistent compilation cache: every seed of a variant compiles the same programs ('' = off)")
     args = p.parse_args(argv)
+    if args.jax_cache:
+        import jax
+
+        jax.config.update("jax_compilation_cache_dir", args.jax_cache)
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
 
     budget = dict(BUDGETS[args.budget])
     if args.seeds:
@@ -224,7 +291,8 @@ def main(argv=None) -> int:
     base = base_config(budget)
     base.eval.throughput_frames = budget["throughput_frames"]
     t_start = time.perf_counter()
-    data = prepare_data(base, budget, stores=pathlib.Path(args.stores), shared=pathlib.Path(args.shared), parts=parts)
+    data = prepare_data(base, budget, stores=pathlib.Path(args.stores), shared=pathlib.Path(args.shared), parts=parts,
+                        transfer=[x for x in args.transfer_from.split(",") if x])
     print(f"ablation: data ready in {time.perf_counter() - t_start:.0f} s: "
           + ", ".join(f"{k}: test {v[2]}" for k, v in data.items()), flush=True)
     results_path = out / "results.json"
@@ -238,14 +306,16 @@ def main(argv=None) -> int:
         results["elapsed_s"] = time.perf_counter() - t_start
         _atomic_write(results_path, json.dumps(results, indent=1, default=str) + "\n")
 
-    trained = [s for s in ("synthetic", "ego") if s in parts or ("mini" in parts and s in data)]
+    transfer = [x for x in args.transfer_from.split(",") if x]
+    trained = [s for s in ("synthetic", "ego") if s in parts or ("mini" in parts and s in transfer)]
     for setting in trained:
         train_store, train_dec, test_store, test_dec = data[setting]
         table = tables.setdefault(setting, {})
         if setting in parts:
             table["cv"] = [evaluate_cv(base, test_store)]
-        for variant in VARIANTS:
-            for seed in budget["seeds"]:
+        # Seeds outermost: an interrupted run still has every variant for the seeds it finished.
+        for seed in budget["seeds"]:
+            for variant in VARIANTS:
                 key = f"{variant}/seed{seed}"
                 wd = out / setting / variant / f"seed{seed}"
                 if key in results.setdefault("runs", {}).get(setting, {}):
@@ -273,15 +343,41 @@ def main(argv=None) -> int:
             for variant in VARIANTS:
                 mini[f"{variant} (from {setting})"] = [runs[f"{variant}/seed{s}"]["mini"] for s in budget["seeds"]]
         save()
+        _write_tables(out, args.budget, results, t_start)  # partial tables after every setting
 
-    md = [f"Budget `{args.budget}`: {json.dumps(results['budget'])}; elapsed {time.perf_counter() - t_start:.0f} s.\n"]
-    for setting, table in tables.items():
-        md += [f"### {setting}\n", markdown_table(table), ""]
-    _atomic_write(out / "tables.md", "\n".join(md) + "\n")
+    unseen = mini_unseen_table(base, results, data, out, pathlib.Path(args.shared), budget["seeds"])
+    if unseen is not None:
+        tables["mini_unseen"] = unseen
+    md = _write_tables(out, args.budget, results, t_start)
     save()
-    print("\n".join(md))
+    print(md)
     print(f"ablation: wrote {results_path} and {out / 'tables.md'}")
     return 0
+
+
+COMPACT_KEYS = ("l2_1s", "l2_2s", "l2_3s", "l2_avg", "col_1s", "col_2s", "col_3s", "col_avg", "tpc_avg", "tpc_scene_avg")
+COMPACT_HEAD = ("L2 1s (m)", "L2 2s", "L2 3s", "L2 Avg.", "Col. 1s (%)", "Col. 2s", "Col. 3s", "Col. Avg.",
+                "TPC Avg. (m, momad)", "TPC Avg. (m, scene)")
+
+
+def compact_table(rows: dict) -> str:
+    """The paper's Table 1 columns, mean ± sample std over seeds, with the evaluated frame count."""
+    lines = ["| variant (seeds) | " + " | ".join(COMPACT_HEAD) + " | frames |", "|" + "---|" * (len(COMPACT_HEAD) + 2)]
+    for name, runs in rows.items():
+        frames = sorted({r.get("frames") for r in runs})
+        lines.append(f"| {name} ({len(runs)}) | " + " | ".join(_fmt([r.get(k) for r in runs]) for k in COMPACT_KEYS)
+                     + f" | {', '.join(map(str, frames))} |")
+    return "\n".join(lines)
+
+
+def _write_tables(out: pathlib.Path, budget_name: str, results: dict, t_start: float) -> str:
+    md = [f"Budget `{budget_name}`: {json.dumps(results['budget'])}; elapsed {time.perf_counter() - t_start:.0f} s "
+          "(this invocation).\n"]
+    for setting, table in results.get("tables", {}).items():
+        md += [f"### {setting}\n", compact_table(table), "", "<details><summary>every column</summary>\n",
+               markdown_table(table), "\n</details>\n"]
+    _atomic_write(out / "tables.md", "\n".join(md) + "\n")
+    return "\n".join(md)
 
 
 if __name__ == "__main__":

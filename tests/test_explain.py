@@ -276,3 +276,152 @@ def test_explain_frame_and_write(frame, tiny_planner, tmp_path, capsys):
     assert f"wrote {paths['json']}" in out and f"wrote {paths['png']} (720 x 360 px" in out
     assert explain.validate_explanation(json.loads(paths["json"].read_text())) == ex
     assert paths["png"].name == "explain_tok-7.png" and paths["png"].stat().st_size > 10_000
+
+
+# --- `nsjax explain` end to end on the tiny trained run of tests/test_eval.py ---------------------------
+
+
+def _midpoint_rollout(v0, acc, steer, *, dt, wheelbase, substeps):
+    """Numpy reference of the KBM (explicit midpoint, `substeps` per dt) from (0, 0, v0, 0): (T, 4)."""
+    def f(s, a, d):
+        return np.array([s[2] * np.cos(s[3]), s[2] * np.sin(s[3]), a, s[2] * np.tan(d) / wheelbase])
+
+    s, out, h = np.array([0.0, 0.0, v0, 0.0]), [], dt / substeps
+    for a, d in zip(acc, steer):
+        for _ in range(substeps):
+            s = s + h * f(s + 0.5 * h * f(s, a, d), a, d)
+        out.append(s)
+    return np.array(out)
+
+
+@pytest.fixture(scope="module")
+def explained(tmp_path_factory):
+    """`nsjax explain` of the first frame won by a non-default axiom (else frame 0) of the tiny run's val split."""
+    import contextlib
+    import io
+
+    from nsjax import cli
+    from nsjax.data import store as store_lib
+    from nsjax.train import inputs
+    from test_eval import TINY, load_traces, tiny_config, trained_run
+
+    workdir = trained_run(tmp_path_factory)
+    config = tiny_config(workdir)
+    prepared = inputs.prepare(config, workdir)
+    store = store_lib.open_store(prepared.val_store)
+    traces = load_traces(prepared.val_decisions / "traces.jsonl")
+    tokens = [str(t) for t in store.tokens]
+    won = [i for i, t in enumerate(tokens) if traces[t]["winner"]["source"] not in ("axiom:default",)
+           and traces[t]["winner"]["source"].startswith("axiom:")]
+    i = won[0] if won else 0
+    out = workdir / "explain"
+    base = ["explain", "--config", str(config_path()), "--workdir", str(workdir), "--out", str(out)]
+    over = [f"inputs.data_dir={str(workdir / 'data')!r}", *TINY]
+    buf = io.StringIO()
+    with contextlib.redirect_stdout(buf):
+        rc = cli.main([*base, "--sample", tokens[i], *over])
+    assert rc == 0, buf.getvalue()
+    stem = "explain_" + tokens[i]
+    return {"workdir": workdir, "config": config, "store": store, "i": i, "token": tokens[i], "trace": traces[tokens[i]],
+            "prepared": prepared, "json": out / f"{stem}.json", "png": out / f"{stem}.png", "stdout": buf.getvalue(),
+            "base": base, "over": over}
+
+
+def config_path():
+    from test_eval import SMOKE
+
+    return SMOKE
+
+
+def test_nsjax_explain_every_field_of_the_chain(explained):
+    from nsjax.evaluate import predict
+    from nsjax.model import initial_speed
+    from nsjax.reasoning.store import load_decisions
+
+    d = json.loads(explained["json"].read_text())
+    explain.validate_explanation(d)  # every field present with its type, shapes, trajectory = baseline + residual
+    assert explained["png"].stat().st_size > 50_000
+    config, trace, i, tok = explained["config"], explained["trace"], explained["i"], explained["token"]
+    sample = explained["store"].sample(i)
+    mc = config.model
+    assert d["token"] == tok and d["frame"]["index"] == int(sample.index) and d["frame"]["dt"] == mc.dt
+    assert d["frame"]["command"] == vocab.COMMANDS[int(sample.command)]
+    # 1. Perceived facts and 2.-3. fired axioms / suggestions: exactly the precomputed decision's trace.
+    assert d["perception"]["facts"] == trace["facts"] and d["perception"]["objects"] == trace["objects"]
+    assert len(d["perception"]["agents"]) == len(scene_from_sample(sample)["objects"])
+    for f in ("fired_axioms", "suggestions", "rejected_rules", "timing_ms"):
+        assert d["reasoning"][f] == trace[f], f
+    assert "default" in d["reasoning"]["fired_axioms"]
+    # 4. Arbitration: the winner of the trace; the decision the planner saw is the decisions store's entry.
+    assert d["arbitration"]["winner"] == trace["winner"] and d["arbitration"]["overridden"] == trace["overridden"]
+    action, speed, tier, found = load_decisions(explained["prepared"].val_decisions).lookup(np.array([tok]))
+    assert d["arbitration"]["decision"] == {"action": vocab.ACTIONS[action[0]], "speed": vocab.SPEEDS[speed[0]],
+                                            "tier": vocab.RULE_TYPES[tier[0]], "valid": bool(found[0])}
+    assert (d["arbitration"]["decision"]["action"], d["arbitration"]["decision"]["speed"]) == (
+        trace["winner"]["action"], trace["winner"]["speed"])
+    # 5. Decision embedding: b_v and ||d|| from the embedder run on its own (eagerly, no jit), v0 from the history.
+    planner, step = predict.load_planner(config, explained["workdir"])
+    batch = jax.tree.map(lambda x: np.asarray(x)[None], sample)
+    dec = types.Decision(action=action, speed=speed, tier=tier, valid=found)
+    v0 = float(np.asarray(initial_speed(batch, dt=mc.dt, use_ego_status=mc.use_ego_status))[0])
+    emb, b_v = planner.decision_embedder(dec, np.array([v0], np.float32))
+    e = d["decision_embedding"]
+    assert e["used"] is True
+    assert e["velocity_bias"] == pytest.approx(float(b_v[0]), abs=1e-5) and abs(e["velocity_bias"]) <= mc.max_velocity_bias
+    assert e["measured_initial_speed"] == pytest.approx(v0, abs=1e-4)
+    assert e["initial_speed"] == pytest.approx(v0 + float(b_v[0]), abs=1e-4)
+    assert e["query_offset_norm"] == pytest.approx(float(np.linalg.norm(emb[0])), rel=1e-4)  # "add" fusion: ||d||
+    assert e["relative_query_offset"] == pytest.approx(e["query_offset_norm"] / e["query_norm"])
+    # Modes: the chosen one serves the frame's command and scores best among that command's modes.
+    modes = d["modes"]
+    k = mc.modes_per_command
+    assert modes["chosen"] // k == int(sample.command) and modes["command"] == d["frame"]["command"]
+    probs = np.asarray(modes["probabilities"])
+    assert probs.sum() == pytest.approx(1.0) and modes["chosen"] == int(sample.command) * k + np.argmax(
+        probs[int(sample.command) * k:(int(sample.command) + 1) * k])
+    # 6. Controls within their bounds; the physics baseline is the KBM rollout of exactly these controls.
+    c = d["controls"]
+    acc, steer = np.asarray(c["acceleration"]), np.asarray(c["steering"])
+    assert c["mode"] == modes["chosen"] and c["has_kbm"] is True
+    assert np.abs(acc).max() <= mc.a_max + 1e-6 and np.abs(steer).max() <= mc.delta_max + 1e-6
+    assert (c["min_acceleration"], c["max_acceleration"]) == (pytest.approx(acc.min()), pytest.approx(acc.max()))
+    assert c["max_abs_steering"] == pytest.approx(np.abs(steer).max())
+    ref = _midpoint_rollout(e["initial_speed"], acc, steer, dt=mc.dt, wheelbase=mc.wheelbase, substeps=mc.kbm_substeps)
+    np.testing.assert_allclose(d["baseline"], ref[:, :2], atol=2e-3)
+    assert c["final_speed"] == pytest.approx(ref[-1, 2], abs=1e-3)
+    # 7. Residual: lambda tanh(.) bounded per coordinate, norms as reported.
+    r = np.asarray(d["residual"]["xy"])
+    assert np.abs(r).max() <= mc.residual_scale + 1e-6
+    assert d["residual"]["max_norm"] == pytest.approx(np.linalg.norm(r, axis=-1).max())
+    assert d["residual"]["mean_norm"] == pytest.approx(np.linalg.norm(r, axis=-1).mean())
+    # 8. Final trajectory = baseline + residual = the chosen mode = what the batched eval forward plans.
+    traj = np.asarray(d["trajectory"])
+    np.testing.assert_allclose(traj, np.asarray(d["baseline"]) + r, atol=1e-4)
+    np.testing.assert_allclose(traj, np.asarray(modes["trajectories"])[modes["chosen"]], atol=1e-5)
+    plan = predict.make_forward(planner)(batch, dec)
+    np.testing.assert_allclose(traj, np.asarray(plan.chosen)[0], atol=1e-4)
+    assert int(np.asarray(plan.chosen_mode)[0]) == modes["chosen"]
+    gt = d["ground_truth"]
+    np.testing.assert_allclose(gt["xy"], np.asarray(sample.future.xy), atol=1e-6)
+    valid = np.asarray(gt["valid"])
+    np.testing.assert_allclose(np.asarray(gt["l2"], float)[valid], np.linalg.norm(traj - gt["xy"], axis=-1)[valid], atol=1e-5)
+    ap = d["action_prediction"]
+    assert ap["action"] == max(ap["probabilities"], key=ap["probabilities"].get)
+    assert d["provenance"]["checkpoint_step"] == step == 2 and d["provenance"]["store_index"] == i
+    assert d["provenance"]["config"] == {"use_kbm": True, "use_asp": True}
+    # The chain in words on stdout, and where the files went.
+    out = explained["stdout"]
+    w = trace["winner"]
+    assert f"4. WINNER: {w['source']} -> {w['action']}/{w['speed']} [{w['tier']}]" in out
+    assert f"b_v = {e['velocity_bias']:+.2f} m/s" in out
+    assert f"wrote {explained['json']}" in out and f"wrote {explained['png']}" in out
+
+
+def test_nsjax_explain_bad_sample(explained, capsys):
+    from nsjax import cli
+
+    n = len(explained["store"])
+    assert cli.main([*explained["base"], "--sample", str(n), *explained["over"]]) == 1
+    assert f"--sample {n}: index out of range for a store of {n} samples" in capsys.readouterr().err
+    assert cli.main([*explained["base"], "--sample", "not-a-token", *explained["over"]]) == 1
+    assert "not-a-token" in capsys.readouterr().err

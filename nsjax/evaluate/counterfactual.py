@@ -86,6 +86,11 @@ def ablate_program(program: str, disabled) -> str:
     return "\n".join(kept) + "\n"
 
 
+def check_axiom(config, name: str) -> None:
+    """AxiomError unless `name` is an axiom of the static base under `config` (the `reasoning` section) that can go."""
+    ablate_program(engine_mod.base_program(config), (name,))
+
+
 class AblatedEngine(engine_mod.Engine):
     """`nsjax.reasoning.engine.Engine` whose static base lacks the `disabled` axioms."""
 
@@ -94,12 +99,13 @@ class AblatedEngine(engine_mod.Engine):
         ablate_program(engine_mod.base_program(config), self.disabled)  # fail early, before any grounding
         super().__init__(config, extra_base=extra_base)
 
-    def _build(self) -> None:
-        # Engine._build grounds engine_mod.base_program(config); every (re)build goes through here.
+    def _build(self, *args, **kwargs) -> None:
+        # Engine._build grounds engine_mod.base_program(config); every (re)build goes through here, whatever
+        # arguments the engine passes (e.g. the rule pool to keep).
         original = engine_mod.base_program
         engine_mod.base_program = lambda config: ablate_program(original(config), self.disabled)
         try:
-            super()._build()
+            super()._build(*args, **kwargs)
         finally:
             engine_mod.base_program = original
 
@@ -227,4 +233,5 @@ def evaluate_disabled(config, model, store, samples, decisions, plans, traces, *
         print("  change on those frames: " + ", ".join(f"{k} {v:+.3f}" for k, v in ch.items()))
     return summary
 
-__all__ = ["AXIOM_HEADS", "AblatedEngine", "AxiomError", "ablate_program", "ablated_reasoner", "axiom_names", "evaluate_disabled", "redecide"]
+__all__ = ["AXIOM_HEADS", "AblatedEngine", "AxiomError", "ablate_program", "ablated_reasoner", "axiom_names", "check_axiom",
+           "evaluate_disabled", "redecide"]

@@ -1,11 +1,15 @@
 """`evaluate(config, workdir)`: plan every sample of a split and score it.
 
 Writes under `WORKDIR/eval/` (or `out_dir`):
-  metrics.json      the "stp3" protocol with both TPC modes, the "uniad" L2 and
-                    collision values, kinematic feasibility, inference
-                    throughput (planner alone, and with the reasoning engine
-                    deciding each frame first), provenance; with
-                    `disable_axiom`, a `counterfactual` entry.
+  metrics.json      the "stp3" protocol with both TPC modes (`tpc_*` MomAD's,
+                    `tpc_scene_*` scene-reset), the "uniad" L2 and collision
+                    values (`uniad_*`), the per-step curves behind them
+                    (`per_step`), kinematic feasibility, inference throughput
+                    (planner alone over the split, and the online loop with the
+                    reasoning engine deciding each frame first on `loop_frames`
+                    frames), provenance (checkpoint step, data manifest, each
+                    protocol's record), the rule report; with `disable_axiom`,
+                    a `counterfactual` entry.
   predictions.npz   per frame: token, scene token, chosen plan (N, T, 2) m,
                     chosen mode, GT (N, T, 2) m and its mask, per-step L2
                     (N, T) m, and the decision it was conditioned on
@@ -48,13 +52,21 @@ def _atomic_savez(path: pathlib.Path, **arrays) -> None:
     os.replace(tmp, path)
 
 
-def table1(result: dict, *, tpc_key: str = "tpc") -> str:
-    """The paper's Table 1 layout: L2 (m) / Col. (%) / TPC (m) at 1, 2, 3 s and Avg."""
-    head = f"{'':8}" + "".join(f"{f'{h}s':>8}" for h in HORIZONS) + f"{'Avg.':>8}"
+def table1(result: dict, *, tpc_key: str = "tpc", scene_tpc: bool = True) -> str:
+    """The paper's Table 1 layout: L2 (m) / Col. (%) / TPC (m) at 1, 2, 3 s and Avg.
+
+    The TPC row is MomAD's mode (what the paper reports); with `scene_tpc`
+    and a `tpc_scene_*` entry a second row gives the scene-reset,
+    ego-motion-compensated mode.
+    """
+    head = f"{'':12}" + "".join(f"{f'{h}s':>8}" for h in HORIZONS) + f"{'Avg.':>8}"
     rows = [head]
-    for label, key in (("L2 (m)", "l2"), ("Col. (%)", "col"), ("TPC (m)", tpc_key)):
+    lines = [("L2 (m)", "l2"), ("Col. (%)", "col"), ("TPC (m)", tpc_key)]
+    if scene_tpc and "tpc_scene_avg" in result:
+        lines.append(("TPC-sc (m)", "tpc_scene"))
+    for label, key in lines:
         vals = [result.get(f"{key}_{h}s", float("nan")) for h in HORIZONS] + [result.get(f"{key}_avg", float("nan"))]
-        rows.append(f"{label:8}" + "".join(f"{v:8.3f}" for v in vals))
+        rows.append(f"{label:12}" + "".join(f"{v:8.3f}" for v in vals))
     return "\n".join(rows)
 
 
@@ -140,6 +152,9 @@ def score(config, samples: types.Sample, pred) -> dict:
     result = {k: v for k, v in stp3_momad.items() if isinstance(v, float)}
     result.update({f"tpc_scene_{k[4:]}": v for k, v in stp3_scene.items() if k.startswith("tpc_")})
     result.update({f"uniad_{k}": v for k, v in uniad.items() if k.startswith(("l2_", "col_"))})
+    # The per-step curves behind the horizon values (stp3 L2 / collision % / TPC, and the scene-mode TPC).
+    result["per_step"] = {**stp3_momad["per_step"], "tpc_scene": stp3_scene["per_step"]["tpc"],
+                          "uniad_l2": uniad["per_step"]["l2"], "uniad_col": uniad["per_step"]["col"]}
     result["feasibility"] = metrics.kinematic_feasibility(np.asarray(pred), config.data.dt, **config.metrics.feasibility.to_dict())
     result["_provenance"] = {"stp3": stp3_momad["provenance"], "stp3_scene_tpc": stp3_scene["provenance"],
                              "uniad": uniad["provenance"]}
@@ -177,7 +192,7 @@ def reasoning_throughput(config, model, store, *, frames: int, batch_size: int, 
             pass
         plan_s += time.perf_counter() - t1
         reason_s += t1 - t0
-    return {"frames": n, "reasoning_frames_per_s": n / reason_s, "planner_in_loop_frames_per_s": n / plan_s,
+    return {"loop_frames": n, "reasoning_frames_per_s": n / reason_s, "planner_in_loop_frames_per_s": n / plan_s,
             "with_reasoning_frames_per_s": n / (reason_s + plan_s), "reasoning_ms_per_frame": 1e3 * reason_s / n,
             "extractor": config.inputs.extractor}
 
@@ -197,6 +212,10 @@ def evaluate_store(config, workdir, *, store_dir, decisions_dir, out_dir=None, s
     from nsjax.evaluate import explain
 
     workdir = pathlib.Path(workdir)
+    if disable_axiom:
+        from nsjax.evaluate import counterfactual as cf
+
+        cf.check_axiom(config.reasoning, disable_axiom)  # before any planning: a typo fails at once
     if model is None:
         model, step = predict.load_planner(config, workdir)
     store = store_lib.open_store(store_dir)
@@ -225,7 +244,7 @@ def evaluate_store(config, workdir, *, store_dir, decisions_dir, out_dir=None, s
     if traces is not None:
         report = explain.rule_report(traces[str(t)] for t in store.tokens if str(t) in traces)
         _atomic_write_text(out / "rule_report.json", json.dumps(report, indent=1) + "\n")
-        result["rule_report"] = str(out / "rule_report.json")
+        result["rule_report"] = {**report, "written": str(out / "rule_report.json")}
     if disable_axiom:
         from nsjax.evaluate import counterfactual as cf
 
@@ -240,13 +259,14 @@ def evaluate_store(config, workdir, *, store_dir, decisions_dir, out_dir=None, s
                   gt=np.asarray(samples.future.xy), gt_valid=gt_valid, l2=l2, command=np.asarray(samples.command),
                   action=decisions.action, speed=decisions.speed, tier=decisions.tier, decision_found=decisions.valid)
     if verbose:
-        print(f"nsjax eval: {len(store)} {split} frames, checkpoint step {step} (stp3 protocol, TPC mode momad)")
+        print(f"nsjax eval: {len(store)} {split} frames, checkpoint step {step} (stp3 protocol; TPC mode momad, "
+              "TPC-sc mode scene)")
         print(table1(result))
         t = result["throughput"]
         line = f"nsjax eval: planner {t['planner_frames_per_s']:.0f} frames/s"
         if "with_reasoning_frames_per_s" in t:
             line += (f", with the reasoning engine {t['with_reasoning_frames_per_s']:.0f} frames/s "
-                     f"({t['reasoning_ms_per_frame']:.2f} ms/frame reasoning, {t['frames']} frames)")
+                     f"({t['reasoning_ms_per_frame']:.2f} ms/frame reasoning, {t['loop_frames']} frames)")
         print(line)
         print(f"nsjax eval: wrote {out / 'metrics.json'}, {out / 'predictions.npz'}"
               + (f", {out / 'rule_report.json'}" if traces is not None else ""))
