@@ -99,15 +99,8 @@ class AblatedEngine(engine_mod.Engine):
         ablate_program(engine_mod.base_program(config), self.disabled)  # fail early, before any grounding
         super().__init__(config, extra_base=extra_base)
 
-    def _build(self, *args, **kwargs) -> None:
-        # Engine._build grounds engine_mod.base_program(config); every (re)build goes through here, whatever
-        # arguments the engine passes (e.g. the rule pool to keep).
-        original = engine_mod.base_program
-        engine_mod.base_program = lambda config: ablate_program(original(config), self.disabled)
-        try:
-            super()._build(*args, **kwargs)
-        finally:
-            engine_mod.base_program = original
+    def base_program(self) -> str:
+        return ablate_program(super().base_program(), self.disabled)
 
 
 def ablated_reasoner(config, disabled, extractor: str = "template"):

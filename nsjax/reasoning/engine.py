@@ -129,11 +129,15 @@ class Engine:
         self._build()
 
     # --- control lifecycle ---
+    def base_program(self) -> str:
+        """The static base this engine grounds (a subclass may change it, e.g. remove an axiom)."""
+        return base_program(self.config)
+
     def _build(self, keep=()) -> None:
         """A fresh Control: the base, then the rules in `keep` ((head, body) pairs) under one arbitration copy."""
         t0 = time.perf_counter()
         ctl = clingo.Control(["--warn=none", *CLASP_OPTIONS])
-        ctl.add("base", [], base_program(self.config) + SHOW + self._extra_base)
+        ctl.add("base", [], self.base_program() + SHOW + self._extra_base)
         ctl.add("arbitrate", ["k"], read_axiom(ARBITRATION_FILE))
         ctl.ground([("base", [])])
         lits = self._lits_cache
