@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import sys
 
 # name -> (module defining add_arguments(parser) and run(args) -> int, help)
@@ -45,7 +46,11 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     sub = argparse.ArgumentParser(prog=f"nsjax {name}", description=help_)
     module.add_arguments(sub)
-    return int(module.run(sub.parse_args(rest)) or 0)
+    try:
+        return int(module.run(sub.parse_args(rest)) or 0)
+    except BrokenPipeError:  # output piped into e.g. `head`, which stopped reading: not an error of ours
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())  # no second error when Python flushes at exit
+        return 0
 
 
 if __name__ == "__main__":
