@@ -198,15 +198,14 @@ def ego_train_scene_tokens(shared: pathlib.Path) -> set[str]:
     return {e["scene_token"] for entries in ego_trajectories.load_json(path)["scenes"].values() for e in entries}
 
 
-def score_subset(config, store_dir, pred, keep) -> dict:
-    """TABLE_KEYS of plans `pred` (N, T, 2) on the frames `keep` (N,) bool of the store (scenes stay contiguous)."""
-    from nsjax.data import store as store_lib
+def score_subset(config, samples, pred, keep) -> dict:
+    """TABLE_KEYS of plans `pred` (N, T, 2) on the frames `keep` (N,) bool of `samples` (scenes stay contiguous)."""
+    import jax
+
     from nsjax.evaluate import run as run_lib
 
-    s = store_lib.open_store(store_dir)
     idx = np.flatnonzero(keep)
-    samples = s.samples(idx)
-    r = run_lib.score(config, samples, np.asarray(pred)[idx])
+    r = run_lib.score(config, jax.tree.map(lambda x: np.asarray(x)[idx], samples), np.asarray(pred)[idx])
     out = {k: r[k] for k in TABLE_KEYS if k in r}
     out["frames"] = r["_provenance"]["stp3"]["samples_evaluated"]
     return out
@@ -224,8 +223,8 @@ def mini_unseen_table(base, results: dict, data: dict, out: pathlib.Path, shared
     if not keep.any():
         return None
     samples = s.samples(np.arange(len(s)))
-    table = {"cv": [score_subset(base, mini_dir, constant_velocity(samples, dt=base.data.dt,
-                                                                    horizon=int(base.model.horizon)), keep)]}
+    table = {"cv": [score_subset(base, samples, constant_velocity(samples, dt=base.data.dt,
+                                                                   horizon=int(base.model.horizon)), keep)]}
     for setting in ("synthetic", "ego"):
         runs = results.get("runs", {}).get(setting, {})
         for variant in VARIANTS:
@@ -233,7 +232,7 @@ def mini_unseen_table(base, results: dict, data: dict, out: pathlib.Path, shared
             for seed in seeds:
                 path = out / setting / variant / f"seed{seed}" / "eval-mini" / "predictions.npz"
                 if f"{variant}/seed{seed}" in runs and path.is_file():
-                    rows.append(score_subset(base, mini_dir, np.load(path)["chosen"], keep))
+                    rows.append(score_subset(base, samples, np.load(path)["chosen"], keep))
             if rows:
                 table[f"{variant} (from {setting})"] = rows
     n_scenes = len(np.unique(np.asarray(s.scene_tokens, str)[keep]))
@@ -291,8 +290,9 @@ def main(argv=None) -> int:
     base = base_config(budget)
     base.eval.throughput_frames = budget["throughput_frames"]
     t_start = time.perf_counter()
+    transfer = [x for x in args.transfer_from.split(",") if x]
     data = prepare_data(base, budget, stores=pathlib.Path(args.stores), shared=pathlib.Path(args.shared), parts=parts,
-                        transfer=[x for x in args.transfer_from.split(",") if x])
+                        transfer=transfer)
     print(f"ablation: data ready in {time.perf_counter() - t_start:.0f} s: "
           + ", ".join(f"{k}: test {v[2]}" for k, v in data.items()), flush=True)
     results_path = out / "results.json"
@@ -306,7 +306,6 @@ def main(argv=None) -> int:
         results["elapsed_s"] = time.perf_counter() - t_start
         _atomic_write(results_path, json.dumps(results, indent=1, default=str) + "\n")
 
-    transfer = [x for x in args.transfer_from.split(",") if x]
     trained = [s for s in ("synthetic", "ego") if s in parts or ("mini" in parts and s in transfer)]
     for setting in trained:
         train_store, train_dec, test_store, test_dec = data[setting]

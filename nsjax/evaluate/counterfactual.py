@@ -96,8 +96,7 @@ class AblatedEngine(engine_mod.Engine):
 
     def __init__(self, config, *, disabled, extra_base: str = ""):
         self.disabled = tuple(disabled)
-        ablate_program(engine_mod.base_program(config), self.disabled)  # fail early, before any grounding
-        super().__init__(config, extra_base=extra_base)
+        super().__init__(config, extra_base=extra_base)  # an unknown axiom raises in base_program(), before grounding
 
     def base_program(self) -> str:
         return ablate_program(super().base_program(), self.disabled)

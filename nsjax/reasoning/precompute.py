@@ -142,12 +142,14 @@ def run_unit(store, reasoner, start: int, stop: int, settings: Settings, cache, 
     lines = []
     extraction, last_scene, frame_in_scene = None, None, 0
     k = max(1, int(settings.llm_every))
+    # The raw record skips building the Sample dataclass (the hot path); views without one give samples.
+    read = store.record if hasattr(store, "record") else store.sample
     for j, i in enumerate(range(start, stop)):
         token = str(store.tokens[i])
         scene_token = str(store.scene_tokens[i])
         frame_in_scene = frame_in_scene + 1 if scene_token == last_scene else 0
         last_scene = scene_token
-        scene = scene_from_sample(store.record(i) if hasattr(store, "record") else store.sample(i))
+        scene = scene_from_sample(read(i))
         _, facts, encode_ms = reasoner.encode(scene, validated=True)
         refresh = frame_in_scene % k == 0 or extraction is None
         if refresh:
