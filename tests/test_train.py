@@ -12,7 +12,8 @@ import numpy as np
 import pytest
 
 from nsjax import config as config_lib
-from nsjax.train import checkpoint, logs, loop, optim
+from nsjax.data import pipeline
+from nsjax.train import checkpoint, inputs, logs, loop, optim, step as step_lib
 from tests.conftest import REPO_ROOT
 
 SMOKE = REPO_ROOT / "experiments" / "smoke.py"
@@ -123,7 +124,7 @@ TWO_DEVICE_SCRIPT = textwrap.dedent(
         for b in batches:
             state, m = train_step(state, step_lib.shard_batch(b, mesh), jax.random.PRNGKey(0))
             losses.append({k: float(v) for k, v in m.items()})
-        out[n] = {"losses": losses, "compiles": train_step._cache_size(),
+        out[n] = {"losses": losses, "compiles": train_step.num_traces(),
                   "params": [float(np.sum(np.abs(np.asarray(x)))) for x in jax.tree.leaves(state.params)]}
     print("RESULT " + json.dumps(out))
     """
@@ -144,6 +145,42 @@ def test_one_and_two_devices_give_the_same_losses(data_dir, tmp_path):
         for k in a:
             np.testing.assert_allclose(a[k], b[k], rtol=1e-4, atol=1e-5, err_msg=k)
     np.testing.assert_allclose(one["params"], two["params"], rtol=1e-4, atol=1e-5)
+
+
+def test_nsjax_train_runs_end_to_end_on_two_devices(data_dir, tmp_path):
+    # The loop itself (not just the step) on a 2-device mesh: it once stopped after the first
+    # step with "compiled 2 times" although nothing was recompiled.
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2", JAX_PLATFORMS="cpu")
+    workdir = tmp_path / "run"
+    cmd = [sys.executable, "-m", "nsjax.cli", "train", "--config", str(SMOKE), "--workdir", str(workdir),
+           f"inputs.data_dir={str(data_dir)!r}", "train.num_steps=12", "train.checkpoint_every=6"]
+    proc = subprocess.run(cmd, capture_output=True, text=True, cwd=REPO_ROOT, env=env, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    steps = [json.loads(line)["step"] for line in (workdir / "logs" / "metrics.jsonl").read_text().splitlines()]
+    assert steps == [5, 10, 12]
+    metrics = json.loads((workdir / "eval" / "metrics.json").read_text())
+    assert np.isfinite(metrics["l2_avg"]) and metrics["provenance"]["checkpoint_step"] == 12
+
+
+def test_train_step_counts_a_retrace_when_shapes_change(data_dir):
+    config = smoke_config(data_dir)
+    prepared = inputs.prepare(config, data_dir)
+    anchors = loop.fit_anchors(config, prepared.train_store)
+    tx = optim.make_optimizer(config.train)
+    mesh = step_lib.make_mesh(1)
+    graphdef, state = step_lib.init_state(loop.build_model(config, anchors), tx)
+    state = jax.device_put(state, step_lib.replicated(mesh))
+    train_step = step_lib.make_train_step(graphdef, tx, loop.make_loss_fn(config), mesh)
+    it = iter(pipeline.make_dataset(prepared.train_store, decisions_dir=prepared.train_decisions,
+                                    batch_size=config.train.batch_size, seed=0))
+    batch = next(it)
+    key = jax.random.PRNGKey(0)
+    for _ in range(2):
+        state, _ = train_step(state, step_lib.shard_batch(batch, mesh), key)
+    assert train_step.num_traces() == 1
+    half = jax.tree.map(lambda x: np.asarray(x)[: config.train.batch_size // 2], batch)
+    train_step(state, step_lib.shard_batch(half, mesh), key)
+    assert train_step.num_traces() == 2
 
 
 def test_stage2_starts_from_stage1_parameters(tmp_path, data_dir):

@@ -155,8 +155,8 @@ def train(config: ml_collections.ConfigDict, workdir, *, progress: bool = True) 
         bar.update(1)
     bar.close()
     logger.close()
-    if train_step._cache_size() > 1:  # compile-once contract
-        raise RuntimeError(f"train step compiled {train_step._cache_size()} times; shapes or dtypes changed between steps")
+    if train_step.num_traces() > 1:  # compile-once contract
+        raise RuntimeError(f"train step traced {train_step.num_traces()} times; shapes or dtypes changed between steps")
     if is_main:
         print(f"nsjax train: checkpoints in {manager.directory} (step {int(state.step)}), logs in {logger.path}")
     return {"step": int(state.step), "metrics": last, "checkpoint_dir": str(manager.directory), "log": str(logger.path), "state": state}

@@ -91,9 +91,15 @@ def make_train_step(graphdef: nnx.GraphDef, tx: optax.GradientTransformation, lo
 
     The dropout stream is reseeded with fold_in(key, step) every step, so a
     resumed run draws the same randomness as an uninterrupted one.
+    `train_step.num_traces()` counts how often it was traced: more than one
+    means the shapes or dtypes of its inputs changed between steps. (jit's own
+    `_cache_size()` is no such count: on a multi-device mesh it holds a second
+    dispatch entry after the first donated step without compiling again.)
     """
+    traces = [0]
 
     def train_step(state: TrainState, batch, key):
+        traces[0] += 1  # a Python side effect: runs once per trace, never per call
         # Merge once at the jit level (NNX variables may only be mutated at the
         # trace level that created them), then differentiate w.r.t. the Params.
         model = nnx.merge(graphdef, state.params, state.rest)
@@ -114,4 +120,6 @@ def make_train_step(graphdef: nnx.GraphDef, tx: optax.GradientTransformation, lo
         return state.replace(step=state.step + 1, params=params, opt_state=opt_state), metrics
 
     rep = replicated(mesh)
-    return jax.jit(train_step, out_shardings=(rep, rep), donate_argnums=(0,))
+    jitted = jax.jit(train_step, out_shardings=(rep, rep), donate_argnums=(0,))
+    jitted.num_traces = lambda: traces[0]
+    return jitted
