@@ -162,6 +162,11 @@ def train_variant(config, workdir: pathlib.Path) -> dict:
     return {"step": result["step"], "seconds": time.perf_counter() - t0, "final_loss": result["metrics"].get("loss")}
 
 
+def feasible_fraction(feasibility: dict) -> float:
+    """Share of plans within every kinematic limit, from `metrics.kinematic_feasibility`'s result."""
+    return 1.0 - feasibility["share_infeasible"]
+
+
 def evaluate_on(config, workdir, store, decisions, out_dir, *, throughput: bool) -> dict:
     from nsjax.evaluate import run as run_lib
 
@@ -171,7 +176,7 @@ def evaluate_on(config, workdir, store, decisions, out_dir, *, throughput: bool)
     r = run_lib.evaluate_store(c, workdir, store_dir=store, decisions_dir=decisions, out_dir=out_dir,
                                split=pathlib.Path(store).name, measure_reasoning=throughput, verbose=False)
     keep = {k: r[k] for k in TABLE_KEYS if k in r}
-    keep["feasible_fraction"] = r["feasibility"].get("feasible_fraction") if isinstance(r["feasibility"], dict) else None
+    keep["feasible_fraction"] = feasible_fraction(r["feasibility"])
     keep["throughput"] = r["throughput"]
     keep["frames"] = r["provenance"]["stp3"]["samples_evaluated"]
     return keep

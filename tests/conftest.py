@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import os
 import pathlib
+import tempfile
 
 import pytest
 
@@ -14,16 +16,16 @@ SHARED_DATA = REPO_ROOT.parent / "shared" / "data"
 @pytest.fixture(scope="session")
 def shared_data() -> pathlib.Path:
     if not SHARED_DATA.is_dir():
-        pytest.skip(f"shared data folder ../shared/data is absent beside the checkout")
+        # CI always has the data beside its clone: there a missing folder is a failure, never a quiet skip.
+        if os.environ.get("CI", "").lower() in ("1", "true", "yes"):
+            pytest.fail(f"shared data folder {SHARED_DATA} is absent (CI=true: the real-data tests must run)")
+        pytest.skip("shared data folder ../shared/data is absent beside the checkout")
     return SHARED_DATA
 
 
 def pytest_configure(config):
     # Identical programs (the same train step built again for a resumed run, or in
     # a subprocess) compile once per test session: JAX's persistent cache.
-    import os
-    import tempfile
-
     import jax
 
     cache = os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", os.path.join(tempfile.gettempdir(), "nsjax-test-jax-cache"))

@@ -8,6 +8,7 @@ import jax
 import numpy as np
 import pytest
 
+from nsjax import metrics
 from tests.conftest import REPO_ROOT
 from test_viz_frames import DT, T, V0, make_sample
 
@@ -21,6 +22,15 @@ def test_constant_velocity_is_straight_ahead_at_the_history_speed():
     pred = ablation.constant_velocity(batch, dt=DT, horizon=T)
     want = np.stack([V0 * DT * np.arange(1, T + 1), np.zeros(T)], axis=-1)
     np.testing.assert_allclose(pred, np.stack([want, want]), rtol=1e-5, atol=1e-6)
+
+
+def test_feasible_fraction_reads_what_the_metric_writes():
+    t = np.arange(1, 7) * 0.5
+    smooth = np.stack([5.0 * t, np.zeros(6)], axis=-1)  # 5 m/s straight: within every limit
+    jerky = smooth.copy()
+    jerky[3, 1] = 4.0  # a 4 m lateral jump in one step: curvature and yaw rate far past any limit
+    feas = metrics.kinematic_feasibility(np.stack([smooth, jerky]), dt=0.5)
+    assert ablation.feasible_fraction(feas) == pytest.approx(0.5)
 
 
 def test_tables_mean_and_sample_std_over_seeds():

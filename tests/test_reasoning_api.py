@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import socket
 
 import pytest
 
@@ -108,9 +109,6 @@ def test_fallback_when_extractor_cannot_be_built():
 
 
 def test_fallback_when_llm_server_is_down():
-    pytest.importorskip("nsjax.reasoning.extractors.openai")
-    import socket
-
     with socket.socket() as sock:  # a loopback port with nothing listening
         sock.bind(("127.0.0.1", 0))
         port = sock.getsockname()[1]
@@ -120,7 +118,9 @@ def test_fallback_when_llm_server_is_down():
     cfg.llm.openai.max_retries = 0
     cfg.llm.openai.timeout_s = 2.0
     d = Reasoner(cfg, "openai").decide(scene(5.0, command="right"))
-    assert d.trace["extractor"]["fallback"], d.trace["extractor"]
+    # the reason must be the refused connection, not any other failure (a coding bug would also fall back)
+    assert d.trace["extractor"]["fallback"].startswith("server failed: connection refused"), d.trace["extractor"]
+    assert f"127.0.0.1:{port}" in d.trace["extractor"]["fallback"] and d.trace["extractor"]["source"] == "template"
     assert (d.action, d.speed) == ("turn_right", "slow")
 
 

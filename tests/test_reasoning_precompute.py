@@ -19,7 +19,6 @@ CFG = rconfig.get_section()
 
 @pytest.fixture(scope="module")
 def mini_store(tmp_path_factory, shared_data):
-    pytest.importorskip("nsjax.data.convert")
     from nsjax.data.convert import convert_source
     from nsjax.data.store import open_store
 

@@ -137,8 +137,6 @@ def test_bad_rules_never_lose_the_frame():
 def test_conditions_of_the_llm_prompt_are_accepted():
     # The LLM extractors compile their answers from named conditions: every one must pass this validator.
     path = pathlib.Path(__file__).resolve().parents[1] / "nsjax" / "reasoning" / "prompts" / "conditions.json"
-    if not path.is_file():
-        pytest.skip("prompts/conditions.json is not there yet")
     conditions = json.loads(path.read_text())["conditions"]
     for c in conditions:
         body = re.sub(r"\{([A-Za-z_]+)\}", lambda m: "P" + m.group(1), c["asp"])  # placeholders -> variables
