@@ -22,7 +22,7 @@ import jax
 import jax.numpy as jnp
 import ml_collections
 
-WHEELBASE = 2.9  # m, nuScenes data-collection car (Renault Zoe ~2.59 m) rounded up to a mid-size car; DESIGN.md default.
+WHEELBASE = 2.9  # m, nuScenes data-collection car (Renault Zoe ~2.59 m) rounded up to a mid-size car (docs/design.md).
 # Bounds on the planner's controls. 6 m/s^2 (~0.6 g) covers the hard braking
 # and the strongest accelerations seen in nuScenes ego logs while staying
 # below the ~8 m/s^2 tyre limit of a dry road; 0.6 rad (~34 deg) is a typical

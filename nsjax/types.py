@@ -1,6 +1,6 @@
 """Pytree datatypes for what flows between the parts of nsjax.
 
-Conventions (DESIGN.md): the current ego frame of each sample, x forward,
+Conventions (docs/design.md): the current ego frame of each sample, x forward,
 y left, yaw counter-clockwise from +x; metres, seconds, radians. Every type
 is a struct-of-arrays `flax.struct.dataclass` with a boolean `valid` mask
 instead of NaN sentinels or ragged lists; any leading batch dims `...` are

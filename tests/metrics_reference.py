@@ -1,6 +1,6 @@
 """A slow, independent reference of the nuScenes planning metrics, and real-data loaders.
 
-Written from the protocol text in DESIGN.md, not from `nsjax.metrics`: one
+Written from the protocol text in docs/design.md and docs/metrics.md, not from `nsjax.metrics`: one
 sample at a time in plain Python, box corners as shapely polygons
 (`intersects`, so touching counts), frame changes as 3x3 homogeneous
 matrices. Used by tests/test_metrics*.py and benchmarks/bench_metrics.py.

@@ -93,7 +93,7 @@ def focal_mode_classification(mode_logits, modes, target, valid, command, *, gam
 def anisotropic_residual(residual, *, longitudinal_weight: float = 1.0, lateral_weight: float = 10.0):
     """w_x |r_x| + w_y |r_y| per mode and step; y (lateral) weighted above x (longitudinal).
 
-    Lateral is the ego-frame y axis (DESIGN.md conventions).
+    Lateral is the ego-frame y axis (docs/design.md, "Conventions").
 
     Args:
       residual: (..., M, T, 2) m.

@@ -7,7 +7,7 @@ so a jitted version would recompile each time (seconds) to save tens of
 milliseconds, and float64 keeps the box tests exact. The per-step kernels
 in `nsjax.metrics.geometry` are the same code under `jax.jit`.
 
-Protocols (DESIGN.md, "Parts and their contracts"):
+Protocols (docs/metrics.md; docs/design.md, "Contracts between the parts"):
 
 "stp3" (SparseDrive / MomAD / VAD):
   * samples whose GT future is not valid at every step are skipped;

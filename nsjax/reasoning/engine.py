@@ -1,6 +1,6 @@
 """Clingo arbitration: the static base grounded once, per-frame facts switched.
 
-Design (DESIGN.md, "Measured on these machines"): parsing and grounding, not
+Design (docs/design.md, "Reasoning engine"): parsing and grounding, not
 solving, dominate a fresh Clingo run per frame (~2-5 ms). So one `Control`
 holds the base (`axioms/*.lp`) grounded once over `#external` declarations of
 every input atom the encoder can emit (finite integer domains); a frame only
