@@ -8,6 +8,8 @@ import pathlib
 
 import numpy as np
 
+from nsjax.train import events
+
 
 class MetricsLogger:
     """Writes one JSON line and one TensorBoard scalar set per log step."""
@@ -18,9 +20,7 @@ class MetricsLogger:
         self._tb = None
         if enabled:
             self.path.parent.mkdir(parents=True, exist_ok=True)
-            from tensorboardX import SummaryWriter
-
-            self._tb = SummaryWriter(str(pathlib.Path(workdir) / "tensorboard"))
+            self._tb = events.EventWriter(pathlib.Path(workdir) / "tensorboard")
 
     def write(self, step: int, scalars: dict[str, float]) -> None:
         if not self.enabled:
@@ -28,8 +28,7 @@ class MetricsLogger:
         clean = {k: float(v) for k, v in scalars.items()}
         with open(self.path, "a") as f:
             f.write(json.dumps({"step": step, **{k: (v if math.isfinite(v) else str(v)) for k, v in clean.items()}}) + "\n")
-        for k, v in clean.items():
-            self._tb.add_scalar(k, v, step)
+        self._tb.add_scalars(step, clean)
         self._tb.flush()
 
     def close(self) -> None:
