@@ -6,7 +6,7 @@ STAMP := $(VENV)/.installed
 WORKDIR ?= runs/default
 CONFIG ?= experiments/default.py
 
-.PHONY: setup test train eval bench clean
+.PHONY: setup test train train-multihost eval bench clean
 
 setup: $(STAMP)
 
@@ -26,6 +26,11 @@ test: setup
 
 train: setup
 	$(VENV)/bin/nsjax train --config $(CONFIG) --workdir $(WORKDIR)
+
+# N processes joined over 127.0.0.1 (docs/multihost.md); the same config, one shared workdir.
+PROCESSES ?= 2
+train-multihost: setup
+	$(PY) -m nsjax.train.launch --processes $(PROCESSES) -- --config $(CONFIG) --workdir $(WORKDIR)-multihost
 
 eval: setup
 	$(VENV)/bin/nsjax eval --config $(CONFIG) --workdir $(WORKDIR)

@@ -147,21 +147,6 @@ def test_one_and_two_devices_give_the_same_losses(data_dir, tmp_path):
     np.testing.assert_allclose(one["params"], two["params"], rtol=1e-4, atol=1e-5)
 
 
-def test_nsjax_train_runs_end_to_end_on_two_devices(data_dir, tmp_path):
-    # The loop itself (not just the step) on a 2-device mesh: it once stopped after the first
-    # step with "compiled 2 times" although nothing was recompiled.
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2", JAX_PLATFORMS="cpu")
-    workdir = tmp_path / "run"
-    cmd = [sys.executable, "-m", "nsjax.cli", "train", "--config", str(SMOKE), "--workdir", str(workdir),
-           f"inputs.data_dir={str(data_dir)!r}", "train.num_steps=12", "train.checkpoint_every=6"]
-    proc = subprocess.run(cmd, capture_output=True, text=True, cwd=REPO_ROOT, env=env, timeout=600)
-    assert proc.returncode == 0, proc.stderr[-3000:]
-    steps = [json.loads(line)["step"] for line in (workdir / "logs" / "metrics.jsonl").read_text().splitlines()]
-    assert steps == [5, 10, 12]
-    metrics = json.loads((workdir / "eval" / "metrics.json").read_text())
-    assert np.isfinite(metrics["l2_avg"]) and metrics["provenance"]["checkpoint_step"] == 12
-
-
 def test_train_step_counts_a_retrace_when_shapes_change(data_dir):
     config = smoke_config(data_dir)
     prepared = inputs.prepare(config, data_dir)

@@ -78,25 +78,44 @@ class _Join:
         return Batch(sample=schema.sample_from_arrays(arrays, index), decision=decision)
 
 
-class _Read:
-    def __init__(self, store):
-        self.store = store
+class _ReadRows:
+    """A global batch of store positions -> this process's records (rows [p*n/c, (p+1)*n/c))."""
 
-    def __call__(self, i) -> dict:
-        r = self.store.record(int(i))
-        r["_index"] = np.asarray(i, np.int32)
-        return r
+    def __init__(self, store, process_index: int, process_count: int):
+        self.store, self.process_index, self.process_count = store, process_index, process_count
+
+    def __call__(self, positions) -> list[dict]:
+        positions = np.asarray(positions)
+        n = len(positions) // self.process_count
+        records = []
+        for i in positions[self.process_index * n:(self.process_index + 1) * n]:
+            r = self.store.record(int(i))
+            r["_index"] = np.asarray(i, np.int32)
+            records.append(r)
+        return records
 
 
 def make_dataset(store_dir, *, decisions_dir=None, batch_size: int, seed: int, shuffle: bool = True, repeat: bool = True,
-                 allow_missing_decisions: bool = False, drop_remainder: bool = True):  # fmt: skip
-    """A grain MapDataset of `Batch`es over the store at `store_dir` (see the module docstring)."""
+                 allow_missing_decisions: bool = False, drop_remainder: bool = True, process_index: int = 0,
+                 process_count: int = 1):  # fmt: skip
+    """A grain MapDataset of `Batch`es over the store at `store_dir` (see the module docstring).
+
+    `batch_size` is the global batch. With `process_count` > 1 every process
+    draws the same global batches (same `seed`) and reads only its own
+    contiguous `batch_size / process_count` rows of each, so N processes
+    together see exactly the batches one process would.
+    """
     import grain
 
     from nsjax.reasoning.store import load_decisions
 
     if batch_size < 1:
         raise ValueError(f"batch_size must be >= 1, got {batch_size}")
+    if not 0 <= process_index < process_count or batch_size % process_count:
+        raise ValueError(f"batch_size {batch_size} must split evenly over {process_count} processes "
+                         f"(process_index {process_index})")
+    if process_count > 1 and not drop_remainder:
+        raise ValueError("a batch split over processes needs drop_remainder=True (equal rows per process)")
     store = open_store(store_dir)
     if len(store) < batch_size and drop_remainder:
         raise DataError(f"{store_dir}: {len(store)} samples < batch_size {batch_size} with drop_remainder")
@@ -104,8 +123,9 @@ def make_dataset(store_dir, *, decisions_dir=None, batch_size: int, seed: int, s
     ds = grain.MapDataset.range(len(store))
     if shuffle:
         ds = ds.shuffle(seed=seed)
-    ds = ds.map(_Read(store))
-    ds = ds.batch(batch_size, drop_remainder=drop_remainder, batch_fn=_Join(table, allow_missing_decisions, decisions_dir))
+    ds = ds.batch(batch_size, drop_remainder=drop_remainder)  # positions of one global batch
+    ds = ds.map(_ReadRows(store, process_index, process_count))
+    ds = ds.map(_Join(table, allow_missing_decisions, decisions_dir))
     if repeat:
         ds = ds.repeat()
     return ds

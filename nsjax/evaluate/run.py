@@ -273,8 +273,9 @@ def evaluate_store(config, workdir, *, store_dir, decisions_dir, out_dir=None, s
     return result
 
 
-def evaluate(config, workdir, *, split: str | None = None, disable_axiom: str | None = None) -> dict:
-    """Evaluates the latest checkpoint of `workdir` on the prepared `split` ("val" | "train")."""
+def evaluate(config, workdir, *, split: str | None = None, disable_axiom: str | None = None, model=None,
+             step: int | None = None) -> dict:
+    """Evaluates the latest checkpoint of `workdir` (or `model` at `step`) on the prepared `split` ("val" | "train")."""
     from nsjax.train import inputs as inputs_lib
 
     split = split or config.eval.split
@@ -286,7 +287,7 @@ def evaluate(config, workdir, *, split: str | None = None, disable_axiom: str | 
         "train": (prepared.train_store, prepared.train_decisions),
     }[split]
     return evaluate_store(config, workdir, store_dir=store_dir, decisions_dir=decisions_dir, split=split,
-                          disable_axiom=disable_axiom or config.eval.disable_axiom or None)
+                          disable_axiom=disable_axiom or config.eval.disable_axiom or None, model=model, step=step)
 
 
 __all__ = ["EvaluationError", "decisions_from_codes", "evaluate", "evaluate_store", "load_decisions", "plan_all",

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import pathlib
 import sys
 
@@ -17,14 +18,22 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from nsjax import config as config_lib
-    from nsjax.train import logs, loop
+    from nsjax.train import distributed, logs, loop
 
     try:
         config = config_lib.load_config(args.config, args.overrides)
         result = loop.train(config, args.workdir) if args.no_eval else loop.train_and_evaluate(config, args.workdir)
+    except distributed.PeerError as e:
+        print(f"nsjax train: error: {e}", file=sys.stderr, flush=True)
+        sys.stdout.flush()
+        # Exit now: at a normal exit JAX's runtime waits at a shutdown barrier for the lost peer and then
+        # aborts the process. Checkpoints are written synchronously, so nothing is lost.
+        os._exit(1)
     except (ValueError, FileNotFoundError, logs.TrainingDiverged) as e:  # ConfigError is a ValueError
         print(f"nsjax train: error: {e}", file=sys.stderr)
         return 1
+    if not result["is_main"]:  # process 0 reports for all
+        return 0
     last = {k: round(float(v), 4) for k, v in result["metrics"].items()}
     print(f"nsjax train: final step {result['step']}: {json.dumps(last)}")
     print(f"nsjax train: checkpoint {result['checkpoint_dir']}, log {result['log']}")

@@ -25,8 +25,11 @@ def get_section() -> ml_collections.ConfigDict:
     # Tiny data sets may lack a command's futures: True clusters all commands' futures for it.
     c.allow_pooled_anchors = False
     c.num_devices = 0  # 0: every local device; otherwise the first N
-    # Multi-host: when set, jax.distributed.initialize is called with these.
+    # Multi-host (docs/multihost.md): when set (here or by NSJAX_COORDINATOR_ADDRESS, NSJAX_NUM_PROCESSES,
+    # NSJAX_PROCESS_ID), jax.distributed.initialize joins the processes; "auto": JAX's cluster detection.
     c.coordinator_address = ""
     c.num_processes = 1
     c.process_id = 0
+    c.peer_timeout_s = 60  # s: a peer that has not joined, or stopped answering, this long ends the run
+    c.prepare_timeout_s = 3600  # s: how long the other processes wait for process 0 to prepare the inputs
     return c

@@ -20,7 +20,7 @@ from flax import nnx
 
 from nsjax import losses, model as model_lib
 from nsjax.data import pipeline, store as store_lib
-from nsjax.train import checkpoint, inputs as inputs_lib, logs, optim, step as step_lib
+from nsjax.train import checkpoint, distributed, inputs as inputs_lib, logs, optim, step as step_lib
 
 ANCHOR_SAMPLES = 20000  # at most this many training futures feed the k-means anchors
 
@@ -35,15 +35,6 @@ def check_consistency(config: ml_collections.ConfigDict) -> None:
     for a, va, b, vb in pairs:
         if va != vb:
             raise ValueError(f"config mismatch: {a}={va} but {b}={vb}; set both")
-
-
-def maybe_initialize_distributed(config: ml_collections.ConfigDict) -> None:
-    if config.train.coordinator_address:
-        jax.distributed.initialize(
-            coordinator_address=config.train.coordinator_address,
-            num_processes=config.train.num_processes,
-            process_id=config.train.process_id,
-        )
 
 
 def fit_anchors(config: ml_collections.ConfigDict, store_dir) -> np.ndarray:
@@ -81,17 +72,33 @@ def make_loss_fn(config: ml_collections.ConfigDict):
 
 
 def make_data_iterator(config: ml_collections.ConfigDict, prepared: inputs_lib.Inputs):
-    local_batch = config.train.batch_size // jax.process_count()
+    """This process's rows of every global batch (all processes draw the same global batches)."""
     dataset = pipeline.make_dataset(
         prepared.train_store,
         decisions_dir=prepared.train_decisions,
-        batch_size=local_batch,
-        seed=config.seed + jax.process_index(),
+        batch_size=config.train.batch_size,
+        seed=config.seed,
         shuffle=True,
         repeat=True,
         allow_missing_decisions=False,
+        process_index=jax.process_index(),
+        process_count=jax.process_count(),
     )
     return iter(dataset)
+
+
+def prepare_inputs(config: ml_collections.ConfigDict, workdir, dist: distributed.Settings) -> inputs_lib.Inputs:
+    """Process 0 prepares data and decisions; the others wait, then find them complete."""
+    if jax.process_index() == 0:
+        prepared = inputs_lib.prepare(config, workdir)
+    distributed.barrier("inputs-prepared", int(config.train.prepare_timeout_s))
+    if jax.process_index() != 0:
+        prepared = inputs_lib.prepare(config, workdir)
+    return prepared
+
+
+def _is_peer_failure(e: BaseException) -> bool:
+    return jax.process_count() > 1 and ("gloo" in str(e).lower() or bool(distributed.missing_processes()))
 
 
 def _save_config(config, workdir: pathlib.Path) -> None:
@@ -103,9 +110,10 @@ def train(config: ml_collections.ConfigDict, workdir, *, progress: bool = True) 
     workdir = pathlib.Path(workdir)
     workdir.mkdir(parents=True, exist_ok=True)
     check_consistency(config)
-    maybe_initialize_distributed(config)
+    dist = distributed.settings(config)
+    distributed.initialize(dist)
     is_main = jax.process_index() == 0
-    prepared = inputs_lib.prepare(config, workdir)
+    prepared = prepare_inputs(config, workdir, dist)
     mesh = step_lib.make_mesh(config.train.num_devices)
     if config.train.batch_size % mesh.devices.size:
         raise ValueError(f"train.batch_size={config.train.batch_size} does not split over {mesh.devices.size} devices")
@@ -114,7 +122,7 @@ def train(config: ml_collections.ConfigDict, workdir, *, progress: bool = True) 
     model = build_model(config, anchors)
     tx = optim.make_optimizer(config.train)
     graphdef, state = step_lib.init_state(model, tx)
-    state = jax.device_put(state, step_lib.replicated(mesh))
+    state = step_lib.replicate(state, mesh)
     data_iter = make_data_iterator(config, prepared)
 
     manager = checkpoint.make_manager(workdir, keep=config.train.keep_checkpoints)
@@ -123,7 +131,7 @@ def train(config: ml_collections.ConfigDict, workdir, *, progress: bool = True) 
         print(f"nsjax train: resumed from {manager.directory} at step {int(state.step)}")
     elif config.train.init_from:
         state = checkpoint.restore_params_from(config.train.init_from, state)
-        state = jax.device_put(state, step_lib.replicated(mesh))
+        state = step_lib.replicate(state, mesh)
         print(f"nsjax train: initialised parameters from {config.train.init_from}")
     if is_main:
         _save_config(config, workdir)
@@ -137,12 +145,22 @@ def train(config: ml_collections.ConfigDict, workdir, *, progress: bool = True) 
     pending, last, t0, seen = [], {}, time.perf_counter(), 0
     for step in range(start, total):
         batch = step_lib.shard_batch(next(data_iter), mesh)
-        state, metrics = train_step(state, batch, key)
+        try:
+            state, metrics = train_step(state, batch, key)
+        except Exception as e:
+            if _is_peer_failure(e):
+                raise distributed.peer_error(f"step {step + 1}", e) from e
+            raise
         pending.append(metrics)
         seen += config.train.batch_size
         done = step + 1
         if done % config.train.log_every == 0 or done == total:
-            host = jax.device_get(pending)  # the only host pull: every log_every steps
+            try:
+                host = jax.device_get(pending)  # the only host pull: every log_every steps
+            except Exception as e:
+                if _is_peer_failure(e):
+                    raise distributed.peer_error(f"step {done}", e) from e
+                raise
             last = {k: float(np.mean([m[k] for m in host])) for k in host[-1]}
             logs.check_finite(done, last)
             elapsed = time.perf_counter() - t0
@@ -159,7 +177,8 @@ def train(config: ml_collections.ConfigDict, workdir, *, progress: bool = True) 
         raise RuntimeError(f"train step traced {train_step.num_traces()} times; shapes or dtypes changed between steps")
     if is_main:
         print(f"nsjax train: checkpoints in {manager.directory} (step {int(state.step)}), logs in {logger.path}")
-    return {"step": int(state.step), "metrics": last, "checkpoint_dir": str(manager.directory), "log": str(logger.path), "state": state}
+    return {"step": int(state.step), "metrics": last, "checkpoint_dir": str(manager.directory), "log": str(logger.path),
+            "state": state, "graphdef": graphdef, "is_main": is_main}
 
 
 def _progress(start: int, total: int, *, enabled: bool):
@@ -168,10 +187,26 @@ def _progress(start: int, total: int, *, enabled: bool):
     return tqdm(total=total, initial=start, desc="train", disable=not enabled, unit="step", dynamic_ncols=True)
 
 
+def local_model(graphdef: nnx.GraphDef, state: step_lib.TrainState) -> nnx.Module:
+    """The planner of a replicated `state` from this process's own copy (no collective needed)."""
+    local = jax.tree.map(lambda x: x.addressable_data(0), (state.params, state.rest))
+    return nnx.merge(graphdef, *local)
+
+
 def train_and_evaluate(config: ml_collections.ConfigDict, workdir) -> dict:
-    """Trains, then evaluates the final checkpoint on the validation inputs."""
+    """Trains, then evaluates the final checkpoint on the validation inputs.
+
+    With several processes only process 0 evaluates, with the model it holds;
+    the others wait for it at a barrier.
+    """
     from nsjax.evaluate import run as evaluate_run
 
     result = train(config, workdir)
-    result["eval"] = evaluate_run.evaluate(config, workdir)
+    if jax.process_count() == 1:
+        result["eval"] = evaluate_run.evaluate(config, workdir)
+        return result
+    if jax.process_index() == 0:
+        model = local_model(result["graphdef"], result["state"])
+        result["eval"] = evaluate_run.evaluate(config, workdir, model=model, step=result["step"])
+    distributed.barrier("evaluated", int(config.train.prepare_timeout_s))
     return result
