@@ -148,6 +148,7 @@ def _sugg(src, name, action, speed, tier, text=None):
 def build_trace(facts, extraction, validation, out: engine_mod.Outcome, timing: dict, *, trace_facts: bool = True) -> dict:
     """The JSON-ready trace of one decision."""
     by_id = {r.rule_id: r for r in validation.rules}
+    quarantined = dict(out.quarantined)
     suggestions = [_sugg("axiom", n, a, s, t) for n, a, s, t in out.axiom_suggestions]
     for rid, a, s, t in out.rule_suggestions:
         r = by_id.get(rid)
@@ -174,14 +175,17 @@ def build_trace(facts, extraction, validation, out: engine_mod.Outcome, timing: 
         "facts": facts.text if trace_facts else None,
         "objects": {str(i + 1): oid for i, oid in enumerate(facts.slots)},
         "fired_axioms": out.fired,
-        "rules": [{"id": r.rule_id, "rule": r.text, "tier": r.tier, "origin": r.source} for r in validation.rules],
+        "rules": [{"id": r.rule_id, "rule": r.text, "tier": r.tier, "origin": r.source} for r in validation.rules
+                  if r.rule_id not in quarantined],
         "suggestions": suggestions,
         "winner": winner,
         "caps": [{"axiom": n, "max_speed": facts_mod.SPEED_CLASSES[r]} for n, r in out.caps],
         "lowered_by": out.lowered_by,
         "overridden": overridden,
         "rejected_rules": [{"rule": r["rule"], "reason": r["reason"]} | ({"source": r["source"]} if "source" in r else {})
-                           for r in validation.rejected],
+                           for r in validation.rejected]
+                          + [{"rule": by_id[rid].text, "reason": f"quarantined: {reason}", "source": by_id[rid].source}
+                             for rid, reason in out.quarantined if rid in by_id],
         "demoted_rules": validation.demoted,
         "extractor": None if extraction is None else {
             "source": extraction.source, "fallback": extraction.fallback, "elapsed_ms": extraction.elapsed_ms,

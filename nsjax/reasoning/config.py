@@ -70,6 +70,11 @@ def get_section() -> ml_collections.ConfigDict:
     c.max_body_literals = 8  # literals in a rule body
     c.max_object_literals = 2  # `object/8` literals in one body (joins over more explode grounding)
     c.max_ground_estimate = 20000  # ground instances a rule may produce (estimated); more is rejected
+    # Bounds on the work one frame's rule text can cause (docs/guarantees.md): a text (or rules file) over
+    # this many characters is refused whole (100 k is ~250 rules at the 400-character cap, 30x max_rules);
+    # past max_statements statements the rest are reported as one rejection, unread (8x max_rules).
+    c.max_rule_text_chars = 100_000
+    c.max_statements = 64
 
     # --- engine ---
     # Each distinct rule is grounded once into the engine's pool and switched per frame; the arbitration is

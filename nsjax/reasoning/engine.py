@@ -15,6 +15,13 @@ time grows with everything ever grounded into a Control (measured ~0.3 us
 per ground rule per solve), so past `rebuild_rules` pool rules or
 `rebuild_parts` arbitration copies the Control is rebuilt (~10 ms CPU; the
 external literals are reused), which also bounds Clingo's memory.
+
+Defence in depth: rules reach the engine only through `validate`, but if
+Clingo still fails while adding, grounding or solving extracted rules, the
+Control is rebuilt from the rules that worked, each new rule is tried alone,
+the failing ones are quarantined (never tried again; reported per frame in
+`Outcome.quarantined` with Clingo's message) and the frame is decided
+without them, so the engine stays usable for later frames.
 """
 
 from __future__ import annotations
@@ -97,6 +104,21 @@ def _py(sym: clingo.Symbol):
     return str(sym)
 
 
+def _control(messages: list) -> clingo.Control:
+    """A Control whose messages go to `messages` (not to stderr), to be quoted in a quarantine reason."""
+    return clingo.Control(["--warn=none", *CLASP_OPTIONS], logger=lambda _code, msg: messages.append(msg),
+                          message_limit=20)
+
+
+def _rule_text(g: int, head: str, body: str) -> str:
+    return f"#external use({g}).\nxs({g},{head}) :- use({g}){', ' + body if body else ''}."
+
+
+def _failure(e: Exception, messages: list) -> str:
+    said = " ".join(m.strip().splitlines()[0] for m in messages[:2]) if messages else ""
+    return f"Clingo failed on this rule ({e}{': ' + said if said else ''}); decided without it"
+
+
 @dataclasses.dataclass
 class Outcome:
     """One solved frame: the decision and the raw material of its trace."""
@@ -112,6 +134,7 @@ class Outcome:
     caps: list  # (name, rank)
     lowered_by: list
     timing_ms: dict
+    quarantined: list = dataclasses.field(default_factory=list)  # (rule id, reason): rules Clingo failed on
 
 
 class Engine:
@@ -126,6 +149,8 @@ class Engine:
         self._extra_base = extra_base
         self.rebuilds = 0
         self._lits_cache = None
+        self.quarantined: dict[tuple[str, str], str] = {}  # (head, body) -> why Clingo could not take it
+        self._messages: list[str] = []
         self._build()
 
     # --- control lifecycle ---
@@ -136,7 +161,8 @@ class Engine:
     def _build(self, keep=()) -> None:
         """A fresh Control: the base, then the rules in `keep` ((head, body) pairs) under one arbitration copy."""
         t0 = time.perf_counter()
-        ctl = clingo.Control(["--warn=none", *CLASP_OPTIONS])
+        self._messages = []
+        ctl = _control(self._messages)
         ctl.add("base", [], self.base_program() + SHOW + self._extra_base)
         ctl.add("arbitrate", ["k"], read_axiom(ARBITRATION_FILE))
         ctl.ground([("base", [])])
@@ -187,21 +213,52 @@ class Engine:
         self._arb_k = k
 
     def _add_rules(self, missing: list) -> None:
-        """Grounds unseen rules into the pool (each once, guarded by #external use(g)) and a new arbitration copy."""
-        text = []
-        for h, b in missing:
-            g = len(self._pool)
-            self._pool[(h, b)] = g
-            text.append(f"#external use({g}).\nxs({g},{h}) :- use({g}){', ' + b if b else ''}.")
+        """Grounds unseen rules into the pool (each once, guarded by #external use(g)) and a new arbitration copy.
+
+        The pool learns the rules only once Clingo has taken them (a failure leaves no half-known rule).
+        """
+        numbered = {key: len(self._pool) + i for i, key in enumerate(missing)}
         parts = []
-        if text:
+        if numbered:
             name = f"rules_{self._copies}"
-            self._ctl.add(name, [], "\n".join(text))
+            self._ctl.add(name, [], "\n".join(_rule_text(g, h, b) for (h, b), g in numbered.items()))
             parts.append((name, []))
         self._ensure_arbitration(parts)
-        for h, b in missing:
-            g = self._pool[(h, b)]
+        for key, g in numbered.items():
             self._lits[("use", g)] = self._ctl.symbolic_atoms[clingo.Function("use", [clingo.Number(g)])].literal
+            self._pool[key] = g
+
+    @staticmethod
+    def _check_alone(head: str, body: str) -> str | None:
+        """Why Clingo fails on one rule by itself (a small Control without the base), or None."""
+        messages: list[str] = []
+        try:
+            ctl = _control(messages)
+            ctl.add("r", [], _rule_text(0, head, body))
+            ctl.ground([("r", [])])
+        except RuntimeError as e:
+            return _failure(e, messages)
+        return None
+
+    def _quarantine(self, keep: list, missing: list, error: Exception) -> None:
+        """After a Clingo failure: a fresh Control with the rules that worked, then each new rule on its own."""
+        first = _failure(error, list(self._messages))
+        self._build(keep=keep)
+        survivors = []
+        for key in missing:
+            reason = self._check_alone(*key)
+            if reason is None:
+                survivors.append(key)
+            else:
+                self.quarantined[key] = reason
+        if not survivors:
+            return
+        try:
+            self._add_rules(survivors)
+        except RuntimeError:  # fine alone, not together with the rest: keep none of them
+            for key in survivors:
+                self.quarantined[key] = first
+            self._build(keep=keep)
 
     def _rule_numbers(self, rules: tuple) -> tuple[list[int], float]:
         """Global numbers of the rules, grounding the unseen ones; (numbers, ground ms).
@@ -210,17 +267,27 @@ class Engine:
         copies exist the Control is rebuilt with the whole pool under a single copy;
         past `rebuild_rules` pool rules it is rebuilt with the current rules only.
         """
-        missing = list(dict.fromkeys((h, b) for _, h, b in rules if (h, b) not in self._pool))
+        missing = list(dict.fromkeys((h, b) for _, h, b in rules
+                                     if (h, b) not in self._pool and (h, b) not in self.quarantined))
+        for h, b in missing:
+            if not (h + b).isascii() or "\x00" in h + b:  # see validate._NOT_PRINTABLE_ASCII: never to Clingo
+                self.quarantined[(h, b)] = "not ASCII text; decided without it"
+        missing = [key for key in missing if key not in self.quarantined]
         if not missing:
-            return [self._pool[(h, b)] for _, h, b in rules], 0.0
+            return [self._pool.get((h, b)) for _, h, b in rules], 0.0
         t0 = time.perf_counter()
-        if len(self._pool) + len(missing) > int(self.config.rebuild_rules):
-            self._build(keep=[(h, b) for _, h, b in rules])
-        elif self._copies >= int(self.config.rebuild_parts):
-            self._build(keep=list(self._pool) + missing)
-        else:
-            self._add_rules(missing)
-        return [self._pool[(h, b)] for _, h, b in rules], (time.perf_counter() - t0) * 1e3
+        pool_before = list(self._pool)
+        try:
+            if len(self._pool) + len(missing) > int(self.config.rebuild_rules):
+                pool_before = [(h, b) for _, h, b in rules if (h, b) in self._pool]
+                self._build(keep=pool_before + missing)
+            elif self._copies >= int(self.config.rebuild_parts):
+                self._build(keep=pool_before + missing)
+            else:
+                self._add_rules(missing)
+        except RuntimeError as e:
+            self._quarantine(pool_before, missing, e)
+        return [self._pool.get((h, b)) for _, h, b in rules], (time.perf_counter() - t0) * 1e3
 
     def literal(self, atom: tuple) -> int:
         try:
@@ -230,13 +297,31 @@ class Engine:
 
     # --- per frame ---
     def decide(self, atoms, rules: tuple = ()) -> Outcome:
-        """Solves one frame: `atoms` are Facts.atoms, `rules` a compiled rule set ((rule id, head, body), ...)."""
-        t0 = time.perf_counter()
-        numbers, ground_ms = self._rule_numbers(tuple(rules))
+        """Solves one frame: `atoms` are Facts.atoms, `rules` a compiled rule set ((rule id, head, body), ...).
+
+        Rules Clingo fails on are left out and listed in `Outcome.quarantined`; this never raises for a rule.
+        """
+        rules = tuple(rules)
+        numbers, ground_ms = self._rule_numbers(rules)
+        try:
+            out = self._solve(atoms, rules, numbers, ground_ms)
+        except RuntimeError as e:  # Clingo failed while solving with these rules on: decide without all of them
+            if not rules:
+                raise
+            reason = _failure(e, list(self._messages))
+            for _, h, b in rules:
+                self.quarantined.setdefault((h, b), reason)
+            self._build(keep=[k for k in self._pool if k not in self.quarantined])
+            numbers = [None] * len(rules)
+            out = self._solve(atoms, rules, numbers, ground_ms)
+        out.quarantined = [(rid, self.quarantined[(h, b)]) for rid, h, b in rules if (h, b) in self.quarantined]
+        return out
+
+    def _solve(self, atoms, rules: tuple, numbers: list, ground_ms: float) -> Outcome:
         t1 = time.perf_counter()
         ctl = self._ctl
         new = {self.literal(a) for a in atoms}
-        new.update(self._lits[("use", g)] for g in numbers)
+        new.update(self._lits[("use", g)] for g in numbers if g is not None)
         for lit in self._true - new:
             _assign(ctl, lit, False)
         for lit in new - self._true:
@@ -248,7 +333,7 @@ class Engine:
         t3 = time.perf_counter()
         if not result.satisfiable:
             raise EngineError("the base program became unsatisfiable: this is a bug in the axioms")
-        local = {str(g): rid for g, (rid, _, _) in zip(numbers, rules)}
+        local = {str(g): rid for g, (rid, _, _) in zip(numbers, rules) if g is not None}
         out = self._read(shown, self._arb_k, local)
         out.timing_ms = {"ground": ground_ms + (t2 - t1) * 1e3, "solve": (t3 - t2) * 1e3}
         return out

@@ -1,44 +1,57 @@
-"""Rule validation before anything reaches Clingo: a pure-Python parser of the allowed subset.
+"""Rule validation before anything reaches the engine: Clingo's own parser and a whitelist visitor.
 
-Allowed: `suggestion(Action, Speed, Type) :- L1, ..., Ln.` (or the bare fact
+Each statement of a rule text is parsed by `clingo.ast` (the grammar Clingo
+itself uses, so nothing this module accepts can fail to parse later) and
+accepted only if every node of its syntax tree is on a whitelist:
+`suggestion(Action, Speed, Type) :- L1, ..., Ln.` (or the bare fact
 `suggestion(Action, Speed, Type).`), the head over constants of
 `nsjax.vocab`, each body literal one of
   * `p(t1, ..., tn)` or `not p(...)` for a fact predicate of
     `facts.FACT_PREDICATES` (negated `object/8` is not allowed), with simple
     terms (variables, `_`, integers, constants checked per argument);
   * a comparison `E1 op E2`, op in < <= > >= = !=, E an arithmetic
-    expression over variables and integers with + - * and parentheses.
+    expression over variables, integers and constants with + - * and unary -.
 Every variable must be bound by a positive literal (safety). Everything else
 is rejected with a reason, statement by statement: directives (`#script`,
 which would run code inside Clingo, `#include`, `#external`, `#const`,
 `#show`, `#minimize`, ...), weak constraints, integrity constraints,
-choice rules, aggregates, disjunction, function terms, strings, other heads.
-A rejected rule is quarantined (reported), never fatal. Caps: rule count,
-characters per rule, body literals, object literals, estimated ground size.
+choice rules, aggregates, conditional literals, disjunction, pools,
+intervals, function terms, strings, other heads, and anything Clingo cannot
+parse (with Clingo's message).
+A rejected rule is quarantined (reported), never fatal. Caps: text size,
+statements examined, rule count, characters per rule, body literals, object
+literals, estimated ground size (see `reasoning/config.py` and docs/guarantees.md).
 
 A claimed emergency / safety / legal type is a lever for attack, so it is
 kept only when the suggestion is cautious (emergency: emergency_stop or
 yield at zero; safety and legal: speed zero, creep or slow and no lane
 change); otherwise the rule is demoted to efficiency and the demotion is
-recorded. Compiled rules use the engine's internal predicates (object/8
-split per field) and renamed variables, so they cannot capture the axioms'.
+recorded. Compiled rules are rendered from the syntax tree (never copied
+from the text) over the engine's internal predicates (object/8 split per
+field) with renamed variables, so they cannot capture the axioms'.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import functools
 import re
+
+import clingo
+from clingo import ast as cast
 
 from nsjax import vocab
 from nsjax.reasoning import facts as F
 
-_TOKEN = re.compile(
-    r"\s*(?:(?P<num>\d+)|(?P<var>[A-Z][A-Za-z0-9_']*|_)|(?P<id>[a-z][A-Za-z0-9_']*)|(?P<dir>#[A-Za-z_]+)"
-    r"|(?P<op>:-|:~|<=|>=|!=|==|\.\.|[<>=.,;()+\-*/\\{}|:@\[\]\"?!&^~])|(?P<bad>\S))"
-)
-_COMMENT_BLOCK = re.compile(r"%\*.*?\*%", re.S)
-_COMMENT_LINE = re.compile(r"%[^\n]*")
-_SCRIPT = re.compile(r"#script\b.*?(?:#end\s*\.|\Z)", re.S)
+# Where the statement scanner stops to look: strings, comments, statement ends, script blocks.
+_SPECIAL = re.compile(r'"|%\*|%|\.\.|\.|#script\b')
+_STRING_END = re.compile(r'(?:[^"\\\n]|\\.)*"')
+_SCRIPT_END = re.compile(r"#end\s*\.")
+_DIRECTIVE = re.compile(r"#[A-Za-z_]+")
+# ASP text is printable ASCII: anything else is refused before Clingo sees it (a NUL would end Clingo's
+# C string early, and Clingo 5.8 aborts the process when its message quoting a non-ASCII byte is not UTF-8).
+_NOT_PRINTABLE_ASCII = re.compile(r"[^\x20-\x7e\t\n\r]")
+_CLINGO_MESSAGE = re.compile(r"^<string>:(\d+):(\d+)(?:-\d+(?::\d+)?)?: (?:error|info|warning): ")
 _DIRECTIVE_REASONS = {
     "#script": "#script is not allowed: it would run code inside Clingo",
     "#include": "#include is not allowed: it would read a file",
@@ -62,7 +75,6 @@ _DIRECTIVE_REASONS = {
 }
 CAUTIOUS_SPEEDS = ("zero", "creep", "slow")
 LANE_CHANGES = ("change_lane_left", "change_lane_right")
-_CMP = ("<", "<=", ">", ">=", "=", "!=", "==")
 
 # Internal predicate of each object/8 argument (argument 0 is the id).
 _OBJECT_FIELDS = (None, "o_cat", "o_dist", "o_speed", "o_head", "o_pos", "o_attr", "o_ttc")
@@ -156,138 +168,312 @@ class Validation:
         return tuple(r.compiled() for r in self.rules)
 
 
-def _tokens(text: str):
-    out = []
-    for m in _TOKEN.finditer(text):
-        kind = m.lastgroup
-        if kind is None:
-            continue
-        out.append((kind, m.group(kind)))
+_WEIGHTS = re.compile(r"\s*\[")
+
+_STATEMENT_REASONS = {  # clingo.ast statement type -> why it is refused
+    "Definition": _DIRECTIVE_REASONS["#const"],
+    "ShowSignature": _DIRECTIVE_REASONS["#show"],
+    "ShowTerm": _DIRECTIVE_REASONS["#show"],
+    "Script": _DIRECTIVE_REASONS["#script"],
+    "External": _DIRECTIVE_REASONS["#external"],
+    "Program": _DIRECTIVE_REASONS["#program"],
+    "Minimize": "weak constraints (optimisation statements) are not allowed",
+    "Heuristic": _DIRECTIVE_REASONS["#heuristic"],
+    "Edge": _DIRECTIVE_REASONS["#edge"],
+    "ProjectAtom": _DIRECTIVE_REASONS["#project"],
+    "ProjectSignature": _DIRECTIVE_REASONS["#project"],
+    "Defined": _DIRECTIVE_REASONS["#defined"],
+    "TheoryDefinition": _DIRECTIVE_REASONS["#theory"],
+}
+# clingo.ast stores operators and signs as plain ints: compare with the enums' values.
+_AGGREGATE_NAMES = {cast.AggregateFunction.Count: "#count", cast.AggregateFunction.Sum: "#sum",
+                    cast.AggregateFunction.SumPlus: "#sum+", cast.AggregateFunction.Min: "#min",
+                    cast.AggregateFunction.Max: "#max"}
+_COMPARISONS = {cast.ComparisonOperator.LessThan: "<", cast.ComparisonOperator.LessEqual: "<=",
+                cast.ComparisonOperator.GreaterThan: ">", cast.ComparisonOperator.GreaterEqual: ">=",
+                cast.ComparisonOperator.Equal: "=", cast.ComparisonOperator.NotEqual: "!="}
+_ARITHMETIC = {cast.BinaryOperator.Plus: "+", cast.BinaryOperator.Minus: "-", cast.BinaryOperator.Multiplication: "*"}
+
+
+def _scan(text: str) -> list[tuple[str, str | None]]:
+    """(statement, early rejection reason or None) pairs of an ASP text, comments removed.
+
+    One left-to-right pass (every search resumes where the last one stopped), so the
+    time is linear in the text: no pattern rescans the rest of the text per comment.
+    `#script ... #end.` blocks stay whole; a '.' inside a string or `..` ends nothing.
+    """
+    out: list[tuple[str, str | None]] = []
+    buf: list[str] = []
+    pos, n = 0, len(text)
+
+    def flush():
+        s = "".join(buf).strip()
+        buf.clear()
+        if s:
+            out.append((s, None))
+
+    while pos < n:
+        m = _SPECIAL.search(text, pos)
+        if m is None:
+            buf.append(text[pos:])
+            break
+        tok = m.group(0)
+        buf.append(text[pos:m.start()])
+        if tok == '"':
+            e = _STRING_END.match(text, m.end())
+            end = e.end() if e else n if (nl := text.find("\n", m.end())) < 0 else nl  # unterminated: Clingo says so
+            buf.append(text[m.start():end])
+            pos = end
+        elif tok == "%*":
+            close = text.find("*%", m.end())
+            if close < 0:
+                flush()
+                line = text.count("\n", 0, m.start()) + 1
+                out.append((text[m.start():m.start() + 40], f"unterminated block comment: '%*' on line {line} has no '*%'"))
+                return out
+            buf.append(" ")
+            pos = close + 2
+        elif tok == "%":
+            nl = text.find("\n", m.end())
+            buf.append(" ")
+            pos = n if nl < 0 else nl
+        elif tok == "..":
+            buf.append(tok)
+            pos = m.end()
+        elif tok == "#script":
+            flush()
+            e = _SCRIPT_END.search(text, m.end())
+            end = e.end() if e else n
+            out.append((text[m.start():end].strip(), None))
+            pos = end
+        else:  # '.': the end of a statement (weak-constraint / heuristic weights belong to it)
+            end = m.end()
+            w = _WEIGHTS.match(text, end)
+            if w:
+                close = text.find("]", w.end())
+                end = n if close < 0 else close + 1
+            buf.append(text[m.start():end])
+            flush()
+            pos = end
+    flush()
     return out
 
 
 def split_statements(text: str) -> list[str]:
     """Statements of an ASP text, comments removed; #script blocks kept whole."""
-    text = _COMMENT_BLOCK.sub(" ", text)
-    text = _COMMENT_LINE.sub(" ", text)
-    out, pos = [], 0
-    for m in _SCRIPT.finditer(text):
-        out += _split_plain(text[pos:m.start()])
-        out.append(m.group(0).strip())
-        pos = m.end()
-    out += _split_plain(text[pos:])
-    return [s for s in out if s]
+    return [s for s, _ in _scan(text)]
 
 
-def _split_plain(text: str) -> list[str]:
-    # A statement ends at a '.' that is not part of '..' (intervals are rejected later anyway).
-    out, start, i = [], 0, 0
-    in_str = False
-    while i < len(text):
-        ch = text[i]
-        if ch == '"':
-            in_str = not in_str
-        elif ch == "." and not in_str:
-            if i + 1 < len(text) and text[i + 1] == ".":
-                i += 2
-                continue
-            end = i + 1
-            rest = text[end:].lstrip()
-            if rest.startswith("["):  # weak-constraint / heuristic weights belong to the statement
-                close = text.find("]", end)
-                end = close + 1 if close >= 0 else len(text)
-            out.append(text[start:end].strip())
-            start = end
-            i = end
-            continue
-        i += 1
-    tail = text[start:].strip()
-    if tail:
-        out.append(tail)  # unterminated: rejected by the parser with a reason
+def _type(node) -> str:
+    return node.ast_type.name
+
+
+def _clingo_reason(messages: list[str]) -> str:
+    """Clingo's first parser message without its '<string>:' prefix."""
+    if not messages:
+        return "Clingo cannot parse it"
+    first = messages[0].strip().splitlines()[0]
+    m = _CLINGO_MESSAGE.match(first)
+    where = f" (column {m.group(2)})" if m else ""
+    return f"Clingo cannot parse it: {first[m.end():] if m else first}{where}"
+
+
+def _symbol_term(sym: clingo.Symbol):
+    if sym.type == clingo.SymbolType.Number:
+        return ("num", sym.number)
+    if sym.type == clingo.SymbolType.Function and not sym.arguments and sym.name and sym.positive:
+        return ("id", sym.name)
+    if sym.type == clingo.SymbolType.String:
+        raise RuleError("strings are not allowed")
+    if sym.type in (clingo.SymbolType.Supremum, clingo.SymbolType.Infimum):
+        raise RuleError("#sup and #inf are not allowed")
+    raise RuleError(f"the term {sym} is not allowed")
+
+
+def _refuse_term(t, where: str):
+    kind = _type(t)
+    if kind == "Interval":
+        raise RuleError("intervals (..) are not allowed")
+    if kind == "Pool":
+        raise RuleError("pools (a;b) are not allowed")
+    if kind == "Function":
+        if t.external:
+            raise RuleError(f"external functions (@{t.name}) are not allowed")
+        raise RuleError(f"function term {t.name or 'tuple'}(...) is not allowed {where}")
+    if kind in ("BinaryOperation", "UnaryOperation"):
+        raise RuleError(f"the operator in {t} is not allowed {where}")
+    raise RuleError(f"{kind} terms ({t}) are not allowed {where}")
+
+
+def _simple_term(t):
+    """An atom argument: variable, '_', integer, -integer or constant."""
+    kind = _type(t)
+    if kind == "Variable":
+        return ("var", t.name)
+    if kind == "SymbolicTerm":
+        return _symbol_term(t.symbol)
+    if kind == "Function" and not t.arguments and not t.external and t.name:
+        return ("id", t.name)
+    if (kind == "UnaryOperation" and t.operator_type == cast.UnaryOperator.Minus and _type(t.argument) == "SymbolicTerm"
+            and t.argument.symbol.type == clingo.SymbolType.Number):
+        return ("num", -t.argument.symbol.number)
+    _refuse_term(t, "as an argument")
+
+
+def _expression(t):
+    """A comparison side: integers, variables, constants, + - * and unary minus."""
+    kind = _type(t)
+    if kind == "Variable":
+        if t.name == "_":
+            raise RuleError("'_' cannot be used in a comparison")
+        return ("var", t.name)
+    if kind == "SymbolicTerm":
+        return _symbol_term(t.symbol)
+    if kind == "Function" and not t.arguments and not t.external and t.name:
+        return ("id", t.name)
+    if kind == "BinaryOperation" and t.operator_type in _ARITHMETIC:
+        return ("bin", _ARITHMETIC[t.operator_type], _expression(t.left), _expression(t.right))
+    if kind == "UnaryOperation" and t.operator_type == cast.UnaryOperator.Minus:
+        return ("neg", _expression(t.argument))
+    _refuse_term(t, "in a comparison")
+
+
+def _atom(symbolic_atom, where: str):
+    """(name, args) of a symbolic atom `p` or `p(t1, ..., tn)`."""
+    t = symbolic_atom.symbol
+    kind = _type(t)
+    if kind == "Function" and not t.external and t.name:
+        return t.name, [_simple_term(a) for a in t.arguments]
+    if kind == "SymbolicTerm" and t.symbol.type == clingo.SymbolType.Function and t.symbol.positive:
+        return t.symbol.name, [_symbol_term(a) for a in t.symbol.arguments]
+    if kind == "UnaryOperation":
+        raise RuleError(f"classical negation (-p) is not allowed {where}")
+    if kind == "Pool":
+        raise RuleError(f"pools (a;b) are not allowed {where}")
+    _refuse_term(t, where)
+
+
+def _comparisons(atom) -> list:
+    """Pairwise comparisons of a comparison atom (a chain `A < B < C` gives two)."""
+    if hasattr(atom, "guards"):  # clingo >= 5.7: term, guards
+        left, pairs = atom.term, [(g.comparison, g.term) for g in atom.guards]
+    else:  # clingo 5.5-5.6: comparison, left, right
+        left, pairs = atom.left, [(atom.comparison, atom.right)]
+    out, lhs = [], _expression(left)
+    for op, term in pairs:
+        rhs = _expression(term)
+        out.append(("cmp", _COMPARISONS[op], lhs, rhs))
+        lhs = rhs
     return out
 
 
-class _Parser:
-    def __init__(self, toks, domains):
-        self.t, self.i, self.dom = toks, 0, domains
+def _body_literal(lit) -> list:
+    kind = _type(lit)
+    if kind == "ConditionalLiteral":
+        raise RuleError("conditional literals (a : b) are not allowed")
+    if kind != "Literal":
+        raise RuleError(f"{kind} is not allowed in a body")
+    sign, atom = lit.sign, lit.atom
+    akind = _type(atom)
+    if sign == cast.Sign.DoubleNegation:
+        raise RuleError("double negation is not allowed")
+    if akind == "SymbolicAtom":
+        name, args = _atom(atom, "in a body")
+        return [("atom", sign == cast.Sign.Negation, name, args)]
+    if akind == "Comparison":
+        if sign != cast.Sign.NoSign:
+            raise RuleError("a negated comparison is not allowed: write the opposite comparison")
+        return _comparisons(atom)
+    if akind == "BodyAggregate":
+        raise RuleError(f"aggregates ({_AGGREGATE_NAMES.get(atom.function, '#aggregate')}) are not allowed")
+    if akind == "Aggregate":
+        raise RuleError("choice rules and aggregates are not allowed")
+    if akind == "BooleanConstant":
+        raise RuleError("#true and #false are not allowed")
+    raise RuleError(f"{akind} is not allowed in a body")
 
-    def peek(self, k=0):
-        j = self.i + k
-        return self.t[j] if j < len(self.t) else ("eof", "")
 
-    def take(self, value=None):
-        tok = self.peek()
-        if value is not None and tok[1] != value:
-            raise RuleError(f"expected {value!r} but found {tok[1] or 'end of rule'!r}")
-        self.i += 1
-        return tok
+def _head(head) -> tuple[str, list]:
+    kind = _type(head)
+    if kind == "Disjunction":
+        raise RuleError("disjunctive heads are not allowed")
+    if kind in ("Aggregate", "HeadAggregate"):
+        raise RuleError("choice rules and aggregates are not allowed")
+    if kind != "Literal":
+        raise RuleError(f"a {kind} head is not allowed")
+    if _type(head.atom) == "BooleanConstant":
+        raise RuleError("integrity constraints (rules without a head) are not allowed: they can make a frame unsatisfiable")
+    if head.sign != cast.Sign.NoSign or _type(head.atom) != "SymbolicAtom":
+        raise RuleError("head must be suggestion(Action, Speed, Type)")
+    return _atom(head.atom, "in the head")
 
-    # terms in atom arguments: variable, '_', integer, -integer, constant
-    def simple_term(self):
-        kind, v = self.peek()
-        if kind == "op" and v == "-" and self.peek(1)[0] == "num":
-            self.i += 2
-            return ("num", -int(self.t[self.i - 1][1]))
-        if kind in ("var", "num", "id"):
-            self.i += 1
-            if kind == "id" and self.peek()[1] == "(":
-                raise RuleError(f"function term {v}(...) is not allowed as an argument")
-            return (kind, int(v) if kind == "num" else v)
-        raise RuleError(f"unexpected {v or 'end of rule'!r} in an argument")
 
-    def atom(self):
-        kind, name = self.take()
-        if kind != "id":
-            raise RuleError(f"expected a predicate name, found {name!r}")
-        args = []
-        if self.peek()[1] == "(":
-            self.take("(")
-            args.append(self.simple_term())
-            while self.peek()[1] == ",":
-                self.take(",")
-                args.append(self.simple_term())
-            self.take(")")
-        return name, args
+@functools.lru_cache(maxsize=8192)
+def _parse_statement(text: str):
+    """("ok", head name, head args, body literals) or ("error", reason): Clingo's parse of one statement.
 
-    # arithmetic for comparisons
-    def expr(self):
-        node = self.prod()
-        while self.peek()[1] in ("+", "-"):
-            op = self.take()[1]
-            node = ("bin", op, node, self.prod())
-        return node
+    Depends on the text only (no config), so it is memoised across rule sets and Reasoners.
+    """
+    statements, messages = [], []
+    try:
+        cast.parse_string(text, statements.append, logger=lambda _code, msg: messages.append(msg), message_limit=1)
+    except RuntimeError:
+        return ("error", _clingo_reason(messages))
+    # Clingo opens every text with an implicit `#program base.`; a written one was refused before parsing.
+    statements = [s for s in statements if _type(s) != "Comment"]
+    if statements and _type(statements[0]) == "Program" and statements[0].name == "base":
+        statements = statements[1:]
+    if len(statements) != 1:
+        return ("error", f"one statement expected, Clingo read {len(statements)}")
+    stmt = statements[0]
+    kind = _type(stmt)
+    try:
+        if kind != "Rule":
+            raise RuleError(_STATEMENT_REASONS.get(kind, f"{kind} statements are not allowed"))
+        name, args = _head(stmt.head)
+        lits = [x for lit in stmt.body for x in _body_literal(lit)]
+    except RuleError as e:
+        return ("error", str(e))
+    return ("ok", name, tuple(args), tuple(lits))
 
-    def prod(self):
-        node = self.unary()
-        while self.peek()[1] == "*":
-            self.take()
-            node = ("bin", "*", node, self.unary())
-        return node
 
-    def unary(self):
-        kind, v = self.peek()
-        if v == "-":
-            self.take()
-            return ("neg", self.unary())
-        if v == "(":
-            self.take("(")
-            node = self.expr()
-            self.take(")")
-            return node
-        if kind == "num":
-            self.take()
-            return ("num", int(v))
-        if kind == "var":
-            if v == "_":
-                raise RuleError("'_' cannot be used in a comparison")
-            self.take()
-            return ("var", v)
-        if kind == "id":
-            self.take()
-            if self.peek()[1] == "(":
-                raise RuleError(f"function term {v}(...) is not allowed")
-            return ("id", v)
-        raise RuleError(f"unexpected {v or 'end of rule'!r} in a comparison")
+def parse_rule(text: str, config) -> tuple[str, str, str, str, str]:
+    """(action, speed, claimed type, effective type, compiled body) of one statement, or RuleError."""
+    stripped = text.strip()
+    if len(stripped) > int(config.max_rule_chars):
+        raise RuleError(f"rule is {len(stripped)} characters, over the cap of {int(config.max_rule_chars)}")
+    if not stripped:
+        raise RuleError("empty rule")
+    if stripped.startswith("#"):
+        d = _DIRECTIVE.match(stripped)
+        word = d.group(0) if d else "#"
+        raise RuleError(_DIRECTIVE_REASONS.get(word, f"directive {word} is not allowed"))
+    bad = _NOT_PRINTABLE_ASCII.search(stripped)
+    if bad:
+        raise RuleError(f"unexpected character {bad.group(0)!r} at position {bad.start() + 1}: rules are ASCII text")
+    if not stripped.endswith((".", "]")):
+        raise RuleError("rule does not end with '.'")
+    parsed = _parse_statement(stripped)
+    if parsed[0] == "error":
+        raise RuleError(parsed[1])
+    _, hname, hargs, lits = parsed
+    if hname != "suggestion" or len(hargs) != 3:
+        raise RuleError(f"head must be suggestion(Action, Speed, Type), not {hname}/{len(hargs)}")
+    for (k, v), table, what in zip(hargs, (vocab.ACTIONS, vocab.SPEEDS, vocab.RULE_TYPES), ("action", "speed", "type")):
+        if k != "id":
+            raise RuleError(f"the head's {what} must be a constant, got {v!r}")
+        if v not in table:
+            raise RuleError(f"unknown {what} {v!r} in the head (allowed: {', '.join(table)})")
+    action, speed, claimed = (v for _, v in hargs)
+    if action == "emergency_stop" and speed != "zero":
+        raise RuleError(f"emergency_stop must have speed zero, not {speed}")
+    if len(lits) > int(config.max_body_literals):
+        raise RuleError(f"{len(lits)} body literals, over the cap of {int(config.max_body_literals)}")
+    body = _compile_body(list(lits), _arg_domains(config), config)
+    tier = claimed
+    if claimed in ("emergency", "safety", "legal") and not is_cautious(action, speed, claimed):
+        tier = "efficiency"
+    return action, speed, claimed, tier, body
 
 
 def _expr_vars(node, acc):
@@ -337,98 +523,6 @@ def is_cautious(action: str, speed: str, tier: str) -> bool:
         return action in ("emergency_stop", "yield") and speed == "zero"
     return speed in CAUTIOUS_SPEEDS and action not in LANE_CHANGES
 
-
-def parse_rule(text: str, config) -> tuple[str, str, str, str, str]:
-    """(action, speed, claimed type, effective type, compiled body) of one statement, or RuleError."""
-    stripped = text.strip()
-    if len(stripped) > int(config.max_rule_chars):
-        raise RuleError(f"rule is {len(stripped)} characters, over the cap of {int(config.max_rule_chars)}")
-    toks = _tokens(stripped)
-    if not toks:
-        raise RuleError("empty rule")
-    for kind, v in toks:
-        if kind == "dir":
-            raise RuleError(_DIRECTIVE_REASONS.get(v, f"directive {v} is not allowed"))
-    first = toks[0][1]
-    if first == ":-":
-        raise RuleError("integrity constraints (rules without a head) are not allowed: they can make a frame unsatisfiable")
-    if first == ":~":
-        raise RuleError("weak constraints (optimisation statements) are not allowed")
-    if first == "{" or any(v in ("{", "}") for _, v in toks):
-        raise RuleError("choice rules and aggregates are not allowed")
-    for kind, v in toks:
-        if kind == "bad" or v in ('"', "?", "!", "&", "^", "~", "@", "[", "]", "\\", "/"):
-            raise RuleError(f"unexpected character {v!r}")
-    if toks[-1][1] != ".":
-        raise RuleError("rule does not end with '.'")
-    if any(v == ".." for _, v in toks):
-        raise RuleError("intervals (..) are not allowed")
-    dom = _arg_domains(config)
-    p = _Parser(toks, dom)
-    # head
-    kind, name = p.peek()
-    if kind != "id":
-        raise RuleError(f"a rule must start with its head, found {name!r}")
-    hname, hargs = p.atom()
-    if p.peek()[1] in (";", "|"):
-        raise RuleError("disjunctive heads are not allowed")
-    if hname != "suggestion" or len(hargs) != 3:
-        raise RuleError(f"head must be suggestion(Action, Speed, Type), not {hname}/{len(hargs)}")
-    for (k, v), table, what in zip(hargs, (vocab.ACTIONS, vocab.SPEEDS, vocab.RULE_TYPES), ("action", "speed", "type")):
-        if k != "id":
-            raise RuleError(f"the head's {what} must be a constant, got {v!r}")
-        if v not in table:
-            raise RuleError(f"unknown {what} {v!r} in the head (allowed: {', '.join(table)})")
-    action, speed, claimed = (v for _, v in hargs)
-    if action == "emergency_stop" and speed != "zero":
-        raise RuleError(f"emergency_stop must have speed zero, not {speed}")
-    lits = []
-    if p.peek()[1] == ":-":
-        p.take(":-")
-        while True:
-            lits.append(_literal(p))
-            sep = p.peek()[1]
-            if sep == ",":
-                p.take(",")
-                continue
-            if sep == ";":
-                raise RuleError("';' in a body is not allowed: separate literals with ','")
-            break
-    if p.peek()[1] != "." or p.i != len(toks) - 1:
-        raise RuleError(f"unexpected {p.peek()[1]!r} after the rule")
-    if len(lits) > int(config.max_body_literals):
-        raise RuleError(f"{len(lits)} body literals, over the cap of {int(config.max_body_literals)}")
-    body = _compile_body(lits, dom, config)
-    tier = claimed
-    if claimed in ("emergency", "safety", "legal") and not is_cautious(action, speed, claimed):
-        tier = "efficiency"
-    return action, speed, claimed, tier, body
-
-
-def _literal(p: _Parser):
-    kind, v = p.peek()
-    if kind == "dir":
-        raise RuleError(f"aggregates ({v}) are not allowed")
-    neg = False
-    if kind == "id" and v == "not":
-        p.take()
-        neg = True
-        if p.peek()[1] == "not":
-            raise RuleError("double negation is not allowed")
-    kind, v = p.peek()
-    nxt = p.peek(1)[1]
-    if not neg and kind == "id" and nxt not in _CMP and nxt not in ("+", "-", "*"):
-        name, args = p.atom()
-        return ("atom", False, name, args)
-    if neg:
-        name, args = p.atom()
-        return ("atom", True, name, args)
-    left = p.expr()
-    op = p.take()[1]
-    if op not in _CMP:
-        raise RuleError(f"expected a comparison operator, found {op!r}")
-    right = p.expr()
-    return ("cmp", op if op != "==" else "=", left, right)
 
 
 def _singletons_to_anonymous(lits):
@@ -569,20 +663,36 @@ def _compile_body(lits, dom, config) -> str:
     return ", ".join(parts)
 
 
+def _cap(config, key: str, default: int) -> int:
+    return int(config.get(key, default)) if hasattr(config, "get") else int(getattr(config, key, default))
+
+
 def validate_rules(rules, config, *, source: str = "rules", start: int = 1) -> Validation:
     """Validates rule texts (a string with many statements, or a list of them).
 
     Never raises on bad rules: each bad statement lands in `rejected` with its reason.
+    Bounded work: texts over `max_rule_text_chars` in all are refused whole, and past
+    `max_statements` statements the rest are summarised in one rejection, unread.
     """
     texts = [rules] if isinstance(rules, str) else list(rules or [])
+    text_cap, statement_cap = _cap(config, "max_rule_text_chars", 100_000), _cap(config, "max_statements", 64)
+    total = sum(len(t) for t in texts if isinstance(t, str))
+    if total > text_cap:
+        reason = f"{total} characters of rules, over the cap of {text_cap} (reasoning.max_rule_text_chars)"
+        return Validation(rules=[], rejected=[{"rule": f"<{len(texts)} text(s), {total} characters>", "reason": reason}],
+                          demoted=[])
     statements = []
     for t in texts:
         if not isinstance(t, str):
-            statements.append((repr(t), "a rule must be a string"))
+            statements.append((repr(t)[:80], "a rule must be a string"))
             continue
-        statements += [(s, None) for s in split_statements(t)]
+        statements += _scan(t)
     accepted, rejected, demoted, seen = [], [], [], set()
-    for text, early in statements:
+    for i, (text, early) in enumerate(statements):
+        if i >= statement_cap:
+            rejected.append({"rule": text[:80], "reason": f"and {len(statements) - i} more statements, not examined: "
+                             f"over the cap of {statement_cap} statements per frame (reasoning.max_statements)"})
+            break
         if early:
             rejected.append({"rule": text, "reason": early})
             continue
