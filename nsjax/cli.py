@@ -8,6 +8,8 @@ import importlib
 import os
 import sys
 
+from nsjax import errors
+
 # name -> (module defining add_arguments(parser) and run(args) -> int, help)
 SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "data": ("nsjax.data.commands", "convert sources into the sample store"),
@@ -51,6 +53,14 @@ def main(argv: list[str] | None = None) -> int:
     except BrokenPipeError:  # output piped into e.g. `head`, which stopped reading: not an error of ours
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())  # no second error when Python flushes at exit
         return 0
+    except errors.UserError as e:  # the one place user errors become a line and an exit status
+        print(f"nsjax {name}: error: {errors.one_line(e)}", file=sys.stderr)
+        return 2
+    except OSError as e:  # a path the user gave cannot be read or written (read-only --out, full disk, ...)
+        if e.filename is None:
+            raise
+        print(f"nsjax {name}: error: {e.filename}: {e.strerror or e}", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":

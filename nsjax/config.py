@@ -17,8 +17,10 @@ from collections.abc import Sequence
 
 import ml_collections
 
+from nsjax.errors import UserError
 
-class ConfigError(ValueError):
+
+class ConfigError(UserError, ValueError):
     """A config file or override is malformed; the message names it."""
 
 
@@ -35,7 +37,10 @@ def load_config_file(path: str | pathlib.Path) -> ml_collections.ConfigDict:
         raise ConfigError(f"{path}: failed to execute config file: {e}") from e
     if not hasattr(module, "get_config"):
         raise ConfigError(f"{path}: defines no get_config()")
-    config = module.get_config()
+    try:
+        config = module.get_config()
+    except Exception as e:  # the user's code failed: name the file and the cause, in one line
+        raise ConfigError(f"{path}: get_config() raised {type(e).__name__}: {e}") from e
     if not isinstance(config, ml_collections.ConfigDict):
         raise ConfigError(f"{path}: get_config() returned {type(config).__name__}, expected ConfigDict")
     return config

@@ -20,12 +20,13 @@ import typing
 import numpy as np
 
 from nsjax import types
+from nsjax.errors import UserError
 
 STRING_KEYS = ("token", "scene_token", "prev_token", "next_token")
 SCHEMA_VERSION = 1
 
 
-class DataError(ValueError):
+class DataError(UserError, ValueError):
     """Bad input or a bad store; the message names the file, sample or field at fault."""
 
 

@@ -29,19 +29,25 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from nsjax import config as config_lib
     from nsjax.evaluate import run as run_lib
+    from nsjax.train import lock
 
     try:
         config = config_lib.load_config(args.config, args.overrides)
         if bool(args.store) != bool(args.decisions):
             raise run_lib.EvaluationError("--store and --decisions go together")
-        if args.store:
+        if args.out and not args.store:
+            raise run_lib.EvaluationError("--out needs --store (the prepared split always writes WORKDIR/eval)")
+        if args.store and args.out:  # writes only --out: the workdir is only read
             run_lib.evaluate_store(config, args.workdir, store_dir=args.store, decisions_dir=args.decisions,
                                    out_dir=args.out, split=args.split or "store", disable_axiom=args.disable_axiom)
-        elif args.out:
-            raise run_lib.EvaluationError("--out needs --store (the prepared split always writes WORKDIR/eval)")
-        else:
-            run_lib.evaluate(config, args.workdir, split=args.split, disable_axiom=args.disable_axiom)
-    except (ValueError, FileNotFoundError) as e:
+            return 0
+        with lock.hold(args.workdir, "nsjax eval"):  # WORKDIR/eval is written: one writer per workdir
+            if args.store:
+                run_lib.evaluate_store(config, args.workdir, store_dir=args.store, decisions_dir=args.decisions,
+                                       split=args.split or "store", disable_axiom=args.disable_axiom)
+            else:
+                run_lib.evaluate(config, args.workdir, split=args.split, disable_axiom=args.disable_axiom)
+    except (ValueError, FileNotFoundError) as e:  # UserErrors that are not ValueErrors reach nsjax.cli
         print(f"nsjax eval: error: {e}", file=sys.stderr)
         return 1
     return 0

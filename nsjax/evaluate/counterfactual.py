@@ -31,13 +31,14 @@ from clingo import ast as clingo_ast
 from nsjax import vocab
 from nsjax.evaluate import explain
 from nsjax.reasoning import engine as engine_mod
+from nsjax.errors import UserError
 
 AXIOM_HEADS = ("fired", "acand", "cap")  # predicates whose first argument names the axiom
 # The default axiom keeps every arbitration level non-empty (arbitration.lp): it cannot go.
 PROTECTED_AXIOMS = ("default",)
 
 
-class AxiomError(ValueError):
+class AxiomError(UserError, ValueError):
     """An axiom name that the base program does not define, or one that cannot be disabled."""
 
 

@@ -68,6 +68,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from nsjax import types, vocab
+from nsjax.errors import UserError
 
 SCHEMA_VERSION = "nsjax.explanation/1"
 TRACE_FIELDS = ("facts", "objects", "fired_axioms", "suggestions", "winner", "overridden", "rejected_rules", "timing_ms")
@@ -153,7 +154,7 @@ _SCHEMA: tuple[tuple[str, tuple], ...] = (
 REQUIRED_FIELDS = tuple(p for p, _ in _SCHEMA)
 
 
-class ExplanationError(ValueError):
+class ExplanationError(UserError, ValueError):
     """An explanation or its inputs lack a field or disagree; the message names the field."""
 
 

@@ -16,9 +16,8 @@ from nsjax.train import checkpoint, loop, optim, step as step_lib
 def load_planner(config: ml_collections.ConfigDict, workdir) -> tuple[nnx.Module, int]:
     """The planner of the latest checkpoint in `workdir`, and its step."""
     workdir = pathlib.Path(workdir)
+    checkpoint.require_trained(workdir)
     anchors_path = workdir / "anchors.npy"
-    if not anchors_path.is_file():
-        raise FileNotFoundError(f"{anchors_path} not found: train first (nsjax train --workdir {workdir})")
     model = loop.build_model(config, np.load(anchors_path))
     tx = optim.make_optimizer(config.train)
     graphdef, abstract = step_lib.init_state(model, tx)

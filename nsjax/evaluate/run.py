@@ -31,12 +31,15 @@ import numpy as np
 
 from nsjax import metrics, types
 from nsjax.data import store as store_lib
+from nsjax.errors import UserError
 from nsjax.evaluate import predict
+from nsjax.train import checkpoint
+from nsjax.train.config import check_config
 
 HORIZONS = (1, 2, 3)  # s, the columns of Table 1
 
 
-class EvaluationError(ValueError):
+class EvaluationError(UserError, ValueError):
     """Inputs of an evaluation are missing or disagree; the message names the file or field."""
 
 
@@ -200,6 +203,17 @@ def reasoning_throughput(config, model, store, *, frames: int, batch_size: int, 
 # --- evaluation ------------------------------------------------------------------------------
 
 
+def _check_writable(out: pathlib.Path) -> None:
+    """EvaluationError naming `out` unless files can be created in it."""
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        probe = out / f".write-test-{os.getpid()}"
+        probe.write_bytes(b"")
+        probe.unlink()
+    except OSError as e:
+        raise EvaluationError(f"output directory {out} is not writable ({e.strerror})") from None
+
+
 def evaluate_store(config, workdir, *, store_dir, decisions_dir, out_dir=None, split: str = "val",
                    disable_axiom: str | None = None, model=None, step: int | None = None,
                    measure_reasoning: bool = True, verbose: bool = True) -> dict:
@@ -216,6 +230,7 @@ def evaluate_store(config, workdir, *, store_dir, decisions_dir, out_dir=None, s
         from nsjax.evaluate import counterfactual as cf
 
         cf.check_axiom(config.reasoning, disable_axiom)  # before any planning: a typo fails at once
+    _check_writable(pathlib.Path(out_dir) if out_dir is not None else workdir / "eval")  # now, not after planning
     if model is None:
         model, step = predict.load_planner(config, workdir)
     store = store_lib.open_store(store_dir)
@@ -280,6 +295,8 @@ def evaluate(config, workdir, *, split: str | None = None, disable_axiom: str | 
     split = split or config.eval.split
     if split not in ("val", "train"):
         raise EvaluationError(f"eval.split must be 'val' or 'train', got {split!r}")
+    check_config(config)
+    checkpoint.require_trained(workdir)  # before preparing (maybe generating) any data
     prepared = inputs_lib.prepare(config, workdir)
     store_dir, decisions_dir = {
         "val": (prepared.val_store, prepared.val_decisions),

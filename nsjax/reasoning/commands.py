@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import sys
 
 
 def _shard(text: str) -> tuple[int, int]:
@@ -34,19 +33,13 @@ def add_arguments(parser) -> None:
 
 
 def run(args) -> int:
-    from nsjax.config import ConfigError, apply_overrides
-    from nsjax.reasoning import extractors
-    from nsjax.reasoning.config import get_section
-    from nsjax.reasoning.precompute import PrecomputeError, precompute
+    from nsjax.config import apply_overrides
+    from nsjax.reasoning.config import check_section, get_section
+    from nsjax.reasoning.precompute import precompute
 
-    try:
-        config = apply_overrides(get_section(), args.set)
-        from nsjax.data.store import StoreError
-
-        precompute(args.store, args.out, config=config, extractor=args.extractor or str(config.extractor), llm_every=args.llm_every,
-                   workers=args.workers, shard=args.shard, traces=not args.no_traces,
-                   cache={"auto": None, "on": True, "off": False}[args.cache], progress=not args.no_progress)
-    except (ConfigError, PrecomputeError, StoreError, extractors.ExtractorError) as e:
-        print(f"nsjax reason precompute: {e}", file=sys.stderr)
-        return 2
+    # Errors of the user's making (nsjax.errors.UserError) become one line in nsjax.cli.
+    config = check_section(apply_overrides(get_section(), args.set), prefix="--set ")
+    precompute(args.store, args.out, config=config, extractor=args.extractor or str(config.extractor), llm_every=args.llm_every,
+               workers=args.workers, shard=args.shard, traces=not args.no_traces,
+               cache={"auto": None, "on": True, "off": False}[args.cache], progress=not args.no_progress)
     return 0

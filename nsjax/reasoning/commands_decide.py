@@ -6,6 +6,14 @@ import json
 import pathlib
 import sys
 
+from nsjax.errors import UserError
+
+SHOW_REJECTED = 20  # rejected rules printed one per line; past this, one summary line
+
+
+class RulesFileError(UserError):
+    """A --rules file cannot be used; the message names it."""
+
 
 def add_arguments(parser) -> None:
     parser.add_argument("scene", help="scene JSON file (the scene contract of nsjax.reasoning.scene)")
@@ -23,16 +31,10 @@ def run(args) -> int:
     except scene_mod.SceneError as e:
         print(f"nsjax decide: malformed scene: {e}", file=sys.stderr)
         return 2
-    rules = None
-    if args.rules:
-        try:
-            rules = pathlib.Path(args.rules).read_text()
-        except OSError as e:
-            print(f"nsjax decide: cannot read rules file {args.rules}: {e.strerror}", file=sys.stderr)
-            return 2
     from nsjax.reasoning.config import get_section
 
     config = get_section()
+    rules = read_rules_file(args.rules, int(config.max_rule_text_chars)) if args.rules else None
     name = args.extractor or str(config.extractor)
     extractor = None if name == "none" else name
     try:
@@ -56,6 +58,25 @@ def run(args) -> int:
             print(f"demoted ({d['claimed']} -> {d['type']}): {d['rule']}")
         timing = t["timing_ms"]
         print(f"timing ms: encode {timing['encode']:.3f}, ground {timing['ground']:.3f}, solve {timing['solve']:.3f}")
-    for r in t["rejected_rules"]:
+    rejected = t["rejected_rules"]
+    for r in rejected[:SHOW_REJECTED]:
         print(f"rejected rule: {r['rule']!r}: {r['reason']}", file=sys.stderr)
+    if len(rejected) > SHOW_REJECTED:
+        print(f"... and {len(rejected) - SHOW_REJECTED} more rejected rules (all of them: --json)", file=sys.stderr)
     return 0
+
+
+def read_rules_file(path, max_chars: int) -> str:
+    """The text of a rules file, refused (UserError naming the file) when too large or not UTF-8."""
+    p = pathlib.Path(path)
+    try:
+        with p.open("rb") as f:
+            raw = f.read(max_chars + 1)  # never more than the cap into memory
+    except OSError as e:
+        raise RulesFileError(f"rules file {p}: cannot read ({e.strerror})") from None
+    if len(raw) > max_chars:
+        raise RulesFileError(f"rules file {p}: over the cap of {max_chars} bytes (reasoning.max_rule_text_chars)")
+    try:
+        return raw.decode("utf-8")
+    except UnicodeDecodeError as e:
+        raise RulesFileError(f"rules file {p}: not UTF-8 text (byte {e.start}: {raw[e.start:e.start + 1]!r})") from None

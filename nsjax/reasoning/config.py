@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import ml_collections
 
+from nsjax.config import ConfigError
 from nsjax.reasoning.extractors.llm_config import get_llm_section
 
 
@@ -85,4 +86,24 @@ def get_section() -> ml_collections.ConfigDict:
 
     # --- LLM extractors: the `llm` sub-section (owned by nsjax.reasoning.extractors.llm_config) ---
     c.llm = get_llm_section()
+    return c
+
+
+# Keys that must be >= 1 (counts and caps) and > 0 (physical quantities that divide or scale).
+_POSITIVE_INTS = ("max_objects", "llm_every", "max_rules", "max_rule_chars", "max_body_literals", "max_object_literals",
+                  "max_ground_estimate", "max_rule_text_chars", "max_statements", "rebuild_rules", "rebuild_parts")
+_POSITIVE_FLOATS = ("ego_length", "ego_width", "range_front", "path_length", "comfort_decel", "speed_creep",
+                    "speed_slow", "speed_normal", "speed_fast", "entering_horizon")
+
+
+def check_section(c: ml_collections.ConfigDict, *, prefix: str = "reasoning.") -> ml_collections.ConfigDict:
+    """Raises ConfigError naming the first key whose value cannot work; returns `c` (run before any data work)."""
+    for key in _POSITIVE_INTS:
+        v = c.get(key)
+        if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+            raise ConfigError(f"{prefix}{key}={v!r}: must be an integer >= 1")
+    for key in _POSITIVE_FLOATS:
+        v = c.get(key)
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not v > 0:
+            raise ConfigError(f"{prefix}{key}={v!r}: must be a number > 0")
     return c

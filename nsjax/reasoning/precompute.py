@@ -27,11 +27,12 @@ import numpy as np
 from nsjax import vocab
 from nsjax.reasoning import store as dstore
 from nsjax.reasoning.extractors.base import Extraction
+from nsjax.errors import UserError
 
 UNIT_FRAMES = 512  # samples per work unit (whole scenes are never split)
 
 
-class PrecomputeError(ValueError):
+class PrecomputeError(UserError, ValueError):
     """Bad arguments or an inconsistent output directory."""
 
 

@@ -32,9 +32,10 @@ import pathlib
 import numpy as np
 
 from nsjax import vocab
+from nsjax.errors import UserError
 
 
-class SceneError(ValueError):
+class SceneError(UserError, ValueError):
     """A scene does not follow the contract; the message names the field."""
 
 
@@ -51,14 +52,22 @@ _EGO_FIELDS = {"speed", "command"}
 _OBJECT_FIELDS = {"id", "category", "x", "y", "vx", "vy", "length", "width", "yaw"}
 _MAP_FIELDS = {"left_lane_free", "right_lane_free", "speed_limit"}
 _TOP_FIELDS = {"ego", "objects", "map", "token"}
+# |value| bound of every number (m, m/s, rad): far past any real scene, and small enough that squares
+# and products in the encoder stay finite (1e308 passed `isfinite` and overflowed in the stop distance).
+NUMBER_LIMIT = 1e6
 
 
 def _number(value, where: str, *, positive: bool = False) -> float:
     if isinstance(value, bool) or not isinstance(value, (int, float)):
         raise SceneError(f"{where} must be a number, got {type(value).__name__} {value!r}")
-    v = float(value)
+    try:
+        v = float(value)
+    except OverflowError:  # an integer too large for a float
+        raise SceneError(f"{where} must be within +-{NUMBER_LIMIT:g}, got an integer of {len(str(value))} digits") from None
     if not math.isfinite(v):
         raise SceneError(f"{where} must be finite, got {value!r}")
+    if abs(v) > NUMBER_LIMIT:
+        raise SceneError(f"{where} must be within +-{NUMBER_LIMIT:g}, got {value!r}")
     if positive and v <= 0:
         raise SceneError(f"{where} must be > 0, got {value!r}")
     return v
@@ -153,8 +162,10 @@ def load_scene(path) -> dict:
         raw = json.loads(path.read_text())
     except OSError as e:
         raise SceneError(f"{path}: cannot read ({e.strerror})") from e
-    except ValueError as e:
+    except ValueError as e:  # UnicodeDecodeError included
         raise SceneError(f"{path}: not valid JSON ({e})") from e
+    except RecursionError:
+        raise SceneError(f"{path}: not valid JSON (nested too deeply)") from None
     try:
         return validate_scene(raw)
     except SceneError as e:

@@ -19,12 +19,13 @@ import pathlib
 import numpy as np
 
 from nsjax import vocab
+from nsjax.errors import UserError
 
 DECISIONS_FILE = "decisions.npz"
 MANIFEST_FILE = "manifest.json"
 
 
-class DecisionStoreError(ValueError):
+class DecisionStoreError(UserError, ValueError):
     """A decisions store is missing, malformed, or lacks a requested token."""
 
 

@@ -1,15 +1,53 @@
-"""Checkpoints: model parameters, optimiser state, step and the grain iterator, saved together."""
+"""Checkpoints: model parameters, optimiser state, step and the grain iterator, saved together.
+
+Restoring takes the newest checkpoint that loads: a damaged one (a truncated
+or missing file, say after a disk filled up) is reported by name on stderr and
+the previous one is used (docs/guarantees.md). When training resumes, the
+damaged step directories are moved aside to `WORKDIR/checkpoints_damaged/`
+(kept for inspection, out of orbax's way) so the run can write those steps again.
+"""
 
 from __future__ import annotations
 
 import pathlib
+import shutil
+import sys
+import time
 
 import grain
 import jax
 import numpy as np
 import orbax.checkpoint as ocp
 
+from nsjax.errors import UserError, one_line
 from nsjax.train.step import TrainState
+
+DAMAGED_DIR = "checkpoints_damaged"
+
+
+class CheckpointError(UserError):
+    """No checkpoint of a workdir can be used; the message names the workdir (and each damaged step)."""
+
+
+def checkpoint_dir(workdir) -> pathlib.Path:
+    return pathlib.Path(workdir).resolve() / "checkpoints"
+
+
+def saved_steps(workdir) -> list[int]:
+    """Steps with a finished checkpoint directory (orbax writes into a temporary name, then renames)."""
+    directory = checkpoint_dir(workdir)
+    if not directory.is_dir():
+        return []
+    return sorted(int(p.name) for p in directory.iterdir() if p.is_dir() and p.name.isdigit())
+
+
+def require_trained(workdir) -> None:
+    """CheckpointError at once (before any data work) unless `workdir` holds a trained planner."""
+    workdir = pathlib.Path(workdir)
+    missing = [n for n in ("anchors.npy",) if not (workdir / n).is_file()]
+    if missing or not saved_steps(workdir):
+        what = f"{workdir / missing[0]}" if missing else f"a checkpoint in {checkpoint_dir(workdir)}"
+        raise CheckpointError(f"workdir {workdir} is not trained (no {what}): run nsjax train --workdir {workdir} first")
 
 
 def make_manager(workdir, *, keep: int) -> ocp.CheckpointManager:
@@ -28,17 +66,53 @@ def save(manager: ocp.CheckpointManager, state: TrainState, data_iterator=None, 
     return saved
 
 
-def restore(manager: ocp.CheckpointManager, abstract_state: TrainState, data_iterator=None, *, step: int | None = None) -> TrainState:
-    """Restores the latest (or `step`) checkpoint into the shapes/shardings of `abstract_state`;
-    the data iterator, when given, is restored in place."""
-    step = manager.latest_step() if step is None else step
-    if step is None:
-        raise FileNotFoundError(f"no checkpoint in {manager.directory}")
+def _restore_step(manager, step: int, abstract_state: TrainState, data_iterator) -> TrainState:
     items = {"state": ocp.args.StandardRestore(abstract_state)}
     if data_iterator is not None:
         items["data"] = grain.checkpoint.CheckpointRestore(data_iterator)
-    restored = manager.restore(step, args=ocp.args.Composite(**items))
-    return restored["state"]
+    return manager.restore(step, args=ocp.args.Composite(**items))["state"]
+
+
+def restore(manager: ocp.CheckpointManager, abstract_state: TrainState, data_iterator=None, *, step: int | None = None,
+            move_damaged: bool = False) -> TrainState:
+    """Restores the newest checkpoint that loads (or exactly `step`) into the shapes/shardings of
+    `abstract_state`; the data iterator, when given, is restored in place.
+
+    A checkpoint that fails to load is named in a warning on stderr and the next older one is
+    tried; with `move_damaged` (the training run, the workdir's one writer) the damaged step
+    directories are moved to `checkpoints_damaged/`. CheckpointError when none loads.
+    """
+    directory = pathlib.Path(manager.directory)
+    steps = [step] if step is not None else sorted(manager.all_steps(), reverse=True)
+    if not steps:
+        raise CheckpointError(f"no checkpoint in {directory}")
+    damaged = []
+    for s in steps:
+        try:
+            state = _restore_step(manager, s, abstract_state, data_iterator)
+        except Exception as e:  # orbax/tensorstore/grain raise many types for a damaged file: the step is unusable
+            damaged.append((s, f"{type(e).__name__}: {one_line(e)[:300]}"))
+            print(f"nsjax: warning: checkpoint {directory / str(s)} does not load ({damaged[-1][1]})"
+                  + ("; trying the previous one" if s != steps[-1] else ""), file=sys.stderr)
+            continue
+        if damaged:
+            print(f"nsjax: warning: using checkpoint {directory / str(s)} (step {s}) instead of the damaged "
+                  f"{', '.join(str(d) for d, _ in damaged)}", file=sys.stderr)
+            if move_damaged:
+                _move_aside(manager, [d for d, _ in damaged])
+        return state
+    raise CheckpointError(f"no checkpoint in {directory} loads: " + "; ".join(f"step {d}: {why}" for d, why in damaged))
+
+
+def _move_aside(manager: ocp.CheckpointManager, steps: list[int]) -> None:
+    directory = pathlib.Path(manager.directory)
+    aside = directory.parent / DAMAGED_DIR
+    aside.mkdir(exist_ok=True)
+    for s in steps:
+        target = aside / f"{s}-{time.strftime('%Y%m%dT%H%M%S')}"
+        shutil.move(str(directory / str(s)), str(target))
+        print(f"nsjax: moved the damaged checkpoint to {target}", file=sys.stderr)
+    manager.reload()  # forget the moved steps, so they can be written again
 
 
 def _path_key(path) -> tuple[str, ...]:

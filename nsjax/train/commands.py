@@ -17,11 +17,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from nsjax import config as config_lib
-    from nsjax.train import logs, loop
+    from nsjax.train import lock, logs, loop
 
     try:
         config = config_lib.load_config(args.config, args.overrides)
-        result = loop.train(config, args.workdir) if args.no_eval else loop.train_and_evaluate(config, args.workdir)
+        with lock.hold(args.workdir, "nsjax train"):  # one writer per workdir (WorkdirLocked names the other)
+            result = loop.train(config, args.workdir) if args.no_eval else loop.train_and_evaluate(config, args.workdir)
     except (ValueError, FileNotFoundError, logs.TrainingDiverged) as e:  # ConfigError is a ValueError
         print(f"nsjax train: error: {e}", file=sys.stderr)
         return 1

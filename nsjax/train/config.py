@@ -4,6 +4,9 @@ from __future__ import annotations
 
 import ml_collections
 
+from nsjax.config import ConfigError
+from nsjax.reasoning.config import check_section
+
 
 def get_section() -> ml_collections.ConfigDict:
     c = ml_collections.ConfigDict()
@@ -30,3 +33,44 @@ def get_section() -> ml_collections.ConfigDict:
     c.num_processes = 1
     c.process_id = 0
     return c
+
+
+# dotted key -> (kind, bound): checked by `check_config` before any data work (issue 11: num_steps=-5 used
+# to "train" and write a checkpoint line, log_every=0 failed with ZeroDivisionError after data preparation).
+_CHECKS = {
+    "train.num_steps": "int>=1", "train.batch_size": "int>=1", "train.log_every": "int>=1",
+    "train.checkpoint_every": "int>=1", "train.keep_checkpoints": "int>=1", "train.warmup_steps": "int>=0",
+    "train.learning_rate": ">0", "train.num_devices": "int>=0",
+    "data.num_future": "int>=1", "data.num_history": "int>=1", "data.dt": ">0", "data.max_agents": "int>=1",
+    "data.max_gt_boxes": "int>=1", "data.max_polylines": "int>=1", "data.points_per_polyline": "int>=2",
+    "data.scenes_per_shard": "int>=1", "data.synthetic_scenes": "int>=1", "data.synthetic_seconds": ">0",
+    "eval.batch_size": "int>=1",
+}
+
+
+def _lookup(config, dotted: str):
+    node = config
+    for part in dotted.split("."):
+        if not hasattr(node, "get") or part not in node:
+            return _MISSING
+        node = node[part]
+    return node
+
+
+_MISSING = object()
+
+
+def check_config(config) -> None:
+    """ConfigError naming the first key of an experiment config whose value cannot work (counts < 1, ...)."""
+    for key, rule in _CHECKS.items():
+        v = _lookup(config, key)
+        if v is _MISSING:
+            continue
+        if rule.startswith("int"):
+            low = int(rule.split(">=")[1])
+            if isinstance(v, bool) or not isinstance(v, int) or v < low:
+                raise ConfigError(f"{key}={v!r}: must be an integer >= {low}")
+        elif isinstance(v, bool) or not isinstance(v, (int, float)) or not v > 0:
+            raise ConfigError(f"{key}={v!r}: must be a number > 0")
+    if "reasoning" in config:
+        check_section(config.reasoning, prefix="reasoning.")

@@ -12,15 +12,28 @@ import numpy as np
 class MetricsLogger:
     """Writes one JSON line and one TensorBoard scalar set per log step."""
 
-    def __init__(self, workdir, *, enabled: bool = True):
+    def __init__(self, workdir, *, enabled: bool = True, resume_step: int | None = None):
         self.enabled = enabled
         self.path = pathlib.Path(workdir) / "logs" / "metrics.jsonl"
         self._tb = None
         if enabled:
             self.path.parent.mkdir(parents=True, exist_ok=True)
+            if resume_step is not None:
+                self._drop_after(resume_step)
             from tensorboardX import SummaryWriter
 
             self._tb = SummaryWriter(str(pathlib.Path(workdir) / "tensorboard"))
+
+    def _drop_after(self, step: int) -> None:
+        """A resumed run redoes the steps after its checkpoint: drop their old lines (atomic rewrite)."""
+        if not self.path.is_file():
+            return
+        lines = self.path.read_text().splitlines(keepends=True)
+        keep = [line for line in lines if _step_of(line) is not None and _step_of(line) <= step]
+        if len(keep) != len(lines):
+            tmp = self.path.with_suffix(".jsonl.tmp")
+            tmp.write_text("".join(keep))
+            tmp.replace(self.path)
 
     def write(self, step: int, scalars: dict[str, float]) -> None:
         if not self.enabled:
@@ -35,6 +48,13 @@ class MetricsLogger:
     def close(self) -> None:
         if self._tb is not None:
             self._tb.close()
+
+
+def _step_of(line: str) -> int | None:
+    try:
+        return int(json.loads(line)["step"])
+    except (ValueError, KeyError, TypeError):
+        return None  # a line cut by a crash mid-write: dropped with the redone steps
 
 
 class TrainingDiverged(RuntimeError):

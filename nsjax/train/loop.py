@@ -21,6 +21,7 @@ from flax import nnx
 from nsjax import losses, model as model_lib
 from nsjax.data import pipeline, store as store_lib
 from nsjax.train import checkpoint, inputs as inputs_lib, logs, optim, step as step_lib
+from nsjax.train.config import check_config
 
 ANCHOR_SAMPLES = 20000  # at most this many training futures feed the k-means anchors
 
@@ -101,8 +102,9 @@ def _save_config(config, workdir: pathlib.Path) -> None:
 def train(config: ml_collections.ConfigDict, workdir, *, progress: bool = True) -> dict:
     """Trains to `config.train.num_steps`; returns the last logged scalars and paths."""
     workdir = pathlib.Path(workdir)
-    workdir.mkdir(parents=True, exist_ok=True)
+    check_config(config)  # bad values fail here, before any data work
     check_consistency(config)
+    workdir.mkdir(parents=True, exist_ok=True)
     maybe_initialize_distributed(config)
     is_main = jax.process_index() == 0
     prepared = inputs_lib.prepare(config, workdir)
@@ -119,7 +121,7 @@ def train(config: ml_collections.ConfigDict, workdir, *, progress: bool = True) 
 
     manager = checkpoint.make_manager(workdir, keep=config.train.keep_checkpoints)
     if manager.latest_step() is not None:
-        state = checkpoint.restore(manager, state, data_iter)
+        state = checkpoint.restore(manager, state, data_iter, move_damaged=True)
         print(f"nsjax train: resumed from {manager.directory} at step {int(state.step)}")
     elif config.train.init_from:
         state = checkpoint.restore_params_from(config.train.init_from, state)
@@ -131,7 +133,7 @@ def train(config: ml_collections.ConfigDict, workdir, *, progress: bool = True) 
 
     train_step = step_lib.make_train_step(graphdef, tx, make_loss_fn(config), mesh, schedule=optim.learning_rate_schedule(config.train))
     key = jax.random.PRNGKey(config.seed)
-    logger = logs.MetricsLogger(workdir, enabled=is_main)
+    logger = logs.MetricsLogger(workdir, enabled=is_main, resume_step=int(state.step))
     start, total = int(state.step), config.train.num_steps
     bar = _progress(start, total, enabled=progress and is_main)
     pending, last, t0, seen = [], {}, time.perf_counter(), 0

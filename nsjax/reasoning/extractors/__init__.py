@@ -14,6 +14,7 @@ import importlib
 from collections.abc import Callable
 
 from nsjax.reasoning.extractors.base import Extraction, RuleExtractor
+from nsjax.errors import UserError
 
 _REGISTRY: dict[str, tuple[str, str | None] | Callable] = {
     "template": ("nsjax.reasoning.extractors.template:TemplateExtractor", None),
@@ -22,7 +23,7 @@ _REGISTRY: dict[str, tuple[str, str | None] | Callable] = {
 }
 
 
-class ExtractorError(ValueError):
+class ExtractorError(UserError, ValueError):
     """Unknown extractor name, or an extractor that cannot be built."""
 
 

@@ -29,6 +29,7 @@ import re
 import string
 
 from nsjax import vocab
+from nsjax.errors import UserError
 
 PROMPTS_DIR = pathlib.Path(__file__).resolve().parent.parent / "prompts"
 CONDITIONS_FILE = PROMPTS_DIR / "conditions.json"
@@ -52,7 +53,7 @@ _THINK_RE = re.compile(r"<think>.*?(</think>|$)", re.DOTALL)
 _FENCE_RE = re.compile(r"```[a-zA-Z]*")
 
 
-class LLMConfigError(ValueError):
+class LLMConfigError(UserError, ValueError):
     """A prompt file, condition table or LLM setting is unusable; the message names it."""
 
 

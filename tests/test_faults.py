@@ -1,0 +1,227 @@
+"""Faults and bad input (issue 11): one-line user errors from the CLI, early checks, the workdir lock,
+checkpoint fallback. The CLI runs in-process (`nsjax.cli.main`) with its output captured."""
+
+from __future__ import annotations
+
+import json
+import os
+import pathlib
+import signal
+import subprocess
+import sys
+
+import pytest
+
+from nsjax import cli
+from nsjax import config as config_lib
+from nsjax.reasoning import commands_decide
+from nsjax.reasoning import config as rconfig
+from nsjax.train import checkpoint, lock
+from tests.conftest import REPO_ROOT
+
+SMOKE = REPO_ROOT / "experiments" / "smoke.py"
+SCENE = {"ego": {"speed": 8.0, "command": "straight"},
+         "objects": [{"category": "vehicle", "x": 25.0, "y": 0.0}], "map": {}}
+
+
+def _run(argv, capsys):
+    rc = cli.main([str(a) for a in argv])
+    out = capsys.readouterr()
+    return rc, out.out, out.err
+
+
+def _one_error_line(err: str) -> str:
+    lines = [line for line in err.splitlines() if line.strip()]
+    assert len(lines) == 1, err
+    assert "Traceback" not in err
+    return lines[0]
+
+
+@pytest.fixture
+def scene_file(tmp_path):
+    p = tmp_path / "scene.json"
+    p.write_text(json.dumps(SCENE))
+    return p
+
+
+# --- decide: rules files and scenes ---------------------------------------------------------------------
+
+def test_rule_clingo_cannot_parse_is_rejected_and_the_frame_decided(tmp_path, scene_file, capsys):
+    rules = tmp_path / "r.lp"
+    rules.write_text("suggestion(yield, zero, safety) :- ego_speed(X), X = not.\n")
+    rc, out, err = _run(["decide", scene_file, "--rules", rules, "--extractor", "none"], capsys)
+    assert rc == 0 and out.startswith("final_decision(")
+    assert "Clingo cannot parse it" in _one_error_line(err)
+
+
+def test_rules_file_not_utf8_or_over_the_cap_is_one_line(tmp_path, scene_file, capsys):
+    latin = tmp_path / "latin1.lp"
+    latin.write_bytes("suggestion(yield, zero, safety) :- command(gauche). % caf\xe9\n".encode("latin-1"))
+    rc, _, err = _run(["decide", scene_file, "--rules", latin], capsys)
+    assert rc == 2 and str(latin) in _one_error_line(err) and "not UTF-8" in err
+    cap = int(rconfig.get_section().max_rule_text_chars)
+    big = tmp_path / "big.lp"
+    big.write_text("suggestion(fly, fast, comfort).\n" * (cap // 32 + 10))  # 8 MB in the issue; past the cap is enough
+    rc, _, err = _run(["decide", scene_file, "--rules", big], capsys)
+    assert rc == 2 and str(big) in _one_error_line(err) and "max_rule_text_chars" in err
+
+
+def test_many_rejected_rules_are_summarised(tmp_path, scene_file, capsys):
+    rules = tmp_path / "many.lp"
+    rules.write_text("suggestion(fly, fast, comfort) :- lead(I).\n" * 500)  # 22 KB: under the size cap
+    rc, _, err = _run(["decide", scene_file, "--rules", rules, "--extractor", "none"], capsys)
+    lines = err.splitlines()
+    assert rc == 0 and len(lines) == commands_decide.SHOW_REJECTED + 1
+    assert lines[-1] == f"... and {rconfig.get_section().max_statements + 1 - commands_decide.SHOW_REJECTED} more rejected rules (all of them: --json)"
+
+
+def test_block_comments_are_scanned_in_linear_time():
+    from nsjax.reasoning import validate
+
+    cfg = rconfig.get_section()
+    v = validate.validate_rules("%* " * 40_000, cfg)  # 120 KB; 30 s with the old regex (issue 11)
+    assert v.rules == [] and len(v.rejected) == 1  # refused whole by the size cap, without scanning
+    cfg.max_rule_text_chars = 200_000
+    v = validate.validate_rules("%* " * 40_000, cfg)  # now scanned: one unterminated comment
+    assert [r["reason"] for r in v.rejected] == ["unterminated block comment: '%*' on line 1 has no '*%'"]
+    text = "suggestion(yield, zero, safety). %* a *% suggestion(keep_lane, slow, safety) :- lead(I). % x\n" * 3
+    assert [s for s in validate.split_statements(text)][:2] == ["suggestion(yield, zero, safety).",
+                                                                "suggestion(keep_lane, slow, safety) :- lead(I)."]
+
+
+@pytest.mark.parametrize("scene, field", [
+    ({"ego": {"speed": 1e308, "command": "straight"}}, "ego.speed"),
+    ({"ego": {"speed": 5.0, "command": "straight"}, "objects": [{"category": "vehicle", "x": 10.0, "y": 0.0,
+                                                                  "vx": -1e300}]}, "objects[0].vx"),
+    ({"ego": {"speed": 10 ** 400, "command": "straight"}}, "ego.speed"),
+])
+def test_huge_numbers_in_a_scene_are_one_line(tmp_path, capsys, scene, field):
+    p = tmp_path / "s.json"
+    p.write_text(json.dumps(scene))
+    rc, _, err = _run(["decide", p], capsys)
+    assert rc == 2 and field in _one_error_line(err) and str(p) in err
+
+
+def test_deeply_nested_json_is_one_line(tmp_path, capsys):
+    p = tmp_path / "deep.json"
+    p.write_text("[" * 100_000 + "]" * 100_000)
+    rc, _, err = _run(["decide", p], capsys)
+    assert rc == 2 and "nested too deeply" in _one_error_line(err)
+
+
+# --- configuration errors, caught early ------------------------------------------------------------------
+
+@pytest.mark.parametrize("setting, key", [("max_objects=-1", "max_objects"), ("llm_every=0", "llm_every"),
+                                          ("no_such_key=1", "no_such_key")])
+def test_precompute_bad_set_is_one_line(tmp_path, capsys, setting, key):
+    rc, _, err = _run(["reason", "precompute", "--store", tmp_path / "none", "--out", tmp_path / "out",
+                       "--set", setting], capsys)
+    assert rc == 2 and key in _one_error_line(err) and "UnboundLocalError" not in err
+    assert not (tmp_path / "out").exists()
+
+
+def test_config_whose_get_config_raises_is_one_line(tmp_path, capsys):
+    bad = tmp_path / "bad_config.py"
+    bad.write_text("def get_config():\n    raise KeyError('model')\n")
+    rc, _, err = _run(["train", "--config", bad, "--workdir", tmp_path / "w"], capsys)
+    assert rc != 0 and str(bad) in _one_error_line(err) and "KeyError" in err
+
+
+@pytest.mark.parametrize("override, key", [
+    ("train.num_steps=-5", "train.num_steps"), ("train.log_every=0", "train.log_every"),
+    ("train.checkpoint_every=0", "train.checkpoint_every"), ("train.batch_size=0", "train.batch_size"),
+    ("reasoning.max_objects=-1", "reasoning.max_objects"),
+])
+def test_bad_training_values_fail_before_any_data_work(tmp_path, capsys, override, key):
+    data = tmp_path / "data"
+    rc, out, err = _run(["train", "--config", SMOKE, "--workdir", tmp_path / "w", f"inputs.data_dir={str(data)!r}",
+                         override], capsys)
+    assert rc != 0 and key in _one_error_line(err)
+    assert not data.exists() and "checkpoint" not in out  # no data generated, nothing "trained"
+
+
+@pytest.mark.parametrize("command", ["eval", "explain"])
+def test_eval_and_explain_on_an_untrained_workdir_stop_at_once(tmp_path, capsys, command):
+    data = tmp_path / "data"
+    extra = ["--sample", "0", "--out", tmp_path / "x"] if command == "explain" else []
+    rc, _, err = _run([command, "--config", SMOKE, "--workdir", tmp_path / "w", *extra,
+                       f"inputs.data_dir={str(data)!r}"], capsys)
+    assert rc != 0 and "not trained" in _one_error_line(err)
+    assert not data.exists()  # the synthetic data set was not generated first
+
+
+def test_eval_out_that_is_a_file_fails_before_planning(tmp_path, capsys):
+    out = tmp_path / "out.txt"
+    out.write_text("mine")
+    rc, _, err = _run(["eval", "--config", SMOKE, "--workdir", tmp_path / "w", "--store", tmp_path / "s",
+                       "--decisions", tmp_path / "d", "--out", out], capsys)
+    assert rc != 0 and str(out) in _one_error_line(err) and "not writable" in err
+    assert out.read_text() == "mine"
+
+
+def test_internal_bugs_keep_their_traceback(monkeypatch, scene_file):
+    def broken(args):
+        raise KeyError("an internal bug")
+
+    monkeypatch.setattr(commands_decide, "run", broken)
+    with pytest.raises(KeyError, match="an internal bug"):
+        cli.main(["decide", str(scene_file)])
+
+
+# --- workdir lock --------------------------------------------------------------------------------------
+
+HOLDER = ("import sys; from nsjax.train import lock\n"
+          "with lock.hold(sys.argv[1], 'nsjax train'):\n"
+          "    print('held', flush=True); sys.stdin.read()\n")
+
+
+def test_second_run_on_a_workdir_refuses_naming_the_first(tmp_path, capsys):
+    workdir = tmp_path / "w"
+    env = dict(os.environ, PYTHONPATH=str(REPO_ROOT))
+    holder = subprocess.Popen([sys.executable, "-c", HOLDER, str(workdir)], stdin=subprocess.PIPE,
+                              stdout=subprocess.PIPE, text=True, env=env)
+    try:
+        assert holder.stdout.readline().strip() == "held"
+        for command in ("train", "eval"):
+            rc, _, err = _run([command, "--config", SMOKE, "--workdir", workdir, "train.num_steps=1"], capsys)
+            line = _one_error_line(err)
+            assert rc == 2 and f"pid {holder.pid}" in line and "nsjax train" in line, line
+    finally:
+        holder.send_signal(signal.SIGKILL)  # a crash: the kernel releases the flock
+        holder.wait()
+    with lock.hold(workdir, "nsjax eval") as path:
+        assert json.loads(path.read_text())["pid"] == os.getpid()
+
+
+# --- checkpoint fallback and resume ---------------------------------------------------------------------
+
+def _largest_file(directory: pathlib.Path) -> pathlib.Path:
+    return max((p for p in directory.rglob("*") if p.is_file()), key=lambda p: p.stat().st_size)
+
+
+def test_damaged_newest_checkpoint_falls_back_to_the_previous(tmp_path, capsys):
+    from nsjax.evaluate import predict
+    from nsjax.train import loop
+
+    workdir = tmp_path / "w"
+    c = config_lib.load_config(SMOKE, [f"inputs.data_dir={str(tmp_path / 'data')!r}", "train.num_steps=2",
+                                       "train.log_every=1", "train.checkpoint_every=1"])
+    loop.train(c, workdir, progress=False)
+    assert checkpoint.saved_steps(workdir) == [1, 2]
+    victim = _largest_file(workdir / "checkpoints" / "2")
+    victim.write_bytes(victim.read_bytes()[: victim.stat().st_size // 3])  # truncated, as by a full disk
+    capsys.readouterr()
+
+    _, step = predict.load_planner(c, workdir)  # what eval and explain restore
+    err = capsys.readouterr().err
+    assert step == 1
+    assert str(workdir / "checkpoints" / "2") in err and "does not load" in err
+    assert checkpoint.saved_steps(workdir) == [1, 2]  # eval only reads: the damaged one stays
+
+    resumed = loop.train(c, workdir, progress=False)
+    err = capsys.readouterr().err
+    assert resumed["step"] == 2 and "using checkpoint" in err and "(step 1)" in err
+    assert checkpoint.saved_steps(workdir) == [1, 2]  # step 2 written again
+    assert len(list((workdir / checkpoint.DAMAGED_DIR).iterdir())) == 1  # the damaged one kept aside
+    steps = [json.loads(line)["step"] for line in open(resumed["log"])]
+    assert steps == [1, 2]  # no repeated steps after the resume
