@@ -225,3 +225,45 @@ def test_damaged_newest_checkpoint_falls_back_to_the_previous(tmp_path, capsys):
     assert len(list((workdir / checkpoint.DAMAGED_DIR).iterdir())) == 1  # the damaged one kept aside
     steps = [json.loads(line)["step"] for line in open(resumed["log"])]
     assert steps == [1, 2]  # no repeated steps after the resume
+
+
+# --- own files only -------------------------------------------------------------------------------------
+
+def test_convert_removes_only_its_own_stale_units(tmp_path):
+    from nsjax.data import store
+    from tests.test_data import SMALL, _scenes
+
+    out = tmp_path / "st"
+    store.convert(out, _scenes(3), shapes=SMALL, source={"name": "test"}, scenes_per_shard=1, progress=False)
+    assert (out / "part-00002.json").is_file()
+    mine = {"part-00099.bak": "backup", "part-notes.txt": "notes", "part-00007.json": "{\"mine\": 1}"}
+    for name, text in mine.items():
+        (out / name).write_text(text)
+    store.convert(out, _scenes(2), shapes=SMALL, source={"name": "test"}, scenes_per_shard=1, overwrite=True,
+                  progress=False)
+    assert not (out / "part-00002.json").exists() and not (out / "part-00002.array_record").exists()
+    assert {n: (out / n).read_text() for n in mine} == mine  # the user's files are untouched
+    assert len(store.open_store(out)) == 24  # and the store is complete (2 scenes of 12 samples)
+
+
+def test_precompute_refuses_to_replace_other_decisions(tmp_path, capsys):
+    from nsjax.data import store
+    from nsjax.reasoning.precompute import PrecomputeError, precompute
+    from tests.test_data import SMALL, _scenes
+
+    cfg = rconfig.get_section()
+    a = store.convert(tmp_path / "a", _scenes(1), shapes=SMALL, source={"name": "a"}, progress=False)
+    b = store.convert(tmp_path / "b", _scenes(2), shapes=SMALL, source={"name": "b"}, progress=False)
+    assert a and b
+    out = tmp_path / "dec"
+    precompute(tmp_path / "a", out, config=cfg, progress=False)
+    before = (out / "decisions.npz").read_bytes()
+    with pytest.raises(PrecomputeError, match="holds other decisions.*--overwrite"):
+        precompute(tmp_path / "b", out, config=cfg, progress=False)
+    assert (out / "decisions.npz").read_bytes() == before
+    assert precompute(tmp_path / "a", out, config=cfg, progress=False)["count"] == 12  # the same decisions: fine
+    assert precompute(tmp_path / "b", out, config=cfg, progress=False, overwrite=True)["count"] == 24
+    rc, _, err = _run(["reason", "precompute", "--store", tmp_path / "a", "--out", tmp_path / "b", "--no-progress"],
+                      capsys)
+    assert rc == 2 and "is a sample store" in _one_error_line(err)
+    assert len(store.open_store(tmp_path / "b")) == 24

@@ -26,6 +26,7 @@ import hashlib
 import json
 import os
 import pathlib
+import re
 import time
 from collections.abc import Callable, Sequence
 
@@ -176,6 +177,20 @@ def convert(
     return _finalize(out, sidecars, fp, settings, shapes, elapsed)
 
 
+def _remove_stale_units(out: pathlib.Path, n_units: int) -> None:
+    """Units left by an earlier, larger conversion: only files this module wrote (a sidecar naming its
+    unit, and that unit's shard); any other `part-*` file is the user's and stays."""
+    for side in sorted(out.glob("part-*.json")):
+        m = re.fullmatch(r"part-(\d{5})\.json", side.name)
+        if not m or int(m.group(1)) < n_units:
+            continue
+        info = _read_sidecar(side)
+        if not isinstance(info, dict) or info.get("unit") != int(m.group(1)) or "fingerprint" not in info:
+            continue
+        _part(out, int(m.group(1)), "array_record").unlink(missing_ok=True)
+        side.unlink()
+
+
 def _finalize(out: pathlib.Path, sidecars: list[dict], fp: str, settings: dict, shapes: Shapes, elapsed: float) -> dict:
     tokens = np.asarray([t for s in sidecars for t in s["tokens"]], dtype=str)
     scene_tokens = np.asarray([t for s in sidecars for t in s["scene_tokens"]], dtype=str)
@@ -184,9 +199,7 @@ def _finalize(out: pathlib.Path, sidecars: list[dict], fp: str, settings: dict, 
     dup = tokens[order][1:] == tokens[order][:-1]
     if dup.any():
         raise StoreError(f"{out}: duplicate sample token {tokens[order][1:][dup][0]!r}")
-    for stale in sorted(out.glob("part-*.*")):  # units left by an earlier, larger conversion
-        if int(stale.name[5:10]) >= len(sidecars):
-            stale.unlink()
+    _remove_stale_units(out, len(sidecars))
     _atomic_write(out / INDEX_FILE, lambda f: np.savez(f, token=tokens, scene_token=scene_tokens, unit=unit, order=order))
     manifest = {
         "fingerprint": fp,

@@ -29,6 +29,7 @@ def add_arguments(parser) -> None:
     p.add_argument("--cache", choices=("auto", "on", "off"), default="auto",
                    help="extractor output cache (auto: on for every extractor but template)")
     p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--overwrite", action="store_true", help="replace decisions of another store or other settings in --out")
     p.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="reasoning config overrides, e.g. ttc_emergency=2.0")
 
 
@@ -41,5 +42,6 @@ def run(args) -> int:
     config = check_section(apply_overrides(get_section(), args.set), prefix="--set ")
     precompute(args.store, args.out, config=config, extractor=args.extractor or str(config.extractor), llm_every=args.llm_every,
                workers=args.workers, shard=args.shard, traces=not args.no_traces,
-               cache={"auto": None, "on": True, "off": False}[args.cache], progress=not args.no_progress)
+               cache={"auto": None, "on": True, "off": False}[args.cache], progress=not args.no_progress,
+               overwrite=args.overwrite)
     return 0

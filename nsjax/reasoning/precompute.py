@@ -202,11 +202,13 @@ def _worker_unit(job):
 
 def precompute(store, out_dir, *, config=None, extractor: str = "template", llm_every: int | None = None, workers: int = 1,
                shard: tuple[int, int] = (0, 1), traces: bool = True, cache: bool | None = None, progress: bool = True,
-               unit_frames: int = UNIT_FRAMES) -> dict | None:
+               unit_frames: int = UNIT_FRAMES, overwrite: bool = False) -> dict | None:
     """Decides every sample of `store` (a path or an open store) into `out_dir`.
 
     Returns the decisions manifest once the store is complete, or None while
-    other shards still have units to do.
+    other shards still have units to do. Decisions of another store or other
+    settings already in `out_dir` are replaced only with `overwrite`; a sample
+    store there is never touched.
     """
     from tqdm.auto import tqdm
 
@@ -228,8 +230,9 @@ def precompute(store, out_dir, *, config=None, extractor: str = "template", llm_
     if settings.llm_every < 1:
         raise PrecomputeError(f"llm_every must be >= 1, got {settings.llm_every}")
     out = pathlib.Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
     fp = _fingerprint(store, settings, config)
+    _check_out(out, fp, overwrite)
+    out.mkdir(parents=True, exist_ok=True)
     units_dir = out / f"units-{fp}"
     units_dir.mkdir(exist_ok=True)
     cache_dir = out / "cache"
@@ -266,6 +269,26 @@ def precompute(store, out_dir, *, config=None, extractor: str = "template", llm_
         print(f"{len(done)}/{len(units)} units complete in {units_dir}; waiting for other shards")
         return None
     return _merge(out, units_dir, len(units), store, settings, fp, elapsed, total)
+
+
+def _check_out(out: pathlib.Path, fp: str, overwrite: bool) -> None:
+    """PrecomputeError unless `out` is new, holds these very decisions, or may be replaced (`overwrite`)."""
+    if out.exists() and not out.is_dir():
+        raise PrecomputeError(f"--out {out} is a file, not a directory")
+    path = out / dstore.MANIFEST_FILE
+    if not path.is_file():
+        return
+    try:
+        old = json.loads(path.read_text())
+    except (OSError, ValueError):
+        old = {}
+    if isinstance(old, dict) and "schema" in old and "units" in old:
+        raise PrecomputeError(f"--out {out} is a sample store (its {path.name}); decisions go in a directory of their own")
+    if not isinstance(old, dict) or old.get("fingerprint") == fp or overwrite:
+        return
+    raise PrecomputeError(f"--out {out} holds other decisions ({old.get('count')} samples from "
+                          f"{old.get('source_store') or 'another store'}, extractor {old.get('extractor')}, other "
+                          "settings); choose another --out or pass --overwrite")
 
 
 def _merge(out, units_dir, n_units, store, settings, fp, elapsed, frames) -> dict:
