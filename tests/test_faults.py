@@ -9,6 +9,7 @@ import pathlib
 import signal
 import subprocess
 import sys
+import time
 
 import pytest
 
@@ -267,3 +268,43 @@ def test_precompute_refuses_to_replace_other_decisions(tmp_path, capsys):
                       capsys)
     assert rc == 2 and "is a sample store" in _one_error_line(err)
     assert len(store.open_store(tmp_path / "b")) == 24
+
+
+# --- LLM extractor time per frame -----------------------------------------------------------------------
+
+class _SlowModel:
+    """Stands in for a loaded llama_cpp.Llama that takes `seconds` to answer (as under load, issue 11: 380 s)."""
+
+    def __init__(self, seconds):
+        self.seconds = seconds
+
+    def create_chat_completion(self, **_):
+        time.sleep(self.seconds)
+        return {"choices": [{"message": {"content": "no rules"}}]}
+
+
+def test_llamacpp_frame_times_out_and_falls_back(monkeypatch):
+    pytest.importorskip("llama_cpp", reason="the llamacpp extractor needs llama-cpp-python (the llm extra)")
+    from nsjax.reasoning.extractors import llamacpp
+    from nsjax.reasoning.extractors.base import Extraction
+
+    class Fixed:
+        name = "fixed"
+
+        def extract(self, scene, facts):
+            return Extraction(rules=["suggestion(yield, zero, safety)."], source="fixed")
+
+    model = _SlowModel(1.5)
+    monkeypatch.setattr(llamacpp.LlamaCppExtractor, "llm", lambda self: model)
+    ex = llamacpp.LlamaCppExtractor(model_path=__file__, fallback=Fixed(), timeout_s=0.3)  # the model is never loaded
+    t0 = time.perf_counter()
+    out = ex.extract(SCENE, "ego_speed(8).")
+    first = time.perf_counter() - t0
+    assert out.source == "fixed" and "timeout after 0.3 s (reasoning.llm.llamacpp.timeout_s)" in out.fallback
+    out = ex.extract(SCENE, "ego_speed(8).")  # the abandoned generation still holds the model
+    assert out.source == "fixed" and "busy" in out.fallback
+    assert first < 1.0
+    model.seconds = 0.0
+    time.sleep(1.6)  # the abandoned generation has ended and released the model
+    out = ex.extract(SCENE, "ego_speed(8).")
+    assert "timeout" not in (out.fallback or "") and "busy" not in (out.fallback or "")

@@ -8,10 +8,15 @@ The answer is constrained by a GBNF grammar (default) or a JSON schema that
 llama.cpp compiles to a grammar; parsing, compilation to ASP and the
 recorded fallback are those of the `openai` extractor.
 
-Generation in-process cannot be interrupted, so `max_tokens` is what bounds
-a frame's time (SmolLM2-135M: ~45 tokens/s on 2 cores, ~250 tokens/s of
-prompt; the constant system prompt is evaluated once and then reused from
-the KV cache, since llama-cpp-python keeps the longest common prefix).
+Generation is bounded by `max_tokens`, and a frame's wait for it by
+`llamacpp.timeout_s`: the model runs in a worker thread; past the deadline
+the frame falls back (recorded like any model failure) while the abandoned
+generation finishes in the background (llama.cpp cannot be interrupted: an
+exception raised in a logits processor is printed and ignored by its C
+callback), and frames that find the model still busy fall back at once
+(SmolLM2-135M: ~45 tokens/s on 2 cores, ~250 tokens/s of prompt; the
+constant system prompt is evaluated once and then reused from the KV cache,
+since llama-cpp-python keeps the longest common prefix).
 """
 
 from __future__ import annotations
@@ -67,6 +72,38 @@ def _import_llama_cpp():
 
 
 _DEFAULT_PARAMS_LOCK = threading.Lock()
+
+
+class FrameTimeout(RuntimeError):
+    """The model did not answer within the frame's time (or is still busy with an abandoned frame)."""
+
+
+def _generate_within(generate, timeout_s: float):
+    """`generate()` under _GENERATE_LOCK in a worker thread, waiting at most `timeout_s` in all.
+
+    The worker releases the lock when the generation ends, even after this frame gave up on it.
+    """
+    t0 = time.perf_counter()
+    if not _GENERATE_LOCK.acquire(timeout=timeout_s):
+        raise FrameTimeout(f"model still busy after {timeout_s:g} s (reasoning.llm.llamacpp.timeout_s)")
+    box: dict = {}
+
+    def work():
+        try:
+            box["answer"] = generate()
+        except BaseException as e:  # noqa: BLE001 - handed to the waiting frame
+            box["error"] = e
+        finally:
+            _GENERATE_LOCK.release()
+
+    worker = threading.Thread(target=work, name="nsjax-llamacpp", daemon=True)
+    worker.start()
+    worker.join(max(0.0, timeout_s - (time.perf_counter() - t0)))
+    if worker.is_alive():
+        raise FrameTimeout(f"timeout after {timeout_s:g} s (reasoning.llm.llamacpp.timeout_s)")
+    if "error" in box:
+        raise box["error"]
+    return box["answer"]
 
 
 @contextlib.contextmanager
@@ -167,8 +204,11 @@ class LlamaCppExtractor:
         schema_file: str = "",
         grammar_file: str = "",
         max_fact_lines: int = 80,
+        timeout_s: float = 20.0,
         fallback="template",
     ):
+        if not timeout_s > 0:
+            raise lc.LLMConfigError(f"llm.llamacpp.timeout_s must be > 0, got {timeout_s}")
         if constraint not in CONSTRAINTS:
             raise lc.LLMConfigError(f"llm.llamacpp.constraint must be one of {CONSTRAINTS}, got {constraint!r}")
         if max_tokens < 1 or n_ctx < 256:
@@ -183,6 +223,7 @@ class LlamaCppExtractor:
         self.seed = int(seed)
         self.limits = limits
         self.max_fact_lines = int(max_fact_lines)
+        self.timeout_s = float(timeout_s)
         self.system_prompt_file = system_prompt_file or lc.SYSTEM_FILE
         self.user_prompt_file = user_prompt_file or lc.USER_FILE
         self.conditions = lc.load_conditions(conditions_file or None)
@@ -203,6 +244,7 @@ class LlamaCppExtractor:
             n_ctx=l.n_ctx,
             n_threads=l.n_threads,
             constraint=l.constraint,
+            timeout_s=l.get("timeout_s", 20.0),
             schema_file=l.schema_file,
             grammar_file=l.grammar_file,
             **oa.common_kwargs(llm),
@@ -267,19 +309,21 @@ class LlamaCppExtractor:
             "constraint": self.constraint,
             "prompt_hash": lc.prompt_hash(messages, f"{self.constraint}:{constraint_text}", self.model_path.name, params),
         }
+        def generate():  # runs in the worker thread: touches nothing of this frame but its return value
+            llm = self.llm()
+            started = time.perf_counter()
+            return started, llm.create_chat_completion(
+                messages=messages,
+                max_tokens=self.max_tokens,
+                temperature=self.temperature,
+                presence_penalty=self.presence_penalty,
+                seed=self.seed,
+                **self._constraint_kwargs(),
+            )
+
         try:
-            with _GENERATE_LOCK:
-                llm = self.llm()
-                t1 = time.perf_counter()
-                answer = llm.create_chat_completion(
-                    messages=messages,
-                    max_tokens=self.max_tokens,
-                    temperature=self.temperature,
-                    presence_penalty=self.presence_penalty,
-                    seed=self.seed,
-                    **self._constraint_kwargs(),
-                )
-            meta["generate_ms"] = round((time.perf_counter() - t1) * 1e3, 1)
+            started, answer = _generate_within(generate, self.timeout_s)
+            meta["generate_ms"] = round((time.perf_counter() - started) * 1e3, 1)
             text = oa.message_text(answer)
         except Exception as e:  # noqa: BLE001 - a failing model must not lose the frame
             return oa.finish_with_fallback(self, scene, facts, f"model failed: {type(e).__name__}: {e}", meta, t0)

@@ -52,6 +52,9 @@ def get_llm_section() -> ml_collections.ConfigDict:
     l.n_ctx = 4096  # tokens of context (system prompt ~900 + facts + answer)
     l.n_threads = 0  # CPU threads; 0 = all cores
     l.constraint = "grammar"  # grammar | json_schema | none
+    # s per frame: generation stops at the first token past it and the frame falls back (recorded in the
+    # trace). The prompt's evaluation before the first token cannot be cut, but n_ctx bounds it.
+    l.timeout_s = 20.0
     l.schema_file = ""
     l.grammar_file = ""
     c.llamacpp = l
