@@ -308,3 +308,17 @@ def test_llamacpp_frame_times_out_and_falls_back(monkeypatch):
     time.sleep(1.6)  # the abandoned generation has ended and released the model
     out = ex.extract(SCENE, "ego_speed(8).")
     assert "timeout" not in (out.fallback or "") and "busy" not in (out.fallback or "")
+
+
+@pytest.mark.parametrize("damage", ["truncated", "empty", "garbage"])
+def test_damaged_array_record_shard_is_one_line_naming_it(tmp_path, capsys, damage):
+    from nsjax.data import store
+    from tests.test_data import SMALL, _scenes
+
+    out = tmp_path / "st"
+    store.convert(out, _scenes(2), shapes=SMALL, source={"name": "test"}, scenes_per_shard=1, progress=False)
+    shard = out / "part-00001.array_record"
+    data = shard.read_bytes()
+    shard.write_bytes({"truncated": data[: len(data) // 2], "empty": b"", "garbage": b"x" * len(data)}[damage])
+    rc, _, err = _run(["reason", "precompute", "--store", out, "--out", tmp_path / "dec", "--no-progress"], capsys)
+    assert rc == 2 and f"{shard}: damaged shard" in _one_error_line(err)

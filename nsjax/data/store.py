@@ -220,6 +220,20 @@ def _finalize(out: pathlib.Path, sidecars: list[dict], fp: str, settings: dict, 
     return manifest
 
 
+def _open_shards(grain, files: list[pathlib.Path]):
+    """The shards as one grain source; a damaged one (truncated, empty, corrupt) is a StoreError naming it."""
+    try:
+        return grain.sources.ArrayRecordDataSource([str(f) for f in files])
+    except RuntimeError as e:
+        for f in files:  # which one: open each alone
+            try:
+                grain.sources.ArrayRecordDataSource([str(f)])
+            except RuntimeError as e1:
+                raise StoreError(f"{f}: damaged shard ({str(e1).strip()[:200] or 'unreadable'}); delete it and its "
+                                 ".json sidecar, then run data convert again (the other units are reused)") from None
+        raise StoreError(f"{files[0].parent}: shards unreadable ({str(e).strip()[:200]})") from None
+
+
 class SampleStore:
     """Read access to a complete store (random access by position or token)."""
 
@@ -246,7 +260,7 @@ class SampleStore:
         for f in files:
             if not f.is_file():
                 raise StoreError(f"{self.path}: shard {f.name} listed in the manifest is missing")
-        self._source = grain.sources.ArrayRecordDataSource([str(f) for f in files])
+        self._source = _open_shards(grain, files)
         if len(self._source) != len(self.tokens):
             raise StoreError(f"{self.path}: shards hold {len(self._source)} records, index {len(self.tokens)}")
         self.shapes = Shapes(**self.manifest["shapes"])
@@ -268,10 +282,17 @@ class SampleStore:
         i = int(i)
         if not 0 <= i < len(self):
             raise IndexError(f"sample {i} out of range [0, {len(self)})")
-        return schema.decode(self._source[i])
+        return schema.decode(self._read(lambda: self._source[i]))
 
     def records(self, indices) -> list[dict[str, np.ndarray]]:
-        return [schema.decode(b) for b in self._source.__getitems__([int(i) for i in indices])]
+        return [schema.decode(b) for b in self._read(lambda: self._source.__getitems__([int(i) for i in indices]))]
+
+    def _read(self, read):
+        try:
+            return read()
+        except RuntimeError as e:  # ArrayRecord/Riegeli report damage as RuntimeError
+            raise StoreError(f"{self.path}: a shard is damaged ({str(e).strip() or 'unreadable'}); "
+                             "convert the store again") from None
 
     def sample(self, i: int) -> types.Sample:
         return schema.sample_from_arrays(self.record(i), i)
