@@ -322,3 +322,26 @@ def test_damaged_array_record_shard_is_one_line_naming_it(tmp_path, capsys, dama
     shard.write_bytes({"truncated": data[: len(data) // 2], "empty": b"", "garbage": b"x" * len(data)}[damage])
     rc, _, err = _run(["reason", "precompute", "--store", out, "--out", tmp_path / "dec", "--no-progress"], capsys)
     assert rc == 2 and f"{shard}: damaged shard" in _one_error_line(err)
+
+
+def test_out_that_is_a_file_is_one_line_for_convert_and_precompute(tmp_path, capsys):
+    target = tmp_path / "taken.txt"
+    target.write_text("mine")
+    rc, _, err = _run(["data", "convert", "--source", "synthetic", "--num-scenes", "1", "--seconds", "8",
+                       "--dataroot", tmp_path / "raw", "--out", target, "--no-progress"], capsys)
+    assert rc == 2 and str(target) in _one_error_line(err)
+    rc, _, err = _run(["reason", "precompute", "--store", tmp_path / "none", "--out", target], capsys)
+    assert rc == 2 and str(target) in _one_error_line(err)
+    assert target.read_text() == "mine"
+
+
+@pytest.mark.skipif(os.geteuid() == 0, reason="root writes into read-only directories: the refusal cannot be observed")
+def test_read_only_workdir_fails_at_once(tmp_path, capsys):
+    workdir = tmp_path / "w"
+    workdir.mkdir()
+    workdir.chmod(0o555)
+    try:
+        rc, _, err = _run(["eval", "--config", SMOKE, "--workdir", workdir], capsys)
+        assert rc == 2 and str(workdir) in _one_error_line(err) and "lock file" in err
+    finally:
+        workdir.chmod(0o755)

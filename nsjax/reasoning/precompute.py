@@ -216,6 +216,8 @@ def precompute(store, out_dir, *, config=None, extractor: str = "template", llm_
     from nsjax.reasoning.config import get_section
 
     config = config if config is not None else get_section()
+    if pathlib.Path(out_dir).exists() and not pathlib.Path(out_dir).is_dir():  # before opening the store
+        raise PrecomputeError(f"--out {out_dir} is a file, not a directory")
     if isinstance(store, (str, os.PathLike)):
         from nsjax.data.store import open_store
 
@@ -273,8 +275,6 @@ def precompute(store, out_dir, *, config=None, extractor: str = "template", llm_
 
 def _check_out(out: pathlib.Path, fp: str, overwrite: bool) -> None:
     """PrecomputeError unless `out` is new, holds these very decisions, or may be replaced (`overwrite`)."""
-    if out.exists() and not out.is_dir():
-        raise PrecomputeError(f"--out {out} is a file, not a directory")
     path = out / dstore.MANIFEST_FILE
     if not path.is_file():
         return

@@ -40,7 +40,7 @@ def get_section() -> ml_collections.ConfigDict:
 _CHECKS = {
     "train.num_steps": "int>=1", "train.batch_size": "int>=1", "train.log_every": "int>=1",
     "train.checkpoint_every": "int>=1", "train.keep_checkpoints": "int>=1", "train.warmup_steps": "int>=0",
-    "train.learning_rate": ">0", "train.num_devices": "int>=0",
+    "train.learning_rate": ">=0", "train.num_devices": "int>=0",
     "data.num_future": "int>=1", "data.num_history": "int>=1", "data.dt": ">0", "data.max_agents": "int>=1",
     "data.max_gt_boxes": "int>=1", "data.max_polylines": "int>=1", "data.points_per_polyline": "int>=2",
     "data.scenes_per_shard": "int>=1", "data.synthetic_scenes": "int>=1", "data.synthetic_seconds": ">0",
@@ -70,6 +70,9 @@ def check_config(config) -> None:
             low = int(rule.split(">=")[1])
             if isinstance(v, bool) or not isinstance(v, int) or v < low:
                 raise ConfigError(f"{key}={v!r}: must be an integer >= {low}")
+        elif rule == ">=0":
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not v >= 0:
+                raise ConfigError(f"{key}={v!r}: must be a number >= 0")
         elif isinstance(v, bool) or not isinstance(v, (int, float)) or not v > 0:
             raise ConfigError(f"{key}={v!r}: must be a number > 0")
     if "reasoning" in config:
