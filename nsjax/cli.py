@@ -48,18 +48,20 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     sub = argparse.ArgumentParser(prog=f"nsjax {name}", description=help_)
     module.add_arguments(sub)
+    args = sub.parse_args(rest)
+    prog = " ".join(["nsjax", name] + ([args.action] if isinstance(getattr(args, "action", None), str) else []))
     try:
-        return int(module.run(sub.parse_args(rest)) or 0)
+        return int(module.run(args) or 0)
     except BrokenPipeError:  # output piped into e.g. `head`, which stopped reading: not an error of ours
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())  # no second error when Python flushes at exit
         return 0
     except errors.UserError as e:  # the one place user errors become a line and an exit status
-        print(f"nsjax {name}: error: {errors.one_line(e)}", file=sys.stderr)
+        print(f"{prog}: error: {errors.one_line(e)}", file=sys.stderr)
         return 2
     except OSError as e:  # a path the user gave cannot be read or written (read-only --out, full disk, ...)
         if e.filename is None:
             raise
-        print(f"nsjax {name}: error: {e.filename}: {e.strerror or e}", file=sys.stderr)
+        print(f"{prog}: error: {e.filename}: {e.strerror or e}", file=sys.stderr)
         return 2
 
 

@@ -34,7 +34,6 @@ field) with renamed variables, so they cannot capture the axioms'.
 from __future__ import annotations
 
 import dataclasses
-import functools
 import re
 
 import clingo
@@ -408,17 +407,12 @@ def _head(head) -> tuple[str, list]:
     return _atom(head.atom, "in the head")
 
 
-@functools.lru_cache(maxsize=8192)
-def _parse_statement(text: str):
-    """("ok", head name, head args, body literals) or ("error", reason): Clingo's parse of one statement.
+_PARSED: dict[str, tuple] = {}  # statement text -> _interpret's result (depends on the text only, not the config)
+_PARSED_MAX = 8192
 
-    Depends on the text only (no config), so it is memoised across rule sets and Reasoners.
-    """
-    statements, messages = [], []
-    try:
-        cast.parse_string(text, statements.append, logger=lambda _code, msg: messages.append(msg), message_limit=1)
-    except RuntimeError:
-        return ("error", _clingo_reason(messages))
+
+def _interpret(statements: list) -> tuple:
+    """("ok", head name, head args, body literals) or ("error", reason) from Clingo's statements of one text."""
     # Clingo opens every text with an implicit `#program base.`; a written one was refused before parsing.
     statements = [s for s in statements if _type(s) != "Comment"]
     if statements and _type(statements[0]) == "Program" and statements[0].name == "base":
@@ -437,9 +431,28 @@ def _parse_statement(text: str):
     return ("ok", name, tuple(args), tuple(lits))
 
 
-def parse_rule(text: str, config) -> tuple[str, str, str, str, str]:
-    """(action, speed, claimed type, effective type, compiled body) of one statement, or RuleError."""
-    stripped = text.strip()
+def _remember(text: str, parsed: tuple) -> tuple:
+    if len(_PARSED) >= _PARSED_MAX:
+        _PARSED.clear()
+    _PARSED[text] = parsed
+    return parsed
+
+
+def _parse_statement(text: str) -> tuple:
+    """Clingo's parse of one statement through the whitelist (memoised across rule sets and Reasoners)."""
+    hit = _PARSED.get(text)
+    if hit is not None:
+        return hit
+    statements, messages = [], []
+    try:
+        cast.parse_string(text, statements.append, logger=lambda _code, msg: messages.append(msg), message_limit=1)
+    except RuntimeError:
+        return _remember(text, ("error", _clingo_reason(messages)))
+    return _remember(text, _interpret(statements))
+
+
+def _precheck(stripped: str, config) -> None:
+    """The checks that need no parser (RuleError): size, characters, directives, the final '.'."""
     if len(stripped) > int(config.max_rule_chars):
         raise RuleError(f"rule is {len(stripped)} characters, over the cap of {int(config.max_rule_chars)}")
     if not stripped:
@@ -453,6 +466,12 @@ def parse_rule(text: str, config) -> tuple[str, str, str, str, str]:
         raise RuleError(f"unexpected character {bad.group(0)!r} at position {bad.start() + 1}: rules are ASCII text")
     if not stripped.endswith((".", "]")):
         raise RuleError("rule does not end with '.'")
+
+
+def parse_rule(text: str, config) -> tuple[str, str, str, str, str]:
+    """(action, speed, claimed type, effective type, compiled body) of one statement, or RuleError."""
+    stripped = text.strip()
+    _precheck(stripped, config)
     parsed = _parse_statement(stripped)
     if parsed[0] == "error":
         raise RuleError(parsed[1])
