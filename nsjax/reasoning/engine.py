@@ -269,6 +269,8 @@ class Engine:
         """
         missing = list(dict.fromkeys((h, b) for _, h, b in rules
                                      if (h, b) not in self._pool and (h, b) not in self.quarantined))
+        if len(self.quarantined) > 4096:  # bounded memory in long runs; a forgotten rule is simply tried again
+            self.quarantined.clear()
         for h, b in missing:
             if not (h + b).isascii() or "\x00" in h + b:  # see validate._NOT_PRINTABLE_ASCII: never to Clingo
                 self.quarantined[(h, b)] = "not ASCII text; decided without it"
