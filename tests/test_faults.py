@@ -345,3 +345,20 @@ def test_read_only_workdir_fails_at_once(tmp_path, capsys):
         assert rc == 2 and str(workdir) in _one_error_line(err) and "lock file" in err
     finally:
         workdir.chmod(0o755)
+
+
+def test_malformed_scenarionet_contents_are_one_line(tmp_path, capsys):
+    import pickle
+
+    import numpy as np
+
+    short = {"tracks": {"ego": {"type": "VEHICLE", "state": {"position": np.zeros((2, 3)), "heading": np.zeros(2),
+                                                             "velocity": np.zeros((2, 2)), "valid": np.ones(2)}}},
+             "metadata": {"sdc_id": "ego"}, "length": 10, "map_features": {}}  # 10 steps claimed, 2 given
+    path = tmp_path / "sn" / "scene-0001.pkl"
+    path.parent.mkdir()
+    path.write_bytes(pickle.dumps(short))
+    rc, _, err = _run(["data", "convert", "--source", "scenarionet", "--input", path.parent, "--out", tmp_path / "st",
+                       "--no-progress"], capsys)
+    line = _one_error_line(err)
+    assert rc != 0 and "scene-0001" in line and "malformed contents (IndexError" in line

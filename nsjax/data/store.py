@@ -161,7 +161,7 @@ def convert(
     for u in todo:
         records = []
         for si in units[u]:
-            scene = scenes[si][1]()
+            scene = _load_scene(scenes[si], source)
             for r in scene_records(scene, si, shapes):
                 schema.check_record(r, shapes, f"{scene.source}: sample {r['token']}")
                 records.append(r)
@@ -175,6 +175,19 @@ def convert(
         print(f"wrote {len(todo)} units to {out}; {done}/{len(units)} complete, waiting for other shards")
         return None
     return _finalize(out, sidecars, fp, settings, shapes, elapsed)
+
+
+def _load_scene(item: tuple[str, Callable[[], SceneLog]], source: dict) -> SceneLog:
+    """Runs a source's scene loader; a malformed input file (an array too short, a field of the wrong type)
+    is a DataError naming the input and the scene, not an IndexError from deep in the loader."""
+    key, load = item
+    try:
+        return load()
+    except (IndexError, TypeError, KeyError, ValueError, AttributeError) as e:
+        if isinstance(e, DataError):
+            raise
+        where = source.get("input") or source.get("dataroot") or source.get("name")
+        raise DataError(f"{where}: scene {key!r}: malformed contents ({type(e).__name__}: {e})") from e
 
 
 def _remove_stale_units(out: pathlib.Path, n_units: int) -> None:
