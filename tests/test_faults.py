@@ -362,3 +362,17 @@ def test_malformed_scenarionet_contents_are_one_line(tmp_path, capsys):
                        "--no-progress"], capsys)
     line = _one_error_line(err)
     assert rc != 0 and "scene-0001" in line and "malformed contents (IndexError" in line
+
+
+@pytest.mark.parametrize("contents, expected", [
+    ("[" * 100_000 + "]" * 100_000, "nested too deeply"),
+    (json.dumps({"scenes": {"boston": [1, 2]}}), "scenes['boston'] must be a list of scene objects"),
+    (json.dumps({"scenes": {"boston": [{"scene_token": "t", "scene_name": "scene-1", "timestamps": [0, 1],
+                                        "trajectory": [[0, "a"], [1, 2]]}]}}), "malformed contents (ValueError"),
+])
+def test_malformed_ego_trajectories_are_one_line(tmp_path, capsys, contents, expected):
+    path = tmp_path / "ego.json"
+    path.write_text(contents)
+    rc, _, err = _run(["data", "convert", "--source", "ego-trajectories", "--input", path, "--out", tmp_path / "st",
+                       "--no-progress"], capsys)
+    assert rc != 0 and expected in _one_error_line(err) and path.name in err

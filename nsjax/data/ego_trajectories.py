@@ -31,8 +31,13 @@ def load_json(path) -> dict:
         data = json.loads(path.read_text())
     except ValueError as e:
         raise DataError(f"{path}: malformed JSON ({e})") from e
+    except RecursionError:
+        raise DataError(f"{path}: malformed JSON (nested too deeply)") from None
     if not isinstance(data, dict) or not isinstance(data.get("scenes"), dict):
         raise DataError(f"{path}: expected an object with a 'scenes' mapping of map name -> scene list")
+    for map_name, scenes in data["scenes"].items():
+        if not isinstance(scenes, list) or not all(isinstance(e, dict) for e in scenes):
+            raise DataError(f"{path}: scenes[{map_name!r}] must be a list of scene objects")
     return data
 
 
