@@ -26,6 +26,7 @@ import hashlib
 import json
 import os
 import pathlib
+import re
 import time
 from collections.abc import Callable, Sequence
 
@@ -160,7 +161,7 @@ def convert(
     for u in todo:
         records = []
         for si in units[u]:
-            scene = scenes[si][1]()
+            scene = _load_scene(scenes[si], source)
             for r in scene_records(scene, si, shapes):
                 schema.check_record(r, shapes, f"{scene.source}: sample {r['token']}")
                 records.append(r)
@@ -176,6 +177,33 @@ def convert(
     return _finalize(out, sidecars, fp, settings, shapes, elapsed)
 
 
+def _load_scene(item: tuple[str, Callable[[], SceneLog]], source: dict) -> SceneLog:
+    """Runs a source's scene loader; a malformed input file (an array too short, a field of the wrong type)
+    is a DataError naming the input and the scene, not an IndexError from deep in the loader."""
+    key, load = item
+    try:
+        return load()
+    except (IndexError, TypeError, KeyError, ValueError, AttributeError) as e:
+        if isinstance(e, DataError):
+            raise
+        where = source.get("input") or source.get("dataroot") or source.get("name")
+        raise DataError(f"{where}: scene {key!r}: malformed contents ({type(e).__name__}: {e})") from e
+
+
+def _remove_stale_units(out: pathlib.Path, n_units: int) -> None:
+    """Units left by an earlier, larger conversion: only files this module wrote (a sidecar naming its
+    unit, and that unit's shard); any other `part-*` file is the user's and stays."""
+    for side in sorted(out.glob("part-*.json")):
+        m = re.fullmatch(r"part-(\d{5})\.json", side.name)
+        if not m or int(m.group(1)) < n_units:
+            continue
+        info = _read_sidecar(side)
+        if not isinstance(info, dict) or info.get("unit") != int(m.group(1)) or "fingerprint" not in info:
+            continue
+        _part(out, int(m.group(1)), "array_record").unlink(missing_ok=True)
+        side.unlink()
+
+
 def _finalize(out: pathlib.Path, sidecars: list[dict], fp: str, settings: dict, shapes: Shapes, elapsed: float) -> dict:
     tokens = np.asarray([t for s in sidecars for t in s["tokens"]], dtype=str)
     scene_tokens = np.asarray([t for s in sidecars for t in s["scene_tokens"]], dtype=str)
@@ -184,9 +212,7 @@ def _finalize(out: pathlib.Path, sidecars: list[dict], fp: str, settings: dict, 
     dup = tokens[order][1:] == tokens[order][:-1]
     if dup.any():
         raise StoreError(f"{out}: duplicate sample token {tokens[order][1:][dup][0]!r}")
-    for stale in sorted(out.glob("part-*.*")):  # units left by an earlier, larger conversion
-        if int(stale.name[5:10]) >= len(sidecars):
-            stale.unlink()
+    _remove_stale_units(out, len(sidecars))
     _atomic_write(out / INDEX_FILE, lambda f: np.savez(f, token=tokens, scene_token=scene_tokens, unit=unit, order=order))
     manifest = {
         "fingerprint": fp,
@@ -205,6 +231,20 @@ def _finalize(out: pathlib.Path, sidecars: list[dict], fp: str, settings: dict, 
     _write_json(out / MANIFEST_FILE, manifest)
     print(f"wrote store {out}: {manifest['count']} samples from {manifest['num_scenes']} scenes in {len(sidecars)} units")
     return manifest
+
+
+def _open_shards(grain, files: list[pathlib.Path]):
+    """The shards as one grain source; a damaged one (truncated, empty, corrupt) is a StoreError naming it."""
+    try:
+        return grain.sources.ArrayRecordDataSource([str(f) for f in files])
+    except RuntimeError as e:
+        for f in files:  # which one: open each alone
+            try:
+                grain.sources.ArrayRecordDataSource([str(f)])
+            except RuntimeError as e1:
+                raise StoreError(f"{f}: damaged shard ({str(e1).strip()[:200] or 'unreadable'}); delete it and its "
+                                 ".json sidecar, then run data convert again (the other units are reused)") from None
+        raise StoreError(f"{files[0].parent}: shards unreadable ({str(e).strip()[:200]})") from None
 
 
 class SampleStore:
@@ -233,7 +273,7 @@ class SampleStore:
         for f in files:
             if not f.is_file():
                 raise StoreError(f"{self.path}: shard {f.name} listed in the manifest is missing")
-        self._source = grain.sources.ArrayRecordDataSource([str(f) for f in files])
+        self._source = _open_shards(grain, files)
         if len(self._source) != len(self.tokens):
             raise StoreError(f"{self.path}: shards hold {len(self._source)} records, index {len(self.tokens)}")
         self.shapes = Shapes(**self.manifest["shapes"])
@@ -255,10 +295,17 @@ class SampleStore:
         i = int(i)
         if not 0 <= i < len(self):
             raise IndexError(f"sample {i} out of range [0, {len(self)})")
-        return schema.decode(self._source[i])
+        return schema.decode(self._read(lambda: self._source[i]))
 
     def records(self, indices) -> list[dict[str, np.ndarray]]:
-        return [schema.decode(b) for b in self._source.__getitems__([int(i) for i in indices])]
+        return [schema.decode(b) for b in self._read(lambda: self._source.__getitems__([int(i) for i in indices]))]
+
+    def _read(self, read):
+        try:
+            return read()
+        except RuntimeError as e:  # ArrayRecord/Riegeli report damage as RuntimeError
+            raise StoreError(f"{self.path}: a shard is damaged ({str(e).strip() or 'unreadable'}); "
+                             "convert the store again") from None
 
     def sample(self, i: int) -> types.Sample:
         return schema.sample_from_arrays(self.record(i), i)

@@ -18,11 +18,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from nsjax import config as config_lib
-    from nsjax.train import distributed, logs, loop
+    from nsjax.train import distributed, lock, logs, loop
 
     try:
         config = config_lib.load_config(args.config, args.overrides)
-        result = loop.train(config, args.workdir) if args.no_eval else loop.train_and_evaluate(config, args.workdir)
+        # one writer per workdir (WorkdirLocked names the other); the processes of one multi-host run share it
+        pid = distributed.settings(config).process_id
+        with lock.hold(args.workdir, "nsjax train", name=lock.LOCK_NAME if pid == 0 else f".nsjax-p{pid}.lock"):
+            result = loop.train(config, args.workdir) if args.no_eval else loop.train_and_evaluate(config, args.workdir)
     except distributed.PeerError as e:
         print(f"nsjax train: error: {e}", file=sys.stderr, flush=True)
         sys.stdout.flush()

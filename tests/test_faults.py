@@ -1,0 +1,378 @@
+"""Faults and bad input (issue 11): one-line user errors from the CLI, early checks, the workdir lock,
+checkpoint fallback. The CLI runs in-process (`nsjax.cli.main`) with its output captured."""
+
+from __future__ import annotations
+
+import json
+import os
+import pathlib
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+
+from nsjax import cli
+from nsjax import config as config_lib
+from nsjax.reasoning import commands_decide
+from nsjax.reasoning import config as rconfig
+from nsjax.train import checkpoint, lock
+from tests.conftest import REPO_ROOT
+
+SMOKE = REPO_ROOT / "experiments" / "smoke.py"
+SCENE = {"ego": {"speed": 8.0, "command": "straight"},
+         "objects": [{"category": "vehicle", "x": 25.0, "y": 0.0}], "map": {}}
+
+
+def _run(argv, capsys):
+    rc = cli.main([str(a) for a in argv])
+    out = capsys.readouterr()
+    return rc, out.out, out.err
+
+
+def _one_error_line(err: str) -> str:
+    lines = [line for line in err.splitlines() if line.strip()]
+    assert len(lines) == 1, err
+    assert "Traceback" not in err
+    return lines[0]
+
+
+@pytest.fixture
+def scene_file(tmp_path):
+    p = tmp_path / "scene.json"
+    p.write_text(json.dumps(SCENE))
+    return p
+
+
+# --- decide: rules files and scenes ---------------------------------------------------------------------
+
+def test_rule_clingo_cannot_parse_is_rejected_and_the_frame_decided(tmp_path, scene_file, capsys):
+    rules = tmp_path / "r.lp"
+    rules.write_text("suggestion(yield, zero, safety) :- ego_speed(X), X = not.\n")
+    rc, out, err = _run(["decide", scene_file, "--rules", rules, "--extractor", "none"], capsys)
+    assert rc == 0 and out.startswith("final_decision(")
+    assert "Clingo cannot parse it" in _one_error_line(err)
+
+
+def test_rules_file_not_utf8_or_over_the_cap_is_one_line(tmp_path, scene_file, capsys):
+    latin = tmp_path / "latin1.lp"
+    latin.write_bytes("suggestion(yield, zero, safety) :- command(gauche). % caf\xe9\n".encode("latin-1"))
+    rc, _, err = _run(["decide", scene_file, "--rules", latin], capsys)
+    assert rc == 2 and str(latin) in _one_error_line(err) and "not UTF-8" in err
+    cap = int(rconfig.get_section().max_rule_text_chars)
+    big = tmp_path / "big.lp"
+    big.write_text("suggestion(fly, fast, comfort).\n" * (cap // 32 + 10))  # 8 MB in the issue; past the cap is enough
+    rc, _, err = _run(["decide", scene_file, "--rules", big], capsys)
+    assert rc == 2 and str(big) in _one_error_line(err) and "max_rule_text_chars" in err
+
+
+def test_many_rejected_rules_are_summarised(tmp_path, scene_file, capsys):
+    rules = tmp_path / "many.lp"
+    rules.write_text("suggestion(fly, fast, comfort) :- lead(I).\n" * 500)  # 22 KB: under the size cap
+    rc, _, err = _run(["decide", scene_file, "--rules", rules, "--extractor", "none"], capsys)
+    lines = err.splitlines()
+    assert rc == 0 and len(lines) == commands_decide.SHOW_REJECTED + 1
+    assert lines[-1] == f"... and {rconfig.get_section().max_statements + 1 - commands_decide.SHOW_REJECTED} more rejected rules (all of them: --json)"
+
+
+def test_block_comments_are_scanned_in_linear_time():
+    from nsjax.reasoning import validate
+
+    cfg = rconfig.get_section()
+    v = validate.validate_rules("%* " * 40_000, cfg)  # 120 KB; 30 s with the old regex (issue 11)
+    assert v.rules == [] and len(v.rejected) == 1  # refused whole by the size cap, without scanning
+    cfg.max_rule_text_chars = 200_000
+    v = validate.validate_rules("%* " * 40_000, cfg)  # now scanned: one unterminated comment
+    assert [r["reason"] for r in v.rejected] == ["unterminated block comment: '%*' on line 1 has no '*%'"]
+    text = "suggestion(yield, zero, safety). %* a *% suggestion(keep_lane, slow, safety) :- lead(I). % x\n" * 3
+    assert [s for s in validate.split_statements(text)][:2] == ["suggestion(yield, zero, safety).",
+                                                                "suggestion(keep_lane, slow, safety) :- lead(I)."]
+
+
+@pytest.mark.parametrize("scene, field", [
+    ({"ego": {"speed": 1e308, "command": "straight"}}, "ego.speed"),
+    ({"ego": {"speed": 5.0, "command": "straight"}, "objects": [{"category": "vehicle", "x": 10.0, "y": 0.0,
+                                                                  "vx": -1e300}]}, "objects[0].vx"),
+    ({"ego": {"speed": 10 ** 400, "command": "straight"}}, "ego.speed"),
+])
+def test_huge_numbers_in_a_scene_are_one_line(tmp_path, capsys, scene, field):
+    p = tmp_path / "s.json"
+    p.write_text(json.dumps(scene))
+    rc, _, err = _run(["decide", p], capsys)
+    assert rc == 2 and field in _one_error_line(err) and str(p) in err
+
+
+def test_deeply_nested_json_is_one_line(tmp_path, capsys):
+    p = tmp_path / "deep.json"
+    p.write_text("[" * 100_000 + "]" * 100_000)
+    rc, _, err = _run(["decide", p], capsys)
+    assert rc == 2 and "nested too deeply" in _one_error_line(err)
+
+
+# --- configuration errors, caught early ------------------------------------------------------------------
+
+@pytest.mark.parametrize("setting, key", [("max_objects=-1", "max_objects"), ("llm_every=0", "llm_every"),
+                                          ("no_such_key=1", "no_such_key")])
+def test_precompute_bad_set_is_one_line(tmp_path, capsys, setting, key):
+    rc, _, err = _run(["reason", "precompute", "--store", tmp_path / "none", "--out", tmp_path / "out",
+                       "--set", setting], capsys)
+    assert rc == 2 and key in _one_error_line(err) and "UnboundLocalError" not in err
+    assert not (tmp_path / "out").exists()
+
+
+def test_config_whose_get_config_raises_is_one_line(tmp_path, capsys):
+    bad = tmp_path / "bad_config.py"
+    bad.write_text("def get_config():\n    raise KeyError('model')\n")
+    rc, _, err = _run(["train", "--config", bad, "--workdir", tmp_path / "w"], capsys)
+    assert rc != 0 and str(bad) in _one_error_line(err) and "KeyError" in err
+
+
+@pytest.mark.parametrize("override, key", [
+    ("train.num_steps=-5", "train.num_steps"), ("train.log_every=0", "train.log_every"),
+    ("train.checkpoint_every=0", "train.checkpoint_every"), ("train.batch_size=0", "train.batch_size"),
+    ("reasoning.max_objects=-1", "reasoning.max_objects"),
+])
+def test_bad_training_values_fail_before_any_data_work(tmp_path, capsys, override, key):
+    data = tmp_path / "data"
+    rc, out, err = _run(["train", "--config", SMOKE, "--workdir", tmp_path / "w", f"inputs.data_dir={str(data)!r}",
+                         override], capsys)
+    assert rc != 0 and key in _one_error_line(err)
+    assert not data.exists() and "checkpoint" not in out  # no data generated, nothing "trained"
+
+
+@pytest.mark.parametrize("command", ["eval", "explain"])
+def test_eval_and_explain_on_an_untrained_workdir_stop_at_once(tmp_path, capsys, command):
+    data = tmp_path / "data"
+    extra = ["--sample", "0", "--out", tmp_path / "x"] if command == "explain" else []
+    rc, _, err = _run([command, "--config", SMOKE, "--workdir", tmp_path / "w", *extra,
+                       f"inputs.data_dir={str(data)!r}"], capsys)
+    assert rc != 0 and "not trained" in _one_error_line(err)
+    assert not data.exists()  # the synthetic data set was not generated first
+
+
+def test_eval_out_that_is_a_file_fails_before_planning(tmp_path, capsys):
+    out = tmp_path / "out.txt"
+    out.write_text("mine")
+    rc, _, err = _run(["eval", "--config", SMOKE, "--workdir", tmp_path / "w", "--store", tmp_path / "s",
+                       "--decisions", tmp_path / "d", "--out", out], capsys)
+    assert rc != 0 and str(out) in _one_error_line(err) and "not writable" in err
+    assert out.read_text() == "mine"
+
+
+def test_internal_bugs_keep_their_traceback(monkeypatch, scene_file):
+    def broken(args):
+        raise KeyError("an internal bug")
+
+    monkeypatch.setattr(commands_decide, "run", broken)
+    with pytest.raises(KeyError, match="an internal bug"):
+        cli.main(["decide", str(scene_file)])
+
+
+# --- workdir lock --------------------------------------------------------------------------------------
+
+HOLDER = ("import sys; from nsjax.train import lock\n"
+          "with lock.hold(sys.argv[1], 'nsjax train'):\n"
+          "    print('held', flush=True); sys.stdin.read()\n")
+
+
+def test_second_run_on_a_workdir_refuses_naming_the_first(tmp_path, capsys):
+    workdir = tmp_path / "w"
+    env = dict(os.environ, PYTHONPATH=str(REPO_ROOT))
+    holder = subprocess.Popen([sys.executable, "-c", HOLDER, str(workdir)], stdin=subprocess.PIPE,
+                              stdout=subprocess.PIPE, text=True, env=env)
+    try:
+        assert holder.stdout.readline().strip() == "held"
+        for command in ("train", "eval"):
+            rc, _, err = _run([command, "--config", SMOKE, "--workdir", workdir, "train.num_steps=1"], capsys)
+            line = _one_error_line(err)
+            assert rc == 2 and f"pid {holder.pid}" in line and "nsjax train" in line, line
+    finally:
+        holder.send_signal(signal.SIGKILL)  # a crash: the kernel releases the flock
+        holder.wait()
+    with lock.hold(workdir, "nsjax eval") as path:
+        assert json.loads(path.read_text())["pid"] == os.getpid()
+
+
+# --- checkpoint fallback and resume ---------------------------------------------------------------------
+
+def _largest_file(directory: pathlib.Path) -> pathlib.Path:
+    return max((p for p in directory.rglob("*") if p.is_file()), key=lambda p: p.stat().st_size)
+
+
+def test_damaged_newest_checkpoint_falls_back_to_the_previous(tmp_path, capsys):
+    from nsjax.evaluate import predict
+    from nsjax.train import loop
+
+    workdir = tmp_path / "w"
+    c = config_lib.load_config(SMOKE, [f"inputs.data_dir={str(tmp_path / 'data')!r}", "train.num_steps=2",
+                                       "train.log_every=1", "train.checkpoint_every=1"])
+    loop.train(c, workdir, progress=False)
+    assert checkpoint.saved_steps(workdir) == [1, 2]
+    victim = _largest_file(workdir / "checkpoints" / "2")
+    victim.write_bytes(victim.read_bytes()[: victim.stat().st_size // 3])  # truncated, as by a full disk
+    capsys.readouterr()
+
+    _, step = predict.load_planner(c, workdir)  # what eval and explain restore
+    err = capsys.readouterr().err
+    assert step == 1
+    assert str(workdir / "checkpoints" / "2") in err and "does not load" in err
+    assert checkpoint.saved_steps(workdir) == [1, 2]  # eval only reads: the damaged one stays
+
+    resumed = loop.train(c, workdir, progress=False)
+    err = capsys.readouterr().err
+    assert resumed["step"] == 2 and "using checkpoint" in err and "(step 1)" in err
+    assert checkpoint.saved_steps(workdir) == [1, 2]  # step 2 written again
+    assert len(list((workdir / checkpoint.DAMAGED_DIR).iterdir())) == 1  # the damaged one kept aside
+    steps = [json.loads(line)["step"] for line in open(resumed["log"])]
+    assert steps == [1, 2]  # no repeated steps after the resume
+
+
+# --- own files only -------------------------------------------------------------------------------------
+
+def test_convert_removes_only_its_own_stale_units(tmp_path):
+    from nsjax.data import store
+    from tests.test_data import SMALL, _scenes
+
+    out = tmp_path / "st"
+    store.convert(out, _scenes(3), shapes=SMALL, source={"name": "test"}, scenes_per_shard=1, progress=False)
+    assert (out / "part-00002.json").is_file()
+    mine = {"part-00099.bak": "backup", "part-notes.txt": "notes", "part-00007.json": "{\"mine\": 1}"}
+    for name, text in mine.items():
+        (out / name).write_text(text)
+    store.convert(out, _scenes(2), shapes=SMALL, source={"name": "test"}, scenes_per_shard=1, overwrite=True,
+                  progress=False)
+    assert not (out / "part-00002.json").exists() and not (out / "part-00002.array_record").exists()
+    assert {n: (out / n).read_text() for n in mine} == mine  # the user's files are untouched
+    assert len(store.open_store(out)) == 24  # and the store is complete (2 scenes of 12 samples)
+
+
+def test_precompute_refuses_to_replace_other_decisions(tmp_path, capsys):
+    from nsjax.data import store
+    from nsjax.reasoning.precompute import PrecomputeError, precompute
+    from tests.test_data import SMALL, _scenes
+
+    cfg = rconfig.get_section()
+    a = store.convert(tmp_path / "a", _scenes(1), shapes=SMALL, source={"name": "a"}, progress=False)
+    b = store.convert(tmp_path / "b", _scenes(2), shapes=SMALL, source={"name": "b"}, progress=False)
+    assert a and b
+    out = tmp_path / "dec"
+    precompute(tmp_path / "a", out, config=cfg, progress=False)
+    before = (out / "decisions.npz").read_bytes()
+    with pytest.raises(PrecomputeError, match="holds other decisions.*--overwrite"):
+        precompute(tmp_path / "b", out, config=cfg, progress=False)
+    assert (out / "decisions.npz").read_bytes() == before
+    assert precompute(tmp_path / "a", out, config=cfg, progress=False)["count"] == 12  # the same decisions: fine
+    assert precompute(tmp_path / "b", out, config=cfg, progress=False, overwrite=True)["count"] == 24
+    rc, _, err = _run(["reason", "precompute", "--store", tmp_path / "a", "--out", tmp_path / "b", "--no-progress"],
+                      capsys)
+    assert rc == 2 and "is a sample store" in _one_error_line(err)
+    assert len(store.open_store(tmp_path / "b")) == 24
+
+
+# --- LLM extractor time per frame -----------------------------------------------------------------------
+
+class _SlowModel:
+    """Stands in for a loaded llama_cpp.Llama that takes `seconds` to answer (as under load, issue 11: 380 s)."""
+
+    def __init__(self, seconds):
+        self.seconds = seconds
+
+    def create_chat_completion(self, **_):
+        time.sleep(self.seconds)
+        return {"choices": [{"message": {"content": "no rules"}}]}
+
+
+def test_llamacpp_frame_times_out_and_falls_back(monkeypatch):
+    pytest.importorskip("llama_cpp", reason="the llamacpp extractor needs llama-cpp-python (the llm extra)")
+    from nsjax.reasoning.extractors import llamacpp
+    from nsjax.reasoning.extractors.base import Extraction
+
+    class Fixed:
+        name = "fixed"
+
+        def extract(self, scene, facts):
+            return Extraction(rules=["suggestion(yield, zero, safety)."], source="fixed")
+
+    model = _SlowModel(1.5)
+    monkeypatch.setattr(llamacpp.LlamaCppExtractor, "llm", lambda self: model)
+    ex = llamacpp.LlamaCppExtractor(model_path=__file__, fallback=Fixed(), timeout_s=0.3)  # the model is never loaded
+    t0 = time.perf_counter()
+    out = ex.extract(SCENE, "ego_speed(8).")
+    first = time.perf_counter() - t0
+    assert out.source == "fixed" and "timeout after 0.3 s (reasoning.llm.llamacpp.timeout_s)" in out.fallback
+    out = ex.extract(SCENE, "ego_speed(8).")  # the abandoned generation still holds the model
+    assert out.source == "fixed" and "busy" in out.fallback
+    assert first < 1.0
+    model.seconds = 0.0
+    time.sleep(1.6)  # the abandoned generation has ended and released the model
+    out = ex.extract(SCENE, "ego_speed(8).")
+    assert "timeout" not in (out.fallback or "") and "busy" not in (out.fallback or "")
+
+
+@pytest.mark.parametrize("damage", ["truncated", "empty", "garbage"])
+def test_damaged_array_record_shard_is_one_line_naming_it(tmp_path, capsys, damage):
+    from nsjax.data import store
+    from tests.test_data import SMALL, _scenes
+
+    out = tmp_path / "st"
+    store.convert(out, _scenes(2), shapes=SMALL, source={"name": "test"}, scenes_per_shard=1, progress=False)
+    shard = out / "part-00001.array_record"
+    data = shard.read_bytes()
+    shard.write_bytes({"truncated": data[: len(data) // 2], "empty": b"", "garbage": b"x" * len(data)}[damage])
+    rc, _, err = _run(["reason", "precompute", "--store", out, "--out", tmp_path / "dec", "--no-progress"], capsys)
+    assert rc == 2 and f"{shard}: damaged shard" in _one_error_line(err)
+
+
+def test_out_that_is_a_file_is_one_line_for_convert_and_precompute(tmp_path, capsys):
+    target = tmp_path / "taken.txt"
+    target.write_text("mine")
+    rc, _, err = _run(["data", "convert", "--source", "synthetic", "--num-scenes", "1", "--seconds", "8",
+                       "--dataroot", tmp_path / "raw", "--out", target, "--no-progress"], capsys)
+    assert rc == 2 and str(target) in _one_error_line(err)
+    rc, _, err = _run(["reason", "precompute", "--store", tmp_path / "none", "--out", target], capsys)
+    assert rc == 2 and str(target) in _one_error_line(err)
+    assert target.read_text() == "mine"
+
+
+@pytest.mark.skipif(os.geteuid() == 0, reason="root writes into read-only directories: the refusal cannot be observed")
+def test_read_only_workdir_fails_at_once(tmp_path, capsys):
+    workdir = tmp_path / "w"
+    workdir.mkdir()
+    workdir.chmod(0o555)
+    try:
+        rc, _, err = _run(["eval", "--config", SMOKE, "--workdir", workdir], capsys)
+        assert rc == 2 and str(workdir) in _one_error_line(err) and "lock file" in err
+    finally:
+        workdir.chmod(0o755)
+
+
+def test_malformed_scenarionet_contents_are_one_line(tmp_path, capsys):
+    import pickle
+
+    import numpy as np
+
+    short = {"tracks": {"ego": {"type": "VEHICLE", "state": {"position": np.zeros((2, 3)), "heading": np.zeros(2),
+                                                             "velocity": np.zeros((2, 2)), "valid": np.ones(2)}}},
+             "metadata": {"sdc_id": "ego"}, "length": 10, "map_features": {}}  # 10 steps claimed, 2 given
+    path = tmp_path / "sn" / "scene-0001.pkl"
+    path.parent.mkdir()
+    path.write_bytes(pickle.dumps(short))
+    rc, _, err = _run(["data", "convert", "--source", "scenarionet", "--input", path.parent, "--out", tmp_path / "st",
+                       "--no-progress"], capsys)
+    line = _one_error_line(err)
+    assert rc != 0 and "scene-0001" in line and "malformed contents (IndexError" in line
+
+
+@pytest.mark.parametrize("contents, expected", [
+    ("[" * 100_000 + "]" * 100_000, "nested too deeply"),
+    (json.dumps({"scenes": {"boston": [1, 2]}}), "scenes['boston'] must be a list of scene objects"),
+    (json.dumps({"scenes": {"boston": [{"scene_token": "t", "scene_name": "scene-1", "timestamps": [0, 1],
+                                        "trajectory": [[0, "a"], [1, 2]]}]}}), "malformed contents (ValueError"),
+])
+def test_malformed_ego_trajectories_are_one_line(tmp_path, capsys, contents, expected):
+    path = tmp_path / "ego.json"
+    path.write_text(contents)
+    rc, _, err = _run(["data", "convert", "--source", "ego-trajectories", "--input", path, "--out", tmp_path / "st",
+                       "--no-progress"], capsys)
+    assert rc != 0 and expected in _one_error_line(err) and path.name in err
