@@ -9,7 +9,8 @@ Writes under `WORKDIR/eval/` (or `out_dir`):
                     reasoning engine deciding each frame first on `loop_frames`
                     frames), provenance (checkpoint step, data manifest, each
                     protocol's record), the rule report; with `disable_axiom`,
-                    a `counterfactual` entry.
+                    a `counterfactual` entry; `decisions`, how the decisions agree
+                    with the driver's GT future (`nsjax.reasoning.score`).
   predictions.npz   per frame: token, scene token, chosen plan (N, T, 2) m,
                     chosen mode, GT (N, T, 2) m and its mask, per-step L2
                     (N, T) m, and the decision it was conditioned on
@@ -32,6 +33,7 @@ import numpy as np
 from nsjax import metrics, types
 from nsjax.data import store as store_lib
 from nsjax.evaluate import predict
+from nsjax.reasoning import score as decision_score
 
 HORIZONS = (1, 2, 3)  # s, the columns of Table 1
 
@@ -245,6 +247,9 @@ def evaluate_store(config, workdir, *, store_dir, decisions_dir, out_dir=None, s
         report = explain.rule_report(traces[str(t)] for t in store.tokens if str(t) in traces)
         _atomic_write_text(out / "rule_report.json", json.dumps(report, indent=1) + "\n")
         result["rule_report"] = {**report, "written": str(out / "rule_report.json")}
+    result["decisions"] = decision_score.score_arrays(
+        decision_score.sample_arrays(samples, store.tokens, store.scene_tokens),
+        (decisions.action, decisions.speed, decisions.tier), config.reasoning, traces=traces)
     if disable_axiom:
         from nsjax.evaluate import counterfactual as cf
 

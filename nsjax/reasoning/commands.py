@@ -1,4 +1,5 @@
-"""`nsjax reason precompute --store DIR --out DIR [--extractor NAME] [--llm-every K] [--workers N] [--shard I/N]`."""
+"""`nsjax reason precompute --store DIR --out DIR [--extractor NAME] [--llm-every K] [--workers N] [--shard I/N]`
+and `nsjax reason score --store DIR --decisions DIR [--out FILE] [--label KEY=VALUE ...]`."""
 
 from __future__ import annotations
 
@@ -31,9 +32,18 @@ def add_arguments(parser) -> None:
                    help="extractor output cache (auto: on for every extractor but template)")
     p.add_argument("--no-progress", action="store_true")
     p.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="reasoning config overrides, e.g. ttc_emergency=2.0")
+    s = sub.add_parser("score", help="agreement of precomputed decisions with the driver's GT future")
+    s.add_argument("--store", required=True, help="sample store directory (nsjax data convert)")
+    s.add_argument("--decisions", required=True, help="decisions directory of --store (nsjax reason precompute)")
+    s.add_argument("--out", default=None, help="report JSON (default DECISIONS/score.json)")
+    s.add_argument("--label", nargs="*", default=[], metavar="KEY=VALUE",
+                   help="driver-label settings, e.g. stop_speed=0.5 decel_threshold=-1.0 (nsjax.reasoning.score.LabelConfig)")
+    s.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="reasoning config overrides (speed_<class> nominal speeds)")
 
 
 def run(args) -> int:
+    if args.action == "score":
+        return run_score(args)
     from nsjax.config import ConfigError, apply_overrides
     from nsjax.reasoning import extractors
     from nsjax.reasoning.config import get_section
@@ -49,4 +59,36 @@ def run(args) -> int:
     except (ConfigError, PrecomputeError, StoreError, extractors.ExtractorError) as e:
         print(f"nsjax reason precompute: {e}", file=sys.stderr)
         return 2
+    return 0
+
+
+def run_score(args) -> int:
+    import json
+    import pathlib
+
+    from nsjax.config import ConfigError, apply_overrides
+    from nsjax.data.store import StoreError, open_store
+    from nsjax.reasoning import score
+    from nsjax.reasoning.config import get_section
+    from nsjax.reasoning.store import DecisionStoreError, load_decisions
+
+    try:
+        config = apply_overrides(get_section(), args.set)
+        cfg = score.LabelConfig.from_overrides(args.label)
+        store = open_store(args.store)
+        arrays = score.store_arrays(store)
+        codes = score.lookup_codes(load_decisions(args.decisions), arrays["token"])
+        report = score.score_arrays(arrays, codes, config, traces=score.read_traces(args.decisions),
+                                    cfg=cfg)
+    except (ConfigError, StoreError, DecisionStoreError, score.ScoreError) as e:
+        print(f"nsjax reason score: {e}", file=sys.stderr)
+        return 2
+    out = pathlib.Path(args.out) if args.out else pathlib.Path(args.decisions) / "score.json"
+    report["store"], report["decisions"] = str(args.store), str(args.decisions)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_name(f".{out.name}.tmp")
+    tmp.write_text(json.dumps(report, indent=1) + "\n")
+    tmp.replace(out)  # atomic: a previous report is never left half-overwritten
+    print(score.table(report))
+    print(f"nsjax reason score: wrote {out}")
     return 0
