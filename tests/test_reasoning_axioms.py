@@ -36,8 +36,9 @@ def decide(r, s, rules=None):
     ("yield_vru_stop", scene(2.0, [obj("pedestrian", 5.0)]), ("yield", "zero", "safety"), {"yield_vru", "yield_vru_stop"}),
     # pedestrian entering from the left (see test_reasoning_facts): TTC 1.67 s, within stop distance
     ("yield_vru_entering", scene(6.0, [obj("pedestrian", 10.0, 4.0, vy=-1.5)]), ("yield", "creep", "safety"), {"yield_vru", "ttc_warning"}),
-    # lead at the ego's speed 12 m ahead at 10 m/s: headway 1.2 s < 1.5 s, no closing speed
-    ("safe_following", scene(10.0, [obj("vehicle", 12.0, vx=10.0)]), ("keep_lane", "slow", "safety"), {"safe_following"}),
+    # a lead 12 m ahead at 8 m/s, ego 10 m/s: closing 2 m/s, headway 1.2 s < 1.5 s (TTC 6 s: no warning;
+    # relative stopping distance 2 * 1 + (100 - 64) / 6 + 3 = 11 m < 12 m: not within it)
+    ("safe_following", scene(10.0, [obj("vehicle", 12.0, vx=8.0)]), ("keep_lane", "slow", "safety"), {"safe_following"}),
     # stopped car 10 m ahead, ego 5 m/s: within 5 + 25/6 + 3 = 12.2 m: approach at creep
     ("queue_approach", scene(5.0, [obj("vehicle", 10.0)]), ("yield", "creep", "safety"), {"queue_approach", "ttc_warning"}),
     # cone in the right half of the corridor 12 m ahead: pass on the left (0.525 m shift <= 1 m)
@@ -49,13 +50,14 @@ def decide(r, s, rules=None):
     ("side_blocked", scene(5.0, [obj("traffic_cone", 12.0, -0.9), obj("vehicle", 0.0, 2.6)]), ("yield", "zero", "safety"), {"stop_for_obstacle"}),
     ("turn_left", scene(5.0, command="left"), ("turn_left", "slow", "efficiency"), {"turn_left"}),
     ("turn_right", scene(5.0, command="right"), ("turn_right", "slow", "efficiency"), {"turn_right"}),
-    ("cruise", scene(5.0), ("keep_lane", "normal", "efficiency"), {"cruise"}),
+    # a free path: keep the current speed (nuScenes has no limits; the caps bound it)
+    ("cruise", scene(5.0), ("keep_lane", "current", "efficiency"), {"cruise"}),
     # a lead 25 m ahead at the ego's speed: nothing to react to, but the path is not free: the default
     ("default", scene(5.0, [obj("vehicle", 25.0, vx=5.0)]), ("keep_lane", "current", "comfort"), {"default"}),
-    # caps lower a suggestion's speed: limit 5 m/s -> slow (4.0 m/s nominal); cruise normal -> slow
-    ("speed_limit", scene(5.0, speed_limit=5.0), ("keep_lane", "slow", "efficiency"), {"cruise", "speed_limit"}),
-    # a pedestrian standing 5 m ahead-left (not in the path) caps at slow
-    ("vru_near", scene(5.0, [obj("pedestrian", 5.0, 3.0)]), ("keep_lane", "slow", "efficiency"), {"cruise", "vru_near"}),
+    # caps lower a suggestion's speed: limit 5 m/s -> slow (4.0 m/s nominal); cruise at current (10 m/s: normal) -> slow
+    ("speed_limit", scene(10.0, speed_limit=5.0), ("keep_lane", "slow", "efficiency"), {"cruise", "speed_limit"}),
+    # a cyclist riding in the lane 9 m ahead at the ego's 9 m/s: nothing closes in, but the speed is capped at slow
+    ("vru_near", scene(9.0, [obj("cyclist", 9.0, vx=9.0)]), ("keep_lane", "slow", "comfort"), {"default", "vru_near"}),
 ])
 def test_axiom(axioms_only, name, s, expected, fired):
     got, trace = decide(axioms_only, s)
@@ -65,9 +67,9 @@ def test_axiom(axioms_only, name, s, expected, fired):
 
 
 def test_caps_record_what_lowered_the_speed(axioms_only):
-    _, trace = decide(axioms_only, scene(5.0, speed_limit=5.0))
+    _, trace = decide(axioms_only, scene(10.0, speed_limit=5.0))
     assert trace["lowered_by"] == ["speed_limit"]
-    assert trace["winner"]["speed"] == "normal"  # the suggestion kept its action, only its speed was lowered
+    assert trace["winner"]["speed"] == "current"  # the suggestion kept its action, only its speed was lowered
 
 
 def test_lane_change_vetoed_unless_lane_free(axioms_only):

@@ -28,7 +28,11 @@ def get_section() -> ml_collections.ConfigDict:
     c.range_rear = 10.0  # m behind: only close followers can matter for lane changes
     c.range_lateral = 12.0  # m either side: about three lanes
     c.path_margin = 0.3  # m added to the ego half width: the swept corridor keeps a 30 cm buffer
-    c.path_length = 60.0  # m: in-path tests look this far along the (straight) corridor
+    c.path_length = 60.0  # m: in-path tests look this far along the corridor (the path the ego drives for its command)
+    # Without a map the corridor is a bicycle-model arc for the command: the radius the ego can drive at its
+    # speed with a comfortable lateral acceleration (v^2 / R), never tighter than a tight urban corner.
+    c.turn_lateral_accel = 2.5  # m/s^2: comfortable lateral acceleration in a turn
+    c.turn_min_radius = 7.0  # m: a tight urban corner (about the ego's minimum turning radius plus margin)
 
     # --- motion classes ---
     c.moving_speed = 0.5  # m/s: slower than walking pace is "stopped" (annotation velocity noise ~0.2 m/s)
@@ -38,8 +42,14 @@ def get_section() -> ml_collections.ConfigDict:
     c.ttc_safety = 3.0  # s: the usual forward-collision-warning threshold; slow down before it becomes an emergency
     c.headway_min = 1.5  # s: time gap to the lead vehicle; under 1.5 s (urban "2-second rule" relaxed) keep back
     c.entering_horizon = 3.0  # s: a crossing object counts as entering the path if it gets there within this
+    # Closing speed: below this the ego is not gaining on an object (annotation velocity noise ~0.2 m/s):
+    # no TTC, no headway concern, no stopping-distance concern for a lead at the ego's speed or pulling away.
+    c.closing_min = 0.5  # m/s
     c.min_gap = 2.0  # m: standstill gap to anything in the path; closer than this the ego must hold still
     c.queue_gap = 5.0  # m: behind a stopped vehicle closer than this, stop (queueing distance)
+    # A standing ego stays standing while a non-moving vehicle (a queue) or a pedestrian / cyclist is in its
+    # path this close: ~2 car lengths plus the queueing gap, where moving off would only close up.
+    c.hold_distance = 12.0  # m
 
     # --- stopping distance d = v * reaction + v^2 / (2 * decel) + margin ---
     c.reaction_time = 1.0  # s: human-like perception-to-brake delay used for planning margins

@@ -63,6 +63,7 @@ def constants(config) -> dict[str, int]:
         "headway_min": ds(config.headway_min),
         "min_gap": m(config.min_gap),
         "queue_gap": m(config.queue_gap),
+        "hold_distance": m(config.hold_distance),
         "vru_stop": m(config.vru_stop_distance),
         "vru_near": m(config.vru_near_distance),
         "static_detect": m(config.static_detect_distance),

@@ -9,24 +9,36 @@ Geometry. The ego box is `ego_length` x `ego_width` with its centre
 `ego_center_x` ahead of the origin. An object's box is projected onto the
 ego axes (its axis-aligned extent after rotation by its yaw). Gaps are the
 free space between the two extents along x and along y; `Distance` is
-hypot(gap_x, gap_y). The ego's path is a straight corridor of half width
+hypot(gap_x, gap_y). The ego's path is a corridor of half width
 ego_width / 2 + path_margin from the ego's rear to `path_length` ahead of its
-front; an object is *in path* when its lateral extent overlaps the corridor
+front, along the path the ego will drive for its command: the scene's `path`
+(from the map's lane centre lines, `scene.scene_from_sample`) when it has
+one, else a bicycle-model arc for the command (`command_arc`; straight ahead
+for `straight`). Every object is first put into path coordinates: arc
+length s along the centre line (the ego origin at 0; behind the ego the line
+runs straight back), lateral offset d (left +), and its yaw and velocity
+relative to the path heading at s. All the tests below then read x as s and
+y as d. An object is *in path* when its lateral extent overlaps the corridor
 and it lies in that span.
 
-Time to collision (TTC) of an in-path object ahead: gap_x / (v_ego - vx)
-when the closing speed exceeds 0.1 m/s, else none. An object outside the
+Closing speed: v_ego - v_s (v_s the object's velocity along the path). Time
+to collision (TTC) of an in-path object ahead: gap_x / closing speed when
+the closing speed exceeds `closing_min`, else none. An object outside the
 corridor ahead is *entering* the path when its lateral velocity brings its
 near edge into the corridor within `entering_horizon` s while the ego gets
 there in that time (gap_x <= max(stopping distance, v_ego * horizon)); its
 TTC is max(time to enter, gap_x / closing speed). TTC is in deciseconds,
 and none above 6 s (`MAX_TTC`).
 
-Stopping distance: v * reaction_time + v^2 / (2 * comfort_decel);
-`within_stop(Id)` when an in-path or entering object's gap_x is at most the
-stopping distance plus `stop_margin`. Headway to the lead vehicle (nearest
-in-path vehicle or cyclist ahead) is gap_x / v_ego in deciseconds (only when
-the ego moves).
+Stopping distance: v * reaction_time + v^2 / (2 * comfort_decel). An object
+moving along the path at u = max(v_s, 0) needs only the relative stopping
+distance (v - u) * reaction_time + (v^2 - u^2) / (2 * comfort_decel):
+`within_stop(Id)` when an in-path or entering object closes in (closing
+speed above `closing_min`) and its gap_x is at most that plus
+`stop_margin`; a lead at the ego's speed or pulling away is never within
+the stopping distance. Headway to the lead vehicle (nearest in-path vehicle
+or cyclist ahead) is gap_x / v_ego in deciseconds, stated only when the ego
+moves and closes in on its lead.
 
 Objects kept: inside the range box (range_front ahead, range_rear behind,
 range_lateral either side), ranked in-path first, then entering, then by
@@ -92,6 +104,8 @@ class Facts:
       text: the same facts as ASP text lines, object/8 form (trace, prompts).
       slots: scene object id of each slot 1..K (index 0 is slot 1).
       command, current_speed: convenience copies.
+      corridor: the path the in-path tests used (source, length m, a few
+        centre-line points, each kept slot's path coordinates s / d, m).
     """
 
     atoms: list
@@ -99,6 +113,7 @@ class Facts:
     slots: list
     command: str
     current_speed: str
+    corridor: dict = dataclasses.field(default_factory=dict)
 
     def program(self) -> str:
         return "\n".join(self.text)
@@ -163,17 +178,104 @@ _CAT_CODE = {c: i for i, c in enumerate(vocab.CATEGORIES)}
 _STATIC_CODES = np.array([vocab.CATEGORIES.index(c) for c in STATIC_CATEGORIES])
 
 
+# --- the path corridor ---------------------------------------------------------------------------
+
+PATH_STEP = 2.0  # m: spacing of the resampled corridor centre line
+ARC_MAX_TURN = math.pi / 2  # rad: a command's arc turns at most 90 deg, then runs straight
+
+
+def command_arc(command: str, v: float, config) -> np.ndarray:
+    """(M, 2) centre line of the ego's path for `command` without a map: a bicycle-model arc.
+
+    Straight for `straight`; for `left` / `right` a circle of the radius the
+    ego can drive at its speed with `turn_lateral_accel` (v^2 / R), never
+    tighter than `turn_min_radius`, turning at most 90 deg and then straight.
+    """
+    length = _cfg(config, "path_length") + _cfg(config, "ego_center_x") + 0.5 * _cfg(config, "ego_length")
+    s = np.arange(0.0, length + PATH_STEP, PATH_STEP)
+    if command == "straight":
+        return np.stack([s, np.zeros_like(s)], axis=1)
+    radius = max(v * v / _cfg(config, "turn_lateral_accel"), _cfg(config, "turn_min_radius"))
+    side = 1.0 if command == "left" else -1.0
+    phi = np.minimum(s / radius, ARC_MAX_TURN)
+    rest = np.maximum(s - radius * ARC_MAX_TURN, 0.0)
+    x = radius * np.sin(phi) + rest * np.cos(phi)
+    y = side * (radius * (1.0 - np.cos(phi)) + rest * np.sin(phi))
+    return np.stack([x, y], axis=1)
+
+
+def corridor_line(scene: dict, config) -> tuple[np.ndarray, str]:
+    """(points (M, 2) from the ego origin forward, source): the scene's `path` if it has one, else the command's arc."""
+    path = scene.get("path")
+    v = max(float(scene["ego"]["speed"]), 0.0)
+    if path is not None and len(path["points"]) >= 2:
+        pts = np.asarray(path["points"], np.float64)
+        return _extend(pts, _cfg(config, "path_length") + _cfg(config, "ego_center_x") + 0.5 * _cfg(config, "ego_length")), \
+            str(path.get("source", "scene"))
+    return command_arc(scene["ego"]["command"], v, config), "arc" if scene["ego"]["command"] != "straight" else "straight"
+
+
+def _extend(pts: np.ndarray, length: float) -> np.ndarray:
+    """The polyline continued straight along its last segment until it is `length` m long."""
+    seg = np.linalg.norm(np.diff(pts, axis=0), axis=1)
+    total = float(seg.sum())
+    if total >= length or seg[-1] <= 1e-9:
+        return pts
+    u = (pts[-1] - pts[-2]) / seg[-1]
+    return np.concatenate([pts, (pts[-1] + u * (length - total + PATH_STEP))[None]], axis=0)
+
+
+def to_path_frame(line: np.ndarray, xy: np.ndarray, rear: float):
+    """Path coordinates of points `xy` (N, 2): (s arc length m, d lateral offset m, left +, theta path heading rad).
+
+    `line` (M, 2) starts at the ego origin; it is continued straight backward
+    from its first segment by `rear` m so that objects behind get s < 0.
+    """
+    u0 = line[1] - line[0]
+    u0 = u0 / max(float(np.linalg.norm(u0)), 1e-9)
+    pts = np.concatenate([(line[0] - u0 * rear)[None], line], axis=0)
+    a, d_ab = pts[:-1], np.diff(pts, axis=0)
+    seg_len = np.maximum(np.linalg.norm(d_ab, axis=1), 1e-9)
+    u = d_ab / seg_len[:, None]
+    s0 = np.concatenate([[0.0], np.cumsum(seg_len)[:-1]]) - rear
+    w = xy[:, None, :] - a[None]  # (N, M, 2)
+    along = w[..., 0] * u[None, :, 0] + w[..., 1] * u[None, :, 1]
+    t = np.clip(along, 0.0, seg_len[None])
+    cross = u[None, :, 0] * w[..., 1] - u[None, :, 1] * w[..., 0]
+    dist2 = (along - t) ** 2 + cross**2
+    j = np.argmin(dist2, axis=1)
+    rows = np.arange(len(xy))
+    # past either end the straight continuation of the end segment gives s (and d = the cross product)
+    s = s0[j] + np.where((j == len(a) - 1) | (along[rows, j] < seg_len[j]), along[rows, j], t[rows, j])
+    s = np.where(j == 0, s0[0] + along[rows, 0], s)
+    theta = np.arctan2(u[j, 1], u[j, 0])
+    return s, cross[rows, j], theta
+
+
+def path_objects(o: dict, line: np.ndarray, straight: bool, rear: float) -> dict:
+    """The object columns in path coordinates: x -> s, y -> d, yaw and velocity relative to the path heading."""
+    if straight:
+        return o
+    s, d, theta = to_path_frame(line, np.stack([o["x"], o["y"]], axis=1), rear)
+    c, sn = np.cos(theta), np.sin(theta)
+    return dict(o, x=s, y=d, vx=o["vx"] * c + o["vy"] * sn, vy=-o["vx"] * sn + o["vy"] * c, yaw=o["yaw"] - theta)
+
+
 def geometry(scene: dict, config) -> dict:
-    """Per-object derived quantities (float arrays (N,)) of a validated scene."""
-    o = _object_arrays(scene["objects"])
+    """Per-object derived quantities (float arrays (N,)) of a validated scene, in path coordinates."""
+    raw = _object_arrays(scene["objects"])
     v = max(float(scene["ego"]["speed"]), 0.0)  # reversing is not modelled
+    line, source = corridor_line(scene, config)
+    straight = source == "straight"
+    rear_reach = _cfg(config, "range_rear") + _cfg(config, "ego_length") + 10.0
+    o = path_objects(raw, line, straight, rear_reach) if len(scene["objects"]) else raw
     ego_front = _cfg(config, "ego_center_x") + 0.5 * _cfg(config, "ego_length")
     ego_rear = ego_front - _cfg(config, "ego_length")
     hw_ego = 0.5 * _cfg(config, "ego_width")
     hw = hw_ego + _cfg(config, "path_margin")
     c, s = np.abs(np.cos(o["yaw"])), np.abs(np.sin(o["yaw"]))
-    ex = 0.5 * (c * o["length"] + s * o["width"])  # half extent along ego x
-    ey = 0.5 * (s * o["length"] + c * o["width"])  # half extent along ego y
+    ex = 0.5 * (c * o["length"] + s * o["width"])  # half extent along the path
+    ey = 0.5 * (s * o["length"] + c * o["width"])  # half extent across it
     xmin, xmax, ymin, ymax = o["x"] - ex, o["x"] + ex, o["y"] - ey, o["y"] + ey
     gap_x = np.maximum(np.maximum(xmin - ego_front, ego_rear - xmax), 0.0)
     gap_y = np.maximum(np.maximum(ymin - hw_ego, -hw_ego - ymax), 0.0)
@@ -184,27 +286,34 @@ def geometry(scene: dict, config) -> dict:
     in_span = (xmax > ego_rear) & (xmin < ego_front + _cfg(config, "path_length"))
     in_path = centre & in_span & ~rear
     speed = np.hypot(o["vx"], o["vy"])
+    v_along = np.maximum(o["vx"], 0.0)  # the object's speed along the path (an oncoming one does not help)
     closing = v - o["vx"]
     with np.errstate(divide="ignore", invalid="ignore"):
-        ttc = np.where((closing > 0.1) & (xmax > ego_front), gap_x / closing, np.inf)
+        ttc = np.where((closing > _cfg(config, "closing_min")) & (xmax > ego_front), gap_x / closing, np.inf)
         # Lateral entry: time for the near edge to reach the corridor.
         t_enter = np.where(left & (o["vy"] < -0.1), (ymin - hw) / -o["vy"],
                            np.where(right & (o["vy"] > 0.1), (-hw - ymax) / o["vy"], np.inf))
     d_stop = stopping_distance(v, config)
+    # Relative stopping distance: what the ego needs to match the object's speed along the path, reacting
+    # first; a lead at the ego's speed or pulling away needs none (it brakes no harder than the ego could).
+    rel = np.maximum(v - v_along, 0.0)
+    d_rel = rel * _cfg(config, "reaction_time") + np.maximum(v * v - v_along * v_along, 0.0) / (2.0 * _cfg(config, "comfort_decel"))
     horizon = _cfg(config, "entering_horizon")
     reach = max(d_stop, v * horizon)
     entering = ~in_path & (xmax > ego_front) & (t_enter <= horizon) & (gap_x <= reach)
     ttc = np.where(in_path, ttc, np.where(entering, np.maximum(t_enter, ttc), np.inf))
-    within_stop = (in_path | entering) & (gap_x <= d_stop + _cfg(config, "stop_margin"))
-    is_static_cat = (o["cat"] == _STATIC_CODES[0]) | (o["cat"] == _STATIC_CODES[1])
+    within_stop = (in_path | entering) & ((closing > _cfg(config, "closing_min")) | entering) & (gap_x <= d_rel + _cfg(config, "stop_margin"))
+    is_static_cat = (raw["cat"] == _STATIC_CODES[0]) | (raw["cat"] == _STATIC_CODES[1])
     moving = (speed >= _cfg(config, "moving_speed")) & ~is_static_cat
     attr = np.where(is_static_cat, 2, np.where(moving, 0, 1))
     lat = np.where(left, 1, np.where(right, 2, 0))
     lon = np.where(front, 0, np.where(rear, 2, 1))
     # sector table [lon][lat] -> REL_POS index; beside & centre is an overlap: treat as front.
     table = np.array([[0, 1, 2], [0, 3, 4], [5, 6, 7]])
-    rel = table[lon, lat]
-    heading = _heading_deg(np.where(speed >= _cfg(config, "moving_speed"), np.arctan2(o["vy"], o["vx"]), o["yaw"]))
+    rel_pos = table[lon, lat]
+    # headings stay in the ego frame: the direction an object moves (or faces) relative to the ego
+    raw_speed = np.hypot(raw["vx"], raw["vy"])
+    heading = _heading_deg(np.where(raw_speed >= _cfg(config, "moving_speed"), np.arctan2(raw["vy"], raw["vx"]), raw["yaw"]))
     nudge = _cfg(config, "nudge_max")
     passable_left = in_path & (ymax + hw <= nudge)
     passable_right = in_path & (hw - ymin <= nudge)
@@ -212,13 +321,14 @@ def geometry(scene: dict, config) -> dict:
     side_band = (hw, hw + nudge + 0.5)
     occ_left = band_x & (ymax > side_band[0]) & (ymin < side_band[1]) & ~in_path
     occ_right = band_x & (-ymin > side_band[0]) & (-ymax < side_band[1]) & ~in_path
-    inside = (o["x"] > ego_rear - _cfg(config, "range_rear")) & (o["x"] < ego_front + _cfg(config, "range_front")) & (
-        np.abs(o["y"]) <= _cfg(config, "range_lateral"))
+    inside = (raw["x"] > ego_rear - _cfg(config, "range_rear")) & (raw["x"] < ego_front + _cfg(config, "range_front")) & (
+        np.abs(raw["y"]) <= _cfg(config, "range_lateral"))
     return dict(
-        cat=o["cat"], dist=dist, gap_x=gap_x, speed=speed, heading=heading, rel=rel, attr=attr, ttc=ttc,
+        cat=raw["cat"], dist=dist, gap_x=gap_x, speed=speed, heading=heading, rel=rel_pos, attr=attr, ttc=ttc,
         in_path=in_path, entering=entering, within_stop=within_stop, passable_left=passable_left,
         passable_right=passable_right, inside=inside, side_clear_left=not occ_left.any(),
-        side_clear_right=not occ_right.any(), d_stop=d_stop, v=v,
+        side_clear_right=not occ_right.any(), d_stop=d_stop, v=v, closing=closing, s=o["x"], d=o["y"],
+        line=line, source=source,
     )
 
 
@@ -272,7 +382,8 @@ def encode(scene: dict, config) -> Facts:
     if lead_slot is not None:
         atoms.append(("lead", lead_slot))
         text.append(f"lead({lead_slot}).")
-        if moving_ego and lead_gap / v * 10.0 < MAX_HEADWAY + 1:
+        closing_lead = g["closing"][keep[lead_slot - 1]] > _cfg(config, "closing_min")
+        if moving_ego and closing_lead and lead_gap / v * 10.0 < MAX_HEADWAY + 1:
             h = _clip_int(lead_gap / v * 10.0, MAX_HEADWAY)
             atoms.append(("headway", h))
             text.append(f"headway({h}).")
@@ -294,7 +405,12 @@ def encode(scene: dict, config) -> Facts:
         lc = limit_class(float(m["speed_limit"]), config)
         atoms += [("speed_limit", lim), ("limit_class", lc)]
         text += [f"speed_limit({lim}).", f"limit_class({lc})."]
-    return Facts(atoms=atoms, text=text, slots=slots, command=command, current_speed=cur)
+    line = g["line"]
+    step = max(1, len(line) // 8)
+    corridor = {"source": g["source"], "points": [[round(float(x), 2), round(float(y), 2)] for x, y in line[::step]],
+                "slots": {str(i + 1): {"s": round(float(g["s"][j]), 2), "d": round(float(g["d"][j]), 2)}
+                          for i, j in enumerate(keep)}}
+    return Facts(atoms=atoms, text=text, slots=slots, command=command, current_speed=cur, corridor=corridor)
 
 
 def external_domains(config) -> str:

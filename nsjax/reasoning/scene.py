@@ -13,7 +13,12 @@ object `category` (`vocab.CATEGORIES`), `x`, `y`. Optional: `objects`
 absolute velocity in ego axes), `length`, `width` (default a typical size of
 the category), `yaw` (default the direction of motion, else 0); `map` and
 each of its fields (`left_lane_free`, `right_lane_free`: bool, unknown means
-not free; `speed_limit`: m/s); top-level `token` (sample token). Unknown
+not free; `speed_limit`: m/s); top-level `token` (sample token); top-level
+`path`, the centre line of the path the ego will drive for its command,
+`{"points": [[x, y], ...], "source": "map"}` (at least 2 finite points,
+ego frame, from near the ego forward; `source` a free label, default
+"scene"): the corridor of the in-path tests follows it (without it, a
+bicycle-model arc for the command; see `nsjax.reasoning.facts`). Unknown
 fields are errors, so a typo never passes silently.
 
 Categories from nuScenes classes (`nsjax.data.categories` implements it):
@@ -50,7 +55,9 @@ DEFAULT_SIZE = {
 _EGO_FIELDS = {"speed", "command"}
 _OBJECT_FIELDS = {"id", "category", "x", "y", "vx", "vy", "length", "width", "yaw"}
 _MAP_FIELDS = {"left_lane_free", "right_lane_free", "speed_limit"}
-_TOP_FIELDS = {"ego", "objects", "map", "token"}
+_TOP_FIELDS = {"ego", "objects", "map", "token", "path"}
+_PATH_FIELDS = {"points", "source"}
+MAX_PATH_POINTS = 256
 
 
 def _number(value, where: str, *, positive: bool = False) -> float:
@@ -139,11 +146,35 @@ def validate_scene(scene) -> dict:
     if "speed_limit" in m and m["speed_limit"] is not None:
         out_map["speed_limit"] = _number(m["speed_limit"], "map.speed_limit", positive=True)
     out = {"ego": out_ego, "objects": out_objects, "map": out_map}
+    if scene.get("path") is not None:
+        out["path"] = _validate_path(scene["path"])
     if "token" in scene:
         if not isinstance(scene["token"], str):
             raise SceneError(f"token must be a string, got {scene['token']!r}")
         out["token"] = scene["token"]
     return out
+
+
+def _validate_path(path) -> dict:
+    if not isinstance(path, dict):
+        raise SceneError(f"path must be an object with 'points', got {type(path).__name__}")
+    _unknown(path, _PATH_FIELDS, "path")
+    pts = path.get("points")
+    if not isinstance(pts, list) or not 2 <= len(pts) <= MAX_PATH_POINTS:
+        raise SceneError(f"path.points must be a list of 2 to {MAX_PATH_POINTS} [x, y] points, got "
+                         f"{len(pts) if isinstance(pts, list) else type(pts).__name__}")
+    out = []
+    for i, p in enumerate(pts):
+        if not isinstance(p, (list, tuple)) or len(p) != 2:
+            raise SceneError(f"path.points[{i}] must be [x, y], got {p!r}")
+        out.append([_number(p[0], f"path.points[{i}][0]"), _number(p[1], f"path.points[{i}][1]")])
+    for i in range(1, len(out)):
+        if math.hypot(out[i][0] - out[i - 1][0], out[i][1] - out[i - 1][1]) < 1e-6:
+            raise SceneError(f"path.points[{i}] repeats the point before it")
+    source = path.get("source", "scene")
+    if not isinstance(source, str) or source in ("arc", "straight"):
+        raise SceneError(f"path.source must be a string other than 'arc' / 'straight' (reserved), got {source!r}")
+    return {"points": out, "source": source}
 
 
 def load_scene(path) -> dict:
@@ -238,4 +269,141 @@ def scene_from_sample(sample) -> dict:
     command = int(np.asarray(get("command")))
     if not 0 <= command < len(vocab.COMMANDS):
         raise SceneError(f"sample command code {command} out of range")
-    return {"ego": {"speed": speed, "command": vocab.COMMANDS[command]}, "objects": objects, "map": free}
+    out = {"ego": {"speed": speed, "command": vocab.COMMANDS[command]}, "objects": objects, "map": free}
+    path = lane_path(points, pvalid, kind, vocab.COMMANDS[command])
+    if path is not None:
+        out["path"] = {"points": path.tolist(), "source": "map"}
+    return out
+
+
+# --- the commanded path along the lane centre lines ----------------------------------------------
+
+LANE_MATCH_DISTANCE = 2.5  # m: the ego origin lies this close to the centre line of the lane it is on
+LANE_MATCH_HEADING = math.radians(35.0)  # rad: and heads this close to its direction
+LANE_JOIN = 1.5  # m: a piece whose start lies this close to another's end continues it
+PATH_REACH = 65.0  # m: the path is followed this far (the corridor's 60 m and the ego's front)
+MAX_BRANCHES = 64  # lane sequences explored per frame (junctions branch)
+BRANCH_COMPARE = 30.0  # m: branches are compared by their heading this far along
+PATH_STEP = 2.0  # m: spacing of the path's points
+LANE_BLEND = 15.0  # m: the ego's offset from its lane centre fades out over this length
+
+
+def _pieces(points, valid, kind):
+    """The centre-line pieces as (K_i, 2) arrays of consecutive valid vertices (>= 2), in travel order."""
+    out = []
+    for p in np.flatnonzero(kind == vocab.MAP_KINDS.index("lane_centerline")):
+        v = valid[p]
+        if v.sum() < 2:
+            continue
+        pts = points[p][v].astype(np.float64)
+        keep = np.r_[True, np.linalg.norm(np.diff(pts, axis=0), axis=1) > 1e-3]
+        pts = pts[keep]
+        if len(pts) >= 2:
+            out.append(pts)
+    return out
+
+
+def _heading(a: np.ndarray, b: np.ndarray) -> float:
+    return math.atan2(b[1] - a[1], b[0] - a[0])
+
+
+def _wrap(a: float) -> float:
+    return (a + math.pi) % (2 * math.pi) - math.pi
+
+
+def _starts_on(pieces) -> list[tuple[int, int, float, float]]:
+    """(piece, vertex index after the ego's projection, the projection, signed offset of the ego) of each lane
+    piece the ego drives on: its centre line passes within LANE_MATCH_DISTANCE of the origin heading within
+    LANE_MATCH_HEADING; pieces that fork from one point (a straight lane and a turn lane) are all kept."""
+    found = []
+    for i, pts in enumerate(pieces):
+        a, b = pts[:-1], pts[1:]
+        d = b - a
+        L = np.maximum(np.linalg.norm(d, axis=1), 1e-9)
+        t = np.clip(-(a * d).sum(1) / (L * L), 0.0, 1.0)
+        foot = a + t[:, None] * d
+        dist = np.linalg.norm(foot, axis=1)
+        j = int(np.argmin(dist))
+        head = math.atan2(d[j, 1], d[j, 0])
+        if dist[j] > LANE_MATCH_DISTANCE or abs(_wrap(head)) > LANE_MATCH_HEADING or (t[j] >= 1.0 and j == len(a) - 1):
+            continue
+        offset = float((d[j, 1] * foot[j, 0] - d[j, 0] * foot[j, 1]) / L[j])  # the origin left of the lane: +
+        found.append((i, j + 1, foot[j], offset, float(dist[j])))
+    if not found:
+        return []
+    best = min(f[4] for f in found)
+    return [f[:4] for f in found if f[4] <= best + 0.5]
+
+
+def _successors(pieces, i):
+    end, head = pieces[i][-1], _heading(pieces[i][-2], pieces[i][-1])
+    out = []
+    for k, pts in enumerate(pieces):
+        if k != i and np.linalg.norm(pts[0] - end) < LANE_JOIN and abs(_wrap(_heading(pts[0], pts[1]) - head)) < math.radians(60):
+            out.append(k)
+    return out
+
+
+def _length(pts) -> float:
+    return float(np.linalg.norm(np.diff(pts, axis=0), axis=1).sum())
+
+
+def lane_path(points, valid, kind, command: str):
+    """(M, 2) centre line of the path the ego drives for `command` along the map's lanes, or None without a lane.
+
+    From the lane the ego is on (origin within LANE_MATCH_DISTANCE of its
+    centre line, heading within LANE_MATCH_HEADING), lane pieces are followed
+    through their successors (a piece starting where another ends) up to
+    PATH_REACH m; at a junction the branch is the one that ends most to the
+    left for `left`, most to the right for `right`, with the least heading
+    change for `straight` (heading 30 m along). The path starts at the ego
+    origin and blends into the lane centre line (`_blend`).
+    """
+    pieces = _pieces(np.asarray(points), np.asarray(valid, bool), np.asarray(kind))
+    starts = _starts_on(pieces) if pieces else []
+    if not starts:
+        return None
+    done, stack = [], []
+    for i0, j0, foot, offset in starts:
+        stack.append(([i0], np.concatenate([foot[None], pieces[i0][j0:]], axis=0), offset))
+    while stack and len(done) + len(stack) < MAX_BRANCHES:
+        seq, pts, offset = stack.pop()
+        nxt = [k for k in _successors(pieces, seq[-1]) if k not in seq] if _length(pts) < PATH_REACH else []
+        if not nxt:
+            done.append((pts, offset))
+            continue
+        for k in nxt:
+            stack.append((seq + [k], np.concatenate([pts, pieces[k][1:]], axis=0), offset))
+    done += [(pts, offset) for _, pts, offset in stack]
+
+    def score(pts):
+        # the heading change 30 m along (or at the end of a shorter branch): the most positive for left
+        cum = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(pts, axis=0), axis=1))]
+        k = int(min(np.searchsorted(cum, BRANCH_COMPARE), len(pts) - 1))
+        head = _wrap(_heading(pts[k - 1], pts[k]))
+        return {"left": -head, "right": head}.get(command, abs(head))
+
+    pts, offset = min(done, key=lambda d: score(d[0]))
+    return _blend(pts, offset)
+
+
+def _blend(pts: np.ndarray, offset: float) -> np.ndarray:
+    """The lane centre line from the ego's projection on it, resampled every PATH_STEP m, shifted by the ego's
+    offset from the lane at the start (so it starts at the ego origin) and blended into the centre line over
+    LANE_BLEND m (the ego steers back into its lane)."""
+    seg = np.linalg.norm(np.diff(pts, axis=0), axis=1)
+    keep = np.r_[True, seg > 1e-6]
+    pts = pts[keep]
+    cum = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(pts, axis=0), axis=1))]
+    s = np.arange(0.0, min(cum[-1], PATH_REACH) + 1e-9, PATH_STEP)
+    if len(s) < 2:
+        s = np.array([0.0, cum[-1]])
+    x, y = np.interp(s, cum, pts[:, 0]), np.interp(s, cum, pts[:, 1])
+    # the normal of the centre line (left), from the resampled tangents
+    tx, ty = np.gradient(x), np.gradient(y)
+    norm = np.maximum(np.hypot(tx, ty), 1e-9)
+    nx, ny = -ty / norm, tx / norm
+    w = offset * np.clip(1.0 - s / LANE_BLEND, 0.0, 1.0)
+    out = np.stack([x + nx * w, y + ny * w], axis=1)
+    out[0] = 0.0  # exactly the origin (the projection plus the offset, up to float noise)
+    return out[:MAX_PATH_POINTS]

@@ -9,6 +9,18 @@
 hazard(S) :- in_path(S).
 hazard(S) :- entering_path(S).
 
+% The route action of the command (what a slow-down keeps: it lowers the
+% speed without discarding the turn), and the give-way action (yield when
+% going straight, the turn itself, slowly, when turning).
+no_command :- not command(left), not command(right), not command(straight).
+route(keep_lane) :- command(straight).
+route(keep_lane) :- no_command.
+route(turn_left) :- command(left).
+route(turn_right) :- command(right).
+give_way(yield) :- route(keep_lane).
+give_way(A) :- route(A), A != keep_lane.
+standing :- current_speed(zero).
+
 % A1 emergency braking: an object in or entering the path closes in under
 % ttc_emergency (none, a constant, never compares below an integer).
 fired(emergency_brake) :- hazard(S), o_ttc(S,T), T < k_ttc_emergency.
@@ -22,25 +34,34 @@ acand(standstill_gap, yield, zero, safety) :- fired(standstill_gap).
 % creep behind them, and stop when closer than vru_stop.
 vru_hazard(S) :- hazard(S), o_cat(S,C), vru(C), within_stop(S).
 fired(yield_vru) :- vru_hazard(S).
-acand(yield_vru, yield, creep, safety) :- fired(yield_vru).
+acand(yield_vru, A, creep, safety) :- fired(yield_vru), give_way(A).
 fired(yield_vru_stop) :- vru_hazard(S), o_dist(S,D), D < k_vru_stop.
 acand(yield_vru_stop, yield, zero, safety) :- fired(yield_vru_stop).
 
 % A4 TTC warning: closing in under ttc_safety: slow down before it is an emergency.
 fired(ttc_warning) :- hazard(S), o_ttc(S,T), T < k_ttc_safety.
-acand(ttc_warning, keep_lane, slow, safety) :- fired(ttc_warning).
+acand(ttc_warning, A, slow, safety) :- fired(ttc_warning), route(A).
 
-% A5 safe following: time headway to the lead vehicle under headway_min.
+% A5 safe following: time headway to a closing lead vehicle under headway_min
+% (the encoder states a headway only while the ego gains on its lead).
 fired(safe_following) :- lead(S), headway(H), H < k_headway_min.
-acand(safe_following, keep_lane, slow, safety) :- fired(safe_following).
+acand(safe_following, A, slow, safety) :- fired(safe_following), route(A).
 
 % A6 queueing behind a stopped vehicle in the path: approach at creep within
 % the stopping distance, stop inside queue_gap. Vehicles are not nudged around.
 stopped_vehicle(S) :- in_path(S), o_cat(S,vehicle), o_attr(S,stopped).
 fired(queue_approach) :- stopped_vehicle(S), within_stop(S).
-acand(queue_approach, yield, creep, safety) :- fired(queue_approach).
+acand(queue_approach, A, creep, safety) :- fired(queue_approach), give_way(A).
 fired(queue_stop) :- stopped_vehicle(S), o_dist(S,D), D < k_queue_gap.
 acand(queue_stop, yield, zero, safety) :- fired(queue_stop).
+
+% A6b standing still: a standing ego stays standing while a non-moving
+% vehicle (a queue) or a vulnerable road user is in or entering its path
+% within hold_distance; it moves off once the way is clear.
+holds_ego(S) :- in_path(S), o_cat(S,vehicle), not o_attr(S,moving), o_dist(S,D), D < k_hold_distance.
+holds_ego(S) :- hazard(S), o_cat(S,C), vru(C), o_dist(S,D), D < k_hold_distance.
+fired(standstill_hold) :- standing, holds_ego(S).
+acand(standstill_hold, yield, zero, safety) :- fired(standstill_hold).
 
 % A7 static obstacles (barrier, cone, non-moving other) in the path within
 % static_detect or the stopping distance: nudge around on a side where every
@@ -59,18 +80,26 @@ acand(nudge_right, nudge_right, slow, safety) :- fired(nudge_right).
 fired(stop_for_obstacle) :- has_obstacle, side_blocked(left), side_blocked(right).
 acand(stop_for_obstacle, yield, zero, safety) :- fired(stop_for_obstacle).
 
-% A8 turning per command (route following is an efficiency matter); turns
-% are driven at `slow`: lateral acceleration v^2/R <= 2.5 m/s^2 on a ~7 m radius.
+% A8 turning per command (route following is an efficiency matter); a
+% moving ego turns at `slow` (lateral acceleration v^2/R <= 2.5 m/s^2 on a
+% ~7 m radius); a creeping or standing one keeps its speed (it does not
+% drive off on the engine's word: it moves when the driver or planner does).
+turn_speed(slow) :- not crawling.
+turn_speed(current) :- crawling.
+crawling :- current_speed(zero).
+crawling :- current_speed(creep).
 fired(turn_left) :- command(left).
-acand(turn_left, turn_left, slow, efficiency) :- fired(turn_left).
+acand(turn_left, turn_left, S, efficiency) :- fired(turn_left), turn_speed(S).
 fired(turn_right) :- command(right).
-acand(turn_right, turn_right, slow, efficiency) :- fired(turn_right).
+acand(turn_right, turn_right, S, efficiency) :- fired(turn_right), turn_speed(S).
 
-% A9 cruise: straight on with nothing in the path within free_path.
+% A9 cruise: straight on with nothing in the path within free_path: keep the
+% current speed (bounded by the caps; no speed limits in the scene: the
+% driver's own speed is the best estimate of the road's).
 path_busy :- in_path(S), o_dist(S,D), D < k_free_path.
 path_busy :- entering_path(S).
 fired(cruise) :- command(straight), not path_busy.
-acand(cruise, keep_lane, normal, efficiency) :- fired(cruise).
+acand(cruise, keep_lane, current, efficiency) :- fired(cruise).
 
 % A10 default: always available, never forbidden.
 fired(default).
@@ -78,7 +107,10 @@ acand(default, keep_lane, current, comfort).
 
 % Caps (legal / safety): they lower the decided speed, never veto a suggestion.
 cap(speed_limit, R) :- limit_class(C), crank(C,R).
-cap(vru_near, 2) :- o_cat(S,C), vru(C), o_dist(S,D), D < k_vru_near, o_pos(S,P), beside_or_ahead(P).
+% vru_near: a pedestrian / cyclist in or entering the corridor within
+% vru_near caps the speed at `slow` (one beside the corridor, not entering
+% it, does not: drivers pass people on the pavement at their speed).
+cap(vru_near, 2) :- hazard(S), o_cat(S,C), vru(C), o_dist(S,D), D < k_vru_near.
 fired(N) :- cap(N,_).
 cap_tier(speed_limit, legal).
 cap_tier(vru_near, safety).

@@ -1,9 +1,10 @@
 """The `template` extractor: deterministic, offline, the default.
 
 It writes 3-6 scene-adaptive rules: which rules appear depends on what the
-facts contain (vulnerable road users, a slower lead vehicle with a free lane
-beside it, stopped traffic ahead, a turn command with traffic on that side,
-cones or barriers beside the path), and their thresholds are instantiated
+facts contain (vulnerable road users entering the path corridor, a slower
+lead vehicle with a free lane beside it, stopped traffic ahead, a closing
+lead, a turn command with traffic entering the turn's corridor), every rule
+is conditioned on the corridor, and their thresholds are instantiated
 from the frame (the ego's stopping distance and speed, snapped up to a few
 levels so that similar situations give equal rule texts and the engine
 reuses their grounding).
@@ -16,7 +17,7 @@ import time
 
 from nsjax.reasoning.extractors.base import Extraction
 
-TEMPLATE_VERSION = "template-v3"  # part of the cache key: bump when the rules change
+TEMPLATE_VERSION = "template-v4"  # part of the cache key: bump when the rules change
 
 
 def _bucket(x: float, levels: tuple[int, ...]) -> int:
@@ -52,9 +53,16 @@ def _scalar(facts_text: str, name: str):
     return None
 
 
+ROUTE_ACTION = {"left": "turn_left", "right": "turn_right", "straight": "keep_lane"}
+
+
 def template_rules(scene: dict, facts_text: str) -> list[str]:
     """The rule texts for one frame (pure function of the scene and its facts).
 
+    Every rule looks at the path corridor (`in_path`, `entering_path`, the
+    lead, which is in the path, or their absence), and every slow-down keeps
+    the route action of the command (`turn_left` under `command(left)`), so
+    that no rule contradicts the axioms' composition of speed and route.
     Each rule keeps its ground size small (one object literal, at most one
     integer compared, thresholds from a few levels): every distinct rule
     stays in the engine's pool and costs every later solve a little.
@@ -65,36 +73,40 @@ def template_rules(scene: dict, facts_text: str) -> list[str]:
     stop = _scalar(facts_text, "stop_distance") or 0
     lead = _scalar(facts_text, "lead")
     command = scene["ego"]["command"]
+    route = ROUTE_ACTION[command]
+    when = f"command({command}), "
     near = _bucket(stop + 5, NEAR_LEVELS)
+    entering = {int(line[len("entering_path("):-2]) for line in flags if line.startswith("entering_path(")}
     rules = []
     for cat in ("pedestrian", "cyclist"):
-        if any(o[1] == cat and o[5] == "moving" and o[2] < near for o in objs):
-            rules.append(f"suggestion(keep_lane, slow, safety) :- object(I, {cat}, D, _, _, _, moving, _), D < {near}.")
+        # a moving VRU crossing into the corridor ahead: slow down (on the route) while it is nearer than `near`
+        if any(o[1] == cat and o[5] == "moving" and o[2] < near and o[0] in entering for o in objs):
+            rules.append(f"suggestion({route}, slow, safety) :- {when}entering_path(I), "
+                         f"object(I, {cat}, D, _, _, _, moving, _), D < {near}.")
     lead_obj = next((o for o in objs if o[0] == lead), None)
     if lead_obj is not None:
-        if lead_obj[3] + 2 < ego_v and lead_obj[5] == "moving":
+        if lead_obj[3] + 2 < ego_v and lead_obj[5] == "moving" and command == "straight":
             slower = _bucket(ego_v - 2, SLOWER_LEVELS)  # m/s: the lead is ~2+ m/s slower than the ego
             for side in ("left", "right"):
                 if f"{side}_lane_free." in flags:
                     rules.append(f"suggestion(change_lane_{side}, normal, efficiency) :- lead(I), "
                                  f"object(I, vehicle, _, V, _, _, moving, _), V < {slower}, {side}_lane_free.")
                     break
-        if lead_obj[5] == "stopped":
-            rules.append("suggestion(keep_lane, slow, efficiency) :- lead(I), object(I, vehicle, _, _, _, _, stopped, _).")
-        rules.append("suggestion(keep_lane, slow, safety) :- lead(I), headway(H), H < 20.")
+        if lead_obj[5] == "stopped" and lead_obj[1] == "vehicle" and lead_obj[2] < 40:
+            # a queue ahead beyond the stopping distance: approach it at `slow` (the axioms take over nearer)
+            rules.append(f"suggestion({route}, slow, efficiency) :- {when}lead(I), "
+                         "object(I, vehicle, D, _, _, _, stopped, _), D < 40, not current_speed(zero).")
+        if "headway(" in facts_text:  # stated only while the ego closes in on its lead
+            rules.append(f"suggestion({route}, slow, safety) :- {when}lead(I), headway(H), H < 20.")
     if command in ("left", "right"):
-        sector = f"front_{command}"
         for cat in ("vehicle", "cyclist", "pedestrian"):
-            if any(o[1] == cat and o[4] == sector and o[5] == "moving" and o[2] < 20 for o in objs):
+            if any(o[1] == cat and o[5] == "moving" and o[2] < 20 and o[0] in entering for o in objs):
                 rules.append(f"suggestion(turn_{command}, creep, safety) :- command({command}), "
-                             f"object(I, {cat}, D, _, _, {sector}, moving, _), D < 20.")
-    for cat in ("barrier", "traffic_cone"):
-        for side in ("front_left", "front_right"):
-            if any(o[1] == cat and o[4] == side and o[2] < 10 for o in objs):
-                rules.append(f"suggestion(keep_lane, slow, comfort) :- object(I, {cat}, D, _, _, {side}, _, _), D < 10.")
+                             f"entering_path(I), object(I, {cat}, D, _, _, _, moving, _), D < 20.")
     generic = [
-        "suggestion(keep_lane, normal, efficiency) :- command(straight), not lead(_), not entering_path(_).",
-        "suggestion(keep_lane, creep, safety) :- in_path(I), within_stop(I).",
+        "suggestion(keep_lane, normal, efficiency) :- command(straight), not lead(_), not entering_path(_), "
+        "not current_speed(zero).",
+        f"suggestion({route}, creep, safety) :- {when}in_path(I), within_stop(I).",
         "suggestion(keep_lane, current, comfort) :- current_speed(normal), not in_path(_).",
     ]
     for g in generic:
