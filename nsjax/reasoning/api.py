@@ -173,7 +173,7 @@ def build_trace(facts, extraction, validation, out: engine_mod.Outcome, timing: 
     trace = {
         "facts": facts.text if trace_facts else None,
         "objects": {str(i + 1): oid for i, oid in enumerate(facts.slots)},
-        "corridor": facts.corridor,
+        "corridor": facts.corridor.to_json() if facts.corridor is not None else None,
         "fired_axioms": out.fired,
         "rules": [{"id": r.rule_id, "rule": r.text, "tier": r.tier, "origin": r.source} for r in validation.rules],
         "suggestions": suggestions,

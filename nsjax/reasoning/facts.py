@@ -26,8 +26,10 @@ to collision (TTC) of an in-path object ahead: gap_x / closing speed when
 the closing speed exceeds `closing_min`, else none. An object outside the
 corridor ahead is *entering* the path when its lateral velocity brings its
 near edge into the corridor within `entering_horizon` s while the ego gets
-there in that time (gap_x <= max(stopping distance, v_ego * horizon)); its
-TTC is max(time to enter, gap_x / closing speed). TTC is in deciseconds,
+there in that time (gap_x <= max(stopping distance, v_ego * horizon)) and it
+is still inside the corridor when the ego arrives (its far edge leaves no
+earlier than gap_x / v_ego, and it enters before the ego has passed it); its
+TTC is max(time to enter, min(gap_x / closing speed, gap_x / v_ego)). TTC is in deciseconds,
 and none above 6 s (`MAX_TTC`).
 
 Stopping distance: v * reaction_time + v^2 / (2 * comfort_decel). An object
@@ -39,6 +41,12 @@ speed above `closing_min`) and its gap_x is at most that plus
 the stopping distance. Headway to the lead vehicle (nearest in-path vehicle
 or cyclist ahead) is gap_x / v_ego in deciseconds, stated only when the ego
 moves and closes in on its lead.
+
+Encoder-internal fact (for the axioms, not part of the rule vocabulary
+`FACT_PREDICATES`): `sharp_curve` when the corridor bends within the next
+max(3 s, 15 m) tighter than the ego can take at its speed with
+`turn_lateral_accel` (`sharp_curve`), and under a turn command without a
+map (the bend is unknown: an intersection turn is assumed).
 
 Objects kept: inside the range box (range_front ahead, range_rear behind,
 range_lateral either side), ranked in-path first, then entering, then by
@@ -104,8 +112,8 @@ class Facts:
       text: the same facts as ASP text lines, object/8 form (trace, prompts).
       slots: scene object id of each slot 1..K (index 0 is slot 1).
       command, current_speed: convenience copies.
-      corridor: the path the in-path tests used (source, length m, a few
-        centre-line points, each kept slot's path coordinates s / d, m).
+      corridor: the path the in-path tests used (`Corridor`: source, centre
+        line, each kept slot's path coordinates s / d, m).
     """
 
     atoms: list
@@ -113,10 +121,27 @@ class Facts:
     slots: list
     command: str
     current_speed: str
-    corridor: dict = dataclasses.field(default_factory=dict)
+    corridor: "Corridor | None" = None
 
     def program(self) -> str:
         return "\n".join(self.text)
+
+
+@dataclasses.dataclass
+class Corridor:
+    """The path the in-path tests used: source ("map", "arc", "straight" or the scene path's label),
+    centre line (M, 2) m, and the kept slots' path coordinates s, d (K,) m."""
+
+    source: str
+    line: np.ndarray
+    s: np.ndarray
+    d: np.ndarray
+
+    def to_json(self, points: int = 9) -> dict:
+        step = max(1, (len(self.line) - 1) // (points - 1))
+        pts = self.line[::step]
+        return {"source": self.source, "points": np.round(pts, 2).tolist(),
+                "slots": {str(i + 1): {"s": round(float(a), 2), "d": round(float(b), 2)} for i, (a, b) in enumerate(zip(self.s, self.d))}}
 
 
 _PARAMS: dict = {}
@@ -184,35 +209,73 @@ PATH_STEP = 2.0  # m: spacing of the resampled corridor centre line
 ARC_MAX_TURN = math.pi / 2  # rad: a command's arc turns at most 90 deg, then runs straight
 
 
-def command_arc(command: str, v: float, config) -> np.ndarray:
-    """(M, 2) centre line of the ego's path for `command` without a map: a bicycle-model arc.
+_ARCS: dict = {}
+
+
+def command_arc(command: str, v: float, config) -> tuple[np.ndarray, tuple | None]:
+    """(centre line (M, 2), its `prepare_line` tables) of the ego's path for `command` without a map:
+    a bicycle-model arc (tables None for the straight line, where path and ego coordinates coincide).
 
     Straight for `straight`; for `left` / `right` a circle of the radius the
     ego can drive at its speed with `turn_lateral_accel` (v^2 / R), never
     tighter than `turn_min_radius`, turning at most 90 deg and then straight.
     """
     length = _cfg(config, "path_length") + _cfg(config, "ego_center_x") + 0.5 * _cfg(config, "ego_length")
-    s = np.arange(0.0, length + PATH_STEP, PATH_STEP)
     if command == "straight":
-        return np.stack([s, np.zeros_like(s)], axis=1)
-    radius = max(v * v / _cfg(config, "turn_lateral_accel"), _cfg(config, "turn_min_radius"))
+        return np.array([[0.0, 0.0], [length, 0.0]]), None
+    # radius on a 0.5 m grid: arcs repeat across frames and are built once (cached per config and length)
+    radius = round(2.0 * max(v * v / _cfg(config, "turn_lateral_accel"), _cfg(config, "turn_min_radius"))) / 2.0
+    key = (id(config), command, radius, length)
+    hit = _ARCS.get(key)
+    if hit is not None:
+        return hit
+    if len(_ARCS) > 4096:
+        _ARCS.clear()
     side = 1.0 if command == "left" else -1.0
+    s = np.arange(0.0, length + PATH_STEP, PATH_STEP)
     phi = np.minimum(s / radius, ARC_MAX_TURN)
     rest = np.maximum(s - radius * ARC_MAX_TURN, 0.0)
     x = radius * np.sin(phi) + rest * np.cos(phi)
     y = side * (radius * (1.0 - np.cos(phi)) + rest * np.sin(phi))
-    return np.stack([x, y], axis=1)
+    line = np.stack([x, y], axis=1)
+    _ARCS[key] = out = (line, prepare_line(line, _rear_reach(config)))
+    return out
 
 
-def corridor_line(scene: dict, config) -> tuple[np.ndarray, str]:
-    """(points (M, 2) from the ego origin forward, source): the scene's `path` if it has one, else the command's arc."""
+def sharp_curve(line: np.ndarray, v: float, config) -> bool:
+    """Whether the corridor bends, within the next max(3 s of driving, 15 m), tighter than the ego can take at its
+    speed with `turn_lateral_accel` (curvature from heading changes over ~6 m; a command's arc never is)."""
+    if len(line) < 4 or v <= 0.0:
+        return False
+    seg = np.diff(line, axis=0)
+    ds = np.hypot(seg[:, 0], seg[:, 1])
+    head = np.unwrap(np.arctan2(seg[:, 1], seg[:, 0]))
+    s_mid = np.cumsum(ds) - 0.5 * ds
+    span = 6.0  # m: curvature window (3 points of a 2 m centre line), smooths vertex noise
+    w = max(1, int(round(span / max(float(np.median(ds)), 1e-3))))
+    if len(head) <= w:
+        return False
+    kappa = np.abs(head[w:] - head[:-w]) / np.maximum(s_mid[w:] - s_mid[:-w], 1e-3)
+    near = s_mid[w:] <= max(3.0 * v, 15.0)
+    return bool((near & (kappa * v * v > _cfg(config, "turn_lateral_accel"))).any())
+
+
+def _rear_reach(config) -> float:
+    return _cfg(config, "range_rear") + _cfg(config, "ego_length") + 10.0  # m: the line runs this far behind
+
+
+def corridor_line(scene: dict, config) -> tuple[np.ndarray, str, tuple | None]:
+    """(centre line (M, 2) from the ego origin forward, source, `prepare_line` tables or None when straight):
+    the scene's `path` if it has one, else the command's arc."""
     path = scene.get("path")
     v = max(float(scene["ego"]["speed"]), 0.0)
     if path is not None and len(path["points"]) >= 2:
         pts = np.asarray(path["points"], np.float64)
-        return _extend(pts, _cfg(config, "path_length") + _cfg(config, "ego_center_x") + 0.5 * _cfg(config, "ego_length")), \
-            str(path.get("source", "scene"))
-    return command_arc(scene["ego"]["command"], v, config), "arc" if scene["ego"]["command"] != "straight" else "straight"
+        line = _extend(pts, _cfg(config, "path_length") + _cfg(config, "ego_center_x") + 0.5 * _cfg(config, "ego_length"))
+        return line, str(path.get("source", "scene")), prepare_line(line, _rear_reach(config))
+    command = scene["ego"]["command"]
+    line, prepared = command_arc(command, v, config)
+    return line, "arc" if command != "straight" else "straight", prepared
 
 
 def _extend(pts: np.ndarray, length: float) -> np.ndarray:
@@ -225,38 +288,49 @@ def _extend(pts: np.ndarray, length: float) -> np.ndarray:
     return np.concatenate([pts, (pts[-1] + u * (length - total + PATH_STEP))[None]], axis=0)
 
 
-def to_path_frame(line: np.ndarray, xy: np.ndarray, rear: float):
-    """Path coordinates of points `xy` (N, 2): (s arc length m, d lateral offset m, left +, theta path heading rad).
-
-    `line` (M, 2) starts at the ego origin; it is continued straight backward
-    from its first segment by `rear` m so that objects behind get s < 0.
-    """
+def prepare_line(line: np.ndarray, rear: float) -> tuple:
+    """Per-segment tables of a centre line for `to_path_frame` (built once per line)."""
     u0 = line[1] - line[0]
-    u0 = u0 / max(float(np.linalg.norm(u0)), 1e-9)
+    u0 = u0 / max(float(np.hypot(u0[0], u0[1])), 1e-9)
     pts = np.concatenate([(line[0] - u0 * rear)[None], line], axis=0)
     a, d_ab = pts[:-1], np.diff(pts, axis=0)
-    seg_len = np.maximum(np.linalg.norm(d_ab, axis=1), 1e-9)
+    seg_len = np.maximum(np.hypot(d_ab[:, 0], d_ab[:, 1]), 1e-9)
     u = d_ab / seg_len[:, None]
+    normal = np.stack([-u[:, 1], u[:, 0]], axis=1)
     s0 = np.concatenate([[0.0], np.cumsum(seg_len)[:-1]]) - rear
-    w = xy[:, None, :] - a[None]  # (N, M, 2)
-    along = w[..., 0] * u[None, :, 0] + w[..., 1] * u[None, :, 1]
-    t = np.clip(along, 0.0, seg_len[None])
-    cross = u[None, :, 0] * w[..., 1] - u[None, :, 1] * w[..., 0]
-    dist2 = (along - t) ** 2 + cross**2
-    j = np.argmin(dist2, axis=1)
+    ends = np.zeros(len(a), bool)
+    ends[[0, -1]] = True
+    return (np.concatenate([u.T, normal.T], axis=1), np.concatenate([(a * u).sum(1), (a * normal).sum(1)]), seg_len, s0,
+            ends, np.arctan2(u[:, 1], u[:, 0]))
+
+
+def to_path_frame(prepared: tuple, xy: np.ndarray):
+    """Path coordinates of points `xy` (N, 2): (s arc length m, d lateral offset m, left +, theta path heading rad).
+
+    `prepared` is `prepare_line(line, rear)` of a centre line (M, 2) that
+    starts at the ego origin; the line runs straight backward from its first
+    segment by `rear` m (objects behind get s < 0) and straight on past its
+    end. Each point takes its nearest segment.
+    """
+    proj, offs, seg_len, s0, ends, heading = prepared
+    m = len(seg_len)
+    both = xy @ proj - offs  # (N, 2M): m along each segment from its start, then m to its left
+    along, cross = both[:, :m], both[:, m:]
+    over = along - np.clip(along, 0.0, seg_len)
+    j = np.argmin(over * over + cross * cross, axis=1)
     rows = np.arange(len(xy))
-    # past either end the straight continuation of the end segment gives s (and d = the cross product)
-    s = s0[j] + np.where((j == len(a) - 1) | (along[rows, j] < seg_len[j]), along[rows, j], t[rows, j])
-    s = np.where(j == 0, s0[0] + along[rows, 0], s)
-    theta = np.arctan2(u[j, 1], u[j, 0])
-    return s, cross[rows, j], theta
+    along_j = along[rows, j]
+    # on a segment s runs along it; past the first / last segment the straight continuation gives s
+    s = s0[j] + np.where(ends[j], along_j, np.clip(along_j, 0.0, seg_len[j]))
+    return s, cross[rows, j], heading[j]
 
 
-def path_objects(o: dict, line: np.ndarray, straight: bool, rear: float) -> dict:
-    """The object columns in path coordinates: x -> s, y -> d, yaw and velocity relative to the path heading."""
-    if straight:
+def path_objects(o: dict, prepared: tuple | None) -> dict:
+    """The object columns in path coordinates: x -> s, y -> d, yaw and velocity relative to the path heading
+    (`prepared` None: the straight corridor, where path and ego coordinates coincide)."""
+    if prepared is None:
         return o
-    s, d, theta = to_path_frame(line, np.stack([o["x"], o["y"]], axis=1), rear)
+    s, d, theta = to_path_frame(prepared, np.stack([o["x"], o["y"]], axis=1))
     c, sn = np.cos(theta), np.sin(theta)
     return dict(o, x=s, y=d, vx=o["vx"] * c + o["vy"] * sn, vy=-o["vx"] * sn + o["vy"] * c, yaw=o["yaw"] - theta)
 
@@ -265,10 +339,8 @@ def geometry(scene: dict, config) -> dict:
     """Per-object derived quantities (float arrays (N,)) of a validated scene, in path coordinates."""
     raw = _object_arrays(scene["objects"])
     v = max(float(scene["ego"]["speed"]), 0.0)  # reversing is not modelled
-    line, source = corridor_line(scene, config)
-    straight = source == "straight"
-    rear_reach = _cfg(config, "range_rear") + _cfg(config, "ego_length") + 10.0
-    o = path_objects(raw, line, straight, rear_reach) if len(scene["objects"]) else raw
+    line, source, prepared = corridor_line(scene, config)
+    o = path_objects(raw, prepared) if len(scene["objects"]) else raw
     ego_front = _cfg(config, "ego_center_x") + 0.5 * _cfg(config, "ego_length")
     ego_rear = ego_front - _cfg(config, "ego_length")
     hw_ego = 0.5 * _cfg(config, "ego_width")
@@ -293,6 +365,12 @@ def geometry(scene: dict, config) -> dict:
         # Lateral entry: time for the near edge to reach the corridor.
         t_enter = np.where(left & (o["vy"] < -0.1), (ymin - hw) / -o["vy"],
                            np.where(right & (o["vy"] > 0.1), (-hw - ymax) / o["vy"], np.inf))
+        # ... and for its far edge to leave it on the other side
+        t_exit = np.where(left & (o["vy"] < -0.1), (ymax + hw) / -o["vy"],
+                          np.where(right & (o["vy"] > 0.1), (hw - ymin) / o["vy"], np.inf))
+        # the ego's front reaches the object's near end, and its rear passes the far end
+        t_arrive = gap_x / max(v, 0.1)
+        t_pass = (gap_x + (xmax - xmin) + _cfg(config, "ego_length")) / max(v, 0.1)
     d_stop = stopping_distance(v, config)
     # Relative stopping distance: what the ego needs to match the object's speed along the path, reacting
     # first; a lead at the ego's speed or pulling away needs none (it brakes no harder than the ego could).
@@ -300,8 +378,10 @@ def geometry(scene: dict, config) -> dict:
     d_rel = rel * _cfg(config, "reaction_time") + np.maximum(v * v - v_along * v_along, 0.0) / (2.0 * _cfg(config, "comfort_decel"))
     horizon = _cfg(config, "entering_horizon")
     reach = max(d_stop, v * horizon)
-    entering = ~in_path & (xmax > ego_front) & (t_enter <= horizon) & (gap_x <= reach)
-    ttc = np.where(in_path, ttc, np.where(entering, np.maximum(t_enter, ttc), np.inf))
+    # entering: it gets into the corridor within the horizon, the ego gets there within it too, and the
+    # object is still inside while the ego passes (a crossing that is over before the ego arrives is not)
+    entering = ~in_path & (xmax > ego_front) & (t_enter <= horizon) & (gap_x <= reach) & (t_exit >= t_arrive) & (t_enter <= t_pass)
+    ttc = np.where(in_path, ttc, np.where(entering, np.maximum(t_enter, np.minimum(ttc, t_arrive)), np.inf))
     within_stop = (in_path | entering) & ((closing > _cfg(config, "closing_min")) | entering) & (gap_x <= d_rel + _cfg(config, "stop_margin"))
     is_static_cat = (raw["cat"] == _STATIC_CODES[0]) | (raw["cat"] == _STATIC_CODES[1])
     moving = (speed >= _cfg(config, "moving_speed")) & ~is_static_cat
@@ -328,7 +408,8 @@ def geometry(scene: dict, config) -> dict:
         in_path=in_path, entering=entering, within_stop=within_stop, passable_left=passable_left,
         passable_right=passable_right, inside=inside, side_clear_left=not occ_left.any(),
         side_clear_right=not occ_right.any(), d_stop=d_stop, v=v, closing=closing, s=o["x"], d=o["y"],
-        line=line, source=source,
+        # without a map a turn command's bend is unknown: assume an intersection turn (the ego must slow)
+        line=line, source=source, sharp=source == "arc" or (source != "straight" and sharp_curve(line, v, config)),
     )
 
 
@@ -391,6 +472,9 @@ def encode(scene: dict, config) -> Facts:
     ds = _clip_int(g["d_stop"], MAX_STOP_DISTANCE)
     atoms += [("ego_speed", ev), ("command", command), ("current_speed", cur), ("stop_distance", ds)]
     text += [f"ego_speed({ev}).", f"command({command}).", f"current_speed({cur}).", f"stop_distance({ds})."]
+    if g["sharp"]:
+        atoms.append(("sharp_curve",))
+        text.append("sharp_curve.")
     for side in SIDES:
         if g[f"side_clear_{side}"]:
             atoms.append(("side_clear", side))
@@ -405,11 +489,7 @@ def encode(scene: dict, config) -> Facts:
         lc = limit_class(float(m["speed_limit"]), config)
         atoms += [("speed_limit", lim), ("limit_class", lc)]
         text += [f"speed_limit({lim}).", f"limit_class({lc})."]
-    line = g["line"]
-    step = max(1, len(line) // 8)
-    corridor = {"source": g["source"], "points": [[round(float(x), 2), round(float(y), 2)] for x, y in line[::step]],
-                "slots": {str(i + 1): {"s": round(float(g["s"][j]), 2), "d": round(float(g["d"][j]), 2)}
-                          for i, j in enumerate(keep)}}
+    corridor = Corridor(source=g["source"], line=g["line"], s=g["s"][keep], d=g["d"][keep])
     return Facts(atoms=atoms, text=text, slots=slots, command=command, current_speed=cur, corridor=corridor)
 
 
@@ -438,6 +518,7 @@ def external_domains(config) -> str:
         f"#external headway(0..{MAX_HEADWAY}).",
         f"#external stop_distance(0..{MAX_STOP_DISTANCE}).",
         "#external left_lane_free.",
+        "#external sharp_curve.",
         "#external right_lane_free.",
         "#external side_clear((left;right)).",
         f"#external speed_limit(0..{MAX_SPEED}).",

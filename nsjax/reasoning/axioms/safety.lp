@@ -80,14 +80,19 @@ acand(nudge_right, nudge_right, slow, safety) :- fired(nudge_right).
 fired(stop_for_obstacle) :- has_obstacle, side_blocked(left), side_blocked(right).
 acand(stop_for_obstacle, yield, zero, safety) :- fired(stop_for_obstacle).
 
-% A8 turning per command (route following is an efficiency matter); a
-% moving ego turns at `slow` (lateral acceleration v^2/R <= 2.5 m/s^2 on a
-% ~7 m radius); a creeping or standing one keeps its speed (it does not
-% drive off on the engine's word: it moves when the driver or planner does).
-turn_speed(slow) :- not crawling.
-turn_speed(current) :- crawling.
+% A8 turning per command (route following is an efficiency matter). The
+% turn is driven at `slow` (lateral acceleration v^2/R <= 2.5 m/s^2 on a
+% ~7 m radius) when the corridor bends tighter than the ego can take at its
+% speed (`sharp_curve`: from the map's lanes; without a map an intersection
+% turn is assumed), else at the current speed (a bend the ego can take as it
+% drives). A creeping or standing ego keeps its speed (it
+% does not drive off on the engine's word: it moves when the driver or the
+% planner does).
 crawling :- current_speed(zero).
 crawling :- current_speed(creep).
+turn_speed(slow) :- sharp_curve, not crawling.
+turn_speed(current) :- not sharp_curve.
+turn_speed(current) :- crawling.
 fired(turn_left) :- command(left).
 acand(turn_left, turn_left, S, efficiency) :- fired(turn_left), turn_speed(S).
 fired(turn_right) :- command(right).
@@ -100,6 +105,14 @@ path_busy :- in_path(S), o_dist(S,D), D < k_free_path.
 path_busy :- entering_path(S).
 fired(cruise) :- command(straight), not path_busy.
 acand(cruise, keep_lane, current, efficiency) :- fired(cruise).
+
+% A9b following a lead that pulls away (in the corridor, moving, faster than
+% the ego): speed up one speed class after it, on the route; a standing ego
+% does not drive off on this (see A8).
+next_class(creep,slow). next_class(slow,normal). next_class(normal,fast). next_class(fast,fast).
+pulling_away(S) :- lead(S), o_attr(S,moving), o_speed(S,V), ego_speed(E), V > E.
+fired(follow_lead) :- pulling_away(S), not crawling.
+acand(follow_lead, A, N, efficiency) :- fired(follow_lead), route(A), current_speed(C), next_class(C,N).
 
 % A10 default: always available, never forbidden.
 fired(default).

@@ -85,7 +85,8 @@ def template_rules(scene: dict, facts_text: str) -> list[str]:
                          f"object(I, {cat}, D, _, _, _, moving, _), D < {near}.")
     lead_obj = next((o for o in objs if o[0] == lead), None)
     if lead_obj is not None:
-        if lead_obj[3] + 2 < ego_v and lead_obj[5] == "moving" and command == "straight":
+        # a lead moving at under half the ego's speed is worth passing when a lane beside is free
+        if lead_obj[3] + 2 < ego_v and 2 * lead_obj[3] < ego_v and lead_obj[5] == "moving" and command == "straight":
             slower = _bucket(ego_v - 2, SLOWER_LEVELS)  # m/s: the lead is ~2+ m/s slower than the ego
             for side in ("left", "right"):
                 if f"{side}_lane_free." in flags:
