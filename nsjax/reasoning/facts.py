@@ -290,9 +290,8 @@ def _extend(pts: np.ndarray, length: float) -> np.ndarray:
 
 def prepare_line(line: np.ndarray, rear: float) -> tuple:
     """Per-segment tables of a centre line for `to_path_frame` (built once per line)."""
-    u0 = line[1] - line[0]
-    u0 = u0 / max(float(np.hypot(u0[0], u0[1])), 1e-9)
-    pts = np.concatenate([(line[0] - u0 * rear)[None], line], axis=0)
+    # behind the ego the corridor runs straight back along the ego's own heading (+x)
+    pts = np.concatenate([(line[0] - np.array([rear, 0.0]))[None], line], axis=0)
     a, d_ab = pts[:-1], np.diff(pts, axis=0)
     seg_len = np.maximum(np.hypot(d_ab[:, 0], d_ab[:, 1]), 1e-9)
     u = d_ab / seg_len[:, None]
@@ -308,8 +307,8 @@ def to_path_frame(prepared: tuple, xy: np.ndarray):
     """Path coordinates of points `xy` (N, 2): (s arc length m, d lateral offset m, left +, theta path heading rad).
 
     `prepared` is `prepare_line(line, rear)` of a centre line (M, 2) that
-    starts at the ego origin; the line runs straight backward from its first
-    segment by `rear` m (objects behind get s < 0) and straight on past its
+    starts at the ego origin; the line runs straight back along the ego's
+    heading by `rear` m (objects behind get s < 0) and straight on past its
     end. Each point takes its nearest segment.
     """
     proj, offs, seg_len, s0, ends, heading = prepared
