@@ -45,8 +45,7 @@ moves and closes in on its lead.
 Encoder-internal fact (for the axioms, not part of the rule vocabulary
 `FACT_PREDICATES`): `sharp_curve` when the corridor bends within the next
 max(3 s, 15 m) tighter than the ego can take at its speed with
-`turn_lateral_accel` (`sharp_curve`), and under a turn command without a
-map (the bend is unknown: an intersection turn is assumed).
+`turn_lateral_accel` (`sharp_curve`); a command's arc (no map) never is.
 
 Objects kept: inside the range box (range_front ahead, range_rear behind,
 range_lateral either side), ranked in-path first, then entering, then by
@@ -407,8 +406,8 @@ def geometry(scene: dict, config) -> dict:
         in_path=in_path, entering=entering, within_stop=within_stop, passable_left=passable_left,
         passable_right=passable_right, inside=inside, side_clear_left=not occ_left.any(),
         side_clear_right=not occ_right.any(), d_stop=d_stop, v=v, closing=closing, s=o["x"], d=o["y"],
-        # without a map a turn command's bend is unknown: assume an intersection turn (the ego must slow)
-        line=line, source=source, sharp=source == "arc" or (source != "straight" and sharp_curve(line, v, config)),
+        # the arc of a command without a map is the bend the ego's speed allows: never sharp
+        line=line, source=source, sharp=source not in ("arc", "straight") and sharp_curve(line, v, config),
     )
 
 

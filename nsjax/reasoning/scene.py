@@ -227,6 +227,21 @@ def _leaves(sample):
     return get
 
 
+HISTORY_DT = 0.5  # s: the last history pose lies one keyframe (2 Hz) back
+
+
+def ego_speed(speed, speed_valid, history_xy, history_valid) -> np.ndarray | float:
+    """m/s the engine takes as the ego's speed: the ego status where valid, else the distance from the last
+    history pose over one keyframe (a source without ego status on its first frames), else 0; works on one
+    sample or on stacked arrays (leading N)."""
+    speed = np.asarray(speed, np.float64)
+    hx = np.asarray(history_xy, np.float64)
+    from_history = np.hypot(hx[..., -1, 0], hx[..., -1, 1]) / HISTORY_DT
+    out = np.where(np.asarray(speed_valid, bool), speed, np.where(np.asarray(history_valid, bool)[..., -1], from_history, 0.0))
+    out = np.where(np.isfinite(out), out, 0.0)
+    return float(out) if out.ndim == 0 else out
+
+
 def scene_from_sample(sample) -> dict:
     """The scene contract for one store sample (`nsjax.types.Sample`, numpy leaves, no batch dims).
 
@@ -236,7 +251,9 @@ def scene_from_sample(sample) -> dict:
     adjacent lane is free when a lane centreline runs beside the ego on that
     side (3.6 m lanes: 2.5-5 m off, from 5 m behind to 15 m ahead) and no
     agent occupies that lane band from 10 m behind to 30 m ahead. nuScenes
-    has no speed limits, so `speed_limit` is left out.
+    has no speed limits, so `speed_limit` is left out. The ego speed is
+    `ego_speed`'s; `path` is `lane_path`'s for the command (when the ego is
+    on a lane of the map).
     """
     get = _leaves(sample)
     valid = np.asarray(get("agents.valid"), bool)
@@ -256,9 +273,7 @@ def scene_from_sample(sample) -> dict:
     # Built directly in the normalised form of validate_scene (every value is a finite float by construction).
     objects = [{"id": str(int(j)), "category": n, "x": r[0], "y": r[1], "vx": r[2], "vy": r[3], "length": r[4],
                 "width": r[5], "yaw": r[6]} for j, n, r in zip(idx, names, table)]
-    speed = float(np.asarray(get("ego_state.speed"))) if bool(np.asarray(get("ego_state.valid"))) else 0.0
-    if not math.isfinite(speed):
-        speed = 0.0
+    speed = ego_speed(get("ego_state.speed"), get("ego_state.valid"), get("ego_history.xy"), get("ego_history.valid"))
     points, pvalid, kind = np.asarray(get("map.points")), np.asarray(get("map.valid"), bool), np.asarray(get("map.kind"))
     in_x = (centre[:, 0] > LANE_FREE_SPAN[0]) & (centre[:, 0] < LANE_FREE_SPAN[1])
     free = {}

@@ -20,7 +20,8 @@ keyframe timestamps where the store has the following keyframes of the
 scene, else k * `dt`. A frame is labelled only when its whole
 `lateral_horizon` future is valid.
 
-Engine decisions map onto the same labels (`map_decision`): `emergency_stop`
+Engine decisions map onto the same labels (`map_decision`), at the ego speed
+the engine itself takes (`scene.ego_speed`): `emergency_stop`
 or speed `zero` -> stop; `current` -> stop below `stop_speed`, else keep;
 another speed class compares its nominal speed (the reasoning config's
 `speed_<class>`) with the current speed: more than `speed_band` (2 m/s)
@@ -46,6 +47,7 @@ import pathlib
 import numpy as np
 
 from nsjax import vocab
+from nsjax.reasoning.scene import ego_speed
 
 LON_LABELS = ("stop", "decelerate", "keep", "accelerate")
 LAT_LABELS = ("left", "straight", "right")
@@ -294,7 +296,8 @@ def read_traces(decisions_dir) -> dict | None:
     return out
 
 
-FIELDS = ("future.xy", "future.yaw", "future.valid", "ego_state.speed", "ego_state.valid", "command", "timestamp", "frame_index")
+FIELDS = ("future.xy", "future.yaw", "future.valid", "ego_state.speed", "ego_state.valid", "ego_history.xy",
+          "ego_history.valid", "command", "timestamp", "frame_index")
 
 
 def store_arrays(store, indices=None) -> dict:
@@ -316,7 +319,8 @@ def sample_arrays(samples, tokens, scene_tokens) -> dict:
     """The fields of `store_arrays` from stacked samples (`nsjax.types.Sample` (N,), numpy leaves)."""
     return {"future.xy": np.asarray(samples.future.xy), "future.yaw": np.asarray(samples.future.yaw),
             "future.valid": np.asarray(samples.future.valid), "ego_state.speed": np.asarray(samples.ego_state.speed),
-            "ego_state.valid": np.asarray(samples.ego_state.valid), "command": np.asarray(samples.command),
+            "ego_state.valid": np.asarray(samples.ego_state.valid), "ego_history.xy": np.asarray(samples.ego_history.xy),
+            "ego_history.valid": np.asarray(samples.ego_history.valid), "command": np.asarray(samples.command),
             "timestamp": np.asarray(samples.timestamp), "frame_index": np.asarray(samples.frame_index),
             "token": np.asarray(tokens, str), "scene_token": np.asarray(scene_tokens, str)}
 
@@ -339,8 +343,8 @@ def score_arrays(arr: dict, codes, reasoning_config, *, traces=None, cfg: LabelC
     action, speed, tier = (np.asarray(c, np.int64) for c in codes)
     steps = arr["future.valid"].shape[1]
     times = future_times(arr["timestamp"], arr["scene_token"], arr["frame_index"], steps, cfg.dt)
-    # the engine's own view of the ego speed (scene_from_sample): 0 when the ego status is invalid
-    speed_now = np.where(arr["ego_state.valid"].astype(bool), arr["ego_state.speed"], 0.0)
+    # the engine's own view of the ego speed (scene_from_sample), for the mapping and the keep-speed reference
+    speed_now = ego_speed(arr["ego_state.speed"], arr["ego_state.valid"], arr["ego_history.xy"], arr["ego_history.valid"])
     lon, lat, labelled = label_driver(arr["future.xy"], arr["future.yaw"], arr["future.valid"], arr["ego_state.speed"],
                                       arr["ego_state.valid"], times, cfg)
     sel = labelled if select is None else labelled & np.asarray(select, bool)

@@ -83,9 +83,9 @@ acand(stop_for_obstacle, yield, zero, safety) :- fired(stop_for_obstacle).
 % A8 turning per command (route following is an efficiency matter). The
 % turn is driven at `slow` (lateral acceleration v^2/R <= 2.5 m/s^2 on a
 % ~7 m radius) when the corridor bends tighter than the ego can take at its
-% speed (`sharp_curve`: from the map's lanes; without a map an intersection
-% turn is assumed), else at the current speed (a bend the ego can take as it
-% drives). A creeping or standing ego keeps its speed (it
+% speed (`sharp_curve`, from the map's lanes), else at the current speed (a
+% bend the ego can take as it drives; without a map the corridor is the arc
+% the ego's speed allows, and drivers take such turns at their speed). A creeping or standing ego keeps its speed (it
 % does not drive off on the engine's word: it moves when the driver or the
 % planner does).
 crawling :- current_speed(zero).
