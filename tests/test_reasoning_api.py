@@ -52,10 +52,10 @@ def test_template_rules_are_scene_adaptive():
         return template_rules(s, f.program())
 
     ped = rules_for(scene(8.0, [obj("pedestrian", 12.0, 3.0, vy=-1.0)]))
-    # stopping distance 8 + 64/6 = 18.7 m -> facts say 18; + 5 m rounded up to 10 m: 30; the pedestrian enters the
-    # corridor (t_enter = (3 - 0.35 - 1.225) / 1 = 1.4 s), so the rule is conditioned on entering_path
+    # the pedestrian enters the corridor (t_enter = (3 - 0.35 - 1.225) / 1 = 1.4 s) 12 m ahead, nearer than the
+    # stopping distance 8 + 64/6 = 18.7 m (facts: 18) + 5 m: the rule is conditioned on entering_path
     assert ("suggestion(keep_lane, slow, safety) :- command(straight), entering_path(I), "
-            "object(I, pedestrian, D, _, _, _, moving, _), D < 30.") in ped
+            "object(I, pedestrian, _, _, _, _, moving, _).") in ped
     # the same pedestrian standing still on the pavement (not entering) gets no rule
     assert not any("pedestrian" in x for x in rules_for(scene(8.0, [obj("pedestrian", 12.0, 3.0)])))
     # under a turn command every slow-down keeps the turn (on the left arc this pedestrian is in the corridor)

@@ -45,7 +45,9 @@ moves and closes in on its lead.
 Encoder-internal fact (for the axioms, not part of the rule vocabulary
 `FACT_PREDICATES`): `sharp_curve` when the corridor bends within the next
 max(3 s, 15 m) tighter than the ego can take at its speed with
-`turn_lateral_accel` (`sharp_curve`); a command's arc (no map) never is.
+`turn_lateral_accel` (`sharp_curve`; a command's arc, without a map, never
+is); `lead_pulling_away` when the lead moves along the corridor faster than
+the ego by more than `closing_min`.
 
 Objects kept: inside the range box (range_front ahead, range_rear behind,
 range_lateral either side), ranked in-path first, then entering, then by
@@ -156,6 +158,20 @@ def _cfg(config, key):
     if key not in vals:
         vals[key] = float(config[key])
     return vals[key]
+
+
+_KEYS = ("ego_center_x", "ego_length", "ego_width", "path_margin", "path_length", "range_front", "range_rear",
+         "range_lateral", "moving_speed", "closing_min", "reaction_time", "comfort_decel", "stop_margin",
+         "entering_horizon", "nudge_max", "side_clear_length", "max_objects", "turn_lateral_accel", "turn_min_radius")
+_NS: dict = {}
+
+
+def _params(config):
+    """The config floats of the per-frame path as attributes, read once per config object (like `_cfg`)."""
+    hit = _NS.get(id(config))
+    if hit is None or hit[0] is not config:
+        hit = _NS[id(config)] = (config, type("Params", (), {k: float(config[k]) for k in _KEYS})())
+    return hit[1]
 
 
 def speed_class(v: float, config) -> str:
@@ -334,15 +350,21 @@ def path_objects(o: dict, prepared: tuple | None) -> dict:
 
 
 def geometry(scene: dict, config) -> dict:
-    """Per-object derived quantities (float arrays (N,)) of a validated scene, in path coordinates."""
-    raw = _object_arrays(scene["objects"])
+    """Per-object derived quantities (float arrays (n,)) of the objects of a validated scene inside the range
+    box (`index`: their positions in scene["objects"]), in path coordinates."""
+    P = _params(config)
+    full = _object_arrays(scene["objects"])
     v = max(float(scene["ego"]["speed"]), 0.0)  # reversing is not modelled
     line, source, prepared = corridor_line(scene, config)
-    o = path_objects(raw, prepared) if len(scene["objects"]) else raw
-    ego_front = _cfg(config, "ego_center_x") + 0.5 * _cfg(config, "ego_length")
-    ego_rear = ego_front - _cfg(config, "ego_length")
-    hw_ego = 0.5 * _cfg(config, "ego_width")
-    hw = hw_ego + _cfg(config, "path_margin")
+    ego_front = P.ego_center_x + 0.5 * P.ego_length
+    ego_rear = ego_front - P.ego_length
+    # only objects inside the range box can become facts (and every side band lies inside it)
+    index = np.flatnonzero((full["x"] > ego_rear - P.range_rear) & (full["x"] < ego_front + P.range_front)
+                           & (np.abs(full["y"]) <= P.range_lateral))
+    raw = {k: col[index] for k, col in full.items()}
+    o = path_objects(raw, prepared) if len(index) else raw
+    hw_ego = 0.5 * P.ego_width
+    hw = hw_ego + P.path_margin
     c, s = np.abs(np.cos(o["yaw"])), np.abs(np.sin(o["yaw"]))
     ex = 0.5 * (c * o["length"] + s * o["width"])  # half extent along the path
     ey = 0.5 * (s * o["length"] + c * o["width"])  # half extent across it
@@ -353,13 +375,13 @@ def geometry(scene: dict, config) -> dict:
     front, rear = xmin > ego_front, xmax < ego_rear
     left, right = ymin > hw, ymax < -hw
     centre = ~left & ~right
-    in_span = (xmax > ego_rear) & (xmin < ego_front + _cfg(config, "path_length"))
+    in_span = (xmax > ego_rear) & (xmin < ego_front + P.path_length)
     in_path = centre & in_span & ~rear
     speed = np.hypot(o["vx"], o["vy"])
     v_along = np.maximum(o["vx"], 0.0)  # the object's speed along the path (an oncoming one does not help)
     closing = v - o["vx"]
     with np.errstate(divide="ignore", invalid="ignore"):
-        ttc = np.where((closing > _cfg(config, "closing_min")) & (xmax > ego_front), gap_x / closing, np.inf)
+        ttc = np.where((closing > P.closing_min) & (xmax > ego_front), gap_x / closing, np.inf)
         # Lateral entry: time for the near edge to reach the corridor.
         t_enter = np.where(left & (o["vy"] < -0.1), (ymin - hw) / -o["vy"],
                            np.where(right & (o["vy"] > 0.1), (-hw - ymax) / o["vy"], np.inf))
@@ -368,21 +390,21 @@ def geometry(scene: dict, config) -> dict:
                           np.where(right & (o["vy"] > 0.1), (hw - ymin) / o["vy"], np.inf))
         # the ego's front reaches the object's near end, and its rear passes the far end
         t_arrive = gap_x / max(v, 0.1)
-        t_pass = (gap_x + (xmax - xmin) + _cfg(config, "ego_length")) / max(v, 0.1)
+        t_pass = (gap_x + (xmax - xmin) + P.ego_length) / max(v, 0.1)
     d_stop = stopping_distance(v, config)
     # Relative stopping distance: what the ego needs to match the object's speed along the path, reacting
     # first; a lead at the ego's speed or pulling away needs none (it brakes no harder than the ego could).
     rel = np.maximum(v - v_along, 0.0)
-    d_rel = rel * _cfg(config, "reaction_time") + np.maximum(v * v - v_along * v_along, 0.0) / (2.0 * _cfg(config, "comfort_decel"))
-    horizon = _cfg(config, "entering_horizon")
+    d_rel = rel * P.reaction_time + np.maximum(v * v - v_along * v_along, 0.0) / (2.0 * P.comfort_decel)
+    horizon = P.entering_horizon
     reach = max(d_stop, v * horizon)
     # entering: it gets into the corridor within the horizon, the ego gets there within it too, and the
     # object is still inside while the ego passes (a crossing that is over before the ego arrives is not)
     entering = ~in_path & (xmax > ego_front) & (t_enter <= horizon) & (gap_x <= reach) & (t_exit >= t_arrive) & (t_enter <= t_pass)
     ttc = np.where(in_path, ttc, np.where(entering, np.maximum(t_enter, np.minimum(ttc, t_arrive)), np.inf))
-    within_stop = (in_path | entering) & ((closing > _cfg(config, "closing_min")) | entering) & (gap_x <= d_rel + _cfg(config, "stop_margin"))
+    within_stop = (in_path | entering) & ((closing > P.closing_min) | entering) & (gap_x <= d_rel + P.stop_margin)
     is_static_cat = (raw["cat"] == _STATIC_CODES[0]) | (raw["cat"] == _STATIC_CODES[1])
-    moving = (speed >= _cfg(config, "moving_speed")) & ~is_static_cat
+    moving = (speed >= P.moving_speed) & ~is_static_cat
     attr = np.where(is_static_cat, 2, np.where(moving, 0, 1))
     lat = np.where(left, 1, np.where(right, 2, 0))
     lon = np.where(front, 0, np.where(rear, 2, 1))
@@ -391,20 +413,18 @@ def geometry(scene: dict, config) -> dict:
     rel_pos = table[lon, lat]
     # headings stay in the ego frame: the direction an object moves (or faces) relative to the ego
     raw_speed = np.hypot(raw["vx"], raw["vy"])
-    heading = _heading_deg(np.where(raw_speed >= _cfg(config, "moving_speed"), np.arctan2(raw["vy"], raw["vx"]), raw["yaw"]))
-    nudge = _cfg(config, "nudge_max")
+    heading = _heading_deg(np.where(raw_speed >= P.moving_speed, np.arctan2(raw["vy"], raw["vx"]), raw["yaw"]))
+    nudge = P.nudge_max
     passable_left = in_path & (ymax + hw <= nudge)
     passable_right = in_path & (hw - ymin <= nudge)
-    band_x = (xmax > ego_rear) & (xmin < ego_front + _cfg(config, "side_clear_length"))
+    band_x = (xmax > ego_rear) & (xmin < ego_front + P.side_clear_length)
     side_band = (hw, hw + nudge + 0.5)
     occ_left = band_x & (ymax > side_band[0]) & (ymin < side_band[1]) & ~in_path
     occ_right = band_x & (-ymin > side_band[0]) & (-ymax < side_band[1]) & ~in_path
-    inside = (raw["x"] > ego_rear - _cfg(config, "range_rear")) & (raw["x"] < ego_front + _cfg(config, "range_front")) & (
-        np.abs(raw["y"]) <= _cfg(config, "range_lateral"))
     return dict(
         cat=raw["cat"], dist=dist, gap_x=gap_x, speed=speed, heading=heading, rel=rel_pos, attr=attr, ttc=ttc,
         in_path=in_path, entering=entering, within_stop=within_stop, passable_left=passable_left,
-        passable_right=passable_right, inside=inside, side_clear_left=not occ_left.any(),
+        passable_right=passable_right, index=index, side_clear_left=not occ_left.any(),
         side_clear_right=not occ_right.any(), d_stop=d_stop, v=v, closing=closing, s=o["x"], d=o["y"],
         # the arc of a command without a map is the bend the ego's speed allows: never sharp
         line=line, source=source, sharp=source not in ("arc", "straight") and sharp_curve(line, v, config),
@@ -413,7 +433,7 @@ def geometry(scene: dict, config) -> dict:
 
 def _select(g: dict, k: int) -> np.ndarray:
     """Indices of the kept objects in slot order: in path, then entering, then nearest."""
-    idx = np.flatnonzero(g["inside"])
+    idx = np.arange(len(g["index"]))
     if len(idx) == 0:
         return idx
     key = np.lexsort((g["dist"][idx], ~g["entering"][idx], ~g["in_path"][idx]))
@@ -427,16 +447,17 @@ def _clip_int(x: float, hi: int) -> int:
 
 def encode(scene: dict, config) -> Facts:
     """Facts of a *validated* scene (`scene.validate_scene`)."""
+    P = _params(config)
     g = geometry(scene, config)
-    keep = _select(g, int(_cfg(config, "max_objects")))
+    keep = _select(g, int(P.max_objects))
     v = g["v"]
     command = scene["ego"]["command"]
     cur = speed_class(v, config)
     atoms, text, slots = [], [], []
-    moving_ego = v >= _cfg(config, "moving_speed")
+    moving_ego = v >= P.moving_speed
     lead_slot, lead_gap = None, math.inf
     for s, j in enumerate(keep, start=1):
-        slots.append(scene["objects"][j]["id"])
+        slots.append(scene["objects"][int(g["index"][j])]["id"])
         cat = vocab.CATEGORIES[int(g["cat"][j])]
         dist = _clip_int(g["dist"][j], MAX_DISTANCE)
         spd = _clip_int(round(float(g["speed"][j])), MAX_SPEED)
@@ -461,7 +482,10 @@ def encode(scene: dict, config) -> Facts:
     if lead_slot is not None:
         atoms.append(("lead", lead_slot))
         text.append(f"lead({lead_slot}).")
-        closing_lead = g["closing"][keep[lead_slot - 1]] > _cfg(config, "closing_min")
+        closing_lead = g["closing"][keep[lead_slot - 1]] > P.closing_min
+        if -g["closing"][keep[lead_slot - 1]] > P.closing_min and g["attr"][keep[lead_slot - 1]] == 0:
+            atoms.append(("lead_pulling_away",))
+            text.append("lead_pulling_away.")
         if moving_ego and closing_lead and lead_gap / v * 10.0 < MAX_HEADWAY + 1:
             h = _clip_int(lead_gap / v * 10.0, MAX_HEADWAY)
             atoms.append(("headway", h))
@@ -517,6 +541,7 @@ def external_domains(config) -> str:
         f"#external stop_distance(0..{MAX_STOP_DISTANCE}).",
         "#external left_lane_free.",
         "#external sharp_curve.",
+        "#external lead_pulling_away.",
         "#external right_lane_free.",
         "#external side_clear((left;right)).",
         f"#external speed_limit(0..{MAX_SPEED}).",

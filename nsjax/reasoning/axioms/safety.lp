@@ -106,12 +106,12 @@ path_busy :- entering_path(S).
 fired(cruise) :- command(straight), not path_busy.
 acand(cruise, keep_lane, current, efficiency) :- fired(cruise).
 
-% A9b following a lead that pulls away (in the corridor, moving, faster than
-% the ego): speed up one speed class after it, on the route; a standing ego
-% does not drive off on this (see A8).
+% A9b following a lead that pulls away (the encoder's `lead_pulling_away`:
+% the lead moves along the corridor faster than the ego): speed up one speed
+% class after it, on the route; a standing or creeping ego does not drive off
+% on this (see A8).
 next_class(creep,slow). next_class(slow,normal). next_class(normal,fast). next_class(fast,fast).
-pulling_away(S) :- lead(S), o_attr(S,moving), o_speed(S,V), ego_speed(E), V > E.
-fired(follow_lead) :- pulling_away(S), not crawling.
+fired(follow_lead) :- lead_pulling_away, not crawling.
 acand(follow_lead, A, N, efficiency) :- fired(follow_lead), route(A), current_speed(C), next_class(C,N).
 
 % A10 default: always available, never forbidden.

@@ -4,10 +4,10 @@ It writes 3-6 scene-adaptive rules: which rules appear depends on what the
 facts contain (vulnerable road users entering the path corridor, a slower
 lead vehicle with a free lane beside it, stopped traffic ahead, a closing
 lead, a turn command with traffic entering the turn's corridor), every rule
-is conditioned on the corridor, and their thresholds are instantiated
-from the frame (the ego's stopping distance and speed, snapped up to a few
-levels so that similar situations give equal rule texts and the engine
-reuses their grounding).
+is conditioned on the corridor and keeps the command's route action in its
+head, and the few thresholds are instantiated from the frame (the ego's
+speed, snapped up to a few levels so that similar situations give equal rule
+texts and the engine reuses their grounding).
 The rules go through the same validation as an LLM's.
 """
 
@@ -29,9 +29,7 @@ def _bucket(x: float, levels: tuple[int, ...]) -> int:
     return levels[-1]
 
 
-NEAR_LEVELS = (15, 30, 45)  # m
 SLOWER_LEVELS = (4, 8, 12)  # m/s
-STOPPED_LEVELS = (20, 40, 60)  # m
 
 
 def _parse_objects(facts_text: str):
@@ -63,26 +61,26 @@ def template_rules(scene: dict, facts_text: str) -> list[str]:
     lead, which is in the path, or their absence), and every slow-down keeps
     the route action of the command (`turn_left` under `command(left)`), so
     that no rule contradicts the axioms' composition of speed and route.
-    Each rule keeps its ground size small (one object literal, at most one
-    integer compared, thresholds from a few levels): every distinct rule
-    stays in the engine's pool and costs every later solve a little.
+    Each rule keeps its ground size small (one object literal, no distance
+    compared where the corridor test already bounds it, thresholds from a few
+    levels): every distinct rule stays in the engine's pool and costs every
+    later solve a little.
     """
     objs = _parse_objects(facts_text)
     flags = set(facts_text.splitlines())
     ego_v = float(scene["ego"]["speed"])
-    stop = _scalar(facts_text, "stop_distance") or 0
     lead = _scalar(facts_text, "lead")
     command = scene["ego"]["command"]
     route = ROUTE_ACTION[command]
     when = f"command({command}), "
-    near = _bucket(stop + 5, NEAR_LEVELS)
     entering = {int(line[len("entering_path("):-2]) for line in flags if line.startswith("entering_path(")}
     rules = []
     for cat in ("pedestrian", "cyclist"):
-        # a moving VRU crossing into the corridor ahead: slow down (on the route) while it is nearer than `near`
-        if any(o[1] == cat and o[5] == "moving" and o[2] < near and o[0] in entering for o in objs):
+        # a moving VRU crossing into the corridor ahead (entering: it is there while the ego arrives, within
+        # the ego's stopping distance or 3 s of driving): slow down, on the route
+        if any(o[1] == cat and o[5] == "moving" and o[0] in entering for o in objs):
             rules.append(f"suggestion({route}, slow, safety) :- {when}entering_path(I), "
-                         f"object(I, {cat}, D, _, _, _, moving, _), D < {near}.")
+                         f"object(I, {cat}, _, _, _, _, moving, _).")
     lead_obj = next((o for o in objs if o[0] == lead), None)
     if lead_obj is not None:
         # a lead moving at under half the ego's speed is worth passing when a lane beside is free
@@ -96,14 +94,14 @@ def template_rules(scene: dict, facts_text: str) -> list[str]:
         if lead_obj[5] == "stopped" and lead_obj[1] == "vehicle" and lead_obj[2] < 40:
             # a queue ahead beyond the stopping distance: approach it at `slow` (the axioms take over nearer)
             rules.append(f"suggestion({route}, slow, efficiency) :- {when}lead(I), "
-                         "object(I, vehicle, D, _, _, _, stopped, _), D < 40, not current_speed(zero).")
+                         "object(I, vehicle, _, _, _, _, stopped, _), not current_speed(zero).")
         if "headway(" in facts_text:  # stated only while the ego closes in on its lead
             rules.append(f"suggestion({route}, slow, safety) :- {when}lead(I), headway(H), H < 20.")
     if command in ("left", "right"):
         for cat in ("vehicle", "cyclist", "pedestrian"):
             if any(o[1] == cat and o[5] == "moving" and o[2] < 20 and o[0] in entering for o in objs):
                 rules.append(f"suggestion(turn_{command}, creep, safety) :- command({command}), "
-                             f"entering_path(I), object(I, {cat}, D, _, _, _, moving, _), D < 20.")
+                             f"entering_path(I), object(I, {cat}, _, _, _, _, moving, _).")
     generic = [
         "suggestion(keep_lane, normal, efficiency) :- command(straight), not lead(_), not entering_path(_), "
         "not current_speed(zero).",
