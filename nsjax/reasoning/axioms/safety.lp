@@ -91,8 +91,10 @@ acand(stop_for_obstacle, yield, zero, safety) :- fired(stop_for_obstacle).
 crawling :- current_speed(zero).
 crawling :- current_speed(creep).
 turn_speed(slow) :- sharp_curve, not crawling.
-turn_speed(current) :- not sharp_curve.
+turn_speed(current) :- not sharp_curve, not lead_pulling_away.
 turn_speed(current) :- crawling.
+% ... and through a bend it can take, after a lead that pulls away (A9b).
+turn_speed(N) :- not sharp_curve, not crawling, lead_pulling_away, current_speed(C), next_class(C,N).
 fired(turn_left) :- command(left).
 acand(turn_left, turn_left, S, efficiency) :- fired(turn_left), turn_speed(S).
 fired(turn_right) :- command(right).
@@ -108,9 +110,9 @@ acand(cruise, keep_lane, current, efficiency) :- fired(cruise).
 
 % A9b following a lead that pulls away (the encoder's `lead_pulling_away`:
 % the lead moves along the corridor faster than the ego): speed up one speed
-% class after it, on the route; a standing or creeping ego does not drive off
-% on this (see A8).
-next_class(creep,slow). next_class(slow,normal). next_class(normal,fast). next_class(fast,fast).
+% class after it (at `fast` already: keep it), on the route; a standing or
+% creeping ego does not drive off on this (see A8).
+next_class(creep,slow). next_class(slow,normal). next_class(normal,fast). next_class(fast,current).
 fired(follow_lead) :- lead_pulling_away, not crawling.
 acand(follow_lead, A, N, efficiency) :- fired(follow_lead), route(A), current_speed(C), next_class(C,N).
 
