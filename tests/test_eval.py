@@ -189,6 +189,21 @@ def test_rule_report_counts_the_traces(evaluated):
     assert report["axioms"]["default"]["fired"] == len(traces)  # the default axiom always fires
 
 
+def test_decisions_section_scores_the_decisions_against_the_driver(evaluated):
+    from nsjax.reasoning import score as S
+
+    d = evaluated["metrics"]["decisions"]
+    store, samples = _samples(evaluated["prepared"])
+    pred = evaluated["pred"]
+    # the same report as nsjax reason score's on these frames and the decisions the plans were conditioned on
+    arrays = S.sample_arrays(samples, store.tokens, store.scene_tokens)
+    ref = S.score_arrays(arrays, (pred["action"], pred["speed"], pred["tier"]), evaluated["config"].reasoning,
+                         traces=evaluated["traces"])
+    assert json.loads(json.dumps(ref)) == d
+    assert d["labelled_frames"] == int(pred["gt_valid"].all(axis=1).sum())  # every frame with a full 3 s future
+    assert sum(g["frames"] for g in d["per_winner"].values()) == d["labelled_frames"]
+
+
 def test_counterfactual_without_an_axiom(evaluated):
     axiom, traces, pred = evaluated["axiom"], evaluated["traces"], evaluated["pred"]
     cf = evaluated["metrics"]["counterfactual"]

@@ -304,59 +304,61 @@ LANE_BLEND = 15.0  # m: the ego's offset from its lane centre fades out over thi
 
 
 def _pieces(points, valid, kind):
-    """The centre-line pieces as (K_i, 2) arrays of consecutive valid vertices (>= 2), in travel order."""
-    out = []
-    for p in np.flatnonzero(kind == vocab.MAP_KINDS.index("lane_centerline")):
-        v = valid[p]
-        if v.sum() < 2:
-            continue
-        pts = points[p][v].astype(np.float64)
-        keep = np.r_[True, np.linalg.norm(np.diff(pts, axis=0), axis=1) > 1e-3]
-        pts = pts[keep]
-        if len(pts) >= 2:
-            out.append(pts)
-    return out
+    """The centre-line pieces as (K_i, 2) arrays of their valid vertices (>= 2), in travel order."""
+    lanes = np.flatnonzero((kind == vocab.MAP_KINDS.index("lane_centerline")) & (valid.sum(axis=1) >= 2))
+    return [points[p][valid[p]].astype(np.float64) for p in lanes]
 
 
 def _heading(a: np.ndarray, b: np.ndarray) -> float:
     return math.atan2(b[1] - a[1], b[0] - a[0])
 
 
-def _wrap(a: float) -> float:
+def _wrap(a):
     return (a + math.pi) % (2 * math.pi) - math.pi
 
 
-def _starts_on(pieces) -> list[tuple[int, int, float, float]]:
+def _starts_on(pieces) -> list[tuple[int, int, np.ndarray, float]]:
     """(piece, vertex index after the ego's projection, the projection, signed offset of the ego) of each lane
     piece the ego drives on: its centre line passes within LANE_MATCH_DISTANCE of the origin heading within
     LANE_MATCH_HEADING; pieces that fork from one point (a straight lane and a turn lane) are all kept."""
-    found = []
-    for i, pts in enumerate(pieces):
-        a, b = pts[:-1], pts[1:]
-        d = b - a
-        L = np.maximum(np.linalg.norm(d, axis=1), 1e-9)
-        t = np.clip(-(a * d).sum(1) / (L * L), 0.0, 1.0)
-        foot = a + t[:, None] * d
-        dist = np.linalg.norm(foot, axis=1)
-        j = int(np.argmin(dist))
-        head = math.atan2(d[j, 1], d[j, 0])
-        if dist[j] > LANE_MATCH_DISTANCE or abs(_wrap(head)) > LANE_MATCH_HEADING or (t[j] >= 1.0 and j == len(a) - 1):
-            continue
-        offset = float((d[j, 1] * foot[j, 0] - d[j, 0] * foot[j, 1]) / L[j])  # the origin left of the lane: +
-        found.append((i, j + 1, foot[j], offset, float(dist[j])))
-    if not found:
+    n = max(len(p) for p in pieces)
+    pts = np.full((len(pieces), n, 2), np.nan)
+    for i, p in enumerate(pieces):
+        pts[i, : len(p)] = p
+    a, d = pts[:, :-1], np.diff(pts, axis=1)  # (K, n-1, 2); padding segments are NaN
+    L2 = np.maximum(d[..., 0] ** 2 + d[..., 1] ** 2, 1e-12)
+    t = np.clip(-(a[..., 0] * d[..., 0] + a[..., 1] * d[..., 1]) / L2, 0.0, 1.0)
+    fx, fy = a[..., 0] + t * d[..., 0], a[..., 1] + t * d[..., 1]
+    dist = np.where(np.isnan(fx), np.inf, np.hypot(fx, fy))
+    j = np.argmin(dist, axis=1)
+    rows = np.arange(len(pieces))
+    dj, tj = dist[rows, j], t[rows, j]
+    head = np.arctan2(d[rows, j, 1], d[rows, j, 0])
+    last = np.array([len(p) - 2 for p in pieces])
+    ok = (dj <= LANE_MATCH_DISTANCE) & (np.abs(_wrap(head)) <= LANE_MATCH_HEADING) & ~((tj >= 1.0) & (j == last))
+    if not ok.any():
         return []
-    best = min(f[4] for f in found)
-    return [f[:4] for f in found if f[4] <= best + 0.5]
-
-
-def _successors(pieces, i):
-    end, head = pieces[i][-1], _heading(pieces[i][-2], pieces[i][-1])
+    best = dj[ok].min()
     out = []
-    for k, pts in enumerate(pieces):
-        if k != i and np.linalg.norm(pts[0] - end) < LANE_JOIN and abs(_wrap(_heading(pts[0], pts[1]) - head)) < math.radians(60):
-            out.append(k)
+    for i in np.flatnonzero(ok & (dj <= best + 0.5)):
+        k = j[i]
+        offset = float((d[i, k, 1] * fx[i, k] - d[i, k, 0] * fy[i, k]) / math.sqrt(L2[i, k]))  # origin left of lane: +
+        out.append((int(i), int(k) + 1, np.array([fx[i, k], fy[i, k]]), offset))
     return out
+
+
+def _successor_table(pieces) -> list[list[int]]:
+    """For each piece, the pieces that continue it: starting within LANE_JOIN of its end, heading within 60 deg."""
+    first = np.array([p[:2] for p in pieces])  # (K, 2, 2)
+    last = np.array([p[-2:] for p in pieces])
+    starts, ends = first[:, 0], last[:, 1]
+    start_head = np.arctan2(first[:, 1, 1] - first[:, 0, 1], first[:, 1, 0] - first[:, 0, 0])
+    end_head = np.arctan2(last[:, 1, 1] - last[:, 0, 1], last[:, 1, 0] - last[:, 0, 0])
+    near = np.hypot(ends[:, None, 0] - starts[None, :, 0], ends[:, None, 1] - starts[None, :, 1]) < LANE_JOIN
+    turn = np.abs(_wrap(start_head[None, :] - end_head[:, None]))
+    ok = near & (turn < math.radians(60))
+    np.fill_diagonal(ok, False)
+    return [np.flatnonzero(row).tolist() for row in ok]
 
 
 def _length(pts) -> float:
@@ -378,12 +380,13 @@ def lane_path(points, valid, kind, command: str):
     starts = _starts_on(pieces) if pieces else []
     if not starts:
         return None
+    successors = _successor_table(pieces)
     done, stack = [], []
     for i0, j0, foot, offset in starts:
         stack.append(([i0], np.concatenate([foot[None], pieces[i0][j0:]], axis=0), offset))
     while stack and len(done) + len(stack) < MAX_BRANCHES:
         seq, pts, offset = stack.pop()
-        nxt = [k for k in _successors(pieces, seq[-1]) if k not in seq] if _length(pts) < PATH_REACH else []
+        nxt = [k for k in successors[seq[-1]] if k not in seq] if _length(pts) < PATH_REACH else []
         if not nxt:
             done.append((pts, offset))
             continue
