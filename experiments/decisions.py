@@ -79,14 +79,16 @@ def ensure_store(out: pathlib.Path, source: str, input_path: pathlib.Path, split
     return out
 
 
-def decide(store: pathlib.Path, out: pathlib.Path) -> float:
-    """Fresh decisions of the engine importable from this process's path; returns the seconds taken."""
-    from nsjax.reasoning.precompute import precompute
-
+def decide(store: pathlib.Path, out: pathlib.Path, tree: pathlib.Path) -> float:
+    """Fresh decisions of the engine of source tree `tree` (`nsjax reason precompute` in a child process that
+    imports that tree's nsjax; the scoring stays this repository's); returns the seconds taken."""
     if out.exists():
         shutil.rmtree(out)  # the precompute's resume key does not cover code changes: start clean
+    env = dict(os.environ, PYTHONPATH=str(tree))
     t0 = time.perf_counter()
-    precompute(store, out, progress=False)
+    subprocess.run([sys.executable, "-m", "nsjax.cli", "reason", "precompute", "--store", str(store.resolve()),
+                    "--out", str(out.resolve()),
+                    "--no-progress"], env=env, cwd=tree, check=True)  # cwd: `-m` puts it first on sys.path
     return time.perf_counter() - t0
 
 
@@ -151,7 +153,8 @@ def markdown(results: dict) -> str:
                 continue
             e = r["engine"]
             lines.append(_row(f"{TAG_TITLES.get(t, t)} ({results[t]['commit']})", e["lon"], e["lat"], e))
-        ref = first["references"]
+        latest = next(results[t][key] for t in reversed(tags) if key in results[t])
+        ref = latest["references"]  # the trivial references at this repository's ego-speed estimate
         lines.append(_row("keep the current speed", ref["keep_speed"]["lon"], None, ref["keep_speed"]))
         lines.append(_row("follow the navigation command", None, ref["follow_command"]["lat"], None))
         lines.append("")
@@ -176,10 +179,12 @@ def main(argv=None) -> int:
     p.add_argument("--tag", default="now", help="name of this run in decisions.json (before | now | ...)")
     p.add_argument("--parts", default="mini,ego", help="comma list of mini, ego")
     p.add_argument("--report", action="store_true", help="only rewrite RESULTS.md from decisions.json")
-    p.add_argument("--tree", default=str(REPO), help="source tree whose nsjax decides (e.g. an export of an older commit)")
+    p.add_argument("--tree", default=str(REPO), help="source tree whose nsjax decides (e.g. an export of an older "
+                   "commit); the scores always come from this repository's nsjax.reasoning.score")
     p.add_argument("--commit", default=None, help="commit recorded for --tree (default: this repository's HEAD)")
     args = p.parse_args(argv)
-    sys.path.insert(0, str(pathlib.Path(args.tree).resolve()))  # before the first nsjax import
+    sys.path.insert(0, str(REPO))  # this repository's nsjax scores (before the first nsjax import)
+    tree = pathlib.Path(args.tree).resolve()
     results = json.loads(RESULTS_JSON.read_text()) if RESULTS_JSON.is_file() else {}
     if not args.report:
         shared, work = pathlib.Path(args.shared), pathlib.Path(args.work)
@@ -188,13 +193,13 @@ def main(argv=None) -> int:
         run = dict(results.get(args.tag, {}), commit=args.commit or _git_commit(), date=time.strftime("%Y-%m-%d"))
         if "mini" in parts:
             mini = ensure_store(work / "sn-mini", "scenarionet", shared / "nuscenes-mini-scenarionet", None)
-            run["mini_decide_seconds"] = round(decide(mini, work / "dec-mini"), 1)
+            run["mini_decide_seconds"] = round(decide(mini, work / "dec-mini", tree), 1)
             run["mini_all"] = score(mini, work / "dec-mini")
             run["mini_train6"] = score(mini, work / "dec-mini", TRAIN_SCENES, names)
             run["mini_heldout4"] = score(mini, work / "dec-mini", HELD_OUT_SCENES, names)
         if "ego" in parts:
             ego = ensure_store(work / "ego-val", "ego-trajectories", shared / "nuscenes-ego-trajectories", "val")
-            run["ego_decide_seconds"] = round(decide(ego, work / "dec-ego-val"), 1)
+            run["ego_decide_seconds"] = round(decide(ego, work / "dec-ego-val", tree), 1)
             run["ego_val"] = score(ego, work / "dec-ego-val")
         results[args.tag] = run
         _atomic_write(RESULTS_JSON, json.dumps(results, indent=1) + "\n")
