@@ -100,7 +100,7 @@ def test_fallback_when_extractor_fails_is_recorded():
     d = Reasoner(CFG, Broken()).decide(scene(5.0, command="left"))
     ex = d.trace["extractor"]
     assert ex["source"] == "template" and "ConnectionError: server down" in ex["fallback"]
-    assert (d.action, d.speed) == ("turn_left", "current")  # no map: the arc the ego's speed allows
+    assert (d.action, d.speed) == ("turn_left", "slow")
 
 
 def test_fallback_when_extractor_cannot_be_built():
@@ -129,7 +129,7 @@ def test_fallback_when_llm_server_is_down():
     cfg.llm.openai.timeout_s = 2.0
     d = Reasoner(cfg, "openai").decide(scene(5.0, command="right"))
     assert d.trace["extractor"]["fallback"], d.trace["extractor"]
-    assert (d.action, d.speed) == ("turn_right", "current")
+    assert (d.action, d.speed) == ("turn_right", "slow")
 
 
 def test_cli_decide_json(tmp_path, capsys):
@@ -149,7 +149,7 @@ def test_cli_decide_text_and_errors(tmp_path, capsys):
     path = tmp_path / "scene.json"
     path.write_text(json.dumps(scene(5.0, command="left")))
     assert cli.main(["decide", str(path), "--extractor", "none"]) == 0
-    assert "final_decision(turn_left, current)" in capsys.readouterr().out
+    assert "final_decision(turn_left, slow)" in capsys.readouterr().out
     bad = tmp_path / "bad.json"
     bad.write_text('{"ego": {"speed": 5, "command": "straight"}, "objects": [{"category": "unicorn", "x": 1, "y": 2}]}')
     assert cli.main(["decide", str(bad)]) == 2

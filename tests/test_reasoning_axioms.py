@@ -48,10 +48,10 @@ def decide(r, s, rules=None):
     ("stop_for_obstacle", scene(5.0, [obj("barrier", 12.0, yaw=np.pi / 2)]), ("yield", "zero", "safety"), {"stop_for_obstacle"}),
     # the left band is taken by a car beside the ego: the left pass is blocked, the right impossible: stop
     ("side_blocked", scene(5.0, [obj("traffic_cone", 12.0, -0.9), obj("vehicle", 0.0, 2.6)]), ("yield", "zero", "safety"), {"stop_for_obstacle"}),
-    # without a map the corridor is the arc the ego's speed allows: turn at the current speed (a sharp map
-    # curve slows the turn: tests/test_reasoning_corridor.py)
-    ("turn_left", scene(5.0, command="left"), ("turn_left", "current", "efficiency"), {"turn_left"}),
-    ("turn_right", scene(5.0, command="right"), ("turn_right", "current", "efficiency"), {"turn_right"}),
+    # without a map the corridor is the arc the ego's speed allows: turn at the current speed, 5 m/s: `slow`
+    # (a sharp map curve slows a faster turn: tests/test_reasoning_corridor.py)
+    ("turn_left", scene(5.0, command="left"), ("turn_left", "slow", "efficiency"), {"turn_left"}),
+    ("turn_right", scene(5.0, command="right"), ("turn_right", "slow", "efficiency"), {"turn_right"}),
     # a free path: keep the current speed (nuScenes has no limits; the caps bound it)
     ("cruise", scene(5.0), ("keep_lane", "current", "efficiency"), {"cruise"}),
     # a lead 25 m ahead at the ego's speed: nothing to react to, but the path is not free: the default

@@ -90,10 +90,10 @@ def test_scene_without_path_stays_valid_and_round_trips():
 
 
 def test_arc_for_a_command_without_a_map():
-    # 10 m/s: R = 100 / 2.5 = 40 m; 20 m along the arc the centre line is at (40 sin 0.5, 40 (1 - cos 0.5))
-    line, _ = F.command_arc("right", 10.0, CFG)
-    k = 10  # 2 m steps
-    assert line[k] == pytest.approx([40 * math.sin(0.5), -40 * (1 - math.cos(0.5))])
+    # 12 m/s: R = 144 / 3.0 = 48 m; 24 m along the arc the centre line is at (48 sin 0.5, -48 (1 - cos 0.5))
+    line, _ = F.command_arc("right", 12.0, CFG)
+    k = 12  # 2 m steps
+    assert line[k] == pytest.approx([48 * math.sin(0.5), -48 * (1 - math.cos(0.5))])
     # standing: the tightest corner, 7 m; after 90 deg it runs straight
     line, _ = F.command_arc("left", 0.0, CFG)
     assert line[-1][0] == pytest.approx(7.0) and line[-1][1] > 40.0
@@ -125,17 +125,17 @@ def test_relative_stopping_distance_hand_derived():
 
 
 def test_turn_with_a_safety_slow_down_keeps_the_turn(axioms_only):
-    # Left command at 8 m/s, no map: the arc has R = 64 / 2.5 = 25.6 m. A car on it 15 m along at 3 m/s:
-    # gap 15 - 2.3 - 2.542 = 10.16 m, closing 5 m/s, TTC 2.03 s < 3 s: slow down, but keep turning.
-    x, y = on_circle(25.6, 15.0 / 25.6)
-    yaw = 15.0 / 25.6
+    # Left command at 8 m/s, no map: the arc has R = 64 / 3.0 = 21.3 m, on the 0.5 m grid 21.5 m. A car on it
+    # 15 m along at 3 m/s: gap 15 - 2.3 - 2.542 = 10.16 m, closing 5 m/s, TTC 2.03 s < 3 s: slow down, keep turning.
+    x, y = on_circle(21.5, 15.0 / 21.5)
+    yaw = 15.0 / 21.5
     car = {"category": "vehicle", "x": x, "y": y, "vx": 3 * math.cos(yaw), "vy": 3 * math.sin(yaw), "yaw": yaw}
     d = axioms_only.decide({"ego": {"speed": 8.0, "command": "left"}, "objects": [car]})
     assert (d.action, d.speed, d.tier) == ("turn_left", "slow", "safety"), d.trace["fired_axioms"]
     assert d.trace["corridor"]["source"] == "arc"
     # a true stop still replaces the route: the same car standing 6 m along the arc
-    x, y = on_circle(25.6, 9.0 / 25.6)
-    stop = {"category": "vehicle", "x": x, "y": y, "yaw": 9.0 / 25.6}
+    x, y = on_circle(21.5, 9.0 / 21.5)
+    stop = {"category": "vehicle", "x": x, "y": y, "yaw": 9.0 / 21.5}
     d = axioms_only.decide({"ego": {"speed": 8.0, "command": "left"}, "objects": [stop]})
     assert d.action == "emergency_stop"
 
@@ -158,7 +158,7 @@ def test_standing_ego_stays_standing_behind_a_queue_or_a_pedestrian(axioms_only)
 def test_sharp_map_curve_slows_the_turn_a_gentle_one_does_not(axioms_only):
     tight = {"ego": {"speed": 8.0, "command": "left"}, "path": {"points": arc_points(10.0, math.pi / 2).tolist()}}
     gentle = {"ego": {"speed": 8.0, "command": "left"}, "path": {"points": arc_points(60.0, 0.6).tolist()}}
-    # 8 m/s on R = 10 m: 6.4 m/s^2 > 2.5; on R = 60 m: 1.07 m/s^2
+    # 8 m/s on R = 10 m: 6.4 m/s^2 > 3.0; on R = 60 m: 1.07 m/s^2
     assert (axioms_only.decide(tight).action, axioms_only.decide(tight).speed) == ("turn_left", "slow")
     assert (axioms_only.decide(gentle).action, axioms_only.decide(gentle).speed) == ("turn_left", "current")
 

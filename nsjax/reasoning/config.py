@@ -31,7 +31,7 @@ def get_section() -> ml_collections.ConfigDict:
     c.path_length = 60.0  # m: in-path tests look this far along the corridor (the path the ego drives for its command)
     # Without a map the corridor is a bicycle-model arc for the command: the radius the ego can drive at its
     # speed with a comfortable lateral acceleration (v^2 / R), never tighter than a tight urban corner.
-    c.turn_lateral_accel = 2.5  # m/s^2: comfortable lateral acceleration in a turn
+    c.turn_lateral_accel = 3.0  # m/s^2: comfortable lateral acceleration in a turn (about 0.3 g)
     c.turn_min_radius = 7.0  # m: a tight urban corner (about the ego's minimum turning radius plus margin)
 
     # --- motion classes ---

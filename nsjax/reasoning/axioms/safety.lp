@@ -81,7 +81,7 @@ fired(stop_for_obstacle) :- has_obstacle, side_blocked(left), side_blocked(right
 acand(stop_for_obstacle, yield, zero, safety) :- fired(stop_for_obstacle).
 
 % A8 turning per command (route following is an efficiency matter). The
-% turn is driven at `slow` (lateral acceleration v^2/R <= 2.5 m/s^2 on a
+% turn is driven at `slow` (lateral acceleration v^2/R <= 3 m/s^2 on a
 % ~7 m radius) when the corridor bends tighter than the ego can take at its
 % speed (`sharp_curve`, from the map's lanes), else at the current speed (a
 % bend the ego can take as it drives; without a map the corridor is the arc
@@ -91,7 +91,9 @@ acand(stop_for_obstacle, yield, zero, safety) :- fired(stop_for_obstacle).
 crawling :- current_speed(zero).
 crawling :- current_speed(creep).
 turn_speed(slow) :- sharp_curve, not crawling.
-turn_speed(current) :- not sharp_curve, not lead_pulling_away.
+% the current speed, by its class name when that is the turning class itself
+turn_speed(slow) :- not sharp_curve, not lead_pulling_away, current_speed(slow).
+turn_speed(current) :- not sharp_curve, not lead_pulling_away, not crawling, not current_speed(slow).
 turn_speed(current) :- crawling.
 % ... and through a bend it can take, after a lead that pulls away (A9b).
 turn_speed(N) :- not sharp_curve, not crawling, lead_pulling_away, current_speed(C), next_class(C,N).
