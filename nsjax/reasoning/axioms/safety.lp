@@ -85,9 +85,9 @@ acand(stop_for_obstacle, yield, zero, safety) :- fired(stop_for_obstacle).
 % ~7 m radius) when the corridor bends tighter than the ego can take at its
 % speed (`sharp_curve`, from the map's lanes), else at the current speed (a
 % bend the ego can take as it drives; without a map the corridor is the arc
-% the ego's speed allows, and drivers take such turns at their speed). A creeping or standing ego keeps its speed (it
-% does not drive off on the engine's word: it moves when the driver or the
-% planner does).
+% the ego's speed allows, and drivers take such turns at their speed). A
+% creeping or standing ego keeps its speed (it does not drive off on the
+% engine's word: it moves when the driver or the planner does).
 crawling :- current_speed(zero).
 crawling :- current_speed(creep).
 turn_speed(slow) :- sharp_curve, not crawling.
