@@ -9,24 +9,45 @@ Geometry. The ego box is `ego_length` x `ego_width` with its centre
 `ego_center_x` ahead of the origin. An object's box is projected onto the
 ego axes (its axis-aligned extent after rotation by its yaw). Gaps are the
 free space between the two extents along x and along y; `Distance` is
-hypot(gap_x, gap_y). The ego's path is a straight corridor of half width
+hypot(gap_x, gap_y). The ego's path is a corridor of half width
 ego_width / 2 + path_margin from the ego's rear to `path_length` ahead of its
-front; an object is *in path* when its lateral extent overlaps the corridor
+front, along the path the ego will drive for its command: the scene's `path`
+(from the map's lane centre lines, `scene.scene_from_sample`) when it has
+one, else a bicycle-model arc for the command (`command_arc`; straight ahead
+for `straight`). Every object is first put into path coordinates: arc
+length s along the centre line (the ego origin at 0; behind the ego the line
+runs straight back), lateral offset d (left +), and its yaw and velocity
+relative to the path heading at s. All the tests below then read x as s and
+y as d. An object is *in path* when its lateral extent overlaps the corridor
 and it lies in that span.
 
-Time to collision (TTC) of an in-path object ahead: gap_x / (v_ego - vx)
-when the closing speed exceeds 0.1 m/s, else none. An object outside the
+Closing speed: v_ego - v_s (v_s the object's velocity along the path). Time
+to collision (TTC) of an in-path object ahead: gap_x / closing speed when
+the closing speed exceeds `closing_min`, else none. An object outside the
 corridor ahead is *entering* the path when its lateral velocity brings its
 near edge into the corridor within `entering_horizon` s while the ego gets
-there in that time (gap_x <= max(stopping distance, v_ego * horizon)); its
-TTC is max(time to enter, gap_x / closing speed). TTC is in deciseconds,
+there in that time (gap_x <= max(stopping distance, v_ego * horizon)) and it
+is still inside the corridor when the ego arrives (its far edge leaves no
+earlier than gap_x / v_ego, and it enters before the ego has passed it); its
+TTC is max(time to enter, min(gap_x / closing speed, gap_x / v_ego)). TTC is in deciseconds,
 and none above 6 s (`MAX_TTC`).
 
-Stopping distance: v * reaction_time + v^2 / (2 * comfort_decel);
-`within_stop(Id)` when an in-path or entering object's gap_x is at most the
-stopping distance plus `stop_margin`. Headway to the lead vehicle (nearest
-in-path vehicle or cyclist ahead) is gap_x / v_ego in deciseconds (only when
-the ego moves).
+Stopping distance: v * reaction_time + v^2 / (2 * comfort_decel). An object
+moving along the path at u = max(v_s, 0) needs only the relative stopping
+distance (v - u) * reaction_time + (v^2 - u^2) / (2 * comfort_decel):
+`within_stop(Id)` when an in-path or entering object closes in (closing
+speed above `closing_min`) and its gap_x is at most that plus
+`stop_margin`; a lead at the ego's speed or pulling away is never within
+the stopping distance. Headway to the lead vehicle (nearest in-path vehicle
+or cyclist ahead) is gap_x / v_ego in deciseconds, stated only when the ego
+moves and closes in on its lead.
+
+Encoder-internal fact (for the axioms, not part of the rule vocabulary
+`FACT_PREDICATES`): `sharp_curve` when the corridor bends within the next
+max(3 s, 15 m) tighter than the ego can take at its speed with
+`turn_lateral_accel` (`sharp_curve`; a command's arc, without a map, never
+is); `lead_pulling_away` when the lead moves along the corridor faster than
+the ego by more than `closing_min`.
 
 Objects kept: inside the range box (range_front ahead, range_rear behind,
 range_lateral either side), ranked in-path first, then entering, then by
@@ -92,6 +113,8 @@ class Facts:
       text: the same facts as ASP text lines, object/8 form (trace, prompts).
       slots: scene object id of each slot 1..K (index 0 is slot 1).
       command, current_speed: convenience copies.
+      corridor: the path the in-path tests used (`Corridor`: source, centre
+        line, each kept slot's path coordinates s / d, m).
     """
 
     atoms: list
@@ -99,9 +122,27 @@ class Facts:
     slots: list
     command: str
     current_speed: str
+    corridor: "Corridor | None" = None
 
     def program(self) -> str:
         return "\n".join(self.text)
+
+
+@dataclasses.dataclass
+class Corridor:
+    """The path the in-path tests used: source ("map", "arc", "straight" or the scene path's label),
+    centre line (M, 2) m, and the kept slots' path coordinates s, d (K,) m."""
+
+    source: str
+    line: np.ndarray
+    s: np.ndarray
+    d: np.ndarray
+
+    def to_json(self, points: int = 9) -> dict:
+        step = max(1, (len(self.line) - 1) // (points - 1))
+        pts = self.line[::step]
+        return {"source": self.source, "points": np.round(pts, 2).tolist(),
+                "slots": {str(i + 1): {"s": round(float(a), 2), "d": round(float(b), 2)} for i, (a, b) in enumerate(zip(self.s, self.d))}}
 
 
 _PARAMS: dict = {}
@@ -117,6 +158,20 @@ def _cfg(config, key):
     if key not in vals:
         vals[key] = float(config[key])
     return vals[key]
+
+
+_KEYS = ("ego_center_x", "ego_length", "ego_width", "path_margin", "path_length", "range_front", "range_rear",
+         "range_lateral", "moving_speed", "closing_min", "reaction_time", "comfort_decel", "stop_margin",
+         "entering_horizon", "nudge_max", "side_clear_length", "max_objects", "turn_lateral_accel", "turn_min_radius")
+_NS: dict = {}
+
+
+def _params(config):
+    """The config floats of the per-frame path as attributes, read once per config object (like `_cfg`)."""
+    hit = _NS.get(id(config))
+    if hit is None or hit[0] is not config:
+        hit = _NS[id(config)] = (config, type("Params", (), {k: float(config[k]) for k in _KEYS})())
+    return hit[1]
 
 
 def speed_class(v: float, config) -> str:
@@ -163,17 +218,156 @@ _CAT_CODE = {c: i for i, c in enumerate(vocab.CATEGORIES)}
 _STATIC_CODES = np.array([vocab.CATEGORIES.index(c) for c in STATIC_CATEGORIES])
 
 
+# --- the path corridor ---------------------------------------------------------------------------
+
+PATH_STEP = 2.0  # m: spacing of the resampled corridor centre line
+ARC_MAX_TURN = math.pi / 2  # rad: a command's arc turns at most 90 deg, then runs straight
+
+
+_ARCS: dict = {}
+
+
+def command_arc(command: str, v: float, config) -> tuple[np.ndarray, tuple | None]:
+    """(centre line (M, 2), its `prepare_line` tables) of the ego's path for `command` without a map:
+    a bicycle-model arc (tables None for the straight line, where path and ego coordinates coincide).
+
+    Straight for `straight`; for `left` / `right` a circle of the radius the
+    ego can drive at its speed with `turn_lateral_accel` (v^2 / R), never
+    tighter than `turn_min_radius`, turning at most 90 deg and then straight.
+    """
+    length = _cfg(config, "path_length") + _cfg(config, "ego_center_x") + 0.5 * _cfg(config, "ego_length")
+    if command == "straight":
+        return np.array([[0.0, 0.0], [length, 0.0]]), None
+    # radius on a 0.5 m grid: arcs repeat across frames and are built once (cached per config and length)
+    radius = round(2.0 * max(v * v / _cfg(config, "turn_lateral_accel"), _cfg(config, "turn_min_radius"))) / 2.0
+    key = (id(config), command, radius, length)
+    hit = _ARCS.get(key)
+    if hit is not None:
+        return hit
+    if len(_ARCS) > 4096:
+        _ARCS.clear()
+    side = 1.0 if command == "left" else -1.0
+    s = np.arange(0.0, length + PATH_STEP, PATH_STEP)
+    phi = np.minimum(s / radius, ARC_MAX_TURN)
+    rest = np.maximum(s - radius * ARC_MAX_TURN, 0.0)
+    x = radius * np.sin(phi) + rest * np.cos(phi)
+    y = side * (radius * (1.0 - np.cos(phi)) + rest * np.sin(phi))
+    line = np.stack([x, y], axis=1)
+    _ARCS[key] = out = (line, prepare_line(line, _rear_reach(config)))
+    return out
+
+
+def sharp_curve(line: np.ndarray, v: float, config) -> bool:
+    """Whether the corridor bends, within the next max(3 s of driving, 15 m), tighter than the ego can take at its
+    speed with `turn_lateral_accel` (curvature from heading changes over ~6 m; a command's arc never is)."""
+    if len(line) < 4 or v <= 0.0:
+        return False
+    seg = np.diff(line, axis=0)
+    ds = np.hypot(seg[:, 0], seg[:, 1])
+    head = np.unwrap(np.arctan2(seg[:, 1], seg[:, 0]))
+    s_mid = np.cumsum(ds) - 0.5 * ds
+    span = 6.0  # m: curvature window (3 points of a 2 m centre line), smooths vertex noise
+    w = max(1, int(round(span / max(float(np.median(ds)), 1e-3))))
+    if len(head) <= w:
+        return False
+    kappa = np.abs(head[w:] - head[:-w]) / np.maximum(s_mid[w:] - s_mid[:-w], 1e-3)
+    near = s_mid[w:] <= max(3.0 * v, 15.0)
+    return bool((near & (kappa * v * v > _cfg(config, "turn_lateral_accel"))).any())
+
+
+def _rear_reach(config) -> float:
+    return _cfg(config, "range_rear") + _cfg(config, "ego_length") + 10.0  # m: the line runs this far behind
+
+
+def corridor_line(scene: dict, config) -> tuple[np.ndarray, str, tuple | None]:
+    """(centre line (M, 2) from the ego origin forward, source, `prepare_line` tables or None when straight):
+    the scene's `path` if it has one, else the command's arc."""
+    path = scene.get("path")
+    v = max(float(scene["ego"]["speed"]), 0.0)
+    if path is not None and len(path["points"]) >= 2:
+        pts = np.asarray(path["points"], np.float64)
+        line = _extend(pts, _cfg(config, "path_length") + _cfg(config, "ego_center_x") + 0.5 * _cfg(config, "ego_length"))
+        return line, str(path.get("source", "scene")), prepare_line(line, _rear_reach(config))
+    command = scene["ego"]["command"]
+    line, prepared = command_arc(command, v, config)
+    return line, "arc" if command != "straight" else "straight", prepared
+
+
+def _extend(pts: np.ndarray, length: float) -> np.ndarray:
+    """The polyline continued straight along its last segment until it is `length` m long."""
+    seg = np.linalg.norm(np.diff(pts, axis=0), axis=1)
+    total = float(seg.sum())
+    if total >= length or seg[-1] <= 1e-9:
+        return pts
+    u = (pts[-1] - pts[-2]) / seg[-1]
+    return np.concatenate([pts, (pts[-1] + u * (length - total + PATH_STEP))[None]], axis=0)
+
+
+def prepare_line(line: np.ndarray, rear: float) -> tuple:
+    """Per-segment tables of a centre line for `to_path_frame` (built once per line)."""
+    # behind the ego the corridor runs straight back along the ego's own heading (+x)
+    pts = np.concatenate([(line[0] - np.array([rear, 0.0]))[None], line], axis=0)
+    a, d_ab = pts[:-1], np.diff(pts, axis=0)
+    seg_len = np.maximum(np.hypot(d_ab[:, 0], d_ab[:, 1]), 1e-9)
+    u = d_ab / seg_len[:, None]
+    normal = np.stack([-u[:, 1], u[:, 0]], axis=1)
+    s0 = np.concatenate([[0.0], np.cumsum(seg_len)[:-1]]) - rear
+    ends = np.zeros(len(a), bool)
+    ends[[0, -1]] = True
+    return (np.concatenate([u.T, normal.T], axis=1), np.concatenate([(a * u).sum(1), (a * normal).sum(1)]), seg_len, s0,
+            ends, np.arctan2(u[:, 1], u[:, 0]))
+
+
+def to_path_frame(prepared: tuple, xy: np.ndarray):
+    """Path coordinates of points `xy` (N, 2): (s arc length m, d lateral offset m, left +, theta path heading rad).
+
+    `prepared` is `prepare_line(line, rear)` of a centre line (M, 2) that
+    starts at the ego origin; the line runs straight back along the ego's
+    heading by `rear` m (objects behind get s < 0) and straight on past its
+    end. Each point takes its nearest segment.
+    """
+    proj, offs, seg_len, s0, ends, heading = prepared
+    m = len(seg_len)
+    both = xy @ proj - offs  # (N, 2M): m along each segment from its start, then m to its left
+    along, cross = both[:, :m], both[:, m:]
+    over = along - np.clip(along, 0.0, seg_len)
+    j = np.argmin(over * over + cross * cross, axis=1)
+    rows = np.arange(len(xy))
+    along_j = along[rows, j]
+    # on a segment s runs along it; past the first / last segment the straight continuation gives s
+    s = s0[j] + np.where(ends[j], along_j, np.clip(along_j, 0.0, seg_len[j]))
+    return s, cross[rows, j], heading[j]
+
+
+def path_objects(o: dict, prepared: tuple | None) -> dict:
+    """The object columns in path coordinates: x -> s, y -> d, yaw and velocity relative to the path heading
+    (`prepared` None: the straight corridor, where path and ego coordinates coincide)."""
+    if prepared is None:
+        return o
+    s, d, theta = to_path_frame(prepared, np.stack([o["x"], o["y"]], axis=1))
+    c, sn = np.cos(theta), np.sin(theta)
+    return dict(o, x=s, y=d, vx=o["vx"] * c + o["vy"] * sn, vy=-o["vx"] * sn + o["vy"] * c, yaw=o["yaw"] - theta)
+
+
 def geometry(scene: dict, config) -> dict:
-    """Per-object derived quantities (float arrays (N,)) of a validated scene."""
-    o = _object_arrays(scene["objects"])
+    """Per-object derived quantities (float arrays (n,)) of the objects of a validated scene inside the range
+    box (`index`: their positions in scene["objects"]), in path coordinates."""
+    P = _params(config)
+    full = _object_arrays(scene["objects"])
     v = max(float(scene["ego"]["speed"]), 0.0)  # reversing is not modelled
-    ego_front = _cfg(config, "ego_center_x") + 0.5 * _cfg(config, "ego_length")
-    ego_rear = ego_front - _cfg(config, "ego_length")
-    hw_ego = 0.5 * _cfg(config, "ego_width")
-    hw = hw_ego + _cfg(config, "path_margin")
+    line, source, prepared = corridor_line(scene, config)
+    ego_front = P.ego_center_x + 0.5 * P.ego_length
+    ego_rear = ego_front - P.ego_length
+    # only objects inside the range box can become facts (and every side band lies inside it)
+    index = np.flatnonzero((full["x"] > ego_rear - P.range_rear) & (full["x"] < ego_front + P.range_front)
+                           & (np.abs(full["y"]) <= P.range_lateral))
+    raw = {k: col[index] for k, col in full.items()}
+    o = path_objects(raw, prepared) if len(index) else raw
+    hw_ego = 0.5 * P.ego_width
+    hw = hw_ego + P.path_margin
     c, s = np.abs(np.cos(o["yaw"])), np.abs(np.sin(o["yaw"]))
-    ex = 0.5 * (c * o["length"] + s * o["width"])  # half extent along ego x
-    ey = 0.5 * (s * o["length"] + c * o["width"])  # half extent along ego y
+    ex = 0.5 * (c * o["length"] + s * o["width"])  # half extent along the path
+    ey = 0.5 * (s * o["length"] + c * o["width"])  # half extent across it
     xmin, xmax, ymin, ymax = o["x"] - ex, o["x"] + ex, o["y"] - ey, o["y"] + ey
     gap_x = np.maximum(np.maximum(xmin - ego_front, ego_rear - xmax), 0.0)
     gap_y = np.maximum(np.maximum(ymin - hw_ego, -hw_ego - ymax), 0.0)
@@ -181,50 +375,65 @@ def geometry(scene: dict, config) -> dict:
     front, rear = xmin > ego_front, xmax < ego_rear
     left, right = ymin > hw, ymax < -hw
     centre = ~left & ~right
-    in_span = (xmax > ego_rear) & (xmin < ego_front + _cfg(config, "path_length"))
+    in_span = (xmax > ego_rear) & (xmin < ego_front + P.path_length)
     in_path = centre & in_span & ~rear
     speed = np.hypot(o["vx"], o["vy"])
+    v_along = np.maximum(o["vx"], 0.0)  # the object's speed along the path (an oncoming one does not help)
     closing = v - o["vx"]
     with np.errstate(divide="ignore", invalid="ignore"):
-        ttc = np.where((closing > 0.1) & (xmax > ego_front), gap_x / closing, np.inf)
+        ttc = np.where((closing > P.closing_min) & (xmax > ego_front), gap_x / closing, np.inf)
         # Lateral entry: time for the near edge to reach the corridor.
         t_enter = np.where(left & (o["vy"] < -0.1), (ymin - hw) / -o["vy"],
                            np.where(right & (o["vy"] > 0.1), (-hw - ymax) / o["vy"], np.inf))
+        # ... and for its far edge to leave it on the other side
+        t_exit = np.where(left & (o["vy"] < -0.1), (ymax + hw) / -o["vy"],
+                          np.where(right & (o["vy"] > 0.1), (hw - ymin) / o["vy"], np.inf))
+        # the ego's front reaches the object's near end, and its rear passes the far end
+        t_arrive = gap_x / max(v, 0.1)
+        t_pass = (gap_x + (xmax - xmin) + P.ego_length) / max(v, 0.1)
     d_stop = stopping_distance(v, config)
-    horizon = _cfg(config, "entering_horizon")
+    # Relative stopping distance: what the ego needs to match the object's speed along the path, reacting
+    # first; a lead at the ego's speed or pulling away needs none (it brakes no harder than the ego could).
+    rel = np.maximum(v - v_along, 0.0)
+    d_rel = rel * P.reaction_time + np.maximum(v * v - v_along * v_along, 0.0) / (2.0 * P.comfort_decel)
+    horizon = P.entering_horizon
     reach = max(d_stop, v * horizon)
-    entering = ~in_path & (xmax > ego_front) & (t_enter <= horizon) & (gap_x <= reach)
-    ttc = np.where(in_path, ttc, np.where(entering, np.maximum(t_enter, ttc), np.inf))
-    within_stop = (in_path | entering) & (gap_x <= d_stop + _cfg(config, "stop_margin"))
-    is_static_cat = (o["cat"] == _STATIC_CODES[0]) | (o["cat"] == _STATIC_CODES[1])
-    moving = (speed >= _cfg(config, "moving_speed")) & ~is_static_cat
+    # entering: it gets into the corridor within the horizon, the ego gets there within it too, and the
+    # object is still inside while the ego passes (a crossing that is over before the ego arrives is not)
+    entering = ~in_path & (xmax > ego_front) & (t_enter <= horizon) & (gap_x <= reach) & (t_exit >= t_arrive) & (t_enter <= t_pass)
+    ttc = np.where(in_path, ttc, np.where(entering, np.maximum(t_enter, np.minimum(ttc, t_arrive)), np.inf))
+    within_stop = (in_path | entering) & ((closing > P.closing_min) | entering) & (gap_x <= d_rel + P.stop_margin)
+    is_static_cat = (raw["cat"] == _STATIC_CODES[0]) | (raw["cat"] == _STATIC_CODES[1])
+    moving = (speed >= P.moving_speed) & ~is_static_cat
     attr = np.where(is_static_cat, 2, np.where(moving, 0, 1))
     lat = np.where(left, 1, np.where(right, 2, 0))
     lon = np.where(front, 0, np.where(rear, 2, 1))
     # sector table [lon][lat] -> REL_POS index; beside & centre is an overlap: treat as front.
     table = np.array([[0, 1, 2], [0, 3, 4], [5, 6, 7]])
-    rel = table[lon, lat]
-    heading = _heading_deg(np.where(speed >= _cfg(config, "moving_speed"), np.arctan2(o["vy"], o["vx"]), o["yaw"]))
-    nudge = _cfg(config, "nudge_max")
+    rel_pos = table[lon, lat]
+    # headings stay in the ego frame: the direction an object moves (or faces) relative to the ego
+    raw_speed = np.hypot(raw["vx"], raw["vy"])
+    heading = _heading_deg(np.where(raw_speed >= P.moving_speed, np.arctan2(raw["vy"], raw["vx"]), raw["yaw"]))
+    nudge = P.nudge_max
     passable_left = in_path & (ymax + hw <= nudge)
     passable_right = in_path & (hw - ymin <= nudge)
-    band_x = (xmax > ego_rear) & (xmin < ego_front + _cfg(config, "side_clear_length"))
+    band_x = (xmax > ego_rear) & (xmin < ego_front + P.side_clear_length)
     side_band = (hw, hw + nudge + 0.5)
     occ_left = band_x & (ymax > side_band[0]) & (ymin < side_band[1]) & ~in_path
     occ_right = band_x & (-ymin > side_band[0]) & (-ymax < side_band[1]) & ~in_path
-    inside = (o["x"] > ego_rear - _cfg(config, "range_rear")) & (o["x"] < ego_front + _cfg(config, "range_front")) & (
-        np.abs(o["y"]) <= _cfg(config, "range_lateral"))
     return dict(
-        cat=o["cat"], dist=dist, gap_x=gap_x, speed=speed, heading=heading, rel=rel, attr=attr, ttc=ttc,
+        cat=raw["cat"], dist=dist, gap_x=gap_x, speed=speed, heading=heading, rel=rel_pos, attr=attr, ttc=ttc,
         in_path=in_path, entering=entering, within_stop=within_stop, passable_left=passable_left,
-        passable_right=passable_right, inside=inside, side_clear_left=not occ_left.any(),
-        side_clear_right=not occ_right.any(), d_stop=d_stop, v=v,
+        passable_right=passable_right, index=index, side_clear_left=not occ_left.any(),
+        side_clear_right=not occ_right.any(), d_stop=d_stop, v=v, closing=closing, s=o["x"], d=o["y"],
+        # the arc of a command without a map is the bend the ego's speed allows: never sharp
+        line=line, source=source, sharp=source not in ("arc", "straight") and sharp_curve(line, v, config),
     )
 
 
 def _select(g: dict, k: int) -> np.ndarray:
     """Indices of the kept objects in slot order: in path, then entering, then nearest."""
-    idx = np.flatnonzero(g["inside"])
+    idx = np.arange(len(g["index"]))
     if len(idx) == 0:
         return idx
     key = np.lexsort((g["dist"][idx], ~g["entering"][idx], ~g["in_path"][idx]))
@@ -238,16 +447,17 @@ def _clip_int(x: float, hi: int) -> int:
 
 def encode(scene: dict, config) -> Facts:
     """Facts of a *validated* scene (`scene.validate_scene`)."""
+    P = _params(config)
     g = geometry(scene, config)
-    keep = _select(g, int(_cfg(config, "max_objects")))
+    keep = _select(g, int(P.max_objects))
     v = g["v"]
     command = scene["ego"]["command"]
     cur = speed_class(v, config)
     atoms, text, slots = [], [], []
-    moving_ego = v >= _cfg(config, "moving_speed")
+    moving_ego = v >= P.moving_speed
     lead_slot, lead_gap = None, math.inf
     for s, j in enumerate(keep, start=1):
-        slots.append(scene["objects"][j]["id"])
+        slots.append(scene["objects"][int(g["index"][j])]["id"])
         cat = vocab.CATEGORIES[int(g["cat"][j])]
         dist = _clip_int(g["dist"][j], MAX_DISTANCE)
         spd = _clip_int(round(float(g["speed"][j])), MAX_SPEED)
@@ -272,7 +482,11 @@ def encode(scene: dict, config) -> Facts:
     if lead_slot is not None:
         atoms.append(("lead", lead_slot))
         text.append(f"lead({lead_slot}).")
-        if moving_ego and lead_gap / v * 10.0 < MAX_HEADWAY + 1:
+        closing_lead = g["closing"][keep[lead_slot - 1]] > P.closing_min
+        if -g["closing"][keep[lead_slot - 1]] > P.closing_min and g["attr"][keep[lead_slot - 1]] == 0:
+            atoms.append(("lead_pulling_away",))
+            text.append("lead_pulling_away.")
+        if moving_ego and closing_lead and lead_gap / v * 10.0 < MAX_HEADWAY + 1:
             h = _clip_int(lead_gap / v * 10.0, MAX_HEADWAY)
             atoms.append(("headway", h))
             text.append(f"headway({h}).")
@@ -280,6 +494,9 @@ def encode(scene: dict, config) -> Facts:
     ds = _clip_int(g["d_stop"], MAX_STOP_DISTANCE)
     atoms += [("ego_speed", ev), ("command", command), ("current_speed", cur), ("stop_distance", ds)]
     text += [f"ego_speed({ev}).", f"command({command}).", f"current_speed({cur}).", f"stop_distance({ds})."]
+    if g["sharp"]:
+        atoms.append(("sharp_curve",))
+        text.append("sharp_curve.")
     for side in SIDES:
         if g[f"side_clear_{side}"]:
             atoms.append(("side_clear", side))
@@ -294,7 +511,8 @@ def encode(scene: dict, config) -> Facts:
         lc = limit_class(float(m["speed_limit"]), config)
         atoms += [("speed_limit", lim), ("limit_class", lc)]
         text += [f"speed_limit({lim}).", f"limit_class({lc})."]
-    return Facts(atoms=atoms, text=text, slots=slots, command=command, current_speed=cur)
+    corridor = Corridor(source=g["source"], line=g["line"], s=g["s"][keep], d=g["d"][keep])
+    return Facts(atoms=atoms, text=text, slots=slots, command=command, current_speed=cur, corridor=corridor)
 
 
 def external_domains(config) -> str:
@@ -322,6 +540,8 @@ def external_domains(config) -> str:
         f"#external headway(0..{MAX_HEADWAY}).",
         f"#external stop_distance(0..{MAX_STOP_DISTANCE}).",
         "#external left_lane_free.",
+        "#external sharp_curve.",
+        "#external lead_pulling_away.",
         "#external right_lane_free.",
         "#external side_clear((left;right)).",
         f"#external speed_limit(0..{MAX_SPEED}).",
