@@ -5,6 +5,8 @@
   nsjax data convert --source ego-trajectories --input ../shared/data/nuscenes-ego-trajectories --split val --out stores/ego-val
   nsjax data convert --source synthetic --num-scenes 200 --seed 0 --out stores/synth
   nsjax data generate --num-scenes 200 --seed 0 --out data/synth-nuscenes
+  nsjax data convert --source scenarionet --input ... --perception results.json --score-threshold 0.3 --out stores/sn-det
+  nsjax data perturb --store stores/sn-mini --out results-medium.json --preset medium --seed 0
   nsjax data info stores/synth
 Conversion is resumable (rerun the same command) and shardable: run
 `--shard I/N` for I = 0..N-1 in parallel; the last to finish writes the index.
@@ -45,6 +47,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     c.add_argument("--overwrite", action="store_true", help="replace a different complete store in --out")
     c.add_argument("--no-progress", action="store_true")
     c.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="data config overrides, e.g. max_agents=32")
+    c.add_argument("--perception", metavar="RESULTS.json", help="agents from a nuScenes detection/tracking results file (docs/perception.md)")
+    c.add_argument("--score-threshold", type=float, default=0.0, help="with --perception: keep boxes with score >= S")
+    p = sub.add_parser("perturb", help="write a results file from a store's ground truth with seeded perception errors")
+    p.add_argument("--store", required=True, help="ground-truth sample store")
+    p.add_argument("--out", required=True, help="results JSON to write")
+    p.add_argument("--preset", default="medium", help="none, light, medium or heavy (docs/perception.md)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--kind", choices=("tracking", "detection"), default="tracking", help="tracking (with track ids) or detection file")
+    p.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="error model parameters, e.g. fp_rate=2 pos_std=0.3")
     g = sub.add_parser("generate", help="write a synthetic nuScenes-format dataset")
     g.add_argument("--out", required=True)
     g.add_argument("--num-scenes", type=int, default=24)
@@ -76,6 +87,11 @@ def run(args) -> int:
 
             synthetic.generate(args.out, num_scenes=args.num_scenes, seed=args.seed, seconds=args.seconds, progress=True)
             return 0
+        if args.action == "perturb":
+            from nsjax.data import perturb
+
+            perturb.run_command(args)
+            return 0
         if args.action == "info":
             from nsjax.data.store import open_store
 
@@ -102,7 +118,8 @@ def _convert(args) -> int:
             synthetic.generate(raw, progress=progress, **params)
         input_path = raw
     manifest = convert.convert_source(args.source, args.out, config=config, input_path=input_path, shard=args.shard,
-                                      overwrite=args.overwrite, progress=progress)  # fmt: skip
+                                      overwrite=args.overwrite, progress=progress, perception=args.perception,
+                                      score_threshold=args.score_threshold)  # fmt: skip
     if manifest is not None:
         print(f"store {args.out}: {manifest['count']} samples, {manifest['num_scenes']} scenes "
               f"(source {manifest['source']['name']}, split {manifest['source'].get('split')})")  # fmt: skip

@@ -62,14 +62,32 @@ def scenes_for(source: str, config, input_path=None) -> tuple[list, dict]:
     return scenes, desc
 
 
-def convert_source(source: str, out_dir, *, config=None, input_path=None, shard=(0, 1), overwrite=False, progress=True):
-    """Converts one source into a store at `out_dir`; returns the manifest (None while shards remain)."""
+def convert_source(source: str, out_dir, *, config=None, input_path=None, shard=(0, 1), overwrite=False, progress=True,
+                   perception=None, score_threshold: float = 0.0):  # fmt: skip
+    """Converts one source into a store at `out_dir`; returns the manifest (None while shards remain).
+
+    `perception`: a nuScenes detection / tracking results file whose boxes
+    become the agents (`nsjax.data.perception`, docs/perception.md).
+    """
+    from nsjax.data import perception as perception_
     from nsjax.data import store
 
     config = config if config is not None else data_config.get_section()
+    shapes = Shapes.from_config(config)
+    results = perception_.load_results(perception) if perception is not None else None  # before reading any scene
     scenes, desc = scenes_for(source, config, input_path)
-    return store.convert(out_dir, scenes, shapes=Shapes.from_config(config), source=desc, scenes_per_shard=config.scenes_per_shard,
-                         shard=shard, overwrite=overwrite, progress=progress)  # fmt: skip
+    hook = None
+    if results is not None:
+        desc["perception"] = results.describe(score_threshold)
+        hook = perception_.PerceptionAgents(results, shapes, score_threshold)
+    manifest = store.convert(out_dir, scenes, shapes=shapes, source=desc, scenes_per_shard=config.scenes_per_shard,
+                             shard=shard, overwrite=overwrite, progress=progress, records_hook=hook)  # fmt: skip
+    if manifest is not None and results is not None:
+        extra = perception_.unmatched_tokens(results, store.open_store(out_dir).tokens)
+        if extra:
+            print(f"note: {len(extra)} of {len(results.boxes)} sample tokens of {results.path} match no converted sample "
+                  f"(other scenes or splits?), e.g. {extra[0]!r}")  # fmt: skip
+    return manifest
 
 
 def synthetic_store(out_dir, *, num_scenes: int | None = None, seed: int | None = None, seconds: float | None = None,

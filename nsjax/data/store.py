@@ -116,12 +116,16 @@ def convert(
     shard: tuple[int, int] = (0, 1),
     overwrite: bool = False,
     progress: bool = True,
+    records_hook: Callable[[SceneLog, list[dict]], list[dict]] | None = None,
 ) -> dict | None:
     """Converts `scenes` ((key, loader) pairs, in order) into a store at `out_dir`.
 
     `source` describes the input (name, version, split, paths) for the
     manifest and the fingerprint. Returns the manifest once the store is
     complete, or None when other shards still have units to write.
+    `records_hook(scene, records)` may rewrite a scene's records before they
+    are checked and written (perception results: `nsjax.data.perception`);
+    what it does must be described in `source`, which the fingerprint covers.
     """
     from tqdm.auto import tqdm
 
@@ -162,7 +166,8 @@ def convert(
         records = []
         for si in units[u]:
             scene = _load_scene(scenes[si], source)
-            for r in scene_records(scene, si, shapes):
+            recs = scene_records(scene, si, shapes)
+            for r in records_hook(scene, recs) if records_hook is not None else recs:
                 schema.check_record(r, shapes, f"{scene.source}: sample {r['token']}")
                 records.append(r)
             bar.update(1)
