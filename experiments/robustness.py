@@ -11,7 +11,8 @@ convert --perception ... --score-threshold`), decides every frame with the
 template extractor (`nsjax reason precompute`) and scores the decisions
 against the driver's GT future (`nsjax.reasoning.score`, as
 experiments/decisions.py does) on all 10 scenes and on the 4 held-out
-nuScenes val scenes. It also counts, per axiom, the frames where it fires
+nuScenes val scenes; the same on 10 synthetic scenes generated with a seed
+(101) the training data never uses (`--parts`). It also counts, per axiom, the frames where it fires
 under noisy perception but not under GT perception (false alarms) and the
 reverse (misses), and how often the decision (action, speed) equals the one
 made on GT perception. Results: experiments/results/robustness.json and
@@ -44,7 +45,9 @@ from nsjax.reasoning.store import load_decisions  # noqa: E402
 PRESETS = ("light", "medium", "heavy")
 RESULTS_JSON = REPO / "experiments" / "results" / "robustness.json"
 BEGIN, END = "<!-- robustness:begin (written by experiments/robustness.py) -->", "<!-- robustness:end -->"
-SUBSETS = (("mini_all", "10 nuScenes-mini scenes"), ("mini_heldout4", "4 mini val scenes (held out)"))
+SUBSETS = (("mini_all", "10 nuScenes-mini scenes"), ("mini_heldout4", "4 mini val scenes (held out)"),
+           ("synth_all", "10 held-out synthetic scenes (seed 101; training data uses seed 0)"))
+SYNTH_SCENES, SYNTH_SEED = 10, 101
 
 
 def decide(store_dir: pathlib.Path, out: pathlib.Path) -> None:
@@ -53,7 +56,9 @@ def decide(store_dir: pathlib.Path, out: pathlib.Path) -> None:
     precompute.precompute(store_dir, out, progress=False)
 
 
-def condition(store_dir: pathlib.Path, dec_dir: pathlib.Path, names: dict) -> dict:
+def condition(part: str, store_dir: pathlib.Path, dec_dir: pathlib.Path, names: dict) -> dict:
+    if part == "synth":
+        return {"synth_all": D.score(store_dir, dec_dir)}
     return {"mini_all": D.score(store_dir, dec_dir), "mini_heldout4": D.score(store_dir, dec_dir, D.HELD_OUT_SCENES, names)}
 
 
@@ -72,34 +77,48 @@ def same_decisions(a_dir: pathlib.Path, b_dir: pathlib.Path) -> float:
     return float(np.mean((a.action == b.action) & (a.speed == b.speed)))
 
 
-def run(shared: pathlib.Path, work: pathlib.Path, seeds: list[int], threshold: float) -> dict:
-    names = D.scene_names(shared)
-    gt = D.ensure_store(work / "gt", "scenarionet", shared / "nuscenes-mini-scenarionet", None)
-    decide(gt, work / "dec-gt")
-    gt_fired = fired(work / "dec-gt")
-    out = {"commit": D._git_commit(), "date": time.strftime("%Y-%m-%d"), "score_threshold": threshold, "seeds": seeds,
-           "gt": condition(gt, work / "dec-gt", names), "gt_fired": {k: len(v) for k, v in gt_fired.items()}, "presets": {}}
+def run_part(part: str, gt: pathlib.Path, source: str, input_path: pathlib.Path, work: pathlib.Path, seeds: list[int],
+             threshold: float, names: dict) -> dict:
+    """GT and every preset x seed on one ground-truth store `gt` converted from (source, input_path)."""
+    decide(gt, work / f"{part}-dec-gt")
+    gt_fired = fired(work / f"{part}-dec-gt")
+    out = {"gt": condition(part, gt, work / f"{part}-dec-gt", names), "gt_fired": {k: len(v) for k, v in gt_fired.items()},
+           "presets": {}}  # fmt: skip
     for preset in PRESETS:
         runs = []
         for seed in seeds:
             t0 = time.perf_counter()
-            res = work / f"{preset}-{seed}.json"
+            res = work / f"{part}-{preset}-{seed}.json"
             summary = perturb.perturb_store(gt, res, preset=preset, seed=seed)
-            st = work / f"store-{preset}-{seed}"
-            convert.convert_source("scenarionet", st, input_path=shared / "nuscenes-mini-scenarionet", progress=False,
-                                   perception=res, score_threshold=threshold, overwrite=True)
+            st = work / f"{part}-store-{preset}-{seed}"
+            convert.convert_source(source, st, input_path=input_path, progress=False, perception=res, score_threshold=threshold,
+                                   overwrite=True)  # fmt: skip
             agents = sum(int(store_lib.open_store(st).record(i)["agents.valid"].sum()) for i in range(summary["samples"]))
-            dec = work / f"dec-{preset}-{seed}"
+            dec = work / f"{part}-dec-{preset}-{seed}"
             decide(st, dec)
             f = fired(dec)
             axioms = {k: {"false_alarms": len(f.get(k, set()) - gt_fired.get(k, set())),
                           "misses": len(gt_fired.get(k, set()) - f.get(k, set())), "fired": len(f.get(k, set()))}
                       for k in sorted(set(f) | set(gt_fired))}  # fmt: skip
-            runs.append(dict(condition(st, dec, names), seed=seed, perturb=summary, agents_after_threshold=agents,
-                             same_decision_as_gt=same_decisions(work / "dec-gt", dec), axioms=axioms))  # fmt: skip
-            print(f"{preset} seed {seed}: {time.perf_counter() - t0:.1f} s, lon acc {runs[-1]['mini_all']['engine']['lon']['accuracy']:.3f}, "
+            runs.append(dict(condition(part, st, dec, names), seed=seed, perturb=summary, agents_after_threshold=agents,
+                             same_decision_as_gt=same_decisions(work / f"{part}-dec-gt", dec), axioms=axioms))  # fmt: skip
+            first = next(iter(runs[-1]))
+            print(f"{part} {preset} seed {seed}: {time.perf_counter() - t0:.1f} s, lon acc {runs[-1][first]['engine']['lon']['accuracy']:.3f}, "
                   f"same decision as GT perception {runs[-1]['same_decision_as_gt']:.3f}", flush=True)  # fmt: skip
         out["presets"][preset] = runs
+    return out
+
+
+def run(shared: pathlib.Path, work: pathlib.Path, seeds: list[int], threshold: float, parts: list[str]) -> dict:
+    names = D.scene_names(shared)
+    out = {"commit": D._git_commit(), "date": time.strftime("%Y-%m-%d"), "score_threshold": threshold, "seeds": seeds, "parts": {}}
+    if "mini" in parts:
+        sn = shared / "nuscenes-mini-scenarionet"
+        gt = D.ensure_store(work / "mini-gt", "scenarionet", sn, None)
+        out["parts"]["mini"] = run_part("mini", gt, "scenarionet", sn, work, seeds, threshold, names)
+    if "synth" in parts:
+        gt = convert.synthetic_store(work / "synth", num_scenes=SYNTH_SCENES, seed=SYNTH_SEED, progress=False)
+        out["parts"]["synth"] = run_part("synth", gt, "synthetic", work / "synth" / "nuscenes", work, seeds, threshold, names)
     return out
 
 
@@ -108,56 +127,70 @@ def _ms(values, fmt="{:.3f}") -> str:
     return fmt.format(v.mean()) + (" ± " + fmt.format(v.std(ddof=1)) if len(v) > 1 else "")
 
 
+def _subset_table(part: dict, key: str, title: str) -> list[str]:
+    g = part["gt"][key]
+    e = g["engine"]
+    lines = [f"**{title}**: {g['labelled_frames']} labelled frames.", "",
+             "| perception | lon acc | lon mR | lat acc | lat mR | false stops | misses | e-stops | same as GT |",
+             "|---|---|---|---|---|---|---|---|---|",
+             f"| ground truth | {e['lon']['accuracy']:.3f} | {e['lon']['macro_recall']:.3f} | {e['lat']['accuracy']:.3f} | "
+             f"{e['lat']['macro_recall']:.3f} | {e['false_stops']} | {e['misses']} | {e['emergency_stops']} | 1 |"]  # fmt: skip
+    for preset in PRESETS:
+        runs = part["presets"].get(preset, [])
+        if not runs:
+            continue
+        get = lambda f: [f(x[key]["engine"]) for x in runs]
+        same = _ms([x["same_decision_as_gt"] for x in runs]) if key != "mini_heldout4" else "-"  # over all frames of the part
+        lines.append(f"| {preset} | {_ms(get(lambda e: e['lon']['accuracy']))} | {_ms(get(lambda e: e['lon']['macro_recall']))} | "
+                     f"{_ms(get(lambda e: e['lat']['accuracy']))} | {_ms(get(lambda e: e['lat']['macro_recall']))} | "
+                     f"{_ms(get(lambda e: e['false_stops']), '{:.1f}')} | {_ms(get(lambda e: e['misses']), '{:.1f}')} | "
+                     f"{_ms(get(lambda e: e['emergency_stops']), '{:.1f}')} | {same} |")  # fmt: skip
+    ref = g["references"]
+    lines.append(f"| keep the current speed | {ref['keep_speed']['lon']['accuracy']:.3f} | {ref['keep_speed']['lon']['macro_recall']:.3f} "
+                 f"| - | - | {ref['keep_speed']['false_stops']} | {ref['keep_speed']['misses']} | - | - |")
+    lines.append(f"| follow the navigation command | - | - | {ref['follow_command']['lat']['accuracy']:.3f} | "
+                 f"{ref['follow_command']['lat']['macro_recall']:.3f} | - | - | - | - |")
+    return lines + [""]
+
+
+def _axiom_table(part: dict, title: str, n_seeds: int) -> list[str]:
+    names = sorted({k for p in part["presets"].values() for x in p for k in x["axioms"]} | set(part["gt_fired"]))
+    frames = next(iter(part["gt"].values()))["frames"]
+    lines = [f"**Axioms, {title}** ({frames} frames): frames where each fires on GT perception, and under each preset the "
+             f"frames where it fires but not on GT (false alarms, +) and fires on GT but not here (misses, -), mean over "
+             f"{n_seeds} seeds.", "", "| axiom | fires on GT | " + " | ".join(PRESETS) + " |", "|---|---|" + "---|" * len(PRESETS)]
+    for name in names:
+        cells = []
+        for preset in PRESETS:
+            runs = part["presets"].get(preset, [])
+            fa = np.mean([x["axioms"].get(name, {}).get("false_alarms", 0) for x in runs]) if runs else 0
+            mi = np.mean([x["axioms"].get(name, {}).get("misses", 0) for x in runs]) if runs else 0
+            cells.append(f"+{fa:.1f} / -{mi:.1f}")
+        lines.append(f"| {name} | {part['gt_fired'].get(name, 0)} | " + " | ".join(cells) + " |")
+    kept = {p: np.mean([1 - x["perturb"]["missed"] / max(x["perturb"]["gt_agents"], 1) for x in v]) for p, v in part["presets"].items()}
+    fps = {p: np.mean([x["perturb"]["false_positives"] for x in v]) for p, v in part["presets"].items()}
+    lines += ["", "GT agents detected before the threshold: " + ", ".join(f"{p} {kept[p]:.0%}" for p in kept)
+              + "; false positives before the threshold: " + ", ".join(f"{p} {fps[p]:.0f}" for p in fps) + ".", ""]
+    return lines
+
+
+PART_TITLES = {"mini": "10 nuScenes-mini scenes", "synth": "10 held-out synthetic scenes"}
+
+
 def markdown(r: dict) -> str:
     n_seeds = len(r["seeds"])
     lines = [f"Decisions (template extractor, default config) on GT perception and on perturbed perception (`nsjax data perturb`,",
              f"presets of docs/perception.md, tracking files, `--score-threshold {r['score_threshold']}`), scored against the driver",
              "as in the decision-quality section (`nsjax reason score`). Presets: mean ± std over seeds "
-             f"{', '.join(map(str, r['seeds']))}. \"same as GT\": frames whose (action, speed) equals the decision on GT perception.",
-             f"Commit {r['commit']}, {r['date']}. Written by `experiments/robustness.py` from `experiments/results/robustness.json`.", ""]
-    for key, title in SUBSETS:
-        g = r["gt"][key]
-        lines += [f"**{title}**: {g['labelled_frames']} labelled of {g['frames']} frames.", "",
-                  "| perception | lon acc | lon mR | lat acc | lat mR | false stops | misses | e-stops | same as GT |",
-                  "|---|---|---|---|---|---|---|---|---|"]
-        e = g["engine"]
-        lines.append(f"| ground truth | {e['lon']['accuracy']:.3f} | {e['lon']['macro_recall']:.3f} | {e['lat']['accuracy']:.3f} | "
-                     f"{e['lat']['macro_recall']:.3f} | {e['false_stops']} | {e['misses']} | {e['emergency_stops']} | 1 |")
-        for preset in PRESETS:
-            runs = r["presets"].get(preset, [])
-            if not runs:
-                continue
-            get = lambda f: [f(x[key]["engine"]) for x in runs]
-            lines.append(f"| {preset} | {_ms(get(lambda e: e['lon']['accuracy']))} | {_ms(get(lambda e: e['lon']['macro_recall']))} | "
-                         f"{_ms(get(lambda e: e['lat']['accuracy']))} | {_ms(get(lambda e: e['lat']['macro_recall']))} | "
-                         f"{_ms(get(lambda e: e['false_stops']), '{:.1f}')} | {_ms(get(lambda e: e['misses']), '{:.1f}')} | "
-                         f"{_ms(get(lambda e: e['emergency_stops']), '{:.1f}')} | "
-                         + (_ms([x["same_decision_as_gt"] for x in runs]) if key == "mini_all" else "-") + " |")  # fmt: skip
-        ref = g["references"]
-        lines.append(f"| keep the current speed | {ref['keep_speed']['lon']['accuracy']:.3f} | {ref['keep_speed']['lon']['macro_recall']:.3f} "
-                     f"| - | - | {ref['keep_speed']['false_stops']} | {ref['keep_speed']['misses']} | - | - |")
-        lines.append(f"| follow the navigation command | - | - | {ref['follow_command']['lat']['accuracy']:.3f} | "
-                     f"{ref['follow_command']['lat']['macro_recall']:.3f} | - | - | - | - |")
-        lines.append("")
-    names = sorted({k for p in r["presets"].values() for x in p for k in x["axioms"]} | set(r["gt_fired"]))
-    lines += [f"**Axioms on the 10 scenes** ({r['gt']['mini_all']['frames']} frames): frames where each fires on GT perception, and "
-              f"under each preset the frames where it fires but not on GT (false alarms, +) and fires on GT but not here "
-              f"(misses, -), mean over {n_seeds} seeds.", "",
-              "| axiom | fires on GT | " + " | ".join(PRESETS) + " |", "|---|---|" + "---|" * len(PRESETS)]
-    for name in names:
-        cells = []
-        for preset in PRESETS:
-            runs = r["presets"].get(preset, [])
-            fa = np.mean([x["axioms"].get(name, {}).get("false_alarms", 0) for x in runs]) if runs else 0
-            mi = np.mean([x["axioms"].get(name, {}).get("misses", 0) for x in runs]) if runs else 0
-            cells.append(f"+{fa:.1f} / -{mi:.1f}")
-        lines.append(f"| {name} | {r['gt_fired'].get(name, 0)} | " + " | ".join(cells) + " |")
-    lines.append("")
-    kept = {p: np.mean([1 - x["perturb"]["missed"] / x["perturb"]["gt_agents"] for x in r["presets"][p]]) for p in r["presets"]}
-    fps = {p: np.mean([x["perturb"]["false_positives"] for x in r["presets"][p]]) for p in r["presets"]}
-    lines.append("GT agents detected before the threshold: " + ", ".join(f"{p} {kept[p]:.0%}" for p in kept)
-                 + "; false positives before the threshold: " + ", ".join(f"{p} {fps[p]:.0f}" for p in fps) + ".")
-    return "\n".join(lines)
+             f"{', '.join(map(str, r['seeds']))}. \"same as GT\": share of all frames whose (action, speed) equals the decision",
+             f"on GT perception. Commit {r['commit']}, {r['date']}. Written by `experiments/robustness.py` from",
+             "`experiments/results/robustness.json`.", ""]
+    for part_name, part in r["parts"].items():
+        for key, title in SUBSETS:
+            if key in part["gt"]:
+                lines += _subset_table(part, key, title)
+        lines += _axiom_table(part, PART_TITLES[part_name], n_seeds)
+    return "\n".join(lines).rstrip("\n")
 
 
 def write_results_md(r: dict) -> None:
@@ -177,6 +210,7 @@ def main(argv=None) -> int:
     p.add_argument("--work", default=str(REPO / "runs" / "robustness"), help="stores, results files and decisions go here")
     p.add_argument("--seeds", default="0,1,2")
     p.add_argument("--score-threshold", type=float, default=0.3)
+    p.add_argument("--parts", default="mini,synth", help="comma list of mini (nuScenes-mini), synth (held-out synthetic)")
     p.add_argument("--report", action="store_true", help="only rewrite RESULTS.md from robustness.json")
     args = p.parse_args(argv)
     if args.report:
@@ -184,7 +218,8 @@ def main(argv=None) -> int:
     else:
         work = pathlib.Path(args.work)
         work.mkdir(parents=True, exist_ok=True)
-        r = run(pathlib.Path(args.shared), work, [int(s) for s in args.seeds.split(",")], args.score_threshold)
+        r = run(pathlib.Path(args.shared), work, [int(s) for s in args.seeds.split(",")], args.score_threshold,
+                args.parts.split(","))
         D._atomic_write(RESULTS_JSON, json.dumps(r, indent=1) + "\n")
         print(f"wrote {RESULTS_JSON}")
     write_results_md(r)
