@@ -10,7 +10,7 @@ import pytest
 
 from nsjax import cli, vocab
 from nsjax.data import config as data_config
-from nsjax.data import convert, geometry, perception, perturb, store, synthetic
+from nsjax.data import convert, geometry, perception, perturb, scenarionet, store, synthetic
 from nsjax.data.perception import PerceptionError
 from nsjax.data.schema import DataError
 from nsjax.reasoning import precompute
@@ -335,3 +335,35 @@ def test_perturb_cli_and_presets(gt, tmp_path, capsys):
         o = perturb.perturb_frames(frames, perturb.PRESETS[name], seed=0)
         kept.append((np.mean(np.concatenate([~p.missed for p in o])), sum((p.gt_index < 0).sum() for p in o)))
     assert kept[0][0] > kept[1][0] > kept[2][0] and kept[0][1] < kept[1][1] < kept[2][1]
+
+
+def test_association_against_nuscenes_instances(gt, sn_input):
+    """On scene-0061 the recovered GT identities agree with the nuScenes instance tokens the ScenarioNet pickle keeps."""
+    scenario = scenarionet.load_pickle(sn_input / "sd_nuscenes_v1.0-mini_scene-0061.pkl")
+    steps = np.arange(0, int(scenario["length"]), 5)
+    inst_xy, inst_id = [], []  # per keyframe: global centres and instance tokens
+    for k, s in enumerate(steps):
+        xy, ids = [], []
+        for tid, track in scenario["tracks"].items():
+            if tid != "ego" and track["state"]["valid"][s] > 0:
+                xy.append(track["state"]["position"][s, :2])
+                ids.append(tid)
+        inst_xy.append(np.asarray(xy))
+        inst_id.append(ids)
+    frames = [f for f in perturb.gt_frames(gt) if f.scene_token == scenario["metadata"]["scenario_token"]]
+    assert len(frames) == len(steps)
+    names = []
+    for k, f in enumerate(frames):
+        g = perturb._to_global(f.ego_pose, f.xy)
+        d = np.linalg.norm(g[:, None] - inst_xy[k][None], axis=-1)
+        assert (d.min(axis=1) < 1e-3).all()  # every store agent is one pickle box
+        names.append([inst_id[k][j] for j in d.argmin(axis=1)])
+    agree = total = 0
+    for k in range(1, len(frames)):
+        prev = dict(zip(names[k - 1], frames[k - 1].track))
+        for name, track in zip(names[k], frames[k].track):
+            if name in prev:
+                total += 1
+                agree += int(prev[name] == track)
+        assert len(set(frames[k].track)) == len(frames[k].track)
+    assert total > 500 and agree / total > 0.99, (agree, total)
