@@ -328,6 +328,9 @@ def test_perturb_cli_and_presets(gt, tmp_path, capsys):
     assert "unknown --preset 'wild'" in capsys.readouterr().err
     assert cli.main(["data", "perturb", "--store", str(gt.path), "--out", str(out), "--set", "pos_sd=1"]) == 1
     assert "--set 'pos_sd=1'" in capsys.readouterr().err
+    (tmp_path / "file").write_text("")
+    assert cli.main(["data", "perturb", "--store", str(gt.path), "--out", str(tmp_path / "file" / "x.json")]) == 1
+    assert "cannot write" in capsys.readouterr().err
     # Presets get worse in order: fewer GT agents kept, more false positives.
     kept = []
     frames = perturb.gt_frames(gt)

@@ -313,11 +313,13 @@ def write_results(path, obj) -> pathlib.Path:
     path = pathlib.Path(path)
     if path.is_dir():
         raise PerceptionError(f"--out {path} is a directory; give a .json file")
-    path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
     try:
+        path.parent.mkdir(parents=True, exist_ok=True)
         tmp.write_text(json.dumps(obj, separators=(",", ":")))
         os.replace(tmp, path)
+    except OSError as e:
+        raise PerceptionError(f"--out {path}: cannot write ({e.strerror or e})") from None
     finally:
         if tmp.exists():
             tmp.unlink()
