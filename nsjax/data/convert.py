@@ -5,6 +5,7 @@ from __future__ import annotations
 import pathlib
 
 from nsjax.data import config as data_config
+from nsjax.data import perception as perception_
 from nsjax.data.scene import Shapes
 from nsjax.data.schema import DataError
 
@@ -69,7 +70,6 @@ def convert_source(source: str, out_dir, *, config=None, input_path=None, shard=
     `perception`: a nuScenes detection / tracking results file whose boxes
     become the agents (`nsjax.data.perception`, docs/perception.md).
     """
-    from nsjax.data import perception as perception_
     from nsjax.data import store
 
     config = config if config is not None else data_config.get_section()
