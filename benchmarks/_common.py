@@ -148,6 +148,34 @@ def ego_val_inputs(work: pathlib.Path = WORK) -> tuple[pathlib.Path, pathlib.Pat
     return store, decisions
 
 
+def ego_subset_inputs(work: pathlib.Path = WORK, *, lean: bool, scenes: int = 24) -> tuple[pathlib.Path, pathlib.Path]:
+    """(store, decisions) of the first `scenes` nuScenes val ego scenes; cached.
+
+    lean: the store's shapes follow the data (no agents, GT boxes or map: sizes 0, `convert.shapes_for`);
+    otherwise the default padded shapes (64 agents, 128 GT boxes, 96 x 20 polyline points, all invalid).
+    """
+    from nsjax.data import config as data_config, convert, ego_trajectories, store as store_lib
+    from nsjax.data.scene import Shapes
+    from nsjax.reasoning import precompute, store as dstore
+
+    if not EGO_VAL_JSON.is_file():
+        raise FileNotFoundError(f"{EGO_VAL_JSON} is absent: the ego benchmarks need ../shared/data")
+    root = pathlib.Path(work) / f"ego-val-{scenes}-{'lean' if lean else 'padded'}"
+    store, decisions = root / "store", root / "decisions"
+    cfg = data_config.get_section()
+    desc = {"name": "ego-trajectories", "input": EGO_VAL_JSON.name, "split": "val", "ego_only": True, "scenes": scenes}
+    shapes = convert.shapes_for(desc, cfg) if lean else Shapes.from_config(cfg)
+    try:
+        store_lib.open_store(store)
+    except Exception:  # absent, incomplete or of an older schema: (re)convert
+        units = ego_trajectories.iter_scenes(EGO_VAL_JSON)[:scenes]
+        store_lib.convert(store, units, shapes=shapes, source=desc, scenes_per_shard=cfg.scenes_per_shard, overwrite=True,
+                          progress=False)  # fmt: skip
+    if not (decisions / dstore.DECISIONS_FILE).is_file():
+        precompute.precompute(store, decisions, progress=False)
+    return store, decisions
+
+
 def section_main(run, doc: str) -> int:
     """A section module run as a script: its rows as JSON lines (`--quick` for the routine sizes)."""
     import argparse

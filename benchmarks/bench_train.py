@@ -15,7 +15,12 @@ decisions, prefetched so that only the step is timed):
 - the step's FLOPs (XLA cost analysis of the compiled step) per second as a
   fraction of this machine's measured float32 matmul FLOP/s;
 - grain batches/s of the training pipeline (read, shuffle, decision join,
-  batch) against the batches/s the train step consumes.
+  batch) against the batches/s the train step consumes;
+- the ego-only step (real nuScenes ego trajectories, no agents or map): the
+  store converted with shapes that follow the data (A = G = P = 0; the
+  encoder skips those inputs) against the same frames in the default padded
+  shapes (64 agents, 128 GT boxes, 96 x 20 map points, all invalid), same
+  model width, alternating blocks.
 """
 
 from __future__ import annotations
@@ -238,6 +243,21 @@ def devices_rates(config, anchors, batches, *, steps: int, tiny: bool, one: JaxT
     return {**json.loads(out.stdout.strip().splitlines()[-1]), "where": "a child process"}
 
 
+def ego_lean_vs_padded(config, *, steps: int, rounds: int = 2) -> dict:
+    """samples/s of the ego-only train step on a lean store against a padded one, alternating blocks."""
+    from nsjax.train import loop
+
+    trainers = {}
+    for lean in (True, False):
+        store, decisions = C.ego_subset_inputs(lean=lean)
+        anchors = loop.fit_anchors(config, store)
+        trainers[lean] = JaxTrainer(config, anchors, host_batches(store, decisions, batch_size=config.train.batch_size, count=4))
+    for _ in range(rounds):
+        for lean in (False, True):
+            trainers[lean].timed(steps)
+    return {"lean": trainers[True].rate(), "padded": trainers[False].rate()}
+
+
 def _inputs(config, *, tiny: bool, count: int):
     from nsjax.train import loop
 
@@ -303,6 +323,8 @@ def run(*, quick: bool = False, tiny: bool = False, torch_compile: bool | None =
     dev = devices_rates(config, anchors, batches, steps=steps, tiny=tiny, one=jx) if devices else \
         {"devices_1": nan, "devices_2": nan, "where": "skipped"}  # fmt: skip
     C.log(f"train: 2 devices {dev['devices_2']['samples_per_s']:.1f} vs 1 device {dev['devices_1']['samples_per_s']:.1f} samples/s")
+    ego = ego_lean_vs_padded(config, steps=half if tiny else max(half, 5), rounds=1 if tiny else 2)
+    C.log(f"train: ego-only step lean {ego['lean']['samples_per_s']:.1f} vs padded {ego['padded']['samples_per_s']:.1f} samples/s")
     shape = f"batch {bs}, D {config.model.d_model}, A {config.data.max_agents}, P {config.data.max_polylines}"
     return [
         C.row("train_step_jax_vs_torch_eager", jax_eager["samples_per_s"] / te["samples_per_s"], "x",
@@ -321,6 +343,12 @@ def run(*, quick: bool = False, tiny: bool = False, torch_compile: bool | None =
         C.row("train_step_flops_fraction", achieved / peak, "fraction",
               a="train step achieved FLOP/s (XLA cost analysis / step time)", b=f"measured {n}^2 f32 matmul FLOP/s",
               a_value=achieved, b_value=peak, unit_ab="FLOP/s", flops_per_step=jx.flops_per_step),
+        C.row("ego_step_lean_vs_padded", ego["lean"]["samples_per_s"] / ego["padded"]["samples_per_s"], "x",
+              a="ego-only train step, store shapes follow the data (A = G = P = 0) (samples/s)",
+              b="same frames and model in the padded default shapes (A 64, G 128, P 96 x 20) (samples/s)",
+              a_value=ego["lean"]["samples_per_s"], b_value=ego["padded"]["samples_per_s"], unit_ab="samples/s",
+              shape=f"batch {bs}, D {config.model.d_model}", compile_s_lean=ego["lean"]["compile_s"],
+              compile_s_padded=ego["padded"]["compile_s"], timing="alternating blocks padded, lean, padded, lean"),
         C.row("pipeline_vs_train_step", pipe / consume, "x",
               a="grain pipeline batches/s (read, shuffle, decision join, batch)", b="batches/s the train step consumes",
               a_value=pipe, b_value=consume, unit_ab="batches/s"),

@@ -60,11 +60,16 @@ class Trajectory:
       xy: (..., T, 2) m.
       yaw: (..., T) rad.
       valid: (..., T) bool.
+      time: (..., T) s, each pose's timestamp relative to the current
+        keyframe (negative in the past), from the source's real timestamps;
+        0 where invalid. Keyframe gaps are not exactly dt (nuScenes:
+        0.40-0.65 s), and speeds from poses need the real gap.
     """
 
     xy: jnp.ndarray
     yaw: jnp.ndarray
     valid: jnp.ndarray
+    time: jnp.ndarray
 
     @property
     def num_steps(self) -> int:
@@ -74,6 +79,7 @@ class Trajectory:
         v = _shape(self.valid)
         _expect(_shape(self.xy) == v + (2,), "Trajectory", f"xy shape {_shape(self.xy)} != valid {v} + (2,)")
         _expect(_shape(self.yaw) == v, "Trajectory", f"yaw shape {_shape(self.yaw)} != valid {v}")
+        _expect(_shape(self.time) == v, "Trajectory", f"time shape {_shape(self.time)} != valid {v}")
 
 
 @struct.dataclass

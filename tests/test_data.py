@@ -315,3 +315,45 @@ def test_config_section_defaults():
     c = data_config.get_section()
     assert (c.num_future, c.num_history, c.max_agents, c.dt) == (6, 4, 64, 0.5)
     assert Shapes.from_config(c).max_gt_boxes == c.max_gt_boxes
+
+
+def test_history_and_future_carry_the_real_timestamps():
+    # Uneven keyframe gaps (nuScenes: 0.40-0.65 s): times relative to the current keyframe, 0 where invalid.
+    scene = _straight_scene(n=8)
+    scene.timestamps = np.array([0.0, 0.45, 1.0, 1.4, 2.05, 2.5, 3.1, 3.5])
+    recs = scene_records(scene, 0, SMALL)
+    np.testing.assert_allclose(recs[4]["ego_history.time"], [-2.05, -1.6, -1.05, -0.65], atol=1e-6)
+    np.testing.assert_allclose(recs[4]["future.time"], [0.45, 1.05, 1.45, 0, 0, 0], atol=1e-6)
+    np.testing.assert_array_equal(recs[4]["future.valid"], [True, True, True, False, False, False])
+    np.testing.assert_allclose(recs[1]["ego_history.time"], [0, 0, 0, -0.45], atol=1e-6)
+    # The derived ego status divides by the real gaps too: 5 m/s poses at uneven times are not 5 m/s.
+    xy_gap = scene.ego_xy[4, 1] - scene.ego_xy[3, 1]  # 2.5 m (the poses were laid out at 0.5 s)
+    assert recs[4]["ego_state.speed"] == pytest.approx(xy_gap / 0.65, rel=1e-5)
+
+
+def test_old_schema_store_gives_a_clear_error(tmp_path):
+    store.convert(tmp_path / "st", _scenes()[:1], shapes=SMALL, source={"name": "test"}, progress=False)
+    manifest = tmp_path / "st" / store.MANIFEST_FILE
+    m = json.loads(manifest.read_text())
+    m["schema"] = 1
+    manifest.write_text(json.dumps(m))
+    with pytest.raises(store.StoreError, match=r"manifest\.json: store schema 1 != supported 2 .*convert it again"):
+        store.open_store(tmp_path / "st")
+
+
+def test_ego_only_store_has_no_agent_box_or_map_padding(tmp_path):
+    from nsjax.data import config as data_config, convert
+
+    path = tmp_path / "ego.json"
+    t_us = (1_000_000 * np.array([0.0, 0.5, 0.95, 1.5, 2.0, 2.55, 3.0])).astype(int).tolist()
+    traj = [[0.0, 8.0 * t / 1e6, 0.0] for t in t_us]
+    path.write_text(json.dumps({"scenes": {"m": [{"scene_token": "t", "scene_name": "scene-0001", "timestamps": t_us, "trajectory": traj}]}}))
+    cfg = data_config.get_section()
+    cfg.split = "val"
+    m = convert.convert_source("ego-trajectories", tmp_path / "st", config=cfg, input_path=path, progress=False)
+    assert (m["shapes"]["max_agents"], m["shapes"]["max_gt_boxes"], m["shapes"]["max_polylines"]) == (0, 0, 0)
+    s = store.open_store(tmp_path / "st").samples(np.arange(7))
+    s.validate()
+    assert s.agents.valid.shape == (7, 0) and s.future_boxes.valid.shape == (7, 6, 0) and s.map.points.shape == (7, 0, 20, 2)
+    np.testing.assert_allclose(s.ego_history.time[3], [0, -1.5, -1.0, -0.55], atol=1e-6)
+    assert not s.ego_history.valid[3, 0]

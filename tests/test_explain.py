@@ -198,7 +198,8 @@ def test_decision_embedding_outputs_match_the_planner(frame, tiny_planner):
     out = explain.decision_embedding_outputs(planner, batch, decision)
     # The hand history is 5 m/s exactly, so v0 = V0 (model.use_ego_status is off); the embedder run eagerly
     # gives the reference d and b_v.
-    d, b_v = planner.decision_embedder(decision, np.full(2, V0, np.float32))
+    scene = np.asarray(planner.encoder(batch, deterministic=True))[:, 0].mean(axis=1)  # the gate's scene input
+    d, b_v = planner.decision_embedder(decision, np.full(2, V0, np.float32), scene)
     np.testing.assert_allclose(out["velocity_bias"], np.asarray(b_v), atol=1e-6)
     assert out["velocity_bias"][0] < 0 and out["velocity_bias"][1] == 0  # "zero" pulls 5 m/s down; invalid: none
     # "add" fusion: the query offset is the embedding d, the same for every mode; 0 for an invalid decision.
@@ -363,8 +364,9 @@ def test_nsjax_explain_every_field_of_the_chain(explained):
     planner, step = predict.load_planner(config, explained["workdir"])
     batch = jax.tree.map(lambda x: np.asarray(x)[None], sample)
     dec = types.Decision(action=action, speed=speed, tier=tier, valid=found)
-    v0 = float(np.asarray(initial_speed(batch, dt=mc.dt, use_ego_status=mc.use_ego_status))[0])
-    emb, b_v = planner.decision_embedder(dec, np.array([v0], np.float32))
+    v0 = float(np.asarray(initial_speed(batch, use_ego_status=mc.use_ego_status))[0])
+    scene = np.asarray(planner.encoder(batch, deterministic=True))[:, 0].mean(axis=1)
+    emb, b_v = planner.decision_embedder(dec, np.array([v0], np.float32), scene)
     e = d["decision_embedding"]
     assert e["used"] is True
     assert e["velocity_bias"] == pytest.approx(float(b_v[0]), abs=1e-5) and abs(e["velocity_bias"]) <= mc.max_velocity_bias

@@ -60,7 +60,7 @@ def test_cli_help_lists_subcommands():
 
 
 def test_types_validate_names_the_bad_field():
-    traj = types.Trajectory(xy=np.zeros((6, 2)), yaw=np.zeros(5), valid=np.ones(6, bool))
+    traj = types.Trajectory(xy=np.zeros((6, 2)), yaw=np.zeros(5), valid=np.ones(6, bool), time=np.zeros(6))
     with pytest.raises(ValueError, match="Trajectory: yaw shape"):
         traj.validate()
     boxes = types.Boxes.from_array(np.arange(10.0).reshape(2, 5), np.ones(2, bool))

@@ -131,7 +131,7 @@ def hand_plan_sample_decision():
         initial_speed=jnp.array([2.0]),
         velocity_bias=jnp.array([0.0]),
     )
-    future = types.Trajectory(xy=target[None], yaw=jnp.zeros((1, T)), valid=jnp.ones((1, T), bool))
+    future = types.Trajectory(xy=target[None], yaw=jnp.zeros((1, T)), valid=jnp.ones((1, T), bool), time=0.5 * jnp.arange(1, T + 1)[None])
     sample = types.Sample(
         index=jnp.zeros(1, jnp.int32), scene_index=jnp.zeros(1, jnp.int32), frame_index=jnp.zeros(1, jnp.int32),
         timestamp=jnp.zeros(1), ego_pose=jnp.zeros((1, 3)),

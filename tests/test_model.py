@@ -32,8 +32,10 @@ def small_config(**overrides):
     return c
 
 
-def random_sample(seed: int, batch: tuple[int, ...]) -> types.Sample:
-    """A random but physically shaped Sample: ego driving ~5 m/s along +x, agents and polylines partly valid."""
+def random_sample(seed: int, batch: tuple[int, ...], first_without_history: bool = False) -> types.Sample:
+    """A random but physically shaped Sample: ego driving ~5 m/s along +x, agents and polylines partly valid.
+
+    first_without_history: the first sample of the batch is a scene's first keyframe (no past pose)."""
     rng = np.random.default_rng(seed)
     f = lambda *s: rng.normal(size=batch + s).astype(np.float32)  # noqa: E731
     b = lambda *s, p=0.8: rng.random(batch + s) < p  # noqa: E731
@@ -41,16 +43,21 @@ def random_sample(seed: int, batch: tuple[int, ...]) -> types.Sample:
     times = -0.5 * np.arange(H, 0, -1, dtype=np.float32)  # -2.0 ... -0.5 s, oldest first
     hist = np.stack([speed[..., None] * times, 0.05 * f(H)], axis=-1)
     agent_valid = b(A)
+    hist_valid = np.ones(batch + (H,), bool)
+    if first_without_history:
+        hist_valid.reshape(-1, H)[0] = False
     return types.Sample(
         index=np.zeros(batch, np.int32),
         scene_index=np.zeros(batch, np.int32),
         frame_index=np.zeros(batch, np.int32),
         timestamp=np.zeros(batch, np.float32),
         ego_pose=f(3),
-        ego_history=types.Trajectory(xy=hist, yaw=0.02 * f(H), valid=np.ones(batch + (H,), bool)),
+        ego_history=types.Trajectory(xy=hist, yaw=0.02 * f(H), valid=hist_valid,
+                                     time=np.where(hist_valid, np.broadcast_to(times, batch + (H,)), 0.0).astype(np.float32)),
         ego_state=types.EgoState(speed=speed, acceleration=f(), yaw_rate=0.1 * f(), valid=b()),
         future=types.Trajectory(
-            xy=np.cumsum(np.stack([np.abs(3 + f(T)), 0.3 * f(T)], -1), axis=-2), yaw=0.1 * f(T), valid=b(T, p=0.9)
+            xy=np.cumsum(np.stack([np.abs(3 + f(T)), 0.3 * f(T)], -1), axis=-2), yaw=0.1 * f(T), valid=b(T, p=0.9),
+            time=np.broadcast_to(0.5 * np.arange(1, T + 1, dtype=np.float32), batch + (T,)),
         ),
         command=rng.integers(0, vocab.NUM_COMMANDS, batch).astype(np.int32),
         agents=types.Agents(
@@ -155,25 +162,88 @@ def test_kbm_plan_is_rollout_of_bounded_controls_plus_bounded_residual():
         np.testing.assert_array_equal(plan.chosen[i, j], plan.modes[i, j, int(plan.chosen_mode[i, j])])
 
 
-def test_initial_speed_from_history_is_second_order_exact():
-    # x(t) = v t + a t^2 / 2 with v = 6 m/s, a = -2 m/s^2: the estimate is exact.
-    v, a, dt = 6.0, -2.0, 0.5
-    t = -dt * np.arange(H, 0, -1)
+def test_history_kinematics_use_the_real_uneven_gaps():
+    # x(t) = v t + a t^2 / 2 with v = 6 m/s, a = -2 m/s^2 at uneven times (nuScenes gaps 0.40-0.65 s): the
+    # quadratic through the last two poses and the origin is exact; a fixed 0.5 s gap would not be.
+    v, a = 6.0, -2.0
+    t = np.array([-1.95, -1.5, -1.05, -0.45], np.float32)
     xy = np.stack([v * t + 0.5 * a * t**2, np.zeros(H)], -1).astype(np.float32)
-    full = types.Trajectory(xy=xy, yaw=np.zeros(H, np.float32), valid=np.ones(H, bool))
-    est = jax.jit(lambda h: model.estimate_initial_speed(h, dt=dt))
-    np.testing.assert_allclose(est(full), v, rtol=1e-6)
-    # Only the last pose valid: the mean speed of the last interval, (0 - x(-dt)) / dt = 6.5.
+    yaw = np.array([-0.3, -0.2, -0.1, -0.045], np.float32)
+    full = types.Trajectory(xy=xy, yaw=yaw, valid=np.ones(H, bool), time=t)
+    kin = jax.jit(model.history_kinematics)
+    k = kin(full)
+    np.testing.assert_allclose([k.speed, k.acceleration, k.yaw_rate], [v, a, 0.045 / 0.45], rtol=1e-5)
+    assert bool(k.valid) and bool(k.second_order)
+    np.testing.assert_allclose(jax.jit(model.estimate_initial_speed)(full), v, rtol=1e-5)
+    # Only the last pose valid: the mean speed of the last interval, (0 - x(-0.45)) / 0.45 = 6.45; no acceleration.
     last = full.replace(valid=np.array([False, False, False, True]))
-    np.testing.assert_allclose(est(last), -(v * -dt + 0.5 * a * dt**2) / dt, rtol=1e-6)
-    assert float(est(full.replace(valid=np.zeros(H, bool)))) == 0.0
+    k1 = kin(last)
+    np.testing.assert_allclose(k1.speed, -(v * -0.45 + 0.5 * a * 0.45**2) / 0.45, rtol=1e-5)
+    assert float(k1.acceleration) == 0.0 and bool(k1.valid) and not bool(k1.second_order)
+    none = kin(full.replace(valid=np.zeros(H, bool), time=np.zeros(H, np.float32)))
+    assert float(none.speed) == 0.0 and not bool(none.valid)
+
+
+def test_history_step_features_are_interval_velocities_over_real_gaps():
+    t = np.array([-1.95, -1.5, -1.05, -0.45], np.float32)
+    xy = np.stack([8.0 * t, np.zeros(H)], -1).astype(np.float32)
+    hist = types.Trajectory(xy=xy, yaw=np.zeros(H, np.float32), valid=np.array([False, True, True, True]), time=t)
+    f = np.asarray(jax.jit(lambda h: model.history_step_features(h, velocity_scale=10.0, time_scale=2.0))(hist))
+    # Intervals 1-3 end at the next pose (the last at the origin): 8 m/s -> 0.8 each; times / 2 s; invalid rows 0.
+    np.testing.assert_allclose(f[1:], [[0.8, 0, -0.75, 1], [0.8, 0, -0.525, 1], [0.8, 0, -0.225, 1]], rtol=1e-5, atol=1e-6)
+    np.testing.assert_array_equal(f[0], 0.0)
+
+
+def ctra_closed_form(v0, a, w, t):
+    """Positions at times t of constant speed rate a and turn rate w from the origin heading +x (w != 0)."""
+    v = v0 + a * t
+    x = v * np.sin(w * t) / w + a * (np.cos(w * t) - 1.0) / w**2
+    y = (v0 - v * np.cos(w * t)) / w + a * np.sin(w * t) / w**2
+    return np.stack([x, y], -1)
+
+
+def test_untrained_kbm_head_reproduces_ctra():
+    # Zero raw controls on top of the CTRA prior, rolled out by the KBM under jit, against the closed form.
+    c = small_config()
+    v0, a, w = np.array([8.0, 3.0]), np.array([0.8, -0.4]), np.array([0.15, -0.3])
+    prior = jax.jit(functools.partial(model.ctra_controls, horizon=T, dt=c.dt, wheelbase=c.wheelbase, a_max=c.a_max,
+                                      delta_max=c.delta_max))(v0, a, w)  # fmt: skip
+    decode = jax.jit(functools.partial(model.kbm_trajectories, a_max=c.a_max, delta_max=c.delta_max, residual_scale=1.0,
+                                       dt=c.dt, wheelbase=c.wheelbase, substeps=c.kbm_substeps))  # fmt: skip
+    zeros = jnp.zeros((2, 1, T, 2))
+    controls, baseline, _ = decode(zeros, zeros, jnp.asarray(v0, jnp.float32), prior=prior)
+    np.testing.assert_allclose(controls[:, 0], prior, rtol=1e-5, atol=1e-6)
+    t = c.dt * np.arange(1, T + 1)
+    want = np.stack([ctra_closed_form(v0[i], a[i], w[i], t) for i in range(2)])
+    # Each step turns by w dt exactly (steering from the step's mean speed); within a step the yaw rate
+    # follows the speed, a second-order error of a few cm over 3 s.
+    np.testing.assert_allclose(baseline[:, 0], want, atol=0.03)
+    # Braking to a stop: the prior stops at 0 m/s instead of reversing.
+    stop = np.asarray(model.ctra_controls(np.array([2.0]), np.array([-2.0]), np.array([0.0]), horizon=T, dt=0.5,
+                                          wheelbase=c.wheelbase, a_max=c.a_max, delta_max=c.delta_max))  # fmt: skip
+    np.testing.assert_allclose(stop[0, :, 0], [-2.0, -2.0, 0, 0, 0, 0], atol=1e-6)
+
+
+def test_untrained_planner_starts_from_the_measured_kinematics():
+    # A fresh planner plans CTRA from the history's speed, acceleration and yaw rate, up to its small
+    # initial raw outputs; a frame without history gets the learned (positive) speed.
+    m = planner()
+    sample = random_sample(11, (4,), first_without_history=True)
+    plan = forward(m, sample, random_decision(11, (4,), valid_p=0.0))
+    start = model.start_state(sample, use_ego_status=False)
+    np.testing.assert_allclose(plan.initial_speed[1:], start.speed[1:], rtol=1e-5)
+    assert float(plan.initial_speed[0]) > 0.0 and not bool(start.known[0])
+    c = small_config()
+    prior = model.ctra_controls(start.speed, 0.5 * start.acceleration, start.yaw_rate, horizon=T, dt=c.dt,
+                                wheelbase=c.wheelbase, a_max=c.a_max, delta_max=c.delta_max)  # fmt: skip
+    np.testing.assert_allclose(plan.controls.as_array()[1:], np.broadcast_to(prior[1:, None], (3, M, T, 2)), atol=0.02)
 
 
 def test_ego_status_flag_switches_v0_source():
     sample = random_sample(4, (5,))
     sample = sample.replace(ego_state=sample.ego_state.replace(valid=np.array([True, False, True, False, True])))
-    from_history = model.initial_speed(sample, dt=0.5, use_ego_status=False)
-    with_status = model.initial_speed(sample, dt=0.5, use_ego_status=True)
+    from_history = model.initial_speed(sample, use_ego_status=False)
+    with_status = model.initial_speed(sample, use_ego_status=True)
     np.testing.assert_allclose(from_history, sample.ego_state.speed, rtol=1e-4)  # history drawn at that speed
     expect = np.where(sample.ego_state.valid, sample.ego_state.speed, from_history)
     np.testing.assert_allclose(with_status, expect, rtol=1e-6)
@@ -181,7 +251,8 @@ def test_ego_status_flag_switches_v0_source():
     graphdef, state = nnx.split(m)
     shapes = jax.eval_shape(lambda st, s, d: nnx.merge(graphdef, st)(s, d, deterministic=True), state, sample, random_decision(4, (5,)))
     assert shapes.modes.shape == (5, M, T, 2)
-    assert m.encoder.ego_mlp.layers[0].in_features == 5 * H + 4
+    assert m.encoder.ego_mlp.layers[0].in_features == 9 * H + 4 + 4  # history steps, derived kinematics, ego status
+    assert planner(use_history_kinematics=False).encoder.ego_mlp.layers[0].in_features == 9 * H  # the paper's setting
 
 
 def test_velocity_bias_hand_values():
@@ -206,7 +277,7 @@ def test_use_asp_flag_conditions_both_paths():
     p1, p2 = forward(with_asp, sample, d1), forward(with_asp, sample, d2)
     assert not np.allclose(p1.modes, p2.modes)
     assert np.all(np.asarray(p2.velocity_bias) < 0)  # "zero" pulls v0 down for a moving ego
-    np.testing.assert_allclose(p2.initial_speed, model.initial_speed(sample, dt=0.5, use_ego_status=False) + p2.velocity_bias, rtol=1e-6)
+    np.testing.assert_allclose(p2.initial_speed, model.initial_speed(sample, use_ego_status=False) + p2.velocity_bias, rtol=1e-6)
     # Invalid decisions carry no information: the codes behind them do not matter.
     i1 = forward(with_asp, sample, d1.replace(valid=np.zeros(B2, bool)))
     i2 = forward(with_asp, sample, d2.replace(valid=np.zeros(B2, bool)))
@@ -313,7 +384,7 @@ def test_gradients_through_whole_decoder_are_correct():
     with jax.enable_x64(True):
         graphdef, params, rest = nnx.split(m, nnx.Param, ...)
         params = jax.tree.map(lambda x: np.asarray(x, np.float64), params)
-        decoder_params = {k: params[k] for k in ("action_head", "decision_embedder", "fuse", "heads")}
+        decoder_params = {k: params[k] for k in ("action_head", "unknown_speed", "decision_embedder", "fuse", "heads")}
         rng = np.random.default_rng(0)
         q = jnp.asarray(rng.normal(size=(2, 1, 3, 8)))
         v0 = jnp.array([4.0, 7.5])
@@ -325,7 +396,9 @@ def test_gradients_through_whole_decoder_are_correct():
 
         def decode(q, v0, dp):
             p = nnx.merge(graphdef, nnx.merge_state(params, nnx.State(dp)), rest)
-            plan = p.decode(q, v0, command, decision)
+            # The second frame has no measured speed: the learned one (and its head) is checked too.
+            start = model.StartState(speed=v0, acceleration=0.3 * v0 - 1.0, yaw_rate=0.02 * v0, known=jnp.array([True, False]))
+            plan = p.decode(q, start, command, decision)
             return plan.modes, plan.action_logits, plan.mode_logits
 
         decode = jax.jit(decode)
@@ -337,7 +410,7 @@ def test_every_parameter_learns_from_the_total_loss():
     from nsjax import losses
 
     m = planner()
-    sample, decision = random_sample(10, B2), random_decision(10, B2)
+    sample, decision = random_sample(10, B2, first_without_history=True), random_decision(10, B2)
     graphdef, params, rest = nnx.split(m, nnx.Param, ...)
 
     @jax.jit

@@ -24,8 +24,8 @@ def test_v0_from_history_matches_measured_speed(real_samples):
     ok = np.asarray(s.ego_history.valid).all(-1) & np.asarray(s.ego_state.valid)
     assert ok.sum() > 300
     measured = np.asarray(s.ego_state.speed)[ok]  # the logged velocity along the heading, not keyframe poses
-    second = np.asarray(jax.jit(lambda h: model.estimate_initial_speed(h, dt=0.5))(s.ego_history))[ok]
-    first = -np.asarray(s.ego_history.xy)[ok, -1, 0] / 0.5  # last interval's mean speed
+    second = np.asarray(jax.jit(model.estimate_initial_speed)(s.ego_history))[ok]
+    first = -np.asarray(s.ego_history.xy)[ok, -1, 0] / -np.asarray(s.ego_history.time)[ok, -1]  # last interval's mean speed
     err2, err1 = np.abs(second - measured), np.abs(first - measured)
     # Measured on these 364 keyframes: mean 0.26 / median 0.09 m/s (second order) vs 0.30 / 0.11 (first order).
     assert err2.mean() < 0.35 and np.median(err2) < 0.15

@@ -46,10 +46,11 @@ def make_sample(*, ego_valid: bool = True) -> types.Sample:
         frame_index=np.int32(11),
         timestamp=np.float64(1532402927.5),
         ego_pose=np.array([100.0, 200.0, 0.3]),
-        ego_history=types.Trajectory(xy=np.stack([hist_x, np.zeros(H)], -1), yaw=np.zeros(H), valid=np.ones(H, bool)),
+        ego_history=types.Trajectory(xy=np.stack([hist_x, np.zeros(H)], -1), yaw=np.zeros(H), valid=np.ones(H, bool),
+                                     time=-0.5 * np.arange(H, 0, -1)),
         ego_state=types.EgoState(speed=np.float32(V0), acceleration=np.float32(0.0), yaw_rate=np.float32(0.0),
                                  valid=np.bool_(ego_valid)),
-        future=types.Trajectory(xy=xy, yaw=yaw, valid=np.array([True] * 5 + [False])),
+        future=types.Trajectory(xy=xy, yaw=yaw, valid=np.array([True] * 5 + [False]), time=0.5 * np.arange(1, len(xy) + 1)),
         command=np.int32(vocab.code("command", "straight")),
         agents=types.Agents(
             boxes=types.Boxes(center=centers, size=sizes, yaw=np.array([-1.57, 0.0, 0.0, 0.0]), valid=agent_valid),

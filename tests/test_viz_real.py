@@ -33,7 +33,7 @@ def real_frame(shared_data):
 @jax.jit
 def physics_plan(sample: types.Sample, decision: types.Decision) -> types.Plan:
     """Constant speed and constant steering per mode (a = 0), decided velocity bias with a half-open gate."""
-    v0 = model.estimate_initial_speed(sample.ego_history, dt=DT)
+    v0 = model.estimate_initial_speed(sample.ego_history)
     targets = model.speed_target_table(model.SPEED_TARGETS)
     b_v = model.velocity_bias(0.0, decision.speed, v0, decision.valid, targets=targets, max_bias=4.0)
     steer = jnp.tile(jnp.asarray(STEERS, jnp.float32), vocab.NUM_COMMANDS)

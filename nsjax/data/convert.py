@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import pathlib
 
 from nsjax.data import config as data_config
@@ -62,13 +63,24 @@ def scenes_for(source: str, config, input_path=None) -> tuple[list, dict]:
     return scenes, desc
 
 
+def shapes_for(desc: dict, config) -> Shapes:
+    """Store shapes that follow the data: an ego-only source has no agents, GT boxes or map, so those sizes are 0.
+
+    The encoder then skips those inputs instead of encoding padding (`nsjax.model.VectorEncoder`).
+    """
+    shapes = Shapes.from_config(config)
+    if desc.get("ego_only"):
+        shapes = dataclasses.replace(shapes, max_agents=0, max_gt_boxes=0, max_polylines=0)
+    return shapes
+
+
 def convert_source(source: str, out_dir, *, config=None, input_path=None, shard=(0, 1), overwrite=False, progress=True):
     """Converts one source into a store at `out_dir`; returns the manifest (None while shards remain)."""
     from nsjax.data import store
 
     config = config if config is not None else data_config.get_section()
     scenes, desc = scenes_for(source, config, input_path)
-    return store.convert(out_dir, scenes, shapes=Shapes.from_config(config), source=desc, scenes_per_shard=config.scenes_per_shard,
+    return store.convert(out_dir, scenes, shapes=shapes_for(desc, config), source=desc, scenes_per_shard=config.scenes_per_shard,
                          shard=shard, overwrite=overwrite, progress=progress)  # fmt: skip
 
 

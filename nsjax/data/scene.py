@@ -169,13 +169,14 @@ class Shapes:
 
 
 def _local_poses(scene: SceneLog, frames: np.ndarray, i: int):
-    """(xy (n, 2), yaw (n,), valid (n,)) of keyframes `frames` in keyframe i's frame."""
+    """(xy (n, 2), yaw (n,), valid (n,), time (n,) s relative to keyframe i) of keyframes `frames` in keyframe i's frame."""
     k = len(scene)
     valid = (frames >= 0) & (frames < k)
     f = np.clip(frames, 0, k - 1)
     xy = geometry.to_local(scene.ego_xy[f], scene.ego_xy[i], scene.ego_yaw[i])
     yaw = geometry.wrap_angle(scene.ego_yaw[f] - scene.ego_yaw[i])
-    return np.where(valid[:, None], xy, 0.0), np.where(valid, yaw, 0.0), valid
+    time = np.asarray(scene.timestamps, np.float64)[f] - float(scene.timestamps[i])
+    return np.where(valid[:, None], xy, 0.0), np.where(valid, yaw, 0.0), valid, np.where(valid, time, 0.0)
 
 
 def derived_ego_status(scene: SceneLog) -> tuple[np.ndarray, np.ndarray]:
@@ -266,8 +267,8 @@ def scene_records(scene: SceneLog, scene_index: int, shapes: Shapes) -> list[dic
     records = []
     for i in range(k):
         origin, yaw = scene.ego_xy[i], scene.ego_yaw[i]
-        hist_xy, hist_yaw, hist_valid = _local_poses(scene, np.arange(i - H, i), i)
-        fut_xy, fut_yaw, fut_valid = _local_poses(scene, np.arange(i + 1, i + 1 + T), i)
+        hist_xy, hist_yaw, hist_valid, hist_time = _local_poses(scene, np.arange(i - H, i), i)
+        fut_xy, fut_yaw, fut_valid, fut_time = _local_poses(scene, np.arange(i + 1, i + 1 + T), i)
         # nuScenes command rule on the last valid future position (straight without a future).
         last = np.nonzero(fut_valid)[0]
         command = vocab.command_from_lateral_offset(fut_xy[last[-1], 1]) if len(last) else vocab.COMMANDS.index("straight")
@@ -303,6 +304,7 @@ def scene_records(scene: SceneLog, scene_index: int, shapes: Shapes) -> list[dic
                 "ego_history.xy": hist_xy.astype(np.float32),
                 "ego_history.yaw": hist_yaw.astype(np.float32),
                 "ego_history.valid": hist_valid,
+                "ego_history.time": hist_time.astype(np.float32),
                 "ego_state.speed": np.asarray(status[i, 0], np.float32),
                 "ego_state.acceleration": np.asarray(status[i, 1], np.float32),
                 "ego_state.yaw_rate": np.asarray(status[i, 2], np.float32),
@@ -310,6 +312,7 @@ def scene_records(scene: SceneLog, scene_index: int, shapes: Shapes) -> list[dic
                 "future.xy": fut_xy.astype(np.float32),
                 "future.yaw": fut_yaw.astype(np.float32),
                 "future.valid": fut_valid,
+                "future.time": fut_time.astype(np.float32),
                 "command": np.asarray(command, np.int32),
                 "agents.boxes.center": a_center,
                 "agents.boxes.size": a_size,

@@ -22,7 +22,7 @@ import numpy as np
 from nsjax import types
 
 STRING_KEYS = ("token", "scene_token", "prev_token", "next_token")
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2  # 2: ego_history.time / future.time (real timestamps)
 
 
 class DataError(ValueError):
@@ -110,9 +110,9 @@ def expected_shapes(shapes) -> dict[str, tuple[int, ...]]:
     P, V = shapes.max_polylines, shapes.points_per_polyline
     return {
         "scene_index": (), "frame_index": (), "timestamp": (), "ego_pose": (3,),
-        "ego_history.xy": (H, 2), "ego_history.yaw": (H,), "ego_history.valid": (H,),
+        "ego_history.xy": (H, 2), "ego_history.yaw": (H,), "ego_history.valid": (H,), "ego_history.time": (H,),
         "ego_state.speed": (), "ego_state.acceleration": (), "ego_state.yaw_rate": (), "ego_state.valid": (),
-        "future.xy": (T, 2), "future.yaw": (T,), "future.valid": (T,), "command": (),
+        "future.xy": (T, 2), "future.yaw": (T,), "future.valid": (T,), "future.time": (T,), "command": (),
         "agents.boxes.center": (A, 2), "agents.boxes.size": (A, 2), "agents.boxes.yaw": (A,), "agents.boxes.valid": (A,),
         "agents.velocity": (A, 2), "agents.category": (A,), "agents.valid": (A,),
         "future_boxes.center": (T, G, 2), "future_boxes.size": (T, G, 2), "future_boxes.yaw": (T, G), "future_boxes.valid": (T, G),

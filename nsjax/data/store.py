@@ -223,7 +223,8 @@ class SampleStore:
         except ValueError as e:
             raise StoreError(f"{manifest_path}: malformed JSON ({e})") from e
         if self.manifest.get("schema") != schema.SCHEMA_VERSION:
-            raise StoreError(f"{manifest_path}: schema {self.manifest.get('schema')} != supported {schema.SCHEMA_VERSION}")
+            raise StoreError(f"{manifest_path}: store schema {self.manifest.get('schema')} != supported {schema.SCHEMA_VERSION} "
+                             "(written by an older nsjax: convert it again with --overwrite)")
         try:
             with np.load(self.path / INDEX_FILE, allow_pickle=False) as z:
                 self.tokens, self.scene_tokens, self._order = z["token"], z["scene_token"], z["order"]

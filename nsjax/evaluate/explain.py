@@ -206,7 +206,7 @@ def decision_embedding_outputs(planner, sample: types.Sample, decision: types.De
     """
     from flax import nnx
 
-    from nsjax.model import initial_speed
+    from nsjax.model import start_state
 
     if not getattr(planner, "use_asp", False):
         raise ExplanationError("decision_embedding_outputs: the planner has model.use_asp = False (no decision embedder)")
@@ -219,8 +219,9 @@ def decision_embedding_outputs(planner, sample: types.Sample, decision: types.De
         with jax.named_scope("decision_embedding_outputs"):
             model = nnx.merge(graphdef, state)
             q = model.encoder(sample, deterministic=True)[:, 0]
-            v0 = initial_speed(sample, dt=model.dt, use_ego_status=model.use_ego_status)
-            d, b_v = model.decision_embedder(decision, v0)
+            scene = jnp.mean(q, axis=1)
+            v0 = model.start_speed(scene, start_state(sample, use_ego_status=model.use_ego_status))
+            d, b_v = model.decision_embedder(decision, v0, scene)
             offset = model.condition(q, d) - q
             return b_v, jnp.linalg.norm(offset, axis=-1), jnp.linalg.norm(q, axis=-1)
 

@@ -25,6 +25,7 @@ from nsjax import types, vocab
 from nsjax.model._layers import MLP, Embedding
 
 _CURRENT = vocab.code("speed", "current")
+GATE_BIAS_INIT = -4.0  # sigmoid(-4) = 0.018: the bias starts at 2 % of the pull
 
 
 def speed_target_table(speed_targets) -> tuple[float, ...]:
@@ -49,7 +50,7 @@ def velocity_bias(gate_logit, speed, v0, valid, *, targets: tuple[float, ...], m
 
 
 class DecisionEmbedder(nnx.Module):
-    """Decision (B,) and v0 (B,) -> d (B, D) and b_v (B,) m/s."""
+    """Decision (B,), v0 (B,) and a scene summary (B, D) -> d (B, D) and b_v (B,) m/s."""
 
     def __init__(self, config: ml_collections.ConfigDict, *, rngs: nnx.Rngs):
         d = config.d_model
@@ -58,15 +59,19 @@ class DecisionEmbedder(nnx.Module):
         self.action = Embedding(vocab.NUM_ACTIONS, d, rngs=rngs)
         self.speed = Embedding(vocab.NUM_SPEEDS, d, rngs=rngs)
         self.mlp = MLP([d, d, d], rngs=rngs)
-        self.gate = nnx.Linear(d, 1, rngs=rngs)
+        self.velocity_scale = float(config.velocity_scale)
+        self.gate = MLP([2 * d + 1, d, 1], rngs=rngs)
+        last = self.gate.layers[-1]
+        last.bias[...] = jnp.full_like(last.bias[...], GATE_BIAS_INIT)
 
-    def __call__(self, decision: types.Decision, v0: jnp.ndarray) -> tuple[jnp.ndarray, jnp.ndarray]:
+    def __call__(self, decision: types.Decision, v0: jnp.ndarray, scene: jnp.ndarray) -> tuple[jnp.ndarray, jnp.ndarray]:
         with jax.named_scope("decision_embedder"):
             action = jnp.clip(decision.action, 0, vocab.NUM_ACTIONS - 1)
             speed = jnp.clip(decision.speed, 0, vocab.NUM_SPEEDS - 1)
             d = self.mlp(self.action(action) + self.speed(speed))
             d = jnp.where(decision.valid[..., None], d, 0.0)
+            gate_in = jnp.concatenate([d, scene.astype(d.dtype), (v0 / self.velocity_scale)[..., None].astype(d.dtype)], axis=-1)
             b_v = velocity_bias(
-                self.gate(d)[..., 0], decision.speed, v0, decision.valid, targets=self.targets, max_bias=self.max_bias
+                self.gate(gate_in)[..., 0], decision.speed, v0, decision.valid, targets=self.targets, max_bias=self.max_bias
             )
             return d, b_v

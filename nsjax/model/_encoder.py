@@ -1,6 +1,7 @@
 """Perception encoder: a sample's vector scene -> the planning query Q_plan.
 
-Scene tokens: one ego token (ego history, optionally ego status), one token
+Scene tokens: one ego token (timed ego history, optionally the kinematics
+derived from it and the source's ego status), one token
 per agent box and one per map polyline (a PointNet over its vertices). A few
 self-attention blocks mix them. The M = 3 * K mode queries start from a
 learned per-mode embedding plus an embedding of the mode's k-means anchor
@@ -20,11 +21,13 @@ import ml_collections
 from flax import nnx
 
 from nsjax import types, vocab
+from nsjax.model._kinematics import HistoryKinematics, history_kinematics, history_step_features
 from nsjax.model._layers import MLP, Attention, Embedding, FeedForward
 
 AGENT_FEATURES = 2 + 2 + 2 + 2 + vocab.NUM_CATEGORIES  # centre, size, (cos, sin) yaw, velocity, category
 VERTEX_FEATURES = 2 + 2 + 1  # position, step to the next vertex, valid
 EGO_STATUS_FEATURES = 4  # speed, acceleration, yaw rate, valid
+HISTORY_STEP_FEATURES = 2 + 2 + 1 + 4  # position, (cos, sin) yaw, valid, interval velocity / time / valid
 _NEG = -1e9  # masked max-pool fill; finite so gradients stay finite
 
 
@@ -78,20 +81,46 @@ def vertex_features(polylines: types.Polylines, *, position_scale: float, size_s
 def ego_features(
     history: types.Trajectory,
     ego_state: types.EgoState,
+    kinematics: HistoryKinematics,
     *,
     use_ego_status: bool,
+    use_history_kinematics: bool,
     position_scale: float,
     velocity_scale: float,
     acceleration_scale: float,
+    time_scale: float,
 ) -> jnp.ndarray:
-    """(B, H * 5 [+ 4]): history positions, (cos, sin) yaw, valid [, ego status]."""
+    """(B, H * 8 [+ 4] [+ 4]) ego token input.
+
+    Per past pose: position, (cos, sin) yaw, valid, then the interval to the
+    next pose: velocity over the real gap, time offset, valid
+    (`history_step_features`). Optionally the kinematics derived from those
+    poses (speed, acceleration, yaw rate, valid: nothing the history does not
+    hold) and the source's ego status (`ego_state`: a CAN bus where there is one).
+    """
     v = history.valid[..., None]
     per_step = jnp.concatenate(
-        [history.xy / position_scale, jnp.stack([jnp.cos(history.yaw), jnp.sin(history.yaw)], -1), v.astype(jnp.float32)],
+        [
+            history.xy / position_scale,
+            jnp.stack([jnp.cos(history.yaw), jnp.sin(history.yaw)], -1),
+            v.astype(jnp.float32),
+            history_step_features(history, velocity_scale=velocity_scale, time_scale=time_scale),
+        ],
         axis=-1,
     )
     per_step = jnp.where(v, per_step, 0.0)
     feats = [per_step.reshape(per_step.shape[:-2] + (-1,))]
+    if use_history_kinematics:
+        kin = jnp.stack(
+            [
+                kinematics.speed / velocity_scale,
+                kinematics.acceleration / acceleration_scale,
+                kinematics.yaw_rate,
+                kinematics.valid.astype(jnp.float32),
+            ],
+            axis=-1,
+        )
+        feats.append(jnp.where(kinematics.valid[..., None], kin, 0.0))
     if use_ego_status:
         status = jnp.stack(
             [
@@ -121,11 +150,14 @@ class VectorEncoder(nnx.Module):
         self.num_modes, self.horizon = anchors.shape[0], anchors.shape[1]
         self.history_steps = config.history_steps
         self.use_ego_status = config.use_ego_status
+        self.use_history_kinematics = config.use_history_kinematics
+        self.time_scale = float(config.history_steps * config.dt)
         self.position_scale = float(config.position_scale)
         self.size_scale = float(config.size_scale)
         self.velocity_scale = float(config.velocity_scale)
         self.acceleration_scale = float(config.acceleration_scale)
-        ego_in = 5 * config.history_steps + (EGO_STATUS_FEATURES if config.use_ego_status else 0)
+        ego_in = HISTORY_STEP_FEATURES * config.history_steps + (EGO_STATUS_FEATURES if config.use_ego_status else 0)
+        ego_in += EGO_STATUS_FEATURES if config.use_history_kinematics else 0
         self.ego_mlp = MLP([ego_in, d, d], rngs=rngs)
         self.agent_mlp = MLP([AGENT_FEATURES, d, d], rngs=rngs)
         # Per-vertex work dominates the encoder (P * V vertices): keep it at width D / 2, widen after pooling.
@@ -154,37 +186,43 @@ class VectorEncoder(nnx.Module):
             raise ValueError(f"Sample.map.points must be (B, P, V, 2); got {sample.map.points.shape}")
 
     def scene_tokens(self, sample: types.Sample, *, deterministic: bool) -> tuple[jnp.ndarray, jnp.ndarray, jnp.ndarray]:
-        """-> ego token (B, D), scene tokens (B, 1 + A + P, D) and their valid mask."""
+        """-> ego token (B, D), scene tokens (B, 1 + A + P, D) and their valid mask.
+
+        A store without agents (A = 0) or without a map (P = 0), such as the
+        ego-only nuScenes trajectories, has no such tokens: nothing is
+        encoded for them (shapes are static, so this is decided at trace time).
+        """
         self._check(sample)
         ego = self.ego_mlp(
             ego_features(
                 sample.ego_history,
                 sample.ego_state,
+                history_kinematics(sample.ego_history),
                 use_ego_status=self.use_ego_status,
+                use_history_kinematics=self.use_history_kinematics,
                 position_scale=self.position_scale,
                 velocity_scale=self.velocity_scale,
                 acceleration_scale=self.acceleration_scale,
+                time_scale=self.time_scale,
             )
         )
-        agents = self.agent_mlp(agent_features(
+        tokens = [ego[:, None, :] + self.token_type(jnp.zeros((1,), jnp.int32))]
+        valid = [jnp.ones(ego.shape[:1] + (1,), bool)]
+        if sample.agents.valid.shape[-1]:
+            agents = self.agent_mlp(agent_features(
                 sample.agents, position_scale=self.position_scale, size_scale=self.size_scale, velocity_scale=self.velocity_scale
-            ))
-        vert = self.vertex_mlp(
-            vertex_features(sample.map, position_scale=self.position_scale, size_scale=self.size_scale)
-        )
-        poly_valid = jnp.any(sample.map.valid, axis=-1)
-        pooled = jnp.max(jnp.where(sample.map.valid[..., None], vert, _NEG), axis=-2)
-        pooled = jnp.where(poly_valid[..., None], pooled, 0.0)
-        polys = self.map_out(jax.nn.relu(pooled + self.map_kind(jnp.clip(sample.map.kind, 0, vocab.NUM_MAP_KINDS - 1))))
-        tokens = jnp.concatenate(
-            [
-                ego[:, None, :] + self.token_type(jnp.zeros((1,), jnp.int32)),
-                agents + self.token_type(jnp.ones((1,), jnp.int32)),
-                polys + self.token_type(jnp.full((1,), 2, jnp.int32)),
-            ],
-            axis=1,
-        )
-        valid = jnp.concatenate([jnp.ones(ego.shape[:1] + (1,), bool), sample.agents.valid, poly_valid], axis=1)
+            ))  # fmt: skip
+            tokens.append(agents + self.token_type(jnp.ones((1,), jnp.int32)))
+            valid.append(sample.agents.valid)
+        if sample.map.valid.shape[-2]:
+            vert = self.vertex_mlp(vertex_features(sample.map, position_scale=self.position_scale, size_scale=self.size_scale))
+            poly_valid = jnp.any(sample.map.valid, axis=-1)
+            pooled = jnp.max(jnp.where(sample.map.valid[..., None], vert, _NEG), axis=-2)
+            pooled = jnp.where(poly_valid[..., None], pooled, 0.0)
+            polys = self.map_out(jax.nn.relu(pooled + self.map_kind(jnp.clip(sample.map.kind, 0, vocab.NUM_MAP_KINDS - 1))))
+            tokens.append(polys + self.token_type(jnp.full((1,), 2, jnp.int32)))
+            valid.append(poly_valid)
+        tokens, valid = jnp.concatenate(tokens, axis=1), jnp.concatenate(valid, axis=1)
         for block in self.scene_blocks:
             tokens = block(tokens, valid, deterministic=deterministic)
         return ego, tokens, valid

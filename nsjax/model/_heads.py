@@ -8,7 +8,7 @@ import ml_collections
 from flax import nnx
 
 from nsjax import kbm, types, vocab
-from nsjax.model._layers import MLP, SMALL_INIT
+from nsjax.model._layers import MLP, SMALL_INIT, TINY_INIT
 
 
 def mode_commands(num_modes: int) -> jnp.ndarray:
@@ -26,17 +26,22 @@ def select_mode(mode_logits: jnp.ndarray, command: jnp.ndarray) -> jnp.ndarray:
 
 
 @jax.named_scope("kbm_decode")
-def kbm_trajectories(controls_raw, residual_raw, v0, *, a_max, delta_max, residual_scale, dt, wheelbase, substeps):
+def kbm_trajectories(controls_raw, residual_raw, v0, *, a_max, delta_max, residual_scale, dt, wheelbase, substeps, prior=None):
     """Bounded controls -> KBM baseline -> + lambda tanh(r).
 
     Args:
       controls_raw: (..., M, T, 2) unbounded (a, delta).
       residual_raw: (..., M, T, 2) unbounded residual.
       v0: (...) m/s, initial speed (v0' = v0 + b_v) at the ego-frame origin, heading +x.
+      prior: optional (..., T, 2) controls (e.g. `ctra_controls`) the head
+        starts from: controls = bound(raw + unbound(prior)), so raw = 0
+        (an untrained head) reproduces the prior and the bounds still hold.
 
     Returns:
       controls (..., M, T, 2), baseline (..., M, T, 2), residual (..., M, T, 2).
     """
+    if prior is not None:
+        controls_raw = controls_raw + kbm.unbound_controls(prior, a_max=a_max, delta_max=delta_max)[..., None, :, :]
     controls = kbm.bound_controls(controls_raw, a_max=a_max, delta_max=delta_max)
     zero = jnp.zeros_like(v0)
     state0 = jnp.stack([zero, zero, v0, zero], axis=-1)[..., None, :]
@@ -84,20 +89,22 @@ class PlanHeads(nnx.Module):
             ("substeps", int(config.kbm_substeps)),
         )
         if config.use_kbm:
-            self.controls = MLP([d, d, t * 2], out_init=SMALL_INIT, rngs=rngs)
+            self.controls = MLP([d, d, t * 2], out_init=TINY_INIT if config.ctra_prior else SMALL_INIT, rngs=rngs)
             self.residual = MLP([d, d, t * 2], out_init=SMALL_INIT, rngs=rngs)
         else:
             self.displacement = MLP([d, d, t * 2], rngs=rngs)
         self.score = MLP([d, d, 1], rngs=rngs)
 
-    def __call__(self, q: jnp.ndarray, v0: jnp.ndarray, command: jnp.ndarray, *, action_logits, velocity_bias) -> types.Plan:
-        """q (B, M, D) decision-conditioned queries, v0 (B,) the initial speed v0' -> Plan (B, ...)."""
+    def __call__(
+        self, q: jnp.ndarray, v0: jnp.ndarray, command: jnp.ndarray, *, action_logits, velocity_bias, prior=None
+    ) -> types.Plan:
+        """q (B, M, D) decision-conditioned queries, v0 (B,) the initial speed v0', prior (B, T, 2) controls -> Plan (B, ...)."""
         with jax.named_scope("plan_heads"):
             shape = q.shape[:-1] + (self.horizon, 2)
             logits = self.score(q)[..., 0]
             if self.use_kbm:
                 controls, baseline, residual = kbm_trajectories(
-                    self.controls(q).reshape(shape), self.residual(q).reshape(shape), v0, **dict(self.kbm_kwargs)
+                    self.controls(q).reshape(shape), self.residual(q).reshape(shape), v0, prior=prior, **dict(self.kbm_kwargs)
                 )
             else:
                 # Per-step displacements summed into positions (SparseDrive's plan_reg).

@@ -9,6 +9,9 @@ from flax import nnx
 # Output layers of the regression heads start small, so an untrained planner
 # predicts near-zero controls / residuals / displacements instead of noise.
 SMALL_INIT = nnx.initializers.variance_scaling(0.01, "fan_in", "truncated_normal")
+# The control head on top of a physics prior starts smaller still: the untrained planner is the prior
+# (raw controls ~1e-3, i.e. ~0.01 m/s^2), yet every weight has a gradient from the first step.
+TINY_INIT = nnx.initializers.variance_scaling(1e-6, "fan_in", "truncated_normal")
 
 
 class MLP(nnx.Module):

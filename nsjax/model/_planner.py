@@ -5,45 +5,64 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 import ml_collections
-from flax import nnx
+from flax import nnx, struct
 
 from nsjax import types, vocab
 from nsjax.model._decision import DecisionEmbedder
 from nsjax.model._encoder import VectorEncoder
 from nsjax.model._heads import PlanHeads
+from nsjax.model._kinematics import ctra_controls, history_kinematics
 from nsjax.model._layers import MLP
 
 _FUSIONS = ("add", "concat")
 
 
-@jax.named_scope("estimate_initial_speed")
-def estimate_initial_speed(history: types.Trajectory, *, dt: float) -> jnp.ndarray:
-    """Longitudinal speed (...) m/s at t = 0 from the ego history alone (no ego status).
+def estimate_initial_speed(history: types.Trajectory) -> jnp.ndarray:
+    """Longitudinal speed (...) m/s at t = 0 from the timed ego history alone (no ego status); 0 without history.
 
-    The current pose is the ego-frame origin heading +x; history step -1 is
-    at -dt, -2 at -2 dt. With both valid, the second-order backward
-    difference v = (3 p0 - 4 p(-dt) + p(-2dt)) / (2 dt) (exact under
-    constant acceleration); with only the last, (p0 - p(-dt)) / dt (the mean
-    speed of the last interval, lagging dt / 2); with neither, 0. Its x
-    component is the speed along the current heading.
+    The uneven-gap second-order backward difference with two past poses, the
+    last interval's mean speed with one (`history_kinematics`).
     """
-    x = history.xy[..., 0]
-    v = history.valid
-    if x.shape[-1] < 2:
-        raise ValueError(f"ego_history needs at least 2 steps to estimate v0; got {x.shape[-1]}")
-    x1, x2 = x[..., -1], x[..., -2]
-    v1, v2 = v[..., -1], v[..., -2]
-    second = (-4.0 * x1 + x2) / (2.0 * dt)
-    first = -x1 / dt
-    return jnp.where(v1 & v2, second, jnp.where(v1, first, 0.0)).astype(jnp.float32)
+    return history_kinematics(history).speed
 
 
-def initial_speed(sample: types.Sample, *, dt: float, use_ego_status: bool) -> jnp.ndarray:
-    """v0 (...) m/s for the KBM: ego_state.speed where allowed and valid, else from the ego history."""
-    v0 = estimate_initial_speed(sample.ego_history, dt=dt)
+@struct.dataclass
+class StartState:
+    """The bicycle model's start: measured speed and the CTRA controls' acceleration and turn rate.
+
+    Attributes:
+      speed: (...) m/s, v0 (0 where unknown).
+      acceleration: (...) m/s^2.
+      yaw_rate: (...) rad/s.
+      known: (...) bool; False on a scene's first keyframe without ego
+        status, where the planner uses its learned initial speed.
+    """
+
+    speed: jnp.ndarray
+    acceleration: jnp.ndarray
+    yaw_rate: jnp.ndarray
+    known: jnp.ndarray
+
+
+def start_state(sample: types.Sample, *, use_ego_status: bool) -> StartState:
+    """From the past poses and their timestamps; from `ego_state` where `use_ego_status` and it is valid."""
+    kin = history_kinematics(sample.ego_history)
+    out = StartState(speed=kin.speed, acceleration=kin.acceleration, yaw_rate=kin.yaw_rate, known=kin.valid)
     if use_ego_status:
-        v0 = jnp.where(sample.ego_state.valid, jnp.asarray(sample.ego_state.speed, jnp.float32), v0)
-    return v0
+        ok = sample.ego_state.valid
+        pick = lambda status, derived: jnp.where(ok, jnp.asarray(status, jnp.float32), derived)
+        out = StartState(
+            speed=pick(sample.ego_state.speed, out.speed),
+            acceleration=pick(sample.ego_state.acceleration, out.acceleration),
+            yaw_rate=pick(sample.ego_state.yaw_rate, out.yaw_rate),
+            known=out.known | ok,
+        )
+    return out
+
+
+def initial_speed(sample: types.Sample, *, use_ego_status: bool) -> jnp.ndarray:
+    """v0 (...) m/s measured for the KBM: ego_state.speed where allowed and valid, else from the timed history (0 without)."""
+    return start_state(sample, use_ego_status=use_ego_status).speed
 
 
 def _flatten(tree, batch_ndim: int):
@@ -90,9 +109,21 @@ class Planner(nnx.Module):
         self.use_asp = config.use_asp
         self.use_ego_status = config.use_ego_status
         self.dt = float(config.dt)
+        self.use_kbm = config.use_kbm
+        self.ctra_prior = config.ctra_prior
+        self.prior_acceleration_scale = float(config.prior_acceleration_scale)
+        self.prior_kwargs = (
+            ("horizon", int(config.horizon)),
+            ("dt", float(config.dt)),
+            ("wheelbase", float(config.wheelbase)),
+            ("a_max", float(config.a_max)),
+            ("delta_max", float(config.delta_max)),
+        )
         self.fusion = config.decision_fusion
         self.encoder = encoder if encoder is not None else VectorEncoder(config, anchors, rngs=rngs)
         self.action_head = MLP([d, d, vocab.NUM_ACTIONS], rngs=rngs)
+        # A scene's first keyframe has no past pose: its speed is learned from the scene (softplus >= 0).
+        self.unknown_speed = MLP([d, d, 1], rngs=rngs)
         if config.use_asp:
             self.decision_embedder = DecisionEmbedder(config, rngs=rngs)
             self.fuse = nnx.Linear(2 * d, d, rngs=rngs) if self.fusion == "concat" else None
@@ -105,27 +136,36 @@ class Planner(nnx.Module):
             return q + d
         return q + self.fuse(jnp.concatenate([q, d], axis=-1))
 
-    def decode(
-        self, q_plan: jnp.ndarray, v0: jnp.ndarray, command: jnp.ndarray, decision: types.Decision | None
-    ) -> types.Plan:
-        """Q_plan (B, 1, M, D), v0 (B,) m/s, command (B,), decision (B,) -> Plan (B, ...).
+    def start_speed(self, scene: jnp.ndarray, start: StartState) -> jnp.ndarray:
+        """v0 (B,) m/s: the measured speed, or the learned one where none is measured; scene (B, D) = mean of Q_plan's modes."""
+        return jnp.where(start.known, start.speed, jax.nn.softplus(self.unknown_speed(scene)[..., 0]))
 
-        The decoder behind any encoder: auxiliary action head, decision
-        conditioning (paths 1 and 2), heads and the KBM.
+    def decode(self, q_plan: jnp.ndarray, start: StartState, command: jnp.ndarray, decision: types.Decision | None) -> types.Plan:
+        """Q_plan (B, 1, M, D), start state (B,), command (B,), decision (B,) -> Plan (B, ...).
+
+        The decoder behind any encoder: auxiliary action head, the learned
+        speed where none is measured, decision conditioning (paths 1 and 2),
+        heads, the CTRA prior and the KBM.
         """
         want = (command.shape[0], 1, self.num_modes, self.d_model)
         if q_plan.shape != want:
             raise ValueError(f"encoder returned Q_plan of shape {q_plan.shape}; expected (B, 1, M, D) = {want}")
         q = q_plan[:, 0]
+        scene = jnp.mean(q, axis=1)
         # From the scene alone, before the decision enters: a real auxiliary task.
-        action_logits = self.action_head(jnp.mean(q, axis=1))
+        action_logits = self.action_head(scene)
+        v0 = self.start_speed(scene, start)
         b_v = jnp.zeros_like(v0)
         if self.use_asp:
             if decision is None:
                 raise ValueError("model.use_asp is True but no Decision was given")
-            d, b_v = self.decision_embedder(decision, v0)
+            d, b_v = self.decision_embedder(decision, v0, scene)
             q = self.condition(q, d)
-        return self.heads(q, v0 + b_v, command, action_logits=action_logits, velocity_bias=b_v)
+        prior = None
+        if self.use_kbm and self.ctra_prior:
+            accel = jnp.where(start.known, self.prior_acceleration_scale * start.acceleration, 0.0)
+            prior = ctra_controls(v0 + b_v, accel, jnp.where(start.known, start.yaw_rate, 0.0), **dict(self.prior_kwargs))
+        return self.heads(q, v0 + b_v, command, action_logits=action_logits, velocity_bias=b_v, prior=prior)
 
     def __call__(self, sample: types.Sample, decision: types.Decision | None = None, *, deterministic: bool) -> types.Plan:
         """sample, decision with batch dims (...) -> Plan (...)."""
@@ -136,6 +176,6 @@ class Planner(nnx.Module):
             flat = _flatten(sample, len(batch))
             flat_decision = _flatten(decision, len(batch)) if (self.use_asp and decision is not None) else None
             q_plan = self.encoder(flat, deterministic=deterministic)
-            v0 = initial_speed(flat, dt=self.dt, use_ego_status=self.use_ego_status)
-            plan = self.decode(q_plan, v0, flat.command, flat_decision)
+            start = start_state(flat, use_ego_status=self.use_ego_status)
+            plan = self.decode(q_plan, start, flat.command, flat_decision)
             return _unflatten(plan, batch)

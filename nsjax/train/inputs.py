@@ -3,7 +3,10 @@
 `inputs.source = "synthetic"` (the default): the synthetic scene generator
 writes a nuScenes-format dataset, the devkit converter turns it into train
 and validation stores (different seeds), and the template extractor
-precomputes their decisions. `"store"`: use existing stores and decision
+precomputes their decisions. `"ego-trajectories"`: the real nuScenes ego
+keyframe trajectories (`inputs.ego_dir`, the train and val JSON files) are
+converted into ego-only stores (no agents, no map: sizes 0) and their
+decisions precomputed. `"store"`: use existing stores and decision
 directories named in the config. Every step is skipped when its output is
 complete, so re-running a job (or resuming it) does no work twice.
 """
@@ -27,11 +30,13 @@ class Inputs:
 def get_section() -> ml_collections.ConfigDict:
     """Defaults of input preparation (config key `inputs`)."""
     c = ml_collections.ConfigDict()
-    c.source = "synthetic"  # "synthetic" | "store"
+    c.source = "synthetic"  # "synthetic" | "ego-trajectories" | "store"
     c.data_dir = ""  # where prepared inputs go; "" -> <workdir>/data
     c.train_scenes = 24  # synthetic scenes for training
     c.val_scenes = 6  # synthetic scenes for validation (other seeds)
     c.val_seed_offset = 10_000  # validation seed = config.seed + this
+    # For source = "ego-trajectories": the folder of ego_trajectories_{train,val}.json (relative: to the working directory).
+    c.ego_dir = "../shared/data/nuscenes-ego-trajectories"
     # For source = "store": existing directories.
     c.train_store = ""
     c.val_store = ""
@@ -50,6 +55,19 @@ def _decisions(config: ml_collections.ConfigDict, store_dir: pathlib.Path, out_d
     return out_dir
 
 
+def ego_store(config: ml_collections.ConfigDict, split: str, out: pathlib.Path) -> pathlib.Path:
+    """The ego trajectories of one split as a store at `out` (converted on first use; complete stores are kept)."""
+    from nsjax.data import convert
+
+    ego_dir = pathlib.Path(config.inputs.ego_dir)
+    if not ego_dir.exists():
+        raise FileNotFoundError(f"inputs.ego_dir={str(ego_dir)!r} does not exist (run from the repository root, or set it)")
+    data = config.data.copy_and_resolve_references()
+    data.split = split
+    convert.convert_source("ego-trajectories", out, config=data, input_path=ego_dir, progress=False)
+    return out
+
+
 def prepare(config: ml_collections.ConfigDict, workdir) -> Inputs:
     """Makes (or finds) the train/val stores and their decisions; prints where they are."""
     c = config.inputs
@@ -58,17 +76,21 @@ def prepare(config: ml_collections.ConfigDict, workdir) -> Inputs:
         if missing:
             raise ValueError(f"inputs.source='store' needs inputs.{', inputs.'.join(missing)}")
         return Inputs(*(pathlib.Path(c[k]) for k in ("train_store", "val_store", "train_decisions", "val_decisions")))
-    if c.source != "synthetic":
-        raise ValueError(f"inputs.source must be 'synthetic' or 'store', got {c.source!r}")
+    if c.source not in ("synthetic", "ego-trajectories"):
+        raise ValueError(f"inputs.source must be 'synthetic', 'ego-trajectories' or 'store', got {c.source!r}")
 
     from nsjax.data import convert
 
     data_dir = pathlib.Path(c.data_dir) if c.data_dir else pathlib.Path(workdir) / "data"
     stores = {}
-    for split, scenes, seed in (("train", c.train_scenes, config.seed), ("val", c.val_scenes, config.seed + c.val_seed_offset)):
-        stores[split] = convert.synthetic_store(
-            data_dir / split, num_scenes=scenes, seed=seed, seconds=config.data.synthetic_seconds, config=config.data
-        )
+    if c.source == "ego-trajectories":
+        for split in ("train", "val"):
+            stores[split] = ego_store(config, split, data_dir / split / "store")
+    else:
+        for split, scenes, seed in (("train", c.train_scenes, config.seed), ("val", c.val_scenes, config.seed + c.val_seed_offset)):
+            stores[split] = convert.synthetic_store(
+                data_dir / split, num_scenes=scenes, seed=seed, seconds=config.data.synthetic_seconds, config=config.data
+            )
     prepared = Inputs(
         train_store=stores["train"],
         val_store=stores["val"],

@@ -1,0 +1,35 @@
+"""The full planner (bicycle model + ASP decision) on the real nuScenes ego trajectories.
+
+    nsjax train --config experiments/ego.py --workdir runs/ego
+
+Trains on the ego train split (28,130 keyframes of 700 scenes) and evaluates
+on the 6,019 validation keyframes (5,119 with a full 3 s future), read from
+`inputs.ego_dir` (default ../shared/data/nuscenes-ego-trajectories, relative
+to the repository root): both are converted into ego-only stores and their
+decisions precomputed on first use, under <workdir>/data. Writes the
+checkpoints, eval/predictions.npz and eval/metrics.json. Sized for train +
+eval within 25 minutes on a 2-core CPU from a fresh workdir (data
+preparation included); RESULTS.md gives the measured time.
+The ego-only store has no agents and no map, so the step encodes only the
+ego token (`VectorEncoder.scene_tokens`).
+"""
+
+from nsjax import configs
+
+
+def get_config():
+    c = configs.cpu_budget()
+    c.inputs.source = "ego-trajectories"
+    c.model.use_kbm = True
+    c.model.use_asp = True
+    c.model.d_model = 64
+    c.model.num_heads = 4
+    c.model.decoder_layers = 1
+    c.train.batch_size = 64
+    c.train.num_steps = 2500
+    c.train.warmup_steps = 100
+    c.train.learning_rate = 1e-3
+    c.train.checkpoint_every = 500
+    c.train.log_every = 100
+    c.eval.batch_size = 256
+    return c
