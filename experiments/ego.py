@@ -26,10 +26,10 @@ def get_config():
     c.model.num_heads = 4
     c.model.decoder_layers = 1
     c.train.batch_size = 64
-    c.train.num_steps = 2500
-    c.train.warmup_steps = 100
+    c.train.num_steps = 6000  # 384,000 samples, 13.7 epochs of the 28,130 train keyframes
+    c.train.warmup_steps = 200
     c.train.learning_rate = 1e-3
-    c.train.checkpoint_every = 500
-    c.train.log_every = 100
+    c.train.checkpoint_every = 2000
+    c.train.log_every = 200
     c.eval.batch_size = 256
     return c

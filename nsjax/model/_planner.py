@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import jax
 import jax.numpy as jnp
 import ml_collections
@@ -66,7 +68,9 @@ def initial_speed(sample: types.Sample, *, use_ego_status: bool) -> jnp.ndarray:
 
 
 def _flatten(tree, batch_ndim: int):
-    return jax.tree.map(lambda x: jnp.reshape(x, (-1,) + jnp.shape(x)[batch_ndim:]), tree)
+    # An explicit leading size, not -1: ego-only samples hold zero-size leaves (no agents, no map).
+    flat = lambda x: jnp.reshape(x, (math.prod(jnp.shape(x)[:batch_ndim]),) + jnp.shape(x)[batch_ndim:])
+    return jax.tree.map(flat, tree)
 
 
 def _unflatten(tree, batch: tuple[int, ...]):
