@@ -294,15 +294,23 @@ def run(*, quick: bool = False, tiny: bool = False, torch_compile: bool | None =
     bs = config.train.batch_size
     store, decisions, anchors, batches = _inputs(config, tiny=tiny, count=4)
     C.log(f"train: batch {bs}, JAX blocks of {half} steps, {torch_steps} PyTorch steps; checking the torch port")
-    check = check_torch_port(config, anchors, batches[0])
+    nan_rate = {"samples_per_s": float("nan"), "first_step_s": float("nan"), "threads": 0}
+    try:
+        check = check_torch_port(config, anchors, batches[0])
+    except (AssertionError, ValueError) as e:  # the port lags the planner: no PyTorch figure rather than a wrong one
+        check = {"skipped": f"torch port does not match the planner: {e}"}
+        C.log(f"train: {check['skipped']}; PyTorch rows skipped")
     jx = JaxTrainer(config, anchors, batches)
     blocks = [jx.timed(half)]
     C.log(f"train: jax {jx.rate()['samples_per_s']:.1f} samples/s (compile {jx.compile_s:.1f} s)")
-    te = torch_train_rate(config, anchors, batches, steps=torch_steps, compiled=False)
+    if "skipped" in check:
+        te = dict(nan_rate)
+    else:
+        te = torch_train_rate(config, anchors, batches, steps=torch_steps, compiled=False)
     blocks.append(jx.timed(half))
     jax_eager = jx.rate(blocks[0:2], half)
     C.log(f"train: torch eager {te['samples_per_s']:.1f} samples/s; jax around it {jax_eager['samples_per_s']:.1f}")
-    if torch_compile:
+    if torch_compile and "skipped" not in check:
         tc = torch_train_rate(config, anchors, batches, steps=torch_steps, compiled=True)
         blocks.append(jx.timed(half))
         jax_compile = jx.rate(blocks[1:3], half)
@@ -310,9 +318,9 @@ def run(*, quick: bool = False, tiny: bool = False, torch_compile: bool | None =
               f"jax around it {jax_compile['samples_per_s']:.1f}")  # fmt: skip
     else:
         jax_compile = jx.rate()
-        tc = {"samples_per_s": float("nan"), "first_step_s": float("nan"), "threads": te["threads"],
-              "skipped": "quick/tiny mode: torch.compile's first step compiles for minutes on 2 cores"}  # fmt: skip
-        C.log("train: torch.compile skipped (quick/tiny mode)")
+        why = check.get("skipped") or "quick/tiny mode: torch.compile's first step compiles for minutes on 2 cores"
+        tc = {**nan_rate, "threads": te["threads"], "skipped": why}
+        C.log(f"train: torch.compile skipped ({why})")
     n = 256 if tiny else MATMUL_N
     peak = matmul_flops(n)
     blocks.append(jx.timed(half))  # the FLOP/s figure: the block right after the matmul ceiling

@@ -423,3 +423,25 @@ def test_every_parameter_learns_from_the_total_loss():
     flat = jax.tree_util.tree_flatten_with_path(grads)[0]
     dead = [jax.tree_util.keystr(path) for path, g in flat if not np.any(np.asarray(g) != 0)]
     assert not dead, f"parameters without gradient: {dead}"
+
+
+def test_ego_only_sample_skips_absent_inputs_with_the_same_plan():
+    # A store without agents or map (A = G = P = 0) encodes only the ego token. Masked padding tokens
+    # contribute nothing to attention, so the lean plan equals the plan of the same frames padded with
+    # invalid agents and polylines.
+    m = planner()
+    padded = random_sample(12, (3,))
+    padded = padded.replace(
+        agents=jax.tree.map(lambda x: np.zeros_like(x), padded.agents),
+        map=jax.tree.map(lambda x: np.zeros_like(x), padded.map),
+        future_boxes=jax.tree.map(lambda x: np.zeros_like(x), padded.future_boxes),
+    )
+    lean = padded.replace(
+        agents=jax.tree.map(lambda x: x[:, :0], padded.agents),
+        map=jax.tree.map(lambda x: x[:, :0], padded.map),
+        future_boxes=jax.tree.map(lambda x: x[:, :, :0], padded.future_boxes),
+    )
+    decision = random_decision(12, (3,))
+    p_lean, p_padded = forward(m, lean, decision), forward(m, padded, decision)
+    np.testing.assert_allclose(p_lean.modes, p_padded.modes, rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(p_lean.mode_logits, p_padded.mode_logits, rtol=1e-5, atol=1e-5)
