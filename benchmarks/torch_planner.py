@@ -31,7 +31,7 @@ def batch_tensors(batch) -> dict[str, torch.Tensor]:
     t = lambda x, dtype=None: torch.as_tensor(np.array(x), dtype=dtype)  # noqa: E731
     return {
         "hist_xy": t(s.ego_history.xy, torch.float32), "hist_yaw": t(s.ego_history.yaw, torch.float32),
-        "hist_valid": t(s.ego_history.valid, torch.bool),
+        "hist_valid": t(s.ego_history.valid, torch.bool), "hist_time": t(s.ego_history.time, torch.float32),
         "agent_center": t(s.agents.boxes.center, torch.float32), "agent_size": t(s.agents.boxes.size, torch.float32),
         "agent_yaw": t(s.agents.boxes.yaw, torch.float32), "agent_velocity": t(s.agents.velocity, torch.float32),
         "agent_category": t(s.agents.category, torch.long), "agent_valid": t(s.agents.valid, torch.bool),
@@ -121,8 +121,10 @@ class TorchPlanner(nn.Module):
     def __init__(self, config, anchors):
         super().__init__()
         c = config
-        if not (c.use_kbm and c.use_asp and c.decision_fusion == "add" and not c.use_ego_status):
-            raise ValueError("the torch port covers the default planner: use_kbm, use_asp, decision_fusion='add', no ego status")
+        if not (c.use_kbm and c.use_asp and c.decision_fusion == "add" and not c.use_ego_status and c.use_history_kinematics
+                and c.ctra_prior):
+            raise ValueError("the torch port covers the default planner: use_kbm, use_asp, decision_fusion='add', no ego status, "
+                             "history kinematics and the CTRA prior on")
         d, hidden = c.d_model, c.mlp_ratio * c.d_model
         anchors = torch.as_tensor(np.array(anchors), dtype=torch.float32)
         self.num_modes, self.horizon = anchors.shape[0], anchors.shape[1]
@@ -131,11 +133,12 @@ class TorchPlanner(nn.Module):
         self.dt, self.wheelbase, self.substeps = float(c.dt), float(c.wheelbase), int(c.kbm_substeps)
         self.limits = (float(c.a_max), float(c.delta_max))
         self.residual_scale, self.max_bias = float(c.residual_scale), float(c.max_velocity_bias)
+        self.acs, self.ts, self.prior_accel = float(c.acceleration_scale), float(c.history_steps * c.dt), float(c.prior_acceleration_scale)
         targets = [0.0 if s == "current" else float(c.speed_targets[s]) for s in vocab.SPEEDS]
         self.register_buffer("speed_targets", torch.tensor(targets))
         self.register_buffer("anchors", anchors)
         agent_in = 8 + vocab.NUM_CATEGORIES
-        self.ego_mlp = MLP([5 * c.history_steps, d, d])
+        self.ego_mlp = MLP([9 * c.history_steps + 4, d, d])
         self.agent_mlp = MLP([agent_in, d, d])
         self.vertex_mlp = MLP([5, d // 2, d // 2])
         self.map_kind = nn.Embedding(vocab.NUM_MAP_KINDS, d // 2)
@@ -147,19 +150,41 @@ class TorchPlanner(nn.Module):
         self.decoder_blocks = nn.ModuleList(Block(d, c.num_heads, hidden, c.dropout, True) for _ in range(c.decoder_layers))
         self.out_norm = nn.LayerNorm(d, eps=_LN_EPS)
         self.action_head = MLP([d, d, vocab.NUM_ACTIONS])
+        self.unknown_speed = MLP([d, d, 1])
         self.dec_action = nn.Embedding(vocab.NUM_ACTIONS, d)
         self.dec_speed = nn.Embedding(vocab.NUM_SPEEDS, d)
         self.dec_mlp = MLP([d, d, d])
-        self.dec_gate = nn.Linear(d, 1)
+        self.dec_gate = MLP([2 * d + 1, d, 1])
         self.controls = MLP([d, d, self.horizon * 2])
         self.residual = MLP([d, d, self.horizon * 2])
         self.score = MLP([d, d, 1])
 
+    def kinematics(self, b):
+        """(speed, acceleration, yaw rate, known) from the timed history, as `nsjax.model.history_kinematics`."""
+        x, t, v = b["hist_xy"][..., 0], b["hist_time"], b["hist_valid"]
+        ok1, ok2 = v[..., -1], v[..., -1] & v[..., -2]
+        x1, x2 = x[..., -1], x[..., -2]
+        h1 = torch.where(ok1, (-t[..., -1]).clamp(min=1e-3), 1.0)
+        h2 = torch.where(ok2, torch.maximum(-t[..., -2], h1 + 1e-3), h1 + 1.0)
+        det = h1 * h2 * (h2 - h1)
+        speed = torch.where(ok2, (h1**2 * x2 - h2**2 * x1) / det, torch.where(ok1, -x1 / h1, 0.0))
+        accel = torch.where(ok2, 2.0 * (h1 * x2 - h2 * x1) / det, 0.0)
+        yaw_rate = torch.where(ok1, -b["hist_yaw"][..., -1] / h1, 0.0)
+        return speed, accel, yaw_rate, ok1
+
     def encode(self, b):
         hv = b["hist_valid"][..., None]
-        per_step = torch.cat([b["hist_xy"] / self.ps, torch.cos(b["hist_yaw"])[..., None],
-                              torch.sin(b["hist_yaw"])[..., None], hv.float()], -1)  # fmt: skip
-        ego = self.ego_mlp(torch.where(hv, per_step, 0.0).flatten(1))
+        xy, t = b["hist_xy"], b["hist_time"]
+        nxt_xy = torch.cat([xy[:, 1:], torch.zeros_like(xy[:, :1])], 1)
+        nxt_t = torch.cat([t[:, 1:], torch.zeros_like(t[:, :1])], 1)
+        gap = torch.where(hv[..., 0], (nxt_t - t).clamp(min=1e-3), 1.0)
+        vel = torch.where(hv, (nxt_xy - xy) / gap[..., None], 0.0) / self.vs
+        steps = torch.where(hv, torch.cat([vel, (t / self.ts)[..., None], hv.float()], -1), 0.0)
+        per_step = torch.cat([xy / self.ps, torch.cos(b["hist_yaw"])[..., None],
+                              torch.sin(b["hist_yaw"])[..., None], hv.float(), steps], -1)  # fmt: skip
+        speed, accel, yaw_rate, known = self.kinematics(b)
+        kin = torch.stack([speed / self.vs, accel / self.acs, yaw_rate, known.float()], -1)
+        ego = self.ego_mlp(torch.cat([torch.where(hv, per_step, 0.0).flatten(1), torch.where(known[:, None], kin, 0.0)], -1))
         agent = torch.cat([b["agent_center"] / self.ps, b["agent_size"] / self.ss, torch.cos(b["agent_yaw"])[..., None],
                            torch.sin(b["agent_yaw"])[..., None], b["agent_velocity"] / self.vs,
                            F.one_hot(b["agent_category"], vocab.NUM_CATEGORIES).float()], -1)  # fmt: skip
@@ -185,27 +210,36 @@ class TorchPlanner(nn.Module):
             q = block(q, q_valid, tokens, valid)
         return self.out_norm(q)
 
-    def initial_speed(self, b):
-        x, v = b["hist_xy"][..., 0], b["hist_valid"]
-        x1, x2, v1, v2 = x[..., -1], x[..., -2], v[..., -1], v[..., -2]
-        return torch.where(v1 & v2, (-4.0 * x1 + x2) / (2.0 * self.dt), torch.where(v1, -x1 / self.dt, 0.0))
+    def ctra_controls(self, v0, accel, yaw_rate):
+        k = torch.arange(self.horizon, dtype=v0.dtype, device=v0.device)
+        v_start = (v0[:, None] + accel[:, None] * k * self.dt).clamp(min=0.0)
+        a_k = torch.maximum(accel[:, None].expand_as(v_start), -v_start / self.dt).clamp(-self.limits[0], self.limits[0])
+        v_mid = v_start + 0.5 * a_k * self.dt
+        moving = v_mid > 0.1
+        delta = torch.where(moving, torch.atan(yaw_rate[:, None] * self.wheelbase / torch.where(moving, v_mid, 1.0)), 0.0)
+        return torch.stack([a_k, delta.clamp(-self.limits[1], self.limits[1])], -1)
 
     def forward(self, b):
         """-> dict(modes, mode_logits, controls, residual, action_logits), shapes as in `nsjax.types.Plan`."""
         q = self.encode(b)
-        v0 = self.initial_speed(b)
-        action_logits = self.action_head(q.mean(1))
+        scene = q.mean(1)
+        speed, accel, yaw_rate, known = self.kinematics(b)
+        v0 = torch.where(known, speed, F.softplus(self.unknown_speed(scene)[:, 0]))
+        action_logits = self.action_head(scene)
         dv = b["decision_valid"]
         d = self.dec_mlp(self.dec_action(b["action"].clamp(0, vocab.NUM_ACTIONS - 1))
                          + self.dec_speed(b["speed"].clamp(0, vocab.NUM_SPEEDS - 1)))  # fmt: skip
         d = torch.where(dv[:, None], d, 0.0)
         speed = b["speed"].clamp(0, len(vocab.SPEEDS) - 1)
         pull = (self.speed_targets[speed] - v0).clamp(-self.max_bias, self.max_bias)
-        b_v = torch.where(dv & (speed != vocab.code("speed", "current")), torch.sigmoid(self.dec_gate(d)[:, 0]) * pull, 0.0)
+        b_v = torch.where(dv & (speed != vocab.code("speed", "current")), torch.sigmoid(self.dec_gate(torch.cat([d, scene, (v0 / self.vs)[:, None]], -1))[:, 0]) * pull, 0.0)
         q = q + d[:, None]
         shape = q.shape[:-1] + (self.horizon, 2)
         limits = torch.tensor(self.limits, dtype=q.dtype, device=q.device)
-        controls = limits * torch.tanh(self.controls(q).reshape(shape))
+        prior = self.ctra_controls(v0 + b_v, torch.where(known, self.prior_accel * accel, 0.0), torch.where(known, yaw_rate, 0.0))
+        eps = 1e-6
+        prior_raw = torch.atanh((prior / limits).clamp(-1.0 + eps, 1.0 - eps))
+        controls = limits * torch.tanh(self.controls(q).reshape(shape) + prior_raw[:, None])
         v = (v0 + b_v)[:, None].expand(shape[:2])
         baseline = kbm_rollout(v, controls, dt=self.dt, wheelbase=self.wheelbase, substeps=self.substeps)
         residual = self.residual_scale * torch.tanh(self.residual(q).reshape(shape))
@@ -317,11 +351,12 @@ def load_nnx_params(model: TorchPlanner, params: dict) -> None:
         _block(blk, e["decoder_blocks"][i])
     _norm(model.out_norm, e["out_norm"])
     _mlp(model.action_head, params["action_head"])
+    _mlp(model.unknown_speed, params["unknown_speed"])
     de = params["decision_embedder"]
     model.dec_action.weight.copy_(torch.as_tensor(np.array(de["action"]["table"])))
     model.dec_speed.weight.copy_(torch.as_tensor(np.array(de["speed"]["table"])))
     _mlp(model.dec_mlp, de["mlp"])
-    _linear(model.dec_gate, de["gate"])
+    _mlp(model.dec_gate, de["gate"])
     h = params["heads"]
     for name in ("controls", "residual", "score"):
         _mlp(getattr(model, name), h[name])

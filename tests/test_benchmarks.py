@@ -31,7 +31,7 @@ SECTIONS = ("metrics", "train", "inference", "reasoning", "kbm", "memory")
 EXPECTED = {
     "metrics": {"metrics_vectorised_vs_shapely_loop"},
     "train": {"train_step_jax_vs_torch_eager", "train_step_jax_vs_torch_compile", "train_step_2_vs_1_devices",
-              "train_step_flops_fraction", "pipeline_vs_train_step"},
+              "train_step_flops_fraction", "ego_step_lean_vs_padded", "pipeline_vs_train_step"},
     "inference": {"inference_planner_headroom_10fps", "inference_planner_headroom_2hz",
                   "inference_decide_plan_headroom_10fps", "inference_decide_plan_headroom_2hz",
                   "inference_decide_plan_vs_planner"},
