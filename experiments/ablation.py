@@ -139,7 +139,7 @@ def constant_velocity(samples, *, dt: float, horizon: int) -> np.ndarray:
     """(N, T, 2) m: straight ahead at v0, the KBM's initial speed estimated from the ego history."""
     from nsjax.model import initial_speed
 
-    v0 = np.asarray(initial_speed(samples, dt=dt, use_ego_status=False))
+    v0 = np.asarray(initial_speed(samples, use_ego_status=False))  # real keyframe gaps (Trajectory.time)
     t = dt * np.arange(1, horizon + 1)
     return np.stack([v0[:, None] * t[None], np.zeros((len(v0), horizon))], axis=-1)
 

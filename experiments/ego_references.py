@@ -18,7 +18,8 @@ Trained planners: every RUNS/<variant>-s<seed>/eval (metrics.json and prediction
 `nsjax train`), variants
   kbm_asp      experiments/ego.py as it is (bicycle model + ASP decision);
   kbm          the same without the decision (model.use_asp=False; no decision-derived loss: action_cls 0);
-  regression   direct displacement regression with the same inputs (model.use_kbm=False, use_asp=False).
+  regression   direct displacement regression with the same inputs (model.use_kbm=False, use_asp=False);
+  kbm_asp_no_kinematics  the paper's "no ego status" setting (model.use_history_kinematics=False; opt-in).
 `--train` trains (one at a time, `nice`) the variant x seed runs that are missing first.
 Writes OUT (default RUNS/ego_results.json: every number below, per seed) and the table between the
 markers of RESULTS.md (`--results`), and prints what it wrote.
@@ -53,7 +54,10 @@ VARIANTS = {  # name -> config overrides on experiments/ego.py
     "kbm_asp": [],
     "kbm": ["model.use_asp=False", "loss.weights.action_cls=0.0"],
     "regression": ["model.use_kbm=False", "model.use_asp=False", "loss.weights.action_cls=0.0"],
+    # The paper's "no ego status" setting: no kinematics features on the ego token (opt-in: --variants).
+    "kbm_asp_no_kinematics": ["model.use_history_kinematics=False"],
 }
+DEFAULT_VARIANTS = ("kbm_asp", "kbm", "regression")
 
 
 def load(store_dir) -> dict:
@@ -259,7 +263,7 @@ def main(argv=None) -> int:
     ap.add_argument("--data", type=pathlib.Path, default=ROOT / "runs" / "ego" / "data", help="DATA/{train,val}/store (converted if missing)")
     ap.add_argument("--runs", type=pathlib.Path, default=ROOT / "runs" / "ego-ablation", help="RUNS/<variant>-s<seed> workdirs")
     ap.add_argument("--seeds", default="0,1,2")
-    ap.add_argument("--variants", default=",".join(VARIANTS))
+    ap.add_argument("--variants", default=",".join(DEFAULT_VARIANTS), help=f"of {', '.join(VARIANTS)}")
     ap.add_argument("--train", action="store_true", help="train the missing variant x seed runs first (one at a time)")
     ap.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="extra config overrides for --train")
     ap.add_argument("--ego-dir", default="../shared/data/nuscenes-ego-trajectories")
