@@ -164,7 +164,8 @@ def scores(pred, d: dict, config) -> dict:
     mine = l2_table(pred, d)
     if abs(mine["l2_avg"] - full["l2_avg"]) > 1e-4:  # the stp3 L2 here and nsjax.metrics must agree
         raise RuntimeError(f"L2 mismatch: {mine['l2_avg']} here vs {full['l2_avg']} from nsjax.metrics")
-    return {**mine, "l2_avg_past": l2_table(pred, d, d["has_past"])["l2_avg"], "tpc_avg": full["tpc_avg"],
+    return {**mine, "l2_avg_past": l2_table(pred, d, d["has_past"])["l2_avg"],
+            "l2_avg_first": l2_table(pred, d, ~d["has_past"])["l2_avg"], "tpc_avg": full["tpc_avg"],
             "tpc_scene_avg": full["tpc_scene_avg"]}
 
 
@@ -214,14 +215,15 @@ def trained(runs: pathlib.Path, val: dict, seeds, variants) -> dict:
             row = l2_table(chosen, val)
             if abs(row["l2_avg"] - m["l2_avg"]) > 1e-3:
                 raise RuntimeError(f"{ev}: predictions.npz gives L2 Avg. {row['l2_avg']:.4f}, metrics.json {m['l2_avg']:.4f}")
-            row.update(l2_avg_past=l2_table(chosen, val, val["has_past"])["l2_avg"], tpc_avg=m["tpc_avg"],
+            row.update(l2_avg_past=l2_table(chosen, val, val["has_past"])["l2_avg"],
+                       l2_avg_first=l2_table(chosen, val, ~val["has_past"])["l2_avg"], tpc_avg=m["tpc_avg"],
                        tpc_scene_avg=m["tpc_scene_avg"], step=m.get("provenance", {}).get("checkpoint_step"))  # fmt: skip
             wall = run_dir(runs, variant, seed) / "wall_seconds.txt"
             if wall.is_file():
                 row["wall_seconds"] = float(wall.read_text())
             per[seed] = row
         if per:
-            keys = ("l2_1s", "l2_2s", "l2_3s", "l2_avg", "l2_avg_past", "tpc_avg", "tpc_scene_avg")
+            keys = ("l2_1s", "l2_2s", "l2_3s", "l2_avg", "l2_avg_past", "l2_avg_first", "tpc_avg", "tpc_scene_avg")
             vals = {k: np.array([r[k] for r in per.values()]) for k in keys}
             out[variant] = {"seeds": per, "mean": {k: float(v.mean()) for k, v in vals.items()},
                             "std": {k: float(v.std(ddof=1)) if len(v) > 1 else None for k, v in vals.items()}}  # fmt: skip
@@ -229,9 +231,9 @@ def trained(runs: pathlib.Path, val: dict, seeds, variants) -> dict:
 
 
 def table(result: dict) -> str:
-    cols = ("l2_1s", "l2_2s", "l2_3s", "l2_avg", "l2_avg_past", "tpc_avg", "tpc_scene_avg")
-    head = ("| predictor (seeds) | L2 1s (m) | L2 2s | L2 3s | L2 Avg. | L2 Avg., >= 1 past pose | TPC Avg. (momad) | TPC Avg. (scene) |\n"
-            "|---|---|---|---|---|---|---|---|")  # fmt: skip
+    cols = ("l2_1s", "l2_2s", "l2_3s", "l2_avg", "l2_avg_past", "l2_avg_first", "tpc_avg", "tpc_scene_avg")
+    head = ("| predictor (seeds) | L2 1s (m) | L2 2s | L2 3s | L2 Avg. | L2 Avg., >= 1 past pose | L2 Avg., frame 0 | "
+            "TPC Avg. (momad) | TPC Avg. (scene) |\n|---|---|---|---|---|---|---|---|---|")  # fmt: skip
     rows = []
     names = {"cv_last": "constant velocity, last interval, real gap", "cv": "constant velocity, second order, real gaps",
              "ctra_full_accel": "CTRA, measured acceleration", "ctra": "CTRA, acceleration halved",
@@ -244,7 +246,8 @@ def table(result: dict) -> str:
         rows.append(f"| {k} ({n}: seeds {', '.join(str(s) for s in r['seeds'])}) | " + " | ".join(cell(c) for c in cols) + " |")
     f = result["frames"]
     note = (f"\n\n{f['evaluated']} of {f['val']} validation frames evaluated (a full 3 s future); {f['no_past']} of them are a "
-            f"scene's first keyframe (no past pose; the column '>= 1 past pose' leaves them out: {f['with_past']} frames).")  # fmt: skip
+            f"scene's first keyframe (no past pose: the column 'frame 0'; '>= 1 past pose' leaves them out: {f['with_past']} frames). "
+            "Mean ± sample std (ddof 1) over the seeds listed; every number is computed by experiments/ego_references.py.")  # fmt: skip
     return head + "\n" + "\n".join(rows) + note
 
 
