@@ -603,7 +603,8 @@ def test_llamacpp_in_process_grammar(small_prompt):
 
     path = llamacpp.smollm2_model_path()
     assert path.name == llamacpp.SMOLLM2_FILE and path.stat().st_size > 50e6
-    ex = llamacpp.LlamaCppExtractor(n_threads=2, fallback=FixedRules(), **small_prompt)
+    # the per-frame deadline is not under test here: a loaded 2-core runner takes up to minutes per frame
+    ex = llamacpp.LlamaCppExtractor(n_threads=2, fallback=FixedRules(), timeout_s=600.0, **small_prompt)
     facts = encode(PEDESTRIAN_SCENE)
     out = ex.extract(PEDESTRIAN_SCENE, facts)
     assert out.fallback is None, out.meta
