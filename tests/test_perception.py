@@ -370,3 +370,10 @@ def test_association_against_nuscenes_instances(gt, sn_input):
                 agree += int(prev[name] == track)
         assert len(set(frames[k].track)) == len(frames[k].track)
     assert total > 500 and agree / total > 0.99, (agree, total)
+
+
+def test_ego_only_source_refuses_perception(shared_data, gt_results, tmp_path):
+    with pytest.raises(PerceptionError, match=r"gt\.json: the ego-trajectories source is ego-only"):
+        convert.convert_source("ego-trajectories", tmp_path / "e", input_path=shared_data / "nuscenes-ego-trajectories",
+                               progress=False, perception=gt_results)  # fmt: skip
+    assert not (tmp_path / "e").exists()

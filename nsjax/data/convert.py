@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import pathlib
 
 from nsjax.data import config as data_config
@@ -63,6 +64,17 @@ def scenes_for(source: str, config, input_path=None) -> tuple[list, dict]:
     return scenes, desc
 
 
+def shapes_for(desc: dict, config) -> Shapes:
+    """Store shapes that follow the data: an ego-only source has no agents, GT boxes or map, so those sizes are 0.
+
+    The encoder then skips those inputs instead of encoding padding (`nsjax.model.VectorEncoder`).
+    """
+    shapes = Shapes.from_config(config)
+    if desc.get("ego_only"):
+        shapes = dataclasses.replace(shapes, max_agents=0, max_gt_boxes=0, max_polylines=0)
+    return shapes
+
+
 def convert_source(source: str, out_dir, *, config=None, input_path=None, shard=(0, 1), overwrite=False, progress=True,
                    perception=None, score_threshold: float = 0.0):  # fmt: skip
     """Converts one source into a store at `out_dir`; returns the manifest (None while shards remain).
@@ -73,11 +85,14 @@ def convert_source(source: str, out_dir, *, config=None, input_path=None, shard=
     from nsjax.data import store
 
     config = config if config is not None else data_config.get_section()
-    shapes = Shapes.from_config(config)
     results = perception_.load_results(perception) if perception is not None else None  # before reading any scene
     scenes, desc = scenes_for(source, config, input_path)
+    shapes = shapes_for(desc, config)
     hook = None
     if results is not None:
+        if desc.get("ego_only"):
+            raise perception_.PerceptionError(f"--perception {results.path}: the {source} source is ego-only (no agent slots); "
+                                              "use a source with agents (nuscenes, scenarionet, synthetic)")  # fmt: skip
         desc["perception"] = results.describe(score_threshold)
         hook = perception_.PerceptionAgents(results, shapes, score_threshold)
     manifest = store.convert(out_dir, scenes, shapes=shapes, source=desc, scenes_per_shard=config.scenes_per_shard,
