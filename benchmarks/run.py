@@ -55,10 +55,17 @@ def _cpu_s() -> float:
     return me.ru_utime + me.ru_stime + kids.ru_utime + kids.ru_stime
 
 
+MAX_LOAD = 1.5  # 1-minute load average above which ratios are not trusted (2 cores: other jobs skew each side)
+
+
 def run_sections(names, *, quick: bool, tiny: bool = False, cpu: dict | None = None) -> tuple[list[dict], dict]:
-    """(rows, wall seconds per section); `cpu`, if given, receives the CPU seconds per section."""
+    """(rows, wall seconds per section); `cpu`, if given, receives the CPU seconds per section.
+
+    Every row records the load average before and after its section, so a
+    reader sees what else ran while it was measured."""
     rows, seconds = [], {}
     for name in names:
+        load_before = round(os.getloadavg()[0], 2)
         t0, c0 = time.perf_counter(), _cpu_s()
         C.log(f"section {name} ...")
         try:
@@ -69,8 +76,10 @@ def run_sections(names, *, quick: bool, tiny: bool = False, cpu: dict | None = N
         seconds[name] = round(time.perf_counter() - t0, 1)
         if cpu is not None:
             cpu[name] = round(_cpu_s() - c0, 1)
+        load_after = round(os.getloadavg()[0], 2)
         for r in got:
             r["section"] = name
+            r["load_before"], r["load_after"] = load_before, load_after
         rows += got
         C.log(f"section {name}: {seconds[name]:.0f} s")
     return rows, seconds
@@ -186,6 +195,9 @@ def main(argv=None) -> int:
     p.add_argument("--no-write", action="store_true", help="print only")
     p.add_argument("--report", action="store_true", help="only rewrite BENCHMARKS.md's table from benchmarks/results.json")
     p.add_argument("--out", type=pathlib.Path, help="write the results here instead (and leave BENCHMARKS.md alone)")
+    p.add_argument("--max-load", type=float, default=MAX_LOAD,
+                   help=f"1-minute load average at the start above which the machine counts as busy: its ratios are "
+                        f"printed, marked, but not written to BENCHMARKS.md or results.json (default {MAX_LOAD})")
     args = p.parse_args(argv)
     if args.report:
         write_report(json.loads(RESULTS.read_text()))
@@ -197,6 +209,10 @@ def main(argv=None) -> int:
         p.error(f"unknown section(s) {unknown}; known: {', '.join(SECTIONS)}")
     C.force_two_devices()  # before jax starts: the train section's 2-device mesh (children of `memory` drop it)
     m = C.machine()
+    busy = m.get("load_average_1m", 0.0) > args.max_load
+    if busy:
+        C.log(f"machine busy: load average {m['load_average_1m']} > {args.max_load} at the start; the ratios below "
+              "are marked and no ratio is written to BENCHMARKS.md or benchmarks/results.json")
     t0 = time.perf_counter()
     cpu: dict = {}
     rows, seconds = run_sections(names, quick=args.quick, tiny=args.tiny, cpu=cpu)
@@ -206,14 +222,21 @@ def main(argv=None) -> int:
     mode = "tiny" if args.tiny else ("quick" if args.quick else "full")
     doc = {"date": datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC"), "mode": mode,
            "machine": m, "seconds": seconds, "seconds_total": round(time.perf_counter() - t0, 1), "cpu_seconds": cpu,
-           "load_average_1m_end": round(os.getloadavg()[0], 2), "rows": rows}  # fmt: skip
+           "load_average_1m_end": round(os.getloadavg()[0], 2), "busy": busy, "max_load": args.max_load,
+           "rows": rows}  # fmt: skip
     print(table(rows))
+    if busy:
+        print(f"bench: MACHINE BUSY (load average {m['load_average_1m']} > {args.max_load} at the start): these ratios "
+              "measure the load as much as nsjax")
     print(f"\nbench: {len(rows)} figures in {doc['seconds_total']:.0f} s on {label} (load average {m.get('load_average_1m')} at "
           f"the start, {doc['load_average_1m_end']} at the end); per section: "
           + ", ".join(f"{k} {seconds[k]:.0f} s wall / {cpu[k]:.0f} s CPU" for k in seconds))  # fmt: skip
     if args.out:
         _atomic_write(args.out, _json(doc))
         print(f"bench: wrote {args.out}")
+    elif busy and not (args.no_write or args.tiny or args.quick):
+        print("bench: wrote nothing (busy machine); rerun when the load average is below "
+              f"{args.max_load}, or pass --max-load to override")
     elif not (args.no_write or args.tiny):
         out = QUICK_RESULTS if args.quick else RESULTS
         if not args.quick and args.only:  # a partial full run updates its rows in results.json

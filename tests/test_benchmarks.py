@@ -96,3 +96,33 @@ def test_ratios_follow_from_their_parts(tiny_run):
     assert train["params"] > 0 and train["loss_torch"] == pytest.approx(train["loss_flax"], rel=1e-4, abs=1e-5)
     assert rows["metrics_vectorised_vs_shapely_loop"]["agreed_on"] >= 10
     assert rows["train_step_flops_fraction"]["value"] < 1.5  # a step cannot beat the measured matmul ceiling by much
+
+
+class _FakeSection:
+    """A section of one fixed figure: what is under test is run.py's handling of load, not a benchmark."""
+
+    @staticmethod
+    def run(quick, tiny):
+        return [{"name": "fake_ratio", "value": 2.0, "unit": "x", "a": "a", "b": "b"}]
+
+
+@pytest.mark.parametrize("load, written", [(0.4, True), (3.2, False)])
+def test_a_busy_machine_writes_no_ratio(monkeypatch, tmp_path, capsys, load, written):
+    sys.path.insert(0, str(REPO_ROOT / "benchmarks"))
+    import run as bench_run  # benchmarks/run.py
+
+    monkeypatch.setattr(bench_run, "SECTIONS", {"fake": "nsjax_fake_bench_section"})
+    monkeypatch.setitem(sys.modules, "nsjax_fake_bench_section", _FakeSection)
+    monkeypatch.setattr(bench_run, "RESULTS", tmp_path / "results.json")
+    monkeypatch.setattr(bench_run, "REPORT", tmp_path / "BENCHMARKS.md")
+    monkeypatch.setattr(bench_run.C, "REPO", tmp_path)
+    monkeypatch.setattr(bench_run.C, "force_two_devices", lambda: None)
+    monkeypatch.setattr(bench_run.os, "getloadavg", lambda: (load, load, load))
+    monkeypatch.setattr(bench_run.C.os, "getloadavg", lambda: (load, load, load))
+    assert bench_run.main(["--only", "fake"]) == 0
+    out = capsys.readouterr().out
+    assert (tmp_path / "BENCHMARKS.md").is_file() is written and (tmp_path / "results.json").is_file() is written
+    assert ("MACHINE BUSY" in out) is (not written) and "| fake_ratio | 2 | x |" in out
+    if written:
+        doc = json.loads((tmp_path / "results.json").read_text())
+        assert doc["busy"] is False and doc["rows"][0]["load_before"] == load == doc["rows"][0]["load_after"]
