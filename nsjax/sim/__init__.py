@@ -1,0 +1,7 @@
+"""Closed-loop simulation (`nsjax sim`, docs/closed_loop.md): the ego replans every 0.5 s from where it is.
+
+Layers: `world` (a store's scenes in global coordinates, the drivable area),
+`sample` (the one place a simulated sample is cut), `dynamics` (the jitted,
+vmapped tracker + bicycle model), `policies`, `loop` (the closed loop),
+`metrics` (NAVSIM's PDM score), `commands` (the CLI).
+"""

@@ -1,0 +1,102 @@
+"""The closed loop: replan every 0.5 s from the simulated ego, follow the plan at 10 Hz, for every scene at once.
+
+Each scene starts at its first keyframe whose 2 s of ego history are all
+in the log and runs to its last keyframe. At every replanning step the
+simulator cuts one sample per scene from the simulated pose
+(`nsjax.sim.sample.sample_record`), the policy plans (the planner policy
+decides with the reasoning engine first, per scene on the host), and
+`nsjax.sim.dynamics.track_interval` moves every scene's ego through the
+bicycle model in one jitted, vmapped call. Scenes that have reached their
+last keyframe stop moving; the others go on.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+from nsjax import kbm
+from nsjax.sim import dynamics, frames
+from nsjax.sim.sample import sample_record
+from nsjax.sim.world import LoggedScene, SimInputError
+
+
+@dataclasses.dataclass
+class Rollout:
+    """One simulated scene.
+
+    Attributes:
+      scene_token: the scene.
+      start, stop: first and last keyframe index simulated (the ego is at keyframe `stop` at the end).
+      ego: (N + 1, 4) global (x, y, v, yaw) at 10 Hz from the start keyframe.
+      controls: (N, 2) (a, delta) applied over each 0.1 s.
+      plans: (steps, T, 2) global plan of every replanning step.
+      decisions: per replanning step, the decision label (None when the policy does not decide).
+    """
+
+    scene_token: str
+    start: int
+    stop: int
+    ego: np.ndarray
+    controls: np.ndarray
+    plans: np.ndarray
+    decisions: list
+
+
+def start_frame(scene: LoggedScene) -> int:
+    """The first keyframe with the whole ego history in the log (the first frame when none has it)."""
+    for i, r in enumerate(scene.records):
+        if np.asarray(r["ego_history.valid"], bool).all():
+            return i
+    return 0
+
+
+def simulate(scenes: list[LoggedScene], policy, *, progress=None) -> list[Rollout]:
+    """Runs `policy` closed-loop on every scene, batched; `progress(step, steps)` is called per replanning step."""
+    if not scenes:
+        raise SimInputError("no scenes to simulate")
+    starts = [start_frame(s) for s in scenes]
+    steps = [len(s) - 1 - st for s, st in zip(scenes, starts)]
+    for s, n in zip(scenes, steps):
+        if n < 1:
+            raise SimInputError(f"scene {s.scene_token}: {len(s)} keyframes leave no replanning step after the 2 s history")
+    num_hist = scenes[0].records[0]["ego_history.valid"].shape[0]
+    pose = np.stack([s.ego_pose[st] for s, st in zip(scenes, starts)])
+    speed = np.array([s.ego_speed[st] for s, st in zip(scenes, starts)])
+    accel = np.array([float(s.records[st]["ego_state.acceleration"]) for s, st in zip(scenes, starts)])
+    yaw_rate = np.array([float(s.records[st]["ego_state.yaw_rate"]) for s, st in zip(scenes, starts)])
+    history = [[(s.ego_pose[f], f >= 0) for f in range(st - num_hist, st)] for s, st in zip(scenes, starts)]
+    ego = [[np.r_[p[:2], v, p[2]]] for p, v in zip(pose, speed)]
+    controls, plans, decisions = [[] for _ in scenes], [[] for _ in scenes], [[] for _ in scenes]
+    total = max(steps)
+    for n in range(total):
+        frame = [min(st + n, len(s) - 1) for s, st in zip(scenes, starts)]
+        records = [
+            sample_record(s.records[f], pose[i], np.stack([h[0] for h in history[i][-num_hist:]]),
+                          np.array([h[1] for h in history[i][-num_hist:]]), speed[i], accel[i], yaw_rate[i])
+            for i, (s, f) in enumerate(zip(scenes, frame))
+        ]
+        plan, labels = policy.plan(records)
+        states, ctrl = (np.asarray(x, np.float64) for x in dynamics.track_interval(speed, plan))
+        for i in range(len(scenes)):
+            if n >= steps[i]:
+                continue
+            xy = frames.to_global(states[i, :, :2], pose[i])
+            yaw = frames.wrap(states[i, :, 3] + pose[i, 2])
+            ego[i] += list(np.concatenate([xy, states[i, :, 2:3], yaw[:, None]], axis=-1))
+            controls[i] += list(ctrl[i])
+            plans[i].append(frames.to_global(plan[i], pose[i]))
+            decisions[i].append(labels[i])
+            history[i].append((pose[i].copy(), True))
+            pose[i] = np.r_[xy[-1], yaw[-1]]
+            speed[i] = states[i, -1, 2]
+            accel[i] = ctrl[i, -1, 0]
+            yaw_rate[i] = speed[i] * np.tan(ctrl[i, -1, 1]) / kbm.WHEELBASE
+        if progress is not None:
+            progress(n + 1, total)
+    return [
+        Rollout(scene_token=s.scene_token, start=st, stop=st + n, ego=np.stack(e), controls=np.stack(c),
+                plans=np.stack(p), decisions=d)
+        for s, st, n, e, c, p, d in zip(scenes, starts, steps, ego, controls, plans, decisions)
+    ]

@@ -1,0 +1,114 @@
+"""Ego policies of the closed loop: each turns the simulated samples of one replanning step into plans.
+
+A policy's `plan(records)` takes one sample record per scene (in the
+simulated ego's frame, `nsjax.sim.sample.sample_record`) and returns plans
+(S, T, 2) in those frames, point k at (k+1) * 0.5 s, and one decision label
+per scene (None where the policy does not decide).
+"""
+
+from __future__ import annotations
+
+import jax
+import numpy as np
+
+from nsjax import types
+from nsjax.errors import UserError
+from nsjax.evaluate import predict
+from nsjax.reasoning import Reasoner, scene_from_sample
+from nsjax.sim import sample as sample_lib
+
+POLICIES = ("log-replay", "constant-velocity", "stand-still", "planner")
+
+
+class PolicyError(UserError, ValueError):
+    """An unknown policy, or a planner that cannot run on this store."""
+
+
+def extend_plan(xy: np.ndarray, valid: np.ndarray) -> np.ndarray:
+    """(T, 2) plan points; the invalid ones after the last valid point continue its last step at constant
+    velocity (the log ends inside the horizon near a scene's end). No valid point: standing still."""
+    xy = np.asarray(xy, np.float64)
+    valid = np.asarray(valid, bool)
+    if not valid.any():
+        return np.zeros_like(xy)
+    pts = np.concatenate([np.zeros((1, 2)), xy], axis=0)
+    ok = np.r_[True, valid]
+    last = int(np.flatnonzero(ok)[-1])
+    prev = int(np.flatnonzero(ok[:last])[-1])
+    step = (pts[last] - pts[prev]) / (last - prev)
+    out = pts.copy()
+    for k in range(last + 1, len(pts)):
+        out[k] = pts[last] + (k - last) * step
+    return out[1:]
+
+
+class LogReplay:
+    """Follows the logged future, seen from the simulated ego (tracks the log from wherever the ego is)."""
+
+    name = "log-replay"
+
+    def plan(self, records):
+        return np.stack([extend_plan(r["future.xy"], r["future.valid"]) for r in records]), [None] * len(records)
+
+
+class ConstantVelocity:
+    """Straight ahead at the current speed."""
+
+    name = "constant-velocity"
+
+    def plan(self, records):
+        t = 0.5 * np.arange(1, records[0]["future.xy"].shape[0] + 1)
+        plans = [np.stack([float(r["ego_state.speed"]) * t, np.zeros_like(t)], axis=-1) for r in records]
+        return np.stack(plans), [None] * len(records)
+
+
+class StandStill:
+    """Brakes to a stop where it is."""
+
+    name = "stand-still"
+
+    def plan(self, records):
+        return np.zeros((len(records),) + records[0]["future.xy"].shape), [None] * len(records)
+
+
+class Planner:
+    """The trained planner of a workdir, conditioned on the reasoning engine's decision of every simulated frame."""
+
+    name = "planner"
+
+    def __init__(self, config, workdir, store_shapes: dict):
+        want = {k: config.data[k] for k in ("num_future", "num_history", "max_agents", "max_polylines", "points_per_polyline")
+                if k in config.data}
+        have = {k: store_shapes.get(k) for k in want}
+        if want != have:
+            raise PolicyError(f"checkpoint of {workdir} was configured for samples {want}; the store has {have}")
+        try:
+            self.model, self.step = predict.load_planner(config, workdir)
+        except (ValueError, KeyError, TypeError) as e:
+            raise PolicyError(f"{workdir}: the checkpoint does not match the config ({type(e).__name__}: {str(e)[:200]})") from e
+        self.forward = predict.make_forward(self.model)
+        self.reasoner = Reasoner(config.reasoning, config.inputs.extractor)
+
+    def plan(self, records):
+        labels, codes = [], []
+        for r in records:
+            d = self.reasoner.decide(scene_from_sample(r), trace_facts=False)
+            labels.append(f"{d.action}/{d.speed} ({d.tier})")
+            codes.append(d.codes)
+        codes = np.asarray(codes, np.int32)
+        decision = types.Decision(action=codes[:, 0], speed=codes[:, 1], tier=codes[:, 2], valid=np.ones(len(records), bool))
+        plan = self.forward(sample_lib.batch_sample(records, np.arange(len(records))), decision)
+        return np.asarray(jax.device_get(plan.chosen), np.float64), labels
+
+
+def make_policy(name: str, *, config=None, workdir=None, store_shapes: dict | None = None):
+    """The policy called `name` (`POLICIES`); the planner needs a config and a trained workdir."""
+    simple = {"log-replay": LogReplay, "constant-velocity": ConstantVelocity, "stand-still": StandStill}
+    if name in simple:
+        return simple[name]()
+    if name != "planner":
+        raise PolicyError(f"unknown policy {name!r}; known: {', '.join(POLICIES)}")
+    if config is None or workdir is None:
+        raise PolicyError("policy planner needs --config FILE and --workdir DIR (a trained run)")
+    return Planner(config, workdir, store_shapes or {})
+
