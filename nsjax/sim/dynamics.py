@@ -7,6 +7,7 @@ the plan points) and sets:
   - acceleration: towards the plan's speed at the end of the substep plus a
     correction of the along-track lag, with a first-order response time;
     bounded by the KBM's |a| <= 6 m/s^2 and never reversing;
+  - both moved at most `MAX_JERK` / `MAX_STEERING_RATE` from the last control;
   - steering: pure pursuit towards the plan's position `LOOKAHEAD` s ahead
     (delta = atan(2 L y / d^2) in the ego's frame), bounded by |delta| <= 0.6 rad;
     straight when that point is closer than `MIN_LOOKAHEAD_DISTANCE` or behind the ego.
@@ -30,6 +31,10 @@ SPEED_RESPONSE = 0.5  # s, time constant of the speed loop
 LAG_GAIN = 1.0  # 1/s: m of along-track lag -> m/s of extra commanded speed
 LOOKAHEAD = 1.0  # s along the plan, pure pursuit
 MIN_LOOKAHEAD_DISTANCE = 1.0  # m; closer, the heading of the target point is noise
+# Actuator rate limits, below nuPlan's comfort bounds (longitudinal jerk 4.13 m/s^3; yaw acceleration
+# 1.93 rad/s^2 = v / L * steering rate at 10 m/s): a replanned target does not jerk the car.
+MAX_JERK = 10.0  # m/s^3
+MAX_STEERING_RATE = 1.0  # rad/s
 
 
 def _reference(plan: jnp.ndarray, t):
@@ -63,27 +68,38 @@ def tracker_control(state: jnp.ndarray, plan: jnp.ndarray, t, *, wheelbase: floa
     return jnp.stack([a, delta])
 
 
-def _track_one(speed, plan, wheelbase):
+def rate_limited(control, previous):
+    """`control` (a, delta) moved at most MAX_JERK / MAX_STEERING_RATE * SIM_DT from `previous`, within the KBM bounds."""
+    step = jnp.asarray([MAX_JERK, MAX_STEERING_RATE], control.dtype) * SIM_DT
+    out = jnp.clip(control, previous - step, previous + step)
+    return jnp.clip(out, -jnp.asarray([kbm.MAX_ACCELERATION, kbm.MAX_STEERING]), jnp.asarray([kbm.MAX_ACCELERATION, kbm.MAX_STEERING]))
+
+
+def _track_one(speed, control0, plan, wheelbase):
     state0 = jnp.stack([0.0, 0.0, speed, 0.0]).astype(jnp.float32)
 
-    def step(state, j):
-        control = tracker_control(state, plan, j * SIM_DT, wheelbase=wheelbase)
+    def step(carry, j):
+        state, previous = carry
+        control = rate_limited(tracker_control(state, plan, j * SIM_DT, wheelbase=wheelbase), previous)
+        control = control.at[0].set(jnp.maximum(control[0], -state[2] / SIM_DT))  # still never into reverse
         new = kbm.rk2_step(state, control, SIM_DT, wheelbase)
-        return new, (new, control)
+        return (new, control), (new, control)
 
-    _, (states, controls) = jax.lax.scan(step, state0, jnp.arange(SUBSTEPS, dtype=jnp.float32))
+    _, (states, controls) = jax.lax.scan(step, (state0, control0.astype(jnp.float32)), jnp.arange(SUBSTEPS, dtype=jnp.float32))
     return states, controls
 
 
 @functools.partial(jax.jit, static_argnames=("wheelbase",))
-def track_interval(speed: jnp.ndarray, plan: jnp.ndarray, *, wheelbase: float = kbm.WHEELBASE):
+def track_interval(speed: jnp.ndarray, control: jnp.ndarray, plan: jnp.ndarray, *, wheelbase: float = kbm.WHEELBASE):
     """One replanning interval for every scene.
 
     Args:
       speed: (S,) m/s, the ego's speed at the interval start (its pose is the origin of its frame).
+      control: (S, 2) the (a, delta) applied last, where the rate limits start from.
       plan: (S, T, 2) m, the plan in that frame, point k at (k+1) * 0.5 s.
     Returns:
       states (S, SUBSTEPS, 4) (x, y, v, yaw) in that frame at 0.1 ... 0.5 s, and the
       controls (S, SUBSTEPS, 2) (a, delta) applied over each substep.
     """
-    return jax.vmap(_track_one, in_axes=(0, 0, None))(jnp.asarray(speed, jnp.float32), jnp.asarray(plan, jnp.float32), wheelbase)
+    return jax.vmap(_track_one, in_axes=(0, 0, 0, None))(
+        jnp.asarray(speed, jnp.float32), jnp.asarray(control, jnp.float32), jnp.asarray(plan, jnp.float32), wheelbase)

@@ -66,6 +66,9 @@ def simulate(scenes: list[LoggedScene], policy, *, progress=None) -> list[Rollou
     speed = np.array([s.ego_speed[st] for s, st in zip(scenes, starts)])
     accel = np.array([float(s.records[st]["ego_state.acceleration"]) for s, st in zip(scenes, starts)])
     yaw_rate = np.array([float(s.records[st]["ego_state.yaw_rate"]) for s, st in zip(scenes, starts)])
+    # the logged controls at the start: acceleration, and the steering angle of the logged yaw rate
+    last_control = np.stack([accel, np.arctan(kbm.WHEELBASE * yaw_rate / np.maximum(speed, 1.0))], axis=-1)
+    last_control = np.clip(last_control, [-kbm.MAX_ACCELERATION, -kbm.MAX_STEERING], [kbm.MAX_ACCELERATION, kbm.MAX_STEERING])
     history = [[(s.ego_pose[f], f >= 0) for f in range(st - num_hist, st)] for s, st in zip(scenes, starts)]
     ego = [[np.r_[p[:2], v, p[2]]] for p, v in zip(pose, speed)]
     controls, plans, decisions = [[] for _ in scenes], [[] for _ in scenes], [[] for _ in scenes]
@@ -78,7 +81,7 @@ def simulate(scenes: list[LoggedScene], policy, *, progress=None) -> list[Rollou
             for i, (s, f) in enumerate(zip(scenes, frame))
         ]
         plan, labels = policy.plan(records)
-        states, ctrl = (np.asarray(x, np.float64) for x in dynamics.track_interval(speed, plan))
+        states, ctrl = (np.asarray(x, np.float64) for x in dynamics.track_interval(speed, last_control, plan))
         for i in range(len(scenes)):
             if n >= steps[i]:
                 continue
@@ -92,6 +95,7 @@ def simulate(scenes: list[LoggedScene], policy, *, progress=None) -> list[Rollou
             pose[i] = np.r_[xy[-1], yaw[-1]]
             speed[i] = states[i, -1, 2]
             accel[i] = ctrl[i, -1, 0]
+            last_control[i] = ctrl[i, -1]
             yaw_rate[i] = speed[i] * np.tan(ctrl[i, -1, 1]) / kbm.WHEELBASE
         if progress is not None:
             progress(n + 1, total)

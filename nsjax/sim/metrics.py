@@ -1,0 +1,204 @@
+"""Closed-loop scores after NAVSIM's PDM score (docs/closed_loop.md gives every definition and threshold).
+
+Per scene, on the 10 Hz simulated ego and the logged agents (each keyframe's
+boxes moved on by their velocity between keyframes):
+  no_at_fault_collision (NC): 0 if the ego box hits a vehicle, pedestrian or
+    cyclist while moving, unless the other hit it from behind; 0.5 for such a
+    hit on a static object (barrier, cone, other); else 1. The minimum over the run.
+  drivable_area_compliance (DAC): 1 if all four ego box corners stay on the
+    drivable area (`nsjax.sim.world.drivable_area`) at every step, else 0;
+    None when the store has no map.
+  ego_progress (EP): distance made along the logged route over the log's own,
+    capped to [0, 1]; 1 when the log itself moves less than `MIN_PROGRESS`.
+  time_to_collision (TTC): 0 if, at any step where the ego moves, projecting
+    the ego and the agents ahead at constant velocity for up to `TTC_HORIZON`
+    makes the ego box hit an agent ahead of it that it does not already touch; else 1.
+  comfort (C): 1 if nuPlan's bounds on longitudinal acceleration, lateral
+    acceleration, yaw rate, yaw acceleration, longitudinal jerk and jerk
+    magnitude hold at every step (Savitzky-Golay derivatives), else 0.
+  score = NC * DAC * (5 TTC + 5 EP + 2 C) / 12 (DAC left out where None).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import shapely
+from scipy.signal import savgol_filter
+
+from nsjax import vocab
+from nsjax.metrics.geometry import EGO_FORWARD_OFFSET, EGO_LENGTH, EGO_WIDTH, boxes_intersect
+from nsjax.sim import frames
+from nsjax.sim.dynamics import SIM_DT, SUBSTEPS
+
+STOPPED_SPEED = 0.05  # m/s: below it the ego is stationary (not at fault, no TTC)
+MIN_PROGRESS = 5.0  # m: a log moving less than this leaves progress undefined (EP = 1), as NAVSIM
+TTC_HORIZON = 1.0  # s
+TTC_STEP = 0.1  # s between projections
+STATIC_CATEGORIES = ("barrier", "traffic_cone", "other")
+STATIC_COLLISION_SCORE = 0.5  # NAVSIM's multiplier for hitting a static object
+# nuPlan's ego_is_comfortable bounds
+COMFORT_BOUNDS = {
+    "min_lon_accel": -4.05,  # m/s^2
+    "max_lon_accel": 2.40,  # m/s^2
+    "max_abs_lat_accel": 4.89,  # m/s^2
+    "max_abs_yaw_rate": 0.95,  # rad/s
+    "max_abs_yaw_accel": 1.93,  # rad/s^2
+    "max_abs_lon_jerk": 4.13,  # m/s^3
+    "max_abs_jerk": 8.37,  # m/s^3
+}
+SAVGOL_WINDOW = 5  # samples (0.5 s), polynomial order 2, nuPlan's derivative filter
+KEYS = ("no_at_fault_collision", "drivable_area_compliance", "ego_progress", "time_to_collision", "comfort", "score")
+
+
+def ego_boxes(ego: np.ndarray) -> np.ndarray:
+    """(N, 5) ego boxes (x, y, length, width, yaw) of the (N, 4) states, centre ahead of the reference point."""
+    c = ego[:, :2] + EGO_FORWARD_OFFSET * np.stack([np.cos(ego[:, 3]), np.sin(ego[:, 3])], axis=-1)
+    return np.concatenate([c, np.full((len(ego), 1), EGO_LENGTH), np.full((len(ego), 1), EGO_WIDTH), ego[:, 3:4]], axis=-1)
+
+
+def box_corners(boxes: np.ndarray) -> np.ndarray:
+    """(..., 4, 2) corners of (..., 5) boxes."""
+    half = np.array([[1, 1], [1, -1], [-1, -1], [-1, 1]], np.float64) * 0.5
+    local = half * boxes[..., None, 2:4]
+    return frames.rotate(local, boxes[..., None, 4]) + boxes[..., None, 0:2]
+
+
+def agents_at_sim_steps(scene, start: int, num: int):
+    """Logged agents at each of `num` 10 Hz steps from keyframe `start`: boxes (num, A, 5), velocity
+    (num, A, 2), valid (num, A), category (num, A); between keyframes each box moves at its velocity."""
+    m = np.arange(num)
+    f = np.minimum(start + m // SUBSTEPS, len(scene) - 1)
+    tau = np.where(start + m // SUBSTEPS <= len(scene) - 1, (m % SUBSTEPS) * SIM_DT, 0.0)
+    boxes = scene.agent_boxes[f].copy()
+    boxes[..., :2] += scene.agent_velocity[f] * tau[:, None, None]
+    return boxes, scene.agent_velocity[f], scene.agent_valid[f], scene.agent_category[f]
+
+
+def _in_ego_frame(ego_box: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """(N, A, 2) points relative to the (N, 5) ego box centres, in the ego's heading frame."""
+    return frames.rotate(points - ego_box[:, None, 0:2], -ego_box[:, None, 4])
+
+
+def collisions(ego, boxes, velocity, valid, category):
+    """(N, A) at-fault multipliers (1 = no at-fault collision) and (N, A) contact of every pair."""
+    eb = ego_boxes(ego)
+    contact = boxes_intersect(eb[:, None, :], boxes) & valid
+    rel = _in_ego_frame(eb, boxes[..., :2])
+    from_behind = rel[..., 0] < -0.5 * EGO_LENGTH
+    moving = ego[:, 2] > STOPPED_SPEED
+    at_fault = contact & moving[:, None] & ~from_behind
+    static = np.isin(category, [vocab.CATEGORIES.index(c) for c in STATIC_CATEGORIES])
+    return np.where(at_fault, np.where(static, STATIC_COLLISION_SCORE, 0.0), 1.0), contact
+
+
+def time_to_collision_ok(ego, boxes, velocity, valid, contact) -> bool:
+    """Whether no constant-velocity projection within TTC_HORIZON brings the moving ego onto an agent ahead."""
+    eb = ego_boxes(ego)
+    heading = np.stack([np.cos(ego[:, 3]), np.sin(ego[:, 3])], axis=-1)
+    ahead = _in_ego_frame(eb, boxes[..., :2])[..., 0] > 0.0
+    candidates = valid & ~contact & ahead & (ego[:, 2] > STOPPED_SPEED)[:, None]
+    for dt in np.arange(1, round(TTC_HORIZON / TTC_STEP) + 1) * TTC_STEP:
+        e = eb.copy()
+        e[:, :2] += heading * ego[:, 2:3] * dt
+        b = boxes.copy()
+        b[..., :2] += velocity * dt
+        if (boxes_intersect(e[:, None, :], b) & candidates).any():
+            return False
+    return True
+
+
+def drivable_compliance(ego, drivable) -> tuple[float | None, float | None]:
+    """(DAC in {0, 1}, fraction of steps with all corners on the drivable area); (None, None) without a map."""
+    if drivable is None:
+        return None, None
+    corners = box_corners(ego_boxes(ego))
+    inside = shapely.contains_xy(drivable, corners[..., 0].ravel(), corners[..., 1].ravel()).reshape(corners.shape[:2])
+    ok = inside.all(axis=1)
+    return float(ok.all()), float(ok.mean())
+
+
+def ego_progress(ego, logged_xy) -> tuple[float, float, float]:
+    """(EP, simulated progress m, logged progress m) along the logged route polyline."""
+    route = shapely.LineString(logged_xy) if len(logged_xy) >= 2 and np.ptp(logged_xy, axis=0).max() > 0 else None
+    log_len = 0.0 if route is None else float(route.length)
+    if route is None or log_len < MIN_PROGRESS:
+        sim = 0.0 if route is None else float(route.project(shapely.Point(ego[-1, :2])))
+        return 1.0, sim, log_len
+    sim = float(route.project(shapely.Point(ego[-1, :2]))) - float(route.project(shapely.Point(ego[0, :2])))
+    return float(np.clip(sim / log_len, 0.0, 1.0)), sim, log_len
+
+
+def comfort(ego) -> tuple[float, dict]:
+    """(C in {0, 1}, the extreme value of every comfort quantity)."""
+    if len(ego) < SAVGOL_WINDOW:
+        return 1.0, {}
+
+    def d(y, order=1):
+        return savgol_filter(y, SAVGOL_WINDOW, 2, deriv=order, delta=SIM_DT, mode="interp")
+
+    v, yaw = ego[:, 2], np.unwrap(ego[:, 3])
+    lon_acc, yaw_rate = d(v), d(yaw)
+    lon_jerk, yaw_acc = d(v, 2), d(yaw, 2)
+    lat_acc = v * yaw_rate
+    # jerk magnitude: derivative of the acceleration vector (lon, lat) in the ego frame
+    jerk = np.hypot(lon_jerk, d(lat_acc))
+    ext = {"min_lon_accel": float(lon_acc.min()), "max_lon_accel": float(lon_acc.max()),
+           "max_abs_lat_accel": float(np.abs(lat_acc).max()), "max_abs_yaw_rate": float(np.abs(yaw_rate).max()),
+           "max_abs_yaw_accel": float(np.abs(yaw_acc).max()), "max_abs_lon_jerk": float(np.abs(lon_jerk).max()),
+           "max_abs_jerk": float(jerk.max())}  # fmt: skip
+    ok = all(ext[k] >= b if k.startswith("min") else ext[k] <= b for k, b in COMFORT_BOUNDS.items())
+    return float(ok), ext
+
+
+def _episodes(flag: np.ndarray) -> int:
+    return int(np.sum(flag[1:] & ~flag[:-1]) + (flag[0] if len(flag) else 0))
+
+
+def score_scene(scene, rollout) -> dict:
+    """Every sub-score of one simulated scene, and the evidence behind them."""
+    ego = rollout.ego
+    boxes, velocity, valid, category = agents_at_sim_steps(scene, rollout.start, len(ego))
+    multipliers, contact = collisions(ego, boxes, velocity, valid, category)
+    nc = float(multipliers.min()) if multipliers.size else 1.0
+    ttc = float(time_to_collision_ok(ego, boxes, velocity, valid, contact))
+    dac, dac_fraction = drivable_compliance(ego, scene.drivable)
+    ep, sim_progress, log_progress = ego_progress(ego, scene.ego_pose[rollout.start : rollout.stop + 1, :2])
+    c, extremes = comfort(ego)
+    score = nc * (1.0 if dac is None else dac) * (5 * ttc + 5 * ep + 2 * c) / 12
+    driven = float(np.linalg.norm(np.diff(ego[:, :2], axis=0), axis=-1).sum())
+    at_fault_steps = (multipliers < 1).any(axis=1)
+    return {
+        "scene_token": scene.scene_token,
+        "start_frame": rollout.start,
+        "stop_frame": rollout.stop,
+        "simulated_seconds": round((len(ego) - 1) * SIM_DT, 3),
+        "no_at_fault_collision": nc,
+        "drivable_area_compliance": dac,
+        "drivable_area_step_fraction": dac_fraction,
+        "ego_progress": ep,
+        "time_to_collision": ttc,
+        "comfort": c,
+        "score": score,
+        "progress_m": sim_progress,
+        "logged_progress_m": log_progress,
+        "driven_m": driven,
+        "at_fault_collisions": _episodes(at_fault_steps),
+        "first_at_fault_collision_s": None if not at_fault_steps.any() else round(float(np.argmax(at_fault_steps)) * SIM_DT, 3),
+        "comfort_extremes": extremes,
+    }
+
+
+def aggregate(per_scene: list[dict]) -> dict:
+    """Means over scenes (DAC over the scenes that have a map; None when none has), collisions per km."""
+    out = {"scenes": len(per_scene)}
+    for k in KEYS:
+        vals = [s[k] for s in per_scene if s[k] is not None]
+        out[k] = float(np.mean(vals)) if vals else None
+    km = sum(s["driven_m"] for s in per_scene) / 1000.0
+    n = sum(s["at_fault_collisions"] for s in per_scene)
+    out["at_fault_collisions"] = n
+    out["driven_km"] = km
+    out["at_fault_collisions_per_km"] = n / km if km > 0 else None
+    out["score_excludes_drivable_area"] = any(s["drivable_area_compliance"] is None for s in per_scene)
+    out["per_scene"] = per_scene
+    return out
