@@ -18,6 +18,7 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "train": ("nsjax.train.commands", "train the planner"),
     "eval": ("nsjax.evaluate.commands", "evaluate a trained planner"),
     "explain": ("nsjax.evaluate.commands_explain", "explain one frame end to end"),
+    "sim": ("nsjax.sim.commands", "closed-loop simulation scored like NAVSIM"),
 }
 
 

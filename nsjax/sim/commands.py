@@ -1,0 +1,68 @@
+"""`nsjax sim --store DIR --policy NAME [--config FILE --workdir DIR] [--scenes N] --out DIR`.
+
+Simulates every scene of the store closed-loop (docs/closed_loop.md) and
+writes DIR/metrics.json: the aggregate PDM sub-scores, `per_scene`, and the
+simulation speed. `--reactive` (IDM agents) is not built yet and says so.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import pathlib
+import time
+
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--store", required=True, help="sample store (nsjax data convert)")
+    parser.add_argument("--policy", required=True, help="log-replay | constant-velocity | stand-still | planner")
+    parser.add_argument("--config", help="experiment config of the planner's run (policy planner)")
+    parser.add_argument("--workdir", help="trained run directory (policy planner)")
+    parser.add_argument("--reactive", action="store_true", help="IDM agents that react to the ego (not available yet)")
+    parser.add_argument("--scenes", type=int, help="simulate only the first N scenes")
+    parser.add_argument("--out", required=True, help="output directory (metrics.json)")
+    parser.add_argument("overrides", nargs="*", help="config overrides of --config")
+
+
+def run(args: argparse.Namespace) -> int:
+    from nsjax import config as config_lib
+    from nsjax.data import store as store_lib
+    from nsjax.sim import loop, metrics, policies, world
+
+    if args.reactive:
+        raise policies.PolicyError("--reactive: reactive IDM agents are not implemented yet; run without it (log replay of the agents)")
+    if args.policy not in policies.POLICIES:
+        raise policies.PolicyError(f"unknown policy {args.policy!r}; known: {', '.join(policies.POLICIES)}")
+    store = store_lib.open_store(args.store)
+    config = config_lib.load_config(args.config, args.overrides) if args.config else None
+    policy = policies.make_policy(args.policy, config=config, workdir=args.workdir, store_shapes=store.manifest.get("shapes", {}))
+    scenes = world.load_scenes(store, scenes=args.scenes)
+    out = pathlib.Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    print(f"nsjax sim: {len(scenes)} scenes of {args.store}, policy {args.policy}")
+
+    def progress(step, total):
+        if step == total or step % 10 == 0:
+            print(f"  step {step}/{total} ({step * 0.5:.1f} s simulated per scene)", flush=True)
+
+    t0 = time.perf_counter()
+    rollouts = loop.simulate(scenes, policy, progress=progress)
+    wall = time.perf_counter() - t0
+    report = metrics.aggregate([metrics.score_scene(s, r) for s, r in zip(scenes, rollouts)])
+    for entry, r in zip(report["per_scene"], rollouts):
+        entry["decisions"] = r.decisions if any(d is not None for d in r.decisions) else None
+    simulated = sum(e["simulated_seconds"] for e in report["per_scene"])
+    report = {"policy": args.policy, "store": str(args.store), "reactive": False, **report,
+              "speed": {"wall_seconds": round(wall, 3), "simulated_scene_seconds": simulated,
+                        "simulated_seconds_per_wall_second": round(simulated / wall, 2) if wall > 0 else None}}
+    path = out / "metrics.json"
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    tmp.write_text(json.dumps(report, indent=1))
+    os.replace(tmp, path)
+    agg = {k: report[k] for k in metrics.KEYS}
+    print("  " + "  ".join(f"{k} {'n/a' if v is None else f'{v:.3f}'}" for k, v in agg.items()))
+    print(f"  {simulated:.1f} scene-seconds in {wall:.1f} s wall ({report['speed']['simulated_seconds_per_wall_second']} x real time)")
+    print(f"wrote {path}")
+    return 0
