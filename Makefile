@@ -6,7 +6,7 @@ STAMP := $(VENV)/.installed
 WORKDIR ?= runs/default
 CONFIG ?= experiments/default.py
 
-.PHONY: setup test train train-multihost eval bench clean
+.PHONY: setup test train train-multihost eval sim bench clean
 
 setup: $(STAMP)
 
@@ -34,6 +34,13 @@ train-multihost: setup
 
 eval: setup
 	$(VENV)/bin/nsjax eval --config $(CONFIG) --workdir $(WORKDIR)
+
+# Closed loop on the 10 real nuScenes-mini scenes (docs/closed_loop.md); POLICY=planner needs CONFIG and WORKDIR.
+SIM_STORE ?= stores/sn-mini
+POLICY ?= log-replay
+sim: setup
+	@test -f $(SIM_STORE)/manifest.json || $(VENV)/bin/nsjax data convert --source scenarionet --input ../shared/data/nuscenes-mini-scenarionet --out $(SIM_STORE)
+	$(VENV)/bin/nsjax sim --store $(SIM_STORE) --policy $(POLICY) $(if $(filter planner,$(POLICY)),--config $(CONFIG) --workdir $(WORKDIR)) --out runs/sim/$(POLICY)
 
 # QUICK=1: the routine subset, under 3 minutes.
 bench: setup

@@ -1,0 +1,66 @@
+"""Closed-loop table of RESULTS.md (between its closed-loop markers): the reference policies on the 10
+real nuScenes-mini scenes (docs/closed_loop.md). Run: python experiments/closed_loop.py [--store DIR]."""
+
+from __future__ import annotations
+
+import argparse
+import os
+import pathlib
+import subprocess
+import sys
+import time
+
+REPO = pathlib.Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+from nsjax.data import convert, store as store_lib  # noqa: E402
+from nsjax.sim import loop, metrics, policies, world  # noqa: E402
+
+BEGIN, END = "<!-- closed-loop:begin (written by experiments/closed_loop.py) -->", "<!-- closed-loop:end -->"
+POLICIES = ("log-replay", "constant-velocity", "stand-still")
+COLUMNS = ("score", "no_at_fault_collision", "drivable_area_compliance", "ego_progress", "time_to_collision", "comfort")
+
+
+def _fmt(v) -> str:
+    return "n/a" if v is None else f"{v:.3f}"
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__)
+    p.add_argument("--store", default=str(REPO / "stores" / "sn-mini"))
+    args = p.parse_args(argv)
+    path = pathlib.Path(args.store)
+    if not (path / "manifest.json").is_file():
+        convert.convert_source("scenarionet", path, input_path=REPO.parent / "shared" / "data" / "nuscenes-mini-scenarionet", progress=False)
+    scenes = world.load_scenes(store_lib.open_store(path))
+    commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=REPO, capture_output=True, text=True).stdout.strip()
+    lines = [BEGIN, "", f"Closed loop on the {len(scenes)} nuScenes-mini scenes (non-reactive agents, commit {commit}; "
+             "deterministic policies, one run each).", "",
+             "| policy | " + " | ".join(COLUMNS) + " | at-fault collisions / km | sim s per wall s |",
+             "| --- |" + " --- |" * (len(COLUMNS) + 2)]
+    for name in POLICIES:
+        t0 = time.perf_counter()
+        rollouts = loop.simulate(scenes, policies.make_policy(name))
+        wall = time.perf_counter() - t0
+        agg = metrics.aggregate([metrics.score_scene(s, r) for s, r in zip(scenes, rollouts)])
+        simulated = sum(e["simulated_seconds"] for e in agg["per_scene"])
+        lines.append(f"| {name} | " + " | ".join(_fmt(agg[c]) for c in COLUMNS)
+                     + f" | {_fmt(agg['at_fault_collisions_per_km'])} | {simulated / wall:.0f} |")
+        print(lines[-1], flush=True)
+    lines += ["", END]
+    results = REPO / "RESULTS.md"
+    text = results.read_text()
+    block = "\n".join(lines)
+    if BEGIN in text and END in text:
+        text = text[: text.index(BEGIN)] + block + text[text.index(END) + len(END):]
+    else:
+        text = text.rstrip("\n") + "\n\n## Closed loop (nsjax sim)\n\n" + block + "\n"
+    tmp = results.with_name(f".{results.name}.tmp-{os.getpid()}")
+    tmp.write_text(text)
+    os.replace(tmp, results)
+    print(f"wrote {results}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
