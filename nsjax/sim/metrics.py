@@ -15,7 +15,7 @@ boxes moved on by their velocity between keyframes):
     makes the ego box hit an agent ahead of it that it does not already touch; else 1.
   comfort (C): 1 if nuPlan's bounds on longitudinal acceleration, lateral
     acceleration, yaw rate, yaw acceleration, longitudinal jerk and jerk
-    magnitude hold at every step (Savitzky-Golay derivatives), else 0.
+    magnitude hold at every step (Savitzky-Golay filters as NAVSIM's), else 0.
   score = NC * DAC * (5 TTC + 5 EP + 2 C) / 12 (DAC left out where None).
 """
 
@@ -26,6 +26,7 @@ import shapely
 from scipy.signal import savgol_filter
 
 from nsjax import vocab
+from nsjax.kbm import WHEELBASE
 from nsjax.metrics.geometry import EGO_FORWARD_OFFSET, EGO_LENGTH, EGO_WIDTH, boxes_intersect
 from nsjax.sim import frames
 from nsjax.sim.dynamics import SIM_DT, SUBSTEPS
@@ -46,7 +47,10 @@ COMFORT_BOUNDS = {
     "max_abs_lon_jerk": 4.13,  # m/s^3
     "max_abs_jerk": 8.37,  # m/s^3
 }
-SAVGOL_WINDOW = 5  # samples (0.5 s), polynomial order 2, nuPlan's derivative filter
+# Savitzky-Golay windows (samples at 10 Hz) of NAVSIM's comfort metrics (an even 8 rounded to odd 7)
+ACCEL_WINDOW = 7
+JERK_WINDOW = 15
+YAW_WINDOW = 5
 KEYS = ("no_at_fault_collision", "drivable_area_compliance", "ego_progress", "time_to_collision", "comfort", "score")
 
 
@@ -128,24 +132,32 @@ def ego_progress(ego, logged_xy) -> tuple[float, float, float]:
     return float(np.clip(sim / log_len, 0.0, 1.0)), sim, log_len
 
 
-def comfort(ego) -> tuple[float, dict]:
-    """(C in {0, 1}, the extreme value of every comfort quantity)."""
-    if len(ego) < SAVGOL_WINDOW:
+def _savgol(y, window: int, order: int, deriv: int = 0):
+    w = min(window, len(y) - (1 - len(y) % 2))  # odd, at most the series
+    if w <= order:
+        return np.gradient(y, SIM_DT) if deriv == 1 else (np.zeros_like(y) if deriv else y)
+    return savgol_filter(y, w, order, deriv=deriv, delta=SIM_DT, mode="interp")
+
+
+def comfort(ego, controls, *, wheelbase: float = WHEELBASE) -> tuple[float, dict]:
+    """(C in {0, 1}, the extreme value of every comfort quantity) of the (N + 1, 4) states and the (N, 2)
+    controls that produced them. As NAVSIM: the accelerations (the applied ones; lateral = v * yaw rate)
+    are smoothed with a Savitzky-Golay filter (`ACCEL_WINDOW`), jerks are its derivative (`JERK_WINDOW`),
+    yaw rate and yaw acceleration the filter's derivatives of the heading (`YAW_WINDOW`)."""
+    if len(controls) == 0:
         return 1.0, {}
-
-    def d(y, order=1):
-        return savgol_filter(y, SAVGOL_WINDOW, 2, deriv=order, delta=SIM_DT, mode="interp")
-
     v, yaw = ego[:, 2], np.unwrap(ego[:, 3])
-    lon_acc, yaw_rate = d(v), d(yaw)
-    lon_jerk, yaw_acc = d(v, 2), d(yaw, 2)
-    lat_acc = v * yaw_rate
-    # jerk magnitude: derivative of the acceleration vector (lon, lat) in the ego frame
-    jerk = np.hypot(lon_jerk, d(lat_acc))
+    control = np.concatenate([controls[:1], controls], axis=0)  # state k was reached under control k - 1
+    lon_acc = _savgol(control[:, 0], ACCEL_WINDOW, 2)
+    lat_acc = _savgol(v * v * np.tan(control[:, 1]) / wheelbase, ACCEL_WINDOW, 2)
+    lon_jerk = _savgol(lon_acc, JERK_WINDOW, 2, deriv=1)
+    jerk = _savgol(np.hypot(lon_acc, lat_acc), JERK_WINDOW, 2, deriv=1)
+    yaw_rate = _savgol(yaw, YAW_WINDOW, 2, deriv=1)
+    yaw_acc = _savgol(yaw, YAW_WINDOW, 3, deriv=2)
     ext = {"min_lon_accel": float(lon_acc.min()), "max_lon_accel": float(lon_acc.max()),
            "max_abs_lat_accel": float(np.abs(lat_acc).max()), "max_abs_yaw_rate": float(np.abs(yaw_rate).max()),
            "max_abs_yaw_accel": float(np.abs(yaw_acc).max()), "max_abs_lon_jerk": float(np.abs(lon_jerk).max()),
-           "max_abs_jerk": float(jerk.max())}  # fmt: skip
+           "max_abs_jerk": float(np.abs(jerk).max())}  # fmt: skip
     ok = all(ext[k] >= b if k.startswith("min") else ext[k] <= b for k, b in COMFORT_BOUNDS.items())
     return float(ok), ext
 
@@ -163,7 +175,7 @@ def score_scene(scene, rollout) -> dict:
     ttc = float(time_to_collision_ok(ego, boxes, velocity, valid, contact))
     dac, dac_fraction = drivable_compliance(ego, scene.drivable)
     ep, sim_progress, log_progress = ego_progress(ego, scene.ego_pose[rollout.start : rollout.stop + 1, :2])
-    c, extremes = comfort(ego)
+    c, extremes = comfort(ego, rollout.controls)
     score = nc * (1.0 if dac is None else dac) * (5 * ttc + 5 * ep + 2 * c) / 12
     driven = float(np.linalg.norm(np.diff(ego[:, :2], axis=0), axis=-1).sum())
     at_fault_steps = (multipliers < 1).any(axis=1)
