@@ -172,3 +172,22 @@ def test_cli_writes_metrics_and_refuses_bad_input(mini, tmp_path, capsys):
     assert "manifest.json missing" in capsys.readouterr().err
     assert cli.main(["sim", "--store", str(path), "--policy", "planner", "--out", str(tmp_path / "x")]) == 2
     assert "needs --config" in capsys.readouterr().err
+
+
+def test_planner_in_the_loop(mini, tmp_path_factory):
+    """The tiny trained run (tests/test_eval.py) drives two mini scenes, deciding every simulated frame."""
+    from tests.test_eval import tiny_config, trained_run
+
+    path, scenes = mini
+    workdir = trained_run(tmp_path_factory)
+    config = tiny_config(workdir)
+    shapes = store.open_store(path).manifest["shapes"]
+    policy = policies.make_policy("planner", config=config, workdir=workdir, store_shapes=shapes)
+    rollouts = loop.simulate(scenes[:2], policy)
+    for scene, r in zip(scenes[:2], rollouts):
+        assert len(r.decisions) == r.stop - r.start and all(isinstance(d, str) and "/" in d for d in r.decisions)
+        assert np.isfinite(r.ego).all() and np.isfinite(r.plans).all()
+        s = metrics.score_scene(scene, r)
+        assert 0.0 <= s["score"] <= 1.0
+    with pytest.raises(policies.PolicyError, match="num_future"):
+        policies.make_policy("planner", config=config, workdir=workdir, store_shapes={**shapes, "num_future": 12})
