@@ -30,12 +30,14 @@ def main(argv=None) -> int:
     p.add_argument("--store", default=str(REPO / "stores" / "sn-mini"))
     args = p.parse_args(argv)
     path = pathlib.Path(args.store)
+    source = REPO.parent / "shared" / "data" / "nuscenes-mini-scenarionet"
     if not (path / "manifest.json").is_file():
-        convert.convert_source("scenarionet", path, input_path=REPO.parent / "shared" / "data" / "nuscenes-mini-scenarionet", progress=False)
-    scenes = world.load_scenes(store_lib.open_store(path))
+        convert.convert_source("scenarionet", path, input_path=source, progress=False)
+    scenes = world.load_scenes(store_lib.open_store(path), lane_polygons=world.scenarionet_lane_polygons(source))
     commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=REPO, capture_output=True, text=True).stdout.strip()
     lines = [BEGIN, "", f"Closed loop on the {len(scenes)} nuScenes-mini scenes (non-reactive agents, commit {commit}; "
-             "deterministic policies, one run each).", "",
+             "deterministic policies, one run each; drivable area: lane polygons + centre lines buffered by 2 m; "
+             "docs/closed_loop.md).", "",
              "| policy | " + " | ".join(COLUMNS) + " | at-fault collisions / km | sim s per wall s |",
              "| --- |" + " --- |" * (len(COLUMNS) + 2)]
     for name in POLICIES:

@@ -18,7 +18,8 @@ from nsjax.sim import dynamics, loop, metrics, policies, world
 def mini(shared_data, tmp_path_factory):
     out = tmp_path_factory.mktemp("sim") / "store"
     convert.convert_source("scenarionet", out, input_path=shared_data / "nuscenes-mini-scenarionet", progress=False)
-    return out, world.load_scenes(store.open_store(out))
+    polygons = world.scenarionet_lane_polygons(shared_data / "nuscenes-mini-scenarionet")
+    return out, world.load_scenes(store.open_store(out), lane_polygons=polygons)
 
 
 @pytest.fixture(scope="module")
@@ -57,10 +58,18 @@ def test_log_replay_on_every_mini_scene(mini_scores):
         assert s["no_at_fault_collision"] == 1.0, s["scene_token"]
         assert s["ego_progress"] >= 0.99, s["scene_token"]
         assert s["time_to_collision"] == 1.0, s["scene_token"]
-    # centre lines buffered by 2 m (the store has no lane polygons): the logged box is on the drivable
-    # area at >= 95 % of the 10 Hz steps in 9 scenes, >= 70 % in the tenth (docs/closed_loop.md: the known gap)
+    # lane polygons + centre lines buffered by 2 m: every box corner stays on it throughout in 9 scenes;
+    # in the tenth the log leaves it for 13 % of the steps (docs/closed_loop.md: the known gap)
+    dac = [s["drivable_area_compliance"] for s in per]
     fractions = sorted(s["drivable_area_step_fraction"] for s in per)
-    assert fractions[1] >= 0.95 and fractions[0] >= 0.7, fractions
+    assert sum(dac) >= 9 and fractions[0] >= 0.85, (dac, fractions)
+
+
+def test_lane_polygons_only_add_drivable_area(mini):
+    path, with_polygons = mini
+    without = world.load_scenes(store.open_store(path), scenes=3)
+    for a, b in zip(with_polygons, without):
+        assert b.drivable.difference(a.drivable).area < 1e-6 and a.drivable.area > b.drivable.area
 
 
 def test_log_replay_tracks_the_log(mini, mini_scores):

@@ -137,6 +137,24 @@ def _state(track, key, where, tid):
         raise DataError(f"{where}: track {tid!r} lacks state field {key!r}") from None
 
 
+def scenario_token(scenario: dict, where: str) -> str:
+    """The scene token a scenario's samples carry (`where` names its file)."""
+    meta = scenario["metadata"]
+    return str(meta.get("scenario_token", meta.get("id", pathlib.Path(where).stem)))
+
+
+def lane_polygons(scenario: dict) -> list[np.ndarray]:
+    """(N, 2) outlines of the scenario's lane features that carry a polygon (global, as the map)."""
+    out = []
+    for feat in scenario.get("map_features", {}).values():
+        poly = feat.get("polygon") if str(feat.get("type", "")).startswith("LANE") else None
+        if poly is not None and len(poly) >= 3:
+            poly = np.asarray(poly, np.float64)[:, :2]
+            if np.isfinite(poly).all():
+                out.append(poly)
+    return out
+
+
 def scene_from_scenario(
     scenario: dict, *, where: str, keyframe_every: int = 5, points_per_polyline: int = 20, chunk_length: float = 20.0, use_map: bool = True
 ) -> SceneLog:
@@ -147,7 +165,7 @@ def scene_from_scenario(
     sdc = meta.get("sdc_id", "ego")
     if sdc not in scenario["tracks"]:
         raise DataError(f"{where}: ego track {sdc!r} not in tracks")
-    scene_token = str(meta.get("scenario_token", meta.get("id", pathlib.Path(where).stem)))
+    scene_token = scenario_token(scenario, where)
     name = str(meta.get("scenario_id", meta.get("id", scene_token)))
     tokens = [f"{scene_token}-{j:03d}" for j in range(len(steps))]
     ts = np.asarray(meta.get("ts", np.arange(length) * STEP_DT), np.float64)

@@ -1,4 +1,4 @@
-"""`nsjax sim --store DIR --policy NAME [--config FILE --workdir DIR] [--scenes N] --out DIR`.
+"""`nsjax sim --store DIR --policy NAME [--config FILE --workdir DIR] [--scenes N] [--lane-polygons DIR] --out DIR`.
 
 Simulates every scene of the store closed-loop (docs/closed_loop.md) and
 writes DIR/metrics.json: the aggregate PDM sub-scores, `per_scene`, and the
@@ -22,6 +22,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--workdir", help="trained run directory (policy planner)")
     parser.add_argument("--reactive", action="store_true", help="IDM agents that react to the ego (not available yet)")
     parser.add_argument("--scenes", type=int, help="simulate only the first N scenes")
+    parser.add_argument("--lane-polygons", metavar="DIR",
+                        help="the ScenarioNet pickles the store was converted from: their lane polygons join the drivable area")
     parser.add_argument("--out", required=True, help="output directory (metrics.json)")
     parser.add_argument("overrides", nargs="*", help="config overrides of --config")
 
@@ -38,7 +40,8 @@ def run(args: argparse.Namespace) -> int:
     store = store_lib.open_store(args.store)
     config = config_lib.load_config(args.config, args.overrides) if args.config else None
     policy = policies.make_policy(args.policy, config=config, workdir=args.workdir, store_shapes=store.manifest.get("shapes", {}))
-    scenes = world.load_scenes(store, scenes=args.scenes)
+    polygons = world.scenarionet_lane_polygons(args.lane_polygons) if args.lane_polygons else None
+    scenes = world.load_scenes(store, scenes=args.scenes, lane_polygons=polygons)
     out = pathlib.Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     print(f"nsjax sim: {len(scenes)} scenes of {args.store}, policy {args.policy}")
@@ -54,7 +57,9 @@ def run(args: argparse.Namespace) -> int:
     for entry, r in zip(report["per_scene"], rollouts):
         entry["decisions"] = r.decisions if any(d is not None for d in r.decisions) else None
     simulated = sum(e["simulated_seconds"] for e in report["per_scene"])
-    report = {"policy": args.policy, "store": str(args.store), "reactive": False, **report,
+    report = {"policy": args.policy, "store": str(args.store), "reactive": False,
+              "drivable_area": "lane polygons + centre lines buffered by 2 m" if polygons else "centre lines buffered by 2 m",
+              **report,
               "speed": {"wall_seconds": round(wall, 3), "simulated_scene_seconds": simulated,
                         "simulated_seconds_per_wall_second": round(simulated / wall, 2) if wall > 0 else None}}
     path = out / "metrics.json"

@@ -15,12 +15,13 @@ import numpy as np
 import shapely
 
 from nsjax import vocab
+from nsjax.data import scenarionet
 from nsjax.data.schema import DataError
 from nsjax.sim import frames
 
 DT = 0.5  # s between keyframes (2 Hz, the planner's rate)
 # Lane connectors through junctions have no polygon in ScenarioNet's nuScenes maps (issue 14: only ~45 % of
-# LANE_SURFACE_STREET features carry one), so the drivable area is the centre lines grown by half a lane.
+# LANE_SURFACE_STREET features carry one), so the drivable area adds the centre lines grown by half a lane.
 CENTERLINE_BUFFER = 2.0  # m, docs/closed_loop.md
 
 
@@ -77,8 +78,8 @@ def drivable_area(records, *, buffer: float = CENTERLINE_BUFFER, polygons=()):
     return shapely.union_all([s.buffer(buffer) if isinstance(s, shapely.LineString) else s.buffer(0) for s in shapes])
 
 
-def logged_scene(records, *, where: str) -> LoggedScene:
-    """A LoggedScene from one scene's records (time-ordered)."""
+def logged_scene(records, *, where: str, polygons=()) -> LoggedScene:
+    """A LoggedScene from one scene's records (time-ordered); `polygons`: the scene's lane outlines, if any."""
     if not records:
         raise SimInputError(f"{where}: scene has no samples")
     pose = np.stack([np.asarray(r["ego_pose"], np.float64) for r in records])
@@ -102,12 +103,22 @@ def logged_scene(records, *, where: str) -> LoggedScene:
         agent_velocity=np.stack(vel),
         agent_category=np.stack([np.asarray(r["agents.category"], np.int32) for r in records]),
         agent_valid=np.stack([np.asarray(r["agents.valid"], bool) for r in records]),
-        drivable=drivable_area(records),
+        drivable=drivable_area(records, polygons=polygons),
     )
 
 
-def load_scenes(store, *, scenes=None) -> list[LoggedScene]:
-    """Every scene of a `SampleStore` (or the first `scenes` of them), in store order."""
+def scenarionet_lane_polygons(input_dir) -> dict[str, list[np.ndarray]]:
+    """Scene token -> lane polygons of every ScenarioNet pickle in `input_dir` (the store keeps only centre lines)."""
+    out = {}
+    for path in scenarionet.list_files(input_dir):
+        scenario = scenarionet.load_pickle(path)
+        out[scenarionet.scenario_token(scenario, str(path))] = scenarionet.lane_polygons(scenario)
+    return out
+
+
+def load_scenes(store, *, scenes=None, lane_polygons: dict | None = None) -> list[LoggedScene]:
+    """Every scene of a `SampleStore` (or the first `scenes` of them), in store order; `lane_polygons`
+    (scene token -> outlines, `scenarionet_lane_polygons`) join the drivable area."""
     if len(store) == 0:
         raise SimInputError(f"{store.path}: the store holds no samples")
     tokens = np.asarray(store.scene_tokens)
@@ -119,5 +130,6 @@ def load_scenes(store, *, scenes=None) -> list[LoggedScene]:
         idx = np.flatnonzero(tokens == token)
         records = store.records(idx)
         records.sort(key=lambda r: int(r["frame_index"]))
-        out.append(logged_scene(records, where=f"{store.path}: scene {token}"))
+        polygons = (lane_polygons or {}).get(token, ())
+        out.append(logged_scene(records, where=f"{store.path}: scene {token}", polygons=polygons))
     return out
