@@ -8,7 +8,7 @@
 
 Sections (each a module under benchmarks/ with `run(quick=, tiny=) -> rows`):
 metrics, train (JAX vs PyTorch, 1 vs 2 devices, FLOP/s, input pipeline),
-inference, reasoning, kbm, memory. A row is one named figure: value, unit,
+inference, reasoning, kbm, sim (closed loop), memory. A row is one named figure: value, unit,
 the two things compared (`a` vs `b`, measured in this run) and details; the
 machine is recorded once per file and named on every row. A section that
 fails is recorded as an error row and the run exits non-zero.
@@ -38,11 +38,12 @@ SECTIONS = {  # name -> module
     "inference": "bench_inference",
     "reasoning": "bench_reasoning_rows",
     "kbm": "bench_kbm",
+    "sim": "bench_sim",
     "memory": "bench_memory",
 }
 # The quick mode's sections: memory runs `nsjax train` and `nsjax eval` over
 # 6,019 frames as children (minutes by nature), so only full and tiny runs do.
-QUICK_SECTIONS = ("metrics", "train", "inference", "reasoning", "kbm")
+QUICK_SECTIONS = ("metrics", "train", "inference", "reasoning", "kbm", "sim")
 RESULTS = C.REPO / "benchmarks" / "results.json"
 QUICK_RESULTS = C.REPO / "benchmarks" / "results-quick.json"
 REPORT = C.REPO / "BENCHMARKS.md"

@@ -25,7 +25,7 @@ import pytest
 
 from conftest import REPO_ROOT
 
-SECTIONS = ("metrics", "train", "inference", "reasoning", "kbm", "memory")
+SECTIONS = ("metrics", "train", "inference", "reasoning", "kbm", "sim", "memory")
 # Rows measured at every size; the tiny run skips only what takes minutes by
 # nature (torch.compile's first step; the LLM extractor at seconds per frame).
 EXPECTED = {
@@ -38,6 +38,7 @@ EXPECTED = {
     "reasoning": {"reasoning_fixed_rules_vs_paper_5ms", "reasoning_template_every_frame_vs_paper_5ms",
                   "precompute_template_vs_2hz"},
     "kbm": {"kbm_unrolled_vs_scan"},
+    "sim": {"sim_planner_vs_realtime", "sim_10x20s_vs_60s_target"},
     "memory": {"memory_train_peak_vs_floor", "memory_eval_peak_vs_floor"},
 }  # fmt: skip
 SKIPPED_WHEN_TINY = {"train_step_jax_vs_torch_compile"}

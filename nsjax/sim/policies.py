@@ -76,18 +76,24 @@ class Planner:
 
     name = "planner"
 
-    def __init__(self, config, workdir, store_shapes: dict):
+    def __init__(self, model, config):
+        self.model = model
+        self.forward = predict.make_forward(model)
+        self.reasoner = Reasoner(config.reasoning, config.inputs.extractor)
+
+    @classmethod
+    def from_workdir(cls, config, workdir, store_shapes: dict) -> "Planner":
+        """The latest checkpoint of `workdir`; PolicyError unless the store's samples have the run's shapes."""
         want = {k: config.data[k] for k in ("num_future", "num_history", "max_agents", "max_polylines", "points_per_polyline")
                 if k in config.data}
         have = {k: store_shapes.get(k) for k in want}
         if want != have:
             raise PolicyError(f"checkpoint of {workdir} was configured for samples {want}; the store has {have}")
         try:
-            self.model, self.step = predict.load_planner(config, workdir)
+            model, _ = predict.load_planner(config, workdir)
         except (ValueError, KeyError, TypeError) as e:
             raise PolicyError(f"{workdir}: the checkpoint does not match the config ({type(e).__name__}: {str(e)[:200]})") from e
-        self.forward = predict.make_forward(self.model)
-        self.reasoner = Reasoner(config.reasoning, config.inputs.extractor)
+        return cls(model, config)
 
     def plan(self, records):
         labels, codes = [], []
@@ -110,5 +116,5 @@ def make_policy(name: str, *, config=None, workdir=None, store_shapes: dict | No
         raise PolicyError(f"unknown policy {name!r}; known: {', '.join(POLICIES)}")
     if config is None or workdir is None:
         raise PolicyError("policy planner needs --config FILE and --workdir DIR (a trained run)")
-    return Planner(config, workdir, store_shapes or {})
+    return Planner.from_workdir(config, workdir, store_shapes or {})
 
