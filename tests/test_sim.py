@@ -11,7 +11,7 @@ from nsjax import cli, vocab
 from nsjax.data import convert, store
 from nsjax.data.scene import MapChunks, SceneLog, Shapes, scene_records
 from nsjax.metrics.geometry import EGO_FORWARD_OFFSET, EGO_LENGTH
-from nsjax.sim import dynamics, loop, metrics, policies, world
+from nsjax.sim import animate, dynamics, loop, metrics, policies, world
 
 
 @pytest.fixture(scope="module")
@@ -200,3 +200,13 @@ def test_planner_in_the_loop(mini, tmp_path_factory):
         assert 0.0 <= s["score"] <= 1.0
     with pytest.raises(policies.PolicyError, match="num_future"):
         policies.make_policy("planner", config=config, workdir=workdir, store_shapes={**shapes, "num_future": 12})
+
+
+def test_gif_has_one_frame_per_replanning_step(tmp_path):
+    from PIL import Image
+
+    scene = straight_scene(keyframes=8, parked_at=50.0)
+    r = loop.simulate([scene], policies.make_policy("constant-velocity"))[0]
+    path = animate.save_gif(scene, r, tmp_path / "s.gif", dpi=30)
+    with Image.open(path) as im:
+        assert im.n_frames == len(r.plans) + 1

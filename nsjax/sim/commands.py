@@ -1,8 +1,8 @@
-"""`nsjax sim --store DIR --policy NAME [--config FILE --workdir DIR] [--scenes N] [--lane-polygons DIR] --out DIR`.
+"""`nsjax sim --store DIR --policy NAME [--config FILE --workdir DIR] [--scenes N] [--lane-polygons DIR] [--gif] --out DIR`.
 
 Simulates every scene of the store closed-loop (docs/closed_loop.md) and
 writes DIR/metrics.json: the aggregate PDM sub-scores, `per_scene`, and the
-simulation speed. `--reactive` (IDM agents) is not built yet and says so.
+simulation speed; `--gif` adds DIR/gifs/SCENE.gif (nsjax.sim.animate). `--reactive` (IDM agents) is not built yet and says so.
 """
 
 from __future__ import annotations
@@ -24,6 +24,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--scenes", type=int, help="simulate only the first N scenes")
     parser.add_argument("--lane-polygons", metavar="DIR",
                         help="the ScenarioNet pickles the store was converted from: their lane polygons join the drivable area")
+    parser.add_argument("--gif", action="store_true", help="also a bird's-eye GIF per scene in OUT/gifs/ (~10 s each)")
     parser.add_argument("--out", required=True, help="output directory (metrics.json)")
     parser.add_argument("overrides", nargs="*", help="config overrides of --config")
 
@@ -70,4 +71,10 @@ def run(args: argparse.Namespace) -> int:
     print("  " + "  ".join(f"{k} {'n/a' if v is None else f'{v:.3f}'}" for k, v in agg.items()))
     print(f"  {simulated:.1f} scene-seconds in {wall:.1f} s wall ({report['speed']['simulated_seconds_per_wall_second']} x real time)")
     print(f"wrote {path}")
+    if args.gif:
+        from nsjax.sim import animate
+
+        for i, (s, r) in enumerate(zip(scenes, rollouts)):
+            gif = animate.save_gif(s, r, out / "gifs" / f"{s.scene_token}.gif")
+            print(f"  [{i + 1}/{len(scenes)}] wrote {gif}", flush=True)
     return 0
