@@ -181,6 +181,11 @@ def test_cli_writes_metrics_and_refuses_bad_input(mini, tmp_path, capsys):
     assert "manifest.json missing" in capsys.readouterr().err
     assert cli.main(["sim", "--store", str(path), "--policy", "planner", "--out", str(tmp_path / "x")]) == 2
     assert "needs --config" in capsys.readouterr().err
+    assert cli.main(["sim", "--store", str(path), "--policy", "log-replay", "--reactive", "--out", str(tmp_path / "x")]) == 2
+    assert "--reactive" in capsys.readouterr().err
+    assert cli.main(["sim", "--store", str(path), "--policy", "log-replay", "--scenes", "0", "--out", str(tmp_path / "x")]) == 2
+    assert "--scenes 0" in capsys.readouterr().err
+    assert not (tmp_path / "x").exists()  # refused before anything was written
 
 
 def test_planner_in_the_loop(mini, tmp_path_factory):

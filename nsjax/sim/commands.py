@@ -38,6 +38,8 @@ def run(args: argparse.Namespace) -> int:
         raise policies.PolicyError("--reactive: reactive IDM agents are not implemented yet; run without it (log replay of the agents)")
     if args.policy not in policies.POLICIES:
         raise policies.PolicyError(f"unknown policy {args.policy!r}; known: {', '.join(policies.POLICIES)}")
+    if args.scenes is not None and args.scenes < 1:
+        raise world.SimInputError(f"--scenes {args.scenes}: simulate at least 1 scene")
     store = store_lib.open_store(args.store)
     config = config_lib.load_config(args.config, args.overrides) if args.config else None
     policy = policies.make_policy(args.policy, config=config, workdir=args.workdir, store_shapes=store.manifest.get("shapes", {}))
