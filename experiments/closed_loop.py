@@ -1,5 +1,6 @@
 """Closed-loop table of RESULTS.md (between its closed-loop markers): the reference policies on the 10
-real nuScenes-mini scenes (docs/closed_loop.md). Run: python experiments/closed_loop.py [--store DIR]."""
+real nuScenes-mini scenes and on 10 held-out synthetic scenes (seed 7; training uses seed 0; their own
+maps) (docs/closed_loop.md). Run: python experiments/closed_loop.py [--store DIR] [--synthetic DIR]."""
 
 from __future__ import annotations
 
@@ -18,6 +19,7 @@ from nsjax.sim import loop, metrics, policies, world  # noqa: E402
 
 BEGIN, END = "<!-- closed-loop:begin (written by experiments/closed_loop.py) -->", "<!-- closed-loop:end -->"
 POLICIES = ("log-replay", "constant-velocity", "stand-still")
+SYNTH_SCENES, SYNTH_SEED = 10, 7
 COLUMNS = ("score", "no_at_fault_collision", "drivable_area_compliance", "ego_progress", "time_to_collision", "comfort")
 
 
@@ -28,27 +30,31 @@ def _fmt(v) -> str:
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__)
     p.add_argument("--store", default=str(REPO / "stores" / "sn-mini"))
+    p.add_argument("--synthetic", default=str(REPO / "stores" / "synth-heldout-7"), help="held-out synthetic scenes (made if absent)")
     args = p.parse_args(argv)
     path = pathlib.Path(args.store)
     source = REPO.parent / "shared" / "data" / "nuscenes-mini-scenarionet"
     if not (path / "manifest.json").is_file():
         convert.convert_source("scenarionet", path, input_path=source, progress=False)
-    scenes = world.load_scenes(store_lib.open_store(path), lane_polygons=world.scenarionet_lane_polygons(source))
+    sets = {"nuScenes-mini (real)": world.load_scenes(store_lib.open_store(path), lane_polygons=world.scenarionet_lane_polygons(source))}
+    synth = convert.synthetic_store(args.synthetic, num_scenes=SYNTH_SCENES, seed=SYNTH_SEED, progress=False)
+    sets[f"synthetic held-out (seed {SYNTH_SEED})"] = world.load_scenes(store_lib.open_store(synth))
     commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=REPO, capture_output=True, text=True).stdout.strip()
-    lines = [BEGIN, "", f"Closed loop on the {len(scenes)} nuScenes-mini scenes (non-reactive agents, commit {commit}; "
-             "deterministic policies, one run each; drivable area: lane polygons + centre lines buffered by 2 m; "
-             "docs/closed_loop.md).", "",
-             "| policy | " + " | ".join(COLUMNS) + " | at-fault collisions / km | sim s per wall s |",
-             "| --- |" + " --- |" * (len(COLUMNS) + 2)]
-    for name in POLICIES:
-        t0 = time.perf_counter()
-        rollouts = loop.simulate(scenes, policies.make_policy(name))
-        wall = time.perf_counter() - t0
-        agg = metrics.aggregate([metrics.score_scene(s, r) for s, r in zip(scenes, rollouts)])
-        simulated = sum(e["simulated_seconds"] for e in agg["per_scene"])
-        lines.append(f"| {name} | " + " | ".join(_fmt(agg[c]) for c in COLUMNS)
-                     + f" | {_fmt(agg['at_fault_collisions_per_km'])} | {simulated / wall:.0f} |")
-        print(lines[-1], flush=True)
+    lines = [BEGIN, "", f"Closed loop, non-reactive agents (commit {commit}; deterministic policies, one run each; drivable "
+             "area: lane polygons + centre lines buffered by 2 m on the real scenes, the map's lane centre lines buffered by "
+             "2 m on the synthetic ones; docs/closed_loop.md). The trained planners' rows wait for the real-data planner.", "",
+             "| scenes | policy | " + " | ".join(COLUMNS) + " | at-fault collisions / km | sim s per wall s |",
+             "| --- | --- |" + " --- |" * (len(COLUMNS) + 2)]
+    for label, scenes in sets.items():
+        for name in POLICIES:
+            t0 = time.perf_counter()
+            rollouts = loop.simulate(scenes, policies.make_policy(name))
+            wall = time.perf_counter() - t0
+            agg = metrics.aggregate([metrics.score_scene(s, r) for s, r in zip(scenes, rollouts)])
+            simulated = sum(e["simulated_seconds"] for e in agg["per_scene"])
+            lines.append(f"| {label} ({len(scenes)}) | {name} | " + " | ".join(_fmt(agg[c]) for c in COLUMNS)
+                         + f" | {_fmt(agg['at_fault_collisions_per_km'])} | {simulated / wall:.0f} |")
+            print(lines[-1], flush=True)
     lines += ["", END]
     results = REPO / "RESULTS.md"
     text = results.read_text()
