@@ -11,7 +11,7 @@ from nsjax import cli, vocab
 from nsjax.data import convert, store
 from nsjax.data.scene import MapChunks, SceneLog, Shapes, scene_records
 from nsjax.metrics.geometry import EGO_FORWARD_OFFSET, EGO_LENGTH
-from nsjax.sim import animate, dynamics, loop, metrics, policies, world
+from nsjax.sim import animate, dynamics, loop, metrics, policies, reactive, world
 
 
 @pytest.fixture(scope="module")
@@ -32,17 +32,20 @@ def mini_scores(mini):
     return out
 
 
-def straight_scene(*, speed=10.0, keyframes=16, parked_at=None, with_map=True, yaw=0.0) -> world.LoggedScene:
+def straight_scene(*, speed=10.0, keyframes=16, parked_at=None, with_map=True, yaw=0.0, follower_at=None) -> world.LoggedScene:
     """A logged ego driving along +x at `speed` on a straight lane (centre line y = 0), optionally a
-    parked car centred at (parked_at, 0), through the real conversion path (scene_records)."""
+    parked car centred at (parked_at, 0) or a car following the ego at its speed from (follower_at, 0),
+    through the real conversion path (scene_records)."""
     t = 0.5 * np.arange(keyframes)
     xy = np.stack([speed * t, np.zeros_like(t)], axis=-1)
     boxes = {}
-    if parked_at is not None:
-        boxes = dict(box_frame=np.arange(keyframes), box_xy=np.tile([parked_at, 0.0], (keyframes, 1)),
+    if parked_at is not None or follower_at is not None:
+        moving = follower_at is not None
+        x = follower_at + speed * t if moving else np.full(keyframes, parked_at)
+        boxes = dict(box_frame=np.arange(keyframes), box_xy=np.stack([x, np.zeros(keyframes)], axis=-1),
                      box_size=np.tile([4.5, 1.9], (keyframes, 1)), box_yaw=np.zeros(keyframes),
-                     box_velocity=np.zeros((keyframes, 2)), box_category=np.zeros(keyframes, np.int32),
-                     box_lidar_points=np.full(keyframes, 100, np.int32))
+                     box_velocity=np.tile([speed if moving else 0.0, 0.0], (keyframes, 1)),
+                     box_category=np.zeros(keyframes, np.int32), box_lidar_points=np.full(keyframes, 100, np.int32))
     lane = MapChunks.from_polylines([("lane_centerline", np.array([[-50.0, 0.0], [speed * t[-1] + 100.0, 0.0]]))],
                                     points_per_polyline=20, chunk_length=20.0)
     log = SceneLog(scene_token="synthetic", scene_name="synthetic", source="test", sample_tokens=[f"s-{k}" for k in range(keyframes)],
@@ -181,8 +184,6 @@ def test_cli_writes_metrics_and_refuses_bad_input(mini, tmp_path, capsys):
     assert "manifest.json missing" in capsys.readouterr().err
     assert cli.main(["sim", "--store", str(path), "--policy", "planner", "--out", str(tmp_path / "x")]) == 2
     assert "needs --config" in capsys.readouterr().err
-    assert cli.main(["sim", "--store", str(path), "--policy", "log-replay", "--reactive", "--out", str(tmp_path / "x")]) == 2
-    assert "--reactive" in capsys.readouterr().err
     assert cli.main(["sim", "--store", str(path), "--policy", "log-replay", "--scenes", "0", "--out", str(tmp_path / "x")]) == 2
     assert "--scenes 0" in capsys.readouterr().err
     assert not (tmp_path / "x").exists()  # refused before anything was written
@@ -215,3 +216,28 @@ def test_gif_has_one_frame_per_replanning_step(tmp_path):
     path = animate.save_gif(scene, r, tmp_path / "s.gif", dpi=30)
     with Image.open(path) as im:
         assert im.n_frames == len(r.plans) + 1
+
+
+def test_reactive_follower_brakes_for_a_stopping_ego():
+    """A car 15 m behind the ego at its speed: replayed from the log it runs into the stopped ego from behind
+    (not the ego's fault); reactive, it keeps its logged path and stops behind it."""
+    scene = straight_scene(speed=8.0, keyframes=20, follower_at=-15.0)
+    ids = reactive.associate(scene)
+    assert (ids[scene.agent_valid] == ids[scene.agent_valid][0]).all()  # one track across all keyframes
+    contacts = {}
+    for is_reactive in (False, True):
+        r = loop.simulate([scene], policies.make_policy("stand-still"), reactive=is_reactive)[0]
+        s = metrics.score_scene(scene, r)
+        assert s["no_at_fault_collision"] == 1.0
+        boxes, velocity, valid, category = metrics.agents_at_sim_steps(scene, r.start, len(r.ego))
+        if is_reactive:
+            boxes, velocity = r.agent_boxes, r.agent_velocity
+            gap = r.ego[-1, 0] + EGO_FORWARD_OFFSET - EGO_LENGTH / 2 - (boxes[-1][valid[-1]][0, 0] + 4.5 / 2)
+            assert 0.0 < gap < 10.0  # stopped close behind, as IDM does (standstill gap 2.5 m)
+        contacts[is_reactive] = bool(metrics.collisions(r.ego, boxes, velocity, valid, category)[1].any())
+    assert contacts == {False: True, True: False}
+    # with the ego ahead farther than IDM's desired gap (log replay, 25 m ahead) the reactive car replays its log
+    scene = straight_scene(speed=8.0, keyframes=20, follower_at=-25.0)
+    r = loop.simulate([scene], policies.make_policy("log-replay"), reactive=True)[0]
+    logged, _, valid, _ = metrics.agents_at_sim_steps(scene, r.start, len(r.ego))
+    np.testing.assert_allclose(r.agent_boxes[valid][:, :2], logged[valid][:, :2], atol=0.3)

@@ -2,8 +2,8 @@
 
 Simulates every scene of the store closed-loop (docs/closed_loop.md) and
 writes DIR/metrics.json: the aggregate PDM sub-scores, `per_scene`, and the
-simulation speed; `--gif` adds DIR/gifs/SCENE.gif (nsjax.sim.animate). `--reactive` (IDM agents) is not built yet and says so.
-"""
+simulation speed; `--gif` adds DIR/gifs/SCENE.gif (nsjax.sim.animate);
+`--reactive` lets the logged vehicles brake for the ego (nsjax.sim.reactive). """
 
 from __future__ import annotations
 
@@ -20,7 +20,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--policy", required=True, help="log-replay | constant-velocity | stand-still | planner")
     parser.add_argument("--config", help="experiment config of the planner's run (policy planner)")
     parser.add_argument("--workdir", help="trained run directory (policy planner)")
-    parser.add_argument("--reactive", action="store_true", help="IDM agents that react to the ego (not available yet)")
+    parser.add_argument("--reactive", action="store_true", help="vehicles keep their logged paths but brake for the ego (IDM)")
     parser.add_argument("--scenes", type=int, help="simulate only the first N scenes")
     parser.add_argument("--lane-polygons", metavar="DIR",
                         help="the ScenarioNet pickles the store was converted from: their lane polygons join the drivable area")
@@ -34,8 +34,6 @@ def run(args: argparse.Namespace) -> int:
     from nsjax.data import store as store_lib
     from nsjax.sim import loop, metrics, policies, world
 
-    if args.reactive:
-        raise policies.PolicyError("--reactive: reactive IDM agents are not implemented yet; run without it (log replay of the agents)")
     if args.policy not in policies.POLICIES:
         raise policies.PolicyError(f"unknown policy {args.policy!r}; known: {', '.join(policies.POLICIES)}")
     if args.scenes is not None and args.scenes < 1:
@@ -47,20 +45,20 @@ def run(args: argparse.Namespace) -> int:
     scenes = world.load_scenes(store, scenes=args.scenes, lane_polygons=polygons)
     out = pathlib.Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    print(f"nsjax sim: {len(scenes)} scenes of {args.store}, policy {args.policy}")
+    print(f"nsjax sim: {len(scenes)} scenes of {args.store}, policy {args.policy}, {'reactive' if args.reactive else 'logged'} agents")
 
     def progress(step, total):
         if step == total or step % 10 == 0:
             print(f"  step {step}/{total} ({step * 0.5:.1f} s simulated per scene)", flush=True)
 
     t0 = time.perf_counter()
-    rollouts = loop.simulate(scenes, policy, progress=progress)
+    rollouts = loop.simulate(scenes, policy, reactive=args.reactive, progress=progress)
     wall = time.perf_counter() - t0
     report = metrics.aggregate([metrics.score_scene(s, r) for s, r in zip(scenes, rollouts)])
     for entry, r in zip(report["per_scene"], rollouts):
         entry["decisions"] = r.decisions if any(d is not None for d in r.decisions) else None
     simulated = sum(e["simulated_seconds"] for e in report["per_scene"])
-    report = {"policy": args.policy, "store": str(args.store), "reactive": False,
+    report = {"policy": args.policy, "store": str(args.store), "reactive": bool(args.reactive),
               "drivable_area": "lane polygons + centre lines buffered by 2 m" if polygons else "centre lines buffered by 2 m",
               **report,
               "speed": {"wall_seconds": round(wall, 3), "simulated_scene_seconds": simulated,

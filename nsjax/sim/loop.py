@@ -17,7 +17,7 @@ import dataclasses
 import numpy as np
 
 from nsjax import kbm
-from nsjax.sim import dynamics, frames
+from nsjax.sim import dynamics, frames, reactive as reactive_lib
 from nsjax.sim.sample import sample_record
 from nsjax.sim.world import LoggedScene, SimInputError
 
@@ -33,6 +33,8 @@ class Rollout:
       controls: (N, 2) (a, delta) applied over each 0.1 s.
       plans: (steps, T, 2) global plan of every replanning step.
       decisions: per replanning step, the decision label (None when the policy does not decide).
+      agent_boxes, agent_velocity: (N + 1, A, 5) / (N + 1, A, 2) global agents at every 10 Hz step in
+        the slots of the current keyframe, with reactive agents (None when replayed from the log).
     """
 
     scene_token: str
@@ -42,6 +44,8 @@ class Rollout:
     controls: np.ndarray
     plans: np.ndarray
     decisions: list
+    agent_boxes: np.ndarray | None = None
+    agent_velocity: np.ndarray | None = None
 
 
 def start_frame(scene: LoggedScene) -> int:
@@ -52,8 +56,9 @@ def start_frame(scene: LoggedScene) -> int:
     return 0
 
 
-def simulate(scenes: list[LoggedScene], policy, *, progress=None) -> list[Rollout]:
-    """Runs `policy` closed-loop on every scene, batched; `progress(step, steps)` is called per replanning step."""
+def simulate(scenes: list[LoggedScene], policy, *, reactive: bool = False, progress=None) -> list[Rollout]:
+    """Runs `policy` closed-loop on every scene, batched; `reactive`: vehicles brake for the ego
+    (`nsjax.sim.reactive`); `progress(step, steps)` is called per replanning step."""
     if not scenes:
         raise SimInputError("no scenes to simulate")
     starts = [start_frame(s) for s in scenes]
@@ -73,12 +78,17 @@ def simulate(scenes: list[LoggedScene], policy, *, progress=None) -> list[Rollou
     ego = [[np.r_[p[:2], v, p[2]]] for p, v in zip(pose, speed)]
     controls, plans, decisions = [[] for _ in scenes], [[] for _ in scenes], [[] for _ in scenes]
     total = max(steps)
+    agents = [reactive_lib.ReactiveAgents(s, st) for s, st in zip(scenes, starts)] if reactive else None
+    snapshots = [[a.snapshot(st, 0.0)] for a, st in zip(agents, starts)] if reactive else None
     for n in range(total):
         frame = [min(st + n, len(s) - 1) for s, st in zip(scenes, starts)]
+        logged = [s.records[f] for s, f in zip(scenes, frame)]
+        if reactive:
+            logged = [reactive_lib.record_with_agents(r, *a.snapshot(f, 0.0)) for r, a, f in zip(logged, agents, frame)]
         records = [
-            sample_record(s.records[f], pose[i], np.stack([h[0] for h in history[i][-num_hist:]]),
+            sample_record(logged[i], pose[i], np.stack([h[0] for h in history[i][-num_hist:]]),
                           np.array([h[1] for h in history[i][-num_hist:]]), speed[i], accel[i], yaw_rate[i])
-            for i, (s, f) in enumerate(zip(scenes, frame))
+            for i in range(len(scenes))
         ]
         plan, labels = policy.plan(records)
         states, ctrl = (np.asarray(x, np.float64) for x in dynamics.track_interval(speed, last_control, plan))
@@ -87,7 +97,13 @@ def simulate(scenes: list[LoggedScene], policy, *, progress=None) -> list[Rollou
                 continue
             xy = frames.to_global(states[i, :, :2], pose[i])
             yaw = frames.wrap(states[i, :, 3] + pose[i, 2])
-            ego[i] += list(np.concatenate([xy, states[i, :, 2:3], yaw[:, None]], axis=-1))
+            new_states = np.concatenate([xy, states[i, :, 2:3], yaw[:, None]], axis=-1)
+            ego[i] += list(new_states)
+            if reactive:
+                for j in range(dynamics.SUBSTEPS):
+                    agents[i].step(frame[i] + j * dynamics.SIM_DT / 0.5, new_states[j])
+                    m = n * dynamics.SUBSTEPS + j + 1
+                    snapshots[i].append(agents[i].snapshot(starts[i] + m // dynamics.SUBSTEPS, (m % dynamics.SUBSTEPS) * dynamics.SIM_DT))
             controls[i] += list(ctrl[i])
             plans[i].append(frames.to_global(plan[i], pose[i]))
             decisions[i].append(labels[i])
@@ -99,8 +115,13 @@ def simulate(scenes: list[LoggedScene], policy, *, progress=None) -> list[Rollou
             yaw_rate[i] = speed[i] * np.tan(ctrl[i, -1, 1]) / kbm.WHEELBASE
         if progress is not None:
             progress(n + 1, total)
-    return [
+    out = [
         Rollout(scene_token=s.scene_token, start=st, stop=st + n, ego=np.stack(e), controls=np.stack(c),
                 plans=np.stack(p), decisions=d)
         for s, st, n, e, c, p, d in zip(scenes, starts, steps, ego, controls, plans, decisions)
     ]
+    if reactive:
+        for r, snap in zip(out, snapshots):
+            r.agent_boxes = np.stack([b for b, _ in snap])
+            r.agent_velocity = np.stack([v for _, v in snap])
+    return out

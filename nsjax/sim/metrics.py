@@ -4,7 +4,9 @@ Per scene, on the 10 Hz simulated ego and the logged agents (each keyframe's
 boxes moved on by their velocity between keyframes):
   no_at_fault_collision (NC): 0 if the ego box hits a vehicle, pedestrian or
     cyclist while moving, unless the other hit it from behind; 0.5 for such a
-    hit on a static object (barrier, cone, other); else 1. The minimum over the run.
+    hit on a static object (barrier, cone, other); else 1. Only each agent's
+    first contact is judged (agents linked across keyframes by
+    `nsjax.sim.reactive.associate`). The minimum over the run.
   drivable_area_compliance (DAC): 1 if all four ego box corners stay on the
     drivable area (`nsjax.sim.world.drivable_area`) at every step, else 0;
     None when the store has no map.
@@ -29,6 +31,7 @@ from nsjax import vocab
 from nsjax.kbm import WHEELBASE
 from nsjax.metrics.geometry import EGO_FORWARD_OFFSET, EGO_LENGTH, EGO_WIDTH, boxes_intersect
 from nsjax.sim import frames
+from nsjax.sim.reactive import associate
 from nsjax.sim.dynamics import SIM_DT, SUBSTEPS
 
 STOPPED_SPEED = 0.05  # m/s: below it the ego is stationary (not at fault, no TTC)
@@ -83,14 +86,32 @@ def _in_ego_frame(ego_box: np.ndarray, points: np.ndarray) -> np.ndarray:
     return frames.rotate(points - ego_box[:, None, 0:2], -ego_box[:, None, 4])
 
 
-def collisions(ego, boxes, velocity, valid, category):
-    """(N, A) at-fault multipliers (1 = no at-fault collision) and (N, A) contact of every pair."""
+def first_contacts(contact: np.ndarray, track_ids: np.ndarray | None) -> np.ndarray:
+    """(N, A) contacts that are the first with their agent (NAVSIM classifies each agent's first contact only):
+    a contact with a track already touched at an earlier step is dropped. Without ids every contact counts."""
+    if track_ids is None:
+        return contact
+    first = np.zeros_like(contact)
+    seen: set = set()
+    for t in range(contact.shape[0]):
+        for a in np.flatnonzero(contact[t]):
+            tid = int(track_ids[t, a])
+            if tid not in seen:
+                first[t, a] = True
+        seen.update(int(track_ids[t, a]) for a in np.flatnonzero(contact[t]))
+    return first
+
+
+def collisions(ego, boxes, velocity, valid, category, track_ids=None):
+    """(N, A) at-fault multipliers (1 = no at-fault collision) and (N, A) contact of every pair; with
+    `track_ids` (N, A) only each agent's first contact is judged."""
     eb = ego_boxes(ego)
     contact = boxes_intersect(eb[:, None, :], boxes) & valid
+    judged = first_contacts(contact, track_ids)
     rel = _in_ego_frame(eb, boxes[..., :2])
     from_behind = rel[..., 0] < -0.5 * EGO_LENGTH
     moving = ego[:, 2] > STOPPED_SPEED
-    at_fault = contact & moving[:, None] & ~from_behind
+    at_fault = judged & moving[:, None] & ~from_behind
     static = np.isin(category, [vocab.CATEGORIES.index(c) for c in STATIC_CATEGORIES])
     return np.where(at_fault, np.where(static, STATIC_COLLISION_SCORE, 0.0), 1.0), contact
 
@@ -166,11 +187,22 @@ def _episodes(flag: np.ndarray) -> int:
     return int(np.sum(flag[1:] & ~flag[:-1]) + (flag[0] if len(flag) else 0))
 
 
+def scene_track_ids(scene) -> np.ndarray:
+    """(K, A) track id of every agent slot (`nsjax.sim.reactive.associate`), cached on the scene."""
+    if getattr(scene, "_track_ids", None) is None:
+        scene._track_ids = associate(scene)
+    return scene._track_ids
+
+
 def score_scene(scene, rollout) -> dict:
     """Every sub-score of one simulated scene, and the evidence behind them."""
     ego = rollout.ego
     boxes, velocity, valid, category = agents_at_sim_steps(scene, rollout.start, len(ego))
-    multipliers, contact = collisions(ego, boxes, velocity, valid, category)
+    if getattr(rollout, "agent_boxes", None) is not None:  # reactive agents: where they really were
+        boxes, velocity = rollout.agent_boxes, rollout.agent_velocity
+    m = np.arange(len(ego))
+    track_ids = scene_track_ids(scene)[np.minimum(rollout.start + m // SUBSTEPS, len(scene) - 1)]
+    multipliers, contact = collisions(ego, boxes, velocity, valid, category, track_ids)
     nc = float(multipliers.min()) if multipliers.size else 1.0
     ttc = float(time_to_collision_ok(ego, boxes, velocity, valid, contact))
     dac, dac_fraction = drivable_compliance(ego, scene.drivable)
