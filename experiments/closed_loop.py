@@ -40,19 +40,19 @@ def main(argv=None) -> int:
     synth = convert.synthetic_store(args.synthetic, num_scenes=SYNTH_SCENES, seed=SYNTH_SEED, progress=False)
     sets[f"synthetic held-out (seed {SYNTH_SEED})"] = world.load_scenes(store_lib.open_store(synth))
     commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=REPO, capture_output=True, text=True).stdout.strip()
-    lines = [BEGIN, "", f"Closed loop, non-reactive agents (commit {commit}; deterministic policies, one run each; drivable "
+    lines = [BEGIN, "", f"Closed loop, agents replayed from the log or reactive (IDM, `--reactive`) (commit {commit}; deterministic policies, one run each; drivable "
              "area: lane polygons + centre lines buffered by 2 m on the real scenes, the map's lane centre lines buffered by "
              "2 m on the synthetic ones; docs/closed_loop.md). The trained planners' rows wait for the real-data planner.", "",
              "| scenes | policy | " + " | ".join(COLUMNS) + " | at-fault collisions / km | sim s per wall s |",
              "| --- | --- |" + " --- |" * (len(COLUMNS) + 2)]
     for label, scenes in sets.items():
-        for name in POLICIES:
+        for name, is_reactive in [(p, False) for p in POLICIES] + [(p, True) for p in POLICIES]:
             t0 = time.perf_counter()
-            rollouts = loop.simulate(scenes, policies.make_policy(name))
+            rollouts = loop.simulate(scenes, policies.make_policy(name), reactive=is_reactive)
             wall = time.perf_counter() - t0
             agg = metrics.aggregate([metrics.score_scene(s, r) for s, r in zip(scenes, rollouts)])
             simulated = sum(e["simulated_seconds"] for e in agg["per_scene"])
-            lines.append(f"| {label} ({len(scenes)}) | {name} | " + " | ".join(_fmt(agg[c]) for c in COLUMNS)
+            lines.append(f"| {label} ({len(scenes)}) | {name}{' (reactive agents)' if is_reactive else ''} | " + " | ".join(_fmt(agg[c]) for c in COLUMNS)
                          + f" | {_fmt(agg['at_fault_collisions_per_km'])} | {simulated / wall:.0f} |")
             print(lines[-1], flush=True)
     lines += ["", END]
