@@ -183,10 +183,6 @@ def comfort(ego, controls, *, wheelbase: float = WHEELBASE) -> tuple[float, dict
     return float(ok), ext
 
 
-def _episodes(flag: np.ndarray) -> int:
-    return int(np.sum(flag[1:] & ~flag[:-1]) + (flag[0] if len(flag) else 0))
-
-
 def scene_track_ids(scene) -> np.ndarray:
     """(K, A) track id of every agent slot (`nsjax.sim.reactive.associate`), cached on the scene."""
     if getattr(scene, "_track_ids", None) is None:
@@ -226,7 +222,7 @@ def score_scene(scene, rollout) -> dict:
         "progress_m": sim_progress,
         "logged_progress_m": log_progress,
         "driven_m": driven,
-        "at_fault_collisions": _episodes(at_fault_steps),
+        "at_fault_collisions": int((multipliers < 1).sum()),  # agents hit at fault (each judged once)
         "first_at_fault_collision_s": None if not at_fault_steps.any() else round(float(np.argmax(at_fault_steps)) * SIM_DT, 3),
         "comfort_extremes": extremes,
     }
