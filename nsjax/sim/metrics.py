@@ -185,9 +185,9 @@ def comfort(ego, controls, *, wheelbase: float = WHEELBASE) -> tuple[float, dict
 
 def scene_track_ids(scene) -> np.ndarray:
     """(K, A) track id of every agent slot (`nsjax.sim.reactive.associate`), cached on the scene."""
-    if getattr(scene, "_track_ids", None) is None:
-        scene._track_ids = associate(scene)
-    return scene._track_ids
+    if scene.track_ids is None:
+        scene.track_ids = associate(scene)
+    return scene.track_ids
 
 
 def score_scene(scene, rollout) -> dict:

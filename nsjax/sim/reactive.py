@@ -92,7 +92,8 @@ def tracks(scene) -> list[Track]:
             continue
         s_log = np.r_[0.0, np.cumsum(step)]
         # extended 50 m along its last heading: braking can only shorten its run, a log can end mid-way
-        last = xy[-1] - xy[-2] if step[-1] > 1e-3 else np.array([np.cos(scene.agent_boxes[f[-1], slot[-1], 4]), np.sin(scene.agent_boxes[f[-1], slot[-1], 4])])
+        heading = scene.agent_boxes[f[-1], slot[-1], 4]
+        last = xy[-1] - xy[-2] if step[-1] > 1e-3 else np.array([np.cos(heading), np.sin(heading)])
         ext = xy[-1] + 50.0 * last / max(np.linalg.norm(last), 1e-9)
         out.append(Track(frames=f.astype(np.float64), slots=slot, path=shapely.LineString(np.vstack([xy, ext])),
                          s_log=s_log, v_log=v_log, length=float(scene.agent_boxes[f[0], slot[0], 2])))

@@ -43,6 +43,7 @@ class LoggedScene:
       agent_category: (K, A) int32 `vocab.CATEGORIES`.
       agent_valid: (K, A) bool.
       drivable: shapely geometry of the drivable area, or None without a map.
+      track_ids: (K, A) agent track ids (`nsjax.sim.reactive.associate`), filled on first use.
     """
 
     scene_token: str
@@ -55,6 +56,7 @@ class LoggedScene:
     agent_category: np.ndarray
     agent_valid: np.ndarray
     drivable: object | None
+    track_ids: np.ndarray | None = None
 
     def __len__(self) -> int:
         return len(self.records)
