@@ -32,7 +32,7 @@ from collections.abc import Callable, Sequence
 
 import numpy as np
 
-from nsjax import types, vocab
+from nsjax import io, types, vocab
 from nsjax.data import schema
 from nsjax.data.scene import SceneLog, Shapes, scene_records
 from nsjax.data.schema import DataError
@@ -46,22 +46,6 @@ class StoreError(DataError):
     """A store directory is missing, incomplete, or inconsistent."""
 
 
-def _atomic_write(path: pathlib.Path, write: Callable) -> None:
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    try:
-        with open(tmp, "wb") as f:
-            write(f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
-
-
-def _write_json(path: pathlib.Path, obj, indent: int | None = 1) -> None:
-    seps = None if indent is not None else (",", ":")
-    _atomic_write(path, lambda f: f.write(json.dumps(obj, indent=indent, separators=seps).encode()))
 
 
 def _part(out: pathlib.Path, unit: int, ext: str) -> pathlib.Path:
@@ -93,7 +77,7 @@ def _write_unit(out: pathlib.Path, unit: int, records: list[dict], fp: str, scen
     finally:
         if tmp.exists():
             tmp.unlink()
-    _write_json(
+    io.write_json(
         _part(out, unit, "json"),
         {
             "fingerprint": fp,
@@ -218,7 +202,7 @@ def _finalize(out: pathlib.Path, sidecars: list[dict], fp: str, settings: dict, 
     if dup.any():
         raise StoreError(f"{out}: duplicate sample token {tokens[order][1:][dup][0]!r}")
     _remove_stale_units(out, len(sidecars))
-    _atomic_write(out / INDEX_FILE, lambda f: np.savez(f, token=tokens, scene_token=scene_tokens, unit=unit, order=order))
+    io.atomic_write(out / INDEX_FILE, lambda f: np.savez(f, token=tokens, scene_token=scene_tokens, unit=unit, order=order))
     manifest = {
         "fingerprint": fp,
         "source": settings["source"],
@@ -233,7 +217,7 @@ def _finalize(out: pathlib.Path, sidecars: list[dict], fp: str, settings: dict, 
         "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
         "last_convert_seconds": round(elapsed, 3),
     }
-    _write_json(out / MANIFEST_FILE, manifest)
+    io.write_json(out / MANIFEST_FILE, manifest)
     print(f"wrote store {out}: {manifest['count']} samples from {manifest['num_scenes']} scenes in {len(sidecars)} units")
     return manifest
 

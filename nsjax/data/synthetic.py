@@ -36,6 +36,7 @@ import pathlib
 
 import numpy as np
 
+from nsjax import io
 from nsjax.data import geometry
 
 FAMILIES = ("cruise", "follow_brake", "stopped_lane_change", "stopped_nudge", "pedestrian_crossing", "cut_in",
@@ -655,10 +656,9 @@ def _write_mask_png(path: pathlib.Path) -> None:
     """The semantic-prior raster the devkit insists exists (it only renders it; 1 px blank)."""
     from PIL import Image
 
-    from nsjax.data.store import _atomic_write
 
     path.parent.mkdir(parents=True, exist_ok=True)
-    _atomic_write(path, lambda f: Image.new("L", (1, 1), 0).save(f, format="PNG"))
+    io.atomic_write(path, lambda f: Image.new("L", (1, 1), 0).save(f, format="PNG"))
 
 
 def _lidar_points(dist, size) -> int:
@@ -677,7 +677,6 @@ def generate(out_dir, *, num_scenes: int = 24, seed: int = 0, seconds: float = 2
     """
     from tqdm.auto import tqdm
 
-    from nsjax.data.store import _write_json
 
     if num_scenes < 1:
         raise ValueError(f"num_scenes must be >= 1, got {num_scenes}")
@@ -727,7 +726,7 @@ def generate(out_dir, *, num_scenes: int = 24, seed: int = 0, seconds: float = 2
             can.append({"utime": base_us + int(round(st * SIM_DT * 1e6)), "pos": [x + origin[0], y + origin[1], 0.0],
                         "orientation": geometry.quaternion_from_yaw(yaw), "vel": [v, 0.0, 0.0], "accel": [a, 0.0, 9.81],
                         "rotation_rate": [0.0, 0.0, yr]})  # fmt: skip
-        _write_json(out / "can_bus" / f"{name}_pose.json", can, indent=None)
+        io.write_json(out / "can_bus" / f"{name}_pose.json", can, indent=None)
         inst_anns = {}
         for i, st in enumerate(keysteps):
             T["sample"].append({"token": sample_toks[i], "timestamp": ts[i], "prev": sample_toks[i - 1] if i else "",
@@ -765,11 +764,11 @@ def generate(out_dir, *, num_scenes: int = 24, seed: int = 0, seconds: float = 2
                      "filename": f"maps/{LOCATION}.png"})  # fmt: skip
     _write_mask_png(out / "maps" / f"{LOCATION}.png")
     for name, rows in T.items():
-        _write_json(table_dir / f"{name}.json", rows, indent=None)
-    _write_json(table_dir / "splits.json", splits)
-    _write_json(out / "maps" / "expansion" / f"{LOCATION}.json", mw.to_json((1000.0 + num_scenes * SCENE_SPACING, 1000.0 + ARM * 2)), indent=None)
+        io.write_json(table_dir / f"{name}.json", rows, indent=None)
+    io.write_json(table_dir / "splits.json", splits)
+    io.write_json(out / "maps" / "expansion" / f"{LOCATION}.json", mw.to_json((1000.0 + num_scenes * SCENE_SPACING, 1000.0 + ARM * 2)), indent=None)
     # Written last: a dataset without it is incomplete and is regenerated.
-    _write_json(table_dir / GENERATOR_FILE, generator_params(num_scenes=num_scenes, seed=seed, seconds=seconds, val_every=val_every, families=families))
+    io.write_json(table_dir / GENERATOR_FILE, generator_params(num_scenes=num_scenes, seed=seed, seconds=seconds, val_every=val_every, families=families))
     print(f"wrote synthetic nuScenes-format dataset {out} ({num_scenes} scenes, version {VERSION})")
     return out
 

@@ -30,7 +30,7 @@ import time
 import jax
 import numpy as np
 
-from nsjax import metrics, types
+from nsjax import io, metrics, types
 from nsjax.data import store as store_lib
 from nsjax.errors import UserError
 from nsjax.evaluate import predict
@@ -45,16 +45,6 @@ class EvaluationError(UserError, ValueError):
     """Inputs of an evaluation are missing or disagree; the message names the file or field."""
 
 
-def _atomic_write_text(path: pathlib.Path, text: str) -> None:
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    tmp.write_text(text)
-    os.replace(tmp, path)
-
-
-def _atomic_savez(path: pathlib.Path, **arrays) -> None:
-    tmp = path.with_name(f".{path.stem}.tmp-{os.getpid()}.npz")
-    np.savez(tmp, **arrays)
-    os.replace(tmp, path)
 
 
 def table1(result: dict, *, tpc_key: str = "tpc", scene_tpc: bool = True) -> str:
@@ -260,7 +250,7 @@ def evaluate_store(config, workdir, *, store_dir, decisions_dir, out_dir=None, s
     traces = read_traces(decisions_dir)
     if traces is not None:
         report = explain.rule_report(traces[str(t)] for t in store.tokens if str(t) in traces)
-        _atomic_write_text(out / "rule_report.json", json.dumps(report, indent=1) + "\n")
+        io.write_text(out / "rule_report.json", json.dumps(report, indent=1) + "\n")
         result["rule_report"] = {**report, "written": str(out / "rule_report.json")}
     result["decisions"] = decision_score.score_arrays(
         decision_score.sample_arrays(samples, store.tokens, store.scene_tokens),
@@ -273,8 +263,8 @@ def evaluate_store(config, workdir, *, store_dir, decisions_dir, out_dir=None, s
                                                         forward=forward)
     gt_valid = np.asarray(samples.future.valid)
     l2 = np.where(gt_valid, np.linalg.norm(plans["chosen"] - np.asarray(samples.future.xy), axis=-1), np.nan)
-    _atomic_write_text(out / "metrics.json", json.dumps(result, indent=2, default=str) + "\n")
-    _atomic_savez(out / "predictions.npz", token=np.asarray(store.tokens, str), scene_token=np.asarray(store.scene_tokens, str),
+    io.write_text(out / "metrics.json", json.dumps(result, indent=2, default=str) + "\n")
+    io.savez(out / "predictions.npz", token=np.asarray(store.tokens, str), scene_token=np.asarray(store.scene_tokens, str),
                   chosen=plans["chosen"], chosen_mode=plans["chosen_mode"], velocity_bias=plans["velocity_bias"],
                   gt=np.asarray(samples.future.xy), gt_valid=gt_valid, l2=l2, command=np.asarray(samples.command),
                   action=decisions.action, speed=decisions.speed, tier=decisions.tier, decision_found=decisions.valid)

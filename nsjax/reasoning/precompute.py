@@ -24,7 +24,7 @@ import time
 
 import numpy as np
 
-from nsjax import vocab
+from nsjax import io, vocab
 from nsjax.reasoning import store as dstore
 from nsjax.reasoning.extractors.base import Extraction
 from nsjax.errors import UserError
@@ -36,22 +36,6 @@ class PrecomputeError(UserError, ValueError):
     """Bad arguments or an inconsistent output directory."""
 
 
-def _atomic_write_text(path: pathlib.Path, text: str) -> None:
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    with open(tmp, "w") as f:
-        f.write(text)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-
-
-def _atomic_npz(path: pathlib.Path, **arrays) -> None:
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    with open(tmp, "wb") as f:
-        np.savez(f, **arrays)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
 
 
 def plan_units(scene_tokens, unit_frames: int = UNIT_FRAMES) -> list[tuple[int, int]]:
@@ -99,7 +83,7 @@ class ExtractionCache:
             return
         path = self._path(key)
         path.parent.mkdir(parents=True, exist_ok=True)
-        _atomic_write_text(path, json.dumps({"rules": ex.rules, "source": ex.source, "fallback": ex.fallback,
+        io.write_text(path, json.dumps({"rules": ex.rules, "source": ex.source, "fallback": ex.fallback,
                                              "elapsed_ms": ex.elapsed_ms, "meta": ex.meta}, default=str))
 
 
@@ -175,8 +159,8 @@ def _do_unit(store, reasoner, units_dir, u, start, stop, settings, cache, on_fra
     codes, lines = run_unit(store, reasoner, start, stop, settings, cache, on_frame)
     npz, jsonl = _unit_paths(units_dir, u)
     if settings.traces:
-        _atomic_write_text(jsonl, "".join(line + "\n" for line in lines))
-    _atomic_npz(npz, token=np.asarray(store.tokens[start:stop], dtype=str), action=codes[0], speed=codes[1], tier=codes[2])
+        io.write_text(jsonl, "".join(line + "\n" for line in lines))
+    io.savez(npz, token=np.asarray(store.tokens[start:stop], dtype=str), action=codes[0], speed=codes[1], tier=codes[2])
 
 
 # --- worker processes (each opens the store and builds its own engine) ---

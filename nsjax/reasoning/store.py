@@ -13,12 +13,11 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import os
 import pathlib
 
 import numpy as np
 
-from nsjax import vocab
+from nsjax import io, vocab
 from nsjax.errors import UserError
 
 DECISIONS_FILE = "decisions.npz"
@@ -28,14 +27,6 @@ MANIFEST_FILE = "manifest.json"
 class DecisionStoreError(UserError, ValueError):
     """A decisions store is missing, malformed, or lacks a requested token."""
 
-
-def _atomic_write_bytes(path: pathlib.Path, write) -> None:
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    with open(tmp, "wb") as f:
-        write(f)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
 
 
 def write_decisions(out_dir, tokens, action, speed, tier, manifest: dict | None = None) -> pathlib.Path:
@@ -55,10 +46,10 @@ def write_decisions(out_dir, tokens, action, speed, tier, manifest: dict | None 
         raise DecisionStoreError("duplicate sample tokens in decisions")
     order = np.argsort(tokens)
     path = out_dir / DECISIONS_FILE
-    _atomic_write_bytes(path, lambda f: np.savez(f, token=tokens[order], **{k: v[order] for k, v in arrays.items()}))
+    io.atomic_write(path, lambda f: np.savez(f, token=tokens[order], **{k: v[order] for k, v in arrays.items()}))
     info = {"count": int(len(tokens)), "vocab": {"actions": vocab.ACTIONS, "speeds": vocab.SPEEDS, "rule_types": vocab.RULE_TYPES}}
     info.update(manifest or {})
-    _atomic_write_bytes(out_dir / MANIFEST_FILE, lambda f: f.write(json.dumps(info, indent=2).encode()))
+    io.write_text(out_dir / MANIFEST_FILE, json.dumps(info, indent=2))
     return path
 
 

@@ -1,0 +1,51 @@
+"""Atomic file writes: a reader sees the old file or the new one, never half of one.
+
+Each write goes to a hidden temporary file beside the target (same
+directory, so the rename stays on one file system), is flushed and
+fsynced, then renamed over the target; on any failure the temporary file is
+removed and the target is untouched (docs/guarantees.md).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import pathlib
+from collections.abc import Callable
+
+import numpy as np
+
+
+def atomic_write(path, write: Callable) -> pathlib.Path:
+    """Calls `write(binary_file)` into a temporary file, then renames it to `path`."""
+    path = pathlib.Path(path)
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    try:
+        with open(tmp, "wb") as f:
+            write(f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+    return path
+
+
+def write_bytes(path, data: bytes) -> pathlib.Path:
+    return atomic_write(path, lambda f: f.write(data))
+
+
+def write_text(path, text: str) -> pathlib.Path:
+    return write_bytes(path, text.encode())
+
+
+def write_json(path, obj, *, indent: int | None = 1, **dumps_kwargs) -> pathlib.Path:
+    """`obj` as JSON; `indent=None` writes it compactly."""
+    seps = None if indent is not None else (",", ":")
+    return write_text(path, json.dumps(obj, indent=indent, separators=seps, **dumps_kwargs))
+
+
+def savez(path, **arrays) -> pathlib.Path:
+    """`np.savez` of `arrays` (uncompressed) at exactly `path`."""
+    return atomic_write(path, lambda f: np.savez(f, **arrays))

@@ -1,0 +1,32 @@
+"""nsjax.io: atomic writes leave the old file or the new one, never a partial one, and no temporary file."""
+
+import json
+
+import numpy as np
+import pytest
+
+from nsjax import io
+
+
+def test_writes_text_json_and_npz(tmp_path):
+    io.write_text(tmp_path / "a.txt", "héllo\n")
+    assert (tmp_path / "a.txt").read_text() == "héllo\n"
+    io.write_json(tmp_path / "b.json", {"x": [1, 2]}, indent=None)
+    assert (tmp_path / "b.json").read_text() == '{"x":[1,2]}'
+    io.savez(tmp_path / "c.npz", a=np.arange(3))
+    np.testing.assert_array_equal(np.load(tmp_path / "c.npz")["a"], [0, 1, 2])
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a.txt", "b.json", "c.npz"]
+
+
+def test_a_failed_write_keeps_the_old_file_and_no_temporary(tmp_path):
+    path = tmp_path / "m.json"
+    io.write_json(path, {"old": True})
+
+    def broken(f):
+        f.write(b'{"new": ')
+        raise RuntimeError("disk gone")
+
+    with pytest.raises(RuntimeError, match="disk gone"):
+        io.atomic_write(path, broken)
+    assert json.loads(path.read_text()) == {"old": True}
+    assert [p.name for p in tmp_path.iterdir()] == ["m.json"]
