@@ -33,7 +33,7 @@ import numpy as np
 
 from nsjax import vocab
 from nsjax.data import categories, geometry
-from nsjax.data.scene import UNKNOWN_LIDAR_POINTS, SceneLog, Shapes, _boxes_block, _frame_slices, _pick_boxes
+from nsjax.data.scene import UNKNOWN_LIDAR_POINTS, SceneLog, Shapes, boxes_block, frame_slices, pick_boxes
 from nsjax.data.schema import DataError
 
 # nuScenes detection / tracking class -> the annotation category it stands for (mapped by `categories.from_nuscenes`).
@@ -247,12 +247,12 @@ class PerceptionAgents:
         log, tracks = self.scene_log(scene)
         ids: dict[str, int] = {}
         track_code = np.asarray([-1 if t is None else ids.setdefault(t, len(ids)) for t in tracks], np.int32)
-        per_frame = _frame_slices(log)
+        per_frame = frame_slices(log)
         A = self.shapes.max_agents
         for i, rec in enumerate(records):
             origin, yaw = log.ego_xy[i], log.ego_yaw[i]
-            idx, xy = _pick_boxes(log, per_frame[i], origin, yaw, np.zeros(2), A, self.shapes.agent_range, 0)
-            center, size, byaw, valid = _boxes_block(log, idx, xy, yaw, A)
+            idx, xy = pick_boxes(log, per_frame[i], origin, yaw, np.zeros(2), A, self.shapes.agent_range, 0)
+            center, size, byaw, valid = boxes_block(log, idx, xy, yaw, A)
             vel = np.zeros((A, 2), np.float32)
             vel[: len(idx)] = geometry.rotate_to_local(log.box_velocity[idx], yaw)
             cat = np.zeros(A, np.int32)

@@ -201,13 +201,13 @@ def derived_ego_status(scene: SceneLog) -> tuple[np.ndarray, np.ndarray]:
     return out, valid
 
 
-def _frame_slices(scene: SceneLog) -> list[np.ndarray]:
+def frame_slices(scene: SceneLog) -> list[np.ndarray]:
     order = np.argsort(scene.box_frame, kind="stable")
     bounds = np.searchsorted(scene.box_frame[order], np.arange(len(scene) + 1))
     return [order[bounds[j] : bounds[j + 1]] for j in range(len(scene))]
 
 
-def _pick_boxes(scene, idx, origin, yaw, ref_xy, cap, max_range, min_points):
+def pick_boxes(scene, idx, origin, yaw, ref_xy, cap, max_range, min_points):
     """Boxes `idx` of one keyframe in the frame (origin, yaw), nearest to ref_xy first, at most cap."""
     idx = idx[scene.box_lidar_points[idx] >= min_points]
     xy = geometry.to_local(scene.box_xy[idx], origin, yaw)
@@ -218,7 +218,7 @@ def _pick_boxes(scene, idx, origin, yaw, ref_xy, cap, max_range, min_points):
     return idx[keep], xy[keep]
 
 
-def _boxes_block(scene, idx, xy, yaw, cap):
+def boxes_block(scene, idx, xy, yaw, cap):
     n = len(idx)
     center = np.zeros((cap, 2), np.float32)
     size = np.zeros((cap, 2), np.float32)
@@ -263,7 +263,7 @@ def scene_records(scene: SceneLog, scene_index: int, shapes: Shapes) -> list[dic
         status, status_valid = np.asarray(scene.ego_status, np.float64), np.ones(k, bool)
     else:
         status, status_valid = derived_ego_status(scene)
-    per_frame = _frame_slices(scene)
+    per_frame = frame_slices(scene)
     records = []
     for i in range(k):
         origin, yaw = scene.ego_xy[i], scene.ego_yaw[i]
@@ -273,8 +273,8 @@ def scene_records(scene: SceneLog, scene_index: int, shapes: Shapes) -> list[dic
         last = np.nonzero(fut_valid)[0]
         command = vocab.command_from_lateral_offset(fut_xy[last[-1], 1]) if len(last) else vocab.COMMANDS.index("straight")
 
-        a_idx, a_xy = _pick_boxes(scene, per_frame[i], origin, yaw, np.zeros(2), A, shapes.agent_range, shapes.min_lidar_points)
-        a_center, a_size, a_yaw, a_valid = _boxes_block(scene, a_idx, a_xy, yaw, A)
+        a_idx, a_xy = pick_boxes(scene, per_frame[i], origin, yaw, np.zeros(2), A, shapes.agent_range, shapes.min_lidar_points)
+        a_center, a_size, a_yaw, a_valid = boxes_block(scene, a_idx, a_xy, yaw, A)
         a_vel = np.zeros((A, 2), np.float32)
         a_vel[: len(a_idx)] = geometry.rotate_to_local(scene.box_velocity[a_idx], yaw)
         a_cat = np.zeros(A, np.int32)
@@ -284,10 +284,10 @@ def scene_records(scene: SceneLog, scene_index: int, shapes: Shapes) -> list[dic
         for t in range(T):
             if not fut_valid[t]:
                 continue
-            idx, xy = _pick_boxes(
+            idx, xy = pick_boxes(
                 scene, per_frame[i + 1 + t], origin, yaw, fut_xy[t], G, shapes.gt_box_range, shapes.min_lidar_points
             )
-            for arr, val in zip(fb, _boxes_block(scene, idx, xy, yaw, G)):
+            for arr, val in zip(fb, boxes_block(scene, idx, xy, yaw, G)):
                 arr[t] = val
 
         m_points, m_kind, m_valid = _map_block(scene.map, origin, yaw, shapes)

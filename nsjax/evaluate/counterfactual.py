@@ -138,12 +138,12 @@ def _subset_metrics(config, samples, pred, mask) -> dict | None:
 
     TPC is left out: it compares consecutive frames, which a subset does not have.
     """
-    from nsjax.evaluate.run import _take, score
+    from nsjax.evaluate.run import take, score
 
     idx = np.flatnonzero(mask)
     if len(idx) == 0 or not np.asarray(samples.future.valid)[idx].all(axis=1).any():
         return None
-    s = _take(samples, idx)
+    s = take(samples, idx)
     r = score(config, s, np.asarray(pred)[idx])
     return {k: r[k] for k in _COMPARED}
 

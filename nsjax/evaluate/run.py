@@ -105,7 +105,8 @@ def read_traces(decisions_dir) -> dict[str, dict] | None:
 # --- planning and scoring --------------------------------------------------------------------
 
 
-def _take(tree, idx):
+def take(tree, idx):
+    """Rows `idx` of every leaf (numpy) of a batched pytree."""
     return jax.tree.map(lambda x: np.asarray(x)[idx], tree)
 
 
@@ -117,7 +118,7 @@ def plan_all(model, samples: types.Sample, decisions: types.Decision, *, batch_s
     """
     n = int(np.shape(samples.command)[0])
     starts = range(0, n, batch_size)
-    batches = [(_take(samples, slice(s, s + batch_size)), _take(decisions, slice(s, s + batch_size))) for s in starts]
+    batches = [(take(samples, slice(s, s + batch_size)), take(decisions, slice(s, s + batch_size))) for s in starts]
     forward = forward if forward is not None else predict.make_forward(model)
     for _ in predict.plan_batches(model, batches[:1], batch_size=batch_size, forward=forward):  # compile
         pass
@@ -173,7 +174,7 @@ def reasoning_throughput(config, model, store, *, frames: int, batch_size: int, 
     reasoner.decide(scene_from_sample(store.sample(0)), trace_facts=False)
     forward = forward if forward is not None else predict.make_forward(model)
     dummy = types.Decision(*(np.zeros(n, np.int32),) * 3, valid=np.ones(n, bool))
-    plan_all(model, _take(samples, slice(0, min(n, batch_size))), _take(dummy, slice(0, min(n, batch_size))),
+    plan_all(model, take(samples, slice(0, min(n, batch_size))), take(dummy, slice(0, min(n, batch_size))),
              batch_size=batch_size, forward=forward)  # compile outside the clock
     reason_s = plan_s = 0.0
     for s in range(0, n, batch_size):
@@ -182,7 +183,7 @@ def reasoning_throughput(config, model, store, *, frames: int, batch_size: int, 
         codes = np.array([reasoner.decide(scene_from_sample(store.sample(int(i))), trace_facts=False).codes for i in idx],
                          np.int32).T
         t1 = time.perf_counter()
-        for _ in predict.plan_batches(model, [(_take(samples, idx), decisions_from_codes(codes))], batch_size=batch_size,
+        for _ in predict.plan_batches(model, [(take(samples, idx), decisions_from_codes(codes))], batch_size=batch_size,
                                       forward=forward):
             pass
         plan_s += time.perf_counter() - t1
@@ -303,4 +304,4 @@ def evaluate(config, workdir, *, split: str | None = None, disable_axiom: str | 
 
 
 __all__ = ["EvaluationError", "decisions_from_codes", "evaluate", "evaluate_store", "load_decisions", "plan_all",
-           "read_traces", "reasoning_throughput", "score", "table1"]
+           "read_traces", "reasoning_throughput", "score", "table1", "take"]
