@@ -19,15 +19,7 @@ import json
 import pathlib
 import sys
 
-
-def _shard(text: str) -> tuple[int, int]:
-    try:
-        i, n = (int(v) for v in text.split("/"))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"--shard expects I/N (e.g. 0/4), got {text!r}") from None
-    if n < 1 or not 0 <= i < n:
-        raise argparse.ArgumentTypeError(f"--shard {text}: need 0 <= I < N")
-    return i, n
+from nsjax import cli_types
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -43,7 +35,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     c.add_argument("--seed", type=int, help="synthetic: seed")
     c.add_argument("--seconds", type=float, help="synthetic: seconds per scene")
     c.add_argument("--num-future", type=int, choices=(6, 12), help="future keyframes T (6 -> 3 s, 12 -> 6 s)")
-    c.add_argument("--shard", type=_shard, default=(0, 1), metavar="I/N", help="do conversion units u with u %% N == I")
+    c.add_argument("--shard", type=cli_types.shard, default=(0, 1), metavar="I/N", help="do conversion units u with u %% N == I")
     c.add_argument("--overwrite", action="store_true", help="replace a different complete store in --out")
     c.add_argument("--no-progress", action="store_true")
     c.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="data config overrides, e.g. max_agents=32")

@@ -3,17 +3,7 @@ and `nsjax reason score --store DIR --decisions DIR [--out FILE] [--label KEY=VA
 
 from __future__ import annotations
 
-import argparse
-
-
-def _shard(text: str) -> tuple[int, int]:
-    try:
-        i, n = (int(v) for v in text.split("/"))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"--shard expects I/N (e.g. 0/4), got {text!r}") from None
-    if n < 1 or not 0 <= i < n:
-        raise argparse.ArgumentTypeError(f"--shard {text}: need 0 <= I < N")
-    return i, n
+from nsjax import cli_types
 
 
 def add_arguments(parser) -> None:
@@ -25,7 +15,7 @@ def add_arguments(parser) -> None:
     p.add_argument("--llm-every", type=int, default=None, metavar="K",
                    help="dual-rate mode: refresh rules every K frames of a scene (Clingo runs every frame)")
     p.add_argument("--workers", type=int, default=1, help="processes (each with its own Clingo engine)")
-    p.add_argument("--shard", type=_shard, default=(0, 1), metavar="I/N", help="do work units u with u %% N == I")
+    p.add_argument("--shard", type=cli_types.shard, default=(0, 1), metavar="I/N", help="do work units u with u %% N == I")
     p.add_argument("--no-traces", action="store_true", help="skip traces.jsonl")
     p.add_argument("--cache", choices=("auto", "on", "off"), default="auto",
                    help="extractor output cache (auto: on for every extractor but template)")
