@@ -15,7 +15,6 @@ import ml_collections
 
 # config key -> module whose get_section() provides it.
 SECTIONS: dict[str, str] = {
-    "kbm": "nsjax.kbm",
     "data": "nsjax.data.config",
     "metrics": "nsjax.metrics.config",
     "model": "nsjax.model.config",

@@ -20,7 +20,6 @@ import functools
 
 import jax
 import jax.numpy as jnp
-import ml_collections
 
 WHEELBASE = 2.9  # m, nuScenes data-collection car (Renault Zoe ~2.59 m) rounded up to a mid-size car (docs/design.md).
 # Bounds on the planner's controls. 6 m/s^2 (~0.6 g) covers the hard braking
@@ -32,16 +31,6 @@ MAX_STEERING = 0.6  # rad
 DT = 0.5  # s, nuScenes keyframe interval
 _MIN_SPEED = 1e-3  # m/s; below this the steering angle is unobservable
 
-
-def get_section() -> ml_collections.ConfigDict:
-    """Defaults of the bicycle model (config key `kbm`)."""
-    c = ml_collections.ConfigDict()
-    c.wheelbase = WHEELBASE  # m
-    c.dt = DT  # s per planning step
-    c.substeps = 1  # RK2 sub-steps per dt (controls held constant)
-    c.a_max = MAX_ACCELERATION  # m/s^2, |a| bound of bound_controls
-    c.delta_max = MAX_STEERING  # rad, |delta| bound of bound_controls
-    return c
 
 
 def derivative(state: jnp.ndarray, control: jnp.ndarray, wheelbase: float) -> jnp.ndarray:

@@ -30,12 +30,12 @@ def test_command_rule_thresholds():
 
 def test_config_overrides_are_typo_safe(tmp_path):
     path = REPO_ROOT / "experiments" / "default.py"
-    c = config_lib.load_config(path, ["kbm.substeps=2", "kbm.a_max=5", "seed=3"])
-    assert c.kbm.substeps == 2 and c.kbm.a_max == 5.0 and isinstance(c.kbm.a_max, float) and c.seed == 3
-    with pytest.raises(config_lib.ConfigError, match="unknown key 'kbm.a_maxx'"):
-        config_lib.load_config(path, ["kbm.a_maxx=5"])
+    c = config_lib.load_config(path, ["model.kbm_substeps=3", "model.a_max=5", "seed=3"])
+    assert c.model.kbm_substeps == 3 and c.model.a_max == 5.0 and isinstance(c.model.a_max, float) and c.seed == 3
+    with pytest.raises(config_lib.ConfigError, match="unknown key 'model.a_maxx'"):
+        config_lib.load_config(path, ["model.a_maxx=5"])
     with pytest.raises(config_lib.ConfigError, match="expects int"):
-        config_lib.load_config(path, ["kbm.substeps=two"])
+        config_lib.load_config(path, ["model.kbm_substeps=two"])
     with pytest.raises(config_lib.ConfigError, match="not of the form"):
         config_lib.load_config(path, ["seed"])
     with pytest.raises(config_lib.ConfigError, match="config file not found"):

@@ -141,7 +141,7 @@ def score(config, samples: types.Sample, pred) -> dict:
         scene_index=np.asarray(samples.scene_index), ego_pose=np.asarray(samples.ego_pose),
     )  # fmt: skip
     # Future GT boxes carry no class: every box counts, as the protocol asks ("all classes").
-    kwargs = {k: v for k, v in config.metrics.planning.to_dict().items() if k not in ("protocol", "tpc_mode", "classes")}
+    kwargs = config.metrics.planning.to_dict()
     stp3_momad = metrics.evaluate_planning(**common, **kwargs, protocol="stp3", tpc_mode="momad")
     stp3_scene = metrics.evaluate_planning(**common, **kwargs, protocol="stp3", tpc_mode="scene")
     uniad = metrics.evaluate_planning(**common, **kwargs, protocol="uniad", tpc_mode="momad")

@@ -2,24 +2,23 @@
 
 `evaluate_planning(..., **config.metrics.planning)` and
 `kinematic_feasibility(traj, dt, **config.metrics.feasibility)` take the
-sections as keyword arguments, unchanged.
+sections as keyword arguments, unchanged. The protocol and TPC mode are not
+settings: `nsjax eval` reports every protocol ("stp3" with TPC "momad" and
+"scene", and "uniad") side by side, and every agent class counts (the
+future GT boxes carry none).
 """
 
 from __future__ import annotations
 
 import ml_collections
 
-from nsjax import vocab
 from nsjax.metrics import feasibility, geometry, planning
 
 
 def get_section() -> ml_collections.ConfigDict:
     c = ml_collections.ConfigDict()
     p = ml_collections.ConfigDict()
-    p.protocol = "stp3"  # "stp3" (SparseDrive/MomAD/VAD) or "uniad" (single step)
-    p.tpc_mode = "momad"  # "momad" (MomAD's code) or "scene" (reset per scene, ego-motion compensated)
     p.dt = planning.DT  # s per planning step
-    p.classes = tuple(vocab.CATEGORIES)  # agent categories that count as obstacles (all)
     p.avg_seconds = tuple(planning.AVG_SECONDS)  # s, horizons averaged into *_avg
     p.ego_length = geometry.EGO_LENGTH  # m
     p.ego_width = geometry.EGO_WIDTH  # m
