@@ -96,7 +96,7 @@ def score(store_dir: pathlib.Path, dec_dir: pathlib.Path, select_scenes=None, na
     from nsjax.data.store import open_store
     from nsjax.reasoning import score as S
     from nsjax.reasoning.config import get_section
-    from nsjax.reasoning.store import load_decisions
+    from nsjax.reasoning.store import load_decisions, read_traces
 
     store = open_store(store_dir)
     arrays = S.store_arrays(store)
@@ -107,7 +107,7 @@ def score(store_dir: pathlib.Path, dec_dir: pathlib.Path, select_scenes=None, na
         found = {names.get(t) for t in arrays["scene_token"][select]}
         if found != set(select_scenes):
             raise SystemExit(f"{store_dir}: scenes {sorted(set(select_scenes) - found)} not found")
-    return S.score_arrays(arrays, codes, get_section(), traces=S.read_traces(dec_dir), select=select)
+    return S.score_arrays(arrays, codes, get_section(), traces=read_traces(dec_dir), select=select)
 
 
 def _git_commit() -> str:

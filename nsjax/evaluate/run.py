@@ -37,6 +37,7 @@ from nsjax.evaluate import predict
 from nsjax.train import checkpoint
 from nsjax.train.config import check_config
 from nsjax.reasoning import score as decision_score
+from nsjax.reasoning.store import read_traces
 
 HORIZONS = (1, 2, 3)  # s, the columns of Table 1
 
@@ -85,21 +86,6 @@ def decisions_from_codes(codes) -> types.Decision:
     codes = np.asarray(codes, np.int32)
     return types.Decision(action=codes[0], speed=codes[1], tier=codes[2], valid=np.ones(codes.shape[1], bool))
 
-
-def read_traces(decisions_dir) -> dict[str, dict] | None:
-    """token -> trace from `decisions_dir/traces.jsonl`, or None when there is none."""
-    path = pathlib.Path(decisions_dir) / "traces.jsonl"
-    if not path.is_file():
-        return None
-    out = {}
-    with open(path) as f:
-        for lineno, line in enumerate(f, 1):
-            try:
-                row = json.loads(line)
-                out[row["token"]] = row["trace"]
-            except (ValueError, KeyError) as e:
-                raise EvaluationError(f"{path}:{lineno}: not a trace line ({e})") from None
-    return out
 
 
 # --- planning and scoring --------------------------------------------------------------------

@@ -55,7 +55,7 @@ def run_score(args) -> int:
     from nsjax.data.store import open_store
     from nsjax.reasoning import score
     from nsjax.reasoning.config import check_section, get_section
-    from nsjax.reasoning.store import load_decisions
+    from nsjax.reasoning.store import load_decisions, read_traces
 
     # Errors of the user's making (nsjax.errors.UserError) become one line in nsjax.cli.
     config = check_section(apply_overrides(get_section(), args.set), prefix="--set ")
@@ -63,7 +63,7 @@ def run_score(args) -> int:
     store = open_store(args.store)
     arrays = score.store_arrays(store)
     codes = score.lookup_codes(load_decisions(args.decisions), arrays["token"])
-    report = score.score_arrays(arrays, codes, config, traces=score.read_traces(args.decisions), cfg=cfg)
+    report = score.score_arrays(arrays, codes, config, traces=read_traces(args.decisions), cfg=cfg)
     out = pathlib.Path(args.out) if args.out else pathlib.Path(args.decisions) / "score.json"
     report["store"], report["decisions"] = str(args.store), str(args.decisions)
     out.parent.mkdir(parents=True, exist_ok=True)

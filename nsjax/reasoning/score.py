@@ -41,8 +41,6 @@ winning rule and per tier.
 from __future__ import annotations
 
 import dataclasses
-import json
-import pathlib
 
 import numpy as np
 
@@ -280,21 +278,6 @@ def winner_names(tokens, traces: dict | None):
         out.append(tr["winner"]["source"] if tr and "winner" in tr else "unknown")
     return out
 
-
-def read_traces(decisions_dir) -> dict | None:
-    """token -> trace of `decisions_dir/traces.jsonl` (None when absent); ScoreError naming a bad line."""
-    path = pathlib.Path(decisions_dir) / "traces.jsonl"
-    if not path.is_file():
-        return None
-    out = {}
-    with open(path) as f:
-        for lineno, line in enumerate(f, 1):
-            try:
-                row = json.loads(line)
-                out[row["token"]] = row["trace"]
-            except (ValueError, KeyError, TypeError) as e:
-                raise ScoreError(f"{path}:{lineno}: not a trace line ({e})") from None
-    return out
 
 
 FIELDS = ("future.xy", "future.yaw", "future.valid", "ego_state.speed", "ego_state.valid", "ego_history.xy",

@@ -86,3 +86,19 @@ def load_decisions(store_dir) -> DecisionTable:
     except (KeyError, ValueError, OSError) as e:
         raise DecisionStoreError(f"{path}: malformed decisions store ({e})") from e
     return table
+
+
+def read_traces(decisions_dir) -> dict[str, dict] | None:
+    """token -> trace of `decisions_dir/traces.jsonl` (None when there is none); a bad line is an error naming it."""
+    path = pathlib.Path(decisions_dir) / "traces.jsonl"
+    if not path.is_file():
+        return None
+    out = {}
+    with open(path) as f:
+        for lineno, line in enumerate(f, 1):
+            try:
+                row = json.loads(line)
+                out[row["token"]] = row["trace"]
+            except (ValueError, KeyError, TypeError) as e:
+                raise DecisionStoreError(f"{path}:{lineno}: not a trace line ({e})") from None
+    return out
