@@ -31,8 +31,8 @@ def _losses(workdir):
 
 
 def _error_lines(stderr: str) -> list[str]:
-    # the progress bar ends its lines with a carriage return only
-    return [line for line in re.split(r"[\r\n]", stderr) if line.startswith("nsjax train: error:")]
+    # the progress bar redraws with carriage returns and no newline: an error may follow its text directly
+    return re.findall(r"nsjax train: error: [^\r\n]*", stderr)
 
 
 def _nsjax(args, env, timeout=600):

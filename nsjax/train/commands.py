@@ -27,7 +27,7 @@ def run(args: argparse.Namespace) -> int:
         with lock.hold(args.workdir, "nsjax train", name=lock.LOCK_NAME if pid == 0 else f".nsjax-p{pid}.lock"):
             result = loop.train(config, args.workdir) if args.no_eval else loop.train_and_evaluate(config, args.workdir)
     except distributed.PeerError as e:
-        print(f"nsjax train: error: {e}", file=sys.stderr, flush=True)
+        print(f"\nnsjax train: error: {e}", file=sys.stderr, flush=True)  # on its own line, after any progress bar
         sys.stdout.flush()
         # Exit now: at a normal exit JAX's runtime waits at a shutdown barrier for the lost peer and then
         # aborts the process. Checkpoints are written synchronously, so nothing is lost.
