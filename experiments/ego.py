@@ -29,6 +29,11 @@ def get_config():
     c.train.num_steps = 6000  # 384,000 samples, 13.7 epochs of the 28,130 train keyframes
     c.train.warmup_steps = 200
     c.train.learning_rate = 1e-3
+    # Gradient norms run 3-10 here: a clip at 1 scaled every step down; 10 clips only outliers.
+    c.train.grad_clip_norm = 10.0
+    # A scene's first keyframe (no past pose, no agents, no map) gives its modes nothing to tell them apart:
+    # regress all of the command's modes there, so the chosen one learns the command's typical motion.
+    c.loss.no_history_all_modes = True
     c.train.checkpoint_every = 2000
     c.train.log_every = 200
     c.eval.batch_size = 256

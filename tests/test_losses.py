@@ -60,6 +60,24 @@ def test_wta_regression_batched_commands():
     np.testing.assert_allclose(values, [[0.0, 0.5], [20.0, 20.0]])
 
 
+def test_all_modes_regression_where_flagged():
+    # Flagged frames (no past pose) regress all K command modes: the mean of their per-step L1 errors.
+    modes, target = hand_modes()
+    b_modes, b_target = jnp.stack([modes, modes]), jnp.stack([target, target])
+    cmd = jnp.array([RIGHT, RIGHT])
+    values, mask = jit(lambda *a: losses.trajectory_regression(*a, all_modes=jnp.array([False, True])))(
+        b_modes, b_target, jnp.ones((2, T), bool), cmd
+    )
+    # Frame 0: the WTA winner (mode 3): 0, 0.5. Frame 1: mean of mode 2 (1, 1) and mode 3 (0, 0.5).
+    np.testing.assert_allclose(values, [[0.0, 0.5], [0.5, 0.75]])
+    np.testing.assert_array_equal(mask, np.ones((2, T), bool))
+    # The gradient reaches both command modes of the flagged frame and only the winner of the other.
+    g = jax.grad(lambda m: losses.trajectory_regression(m, b_target, jnp.ones((2, T), bool), cmd,
+                                                        all_modes=jnp.array([False, True]))[0].sum())(b_modes)  # fmt: skip
+    touched = np.abs(np.asarray(g)).sum(axis=(-1, -2)) > 0
+    np.testing.assert_array_equal(touched, [[0, 0, 0, 1, 0, 0], [0, 0, 1, 1, 0, 0]])
+
+
 def test_focal_mode_classification_hand_value():
     modes, target = hand_modes()
     valid = jnp.array([True, True])

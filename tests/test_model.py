@@ -239,6 +239,27 @@ def test_untrained_planner_starts_from_the_measured_kinematics():
     np.testing.assert_allclose(plan.controls.as_array()[1:], np.broadcast_to(prior[1:, None], (3, M, T, 2)), atol=0.02)
 
 
+def test_no_history_start_speed_depends_on_the_command():
+    # Frames without a past pose, identical but for the command: under jit the learned start speed differs
+    # per command (the head reads the command), and frames with a measured speed keep it whatever the command.
+    m = planner()
+    sample = random_sample(12, (3,), first_without_history=True)
+    blank = jax.tree.map(lambda x: np.broadcast_to(np.asarray(x)[:1], np.shape(x)).copy(), sample)
+    blank = blank.replace(command=np.arange(vocab.NUM_COMMANDS, dtype=np.int32))
+    plan = forward(m, blank, random_decision(12, (3,), valid_p=0.0))
+    v0 = np.asarray(plan.initial_speed)
+    assert not bool(model.start_state(blank, use_ego_status=False).known.any())
+    assert np.all(v0 > 0.0) and np.min(np.abs(v0[:, None] - v0[None, :]) + np.eye(3)) > 1e-4, v0
+    graphdef, state = nnx.split(m)
+    q = jax.jit(lambda st, s: nnx.merge(graphdef, st).encoder(s, deterministic=True))(state, blank)[:, 0]
+    start = model.start_state(blank, use_ego_status=False)
+    start_speed = jax.jit(lambda st, q, cmd: nnx.merge(graphdef, st).start_speed(jnp.mean(q, 1), start, cmd))
+    np.testing.assert_allclose(start_speed(state, q, blank.command), v0, rtol=1e-5)
+    known = start.replace(known=jnp.ones(3, bool), speed=jnp.array([3.0, 5.0, 7.0]))
+    moved = jax.jit(lambda st, q, cmd: nnx.merge(graphdef, st).start_speed(jnp.mean(q, 1), known, cmd))(state, q, blank.command[::-1])
+    np.testing.assert_allclose(moved, [3.0, 5.0, 7.0])
+
+
 def test_ego_status_flag_switches_v0_source():
     sample = random_sample(4, (5,))
     sample = sample.replace(ego_state=sample.ego_state.replace(valid=np.array([True, False, True, False, True])))

@@ -221,7 +221,7 @@ def decision_embedding_outputs(planner, sample: types.Sample, decision: types.De
             model = nnx.merge(graphdef, state)
             q = model.encoder(sample, deterministic=True)[:, 0]
             scene = jnp.mean(q, axis=1)
-            v0 = model.start_speed(scene, start_state(sample, use_ego_status=model.use_ego_status))
+            v0 = model.start_speed(scene, start_state(sample, use_ego_status=model.use_ego_status), sample.command)
             d, b_v = model.decision_embedder(decision, v0, scene)
             offset = model.condition(q, d) - q
             return b_v, jnp.linalg.norm(offset, axis=-1), jnp.linalg.norm(q, axis=-1)

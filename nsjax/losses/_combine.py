@@ -35,8 +35,10 @@ def register(name: str, term: LossTerm) -> None:
 
 
 def _trajectory(plan: types.Plan, sample: types.Sample, decision, config):
+    # No past pose (a scene's first keyframe): no input tells the modes apart.
+    no_past = ~sample.ego_history.valid[..., -1] if config.get("no_history_all_modes", False) else None
     return _terms.trajectory_regression(
-        plan.modes, sample.future.xy, sample.future.valid, sample.command, norm=config.trajectory_norm
+        plan.modes, sample.future.xy, sample.future.valid, sample.command, norm=config.trajectory_norm, all_modes=no_past
     )
 
 

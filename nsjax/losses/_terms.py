@@ -45,8 +45,13 @@ def winner_mode(modes, target, valid, command) -> jnp.ndarray:
 
 
 @jax.named_scope("trajectory_regression")
-def trajectory_regression(modes, target, valid, command, *, norm: str = "l1"):
+def trajectory_regression(modes, target, valid, command, *, norm: str = "l1", all_modes=None):
     """Winner-takes-all regression within the GT command's modes.
+
+    Where `all_modes` is True (e.g. a frame with no past pose: nothing in its
+    input tells its modes apart), every one of the command's K modes is
+    regressed instead (the mean error over them), so the mode the scorer picks
+    learns the frame's typical motion rather than one WTA cluster of it.
 
     Args:
       modes: (..., M, T, 2) predicted trajectories.
@@ -54,20 +59,23 @@ def trajectory_regression(modes, target, valid, command, *, norm: str = "l1"):
       valid: (..., T) bool.
       command: (...) int GT command.
       norm: "l1" (|dx| + |dy|, SparseDrive's plan_reg loss) or "l2" (Euclidean).
+      all_modes: optional (...) bool; True: the mean error of all K command modes.
 
     Returns:
-      values (..., T), mask (..., T): the winner's per-step error.
+      values (..., T), mask (..., T): the winner's per-step error (or the modes' mean where all_modes).
     """
-    winner = winner_mode(modes, target, valid, command)
-    own = _command_modes(modes, command, axis=-3)
-    best = jnp.take_along_axis(own, winner[..., None, None, None], axis=-3)[..., 0, :, :]
-    diff = best - target
-    if norm == "l1":
-        values = jnp.sum(jnp.abs(diff), axis=-1)
-    elif norm == "l2":
-        values = jnp.sqrt(jnp.sum(diff**2, axis=-1) + 1e-12)
-    else:
+    if norm not in ("l1", "l2"):
         raise ValueError(f"trajectory_regression norm={norm!r}; expected 'l1' or 'l2'")
+    winner = winner_mode(modes, target, valid, command)
+    own = _command_modes(modes, command, axis=-3)  # (..., K, T, 2)
+    diff = own - target[..., None, :, :]
+    if norm == "l1":
+        per_mode = jnp.sum(jnp.abs(diff), axis=-1)  # (..., K, T)
+    else:
+        per_mode = jnp.sqrt(jnp.sum(diff**2, axis=-1) + 1e-12)
+    values = jnp.take_along_axis(per_mode, winner[..., None, None], axis=-2)[..., 0, :]
+    if all_modes is not None:
+        values = jnp.where(jnp.asarray(all_modes)[..., None], jnp.mean(per_mode, axis=-2), values)
     return jnp.where(valid, values, 0.0), valid
 
 

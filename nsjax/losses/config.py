@@ -18,6 +18,9 @@ def get_section() -> ml_collections.ConfigDict:
         }
     )
     c.trajectory_norm = "l1"  # "l1" | "l2"
+    # True: on a frame without a past pose every mode of the command is regressed (not the WTA winner), so
+    # the mode the scorer picks there learns the command's typical motion, not one cluster of it.
+    c.no_history_all_modes = False
     c.focal_gamma = 2.0  # focusing exponent; 0 gives plain cross-entropy
     c.residual_longitudinal_weight = 1.0  # per m of |r_x|
     c.residual_lateral_weight = 10.0  # per m of |r_y|: lateral deviation from physics costs 10x

@@ -126,8 +126,9 @@ class Planner(nnx.Module):
         self.fusion = config.decision_fusion
         self.encoder = encoder if encoder is not None else VectorEncoder(config, anchors, rngs=rngs)
         self.action_head = MLP([d, d, vocab.NUM_ACTIONS], rngs=rngs)
-        # A scene's first keyframe has no past pose: its speed is learned from the scene (softplus >= 0).
-        self.unknown_speed = MLP([d, d, 1], rngs=rngs)
+        # A scene's first keyframe has no past pose: its speed is learned from the scene and the navigation
+        # command (softplus >= 0); without agents or a map the command is all such a frame has.
+        self.unknown_speed = MLP([d + vocab.NUM_COMMANDS, d, 1], rngs=rngs)
         if config.use_asp:
             self.decision_embedder = DecisionEmbedder(config, rngs=rngs)
             self.fuse = nnx.Linear(2 * d, d, rngs=rngs) if self.fusion == "concat" else None
@@ -140,9 +141,14 @@ class Planner(nnx.Module):
             return q + d
         return q + self.fuse(jnp.concatenate([q, d], axis=-1))
 
-    def start_speed(self, scene: jnp.ndarray, start: StartState) -> jnp.ndarray:
-        """v0 (B,) m/s: the measured speed, or the learned one where none is measured; scene (B, D) = mean of Q_plan's modes."""
-        return jnp.where(start.known, start.speed, jax.nn.softplus(self.unknown_speed(scene)[..., 0]))
+    def start_speed(self, scene: jnp.ndarray, start: StartState, command: jnp.ndarray) -> jnp.ndarray:
+        """v0 (B,) m/s: the measured speed, or the one learned from the scene (B, D) and command (B,) where none is measured.
+
+        scene is the mean of Q_plan's modes.
+        """
+        cmd = jax.nn.one_hot(jnp.clip(command, 0, vocab.NUM_COMMANDS - 1), vocab.NUM_COMMANDS, dtype=scene.dtype)
+        learned = jax.nn.softplus(self.unknown_speed(jnp.concatenate([scene, cmd], axis=-1))[..., 0])
+        return jnp.where(start.known, start.speed, learned)
 
     def decode(self, q_plan: jnp.ndarray, start: StartState, command: jnp.ndarray, decision: types.Decision | None) -> types.Plan:
         """Q_plan (B, 1, M, D), start state (B,), command (B,), decision (B,) -> Plan (B, ...).
@@ -158,7 +164,7 @@ class Planner(nnx.Module):
         scene = jnp.mean(q, axis=1)
         # From the scene alone, before the decision enters: a real auxiliary task.
         action_logits = self.action_head(scene)
-        v0 = self.start_speed(scene, start)
+        v0 = self.start_speed(scene, start, command)
         b_v = jnp.zeros_like(v0)
         if self.use_asp:
             if decision is None:
