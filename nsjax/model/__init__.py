@@ -12,7 +12,8 @@ Start state: with `use_ego_status` off (the default) the bicycle model
 starts from the speed, acceleration and yaw rate derived from the timed ego
 history (`history_kinematics`: real timestamps, uneven-gap second-order
 differences); with it on, from `ego_state` where valid. A scene's first
-keyframe (no past pose) gets a learned speed (`Planner.start_speed`). The
+keyframe (no past pose) gets a speed learned from the scene and the
+navigation command (`Planner.start_speed`). The
 controls start from constant turn rate and acceleration (`ctra_controls`,
 `model.ctra_prior`), so an untrained head rolls out CTRA. The decision's
 velocity bias is added to v0: v0' = v0 + b_v (`Plan.initial_speed`,
