@@ -150,7 +150,7 @@ class TorchPlanner(nn.Module):
         self.decoder_blocks = nn.ModuleList(Block(d, c.num_heads, hidden, c.dropout, True) for _ in range(c.decoder_layers))
         self.out_norm = nn.LayerNorm(d, eps=_LN_EPS)
         self.action_head = MLP([d, d, vocab.NUM_ACTIONS])
-        self.unknown_speed = MLP([d, d, 1])
+        self.unknown_speed = MLP([d + vocab.NUM_COMMANDS, d, 1])  # scene summary + one-hot command
         self.dec_action = nn.Embedding(vocab.NUM_ACTIONS, d)
         self.dec_speed = nn.Embedding(vocab.NUM_SPEEDS, d)
         self.dec_mlp = MLP([d, d, d])
@@ -224,7 +224,8 @@ class TorchPlanner(nn.Module):
         q = self.encode(b)
         scene = q.mean(1)
         speed, accel, yaw_rate, known = self.kinematics(b)
-        v0 = torch.where(known, speed, F.softplus(self.unknown_speed(scene)[:, 0]))
+        cmd = F.one_hot(b["command"].clamp(0, vocab.NUM_COMMANDS - 1), vocab.NUM_COMMANDS).to(scene.dtype)
+        v0 = torch.where(known, speed, F.softplus(self.unknown_speed(torch.cat([scene, cmd], -1))[:, 0]))
         action_logits = self.action_head(scene)
         dv = b["decision_valid"]
         d = self.dec_mlp(self.dec_action(b["action"].clamp(0, vocab.NUM_ACTIONS - 1))
