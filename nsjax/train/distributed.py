@@ -18,6 +18,7 @@ missing processes, never a hang.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import os
 import sys
@@ -122,6 +123,22 @@ def peer_error(what: str, e: BaseException) -> PeerError:
     who = f"process {', '.join(map(str, gone))} stopped" if gone else "a peer process stopped or is unreachable"
     return PeerError(f"process {jax.process_index()}: {who} during {what} ({_first_line(e)}); "
                      "restart all processes with the same command to resume from the last checkpoint")
+
+
+def is_peer_failure(e: BaseException) -> bool:
+    """Whether a runtime error in a multi-process run comes from a lost peer (a collective or a dead node)."""
+    return jax.process_count() > 1 and ("gloo" in str(e).lower() or bool(missing_processes()))
+
+
+@contextlib.contextmanager
+def peer_errors(what: str):
+    """Turns a lost peer's runtime error inside the block into a PeerError naming `what`; others pass unchanged."""
+    try:
+        yield
+    except Exception as e:
+        if is_peer_failure(e):
+            raise peer_error(what, e) from e
+        raise
 
 
 def barrier(name: str, timeout_s: int) -> None:

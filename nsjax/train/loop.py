@@ -98,10 +98,6 @@ def prepare_inputs(config: ml_collections.ConfigDict, workdir, dist: distributed
     return prepared
 
 
-def _is_peer_failure(e: BaseException) -> bool:
-    return jax.process_count() > 1 and ("gloo" in str(e).lower() or bool(distributed.missing_processes()))
-
-
 def _save_config(config, workdir: pathlib.Path) -> None:
     (workdir / "config.json").write_text(config.to_json_best_effort(indent=2))
 
@@ -147,22 +143,14 @@ def train(config: ml_collections.ConfigDict, workdir, *, progress: bool = True) 
     pending, last, t0, seen = [], {}, time.perf_counter(), 0
     for step in range(start, total):
         batch = step_lib.shard_batch(next(data_iter), mesh)
-        try:
+        with distributed.peer_errors(f"step {step + 1}"):
             state, metrics = train_step(state, batch, key)
-        except Exception as e:
-            if _is_peer_failure(e):
-                raise distributed.peer_error(f"step {step + 1}", e) from e
-            raise
         pending.append(metrics)
         seen += config.train.batch_size
         done = step + 1
         if done % config.train.log_every == 0 or done == total:
-            try:
+            with distributed.peer_errors(f"step {done}"):
                 host = jax.device_get(pending)  # the only host pull: every log_every steps
-            except Exception as e:
-                if _is_peer_failure(e):
-                    raise distributed.peer_error(f"step {done}", e) from e
-                raise
             last = {k: float(np.mean([m[k] for m in host])) for k in host[-1]}
             logs.check_finite(done, last)
             elapsed = time.perf_counter() - t0
