@@ -9,7 +9,6 @@ workdir resumes from the latest checkpoint and continues the same run.
 
 from __future__ import annotations
 
-import json
 import pathlib
 import time
 
