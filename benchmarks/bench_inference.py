@@ -52,7 +52,7 @@ def run(*, quick: bool = False, tiny: bool = False) -> list[dict]:
     from nsjax.data.store import open_store
     from nsjax.reasoning import Reasoner, scene_from_sample
     from nsjax.reasoning.store import load_decisions
-    from nsjax.train import loop
+    from nsjax import model as model_lib
 
     frames = 10 if tiny else (100 if quick else 400)
     config = C.bench_config(tiny=tiny)
@@ -60,7 +60,7 @@ def run(*, quick: bool = False, tiny: bool = False) -> list[dict]:
                                                   seconds=12.0 if tiny else C.SYNTH_SECONDS, config=config)  # fmt: skip
     store = open_store(store_dir)
     table = load_decisions(decisions_dir)
-    forward = make_forward(loop.build_model(config, loop.fit_anchors(config, store_dir)))
+    forward = make_forward(model_lib.build_model(config, model_lib.fit_anchors(config, store_dir)))
     samples = [store.sample(i % len(store)) for i in range(frames)]
     tokens = np.asarray(store.tokens)
     reasoner = Reasoner(config.reasoning, "template")

@@ -29,7 +29,7 @@ TARGET_S = 60.0  # issue 14: 10 scenes x 20 s with the planner in the loop, deci
 def run(*, quick: bool = False, tiny: bool = False) -> list[dict]:
     from nsjax.data import convert, store as store_lib
     from nsjax.sim import loop, policies, world
-    from nsjax.train import loop as train_loop
+    from nsjax import model as model_lib
 
     if not MINI.is_dir():
         raise FileNotFoundError(f"{MINI} is absent: the closed-loop benchmark needs ../shared/data")
@@ -38,7 +38,7 @@ def run(*, quick: bool = False, tiny: bool = False) -> list[dict]:
     store_dir = root / "store"
     convert.convert_source("scenarionet", store_dir, config=config.data, input_path=MINI, progress=False)
     scenes = world.load_scenes(store_lib.open_store(store_dir), scenes=3 if tiny else None)
-    model = train_loop.build_model(config, train_loop.fit_anchors(config, store_dir))
+    model = model_lib.build_model(config, model_lib.fit_anchors(config, store_dir))
     policy = policies.Planner(model, config)
     t0 = time.perf_counter()
     rollouts = loop.simulate(scenes, policy)

@@ -68,10 +68,11 @@ class JaxTrainer:
     def __init__(self, config, anchors, batches, *, num_devices: int = 1):
         import jax
 
+        from nsjax import model as model_lib
         from nsjax.train import loop, optim, step as step_lib
 
         mesh = step_lib.make_mesh(num_devices)
-        model = loop.build_model(config, anchors)
+        model = model_lib.build_model(config, anchors)
         tx = optim.make_optimizer(config.train)
         graphdef, state = step_lib.init_state(model, tx)
         self.state = jax.device_put(state, step_lib.replicated(mesh))
@@ -139,9 +140,9 @@ def check_torch_port(config, anchors, batch) -> dict:
 
     import torch_planner as tp
     from nsjax import losses
-    from nsjax.train import loop
+    from nsjax import model as model_lib
 
-    model = loop.build_model(config, anchors)
+    model = model_lib.build_model(config, anchors)
     _, params, _ = nnx.split(model, nnx.Param, ...)
     n_jax = int(sum(x.size for x in jax.tree.leaves(params)))
     tm = tp.TorchPlanner(config.model, anchors)
@@ -245,12 +246,12 @@ def devices_rates(config, anchors, batches, *, steps: int, tiny: bool, one: JaxT
 
 def ego_lean_vs_padded(config, *, steps: int, rounds: int = 2) -> dict:
     """samples/s of the ego-only train step on a lean store against a padded one, alternating blocks."""
-    from nsjax.train import loop
+    from nsjax import model as model_lib
 
     trainers = {}
     for lean in (True, False):
         store, decisions = C.ego_subset_inputs(lean=lean)
-        anchors = loop.fit_anchors(config, store)
+        anchors = model_lib.fit_anchors(config, store)
         trainers[lean] = JaxTrainer(config, anchors, host_batches(store, decisions, batch_size=config.train.batch_size, count=4))
     for _ in range(rounds):
         for lean in (False, True):
@@ -259,11 +260,11 @@ def ego_lean_vs_padded(config, *, steps: int, rounds: int = 2) -> dict:
 
 
 def _inputs(config, *, tiny: bool, count: int):
-    from nsjax.train import loop
+    from nsjax import model as model_lib
 
     store, decisions = C.synthetic_inputs(scenes=2 if tiny else C.SYNTH_SCENES, seconds=12.0 if tiny else C.SYNTH_SECONDS,
                                           config=config)  # fmt: skip
-    anchors = loop.fit_anchors(config, store)
+    anchors = model_lib.fit_anchors(config, store)
     return store, decisions, anchors, host_batches(store, decisions, batch_size=config.train.batch_size, count=count)
 
 

@@ -337,6 +337,7 @@ def config_path():
 def test_nsjax_explain_every_field_of_the_chain(explained):
     from nsjax.evaluate import predict
     from nsjax.model import initial_speed
+    from nsjax.train import checkpoint
     from nsjax.reasoning.store import load_decisions
 
     d = json.loads(explained["json"].read_text())
@@ -361,7 +362,7 @@ def test_nsjax_explain_every_field_of_the_chain(explained):
     assert (d["arbitration"]["decision"]["action"], d["arbitration"]["decision"]["speed"]) == (
         trace["winner"]["action"], trace["winner"]["speed"])
     # 5. Decision embedding: b_v and ||d|| from the embedder run on its own (eagerly, no jit), v0 from the history.
-    planner, step = predict.load_planner(config, explained["workdir"])
+    planner, step = checkpoint.load_planner(config, explained["workdir"])
     batch = jax.tree.map(lambda x: np.asarray(x)[None], sample)
     dec = types.Decision(action=action, speed=speed, tier=tier, valid=found)
     v0 = float(np.asarray(initial_speed(batch, use_ego_status=mc.use_ego_status))[0])

@@ -15,7 +15,7 @@ import pytest
 
 from nsjax import cli
 from nsjax import config as config_lib
-from nsjax.reasoning import commands_decide
+from nsjax.cli import decide as commands_decide
 from nsjax.reasoning import config as rconfig
 from nsjax.train import checkpoint, lock
 from tests.conftest import REPO_ROOT
@@ -201,7 +201,6 @@ def _largest_file(directory: pathlib.Path) -> pathlib.Path:
 
 
 def test_damaged_newest_checkpoint_falls_back_to_the_previous(tmp_path, capsys):
-    from nsjax.evaluate import predict
     from nsjax.train import loop
 
     workdir = tmp_path / "w"
@@ -213,7 +212,7 @@ def test_damaged_newest_checkpoint_falls_back_to_the_previous(tmp_path, capsys):
     victim.write_bytes(victim.read_bytes()[: victim.stat().st_size // 3])  # truncated, as by a full disk
     capsys.readouterr()
 
-    _, step = predict.load_planner(c, workdir)  # what eval and explain restore
+    _, step = checkpoint.load_planner(c, workdir)  # what eval and explain restore
     err = capsys.readouterr().err
     assert step == 1
     assert str(workdir / "checkpoints" / "2") in err and "does not load" in err

@@ -11,7 +11,7 @@ import jax
 import numpy as np
 import pytest
 
-from nsjax import config as config_lib
+from nsjax import config as config_lib, model as model_lib
 from nsjax.data import pipeline
 from nsjax.train import checkpoint, inputs, logs, loop, optim, step as step_lib
 from tests.conftest import REPO_ROOT
@@ -102,14 +102,14 @@ TWO_DEVICE_SCRIPT = textwrap.dedent(
     """
     import json, sys
     import jax, numpy as np
-    from nsjax import config as config_lib
+    from nsjax import config as config_lib, model as model_lib
     from nsjax.data import pipeline
     from nsjax.train import inputs, loop, optim, step as step_lib
 
     assert jax.device_count() == 2, jax.devices()
     config = config_lib.load_config(sys.argv[1], [f"inputs.data_dir={sys.argv[2]!r}"])
     prepared = inputs.prepare(config, sys.argv[2])
-    anchors = loop.fit_anchors(config, prepared.train_store)
+    anchors = model_lib.fit_anchors(config, prepared.train_store)
     it = iter(pipeline.make_dataset(prepared.train_store, decisions_dir=prepared.train_decisions,
                                     batch_size=config.train.batch_size, seed=0))
     batches = [next(it) for _ in range(2)]
@@ -117,7 +117,7 @@ TWO_DEVICE_SCRIPT = textwrap.dedent(
     out = {}
     for n in (1, 2):
         mesh = step_lib.make_mesh(n)
-        graphdef, state = step_lib.init_state(loop.build_model(config, anchors), tx)
+        graphdef, state = step_lib.init_state(model_lib.build_model(config, anchors), tx)
         state = jax.device_put(state, step_lib.replicated(mesh))
         train_step = step_lib.make_train_step(graphdef, tx, loop.make_loss_fn(config), mesh)
         losses = []
@@ -150,10 +150,10 @@ def test_one_and_two_devices_give_the_same_losses(data_dir, tmp_path):
 def test_train_step_counts_a_retrace_when_shapes_change(data_dir):
     config = smoke_config(data_dir)
     prepared = inputs.prepare(config, data_dir)
-    anchors = loop.fit_anchors(config, prepared.train_store)
+    anchors = model_lib.fit_anchors(config, prepared.train_store)
     tx = optim.make_optimizer(config.train)
     mesh = step_lib.make_mesh(1)
-    graphdef, state = step_lib.init_state(loop.build_model(config, anchors), tx)
+    graphdef, state = step_lib.init_state(model_lib.build_model(config, anchors), tx)
     state = jax.device_put(state, step_lib.replicated(mesh))
     train_step = step_lib.make_train_step(graphdef, tx, loop.make_loss_fn(config), mesh)
     it = iter(pipeline.make_dataset(prepared.train_store, decisions_dir=prepared.train_decisions,

@@ -1,29 +1,12 @@
-"""Restoring a trained planner and planning every sample of a store."""
+"""Planning every sample of a store with a planner (restored by `nsjax.train.checkpoint.load_planner`)."""
 
 from __future__ import annotations
 
-import pathlib
-
 import jax
-import ml_collections
 import numpy as np
 from flax import nnx
 
 from nsjax import types
-from nsjax.train import checkpoint, loop, optim, step as step_lib
-
-
-def load_planner(config: ml_collections.ConfigDict, workdir) -> tuple[nnx.Module, int]:
-    """The planner of the latest checkpoint in `workdir`, and its step."""
-    workdir = pathlib.Path(workdir)
-    checkpoint.require_trained(workdir)
-    anchors_path = workdir / "anchors.npy"
-    model = loop.build_model(config, np.load(anchors_path))
-    tx = optim.make_optimizer(config.train)
-    graphdef, abstract = step_lib.init_state(model, tx)
-    manager = checkpoint.make_manager(workdir, keep=config.train.keep_checkpoints)
-    state = checkpoint.restore(manager, abstract)
-    return nnx.merge(graphdef, state.params, state.rest), int(state.step)
 
 
 def _pad_to(tree, n: int):

@@ -211,7 +211,7 @@ def evaluate_store(config, workdir, *, store_dir, decisions_dir, out_dir=None, s
         cf.check_axiom(config.reasoning, disable_axiom)  # before any planning: a typo fails at once
     _check_writable(pathlib.Path(out_dir) if out_dir is not None else workdir / "eval")  # now, not after planning
     if model is None:
-        model, step = predict.load_planner(config, workdir)
+        model, step = checkpoint.load_planner(config, workdir)
     store = store_lib.open_store(store_dir)
     if len(store) == 0:
         raise EvaluationError(f"{store_dir}: the store has no samples")

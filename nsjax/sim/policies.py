@@ -16,6 +16,7 @@ from nsjax.errors import UserError
 from nsjax.evaluate import predict
 from nsjax.reasoning import Reasoner, scene_from_sample
 from nsjax.sim import sample as sample_lib
+from nsjax.train import checkpoint as checkpoint_lib
 
 POLICIES = ("log-replay", "constant-velocity", "stand-still", "planner")
 
@@ -90,7 +91,7 @@ class Planner:
         if want != have:
             raise PolicyError(f"checkpoint of {workdir} was configured for samples {want}; the store has {have}")
         try:
-            model, _ = predict.load_planner(config, workdir)
+            model, _ = checkpoint_lib.load_planner(config, workdir)
         except (ValueError, KeyError, TypeError) as e:
             raise PolicyError(f"{workdir}: the checkpoint does not match the config ({type(e).__name__}: {str(e)[:200]})") from e
         return cls(model, config)

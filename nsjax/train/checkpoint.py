@@ -17,9 +17,13 @@ import time
 import grain
 import jax
 import numpy as np
+import ml_collections
 import orbax.checkpoint as ocp
+from flax import nnx
 
+from nsjax import model as model_lib
 from nsjax.errors import UserError, one_line
+from nsjax.train import optim, step as step_lib
 from nsjax.train.step import TrainState
 
 DAMAGED_DIR = "checkpoints_damaged"
@@ -155,3 +159,16 @@ def restore_params_from(directory, state: TrainState) -> TrainState:
     modules = sorted({f.split("/")[0] for f in fresh})
     print(f"nsjax train: {len(copied)} parameter arrays from {ckpt}; {len(fresh)} initialised fresh ({', '.join(modules) or 'none'})")
     return state.replace(params=params, rest=rest)
+
+
+def load_planner(config: ml_collections.ConfigDict, workdir) -> tuple[nnx.Module, int]:
+    """The planner of the latest checkpoint in `workdir`, and its step."""
+    workdir = pathlib.Path(workdir)
+    require_trained(workdir)
+    anchors_path = workdir / "anchors.npy"
+    model = model_lib.build_model(config, np.load(anchors_path))
+    tx = optim.make_optimizer(config.train)
+    graphdef, abstract = step_lib.init_state(model, tx)
+    manager = make_manager(workdir, keep=config.train.keep_checkpoints)
+    state = restore(manager, abstract)
+    return nnx.merge(graphdef, state.params, state.rest), int(state.step)

@@ -1,4 +1,4 @@
-"""`train_and_evaluate(config, workdir)`: the whole training job, resumable.
+"""`train(config, workdir)`: the whole training job, resumable (`nsjax train` evaluates after it).
 
 Inputs are prepared on first use (see `nsjax.train.inputs`), the train step
 is compiled once, metrics are pulled to the host only every `log_every`
@@ -22,7 +22,6 @@ from nsjax.data import pipeline, store as store_lib
 from nsjax.train import checkpoint, distributed, inputs as inputs_lib, logs, optim, step as step_lib
 from nsjax.train.config import check_config
 
-ANCHOR_SAMPLES = 20000  # at most this many training futures feed the k-means anchors
 
 
 def check_consistency(config: ml_collections.ConfigDict) -> None:
@@ -35,32 +34,6 @@ def check_consistency(config: ml_collections.ConfigDict) -> None:
     for a, va, b, vb in pairs:
         if va != vb:
             raise ValueError(f"config mismatch: {a}={va} but {b}={vb}; set both")
-
-
-def fit_anchors(config: ml_collections.ConfigDict, store_dir) -> np.ndarray:
-    """Mode anchors from k-means over the training GT futures, per command."""
-    store = store_lib.open_store(store_dir)
-    n = len(store)
-    idx = np.arange(n) if n <= ANCHOR_SAMPLES else np.random.default_rng(config.seed).choice(n, ANCHOR_SAMPLES, replace=False)
-    samples = store.samples(np.sort(idx))
-    return model_lib.fit_mode_anchors(
-        np.asarray(samples.future.xy),
-        np.asarray(samples.future.valid),
-        np.asarray(samples.command),
-        modes_per_command=config.model.modes_per_command,
-        seed=config.seed,
-        allow_pooled=config.train.allow_pooled_anchors,
-    )
-
-
-def build_model(config: ml_collections.ConfigDict, anchors) -> nnx.Module:
-    # Separate streams: parameters from `seed`, dropout reseeded every step by the train step.
-    # Built under jit: one compilation instead of one per initializer op (~40, seconds each on 2 busy cores).
-    @nnx.jit
-    def create():
-        return model_lib.Planner(config.model, anchors, rngs=nnx.Rngs(params=config.seed, dropout=config.seed + 1))
-
-    return create()
 
 
 def make_loss_fn(config: ml_collections.ConfigDict):
@@ -115,8 +88,8 @@ def train(config: ml_collections.ConfigDict, workdir, *, progress: bool = True) 
     if config.train.batch_size % mesh.devices.size:
         raise ValueError(f"train.batch_size={config.train.batch_size} does not split over {mesh.devices.size} devices")
 
-    anchors = fit_anchors(config, prepared.train_store)
-    model = build_model(config, anchors)
+    anchors = model_lib.fit_anchors(config, prepared.train_store)
+    model = model_lib.build_model(config, anchors)
     tx = optim.make_optimizer(config.train)
     graphdef, state = step_lib.init_state(model, tx)
     state = step_lib.replicate(state, mesh)
@@ -180,22 +153,3 @@ def local_model(graphdef: nnx.GraphDef, state: step_lib.TrainState) -> nnx.Modul
     """The planner of a replicated `state` from this process's own copy (no collective needed)."""
     local = jax.tree.map(lambda x: x.addressable_data(0), (state.params, state.rest))
     return nnx.merge(graphdef, *local)
-
-
-def train_and_evaluate(config: ml_collections.ConfigDict, workdir) -> dict:
-    """Trains, then evaluates the final checkpoint on the validation inputs.
-
-    With several processes only process 0 evaluates, with the model it holds;
-    the others wait for it at a barrier.
-    """
-    from nsjax.evaluate import run as evaluate_run
-
-    result = train(config, workdir)
-    if jax.process_count() == 1:
-        result["eval"] = evaluate_run.evaluate(config, workdir)
-        return result
-    if jax.process_index() == 0:
-        model = local_model(result["graphdef"], result["state"])
-        result["eval"] = evaluate_run.evaluate(config, workdir, model=model, step=result["step"])
-    distributed.barrier("evaluated", int(config.train.prepare_timeout_s))
-    return result

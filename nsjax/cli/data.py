@@ -19,7 +19,7 @@ import json
 import pathlib
 import sys
 
-from nsjax import cli_types
+from nsjax.cli import types as cli_types
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

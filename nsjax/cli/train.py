@@ -25,7 +25,7 @@ def run(args: argparse.Namespace) -> int:
         # one writer per workdir (WorkdirLocked names the other); the processes of one multi-host run share it
         pid = distributed.settings(config).process_id
         with lock.hold(args.workdir, "nsjax train", name=lock.LOCK_NAME if pid == 0 else f".nsjax-p{pid}.lock"):
-            result = loop.train(config, args.workdir) if args.no_eval else loop.train_and_evaluate(config, args.workdir)
+            result = loop.train(config, args.workdir) if args.no_eval else train_and_evaluate(config, args.workdir)
     except distributed.PeerError as e:
         print(f"\nnsjax train: error: {e}", file=sys.stderr, flush=True)  # on its own line, after any progress bar
         sys.stdout.flush()
@@ -43,3 +43,25 @@ def run(args: argparse.Namespace) -> int:
     if "eval" in result:
         print(f"nsjax train: metrics {pathlib.Path(args.workdir) / 'eval' / 'metrics.json'}")
     return 0
+
+
+def train_and_evaluate(config, workdir) -> dict:
+    """Trains, then evaluates the final checkpoint on the validation inputs.
+
+    With several processes only process 0 evaluates, with the model it holds;
+    the others wait for it at a barrier.
+    """
+    import jax
+
+    from nsjax.evaluate import run as evaluate_run
+    from nsjax.train import distributed, loop
+
+    result = loop.train(config, workdir)
+    if jax.process_count() == 1:
+        result["eval"] = evaluate_run.evaluate(config, workdir)
+        return result
+    if jax.process_index() == 0:
+        model = loop.local_model(result["graphdef"], result["state"])
+        result["eval"] = evaluate_run.evaluate(config, workdir, model=model, step=result["step"])
+    distributed.barrier("evaluated", int(config.train.prepare_timeout_s))
+    return result

@@ -1,10 +1,13 @@
-"""The `nsjax` command line. Each subcommand lives in the part it drives and
-is imported only when run, so `nsjax --help` stays instant."""
+"""The `nsjax` command line: one module per subcommand in this package, each
+imported only when run (and importing the parts it drives only inside `run`),
+so `nsjax --help` stays instant. The CLI is the top layer: the only package
+allowed function-level imports of nsjax modules (tests/test_architecture.py)."""
 
 from __future__ import annotations
 
 import argparse
 import importlib
+import importlib.util
 import os
 import sys
 
@@ -12,18 +15,18 @@ from nsjax import errors
 
 # name -> (module defining add_arguments(parser) and run(args) -> int, help)
 SUBCOMMANDS: dict[str, tuple[str, str]] = {
-    "data": ("nsjax.data.commands", "convert sources into the sample store"),
-    "decide": ("nsjax.reasoning.commands_decide", "decide one scene with the reasoning engine"),
-    "reason": ("nsjax.reasoning.commands", "precompute decisions for a store"),
-    "train": ("nsjax.train.commands", "train the planner"),
-    "eval": ("nsjax.evaluate.commands", "evaluate a trained planner"),
-    "explain": ("nsjax.evaluate.commands_explain", "explain one frame end to end"),
-    "sim": ("nsjax.sim.commands", "closed-loop simulation scored like NAVSIM"),
+    "data": ("nsjax.cli.data", "convert sources into the sample store"),
+    "decide": ("nsjax.cli.decide", "decide one scene with the reasoning engine"),
+    "reason": ("nsjax.cli.reason", "precompute decisions for a store"),
+    "train": ("nsjax.cli.train", "train the planner"),
+    "eval": ("nsjax.cli.eval", "evaluate a trained planner"),
+    "explain": ("nsjax.cli.explain", "explain one frame end to end"),
+    "sim": ("nsjax.cli.sim", "closed-loop simulation scored like NAVSIM"),
 }
 
 
 def _available() -> dict[str, tuple[str, str]]:
-    return {n: v for n, v in SUBCOMMANDS.items() if importlib.util.find_spec(v[0].rsplit(".", 1)[0]) is not None}
+    return {n: v for n, v in SUBCOMMANDS.items() if importlib.util.find_spec(v[0]) is not None}
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -65,6 +68,3 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{prog}: error: {e.filename}: {e.strerror or e}", file=sys.stderr)
         return 2
 
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -3,7 +3,7 @@ and `nsjax reason score --store DIR --decisions DIR [--out FILE] [--label KEY=VA
 
 from __future__ import annotations
 
-from nsjax import cli_types
+from nsjax.cli import types as cli_types
 
 
 def add_arguments(parser) -> None:

@@ -44,6 +44,7 @@ def explain_sample(config, workdir, *, store_dir, decisions_dir, sample: str, ou
     from nsjax.data import store as store_lib
     from nsjax.evaluate import explain, predict, run as run_lib
     from nsjax.reasoning import Reasoner, scene_from_sample
+    from nsjax.train import checkpoint
 
     store = store_lib.open_store(store_dir)
     i = resolve_sample(store, sample)
@@ -57,7 +58,7 @@ def explain_sample(config, workdir, *, store_dir, decisions_dir, sample: str, ou
     one = None
     if bool(decision.valid[0]):
         one = type(decision)(*(np.asarray(x)[0] for x in (decision.action, decision.speed, decision.tier, decision.valid)))
-    planner, step = predict.load_planner(config, workdir)
+    planner, step = checkpoint.load_planner(config, workdir)
     ex, plan = explain.explain_frame(planner, frame, trace, token=token, decision=one, extras={
         "checkpoint_step": step, "store": str(store_dir), "decisions": str(decisions_dir), "store_index": i,
         "config": {"use_kbm": bool(config.model.use_kbm), "use_asp": bool(config.model.use_asp)},

@@ -1,4 +1,4 @@
-"""argparse value types shared by the subcommands (kept apart from nsjax.cli, which imports them all)."""
+"""argparse value types shared by the subcommands (a module of its own, so they import it without the dispatcher)."""
 
 from __future__ import annotations
 
