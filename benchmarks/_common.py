@@ -118,7 +118,8 @@ def synthetic_inputs(work: pathlib.Path = WORK, *, scenes: int = SYNTH_SCENES, s
                      config=None) -> tuple[pathlib.Path, pathlib.Path]:  # fmt: skip
     """(store dir, decisions dir) of a small synthetic set with template decisions; cached under `work`."""
     from nsjax.data import convert
-    from nsjax.reasoning import precompute, store as dstore
+    from nsjax.data import decisions as dstore
+    from nsjax.reasoning import precompute
 
     config = config if config is not None else bench_config()
     root = pathlib.Path(work) / f"synth-{scenes}x{seconds:g}s-a{config.data.max_agents}-p{config.data.max_polylines}"
@@ -132,7 +133,8 @@ def synthetic_inputs(work: pathlib.Path = WORK, *, scenes: int = SYNTH_SCENES, s
 def ego_val_inputs(work: pathlib.Path = WORK) -> tuple[pathlib.Path, pathlib.Path]:
     """(store, decisions) of the real nuScenes val ego keyframes (6,019, no agents or map); cached."""
     from nsjax.data import config as data_config, convert, store as store_lib
-    from nsjax.reasoning import precompute, store as dstore
+    from nsjax.data import decisions as dstore
+    from nsjax.reasoning import precompute
 
     if not EGO_VAL_JSON.is_file():
         raise FileNotFoundError(f"{EGO_VAL_JSON} is absent: the 6,019-frame benchmarks need ../shared/data")
@@ -156,7 +158,8 @@ def ego_subset_inputs(work: pathlib.Path = WORK, *, lean: bool, scenes: int = 24
     """
     from nsjax.data import config as data_config, convert, ego_trajectories, store as store_lib
     from nsjax.data.scene import Shapes
-    from nsjax.reasoning import precompute, store as dstore
+    from nsjax.data import decisions as dstore
+    from nsjax.reasoning import precompute
 
     if not EGO_VAL_JSON.is_file():
         raise FileNotFoundError(f"{EGO_VAL_JSON} is absent: the ego benchmarks need ../shared/data")

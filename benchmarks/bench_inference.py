@@ -51,7 +51,7 @@ def run(*, quick: bool = False, tiny: bool = False) -> list[dict]:
     from nsjax import types
     from nsjax.data.store import open_store
     from nsjax.reasoning import Reasoner, scene_from_sample
-    from nsjax.reasoning.store import load_decisions
+    from nsjax.data.decisions import load_decisions
     from nsjax import model as model_lib
 
     frames = 10 if tiny else (100 if quick else 400)

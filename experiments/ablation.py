@@ -84,7 +84,8 @@ def base_config(budget: dict):
 
 
 def _decisions(config, store_dir: pathlib.Path) -> pathlib.Path:
-    from nsjax.reasoning import precompute, store as dstore
+    from nsjax.data import decisions as dstore
+    from nsjax.reasoning import precompute
 
     out = store_dir.with_name(store_dir.name + "-decisions")
     if not (out / dstore.DECISIONS_FILE).is_file():

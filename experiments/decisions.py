@@ -96,7 +96,7 @@ def score(store_dir: pathlib.Path, dec_dir: pathlib.Path, select_scenes=None, na
     from nsjax.data.store import open_store
     from nsjax.reasoning import score as S
     from nsjax.reasoning.config import get_section
-    from nsjax.reasoning.store import load_decisions, read_traces
+    from nsjax.data.decisions import load_decisions, read_traces
 
     store = open_store(store_dir)
     arrays = S.store_arrays(store)

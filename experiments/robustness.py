@@ -39,8 +39,8 @@ import decisions as D  # noqa: E402  (experiments/decisions.py: store conversion
 from nsjax.data import convert, perturb  # noqa: E402
 from nsjax.data import store as store_lib  # noqa: E402
 from nsjax.reasoning import precompute  # noqa: E402
-from nsjax.reasoning.store import read_traces  # noqa: E402
-from nsjax.reasoning.store import load_decisions  # noqa: E402
+from nsjax.data.decisions import read_traces  # noqa: E402
+from nsjax.data.decisions import load_decisions  # noqa: E402
 
 PRESETS = ("light", "medium", "heavy")
 RESULTS_JSON = REPO / "experiments" / "results" / "robustness.json"

@@ -17,7 +17,7 @@ from nsjax.data import config as data_config
 from nsjax.data import ego_trajectories, geometry, pipeline, scenarionet, schema, store
 from nsjax.data.scene import SceneLog, Shapes, scene_records
 from nsjax.data.schema import DataError
-from nsjax.reasoning.store import write_decisions
+from nsjax.data.decisions import write_decisions
 
 SMALL = Shapes(num_future=6, num_history=4, max_agents=8, max_gt_boxes=8, max_polylines=4, points_per_polyline=5)
 

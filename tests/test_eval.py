@@ -146,7 +146,7 @@ def test_provenance_and_throughput(evaluated):
 
 
 def test_predictions_carry_the_decisions_and_the_command_mode(evaluated):
-    from nsjax.reasoning.store import load_decisions
+    from nsjax.data.decisions import load_decisions
 
     pred, traces = evaluated["pred"], evaluated["traces"]
     action, speed, tier, found = load_decisions(evaluated["prepared"].val_decisions).lookup(pred["token"])

@@ -338,7 +338,7 @@ def test_nsjax_explain_every_field_of_the_chain(explained):
     from nsjax.evaluate import predict
     from nsjax.model import initial_speed
     from nsjax.train import checkpoint
-    from nsjax.reasoning.store import load_decisions
+    from nsjax.data.decisions import load_decisions
 
     d = json.loads(explained["json"].read_text())
     explain.validate_explanation(d)  # every field present with its type, shapes, trajectory = baseline + residual

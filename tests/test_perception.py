@@ -14,7 +14,7 @@ from nsjax.data import convert, geometry, perception, perturb, scenarionet, stor
 from nsjax.data.perception import PerceptionError
 from nsjax.data.schema import DataError
 from nsjax.reasoning import precompute
-from nsjax.reasoning.store import load_decisions
+from nsjax.data.decisions import load_decisions
 
 VEHICLE, PEDESTRIAN, CYCLIST = (vocab.code("category", c) for c in ("vehicle", "pedestrian", "cyclist"))
 

@@ -12,7 +12,7 @@ from nsjax.reasoning import Reasoner, SceneError, extractors, scene_from_sample,
 from nsjax.reasoning import config as rconfig
 from nsjax.reasoning.extractors.base import Extraction
 from nsjax.reasoning.precompute import ExtractionCache, plan_units, precompute
-from nsjax.reasoning.store import load_decisions
+from nsjax.data.decisions import load_decisions
 
 CFG = rconfig.get_section()
 

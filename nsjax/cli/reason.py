@@ -55,7 +55,7 @@ def run_score(args) -> int:
     from nsjax.data.store import open_store
     from nsjax.reasoning import score
     from nsjax.reasoning.config import check_section, get_section
-    from nsjax.reasoning.store import load_decisions, read_traces
+    from nsjax.data.decisions import load_decisions, read_traces
 
     # Errors of the user's making (nsjax.errors.UserError) become one line in nsjax.cli.
     config = check_section(apply_overrides(get_section(), args.set), prefix="--set ")

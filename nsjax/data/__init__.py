@@ -2,6 +2,7 @@
 
 Schema, sources and layout: nsjax/data/README.md. Entry points:
   nsjax.data.store.open_store(path) -> SampleStore
+  nsjax.data.decisions.load_decisions(path) -> DecisionTable (the decisions store)
   nsjax.data.pipeline.make_dataset(store_dir, *, batch_size, seed, ...) -> grain MapDataset of Batch
   nsjax.data.synthetic.generate(out_dir, *, num_scenes, seed, ...)
   nsjax.data.convert.convert_source(source, out_dir, ...), synthetic_store(out_dir, ...)

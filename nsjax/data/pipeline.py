@@ -107,7 +107,7 @@ def make_dataset(store_dir, *, decisions_dir=None, batch_size: int, seed: int, s
     """
     import grain
 
-    from nsjax.reasoning.store import load_decisions
+    from nsjax.data.decisions import load_decisions
 
     if batch_size < 1:
         raise ValueError(f"batch_size must be >= 1, got {batch_size}")

@@ -165,7 +165,7 @@ def evaluate_disabled(config, model, store, samples, decisions, plans, traces, *
     predictions.npz) and returns the JSON-ready summary.
     """
     from nsjax.evaluate.run import decisions_from_codes, plan_all, score
-    from nsjax.reasoning import store as dstore
+    from nsjax.data import decisions as dstore
 
     extractor = str(config.inputs.extractor)
     reasoner = ablated_reasoner(config.reasoning, axiom, extractor)

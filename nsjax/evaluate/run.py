@@ -37,7 +37,7 @@ from nsjax.evaluate import predict
 from nsjax.train import checkpoint
 from nsjax.train.config import check_config
 from nsjax.reasoning import score as decision_score
-from nsjax.reasoning.store import read_traces
+from nsjax.data.decisions import read_traces
 
 HORIZONS = (1, 2, 3)  # s, the columns of Table 1
 
@@ -71,7 +71,7 @@ def table1(result: dict, *, tpc_key: str = "tpc", scene_tpc: bool = True) -> str
 
 def load_decisions(tokens, decisions_dir, *, allow_missing: bool = False) -> types.Decision:
     """The precomputed Decision (N,) of each token (numpy leaves); EvaluationError naming a missing token."""
-    from nsjax.reasoning.store import load_decisions as load_table
+    from nsjax.data.decisions import load_decisions as load_table
 
     action, speed, tier, found = load_table(decisions_dir).lookup(np.asarray(tokens, dtype=str))
     if not allow_missing and not found.all():

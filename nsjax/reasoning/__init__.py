@@ -7,7 +7,8 @@
 Parts: `scene` (the JSON contract), `facts` (encoder), `axioms/*.lp` (static
 base), `validate` (rule validation), `engine` (Clingo arbitration),
 `extractors` (rule extractors by name), `api` (decide, Reasoner),
-`precompute` (decisions for a sample store), `store` (decisions store).
+`precompute` (decisions for a sample store, written to the decisions store
+`nsjax.data.decisions`), `score` (agreement with the driver).
 """
 
 from nsjax.reasoning.api import Decision, Reasoner, decide

@@ -1,7 +1,7 @@
 """Decisions for every sample of a store: resumable, shardable, parallel.
 
 Layout of the output directory:
-  decisions.npz, manifest.json   the decisions store (`nsjax.reasoning.store`), written last
+  decisions.npz, manifest.json   the decisions store (`nsjax.data.decisions`), written last
   traces.jsonl                    one {"token", "action", "speed", "tier", "trace"} per sample
   units-<fp>/unit-00007.npz/.jsonl  finished work units (a group of whole scenes), the
                                   resume points; <fp> fingerprints everything that
@@ -25,7 +25,7 @@ import time
 import numpy as np
 
 from nsjax import io, vocab
-from nsjax.reasoning import store as dstore
+from nsjax.data import decisions as dstore
 from nsjax.reasoning.extractors.base import Extraction
 from nsjax.errors import UserError
 

@@ -47,7 +47,8 @@ def get_section() -> ml_collections.ConfigDict:
 
 
 def _decisions(config: ml_collections.ConfigDict, store_dir: pathlib.Path, out_dir: pathlib.Path) -> pathlib.Path:
-    from nsjax.reasoning import precompute, store as decisions_store
+    from nsjax.data import decisions as decisions_store
+    from nsjax.reasoning import precompute
 
     if (out_dir / decisions_store.DECISIONS_FILE).is_file():
         return out_dir
