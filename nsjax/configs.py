@@ -13,7 +13,7 @@ import importlib
 
 import ml_collections
 
-# config key -> module whose get_section() provides it.
+# config key -> module whose get_section() provides it ("module:function" for another function's name).
 SECTIONS: dict[str, str] = {
     "data": "nsjax.data.config",
     "metrics": "nsjax.metrics.config",
@@ -21,17 +21,41 @@ SECTIONS: dict[str, str] = {
     "loss": "nsjax.losses.config",
     "reasoning": "nsjax.reasoning.config",
     "train": "nsjax.train.config",
-    "inputs": "nsjax.train.inputs",
+    "inputs": "nsjax.train.config:inputs_section",
     "eval": "nsjax.evaluate.config",
     "viz": "nsjax.viz.config",
 }
 
 
+# One owner per quantity: the data section declares the time grid, and the sections that repeat it hold a
+# reference to it (ml_collections FieldReference), so `model.horizon=12` and `data.num_future=12` set both.
+SHARED: dict[str, str] = {
+    "model.dt": "data.dt",
+    "model.horizon": "data.num_future",
+    "model.history_steps": "data.num_history",
+    "metrics.planning.dt": "data.dt",
+}
+
+
+def _link(config: ml_collections.ConfigDict, key: str, owner: str) -> None:
+    *owner_path, owner_leaf = owner.split(".")
+    *path, leaf = key.split(".")
+    node, source = config, config
+    for part in path:
+        node = node[part]
+    for part in owner_path:
+        source = source[part]
+    node[leaf] = source.get_ref(owner_leaf)
+
+
 def default() -> ml_collections.ConfigDict:
     config = ml_collections.ConfigDict()
     config.seed = 0
-    for key, module in SECTIONS.items():
-        config[key] = importlib.import_module(module).get_section()
+    for key, where in SECTIONS.items():
+        module, _, function = where.partition(":")
+        config[key] = getattr(importlib.import_module(module), function or "get_section")()
+    for key, owner in SHARED.items():
+        _link(config, key, owner)
     return config
 
 

@@ -21,6 +21,8 @@ import functools
 import jax
 import jax.numpy as jnp
 
+from nsjax import vocab
+
 WHEELBASE = 2.9  # m, nuScenes data-collection car (Renault Zoe ~2.59 m) rounded up to a mid-size car (docs/design.md).
 # Bounds on the planner's controls. 6 m/s^2 (~0.6 g) covers the hard braking
 # and the strongest accelerations seen in nuScenes ego logs while staying
@@ -28,7 +30,7 @@ WHEELBASE = 2.9  # m, nuScenes data-collection car (Renault Zoe ~2.59 m) rounded
 # passenger car's maximum front-wheel angle.
 MAX_ACCELERATION = 6.0  # m/s^2
 MAX_STEERING = 0.6  # rad
-DT = 0.5  # s, nuScenes keyframe interval
+DT = vocab.KEYFRAME_DT  # s: one keyframe per bicycle-model step
 _MIN_SPEED = 1e-3  # m/s; below this the steering angle is unobservable
 
 

@@ -33,6 +33,10 @@ NUM_RULE_TYPES = len(RULE_TYPES)
 NUM_CATEGORIES = len(CATEGORIES)
 NUM_MAP_KINDS = len(MAP_KINDS)
 
+# The time grid: nuScenes keyframes are 0.5 s apart (2 Hz), the step of every history and future in a Sample.
+# Declared once here; the config's data.dt defaults to it and model.dt / metrics.planning.dt reference data.dt.
+KEYFRAME_DT = 0.5  # s
+
 # nuScenes command rule: final GT lateral offset >= 2 m left / right, else straight.
 COMMAND_LATERAL_THRESHOLD = 2.0  # m
 

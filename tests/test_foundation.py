@@ -1,5 +1,7 @@
 """Vocabulary, config loading and the command line."""
 
+import ast
+import functools
 import subprocess
 import sys
 
@@ -50,6 +52,32 @@ def test_default_config_has_every_section():
     c = configs.default()
     for key in configs.SECTIONS:
         assert key in c
+
+
+@pytest.mark.parametrize("key, owner", sorted(configs.SHARED.items()))
+def test_a_shared_quantity_has_one_owner(key, owner):
+    """Overriding either name of a shared quantity sets both (they are one FieldReference)."""
+    path = REPO_ROOT / "experiments" / "default.py"
+    leaf = lambda c, dotted: functools.reduce(lambda node, part: node[part], dotted.split("."), c)  # noqa: E731
+    c = config_lib.load_config(path)
+    assert leaf(c, key) == leaf(c, owner)
+    for name, value in ((key, 7), (owner, 9)):
+        if isinstance(leaf(c, owner), float):
+            value = value / 4
+        c = config_lib.load_config(path, [f"{name}={value}"])
+        assert leaf(c, key) == leaf(c, owner) == value, name
+
+
+def test_the_time_grid_is_declared_once():
+    """No module declares its own keyframe interval: each takes vocab.KEYFRAME_DT (or data.dt)."""
+    found = []
+    for path in sorted((REPO_ROOT / "nsjax").rglob("*.py")):
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.Assign) and isinstance(node.value, ast.Constant) and node.value.value == 0.5:
+                names = [t.id for t in node.targets if isinstance(t, ast.Name)]
+                if any("DT" in n.upper() for n in names):
+                    found.append(f"{path.relative_to(REPO_ROOT)}:{node.lineno} {names}")
+    assert len(found) == 1 and found[0].startswith("nsjax/vocab.py:") and "KEYFRAME_DT" in found[0], found
 
 
 def test_cli_help_lists_subcommands():

@@ -31,7 +31,7 @@ from nsjax.reasoning import facts as rfacts
 from nsjax.reasoning import scene as rscene
 from nsjax.reasoning import validate as rvalidate
 from nsjax.reasoning.extractors import llm_common as lc
-from nsjax.reasoning.extractors import llm_config
+from nsjax.reasoning import llm_config
 from nsjax.reasoning.extractors import openai as oa
 from nsjax.reasoning.extractors.base import Extraction
 

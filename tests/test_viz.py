@@ -123,7 +123,7 @@ def test_explanation_figure_png(tmp_path):
     ex = explain.build_explanation(s, trace, p, token="tok-7", extras={"dt": DT, "use_asp": True})
     cfg = viz.get_section()
     cfg.dpi = 50  # small and fast; the layout is the default one
-    fig = viz.explanation_figure(ex, s, p, config=cfg)
+    fig = viz.explanation_figure(ex, s, p, chain=explain.describe(ex), config=cfg)
     path = viz.save_figure(fig, tmp_path / "sub" / "explain.png")
     want = (int(cfg.explanation_size[0] * 50), int(cfg.explanation_size[1] * 50))
     assert viz.figure_pixels(fig) == want
@@ -132,7 +132,7 @@ def test_explanation_figure_png(tmp_path):
     car_fill = 1.0 - 0.35 * (1.0 - np.asarray(to_rgb(_bev.CATEGORY_COLORS["vehicle"])))
     assert _has_color(rgb, _bev.PLAN_COLOR) and _has_color(rgb, car_fill, tol=0.02)
     assert not list(path.parent.glob(".*tmp*"))
-    text = viz.chain_text(ex)
+    text = viz.chain_text(explain.describe(ex))
     assert "FIRED AXIOMS" in text and "WINNER" in text and f"b_v = {B_V:+.2f} m/s" in text
     assert max(len(line) for line in text.splitlines()) <= 78
 

@@ -76,7 +76,7 @@ def test_real_frame_explanation_and_figure(real_frame, tmp_path):
 
     cfg = viz.get_section()
     cfg.dpi = 50
-    path = viz.save_figure(viz.explanation_figure(ex, sample, plan, config=cfg), tmp_path / "explain.png", quiet=True)
+    path = viz.save_figure(viz.explanation_figure(ex, sample, plan, chain=explain.describe(ex), config=cfg), tmp_path / "explain.png", quiet=True)
     img = mpimg.imread(path)[..., :3]
     assert img.shape == (450, 900, 3)
     close = lambda c, tol: bool((np.abs(img - np.asarray(to_rgb(c))).max(axis=-1) < tol).any())  # noqa: E731

@@ -42,7 +42,7 @@ def explain_sample(config, workdir, *, store_dir, decisions_dir, sample: str, ou
     import numpy as np
 
     from nsjax.data import store as store_lib
-    from nsjax.evaluate import explain, predict, run as run_lib
+    from nsjax.evaluate import explain, run as run_lib
     from nsjax.reasoning import Reasoner, scene_from_sample
     from nsjax.train import checkpoint
 

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import ml_collections
 
+from nsjax import vocab
+
 
 def get_section() -> ml_collections.ConfigDict:
     """Sample shapes, ranges and source locations; every length in metres, time in seconds."""
@@ -11,7 +13,7 @@ def get_section() -> ml_collections.ConfigDict:
     # Sample shapes.
     c.num_future = 6  # T future keyframes at dt (6 -> 3 s; 12 for the 6 s setting)
     c.num_history = 4  # H past keyframes (2 s at 2 Hz)
-    c.dt = 0.5  # s between keyframes
+    c.dt = vocab.KEYFRAME_DT  # s between keyframes; the one owner of dt (model.dt and metrics.planning.dt reference it)
     c.max_agents = 64  # A nearest agents at the current keyframe
     c.max_gt_boxes = 128  # G GT boxes kept per future keyframe (nearest to the GT ego pose then)
     c.max_polylines = 96  # P map polylines

@@ -3,9 +3,10 @@
 from __future__ import annotations
 
 import dataclasses
+import json
 import pathlib
 
-from nsjax.data import config as data_config
+from nsjax.data import config as data_config, ego_trajectories, nuscenes_source, scenarionet, store, synthetic
 from nsjax.data import perception as perception_
 from nsjax.data.scene import Shapes
 from nsjax.data.schema import DataError
@@ -17,10 +18,6 @@ def scenes_for(source: str, config, input_path=None) -> tuple[list, dict]:
     """(scene (key, loader) list, manifest description) of a source under `config` (data section)."""
     V, L = config.points_per_polyline, config.map_chunk_length
     if source in ("nuscenes", "synthetic"):
-        from nsjax.data import nuscenes_source
-
-        from nsjax.data import synthetic
-
         if not (input_path or config.dataroot):
             raise DataError(f"{source} source needs --dataroot (or config data.dataroot)")
         root = pathlib.Path(input_path or config.dataroot)
@@ -32,12 +29,8 @@ def scenes_for(source: str, config, input_path=None) -> tuple[list, dict]:
                 "can_bus": config.use_can_bus and (root / "can_bus").is_dir()}  # fmt: skip
         marker = root / version / synthetic.GENERATOR_FILE
         if marker.is_file():  # a synthetic dataset: its parameters identify the conversion
-            import json
-
             desc["generator"] = json.loads(marker.read_text())
     elif source == "scenarionet":
-        from nsjax.data import scenarionet
-
         if input_path is None:
             raise DataError("scenarionet source needs --input (a .pkl file or a folder of them)")
         scenes = list(scenarionet.iter_scenes(input_path, points_per_polyline=V, chunk_length=L, use_map=config.use_map))
@@ -51,8 +44,6 @@ def scenes_for(source: str, config, input_path=None) -> tuple[list, dict]:
             scenes = [(k, f) for k, f in scenes if k.rsplit("_", 1)[-1] in wanted]
         desc = {"name": source, "input": pathlib.Path(input_path).name, "split": config.split, "keyframe_every": 5}
     elif source == "ego-trajectories":
-        from nsjax.data import ego_trajectories
-
         if input_path is None:
             raise DataError("ego-trajectories source needs --input (the JSON file or its folder)")
         split = config.split if config.split != "all" else "val"
@@ -82,8 +73,6 @@ def convert_source(source: str, out_dir, *, config=None, input_path=None, shard=
     `perception`: a nuScenes detection / tracking results file whose boxes
     become the agents (`nsjax.data.perception`, docs/perception.md).
     """
-    from nsjax.data import store
-
     config = config if config is not None else data_config.get_section()
     results = perception_.load_results(perception) if perception is not None else None  # before reading any scene
     scenes, desc = scenes_for(source, config, input_path)
@@ -112,8 +101,6 @@ def synthetic_store(out_dir, *, num_scenes: int | None = None, seed: int | None 
     Both steps are skipped when already complete with the same parameters,
     so `make train` can call this every time.
     """
-    from nsjax.data import synthetic
-
     config = config if config is not None else data_config.get_section()
     params = dict(num_scenes=num_scenes if num_scenes is not None else config.synthetic_scenes,
                   seed=seed if seed is not None else config.synthetic_seed,

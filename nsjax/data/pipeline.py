@@ -30,6 +30,7 @@ from flax import struct
 
 from nsjax import types
 from nsjax.data import schema
+from nsjax.data.decisions import load_decisions
 from nsjax.data.schema import DataError
 from nsjax.data.store import open_store
 
@@ -106,8 +107,6 @@ def make_dataset(store_dir, *, decisions_dir=None, batch_size: int, seed: int, s
     together see exactly the batches one process would.
     """
     import grain
-
-    from nsjax.data.decisions import load_decisions
 
     if batch_size < 1:
         raise ValueError(f"batch_size must be >= 1, got {batch_size}")

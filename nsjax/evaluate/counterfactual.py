@@ -29,9 +29,11 @@ import numpy as np
 from clingo import ast as clingo_ast
 
 from nsjax import vocab
-from nsjax.evaluate import explain
-from nsjax.reasoning import engine as engine_mod
+from nsjax.data import decisions as dstore
 from nsjax.errors import UserError
+from nsjax.evaluate import explain
+from nsjax.evaluate.scoring import decisions_from_codes, plan_all, score, take
+from nsjax.reasoning import Reasoner, engine as engine_mod, precompute
 
 AXIOM_HEADS = ("fired", "acand", "cap")  # predicates whose first argument names the axiom
 # The default axiom keeps every arbitration level non-empty (arbitration.lp): it cannot go.
@@ -105,8 +107,6 @@ class AblatedEngine(engine_mod.Engine):
 
 def ablated_reasoner(config, disabled, extractor: str = "template"):
     """A `nsjax.reasoning.Reasoner` deciding without the `disabled` axiom(s) (a name or a sequence)."""
-    from nsjax.reasoning import Reasoner
-
     disabled = (disabled,) if isinstance(disabled, str) else tuple(disabled)
     reasoner = Reasoner(config, extractor)
     reasoner.engine = AblatedEngine(reasoner.config, disabled=disabled)
@@ -116,8 +116,6 @@ def ablated_reasoner(config, disabled, extractor: str = "template"):
 def redecide(store, reasoner, *, extractor: str = "template", progress: bool = True):
     """Decides every sample of `store` with `reasoner`: ((3, N) int32 action/speed/tier codes, [N] traces)."""
     from tqdm.auto import tqdm
-
-    from nsjax.reasoning import precompute
 
     settings = precompute.Settings(extractor=extractor, traces=True)
     with tqdm(total=len(store), desc="counterfactual decide", unit="frame", disable=not progress) as bar:
@@ -138,8 +136,6 @@ def _subset_metrics(config, samples, pred, mask) -> dict | None:
 
     TPC is left out: it compares consecutive frames, which a subset does not have.
     """
-    from nsjax.evaluate.run import take, score
-
     idx = np.flatnonzero(mask)
     if len(idx) == 0 or not np.asarray(samples.future.valid)[idx].all(axis=1).any():
         return None
@@ -164,9 +160,6 @@ def evaluate_disabled(config, model, store, samples, decisions, plans, traces, *
     Writes `out_dir/counterfactual-<axiom>/` (decisions store with traces,
     predictions.npz) and returns the JSON-ready summary.
     """
-    from nsjax.evaluate.run import decisions_from_codes, plan_all, score
-    from nsjax.data import decisions as dstore
-
     extractor = str(config.inputs.extractor)
     reasoner = ablated_reasoner(config.reasoning, axiom, extractor)
     t0 = time.perf_counter()

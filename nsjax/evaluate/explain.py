@@ -66,13 +66,15 @@ import re
 import jax
 import jax.numpy as jnp
 import numpy as np
+from flax import nnx
 
-from nsjax import types, vocab
+from nsjax import kbm, types, viz, vocab
 from nsjax.errors import UserError
+from nsjax.model import start_state
+from nsjax.reasoning.scene import scene_from_sample
 
 SCHEMA_VERSION = "nsjax.explanation/1"
 TRACE_FIELDS = ("facts", "objects", "fired_axioms", "suggestions", "winner", "overridden", "rejected_rules", "timing_ms")
-_DEFAULT_DT = 0.5  # s, nuScenes keyframe interval
 # Consistency tolerance between Plan.chosen and baseline + residual of the chosen mode.
 _TRAJECTORY_ATOL = 1e-4  # m
 
@@ -205,10 +207,6 @@ def decision_embedding_outputs(planner, sample: types.Sample, decision: types.De
     Returns numpy arrays: velocity_bias (B,) m/s, query_offset_norm (B, M),
     query_norm (B, M) (L2 norms over the D features).
     """
-    from flax import nnx
-
-    from nsjax.model import start_state
-
     if not getattr(planner, "use_asp", False):
         raise ExplanationError("decision_embedding_outputs: the planner has model.use_asp = False (no decision embedder)")
     if np.ndim(sample.command) != 1:
@@ -273,7 +271,6 @@ def _frame(sample: types.Sample, dt: float) -> dict:
 
 
 def _perception(sample: types.Sample, trace: dict) -> dict:
-    from nsjax.reasoning.scene import scene_from_sample
 
     scene = scene_from_sample(jax.tree.map(np.asarray, sample))
     return {
@@ -317,7 +314,7 @@ def build_explanation(sample: types.Sample, decision_trace: dict, plan: types.Pl
     extras = dict(extras or {})
     _check_single(sample, plan)
     _check_trace(decision_trace)
-    dt = float(extras.pop("dt", _DEFAULT_DT))
+    dt = float(extras.pop("dt", kbm.DT))
     decision = _decision(extras, decision_trace["winner"])
     extras.pop("decision", None)
     query = extras.pop("query_offset", None)
@@ -635,8 +632,6 @@ def explain_frame(planner, sample: types.Sample, decision_trace: dict, *, token:
     model.use_asp the decision embedding's outputs are measured by
     `decision_embedding_outputs`. `extras` are passed on (provenance etc.).
     """
-    from flax import nnx
-
     _check_trace(decision_trace)
     decision = decision if decision is not None else decision_from_trace(decision_trace)
     batch = jax.tree.map(lambda x: np.asarray(x)[None], sample)
@@ -664,8 +659,6 @@ def write_explanation(explanation: dict, sample: types.Sample, plan: types.Plan,
     import os
     import pathlib
 
-    from nsjax import viz
-
     validate_explanation(explanation)
     out_dir = pathlib.Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -680,6 +673,6 @@ def write_explanation(explanation: dict, sample: types.Sample, plan: types.Plan,
         if tmp.exists():
             tmp.unlink()
     print(f"wrote {json_path} (explanation of {explanation['token']}, schema {explanation['schema']})")
-    fig = viz.explanation_figure(explanation, sample, plan, config=config)
+    fig = viz.explanation_figure(explanation, sample, plan, chain=describe(explanation), config=config)
     png_path = viz.save_figure(fig, out_dir / f"{stem}.png")
     return {"json": json_path, "png": png_path}

@@ -30,22 +30,16 @@ import time
 import jax
 import numpy as np
 
-from nsjax import io, metrics, types
+from nsjax import io, types
 from nsjax.data import store as store_lib
-from nsjax.errors import UserError
-from nsjax.evaluate import predict
-from nsjax.train import checkpoint
-from nsjax.train.config import check_config
-from nsjax.reasoning import score as decision_score
 from nsjax.data.decisions import read_traces
+from nsjax.evaluate import counterfactual as cf, explain, predict
+from nsjax.evaluate.scoring import EvaluationError, decisions_from_codes, load_decisions, plan_all, score, take
+from nsjax.reasoning import Reasoner, scene_from_sample, score as decision_score
+from nsjax.train import checkpoint, inputs as inputs_lib
+from nsjax.train.config import check_config
 
 HORIZONS = (1, 2, 3)  # s, the columns of Table 1
-
-
-class EvaluationError(UserError, ValueError):
-    """Inputs of an evaluation are missing or disagree; the message names the file or field."""
-
-
 
 
 def table1(result: dict, *, tpc_key: str = "tpc", scene_tpc: bool = True) -> str:
@@ -66,83 +60,6 @@ def table1(result: dict, *, tpc_key: str = "tpc", scene_tpc: bool = True) -> str
     return "\n".join(rows)
 
 
-# --- decisions -------------------------------------------------------------------------------
-
-
-def load_decisions(tokens, decisions_dir, *, allow_missing: bool = False) -> types.Decision:
-    """The precomputed Decision (N,) of each token (numpy leaves); EvaluationError naming a missing token."""
-    from nsjax.data.decisions import load_decisions as load_table
-
-    action, speed, tier, found = load_table(decisions_dir).lookup(np.asarray(tokens, dtype=str))
-    if not allow_missing and not found.all():
-        missing = np.asarray(tokens)[~found]
-        raise EvaluationError(f"{decisions_dir}: no decision for sample token {str(missing[0])!r} "
-                              f"({len(missing)} of {len(found)}); run nsjax reason precompute for this store")
-    return types.Decision(action=action, speed=speed, tier=tier, valid=found)
-
-
-def decisions_from_codes(codes) -> types.Decision:
-    """(3, N) action / speed / tier codes -> Decision (N,), all valid."""
-    codes = np.asarray(codes, np.int32)
-    return types.Decision(action=codes[0], speed=codes[1], tier=codes[2], valid=np.ones(codes.shape[1], bool))
-
-
-
-# --- planning and scoring --------------------------------------------------------------------
-
-
-def take(tree, idx):
-    """Rows `idx` of every leaf (numpy) of a batched pytree."""
-    return jax.tree.map(lambda x: np.asarray(x)[idx], tree)
-
-
-def plan_all(model, samples: types.Sample, decisions: types.Decision, *, batch_size: int, forward=None) -> tuple[dict, float]:
-    """Plans every frame in order: ({chosen (N, T, 2), chosen_mode (N,), velocity_bias (N,)}, warm seconds).
-
-    The first batch is planned once before the clock starts, so the time is
-    inference, not compilation.
-    """
-    n = int(np.shape(samples.command)[0])
-    starts = range(0, n, batch_size)
-    batches = [(take(samples, slice(s, s + batch_size)), take(decisions, slice(s, s + batch_size))) for s in starts]
-    forward = forward if forward is not None else predict.make_forward(model)
-    for _ in predict.plan_batches(model, batches[:1], batch_size=batch_size, forward=forward):  # compile
-        pass
-    out = {"chosen": [], "chosen_mode": [], "velocity_bias": []}
-    t0 = time.perf_counter()
-    for plan, _ in predict.plan_batches(model, batches, batch_size=batch_size, forward=forward):
-        out["chosen"].append(plan.chosen)
-        out["chosen_mode"].append(plan.chosen_mode)
-        out["velocity_bias"].append(plan.velocity_bias)
-    seconds = time.perf_counter() - t0
-    return {k: np.concatenate(v) for k, v in out.items()}, seconds
-
-
-def score(config, samples: types.Sample, pred) -> dict:
-    """Every metric of metrics.json for plans `pred` (N, T, 2) of `samples` (N,), in store order."""
-    boxes = samples.future_boxes
-    common = dict(
-        pred=np.asarray(pred), gt=np.asarray(samples.future.xy), gt_valid=np.asarray(samples.future.valid),
-        agent_boxes=np.asarray(boxes.as_array()), agent_valid=np.asarray(boxes.valid),
-        scene_index=np.asarray(samples.scene_index), ego_pose=np.asarray(samples.ego_pose),
-    )  # fmt: skip
-    # Future GT boxes carry no class: every box counts, as the protocol asks ("all classes").
-    kwargs = config.metrics.planning.to_dict()
-    stp3_momad = metrics.evaluate_planning(**common, **kwargs, protocol="stp3", tpc_mode="momad")
-    stp3_scene = metrics.evaluate_planning(**common, **kwargs, protocol="stp3", tpc_mode="scene")
-    uniad = metrics.evaluate_planning(**common, **kwargs, protocol="uniad", tpc_mode="momad")
-    result = {k: v for k, v in stp3_momad.items() if isinstance(v, float)}
-    result.update({f"tpc_scene_{k[4:]}": v for k, v in stp3_scene.items() if k.startswith("tpc_")})
-    result.update({f"uniad_{k}": v for k, v in uniad.items() if k.startswith(("l2_", "col_"))})
-    # The per-step curves behind the horizon values (stp3 L2 / collision % / TPC, and the scene-mode TPC).
-    result["per_step"] = {**stp3_momad["per_step"], "tpc_scene": stp3_scene["per_step"]["tpc"],
-                          "uniad_l2": uniad["per_step"]["l2"], "uniad_col": uniad["per_step"]["col"]}
-    result["feasibility"] = metrics.kinematic_feasibility(np.asarray(pred), config.data.dt, **config.metrics.feasibility.to_dict())
-    result["_provenance"] = {"stp3": stp3_momad["provenance"], "stp3_scene_tpc": stp3_scene["provenance"],
-                             "uniad": uniad["provenance"]}
-    return result
-
-
 def reasoning_throughput(config, model, store, *, frames: int, batch_size: int, forward=None) -> dict:
     """Frames/s of the whole online loop on the first `frames` frames: decide each frame, then plan the batch.
 
@@ -150,8 +67,6 @@ def reasoning_throughput(config, model, store, *, frames: int, batch_size: int, 
     built and warmed up on one frame before the clock starts; the planner's
     compile is outside the clock too.
     """
-    from nsjax.reasoning import Reasoner, scene_from_sample
-
     n = min(int(frames), len(store))
     if n == 0:
         raise EvaluationError("reasoning_throughput: the store is empty")
@@ -202,12 +117,8 @@ def evaluate_store(config, workdir, *, store_dir, decisions_dir, out_dir=None, s
     files of the module docstring under `out_dir` (default WORKDIR/eval) and
     returns the metrics.json dict.
     """
-    from nsjax.evaluate import explain
-
     workdir = pathlib.Path(workdir)
     if disable_axiom:
-        from nsjax.evaluate import counterfactual as cf
-
         cf.check_axiom(config.reasoning, disable_axiom)  # before any planning: a typo fails at once
     _check_writable(pathlib.Path(out_dir) if out_dir is not None else workdir / "eval")  # now, not after planning
     if model is None:
@@ -243,8 +154,6 @@ def evaluate_store(config, workdir, *, store_dir, decisions_dir, out_dir=None, s
         decision_score.sample_arrays(samples, store.tokens, store.scene_tokens),
         (decisions.action, decisions.speed, decisions.tier), config.reasoning, traces=traces)
     if disable_axiom:
-        from nsjax.evaluate import counterfactual as cf
-
         result["counterfactual"] = cf.evaluate_disabled(config, model, store, samples, decisions, plans, traces,
                                                         axiom=disable_axiom, out_dir=out, batch_size=bs, base=result,
                                                         forward=forward)
@@ -273,8 +182,6 @@ def evaluate_store(config, workdir, *, store_dir, decisions_dir, out_dir=None, s
 def evaluate(config, workdir, *, split: str | None = None, disable_axiom: str | None = None, model=None,
              step: int | None = None) -> dict:
     """Evaluates the latest checkpoint of `workdir` (or `model` at `step`) on the prepared `split` ("val" | "train")."""
-    from nsjax.train import inputs as inputs_lib
-
     split = split or config.eval.split
     if split not in ("val", "train"):
         raise EvaluationError(f"eval.split must be 'val' or 'train', got {split!r}")

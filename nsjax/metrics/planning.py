@@ -43,13 +43,13 @@ from collections.abc import Sequence
 import jax
 import numpy as np
 
-from nsjax import vocab
+from nsjax import kbm, vocab
 from nsjax.metrics import geometry
 
 PROTOCOLS = ("stp3", "uniad")
 TPC_MODES = ("momad", "scene")
 AVG_SECONDS = (1, 2, 3)  # s, the horizons averaged into "Avg" by every paper
-DT = 0.5  # s, nuScenes keyframe interval
+DT = kbm.DT  # s, nuScenes keyframe interval (declared in nsjax.kbm)
 
 
 class MetricsInputError(ValueError):

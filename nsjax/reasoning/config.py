@@ -12,7 +12,7 @@ from __future__ import annotations
 import ml_collections
 
 from nsjax.config import ConfigError
-from nsjax.reasoning.extractors.llm_config import get_llm_section
+from nsjax.reasoning.llm_config import get_llm_section
 
 
 def get_section() -> ml_collections.ConfigDict:
@@ -94,7 +94,7 @@ def get_section() -> ml_collections.ConfigDict:
     c.rebuild_rules = 64  # distinct rules in the pool; past it, rebuild with the current frame's rules only
     c.rebuild_parts = 8  # arbitration copies; past it, rebuild with the whole pool under one copy
 
-    # --- LLM extractors: the `llm` sub-section (owned by nsjax.reasoning.extractors.llm_config) ---
+    # --- LLM extractors: the `llm` sub-section (owned by nsjax.reasoning.llm_config) ---
     c.llm = get_llm_section()
     return c
 

@@ -22,12 +22,17 @@ import os
 import pathlib
 import time
 
+import ml_collections
 import numpy as np
 
 from nsjax import io, vocab
 from nsjax.data import decisions as dstore
-from nsjax.reasoning.extractors.base import Extraction
+from nsjax.data.store import open_store
 from nsjax.errors import UserError
+from nsjax.reasoning.api import Reasoner
+from nsjax.reasoning.config import get_section
+from nsjax.reasoning.extractors.base import Extraction
+from nsjax.reasoning.scene import scene_from_sample
 
 UNIT_FRAMES = 512  # samples per work unit (whole scenes are never split)
 
@@ -120,8 +125,6 @@ def _extract_cached(reasoner, cache, scene, facts, token):
 
 def run_unit(store, reasoner, start: int, stop: int, settings: Settings, cache, on_frame=None):
     """Decides samples [start, stop): arrays (action, speed, tier) int32 and trace lines."""
-    from nsjax.reasoning.scene import scene_from_sample
-
     n = stop - start
     codes = np.zeros((3, n), np.int32)
     lines = []
@@ -168,11 +171,6 @@ _W: dict = {}
 
 
 def _worker_init(store_path, config_json, settings, units_dir, cache_dir):
-    import ml_collections
-
-    from nsjax.data.store import open_store
-    from nsjax.reasoning.api import Reasoner
-
     config = ml_collections.ConfigDict(json.loads(config_json))
     _W.update(store=open_store(store_path), reasoner=Reasoner(config, settings.extractor), settings=settings,
               units_dir=pathlib.Path(units_dir), cache=ExtractionCache(cache_dir) if settings.use_cache() else None)
@@ -196,15 +194,10 @@ def precompute(store, out_dir, *, config=None, extractor: str = "template", llm_
     """
     from tqdm.auto import tqdm
 
-    from nsjax.reasoning.api import Reasoner
-    from nsjax.reasoning.config import get_section
-
     config = config if config is not None else get_section()
     if pathlib.Path(out_dir).exists() and not pathlib.Path(out_dir).is_dir():  # before opening the store
         raise PrecomputeError(f"--out {out_dir} is a file, not a directory")
     if isinstance(store, (str, os.PathLike)):
-        from nsjax.data.store import open_store
-
         store = open_store(store)
     i_shard, n_shard = shard
     if not (n_shard >= 1 and 0 <= i_shard < n_shard):

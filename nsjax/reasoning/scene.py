@@ -238,7 +238,7 @@ def _leaves(sample):
     return get
 
 
-HISTORY_DT = 0.5  # s: the last history pose lies one keyframe (2 Hz) back
+HISTORY_DT = vocab.KEYFRAME_DT  # s: the last history pose lies one keyframe (2 Hz) back
 
 
 def ego_speed(speed, speed_valid, history_xy, history_valid) -> np.ndarray | float:

@@ -25,7 +25,7 @@ import jax.numpy as jnp
 from nsjax import kbm
 
 SIM_DT = 0.1  # s, the dynamics rate (10 Hz)
-PLAN_DT = 0.5  # s between plan points
+PLAN_DT = kbm.DT  # s between plan points (one keyframe)
 SUBSTEPS = 5  # SIM_DT substeps per replanning interval
 SPEED_RESPONSE = 0.5  # s, time constant of the speed loop
 LAG_GAIN = 1.0  # 1/s: m of along-track lag -> m/s of extra commanded speed

@@ -14,12 +14,12 @@ import dataclasses
 import numpy as np
 import shapely
 
-from nsjax import vocab
+from nsjax import kbm, vocab
 from nsjax.data import scenarionet
 from nsjax.data.schema import DataError
 from nsjax.sim import frames
 
-DT = 0.5  # s between keyframes (2 Hz, the planner's rate)
+DT = kbm.DT  # s between keyframes (2 Hz, the planner's rate)
 # Lane connectors through junctions have no polygon in ScenarioNet's nuScenes maps (issue 14: only ~45 % of
 # LANE_SURFACE_STREET features carry one), so the drivable area adds the centre lines grown by half a lane.
 CENTERLINE_BUFFER = 2.0  # m, docs/closed_loop.md

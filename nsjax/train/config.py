@@ -80,3 +80,22 @@ def check_config(config) -> None:
             raise ConfigError(f"{key}={v!r}: must be a number > 0")
     if "reasoning" in config:
         check_section(config.reasoning, prefix="reasoning.")
+
+
+def inputs_section() -> ml_collections.ConfigDict:
+    """Defaults of input preparation (config key `inputs`; `nsjax.train.inputs` prepares them)."""
+    c = ml_collections.ConfigDict()
+    c.source = "synthetic"  # "synthetic" | "ego-trajectories" | "store"
+    c.data_dir = ""  # where prepared inputs go; "" -> <workdir>/data
+    c.train_scenes = 24  # synthetic scenes for training
+    c.val_scenes = 6  # synthetic scenes for validation (other seeds)
+    c.val_seed_offset = 10_000  # validation seed = config.seed + this
+    # For source = "ego-trajectories": the folder of ego_trajectories_{train,val}.json (relative: to the working directory).
+    c.ego_dir = "../shared/data/nuscenes-ego-trajectories"
+    # For source = "store": existing directories.
+    c.train_store = ""
+    c.val_store = ""
+    c.train_decisions = ""
+    c.val_decisions = ""
+    c.extractor = "template"  # rule extractor used to precompute decisions
+    return c

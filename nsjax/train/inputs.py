@@ -18,6 +18,9 @@ import pathlib
 
 import ml_collections
 
+from nsjax.data import convert, decisions as decisions_store
+from nsjax.reasoning import precompute
+
 
 @dataclasses.dataclass(frozen=True)
 class Inputs:
@@ -27,29 +30,7 @@ class Inputs:
     val_decisions: pathlib.Path
 
 
-def get_section() -> ml_collections.ConfigDict:
-    """Defaults of input preparation (config key `inputs`)."""
-    c = ml_collections.ConfigDict()
-    c.source = "synthetic"  # "synthetic" | "ego-trajectories" | "store"
-    c.data_dir = ""  # where prepared inputs go; "" -> <workdir>/data
-    c.train_scenes = 24  # synthetic scenes for training
-    c.val_scenes = 6  # synthetic scenes for validation (other seeds)
-    c.val_seed_offset = 10_000  # validation seed = config.seed + this
-    # For source = "ego-trajectories": the folder of ego_trajectories_{train,val}.json (relative: to the working directory).
-    c.ego_dir = "../shared/data/nuscenes-ego-trajectories"
-    # For source = "store": existing directories.
-    c.train_store = ""
-    c.val_store = ""
-    c.train_decisions = ""
-    c.val_decisions = ""
-    c.extractor = "template"  # rule extractor used to precompute decisions
-    return c
-
-
 def _decisions(config: ml_collections.ConfigDict, store_dir: pathlib.Path, out_dir: pathlib.Path) -> pathlib.Path:
-    from nsjax.data import decisions as decisions_store
-    from nsjax.reasoning import precompute
-
     if (out_dir / decisions_store.DECISIONS_FILE).is_file():
         return out_dir
     precompute.precompute(store_dir, out_dir, config=config.reasoning, extractor=config.inputs.extractor)
@@ -58,8 +39,6 @@ def _decisions(config: ml_collections.ConfigDict, store_dir: pathlib.Path, out_d
 
 def ego_store(config: ml_collections.ConfigDict, split: str, out: pathlib.Path) -> pathlib.Path:
     """The ego trajectories of one split as a store at `out` (converted on first use; complete stores are kept)."""
-    from nsjax.data import convert
-
     ego_dir = pathlib.Path(config.inputs.ego_dir)
     if not ego_dir.exists():
         raise FileNotFoundError(f"inputs.ego_dir={str(ego_dir)!r} does not exist (run from the repository root, or set it)")
@@ -79,8 +58,6 @@ def prepare(config: ml_collections.ConfigDict, workdir) -> Inputs:
         return Inputs(*(pathlib.Path(c[k]) for k in ("train_store", "val_store", "train_decisions", "val_decisions")))
     if c.source not in ("synthetic", "ego-trajectories"):
         raise ValueError(f"inputs.source must be 'synthetic', 'ego-trajectories' or 'store', got {c.source!r}")
-
-    from nsjax.data import convert
 
     data_dir = pathlib.Path(c.data_dir) if c.data_dir else pathlib.Path(workdir) / "data"
     stores = {}

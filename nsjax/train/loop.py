@@ -18,22 +18,9 @@ import numpy as np
 from flax import nnx
 
 from nsjax import losses, model as model_lib
-from nsjax.data import pipeline, store as store_lib
+from nsjax.data import pipeline
 from nsjax.train import checkpoint, distributed, inputs as inputs_lib, logs, optim, step as step_lib
 from nsjax.train.config import check_config
-
-
-
-def check_consistency(config: ml_collections.ConfigDict) -> None:
-    """Sections that repeat a quantity must agree (a 12-step model on 6-step data fails here, not mid-run)."""
-    pairs = [
-        ("model.horizon", config.model.horizon, "data.num_future", config.data.num_future),
-        ("model.history_steps", config.model.history_steps, "data.num_history", config.data.num_history),
-        ("model.dt", config.model.dt, "data.dt", config.data.dt),
-    ]
-    for a, va, b, vb in pairs:
-        if va != vb:
-            raise ValueError(f"config mismatch: {a}={va} but {b}={vb}; set both")
 
 
 def make_loss_fn(config: ml_collections.ConfigDict):
@@ -78,7 +65,6 @@ def train(config: ml_collections.ConfigDict, workdir, *, progress: bool = True) 
     """Trains to `config.train.num_steps`; returns the last logged scalars and paths."""
     workdir = pathlib.Path(workdir)
     check_config(config)  # bad values fail here, before any data work
-    check_consistency(config)
     workdir.mkdir(parents=True, exist_ok=True)
     dist = distributed.settings(config)
     distributed.initialize(dist)

@@ -6,7 +6,7 @@ Agg, and the process-wide backend (e.g. a notebook's inline one) is left alone.
 A notebook shows a returned Figure by evaluating it in a cell.
 
     from nsjax import viz
-    fig = viz.explanation_figure(explanation, sample, plan)   # one frame, no batch dims
+    fig = viz.explanation_figure(explanation, sample, plan, chain=describe(explanation))   # one frame, no batch dims
     viz.save_figure(fig, "out/explain.png")                    # atomic; prints what it wrote
     viz.save_figure(viz.metrics_figure({"kbm": [m_seed0, m_seed1]}), "out/ablation.png")
 

@@ -11,7 +11,7 @@ from __future__ import annotations
 import numpy as np
 from matplotlib import patches
 
-from nsjax import types, vocab
+from nsjax import kbm, types, vocab
 from nsjax.metrics import EGO_FORWARD_OFFSET, EGO_LENGTH, EGO_WIDTH
 
 CATEGORY_COLORS = {
@@ -178,7 +178,7 @@ def plot_bev(
     lateral: float = 25.0,
     show_modes: bool = True,
     show_velocities: bool = True,
-    dt: float = 0.5,
+    dt: float = kbm.DT,
     title: str | None = None,
     legend: bool = True,
 ):

@@ -22,22 +22,22 @@ def _wrap(lines: list[str], width: int) -> list[str]:
     return out
 
 
-def chain_text(explanation: dict, *, width: int = 78, max_lines: int = 64) -> str:
-    """The reasoning chain (`nsjax.evaluate.explain.describe`) wrapped to `width`, at most `max_lines` lines."""
-    from nsjax.evaluate.explain import describe
-
-    lines = _wrap(describe(explanation), width)
+def chain_text(chain: list[str], *, width: int = 78, max_lines: int = 64) -> str:
+    """The reasoning chain's lines (`nsjax.evaluate.explain.describe`) wrapped to `width`, at most `max_lines` lines."""
+    lines = _wrap(list(chain), width)
     if len(lines) > max_lines:
         lines = lines[: max_lines - 1] + [f"... ({len(lines) - max_lines + 1} more lines in the JSON)"]
     return "\n".join(lines)
 
 
-def explanation_figure(explanation: dict, sample: types.Sample, plan: types.Plan, *, config=None) -> Figure:
+def explanation_figure(explanation: dict, sample: types.Sample, plan: types.Plan, *, chain: list[str],
+                       config=None) -> Figure:
     """BEV (left), speed/acceleration/steering profiles (middle), the reasoning chain in words (right).
 
     Args:
       explanation: `nsjax.evaluate.explain.build_explanation` output for this frame.
       sample, plan: the frame (no batch dims).
+      chain: the reasoning chain in words, one line per entry (`nsjax.evaluate.explain.describe(explanation)`).
       config: the `viz` config section (default `nsjax.viz.get_section()`).
     Returns a matplotlib Figure (not attached to any screen); save it with `save_figure`.
     """
@@ -58,7 +58,7 @@ def explanation_figure(explanation: dict, sample: types.Sample, plan: types.Plan
              forward=tuple(c.bev_forward), lateral=float(c.bev_lateral), dt=float(explanation["frame"]["dt"]),
              title=f"bird's-eye view, ego frame (command {explanation['frame']['command']})")
     plot_profiles(axes, plan, sample, explanation["frame"]["dt"], has_kbm=explanation["controls"]["has_kbm"])
-    ax_text.text(0.0, 1.0, chain_text(explanation, width=int(c.text_wrap), max_lines=int(c.text_lines)),
+    ax_text.text(0.0, 1.0, chain_text(chain, width=int(c.text_wrap), max_lines=int(c.text_lines)),
                  transform=ax_text.transAxes, va="top", ha="left", family="monospace", fontsize=7.6)
     fig.suptitle(f"{explanation['token']}: decision {dec['action']}/{dec['speed']} [{dec['tier']}] "
                  f"by {w['source']}; b_v = {explanation['decision_embedding']['velocity_bias']:+.2f} m/s",

@@ -13,8 +13,9 @@ from __future__ import annotations
 import importlib
 from collections.abc import Callable
 
-from nsjax.reasoning.extractors.base import Extraction, RuleExtractor
 from nsjax.errors import UserError
+from nsjax.reasoning.config import get_section
+from nsjax.reasoning.extractors.base import Extraction, RuleExtractor
 
 _REGISTRY: dict[str, tuple[str, str | None] | Callable] = {
     "template": ("nsjax.reasoning.extractors.template:TemplateExtractor", None),
@@ -45,8 +46,6 @@ def names() -> list[str]:
 def create(name: str, config=None) -> RuleExtractor:
     """Builds the extractor registered as `name` from the reasoning config section (default config if None)."""
     if config is None:
-        from nsjax.reasoning.config import get_section
-
         config = get_section()
     if name not in _REGISTRY:
         raise ExtractorError(f"unknown extractor {name!r}; known: {', '.join(names())}")

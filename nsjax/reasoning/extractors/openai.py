@@ -33,6 +33,7 @@ import urllib.error
 import urllib.parse
 import urllib.request
 
+from nsjax.reasoning import config as rconfig, extractors as registry, validate
 from nsjax.reasoning.extractors import llm_common as lc
 from nsjax.reasoning.extractors.base import Extraction
 
@@ -417,8 +418,6 @@ def resolve_fallback(fallback):
     """An extractor object from `fallback` (object, registry name, or None)."""
     if fallback is None or hasattr(fallback, "extract"):
         return fallback
-    from nsjax.reasoning import extractors as registry
-
     return registry.create(fallback)
 
 
@@ -449,18 +448,13 @@ def finish_with_fallback(extractor, scene, facts, reason: str, meta: dict, t0: f
     )
 
 
-def prevalidate(rules: list[str]) -> list[dict] | None:
+def prevalidate(rules: list[str]) -> list[dict]:
     """The reasoning engine's validator verdict on compiled rules (default caps): rejected [{rule, reason}].
 
     All rules are still passed on (the engine validates again and reports
     rejections in the trace); this only decides whether the LLM gave anything
-    usable at all. None when the validator is not importable.
+    usable at all.
     """
-    try:
-        from nsjax.reasoning import config as rconfig
-        from nsjax.reasoning import validate
-    except ImportError:
-        return None
     global _VALIDATION_CONFIG
     if _VALIDATION_CONFIG is None:
         _VALIDATION_CONFIG = rconfig.get_section()
@@ -486,7 +480,7 @@ def finish_parsed(extractor, scene, facts, text: str, meta: dict, t0: float) -> 
     rules = lc.compile_rules(parsed.specs, extractor.table)
     rejected = prevalidate(rules)
     meta["parse"]["validator_rejected"] = rejected
-    if rejected is not None and len(rejected) == len(rules):
+    if len(rejected) == len(rules):
         why = "; ".join(sorted({r["reason"] for r in rejected}))[:300]
         return finish_with_fallback(extractor, scene, facts, f"no rule passed validation: {why}", meta, t0)
     return Extraction(

@@ -1,7 +1,8 @@
 """Defaults of the LLM rule extractors (`openai`, `llamacpp`).
 
 Merged into the reasoning config as its `llm` sub-section, i.e. fields are
-reached as `reasoning.llm.<field>` (see the report to the lead).
+reached as `reasoning.llm.<field>`. It lives beside `nsjax.reasoning.config`, which
+imports it, rather than in `extractors/`, whose registry imports that config.
 """
 
 from __future__ import annotations
