@@ -31,6 +31,7 @@ import traceback
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
 
 import _common as C  # noqa: E402
+from nsjax import io  # noqa: E402
 
 SECTIONS = {  # name -> module
     "metrics": "bench_metrics_rows",
@@ -126,16 +127,9 @@ def _json(doc: dict) -> str:
     return json.dumps(clean(doc), indent=1, default=str, allow_nan=False) + "\n"
 
 
-def _atomic_write(path: pathlib.Path, text: str) -> None:
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    tmp.write_text(text)
-    os.replace(tmp, path)
-
-
 def results_block(doc: dict) -> str:
     m = doc["machine"]
     return "\n".join([
-        BEGIN,
         f"Full run of {doc['date']} on {C.machine_label(m)} (load average {m.get('load_average_1m', '?')} at the start; "
         f"jax {m.get('jax')}, torch {m.get('torch', 'absent')}); {doc['seconds_total']:.0f} s in all "
         f"({', '.join(f'{k} {v:.0f} s' for k, v in doc['seconds'].items())}; CPU seconds, user + system with children: "
@@ -145,7 +139,6 @@ def results_block(doc: dict) -> str:
           f"the full run's." for r in doc.get("reruns", [])],
         "",
         table(doc["rows"]),
-        END,
     ])  # fmt: skip
 
 
@@ -179,12 +172,8 @@ without it, as `make train` does.
 
 def write_report(doc: dict) -> None:
     block = results_block(doc)
-    if REPORT.is_file() and BEGIN in (text := REPORT.read_text()) and END in text:
-        head, rest = text.split(BEGIN, 1)
-        new = head + block + rest.split(END, 1)[1]
-    else:
-        new = TEMPLATE.format(block=block)
-    _atomic_write(REPORT, new)
+    new = io.replace_section(REPORT.read_text(), BEGIN, END, block) if REPORT.is_file() else None
+    io.write_text(REPORT, new if new is not None else TEMPLATE.format(block=f"{BEGIN}\n{block}\n{END}"))
 
 
 def main(argv=None) -> int:
@@ -233,7 +222,7 @@ def main(argv=None) -> int:
           f"the start, {doc['load_average_1m_end']} at the end); per section: "
           + ", ".join(f"{k} {seconds[k]:.0f} s wall / {cpu[k]:.0f} s CPU" for k in seconds))  # fmt: skip
     if args.out:
-        _atomic_write(args.out, _json(doc))
+        io.write_text(args.out, _json(doc))
         print(f"bench: wrote {args.out}")
     elif busy and not (args.no_write or args.tiny or args.quick):
         print("bench: wrote nothing (busy machine); rerun when the load average is below "
@@ -252,7 +241,7 @@ def main(argv=None) -> int:
             doc["seconds_total"] = round(sum(doc["seconds"].values()), 1)
             order = list(SECTIONS)
             doc["rows"].sort(key=lambda r: order.index(r["section"]) if r.get("section") in order else len(order))
-        _atomic_write(out, _json(doc))
+        io.write_text(out, _json(doc))
         print(f"bench: wrote {out.relative_to(C.REPO)}")
         if not args.quick:
             write_report(doc)

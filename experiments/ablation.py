@@ -35,6 +35,8 @@ import time
 
 import numpy as np
 
+from nsjax import io
+
 # Budgets: model and training sizes. "small" is the RESULTS.md configuration for 2 shared CPU cores.
 BUDGETS = {
     "tiny": {"steps": 2, "batch": 8, "d_model": 16, "heads": 2, "synth_train": 2, "synth_test": 1, "seconds": 12.0,
@@ -53,12 +55,6 @@ VARIANTS = {  # name -> (use_kbm, use_asp); "cv" is the constant-velocity physic
 SYNTH_TEST_SEED = 20_000  # data seed of the held-out synthetic test set (training data uses seed 0)
 TABLE_KEYS = ("l2_1s", "l2_2s", "l2_3s", "l2_avg", "col_1s", "col_2s", "col_3s", "col_avg",
               "tpc_1s", "tpc_2s", "tpc_3s", "tpc_avg", "tpc_scene_avg")
-
-
-def _atomic_write(path: pathlib.Path, text: str) -> None:
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    tmp.write_text(text)
-    os.replace(tmp, path)
 
 
 def base_config(budget: dict):
@@ -310,7 +306,7 @@ def main(argv=None) -> int:
 
     def save():
         results["elapsed_s"] = time.perf_counter() - t_start
-        _atomic_write(results_path, json.dumps(results, indent=1, default=str) + "\n")
+        io.write_text(results_path, json.dumps(results, indent=1, default=str) + "\n")
 
     trained = [s for s in ("synthetic", "ego") if s in parts or ("mini" in parts and s in transfer)]
     for setting in trained:
@@ -381,7 +377,7 @@ def _write_tables(out: pathlib.Path, budget_name: str, results: dict, t_start: f
     for setting, table in results.get("tables", {}).items():
         md += [f"### {setting}\n", compact_table(table), "", "<details><summary>every column</summary>\n",
                markdown_table(table), "\n</details>\n"]
-    _atomic_write(out / "tables.md", "\n".join(md) + "\n")
+    io.write_text(out / "tables.md", "\n".join(md) + "\n")
     return "\n".join(md)
 
 

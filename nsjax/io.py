@@ -49,3 +49,29 @@ def write_json(path, obj, *, indent: int | None = 1, **dumps_kwargs) -> pathlib.
 def savez(path, **arrays) -> pathlib.Path:
     """`np.savez` of `arrays` (uncompressed) at exactly `path`."""
     return atomic_write(path, lambda f: np.savez(f, **arrays))
+
+
+def replace_section(text: str, begin: str, end: str, block: str) -> str | None:
+    """`text` with everything from the `begin` marker to the `end` marker (both kept) replaced by `block`.
+
+    `block` is the content between the markers. None when the markers are
+    missing or out of order, so the caller decides what a file without them
+    gets (an appended section, a template, an error).
+    """
+    i = text.find(begin)
+    j = text.find(end, i + len(begin)) if i >= 0 else -1
+    if i < 0 or j < 0:
+        return None
+    return text[:i] + begin + "\n" + block.strip("\n") + "\n" + end + text[j + len(end):]
+
+
+def write_section(path, begin: str, end: str, block: str) -> pathlib.Path:
+    """Rewrites the section between `begin` and `end` of the file at `path` (a generated table of a
+    hand-written document such as RESULTS.md), atomically; appends the section when the file has no
+    such markers, and creates the file when it does not exist."""
+    path = pathlib.Path(path)
+    text = path.read_text() if path.is_file() else ""
+    new = replace_section(text, begin, end, block)
+    if new is None:
+        new = text.rstrip("\n") + ("\n\n" if text.strip() else "") + begin + "\n" + block.strip("\n") + "\n" + end + "\n"
+    return write_text(path, new)

@@ -30,3 +30,18 @@ def test_a_failed_write_keeps_the_old_file_and_no_temporary(tmp_path):
         io.atomic_write(path, broken)
     assert json.loads(path.read_text()) == {"old": True}
     assert [p.name for p in tmp_path.iterdir()] == ["m.json"]
+
+
+def test_write_section_replaces_only_between_its_markers(tmp_path):
+    path = tmp_path / "RESULTS.md"
+    b, e = "<!-- t:begin -->", "<!-- t:end -->"
+    io.write_section(path, b, e, "| a |\n")
+    assert path.read_text() == f"{b}\n| a |\n{e}\n"  # created
+    path.write_text(f"# Results\n\nprose before\n\n{b}\nold\ntable\n{e}\n\nprose after, {e} again\n")
+    io.write_section(path, b, e, "\n| new |\n\n")
+    assert path.read_text() == f"# Results\n\nprose before\n\n{b}\n| new |\n{e}\n\nprose after, {e} again\n"
+    path.write_text("# Results\n\nno markers\n")
+    io.write_section(path, b, e, "x")
+    assert path.read_text() == f"# Results\n\nno markers\n\n{b}\nx\n{e}\n"  # appended
+    assert io.replace_section(f"{e} then {b}", b, e, "x") is None  # out of order: the caller decides
+    assert not list(tmp_path.glob(".*tmp*"))
