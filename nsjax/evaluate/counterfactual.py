@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import functools
 import json
-import os
 import pathlib
 import time
 
@@ -28,7 +27,7 @@ import numpy as np
 
 from clingo import ast as clingo_ast
 
-from nsjax import vocab
+from nsjax import io, vocab
 from nsjax.data import decisions as dstore
 from nsjax.errors import UserError
 from nsjax.evaluate import explain
@@ -187,13 +186,10 @@ def evaluate_disabled(config, model, store, samples, decisions, plans, traces, *
     out = pathlib.Path(out_dir) / f"counterfactual-{axiom}"
     dstore.write_decisions(out / "decisions", tokens, codes[0], codes[1], codes[2],
                            manifest={"disabled_axiom": axiom, "extractor": extractor, "traces": "traces.jsonl"})
-    tmp = out / "decisions" / f".traces.jsonl.tmp-{os.getpid()}"
-    tmp.write_text("".join(json.dumps({"token": t, "trace": tr}, separators=(",", ":")) + "\n" for t, tr in zip(tokens, cf_traces)))
-    os.replace(tmp, out / "decisions" / "traces.jsonl")
-    tmp = out / f".predictions.tmp-{os.getpid()}.npz"
-    np.savez(tmp, token=np.asarray(tokens, str), chosen=after, chosen_mode=cf_plans["chosen_mode"], action=codes[0],
-             speed=codes[1], tier=codes[2], changed=changed, plan_change_m=moved)
-    os.replace(tmp, out / "predictions.npz")
+    io.write_text(out / "decisions" / "traces.jsonl",
+                  "".join(json.dumps({"token": t, "trace": tr}, separators=(",", ":")) + "\n" for t, tr in zip(tokens, cf_traces)))
+    io.savez(out / "predictions.npz", token=np.asarray(tokens, str), chosen=after, chosen_mode=cf_plans["chosen_mode"],
+             action=codes[0], speed=codes[1], tier=codes[2], changed=changed, plan_change_m=moved)
     summary = {
         "axiom": axiom,
         "frames": len(tokens),

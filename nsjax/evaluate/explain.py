@@ -60,7 +60,9 @@ else is copied under `provenance`.
 
 from __future__ import annotations
 
+import json
 import math
+import pathlib
 import re
 
 import jax
@@ -68,7 +70,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 
-from nsjax import kbm, types, viz, vocab
+from nsjax import io, kbm, types, viz, vocab
 from nsjax.errors import UserError
 from nsjax.model import start_state
 from nsjax.reasoning.scene import scene_from_sample
@@ -655,23 +657,13 @@ def explain_frame(planner, sample: types.Sample, decision_trace: dict, *, token:
 def write_explanation(explanation: dict, sample: types.Sample, plan: types.Plan, out_dir, *, stem: str | None = None,
                       config=None) -> dict:
     """Writes `<stem>.json` and `<stem>.png` (the explanation figure) atomically; prints and returns their paths."""
-    import json
-    import os
-    import pathlib
-
     validate_explanation(explanation)
     out_dir = pathlib.Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     # A token becomes part of a file name: keep it to safe characters.
     stem = stem or "explain_" + re.sub(r"[^A-Za-z0-9._-]", "_", explanation["token"])
     json_path = out_dir / f"{stem}.json"
-    tmp = json_path.with_name(f".{json_path.name}.tmp-{os.getpid()}")
-    try:
-        tmp.write_text(json.dumps(explanation, indent=1, allow_nan=False) + "\n")
-        os.replace(tmp, json_path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
+    io.write_text(json_path, json.dumps(explanation, indent=1, allow_nan=False) + "\n")
     print(f"wrote {json_path} (explanation of {explanation['token']}, schema {explanation['schema']})")
     fig = viz.explanation_figure(explanation, sample, plan, chain=describe(explanation), config=config)
     png_path = viz.save_figure(fig, out_dir / f"{stem}.png")

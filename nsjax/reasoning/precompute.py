@@ -276,13 +276,8 @@ def _merge(out, units_dir, n_units, store, settings, fp, elapsed, frames) -> dic
             parts.append({k: z[k] for k in ("token", "action", "speed", "tier")})
     cat = {k: np.concatenate([p[k] for p in parts]) if parts else np.zeros(0) for k in ("token", "action", "speed", "tier")}
     if settings.traces:
-        tmp = out / f".traces.jsonl.tmp-{os.getpid()}"
-        with open(tmp, "w") as f:
-            for u in range(n_units):
-                f.write(_unit_paths(units_dir, u)[1].read_text())
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, out / "traces.jsonl")
+        io.atomic_write(out / "traces.jsonl",
+                        lambda f: [f.write(_unit_paths(units_dir, u)[1].read_bytes()) for u in range(n_units)])
     counts = {name: {vocab.name(kind, int(c)): int(n) for c, n in zip(*np.unique(cat[key], return_counts=True))}
               for name, kind, key in (("actions", "action", "action"), ("speeds", "speed", "speed"), ("tiers", "rule_type", "tier"))}
     manifest = {"extractor": settings.extractor, "llm_every": settings.llm_every, "source_store": str(getattr(store, "path", "")),
