@@ -35,45 +35,12 @@ import time
 
 import numpy as np
 
+from ablation_config import BUDGETS, VARIANTS, budget_config  # noqa: E402  (experiments/, beside this file)
 from nsjax import io
 
-# Budgets: model and training sizes. "small" is the RESULTS.md configuration for 2 shared CPU cores.
-BUDGETS = {
-    "tiny": {"steps": 2, "batch": 8, "d_model": 16, "heads": 2, "synth_train": 2, "synth_test": 1, "seconds": 12.0,
-             "seeds": (0,), "throughput_frames": 16},
-    # "medium": more training on the real ego data (run with --parts ego,mini --transfer-from ego).
-    "medium": {"steps": 500, "batch": 32, "d_model": 32, "heads": 2, "synth_train": 16, "synth_test": 6, "seconds": 20.0,
-               "seeds": (0, 1, 2), "throughput_frames": 256},
-    "small": {"steps": 150, "batch": 16, "d_model": 32, "heads": 2, "synth_train": 16, "synth_test": 6, "seconds": 20.0,
-              "seeds": (0, 1, 2), "throughput_frames": 256},
-}
-VARIANTS = {  # name -> (use_kbm, use_asp); "cv" is the constant-velocity physics baseline (no training)
-    "baseline": (False, False),
-    "kbm": (True, False),
-    "kbm_asp": (True, True),
-}
 SYNTH_TEST_SEED = 20_000  # data seed of the held-out synthetic test set (training data uses seed 0)
 TABLE_KEYS = ("l2_1s", "l2_2s", "l2_3s", "l2_avg", "col_1s", "col_2s", "col_3s", "col_avg",
               "tpc_1s", "tpc_2s", "tpc_3s", "tpc_avg", "tpc_scene_avg")
-
-
-def base_config(budget: dict):
-    """The default config at the budget's model / training size (the experiments' meaning is unchanged)."""
-    from nsjax import configs
-
-    c = configs.default()
-    c.model.d_model = budget["d_model"]
-    c.model.num_heads = budget["heads"]
-    c.model.decoder_layers = 1
-    c.train.batch_size = budget["batch"]
-    c.train.num_steps = budget["steps"]
-    c.train.warmup_steps = max(1, budget["steps"] // 20)
-    c.train.log_every = max(1, min(50, budget["steps"]))
-    c.train.checkpoint_every = budget["steps"]
-    c.train.keep_checkpoints = 1
-    c.train.allow_pooled_anchors = True  # small synthetic sets need not hold every command's futures
-    c.eval.batch_size = 128
-    return c
 
 
 # --- data -------------------------------------------------------------------------------------
@@ -289,7 +256,7 @@ def main(argv=None) -> int:
     parts = [x for x in args.parts.split(",") if x]
     out = pathlib.Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    base = base_config(budget)
+    base = budget_config(budget)
     base.eval.throughput_frames = budget["throughput_frames"]
     t_start = time.perf_counter()
     transfer = [x for x in args.transfer_from.split(",") if x]

@@ -1,10 +1,12 @@
-"""Ablation: no bicycle model, no decision (direct displacement regression, SparseDrive/MomAD style)."""
+"""Ablation: no bicycle model, no decision (direct displacement regression, SparseDrive/MomAD style).
 
-from nsjax import configs
+Defined in experiments/ablation_config.py (variant=baseline at the default budget), with the other variants.
+"""
+
+import pathlib
+
+from nsjax import config as config_lib
 
 
 def get_config():
-    c = configs.cpu_budget()
-    c.model.use_kbm = False
-    c.model.use_asp = False
-    return c
+    return config_lib.load_config_file(pathlib.Path(__file__).with_name("ablation_config.py").as_posix() + ":variant=baseline")

@@ -1,10 +1,12 @@
-"""Ablation: the full neuro-symbolic planner (bicycle model + ASP decision), trained from scratch."""
+"""Ablation: the full neuro-symbolic planner (bicycle model + ASP decision), trained from scratch.
 
-from nsjax import configs
+Defined in experiments/ablation_config.py (variant=kbm_asp at the default budget), with the other variants.
+"""
+
+import pathlib
+
+from nsjax import config as config_lib
 
 
 def get_config():
-    c = configs.cpu_budget()
-    c.model.use_kbm = True
-    c.model.use_asp = True
-    return c
+    return config_lib.load_config_file(pathlib.Path(__file__).with_name("ablation_config.py").as_posix() + ":variant=kbm_asp")

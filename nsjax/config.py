@@ -6,6 +6,9 @@ convention). Loaded configs are locked: assigning a key that does not exist
 raises, so a typo on the command line fails instead of being ignored.
 Overrides are `dotted.key=value` strings; values are parsed as Python
 literals and must keep the type of the default (ints may widen to floats).
+A file's `get_config(arg)` may take an argument, given after a colon
+(`experiments/ablation_config.py:variant=kbm,budget=small`, big_vision's
+convention) and read with `parse_arg`.
 """
 
 from __future__ import annotations
@@ -24,9 +27,41 @@ class ConfigError(UserError, ValueError):
     """A config file or override is malformed; the message names it."""
 
 
+def split_config_arg(spec: str | pathlib.Path) -> tuple[pathlib.Path, str | None]:
+    """`"file.py:arg"` -> (file.py, "arg"); a plain path -> (path, None)."""
+    text = str(spec)
+    head, sep, arg = text.rpartition(":")
+    if sep and head.endswith(".py") and not pathlib.Path(text).is_file():
+        return pathlib.Path(head), arg
+    return pathlib.Path(text), None
+
+
+def parse_arg(arg: str | None, **defaults) -> ml_collections.ConfigDict:
+    """A config file's argument `"key=value,key=value"` over `defaults`, typo-safe and typed like them.
+
+    `parse_arg("variant=kbm", variant="kbm_asp", budget="default")` ->
+    ConfigDict(variant="kbm", budget="default"); an unknown key or a value of
+    another type than its default raises ConfigError naming it.
+    """
+    out = ml_collections.ConfigDict(defaults)
+    for item in filter(None, (part.strip() for part in (arg or "").split(","))):
+        key, sep, raw = item.partition("=")
+        if not sep:
+            raise ConfigError(f"config argument {item!r} is not of the form key=value (in {arg!r})")
+        if key not in defaults:
+            raise ConfigError(f"config argument {item!r}: unknown key {key!r} (known: {', '.join(sorted(defaults))})")
+        value = _parse_value(raw)
+        if isinstance(defaults[key], str):
+            value = raw  # a string default takes the text as it is ("1" stays "1")
+        if defaults[key] is not None and not isinstance(value, type(defaults[key])):
+            raise ConfigError(f"config argument {item!r}: {key} expects {type(defaults[key]).__name__}")
+        out[key] = value
+    return out
+
+
 def load_config_file(path: str | pathlib.Path) -> ml_collections.ConfigDict:
-    """Runs `get_config()` of the Python config file at `path`."""
-    path = pathlib.Path(path)
+    """Runs `get_config()` of the Python config file at `path` (`get_config(arg)` for `path:arg`)."""
+    path, arg = split_config_arg(path)
     if not path.is_file():
         raise ConfigError(f"config file not found: {path}")
     spec = importlib.util.spec_from_file_location(f"nsjax_config_{path.stem}", path)
@@ -38,7 +73,9 @@ def load_config_file(path: str | pathlib.Path) -> ml_collections.ConfigDict:
     if not hasattr(module, "get_config"):
         raise ConfigError(f"{path}: defines no get_config()")
     try:
-        config = module.get_config()
+        config = module.get_config() if arg is None else module.get_config(arg)
+    except ConfigError as e:  # a bad argument: name the file it was given to
+        raise ConfigError(f"{path}:{arg}: {e}") from e
     except Exception as e:  # the user's code failed: name the file and the cause, in one line
         raise ConfigError(f"{path}: get_config() raised {type(e).__name__}: {e}") from e
     if not isinstance(config, ml_collections.ConfigDict):

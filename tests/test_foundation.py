@@ -93,3 +93,23 @@ def test_types_validate_names_the_bad_field():
         traj.validate()
     boxes = types.Boxes.from_array(np.arange(10.0).reshape(2, 5), np.ones(2, bool))
     np.testing.assert_array_equal(boxes.as_array(), np.arange(10.0).reshape(2, 5))
+
+
+def test_a_config_file_takes_an_argument_after_a_colon(tmp_path):
+    """`file.py:key=value,...` calls get_config(arg); the ablation variants are one such file."""
+    spec = REPO_ROOT / "experiments" / "ablation_config.py"
+    c = config_lib.load_config(f"{spec}:variant=baseline,budget=tiny", ["seed=2"])
+    assert (c.model.use_kbm, c.model.use_asp, c.model.d_model, c.train.num_steps, c.seed) == (False, False, 16, 2, 2)
+    for name, want in (("baseline", (False, False)), ("kbm_only", (True, False)), ("kbm_asp", (True, True))):
+        short = config_lib.load_config(REPO_ROOT / "experiments" / f"{name}.py")
+        assert (short.model.use_kbm, short.model.use_asp) == want and short.model.d_model == 128  # the default budget
+    a = config_lib.parse_arg("n=3, name=7", n=1, name="x", scale=0.5)
+    assert (a.n, a.name, a.scale) == (3, "7", 0.5)  # typed like the defaults; a string stays the text given
+    with pytest.raises(config_lib.ConfigError, match=r"ablation_config.py:variant=kbmm: variant='kbmm'"):
+        config_lib.load_config(f"{spec}:variant=kbmm")
+    with pytest.raises(config_lib.ConfigError, match="unknown key 'varian'"):
+        config_lib.load_config(f"{spec}:varian=kbm")
+    with pytest.raises(config_lib.ConfigError, match="n expects int"):
+        config_lib.parse_arg("n=two", n=1)
+    with pytest.raises(config_lib.ConfigError, match="config file not found"):
+        config_lib.load_config(f"{tmp_path / 'nope.py'}:variant=kbm")
