@@ -6,7 +6,7 @@ STAMP := $(VENV)/.installed
 WORKDIR ?= runs/default
 CONFIG ?= experiments/default.py
 
-.PHONY: setup test train train-multihost eval sim bench clean
+.PHONY: setup test train train-multihost eval sim bench notebook clean
 
 setup: $(STAMP)
 
@@ -41,6 +41,11 @@ POLICY ?= log-replay
 sim: setup
 	@test -f $(SIM_STORE)/manifest.json || $(VENV)/bin/nsjax data convert --source scenarionet --input ../shared/data/nuscenes-mini-scenarionet --out $(SIM_STORE)
 	$(VENV)/bin/nsjax sim --store $(SIM_STORE) --policy $(POLICY) --lane-polygons ../shared/data/nuscenes-mini-scenarionet $(if $(filter planner,$(POLICY)),--config $(CONFIG) --workdir $(WORKDIR)) $(if $(GIF),--gif) --out runs/sim/$(POLICY)
+
+# The ablation notebook run at the `small` budget and saved with its outputs (BUDGET=tiny for a smoke run).
+BUDGET ?= small
+notebook: setup
+	$(PY) notebooks/run.py --budget $(BUDGET)
 
 # QUICK=1: the routine subset, under 3 minutes.
 bench: setup

@@ -377,3 +377,68 @@ def test_ego_only_source_refuses_perception(shared_data, gt_results, tmp_path):
         convert.convert_source("ego-trajectories", tmp_path / "e", input_path=shared_data / "nuscenes-ego-trajectories",
                                progress=False, perception=gt_results)  # fmt: skip
     assert not (tmp_path / "e").exists()
+
+
+@pytest.fixture(scope="module")
+def light_results(gt, tmp_path_factory):
+    path = tmp_path_factory.mktemp("light") / "light.json"
+    perturb.perturb_store(gt.path, path, preset="light", kind="tracking", seed=0)
+    return path
+
+
+def test_perceived_store_reads_what_a_perception_conversion_writes(gt, sn_input, light_results, tmp_path):
+    """The read-time view (precompute / eval --perception) and the conversion give the same records, ids included."""
+    convert.convert_source("scenarionet", tmp_path / "conv", input_path=sn_input, progress=False, perception=light_results,
+                           score_threshold=0.3)
+    conv = store.open_store(tmp_path / "conv")
+    view = perception.perceived(gt, light_results, score_threshold=0.3)
+    assert isinstance(view, perception.PerceivedStore) and len(view) == len(conv) == len(gt)
+    assert view.manifest["perception"] == conv.manifest["source"]["perception"]
+    changed = 0
+    for i in range(len(gt)):
+        a, b = view.record(i), conv.record(i)
+        assert set(a) == set(b)
+        for k in a:
+            np.testing.assert_array_equal(a[k], b[k], err_msg=f"sample {i} field {k}")
+        changed += not np.array_equal(a["agents.boxes.center"], gt.record(i)["agents.boxes.center"])
+    assert changed > len(gt) // 2  # light noise moves the agents of most frames
+    s = view.samples(np.arange(4))
+    np.testing.assert_array_equal(np.asarray(s.agents.boxes.center), np.stack([conv.record(i)["agents.boxes.center"] for i in range(4)]))
+    assert perception.perceived(gt, None) is gt
+
+
+def test_precompute_and_eval_take_perception_directly(gt, sn_input, light_results, tmp_path):
+    from nsjax.evaluate import run as run_lib
+
+    convert.convert_source("scenarionet", tmp_path / "conv", input_path=sn_input, progress=False, perception=light_results)
+    d_conv, d_view, d_gt = tmp_path / "d-conv", tmp_path / "d-view", tmp_path / "d-gt"
+    precompute.precompute(tmp_path / "conv", d_conv, traces=False, progress=False)
+    assert cli.main(["reason", "precompute", "--store", str(gt.path), "--out", str(d_view), "--perception", str(light_results),
+                     "--no-traces", "--no-progress"]) == 0
+    precompute.precompute(gt, d_gt, traces=False, progress=False)
+    x, y, z = load_decisions(d_conv), load_decisions(d_view), load_decisions(d_gt)
+    for field in ("action", "speed", "tier"):
+        np.testing.assert_array_equal(getattr(x, field), getattr(y, field))
+    assert any(not np.array_equal(getattr(y, f), getattr(z, f)) for f in ("action", "speed"))  # noise changes decisions
+    decided = json.loads((d_view / "manifest.json").read_text())
+    assert decided["perception"]["file"] == "light.json" and decided["perception"]["score_threshold"] == 0.0
+    with pytest.raises(precompute.PrecomputeError, match="--overwrite"):  # other agents: another fingerprint
+        precompute.precompute(gt, d_view, traces=False, progress=False)
+    view = perception.perceived(gt, light_results)
+    run_lib._check_decided_on(view, d_view)  # the same file and threshold: fine
+    with pytest.raises(run_lib.EvaluationError, match=r"decided on the store's own agents but planning from light.json \(score >= 0\)"):
+        run_lib._check_decided_on(view, d_gt)
+    with pytest.raises(run_lib.EvaluationError, match=r"decided on light.json \(score >= 0\) but planning from the store's own"):
+        run_lib._check_decided_on(gt, d_view)
+    with pytest.raises(run_lib.EvaluationError, match="decided on light.json"):
+        run_lib._check_decided_on(perception.perceived(gt, light_results, score_threshold=0.5), d_view)
+
+
+def test_perceived_store_needs_every_token(gt, light_results, tmp_path):
+    obj = json.loads(light_results.read_text())
+    dropped = str(gt.tokens[7])
+    del obj["results"][dropped]
+    path = tmp_path / "holes.json"
+    path.write_text(json.dumps(obj))
+    with pytest.raises(PerceptionError, match=rf"holes.json: no results for 1 of {len(gt)} samples .* e.g. '{dropped}'"):
+        perception.perceived(gt, path)

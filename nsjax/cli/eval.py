@@ -6,7 +6,10 @@ writes DIR/eval/ (metrics.json, predictions.npz, rule_report.json; see
 evaluation: the split re-decided and re-planned without that axiom, and the
 change of each metric on the frames where it mattered. `--store S
 --decisions D` evaluate another store (e.g. a real nuScenes conversion)
-than the prepared split; `--out` writes elsewhere than DIR/eval.
+than the prepared split; `--out` writes elsewhere than DIR/eval; `--perception
+RESULTS.json` plans from a detector's boxes instead of the store's agents (GT
+boxes stay the collision reference), with decisions precomputed on the same
+file (`nsjax reason precompute --perception`).
 """
 
 from __future__ import annotations
@@ -23,6 +26,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--store", help="evaluate this sample store instead of the prepared split")
     parser.add_argument("--decisions", help="decisions directory of --store (nsjax reason precompute)")
     parser.add_argument("--out", help="output directory (default WORKDIR/eval)")
+    parser.add_argument("--perception", metavar="RESULTS.json",
+                        help="with --store: plan from a detection / tracking results file's boxes (decisions precomputed on it)")
+    parser.add_argument("--score-threshold", type=float, default=0.0, metavar="S", help="with --perception: drop boxes below S")
     parser.add_argument("overrides", nargs="*", help="config overrides, e.g. eval.batch_size=32")
 
 
@@ -35,16 +41,20 @@ def run(args: argparse.Namespace) -> int:
         config = config_lib.load_config(args.config, args.overrides)
         if bool(args.store) != bool(args.decisions):
             raise run_lib.EvaluationError("--store and --decisions go together")
+        if args.perception and not args.store:
+            raise run_lib.EvaluationError("--perception needs --store and --decisions (decisions precomputed with it)")
         if args.out and not args.store:
             raise run_lib.EvaluationError("--out needs --store (the prepared split always writes WORKDIR/eval)")
         if args.store and args.out:  # writes only --out: the workdir is only read
             run_lib.evaluate_store(config, args.workdir, store_dir=args.store, decisions_dir=args.decisions,
-                                   out_dir=args.out, split=args.split or "store", disable_axiom=args.disable_axiom)
+                                   out_dir=args.out, split=args.split or "store", disable_axiom=args.disable_axiom,
+                                   perception=args.perception, score_threshold=args.score_threshold)
             return 0
         with lock.hold(args.workdir, "nsjax eval"):  # WORKDIR/eval is written: one writer per workdir
             if args.store:
                 run_lib.evaluate_store(config, args.workdir, store_dir=args.store, decisions_dir=args.decisions,
-                                       split=args.split or "store", disable_axiom=args.disable_axiom)
+                                       split=args.split or "store", disable_axiom=args.disable_axiom,
+                                       perception=args.perception, score_threshold=args.score_threshold)
             else:
                 run_lib.evaluate(config, args.workdir, split=args.split, disable_axiom=args.disable_axiom)
     except (ValueError, FileNotFoundError) as e:  # UserErrors that are not ValueErrors reach nsjax.cli

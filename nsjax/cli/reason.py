@@ -1,4 +1,5 @@
-"""`nsjax reason precompute --store DIR --out DIR [--extractor NAME] [--llm-every K] [--workers N] [--shard I/N]`
+"""`nsjax reason precompute --store DIR --out DIR [--extractor NAME] [--llm-every K] [--workers N] [--shard I/N]
+[--perception RESULTS.json [--score-threshold S]]`
 and `nsjax reason score --store DIR --decisions DIR [--out FILE] [--label KEY=VALUE ...]`."""
 
 from __future__ import annotations
@@ -22,6 +23,9 @@ def add_arguments(parser) -> None:
     p.add_argument("--no-progress", action="store_true")
     p.add_argument("--overwrite", action="store_true", help="replace decisions of another store or other settings in --out")
     p.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="reasoning config overrides, e.g. ttc_emergency=2.0")
+    p.add_argument("--perception", metavar="RESULTS.json",
+                   help="decide on a nuScenes detection / tracking results file's boxes instead of the store's agents (docs/perception.md)")
+    p.add_argument("--score-threshold", type=float, default=0.0, metavar="S", help="with --perception: drop boxes scoring below S")
     s = sub.add_parser("score", help="agreement of precomputed decisions with the driver's GT future")
     s.add_argument("--store", required=True, help="sample store directory (nsjax data convert)")
     s.add_argument("--decisions", required=True, help="decisions directory of --store (nsjax reason precompute)")
@@ -43,7 +47,7 @@ def run(args) -> int:
     precompute(args.store, args.out, config=config, extractor=args.extractor or str(config.extractor), llm_every=args.llm_every,
                workers=args.workers, shard=args.shard, traces=not args.no_traces,
                cache={"auto": None, "on": True, "off": False}[args.cache], progress=not args.no_progress,
-               overwrite=args.overwrite)
+               overwrite=args.overwrite, perception=args.perception, score_threshold=args.score_threshold)
     return 0
 
 
@@ -51,6 +55,7 @@ def run_score(args) -> int:
     import json
     import pathlib
 
+    from nsjax import io
     from nsjax.config import apply_overrides
     from nsjax.data.store import open_store
     from nsjax.reasoning import score
@@ -67,9 +72,7 @@ def run_score(args) -> int:
     out = pathlib.Path(args.out) if args.out else pathlib.Path(args.decisions) / "score.json"
     report["store"], report["decisions"] = str(args.store), str(args.decisions)
     out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(f".{out.name}.tmp")
-    tmp.write_text(json.dumps(report, indent=1) + "\n")
-    tmp.replace(out)  # atomic: a previous report is never left half-overwritten
+    io.write_text(out, json.dumps(report, indent=1) + "\n")  # atomic: a previous report is never left half-overwritten
     print(score.table(report))
     print(f"nsjax reason score: wrote {out}")
     return 0

@@ -31,9 +31,9 @@ import pathlib
 
 import numpy as np
 
-from nsjax import vocab
-from nsjax.data import categories, geometry
-from nsjax.data.scene import UNKNOWN_LIDAR_POINTS, SceneLog, Shapes, boxes_block, frame_slices, pick_boxes
+from nsjax import types, vocab
+from nsjax.data import categories, geometry, schema
+from nsjax.data.scene import UNKNOWN_LIDAR_POINTS, SceneLog, Shapes, frame_slices
 from nsjax.data.schema import DataError
 
 # nuScenes detection / tracking class -> the annotation category it stands for (mapped by `categories.from_nuscenes`).
@@ -245,24 +245,122 @@ class PerceptionAgents:
 
     def __call__(self, scene: SceneLog, records: list[dict]) -> list[dict]:
         log, tracks = self.scene_log(scene)
-        ids: dict[str, int] = {}
-        track_code = np.asarray([-1 if t is None else ids.setdefault(t, len(ids)) for t in tracks], np.int32)
+        track_code = _track_codes(tracks)
         per_frame = frame_slices(log)
-        A = self.shapes.max_agents
         for i, rec in enumerate(records):
-            origin, yaw = log.ego_xy[i], log.ego_yaw[i]
-            idx, xy = pick_boxes(log, per_frame[i], origin, yaw, np.zeros(2), A, self.shapes.agent_range, 0)
-            center, size, byaw, valid = boxes_block(log, idx, xy, yaw, A)
-            vel = np.zeros((A, 2), np.float32)
-            vel[: len(idx)] = geometry.rotate_to_local(log.box_velocity[idx], yaw)
-            cat = np.zeros(A, np.int32)
-            cat[: len(idx)] = log.box_category[idx]
-            tid = np.full(A, -1, np.int32)
-            tid[: len(idx)] = track_code[idx]
-            rec.update({"agents.boxes.center": center, "agents.boxes.size": size, "agents.boxes.yaw": byaw,
-                        "agents.boxes.valid": valid, "agents.velocity": vel, "agents.category": cat,
-                        "agents.valid": valid.copy(), TRACK_ID_KEY: tid})  # fmt: skip
+            idx = per_frame[i]
+            rec.update(agent_fields(log.box_xy[idx], log.box_size[idx], log.box_yaw[idx], log.box_velocity[idx],
+                                    log.box_category[idx], track_code[idx], (log.ego_xy[i], log.ego_yaw[i]), self.shapes))
         return records
+
+
+def _track_codes(tracks: list) -> np.ndarray:
+    """Track id strings (None: a detection) -> int32 codes in order of first appearance, -1 for None."""
+    ids: dict[str, int] = {}
+    return np.asarray([-1 if t is None else ids.setdefault(t, len(ids)) for t in tracks], np.int32)
+
+
+def agent_fields(xy, size, yaw, velocity, category, track_code, pose, shapes: Shapes) -> dict[str, np.ndarray]:
+    """The `agents.*` record fields of one keyframe from its boxes in the global frame.
+
+    `pose` is the ego's global (xy, yaw); boxes are taken nearest first within
+    `shapes.agent_range`, at most `shapes.max_agents`, as annotations are
+    (`nsjax.data.scene.pick_boxes`); `track_code` (n,) int32 goes into
+    `agents.track_id` (-1: no id).
+    """
+    origin, ego_yaw = np.asarray(pose[0], np.float64), float(pose[1])
+    A = shapes.max_agents
+    local = geometry.to_local(np.asarray(xy, np.float64).reshape(-1, 2), origin, ego_yaw)
+    dist = np.linalg.norm(local, axis=-1)
+    near = np.flatnonzero(dist <= shapes.agent_range)
+    keep = near[np.argsort(dist[near], kind="stable")][:A]
+    n = len(keep)
+    center, bsize, byaw, vel = (np.zeros((A, 2), np.float32), np.zeros((A, 2), np.float32), np.zeros(A, np.float32),
+                                np.zeros((A, 2), np.float32))  # fmt: skip
+    cat, tid, valid = np.zeros(A, np.int32), np.full(A, -1, np.int32), np.zeros(A, bool)
+    center[:n], bsize[:n] = local[keep], np.asarray(size)[keep]
+    byaw[:n] = geometry.wrap_angle(np.asarray(yaw)[keep] - ego_yaw)
+    vel[:n] = geometry.rotate_to_local(np.asarray(velocity)[keep], ego_yaw)
+    cat[:n], tid[:n], valid[:n] = np.asarray(category)[keep], np.asarray(track_code)[keep], True
+    return {"agents.boxes.center": center, "agents.boxes.size": bsize, "agents.boxes.yaw": byaw, "agents.boxes.valid": valid,
+            "agents.velocity": vel, "agents.category": cat, "agents.valid": valid.copy(), TRACK_ID_KEY: tid}  # fmt: skip
+
+
+class PerceivedStore:
+    """A sample store read with a results file's boxes as its agents (`--perception` of precompute and eval).
+
+    The same replacement as a conversion with `--perception` (`PerceptionAgents`),
+    done on read from each sample's global ego pose (`ego_pose`), so an existing
+    store can be decided and evaluated on a detector's output without converting
+    it again; everything else, the future GT boxes of the collision metric
+    included, stays ground truth. Track ids are coded per scene in order of
+    first appearance over the store's samples, as at conversion. Every sample
+    token must have results (`[]` when nothing was detected).
+    """
+
+    def __init__(self, store, results: Results, score_threshold: float = 0.0):
+        self.store, self.results, self.score_threshold = store, results, float(score_threshold)
+        missing = [str(t) for t in store.tokens if str(t) not in results.boxes]
+        if missing:
+            raise PerceptionError(f"{results.path}: no results for {len(missing)} of {len(store)} samples of {store.path}, "
+                                  f"e.g. {missing[0]!r}; a results file lists every sample ([] when nothing was detected)"
+                                  f"{_token_hint(results)}")  # fmt: skip
+        self.tokens, self.scene_tokens, self.shapes, self.path = store.tokens, store.scene_tokens, store.shapes, store.path
+        self.manifest = {**store.manifest, "perception": results.describe(score_threshold)}
+        self.perception_id = f"{results.sha256[:16]}@{self.score_threshold:g}"
+        self._codes = self._scene_track_codes()
+
+    def _scene_track_codes(self) -> dict[str, dict[str, int]]:
+        codes: dict[str, dict[str, int]] = {}
+        for i in range(len(self.tokens)):  # store order: scene by scene, keyframes in time order
+            b = self.results.boxes[str(self.tokens[i])]
+            scene = codes.setdefault(str(self.scene_tokens[i]), {})
+            for k in np.flatnonzero(b.score >= self.score_threshold):
+                if b.track is not None:
+                    scene.setdefault(b.track[k], len(scene))
+        return codes
+
+    def __len__(self) -> int:
+        return len(self.store)
+
+    def index_of(self, tokens) -> np.ndarray:
+        return self.store.index_of(tokens)
+
+    def _perceive(self, i: int, rec: dict) -> dict:
+        b = self.results.boxes[str(self.tokens[i])]
+        keep = np.flatnonzero(b.score >= self.score_threshold)
+        scene = self._codes[str(self.scene_tokens[i])]
+        track = np.asarray([-1 if b.track is None else scene[b.track[k]] for k in keep], np.int32)
+        x, y, yaw = (float(v) for v in rec["ego_pose"])
+        rec.update(agent_fields(b.xy[keep], b.size[keep], b.yaw[keep], b.velocity[keep], b.category[keep], track,
+                                ((x, y), yaw), self.shapes))
+        return rec
+
+    def record(self, i: int) -> dict[str, np.ndarray]:
+        return self._perceive(int(i), self.store.record(i))
+
+    def records(self, indices) -> list[dict[str, np.ndarray]]:
+        return [self._perceive(int(i), r) for i, r in zip(indices, self.store.records(indices))]
+
+    def sample(self, i: int) -> types.Sample:
+        return schema.sample_from_arrays(self.record(i), i)
+
+    def samples(self, indices) -> types.Sample:
+        indices = np.asarray(indices, np.int64)
+        return schema.sample_from_arrays(schema.stack(self.records(indices)), indices)
+
+    def __getitem__(self, i: int) -> dict[str, np.ndarray]:
+        return self.record(i)
+
+    def __repr__(self) -> str:
+        return f"PerceivedStore({self.store!r}, {self.results.path}, score >= {self.score_threshold:g})"
+
+
+def perceived(store, perception, score_threshold: float = 0.0):
+    """`store` (a SampleStore) as seen through the results file at `perception`; the store itself when None."""
+    if perception is None:
+        return store
+    return PerceivedStore(store, load_results(perception), score_threshold)
 
 
 def unmatched_tokens(results: Results, store_tokens) -> list[str]:

@@ -32,6 +32,7 @@ import numpy as np
 
 from nsjax import io, types
 from nsjax.data import store as store_lib
+from nsjax.data import decisions as decisions_lib, perception as perception_lib
 from nsjax.data.decisions import read_traces
 from nsjax.evaluate import counterfactual as cf, explain, predict
 from nsjax.evaluate.scoring import EvaluationError, decisions_from_codes, load_decisions, plan_all, score, take
@@ -108,10 +109,33 @@ def _check_writable(out: pathlib.Path) -> None:
         raise EvaluationError(f"output directory {out} is not writable ({e.strerror})") from None
 
 
+def _check_decided_on(store, decisions_dir) -> None:
+    """EvaluationError when the decisions were precomputed on other perceived agents than the ones planned from."""
+    path = pathlib.Path(decisions_dir) / decisions_lib.MANIFEST_FILE
+    decided = json.loads(path.read_text()).get("perception") if path.is_file() else None
+    planned = store.manifest.get("perception") if isinstance(store, perception_lib.PerceivedStore) else None
+
+    def key(p):
+        return None if p is None else (p["sha256"], float(p["score_threshold"]))
+
+    def name(p):
+        return "the store's own agents" if p is None else f"{p['file']} (score >= {p['score_threshold']:g})"
+
+    if key(decided) != key(planned):
+        raise EvaluationError(f"{decisions_dir}: decided on {name(decided)} but planning from {name(planned)}; "
+                              "precompute the decisions with the same --perception and --score-threshold")
+
+
 def evaluate_store(config, workdir, *, store_dir, decisions_dir, out_dir=None, split: str = "val",
                    disable_axiom: str | None = None, model=None, step: int | None = None,
-                   measure_reasoning: bool = True, verbose: bool = True) -> dict:
+                   measure_reasoning: bool = True, verbose: bool = True, perception=None,
+                   score_threshold: float = 0.0) -> dict:
     """Plans and scores every sample of the store at `store_dir` with the decisions in `decisions_dir`.
+
+    `perception`: a nuScenes detection / tracking results file whose boxes are
+    the planner's agents (`nsjax.data.perception.PerceivedStore`; the future
+    GT boxes stay the collision reference); the decisions must have been
+    precomputed on the same file.
 
     `model`/`step` default to the latest checkpoint of `workdir`. Writes the
     files of the module docstring under `out_dir` (default WORKDIR/eval) and
@@ -123,7 +147,8 @@ def evaluate_store(config, workdir, *, store_dir, decisions_dir, out_dir=None, s
     _check_writable(pathlib.Path(out_dir) if out_dir is not None else workdir / "eval")  # now, not after planning
     if model is None:
         model, step = checkpoint.load_planner(config, workdir)
-    store = store_lib.open_store(store_dir)
+    store = perception_lib.perceived(store_lib.open_store(store_dir), perception, score_threshold)
+    _check_decided_on(store, decisions_dir)
     if len(store) == 0:
         raise EvaluationError(f"{store_dir}: the store has no samples")
     samples = store.samples(np.arange(len(store)))

@@ -26,7 +26,7 @@ import ml_collections
 import numpy as np
 
 from nsjax import io, vocab
-from nsjax.data import decisions as dstore
+from nsjax.data import decisions as dstore, perception as perception_lib
 from nsjax.data.store import open_store
 from nsjax.errors import UserError
 from nsjax.reasoning.api import Reasoner
@@ -59,10 +59,15 @@ def plan_units(scene_tokens, unit_frames: int = UNIT_FRAMES) -> list[tuple[int, 
 
 
 class ExtractionCache:
-    """Content-addressed extractor output: key = sha256(sample token, prompt hash, model)."""
+    """Content-addressed extractor output: key = sha256(sample token, prompt hash, model).
 
-    def __init__(self, root):
+    `perception_id` (a perceived store's) joins the token: perceived agents change
+    a token's facts, so their answers are cached apart from the ground truth's.
+    """
+
+    def __init__(self, root, perception_id: str | None = None):
         self.root = pathlib.Path(root)
+        self.perception_id = perception_id
         self.hits = self.misses = 0
 
     @staticmethod
@@ -104,7 +109,7 @@ class Settings:
 
 
 def _fingerprint(store, settings: Settings, config) -> str:
-    info = {"store": str(getattr(store, "path", "")), "count": len(store), "first": str(store.tokens[0]) if len(store) else "",
+    info = {"store": str(getattr(store, "path", "")), "perception": getattr(store, "perception_id", None), "count": len(store), "first": str(store.tokens[0]) if len(store) else "",
             "last": str(store.tokens[-1]) if len(store) else "", "extractor": settings.extractor,
             "llm_every": settings.llm_every, "traces": settings.traces, "config": config.to_json_best_effort(sort_keys=True)}
     return hashlib.sha256(json.dumps(info, sort_keys=True).encode()).hexdigest()[:16]
@@ -114,7 +119,7 @@ def _extract_cached(reasoner, cache, scene, facts, token):
     ex_obj = reasoner.extractor
     if cache is None or ex_obj is None:
         return reasoner.extract(scene, facts)
-    key = cache.key(token, str(getattr(ex_obj, "prompt_hash", "")), str(getattr(ex_obj, "model", getattr(ex_obj, "name", ""))))
+    key = cache.key(f"{token}|{cache.perception_id}" if cache.perception_id else token, str(getattr(ex_obj, "prompt_hash", "")), str(getattr(ex_obj, "model", getattr(ex_obj, "name", ""))))
     hit = cache.get(key)
     if hit is not None:
         return hit
@@ -170,10 +175,15 @@ def _do_unit(store, reasoner, units_dir, u, start, stop, settings, cache, on_fra
 _W: dict = {}
 
 
-def _worker_init(store_path, config_json, settings, units_dir, cache_dir):
+def _worker_init(store_path, perception_file, score_threshold, config_json, settings, units_dir, cache_dir):
     config = ml_collections.ConfigDict(json.loads(config_json))
-    _W.update(store=open_store(store_path), reasoner=Reasoner(config, settings.extractor), settings=settings,
-              units_dir=pathlib.Path(units_dir), cache=ExtractionCache(cache_dir) if settings.use_cache() else None)
+    store = perception_lib.perceived(open_store(store_path), perception_file, score_threshold)
+    _W.update(store=store, reasoner=Reasoner(config, settings.extractor), settings=settings,
+              units_dir=pathlib.Path(units_dir), cache=_cache(cache_dir, store) if settings.use_cache() else None)
+
+
+def _cache(cache_dir, store) -> ExtractionCache:
+    return ExtractionCache(cache_dir, perception_id=getattr(store, "perception_id", None))
 
 
 def _worker_unit(job):
@@ -184,8 +194,14 @@ def _worker_unit(job):
 
 def precompute(store, out_dir, *, config=None, extractor: str = "template", llm_every: int | None = None, workers: int = 1,
                shard: tuple[int, int] = (0, 1), traces: bool = True, cache: bool | None = None, progress: bool = True,
-               unit_frames: int = UNIT_FRAMES, overwrite: bool = False) -> dict | None:
+               unit_frames: int = UNIT_FRAMES, overwrite: bool = False, perception=None,
+               score_threshold: float = 0.0) -> dict | None:
     """Decides every sample of `store` (a path or an open store) into `out_dir`.
+
+    `perception`: a nuScenes detection / tracking results file whose boxes
+    are the agents decided on (`nsjax.data.perception.PerceivedStore`; boxes
+    scoring below `score_threshold` are dropped); the decisions manifest
+    records it.
 
     Returns the decisions manifest once the store is complete, or None while
     other shards still have units to do. Decisions of another store or other
@@ -199,6 +215,7 @@ def precompute(store, out_dir, *, config=None, extractor: str = "template", llm_
         raise PrecomputeError(f"--out {out_dir} is a file, not a directory")
     if isinstance(store, (str, os.PathLike)):
         store = open_store(store)
+    store = perception_lib.perceived(store, perception, score_threshold)
     i_shard, n_shard = shard
     if not (n_shard >= 1 and 0 <= i_shard < n_shard):
         raise PrecomputeError(f"shard {i_shard}/{n_shard}: need 0 <= I < N")
@@ -225,7 +242,7 @@ def precompute(store, out_dir, *, config=None, extractor: str = "template", llm_
     bar = tqdm(total=total, desc=f"reason precompute ({extractor})", unit="frame", disable=not progress)
     if todo and workers == 1:
         reasoner = Reasoner(config, extractor)
-        c = ExtractionCache(cache_dir) if settings.use_cache() else None
+        c = _cache(cache_dir, store) if settings.use_cache() else None
         for u in todo:
             _do_unit(store, reasoner, units_dir, u, *units[u], settings, c, on_frame=lambda: bar.update(1))
     elif todo:
@@ -235,7 +252,8 @@ def precompute(store, out_dir, *, config=None, extractor: str = "template", llm_
             raise PrecomputeError("workers > 1 needs a store opened from a path")
         # spawn, not fork: forked workers deadlock on locks the parent's store readers / JAX hold.
         ctx = mp.get_context("spawn")
-        args = (str(store.path), config.to_json(), settings, str(units_dir), str(cache_dir))
+        perception_file = None if perception is None else str(pathlib.Path(perception).resolve())
+        args = (str(store.path), perception_file, score_threshold, config.to_json(), settings, str(units_dir), str(cache_dir))
         with ctx.Pool(workers, initializer=_worker_init, initargs=args) as pool:
             for _, n in pool.imap_unordered(_worker_unit, [(u, *units[u]) for u in todo]):
                 bar.update(n)
@@ -281,6 +299,7 @@ def _merge(out, units_dir, n_units, store, settings, fp, elapsed, frames) -> dic
     counts = {name: {vocab.name(kind, int(c)): int(n) for c, n in zip(*np.unique(cat[key], return_counts=True))}
               for name, kind, key in (("actions", "action", "action"), ("speeds", "speed", "speed"), ("tiers", "rule_type", "tier"))}
     manifest = {"extractor": settings.extractor, "llm_every": settings.llm_every, "source_store": str(getattr(store, "path", "")),
+                "perception": store.manifest.get("perception") if isinstance(store, perception_lib.PerceivedStore) else None,
                 "fingerprint": fp, "traces": "traces.jsonl" if settings.traces else None, "counts": counts,
                 "last_run_seconds": round(elapsed, 3), "last_run_frames": frames}
     path = dstore.write_decisions(out, cat["token"], cat["action"], cat["speed"], cat["tier"], manifest=manifest)
