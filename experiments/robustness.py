@@ -15,8 +15,15 @@ nuScenes val scenes; the same on 10 synthetic scenes generated with a seed
 (101) the training data never uses (`--parts`). It also counts, per axiom, the frames where it fires
 under noisy perception but not under GT perception (false alarms) and the
 reverse (misses), and how often the decision (action, speed) equals the one
-made on GT perception. Results: experiments/results/robustness.json and
-RESULTS.md between the robustness markers.
+made on GT perception. With `--planner NAME=CONFIG@RUN,RUN,...` (one per
+planner, e.g. KBM and KBM + ASP, one trained run per seed) it also plans every
+condition's frames with each run, from the perceived agents and the
+decisions made on them, and scores open-loop L2 / collisions against the GT
+future (`nsjax.evaluate.scoring`, as `nsjax eval` does), beside constant
+velocity (which no perception changes). `--planner-only` reuses the stores
+and decisions of an earlier run in --work. Results:
+experiments/results/robustness.json and RESULTS.md between the robustness
+markers.
 """
 
 from __future__ import annotations
@@ -36,11 +43,16 @@ sys.path.insert(0, str(REPO / "experiments"))
 
 import decisions as D  # noqa: E402  (experiments/decisions.py: store conversion, scoring, table rows)
 
+import ablation  # noqa: E402  (experiments/ablation.py: the constant-velocity reference)
+
+from nsjax import config as config_lib, io  # noqa: E402
 from nsjax.data import convert, perturb  # noqa: E402
 from nsjax.data import store as store_lib  # noqa: E402
 from nsjax.reasoning import precompute  # noqa: E402
 from nsjax.data.decisions import read_traces  # noqa: E402
 from nsjax.data.decisions import load_decisions  # noqa: E402
+from nsjax.evaluate import predict, scoring  # noqa: E402
+from nsjax.train import checkpoint  # noqa: E402
 
 PRESETS = ("light", "medium", "heavy")
 RESULTS_JSON = REPO / "experiments" / "results" / "robustness.json"
@@ -106,6 +118,58 @@ def run_part(part: str, gt: pathlib.Path, source: str, input_path: pathlib.Path,
             print(f"{part} {preset} seed {seed}: {time.perf_counter() - t0:.1f} s, lon acc {runs[-1][first]['engine']['lon']['accuracy']:.3f}, "
                   f"same decision as GT perception {runs[-1]['same_decision_as_gt']:.3f}", flush=True)  # fmt: skip
         out["presets"][preset] = runs
+    return out
+
+
+PLANNER_METRICS = ("l2_avg", "col_avg")
+
+
+def gt_store_dir(part: str, work: pathlib.Path) -> pathlib.Path:
+    return work / "mini-gt" if part == "mini" else work / "synth" / "store"
+
+
+def conditions(part: str, work: pathlib.Path, seeds: list[int]) -> dict[str, list[tuple[pathlib.Path, pathlib.Path]]]:
+    """perception -> the (store, decisions) directories run_part wrote for it (one per perception seed)."""
+    out = {"gt": [(gt_store_dir(part, work), work / f"{part}-dec-gt")]}
+    for preset in PRESETS:
+        out[preset] = [(work / f"{part}-store-{preset}-{s}", work / f"{part}-dec-{preset}-{s}") for s in seeds]
+    return out
+
+
+def planner_part(part: str, work: pathlib.Path, seeds: list[int], planners: dict) -> dict:
+    """Open-loop L2 / collisions of every trained run under every perception condition, and constant velocity.
+
+    Each run is restored once and plans every condition with one compiled
+    forward; a condition's value per run is the mean over its perception seeds.
+    """
+    conds = conditions(part, work, seeds)
+    frames = {}
+    for cond, pairs in conds.items():
+        for store_dir, dec_dir in pairs:
+            st = store_lib.open_store(store_dir)
+            frames[store_dir] = (st.samples(np.arange(len(st))), scoring.load_decisions(st.tokens, dec_dir))
+    gt_samples = frames[conds["gt"][0][0]][0]
+    out = {"planners": {}}
+    base = config_lib.load_config(REPO / "experiments" / "default.py")
+    cv = ablation.constant_velocity(gt_samples, dt=float(base.data.dt), horizon=int(base.data.num_future))
+    out["constant_velocity"] = {k: scoring.score(base, gt_samples, cv)[k] for k in PLANNER_METRICS}
+    for name, (config_file, workdirs) in planners.items():
+        config = config_lib.load_config(config_file)
+        rows = {cond: [] for cond in conds}
+        for wd in workdirs:
+            model, step = checkpoint.load_planner(config, wd)
+            forward = predict.make_forward(model)
+            for cond, pairs in conds.items():
+                vals = []
+                for store_dir, _ in pairs:
+                    samples, decisions = frames[store_dir]
+                    plans, _ = scoring.plan_all(model, samples, decisions, batch_size=int(config.eval.batch_size), forward=forward)
+                    r = scoring.score(config, samples, plans["chosen"])
+                    vals.append({k: r[k] for k in PLANNER_METRICS})
+                rows[cond].append({k: float(np.mean([v[k] for v in vals])) for k in PLANNER_METRICS} | {"run": str(wd), "step": step})
+            print(f"{part} planner {name} {wd}: " + ", ".join(f"{c} L2 {rows[c][-1]['l2_avg']:.3f} col {rows[c][-1]['col_avg']:.3f}"
+                                                             for c in conds), flush=True)  # fmt: skip
+        out["planners"][name] = {"config": str(config_file), "runs": [str(w) for w in workdirs], "conditions": rows}
     return out
 
 
@@ -177,9 +241,33 @@ def _axiom_table(part: dict, title: str, n_seeds: int) -> list[str]:
 PART_TITLES = {"mini": "10 nuScenes-mini scenes", "synth": "10 held-out synthetic scenes"}
 
 
+def _planner_table(part: dict, title: str) -> list[str]:
+    p = part.get("planner")
+    if not p or not p["planners"]:
+        return []
+    conds = ["gt", *PRESETS]
+    head = ["ground truth" if c == "gt" else c for c in conds]
+    lines = [f"**Planners, {title}**: open-loop L2 Avg. (m) / collisions Avg. (%) against the GT future, planned from each "
+             "perception's agents with the decisions made on them; mean ± std over the trained runs (seeds), each run's value "
+             "the mean over the perception seeds.", "",
+             "| planner (runs) | " + " | ".join(head) + " |", "|---|" + "---|" * len(conds)]
+    for name, v in p["planners"].items():
+        cells = []
+        for c in conds:
+            rows = v["conditions"][c]
+            cells.append(f"{_ms([r['l2_avg'] for r in rows])} / {_ms([r['col_avg'] for r in rows])}")
+        lines.append(f"| {name} ({len(v['runs'])}) | " + " | ".join(cells) + " |")
+    cv = p["constant_velocity"]
+    lines.append("| constant velocity | " + " | ".join([f"{cv['l2_avg']:.3f} / {cv['col_avg']:.3f}"] * len(conds)) + " |")
+    configs = sorted({v["config"] for v in p["planners"].values()})
+    lines += ["", "Runs: " + "; ".join(f"{n}: `{v['config']}`, steps {sorted({r['step'] for r in v['conditions']['gt']})}"
+                                      for n, v in p["planners"].items()) + f" ({len(configs)} config files).", ""]
+    return lines
+
+
 def markdown(r: dict) -> str:
     n_seeds = len(r["seeds"])
-    lines = [f"Decisions (template extractor, default config) on GT perception and on perturbed perception (`nsjax data perturb`,",
+    lines = ["Decisions (template extractor, default config) on GT perception and on perturbed perception (`nsjax data perturb`,",
              f"presets of docs/perception.md, tracking files, `--score-threshold {r['score_threshold']}`), scored against the driver",
              "as in the decision-quality section (`nsjax reason score`). Presets: mean ± std over seeds "
              f"{', '.join(map(str, r['seeds']))}. \"same as GT\": share of all frames whose (action, speed) equals the decision",
@@ -189,6 +277,7 @@ def markdown(r: dict) -> str:
         for key, title in SUBSETS:
             if key in part["gt"]:
                 lines += _subset_table(part, key, title)
+        lines += _planner_table(part, PART_TITLES[part_name])
         lines += _axiom_table(part, PART_TITLES[part_name], n_seeds)
     return "\n".join(lines).rstrip("\n")
 
@@ -201,7 +290,7 @@ def write_results_md(r: dict) -> None:
         text = head + block + rest.split(END, 1)[1]
     else:
         text = text.rstrip("\n") + "\n\n## Decisions under perception errors (issue 12)\n\n" + block + "\n"
-    D._atomic_write(D.RESULTS_MD, text)
+    io.write_text(D.RESULTS_MD, text)
 
 
 def main(argv=None) -> int:
@@ -212,15 +301,32 @@ def main(argv=None) -> int:
     p.add_argument("--score-threshold", type=float, default=0.3)
     p.add_argument("--parts", default="mini,synth", help="comma list of mini (nuScenes-mini), synth (held-out synthetic)")
     p.add_argument("--report", action="store_true", help="only rewrite RESULTS.md from robustness.json")
+    p.add_argument("--planner", action="append", default=[], metavar="NAME=CONFIG@RUN,RUN,...",
+                   help="also score this trained planner's runs (one per seed) under every perception condition")
+    p.add_argument("--planner-only", action="store_true",
+                   help="only the planner columns, on the stores and decisions an earlier run left in --work")
     args = p.parse_args(argv)
+    planners = {}
+    for item in args.planner:
+        name, _, rest = item.partition("=")
+        config_file, _, runs = rest.partition("@")
+        if not (name and config_file and runs):
+            p.error(f"--planner {item!r}: expected NAME=CONFIG@RUN,RUN,...")
+        planners[name] = (config_file, [pathlib.Path(r) for r in runs.split(",")])
+    seeds = [int(s) for s in args.seeds.split(",")]
+    work = pathlib.Path(args.work)
     if args.report:
         r = json.loads(RESULTS_JSON.read_text())
     else:
-        work = pathlib.Path(args.work)
-        work.mkdir(parents=True, exist_ok=True)
-        r = run(pathlib.Path(args.shared), work, [int(s) for s in args.seeds.split(",")], args.score_threshold,
-                args.parts.split(","))
-        D._atomic_write(RESULTS_JSON, json.dumps(r, indent=1) + "\n")
+        if args.planner_only:
+            r = json.loads(RESULTS_JSON.read_text())
+        else:
+            work.mkdir(parents=True, exist_ok=True)
+            r = run(pathlib.Path(args.shared), work, seeds, args.score_threshold, args.parts.split(","))
+        if planners:
+            for part in r["parts"]:
+                r["parts"][part]["planner"] = planner_part(part, work, seeds, planners)
+        io.write_text(RESULTS_JSON, json.dumps(r, indent=1) + "\n")
         print(f"wrote {RESULTS_JSON}")
     write_results_md(r)
     print(markdown(r))
