@@ -80,15 +80,6 @@ def start_server(model: str, threads: int) -> tuple[subprocess.Popen, str]:
     sys.exit("bench_llm: llama_cpp.server did not start")
 
 
-class _NoRules:
-    name = "none"
-
-    def extract(self, scene, facts):
-        from nsjax.reasoning.extractors.base import Extraction
-
-        return Extraction(rules=[], source="none")
-
-
 def run_mode(extractor, frames) -> dict:
     from tqdm import tqdm
 
@@ -158,10 +149,9 @@ def main() -> None:
             if args.server:
                 server = "llama_cpp_python"  # json_schema as json_object + schema; grammar as `grammar`
                 ex = oa.OpenAIExtractor(base_url=url, model="smollm2", server=server, constraint=mode,
-                                        max_tokens=args.max_tokens, timeout_s=300.0, fallback=_NoRules())
+                                        max_tokens=args.max_tokens, timeout_s=300.0)
             else:
-                ex = llamacpp.LlamaCppExtractor(constraint=mode, max_tokens=args.max_tokens, n_threads=args.threads,
-                                                fallback=_NoRules())
+                ex = llamacpp.LlamaCppExtractor(constraint=mode, max_tokens=args.max_tokens, n_threads=args.threads)
             result = run_mode(ex, frames)
             result["load_average"] = round(os.getloadavg()[0], 1)
             print(json.dumps(result))

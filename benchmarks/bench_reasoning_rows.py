@@ -60,7 +60,7 @@ def _llm_rows(*, quick, tiny, llm, template_fps) -> list[dict]:
                       b="template extractor per frame", skipped=f"{type(e).__name__}: {e}")]  # fmt: skip
     with redirect_stdout(io.StringIO()):
         frames = bench_llm.real_frames(3)
-        ex = llamacpp.LlamaCppExtractor(constraint="grammar", max_tokens=128, n_threads=2, fallback=bench_llm._NoRules())
+        ex = llamacpp.LlamaCppExtractor(constraint="grammar", max_tokens=128, n_threads=2)
         res = bench_llm.run_mode(ex, frames)
     per_frame = res["warm_median_ms"] / 1e3
     C.log(f"reasoning: LLM {per_frame:.1f} s per frame")

@@ -284,6 +284,7 @@ class _SlowModel:
 
 def test_llamacpp_frame_times_out_and_falls_back(monkeypatch):
     pytest.importorskip("llama_cpp", reason="the llamacpp extractor needs llama-cpp-python (the llm extra)")
+    from nsjax.reasoning.api import extract_with_fallback
     from nsjax.reasoning.extractors import llamacpp
     from nsjax.reasoning.extractors.base import Extraction
 
@@ -295,12 +296,13 @@ def test_llamacpp_frame_times_out_and_falls_back(monkeypatch):
 
     model = _SlowModel(1.5)
     monkeypatch.setattr(llamacpp.LlamaCppExtractor, "llm", lambda self: model)
-    ex = llamacpp.LlamaCppExtractor(model_path=__file__, fallback=Fixed(), timeout_s=0.3)  # the model is never loaded
+    ex = llamacpp.LlamaCppExtractor(model_path=__file__, timeout_s=0.3)  # the model is never loaded
     t0 = time.perf_counter()
-    out = ex.extract(SCENE, "ego_speed(8).")
+    out = extract_with_fallback(ex, Fixed(), SCENE, "ego_speed(8).")
     first = time.perf_counter() - t0
     assert out.source == "fixed" and "timeout after 0.3 s (reasoning.llm.llamacpp.timeout_s)" in out.fallback
-    out = ex.extract(SCENE, "ego_speed(8).")  # the abandoned generation still holds the model
+    assert out.meta["failed_source"].startswith("llamacpp:")
+    out = extract_with_fallback(ex, Fixed(), SCENE, "ego_speed(8).")  # the abandoned generation still holds the model
     assert out.source == "fixed" and "busy" in out.fallback
     assert first < 1.0
     model.seconds = 0.0

@@ -30,6 +30,7 @@ from nsjax.reasoning import config as rconfig
 from nsjax.reasoning import facts as rfacts
 from nsjax.reasoning import scene as rscene
 from nsjax.reasoning import validate as rvalidate
+from nsjax.reasoning.api import extract_with_fallback
 from nsjax.reasoning.extractors import llm_common as lc
 from nsjax.reasoning import llm_config
 from nsjax.reasoning.extractors import openai as oa
@@ -402,7 +403,7 @@ def test_constraint_fields_per_server():
 
 def test_from_config_and_config_errors():
     cfg = llm_config.get_llm_section()
-    ex = oa.OpenAIExtractor.from_config(cfg, fallback=None)
+    ex = oa.OpenAIExtractor.from_config(cfg)
     assert ex.limits.max_rules == cfg.max_rules and ex.timeout_s == cfg.openai.timeout_s
     assert ex.fields["response_format"]["json_schema"]["schema"] == json.loads(lc.SCHEMA_FILE.read_text())
     cfg.openai.extra_body_json = "[1]"
@@ -413,15 +414,15 @@ def test_from_config_and_config_errors():
 
 
 def test_extractor_prompt_hash_for_the_precompute_cache(tmp_path):
-    a = oa.OpenAIExtractor(model="m", fallback=None)
-    assert a.prompt_hash == oa.OpenAIExtractor(model="m", fallback=None).prompt_hash
+    a = oa.OpenAIExtractor(model="m")
+    assert a.prompt_hash == oa.OpenAIExtractor(model="m").prompt_hash
     other = tmp_path / "system.txt"
     other.write_text(lc.SYSTEM_FILE.read_text().replace("careful", "cautious"))
-    variants = [oa.OpenAIExtractor(model="m", constraint="grammar", fallback=None),
-                oa.OpenAIExtractor(model="m2", fallback=None),
-                oa.OpenAIExtractor(model="m", max_tokens=7, fallback=None),
-                oa.OpenAIExtractor(model="m", system_prompt_file=str(other), fallback=None),
-                oa.OpenAIExtractor(model="m", limits=lc.Limits(max_rules=2), fallback=None)]
+    variants = [oa.OpenAIExtractor(model="m", constraint="grammar"),
+                oa.OpenAIExtractor(model="m2"),
+                oa.OpenAIExtractor(model="m", max_tokens=7),
+                oa.OpenAIExtractor(model="m", system_prompt_file=str(other)),
+                oa.OpenAIExtractor(model="m", limits=lc.Limits(max_rules=2))]
     assert len({a.prompt_hash} | {v.prompt_hash for v in variants}) == 1 + len(variants)
 
 
@@ -458,9 +459,9 @@ def test_fallback_when_server_is_down():
     port = free_port()  # bound and released: nothing listens there
     fb = fallback_extractor()
     ex = oa.OpenAIExtractor(base_url=f"http://127.0.0.1:{port}/v1", model="m", max_retries=2, backoff_s=0.05,
-                            timeout_s=2.0, fallback=fb)
+                            timeout_s=2.0)
     t0 = time.perf_counter()
-    out = ex.extract(PEDESTRIAN_SCENE, encode(PEDESTRIAN_SCENE))
+    out = extract_with_fallback(ex, fb, PEDESTRIAN_SCENE, encode(PEDESTRIAN_SCENE))
     elapsed = time.perf_counter() - t0
     assert out.fallback.startswith("server failed: connection refused")
     assert out.source == fb.extract(PEDESTRIAN_SCENE, encode(PEDESTRIAN_SCENE)).source
@@ -468,8 +469,8 @@ def test_fallback_when_server_is_down():
     attempts = out.meta["attempts"]
     assert len(attempts) == 3 and not any(a["ok"] for a in attempts)
     assert elapsed >= 0.05 + 0.1  # backoff 0.05 s then 0.1 s
-    # Without any fallback the frame still gets an (empty) extraction with the reason.
-    ex.fallback = None
+    assert out.meta["failed_source"] == "openai:m" and out.meta["fallback_source"] == out.source
+    # The extractor itself only reports: an (empty) extraction with the reason.
     out = ex.extract(EMPTY_SCENE, "")
     assert out.rules == [] and out.fallback.startswith("server failed") and out.source == "openai:m"
 
@@ -477,23 +478,23 @@ def test_fallback_when_server_is_down():
 def test_fallback_on_timeout_and_garbage():
     fb = FixedRules()
     with scripted_server([(200, chat_answer("{}"), 1.5)]) as (srv, url):
-        ex = oa.OpenAIExtractor(base_url=url, model="m", timeout_s=0.3, max_retries=1, backoff_s=0.0, fallback=fb)
-        out = ex.extract(EMPTY_SCENE, "")
+        ex = oa.OpenAIExtractor(base_url=url, model="m", timeout_s=0.3, max_retries=1, backoff_s=0.0)
+        out = extract_with_fallback(ex, fb, EMPTY_SCENE, "")
         assert out.fallback.startswith("server failed: timeout after 0.3 s") and out.source == "fixed"
         assert srv.requests == 2  # timeouts are retried
     with scripted_server([(200, b"<html>not json</html>", 0.0)]) as (srv, url):
-        ex = oa.OpenAIExtractor(base_url=url, model="m", max_retries=3, backoff_s=0.0, fallback=fb)
-        out = ex.extract(EMPTY_SCENE, "")
+        ex = oa.OpenAIExtractor(base_url=url, model="m", max_retries=3, backoff_s=0.0)
+        out = extract_with_fallback(ex, fb, EMPTY_SCENE, "")
         assert "is not JSON" in out.fallback and srv.requests == 1  # garbage is not retried
     with scripted_server([(200, json.dumps({"id": 1}).encode(), 0.0)]) as (srv, url):
-        out = oa.OpenAIExtractor(base_url=url, model="m", fallback=fb).extract(EMPTY_SCENE, "")
+        out = extract_with_fallback(oa.OpenAIExtractor(base_url=url, model="m"), fb, EMPTY_SCENE, "")
         assert "no choices[0].message" in out.fallback
     with scripted_server([(200, chat_answer("I am a language model and cannot drive."), 0.0)]) as (srv, url):
-        out = oa.OpenAIExtractor(base_url=url, model="m", fallback=fb).extract(EMPTY_SCENE, "")
+        out = extract_with_fallback(oa.OpenAIExtractor(base_url=url, model="m"), fb, EMPTY_SCENE, "")
         assert out.fallback == "unparseable output: no rule found" and out.rules == fb.extract({}, "").rules
         assert out.meta["raw"].startswith("I am a language model")
     with scripted_server([(400, b'{"error": "bad grammar"}', 0.0)]) as (srv, url):
-        out = oa.OpenAIExtractor(base_url=url, model="m", max_retries=3, fallback=fb).extract(EMPTY_SCENE, "")
+        out = oa.OpenAIExtractor(base_url=url, model="m", max_retries=3).extract(EMPTY_SCENE, "")
         assert out.fallback.startswith("server failed: HTTP 400") and "bad grammar" in out.fallback
         assert srv.requests == 1  # a client error is not retried
 
@@ -503,7 +504,7 @@ def test_retry_after_503_then_rules_from_the_answer():
         {"action": "keep_lane", "speed": "normal", "type": "efficiency", "conditions": ["path_clear", "command_left"]},
         {"action": "turn_left", "speed": "slow", "type": "legal", "conditions": ["command_left"]}]})
     with scripted_server([(503, b"busy", 0.0), (200, chat_answer(answer), 0.0)]) as (srv, url):
-        ex = oa.OpenAIExtractor(base_url=url, model="", backoff_s=0.01, fallback=FixedRules())
+        ex = oa.OpenAIExtractor(base_url=url, model="", backoff_s=0.01)
         out = ex.extract(EMPTY_SCENE, encode(EMPTY_SCENE))
     assert out.fallback is None and out.source == "openai:scripted"  # model name from GET /models
     assert out.rules == [
@@ -577,7 +578,7 @@ def llm_server():
 @pytest.mark.parametrize("constraint, server", [("json_schema", "llama_cpp_python"), ("grammar", "llamacpp")])
 def test_real_server_constrained_rules_parse_and_ground(llm_server, small_prompt, constraint, server):
     ex = oa.OpenAIExtractor(base_url=llm_server, model="smollm2", server=server, constraint=constraint,
-                            timeout_s=120.0, fallback=FixedRules(), **small_prompt)
+                            timeout_s=120.0, **small_prompt)
     facts = encode(PEDESTRIAN_SCENE)
     out = ex.extract(PEDESTRIAN_SCENE, facts)
     assert out.fallback is None, out.meta
@@ -604,7 +605,7 @@ def test_llamacpp_in_process_grammar(small_prompt):
     path = llamacpp.smollm2_model_path()
     assert path.name == llamacpp.SMOLLM2_FILE and path.stat().st_size > 50e6
     # the per-frame deadline is not under test here: a loaded 2-core runner takes up to minutes per frame
-    ex = llamacpp.LlamaCppExtractor(n_threads=2, fallback=FixedRules(), timeout_s=600.0, **small_prompt)
+    ex = llamacpp.LlamaCppExtractor(n_threads=2, timeout_s=600.0, **small_prompt)
     facts = encode(PEDESTRIAN_SCENE)
     out = ex.extract(PEDESTRIAN_SCENE, facts)
     assert out.fallback is None, out.meta
@@ -635,8 +636,8 @@ def test_weight_repacking_is_off_while_loading():
 def test_llamacpp_missing_model_is_a_clear_error(tmp_path):
     from nsjax.reasoning.extractors import llamacpp
 
-    ex = llamacpp.LlamaCppExtractor(model_path=str(tmp_path / "none.gguf"), fallback=FixedRules())
-    out = ex.extract(EMPTY_SCENE, "")  # a missing file is recorded, and the frame still gets rules
+    ex = llamacpp.LlamaCppExtractor(model_path=str(tmp_path / "none.gguf"))
+    out = extract_with_fallback(ex, FixedRules(), EMPTY_SCENE, "")  # a missing file is recorded, and the frame still gets rules
     assert out.fallback.startswith("model failed: LLMConfigError: GGUF model not found") and out.source == "fixed"
     with pytest.raises(lc.LLMConfigError, match="constraint must be one of"):
         llamacpp.LlamaCppExtractor(constraint="regex")

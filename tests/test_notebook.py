@@ -15,11 +15,24 @@ NOTEBOOK = REPO_ROOT / "notebooks" / "ablations.ipynb"
 FLAGS = {"baseline": (False, False), "KBM only": (True, False), "KBM + ASP": (True, True)}
 
 
-def test_committed_notebook_has_no_outputs():
+def test_committed_notebook_shows_a_small_run():
+    """The page a reader opens carries the tables and plots of a `small` run (`make notebook`), every cell run in order."""
     nb = nbformat.read(NOTEBOOK, as_version=4)
-    for i, cell in enumerate(nb.cells):
-        if cell.cell_type == "code":
-            assert cell.outputs == [] and cell.execution_count is None, f"cell {i} holds outputs: clear them"
+    code = [c for c in nb.cells if c.cell_type == "code"]
+    counts = [c.execution_count for c in code]
+    assert all(counts) and counts == sorted(counts), f"cells not run top to bottom in one kernel: {counts} (make notebook)"
+    outputs = [o for c in code for o in c.outputs]
+    assert not [o for o in outputs if o.output_type == "error"]
+    text = "".join(o.get("text", "") for o in outputs if o.output_type == "stream")
+    summary = json.loads(next(x for x in text.splitlines() if x.startswith("SUMMARY "))[len("SUMMARY "):])
+    assert summary["budget"] == "small" and set(summary["status"]) == set(FLAGS)
+    assert {n: summary["flags"][n] for n in FLAGS} == {n: {"use_kbm": k, "use_asp": a} for n, (k, a) in FLAGS.items()}
+    table = next(o for o in outputs if o.output_type == "display_data" and "text/markdown" in o.data
+                 and "L2 (m) Avg." in o.data["text/markdown"]).data["text/markdown"]
+    for name in FLAGS:  # the table on the page shows the run's numbers
+        row = next(r for r in table.splitlines() if r.startswith(f"| {name} (n="))
+        assert f"{summary['metrics'][name]['l2_avg']:.3f}" in row
+    assert sum("image/png" in o.get("data", {}) for o in outputs) >= 6
 
 
 def test_notebook_runs_at_the_tiny_budget(tmp_path, monkeypatch):

@@ -36,19 +36,32 @@ class Decision:
 
 
 def extract_with_fallback(extractor, fallback, scene: dict, facts_text: str, *, build_error: str | None = None) -> Extraction:
-    """Runs the extractor; on any failure uses `fallback` and records why (never raises)."""
+    """Runs the extractor; when it fails (raises, cannot be built, or reports no usable rule in
+    `Extraction.fallback`), `fallback`'s rules are used and the reason recorded (never raises).
+
+    The one fallback layer of nsjax: the LLM extractors only report why they
+    have no rules; the failed extraction's details stay in `meta` beside
+    `fallback_source` / `fallback_meta`.
+    """
+    failed = None
     if extractor is not None and build_error is None:
         try:
             ex = extractor.extract(scene, facts_text)
             if not isinstance(ex, Extraction):
                 raise TypeError(f"extract() returned {type(ex).__name__}, not Extraction")
-            return ex
+            if ex.fallback is None:
+                return ex
+            reason, failed = ex.fallback, ex
         except Exception as e:  # an extractor must never take the frame down
             reason = f"{getattr(extractor, 'name', extractor)} failed: {type(e).__name__}: {e}"
     else:
         reason = build_error
-    ex = fallback.extract(scene, facts_text)
-    return Extraction(rules=list(ex.rules), source=ex.source, fallback=reason, elapsed_ms=ex.elapsed_ms, meta=ex.meta)
+    fb = fallback.extract(scene, facts_text)
+    if failed is None:
+        return Extraction(rules=list(fb.rules), source=fb.source, fallback=reason, elapsed_ms=fb.elapsed_ms, meta=fb.meta)
+    return Extraction(rules=list(fb.rules), source=fb.source, fallback=reason, elapsed_ms=failed.elapsed_ms + fb.elapsed_ms,
+                      meta={**failed.meta, "failed_source": failed.source, "fallback_source": fb.source,
+                            "fallback_meta": fb.meta})
 
 
 class Reasoner:

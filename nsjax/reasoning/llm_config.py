@@ -29,8 +29,6 @@ def get_llm_section() -> ml_collections.ConfigDict:
     # a penalty on tokens already written steers later lines to other picks. 0 = off.
     c.presence_penalty = 0.0
     c.seed = 0
-    # Extractor used, and recorded in the trace, when the LLM fails or answers nothing usable.
-    c.fallback = "template"
 
     o = ml_collections.ConfigDict()
     o.base_url = "http://127.0.0.1:8080/v1"  # OpenAI-compatible API root (".../v1")

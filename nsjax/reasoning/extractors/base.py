@@ -19,8 +19,10 @@ class Extraction:
     Attributes:
       rules: ASP rule texts, one rule per entry, not yet validated.
       source: who wrote them, e.g. "template" or "openai:qwen3-8b".
-      fallback: None, or why this extraction fell back to another extractor
-        (server down, timeout, unparseable output) — recorded in the trace.
+      fallback: None, or why the extractor has no usable rules (server down,
+        timeout, unparseable output); the Reasoner then uses its fallback
+        extractor's rules (`nsjax.reasoning.api.extract_with_fallback`) and
+        the reason is recorded in the trace.
       elapsed_ms: wall time of the extraction.
       meta: extractor-specific details (model, prompt hash, retries, raw text).
     """

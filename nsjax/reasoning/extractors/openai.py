@@ -16,14 +16,14 @@ the vocabulary by the server's structured-output feature, chosen by
 (llama.cpp accepts a grammar or a JSON schema, never both; Qwen3's thinking
 mode on vLLM supports only JSON schema / regex.) Transport failures,
 time-outs and HTTP 408/429/5xx are retried with exponential backoff; when
-the server still fails, or its answer holds no usable rule, the frame falls
-back to another extractor (`template` by default) and the reason is
-recorded in `Extraction.fallback`.
+the server still fails, or its answer holds no usable rule, the extraction
+has no rules and the reason in `Extraction.fallback`; the Reasoner then
+decides with its fallback extractor (`reasoning.fallback_extractor`,
+`template` by default) and keeps the reason in the trace.
 """
 
 from __future__ import annotations
 
-import dataclasses
 import ipaddress
 import json
 import os
@@ -33,16 +33,13 @@ import urllib.error
 import urllib.parse
 import urllib.request
 
-from nsjax.reasoning import config as rconfig, extractors as registry, validate
 from nsjax.reasoning.extractors import llm_common as lc
-from nsjax.reasoning.extractors.base import Extraction
+from nsjax.reasoning.extractors.llm_base import CompletionError, LLMExtractor, common_kwargs, message_text
 
 SERVERS = ("openai", "ollama", "vllm", "vllm_legacy", "llamacpp", "llama_cpp_python")
 CONSTRAINTS = ("json_schema", "grammar", "none")
 _RETRY_STATUS = frozenset({408, 429, 500, 502, 503, 504})
-_MAX_RAW_CHARS = 4000  # of the model's answer kept in the trace
 _MAX_BACKOFF_S = 8.0  # s, cap on one backoff sleep
-FROM_CONFIG = object()  # from_config(): take the fallback named in the config
 
 
 class ServerError(Exception):
@@ -129,27 +126,11 @@ def http_json(url: str, body: dict | None, *, timeout_s: float, headers: dict | 
         raise ServerError(f"answer from {url} is not JSON: {snippet!r}", retryable=False) from None
 
 
-def message_text(answer: dict) -> str:
-    """The assistant text of a chat-completions answer; ServerError if it has none."""
-    try:
-        message = answer["choices"][0]["message"]
-    except (KeyError, IndexError, TypeError):
-        raise ServerError(f"answer has no choices[0].message: {str(answer)[:120]!r}", retryable=False) from None
-    if not isinstance(message, dict):
-        raise ServerError("answer message is not an object", retryable=False)
-    content = message.get("content")
-    if content is None:  # e.g. max_tokens spent inside a reasoning model's thinking
-        return ""
-    if not isinstance(content, str):
-        raise ServerError("answer message content is not text", retryable=False)
-    return content
-
-
-class OpenAIExtractor:
-    """Scene rules from an OpenAI-compatible chat server, with retries and a recorded fallback.
+class OpenAIExtractor(LLMExtractor):
+    """Scene rules from an OpenAI-compatible chat server, with retries; a failure is recorded, not raised.
 
     Keyword-only settings mirror `llm_config.get_llm_section()` (see there for
-    units); `fallback` is an extractor object, a registry name, or None.
+    units). The pipeline around the completion call is `LLMExtractor`'s.
     """
 
     name = "openai"
@@ -177,7 +158,6 @@ class OpenAIExtractor:
         schema_file: str = "",
         grammar_file: str = "",
         max_fact_lines: int = 80,
-        fallback="template",
     ):
         if timeout_s <= 0 or max_retries < 0 or backoff_s < 0 or max_tokens < 1:
             raise lc.LLMConfigError(
@@ -187,7 +167,6 @@ class OpenAIExtractor:
         self.base_url = base_url.rstrip("/")
         self.model = model
         self.server = server
-        self.constraint = constraint
         self.timeout_s = float(timeout_s)
         self.max_retries = int(max_retries)
         self.backoff_s = float(backoff_s)
@@ -197,22 +176,15 @@ class OpenAIExtractor:
         self.seed = int(seed)
         self.api_key_env = api_key_env
         self.extra_body = dict(extra_body or {})
-        self.limits = limits
-        self.max_fact_lines = int(max_fact_lines)
-        self.system_prompt_file = system_prompt_file or lc.SYSTEM_FILE
-        self.user_prompt_file = user_prompt_file or lc.USER_FILE
-        self.conditions = lc.load_conditions(conditions_file or None)
-        self.table = lc.condition_table(self.conditions)
-        self.schema, self.grammar = load_constraints(self.conditions, limits, schema_file, grammar_file)
-        self.output_format = "json" if constraint == "json_schema" else "dsl"
+        self._init_prompts(constraint=constraint, limits=limits, conditions_file=conditions_file,
+                           system_prompt_file=system_prompt_file, user_prompt_file=user_prompt_file,
+                           schema_file=schema_file, grammar_file=grammar_file, max_fact_lines=max_fact_lines)
         self.fields = constraint_fields(server, constraint, schema=self.schema, grammar=self.grammar)
-        check_prompt_files(self)
-        self.fallback = fallback
         self._resolved_model: str | None = model or None
 
     @classmethod
-    def from_config(cls, llm, *, fallback=FROM_CONFIG) -> "OpenAIExtractor":
-        """From the `llm` config section (`llm_config.get_llm_section()`); fallback default: `llm.fallback`."""
+    def from_config(cls, llm) -> "OpenAIExtractor":
+        """From the `llm` config section (`llm_config.get_llm_section()`)."""
         o = llm.openai
         return cls(
             base_url=o.base_url,
@@ -227,7 +199,6 @@ class OpenAIExtractor:
             schema_file=o.schema_file,
             grammar_file=o.grammar_file,
             **common_kwargs(llm),
-            fallback=llm.fallback if fallback is FROM_CONFIG else fallback,
         )
 
     @property
@@ -239,7 +210,7 @@ class OpenAIExtractor:
         """Hash of everything but the frame that shapes an answer (precompute's cache key, with `model`)."""
         params = {k: v for k, v in self.request_body([], self.model).items() if k not in ("messages", "model")}
         model = self.model or f"first model of {self.base_url}"
-        return static_prompt_hash(self, params, model)
+        return self.static_prompt_hash(params, model)
 
     # -- requests ---------------------------------------------------------
 
@@ -292,20 +263,11 @@ class OpenAIExtractor:
 
     # -- the interface ----------------------------------------------------
 
-    def extract(self, scene: dict, facts: str) -> Extraction:
-        t0 = time.perf_counter()
-        messages = lc.build_messages(
-            scene,
-            facts,
-            self.conditions,
-            output_format=self.output_format,
-            limits=self.limits,
-            system_file=self.system_prompt_file,
-            user_file=self.user_prompt_file,
-            max_fact_lines=self.max_fact_lines,
-        )
-        attempts: list[dict] = []
-        meta = {"server": self.server, "constraint": self.constraint, "base_url": self.base_url, "attempts": attempts}
+    def frame_meta(self, messages: list[dict]) -> dict:
+        return {"server": self.server, "constraint": self.constraint, "base_url": self.base_url, "attempts": []}
+
+    def complete(self, messages: list[dict], meta: dict) -> tuple[str, dict]:
+        attempts = meta["attempts"]
         try:
             model = self._model_name(attempts)
             body = self.request_body(messages, model)
@@ -313,77 +275,12 @@ class OpenAIExtractor:
             params["conditions"] = lc.conditions_digest(self.conditions)
             meta.update(model=model, prompt_hash=lc.prompt_hash(messages, self.constraint, model, params))
             answer = self._with_retries(
-                lambda: http_json(
-                    f"{self.base_url}/chat/completions", body, timeout_s=self.timeout_s, headers=self._headers()
-                ),
+                lambda: http_json(f"{self.base_url}/chat/completions", body, timeout_s=self.timeout_s, headers=self._headers()),
                 attempts,
             )
-            text = message_text(answer)
-        except ServerError as e:
-            return finish_with_fallback(self, scene, facts, f"server failed: {e}", meta, t0)
-        meta["raw"] = text[:_MAX_RAW_CHARS]
-        meta.update(answer_stats(answer))
-        return finish_parsed(self, scene, facts, text, meta, t0)
-
-
-# --------------------------------------------------------------------------
-# Shared by both LLM extractors
-
-
-def common_kwargs(llm) -> dict:
-    """Constructor settings common to the LLM extractors, from the `llm` config section."""
-    return dict(
-        max_tokens=llm.max_tokens,
-        temperature=llm.temperature,
-        presence_penalty=llm.presence_penalty,
-        seed=llm.seed,
-        limits=lc.Limits(
-            min_rules=llm.min_rules,
-            max_rules=llm.max_rules,
-            min_conditions=llm.min_conditions,
-            max_conditions=llm.max_conditions,
-        ),
-        conditions_file=llm.conditions_file,
-        system_prompt_file=llm.system_prompt_file,
-        user_prompt_file=llm.user_prompt_file,
-        max_fact_lines=llm.max_fact_lines,
-    )
-
-
-def static_prompt_hash(extractor, params: dict, model: str) -> str:
-    """Content hash of the constant prompt parts, constraint, sampling and condition table."""
-    system = lc.build_messages(
-        {}, "", extractor.conditions, output_format=extractor.output_format, limits=extractor.limits,
-        system_file=extractor.system_prompt_file, user_file=extractor.user_prompt_file,
-    )[0]
-    user_template = {"role": "user-template", "content": lc.read_prompt_file(extractor.user_prompt_file)}
-    params = dict(params, conditions=lc.conditions_digest(extractor.conditions), max_fact_lines=extractor.max_fact_lines)
-    return lc.prompt_hash([system, user_template], extractor.constraint, model, params)
-
-
-def check_prompt_files(extractor) -> None:
-    """Builds one prompt so that a bad template fails at construction, not on every frame."""
-    lc.build_messages(
-        {},
-        "",
-        extractor.conditions,
-        output_format=extractor.output_format,
-        limits=extractor.limits,
-        system_file=extractor.system_prompt_file,
-        user_file=extractor.user_prompt_file,
-    )
-
-
-def answer_stats(answer: dict) -> dict:
-    """Token usage and finish reason of a chat-completions answer, where given."""
-    out = {}
-    if isinstance(answer.get("usage"), dict):
-        out["usage"] = answer["usage"]
-    try:
-        out["finish_reason"] = answer["choices"][0].get("finish_reason")
-    except (KeyError, IndexError, TypeError, AttributeError):
-        pass
-    return out
+            return message_text(answer), answer
+        except (ServerError, CompletionError) as e:
+            raise CompletionError(f"server failed: {e}") from e
 
 
 def parse_extra_body(text: str) -> dict:
@@ -398,95 +295,3 @@ def parse_extra_body(text: str) -> dict:
     return value
 
 
-def load_constraints(conditions, limits: lc.Limits, schema_file: str = "", grammar_file: str = ""):
-    """(schema dict, grammar text): generated from the vocabulary unless files override them."""
-    schema = lc.rule_schema(conditions, limits)
-    grammar = lc.rule_grammar(conditions, limits)
-    if schema_file:
-        try:
-            schema = json.loads(lc.read_prompt_file(schema_file))
-        except json.JSONDecodeError as e:
-            raise lc.LLMConfigError(f"{schema_file}: schema is not JSON: {e}") from None
-    if grammar_file:
-        grammar = lc.read_prompt_file(grammar_file)
-        if "root ::=" not in grammar:
-            raise lc.LLMConfigError(f"{grammar_file}: a GBNF grammar needs a `root ::=` rule")
-    return schema, grammar
-
-
-def resolve_fallback(fallback):
-    """An extractor object from `fallback` (object, registry name, or None)."""
-    if fallback is None or hasattr(fallback, "extract"):
-        return fallback
-    return registry.create(fallback)
-
-
-def finish_with_fallback(extractor, scene, facts, reason: str, meta: dict, t0: float) -> Extraction:
-    """The fallback extractor's rules, with why the LLM was not used."""
-    try:
-        fb = resolve_fallback(extractor.fallback)
-        extractor.fallback = fb  # resolve once
-    except Exception as e:  # noqa: BLE001 - a missing fallback must not crash the frame
-        fb, reason = None, f"{reason}; fallback {extractor.fallback!r} unavailable: {e}"
-    if fb is not None:
-        try:
-            out = fb.extract(scene, facts)
-            meta["fallback_source"] = out.source
-            meta["fallback_meta"] = out.meta
-            return Extraction(
-                rules=list(out.rules),
-                source=out.source,
-                fallback=reason,
-                elapsed_ms=(time.perf_counter() - t0) * 1e3,
-                meta=meta,
-            )
-        except Exception as e:  # noqa: BLE001
-            reason = f"{reason}; fallback {getattr(fb, 'name', fb)!r} failed: {e}"
-    return Extraction(
-        rules=[], source=extractor.source, fallback=reason, elapsed_ms=(time.perf_counter() - t0) * 1e3,
-        meta=meta,
-    )
-
-
-def prevalidate(rules: list[str]) -> list[dict]:
-    """The reasoning engine's validator verdict on compiled rules (default caps): rejected [{rule, reason}].
-
-    All rules are still passed on (the engine validates again and reports
-    rejections in the trace); this only decides whether the LLM gave anything
-    usable at all.
-    """
-    global _VALIDATION_CONFIG
-    if _VALIDATION_CONFIG is None:
-        _VALIDATION_CONFIG = rconfig.get_section()
-    return list(validate.validate_rules(rules, _VALIDATION_CONFIG, source="llm").rejected)
-
-
-_VALIDATION_CONFIG = None
-
-
-def finish_parsed(extractor, scene, facts, text: str, meta: dict, t0: float) -> Extraction:
-    """Parses a model answer; no usable rule means a recorded fallback."""
-    parsed = lc.parse_rules(text, extractor.table, extractor.limits, expect="any")
-    meta["parse"] = {
-        "format": parsed.format,
-        "attempted": parsed.attempted,
-        "parsed": len(parsed.specs),
-        "truncated": parsed.truncated,
-        "dropped": parsed.dropped[:20],
-    }
-    if not parsed.specs:
-        why = "no rule found" if parsed.format == "none" else f"0 of {parsed.attempted} rules usable"
-        return finish_with_fallback(extractor, scene, facts, f"unparseable output: {why}", meta, t0)
-    rules = lc.compile_rules(parsed.specs, extractor.table)
-    rejected = prevalidate(rules)
-    meta["parse"]["validator_rejected"] = rejected
-    if len(rejected) == len(rules):
-        why = "; ".join(sorted({r["reason"] for r in rejected}))[:300]
-        return finish_with_fallback(extractor, scene, facts, f"no rule passed validation: {why}", meta, t0)
-    return Extraction(
-        rules=rules,
-        source=extractor.source,
-        fallback=None,
-        elapsed_ms=(time.perf_counter() - t0) * 1e3,
-        meta=dict(meta, specs=[dataclasses.asdict(s) for s in parsed.specs]),
-    )
