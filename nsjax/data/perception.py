@@ -31,10 +31,11 @@ import pathlib
 
 import numpy as np
 
-from nsjax import types, vocab
-from nsjax.data import categories, geometry, schema
+from nsjax import vocab
+from nsjax.data import categories, geometry
 from nsjax.data.scene import UNKNOWN_LIDAR_POINTS, SceneLog, Shapes, frame_slices
 from nsjax.data.schema import DataError
+from nsjax.data.store import RecordReader
 
 # nuScenes detection / tracking class -> the annotation category it stands for (mapped by `categories.from_nuscenes`).
 DETECTION_CLASSES = {
@@ -286,7 +287,7 @@ def agent_fields(xy, size, yaw, velocity, category, track_code, pose, shapes: Sh
             "agents.velocity": vel, "agents.category": cat, "agents.valid": valid.copy(), TRACK_ID_KEY: tid}  # fmt: skip
 
 
-class PerceivedStore:
+class PerceivedStore(RecordReader):
     """A sample store read with a results file's boxes as its agents (`--perception` of precompute and eval).
 
     The same replacement as a conversion with `--perception` (`PerceptionAgents`),
@@ -341,16 +342,6 @@ class PerceivedStore:
 
     def records(self, indices) -> list[dict[str, np.ndarray]]:
         return [self._perceive(int(i), r) for i, r in zip(indices, self.store.records(indices))]
-
-    def sample(self, i: int) -> types.Sample:
-        return schema.sample_from_arrays(self.record(i), i)
-
-    def samples(self, indices) -> types.Sample:
-        indices = np.asarray(indices, np.int64)
-        return schema.sample_from_arrays(schema.stack(self.records(indices)), indices)
-
-    def __getitem__(self, i: int) -> dict[str, np.ndarray]:
-        return self.record(i)
 
     def __repr__(self) -> str:
         return f"PerceivedStore({self.store!r}, {self.results.path}, score >= {self.score_threshold:g})"

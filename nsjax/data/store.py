@@ -236,7 +236,22 @@ def _open_shards(grain, files: list[pathlib.Path]):
         raise StoreError(f"{files[0].parent}: shards unreadable ({str(e).strip()[:200]})") from None
 
 
-class SampleStore:
+class RecordReader:
+    """Samples built from records: what a store-like reader derives from its `record(i)` / `records(indices)`."""
+
+    def sample(self, i: int) -> types.Sample:
+        return schema.sample_from_arrays(self.record(i), i)
+
+    def samples(self, indices) -> types.Sample:
+        indices = np.asarray(indices, np.int64)
+        return schema.sample_from_arrays(schema.stack(self.records(indices)), indices)
+
+    # grain RandomAccessDataSource protocol: raw records.
+    def __getitem__(self, i: int) -> dict[str, np.ndarray]:
+        return self.record(i)
+
+
+class SampleStore(RecordReader):
     """Read access to a complete store (random access by position or token)."""
 
     def __init__(self, path):
@@ -296,17 +311,6 @@ class SampleStore:
         except RuntimeError as e:  # ArrayRecord/Riegeli report damage as RuntimeError
             raise StoreError(f"{self.path}: a shard is damaged ({str(e).strip() or 'unreadable'}); "
                              "convert the store again") from None
-
-    def sample(self, i: int) -> types.Sample:
-        return schema.sample_from_arrays(self.record(i), i)
-
-    def samples(self, indices) -> types.Sample:
-        indices = np.asarray(indices, np.int64)
-        return schema.sample_from_arrays(schema.stack(self.records(indices)), indices)
-
-    # grain RandomAccessDataSource protocol: raw records.
-    def __getitem__(self, i: int) -> dict[str, np.ndarray]:
-        return self.record(i)
 
     def __repr__(self) -> str:
         return f"SampleStore({self.path}, {len(self)} samples, source={self.manifest['source'].get('name')})"
