@@ -239,9 +239,15 @@ def main(argv=None) -> int:
     p.add_argument("--steps", type=int, help="override the budget's training steps")
     p.add_argument("--transfer-from", default="synthetic,ego",
                    help="settings whose models the mini part evaluates (each is trained when mini is in --parts)")
+    p.add_argument("--report", action="store_true",
+                   help="only rewrite RESULTS.md's section of --budget from experiments/results/ablation-BUDGET.json")
+    p.add_argument("--no-results-md", action="store_true", help="leave RESULTS.md and experiments/results/ alone")
     p.add_argument("--jax-cache", default="runs/jax-cache",
                    help="persistent compilation cache: every seed of a variant compiles the same programs ('' = off)")
     args = p.parse_args(argv)
+    if args.report:
+        write_results_md(args.budget, json.loads(results_json(args.budget).read_text()))
+        return 0
     if args.jax_cache:
         import jax
 
@@ -320,7 +326,53 @@ def main(argv=None) -> int:
     save()
     print(md)
     print(f"ablation: wrote {results_path} and {out / 'tables.md'}")
+    if not args.no_results_md:
+        committed = {k: results[k] for k in ("budget", "budget_name", "machine", "elapsed_s", "tables") if k in results}
+        committed.update(commit=_git_commit(), date=time.strftime("%Y-%m-%d"), parts=parts, transfer_from=transfer)
+        io.write_text(results_json(args.budget), json.dumps(committed, indent=1, default=str) + "\n")
+        print(f"ablation: wrote {results_json(args.budget)}")
+        write_results_md(args.budget, committed)
     return 0
+
+
+RESULTS_MD = pathlib.Path(__file__).resolve().parents[1] / "RESULTS.md"
+SETTING_TITLES = {
+    "synthetic": "Held-out synthetic test set (trained on synthetic scenes)",
+    "ego": "Real nuScenes ego-trajectory validation split (trained on the ego train split)",
+    "mini": "The 10 real nuScenes-mini scenes, zero-shot (models of the settings named in each row)",
+    "mini_unseen": "nuScenes-mini scenes outside the ego train split",
+}
+
+
+def results_json(budget: str) -> pathlib.Path:
+    return pathlib.Path(__file__).resolve().parent / "results" / f"ablation-{budget}.json"
+
+
+def _git_commit() -> str:
+    import subprocess
+
+    out = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, cwd=RESULTS_MD.parent)
+    return out.stdout.strip() or "unknown"
+
+
+def results_markdown(budget: str, results: dict) -> str:
+    """The tables of one budget's run, as RESULTS.md carries them (every number from `results`)."""
+    b = results["budget"]
+    lines = [f"Budget `{budget}` (`experiments/ablation_config.py`): {b['steps']} steps of batch {b['batch']}, d_model "
+             f"{b['d_model']}, {b['heads']} heads; synthetic setting {b['synth_train']} train / {b['synth_test']} test scenes of "
+             f"{b['seconds']:g} s; seeds {', '.join(map(str, b['seeds']))} (mean ± sample std, ddof 1). Commit "
+             f"{results.get('commit', '?')}, {results.get('date', '?')}, {results.get('elapsed_s', 0):.0f} s on "
+             f"{results['machine']['cpus']} CPUs. Written by `experiments/ablation.py` from "
+             f"`experiments/results/ablation-{budget}.json`.", ""]
+    for setting, table in results.get("tables", {}).items():
+        lines += [f"**{SETTING_TITLES.get(setting, setting)}**", "", compact_table(table), ""]
+    return "\n".join(lines).rstrip("\n")
+
+
+def write_results_md(budget: str, results: dict) -> None:
+    begin, end = f"<!-- ablation-{budget}:begin (written by experiments/ablation.py) -->", f"<!-- ablation-{budget}:end -->"
+    io.write_section(RESULTS_MD, begin, end, results_markdown(budget, results))
+    print(f"ablation: wrote {RESULTS_MD} (between {begin!r} and {end!r})")
 
 
 COMPACT_KEYS = ("l2_1s", "l2_2s", "l2_3s", "l2_avg", "col_1s", "col_2s", "col_3s", "col_avg", "tpc_avg", "tpc_scene_avg")

@@ -22,6 +22,17 @@ HERE = pathlib.Path(__file__).resolve().parent
 NOTEBOOK = HERE / "ablations.ipynb"
 
 
+def machine_paths(nb) -> list[str]:
+    """Outputs that name a path of this machine (the repository, the home folder, the Python prefix): none may be committed."""
+    roots = {str(HERE.parent), str(pathlib.Path.home()), sys.prefix, sys.base_prefix} - {"/"}
+    found = []
+    for i, cell in enumerate(nb.cells):
+        for out in cell.get("outputs", []):
+            text = str(out.get("text", "")) + "".join(str(v) for k, v in out.get("data", {}).items() if k.startswith("text/"))
+            found += [f"cell {i + 1}: {root}" for root in roots if root in text]
+    return found
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--budget", default="small", help="NSJAX_BUDGET of the run (tiny | small | medium)")
@@ -29,13 +40,19 @@ def main(argv=None) -> int:
     p.add_argument("--timeout", type=int, default=3600, help="seconds per cell")
     args = p.parse_args(argv)
     os.environ["NSJAX_BUDGET"] = args.budget
+    os.environ["TQDM_DISABLE"] = "1"  # progress bars are for terminals; the page keeps the results
     nb = nbformat.read(NOTEBOOK, as_version=4)
     t0 = time.perf_counter()
     print(f"notebooks/run.py: executing {NOTEBOOK.name} at budget {args.budget!r} ({len(nb.cells)} cells) ...", flush=True)
-    client = NotebookClient(nb, timeout=args.timeout, kernel_name="python3", resources={"metadata": {"path": str(HERE)}})
+    client = NotebookClient(nb, timeout=args.timeout, kernel_name="python3", resources={"metadata": {"path": str(HERE)}},
+                            record_timing=False)
     client.on_cell_executed = lambda cell, cell_index, execute_reply: print(
         f"  cell {cell_index + 1}/{len(nb.cells)} done at {time.perf_counter() - t0:.0f} s", flush=True)
     client.execute()
+    leaks = machine_paths(nb)
+    if leaks:
+        print("notebooks/run.py: error: outputs name paths of this machine, not written: " + "; ".join(leaks[:5]), file=sys.stderr)
+        return 1
     out = pathlib.Path(args.out)
     tmp = out.with_name(f".{out.name}.tmp-{os.getpid()}")
     nbformat.write(nb, tmp)

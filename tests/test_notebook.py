@@ -33,6 +33,7 @@ def test_committed_notebook_shows_a_small_run():
         row = next(r for r in table.splitlines() if r.startswith(f"| {name} (n="))
         assert f"{summary['metrics'][name]['l2_avg']:.3f}" in row
     assert sum("image/png" in o.get("data", {}) for o in outputs) >= 6
+    assert str(REPO_ROOT) not in NOTEBOOK.read_text()  # the page names no path of the machine it ran on
 
 
 def test_notebook_runs_at_the_tiny_budget(tmp_path, monkeypatch):
