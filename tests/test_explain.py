@@ -36,7 +36,7 @@ def test_every_field_and_value(frame):
     d = _build(frame)
     assert json.loads(json.dumps(d, allow_nan=False)) == d  # strict JSON
     for path in explain.REQUIRED_FIELDS:
-        explain._get(d, path)
+        explain.field(d, path)
     assert d["schema"] == explain.SCHEMA_VERSION and d["token"] == "tok-7"
     assert d["frame"] == {"index": 7, "scene_index": 2, "frame_index": 11, "timestamp": 1532402927.5,
                           "command": "straight", "ego_speed": V0, "dt": DT}
@@ -428,3 +428,12 @@ def test_nsjax_explain_bad_sample(explained, capsys):
     assert f"--sample {n}: index out of range for a store of {n} samples" in capsys.readouterr().err
     assert cli.main([*explained["base"], "--sample", "not-a-token", *explained["over"]]) == 1
     assert "not-a-token" in capsys.readouterr().err
+
+
+def test_the_schema_doc_is_generated_from_the_one_definition():
+    from nsjax.evaluate.explain import schema
+    from tests.conftest import REPO_ROOT
+
+    doc = (REPO_ROOT / "docs" / "explanation.md").read_text()
+    assert doc == schema.schema_markdown(), "docs/explanation.md is stale: python -m nsjax.evaluate.explain.schema > docs/explanation.md"
+    assert all(f"| `{f.path}` |" in doc for f in schema.FIELDS) and len(schema.FIELDS) == len(explain.REQUIRED_FIELDS)
