@@ -73,6 +73,20 @@ def test_lateral_labels_and_unlabelled_frames():
     assert label(xy, yaw, 8.0, valid)[2] is False
 
 
+def test_labelled_frames_need_a_measured_speed_and_a_future_near_3_s():
+    xy, yaw = straight([8] * 6)
+    ones = np.ones((1, T), bool)
+    # nuScenes keyframes 0.45 s apart: the 6th lies 2.7 s ahead (more than dt / 2 = 0.25 s short of 3 s) ...
+    short = 0.45 * np.arange(1, T + 1)[None]
+    assert not S.label_driver(xy[None], yaw[None], ones, np.array([8.0]), np.array([True]), short)[2][0]
+    # ... at 0.46 s the 6th lies 2.76 s ahead: it is the pose at 3 s
+    near = 0.46 * np.arange(1, T + 1)[None]
+    assert S.label_driver(xy[None], yaw[None], ones, np.array([8.0]), np.array([True]), near)[2][0]
+    # without a measured current speed (a scene's first frame without ego status) the frame is not labelled:
+    # the future's first step is no measurement of the present
+    assert not S.label_driver(xy[None], yaw[None], ones, np.array([0.0]), np.array([False]), TIMES[None])[2][0]
+
+
 def test_decision_mapping_hand_derived():
     a = lambda n: vocab.ACTIONS.index(n)
     s = lambda n: vocab.SPEEDS.index(n)

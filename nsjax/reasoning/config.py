@@ -57,6 +57,13 @@ def get_section() -> ml_collections.ConfigDict:
     c.comfort_decel = 3.0  # m/s^2: firm but comfortable braking (emergency braking is ~7-8 m/s^2)
     c.stop_margin = 3.0  # m: extra distance kept on top of the stopping distance
 
+    # --- the ego's own trend: its acceleration measured from its timed past poses (scene `ego.acceleration`) ---
+    # A driver who is speeding up from low speed keeps doing so, one braking into a stop stands soon after, one
+    # braking firmly slows down (chosen on the nuScenes ego-train trajectories, one value per quantity).
+    c.trend_accel = 0.7  # m/s^2: above this the ego is speeding up (past the ~0.3 m/s^2 noise of 2 Hz pose differences)
+    c.trend_brake = 1.5  # m/s^2: braking harder than this is firm (half the comfortable deceleration)
+    c.trend_stop_time = 2.5  # s: at its measured deceleration the ego stands within this: it is stopping
+
     # --- vulnerable road users and static obstacles ---
     c.vru_stop_distance = 8.0  # m: a pedestrian/cyclist in the path closer than this: stop, do not creep
     c.vru_near_distance = 10.0  # m: any VRU this close ahead or beside caps the speed at `slow`
@@ -103,7 +110,8 @@ def get_section() -> ml_collections.ConfigDict:
 _POSITIVE_INTS = ("max_objects", "llm_every", "max_rules", "max_rule_chars", "max_body_literals", "max_object_literals",
                   "max_ground_estimate", "max_rule_text_chars", "max_statements", "rebuild_rules", "rebuild_parts")
 _POSITIVE_FLOATS = ("ego_length", "ego_width", "range_front", "path_length", "comfort_decel", "speed_creep",
-                    "speed_slow", "speed_normal", "speed_fast", "entering_horizon")
+                    "speed_slow", "speed_normal", "speed_fast", "entering_horizon", "trend_accel", "trend_brake",
+                    "trend_stop_time")
 
 
 def check_section(c: ml_collections.ConfigDict, *, prefix: str = "reasoning.") -> ml_collections.ConfigDict:

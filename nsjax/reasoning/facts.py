@@ -42,12 +42,15 @@ the stopping distance. Headway to the lead vehicle (nearest in-path vehicle
 or cyclist ahead) is gap_x / v_ego in deciseconds, stated only when the ego
 moves and closes in on its lead.
 
-Encoder-internal fact (for the axioms, not part of the rule vocabulary
-`FACT_PREDICATES`): `sharp_curve` when the corridor bends within the next
+Route and trend facts: `sharp_curve` when the corridor bends within the next
 max(3 s, 15 m) tighter than the ego can take at its speed with
 `turn_lateral_accel` (`sharp_curve`; a command's arc, without a map, never
 is); `lead_pulling_away` when the lead moves along the corridor faster than
-the ego by more than `closing_min`.
+the ego by more than `closing_min`. From the ego's measured acceleration a
+(scene `ego.acceleration`, absent: none of these): `ego_accelerating` when
+a >= `trend_accel`; `ego_braking` when a <= -`trend_brake`; `ego_stopping`
+when the ego moves (>= `moving_speed`), decelerates and would stand within
+`trend_stop_time` at that rate (v <= -a * trend_stop_time).
 
 Objects kept: inside the range box (range_front ahead, range_rear behind,
 range_lateral either side), ranked in-path first, then entering, then by
@@ -98,6 +101,11 @@ FACT_PREDICATES: dict[tuple[str, int], str] = {
     ("side_clear", 1): "side_clear(Side): no object in the band a nudge to Side would use",
     ("speed_limit", 1): "speed_limit(L): posted limit, m/s",
     ("limit_class", 1): "limit_class(S): the fastest speed class within the limit",
+    ("sharp_curve", 0): "sharp_curve: the corridor bends ahead tighter than the ego can take at its speed",
+    ("lead_pulling_away", 0): "lead_pulling_away: the lead moves along the corridor faster than the ego",
+    ("ego_accelerating", 0): "ego_accelerating: the ego's measured acceleration is at least trend_accel",
+    ("ego_braking", 0): "ego_braking: the ego brakes harder than trend_brake",
+    ("ego_stopping", 0): "ego_stopping: at its measured deceleration the moving ego stands within trend_stop_time",
 }
 # Constants allowed per argument position of object/8 (None: integer).
 OBJECT_ARGS = ("id", "category", "distance", "speed", "heading", "rel_pos", "attribute", "ttc")
@@ -162,7 +170,8 @@ def _cfg(config, key):
 
 _KEYS = ("ego_center_x", "ego_length", "ego_width", "path_margin", "path_length", "range_front", "range_rear",
          "range_lateral", "moving_speed", "closing_min", "reaction_time", "comfort_decel", "stop_margin",
-         "entering_horizon", "nudge_max", "side_clear_length", "max_objects", "turn_lateral_accel", "turn_min_radius")
+         "entering_horizon", "nudge_max", "side_clear_length", "max_objects", "turn_lateral_accel", "turn_min_radius",
+         "trend_accel", "trend_brake", "trend_stop_time")
 _NS: dict = {}
 
 
@@ -497,6 +506,9 @@ def encode(scene: dict, config) -> Facts:
     if g["sharp"]:
         atoms.append(("sharp_curve",))
         text.append("sharp_curve.")
+    for name in trend_facts(v, scene["ego"].get("acceleration"), P):
+        atoms.append((name,))
+        text.append(f"{name}.")
     for side in SIDES:
         if g[f"side_clear_{side}"]:
             atoms.append(("side_clear", side))
@@ -513,6 +525,20 @@ def encode(scene: dict, config) -> Facts:
         text += [f"speed_limit({lim}).", f"limit_class({lc})."]
     corridor = Corridor(source=g["source"], line=g["line"], s=g["s"][keep], d=g["d"][keep])
     return Facts(atoms=atoms, text=text, slots=slots, command=command, current_speed=cur, corridor=corridor)
+
+
+def trend_facts(v: float, accel: float | None, P) -> tuple:
+    """The names of the ego-trend facts at speed v (m/s) and measured acceleration (m/s^2, None: unknown)."""
+    if accel is None:
+        return ()
+    out = []
+    if accel >= P.trend_accel:
+        out.append("ego_accelerating")
+    if accel <= -P.trend_brake:
+        out.append("ego_braking")
+    if v >= P.moving_speed and accel < 0.0 and v <= -accel * P.trend_stop_time:
+        out.append("ego_stopping")
+    return tuple(out)
 
 
 def external_domains(config) -> str:
@@ -542,6 +568,9 @@ def external_domains(config) -> str:
         "#external left_lane_free.",
         "#external sharp_curve.",
         "#external lead_pulling_away.",
+        "#external ego_accelerating.",
+        "#external ego_braking.",
+        "#external ego_stopping.",
         "#external right_lane_free.",
         "#external side_clear((left;right)).",
         f"#external speed_limit(0..{MAX_SPEED}).",

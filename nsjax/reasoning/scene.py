@@ -2,13 +2,15 @@
 
 A scene is in the current ego frame (x forward, y left, metres, m/s, rad):
 
-    {"ego": {"speed": 6.9, "command": "straight"},
+    {"ego": {"speed": 6.9, "command": "straight", "acceleration": -0.4},
      "objects": [{"id": "p1", "category": "pedestrian", "x": 4.5, "y": 0.3,
                   "vx": 0.0, "vy": -1.2, "length": 0.7, "width": 0.7, "yaw": -1.57}],
      "map": {"left_lane_free": true, "right_lane_free": false, "speed_limit": 13.9}}
 
 Required: `ego.speed` (m/s), `ego.command` (`vocab.COMMANDS`), and for each
-object `category` (`vocab.CATEGORIES`), `x`, `y`. Optional: `objects`
+object `category` (`vocab.CATEGORIES`), `x`, `y`. Optional: `ego.acceleration`
+(m/s^2 along the ego's heading, measured from its recent past, e.g. its timed
+past poses (`ego_acceleration`); absent: unknown, no trend facts), `objects`
 (default none), object `id` (default its index), `vx`, `vy` (default 0,
 absolute velocity in ego axes), `length`, `width` (default a typical size of
 the category), `yaw` (default the direction of motion, else 0); `map` and
@@ -53,7 +55,7 @@ DEFAULT_SIZE = {
     "traffic_cone": (0.4, 0.4),
     "other": (1.0, 1.0),
 }
-_EGO_FIELDS = {"speed", "command"}
+_EGO_FIELDS = {"speed", "command", "acceleration"}
 _OBJECT_FIELDS = {"id", "category", "x", "y", "vx", "vy", "length", "width", "yaw"}
 _MAP_FIELDS = {"left_lane_free", "right_lane_free", "speed_limit"}
 _TOP_FIELDS = {"ego", "objects", "map", "token", "path"}
@@ -105,6 +107,8 @@ def validate_scene(scene) -> dict:
         if f not in ego:
             raise SceneError(f"ego.{f} is required")
     out_ego = {"speed": _number(ego["speed"], "ego.speed"), "command": _choice(ego["command"], vocab.COMMANDS, "ego.command")}
+    if ego.get("acceleration") is not None:
+        out_ego["acceleration"] = _number(ego["acceleration"], "ego.acceleration")
 
     objects = scene.get("objects", [])
     if not isinstance(objects, list):
@@ -238,18 +242,64 @@ def _leaves(sample):
     return get
 
 
-HISTORY_DT = 0.5  # s: the last history pose lies one keyframe (2 Hz) back
+def _optional(get, key):
+    try:
+        return get(key)
+    except (SceneError, AttributeError):
+        return None
 
 
-def ego_speed(speed, speed_valid, history_xy, history_valid) -> np.ndarray | float:
+HISTORY_DT = 0.5  # s: the last history pose lies one keyframe (2 Hz) back (where the sample has no pose times)
+
+
+def _history_dt(history_time, history_valid):
+    """(..., H) s between consecutive history poses and from the last one to now (> 0), from the poses' own
+    timestamps where given (nuScenes keyframes are 0.4-0.6 s apart), else HISTORY_DT each."""
+    hv = np.asarray(history_valid, bool)
+    if history_time is None:
+        return np.full(hv.shape, HISTORY_DT)
+    t = np.concatenate([np.asarray(history_time, np.float64), np.zeros(hv.shape[:-1] + (1,))], axis=-1)
+    dt = np.diff(t, axis=-1)
+    return np.where(np.isfinite(dt) & (dt > 1e-3), dt, HISTORY_DT)
+
+
+def ego_speed(speed, speed_valid, history_xy, history_valid, history_time=None) -> np.ndarray | float:
     """m/s the engine takes as the ego's speed: the ego status where valid, else the distance from the last
-    history pose over one keyframe (a source without ego status on its first frames), else 0; works on one
-    sample or on stacked arrays (leading N)."""
+    history pose over its time before now (`history_time`, s, negative; HISTORY_DT without it), else 0 (no
+    past: `ego_speed_known` is False); works on one sample or on stacked arrays (leading N)."""
     speed = np.asarray(speed, np.float64)
     hx = np.asarray(history_xy, np.float64)
-    from_history = np.hypot(hx[..., -1, 0], hx[..., -1, 1]) / HISTORY_DT
+    dt = _history_dt(history_time, history_valid)
+    from_history = np.hypot(hx[..., -1, 0], hx[..., -1, 1]) / dt[..., -1]
     out = np.where(np.asarray(speed_valid, bool), speed, np.where(np.asarray(history_valid, bool)[..., -1], from_history, 0.0))
     out = np.where(np.isfinite(out), out, 0.0)
+    return float(out) if out.ndim == 0 else out
+
+
+def ego_speed_known(speed_valid, history_valid) -> np.ndarray | bool:
+    """Whether `ego_speed` measured the speed (ego status, or a past pose), rather than assuming 0."""
+    out = np.asarray(speed_valid, bool) | np.asarray(history_valid, bool)[..., -1]
+    return bool(out) if out.ndim == 0 else out
+
+
+def ego_acceleration(history_xy, history_valid, history_time=None) -> np.ndarray | float:
+    """m/s^2: the ego's measured acceleration from its timed past poses, NaN where fewer than two exist.
+
+    The speeds over the last two pose intervals (the last history pose to
+    now, the one before to it) differ by a over the time between the
+    intervals' midpoints: a = (v_last - v_before) / ((dt_last + dt_before) / 2).
+    One sample or stacked arrays (leading N).
+    """
+    hx = np.asarray(history_xy, np.float64)
+    hv = np.asarray(history_valid, bool)
+    if hx.shape[-2] < 2:
+        out = np.full(hx.shape[:-2], np.nan)
+        return float(out) if out.ndim == 0 else out
+    dt = _history_dt(history_time, hv)
+    last = np.hypot(hx[..., -1, 0], hx[..., -1, 1]) / dt[..., -1]
+    before = np.hypot(hx[..., -1, 0] - hx[..., -2, 0], hx[..., -1, 1] - hx[..., -2, 1]) / dt[..., -2]
+    out = np.where(hv[..., -1] & hv[..., -2], (last - before) / (0.5 * (dt[..., -1] + dt[..., -2])), np.nan)
+    out = np.where(np.isfinite(out), out, np.nan)
     return float(out) if out.ndim == 0 else out
 
 
@@ -263,8 +313,9 @@ def scene_from_sample(sample) -> dict:
     side (3.6 m lanes: 2.5-5 m off, from 5 m behind to 15 m ahead) and no
     agent occupies that lane band from 10 m behind to 30 m ahead. nuScenes
     has no speed limits, so `speed_limit` is left out. The ego speed is
-    `ego_speed`'s; `path` is `lane_path`'s for the command (when the ego is
-    on a lane of the map).
+    `ego_speed`'s, its acceleration `ego_acceleration`'s (left out with
+    fewer than two past poses); `path` is `lane_path`'s for the command
+    (when the ego is on a lane of the map).
     """
     get = _leaves(sample)
     valid = np.asarray(get("agents.valid"), bool)
@@ -284,7 +335,9 @@ def scene_from_sample(sample) -> dict:
     # Built directly in the normalised form of validate_scene (every value is a finite float by construction).
     objects = [{"id": str(int(j)), "category": n, "x": r[0], "y": r[1], "vx": r[2], "vy": r[3], "length": r[4],
                 "width": r[5], "yaw": r[6]} for j, n, r in zip(idx, names, table)]
-    speed = ego_speed(get("ego_state.speed"), get("ego_state.valid"), get("ego_history.xy"), get("ego_history.valid"))
+    hxy, hvalid, htime = get("ego_history.xy"), get("ego_history.valid"), _optional(get, "ego_history.time")
+    speed = ego_speed(get("ego_state.speed"), get("ego_state.valid"), hxy, hvalid, htime)
+    accel = ego_acceleration(hxy, hvalid, htime)
     points, pvalid, kind = np.asarray(get("map.points")), np.asarray(get("map.valid"), bool), np.asarray(get("map.kind"))
     in_x = (centre[:, 0] > LANE_FREE_SPAN[0]) & (centre[:, 0] < LANE_FREE_SPAN[1])
     free = {}
@@ -296,6 +349,8 @@ def scene_from_sample(sample) -> dict:
     if not 0 <= command < len(vocab.COMMANDS):
         raise SceneError(f"sample command code {command} out of range")
     out = {"ego": {"speed": speed, "command": vocab.COMMANDS[command]}, "objects": objects, "map": free}
+    if math.isfinite(accel):
+        out["ego"]["acceleration"] = accel
     path = lane_path(points, pvalid, kind, vocab.COMMANDS[command])
     if path is not None:
         out["path"] = {"points": path.tolist(), "source": "map"}

@@ -12,13 +12,18 @@ The driver's behaviour is labelled from each frame's ground-truth future
                             side when it passes its threshold, else the offset);
                 straight    otherwise.
 
-Speeds come from the future poses: v(0) is the ego's measured speed (the
-speed of the first future step when the ego status is invalid), the speed
-between consecutive poses is |p_k - p_{k-1}| / (t_k - t_{k-1}), and v(2 s)
-is the central difference around the 2 s pose. Pose times are the real
+Speeds: v(0) is the ego's measured current speed, the one the engine and
+"keep the current speed" take (`scene.ego_speed`: the ego status, else the
+last past pose over its real time; never the future), the speed between
+consecutive future poses is |p_k - p_{k-1}| / (t_k - t_{k-1}), and v(2 s) is
+the central difference around the 2 s pose. Pose times are the real
 keyframe timestamps where the store has the following keyframes of the
-scene, else k * `dt`. A frame is labelled only when its whole
-`lateral_horizon` future is valid.
+scene, else k * `dt`. "At h s" is the future pose nearest to h s. A frame is
+labelled only when its current speed is measured (a scene's first frame
+without ego status has none) and its future is valid up to a pose within
+half a nominal step (`dt` / 2) of `lateral_horizon`: nuScenes keyframes
+come every 0.4-0.6 s, so the 6th one can be 2.7 s ahead and still be
+"3 s".
 
 Engine decisions map onto the same labels (`map_decision`), at the ego speed
 the engine itself takes (`scene.ego_speed`): `emergency_stop`
@@ -46,7 +51,7 @@ import numpy as np
 
 from nsjax import vocab
 from nsjax.errors import UserError
-from nsjax.reasoning.scene import ego_speed
+from nsjax.reasoning.scene import ego_speed, ego_speed_known
 
 LON_LABELS = ("stop", "decelerate", "keep", "accelerate")
 LAT_LABELS = ("left", "straight", "right")
@@ -118,7 +123,8 @@ def label_driver(future_xy, future_yaw, future_valid, speed, speed_valid, times,
     """(lon (N,), lat (N,), labelled (N,)): label indices of LON_LABELS / LAT_LABELS and the mask of labelled frames.
 
     future_xy (N, T, 2) m, future_yaw (N, T) rad and future_valid (N, T) in
-    the current ego frame; speed (N,) m/s with speed_valid (N,); times (N, T) s.
+    the current ego frame; speed (N,) m/s, the measured current speed, with
+    speed_valid (N,) (frames without one are not labelled); times (N, T) s.
     """
     xy = np.asarray(future_xy, np.float64)
     yaw = np.asarray(future_yaw, np.float64)
@@ -127,13 +133,13 @@ def label_driver(future_xy, future_yaw, future_valid, speed, speed_valid, times,
     n, steps = valid.shape
     i_lat = _index_at(t, cfg.lateral_horizon)
     rows = np.arange(n)
-    covered = t[rows, i_lat] >= cfg.lateral_horizon - 0.25 * cfg.dt
-    labelled = covered & np.array([valid[r, : i_lat[r] + 1].all() for r in range(n)], bool)
+    covered = t[rows, i_lat] >= cfg.lateral_horizon - 0.5 * cfg.dt - 1e-6
+    known = np.asarray(speed_valid, bool) & np.isfinite(np.asarray(speed, np.float64))
+    labelled = covered & known & np.array([valid[r, : i_lat[r] + 1].all() for r in range(n)], bool)
     pts = np.concatenate([np.zeros((n, 1, 2)), xy], axis=1)  # pose 0 is the current origin
     tt = np.concatenate([np.zeros((n, 1)), t], axis=1)
     seg = np.linalg.norm(np.diff(pts, axis=1), axis=-1) / np.maximum(np.diff(tt, axis=1), 1e-3)  # (N, T) m/s
-    v0 = np.where(np.asarray(speed_valid, bool), np.asarray(speed, np.float64), seg[:, 0])
-    v0 = np.where(np.isfinite(v0), np.maximum(v0, 0.0), seg[:, 0])
+    v0 = np.where(known, np.maximum(np.asarray(speed, np.float64), 0.0), 0.0)
     # slowest speed over the stop horizon: the measured speed and every segment that starts before it
     in_stop = tt[:, :-1] < cfg.stop_horizon - 1e-6
     vmin = np.minimum(v0, np.where(in_stop, seg, np.inf).min(axis=1))
@@ -281,7 +287,7 @@ def winner_names(tokens, traces: dict | None):
 
 
 FIELDS = ("future.xy", "future.yaw", "future.valid", "ego_state.speed", "ego_state.valid", "ego_history.xy",
-          "ego_history.valid", "command", "timestamp", "frame_index")
+          "ego_history.valid", "ego_history.time", "command", "timestamp", "frame_index")
 
 
 def store_arrays(store, indices=None) -> dict:
@@ -304,7 +310,8 @@ def sample_arrays(samples, tokens, scene_tokens) -> dict:
     return {"future.xy": np.asarray(samples.future.xy), "future.yaw": np.asarray(samples.future.yaw),
             "future.valid": np.asarray(samples.future.valid), "ego_state.speed": np.asarray(samples.ego_state.speed),
             "ego_state.valid": np.asarray(samples.ego_state.valid), "ego_history.xy": np.asarray(samples.ego_history.xy),
-            "ego_history.valid": np.asarray(samples.ego_history.valid), "command": np.asarray(samples.command),
+            "ego_history.valid": np.asarray(samples.ego_history.valid), "ego_history.time": np.asarray(samples.ego_history.time),
+            "command": np.asarray(samples.command),
             "timestamp": np.asarray(samples.timestamp), "frame_index": np.asarray(samples.frame_index),
             "token": np.asarray(tokens, str), "scene_token": np.asarray(scene_tokens, str)}
 
@@ -328,9 +335,10 @@ def score_arrays(arr: dict, codes, reasoning_config, *, traces=None, cfg: LabelC
     steps = arr["future.valid"].shape[1]
     times = future_times(arr["timestamp"], arr["scene_token"], arr["frame_index"], steps, cfg.dt)
     # the engine's own view of the ego speed (scene_from_sample), for the mapping and the keep-speed reference
-    speed_now = ego_speed(arr["ego_state.speed"], arr["ego_state.valid"], arr["ego_history.xy"], arr["ego_history.valid"])
-    lon, lat, labelled = label_driver(arr["future.xy"], arr["future.yaw"], arr["future.valid"], arr["ego_state.speed"],
-                                      arr["ego_state.valid"], times, cfg)
+    speed_now = ego_speed(arr["ego_state.speed"], arr["ego_state.valid"], arr["ego_history.xy"], arr["ego_history.valid"],
+                          arr.get("ego_history.time"))
+    known = ego_speed_known(arr["ego_state.valid"], arr["ego_history.valid"])
+    lon, lat, labelled = label_driver(arr["future.xy"], arr["future.yaw"], arr["future.valid"], speed_now, known, times, cfg)
     sel = labelled if select is None else labelled & np.asarray(select, bool)
     return score_frames(lon=lon, lat=lat, labelled=sel, action=action, speed=speed, tier=tier, ego_speed=speed_now,
                         command=arr["command"], reasoning_config=reasoning_config,

@@ -117,6 +117,11 @@ _SIGNATURES = {
     ("side_clear", 1): ("side",),
     ("speed_limit", 1): ("speed",),
     ("limit_class", 1): ("speed_class",),
+    ("sharp_curve", 0): (),
+    ("lead_pulling_away", 0): (),
+    ("ego_accelerating", 0): (),
+    ("ego_braking", 0): (),
+    ("ego_stopping", 0): (),
 }
 assert set(_SIGNATURES) == set(F.FACT_PREDICATES)
 

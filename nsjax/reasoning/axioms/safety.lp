@@ -92,11 +92,13 @@ crawling :- current_speed(zero).
 crawling :- current_speed(creep).
 turn_speed(slow) :- sharp_curve, not crawling.
 % the current speed, by its class name when that is the turning class itself
-turn_speed(slow) :- not sharp_curve, not lead_pulling_away, current_speed(slow).
-turn_speed(current) :- not sharp_curve, not lead_pulling_away, not crawling, not current_speed(slow).
-turn_speed(current) :- crawling.
-% ... and through a bend it can take, after a lead that pulls away (A9b).
-turn_speed(N) :- not sharp_curve, not crawling, lead_pulling_away, current_speed(C), next_class(C,N).
+turn_speed(slow) :- not sharp_curve, not speeding_up, current_speed(slow).
+turn_speed(current) :- not sharp_curve, not speeding_up, not crawling, not current_speed(slow).
+turn_speed(current) :- crawling, not departing.
+% ... and through a bend it can take, one class up after a lead that pulls away (A9b) or while the ego
+% itself speeds up from low speed (A11; a creeping ego that speeds up is moving off).
+turn_speed(N) :- not sharp_curve, not crawling, speeding_up, current_speed(C), next_class(C,N).
+turn_speed(N) :- crawling, departing, current_speed(C), next_class(C,N).
 fired(turn_left) :- command(left).
 acand(turn_left, turn_left, S, efficiency) :- fired(turn_left), turn_speed(S).
 fired(turn_right) :- command(right).
@@ -108,7 +110,9 @@ acand(turn_right, turn_right, S, efficiency) :- fired(turn_right), turn_speed(S)
 path_busy :- in_path(S), o_dist(S,D), D < k_free_path.
 path_busy :- entering_path(S).
 fired(cruise) :- command(straight), not path_busy.
-acand(cruise, keep_lane, current, efficiency) :- fired(cruise).
+cruise_speed(current) :- not departing.
+cruise_speed(N) :- departing, current_speed(C), next_class(C,N).
+acand(cruise, keep_lane, S, efficiency) :- fired(cruise), cruise_speed(S).
 
 % A9b following a lead that pulls away (the encoder's `lead_pulling_away`:
 % the lead moves along the corridor faster than the ego): speed up one speed
@@ -117,6 +121,20 @@ acand(cruise, keep_lane, current, efficiency) :- fired(cruise).
 next_class(creep,slow). next_class(slow,normal). next_class(normal,fast). next_class(fast,current).
 fired(follow_lead) :- lead_pulling_away, not crawling.
 acand(follow_lead, A, N, efficiency) :- fired(follow_lead), route(A), current_speed(C), next_class(C,N).
+
+% A11 the ego's own trend, from its acceleration measured over its timed past
+% poses (the encoder's ego_accelerating / ego_braking / ego_stopping): a driver
+% who speeds up from low speed (creep, slow) is moving off and keeps speeding
+% up: cruise and turns go one class up (efficiency, as after a pulling-away
+% lead). One braking into a stop stands within trend_stop_time, and one
+% braking firmly slows down: caps at zero and at the class below the current
+% one (a cap lowers a decision's speed and keeps its action, never raises it).
+departing :- ego_accelerating, current_speed(C), low_class(C).
+low_class(creep). low_class(slow).
+speeding_up :- lead_pulling_away.
+speeding_up :- departing.
+cap(ego_stopping, 0) :- ego_stopping.
+cap(ego_braking, R) :- ego_braking, not ego_stopping, current_speed(C), crank(C,R1), R = R1 - 1, R >= 1.
 
 % A10 default: always available, never forbidden.
 fired(default).
@@ -131,6 +149,8 @@ cap(vru_near, 2) :- hazard(S), o_cat(S,C), vru(C), o_dist(S,D), D < k_vru_near.
 fired(N) :- cap(N,_).
 cap_tier(speed_limit, legal).
 cap_tier(vru_near, safety).
+cap_tier(ego_stopping, efficiency).
+cap_tier(ego_braking, efficiency).
 
 % Vetoes: a lane change needs a free lane, a nudge a clear side band.
 forbid(change_lane_left) :- not left_lane_free.
