@@ -189,3 +189,31 @@ def test_lane_path_picks_the_branch_of_the_command():
     # no lane near the ego (e.g. a lane 5 m to the side): no path, the engine falls back to the arc
     pts, kind, valid = _lanes([[[-10, 5.0], [30, 5.0]]])
     assert lane_path(pts, valid, kind, "straight") is None
+
+
+def bend_points(straight, radius, angle):
+    """A path `straight` m ahead, then a left arc of `radius` through `angle` rad (points every ~2 m)."""
+    pts = [[x, 0.0] for x in np.arange(0.0, straight + 1e-9, 2.0)]
+    for phi in np.arange(2.0 / radius, angle + 1e-9, 2.0 / radius):
+        pts.append([straight + radius * math.sin(phi), radius * (1 - math.cos(phi))])
+    return pts
+
+
+def test_a_lane_that_turns_under_a_straight_command_is_driven_as_the_turn(axioms_only):
+    # 8 m/s: 24 m in 3 s; the lane runs 10 m straight, then bends left on R = 40 m: the segment the ego reaches
+    # at 24 m heads about 14 / 40 rad = 20 deg left (>= 15): path_bends(left); at 2 m/s (6 m) it is straight
+    s = {"ego": {"speed": 8.0, "command": "straight"}, "path": {"points": bend_points(10.0, 40.0, 0.8)}}
+    assert "path_bends(left)." in F.encode(validate_scene(s), CFG).text
+    d = axioms_only.decide(s)
+    assert (d.action, d.speed) == ("turn_left", "current")  # at the speed a free road is driven
+    slow = {"ego": {"speed": 2.0, "command": "straight"}, "path": s["path"]}
+    assert "path_bends(left)." not in F.encode(validate_scene(slow), CFG).text
+    assert axioms_only.decide(slow).action == "keep_lane"
+    # a gentle bend (R = 120 m: 14 / 120 rad = 6.7 deg) is not a turn; a command's arc never states a bend
+    gentle = {"ego": {"speed": 8.0, "command": "straight"}, "path": {"points": bend_points(10.0, 120.0, 0.5)}}
+    assert not any(t.startswith("path_bends") for t in F.encode(validate_scene(gentle), CFG).text)
+    arc = F.encode(validate_scene({"ego": {"speed": 8.0, "command": "left"}}), CFG).text
+    assert not any(t.startswith("path_bends") for t in arc)
+    # a pedestrian crossing the bending lane 6 m ahead still stops the ego
+    ped = dict(s, objects=[obj("pedestrian", 6.0)])
+    assert axioms_only.decide(ped).speed == "zero"

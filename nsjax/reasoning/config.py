@@ -35,6 +35,12 @@ def get_section() -> ml_collections.ConfigDict:
     c.turn_lateral_accel = 3.0  # m/s^2: comfortable lateral acceleration in a turn (about 0.3 g)
     c.turn_min_radius = 7.0  # m: a tight urban corner (about the ego's minimum turning radius plus margin)
 
+    # A lane that itself turns (the map path under a `straight` command) is driven as a turn: its heading
+    # `bend_horizon` s of driving ahead differs from the ego's by at least `bend_heading` (a turn, not the drift of
+    # a gently curving lane), once the ego drives at least a curvature window (6 m) in that time.
+    c.bend_heading = 15.0  # deg
+    c.bend_horizon = 3.0  # s: the decision's horizon (the planner's 3 s future)
+
     # --- motion classes ---
     c.moving_speed = 0.5  # m/s: slower than walking pace is "stopped" (annotation velocity noise ~0.2 m/s)
 

@@ -45,8 +45,11 @@ moves and closes in on its lead.
 Route and trend facts: `sharp_curve` when the corridor bends within the next
 max(3 s, 15 m) tighter than the ego can take at its speed with
 `turn_lateral_accel` (`sharp_curve`; a command's arc, without a map, never
-is); `lead_pulling_away` when the lead moves along the corridor faster than
-the ego by more than `closing_min`. From the ego's measured acceleration a
+is); `path_bends(Side)` when the map's path (not a command's arc) heads at
+least `bend_heading` to Side at the arc length the ego drives in
+`bend_horizon` s (at its speed; none below BEND_MIN_REACH m of driving, the
+curvature window); `lead_pulling_away` when the lead moves along the
+corridor faster than the ego by more than `closing_min`. From the ego's measured acceleration a
 (scene `ego.acceleration`, absent: none of these): `ego_accelerating` when
 a >= `trend_accel`; `ego_braking` when a <= -`trend_brake`; `ego_stopping`
 when the ego moves (>= `moving_speed`), decelerates and would stand within
@@ -103,6 +106,7 @@ FACT_PREDICATES: dict[tuple[str, int], str] = {
     ("limit_class", 1): "limit_class(S): the fastest speed class within the limit",
     ("sharp_curve", 0): "sharp_curve: the corridor bends ahead tighter than the ego can take at its speed",
     ("lead_pulling_away", 0): "lead_pulling_away: the lead moves along the corridor faster than the ego",
+    ("path_bends", 1): "path_bends(Side): the map lane the ego drives turns to Side (left|right) within bend_horizon",
     ("ego_accelerating", 0): "ego_accelerating: the ego's measured acceleration is at least trend_accel",
     ("ego_braking", 0): "ego_braking: the ego brakes harder than trend_brake",
     ("ego_stopping", 0): "ego_stopping: at its measured deceleration the moving ego stands within trend_stop_time",
@@ -171,7 +175,7 @@ def _cfg(config, key):
 _KEYS = ("ego_center_x", "ego_length", "ego_width", "path_margin", "path_length", "range_front", "range_rear",
          "range_lateral", "moving_speed", "closing_min", "reaction_time", "comfort_decel", "stop_margin",
          "entering_horizon", "nudge_max", "side_clear_length", "max_objects", "turn_lateral_accel", "turn_min_radius",
-         "trend_accel", "trend_brake", "trend_stop_time")
+         "trend_accel", "trend_brake", "trend_stop_time", "bend_heading", "bend_horizon")
 _NS: dict = {}
 
 
@@ -282,6 +286,24 @@ def sharp_curve(line: np.ndarray, v: float, config) -> bool:
     kappa = np.abs(head[w:] - head[:-w]) / np.maximum(s_mid[w:] - s_mid[:-w], 1e-3)
     near = s_mid[w:] <= max(3.0 * v, 15.0)
     return bool((near & (kappa * v * v > _cfg(config, "turn_lateral_accel"))).any())
+
+
+BEND_MIN_REACH = 6.0  # m: below one curvature window of driving the path's heading there is vertex noise
+
+
+def path_bend(line: np.ndarray, v: float, P) -> str | None:
+    """"left" / "right" when the centre line (M, 2), from the ego origin heading +x, heads at least
+    `bend_heading` to that side at the arc length the ego drives in `bend_horizon` s, else None."""
+    reach = v * P.bend_horizon
+    if reach < BEND_MIN_REACH or len(line) < 2:
+        return None
+    seg = np.diff(line, axis=0)
+    ends = np.cumsum(np.hypot(seg[:, 0], seg[:, 1]))
+    k = min(int(np.searchsorted(ends, reach)), len(seg) - 1)  # the segment the ego reaches then
+    head = math.degrees(math.atan2(seg[k, 1], seg[k, 0]))
+    if abs(head) < P.bend_heading:
+        return None
+    return "left" if head > 0 else "right"
 
 
 def _rear_reach(config) -> float:
@@ -437,6 +459,7 @@ def geometry(scene: dict, config) -> dict:
         side_clear_right=not occ_right.any(), d_stop=d_stop, v=v, closing=closing, s=o["x"], d=o["y"],
         # the arc of a command without a map is the bend the ego's speed allows: never sharp
         line=line, source=source, sharp=source not in ("arc", "straight") and sharp_curve(line, v, config),
+        bend=None if source in ("arc", "straight") else path_bend(line, v, P),
     )
 
 
@@ -506,6 +529,9 @@ def encode(scene: dict, config) -> Facts:
     if g["sharp"]:
         atoms.append(("sharp_curve",))
         text.append("sharp_curve.")
+    if g["bend"] is not None:
+        atoms.append(("path_bends", g["bend"]))
+        text.append(f"path_bends({g['bend']}).")
     for name in trend_facts(v, scene["ego"].get("acceleration"), P):
         atoms.append((name,))
         text.append(f"{name}.")
@@ -568,6 +594,7 @@ def external_domains(config) -> str:
         "#external left_lane_free.",
         "#external sharp_curve.",
         "#external lead_pulling_away.",
+        "#external path_bends((left;right)).",
         "#external ego_accelerating.",
         "#external ego_braking.",
         "#external ego_stopping.",

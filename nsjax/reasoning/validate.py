@@ -119,6 +119,7 @@ _SIGNATURES = {
     ("limit_class", 1): ("speed_class",),
     ("sharp_curve", 0): (),
     ("lead_pulling_away", 0): (),
+    ("path_bends", 1): ("side",),
     ("ego_accelerating", 0): (),
     ("ego_braking", 0): (),
     ("ego_stopping", 0): (),

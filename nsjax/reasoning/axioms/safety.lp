@@ -12,11 +12,17 @@ hazard(S) :- entering_path(S).
 % The route action of the command (what a slow-down keeps: it lowers the
 % speed without discarding the turn), and the give-way action (yield when
 % going straight, the turn itself, slowly, when turning).
+% Under `straight` the lane the ego drives may itself turn (the encoder's
+% path_bends(Side), from the map): following it is the turn to that side.
 no_command :- not command(left), not command(right), not command(straight).
-route(keep_lane) :- command(straight).
+lane_turn(turn_left) :- command(straight), path_bends(left).
+lane_turn(turn_right) :- command(straight), path_bends(right), not path_bends(left).
+lane_turns :- lane_turn(_).
+route(keep_lane) :- command(straight), not lane_turns.
 route(keep_lane) :- no_command.
 route(turn_left) :- command(left).
 route(turn_right) :- command(right).
+route(A) :- lane_turn(A).
 give_way(yield) :- route(keep_lane).
 give_way(A) :- route(A), A != keep_lane.
 standing :- current_speed(zero).
@@ -80,7 +86,7 @@ acand(nudge_right, nudge_right, slow, safety) :- fired(nudge_right).
 fired(stop_for_obstacle) :- has_obstacle, side_blocked(left), side_blocked(right).
 acand(stop_for_obstacle, yield, zero, safety) :- fired(stop_for_obstacle).
 
-% A8 turning per command (route following is an efficiency matter). The
+% A8 turning per command or along a lane that turns (route following is an efficiency matter). The
 % turn is driven at `slow` (lateral acceleration v^2/R <= 3 m/s^2 on a
 % ~7 m radius) when the corridor bends tighter than the ego can take at its
 % speed (`sharp_curve`, from the map's lanes), else at the current speed (a
@@ -99,17 +105,21 @@ turn_speed(current) :- crawling, not departing.
 % itself speeds up from low speed (A11; a creeping ego that speeds up is moving off).
 turn_speed(N) :- not sharp_curve, not crawling, speeding_up, current_speed(C), next_class(C,N).
 turn_speed(N) :- crawling, departing, current_speed(C), next_class(C,N).
-fired(turn_left) :- command(left).
-acand(turn_left, turn_left, S, efficiency) :- fired(turn_left), turn_speed(S).
-fired(turn_right) :- command(right).
-acand(turn_right, turn_right, S, efficiency) :- fired(turn_right), turn_speed(S).
+% A lane that turns under `straight` is driven at the speed a free road is (A9's cruise_speed): the sharp-curve
+% slow-down is for the turns of the command.
+route_speed(S) :- turn_speed(S), not lane_turns.
+route_speed(S) :- cruise_speed(S), lane_turns.
+fired(turn_left) :- route(turn_left).
+acand(turn_left, turn_left, S, efficiency) :- fired(turn_left), route_speed(S).
+fired(turn_right) :- route(turn_right).
+acand(turn_right, turn_right, S, efficiency) :- fired(turn_right), route_speed(S).
 
 % A9 cruise: straight on with nothing in the path within free_path: keep the
 % current speed (bounded by the caps; no speed limits in the scene: the
 % driver's own speed is the best estimate of the road's).
 path_busy :- in_path(S), o_dist(S,D), D < k_free_path.
 path_busy :- entering_path(S).
-fired(cruise) :- command(straight), not path_busy.
+fired(cruise) :- command(straight), route(keep_lane), not path_busy.
 cruise_speed(current) :- not departing.
 cruise_speed(N) :- departing, current_speed(C), next_class(C,N).
 acand(cruise, keep_lane, S, efficiency) :- fired(cruise), cruise_speed(S).

@@ -17,7 +17,7 @@ import time
 
 from nsjax.reasoning.extractors.base import Extraction
 
-TEMPLATE_VERSION = "template-v4"  # part of the cache key: bump when the rules change
+TEMPLATE_VERSION = "template-v5"  # part of the cache key: bump when the rules change
 
 
 def _bucket(x: float, levels: tuple[int, ...]) -> int:
@@ -72,6 +72,8 @@ def template_rules(scene: dict, facts_text: str) -> list[str]:
     lead = _scalar(facts_text, "lead")
     command = scene["ego"]["command"]
     route = ROUTE_ACTION[command]
+    if command == "straight":  # a lane that turns is driven as the turn (axioms: lane_turn)
+        route = next((f"turn_{side}" for side in ("left", "right") if f"path_bends({side})." in facts_text), route)
     when = f"command({command}), "
     entering = {int(line[len("entering_path("):-2]) for line in flags if line.startswith("entering_path(")}
     rules = []
