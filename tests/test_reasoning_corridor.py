@@ -184,8 +184,10 @@ def test_lane_path_picks_the_branch_of_the_command():
     straight = lane_path(pts, valid, kind, "straight")
     turn = lane_path(pts, valid, kind, "right")
     assert straight[0].tolist() == [0.0, 0.0] and turn[0].tolist() == [0.0, 0.0]  # from the ego origin ...
-    assert straight[-1][1] == pytest.approx(-0.4, abs=1e-3) and straight[-1][0] > 35  # ... into the lane
-    assert turn[-1][1] < -20 and turn[-1][0] == pytest.approx(18.0, abs=0.5)
+    # ... along the lane, 0.4 m left of its centre line as the ego drives now (it holds its place in the lane)
+    assert straight[-1][1] == pytest.approx(0.0, abs=1e-3) and straight[-1][0] > 35
+    # the turn: the arc of R = 8 m shifted 0.4 m to its left (outside): R = 8.4 m about (10, -8.4), ending at x = 18.4
+    assert turn[-1][1] < -20 and turn[-1][0] == pytest.approx(18.4, abs=0.5)
     # no lane near the ego (e.g. a lane 5 m to the side): no path, the engine falls back to the arc
     pts, kind, valid = _lanes([[[-10, 5.0], [30, 5.0]]])
     assert lane_path(pts, valid, kind, "straight") is None

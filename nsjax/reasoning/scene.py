@@ -366,7 +366,6 @@ PATH_REACH = 65.0  # m: the path is followed this far (the corridor's 60 m and t
 MAX_BRANCHES = 64  # lane sequences explored per frame (junctions branch)
 BRANCH_COMPARE = 30.0  # m: branches are compared by their heading this far along
 PATH_STEP = 2.0  # m: spacing of the path's points
-LANE_BLEND = 15.0  # m: the ego's offset from its lane centre fades out over this length
 
 
 def _pieces(points, valid, kind):
@@ -440,7 +439,7 @@ def lane_path(points, valid, kind, command: str):
     PATH_REACH m; at a junction the branch is the one that ends most to the
     left for `left`, most to the right for `right`, with the least heading
     change for `straight` (heading 30 m along). The path starts at the ego
-    origin and blends into the lane centre line (`_blend`).
+    origin and keeps the ego's offset from the lane centre line (`_offset_line`).
     """
     pieces = _pieces(np.asarray(points), np.asarray(valid, bool), np.asarray(kind))
     starts = _starts_on(pieces) if pieces else []
@@ -468,13 +467,13 @@ def lane_path(points, valid, kind, command: str):
         return {"left": -head, "right": head}.get(command, abs(head))
 
     pts, offset = min(done, key=lambda d: score(d[0]))
-    return _blend(pts, offset)
+    return _offset_line(pts, offset)
 
 
-def _blend(pts: np.ndarray, offset: float) -> np.ndarray:
-    """The lane centre line from the ego's projection on it, resampled every PATH_STEP m, shifted by the ego's
-    offset from the lane at the start (so it starts at the ego origin) and blended into the centre line over
-    LANE_BLEND m (the ego steers back into its lane)."""
+def _offset_line(pts: np.ndarray, offset: float) -> np.ndarray:
+    """The lane centre line from the ego's projection on it, resampled every PATH_STEP m and shifted by the
+    ego's offset from it (so it starts at the ego origin): drivers hold their position in a lane (off-centre
+    beside parked cars, in wide lanes); a corridor drawn back to the centre line ran across kerb-side people."""
     seg = np.linalg.norm(np.diff(pts, axis=0), axis=1)
     keep = np.r_[True, seg > 1e-6]
     pts = pts[keep]
@@ -487,7 +486,6 @@ def _blend(pts: np.ndarray, offset: float) -> np.ndarray:
     tx, ty = np.gradient(x), np.gradient(y)
     norm = np.maximum(np.hypot(tx, ty), 1e-9)
     nx, ny = -ty / norm, tx / norm
-    w = offset * np.clip(1.0 - s / LANE_BLEND, 0.0, 1.0)
-    out = np.stack([x + nx * w, y + ny * w], axis=1)
+    out = np.stack([x + nx * offset, y + ny * offset], axis=1)
     out[0] = 0.0  # exactly the origin (the projection plus the offset, up to float noise)
     return out[:MAX_PATH_POINTS]
