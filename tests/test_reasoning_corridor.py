@@ -219,3 +219,24 @@ def test_a_lane_that_turns_under_a_straight_command_is_driven_as_the_turn(axioms
     # a pedestrian crossing the bending lane 6 m ahead still stops the ego
     ped = dict(s, objects=[obj("pedestrian", 6.0)])
     assert axioms_only.decide(ped).speed == "zero"
+
+
+def test_oncoming_car_beside_a_turning_corridor_is_not_entering_a_crossing_pedestrian_is(axioms_only, monkeypatch):
+    # Right command at 8 m/s, no map: the arc of R = 21.5 m. An oncoming car 3 m left of the ego's straight start,
+    # 16 m ahead at 9 m/s: it drives past the ego's left side. Its velocity rotated into the path frame where it
+    # is (s = 12 m, the arc heading -32 deg there) points into the corridor, so that linearisation alone calls it
+    # entering with TTC 0.87 s (an emergency stop, as in held-out scene-0103 frame 3) ...
+    car = {"category": "vehicle", "x": 16.0, "y": 3.0, "vx": -9.0, "vy": 0.0, "yaw": math.pi}
+    ped = {"category": "pedestrian", "x": 12.0, "y": -8.0, "vx": 0.0, "vy": 1.5}  # walks across the arc
+    s = {"ego": {"speed": 8.0, "command": "right"}, "objects": [car]}
+    g = F.geometry(validate_scene(s), CFG)
+    assert not g["entering"][0]
+    d = axioms_only.decide(s)
+    assert (d.action, d.speed) == ("turn_right", "current"), d.trace["fired_axioms"]
+    # ... the pedestrian's straight walk does cross the curved corridor: entering, and the ego yields to it
+    g = F.geometry(validate_scene({"ego": {"speed": 8.0, "command": "right"}, "objects": [ped]}), CFG)
+    assert g["entering"][0] and g["ttc"][0] < 3.0
+    # the check is what separates them: without it the car is entering too
+    monkeypatch.setattr(F, "_enters_curved", lambda raw, prepared, candidate, *rest: candidate)
+    g = F.geometry(validate_scene(s), CFG)
+    assert g["entering"][0] and g["ttc"][0] < CFG.ttc_emergency

@@ -380,6 +380,29 @@ def path_objects(o: dict, prepared: tuple | None) -> dict:
     return dict(o, x=s, y=d, vx=o["vx"] * c + o["vy"] * sn, vy=-o["vx"] * sn + o["vy"] * c, yaw=o["yaw"] - theta)
 
 
+ENTER_CHECK = (0.0, 0.5, 1.0)  # fractions of the (first 2 s of the) predicted crossing at which it is checked
+
+
+def _enters_curved(raw: dict, prepared: tuple, candidate: np.ndarray, t_enter, t_exit, hw: float) -> np.ndarray:
+    """(n,) bool: of the `candidate` objects (entering by their path-frame velocity at their current arc
+    length), those whose footprint, moved on straight in the ego frame, overlaps the curved corridor laterally at
+    some time of the predicted crossing. The path-frame velocity is a linearisation at the object's s: oncoming
+    traffic beside a turning corridor seems to cross it there while it drives past the ego's straight part."""
+    idx = np.flatnonzero(candidate)
+    span = np.minimum(t_exit[idx] - t_enter[idx], 2.0)
+    t = t_enter[idx][:, None] + span[:, None] * np.asarray(ENTER_CHECK)[None]  # (m, k) s
+    x = raw["x"][idx][:, None] + raw["vx"][idx][:, None] * t
+    y = raw["y"][idx][:, None] + raw["vy"][idx][:, None] * t
+    _, d, theta = to_path_frame(prepared, np.stack([x.ravel(), y.ravel()], axis=1))
+    rel = np.repeat(raw["yaw"][idx], t.shape[1]) - theta
+    ey = 0.5 * (np.abs(np.sin(rel)) * np.repeat(raw["length"][idx], t.shape[1])
+                + np.abs(np.cos(rel)) * np.repeat(raw["width"][idx], t.shape[1]))
+    inside = (np.abs(d) - ey < hw).reshape(t.shape).any(axis=1)
+    out = np.zeros(len(candidate), bool)
+    out[idx] = inside
+    return out
+
+
 def geometry(scene: dict, config) -> dict:
     """Per-object derived quantities (float arrays (n,)) of the objects of a validated scene inside the range
     box (`index`: their positions in scene["objects"]), in path coordinates."""
@@ -432,6 +455,8 @@ def geometry(scene: dict, config) -> dict:
     # entering: it gets into the corridor within the horizon, the ego gets there within it too, and the
     # object is still inside while the ego passes (a crossing that is over before the ego arrives is not)
     entering = ~in_path & (xmax > ego_front) & (t_enter <= horizon) & (gap_x <= reach) & (t_exit >= t_arrive) & (t_enter <= t_pass)
+    if prepared is not None and entering.any():
+        entering &= _enters_curved(raw, prepared, entering, t_enter, t_exit, hw)
     ttc = np.where(in_path, ttc, np.where(entering, np.maximum(t_enter, np.minimum(ttc, t_arrive)), np.inf))
     within_stop = (in_path | entering) & ((closing > P.closing_min) | entering) & (gap_x <= d_rel + P.stop_margin)
     is_static_cat = (raw["cat"] == _STATIC_CODES[0]) | (raw["cat"] == _STATIC_CODES[1])
