@@ -79,6 +79,20 @@ def ensure_store(out: pathlib.Path, source: str, input_path: pathlib.Path, split
     return out
 
 
+def tree_store(store: pathlib.Path, tree: pathlib.Path, source: str, input_path: pathlib.Path, split: str | None):
+    """The store the engine of `tree` decides on: `store` for this repository; for another tree a store that
+    tree converts itself (`nsjax data convert` in a child process: its store schema may differ from ours),
+    next to `store`. Sample tokens are the same, so this repository scores its decisions on `store`."""
+    if tree == REPO:
+        return store
+    own = store.with_name(store.name + "-tree")
+    if not (own / "manifest.json").is_file():
+        cmd = [sys.executable, "-m", "nsjax.cli", "data", "convert", "--source", source, "--out", str(own.resolve()),
+               "--input", str(input_path.resolve()), "--no-progress"] + (["--split", split] if split else [])
+        subprocess.run(cmd, env=dict(os.environ, PYTHONPATH=str(tree)), cwd=tree, check=True)
+    return own
+
+
 def decide(store: pathlib.Path, out: pathlib.Path, tree: pathlib.Path) -> float:
     """Fresh decisions of the engine of source tree `tree` (`nsjax reason precompute` in a child process that
     imports that tree's nsjax; the scoring stays this repository's); returns the seconds taken."""
@@ -193,13 +207,15 @@ def main(argv=None) -> int:
         run = dict(results.get(args.tag, {}), commit=args.commit or _git_commit(), date=time.strftime("%Y-%m-%d"))
         if "mini" in parts:
             mini = ensure_store(work / "sn-mini", "scenarionet", shared / "nuscenes-mini-scenarionet", None)
-            run["mini_decide_seconds"] = round(decide(mini, work / "dec-mini", tree), 1)
+            own = tree_store(mini, tree, "scenarionet", shared / "nuscenes-mini-scenarionet", None)
+            run["mini_decide_seconds"] = round(decide(own, work / "dec-mini", tree), 1)
             run["mini_all"] = score(mini, work / "dec-mini")
             run["mini_train6"] = score(mini, work / "dec-mini", TRAIN_SCENES, names)
             run["mini_heldout4"] = score(mini, work / "dec-mini", HELD_OUT_SCENES, names)
         if "ego" in parts:
             ego = ensure_store(work / "ego-val", "ego-trajectories", shared / "nuscenes-ego-trajectories", "val")
-            run["ego_decide_seconds"] = round(decide(ego, work / "dec-ego-val", tree), 1)
+            own = tree_store(ego, tree, "ego-trajectories", shared / "nuscenes-ego-trajectories", "val")
+            run["ego_decide_seconds"] = round(decide(own, work / "dec-ego-val", tree), 1)
             run["ego_val"] = score(ego, work / "dec-ego-val")
         results[args.tag] = run
         _atomic_write(RESULTS_JSON, json.dumps(results, indent=1) + "\n")
