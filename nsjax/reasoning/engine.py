@@ -35,12 +35,22 @@ import clingo
 try:  # the C entry point behind Control.assign_external: ~5x less overhead per call on hot paths
     from clingo._internal import _handle_error, _lib
 
-    def _assign(ctl, lit: int, truth: bool) -> None:
-        _handle_error(_lib.clingo_control_assign_external(
-            ctl._rep, lit, _lib.clingo_external_type_true if truth else _lib.clingo_external_type_false))
+    def _assign_all(ctl, off, on) -> None:
+        """Sets the literals `off` false and `on` true (one frame's changes: ~100-200 calls, the C call inlined)."""
+        call, rep = _lib.clingo_control_assign_external, ctl._rep
+        false, true = _lib.clingo_external_type_false, _lib.clingo_external_type_true
+        for lit in off:
+            if not call(rep, lit, false):
+                _handle_error(False)
+        for lit in on:
+            if not call(rep, lit, true):
+                _handle_error(False)
 except ImportError:  # another clingo build: the public API
-    def _assign(ctl, lit: int, truth: bool) -> None:
-        ctl.assign_external(lit, truth)
+    def _assign_all(ctl, off, on) -> None:
+        for lit in off:
+            ctl.assign_external(lit, False)
+        for lit in on:
+            ctl.assign_external(lit, True)
 
 from nsjax import vocab
 from nsjax.reasoning import facts as facts_mod
@@ -322,13 +332,13 @@ class Engine:
 
     def _solve(self, atoms, rules: tuple, numbers: list, ground_ms: float) -> Outcome:
         t1 = time.perf_counter()
-        ctl = self._ctl
-        new = {self.literal(a) for a in atoms}
-        new.update(self._lits[("use", g)] for g in numbers if g is not None)
-        for lit in self._true - new:
-            _assign(ctl, lit, False)
-        for lit in new - self._true:
-            _assign(ctl, lit, True)
+        ctl, lits = self._ctl, self._lits
+        try:
+            new = {lits[a] for a in atoms}
+        except (KeyError, TypeError):
+            new = {self.literal(a) for a in atoms}  # raises EngineError naming the atom
+        new.update(lits[("use", g)] for g in numbers if g is not None)
+        _assign_all(ctl, self._true - new, new - self._true)
         self._true = new
         t2 = time.perf_counter()
         shown = []

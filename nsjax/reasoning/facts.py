@@ -157,39 +157,31 @@ class Corridor:
                 "slots": {str(i + 1): {"s": round(float(a), 2), "d": round(float(b), 2)} for i, (a, b) in enumerate(zip(self.s, self.d))}}
 
 
-_PARAMS: dict = {}
-
-
-def _cfg(config, key):
-    # ConfigDict lookups are slow on the per-frame path: read each config's floats once
-    # (keyed by the config's id and its JSON, so a changed config is re-read).
-    cache = _PARAMS.get(id(config))
-    if cache is None or cache[0] is not config:
-        cache = _PARAMS[id(config)] = (config, {})
-    vals = cache[1]
-    if key not in vals:
-        vals[key] = float(config[key])
-    return vals[key]
-
-
 _KEYS = ("ego_center_x", "ego_length", "ego_width", "path_margin", "path_length", "range_front", "range_rear",
          "range_lateral", "moving_speed", "closing_min", "reaction_time", "comfort_decel", "stop_margin",
          "entering_horizon", "nudge_max", "side_clear_length", "max_objects", "turn_lateral_accel", "turn_min_radius",
-         "trend_accel", "trend_brake", "trend_stop_time", "bend_heading", "bend_horizon")
+         "trend_accel", "trend_brake", "trend_stop_time", "bend_heading", "bend_horizon", "speed_creep", "speed_slow",
+         "speed_normal", "speed_fast")
 _NS: dict = {}
 
 
 def _params(config):
-    """The config floats of the per-frame path as attributes, read once per config object (like `_cfg`)."""
+    """The config floats of the per-frame path as attributes, read once per config object (ConfigDict lookups
+    are slow on the per-frame path; keyed by the config's id and checked by identity, so another config is
+    read afresh). `nominal`: the speed classes' nominal speeds, m/s."""
     hit = _NS.get(id(config))
     if hit is None or hit[0] is not config:
-        hit = _NS[id(config)] = (config, type("Params", (), {k: float(config[k]) for k in _KEYS})())
+        vals = {k: float(config[k]) for k in _KEYS}
+        vals["nominal"] = (0.0, vals["speed_creep"], vals["speed_slow"], vals["speed_normal"], vals["speed_fast"])
+        vals["line_length"] = vals["path_length"] + vals["ego_center_x"] + 0.5 * vals["ego_length"]
+        vals["rear_reach"] = vals["range_rear"] + vals["ego_length"] + 10.0  # m: the corridor runs this far behind
+        hit = _NS[id(config)] = (config, type("Params", (), vals)())
     return hit[1]
 
 
 def speed_class(v: float, config) -> str:
     """The speed class whose nominal speed is nearest below the midpoint to the next one."""
-    nominal = [0.0, _cfg(config, "speed_creep"), _cfg(config, "speed_slow"), _cfg(config, "speed_normal"), _cfg(config, "speed_fast")]
+    nominal = _params(config).nominal
     for i in range(len(nominal) - 1):
         if v < 0.5 * (nominal[i] + nominal[i + 1]):
             return SPEED_CLASSES[i]
@@ -198,7 +190,7 @@ def speed_class(v: float, config) -> str:
 
 def limit_class(limit: float, config) -> str:
     """Fastest speed class whose nominal speed does not exceed the limit (m/s)."""
-    nominal = [0.0, _cfg(config, "speed_creep"), _cfg(config, "speed_slow"), _cfg(config, "speed_normal"), _cfg(config, "speed_fast")]
+    nominal = _params(config).nominal
     best = "zero"
     for name, v in zip(SPEED_CLASSES, nominal):
         if v <= limit + 1e-6:
@@ -208,7 +200,8 @@ def limit_class(limit: float, config) -> str:
 
 def stopping_distance(v: float, config) -> float:
     """m: reaction distance plus braking distance at the comfortable deceleration."""
-    return v * _cfg(config, "reaction_time") + v * v / (2.0 * _cfg(config, "comfort_decel"))
+    P = _params(config)
+    return v * P.reaction_time + v * v / (2.0 * P.comfort_decel)
 
 
 def _heading_deg(rad: np.ndarray) -> np.ndarray:
@@ -248,11 +241,12 @@ def command_arc(command: str, v: float, config) -> tuple[np.ndarray, tuple | Non
     ego can drive at its speed with `turn_lateral_accel` (v^2 / R), never
     tighter than `turn_min_radius`, turning at most 90 deg and then straight.
     """
-    length = _cfg(config, "path_length") + _cfg(config, "ego_center_x") + 0.5 * _cfg(config, "ego_length")
+    P = _params(config)
+    length = P.line_length
     if command == "straight":
         return np.array([[0.0, 0.0], [length, 0.0]]), None
     # radius on a 0.5 m grid: arcs repeat across frames and are built once (cached per config and length)
-    radius = round(2.0 * max(v * v / _cfg(config, "turn_lateral_accel"), _cfg(config, "turn_min_radius"))) / 2.0
+    radius = round(2.0 * max(v * v / P.turn_lateral_accel, P.turn_min_radius)) / 2.0
     key = (id(config), command, radius, length)
     hit = _ARCS.get(key)
     if hit is not None:
@@ -285,7 +279,7 @@ def sharp_curve(line: np.ndarray, v: float, config) -> bool:
         return False
     kappa = np.abs(head[w:] - head[:-w]) / np.maximum(s_mid[w:] - s_mid[:-w], 1e-3)
     near = s_mid[w:] <= max(3.0 * v, 15.0)
-    return bool((near & (kappa * v * v > _cfg(config, "turn_lateral_accel"))).any())
+    return bool((near & (kappa * v * v > _params(config).turn_lateral_accel)).any())
 
 
 BEND_MIN_REACH = 6.0  # m: below one curvature window of driving the path's heading there is vertex noise
@@ -307,7 +301,7 @@ def path_bend(line: np.ndarray, v: float, P) -> str | None:
 
 
 def _rear_reach(config) -> float:
-    return _cfg(config, "range_rear") + _cfg(config, "ego_length") + 10.0  # m: the line runs this far behind
+    return _params(config).rear_reach
 
 
 def corridor_line(scene: dict, config) -> tuple[np.ndarray, str, tuple | None]:
@@ -317,7 +311,7 @@ def corridor_line(scene: dict, config) -> tuple[np.ndarray, str, tuple | None]:
     v = max(float(scene["ego"]["speed"]), 0.0)
     if path is not None and len(path["points"]) >= 2:
         pts = np.asarray(path["points"], np.float64)
-        line = _extend(pts, _cfg(config, "path_length") + _cfg(config, "ego_center_x") + 0.5 * _cfg(config, "ego_length"))
+        line = _extend(pts, _params(config).line_length)
         return line, str(path.get("source", "scene")), prepare_line(line, _rear_reach(config))
     command = scene["ego"]["command"]
     line, prepared = command_arc(command, v, config)
@@ -380,7 +374,7 @@ def path_objects(o: dict, prepared: tuple | None) -> dict:
     return dict(o, x=s, y=d, vx=o["vx"] * c + o["vy"] * sn, vy=-o["vx"] * sn + o["vy"] * c, yaw=o["yaw"] - theta)
 
 
-ENTER_CHECK = (0.0, 0.5, 1.0)  # fractions of the (first 2 s of the) predicted crossing at which it is checked
+ENTER_CHECK = np.array([0.0, 0.5, 1.0])  # fractions of the (first 2 s of the) predicted crossing at which it is checked
 
 
 def _enters_curved(raw: dict, prepared: tuple, candidate: np.ndarray, t_enter, t_exit, hw: float) -> np.ndarray:
@@ -389,17 +383,14 @@ def _enters_curved(raw: dict, prepared: tuple, candidate: np.ndarray, t_enter, t
     some time of the predicted crossing. The path-frame velocity is a linearisation at the object's s: oncoming
     traffic beside a turning corridor seems to cross it there while it drives past the ego's straight part."""
     idx = np.flatnonzero(candidate)
-    span = np.minimum(t_exit[idx] - t_enter[idx], 2.0)
-    t = t_enter[idx][:, None] + span[:, None] * np.asarray(ENTER_CHECK)[None]  # (m, k) s
-    x = raw["x"][idx][:, None] + raw["vx"][idx][:, None] * t
-    y = raw["y"][idx][:, None] + raw["vy"][idx][:, None] * t
-    _, d, theta = to_path_frame(prepared, np.stack([x.ravel(), y.ravel()], axis=1))
-    rel = np.repeat(raw["yaw"][idx], t.shape[1]) - theta
-    ey = 0.5 * (np.abs(np.sin(rel)) * np.repeat(raw["length"][idx], t.shape[1])
-                + np.abs(np.cos(rel)) * np.repeat(raw["width"][idx], t.shape[1]))
-    inside = (np.abs(d) - ey < hw).reshape(t.shape).any(axis=1)
-    out = np.zeros(len(candidate), bool)
-    out[idx] = inside
+    t = t_enter[idx, None] + np.minimum(t_exit[idx] - t_enter[idx], 2.0)[:, None] * ENTER_CHECK  # (m, k) s
+    pts = np.stack([(raw["x"][idx, None] + raw["vx"][idx, None] * t).ravel(),
+                    (raw["y"][idx, None] + raw["vy"][idx, None] * t).ravel()], axis=1)
+    _, d, theta = to_path_frame(prepared, pts)
+    rel = raw["yaw"][idx, None] - theta.reshape(t.shape)
+    ey = 0.5 * (np.abs(np.sin(rel)) * raw["length"][idx, None] + np.abs(np.cos(rel)) * raw["width"][idx, None])
+    out = candidate.copy()
+    out[idx] = (np.abs(d.reshape(t.shape)) - ey < hw).any(axis=1)
     return out
 
 
@@ -434,17 +425,19 @@ def geometry(scene: dict, config) -> dict:
     speed = np.hypot(o["vx"], o["vy"])
     v_along = np.maximum(o["vx"], 0.0)  # the object's speed along the path (an oncoming one does not help)
     closing = v - o["vx"]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        ttc = np.where((closing > P.closing_min) & (xmax > ego_front), gap_x / closing, np.inf)
-        # Lateral entry: time for the near edge to reach the corridor.
-        t_enter = np.where(left & (o["vy"] < -0.1), (ymin - hw) / -o["vy"],
-                           np.where(right & (o["vy"] > 0.1), (-hw - ymax) / o["vy"], np.inf))
-        # ... and for its far edge to leave it on the other side
-        t_exit = np.where(left & (o["vy"] < -0.1), (ymax + hw) / -o["vy"],
-                          np.where(right & (o["vy"] > 0.1), (hw - ymin) / o["vy"], np.inf))
-        # the ego's front reaches the object's near end, and its rear passes the far end
-        t_arrive = gap_x / max(v, 0.1)
-        t_pass = (gap_x + (xmax - xmin) + P.ego_length) / max(v, 0.1)
+    # divisions only where their denominators are safe (no np.errstate: its context costs more than the maths)
+    closes = (closing > P.closing_min) & (xmax > ego_front)
+    ttc = np.where(closes, gap_x / np.where(closes, closing, 1.0), np.inf)
+    # Lateral entry: time for the near edge to reach the corridor ...
+    vy = o["vy"]
+    from_left, from_right = left & (vy < -0.1), right & (vy > 0.1)
+    speed_y = np.where(from_left, -vy, np.where(from_right, vy, 1.0))
+    t_enter = np.where(from_left, (ymin - hw) / speed_y, np.where(from_right, (-hw - ymax) / speed_y, np.inf))
+    # ... and for its far edge to leave it on the other side
+    t_exit = np.where(from_left, (ymax + hw) / speed_y, np.where(from_right, (hw - ymin) / speed_y, np.inf))
+    # the ego's front reaches the object's near end, and its rear passes the far end
+    t_arrive = gap_x / max(v, 0.1)
+    t_pass = (gap_x + (xmax - xmin) + P.ego_length) / max(v, 0.1)
     d_stop = stopping_distance(v, config)
     # Relative stopping distance: what the ego needs to match the object's speed along the path, reacting
     # first; a lead at the ego's speed or pulling away needs none (it brakes no harder than the ego could).
