@@ -8,7 +8,12 @@
    axioms only; a fixed extracted rule set (the dual-rate steady state); the
    template extractor's rules every frame (plus its extraction + validation).
    Wall-clock and CPU (thread) time, because a shared machine's wall clock
-   includes waiting for a core.
+   includes waiting for a core. With --repeats R > 1 each frame is also
+   timed R times (before each repeat the previous frame is decided again,
+   untimed, so every timed solve switches the externals as in a sequence)
+   and the fastest is kept: the per-frame cost with the interference of other
+   jobs on a shared machine (caches, a busy core) taken out, printed beside
+   the plain figures.
 2. Precompute: the template extractor over real samples (the nuScenes-mini
    ScenarioNet store built from ../shared/data, or --store), cycled with
    unique tokens up to --precompute frames, traces on; frames/s.
@@ -20,6 +25,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import pathlib
 import resource
 import sys
@@ -62,7 +68,7 @@ def pct(a) -> dict:
             "p99": round(float(np.percentile(a, 99)), 3), "max": round(float(a.max()), 3), "mean": round(float(a.mean()), 3)}
 
 
-def bench_latency(n_frames: int, seed: int) -> dict:
+def bench_latency(n_frames: int, seed: int, repeats: int = 1) -> dict:
     rng = np.random.default_rng(seed)
     cfg = rconfig.get_section()
     scenes = [validate_scene(random_scene(rng, int(rng.integers(20, 61)))) for _ in range(n_frames)]
@@ -75,17 +81,33 @@ def bench_latency(n_frames: int, seed: int) -> dict:
             f = F.encode(s, cfg)
             rules = r.validate(r.extract(s, f)).compiled() if mode == "template_every_frame" else fixed
             r.engine.decide(f.atoms, rules)
-        wall, cpu = [], []
+        wall, cpu, best = [], [], []
+        prev = None
         for s in scenes:
-            w0, c0 = time.perf_counter(), time.thread_time()
-            f = F.encode(s, cfg)
-            rules = r.validate(r.extract(s, f)).compiled() if mode == "template_every_frame" else fixed
-            r.engine.decide(f.atoms, rules)
-            wall.append(time.perf_counter() - w0)
-            cpu.append(time.thread_time() - c0)
+            times = []
+            for rep in range(repeats):
+                if rep and prev is not None:
+                    r.engine.decide(*prev)  # untimed: the timed solve below switches from the previous frame again
+                w0, c0 = time.perf_counter(), time.thread_time()
+                f = F.encode(s, cfg)
+                rules = r.validate(r.extract(s, f)).compiled() if mode == "template_every_frame" else fixed
+                r.engine.decide(f.atoms, rules)
+                times.append((time.perf_counter() - w0, time.thread_time() - c0))
+            prev = (f.atoms, rules)
+            wall.append(times[0][0])
+            cpu.append(times[0][1])
+            best.append(min(c for _, c in times))
         out[mode] = {"wall_ms": pct(wall), "cpu_ms": pct(cpu), "rebuilds": r.engine.rebuilds, "pool_rules": r.engine.num_rules}
-        print(f"latency {mode:22s} wall p50 {out[mode]['wall_ms']['p50']:.3f} p99 {out[mode]['wall_ms']['p99']:.3f} ms | "
-              f"cpu p50 {out[mode]['cpu_ms']['p50']:.3f} p99 {out[mode]['cpu_ms']['p99']:.3f} ms")
+        line = (f"latency {mode:22s} wall p50 {out[mode]['wall_ms']['p50']:.3f} p99 {out[mode]['wall_ms']['p99']:.3f} ms | "
+                f"cpu p50 {out[mode]['cpu_ms']['p50']:.3f} p99 {out[mode]['cpu_ms']['p99']:.3f} ms")
+        if repeats > 1:
+            out[mode]["cpu_best_of_repeats_ms"] = pct(best)
+            out[mode]["repeats"] = repeats
+            line += (f" | cpu best of {repeats} p50 {out[mode]['cpu_best_of_repeats_ms']['p50']:.3f} "
+                     f"p99 {out[mode]['cpu_best_of_repeats_ms']['p99']:.3f} ms")
+        print(line)
+    out["load_average_1min"] = round(os.getloadavg()[0], 2)
+    print(f"latency: load average {out['load_average_1min']} (1 min) on {os.cpu_count()} cores")
     return out
 
 
@@ -188,12 +210,14 @@ def main() -> int:
     p.add_argument("--workers", type=int, default=1, help="precompute workers (>1 runs the whole store, not cycled)")
     p.add_argument("--shard", default="0/1", metavar="I/N", help="precompute only this shard (run I = 0..N-1 in parallel)")
     p.add_argument("--precompute-out", help="precompute output directory (needed to run shards in parallel)")
+    p.add_argument("--repeats", type=int, default=1, help="latency: also time each frame this many times and keep "
+                   "the fastest (shared-machine interference taken out)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", help="write the results as JSON here")
     args = p.parse_args()
     res = {}
     if args.latency:
-        res["latency"] = bench_latency(args.latency, args.seed)
+        res["latency"] = bench_latency(args.latency, args.seed, max(1, args.repeats))
     if args.precompute:
         shard = tuple(int(v) for v in args.shard.split("/"))
         res["precompute"] = bench_precompute(args.precompute, args.store, args.workers, shard, args.precompute_out)
