@@ -29,7 +29,10 @@ near edge into the corridor within `entering_horizon` s while the ego gets
 there in that time (gap_x <= max(stopping distance, v_ego * horizon)) and it
 is still inside the corridor when the ego arrives (its far edge leaves no
 earlier than gap_x / v_ego, and it enters before the ego has passed it); its
-TTC is max(time to enter, min(gap_x / closing speed, gap_x / v_ego)). TTC is in deciseconds,
+TTC is max(time to enter, min(gap_x / closing speed, gap_x / v_ego)). On a curved corridor the
+lateral velocity is read in the path frame at the object's arc length, a linearisation: an entering
+object must also overlap the corridor laterally when moved on straight in the ego frame at the start,
+middle or end of (the first 2 s of) that predicted crossing (`_enters_curved`). TTC is in deciseconds,
 and none above 6 s (`MAX_TTC`).
 
 Stopping distance: v * reaction_time + v^2 / (2 * comfort_decel). An object
