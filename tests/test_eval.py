@@ -154,9 +154,11 @@ def test_predictions_carry_the_decisions_and_the_command_mode(evaluated):
     np.testing.assert_array_equal(pred["action"], action)
     np.testing.assert_array_equal(pred["speed"], speed)
     np.testing.assert_array_equal(pred["tier"], tier)
-    for i, tok in enumerate(pred["token"]):  # the decision is the trace's winner
+    for i, tok in enumerate(pred["token"]):  # the decision is the trace's winner, its speed lowered by any caps
         w = traces[str(tok)]["winner"]
-        assert (vocab.ACTIONS[pred["action"][i]], vocab.SPEEDS[pred["speed"][i]]) == (w["action"], w["speed"])
+        assert vocab.ACTIONS[pred["action"][i]] == w["action"]
+        if not traces[str(tok)]["lowered_by"]:
+            assert vocab.SPEEDS[pred["speed"][i]] == w["speed"]
     # The chosen mode belongs to the frame's command (mode m serves command m // 6).
     np.testing.assert_array_equal(pred["chosen_mode"] // 6, pred["command"])
     assert np.isfinite(pred["velocity_bias"]).all() and np.abs(pred["velocity_bias"]).max() > 0
