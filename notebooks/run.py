@@ -22,14 +22,40 @@ HERE = pathlib.Path(__file__).resolve().parent
 NOTEBOOK = HERE / "ablations.ipynb"
 
 
+def _roots() -> dict[str, str]:
+    """Paths of this machine -> what the page shows instead (longest first: the venv lies inside the repository)."""
+    roots = {sys.prefix: "$PYTHON_PREFIX", sys.base_prefix: "$PYTHON_BASE", str(HERE.parent): ".", str(pathlib.Path.home()): "~"}
+    return dict(sorted(((k, v) for k, v in roots.items() if k not in ("", "/")), key=lambda kv: -len(kv[0])))
+
+
+def _texts(out):
+    if "text" in out:
+        yield out, "text"
+    for key in out.get("data", {}):
+        if key.startswith("text/"):
+            yield out["data"], key
+
+
+def scrub_machine_paths(nb) -> None:
+    """Library warnings name their files: those paths become placeholders, so the page names no machine's paths."""
+    roots = _roots()
+    for cell in nb.cells:
+        for out in cell.get("outputs", []):
+            for holder, key in _texts(out):
+                text = holder[key] if isinstance(holder[key], str) else "".join(holder[key])
+                for root, shown in roots.items():
+                    text = text.replace(root, shown)
+                holder[key] = text
+
+
 def machine_paths(nb) -> list[str]:
-    """Outputs that name a path of this machine (the repository, the home folder, the Python prefix): none may be committed."""
-    roots = {str(HERE.parent), str(pathlib.Path.home()), sys.prefix, sys.base_prefix} - {"/"}
+    """Outputs that still name a path of this machine (none may be committed), with the line."""
     found = []
     for i, cell in enumerate(nb.cells):
         for out in cell.get("outputs", []):
-            text = str(out.get("text", "")) + "".join(str(v) for k, v in out.get("data", {}).items() if k.startswith("text/"))
-            found += [f"cell {i + 1}: {root}" for root in roots if root in text]
+            for holder, key in _texts(out):
+                text = holder[key] if isinstance(holder[key], str) else "".join(holder[key])
+                found += [f"cell {i + 1}: {line.strip()[:160]}" for line in text.splitlines() for root in _roots() if root in line]
     return found
 
 
@@ -49,6 +75,7 @@ def main(argv=None) -> int:
     client.on_cell_executed = lambda cell, cell_index, execute_reply: print(
         f"  cell {cell_index + 1}/{len(nb.cells)} done at {time.perf_counter() - t0:.0f} s", flush=True)
     client.execute()
+    scrub_machine_paths(nb)
     leaks = machine_paths(nb)
     if leaks:
         print("notebooks/run.py: error: outputs name paths of this machine, not written: " + "; ".join(leaks[:5]), file=sys.stderr)
