@@ -12,6 +12,7 @@ from __future__ import annotations
 import argparse
 import os
 import pathlib
+import re
 import sys
 import time
 
@@ -24,7 +25,7 @@ NOTEBOOK = HERE / "ablations.ipynb"
 
 def _roots() -> dict[str, str]:
     """Paths of this machine -> what the page shows instead (longest first: the venv lies inside the repository)."""
-    roots = {sys.prefix: "$PYTHON_PREFIX", sys.base_prefix: "$PYTHON_BASE", str(HERE.parent): ".", str(pathlib.Path.home()): "~"}
+    roots = {sys.prefix: "$PYTHON_PREFIX", sys.base_prefix: "$PYTHON_BASE", str(HERE.parent): "..", str(pathlib.Path.home()): "~"}
     return dict(sorted(((k, v) for k, v in roots.items() if k not in ("", "/")), key=lambda kv: -len(kv[0])))
 
 
@@ -48,6 +49,19 @@ def scrub_machine_paths(nb) -> None:
                 holder[key] = text
 
 
+_PROGRESS = re.compile(r"^[^\n|]*:\s+\d+%\|[^\n]*\|\s*\d+/\d+ \[[^\n]*$")  # a tqdm bar's line
+
+
+def drop_progress_bars(nb) -> None:
+    """Progress bars are for terminals: the page keeps every other line of a stream."""
+    for cell in nb.cells:
+        for out in cell.get("outputs", []):
+            if out.get("output_type") == "stream":
+                text = out["text"] if isinstance(out["text"], str) else "".join(out["text"])
+                out["text"] = "".join(line for line in text.splitlines(keepends=True) if not _PROGRESS.match(line.strip()))
+        cell["outputs"] = [o for o in cell.get("outputs", []) if o.get("output_type") != "stream" or o["text"].strip()]
+
+
 def machine_paths(nb) -> list[str]:
     """Outputs that still name a path of this machine (none may be committed), with the line."""
     found = []
@@ -66,7 +80,6 @@ def main(argv=None) -> int:
     p.add_argument("--timeout", type=int, default=3600, help="seconds per cell")
     args = p.parse_args(argv)
     os.environ["NSJAX_BUDGET"] = args.budget
-    os.environ["TQDM_DISABLE"] = "1"  # progress bars are for terminals; the page keeps the results
     nb = nbformat.read(NOTEBOOK, as_version=4)
     t0 = time.perf_counter()
     print(f"notebooks/run.py: executing {NOTEBOOK.name} at budget {args.budget!r} ({len(nb.cells)} cells) ...", flush=True)
@@ -76,6 +89,7 @@ def main(argv=None) -> int:
         f"  cell {cell_index + 1}/{len(nb.cells)} done at {time.perf_counter() - t0:.0f} s", flush=True)
     client.execute()
     scrub_machine_paths(nb)
+    drop_progress_bars(nb)
     leaks = machine_paths(nb)
     if leaks:
         print("notebooks/run.py: error: outputs name paths of this machine, not written: " + "; ".join(leaks[:5]), file=sys.stderr)
