@@ -44,13 +44,6 @@ BEGIN, END = "<!-- decisions:begin (written by experiments/decisions.py) -->", "
 TAG_TITLES = {"before": "engine at the start of issue 13", "now": "engine now"}
 
 
-def _atomic_write(path: pathlib.Path, text: str) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    tmp.write_text(text)
-    os.replace(tmp, path)
-
-
 def scene_names(shared: pathlib.Path) -> dict[str, str]:
     """scene token -> "scene-NNNN" from both ego-trajectory files."""
     from nsjax.data import ego_trajectories
@@ -176,14 +169,9 @@ def markdown(results: dict) -> str:
 
 
 def write_results_md(results: dict) -> None:
-    text = RESULTS_MD.read_text()
-    block = f"{BEGIN}\n{markdown(results)}\n{END}"
-    if BEGIN in text and END in text:
-        head, rest = text.split(BEGIN, 1)
-        text = head + block + rest.split(END, 1)[1]
-    else:
-        text = text.rstrip("\n") + "\n\n## Decision quality on real frames (issue 13)\n\n" + block + "\n"
-    _atomic_write(RESULTS_MD, text)
+    from nsjax import io
+
+    io.write_section(RESULTS_MD, BEGIN, END, markdown(results))
 
 
 def main(argv=None) -> int:
@@ -218,7 +206,10 @@ def main(argv=None) -> int:
             run["ego_decide_seconds"] = round(decide(own, work / "dec-ego-val", tree), 1)
             run["ego_val"] = score(ego, work / "dec-ego-val")
         results[args.tag] = run
-        _atomic_write(RESULTS_JSON, json.dumps(results, indent=1) + "\n")
+        from nsjax import io
+
+        RESULTS_JSON.parent.mkdir(parents=True, exist_ok=True)
+        io.write_text(RESULTS_JSON, json.dumps(results, indent=1) + "\n")
         print(f"wrote {RESULTS_JSON}")
     write_results_md(results)
     print(markdown(results))

@@ -283,14 +283,7 @@ def markdown(r: dict) -> str:
 
 
 def write_results_md(r: dict) -> None:
-    text = D.RESULTS_MD.read_text()
-    block = f"{BEGIN}\n{markdown(r)}\n{END}"
-    if BEGIN in text and END in text:
-        head, rest = text.split(BEGIN, 1)
-        text = head + block + rest.split(END, 1)[1]
-    else:
-        text = text.rstrip("\n") + "\n\n## Decisions under perception errors (issue 12)\n\n" + block + "\n"
-    io.write_text(D.RESULTS_MD, text)
+    io.write_section(D.RESULTS_MD, BEGIN, END, markdown(r))
 
 
 def main(argv=None) -> int:
