@@ -166,10 +166,10 @@ def planner_part(part: str, work: pathlib.Path, seeds: list[int], planners: dict
                     plans, _ = scoring.plan_all(model, samples, decisions, batch_size=int(config.eval.batch_size), forward=forward)
                     r = scoring.score(config, samples, plans["chosen"])
                     vals.append({k: r[k] for k in PLANNER_METRICS})
-                rows[cond].append({k: float(np.mean([v[k] for v in vals])) for k in PLANNER_METRICS} | {"run": str(wd), "step": step})
+                rows[cond].append({k: float(np.mean([v[k] for v in vals])) for k in PLANNER_METRICS} | {"run": pathlib.Path(wd).name, "step": step})
             print(f"{part} planner {name} {wd}: " + ", ".join(f"{c} L2 {rows[c][-1]['l2_avg']:.3f} col {rows[c][-1]['col_avg']:.3f}"
                                                              for c in conds), flush=True)  # fmt: skip
-        out["planners"][name] = {"config": str(config_file), "runs": [str(w) for w in workdirs], "conditions": rows}
+        out["planners"][name] = {"config": str(config_file), "runs": [pathlib.Path(w).name for w in workdirs], "conditions": rows}
     return out
 
 
