@@ -340,7 +340,7 @@ SETTING_TITLES = {
     "synthetic": "Held-out synthetic test set (trained on synthetic scenes)",
     "ego": "Real nuScenes ego-trajectory validation split (trained on the ego train split)",
     "mini": "The 10 real nuScenes-mini scenes, zero-shot (models of the settings named in each row)",
-    "mini_unseen": "nuScenes-mini scenes outside the ego train split",
+    "mini_unseen": "The 4 nuScenes-mini scenes outside the ego train split (nuScenes val: 0103, 0553, 0796, 0916)",
 }
 
 
@@ -364,8 +364,9 @@ def results_markdown(budget: str, results: dict) -> str:
              f"{results.get('commit', '?')}, {results.get('date', '?')}, {results.get('elapsed_s', 0):.0f} s on "
              f"{results['machine']['cpus']} CPUs. Written by `experiments/ablation.py` from "
              f"`experiments/results/ablation-{budget}.json`.", ""]
-    for setting, table in results.get("tables", {}).items():
-        lines += [f"**{SETTING_TITLES.get(setting, setting)}**", "", compact_table(table), ""]
+    tables = results.get("tables", {})
+    for setting in [*[k for k in SETTING_TITLES if k in tables], *[k for k in tables if k not in SETTING_TITLES]]:
+        lines += [f"**{SETTING_TITLES.get(setting, setting)}**", "", compact_table(tables[setting]), ""]
     return "\n".join(lines).rstrip("\n")
 
 
