@@ -20,6 +20,13 @@ from nsjax.sim import loop, metrics, policies, world  # noqa: E402
 BEGIN, END = "<!-- closed-loop:begin (written by experiments/closed_loop.py) -->", "<!-- closed-loop:end -->"
 POLICIES = ("log-replay", "constant-velocity", "stand-still")
 SYNTH_SCENES, SYNTH_SEED = 10, 7
+# The trained planners: the ablation configs (configs.cpu_budget, i.e. `make train`'s, with the variant's flags)
+# at a stated smaller step budget, so that 3 variants x 3 seeds train one after another within ~45 min on
+# the shared 2 cores; the seed also picks the synthetic training scenes (inputs: data seed = config.seed).
+VARIANTS = {"direct regression": "experiments/baseline.py", "KBM": "experiments/kbm_only.py", "KBM + ASP": "experiments/kbm_asp.py"}
+SEEDS = (0, 1, 2)
+TRAIN_STEPS = 400
+RUNS = REPO / "runs" / "closed-loop"
 COLUMNS = ("score", "no_at_fault_collision", "drivable_area_compliance", "ego_progress", "time_to_collision", "comfort")
 
 
@@ -27,11 +34,37 @@ def _fmt(v) -> str:
     return "n/a" if v is None else f"{v:.3f}"
 
 
+def run_dir(variant: str, seed: int) -> pathlib.Path:
+    return RUNS / f"{pathlib.Path(VARIANTS[variant]).stem}-s{seed}"
+
+
+def train_overrides(seed: int) -> list[str]:
+    """Config overrides of every trained run: the seed, the step budget, inputs shared by the variants of a seed."""
+    return [f"seed={seed}", f"train.num_steps={TRAIN_STEPS}", f"inputs.data_dir={RUNS / f'data-s{seed}'}"]
+
+
+def train_all() -> None:
+    """Trains every variant x seed that is not yet complete (`nsjax train` resumes a workdir), one at a time."""
+    for seed in SEEDS:
+        for variant, config in VARIANTS.items():
+            workdir = run_dir(variant, seed)
+            if (workdir / "checkpoints" / str(TRAIN_STEPS)).is_dir():
+                continue
+            t0 = time.perf_counter()
+            print(f"training {variant} seed {seed} -> {workdir}", flush=True)
+            subprocess.run([sys.executable, "-m", "nsjax.cli", "train", "--no-eval", "--config", str(REPO / config),
+                            "--workdir", str(workdir), *train_overrides(seed)], cwd=REPO, check=True)
+            print(f"  {variant} seed {seed}: {time.perf_counter() - t0:.0f} s", flush=True)
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__)
     p.add_argument("--store", default=str(REPO / "stores" / "sn-mini"))
     p.add_argument("--synthetic", default=str(REPO / "stores" / "synth-heldout-7"), help="held-out synthetic scenes (made if absent)")
+    p.add_argument("--train", action="store_true", help="train the missing planner runs (runs/closed-loop/) first")
     args = p.parse_args(argv)
+    if args.train:
+        train_all()
     path = pathlib.Path(args.store)
     source = REPO.parent / "shared" / "data" / "nuscenes-mini-scenarionet"
     if not (path / "manifest.json").is_file():

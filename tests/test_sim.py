@@ -61,11 +61,56 @@ def test_log_replay_on_every_mini_scene(mini_scores):
         assert s["no_at_fault_collision"] == 1.0, s["scene_token"]
         assert s["ego_progress"] >= 0.99, s["scene_token"]
         assert s["time_to_collision"] == 1.0, s["scene_token"]
-    # lane polygons + centre lines buffered by 2 m: every box corner stays on it throughout in 9 scenes;
-    # in the tenth the log leaves it for 13 % of the steps (docs/closed_loop.md: the known gap)
-    dac = [s["drivable_area_compliance"] for s in per]
-    fractions = sorted(s["drivable_area_step_fraction"] for s in per)
-    assert sum(dac) >= 9 and fractions[0] >= 0.85, (dac, fractions)
+        # lane polygons + connector surfaces + centre lines buffered by 2 m: every box corner stays on it
+        assert s["drivable_area_compliance"] == 1.0 and s["drivable_area_step_fraction"] >= 0.95, s["scene_token"]
+    # a human log is comfortable by nuPlan's bounds; one mini log accelerates at 2.44 m/s^2 (bound 2.40)
+    uncomfortable = [s for s in per if s["comfort"] < 1.0]
+    assert len(uncomfortable) <= 1, [(s["scene_token"], s["comfort_extremes"]) for s in uncomfortable]
+    for s in uncomfortable:
+        ext = s["comfort_extremes"]
+        assert ext["max_lon_accel"] < 2.6 and all(
+            ext[k] <= metrics.COMFORT_BOUNDS[k] for k in metrics.COMFORT_BOUNDS if k not in ("min_lon_accel", "max_lon_accel"))
+
+
+def test_scenarionet_track_end_is_not_simulated(mini):
+    """The last keyframe of every mini log still moving at its end has speed 0 and a shortened step (ScenarioNet's
+    track end): it is cut; logs that end stopped keep theirs."""
+    path, scenes = mini
+    raw = store.open_store(path)
+    tokens = np.asarray(raw.scene_tokens)
+    for scene in scenes:
+        records = raw.records(np.flatnonzero(tokens == scene.scene_token))
+        moving = float(np.linalg.norm(scene.ego_pose[-1, :2] - scene.ego_pose[-2, :2])) / world.DT > 1.0  # at its end
+        assert len(records) - len(scene) == (1 if moving else 0), scene.scene_token
+        # no future point of a kept keyframe lies on the cut one
+        last = scene.records[-2]
+        assert not np.asarray(last["future.valid"], bool)[1:].any()
+
+
+def test_track_end_artifact_rule_on_hand_built_records():
+    def rec(x, speed):
+        return {"ego_pose": np.array([x, 0.0, 0.0]), "ego_state.valid": True, "ego_state.speed": speed,
+                "future.valid": np.ones(6, bool)}
+    moving = [rec(4.0 * k, 8.0) for k in range(5)] + [rec(18.0, 0.0)]  # 2 m in 0.5 s, logged speed 0
+    assert world.track_end_artifacts(moving) == 1
+    kept = world.without_trailing(moving, 1)
+    assert len(kept) == 5 and kept[-1]["future.valid"].sum() == 0 and kept[-2]["future.valid"].tolist() == [True] + [False] * 5
+    parked = [rec(0.0, 0.0) for _ in range(6)]  # a stopped log ends stopped: nothing to cut
+    assert world.track_end_artifacts(parked) == 0
+    stops = [rec(4.0 * k, 8.0) for k in range(5)] + [rec(16.0, 0.0)]  # a real stop: no displacement
+    assert world.track_end_artifacts(stops) == 0
+
+
+def test_connector_takes_the_width_of_its_lanes():
+    """A 6 m wide outlined lane leads into a connector (centre line only): the connector is 6 m wide too."""
+    lane = {"type": "LANE_SURFACE_STREET", "polyline": np.array([[0.0, 0.0], [10.0, 0.0], [20.0, 0.0]]),
+            "polygon": np.array([[0.0, -3.0], [20.0, -3.0], [20.0, 3.0], [0.0, 3.0]])}
+    connector = {"type": "LANE_SURFACE_STREET", "polyline": np.array([[20.0, 0.0], [30.0, 0.0], [40.0, 0.0]])}
+    far = {"type": "LANE_SURFACE_STREET", "polyline": np.array([[50.0, 0.0], [60.0, 0.0]])}
+    out = world.connector_surfaces({"map_features": {"a": lane, "b": connector, "c": far}})
+    assert len(out) == 1
+    poly = world.shapely.Polygon(out[0])
+    assert abs(poly.area - 20.0 * 6.0) < 1e-6 and poly.bounds == pytest.approx((20.0, -3.0, 40.0, 3.0))
 
 
 def test_lane_polygons_only_add_drivable_area(mini):

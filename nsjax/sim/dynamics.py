@@ -2,8 +2,8 @@
 
 The plan (T, 2) lies in the ego frame at the start of the interval, one
 point per 0.5 s. At every 10 Hz substep the tracker reads the plan's
-position at the current time (linear interpolation through the origin and
-the plan points) and sets:
+position and velocity at the current time (a cubic Hermite curve through
+the origin, leaving it at the ego's velocity, and the plan points) and sets:
   - acceleration: towards the plan's speed at the end of the substep plus a
     correction of the along-track lag, with a first-order response time;
     bounded by the KBM's |a| <= 6 m/s^2 and never reversing;
@@ -37,28 +37,49 @@ MAX_JERK = 10.0  # m/s^3
 MAX_STEERING_RATE = 1.0  # rad/s
 
 
-def _reference(plan: jnp.ndarray, t):
-    """(2,) position of the plan (T, 2) at time t (s), the origin at t = 0; held past the end."""
+def _knots(plan: jnp.ndarray, v0):
+    """Knot times (T+1,), positions (T+1, 2) (the origin, then the plan) and tangents (T+1, 2) of the plan's
+    C1 path: the ego's own velocity (v0 along +x) at the origin, central differences inside, one-sided at the end."""
     times = PLAN_DT * jnp.arange(plan.shape[0] + 1)
     pts = jnp.concatenate([jnp.zeros((1, 2), plan.dtype), plan], axis=0)
-    return jnp.stack([jnp.interp(t, times, pts[:, 0]), jnp.interp(t, times, pts[:, 1])])
+    inner = (pts[2:] - pts[:-2]) / (2 * PLAN_DT)
+    last = (pts[-1:] - pts[-2:-1]) / PLAN_DT
+    start = jnp.stack([v0, jnp.zeros_like(v0)])[None].astype(plan.dtype)
+    return times, pts, jnp.concatenate([start, inner, last], axis=0)
 
 
-def tracker_control(state: jnp.ndarray, plan: jnp.ndarray, t, *, wheelbase: float = kbm.WHEELBASE):
-    """(a, delta) for one substep starting at time t, state (4,) in the plan's frame."""
+def _reference(plan: jnp.ndarray, t, v0):
+    """(position (2,), velocity (2,)) of the plan (T, 2) at time t (s): a cubic Hermite curve through the origin
+    and the plan points, so the reference speed is continuous (2 Hz points joined by straight segments would
+    step the speed at every point and jerk the car at every keyframe); past the end it continues at its last
+    velocity."""
+    times, pts, tangents = _knots(plan, v0)
+    n = plan.shape[0]
+    i = jnp.clip(jnp.floor(t / PLAN_DT).astype(jnp.int32), 0, n - 1)
+    u = jnp.clip((t - times[i]) / PLAN_DT, 0.0, 1.0)
+    p0, p1, m0, m1 = pts[i], pts[i + 1], tangents[i] * PLAN_DT, tangents[i + 1] * PLAN_DT
+    h00, h10, h01, h11 = 2 * u**3 - 3 * u**2 + 1, u**3 - 2 * u**2 + u, -2 * u**3 + 3 * u**2, u**3 - u**2
+    d00, d10, d01, d11 = 6 * u**2 - 6 * u, 3 * u**2 - 4 * u + 1, -6 * u**2 + 6 * u, 3 * u**2 - 2 * u
+    pos = h00 * p0 + h10 * m0 + h01 * p1 + h11 * m1
+    vel = (d00 * p0 + d10 * m0 + d01 * p1 + d11 * m1) / PLAN_DT
+    beyond = jnp.maximum(t - times[-1], 0.0)
+    return pos + beyond * vel, vel
+
+
+def tracker_control(state: jnp.ndarray, plan: jnp.ndarray, t, v0, *, wheelbase: float = kbm.WHEELBASE):
+    """(a, delta) for one substep starting at time t, state (4,) in the plan's frame; v0: the speed at t = 0."""
     x, y, v, yaw = state[0], state[1], state[2], state[3]
     heading = jnp.stack([jnp.cos(yaw), jnp.sin(yaw)])
-    p_now, p_next = _reference(plan, t), _reference(plan, t + SIM_DT)
-    p_after = _reference(plan, t + 2 * SIM_DT)
-    # signed along the ego's heading (central difference at t + SIM_DT): a plan point behind the ego,
-    # e.g. a parked log's pose jitter, must brake it, not drive it forward
-    v_plan = jnp.dot(p_after - p_now, heading) / (2 * SIM_DT)
+    p_next, vel_next = _reference(plan, t + SIM_DT, v0)
+    # signed along the ego's heading: a plan point behind the ego, e.g. a parked log's pose jitter, must
+    # brake it, not drive it forward
+    v_plan = jnp.dot(vel_next, heading)
     lag = jnp.dot(p_next - jnp.stack([x, y]), heading) - v * SIM_DT  # where it should be vs where it goes
     v_cmd = jnp.maximum(v_plan + LAG_GAIN * lag, 0.0)
     a = (v_cmd - v) / SPEED_RESPONSE
     a = jnp.clip(a, -kbm.MAX_ACCELERATION, kbm.MAX_ACCELERATION)
     a = jnp.maximum(a, -v / SIM_DT)  # brake to a standstill, never into reverse
-    target = _reference(plan, t + LOOKAHEAD) - jnp.stack([x, y])
+    target = _reference(plan, t + LOOKAHEAD, v0)[0] - jnp.stack([x, y])
     lx = jnp.cos(yaw) * target[0] + jnp.sin(yaw) * target[1]
     ly = -jnp.sin(yaw) * target[0] + jnp.cos(yaw) * target[1]
     d2 = lx**2 + ly**2
@@ -77,10 +98,13 @@ def rate_limited(control, previous):
 
 def _track_one(speed, control0, plan, wheelbase):
     state0 = jnp.stack([0.0, 0.0, speed, 0.0]).astype(jnp.float32)
+    # no control applied yet (the first interval): the rate limits start from the tracker's own first command
+    first = tracker_control(state0, plan.astype(jnp.float32), 0.0, state0[2], wheelbase=wheelbase)
+    control0 = jnp.where(jnp.isnan(control0), first, control0)
 
     def step(carry, j):
         state, previous = carry
-        control = rate_limited(tracker_control(state, plan, j * SIM_DT, wheelbase=wheelbase), previous)
+        control = rate_limited(tracker_control(state, plan, j * SIM_DT, state0[2], wheelbase=wheelbase), previous)
         control = control.at[0].set(jnp.maximum(control[0], -state[2] / SIM_DT))  # still never into reverse
         new = kbm.rk2_step(state, control, SIM_DT, wheelbase)
         return (new, control), (new, control)
@@ -95,7 +119,8 @@ def track_interval(speed: jnp.ndarray, control: jnp.ndarray, plan: jnp.ndarray, 
 
     Args:
       speed: (S,) m/s, the ego's speed at the interval start (its pose is the origin of its frame).
-      control: (S, 2) the (a, delta) applied last, where the rate limits start from.
+      control: (S, 2) the (a, delta) applied last, where the rate limits start from; NaN at the start of a
+        run (no control applied yet): the rate limits start from the tracker's first command.
       plan: (S, T, 2) m, the plan in that frame, point k at (k+1) * 0.5 s.
     Returns:
       states (S, SUBSTEPS, 4) (x, y, v, yaw) in that frame at 0.1 ... 0.5 s, and the

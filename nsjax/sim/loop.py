@@ -71,9 +71,10 @@ def simulate(scenes: list[LoggedScene], policy, *, reactive: bool = False, progr
     speed = np.array([s.ego_speed[st] for s, st in zip(scenes, starts)])
     accel = np.array([float(s.records[st]["ego_state.acceleration"]) for s, st in zip(scenes, starts)])
     yaw_rate = np.array([float(s.records[st]["ego_state.yaw_rate"]) for s, st in zip(scenes, starts)])
-    # the logged controls at the start: acceleration, and the steering angle of the logged yaw rate
-    last_control = np.stack([accel, np.arctan(kbm.WHEELBASE * yaw_rate / np.maximum(speed, 1.0))], axis=-1)
-    last_control = np.clip(last_control, [-kbm.MAX_ACCELERATION, -kbm.MAX_STEERING], [kbm.MAX_ACCELERATION, kbm.MAX_STEERING])
+    # No control applied yet: the tracker's rate limits start from its own first command. (Starting them
+    # from the logged acceleration imported its noise: ScenarioNet's is a finite difference of 10 Hz
+    # velocities, -22 to 15 m/s^2 on mini keyframes, and the ramp away from it broke the jerk bound at t = 0.)
+    last_control = np.full((len(scenes), 2), np.nan)
     history = [[(s.ego_pose[f], f >= 0) for f in range(st - num_hist, st)] for s, st in zip(scenes, starts)]
     ego = [[np.r_[p[:2], v, p[2]]] for p, v in zip(pose, speed)]
     controls, plans, decisions = [[] for _ in scenes], [[] for _ in scenes], [[] for _ in scenes]

@@ -23,6 +23,12 @@ DT = 0.5  # s between keyframes (2 Hz, the planner's rate)
 # Lane connectors through junctions have no polygon in ScenarioNet's nuScenes maps (issue 14: only ~45 % of
 # LANE_SURFACE_STREET features carry one), so the drivable area adds the centre lines grown by half a lane.
 CENTERLINE_BUFFER = 2.0  # m, docs/closed_loop.md
+CONNECTOR_TOUCH = 0.5  # m: a connector's end this close to an outlined lane's start or end joins that lane
+# A keyframe whose logged speed is zero although the ego moved into it faster than this is not a logged
+# state but the end of a ScenarioNet track: its last state has no velocity and a shortened step (on every
+# moving mini scene the last keyframe implies -2.7 to -11.9 m/s^2, where no other keyframe exceeds 2.9).
+STOPPED_SPEED = 0.05  # m/s
+MOVING_SPEED = 0.5  # m/s
 
 
 class SimInputError(DataError):
@@ -80,10 +86,38 @@ def drivable_area(records, *, buffer: float = CENTERLINE_BUFFER, polygons=()):
     return shapely.union_all([s.buffer(buffer) if isinstance(s, shapely.LineString) else s.buffer(0) for s in shapes])
 
 
+def track_end_artifacts(records) -> int:
+    """How many trailing keyframes are a track's end artifact: logged speed zero (valid ego status) while the
+    logged pose moved into the keyframe faster than MOVING_SPEED."""
+    n = 0
+    for k in range(len(records) - 1, 0, -1):
+        r, prev = records[k], records[k - 1]
+        step = np.linalg.norm(np.asarray(r["ego_pose"], np.float64)[:2] - np.asarray(prev["ego_pose"], np.float64)[:2]) / DT
+        if not (bool(r["ego_state.valid"]) and abs(float(r["ego_state.speed"])) < STOPPED_SPEED and step > MOVING_SPEED):
+            break
+        n += 1
+    return n
+
+
+def without_trailing(records, drop: int) -> list:
+    """The records without their last `drop` keyframes; future points on a dropped keyframe become invalid."""
+    if drop == 0:
+        return list(records)
+    keep = len(records) - drop
+    out = []
+    for j, r in enumerate(records[:keep]):
+        valid = np.asarray(r["future.valid"], bool).copy()
+        valid[max(keep - 1 - j, 0):] = False  # future point m (0-based) is keyframe j + m + 1
+        out.append({**r, "future.valid": valid})
+    return out
+
+
 def logged_scene(records, *, where: str, polygons=()) -> LoggedScene:
-    """A LoggedScene from one scene's records (time-ordered); `polygons`: the scene's lane outlines, if any."""
+    """A LoggedScene from one scene's records (time-ordered), without a track's end artifact
+    (`track_end_artifacts`); `polygons`: the scene's lane outlines, if any."""
     if not records:
         raise SimInputError(f"{where}: scene has no samples")
+    records = without_trailing(records, track_end_artifacts(records))
     pose = np.stack([np.asarray(r["ego_pose"], np.float64) for r in records])
     speed = np.asarray([float(r["ego_state.speed"]) if bool(r["ego_state.valid"]) else np.nan for r in records])
     # without ego status: the logged displacement per keyframe
@@ -109,12 +143,50 @@ def logged_scene(records, *, where: str, polygons=()) -> LoggedScene:
     )
 
 
+def _half_width(centerline: np.ndarray, outline: np.ndarray) -> float | None:
+    """Half the width of a lane: the median distance of its inner centre-line vertices to its outline; None
+    when the centre line has no inner vertex or the outline is not a simple ring."""
+    ring = shapely.Polygon(outline).buffer(0)
+    if len(centerline) < 3 or ring.geom_type != "Polygon":
+        return None
+    return float(np.median(shapely.distance(ring.exterior, shapely.points(centerline[1:-1]))))
+
+
+def connector_surfaces(scenario: dict, *, touch: float = CONNECTOR_TOUCH) -> list[np.ndarray]:
+    """(N, 2) outlines of the lane connectors (lanes with a centre line only): each centre line grown by the
+    half-width of the widest outlined lane it continues or leads into (an end within `touch` of that lane's
+    start or end), where that is wider than CENTERLINE_BUFFER. A connector carries its lanes' width through
+    the junction; CENTERLINE_BUFFER alone narrows a wide lane to 4 m there."""
+    lanes = [f for f in scenario.get("map_features", {}).values() if str(f.get("type", "")).startswith("LANE")]
+    outlined, connectors = [], []
+    for f in lanes:
+        line = np.asarray(f.get("polyline", np.zeros((0, 2))), np.float64)[:, :2]
+        if len(line) < 2 or not np.isfinite(line).all():
+            continue
+        poly = f.get("polygon")
+        if poly is not None and len(poly) >= 3:
+            half = _half_width(line, np.asarray(poly, np.float64)[:, :2])
+            if half is not None:
+                outlined.append((line[0], line[-1], half))
+        else:
+            connectors.append(line)
+    out = []
+    for line in connectors:
+        halves = [h for start, end, h in outlined
+                  if np.linalg.norm(line[0] - end) < touch or np.linalg.norm(line[-1] - start) < touch]
+        if halves and max(halves) > CENTERLINE_BUFFER:
+            surface = shapely.LineString(line).buffer(max(halves), cap_style="flat")
+            out += [np.asarray(g.exterior.coords) for g in getattr(surface, "geoms", [surface]) if not g.is_empty]
+    return out
+
+
 def scenarionet_lane_polygons(input_dir) -> dict[str, list[np.ndarray]]:
-    """Scene token -> lane polygons of every ScenarioNet pickle in `input_dir` (the store keeps only centre lines)."""
+    """Scene token -> lane outlines of every ScenarioNet pickle in `input_dir` (the store keeps only centre
+    lines): the lanes' own polygons and the lane connectors' surfaces (`connector_surfaces`)."""
     out = {}
     for path in scenarionet.list_files(input_dir):
         scenario = scenarionet.load_pickle(path)
-        out[scenarionet.scenario_token(scenario, str(path))] = scenarionet.lane_polygons(scenario)
+        out[scenarionet.scenario_token(scenario, str(path))] = scenarionet.lane_polygons(scenario) + connector_surfaces(scenario)
     return out
 
 
