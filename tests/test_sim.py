@@ -210,6 +210,17 @@ def test_tracker_under_jit_reaches_a_straight_plan():
     assert np.all(np.abs(np.asarray(controls)) <= [6.0, 0.6])
 
 
+def test_tracker_matches_a_constant_acceleration_plan():
+    """A plan accelerating at 2 m/s^2 from the ego's 5 m/s: the C1 reference is exact for it (quadratic), the
+    first command needs no ramp, and the speed loop's feed-forward applies 2 m/s^2 (not more) throughout."""
+    t = 0.5 * np.arange(1, 7)
+    plan = np.stack([5.0 * t + t**2, np.zeros(6)], axis=-1)[None]
+    states, controls = (np.asarray(x) for x in dynamics.track_interval(np.array([5.0]), np.full((1, 2), np.nan), plan))
+    np.testing.assert_allclose(controls[0, :, 0], 2.0, atol=0.03)
+    np.testing.assert_allclose(states[0, :, 2], 5.0 + 2.0 * 0.1 * np.arange(1, 6), atol=0.01)
+    np.testing.assert_allclose(states[0, :, 0], 5.0 * 0.1 * np.arange(1, 6) + (0.1 * np.arange(1, 6)) ** 2, atol=0.005)
+
+
 def test_cli_writes_metrics_and_refuses_bad_input(mini, tmp_path, capsys):
     path, _ = mini
     assert cli.main(["sim", "--store", str(path), "--policy", "constant-velocity", "--scenes", "2", "--out", str(tmp_path / "o")]) == 0

@@ -4,7 +4,7 @@ The plan (T, 2) lies in the ego frame at the start of the interval, one
 point per 0.5 s. At every 10 Hz substep the tracker reads the plan's
 position and velocity at the current time (a cubic Hermite curve through
 the origin, leaving it at the ego's velocity, and the plan points) and sets:
-  - acceleration: towards the plan's speed at the end of the substep plus a
+  - acceleration: towards the plan's speed one response time ahead plus a
     correction of the along-track lag, with a first-order response time;
     bounded by the KBM's |a| <= 6 m/s^2 and never reversing;
   - both moved at most `MAX_JERK` / `MAX_STEERING_RATE` from the last control;
@@ -70,10 +70,12 @@ def tracker_control(state: jnp.ndarray, plan: jnp.ndarray, t, v0, *, wheelbase: 
     """(a, delta) for one substep starting at time t, state (4,) in the plan's frame; v0: the speed at t = 0."""
     x, y, v, yaw = state[0], state[1], state[2], state[3]
     heading = jnp.stack([jnp.cos(yaw), jnp.sin(yaw)])
-    p_next, vel_next = _reference(plan, t + SIM_DT, v0)
-    # signed along the ego's heading: a plan point behind the ego, e.g. a parked log's pose jitter, must
-    # brake it, not drive it forward
-    v_plan = jnp.dot(vel_next, heading)
+    p_next = _reference(plan, t + SIM_DT, v0)[0]
+    # The plan's speed one response time after the substep start: the first-order speed loop then matches
+    # the plan's acceleration (feed-forward). Aiming at the speed of the substep's end lagged the plan by
+    # SPEED_RESPONSE x its acceleration, and the catch-up overshot a 2 m/s^2 log to 4 m/s^2. Signed along
+    # the ego's heading: a plan point behind the ego, e.g. a parked log's pose jitter, must brake it.
+    v_plan = jnp.dot(_reference(plan, t + SPEED_RESPONSE, v0)[1], heading)
     lag = jnp.dot(p_next - jnp.stack([x, y]), heading) - v * SIM_DT  # where it should be vs where it goes
     v_cmd = jnp.maximum(v_plan + LAG_GAIN * lag, 0.0)
     a = (v_cmd - v) / SPEED_RESPONSE
