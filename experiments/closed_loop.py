@@ -1,19 +1,26 @@
-"""Closed-loop table of RESULTS.md (between its closed-loop markers): the reference policies on the 10
-real nuScenes-mini scenes and on 10 held-out synthetic scenes (seed 7; training uses seed 0; their own
-maps) (docs/closed_loop.md). Run: python experiments/closed_loop.py [--store DIR] [--synthetic DIR]."""
+"""Closed-loop table of RESULTS.md (between its closed-loop markers): the reference policies and the trained
+planners (direct regression, KBM, KBM + ASP; 3 seeds each) on the 10 real nuScenes-mini scenes and on 10
+held-out synthetic scenes (data seed 7; the planners train on seeds 0-2; their own maps) (docs/closed_loop.md).
+
+    python experiments/closed_loop.py --train    # trains the 9 missing runs one at a time (runs/closed-loop/), then the table
+    python experiments/closed_loop.py            # the table from the runs there (each run's closed-loop metrics cached in it)
+"""
 
 from __future__ import annotations
 
 import argparse
-import os
+import json
 import pathlib
 import subprocess
 import sys
 import time
 
+import numpy as np
+
 REPO = pathlib.Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
+from nsjax import config as config_lib, io  # noqa: E402
 from nsjax.data import convert, store as store_lib  # noqa: E402
 from nsjax.sim import loop, metrics, policies, world  # noqa: E402
 
@@ -21,11 +28,11 @@ BEGIN, END = "<!-- closed-loop:begin (written by experiments/closed_loop.py) -->
 POLICIES = ("log-replay", "constant-velocity", "stand-still")
 SYNTH_SCENES, SYNTH_SEED = 10, 7
 # The trained planners: the ablation configs (configs.cpu_budget, i.e. `make train`'s, with the variant's flags)
-# at a stated smaller step budget, so that 3 variants x 3 seeds train one after another within ~45 min on
+# at a stated smaller step budget (200 of its 800 steps), so that 3 variants x 3 seeds train one after another on
 # the shared 2 cores; the seed also picks the synthetic training scenes (inputs: data seed = config.seed).
 VARIANTS = {"direct regression": "experiments/baseline.py", "KBM": "experiments/kbm_only.py", "KBM + ASP": "experiments/kbm_asp.py"}
 SEEDS = (0, 1, 2)
-TRAIN_STEPS = 400
+TRAIN_STEPS = 200
 RUNS = REPO / "runs" / "closed-loop"
 COLUMNS = ("score", "no_at_fault_collision", "drivable_area_compliance", "ego_progress", "time_to_collision", "comfort")
 
@@ -35,7 +42,7 @@ def _fmt(v) -> str:
 
 
 def run_dir(variant: str, seed: int) -> pathlib.Path:
-    return RUNS / f"{pathlib.Path(VARIANTS[variant]).stem}-s{seed}"
+    return RUNS / f"{pathlib.Path(VARIANTS[variant]).stem}-n{TRAIN_STEPS}-s{seed}"
 
 
 def train_overrides(seed: int) -> list[str]:
@@ -57,6 +64,72 @@ def train_all() -> None:
             print(f"  {variant} seed {seed}: {time.perf_counter() - t0:.0f} s", flush=True)
 
 
+def git(*args: str) -> str:
+    return subprocess.run(["git", *args], cwd=REPO, capture_output=True, text=True).stdout.strip()
+
+
+def run_policy(scenes, policy, *, reactive: bool = False) -> tuple[dict, float]:
+    """The aggregate metrics (`nsjax.sim.metrics.aggregate`) of one closed-loop run, and its sim s per wall s."""
+    t0 = time.perf_counter()
+    rollouts = loop.simulate(scenes, policy, reactive=reactive)
+    wall = time.perf_counter() - t0
+    agg = metrics.aggregate([metrics.score_scene(s, r) for s, r in zip(scenes, rollouts)])
+    return agg, sum(e["simulated_seconds"] for e in agg["per_scene"]) / wall
+
+
+def trained_runs(sets: dict, shapes: dict, cache_key: str) -> dict:
+    """(variant, set label) -> per-seed aggregates of every complete trained run, cached per run in
+    RUN/closed_loop.json under `cache_key` (the simulator's tree and the sets' stores)."""
+    out = {}
+    for variant, config_file in VARIANTS.items():
+        for seed in SEEDS:
+            workdir = run_dir(variant, seed)
+            if not (workdir / "checkpoints" / str(TRAIN_STEPS)).is_dir():
+                print(f"  {variant} seed {seed}: not trained ({workdir}); run with --train", flush=True)
+                continue
+            cache = workdir / "closed_loop.json"
+            cached = json.loads(cache.read_text()) if cache.is_file() else {}
+            if cached.get("key") != cache_key:
+                config = config_lib.load_config(REPO / config_file, train_overrides(seed))
+                cached = {"key": cache_key, "sets": {}}
+                for label, scenes in sets.items():
+                    policy = policies.make_policy("planner", config=config, workdir=workdir, store_shapes=shapes[label])
+                    agg, speed = run_policy(scenes, policy)
+                    cached["sets"][label] = {**{k: agg[k] for k in (*COLUMNS, "at_fault_collisions_per_km", "at_fault_collisions", "driven_km")},
+                                             "sim_speed": speed}
+                    print(f"  {variant} seed {seed} {label}: score {agg['score']:.3f}, NC {agg['no_at_fault_collision']:.3f}, "
+                          f"EP {agg['ego_progress']:.3f}", flush=True)
+                io.write_json(cache, cached)
+            for label, agg in cached["sets"].items():
+                out.setdefault((variant, label), []).append(agg)
+    return out
+
+
+def _mean_std(values) -> str:
+    v = np.asarray([np.nan if x is None else x for x in values], np.float64)
+    if np.isnan(v).all():
+        return "n/a"
+    return f"{np.nanmean(v):.3f}" if len(v) == 1 else f"{np.nanmean(v):.3f} ± {np.nanstd(v, ddof=1):.3f}"
+
+
+def answer(trained: dict, labels) -> list[str]:
+    """The paper's question in closed loop, from the KBM and KBM + ASP rows: at-fault collisions and progress."""
+    out = []
+    for label in labels:
+        kbm, asp = trained.get(("KBM", label)), trained.get(("KBM + ASP", label))
+        if not kbm or not asp:
+            continue
+        mean = lambda runs, k: float(np.mean([r[k] for r in runs]))  # noqa: E731
+        nc_k, nc_a = mean(kbm, "no_at_fault_collision"), mean(asp, "no_at_fault_collision")
+        km_k, km_a = mean(kbm, "at_fault_collisions_per_km"), mean(asp, "at_fault_collisions_per_km")
+        ep_k, ep_a = mean(kbm, "ego_progress"), mean(asp, "ego_progress")
+        verdict = "lowers" if km_a < km_k and nc_a >= nc_k else ("does not lower" if km_a >= km_k and nc_a <= nc_k else "gives mixed evidence on")
+        out.append(f"- {label}: the ASP path {verdict} at-fault collisions (no-at-fault-collision {nc_k:.3f} -> {nc_a:.3f}, "
+                   f"at-fault collisions per km {km_k:.2f} -> {km_a:.2f}, KBM -> KBM + ASP, {len(kbm)} / {len(asp)} seeds); "
+                   f"ego progress {ep_k:.3f} -> {ep_a:.3f} ({ep_a - ep_k:+.3f}).")
+    return out
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__)
     p.add_argument("--store", default=str(REPO / "stores" / "sn-mini"))
@@ -69,25 +142,43 @@ def main(argv=None) -> int:
     source = REPO.parent / "shared" / "data" / "nuscenes-mini-scenarionet"
     if not (path / "manifest.json").is_file():
         convert.convert_source("scenarionet", path, input_path=source, progress=False)
-    sets = {"nuScenes-mini (real)": world.load_scenes(store_lib.open_store(path), lane_polygons=world.scenarionet_lane_polygons(source))}
+    real, synth_label = "nuScenes-mini (real)", f"synthetic held-out (seed {SYNTH_SEED})"
+    sets = {real: world.load_scenes(store_lib.open_store(path), lane_polygons=world.scenarionet_lane_polygons(source))}
     synth = convert.synthetic_store(args.synthetic, num_scenes=SYNTH_SCENES, seed=SYNTH_SEED, progress=False)
-    sets[f"synthetic held-out (seed {SYNTH_SEED})"] = world.load_scenes(store_lib.open_store(synth))
-    commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=REPO, capture_output=True, text=True).stdout.strip()
-    lines = [BEGIN, "", f"Closed loop, agents replayed from the log or reactive (IDM, `--reactive`) (commit {commit}; deterministic policies, one run each; drivable "
-             "area: lane polygons + centre lines buffered by 2 m on the real scenes, the map's lane centre lines buffered by "
-             "2 m on the synthetic ones; docs/closed_loop.md). The trained planners' rows wait for the real-data planner.", "",
+    sets[synth_label] = world.load_scenes(store_lib.open_store(synth))
+    shapes = {real: store_lib.open_store(path).manifest.get("shapes", {}), synth_label: store_lib.open_store(synth).manifest.get("shapes", {})}
+    commit = git("rev-parse", "--short", "HEAD")
+    trained_at = git("log", "-1", "--format=%h", "--", "nsjax/data", "nsjax/train", "nsjax/model", "nsjax/losses", "nsjax/configs.py",
+                     *VARIANTS.values())
+    lines = [BEGIN, "", f"Closed loop (commit {commit}; docs/closed_loop.md). Reference policies: deterministic, one run each, agents "
+             "replayed from the log or reactive (IDM, `--reactive`). Trained planners: the ablation configs (`make train`'s "
+             f"`configs.cpu_budget` with the variant's flags) trained at a stated smaller budget of {TRAIN_STEPS} of its 800 steps "
+             f"(9 runs one after another on the shared 2 cores) on today's synthetic generator (training code and generator as of "
+             f"commit {trained_at}), seeds {', '.join(map(str, SEEDS))} (model and synthetic training scenes), mean ± sample std over "
+             "seeds, agents replayed from the log, deciding every simulated frame (template extractor). Drivable area: lane polygons + "
+             "lane connectors at their lanes' width + centre lines buffered by 2 m on the real scenes, the map's lane centre lines "
+             "buffered by 2 m on the synthetic ones.", "",
              "| scenes | policy | " + " | ".join(COLUMNS) + " | at-fault collisions / km | sim s per wall s |",
              "| --- | --- |" + " --- |" * (len(COLUMNS) + 2)]
     for label, scenes in sets.items():
         for name, is_reactive in [(p, False) for p in POLICIES] + [(p, True) for p in POLICIES]:
-            t0 = time.perf_counter()
-            rollouts = loop.simulate(scenes, policies.make_policy(name), reactive=is_reactive)
-            wall = time.perf_counter() - t0
-            agg = metrics.aggregate([metrics.score_scene(s, r) for s, r in zip(scenes, rollouts)])
-            simulated = sum(e["simulated_seconds"] for e in agg["per_scene"])
+            agg, speed = run_policy(scenes, policies.make_policy(name), reactive=is_reactive)
             lines.append(f"| {label} ({len(scenes)}) | {name}{' (reactive agents)' if is_reactive else ''} | " + " | ".join(_fmt(agg[c]) for c in COLUMNS)
-                         + f" | {_fmt(agg['at_fault_collisions_per_km'])} | {simulated / wall:.0f} |")
+                         + f" | {_fmt(agg['at_fault_collisions_per_km'])} | {speed:.0f} |")
             print(lines[-1], flush=True)
+    cache_key = f"{git('rev-parse', 'HEAD:nsjax/sim')} {SYNTH_SCENES}x{SYNTH_SEED}"
+    trained = trained_runs(sets, shapes, cache_key)
+    for label, scenes in sets.items():
+        for variant in VARIANTS:
+            runs = trained.get((variant, label), [])
+            if not runs:
+                continue
+            lines.append(f"| {label} ({len(scenes)}) | {variant} ({len(runs)} seeds) | " + " | ".join(_mean_std([r[c] for r in runs]) for c in COLUMNS)
+                         + f" | {_mean_std([r['at_fault_collisions_per_km'] for r in runs])} | {np.mean([r['sim_speed'] for r in runs]):.0f} |")
+            print(lines[-1], flush=True)
+    found = answer(trained, sets)
+    if found:
+        lines += ["", "Does the ASP path lower at-fault collisions in closed loop, and at what cost in progress?", "", *found]
     lines += ["", END]
     results = REPO / "RESULTS.md"
     text = results.read_text()
@@ -96,9 +187,7 @@ def main(argv=None) -> int:
         text = text[: text.index(BEGIN)] + block + text[text.index(END) + len(END):]
     else:
         text = text.rstrip("\n") + "\n\n## Closed loop (nsjax sim)\n\n" + block + "\n"
-    tmp = results.with_name(f".{results.name}.tmp-{os.getpid()}")
-    tmp.write_text(text)
-    os.replace(tmp, results)
+    io.write_text(results, text)
     print(f"wrote {results}")
     return 0
 
