@@ -63,7 +63,7 @@ def test_log_replay_on_every_mini_scene(mini_scores):
         assert s["time_to_collision"] == 1.0, s["scene_token"]
         # lane polygons + connector surfaces + centre lines buffered by 2 m: every box corner stays on it
         assert s["drivable_area_compliance"] == 1.0 and s["drivable_area_step_fraction"] >= 0.95, s["scene_token"]
-    # a human log is comfortable by nuPlan's bounds; one mini log accelerates at 2.44 m/s^2 (bound 2.40)
+    # a human log is comfortable by nuPlan's bounds; scene-1077's accelerates at 2.54 m/s^2 (bound 2.40)
     uncomfortable = [s for s in per if s["comfort"] < 1.0]
     assert len(uncomfortable) <= 1, [(s["scene_token"], s["comfort_extremes"]) for s in uncomfortable]
     for s in uncomfortable:
@@ -125,7 +125,7 @@ def test_log_replay_tracks_the_log(mini, mini_scores):
     rollouts, _ = mini_scores["log-replay"]
     for scene, r in zip(scenes, rollouts):
         err = np.linalg.norm(r.ego[::dynamics.SUBSTEPS, :2] - scene.ego_pose[r.start : r.stop + 1, :2], axis=-1)
-        assert err.mean() < 0.3 and err.max() < 2.5, (scene.scene_token, err.mean(), err.max())
+        assert err.mean() < 0.15 and err.max() < 0.5, (scene.scene_token, err.mean(), err.max())  # measured <= 0.12 / 0.26 m
 
 
 def test_stand_still_makes_no_progress(mini_scores):
