@@ -135,6 +135,7 @@ def main(argv=None) -> int:
     p.add_argument("--store", default=str(REPO / "stores" / "sn-mini"))
     p.add_argument("--synthetic", default=str(REPO / "stores" / "synth-heldout-7"), help="held-out synthetic scenes (made if absent)")
     p.add_argument("--train", action="store_true", help="train the missing planner runs (runs/closed-loop/) first")
+    p.add_argument("--runs-only", action="store_true", help="only simulate the trained runs not yet cached; write no table")
     args = p.parse_args(argv)
     if args.train:
         train_all()
@@ -147,6 +148,10 @@ def main(argv=None) -> int:
     synth = convert.synthetic_store(args.synthetic, num_scenes=SYNTH_SCENES, seed=SYNTH_SEED, progress=False)
     sets[synth_label] = world.load_scenes(store_lib.open_store(synth))
     shapes = {real: store_lib.open_store(path).manifest.get("shapes", {}), synth_label: store_lib.open_store(synth).manifest.get("shapes", {})}
+    cache_key = f"{git('rev-parse', 'HEAD:nsjax/sim')} {SYNTH_SCENES}x{SYNTH_SEED}"
+    if args.runs_only:
+        trained_runs(sets, shapes, cache_key)
+        return 0
     commit = git("rev-parse", "--short", "HEAD")
     trained_at = git("log", "-1", "--format=%h", "--", "nsjax/data", "nsjax/train", "nsjax/model", "nsjax/losses", "nsjax/configs.py",
                      *VARIANTS.values())
@@ -166,7 +171,6 @@ def main(argv=None) -> int:
             lines.append(f"| {label} ({len(scenes)}) | {name}{' (reactive agents)' if is_reactive else ''} | " + " | ".join(_fmt(agg[c]) for c in COLUMNS)
                          + f" | {_fmt(agg['at_fault_collisions_per_km'])} | {speed:.0f} |")
             print(lines[-1], flush=True)
-    cache_key = f"{git('rev-parse', 'HEAD:nsjax/sim')} {SYNTH_SCENES}x{SYNTH_SEED}"
     trained = trained_runs(sets, shapes, cache_key)
     for label, scenes in sets.items():
         for variant in VARIANTS:
