@@ -123,9 +123,22 @@ def answer(trained: dict, labels) -> list[str]:
         nc_k, nc_a = mean(kbm, "no_at_fault_collision"), mean(asp, "no_at_fault_collision")
         km_k, km_a = mean(kbm, "at_fault_collisions_per_km"), mean(asp, "at_fault_collisions_per_km")
         ep_k, ep_a = mean(kbm, "ego_progress"), mean(asp, "ego_progress")
-        verdict = "lowers" if km_a < km_k and nc_a >= nc_k else ("does not lower" if km_a >= km_k and nc_a <= nc_k else "gives mixed evidence on")
+        # compared at the table's precision: NC to 0.001 (higher is better), collisions per km to 0.01 (lower is)
+        d_nc, d_km = round(nc_a - nc_k, 3), round(km_a - km_k, 2)
+        if d_nc >= 0 and d_km <= 0 and (d_nc > 0 or d_km < 0):
+            verdict = "lowers"
+        elif d_nc <= 0 and d_km >= 0 and (d_nc < 0 or d_km > 0):
+            verdict = "does not lower"
+        elif d_nc == 0 and d_km == 0:
+            verdict = "does not change"
+        else:
+            verdict = "gives mixed evidence on"
+        spread = ""
+        if min(len(kbm), len(asp)) > 1:
+            sd = max(float(np.std([r["no_at_fault_collision"] for r in runs], ddof=1)) for runs in (kbm, asp))
+            spread = f"; the no-at-fault-collision difference is {'beyond' if abs(d_nc) > sd else 'within'} the seeds' spread ({sd:.3f})"
         out.append(f"- {label}: the ASP path {verdict} at-fault collisions (no-at-fault-collision {nc_k:.3f} -> {nc_a:.3f}, "
-                   f"at-fault collisions per km {km_k:.2f} -> {km_a:.2f}, KBM -> KBM + ASP, {len(kbm)} / {len(asp)} seeds); "
+                   f"at-fault collisions per km {km_k:.2f} -> {km_a:.2f}, KBM -> KBM + ASP, {len(kbm)} / {len(asp)} seeds{spread}); "
                    f"ego progress {ep_k:.3f} -> {ep_a:.3f} ({ep_a - ep_k:+.3f}).")
     return out
 
@@ -162,22 +175,23 @@ def main(argv=None) -> int:
              f"commit {trained_at}), seeds {', '.join(map(str, SEEDS))} (model and synthetic training scenes), mean ± sample std over "
              "seeds, agents replayed from the log, deciding every simulated frame (template extractor). Drivable area: lane polygons + "
              "lane connectors at their lanes' width + centre lines buffered by 2 m on the real scenes, the map's lane centre lines "
-             "buffered by 2 m on the synthetic ones.", "",
+             "buffered by 2 m on the synthetic ones. Sim s per wall s: the first run of each set includes JIT compilation, "
+             "the trained rows include loading and compiling the checkpoint; all measured at the load of the shared machine.", "",
              "| scenes | policy | " + " | ".join(COLUMNS) + " | at-fault collisions / km | sim s per wall s |",
              "| --- | --- |" + " --- |" * (len(COLUMNS) + 2)]
+    trained = trained_runs(sets, shapes, cache_key)
     for label, scenes in sets.items():
         for name, is_reactive in [(p, False) for p in POLICIES] + [(p, True) for p in POLICIES]:
             agg, speed = run_policy(scenes, policies.make_policy(name), reactive=is_reactive)
             lines.append(f"| {label} ({len(scenes)}) | {name}{' (reactive agents)' if is_reactive else ''} | " + " | ".join(_fmt(agg[c]) for c in COLUMNS)
                          + f" | {_fmt(agg['at_fault_collisions_per_km'])} | {speed:.0f} |")
             print(lines[-1], flush=True)
-    trained = trained_runs(sets, shapes, cache_key)
-    for label, scenes in sets.items():
         for variant in VARIANTS:
             runs = trained.get((variant, label), [])
             if not runs:
                 continue
-            lines.append(f"| {label} ({len(scenes)}) | {variant} ({len(runs)} seeds) | " + " | ".join(_mean_std([r[c] for r in runs]) for c in COLUMNS)
+            lines.append(f"| {label} ({len(scenes)}) | {variant} ({len(runs)} seed{'s' if len(runs) > 1 else ''}) | "
+                         + " | ".join(_mean_std([r[c] for r in runs]) for c in COLUMNS)
                          + f" | {_mean_std([r['at_fault_collisions_per_km'] for r in runs])} | {np.mean([r['sim_speed'] for r in runs]):.0f} |")
             print(lines[-1], flush=True)
     found = answer(trained, sets)
