@@ -31,8 +31,8 @@ SPEED_RESPONSE = 0.5  # s, time constant of the speed loop
 LAG_GAIN = 1.0  # 1/s: m of along-track lag -> m/s of extra commanded speed
 LOOKAHEAD = 1.0  # s along the plan, pure pursuit
 MIN_LOOKAHEAD_DISTANCE = 1.0  # m; closer, the heading of the target point is noise
-# Actuator rate limits, below nuPlan's comfort bounds (longitudinal jerk 4.13 m/s^3; yaw acceleration
-# 1.93 rad/s^2 = v / L * steering rate at 10 m/s): a replanned target does not jerk the car.
+# Actuator rate limits: a replanned target cannot step the controls. They are physical limits, not the
+# comfort bounds: nuPlan's 4.13 m/s^3 is judged on the Savitzky-Golay-smoothed signal (nsjax.sim.metrics).
 MAX_JERK = 10.0  # m/s^3
 MAX_STEERING_RATE = 1.0  # rad/s
 
