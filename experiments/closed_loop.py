@@ -101,7 +101,7 @@ def trained_runs(sets: dict, shapes: dict, cache_key: str) -> dict:
                           f"EP {agg['ego_progress']:.3f}", flush=True)
                 io.write_json(cache, cached)
             for label, agg in cached["sets"].items():
-                out.setdefault((variant, label), []).append(agg)
+                out.setdefault((variant, label), []).append({**agg, "seed": seed})
     return out
 
 
@@ -172,7 +172,7 @@ def main(argv=None) -> int:
              "replayed from the log or reactive (IDM, `--reactive`). Trained planners: the ablation configs (`make train`'s "
              f"`configs.cpu_budget` with the variant's flags) trained at a stated smaller budget of {TRAIN_STEPS} of its 800 steps "
              f"(9 runs one after another on the shared 2 cores) on today's synthetic generator (training code and generator as of "
-             f"commit {trained_at}), seeds {', '.join(map(str, SEEDS))} (model and synthetic training scenes), mean ± sample std over "
+             f"commit {trained_at}), seeds {{seeds}} (model and synthetic training scenes), mean ± sample std over "
              "seeds, agents replayed from the log, deciding every simulated frame (template extractor). Drivable area: lane polygons + "
              "lane connectors at their lanes' width + centre lines buffered by 2 m on the real scenes, the map's lane centre lines "
              "buffered by 2 m on the synthetic ones. Sim s per wall s: the first run of each set includes JIT compilation, "
@@ -194,6 +194,10 @@ def main(argv=None) -> int:
                          + " | ".join(_mean_std([r[c] for r in runs]) for c in COLUMNS)
                          + f" | {_mean_std([r['at_fault_collisions_per_km'] for r in runs])} | {np.mean([r['sim_speed'] for r in runs]):.0f} |")
             print(lines[-1], flush=True)
+    seeds = sorted({r["seed"] for runs in trained.values() for r in runs})
+    missing = [s for s in SEEDS if s not in seeds]
+    lines[2] = lines[2].replace("{seeds}", ", ".join(map(str, seeds)) + (f" (seed {', '.join(map(str, missing))} of the planned "
+                                f"{', '.join(map(str, SEEDS))} not trained: it did not fit the session)" if missing else ""))
     found = answer(trained, sets)
     if found:
         lines += ["", "Does the ASP path lower at-fault collisions in closed loop, and at what cost in progress?", "", *found]
