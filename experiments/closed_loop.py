@@ -171,7 +171,7 @@ def main(argv=None) -> int:
     lines = [BEGIN, "", f"Closed loop (commit {commit}; docs/closed_loop.md). Reference policies: deterministic, one run each, agents "
              "replayed from the log or reactive (IDM, `--reactive`). Trained planners: the ablation configs (`make train`'s "
              f"`configs.cpu_budget` with the variant's flags) trained at a stated smaller budget of {TRAIN_STEPS} of its 800 steps "
-             f"(9 runs one after another on the shared 2 cores) on today's synthetic generator (training code and generator as of "
+             f"(one run at a time on the shared 2 cores, load average 8-12) on today's synthetic generator (training code and generator as of "
              f"commit {trained_at}), seeds {{seeds}} (model and synthetic training scenes), mean ± sample std over "
              "seeds, agents replayed from the log, deciding every simulated frame (template extractor). Drivable area: lane polygons + "
              "lane connectors at their lanes' width + centre lines buffered by 2 m on the real scenes, the map's lane centre lines "
