@@ -203,14 +203,9 @@ def main(argv=None) -> int:
         lines += ["", "Does the ASP path lower at-fault collisions in closed loop, and at what cost in progress?", "", *found]
     lines += ["", END]
     results = REPO / "RESULTS.md"
-    text = results.read_text()
-    block = "\n".join(lines)
-    if BEGIN in text and END in text:
-        text = text[: text.index(BEGIN)] + block + text[text.index(END) + len(END):]
-    else:
-        text = text.rstrip("\n") + "\n\n## Closed loop (nsjax sim)\n\n" + block + "\n"
-    io.write_text(results, text)
-    print(f"wrote {results}")
+    assert lines[0] == BEGIN and lines[-1] == END
+    io.write_section(results, BEGIN, END, "\n".join(lines[1:-1]))
+    print(f"wrote {results} (between {BEGIN!r} and {END!r})")
     return 0
 
 
