@@ -77,31 +77,48 @@ def run_policy(scenes, policy, *, reactive: bool = False) -> tuple[dict, float]:
     return agg, sum(e["simulated_seconds"] for e in agg["per_scene"]) / wall
 
 
-def trained_runs(sets: dict, shapes: dict, cache_key: str) -> dict:
-    """(variant, set label) -> per-seed aggregates of every complete trained run, cached per run in
-    RUN/closed_loop.json under `cache_key` (the simulator's tree and the sets' stores)."""
+ABLATION_VARIANTS = {"direct regression": "baseline", "KBM": "kbm", "KBM + ASP": "kbm_asp"}  # experiments/ablation_config.py
+
+
+def planner_runs(ablation_out: pathlib.Path | None = None) -> dict:
+    """(variant, seed) -> (workdir, config) of every complete trained run: this script's own (runs/closed-loop/),
+    or with `ablation_out` the synthetic-setting runs of `experiments/ablation.py --budget small --out DIR`."""
     out = {}
     for variant, config_file in VARIANTS.items():
         for seed in SEEDS:
-            workdir = run_dir(variant, seed)
-            if not (workdir / "checkpoints" / str(TRAIN_STEPS)).is_dir():
-                print(f"  {variant} seed {seed}: not trained ({workdir}); run with --train", flush=True)
+            if ablation_out is None:
+                workdir, spec, overrides, steps = run_dir(variant, seed), REPO / config_file, train_overrides(seed), TRAIN_STEPS
+            else:
+                name = ABLATION_VARIANTS[variant]
+                workdir = ablation_out / "synthetic" / name / f"seed{seed}"
+                spec, overrides = f"{REPO / 'experiments' / 'ablation_config.py'}:variant={name},budget=small", [f"seed={seed}"]
+                steps = int(config_lib.load_config(spec).train.num_steps)
+            if not (workdir / "checkpoints" / str(steps)).is_dir():
+                print(f"  {variant} seed {seed}: not trained ({workdir})" + ("; run with --train" if ablation_out is None else ""), flush=True)
                 continue
-            cache = workdir / "closed_loop.json"
-            cached = json.loads(cache.read_text()) if cache.is_file() else {}
-            if cached.get("key") != cache_key:
-                config = config_lib.load_config(REPO / config_file, train_overrides(seed))
-                cached = {"key": cache_key, "sets": {}}
-                for label, scenes in sets.items():
-                    policy = policies.make_policy("planner", config=config, workdir=workdir, store_shapes=shapes[label])
-                    agg, speed = run_policy(scenes, policy)
-                    cached["sets"][label] = {**{k: agg[k] for k in (*COLUMNS, "at_fault_collisions_per_km", "at_fault_collisions", "driven_km")},
-                                             "sim_speed": speed}
-                    print(f"  {variant} seed {seed} {label}: score {agg['score']:.3f}, NC {agg['no_at_fault_collision']:.3f}, "
-                          f"EP {agg['ego_progress']:.3f}", flush=True)
-                io.write_json(cache, cached)
-            for label, agg in cached["sets"].items():
-                out.setdefault((variant, label), []).append({**agg, "seed": seed})
+            out[(variant, seed)] = (workdir, config_lib.load_config(spec, overrides))
+    return out
+
+
+def trained_runs(sets: dict, shapes: dict, cache_key: str, runs: dict) -> dict:
+    """(variant, set label) -> per-seed aggregates of every run of `runs` (`planner_runs`), cached per run in
+    RUN/closed_loop.json under `cache_key` (the simulator's tree and the sets' stores)."""
+    out = {}
+    for (variant, seed), (workdir, config) in runs.items():
+        cache = workdir / "closed_loop.json"
+        cached = json.loads(cache.read_text()) if cache.is_file() else {}
+        if cached.get("key") != cache_key:
+            cached = {"key": cache_key, "sets": {}}
+            for label, scenes in sets.items():
+                policy = policies.make_policy("planner", config=config, workdir=workdir, store_shapes=shapes[label])
+                agg, speed = run_policy(scenes, policy)
+                cached["sets"][label] = {**{k: agg[k] for k in (*COLUMNS, "at_fault_collisions_per_km", "at_fault_collisions", "driven_km")},
+                                         "sim_speed": speed}
+                print(f"  {variant} seed {seed} {label}: score {agg['score']:.3f}, NC {agg['no_at_fault_collision']:.3f}, "
+                      f"EP {agg['ego_progress']:.3f}", flush=True)
+            io.write_json(cache, cached)
+        for label, agg in cached["sets"].items():
+            out.setdefault((variant, label), []).append({**agg, "seed": seed})
     return out
 
 
@@ -149,7 +166,10 @@ def main(argv=None) -> int:
     p.add_argument("--synthetic", default=str(REPO / "stores" / "synth-heldout-7"), help="held-out synthetic scenes (made if absent)")
     p.add_argument("--train", action="store_true", help="train the missing planner runs (runs/closed-loop/) first")
     p.add_argument("--runs-only", action="store_true", help="only simulate the trained runs not yet cached; write no table")
+    p.add_argument("--ablation-out", metavar="DIR",
+                   help="the trained rows from `experiments/ablation.py --budget small --out DIR` (its synthetic setting) instead")
     args = p.parse_args(argv)
+    runs = planner_runs(pathlib.Path(args.ablation_out) if args.ablation_out else None)
     if args.train:
         train_all()
     path = pathlib.Path(args.store)
@@ -163,23 +183,27 @@ def main(argv=None) -> int:
     shapes = {real: store_lib.open_store(path).manifest.get("shapes", {}), synth_label: store_lib.open_store(synth).manifest.get("shapes", {})}
     cache_key = f"{git('rev-parse', 'HEAD:nsjax/sim')} {SYNTH_SCENES}x{SYNTH_SEED}"
     if args.runs_only:
-        trained_runs(sets, shapes, cache_key)
+        trained_runs(sets, shapes, cache_key, runs)
         return 0
     commit = git("rev-parse", "--short", "HEAD")
     trained_at = git("log", "-1", "--format=%h", "--", "nsjax/data", "nsjax/train", "nsjax/model", "nsjax/losses", "nsjax/configs.py",
                      *VARIANTS.values())
     lines = [BEGIN, "", f"Closed loop (commit {commit}; docs/closed_loop.md). Reference policies: deterministic, one run each, agents "
-             "replayed from the log or reactive (IDM, `--reactive`). Trained planners: the ablation configs (`make train`'s "
-             f"`configs.cpu_budget` with the variant's flags) trained at a stated smaller budget of {TRAIN_STEPS} of its 800 steps "
-             f"(one run at a time on the shared 2 cores, load average 8-12) on today's synthetic generator (training code and generator as of "
-             f"commit {trained_at}), seeds {{seeds}} (model and synthetic training scenes), mean ± sample std over "
+             "replayed from the log or reactive (IDM, `--reactive`). Trained planners: " + (
+                 "the ablation configs (`make train`'s "
+                 f"`configs.cpu_budget` with the variant's flags) trained at a stated smaller budget of {TRAIN_STEPS} of its 800 steps "
+                 f"(one run at a time on the shared 2 cores, load average 8-12) on today's synthetic generator (training code and generator as of "
+                 f"commit {trained_at})" if not args.ablation_out else
+                 "the synthetic-setting runs of `experiments/ablation.py --budget small` (`experiments/ablation_config.py`, budget "
+                 "small: d_model 32, 150 steps of batch 16 on 16 synthetic scenes; the runs of RESULTS.md's ablation section)"
+             ) + ", seeds {seeds} (model and synthetic training scenes), mean ± sample std over "
              "seeds, agents replayed from the log, deciding every simulated frame (template extractor). Drivable area: lane polygons + "
              "lane connectors at their lanes' width + centre lines buffered by 2 m on the real scenes, the map's lane centre lines "
              "buffered by 2 m on the synthetic ones. Sim s per wall s: the first run of each set includes JIT compilation, "
              "the trained rows include loading and compiling the checkpoint; all measured at the load of the shared machine.", "",
              "| scenes | policy | " + " | ".join(COLUMNS) + " | at-fault collisions / km | sim s per wall s |",
              "| --- | --- |" + " --- |" * (len(COLUMNS) + 2)]
-    trained = trained_runs(sets, shapes, cache_key)
+    trained = trained_runs(sets, shapes, cache_key, runs)
     for label, scenes in sets.items():
         for name, is_reactive in [(p, False) for p in POLICIES] + [(p, True) for p in POLICIES]:
             agg, speed = run_policy(scenes, policies.make_policy(name), reactive=is_reactive)
