@@ -25,7 +25,7 @@ import shapely
 from scipy.optimize import linear_sum_assignment
 
 from nsjax import vocab
-from nsjax.data.synthetic import A_MAX, B_COMFORT, HEADWAY, MIN_GAP, idm_accel
+from nsjax.data.synthetic_sim import A_MAX, B_COMFORT, HEADWAY, MIN_GAP, idm_accel
 from nsjax.metrics.geometry import EGO_LENGTH
 from nsjax.sim import frames
 from nsjax.sim.dynamics import SIM_DT
