@@ -21,6 +21,12 @@ LANE, BOUNDARY, CROSSING = (vocab.code("map_kind", k) for k in ("lane_centerline
 STRAIGHT, LEFT, RIGHT = (vocab.COMMANDS.index(c) for c in ("straight", "left", "right"))
 
 
+# Every category the generator writes, mapped by hand (nsjax.data.categories documents the same table).
+SYNTH_CLASS = {"vehicle.car": CAR, "vehicle.truck": CAR, "human.pedestrian.adult": PED, "vehicle.bicycle": vocab.code("category", "cyclist"),
+               "movable_object.barrier": vocab.code("category", "barrier"), "movable_object.trafficcone": vocab.code("category", "traffic_cone"),
+               "movable_object.debris": vocab.code("category", "other")}  # fmt: skip
+
+
 def _rot(v, yaw):
     """Global vector(s) into a frame with heading yaw, written out by hand."""
     v = np.asarray(v, float)
@@ -110,7 +116,7 @@ def test_synthetic_boxes_by_hand(synth):
         np.testing.assert_allclose(r["agents.boxes.size"][j], [a["size"][1], a["size"][0]], atol=1e-5)  # wlh -> (l, w)
         assert math.remainder(r["agents.boxes.yaw"][j] - (_quat_yaw(a["rotation"]) - yaw), 2 * math.pi) == pytest.approx(0, abs=1e-5)
         name = inst_cat[a["instance_token"]]
-        assert r["agents.category"][j] == (PED if name.startswith("human") else CAR if name.startswith("vehicle") else r["agents.category"][j])
+        assert r["agents.category"][j] == SYNTH_CLASS[name], name
     # Future GT boxes at step t: annotations of keyframe i+t+1 with >= 1 lidar point near the GT ego then.
     for t in range(6):
         nxt = samples[i + t + 1]["token"]
@@ -152,7 +158,7 @@ def test_synthetic_commands_match_turns(synth):
             assert r["future.xy"][r["future.valid"]][-1, 1] >= 2.0
     right = commands("scene-0007")
     assert any(c == RIGHT for c, _ in right) and not any(c == LEFT for c, _ in right)
-    assert all(c == STRAIGHT for c, _ in commands("scene-0000"))
+    assert all(c == STRAIGHT for c, _ in commands("scene-0004"))  # pedestrian crossing: straight on (cruise may change lane)
 
 
 def test_synthetic_map_through_devkit(synth):
@@ -422,9 +428,11 @@ def test_synthetic_expert_limits_and_family_events(synth):
             assert turn == pytest.approx(math.pi / 2, abs=0.2)
         elif fam == "turn_right":
             assert turn == pytest.approx(-math.pi / 2, abs=0.2)
-        elif fam in ("follow_brake", "cut_in"):
-            assert a.min() < -1.0  # reacts to the braking / cutting-in vehicle
+        elif fam in ("follow_brake", "cut_in"):  # reacts to the braking / cutting-in vehicle, or departs from a red-light queue
+            assert a.min() < -1.0 or (fam == "follow_brake" and v[0] == 0.0 and v.max() > 2.0)
         elif fam == "pedestrian_crossing":
             assert v.min() < 0.5 * v.max()  # slows to let the pedestrian cross
+        elif fam == "cruise":  # straight on, or one lane change of its own choosing
+            assert min(abs(lateral), abs(abs(lateral) - synthetic.LANE_WIDTH)) < 0.1
         else:
             assert abs(lateral) < 0.1 or fam == "stopped_nudge"

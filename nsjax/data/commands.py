@@ -8,6 +8,7 @@
   nsjax data convert --source scenarionet --input ... --perception results.json --score-threshold 0.3 --out stores/sn-det
   nsjax data perturb --store stores/sn-mini --out results-medium.json --preset medium --seed 0
   nsjax data info stores/synth
+  nsjax data compare --store stores/synth --store stores/ego-val --out runs/compare
 Conversion is resumable (rerun the same command) and shardable: run
 `--shard I/N` for I = 0..N-1 in parallel; the last to finish writes the index.
 """
@@ -55,6 +56,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--seconds", type=float, default=20.0)
     i = sub.add_parser("info", help="print a store's manifest")
     i.add_argument("store")
+    m = sub.add_parser("compare", help="driving statistics of stores side by side: quantiles, 1-D Wasserstein distances, histograms")
+    m.add_argument("--store", action="append", required=True, metavar="DIR", help="a sample store (give two or more; distances are to the first)")
+    m.add_argument("--out", metavar="DIR", help="write compare.md, compare.json and histograms.png here")
 
 
 def _config(args):
@@ -84,6 +88,8 @@ def run(args) -> int:
 
             perturb.run_command(args)
             return 0
+        if args.action == "compare":
+            return _compare(args)
         if args.action == "info":
             from nsjax.data.store import open_store
 
@@ -106,7 +112,7 @@ def _convert(args) -> int:
         raw = pathlib.Path(args.dataroot) if args.dataroot else pathlib.Path(args.out).with_name(pathlib.Path(args.out).name + "-nuscenes")
         params = dict(num_scenes=args.num_scenes or config.synthetic_scenes, seed=config.synthetic_seed if args.seed is None else args.seed,
                       seconds=args.seconds or config.synthetic_seconds)  # fmt: skip
-        if not synthetic.is_complete(raw, **params, val_every=5, families=synthetic.FAMILIES):
+        if not synthetic.is_complete(raw, **params, val_every=5, families=synthetic.SCHEDULE):
             synthetic.generate(raw, progress=progress, **params)
         input_path = raw
     manifest = convert.convert_source(args.source, args.out, config=config, input_path=input_path, shard=args.shard,
@@ -115,4 +121,25 @@ def _convert(args) -> int:
     if manifest is not None:
         print(f"store {args.out}: {manifest['count']} samples, {manifest['num_scenes']} scenes "
               f"(source {manifest['source']['name']}, split {manifest['source'].get('split')})")  # fmt: skip
+    return 0
+
+
+def _compare(args) -> int:
+    from nsjax import io
+    from nsjax.data import compare
+
+    if len(args.store) < 2:
+        raise ValueError("compare needs at least two --store")
+    stats = [compare.store_statistics(s) for s in args.store]
+    table = compare.format_table(stats)
+    print(table)
+    if args.out:
+        out = pathlib.Path(args.out)
+        out.mkdir(parents=True, exist_ok=True)
+        io.write_text(out / "compare.md", table + "\n")
+        summaries = {s.name: {"store": str(p), "statistics": compare.summary(s)} for s, p in zip(stats, args.store)}
+        distances = {s.name: compare.compare(s, stats[0]) for s in stats[1:]}
+        io.write_json(out / "compare.json", {"reference": stats[0].name, "stores": summaries, "wasserstein_to_reference": distances})
+        png = compare.plot_histograms(stats, out / "histograms.png")
+        print(f"wrote {out / 'compare.md'}, {out / 'compare.json'} and {png}")
     return 0

@@ -120,7 +120,7 @@ def synthetic_store(out_dir, *, num_scenes: int | None = None, seed: int | None 
                   seconds=seconds if seconds is not None else config.synthetic_seconds)  # fmt: skip
     out = pathlib.Path(out_dir)
     raw = out / "nuscenes"
-    full = dict(params, val_every=5, families=synthetic.FAMILIES)
+    full = dict(params, val_every=5, families=synthetic.SCHEDULE)
     if not synthetic.is_complete(raw, **full):
         synthetic.generate(raw, progress=progress, **params)
     convert_source("synthetic", out / "store", config=config, input_path=raw, progress=progress, overwrite=True)

@@ -31,6 +31,12 @@ from nsjax.data.synthetic_sim import (  # noqa: F401  (re-exported: the simulato
     R_LEFT, R_RIGHT, ROAD_HALF, SIM_DT, SPEED_LIMIT, Scene, rotate_quarter, approach_geometry, lane_path, route,
 )
 
+# The families in the proportions of real driving (docs/synthetic_calibration.md): scene j gets
+# SCHEDULE[(j + seed) % len(SCHEDULE)]; its first len(FAMILIES) entries are every family once (with
+# seed 0, scenes 0-8 hold every safety case); the rest weight cruising, following in
+# stop-and-go traffic and turns (fitted to the ego-train standing-still and |lateral at 3 s| > 2 m shares).
+SCHEDULE = FAMILIES + ("cruise", "turn_right", "follow_brake", "turn_left", "turn_right", "cruise", "turn_left", "follow_brake",
+                      "turn_right", "turn_left")  # fmt: skip
 LOCATION = "singapore-onenorth"  # the devkit accepts only the four nuScenes map names
 VERSION = "v1.0-synthetic"
 GENERATOR_FILE = "generator.json"  # completion marker with the generate() parameters
@@ -164,11 +170,11 @@ def _lidar_points(dist, size) -> int:
 
 
 def generate(out_dir, *, num_scenes: int = 24, seed: int = 0, seconds: float = 20.0, val_every: int = 5,
-             families: tuple = FAMILIES, progress: bool = False) -> pathlib.Path:  # fmt: skip
+             families: tuple = SCHEDULE, progress: bool = False) -> pathlib.Path:  # fmt: skip
     """Writes a nuScenes-format synthetic dataset; returns `out_dir`.
 
-    Scene j has family families[(j + seed) % len(families)] (so every family
-    appears once num_scenes >= len(families)); scenes j with j % val_every
+    Scene j has family families[(j + seed) % len(families)] (with the default
+    SCHEDULE and seed 0 every family appears once num_scenes >= 9); scenes j with j % val_every
     == val_every - 1 form the "val" split of `splits.json`, the rest "train".
     """
     from tqdm.auto import tqdm
@@ -270,7 +276,7 @@ def generate(out_dir, *, num_scenes: int = 24, seed: int = 0, seconds: float = 2
 
 
 def generator_params(**kw) -> dict:
-    return {"generator": "nsjax.data.synthetic", "format": 1, **{k: list(v) if isinstance(v, tuple) else v for k, v in kw.items()}}
+    return {"generator": "nsjax.data.synthetic", "format": 2, **{k: list(v) if isinstance(v, tuple) else v for k, v in kw.items()}}
 
 
 def is_complete(out_dir, **params) -> bool:

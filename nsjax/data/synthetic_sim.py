@@ -50,6 +50,28 @@ MIN_GAP = 2.5  # m, IDM standstill gap
 EGO_SIZE = (4.084, 1.85)  # m (length, width)
 CAR_SIZES = ((4.6, 1.9, 1.6), (4.2, 1.8, 1.5), (5.2, 2.0, 1.9), (9.0, 2.5, 3.2))  # (l, w, h) m
 PED_SIZE = (0.6, 0.7, 1.75)
+BICYCLE_SIZE = (1.8, 0.6, 1.7)
+BARRIER_SIZE = (0.6, 2.0, 1.0)  # (along the road, across, high) m
+CONE_SIZE = (0.4, 0.4, 0.8)
+
+# Calibration to real nuScenes driving (docs/synthetic_calibration.md has each value with the statistic it was
+# fitted to: the ego-trajectory train split and the 6 mini train scenes, through `nsjax data compare`).
+EGO_CRUISE = (5.0, 12.0)  # m/s, ego desired speed per scene (uniform): ego-train speed median 5.3, 95 % 10.5 m/s
+TRAFFIC_CRUISE = (5.0, 12.0)  # m/s, other drivers' desired speeds (the same urban traffic)
+DRIVER_ACCEL = 1.4  # m/s^2, IDM a of the ego and traffic: ego-train 3-s acceleration, 95 % quantile +0.95
+DRIVER_DECEL = 1.5  # m/s^2, IDM b: ego-train 3-s acceleration, 5 % quantile -0.92
+RED_SHARE = 0.8  # share of signal scenes whose ego approach starts on red: ego-train standing-still share 19 %
+RED_WAIT = (4.0, 14.0)  # s the light stays red once the ego would have reached the line (uniform)
+QUEUED_START = 0.35  # share of red-light scenes that start with the ego waiting in the queue (departures)
+PARKED_PER_M = 1 / 12.0  # parked cars per metre of kerb near the ego: mini-train vehicles per frame (16.3)
+WALKERS_PER_M = 1 / 23.0  # pedestrians per metre of sidewalk near the ego: mini-train pedestrians per frame (10.8)
+BIKES_PER_M = 1 / 175.0  # parked bicycles per metre of sidewalk: mini-train cyclists per frame (1.3)
+BARRIER_ROWS_PER_M = 1 / 950.0  # roadside barrier rows per metre of kerb: mini-train barriers per frame (3.9)
+BARRIER_ROW = (8, 20)  # barriers in a row (uniform integer), 2.5 m apart
+CONE_GROUPS_PER_M = 1 / 520.0  # kerbside cone groups per metre of kerb: mini-train traffic cones per frame (3.2)
+CONE_GROUP = (4, 10)  # cones in a group, 1.5 m apart
+LANE_CHANGE_SHARE = 0.9  # share of cruise / follow scenes with a lane change: ego-train |lateral at 3 s| > 2 m (12.7 %)
+NEAR = 70.0  # m, clutter is placed within this distance of the ego's route over the scene
 
 
 # ----------------------------------------------------------------------------- paths
@@ -175,6 +197,7 @@ class Actor:
     yaw: float = 0.0
     vel: np.ndarray | None = None  # pedestrians: walking velocity (m/s)
     appear: float = 0.0  # s, first time the object exists
+    signal: bool = False  # vehicles: stops at the ego approach's stop line while its light is red
     walk_from: float = 0.0  # s, pedestrians start walking then
     walk_until: float = 1e9  # s
     brake: tuple | None = None  # (t_start, decel m/s^2, duration s)
@@ -203,12 +226,12 @@ def _smooth(u):
     return u * u * (3 - 2 * u)
 
 
-def idm_accel(v, v0, gap, dv):
-    """IDM acceleration (m/s^2) for speed v, desired v0, gap (m, inf if free) and closing speed dv."""
-    s_star = MIN_GAP + max(0.0, v * HEADWAY + v * dv / (2 * math.sqrt(A_MAX * B_COMFORT)))
+def idm_accel(v, v0, gap, dv, a_max: float = A_MAX, b: float = B_COMFORT):
+    """IDM acceleration (m/s^2) for speed v, desired v0, gap (m, inf if free), closing speed dv, IDM a and b."""
+    s_star = MIN_GAP + max(0.0, v * HEADWAY + v * dv / (2 * math.sqrt(a_max * b)))
     free = 1.0 - (max(v, 0.0) / max(v0, 0.1)) ** 4
     inter = (s_star / max(gap, 0.1)) ** 2 if np.isfinite(gap) else 0.0
-    return float(np.clip(A_MAX * (free - inter), -A_EMERGENCY, A_MAX))
+    return float(np.clip(a_max * (free - inter), -A_EMERGENCY, a_max))
 
 
 # ----------------------------------------------------------------------------- scene simulation
@@ -229,7 +252,8 @@ class Scene:
     def _car(self, path, s, v, **kw):
         l, w, h = CAR_SIZES[int(self.rng.integers(len(CAR_SIZES)))]
         cat = "vehicle.truck" if l > 8 else "vehicle.car"
-        a = Actor("vehicle", cat, (l, w, h), path=path, s=s, v=v, v0=kw.pop("v0", SPEED_LIMIT * self.rng.uniform(0.8, 1.0)), **kw)
+        kw.setdefault("signal", bool(abs(path.xy[0, 0] + ARM) < 1.0 and path.xy[0, 1] < 0.0))  # on the ego's approach
+        a = Actor("vehicle", cat, (l, w, h), path=path, s=s, v=v, v0=kw.pop("v0", self.rng.uniform(*TRAFFIC_CRUISE)), **kw)
         self.actors.append(a)
         return a
 
@@ -237,6 +261,55 @@ class Scene:
         a = Actor("static", category, size, xy=np.asarray(xy, np.float64), yaw=yaw, appear=appear)
         self.actors.append(a)
         return a
+
+    def _kerb_positions(self, lo, hi, per_m, spacing, keep_clear=()) -> list:
+        """Poisson(per_m * length) positions in [lo, hi], at least `spacing` apart, outside `keep_clear` intervals."""
+        if hi <= lo:
+            return []
+        xs = np.sort(self.rng.uniform(lo, hi, size=int(self.rng.poisson(per_m * (hi - lo)))))
+        return [x for x in _spaced(xs, spacing) if not any(a <= x <= b for a, b in keep_clear)]
+
+    def _clutter(self, x_lo, x_hi, *, cross: bool, keep_clear):
+        """Parked cars and bicycles, sidewalk pedestrians, barrier rows and cone groups near the ego's route.
+
+        Along the ego's road for x in [x_lo, x_hi] (keep_clear: x intervals left free on the ego's kerb) and,
+        when the ego gets near the intersection (`cross`), along the cross road within NEAR of it.
+        """
+        r = self.rng
+        box = BOX + 8.0  # the intersection and its crosswalks stay free
+        segments = []  # (rotation, lo, hi): x-ranges of the eastbound frame, rotated onto the road
+        for lo, hi in ((x_lo, min(x_hi, -box)), (max(x_lo, box), x_hi)):
+            segments.append((0, lo, hi))
+        if cross:
+            segments += [(1, -NEAR, -box), (1, box, NEAR)]
+        for rot, lo, hi in segments:
+            for side in (-1.0, 1.0):
+                clear = list(keep_clear) if (rot == 0 and side < 0) else []
+                yaw = rot * math.pi / 2 + (0.0 if side < 0 else math.pi)
+                for x0 in self._kerb_positions(lo, hi, CONE_GROUPS_PER_M, 30.0, clear):
+                    n = int(r.integers(CONE_GROUP[0], CONE_GROUP[1] + 1))
+                    for k in range(n):
+                        self._static("movable_object.trafficcone", CONE_SIZE, rotate_quarter(np.array([x0 + 1.5 * k, side * (ROAD_HALF + 0.3)]), rot))
+                    clear.append((x0 - 4.0, x0 + 1.5 * n + 4.0))
+                for x0 in self._kerb_positions(lo, hi, BARRIER_ROWS_PER_M, 60.0):
+                    n = int(r.integers(BARRIER_ROW[0], BARRIER_ROW[1] + 1))
+                    for k in range(n):
+                        self._static("movable_object.barrier", BARRIER_SIZE, rotate_quarter(np.array([x0 + 2.5 * k, side * (SIDEWALK + 5.5)]), rot), yaw=yaw)
+                for x in self._kerb_positions(lo, hi, PARKED_PER_M, 6.5, clear):
+                    l, w, h = CAR_SIZES[int(r.integers(3))]
+                    self._static("vehicle.car", (l, w, h), rotate_quarter(np.array([x, side * (ROAD_HALF + 1.1)]), rot), yaw=yaw)
+                for x in self._kerb_positions(lo, hi, BIKES_PER_M, 1.0):
+                    self._static("vehicle.bicycle", BICYCLE_SIZE, rotate_quarter(np.array([x, side * (SIDEWALK + 4.0)]), rot), yaw=yaw + math.pi / 2)
+                # Strip 0 of the sidewalk: people standing; strips 1-3: walkers at one speed per strip, away from the
+                # intersection (so no one overtakes another, nor walks into the intersection's traffic).
+                away = 1.0 if lo >= 0 else -1.0
+                for q in range(4):
+                    v = 0.0 if q == 0 else away * r.uniform(0.8, 1.5)
+                    vel = rotate_quarter(np.array([v, 0.0]), rot)
+                    for x in self._kerb_positions(lo, hi, WALKERS_PER_M / 4, 1.0):
+                        xy = rotate_quarter(np.array([x, side * (SIDEWALK + 0.8 * q)]), rot)
+                        self.actors.append(Actor("pedestrian", "human.pedestrian.adult", PED_SIZE, xy=xy,
+                                                 yaw=float(math.atan2(vel[1], vel[0])) if v else rot * math.pi / 2, vel=vel))  # fmt: skip
 
     def _setup(self):
         r, fam = self.rng, self.family
@@ -248,17 +321,39 @@ class Scene:
         else:
             lane = str(r.choice(["inner", "outer"]))
         self.route = route(kind, lane)
-        v_init = r.uniform(7.0, 12.0)
+        ego_lane_path = lane_path(0, lane)
+        self.v_cruise = r.uniform(*EGO_CRUISE)
+        v_init = self.v_cruise * r.uniform(0.6, 1.0)
         t_event = r.uniform(0.3, 0.5) * self.seconds  # s, when the family's event should meet the ego
-        if kind == "straight":
+        s_line = ARM - BOX  # arc length of the ego approach's stop line on every eastbound path
+        self.red_until = -1.0  # s: the ego approach's light is red until then (stop-and-go at a signal)
+        signal = fam in ("cruise", "follow_brake", "turn_left", "turn_right") and r.random() < RED_SHARE
+        self.queued = signal and r.random() < QUEUED_START
+        if self.queued:  # waiting at the red light behind 0-3 cars: a departure
+            v_init, back = 0.0, 1.0
+            self.red_until = r.uniform(1.0, 0.4 * self.seconds)
+            for _ in range(int(r.integers(0, 4))):
+                car = self._car(ego_lane_path, 0.0, 0.0)
+                car.s = s_line - back - car.size[0] / 2
+                back += car.size[0] + MIN_GAP
+            s0 = s_line - back - EGO_SIZE[0] / 2
+        elif signal:  # reaches a red light and waits there
+            t_arrive = r.uniform(0.15, 0.6) * self.seconds
+            s0 = max(5.0, s_line - v_init * t_arrive)
+            self.red_until = t_arrive + r.uniform(*RED_WAIT)
+            if kind != "straight":  # the turn itself is the family's event: it happens within the scene
+                self.red_until = min(self.red_until, self.seconds - 8.0)
+        elif kind == "straight":
             s0 = r.uniform(10.0, 40.0)
         else:  # reach the intersection around t_event
-            s0 = max(5.0, ARM - BOX - v_init * t_event)
-        self.ego = Actor("ego", "ego", (*EGO_SIZE, 1.6), path=self.route, s=s0, v=v_init, v0=SPEED_LIMIT)
+            s0 = max(5.0, s_line - v_init * t_event)
+        self.ego = Actor("ego", "ego", (*EGO_SIZE, 1.6), path=self.route, s=s0, v=v_init, v0=self.v_cruise)
         self.actors.append(self.ego)
         s_event = s0 + v_init * t_event
         other_lane = "inner" if lane == "outer" else "outer"
-        ego_lane_path = lane_path(0, lane)
+        self.lane_change = None  # (arc length, lateral delta m): a lane change of the ego's own choosing
+        if fam in ("cruise", "follow_brake") and r.random() < LANE_CHANGE_SHARE:
+            self.lane_change = (s0 + r.uniform(3.0, 50.0), (INNER - OUTER) if lane == "outer" else (OUTER - INNER))
         # Background: oncoming traffic, queues on the cross road, sidewalk pedestrians, parked cars.
         bike_s = r.uniform(0, ARM) if r.random() < 0.5 else None  # an oncoming cyclist near the kerb
         for ln in ("inner", "outer"):
@@ -279,23 +374,21 @@ class Scene:
                     car = self._car(p, 0.0, 0.0, v0=0.0)
                     car.s = p.length - back - car.size[0] / 2
                     back += car.size[0] + 2.0
-        for q in range(int(r.integers(2, 5))):  # each walker keeps its own strip of the sidewalk
-            side = r.choice([-1.0, 1.0])
-            x0 = r.uniform(-ARM, ARM * 0.3)
-            v = r.uniform(0.8, 1.5) * r.choice([-1.0, 1.0])
-            self.actors.append(Actor("pedestrian", "human.pedestrian.adult", PED_SIZE, xy=np.array([x0, side * (SIDEWALK + 0.8 * q)]),
-                                     yaw=0.0 if v > 0 else math.pi, vel=np.array([v, 0.0])))  # fmt: skip
-        for x0 in _spaced(np.sort(r.uniform(-ARM + 10, -BOX - 30, size=int(r.integers(0, 3)))), 8.0):
-            self._static("vehicle.car", CAR_SIZES[0], (x0, ROAD_HALF + 1.1))  # parked at the far kerb
+        # Clear of the family's event on the ego's kerb: the stopped car, the mid-block crosswalk.
+        x_event = -ARM + s_event
+        keep_clear = [(x_event - 20.0, x_event + 25.0)] if fam in ("stopped_lane_change", "stopped_nudge", "pedestrian_crossing") else []
+        x_reach = -ARM + s0 + self.v_cruise * self.seconds  # the farthest the ego can get along its road
+        self._clutter(max(-ARM, -ARM + s0 - NEAR), min(ARM, x_reach + NEAR), cross=x_reach > -NEAR, keep_clear=keep_clear)
         if fam in ("cruise", "turn_left", "turn_right"):
             if r.random() < 0.6 and kind == "straight":
-                self._car(ego_lane_path, s0 + r.uniform(40, 80), v_init, v0=SPEED_LIMIT * 0.95)
+                self._car(ego_lane_path, s0 + r.uniform(40, 80), v_init)
             if fam == "turn_left":  # oncoming traffic the ego must yield to
                 v = r.uniform(8, 12)  # reaches the intersection 1-3 s before the ego: the ego may have to wait
                 self._car(lane_path(2, "inner"), ARM - BOX - v * max(0.5, t_event - r.uniform(1.0, 3.0)), v, v0=v)
-        elif fam == "follow_brake":
-            lead = self._car(ego_lane_path, s0 + r.uniform(18, 30), v_init, v0=v_init)
-            lead.brake = (max(1.0, t_event + r.uniform(-2.0, 1.0)), r.uniform(3.0, 6.0), r.uniform(1.5, 3.5))  # (start s, m/s^2, s)
+        elif fam == "follow_brake" and not self.queued:  # (queued: the queue ahead is the lead)
+            lead = self._car(ego_lane_path, s0 + r.uniform(18, 30), v_init, v0=max(v_init, self.v_cruise * 0.9))
+            # (start s, m/s^2, s): a gentle stop in traffic, then IDM drives on (stop-and-go)
+            lead.brake = (max(1.0, t_event + r.uniform(-2.0, 1.0)), r.uniform(1.5, 3.0), r.uniform(2.0, 5.0))
         elif fam in ("stopped_lane_change", "stopped_nudge"):
             l, w, h = CAR_SIZES[0]
             if fam == "stopped_lane_change":
@@ -317,7 +410,7 @@ class Scene:
                                      yaw=math.pi / 2, vel=np.array([0.0, v]), walk_from=t_walk,
                                      walk_until=t_walk + (2 * ROAD_HALF + 2.0) / v))  # fmt: skip
         elif fam == "cut_in":
-            c = self._car(lane_path(0, other_lane), s0 + r.uniform(6, 14), v_init + r.uniform(1, 3), v0=SPEED_LIMIT)
+            c = self._car(lane_path(0, other_lane), s0 + r.uniform(6, 14), v_init + r.uniform(1, 3), v0=self.v_cruise + 2.0)
             c.lane_shift = (r.uniform(2.0, 6.0), r.uniform(2.0, 3.5), OUTER - INNER)
         elif fam == "emergency_obstacle":
             self.obstacle_time = t_event
@@ -362,8 +455,8 @@ class Scene:
         ahead = (p.s >= s) & (p.s <= s + 80.0)
         # Aim 10 % under the curve speed and plan with 60 % of the comfortable deceleration: IDM lags its v0.
         v_curve = 0.9 * np.sqrt(A_LAT_MAX / np.maximum(np.abs(p.kappa[ahead]), 1e-4))
-        v_ok = np.sqrt(v_curve**2 + 2.0 * 0.6 * B_COMFORT * np.maximum(p.s[ahead] - s - self.ego.size[0] / 2, 0.0))
-        return float(min(SPEED_LIMIT, v_ok.min() if ahead.any() else SPEED_LIMIT))
+        v_ok = np.sqrt(v_curve**2 + 2.0 * 0.6 * DRIVER_DECEL * np.maximum(p.s[ahead] - s - self.ego.size[0] / 2, 0.0))
+        return float(min(self.v_cruise, v_ok.min() if ahead.any() else self.v_cruise))
 
     def _occupied_crosswalks(self):
         """(bounds, pedestrians on it) for each crosswalk with someone on it now (computed once per step)."""
@@ -397,10 +490,20 @@ class Scene:
                     stops.append(s_near - 1.0)
         return stops
 
+    def _signal_stops(self, me: Actor) -> list[float]:
+        """The ego approach's stop line while its light is red, for a driver on it that can still stop there."""
+        s_line = ARM - BOX
+        gap = s_line - 1.0 - me.s - me.size[0] / 2
+        if self.t >= self.red_until or gap < -0.5 or me.s > s_line:
+            return []
+        if gap > 0.5 and me.v * me.v / (2.0 * gap) > 4.0:
+            return []  # too close to stop comfortably when it is red: drives through
+        return [s_line - 1.0]
+
     def _stop_points(self):
         """Arc lengths where the ego must stop: crosswalks with a pedestrian, left-turn yield line."""
         ego = self.ego
-        stops = self._crosswalk_stops(ego, self.route)
+        stops = self._crosswalk_stops(ego, self.route) + self._signal_stops(ego)
         if self.family == "turn_left":
             s_line = ARM - BOX
             if ego.s < s_line - 0.5:
@@ -415,11 +518,26 @@ class Scene:
                             stops.append(s_line)
         return stops
 
+    def _target_lane_clear(self, delta) -> bool:
+        """No vehicle beside the ego at lateral offset `delta`, nor one ahead there that is slower than the ego."""
+        ego = self.ego
+        for a in self.actors:
+            if a.kind == "vehicle" and a.history and a.history[-1] is not None:
+                sa, da = self.route.project([a.history[-1][:2]])
+                ds = float(sa[0]) - ego.s
+                if abs(float(da[0]) - delta) < 2.5 and (-20.0 < ds < 10.0 or (10.0 <= ds < 35.0 and a.v < ego.v)):
+                    return False
+        return True
+
     def _plan_passing(self):
         """Start a lane change / nudge around a stopped vehicle in the ego lane when the gap is clear."""
+        ego = self.ego
+        if self.ego_offset is None and self.lane_change is not None and ego.s >= self.lane_change[0] and ego.v > 2.0:
+            if self._target_lane_clear(self.lane_change[1]):
+                self.ego_offset = (ego.s, 3.0 * (max(self.v_cruise, ego.v) + 1.0), self.lane_change[1], None)
+            return
         if self.ego_offset is not None or self.family not in ("stopped_lane_change", "stopped_nudge"):
             return
-        ego = self.ego
         for o in self.actors:
             if o.kind != "static" or o.category != "vehicle.car":
                 continue
@@ -431,16 +549,10 @@ class Scene:
                 continue
             nudge = self.family == "stopped_nudge"
             delta = 1.6 if nudge else (INNER - OUTER)
-            # Gap check in the target corridor.
-            for a in self.actors:
-                if a.kind == "vehicle" and a.history and a.history[-1] is not None:
-                    sa, da = self.route.project([a.history[-1][:2]])
-                    ds = float(sa[0]) - ego.s
-                    # Blocked by a vehicle beside us, or one ahead in the target lane that is slower than us.
-                    if abs(float(da[0]) - delta) < 2.5 and (-20.0 < ds < 10.0 or (10.0 <= ds < 35.0 and a.v < ego.v)):
-                        return
-            # Ramp length for the speed limit, so the lateral acceleration stays < A_LAT_MAX even if the ego speeds up.
-            ramp = 2.2 * SPEED_LIMIT if nudge else 3.0 * SPEED_LIMIT
+            if not self._target_lane_clear(delta):
+                return
+            # Ramp length for the cruise speed (+1 m/s), so the lateral acceleration stays < A_LAT_MAX.
+            ramp = (2.2 if nudge else 3.0) * (max(self.v_cruise, ego.v) + 1.0)
             s1 = ego.s + max(0.0, ahead - ramp - 8.0)
             s_end = float(s_o[0]) + o.size[0] / 2 + 4.0 if nudge else None
             self.ego_offset = (s1, ramp, delta, s_end)
@@ -486,7 +598,7 @@ class Scene:
             if g < gap:
                 gap, v_lead = g, 0.0
         acc = {}
-        acc[id(ego)] = idm_accel(ego.v, self._ego_v0(), gap, ego.v - v_lead)
+        acc[id(ego)] = idm_accel(ego.v, self._ego_v0(), gap, ego.v - v_lead, DRIVER_ACCEL, DRIVER_DECEL)
         for a in self.actors:
             if a.kind != "vehicle" or t < a.appear:
                 continue
@@ -497,10 +609,10 @@ class Scene:
                 continue
             off = (lambda s, a=a: a.d)
             g, vl = self._corridor_gap(a, a.path, off, present)
-            for s_stop in self._crosswalk_stops(a, a.path):  # every driver yields at crosswalks
+            for s_stop in self._crosswalk_stops(a, a.path) + (self._signal_stops(a) if a.signal else []):  # crosswalks, red light
                 if s_stop - a.s - a.size[0] / 2 < g:
                     g, vl = s_stop - a.s - a.size[0] / 2, 0.0
-            acc[id(a)] = idm_accel(a.v, a.v0, g, a.v - vl)
+            acc[id(a)] = idm_accel(a.v, a.v0, g, a.v - vl, DRIVER_ACCEL, DRIVER_DECEL)
         for a in self.actors:
             s_old, d_old = a.s, a.d
             if id(a) in acc:
