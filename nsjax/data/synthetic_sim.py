@@ -410,8 +410,9 @@ class Scene:
                                      yaw=math.pi / 2, vel=np.array([0.0, v]), walk_from=t_walk,
                                      walk_until=t_walk + (2 * ROAD_HALF + 2.0) / v))  # fmt: skip
         elif fam == "cut_in":
-            c = self._car(lane_path(0, other_lane), s0 + r.uniform(6, 14), v_init + r.uniform(1, 3), v0=self.v_cruise + 2.0)
-            c.lane_shift = (r.uniform(2.0, 6.0), r.uniform(2.0, 3.5), OUTER - INNER)
+            # Barely faster than the ego and close: it cuts in 6-12 m ahead, inside the ego's headway.
+            c = self._car(lane_path(0, other_lane), s0 + r.uniform(8, 14), v_init + r.uniform(0.0, 1.0), v0=self.v_cruise)
+            c.lane_shift = (r.uniform(1.0, 3.0), r.uniform(2.0, 3.5), OUTER - INNER)
         elif fam == "emergency_obstacle":
             self.obstacle_time = t_event
         self.emergency_pending = fam == "emergency_obstacle"
