@@ -140,19 +140,19 @@ def format_table(stats: list[StoreStats]) -> str:
     sums = [summary(s) for s in stats]
     head = "| statistic | " + " | ".join(s.name for s in stats) + " | " + " | ".join(f"W1 {s.name} vs {stats[0].name}" for s in stats[1:]) + " |"
     lines = [head, "|" + "---|" * (1 + 2 * len(stats) - 1)]
-    keys = [k for k in stats[0].values if all(k in s.values for s in stats)]
+    keys = list(dict.fromkeys(k for s in stats for k in s.values))  # every statistic any store has, first seen first
     for k in keys:
         if k in SHARES:
-            cells = [f"{100 * s[k]['mean']:.1f} %" for s in sums]
+            cells = [f"{100 * s[k]['mean']:.1f} %" if k in s else "-" for s in sums]
             label = {"standing": f"frames standing still (< {STANDING_SPEED:g} m/s)",
                      "turning": f"frames with \\|lateral at 3 s\\| > {LATERAL_TURN:g} m"}[k]  # fmt: skip
         elif k.startswith("agents_"):
-            cells = [f"{s[k]['mean']:.2f} (median {s[k]['q50']:.0f})" for s in sums]
+            cells = [f"{s[k]['mean']:.2f} (median {s[k]['q50']:.0f})" if k in s else "-" for s in sums]
             label = f"{k[len('agents_'):]} agents per frame, mean"
         else:
-            cells = [" / ".join(f"{s[k][q]:.2f}" for q in ("q05", "q25", "q50", "q75", "q95")) for s in sums]
+            cells = [" / ".join(f"{s[k][q]:.2f}" for q in ("q05", "q25", "q50", "q75", "q95")) if k in s else "-" for s in sums]
             label = f"{k} ({UNITS[k]}), 5 / 25 / 50 / 75 / 95 %"
-        dists = [f"{wasserstein_1d(s.values[k], stats[0].values[k]):.3f}" for s in stats[1:]]
+        dists = [f"{wasserstein_1d(s.values[k], stats[0].values[k]):.3f}" if k in s.values and k in stats[0].values else "-" for s in stats[1:]]
         lines.append(f"| {label} | " + " | ".join(cells) + " | " + " | ".join(dists) + " |")
     lines.append("| frames | " + " | ".join(str(len(s.values["speed"])) for s in stats) + " |" + " |" * (len(stats) - 1))
     return "\n".join(lines)
