@@ -197,6 +197,7 @@ class Actor:
     yaw: float = 0.0
     vel: np.ndarray | None = None  # pedestrians: walking velocity (m/s)
     appear: float = 0.0  # s, first time the object exists
+    clutter: bool = False  # kerbside / sidewalk object off every lane corridor and crosswalk: no driver checks it
     signal: bool = False  # vehicles: stops at the ego approach's stop line while its light is red
     walk_from: float = 0.0  # s, pedestrians start walking then
     walk_until: float = 1e9  # s
@@ -275,7 +276,7 @@ class Scene:
         Along the ego's road for x in [x_lo, x_hi] (keep_clear: x intervals left free on the ego's kerb) and,
         when the ego gets near the intersection (`cross`), along the cross road within NEAR of it.
         """
-        r = self.rng
+        r, first = self.rng, len(self.actors)
         box = BOX + 8.0  # the intersection and its crosswalks stay free
         segments = []  # (rotation, lo, hi): x-ranges of the eastbound frame, rotated onto the road
         for lo, hi in ((x_lo, min(x_hi, -box)), (max(x_lo, box), x_hi)):
@@ -310,6 +311,10 @@ class Scene:
                         xy = rotate_quarter(np.array([x, side * (SIDEWALK + 0.8 * q)]), rot)
                         self.actors.append(Actor("pedestrian", "human.pedestrian.adult", PED_SIZE, xy=xy,
                                                  yaw=float(math.atan2(vel[1], vel[0])) if v else rot * math.pi / 2, vel=vel))  # fmt: skip
+        # Kerb objects sit >= 2.8 m from a lane centre (a corridor reaches <= 2.3 m), walkers start outside the
+        # intersection and walk away from it: none can enter a corridor or a crosswalk, so drivers skip them (speed).
+        for a in self.actors[first:]:
+            a.clutter = True
 
     def _setup(self):
         r, fam = self.rng, self.family
@@ -428,7 +433,7 @@ class Scene:
 
     def _present(self):
         """Current (objects, xy (n, 2), yaw (n,), v (n,)) of every object that exists now."""
-        objs = [o for o in self.actors if o.history and o.history[-1] is not None]
+        objs = [o for o in self.actors if not o.clutter and o.history and o.history[-1] is not None]
         h = np.array([o.history[-1][:4] for o in objs]).reshape(-1, 4)
         return objs, h[:, :2], h[:, 2], h[:, 3]
 
@@ -461,7 +466,7 @@ class Scene:
 
     def _occupied_crosswalks(self):
         """(bounds, pedestrians on it) for each crosswalk with someone on it now (computed once per step)."""
-        peds = [o for o in self.actors if o.kind == "pedestrian" and o.history and o.history[-1] is not None]
+        peds = [o for o in self.actors if o.kind == "pedestrian" and not o.clutter and o.history and o.history[-1] is not None]
         out = []
         for cw in self.crosswalks:
             (x0, y0), (x1, y1) = cw.min(0), cw.max(0)
