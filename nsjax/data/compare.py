@@ -165,8 +165,8 @@ def plot_histograms(stats: list[StoreStats], path) -> pathlib.Path:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    keys = list(CONTINUOUS) + [k for k in stats[0].values if k.startswith("agents_") and all(k in s.values for s in stats)]
-    keys = [k for k in keys if not (k.startswith("agents_") and all(s.values[k].max() == 0 for s in stats))]
+    agents = dict.fromkeys(k for s in stats for k in s.values if k.startswith("agents_"))
+    keys = list(CONTINUOUS) + [k for k in agents if any(k in s.values and s.values[k].max() > 0 for s in stats)]
     cols = 4
     rows = (len(keys) + cols - 1) // cols
     fig, axes = plt.subplots(rows, cols, figsize=(4 * cols, 3 * rows), squeeze=False)
@@ -174,9 +174,12 @@ def plot_histograms(stats: list[StoreStats], path) -> pathlib.Path:
         if k in HIST_RANGES:
             bins = np.linspace(*HIST_RANGES[k], 41)
         else:
-            top = max(float(s.values[k].max()) for s in stats)
+            top = max(float(s.values[k].max()) for s in stats if k in s.values)
             bins = np.arange(-0.5, top + 1.5, max(1.0, np.ceil((top + 1) / 40)))
         for s in stats:
+            if k not in s.values:
+                ax.plot([], [], label=s.name)  # keeps each store's colour the same in every panel
+                continue
             ax.hist(np.clip(s.values[k], bins[0], bins[-1]), bins=bins, density=True, histtype="step", linewidth=1.5, label=s.name)
         ax.set_title(k + (f" ({UNITS[k]})" if k in UNITS else " (per frame)"), fontsize=9)
     for ax in list(axes.flat)[len(keys):]:

@@ -51,7 +51,7 @@ EGO_SIZE = (4.084, 1.85)  # m (length, width)
 CAR_SIZES = ((4.6, 1.9, 1.6), (4.2, 1.8, 1.5), (5.2, 2.0, 1.9), (9.0, 2.5, 3.2))  # (l, w, h) m
 PED_SIZE = (0.6, 0.7, 1.75)
 BICYCLE_SIZE = (1.8, 0.6, 1.7)
-BARRIER_SIZE = (0.6, 2.0, 1.0)  # (along the road, across, high) m
+BARRIER_SIZE = (2.0, 0.6, 1.0)  # (length along the road, width, height) m
 CONE_SIZE = (0.4, 0.4, 0.8)
 
 # Calibration to real nuScenes driving (docs/synthetic_calibration.md has each value with the statistic it was
