@@ -6,7 +6,7 @@ STAMP := $(VENV)/.installed
 WORKDIR ?= runs/default
 CONFIG ?= experiments/default.py
 
-.PHONY: setup test train train-multihost eval sim bench clean
+.PHONY: setup test train train-multihost eval sim bench realism clean
 
 setup: $(STAMP)
 
@@ -45,6 +45,11 @@ sim: setup
 # QUICK=1: the routine subset, under 3 minutes.
 bench: setup
 	$(PY) benchmarks/run.py $(if $(QUICK),--quick)
+
+# The default data against real nuScenes driving, and the default model zero-shot on the mini scenes
+# (trains the 3 seeds it needs first: ~30 min; RESULTS.md "Synthetic realism", docs/synthetic_calibration.md).
+realism: setup
+	$(PY) experiments/synthetic_realism.py --train
 
 clean:
 	rm -rf $(VENV) build *.egg-info .pytest_cache

@@ -102,3 +102,16 @@ def test_signal_stop_and_departure():
     assert (v[t < sim.red_until] < 0.5).all()  # waits on red (it may creep up to the line: under 0.5 m/s)
     assert v[-1] > 2.0  # departs after green
     assert np.diff(v).max() / synthetic_sim.SIM_DT <= synthetic_sim.DRIVER_ACCEL + 1e-6
+
+
+@pytest.mark.parametrize("family", ["turn_right", "stopped_nudge"])
+def test_drivers_may_skip_the_clutter(family):
+    """Skipping the kerb / sidewalk clutter in the drivers' checks changes nothing: the same histories as checking it."""
+    fast = synthetic_sim.Scene(family, np.random.default_rng([1, 2]), 10.0)
+    full = synthetic_sim.Scene(family, np.random.default_rng([1, 2]), 10.0)
+    assert sum(a.clutter for a in full.actors) > 10
+    for a in full.actors:
+        a.clutter = False
+    fast.run()
+    full.run()
+    assert [a.history for a in fast.actors] == [a.history for a in full.actors]

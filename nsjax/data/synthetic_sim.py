@@ -14,9 +14,14 @@ a cut-in from the next lane, left and right turns at the intersection
 emergency stop. Vehicles (ego included) drive along lane paths with the
 Intelligent Driver Model against whatever occupies their corridor; the
 ego expert also slows for curvature (lateral acceleration <= 2.5 m/s^2),
-keeps the speed limit, yields to pedestrians on crosswalks and to oncoming
-traffic when turning left, changes lane or nudges only with a clear gap,
-and never exceeds |a| <= 8 m/s^2. Everything is deterministic from the rng.
+keeps its cruise speed, stops at the red light of its approach, yields to
+pedestrians on crosswalks and to oncoming traffic when turning left,
+changes lane or nudges only with a clear gap, and never exceeds
+|a| <= 8 m/s^2. Parked cars and bicycles, sidewalk pedestrians, barriers
+and cones line the ego's route. The speeds, accelerations, stops, lane
+changes and agent densities are calibrated to real nuScenes driving
+(docs/synthetic_calibration.md: each parameter with the statistic it was
+fitted to). Everything is deterministic from the rng.
 """
 
 from __future__ import annotations
