@@ -229,7 +229,7 @@ def main(argv=None) -> int:
     if args.train:
         train_missing(args.runs, seeds)
     config = run_config(seeds[0])
-    real = real_stores(config.data, args.stores, args.shared)
+    real = real_stores(config, args.stores, args.shared)
     after = compare.store_statistics(args.runs / f"seed{seeds[0]}" / "data" / "train" / "store")
     after = compare.StoreStats("synthetic (calibrated)", after.values)
     before = load_before()
