@@ -43,6 +43,7 @@ import ego_references  # noqa: E402
 from nsjax import config as config_lib  # noqa: E402
 from nsjax import vocab  # noqa: E402
 from nsjax.data import compare  # noqa: E402
+from nsjax.data import store as store_lib  # noqa: E402
 from nsjax.evaluate import run as evaluate_run  # noqa: E402
 
 BEGIN, END = "<!-- synthetic-realism:begin -->", "<!-- synthetic-realism:end -->"
@@ -140,6 +141,21 @@ def zero_shot(runs: pathlib.Path, seeds, mini_store) -> dict:
     return rows
 
 
+def unseen_subset(runs: pathlib.Path, seeds, mini_store, shared: pathlib.Path) -> dict:
+    """The same rows on the 4 mini scenes that are nuScenes val scenes (no calibration nor training saw them)."""
+    base = run_config(seeds[0])
+    d = ego_references.load(mini_store)
+    scenes = np.asarray(store_lib.open_store(mini_store).scene_tokens, str)
+    keep = ~np.isin(scenes, sorted(ablation.ego_train_scene_tokens(shared)))
+    samples, horizon = d["samples"], int(base.model.horizon)
+    rows = {"cv": [ablation.score_subset(base, samples, ablation.constant_velocity(samples, dt=base.data.dt, horizon=horizon), keep)],
+            "ctra": [ablation.score_subset(base, samples, ego_references.ctra(d), keep)], "make train model": []}  # fmt: skip
+    for seed in seeds:
+        pred = np.load(runs / f"seed{seed}" / "eval-mini" / "predictions.npz")["chosen"]
+        rows["make train model"].append({"seed": seed, **ablation.score_subset(base, samples, pred, keep)})
+    return rows
+
+
 def _mean_std(values) -> str:
     v = np.asarray(values, np.float64)
     return f"{v.mean():.3f}" if len(v) == 1 else f"{v.mean():.3f} ± {v.std(ddof=1):.3f}"
@@ -173,8 +189,8 @@ def section(tables: dict, targets, zero: dict, timings: dict) -> str:
         "(48 scenes, data seed 0) after the calibration (docs/synthetic_calibration.md: each parameter and the",
         "statistic it was fitted to, on the ego train split and the 6 mini train scenes) and before it (the",
         "generator at 05a1d96), against the held-out real references: the ego validation split and all 10 mini",
-        "scenes. W1: the 1-D Wasserstein distance of a store's distribution to the calibrated data's (in the",
-        "statistic's unit; for shares, the difference of the shares).",
+        "scenes. W1: the 1-D Wasserstein distance between two stores' distributions of a statistic (in its",
+        "unit; for a share, the difference of the shares), before and after against each real reference.",
         "",
         tables["comparison"],
         "",
@@ -190,7 +206,8 @@ def section(tables: dict, targets, zero: dict, timings: dict) -> str:
         "`make train` model (experiments/default.py: kbm_asp, D = 128, 800 steps) trained on the calibrated data,",
         "one run per seed (the seed sets the data too), beside constant velocity (as in section (3)) and CTRA",
         "(constant turn rate and halved acceleration from the timed history, `experiments/ego_references.py`).",
-        "Mean ± sample std over seeds.",
+        "Mean ± sample std over seeds. There is no \"before\" row: the uncalibrated data's `make train` model was",
+        "not evaluated on mini (section (3)'s synthetic-trained rows are smaller models: D = 32, 150 steps).",
         "",
         zero["table"],
         "",
@@ -235,20 +252,21 @@ def main(argv=None) -> int:
     before = load_before()
     ego_val = compare.StoreStats("ego val", compare.store_statistics(real["ego val"]).values)
     mini = compare.StoreStats("mini (10 scenes)", compare.store_statistics(real["mini"]).values)
-    stats = [after, before, ego_val, mini]
+    stats = [before, after, ego_val, mini]
     FIGURE.parent.mkdir(parents=True, exist_ok=True)
     compare.plot_histograms(stats, FIGURE)
     targets = check_targets(after, ego_val, mini)
     zero = zero_shot(args.runs, seeds, real["mini"])
     zero_rows = dict(zero)
-    zero["table"] = zero_shot_table(zero_rows)
+    unseen = unseen_subset(args.runs, seeds, real["mini"], args.shared)
+    zero["table"] = zero_shot_table(zero_rows) + "\n\nThe 4 mini scenes that are nuScenes val scenes (0103, 0553, 0796, 0916):\n\n" + zero_shot_table(unseen)
     timings = {s: t for s in seeds if (t := train_seconds(args.runs, s)) is not None}
-    text = section({"comparison": compare.format_table(stats)}, targets, zero, timings)
+    text = section({"comparison": compare.format_table(stats, pairs=[(0, 2), (1, 2), (0, 3), (1, 3)])}, targets, zero, timings)
     out = args.runs / "synthetic_realism.json"
     out.write_text(json.dumps({"statistics": {s.name: compare.summary(s) for s in stats},
-                               "wasserstein_to_calibrated": {s.name: compare.compare(s, after) for s in stats[1:]},
+                               "wasserstein": {f"{a.name} vs {b.name}": compare.compare(a, b) for a in (before, after) for b in (ego_val, mini)},
                                "targets": [{"target": t, "measured": m, "met": bool(ok)} for t, m, ok in targets],
-                               "zero_shot_mini": zero_rows, "train_seconds": timings}, indent=1))  # fmt: skip
+                               "zero_shot_mini": zero_rows, "zero_shot_mini_val4": unseen, "train_seconds": timings}, indent=1))  # fmt: skip
     write_results_md(args.results, text)
     print(text)
     print(f"wrote {out}, {FIGURE} and the section of {args.results}")

@@ -135,11 +135,13 @@ def compare(a: StoreStats, b: StoreStats) -> dict:
     return {k: wasserstein_1d(a.values[k], b.values[k]) for k in a.values if k in b.values}
 
 
-def format_table(stats: list[StoreStats]) -> str:
-    """A markdown table: one row per statistic, one column per store, then W1 of each store to the first."""
+def format_table(stats: list[StoreStats], pairs=None) -> str:
+    """A markdown table: one row per statistic, one column per store, then one W1 column per pair (i, j) of
+    store indices (default: every store against the first)."""
+    pairs = [(i, 0) for i in range(1, len(stats))] if pairs is None else list(pairs)
     sums = [summary(s) for s in stats]
-    head = "| statistic | " + " | ".join(s.name for s in stats) + " | " + " | ".join(f"W1 {s.name} vs {stats[0].name}" for s in stats[1:]) + " |"
-    lines = [head, "|" + "---|" * (1 + 2 * len(stats) - 1)]
+    head = "| statistic | " + " | ".join(s.name for s in stats) + " | " + " | ".join(f"W1 {stats[i].name} vs {stats[j].name}" for i, j in pairs) + " |"
+    lines = [head, "|" + "---|" * (1 + len(stats) + len(pairs))]
     keys = list(dict.fromkeys(k for s in stats for k in s.values))  # every statistic any store has, first seen first
     for k in keys:
         if k in SHARES:
@@ -152,9 +154,10 @@ def format_table(stats: list[StoreStats]) -> str:
         else:
             cells = [" / ".join(f"{s[k][q]:.2f}" for q in ("q05", "q25", "q50", "q75", "q95")) if k in s else "-" for s in sums]
             label = f"{k} ({UNITS[k]}), 5 / 25 / 50 / 75 / 95 %"
-        dists = [f"{wasserstein_1d(s.values[k], stats[0].values[k]):.3f}" if k in s.values and k in stats[0].values else "-" for s in stats[1:]]
+        dists = [f"{wasserstein_1d(stats[i].values[k], stats[j].values[k]):.3f}" if k in stats[i].values and k in stats[j].values else "-"
+                 for i, j in pairs]  # fmt: skip
         lines.append(f"| {label} | " + " | ".join(cells) + " | " + " | ".join(dists) + " |")
-    lines.append("| frames | " + " | ".join(str(len(s.values["speed"])) for s in stats) + " |" + " |" * (len(stats) - 1))
+    lines.append("| frames | " + " | ".join(str(len(s.values["speed"])) for s in stats) + " |" + " |" * len(pairs))
     return "\n".join(lines)
 
 
