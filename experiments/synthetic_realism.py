@@ -137,8 +137,19 @@ def zero_shot(runs: pathlib.Path, seeds, mini_store) -> dict:
     rows["make train model"] = []
     for seed in seeds:
         wd = runs / f"seed{seed}"
-        rows["make train model"].append({"seed": seed, **ablation.evaluate_on(run_config(seed), wd, mini_store, decisions, wd / "eval-mini", throughput=False)})
+        rows["make train model"].append({"seed": seed, **mini_metrics(run_config(seed), wd, mini_store, decisions)})
     return rows
+
+
+def mini_metrics(config, wd: pathlib.Path, mini_store, decisions) -> dict:
+    """The run's evaluation on mini: WD/eval-mini, reused when it is newer than the run's checkpoints."""
+    done = wd / "eval-mini" / "metrics.json"
+    ckpt = max((f.stat().st_mtime for f in (wd / "checkpoints").rglob("*") if f.is_file()), default=float("inf"))
+    if done.is_file() and done.stat().st_mtime > ckpt:
+        m = json.loads(done.read_text())
+        return {**{k: m[k] for k in ablation.TABLE_KEYS if k in m}, "feasible_fraction": ablation.feasible_fraction(m["feasibility"]),
+                "frames": m["provenance"]["stp3"]["samples_evaluated"]}  # fmt: skip
+    return ablation.evaluate_on(config, wd, mini_store, decisions, wd / "eval-mini", throughput=False)
 
 
 def unseen_subset(runs: pathlib.Path, seeds, mini_store, shared: pathlib.Path) -> dict:
