@@ -184,14 +184,16 @@ def run_dir(runs: pathlib.Path, variant: str, seed: int) -> pathlib.Path:
     return runs / f"{variant}-s{seed}"
 
 
-def train_missing(runs: pathlib.Path, data: pathlib.Path, seeds, variants, extra) -> None:
+def train_missing(runs: pathlib.Path, data: pathlib.Path, seeds, variants, extra, overrides=None) -> None:
+    """Trains RUNS/<variant>-s<seed> where it has no eval/metrics.json, with `overrides` (default VARIANTS) of the variant."""
+    overrides = VARIANTS if overrides is None else overrides
     for variant in variants:
         for seed in seeds:
             wd = run_dir(runs, variant, seed)
             if (wd / "eval" / "metrics.json").is_file():
                 continue
             cmd = ["nice", "-n", "10", sys.executable, "-m", "nsjax.cli", "train", "--config", str(ROOT / "experiments" / "ego.py"),
-                   "--workdir", str(wd), f"seed={seed}", f"inputs.data_dir={data}", *VARIANTS[variant], *extra]  # fmt: skip
+                   "--workdir", str(wd), f"seed={seed}", f"inputs.data_dir={data}", *overrides[variant], *extra]  # fmt: skip
             print("ego_references: running", " ".join(cmd), flush=True)
             t0 = time.perf_counter()
             subprocess.run(cmd, check=True, env={**os.environ, "PYTHONPATH": str(ROOT)})
@@ -251,11 +253,11 @@ def table(result: dict) -> str:
     return head + "\n" + "\n".join(rows) + note
 
 
-def write_results_md(path: pathlib.Path, text: str) -> None:
+def write_results_md(path: pathlib.Path, text: str, *, begin: str = BEGIN, end: str = END) -> None:
     md = path.read_text() if path.is_file() else ""
-    block = f"{BEGIN}\n{text}\n{END}"
-    if BEGIN in md and END in md:
-        md = md[: md.index(BEGIN)] + block + md[md.index(END) + len(END) :]
+    block = f"{begin}\n{text}\n{end}"
+    if begin in md and end in md:
+        md = md[: md.index(begin)] + block + md[md.index(end) + len(end) :]
     else:
         md = md.rstrip() + "\n\n" + block + "\n"
     path.write_text(md)

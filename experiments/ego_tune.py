@@ -1,0 +1,132 @@
+"""Choosing experiments/ego.py's training settings on held-out TRAIN scenes (RESULTS.md section "ego", tuning).
+
+    python experiments/ego_tune.py --data runs/ego-tune --candidates as_committed,no_dropout
+
+The validation split is never read here. The train split's scenes are split
+by scene token (a fixed permutation, seed 0): HOLDOUT scenes (default 100)
+are held out, the rest train. Each candidate (name -> config overrides on
+experiments/ego.py, the `kbm_asp` variant, seed 0) is trained on the rest
+and scored on the held-out scenes with the L2 columns of
+experiments/ego_references.py (all frames with a full future, >= 1 past
+pose, frame 0), beside the physics and ridge references computed on the same
+split. Writes DATA/tune_results.json and the table between the ego-tune
+markers of RESULTS.md (`--results`), and prints what it wrote.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import pathlib
+import sys
+import time
+
+import numpy as np
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "experiments"))
+sys.path.insert(0, str(ROOT))
+
+import ego_references as refs  # noqa: E402
+
+from nsjax import configs  # noqa: E402
+from nsjax.data import ego_trajectories, store as store_lib  # noqa: E402
+from nsjax.train import inputs as inputs_lib  # noqa: E402
+
+BEGIN, END = "<!-- ego-tune:begin -->", "<!-- ego-tune:end -->"
+HOLDOUT_SEED = 0
+# name -> overrides on experiments/ego.py (kbm_asp). Equal compute unless the name says otherwise.
+CANDIDATES = {
+    "as_committed": [],
+    "no_dropout": ["model.dropout=0.0"],
+    "lr_2e-3": ["train.learning_rate=0.002"],
+    "steps_9000": ["train.num_steps=9000"],
+    "d_96": ["model.d_model=96"],
+}
+
+
+def split_train_json(ego_dir: pathlib.Path, out: pathlib.Path, holdout: int) -> pathlib.Path:
+    """out/ego_trajectories_{train,val}.json: the train split's scenes minus / only `holdout` of them (by scene token)."""
+    out.mkdir(parents=True, exist_ok=True)
+    if all((out / f"ego_trajectories_{s}.json").is_file() for s in ("train", "val")):
+        return out
+    data = ego_trajectories.load_json(ego_trajectories.default_file(ego_dir, "train"))
+    tokens = sorted(str(e["scene_token"]) for lst in data["scenes"].values() for e in lst)
+    if not 0 < holdout < len(tokens):
+        raise ValueError(f"--holdout {holdout}: must be between 1 and {len(tokens) - 1} (the train split has {len(tokens)} scenes)")
+    held = set(np.asarray(tokens)[np.random.default_rng(HOLDOUT_SEED).permutation(len(tokens))[:holdout]])
+    for split, keep in (("train", lambda t: t not in held), ("val", lambda t: t in held)):
+        scenes = {m: [e for e in lst if keep(str(e["scene_token"]))] for m, lst in data["scenes"].items()}
+        n = sum(len(v) for v in scenes.values())
+        body = {"split": f"train-{split}-holdout{holdout}", "num_scenes": n, "scenes": scenes}
+        (out / f"ego_trajectories_{split}.json").write_text(json.dumps(body))
+        print(f"ego_tune: wrote {out / f'ego_trajectories_{split}.json'} ({n} train-split scenes)")
+    return out
+
+
+def table(result: dict) -> str:
+    cols = ("l2_1s", "l2_2s", "l2_3s", "l2_avg", "l2_avg_past", "l2_avg_first")
+    head = ("| predictor (held-out train scenes) | L2 1s (m) | L2 2s | L2 3s | L2 Avg. | L2 Avg., >= 1 past pose | "
+            "L2 Avg., frame 0 | overrides on experiments/ego.py | train + eval (s) |\n|---|---|---|---|---|---|---|---|---|")  # fmt: skip
+    names = {"cv": "constant velocity, second order, real gaps", "ctra": "CTRA, acceleration halved",
+             "ridge": "ridge regression per command (fit on the other train scenes)"}  # fmt: skip
+    rows = [f"| {names[k]} | " + " | ".join(f"{r[c]:.3f}" for c in cols) + " | - | - |"
+            for k, r in result["references"].items() if k in names]  # fmt: skip
+    for k, r in result["candidates"].items():
+        row = r["seeds"][0]
+        wall = f"{row['wall_seconds']:.0f}" if "wall_seconds" in row else "-"
+        rows.append(f"| kbm_asp `{k}` (seed 0) | " + " | ".join(f"{row[c]:.3f}" for c in cols)
+                    + f" | {' '.join(CANDIDATES[k]) or '(none)'} | {wall} |")  # fmt: skip
+    f = result["frames"]
+    note = (f"\n\nHeld out: {result['holdout']} of the {f['train_scenes'] + result['holdout']} train-split scenes "
+            f"(scene tokens, permutation seed {HOLDOUT_SEED}); trained on the other {f['train_scenes']} scenes ({f['train']} frames), "
+            f"scored on {f['evaluated']} held-out frames with a full 3 s future ({f['no_past']} of them frame 0). "
+            "Written by experiments/ego_tune.py; the validation split is not read.")  # fmt: skip
+    return head + "\n" + "\n".join(rows) + note
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--data", type=pathlib.Path, default=ROOT / "runs" / "ego-tune", help="holdout JSON, stores and runs go here")
+    ap.add_argument("--holdout", type=int, default=100, help="train-split scenes held out for scoring")
+    ap.add_argument("--candidates", default=",".join(CANDIDATES), help=f"of {', '.join(CANDIDATES)}")
+    ap.add_argument("--no-train", action="store_true", help="only score the candidate runs that exist")
+    ap.add_argument("--ego-dir", default="../shared/data/nuscenes-ego-trajectories")
+    ap.add_argument("--results", type=pathlib.Path, default=ROOT / "RESULTS.md", help="markdown file to write the table into")
+    args = ap.parse_args(argv)
+    names = [c for c in args.candidates.split(",") if c]
+    unknown = set(names) - set(CANDIDATES)
+    if unknown:
+        ap.error(f"unknown candidates {sorted(unknown)}; known: {sorted(CANDIDATES)}")
+    json_dir = split_train_json(pathlib.Path(args.ego_dir), args.data / "json", args.holdout)
+    config = configs.default()
+    config.inputs.ego_dir = str(json_dir)
+    data = args.data / "data"
+    for split in ("train", "val"):
+        if not (data / split / "store" / store_lib.MANIFEST_FILE).is_file():
+            inputs_lib.ego_store(config, split, data / split / "store")
+    runs = args.data / "runs"
+    if not args.no_train:
+        refs.train_missing(runs, data, [0], names, [f"inputs.ego_dir={json_dir}"], overrides={k: refs.VARIANTS["kbm_asp"] + CANDIDATES[k] for k in names})
+    t0 = time.perf_counter()
+    train, held = refs.load(data / "train" / "store"), refs.load(data / "val" / "store")
+    result = {
+        "holdout": args.holdout,
+        "frames": {"train": len(train["full"]), "train_scenes": len(set(t.rsplit("-", 1)[0] for t in train["tokens"])),
+                   "evaluated": int(held["full"].sum()), "no_past": int((held["full"] & ~held["has_past"]).sum())},  # fmt: skip
+        "references": refs.references(train, held, config),
+        "candidates": refs.trained(runs, held, [0], names),
+        "overrides": {k: CANDIDATES[k] for k in names},
+        "seconds": round(time.perf_counter() - t0, 1),
+    }
+    out = args.data / "tune_results.json"
+    out.write_text(json.dumps(result, indent=1) + "\n")
+    text = table(result)
+    refs.write_results_md(args.results, text, begin=BEGIN, end=END)
+    print(text)
+    print(f"ego_tune: wrote {out} and the table in {args.results}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
