@@ -196,7 +196,9 @@ def train_missing(runs: pathlib.Path, data: pathlib.Path, seeds, variants, extra
                    "--workdir", str(wd), f"seed={seed}", f"inputs.data_dir={data}", *overrides[variant], *extra]  # fmt: skip
             print("ego_references: running", " ".join(cmd), flush=True)
             t0 = time.perf_counter()
-            subprocess.run(cmd, check=True, env={**os.environ, "PYTHONPATH": str(ROOT)})
+            # One persistent compilation cache: the seeds of a variant compile the same programs (results unchanged).
+            env = {"JAX_COMPILATION_CACHE_DIR": str(runs / "jax-cache"), **os.environ, "PYTHONPATH": str(ROOT)}
+            subprocess.run(cmd, check=True, env=env)
             (wd / "wall_seconds.txt").write_text(f"{time.perf_counter() - t0:.1f}\n")
 
 

@@ -35,13 +35,12 @@ from nsjax.train import inputs as inputs_lib  # noqa: E402
 
 BEGIN, END = "<!-- ego-tune:begin -->", "<!-- ego-tune:end -->"
 HOLDOUT_SEED = 0
-# name -> overrides on experiments/ego.py (kbm_asp). Equal compute unless the name says otherwise.
+# name -> overrides on experiments/ego.py (kbm_asp), each at the same compute (a run takes ~10 min on the loaded
+# 2 cores, so only a few fit). The ones tried, in order: RESULTS.md section (2c) says what each gave.
 CANDIDATES = {
     "as_committed": [],
     "no_dropout": ["model.dropout=0.0"],
-    "lr_2e-3": ["train.learning_rate=0.002"],
-    "steps_9000": ["train.num_steps=9000"],
-    "d_96": ["model.d_model=96"],
+    "dropout_0.2": ["model.dropout=0.2"],
 }
 
 
