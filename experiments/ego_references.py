@@ -272,6 +272,7 @@ def main(argv=None) -> int:
     ap.add_argument("--seeds", default="0,1,2")
     ap.add_argument("--variants", default=",".join(DEFAULT_VARIANTS), help=f"of {', '.join(VARIANTS)}")
     ap.add_argument("--train", action="store_true", help="train the missing variant x seed runs first (one at a time)")
+    ap.add_argument("--train-only", action="store_true", help="with --train: train the missing runs, score nothing")
     ap.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="extra config overrides for --train")
     ap.add_argument("--ego-dir", default="../shared/data/nuscenes-ego-trajectories")
     ap.add_argument("--out", type=pathlib.Path, default=None, help="results JSON (default RUNS/ego_results.json)")
@@ -289,6 +290,8 @@ def main(argv=None) -> int:
             inputs_lib.ego_store(config, split, args.data / split / "store")
     if args.train:
         train_missing(args.runs, args.data, seeds, variants, args.set)
+        if args.train_only:
+            return 0
     t0 = time.perf_counter()
     train, val = load(args.data / "train" / "store"), load(args.data / "val" / "store")
     result = {
