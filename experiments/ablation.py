@@ -35,56 +35,20 @@ import time
 
 import numpy as np
 
-# Budgets: model and training sizes. "small" is the RESULTS.md configuration for 2 shared CPU cores.
-BUDGETS = {
-    "tiny": {"steps": 2, "batch": 8, "d_model": 16, "heads": 2, "synth_train": 2, "synth_test": 1, "seconds": 12.0,
-             "seeds": (0,), "throughput_frames": 16},
-    # "medium": more training on the real ego data (run with --parts ego,mini --transfer-from ego).
-    "medium": {"steps": 500, "batch": 32, "d_model": 32, "heads": 2, "synth_train": 16, "synth_test": 6, "seconds": 20.0,
-               "seeds": (0, 1, 2), "throughput_frames": 256},
-    "small": {"steps": 150, "batch": 16, "d_model": 32, "heads": 2, "synth_train": 16, "synth_test": 6, "seconds": 20.0,
-              "seeds": (0, 1, 2), "throughput_frames": 256},
-}
-VARIANTS = {  # name -> (use_kbm, use_asp); "cv" is the constant-velocity physics baseline (no training)
-    "baseline": (False, False),
-    "kbm": (True, False),
-    "kbm_asp": (True, True),
-}
+from ablation_config import BUDGETS, VARIANTS, budget_config  # noqa: E402  (experiments/, beside this file)
+from nsjax import io
+
 SYNTH_TEST_SEED = 20_000  # data seed of the held-out synthetic test set (training data uses seed 0)
 TABLE_KEYS = ("l2_1s", "l2_2s", "l2_3s", "l2_avg", "col_1s", "col_2s", "col_3s", "col_avg",
               "tpc_1s", "tpc_2s", "tpc_3s", "tpc_avg", "tpc_scene_avg")
-
-
-def _atomic_write(path: pathlib.Path, text: str) -> None:
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    tmp.write_text(text)
-    os.replace(tmp, path)
-
-
-def base_config(budget: dict):
-    """The default config at the budget's model / training size (the experiments' meaning is unchanged)."""
-    from nsjax import configs
-
-    c = configs.default()
-    c.model.d_model = budget["d_model"]
-    c.model.num_heads = budget["heads"]
-    c.model.decoder_layers = 1
-    c.train.batch_size = budget["batch"]
-    c.train.num_steps = budget["steps"]
-    c.train.warmup_steps = max(1, budget["steps"] // 20)
-    c.train.log_every = max(1, min(50, budget["steps"]))
-    c.train.checkpoint_every = budget["steps"]
-    c.train.keep_checkpoints = 1
-    c.train.allow_pooled_anchors = True  # small synthetic sets need not hold every command's futures
-    c.eval.batch_size = 128
-    return c
 
 
 # --- data -------------------------------------------------------------------------------------
 
 
 def _decisions(config, store_dir: pathlib.Path) -> pathlib.Path:
-    from nsjax.reasoning import precompute, store as dstore
+    from nsjax.data import decisions as dstore
+    from nsjax.reasoning import precompute
 
     out = store_dir.with_name(store_dir.name + "-decisions")
     if not (out / dstore.DECISIONS_FILE).is_file():
@@ -292,7 +256,7 @@ def main(argv=None) -> int:
     parts = [x for x in args.parts.split(",") if x]
     out = pathlib.Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    base = base_config(budget)
+    base = budget_config(budget)
     base.eval.throughput_frames = budget["throughput_frames"]
     t_start = time.perf_counter()
     transfer = [x for x in args.transfer_from.split(",") if x]
@@ -309,7 +273,7 @@ def main(argv=None) -> int:
 
     def save():
         results["elapsed_s"] = time.perf_counter() - t_start
-        _atomic_write(results_path, json.dumps(results, indent=1, default=str) + "\n")
+        io.write_text(results_path, json.dumps(results, indent=1, default=str) + "\n")
 
     trained = [s for s in ("synthetic", "ego") if s in parts or ("mini" in parts and s in transfer)]
     for setting in trained:
@@ -380,7 +344,7 @@ def _write_tables(out: pathlib.Path, budget_name: str, results: dict, t_start: f
     for setting, table in results.get("tables", {}).items():
         md += [f"### {setting}\n", compact_table(table), "", "<details><summary>every column</summary>\n",
                markdown_table(table), "\n</details>\n"]
-    _atomic_write(out / "tables.md", "\n".join(md) + "\n")
+    io.write_text(out / "tables.md", "\n".join(md) + "\n")
     return "\n".join(md)
 
 

@@ -1,5 +1,7 @@
 """Vocabulary, config loading and the command line."""
 
+import ast
+import functools
 import subprocess
 import sys
 
@@ -52,6 +54,32 @@ def test_default_config_has_every_section():
         assert key in c
 
 
+@pytest.mark.parametrize("key, owner", sorted(configs.SHARED.items()))
+def test_a_shared_quantity_has_one_owner(key, owner):
+    """Overriding either name of a shared quantity sets both (they are one FieldReference)."""
+    path = REPO_ROOT / "experiments" / "default.py"
+    leaf = lambda c, dotted: functools.reduce(lambda node, part: node[part], dotted.split("."), c)  # noqa: E731
+    c = config_lib.load_config(path)
+    assert leaf(c, key) == leaf(c, owner)
+    for name, value in ((key, 7), (owner, 9)):
+        if isinstance(leaf(c, owner), float):
+            value = value / 4
+        c = config_lib.load_config(path, [f"{name}={value}"])
+        assert leaf(c, key) == leaf(c, owner) == value, name
+
+
+def test_the_time_grid_is_declared_once():
+    """No module declares its own keyframe interval: each takes vocab.KEYFRAME_DT (or data.dt)."""
+    found = []
+    for path in sorted((REPO_ROOT / "nsjax").rglob("*.py")):
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.Assign) and isinstance(node.value, ast.Constant) and node.value.value == 0.5:
+                names = [t.id for t in node.targets if isinstance(t, ast.Name)]
+                if any("DT" in n.upper() for n in names):
+                    found.append(f"{path.relative_to(REPO_ROOT)}:{node.lineno} {names}")
+    assert len(found) == 1 and found[0].startswith("nsjax/vocab.py:") and "KEYFRAME_DT" in found[0], found
+
+
 def test_cli_help_lists_subcommands():
     out = subprocess.run([sys.executable, "-m", "nsjax.cli", "--help"], capture_output=True, text=True, cwd=REPO_ROOT)
     assert out.returncode == 0, out.stderr
@@ -65,3 +93,23 @@ def test_types_validate_names_the_bad_field():
         traj.validate()
     boxes = types.Boxes.from_array(np.arange(10.0).reshape(2, 5), np.ones(2, bool))
     np.testing.assert_array_equal(boxes.as_array(), np.arange(10.0).reshape(2, 5))
+
+
+def test_a_config_file_takes_an_argument_after_a_colon(tmp_path):
+    """`file.py:key=value,...` calls get_config(arg); the ablation variants are one such file."""
+    spec = REPO_ROOT / "experiments" / "ablation_config.py"
+    c = config_lib.load_config(f"{spec}:variant=baseline,budget=tiny", ["seed=2"])
+    assert (c.model.use_kbm, c.model.use_asp, c.model.d_model, c.train.num_steps, c.seed) == (False, False, 16, 2, 2)
+    for name, want in (("baseline", (False, False)), ("kbm_only", (True, False)), ("kbm_asp", (True, True))):
+        short = config_lib.load_config(REPO_ROOT / "experiments" / f"{name}.py")
+        assert (short.model.use_kbm, short.model.use_asp) == want and short.model.d_model == 128  # the default budget
+    a = config_lib.parse_arg("n=3, name=7", n=1, name="x", scale=0.5)
+    assert (a.n, a.name, a.scale) == (3, "7", 0.5)  # typed like the defaults; a string stays the text given
+    with pytest.raises(config_lib.ConfigError, match=r"ablation_config.py:variant=kbmm: variant='kbmm'"):
+        config_lib.load_config(f"{spec}:variant=kbmm")
+    with pytest.raises(config_lib.ConfigError, match="unknown key 'varian'"):
+        config_lib.load_config(f"{spec}:varian=kbm")
+    with pytest.raises(config_lib.ConfigError, match="n expects int"):
+        config_lib.parse_arg("n=two", n=1)
+    with pytest.raises(config_lib.ConfigError, match="config file not found"):
+        config_lib.load_config(f"{tmp_path / 'nope.py'}:variant=kbm")

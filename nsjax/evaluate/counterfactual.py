@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import functools
 import json
-import os
 import pathlib
 import time
 
@@ -28,10 +27,12 @@ import numpy as np
 
 from clingo import ast as clingo_ast
 
-from nsjax import vocab
-from nsjax.evaluate import explain
-from nsjax.reasoning import engine as engine_mod
+from nsjax import io, vocab
+from nsjax.data import decisions as dstore
 from nsjax.errors import UserError
+from nsjax.evaluate import explain
+from nsjax.evaluate.scoring import decisions_from_codes, plan_all, score, take
+from nsjax.reasoning import Reasoner, engine as engine_mod, precompute
 
 AXIOM_HEADS = ("fired", "acand", "cap")  # predicates whose first argument names the axiom
 # The default axiom keeps every arbitration level non-empty (arbitration.lp): it cannot go.
@@ -105,8 +106,6 @@ class AblatedEngine(engine_mod.Engine):
 
 def ablated_reasoner(config, disabled, extractor: str = "template"):
     """A `nsjax.reasoning.Reasoner` deciding without the `disabled` axiom(s) (a name or a sequence)."""
-    from nsjax.reasoning import Reasoner
-
     disabled = (disabled,) if isinstance(disabled, str) else tuple(disabled)
     reasoner = Reasoner(config, extractor)
     reasoner.engine = AblatedEngine(reasoner.config, disabled=disabled)
@@ -116,8 +115,6 @@ def ablated_reasoner(config, disabled, extractor: str = "template"):
 def redecide(store, reasoner, *, extractor: str = "template", progress: bool = True):
     """Decides every sample of `store` with `reasoner`: ((3, N) int32 action/speed/tier codes, [N] traces)."""
     from tqdm.auto import tqdm
-
-    from nsjax.reasoning import precompute
 
     settings = precompute.Settings(extractor=extractor, traces=True)
     with tqdm(total=len(store), desc="counterfactual decide", unit="frame", disable=not progress) as bar:
@@ -138,8 +135,6 @@ def _subset_metrics(config, samples, pred, mask) -> dict | None:
 
     TPC is left out: it compares consecutive frames, which a subset does not have.
     """
-    from nsjax.evaluate.run import take, score
-
     idx = np.flatnonzero(mask)
     if len(idx) == 0 or not np.asarray(samples.future.valid)[idx].all(axis=1).any():
         return None
@@ -164,9 +159,6 @@ def evaluate_disabled(config, model, store, samples, decisions, plans, traces, *
     Writes `out_dir/counterfactual-<axiom>/` (decisions store with traces,
     predictions.npz) and returns the JSON-ready summary.
     """
-    from nsjax.evaluate.run import decisions_from_codes, plan_all, score
-    from nsjax.reasoning import store as dstore
-
     extractor = str(config.inputs.extractor)
     reasoner = ablated_reasoner(config.reasoning, axiom, extractor)
     t0 = time.perf_counter()
@@ -194,13 +186,10 @@ def evaluate_disabled(config, model, store, samples, decisions, plans, traces, *
     out = pathlib.Path(out_dir) / f"counterfactual-{axiom}"
     dstore.write_decisions(out / "decisions", tokens, codes[0], codes[1], codes[2],
                            manifest={"disabled_axiom": axiom, "extractor": extractor, "traces": "traces.jsonl"})
-    tmp = out / "decisions" / f".traces.jsonl.tmp-{os.getpid()}"
-    tmp.write_text("".join(json.dumps({"token": t, "trace": tr}, separators=(",", ":")) + "\n" for t, tr in zip(tokens, cf_traces)))
-    os.replace(tmp, out / "decisions" / "traces.jsonl")
-    tmp = out / f".predictions.tmp-{os.getpid()}.npz"
-    np.savez(tmp, token=np.asarray(tokens, str), chosen=after, chosen_mode=cf_plans["chosen_mode"], action=codes[0],
-             speed=codes[1], tier=codes[2], changed=changed, plan_change_m=moved)
-    os.replace(tmp, out / "predictions.npz")
+    io.write_text(out / "decisions" / "traces.jsonl",
+                  "".join(json.dumps({"token": t, "trace": tr}, separators=(",", ":")) + "\n" for t, tr in zip(tokens, cf_traces)))
+    io.savez(out / "predictions.npz", token=np.asarray(tokens, str), chosen=after, chosen_mode=cf_plans["chosen_mode"],
+             action=codes[0], speed=codes[1], tier=codes[2], changed=changed, plan_change_m=moved)
     summary = {
         "axiom": axiom,
         "frames": len(tokens),
