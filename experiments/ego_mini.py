@@ -40,7 +40,8 @@ import ego_references as refs  # noqa: E402
 
 from nsjax import configs  # noqa: E402
 from nsjax.data import store as store_lib  # noqa: E402
-from nsjax.evaluate import predict, run as run_lib  # noqa: E402
+from nsjax.evaluate import scoring  # noqa: E402
+from nsjax.train import checkpoint  # noqa: E402
 
 BEGIN, END = "<!-- ego-mini:begin -->", "<!-- ego-mini:end -->"
 KEYS = ablation.COMPACT_KEYS
@@ -63,10 +64,10 @@ def run_config(workdir: pathlib.Path) -> ml_collections.ConfigDict:
 def plans(workdir: pathlib.Path, samples, decisions) -> tuple[dict, int]:
     """({view: (N, T, 2) chosen plans}, checkpoint step) of the run's latest checkpoint, ego-input and all-input views."""
     config = run_config(workdir)
-    model, step = predict.load_planner(config, workdir)
+    model, step = checkpoint.load_planner(config, workdir)
     bs = int(config.eval.batch_size)
-    out = {"ego inputs": run_lib.plan_all(model, ego_inputs_only(samples), decisions, batch_size=bs)[0]["chosen"],
-           "all inputs": run_lib.plan_all(model, samples, decisions, batch_size=bs)[0]["chosen"]}  # fmt: skip
+    out = {"ego inputs": scoring.plan_all(model, ego_inputs_only(samples), decisions, batch_size=bs)[0]["chosen"],
+           "all inputs": scoring.plan_all(model, samples, decisions, batch_size=bs)[0]["chosen"]}  # fmt: skip
     return out, step
 
 
@@ -93,7 +94,7 @@ def main(argv=None) -> int:
                                                        transfer=())["mini"]  # fmt: skip
     s = store_lib.open_store(mini_store)
     samples = s.samples(np.arange(len(s)))
-    decisions = run_lib.load_decisions(s.tokens, mini_dec)
+    decisions = scoring.load_decisions(s.tokens, mini_dec)
     mini, train = refs.load(mini_store), refs.load(args.data / "train" / "store")
     preds = {"constant velocity, second order, real gaps": [refs.straight(mini["speed"])],
              "CTRA, acceleration halved": [refs.ctra(mini)],

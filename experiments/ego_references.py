@@ -40,7 +40,7 @@ import numpy as np
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from nsjax import configs  # noqa: E402
+from nsjax import configs, io  # noqa: E402
 from nsjax.data import store as store_lib  # noqa: E402
 from nsjax.evaluate import run as evaluate_run  # noqa: E402
 from nsjax.model import _kinematics as kinematics  # noqa: E402
@@ -256,13 +256,8 @@ def table(result: dict) -> str:
 
 
 def write_results_md(path: pathlib.Path, text: str, *, begin: str = BEGIN, end: str = END) -> None:
-    md = path.read_text() if path.is_file() else ""
-    block = f"{begin}\n{text}\n{end}"
-    if begin in md and end in md:
-        md = md[: md.index(begin)] + block + md[md.index(end) + len(end) :]
-    else:
-        md = md.rstrip() + "\n\n" + block + "\n"
-    path.write_text(md)
+    """The table between the markers of `path` (appended with them where it has none), atomically."""
+    io.write_section(path, begin, end, text)
 
 
 def main(argv=None) -> int:
