@@ -22,6 +22,43 @@ HERE = pathlib.Path(__file__).resolve().parent
 NOTEBOOK = HERE / "ablations.ipynb"
 
 
+def _roots() -> dict[str, str]:
+    """Paths of this machine -> what the page shows instead (longest first: the venv lies inside the repository)."""
+    roots = {sys.prefix: "$PYTHON_PREFIX", sys.base_prefix: "$PYTHON_BASE", str(HERE.parent): ".", str(pathlib.Path.home()): "~"}
+    return dict(sorted(((k, v) for k, v in roots.items() if k not in ("", "/")), key=lambda kv: -len(kv[0])))
+
+
+def _texts(out):
+    if "text" in out:
+        yield out, "text"
+    for key in out.get("data", {}):
+        if key.startswith("text/"):
+            yield out["data"], key
+
+
+def scrub_machine_paths(nb) -> None:
+    """Library warnings name their files: those paths become placeholders, so the page names no machine's paths."""
+    roots = _roots()
+    for cell in nb.cells:
+        for out in cell.get("outputs", []):
+            for holder, key in _texts(out):
+                text = holder[key] if isinstance(holder[key], str) else "".join(holder[key])
+                for root, shown in roots.items():
+                    text = text.replace(root, shown)
+                holder[key] = text
+
+
+def machine_paths(nb) -> list[str]:
+    """Outputs that still name a path of this machine (none may be committed), with the line."""
+    found = []
+    for i, cell in enumerate(nb.cells):
+        for out in cell.get("outputs", []):
+            for holder, key in _texts(out):
+                text = holder[key] if isinstance(holder[key], str) else "".join(holder[key])
+                found += [f"cell {i + 1}: {line.strip()[:160]}" for line in text.splitlines() for root in _roots() if root in line]
+    return found
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--budget", default="small", help="NSJAX_BUDGET of the run (tiny | small | medium)")
@@ -29,13 +66,20 @@ def main(argv=None) -> int:
     p.add_argument("--timeout", type=int, default=3600, help="seconds per cell")
     args = p.parse_args(argv)
     os.environ["NSJAX_BUDGET"] = args.budget
+    os.environ["TQDM_DISABLE"] = "1"  # progress bars are for terminals; the page keeps the results
     nb = nbformat.read(NOTEBOOK, as_version=4)
     t0 = time.perf_counter()
     print(f"notebooks/run.py: executing {NOTEBOOK.name} at budget {args.budget!r} ({len(nb.cells)} cells) ...", flush=True)
-    client = NotebookClient(nb, timeout=args.timeout, kernel_name="python3", resources={"metadata": {"path": str(HERE)}})
+    client = NotebookClient(nb, timeout=args.timeout, kernel_name="python3", resources={"metadata": {"path": str(HERE)}},
+                            record_timing=False)
     client.on_cell_executed = lambda cell, cell_index, execute_reply: print(
         f"  cell {cell_index + 1}/{len(nb.cells)} done at {time.perf_counter() - t0:.0f} s", flush=True)
     client.execute()
+    scrub_machine_paths(nb)
+    leaks = machine_paths(nb)
+    if leaks:
+        print("notebooks/run.py: error: outputs name paths of this machine, not written: " + "; ".join(leaks[:5]), file=sys.stderr)
+        return 1
     out = pathlib.Path(args.out)
     tmp = out.with_name(f".{out.name}.tmp-{os.getpid()}")
     nbformat.write(nb, tmp)

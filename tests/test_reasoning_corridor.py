@@ -184,8 +184,59 @@ def test_lane_path_picks_the_branch_of_the_command():
     straight = lane_path(pts, valid, kind, "straight")
     turn = lane_path(pts, valid, kind, "right")
     assert straight[0].tolist() == [0.0, 0.0] and turn[0].tolist() == [0.0, 0.0]  # from the ego origin ...
-    assert straight[-1][1] == pytest.approx(-0.4, abs=1e-3) and straight[-1][0] > 35  # ... into the lane
-    assert turn[-1][1] < -20 and turn[-1][0] == pytest.approx(18.0, abs=0.5)
+    # ... along the lane, 0.4 m left of its centre line as the ego drives now (it holds its place in the lane)
+    assert straight[-1][1] == pytest.approx(0.0, abs=1e-3) and straight[-1][0] > 35
+    # the turn: the arc of R = 8 m shifted 0.4 m to its left (outside): R = 8.4 m about (10, -8.4), ending at x = 18.4
+    assert turn[-1][1] < -20 and turn[-1][0] == pytest.approx(18.4, abs=0.5)
     # no lane near the ego (e.g. a lane 5 m to the side): no path, the engine falls back to the arc
     pts, kind, valid = _lanes([[[-10, 5.0], [30, 5.0]]])
     assert lane_path(pts, valid, kind, "straight") is None
+
+
+def bend_points(straight, radius, angle):
+    """A path `straight` m ahead, then a left arc of `radius` through `angle` rad (points every ~2 m)."""
+    pts = [[x, 0.0] for x in np.arange(0.0, straight + 1e-9, 2.0)]
+    for phi in np.arange(2.0 / radius, angle + 1e-9, 2.0 / radius):
+        pts.append([straight + radius * math.sin(phi), radius * (1 - math.cos(phi))])
+    return pts
+
+
+def test_a_lane_that_turns_under_a_straight_command_is_driven_as_the_turn(axioms_only):
+    # 8 m/s: 24 m in 3 s; the lane runs 10 m straight, then bends left on R = 40 m: the segment the ego reaches
+    # at 24 m heads about 14 / 40 rad = 20 deg left (>= 15): path_bends(left); at 2 m/s (6 m) it is straight
+    s = {"ego": {"speed": 8.0, "command": "straight"}, "path": {"points": bend_points(10.0, 40.0, 0.8)}}
+    assert "path_bends(left)." in F.encode(validate_scene(s), CFG).text
+    d = axioms_only.decide(s)
+    assert (d.action, d.speed) == ("turn_left", "current")  # at the speed a free road is driven
+    slow = {"ego": {"speed": 2.0, "command": "straight"}, "path": s["path"]}
+    assert "path_bends(left)." not in F.encode(validate_scene(slow), CFG).text
+    assert axioms_only.decide(slow).action == "keep_lane"
+    # a gentle bend (R = 120 m: 14 / 120 rad = 6.7 deg) is not a turn; a command's arc never states a bend
+    gentle = {"ego": {"speed": 8.0, "command": "straight"}, "path": {"points": bend_points(10.0, 120.0, 0.5)}}
+    assert not any(t.startswith("path_bends") for t in F.encode(validate_scene(gentle), CFG).text)
+    arc = F.encode(validate_scene({"ego": {"speed": 8.0, "command": "left"}}), CFG).text
+    assert not any(t.startswith("path_bends") for t in arc)
+    # a pedestrian crossing the bending lane 6 m ahead still stops the ego
+    ped = dict(s, objects=[obj("pedestrian", 6.0)])
+    assert axioms_only.decide(ped).speed == "zero"
+
+
+def test_oncoming_car_beside_a_turning_corridor_is_not_entering_a_crossing_pedestrian_is(axioms_only, monkeypatch):
+    # Right command at 8 m/s, no map: the arc of R = 21.5 m. An oncoming car 3 m left of the ego's straight start,
+    # 16 m ahead at 9 m/s: it drives past the ego's left side. Its velocity rotated into the path frame where it
+    # is (s = 12 m, the arc heading -32 deg there) points into the corridor, so that linearisation alone calls it
+    # entering with TTC 0.87 s (an emergency stop, as in held-out scene-0103 frame 3) ...
+    car = {"category": "vehicle", "x": 16.0, "y": 3.0, "vx": -9.0, "vy": 0.0, "yaw": math.pi}
+    ped = {"category": "pedestrian", "x": 12.0, "y": -8.0, "vx": 0.0, "vy": 1.5}  # walks across the arc
+    s = {"ego": {"speed": 8.0, "command": "right"}, "objects": [car]}
+    g = F.geometry(validate_scene(s), CFG)
+    assert not g["entering"][0]
+    d = axioms_only.decide(s)
+    assert (d.action, d.speed) == ("turn_right", "current"), d.trace["fired_axioms"]
+    # ... the pedestrian's straight walk does cross the curved corridor: entering, and the ego yields to it
+    g = F.geometry(validate_scene({"ego": {"speed": 8.0, "command": "right"}, "objects": [ped]}), CFG)
+    assert g["entering"][0] and g["ttc"][0] < 3.0
+    # the check is what separates them: without it the car is entering too
+    monkeypatch.setattr(F, "_enters_curved", lambda raw, prepared, candidate, *rest: candidate)
+    g = F.geometry(validate_scene(s), CFG)
+    assert g["entering"][0] and g["ttc"][0] < CFG.ttc_emergency

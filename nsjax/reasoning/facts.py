@@ -29,7 +29,10 @@ near edge into the corridor within `entering_horizon` s while the ego gets
 there in that time (gap_x <= max(stopping distance, v_ego * horizon)) and it
 is still inside the corridor when the ego arrives (its far edge leaves no
 earlier than gap_x / v_ego, and it enters before the ego has passed it); its
-TTC is max(time to enter, min(gap_x / closing speed, gap_x / v_ego)). TTC is in deciseconds,
+TTC is max(time to enter, min(gap_x / closing speed, gap_x / v_ego)). On a curved corridor the
+lateral velocity is read in the path frame at the object's arc length, a linearisation: an entering
+object must also overlap the corridor laterally when moved on straight in the ego frame at the start,
+middle or end of (the first 2 s of) that predicted crossing (`_enters_curved`). TTC is in deciseconds,
 and none above 6 s (`MAX_TTC`).
 
 Stopping distance: v * reaction_time + v^2 / (2 * comfort_decel). An object
@@ -42,12 +45,18 @@ the stopping distance. Headway to the lead vehicle (nearest in-path vehicle
 or cyclist ahead) is gap_x / v_ego in deciseconds, stated only when the ego
 moves and closes in on its lead.
 
-Encoder-internal fact (for the axioms, not part of the rule vocabulary
-`FACT_PREDICATES`): `sharp_curve` when the corridor bends within the next
+Route and trend facts: `sharp_curve` when the corridor bends within the next
 max(3 s, 15 m) tighter than the ego can take at its speed with
 `turn_lateral_accel` (`sharp_curve`; a command's arc, without a map, never
-is); `lead_pulling_away` when the lead moves along the corridor faster than
-the ego by more than `closing_min`.
+is); `path_bends(Side)` when the map's path (not a command's arc) heads at
+least `bend_heading` to Side at the arc length the ego drives in
+`bend_horizon` s (at its speed; none below BEND_MIN_REACH m of driving, the
+curvature window); `lead_pulling_away` when the lead moves along the
+corridor faster than the ego by more than `closing_min`. From the ego's measured acceleration a
+(scene `ego.acceleration`, absent: none of these): `ego_accelerating` when
+a >= `trend_accel`; `ego_braking` when a <= -`trend_brake`; `ego_stopping`
+when the ego moves (>= `moving_speed`), decelerates and would stand within
+`trend_stop_time` at that rate (v <= -a * trend_stop_time).
 
 Objects kept: inside the range box (range_front ahead, range_rear behind,
 range_lateral either side), ranked in-path first, then entering, then by
@@ -98,6 +107,12 @@ FACT_PREDICATES: dict[tuple[str, int], str] = {
     ("side_clear", 1): "side_clear(Side): no object in the band a nudge to Side would use",
     ("speed_limit", 1): "speed_limit(L): posted limit, m/s",
     ("limit_class", 1): "limit_class(S): the fastest speed class within the limit",
+    ("sharp_curve", 0): "sharp_curve: the corridor bends ahead tighter than the ego can take at its speed",
+    ("lead_pulling_away", 0): "lead_pulling_away: the lead moves along the corridor faster than the ego",
+    ("path_bends", 1): "path_bends(Side): the map lane the ego drives turns to Side (left|right) within bend_horizon",
+    ("ego_accelerating", 0): "ego_accelerating: the ego's measured acceleration is at least trend_accel",
+    ("ego_braking", 0): "ego_braking: the ego brakes harder than trend_brake",
+    ("ego_stopping", 0): "ego_stopping: at its measured deceleration the moving ego stands within trend_stop_time",
 }
 # Constants allowed per argument position of object/8 (None: integer).
 OBJECT_ARGS = ("id", "category", "distance", "speed", "heading", "rel_pos", "attribute", "ttc")
@@ -145,38 +160,31 @@ class Corridor:
                 "slots": {str(i + 1): {"s": round(float(a), 2), "d": round(float(b), 2)} for i, (a, b) in enumerate(zip(self.s, self.d))}}
 
 
-_PARAMS: dict = {}
-
-
-def _cfg(config, key):
-    # ConfigDict lookups are slow on the per-frame path: read each config's floats once
-    # (keyed by the config's id and its JSON, so a changed config is re-read).
-    cache = _PARAMS.get(id(config))
-    if cache is None or cache[0] is not config:
-        cache = _PARAMS[id(config)] = (config, {})
-    vals = cache[1]
-    if key not in vals:
-        vals[key] = float(config[key])
-    return vals[key]
-
-
 _KEYS = ("ego_center_x", "ego_length", "ego_width", "path_margin", "path_length", "range_front", "range_rear",
          "range_lateral", "moving_speed", "closing_min", "reaction_time", "comfort_decel", "stop_margin",
-         "entering_horizon", "nudge_max", "side_clear_length", "max_objects", "turn_lateral_accel", "turn_min_radius")
+         "entering_horizon", "nudge_max", "side_clear_length", "max_objects", "turn_lateral_accel", "turn_min_radius",
+         "trend_accel", "trend_brake", "trend_stop_time", "bend_heading", "bend_horizon", "speed_creep", "speed_slow",
+         "speed_normal", "speed_fast")
 _NS: dict = {}
 
 
 def _params(config):
-    """The config floats of the per-frame path as attributes, read once per config object (like `_cfg`)."""
+    """The config floats of the per-frame path as attributes, read once per config object (ConfigDict lookups
+    are slow on the per-frame path; keyed by the config's id and checked by identity, so another config is
+    read afresh). `nominal`: the speed classes' nominal speeds, m/s."""
     hit = _NS.get(id(config))
     if hit is None or hit[0] is not config:
-        hit = _NS[id(config)] = (config, type("Params", (), {k: float(config[k]) for k in _KEYS})())
+        vals = {k: float(config[k]) for k in _KEYS}
+        vals["nominal"] = (0.0, vals["speed_creep"], vals["speed_slow"], vals["speed_normal"], vals["speed_fast"])
+        vals["line_length"] = vals["path_length"] + vals["ego_center_x"] + 0.5 * vals["ego_length"]
+        vals["rear_reach"] = vals["range_rear"] + vals["ego_length"] + 10.0  # m: the corridor runs this far behind
+        hit = _NS[id(config)] = (config, type("Params", (), vals)())
     return hit[1]
 
 
 def speed_class(v: float, config) -> str:
     """The speed class whose nominal speed is nearest below the midpoint to the next one."""
-    nominal = [0.0, _cfg(config, "speed_creep"), _cfg(config, "speed_slow"), _cfg(config, "speed_normal"), _cfg(config, "speed_fast")]
+    nominal = _params(config).nominal
     for i in range(len(nominal) - 1):
         if v < 0.5 * (nominal[i] + nominal[i + 1]):
             return SPEED_CLASSES[i]
@@ -185,7 +193,7 @@ def speed_class(v: float, config) -> str:
 
 def limit_class(limit: float, config) -> str:
     """Fastest speed class whose nominal speed does not exceed the limit (m/s)."""
-    nominal = [0.0, _cfg(config, "speed_creep"), _cfg(config, "speed_slow"), _cfg(config, "speed_normal"), _cfg(config, "speed_fast")]
+    nominal = _params(config).nominal
     best = "zero"
     for name, v in zip(SPEED_CLASSES, nominal):
         if v <= limit + 1e-6:
@@ -195,7 +203,8 @@ def limit_class(limit: float, config) -> str:
 
 def stopping_distance(v: float, config) -> float:
     """m: reaction distance plus braking distance at the comfortable deceleration."""
-    return v * _cfg(config, "reaction_time") + v * v / (2.0 * _cfg(config, "comfort_decel"))
+    P = _params(config)
+    return v * P.reaction_time + v * v / (2.0 * P.comfort_decel)
 
 
 def _heading_deg(rad: np.ndarray) -> np.ndarray:
@@ -235,11 +244,12 @@ def command_arc(command: str, v: float, config) -> tuple[np.ndarray, tuple | Non
     ego can drive at its speed with `turn_lateral_accel` (v^2 / R), never
     tighter than `turn_min_radius`, turning at most 90 deg and then straight.
     """
-    length = _cfg(config, "path_length") + _cfg(config, "ego_center_x") + 0.5 * _cfg(config, "ego_length")
+    P = _params(config)
+    length = P.line_length
     if command == "straight":
         return np.array([[0.0, 0.0], [length, 0.0]]), None
     # radius on a 0.5 m grid: arcs repeat across frames and are built once (cached per config and length)
-    radius = round(2.0 * max(v * v / _cfg(config, "turn_lateral_accel"), _cfg(config, "turn_min_radius"))) / 2.0
+    radius = round(2.0 * max(v * v / P.turn_lateral_accel, P.turn_min_radius)) / 2.0
     key = (id(config), command, radius, length)
     hit = _ARCS.get(key)
     if hit is not None:
@@ -272,11 +282,29 @@ def sharp_curve(line: np.ndarray, v: float, config) -> bool:
         return False
     kappa = np.abs(head[w:] - head[:-w]) / np.maximum(s_mid[w:] - s_mid[:-w], 1e-3)
     near = s_mid[w:] <= max(3.0 * v, 15.0)
-    return bool((near & (kappa * v * v > _cfg(config, "turn_lateral_accel"))).any())
+    return bool((near & (kappa * v * v > _params(config).turn_lateral_accel)).any())
+
+
+BEND_MIN_REACH = 6.0  # m: below one curvature window of driving the path's heading there is vertex noise
+
+
+def path_bend(line: np.ndarray, v: float, P) -> str | None:
+    """"left" / "right" when the centre line (M, 2), from the ego origin heading +x, heads at least
+    `bend_heading` to that side at the arc length the ego drives in `bend_horizon` s, else None."""
+    reach = v * P.bend_horizon
+    if reach < BEND_MIN_REACH or len(line) < 2:
+        return None
+    seg = np.diff(line, axis=0)
+    ends = np.cumsum(np.hypot(seg[:, 0], seg[:, 1]))
+    k = min(int(np.searchsorted(ends, reach)), len(seg) - 1)  # the segment the ego reaches then
+    head = math.degrees(math.atan2(seg[k, 1], seg[k, 0]))
+    if abs(head) < P.bend_heading:
+        return None
+    return "left" if head > 0 else "right"
 
 
 def _rear_reach(config) -> float:
-    return _cfg(config, "range_rear") + _cfg(config, "ego_length") + 10.0  # m: the line runs this far behind
+    return _params(config).rear_reach
 
 
 def corridor_line(scene: dict, config) -> tuple[np.ndarray, str, tuple | None]:
@@ -286,7 +314,7 @@ def corridor_line(scene: dict, config) -> tuple[np.ndarray, str, tuple | None]:
     v = max(float(scene["ego"]["speed"]), 0.0)
     if path is not None and len(path["points"]) >= 2:
         pts = np.asarray(path["points"], np.float64)
-        line = _extend(pts, _cfg(config, "path_length") + _cfg(config, "ego_center_x") + 0.5 * _cfg(config, "ego_length"))
+        line = _extend(pts, _params(config).line_length)
         return line, str(path.get("source", "scene")), prepare_line(line, _rear_reach(config))
     command = scene["ego"]["command"]
     line, prepared = command_arc(command, v, config)
@@ -349,6 +377,26 @@ def path_objects(o: dict, prepared: tuple | None) -> dict:
     return dict(o, x=s, y=d, vx=o["vx"] * c + o["vy"] * sn, vy=-o["vx"] * sn + o["vy"] * c, yaw=o["yaw"] - theta)
 
 
+ENTER_CHECK = np.array([0.0, 0.5, 1.0])  # fractions of the (first 2 s of the) predicted crossing at which it is checked
+
+
+def _enters_curved(raw: dict, prepared: tuple, candidate: np.ndarray, t_enter, t_exit, hw: float) -> np.ndarray:
+    """(n,) bool: of the `candidate` objects (entering by their path-frame velocity at their current arc
+    length), those whose footprint, moved on straight in the ego frame, overlaps the curved corridor laterally at
+    some time of the predicted crossing. The path-frame velocity is a linearisation at the object's s: oncoming
+    traffic beside a turning corridor seems to cross it there while it drives past the ego's straight part."""
+    idx = np.flatnonzero(candidate)
+    t = t_enter[idx, None] + np.minimum(t_exit[idx] - t_enter[idx], 2.0)[:, None] * ENTER_CHECK  # (m, k) s
+    pts = np.stack([(raw["x"][idx, None] + raw["vx"][idx, None] * t).ravel(),
+                    (raw["y"][idx, None] + raw["vy"][idx, None] * t).ravel()], axis=1)
+    _, d, theta = to_path_frame(prepared, pts)
+    rel = raw["yaw"][idx, None] - theta.reshape(t.shape)
+    ey = 0.5 * (np.abs(np.sin(rel)) * raw["length"][idx, None] + np.abs(np.cos(rel)) * raw["width"][idx, None])
+    out = candidate.copy()
+    out[idx] = (np.abs(d.reshape(t.shape)) - ey < hw).any(axis=1)
+    return out
+
+
 def geometry(scene: dict, config) -> dict:
     """Per-object derived quantities (float arrays (n,)) of the objects of a validated scene inside the range
     box (`index`: their positions in scene["objects"]), in path coordinates."""
@@ -380,17 +428,19 @@ def geometry(scene: dict, config) -> dict:
     speed = np.hypot(o["vx"], o["vy"])
     v_along = np.maximum(o["vx"], 0.0)  # the object's speed along the path (an oncoming one does not help)
     closing = v - o["vx"]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        ttc = np.where((closing > P.closing_min) & (xmax > ego_front), gap_x / closing, np.inf)
-        # Lateral entry: time for the near edge to reach the corridor.
-        t_enter = np.where(left & (o["vy"] < -0.1), (ymin - hw) / -o["vy"],
-                           np.where(right & (o["vy"] > 0.1), (-hw - ymax) / o["vy"], np.inf))
-        # ... and for its far edge to leave it on the other side
-        t_exit = np.where(left & (o["vy"] < -0.1), (ymax + hw) / -o["vy"],
-                          np.where(right & (o["vy"] > 0.1), (hw - ymin) / o["vy"], np.inf))
-        # the ego's front reaches the object's near end, and its rear passes the far end
-        t_arrive = gap_x / max(v, 0.1)
-        t_pass = (gap_x + (xmax - xmin) + P.ego_length) / max(v, 0.1)
+    # divisions only where their denominators are safe (no np.errstate: its context costs more than the maths)
+    closes = (closing > P.closing_min) & (xmax > ego_front)
+    ttc = np.where(closes, gap_x / np.where(closes, closing, 1.0), np.inf)
+    # Lateral entry: time for the near edge to reach the corridor ...
+    vy = o["vy"]
+    from_left, from_right = left & (vy < -0.1), right & (vy > 0.1)
+    speed_y = np.where(from_left, -vy, np.where(from_right, vy, 1.0))
+    t_enter = np.where(from_left, (ymin - hw) / speed_y, np.where(from_right, (-hw - ymax) / speed_y, np.inf))
+    # ... and for its far edge to leave it on the other side
+    t_exit = np.where(from_left, (ymax + hw) / speed_y, np.where(from_right, (hw - ymin) / speed_y, np.inf))
+    # the ego's front reaches the object's near end, and its rear passes the far end
+    t_arrive = gap_x / max(v, 0.1)
+    t_pass = (gap_x + (xmax - xmin) + P.ego_length) / max(v, 0.1)
     d_stop = stopping_distance(v, config)
     # Relative stopping distance: what the ego needs to match the object's speed along the path, reacting
     # first; a lead at the ego's speed or pulling away needs none (it brakes no harder than the ego could).
@@ -401,6 +451,8 @@ def geometry(scene: dict, config) -> dict:
     # entering: it gets into the corridor within the horizon, the ego gets there within it too, and the
     # object is still inside while the ego passes (a crossing that is over before the ego arrives is not)
     entering = ~in_path & (xmax > ego_front) & (t_enter <= horizon) & (gap_x <= reach) & (t_exit >= t_arrive) & (t_enter <= t_pass)
+    if prepared is not None and entering.any():
+        entering &= _enters_curved(raw, prepared, entering, t_enter, t_exit, hw)
     ttc = np.where(in_path, ttc, np.where(entering, np.maximum(t_enter, np.minimum(ttc, t_arrive)), np.inf))
     within_stop = (in_path | entering) & ((closing > P.closing_min) | entering) & (gap_x <= d_rel + P.stop_margin)
     is_static_cat = (raw["cat"] == _STATIC_CODES[0]) | (raw["cat"] == _STATIC_CODES[1])
@@ -428,6 +480,7 @@ def geometry(scene: dict, config) -> dict:
         side_clear_right=not occ_right.any(), d_stop=d_stop, v=v, closing=closing, s=o["x"], d=o["y"],
         # the arc of a command without a map is the bend the ego's speed allows: never sharp
         line=line, source=source, sharp=source not in ("arc", "straight") and sharp_curve(line, v, config),
+        bend=None if source in ("arc", "straight") else path_bend(line, v, P),
     )
 
 
@@ -497,6 +550,12 @@ def encode(scene: dict, config) -> Facts:
     if g["sharp"]:
         atoms.append(("sharp_curve",))
         text.append("sharp_curve.")
+    if g["bend"] is not None:
+        atoms.append(("path_bends", g["bend"]))
+        text.append(f"path_bends({g['bend']}).")
+    for name in trend_facts(v, scene["ego"].get("acceleration"), P):
+        atoms.append((name,))
+        text.append(f"{name}.")
     for side in SIDES:
         if g[f"side_clear_{side}"]:
             atoms.append(("side_clear", side))
@@ -513,6 +572,20 @@ def encode(scene: dict, config) -> Facts:
         text += [f"speed_limit({lim}).", f"limit_class({lc})."]
     corridor = Corridor(source=g["source"], line=g["line"], s=g["s"][keep], d=g["d"][keep])
     return Facts(atoms=atoms, text=text, slots=slots, command=command, current_speed=cur, corridor=corridor)
+
+
+def trend_facts(v: float, accel: float | None, P) -> tuple:
+    """The names of the ego-trend facts at speed v (m/s) and measured acceleration (m/s^2, None: unknown)."""
+    if accel is None:
+        return ()
+    out = []
+    if accel >= P.trend_accel:
+        out.append("ego_accelerating")
+    if accel <= -P.trend_brake:
+        out.append("ego_braking")
+    if v >= P.moving_speed and accel < 0.0 and v <= -accel * P.trend_stop_time:
+        out.append("ego_stopping")
+    return tuple(out)
 
 
 def external_domains(config) -> str:
@@ -542,6 +615,10 @@ def external_domains(config) -> str:
         "#external left_lane_free.",
         "#external sharp_curve.",
         "#external lead_pulling_away.",
+        "#external path_bends((left;right)).",
+        "#external ego_accelerating.",
+        "#external ego_braking.",
+        "#external ego_stopping.",
         "#external right_lane_free.",
         "#external side_clear((left;right)).",
         f"#external speed_limit(0..{MAX_SPEED}).",

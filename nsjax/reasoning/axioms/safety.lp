@@ -12,11 +12,17 @@ hazard(S) :- entering_path(S).
 % The route action of the command (what a slow-down keeps: it lowers the
 % speed without discarding the turn), and the give-way action (yield when
 % going straight, the turn itself, slowly, when turning).
+% Under `straight` the lane the ego drives may itself turn (the encoder's
+% path_bends(Side), from the map): following it is the turn to that side.
 no_command :- not command(left), not command(right), not command(straight).
-route(keep_lane) :- command(straight).
+lane_turn(turn_left) :- command(straight), path_bends(left).
+lane_turn(turn_right) :- command(straight), path_bends(right), not path_bends(left).
+lane_turns :- lane_turn(_).
+route(keep_lane) :- command(straight), not lane_turns.
 route(keep_lane) :- no_command.
 route(turn_left) :- command(left).
 route(turn_right) :- command(right).
+route(A) :- lane_turn(A).
 give_way(yield) :- route(keep_lane).
 give_way(A) :- route(A), A != keep_lane.
 standing :- current_speed(zero).
@@ -80,7 +86,7 @@ acand(nudge_right, nudge_right, slow, safety) :- fired(nudge_right).
 fired(stop_for_obstacle) :- has_obstacle, side_blocked(left), side_blocked(right).
 acand(stop_for_obstacle, yield, zero, safety) :- fired(stop_for_obstacle).
 
-% A8 turning per command (route following is an efficiency matter). The
+% A8 turning per command or along a lane that turns (route following is an efficiency matter). The
 % turn is driven at `slow` (lateral acceleration v^2/R <= 3 m/s^2 on a
 % ~7 m radius) when the corridor bends tighter than the ego can take at its
 % speed (`sharp_curve`, from the map's lanes), else at the current speed (a
@@ -92,23 +98,31 @@ crawling :- current_speed(zero).
 crawling :- current_speed(creep).
 turn_speed(slow) :- sharp_curve, not crawling.
 % the current speed, by its class name when that is the turning class itself
-turn_speed(slow) :- not sharp_curve, not lead_pulling_away, current_speed(slow).
-turn_speed(current) :- not sharp_curve, not lead_pulling_away, not crawling, not current_speed(slow).
-turn_speed(current) :- crawling.
-% ... and through a bend it can take, after a lead that pulls away (A9b).
-turn_speed(N) :- not sharp_curve, not crawling, lead_pulling_away, current_speed(C), next_class(C,N).
-fired(turn_left) :- command(left).
-acand(turn_left, turn_left, S, efficiency) :- fired(turn_left), turn_speed(S).
-fired(turn_right) :- command(right).
-acand(turn_right, turn_right, S, efficiency) :- fired(turn_right), turn_speed(S).
+turn_speed(slow) :- not sharp_curve, not speeding_up, current_speed(slow).
+turn_speed(current) :- not sharp_curve, not speeding_up, not crawling, not current_speed(slow).
+turn_speed(current) :- crawling, not departing.
+% ... and through a bend it can take, one class up after a lead that pulls away (A9b) or while the ego
+% itself speeds up from low speed (A11; a creeping ego that speeds up is moving off).
+turn_speed(N) :- not sharp_curve, not crawling, speeding_up, current_speed(C), next_class(C,N).
+turn_speed(N) :- crawling, departing, current_speed(C), next_class(C,N).
+% A lane that turns under `straight` is driven at the speed a free road is (A9's cruise_speed): the sharp-curve
+% slow-down is for the turns of the command.
+route_speed(S) :- turn_speed(S), not lane_turns.
+route_speed(S) :- cruise_speed(S), lane_turns.
+fired(turn_left) :- route(turn_left).
+acand(turn_left, turn_left, S, efficiency) :- fired(turn_left), route_speed(S).
+fired(turn_right) :- route(turn_right).
+acand(turn_right, turn_right, S, efficiency) :- fired(turn_right), route_speed(S).
 
 % A9 cruise: straight on with nothing in the path within free_path: keep the
 % current speed (bounded by the caps; no speed limits in the scene: the
 % driver's own speed is the best estimate of the road's).
 path_busy :- in_path(S), o_dist(S,D), D < k_free_path.
 path_busy :- entering_path(S).
-fired(cruise) :- command(straight), not path_busy.
-acand(cruise, keep_lane, current, efficiency) :- fired(cruise).
+fired(cruise) :- command(straight), route(keep_lane), not path_busy.
+cruise_speed(current) :- not departing.
+cruise_speed(N) :- departing, current_speed(C), next_class(C,N).
+acand(cruise, keep_lane, S, efficiency) :- fired(cruise), cruise_speed(S).
 
 % A9b following a lead that pulls away (the encoder's `lead_pulling_away`:
 % the lead moves along the corridor faster than the ego): speed up one speed
@@ -117,6 +131,20 @@ acand(cruise, keep_lane, current, efficiency) :- fired(cruise).
 next_class(creep,slow). next_class(slow,normal). next_class(normal,fast). next_class(fast,current).
 fired(follow_lead) :- lead_pulling_away, not crawling.
 acand(follow_lead, A, N, efficiency) :- fired(follow_lead), route(A), current_speed(C), next_class(C,N).
+
+% A11 the ego's own trend, from its acceleration measured over its timed past
+% poses (the encoder's ego_accelerating / ego_braking / ego_stopping): a driver
+% who speeds up from low speed (creep, slow) is moving off and keeps speeding
+% up: cruise and turns go one class up (efficiency, as after a pulling-away
+% lead). One braking into a stop stands within trend_stop_time, and one
+% braking firmly slows down: caps at zero and at the class below the current
+% one (a cap lowers a decision's speed and keeps its action, never raises it).
+departing :- ego_accelerating, current_speed(C), low_class(C).
+low_class(creep). low_class(slow).
+speeding_up :- lead_pulling_away.
+speeding_up :- departing.
+cap(ego_stopping, 0) :- ego_stopping.
+cap(ego_braking, R) :- ego_braking, not ego_stopping, current_speed(C), crank(C,R1), R = R1 - 1, R >= 1.
 
 % A10 default: always available, never forbidden.
 fired(default).
@@ -131,6 +159,8 @@ cap(vru_near, 2) :- hazard(S), o_cat(S,C), vru(C), o_dist(S,D), D < k_vru_near.
 fired(N) :- cap(N,_).
 cap_tier(speed_limit, legal).
 cap_tier(vru_near, safety).
+cap_tier(ego_stopping, efficiency).
+cap_tier(ego_braking, efficiency).
 
 % Vetoes: a lane change needs a free lane, a nudge a clear side band.
 forbid(change_lane_left) :- not left_lane_free.
