@@ -121,7 +121,7 @@ def main(argv=None) -> int:
     text = (f"All 10 scenes:\n\n{ablation.compact_table(tables['all'])}\n\n"
             f"The {result['unseen_scenes']} scenes that are nuScenes val scenes (none of their frames in the ego train split):\n\n"
             f"{ablation.compact_table(tables['unseen'])}\n\n"
-            f"Trained planners: seeds {args.seeds} (the count in brackets), mean ± sample std (ddof 1); checkpoint steps "
+            f"Trained planners: the seeds of {args.seeds} that have a run (their count in brackets), mean ± sample std (ddof 1); checkpoint steps "
             f"{sorted(set(steps.values()))}; written by experiments/ego_mini.py.")  # fmt: skip
     refs.write_results_md(args.results, text, begin=BEGIN, end=END)
     print(text)
