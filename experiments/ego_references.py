@@ -40,7 +40,7 @@ import numpy as np
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from nsjax import configs  # noqa: E402
+from nsjax import configs, io  # noqa: E402
 from nsjax.data import store as store_lib  # noqa: E402
 from nsjax.evaluate import run as evaluate_run  # noqa: E402
 from nsjax.model import _kinematics as kinematics  # noqa: E402
@@ -184,17 +184,21 @@ def run_dir(runs: pathlib.Path, variant: str, seed: int) -> pathlib.Path:
     return runs / f"{variant}-s{seed}"
 
 
-def train_missing(runs: pathlib.Path, data: pathlib.Path, seeds, variants, extra) -> None:
+def train_missing(runs: pathlib.Path, data: pathlib.Path, seeds, variants, extra, overrides=None) -> None:
+    """Trains RUNS/<variant>-s<seed> where it has no eval/metrics.json, with `overrides` (default VARIANTS) of the variant."""
+    overrides = VARIANTS if overrides is None else overrides
     for variant in variants:
         for seed in seeds:
             wd = run_dir(runs, variant, seed)
             if (wd / "eval" / "metrics.json").is_file():
                 continue
             cmd = ["nice", "-n", "10", sys.executable, "-m", "nsjax.cli", "train", "--config", str(ROOT / "experiments" / "ego.py"),
-                   "--workdir", str(wd), f"seed={seed}", f"inputs.data_dir={data}", *VARIANTS[variant], *extra]  # fmt: skip
+                   "--workdir", str(wd), f"seed={seed}", f"inputs.data_dir={data}", *overrides[variant], *extra]  # fmt: skip
             print("ego_references: running", " ".join(cmd), flush=True)
             t0 = time.perf_counter()
-            subprocess.run(cmd, check=True, env={**os.environ, "PYTHONPATH": str(ROOT)})
+            # One persistent compilation cache: the seeds of a variant compile the same programs (results unchanged).
+            env = {"JAX_COMPILATION_CACHE_DIR": str(runs / "jax-cache"), **os.environ, "PYTHONPATH": str(ROOT)}
+            subprocess.run(cmd, check=True, env=env)
             (wd / "wall_seconds.txt").write_text(f"{time.perf_counter() - t0:.1f}\n")
 
 
@@ -251,14 +255,9 @@ def table(result: dict) -> str:
     return head + "\n" + "\n".join(rows) + note
 
 
-def write_results_md(path: pathlib.Path, text: str) -> None:
-    md = path.read_text() if path.is_file() else ""
-    block = f"{BEGIN}\n{text}\n{END}"
-    if BEGIN in md and END in md:
-        md = md[: md.index(BEGIN)] + block + md[md.index(END) + len(END) :]
-    else:
-        md = md.rstrip() + "\n\n" + block + "\n"
-    path.write_text(md)
+def write_results_md(path: pathlib.Path, text: str, *, begin: str = BEGIN, end: str = END) -> None:
+    """The table between the markers of `path` (appended with them where it has none), atomically."""
+    io.write_section(path, begin, end, text)
 
 
 def main(argv=None) -> int:
@@ -268,6 +267,7 @@ def main(argv=None) -> int:
     ap.add_argument("--seeds", default="0,1,2")
     ap.add_argument("--variants", default=",".join(DEFAULT_VARIANTS), help=f"of {', '.join(VARIANTS)}")
     ap.add_argument("--train", action="store_true", help="train the missing variant x seed runs first (one at a time)")
+    ap.add_argument("--train-only", action="store_true", help="with --train: train the missing runs, score nothing")
     ap.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="extra config overrides for --train")
     ap.add_argument("--ego-dir", default="../shared/data/nuscenes-ego-trajectories")
     ap.add_argument("--out", type=pathlib.Path, default=None, help="results JSON (default RUNS/ego_results.json)")
@@ -285,6 +285,8 @@ def main(argv=None) -> int:
             inputs_lib.ego_store(config, split, args.data / split / "store")
     if args.train:
         train_missing(args.runs, args.data, seeds, variants, args.set)
+        if args.train_only:
+            return 0
     t0 = time.perf_counter()
     train, val = load(args.data / "train" / "store"), load(args.data / "val" / "store")
     result = {

@@ -15,7 +15,7 @@
 2. Zero-shot on the 10 mini scenes: the default `make train` model
    (experiments/default.py, `nsjax train ... seed=S`) of each seed, evaluated on
    every mini frame with a complete 3 s future, beside constant velocity (the
-   RESULTS.md section (3) reference, `experiments/ablation.py`) and CTRA
+   RESULTS.md section (1) reference, `experiments/ablation.py`) and CTRA
    (`experiments/ego_references.py`), on the same frames and metrics.
 `--train` trains the missing seeds one at a time (`nice`), timing each run.
 Writes RUNS/synthetic_realism.json (every number, per seed) and the section
@@ -215,10 +215,10 @@ def section(tables: dict, targets, zero: dict, timings: dict) -> str:
         "",
         "Zero-shot on the 10 mini scenes (real agents and lanes; no mini frame is trained on): the default",
         "`make train` model (experiments/default.py: kbm_asp, D = 128, 800 steps) trained on the calibrated data,",
-        "one run per seed (the seed sets the data too), beside constant velocity (as in section (3)) and CTRA",
+        "one run per seed (the seed sets the data too), beside constant velocity (as in section (1)) and CTRA",
         "(constant turn rate and halved acceleration from the timed history, `experiments/ego_references.py`).",
         "Mean ± sample std over seeds. There is no \"before\" row: the uncalibrated data's `make train` model was",
-        "not evaluated on mini (section (3)'s synthetic-trained rows are smaller models: D = 32, 150 steps).",
+        "not evaluated on mini (section (1)'s synthetic-trained rows are smaller models: D = 32, 150 steps).",
         "",
         zero["table"],
         "",
