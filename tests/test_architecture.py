@@ -107,3 +107,14 @@ def test_the_check_sees_an_upward_and_a_hidden_import(tmp_path, monkeypatch):
 
 
 _read = pathlib.Path.read_text
+
+
+def test_no_test_skips_on_the_project_itself():
+    """`importorskip` of an nsjax module would turn a broken import into a quiet skip."""
+    found = []
+    for path in sorted((REPO_ROOT / "tests").glob("*.py")):
+        for node in ast.walk(ast.parse(path.read_text())):
+            if (isinstance(node, ast.Call) and getattr(node.func, "attr", None) == "importorskip" and node.args
+                    and isinstance(node.args[0], ast.Constant) and str(node.args[0].value).startswith("nsjax")):
+                found.append(f"{path.name}:{node.lineno}")
+    assert not found, f"importorskip on nsjax modules: {found}"

@@ -9,8 +9,10 @@ import numpy as np
 import pytest
 
 from nsjax import cli, vocab
+from nsjax.data.convert import convert_source
 from nsjax.reasoning import config as rconfig
 from nsjax.reasoning import score as S
+from nsjax.reasoning.precompute import precompute
 
 CFG = rconfig.get_section()
 T = 6  # 3 s at 0.5 s
@@ -151,10 +153,6 @@ def test_label_settings_are_checked():
 
 
 def test_cli_score_on_real_mini_scenes(tmp_path, capsys, shared_data):
-    pytest.importorskip("nsjax.data.convert")
-    from nsjax.data.convert import convert_source
-    from nsjax.reasoning.precompute import precompute
-
     store = tmp_path / "store"
     convert_source("scenarionet", store, input_path=shared_data / "nuscenes-mini-scenarionet", progress=False)
     dec = tmp_path / "dec"
