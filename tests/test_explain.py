@@ -312,9 +312,12 @@ def explained(tmp_path_factory):
     store = store_lib.open_store(prepared.val_store)
     traces = load_traces(prepared.val_decisions / "traces.jsonl")
     tokens = [str(t) for t in store.tokens]
+    # A frame with a past pose: a scene's first keyframe starts from the learned speed (Planner.start_speed),
+    # which the by-hand v0 below (from the history) does not model.
+    has_past = [bool(np.asarray(store.sample(i).ego_history.valid)[-1]) for i in range(len(tokens))]
     won = [i for i, t in enumerate(tokens) if traces[t]["winner"]["source"] not in ("axiom:default",)
-           and traces[t]["winner"]["source"].startswith("axiom:")]
-    i = won[0] if won else 0
+           and traces[t]["winner"]["source"].startswith("axiom:") and has_past[i]]
+    i = won[0] if won else next(i for i in range(len(tokens)) if has_past[i])
     out = workdir / "explain"
     base = ["explain", "--config", str(config_path()), "--workdir", str(workdir), "--out", str(out)]
     over = [f"inputs.data_dir={str(workdir / 'data')!r}", *TINY]

@@ -178,7 +178,9 @@ def test_stage2_starts_from_stage1_parameters(tmp_path, data_dir):
     jax.tree.map(lambda a, b: np.testing.assert_array_equal(np.asarray(a), np.asarray(b)), shared, stage2["state"].params["heads"])
 
 
-def test_sections_that_repeat_a_quantity_must_agree(tmp_path):
+def test_a_quantity_set_in_one_section_reaches_the_others():
+    """model.horizon is data.num_future (configs.SHARED): a 12-step model gets 12-step data, not a mismatch."""
     c = config_lib.load_config(SMOKE, ["model.horizon=12"])
-    with pytest.raises(ValueError, match=r"model.horizon=12 but data.num_future=6"):
-        loop.train(c, tmp_path, progress=False)
+    assert c.data.num_future == 12 and c.model.horizon == 12
+    c = config_lib.load_config(SMOKE, ["data.num_history=2"])
+    assert c.model.history_steps == 2
