@@ -38,7 +38,7 @@ sys.path.insert(0, str(ROOT))
 import ablation  # noqa: E402
 import ego_references as refs  # noqa: E402
 
-from nsjax import configs  # noqa: E402
+from nsjax import configs, io  # noqa: E402
 from nsjax.data import store as store_lib  # noqa: E402
 from nsjax.evaluate import scoring  # noqa: E402
 from nsjax.train import checkpoint  # noqa: E402
@@ -117,7 +117,7 @@ def main(argv=None) -> int:
     result = {"tables": tables, "checkpoint_steps": steps, "store": str(mini_store), "decisions": str(mini_dec),
               "frames": len(s), "unseen_scenes": int(len(np.unique(np.asarray(s.scene_tokens, str)[unseen])))}  # fmt: skip
     out_path = args.out or args.runs / "ego_mini.json"
-    out_path.write_text(json.dumps(result, indent=1, default=str) + "\n")
+    io.write_text(out_path, json.dumps(result, indent=1, default=str) + "\n")
     text = (f"All 10 scenes:\n\n{ablation.compact_table(tables['all'])}\n\n"
             f"The {result['unseen_scenes']} scenes that are nuScenes val scenes (none of their frames in the ego train split):\n\n"
             f"{ablation.compact_table(tables['unseen'])}\n\n"

@@ -300,7 +300,7 @@ def main(argv=None) -> int:
     }
     out = args.out or args.runs / "ego_results.json"
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(result, indent=1) + "\n")
+    io.write_text(out, json.dumps(result, indent=1) + "\n")
     text = table(result)
     write_results_md(args.results, text)
     print(text)

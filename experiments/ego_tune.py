@@ -29,7 +29,7 @@ sys.path.insert(0, str(ROOT))
 
 import ego_references as refs  # noqa: E402
 
-from nsjax import configs  # noqa: E402
+from nsjax import configs, io  # noqa: E402
 from nsjax.data import ego_trajectories, store as store_lib  # noqa: E402
 from nsjax.train import inputs as inputs_lib  # noqa: E402
 
@@ -58,7 +58,7 @@ def split_train_json(ego_dir: pathlib.Path, out: pathlib.Path, holdout: int) -> 
         scenes = {m: [e for e in lst if keep(str(e["scene_token"]))] for m, lst in data["scenes"].items()}
         n = sum(len(v) for v in scenes.values())
         body = {"split": f"train-{split}-holdout{holdout}", "num_scenes": n, "scenes": scenes}
-        (out / f"ego_trajectories_{split}.json").write_text(json.dumps(body))
+        io.write_text(out / f"ego_trajectories_{split}.json", json.dumps(body))
         print(f"ego_tune: wrote {out / f'ego_trajectories_{split}.json'} ({n} train-split scenes)")
     return out
 
@@ -119,7 +119,7 @@ def main(argv=None) -> int:
         "seconds": round(time.perf_counter() - t0, 1),
     }
     out = args.data / "tune_results.json"
-    out.write_text(json.dumps(result, indent=1) + "\n")
+    io.write_text(out, json.dumps(result, indent=1) + "\n")
     text = table(result)
     refs.write_results_md(args.results, text, begin=BEGIN, end=END)
     print(text)
