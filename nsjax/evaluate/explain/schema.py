@@ -168,12 +168,12 @@ def validate_explanation(d: dict) -> dict:
     """
     if not isinstance(d, dict):
         raise ExplanationError(f"explanation must be a dict, got {type(d).__name__}")
-    for path, kinds in ((f.path, f.types) for f in FIELDS):
-        v = field(d, path)
+    for f in FIELDS:
+        v = field(d, f.path)
         # bool is an int subclass: accept it only where bool is asked for.
-        if not isinstance(v, kinds) or (isinstance(v, bool) and bool not in kinds):
-            names = " or ".join("null" if k is type(None) else k.__name__ for k in kinds)
-            raise ExplanationError(f"explanation field {path!r} must be {names}, got {type(v).__name__}")
+        if not isinstance(v, f.types) or (isinstance(v, bool) and bool not in f.types):
+            names = " or ".join("null" if k is NONE else k.__name__ for k in f.types)
+            raise ExplanationError(f"explanation field {f.path!r} must be {names}, got {type(v).__name__}")
     if d["schema"] != SCHEMA_VERSION:
         raise ExplanationError(f"explanation field 'schema' is {d['schema']!r}; expected {SCHEMA_VERSION!r}")
     for path, kind in (("frame.command", "command"), ("modes.command", "command"),
