@@ -9,7 +9,8 @@ experiments/ego.py, the `kbm_asp` variant, seed 0) is trained on the rest
 and scored on the held-out scenes with the L2 columns of
 experiments/ego_references.py (all frames with a full future, >= 1 past
 pose, frame 0), beside the physics and ridge references computed on the same
-split. Writes DATA/tune_results.json and the table between the ego-tune
+split. Writes experiments/ego_tune_results.json (every candidate scored so far
+on this split: invocations add to it) and the table between the ego-tune
 markers of RESULTS.md (`--results`), and prints what it wrote.
 """
 
@@ -41,7 +42,16 @@ CANDIDATES = {
     "as_committed": [],
     "no_dropout": ["model.dropout=0.0"],
     "dropout_0.2": ["model.dropout=0.2"],
+    # One mode per command: the scorer's pick is then the command's conditional mean, what L2 rewards on
+    # frames that have no agents or map to tell modes apart.
+    "one_mode": ["model.modes_per_command=1"],
+    # The trajectory loss in the metric's own norm (per-step Euclidean distance) instead of per-coordinate L1.
+    "l2_norm": ["loss.trajectory_norm=l2"],
+    # Half of each batch mirrored left-right (nsjax.data.augment): a left turn teaches the right one.
+    "mirror": ["train.mirror_probability=0.5"],
 }
+# Every candidate scored so far, accumulated across invocations (a run takes ~10 min, so they are run a few at a time).
+RESULTS_JSON = ROOT / "experiments" / "ego_tune_results.json"
 
 
 def split_train_json(ego_dir: pathlib.Path, out: pathlib.Path, holdout: int) -> pathlib.Path:
@@ -63,6 +73,19 @@ def split_train_json(ego_dir: pathlib.Path, out: pathlib.Path, holdout: int) -> 
     return out
 
 
+def merge_earlier(result: dict, holdout: int) -> dict:
+    """result with the candidates of RESULTS_JSON that this invocation did not score (same held-out split only)."""
+    if not RESULTS_JSON.is_file():
+        return result
+    earlier = json.loads(RESULTS_JSON.read_text())
+    if earlier.get("holdout") != holdout or earlier.get("frames") != result["frames"]:
+        print(f"ego_tune: {RESULTS_JSON} holds another split (holdout {earlier.get('holdout')}); its candidates are dropped")
+        return result
+    merged = {k: v for k, v in earlier["candidates"].items() if k in CANDIDATES and k not in result["candidates"]}
+    merged.update(result["candidates"])
+    return {**result, "candidates": merged, "overrides": {k: CANDIDATES[k] for k in merged}}
+
+
 def table(result: dict) -> str:
     cols = ("l2_1s", "l2_2s", "l2_3s", "l2_avg", "l2_avg_past", "l2_avg_first")
     head = ("| predictor (held-out train scenes) | L2 1s (m) | L2 2s | L2 3s | L2 Avg. | L2 Avg., >= 1 past pose | "
@@ -72,7 +95,7 @@ def table(result: dict) -> str:
     rows = [f"| {names[k]} | " + " | ".join(f"{r[c]:.3f}" for c in cols) + " | - | - |"
             for k, r in result["references"].items() if k in names]  # fmt: skip
     for k, r in result["candidates"].items():
-        row = r["seeds"][0]
+        row = next(iter(r["seeds"].values()))  # seed 0 (a str key once read back from the JSON)
         wall = f"{row['wall_seconds']:.0f}" if "wall_seconds" in row else "-"
         rows.append(f"| kbm_asp `{k}` (seed 0) | " + " | ".join(f"{row[c]:.3f}" for c in cols)
                     + f" | {' '.join(CANDIDATES[k]) or '(none)'} | {wall} |")  # fmt: skip
@@ -118,7 +141,8 @@ def main(argv=None) -> int:
         "overrides": {k: CANDIDATES[k] for k in names},
         "seconds": round(time.perf_counter() - t0, 1),
     }
-    out = args.data / "tune_results.json"
+    result = merge_earlier(result, args.holdout)
+    out = RESULTS_JSON
     io.write_text(out, json.dumps(result, indent=1) + "\n")
     text = table(result)
     refs.write_results_md(args.results, text, begin=BEGIN, end=END)

@@ -27,6 +27,8 @@ def get_section() -> ml_collections.ConfigDict:
     c.init_from = ""
     # Tiny data sets may lack a command's futures: True clusters all commands' futures for it.
     c.allow_pooled_anchors = False
+    # Fraction of each batch mirrored left-right (y -> -y, left <-> right; `nsjax.data.augment`), drawn per step.
+    c.mirror_probability = 0.0
     c.num_devices = 0  # 0: every local device; otherwise the first N
     # Multi-host (docs/multihost.md): when set (here or by NSJAX_COORDINATOR_ADDRESS, NSJAX_NUM_PROCESSES,
     # NSJAX_PROCESS_ID), jax.distributed.initialize joins the processes; "auto": JAX's cluster detection.
@@ -47,7 +49,7 @@ _CHECKS = {
     "data.num_future": "int>=1", "data.num_history": "int>=1", "data.dt": ">0", "data.max_agents": "int>=1",
     "data.max_gt_boxes": "int>=1", "data.max_polylines": "int>=1", "data.points_per_polyline": "int>=2",
     "data.scenes_per_shard": "int>=1", "data.synthetic_scenes": "int>=1", "data.synthetic_seconds": ">0",
-    "eval.batch_size": "int>=1",
+    "eval.batch_size": "int>=1", "train.mirror_probability": "0..1",
 }
 
 
@@ -73,6 +75,9 @@ def check_config(config) -> None:
             low = int(rule.split(">=")[1])
             if isinstance(v, bool) or not isinstance(v, int) or v < low:
                 raise ConfigError(f"{key}={v!r}: must be an integer >= {low}")
+        elif rule == "0..1":
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0 <= v <= 1:
+                raise ConfigError(f"{key}={v!r}: must be a number between 0 and 1")
         elif rule == ">=0":
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not v >= 0:
                 raise ConfigError(f"{key}={v!r}: must be a number >= 0")

@@ -13,12 +13,13 @@ import pathlib
 import time
 
 import jax
+import jax.numpy as jnp
 import ml_collections
 import numpy as np
 from flax import nnx
 
 from nsjax import losses, model as model_lib
-from nsjax.data import pipeline
+from nsjax.data import augment as augment_lib, pipeline
 from nsjax.train import checkpoint, distributed, inputs as inputs_lib, logs, optim, step as step_lib
 from nsjax.train.config import check_config
 
@@ -29,6 +30,20 @@ def make_loss_fn(config: ml_collections.ConfigDict):
         return losses.total_loss(plan, batch.sample, batch.decision, config.loss)
 
     return loss_fn
+
+
+def make_augment(config: ml_collections.ConfigDict):
+    """`augment(batch, key) -> batch` mirroring each row with probability train.mirror_probability; None at 0."""
+    p = float(config.train.mirror_probability)
+    if p <= 0:
+        return None
+
+    def augment(batch, key):
+        flip = jax.random.bernoulli(key, p, jnp.shape(batch.sample.command))
+        sample, decision = augment_lib.mirror(batch.sample, batch.decision, flip)
+        return batch.replace(sample=sample, decision=decision)
+
+    return augment
 
 
 def make_data_iterator(config: ml_collections.ConfigDict, prepared: inputs_lib.Inputs):
@@ -93,7 +108,8 @@ def train(config: ml_collections.ConfigDict, workdir, *, progress: bool = True) 
         _save_config(config, workdir)
         np.save(workdir / "anchors.npy", np.asarray(anchors))
 
-    train_step = step_lib.make_train_step(graphdef, tx, make_loss_fn(config), mesh, schedule=optim.learning_rate_schedule(config.train))
+    train_step = step_lib.make_train_step(graphdef, tx, make_loss_fn(config), mesh, schedule=optim.learning_rate_schedule(config.train),
+                                      augment=make_augment(config))
     key = jax.random.PRNGKey(config.seed)
     logger = logs.MetricsLogger(workdir, enabled=is_main, resume_step=int(state.step))
     start, total = int(state.step), config.train.num_steps

@@ -104,8 +104,12 @@ def _global_norm(tree) -> jnp.ndarray:
     return optax.tree.norm(tree)
 
 
-def make_train_step(graphdef: nnx.GraphDef, tx: optax.GradientTransformation, loss_fn: LossFn, mesh: Mesh, *, schedule=None):
+def make_train_step(graphdef: nnx.GraphDef, tx: optax.GradientTransformation, loss_fn: LossFn, mesh: Mesh, *, schedule=None,
+                    augment=None):
     """Returns jitted `train_step(state, batch, key) -> (state, metrics)`.
+
+    augment: optional `augment(batch, key) -> batch`, applied inside the step
+    with its own key per step (fold_in(key, step), then 1).
 
     The dropout stream is reseeded with fold_in(key, step) every step, so a
     resumed run draws the same randomness as an uninterrupted one.
@@ -121,7 +125,10 @@ def make_train_step(graphdef: nnx.GraphDef, tx: optax.GradientTransformation, lo
         # Merge once at the jit level (NNX variables may only be mutated at the
         # trace level that created them), then differentiate w.r.t. the Params.
         model = nnx.merge(graphdef, state.params, state.rest)
-        nnx.reseed(model, dropout=jax.random.fold_in(key, state.step))
+        step_key = jax.random.fold_in(key, state.step)
+        nnx.reseed(model, dropout=step_key)
+        if augment is not None:
+            batch = augment(batch, jax.random.fold_in(step_key, 1))
         grad_fn = nnx.value_and_grad(loss_fn, argnums=nnx.DiffState(0, nnx.Param), has_aux=True)
         (loss, terms), grads = grad_fn(model, batch)
         updates, opt_state = tx.update(grads, state.opt_state, state.params)
