@@ -49,6 +49,9 @@ CANDIDATES = {
     "l2_norm": ["loss.trajectory_norm=l2"],
     # Half of each batch mirrored left-right (nsjax.data.augment): a left turn teaches the right one.
     "mirror": ["train.mirror_probability=0.5"],
+    # On top of one_mode (the first candidate that beat as_committed): the metric's norm, and 1.5x the steps.
+    "one_mode_l2_norm": ["model.modes_per_command=1", "loss.trajectory_norm=l2"],
+    "one_mode_9000_steps": ["model.modes_per_command=1", "train.num_steps=9000"],
 }
 # Every candidate scored so far, accumulated across invocations (a run takes ~10 min, so they are run a few at a time).
 RESULTS_JSON = ROOT / "experiments" / "ego_tune_results.json"
@@ -97,13 +100,17 @@ def table(result: dict) -> str:
     for k, r in result["candidates"].items():
         row = next(iter(r["seeds"].values()))  # seed 0 (a str key once read back from the JSON)
         wall = f"{row['wall_seconds']:.0f}" if "wall_seconds" in row else "-"
-        rows.append(f"| kbm_asp `{k}` (seed 0) | " + " | ".join(f"{row[c]:.3f}" for c in cols)
+        earlier = " (earlier session)" if "transcribed_from" in row else ""
+        rows.append(f"| kbm_asp `{k}` (seed 0){earlier} | " + " | ".join(f"{row[c]:.3f}" for c in cols)
                     + f" | {' '.join(CANDIDATES[k]) or '(none)'} | {wall} |")  # fmt: skip
     f = result["frames"]
     note = (f"\n\nHeld out: {result['holdout']} of the {f['train_scenes'] + result['holdout']} train-split scenes "
             f"(scene tokens, permutation seed {HOLDOUT_SEED}); trained on the other {f['train_scenes']} scenes ({f['train']} frames), "
             f"scored on {f['evaluated']} held-out frames with a full 3 s future ({f['no_past']} of them frame 0). "
-            "Written by experiments/ego_tune.py; the validation split is not read.")  # fmt: skip
+            "Written by experiments/ego_tune.py; the validation split is not read."
+            + (" Rows marked 'earlier session' were scored by this script at d083152 and are carried over from its table "
+               "(3 decimals; their runs are not on this machine)." if any("transcribed_from" in next(iter(r["seeds"].values()))
+                                                                         for r in result["candidates"].values()) else ""))  # fmt: skip
     return head + "\n" + "\n".join(rows) + note
 
 
