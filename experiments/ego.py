@@ -25,6 +25,10 @@ def get_config():
     c.model.d_model = 64
     c.model.num_heads = 4
     c.model.decoder_layers = 1
+    # One mode per command: an ego-only frame has no agents or map to tell modes apart, so the scorer's pick
+    # is best the command's conditional mean (held-out train scenes, experiments/ego_tune.py: L2 Avg. 0.506
+    # with 6 modes, 0.500 with one).
+    c.model.modes_per_command = 1
     c.train.batch_size = 64
     c.train.num_steps = 6000  # 384,000 samples, 13.7 epochs of the 28,130 train keyframes
     c.train.warmup_steps = 200
@@ -34,6 +38,8 @@ def get_config():
     # A scene's first keyframe (no past pose, no agents, no map) gives its modes nothing to tell them apart:
     # regress all of the command's modes there, so the chosen one learns the command's typical motion.
     c.loss.no_history_all_modes = True
+    # The metric's norm (per-step Euclidean distance) rather than per-coordinate L1 (0.499 vs 0.500 there).
+    c.loss.trajectory_norm = "l2"
     c.train.checkpoint_every = 2000
     c.train.log_every = 200
     c.eval.batch_size = 256

@@ -52,6 +52,7 @@ CANDIDATES = {
     # On top of one_mode (the first candidate that beat as_committed): the metric's norm, and 1.5x the steps.
     "one_mode_l2_norm": ["model.modes_per_command=1", "loss.trajectory_norm=l2"],
     "one_mode_9000_steps": ["model.modes_per_command=1", "train.num_steps=9000"],
+    "one_mode_d128": ["model.modes_per_command=1", "model.d_model=128"],
 }
 # Every candidate scored so far, accumulated across invocations (a run takes ~10 min, so they are run a few at a time).
 RESULTS_JSON = ROOT / "experiments" / "ego_tune_results.json"
