@@ -31,9 +31,10 @@ import importlib.resources
 import time
 
 import clingo
+import clingo.ast
 
-try:  # the C entry point behind Control.assign_external: ~5x less overhead per call on hot paths
-    from clingo._internal import _handle_error, _lib
+try:  # the C entry points behind Control.assign_external and Control.solve: far less overhead per call on hot paths
+    from clingo._internal import _ffi, _handle_error, _lib
 
     def _assign_all(ctl, off, on) -> None:
         """Sets the literals `off` false and `on` true (one frame's changes: ~100-200 calls, the C call inlined)."""
@@ -45,6 +46,36 @@ try:  # the C entry point behind Control.assign_external: ~5x less overhead per 
         for lit in on:
             if not call(rep, lit, true):
                 _handle_error(False)
+
+    def _solve_shown(ctl) -> list | None:
+        """The shown symbols of the first model as Clingo's integer handles (None: unsatisfiable).
+
+        A handle names one symbol for as long as the Control lives, so the engine parses each shown atom once
+        per Control (`Engine._shown_atom`) instead of building and printing Symbol objects every frame.
+        """
+        handle = _ffi.new("clingo_solve_handle_t**")
+        model = _ffi.new("clingo_model_t**")
+        if not _lib.clingo_control_solve(ctl._rep, _lib.clingo_solve_mode_yield, _ffi.NULL, 0, _ffi.NULL, _ffi.NULL,
+                                         handle):
+            _handle_error(False)
+        try:
+            if not _lib.clingo_solve_handle_model(handle[0], model):
+                _handle_error(False)
+            if model[0] == _ffi.NULL:
+                return None
+            shown, size = _lib.clingo_show_type_shown, _ffi.new("size_t*")
+            if not _lib.clingo_model_symbols_size(model[0], shown, size):
+                _handle_error(False)
+            symbols = _ffi.new("clingo_symbol_t[]", size[0])
+            if not _lib.clingo_model_symbols(model[0], shown, symbols, size[0]):
+                _handle_error(False)
+            return list(symbols)
+        finally:
+            if not _lib.clingo_solve_handle_close(handle[0]):
+                _handle_error(False)
+
+    def _symbol_text(rep) -> str:
+        return str(clingo.Symbol(rep))
 except ImportError:  # another clingo build: the public API
     def _assign_all(ctl, off, on) -> None:
         for lit in off:
@@ -52,12 +83,22 @@ except ImportError:  # another clingo build: the public API
         for lit in on:
             ctl.assign_external(lit, True)
 
+    def _solve_shown(ctl) -> list | None:
+        shown = []
+        result = ctl.solve(on_model=lambda m: shown.extend(m.symbols(shown=True)))
+        return shown if result.satisfiable else None
+
+    def _symbol_text(sym) -> str:
+        return str(sym)
+
 from nsjax import vocab
 from nsjax.reasoning import facts as facts_mod
 
 # Forget learnt lemmas and heuristic scores between solve calls: otherwise every frame's lemmas pile up,
 # and each later solve (and Clingo's memory) grows with them. Frames are independent problems.
-CLASP_OPTIONS = ("--forget-on-step=varScores,signs,lemmaScores,lemmas",)
+# No decision heuristic: with every input fixed the stratified program is decided by propagation alone (Clingo
+# makes no choice), so a heuristic's per-solve set-up over all variables is pure cost (~15 % of a solve).
+CLASP_OPTIONS = ("--forget-on-step=varScores,signs,lemmaScores,lemmas", "--heuristic=None")
 AXIOM_FILES = ("vocabulary.lp", "safety.lp", "arbitration_base.lp")
 ARBITRATION_FILE = "arbitration.lp"
 
@@ -130,6 +171,140 @@ def _failure(e: Exception, messages: list) -> str:
     return f"Clingo failed on this rule ({e}{': ' + said if said else ''}); decided without it"
 
 
+def _key(sym: clingo.Symbol) -> tuple:
+    """An input atom as the encoder writes it: (predicate, *args)."""
+    return (sym.name, *(_py(a) for a in sym.arguments))
+
+
+def _parse_shown(text: str) -> tuple:
+    """(name, args) of a shown atom's text; integer arguments as ints."""
+    i = text.find("(")
+    return text[:i], tuple(int(a) if a.isdigit() else a for a in text[i + 1:-1].split(","))
+
+
+def without_externals(program: str) -> str:
+    """`program` with its `#external` statements cut out (located by Clingo's parser; the rest kept as written)."""
+    spans = []
+    clingo.ast.parse_string(program, lambda st: spans.append(st.location)
+                            if st.ast_type == clingo.ast.ASTType.External else None)
+    starts = [0]
+    for line in program.split("\n"):
+        starts.append(starts[-1] + len(line) + 1)
+    out, last = [], 0
+    for loc in spans:  # in text order; Clingo counts lines and columns from 1
+        a = starts[loc.begin.line - 1] + loc.begin.column - 1
+        out.append(program[last:a])
+        last = starts[loc.end.line - 1] + loc.end.column - 1
+    return "".join(out) + program[last:]
+
+
+class _Atoms:
+    """Clingo observer: per ground rule its head and body atoms; the atoms of shown output."""
+
+    def __init__(self):
+        self.rules: list[tuple] = []
+        self.output: set[int] = set()
+
+    def rule(self, choice, head, body) -> None:
+        self.rules.append((head, [abs(lit) for lit in body]))
+
+    def weight_rule(self, choice, head, lower_bound, body) -> None:
+        self.rules.append((head, [abs(lit) for lit, _ in body]))
+
+    def output_atom(self, symbol, atom) -> None:
+        self.output.add(atom)
+
+    def read(self) -> set[int]:
+        out = set(self.output)
+        for head, body in self.rules:
+            out.update(head)
+            out.update(body)
+        return out
+
+
+class InputPlan:
+    """The input atoms Clingo needs for a base program: only those its ground rules read.
+
+    The base declares `#external` every input atom the encoder can emit
+    (about 1,700 under the default config), but its ground rules read about
+    a third of them: distances and TTCs up to the largest threshold; no
+    heading, object speed or stopping distance. An input atom that no ground
+    rule reads cannot change an answer set (inputs are not shown), yet each
+    declared one costs every solve (a solver variable, an assumption, the
+    step's bookkeeping). So the engine's Control grounds `program`, the base
+    with only the read input atoms declared; the others are known inputs
+    (`domain`) that a frame's facts may hold and the engine skips. A rule
+    joining the pool may read more: the engine first grounds it in a probe
+    Control of the whole base over the full domains (`probe`, never solved)
+    and declares the input atoms its ground bodies read alongside it
+    (`reads` remembers them per rule). Base and arbitration rules never read
+    an atom outside `base_read` (that is how it is computed), so declaring
+    one later cannot leave a base rule without its instances.
+
+    Attributes:
+      domain: every declared input atom (predicate, *args) -> its Symbol.
+      base_read: the input atoms the ground base and arbitration read or show.
+      program: the base with `#external` declarations of `base_read` only.
+      reads: (head, body) of a rule -> the input atoms its ground bodies read.
+    """
+
+    def __init__(self, full_program: str):
+        self.full_program = full_program
+        ctl = _control([])
+        observer = _Atoms()
+        ctl.register_observer(observer)
+        ctl.add("base", [], full_program)
+        ctl.ground([("base", [])])
+        self.domain, self.by_literal = self._inputs(ctl)
+        ctl.add("arbitrate", ["k"], read_axiom(ARBITRATION_FILE))
+        ctl.ground([("arbitrate", [clingo.Number(0)])])
+        read = observer.read()
+        self.base_read = tuple(key for lit, key in sorted(self.by_literal.items()) if lit in read)
+        self.program = without_externals(full_program) + "".join(f"#external {self.domain[k]}.\n" for k in self.base_read)
+        self.reads: dict[tuple[str, str], tuple] = {}
+
+    @staticmethod
+    def _inputs(ctl) -> tuple[dict, dict]:
+        """(input atom -> Symbol, literal -> input atom) of the externals a Control declares."""
+        domain, by_literal = {}, {}
+        for sa in ctl.symbolic_atoms:
+            if sa.is_external:
+                key = _key(sa.symbol)
+                domain[key] = sa.symbol
+                by_literal[sa.literal] = key
+        return domain, by_literal
+
+    def probe(self, messages: list) -> tuple:
+        """A Control of the whole base over the full domains whose later groundings are observed:
+        (control, observer, literal -> input atom)."""
+        ctl = _control(messages)
+        ctl.add("base", [], self.full_program)
+        ctl.ground([("base", [])])
+        by_literal = self.by_literal  # the same text grounds to the same literals; checked on a spread
+        items = list(by_literal.items())
+        for lit, key in items[:: max(1, len(items) // 16)]:
+            sa = ctl.symbolic_atoms[self.domain[key]]
+            if sa is None or sa.literal != lit:
+                by_literal = self._inputs(ctl)[1]
+                break
+        observer = _Atoms()
+        ctl.register_observer(observer)  # sees only what is grounded from now on: the rules probed
+        return ctl, observer, by_literal
+
+
+_PLANS: dict[str, InputPlan] = {}
+
+
+def input_plan(full_program: str) -> InputPlan:
+    """The `InputPlan` of a base program text (built once per text and process)."""
+    plan = _PLANS.get(full_program)
+    if plan is None:
+        if len(_PLANS) >= 8:  # a few bases (the full one, ablations) per process
+            _PLANS.clear()
+        plan = _PLANS[full_program] = InputPlan(full_program)
+    return plan
+
+
 @dataclasses.dataclass
 class Outcome:
     """One solved frame: the decision and the raw material of its trace."""
@@ -170,23 +345,29 @@ class Engine:
         return base_program(self.config)
 
     def _build(self, keep=()) -> None:
-        """A fresh Control: the base, then the rules in `keep` ((head, body) pairs) under one arbitration copy."""
+        """A fresh Control: the base, then the rules in `keep` ((head, body) pairs) under one arbitration copy.
+
+        The Control declares only the input atoms some ground rule reads (`InputPlan`); `_lits` maps every
+        declared input atom to its literal, 0 for those no ground rule of this Control reads.
+        """
         t0 = time.perf_counter()
         self._messages = []
+        plan = self._plan = input_plan(self.base_program() + SHOW + self._extra_base)
         ctl = _control(self._messages)
-        ctl.add("base", [], self.base_program() + SHOW + self._extra_base)
+        ctl.add("base", [], plan.program)
         ctl.add("arbitrate", ["k"], read_axiom(ARBITRATION_FILE))
         ctl.ground([("base", [])])
         lits = self._lits_cache
-        if lits is None or not self._lits_match(ctl, lits):
-            lits = {}
+        if lits is None or lits[0] is not plan or not self._lits_match(ctl, lits[1]):
+            table = dict.fromkeys(plan.domain, 0)
             for sa in ctl.symbolic_atoms:
                 if sa.is_external:
-                    sym = sa.symbol
-                    lits[(sym.name, *(_py(a) for a in sym.arguments))] = sa.literal
-            self._lits_cache = lits
+                    table[_key(sa.symbol)] = sa.literal
+            lits = self._lits_cache = (plan, table)
         self._ctl = ctl
-        self._lits = dict(lits)
+        self._lits = dict(lits[1])
+        self._probe = None  # (control, observer, literal -> input atom, messages), built when a new rule needs it
+        self._shown: dict = {}  # Clingo's handle of a shown symbol -> (name, args), valid while this Control lives
         self._true: set[int] = set()
         self._pool: dict[tuple[str, str], int] = {}  # (head, body) -> global rule number g
         self._copies = 0  # arbitration copies grounded into this Control
@@ -197,8 +378,8 @@ class Engine:
 
     @staticmethod
     def _lits_match(ctl, lits) -> bool:
-        """Grounding the same base gives the same literals; check a spread of them to be sure."""
-        items = list(lits.items())
+        """Grounding the same base gives the same literals; check a spread of the declared ones to be sure."""
+        items = [(key, lit) for key, lit in lits.items() if lit]
         for key, lit in items[:: max(1, len(items) // 16)]:
             sym = clingo.Function(key[0], [clingo.Number(a) if isinstance(a, int) else clingo.Function(a) for a in key[1:]])
             sa = ctl.symbolic_atoms[sym]
@@ -229,15 +410,56 @@ class Engine:
         The pool learns the rules only once Clingo has taken them (a failure leaves no half-known rule).
         """
         numbered = {key: len(self._pool) + i for i, key in enumerate(missing)}
-        parts = []
+        parts, declare = [], []
         if numbered:
             name = f"rules_{self._copies}"
-            self._ctl.add(name, [], "\n".join(_rule_text(g, h, b) for (h, b), g in numbered.items()))
+            text = "\n".join(_rule_text(g, h, b) for (h, b), g in numbered.items())
+            reads = self._rule_reads(numbered, text)
+            declare = list(dict.fromkeys(a for key in numbered for a in reads[key] if not self._lits[a]))
+            # the input atoms these rules read that the Control lacks, declared after the rules (Clingo's messages
+            # about the rule text keep their line numbers)
+            self._ctl.add(name, [], text + "".join(f"\n#external {self._plan.domain[a]}." for a in declare))
             parts.append((name, []))
         self._ensure_arbitration(parts)
+        atoms = self._ctl.symbolic_atoms
+        for a in declare:
+            self._lits[a] = atoms[self._plan.domain[a]].literal
         for key, g in numbered.items():
-            self._lits[("use", g)] = self._ctl.symbolic_atoms[clingo.Function("use", [clingo.Number(g)])].literal
+            self._lits[("use", g)] = atoms[clingo.Function("use", [clingo.Number(g)])].literal
             self._pool[key] = g
+
+    def _rule_reads(self, numbered: dict, text: str) -> dict:
+        """The input atoms each rule's ground bodies read ((head, body) -> atoms), grounding `text` (the
+        rules numbered g as in `numbered`) in the probe for rules not seen before. Raises what Clingo raises
+        on `text`, its messages in `_messages` as the engine's Control would have logged them."""
+        plan = self._plan
+        todo = [key for key in numbered if key not in plan.reads]
+        if todo:
+            if self._probe is None:  # tied to this Control: its rule numbers g never repeat in the probe
+                messages: list[str] = []
+                ctl, observer, by_literal = plan.probe(messages)
+                self._probe = (ctl, observer, by_literal, messages)
+            ctl, observer, by_literal, messages = self._probe
+            observer.rules.clear()
+            messages.clear()
+            try:
+                ctl.add(f"rules_{len(self._pool)}", [], text)
+                ctl.ground([(f"rules_{len(self._pool)}", [])])
+            except RuntimeError:
+                self._messages.extend(messages)
+                self._probe = None  # not to be trusted after a failure
+                raise
+            use = {ctl.symbolic_atoms[clingo.Function("use", [clingo.Number(numbered[key])])].literal: key for key in todo}
+            found: dict = {key: set() for key in todo}
+            for _, body in observer.rules:  # each ground body of rule g holds use(g)
+                for lit in body:
+                    if lit in use:
+                        found[use[lit]].update(by_literal[b] for b in body if b in by_literal)
+            if len(plan.reads) > 4096:  # bounded memory in long runs; a forgotten rule is simply probed again
+                plan.reads.clear()
+            for key in todo:
+                plan.reads[key] = tuple(sorted(found[key], key=repr))
+        return {key: plan.reads[key] for key in numbered}
 
     @staticmethod
     def _check_alone(head: str, body: str) -> str | None:
@@ -303,6 +525,7 @@ class Engine:
         return [self._pool.get((h, b)) for _, h, b in rules], (time.perf_counter() - t0) * 1e3
 
     def literal(self, atom: tuple) -> int:
+        """The program literal of an input atom; 0 when no ground rule reads it (Clingo need not know it)."""
         try:
             return self._lits[atom]
         except KeyError:
@@ -337,28 +560,34 @@ class Engine:
             new = {lits[a] for a in atoms}
         except (KeyError, TypeError):
             new = {self.literal(a) for a in atoms}  # raises EngineError naming the atom
+        new.discard(0)  # atoms no ground rule reads
         new.update(lits[("use", g)] for g in numbers if g is not None)
         _assign_all(ctl, self._true - new, new - self._true)
         self._true = new
         t2 = time.perf_counter()
-        shown = []
-        result = ctl.solve(on_model=lambda m: shown.extend(map(str, m.symbols(shown=True))))
+        shown = _solve_shown(ctl)
         t3 = time.perf_counter()
-        if not result.satisfiable:
+        if shown is None:
             raise EngineError("the base program became unsatisfiable: this is a bug in the axioms")
         local = {str(g): rid for g, (rid, _, _) in zip(numbers, rules) if g is not None}
-        out = self._read(shown, self._arb_k, local)
+        out = self._read(map(self._shown_atom, shown), self._arb_k, local)
         out.timing_ms = {"ground": ground_ms + (t2 - t1) * 1e3, "solve": (t3 - t2) * 1e3}
         return out
 
+    def _shown_atom(self, sym) -> tuple:
+        """(name, args) of a shown symbol, parsed from its text once per Control."""
+        hit = self._shown.get(sym)
+        if hit is None:
+            hit = self._shown[sym] = _parse_shown(_symbol_text(sym))
+        return hit
+
     @staticmethod
     def _read(shown, k: int, local: dict) -> Outcome:
+        """The Outcome of a model's shown atoms ((name, args) pairs) under arbitration copy k."""
         fired, asug, rsug, blocked, winners, caps, lowered = [], [], [], [], [], [], []
         final, tier = [], None
         kk = str(k)
-        for atom in shown:
-            i = atom.find("(")
-            n, args = atom[:i], [int(a) if a.isdigit() else a for a in atom[i + 1:-1].split(",")]
+        for n, args in shown:
             if n == "fired":
                 fired.append(args[0])
             elif n == "acand":
