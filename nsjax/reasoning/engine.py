@@ -171,6 +171,11 @@ def _failure(e: Exception, messages: list) -> str:
     return f"Clingo failed on this rule ({e}{': ' + said if said else ''}); decided without it"
 
 
+def _symbol(key: tuple) -> clingo.Symbol:
+    """The Symbol of an input atom (predicate, *args)."""
+    return clingo.Function(key[0], [clingo.Number(a) if isinstance(a, int) else clingo.Function(a) for a in key[1:]])
+
+
 def _key(sym: clingo.Symbol) -> tuple:
     """An input atom as the encoder writes it: (predicate, *args)."""
     return (sym.name, *(_py(a) for a in sym.arguments))
@@ -199,27 +204,51 @@ def without_externals(program: str) -> str:
 
 
 class _Atoms:
-    """Clingo observer: per ground rule its head and body atoms; the atoms of shown output."""
+    """Clingo observer of a ground program: per rule its head and body atoms (`rules`); the atoms that occur
+    other than positively in the body of a normal rule (`pinned`: in heads, negated, in choice or weight
+    rules, shown, ...); per atom, the contexts (head, rest of the body) of the normal rules it occurs in."""
 
     def __init__(self):
         self.rules: list[tuple] = []
-        self.output: set[int] = set()
+        self.pinned: set[int] = set()
+        self.contexts: dict[int, set] = {}
 
     def rule(self, choice, head, body) -> None:
         self.rules.append((head, [abs(lit) for lit in body]))
+        self.pinned.update(head)
+        if choice:
+            self.pinned.update(abs(lit) for lit in body)
+            return
+        body, key = frozenset(body), tuple(sorted(head))
+        for lit in body:
+            if lit > 0:
+                self.contexts.setdefault(lit, set()).add((key, body - {lit}))
+            else:
+                self.pinned.add(-lit)
 
     def weight_rule(self, choice, head, lower_bound, body) -> None:
         self.rules.append((head, [abs(lit) for lit, _ in body]))
+        self.pinned.update(head)
+        self.pinned.update(abs(lit) for lit, _ in body)
 
     def output_atom(self, symbol, atom) -> None:
-        self.output.add(atom)
+        self.pinned.add(atom)
+
+    def minimize(self, priority, literals) -> None:
+        self.pinned.update(abs(lit) for lit, _ in literals)
+
+    def project(self, atoms) -> None:
+        self.pinned.update(atoms)
+
+    def assume(self, literals) -> None:
+        self.pinned.update(abs(lit) for lit in literals)
+
+    def heuristic(self, atom, type_, bias, priority, condition) -> None:
+        self.pinned.add(atom)
+        self.pinned.update(abs(lit) for lit in condition)
 
     def read(self) -> set[int]:
-        out = set(self.output)
-        for head, body in self.rules:
-            out.update(head)
-            out.update(body)
-        return out
+        return set(self.pinned) | set(self.contexts)
 
 
 class InputPlan:
@@ -241,10 +270,22 @@ class InputPlan:
     an atom outside `base_read` (that is how it is computed), so declaring
     one later cannot leave a base rule without its instances.
 
+    Interchangeable inputs share one atom: read atoms that occur only
+    positively in the bodies of normal rules, each in exactly the same
+    contexts (head, rest of the body), form a class (`classes`), e.g. the
+    distances 15-29 m of one slot, which the base only compares with 30 m.
+    Every rule that reads one member has a twin for each other member, so
+    the program where a class is one atom, true when any member is, has the
+    same answer set: the Control declares each class's first atom only and a
+    frame's member sets it. A pool rule may tell members apart, so before
+    one that reads a class joins, the Control is regrounded with that class
+    declared atom by atom (`Engine._split`).
+
     Attributes:
       domain: every declared input atom (predicate, *args) -> its Symbol.
       base_read: the input atoms the ground base and arbitration read or show.
-      program: the base with `#external` declarations of `base_read` only.
+      classes: the base-read atoms in classes of interchangeable ones (a class of one when not).
+      class_of: input atom -> its class (base-read atoms only).
       reads: (head, body) of a rule -> the input atoms its ground bodies read.
     """
 
@@ -260,8 +301,22 @@ class InputPlan:
         ctl.ground([("arbitrate", [clingo.Number(0)])])
         read = observer.read()
         self.base_read = tuple(key for lit, key in sorted(self.by_literal.items()) if lit in read)
-        self.program = without_externals(full_program) + "".join(f"#external {self.domain[k]}.\n" for k in self.base_read)
+        # input atoms that occur only positively in normal rules, each in the same contexts: interchangeable
+        groups: dict = {}
+        for lit, key in sorted(self.by_literal.items()):
+            if lit in read:
+                sig = None if lit in observer.pinned else frozenset(observer.contexts[lit])
+                groups.setdefault(sig if sig is not None else ("pinned", lit), []).append(key)
+        self.classes = tuple(tuple(members) for members in groups.values())
+        self.class_of = {key: i for i, members in enumerate(self.classes) for key in members}
+        self._bare = without_externals(full_program)
         self.reads: dict[tuple[str, str], tuple] = {}
+
+    def program(self, split: frozenset = frozenset()) -> str:
+        """The base declaring one atom of each class of interchangeable inputs (its first), all of the classes
+        in `split` (those some pool rule reads: a rule may tell their atoms apart)."""
+        declared = (m for i, members in enumerate(self.classes) for m in (members if i in split else members[:1]))
+        return self._bare + "".join(f"#external {self.domain[k]}.\n" for k in declared)
 
     @staticmethod
     def _inputs(ctl) -> tuple[dict, dict]:
@@ -334,6 +389,7 @@ class Engine:
         self.config = config
         self._extra_base = extra_base
         self.rebuilds = 0
+        self._split: frozenset = frozenset()  # classes of interchangeable inputs declared atom by atom
         self._lits_cache = None
         self.quarantined: dict[tuple[str, str], str] = {}  # (head, body) -> why Clingo could not take it
         self._messages: list[str] = []
@@ -344,7 +400,7 @@ class Engine:
         """The static base this engine grounds (a subclass may change it, e.g. remove an axiom)."""
         return base_program(self.config)
 
-    def _build(self, keep=()) -> None:
+    def _build(self, keep=(), counted: bool = True) -> None:
         """A fresh Control: the base, then the rules in `keep` ((head, body) pairs) under one arbitration copy.
 
         The Control declares only the input atoms some ground rule reads (`InputPlan`); `_lits` maps every
@@ -354,18 +410,21 @@ class Engine:
         self._messages = []
         plan = self._plan = input_plan(self.base_program() + SHOW + self._extra_base)
         ctl = _control(self._messages)
-        ctl.add("base", [], plan.program)
+        ctl.add("base", [], plan.program(self._split))
         ctl.add("arbitrate", ["k"], read_axiom(ARBITRATION_FILE))
         ctl.ground([("base", [])])
         lits = self._lits_cache
-        if lits is None or lits[0] is not plan or not self._lits_match(ctl, lits[1]):
+        if lits is None or lits[:2] != (plan, self._split) or not self._lits_match(ctl, lits[2]):
             table = dict.fromkeys(plan.domain, 0)
             for sa in ctl.symbolic_atoms:
                 if sa.is_external:
                     table[_key(sa.symbol)] = sa.literal
-            lits = self._lits_cache = (plan, table)
+            for i, members in enumerate(plan.classes):  # a class not split: its members set its first atom
+                if i not in self._split:
+                    table.update(dict.fromkeys(members[1:], table[members[0]]))
+            lits = self._lits_cache = (plan, self._split, table)
         self._ctl = ctl
-        self._lits = dict(lits[1])
+        self._lits = dict(lits[2])
         self._probe = None  # (control, observer, literal -> input atom, messages), built when a new rule needs it
         self._shown: dict = {}  # Clingo's handle of a shown symbol -> (name, args), valid while this Control lives
         self._true: set[int] = set()
@@ -374,16 +433,15 @@ class Engine:
         self._arb: int | None = None  # literal of on(k) of the live arbitration copy
         self._add_rules(list(dict.fromkeys(keep)))
         self.build_ms = (time.perf_counter() - t0) * 1e3
-        self.rebuilds += 1
+        self.rebuilds += counted  # a regrounding to split classes is no rebuild of the pool limits
 
-    @staticmethod
-    def _lits_match(ctl, lits) -> bool:
-        """Grounding the same base gives the same literals; check a spread of the declared ones to be sure."""
-        items = [(key, lit) for key, lit in lits.items() if lit]
-        for key, lit in items[:: max(1, len(items) // 16)]:
-            sym = clingo.Function(key[0], [clingo.Number(a) if isinstance(a, int) else clingo.Function(a) for a in key[1:]])
-            sa = ctl.symbolic_atoms[sym]
-            if sa is None or sa.literal != lit:
+    def _lits_match(self, ctl, lits) -> bool:
+        """Grounding the same base gives the same literals; check a spread of the declared atoms to be sure."""
+        plan = self._plan
+        declared = [m for i, members in enumerate(plan.classes) for m in (members if i in self._split else members[:1])]
+        for key in declared[:: max(1, len(declared) // 16)]:
+            sa = ctl.symbolic_atoms[_symbol(key)]
+            if sa is None or sa.literal != lits[key]:
                 return False
         return True
 
@@ -415,6 +473,12 @@ class Engine:
             name = f"rules_{self._copies}"
             text = "\n".join(_rule_text(g, h, b) for (h, b), g in numbered.items())
             reads = self._rule_reads(numbered, text)
+            split = {self._plan.class_of[a] for key in numbered for a in reads[key] if a in self._plan.class_of}
+            split = {i for i in split if len(self._plan.classes[i]) > 1} - self._split
+            if split:  # these rules may tell the members of a class apart: reground with them atom by atom
+                self._split |= split
+                self._build(keep=list(self._pool) + list(numbered), counted=False)
+                return
             declare = list(dict.fromkeys(a for key in numbered for a in reads[key] if not self._lits[a]))
             # the input atoms these rules read that the Control lacks, declared after the rules (Clingo's messages
             # about the rule text keep their line numbers)
