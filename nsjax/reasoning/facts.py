@@ -67,6 +67,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import operator
 
 import numpy as np
 
@@ -214,16 +215,24 @@ def _heading_deg(rad: np.ndarray) -> np.ndarray:
 
 
 _COLS = ("x", "y", "vx", "vy", "length", "width", "yaw")
+_ROW = operator.itemgetter(*_COLS)
 
 
-def _object_arrays(objects: list) -> dict:
-    table = np.array([[o[k] for k in _COLS] for o in objects], np.float64).reshape(len(objects), len(_COLS))
+def _object_table(objects: list) -> np.ndarray:
+    """(n, len(_COLS)) float64: the objects' _COLS fields, one row each."""
+    return np.array([_ROW(o) for o in objects], np.float64).reshape(len(objects), len(_COLS))
+
+
+def _object_arrays(table: np.ndarray, cats: np.ndarray) -> dict:
+    """Column views of an object table (and the category codes)."""
     cols = {k: table[:, i] for i, k in enumerate(_COLS)}
-    cols["cat"] = np.array([_CAT_CODE[o["category"]] for o in objects], np.int64)
+    cols["cat"] = cats
     return cols
 
 
 _CAT_CODE = {c: i for i, c in enumerate(vocab.CATEGORIES)}
+# sector table [lon][lat] -> REL_POS index; beside & centre is an overlap: treat as front.
+_SECTORS = np.array([[0, 1, 2], [0, 3, 4], [5, 6, 7]])
 _STATIC_CODES = np.array([vocab.CATEGORIES.index(c) for c in STATIC_CATEGORIES])
 
 
@@ -401,15 +410,16 @@ def geometry(scene: dict, config) -> dict:
     """Per-object derived quantities (float arrays (n,)) of the objects of a validated scene inside the range
     box (`index`: their positions in scene["objects"]), in path coordinates."""
     P = _params(config)
-    full = _object_arrays(scene["objects"])
+    objects = scene["objects"]
+    table = _object_table(objects)
+    x, y = table[:, 0], table[:, 1]
     v = max(float(scene["ego"]["speed"]), 0.0)  # reversing is not modelled
     line, source, prepared = corridor_line(scene, config)
     ego_front = P.ego_center_x + 0.5 * P.ego_length
     ego_rear = ego_front - P.ego_length
     # only objects inside the range box can become facts (and every side band lies inside it)
-    index = np.flatnonzero((full["x"] > ego_rear - P.range_rear) & (full["x"] < ego_front + P.range_front)
-                           & (np.abs(full["y"]) <= P.range_lateral))
-    raw = {k: col[index] for k, col in full.items()}
+    index = np.flatnonzero((x > ego_rear - P.range_rear) & (x < ego_front + P.range_front) & (np.abs(y) <= P.range_lateral))
+    raw = _object_arrays(table[index], np.array([_CAT_CODE[objects[i]["category"]] for i in index.tolist()], np.int64))
     o = path_objects(raw, prepared) if len(index) else raw
     hw_ego = 0.5 * P.ego_width
     hw = hw_ego + P.path_margin
@@ -460,9 +470,7 @@ def geometry(scene: dict, config) -> dict:
     attr = np.where(is_static_cat, 2, np.where(moving, 0, 1))
     lat = np.where(left, 1, np.where(right, 2, 0))
     lon = np.where(front, 0, np.where(rear, 2, 1))
-    # sector table [lon][lat] -> REL_POS index; beside & centre is an overlap: treat as front.
-    table = np.array([[0, 1, 2], [0, 3, 4], [5, 6, 7]])
-    rel_pos = table[lon, lat]
+    rel_pos = _SECTORS[lon, lat]
     # headings stay in the ego frame: the direction an object moves (or faces) relative to the ego
     raw_speed = np.hypot(raw["vx"], raw["vy"])
     heading = _heading_deg(np.where(raw_speed >= P.moving_speed, np.arctan2(raw["vy"], raw["vx"]), raw["yaw"]))
@@ -498,6 +506,10 @@ def _clip_int(x: float, hi: int) -> int:
     return int(min(max(math.floor(x + 1e-6), 0), hi))
 
 
+_SLOT_COLUMNS = ("index", "cat", "dist", "speed", "heading", "rel", "attr", "ttc", "in_path", "entering", "within_stop",
+                 "passable_left", "passable_right", "gap_x")
+
+
 def encode(scene: dict, config) -> Facts:
     """Facts of a *validated* scene (`scene.validate_scene`)."""
     P = _params(config)
@@ -509,29 +521,32 @@ def encode(scene: dict, config) -> Facts:
     atoms, text, slots = [], [], []
     moving_ego = v >= P.moving_speed
     lead_slot, lead_gap = None, math.inf
-    for s, j in enumerate(keep, start=1):
-        slots.append(scene["objects"][int(g["index"][j])]["id"])
-        cat = vocab.CATEGORIES[int(g["cat"][j])]
-        dist = _clip_int(g["dist"][j], MAX_DISTANCE)
-        spd = _clip_int(round(float(g["speed"][j])), MAX_SPEED)
-        head = int(g["heading"][j])
-        pos = REL_POS[int(g["rel"][j])]
-        attr = ATTRIBUTES[int(g["attr"][j])]
-        t = float(g["ttc"][j]) * 10.0
+    # the kept objects' columns as Python scalars (the same float64 values; indexing numpy per field is slow)
+    k = {name: g[name][keep].tolist() for name in _SLOT_COLUMNS}
+    for s in range(1, len(keep) + 1):
+        i = s - 1
+        slots.append(scene["objects"][k["index"][i]]["id"])
+        cat = vocab.CATEGORIES[k["cat"][i]]
+        dist = _clip_int(k["dist"][i], MAX_DISTANCE)
+        spd = _clip_int(round(k["speed"][i]), MAX_SPEED)
+        head = k["heading"][i]
+        pos = REL_POS[k["rel"][i]]
+        attr = ATTRIBUTES[k["attr"][i]]
+        t = k["ttc"][i] * 10.0
         ttc = _clip_int(t, MAX_TTC) if t < MAX_TTC + 1 else "none"
         atoms += [("o_cat", s, cat), ("o_dist", s, dist), ("o_speed", s, spd), ("o_head", s, head),
                   ("o_pos", s, pos), ("o_attr", s, attr), ("o_ttc", s, ttc)]
         text.append(f"object({s},{cat},{dist},{spd},{head},{pos},{attr},{ttc}).")
         for flag, name in (("in_path", "in_path"), ("entering", "entering_path"), ("within_stop", "within_stop")):
-            if g[flag][j]:
+            if k[flag][i]:
                 atoms.append((name, s))
                 text.append(f"{name}({s}).")
         for side in SIDES:
-            if g[f"passable_{side}"][j]:
+            if k[f"passable_{side}"][i]:
                 atoms.append(("passable", s, side))
                 text.append(f"passable({s},{side}).")
-        if g["in_path"][j] and cat in ("vehicle", "cyclist") and pos == "front" and g["gap_x"][j] < lead_gap:
-            lead_slot, lead_gap = s, float(g["gap_x"][j])
+        if k["in_path"][i] and cat in ("vehicle", "cyclist") and pos == "front" and k["gap_x"][i] < lead_gap:
+            lead_slot, lead_gap = s, k["gap_x"][i]
     if lead_slot is not None:
         atoms.append(("lead", lead_slot))
         text.append(f"lead({lead_slot}).")
