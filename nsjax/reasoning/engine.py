@@ -2,12 +2,16 @@
 
 Design (docs/design.md, "Reasoning engine"): parsing and grounding, not
 solving, dominate a fresh Clingo run per frame (~2-5 ms). So one `Control`
-holds the base (`axioms/*.lp`) grounded once over `#external` declarations of
-every input atom the encoder can emit (finite integer domains); a frame only
-flips the truth of its input atoms (`assign_external` on program literals)
-and solves. Each distinct extracted rule is compiled once into the rule pool
-(`xs(G, Action, Speed, Type) :- use(G), Body.`, `#external use(G)`) and
-switched on for the frames that carry it; when the pool grows, a fresh copy
+holds the base (`axioms/*.lp`) grounded once over `#external` input atoms; a
+frame only flips the truth of its input atoms (`assign_external` on program
+literals) and solves. The base declares every input atom the encoder can emit
+(finite integer domains, ~1,700), but every declared atom costs every solve,
+so the Control declares only those some ground rule reads, one per class of
+interchangeable ones (`InputPlan`: ~180), and a frame's other atoms are
+skipped; a pool rule's inputs are declared as it joins. Each distinct
+extracted rule is compiled once into the rule pool (`xs(G, Action, Speed,
+Type) :- use(G), Body.`, `#external use(G)`) and switched on for the frames
+that carry it; when the pool grows, a fresh copy
 of the arbitration (`arbitrate(k)`, selected by `#external on(k)`) is
 grounded over it and the old copy released. Rules thus change at the
 extractor's rate, not per frame (the paper's dual-rate idea). Clingo's solve
