@@ -113,3 +113,22 @@ def test_the_plan_prunes_inputs_and_pool_rules_declare_theirs():
     assert eng.literal(("o_speed", 1, 7)) == 0  # S < 6: speed 7 is read by no ground rule
     with pytest.raises(engine.EngineError, match="outside the declared fact domains"):
         eng.literal(("o_dist", 1, F.MAX_DISTANCE + 1))
+
+
+def test_interchangeable_inputs_share_an_atom_until_a_rule_tells_them_apart():
+    eng = engine.Engine(CFG)
+    plan = eng._plan
+    # the base compares a slot's distance with 2, 5, 8, 10, 12, 15 and 30 m and its TTC with 15 and 30 ds
+    assert plan.classes[plan.class_of[("o_dist", 1, 20)]] == tuple(("o_dist", 1, d) for d in range(15, 30))
+    assert plan.classes[plan.class_of[("o_ttc", 3, 7)]] == tuple(("o_ttc", 3, t) for t in range(15))
+    assert plan.classes[plan.class_of[("headway", 3)]] == tuple(("headway", h) for h in range(15))  # H < 15 only
+    assert eng.literal(("o_dist", 1, 17)) == eng.literal(("o_dist", 1, 25)) != 0
+    rule = Reasoner(CFG, None).validate(None, RULES[6]).compiled()  # pedestrian front_left, D < 25
+    eng.decide([("command", "straight")], rule)
+    assert eng.literal(("o_dist", 1, 17)) != eng.literal(("o_dist", 1, 25))
+    assert eng.rebuilds == 1  # regrounding to split a class is not a pool rebuild
+
+
+def test_without_externals_cuts_only_the_external_statements():
+    text = "a.\n#external b(1..3) : a.\nc :- b(1).  #external  d .\n% #external e.\n"
+    assert engine.without_externals(text) == "a.\n\nc :- b(1).  \n% #external e.\n"

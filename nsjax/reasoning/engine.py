@@ -264,9 +264,9 @@ class InputPlan:
     heading, object speed or stopping distance. An input atom that no ground
     rule reads cannot change an answer set (inputs are not shown), yet each
     declared one costs every solve (a solver variable, an assumption, the
-    step's bookkeeping). So the engine's Control grounds `program`, the base
-    with only the read input atoms declared; the others are known inputs
-    (`domain`) that a frame's facts may hold and the engine skips. A rule
+    step's bookkeeping). So the engine's Control grounds `program()`, the
+    base with only the read input atoms declared; the others are known
+    inputs (`domain`) that a frame's facts may hold and the engine skips. A rule
     joining the pool may read more: the engine first grounds it in a probe
     Control of the whole base over the full domains (`probe`, never solved)
     and declares the input atoms its ground bodies read alongside it
@@ -407,8 +407,9 @@ class Engine:
     def _build(self, keep=(), counted: bool = True) -> None:
         """A fresh Control: the base, then the rules in `keep` ((head, body) pairs) under one arbitration copy.
 
-        The Control declares only the input atoms some ground rule reads (`InputPlan`); `_lits` maps every
-        declared input atom to its literal, 0 for those no ground rule of this Control reads.
+        The Control declares only the input atoms some ground rule reads, one per class of interchangeable ones
+        (`InputPlan`); `_lits` maps every input atom of the base's domains to the literal that stands for it
+        (its own, or its class's first atom's), 0 for those no ground rule of this Control reads.
         """
         t0 = time.perf_counter()
         self._messages = []
@@ -593,7 +594,8 @@ class Engine:
         return [self._pool.get((h, b)) for _, h, b in rules], (time.perf_counter() - t0) * 1e3
 
     def literal(self, atom: tuple) -> int:
-        """The program literal of an input atom; 0 when no ground rule reads it (Clingo need not know it)."""
+        """The program literal standing for an input atom (its class's when it has interchangeable twins); 0 when
+        no ground rule reads it (Clingo need not know it)."""
         try:
             return self._lits[atom]
         except KeyError:
