@@ -19,6 +19,12 @@
    unique tokens up to --precompute frames, traces on; frames/s.
 3. Memory: RSS every 10 % of --memory frames of the template path on random
    scenes (Clingo is known to grow in long processes).
+4. Phases (--phases N, off by default): the latency frames' CPU time split
+   into facts encoding, extraction + validation, grounding new rules,
+   switching the externals, solving, and reading the model into an Outcome
+   (the engine's private steps timed in turn; relative shares stay
+   meaningful on a loaded machine). An engine without the C-API model
+   reader counts reading the model's symbols as solving.
 """
 
 from __future__ import annotations
@@ -108,6 +114,73 @@ def bench_latency(n_frames: int, seed: int, repeats: int = 1) -> dict:
         print(line)
     out["load_average_1min"] = round(os.getloadavg()[0], 2)
     print(f"latency: load average {out['load_average_1min']} (1 min) on {os.cpu_count()} cores")
+    return out
+
+
+def bench_phases(n_frames: int, seed: int) -> dict:
+    from nsjax.reasoning import engine as E
+
+    rng = np.random.default_rng(seed)
+    cfg = rconfig.get_section()
+    scenes = [validate_scene(random_scene(rng, int(rng.integers(20, 61)))) for _ in range(n_frames)]
+    tt, spent = time.thread_time, {}
+
+    def timed(name, f):
+        def wrapper(*a, **k):
+            t0 = tt()
+            try:
+                return f(*a, **k)
+            finally:
+                spent[name] = spent.get(name, 0.0) + tt() - t0
+        return wrapper
+
+    saved = {name: getattr(E, name) for name in ("_assign_all", "_solve_shown") if hasattr(E, name)}
+    read = E.Engine.__dict__["_read"]
+    E._assign_all = timed("switch_externals", saved["_assign_all"])
+    if "_solve_shown" in saved:
+        E._solve_shown = timed("solve", saved["_solve_shown"])
+    E.Engine._read = staticmethod(timed("read", read.__func__))
+    out = {}
+    try:
+        for mode in ("axioms_only", "fixed_rules", "template_every_frame"):
+            r = Reasoner(cfg, "template" if mode == "template_every_frame" else None)
+            fixed = r.validate(None, FIXED_RULES).compiled() if mode == "fixed_rules" else ()
+            acc = dict.fromkeys(("encode", "extract_validate", "new_rules", "switch_externals", "solve", "read"), 0.0)
+            total = []
+            for i, s in enumerate(scenes[: min(50, n_frames)] + scenes):  # the first 50: warm-up
+                spent.clear()
+                t0 = tt()
+                f = F.encode(s, cfg)
+                t1 = tt()
+                rules = r.validate(r.extract(s, f)).compiled() if mode == "template_every_frame" else fixed
+                t2 = tt()
+                numbers, ground_ms = r.engine._rule_numbers(rules)
+                t3 = tt()
+                r.engine._solve(f.atoms, rules, numbers, ground_ms)
+                t4 = tt()
+                if i < min(50, n_frames):
+                    continue
+                acc["encode"] += t1 - t0
+                acc["extract_validate"] += t2 - t1
+                acc["new_rules"] += t3 - t2
+                inner = dict(spent)
+                if "_solve_shown" not in saved:  # Control.solve inside _solve, with the model read into strings
+                    inner["solve"] = t4 - t3 - inner.get("switch_externals", 0.0) - inner.get("read", 0.0)
+                acc["switch_externals"] += inner.get("switch_externals", 0.0)
+                acc["solve"] += inner.get("solve", 0.0)
+                acc["read"] += t4 - t3 - inner.get("switch_externals", 0.0) - inner.get("solve", 0.0)  # + bookkeeping
+                total.append(t4 - t0)
+            whole = sum(total)
+            out[mode] = {"cpu_ms": pct(total), "share": {k: round(v / whole, 3) for k, v in acc.items()},
+                         "mean_ms": {k: round(v / n_frames * 1e3, 4) for k, v in acc.items()}}
+            print(f"phases {mode:22s} cpu p50 {out[mode]['cpu_ms']['p50']:.3f} ms | "
+                  + " ".join(f"{k} {100 * v:.0f}%" for k, v in out[mode]["share"].items()))
+    finally:
+        for name, f in saved.items():
+            setattr(E, name, f)
+        E.Engine._read = read
+    out["load_average_1min"] = round(os.getloadavg()[0], 2)
+    print(f"phases: load average {out['load_average_1min']} (1 min) on {os.cpu_count()} cores")
     return out
 
 
@@ -206,6 +279,7 @@ def main() -> int:
     p.add_argument("--latency", type=int, default=1000, help="frames for the latency benchmark (0: skip)")
     p.add_argument("--precompute", type=int, default=2000, help="frames for the precompute benchmark (0: skip)")
     p.add_argument("--memory", type=int, default=20000, help="frames for the memory benchmark (0: skip)")
+    p.add_argument("--phases", type=int, default=0, help="frames for the per-phase CPU split of the latency path (0: skip)")
     p.add_argument("--store", help="sample store for the precompute benchmark (default: nuScenes-mini from ../shared/data)")
     p.add_argument("--workers", type=int, default=1, help="precompute workers (>1 runs the whole store, not cycled)")
     p.add_argument("--shard", default="0/1", metavar="I/N", help="precompute only this shard (run I = 0..N-1 in parallel)")
@@ -223,6 +297,8 @@ def main() -> int:
         res["precompute"] = bench_precompute(args.precompute, args.store, args.workers, shard, args.precompute_out)
     if args.memory:
         res["memory"] = bench_memory(args.memory, args.seed)
+    if args.phases:
+        res["phases"] = bench_phases(args.phases, args.seed)
     if args.out:
         pathlib.Path(args.out).write_text(json.dumps(res, indent=1))
         print(f"wrote {args.out}")
