@@ -56,10 +56,10 @@ def _symbol(atom: tuple) -> clingo.Symbol:
     return clingo.Function(atom[0], [clingo.Number(a) if isinstance(a, int) else clingo.Function(a) for a in atom[1:]])
 
 
-def reference_outcome(atoms, rules) -> dict:
+def reference_outcome(atoms, rules, base: str | None = None) -> dict:
     """A fresh Control over the full base, every input declared, public API only."""
     ctl = clingo.Control(["--warn=none"])
-    ctl.add("base", [], engine.base_program(CFG) + engine.SHOW)
+    ctl.add("base", [], (base if base is not None else engine.base_program(CFG)) + engine.SHOW)
     ctl.add("rules", [], "\n".join(engine._rule_text(g, h, b) for g, (_, h, b) in enumerate(rules)))
     ctl.add("arbitrate", ["k"], engine.read_axiom(engine.ARBITRATION_FILE))
     ctl.ground([("base", []), ("rules", []), ("arbitrate", [clingo.Number(0)])])
@@ -132,3 +132,24 @@ def test_interchangeable_inputs_share_an_atom_until_a_rule_tells_them_apart():
 def test_without_externals_cuts_only_the_external_statements():
     text = "a.\n#external b(1..3) : a.\nc :- b(1).  #external  d .\n% #external e.\n"
     assert engine.without_externals(text) == "a.\n\nc :- b(1).  \n% #external e.\n"
+
+
+def test_inputs_a_rule_reads_only_through_a_projection_are_declared():
+    # Without safe_following and cruise no base rule reads lead(S); `not lead(_)` reads them through an auxiliary
+    # atom Clingo defines for the projection, and the engine must still declare them with the rule.
+    from nsjax.evaluate import counterfactual
+
+    disabled = ("cruise", "safe_following")
+    eng = counterfactual.AblatedEngine(CFG, disabled=disabled)
+    assert eng.literal(("lead", 1)) == 0
+    base = counterfactual.ablate_program(engine.base_program(CFG), disabled)
+    reasoner = Reasoner(CFG, None)
+    rules = reasoner.validate(None, ["suggestion(keep_lane, normal, efficiency) :- command(straight), not lead(_).",
+                                     "suggestion(keep_lane, fast, comfort) :- not in_path(_), not entering_path(_)."]).compiled()
+    rng = np.random.default_rng(4)
+    leads = 0
+    for _ in range(30):
+        _, facts, _ = reasoner.encode(random_scene(rng))
+        leads += any(a[0] == "lead" for a in facts.atoms)
+        assert _fields(eng.decide(facts.atoms, rules)) == reference_outcome(facts.atoms, rules, base)
+    assert leads >= 5 and eng.literal(("lead", 1)) != 0

@@ -214,11 +214,17 @@ class _Atoms:
 
     def __init__(self):
         self.rules: list[tuple] = []
+        self.defined: dict[int, list] = {}  # atom -> the bodies (atoms) of every rule observed with it in the head
         self.pinned: set[int] = set()
         self.contexts: dict[int, set] = {}
 
+    def _define(self, head, atoms: list) -> None:
+        self.rules.append((head, atoms))
+        for h in head:
+            self.defined.setdefault(h, []).append(atoms)
+
     def rule(self, choice, head, body) -> None:
-        self.rules.append((head, [abs(lit) for lit in body]))
+        self._define(head, [abs(lit) for lit in body])
         self.pinned.update(head)
         if choice:
             self.pinned.update(abs(lit) for lit in body)
@@ -231,7 +237,7 @@ class _Atoms:
                 self.pinned.add(-lit)
 
     def weight_rule(self, choice, head, lower_bound, body) -> None:
-        self.rules.append((head, [abs(lit) for lit, _ in body]))
+        self._define(head, [abs(lit) for lit, _ in body])
         self.pinned.update(head)
         self.pinned.update(abs(lit) for lit, _ in body)
 
@@ -523,12 +529,30 @@ class Engine:
             for _, body in observer.rules:  # each ground body of rule g holds use(g)
                 for lit in body:
                     if lit in use:
-                        found[use[lit]].update(by_literal[b] for b in body if b in by_literal)
+                        found[use[lit]].update(self._inputs_under(body, observer.defined, by_literal))
             if len(plan.reads) > 4096:  # bounded memory in long runs; a forgotten rule is simply probed again
                 plan.reads.clear()
             for key in todo:
                 plan.reads[key] = tuple(sorted(found[key], key=repr))
         return {key: plan.reads[key] for key in numbered}
+
+    @staticmethod
+    def _inputs_under(body: list, defined: dict, by_literal: dict) -> set:
+        """The input atoms a ground body reads, directly or through the auxiliary atoms Clingo defines for the
+        probed rules (e.g. `not lead(_)` reads every lead(S) through one); base atoms are defined from inputs
+        the Control always declares, so the walk stops at them (the probe observes only the rules' steps)."""
+        out, seen, todo = set(), set(), list(body)
+        while todo:
+            atom = todo.pop()
+            if atom in seen:
+                continue
+            seen.add(atom)
+            if atom in by_literal:
+                out.add(by_literal[atom])
+            else:
+                for b in defined.get(atom, ()):
+                    todo.extend(b)
+        return out
 
     @staticmethod
     def _check_alone(head: str, body: str) -> str | None:
