@@ -228,59 +228,70 @@ class PerturbedFrame:
     missed: np.ndarray
 
 
-def perturb_frames(frames: list[GTFrame], model: NoiseModel, seed: int = 0) -> list[PerturbedFrame]:
-    """Applies the error models to every frame, in order (track switches carry over within a scene)."""
-    rng = np.random.default_rng(seed)
+def perturb_frame(f: GTFrame, model: NoiseModel, rng: np.random.Generator, ids: dict, first_fp: int = 0) -> PerturbedFrame:
+    """Applies every error model to one frame's GT agents (the one implementation of the error models).
+
+    `ids` maps a GT track to the (id string, switch count) it was last detected
+    under and is updated in place: track switches carry over between the
+    frames of a scene that share it. False positives are named
+    `fp-{first_fp}`, `fp-{first_fp + 1}`, ... Draws from `rng` in a fixed order,
+    so a generator seeded alike gives the same frame.
+    """
     miss_base = model.miss_base()
-    out, ids, n_fp, scene = [], {}, 0, None
     fp_cats = np.asarray([vocab.code("category", c) for c, _ in FP_CLASSES])
     fp_p = np.asarray([p for _, p in FP_CLASSES])
+    n = len(f.xy)
+    r = np.linalg.norm(f.xy, axis=-1)
+    p_miss = miss_base[f.category] + model.miss_per_m * r + model.miss_occluded * occluded(f.xy, f.size) if n else np.zeros(0)
+    missed = rng.random(n) < np.clip(p_miss, 0.0, 1.0)
+    sp = (model.pos_std + model.pos_std_per_m * r)[:, None]
+    sv = (model.vel_std + model.vel_std_per_m * r)[:, None]
+    xy = f.xy + rng.normal(size=(n, 2)) * sp
+    vel = f.velocity + rng.normal(size=(n, 2)) * sv
+    yaw = geometry.wrap_angle(f.yaw + rng.normal(size=n) * model.heading_std)
+    score = _scores(rng, n, model.tp_score_a, model.tp_score_b)
+    switch = rng.random(n) < model.switch_rate
+    tracks = []
+    for j in range(n):
+        gt = int(f.track[j])
+        name, k = ids.get(gt, (f"{f.scene_token}-{gt}", 0))
+        if switch[j] and not missed[j] and gt in ids:
+            k += 1
+            name = f"{f.scene_token}-{gt}-s{k}"
+        if not missed[j]:
+            ids[gt] = (name, k)
+        tracks.append(name)
+    keep = ~missed
+    m = rng.poisson(model.fp_rate) if model.fp_rate > 0 else 0
+    rad = model.fp_range * np.sqrt(rng.random(m))
+    ang = rng.uniform(-np.pi, np.pi, m)
+    fcat = fp_cats[rng.choice(len(fp_cats), m, p=fp_p)] if m else np.zeros(0, np.int32)
+    fsize = np.asarray([FP_SIZE[vocab.CATEGORIES[c]] for c in fcat]).reshape(-1, 2)
+    fyaw = rng.uniform(-np.pi, np.pi, m)
+    fscore = _scores(rng, m, model.fp_score_a, model.fp_score_b)
+    return PerturbedFrame(
+        frame=f,
+        xy=np.concatenate([xy[keep], np.stack([rad * np.cos(ang), rad * np.sin(ang)], -1)]),
+        size=np.concatenate([f.size[keep], fsize]),
+        yaw=np.concatenate([yaw[keep], fyaw]),
+        velocity=np.concatenate([vel[keep], np.zeros((m, 2))]),
+        category=np.concatenate([f.category[keep], fcat]).astype(np.int32),
+        score=np.concatenate([score[keep], fscore]),
+        track=[t for t, k in zip(tracks, keep) if k] + [f"fp-{first_fp + q}" for q in range(m)],
+        gt_index=np.concatenate([np.nonzero(keep)[0], np.full(m, -1)]),
+        missed=missed,
+    )  # fmt: skip
+
+
+def perturb_frames(frames: list[GTFrame], model: NoiseModel, seed: int = 0) -> list[PerturbedFrame]:
+    """Applies the error models to every frame, in order, from one generator (track switches carry over within a scene)."""
+    rng = np.random.default_rng(seed)
+    out, ids, n_fp, scene = [], {}, 0, None
     for f in frames:
         if f.scene_token != scene:
             scene, ids = f.scene_token, {}
-        n = len(f.xy)
-        r = np.linalg.norm(f.xy, axis=-1)
-        p_miss = miss_base[f.category] + model.miss_per_m * r + model.miss_occluded * occluded(f.xy, f.size) if n else np.zeros(0)
-        missed = rng.random(n) < np.clip(p_miss, 0.0, 1.0)
-        sp = (model.pos_std + model.pos_std_per_m * r)[:, None]
-        sv = (model.vel_std + model.vel_std_per_m * r)[:, None]
-        xy = f.xy + rng.normal(size=(n, 2)) * sp
-        vel = f.velocity + rng.normal(size=(n, 2)) * sv
-        yaw = geometry.wrap_angle(f.yaw + rng.normal(size=n) * model.heading_std)
-        score = _scores(rng, n, model.tp_score_a, model.tp_score_b)
-        switch = rng.random(n) < model.switch_rate
-        tracks = []
-        for j in range(n):
-            gt = int(f.track[j])
-            name, k = ids.get(gt, (f"{f.scene_token}-{gt}", 0))
-            if switch[j] and not missed[j] and gt in ids:
-                k += 1
-                name = f"{f.scene_token}-{gt}-s{k}"
-            if not missed[j]:
-                ids[gt] = (name, k)
-            tracks.append(name)
-        keep = ~missed
-        m = rng.poisson(model.fp_rate) if model.fp_rate > 0 else 0
-        rad = model.fp_range * np.sqrt(rng.random(m))
-        ang = rng.uniform(-np.pi, np.pi, m)
-        fcat = fp_cats[rng.choice(len(fp_cats), m, p=fp_p)] if m else np.zeros(0, np.int32)
-        fsize = np.asarray([FP_SIZE[vocab.CATEGORIES[c]] for c in fcat]).reshape(-1, 2)
-        fyaw = rng.uniform(-np.pi, np.pi, m)
-        fscore = _scores(rng, m, model.fp_score_a, model.fp_score_b)
-        fp_tracks = [f"fp-{n_fp + q}" for q in range(m)]
-        n_fp += m
-        out.append(PerturbedFrame(
-            frame=f,
-            xy=np.concatenate([xy[keep], np.stack([rad * np.cos(ang), rad * np.sin(ang)], -1)]),
-            size=np.concatenate([f.size[keep], fsize]),
-            yaw=np.concatenate([yaw[keep], fyaw]),
-            velocity=np.concatenate([vel[keep], np.zeros((m, 2))]),
-            category=np.concatenate([f.category[keep], fcat]).astype(np.int32),
-            score=np.concatenate([score[keep], fscore]),
-            track=[t for t, k in zip(tracks, keep) if k] + fp_tracks,
-            gt_index=np.concatenate([np.nonzero(keep)[0], np.full(m, -1)]),
-            missed=missed,
-        ))  # fmt: skip
+        out.append(perturb_frame(f, model, rng, ids, n_fp))
+        n_fp += int((out[-1].gt_index < 0).sum())
     return out
 
 
