@@ -12,6 +12,7 @@ from nsjax.data import convert, store
 from nsjax.data.scene import MapChunks, SceneLog, Shapes, scene_records
 from nsjax.metrics.geometry import EGO_FORWARD_OFFSET, EGO_LENGTH
 from nsjax.sim import animate, dynamics, loop, metrics, policies, reactive, world
+from nsjax.sim import perception as sim_perception_lib
 
 
 @pytest.fixture(scope="module")
@@ -297,3 +298,169 @@ def test_reactive_follower_brakes_for_a_stopping_ego():
     r = loop.simulate([scene], policies.make_policy("log-replay"), reactive=True)[0]
     logged, _, valid, _ = metrics.agents_at_sim_steps(scene, r.start, len(r.ego))
     np.testing.assert_allclose(r.agent_boxes[valid][:, :2], logged[valid][:, :2], atol=0.3)
+
+
+# --- perception errors in the closed loop (nsjax.sim.perception) ----------------------------------------------
+
+
+class Recording:
+    """Wraps a policy and keeps every sample it was given (one list of records per replanning step)."""
+
+    def __init__(self, policy):
+        self.policy, self.seen = policy, []
+
+    def plan(self, records):
+        self.seen.append([dict(r) for r in records])
+        return self.policy.plan(records)
+
+
+class Cautious:
+    """Constant velocity, but plans a stop while it sees a vehicle or pedestrian in its lane ahead (|y| < 2 m,
+    within 3 s at its speed + 10 m): a policy whose closed loop depends on the agents it sees."""
+
+    def plan(self, records):
+        t = 0.5 * np.arange(1, records[0]["future.xy"].shape[0] + 1)
+        plans = []
+        for r in records:
+            v = float(r["ego_state.speed"])
+            xy, ok = np.asarray(r["agents.boxes.center"]), np.array(r["agents.valid"], bool)
+            ok &= np.isin(np.asarray(r["agents.category"]), [vocab.code("category", "vehicle"), vocab.code("category", "pedestrian")])
+            ahead = ok & (xy[:, 0] > 0) & (xy[:, 0] < 3 * v + 10) & (np.abs(xy[:, 1]) < 2.0)
+            plans.append(np.zeros((len(t), 2)) if ahead.any() else np.stack([v * t, np.zeros_like(t)], axis=-1))
+        return np.stack(plans), [None] * len(records)
+
+
+def sim_perception(preset, overrides=(), seed=0, threshold=0.3):
+    return sim_perception_lib.SimPerception(sim_perception_lib.noise_model(preset, overrides), seed=seed, score_threshold=threshold,
+                                            agent_range=60.0, preset=preset)
+
+
+def assert_same_rollouts(a, b):
+    for x, y in zip(a, b, strict=True):
+        np.testing.assert_array_equal(x.ego, y.ego)
+        np.testing.assert_array_equal(x.controls, y.controls)
+        np.testing.assert_array_equal(x.plans, y.plans)
+        assert x.decisions == y.decisions
+
+
+def test_gt_perception_reproduces_the_closed_loop_exactly(mini, tmp_path_factory):
+    """Preset none: the samples the planner sees equal the true ones in every field, so the trained planner
+    (deciding every frame with the engine) drives exactly as without perception, and every metric is equal."""
+    from tests.test_eval import tiny_config, trained_run
+
+    path, scenes = mini
+    workdir = trained_run(tmp_path_factory)
+    planner = policies.make_policy("planner", config=tiny_config(workdir), workdir=workdir,
+                                   store_shapes=store.open_store(path).manifest["shapes"])
+    true, seen = Recording(planner), Recording(planner)
+    a = loop.simulate(scenes[:2], true)
+    b = loop.simulate(scenes[:2], seen, perception=sim_perception("none"))
+    assert_same_rollouts(a, b)
+    assert [metrics.score_scene(s, r) for s, r in zip(scenes, a)] == [metrics.score_scene(s, r) for s, r in zip(scenes, b)]
+    for step_true, step_seen in zip(true.seen, seen.seen, strict=True):
+        for r, p in zip(step_true, step_seen):
+            for k, v in r.items():
+                np.testing.assert_array_equal(p[k], v, err_msg=k)
+    # and with the reference policy whose plan reads the agents
+    assert_same_rollouts(loop.simulate(scenes[:3], Cautious()), loop.simulate(scenes[:3], Cautious(), perception=sim_perception("none")))
+
+
+def test_same_perception_seed_same_closed_loop(mini):
+    _, scenes = mini
+    runs = []
+    for seed in (0, 0, 1):
+        rec = Recording(Cautious())
+        runs.append((loop.simulate(scenes[:3], rec, perception=sim_perception("heavy", seed=seed)), rec))
+    assert_same_rollouts(runs[0][0], runs[1][0])
+    agents = [[np.concatenate([r["agents.boxes.center"][r["agents.valid"]] for r in step]) for step in rec.seen] for _, rec in runs]
+    for x, y in zip(agents[0], agents[1], strict=True):
+        np.testing.assert_array_equal(x, y)
+    assert any(x.shape != z.shape or not np.array_equal(x, z) for x, z in zip(agents[0], agents[2]))
+    # a scene's draws depend on the seed, the scene and the step, not on the scenes simulated beside it
+    alone = Recording(Cautious())
+    loop.simulate(scenes[1:2], alone, perception=sim_perception("heavy", seed=0))
+    for step, (both, single) in enumerate(zip(runs[0][1].seen, alone.seen)):
+        np.testing.assert_array_equal(both[1]["agents.valid"], single[0]["agents.valid"], err_msg=f"step {step}")
+        np.testing.assert_allclose(both[1]["agents.boxes.center"], single[0]["agents.boxes.center"], atol=1e-4, err_msg=f"step {step}")
+
+
+def test_heavy_perception_changes_what_the_policy_sees_not_what_is_scored(mini):
+    """Log replay ignores the agents: under heavy perception it drives the same path, so every metric (scored on
+    the true agents) is unchanged, while the agents it was handed differ at every step; everything but the
+    agents (the GT boxes of the collision metric included) is the true sample's, and the world is untouched."""
+    _, scenes = mini
+    before = [s.agent_boxes.copy() for s in scenes[:3]]
+    true, seen = Recording(policies.make_policy("log-replay")), Recording(policies.make_policy("log-replay"))
+    perception = sim_perception("heavy")
+    a = loop.simulate(scenes[:3], true)
+    b = loop.simulate(scenes[:3], seen, perception=perception)
+    assert_same_rollouts(a, b)
+    assert [metrics.score_scene(s, r) for s, r in zip(scenes, a)] == [metrics.score_scene(s, r) for s, r in zip(scenes, b)]
+    for s, boxes in zip(scenes, before):
+        np.testing.assert_array_equal(s.agent_boxes, boxes)
+    changed, perceived = 0, 0
+    for n, (step_true, step_seen) in enumerate(zip(true.seen, seen.seen)):
+        for r, p, rollout in zip(step_true, step_seen, a):
+            for k, v in r.items():
+                if not k.startswith("agents."):
+                    np.testing.assert_array_equal(p[k], v, err_msg=k)
+            if n >= rollout.stop - rollout.start:  # the scene has ended: its plan is discarded, its sample the true one
+                continue
+            perceived += 1
+            changed += int(r["agents.valid"].sum() != p["agents.valid"].sum()
+                           or not np.array_equal(r["agents.boxes.center"][r["agents.valid"]], p["agents.boxes.center"][p["agents.valid"]]))
+    assert changed == perceived > 90
+    c = perception.counts
+    assert c.missed > 0.3 * c.true_agents and c.false_positives > 0 and c.seen < c.true_agents
+
+
+def test_a_missed_car_is_hit_and_scored_on_the_true_agents():
+    """A parked car 60 m ahead: seen, the cautious policy stops short of it; with every vehicle missed it drives
+    on, and the collision is scored against the car it never saw."""
+    scene = straight_scene(speed=10.0, keyframes=16, parked_at=60.0)
+    seen = loop.simulate([scene], Cautious(), perception=sim_perception("none"))[0]
+    blind = loop.simulate([scene], Cautious(), perception=sim_perception("none", ["miss_vehicle=1"]))[0]
+    assert metrics.score_scene(scene, seen)["no_at_fault_collision"] == 1.0
+    s = metrics.score_scene(scene, blind)
+    assert s["no_at_fault_collision"] == 0.0 and s["at_fault_collisions"] == 1
+
+
+def test_perception_noise_grows_with_range_from_the_simulated_ego(mini):
+    """Position noise only (0.02 m per m of range): seen - true offsets over the simulated samples, divided by
+    the range from the simulated ego, have std 0.02 per axis."""
+    _, scenes = mini
+    true, seen = Recording(policies.make_policy("log-replay")), Recording(policies.make_policy("log-replay"))
+    rollouts = loop.simulate(scenes[:3], true)  # log replay: the same path with and without perception, so the samples pair up
+    loop.simulate(scenes[:3], seen, perception=sim_perception("none", ["pos_std_per_m=0.02"]))
+    ratios = []
+    for n, (step_true, step_seen) in enumerate(zip(true.seen, seen.seen)):
+        for r, p, rollout in zip(step_true, step_seen, rollouts):
+            if n >= rollout.stop - rollout.start:
+                continue
+            ok = r["agents.valid"]
+            np.testing.assert_array_equal(ok, p["agents.valid"])  # no miss, no false positive: the same slots
+            xy = r["agents.boxes.center"][ok].astype(np.float64)
+            ratios.append((p["agents.boxes.center"][ok] - xy) / np.linalg.norm(xy, axis=-1, keepdims=True))
+    ratios = np.concatenate(ratios)
+    assert len(ratios) > 1000
+    np.testing.assert_allclose(ratios.std(axis=0), 0.02, rtol=0.05)
+
+
+def test_cli_perception_options(mini, tmp_path, capsys):
+    path, _ = mini
+    out = tmp_path / "heavy"
+    assert cli.main(["sim", "--store", str(path), "--policy", "constant-velocity", "--scenes", "1", "--perception-preset", "heavy",
+                     "--perception-seed", "3", "--out", str(out)]) == 0
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["perception"]["preset"] == "heavy" and m["perception"]["seed"] == 3 and m["perception"]["score_threshold"] == 0.3
+    assert m["perception"]["missed"] > 0 and m["perception"]["true_agents"] > m["perception"]["missed"]
+    assert "perceived through preset heavy" in capsys.readouterr().out
+    bad = [(["--perception-preset", "severe"], "unknown --perception-preset 'severe'; expected one of none, light, medium, heavy"),
+           (["--perception-preset", "light", "--perception-set", "noise=1"], "--perception-set 'noise=1': expected KEY=VALUE"),
+           (["--perception-set", "pos_std=1"], "--perception-set needs --perception-preset"),
+           (["--perception-preset", "light", "--perception-score-threshold", "2"], "--perception-score-threshold 2.0: expected")]
+    for extra, message in bad:
+        assert cli.main(["sim", "--store", str(path), "--policy", "log-replay", *extra, "--out", str(tmp_path / "x")]) == 2
+        err = capsys.readouterr().err.strip()
+        assert err.count("\n") == 0 and message in err, err
+    assert not (tmp_path / "x").exists()

@@ -3,7 +3,11 @@
 Simulates every scene of the store closed-loop (docs/closed_loop.md) and
 writes DIR/metrics.json: the aggregate PDM sub-scores, `per_scene`, and the
 simulation speed; `--gif` adds DIR/gifs/SCENE.gif (nsjax.sim.animate);
-`--reactive` lets the logged vehicles brake for the ego (nsjax.sim.reactive). """
+`--reactive` lets the logged vehicles brake for the ego (nsjax.sim.reactive);
+`--perception-preset P --perception-seed N` lets the policy see the agents
+through the perception-noise model of `nsjax data perturb`, applied at every
+replanning step in the simulated ego's frame, while every metric is scored
+on the true agents (nsjax.sim.perception). """
 
 from __future__ import annotations
 
@@ -21,6 +25,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--config", help="experiment config of the planner's run (policy planner)")
     parser.add_argument("--workdir", help="trained run directory (policy planner)")
     parser.add_argument("--reactive", action="store_true", help="vehicles keep their logged paths but brake for the ego (IDM)")
+    parser.add_argument("--perception-preset", metavar="PRESET",
+                        help="the policy sees perceived agents: none | light | medium | heavy (docs/perception.md); scored on the true ones")
+    parser.add_argument("--perception-seed", type=int, default=0, help="seed of the perception errors (per scene and step)")
+    parser.add_argument("--perception-score-threshold", type=float, default=0.3, metavar="S",
+                        help="perceived boxes scoring below S are dropped (default 0.3, as the robustness study)")
+    parser.add_argument("--perception-set", action="append", default=[], metavar="KEY=VALUE",
+                        help="override a parameter of the perception preset (repeatable)")
     parser.add_argument("--scenes", type=int, help="simulate only the first N scenes")
     parser.add_argument("--lane-polygons", metavar="DIR",
                         help="the ScenarioNet pickles the store was converted from: their lane polygons join the drivable area")
@@ -32,27 +43,36 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from nsjax import config as config_lib
     from nsjax.data import store as store_lib
-    from nsjax.sim import loop, metrics, policies, world
+    from nsjax.sim import loop, metrics, perception as perception_lib, policies, world
 
     if args.policy not in policies.POLICIES:
         raise policies.PolicyError(f"unknown policy {args.policy!r}; known: {', '.join(policies.POLICIES)}")
     if args.scenes is not None and args.scenes < 1:
         raise world.SimInputError(f"--scenes {args.scenes}: simulate at least 1 scene")
+    if args.perception_set and args.perception_preset is None:
+        raise perception_lib.PerceptionError("--perception-set needs --perception-preset (the preset it overrides)")
+    model = perception_lib.noise_model(args.perception_preset, args.perception_set) if args.perception_preset else None
     store = store_lib.open_store(args.store)
+    perception = None
+    if model is not None:
+        perception = perception_lib.SimPerception(model, seed=args.perception_seed, score_threshold=args.perception_score_threshold,
+                                                  agent_range=store.shapes.agent_range, preset=args.perception_preset)
     config = config_lib.load_config(args.config, args.overrides) if args.config else None
     policy = policies.make_policy(args.policy, config=config, workdir=args.workdir, store_shapes=store.manifest.get("shapes", {}))
     polygons = world.scenarionet_lane_polygons(args.lane_polygons) if args.lane_polygons else None
     scenes = world.load_scenes(store, scenes=args.scenes, lane_polygons=polygons)
     out = pathlib.Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    print(f"nsjax sim: {len(scenes)} scenes of {args.store}, policy {args.policy}, {'reactive' if args.reactive else 'logged'} agents")
+    seen = (f", perceived through preset {args.perception_preset} (seed {args.perception_seed}, score >= "
+            f"{args.perception_score_threshold:g})" if perception else "")
+    print(f"nsjax sim: {len(scenes)} scenes of {args.store}, policy {args.policy}, {'reactive' if args.reactive else 'logged'} agents{seen}")
 
     def progress(step, total):
         if step == total or step % 10 == 0:
             print(f"  step {step}/{total} ({step * 0.5:.1f} s simulated per scene)", flush=True)
 
     t0 = time.perf_counter()
-    rollouts = loop.simulate(scenes, policy, reactive=args.reactive, progress=progress)
+    rollouts = loop.simulate(scenes, policy, reactive=args.reactive, perception=perception, progress=progress)
     wall = time.perf_counter() - t0
     report = metrics.aggregate([metrics.score_scene(s, r) for s, r in zip(scenes, rollouts)])
     for entry, r in zip(report["per_scene"], rollouts):
@@ -60,6 +80,7 @@ def run(args: argparse.Namespace) -> int:
     simulated = sum(e["simulated_seconds"] for e in report["per_scene"])
     report = {"policy": args.policy, "store": str(args.store), "reactive": bool(args.reactive),
               "drivable_area": "lane polygons + centre lines buffered by 2 m" if polygons else "centre lines buffered by 2 m",
+              "perception": perception.describe() if perception else None,
               **report,
               "speed": {"wall_seconds": round(wall, 3), "simulated_scene_seconds": simulated,
                         "simulated_seconds_per_wall_second": round(simulated / wall, 2) if wall > 0 else None}}

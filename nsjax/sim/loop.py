@@ -7,7 +7,9 @@ simulator cuts one sample per scene from the simulated pose
 decides with the reasoning engine first, per scene on the host), and
 `nsjax.sim.dynamics.track_interval` moves every scene's ego through the
 bicycle model in one jitted, vmapped call. Scenes that have reached their
-last keyframe stop moving; the others go on.
+last keyframe stop moving; the others go on. With `perception`
+(`nsjax.sim.perception.SimPerception`) the policy sees each sample's agents
+through the noise model; the world and the metrics keep the true ones.
 """
 
 from __future__ import annotations
@@ -56,9 +58,10 @@ def start_frame(scene: LoggedScene) -> int:
     return 0
 
 
-def simulate(scenes: list[LoggedScene], policy, *, reactive: bool = False, progress=None) -> list[Rollout]:
+def simulate(scenes: list[LoggedScene], policy, *, reactive: bool = False, perception=None, progress=None) -> list[Rollout]:
     """Runs `policy` closed-loop on every scene, batched; `reactive`: vehicles brake for the ego
-    (`nsjax.sim.reactive`); `progress(step, steps)` is called per replanning step."""
+    (`nsjax.sim.reactive`); `perception`: what the policy sees of the agents (`nsjax.sim.perception`; None:
+    the true agents); `progress(step, steps)` is called per replanning step."""
     if not scenes:
         raise SimInputError("no scenes to simulate")
     starts = [start_frame(s) for s in scenes]
@@ -91,6 +94,8 @@ def simulate(scenes: list[LoggedScene], policy, *, reactive: bool = False, progr
                           np.array([h[1] for h in history[i][-num_hist:]]), speed[i], accel[i], yaw_rate[i])
             for i in range(len(scenes))
         ]
+        if perception is not None:  # a finished scene's plan is discarded: it keeps its true sample
+            records = [perception.perceive(scenes[i], frame[i], n, r) if n < steps[i] else r for i, r in enumerate(records)]
         plan, labels = policy.plan(records)
         states, ctrl = (np.asarray(x, np.float64) for x in dynamics.track_interval(speed, last_control, plan))
         for i in range(len(scenes)):
