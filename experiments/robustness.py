@@ -21,7 +21,15 @@ condition's frames with each run, from the perceived agents and the
 decisions made on them, and scores open-loop L2 / collisions against the GT
 future (`nsjax.evaluate.scoring`, as `nsjax eval` does), beside constant
 velocity (which no perception changes). `--planner-only` reuses the stores
-and decisions of an earlier run in --work. Results:
+and decisions of an earlier run in --work. With `--closed-loop` it also
+simulates every scene closed loop (`nsjax.sim`, docs/closed_loop.md) with
+each run and with the reference policies, on GT perception and under every
+preset, the perception errors applied at every replanning step in the
+simulated ego's frame (`nsjax.sim.perception`, seeded per perception seed,
+scene and step; same score threshold) and every metric scored on the true
+agents: score, no-at-fault-collision and at-fault collisions per km.
+`--closed-loop-only` adds just that column to an earlier robustness.json
+(it needs only the GT stores, made in --work if absent). Results:
 experiments/results/robustness.json and RESULTS.md between the robustness
 markers.
 """
@@ -52,6 +60,8 @@ from nsjax.reasoning import precompute  # noqa: E402
 from nsjax.data.decisions import read_traces  # noqa: E402
 from nsjax.data.decisions import load_decisions  # noqa: E402
 from nsjax.evaluate import predict, scoring  # noqa: E402
+from nsjax.sim import loop as sim_loop, metrics as sim_metrics, perception as sim_perception, policies as sim_policies  # noqa: E402
+from nsjax.sim import world as sim_world  # noqa: E402
 from nsjax.train import checkpoint  # noqa: E402
 
 PRESETS = ("light", "medium", "heavy")
@@ -173,6 +183,67 @@ def planner_part(part: str, work: pathlib.Path, seeds: list[int], planners: dict
     return out
 
 
+CLOSED_LOOP_METRICS = ("score", "no_at_fault_collision", "at_fault_collisions_per_km")
+# The reference policies of the closed-loop table (experiments/closed_loop.py): none of their plans reads an agent.
+REFERENCE_POLICIES = ("log-replay", "constant-velocity", "stand-still")
+
+
+def closed_loop_scenes(part: str, work: pathlib.Path, shared: pathlib.Path):
+    """The part's GT store (made if absent) as simulator scenes, and the store; the mini scenes with the
+    pickles' lane polygons in their drivable area, as experiments/closed_loop.py."""
+    if part == "mini":
+        sn = shared / "nuscenes-mini-scenarionet"
+        st = store_lib.open_store(D.ensure_store(work / "mini-gt", "scenarionet", sn, None))
+        return sim_world.load_scenes(st, lane_polygons=sim_world.scenarionet_lane_polygons(sn)), st
+    st = store_lib.open_store(convert.synthetic_store(work / "synth", num_scenes=SYNTH_SCENES, seed=SYNTH_SEED, progress=False))
+    return sim_world.load_scenes(st), st
+
+
+def closed_loop_run(scenes, store, policy, perception: str, seed: int, threshold: float) -> dict:
+    """CLOSED_LOOP_METRICS of one closed-loop run, the policy seeing the agents through `perception` ("gt": the true ones)."""
+    seen = None
+    if perception != "gt":
+        seen = sim_perception.SimPerception(sim_perception.noise_model(perception), seed=seed, score_threshold=threshold,
+                                            agent_range=store.shapes.agent_range, preset=perception)  # fmt: skip
+    agg = sim_metrics.aggregate([sim_metrics.score_scene(s, r) for s, r in zip(scenes, sim_loop.simulate(scenes, policy, perception=seen))])
+    out = {k: agg[k] for k in CLOSED_LOOP_METRICS}
+    if seen is not None:
+        out["perception"] = {k: v for k, v in seen.describe().items() if k != "model"}
+    return out
+
+
+def closed_loop_part(part: str, work: pathlib.Path, shared: pathlib.Path, seeds: list[int], threshold: float, planners: dict) -> dict:
+    """Closed-loop score / no-at-fault-collision / at-fault collisions per km of every trained run and of the
+    reference policies, on GT perception and under every preset (a run's value per preset: the mean over the
+    perception seeds). The reference policies plan without reading any agent: run on GT perception and, as the
+    check that perception cannot change them, under heavy perception with the first seed."""
+    scenes, st = closed_loop_scenes(part, work, shared)
+    conds = ["gt", *PRESETS]
+    out = {"commit": D._git_commit(), "date": time.strftime("%Y-%m-%d"), "scenes": len(scenes), "references": {}, "planners": {}}
+    for name in REFERENCE_POLICIES:
+        t0 = time.perf_counter()
+        gt = closed_loop_run(scenes, st, sim_policies.make_policy(name), "gt", 0, threshold)
+        heavy = closed_loop_run(scenes, st, sim_policies.make_policy(name), "heavy", seeds[0], threshold)
+        unaffected = all(gt[k] == heavy[k] for k in CLOSED_LOOP_METRICS)
+        out["references"][name] = {**gt, "unaffected_under_heavy": unaffected}
+        print(f"{part} closed loop {name}: score {gt['score']:.3f}, same under heavy perception: {unaffected} "
+              f"({time.perf_counter() - t0:.1f} s)", flush=True)  # fmt: skip
+    for name, (config_file, workdirs) in planners.items():
+        config = config_lib.load_config(config_file)
+        rows = {c: [] for c in conds}
+        for wd in workdirs:
+            t0 = time.perf_counter()
+            policy = sim_policies.make_policy("planner", config=config, workdir=wd, store_shapes=st.manifest.get("shapes", {}))
+            for c in conds:
+                vals = [closed_loop_run(scenes, st, policy, c, seed, threshold) for seed in ([0] if c == "gt" else seeds)]
+                row = {k: float(np.mean([v[k] for v in vals])) for k in CLOSED_LOOP_METRICS}
+                rows[c].append(row | {"run": pathlib.Path(wd).name, "per_seed": vals})
+            print(f"{part} closed loop {name} {wd}: " + ", ".join(f"{c} score {rows[c][-1]['score']:.3f} NC "
+                  f"{rows[c][-1]['no_at_fault_collision']:.3f}" for c in conds) + f" ({time.perf_counter() - t0:.0f} s)", flush=True)  # fmt: skip
+        out["planners"][name] = {"config": str(config_file), "runs": [pathlib.Path(w).name for w in workdirs], "conditions": rows}
+    return out
+
+
 def run(shared: pathlib.Path, work: pathlib.Path, seeds: list[int], threshold: float, parts: list[str]) -> dict:
     names = D.scene_names(shared)
     out = {"commit": D._git_commit(), "date": time.strftime("%Y-%m-%d"), "score_threshold": threshold, "seeds": seeds, "parts": {}}
@@ -265,6 +336,27 @@ def _planner_table(part: dict, title: str) -> list[str]:
     return lines
 
 
+def _closed_loop_table(part: dict, title: str) -> list[str]:
+    p = part.get("closed_loop")
+    if not p:
+        return []
+    conds = ["gt", *PRESETS]
+    cell = lambda rows: " / ".join(_ms([r[k] for r in rows], "{:.2f}" if k.endswith("per_km") else "{:.3f}") for k in CLOSED_LOOP_METRICS)  # noqa: E731
+    lines = [f"**Closed loop, {title}** ({p['scenes']} scenes, `nsjax sim` with `--perception-preset`): score / "
+             "no-at-fault-collision / at-fault collisions per km, the policy seeing every simulated step's agents through the "
+             "preset's error models in the simulated ego's frame (seeded per perception seed, scene and step; same score "
+             "threshold), every metric scored on the true agents; agents replayed from the log. Planners: mean ± std over the "
+             "trained runs, each run's value under a preset the mean over the perception seeds. Commit "
+             f"{p['commit']}, {p['date']}.", "",
+             "| policy (runs) | " + " | ".join("ground truth" if c == "gt" else c for c in conds) + " |", "|---|" + "---|" * len(conds)]
+    for name, v in p["planners"].items():
+        lines.append(f"| {name} ({len(v['runs'])}) | " + " | ".join(cell(v["conditions"][c]) for c in conds) + " |")
+    for name, ref in p["references"].items():
+        note = "the same under heavy perception" if ref["unaffected_under_heavy"] else "CHANGED under heavy perception"
+        lines.append(f"| {name} (plans read no agent; {note}) | " + " | ".join([cell([ref])] * len(conds)) + " |")
+    return lines + [""]
+
+
 def markdown(r: dict) -> str:
     n_seeds = len(r["seeds"])
     lines = ["Decisions (template extractor, default config) on GT perception and on perturbed perception (`nsjax data perturb`,",
@@ -278,6 +370,7 @@ def markdown(r: dict) -> str:
             if key in part["gt"]:
                 lines += _subset_table(part, key, title)
         lines += _planner_table(part, PART_TITLES[part_name])
+        lines += _closed_loop_table(part, PART_TITLES[part_name])
         lines += _axiom_table(part, PART_TITLES[part_name], n_seeds)
     return "\n".join(lines).rstrip("\n")
 
@@ -298,6 +391,10 @@ def main(argv=None) -> int:
                    help="also score this trained planner's runs (one per seed) under every perception condition")
     p.add_argument("--planner-only", action="store_true",
                    help="only the planner columns, on the stores and decisions an earlier run left in --work")
+    p.add_argument("--closed-loop", action="store_true",
+                   help="also the closed-loop column: the --planner runs and the reference policies simulated under each preset")
+    p.add_argument("--closed-loop-only", action="store_true",
+                   help="only the closed-loop column, added to the robustness.json of an earlier run")
     args = p.parse_args(argv)
     planners = {}
     for item in args.planner:
@@ -311,14 +408,19 @@ def main(argv=None) -> int:
     if args.report:
         r = json.loads(RESULTS_JSON.read_text())
     else:
-        if args.planner_only:
+        if args.planner_only or args.closed_loop_only:
             r = json.loads(RESULTS_JSON.read_text())
+            seeds, threshold = r["seeds"], r["score_threshold"]  # the earlier run's, so the columns compare
         else:
             work.mkdir(parents=True, exist_ok=True)
-            r = run(pathlib.Path(args.shared), work, seeds, args.score_threshold, args.parts.split(","))
-        if planners:
+            threshold = args.score_threshold
+            r = run(pathlib.Path(args.shared), work, seeds, threshold, args.parts.split(","))
+        if planners and not args.closed_loop_only:
             for part in r["parts"]:
                 r["parts"][part]["planner"] = planner_part(part, work, seeds, planners)
+        if args.closed_loop or args.closed_loop_only:
+            for part in r["parts"]:
+                r["parts"][part]["closed_loop"] = closed_loop_part(part, work, pathlib.Path(args.shared), seeds, threshold, planners)
         io.write_text(RESULTS_JSON, json.dumps(r, indent=1) + "\n")
         print(f"wrote {RESULTS_JSON}")
     write_results_md(r)
