@@ -2,6 +2,7 @@
 
     python experiments/robustness.py --shared ../shared/data --work runs/robustness            # 3 presets x 3 seeds
     python experiments/robustness.py --report                                                  # only rewrite RESULTS.md
+    python experiments/robustness.py --closed-loop-only --planner NAME=CONFIG@RUN,... ...      # add the closed-loop column
 
 Converts the 10 nuScenes-mini ScenarioNet scenes into a ground-truth store,
 then for each preset (light, medium, heavy; docs/perception.md) and seed
@@ -219,7 +220,8 @@ def closed_loop_part(part: str, work: pathlib.Path, shared: pathlib.Path, seeds:
     check that perception cannot change them, under heavy perception with the first seed."""
     scenes, st = closed_loop_scenes(part, work, shared)
     conds = ["gt", *PRESETS]
-    out = {"commit": D._git_commit(), "date": time.strftime("%Y-%m-%d"), "scenes": len(scenes), "references": {}, "planners": {}}
+    out = {"commit": D._git_commit(), "date": time.strftime("%Y-%m-%d"), "scenes": len(scenes), "seeds": seeds, "references": {},
+           "planners": {}}  # fmt: skip
     for name in REFERENCE_POLICIES:
         t0 = time.perf_counter()
         gt = closed_loop_run(scenes, st, sim_policies.make_policy(name), "gt", 0, threshold)
@@ -346,8 +348,8 @@ def _closed_loop_table(part: dict, title: str) -> list[str]:
              "no-at-fault-collision / at-fault collisions per km, the policy seeing every simulated step's agents through the "
              "preset's error models in the simulated ego's frame (seeded per perception seed, scene and step; same score "
              "threshold), every metric scored on the true agents; agents replayed from the log. Planners: mean ± std over the "
-             "trained runs, each run's value under a preset the mean over the perception seeds. Commit "
-             f"{p['commit']}, {p['date']}.", "",
+             f"trained runs, each run's value under a preset the mean over perception seed{'s' if len(p['seeds']) > 1 else ''} "
+             f"{', '.join(map(str, p['seeds']))}. Commit {p['commit']}, {p['date']}.", "",
              "| policy (runs) | " + " | ".join("ground truth" if c == "gt" else c for c in conds) + " |", "|---|" + "---|" * len(conds)]
     for name, v in p["planners"].items():
         lines.append(f"| {name} ({len(v['runs'])}) | " + " | ".join(cell(v["conditions"][c]) for c in conds) + " |")
@@ -395,6 +397,7 @@ def main(argv=None) -> int:
                    help="also the closed-loop column: the --planner runs and the reference policies simulated under each preset")
     p.add_argument("--closed-loop-only", action="store_true",
                    help="only the closed-loop column, added to the robustness.json of an earlier run")
+    p.add_argument("--closed-loop-seeds", help="perception seeds of the closed-loop column (default: --seeds, or the earlier run's)")
     args = p.parse_args(argv)
     planners = {}
     for item in args.planner:
@@ -420,7 +423,8 @@ def main(argv=None) -> int:
                 r["parts"][part]["planner"] = planner_part(part, work, seeds, planners)
         if args.closed_loop or args.closed_loop_only:
             for part in r["parts"]:
-                r["parts"][part]["closed_loop"] = closed_loop_part(part, work, pathlib.Path(args.shared), seeds, threshold, planners)
+                cl_seeds = [int(x) for x in args.closed_loop_seeds.split(",")] if args.closed_loop_seeds else seeds
+                r["parts"][part]["closed_loop"] = closed_loop_part(part, work, pathlib.Path(args.shared), cl_seeds, threshold, planners)
         io.write_text(RESULTS_JSON, json.dumps(r, indent=1) + "\n")
         print(f"wrote {RESULTS_JSON}")
     write_results_md(r)
