@@ -184,7 +184,8 @@ def planner_part(part: str, work: pathlib.Path, seeds: list[int], planners: dict
     return out
 
 
-CLOSED_LOOP_METRICS = ("score", "no_at_fault_collision", "at_fault_collisions_per_km")
+CLOSED_LOOP_METRICS = ("score", "no_at_fault_collision", "at_fault_collisions_per_km")  # the table's cells
+CLOSED_LOOP_KEPT = (*CLOSED_LOOP_METRICS, "ego_progress", "drivable_area_compliance")  # kept in robustness.json
 # The reference policies of the closed-loop table (experiments/closed_loop.py): none of their plans reads an agent.
 REFERENCE_POLICIES = ("log-replay", "constant-velocity", "stand-still")
 
@@ -207,7 +208,7 @@ def closed_loop_run(scenes, store, policy, perception: str, seed: int, threshold
         seen = sim_perception.SimPerception(sim_perception.noise_model(perception), seed=seed, score_threshold=threshold,
                                             agent_range=store.shapes.agent_range, preset=perception)  # fmt: skip
     agg = sim_metrics.aggregate([sim_metrics.score_scene(s, r) for s, r in zip(scenes, sim_loop.simulate(scenes, policy, perception=seen))])
-    out = {k: agg[k] for k in CLOSED_LOOP_METRICS}
+    out = {k: agg[k] for k in CLOSED_LOOP_KEPT}
     if seen is not None:
         out["perception"] = {k: v for k, v in seen.describe().items() if k != "model"}
     return out
@@ -226,7 +227,7 @@ def closed_loop_part(part: str, work: pathlib.Path, shared: pathlib.Path, seeds:
         t0 = time.perf_counter()
         gt = closed_loop_run(scenes, st, sim_policies.make_policy(name), "gt", 0, threshold)
         heavy = closed_loop_run(scenes, st, sim_policies.make_policy(name), "heavy", seeds[0], threshold)
-        unaffected = all(gt[k] == heavy[k] for k in CLOSED_LOOP_METRICS)
+        unaffected = all(gt[k] == heavy[k] for k in CLOSED_LOOP_KEPT)
         out["references"][name] = {**gt, "unaffected_under_heavy": unaffected}
         print(f"{part} closed loop {name}: score {gt['score']:.3f}, same under heavy perception: {unaffected} "
               f"({time.perf_counter() - t0:.1f} s)", flush=True)  # fmt: skip
@@ -238,7 +239,7 @@ def closed_loop_part(part: str, work: pathlib.Path, shared: pathlib.Path, seeds:
             policy = sim_policies.make_policy("planner", config=config, workdir=wd, store_shapes=st.manifest.get("shapes", {}))
             for c in conds:
                 vals = [closed_loop_run(scenes, st, policy, c, seed, threshold) for seed in ([0] if c == "gt" else seeds)]
-                row = {k: float(np.mean([v[k] for v in vals])) for k in CLOSED_LOOP_METRICS}
+                row = {k: None if any(v[k] is None for v in vals) else float(np.mean([v[k] for v in vals])) for k in CLOSED_LOOP_KEPT}
                 rows[c].append(row | {"run": pathlib.Path(wd).name, "per_seed": vals})
             print(f"{part} closed loop {name} {wd}: " + ", ".join(f"{c} score {rows[c][-1]['score']:.3f} NC "
                   f"{rows[c][-1]['no_at_fault_collision']:.3f}" for c in conds) + f" ({time.perf_counter() - t0:.0f} s)", flush=True)  # fmt: skip
@@ -356,6 +357,10 @@ def _closed_loop_table(part: dict, title: str) -> list[str]:
     for name, ref in p["references"].items():
         note = "the same under heavy perception" if ref["unaffected_under_heavy"] else "CHANGED under heavy perception"
         lines.append(f"| {name} (plans read no agent; {note}) | " + " | ".join([cell([ref])] * len(conds)) + " |")
+    progress = [f"{name} " + " / ".join(_ms([r["ego_progress"] for r in v["conditions"][c]]) for c in conds)
+                for name, v in p["planners"].items() if all("ego_progress" in r for c in conds for r in v["conditions"][c])]
+    if progress:
+        lines += ["", "Ego progress of the planners (ground truth / " + " / ".join(PRESETS) + "): " + "; ".join(progress) + "."]
     return lines + [""]
 
 
