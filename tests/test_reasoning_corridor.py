@@ -221,6 +221,12 @@ def test_a_lane_that_turns_under_a_straight_command_is_driven_as_the_turn(axioms
     assert axioms_only.decide(ped).speed == "zero"
 
 
+def _only_slot(scene: dict) -> F.Slot:
+    """The facts encoder's values of a one-object scene's object (kept in slot 1)."""
+    g = F.geometry(validate_scene(scene), CFG)
+    return F.slot_values(g, np.arange(1), [scene["objects"][0]["category"]], F._params(CFG))[0]
+
+
 def test_oncoming_car_beside_a_turning_corridor_is_not_entering_a_crossing_pedestrian_is(axioms_only, monkeypatch):
     # Right command at 8 m/s, no map: the arc of R = 21.5 m. An oncoming car 3 m left of the ego's straight start,
     # 16 m ahead at 9 m/s: it drives past the ego's left side. Its velocity rotated into the path frame where it
@@ -234,9 +240,9 @@ def test_oncoming_car_beside_a_turning_corridor_is_not_entering_a_crossing_pedes
     d = axioms_only.decide(s)
     assert (d.action, d.speed) == ("turn_right", "current"), d.trace["fired_axioms"]
     # ... the pedestrian's straight walk does cross the curved corridor: entering, and the ego yields to it
-    g = F.geometry(validate_scene({"ego": {"speed": 8.0, "command": "right"}, "objects": [ped]}), CFG)
-    assert g["entering"][0] and g["ttc"][0] < 3.0
+    slot = _only_slot({"ego": {"speed": 8.0, "command": "right"}, "objects": [ped]})
+    assert slot.entering and slot.ttc < 3.0
     # the check is what separates them: without it the car is entering too
     monkeypatch.setattr(F, "_enters_curved", lambda raw, prepared, candidate, *rest: candidate)
-    g = F.geometry(validate_scene(s), CFG)
-    assert g["entering"][0] and g["ttc"][0] < CFG.ttc_emergency
+    slot = _only_slot(s)
+    assert slot.entering and slot.ttc < CFG.ttc_emergency

@@ -65,7 +65,9 @@ distance; at most `max_objects`, named by slot 1..K in that order.
 
 from __future__ import annotations
 
+import collections
 import dataclasses
+import itertools
 import math
 import operator
 
@@ -208,10 +210,11 @@ def stopping_distance(v: float, config) -> float:
     return v * P.reaction_time + v * v / (2.0 * P.comfort_decel)
 
 
-def _heading_deg(rad: np.ndarray) -> np.ndarray:
-    deg = np.degrees(np.arctan2(np.sin(rad), np.cos(rad)))
-    q = np.round(deg / HEADING_STEP).astype(np.int64) * HEADING_STEP
-    return np.where(q <= -180, q + 360, q)
+def _heading(rad: float) -> int:
+    """deg: the angle wrapped into (-180, 180] and rounded to a multiple of HEADING_STEP (math's sin, cos and
+    atan2 give numpy's values bit for bit; round is half-even as np.round)."""
+    q = round(math.degrees(math.atan2(math.sin(rad), math.cos(rad))) / HEADING_STEP) * HEADING_STEP
+    return q + 360 if q <= -180 else q
 
 
 _COLS = ("x", "y", "vx", "vy", "length", "width", "yaw")
@@ -219,21 +222,19 @@ _ROW = operator.itemgetter(*_COLS)
 
 
 def _object_table(objects: list) -> np.ndarray:
-    """(n, len(_COLS)) float64: the objects' _COLS fields, one row each."""
-    return np.array([_ROW(o) for o in objects], np.float64).reshape(len(objects), len(_COLS))
+    """(n, len(_COLS)) float64: the objects' _COLS fields, one row each (fromiter: faster than np.array)."""
+    values = itertools.chain.from_iterable(map(_ROW, objects))
+    return np.fromiter(values, np.float64, len(objects) * len(_COLS)).reshape(len(objects), len(_COLS))
 
 
-def _object_arrays(table: np.ndarray, cats: np.ndarray) -> dict:
-    """Column views of an object table (and the category codes)."""
-    cols = {k: table[:, i] for i, k in enumerate(_COLS)}
-    cols["cat"] = cats
-    return cols
+def _object_arrays(table: np.ndarray) -> dict:
+    """Column views of an object table."""
+    return {k: table[:, i] for i, k in enumerate(_COLS)}
 
 
-_CAT_CODE = {c: i for i, c in enumerate(vocab.CATEGORIES)}
 # sector table [lon][lat] -> REL_POS index; beside & centre is an overlap: treat as front.
 _SECTORS = np.array([[0, 1, 2], [0, 3, 4], [5, 6, 7]])
-_STATIC_CODES = np.array([vocab.CATEGORIES.index(c) for c in STATIC_CATEGORIES])
+
 
 
 # --- the path corridor ---------------------------------------------------------------------------
@@ -367,12 +368,12 @@ def to_path_frame(prepared: tuple, xy: np.ndarray):
     m = len(seg_len)
     both = xy @ proj - offs  # (N, 2M): m along each segment from its start, then m to its left
     along, cross = both[:, :m], both[:, m:]
-    over = along - np.clip(along, 0.0, seg_len)
+    over = along - np.minimum(np.maximum(along, 0.0), seg_len)  # np.clip's wrapper costs more
     j = np.argmin(over * over + cross * cross, axis=1)
     rows = np.arange(len(xy))
     along_j = along[rows, j]
     # on a segment s runs along it; past the first / last segment the straight continuation gives s
-    s = s0[j] + np.where(ends[j], along_j, np.clip(along_j, 0.0, seg_len[j]))
+    s = s0[j] + np.where(ends[j], along_j, np.minimum(np.maximum(along_j, 0.0), seg_len[j]))
     return s, cross[rows, j], heading[j]
 
 
@@ -381,7 +382,7 @@ def path_objects(o: dict, prepared: tuple | None) -> dict:
     (`prepared` None: the straight corridor, where path and ego coordinates coincide)."""
     if prepared is None:
         return o
-    s, d, theta = to_path_frame(prepared, np.stack([o["x"], o["y"]], axis=1))
+    s, d, theta = to_path_frame(prepared, np.array([o["x"], o["y"]]).T)
     c, sn = np.cos(theta), np.sin(theta)
     return dict(o, x=s, y=d, vx=o["vx"] * c + o["vy"] * sn, vy=-o["vx"] * sn + o["vy"] * c, yaw=o["yaw"] - theta)
 
@@ -407,8 +408,9 @@ def _enters_curved(raw: dict, prepared: tuple, candidate: np.ndarray, t_enter, t
 
 
 def geometry(scene: dict, config) -> dict:
-    """Per-object derived quantities (float arrays (n,)) of the objects of a validated scene inside the range
-    box (`index`: their positions in scene["objects"]), in path coordinates."""
+    """What ranks the objects of a validated scene inside the range box and what the side bands need, in path
+    coordinates: float / bool arrays (n,) (`index`: their positions in scene["objects"]); `slot_values` derives
+    the rest for the kept ones (vectorised here only what every object needs: numpy's cost is per call)."""
     P = _params(config)
     objects = scene["objects"]
     table = _object_table(objects)
@@ -419,77 +421,103 @@ def geometry(scene: dict, config) -> dict:
     ego_rear = ego_front - P.ego_length
     # only objects inside the range box can become facts (and every side band lies inside it)
     index = np.flatnonzero((x > ego_rear - P.range_rear) & (x < ego_front + P.range_front) & (np.abs(y) <= P.range_lateral))
-    raw = _object_arrays(table[index], np.array([_CAT_CODE[objects[i]["category"]] for i in index.tolist()], np.int64))
+    raw = _object_arrays(table[index])
     o = path_objects(raw, prepared) if len(index) else raw
     hw_ego = 0.5 * P.ego_width
     hw = hw_ego + P.path_margin
-    c, s = np.abs(np.cos(o["yaw"])), np.abs(np.sin(o["yaw"]))
-    ex = 0.5 * (c * o["length"] + s * o["width"])  # half extent along the path
-    ey = 0.5 * (s * o["length"] + c * o["width"])  # half extent across it
-    xmin, xmax, ymin, ymax = o["x"] - ex, o["x"] + ex, o["y"] - ey, o["y"] + ey
-    gap_x = np.maximum(np.maximum(xmin - ego_front, ego_rear - xmax), 0.0)
-    gap_y = np.maximum(np.maximum(ymin - hw_ego, -hw_ego - ymax), 0.0)
-    dist = np.hypot(gap_x, gap_y)
-    front, rear = xmin > ego_front, xmax < ego_rear
-    left, right = ymin > hw, ymax < -hw
-    centre = ~left & ~right
-    in_span = (xmax > ego_rear) & (xmin < ego_front + P.path_length)
-    in_path = centre & in_span & ~rear
-    speed = np.hypot(o["vx"], o["vy"])
-    v_along = np.maximum(o["vx"], 0.0)  # the object's speed along the path (an oncoming one does not help)
-    closing = v - o["vx"]
-    # divisions only where their denominators are safe (no np.errstate: its context costs more than the maths)
-    closes = (closing > P.closing_min) & (xmax > ego_front)
-    ttc = np.where(closes, gap_x / np.where(closes, closing, 1.0), np.inf)
-    # Lateral entry: time for the near edge to reach the corridor ...
-    vy = o["vy"]
-    from_left, from_right = left & (vy < -0.1), right & (vy > 0.1)
-    speed_y = np.where(from_left, -vy, np.where(from_right, vy, 1.0))
-    t_enter = np.where(from_left, (ymin - hw) / speed_y, np.where(from_right, (-hw - ymax) / speed_y, np.inf))
-    # ... and for its far edge to leave it on the other side
-    t_exit = np.where(from_left, (ymax + hw) / speed_y, np.where(from_right, (hw - ymin) / speed_y, np.inf))
-    # the ego's front reaches the object's near end, and its rear passes the far end
-    t_arrive = gap_x / max(v, 0.1)
-    t_pass = (gap_x + (xmax - xmin) + P.ego_length) / max(v, 0.1)
+    # rows: along the path (x), across it (y); (2, n) arrays halve the numpy calls
+    cos_sin = np.abs(np.array([np.cos(o["yaw"]), np.sin(o["yaw"])]))
+    half = 0.5 * (cos_sin * o["length"] + cos_sin[::-1] * o["width"])  # half extents along and across the path
+    centre = np.array([o["x"], o["y"]])
+    (xmin, ymin), (xmax, ymax) = lo, hi = centre - half, centre + half
+    # free space between the object's and the ego's extents
+    gap_x, gap_y = np.maximum(np.maximum(lo - np.array([[ego_front], [hw_ego]]), np.array([[ego_rear], [-hw_ego]]) - hi), 0.0)
+    in_path = (ymin <= hw) & (ymax >= -hw) & (xmax > ego_rear) & (xmin < ego_front + P.path_length)
     d_stop = stopping_distance(v, config)
-    # Relative stopping distance: what the ego needs to match the object's speed along the path, reacting
-    # first; a lead at the ego's speed or pulling away needs none (it brakes no harder than the ego could).
-    rel = np.maximum(v - v_along, 0.0)
-    d_rel = rel * P.reaction_time + np.maximum(v * v - v_along * v_along, 0.0) / (2.0 * P.comfort_decel)
-    horizon = P.entering_horizon
-    reach = max(d_stop, v * horizon)
-    # entering: it gets into the corridor within the horizon, the ego gets there within it too, and the
-    # object is still inside while the ego passes (a crossing that is over before the ego arrives is not)
-    entering = ~in_path & (xmax > ego_front) & (t_enter <= horizon) & (gap_x <= reach) & (t_exit >= t_arrive) & (t_enter <= t_pass)
-    if prepared is not None and entering.any():
-        entering &= _enters_curved(raw, prepared, entering, t_enter, t_exit, hw)
-    ttc = np.where(in_path, ttc, np.where(entering, np.maximum(t_enter, np.minimum(ttc, t_arrive)), np.inf))
-    within_stop = (in_path | entering) & ((closing > P.closing_min) | entering) & (gap_x <= d_rel + P.stop_margin)
-    is_static_cat = (raw["cat"] == _STATIC_CODES[0]) | (raw["cat"] == _STATIC_CODES[1])
-    moving = (speed >= P.moving_speed) & ~is_static_cat
-    attr = np.where(is_static_cat, 2, np.where(moving, 0, 1))
-    lat = np.where(left, 1, np.where(right, 2, 0))
-    lon = np.where(front, 0, np.where(rear, 2, 1))
-    rel_pos = _SECTORS[lon, lat]
-    # headings stay in the ego frame: the direction an object moves (or faces) relative to the ego
-    raw_speed = np.hypot(raw["vx"], raw["vy"])
-    heading = _heading_deg(np.where(raw_speed >= P.moving_speed, np.arctan2(raw["vy"], raw["vx"]), raw["yaw"]))
-    nudge = P.nudge_max
-    passable_left = in_path & (ymax + hw <= nudge)
-    passable_right = in_path & (hw - ymin <= nudge)
-    band_x = (xmax > ego_rear) & (xmin < ego_front + P.side_clear_length)
-    side_band = (hw, hw + nudge + 0.5)
-    occ_left = band_x & (ymax > side_band[0]) & (ymin < side_band[1]) & ~in_path
-    occ_right = band_x & (-ymin > side_band[0]) & (-ymax < side_band[1]) & ~in_path
+    box = (xmin, xmax, ymin, ymax)
+    entering, times = _entering(o, box, gap_x, v, max(d_stop, v * P.entering_horizon), ego_front, hw, P)
+    if prepared is not None and np.count_nonzero(entering):  # count_nonzero: faster than .any()
+        entering &= _enters_curved(raw, prepared, entering, times[0], times[1], hw)
+    band_x = (xmax > ego_rear) & (xmin < ego_front + P.side_clear_length) & ~in_path
+    side_band = (hw, hw + P.nudge_max + 0.5)
+    occ_left = band_x & (ymax > side_band[0]) & (ymin < side_band[1])
+    occ_right = band_x & (-ymin > side_band[0]) & (-ymax < side_band[1])
     return dict(
-        cat=raw["cat"], dist=dist, gap_x=gap_x, speed=speed, heading=heading, rel=rel_pos, attr=attr, ttc=ttc,
-        in_path=in_path, entering=entering, within_stop=within_stop, passable_left=passable_left,
-        passable_right=passable_right, index=index, side_clear_left=not occ_left.any(),
-        side_clear_right=not occ_right.any(), d_stop=d_stop, v=v, closing=closing, s=o["x"], d=o["y"],
+        dist=np.hypot(gap_x, gap_y), gap_x=gap_x, in_path=in_path, entering=entering,
+        t_enter=times[0], box=box, raw=raw, path=o, index=index, side_clear_left=not np.count_nonzero(occ_left),
+        side_clear_right=not np.count_nonzero(occ_right), d_stop=d_stop, v=v, s=o["x"], d=o["y"],
         # the arc of a command without a map is the bend the ego's speed allows: never sharp
         line=line, source=source, sharp=source not in ("arc", "straight") and sharp_curve(line, v, config),
         bend=None if source in ("arc", "straight") else path_bend(line, v, P),
     )
+
+
+def _entering(o: dict, box: tuple, gap_x: np.ndarray, v: float, reach: float, ego_front: float, hw: float, P):
+    """(entering (n,) bool, (t_enter, t_exit) (n,) s) by the objects' path-frame lateral velocity: the near edge
+    of an object beside the corridor ahead reaches it within the horizon, the ego gets there within it too
+    (gap_x <= `reach`), and the object is still inside while the ego passes (a crossing that is over before
+    the ego arrives is not). The few candidates are tested in plain Python (the same float operations)."""
+    xmin, xmax, ymin, ymax = box
+    vy = o["vy"]
+    from_left = (ymin > hw) & (vy < -0.1)
+    candidate = np.flatnonzero((from_left | ((ymax < -hw) & (vy > 0.1))) & (xmax > ego_front) & (gap_x <= reach))
+    entering = np.zeros(len(gap_x), bool)
+    times = np.full((2, len(gap_x)), np.inf)
+    if len(candidate) == 0:
+        return entering, times
+    rows = np.array([ymin, ymax, vy, gap_x, xmax - xmin, from_left]).T[candidate].tolist()  # np.stack is slower
+    speed = max(v, 0.1)
+    for i, (lo, hi, lat_v, gap, length, left) in zip(candidate.tolist(), rows):
+        # time for the near edge to reach the corridor, and for the far edge to leave it on the other side
+        t_enter, t_exit = ((lo - hw) / -lat_v, (hi + hw) / -lat_v) if left else ((-hw - hi) / lat_v, (hw - lo) / lat_v)
+        # the ego's front reaches the object's near end, and its rear passes the far end
+        t_arrive, t_pass = gap / speed, (gap + length + P.ego_length) / speed
+        if t_enter <= P.entering_horizon and t_exit >= t_arrive and t_enter <= t_pass:
+            entering[i] = True
+            times[0, i], times[1, i] = t_enter, t_exit
+    return entering, times
+
+
+Slot = collections.namedtuple("Slot", "dist speed heading rel_pos attr ttc in_path entering within_stop "
+                                      "passable_left passable_right gap_x closing")
+_SECTOR_ROWS = tuple(tuple(r) for r in _SECTORS.tolist())
+
+
+def slot_values(g: dict, keep: np.ndarray, categories: list, P) -> list:
+    """A `Slot` per kept object (`keep`: indices into `geometry`'s arrays, slot order; `categories`: theirs): speeds in m/s (along
+    the path), heading in deg (ego frame), rel_pos / attr as REL_POS / ATTRIBUTES indices, ttc in s (inf: none).
+    Plain Python per slot on the few kept objects (numpy per call costs more); the float operations are
+    those of the vectorised tests."""
+    if len(keep) == 0:
+        return []
+    o, raw, (xmin, xmax, ymin, ymax) = g["path"], g["raw"], g["box"]
+    cols = (g["dist"], g["gap_x"], g["in_path"], g["entering"], g["t_enter"], xmin, xmax, ymin, ymax,
+            o["vx"], np.hypot(o["vx"], o["vy"]), raw["vx"], raw["vy"], raw["yaw"], np.hypot(raw["vx"], raw["vy"]))
+    v = g["v"]
+    ego_front = P.ego_center_x + 0.5 * P.ego_length
+    ego_rear = ego_front - P.ego_length
+    hw = 0.5 * P.ego_width + P.path_margin
+    out = []
+    for category, row in zip(categories, np.array(cols).T[keep].tolist()):
+        dist, gap_x, in_path, entering, t_enter, x0, x1, y0, y1, vx, speed, raw_vx, raw_vy, yaw, raw_speed = row
+        in_path, entering = bool(in_path), bool(entering)
+        closing = v - vx
+        ttc = gap_x / closing if closing > P.closing_min and x1 > ego_front else math.inf
+        if not in_path:
+            ttc = max(t_enter, min(ttc, gap_x / max(v, 0.1))) if entering else math.inf
+        # Relative stopping distance: what the ego needs to match the object's speed along the path, reacting
+        # first; a lead at the ego's speed or pulling away needs none (it brakes no harder than the ego could).
+        v_along = max(vx, 0.0)  # an oncoming object does not help
+        d_rel = max(v - v_along, 0.0) * P.reaction_time + max(v * v - v_along * v_along, 0.0) / (2.0 * P.comfort_decel)
+        within_stop = (in_path or entering) and (closing > P.closing_min or entering) and gap_x <= d_rel + P.stop_margin
+        attr = 2 if category in STATIC_CATEGORIES else 0 if speed >= P.moving_speed else 1
+        lat = 1 if y0 > hw else 2 if y1 < -hw else 0
+        lon = 0 if x0 > ego_front else 2 if x1 < ego_rear else 1
+        # headings stay in the ego frame: the direction an object moves (or faces) relative to the ego
+        heading = _heading(math.atan2(raw_vy, raw_vx) if raw_speed >= P.moving_speed else yaw)
+        out.append(Slot(dist, speed, heading, _SECTOR_ROWS[lon][lat], attr, ttc, in_path, entering, within_stop,
+                        in_path and y1 + hw <= P.nudge_max, in_path and hw - y0 <= P.nudge_max, gap_x, closing))
+    return out
 
 
 def _select(g: dict, k: int) -> np.ndarray:
@@ -506,10 +534,6 @@ def _clip_int(x: float, hi: int) -> int:
     return int(min(max(math.floor(x + 1e-6), 0), hi))
 
 
-_SLOT_COLUMNS = ("index", "cat", "dist", "speed", "heading", "rel", "attr", "ttc", "in_path", "entering", "within_stop",
-                 "passable_left", "passable_right", "gap_x")
-
-
 def encode(scene: dict, config) -> Facts:
     """Facts of a *validated* scene (`scene.validate_scene`)."""
     P = _params(config)
@@ -520,41 +544,37 @@ def encode(scene: dict, config) -> Facts:
     cur = speed_class(v, config)
     atoms, text, slots = [], [], []
     moving_ego = v >= P.moving_speed
-    lead_slot, lead_gap = None, math.inf
-    # the kept objects' columns as Python scalars (the same float64 values; indexing numpy per field is slow)
-    k = {name: g[name][keep].tolist() for name in _SLOT_COLUMNS}
-    for s in range(1, len(keep) + 1):
-        i = s - 1
-        slots.append(scene["objects"][k["index"][i]]["id"])
-        cat = vocab.CATEGORIES[k["cat"][i]]
-        dist = _clip_int(k["dist"][i], MAX_DISTANCE)
-        spd = _clip_int(round(k["speed"][i]), MAX_SPEED)
-        head = k["heading"][i]
-        pos = REL_POS[k["rel"][i]]
-        attr = ATTRIBUTES[k["attr"][i]]
-        t = k["ttc"][i] * 10.0
+    lead, lead_slot, lead_gap = None, None, math.inf
+    kept = [scene["objects"][i] for i in g["index"][keep].tolist()]
+    categories = [o["category"] for o in kept]
+    for s, (cat, k) in enumerate(zip(categories, slot_values(g, keep, categories, P)), start=1):
+        slots.append(kept[s - 1]["id"])
+        dist = _clip_int(k.dist, MAX_DISTANCE)
+        spd = _clip_int(round(k.speed), MAX_SPEED)
+        pos = REL_POS[k.rel_pos]
+        attr = ATTRIBUTES[k.attr]
+        t = k.ttc * 10.0
         ttc = _clip_int(t, MAX_TTC) if t < MAX_TTC + 1 else "none"
-        atoms += [("o_cat", s, cat), ("o_dist", s, dist), ("o_speed", s, spd), ("o_head", s, head),
+        atoms += [("o_cat", s, cat), ("o_dist", s, dist), ("o_speed", s, spd), ("o_head", s, k.heading),
                   ("o_pos", s, pos), ("o_attr", s, attr), ("o_ttc", s, ttc)]
-        text.append(f"object({s},{cat},{dist},{spd},{head},{pos},{attr},{ttc}).")
-        for flag, name in (("in_path", "in_path"), ("entering", "entering_path"), ("within_stop", "within_stop")):
-            if k[flag][i]:
+        text.append(f"object({s},{cat},{dist},{spd},{k.heading},{pos},{attr},{ttc}).")
+        for flag, name in ((k.in_path, "in_path"), (k.entering, "entering_path"), (k.within_stop, "within_stop")):
+            if flag:
                 atoms.append((name, s))
                 text.append(f"{name}({s}).")
-        for side in SIDES:
-            if k[f"passable_{side}"][i]:
+        for flag, side in ((k.passable_left, "left"), (k.passable_right, "right")):
+            if flag:
                 atoms.append(("passable", s, side))
                 text.append(f"passable({s},{side}).")
-        if k["in_path"][i] and cat in ("vehicle", "cyclist") and pos == "front" and k["gap_x"][i] < lead_gap:
-            lead_slot, lead_gap = s, k["gap_x"][i]
-    if lead_slot is not None:
+        if k.in_path and cat in ("vehicle", "cyclist") and pos == "front" and k.gap_x < lead_gap:
+            lead, lead_slot, lead_gap = k, s, k.gap_x
+    if lead is not None:
         atoms.append(("lead", lead_slot))
         text.append(f"lead({lead_slot}).")
-        closing_lead = g["closing"][keep[lead_slot - 1]] > P.closing_min
-        if -g["closing"][keep[lead_slot - 1]] > P.closing_min and g["attr"][keep[lead_slot - 1]] == 0:
+        if -lead.closing > P.closing_min and lead.attr == 0:
             atoms.append(("lead_pulling_away",))
             text.append("lead_pulling_away.")
-        if moving_ego and closing_lead and lead_gap / v * 10.0 < MAX_HEADWAY + 1:
+        if moving_ego and lead.closing > P.closing_min and lead_gap / v * 10.0 < MAX_HEADWAY + 1:
             h = _clip_int(lead_gap / v * 10.0, MAX_HEADWAY)
             atoms.append(("headway", h))
             text.append(f"headway({h}).")
