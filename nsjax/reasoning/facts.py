@@ -229,7 +229,7 @@ def _object_table(objects: list) -> np.ndarray:
 
 def _object_arrays(table: np.ndarray) -> dict:
     """Column views of an object table."""
-    return {k: table[:, i] for i, k in enumerate(_COLS)}
+    return dict(zip(_COLS, table.T))
 
 
 # sector table [lon][lat] -> REL_POS index; beside & centre is an overlap: treat as front.
@@ -369,7 +369,7 @@ def to_path_frame(prepared: tuple, xy: np.ndarray):
     both = xy @ proj - offs  # (N, 2M): m along each segment from its start, then m to its left
     along, cross = both[:, :m], both[:, m:]
     over = along - np.minimum(np.maximum(along, 0.0), seg_len)  # np.clip's wrapper costs more
-    j = np.argmin(over * over + cross * cross, axis=1)
+    j = (over * over + cross * cross).argmin(axis=1)
     rows = np.arange(len(xy))
     along_j = along[rows, j]
     # on a segment s runs along it; past the first / last segment the straight continuation gives s
@@ -395,13 +395,13 @@ def _enters_curved(raw: dict, prepared: tuple, candidate: np.ndarray, t_enter, t
     length), those whose footprint, moved on straight in the ego frame, overlaps the curved corridor laterally at
     some time of the predicted crossing. The path-frame velocity is a linearisation at the object's s: oncoming
     traffic beside a turning corridor seems to cross it there while it drives past the ego's straight part."""
-    idx = np.flatnonzero(candidate)
-    t = t_enter[idx, None] + np.minimum(t_exit[idx] - t_enter[idx], 2.0)[:, None] * ENTER_CHECK  # (m, k) s
-    pts = np.stack([(raw["x"][idx, None] + raw["vx"][idx, None] * t).ravel(),
-                    (raw["y"][idx, None] + raw["vy"][idx, None] * t).ravel()], axis=1)
-    _, d, theta = to_path_frame(prepared, pts)
-    rel = raw["yaw"][idx, None] - theta.reshape(t.shape)
-    ey = 0.5 * (np.abs(np.sin(rel)) * raw["length"][idx, None] + np.abs(np.cos(rel)) * raw["width"][idx, None])
+    idx = candidate.nonzero()[0]
+    x, y, vx, vy, length, width, yaw = np.array([raw[k] for k in _COLS])[:, idx, None]  # (m, 1) each: one gather
+    t_in = t_enter[idx, None]
+    t = t_in + np.minimum(t_exit[idx, None] - t_in, 2.0) * ENTER_CHECK  # (m, k) s
+    _, d, theta = to_path_frame(prepared, np.array([(x + vx * t).ravel(), (y + vy * t).ravel()]).T)
+    rel = yaw - theta.reshape(t.shape)
+    ey = 0.5 * (np.abs(np.sin(rel)) * length + np.abs(np.cos(rel)) * width)
     out = candidate.copy()
     out[idx] = (np.abs(d.reshape(t.shape)) - ey < hw).any(axis=1)
     return out
@@ -420,7 +420,8 @@ def geometry(scene: dict, config) -> dict:
     ego_front = P.ego_center_x + 0.5 * P.ego_length
     ego_rear = ego_front - P.ego_length
     # only objects inside the range box can become facts (and every side band lies inside it)
-    index = np.flatnonzero((x > ego_rear - P.range_rear) & (x < ego_front + P.range_front) & (np.abs(y) <= P.range_lateral))
+    in_range = (x > ego_rear - P.range_rear) & (x < ego_front + P.range_front) & (np.abs(y) <= P.range_lateral)
+    index = in_range.nonzero()[0]  # (np.flatnonzero's wrapper costs 5 times more)
     raw = _object_arrays(table[index])
     o = path_objects(raw, prepared) if len(index) else raw
     hw_ego = 0.5 * P.ego_width
@@ -460,7 +461,7 @@ def _entering(o: dict, box: tuple, gap_x: np.ndarray, v: float, reach: float, eg
     xmin, xmax, ymin, ymax = box
     vy = o["vy"]
     from_left = (ymin > hw) & (vy < -0.1)
-    candidate = np.flatnonzero((from_left | ((ymax < -hw) & (vy > 0.1))) & (xmax > ego_front) & (gap_x <= reach))
+    candidate = ((from_left | ((ymax < -hw) & (vy > 0.1))) & (xmax > ego_front) & (gap_x <= reach)).nonzero()[0]
     entering = np.zeros(len(gap_x), bool)
     times = np.full((2, len(gap_x)), np.inf)
     if len(candidate) == 0:
