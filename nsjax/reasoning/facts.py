@@ -531,8 +531,9 @@ def _select(g: dict, k: int) -> np.ndarray:
 
 
 def _clip_int(x: float, hi: int) -> int:
-    # floor with a 1e-6 tolerance: 4.9999999 (float noise of an exact 5) reads 5
-    return int(min(max(math.floor(x + 1e-6), 0), hi))
+    # floor with a 1e-6 tolerance: 4.9999999 (float noise of an exact 5) reads 5 (comparisons: faster than min / max)
+    f = math.floor(x + 1e-6)
+    return 0 if f < 0 else hi if f > hi else f
 
 
 def encode(scene: dict, config) -> Facts:
