@@ -73,8 +73,10 @@ def _reference_object(o: dict, path_point: tuple, v: float, c) -> dict:
     attr = "static" if o["category"] in F.STATIC_CATEGORIES else "moving" if speed >= c.moving_speed else "stopped"
     lat = "left" if left else "right" if right else ""
     lon = "front" if x0 > front else "rear" if x1 < rear else ""
-    pos = {("front", ""): "front", ("", ""): "front", ("rear", ""): "rear"}.get((lon, lat), "_".join(p for p in (lon, lat) if p))
-    heading = math.degrees(math.atan2(o["vy"], o["vx"]) if moving else math.atan2(math.sin(o["yaw"]), math.cos(o["yaw"])))
+    # beside the ego and across the corridor is an overlap: front
+    pos = "_".join(p for p in (lon, lat) if p) if (lon, lat) != ("", "") else "front"
+    yaw_wrapped = math.atan2(math.sin(o["yaw"]), math.cos(o["yaw"]))
+    heading = math.degrees(math.atan2(o["vy"], o["vx"]) if moving else yaw_wrapped)
     heading = round(heading / F.HEADING_STEP) * F.HEADING_STEP
     band = x1 > rear and x0 < front + c.side_clear_length and not in_path
     return dict(
@@ -113,7 +115,8 @@ def reference_slot_facts(scene: dict, c=CFG) -> list:
     front = c.ego_center_x + 0.5 * c.ego_length
     near = [o for o in scene["objects"] if front - c.ego_length - c.range_rear < o["x"] < front + c.range_front
             and abs(o["y"]) <= c.range_lateral]
-    refs = [_reference_object(o, p, v, c) for o, p in zip(near, _path_points(prepared, [(o["x"], o["y"]) for o in near]))]
+    centres = _path_points(prepared, [(o["x"], o["y"]) for o in near])
+    refs = [_reference_object(o, p, v, c) for o, p in zip(near, centres)]
     crossing = [r for r in refs if r["entering"]]
     if prepared is not None and crossing:
         for r, hit in zip(crossing, _crossing_hits(crossing, prepared, 0.5 * c.ego_width + c.path_margin)):
@@ -155,7 +158,8 @@ def random_scene(rng, with_path: bool) -> dict:
 
     objs = [{"id": f"o{i}", "category": str(rng.choice(vocab.CATEGORIES)), "x": num(rng.uniform(-25, 75)),
              "y": num(rng.uniform(-15, 15)), "vx": num(rng.normal(0, 4)), "vy": num(rng.normal(0, 1.5)),
-             "length": num(rng.uniform(0.5, 5)), "width": num(rng.uniform(0.5, 2.5)), "yaw": num(rng.uniform(-3.2, 3.2))}
+             "length": num(rng.uniform(0.5, 5)), "width": num(rng.uniform(0.5, 2.5)),
+             "yaw": num(rng.uniform(-3.2, 3.2))}
             for i in range(int(rng.integers(0, 50)))]
     out = {"ego": {"speed": num(rng.uniform(0, 16)), "command": str(rng.choice(vocab.COMMANDS))}, "objects": objs}
     if with_path:  # a lane centre line of slowly changing curvature, 2 m apart

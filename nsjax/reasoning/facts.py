@@ -233,8 +233,7 @@ def _object_arrays(table: np.ndarray) -> dict:
 
 
 # sector table [lon][lat] -> REL_POS index; beside & centre is an overlap: treat as front.
-_SECTORS = np.array([[0, 1, 2], [0, 3, 4], [5, 6, 7]])
-
+_SECTORS = ((0, 1, 2), (0, 3, 4), (5, 6, 7))
 
 
 # --- the path corridor ---------------------------------------------------------------------------
@@ -432,7 +431,8 @@ def geometry(scene: dict, config) -> dict:
     centre = np.array([o["x"], o["y"]])
     (xmin, ymin), (xmax, ymax) = lo, hi = centre - half, centre + half
     # free space between the object's and the ego's extents
-    gap_x, gap_y = np.maximum(np.maximum(lo - np.array([[ego_front], [hw_ego]]), np.array([[ego_rear], [-hw_ego]]) - hi), 0.0)
+    ego_lo, ego_hi = np.array([[ego_rear], [-hw_ego]]), np.array([[ego_front], [hw_ego]])
+    gap_x, gap_y = np.maximum(np.maximum(lo - ego_hi, ego_lo - hi), 0.0)
     in_path = (ymin <= hw) & (ymax >= -hw) & (xmax > ego_rear) & (xmin < ego_front + P.path_length)
     d_stop = stopping_distance(v, config)
     box = (xmin, xmax, ymin, ymax)
@@ -479,16 +479,16 @@ def _entering(o: dict, box: tuple, gap_x: np.ndarray, v: float, reach: float, eg
     return entering, times
 
 
+# One kept object's fact values before clipping (m, m/s, deg, s; closing: ego speed minus its speed along the path).
 Slot = collections.namedtuple("Slot", "dist speed heading rel_pos attr ttc in_path entering within_stop "
                                       "passable_left passable_right gap_x closing")
-_SECTOR_ROWS = tuple(tuple(r) for r in _SECTORS.tolist())
 
 
 def slot_values(g: dict, keep: np.ndarray, categories: list, P) -> list:
-    """A `Slot` per kept object (`keep`: indices into `geometry`'s arrays, slot order; `categories`: theirs): speeds in m/s (along
-    the path), heading in deg (ego frame), rel_pos / attr as REL_POS / ATTRIBUTES indices, ttc in s (inf: none).
-    Plain Python per slot on the few kept objects (numpy per call costs more); the float operations are
-    those of the vectorised tests."""
+    """A `Slot` per kept object (`keep`: indices into `geometry`'s arrays, slot order; `categories`: theirs):
+    speeds in m/s (along the path), heading in deg (ego frame), rel_pos / attr as REL_POS / ATTRIBUTES
+    indices, ttc in s (inf: none). Plain Python on the few kept objects (numpy costs more per call); the float
+    operations are those a vectorised version would do, in the same order (so the values are the same)."""
     if len(keep) == 0:
         return []
     o, raw, (xmin, xmax, ymin, ymax) = g["path"], g["raw"], g["box"]
@@ -516,7 +516,7 @@ def slot_values(g: dict, keep: np.ndarray, categories: list, P) -> list:
         lon = 0 if x0 > ego_front else 2 if x1 < ego_rear else 1
         # headings stay in the ego frame: the direction an object moves (or faces) relative to the ego
         heading = _heading(math.atan2(raw_vy, raw_vx) if raw_speed >= P.moving_speed else yaw)
-        out.append(Slot(dist, speed, heading, _SECTOR_ROWS[lon][lat], attr, ttc, in_path, entering, within_stop,
+        out.append(Slot(dist, speed, heading, _SECTORS[lon][lat], attr, ttc, in_path, entering, within_stop,
                         in_path and y1 + hw <= P.nudge_max, in_path and hw - y0 <= P.nudge_max, gap_x, closing))
     return out
 
