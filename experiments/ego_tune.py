@@ -38,21 +38,23 @@ BEGIN, END = "<!-- ego-tune:begin -->", "<!-- ego-tune:end -->"
 HOLDOUT_SEED = 0
 # name -> overrides on experiments/ego.py (kbm_asp), each at the same compute (a run takes ~10 min on the loaded
 # 2 cores, so only a few fit). The ones tried, in order: RESULTS.md section (2) says what each gave.
+# Six modes per command and the per-coordinate L1 trajectory loss: experiments/ego.py before this table's choice.
+_BEFORE = ["model.modes_per_command=6", "loss.trajectory_norm=l1"]
+_ONE_MODE = ["model.modes_per_command=1", "loss.trajectory_norm=l1"]
 CANDIDATES = {
-    "as_committed": [],
-    "no_dropout": ["model.dropout=0.0"],
-    "dropout_0.2": ["model.dropout=0.2"],
+    "as_committed": _BEFORE,  # the name it was scored under: experiments/ego.py as committed then
+    "no_dropout": _BEFORE + ["model.dropout=0.0"],
+    "dropout_0.2": _BEFORE + ["model.dropout=0.2"],
     # One mode per command: the scorer's pick is then the command's conditional mean, what L2 rewards on
     # frames that have no agents or map to tell modes apart.
-    "one_mode": ["model.modes_per_command=1"],
-    # The trajectory loss in the metric's own norm (per-step Euclidean distance) instead of per-coordinate L1.
-    "l2_norm": ["loss.trajectory_norm=l2"],
+    "one_mode": _ONE_MODE,
     # Half of each batch mirrored left-right (nsjax.data.augment): a left turn teaches the right one.
-    "mirror": ["train.mirror_probability=0.5"],
-    # On top of one_mode (the first candidate that beat as_committed): the metric's norm, and 1.5x the steps.
+    "mirror": _BEFORE + ["train.mirror_probability=0.5"],
+    # On top of one_mode (the first candidate that beat as_committed): the trajectory loss in the metric's own
+    # norm (per-step Euclidean distance), 1.5x the steps, twice the width. The first is experiments/ego.py now.
     "one_mode_l2_norm": ["model.modes_per_command=1", "loss.trajectory_norm=l2"],
-    "one_mode_9000_steps": ["model.modes_per_command=1", "train.num_steps=9000"],
-    "one_mode_d128": ["model.modes_per_command=1", "model.d_model=128"],
+    "one_mode_9000_steps": _ONE_MODE + ["train.num_steps=9000"],
+    "one_mode_d128": _ONE_MODE + ["model.d_model=128"],
 }
 # Every candidate scored so far, accumulated across invocations (a run takes ~10 min, so they are run a few at a time).
 RESULTS_JSON = ROOT / "experiments" / "ego_tune_results.json"
