@@ -8,7 +8,7 @@
 
 Sections (each a module under benchmarks/ with `run(quick=, tiny=) -> rows`):
 metrics, train (JAX vs PyTorch, 1 vs 2 devices, FLOP/s, input pipeline),
-inference, reasoning, kbm, sim (closed loop), memory. A row is one named figure: value, unit,
+profile (the train step per part, both frameworks: its own table in BENCHMARKS.md), inference, reasoning, kbm, sim (closed loop), memory. A row is one named figure: value, unit,
 the two things compared (`a` vs `b`, measured in this run) and details; the
 machine is recorded once per file and named on every row. A section that
 fails is recorded as an error row and the run exits non-zero.
@@ -36,6 +36,7 @@ from nsjax import io  # noqa: E402
 SECTIONS = {  # name -> module
     "metrics": "bench_metrics_rows",
     "train": "bench_train",
+    "profile": "bench_profile",
     "inference": "bench_inference",
     "reasoning": "bench_reasoning_rows",
     "kbm": "bench_kbm",
@@ -207,6 +208,7 @@ def main(argv=None) -> int:
     cpu: dict = {}
     rows, seconds = run_sections(names, quick=args.quick, tiny=args.tiny, cpu=cpu)
     label = C.machine_label(m)
+    tables = [r.pop("table_md") for r in rows if "table_md" in r]  # the profile's own table (bench_profile.py)
     for r in rows:
         r["machine"] = label
     mode = "tiny" if args.tiny else ("quick" if args.quick else "full")
@@ -246,6 +248,11 @@ def main(argv=None) -> int:
         if not args.quick:
             write_report(doc)
             print(f"bench: wrote {REPORT.relative_to(C.REPO)}")
+            if tables:
+                import bench_profile
+
+                io.write_section(REPORT, bench_profile.BEGIN, bench_profile.END, tables[0])
+                print(f"bench: wrote the train-step profile table to {REPORT.relative_to(C.REPO)}")
     return 1 if any("error" in r for r in rows) else 0
 
 

@@ -9,10 +9,14 @@ the benchmark can assert the same parameter count and the same loss value
 on the same batch before it times anything.
 
 Inputs are a flat dict of tensors (`batch_tensors` builds it from an nsjax
-`Batch`), leading batch dim B everywhere.
+`Batch`), leading batch dim B everywhere. The parts of the step run under
+`record_function` scopes (`scope`, on while `PROFILE_SCOPES` is set) named as the model's JAX named scopes (`PARTS`), so
+`torch.profiler` attributes their time (benchmarks/bench_profile.py).
 """
 
 from __future__ import annotations
+
+import contextlib
 
 import numpy as np
 import torch
@@ -23,6 +27,15 @@ from nsjax import vocab
 
 _NEG = -1e9  # masked max-pool fill, as in nsjax.model._encoder
 _LN_EPS = 1e-6  # flax LayerNorm's epsilon (torch's default is 1e-5)
+# The record_function scopes of one forward pass and loss, in order (the JAX model's named scopes).
+PARTS = ("ego_encoder", "agent_encoder", "polyline_encoder", "scene_attention", "decoder_attention", "heads",
+         "bicycle_model", "losses")  # fmt: skip
+PROFILE_SCOPES = False  # True: `scope` opens record_function scopes (off for timing: no profiler hooks, no graph breaks)
+
+
+def scope(name: str):
+    """A `record_function(name)` scope while PROFILE_SCOPES is set, else a no-op context."""
+    return torch.autograd.profiler.record_function(name) if PROFILE_SCOPES else contextlib.nullcontext()
 
 
 def batch_tensors(batch) -> dict[str, torch.Tensor]:
@@ -173,6 +186,38 @@ class TorchPlanner(nn.Module):
         return speed, accel, yaw_rate, ok1
 
     def encode(self, b):
+        with scope("ego_encoder"):
+            ego = self.ego_token(b)
+        with scope("agent_encoder"):
+            agent = torch.cat([b["agent_center"] / self.ps, b["agent_size"] / self.ss, torch.cos(b["agent_yaw"])[..., None],
+                               torch.sin(b["agent_yaw"])[..., None], b["agent_velocity"] / self.vs,
+                               F.one_hot(b["agent_category"], vocab.NUM_CATEGORIES).float()], -1)  # fmt: skip
+            agents = self.agent_mlp(torch.where(b["agent_valid"][..., None], agent, 0.0))
+        with scope("polyline_encoder"):
+            pts, mv = b["map_points"], b["map_valid"]
+            step = torch.cat([pts[..., 1:, :] - pts[..., :-1, :], torch.zeros_like(pts[..., :1, :])], -2)
+            step_valid = torch.cat([mv[..., 1:] & mv[..., :-1], torch.zeros_like(mv[..., :1])], -1)
+            vf = torch.cat([pts / self.ps, torch.where(step_valid[..., None], step / self.ss, 0.0), mv[..., None].float()], -1)
+            vert = self.vertex_mlp(torch.where(mv[..., None], vf, 0.0))
+            poly_valid = mv.any(-1)
+            pooled = torch.where(mv[..., None], vert, _NEG).amax(-2)
+            pooled = torch.where(poly_valid[..., None], pooled, 0.0)
+            polys = self.map_out(F.relu(pooled + self.map_kind(b["map_kind"].clamp(0, vocab.NUM_MAP_KINDS - 1))))
+        with scope("scene_attention"):
+            tt = self.token_type.weight
+            tokens = torch.cat([(ego + tt[0])[:, None], agents + tt[1], polys + tt[2]], 1)
+            valid = torch.cat([torch.ones_like(poly_valid[:, :1]), b["agent_valid"], poly_valid], 1)
+            for block in self.scene_blocks:
+                tokens = block(tokens, valid)
+        with scope("decoder_attention"):
+            q = self.mode_embed + self.anchor_mlp((self.anchors / self.ps).flatten(1))
+            q = q[None] + ego[:, None]
+            q_valid = torch.ones(q.shape[:2], dtype=torch.bool, device=q.device)
+            for block in self.decoder_blocks:
+                q = block(q, q_valid, tokens, valid)
+            return self.out_norm(q)
+
+    def ego_token(self, b):
         hv = b["hist_valid"][..., None]
         xy, t = b["hist_xy"], b["hist_time"]
         nxt_xy = torch.cat([xy[:, 1:], torch.zeros_like(xy[:, :1])], 1)
@@ -184,31 +229,7 @@ class TorchPlanner(nn.Module):
                               torch.sin(b["hist_yaw"])[..., None], hv.float(), steps], -1)  # fmt: skip
         speed, accel, yaw_rate, known = self.kinematics(b)
         kin = torch.stack([speed / self.vs, accel / self.acs, yaw_rate, known.float()], -1)
-        ego = self.ego_mlp(torch.cat([torch.where(hv, per_step, 0.0).flatten(1), torch.where(known[:, None], kin, 0.0)], -1))
-        agent = torch.cat([b["agent_center"] / self.ps, b["agent_size"] / self.ss, torch.cos(b["agent_yaw"])[..., None],
-                           torch.sin(b["agent_yaw"])[..., None], b["agent_velocity"] / self.vs,
-                           F.one_hot(b["agent_category"], vocab.NUM_CATEGORIES).float()], -1)  # fmt: skip
-        agents = self.agent_mlp(torch.where(b["agent_valid"][..., None], agent, 0.0))
-        pts, mv = b["map_points"], b["map_valid"]
-        step = torch.cat([pts[..., 1:, :] - pts[..., :-1, :], torch.zeros_like(pts[..., :1, :])], -2)
-        step_valid = torch.cat([mv[..., 1:] & mv[..., :-1], torch.zeros_like(mv[..., :1])], -1)
-        vf = torch.cat([pts / self.ps, torch.where(step_valid[..., None], step / self.ss, 0.0), mv[..., None].float()], -1)
-        vert = self.vertex_mlp(torch.where(mv[..., None], vf, 0.0))
-        poly_valid = mv.any(-1)
-        pooled = torch.where(mv[..., None], vert, _NEG).amax(-2)
-        pooled = torch.where(poly_valid[..., None], pooled, 0.0)
-        polys = self.map_out(F.relu(pooled + self.map_kind(b["map_kind"].clamp(0, vocab.NUM_MAP_KINDS - 1))))
-        tt = self.token_type.weight
-        tokens = torch.cat([(ego + tt[0])[:, None], agents + tt[1], polys + tt[2]], 1)
-        valid = torch.cat([torch.ones_like(poly_valid[:, :1]), b["agent_valid"], poly_valid], 1)
-        for block in self.scene_blocks:
-            tokens = block(tokens, valid)
-        q = self.mode_embed + self.anchor_mlp((self.anchors / self.ps).flatten(1))
-        q = q[None] + ego[:, None]
-        q_valid = torch.ones(q.shape[:2], dtype=torch.bool, device=q.device)
-        for block in self.decoder_blocks:
-            q = block(q, q_valid, tokens, valid)
-        return self.out_norm(q)
+        return self.ego_mlp(torch.cat([torch.where(hv, per_step, 0.0).flatten(1), torch.where(known[:, None], kin, 0.0)], -1))
 
     def ctra_controls(self, v0, accel, yaw_rate):
         k = torch.arange(self.horizon, dtype=v0.dtype, device=v0.device)
@@ -222,30 +243,37 @@ class TorchPlanner(nn.Module):
     def forward(self, b):
         """-> dict(modes, mode_logits, controls, residual, action_logits), shapes as in `nsjax.types.Plan`."""
         q = self.encode(b)
-        scene = q.mean(1)
-        speed, accel, yaw_rate, known = self.kinematics(b)
-        cmd = F.one_hot(b["command"].clamp(0, vocab.NUM_COMMANDS - 1), vocab.NUM_COMMANDS).to(scene.dtype)
-        v0 = torch.where(known, speed, F.softplus(self.unknown_speed(torch.cat([scene, cmd], -1))[:, 0]))
-        action_logits = self.action_head(scene)
-        dv = b["decision_valid"]
-        d = self.dec_mlp(self.dec_action(b["action"].clamp(0, vocab.NUM_ACTIONS - 1))
-                         + self.dec_speed(b["speed"].clamp(0, vocab.NUM_SPEEDS - 1)))  # fmt: skip
-        d = torch.where(dv[:, None], d, 0.0)
-        speed = b["speed"].clamp(0, len(vocab.SPEEDS) - 1)
-        pull = (self.speed_targets[speed] - v0).clamp(-self.max_bias, self.max_bias)
-        b_v = torch.where(dv & (speed != vocab.code("speed", "current")), torch.sigmoid(self.dec_gate(torch.cat([d, scene, (v0 / self.vs)[:, None]], -1))[:, 0]) * pull, 0.0)
-        q = q + d[:, None]
-        shape = q.shape[:-1] + (self.horizon, 2)
-        limits = torch.tensor(self.limits, dtype=q.dtype, device=q.device)
-        prior = self.ctra_controls(v0 + b_v, torch.where(known, self.prior_accel * accel, 0.0), torch.where(known, yaw_rate, 0.0))
-        eps = 1e-6
-        prior_raw = torch.atanh((prior / limits).clamp(-1.0 + eps, 1.0 - eps))
-        controls = limits * torch.tanh(self.controls(q).reshape(shape) + prior_raw[:, None])
-        v = (v0 + b_v)[:, None].expand(shape[:2])
-        baseline = kbm_rollout(v, controls, dt=self.dt, wheelbase=self.wheelbase, substeps=self.substeps)
-        residual = self.residual_scale * torch.tanh(self.residual(q).reshape(shape))
-        return {"modes": baseline + residual, "mode_logits": self.score(q)[..., 0], "controls": controls,
-                "residual": residual, "action_logits": action_logits}  # fmt: skip
+        with scope("heads"):
+            scene = q.mean(1)
+            speed, accel, yaw_rate, known = self.kinematics(b)
+            cmd = F.one_hot(b["command"].clamp(0, vocab.NUM_COMMANDS - 1), vocab.NUM_COMMANDS).to(scene.dtype)
+            v0 = torch.where(known, speed, F.softplus(self.unknown_speed(torch.cat([scene, cmd], -1))[:, 0]))
+            action_logits = self.action_head(scene)
+            dv = b["decision_valid"]
+            d = self.dec_mlp(self.dec_action(b["action"].clamp(0, vocab.NUM_ACTIONS - 1))
+                             + self.dec_speed(b["speed"].clamp(0, vocab.NUM_SPEEDS - 1)))  # fmt: skip
+            d = torch.where(dv[:, None], d, 0.0)
+            speed = b["speed"].clamp(0, len(vocab.SPEEDS) - 1)
+            pull = (self.speed_targets[speed] - v0).clamp(-self.max_bias, self.max_bias)
+            gate = torch.sigmoid(self.dec_gate(torch.cat([d, scene, (v0 / self.vs)[:, None]], -1))[:, 0])
+            b_v = torch.where(dv & (speed != vocab.code("speed", "current")), gate * pull, 0.0)
+            q = q + d[:, None]
+            shape = q.shape[:-1] + (self.horizon, 2)
+            limits = torch.tensor(self.limits, dtype=q.dtype, device=q.device)
+            prior = self.ctra_controls(v0 + b_v, torch.where(known, self.prior_accel * accel, 0.0), torch.where(known, yaw_rate, 0.0))
+            eps = 1e-6
+            prior_raw = torch.atanh((prior / limits).clamp(-1.0 + eps, 1.0 - eps))
+            controls_raw = self.controls(q).reshape(shape) + prior_raw[:, None]
+            residual_raw = self.residual(q).reshape(shape)
+            mode_logits = self.score(q)[..., 0]
+        with scope("bicycle_model"):
+            controls = limits * torch.tanh(controls_raw)
+            v = (v0 + b_v)[:, None].expand(shape[:2])
+            baseline = kbm_rollout(v, controls, dt=self.dt, wheelbase=self.wheelbase, substeps=self.substeps)
+            residual = self.residual_scale * torch.tanh(residual_raw)
+            modes = baseline + residual
+        return {"modes": modes, "mode_logits": mode_logits, "controls": controls, "residual": residual,
+                "action_logits": action_logits}  # fmt: skip
 
 
 def _own(x, command, k):
@@ -259,6 +287,11 @@ def _masked_mean(values, mask):
 
 def total_loss(plan, b, config, k):
     """`nsjax.losses.total_loss` in torch for the default terms -> (total, {name: mean})."""
+    with scope("losses"):
+        return _total_loss(plan, b, config, k)
+
+
+def _total_loss(plan, b, config, k):
     c = config
     target, valid, command = b["future_xy"], b["future_valid"], b["command"].clamp(0, vocab.NUM_COMMANDS - 1)
     own = _own(plan["modes"], command, k)  # (B, K, T, 2)

@@ -25,13 +25,15 @@ import pytest
 
 from conftest import REPO_ROOT
 
-SECTIONS = ("metrics", "train", "inference", "reasoning", "kbm", "sim", "memory")
+SECTIONS = ("metrics", "train", "profile", "inference", "reasoning", "kbm", "sim", "memory")
 # Rows measured at every size; the tiny run skips only what takes minutes by
 # nature (torch.compile's first step; the LLM extractor at seconds per frame).
 EXPECTED = {
     "metrics": {"metrics_vectorised_vs_shapely_loop"},
     "train": {"train_step_jax_vs_torch_eager", "train_step_jax_vs_torch_compile", "train_step_2_vs_1_devices",
               "train_step_flops_fraction", "ego_step_lean_vs_padded", "pipeline_vs_train_step"},
+    "profile": {f"profile_{p}_torch_vs_jax" for p in ("ego_encoder", "agent_encoder", "polyline_encoder", "scene_attention",
+                "decoder_attention", "heads", "bicycle_model", "losses", "optimizer", "host", "step")},
     "inference": {"inference_planner_headroom_10fps", "inference_planner_headroom_2hz",
                   "inference_decide_plan_headroom_10fps", "inference_decide_plan_headroom_2hz",
                   "inference_decide_plan_vs_planner"},

@@ -185,52 +185,51 @@ class VectorEncoder(nnx.Module):
         if sample.map.points.ndim != 4:
             raise ValueError(f"Sample.map.points must be (B, P, V, 2); got {sample.map.points.shape}")
 
-    def scene_tokens(self, sample: types.Sample, *, deterministic: bool) -> tuple[jnp.ndarray, jnp.ndarray, jnp.ndarray]:
-        """-> ego token (B, D), scene tokens (B, 1 + A + P, D) and their valid mask.
-
-        A store without agents (A = 0) or without a map (P = 0), such as the
-        ego-only nuScenes trajectories, has no such tokens: nothing is
-        encoded for them (shapes are static, so this is decided at trace time).
-        """
-        self._check(sample)
-        ego = self.ego_mlp(
-            ego_features(
-                sample.ego_history,
-                sample.ego_state,
-                history_kinematics(sample.ego_history),
-                use_ego_status=self.use_ego_status,
-                use_history_kinematics=self.use_history_kinematics,
-                position_scale=self.position_scale,
-                velocity_scale=self.velocity_scale,
-                acceleration_scale=self.acceleration_scale,
-                time_scale=self.time_scale,
+    def ego_token(self, sample: types.Sample) -> jnp.ndarray:
+        """-> the ego token (B, D) before its token-type embedding."""
+        with jax.named_scope("ego_encoder"):
+            return self.ego_mlp(
+                ego_features(
+                    sample.ego_history,
+                    sample.ego_state,
+                    history_kinematics(sample.ego_history),
+                    use_ego_status=self.use_ego_status,
+                    use_history_kinematics=self.use_history_kinematics,
+                    position_scale=self.position_scale,
+                    velocity_scale=self.velocity_scale,
+                    acceleration_scale=self.acceleration_scale,
+                    time_scale=self.time_scale,
+                )
             )
-        )
-        tokens = [ego[:, None, :] + self.token_type(jnp.zeros((1,), jnp.int32))]
-        valid = [jnp.ones(ego.shape[:1] + (1,), bool)]
-        if sample.agents.valid.shape[-1]:
-            agents = self.agent_mlp(agent_features(
-                sample.agents, position_scale=self.position_scale, size_scale=self.size_scale, velocity_scale=self.velocity_scale
-            ))  # fmt: skip
-            tokens.append(agents + self.token_type(jnp.ones((1,), jnp.int32)))
-            valid.append(sample.agents.valid)
-        if sample.map.valid.shape[-2]:
-            vert = self.vertex_mlp(vertex_features(sample.map, position_scale=self.position_scale, size_scale=self.size_scale))
-            poly_valid = jnp.any(sample.map.valid, axis=-1)
-            pooled = jnp.max(jnp.where(sample.map.valid[..., None], vert, _NEG), axis=-2)
-            pooled = jnp.where(poly_valid[..., None], pooled, 0.0)
-            polys = self.map_out(jax.nn.relu(pooled + self.map_kind(jnp.clip(sample.map.kind, 0, vocab.NUM_MAP_KINDS - 1))))
-            tokens.append(polys + self.token_type(jnp.full((1,), 2, jnp.int32)))
-            valid.append(poly_valid)
-        tokens, valid = jnp.concatenate(tokens, axis=1), jnp.concatenate(valid, axis=1)
-        for block in self.scene_blocks:
-            tokens = block(tokens, valid, deterministic=deterministic)
-        return ego, tokens, valid
 
-    def __call__(self, sample: types.Sample, *, deterministic: bool) -> jnp.ndarray:
-        """sample with batch dims (B,) -> Q_plan (B, 1, M, D)."""
-        with jax.named_scope("vector_encoder"):
-            ego, tokens, valid = self.scene_tokens(sample, deterministic=deterministic)
+    def agent_tokens(self, agents: types.Agents) -> jnp.ndarray:
+        """agents (B, A) -> agent tokens (B, A, D), token type included."""
+        with jax.named_scope("agent_encoder"):
+            feats = agent_features(
+                agents, position_scale=self.position_scale, size_scale=self.size_scale, velocity_scale=self.velocity_scale
+            )
+            return self.agent_mlp(feats) + self.token_type(jnp.ones((1,), jnp.int32))
+
+    def polyline_tokens(self, polylines: types.Polylines) -> tuple[jnp.ndarray, jnp.ndarray]:
+        """polylines (B, P, V) -> polyline tokens (B, P, D), token type included, and their valid mask (B, P)."""
+        with jax.named_scope("polyline_encoder"):
+            vert = self.vertex_mlp(vertex_features(polylines, position_scale=self.position_scale, size_scale=self.size_scale))
+            poly_valid = jnp.any(polylines.valid, axis=-1)
+            pooled = jnp.max(jnp.where(polylines.valid[..., None], vert, _NEG), axis=-2)
+            pooled = jnp.where(poly_valid[..., None], pooled, 0.0)
+            polys = self.map_out(jax.nn.relu(pooled + self.map_kind(jnp.clip(polylines.kind, 0, vocab.NUM_MAP_KINDS - 1))))
+            return polys + self.token_type(jnp.full((1,), 2, jnp.int32)), poly_valid
+
+    def mix_scene(self, tokens: jnp.ndarray, valid: jnp.ndarray, *, deterministic: bool) -> jnp.ndarray:
+        """Scene self-attention: tokens (B, N, D), valid (B, N) -> tokens (B, N, D)."""
+        with jax.named_scope("scene_attention"):
+            for block in self.scene_blocks:
+                tokens = block(tokens, valid, deterministic=deterministic)
+            return tokens
+
+    def decode_modes(self, ego: jnp.ndarray, tokens: jnp.ndarray, valid: jnp.ndarray, *, deterministic: bool) -> jnp.ndarray:
+        """Mode queries from the anchors and the ego token (B, D), attending to the scene tokens (B, N, D) -> Q_plan (B, 1, M, D)."""
+        with jax.named_scope("decoder_attention"):
             anchors = self.anchors.get_value() / self.position_scale
             q = self.mode_embed[...] + self.anchor_mlp(anchors.reshape(self.num_modes, -1))
             q = q[None] + ego[:, None, :]
@@ -238,3 +237,34 @@ class VectorEncoder(nnx.Module):
             for block in self.decoder_blocks:
                 q = block(q, q_valid, tokens, valid, deterministic=deterministic)
             return self.out_norm(q)[:, None]
+
+    def scene_tokens(self, sample: types.Sample, *, deterministic: bool) -> tuple[jnp.ndarray, jnp.ndarray, jnp.ndarray]:
+        """-> ego token (B, D), scene tokens (B, 1 + A + P, D) after the scene attention, and their valid mask."""
+        ego, tokens, valid = self.input_tokens(sample)
+        return ego, self.mix_scene(tokens, valid, deterministic=deterministic), valid
+
+    def input_tokens(self, sample: types.Sample) -> tuple[jnp.ndarray, jnp.ndarray, jnp.ndarray]:
+        """-> ego token (B, D), scene tokens (B, 1 + A + P, D) before the scene attention, and their valid mask.
+
+        A store without agents (A = 0) or without a map (P = 0), such as the
+        ego-only nuScenes trajectories, has no such tokens: nothing is
+        encoded for them (shapes are static, so this is decided at trace time).
+        """
+        self._check(sample)
+        ego = self.ego_token(sample)
+        tokens = [ego[:, None, :] + self.token_type(jnp.zeros((1,), jnp.int32))]
+        valid = [jnp.ones(ego.shape[:1] + (1,), bool)]
+        if sample.agents.valid.shape[-1]:
+            tokens.append(self.agent_tokens(sample.agents))
+            valid.append(sample.agents.valid)
+        if sample.map.valid.shape[-2]:
+            polys, poly_valid = self.polyline_tokens(sample.map)
+            tokens.append(polys)
+            valid.append(poly_valid)
+        return ego, jnp.concatenate(tokens, axis=1), jnp.concatenate(valid, axis=1)
+
+    def __call__(self, sample: types.Sample, *, deterministic: bool) -> jnp.ndarray:
+        """sample with batch dims (B,) -> Q_plan (B, 1, M, D)."""
+        with jax.named_scope("vector_encoder"):
+            ego, tokens, valid = self.scene_tokens(sample, deterministic=deterministic)
+            return self.decode_modes(ego, tokens, valid, deterministic=deterministic)
