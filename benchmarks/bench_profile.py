@@ -294,7 +294,7 @@ def markdown(result: dict) -> str:
                      f"{tp_['total_ms'] / tsum:.1%} |")  # fmt: skip
     lines.append(f"| sum of parts | | | {jsum:.2f} | 100% | | | {tsum:.2f} | 100% |")
     lines.append(f"| whole step, measured | | | {j['step_ms']:.2f} | | | | {t['step_ms']:.2f} | |")
-    lines += ["", f"nsjax: {j['method']}; "heads" is the decoder minus the bicycle model timed alone; the whole step is one "
+    lines += ["", f"nsjax: {j['method']}; heads is the decoder minus the bicycle model timed alone; the whole step is one "
               f"compiled train step (host work excluded, batch on device). PyTorch: {t['method']}, host work included; the profiler's own overhead is in its figures."]
     return "\n".join(lines)
 
