@@ -94,7 +94,9 @@ def _time_part(fn, graphdef, params, rest, acts, data, *, repeats: int) -> dict:
 
         grad_fn = nnx.value_and_grad(scalar, argnums=(nnx.DiffState(0, nnx.Param), 1), has_aux=True)
         (_, out), grads = grad_fn(nnx.merge(graphdef, p, r), a)
-        return out, grads
+        # One scalar from all gradients: every real gradient is computed, while the zeros of the parameters
+        # the part does not use fold away instead of being written out as a copy of the whole model.
+        return out, sum(jnp.sum(g) for g in jax.tree.leaves(grads))
 
     f = _median_ms(lambda: jax.block_until_ready(fwd(params, rest, acts, data)), repeats)
     fb = _median_ms(lambda: jax.block_until_ready(fwd_bwd(params, rest, acts, data, cotangent)), repeats)
@@ -109,12 +111,14 @@ def jax_profile(config, anchors, batches, *, repeats: int, pipeline_iter) -> dic
     from flax import nnx
 
     from nsjax import losses, model as model_lib
+    from nsjax.data import packing
     from nsjax.train import loop, optim, step as step_lib
 
     model = model_lib.build_model(config, anchors)
     graphdef, params, rest = nnx.split(model, nnx.Param, ...)
     mesh = step_lib.make_mesh(1)
-    batch = step_lib.shard_batch(batches[0], mesh)
+    buckets = config.train.pack_buckets
+    batch = step_lib.shard_batch(packing.pack_batch(batches[0], buckets), mesh)  # as `nsjax train` packs it
     sample, decision = batch.sample, batch.decision
     out = {}
 
@@ -176,7 +180,8 @@ def jax_profile(config, anchors, batches, *, repeats: int, pipeline_iter) -> dic
     ms = _median_ms(lambda: jax.block_until_ready(optimizer(grads, state.opt_state, params)), repeats)
     out["optimizer"] = {"forward_ms": ms, "backward_ms": 0.0, "total_ms": ms}
 
-    host = C.times(lambda: jax.block_until_ready(step_lib.shard_batch(next(pipeline_iter), mesh)), repeats=repeats, warmup=3)
+    draw = lambda: step_lib.shard_batch(packing.pack_batch(next(pipeline_iter), buckets), mesh)  # noqa: E731
+    host = C.times(lambda: jax.block_until_ready(draw()), repeats=repeats, warmup=3)
     ms = float(np.median(host)) * 1e3
     out["host"] = {"forward_ms": ms, "backward_ms": 0.0, "total_ms": ms}
 
@@ -190,7 +195,9 @@ def jax_profile(config, anchors, batches, *, repeats: int, pipeline_iter) -> dic
         jax.block_until_ready(metrics)
 
     step_ms = _median_ms(whole, repeats)
-    return {"parts": out, "step_ms": step_ms, "method": "each part jit-compiled alone: forward, and forward + backward (a vector-Jacobian product)"}
+    shape = f"A {sample.agents.valid.shape[1]}, P {sample.map.valid.shape[1]} x {sample.map.valid.shape[2]}"
+    return {"parts": out, "step_ms": step_ms, "packed_shape": shape if buckets > 0 else "not packed",
+            "method": "each part jit-compiled alone: forward, and forward + backward (a vector-Jacobian product)"}
 
 
 # --- PyTorch ----------------------------------------------------------------------------------------
@@ -280,7 +287,8 @@ def markdown(result: dict) -> str:
     tsum = sum(t["parts"][p]["total_ms"] for p in rows)
     lines = [
         f"Run of {result['date']} on {result['machine']} (load average {result['load_before']} before, "
-        f"{result['load_after']} after; {result['shape']}; PyTorch {t['threads']} threads, XLA the same cores).",
+        f"{result['load_after']} after; {result['shape']}, nsjax's batch packed to {j.get('packed_shape', 'n/a')} as "
+        f"`nsjax train` packs it, PyTorch's padded; PyTorch {t['threads']} threads, XLA the same cores).",
         "",
         "| part | nsjax fwd ms | nsjax bwd ms | nsjax ms | nsjax share | PyTorch fwd ms | PyTorch bwd ms | PyTorch ms | PyTorch share |",
         "|---|---:|---:|---:|---:|---:|---:|---:|---:|",

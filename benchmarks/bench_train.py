@@ -10,6 +10,10 @@ decisions, prefetched so that only the step is timed):
   planner and losses in PyTorch, same parameter count and same loss on the
   same batch asserted), eager and `torch.compile`d, with AdamW + clipping,
   the JAX step timed in blocks on either side of each PyTorch contender;
+- the step on batches packed as `nsjax train` packs them (`nsjax.data.packing`:
+  valid agents / polylines first, axes cut to the batch's bucketed maximum;
+  every JAX figure here uses them) against the same step on the store's
+  padded shapes, alternating blocks;
 - a 2-device data-parallel mesh against a 1-device one, in alternating
   blocks on 2 forced host devices (XLA_FLAGS=--xla_force_host_platform_device_count=2);
 - the step's FLOPs (XLA cost analysis of the compiled step) per second as a
@@ -65,10 +69,11 @@ class JaxTrainer:
     see the same machine load.
     """
 
-    def __init__(self, config, anchors, batches, *, num_devices: int = 1):
+    def __init__(self, config, anchors, batches, *, num_devices: int = 1, pack_buckets: int | None = None):
         import jax
 
         from nsjax import model as model_lib
+        from nsjax.data import packing
         from nsjax.train import loop, optim, step as step_lib
 
         mesh = step_lib.make_mesh(num_devices)
@@ -77,6 +82,15 @@ class JaxTrainer:
         graphdef, state = step_lib.init_state(model, tx)
         self.state = jax.device_put(state, step_lib.replicated(mesh))
         train_step = step_lib.make_train_step(graphdef, tx, loop.make_loss_fn(config), mesh)
+        # Packed as `nsjax train` packs them (train.pack_buckets); all batches cut to the largest of their shapes,
+        # so one executable serves them all.
+        buckets = config.train.pack_buckets if pack_buckets is None else pack_buckets
+        sizes = [packing.packed_sizes(b.sample, buckets) for b in batches] if buckets > 0 else []
+        if sizes:
+            largest = packing.PackedSizes(*(max(getattr(s, f) for s in sizes) for f in ("agents", "polylines", "points")))
+            batches = [b.replace(sample=packing.pack_sample(b.sample, largest)) for b in batches]
+        self.shape = {"agents": np.shape(batches[0].sample.agents.valid)[1], "polylines": np.shape(batches[0].sample.map.valid)[1],
+                      "points": np.shape(batches[0].sample.map.valid)[2]}  # fmt: skip
         self.batches = itertools.cycle([step_lib.shard_batch(b, mesh) for b in batches])
         self.batch_size = int(np.shape(batches[0].sample.command)[0])
         self.key = jax.random.PRNGKey(0)
@@ -252,7 +266,8 @@ def ego_lean_vs_padded(config, *, steps: int, rounds: int = 2) -> dict:
     for lean in (True, False):
         store, decisions = C.ego_subset_inputs(lean=lean)
         anchors = model_lib.fit_anchors(config, store)
-        trainers[lean] = JaxTrainer(config, anchors, host_batches(store, decisions, batch_size=config.train.batch_size, count=4))
+        trainers[lean] = JaxTrainer(config, anchors, host_batches(store, decisions, batch_size=config.train.batch_size, count=4),
+                                    pack_buckets=0)  # the store's shapes as they are: that is the comparison
     for _ in range(rounds):
         for lean in (False, True):
             trainers[lean].timed(steps)
@@ -328,6 +343,13 @@ def run(*, quick: bool = False, tiny: bool = False, torch_compile: bool | None =
     achieved = jx.flops_per_step * half / blocks[-1]
     pipe = pipeline_rate(store, decisions, batch_size=bs, batches=4 if tiny else (20 if quick else 60))
     consume = jx.rate([jx.run(half)], half)["samples_per_s"] / bs  # the step right after the pipeline
+    padded = JaxTrainer(config, anchors, batches, pack_buckets=0)
+    packed_blocks, padded_blocks = [], []
+    for _ in range(2):  # alternating blocks: padded, packed, padded, packed
+        padded_blocks.append(padded.run(half))
+        packed_blocks.append(jx.run(half))
+    packed_rate, padded_rate = jx.rate(packed_blocks, half), padded.rate(padded_blocks, half)
+    C.log(f"train: packed {packed_rate['samples_per_s']:.1f} vs padded {padded_rate['samples_per_s']:.1f} samples/s ({jx.shape})")
     nan = {"samples_per_s": float("nan")}
     dev = devices_rates(config, anchors, batches, steps=steps, tiny=tiny, one=jx) if devices else \
         {"devices_1": nan, "devices_2": nan, "where": "skipped"}  # fmt: skip
@@ -339,12 +361,18 @@ def run(*, quick: bool = False, tiny: bool = False, torch_compile: bool | None =
         C.row("train_step_jax_vs_torch_eager", jax_eager["samples_per_s"] / te["samples_per_s"], "x",
               a="nsjax jit train step (samples/s)", b="PyTorch eager train step (samples/s)",
               a_value=jax_eager["samples_per_s"], b_value=te["samples_per_s"], unit_ab="samples/s", shape=shape,
-              compile_s_jax=jx.compile_s, torch_threads=te["threads"], **check),
+              compile_s_jax=jx.compile_s, torch_threads=te["threads"], jax_packed_shape=jx.shape, **check),
         C.row("train_step_jax_vs_torch_compile", jax_compile["samples_per_s"] / tc["samples_per_s"], "x",
               a="nsjax jit train step (samples/s)", b="PyTorch torch.compile train step (samples/s)",
               a_value=jax_compile["samples_per_s"], b_value=tc["samples_per_s"], unit_ab="samples/s",
               compile_s_jax=jx.compile_s, first_step_s_torch_compile=tc["first_step_s"], torch_threads=tc["threads"],
               **({"skipped": tc["skipped"]} if "skipped" in tc else {})),
+        C.row("train_step_packed_vs_padded", packed_rate["samples_per_s"] / padded_rate["samples_per_s"], "x",
+              a="nsjax train step on batches packed to their valid agents / polylines / points (samples/s)",
+              b="the same step on the store's padded shapes (samples/s)", a_value=packed_rate["samples_per_s"],
+              b_value=padded_rate["samples_per_s"], unit_ab="samples/s", packed_shape=jx.shape, padded_shape=padded.shape,
+              flops_per_step_packed=jx.flops_per_step, flops_per_step_padded=padded.flops_per_step,
+              timing="alternating blocks padded, packed, padded, packed"),
         C.row("train_step_2_vs_1_devices", dev["devices_2"]["samples_per_s"] / dev["devices_1"]["samples_per_s"], "x",
               a="2 forced CPU devices, data-parallel mesh (samples/s)", b="1 device (samples/s)",
               a_value=dev["devices_2"]["samples_per_s"], b_value=dev["devices_1"]["samples_per_s"], unit_ab="samples/s",

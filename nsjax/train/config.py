@@ -28,6 +28,10 @@ def get_section() -> ml_collections.ConfigDict:
     # Tiny data sets may lack a command's futures: True clusters all commands' futures for it.
     c.allow_pooled_anchors = False
     c.num_devices = 0  # 0: every local device; otherwise the first N
+    # Each batch is cut to the agents / polylines / map points it really holds, rounded up to one of this many
+    # sizes per axis (`nsjax.data.packing`: same loss, less padding encoded; at most buckets^3 compiles).
+    # 0: the store's padded shapes. Multi-process runs always use those (every process must trace one shape).
+    c.pack_buckets = 4
     # Multi-host (docs/multihost.md): when set (here or by NSJAX_COORDINATOR_ADDRESS, NSJAX_NUM_PROCESSES,
     # NSJAX_PROCESS_ID), jax.distributed.initialize joins the processes; "auto": JAX's cluster detection.
     c.coordinator_address = ""
@@ -43,7 +47,7 @@ def get_section() -> ml_collections.ConfigDict:
 _CHECKS = {
     "train.num_steps": "int>=1", "train.batch_size": "int>=1", "train.log_every": "int>=1",
     "train.checkpoint_every": "int>=1", "train.keep_checkpoints": "int>=1", "train.warmup_steps": "int>=0",
-    "train.learning_rate": ">=0", "train.num_devices": "int>=0",
+    "train.learning_rate": ">=0", "train.num_devices": "int>=0", "train.pack_buckets": "int>=0",
     "data.num_future": "int>=1", "data.num_history": "int>=1", "data.dt": ">0", "data.max_agents": "int>=1",
     "data.max_gt_boxes": "int>=1", "data.max_polylines": "int>=1", "data.points_per_polyline": "int>=2",
     "data.scenes_per_shard": "int>=1", "data.synthetic_scenes": "int>=1", "data.synthetic_seconds": ">0",

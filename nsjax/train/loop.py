@@ -1,8 +1,9 @@
 """`train(config, workdir)`: the whole training job, resumable (`nsjax train` evaluates after it).
 
-Inputs are prepared on first use (see `nsjax.train.inputs`), the train step
-is compiled once, metrics are pulled to the host only every `log_every`
-steps, and a checkpoint (model, optimiser, step, grain iterator) is written
+Inputs are prepared on first use (see `nsjax.train.inputs`), each batch is
+packed to the agents and polylines it holds (`nsjax.data.packing`: the step
+compiles once per bucket of shapes, a few times in all), metrics are pulled
+to the host only every `log_every` steps, and a checkpoint (model, optimiser, step, grain iterator) is written
 every `checkpoint_every` steps and at the end. Re-running with the same
 workdir resumes from the latest checkpoint and continues the same run.
 """
@@ -18,7 +19,7 @@ import numpy as np
 from flax import nnx
 
 from nsjax import losses, model as model_lib
-from nsjax.data import pipeline
+from nsjax.data import packing, pipeline
 from nsjax.train import checkpoint, distributed, inputs as inputs_lib, logs, optim, step as step_lib
 from nsjax.train.config import check_config
 
@@ -99,8 +100,12 @@ def train(config: ml_collections.ConfigDict, workdir, *, progress: bool = True) 
     start, total = int(state.step), config.train.num_steps
     bar = _progress(start, total, enabled=progress and is_main)
     pending, last, t0, seen = [], {}, time.perf_counter(), 0
+    buckets = config.train.pack_buckets if jax.process_count() == 1 else 0  # processes must agree on shapes
+    shapes = set()  # the packed shapes the step has been given
     for step in range(start, total):
-        batch = step_lib.shard_batch(next(data_iter), mesh)
+        host = packing.pack_batch(next(data_iter), buckets)
+        shapes.add(tuple(np.shape(x) for x in jax.tree.leaves(host)))
+        batch = step_lib.shard_batch(host, mesh)
         with distributed.peer_errors(f"step {step + 1}"):
             state, metrics = train_step(state, batch, key)
         pending.append(metrics)
@@ -108,8 +113,8 @@ def train(config: ml_collections.ConfigDict, workdir, *, progress: bool = True) 
         done = step + 1
         if done % config.train.log_every == 0 or done == total:
             with distributed.peer_errors(f"step {done}"):
-                host = jax.device_get(pending)  # the only host pull: every log_every steps
-            last = {k: float(np.mean([m[k] for m in host])) for k in host[-1]}
+                pulled = jax.device_get(pending)  # the only host pull: every log_every steps
+            last = {k: float(np.mean([m[k] for m in pulled])) for k in pulled[-1]}
             logs.check_finite(done, last)
             elapsed = time.perf_counter() - t0
             last["throughput/samples_per_s"] = seen / elapsed
@@ -121,8 +126,9 @@ def train(config: ml_collections.ConfigDict, workdir, *, progress: bool = True) 
         bar.update(1)
     bar.close()
     logger.close()
-    if train_step.num_traces() > 1:  # compile-once contract
-        raise RuntimeError(f"train step traced {train_step.num_traces()} times; shapes or dtypes changed between steps")
+    if train_step.num_traces() > len(shapes):  # compile once per packed shape
+        raise RuntimeError(f"train step traced {train_step.num_traces()} times for {len(shapes)} batch shape(s); "
+                           "dtypes or static arguments changed between steps")
     if is_main:
         print(f"nsjax train: checkpoints in {manager.directory} (step {int(state.step)}), logs in {logger.path}")
     return {"step": int(state.step), "metrics": last, "checkpoint_dir": str(manager.directory), "log": str(logger.path),
