@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import jax
 import jax.numpy as jnp
 from flax import nnx
@@ -14,8 +16,19 @@ SMALL_INIT = nnx.initializers.variance_scaling(0.01, "fan_in", "truncated_normal
 TINY_INIT = nnx.initializers.variance_scaling(1e-6, "fan_in", "truncated_normal")
 
 
+def _as_rows(x: jnp.ndarray) -> jnp.ndarray:
+    """(..., F) -> (N, F) with N the product of the leading dims (an explicit size: zero-size inputs stay valid).
+
+    XLA:CPU runs a dense layer's backward several times faster on a 2-D
+    operand than on an N-D one (the kernel gradient then contracts one axis,
+    not all leading ones): benchmarks/bench_profile.py measured the polyline
+    encoder's backward at over 10x its forward before this.
+    """
+    return jnp.reshape(x, (math.prod(x.shape[:-1]), x.shape[-1]))
+
+
 class MLP(nnx.Module):
-    """Linear -> ReLU -> ... -> Linear over the last axis."""
+    """Linear -> ReLU -> ... -> Linear over the last axis (run on the rows of a 2-D view)."""
 
     def __init__(self, features: list[int] | tuple[int, ...], *, rngs: nnx.Rngs, out_init=None):
         layers = []
@@ -26,11 +39,13 @@ class MLP(nnx.Module):
         self.layers = nnx.List(layers)
 
     def __call__(self, x: jnp.ndarray) -> jnp.ndarray:
+        lead = x.shape[:-1]
+        x = _as_rows(x)
         for i, layer in enumerate(self.layers):
             x = layer(x)
             if i < len(self.layers) - 1:
                 x = jax.nn.relu(x)
-        return x
+        return jnp.reshape(x, lead + x.shape[-1:])
 
 
 class FeedForward(nnx.Module):
@@ -41,8 +56,8 @@ class FeedForward(nnx.Module):
         self.drop = nnx.Dropout(dropout, rngs=rngs)
 
     def __call__(self, x, *, deterministic: bool):
-        h = self.down(jax.nn.gelu(self.up(self.norm(x))))
-        return x + self.drop(h, deterministic=deterministic)
+        h = self.down(jax.nn.gelu(self.up(_as_rows(self.norm(x)))))
+        return x + self.drop(jnp.reshape(h, x.shape), deterministic=deterministic)
 
 
 class Attention(nnx.Module):
