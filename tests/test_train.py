@@ -144,7 +144,10 @@ def test_one_and_two_devices_give_the_same_losses(data_dir, tmp_path):
     for a, b in zip(one["losses"], two["losses"]):
         for k in a:
             np.testing.assert_allclose(a[k], b[k], rtol=1e-4, atol=1e-5, err_msg=k)
-    np.testing.assert_allclose(one["params"], two["params"], rtol=1e-4, atol=1e-5)
+    # Per-leaf sums of |param| run from 1e-6 to 2e2. A leaf with (almost) no gradient moves only by Adam's
+    # normalised float noise, which the 2-device all-reduce order changes (one such leaf: 3.4e-6 vs 1.5e-5 on
+    # one CPU, equal on another); a real divergence (a wrong gradient mean) shifts sums by far more than 1e-4.
+    np.testing.assert_allclose(one["params"], two["params"], rtol=1e-4, atol=1e-4)
 
 
 def test_train_step_counts_a_retrace_when_shapes_change(data_dir):
