@@ -45,6 +45,7 @@ sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
 import _common as C  # noqa: E402
 
 MATMUL_N = 1024  # square float32 matmul used as the machine's FLOP/s ceiling
+PACK_BUCKETS = 4  # the packed side of the packed-vs-padded row (train.pack_buckets is 0 by default)
 
 
 def host_batches(store, decisions, *, batch_size: int, count: int) -> list:
@@ -344,12 +345,13 @@ def run(*, quick: bool = False, tiny: bool = False, torch_compile: bool | None =
     pipe = pipeline_rate(store, decisions, batch_size=bs, batches=4 if tiny else (20 if quick else 60))
     consume = jx.rate([jx.run(half)], half)["samples_per_s"] / bs  # the step right after the pipeline
     padded = JaxTrainer(config, anchors, batches, pack_buckets=0)
+    packed = JaxTrainer(config, anchors, batches, pack_buckets=PACK_BUCKETS)
     packed_blocks, padded_blocks = [], []
     for _ in range(2):  # alternating blocks: padded, packed, padded, packed
         padded_blocks.append(padded.run(half))
-        packed_blocks.append(jx.run(half))
-    packed_rate, padded_rate = jx.rate(packed_blocks, half), padded.rate(padded_blocks, half)
-    C.log(f"train: packed {packed_rate['samples_per_s']:.1f} vs padded {padded_rate['samples_per_s']:.1f} samples/s ({jx.shape})")
+        packed_blocks.append(packed.run(half))
+    packed_rate, padded_rate = packed.rate(packed_blocks, half), padded.rate(padded_blocks, half)
+    C.log(f"train: packed {packed_rate['samples_per_s']:.1f} vs padded {padded_rate['samples_per_s']:.1f} samples/s ({packed.shape})")
     nan = {"samples_per_s": float("nan")}
     dev = devices_rates(config, anchors, batches, steps=steps, tiny=tiny, one=jx) if devices else \
         {"devices_1": nan, "devices_2": nan, "where": "skipped"}  # fmt: skip
@@ -370,8 +372,8 @@ def run(*, quick: bool = False, tiny: bool = False, torch_compile: bool | None =
         C.row("train_step_packed_vs_padded", packed_rate["samples_per_s"] / padded_rate["samples_per_s"], "x",
               a="nsjax train step on batches packed to their valid agents / polylines / points (samples/s)",
               b="the same step on the store's padded shapes (samples/s)", a_value=packed_rate["samples_per_s"],
-              b_value=padded_rate["samples_per_s"], unit_ab="samples/s", packed_shape=jx.shape, padded_shape=padded.shape,
-              flops_per_step_packed=jx.flops_per_step, flops_per_step_padded=padded.flops_per_step,
+              b_value=padded_rate["samples_per_s"], unit_ab="samples/s", packed_shape=packed.shape, padded_shape=padded.shape,
+              flops_per_step_packed=packed.flops_per_step, flops_per_step_padded=padded.flops_per_step,
               timing="alternating blocks padded, packed, padded, packed"),
         C.row("train_step_2_vs_1_devices", dev["devices_2"]["samples_per_s"] / dev["devices_1"]["samples_per_s"], "x",
               a="2 forced CPU devices, data-parallel mesh (samples/s)", b="1 device (samples/s)",

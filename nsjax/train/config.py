@@ -32,8 +32,11 @@ def get_section() -> ml_collections.ConfigDict:
     c.num_devices = 0  # 0: every local device; otherwise the first N
     # Each batch is cut to the agents / polylines / map points it really holds, rounded up to one of this many
     # sizes per axis (`nsjax.data.packing`: same loss, less padding encoded; at most buckets^3 compiles).
-    # 0: the store's padded shapes. Multi-process runs always use those (every process must trace one shape).
-    c.pack_buckets = 4
+    # 0 (default): the store's padded shapes. Opt-in because dropout draws its masks over the packed shapes,
+    # so a packed run is not the padded run's twin, and multi-process runs cannot pack (every process must
+    # trace one shape): with packing on, N processes would no longer train exactly as one. On the default
+    # synthetic data batches reach the caps and packing changes nothing; it pays on sparse real stores.
+    c.pack_buckets = 0
     # Multi-host (docs/multihost.md): when set (here or by NSJAX_COORDINATOR_ADDRESS, NSJAX_NUM_PROCESSES,
     # NSJAX_PROCESS_ID), jax.distributed.initialize joins the processes; "auto": JAX's cluster detection.
     c.coordinator_address = ""
