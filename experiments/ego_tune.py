@@ -92,6 +92,11 @@ def merge_earlier(result: dict, holdout: int) -> dict:
     return {**result, "candidates": merged, "overrides": {k: CANDIDATES[k] for k in merged}}
 
 
+def _seed0(candidate: dict) -> dict:
+    """A candidate's seed-0 row (its key is a str once read back from the JSON)."""
+    return next(iter(candidate["seeds"].values()))
+
+
 def table(result: dict) -> str:
     cols = ("l2_1s", "l2_2s", "l2_3s", "l2_avg", "l2_avg_past", "l2_avg_first")
     head = ("| predictor (held-out train scenes) | L2 1s (m) | L2 2s | L2 3s | L2 Avg. | L2 Avg., >= 1 past pose | "
@@ -101,7 +106,7 @@ def table(result: dict) -> str:
     rows = [f"| {names[k]} | " + " | ".join(f"{r[c]:.3f}" for c in cols) + " | - | - |"
             for k, r in result["references"].items() if k in names]  # fmt: skip
     for k, r in result["candidates"].items():
-        row = next(iter(r["seeds"].values()))  # seed 0 (a str key once read back from the JSON)
+        row = _seed0(r)
         wall = f"{row['wall_seconds']:.0f}" if "wall_seconds" in row else "-"
         earlier = " (earlier session)" if "transcribed_from" in row else ""
         rows.append(f"| kbm_asp `{k}` (seed 0){earlier} | " + " | ".join(f"{row[c]:.3f}" for c in cols)
@@ -112,8 +117,8 @@ def table(result: dict) -> str:
             f"scored on {f['evaluated']} held-out frames with a full 3 s future ({f['no_past']} of them frame 0). "
             "Written by experiments/ego_tune.py; the validation split is not read."
             + (" Rows marked 'earlier session' were scored by this script at d083152 and are carried over from its table "
-               "(3 decimals; their runs are not on this machine)." if any("transcribed_from" in next(iter(r["seeds"].values()))
-                                                                         for r in result["candidates"].values()) else ""))  # fmt: skip
+               "(3 decimals; their runs are not on this machine)." if any("transcribed_from" in _seed0(r) for r in result["candidates"].values())
+               else ""))  # fmt: skip
     return head + "\n" + "\n".join(rows) + note
 
 

@@ -1,9 +1,10 @@
 """`train(config, workdir)`: the whole training job, resumable (`nsjax train` evaluates after it).
 
-Inputs are prepared on first use (see `nsjax.train.inputs`), each batch is
-packed to the agents and polylines it holds (`nsjax.data.packing`: the step
-compiles once per bucket of shapes, a few times in all), metrics are pulled
-to the host only every `log_every` steps, and a checkpoint (model, optimiser, step, grain iterator) is written
+Inputs are prepared on first use (see `nsjax.train.inputs`), with
+`train.pack_buckets` > 0 each batch is packed to the agents and polylines it
+holds (`nsjax.data.packing`: the step compiles once per bucket of shapes),
+metrics are pulled to the host only every `log_every` steps, and a
+checkpoint (model, optimiser, step, grain iterator) is written
 every `checkpoint_every` steps and at the end. Re-running with the same
 workdir resumes from the latest checkpoint and continues the same run.
 """
