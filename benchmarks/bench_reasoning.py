@@ -25,6 +25,12 @@
    (the engine's private steps timed in turn; relative shares stay
    meaningful on a loaded machine). An engine without the C-API model
    reader counts reading the model's symbols as solving.
+5. Fuzz (--fuzz N, off by default): the worst case of the rule path, the
+   seeded generated and mutated rules of tests/test_reasoning_fuzz.py, 8
+   new rules on every frame (each grounded, many of them rebuilding or
+   regrounding the Control); wall-clock and CPU p50/p99/max per frame and
+   the Controls built. The fuzz test bounds this work deterministically
+   (Controls built per frame, ground instances per rule); this is its time.
 """
 
 from __future__ import annotations
@@ -246,6 +252,28 @@ def bench_precompute(n_frames: int, store_path: str | None, workers: int, shard=
     return out
 
 
+def bench_fuzz(n_frames: int, seed: int) -> dict:
+    sys.path.insert(0, str(REPO / "tests"))
+    import test_reasoning_fuzz as fuzz  # the fuzz test's rule generators and scenes: one definition of the fuzz
+
+    rng = __import__("random").Random(seed)
+    r = Reasoner(rconfig.get_section(), extractor=None)
+    wall, cpu = [], []
+    for _ in range(n_frames):
+        sc = fuzz.SCENES[rng.randrange(len(fuzz.SCENES))]
+        rules = [(fuzz._mutated if rng.random() < 0.6 else fuzz._generated)(rng) for _ in range(8)]
+        w0, c0 = time.perf_counter(), time.thread_time()
+        r.decide(sc, rules)
+        wall.append(time.perf_counter() - w0)
+        cpu.append(time.thread_time() - c0)
+    out = {"frames": n_frames, "wall_ms": pct(wall), "cpu_ms": pct(cpu), "controls_built": r.engine.builds,
+           "rebuilds": r.engine.rebuilds, "load_average_1min": round(os.getloadavg()[0], 2)}
+    print(f"fuzz {n_frames} frames x 8 rules: wall p50 {out['wall_ms']['p50']:.1f} p99 {out['wall_ms']['p99']:.1f} "
+          f"max {out['wall_ms']['max']:.1f} ms | cpu p50 {out['cpu_ms']['p50']:.1f} p99 {out['cpu_ms']['p99']:.1f} "
+          f"max {out['cpu_ms']['max']:.1f} ms | {r.engine.builds} Controls built | load {out['load_average_1min']}")
+    return out
+
+
 def rss_mb() -> float:
     with open("/proc/self/status") as f:
         for line in f:
@@ -280,6 +308,7 @@ def main() -> int:
     p.add_argument("--precompute", type=int, default=2000, help="frames for the precompute benchmark (0: skip)")
     p.add_argument("--memory", type=int, default=20000, help="frames for the memory benchmark (0: skip)")
     p.add_argument("--phases", type=int, default=0, help="frames for the per-phase CPU split of the latency path (0: skip)")
+    p.add_argument("--fuzz", type=int, default=0, help="frames of fuzzed rules, 8 per frame (0: skip)")
     p.add_argument("--store", help="sample store for the precompute benchmark (default: nuScenes-mini from ../shared/data)")
     p.add_argument("--workers", type=int, default=1, help="precompute workers (>1 runs the whole store, not cycled)")
     p.add_argument("--shard", default="0/1", metavar="I/N", help="precompute only this shard (run I = 0..N-1 in parallel)")
@@ -299,6 +328,8 @@ def main() -> int:
         res["memory"] = bench_memory(args.memory, args.seed)
     if args.phases:
         res["phases"] = bench_phases(args.phases, args.seed)
+    if args.fuzz:
+        res["fuzz"] = bench_fuzz(args.fuzz, args.seed)
     if args.out:
         pathlib.Path(args.out).write_text(json.dumps(res, indent=1))
         print(f"wrote {args.out}")

@@ -6,13 +6,16 @@ Seeded, so a failure reproduces. Three properties per frame (issue 11):
     lowest limit the axioms set (their caps and their emergency/safety/legal
     suggestions, `aminlim` of axioms/arbitration_base.lp), and adding rules never
     lowers the winning tier below the axioms-only one;
-  * each frame decides in under a second.
+  * each frame's work is bounded: at most two Controls built (a pool-limit rebuild and
+    one regrounding that splits classes of inputs), and every accepted rule grounds to at
+    most `max_ground_estimate` instances over the full fact domains (counted by the
+    engine's probe, not estimated). Wall-clock latency under fuzzed rules is a benchmark
+    figure (`benchmarks/bench_reasoning.py --fuzz`), not a test.
 """
 
 from __future__ import annotations
 
 import random
-import time
 
 import pytest
 
@@ -84,20 +87,28 @@ def test_fuzzed_rules_never_escape_nor_outrank_the_axioms():
     rng = random.Random(11)
     reasoner = Reasoner(CFG, extractor=None)
     bounds = [_allowed_rank(reasoner, sc) for sc in SCENES]
-    frames, slowest, accepted, rejected = 0, 0.0, 0, 0
+    frames, most_builds, most_instances, accepted, rejected = 0, 0, 0, 0, 0
+    cap = int(CFG.max_ground_estimate)
     for _ in range(300):  # 300 frames x 8 rules = 2400 rules
         k = rng.randrange(len(SCENES))
         rules = [(_mutated if rng.random() < 0.6 else _generated)(rng) for _ in range(8)]
-        t0 = time.perf_counter()
+        builds = reasoner.engine.builds
         d = reasoner.decide(SCENES[k], rules)
-        slowest = max(slowest, time.perf_counter() - t0)
+        most_builds = max(most_builds, reasoner.engine.builds - builds)
         frames += 1
         max_rank, axiom_tier, rank = bounds[k]
         assert rank(d.speed) <= max_rank, (SCENES[k], rules, d.trace["winner"])
         assert TIER[d.tier] <= axiom_tier, (rules, d.trace["winner"])
+        for rule in reasoner.validate(None, rules).rules:
+            if (rule.head, rule.body) in reasoner.engine.quarantined:
+                continue
+            n = reasoner.engine.ground_instances(rule.head, rule.body)
+            assert n is not None and n <= cap, (rule.text, n)
+            most_instances = max(most_instances, n)
         accepted += len(d.trace["rules"])
         rejected += len(d.trace["rejected_rules"])
-    assert slowest < 1.0, f"slowest frame {slowest:.3f} s"
+    assert most_builds <= 2, most_builds
+    assert most_instances > 100  # the probe counted real groundings (3,904 at most with seed 11)
     assert accepted > 200 and rejected > 700, (accepted, rejected)  # both paths were exercised
 
 

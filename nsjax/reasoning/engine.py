@@ -297,6 +297,8 @@ class InputPlan:
       classes: the base-read atoms in classes of interchangeable ones (a class of one when not).
       class_of: input atom -> its class (base-read atoms only).
       reads: (head, body) of a rule -> the input atoms its ground bodies read.
+      instances: (head, body) of a rule -> its ground instances over the full domains (the work it adds to
+        every Control it joins; the validator caps an estimate of it, `max_ground_estimate`).
     """
 
     def __init__(self, full_program: str):
@@ -321,6 +323,7 @@ class InputPlan:
         self.class_of = {key: i for i, members in enumerate(self.classes) for key in members}
         self._bare = without_externals(full_program)
         self.reads: dict[tuple[str, str], tuple] = {}
+        self.instances: dict[tuple[str, str], int] = {}
 
     def program(self, split: frozenset = frozenset()) -> str:
         """The base declaring one atom of each class of interchangeable inputs (its first), all of the classes
@@ -398,7 +401,8 @@ class Engine:
     def __init__(self, config, *, extra_base: str = ""):
         self.config = config
         self._extra_base = extra_base
-        self.rebuilds = 0
+        self.rebuilds = 0  # Controls rebuilt for the pool limits
+        self.builds = 0  # Controls built, for any reason (the first, rebuilds, regroundings that split classes)
         self._split: frozenset = frozenset()  # classes of interchangeable inputs declared atom by atom
         self._lits_cache = None
         self.quarantined: dict[tuple[str, str], str] = {}  # (head, body) -> why Clingo could not take it
@@ -444,6 +448,7 @@ class Engine:
         self._arb: int | None = None  # literal of on(k) of the live arbitration copy
         self._add_rules(list(dict.fromkeys(keep)))
         self.build_ms = (time.perf_counter() - t0) * 1e3
+        self.builds += 1
         self.rebuilds += counted  # a regrounding to split classes is no rebuild of the pool limits
 
     def _lits_match(self, ctl, lits) -> bool:
@@ -526,14 +531,18 @@ class Engine:
                 raise
             use = {ctl.symbolic_atoms[clingo.Function("use", [clingo.Number(numbered[key])])].literal: key for key in todo}
             found: dict = {key: set() for key in todo}
+            instances = dict.fromkeys(todo, 0)
             for _, body in observer.rules:  # each ground body of rule g holds use(g)
                 for lit in body:
                     if lit in use:
+                        instances[use[lit]] += 1
                         found[use[lit]].update(self._inputs_under(body, observer.defined, by_literal))
             if len(plan.reads) > 4096:  # bounded memory in long runs; a forgotten rule is simply probed again
                 plan.reads.clear()
+                plan.instances.clear()
             for key in todo:
                 plan.reads[key] = tuple(sorted(found[key], key=repr))
+                plan.instances[key] = instances[key]
         return {key: plan.reads[key] for key in numbered}
 
     @staticmethod
@@ -616,6 +625,11 @@ class Engine:
         except RuntimeError as e:
             self._quarantine(pool_before, missing, e)
         return [self._pool.get((h, b)) for _, h, b in rules], (time.perf_counter() - t0) * 1e3
+
+    def ground_instances(self, head: str, body: str) -> int | None:
+        """Ground instances of a compiled rule over the full fact domains, as probed when it joined the pool;
+        None for a rule not probed (never seen, quarantined, or forgotten past the cache bound)."""
+        return self._plan.instances.get((head, body))
 
     def literal(self, atom: tuple) -> int:
         """The program literal standing for an input atom (its class's when it has interchangeable twins); 0 when
