@@ -304,7 +304,7 @@ def test_llamacpp_frame_times_out_and_falls_back(monkeypatch):
     assert out.meta["failed_source"].startswith("llamacpp:")
     out = extract_with_fallback(ex, Fixed(), SCENE, "ego_speed(8).")  # the abandoned generation still holds the model
     assert out.source == "fixed" and "busy" in out.fallback
-    assert first < 1.0
+    assert first < model.seconds  # returned before the generation would have ended
     model.seconds = 0.0
     time.sleep(1.6)  # the abandoned generation has ended and released the model
     out = ex.extract(SCENE, "ego_speed(8).")
