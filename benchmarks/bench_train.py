@@ -14,6 +14,9 @@ decisions, prefetched so that only the step is timed):
   valid agents / polylines first, axes cut to the batch's bucketed maximum;
   every JAX figure here uses them) against the same step on the store's
   padded shapes, alternating blocks;
+- the step as `nsjax train` compiles it (XLA:CPU's concurrency-optimised
+  scheduler off: `nsjax.train.step.compiler_options`) against the same step
+  with XLA's default scheduling, alternating blocks;
 - a 2-device data-parallel mesh against a 1-device one, in alternating
   blocks on 2 forced host devices (XLA_FLAGS=--xla_force_host_platform_device_count=2);
 - the step's FLOPs (XLA cost analysis of the compiled step) per second as a
@@ -70,7 +73,8 @@ class JaxTrainer:
     see the same machine load.
     """
 
-    def __init__(self, config, anchors, batches, *, num_devices: int = 1, pack_buckets: int | None = None):
+    def __init__(self, config, anchors, batches, *, num_devices: int = 1, pack_buckets: int | None = None,
+                 sequential_scheduler: bool = True):
         import jax
 
         from nsjax import model as model_lib
@@ -82,7 +86,8 @@ class JaxTrainer:
         tx = optim.make_optimizer(config.train)
         graphdef, state = step_lib.init_state(model, tx)
         self.state = jax.device_put(state, step_lib.replicated(mesh))
-        train_step = step_lib.make_train_step(graphdef, tx, loop.make_loss_fn(config), mesh)
+        train_step = step_lib.make_train_step(graphdef, tx, loop.make_loss_fn(config), mesh,
+                                              sequential_scheduler=sequential_scheduler)
         # Packed as `nsjax train` packs them (train.pack_buckets); all batches cut to the largest of their shapes,
         # so one executable serves them all.
         buckets = config.train.pack_buckets if pack_buckets is None else pack_buckets
@@ -126,6 +131,13 @@ class JaxTrainer:
         seconds, steps = (self.seconds, self.steps) if blocks is None else (sum(blocks), steps_per_block * len(blocks))
         return {"samples_per_s": steps * self.batch_size / seconds, "step_s": seconds / steps, "compile_s": self.compile_s,
                 "flops_per_step": self.flops_per_step}  # fmt: skip
+
+
+def step_compiler_options() -> dict | None:
+    """The compile options `make_train_step` uses on this machine's 1-device mesh."""
+    from nsjax.train import step as step_lib
+
+    return step_lib.compiler_options(step_lib.make_mesh(1))
 
 
 def interleaved_devices(config, anchors, batches, *, steps: int, one: JaxTrainer | None = None) -> dict:
@@ -352,6 +364,14 @@ def run(*, quick: bool = False, tiny: bool = False, torch_compile: bool | None =
         packed_blocks.append(packed.run(half))
     packed_rate, padded_rate = packed.rate(packed_blocks, half), padded.rate(padded_blocks, half)
     C.log(f"train: packed {packed_rate['samples_per_s']:.1f} vs padded {padded_rate['samples_per_s']:.1f} samples/s ({packed.shape})")
+    concurrent = JaxTrainer(config, anchors, batches, sequential_scheduler=False)
+    seq_blocks, conc_blocks = [], []
+    for _ in range(2):  # alternating blocks: XLA's default scheduler, the step's, default, the step's
+        conc_blocks.append(concurrent.run(half))
+        seq_blocks.append(jx.run(half))
+    seq_rate, conc_rate = jx.rate(seq_blocks, half), concurrent.rate(conc_blocks, half)
+    C.log(f"train: sequential scheduler {seq_rate['samples_per_s']:.1f} vs XLA's concurrent default "
+          f"{conc_rate['samples_per_s']:.1f} samples/s")
     nan = {"samples_per_s": float("nan")}
     dev = devices_rates(config, anchors, batches, steps=steps, tiny=tiny, one=jx) if devices else \
         {"devices_1": nan, "devices_2": nan, "where": "skipped"}  # fmt: skip
@@ -375,6 +395,11 @@ def run(*, quick: bool = False, tiny: bool = False, torch_compile: bool | None =
               b_value=padded_rate["samples_per_s"], unit_ab="samples/s", packed_shape=packed.shape, padded_shape=padded.shape,
               flops_per_step_packed=packed.flops_per_step, flops_per_step_padded=padded.flops_per_step,
               timing="alternating blocks padded, packed, padded, packed"),
+        C.row("train_step_sequential_vs_concurrent_scheduler", seq_rate["samples_per_s"] / conc_rate["samples_per_s"], "x",
+              a="nsjax train step compiled with XLA:CPU's concurrency-optimised scheduler off, as `nsjax train` "
+              "compiles it (samples/s)", b="the same step with XLA's default scheduling (samples/s)",
+              a_value=seq_rate["samples_per_s"], b_value=conc_rate["samples_per_s"], unit_ab="samples/s",
+              options=step_compiler_options(), timing="alternating blocks default, sequential, default, sequential"),
         C.row("train_step_2_vs_1_devices", dev["devices_2"]["samples_per_s"] / dev["devices_1"]["samples_per_s"], "x",
               a="2 forced CPU devices, data-parallel mesh (samples/s)", b="1 device (samples/s)",
               a_value=dev["devices_2"]["samples_per_s"], b_value=dev["devices_1"]["samples_per_s"], unit_ab="samples/s",

@@ -31,6 +31,7 @@ SECTIONS = ("metrics", "train", "profile", "inference", "reasoning", "kbm", "sim
 EXPECTED = {
     "metrics": {"metrics_vectorised_vs_shapely_loop"},
     "train": {"train_step_jax_vs_torch_eager", "train_step_jax_vs_torch_compile", "train_step_2_vs_1_devices", "train_step_packed_vs_padded",
+              "train_step_sequential_vs_concurrent_scheduler",
               "train_step_flops_fraction", "ego_step_lean_vs_padded", "pipeline_vs_train_step"},
     "profile": {f"profile_{p}_torch_vs_jax" for p in ("ego_encoder", "agent_encoder", "polyline_encoder", "scene_attention",
                 "decoder_attention", "heads", "bicycle_model", "losses", "optimizer", "host", "step")},
@@ -38,6 +39,7 @@ EXPECTED = {
                   "inference_decide_plan_headroom_10fps", "inference_decide_plan_headroom_2hz",
                   "inference_decide_plan_vs_planner"},
     "reasoning": {"reasoning_fixed_rules_vs_paper_5ms", "reasoning_template_every_frame_vs_paper_5ms",
+                  "reasoning_template_rules_solve_vs_paper_5ms",
                   "precompute_template_vs_2hz"},
     "kbm": {"kbm_unrolled_vs_scan"},
     "sim": {"sim_planner_vs_realtime", "sim_10x20s_vs_60s_target"},

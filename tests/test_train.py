@@ -171,6 +171,29 @@ def test_train_step_counts_a_retrace_when_shapes_change(data_dir):
     assert train_step.num_traces() == 2
 
 
+def test_sequential_scheduler_option_is_known_and_changes_no_number(data_dir):
+    mesh = step_lib.make_mesh(1)
+    assert step_lib.compiler_options(mesh) == step_lib.CPU_SEQUENTIAL_SCHEDULER  # this XLA:CPU knows the option
+    assert step_lib.compiler_options(mesh, sequential_scheduler=False) is None
+    assert not step_lib._cpu_options_supported((("xla_cpu_no_such_option", True),))  # unknown: refused, no abort
+    config = smoke_config(data_dir)
+    prepared = inputs.prepare(config, data_dir)
+    anchors = model_lib.fit_anchors(config, prepared.train_store)
+    tx = optim.make_optimizer(config.train)
+    batch = next(iter(pipeline.make_dataset(prepared.train_store, decisions_dir=prepared.train_decisions,
+                                            batch_size=config.train.batch_size, seed=0)))
+    metrics = []
+    for sequential in (True, False):
+        graphdef, state = step_lib.init_state(model_lib.build_model(config, anchors), tx)
+        train_step = step_lib.make_train_step(graphdef, tx, loop.make_loss_fn(config), mesh,
+                                              sequential_scheduler=sequential)
+        _, m = train_step(jax.device_put(state, step_lib.replicated(mesh)), step_lib.shard_batch(batch, mesh),
+                          jax.random.PRNGKey(0))
+        metrics.append({k: float(v) for k, v in m.items()})
+    for k in metrics[0]:  # scheduling orders the same ops: the same numbers up to float reassociation
+        np.testing.assert_allclose(metrics[0][k], metrics[1][k], rtol=1e-5, atol=1e-7, err_msg=k)
+
+
 def test_stage2_starts_from_stage1_parameters(tmp_path, data_dir):
     stage1 = loop.train(smoke_config(data_dir, "train.num_steps=2", "model.use_asp=False"), tmp_path / "s1", progress=False)
     c2 = smoke_config(data_dir, "train.num_steps=1", "train.learning_rate=0.0", f"train.init_from={str(tmp_path / 's1')!r}")
