@@ -6,7 +6,8 @@
 1. Latency: random scenes with 20-60 objects (seeded). Per frame, facts
    encoding + grounding (new rules, external switching) + solving, three ways:
    axioms only; a fixed extracted rule set (the dual-rate steady state); the
-   template extractor's rules every frame (plus its extraction + validation).
+   template extractor's rules every frame (plus its extraction + validation,
+   also reported left out: the facts + ground + solve of that mode).
    Wall-clock and CPU (thread) time, because a shared machine's wall clock
    includes waiting for a core. With --repeats R > 1 each frame is also
    timed R times (before each repeat the previous frame is decided again,
@@ -93,7 +94,7 @@ def bench_latency(n_frames: int, seed: int, repeats: int = 1) -> dict:
             f = F.encode(s, cfg)
             rules = r.validate(r.extract(s, f)).compiled() if mode == "template_every_frame" else fixed
             r.engine.decide(f.atoms, rules)
-        wall, cpu, best = [], [], []
+        wall, cpu, best, no_extract = [], [], [], []
         prev = None
         for s in scenes:
             times = []
@@ -102,14 +103,20 @@ def bench_latency(n_frames: int, seed: int, repeats: int = 1) -> dict:
                     r.engine.decide(*prev)  # untimed: the timed solve below switches from the previous frame again
                 w0, c0 = time.perf_counter(), time.thread_time()
                 f = F.encode(s, cfg)
+                w1 = time.perf_counter()
                 rules = r.validate(r.extract(s, f)).compiled() if mode == "template_every_frame" else fixed
+                w2 = time.perf_counter()
                 r.engine.decide(f.atoms, rules)
-                times.append((time.perf_counter() - w0, time.thread_time() - c0))
+                w3 = time.perf_counter()
+                times.append((w3 - w0, time.thread_time() - c0, (w1 - w0) + (w3 - w2)))
             prev = (f.atoms, rules)
             wall.append(times[0][0])
             cpu.append(times[0][1])
-            best.append(min(c for _, c in times))
+            no_extract.append(times[0][2])
+            best.append(min(c for _, c, _ in times))
         out[mode] = {"wall_ms": pct(wall), "cpu_ms": pct(cpu), "rebuilds": r.engine.rebuilds, "pool_rules": r.engine.num_rules}
+        if mode == "template_every_frame":  # the "facts + ground + solve": the extractor's own time left out
+            out[mode]["facts_ground_solve_wall_ms"] = pct(no_extract)
         line = (f"latency {mode:22s} wall p50 {out[mode]['wall_ms']['p50']:.3f} p99 {out[mode]['wall_ms']['p99']:.3f} ms | "
                 f"cpu p50 {out[mode]['cpu_ms']['p50']:.3f} p99 {out[mode]['cpu_ms']['p99']:.3f} ms")
         if repeats > 1:
@@ -117,6 +124,9 @@ def bench_latency(n_frames: int, seed: int, repeats: int = 1) -> dict:
             out[mode]["repeats"] = repeats
             line += (f" | cpu best of {repeats} p50 {out[mode]['cpu_best_of_repeats_ms']['p50']:.3f} "
                      f"p99 {out[mode]['cpu_best_of_repeats_ms']['p99']:.3f} ms")
+        if "facts_ground_solve_wall_ms" in out[mode]:
+            fgs = out[mode]["facts_ground_solve_wall_ms"]
+            line += f" | without extraction + validation: wall p50 {fgs['p50']:.3f} p99 {fgs['p99']:.3f} ms"
         print(line)
     out["load_average_1min"] = round(os.getloadavg()[0], 2)
     print(f"latency: load average {out['load_average_1min']} (1 min) on {os.cpu_count()} cores")

@@ -31,12 +31,17 @@ def run(*, quick: bool = False, tiny: bool = False, llm: bool | None = None) -> 
         pre = br.bench_precompute(40 if tiny else (300 if quick else 1000), None, 1)
     rows = []
     for mode, what in (("fixed_rules", "fixed extracted rules (dual-rate steady state)"),
-                       ("template_every_frame", "template rules extracted every frame")):  # fmt: skip
+                       ("template_every_frame", "template rules extracted every frame, extraction + validation included")):  # fmt: skip
         w = lat[mode]["wall_ms"]
         rows.append(C.row(f"reasoning_{mode}_vs_paper_5ms", PAPER_REASONING_MS / w["p50"], "x",
                           a="paper's 5 ms per frame", b=f"facts + ground + solve p50 (ms), {what}",
                           p50_ms=w["p50"], p99_ms=w["p99"], paper_over_p99=PAPER_REASONING_MS / w["p99"],
                           cpu_p50_ms=lat[mode]["cpu_ms"]["p50"], frames=frames))  # fmt: skip
+    fgs = lat["template_every_frame"]["facts_ground_solve_wall_ms"]
+    rows.append(C.row("reasoning_template_rules_solve_vs_paper_5ms", PAPER_REASONING_MS / fgs["p50"], "x",
+                      a="paper's 5 ms per frame", b="facts + ground + solve p50 (ms), template rules of every frame "
+                      "(their extraction + validation left out)", p50_ms=fgs["p50"], p99_ms=fgs["p99"],
+                      paper_over_p99=PAPER_REASONING_MS / fgs["p99"], frames=frames))  # fmt: skip
     rows.append(C.row("precompute_template_vs_2hz", pre["frames_per_s"] / 2.0, "x",
                       a="template precompute frames/s (real nuScenes-mini, traces on)", b="2 frames/s (nuScenes keyframe rate)",
                       a_value=pre["frames_per_s"], b_value=2.0, unit_ab="frames/s", frames=pre["frames"]))  # fmt: skip
