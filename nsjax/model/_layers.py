@@ -60,13 +60,43 @@ class FeedForward(nnx.Module):
         return x + self.drop(jnp.reshape(h, x.shape), deterministic=deterministic)
 
 
+def heads_major_attention(query, key, value, bias=None, mask=None, broadcast_dropout: bool = True, dropout_rng=None,
+                          dropout_rate: float = 0.0, deterministic: bool = False, dtype=None, precision=None,
+                          module=None, **_):
+    """`nnx.dot_product_attention` (same arguments and numbers, same dropout mask) with the heads axis moved in
+    front of the positions first: query (..., Q, H, d), key / value (..., K, H, d) -> (..., Q, H, d).
+
+    XLA:CPU runs the two batched contractions several times faster when each head's (positions, d) block is
+    contiguous: benchmarks/bench_profile.py measured the weights-times-values product at 2.4x its time in
+    Flax's (..., K, H, d) layout. The weights are not sown (`module` is ignored).
+    """
+    q, k, v = (jnp.swapaxes(x, -3, -2) for x in (query, key, value))  # (..., H, N, d)
+    dtype = q.dtype if dtype is None else dtype
+    q = q / jnp.sqrt(q.shape[-1]).astype(dtype)
+    logits = jnp.einsum("...hqd,...hkd->...hqk", q, k, precision=precision)
+    if bias is not None:
+        logits = logits + bias
+    if mask is not None:
+        logits = jnp.where(mask, logits, jnp.finfo(dtype).min)
+    weights = jax.nn.softmax(logits).astype(dtype)
+    if not deterministic and dropout_rate > 0.0:
+        keep_prob = 1.0 - dropout_rate
+        # Flax's mask: one (Q, K) draw broadcast over batch and heads (or one per weight)
+        shape = (1,) * (weights.ndim - 2) + weights.shape[-2:] if broadcast_dropout else weights.shape
+        keep = jax.random.bernoulli(dropout_rng, keep_prob, shape)
+        weights = weights * (keep.astype(dtype) / jnp.asarray(keep_prob, dtype=dtype))
+    out = jnp.einsum("...hqk,...hkd->...hqd", weights, v, precision=precision)
+    return jnp.swapaxes(out, -3, -2)
+
+
 class Attention(nnx.Module):
     """Pre-norm residual multi-head attention; keys masked by `key_valid`."""
 
     def __init__(self, d: int, num_heads: int, dropout: float, *, cross: bool, rngs: nnx.Rngs):
         self.norm_q = nnx.LayerNorm(d, rngs=rngs)
         self.norm_kv = nnx.LayerNorm(d, rngs=rngs) if cross else None
-        self.attn = nnx.MultiHeadAttention(num_heads, d, dropout_rate=dropout, decode=False, rngs=rngs)
+        self.attn = nnx.MultiHeadAttention(num_heads, d, dropout_rate=dropout, decode=False,
+                                           attention_fn=heads_major_attention, rngs=rngs)
 
     def __call__(self, q, kv, key_valid, *, deterministic: bool):
         """q (B, Q, D), kv (B, K, D) (None: self-attention), key_valid (B, K) bool -> (B, Q, D).
