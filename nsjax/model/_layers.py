@@ -66,9 +66,10 @@ def heads_major_attention(query, key, value, bias=None, mask=None, broadcast_dro
     """`nnx.dot_product_attention` (same arguments and numbers, same dropout mask) with the heads axis moved in
     front of the positions first: query (..., Q, H, d), key / value (..., K, H, d) -> (..., Q, H, d).
 
-    XLA:CPU runs the two batched contractions several times faster when each head's (positions, d) block is
-    contiguous: benchmarks/bench_profile.py measured the weights-times-values product at 2.4x its time in
-    Flax's (..., K, H, d) layout. The weights are not sown (`module` is ignored).
+    XLA:CPU runs the two batched contractions faster when each head's (positions, d) block is contiguous: at
+    batch 32, 8 heads of 16, 161 tokens the weights-times-values product took 6.6 ms against 15.9 ms in Flax's
+    (..., K, H, d) layout, and a scene block's forward 57 against 110 ms (2 cores; the per-part profile of
+    benchmarks/bench_profile.py shows the whole step's share). The weights are not sown (`module` is ignored).
     """
     q, k, v = (jnp.swapaxes(x, -3, -2) for x in (query, key, value))  # (..., H, N, d)
     dtype = q.dtype if dtype is None else dtype
