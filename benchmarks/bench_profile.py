@@ -38,6 +38,7 @@ from __future__ import annotations
 import argparse
 import collections
 import datetime
+import functools
 import json
 import os
 import pathlib
@@ -71,8 +72,9 @@ def _floats(tree):
     return [x for x in jax.tree.leaves(tree) if jnp.issubdtype(jnp.asarray(x).dtype, jnp.inexact)]
 
 
-def _time_part(fn, graphdef, params, rest, acts, data, *, repeats: int) -> dict:
-    """Forward and forward + backward ms of fn(model, acts, data) -> float pytree.
+def _time_part(fn, graphdef, params, rest, acts, data, *, repeats: int, options: dict | None = None) -> dict:
+    """Forward and forward + backward ms of fn(model, acts, data) -> float pytree, compiled with the XLA
+    compile `options` of the train step.
 
     The backward is the vector-Jacobian product with a fixed cotangent (the
     forward's own outputs), for the model's parameters and for `acts`, taken
@@ -83,10 +85,10 @@ def _time_part(fn, graphdef, params, rest, acts, data, *, repeats: int) -> dict:
     import jax.numpy as jnp
     from flax import nnx
 
-    fwd = jax.jit(lambda p, r, a, d: _floats(fn(nnx.merge(graphdef, p, r), a, d)))
+    fwd = jax.jit(lambda p, r, a, d: _floats(fn(nnx.merge(graphdef, p, r), a, d)), compiler_options=options)
     cotangent = fwd(params, rest, acts, data)
 
-    @jax.jit
+    @functools.partial(jax.jit, compiler_options=options)
     def fwd_bwd(p, r, a, d, ct):
         def scalar(model, a_):
             out = _floats(fn(model, a_, d))
@@ -117,6 +119,7 @@ def jax_profile(config, anchors, batches, *, repeats: int, pipeline_iter) -> dic
     model = model_lib.build_model(config, anchors)
     graphdef, params, rest = nnx.split(model, nnx.Param, ...)
     mesh = step_lib.make_mesh(1)
+    options = step_lib.compiler_options(mesh)  # the parts compile as the train step does
     buckets = config.train.pack_buckets
     batch = step_lib.shard_batch(packing.pack_batch(batches[0], buckets), mesh)  # as `nsjax train` packs it
     sample, decision = batch.sample, batch.decision
@@ -126,7 +129,7 @@ def jax_profile(config, anchors, batches, *, repeats: int, pipeline_iter) -> dic
         return jax.jit(lambda p, r, *a: fn(nnx.merge(graphdef, p, r), *a))(params, rest, *args)
 
     def t(fn, acts, data):  # fn(model, acts, data) timed as a part
-        return _time_part(fn, graphdef, params, rest, acts, data, repeats=repeats)
+        return _time_part(fn, graphdef, params, rest, acts, data, repeats=repeats, options=options)
 
     # Real activations of the batch, in the model's order (dropout on, as in training).
     ego, tokens, valid = run(lambda m, s: m.encoder.input_tokens(s), sample)
