@@ -466,3 +466,34 @@ def test_ego_only_sample_skips_absent_inputs_with_the_same_plan():
     p_lean, p_padded = forward(m, lean, decision), forward(m, padded, decision)
     np.testing.assert_allclose(p_lean.modes, p_padded.modes, rtol=1e-5, atol=1e-5)
     np.testing.assert_allclose(p_lean.mode_logits, p_padded.mode_logits, rtol=1e-5, atol=1e-5)
+
+
+@pytest.mark.parametrize("deterministic", [True, False])
+def test_attention_computes_what_flax_multi_head_attention_does(deterministic):
+    """The heads-major, 2-D-projection attention against Flax's own MultiHeadAttention call on the same
+    parameters and dropout stream (its select-masked, positions-major weights): the same numbers, dropout mask
+    included, under jit."""
+    from nsjax.model import _layers
+
+    rng = np.random.default_rng(0)
+    attention = _layers.Attention(16, 4, 0.3, cross=True, rngs=nnx.Rngs(0, dropout=5))
+    q = jnp.asarray(rng.normal(size=(3, 7, 16)), jnp.float32)
+    kv = jnp.asarray(rng.normal(size=(3, 9, 16)), jnp.float32)
+    key_valid = jnp.asarray(rng.random((3, 9)) < 0.5).at[:, 0].set(True)
+    graphdef, state = nnx.split(attention)
+
+    @jax.jit
+    def ours(state):
+        return nnx.merge(graphdef, state)(q, kv, key_valid, deterministic=deterministic)
+
+    @jax.jit
+    def flax_reference(state):
+        a = nnx.merge(graphdef, state)
+        mask = nnx.make_attention_mask(jnp.ones(q.shape[:-1], bool), key_valid)
+        mha = nnx.MultiHeadAttention(4, 16, dropout_rate=0.3, decode=False, rngs=nnx.Rngs(0))  # Flax's attention_fn
+        nnx.update(mha, nnx.state(a.attn))  # the same parameters and dropout stream
+        return q + mha(a.norm_q(q), a.norm_kv(kv), mask=mask, deterministic=deterministic)
+
+    out, ref = ours(state), flax_reference(state)
+    np.testing.assert_allclose(out, ref, rtol=1e-5, atol=1e-6)
+    assert float(jnp.max(jnp.abs(out - q))) > 0.1  # the attention did something

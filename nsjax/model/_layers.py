@@ -60,16 +60,23 @@ class FeedForward(nnx.Module):
         return x + self.drop(jnp.reshape(h, x.shape), deterministic=deterministic)
 
 
+# Added to the logits of masked keys: their weight underflows to exactly 0 (as with Flax's finfo.min), finite so no
+# inf - inf appears. Every row keeps a valid key (the ego token), so no row is all masked.
+MASKED_LOGIT = -1e9
+
+
 def heads_major_attention(query, key, value, bias=None, mask=None, broadcast_dropout: bool = True, dropout_rng=None,
                           dropout_rate: float = 0.0, deterministic: bool = False, dtype=None, precision=None,
                           module=None, **_):
     """`nnx.dot_product_attention` (same arguments and numbers, same dropout mask) with the heads axis moved in
     front of the positions first: query (..., Q, H, d), key / value (..., K, H, d) -> (..., Q, H, d).
 
-    XLA:CPU runs the two batched contractions faster when each head's (positions, d) block is contiguous: at
-    batch 32, 8 heads of 16, 161 tokens the weights-times-values product took 6.6 ms against 15.9 ms in Flax's
-    (..., K, H, d) layout, and a scene block's forward 57 against 110 ms (2 cores; the per-part profile of
-    benchmarks/bench_profile.py shows the whole step's share). The weights are not sown (`module` is ignored).
+    XLA:CPU runs the two batched contractions faster when each head's (positions, d) block is contiguous, and
+    fuses an additive mask into the softmax where it runs a select as a pass of its own: at batch 32, 8 heads
+    of 16, 161 tokens the weights-times-values product took 6.6 ms against 15.9 ms in Flax's (..., K, H, d)
+    layout, and a scene block's forward 31 ms against 110 ms; with `Attention`'s 2-D projections the
+    `make train` step ran 123 against 112 samples/s (2 cores, one process, alternating blocks). The weights
+    are not sown (`module` is ignored).
     """
     q, k, v = (jnp.swapaxes(x, -3, -2) for x in (query, key, value))  # (..., H, N, d)
     dtype = q.dtype if dtype is None else dtype
@@ -77,8 +84,8 @@ def heads_major_attention(query, key, value, bias=None, mask=None, broadcast_dro
     logits = jnp.einsum("...hqd,...hkd->...hqk", q, k, precision=precision)
     if bias is not None:
         logits = logits + bias
-    if mask is not None:
-        logits = jnp.where(mask, logits, jnp.finfo(dtype).min)
+    if mask is not None:  # an additive bias, not a select: XLA:CPU fuses it into the softmax (forward 2.4x faster)
+        logits = logits + jnp.where(mask, 0.0, MASKED_LOGIT).astype(dtype)
     weights = jax.nn.softmax(logits).astype(dtype)
     if not deterministic and dropout_rate > 0.0:
         keep_prob = 1.0 - dropout_rate
@@ -105,8 +112,20 @@ class Attention(nnx.Module):
         Every row needs one valid key (the ego token is always valid)."""
         qn = self.norm_q(q)
         kvn = qn if self.norm_kv is None else self.norm_kv(kv)
-        mask = nnx.make_attention_mask(jnp.ones(q.shape[:-1], bool), key_valid)
-        return q + self.attn(qn, kvn, mask=mask, deterministic=deterministic)
+        return q + self._attend(qn, kvn, key_valid[..., None, None, :], deterministic=deterministic)
+
+    def _attend(self, qn, kvn, mask, *, deterministic: bool):
+        """What `self.attn(qn, kvn, mask=mask)` computes, from the same parameters and dropout stream, with its
+        projections on 2-D rows (`_as_rows`: their gradients contract one axis, not batch and positions)."""
+        a = self.attn
+        heads = (a.num_heads, a.head_dim)
+        q, k, v = (jnp.reshape(proj(_as_rows(x)), x.shape[:-1] + heads)
+                   for proj, x in ((a.query, qn), (a.key, kvn), (a.value, kvn)))
+        dropout = not deterministic and a.dropout_rate > 0.0
+        x = heads_major_attention(q, k, v, mask=mask, dropout_rng=a.rngs() if dropout else None,
+                                  dropout_rate=a.dropout_rate, broadcast_dropout=a.broadcast_dropout,
+                                  deterministic=not dropout)
+        return jnp.reshape(a.out(jnp.reshape(x, (-1,) + heads)), qn.shape)
 
 
 class Embedding(nnx.Module):
