@@ -74,9 +74,9 @@ def heads_major_attention(query, key, value, bias=None, mask=None, broadcast_dro
     XLA:CPU runs the two batched contractions faster when each head's (positions, d) block is contiguous, and
     fuses an additive mask into the softmax where it runs a select as a pass of its own: at batch 32, 8 heads
     of 16, 161 tokens the weights-times-values product took 6.6 ms against 15.9 ms in Flax's (..., K, H, d)
-    layout, and a scene block's forward 31 ms against 110 ms; with `Attention`'s 2-D projections the
-    `make train` step ran 123 against 112 samples/s (2 cores, one process, alternating blocks). The weights
-    are not sown (`module` is ignored).
+    layout, and a scene block's forward 31 ms against 110 ms; with `Attention`'s 2-D projections the train
+    step at `make train`'s config ran 123 against 112 samples/s (2 cores, one process, alternating blocks).
+    The weights are not sown (`module` is ignored).
     """
     q, k, v = (jnp.swapaxes(x, -3, -2) for x in (query, key, value))  # (..., H, N, d)
     dtype = q.dtype if dtype is None else dtype
