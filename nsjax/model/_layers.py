@@ -65,27 +65,23 @@ class FeedForward(nnx.Module):
 MASKED_LOGIT = -1e9
 
 
-def heads_major_attention(query, key, value, bias=None, mask=None, broadcast_dropout: bool = True, dropout_rng=None,
-                          dropout_rate: float = 0.0, deterministic: bool = False, dtype=None, precision=None,
-                          module=None, **_):
-    """`nnx.dot_product_attention` (same arguments and numbers, same dropout mask) with the heads axis moved in
-    front of the positions first: query (..., Q, H, d), key / value (..., K, H, d) -> (..., Q, H, d).
+def heads_major_attention(query, key, value, mask, *, dropout_rng, dropout_rate: float, broadcast_dropout: bool,
+                          deterministic: bool):
+    """What `nnx.dot_product_attention` computes (same numbers, same dropout mask) with the heads axis moved in
+    front of the positions first: query (..., Q, H, d), key / value (..., K, H, d), mask broadcastable to
+    (..., H, Q, K) bool -> (..., Q, H, d).
 
     XLA:CPU runs the two batched contractions faster when each head's (positions, d) block is contiguous, and
     fuses an additive mask into the softmax where it runs a select as a pass of its own: at batch 32, 8 heads
     of 16, 161 tokens the weights-times-values product took 6.6 ms against 15.9 ms in Flax's (..., K, H, d)
     layout, and a scene block's forward 31 ms against 110 ms; with `Attention`'s 2-D projections the train
     step at `make train`'s config ran 123 against 112 samples/s (2 cores, one process, alternating blocks).
-    The weights are not sown (`module` is ignored).
     """
     q, k, v = (jnp.swapaxes(x, -3, -2) for x in (query, key, value))  # (..., H, N, d)
-    dtype = q.dtype if dtype is None else dtype
+    dtype = q.dtype
     q = q / jnp.sqrt(q.shape[-1]).astype(dtype)
-    logits = jnp.einsum("...hqd,...hkd->...hqk", q, k, precision=precision)
-    if bias is not None:
-        logits = logits + bias
-    if mask is not None:  # an additive bias, not a select: XLA:CPU fuses it into the softmax (forward 2.4x faster)
-        logits = logits + jnp.where(mask, 0.0, MASKED_LOGIT).astype(dtype)
+    logits = jnp.einsum("...hqd,...hkd->...hqk", q, k)
+    logits = logits + jnp.where(mask, 0.0, MASKED_LOGIT).astype(dtype)  # additive, not a select (see above)
     weights = jax.nn.softmax(logits).astype(dtype)
     if not deterministic and dropout_rate > 0.0:
         keep_prob = 1.0 - dropout_rate
@@ -93,7 +89,7 @@ def heads_major_attention(query, key, value, bias=None, mask=None, broadcast_dro
         shape = (1,) * (weights.ndim - 2) + weights.shape[-2:] if broadcast_dropout else weights.shape
         keep = jax.random.bernoulli(dropout_rng, keep_prob, shape)
         weights = weights * (keep.astype(dtype) / jnp.asarray(keep_prob, dtype=dtype))
-    out = jnp.einsum("...hqk,...hkd->...hqd", weights, v, precision=precision)
+    out = jnp.einsum("...hqk,...hkd->...hqd", weights, v)
     return jnp.swapaxes(out, -3, -2)
 
 
@@ -103,8 +99,8 @@ class Attention(nnx.Module):
     def __init__(self, d: int, num_heads: int, dropout: float, *, cross: bool, rngs: nnx.Rngs):
         self.norm_q = nnx.LayerNorm(d, rngs=rngs)
         self.norm_kv = nnx.LayerNorm(d, rngs=rngs) if cross else None
-        self.attn = nnx.MultiHeadAttention(num_heads, d, dropout_rate=dropout, decode=False,
-                                           attention_fn=heads_major_attention, rngs=rngs)
+        # Holds the parameters and the dropout stream; `_attend` computes its call (its own call is never made).
+        self.attn = nnx.MultiHeadAttention(num_heads, d, dropout_rate=dropout, decode=False, rngs=rngs)
 
     def __call__(self, q, kv, key_valid, *, deterministic: bool):
         """q (B, Q, D), kv (B, K, D) (None: self-attention), key_valid (B, K) bool -> (B, Q, D).
@@ -122,7 +118,7 @@ class Attention(nnx.Module):
         q, k, v = (jnp.reshape(proj(_as_rows(x)), x.shape[:-1] + heads)
                    for proj, x in ((a.query, qn), (a.key, kvn), (a.value, kvn)))
         dropout = not deterministic and a.dropout_rate > 0.0
-        x = heads_major_attention(q, k, v, mask=mask, dropout_rng=a.rngs() if dropout else None,
+        x = heads_major_attention(q, k, v, mask, dropout_rng=a.rngs() if dropout else None,
                                   dropout_rate=a.dropout_rate, broadcast_dropout=a.broadcast_dropout,
                                   deterministic=not dropout)
         return jnp.reshape(a.out(jnp.reshape(x, (-1,) + heads)), qn.shape)
