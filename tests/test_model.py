@@ -12,6 +12,7 @@ from flax import nnx
 from jax.test_util import check_grads
 
 from nsjax import kbm, model, types, vocab
+from nsjax.model import _layers
 
 T, H, A, P, V, G, K = 6, 4, 5, 4, 3, 3, 6
 M = 3 * K
@@ -473,8 +474,6 @@ def test_attention_computes_what_flax_multi_head_attention_does(deterministic):
     """The heads-major, 2-D-projection attention against Flax's own MultiHeadAttention call on the same
     parameters and dropout stream (its select-masked, positions-major weights): the same numbers, dropout mask
     included, under jit."""
-    from nsjax.model import _layers
-
     rng = np.random.default_rng(0)
     attention = _layers.Attention(16, 4, 0.3, cross=True, rngs=nnx.Rngs(0, dropout=5))
     q = jnp.asarray(rng.normal(size=(3, 7, 16)), jnp.float32)
