@@ -18,6 +18,13 @@ import time
 import numpy as np
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+from nsjax import host_memory  # noqa: E402
+
+# Every benchmark process (both frameworks: they share it) keeps freed host memory for reuse, as `nsjax` commands
+# do; set on import, which comes before jax starts in every script here (nsjax/host_memory.py).
+HOST_MEMORY = host_memory.keep_freed_memory()
+
 SHARED = REPO.parent / "shared" / "data"
 WORK = REPO / "runs" / "bench"  # git-ignored cache of prepared inputs
 EGO_VAL_JSON = SHARED / "nuscenes-ego-trajectories" / "ego_trajectories_val.json"

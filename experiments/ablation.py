@@ -36,7 +36,7 @@ import time
 import numpy as np
 
 from ablation_config import BUDGETS, VARIANTS, budget_config  # noqa: E402  (experiments/, beside this file)
-from nsjax import io
+from nsjax import host_memory, io
 
 SYNTH_TEST_SEED = 20_000  # data seed of the held-out synthetic test set (training data uses seed 0)
 TABLE_KEYS = ("l2_1s", "l2_2s", "l2_3s", "l2_avg", "col_1s", "col_2s", "col_3s", "col_avg",
@@ -245,6 +245,7 @@ def main(argv=None) -> int:
     p.add_argument("--jax-cache", default="runs/jax-cache",
                    help="persistent compilation cache: every seed of a variant compiles the same programs ('' = off)")
     args = p.parse_args(argv)
+    print(host_memory.keep_freed_memory())  # before jax starts its backend
     if args.report:
         write_results_md(args.budget, json.loads(results_json(args.budget).read_text()))
         return 0

@@ -20,7 +20,7 @@ import numpy as np
 REPO = pathlib.Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from nsjax import config as config_lib, io  # noqa: E402
+from nsjax import config as config_lib, host_memory, io  # noqa: E402
 from nsjax.data import convert, store as store_lib  # noqa: E402
 from nsjax.sim import loop, metrics, policies, world  # noqa: E402
 
@@ -169,6 +169,7 @@ def main(argv=None) -> int:
     p.add_argument("--ablation-out", metavar="DIR",
                    help="the trained rows from `experiments/ablation.py --budget small --out DIR` (its synthetic setting) instead")
     args = p.parse_args(argv)
+    print(host_memory.keep_freed_memory())  # before jax starts its backend
     runs = planner_runs(pathlib.Path(args.ablation_out) if args.ablation_out else None)
     if args.train:
         train_all()

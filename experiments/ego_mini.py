@@ -38,7 +38,7 @@ sys.path.insert(0, str(ROOT))
 import ablation  # noqa: E402
 import ego_references as refs  # noqa: E402
 
-from nsjax import configs, io  # noqa: E402
+from nsjax import configs, host_memory, io  # noqa: E402
 from nsjax.data import store as store_lib  # noqa: E402
 from nsjax.evaluate import scoring  # noqa: E402
 from nsjax.train import checkpoint  # noqa: E402
@@ -87,6 +87,7 @@ def main(argv=None) -> int:
     ap.add_argument("--out", type=pathlib.Path, default=None, help="results JSON (default RUNS/ego_mini.json)")
     ap.add_argument("--results", type=pathlib.Path, default=ROOT / "RESULTS.md")
     args = ap.parse_args(argv)
+    print(host_memory.keep_freed_memory())  # before jax starts its backend
     seeds = [int(s) for s in args.seeds.split(",") if s]
     variants = [v for v in args.variants.split(",") if v]
     base = configs.default()

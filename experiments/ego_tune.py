@@ -30,7 +30,7 @@ sys.path.insert(0, str(ROOT))
 
 import ego_references as refs  # noqa: E402
 
-from nsjax import configs, io  # noqa: E402
+from nsjax import configs, host_memory, io  # noqa: E402
 from nsjax.data import ego_trajectories, store as store_lib  # noqa: E402
 from nsjax.train import inputs as inputs_lib  # noqa: E402
 
@@ -131,6 +131,7 @@ def main(argv=None) -> int:
     ap.add_argument("--ego-dir", default="../shared/data/nuscenes-ego-trajectories")
     ap.add_argument("--results", type=pathlib.Path, default=ROOT / "RESULTS.md", help="markdown file to write the table into")
     args = ap.parse_args(argv)
+    print(host_memory.keep_freed_memory())  # before jax starts its backend
     names = [c for c in args.candidates.split(",") if c]
     unknown = set(names) - set(CANDIDATES)
     if unknown:

@@ -54,7 +54,7 @@ import decisions as D  # noqa: E402  (experiments/decisions.py: store conversion
 
 import ablation  # noqa: E402  (experiments/ablation.py: the constant-velocity reference)
 
-from nsjax import config as config_lib, io  # noqa: E402
+from nsjax import config as config_lib, host_memory, io  # noqa: E402
 from nsjax.data import convert, perturb  # noqa: E402
 from nsjax.data import store as store_lib  # noqa: E402
 from nsjax.reasoning import precompute  # noqa: E402
@@ -404,6 +404,7 @@ def main(argv=None) -> int:
                    help="only the closed-loop column, added to the robustness.json of an earlier run")
     p.add_argument("--closed-loop-seeds", help="perception seeds of the closed-loop column (default: --seeds, or the earlier run's)")
     args = p.parse_args(argv)
+    print(host_memory.keep_freed_memory())  # before jax starts its backend
     planners = {}
     for item in args.planner:
         name, _, rest = item.partition("=")

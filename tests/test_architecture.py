@@ -23,7 +23,7 @@ from tests.conftest import REPO_ROOT
 
 PACKAGE = REPO_ROOT / "nsjax"
 LAYERS = [
-    {"vocab", "types", "errors", "io"},
+    {"vocab", "types", "errors", "io", "host_memory"},
     {"config", "configs"},
     {"kbm"},
     {"metrics"},

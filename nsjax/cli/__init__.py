@@ -11,7 +11,9 @@ import importlib.util
 import os
 import sys
 
-from nsjax import errors
+from nsjax import errors, host_memory
+
+COMPUTE_COMMANDS = ("train", "eval", "sim")  # the ones that run XLA for minutes: they say how host memory is set
 
 # name -> (module defining add_arguments(parser) and run(args) -> int, help)
 SUBCOMMANDS: dict[str, tuple[str, str]] = {
@@ -44,6 +46,9 @@ def main(argv: list[str] | None = None) -> int:
         parser.parse_args(argv or ["--help"])
         return 2
     name, rest = argv[0], argv[1:]
+    memory = host_memory.keep_freed_memory()  # before anything starts jax's backend (nsjax/host_memory.py)
+    if name in COMPUTE_COMMANDS:
+        print(f"nsjax {name}: {memory}")
     module_name, help_ = _available()[name]
     try:
         module = importlib.import_module(module_name)
