@@ -21,9 +21,9 @@ REPO = pathlib.Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 from nsjax import host_memory  # noqa: E402
 
-# Every benchmark process (both frameworks: they share it) keeps freed host memory for reuse, as `nsjax` commands
-# do; set on import, which comes before jax starts in every script here (nsjax/host_memory.py).
-HOST_MEMORY = host_memory.keep_freed_memory()
+# Every benchmark script re-executes itself once with huge pages for glibc's large blocks, as `nsjax` does
+# (nsjax/host_memory.py); both frameworks share the process, so both get them.
+reexec_with_huge_pages = host_memory.reexec_with_huge_pages
 
 SHARED = REPO.parent / "shared" / "data"
 WORK = REPO / "runs" / "bench"  # git-ignored cache of prepared inputs
@@ -188,6 +188,7 @@ def ego_subset_inputs(work: pathlib.Path = WORK, *, lean: bool, scenes: int = 24
 
 def section_main(run, doc: str) -> int:
     """A section module run as a script: its rows as JSON lines (`--quick` for the routine sizes)."""
+    reexec_with_huge_pages()
     import argparse
     import json
 

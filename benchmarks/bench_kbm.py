@@ -100,4 +100,5 @@ def main() -> int:
 
 
 if __name__ == "__main__":
+    C.reexec_with_huge_pages()
     sys.exit(main())

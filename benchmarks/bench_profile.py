@@ -396,4 +396,5 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
+    C.reexec_with_huge_pages()
     sys.exit(main())

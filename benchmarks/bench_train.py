@@ -17,10 +17,10 @@ decisions, prefetched so that only the step is timed):
 - the step as `nsjax train` compiles it (XLA:CPU's concurrency-optimised
   scheduler off: `nsjax.train.step.compiler_options`) against the same step
   with XLA's default scheduling, alternating blocks;
-- the step with freed host memory kept for reuse, as every benchmark and
-  `nsjax` command runs (`nsjax.host_memory`), against the same step (and
-  PyTorch eager) in a child process on glibc's default malloc, the parent's
-  blocks on either side of the child;
+- the step with glibc's large blocks on transparent huge pages, as every
+  benchmark and `nsjax` command runs (`nsjax.host_memory`), against the same
+  step (and PyTorch eager) in a child process on glibc's default pages, the
+  parent's blocks on either side of the child;
 - a 2-device data-parallel mesh against a 1-device one, in alternating
   blocks on 2 forced host devices (XLA_FLAGS=--xla_force_host_platform_device_count=2);
 - the step's FLOPs (XLA cost analysis of the compiled step) per second as a
@@ -302,8 +302,8 @@ def _inputs(config, *, tiny: bool, count: int):
 
 
 def default_malloc_rates(config, *, steps: int, tiny: bool, timeout: float = 900) -> dict:
-    """JAX and PyTorch eager samples/s and minor page faults per step in a child on glibc's default malloc."""
-    env = dict(C.plain_env(), **{C.host_memory.OPT_OUT_ENV: "1"})
+    """JAX and PyTorch eager samples/s and minor page faults per step in a child on glibc's default pages."""
+    env = C.host_memory.without_huge_pages(C.plain_env())
     cmd = [sys.executable, str(pathlib.Path(__file__).resolve()), "--malloc-child", "--steps", str(steps)] + (["--tiny"] if tiny else [])
     out = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=timeout, cwd=C.REPO)
     if out.returncode:
@@ -329,7 +329,7 @@ def _malloc_child(args) -> int:
     te = torch_train_rate(config, anchors, batches, steps=args.steps, compiled=False)
     te_faults = (resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before) / (args.steps + 1)  # its warm-up step too
     print(json.dumps({"jax": jx.rate([seconds], args.steps), "jax_faults_per_step": faults, "torch_eager": te,
-                      "torch_faults_per_step": te_faults, "host_memory": C.HOST_MEMORY}))  # fmt: skip
+                      "torch_faults_per_step": te_faults, "host_memory": C.host_memory.status()}))  # fmt: skip
     return 0
 
 
@@ -409,12 +409,12 @@ def run(*, quick: bool = False, tiny: bool = False, torch_compile: bool | None =
     seq_rate, conc_rate = jx.rate(seq_blocks, half), concurrent.rate(conc_blocks, half)
     C.log(f"train: sequential scheduler {seq_rate['samples_per_s']:.1f} vs XLA's concurrent default "
           f"{conc_rate['samples_per_s']:.1f} samples/s")
-    kept_before, kept_faults = faults_per_step(jx.run, half)
+    huge_before, huge_faults = faults_per_step(jx.run, half)
     default = default_malloc_rates(config, steps=half, tiny=tiny)
-    kept_after, kept_faults_after = faults_per_step(jx.run, half)
-    kept_rate = jx.rate([kept_before, kept_after], half)
-    C.log(f"train: host memory kept {kept_rate['samples_per_s']:.1f} ({(kept_faults + kept_faults_after) / 2:.0f} page faults/step) "
-          f"vs glibc default {default['jax']['samples_per_s']:.1f} samples/s ({default['jax_faults_per_step']:.0f}/step); "
+    huge_after, huge_faults_after = faults_per_step(jx.run, half)
+    huge_rate = jx.rate([huge_before, huge_after], half)
+    C.log(f"train: huge host pages {huge_rate['samples_per_s']:.1f} ({(huge_faults + huge_faults_after) / 2:.0f} page faults/step) "
+          f"vs glibc's default {default['jax']['samples_per_s']:.1f} samples/s ({default['jax_faults_per_step']:.0f}/step); "
           f"PyTorch eager on the default {default['torch_eager']['samples_per_s']:.1f}")
     nan = {"samples_per_s": float("nan")}
     dev = devices_rates(config, anchors, batches, steps=steps, tiny=tiny, one=jx) if devices else \
@@ -444,15 +444,15 @@ def run(*, quick: bool = False, tiny: bool = False, torch_compile: bool | None =
               "compiles it (samples/s)", b="the same step with XLA's default scheduling (samples/s)",
               a_value=seq_rate["samples_per_s"], b_value=conc_rate["samples_per_s"], unit_ab="samples/s",
               options=step_compiler_options(), timing="alternating blocks default, sequential, default, sequential"),
-        C.row("train_step_reused_vs_fresh_host_memory", kept_rate["samples_per_s"] / default["jax"]["samples_per_s"], "x",
-              a="nsjax train step, freed host memory kept for reuse as every benchmark and nsjax command runs "
-              "(nsjax.host_memory) (samples/s)", b="the same step in a child process on glibc's default malloc (samples/s)",
-              a_value=kept_rate["samples_per_s"], b_value=default["jax"]["samples_per_s"], unit_ab="samples/s",
-              host_memory=C.HOST_MEMORY, minor_faults_per_step=(kept_faults + kept_faults_after) / 2,
+        C.row("train_step_huge_vs_small_host_pages", huge_rate["samples_per_s"] / default["jax"]["samples_per_s"], "x",
+              a="nsjax train step, glibc's large blocks on transparent huge pages as every benchmark and nsjax command "
+              "runs (nsjax.host_memory) (samples/s)", b="the same step in a child process on glibc's default pages (samples/s)",
+              a_value=huge_rate["samples_per_s"], b_value=default["jax"]["samples_per_s"], unit_ab="samples/s",
+              host_memory=C.host_memory.status(), host_memory_default=default["host_memory"], minor_faults_per_step=(huge_faults + huge_faults_after) / 2,
               minor_faults_per_step_default=default["jax_faults_per_step"],
               torch_eager_default_malloc=default["torch_eager"]["samples_per_s"],
               torch_eager_default_malloc_faults_per_step=default["torch_faults_per_step"],
-              torch_eager_kept=te["samples_per_s"], timing="this process's blocks on either side of the child"),
+              torch_eager_huge_pages=te["samples_per_s"], timing="this process's blocks on either side of the child"),
         C.row("train_step_2_vs_1_devices", dev["devices_2"]["samples_per_s"] / dev["devices_1"]["samples_per_s"], "x",
               a="2 forced CPU devices, data-parallel mesh (samples/s)", b="1 device (samples/s)",
               a_value=dev["devices_2"]["samples_per_s"], b_value=dev["devices_1"]["samples_per_s"], unit_ab="samples/s",
@@ -491,4 +491,5 @@ def main() -> int:
 
 
 if __name__ == "__main__":
+    C.reexec_with_huge_pages()
     sys.exit(main())

@@ -245,7 +245,6 @@ def main(argv=None) -> int:
     p.add_argument("--jax-cache", default="runs/jax-cache",
                    help="persistent compilation cache: every seed of a variant compiles the same programs ('' = off)")
     args = p.parse_args(argv)
-    print(host_memory.keep_freed_memory())  # before jax starts its backend
     if args.report:
         write_results_md(args.budget, json.loads(results_json(args.budget).read_text()))
         return 0
@@ -403,4 +402,5 @@ def _write_tables(out: pathlib.Path, budget_name: str, results: dict, t_start: f
 
 
 if __name__ == "__main__":
+    host_memory.reexec_with_huge_pages()  # once, before anything starts (nsjax/host_memory.py)
     sys.exit(main())

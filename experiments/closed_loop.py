@@ -169,7 +169,6 @@ def main(argv=None) -> int:
     p.add_argument("--ablation-out", metavar="DIR",
                    help="the trained rows from `experiments/ablation.py --budget small --out DIR` (its synthetic setting) instead")
     args = p.parse_args(argv)
-    print(host_memory.keep_freed_memory())  # before jax starts its backend
     runs = planner_runs(pathlib.Path(args.ablation_out) if args.ablation_out else None)
     if args.train:
         train_all()
@@ -235,4 +234,5 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
+    host_memory.reexec_with_huge_pages()  # once, before anything starts (nsjax/host_memory.py)
     sys.exit(main())

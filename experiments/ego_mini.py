@@ -87,7 +87,6 @@ def main(argv=None) -> int:
     ap.add_argument("--out", type=pathlib.Path, default=None, help="results JSON (default RUNS/ego_mini.json)")
     ap.add_argument("--results", type=pathlib.Path, default=ROOT / "RESULTS.md")
     args = ap.parse_args(argv)
-    print(host_memory.keep_freed_memory())  # before jax starts its backend
     seeds = [int(s) for s in args.seeds.split(",") if s]
     variants = [v for v in args.variants.split(",") if v]
     base = configs.default()
@@ -131,4 +130,5 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
+    host_memory.reexec_with_huge_pages()  # once, before anything starts (nsjax/host_memory.py)
     raise SystemExit(main())

@@ -273,7 +273,6 @@ def main(argv=None) -> int:
     ap.add_argument("--out", type=pathlib.Path, default=None, help="results JSON (default RUNS/ego_results.json)")
     ap.add_argument("--results", type=pathlib.Path, default=ROOT / "RESULTS.md", help="markdown file to write the table into")
     args = ap.parse_args(argv)
-    print(host_memory.keep_freed_memory())  # before jax starts its backend
     seeds = [int(s) for s in args.seeds.split(",") if s]
     variants = [v for v in args.variants.split(",") if v]
     unknown = set(variants) - set(VARIANTS)
@@ -310,4 +309,5 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
+    host_memory.reexec_with_huge_pages()  # once, before anything starts (nsjax/host_memory.py)
     raise SystemExit(main())

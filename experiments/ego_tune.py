@@ -131,7 +131,6 @@ def main(argv=None) -> int:
     ap.add_argument("--ego-dir", default="../shared/data/nuscenes-ego-trajectories")
     ap.add_argument("--results", type=pathlib.Path, default=ROOT / "RESULTS.md", help="markdown file to write the table into")
     args = ap.parse_args(argv)
-    print(host_memory.keep_freed_memory())  # before jax starts its backend
     names = [c for c in args.candidates.split(",") if c]
     unknown = set(names) - set(CANDIDATES)
     if unknown:
@@ -168,4 +167,5 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
+    host_memory.reexec_with_huge_pages()  # once, before anything starts (nsjax/host_memory.py)
     raise SystemExit(main())

@@ -404,7 +404,6 @@ def main(argv=None) -> int:
                    help="only the closed-loop column, added to the robustness.json of an earlier run")
     p.add_argument("--closed-loop-seeds", help="perception seeds of the closed-loop column (default: --seeds, or the earlier run's)")
     args = p.parse_args(argv)
-    print(host_memory.keep_freed_memory())  # before jax starts its backend
     planners = {}
     for item in args.planner:
         name, _, rest = item.partition("=")
@@ -440,4 +439,5 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
+    host_memory.reexec_with_huge_pages()  # once, before anything starts (nsjax/host_memory.py)
     sys.exit(main())

@@ -31,7 +31,7 @@ SECTIONS = ("metrics", "train", "profile", "inference", "reasoning", "kbm", "sim
 EXPECTED = {
     "metrics": {"metrics_vectorised_vs_shapely_loop"},
     "train": {"train_step_jax_vs_torch_eager", "train_step_jax_vs_torch_compile", "train_step_2_vs_1_devices", "train_step_packed_vs_padded",
-              "train_step_sequential_vs_concurrent_scheduler", "train_step_reused_vs_fresh_host_memory",
+              "train_step_sequential_vs_concurrent_scheduler", "train_step_huge_vs_small_host_pages",
               "train_step_flops_fraction", "ego_step_lean_vs_padded", "pipeline_vs_train_step"},
     "profile": {f"profile_{p}_torch_vs_jax" for p in ("ego_encoder", "agent_encoder", "polyline_encoder", "scene_attention",
                 "decoder_attention", "heads", "bicycle_model", "losses", "optimizer", "host", "step")},

@@ -40,15 +40,14 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    if argv is None:  # run as the `nsjax` command (not called with arguments from Python): nothing has started yet
+        host_memory.reexec_with_huge_pages()
     argv = list(sys.argv[1:] if argv is None else argv)
     parser = build_parser()
     if not argv or argv[0] not in _available():
         parser.parse_args(argv or ["--help"])
         return 2
     name, rest = argv[0], argv[1:]
-    memory = host_memory.keep_freed_memory()  # before anything starts jax's backend (nsjax/host_memory.py)
-    if name in COMPUTE_COMMANDS:
-        print(f"nsjax {name}: {memory}")
     module_name, help_ = _available()[name]
     try:
         module = importlib.import_module(module_name)
@@ -58,6 +57,8 @@ def main(argv: list[str] | None = None) -> int:
     sub = argparse.ArgumentParser(prog=f"nsjax {name}", description=help_)
     module.add_arguments(sub)
     args = sub.parse_args(rest)
+    if name in COMPUTE_COMMANDS:
+        print(f"nsjax {name}: {host_memory.status()}")
     prog = " ".join(["nsjax", name] + ([args.action] if isinstance(getattr(args, "action", None), str) else []))
     try:
         return int(module.run(args) or 0)
