@@ -9,7 +9,9 @@ decisions, prefetched so that only the step is timed):
   grads, clipped AdamW) in samples/s, against `torch_planner` (the same
   planner and losses in PyTorch, same parameter count and same loss on the
   same batch asserted), eager and `torch.compile`d, with AdamW + clipping,
-  the JAX step timed in blocks on either side of each PyTorch contender;
+  the JAX step timed in blocks on either side of each PyTorch contender,
+  three rounds (JAX, PyTorch, JAX) per contender: the median round's ratio
+  with the spread of all three;
 - the step on batches packed as `nsjax train` packs them (`nsjax.data.packing`:
   valid agents / polylines first, axes cut to the batch's bucketed maximum;
   every JAX figure here uses them) against the same step on the store's
@@ -24,7 +26,8 @@ decisions, prefetched so that only the step is timed):
 - a 2-device data-parallel mesh against a 1-device one, in alternating
   blocks on 2 forced host devices (XLA_FLAGS=--xla_force_host_platform_device_count=2);
 - the step's FLOPs (XLA cost analysis of the compiled step) per second as a
-  fraction of this machine's measured float32 matmul FLOP/s;
+  fraction of this machine's measured float32 matmul FLOP/s (three rounds of
+  ceiling then step, the median with the spread);
 - grain batches/s of the training pipeline (read, shuffle, decision join,
   batch) against the batches/s the train step consumes;
 - the ego-only step (real nuScenes ego trajectories, no agents or map): the
@@ -198,44 +201,76 @@ def check_torch_port(config, anchors, batch) -> dict:
     return {"params": n_jax, "loss_flax": want, "loss_torch": got}
 
 
+class TorchTrainer:
+    """A PyTorch train step (forward, losses, backward, clip, AdamW), eager or `torch.compile`d, timed in blocks."""
+
+    def __init__(self, config, anchors, batches, *, compiled: bool):
+        import torch
+
+        import torch_planner as tp
+
+        torch.manual_seed(0)
+        model = tp.TorchPlanner(config.model, anchors)
+        model.train()
+        c = config.train
+        opt = torch.optim.AdamW(model.parameters(), lr=c.learning_rate, betas=(c.b1, c.b2), weight_decay=c.weight_decay)
+        self.batches = itertools.cycle([tp.batch_tensors(b) for b in batches])
+        self.batch_size = int(np.shape(batches[0].sample.command)[0])
+        self.threads = torch.get_num_threads()
+
+        def loss_of(b):
+            return tp.total_loss(model(b), b, config.loss, model.k)[0]
+
+        fn = torch.compile(loss_of) if compiled else loss_of
+
+        def step(b):
+            opt.zero_grad(set_to_none=True)
+            loss = fn(b)
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(model.parameters(), c.grad_clip_norm)
+            opt.step()
+            return loss
+
+        self.step = step
+        t0 = time.perf_counter()
+        step(next(self.batches))  # warm-up (and the compile)
+        self.first_step_s = time.perf_counter() - t0
+
+    def run(self, steps: int) -> float:
+        """Wall seconds of `steps` train steps; a non-finite loss raises."""
+        import torch
+
+        t0 = time.perf_counter()
+        for _ in range(steps):
+            loss = self.step(next(self.batches))
+        dt = time.perf_counter() - t0
+        if not torch.isfinite(loss):
+            raise RuntimeError("torch train step produced a non-finite loss")
+        return dt
+
+
 def torch_train_rate(config, anchors, batches, *, steps: int, compiled: bool) -> dict:
-    """samples/s of a PyTorch train step (forward, losses, backward, clip, AdamW)."""
-    import torch
+    """samples/s of a PyTorch train step over `steps` steps after its warm-up."""
+    t = TorchTrainer(config, anchors, batches, compiled=compiled)
+    dt = t.run(steps)
+    return {"samples_per_s": steps * t.batch_size / dt, "step_s": dt / steps, "first_step_s": t.first_step_s, "threads": t.threads}
 
-    import torch_planner as tp
 
-    torch.manual_seed(0)
-    model = tp.TorchPlanner(config.model, anchors)
-    model.train()
-    c = config.train
-    opt = torch.optim.AdamW(model.parameters(), lr=c.learning_rate, betas=(c.b1, c.b2), weight_decay=c.weight_decay)
-    tensors = [tp.batch_tensors(b) for b in batches]
-
-    def loss_of(b):
-        return tp.total_loss(model(b), b, config.loss, model.k)[0]
-
-    fn = torch.compile(loss_of) if compiled else loss_of
-
-    def step(b):
-        opt.zero_grad(set_to_none=True)
-        loss = fn(b)
-        loss.backward()
-        torch.nn.utils.clip_grad_norm_(model.parameters(), c.grad_clip_norm)
-        opt.step()
-        return loss
-
-    t0 = time.perf_counter()
-    step(tensors[0])  # warm-up (and the compile)
-    compile_s = time.perf_counter() - t0
-    cycle = itertools.cycle(tensors)
-    t0 = time.perf_counter()
-    for _ in range(steps):
-        loss = step(next(cycle))
-    dt = time.perf_counter() - t0
-    if not torch.isfinite(loss):
-        raise RuntimeError("torch train step produced a non-finite loss")
-    b = int(tensors[0]["command"].shape[0])
-    return {"samples_per_s": steps * b / dt, "step_s": dt / steps, "first_step_s": compile_s, "threads": torch.get_num_threads()}
+def alternating_ratio(jx: JaxTrainer, other: TorchTrainer, *, jax_steps: int, other_steps: int, rounds: int) -> dict:
+    """JAX / PyTorch samples/s in `rounds` rounds of (JAX, PyTorch, JAX) blocks: each round's ratio uses the JAX
+    blocks on either side of its PyTorch block; the median round and the spread of all rounds."""
+    ratios, jax_rates, other_rates = [], [], []
+    for _ in range(rounds):
+        before = jx.timed(jax_steps)
+        theirs = other_steps * other.batch_size / other.run(other_steps)
+        ours = jx.rate([before, jx.timed(jax_steps)], jax_steps)["samples_per_s"]
+        ratios.append(ours / theirs)
+        jax_rates.append(ours)
+        other_rates.append(theirs)
+    mid = int(np.argsort(ratios)[len(ratios) // 2])  # the median round (rounds is odd): its own two rates
+    return {"ratio": ratios[mid], "jax": jax_rates[mid], "other": other_rates[mid], "ratios": [round(r, 3) for r in ratios],
+            "spread": [round(min(ratios), 3), round(max(ratios), 3)], "rounds": rounds,
+            "jax_samples_per_s": [round(r, 1) for r in jax_rates], "torch_samples_per_s": [round(r, 1) for r in other_rates]}  # fmt: skip
 
 
 def matmul_flops(n: int = MATMUL_N, repeats: int = 10) -> float:
@@ -346,12 +381,14 @@ def run(*, quick: bool = False, tiny: bool = False, torch_compile: bool | None =
     """Rows of the train-step, devices, FLOP/s and pipeline figures (torch.compile: default only in full runs).
 
     The JAX step is timed in blocks of `steps // 2` on either side of each
-    contender (JAX, PyTorch eager, JAX, torch.compile, JAX), and each ratio
-    uses the two blocks around its contender, so both sides share the load.
+    PyTorch block, in 3 rounds (1 when tiny) per contender; each round's ratio
+    uses the two JAX blocks around its PyTorch block, so both sides share the
+    load, and the row reports the median round with the spread.
     """
     steps = 2 if tiny else (6 if quick else 20)
     torch_steps = steps if tiny else (3 if quick else 10)  # PyTorch eager is the slow contender: seconds per step
     half = max(1, steps // 2)
+    rounds = 1 if tiny else 3
     if torch_compile is None:
         torch_compile = not (quick or tiny)  # its first step compiles for minutes on 2 cores
     config = C.bench_config(tiny=tiny)
@@ -367,30 +404,34 @@ def run(*, quick: bool = False, tiny: bool = False, torch_compile: bool | None =
         check = {"skipped": f"torch port does not match the planner: {e}"}
         C.log(f"train: {check['skipped']}; PyTorch rows skipped")
     jx = JaxTrainer(config, anchors, batches)
-    blocks = [jx.timed(half)]
-    C.log(f"train: jax {jx.rate()['samples_per_s']:.1f} samples/s (compile {jx.compile_s:.1f} s)")
+    C.log(f"train: jax compiled in {jx.compile_s:.1f} s; {rounds} rounds of (JAX, PyTorch, JAX) blocks per contender")
+    skipped_nan = {"ratio": float("nan"), "jax": float("nan"), "other": float("nan"), "ratios": [], "spread": [], "rounds": 0}
     if "skipped" in check:
-        te = dict(nan_rate)
+        eager, te = dict(skipped_nan), {"first_step_s": float("nan"), "threads": 0}
     else:
-        te = torch_train_rate(config, anchors, batches, steps=torch_steps, compiled=False)
-    blocks.append(jx.timed(half))
-    jax_eager = jx.rate(blocks[0:2], half)
-    C.log(f"train: torch eager {te['samples_per_s']:.1f} samples/s; jax around it {jax_eager['samples_per_s']:.1f}")
+        torch_eager = TorchTrainer(config, anchors, batches, compiled=False)
+        eager = alternating_ratio(jx, torch_eager, jax_steps=half, other_steps=torch_steps, rounds=rounds)
+        te = {"first_step_s": torch_eager.first_step_s, "threads": torch_eager.threads}
+        del torch_eager
+    C.log(f"train: torch eager {eager['other']:.1f} samples/s; jax around it {eager['jax']:.1f}; ratios {eager['ratios']}")
     if torch_compile and "skipped" not in check:
-        tc = torch_train_rate(config, anchors, batches, steps=torch_steps, compiled=True)
-        blocks.append(jx.timed(half))
-        jax_compile = jx.rate(blocks[1:3], half)
-        C.log(f"train: torch.compile {tc['samples_per_s']:.1f} samples/s (first step {tc['first_step_s']:.1f} s); "
-              f"jax around it {jax_compile['samples_per_s']:.1f}")  # fmt: skip
+        torch_compiled = TorchTrainer(config, anchors, batches, compiled=True)
+        compiled = alternating_ratio(jx, torch_compiled, jax_steps=half, other_steps=torch_steps, rounds=rounds)
+        tc = {"first_step_s": torch_compiled.first_step_s, "threads": torch_compiled.threads}
+        del torch_compiled
+        C.log(f"train: torch.compile {compiled['other']:.1f} samples/s (first step {tc['first_step_s']:.1f} s); "
+              f"jax around it {compiled['jax']:.1f}; ratios {compiled['ratios']}")  # fmt: skip
     else:
-        jax_compile = jx.rate()
         why = check.get("skipped") or "quick/tiny mode: torch.compile's first step compiles for minutes on 2 cores"
-        tc = {**nan_rate, "threads": te["threads"], "skipped": why}
+        compiled, tc = dict(skipped_nan), {"first_step_s": float("nan"), "threads": te["threads"], "skipped": why}
         C.log(f"train: torch.compile skipped ({why})")
     n = 256 if tiny else MATMUL_N
-    peak = matmul_flops(n)
-    blocks.append(jx.timed(half))  # the FLOP/s figure: the block right after the matmul ceiling
-    achieved = jx.flops_per_step * half / blocks[-1]
+    fractions = []  # rounds of (matmul ceiling, the step's block right after it)
+    for _ in range(rounds):
+        peak_r = matmul_flops(n)
+        achieved_r = jx.flops_per_step * half / jx.run(half)
+        fractions.append((achieved_r / peak_r, achieved_r, peak_r))
+    fraction, achieved, peak = sorted(fractions)[len(fractions) // 2]
     pipe = pipeline_rate(store, decisions, batch_size=bs, batches=4 if tiny else (20 if quick else 60))
     consume = jx.rate([jx.run(half)], half)["samples_per_s"] / bs  # the step right after the pipeline
     padded = JaxTrainer(config, anchors, batches, pack_buckets=0)
@@ -424,13 +465,19 @@ def run(*, quick: bool = False, tiny: bool = False, torch_compile: bool | None =
     C.log(f"train: ego-only step lean {ego['lean']['samples_per_s']:.1f} vs padded {ego['padded']['samples_per_s']:.1f} samples/s")
     shape = f"batch {bs}, D {config.model.d_model}, A {config.data.max_agents}, P {config.data.max_polylines}"
     return [
-        C.row("train_step_jax_vs_torch_eager", jax_eager["samples_per_s"] / te["samples_per_s"], "x",
+        C.row("train_step_jax_vs_torch_eager", eager["ratio"], "x",
               a="nsjax jit train step (samples/s)", b="PyTorch eager train step (samples/s)",
-              a_value=jax_eager["samples_per_s"], b_value=te["samples_per_s"], unit_ab="samples/s", shape=shape,
-              compile_s_jax=jx.compile_s, torch_threads=te["threads"], jax_packed_shape=jx.shape, **check),
-        C.row("train_step_jax_vs_torch_compile", jax_compile["samples_per_s"] / tc["samples_per_s"], "x",
+              a_value=eager["jax"], b_value=eager["other"], unit_ab="samples/s", shape=shape,
+              ratios=eager["ratios"], spread=eager["spread"], rounds=eager["rounds"],
+              jax_samples_per_s=eager.get("jax_samples_per_s"), torch_samples_per_s=eager.get("torch_samples_per_s"),
+              timing="median of rounds of (JAX, PyTorch, JAX) blocks", compile_s_jax=jx.compile_s,
+              torch_threads=te["threads"], jax_packed_shape=jx.shape, **check),
+        C.row("train_step_jax_vs_torch_compile", compiled["ratio"], "x",
               a="nsjax jit train step (samples/s)", b="PyTorch torch.compile train step (samples/s)",
-              a_value=jax_compile["samples_per_s"], b_value=tc["samples_per_s"], unit_ab="samples/s",
+              a_value=compiled["jax"], b_value=compiled["other"], unit_ab="samples/s",
+              ratios=compiled["ratios"], spread=compiled["spread"], rounds=compiled["rounds"],
+              jax_samples_per_s=compiled.get("jax_samples_per_s"), torch_samples_per_s=compiled.get("torch_samples_per_s"),
+              timing="median of rounds of (JAX, PyTorch, JAX) blocks",
               compile_s_jax=jx.compile_s, first_step_s_torch_compile=tc["first_step_s"], torch_threads=tc["threads"],
               **({"skipped": tc["skipped"]} if "skipped" in tc else {})),
         C.row("train_step_packed_vs_padded", packed_rate["samples_per_s"] / padded_rate["samples_per_s"], "x",
@@ -452,14 +499,16 @@ def run(*, quick: bool = False, tiny: bool = False, torch_compile: bool | None =
               minor_faults_per_step_default=default["jax_faults_per_step"],
               torch_eager_default_malloc=default["torch_eager"]["samples_per_s"],
               torch_eager_default_malloc_faults_per_step=default["torch_faults_per_step"],
-              torch_eager_huge_pages=te["samples_per_s"], timing="this process's blocks on either side of the child"),
+              torch_eager_huge_pages=eager["other"], timing="this process's blocks on either side of the child"),
         C.row("train_step_2_vs_1_devices", dev["devices_2"]["samples_per_s"] / dev["devices_1"]["samples_per_s"], "x",
               a="2 forced CPU devices, data-parallel mesh (samples/s)", b="1 device (samples/s)",
               a_value=dev["devices_2"]["samples_per_s"], b_value=dev["devices_1"]["samples_per_s"], unit_ab="samples/s",
               measured_in=dev["where"], timing="alternating blocks 1, 2, 1, 2"),
-        C.row("train_step_flops_fraction", achieved / peak, "fraction",
+        C.row("train_step_flops_fraction", fraction, "fraction",
               a="train step achieved FLOP/s (XLA cost analysis / step time)", b=f"measured {n}^2 f32 matmul FLOP/s",
-              a_value=achieved, b_value=peak, unit_ab="FLOP/s", flops_per_step=jx.flops_per_step),
+              a_value=achieved, b_value=peak, unit_ab="FLOP/s", flops_per_step=jx.flops_per_step,
+              fractions=[round(f[0], 3) for f in fractions], spread=[round(min(f[0] for f in fractions), 3),
+              round(max(f[0] for f in fractions), 3)], timing="median of rounds of (matmul ceiling, step block)"),
         C.row("ego_step_lean_vs_padded", ego["lean"]["samples_per_s"] / ego["padded"]["samples_per_s"], "x",
               a="ego-only train step, store shapes follow the data (A = G = P = 0) (samples/s)",
               b="same frames and model in the padded default shapes (A 64, G 128, P 96 x 20) (samples/s)",

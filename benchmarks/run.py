@@ -109,6 +109,8 @@ def table(rows: list[dict]) -> str:
             ab = f"{_fmt(r['a_value'])} vs {_fmt(r['b_value'])} {r.get('unit_ab', '')}"
         elif "p50_ms" in r:
             ab = f"p50 {_fmt(r['p50_ms'])} ms, p99 {_fmt(r['p99_ms'])} ms"
+        if r.get("spread"):  # rows measured in rounds: the value is the median round's
+            ab += f"; median of {len(r.get('ratios') or r.get('fractions') or [])} rounds, spread {_fmt(r['spread'][0])}-{_fmt(r['spread'][1])}"
         lines.append(f"| {r['name']} | {_fmt(r['value'])} | {r['unit']} | {r['a']} | {r['b']} | {ab} |")
     return "\n".join(lines)
 
