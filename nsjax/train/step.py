@@ -105,7 +105,8 @@ def _global_norm(tree) -> jnp.ndarray:
 
 # XLA:CPU's concurrency-optimised scheduler runs independent ops of a step side by side, and each of them asks the
 # same few cores for its own threads: a backward pass (many independent gradient contractions) then runs slower
-# than in sequence. Off, the train step runs ~10 % faster on 2 cores (benchmarks/bench_train.py,
+# than in sequence. Off, the train step ran 1.07x faster on 2 cores while glibc faulted the step's buffer in at
+# 4 KiB pages; with huge pages (nsjax/host_memory.py) it is 0.99x, within noise (benchmarks/bench_train.py,
 # train_step_sequential_vs_concurrent_scheduler). A compile option, not XLA_FLAGS: an option this XLA lacks is
 # then a catchable error (an unknown XLA flag aborts the process), and no other program's compilation changes.
 CPU_SEQUENTIAL_SCHEDULER = {"xla_cpu_enable_concurrency_optimized_scheduler": False}
