@@ -44,9 +44,9 @@ import itertools
 import json
 import os
 import pathlib
+import resource
 import subprocess
 import sys
-import resource
 import time
 
 import numpy as np
@@ -249,13 +249,6 @@ class TorchTrainer:
         return dt
 
 
-def torch_train_rate(config, anchors, batches, *, steps: int, compiled: bool) -> dict:
-    """samples/s of a PyTorch train step over `steps` steps after its warm-up."""
-    t = TorchTrainer(config, anchors, batches, compiled=compiled)
-    dt = t.run(steps)
-    return {"samples_per_s": steps * t.batch_size / dt, "step_s": dt / steps, "first_step_s": t.first_step_s, "threads": t.threads}
-
-
 def alternating_ratio(jx: JaxTrainer, other: TorchTrainer, *, jax_steps: int, other_steps: int, rounds: int) -> dict:
     """JAX / PyTorch samples/s in `rounds` rounds of (JAX, PyTorch, JAX) blocks: each round's ratio uses the JAX
     blocks on either side of its PyTorch block; the median round and the spread of all rounds."""
@@ -360,10 +353,10 @@ def _malloc_child(args) -> int:
     _, _, anchors, batches = _inputs(config, tiny=args.tiny, count=4)
     jx = JaxTrainer(config, anchors, batches)
     seconds, faults = faults_per_step(jx.run, args.steps)
-    before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
-    te = torch_train_rate(config, anchors, batches, steps=args.steps, compiled=False)
-    te_faults = (resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before) / (args.steps + 1)  # its warm-up step too
-    print(json.dumps({"jax": jx.rate([seconds], args.steps), "jax_faults_per_step": faults, "torch_eager": te,
+    te = TorchTrainer(config, anchors, batches, compiled=False)
+    te_seconds, te_faults = faults_per_step(te.run, args.steps)
+    print(json.dumps({"jax": jx.rate([seconds], args.steps), "jax_faults_per_step": faults,
+                      "torch_eager": {"samples_per_s": args.steps * te.batch_size / te_seconds},
                       "torch_faults_per_step": te_faults, "host_memory": C.host_memory.status()}))  # fmt: skip
     return 0
 
@@ -397,7 +390,6 @@ def run(*, quick: bool = False, tiny: bool = False, torch_compile: bool | None =
     bs = config.train.batch_size
     store, decisions, anchors, batches = _inputs(config, tiny=tiny, count=4)
     C.log(f"train: batch {bs}, JAX blocks of {half} steps, {torch_steps} PyTorch steps; checking the torch port")
-    nan_rate = {"samples_per_s": float("nan"), "first_step_s": float("nan"), "threads": 0}
     try:
         check = check_torch_port(config, anchors, batches[0])
     except (AssertionError, ValueError) as e:  # the port lags the planner: no PyTorch figure rather than a wrong one

@@ -44,19 +44,24 @@ def _tunables(environ) -> list[str]:
     return [t for t in environ.get("GLIBC_TUNABLES", "").split(":") if t]
 
 
+def _is_ours(tunable: str) -> bool:
+    """Whether a GLIBC_TUNABLES entry ("name=value") sets `TUNABLE`, to whatever value."""
+    return tunable.split("=", 1)[0] == TUNABLE
+
+
 def with_huge_pages(environ) -> dict | None:
     """`environ` with `TUNABLE`=1 added to GLIBC_TUNABLES; None where there is nothing to add (set, opted out, not glibc)."""
     if _opted_out(environ) or platform.libc_ver()[0] != "glibc":
         return None
     tunables = _tunables(environ)
-    if any(t.split("=", 1)[0] == TUNABLE for t in tunables):
+    if any(map(_is_ours, tunables)):
         return None
     return {**environ, "GLIBC_TUNABLES": ":".join(tunables + [f"{TUNABLE}=1"])}
 
 
 def without_huge_pages(environ) -> dict:
     """`environ` for a child on glibc's default malloc: the tunable removed, the opt-out set (a benchmark's baseline)."""
-    tunables = [t for t in _tunables(environ) if t.split("=", 1)[0] != TUNABLE]
+    tunables = [t for t in _tunables(environ) if not _is_ours(t)]
     env = {k: v for k, v in environ.items() if k != "GLIBC_TUNABLES"}
     if tunables:
         env["GLIBC_TUNABLES"] = ":".join(tunables)
@@ -85,7 +90,7 @@ def status() -> str:
         return f"host memory: glibc's default pages ({OPT_OUT_ENV} is set)"
     if platform.libc_ver()[0] != "glibc":
         return "host memory: not glibc, allocator left as it is"
-    setting = [t for t in _tunables(os.environ) if t.split("=", 1)[0] == TUNABLE]
+    setting = [t for t in _tunables(os.environ) if _is_ours(t)]
     if setting != [f"{TUNABLE}=1"]:
         return f"host memory: glibc's default pages ({TUNABLE} not set by nsjax: {setting or 'unset'})"
     try:
