@@ -105,7 +105,7 @@ def _time_part(fn, graphdef, params, rest, acts, data, *, repeats: int, options:
     return {"forward_ms": f, "backward_ms": fb - f, "total_ms": fb}
 
 
-def jax_profile(config, anchors, batches, *, repeats: int, pipeline_iter) -> dict:
+def jax_profile(config, anchors, batches, *, repeats: int, pipeline_iter, rows_store=None) -> dict:
     """{part: {forward_ms, backward_ms, total_ms}} of the nsjax train step, plus the whole compiled step."""
     import jax
     import jax.numpy as jnp
@@ -113,7 +113,8 @@ def jax_profile(config, anchors, batches, *, repeats: int, pipeline_iter) -> dic
     from flax import nnx
 
     from nsjax import losses, model as model_lib
-    from nsjax.data import packing
+    from nsjax.data import packing, store as store_lib
+    from nsjax.model import _rows
     from nsjax.train import loop, optim, step as step_lib
 
     model = model_lib.build_model(config, anchors)
@@ -121,7 +122,12 @@ def jax_profile(config, anchors, batches, *, repeats: int, pipeline_iter) -> dic
     mesh = step_lib.make_mesh(1)
     options = step_lib.compiler_options(mesh)  # the parts compile as the train step does
     buckets = config.train.pack_buckets
-    batch = step_lib.shard_batch(packing.pack_batch(batches[0], buckets), mesh)  # as `nsjax train` packs it
+    host = packing.pack_batch(batches[0], buckets)  # as `nsjax train` packs it: shapes, then rows
+    fitted = None
+    if rows_store is not None and config.train.pack_rows:
+        fitted = packing.fit_row_capacity(store_lib.open_store(rows_store), batch_size=config.train.batch_size, groups=1)
+    cap = packing.row_capacity(host, fitted)
+    batch = step_lib.shard_batch(host.replace(capacity=cap), mesh)
     sample, decision = batch.sample, batch.decision
     out = {}
 
@@ -132,16 +138,23 @@ def jax_profile(config, anchors, batches, *, repeats: int, pipeline_iter) -> dic
         return _time_part(fn, graphdef, params, rest, acts, data, repeats=repeats, options=options)
 
     # Real activations of the batch, in the model's order (dropout on, as in training).
-    ego, tokens, valid = run(lambda m, s: m.encoder.input_tokens(s), sample)
-    mixed = run(lambda m, x, v: m.encoder.mix_scene(x, v, deterministic=False), tokens, valid)
-    q_plan = run(lambda m, e, x, v: m.encoder.decode_modes(e, x, v, deterministic=False), ego, mixed, valid)
+    ego, tokens, valid = run(lambda m, s: m.encoder.input_tokens(s, cap), sample)
+    layout = None
+    if cap is not None:  # the scene's valid tokens as packed rows, what the scene and decoder parts then work on
+        layout = jax.jit(lambda v: _rows.row_layout(v, groups=cap.groups, capacity=cap.tokens))(valid)
+        tokens = jax.jit(_rows.gather_rows)(tokens, layout)
+    mixed = run(lambda m, x, v, lay: m.encoder.mix_scene(x, v, deterministic=False, layout=lay), tokens, valid, layout)
+    q_plan = run(lambda m, e, x, v, lay: m.encoder.decode_modes(e, x, v, deterministic=False, layout=lay), ego, mixed, valid,
+                 layout)
     start = model_lib.start_state(sample, use_ego_status=config.model.use_ego_status)
 
     out["ego_encoder"] = t(lambda m, a, s: m.encoder.ego_token(s), (), sample)
     out["agent_encoder"] = t(lambda m, a, s: m.encoder.agent_tokens(s.agents), (), sample)
-    out["polyline_encoder"] = t(lambda m, a, s: m.encoder.polyline_tokens(s.map)[0], (), sample)
-    out["scene_attention"] = t(lambda m, a, v: m.encoder.mix_scene(a, v, deterministic=False), tokens, valid)
-    out["decoder_attention"] = t(lambda m, a, v: m.encoder.decode_modes(a[0], a[1], v, deterministic=False), (ego, mixed), valid)
+    out["polyline_encoder"] = t(lambda m, a, s: m.encoder.polyline_tokens(s.map, cap)[0], (), sample)
+    out["scene_attention"] = t(lambda m, a, d: m.encoder.mix_scene(a, d[0], deterministic=False, layout=d[1]), tokens,
+                               (valid, layout))
+    out["decoder_attention"] = t(lambda m, a, d: m.encoder.decode_modes(a[0], a[1], d[0], deterministic=False, layout=d[1]),
+                                 (ego, mixed), (valid, layout))
 
     def decode(m, q, d):
         return m.decode(q, *d).replace(chosen_mode=None)  # an int leaf: not differentiated
@@ -183,7 +196,10 @@ def jax_profile(config, anchors, batches, *, repeats: int, pipeline_iter) -> dic
     ms = _median_ms(lambda: jax.block_until_ready(optimizer(grads, state.opt_state, params)), repeats)
     out["optimizer"] = {"forward_ms": ms, "backward_ms": 0.0, "total_ms": ms}
 
-    draw = lambda: step_lib.shard_batch(packing.pack_batch(next(pipeline_iter), buckets), mesh)  # noqa: E731
+    def draw():  # what the loop does to each batch before the step
+        b = packing.pack_batch(next(pipeline_iter), buckets)
+        return step_lib.shard_batch(b.replace(capacity=packing.row_capacity(b, fitted)), mesh)
+
     host = C.times(lambda: jax.block_until_ready(draw()), repeats=repeats, warmup=3)
     ms = float(np.median(host)) * 1e3
     out["host"] = {"forward_ms": ms, "backward_ms": 0.0, "total_ms": ms}
@@ -199,7 +215,8 @@ def jax_profile(config, anchors, batches, *, repeats: int, pipeline_iter) -> dic
 
     step_ms = _median_ms(whole, repeats)
     shape = f"A {sample.agents.valid.shape[1]}, P {sample.map.valid.shape[1]} x {sample.map.valid.shape[2]}"
-    return {"parts": out, "step_ms": step_ms, "packed_shape": shape if buckets > 0 else "not packed",
+    rows = f"valid tokens in rows ({cap.tokens} tokens, {cap.polylines} polylines)" if cap else "every padded token"
+    return {"parts": out, "step_ms": step_ms, "packed_shape": (shape if buckets > 0 else "not packed") + "; " + rows,
             "method": "each part jit-compiled alone: forward, and forward + backward (a vector-Jacobian product)"}
 
 
@@ -323,7 +340,7 @@ def profile(*, tiny: bool = False, repeats: int | None = None) -> dict:
     load_before = round(os.getloadavg()[0], 2)
     C.log(f"profile: nsjax parts ({repeats} repeats each)")
     pipe = iter(_pipeline(store, decisions, config.train.batch_size))
-    j = jax_profile(config, anchors, batches, repeats=repeats, pipeline_iter=pipe)
+    j = jax_profile(config, anchors, batches, repeats=repeats, pipeline_iter=pipe, rows_store=store)
     C.log(f"profile: PyTorch eager steps under torch.profiler ({max(2, repeats // 2)} steps)")
     t = torch_profile(config, anchors, pipe, steps=max(2, repeats // 2))
     m = C.machine()
@@ -345,9 +362,11 @@ def rows_of(result: dict) -> list[dict]:
     rows = []
     for p in PARTS:
         a, b = result["torch"]["parts"][p]["total_ms"], result["jax"]["parts"][p]["total_ms"]
+        # heads is a difference of two timings (decoder minus bicycle model): at tiny sizes it can come out <= 0
+        why = {} if b > 0 else {"skipped": f"nsjax's {p} time came out {b:.3f} ms: a difference of timings, below their noise"}
         rows.append(C.row(f"profile_{p}_torch_vs_jax", a / b if b > 0 else float("nan"), "x",
                           a=f"PyTorch eager {p} ms per step (fwd + bwd)", b=f"nsjax {p} ms per step (fwd + bwd)",
-                          a_value=a, b_value=b, unit_ab="ms"))  # fmt: skip
+                          a_value=a, b_value=b, unit_ab="ms", **why))  # fmt: skip
     a, b = result["torch"]["step_ms"], result["jax"]["step_ms"]
     rows.append(C.row("profile_step_torch_vs_jax", a / b, "x", a="PyTorch eager step ms (profiled)",
                       b="nsjax compiled step ms", a_value=a, b_value=b, unit_ab="ms"))  # fmt: skip

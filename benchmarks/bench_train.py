@@ -82,11 +82,11 @@ class JaxTrainer:
     """
 
     def __init__(self, config, anchors, batches, *, num_devices: int = 1, pack_buckets: int | None = None,
-                 sequential_scheduler: bool = True):
+                 sequential_scheduler: bool = True, rows_store=None):
         import jax
 
         from nsjax import model as model_lib
-        from nsjax.data import packing
+        from nsjax.data import packing, store as store_lib
         from nsjax.train import loop, optim, step as step_lib
 
         mesh = step_lib.make_mesh(num_devices)
@@ -103,6 +103,15 @@ class JaxTrainer:
         if sizes:
             largest = packing.PackedSizes(*(max(getattr(s, f) for s in sizes) for f in ("agents", "polylines", "points")))
             batches = [b.replace(sample=packing.pack_sample(b.sample, largest)) for b in batches]
+        # Valid tokens packed into rows as `nsjax train` packs them (train.pack_rows, the capacity fitted on the
+        # store `rows_store`; None: padded rows); one capacity for all batches, so one executable serves them all.
+        fitted = None
+        if rows_store is not None and config.train.pack_rows:
+            fitted = packing.fit_row_capacity(store_lib.open_store(rows_store), batch_size=config.train.batch_size,
+                                              groups=int(mesh.devices.size))
+        capacities = {packing.row_capacity(b, fitted) for b in batches}
+        self.capacity = capacities.pop() if len(capacities) == 1 else None
+        batches = [b.replace(capacity=self.capacity) for b in batches]
         self.shape = {"agents": np.shape(batches[0].sample.agents.valid)[1], "polylines": np.shape(batches[0].sample.map.valid)[1],
                       "points": np.shape(batches[0].sample.map.valid)[2]}  # fmt: skip
         self.batches = itertools.cycle([step_lib.shard_batch(b, mesh) for b in batches])
@@ -148,10 +157,10 @@ def step_compiler_options() -> dict | None:
     return step_lib.compiler_options(step_lib.make_mesh(1))
 
 
-def interleaved_devices(config, anchors, batches, *, steps: int, one: JaxTrainer | None = None) -> dict:
+def interleaved_devices(config, anchors, batches, *, steps: int, one: JaxTrainer | None = None, rows_store=None) -> dict:
     """1- vs 2-device samples/s, timed in alternating blocks (1, 2, 1, 2) on 2 host devices."""
-    one = one or JaxTrainer(config, anchors, batches, num_devices=1)
-    two = JaxTrainer(config, anchors, batches, num_devices=2)
+    one = one or JaxTrainer(config, anchors, batches, num_devices=1, rows_store=rows_store)
+    two = JaxTrainer(config, anchors, batches, num_devices=2, rows_store=rows_store)
     half = max(1, steps // 2)
     a, b = [], []
     for _ in range(2):
@@ -283,7 +292,8 @@ def pipeline_rate(store, decisions, *, batch_size: int, batches: int) -> float:
     return pipeline_batches_per_s(store, batch_size=batch_size, batches=batches, decisions_dir=decisions)
 
 
-def devices_rates(config, anchors, batches, *, steps: int, tiny: bool, one: JaxTrainer, timeout: float = 900) -> dict:
+def devices_rates(config, anchors, batches, *, steps: int, tiny: bool, one: JaxTrainer, timeout: float = 900,
+                  rows_store=None) -> dict:
     """1- vs 2-device mesh samples/s on 2 forced host devices (`interleaved_devices`).
 
     `run.py` forces 2 host devices for the whole benchmark process (a
@@ -295,7 +305,8 @@ def devices_rates(config, anchors, batches, *, steps: int, tiny: bool, one: JaxT
     import jax
 
     if jax.device_count() >= 2:
-        return {**interleaved_devices(config, anchors, batches, steps=steps, one=one), "where": "this process"}
+        return {**interleaved_devices(config, anchors, batches, steps=steps, one=one, rows_store=rows_store),
+                "where": "this process"}
     env = dict(os.environ, XLA_FLAGS=(os.environ.get("XLA_FLAGS", "") + " " + C.FORCE_2_DEVICES).strip())
     cmd = [sys.executable, str(pathlib.Path(__file__).resolve()), "--devices-child", "--steps", str(steps)] + (["--tiny"] if tiny else [])
     out = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=timeout, cwd=C.REPO)
@@ -350,8 +361,8 @@ def _malloc_child(args) -> int:
     config = C.bench_config(tiny=args.tiny)
     if args.tiny:
         config.train.batch_size = 8
-    _, _, anchors, batches = _inputs(config, tiny=args.tiny, count=4)
-    jx = JaxTrainer(config, anchors, batches)
+    store, _, anchors, batches = _inputs(config, tiny=args.tiny, count=4)
+    jx = JaxTrainer(config, anchors, batches, rows_store=store)
     seconds, faults = faults_per_step(jx.run, args.steps)
     te = TorchTrainer(config, anchors, batches, compiled=False)
     te_seconds, te_faults = faults_per_step(te.run, args.steps)
@@ -365,8 +376,8 @@ def _devices_child(args) -> int:
     config = C.bench_config(tiny=args.tiny)
     if args.tiny:
         config.train.batch_size = 8
-    _, _, anchors, batches = _inputs(config, tiny=args.tiny, count=4)
-    print(json.dumps(interleaved_devices(config, anchors, batches, steps=args.steps)))
+    store, _, anchors, batches = _inputs(config, tiny=args.tiny, count=4)
+    print(json.dumps(interleaved_devices(config, anchors, batches, steps=args.steps, rows_store=store)))
     return 0
 
 
@@ -395,8 +406,8 @@ def run(*, quick: bool = False, tiny: bool = False, torch_compile: bool | None =
     except (AssertionError, ValueError) as e:  # the port lags the planner: no PyTorch figure rather than a wrong one
         check = {"skipped": f"torch port does not match the planner: {e}"}
         C.log(f"train: {check['skipped']}; PyTorch rows skipped")
-    jx = JaxTrainer(config, anchors, batches)
-    C.log(f"train: jax compiled in {jx.compile_s:.1f} s; {rounds} rounds of (JAX, PyTorch, JAX) blocks per contender")
+    jx = JaxTrainer(config, anchors, batches, rows_store=store)  # as `nsjax train` runs it: valid tokens in rows
+    C.log(f"train: jax compiled in {jx.compile_s:.1f} s (rows {jx.capacity}); {rounds} rounds of (JAX, PyTorch, JAX) blocks per contender")
     skipped_nan = {"ratio": float("nan"), "jax": float("nan"), "other": float("nan"), "ratios": [], "spread": [], "rounds": 0}
     if "skipped" in check:
         eager, te = dict(skipped_nan), {"first_step_s": float("nan"), "threads": 0}
@@ -426,7 +437,12 @@ def run(*, quick: bool = False, tiny: bool = False, torch_compile: bool | None =
     fraction, achieved, peak = sorted(fractions)[len(fractions) // 2]
     pipe = pipeline_rate(store, decisions, batch_size=bs, batches=4 if tiny else (20 if quick else 60))
     consume = jx.rate([jx.run(half)], half)["samples_per_s"] / bs  # the step right after the pipeline
-    padded = JaxTrainer(config, anchors, batches, pack_buckets=0)
+    all_rows = JaxTrainer(config, anchors, batches)  # every padded token (train.pack_rows=False)
+    rows_ratio = alternating_ratio(jx, all_rows, jax_steps=half, other_steps=half, rounds=rounds)
+    C.log(f"train: valid tokens in rows {rows_ratio['jax']:.1f} vs every padded token {rows_ratio['other']:.1f} samples/s; "
+          f"ratios {rows_ratio['ratios']}")
+    del all_rows
+    padded = JaxTrainer(config, anchors, batches, pack_buckets=0)  # both without rows: the shapes alone
     packed = JaxTrainer(config, anchors, batches, pack_buckets=PACK_BUCKETS)
     packed_blocks, padded_blocks = [], []
     for _ in range(2):  # alternating blocks: padded, packed, padded, packed
@@ -434,7 +450,7 @@ def run(*, quick: bool = False, tiny: bool = False, torch_compile: bool | None =
         packed_blocks.append(packed.run(half))
     packed_rate, padded_rate = packed.rate(packed_blocks, half), padded.rate(padded_blocks, half)
     C.log(f"train: packed {packed_rate['samples_per_s']:.1f} vs padded {padded_rate['samples_per_s']:.1f} samples/s ({packed.shape})")
-    concurrent = JaxTrainer(config, anchors, batches, sequential_scheduler=False)
+    concurrent = JaxTrainer(config, anchors, batches, sequential_scheduler=False, rows_store=store)
     seq_blocks, conc_blocks = [], []
     for _ in range(2):  # alternating blocks: XLA's default scheduler, the step's, default, the step's
         conc_blocks.append(concurrent.run(half))
@@ -450,7 +466,7 @@ def run(*, quick: bool = False, tiny: bool = False, torch_compile: bool | None =
           f"vs glibc's default {default['jax']['samples_per_s']:.1f} samples/s ({default['jax_faults_per_step']:.0f}/step); "
           f"PyTorch eager on the default {default['torch_eager']['samples_per_s']:.1f}")
     nan = {"samples_per_s": float("nan")}
-    dev = devices_rates(config, anchors, batches, steps=steps, tiny=tiny, one=jx) if devices else \
+    dev = devices_rates(config, anchors, batches, steps=steps, tiny=tiny, one=jx, rows_store=store) if devices else \
         {"devices_1": nan, "devices_2": nan, "where": "skipped"}  # fmt: skip
     C.log(f"train: 2 devices {dev['devices_2']['samples_per_s']:.1f} vs 1 device {dev['devices_1']['samples_per_s']:.1f} samples/s")
     ego = ego_lean_vs_padded(config, steps=half if tiny else max(half, 5), rounds=1 if tiny else 2)
@@ -472,6 +488,12 @@ def run(*, quick: bool = False, tiny: bool = False, torch_compile: bool | None =
               timing="median of rounds of (JAX, PyTorch, JAX) blocks",
               compile_s_jax=jx.compile_s, first_step_s_torch_compile=tc["first_step_s"], torch_threads=tc["threads"],
               **({"skipped": tc["skipped"]} if "skipped" in tc else {})),
+        C.row("train_step_rows_vs_padded", rows_ratio["ratio"], "x",
+              a="nsjax train step, the encoder's per-token work on the valid tokens packed into rows, as `nsjax train` "
+              "runs it (train.pack_rows) (samples/s)", b="the same step on every padded token (samples/s)",
+              a_value=rows_ratio["jax"], b_value=rows_ratio["other"], unit_ab="samples/s", capacity=str(jx.capacity),
+              flops_per_step_rows=jx.flops_per_step, ratios=rows_ratio["ratios"], spread=rows_ratio["spread"],
+              rounds=rows_ratio["rounds"], timing="median of rounds of (rows, padded, rows) blocks"),
         C.row("train_step_packed_vs_padded", packed_rate["samples_per_s"] / padded_rate["samples_per_s"], "x",
               a="nsjax train step on batches packed to their valid agents / polylines / points (samples/s)",
               b="the same step on the store's padded shapes (samples/s)", a_value=packed_rate["samples_per_s"],

@@ -10,6 +10,8 @@ Integer codes are those of `nsjax.vocab`.
 
 from __future__ import annotations
 
+import dataclasses
+
 import jax.numpy as jnp
 import numpy as np
 from flax import struct
@@ -295,3 +297,25 @@ class Plan:
         _expect(_shape(self.chosen) == batch + (t, 2), "Plan", f"chosen shape {_shape(self.chosen)} != {batch} + ({t}, 2)")
         for f in ("chosen_mode", "initial_speed", "velocity_bias"):
             _expect(_shape(getattr(self, f)) == batch, "Plan", f"{f} shape {_shape(getattr(self, f))} != {batch}")
+
+
+@dataclasses.dataclass(frozen=True)
+class RowCapacity:
+    """Static sizes of a batch whose valid tokens the encoder packs into rows (`nsjax.model._rows`).
+
+    Hashable: a static field of the train batch, so part of the train step's cache key.
+
+    Attributes:
+      groups: G, contiguous groups of B / G samples the batch is cut into (one per data shard).
+      tokens: C_t, scene tokens (ego + agents + polylines) kept per group; at least each group's valid count.
+      polylines: C_p, map polylines encoded per group; at least each group's valid count.
+    """
+
+    groups: int
+    tokens: int
+    polylines: int
+
+    def __post_init__(self):
+        for name in ("groups", "tokens", "polylines"):
+            if not isinstance(getattr(self, name), int) or getattr(self, name) < (1 if name == "groups" else 0):
+                raise ValueError(f"RowCapacity.{name}={getattr(self, name)!r} must be an int >= {1 if name == 'groups' else 0}")

@@ -31,6 +31,7 @@ SECTIONS = ("metrics", "train", "profile", "inference", "reasoning", "kbm", "sim
 EXPECTED = {
     "metrics": {"metrics_vectorised_vs_shapely_loop"},
     "train": {"train_step_jax_vs_torch_eager", "train_step_jax_vs_torch_compile", "train_step_2_vs_1_devices", "train_step_packed_vs_padded",
+              "train_step_rows_vs_padded",
               "train_step_sequential_vs_concurrent_scheduler", "train_step_huge_vs_small_host_pages",
               "train_step_flops_fraction", "ego_step_lean_vs_padded", "pipeline_vs_train_step"},
     "profile": {f"profile_{p}_torch_vs_jax" for p in ("ego_encoder", "agent_encoder", "polyline_encoder", "scene_attention",
@@ -79,6 +80,9 @@ def test_rows_are_well_formed_finite_and_positive(tiny_run, section):
         assert r["machine"] == tiny_run["rows"][0]["machine"] and "cores" in r["machine"]
         if name in SKIPPED_WHEN_TINY:
             assert r.get("skipped") and r["value"] is None, name  # NaN, written as JSON null
+            continue
+        if name == "profile_heads_torch_vs_jax" and r.get("skipped"):  # a difference of timings: <= 0 under noise
+            assert r["value"] is None and r["b_value"] <= 0 and "below their noise" in r["skipped"], r
             continue
         assert math.isfinite(r["value"]) and r["value"] > 0, (name, r["value"])
         for key in ("a_value", "b_value", "p50_ms", "p99_ms"):

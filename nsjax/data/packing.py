@@ -20,6 +20,15 @@ GT boxes (`future_boxes`, read by the metrics, not the model) are kept.
 
 Numpy in, numpy out: it runs on the host, before the batch is placed on
 devices, since shapes must be known when the step is traced.
+
+Row packing goes further and keeps the shapes: `fit_row_capacity` sizes, once
+per run from the store, how many valid scene tokens and polylines a group of
+B / G samples holds (mean + 4 standard deviations of a group's count), and
+`row_capacity` hands that `RowCapacity` to each batch that fits it (the
+encoder then packs its valid tokens into those rows, `nsjax.model._rows`:
+the same loss and gradients up to rounding, the same dropout masks) and
+None to one that does not (it trains padded, compiled once more). One
+capacity per run: one compile.
 """
 
 from __future__ import annotations
@@ -107,3 +116,60 @@ def pack_batch(batch, buckets: int):
     if np.ndim(sample.command) != 1:
         raise ValueError(f"pack_batch needs batch dims (B,); got sample.command of shape {np.shape(sample.command)}")
     return batch.replace(sample=pack_sample(sample, packed_sizes(sample, buckets)))
+
+
+def _group_counts(agents_valid: np.ndarray, points_valid: np.ndarray, groups: int) -> tuple[np.ndarray, np.ndarray]:
+    """(B, A), (B, P, V) bool -> valid scene tokens (ego + agents + polylines) and polylines per group, (G,) each."""
+    polys = points_valid.any(-1).sum(-1)
+    tokens = 1 + agents_valid.sum(-1) + polys
+    return tokens.reshape(groups, -1).sum(-1), polys.reshape(groups, -1).sum(-1)
+
+
+def fit_row_capacity(store, *, batch_size: int, groups: int, probe: int = 512, sigmas: float = 4.0,
+                     align: int = 8) -> types.RowCapacity | None:
+    """The row capacity of a run on `store`: per group of batch_size / groups samples, mean + `sigmas` standard
+    deviations of its valid tokens and polylines (from `probe` samples spread over the store), rounded up to
+    `align`. None where it would save less than a tenth of the padded rows, or the store has no agents and no map.
+    """
+    if batch_size % groups:
+        raise ValueError(f"batch_size={batch_size} does not split into {groups} row groups")
+    n = len(store)
+    if n == 0:
+        return None
+    index = np.unique(np.linspace(0, n - 1, min(probe, n)).astype(np.int64))  # spread over scenes, no randomness
+    sample = store.samples(index)
+    agents_valid, points_valid = np.asarray(sample.agents.valid), np.asarray(sample.map.valid)
+    a, p = agents_valid.shape[-1], points_valid.shape[-2]
+    if a + p == 0:
+        return None
+    per = batch_size // groups
+    tokens, polys = _group_counts(agents_valid, points_valid, len(index))  # one sample per "group": per-sample counts
+
+    def bound(counts: np.ndarray, size: int) -> int:
+        cap = per * counts.mean() + sigmas * counts.std() * math.sqrt(per)
+        return int(min(per * size, align * math.ceil(cap / align)))
+
+    cap_tokens, cap_polys = bound(tokens, 1 + a + p), bound(polys, p)
+    if cap_tokens > 0.9 * per * (1 + a + p):
+        return None
+    return types.RowCapacity(groups=groups, tokens=cap_tokens, polylines=cap_polys)
+
+
+def row_capacity(batch, fitted: types.RowCapacity | None) -> types.RowCapacity | None:
+    """`fitted` where every group of `batch` (a `pipeline.Batch`, numpy, batch dims (B,)) fits in it, else None.
+
+    Depends on the batch alone, so a resumed run packs exactly as an uninterrupted one. After `pack_batch` the
+    capacity is cut to the group's padded size (the token grid is smaller then)."""
+    if fitted is None:
+        return None
+    agents_valid, points_valid = np.asarray(batch.sample.agents.valid), np.asarray(batch.sample.map.valid)
+    b = agents_valid.shape[0]
+    if b % fitted.groups:
+        raise ValueError(f"batch of {b} samples does not split into {fitted.groups} row groups")
+    tokens, polys = _group_counts(agents_valid, points_valid, fitted.groups)
+    if tokens.max() > fitted.tokens or polys.max() > fitted.polylines:
+        return None
+    per = b // fitted.groups
+    size_tokens = per * (1 + agents_valid.shape[-1] + points_valid.shape[-2])
+    return dataclasses.replace(fitted, tokens=min(fitted.tokens, size_tokens),
+                               polylines=min(fitted.polylines, per * points_valid.shape[-2]))

@@ -47,10 +47,13 @@ class Batch:
       sample: Sample (B, ...); `sample.index` is the store position, so
         `store.tokens[sample.index]` recovers the sample tokens.
       decision: Decision (B,); valid False where no decision was found.
+      capacity: static (not a leaf): when set, the encoder packs the batch's valid
+        tokens into this many rows per group (`nsjax.data.packing.row_capacity`).
     """
 
     sample: types.Sample
     decision: types.Decision
+    capacity: types.RowCapacity | None = struct.field(pytree_node=False, default=None)
 
 
 class _Join:

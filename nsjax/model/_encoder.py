@@ -21,6 +21,7 @@ import ml_collections
 from flax import nnx
 
 from nsjax import types, vocab
+from nsjax.model import _rows
 from nsjax.model._kinematics import HistoryKinematics, history_kinematics, history_step_features
 from nsjax.model._layers import MLP, Attention, Embedding, FeedForward
 
@@ -43,11 +44,21 @@ class _Block(nnx.Module):
         self.cross_attn = Attention(d, num_heads, dropout, cross=True, rngs=rngs) if cross else None
         self.ffn = FeedForward(d, hidden, dropout, rngs=rngs)
 
-    def __call__(self, x, x_valid, memory=None, memory_valid=None, *, deterministic: bool):
+    def __call__(self, x, x_valid, memory=None, memory_valid=None, *, deterministic: bool,
+                 memory_layout: _rows.RowLayout | None = None):
+        """x (B, Q, D); memory (B, N, D), or its packed rows (R, D) with their `memory_layout`."""
         x = self.self_attn(x, None, x_valid, deterministic=deterministic)
-        if self.cross_attn is not None:
+        if self.cross_attn is not None and memory_layout is None:
             x = self.cross_attn(x, memory, memory_valid, deterministic=deterministic)
+        elif self.cross_attn is not None:
+            x = self.cross_attn.packed_cross(x, memory, memory_layout, memory_valid.shape, memory_valid,
+                                             deterministic=deterministic)
         return self.ffn(x, deterministic=deterministic)
+
+    def packed(self, rows, layout: _rows.RowLayout, valid, *, deterministic: bool):
+        """A self-attention block of the grid valid (B, N) on its packed rows (R, D) -> (R, D)."""
+        rows = self.self_attn.packed_self(rows, layout, valid.shape, valid, deterministic=deterministic)
+        return self.ffn.packed(rows, layout, valid.shape, deterministic=deterministic)
 
 
 def agent_features(agents: types.Agents, *, position_scale: float, size_scale: float, velocity_scale: float) -> jnp.ndarray:
@@ -210,32 +221,51 @@ class VectorEncoder(nnx.Module):
             )
             return self.agent_mlp(feats) + self.token_type(jnp.ones((1,), jnp.int32))
 
-    def polyline_tokens(self, polylines: types.Polylines) -> tuple[jnp.ndarray, jnp.ndarray]:
-        """polylines (B, P, V) -> polyline tokens (B, P, D), token type included, and their valid mask (B, P)."""
+    def polyline_tokens(self, polylines: types.Polylines, capacity: types.RowCapacity | None = None
+                        ) -> tuple[jnp.ndarray, jnp.ndarray]:
+        """polylines (B, P, V) -> polyline tokens (B, P, D), token type included, and their valid mask (B, P).
+
+        With a `capacity`, only the valid polylines are encoded (packed rows); an invalid one's token is then
+        its token type alone (it is never a valid key either way)."""
         with jax.named_scope("polyline_encoder"):
-            vert = self.vertex_mlp(vertex_features(polylines, position_scale=self.position_scale, size_scale=self.size_scale))
+            feats = vertex_features(polylines, position_scale=self.position_scale, size_scale=self.size_scale)
+            kind = jnp.clip(polylines.kind, 0, vocab.NUM_MAP_KINDS - 1)
             poly_valid = jnp.any(polylines.valid, axis=-1)
-            pooled = jnp.max(jnp.where(polylines.valid[..., None], vert, _NEG), axis=-2)
-            pooled = jnp.where(poly_valid[..., None], pooled, 0.0)
-            polys = self.map_out(jax.nn.relu(pooled + self.map_kind(jnp.clip(polylines.kind, 0, vocab.NUM_MAP_KINDS - 1))))
+            point_valid = polylines.valid
+            if capacity is not None:
+                layout = _rows.row_layout(poly_valid, groups=capacity.groups, capacity=capacity.polylines)
+                feats, kind, point_valid = (_rows.gather_rows(x, layout) for x in (feats, kind, point_valid))
+            pooled = jnp.max(jnp.where(point_valid[..., None], self.vertex_mlp(feats), _NEG), axis=-2)
+            pooled = jnp.where(jnp.any(point_valid, axis=-1)[..., None], pooled, 0.0)
+            polys = self.map_out(jax.nn.relu(pooled + self.map_kind(kind)))
+            if capacity is not None:
+                polys = _rows.scatter_rows(polys, layout, poly_valid.shape)
             return polys + self.token_type(jnp.full((1,), 2, jnp.int32)), poly_valid
 
-    def mix_scene(self, tokens: jnp.ndarray, valid: jnp.ndarray, *, deterministic: bool) -> jnp.ndarray:
-        """Scene self-attention: tokens (B, N, D), valid (B, N) -> tokens (B, N, D)."""
+    def mix_scene(self, tokens: jnp.ndarray, valid: jnp.ndarray, *, deterministic: bool,
+                  layout: _rows.RowLayout | None = None) -> jnp.ndarray:
+        """Scene self-attention: tokens (B, N, D), valid (B, N) -> tokens (B, N, D); with a `layout`, the tokens'
+        packed rows (R, D) -> (R, D)."""
         with jax.named_scope("scene_attention"):
             for block in self.scene_blocks:
-                tokens = block(tokens, valid, deterministic=deterministic)
+                if layout is None:
+                    tokens = block(tokens, valid, deterministic=deterministic)
+                else:
+                    tokens = block.packed(tokens, layout, valid, deterministic=deterministic)
             return tokens
 
-    def decode_modes(self, ego: jnp.ndarray, tokens: jnp.ndarray, valid: jnp.ndarray, *, deterministic: bool) -> jnp.ndarray:
-        """Mode queries from the anchors and the ego token (B, D), attending to the scene tokens (B, N, D) -> Q_plan (B, 1, M, D)."""
+    def decode_modes(self, ego: jnp.ndarray, tokens: jnp.ndarray, valid: jnp.ndarray, *, deterministic: bool,
+                     layout: _rows.RowLayout | None = None) -> jnp.ndarray:
+        """Mode queries from the anchors and the ego token (B, D), attending to the scene tokens (B, N, D) -> Q_plan (B, 1, M, D).
+
+        With a `layout`, tokens are the scene's packed rows (R, D)."""
         with jax.named_scope("decoder_attention"):
             anchors = self.anchors.get_value() / self.position_scale
             q = self.mode_embed[...] + self.anchor_mlp(anchors.reshape(self.num_modes, -1))
             q = q[None] + ego[:, None, :]
             q_valid = jnp.ones(q.shape[:2], bool)
             for block in self.decoder_blocks:
-                q = block(q, q_valid, tokens, valid, deterministic=deterministic)
+                q = block(q, q_valid, tokens, valid, deterministic=deterministic, memory_layout=layout)
             return self.out_norm(q)[:, None]
 
     def scene_tokens(self, sample: types.Sample, *, deterministic: bool) -> tuple[jnp.ndarray, jnp.ndarray, jnp.ndarray]:
@@ -243,7 +273,8 @@ class VectorEncoder(nnx.Module):
         ego, tokens, valid = self.input_tokens(sample)
         return ego, self.mix_scene(tokens, valid, deterministic=deterministic), valid
 
-    def input_tokens(self, sample: types.Sample) -> tuple[jnp.ndarray, jnp.ndarray, jnp.ndarray]:
+    def input_tokens(self, sample: types.Sample, capacity: types.RowCapacity | None = None
+                     ) -> tuple[jnp.ndarray, jnp.ndarray, jnp.ndarray]:
         """-> ego token (B, D), scene tokens (B, 1 + A + P, D) before the scene attention, and their valid mask.
 
         A store without agents (A = 0) or without a map (P = 0), such as the
@@ -258,13 +289,21 @@ class VectorEncoder(nnx.Module):
             tokens.append(self.agent_tokens(sample.agents))
             valid.append(sample.agents.valid)
         if sample.map.valid.shape[-2]:
-            polys, poly_valid = self.polyline_tokens(sample.map)
+            polys, poly_valid = self.polyline_tokens(sample.map, capacity)
             tokens.append(polys)
             valid.append(poly_valid)
         return ego, jnp.concatenate(tokens, axis=1), jnp.concatenate(valid, axis=1)
 
-    def __call__(self, sample: types.Sample, *, deterministic: bool) -> jnp.ndarray:
-        """sample with batch dims (B,) -> Q_plan (B, 1, M, D)."""
+    def __call__(self, sample: types.Sample, *, deterministic: bool, capacity: types.RowCapacity | None = None) -> jnp.ndarray:
+        """sample with batch dims (B,) -> Q_plan (B, 1, M, D).
+
+        capacity: encode only the valid tokens, packed into that many rows per batch group (`nsjax.model._rows`):
+        the same Q_plan up to float rounding, less work where the batch holds padding."""
         with jax.named_scope("vector_encoder"):
-            ego, tokens, valid = self.scene_tokens(sample, deterministic=deterministic)
-            return self.decode_modes(ego, tokens, valid, deterministic=deterministic)
+            if capacity is None:
+                ego, tokens, valid = self.scene_tokens(sample, deterministic=deterministic)
+                return self.decode_modes(ego, tokens, valid, deterministic=deterministic)
+            ego, tokens, valid = self.input_tokens(sample, capacity)
+            layout = _rows.row_layout(valid, groups=capacity.groups, capacity=capacity.tokens)
+            rows = self.mix_scene(_rows.gather_rows(tokens, layout), valid, deterministic=deterministic, layout=layout)
+            return self.decode_modes(ego, rows, valid, deterministic=deterministic, layout=layout)

@@ -8,6 +8,8 @@ import jax
 import jax.numpy as jnp
 from flax import nnx
 
+from nsjax.model import _rows
+
 # Output layers of the regression heads start small, so an untrained planner
 # predicts near-zero controls / residuals / displacements instead of noise.
 SMALL_INIT = nnx.initializers.variance_scaling(0.01, "fan_in", "truncated_normal")
@@ -58,6 +60,13 @@ class FeedForward(nnx.Module):
     def __call__(self, x, *, deterministic: bool):
         h = self.down(jax.nn.gelu(self.up(_as_rows(self.norm(x)))))
         return x + self.drop(jnp.reshape(h, x.shape), deterministic=deterministic)
+
+    def packed(self, rows, layout: _rows.RowLayout, grid: tuple[int, int], *, deterministic: bool):
+        """`__call__` of the padded grid (B, N, D) on its packed rows (R, D), the same dropout mask."""
+        h = self.down(jax.nn.gelu(self.up(self.norm(rows))))
+        if not deterministic and self.drop.rate > 0.0:
+            h = _rows.dropout_rows(h, layout, grid, rate=self.drop.rate, key=self.drop.rngs())
+        return rows + h
 
 
 # Added to the logits of masked keys: their weight underflows to exactly 0 (as with Flax's finfo.min), finite so no
@@ -110,6 +119,28 @@ class Attention(nnx.Module):
         kvn = qn if self.norm_kv is None else self.norm_kv(kv)
         return q + self._attend(qn, kvn, key_valid[..., None, None, :], deterministic=deterministic)
 
+    def packed_self(self, rows, layout: _rows.RowLayout, grid: tuple[int, int], key_valid, *, deterministic: bool):
+        """Self-attention of the padded grid (B, N, D) on its packed rows (R, D) -> (R, D); key_valid (B, N).
+
+        Norms and projections run on the rows; the products of every (query, key) pair on the grid."""
+        a = self.attn
+        qn = self.norm_q(rows)
+        qkv = jnp.stack([a.query(qn), a.key(qn), a.value(qn)], axis=1)  # (R, 3, H, d): one scatter for the three
+        q, k, v = jnp.unstack(_rows.scatter_rows(qkv, layout, grid), axis=2)
+        x = self._weigh(q, k, v, key_valid[..., None, None, :], deterministic=deterministic)
+        return rows + a.out(_rows.gather_rows(x, layout))
+
+    def packed_cross(self, q, memory_rows, layout: _rows.RowLayout, grid: tuple[int, int], key_valid, *,
+                     deterministic: bool):
+        """`__call__(q, memory, key_valid)` with the memory (B, N, D) given as its packed rows (R, D)."""
+        a = self.attn
+        qn = self.norm_q(q)
+        kvn = self.norm_kv(memory_rows)
+        k, v = jnp.unstack(_rows.scatter_rows(jnp.stack([a.key(kvn), a.value(kvn)], axis=1), layout, grid), axis=2)
+        query = jnp.reshape(a.query(_as_rows(qn)), qn.shape[:-1] + (a.num_heads, a.head_dim))
+        x = self._weigh(query, k, v, key_valid[..., None, None, :], deterministic=deterministic)
+        return q + jnp.reshape(a.out(jnp.reshape(x, (-1,) + x.shape[-2:])), q.shape)
+
     def _attend(self, qn, kvn, mask, *, deterministic: bool):
         """What `self.attn(qn, kvn, mask=mask)` computes, from the same parameters and dropout stream, with its
         projections on 2-D rows (`_as_rows`: their gradients contract one axis, not batch and positions)."""
@@ -117,12 +148,16 @@ class Attention(nnx.Module):
         heads = (a.num_heads, a.head_dim)
         q, k, v = (jnp.reshape(proj(_as_rows(x)), x.shape[:-1] + heads)
                    for proj, x in ((a.query, qn), (a.key, kvn), (a.value, kvn)))
-        dropout = not deterministic and a.dropout_rate > 0.0
-        x = heads_major_attention(q, k, v, mask, dropout_rng=a.rngs() if dropout else None,
-                                  dropout_rate=a.dropout_rate, broadcast_dropout=a.broadcast_dropout,
-                                  deterministic=not dropout)
+        x = self._weigh(q, k, v, mask, deterministic=deterministic)
         return jnp.reshape(a.out(jnp.reshape(x, (-1,) + heads)), qn.shape)
 
+    def _weigh(self, q, k, v, mask, *, deterministic: bool):
+        """Projected q (..., Q, H, d), k / v (..., K, H, d) -> (..., Q, H, d), `self.attn`'s dropout."""
+        a = self.attn
+        dropout = not deterministic and a.dropout_rate > 0.0
+        return heads_major_attention(q, k, v, mask, dropout_rng=a.rngs() if dropout else None,
+                                     dropout_rate=a.dropout_rate, broadcast_dropout=a.broadcast_dropout,
+                                     deterministic=not dropout)
 
 class Embedding(nnx.Module):
     """Lookup table (num, d); lookups keep the table's dtype (float64 under x64 gradient checks)."""

@@ -177,15 +177,21 @@ class Planner(nnx.Module):
             prior = ctra_controls(v0 + b_v, accel, jnp.where(start.known, start.yaw_rate, 0.0), **dict(self.prior_kwargs))
         return self.heads(q, v0 + b_v, command, action_logits=action_logits, velocity_bias=b_v, prior=prior)
 
-    def __call__(self, sample: types.Sample, decision: types.Decision | None = None, *, deterministic: bool) -> types.Plan:
-        """sample, decision with batch dims (...) -> Plan (...)."""
+    def __call__(self, sample: types.Sample, decision: types.Decision | None = None, *, deterministic: bool,
+                 capacity=None) -> types.Plan:
+        """sample, decision with batch dims (...) -> Plan (...).
+
+        capacity: a `RowCapacity` (batch dims (B,)): the encoder encodes only valid tokens (see
+        `nsjax.model._rows`); the same plan up to float rounding. Only an encoder that takes `capacity` accepts one.
+        """
         with jax.named_scope("planner"):
             batch = tuple(jnp.shape(sample.command))
             if self.use_asp and decision is not None and tuple(jnp.shape(decision.action)) != batch:
                 raise ValueError(f"Decision batch dims {jnp.shape(decision.action)} != Sample batch dims {batch}")
             flat = _flatten(sample, len(batch))
             flat_decision = _flatten(decision, len(batch)) if (self.use_asp and decision is not None) else None
-            q_plan = self.encoder(flat, deterministic=deterministic)
+            extra = {} if capacity is None else {"capacity": capacity}
+            q_plan = self.encoder(flat, deterministic=deterministic, **extra)
             start = start_state(flat, use_ego_status=self.use_ego_status)
             plan = self.decode(q_plan, start, flat.command, flat_decision)
             return _unflatten(plan, batch)

@@ -35,8 +35,14 @@ def get_section() -> ml_collections.ConfigDict:
     # 0 (default): the store's padded shapes. Opt-in because dropout draws its masks over the packed shapes,
     # so a packed run is not the padded run's twin, and multi-process runs cannot pack (every process must
     # trace one shape): with packing on, N processes would no longer train exactly as one. On the default
-    # synthetic data batches reach the caps and packing changes nothing; it pays on sparse real stores.
+    # synthetic data batches reach the caps and packing changes nothing; `pack_rows` below cuts the padding
+    # without changing shapes.
     c.pack_buckets = 0
+    # The encoder's per-token work (norms, projections, feed-forward, vertex MLP) runs on the batch's valid scene
+    # tokens and polylines only, packed into rows (`nsjax.model._rows`, one capacity per run from the store):
+    # the padded run's loss, gradients and dropout masks up to float rounding (rounding alone makes a long run
+    # drift from the padded one as a reseeded run would). Multi-process runs do not pack. False: every padded token.
+    c.pack_rows = True
     # Multi-host (docs/multihost.md): when set (here or by NSJAX_COORDINATOR_ADDRESS, NSJAX_NUM_PROCESSES,
     # NSJAX_PROCESS_ID), jax.distributed.initialize joins the processes; "auto": JAX's cluster detection.
     c.coordinator_address = ""

@@ -3,6 +3,8 @@
 Inputs are prepared on first use (see `nsjax.train.inputs`), with
 `train.pack_buckets` > 0 each batch is packed to the agents and polylines it
 holds (`nsjax.data.packing`: the step compiles once per bucket of shapes),
+with `train.pack_rows` the encoder works on the valid tokens only (one row
+capacity per run, `packing.fit_row_capacity`),
 metrics are pulled to the host only every `log_every` steps, and a
 checkpoint (model, optimiser, step, grain iterator) is written
 every `checkpoint_every` steps and at the end. Re-running with the same
@@ -20,15 +22,15 @@ import ml_collections
 import numpy as np
 from flax import nnx
 
-from nsjax import losses, model as model_lib
-from nsjax.data import augment as augment_lib, packing, pipeline
+from nsjax import losses, model as model_lib, types
+from nsjax.data import augment as augment_lib, packing, pipeline, store as store_lib
 from nsjax.train import checkpoint, distributed, inputs as inputs_lib, logs, optim, step as step_lib
 from nsjax.train.config import check_config
 
 
 def make_loss_fn(config: ml_collections.ConfigDict):
     def loss_fn(model, batch):
-        plan = model(batch.sample, batch.decision, deterministic=False)
+        plan = model(batch.sample, batch.decision, deterministic=False, capacity=batch.capacity)
         return losses.total_loss(plan, batch.sample, batch.decision, config.loss)
 
     return loss_fn
@@ -72,6 +74,21 @@ def prepare_inputs(config: ml_collections.ConfigDict, workdir, dist: distributed
     if jax.process_index() != 0:
         prepared = inputs_lib.prepare(config, workdir)
     return prepared
+
+
+def fit_rows(config: ml_collections.ConfigDict, prepared: inputs_lib.Inputs, mesh) -> types.RowCapacity | None:
+    """The run's row capacity (`train.pack_rows`; one group per device), None where rows are not packed.
+
+    Multi-process runs do not pack: whether a batch fits is decided on the whole batch, which no process holds."""
+    if not config.train.pack_rows or jax.process_count() > 1:
+        return None
+    rows = packing.fit_row_capacity(store_lib.open_store(prepared.train_store), batch_size=config.train.batch_size,
+                                    groups=int(mesh.devices.size))
+    if jax.process_index() == 0:
+        print("nsjax train: packing valid tokens into rows: "
+              + (f"{rows.tokens} scene tokens, {rows.polylines} polylines per group of "
+                 f"{config.train.batch_size // rows.groups} samples" if rows else "no (too little padding to pay)"))
+    return rows
 
 
 def _save_config(config, workdir: pathlib.Path) -> None:
@@ -118,10 +135,12 @@ def train(config: ml_collections.ConfigDict, workdir, *, progress: bool = True) 
     bar = _progress(start, total, enabled=progress and is_main)
     pending, last, t0, seen = [], {}, time.perf_counter(), 0
     buckets = config.train.pack_buckets if jax.process_count() == 1 else 0  # processes must agree on shapes
-    shapes = set()  # the packed shapes the step has been given
+    rows = fit_rows(config, prepared, mesh)
+    shapes = set()  # the packed shapes (and row capacities) the step has been given
     for step in range(start, total):
         host = packing.pack_batch(next(data_iter), buckets)
-        shapes.add(tuple(np.shape(x) for x in jax.tree.leaves(host)))
+        host = host.replace(capacity=packing.row_capacity(host, rows))
+        shapes.add((host.capacity,) + tuple(np.shape(x) for x in jax.tree.leaves(host)))
         batch = step_lib.shard_batch(host, mesh)
         with distributed.peer_errors(f"step {step + 1}"):
             state, metrics = train_step(state, batch, key)
