@@ -113,7 +113,7 @@ def jax_profile(config, anchors, batches, *, repeats: int, pipeline_iter, rows_s
     from flax import nnx
 
     from nsjax import losses, model as model_lib
-    from nsjax.data import packing, store as store_lib
+    from nsjax.data import packing
     from nsjax.model import _rows
     from nsjax.train import loop, optim, step as step_lib
 
@@ -123,9 +123,7 @@ def jax_profile(config, anchors, batches, *, repeats: int, pipeline_iter, rows_s
     options = step_lib.compiler_options(mesh)  # the parts compile as the train step does
     buckets = config.train.pack_buckets
     host = packing.pack_batch(batches[0], buckets)  # as `nsjax train` packs it: shapes, then rows
-    fitted = None
-    if rows_store is not None and config.train.pack_rows:
-        fitted = packing.fit_row_capacity(store_lib.open_store(rows_store), batch_size=config.train.batch_size, groups=1)
+    fitted = None if rows_store is None else loop.fit_rows(config, rows_store, groups=1)
     cap = packing.row_capacity(host, fitted)
     batch = step_lib.shard_batch(host.replace(capacity=cap), mesh)
     sample, decision = batch.sample, batch.decision

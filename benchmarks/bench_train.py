@@ -86,7 +86,7 @@ class JaxTrainer:
         import jax
 
         from nsjax import model as model_lib
-        from nsjax.data import packing, store as store_lib
+        from nsjax.data import packing
         from nsjax.train import loop, optim, step as step_lib
 
         mesh = step_lib.make_mesh(num_devices)
@@ -105,10 +105,7 @@ class JaxTrainer:
             batches = [b.replace(sample=packing.pack_sample(b.sample, largest)) for b in batches]
         # Valid tokens packed into rows as `nsjax train` packs them (train.pack_rows, the capacity fitted on the
         # store `rows_store`; None: padded rows); one capacity for all batches, so one executable serves them all.
-        fitted = None
-        if rows_store is not None and config.train.pack_rows:
-            fitted = packing.fit_row_capacity(store_lib.open_store(rows_store), batch_size=config.train.batch_size,
-                                              groups=int(mesh.devices.size))
+        fitted = None if rows_store is None else loop.fit_rows(config, rows_store, groups=int(mesh.devices.size))
         capacities = {packing.row_capacity(b, fitted) for b in batches}
         self.capacity = capacities.pop() if len(capacities) == 1 else None
         batches = [b.replace(capacity=self.capacity) for b in batches]

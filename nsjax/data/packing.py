@@ -118,11 +118,10 @@ def pack_batch(batch, buckets: int):
     return batch.replace(sample=pack_sample(sample, packed_sizes(sample, buckets)))
 
 
-def _group_counts(agents_valid: np.ndarray, points_valid: np.ndarray, groups: int) -> tuple[np.ndarray, np.ndarray]:
-    """(B, A), (B, P, V) bool -> valid scene tokens (ego + agents + polylines) and polylines per group, (G,) each."""
+def _sample_counts(agents_valid: np.ndarray, points_valid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(B, A), (B, P, V) bool -> valid scene tokens (ego + agents + polylines) and polylines per sample, (B,) each."""
     polys = points_valid.any(-1).sum(-1)
-    tokens = 1 + agents_valid.sum(-1) + polys
-    return tokens.reshape(groups, -1).sum(-1), polys.reshape(groups, -1).sum(-1)
+    return 1 + agents_valid.sum(-1) + polys, polys
 
 
 def fit_row_capacity(store, *, batch_size: int, groups: int, probe: int = 512, sigmas: float = 4.0,
@@ -143,7 +142,7 @@ def fit_row_capacity(store, *, batch_size: int, groups: int, probe: int = 512, s
     if a + p == 0:
         return None
     per = batch_size // groups
-    tokens, polys = _group_counts(agents_valid, points_valid, len(index))  # one sample per "group": per-sample counts
+    tokens, polys = _sample_counts(agents_valid, points_valid)
 
     def bound(counts: np.ndarray, size: int) -> int:
         cap = per * counts.mean() + sigmas * counts.std() * math.sqrt(per)
@@ -166,7 +165,7 @@ def row_capacity(batch, fitted: types.RowCapacity | None) -> types.RowCapacity |
     b = agents_valid.shape[0]
     if b % fitted.groups:
         raise ValueError(f"batch of {b} samples does not split into {fitted.groups} row groups")
-    tokens, polys = _group_counts(agents_valid, points_valid, fitted.groups)
+    tokens, polys = (c.reshape(fitted.groups, -1).sum(-1) for c in _sample_counts(agents_valid, points_valid))
     if tokens.max() > fitted.tokens or polys.max() > fitted.polylines:
         return None
     per = b // fitted.groups

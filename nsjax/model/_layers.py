@@ -58,15 +58,19 @@ class FeedForward(nnx.Module):
         self.drop = nnx.Dropout(dropout, rngs=rngs)
 
     def __call__(self, x, *, deterministic: bool):
-        h = self.down(jax.nn.gelu(self.up(_as_rows(self.norm(x)))))
+        h = self._hidden(_as_rows(x))
         return x + self.drop(jnp.reshape(h, x.shape), deterministic=deterministic)
 
     def packed(self, rows, layout: _rows.RowLayout, grid: tuple[int, int], *, deterministic: bool):
         """`__call__` of the padded grid (B, N, D) on its packed rows (R, D), the same dropout mask."""
-        h = self.down(jax.nn.gelu(self.up(self.norm(rows))))
+        h = self._hidden(rows)
         if not deterministic and self.drop.rate > 0.0:
             h = _rows.dropout_rows(h, layout, grid, rate=self.drop.rate, key=self.drop.rngs())
         return rows + h
+
+    def _hidden(self, rows):
+        """(R, D) -> (R, D): norm, up, GELU, down."""
+        return self.down(jax.nn.gelu(self.up(self.norm(rows))))
 
 
 # Added to the logits of masked keys: their weight underflows to exactly 0 (as with Flax's finfo.min), finite so no

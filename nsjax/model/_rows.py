@@ -26,8 +26,6 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from nsjax.types import RowCapacity  # noqa: F401  (re-exported: the layout's static sizes)
-
 
 @struct.dataclass
 class RowLayout:

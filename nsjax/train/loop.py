@@ -76,14 +76,14 @@ def prepare_inputs(config: ml_collections.ConfigDict, workdir, dist: distributed
     return prepared
 
 
-def fit_rows(config: ml_collections.ConfigDict, prepared: inputs_lib.Inputs, mesh) -> types.RowCapacity | None:
-    """The run's row capacity (`train.pack_rows`; one group per device), None where rows are not packed.
+def fit_rows(config: ml_collections.ConfigDict, store_dir, *, groups: int) -> types.RowCapacity | None:
+    """The row capacity of a run on the train store `store_dir` (`train.pack_rows`; `groups`: one per device),
+    None where rows are not packed.
 
     Multi-process runs do not pack: whether a batch fits is decided on the whole batch, which no process holds."""
     if not config.train.pack_rows or jax.process_count() > 1:
         return None
-    rows = packing.fit_row_capacity(store_lib.open_store(prepared.train_store), batch_size=config.train.batch_size,
-                                    groups=int(mesh.devices.size))
+    rows = packing.fit_row_capacity(store_lib.open_store(store_dir), batch_size=config.train.batch_size, groups=groups)
     if jax.process_index() == 0:
         print("nsjax train: packing valid tokens into rows: "
               + (f"{rows.tokens} scene tokens, {rows.polylines} polylines per group of "
@@ -135,7 +135,7 @@ def train(config: ml_collections.ConfigDict, workdir, *, progress: bool = True) 
     bar = _progress(start, total, enabled=progress and is_main)
     pending, last, t0, seen = [], {}, time.perf_counter(), 0
     buckets = config.train.pack_buckets if jax.process_count() == 1 else 0  # processes must agree on shapes
-    rows = fit_rows(config, prepared, mesh)
+    rows = fit_rows(config, prepared.train_store, groups=int(mesh.devices.size))
     shapes = set()  # the packed shapes (and row capacities) the step has been given
     for step in range(start, total):
         host = packing.pack_batch(next(data_iter), buckets)
