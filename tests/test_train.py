@@ -98,6 +98,36 @@ def test_evaluation_writes_metrics_and_table(tmp_path, data_dir, capsys):
     assert "L2 (m)" in out and "TPC (m)" in out and str(tmp_path / "eval" / "metrics.json") in out
 
 
+def _leaf_values(tree) -> list[np.ndarray]:
+    """Every leaf as numpy (typed PRNG keys as their key data), in tree order."""
+    def value(x):
+        return np.asarray(jax.random.key_data(x) if jax.dtypes.issubdtype(x.dtype, jax.dtypes.prng_key) else x)
+
+    return [value(x) for x in jax.tree.leaves(tree)]
+
+
+def test_load_planner_restores_the_trained_state_into_an_abstract_model(tmp_path, data_dir):
+    from flax import nnx
+
+    c = smoke_config(data_dir, "train.num_steps=2")
+    result = loop.train(c, tmp_path, progress=False)
+    trained = loop.local_model(result["graphdef"], result["state"])
+    restored, step = checkpoint.load_planner(c, tmp_path)
+    assert step == 2
+    want, got = nnx.state(trained), nnx.state(restored)
+    assert jax.tree.structure(got) == jax.tree.structure(want)
+    for a, b in zip(_leaf_values(got), _leaf_values(want), strict=True):
+        assert a.dtype == b.dtype and a.shape == b.shape
+        np.testing.assert_array_equal(a, b)  # the checkpoint's values, not a fresh initialisation's
+    # The abstract planner is build_model's structure without values: same graph, same leaf shapes and dtypes.
+    anchors = np.load(tmp_path / "anchors.npy")
+    built, abstract = model_lib.build_model(c, anchors), model_lib.abstract_model(c, anchors)
+    assert nnx.graphdef(abstract) == nnx.graphdef(built)
+    leaves = jax.tree.leaves(nnx.state(abstract))
+    assert leaves and all(isinstance(x, jax.ShapeDtypeStruct) for x in leaves)
+    assert [(x.shape, x.dtype) for x in leaves] == [(x.shape, x.dtype) for x in jax.tree.leaves(nnx.state(built))]
+
+
 TWO_DEVICE_SCRIPT = textwrap.dedent(
     """
     import json, sys

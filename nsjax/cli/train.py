@@ -58,10 +58,10 @@ def train_and_evaluate(config, workdir) -> dict:
 
     result = loop.train(config, workdir)
     if jax.process_count() == 1:
-        result["eval"] = evaluate_run.evaluate(config, workdir)
+        result["eval"] = evaluate_run.evaluate(config, workdir, prepared=result["inputs"])  # the checkpoint, as saved
         return result
     if jax.process_index() == 0:
         model = loop.local_model(result["graphdef"], result["state"])
-        result["eval"] = evaluate_run.evaluate(config, workdir, model=model, step=result["step"])
+        result["eval"] = evaluate_run.evaluate(config, workdir, model=model, step=result["step"], prepared=result["inputs"])
     distributed.barrier("evaluated", int(config.train.prepare_timeout_s))
     return result

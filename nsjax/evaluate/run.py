@@ -205,14 +205,17 @@ def evaluate_store(config, workdir, *, store_dir, decisions_dir, out_dir=None, s
 
 
 def evaluate(config, workdir, *, split: str | None = None, disable_axiom: str | None = None, model=None,
-             step: int | None = None) -> dict:
-    """Evaluates the latest checkpoint of `workdir` (or `model` at `step`) on the prepared `split` ("val" | "train")."""
+             step: int | None = None, prepared: inputs_lib.Inputs | None = None) -> dict:
+    """Evaluates the latest checkpoint of `workdir` (or `model` at `step`) on the prepared `split` ("val" | "train").
+
+    `prepared`: the inputs the training run of this process prepared (default: `inputs.prepare`, which checks
+    that each store is complete, seconds for a nuScenes-format source)."""
     split = split or config.eval.split
     if split not in ("val", "train"):
         raise EvaluationError(f"eval.split must be 'val' or 'train', got {split!r}")
     check_config(config)
     checkpoint.require_trained(workdir)  # before preparing (maybe generating) any data
-    prepared = inputs_lib.prepare(config, workdir)
+    prepared = prepared if prepared is not None else inputs_lib.prepare(config, workdir)
     store_dir, decisions_dir = {
         "val": (prepared.val_store, prepared.val_decisions),
         "train": (prepared.train_store, prepared.train_decisions),

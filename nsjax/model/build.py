@@ -38,3 +38,9 @@ def build_model(config: ml_collections.ConfigDict, anchors) -> nnx.Module:
         return Planner(config.model, anchors, rngs=nnx.Rngs(params=config.seed, dropout=config.seed + 1))
 
     return create()
+
+
+def abstract_model(config: ml_collections.ConfigDict, anchors) -> nnx.Module:
+    """`build_model`'s planner with `jax.ShapeDtypeStruct` leaves: its structure without drawing (or compiling) an
+    initialisation, for restoring a checkpoint into (~1 s against the ~8 s of `build_model`'s compile)."""
+    return nnx.eval_shape(lambda: Planner(config.model, anchors, rngs=nnx.Rngs(params=config.seed, dropout=config.seed + 1)))

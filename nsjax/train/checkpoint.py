@@ -166,9 +166,9 @@ def load_planner(config: ml_collections.ConfigDict, workdir) -> tuple[nnx.Module
     workdir = pathlib.Path(workdir)
     require_trained(workdir)
     anchors_path = workdir / "anchors.npy"
-    model = model_lib.build_model(config, np.load(anchors_path))
+    model = model_lib.abstract_model(config, np.load(anchors_path))  # shapes only: the checkpoint holds the values
     tx = optim.make_optimizer(config.train)
-    graphdef, abstract = step_lib.init_state(model, tx)
+    graphdef, abstract = step_lib.abstract_state(model, tx, jax.sharding.SingleDeviceSharding(jax.devices()[0]))
     manager = make_manager(workdir, keep=config.train.keep_checkpoints)
     state = restore(manager, abstract)
     return nnx.merge(graphdef, state.params, state.rest), int(state.step)

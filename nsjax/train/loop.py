@@ -96,7 +96,7 @@ def _save_config(config, workdir: pathlib.Path) -> None:
 
 
 def train(config: ml_collections.ConfigDict, workdir, *, progress: bool = True) -> dict:
-    """Trains to `config.train.num_steps`; returns the last logged scalars and paths."""
+    """Trains to `config.train.num_steps`; returns the last logged scalars, paths, the final state and the inputs."""
     workdir = pathlib.Path(workdir)
     check_config(config)  # bad values fail here, before any data work
     workdir.mkdir(parents=True, exist_ok=True)
@@ -168,7 +168,7 @@ def train(config: ml_collections.ConfigDict, workdir, *, progress: bool = True) 
     if is_main:
         print(f"nsjax train: checkpoints in {manager.directory} (step {int(state.step)}), logs in {logger.path}")
     return {"step": int(state.step), "metrics": last, "checkpoint_dir": str(manager.directory), "log": str(logger.path),
-            "state": state, "graphdef": graphdef, "is_main": is_main}
+            "state": state, "graphdef": graphdef, "is_main": is_main, "inputs": prepared}
 
 
 def _progress(start: int, total: int, *, enabled: bool):
