@@ -187,6 +187,24 @@ def test_synthetic_split_and_determinism(synth, tmp_path):
     assert a == b  # same seed, same scenes
 
 
+def test_synthetic_scenes_simulated_in_worker_processes_write_the_same_dataset(synth, tmp_path, monkeypatch):
+    raw, _, _, _ = synth
+    monkeypatch.setattr(synthetic, "PARALLEL_MIN_SCENES", 2)  # the workers' path for a few scenes
+    spawned = []
+    real_pool = __import__("concurrent.futures").futures.ProcessPoolExecutor
+    monkeypatch.setattr("concurrent.futures.ProcessPoolExecutor",
+                        lambda *a, **k: spawned.append(a) or real_pool(*a, **k))  # fmt: skip
+    parallel = synthetic.generate(tmp_path / "parallel", num_scenes=3, seed=0, seconds=12.0, workers=2)
+    assert spawned == [(2,)]  # two processes simulated the scenes
+    serial = synthetic.generate(tmp_path / "serial", num_scenes=3, seed=0, seconds=12.0, workers=1)
+    for table in sorted((serial / synthetic.VERSION).glob("*.json")):
+        assert (parallel / synthetic.VERSION / table.name).read_bytes() == table.read_bytes(), table.name
+    # and both equal the first scenes of the 9-scene fixture generated in this process
+    poses = json.loads((parallel / synthetic.VERSION / "ego_pose.json").read_text())
+    fixture = {p["token"]: p for p in json.loads((raw / synthetic.VERSION / "ego_pose.json").read_text())}
+    assert poses and all(fixture[p["token"]] == p for p in poses)
+
+
 @pytest.fixture()
 def tiny(tmp_path):
     return synthetic.generate(tmp_path / "tiny", num_scenes=2, seed=1, seconds=3.0)

@@ -20,6 +20,7 @@ from __future__ import annotations
 import hashlib
 import json
 import math
+import os
 import pathlib
 
 import numpy as np
@@ -169,13 +170,45 @@ def _lidar_points(dist, size) -> int:
     return int(max(1, 4000.0 * size[0] * size[2] / (dist * dist + 4.0)))
 
 
+# Below this many scenes the simulations run in this process: a worker's start-up (spawn, importing nsjax:
+# ~2 s) costs more than half of their ~0.3-0.5 s per scene saves.
+PARALLEL_MIN_SCENES = 16
+
+
+def _simulate(family: str, seed: int, j: int, seconds: float) -> tuple[Scene, int]:
+    """Scene j of `seed`, run to the end: (scene, steps). Deterministic from (seed, j), in any process."""
+    sim = Scene(family, np.random.default_rng([seed, j]), seconds)
+    return sim, sim.run()
+
+
+def _simulations(families: tuple, seed: int, num_scenes: int, seconds: float, workers: int):
+    """`_simulate` of scenes 0..num_scenes-1, in order; over `workers` spawned processes when that pays."""
+    jobs = [(families[(j + seed) % len(families)], seed, j, seconds) for j in range(num_scenes)]
+    if workers <= 1 or num_scenes < PARALLEL_MIN_SCENES:
+        yield from (_simulate(*job) for job in jobs)
+        return
+    import concurrent.futures
+    import multiprocessing
+
+    # spawn, not fork: the caller may hold JAX's threads, which a fork does not copy (a deadlock risk)
+    with concurrent.futures.ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) as pool:
+        yield from pool.map(_simulate, *zip(*jobs))
+
+
+def default_workers() -> int:
+    """Processes for the scene simulations: the cores this process may use."""
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+
+
 def generate(out_dir, *, num_scenes: int = 24, seed: int = 0, seconds: float = 20.0, val_every: int = 5,
-             families: tuple = SCHEDULE, progress: bool = False) -> pathlib.Path:  # fmt: skip
+             families: tuple = SCHEDULE, progress: bool = False, workers: int | None = None) -> pathlib.Path:  # fmt: skip
     """Writes a nuScenes-format synthetic dataset; returns `out_dir`.
 
     Scene j has family families[(j + seed) % len(families)] (with the default
     SCHEDULE and seed 0 every family appears once num_scenes >= 9); scenes j with j % val_every
     == val_every - 1 form the "val" split of `splits.json`, the rest "train".
+    `workers` (default: the usable cores) processes simulate the scenes when there are at least
+    PARALLEL_MIN_SCENES of them; the dataset is the same for any number.
     """
     from tqdm.auto import tqdm
 
@@ -202,11 +235,9 @@ def generate(out_dir, *, num_scenes: int = 24, seed: int = 0, seconds: float = 2
     mw = _MapWriter()
     splits = {"train": [], "val": []}
     log_tokens = []
-    for j in tqdm(range(num_scenes), desc="synthetic scenes", disable=not progress):
-        family = families[(j + seed) % len(families)]
-        rng = np.random.default_rng([seed, j])
-        sim = Scene(family, rng, seconds)
-        n_steps = sim.run()
+    simulations = _simulations(families, seed, num_scenes, seconds, default_workers() if workers is None else workers)
+    for j, (sim, n_steps) in enumerate(tqdm(simulations, total=num_scenes, desc="synthetic scenes", disable=not progress)):
+        family = sim.family
         origin = (500.0 + j * SCENE_SPACING, 500.0)
         write_scene_map(mw, origin, ("scene", seed, j), sim.crosswalks)
         name = f"scene-{j:04d}"
