@@ -235,6 +235,42 @@ def test_devkit_malformed_json(tiny, tmp_path):
         nuscenes_source.map_chunks(tiny, synthetic.LOCATION, points_per_polyline=5, chunk_length=20.0)
 
 
+def test_devkit_loads_only_when_a_scene_converts(tiny, tmp_path, monkeypatch):
+    from nsjax.data import nuscenes_source
+
+    first = _convert_tiny(tiny, tmp_path / "st")
+    opened = []
+    real = nuscenes_source.load_nuscenes
+    monkeypatch.setattr(nuscenes_source, "load_nuscenes", lambda *a: opened.append(a) or real(*a))
+    again = _convert_tiny(tiny, tmp_path / "st")  # the same conversion: found complete from scene.json alone
+    assert again["fingerprint"] == first["fingerprint"] and opened == []
+    other = _convert_tiny(tiny, tmp_path / "st2", shard=(0, 1))
+    assert other["count"] == first["count"] and len(opened) == 1  # a conversion that runs opens the devkit once
+
+
+def test_devkit_error_on_reconversion_keeps_the_complete_store(tiny, tmp_path):
+    first = _convert_tiny(tiny, tmp_path / "st")
+    manifest = (tmp_path / "st" / "manifest.json").read_bytes()
+    path = tiny / synthetic.VERSION / "ego_pose.json"
+    path.write_text(path.read_text()[:-40])  # the devkit cannot load the tables now
+    cfg = data_config.get_section()
+    cfg.version, cfg.scenes_per_shard, cfg.points_per_polyline = synthetic.VERSION, 1, 7  # other settings: reconvert
+    with pytest.raises(DataError, match=r"ego_pose\.json: malformed JSON"):
+        convert.convert_source("nuscenes", tmp_path / "st", config=cfg, input_path=tiny, progress=False, overwrite=True)
+    assert (tmp_path / "st" / "manifest.json").read_bytes() == manifest  # the old store is still complete
+    assert len(store.open_store(tmp_path / "st")) == first["count"]
+
+
+def test_scene_names_without_the_devkit_name_a_bad_scene_table(tiny):
+    from nsjax.data import nuscenes_source
+
+    names = nuscenes_source.scene_table_names(tiny, synthetic.VERSION)
+    assert names == [s["name"] for s in json.loads((tiny / synthetic.VERSION / "scene.json").read_text())]
+    (tiny / synthetic.VERSION / "scene.json").write_text(json.dumps([{"token": "t"}]))
+    with pytest.raises(DataError, match=r"scene\.json: every scene record needs a 'name'"):
+        nuscenes_source.scene_table_names(tiny, synthetic.VERSION)
+
+
 def test_devkit_nan_pose_keeps_written_units(tiny, tmp_path):
     tables = tiny / synthetic.VERSION
     scenes = json.loads((tables / "scene.json").read_text())

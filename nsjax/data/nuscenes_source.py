@@ -210,23 +210,52 @@ def scene_log(nusc, scene: dict, *, chunks: MapChunks | None, can=None) -> Scene
     )
 
 
+def scene_table_names(dataroot, version: str) -> list[str]:
+    """The scene names of `scene.json`, in dataset order, read without the devkit (whose index takes seconds):
+    enough to know which scenes a conversion covers, e.g. to find its store already complete."""
+    table_root = pathlib.Path(dataroot) / version
+    if not table_root.is_dir():
+        raise DataError(f"nuScenes tables not found: {table_root} (dataroot={dataroot}, version={version})")
+    for name in TABLES:
+        if not (table_root / f"{name}.json").is_file():
+            raise DataError(f"nuScenes table missing: {table_root / f'{name}.json'}")
+    path = table_root / "scene.json"
+    try:
+        rows = json.loads(path.read_text())
+        return [str(r["name"]) for r in rows]
+    except ValueError as e:
+        raise DataError(f"{path}: malformed JSON ({e})") from e
+    except (TypeError, KeyError) as e:
+        raise DataError(f"{path}: every scene record needs a 'name' ({type(e).__name__}: {e})") from e
+
+
 def iter_scenes(dataroot, version: str, split: str = "all", *, points_per_polyline: int = 20, chunk_length: float = 20.0,
                 use_map: bool = True, use_can_bus: bool = True):  # fmt: skip
-    """(scene name, loader) pairs for a split, in dataset order; maps are built once per location."""
-    nusc = load_nuscenes(dataroot, version)
-    names = scene_names_for_split(dataroot, version, split, [s["name"] for s in nusc.scene])
-    by_name = {s["name"]: s for s in nusc.scene}
-    can = None
-    if use_can_bus and (pathlib.Path(dataroot) / "can_bus").is_dir():
-        from nuscenes.can_bus.can_bus_api import NuScenesCanBus
+    """(scene name, loader) pairs for a split, in dataset order; maps are built once per location.
 
-        can = NuScenesCanBus(dataroot=str(dataroot))
+    The devkit (tables, index, CAN bus) loads on the first scene loaded, not here: a conversion found
+    complete never pays for it."""
+    names = scene_names_for_split(dataroot, version, split, scene_table_names(dataroot, version))
+    opened: dict = {}
     maps: dict[str, MapChunks | None] = {}
 
-    def load(scene):
+    def devkit():
+        if not opened:
+            nusc = load_nuscenes(dataroot, version)
+            can = None
+            if use_can_bus and (pathlib.Path(dataroot) / "can_bus").is_dir():
+                from nuscenes.can_bus.can_bus_api import NuScenesCanBus
+
+                can = NuScenesCanBus(dataroot=str(dataroot))
+            opened.update(nusc=nusc, can=can, by_name={s["name"]: s for s in nusc.scene})
+        return opened["nusc"], opened["can"], opened["by_name"]
+
+    def load(name):
+        nusc, can, by_name = devkit()
+        scene = by_name[name]
         location = nusc.get("log", scene["log_token"])["location"]
         if use_map and location not in maps:
             maps[location] = map_chunks(dataroot, location, points_per_polyline=points_per_polyline, chunk_length=chunk_length)
         return scene_log(nusc, scene, chunks=maps.get(location), can=can)
 
-    return [(n, (lambda s=by_name[n]: load(s))) for n in names]
+    return [(n, (lambda n=n: load(n))) for n in names]

@@ -136,8 +136,9 @@ def convert(
             was = {k: v for k, v in (old.get("source") or {}).items() if k in ("name", "version", "split", "dataroot", "input")}
             raise StoreError(f"{out} holds a different complete store ({was}, {old.get('count')} samples, other settings); "
                              "choose another --out or pass --overwrite")  # fmt: skip
-        manifest_path.unlink()
-        (out / INDEX_FILE).unlink(missing_ok=True)
+        stale = True  # unlinked once the first scene loads: an input that fails to load leaves the store as it was
+    else:
+        stale = False
 
     units = [list(range(s, min(s + scenes_per_shard, len(keys)))) for s in range(0, len(keys), scenes_per_shard)]
     mine = [u for u in range(len(units)) if u % n_shard == i_shard]
@@ -150,6 +151,10 @@ def convert(
         records = []
         for si in units[u]:
             scene = _load_scene(scenes[si], source)
+            if stale:
+                manifest_path.unlink()
+                (out / INDEX_FILE).unlink(missing_ok=True)
+                stale = False
             recs = scene_records(scene, si, shapes)
             for r in records_hook(scene, recs) if records_hook is not None else recs:
                 schema.check_record(r, shapes, f"{scene.source}: sample {r['token']}")
