@@ -39,16 +39,22 @@ LANE_RESOLUTION = 1.0  # m between discretised centre-line points
 SPLITS_FILE = "splits.json"  # optional {split: [scene names]} beside the tables (written by the synthetic generator)
 
 
-def load_nuscenes(dataroot, version: str):
-    """`NuScenes(version, dataroot)` with errors that name the missing or malformed table."""
-    from nuscenes.nuscenes import NuScenes
-
+def _table_root(dataroot, version: str) -> pathlib.Path:
+    """The folder of a dataset's tables, every table of TABLES in it (a DataError names the one missing)."""
     table_root = pathlib.Path(dataroot) / version
     if not table_root.is_dir():
         raise DataError(f"nuScenes tables not found: {table_root} (dataroot={dataroot}, version={version})")
     for name in TABLES:
         if not (table_root / f"{name}.json").is_file():
             raise DataError(f"nuScenes table missing: {table_root / f'{name}.json'}")
+    return table_root
+
+
+def load_nuscenes(dataroot, version: str):
+    """`NuScenes(version, dataroot)` with errors that name the missing or malformed table."""
+    from nuscenes.nuscenes import NuScenes
+
+    table_root = _table_root(dataroot, version)
 
     class _Checked(NuScenes):
         def __load_table__(self, table_name):
@@ -213,13 +219,7 @@ def scene_log(nusc, scene: dict, *, chunks: MapChunks | None, can=None) -> Scene
 def scene_table_names(dataroot, version: str) -> list[str]:
     """The scene names of `scene.json`, in dataset order, read without the devkit (whose index takes seconds):
     enough to know which scenes a conversion covers, e.g. to find its store already complete."""
-    table_root = pathlib.Path(dataroot) / version
-    if not table_root.is_dir():
-        raise DataError(f"nuScenes tables not found: {table_root} (dataroot={dataroot}, version={version})")
-    for name in TABLES:
-        if not (table_root / f"{name}.json").is_file():
-            raise DataError(f"nuScenes table missing: {table_root / f'{name}.json'}")
-    path = table_root / "scene.json"
+    path = _table_root(dataroot, version) / "scene.json"
     try:
         rows = json.loads(path.read_text())
         return [str(r["name"]) for r in rows]
