@@ -171,7 +171,7 @@ def _lidar_points(dist, size) -> int:
 
 
 # Below this many scenes the simulations run in this process: a worker's start-up (spawn, importing nsjax:
-# ~2 s) costs more than half of their ~0.3-0.5 s per scene saves.
+# ~2 s) outweighs what sharing fewer scenes' simulations (~0.3-0.5 s each) between 2 cores saves.
 PARALLEL_MIN_SCENES = 16
 
 

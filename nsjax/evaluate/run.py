@@ -208,8 +208,8 @@ def evaluate(config, workdir, *, split: str | None = None, disable_axiom: str | 
              step: int | None = None, prepared: inputs_lib.Inputs | None = None) -> dict:
     """Evaluates the latest checkpoint of `workdir` (or `model` at `step`) on the prepared `split` ("val" | "train").
 
-    `prepared`: the inputs the training run of this process prepared (default: `inputs.prepare`, which checks
-    that each store is complete, seconds for a nuScenes-format source)."""
+    `prepared`: the inputs the training run of this process prepared (default: `inputs.prepare`, which finds
+    each store complete or makes it)."""
     split = split or config.eval.split
     if split not in ("val", "train"):
         raise EvaluationError(f"eval.split must be 'val' or 'train', got {split!r}")
