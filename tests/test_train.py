@@ -6,6 +6,7 @@ import os
 import subprocess
 import sys
 import textwrap
+import time
 
 import jax
 import numpy as np
@@ -98,6 +99,16 @@ def test_evaluation_writes_metrics_and_table(tmp_path, data_dir, capsys):
     assert "L2 (m)" in out and "TPC (m)" in out and str(tmp_path / "eval" / "metrics.json") in out
 
 
+def test_time_budget_line_by_hand():
+    from nsjax.cli.train import time_budget
+
+    spent = {"inputs": 1.0, "model": 2.0, "first_step": 3.0, "steps": 4.0, "checkpoints": 0.5, "evaluation": 1.5}
+    assert time_budget(spent, 5) == ("12.0 s: inputs 1.0 s, model 2.0 s, first step 3.0 s (its compile), "
+                                     "4 more steps 4.0 s, checkpoints 0.5 s, evaluation 1.5 s")
+    resumed = dict(spent, first_step=0.0, steps=0.0, evaluation=0.0)
+    assert time_budget(resumed, 0) == "3.5 s: inputs 1.0 s, model 2.0 s, checkpoints 0.5 s, evaluation 0.0 s"
+
+
 def _leaf_values(tree) -> list[np.ndarray]:
     """Every leaf as numpy (typed PRNG keys as their key data), in tree order."""
     def value(x):
@@ -110,7 +121,14 @@ def test_load_planner_restores_the_trained_state_into_an_abstract_model(tmp_path
     from flax import nnx
 
     c = smoke_config(data_dir, "train.num_steps=2")
+    t0 = time.perf_counter()
     result = loop.train(c, tmp_path, progress=False)
+    wall = time.perf_counter() - t0
+    # where the wall time went: each phase once, nothing counted twice
+    spent = result["seconds"]
+    assert set(spent) == {"inputs", "model", "first_step", "steps", "checkpoints"} and min(spent.values()) >= 0
+    assert result["steps_run"] == 2 and spent["first_step"] > spent["steps"]  # the first holds the compile
+    assert sum(spent.values()) <= wall
     trained = loop.local_model(result["graphdef"], result["state"])
     restored, step = checkpoint.load_planner(c, tmp_path)
     assert step == 2

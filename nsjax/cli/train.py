@@ -7,6 +7,7 @@ import json
 import os
 import pathlib
 import sys
+import time
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -40,6 +41,7 @@ def run(args: argparse.Namespace) -> int:
     last = {k: round(float(v), 4) for k, v in result["metrics"].items()}
     print(f"nsjax train: final step {result['step']}: {json.dumps(last)}")
     print(f"nsjax train: checkpoint {result['checkpoint_dir']}, log {result['log']}")
+    print(f"nsjax train: wall time {time_budget(result['seconds'], result['steps_run'])}")
     if "eval" in result:
         print(f"nsjax train: metrics {pathlib.Path(args.workdir) / 'eval' / 'metrics.json'}")
     return 0
@@ -57,11 +59,26 @@ def train_and_evaluate(config, workdir) -> dict:
     from nsjax.train import distributed, loop
 
     result = loop.train(config, workdir)
+    clock = time.perf_counter()
     if jax.process_count() == 1:
         result["eval"] = evaluate_run.evaluate(config, workdir, prepared=result["inputs"])  # the checkpoint, as saved
-        return result
-    if jax.process_index() == 0:
+    elif jax.process_index() == 0:
         model = loop.local_model(result["graphdef"], result["state"])
         result["eval"] = evaluate_run.evaluate(config, workdir, model=model, step=result["step"], prepared=result["inputs"])
-    distributed.barrier("evaluated", int(config.train.prepare_timeout_s))
+    if jax.process_count() > 1:
+        distributed.barrier("evaluated", int(config.train.prepare_timeout_s))
+    result["seconds"]["evaluation"] = time.perf_counter() - clock
     return result
+
+
+def time_budget(seconds: dict, steps_run: int) -> str:
+    """One line: where a run's wall time went (`loop.train`'s `seconds`, plus the evaluation's)."""
+    parts = [f"inputs {seconds['inputs']:.1f} s", f"model {seconds['model']:.1f} s"]
+    if steps_run:
+        parts.append(f"first step {seconds['first_step']:.1f} s (its compile)")
+    if steps_run > 1:
+        parts.append(f"{steps_run - 1} more steps {seconds['steps']:.1f} s")
+    parts.append(f"checkpoints {seconds['checkpoints']:.1f} s")
+    if "evaluation" in seconds:
+        parts.append(f"evaluation {seconds['evaluation']:.1f} s")
+    return f"{sum(seconds.values()):.1f} s: " + ", ".join(parts)

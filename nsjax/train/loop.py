@@ -96,14 +96,19 @@ def _save_config(config, workdir: pathlib.Path) -> None:
 
 
 def train(config: ml_collections.ConfigDict, workdir, *, progress: bool = True) -> dict:
-    """Trains to `config.train.num_steps`; returns the last logged scalars, paths, the final state and the inputs."""
+    """Trains to `config.train.num_steps`; returns the last logged scalars, paths, the final state, the inputs, and
+    `seconds`: wall seconds spent preparing inputs, building (or restoring) the model, in the first step of this
+    run (its compile), the other steps (host pulls and logging included) and the checkpoint saves."""
     workdir = pathlib.Path(workdir)
     check_config(config)  # bad values fail here, before any data work
     workdir.mkdir(parents=True, exist_ok=True)
     dist = distributed.settings(config)
     distributed.initialize(dist)
     is_main = jax.process_index() == 0
+    clock = time.perf_counter()
     prepared = prepare_inputs(config, workdir, dist)
+    seconds = {"inputs": time.perf_counter() - clock}  # where the wall time went (printed by `nsjax train`)
+    clock = time.perf_counter()
     mesh = step_lib.make_mesh(config.train.num_devices)
     if config.train.batch_size % mesh.devices.size:
         raise ValueError(f"train.batch_size={config.train.batch_size} does not split over {mesh.devices.size} devices")
@@ -136,14 +141,21 @@ def train(config: ml_collections.ConfigDict, workdir, *, progress: bool = True) 
     pending, last, t0, seen = [], {}, time.perf_counter(), 0
     buckets = config.train.pack_buckets if jax.process_count() == 1 else 0  # processes must agree on shapes
     rows = fit_rows(config, prepared.train_store, groups=int(mesh.devices.size))
+    seconds["model"] = time.perf_counter() - clock
+    seconds.update(first_step=0.0, steps=0.0, checkpoints=0.0)
     shapes = set()  # the packed shapes (and row capacities) the step has been given
     for step in range(start, total):
+        clock = time.perf_counter()
         host = packing.pack_batch(next(data_iter), buckets)
         host = host.replace(capacity=packing.row_capacity(host, rows))
         shapes.add((host.capacity,) + tuple(np.shape(x) for x in jax.tree.leaves(host)))
         batch = step_lib.shard_batch(host, mesh)
         with distributed.peer_errors(f"step {step + 1}"):
             state, metrics = train_step(state, batch, key)
+            if step == start:  # its compile and run, apart from the steady steps (the one extra sync of a run)
+                jax.block_until_ready(metrics)
+                seconds["first_step"] = time.perf_counter() - clock
+                clock = time.perf_counter()
         pending.append(metrics)
         seen += config.train.batch_size
         done = step + 1
@@ -157,8 +169,11 @@ def train(config: ml_collections.ConfigDict, workdir, *, progress: bool = True) 
             logger.write(done, last)
             bar.set_postfix(loss=f"{last['loss']:.3f}", sps=f"{last['throughput/samples_per_s']:.0f}")
             pending, t0, seen = [], time.perf_counter(), 0
+        seconds["steps"] += time.perf_counter() - clock
         if done % config.train.checkpoint_every == 0 or done == total:
+            clock = time.perf_counter()
             checkpoint.save(manager, state, data_iter)
+            seconds["checkpoints"] += time.perf_counter() - clock
         bar.update(1)
     bar.close()
     logger.close()
@@ -168,7 +183,8 @@ def train(config: ml_collections.ConfigDict, workdir, *, progress: bool = True) 
     if is_main:
         print(f"nsjax train: checkpoints in {manager.directory} (step {int(state.step)}), logs in {logger.path}")
     return {"step": int(state.step), "metrics": last, "checkpoint_dir": str(manager.directory), "log": str(logger.path),
-            "state": state, "graphdef": graphdef, "is_main": is_main, "inputs": prepared}
+            "state": state, "graphdef": graphdef, "is_main": is_main, "inputs": prepared, "seconds": seconds,
+            "steps_run": total - start}
 
 
 def _progress(start: int, total: int, *, enabled: bool):
