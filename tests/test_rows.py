@@ -27,6 +27,7 @@ def test_layout_of_one_group_by_hand():
     np.testing.assert_array_equal(lay.put, [[4, 0, 4, 1, 2, 4, 4, 4]])  # 4 = C: the zero row
     np.testing.assert_array_equal(lay.inverse, [[3, 0, 4, 1, 2, 4, 4, 4]])  # position 0 was taken as filler row 3
     np.testing.assert_array_equal(lay.kept, [[True, True, True, False]])
+    assert lay.grid == (2, 4)  # static: what scatter_rows and dropout_rows fill
 
 
 def test_layout_of_two_groups_by_hand():
@@ -50,7 +51,7 @@ def test_gather_and_scatter_by_hand_under_jit():
     lay = _rows.row_layout(VALID, groups=1, capacity=4)
     rows = jax.jit(_rows.gather_rows)(dense, lay)
     np.testing.assert_array_equal(rows, [[2, 3], [6, 7], [8, 9], [0, 1]])  # (0, 1), (0, 3), (1, 0), filler (0, 0)
-    back = jax.jit(_rows.scatter_rows, static_argnums=2)(rows, lay, (2, 4))
+    back = jax.jit(_rows.scatter_rows)(rows, lay)
     np.testing.assert_array_equal(back, np.where(VALID[..., None], dense, 0.0))  # invalid entries read the zero row
     kinds = _rows.gather_rows(jnp.array([[5, 6, 7, 8], [9, 10, 11, 12]]), lay)  # integers: a plain gather
     np.testing.assert_array_equal(kinds, [6, 8, 9, 5])
@@ -82,7 +83,7 @@ def test_transposes_equal_autodiff_of_plain_gathers(groups, capacity):
     want = jax.vjp(plain_gather, dense)[1](ct_rows)
     np.testing.assert_array_equal(got[0], want[0])
     rows = plain_gather(dense)
-    got = jax.jit(lambda r, c: jax.vjp(lambda y: _rows.scatter_rows(y, lay, (4, 5)), r)[1](c))(rows, ct_dense)
+    got = jax.jit(lambda r, c: jax.vjp(lambda y: _rows.scatter_rows(y, lay), r)[1](c))(rows, ct_dense)
     want = jax.vjp(plain_scatter, rows)[1](ct_dense)
     np.testing.assert_array_equal(got[0], want[0])
 
@@ -92,7 +93,7 @@ def test_dropout_on_rows_drops_what_padded_dropout_drops():
     lay = _rows.row_layout(VALID, groups=1, capacity=3)
     key = jax.random.PRNGKey(7)
     padded = nnx.Dropout(0.5)(dense, deterministic=False, rngs=key)
-    rows = jax.jit(lambda r, k: _rows.dropout_rows(r, lay, (2, 4), rate=0.5, key=k))(_rows.gather_rows(dense, lay), key)
+    rows = jax.jit(lambda r, k: _rows.dropout_rows(r, lay, rate=0.5, key=k))(_rows.gather_rows(dense, lay), key)
     np.testing.assert_array_equal(rows, _rows.gather_rows(padded, lay))
     assert 0 < int(jnp.sum(rows == 0)) < rows.size  # some dropped, some kept
 

@@ -22,6 +22,7 @@ outlines -> crossing.
 
 from __future__ import annotations
 
+import functools
 import json
 import os
 import re
@@ -236,19 +237,17 @@ def iter_scenes(dataroot, version: str, split: str = "all", *, points_per_polyli
     The devkit (tables, index, CAN bus) loads on the first scene loaded, not here: a conversion found
     complete never pays for it."""
     names = scene_names_for_split(dataroot, version, split, scene_table_names(dataroot, version))
-    opened: dict = {}
     maps: dict[str, MapChunks | None] = {}
 
+    @functools.cache
     def devkit():
-        if not opened:
-            nusc = load_nuscenes(dataroot, version)
-            can = None
-            if use_can_bus and (pathlib.Path(dataroot) / "can_bus").is_dir():
-                from nuscenes.can_bus.can_bus_api import NuScenesCanBus
+        nusc = load_nuscenes(dataroot, version)
+        can = None
+        if use_can_bus and (pathlib.Path(dataroot) / "can_bus").is_dir():
+            from nuscenes.can_bus.can_bus_api import NuScenesCanBus
 
-                can = NuScenesCanBus(dataroot=str(dataroot))
-            opened.update(nusc=nusc, can=can, by_name={s["name"]: s for s in nusc.scene})
-        return opened["nusc"], opened["can"], opened["by_name"]
+            can = NuScenesCanBus(dataroot=str(dataroot))
+        return nusc, can, {s["name"]: s for s in nusc.scene}
 
     def load(name):
         nusc, can, by_name = devkit()

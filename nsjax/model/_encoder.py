@@ -51,14 +51,13 @@ class _Block(nnx.Module):
         if self.cross_attn is not None and memory_layout is None:
             x = self.cross_attn(x, memory, memory_valid, deterministic=deterministic)
         elif self.cross_attn is not None:
-            x = self.cross_attn.packed_cross(x, memory, memory_layout, memory_valid.shape, memory_valid,
-                                             deterministic=deterministic)
+            x = self.cross_attn.packed_cross(x, memory, memory_layout, memory_valid, deterministic=deterministic)
         return self.ffn(x, deterministic=deterministic)
 
     def packed(self, rows, layout: _rows.RowLayout, valid, *, deterministic: bool):
         """A self-attention block of the grid valid (B, N) on its packed rows (R, D) -> (R, D)."""
-        rows = self.self_attn.packed_self(rows, layout, valid.shape, valid, deterministic=deterministic)
-        return self.ffn.packed(rows, layout, valid.shape, deterministic=deterministic)
+        rows = self.self_attn.packed_self(rows, layout, valid, deterministic=deterministic)
+        return self.ffn.packed(rows, layout, deterministic=deterministic)
 
 
 def agent_features(agents: types.Agents, *, position_scale: float, size_scale: float, velocity_scale: float) -> jnp.ndarray:
@@ -239,7 +238,7 @@ class VectorEncoder(nnx.Module):
             pooled = jnp.where(jnp.any(point_valid, axis=-1)[..., None], pooled, 0.0)
             polys = self.map_out(jax.nn.relu(pooled + self.map_kind(kind)))
             if capacity is not None:
-                polys = _rows.scatter_rows(polys, layout, poly_valid.shape)
+                polys = _rows.scatter_rows(polys, layout)
             return polys + self.token_type(jnp.full((1,), 2, jnp.int32)), poly_valid
 
     def mix_scene(self, tokens: jnp.ndarray, valid: jnp.ndarray, *, deterministic: bool,

@@ -61,11 +61,11 @@ class FeedForward(nnx.Module):
         h = self._hidden(_as_rows(x))
         return x + self.drop(jnp.reshape(h, x.shape), deterministic=deterministic)
 
-    def packed(self, rows, layout: _rows.RowLayout, grid: tuple[int, int], *, deterministic: bool):
+    def packed(self, rows, layout: _rows.RowLayout, *, deterministic: bool):
         """`__call__` of the padded grid (B, N, D) on its packed rows (R, D), the same dropout mask."""
         h = self._hidden(rows)
         if not deterministic and self.drop.rate > 0.0:
-            h = _rows.dropout_rows(h, layout, grid, rate=self.drop.rate, key=self.drop.rngs())
+            h = _rows.dropout_rows(h, layout, rate=self.drop.rate, key=self.drop.rngs())
         return rows + h
 
     def _hidden(self, rows):
@@ -123,24 +123,23 @@ class Attention(nnx.Module):
         kvn = qn if self.norm_kv is None else self.norm_kv(kv)
         return q + self._attend(qn, kvn, key_valid[..., None, None, :], deterministic=deterministic)
 
-    def packed_self(self, rows, layout: _rows.RowLayout, grid: tuple[int, int], key_valid, *, deterministic: bool):
+    def packed_self(self, rows, layout: _rows.RowLayout, key_valid, *, deterministic: bool):
         """Self-attention of the padded grid (B, N, D) on its packed rows (R, D) -> (R, D); key_valid (B, N).
 
         Norms and projections run on the rows; the products of every (query, key) pair on the grid."""
         a = self.attn
         qn = self.norm_q(rows)
         qkv = jnp.stack([a.query(qn), a.key(qn), a.value(qn)], axis=1)  # (R, 3, H, d): one scatter for the three
-        q, k, v = jnp.unstack(_rows.scatter_rows(qkv, layout, grid), axis=2)
+        q, k, v = jnp.unstack(_rows.scatter_rows(qkv, layout), axis=2)
         x = self._weigh(q, k, v, key_valid[..., None, None, :], deterministic=deterministic)
         return rows + a.out(_rows.gather_rows(x, layout))
 
-    def packed_cross(self, q, memory_rows, layout: _rows.RowLayout, grid: tuple[int, int], key_valid, *,
-                     deterministic: bool):
+    def packed_cross(self, q, memory_rows, layout: _rows.RowLayout, key_valid, *, deterministic: bool):
         """`__call__(q, memory, key_valid)` with the memory (B, N, D) given as its packed rows (R, D)."""
         a = self.attn
         qn = self.norm_q(q)
         kvn = self.norm_kv(memory_rows)
-        k, v = jnp.unstack(_rows.scatter_rows(jnp.stack([a.key(kvn), a.value(kvn)], axis=1), layout, grid), axis=2)
+        k, v = jnp.unstack(_rows.scatter_rows(jnp.stack([a.key(kvn), a.value(kvn)], axis=1), layout), axis=2)
         query = jnp.reshape(a.query(_as_rows(qn)), qn.shape[:-1] + (a.num_heads, a.head_dim))
         x = self._weigh(query, k, v, key_valid[..., None, None, :], deterministic=deterministic)
         return q + jnp.reshape(a.out(jnp.reshape(x, (-1,) + x.shape[-2:])), q.shape)

@@ -37,12 +37,14 @@ class RowLayout:
       put: (G, M) int32, each valid position's packed row; C (a zero row) where invalid.
       inverse: (G, M) int32, each position's packed row where it was taken (valid or filler), else C.
       kept: (G, C) bool, rows holding a valid position (not filler).
+      grid: static (B, N), the shape of the grid the rows came from (and scatter back to).
     """
 
     take: jnp.ndarray
     put: jnp.ndarray
     inverse: jnp.ndarray
     kept: jnp.ndarray
+    grid: tuple[int, int] = struct.field(pytree_node=False)
 
 
 def row_layout(valid: jnp.ndarray, *, groups: int, capacity: int) -> RowLayout:
@@ -66,6 +68,7 @@ def row_layout(valid: jnp.ndarray, *, groups: int, capacity: int) -> RowLayout:
         put=jnp.where(grouped, inverse, capacity),
         inverse=inverse,
         kept=jnp.arange(capacity)[None, :] < jnp.sum(grouped, axis=1, keepdims=True),
+        grid=(b, n),
     )
 
 
@@ -129,23 +132,23 @@ def gather_rows(dense: jnp.ndarray, layout: RowLayout) -> jnp.ndarray:
     return jnp.reshape(rows, (g * c,) + feature)
 
 
-def scatter_rows(rows: jnp.ndarray, layout: RowLayout, grid: tuple[int, int]) -> jnp.ndarray:
-    """rows (G * C, ...) -> dense (B, N, ...) on the `grid` (B, N), zero at invalid entries."""
+def scatter_rows(rows: jnp.ndarray, layout: RowLayout) -> jnp.ndarray:
+    """rows (G * C, ...) -> dense (B, N, ...) on the layout's grid, zero at invalid entries."""
     g, c = layout.take.shape
     feature = rows.shape[1:]
     grouped = jnp.reshape(rows, (g, c, math.prod(feature)))
     dense = _unpack(grouped, layout)
-    return jnp.reshape(dense, tuple(grid) + feature)
+    return jnp.reshape(dense, layout.grid + feature)
 
 
-def dropout_rows(rows: jnp.ndarray, layout: RowLayout, grid: tuple[int, int], *, rate: float, key) -> jnp.ndarray:
+def dropout_rows(rows: jnp.ndarray, layout: RowLayout, *, rate: float, key) -> jnp.ndarray:
     """`nnx.Dropout(rate)` of the padded (B, N, F) tensor, applied to its packed rows (G * C, F).
 
     The keep mask is drawn over the padded shape with the same key, then gathered: a packed
     step drops exactly the units the padded step drops.
     """
     keep_prob = 1.0 - rate
-    keep = jax.random.bernoulli(key, p=keep_prob, shape=tuple(grid) + rows.shape[1:])
+    keep = jax.random.bernoulli(key, p=keep_prob, shape=layout.grid + rows.shape[1:])
     keep = gather_rows(keep, layout)
     return jax.lax.select(keep, rows / keep_prob, jnp.zeros_like(rows))
 

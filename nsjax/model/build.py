@@ -31,16 +31,16 @@ def fit_anchors(config: ml_collections.ConfigDict, store_dir) -> np.ndarray:
 
 def build_model(config: ml_collections.ConfigDict, anchors) -> nnx.Module:
     """The planner of `config.model` with `anchors`, its parameters drawn from `config.seed`."""
-    # Separate streams: parameters from `seed`, dropout reseeded every step by the train step.
     # Built under jit: one compilation instead of one per initializer op (~40, seconds each on 2 busy cores).
-    @nnx.jit
-    def create():
-        return Planner(config.model, anchors, rngs=nnx.Rngs(params=config.seed, dropout=config.seed + 1))
-
-    return create()
+    return nnx.jit(lambda: _planner(config, anchors))()
 
 
 def abstract_model(config: ml_collections.ConfigDict, anchors) -> nnx.Module:
     """`build_model`'s planner with `jax.ShapeDtypeStruct` leaves: its structure without drawing (or compiling) an
     initialisation, for restoring a checkpoint into (~1 s against the ~8 s of `build_model`'s compile)."""
-    return nnx.eval_shape(lambda: Planner(config.model, anchors, rngs=nnx.Rngs(params=config.seed, dropout=config.seed + 1)))
+    return nnx.eval_shape(lambda: _planner(config, anchors))
+
+
+def _planner(config: ml_collections.ConfigDict, anchors) -> Planner:
+    # Separate streams: parameters from `seed`, dropout reseeded every step by the train step.
+    return Planner(config.model, anchors, rngs=nnx.Rngs(params=config.seed, dropout=config.seed + 1))
