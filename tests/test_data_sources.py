@@ -4,6 +4,7 @@ by hand against the raw files on chosen frames."""
 
 from __future__ import annotations
 
+import concurrent.futures
 import json
 import math
 
@@ -191,9 +192,8 @@ def test_synthetic_scenes_simulated_in_worker_processes_write_the_same_dataset(s
     raw, _, _, _ = synth
     monkeypatch.setattr(synthetic, "PARALLEL_MIN_SCENES", 2)  # the workers' path for a few scenes
     spawned = []
-    real_pool = __import__("concurrent.futures").futures.ProcessPoolExecutor
-    monkeypatch.setattr("concurrent.futures.ProcessPoolExecutor",
-                        lambda *a, **k: spawned.append(a) or real_pool(*a, **k))  # fmt: skip
+    real_pool = concurrent.futures.ProcessPoolExecutor
+    monkeypatch.setattr(concurrent.futures, "ProcessPoolExecutor", lambda *a, **k: spawned.append(a) or real_pool(*a, **k))
     parallel = synthetic.generate(tmp_path / "parallel", num_scenes=3, seed=0, seconds=12.0, workers=2)
     assert spawned == [(2,)]  # two processes simulated the scenes
     serial = synthetic.generate(tmp_path / "serial", num_scenes=3, seed=0, seconds=12.0, workers=1)

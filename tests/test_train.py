@@ -11,8 +11,10 @@ import time
 import jax
 import numpy as np
 import pytest
+from flax import nnx
 
 from nsjax import config as config_lib, model as model_lib
+from nsjax.cli.train import time_budget
 from nsjax.data import pipeline
 from nsjax.train import checkpoint, inputs, logs, loop, optim, step as step_lib
 from tests.conftest import REPO_ROOT
@@ -100,8 +102,6 @@ def test_evaluation_writes_metrics_and_table(tmp_path, data_dir, capsys):
 
 
 def test_time_budget_line_by_hand():
-    from nsjax.cli.train import time_budget
-
     spent = {"inputs": 1.0, "model": 2.0, "first_step": 3.0, "steps": 4.0, "checkpoints": 0.5, "evaluation": 1.5}
     assert time_budget(spent, 5) == ("12.0 s: inputs 1.0 s, model 2.0 s, first step 3.0 s (its compile), "
                                      "4 more steps 4.0 s, checkpoints 0.5 s, evaluation 1.5 s")
@@ -118,8 +118,6 @@ def _leaf_values(tree) -> list[np.ndarray]:
 
 
 def test_load_planner_restores_the_trained_state_into_an_abstract_model(tmp_path, data_dir):
-    from flax import nnx
-
     c = smoke_config(data_dir, "train.num_steps=2")
     t0 = time.perf_counter()
     result = loop.train(c, tmp_path, progress=False)

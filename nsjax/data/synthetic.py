@@ -17,9 +17,11 @@ Everything is deterministic from `seed`.
 
 from __future__ import annotations
 
+import concurrent.futures
 import hashlib
 import json
 import math
+import multiprocessing
 import os
 import pathlib
 
@@ -187,9 +189,6 @@ def _simulations(families: tuple, seed: int, num_scenes: int, seconds: float, wo
     if workers <= 1 or num_scenes < PARALLEL_MIN_SCENES:
         yield from (_simulate(*job) for job in jobs)
         return
-    import concurrent.futures
-    import multiprocessing
-
     # spawn, not fork: the caller may hold JAX's threads, which a fork does not copy (a deadlock risk)
     with concurrent.futures.ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) as pool:
         yield from pool.map(_simulate, *zip(*jobs))
