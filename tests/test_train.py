@@ -6,6 +6,7 @@ import os
 import subprocess
 import sys
 import textwrap
+import threading
 import time
 
 import jax
@@ -103,10 +104,78 @@ def test_evaluation_writes_metrics_and_table(tmp_path, data_dir, capsys):
 
 def test_time_budget_line_by_hand():
     spent = {"inputs": 1.0, "model": 2.0, "first_step": 3.0, "steps": 4.0, "checkpoints": 0.5, "evaluation": 1.5}
-    assert time_budget(spent, 5) == ("12.0 s: inputs 1.0 s, model 2.0 s, first step 3.0 s (its compile), "
-                                     "4 more steps 4.0 s, checkpoints 0.5 s, evaluation 1.5 s")
+    ahead = {"initialisation": 7.0, "first step": 16.5}  # overlapped with the inputs: not in the sum
+    assert time_budget(spent, 5, ahead) == (
+        "12.0 s: inputs 1.0 s, model 2.0 s, first step 3.0 s, 4 more steps 4.0 s, checkpoints 0.5 s, evaluation 1.5 s; "
+        "compiled beside the inputs: initialisation 7.0 s, first step 16.5 s")
     resumed = dict(spent, first_step=0.0, steps=0.0, evaluation=0.0)
     assert time_budget(resumed, 0) == "3.5 s: inputs 1.0 s, model 2.0 s, checkpoints 0.5 s, evaluation 0.0 s"
+
+
+def test_first_step_runs_the_executable_compiled_ahead(tmp_path, data_dir):
+    """The initialisation and the train step are compiled once each, on the worker thread, while the inputs are
+    prepared: the loop's first call of the step finds its executable in jit's cache (no second compile)."""
+    compiles = []
+
+    def listen(event, duration, **info):
+        if event == "/jax/core/compile/backend_compile_duration":
+            compiles.append((info.get("fun_name", ""), threading.current_thread().name))
+
+    jax.monitoring.register_event_duration_secs_listener(listen)
+    try:
+        result = loop.train(smoke_config(data_dir, "train.num_steps=3"), tmp_path, progress=False)
+    finally:
+        jax.monitoring.unregister_event_duration_listener(listen)
+    assert result["step"] == 3
+    steps = [thread for name, thread in compiles if "train_step" in name]
+    inits = [thread for name, thread in compiles if "initialize" in name]
+    assert len(steps) == 1 and steps[0].startswith("nsjax-compile"), compiles
+    assert len(inits) == 1 and inits[0].startswith("nsjax-compile"), compiles
+    assert set(result["compiled_ahead"]) == {"initialisation", "first step"}
+    assert min(result["compiled_ahead"].values()) > 0
+
+
+def test_prepare_calls_on_train_store_once_the_train_store_exists_before_the_rest(tmp_path):
+    """The compile-ahead hook: called once, with a complete train store, before its decisions and the validation
+    store are made (so the step compiles beside them); a second prepare (everything complete) calls it again."""
+    from nsjax.data import decisions as decisions_store, store as store_lib
+
+    c = smoke_config(tmp_path / "data", "inputs.train_scenes=2", "data.synthetic_seconds=8.0")
+    seen = []
+
+    def on_train_store(store_dir):
+        seen.append((store_dir, len(store_lib.open_store(store_dir)),
+                     (tmp_path / "data" / "train" / "decisions" / decisions_store.DECISIONS_FILE).exists(),
+                     (tmp_path / "data" / "val").exists()))
+
+    prepared = inputs.prepare(c, tmp_path, on_train_store=on_train_store)
+    assert len(seen) == 1
+    store_dir, samples, train_decided, val_started = seen[0]
+    assert store_dir == prepared.train_store and samples == len(store_lib.open_store(prepared.train_store)) > 0
+    assert not train_decided and not val_started
+    assert (prepared.train_decisions / decisions_store.DECISIONS_FILE).is_file() and prepared.val_store.is_dir()
+    inputs.prepare(c, tmp_path, on_train_store=on_train_store)
+    assert len(seen) == 2 and seen[1][0] == prepared.train_store and seen[1][2]
+
+
+def test_initialization_lowered_ahead_builds_the_planner_nnx_jit_builds(data_dir):
+    """The initialisation lowered for the anchors' shape (anchors an argument, not a constant) draws every leaf
+    exactly as one `nnx.jit` of the Planner with the anchors as a constant does; other anchors fail, named."""
+    c = smoke_config(data_dir)
+    anchors = np.random.default_rng(0).normal(size=(3 * c.model.modes_per_command, c.model.horizon, 2))
+    initializer = model_lib.lower_initialization(c)
+    assert initializer.anchors_shape == anchors.shape
+    built = initializer.build(anchors, initializer.lowered.compile())
+    reference = nnx.jit(lambda: model_lib.Planner(c.model, anchors, rngs=nnx.Rngs(params=c.seed, dropout=c.seed + 1)))()
+    assert nnx.graphdef(built) == nnx.graphdef(reference)
+    for a, b in zip(_leaf_values(nnx.state(built)), _leaf_values(nnx.state(reference)), strict=True):
+        assert a.dtype == b.dtype
+        np.testing.assert_array_equal(a, b)
+    abstract = initializer.abstract_model()
+    assert [(x.shape, x.dtype) for x in jax.tree.leaves(nnx.state(abstract))] == [
+        (x.shape, x.dtype) for x in jax.tree.leaves(nnx.state(built))]
+    with pytest.raises(ValueError, match=r"anchors shape \(3, 6, 2\) != \(18, 6, 2\)"):
+        initializer.build(anchors[:3])
 
 
 def _leaf_values(tree) -> list[np.ndarray]:
@@ -125,7 +194,7 @@ def test_load_planner_restores_the_trained_state_into_an_abstract_model(tmp_path
     # where the wall time went: each phase once, nothing counted twice
     spent = result["seconds"]
     assert set(spent) == {"inputs", "model", "first_step", "steps", "checkpoints"} and min(spent.values()) >= 0
-    assert result["steps_run"] == 2 and spent["first_step"] > spent["steps"]  # the first holds the compile
+    assert result["steps_run"] == 2 and spent["first_step"] > 0 and spent["steps"] > 0
     assert sum(spent.values()) <= wall
     trained = loop.local_model(result["graphdef"], result["state"])
     restored, step = checkpoint.load_planner(c, tmp_path)

@@ -41,7 +41,7 @@ def run(args: argparse.Namespace) -> int:
     last = {k: round(float(v), 4) for k, v in result["metrics"].items()}
     print(f"nsjax train: final step {result['step']}: {json.dumps(last)}")
     print(f"nsjax train: checkpoint {result['checkpoint_dir']}, log {result['log']}")
-    print(f"nsjax train: wall time {time_budget(result['seconds'], result['steps_run'])}")
+    print(f"nsjax train: wall time {time_budget(result['seconds'], result['steps_run'], result['compiled_ahead'])}")
     if "eval" in result:
         print(f"nsjax train: metrics {pathlib.Path(args.workdir) / 'eval' / 'metrics.json'}")
     return 0
@@ -71,14 +71,18 @@ def train_and_evaluate(config, workdir) -> dict:
     return result
 
 
-def time_budget(seconds: dict, steps_run: int) -> str:
-    """One line: where a run's wall time went (`loop.train`'s `seconds`, plus the evaluation's)."""
+def time_budget(seconds: dict, steps_run: int, compiled_ahead: dict | None = None) -> str:
+    """One line: where a run's wall time went (`loop.train`'s `seconds`, plus the evaluation's), and what was
+    compiled ahead on a worker thread (`loop.train`'s `compiled_ahead`: seconds overlapped, not in the sum)."""
     parts = [f"inputs {seconds['inputs']:.1f} s", f"model {seconds['model']:.1f} s"]
     if steps_run:
-        parts.append(f"first step {seconds['first_step']:.1f} s (its compile)")
+        parts.append(f"first step {seconds['first_step']:.1f} s")
     if steps_run > 1:
         parts.append(f"{steps_run - 1} more steps {seconds['steps']:.1f} s")
     parts.append(f"checkpoints {seconds['checkpoints']:.1f} s")
     if "evaluation" in seconds:
         parts.append(f"evaluation {seconds['evaluation']:.1f} s")
-    return f"{sum(seconds.values()):.1f} s: " + ", ".join(parts)
+    line = f"{sum(seconds.values()):.1f} s: " + ", ".join(parts)
+    if compiled_ahead:
+        line += "; compiled beside the inputs: " + ", ".join(f"{k} {v:.1f} s" for k, v in compiled_ahead.items())
+    return line

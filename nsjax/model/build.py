@@ -2,10 +2,15 @@
 
 from __future__ import annotations
 
+import dataclasses
+
+import jax
+import jax.numpy as jnp
 import ml_collections
 import numpy as np
 from flax import nnx
 
+from nsjax import vocab
 from nsjax.data import store as store_lib
 from nsjax.model._anchors import fit_mode_anchors
 from nsjax.model._planner import Planner
@@ -29,10 +34,60 @@ def fit_anchors(config: ml_collections.ConfigDict, store_dir) -> np.ndarray:
     )
 
 
+@dataclasses.dataclass(frozen=True)
+class Initializer:
+    """The planner's jitted initialisation, traced and lowered but not yet compiled.
+
+    The compile (`lowered.compile()`, ~7 s at `make train`'s config) is XLA's, with the GIL released: it can run
+    on a worker thread while the caller goes on (`nsjax.train.loop` compiles it beside the input preparation).
+
+    Attributes:
+      graphdef: the planner's graph (static; captured while tracing).
+      lowered: anchors (M, T, 2) float32 -> the planner's `nnx.State`, parameters drawn from `config.seed`.
+      anchors_shape: (M, T, 2), what `lowered` takes.
+    """
+
+    graphdef: nnx.GraphDef
+    lowered: jax.stages.Lowered
+    anchors_shape: tuple[int, ...]
+
+    def abstract_model(self) -> nnx.Module:
+        """The planner with `jax.ShapeDtypeStruct` leaves (nothing compiled or drawn)."""
+        return nnx.merge(self.graphdef, self.lowered.out_info)
+
+    def build(self, anchors, compiled: jax.stages.Compiled | None = None) -> nnx.Module:
+        """The planner with `anchors`, from `compiled` (this initialisation's compile; None: compiled here)."""
+        anchors = np.asarray(anchors, np.float32)
+        if anchors.shape != self.anchors_shape:
+            raise ValueError(f"anchors shape {anchors.shape} != {self.anchors_shape}, the shape this initialisation was "
+                             "lowered for (3 * model.modes_per_command, model.horizon, 2)")
+        compiled = self.lowered.compile() if compiled is None else compiled
+        return nnx.merge(self.graphdef, compiled(jnp.asarray(anchors)))
+
+
+def lower_initialization(config: ml_collections.ConfigDict, anchors_shape: tuple[int, ...] | None = None) -> Initializer:
+    """`build_model`'s initialisation for anchors of `anchors_shape` (default: the config's (3 K, T, 2)), lowered.
+
+    Anchors are an argument, not a constant, so the initialisation can be lowered (and compiled) before they are
+    fitted: it needs only their shape. A shape the config rejects fails here, named (`Planner`'s checks)."""
+    if anchors_shape is None:
+        anchors_shape = (vocab.NUM_COMMANDS * config.model.modes_per_command, config.model.horizon, 2)
+    captured = {}
+
+    def initialize(anchors):
+        graphdef, state = nnx.split(_planner(config, anchors))
+        captured["graphdef"] = graphdef  # a Python side effect: runs once, while tracing
+        return state
+
+    # One compilation instead of one per initializer op (~40, seconds each on 2 busy cores).
+    anchors_shape = tuple(anchors_shape)
+    lowered = jax.jit(initialize).lower(jax.ShapeDtypeStruct(anchors_shape, jnp.float32))
+    return Initializer(graphdef=captured["graphdef"], lowered=lowered, anchors_shape=anchors_shape)
+
+
 def build_model(config: ml_collections.ConfigDict, anchors) -> nnx.Module:
     """The planner of `config.model` with `anchors`, its parameters drawn from `config.seed`."""
-    # Built under jit: one compilation instead of one per initializer op (~40, seconds each on 2 busy cores).
-    return nnx.jit(lambda: _planner(config, anchors))()
+    return lower_initialization(config, np.shape(anchors)).build(anchors)
 
 
 def abstract_model(config: ml_collections.ConfigDict, anchors) -> nnx.Module:

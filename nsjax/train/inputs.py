@@ -48,32 +48,43 @@ def ego_store(config: ml_collections.ConfigDict, split: str, out: pathlib.Path) 
     return out
 
 
-def prepare(config: ml_collections.ConfigDict, workdir) -> Inputs:
-    """Makes (or finds) the train/val stores and their decisions; prints where they are."""
+def prepare(config: ml_collections.ConfigDict, workdir, *, on_train_store=None) -> Inputs:
+    """Makes (or finds) the train/val stores and their decisions; prints where they are.
+
+    on_train_store: called with the train store's path as soon as it exists, before its decisions and the
+    validation store are made (`nsjax.train.loop` lowers the train step there and compiles it beside them).
+    """
     c = config.inputs
+    notify = on_train_store if on_train_store is not None else (lambda store_dir: None)
     if c.source == "store":
         missing = [k for k in ("train_store", "val_store", "train_decisions", "val_decisions") if not c[k]]
         if missing:
             raise ValueError(f"inputs.source='store' needs inputs.{', inputs.'.join(missing)}")
-        return Inputs(*(pathlib.Path(c[k]) for k in ("train_store", "val_store", "train_decisions", "val_decisions")))
+        prepared = Inputs(*(pathlib.Path(c[k]) for k in ("train_store", "val_store", "train_decisions", "val_decisions")))
+        notify(prepared.train_store)
+        return prepared
     if c.source not in ("synthetic", "ego-trajectories"):
         raise ValueError(f"inputs.source must be 'synthetic', 'ego-trajectories' or 'store', got {c.source!r}")
 
     data_dir = pathlib.Path(c.data_dir) if c.data_dir else pathlib.Path(workdir) / "data"
-    stores = {}
-    if c.source == "ego-trajectories":
-        for split in ("train", "val"):
-            stores[split] = ego_store(config, split, data_dir / split / "store")
-    else:
-        for split, scenes, seed in (("train", c.train_scenes, config.seed), ("val", c.val_scenes, config.seed + c.val_seed_offset)):
-            stores[split] = convert.synthetic_store(
-                data_dir / split, num_scenes=scenes, seed=seed, seconds=config.data.synthetic_seconds, config=config.data
-            )
+
+    def make_store(split: str) -> pathlib.Path:
+        if c.source == "ego-trajectories":
+            return ego_store(config, split, data_dir / split / "store")
+        scenes, seed = (c.train_scenes, config.seed) if split == "train" else (c.val_scenes, config.seed + c.val_seed_offset)
+        return convert.synthetic_store(
+            data_dir / split, num_scenes=scenes, seed=seed, seconds=config.data.synthetic_seconds, config=config.data
+        )
+
+    train_store = make_store("train")
+    notify(train_store)
+    train_decisions = _decisions(config, train_store, data_dir / "train" / "decisions")
+    val_store = make_store("val")
     prepared = Inputs(
-        train_store=stores["train"],
-        val_store=stores["val"],
-        train_decisions=_decisions(config, stores["train"], data_dir / "train" / "decisions"),
-        val_decisions=_decisions(config, stores["val"], data_dir / "val" / "decisions"),
+        train_store=train_store,
+        val_store=val_store,
+        train_decisions=train_decisions,
+        val_decisions=_decisions(config, val_store, data_dir / "val" / "decisions"),
     )
     print(f"nsjax inputs: train store {prepared.train_store}, val store {prepared.val_store}, decisions beside them")
     return prepared

@@ -108,6 +108,15 @@ def shard_batch(batch, mesh: Mesh):
     return jax.tree.map(lambda x: jax.make_array_from_process_local_data(sharding, np.asarray(x)), batch)
 
 
+def abstract_batch(batch, mesh: Mesh):
+    """The global batch `shard_batch(batch, mesh)` places, as `jax.ShapeDtypeStruct`s (`batch`: this process's
+    part, numpy leaves), for lowering the train step before the batch exists on devices."""
+    sharding = batch_sharded(mesh)
+    n = jax.process_count()  # each process holds an equal share of the global batch
+    return jax.tree.map(
+        lambda x: jax.ShapeDtypeStruct((np.shape(x)[0] * n,) + np.shape(x)[1:], np.asarray(x).dtype, sharding=sharding), batch)
+
+
 def _global_norm(tree) -> jnp.ndarray:
     return optax.tree.norm(tree)
 
