@@ -27,9 +27,7 @@ from __future__ import annotations
 
 import concurrent.futures
 import dataclasses
-import os
 import pathlib
-import threading
 import time
 from collections.abc import Callable
 
@@ -152,19 +150,6 @@ class _Ahead:
     first_step: concurrent.futures.Future | None
 
 
-# The compile thread's scheduling priority (nice): it compiles on the cycles the input preparation leaves idle
-# and never takes a core from it (the synthetic simulation's workers take both; the conversion, decisions and
-# validation store one). Linux schedules threads as tasks, so this thread alone is lowered.
-COMPILE_NICENESS = 10
-
-
-def _lower_compile_priority() -> None:
-    try:
-        os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), COMPILE_NICENESS)
-    except (AttributeError, OSError):  # no per-thread priority here (not Linux): compile at the usual priority
-        pass
-
-
 def _timed(fn: Callable, seconds: dict, name: str) -> Callable:
     def run():
         clock = time.perf_counter()
@@ -214,8 +199,7 @@ def train(config: ml_collections.ConfigDict, workdir, *, progress: bool = True) 
     manager = checkpoint.make_manager(workdir, keep=config.train.keep_checkpoints)
     clock = time.perf_counter()
     compiled = {}  # seconds each compile took on the worker thread (beside the input preparation)
-    compiler = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="nsjax-compile",
-                                                     initializer=_lower_compile_priority)
+    compiler = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="nsjax-compile")
     try:
         initializer = model_lib.lower_initialization(config)
         init = compiler.submit(_timed(initializer.lowered.compile, compiled, "initialisation"))
