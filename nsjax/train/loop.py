@@ -137,7 +137,6 @@ class _Ahead:
     Attributes:
       anchors: (M, T, 2) the mode anchors fitted on the train store.
       rows: the run's row capacity (`fit_rows`).
-      graphdef: the planner's graph.
       train_step: the jitted train step.
       first_step: the compile of its lowering for the run's first batch (its result is what jit's cache holds),
         None where no step is left to run.
@@ -145,7 +144,6 @@ class _Ahead:
 
     anchors: np.ndarray
     rows: types.RowCapacity | None
-    graphdef: nnx.GraphDef
     train_step: Callable
     first_step: concurrent.futures.Future | None
 
@@ -174,7 +172,7 @@ def _lower_ahead(config: ml_collections.ConfigDict, store_dir, *, initializer: m
         host = _host_batch(_train_dataset(config, store_dir, decisions_dir=None)[start], _pack_buckets(config), rows)
         lowered = train_step.trace(state, step_lib.abstract_batch(host, mesh), key).lower()
         first_step = compiler.submit(_timed(lowered.compile, compiled, "first step"))
-    return _Ahead(anchors=anchors, rows=rows, graphdef=graphdef, train_step=train_step, first_step=first_step)
+    return _Ahead(anchors=anchors, rows=rows, train_step=train_step, first_step=first_step)
 
 
 def _save_config(config, workdir: pathlib.Path) -> None:
@@ -182,9 +180,11 @@ def _save_config(config, workdir: pathlib.Path) -> None:
 
 
 def train(config: ml_collections.ConfigDict, workdir, *, progress: bool = True) -> dict:
-    """Trains to `config.train.num_steps`; returns the last logged scalars, paths, the final state, the inputs, and
-    `seconds`: wall seconds spent preparing inputs, building (or restoring) the model, in the first step of this
-    run (its compile), the other steps (host pulls and logging included) and the checkpoint saves."""
+    """Trains to `config.train.num_steps`; returns the last logged scalars, paths, the final state, the inputs,
+    `seconds`: wall seconds spent preparing inputs (the lowerings of the compiles ahead included), building (or
+    restoring) the model and waiting for those compiles, in the first step of this run, the other steps (host
+    pulls and logging included) and the checkpoint saves, and `compiled_ahead`: the seconds each compile took on
+    the worker thread, beside the inputs (overlapped: not part of the wall time)."""
     workdir = pathlib.Path(workdir)
     check_config(config)  # bad values fail here, before any data work
     workdir.mkdir(parents=True, exist_ok=True)
