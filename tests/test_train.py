@@ -121,18 +121,26 @@ def test_first_step_runs_the_executable_compiled_ahead(tmp_path, data_dir):
         if event == "/jax/core/compile/backend_compile_duration":
             compiles.append((info.get("fun_name", ""), threading.current_thread().name))
 
-    jax.monitoring.register_event_duration_secs_listener(listen)
-    try:
-        result = loop.train(smoke_config(data_dir, "train.num_steps=3"), tmp_path, progress=False)
-    finally:
-        jax.monitoring.unregister_event_duration_listener(listen)
-    assert result["step"] == 3
-    steps = [thread for name, thread in compiles if "train_step" in name]
-    inits = [thread for name, thread in compiles if "initialize" in name]
-    assert len(steps) == 1 and steps[0].startswith("nsjax-compile"), compiles
-    assert len(inits) == 1 and inits[0].startswith("nsjax-compile"), compiles
-    assert set(result["compiled_ahead"]) == {"initialisation", "first step"}
-    assert min(result["compiled_ahead"].values()) > 0
+    def run(steps: int) -> dict:
+        compiles.clear()
+        jax.monitoring.register_event_duration_secs_listener(listen)
+        try:
+            result = loop.train(smoke_config(data_dir, f"train.num_steps={steps}", "train.checkpoint_every=3"), tmp_path,
+                                progress=False)
+        finally:
+            jax.monitoring.unregister_event_duration_listener(listen)
+        assert result["step"] == steps
+        steps_compiled = [thread for name, thread in compiles if "train_step" in name]
+        inits = [thread for name, thread in compiles if "initialize" in name]
+        assert len(steps_compiled) == 1 and steps_compiled[0].startswith("nsjax-compile"), compiles
+        assert len(inits) == 1 and inits[0].startswith("nsjax-compile"), compiles
+        assert set(result["compiled_ahead"]) == {"initialisation", "first step"}
+        assert min(result["compiled_ahead"].values()) > 0
+        return result
+
+    run(3)
+    # Resumed at step 3: lowered for batch 3 (the restored iterator's next), still one compile of the step.
+    assert run(5)["steps_run"] == 2
 
 
 def test_prepare_calls_on_train_store_once_the_train_store_exists_before_the_rest(tmp_path):
