@@ -13,7 +13,7 @@ import pytest
 
 from nsjax import vocab
 from nsjax.data import config as data_config
-from nsjax.data import convert, ego_trajectories, scenarionet, store, synthetic
+from nsjax.data import convert, ego_trajectories, nuscenes_source, scenarionet, store, synthetic
 from nsjax.data.scene import Shapes, scene_records
 from nsjax.data.schema import DataError
 
@@ -230,14 +230,10 @@ def test_devkit_malformed_json(tiny, tmp_path):
     mp = tiny / "maps" / "expansion" / f"{synthetic.LOCATION}.json"
     mp.write_text("{")
     with pytest.raises(DataError, match=r"singapore-onenorth\.json: malformed JSON"):
-        from nsjax.data import nuscenes_source
-
-        nuscenes_source.map_chunks(tiny, synthetic.LOCATION, points_per_polyline=5, chunk_length=20.0)
+            nuscenes_source.map_chunks(tiny, synthetic.LOCATION, points_per_polyline=5, chunk_length=20.0)
 
 
 def test_devkit_loads_only_when_a_scene_converts(tiny, tmp_path, monkeypatch):
-    from nsjax.data import nuscenes_source
-
     first = _convert_tiny(tiny, tmp_path / "st")
     opened = []
     real = nuscenes_source.load_nuscenes
@@ -262,8 +258,6 @@ def test_devkit_error_on_reconversion_keeps_the_complete_store(tiny, tmp_path):
 
 
 def test_scene_names_without_the_devkit_name_a_bad_scene_table(tiny):
-    from nsjax.data import nuscenes_source
-
     names = nuscenes_source.scene_table_names(tiny, synthetic.VERSION)
     assert names == [s["name"] for s in json.loads((tiny / synthetic.VERSION / "scene.json").read_text())]
     (tiny / synthetic.VERSION / "scene.json").write_text(json.dumps([{"token": "t"}]))

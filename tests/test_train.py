@@ -16,7 +16,7 @@ from flax import nnx
 
 from nsjax import config as config_lib, model as model_lib
 from nsjax.cli.train import time_budget
-from nsjax.data import pipeline
+from nsjax.data import decisions as decisions_store, pipeline, store as store_lib
 from nsjax.train import checkpoint, inputs, logs, loop, optim, step as step_lib
 from tests.conftest import REPO_ROOT
 
@@ -146,8 +146,6 @@ def test_first_step_runs_the_executable_compiled_ahead(tmp_path, data_dir):
 def test_prepare_calls_on_train_store_once_the_train_store_exists_before_the_rest(tmp_path):
     """The compile-ahead hook: called once, with a complete train store, before its decisions and the validation
     store are made (so the step compiles beside them); a second prepare (everything complete) calls it again."""
-    from nsjax.data import decisions as decisions_store, store as store_lib
-
     c = smoke_config(tmp_path / "data", "inputs.train_scenes=2", "data.synthetic_seconds=8.0")
     seen = []
 
