@@ -19,6 +19,7 @@ import pathlib
 
 import pytest
 
+from tests import python_source
 from tests.conftest import REPO_ROOT
 
 PACKAGE = REPO_ROOT / "nsjax"
@@ -47,7 +48,7 @@ def _part(module: str) -> str:
 
 def _imports(path: pathlib.Path):
     """(line, imported nsjax module, at module level?) for every nsjax import in `path`."""
-    tree = ast.parse(path.read_text(), filename=str(path))
+    tree = python_source.parse(path)
     package = ".".join(path.relative_to(REPO_ROOT).with_suffix("").parts[:-1])
     in_function = set()
     for fn in ast.walk(tree):
@@ -113,7 +114,7 @@ def test_no_test_skips_on_the_project_itself():
     """`importorskip` of an nsjax module would turn a broken import into a quiet skip."""
     found = []
     for path in sorted((REPO_ROOT / "tests").glob("*.py")):
-        for node in ast.walk(ast.parse(path.read_text())):
+        for node in ast.walk(python_source.parse(path)):
             if (isinstance(node, ast.Call) and getattr(node.func, "attr", None) == "importorskip" and node.args
                     and isinstance(node.args[0], ast.Constant) and str(node.args[0].value).startswith("nsjax")):
                 found.append(f"{path.name}:{node.lineno}")

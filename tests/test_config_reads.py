@@ -18,6 +18,7 @@ from ml_collections.config_dict import config_dict as cd
 from nsjax import config as config_lib
 from nsjax.evaluate import run as run_lib
 from nsjax.train import loop
+from tests import python_source
 from tests.conftest import REPO_ROOT
 
 # leaf (or section prefix) -> the module that reads it in the mode the smoke run does not exercise
@@ -46,7 +47,7 @@ def _reader(leaf: str) -> str | None:
 def _names(path: pathlib.Path) -> set[str]:
     """Attribute names, string constants and keyword names a module uses (how config leaves are read)."""
     out = set()
-    for node in ast.walk(ast.parse(path.read_text())):
+    for node in ast.walk(python_source.parse(path)):
         if isinstance(node, ast.Attribute):
             out.add(node.attr)
         elif isinstance(node, ast.Constant) and isinstance(node.value, str):

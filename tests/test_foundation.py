@@ -2,6 +2,7 @@
 
 import ast
 import functools
+import gc
 import subprocess
 import sys
 
@@ -9,6 +10,7 @@ import numpy as np
 import pytest
 
 from nsjax import cli, config as config_lib, configs, types, vocab
+from tests import python_source
 from tests.conftest import REPO_ROOT
 
 
@@ -72,7 +74,7 @@ def test_the_time_grid_is_declared_once():
     """No module declares its own keyframe interval: each takes vocab.KEYFRAME_DT (or data.dt)."""
     found = []
     for path in sorted((REPO_ROOT / "nsjax").rglob("*.py")):
-        for node in ast.walk(ast.parse(path.read_text())):
+        for node in ast.walk(python_source.parse(path)):
             if isinstance(node, ast.Assign) and isinstance(node.value, ast.Constant) and node.value.value == 0.5:
                 names = [t.id for t in node.targets if isinstance(t, ast.Name)]
                 if any("DT" in n.upper() for n in names):
@@ -113,3 +115,39 @@ def test_a_config_file_takes_an_argument_after_a_colon(tmp_path):
         config_lib.parse_arg("n=two", n=1)
     with pytest.raises(config_lib.ConfigError, match="config file not found"):
         config_lib.load_config(f"{tmp_path / 'nope.py'}:variant=kbm")
+
+
+class _ParsesWhenFinalised:
+    """Cyclic garbage whose finaliser parses Python, as asyncio's report of an unretrieved task does on 3.11."""
+
+    parsed = 0
+
+    def __init__(self):
+        self.cycle = self
+
+    def __del__(self):
+        ast.parse("x = (1 +\n     2)")
+        type(self).parsed += 1
+
+
+def test_source_parse_holds_collections_that_would_reenter_the_parser():
+    """Parsing with the collector paused: a collection that re-enters the parser waits until the parse is done."""
+    path = REPO_ROOT / "nsjax" / "train" / "loop.py"
+    expected = ast.dump(ast.parse(path.read_text()))
+    gc.collect()
+    thresholds = gc.get_threshold()
+    _ParsesWhenFinalised.parsed = 0
+    gc.set_threshold(50)  # a collection every few dozen allocations: several would fall inside the parse
+    gc.disable()  # the garbage waits for the parse
+    try:
+        for _ in range(200):
+            _ParsesWhenFinalised()
+        gc.enable()
+        tree = python_source.parse(path)
+        assert _ParsesWhenFinalised.parsed == 0 and gc.isenabled()
+    finally:
+        gc.enable()
+        gc.set_threshold(*thresholds)
+    gc.collect()
+    assert ast.dump(tree) == expected
+    assert _ParsesWhenFinalised.parsed == 200
