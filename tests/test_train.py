@@ -210,6 +210,13 @@ def test_load_planner_restores_the_trained_state_into_an_abstract_model(tmp_path
     for a, b in zip(_leaf_values(got), _leaf_values(want), strict=True):
         assert a.dtype == b.dtype and a.shape == b.shape
         np.testing.assert_array_equal(a, b)  # the checkpoint's values, not a fresh initialisation's
+    # Restored into the run's own abstract planner (what `nsjax train` evaluates): the same planner, leaf for leaf.
+    assert all(isinstance(x, jax.ShapeDtypeStruct) for x in jax.tree.leaves(nnx.state(result["abstract_model"])))
+    again, step = checkpoint.load_planner(c, tmp_path, abstract_model=result["abstract_model"])
+    assert step == 2 and nnx.graphdef(again) == nnx.graphdef(restored)
+    for a, b in zip(_leaf_values(nnx.state(again)), _leaf_values(want), strict=True):
+        assert a.dtype == b.dtype and a.shape == b.shape
+        np.testing.assert_array_equal(a, b)
     # The abstract planner is build_model's structure without values: same graph, same leaf shapes and dtypes.
     anchors = np.load(tmp_path / "anchors.npy")
     built, abstract = model_lib.build_model(c, anchors), model_lib.abstract_model(c, anchors)

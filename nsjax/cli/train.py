@@ -61,7 +61,9 @@ def train_and_evaluate(config, workdir) -> dict:
     result = loop.train(config, workdir)
     clock = time.perf_counter()
     if jax.process_count() == 1:
-        result["eval"] = evaluate_run.evaluate(config, workdir, prepared=result["inputs"])  # the checkpoint, as saved
+        # The checkpoint as saved, restored into the shapes the run lowered its initialisation for (not traced again)
+        result["eval"] = evaluate_run.evaluate(config, workdir, prepared=result["inputs"],
+                                               abstract_model=result["abstract_model"])
     elif jax.process_index() == 0:
         model = loop.local_model(result["graphdef"], result["state"])
         result["eval"] = evaluate_run.evaluate(config, workdir, model=model, step=result["step"], prepared=result["inputs"])

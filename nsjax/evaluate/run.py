@@ -129,7 +129,7 @@ def _check_decided_on(store, decisions_dir) -> None:
 def evaluate_store(config, workdir, *, store_dir, decisions_dir, out_dir=None, split: str = "val",
                    disable_axiom: str | None = None, model=None, step: int | None = None,
                    measure_reasoning: bool = True, verbose: bool = True, perception=None,
-                   score_threshold: float = 0.0) -> dict:
+                   score_threshold: float = 0.0, abstract_model=None) -> dict:
     """Plans and scores every sample of the store at `store_dir` with the decisions in `decisions_dir`.
 
     `perception`: a nuScenes detection / tracking results file whose boxes are
@@ -137,7 +137,8 @@ def evaluate_store(config, workdir, *, store_dir, decisions_dir, out_dir=None, s
     GT boxes stay the collision reference); the decisions must have been
     precomputed on the same file.
 
-    `model`/`step` default to the latest checkpoint of `workdir`. Writes the
+    `model`/`step` default to the latest checkpoint of `workdir`, restored into `abstract_model` where given
+    (`checkpoint.load_planner`). Writes the
     files of the module docstring under `out_dir` (default WORKDIR/eval) and
     returns the metrics.json dict.
     """
@@ -146,7 +147,7 @@ def evaluate_store(config, workdir, *, store_dir, decisions_dir, out_dir=None, s
         cf.check_axiom(config.reasoning, disable_axiom)  # before any planning: a typo fails at once
     _check_writable(pathlib.Path(out_dir) if out_dir is not None else workdir / "eval")  # now, not after planning
     if model is None:
-        model, step = checkpoint.load_planner(config, workdir)
+        model, step = checkpoint.load_planner(config, workdir, abstract_model=abstract_model)
     store = perception_lib.perceived(store_lib.open_store(store_dir), perception, score_threshold)
     _check_decided_on(store, decisions_dir)
     if len(store) == 0:
@@ -205,11 +206,12 @@ def evaluate_store(config, workdir, *, store_dir, decisions_dir, out_dir=None, s
 
 
 def evaluate(config, workdir, *, split: str | None = None, disable_axiom: str | None = None, model=None,
-             step: int | None = None, prepared: inputs_lib.Inputs | None = None) -> dict:
+             step: int | None = None, prepared: inputs_lib.Inputs | None = None, abstract_model=None) -> dict:
     """Evaluates the latest checkpoint of `workdir` (or `model` at `step`) on the prepared `split` ("val" | "train").
 
     `prepared`: the inputs the training run of this process prepared (default: `inputs.prepare`, which finds
-    each store complete or makes it)."""
+    each store complete or makes it); `abstract_model`: the planner's shapes, where the caller has them
+    (`evaluate_store`)."""
     split = split or config.eval.split
     if split not in ("val", "train"):
         raise EvaluationError(f"eval.split must be 'val' or 'train', got {split!r}")
@@ -221,7 +223,8 @@ def evaluate(config, workdir, *, split: str | None = None, disable_axiom: str | 
         "train": (prepared.train_store, prepared.train_decisions),
     }[split]
     return evaluate_store(config, workdir, store_dir=store_dir, decisions_dir=decisions_dir, split=split,
-                          disable_axiom=disable_axiom or config.eval.disable_axiom or None, model=model, step=step)
+                          disable_axiom=disable_axiom or config.eval.disable_axiom or None, model=model, step=step,
+                          abstract_model=abstract_model)
 
 
 __all__ = ["EvaluationError", "decisions_from_codes", "evaluate", "evaluate_store", "load_decisions", "plan_all",

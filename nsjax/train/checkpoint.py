@@ -161,12 +161,17 @@ def restore_params_from(directory, state: TrainState) -> TrainState:
     return state.replace(params=params, rest=rest)
 
 
-def load_planner(config: ml_collections.ConfigDict, workdir) -> tuple[nnx.Module, int]:
-    """The planner of the latest checkpoint in `workdir`, and its step."""
+def load_planner(config: ml_collections.ConfigDict, workdir, *, abstract_model: nnx.Module | None = None
+                 ) -> tuple[nnx.Module, int]:
+    """The planner of the latest checkpoint in `workdir`, and its step.
+
+    `abstract_model`: the planner's shapes (`jax.ShapeDtypeStruct` leaves) where the caller has them, e.g. the
+    training run's `model.Initializer.abstract_model()`; default: traced here from `config` (~1 s)."""
     workdir = pathlib.Path(workdir)
     require_trained(workdir)
-    anchors_path = workdir / "anchors.npy"
-    model = model_lib.abstract_model(config, np.load(anchors_path))  # shapes only: the checkpoint holds the values
+    if abstract_model is None:  # shapes only: the checkpoint holds the values
+        abstract_model = model_lib.abstract_model(config, np.load(workdir / "anchors.npy"))
+    model = abstract_model
     tx = optim.make_optimizer(config.train)
     graphdef, abstract = step_lib.abstract_state(model, tx, jax.sharding.SingleDeviceSharding(jax.devices()[0]))
     manager = make_manager(workdir, keep=config.train.keep_checkpoints)

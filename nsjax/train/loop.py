@@ -184,7 +184,8 @@ def train(config: ml_collections.ConfigDict, workdir, *, progress: bool = True) 
     `seconds`: wall seconds spent preparing inputs (the lowerings of the compiles ahead included), building (or
     restoring) the model and waiting for those compiles, in the first step of this run, the other steps (host
     pulls and logging included) and the checkpoint saves, and `compiled_ahead`: the seconds each compile took on
-    the worker thread, beside the inputs (overlapped: not part of the wall time)."""
+    the worker thread, beside the inputs (overlapped: not part of the wall time), and `abstract_model`: the
+    planner's shapes (`checkpoint.load_planner` restores into them)."""
     workdir = pathlib.Path(workdir)
     check_config(config)  # bad values fail here, before any data work
     workdir.mkdir(parents=True, exist_ok=True)
@@ -282,7 +283,7 @@ def train(config: ml_collections.ConfigDict, workdir, *, progress: bool = True) 
         print(f"nsjax train: checkpoints in {manager.directory} (step {int(state.step)}), logs in {logger.path}")
     return {"step": int(state.step), "metrics": last, "checkpoint_dir": str(manager.directory), "log": str(logger.path),
             "state": state, "graphdef": graphdef, "is_main": is_main, "inputs": prepared, "seconds": seconds,
-            "compiled_ahead": compiled, "steps_run": total - start}
+            "compiled_ahead": compiled, "steps_run": total - start, "abstract_model": initializer.abstract_model()}
 
 
 def _progress(start: int, total: int, *, enabled: bool):
