@@ -13,7 +13,7 @@ import pytest
 
 from nsjax import vocab
 from nsjax.data import config as data_config
-from nsjax.data import convert, ego_trajectories, nuscenes_source, scenarionet, store, synthetic
+from nsjax.data import convert, ego_trajectories, geometry, nuscenes_source, scenarionet, store, synthetic
 from nsjax.data.scene import Shapes, scene_records
 from nsjax.data.schema import DataError
 
@@ -128,6 +128,60 @@ def test_synthetic_boxes_by_hand(synth):
             if a["sample_token"] == nxt and a["num_lidar_pts"] >= 1 and np.linalg.norm(_rot(np.asarray(a["translation"][:2]) - o, yaw) - ego_t) <= 60.0
         )
         assert r["future_boxes.valid"][t].sum() == cnt
+
+
+def _devkit_velocity(nusc, token):
+    v = nusc.box_velocity(token)[:2]
+    return np.where(np.isfinite(v), v, 0.0)
+
+
+def test_box_velocities_and_yaws_equal_the_devkit_on_every_annotation(synth):
+    """scene_log's array pass gives what NuScenes.box_velocity and the per-quaternion yaw give, to the bit."""
+    raw, *_ = synth
+    nusc = nuscenes_source.load_nuscenes(raw, synthetic.VERSION)
+    checked = 0
+    for scene in nusc.scene:
+        log = nuscenes_source.scene_log(nusc, scene, chunks=None)
+        anns = [nusc.get("sample_annotation", a) for tok in log.sample_tokens for a in nusc.get("sample", tok)["anns"]]
+        assert len(anns) == len(log.box_velocity) > 0
+        want = np.array([_devkit_velocity(nusc, a["token"]) for a in anns])
+        np.testing.assert_array_equal(log.box_velocity, want)
+        np.testing.assert_array_equal(log.box_yaw, [geometry.yaw_from_quaternion(a["rotation"]) for a in anns])
+        checked += len(anns)
+    # Both ends of an instance's track difference one-sided; a lone annotation has none (0, the devkit's NaN).
+    ends = sum(1 for a in nusc.sample_annotation if bool(a["prev"]) != bool(a["next"]))
+    assert checked == len(nusc.sample_annotation) and ends > 0
+
+
+def test_box_velocities_past_the_time_bound_and_beyond_the_scene(synth):
+    """Neighbours further apart than the devkit's bound give 0 (its NaN); neighbours outside the annotations given
+    are looked up in the devkit: both as NuScenes.box_velocity."""
+    raw, *_ = synth
+    nusc = nuscenes_source.load_nuscenes(raw, synthetic.VERSION)
+    scene = nusc.scene[0]
+    tokens = []
+    tok = scene["first_sample_token"]
+    while tok:
+        tokens.append(tok)
+        tok = nusc.get("sample", tok)["next"]
+    # Keyframe 5 comes 1.2 s late: one-sided differences across it (0.5 + 1.2 s apart) pass the 1.5 s bound no
+    # longer, centred ones over 2.2 s stay under their 3 s; from keyframe 9 on every sample is 4 s later still.
+    frames = range(3, 12)
+    anns = [nusc.get("sample_annotation", a) for j in frames for a in nusc.get("sample", tokens[j])["anns"]]
+    before = np.array([_devkit_velocity(nusc, a["token"]) for a in anns])
+    late = {t: 1_200_000 for t in tokens[5:6]} | {t: 5_200_000 for t in tokens[9:]}
+    for t, shift in late.items():
+        nusc.get("sample", t)["timestamp"] += shift
+    stamps = np.array([nusc.get("sample", tokens[j])["timestamp"] for j in frames for _ in nusc.get("sample", tokens[j])["anns"]])
+    got = nuscenes_source.box_velocities(nusc, anns, stamps)
+    want = np.array([_devkit_velocity(nusc, a["token"]) for a in anns])
+    np.testing.assert_array_equal(got, want)
+    moved, now = np.any(before != 0.0, axis=1), np.any(want != 0.0, axis=1)
+    assert (moved & ~now).any()  # the bound cut some velocities
+    assert (now & np.any(want != before, axis=1)).any()  # others span the late keyframe, slower but kept
+    assert any(a["prev"] and a["token"] and nusc.get("sample_annotation", a["prev"])["sample_token"] == tokens[2]
+               for a in anns)  # a neighbour outside the annotations given (keyframe 2)
+    assert nuscenes_source.box_velocities(nusc, [], np.zeros(0, np.int64)).shape == (0, 2)
 
 
 def test_synthetic_can_bus_and_emergency(synth):

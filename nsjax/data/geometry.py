@@ -19,6 +19,13 @@ def yaw_from_quaternion(q) -> float:
     return float(np.arctan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z)))
 
 
+def yaws_from_quaternions(q) -> np.ndarray:
+    """(N,) yaw of each (w, x, y, z) quaternion of q (N, 4): `yaw_from_quaternion` over an array."""
+    q = np.asarray(q, np.float64).reshape(-1, 4)
+    w, x, y, z = q.T
+    return np.arctan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+
+
 def quaternion_from_yaw(yaw: float) -> list[float]:
     """(w, x, y, z) quaternion of a rotation by `yaw` about z."""
     return [float(np.cos(yaw / 2.0)), 0.0, 0.0, float(np.sin(yaw / 2.0))]

@@ -9,8 +9,8 @@ Future keyframes are the next T samples of the scene (padded and masked past
 the scene end, in `nsjax.data.scene`); future GT boxes are the annotations of
 those keyframes with at least `min_lidar_points` lidar points.
 Box size: nuScenes wlh -> (length, width) = (l, w); heading from the
-annotation quaternion; velocity from `NuScenes.box_velocity` (0 where the
-devkit has none). Ego status (speed, acceleration, yaw rate) comes from the
+annotation quaternion; velocity as `NuScenes.box_velocity` computes it (0 where
+the devkit has none; `box_velocities`). Ego status (speed, acceleration, yaw rate) comes from the
 CAN bus expansion's `pose` messages (the last message at or before the
 keyframe) when `dataroot/can_bus` exists, else from the poses. The map comes
 from `NuScenesMap` when `dataroot/maps/expansion/<location>.json` exists:
@@ -166,10 +166,57 @@ def _can_status(can, scene_name: str, timestamps_us: np.ndarray) -> np.ndarray |
     return np.asarray([[msgs[i]["vel"][0], msgs[i]["accel"][0], msgs[i]["rotation_rate"][2]] for i in j], np.float64)
 
 
+# The devkit's bound on the time between the two annotations a velocity is differenced from (its box_velocity's
+# max_time_diff): past it the instance was not seen for a while and its velocity is unknown. Centred differences
+# (a previous and a next annotation) span two intervals, so twice the bound applies to them.
+VELOCITY_MAX_TIME_DIFF = 1.5  # s
+
+
+def box_velocities(nusc, anns: list[dict], timestamps_us: np.ndarray) -> np.ndarray:
+    """(N, 2) m/s global velocity of each annotation in `anns` (records of keyframes at `timestamps_us` (N,)).
+
+    What `NuScenes.box_velocity` gives, in one pass over arrays: the difference of the previous and the next
+    annotation of the instance (the annotation itself where one is missing) over their time apart; 0 where it
+    has neither neighbour or they are further apart than `VELOCITY_MAX_TIME_DIFF` (twice that for centred
+    differences), where the devkit returns NaN. Neighbours outside `anns` are looked up in the devkit.
+    """
+    n = len(anns)
+    if n == 0:
+        return np.zeros((0, 2))
+    row = {a["token"]: i for i, a in enumerate(anns)}
+    xy = np.asarray([a["translation"][:2] for a in anns], np.float64).reshape(n, 2)
+    t = np.asarray(timestamps_us, np.int64)
+
+    def neighbour(side: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        has = np.zeros(n, bool)
+        nxy, nt = xy.copy(), t.copy()  # where missing, the annotation itself (as the devkit does)
+        for i, a in enumerate(anns):
+            tok = a[side]
+            if not tok:
+                continue
+            has[i] = True
+            k = row.get(tok)
+            if k is not None:
+                nxy[i], nt[i] = xy[k], t[k]
+            else:
+                other = nusc.get("sample_annotation", tok)
+                nxy[i], nt[i] = other["translation"][:2], nusc.get("sample", other["sample_token"])["timestamp"]
+        return has, nxy, nt
+
+    has_prev, first_xy, first_t = neighbour("prev")
+    has_next, last_xy, last_t = neighbour("next")
+    dt = 1e-6 * last_t - 1e-6 * first_t  # s, in the devkit's order of operations
+    bound = np.where(has_prev & has_next, 2.0 * VELOCITY_MAX_TIME_DIFF, VELOCITY_MAX_TIME_DIFF)
+    known = (has_prev | has_next) & (dt <= bound)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        v = (last_xy - first_xy) / dt[:, None]
+    return np.where(known[:, None] & np.isfinite(v), v, 0.0)
+
+
 def scene_log(nusc, scene: dict, *, chunks: MapChunks | None, can=None) -> SceneLog:
     where = os.path.join(nusc.dataroot, nusc.version)
     tokens, ts, xy, yaw = [], [], [], []
-    frame, bxy, bsize, byaw, bvel, bcat, bpts = [], [], [], [], [], [], []
+    frame, anns = [], []
     tok = scene["first_sample_token"]
     while tok:
         sample = nusc.get("sample", tok)
@@ -182,21 +229,16 @@ def scene_log(nusc, scene: dict, *, chunks: MapChunks | None, can=None) -> Scene
         xy.append(p)
         yaw.append(h)
         for ann_token in sample["anns"]:
-            ann = nusc.get("sample_annotation", ann_token)
             frame.append(j)
-            bxy.append(ann["translation"][:2])
-            bsize.append((ann["size"][1], ann["size"][0]))  # wlh -> (length, width)
-            byaw.append(geometry.yaw_from_quaternion(ann["rotation"]))
-            v = np.asarray(nusc.box_velocity(ann_token)[:2], np.float64)
-            bvel.append(np.where(np.isfinite(v), v, 0.0))  # the devkit's NaN means "no neighbour annotation"
-            bcat.append(categories.from_nuscenes(ann["category_name"]))
-            bpts.append(ann["num_lidar_pts"])
+            anns.append(nusc.get("sample_annotation", ann_token))
         tok = sample["next"]
     if not tokens:
         raise DataError(f"{where}: scene {scene['name']} ({scene['token']}) has no samples")
     ts_us = np.asarray(ts, np.int64)
     status = _can_status(can, scene["name"], ts_us) if can is not None else None
     arr = lambda v, shape, dt=np.float64: np.asarray(v, dt).reshape(shape)
+    box_frame = arr(frame, (-1,), np.int64)
+    size = arr([a["size"] for a in anns], (-1, 3))
     return SceneLog(
         scene_token=scene["token"],
         scene_name=scene["name"],
@@ -206,13 +248,13 @@ def scene_log(nusc, scene: dict, *, chunks: MapChunks | None, can=None) -> Scene
         ego_xy=np.asarray(xy, np.float64),
         ego_yaw=np.asarray(yaw, np.float64),
         ego_status=status,
-        box_frame=arr(frame, (-1,), np.int64),
-        box_xy=arr(bxy, (-1, 2)),
-        box_size=arr(bsize, (-1, 2)),
-        box_yaw=arr(byaw, (-1,)),
-        box_velocity=arr(bvel, (-1, 2)),
-        box_category=arr(bcat, (-1,), np.int32),
-        box_lidar_points=arr(bpts, (-1,), np.int32),
+        box_frame=box_frame,
+        box_xy=arr([a["translation"][:2] for a in anns], (-1, 2)),
+        box_size=size[:, [1, 0]],  # wlh -> (length, width)
+        box_yaw=geometry.yaws_from_quaternions(arr([a["rotation"] for a in anns], (-1, 4))),
+        box_velocity=box_velocities(nusc, anns, ts_us[box_frame]),
+        box_category=arr([categories.from_nuscenes(a["category_name"]) for a in anns], (-1,), np.int32),
+        box_lidar_points=arr([a["num_lidar_pts"] for a in anns], (-1,), np.int32),
         map=chunks,
     )
 
