@@ -175,7 +175,8 @@ VELOCITY_MAX_TIME_DIFF = 1.5  # s
 def box_velocities(nusc, anns: list[dict], timestamps_us: np.ndarray) -> np.ndarray:
     """(N, 2) m/s global velocity of each annotation in `anns` (records of keyframes at `timestamps_us` (N,)).
 
-    What `NuScenes.box_velocity` gives, in one pass over arrays: the difference of the previous and the next
+    What `NuScenes.box_velocity` gives, its neighbours found by token in `anns` and the arithmetic done over
+    arrays (not ~5 devkit lookups and a small array per annotation): the difference of the previous and the next
     annotation of the instance (the annotation itself where one is missing) over their time apart; 0 where it
     has neither neighbour or they are further apart than `VELOCITY_MAX_TIME_DIFF` (twice that for centred
     differences), where the devkit returns NaN. Neighbours outside `anns` are looked up in the devkit.

@@ -171,9 +171,8 @@ def load_planner(config: ml_collections.ConfigDict, workdir, *, abstract_model: 
     require_trained(workdir)
     if abstract_model is None:  # shapes only: the checkpoint holds the values
         abstract_model = model_lib.abstract_model(config, np.load(workdir / "anchors.npy"))
-    model = abstract_model
     tx = optim.make_optimizer(config.train)
-    graphdef, abstract = step_lib.abstract_state(model, tx, jax.sharding.SingleDeviceSharding(jax.devices()[0]))
+    graphdef, abstract = step_lib.abstract_state(abstract_model, tx, jax.sharding.SingleDeviceSharding(jax.devices()[0]))
     manager = make_manager(workdir, keep=config.train.keep_checkpoints)
     state = restore(manager, abstract)
     return nnx.merge(graphdef, state.params, state.rest), int(state.step)
