@@ -8,7 +8,8 @@
 
 Sections (each a module under benchmarks/ with `run(quick=, tiny=) -> rows`):
 metrics, train (JAX vs PyTorch, 1 vs 2 devices, FLOP/s, input pipeline),
-profile (the train step per part, both frameworks: its own table in BENCHMARKS.md), inference, reasoning, kbm, sim (closed loop), memory. A row is one named figure: value, unit,
+profile (the train step per part, both frameworks: its own table in BENCHMARKS.md), inference, reasoning, kbm, sim (closed loop), memory,
+and, only when named with --only, make_train (`make train` end to end against an earlier commit). A row is one named figure: value, unit,
 the two things compared (`a` vs `b`, measured in this run) and details; the
 machine is recorded once per file and named on every row. A section that
 fails is recorded as an error row and the run exits non-zero.
@@ -42,7 +43,12 @@ SECTIONS = {  # name -> module
     "kbm": "bench_kbm",
     "sim": "bench_sim",
     "memory": "bench_memory",
+    "make_train": "bench_make_train",
 }
+# Asked for by name only (--only): `make train` end to end against an earlier commit, alternately, takes
+# ~20 minutes of runs (bench_make_train.py).
+OPT_IN_SECTIONS = ("make_train",)
+DEFAULT_SECTIONS = tuple(s for s in SECTIONS if s not in OPT_IN_SECTIONS)
 # The quick mode's sections: memory runs `nsjax train` and `nsjax eval` over
 # 6,019 frames as children (minutes by nature), so only full and tiny runs do.
 QUICK_SECTIONS = ("metrics", "train", "inference", "reasoning", "kbm", "sim")
@@ -196,7 +202,7 @@ def main(argv=None) -> int:
         write_report(json.loads(RESULTS.read_text()))
         print(f"bench: wrote {REPORT.relative_to(C.REPO)} from {RESULTS.relative_to(C.REPO)}")
         return 0
-    names = args.only.split(",") if args.only else list(QUICK_SECTIONS if args.quick else SECTIONS)
+    names = args.only.split(",") if args.only else list(QUICK_SECTIONS if args.quick else DEFAULT_SECTIONS)
     unknown = [n for n in names if n not in SECTIONS]
     if unknown:
         p.error(f"unknown section(s) {unknown}; known: {', '.join(SECTIONS)}")

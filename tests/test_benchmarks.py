@@ -135,3 +135,104 @@ def test_a_busy_machine_writes_no_ratio(monkeypatch, tmp_path, capsys, load, wri
     if written:
         doc = json.loads((tmp_path / "results.json").read_text())
         assert doc["busy"] is False and doc["rows"][0]["load_before"] == load == doc["rows"][0]["load_after"]
+
+
+# --- benchmarks/bench_make_train.py: `make train` against an earlier commit -----------------------------------
+
+
+def _bench_make_train():
+    sys.path.insert(0, str(REPO_ROOT / "benchmarks"))
+    import bench_make_train
+
+    return bench_make_train
+
+
+def test_make_train_runs_in_a_fresh_shells_environment():
+    bench = _bench_make_train()
+    env = {"HOME": "/h", "XLA_FLAGS": "--xla_dump_to=/d --xla_force_host_platform_device_count=2",
+           "GLIBC_TUNABLES": "glibc.malloc.hugetlb=1:glibc.malloc.arena_max=2", "NSJAX_SYSTEM_MALLOC": "1"}  # fmt: skip
+    assert bench.fresh_env(env) == {"HOME": "/h", "XLA_FLAGS": "--xla_dump_to=/d", "GLIBC_TUNABLES": "glibc.malloc.arena_max=2"}
+    assert bench.fresh_env({"XLA_FLAGS": "--xla_force_host_platform_device_count=2", "GLIBC_TUNABLES": "glibc.malloc.hugetlb=1"}) == {}
+
+
+def test_make_train_alternates_which_contender_runs_first():
+    assert _bench_make_train().schedule(3) == [(0, "checkout"), (0, "base"), (1, "base"), (1, "checkout"),
+                                               (2, "checkout"), (2, "base")]  # fmt: skip
+
+
+def test_make_train_reads_the_eval_table_and_wall_time_line():
+    text = ("train:  99%|#########9| 792/800 [02:31<00:01, 5.3step/s]\rtrain: 100%|##########| 800/800\n"
+            "nsjax eval: 246 val frames, checkpoint step 800 (stp3 protocol)\n"
+            "                1s      2s      3s    Avg.\n"
+            "L2 (m)         0.191   0.472   0.900   0.521\n"
+            "Col. (%)       0.000   0.357   0.873   0.410\n"
+            "TPC (m)        0.366   0.640   0.937   0.648\n"
+            "nsjax train: wall time 216.3 s: inputs 46.9 s, model 2.3 s\n")  # fmt: skip
+    assert _bench_make_train().read_output(text) == {
+        "l2_avg_m": 0.521, "collision_avg_pct": 0.410, "wall_time_line": "wall time 216.3 s: inputs 46.9 s, model 2.3 s"}
+    assert _bench_make_train().read_output("no table\n") == {"l2_avg_m": None, "collision_avg_pct": None, "wall_time_line": None}
+
+
+# A stand-in `nsjax` package for a throwaway repository: its CLI prints an eval table whose L2 names the commit's
+# code, and the environment it was given.
+_FAKE_CLI = '''import os, sys
+assert sys.argv[1:4] == ["train", "--config", "experiments/default.py"] and sys.argv[4] == "--workdir", sys.argv
+assert os.path.isdir(sys.argv[5])
+sum(range(3_000_000))  # some CPU time for the CPU row to divide by
+print("L2 (m)  0.1  0.2  0.3  {l2}")
+print("Col. (%)  0  0  0  {col}")
+print("nsjax train: wall time 0.1 s: GLIBC_TUNABLES=" + os.environ.get("GLIBC_TUNABLES", "-")
+      + " XLA_FLAGS=" + os.environ.get("XLA_FLAGS", "-") + " cwd=" + os.path.basename(os.getcwd()))
+'''
+
+
+def test_make_train_runs_each_commits_own_code_from_its_own_tree(tmp_path, monkeypatch):
+    bench = _bench_make_train()
+    repo = tmp_path / "repo"
+    (repo / "nsjax" / "cli").mkdir(parents=True)
+    (repo / "nsjax" / "__init__.py").write_text("")
+    git = lambda *a: subprocess.run(["git", "-C", str(repo), *a], check=True, capture_output=True, text=True).stdout
+    git("init", "-q")
+    git("config", "user.email", "t@example.invalid")
+    git("config", "user.name", "t")
+    for l2, col in (("0.900", "1.5"), ("0.500", "0.25")):  # the base commit, then this checkout's
+        (repo / "nsjax" / "cli" / "__main__.py").write_text(_FAKE_CLI.format(l2=l2, col=col))
+        git("add", "-A")
+        git("commit", "-q", "-m", f"l2 {l2}")
+    monkeypatch.setenv("GLIBC_TUNABLES", "glibc.malloc.hugetlb=1")
+    monkeypatch.setenv("XLA_FLAGS", "--xla_force_host_platform_device_count=2")
+    result = bench.measure(base="HEAD~1", rounds=2, repo=repo)
+
+    assert [(r["round"], r["contender"]) for r in result["runs"]] == bench.schedule(2)
+    for r in result["runs"]:
+        want = (0.9, 1.5) if r["contender"] == "base" else (0.5, 0.25)
+        assert (r["l2_avg_m"], r["collision_avg_pct"]) == want, r  # each ran its own commit's code
+        assert r["wall_time_line"].startswith("wall time 0.1 s: GLIBC_TUNABLES=- XLA_FLAGS=- cwd="), r
+        assert r["wall_s"] > 0 and r["cpu_s"] >= 0
+    assert result["runs"][0]["wall_time_line"].endswith("cwd=repo")  # the checkout runs from the repository itself
+    assert result["base"] == git("rev-parse", "--short", "HEAD~1").strip()
+    wall = {(r["round"], r["contender"]): r["wall_s"] for r in result["runs"]}
+    assert result["ratios"] == [round(wall[k, "base"] / wall[k, "checkout"], 4) for k in range(2)]
+    assert git("worktree", "list").count("\n") == 1  # the base's worktree is gone again
+    speedup, cpu = bench.rows_of(result)
+    k = result["ratios"].index(min(result["ratios"]))  # the lower middle of two rounds
+    assert speedup["value"] == pytest.approx(speedup["a_value"] / speedup["b_value"], rel=1e-3)
+    assert (speedup["a_value"], speedup["b_value"]) == (wall[k, "base"], wall[k, "checkout"])
+    assert speedup["spread"] == [min(result["ratios"]), max(result["ratios"])]
+    assert cpu["b_value"] > 0 and cpu["value"] == pytest.approx(cpu["a_value"] / cpu["b_value"])
+
+
+def test_make_train_names_the_failing_contender(tmp_path):
+    bench = _bench_make_train()
+    repo = tmp_path / "repo"
+    (repo / "nsjax" / "cli").mkdir(parents=True)
+    (repo / "nsjax" / "__init__.py").write_text("")
+    (repo / "nsjax" / "cli" / "__main__.py").write_text("import sys; print('no data'); sys.exit(3)")
+    git = lambda *a: subprocess.run(["git", "-C", str(repo), *a], check=True, capture_output=True, text=True)
+    git("init", "-q")
+    git("-c", "user.email=t@example.invalid", "-c", "user.name=t", "commit", "-q", "--allow-empty", "-m", "empty")
+    git("add", "-A")
+    git("-c", "user.email=t@example.invalid", "-c", "user.name=t", "commit", "-q", "-m", "fails")
+    with pytest.raises(RuntimeError, match=r"checkout .*exited 3:\nno data"):
+        bench.measure(base="HEAD", rounds=1, repo=repo)
+    assert git("worktree", "list").stdout.count("\n") == 1
