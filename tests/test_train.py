@@ -17,6 +17,7 @@ from flax import nnx
 from nsjax import config as config_lib, model as model_lib
 from nsjax.cli.train import time_budget
 from nsjax.data import decisions as decisions_store, pipeline, store as store_lib
+from nsjax.model import build as build_lib
 from nsjax.train import checkpoint, inputs, logs, loop, optim, step as step_lib
 from tests.conftest import REPO_ROOT
 
@@ -166,17 +167,19 @@ def test_prepare_calls_on_train_store_once_the_train_store_exists_before_the_res
 
 def test_initialization_lowered_ahead_builds_the_planner_nnx_jit_builds(data_dir):
     """The initialisation lowered for the anchors' shape (anchors an argument, not a constant) draws every leaf
-    exactly as one `nnx.jit` of the Planner with the anchors as a constant does; other anchors fail, named."""
+    exactly as one `nnx.jit` of the Planner with the anchors as a constant does, compiled with XLA's defaults and
+    with the cheaper LLVM level `Initializer.compile` uses on CPU; other anchors fail, named."""
     c = smoke_config(data_dir)
     anchors = np.random.default_rng(0).normal(size=(3 * c.model.modes_per_command, c.model.horizon, 2))
     initializer = model_lib.lower_initialization(c)
     assert initializer.anchors_shape == anchors.shape
-    built = initializer.build(anchors, initializer.lowered.compile())
+    assert jax.default_backend() == "cpu" and build_lib.CPU_INIT_COMPILER_OPTIONS == {"xla_backend_optimization_level": 1}
     reference = nnx.jit(lambda: model_lib.Planner(c.model, anchors, rngs=nnx.Rngs(params=c.seed, dropout=c.seed + 1)))()
-    assert nnx.graphdef(built) == nnx.graphdef(reference)
-    for a, b in zip(_leaf_values(nnx.state(built)), _leaf_values(nnx.state(reference)), strict=True):
-        assert a.dtype == b.dtype
-        np.testing.assert_array_equal(a, b)
+    for built in (initializer.build(anchors, initializer.lowered.compile()), initializer.build(anchors)):
+        assert nnx.graphdef(built) == nnx.graphdef(reference)
+        for a, b in zip(_leaf_values(nnx.state(built)), _leaf_values(nnx.state(reference)), strict=True):
+            assert a.dtype == b.dtype
+            np.testing.assert_array_equal(a, b)
     abstract = initializer.abstract_model()
     assert [(x.shape, x.dtype) for x in jax.tree.leaves(nnx.state(abstract))] == [
         (x.shape, x.dtype) for x in jax.tree.leaves(nnx.state(built))]

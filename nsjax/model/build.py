@@ -16,6 +16,11 @@ from nsjax.model._anchors import fit_mode_anchors
 from nsjax.model._planner import Planner
 
 ANCHOR_SAMPLES = 20000  # at most this many training futures feed the k-means anchors
+# The initialisation runs once, so its compile is what costs: on XLA:CPU, LLVM's level 1 instead of the default
+# compiles `make train`'s in 6.8-9.8 against 13.9-14.1 CPU seconds (first compile of a fresh process, 3 each,
+# alternating) and draws the same parameters to the bit (LLVM's levels do not reassociate float arithmetic; level 0
+# does change them). The train step keeps XLA's default: its compile did not get cheaper at level 1.
+CPU_INIT_COMPILER_OPTIONS = {"xla_backend_optimization_level": 1}
 
 
 def fit_anchors(config: ml_collections.ConfigDict, store_dir) -> np.ndarray:
@@ -38,8 +43,8 @@ def fit_anchors(config: ml_collections.ConfigDict, store_dir) -> np.ndarray:
 class Initializer:
     """The planner's jitted initialisation, traced and lowered but not yet compiled.
 
-    The compile (`lowered.compile()`, ~7 s at `make train`'s config) is XLA's, with the GIL released: it can run
-    on a worker thread while the caller goes on (`nsjax.train.loop` compiles it beside the input preparation).
+    The compile (`compile()`, ~5 s at `make train`'s config) is XLA's, with the GIL released: it can run on a
+    worker thread while the caller goes on (`nsjax.train.loop` compiles it beside the input preparation).
 
     Attributes:
       graphdef: the planner's graph (static; captured while tracing).
@@ -55,13 +60,18 @@ class Initializer:
         """The planner with `jax.ShapeDtypeStruct` leaves (nothing compiled or drawn)."""
         return nnx.merge(self.graphdef, self.lowered.out_info)
 
+    def compile(self) -> jax.stages.Compiled:
+        """`lowered` compiled, at `CPU_INIT_COMPILER_OPTIONS` on CPU (XLA's defaults elsewhere)."""
+        on_cpu = jax.default_backend() == "cpu"  # jit without a mesh: the initialisation runs on the default device
+        return self.lowered.compile(compiler_options=dict(CPU_INIT_COMPILER_OPTIONS) if on_cpu else None)
+
     def build(self, anchors, compiled: jax.stages.Compiled | None = None) -> nnx.Module:
         """The planner with `anchors`, from `compiled` (this initialisation's compile; None: compiled here)."""
         anchors = np.asarray(anchors, np.float32)
         if anchors.shape != self.anchors_shape:
             raise ValueError(f"anchors shape {anchors.shape} != {self.anchors_shape}, the shape this initialisation was "
                              "lowered for (3 * model.modes_per_command, model.horizon, 2)")
-        compiled = self.lowered.compile() if compiled is None else compiled
+        compiled = self.compile() if compiled is None else compiled
         return nnx.merge(self.graphdef, compiled(jnp.asarray(anchors)))
 
 

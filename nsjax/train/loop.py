@@ -203,7 +203,7 @@ def train(config: ml_collections.ConfigDict, workdir, *, progress: bool = True) 
     compiler = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="nsjax-compile")
     try:
         initializer = model_lib.lower_initialization(config)
-        init = compiler.submit(_timed(initializer.lowered.compile, compiled, "initialisation"))
+        init = compiler.submit(_timed(initializer.compile, compiled, "initialisation"))
         ahead = []
 
         def on_train_store(store_dir):
