@@ -7,6 +7,8 @@ from __future__ import annotations
 import concurrent.futures
 import json
 import math
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -257,6 +259,14 @@ def test_synthetic_scenes_simulated_in_worker_processes_write_the_same_dataset(s
     poses = json.loads((parallel / synthetic.VERSION / "ego_pose.json").read_text())
     fixture = {p["token"]: p for p in json.loads((raw / synthetic.VERSION / "ego_pose.json").read_text())}
     assert poses and all(fixture[p["token"]] == p for p in poses)
+
+
+def test_a_simulation_worker_starts_without_jax():
+    """What a spawned simulation worker imports (the `nsjax` script's module, then `synthetic` to unpickle its
+    job) leaves jax unloaded: its import was ~2 s of each worker's start-up, beside the planner's compile."""
+    probe = "import sys, nsjax.cli, nsjax.data.synthetic; print(sorted({'jax', 'flax', 'optax'} & set(sys.modules)))"
+    out = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, check=True).stdout
+    assert out.strip() == "[]"
 
 
 @pytest.fixture()

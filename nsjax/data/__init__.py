@@ -7,9 +7,9 @@ Schema, sources and layout: nsjax/data/README.md. Entry points:
   nsjax.data.synthetic.generate(out_dir, *, num_scenes, seed, ...)
   nsjax.data.convert.convert_source(source, out_dir, ...), synthetic_store(out_dir, ...)
   nsjax.data.config.get_section()
-Submodules are imported on use so that `import nsjax.data` stays light.
+Bad input raises `nsjax.data.schema.DataError`.
+
+Submodules are imported on use, and this package imports none: a process that
+needs only the synthetic simulator (`synthetic`'s spawned workers) then loads
+numpy, not jax (~2 s of start-up per worker).
 """
-
-from nsjax.data.schema import DataError
-
-__all__ = ["DataError"]

@@ -172,8 +172,9 @@ def _lidar_points(dist, size) -> int:
     return int(max(1, 4000.0 * size[0] * size[2] / (dist * dist + 4.0)))
 
 
-# Below this many scenes the simulations run in this process: a worker's start-up (spawn, importing nsjax:
-# ~2 s) outweighs what sharing fewer scenes' simulations (~0.3-0.5 s each) between 2 cores saves.
+# Below this many scenes the simulations run in this process. A worker starts in ~0.25 s (spawn, then numpy and
+# the simulator: nsjax.data imports no jax), but a pool pays only where a core is idle: `make train`'s 6 validation
+# scenes are simulated while the train step compiles on the other core, its 48 training scenes on both cores.
 PARALLEL_MIN_SCENES = 16
 
 
