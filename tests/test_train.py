@@ -145,24 +145,55 @@ def test_first_step_runs_the_executable_compiled_ahead(tmp_path, data_dir):
 
 
 def test_prepare_calls_on_train_store_once_the_train_store_exists_before_the_rest(tmp_path):
-    """The compile-ahead hook: called once, with a complete train store, before its decisions and the validation
-    store are made (so the step compiles beside them); a second prepare (everything complete) calls it again."""
+    """The compile-ahead hook: called once, with a complete train store, before its decisions are made (so the
+    step compiles beside them); a second prepare (everything complete) calls it again."""
     c = smoke_config(tmp_path / "data", "inputs.train_scenes=2", "data.synthetic_seconds=8.0")
     seen = []
 
     def on_train_store(store_dir):
         seen.append((store_dir, len(store_lib.open_store(store_dir)),
-                     (tmp_path / "data" / "train" / "decisions" / decisions_store.DECISIONS_FILE).exists(),
-                     (tmp_path / "data" / "val").exists()))
+                     (tmp_path / "data" / "train" / "decisions" / decisions_store.DECISIONS_FILE).exists()))
 
     prepared = inputs.prepare(c, tmp_path, on_train_store=on_train_store)
     assert len(seen) == 1
-    store_dir, samples, train_decided, val_started = seen[0]
+    store_dir, samples, train_decided = seen[0]
     assert store_dir == prepared.train_store and samples == len(store_lib.open_store(prepared.train_store)) > 0
-    assert not train_decided and not val_started
+    assert not train_decided
     assert (prepared.train_decisions / decisions_store.DECISIONS_FILE).is_file() and prepared.val_store.is_dir()
     inputs.prepare(c, tmp_path, on_train_store=on_train_store)
     assert len(seen) == 2 and seen[1][0] == prepared.train_store and seen[1][2]
+
+
+def test_the_validation_split_made_in_the_background_equals_the_one_made_here(tmp_path, capsys):
+    """The background process (spawned, at the lowest CPU priority) writes the same validation store and decisions
+    as preparing it after the train split does, and its printed lines reach this process's output."""
+    made = {}
+    for where in ("here", "background"):
+        c = smoke_config(tmp_path / where / "data", "inputs.train_scenes=2", "inputs.val_scenes=1", "data.synthetic_seconds=8.0")
+        made[where] = inputs.prepare(c, tmp_path / where, background=where == "background")
+        out = capsys.readouterr().out
+        assert f"wrote store {made[where].val_store}: " in out and f"{made[where].val_decisions}" in out
+    a, b = (store_lib.open_store(made[w].val_store) for w in ("here", "background"))
+    assert len(a) == len(b) > 0
+    for x, y in zip(jax.tree.leaves(a.samples(np.arange(len(a)))), jax.tree.leaves(b.samples(np.arange(len(b)))), strict=True):
+        np.testing.assert_array_equal(x, y)
+    here, there = (np.load(made[w].val_decisions / decisions_store.DECISIONS_FILE) for w in ("here", "background"))
+    assert sorted(here.files) == sorted(there.files)
+    for k in here.files:
+        np.testing.assert_array_equal(here[k], there[k])
+
+    c = smoke_config(tmp_path / "again" / "data", "inputs.val_scenes=1", "data.synthetic_seconds=8.0")
+    done = inputs.BackgroundSplit(c, tmp_path / "again" / "data", "val").result()
+    assert done.pid != os.getpid() and done.niceness == min(os.nice(0) + inputs.BACKGROUND_NICENESS, 19)
+    assert done.store == tmp_path / "again" / "data" / "val" / "store" and "wrote synthetic" in done.output
+
+
+def test_a_failing_background_split_fails_prepare_naming_its_input(tmp_path):
+    """An error in the background process (here: no validation scenes to generate) is raised by prepare, as it
+    would be were the split made here."""
+    c = smoke_config(tmp_path / "data", "inputs.train_scenes=2", "inputs.val_scenes=0", "data.synthetic_seconds=8.0")
+    with pytest.raises(ValueError, match="num_scenes must be >= 1, got 0"):
+        inputs.prepare(c, tmp_path)
 
 
 def test_initialization_lowered_ahead_builds_the_planner_nnx_jit_builds(data_dir):

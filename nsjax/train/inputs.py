@@ -9,11 +9,22 @@ converted into ego-only stores (no agents, no map: sizes 0) and their
 decisions precomputed. `"store"`: use existing stores and decision
 directories named in the config. Every step is skipped when its output is
 complete, so re-running a job (or resuming it) does no work twice.
+
+The validation split is prepared in a background process at the lowest CPU
+priority (`os.nice` 19) while this one prepares the train split: it runs on
+what the train split leaves idle (a core while the train scenes are written,
+loaded and converted, one process at a time), and gives way where both cores
+are busy. Its store and decisions are the same as when made here; what it
+prints is printed here once it is done.
 """
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
+import io
+import multiprocessing
+import os
 import pathlib
 
 import ml_collections
@@ -30,10 +41,11 @@ class Inputs:
     val_decisions: pathlib.Path
 
 
-def _decisions(config: ml_collections.ConfigDict, store_dir: pathlib.Path, out_dir: pathlib.Path) -> pathlib.Path:
+def _decisions(config: ml_collections.ConfigDict, store_dir: pathlib.Path, out_dir: pathlib.Path, *,
+               progress: bool = True) -> pathlib.Path:
     if (out_dir / decisions_store.DECISIONS_FILE).is_file():
         return out_dir
-    precompute.precompute(store_dir, out_dir, config=config.reasoning, extractor=config.inputs.extractor)
+    precompute.precompute(store_dir, out_dir, config=config.reasoning, extractor=config.inputs.extractor, progress=progress)
     return out_dir
 
 
@@ -48,11 +60,67 @@ def ego_store(config: ml_collections.ConfigDict, split: str, out: pathlib.Path) 
     return out
 
 
-def prepare(config: ml_collections.ConfigDict, workdir, *, on_train_store=None) -> Inputs:
+def _make_store(config: ml_collections.ConfigDict, data_dir: pathlib.Path, split: str, *, progress: bool = True
+                ) -> pathlib.Path:
+    """The store of `split` ("train" or "val") under `data_dir` (made on first use)."""
+    c = config.inputs
+    if c.source == "ego-trajectories":
+        return ego_store(config, split, data_dir / split / "store")
+    scenes, seed = (c.train_scenes, config.seed) if split == "train" else (c.val_scenes, config.seed + c.val_seed_offset)
+    return convert.synthetic_store(data_dir / split, num_scenes=scenes, seed=seed, seconds=config.data.synthetic_seconds,
+                                   config=config.data, progress=progress)  # fmt: skip
+
+
+@dataclasses.dataclass(frozen=True)
+class SplitDone:
+    """What a background split preparation hands back: its store and decisions, what it printed, and where it ran."""
+
+    store: pathlib.Path
+    decisions: pathlib.Path
+    output: str
+    pid: int
+    niceness: int
+
+
+def _prepare_split(config: ml_collections.ConfigDict, data_dir: pathlib.Path, split: str) -> SplitDone:
+    """A split's store and decisions, without progress bars, its printed lines kept (runs in the background process)."""
+    printed = io.StringIO()
+    with contextlib.redirect_stdout(printed):
+        store_dir = _make_store(config, data_dir, split, progress=False)
+        decisions = _decisions(config, store_dir, data_dir / split / "decisions", progress=False)
+    return SplitDone(store=store_dir, decisions=decisions, output=printed.getvalue(), pid=os.getpid(),
+                     niceness=os.nice(0))  # fmt: skip
+
+
+BACKGROUND_NICENESS = 19  # the lowest priority: the background split runs only where a core would idle
+
+
+class BackgroundSplit:
+    """`_prepare_split` in one spawned process at `BACKGROUND_NICENESS`; `result()` waits for it (and re-raises its
+    error), `stop()` ends it early. Spawned, not forked: the caller may hold JAX's threads."""
+
+    def __init__(self, config: ml_collections.ConfigDict, data_dir: pathlib.Path, split: str):
+        self._pool = multiprocessing.get_context("spawn").Pool(1, initializer=os.nice, initargs=(BACKGROUND_NICENESS,))
+        self._job = self._pool.apply_async(_prepare_split, (config, data_dir, split))
+
+    def result(self) -> SplitDone:
+        try:
+            return self._job.get()
+        finally:
+            self.stop()
+
+    def stop(self) -> None:
+        self._pool.terminate()
+        self._pool.join()
+
+
+def prepare(config: ml_collections.ConfigDict, workdir, *, on_train_store=None, background: bool = True) -> Inputs:
     """Makes (or finds) the train/val stores and their decisions; prints where they are.
 
-    on_train_store: called with the train store's path as soon as it exists, before its decisions and the
-    validation store are made (`nsjax.train.loop` lowers the train step there and compiles it beside them).
+    on_train_store: called with the train store's path as soon as it exists, before its decisions are made
+    (`nsjax.train.loop` lowers the train step there and compiles it beside them).
+    background: prepare the validation split in a background process (see the module docstring) unless its
+    decisions already exist; False: here, after the train split.
     """
     c = config.inputs
     notify = on_train_store if on_train_store is not None else (lambda store_dir: None)
@@ -67,24 +135,23 @@ def prepare(config: ml_collections.ConfigDict, workdir, *, on_train_store=None) 
         raise ValueError(f"inputs.source must be 'synthetic', 'ego-trajectories' or 'store', got {c.source!r}")
 
     data_dir = pathlib.Path(c.data_dir) if c.data_dir else pathlib.Path(workdir) / "data"
-
-    def make_store(split: str) -> pathlib.Path:
-        if c.source == "ego-trajectories":
-            return ego_store(config, split, data_dir / split / "store")
-        scenes, seed = (c.train_scenes, config.seed) if split == "train" else (c.val_scenes, config.seed + c.val_seed_offset)
-        return convert.synthetic_store(
-            data_dir / split, num_scenes=scenes, seed=seed, seconds=config.data.synthetic_seconds, config=config.data
-        )
-
-    train_store = make_store("train")
-    notify(train_store)
-    train_decisions = _decisions(config, train_store, data_dir / "train" / "decisions")
-    val_store = make_store("val")
-    prepared = Inputs(
-        train_store=train_store,
-        val_store=val_store,
-        train_decisions=train_decisions,
-        val_decisions=_decisions(config, val_store, data_dir / "val" / "decisions"),
-    )
+    val_decided = (data_dir / "val" / "decisions" / decisions_store.DECISIONS_FILE).is_file()
+    val = BackgroundSplit(config, data_dir, "val") if background and not val_decided else None
+    try:
+        train_store = _make_store(config, data_dir, "train")
+        notify(train_store)
+        train_decisions = _decisions(config, train_store, data_dir / "train" / "decisions")
+        if val is None:
+            val_store = _make_store(config, data_dir, "val")
+            val_decisions = _decisions(config, val_store, data_dir / "val" / "decisions")
+        else:
+            done = val.result()
+            print(done.output, end="")
+            val_store, val_decisions = done.store, done.decisions
+    finally:
+        if val is not None:
+            val.stop()  # after an error here: the background split is not waited for
+    prepared = Inputs(train_store=train_store, val_store=val_store, train_decisions=train_decisions,
+                      val_decisions=val_decisions)  # fmt: skip
     print(f"nsjax inputs: train store {prepared.train_store}, val store {prepared.val_store}, decisions beside them")
     return prepared

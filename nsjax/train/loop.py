@@ -161,8 +161,8 @@ def _timed(fn: Callable, seconds: dict, name: str) -> Callable:
 def _lower_ahead(config: ml_collections.ConfigDict, store_dir, *, initializer: model_lib.Initializer, tx, mesh,
                  key, start: int, compiler: concurrent.futures.Executor, compiled: dict) -> _Ahead:
     """Anchors and row capacity from the train store `store_dir`, the train step, and its lowering for batch
-    `start` (the first this run takes) submitted to `compiler` (unless `start` is past the last step)."""
-    anchors = model_lib.fit_anchors(config, store_dir)
+    `start` (the first this run takes) submitted to `compiler` (unless `start` is past the last step). The anchors
+    are fitted once the compile runs: the lowering needs only their shape."""
     rows = fit_rows(config, store_dir, groups=int(mesh.devices.size))
     graphdef, state = step_lib.abstract_state(initializer.abstract_model(), tx, step_lib.replicated(mesh))
     train_step = step_lib.make_train_step(graphdef, tx, make_loss_fn(config), mesh,
@@ -172,6 +172,7 @@ def _lower_ahead(config: ml_collections.ConfigDict, store_dir, *, initializer: m
         host = _host_batch(_train_dataset(config, store_dir, decisions_dir=None)[start], _pack_buckets(config), rows)
         lowered = train_step.trace(state, step_lib.abstract_batch(host, mesh), key).lower()
         first_step = compiler.submit(_timed(lowered.compile, compiled, "first step"))
+    anchors = model_lib.fit_anchors(config, store_dir)
     return _Ahead(anchors=anchors, rows=rows, train_step=train_step, first_step=first_step)
 
 
