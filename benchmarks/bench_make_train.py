@@ -145,6 +145,13 @@ def commit_of(rev: str, *, repo: pathlib.Path = C.REPO) -> str:
     return out.stdout.strip()
 
 
+def checkout_label(repo: pathlib.Path = C.REPO) -> str:
+    """HEAD's short hash, marked where tracked files differ from it (what ran is then not that commit)."""
+    dirty = subprocess.run(["git", "-C", str(repo), "status", "--porcelain", "--untracked-files=no"], check=True,
+                           capture_output=True, text=True).stdout.strip()  # fmt: skip
+    return commit_of("HEAD", repo=repo) + (" with uncommitted changes" if dirty else "")
+
+
 def measure(*, base: str = BASE, rounds: int = ROUNDS, train_args=TRAIN_ARGS, repo: pathlib.Path = C.REPO) -> dict:
     """Every run of `schedule(rounds)`, and per round the base's wall time over this checkout's."""
     if rounds < 1:
@@ -158,7 +165,7 @@ def measure(*, base: str = BASE, rounds: int = ROUNDS, train_args=TRAIN_ARGS, re
             C.log(f"make_train: round {k + 1}/{rounds}, {contender}: {runs[-1].wall_s:.1f} s wall, {runs[-1].cpu_s:.0f} s CPU")
     wall = {(r.round, r.contender): r.wall_s for r in runs}
     ratios = [wall[k, "base"] / wall[k, "checkout"] for k in range(rounds)]
-    return {"base": commit_of(base, repo=repo), "checkout": commit_of("HEAD", repo=repo), "rounds": rounds,
+    return {"base": commit_of(base, repo=repo), "checkout": checkout_label(repo), "rounds": rounds,
             "runs": [dataclasses.asdict(r) for r in runs], "ratios": [round(x, 4) for x in ratios]}  # fmt: skip
 
 
@@ -170,7 +177,7 @@ def rows_of(result: dict) -> list[dict]:
     median_round = int(np.argsort(ratios)[(len(ratios) - 1) // 2])
     wall = {r["contender"]: r["wall_s"] for r in runs if r["round"] == median_round}
     base_name = f"`make train` at {result['base']}"
-    here = "`make train` at this checkout"
+    here = f"`make train` at {result['checkout']} (this checkout)"
     detail = {"runs": runs, "ratios": result["ratios"], "median_round": median_round + 1}
     if len(ratios) > 1:
         detail["spread"] = [float(ratios.min()), float(ratios.max())]

@@ -211,6 +211,9 @@ def test_make_train_runs_each_commits_own_code_from_its_own_tree(tmp_path, monke
         assert r["wall_s"] > 0 and r["cpu_s"] >= 0
     assert result["runs"][0]["wall_time_line"].endswith("cwd=repo")  # the checkout runs from the repository itself
     assert result["base"] == git("rev-parse", "--short", "HEAD~1").strip()
+    assert result["checkout"] == git("rev-parse", "--short", "HEAD").strip()
+    (repo / "nsjax" / "__init__.py").write_text("# edited\n")
+    assert bench.checkout_label(repo) == result["checkout"] + " with uncommitted changes"
     wall = {(r["round"], r["contender"]): r["wall_s"] for r in result["runs"]}
     assert result["ratios"] == [round(wall[k, "base"] / wall[k, "checkout"], 4) for k in range(2)]
     assert git("worktree", "list").count("\n") == 1  # the base's worktree is gone again
