@@ -50,7 +50,7 @@ from nsjax import host_memory  # noqa: E402
 
 BASE = "1b7e38b"
 TRAIN_ARGS = ("train", "--config", "experiments/default.py")  # what `make train` runs (Makefile), with --workdir
-ROUNDS = 2
+ROUNDS = 3  # a median of 3 rounds, as the train-step ratios (bench_train.py)
 RUN_TIMEOUT_S = 1800.0
 _LAST_NUMBER = re.compile(r"(-?\d+(?:\.\d+)?)\s*$")
 
@@ -191,7 +191,7 @@ def rows_of(result: dict) -> list[dict]:
 
 
 def run(*, quick: bool = False, tiny: bool = False) -> list[dict]:
-    """run.py's entry point: 2 rounds (1 with `quick`). There is no tiny size: the figure is `make train` itself."""
+    """run.py's entry point: ROUNDS rounds (1 with `quick`). There is no tiny size: the figure is `make train` itself."""
     if tiny:
         raise ValueError("make_train has no tiny size (it times `make train` itself); run it with --only make_train")
     return rows_of(measure(rounds=1 if quick else ROUNDS))

@@ -46,7 +46,7 @@ SECTIONS = {  # name -> module
     "make_train": "bench_make_train",
 }
 # Asked for by name only (--only): `make train` end to end against an earlier commit, alternately, takes
-# ~20 minutes of runs (bench_make_train.py).
+# ~40 minutes of runs on this 2-core machine (bench_make_train.py).
 OPT_IN_SECTIONS = ("make_train",)
 DEFAULT_SECTIONS = tuple(s for s in SECTIONS if s not in OPT_IN_SECTIONS)
 # The quick mode's sections: memory runs `nsjax train` and `nsjax eval` over
