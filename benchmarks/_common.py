@@ -40,9 +40,10 @@ def force_two_devices() -> None:
         os.environ["XLA_FLAGS"] = f"{flags} {FORCE_2_DEVICES}".strip()
 
 
-def plain_env() -> dict:
-    """os.environ without the forced device count: for children that stand for what users run (`nsjax train`)."""
-    env = dict(os.environ)
+def plain_env(environ=None) -> dict:
+    """`environ` (default os.environ) without the forced device count: for children that stand for what users run
+    (`nsjax train`)."""
+    env = dict(os.environ if environ is None else environ)
     flags = " ".join(f for f in env.get("XLA_FLAGS", "").split() if not f.startswith("--xla_force_host_platform_device_count"))
     if flags:
         env["XLA_FLAGS"] = flags

@@ -56,15 +56,10 @@ _LAST_NUMBER = re.compile(r"(-?\d+(?:\.\d+)?)\s*$")
 
 
 def fresh_env(environ) -> dict:
-    """`environ` as a fresh shell would have it: without run.py's forced device count and without the huge-pages
-    tunable or its opt-out (this checkout's `nsjax` then sets the tunable itself, as under `make train`)."""
-    env = {k: v for k, v in environ.items() if k != host_memory.OPT_OUT_ENV}
-    flags = [f for f in env.pop("XLA_FLAGS", "").split() if not f.startswith("--xla_force_host_platform_device_count")]
-    if flags:
-        env["XLA_FLAGS"] = " ".join(flags)
-    tunables = [t for t in env.pop("GLIBC_TUNABLES", "").split(":") if t and t.split("=", 1)[0] != host_memory.TUNABLE]
-    if tunables:
-        env["GLIBC_TUNABLES"] = ":".join(tunables)
+    """`environ` as a fresh shell would have it: without run.py's forced device count (`plain_env`) and without the
+    huge-pages tunable or its opt-out (this checkout's `nsjax` then sets the tunable itself, as under `make train`)."""
+    env = host_memory.without_huge_pages(C.plain_env(environ))
+    del env[host_memory.OPT_OUT_ENV]  # without_huge_pages sets it for its own baselines
     return env
 
 
