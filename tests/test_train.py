@@ -183,7 +183,8 @@ def test_the_validation_split_made_in_the_background_equals_the_one_made_here(tm
         np.testing.assert_array_equal(here[k], there[k])
 
     c = smoke_config(tmp_path / "again" / "data", "inputs.val_scenes=1", "data.synthetic_seconds=8.0")
-    done = inputs.BackgroundSplit(c, tmp_path / "again" / "data", "val").result()
+    with inputs.BackgroundSplit(c, tmp_path / "again" / "data", "val") as split:
+        done = split.result()
     assert done.pid != os.getpid() and done.niceness == min(os.nice(0) + inputs.BACKGROUND_NICENESS, 19)
     assert done.store == tmp_path / "again" / "data" / "val" / "store" and "wrote synthetic" in done.output
 

@@ -82,12 +82,18 @@ class SplitDone:
     niceness: int
 
 
+def _split(config: ml_collections.ConfigDict, data_dir: pathlib.Path, split: str, *, progress: bool = True
+           ) -> tuple[pathlib.Path, pathlib.Path]:
+    """(store, decisions) of a split under `data_dir`, each made on first use."""
+    store_dir = _make_store(config, data_dir, split, progress=progress)
+    return store_dir, _decisions(config, store_dir, data_dir / split / "decisions", progress=progress)
+
+
 def _prepare_split(config: ml_collections.ConfigDict, data_dir: pathlib.Path, split: str) -> SplitDone:
-    """A split's store and decisions, without progress bars, its printed lines kept (runs in the background process)."""
+    """`_split` without progress bars, its printed lines kept (runs in the background process)."""
     printed = io.StringIO()
     with contextlib.redirect_stdout(printed):
-        store_dir = _make_store(config, data_dir, split, progress=False)
-        decisions = _decisions(config, store_dir, data_dir / split / "decisions", progress=False)
+        store_dir, decisions = _split(config, data_dir, split, progress=False)
     return SplitDone(store=store_dir, decisions=decisions, output=printed.getvalue(), pid=os.getpid(),
                      niceness=os.nice(0))  # fmt: skip
 
@@ -96,22 +102,23 @@ BACKGROUND_NICENESS = 19  # the lowest priority: the background split runs only 
 
 
 class BackgroundSplit:
-    """`_prepare_split` in one spawned process at `BACKGROUND_NICENESS`; `result()` waits for it (and re-raises its
-    error), `stop()` ends it early. Spawned, not forked: the caller may hold JAX's threads."""
+    """`_prepare_split` in one spawned process at `BACKGROUND_NICENESS`, as a context manager: `result()` waits for
+    it (and re-raises its error); leaving the block ends the process, done or not (after an error there, the split
+    is not waited for). Spawned, not forked: the caller may hold JAX's threads."""
 
     def __init__(self, config: ml_collections.ConfigDict, data_dir: pathlib.Path, split: str):
         self._pool = multiprocessing.get_context("spawn").Pool(1, initializer=os.nice, initargs=(BACKGROUND_NICENESS,))
         self._job = self._pool.apply_async(_prepare_split, (config, data_dir, split))
 
-    def result(self) -> SplitDone:
-        try:
-            return self._job.get()
-        finally:
-            self.stop()
+    def __enter__(self) -> BackgroundSplit:
+        return self
 
-    def stop(self) -> None:
+    def __exit__(self, *exc) -> None:
         self._pool.terminate()
         self._pool.join()
+
+    def result(self) -> SplitDone:
+        return self._job.get()
 
 
 def prepare(config: ml_collections.ConfigDict, workdir, *, on_train_store=None, background: bool = True) -> Inputs:
@@ -136,21 +143,17 @@ def prepare(config: ml_collections.ConfigDict, workdir, *, on_train_store=None, 
 
     data_dir = pathlib.Path(c.data_dir) if c.data_dir else pathlib.Path(workdir) / "data"
     val_decided = (data_dir / "val" / "decisions" / decisions_store.DECISIONS_FILE).is_file()
-    val = BackgroundSplit(config, data_dir, "val") if background and not val_decided else None
-    try:
+    in_background = background and not val_decided
+    with BackgroundSplit(config, data_dir, "val") if in_background else contextlib.nullcontext() as val:
         train_store = _make_store(config, data_dir, "train")
         notify(train_store)
         train_decisions = _decisions(config, train_store, data_dir / "train" / "decisions")
         if val is None:
-            val_store = _make_store(config, data_dir, "val")
-            val_decisions = _decisions(config, val_store, data_dir / "val" / "decisions")
+            val_store, val_decisions = _split(config, data_dir, "val")
         else:
             done = val.result()
             print(done.output, end="")
             val_store, val_decisions = done.store, done.decisions
-    finally:
-        if val is not None:
-            val.stop()  # after an error here: the background split is not waited for
     prepared = Inputs(train_store=train_store, val_store=val_store, train_decisions=train_decisions,
                       val_decisions=val_decisions)  # fmt: skip
     print(f"nsjax inputs: train store {prepared.train_store}, val store {prepared.val_store}, decisions beside them")
