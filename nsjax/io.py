@@ -16,6 +16,33 @@ from collections.abc import Callable
 import numpy as np
 
 
+class DuplicateKeyError(ValueError):
+    """A JSON object names one key twice: `json` keeps the last value silently, which would hide the first."""
+
+    def __init__(self, key: str):
+        super().__init__(f"duplicate key {key!r}")
+        self.key = key
+
+
+def _unique_pairs(pairs: list) -> dict:
+    out = {}
+    for key, value in pairs:
+        if key in out:
+            raise DuplicateKeyError(key)
+        out[key] = value
+    return out
+
+
+def loads_json(text: str | bytes):
+    """`json.loads` that refuses an object with a duplicate key (`DuplicateKeyError`, a ValueError)."""
+    return json.loads(text, object_pairs_hook=_unique_pairs)
+
+
+def json_decoder() -> json.JSONDecoder:
+    """A decoder (for `raw_decode`) that refuses duplicate keys as `loads_json` does."""
+    return json.JSONDecoder(object_pairs_hook=_unique_pairs)
+
+
 def atomic_write(path, write: Callable) -> pathlib.Path:
     """Calls `write(binary_file)` into a temporary file, then renames it to `path`."""
     path = pathlib.Path(path)

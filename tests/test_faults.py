@@ -110,6 +110,41 @@ def test_deeply_nested_json_is_one_line(tmp_path, capsys):
     assert rc == 2 and "nested too deeply" in _one_error_line(err)
 
 
+def test_duplicate_keys_in_a_scene_are_refused_naming_the_key(tmp_path, capsys):
+    # json keeps the last copy: a second, empty "objects" would hide the pedestrian 9 m ahead
+    p = tmp_path / "dup.json"
+    p.write_text('{"ego": {"speed": 8.0, "command": "straight"}, "objects": [{"category": "pedestrian", "x": 11.5, '
+                 '"y": 0.0}], "objects": [], "map": {}}')
+    rc, _, err = _run(["decide", p], capsys)
+    line = _one_error_line(err)
+    assert rc == 2 and str(p) in line and "duplicate key 'objects'" in line
+    p.write_text(p.read_text().replace(', "objects": []', ""))  # the same scene without the duplicate
+    rc, out, _ = _run(["decide", p, "--json"], capsys)
+    assert rc == 0 and json.loads(out)["action"] == "emergency_stop"
+    nested = tmp_path / "nested.json"
+    nested.write_text('{"ego": {"speed": 8.0, "speed": 0.0, "command": "straight"}, "objects": []}')
+    rc, _, err = _run(["decide", nested], capsys)
+    assert rc == 2 and "duplicate key 'speed'" in _one_error_line(err)
+
+
+def test_duplicate_keys_in_results_and_rule_answers_are_refused(tmp_path):
+    from nsjax.data import perception
+    from nsjax.reasoning.extractors import llm_common as lc
+
+    p = tmp_path / "results.json"
+    p.write_text('{"meta": {}, "results": {"T": []}, "results": {}}')
+    with pytest.raises(perception.PerceptionError, match=r"results\.json: duplicate key 'results'") as e:
+        perception.load_results(p)
+    assert "\n" not in str(e.value)
+    table = lc.condition_table(lc.load_conditions())
+    rule = '{"action": "keep_lane", "speed": "fast", "type": "efficiency", "conditions": ["pedestrian_in_path"]}'
+    for answer, key in [('{"rules": [' + rule + '], "rules": []}', "rules"),
+                        ('{"rules": [' + rule.replace('"speed": "fast"', '"speed": "slow", "speed": "fast"') + "]}", "speed")]:
+        r = lc.parse_rules(answer, table)
+        assert r.specs == [] and f"duplicate key '{key}'" in r.dropped[0]["reason"], r
+    assert lc.parse_rules('{"rules": [' + rule + "]}", table).specs  # the same answer without the duplicate
+
+
 # --- configuration errors, caught early ------------------------------------------------------------------
 
 @pytest.mark.parametrize("setting, key", [("max_objects=-1", "max_objects"), ("llm_every=0", "llm_every"),

@@ -106,9 +106,13 @@ def test_lead_at_the_ego_speed_is_not_a_hazard_a_braking_one_is(axioms_only):
     assert not any(t.startswith(("headway(", "within_stop(")) for t in same.text)
     d = axioms_only.decide(scene(10.0, [obj("vehicle", 8.0, vx=10.0)]))
     assert (d.action, d.speed) == ("keep_lane", "current")
-    # pulling away at 13 m/s: follow it one class up (10 m/s is `normal`: `fast`)
-    d = axioms_only.decide(scene(10.0, [obj("vehicle", 8.0, vx=13.0)]))
+    # pulling away at 13 m/s 25 m ahead: follow it one class up (10 m/s is `normal`: `fast`; at 13.9 m/s the
+    # headway would be 25 / 13.9 = 1.8 s >= 1.5 s)
+    d = axioms_only.decide(scene(10.0, [obj("vehicle", 25.0, vx=13.0)]))
     assert (d.action, d.speed) == ("keep_lane", "fast") and "follow_lead" in d.trace["fired_axioms"]
+    # ... but 8 m ahead `fast` would tailgate it (headway 8 / 13.9 = 0.58 s < 1.5 s): capped at normal
+    d = axioms_only.decide(scene(10.0, [obj("vehicle", 8.0, vx=13.0)]))
+    assert (d.action, d.speed) == ("keep_lane", "normal") and d.trace["lowered_by"] == ["speed_hazard"]
     # braking to 4 m/s 15 m ahead: closing 6 m/s, TTC 2.5 s < 3 s: slow down
     d = axioms_only.decide(scene(10.0, [obj("vehicle", 15.0, vx=4.0)]))
     assert (d.action, d.speed, d.tier) == ("keep_lane", "slow", "safety") and "ttc_warning" in d.trace["fired_axioms"]

@@ -31,7 +31,7 @@ import pathlib
 
 import numpy as np
 
-from nsjax import vocab
+from nsjax import io, vocab
 from nsjax.data import categories, geometry
 from nsjax.data.scene import UNKNOWN_LIDAR_POINTS, SceneLog, Shapes, frame_slices
 from nsjax.data.schema import DataError
@@ -197,7 +197,9 @@ def load_results(path) -> Results:
         raise PerceptionError(f"perception results file not found: {path}")
     raw = path.read_bytes()
     try:
-        obj = json.loads(raw)
+        obj = io.loads_json(raw)
+    except io.DuplicateKeyError as e:
+        raise PerceptionError(f"{path}: {e} in a JSON object (the results are ambiguous)") from None
     except ValueError as e:
         raise PerceptionError(f"{path}: malformed JSON ({e})") from None
     return parse_results(obj, str(path), hashlib.sha256(raw).hexdigest()[:16])

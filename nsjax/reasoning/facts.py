@@ -58,6 +58,18 @@ a >= `trend_accel`; `ego_braking` when a <= -`trend_brake`; `ego_stopping`
 when the ego moves (>= `moving_speed`), decelerates and would stand within
 `trend_stop_time` at that rate (v <= -a * trend_stop_time).
 
+Speeds above the current one: `unsafe_speed(Class)` for every speed class
+faster than the current class at whose nominal speed u the hazard axioms
+would bound the ego below that class, the ego's own facts recomputed at u
+for the kept in-path and entering objects: a pedestrian / cyclist or a
+stopped vehicle within the relative stopping distance at u (A3 / A6: creep),
+a TTC at u under `ttc_safety` (A4: slow; under `ttc_emergency`: zero), a
+headway at u to a lead the ego would close in on under `headway_min` (A5:
+slow). The arbitration caps a decision's speed below the slowest unsafe
+class (`speed_hazard`), whichever tier suggests it: the axioms check the
+speed a decision asks for, not only the one the ego drives at. Entering
+objects keep the entering test of the current speed.
+
 Objects kept: inside the range box (range_front ahead, range_rear behind,
 range_lateral either side), ranked in-path first, then entering, then by
 distance; at most `max_objects`, named by slot 1..K in that order.
@@ -116,6 +128,7 @@ FACT_PREDICATES: dict[tuple[str, int], str] = {
     ("ego_accelerating", 0): "ego_accelerating: the ego's measured acceleration is at least trend_accel",
     ("ego_braking", 0): "ego_braking: the ego brakes harder than trend_brake",
     ("ego_stopping", 0): "ego_stopping: at its measured deceleration the moving ego stands within trend_stop_time",
+    ("unsafe_speed", 1): "unsafe_speed(S): a class above the current one that the safety axioms would slow down at",
 }
 # Constants allowed per argument position of object/8 (None: integer).
 OBJECT_ARGS = ("id", "category", "distance", "speed", "heading", "rel_pos", "attribute", "ttc")
@@ -479,9 +492,10 @@ def _entering(o: dict, box: tuple, gap_x: np.ndarray, v: float, reach: float, eg
     return entering, times
 
 
-# One kept object's fact values before clipping (m, m/s, deg, s; closing: ego speed minus its speed along the path).
+# One kept object's fact values before clipping (m, m/s, deg, s; closing: ego speed minus its speed along the path;
+# ahead: its far end is past the ego's front).
 Slot = collections.namedtuple("Slot", "dist speed heading rel_pos attr ttc in_path entering within_stop "
-                                      "passable_left passable_right gap_x closing")
+                                      "passable_left passable_right gap_x closing ahead")
 
 
 def slot_values(g: dict, keep: np.ndarray, categories: list, P) -> list:
@@ -517,7 +531,8 @@ def slot_values(g: dict, keep: np.ndarray, categories: list, P) -> list:
         # headings stay in the ego frame: the direction an object moves (or faces) relative to the ego
         heading = _heading(math.atan2(raw_vy, raw_vx) if raw_speed >= P.moving_speed else yaw)
         out.append(Slot(dist, speed, heading, _SECTORS[lon][lat], attr, ttc, in_path, entering, within_stop,
-                        in_path and y1 + hw <= P.nudge_max, in_path and hw - y0 <= P.nudge_max, gap_x, closing))
+                        in_path and y1 + hw <= P.nudge_max, in_path and hw - y0 <= P.nudge_max, gap_x, closing,
+                        x1 > ego_front))
     return out
 
 
@@ -549,8 +564,11 @@ def encode(scene: dict, config) -> Facts:
     lead, lead_slot, lead_gap = None, None, math.inf
     kept = [scene["objects"][i] for i in g["index"][keep].tolist()]
     categories = [o["category"] for o in kept]
+    hazards = []  # (category, Slot) of the kept in-path / entering objects
     for s, (cat, k) in enumerate(zip(categories, slot_values(g, keep, categories, P)), start=1):
         slots.append(kept[s - 1]["id"])
+        if k.in_path or k.entering:
+            hazards.append((cat, k))
         dist = _clip_int(k.dist, MAX_DISTANCE)
         spd = _clip_int(round(k.speed), MAX_SPEED)
         pos = REL_POS[k.rel_pos]
@@ -580,6 +598,9 @@ def encode(scene: dict, config) -> Facts:
             h = _clip_int(lead_gap / v * 10.0, MAX_HEADWAY)
             atoms.append(("headway", h))
             text.append(f"headway({h}).")
+    for name in unsafe_speeds(v, hazards, lead, config):
+        atoms.append(("unsafe_speed", name))
+        text.append(f"unsafe_speed({name}).")
     ev = _clip_int(round(v), MAX_SPEED)
     ds = _clip_int(g["d_stop"], MAX_STOP_DISTANCE)
     atoms += [("ego_speed", ev), ("command", command), ("current_speed", cur), ("stop_distance", ds)]
@@ -609,6 +630,44 @@ def encode(scene: dict, config) -> Facts:
         text += [f"speed_limit({lim}).", f"limit_class({lc})."]
     corridor = Corridor(source=g["source"], line=g["line"], s=g["s"][keep], d=g["d"][keep])
     return Facts(atoms=atoms, text=text, slots=slots, command=command, current_speed=cur, corridor=corridor)
+
+
+def _bound_at(u: float, v: float, hazards: list, lead, config) -> int:
+    """The lowest speed rank (SPEED_CLASSES index) the hazard axioms would bound the ego to at speed u (m/s),
+    its facts recomputed at u: `hazards` are (category, Slot) of the in-path / entering objects at the current
+    speed v, `lead` the lead's Slot or None. len(SPEED_CLASSES): no bound."""
+    P = _params(config)
+    ttc_emergency, ttc_safety = round(float(config.ttc_emergency) * 10), round(float(config.ttc_safety) * 10)
+    bound = len(SPEED_CLASSES)
+    for cat, k in hazards:
+        vx = v - k.closing  # the object's speed along the path
+        closing = u - vx
+        v_along = max(vx, 0.0)
+        d_rel = max(u - v_along, 0.0) * P.reaction_time + max(u * u - v_along * v_along, 0.0) / (2.0 * P.comfort_decel)
+        within = (closing > P.closing_min or k.entering) and k.gap_x <= d_rel + P.stop_margin
+        if within and (cat in VRU_CATEGORIES or (cat == "vehicle" and k.in_path and k.attr == 1)):
+            bound = min(bound, 1)  # A3 / A6: creep
+        ttc = k.gap_x / closing if closing > P.closing_min and k.ahead else math.inf
+        if not k.in_path:
+            ttc = max(k.ttc if math.isfinite(k.ttc) else 0.0, min(ttc, k.gap_x / max(u, 0.1)))
+        ds = math.floor(ttc * 10.0 + 1e-6) if math.isfinite(ttc) else math.inf
+        if ds < ttc_emergency:
+            bound = 0  # A1
+        elif ds < ttc_safety:
+            bound = min(bound, 2)  # A4: slow
+    if lead is not None and u > 0.0 and u - (v - lead.closing) > P.closing_min:
+        if math.floor(lead.gap_x / u * 10.0 + 1e-6) < round(float(config.headway_min) * 10):
+            bound = min(bound, 2)  # A5: slow
+    return bound
+
+
+def unsafe_speeds(v: float, hazards: list, lead, config) -> list:
+    """The speed classes above the current class of speed v whose nominal speed the hazard axioms would
+    bound below that class (`_bound_at`)."""
+    nominal = _params(config).nominal
+    current = SPEED_CLASSES.index(speed_class(v, config))
+    return [SPEED_CLASSES[r] for r in range(current + 1, len(SPEED_CLASSES))
+            if _bound_at(nominal[r], v, hazards, lead, config) < r]
 
 
 def trend_facts(v: float, accel: float | None, P) -> tuple:
@@ -656,6 +715,7 @@ def external_domains(config) -> str:
         "#external ego_accelerating.",
         "#external ego_braking.",
         "#external ego_stopping.",
+        f"#external unsafe_speed(({';'.join(SPEED_CLASSES[1:])})).",
         "#external right_lane_free.",
         "#external side_clear((left;right)).",
         f"#external speed_limit(0..{MAX_SPEED}).",

@@ -38,7 +38,7 @@ import pathlib
 
 import numpy as np
 
-from nsjax import vocab
+from nsjax import io, vocab
 from nsjax.errors import UserError
 
 
@@ -194,9 +194,11 @@ def load_scene(path) -> dict:
     """Reads and validates a scene JSON file; errors name the file."""
     path = pathlib.Path(path)
     try:
-        raw = json.loads(path.read_text())
+        raw = io.loads_json(path.read_text())
     except OSError as e:
         raise SceneError(f"{path}: cannot read ({e.strerror})") from e
+    except io.DuplicateKeyError as e:  # json would keep the last copy: the scene is ambiguous
+        raise SceneError(f"{path}: {e} in a JSON object (the scene is ambiguous)") from None
     except ValueError as e:  # UnicodeDecodeError included
         raise SceneError(f"{path}: not valid JSON ({e})") from e
     except RecursionError:
@@ -431,15 +433,30 @@ def _length(pts) -> float:
 
 
 def lane_path(points, valid, kind, command: str):
-    """(M, 2) centre line of the path the ego drives for `command` along the map's lanes, or None without a lane.
+    """(M, 2) centre line of the path the ego drives for `command` along the map's lanes, or None without a lane
+    (`lane_route`, kept at the ego's offset from the lane centre and starting at the ego origin)."""
+    route = lane_route(points, valid, kind, command)
+    return None if route is None else _offset_line(*route)
+
+
+def lane_centerline(points, valid, kind, command: str):
+    """(M, 2) the lane centre line itself of `lane_route` from the ego's projection on it, every PATH_STEP m
+    (where a planner steers back to the lane centre), or None without a lane."""
+    route = lane_route(points, valid, kind, command)
+    return None if route is None else _offset_line(route[0], 0.0, from_origin=False)
+
+
+def lane_route(points, valid, kind, command: str):
+    """(the lane centre line (M, 2) from the ego's projection on it, the ego's signed offset from it, m, left +)
+    of the path the ego drives for `command` along the map's lanes, or None without a lane.
 
     From the lane the ego is on (origin within LANE_MATCH_DISTANCE of its
     centre line, heading within LANE_MATCH_HEADING), lane pieces are followed
     through their successors (a piece starting where another ends) up to
     PATH_REACH m; at a junction the branch is the one that ends most to the
     left for `left`, most to the right for `right`, with the least heading
-    change for `straight` (heading 30 m along). The path starts at the ego
-    origin and keeps the ego's offset from the lane centre line (`_offset_line`).
+    change for `straight` (heading 30 m along). The line starts at the ego's
+    projection on it.
     """
     pieces = _pieces(np.asarray(points), np.asarray(valid, bool), np.asarray(kind))
     starts = _starts_on(pieces) if pieces else []
@@ -466,11 +483,10 @@ def lane_path(points, valid, kind, command: str):
         head = _wrap(_heading(pts[k - 1], pts[k]))
         return {"left": -head, "right": head}.get(command, abs(head))
 
-    pts, offset = min(done, key=lambda d: score(d[0]))
-    return _offset_line(pts, offset)
+    return min(done, key=lambda d: score(d[0]))
 
 
-def _offset_line(pts: np.ndarray, offset: float) -> np.ndarray:
+def _offset_line(pts: np.ndarray, offset: float, *, from_origin: bool = True) -> np.ndarray:
     """The lane centre line from the ego's projection on it, resampled every PATH_STEP m and shifted by the
     ego's offset from it (so it starts at the ego origin): drivers hold their position in a lane (off-centre
     beside parked cars, in wide lanes); a corridor drawn back to the centre line ran across kerb-side people."""
@@ -487,5 +503,6 @@ def _offset_line(pts: np.ndarray, offset: float) -> np.ndarray:
     norm = np.maximum(np.hypot(tx, ty), 1e-9)
     nx, ny = -ty / norm, tx / norm
     out = np.stack([x + nx * offset, y + ny * offset], axis=1)
-    out[0] = 0.0  # exactly the origin (the projection plus the offset, up to float noise)
+    if from_origin:
+        out[0] = 0.0  # exactly the origin (the projection plus the offset, up to float noise)
     return out[:MAX_PATH_POINTS]

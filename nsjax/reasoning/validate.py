@@ -123,6 +123,7 @@ _SIGNATURES = {
     ("ego_accelerating", 0): (),
     ("ego_braking", 0): (),
     ("ego_stopping", 0): (),
+    ("unsafe_speed", 1): ("speed_class",),
 }
 assert set(_SIGNATURES) == set(F.FACT_PREDICATES)
 

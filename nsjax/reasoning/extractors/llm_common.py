@@ -28,7 +28,7 @@ import pathlib
 import re
 import string
 
-from nsjax import vocab
+from nsjax import io, vocab
 from nsjax.errors import UserError
 
 PROMPTS_DIR = pathlib.Path(__file__).resolve().parent.parent / "prompts"
@@ -292,18 +292,19 @@ def _check_item(action, speed, type_, conds, table, limits: Limits) -> tuple[Rul
 
 
 def _json_items(text: str) -> tuple[list | None, bool]:
-    """Rule dicts of a JSON answer; salvages complete items from cut-off JSON."""
+    """Rule dicts of a JSON answer; salvages complete items from cut-off JSON. DuplicateKeyError when an
+    object of the answer names a key twice (json would keep the last copy: the answer is ambiguous)."""
     start = text.find("{")
     if start >= 0:
         try:
-            obj, _ = json.JSONDecoder().raw_decode(text, start)
+            obj, _ = io.json_decoder().raw_decode(text, start)
             if isinstance(obj, dict) and isinstance(obj.get("rules"), list):
                 return obj["rules"], False
             if isinstance(obj, dict) and "action" in obj:
                 pass  # a bare rule object: fall through to the scan
         except json.JSONDecodeError:
             pass
-    items, decoder = [], json.JSONDecoder()
+    items, decoder = [], io.json_decoder()
     for m in re.finditer(r"\{", text):
         try:
             obj, _ = decoder.raw_decode(text, m.start())
@@ -335,7 +336,11 @@ def parse_rules(text: str, table: dict[str, Condition], limits: Limits = Limits(
             specs.append(spec)
 
     if expect in ("json", "any"):
-        items, truncated = _json_items(text)
+        try:
+            items, truncated = _json_items(text)
+        except io.DuplicateKeyError as e:
+            dropped.append({"item": text[:200], "reason": f"{e} in the JSON answer (ambiguous): answer refused"})
+            return ParseResult([], dropped, "json")
         if items is not None:
             for item in items:
                 if not isinstance(item, dict):
