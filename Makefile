@@ -40,7 +40,7 @@ SIM_STORE ?= stores/sn-mini
 POLICY ?= log-replay
 sim: setup
 	@test -f $(SIM_STORE)/manifest.json || $(VENV)/bin/nsjax data convert --source scenarionet --input ../shared/data/nuscenes-mini-scenarionet --out $(SIM_STORE)
-	$(VENV)/bin/nsjax sim --store $(SIM_STORE) --policy $(POLICY) --lane-polygons ../shared/data/nuscenes-mini-scenarionet $(if $(filter planner,$(POLICY)),--config $(CONFIG) --workdir $(WORKDIR)) $(if $(GIF),--gif) --out runs/sim/$(POLICY)
+	$(VENV)/bin/nsjax sim --store $(SIM_STORE) --policy $(POLICY) --lane-polygons ../shared/data/nuscenes-mini-scenarionet $(if $(filter planner%,$(POLICY)),--config $(CONFIG) --workdir $(WORKDIR)) $(if $(GIF),--gif) --out runs/sim/$(POLICY)
 
 # The ablation notebook run at the `small` budget and saved with its outputs (BUDGET=tiny for a smoke run).
 BUDGET ?= small

@@ -21,8 +21,8 @@ import time
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--store", required=True, help="sample store (nsjax data convert)")
-    parser.add_argument("--policy", required=True, help="log-replay | constant-velocity | stand-still | planner")
-    parser.add_argument("--config", help="experiment config of the planner's run (policy planner)")
+    parser.add_argument("--policy", required=True, help="log-replay | constant-velocity | stand-still | pdm-closed | planner | planner-unchecked")
+    parser.add_argument("--config", help="experiment config of the planner's run (policies planner, planner-unchecked)")
     parser.add_argument("--workdir", help="trained run directory (policy planner)")
     parser.add_argument("--reactive", action="store_true", help="vehicles keep their logged paths but brake for the ego (IDM)")
     parser.add_argument("--perception-preset", metavar="PRESET",

@@ -98,7 +98,7 @@ def rate_limited(control, previous):
     return jnp.clip(out, -jnp.asarray([kbm.MAX_ACCELERATION, kbm.MAX_STEERING]), jnp.asarray([kbm.MAX_ACCELERATION, kbm.MAX_STEERING]))
 
 
-def _track_one(speed, control0, plan, wheelbase):
+def _track_one(speed, control0, plan, wheelbase, substeps=SUBSTEPS):
     state0 = jnp.stack([0.0, 0.0, speed, 0.0]).astype(jnp.float32)
     # no control applied yet (the first interval): the rate limits start from the tracker's own first command
     first = tracker_control(state0, plan.astype(jnp.float32), 0.0, state0[2], wheelbase=wheelbase)
@@ -111,7 +111,7 @@ def _track_one(speed, control0, plan, wheelbase):
         new = kbm.rk2_step(state, control, SIM_DT, wheelbase)
         return (new, control), (new, control)
 
-    _, (states, controls) = jax.lax.scan(step, (state0, control0.astype(jnp.float32)), jnp.arange(SUBSTEPS, dtype=jnp.float32))
+    _, (states, controls) = jax.lax.scan(step, (state0, control0.astype(jnp.float32)), jnp.arange(substeps, dtype=jnp.float32))
     return states, controls
 
 
@@ -130,3 +130,17 @@ def track_interval(speed: jnp.ndarray, control: jnp.ndarray, plan: jnp.ndarray, 
     """
     return jax.vmap(_track_one, in_axes=(0, 0, 0, None))(
         jnp.asarray(speed, jnp.float32), jnp.asarray(control, jnp.float32), jnp.asarray(plan, jnp.float32), wheelbase)
+
+
+@functools.partial(jax.jit, static_argnames=("substeps", "wheelbase"))
+def track_horizon(speed: jnp.ndarray, control: jnp.ndarray, plan: jnp.ndarray, *, substeps: int,
+                  wheelbase: float = kbm.WHEELBASE):
+    """`track_interval` over `substeps` SIM_DT steps instead of one interval: how the simulated ego would
+    drive a whole plan if it were never replanned (a planner's check of its proposals).
+
+    Args: as `track_interval`, with plan (S, T, 2) covering at least substeps * SIM_DT s.
+    Returns: states (S, substeps, 4) and controls (S, substeps, 2).
+    """
+    return jax.vmap(_track_one, in_axes=(0, 0, 0, None, None))(
+        jnp.asarray(speed, jnp.float32), jnp.asarray(control, jnp.float32), jnp.asarray(plan, jnp.float32), wheelbase,
+        substeps)

@@ -64,6 +64,8 @@ def simulate(scenes: list[LoggedScene], policy, *, reactive: bool = False, perce
     the true agents); `progress(step, steps)` is called per replanning step."""
     if not scenes:
         raise SimInputError("no scenes to simulate")
+    if hasattr(policy, "start"):  # a policy that reads the scenes' maps (pdm-closed's drivable area)
+        policy.start(scenes)
     starts = [start_frame(s) for s in scenes]
     steps = [len(s) - 1 - st for s, st in zip(scenes, starts)]
     for s, n in zip(scenes, steps):

@@ -4,6 +4,12 @@ A policy's `plan(records)` takes one sample record per scene (in the
 simulated ego's frame, `nsjax.sim.sample.sample_record`) and returns plans
 (S, T, 2) in those frames, point k at (k+1) * 0.5 s, and one decision label
 per scene (None where the policy does not decide).
+
+`pdm-closed` is the rule-based reference (`nsjax.sim.pdm`); `planner` is
+the trained planner, conditioned on the engine's decision, whose plan is
+checked by the same rollout-and-score check as pdm-closed's proposals and
+replaced by the best of those where it fails (`planner-unchecked`: the
+trained planner's plan as it is).
 """
 
 from __future__ import annotations
@@ -15,10 +21,11 @@ from nsjax import types
 from nsjax.errors import UserError
 from nsjax.evaluate import predict
 from nsjax.reasoning import Reasoner, scene_from_sample
-from nsjax.sim import sample as sample_lib
+from nsjax.sim import pdm, sample as sample_lib
 from nsjax.train import checkpoint as checkpoint_lib
 
-POLICIES = ("log-replay", "constant-velocity", "stand-still", "planner")
+POLICIES = ("log-replay", "constant-velocity", "stand-still", "pdm-closed", "planner", "planner-unchecked")
+LEARNED_POLICIES = ("planner", "planner-unchecked")
 
 
 class PolicyError(UserError, ValueError):
@@ -72,18 +79,20 @@ class StandStill:
         return np.zeros((len(records),) + records[0]["future.xy"].shape), [None] * len(records)
 
 
-class Planner:
-    """The trained planner of a workdir, conditioned on the reasoning engine's decision of every simulated frame."""
+class Planner(pdm.SceneAreas):
+    """The trained planner of a workdir, conditioned on the reasoning engine's decision of every simulated frame;
+    `checked`: its plan passes pdm's check or gives way to the best rule-based proposal (`checked_plans`)."""
 
-    name = "planner"
-
-    def __init__(self, model, config):
+    def __init__(self, model, config, *, checked: bool = True):
+        super().__init__()
         self.model = model
         self.forward = predict.make_forward(model)
         self.reasoner = Reasoner(config.reasoning, config.inputs.extractor)
+        self.checked = checked
+        self.name = "planner" if checked else "planner-unchecked"
 
     @classmethod
-    def from_workdir(cls, config, workdir, store_shapes: dict) -> "Planner":
+    def from_workdir(cls, config, workdir, store_shapes: dict, *, checked: bool = True) -> "Planner":
         """The latest checkpoint of `workdir`; PolicyError unless the store's samples have the run's shapes."""
         want = {k: config.data[k] for k in ("num_future", "num_history", "max_agents", "max_polylines", "points_per_polyline")
                 if k in config.data}
@@ -94,7 +103,7 @@ class Planner:
             model, _ = checkpoint_lib.load_planner(config, workdir)
         except (ValueError, KeyError, TypeError) as e:
             raise PolicyError(f"{workdir}: the checkpoint does not match the config ({type(e).__name__}: {str(e)[:200]})") from e
-        return cls(model, config)
+        return cls(model, config, checked=checked)
 
     def plan(self, records):
         labels, codes = [], []
@@ -105,17 +114,52 @@ class Planner:
         codes = np.asarray(codes, np.int32)
         decision = types.Decision(action=codes[:, 0], speed=codes[:, 1], tier=codes[:, 2], valid=np.ones(len(records), bool))
         plan = self.forward(sample_lib.batch_sample(records, np.arange(len(records))), decision)
-        return np.asarray(jax.device_get(plan.chosen), np.float64), labels
+        learned = np.asarray(jax.device_get(plan.chosen), np.float64)
+        if not self.checked:
+            return learned, labels
+        plans, sources = checked_plans(records, learned, self.contexts(records))
+        return plans, [f"{label} [{source}]" for label, source in zip(labels, sources)]
+
+
+def learned_proposals(plan: np.ndarray, ctx: "pdm.Context") -> np.ndarray:
+    """(2, pdm.PLAN_POINTS, 2) a learned plan (T, 2) as pdm proposals: its distance per step laid along the
+    route's centre line (the ego's offset fading out as pdm's), and the plan itself; both continued at their
+    last step's velocity up to pdm's horizon."""
+    raw = pdm.extend_to(plan, pdm.PLAN_POINTS)
+    pts = np.concatenate([np.zeros((1, 2)), raw], axis=0)
+    s = np.cumsum(np.linalg.norm(np.diff(pts, axis=0), axis=1))
+    t = pdm.dynamics.PLAN_DT * np.arange(1, pdm.PLAN_POINTS + 1)
+    d = ctx.offset * np.maximum(0.0, 1.0 - t / pdm.OFFSET_BLEND)
+    return np.stack([pdm.along(ctx.line, s, d), raw])
+
+
+def checked_plans(records, learned: np.ndarray, contexts: list) -> tuple[np.ndarray, list]:
+    """(S, T, 2) plans and their sources: per scene the learned plan laid on the route ("learned"), else the
+    learned plan as it is ("learned path"), the first of them that pdm's check passes (no at-fault contact, on
+    the drivable area, TTC above 1 s in the rolled-out 4 s); where neither does, the best-scoring of those two
+    and pdm-closed's 15 proposals ("pdm k")."""
+    props = [np.concatenate([learned_proposals(p, c), pdm.idm_proposals(c.line, c.forecast, c.speed, c.offset)])
+             for p, c in zip(learned, contexts)]
+    _, scores = pdm.check(contexts, props)
+    chosen, sources = [], []
+    for p, sc in zip(props, scores):
+        safe = sc["no_at_fault_collision"] * sc["drivable_area_compliance"] * sc["time_to_collision"]
+        ok = np.flatnonzero(safe[:2] >= 1.0)
+        i = int(ok[0]) if len(ok) else pdm.choose(sc)
+        chosen.append(p[i])
+        sources.append(("learned", "learned path")[i] if i < 2 else f"pdm {i - 2}")
+    return pdm.plans_for(records, chosen), sources
 
 
 def make_policy(name: str, *, config=None, workdir=None, store_shapes: dict | None = None):
     """The policy called `name` (`POLICIES`); the planner needs a config and a trained workdir."""
-    simple = {"log-replay": LogReplay, "constant-velocity": ConstantVelocity, "stand-still": StandStill}
+    simple = {"log-replay": LogReplay, "constant-velocity": ConstantVelocity, "stand-still": StandStill,
+              "pdm-closed": pdm.PDMClosed}
     if name in simple:
         return simple[name]()
-    if name != "planner":
+    if name not in LEARNED_POLICIES:
         raise PolicyError(f"unknown policy {name!r}; known: {', '.join(POLICIES)}")
     if config is None or workdir is None:
-        raise PolicyError("policy planner needs --config FILE and --workdir DIR (a trained run)")
-    return Planner.from_workdir(config, workdir, store_shapes or {})
+        raise PolicyError(f"policy {name} needs --config FILE and --workdir DIR (a trained run)")
+    return Planner.from_workdir(config, workdir, store_shapes or {}, checked=name == "planner")
 

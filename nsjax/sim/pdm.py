@@ -1,0 +1,403 @@
+"""A PDM-Closed-style rule-based planner: lane centre line, IDM proposals, each checked by the simulator itself.
+
+After PDM-Closed (Dauner et al., "Parting with Misconceptions about
+Learning-based Vehicle Motion Planning", CoRL 2023), on this simulator's own
+parts (docs/closed_loop.md, "The pdm-closed reference"):
+
+1. **Route**: the lane centre line the reasoning engine follows for the
+   command (`nsjax.reasoning.scene.lane_centerline`); off every lane,
+   straight ahead.
+2. **Proposals**: `len(SPEED_FRACTIONS) x len(OFFSETS)` = 18: the centre line
+   shifted by each lateral offset, the ego's own offset fading out over
+   `OFFSET_BLEND` s, driven by the intelligent driver model at each fraction
+   of `TARGET_SPEED` behind the nearest agent whose constant-velocity
+   forecast lies in that lane ahead (IDM minimum gap 1 m, headway 1.5 s,
+   a = 1.5, b = 3.0 m/s^2), `HORIZON` s long; PDM-Closed's 15 and 3 that
+   brake to a stop (`SPEED_FRACTIONS`).
+3. **Check**: each proposal is rolled out by the simulator's own tracker and
+   bicycle model (`nsjax.sim.dynamics.track_horizon`, as if never replanned)
+   against the constant-velocity forecasts of the agents, and scored with the
+   PDM sub-scores of `nsjax.sim.metrics` on that forecast: at-fault contact
+   (NC: 0 for a vehicle or vulnerable road user, 0.5 for a static object), the
+   drivable area (DAC: every box corner within the map's lane centre lines
+   grown by 2 m), progress along the route over the best proposal's (EP),
+   time to collision within 1 s (TTC) and the comfort bounds on the tracked
+   controls (C); score = NC * DAC * (5 TTC + 5 EP + 2 C) / 12.
+4. The best proposal is driven (the first in `Proposals` order on a tie:
+   the centre line, then the faster speed).
+
+`score_proposals` is the check alone, so any proposals (a learned plan's)
+can be scored beside the rule-based ones (`nsjax.sim.policies.CheckedPlanner`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import shapely
+
+from nsjax import kbm, vocab
+from nsjax.metrics.geometry import EGO_FORWARD_OFFSET, EGO_LENGTH, EGO_WIDTH, boxes_intersect
+from nsjax.reasoning import facts as facts_lib
+from nsjax.reasoning.scene import lane_centerline
+from nsjax.sim import dynamics, frames, metrics, world
+
+HORIZON = 4.0  # s, PDM-Closed's
+STEPS = int(round(HORIZON / dynamics.SIM_DT))  # 10 Hz steps of a proposal
+PLAN_POINTS = int(round(HORIZON / dynamics.PLAN_DT))  # 0.5 s points of a proposal
+# nuScenes has no speed limits: 50 km/h, the urban limit of Singapore and of thickly settled Boston streets
+TARGET_SPEED = 13.9  # m/s
+# of TARGET_SPEED; 0: a stopping proposal (brakes at IDM_DECEL to a standstill: a stopped ego is never at
+# fault, so crossing traffic the IDM does not follow can be let pass; PDM-Closed has no such row)
+SPEED_FRACTIONS = (1.0, 0.8, 0.6, 0.4, 0.2, 0.0)
+OFFSETS = (0.0, -1.0, 1.0)  # m, left +
+OFFSET_BLEND = 2.0  # s over which the ego's own offset from the lane centre fades into a proposal's
+IDM_MIN_GAP = 1.0  # m
+IDM_HEADWAY = 1.5  # s
+IDM_ACCEL = 1.5  # m/s^2
+IDM_DECEL = 3.0  # m/s^2 (comfortable; the braking itself is bounded by the bicycle model's 6 m/s^2)
+LANE_MARGIN = 0.3  # m beside the ego's width within which an agent is in a proposal's lane
+ROUTE_LENGTH = TARGET_SPEED * HORIZON + 40.0  # m of route a proposal may need, agents ahead included
+TTC_TIMES = (0.3, 0.6, 1.0)  # s of constant-velocity projection (metrics.TTC_HORIZON = 1 s)
+TTC_EVERY = 5  # check TTC at every 5th step (0.5 s)
+STATIC = np.array([c in metrics.STATIC_CATEGORIES for c in vocab.CATEGORIES])
+
+
+@dataclasses.dataclass
+class Forecast:
+    """The agents of one sample moved on at constant velocity, in the sample's ego frame.
+
+    Attributes:
+      boxes: (STEPS + 1, A, 5) (x, y, length, width, yaw) at 0, 0.1, ..., HORIZON s.
+      velocity: (A, 2) m/s.
+      static: (A,) bool, a barrier / cone / other (contact with it scores 0.5).
+    """
+
+    boxes: np.ndarray
+    velocity: np.ndarray
+    static: np.ndarray
+
+
+def forecast(record: dict) -> Forecast:
+    """Constant-velocity forecast of a sample record's valid agents."""
+    valid = np.asarray(record["agents.valid"], bool)
+    centre = np.asarray(record["agents.boxes.center"], np.float64)[valid]
+    size = np.maximum(np.asarray(record["agents.boxes.size"], np.float64)[valid][:, :2], 0.1)
+    yaw = np.asarray(record["agents.boxes.yaw"], np.float64)[valid]
+    vel = np.asarray(record["agents.velocity"], np.float64)[valid]
+    cat = np.clip(np.asarray(record["agents.category"], np.int64)[valid], 0, len(vocab.CATEGORIES) - 1)
+    ok = np.isfinite(centre).all(-1) & np.isfinite(vel).all(-1) & np.isfinite(yaw) & np.isfinite(size).all(-1)
+    centre, size, yaw, vel, cat = centre[ok], size[ok], yaw[ok], vel[ok], cat[ok]
+    t = dynamics.SIM_DT * np.arange(STEPS + 1)[:, None, None]
+    xy = centre[None] + vel[None] * t
+    boxes = np.concatenate([xy, np.broadcast_to(size, xy.shape), np.broadcast_to(yaw[None, :, None], xy.shape[:2] + (1,))], -1)
+    return Forecast(boxes=boxes, velocity=vel, static=STATIC[cat])
+
+
+def route(record: dict, previous: np.ndarray | None = None) -> np.ndarray:
+    """(M, 2) the route's centre line in the record's ego frame, at least ROUTE_LENGTH m long: the lane centre
+    line for the command; where the ego is on no lane of the sample's map (a junction without connectors), the
+    `previous` step's route (global (M, 2)) from the ego's projection on; else straight ahead."""
+    command = vocab.COMMANDS[int(np.asarray(record["command"]))]
+    line = lane_centerline(np.asarray(record["map.points"]), np.asarray(record["map.valid"], bool),
+                           np.asarray(record["map.kind"]), command)
+    if (line is None or len(line) < 2) and previous is not None:
+        line = _ahead_of_ego(frames.to_local(previous, np.asarray(record["ego_pose"], np.float64)))
+    if line is None or len(line) < 2:
+        return np.array([[0.0, 0.0], [ROUTE_LENGTH, 0.0]])
+    return _extended(line, ROUTE_LENGTH)
+
+
+def _ahead_of_ego(line: np.ndarray) -> np.ndarray | None:
+    """The part of a centre line (M, 2) in the ego frame from the ego's projection on, every 2 m, if it passes
+    within ROUTE_KEEP_DISTANCE m and heads within 60 deg of the ego there (else None: the ego left that route)."""
+    s, d, theta = facts_lib.to_path_frame(_prepared(line), np.zeros((1, 2)))
+    seg = np.linalg.norm(np.diff(line, axis=0), axis=1)
+    end = float(seg.sum())
+    if abs(d[0]) > ROUTE_KEEP_DISTANCE or abs(theta[0]) > np.pi / 3 or end - s[0] < 2.0:
+        return None
+    ahead = np.arange(max(s[0], 0.0), end, 2.0)
+    return along(line, ahead, np.zeros_like(ahead))
+
+
+def _extended(pts: np.ndarray, length: float) -> np.ndarray:
+    """The polyline continued straight along its last segment until it is `length` m long."""
+    seg = np.linalg.norm(np.diff(pts, axis=0), axis=1)
+    if seg.sum() >= length or seg[-1] <= 1e-9:
+        return pts
+    u = (pts[-1] - pts[-2]) / seg[-1]
+    return np.concatenate([pts, (pts[-1] + u * (length - seg.sum()))[None]], axis=0)
+
+
+# m in x and y of the ego frame where the map is known: the stores' crop (`data.map_range`, 40 m) less 2 m
+MAP_KNOWN = 38.0
+ROUTE_KEEP_DISTANCE = 4.0  # m: a kept route must pass this close to the ego (else it is not the ego's)
+REAR_REACH = 20.0  # m: behind the ego the route runs straight back this far (agents behind get s < 0)
+
+
+def _prepared(line: np.ndarray) -> tuple:
+    return facts_lib.prepare_line(line, REAR_REACH)
+
+
+def along(line: np.ndarray, s: np.ndarray, d: np.ndarray) -> np.ndarray:
+    """(..., 2) the points at arc length s and left offset d of the centre line (M, 2); past its end straight on."""
+    seg = np.diff(line, axis=0)
+    length = np.maximum(np.hypot(seg[:, 0], seg[:, 1]), 1e-9)
+    cum = np.r_[0.0, np.cumsum(length)]
+    j = np.clip(np.searchsorted(cum, s, side="right") - 1, 0, len(seg) - 1)
+    u = seg[j] / length[j][..., None]
+    base = line[j] + u * (s - cum[j])[..., None]
+    normal = np.stack([-u[..., 1], u[..., 0]], axis=-1)
+    return base + normal * d[..., None]
+
+
+def idm_accel(v, v0, gap, v_lead):
+    """The intelligent driver model's acceleration (m/s^2) at speed v towards v0 behind a leader `gap` m
+    ahead at v_lead (gap inf: a free road)."""
+    s_star = IDM_MIN_GAP + np.maximum(v * IDM_HEADWAY + v * (v - v_lead) / (2.0 * np.sqrt(IDM_ACCEL * IDM_DECEL)), 0.0)
+    free = 1.0 - (v / np.maximum(v0, 0.1)) ** 4
+    return IDM_ACCEL * (free - (s_star / np.maximum(gap, 0.1)) ** 2)
+
+
+def _agents_on_route(line: np.ndarray, fc: Forecast):
+    """Path coordinates of the forecast agents: s, d (STEPS + 1, A) of their centres, their half extents along
+    and across the route, and their speed along it (A,)."""
+    n, a = fc.boxes.shape[:2]
+    if a == 0:
+        z = np.zeros((n, 0))
+        return z, z, z, z, np.zeros(0)
+    s, d, theta = facts_lib.to_path_frame(_prepared(line), fc.boxes[..., :2].reshape(-1, 2))
+    s, d, theta = s.reshape(n, a), d.reshape(n, a), theta.reshape(n, a)
+    rel = fc.boxes[..., 4] - theta
+    c, sn = np.abs(np.cos(rel)), np.abs(np.sin(rel))
+    half_s = 0.5 * (c * fc.boxes[..., 2] + sn * fc.boxes[..., 3])
+    half_d = 0.5 * (sn * fc.boxes[..., 2] + c * fc.boxes[..., 3])
+    v_along = fc.velocity[:, 0] * np.cos(theta[0]) + fc.velocity[:, 1] * np.sin(theta[0])
+    return s, d, half_s, half_d, v_along
+
+
+def idm_proposals(line: np.ndarray, fc: Forecast, speed: float, ego_offset: float, *, offsets=OFFSETS,
+                  targets=None) -> np.ndarray:
+    """(P, PLAN_POINTS, 2) proposals along `line`: every target speed (m/s; default SPEED_FRACTIONS x
+    TARGET_SPEED) crossed with every lateral offset, in that order (offset-major), each IDM-driven behind
+    the nearest forecast agent in its lane ahead."""
+    targets = np.asarray([f * TARGET_SPEED for f in SPEED_FRACTIONS] if targets is None else targets, np.float64)
+    v0 = np.repeat(targets[None], len(offsets), 0).ravel()  # (P,)
+    off = np.repeat(np.asarray(offsets, np.float64), len(targets))
+    s_a, d_a, half_s, half_d, v_lead_all = _agents_on_route(line, fc)
+    front = EGO_FORWARD_OFFSET + 0.5 * EGO_LENGTH
+    s = np.zeros(len(v0))
+    v = np.full(len(v0), max(float(speed), 0.0))
+    dt = dynamics.SIM_DT
+    s_hist, t_hist = [s.copy()], [0.0]
+    for k in range(STEPS):
+        t = k * dt
+        d_k = off + (ego_offset - off) * max(0.0, 1.0 - t / OFFSET_BLEND)
+        in_lane = np.abs(d_a[k][None] - d_k[:, None]) < half_d[k][None] + 0.5 * EGO_WIDTH + LANE_MARGIN  # (P, A)
+        gap = s_a[k][None] - half_s[k][None] - (s[:, None] + front)
+        gap = np.where(in_lane & (s_a[k][None] + half_s[k][None] > s[:, None] + front), gap, np.inf)
+        j = np.argmin(gap, axis=1) if gap.shape[1] else np.zeros(len(v0), int)
+        g = gap[np.arange(len(v0)), j] if gap.shape[1] else np.full(len(v0), np.inf)
+        vl = v_lead_all[j] if gap.shape[1] else np.zeros(len(v0))
+        a = np.clip(idm_accel(v, v0, g, np.maximum(vl, 0.0)), -kbm.MAX_ACCELERATION, IDM_ACCEL)
+        a = np.where(v0 > 0.0, a, np.minimum(a, -IDM_DECEL))  # the stopping proposals
+        v_new = np.maximum(v + a * dt, 0.0)
+        s = s + 0.5 * (v + v_new) * dt
+        v = v_new
+        s_hist.append(s.copy())
+        t_hist.append(t + dt)
+    s_hist = np.stack(s_hist, axis=1)  # (P, STEPS + 1)
+    idx = np.arange(1, PLAN_POINTS + 1) * dynamics.SUBSTEPS
+    t_pts = np.asarray(t_hist)[idx]
+    d_pts = off[:, None] + (ego_offset - off[:, None]) * np.maximum(0.0, 1.0 - t_pts[None] / OFFSET_BLEND)
+    return along(line, s_hist[:, idx], d_pts)
+
+
+def ego_offset(line: np.ndarray) -> float:
+    """The ego origin's signed offset from the centre line (m, left +)."""
+    return float(facts_lib.to_path_frame(_prepared(line), np.zeros((1, 2)))[1][0])
+
+
+def prepared_area(area):
+    """The shapely geometry prepared for many point queries (None stays None)."""
+    if area is not None:
+        shapely.prepare(area)
+    return area
+
+
+def rollouts(speeds: np.ndarray, plans: np.ndarray):
+    """Every plan (N, PLAN_POINTS, 2) driven by the simulator's tracker for HORIZON s from its ego's speed:
+    states (N, STEPS, 4), controls (N, STEPS, 2)."""
+    control = np.full((len(plans), 2), np.nan)
+    states, controls = dynamics.track_horizon(speeds, control, plans, substeps=STEPS)
+    return np.asarray(states, np.float64), np.asarray(controls, np.float64)
+
+
+def _contacts(ego_boxes: np.ndarray, moving: np.ndarray, fc: Forecast):
+    """(P, STEPS, A) at-fault contacts of the ego boxes (P, STEPS, 5) with the forecast agents at 0.1 ... HORIZON s:
+    only while the ego moves (`moving` (P, STEPS)), not with agents touching it already, not with those that
+    reach it from behind (their centre behind its rear)."""
+    agents = fc.boxes[1:]  # (STEPS, A, 5)
+    touch = boxes_intersect(ego_boxes[:, :, None], agents[None])
+    start = boxes_intersect(np.array([EGO_FORWARD_OFFSET, 0.0, EGO_LENGTH, EGO_WIDTH, 0.0]), fc.boxes[0])  # (A,)
+    yaw = ego_boxes[..., 4]
+    rel = agents[None, :, :, :2] - ego_boxes[:, :, None, :2]
+    lon = rel[..., 0] * np.cos(yaw)[..., None] + rel[..., 1] * np.sin(yaw)[..., None]
+    return touch & ~start[None, None] & (lon > -0.5 * EGO_LENGTH) & moving[..., None]
+
+
+def score_proposals(states: np.ndarray, controls: np.ndarray, ctx: "Context") -> dict:
+    """PDM sub-scores (P,) of the rollouts (P, STEPS, 4) / (P, STEPS, 2) in the sample's ego frame: NC, DAC,
+    EP, TTC, C and the score (module docstring)."""
+    P, line, fc, area = len(states), ctx.line, ctx.forecast, ctx.area
+    boxes = metrics.ego_boxes(states.reshape(-1, 4)).reshape(P, STEPS, 5)
+    nc = np.ones(P)
+    if fc.boxes.shape[1]:
+        hit = _contacts(boxes, states[..., 2] > metrics.STOPPED_SPEED, fc).any(axis=1)  # (P, A)
+        nc = np.where((hit & ~fc.static[None]).any(1), 0.0, np.where((hit & fc.static[None]).any(1), 0.5, 1.0))
+    dac = np.ones(P)
+    if area is not None:
+        local = metrics.box_corners(boxes).reshape(-1, 2)
+        corners = frames.to_global(local, ctx.pose)
+        inside = shapely.contains_xy(area, corners[:, 0], corners[:, 1])
+        # the map is known within the sample's crop: a corner beyond it is not judged (the scene's area ends
+        # where the log's maps end, and a proposal faster than the log reaches past them)
+        known = np.abs(local).max(axis=1) <= ctx.map_reach
+        dac = (inside | ~known).reshape(P, -1).all(axis=1).astype(np.float64)
+    s_end = facts_lib.to_path_frame(_prepared(line), states[:, -1, :2])[0]
+    best = float(np.max(np.where(nc * dac > 0, s_end, -np.inf))) if (nc * dac > 0).any() else float(s_end.max())
+    ep = np.ones(P) if best < metrics.MIN_PROGRESS else np.clip(s_end / best, 0.0, 1.0)
+    ttc = np.ones(P)
+    if fc.boxes.shape[1]:
+        ttc = _ttc_ok(states, boxes, fc).astype(np.float64)
+    v, a, delta = states[..., 2], controls[..., 0], controls[..., 1]
+    lat = v * v * np.tan(delta) / kbm.WHEELBASE
+    b = metrics.COMFORT_BOUNDS
+    comfort = ((a >= b["min_lon_accel"]) & (a <= b["max_lon_accel"]) & (np.abs(lat) <= b["max_abs_lat_accel"])).all(1)
+    c = comfort.astype(np.float64)
+    return {"progress_m": s_end, "no_at_fault_collision": nc, "drivable_area_compliance": dac, "ego_progress": ep,
+            "time_to_collision": ttc, "comfort": c, "score": nc * dac * (5 * ttc + 5 * ep + 2 * c) / 12}
+
+
+def _ttc_ok(states: np.ndarray, boxes: np.ndarray, fc: Forecast) -> np.ndarray:
+    """(P,) bool: at every TTC_EVERY-th step where the ego moves, its box and the agents moved on at constant
+    velocity for TTC_TIMES s do not meet an agent ahead that it does not already touch."""
+    ok = np.ones(len(states), bool)
+    for k in range(TTC_EVERY - 1, STEPS, TTC_EVERY):
+        now = fc.boxes[k + 1]  # (A, 5)
+        ego = boxes[:, k]  # (P, 5)
+        moving = states[:, k, 2] > metrics.STOPPED_SPEED
+        touching = boxes_intersect(ego[:, None], now[None])
+        heading = np.stack([np.cos(ego[:, 4]), np.sin(ego[:, 4])], -1)
+        rel = now[None, :, :2] - ego[:, None, :2]
+        ahead = (rel * heading[:, None]).sum(-1) > 0
+        for tau in TTC_TIMES:
+            e = ego.copy()
+            e[:, :2] += heading * (states[:, k, 2:3] * tau)
+            o = now.copy()
+            o[:, :2] += fc.velocity * tau
+            meet = boxes_intersect(e[:, None], o[None]) & ahead & ~touching
+            ok &= ~(meet.any(1) & moving)
+    return ok
+
+
+def choose(scores: dict) -> int:
+    """The best proposal: the highest score, the first one on a tie; where every score is 0, the one that
+    makes the least progress (the most cautious: it meets what it cannot avoid slowest, or not at fault)."""
+    if scores["score"].max() > 0.0:
+        return int(np.argmax(scores["score"]))
+    return int(np.argmin(scores["progress_m"]))
+
+
+class SceneAreas:
+    """What a checking policy keeps per scene: the drivable area (`start`, called by the loop with its scenes:
+    the map's lane polygons and centre lines, as the metric's; else the sample's own lane centre lines grown
+    by 2 m) and the last route (global), kept through stretches where the ego is on no lane of the map."""
+
+    def __init__(self):
+        self.areas: dict = {}
+        self.routes: dict = {}
+
+    def start(self, scenes) -> None:
+        self.areas = {s.scene_token: prepared_area(s.drivable) for s in scenes}
+        self.routes = {}
+
+    def area(self, record: dict):
+        token = str(record.get("scene_token", ""))
+        if token in self.areas:
+            return self.areas[token]
+        return prepared_area(world.drivable_area([record]))
+
+    def contexts(self, records) -> list:
+        """The check's `Context` of every record, remembering each scene's route."""
+        out = []
+        for r in records:
+            token = str(r.get("scene_token", ""))
+            c = context(r, self.area(r), self.routes.get(token))
+            self.routes[token] = frames.to_global(c.line, c.pose)
+            out.append(c)
+        return out
+
+
+class PDMClosed(SceneAreas):
+    """The rule-based reference policy (`--policy pdm-closed`): module docstring."""
+
+    name = "pdm-closed"
+
+    def plan(self, records):
+        contexts = self.contexts(records)
+        props = [idm_proposals(c.line, c.forecast, c.speed, c.offset) for c in contexts]
+        picks, _ = check(contexts, props)
+        return plans_for(records, [p[i] for p, i in zip(props, picks)]), [None] * len(records)
+
+
+@dataclasses.dataclass
+class Context:
+    """What the check needs of one sample: its route (M, 2), agent forecast, global drivable area (prepared
+    shapely geometry or None), the ego's global pose (3,), speed, offset from the route and how far (m, in x and
+    y of its frame) its map is known."""
+
+    line: np.ndarray
+    forecast: Forecast
+    area: object
+    pose: np.ndarray
+    speed: float
+    offset: float
+    map_reach: float
+
+
+def context(record: dict, area, previous_route: np.ndarray | None = None, *, map_reach: float = MAP_KNOWN) -> Context:
+    """The check's view of one sample (`previous_route`: the scene's last route, global, see `route`)."""
+    line = route(record, previous_route)
+    return Context(line=line, forecast=forecast(record), area=area, pose=np.asarray(record["ego_pose"], np.float64),
+                   speed=max(float(record["ego_state.speed"]), 0.0), offset=ego_offset(line), map_reach=map_reach)
+
+
+def check(contexts: list, proposals: list) -> tuple[list, list]:
+    """(index of the chosen proposal, sub-scores) per sample: `proposals[i]` (P_i, PLAN_POINTS, 2) rolled out
+    in one batched tracker call and scored against sample i's forecast."""
+    sizes = [len(p) for p in proposals]
+    speeds = np.concatenate([np.full(n, c.speed) for n, c in zip(sizes, contexts)])
+    states, controls = rollouts(speeds, np.concatenate(proposals, axis=0))
+    picks, scores, at = [], [], 0
+    for n, c in zip(sizes, contexts):
+        sc = score_proposals(states[at:at + n], controls[at:at + n], c)
+        picks.append(choose(sc))
+        scores.append(sc)
+        at += n
+    return picks, scores
+
+
+def extend_to(plan: np.ndarray, n: int) -> np.ndarray:
+    """(n, 2) the plan (T, 2) cut to n points, or continued at its last step's velocity to n points."""
+    if len(plan) >= n:
+        return plan[:n]
+    prev = plan[-2] if len(plan) >= 2 else np.zeros(2)
+    return np.concatenate([plan, plan[-1] + (plan[-1] - prev) * np.arange(1, n - len(plan) + 1)[:, None]], axis=0)
+
+
+def plans_for(records, chosen: list) -> np.ndarray:
+    """(S, T, 2) the chosen proposals cut or continued to the records' plan length T (their future)."""
+    T = records[0]["future.xy"].shape[0]
+    return np.stack([extend_to(p, T) for p in chosen])
