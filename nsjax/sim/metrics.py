@@ -154,10 +154,37 @@ def ego_progress(ego, logged_xy) -> tuple[float, float, float]:
 
 
 def _savgol(y, window: int, order: int, deriv: int = 0):
-    w = min(window, len(y) - (1 - len(y) % 2))  # odd, at most the series
+    """The Savitzky-Golay filter of y (..., N) along its last axis (a window longer than the series shrinks)."""
+    n = y.shape[-1]
+    w = min(window, n - (1 - n % 2))  # odd, at most the series
     if w <= order:
-        return np.gradient(y, SIM_DT) if deriv == 1 else (np.zeros_like(y) if deriv else y)
-    return savgol_filter(y, w, order, deriv=deriv, delta=SIM_DT, mode="interp")
+        return np.gradient(y, SIM_DT, axis=-1) if deriv == 1 else (np.zeros_like(y) if deriv else y)
+    return savgol_filter(y, w, order, deriv=deriv, delta=SIM_DT, mode="interp", axis=-1)
+
+
+def comfort_extremes(ego, controls, *, wheelbase: float = WHEELBASE) -> dict:
+    """The extreme value (...,) of every comfort quantity of the (..., N + 1, 4) states and the (..., N, 2)
+    controls that produced them (`comfort`); leading dims are independent trajectories."""
+    v, yaw = ego[..., 2], np.unwrap(ego[..., 3], axis=-1)
+    control = np.concatenate([controls[..., :1, :], controls], axis=-2)  # state k was reached under control k - 1
+    lon_acc = _savgol(control[..., 0], ACCEL_WINDOW, 2)
+    lat_acc = _savgol(v * v * np.tan(control[..., 1]) / wheelbase, ACCEL_WINDOW, 2)
+    lon_jerk = _savgol(lon_acc, JERK_WINDOW, 2, deriv=1)
+    jerk = _savgol(np.hypot(lon_acc, lat_acc), JERK_WINDOW, 2, deriv=1)
+    yaw_rate = _savgol(yaw, YAW_WINDOW, 2, deriv=1)
+    yaw_acc = _savgol(yaw, YAW_WINDOW, 3, deriv=2)
+    return {"min_lon_accel": lon_acc.min(-1), "max_lon_accel": lon_acc.max(-1),
+            "max_abs_lat_accel": np.abs(lat_acc).max(-1), "max_abs_yaw_rate": np.abs(yaw_rate).max(-1),
+            "max_abs_yaw_accel": np.abs(yaw_acc).max(-1), "max_abs_lon_jerk": np.abs(lon_jerk).max(-1),
+            "max_abs_jerk": np.abs(jerk).max(-1)}  # fmt: skip
+
+
+def within_comfort(ext: dict):
+    """(...,) bool: every extreme of `comfort_extremes` within nuPlan's bounds."""
+    ok = True
+    for k, b in COMFORT_BOUNDS.items():
+        ok = ok & (ext[k] >= b if k.startswith("min") else ext[k] <= b)
+    return ok
 
 
 def comfort(ego, controls, *, wheelbase: float = WHEELBASE) -> tuple[float, dict]:
@@ -167,20 +194,8 @@ def comfort(ego, controls, *, wheelbase: float = WHEELBASE) -> tuple[float, dict
     yaw rate and yaw acceleration the filter's derivatives of the heading (`YAW_WINDOW`)."""
     if len(controls) == 0:
         return 1.0, {}
-    v, yaw = ego[:, 2], np.unwrap(ego[:, 3])
-    control = np.concatenate([controls[:1], controls], axis=0)  # state k was reached under control k - 1
-    lon_acc = _savgol(control[:, 0], ACCEL_WINDOW, 2)
-    lat_acc = _savgol(v * v * np.tan(control[:, 1]) / wheelbase, ACCEL_WINDOW, 2)
-    lon_jerk = _savgol(lon_acc, JERK_WINDOW, 2, deriv=1)
-    jerk = _savgol(np.hypot(lon_acc, lat_acc), JERK_WINDOW, 2, deriv=1)
-    yaw_rate = _savgol(yaw, YAW_WINDOW, 2, deriv=1)
-    yaw_acc = _savgol(yaw, YAW_WINDOW, 3, deriv=2)
-    ext = {"min_lon_accel": float(lon_acc.min()), "max_lon_accel": float(lon_acc.max()),
-           "max_abs_lat_accel": float(np.abs(lat_acc).max()), "max_abs_yaw_rate": float(np.abs(yaw_rate).max()),
-           "max_abs_yaw_accel": float(np.abs(yaw_acc).max()), "max_abs_lon_jerk": float(np.abs(lon_jerk).max()),
-           "max_abs_jerk": float(np.abs(jerk).max())}  # fmt: skip
-    ok = all(ext[k] >= b if k.startswith("min") else ext[k] <= b for k, b in COMFORT_BOUNDS.items())
-    return float(ok), ext
+    ext = {k: float(v) for k, v in comfort_extremes(ego, controls, wheelbase=wheelbase).items()}
+    return float(within_comfort(ext)), ext
 
 
 def scene_track_ids(scene) -> np.ndarray:

@@ -261,9 +261,9 @@ def score_proposals(states: np.ndarray, controls: np.ndarray, ctx: "Context") ->
         local = metrics.box_corners(boxes).reshape(-1, 2)
         corners = frames.to_global(local, ctx.pose)
         inside = shapely.contains_xy(area, corners[:, 0], corners[:, 1])
-        # the map is known within the sample's crop: a corner beyond it is not judged (the scene's area ends
-        # where the log's maps end, and a proposal faster than the log reaches past them)
-        known = np.abs(local).max(axis=1) <= ctx.map_reach
+        # the map is known within a crop's reach of the ego: a corner beyond it is not judged (the scene's
+        # area ends where the log's maps end, and a proposal faster than the log reaches past them)
+        known = np.abs(local).max(axis=1) <= MAP_KNOWN
         dac = (inside | ~known).reshape(P, -1).all(axis=1).astype(np.float64)
     s_end = facts_lib.to_path_frame(_prepared(line), states[:, -1, :2])[0]
     best = float(np.max(np.where(nc * dac > 0, s_end, -np.inf))) if (nc * dac > 0).any() else float(s_end.max())
@@ -271,11 +271,9 @@ def score_proposals(states: np.ndarray, controls: np.ndarray, ctx: "Context") ->
     ttc = np.ones(P)
     if fc.boxes.shape[1]:
         ttc = _ttc_ok(states, boxes, fc).astype(np.float64)
-    v, a, delta = states[..., 2], controls[..., 0], controls[..., 1]
-    lat = v * v * np.tan(delta) / kbm.WHEELBASE
-    b = metrics.COMFORT_BOUNDS
-    comfort = ((a >= b["min_lon_accel"]) & (a <= b["max_lon_accel"]) & (np.abs(lat) <= b["max_abs_lat_accel"])).all(1)
-    c = comfort.astype(np.float64)
+    start = np.broadcast_to(np.array([0.0, 0.0, ctx.speed, 0.0]), (P, 1, 4))
+    c = metrics.within_comfort(metrics.comfort_extremes(np.concatenate([start, states], axis=1), controls))
+    c = c.astype(np.float64)
     return {"progress_m": s_end, "no_at_fault_collision": nc, "drivable_area_compliance": dac, "ego_progress": ep,
             "time_to_collision": ttc, "comfort": c, "score": nc * dac * (5 * ttc + 5 * ep + 2 * c) / 12}
 
@@ -355,8 +353,7 @@ class PDMClosed(SceneAreas):
 @dataclasses.dataclass
 class Context:
     """What the check needs of one sample: its route (M, 2), agent forecast, global drivable area (prepared
-    shapely geometry or None), the ego's global pose (3,), speed, offset from the route and how far (m, in x and
-    y of its frame) its map is known."""
+    shapely geometry or None), the ego's global pose (3,), speed and offset from the route."""
 
     line: np.ndarray
     forecast: Forecast
@@ -364,14 +361,13 @@ class Context:
     pose: np.ndarray
     speed: float
     offset: float
-    map_reach: float
 
 
-def context(record: dict, area, previous_route: np.ndarray | None = None, *, map_reach: float = MAP_KNOWN) -> Context:
+def context(record: dict, area, previous_route: np.ndarray | None = None) -> Context:
     """The check's view of one sample (`previous_route`: the scene's last route, global, see `route`)."""
     line = route(record, previous_route)
     return Context(line=line, forecast=forecast(record), area=area, pose=np.asarray(record["ego_pose"], np.float64),
-                   speed=max(float(record["ego_state.speed"]), 0.0), offset=ego_offset(line), map_reach=map_reach)
+                   speed=max(float(record["ego_state.speed"]), 0.0), offset=ego_offset(line))
 
 
 def check(contexts: list, proposals: list) -> tuple[list, list]:

@@ -134,21 +134,14 @@ def learned_proposals(plan: np.ndarray, ctx: "pdm.Context") -> np.ndarray:
 
 
 def checked_plans(records, learned: np.ndarray, contexts: list) -> tuple[np.ndarray, list]:
-    """(S, T, 2) plans and their sources: per scene the learned plan laid on the route ("learned"), else the
-    learned plan as it is ("learned path"), the first of them that pdm's check passes (no at-fault contact, on
-    the drivable area, TTC above 1 s in the rolled-out 4 s); where neither does, the best-scoring of those two
-    and pdm-closed's 15 proposals ("pdm k")."""
+    """(S, T, 2) plans and their sources: per scene the best by pdm's check of the learned plan laid on the
+    route ("learned"), the learned plan as it is ("learned path") and pdm-closed's proposals ("pdm k"), the
+    learned ones first on a tie (`pdm.choose`)."""
     props = [np.concatenate([learned_proposals(p, c), pdm.idm_proposals(c.line, c.forecast, c.speed, c.offset)])
              for p, c in zip(learned, contexts)]
-    _, scores = pdm.check(contexts, props)
-    chosen, sources = [], []
-    for p, sc in zip(props, scores):
-        safe = sc["no_at_fault_collision"] * sc["drivable_area_compliance"] * sc["time_to_collision"]
-        ok = np.flatnonzero(safe[:2] >= 1.0)
-        i = int(ok[0]) if len(ok) else pdm.choose(sc)
-        chosen.append(p[i])
-        sources.append(("learned", "learned path")[i] if i < 2 else f"pdm {i - 2}")
-    return pdm.plans_for(records, chosen), sources
+    picks, _ = pdm.check(contexts, props)
+    chosen = [p[i] for p, i in zip(props, picks)]
+    return pdm.plans_for(records, chosen), [("learned", "learned path")[i] if i < 2 else f"pdm {i - 2}" for i in picks]
 
 
 def make_policy(name: str, *, config=None, workdir=None, store_shapes: dict | None = None):
