@@ -9,7 +9,7 @@ parts (docs/closed_loop.md, "The pdm-closed reference"):
    straight ahead.
 2. **Proposals**: `len(SPEED_FRACTIONS) x len(OFFSETS)` = 18: the centre line
    shifted by each lateral offset, the ego's own offset fading out over
-   `OFFSET_BLEND` s, driven by the intelligent driver model at each fraction
+   `blend_length` m, driven by the intelligent driver model at each fraction
    of `TARGET_SPEED` behind the nearest agent whose constant-velocity
    forecast lies in that lane ahead (IDM minimum gap 1 m, headway 1.5 s,
    a = 1.5, b = 3.0 m/s^2), `HORIZON` s long; PDM-Closed's 15 and 3 that
@@ -33,6 +33,7 @@ can be scored beside the rule-based ones (`nsjax.sim.policies.CheckedPlanner`).
 from __future__ import annotations
 
 import dataclasses
+import math
 
 import numpy as np
 import shapely
@@ -52,7 +53,10 @@ TARGET_SPEED = 13.9  # m/s
 # fault, so crossing traffic the IDM does not follow can be let pass; PDM-Closed has no such row)
 SPEED_FRACTIONS = (1.0, 0.8, 0.6, 0.4, 0.2, 0.0)
 OFFSETS = (0.0, -1.0, 1.0)  # m, left +
-OFFSET_BLEND = 2.0  # s over which the ego's own offset from the lane centre fades into a proposal's
+# the ego's own offset from the lane centre fades into a proposal's over the distance it drives in this time
+# (at least BLEND_MIN m): by distance, not time, so that a slow proposal never asks to move sideways on the spot
+OFFSET_BLEND = 2.0  # s
+BLEND_MIN = 2.0  # m
 IDM_MIN_GAP = 1.0  # m
 IDM_HEADWAY = 1.5  # s
 IDM_ACCEL = 1.5  # m/s^2
@@ -190,10 +194,9 @@ def idm_proposals(line: np.ndarray, fc: Forecast, speed: float, ego_offset: floa
     s = np.zeros(len(v0))
     v = np.full(len(v0), max(float(speed), 0.0))
     dt = dynamics.SIM_DT
-    s_hist, t_hist = [s.copy()], [0.0]
+    s_hist = [s.copy()]
     for k in range(STEPS):
-        t = k * dt
-        d_k = off + (ego_offset - off) * max(0.0, 1.0 - t / OFFSET_BLEND)
+        d_k = lateral(off, ego_offset, s, speed)
         in_lane = np.abs(d_a[k][None] - d_k[:, None]) < half_d[k][None] + 0.5 * EGO_WIDTH + LANE_MARGIN  # (P, A)
         gap = s_a[k][None] - half_s[k][None] - (s[:, None] + front)
         gap = np.where(in_lane & (s_a[k][None] + half_s[k][None] > s[:, None] + front), gap, np.inf)
@@ -206,12 +209,20 @@ def idm_proposals(line: np.ndarray, fc: Forecast, speed: float, ego_offset: floa
         s = s + 0.5 * (v + v_new) * dt
         v = v_new
         s_hist.append(s.copy())
-        t_hist.append(t + dt)
     s_hist = np.stack(s_hist, axis=1)  # (P, STEPS + 1)
     idx = np.arange(1, PLAN_POINTS + 1) * dynamics.SUBSTEPS
-    t_pts = np.asarray(t_hist)[idx]
-    d_pts = off[:, None] + (ego_offset - off[:, None]) * np.maximum(0.0, 1.0 - t_pts[None] / OFFSET_BLEND)
-    return along(line, s_hist[:, idx], d_pts)
+    return along(line, s_hist[:, idx], lateral(off[:, None], ego_offset, s_hist[:, idx], speed))
+
+
+def blend_length(speed: float) -> float:
+    """m over which a proposal leaves the ego's offset from the route for its own: OFFSET_BLEND s of driving."""
+    return max(OFFSET_BLEND * float(speed), BLEND_MIN)
+
+
+def lateral(offset, ego_offset: float, s, speed: float):
+    """The left offset from the route at arc length s (m from the ego's projection) of a proposal at `offset`:
+    the ego's own `ego_offset` fading linearly into it over `blend_length(speed)`."""
+    return offset + (ego_offset - offset) * np.maximum(0.0, 1.0 - np.asarray(s) / blend_length(speed))
 
 
 def ego_offset(line: np.ndarray) -> float:
@@ -226,25 +237,28 @@ def prepared_area(area):
     return area
 
 
-def rollouts(speeds: np.ndarray, plans: np.ndarray):
-    """Every plan (N, PLAN_POINTS, 2) driven by the simulator's tracker for HORIZON s from its ego's speed:
+def rollouts(speeds: np.ndarray, plans: np.ndarray, control: np.ndarray | None = None):
+    """Every plan (N, PLAN_POINTS, 2) driven by the simulator's tracker for HORIZON s from its ego's speed and
+    last control (N, 2) (a, delta), where its rate limits start (None or NaN: none applied yet):
     states (N, STEPS, 4), controls (N, STEPS, 2)."""
-    control = np.full((len(plans), 2), np.nan)
+    control = np.full((len(plans), 2), np.nan) if control is None else control
     states, controls = dynamics.track_horizon(speeds, control, plans, substeps=STEPS)
     return np.asarray(states, np.float64), np.asarray(controls, np.float64)
 
 
 def _contacts(ego_boxes: np.ndarray, moving: np.ndarray, fc: Forecast):
-    """(P, STEPS, A) at-fault contacts of the ego boxes (P, STEPS, 5) with the forecast agents at 0.1 ... HORIZON s:
-    only while the ego moves (`moving` (P, STEPS)), not with agents touching it already, not with those that
-    reach it from behind (their centre behind its rear)."""
+    """(P, STEPS, A) at-fault contacts of the ego boxes (P, STEPS, 5) with the forecast agents at 0.1 ... HORIZON s,
+    judged as the metric does at each agent's first contact only: while the ego moves (`moving` (P, STEPS)),
+    not with agents touching it already, not with those that reach it from behind (centre behind its rear)."""
     agents = fc.boxes[1:]  # (STEPS, A, 5)
     touch = boxes_intersect(ego_boxes[:, :, None], agents[None])
     start = boxes_intersect(np.array([EGO_FORWARD_OFFSET, 0.0, EGO_LENGTH, EGO_WIDTH, 0.0]), fc.boxes[0])  # (A,)
     yaw = ego_boxes[..., 4]
     rel = agents[None, :, :, :2] - ego_boxes[:, :, None, :2]
     lon = rel[..., 0] * np.cos(yaw)[..., None] + rel[..., 1] * np.sin(yaw)[..., None]
-    return touch & ~start[None, None] & (lon > -0.5 * EGO_LENGTH) & moving[..., None]
+    touch &= ~start[None, None]
+    first = touch & (np.cumsum(touch, axis=1) == 1)
+    return first & (lon > -0.5 * EGO_LENGTH) & moving[..., None]
 
 
 def score_proposals(states: np.ndarray, controls: np.ndarray, ctx: "Context") -> dict:
@@ -332,7 +346,7 @@ class SceneAreas:
         out = []
         for r in records:
             token = str(r.get("scene_token", ""))
-            c = context(r, self.area(r), self.routes.get(token))
+            c = context(r, self.area(r), self.routes.get(token), first=token not in self.routes)
             self.routes[token] = frames.to_global(c.line, c.pose)
             out.append(c)
         return out
@@ -353,7 +367,7 @@ class PDMClosed(SceneAreas):
 @dataclasses.dataclass
 class Context:
     """What the check needs of one sample: its route (M, 2), agent forecast, global drivable area (prepared
-    shapely geometry or None), the ego's global pose (3,), speed and offset from the route."""
+    shapely geometry or None), the ego's global pose (3,), speed, offset from the route and last control (2,)."""
 
     line: np.ndarray
     forecast: Forecast
@@ -361,13 +375,26 @@ class Context:
     pose: np.ndarray
     speed: float
     offset: float
+    control: np.ndarray
 
 
-def context(record: dict, area, previous_route: np.ndarray | None = None) -> Context:
-    """The check's view of one sample (`previous_route`: the scene's last route, global, see `route`)."""
+def last_control(record: dict) -> np.ndarray:
+    """(2,) the (a, delta) the simulated ego applied last, from the sample's ego status (the simulator writes its
+    last control's acceleration and the yaw rate v tan(delta) / L it implies)."""
+    v = float(record["ego_state.speed"])
+    yaw_rate = float(record["ego_state.yaw_rate"])
+    delta = math.atan(yaw_rate * kbm.WHEELBASE / v) if v > 0.1 else 0.0
+    return np.array([float(record["ego_state.acceleration"]), delta])
+
+
+def context(record: dict, area, previous_route: np.ndarray | None = None, *, first: bool = True) -> Context:
+    """The check's view of one sample (`previous_route`: the scene's last route, global, see `route`; `first`:
+    the scene's first replanning step, where the simulator has applied no control yet and its ego status is
+    the log's)."""
     line = route(record, previous_route)
     return Context(line=line, forecast=forecast(record), area=area, pose=np.asarray(record["ego_pose"], np.float64),
-                   speed=max(float(record["ego_state.speed"]), 0.0), offset=ego_offset(line))
+                   speed=max(float(record["ego_state.speed"]), 0.0), offset=ego_offset(line),
+                   control=np.full(2, np.nan) if first else last_control(record))
 
 
 def check(contexts: list, proposals: list) -> tuple[list, list]:
@@ -375,7 +402,8 @@ def check(contexts: list, proposals: list) -> tuple[list, list]:
     in one batched tracker call and scored against sample i's forecast."""
     sizes = [len(p) for p in proposals]
     speeds = np.concatenate([np.full(n, c.speed) for n, c in zip(sizes, contexts)])
-    states, controls = rollouts(speeds, np.concatenate(proposals, axis=0))
+    control = np.concatenate([np.broadcast_to(c.control, (n, 2)) for n, c in zip(sizes, contexts)])
+    states, controls = rollouts(speeds, np.concatenate(proposals, axis=0), control)
     picks, scores, at = [], [], 0
     for n, c in zip(sizes, contexts):
         sc = score_proposals(states[at:at + n], controls[at:at + n], c)

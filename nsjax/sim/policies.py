@@ -128,9 +128,7 @@ def learned_proposals(plan: np.ndarray, ctx: "pdm.Context") -> np.ndarray:
     raw = pdm.extend_to(plan, pdm.PLAN_POINTS)
     pts = np.concatenate([np.zeros((1, 2)), raw], axis=0)
     s = np.cumsum(np.linalg.norm(np.diff(pts, axis=0), axis=1))
-    t = pdm.dynamics.PLAN_DT * np.arange(1, pdm.PLAN_POINTS + 1)
-    d = ctx.offset * np.maximum(0.0, 1.0 - t / pdm.OFFSET_BLEND)
-    return np.stack([pdm.along(ctx.line, s, d), raw])
+    return np.stack([pdm.along(ctx.line, s, pdm.lateral(0.0, ctx.offset, s, ctx.speed)), raw])
 
 
 def checked_plans(records, learned: np.ndarray, contexts: list) -> tuple[np.ndarray, list]:

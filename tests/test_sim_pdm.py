@@ -1,0 +1,146 @@
+"""The pdm-closed reference and the check the planner shares with it (nsjax.sim.pdm, docs/closed_loop.md)."""
+
+from __future__ import annotations
+
+import math
+
+import jax
+import numpy as np
+import pytest
+import shapely
+
+from nsjax.sim import dynamics, loop, metrics, pdm, policies
+from tests.test_sim import mini, straight_scene  # noqa: F401  (the real mini scenes' fixture)
+
+
+def test_idm_acceleration_by_hand():
+    # free road, 10 m/s towards 13.9 m/s: 1.5 * (1 - (10 / 13.9)^4)
+    free = pdm.idm_accel(np.array(10.0), 13.9, np.inf, 0.0)
+    assert float(free) == pytest.approx(1.5 * (1 - (10 / 13.9) ** 4))
+    # a standing car 20 m ahead: s* = 1 + 10 * 1.5 + 10 * 10 / (2 sqrt(1.5 * 3)) = 39.57 m
+    s_star = 1 + 15 + 100 / (2 * math.sqrt(4.5))
+    behind = pdm.idm_accel(np.array(10.0), 13.9, 20.0, 0.0)
+    assert float(behind) == pytest.approx(1.5 * (1 - (10 / 13.9) ** 4 - (s_star / 20.0) ** 2))
+    # at the leader's speed and exactly the desired gap, without the free term: zero
+    assert float(pdm.idm_accel(np.array(5.0), 1e9, 1 + 7.5, 5.0)) == pytest.approx(0.0, abs=1e-9)
+
+
+def test_horizon_rollout_continues_the_interval_rollout_under_jit():
+    speed, control = np.array([6.0, 0.0]), np.full((2, 2), np.nan)
+    t = 0.5 * np.arange(1, pdm.PLAN_POINTS + 1)
+    plans = np.stack([np.stack([6.0 * t, 0.02 * t**2], -1), np.stack([0.5 * t**2, np.zeros_like(t)], -1)])
+    short, _ = dynamics.track_interval(speed, control, plans[:, :6])
+    long, controls = dynamics.track_horizon(speed, control, plans, substeps=pdm.STEPS)
+    assert long.shape == (2, pdm.STEPS, 4) and controls.shape == (2, pdm.STEPS, 2)
+    np.testing.assert_allclose(np.asarray(long[:, : dynamics.SUBSTEPS]), np.asarray(short), atol=1e-5)
+    # the accelerating plan, x = t^2 / 2: 1 m/s^2 from rest, 4 m/s after 4 s (the speed loop lags it by its
+    # 0.5 s response time at most: 0.5 m/s)
+    assert 3.5 < float(long[1, -1, 2]) <= 4.0
+    assert isinstance(jax.jit(lambda p: dynamics.track_horizon(speed, control, p, substeps=pdm.STEPS)[0])(plans), jax.Array)
+
+
+def _context(agents=(), *, speed=10.0, area=True):
+    """A straight route along +x, the ego at the origin; agents: (x, y, vx, length, width)."""
+    boxes = np.array([[x, y, length, width, 0.0] for x, y, _, length, width in agents]).reshape(-1, 5)
+    vel = np.array([[vx, 0.0] for _, _, vx, _, _ in agents]).reshape(-1, 2)
+    t = dynamics.SIM_DT * np.arange(pdm.STEPS + 1)[:, None, None]
+    moved = np.broadcast_to(boxes, (len(t),) + boxes.shape).copy()
+    moved[..., :2] += vel[None] * t
+    fc = pdm.Forecast(boxes=moved, velocity=vel, static=np.zeros(len(boxes), bool))
+    line = np.array([[0.0, 0.0], [pdm.ROUTE_LENGTH, 0.0]])
+    drivable = pdm.prepared_area(shapely.LineString([(-50, 0), (200, 0)]).buffer(2.0)) if area else None
+    return pdm.Context(line=line, forecast=fc, area=drivable, pose=np.zeros(3), speed=speed, offset=0.0,
+                       control=np.full(2, np.nan))
+
+
+def test_idm_proposals_stop_behind_a_standing_car():
+    ctx = _context([(30.0, 0.0, 0.0, 4.5, 1.9)])
+    props = pdm.idm_proposals(ctx.line, ctx.forecast, ctx.speed, ctx.offset)
+    assert props.shape == (len(pdm.OFFSETS) * len(pdm.SPEED_FRACTIONS), pdm.PLAN_POINTS, 2)
+    front = props[..., -1, 0] + metrics.EGO_FORWARD_OFFSET + metrics.EGO_LENGTH / 2
+    assert (front <= 30.0 - 2.25).all()  # no proposal's front passes the car's rear
+    # a car beside the lane (3.5 m to the left) does not hold up the centre proposals
+    free = _context([(30.0, 3.5, 0.0, 4.5, 1.9)])
+    centre = pdm.idm_proposals(free.line, free.forecast, free.speed, free.offset)[0]
+    assert centre[-1, 0] > 40.0  # 4 s from 10 m/s, accelerating
+    # the lateral offsets fade in over the distance of OFFSET_BLEND s at the ego's speed (20 m at 10 m/s)
+    left = props[len(pdm.SPEED_FRACTIONS) * pdm.OFFSETS.index(1.0)]
+    np.testing.assert_allclose(left[:, 1], np.minimum(left[:, 0] / 20.0, 1.0), atol=1e-9)
+    assert pdm.blend_length(0.0) == pdm.BLEND_MIN  # standing: never sideways on the spot
+
+
+def test_check_scores_by_hand():
+    # constant 10 m/s straight on into a car standing 30 m ahead, against braking to a stop at 3 m/s^2
+    ctx = _context([(30.0, 0.0, 0.0, 4.5, 1.9)])
+    t = 0.5 * np.arange(1, pdm.PLAN_POINTS + 1)
+    cruise = np.stack([10.0 * t, np.zeros_like(t)], -1)
+    stop_t = np.minimum(t, 10.0 / 3.0)
+    brake = np.stack([10.0 * stop_t - 1.5 * stop_t**2, np.zeros_like(t)], -1)
+    off_road = np.stack([10.0 * t, 0.8 * t**2], -1)  # drifts 12.8 m to the left
+    states, controls = pdm.rollouts(np.full(3, 10.0), np.stack([cruise, brake, off_road]))
+    sc = pdm.score_proposals(states, controls, ctx)
+    assert sc["no_at_fault_collision"].tolist() == [0.0, 1.0, 1.0]
+    assert sc["drivable_area_compliance"].tolist() == [1.0, 1.0, 0.0]
+    assert sc["score"][0] == 0.0 and sc["score"][2] == 0.0
+    # the brake alone is safe: its progress is the best of the safe ones, EP 1; its comfort within bounds
+    assert sc["ego_progress"][1] == 1.0 and sc["comfort"][1] == 1.0 and sc["time_to_collision"][1] == 1.0
+    assert pdm.choose(sc) == 1
+    # a car reaching the ego from behind is not its fault; every score 0: the least progress is driven
+    behind = _context([(-8.0, 0.0, 15.0, 4.5, 1.9)])
+    st2, ct2 = pdm.rollouts(np.full(1, 10.0), cruise[None])
+    assert pdm.score_proposals(st2, ct2, behind)["no_at_fault_collision"][0] == 1.0
+    assert pdm.choose({"score": np.zeros(3), "progress_m": np.array([5.0, 1.0, 3.0])}) == 1
+    assert pdm.choose({"score": np.array([0.5, 0.9, 0.9]), "progress_m": np.zeros(3)}) == 1
+
+
+def test_route_keeps_the_last_lane_where_the_ego_is_on_none():
+    scene = straight_scene(speed=8.0, with_map=False)
+    record = dict(scene.records[4])
+    pose = np.asarray(record["ego_pose"], np.float64)
+    assert pdm.route(record)[-1, 1] == 0.0  # no lane, no memory: straight ahead
+    arc = pose[:2] + np.stack([30.0 * np.sin(np.linspace(-0.2, 1.2, 40)), 30.0 * (1 - np.cos(np.linspace(-0.2, 1.2, 40)))], -1)
+    kept = pdm.route(record, previous=arc)
+    assert np.hypot(*kept[0]) < 1.0 and kept[10, 1] > 1.0  # from the ego on, bending left as the kept lane does
+    far = arc + np.array([0.0, 10.0])  # a route 10 m away is not the ego's
+    assert pdm.route(record, previous=far)[-1, 1] == 0.0
+
+
+def test_pdm_closed_stops_behind_a_parked_car_where_constant_velocity_hits_it():
+    # 8 s simulated from 20 m at 10 m/s (longer, the logged ego would drive 60 m past the car and leave it out of
+    # the samples' agent range)
+    scene = straight_scene(speed=10.0, parked_at=60.0, keyframes=21)
+    r = loop.simulate([scene], policies.make_policy("pdm-closed"))[0]
+    s = metrics.score_scene(scene, r)
+    assert s["no_at_fault_collision"] == 1.0 and s["drivable_area_compliance"] == 1.0
+    front = r.ego[-1, 0] + metrics.EGO_FORWARD_OFFSET + metrics.EGO_LENGTH / 2
+    assert 60.0 - 2.25 - 6.0 < front < 60.0 - 2.25  # stopped behind it, within a few metres
+    assert r.ego[-1, 2] < 1.0  # creeping up to the IDM gap (1 m), never into it
+
+
+def test_pdm_closed_on_the_real_mini_scenes(mini):  # noqa: F811
+    _, scenes = mini
+    per = [metrics.score_scene(s, r) for s, r in zip(scenes, loop.simulate(scenes, policies.make_policy("pdm-closed")))]
+    still = [metrics.score_scene(s, r) for s, r in zip(scenes, loop.simulate(scenes, policies.make_policy("stand-still")))]
+    assert all(p["drivable_area_compliance"] == 1.0 for p in per)  # the route and the check keep it on the road
+    assert np.mean([p["ego_progress"] for p in per]) > 0.9 > np.mean([p["ego_progress"] for p in still])
+    assert np.mean([p["score"] for p in per]) > np.mean([p["score"] for p in still])
+
+
+def test_checked_planner_labels_its_source_and_unchecked_is_the_raw_plan(mini, tmp_path_factory):  # noqa: F811
+    from tests.test_eval import tiny_config, trained_run
+
+    path, scenes = mini
+    workdir = trained_run(tmp_path_factory)
+    config = tiny_config(workdir)
+    from nsjax.data import store
+
+    shapes = store.open_store(path).manifest["shapes"]
+    checked = policies.make_policy("planner", config=config, workdir=workdir, store_shapes=shapes)
+    raw = policies.make_policy("planner-unchecked", config=config, workdir=workdir, store_shapes=shapes)
+    assert (checked.name, raw.name) == ("planner", "planner-unchecked")
+    r = loop.simulate(scenes[:2], checked)
+    sources = {d.rsplit("[", 1)[1].rstrip("]").split()[0] for x in r for d in x.decisions}
+    assert sources and sources <= {"learned", "pdm"}  # "learned", "learned path" or "pdm k"
+    records = [s.records[loop.start_frame(s)] for s in scenes[:2]]
+    plans, labels = raw.plan(records)
+    assert plans.shape == (2, records[0]["future.xy"].shape[0], 2) and all("[" not in lab for lab in labels)
