@@ -105,19 +105,27 @@ class Planner(pdm.SceneAreas):
             raise PolicyError(f"{workdir}: the checkpoint does not match the config ({type(e).__name__}: {str(e)[:200]})") from e
         return cls(model, config, checked=checked)
 
+    def target_speed(self, speed: str, current: float) -> float:
+        """m/s the decided speed class asks for: its nominal speed (the reasoning config's), `current` the
+        ego's own speed."""
+        if speed == "current":
+            return max(current, 0.0)
+        return 0.0 if speed == "zero" else float(self.reasoner.config[f"speed_{speed}"])
+
     def plan(self, records):
-        labels, codes = [], []
+        labels, codes, targets = [], [], []
         for r in records:
             d = self.reasoner.decide(scene_from_sample(r), trace_facts=False)
             labels.append(f"{d.action}/{d.speed} ({d.tier})")
             codes.append(d.codes)
+            targets.append(self.target_speed(d.speed, float(r["ego_state.speed"])))
         codes = np.asarray(codes, np.int32)
         decision = types.Decision(action=codes[:, 0], speed=codes[:, 1], tier=codes[:, 2], valid=np.ones(len(records), bool))
         plan = self.forward(sample_lib.batch_sample(records, np.arange(len(records))), decision)
         learned = np.asarray(jax.device_get(plan.chosen), np.float64)
         if not self.checked:
             return learned, labels
-        plans, sources = checked_plans(records, learned, self.contexts(records))
+        plans, sources = checked_plans(records, learned, self.contexts(records), targets)
         return plans, [f"{label} [{source}]" for label, source in zip(labels, sources)]
 
 
@@ -131,12 +139,13 @@ def learned_proposals(plan: np.ndarray, ctx: "pdm.Context") -> np.ndarray:
     return np.stack([pdm.along(ctx.line, s, pdm.lateral(0.0, ctx.offset, s, ctx.speed)), raw])
 
 
-def checked_plans(records, learned: np.ndarray, contexts: list) -> tuple[np.ndarray, list]:
+def checked_plans(records, learned: np.ndarray, contexts: list, targets: list) -> tuple[np.ndarray, list]:
     """(S, T, 2) plans and their sources: per scene the best by pdm's check of the learned plan laid on the
-    route ("learned"), the learned plan as it is ("learned path") and pdm-closed's proposals ("pdm k"), the
-    learned ones first on a tie (`pdm.choose`)."""
-    props = [np.concatenate([learned_proposals(p, c), pdm.idm_proposals(c.line, c.forecast, c.speed, c.offset)])
-             for p, c in zip(learned, contexts)]
+    route ("learned"), the learned plan as it is ("learned path") and pdm-closed's proposals at fractions of
+    the decided target speed (`targets`, m/s) ("pdm k"), the learned ones first on a tie (`pdm.choose`)."""
+    props = [np.concatenate([learned_proposals(p, c), pdm.idm_proposals(
+        c.line, c.forecast, c.speed, c.offset, targets=[f * v for f in pdm.SPEED_FRACTIONS])])
+             for p, c, v in zip(learned, contexts, targets)]
     picks, _ = pdm.check(contexts, props)
     chosen = [p[i] for p, i in zip(props, picks)]
     return pdm.plans_for(records, chosen), [("learned", "learned path")[i] if i < 2 else f"pdm {i - 2}" for i in picks]
