@@ -1,5 +1,6 @@
-"""Closed-loop table of RESULTS.md (between its closed-loop markers): the reference policies and the trained
-planners (direct regression, KBM, KBM + ASP; 3 seeds each) on the 10 real nuScenes-mini scenes and on 10
+"""Closed-loop table of RESULTS.md (between its closed-loop markers): the reference policies (pdm-closed among
+them) and the trained planners (direct regression, KBM, KBM + ASP at `make train`'s size; 3 seeds each), with
+pdm's check (`planner`) and without it (`planner-unchecked`), on the 10 real nuScenes-mini scenes and on 20
 held-out synthetic scenes (data seed 7; the planners train on seeds 0-2; their own maps) (docs/closed_loop.md).
 
     python experiments/closed_loop.py --train    # trains the 9 missing runs one at a time (runs/closed-loop/), then the table
@@ -25,14 +26,16 @@ from nsjax.data import convert, store as store_lib  # noqa: E402
 from nsjax.sim import loop, metrics, policies, world  # noqa: E402
 
 BEGIN, END = "<!-- closed-loop:begin (written by experiments/closed_loop.py) -->", "<!-- closed-loop:end -->"
-POLICIES = ("log-replay", "constant-velocity", "stand-still")
-SYNTH_SCENES, SYNTH_SEED = 10, 7
+POLICIES = ("log-replay", "constant-velocity", "stand-still", "pdm-closed")
+# the trained planners' closed-loop runs: (policy, reactive agents)
+TRAINED = (("planner", False), ("planner", True), ("planner-unchecked", False))
+SYNTH_SCENES, SYNTH_SEED = 20, 7
 # The trained planners: the ablation configs (configs.cpu_budget, i.e. `make train`'s, with the variant's flags)
-# at a stated smaller step budget (200 of its 800 steps), so that 3 variants x 3 seeds train one after another on
-# the shared 2 cores; the seed also picks the synthetic training scenes (inputs: data seed = config.seed).
+# at `make train`'s 800 steps, 3 variants x 3 seeds trained one after another on the shared 2 cores; the seed
+# also picks the synthetic training scenes (inputs: data seed = config.seed).
 VARIANTS = {"direct regression": "experiments/baseline.py", "KBM": "experiments/kbm_only.py", "KBM + ASP": "experiments/kbm_asp.py"}
 SEEDS = (0, 1, 2)
-TRAIN_STEPS = 200
+TRAIN_STEPS = 800
 RUNS = REPO / "runs" / "closed-loop"
 COLUMNS = ("score", "no_at_fault_collision", "drivable_area_compliance", "ego_progress", "time_to_collision", "comfort")
 
@@ -110,16 +113,24 @@ def trained_runs(sets: dict, shapes: dict, cache_key: str, runs: dict) -> dict:
         if cached.get("key") != cache_key:
             cached = {"key": cache_key, "sets": {}}
             for label, scenes in sets.items():
-                policy = policies.make_policy("planner", config=config, workdir=workdir, store_shapes=shapes[label])
-                agg, speed = run_policy(scenes, policy)
-                cached["sets"][label] = {**{k: agg[k] for k in (*COLUMNS, "at_fault_collisions_per_km", "at_fault_collisions", "driven_km")},
-                                         "sim_speed": speed}
-                print(f"  {variant} seed {seed} {label}: score {agg['score']:.3f}, NC {agg['no_at_fault_collision']:.3f}, "
-                      f"EP {agg['ego_progress']:.3f}", flush=True)
+                for name, reactive in TRAINED:
+                    policy = policies.make_policy(name, config=config, workdir=workdir, store_shapes=shapes[label])
+                    agg, speed = run_policy(scenes, policy, reactive=reactive)
+                    keep = (*COLUMNS, "at_fault_collisions_per_km", "at_fault_collisions", "driven_km")
+                    cached["sets"][f"{label} | {trained_label(name, reactive)}"] = {
+                        **{k: agg[k] for k in keep}, "sim_speed": speed,
+                        "per_scene": [{k: e[k] for k in ("scene_token", *COLUMNS, "first_at_fault_collision_s")} for e in agg["per_scene"]]}
+                    print(f"  {variant} seed {seed} {label} {trained_label(name, reactive)}: score {agg['score']:.3f}, "
+                          f"NC {agg['no_at_fault_collision']:.3f}, EP {agg['ego_progress']:.3f}", flush=True)
             io.write_json(cache, cached)
-        for label, agg in cached["sets"].items():
-            out.setdefault((variant, label), []).append({**agg, "seed": seed})
+        for key, agg in cached["sets"].items():
+            label, how = key.split(" | ")
+            out.setdefault((variant, label, how), []).append({**agg, "seed": seed})
     return out
+
+
+def trained_label(policy: str, reactive: bool) -> str:
+    return ("with pdm's check" if policy == "planner" else "unchecked") + (", reactive agents" if reactive else "")
 
 
 def _mean_std(values) -> str:
@@ -133,7 +144,7 @@ def answer(trained: dict, labels) -> list[str]:
     """The paper's question in closed loop, from the KBM and KBM + ASP rows: at-fault collisions and progress."""
     out = []
     for label in labels:
-        kbm, asp = trained.get(("KBM", label)), trained.get(("KBM + ASP", label))
+        kbm, asp = trained.get(("KBM", label, trained_label("planner", False))), trained.get(("KBM + ASP", label, trained_label("planner", False)))
         if not kbm or not asp:
             continue
         mean = lambda runs, k: float(np.mean([r[k] for r in runs]))  # noqa: E731
@@ -154,10 +165,26 @@ def answer(trained: dict, labels) -> list[str]:
         if min(len(kbm), len(asp)) > 1:
             sd = max(float(np.std([r["no_at_fault_collision"] for r in runs], ddof=1)) for runs in (kbm, asp))
             spread = f"; the no-at-fault-collision difference is {'beyond' if abs(d_nc) > sd else 'within'} the seeds' spread ({sd:.3f})"
-        out.append(f"- {label}: the ASP path {verdict} at-fault collisions (no-at-fault-collision {nc_k:.3f} -> {nc_a:.3f}, "
+        out.append(f"- {label}, with pdm's check: the ASP path {verdict} at-fault collisions (no-at-fault-collision {nc_k:.3f} -> {nc_a:.3f}, "
                    f"at-fault collisions per km {km_k:.2f} -> {km_a:.2f}, KBM -> KBM + ASP, {len(kbm)} / {len(asp)} seeds{spread}); "
                    f"ego progress {ep_k:.3f} -> {ep_a:.3f} ({ep_a - ep_k:+.3f}).")
     return out
+
+
+def failures(trained: dict, label: str) -> list[str]:
+    """Per real scene, where KBM + ASP with pdm's check (logged agents) loses score: its mean score over seeds
+    and the sub-scores below 1 in any seed."""
+    runs = trained.get(("KBM + ASP", label, trained_label("planner", False)), [])
+    if not runs or "per_scene" not in runs[0]:
+        return []
+    out = [f"Per scene, KBM + ASP with pdm's check ({label}, {len(runs)} seeds): mean score, and the sub-scores "
+           "below 1 (the seeds where they are).", ""]
+    for i, first in enumerate(runs[0]["per_scene"]):
+        scenes = [r["per_scene"][i] for r in runs]
+        lost = {c: [r["seed"] for r, e in zip(runs, scenes) if e[c] is not None and e[c] < 1.0] for c in COLUMNS[1:]}
+        lost = ", ".join(f"{c} (seed {', '.join(map(str, v))})" for c, v in lost.items() if v)
+        out.append(f"- {first['scene_token'][:8]}: {np.mean([e['score'] for e in scenes]):.3f}" + (f"; {lost}" if lost else ""))
+    return out + [""]
 
 
 def main(argv=None) -> int:
@@ -191,8 +218,8 @@ def main(argv=None) -> int:
     lines = [BEGIN, "", f"Closed loop (commit {commit}; docs/closed_loop.md). Reference policies: deterministic, one run each, agents "
              "replayed from the log or reactive (IDM, `--reactive`). Trained planners: " + (
                  "the ablation configs (`make train`'s "
-                 f"`configs.cpu_budget` with the variant's flags) trained at a stated smaller budget of {TRAIN_STEPS} of its 800 steps "
-                 f"(one run at a time on the shared 2 cores, load average 8-12) on today's synthetic generator (training code and generator as of "
+                 f"`configs.cpu_budget` with the variant's flags) at its {TRAIN_STEPS} steps "
+                 f"(one run at a time on the shared 2 cores) on today's synthetic generator (training code and generator as of "
                  f"commit {trained_at})" if not args.ablation_out else
                  "the synthetic-setting runs of `experiments/ablation.py --budget small` (`experiments/ablation_config.py`, budget "
                  "small: d_model 32, 150 steps of batch 16 on 16 synthetic scenes; the runs of RESULTS.md's ablation section)"
@@ -210,18 +237,26 @@ def main(argv=None) -> int:
             lines.append(f"| {label} ({len(scenes)}) | {name}{' (reactive agents)' if is_reactive else ''} | " + " | ".join(_fmt(agg[c]) for c in COLUMNS)
                          + f" | {_fmt(agg['at_fault_collisions_per_km'])} | {speed:.0f} |")
             print(lines[-1], flush=True)
-        for variant in VARIANTS:
-            runs = trained.get((variant, label), [])
-            if not runs:
-                continue
-            lines.append(f"| {label} ({len(scenes)}) | {variant} ({len(runs)} seed{'s' if len(runs) > 1 else ''}) | "
-                         + " | ".join(_mean_std([r[c] for r in runs]) for c in COLUMNS)
-                         + f" | {_mean_std([r['at_fault_collisions_per_km'] for r in runs])} | {np.mean([r['sim_speed'] for r in runs]):.0f} |")
-            print(lines[-1], flush=True)
+        for name, reactive in TRAINED:
+            for variant in VARIANTS:
+                runs = trained.get((variant, label, trained_label(name, reactive)), [])
+                if not runs:
+                    continue
+                lines.append(f"| {label} ({len(scenes)}) | {variant}, {trained_label(name, reactive)} ({len(runs)} seed{'s' if len(runs) > 1 else ''}) | "
+                             + " | ".join(_mean_std([r[c] for r in runs]) for c in COLUMNS)
+                             + f" | {_mean_std([r['at_fault_collisions_per_km'] for r in runs])} | {np.mean([r['sim_speed'] for r in runs]):.0f} |")
+                print(lines[-1], flush=True)
     seeds = sorted({r["seed"] for runs in trained.values() for r in runs})
     missing = [s for s in SEEDS if s not in seeds]
     lines[2] = lines[2].replace("{seeds}", ", ".join(map(str, seeds)) + (f" (seed {', '.join(map(str, missing))} of the planned "
                                 f"{', '.join(map(str, SEEDS))} not trained: it did not fit the session)" if missing else ""))
+    lines += ["", "pdm-closed is the rule-based reference of `nsjax/sim/pdm.py` (route centre line, 15 IDM proposals at "
+              "13.9 m/s x (1.0 ... 0.2) and offsets 0 / +-1 m plus 3 that brake to a stop, each rolled out 4 s by the "
+              "simulator's tracker against constant-velocity forecasts and scored with these sub-scores). \"with pdm's "
+              "check\" is `nsjax sim --policy planner`: the learned plan (laid on the route, and as it is) beside the same "
+              "IDM proposals aimed at the decision's target speed, the best by that check driven; \"unchecked\" is the "
+              "learned plan alone (`--policy planner-unchecked`).", ""]
+    lines += failures(trained, real)
     found = answer(trained, sets)
     if found:
         lines += ["", "Does the ASP path lower at-fault collisions in closed loop, and at what cost in progress?", "", *found]

@@ -1,8 +1,8 @@
 """`nsjax sim --store DIR --policy NAME [--config FILE --workdir DIR] [--scenes N] [--lane-polygons DIR] [--gif] --out DIR`.
 
-Simulates every scene of the store closed-loop (docs/closed_loop.md) and
-writes DIR/metrics.json: the aggregate PDM sub-scores, `per_scene`, and the
-simulation speed; `--gif` adds DIR/gifs/SCENE.gif (nsjax.sim.animate);
+Simulates every scene of the store closed-loop (docs/closed_loop.md), prints
+the sub-scores per scene and their means, and writes DIR/metrics.json: the
+aggregate PDM sub-scores, `per_scene`, and the simulation speed; `--gif` adds DIR/gifs/SCENE.gif (nsjax.sim.animate);
 `--reactive` lets the logged vehicles brake for the ego (nsjax.sim.reactive);
 `--perception-preset P --perception-seed N` lets the policy see the agents
 through the perception-noise model of `nsjax data perturb`, applied at every
@@ -12,8 +12,6 @@ on the true agents (nsjax.sim.perception). """
 from __future__ import annotations
 
 import argparse
-import json
-import os
 import pathlib
 import time
 
@@ -40,8 +38,24 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("overrides", nargs="*", help="config overrides of --config")
 
 
+SHORT = {"score": "score", "no_at_fault_collision": "NC", "drivable_area_compliance": "DAC", "ego_progress": "EP",
+         "time_to_collision": "TTC", "comfort": "C"}
+
+
+def score_table(report: dict) -> list[str]:
+    """The per-scene sub-scores and their means as a plain-text table (the lines `nsjax sim` prints)."""
+    fmt = lambda v: "  n/a" if v is None else f"{v:5.3f}"  # noqa: E731
+    keys = ("score", "no_at_fault_collision", "drivable_area_compliance", "ego_progress", "time_to_collision", "comfort")
+    lines = [f"{'scene':<34} " + " ".join(f"{SHORT[k]:>5}" for k in keys) + "  first at-fault contact"]
+    for e in report["per_scene"]:
+        hit = e.get("first_at_fault_collision_s")
+        lines.append(f"{e['scene_token'][:34]:<34} " + " ".join(fmt(e[k]) for k in keys) + ("" if hit is None else f"  {hit:.1f} s"))
+    lines.append(f"{'mean of ' + str(report['scenes']) + ' scenes':<34} " + " ".join(fmt(report[k]) for k in keys))
+    return lines
+
+
 def run(args: argparse.Namespace) -> int:
-    from nsjax import config as config_lib
+    from nsjax import config as config_lib, io
     from nsjax.data import store as store_lib
     from nsjax.sim import loop, metrics, perception as perception_lib, policies, world
 
@@ -84,12 +98,9 @@ def run(args: argparse.Namespace) -> int:
               **report,
               "speed": {"wall_seconds": round(wall, 3), "simulated_scene_seconds": simulated,
                         "simulated_seconds_per_wall_second": round(simulated / wall, 2) if wall > 0 else None}}
-    path = out / "metrics.json"
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    tmp.write_text(json.dumps(report, indent=1))
-    os.replace(tmp, path)
-    agg = {k: report[k] for k in metrics.KEYS}
-    print("  " + "  ".join(f"{k} {'n/a' if v is None else f'{v:.3f}'}" for k, v in agg.items()))
+    path = io.write_json(out / "metrics.json", report)
+    for line in score_table(report):
+        print("  " + line)
     print(f"  {simulated:.1f} scene-seconds in {wall:.1f} s wall ({report['speed']['simulated_seconds_per_wall_second']} x real time)")
     print(f"wrote {path}")
     if args.gif:
