@@ -145,6 +145,41 @@ def test_duplicate_keys_in_results_and_rule_answers_are_refused(tmp_path):
     assert lc.parse_rules('{"rules": [' + rule + "]}", table).specs  # the same answer without the duplicate
 
 
+def _pathological_answers(rng) -> list[str]:
+    """Answers built to make a backtracking or recursive parser slow: long runs of what a rule pattern
+    almost matches, deep nesting, repeated openers; random mixes of their pieces."""
+    rule = "suggestion(keep_lane, fast, safety) :- "
+    fixed = [rule + " " * 4000, rule + " " * 8000, rule * 300, "suggestion(" * 700, "suggestion(a," * 600, ":- " * 2700,
+             " ." * 4000, "{" * 8000, '{"rules": [' * 2000, "[" * 8000, "<think>" * 1000, "```" * 2000,
+             rule + "pedestrian_in_path, " * 400, "x" * 1_000_000]
+    pieces = [rule, " ", ",", "pedestrian_in_path", ":-", "(", ")", "{", '"rules": [', "<think>", "\n", "."]
+    mixes = ["".join(rng.choice(pieces, size=int(rng.integers(500, 3000)))) for _ in range(30)]
+    return fixed + mixes
+
+
+def test_rule_answers_parse_in_linear_time_and_never_raise():
+    import time
+
+    import numpy as np
+
+    from nsjax.reasoning.extractors import llm_common as lc
+
+    table = lc.condition_table(lc.load_conditions())
+    worst = 0.0
+    for answer in _pathological_answers(np.random.default_rng(3)):
+        t0 = time.perf_counter()
+        r = lc.parse_rules(answer, table)
+        worst = max(worst, time.perf_counter() - t0)
+        assert r.format in ("json", "dsl", "none")
+        if len(answer) > lc.MAX_ANSWER_CHARS:
+            assert any("parsed up to" in d["reason"] for d in r.dropped)
+    # the old pattern took 17 s on the first (4 KB) answer and 125 s on the second (8 KB); linear is milliseconds
+    assert worst < 1.0, worst
+    # a valid rule after a long run of spaces on its line is still found
+    ok = lc.parse_rules("suggestion(yield, slow, safety) :- " + " " * 3000 + "pedestrian_in_path.", table)
+    assert [s.action for s in ok.specs] == ["yield"]
+
+
 # --- configuration errors, caught early ------------------------------------------------------------------
 
 @pytest.mark.parametrize("setting, key", [("max_objects=-1", "max_objects"), ("llm_every=0", "llm_every"),

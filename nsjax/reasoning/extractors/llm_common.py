@@ -46,9 +46,11 @@ _PLACEHOLDER_RE = re.compile(r"\{([A-Z])\}")
 _NAME_RE = re.compile(r"^[a-z][a-z0-9_]*$")
 # Body text a condition may contain: atoms, `not`, comparisons, integers.
 _ASP_CHARS_RE = re.compile(r"^[A-Za-z0-9_(),<>=!{}\s-]+$")
-_DSL_RE = re.compile(
-    r"suggestion\(\s*([a-z_]+)\s*,\s*([a-z_]+)\s*,\s*([a-z_]+)\s*\)\s*(?::-\s*([a-z0-9_,\s]*?))?\s*\."
-)
+# No two adjacent quantifiers share characters (the body's class runs straight into the final "."), so a failed
+# match backtracks at most once over the line: linear per start. The lazy `\s*(...*?)\s*\.` of old backtracked
+# cubically over an answer of spaces (4 KB: 17 s).
+_DSL_RE = re.compile(r"suggestion\(\s*([a-z_]+)\s*,\s*([a-z_]+)\s*,\s*([a-z_]+)\s*\)\s*(?::-([a-z0-9_,\s]*))?\.")
+MAX_ANSWER_CHARS = 8192  # an answer is parsed up to this many characters (max_tokens 128 writes ~600)
 _THINK_RE = re.compile(r"<think>.*?(</think>|$)", re.DOTALL)
 _FENCE_RE = re.compile(r"```[a-zA-Z]*")
 
@@ -302,13 +304,13 @@ def _json_items(text: str) -> tuple[list | None, bool]:
                 return obj["rules"], False
             if isinstance(obj, dict) and "action" in obj:
                 pass  # a bare rule object: fall through to the scan
-        except json.JSONDecodeError:
+        except (json.JSONDecodeError, RecursionError):  # RecursionError: nested deeper than json follows
             pass
     items, decoder = [], io.json_decoder()
     for m in re.finditer(r"\{", text):
         try:
             obj, _ = decoder.raw_decode(text, m.start())
-        except json.JSONDecodeError:
+        except (json.JSONDecodeError, RecursionError):
             continue
         if isinstance(obj, dict) and "action" in obj and "rules" not in obj:
             items.append(obj)
@@ -321,8 +323,13 @@ def parse_rules(text: str, table: dict[str, Condition], limits: Limits = Limits(
     expect: "json", "dsl" or "any" (JSON first, then lines). Never raises on
     bad text: unusable rules land in `dropped` with a reason.
     """
-    text = _clean(text or "")
+    text = text or ""
     specs, dropped, seen = [], [], set()
+    if len(text) > MAX_ANSWER_CHARS:  # bounded before any pattern sees it
+        dropped.append({"item": text[MAX_ANSWER_CHARS:MAX_ANSWER_CHARS + 80],
+                        "reason": f"answer of {len(text)} characters: parsed up to {MAX_ANSWER_CHARS}"})
+        text = text[:MAX_ANSWER_CHARS]
+    text = _clean(text)
 
     def keep(spec, reason, item):
         if spec is None:
@@ -374,7 +381,7 @@ def parse_rules(text: str, table: dict[str, Condition], limits: Limits = Limits(
             keep(spec, reason, line.strip())
         if found:
             return ParseResult(specs, dropped, "dsl", truncated)
-    return ParseResult([], [], "none")
+    return ParseResult([], dropped, "none")
 
 
 # --------------------------------------------------------------------------
