@@ -499,6 +499,62 @@ def test_fallback_on_timeout_and_garbage():
         assert srv.requests == 1  # a client error is not retried
 
 
+class TricklingHandler(http.server.BaseHTTPRequestHandler):
+    """Sends its headers at once, then its body one byte every `server.every` s."""
+
+    def log_message(self, *args):
+        pass
+
+    def do_POST(self):
+        self.rfile.read(int(self.headers.get("Content-Length", 0)))
+        body = chat_answer("suggestion(yield, slow, safety) :- pedestrian_in_path.")
+        self.send_response(200)
+        self.send_header("Content-Type", "application/json")
+        self.send_header("Content-Length", str(len(body)))
+        self.end_headers()
+        try:
+            for b in body:
+                self.wfile.write(bytes([b]))
+                self.wfile.flush()
+                time.sleep(self.server.every)
+        except (BrokenPipeError, ConnectionResetError):
+            pass  # the client gave up
+
+
+def test_timeout_bounds_the_whole_request_not_each_read():
+    # every read returns within 0.3 s (a byte arrives), but the answer would take ~30 s: 1 s bounds it all
+    srv = http.server.ThreadingHTTPServer(("127.0.0.1", 0), TricklingHandler)
+    srv.daemon_threads, srv.every = True, 0.3
+    threading.Thread(target=srv.serve_forever, daemon=True).start()
+    try:
+        url = f"http://127.0.0.1:{srv.server_address[1]}/v1/chat/completions"
+        t0 = time.monotonic()
+        with pytest.raises(oa.ServerError, match=r"timeout after 1.0 s"):
+            oa.http_json(url, {"messages": []}, timeout_s=1.0)
+        assert time.monotonic() - t0 < 2.0  # the deadline, plus at most one read's slack
+    finally:
+        srv.shutdown()
+        srv.server_close()
+
+
+def test_circuit_breaker_stops_calling_a_failing_server(capsys, monkeypatch):
+    fb = FixedRules()
+    with scripted_server([(503, b'{"error": "overloaded"}', 0.0)]) as (srv, url):
+        ex = oa.OpenAIExtractor(base_url=url, model="m", max_retries=1, backoff_s=0.0)
+        reasons = [extract_with_fallback(ex, fb, EMPTY_SCENE, "").fallback for _ in range(oa.BREAKER_FAILURES + 4)]
+        # the first BREAKER_FAILURES frames each try twice (one retry); the rest send nothing
+        assert srv.requests == 2 * oa.BREAKER_FAILURES
+        assert all(r.startswith("server failed: HTTP 503") for r in reasons[: oa.BREAKER_FAILURES])
+        assert all(r.startswith(f"circuit open: {oa.BREAKER_FAILURES} frames in a row failed") for r in reasons[oa.BREAKER_FAILURES:])
+        err = capsys.readouterr().err
+        assert err.count("failed 3 frames in a row") == 1 and url in err  # said once
+        # after the cool-down one frame tries again; a success closes the circuit
+        monkeypatch.setattr(ex, "_open_until", 0.0)
+        srv.script = [(200, chat_answer("suggestion(yield, slow, safety) :- pedestrian_in_path."), 0.0)]
+        out = extract_with_fallback(ex, fb, EMPTY_SCENE, "")
+        assert out.fallback is None and ex._failures == 0
+
+
 def test_retry_after_503_then_rules_from_the_answer():
     answer = json.dumps({"rules": [
         {"action": "keep_lane", "speed": "normal", "type": "efficiency", "conditions": ["path_clear", "command_left"]},

@@ -162,6 +162,24 @@ def test_dual_rate_and_extractor_cache(head, tmp_path):
         extractors.unregister("counting")
 
 
+def test_fallback_share_is_recorded_when_the_llm_is_unreachable(head, tmp_path, capsys):
+    import socket
+
+    with socket.socket() as s:  # a port nothing listens on
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    cfg = rconfig.get_section()
+    cfg.llm.openai.base_url = f"http://127.0.0.1:{port}/v1"
+    cfg.llm.openai.model, cfg.llm.openai.max_retries = "m", 0
+    manifest = precompute(head, tmp_path / "llm", config=cfg, extractor="openai", llm_every=1, progress=False)
+    out = capsys.readouterr()
+    assert manifest["extractor"] == "openai" and manifest["fallback_frames"] == len(head) and manifest["fallback_share"] == 1.0
+    assert f"{len(head)} frames (100.0%) fell back from openai" in out.out
+    assert out.err.count("frames in a row") == 1  # the circuit opened once, and said so once
+    plain = precompute(head, tmp_path / "tpl", config=CFG, progress=False)
+    assert plain["fallback_frames"] == 0 and plain["fallback_share"] == 0.0
+
+
 def test_cli_precompute_with_workers(shared_data, tmp_path, capsys):
     from nsjax.data.convert import convert_source
 

@@ -118,7 +118,7 @@ def redecide(store, reasoner, *, extractor: str = "template", progress: bool = T
 
     settings = precompute.Settings(extractor=extractor, traces=True)
     with tqdm(total=len(store), desc="counterfactual decide", unit="frame", disable=not progress) as bar:
-        codes, lines = precompute.run_unit(store, reasoner, 0, len(store), settings, None, on_frame=lambda: bar.update(1))
+        codes, _, lines = precompute.run_unit(store, reasoner, 0, len(store), settings, None, on_frame=lambda: bar.update(1))
     return codes, [json.loads(line)["trace"] for line in lines]
 
 

@@ -129,9 +129,11 @@ def _extract_cached(reasoner, cache, scene, facts, token):
 
 
 def run_unit(store, reasoner, start: int, stop: int, settings: Settings, cache, on_frame=None):
-    """Decides samples [start, stop): arrays (action, speed, tier) int32 and trace lines."""
+    """Decides samples [start, stop): arrays (action, speed, tier) int32, (n,) bool whether each frame fell back
+    from its extractor, and trace lines."""
     n = stop - start
     codes = np.zeros((3, n), np.int32)
+    fell_back = np.zeros(n, bool)  # the frame's rules came from the fallback extractor (the LLM failed)
     lines = []
     extraction, last_scene, frame_in_scene = None, None, 0
     k = max(1, int(settings.llm_every))
@@ -151,12 +153,13 @@ def run_unit(store, reasoner, start: int, stop: int, settings: Settings, cache, 
                             facts=facts, encode_ms=encode_ms)
         d.trace["rules_refreshed"] = bool(refresh)
         codes[:, j] = d.codes
+        fell_back[j] = extraction is not None and extraction.fallback is not None
         if settings.traces:
             lines.append(json.dumps({"token": token, "action": d.action, "speed": d.speed, "tier": d.tier, "trace": d.trace},
                                     separators=(",", ":")))
         if on_frame is not None:
             on_frame()
-    return codes, lines
+    return codes, fell_back, lines
 
 
 def _unit_paths(units_dir: pathlib.Path, u: int):
@@ -164,11 +167,12 @@ def _unit_paths(units_dir: pathlib.Path, u: int):
 
 
 def _do_unit(store, reasoner, units_dir, u, start, stop, settings, cache, on_frame=None):
-    codes, lines = run_unit(store, reasoner, start, stop, settings, cache, on_frame)
+    codes, fell_back, lines = run_unit(store, reasoner, start, stop, settings, cache, on_frame)
     npz, jsonl = _unit_paths(units_dir, u)
     if settings.traces:
         io.write_text(jsonl, "".join(line + "\n" for line in lines))
-    io.savez(npz, token=np.asarray(store.tokens[start:stop], dtype=str), action=codes[0], speed=codes[1], tier=codes[2])
+    io.savez(npz, token=np.asarray(store.tokens[start:stop], dtype=str), action=codes[0], speed=codes[1], tier=codes[2],
+             fallback=fell_back)
 
 
 # --- worker processes (each opens the store and builds its own engine) ---
@@ -292,7 +296,10 @@ def _merge(out, units_dir, n_units, store, settings, fp, elapsed, frames) -> dic
         npz, _ = _unit_paths(units_dir, u)
         with np.load(npz, allow_pickle=False) as z:
             parts.append({k: z[k] for k in ("token", "action", "speed", "tier")})
-    cat = {k: np.concatenate([p[k] for p in parts]) if parts else np.zeros(0) for k in ("token", "action", "speed", "tier")}
+            parts[-1]["fallback"] = z["fallback"] if "fallback" in z.files else np.zeros(len(z["token"]), bool)
+    cat = {k: np.concatenate([p[k] for p in parts]) if parts else np.zeros(0) for k in ("token", "action", "speed", "tier", "fallback")}
+    n_fallback = int(np.count_nonzero(cat["fallback"]))
+    share = n_fallback / max(len(cat["token"]), 1)
     if settings.traces:
         io.atomic_write(out / "traces.jsonl",
                         lambda f: [f.write(_unit_paths(units_dir, u)[1].read_bytes()) for u in range(n_units)])
@@ -301,7 +308,11 @@ def _merge(out, units_dir, n_units, store, settings, fp, elapsed, frames) -> dic
     manifest = {"extractor": settings.extractor, "llm_every": settings.llm_every, "source_store": str(getattr(store, "path", "")),
                 "perception": store.manifest.get("perception") if isinstance(store, perception_lib.PerceivedStore) else None,
                 "fingerprint": fp, "traces": "traces.jsonl" if settings.traces else None, "counts": counts,
-                "last_run_seconds": round(elapsed, 3), "last_run_frames": frames}
+                "last_run_seconds": round(elapsed, 3), "last_run_frames": frames,
+                # frames whose extractor failed and whose rules are the fallback extractor's: `extractor` names
+                # what was asked, this says how often it answered
+                "fallback_frames": n_fallback, "fallback_share": round(share, 4)}
     path = dstore.write_decisions(out, cat["token"], cat["action"], cat["speed"], cat["tier"], manifest=manifest)
-    print(f"wrote decisions store {path} ({len(cat['token'])} samples)" + (f" and traces {out / 'traces.jsonl'}" if settings.traces else ""))
+    print(f"wrote decisions store {path} ({len(cat['token'])} samples)" + (f" and traces {out / 'traces.jsonl'}" if settings.traces else "")
+          + (f"; {n_fallback} frames ({share:.1%}) fell back from {settings.extractor} to the fallback extractor" if n_fallback else ""))
     return json.loads((out / dstore.MANIFEST_FILE).read_text())

@@ -28,6 +28,7 @@ import ipaddress
 import json
 import os
 import socket
+import sys
 import time
 import urllib.error
 import urllib.parse
@@ -40,6 +41,11 @@ SERVERS = ("openai", "ollama", "vllm", "vllm_legacy", "llamacpp", "llama_cpp_pyt
 CONSTRAINTS = ("json_schema", "grammar", "none")
 _RETRY_STATUS = frozenset({408, 429, 500, 502, 503, 504})
 _MAX_BACKOFF_S = 8.0  # s, cap on one backoff sleep
+# Circuit breaker: after this many frames in a row whose request failed, stop calling the server for
+# BREAKER_COOLDOWN_S (those frames fall back at once), then try one frame again. An unreachable server
+# otherwise costs every frame its retries and backoff (a 6,019-frame store: ~2.5 h of 1.5 s waits).
+BREAKER_FAILURES = 3
+BREAKER_COOLDOWN_S = 60.0
 
 
 class ServerError(Exception):
@@ -93,8 +99,27 @@ def _opener(url: str):
     return urllib.request.build_opener()
 
 
+def _read_by(resp, deadline: float, url: str, timeout_s: float, chunk: int = 65536) -> bytes:
+    """The response body, read in chunks until `deadline` (time.monotonic()): each read waits at most the time
+    left (a server trickling a byte at a time cannot hold the request past its deadline); ServerError after."""
+    sock = getattr(getattr(getattr(resp, "fp", None), "raw", None), "_sock", None)
+    parts = []
+    while True:
+        left = deadline - time.monotonic()
+        if left <= 0:
+            raise ServerError(f"timeout after {timeout_s} s (answer incomplete): {url}", retryable=True)
+        if sock is not None:
+            sock.settimeout(left)
+        block = resp.read1(chunk) if hasattr(resp, "read1") else resp.read(chunk)
+        if not block:
+            return b"".join(parts)
+        parts.append(block)
+
+
 def http_json(url: str, body: dict | None, *, timeout_s: float, headers: dict | None = None) -> dict:
-    """POSTs (or GETs, when body is None) JSON and returns the decoded answer; raises ServerError."""
+    """POSTs (or GETs, when body is None) JSON and returns the decoded answer; raises ServerError. `timeout_s`
+    bounds the whole request (connecting, the headers, every byte of the body), not each socket read."""
+    deadline = time.monotonic() + timeout_s
     data = None if body is None else json.dumps(body).encode()
     req = urllib.request.Request(
         url,
@@ -104,7 +129,7 @@ def http_json(url: str, body: dict | None, *, timeout_s: float, headers: dict | 
     )
     try:
         with _opener(url).open(req, timeout=timeout_s) as resp:
-            raw = resp.read()
+            raw = _read_by(resp, deadline, url, timeout_s)
     except urllib.error.HTTPError as e:
         detail = e.read()[:300].decode(errors="replace") if e.fp else ""
         raise ServerError(f"HTTP {e.code} from {url}: {detail}", retryable=e.code in _RETRY_STATUS) from None
@@ -181,6 +206,7 @@ class OpenAIExtractor(LLMExtractor):
                            schema_file=schema_file, grammar_file=grammar_file, max_fact_lines=max_fact_lines)
         self.fields = constraint_fields(server, constraint, schema=self.schema, grammar=self.grammar)
         self._resolved_model: str | None = model or None
+        self._failures, self._open_until, self._last_error = 0, 0.0, ""
 
     @classmethod
     def from_config(cls, llm) -> "OpenAIExtractor":
@@ -266,8 +292,41 @@ class OpenAIExtractor(LLMExtractor):
     def frame_meta(self, messages: list[dict]) -> dict:
         return {"server": self.server, "constraint": self.constraint, "base_url": self.base_url, "attempts": []}
 
+    def _breaker_open(self) -> str | None:
+        """Why the circuit is open (no request is sent), or None."""
+        if time.monotonic() < self._open_until:
+            return (f"circuit open: {self._failures} frames in a row failed (last: {self._last_error}); the server "
+                    f"is tried again in {self._open_until - time.monotonic():.0f} s")
+        return None
+
+    def _record(self, error: str | None) -> None:
+        """Counts consecutive failed frames; opens the circuit (saying so once, on stderr) at BREAKER_FAILURES."""
+        if error is None:
+            self._failures = 0
+            return
+        self._failures += 1
+        self._last_error = error[:200]
+        if self._failures >= BREAKER_FAILURES:
+            self._open_until = time.monotonic() + BREAKER_COOLDOWN_S
+            if self._failures == BREAKER_FAILURES:
+                print(f"nsjax: LLM server {self.base_url} failed {self._failures} frames in a row ({self._last_error}); "
+                      f"frames fall back to the fallback extractor without calling it for {BREAKER_COOLDOWN_S:.0f} s "
+                      "at a time", file=sys.stderr, flush=True)
+
     def complete(self, messages: list[dict], meta: dict) -> tuple[str, dict]:
         attempts = meta["attempts"]
+        why = self._breaker_open()
+        if why is not None:
+            raise CompletionError(why)
+        try:
+            text, answer = self._complete(messages, meta, attempts)
+        except CompletionError as e:
+            self._record(str(e))
+            raise
+        self._record(None)
+        return text, answer
+
+    def _complete(self, messages: list[dict], meta: dict, attempts: list) -> tuple[str, dict]:
         try:
             model = self._model_name(attempts)
             body = self.request_body(messages, model)
