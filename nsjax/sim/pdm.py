@@ -261,9 +261,17 @@ def _contacts(ego_boxes: np.ndarray, moving: np.ndarray, fc: Forecast):
     return first & (lon > -0.5 * EGO_LENGTH) & moving[..., None]
 
 
-def score_proposals(states: np.ndarray, controls: np.ndarray, ctx: "Context") -> dict:
+def comfortable(states: np.ndarray, controls: np.ndarray, speeds: np.ndarray) -> np.ndarray:
+    """(N,) float: the metric's comfort (`nsjax.sim.metrics.comfort_extremes`) of rollouts (N, STEPS, 4) /
+    (N, STEPS, 2) started at speeds (N,) from the origin (one filter call for all: its cost is per call)."""
+    start = np.zeros((len(states), 1, 4))
+    start[:, 0, 2] = speeds
+    return metrics.within_comfort(metrics.comfort_extremes(np.concatenate([start, states], axis=1), controls)).astype(np.float64)
+
+
+def score_proposals(states: np.ndarray, controls: np.ndarray, ctx: "Context", comfort: np.ndarray | None = None) -> dict:
     """PDM sub-scores (P,) of the rollouts (P, STEPS, 4) / (P, STEPS, 2) in the sample's ego frame: NC, DAC,
-    EP, TTC, C and the score (module docstring)."""
+    EP, TTC, C and the score (module docstring); `comfort` (P,): C computed already (`comfortable`)."""
     P, line, fc, area = len(states), ctx.line, ctx.forecast, ctx.area
     boxes = metrics.ego_boxes(states.reshape(-1, 4)).reshape(P, STEPS, 5)
     nc = np.ones(P)
@@ -285,9 +293,7 @@ def score_proposals(states: np.ndarray, controls: np.ndarray, ctx: "Context") ->
     ttc = np.ones(P)
     if fc.boxes.shape[1]:
         ttc = _ttc_ok(states, boxes, fc).astype(np.float64)
-    start = np.broadcast_to(np.array([0.0, 0.0, ctx.speed, 0.0]), (P, 1, 4))
-    c = metrics.within_comfort(metrics.comfort_extremes(np.concatenate([start, states], axis=1), controls))
-    c = c.astype(np.float64)
+    c = comfortable(states, controls, np.full(P, ctx.speed)) if comfort is None else comfort
     return {"progress_m": s_end, "no_at_fault_collision": nc, "drivable_area_compliance": dac, "ego_progress": ep,
             "time_to_collision": ttc, "comfort": c, "score": nc * dac * (5 * ttc + 5 * ep + 2 * c) / 12}
 
@@ -295,23 +301,20 @@ def score_proposals(states: np.ndarray, controls: np.ndarray, ctx: "Context") ->
 def _ttc_ok(states: np.ndarray, boxes: np.ndarray, fc: Forecast) -> np.ndarray:
     """(P,) bool: at every TTC_EVERY-th step where the ego moves, its box and the agents moved on at constant
     velocity for TTC_TIMES s do not meet an agent ahead that it does not already touch."""
-    ok = np.ones(len(states), bool)
-    for k in range(TTC_EVERY - 1, STEPS, TTC_EVERY):
-        now = fc.boxes[k + 1]  # (A, 5)
-        ego = boxes[:, k]  # (P, 5)
-        moving = states[:, k, 2] > metrics.STOPPED_SPEED
-        touching = boxes_intersect(ego[:, None], now[None])
-        heading = np.stack([np.cos(ego[:, 4]), np.sin(ego[:, 4])], -1)
-        rel = now[None, :, :2] - ego[:, None, :2]
-        ahead = (rel * heading[:, None]).sum(-1) > 0
-        for tau in TTC_TIMES:
-            e = ego.copy()
-            e[:, :2] += heading * (states[:, k, 2:3] * tau)
-            o = now.copy()
-            o[:, :2] += fc.velocity * tau
-            meet = boxes_intersect(e[:, None], o[None]) & ahead & ~touching
-            ok &= ~(meet.any(1) & moving)
-    return ok
+    k = np.arange(TTC_EVERY - 1, STEPS, TTC_EVERY)  # (K,) the checked steps, all at once
+    now = fc.boxes[k + 1]  # (K, A, 5)
+    ego = boxes[:, k]  # (P, K, 5)
+    moving = states[:, k, 2] > metrics.STOPPED_SPEED  # (P, K)
+    touching = boxes_intersect(ego[:, :, None], now[None])  # (P, K, A)
+    heading = np.stack([np.cos(ego[..., 4]), np.sin(ego[..., 4])], -1)  # (P, K, 2)
+    ahead = ((now[None, :, :, :2] - ego[:, :, None, :2]) * heading[:, :, None]).sum(-1) > 0
+    tau = np.asarray(TTC_TIMES)[:, None, None, None]  # (T, 1, 1, 1)
+    e = np.broadcast_to(ego, (len(TTC_TIMES),) + ego.shape).copy()  # (T, P, K, 5)
+    e[..., :2] += heading * (states[:, k, 2:3] * tau)
+    o = np.broadcast_to(now, (len(TTC_TIMES),) + now.shape).copy()  # (T, K, A, 5)
+    o[..., :2] += fc.velocity * tau
+    meet = boxes_intersect(e[:, :, :, None], o[:, None]) & ahead & ~touching  # (T, P, K, A)
+    return ~(meet.any(axis=(0, 3)) & moving).any(axis=1)
 
 
 def choose(scores: dict) -> int:
@@ -404,9 +407,10 @@ def check(contexts: list, proposals: list) -> tuple[list, list]:
     speeds = np.concatenate([np.full(n, c.speed) for n, c in zip(sizes, contexts)])
     control = np.concatenate([np.broadcast_to(c.control, (n, 2)) for n, c in zip(sizes, contexts)])
     states, controls = rollouts(speeds, np.concatenate(proposals, axis=0), control)
+    comfort = comfortable(states, controls, speeds)
     picks, scores, at = [], [], 0
     for n, c in zip(sizes, contexts):
-        sc = score_proposals(states[at:at + n], controls[at:at + n], c)
+        sc = score_proposals(states[at:at + n], controls[at:at + n], c, comfort[at:at + n])
         picks.append(choose(sc))
         scores.append(sc)
         at += n
