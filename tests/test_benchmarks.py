@@ -43,7 +43,8 @@ EXPECTED = {
                   "reasoning_template_rules_solve_vs_paper_5ms",
                   "precompute_template_vs_2hz"},
     "kbm": {"kbm_unrolled_vs_scan"},
-    "sim": {"sim_planner_vs_realtime", "sim_10x20s_vs_60s_target"},
+    "sim": {"sim_planner_vs_realtime", "sim_10x20s_vs_60s_target", "sim_planner_10_mini_vs_10s_target",
+            "sim_pdm_closed_10_mini_vs_30s_target", "sim_check_cost"},
     "memory": {"memory_train_peak_vs_floor", "memory_eval_peak_vs_floor"},
 }  # fmt: skip
 SKIPPED_WHEN_TINY = {"train_step_jax_vs_torch_compile"}
