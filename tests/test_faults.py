@@ -264,6 +264,28 @@ def test_second_run_on_a_workdir_refuses_naming_the_first(tmp_path, capsys):
         assert json.loads(path.read_text())["pid"] == os.getpid()
 
 
+def test_two_precomputes_into_one_out_refuse_the_second(tmp_path, capsys):
+    from nsjax.data import store
+    from tests.test_data import SMALL, _scenes
+
+    store.convert(tmp_path / "a", _scenes(1), shapes=SMALL, source={"name": "a"}, progress=False)
+    out = tmp_path / "dec"
+    env = dict(os.environ, PYTHONPATH=str(REPO_ROOT))
+    holder = subprocess.Popen([sys.executable, "-c", HOLDER.replace("nsjax train", "nsjax reason precompute"), str(out)],
+                              stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True, env=env)
+    try:
+        assert holder.stdout.readline().strip() == "held"
+        rc, _, err = _run(["reason", "precompute", "--store", tmp_path / "a", "--out", out, "--no-progress"], capsys)
+        line = _one_error_line(err)
+        assert rc == 2 and f"--out {out} is in use by pid {holder.pid}" in line and "nsjax reason precompute" in line
+        assert not (out / "decisions.npz").exists()
+    finally:
+        holder.send_signal(signal.SIGKILL)
+        holder.wait()
+    rc, _, _ = _run(["reason", "precompute", "--store", tmp_path / "a", "--out", out, "--no-progress"], capsys)
+    assert rc == 0 and (out / "decisions.npz").is_file()
+
+
 # --- checkpoint fallback and resume ---------------------------------------------------------------------
 
 def _largest_file(directory: pathlib.Path) -> pathlib.Path:
@@ -314,6 +336,66 @@ def test_convert_removes_only_its_own_stale_units(tmp_path):
     assert not (out / "part-00002.json").exists() and not (out / "part-00002.array_record").exists()
     assert {n: (out / n).read_text() for n in mine} == mine  # the user's files are untouched
     assert len(store.open_store(out)) == 24  # and the store is complete (2 scenes of 12 samples)
+
+
+def test_failed_overwrite_leaves_the_old_store_complete(tmp_path, monkeypatch):
+    import errno
+
+    from nsjax.data import store
+    from tests.test_data import SMALL, _scenes
+
+    out = tmp_path / "st"
+    store.convert(out, _scenes(2), shapes=SMALL, source={"name": "old"}, scenes_per_shard=1, progress=False)
+    before = {f.name: f.read_bytes() for f in out.iterdir()}
+    real = store._write_unit
+    calls = []
+
+    def full_disk(o, u, *args, **kwargs):  # the disk fills up while the second unit is written
+        calls.append(u)
+        if len(calls) == 2:
+            raise OSError(errno.ENOSPC, "No space left on device", str(store._part(o, u, "array_record")))
+        return real(o, u, *args, **kwargs)
+
+    monkeypatch.setattr(store, "_write_unit", full_disk)
+    with pytest.raises(OSError, match="No space left"):
+        store.convert(out, _scenes(3), shapes=SMALL, source={"name": "new"}, scenes_per_shard=1, overwrite=True, progress=False)
+    assert {f.name: f.read_bytes() for f in out.iterdir()} == before  # not a byte of the old store changed
+    assert len(store.open_store(out)) == 24
+    monkeypatch.setattr(store, "_write_unit", real)  # space again: the rerun resumes beside it and swaps at the end
+    manifest = store.convert(out, _scenes(3), shapes=SMALL, source={"name": "new"}, scenes_per_shard=1, overwrite=True,
+                             progress=False)
+    assert manifest["source"]["name"] == "new" and len(store.open_store(out)) == 36
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["st"]  # no staging or old directory left behind
+
+
+def test_convert_refuses_to_overwrite_a_directory_of_another_kind(tmp_path, capsys):
+    from nsjax.data import store
+    from nsjax.reasoning.precompute import precompute
+    from tests.test_data import SMALL, _scenes
+
+    store.convert(tmp_path / "a", _scenes(1), shapes=SMALL, source={"name": "a"}, progress=False)
+    precompute(tmp_path / "a", tmp_path / "dec", config=rconfig.get_section(), progress=False)
+    before = {f.name: f.read_bytes() for f in (tmp_path / "dec").iterdir() if f.is_file()}
+    with pytest.raises(store.StoreError, match=r"dec is not a sample store"):
+        store.convert(tmp_path / "dec", _scenes(1), shapes=SMALL, source={"name": "a"}, overwrite=True, progress=False)
+    assert {f.name: f.read_bytes() for f in (tmp_path / "dec").iterdir() if f.is_file()} == before
+
+
+def test_decisions_of_another_store_are_refused_even_when_tokens_coincide(tmp_path, capsys):
+    from nsjax.data import store
+    from nsjax.reasoning.precompute import precompute
+    from tests.test_data import SMALL, _scenes
+
+    # two stores of the same scenes (so the same sample tokens) from different settings
+    store.convert(tmp_path / "a", _scenes(1), shapes=SMALL, source={"name": "a"}, progress=False)
+    store.convert(tmp_path / "b", _scenes(1), shapes=SMALL, source={"name": "b"}, progress=False)
+    assert list(store.open_store(tmp_path / "a").tokens) == list(store.open_store(tmp_path / "b").tokens)
+    precompute(tmp_path / "a", tmp_path / "dec", config=rconfig.get_section(), progress=False)
+    rc, _, err = _run(["reason", "score", "--store", tmp_path / "b", "--decisions", tmp_path / "dec"], capsys)
+    line = _one_error_line(err)
+    assert rc == 2 and "decided on another store" in line and str(tmp_path / "a") in line
+    rc, out, _ = _run(["reason", "score", "--store", tmp_path / "a", "--decisions", tmp_path / "dec"], capsys)
+    assert rc == 0 and (tmp_path / "dec" / "score.json").is_file()
 
 
 def test_precompute_refuses_to_replace_other_decisions(tmp_path, capsys):

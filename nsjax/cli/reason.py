@@ -43,11 +43,18 @@ def run(args) -> int:
     from nsjax.reasoning.precompute import precompute
 
     # Errors of the user's making (nsjax.errors.UserError) become one line in nsjax.cli.
+    from nsjax.train import lock
+
     config = check_section(apply_overrides(get_section(), args.set), prefix="--set ")
-    precompute(args.store, args.out, config=config, extractor=args.extractor or str(config.extractor), llm_every=args.llm_every,
-               workers=args.workers, shard=args.shard, traces=not args.no_traces,
-               cache={"auto": None, "on": True, "off": False}[args.cache], progress=not args.no_progress,
-               overwrite=args.overwrite, perception=args.perception, score_threshold=args.score_threshold)
+    # One writer per --out (two runs with other settings would each replace the other's decisions); the shards
+    # of one run share --out by design and lock their own shard.
+    i, n = args.shard if args.shard else (0, 1)
+    name = lock.LOCK_NAME if n == 1 else f".nsjax-shard{i}of{n}.lock"
+    with lock.hold(args.out, "nsjax reason precompute", name=name, option="--out"):
+        precompute(args.store, args.out, config=config, extractor=args.extractor or str(config.extractor), llm_every=args.llm_every,
+                   workers=args.workers, shard=args.shard, traces=not args.no_traces,
+                   cache={"auto": None, "on": True, "off": False}[args.cache], progress=not args.no_progress,
+                   overwrite=args.overwrite, perception=args.perception, score_threshold=args.score_threshold)
     return 0
 
 
@@ -60,12 +67,13 @@ def run_score(args) -> int:
     from nsjax.data.store import open_store
     from nsjax.reasoning import score
     from nsjax.reasoning.config import check_section, get_section
-    from nsjax.data.decisions import load_decisions, read_traces
+    from nsjax.data.decisions import check_decided_on, load_decisions, read_traces
 
     # Errors of the user's making (nsjax.errors.UserError) become one line in nsjax.cli.
     config = check_section(apply_overrides(get_section(), args.set), prefix="--set ")
     cfg = score.LabelConfig.from_overrides(args.label)
     store = open_store(args.store)
+    check_decided_on(args.decisions, store)
     arrays = score.store_arrays(store)
     codes = score.lookup_codes(load_decisions(args.decisions), arrays["token"])
     report = score.score_arrays(arrays, codes, config, traces=read_traces(args.decisions), cfg=cfg)

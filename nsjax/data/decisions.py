@@ -88,6 +88,23 @@ def load_decisions(store_dir) -> DecisionTable:
     return table
 
 
+def check_decided_on(decisions_dir, store) -> None:
+    """DecisionStoreError unless the decisions in `decisions_dir` were precomputed on `store` (the store
+    fingerprint in their manifest against the store's; tokens alone can coincide across stores: 162 of the
+    404 mini tokens are in the ego validation split). Decisions written before the fingerprint was recorded
+    pass unchecked."""
+    path = pathlib.Path(decisions_dir) / MANIFEST_FILE
+    try:
+        decided = json.loads(path.read_text()) if path.is_file() else {}
+    except (OSError, ValueError) as e:
+        raise DecisionStoreError(f"{path}: unreadable decisions manifest ({e})") from None
+    want, have = decided.get("store_fingerprint"), (getattr(store, "manifest", None) or {}).get("fingerprint")
+    if want is not None and have is not None and want != have:
+        raise DecisionStoreError(f"{decisions_dir}: decided on another store ({decided.get('source_store') or 'unnamed'}, "
+                                 f"fingerprint {want}), not {getattr(store, 'path', 'this store')} ({have}); run nsjax "
+                                 "reason precompute for this store")
+
+
 def read_traces(decisions_dir) -> dict[str, dict] | None:
     """token -> trace of `decisions_dir/traces.jsonl` (None when there is none); a bad line is an error naming it."""
     path = pathlib.Path(decisions_dir) / "traces.jsonl"

@@ -16,7 +16,9 @@ Layout of a store directory:
 Every file is written under a temporary name and renamed. Conversion is
 resumable (complete units are skipped) and shardable (`shard=(i, n)` does
 units u with u % n == i; whichever process finds every unit complete writes
-the index and the manifest).
+the index and the manifest). `overwrite` writes the new store beside the old
+one (`.{name}.new-FINGERPRINT`, resumable) and swaps it in once complete:
+the old store opens until then, whatever fails (a full disk, a bad input).
 """
 
 from __future__ import annotations
@@ -27,6 +29,7 @@ import json
 import os
 import pathlib
 import re
+import shutil
 import time
 from collections.abc import Callable, Sequence
 
@@ -125,20 +128,30 @@ def convert(
     settings = {"source": source, "shapes": dataclasses.asdict(shapes), "scenes": keys, "schema": schema.SCHEMA_VERSION,
                 "scenes_per_shard": scenes_per_shard}  # fmt: skip
     fp = fingerprint(settings)
-    out.mkdir(parents=True, exist_ok=True)
     manifest_path = out / MANIFEST_FILE
     if manifest_path.exists():
         old = _read_sidecar(manifest_path) or {}
         if old.get("fingerprint") == fp:
             print(f"store already complete: {out} ({old.get('count')} samples)")
             return old
+        if "schema" not in old or "units" not in old:
+            raise StoreError(f"{out} is not a sample store (its {MANIFEST_FILE} has no schema and units: decisions, or "
+                             "another program's); choose another --out")
         if not overwrite:
             was = {k: v for k, v in (old.get("source") or {}).items() if k in ("name", "version", "split", "dataroot", "input")}
             raise StoreError(f"{out} holds a different complete store ({was}, {old.get('count')} samples, other settings); "
                              "choose another --out or pass --overwrite")  # fmt: skip
-        stale = True  # unlinked once the first scene loads: an input that fails to load leaves the store as it was
-    else:
-        stale = False
+        # The old store stays complete until the new one is: written beside it (resumable, shared by shards),
+        # swapped in at the end.
+        staging = out.parent / f".{out.name}.new-{fp}"
+        manifest = convert(staging, scenes, shapes=shapes, source=source, scenes_per_shard=scenes_per_shard, shard=shard,
+                           progress=progress, records_hook=records_hook)
+        if manifest is None:
+            return None
+        _swap_in(staging, out)
+        print(f"replaced the store in {out} (the old one stayed complete until the new one was)")
+        return manifest
+    out.mkdir(parents=True, exist_ok=True)
 
     units = [list(range(s, min(s + scenes_per_shard, len(keys)))) for s in range(0, len(keys), scenes_per_shard)]
     mine = [u for u in range(len(units)) if u % n_shard == i_shard]
@@ -151,10 +164,6 @@ def convert(
         records = []
         for si in units[u]:
             scene = _load_scene(scenes[si], source)
-            if stale:
-                manifest_path.unlink()
-                (out / INDEX_FILE).unlink(missing_ok=True)
-                stale = False
             recs = scene_records(scene, si, shapes)
             for r in records_hook(scene, recs) if records_hook is not None else recs:
                 schema.check_record(r, shapes, f"{scene.source}: sample {r['token']}")
@@ -182,6 +191,31 @@ def _load_scene(item: tuple[str, Callable[[], SceneLog]], source: dict) -> Scene
             raise
         where = source.get("input") or source.get("dataroot") or source.get("name")
         raise DataError(f"{where}: scene {key!r}: malformed contents ({type(e).__name__}: {e})") from e
+
+
+def _owned(path: pathlib.Path) -> bool:
+    """Whether a file of a store directory is one this module writes (manifest, index, a unit's shard or
+    sidecar, a temporary file of nsjax.io); anything else is the user's."""
+    name = path.name
+    if name in (MANIFEST_FILE, INDEX_FILE) or re.fullmatch(r"\..+\.tmp-\d+", name):
+        return True
+    m = re.fullmatch(r"part-(\d{5})\.(array_record|json)", name)
+    if not m:
+        return False
+    info = _read_sidecar(path.with_suffix(".json"))
+    return isinstance(info, dict) and info.get("unit") == int(m.group(1)) and "fingerprint" in info
+
+
+def _swap_in(staging: pathlib.Path, out: pathlib.Path) -> None:
+    """Replaces the store in `out` by the complete one in `staging`: the user's files of `out` move along, then
+    two renames (a crash between them leaves both stores complete, `out` under a `.{name}.old-PID` name)."""
+    for f in out.iterdir():
+        if not _owned(f) and not (staging / f.name).exists():
+            os.replace(f, staging / f.name)
+    old = out.parent / f".{out.name}.old-{os.getpid()}"
+    os.rename(out, old)
+    os.rename(staging, out)
+    shutil.rmtree(old, ignore_errors=True)
 
 
 def _remove_stale_units(out: pathlib.Path, n_units: int) -> None:

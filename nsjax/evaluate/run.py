@@ -110,7 +110,12 @@ def _check_writable(out: pathlib.Path) -> None:
 
 
 def _check_decided_on(store, decisions_dir) -> None:
-    """EvaluationError when the decisions were precomputed on other perceived agents than the ones planned from."""
+    """EvaluationError when the decisions were precomputed on another store, or on other perceived agents than
+    the ones planned from."""
+    try:
+        decisions_lib.check_decided_on(decisions_dir, store)
+    except decisions_lib.DecisionStoreError as e:
+        raise EvaluationError(str(e)) from None
     path = pathlib.Path(decisions_dir) / decisions_lib.MANIFEST_FILE
     decided = json.loads(path.read_text()).get("perception") if path.is_file() else None
     planned = store.manifest.get("perception") if isinstance(store, perception_lib.PerceivedStore) else None

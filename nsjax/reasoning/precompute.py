@@ -306,6 +306,7 @@ def _merge(out, units_dir, n_units, store, settings, fp, elapsed, frames) -> dic
     counts = {name: {vocab.name(kind, int(c)): int(n) for c, n in zip(*np.unique(cat[key], return_counts=True))}
               for name, kind, key in (("actions", "action", "action"), ("speeds", "speed", "speed"), ("tiers", "rule_type", "tier"))}
     manifest = {"extractor": settings.extractor, "llm_every": settings.llm_every, "source_store": str(getattr(store, "path", "")),
+                "store_fingerprint": (getattr(store, "manifest", None) or {}).get("fingerprint"),
                 "perception": store.manifest.get("perception") if isinstance(store, perception_lib.PerceivedStore) else None,
                 "fingerprint": fp, "traces": "traces.jsonl" if settings.traces else None, "counts": counts,
                 "last_run_seconds": round(elapsed, 3), "last_run_frames": frames,

@@ -1,4 +1,5 @@
-"""One writer per workdir: an OS file lock held by `nsjax train` and `nsjax eval` (docs/guarantees.md).
+"""One writer per workdir: an OS file lock held by `nsjax train`, `nsjax eval` and `nsjax reason precompute`
+(its --out) (docs/guarantees.md).
 
 `fcntl.flock` on `WORKDIR/.nsjax.lock`: the kernel drops the lock when the
 holder exits, however it exits (kill -9 included), so a crash never leaves a
@@ -38,8 +39,9 @@ def _holder(path: pathlib.Path) -> str:
 
 
 @contextlib.contextmanager
-def hold(workdir, command: str, *, name: str = LOCK_NAME):
-    """Holds the workdir's lock `name` for the duration of the block; WorkdirLocked if another process has it."""
+def hold(workdir, command: str, *, name: str = LOCK_NAME, option: str = "--workdir"):
+    """Holds the workdir's lock `name` for the duration of the block; WorkdirLocked if another process has it
+    (`option`: the command-line option that names the directory, for the message)."""
     workdir = pathlib.Path(workdir)
     try:
         workdir.mkdir(parents=True, exist_ok=True)
@@ -59,8 +61,8 @@ def hold(workdir, command: str, *, name: str = LOCK_NAME):
         fcntl.flock(f.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
     except BlockingIOError:
         f.close()
-        raise WorkdirLocked(f"workdir {workdir} is in use by {_holder(path)}: wait for it to finish or use "
-                            "another --workdir") from None
+        raise WorkdirLocked(f"{option} {workdir} is in use by {_holder(path)}: wait for it to finish or use "
+                            f"another {option}") from None
     try:
         f.seek(0)
         f.truncate()
