@@ -193,6 +193,16 @@ def test_malformed_files_one_line(tmp_path):
         assert "\n" not in str(e.value)
     with pytest.raises(PerceptionError, match="perception results file not found"):
         perception.load_results(tmp_path / "missing.json")
+    # a typo in a dotted class name is no class (it became `other`), and a sample listed twice is refused
+    box = {"translation": [0, 0, 0], "detection_name": "pedestrain.adult", "detection_score": 1.0, "size": [1, 1, 1],
+           "rotation": [1, 0, 0, 0], "velocity": [0, 0]}
+    with pytest.raises(PerceptionError, match=r"sample T box 0: field 'detection_name': unknown class 'pedestrain.adult'"):
+        perception.load_results(_bad({"results": {"T": [box]}}, tmp_path))
+    assert perception.category_code("human.pedestrian.adult", "x") == perception.vocab.code("category", "pedestrian")
+    dup = tmp_path / "dup.json"
+    dup.write_text('{"meta": {}, "results": {"T": [], "T": []}}')
+    with pytest.raises(PerceptionError, match=r"dup\.json: duplicate key 'T'"):
+        perception.load_results(dup)
 
 
 def test_unknown_tokens_and_wrong_frame(gt, sn_input, tmp_path, capsys):

@@ -102,7 +102,7 @@ def category_code(name, where: str) -> int:
         raise PerceptionError(f"{where}: class name {name!r} is not a string")
     if name in DETECTION_CLASSES:
         return categories.from_nuscenes(DETECTION_CLASSES[name])
-    if "." in name or name == "animal":
+    if name in categories.NUSCENES_CATEGORIES:  # not any dotted name: a typo (pedestrain.adult) is no class
         return categories.from_nuscenes(name)
     if name in vocab.CATEGORIES:
         return vocab.code("category", name)
