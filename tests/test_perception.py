@@ -199,6 +199,11 @@ def test_malformed_files_one_line(tmp_path):
     with pytest.raises(PerceptionError, match=r"sample T box 0: field 'detection_name': unknown class 'pedestrain.adult'"):
         perception.load_results(_bad({"results": {"T": [box]}}, tmp_path))
     assert perception.category_code("human.pedestrian.adult", "x") == perception.vocab.code("category", "pedestrian")
+    for field, value, pattern in [("size", [1e30, 1, 1], "field 'size' must be positive"), ("size", [1, 1, 0], "field 'size'"),
+                                  ("size", [1, 1, -1], "field 'size'"), ("velocity", [1e308, 0], "field 'velocity' beyond")]:
+        bad = dict(box, detection_name="pedestrian", **{field: value})
+        with pytest.raises(PerceptionError, match=rf"bad\.json: sample T box 0: {pattern}"):
+            perception.load_results(_bad({"results": {"T": [bad]}}, tmp_path))
     dup = tmp_path / "dup.json"
     dup.write_text('{"meta": {}, "results": {"T": [], "T": []}}')
     with pytest.raises(PerceptionError, match=r"dup\.json: duplicate key 'T'"):

@@ -15,6 +15,7 @@ import argparse
 import pathlib
 import time
 
+from nsjax.cli import types as cli_types
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -25,8 +26,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--reactive", action="store_true", help="vehicles keep their logged paths but brake for the ego (IDM)")
     parser.add_argument("--perception-preset", metavar="PRESET",
                         help="the policy sees perceived agents: none | light | medium | heavy (docs/perception.md); scored on the true ones")
-    parser.add_argument("--perception-seed", type=int, default=0, help="seed of the perception errors (per scene and step)")
-    parser.add_argument("--perception-score-threshold", type=float, default=0.3, metavar="S",
+    parser.add_argument("--perception-seed", type=cli_types.seed, default=0, help="seed of the perception errors (per scene and step)")
+    parser.add_argument("--perception-score-threshold", type=cli_types.score, default=0.3, metavar="S",
                         help="perceived boxes scoring below S are dropped (default 0.3, as the robustness study)")
     parser.add_argument("--perception-set", action="append", default=[], metavar="KEY=VALUE",
                         help="override a parameter of the perception preset (repeatable)")

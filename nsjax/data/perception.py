@@ -54,6 +54,10 @@ DETECTION_CLASSES = {
 FRAME_CHECK_RANGE = 150.0  # m
 TRACK_ID_KEY = "agents.track_id"
 KINDS = {"detection": ("detection_name", "detection_score"), "tracking": ("tracking_name", "tracking_score")}
+# Physical bounds of a results box: beyond them a value is an error of the file, refused where it enters (a size of
+# 1e30 converted and failed later in the simulator naming no file).
+MAX_BOX_SIZE = 50.0  # m (the longest road trains are ~50 m)
+MAX_BOX_SPEED = 100.0  # m/s
 
 
 class PerceptionError(DataError):
@@ -132,13 +136,16 @@ def _sample_boxes(boxes, kind: str, where: str) -> SampleBoxes:
         if not isinstance(box, dict):
             raise PerceptionError(f"{at}: expected an object, got {type(box).__name__}")
         t = _numbers(box, "translation", 3, at)
-        w, l, _ = _numbers(box, "size", 3, at)
-        if w <= 0 or l <= 0:
-            raise PerceptionError(f"{at}: field 'size' must be positive [w, l, h], got {box['size']}")
+        w, l, h = _numbers(box, "size", 3, at)
+        if not (0 < w <= MAX_BOX_SIZE and 0 < l <= MAX_BOX_SIZE and 0 < h <= MAX_BOX_SIZE):
+            raise PerceptionError(f"{at}: field 'size' must be positive [w, l, h], each at most {MAX_BOX_SIZE:g} m, "
+                                  f"got {box['size']}")
         q = _numbers(box, "rotation", 4, at)
         if abs(math.sqrt(sum(x * x for x in q)) - 1.0) > 1e-2:
             raise PerceptionError(f"{at}: field 'rotation' is not a unit quaternion [w, x, y, z]: {q}")
         v = _numbers(box, "velocity", 2, at, finite=False)
+        if any(math.isfinite(x) and abs(x) > MAX_BOX_SPEED for x in v):
+            raise PerceptionError(f"{at}: field 'velocity' beyond {MAX_BOX_SPEED:g} m/s: {box['velocity']}")
         if name_key not in box:
             raise PerceptionError(f"{at}: missing field {name_key!r} (a {kind} file: {'/'.join(KINDS[kind])})")
         if score_key not in box:

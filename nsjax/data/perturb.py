@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import os
 import pathlib
 
@@ -98,6 +99,9 @@ PRESETS = {
                         tp_score_a=3.0, tp_score_b=2.0, fp_score_a=2.0, fp_score_b=2.0),
 }  # fmt: skip
 FP_CLASSES = (("vehicle", 0.5), ("pedestrian", 0.3), ("traffic_cone", 0.1), ("barrier", 0.1))
+# Bounds on overrides: beyond them a value is a typo, not a noise level (fp_rate=1e12 asked for 7 TiB).
+MAX_FP_RATE = 100.0  # false positives per sample
+MAX_FP_RANGE = 500.0  # m
 
 
 def noise_model(preset: str = "medium", overrides=()) -> NoiseModel:
@@ -115,8 +119,14 @@ def noise_model(preset: str = "medium", overrides=()) -> NoiseModel:
             changes[key] = float(value)
         except ValueError:
             raise PerceptionError(f"--set {pair!r}: value must be a number") from None
-        if changes[key] < 0:
-            raise PerceptionError(f"--set {pair!r}: value must be >= 0")
+        if not math.isfinite(changes[key]) or changes[key] < 0:
+            raise PerceptionError(f"--set {pair!r}: value must be a finite number >= 0")
+        if (key.startswith("miss_") or key == "switch_rate") and changes[key] > 1:
+            raise PerceptionError(f"--set {pair!r}: a probability, at most 1")
+        if key == "fp_rate" and changes[key] > MAX_FP_RATE:
+            raise PerceptionError(f"--set {pair!r}: at most {MAX_FP_RATE:g} false positives per sample")
+        if key == "fp_range" and changes[key] > MAX_FP_RANGE:
+            raise PerceptionError(f"--set {pair!r}: at most {MAX_FP_RANGE:g} m (a sensor's range)")
     return dataclasses.replace(model, **changes)
 
 

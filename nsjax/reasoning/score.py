@@ -46,6 +46,7 @@ winning rule and per tier.
 from __future__ import annotations
 
 import dataclasses
+import math
 
 import numpy as np
 
@@ -90,6 +91,8 @@ class LabelConfig:
                 values[key] = float(val)
             except ValueError:
                 raise ScoreError(f"label setting {key}: {val!r} is not a number") from None
+            if not math.isfinite(values[key]):
+                raise ScoreError(f"label setting {key}: {val!r} is not a finite number")
         return cls(**values)
 
 
