@@ -210,6 +210,13 @@ def test_label_and_perturb_numbers_are_checked(tmp_path):
         perturb.noise_model("medium", ["pos_std=nan"])
 
 
+def test_a_refused_train_leaves_no_empty_workdir(tmp_path, capsys):
+    workdir = tmp_path / "new-run"
+    rc, _, err = _run(["train", "--config", SMOKE, "--workdir", workdir, "train.num_steps=-1"], capsys)
+    assert rc == 2 and "num_steps" in _one_error_line(err)
+    assert not workdir.exists()
+
+
 # --- configuration errors, caught early ------------------------------------------------------------------
 
 @pytest.mark.parametrize("setting, key", [("max_objects=-1", "max_objects"), ("llm_every=0", "llm_every"),
@@ -225,7 +232,7 @@ def test_config_whose_get_config_raises_is_one_line(tmp_path, capsys):
     bad = tmp_path / "bad_config.py"
     bad.write_text("def get_config():\n    raise KeyError('model')\n")
     rc, _, err = _run(["train", "--config", bad, "--workdir", tmp_path / "w"], capsys)
-    assert rc != 0 and str(bad) in _one_error_line(err) and "KeyError" in err
+    assert rc == 2 and str(bad) in _one_error_line(err) and "KeyError" in err
 
 
 @pytest.mark.parametrize("override, key", [
@@ -237,7 +244,7 @@ def test_bad_training_values_fail_before_any_data_work(tmp_path, capsys, overrid
     data = tmp_path / "data"
     rc, out, err = _run(["train", "--config", SMOKE, "--workdir", tmp_path / "w", f"inputs.data_dir={str(data)!r}",
                          override], capsys)
-    assert rc != 0 and key in _one_error_line(err)
+    assert rc == 2 and key in _one_error_line(err)
     assert not data.exists() and "checkpoint" not in out  # no data generated, nothing "trained"
 
 
@@ -247,7 +254,7 @@ def test_eval_and_explain_on_an_untrained_workdir_stop_at_once(tmp_path, capsys,
     extra = ["--sample", "0", "--out", tmp_path / "x"] if command == "explain" else []
     rc, _, err = _run([command, "--config", SMOKE, "--workdir", tmp_path / "w", *extra,
                        f"inputs.data_dir={str(data)!r}"], capsys)
-    assert rc != 0 and "not trained" in _one_error_line(err)
+    assert rc == 2 and "not trained" in _one_error_line(err)
     assert not data.exists()  # the synthetic data set was not generated first
 
 
@@ -256,7 +263,7 @@ def test_eval_out_that_is_a_file_fails_before_planning(tmp_path, capsys):
     out.write_text("mine")
     rc, _, err = _run(["eval", "--config", SMOKE, "--workdir", tmp_path / "w", "--store", tmp_path / "s",
                        "--decisions", tmp_path / "d", "--out", out], capsys)
-    assert rc != 0 and str(out) in _one_error_line(err) and "not writable" in err
+    assert rc == 2 and str(out) in _one_error_line(err) and "not writable" in err
     assert out.read_text() == "mine"
 
 
@@ -544,7 +551,7 @@ def test_malformed_scenarionet_contents_are_one_line(tmp_path, capsys):
     rc, _, err = _run(["data", "convert", "--source", "scenarionet", "--input", path.parent, "--out", tmp_path / "st",
                        "--no-progress"], capsys)
     line = _one_error_line(err)
-    assert rc != 0 and "scene-0001" in line and "malformed contents (IndexError" in line
+    assert rc == 2 and "scene-0001" in line and "malformed contents (IndexError" in line
 
 
 @pytest.mark.parametrize("contents, expected", [
@@ -558,4 +565,4 @@ def test_malformed_ego_trajectories_are_one_line(tmp_path, capsys, contents, exp
     path.write_text(contents)
     rc, _, err = _run(["data", "convert", "--source", "ego-trajectories", "--input", path, "--out", tmp_path / "st",
                        "--no-progress"], capsys)
-    assert rc != 0 and expected in _one_error_line(err) and path.name in err
+    assert rc == 2 and expected in _one_error_line(err) and path.name in err

@@ -224,7 +224,7 @@ def test_unknown_tokens_and_wrong_frame(gt, sn_input, tmp_path, capsys):
     rc = cli.main(["data", "convert", "--source", "scenarionet", "--input", str(sn_input), "--out", str(tmp_path / "c"),
                    "--no-progress", "--perception", str(tmp_path / "local.json")])  # fmt: skip
     err = capsys.readouterr().err.strip()
-    assert rc == 1 and len(err.splitlines()) == 1 and "local.json: sample" in err
+    assert rc == 2 and len(err.splitlines()) == 1 and "local.json: sample" in err
     # Extra tokens (other splits) are reported, not an error.
     extra = _results_for(gt, {})
     extra["results"]["not-in-this-store"] = []

@@ -99,7 +99,7 @@ def run(args) -> int:
         return _convert(args)
     except (DataError, ValueError) as e:
         print(f"nsjax data {args.action}: error: {e}", file=sys.stderr)
-        return 1
+        return 2
 
 
 def _convert(args) -> int:

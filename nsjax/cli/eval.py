@@ -61,5 +61,5 @@ def run(args: argparse.Namespace) -> int:
                 run_lib.evaluate(config, args.workdir, split=args.split, disable_axiom=args.disable_axiom)
     except (ValueError, FileNotFoundError) as e:  # UserErrors that are not ValueErrors reach nsjax.cli
         print(f"nsjax eval: error: {e}", file=sys.stderr)
-        return 1
+        return 2
     return 0

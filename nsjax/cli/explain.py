@@ -91,5 +91,5 @@ def run(args: argparse.Namespace) -> int:
                        out_dir=pathlib.Path(args.out))
     except (ValueError, FileNotFoundError) as e:
         print(f"nsjax explain: error: {e}", file=sys.stderr)
-        return 1
+        return 2
     return 0

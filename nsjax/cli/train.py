@@ -6,6 +6,7 @@ import argparse
 import json
 import os
 import pathlib
+import shutil
 import sys
 import time
 
@@ -17,10 +18,18 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("overrides", nargs="*", help="config overrides, e.g. train.num_steps=100 model.use_asp=False")
 
 
+def _remove_if_empty(workdir: pathlib.Path, created: bool) -> None:
+    """Removes a workdir this run created where it holds nothing but lock files (a refused run)."""
+    if created and workdir.is_dir() and all(p.name.startswith(".nsjax") and p.name.endswith(".lock") for p in workdir.iterdir()):
+        shutil.rmtree(workdir, ignore_errors=True)
+
+
 def run(args: argparse.Namespace) -> int:
     from nsjax import config as config_lib
     from nsjax.train import distributed, lock, logs, loop
 
+    workdir = pathlib.Path(args.workdir)
+    created = not workdir.exists()
     try:
         config = config_lib.load_config(args.config, args.overrides)
         # one writer per workdir (WorkdirLocked names the other); the processes of one multi-host run share it
@@ -33,9 +42,13 @@ def run(args: argparse.Namespace) -> int:
         # Exit now: at a normal exit JAX's runtime waits at a shutdown barrier for the lost peer and then
         # aborts the process. Checkpoints are written synchronously, so nothing is lost.
         os._exit(1)
-    except (ValueError, FileNotFoundError, logs.TrainingDiverged) as e:  # ConfigError is a ValueError
+    except logs.TrainingDiverged as e:  # the run failed, not the user: status 1
         print(f"nsjax train: error: {e}", file=sys.stderr)
         return 1
+    except (ValueError, FileNotFoundError, lock.WorkdirLocked) as e:  # ConfigError is a ValueError
+        _remove_if_empty(workdir, created)  # a refused run leaves no empty workdir behind
+        print(f"nsjax train: error: {e}", file=sys.stderr)
+        return 2
     if not result["is_main"]:  # process 0 reports for all
         return 0
     last = {k: round(float(v), 4) for k, v in result["metrics"].items()}
