@@ -217,6 +217,32 @@ def test_a_refused_train_leaves_no_empty_workdir(tmp_path, capsys):
     assert not workdir.exists()
 
 
+def test_damaged_index_readme_as_config_and_deep_results_are_one_line(tmp_path, capsys):
+    from nsjax.data import perception, store
+    from tests.test_data import SMALL, _scenes
+
+    out = tmp_path / "st"
+    store.convert(out, _scenes(1), shapes=SMALL, source={"name": "a"}, progress=False)
+    (out / "index.npz").write_bytes((out / "index.npz").read_bytes()[:100])  # truncated
+    with pytest.raises(store.StoreError, match=r"index.npz: unreadable index"):
+        store.open_store(out)
+    rc, _, err = _run(["eval", "--config", REPO_ROOT / "README.md", "--workdir", tmp_path / "w"], capsys)
+    assert rc == 2 and "README.md: not a Python config file" in _one_error_line(err)
+    deep = tmp_path / "deep.json"
+    deep.write_text("[" * 100_000 + "]" * 100_000)
+    with pytest.raises(perception.PerceptionError, match="nested too deeply"):
+        perception.load_results(deep)
+
+
+def test_ctrl_c_is_one_line_and_status_130(monkeypatch, capsys, scene_file):
+    def interrupted(args):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(commands_decide, "run", interrupted)
+    rc, _, err = _run(["decide", scene_file], capsys)
+    assert rc == 130 and _one_error_line(err) == "nsjax decide: interrupted"
+
+
 # --- configuration errors, caught early ------------------------------------------------------------------
 
 @pytest.mark.parametrize("setting, key", [("max_objects=-1", "max_objects"), ("llm_every=0", "llm_every"),

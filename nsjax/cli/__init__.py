@@ -62,6 +62,9 @@ def main(argv: list[str] | None = None) -> int:
     prog = " ".join(["nsjax", name] + ([args.action] if isinstance(getattr(args, "action", None), str) else []))
     try:
         return int(module.run(args) or 0)
+    except KeyboardInterrupt:  # Ctrl-C: what was complete stays complete (every file is written atomically)
+        print(f"\n{prog}: interrupted", file=sys.stderr)
+        return 130
     except BrokenPipeError:  # output piped into e.g. `head`, which stopped reading: not an error of ours
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())  # no second error when Python flushes at exit
         return 0

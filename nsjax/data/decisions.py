@@ -14,6 +14,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import pathlib
+import zipfile
 
 import numpy as np
 
@@ -83,7 +84,7 @@ def load_decisions(store_dir) -> DecisionTable:
     try:
         with np.load(path, allow_pickle=False) as z:
             table = DecisionTable(tokens=z["token"], action=z["action"], speed=z["speed"], tier=z["tier"])
-    except (KeyError, ValueError, OSError) as e:
+    except (KeyError, ValueError, OSError, zipfile.BadZipFile, EOFError) as e:
         raise DecisionStoreError(f"{path}: malformed decisions store ({e})") from e
     return table
 

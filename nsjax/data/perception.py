@@ -209,6 +209,8 @@ def load_results(path) -> Results:
         raise PerceptionError(f"{path}: {e} in a JSON object (the results are ambiguous)") from None
     except ValueError as e:
         raise PerceptionError(f"{path}: malformed JSON ({e})") from None
+    except RecursionError:
+        raise PerceptionError(f"{path}: malformed JSON (nested too deeply)") from None
     return parse_results(obj, str(path), hashlib.sha256(raw).hexdigest()[:16])
 
 

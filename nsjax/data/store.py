@@ -31,6 +31,7 @@ import pathlib
 import re
 import shutil
 import time
+import zipfile
 from collections.abc import Callable, Sequence
 
 import numpy as np
@@ -311,8 +312,9 @@ class SampleStore(RecordReader):
         try:
             with np.load(self.path / INDEX_FILE, allow_pickle=False) as z:
                 self.tokens, self.scene_tokens, self._order = z["token"], z["scene_token"], z["order"]
-        except (OSError, KeyError, ValueError) as e:
-            raise StoreError(f"{self.path / INDEX_FILE}: unreadable index ({e})") from e
+        except (OSError, KeyError, ValueError, zipfile.BadZipFile, EOFError) as e:  # np.load's damaged-file errors
+            raise StoreError(f"{self.path / INDEX_FILE}: unreadable index ({e}); convert the store again (its units "
+                             "are reused)") from e
         files = [self.path / u for u in self.manifest["units"]]
         for f in files:
             if not f.is_file():
