@@ -246,6 +246,18 @@ def test_cli_writes_metrics_and_refuses_bad_input(mini, tmp_path, capsys):
     assert not (tmp_path / "x").exists()  # refused before anything was written
 
 
+def test_lane_polygons_of_some_scenes_are_reported_per_scene(mini, shared_data, tmp_path, capsys):
+    path, scenes = mini
+    one = sorted((shared_data / "nuscenes-mini-scenarionet").glob("*.pkl"))[0]  # a single scene's pickle
+    rc = cli.main(["sim", "--store", str(path), "--policy", "stand-still", "--scenes", "3", "--lane-polygons", str(one),
+                   "--out", str(tmp_path / "o")])
+    err = capsys.readouterr().err
+    assert rc == 0 and "outlines 1 of 3 scenes" in err
+    m = json.loads((tmp_path / "o" / "metrics.json").read_text())
+    assert m["drivable_area"].startswith("lane polygons + centre lines buffered by 2 m on 1 of 3 scenes")
+    assert sorted(e["drivable_area"] for e in m["per_scene"]) == ["centre lines", "centre lines", "lane polygons + centre lines"]
+
+
 def test_planner_in_the_loop(mini, tmp_path_factory):
     """The tiny trained run (tests/test_eval.py) drives two mini scenes, deciding every simulated frame."""
     from tests.test_eval import tiny_config, trained_run

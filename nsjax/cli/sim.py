@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import pathlib
+import sys
 import time
 
 from nsjax.cli import types as cli_types
@@ -76,6 +77,10 @@ def run(args: argparse.Namespace) -> int:
     policy = policies.make_policy(args.policy, config=config, workdir=args.workdir, store_shapes=store.manifest.get("shapes", {}))
     polygons = world.scenarionet_lane_polygons(args.lane_polygons) if args.lane_polygons else None
     scenes = world.load_scenes(store, scenes=args.scenes, lane_polygons=polygons)
+    outlined = sum(s.lane_polygons > 0 for s in scenes)
+    if polygons is not None and outlined < len(scenes):
+        print(f"nsjax sim: warning: --lane-polygons {args.lane_polygons} outlines {outlined} of {len(scenes)} scenes; "
+              "the others' drivable area is their centre lines buffered by 2 m", file=sys.stderr)
     out = pathlib.Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     seen = (f", perceived through preset {args.perception_preset} (seed {args.perception_seed}, score >= "
@@ -90,11 +95,13 @@ def run(args: argparse.Namespace) -> int:
     rollouts = loop.simulate(scenes, policy, reactive=args.reactive, perception=perception, progress=progress)
     wall = time.perf_counter() - t0
     report = metrics.aggregate([metrics.score_scene(s, r) for s, r in zip(scenes, rollouts)])
-    for entry, r in zip(report["per_scene"], rollouts):
+    for entry, r, s in zip(report["per_scene"], rollouts, scenes):
+        entry["drivable_area"] = "lane polygons + centre lines" if s.lane_polygons else "centre lines"
         entry["decisions"] = r.decisions if any(d is not None for d in r.decisions) else None
     simulated = sum(e["simulated_seconds"] for e in report["per_scene"])
     report = {"policy": args.policy, "store": str(args.store), "reactive": bool(args.reactive),
-              "drivable_area": "lane polygons + centre lines buffered by 2 m" if polygons else "centre lines buffered by 2 m",
+              "drivable_area": f"lane polygons + centre lines buffered by 2 m on {outlined} of {len(scenes)} scenes, centre "
+                               "lines buffered by 2 m on the others" if polygons else "centre lines buffered by 2 m",
               "perception": perception.describe() if perception else None,
               **report,
               "speed": {"wall_seconds": round(wall, 3), "simulated_scene_seconds": simulated,

@@ -50,6 +50,7 @@ class LoggedScene:
       agent_valid: (K, A) bool.
       drivable: shapely geometry of the drivable area, or None without a map.
       track_ids: (K, A) agent track ids (`nsjax.sim.reactive.associate`), filled on first use.
+      lane_polygons: how many lane outlines joined the drivable area (0: the centre lines alone).
     """
 
     scene_token: str
@@ -63,6 +64,7 @@ class LoggedScene:
     agent_valid: np.ndarray
     drivable: object | None
     track_ids: np.ndarray | None = None
+    lane_polygons: int = 0  # lane outlines joined to the drivable area (0: centre lines only)
 
     def __len__(self) -> int:
         return len(self.records)
@@ -140,6 +142,7 @@ def logged_scene(records, *, where: str, polygons=()) -> LoggedScene:
         agent_category=np.stack([np.asarray(r["agents.category"], np.int32) for r in records]),
         agent_valid=np.stack([np.asarray(r["agents.valid"], bool) for r in records]),
         drivable=drivable_area(records, polygons=polygons),
+        lane_polygons=sum(1 for ring in polygons if len(ring) >= 3),
     )
 
 
