@@ -243,6 +243,29 @@ def test_ctrl_c_is_one_line_and_status_130(monkeypatch, capsys, scene_file):
     assert rc == 130 and _one_error_line(err) == "nsjax decide: interrupted"
 
 
+def test_full_disk_in_sim_is_one_line_and_leaves_no_temp_file(tmp_path, capsys, monkeypatch, shared_data):
+    import errno
+
+    from nsjax import io
+    from nsjax.data import convert
+
+    store_dir = tmp_path / "st"
+    convert.convert_source("scenarionet", store_dir, input_path=shared_data / "nuscenes-mini-scenarionet", progress=False)
+    out = tmp_path / "o"
+    real = io.atomic_write
+
+    def full(path, write):
+        def failing(f):
+            f.write(b"{")
+            raise OSError(errno.ENOSPC, "No space left on device")  # as a write on a full disk: no file named
+        return real(path, failing)
+
+    monkeypatch.setattr(io, "atomic_write", full)
+    rc, _, err = _run(["sim", "--store", store_dir, "--policy", "stand-still", "--scenes", "1", "--out", out], capsys)
+    assert rc == 2 and _one_error_line(err).endswith(f"{out / 'metrics.json'}: No space left on device")
+    assert sorted(p.name for p in out.iterdir()) == []  # no temporary file, no half-written metrics.json
+
+
 # --- configuration errors, caught early ------------------------------------------------------------------
 
 @pytest.mark.parametrize("setting, key", [("max_objects=-1", "max_objects"), ("llm_every=0", "llm_every"),

@@ -6,6 +6,7 @@ allowed function-level imports of nsjax modules (tests/test_architecture.py)."""
 from __future__ import annotations
 
 import argparse
+import errno
 import importlib
 import importlib.util
 import os
@@ -72,8 +73,9 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{prog}: error: {errors.one_line(e)}", file=sys.stderr)
         return 2
     except OSError as e:  # a path the user gave cannot be read or written (read-only --out, full disk, ...)
-        if e.filename is None:
+        if e.filename is None and e.errno not in (errno.ENOSPC, errno.EDQUOT):
             raise
-        print(f"{prog}: error: {e.filename}: {e.strerror or e}", file=sys.stderr)
+        where = f"{e.filename}: " if e.filename is not None else ""
+        print(f"{prog}: error: {where}{e.strerror or e}", file=sys.stderr)
         return 2
 
