@@ -266,6 +266,23 @@ def test_full_disk_in_sim_is_one_line_and_leaves_no_temp_file(tmp_path, capsys, 
     assert sorted(p.name for p in out.iterdir()) == []  # no temporary file, no half-written metrics.json
 
 
+def test_a_config_that_does_not_match_the_checkpoint_is_one_line(tmp_path_factory, capsys):
+    from tests.test_eval import TINY, trained_run
+
+    workdir = trained_run(tmp_path_factory)
+    capsys.readouterr()  # the tiny run's own training output, when it trains here first
+    d = json.loads((workdir / "config.json").read_text())["model"]["d_model"]
+    args = [f"inputs.data_dir={str(workdir / 'data')!r}", *TINY, f"model.d_model={2 * d}"]
+    rc, _, err = _run(["eval", "--config", SMOKE, "--workdir", workdir, *args], capsys)
+    line = _one_error_line(err)  # not 2,500 lines of orbax and asyncio tracebacks
+    assert rc == 2 and f"model.d_model {2 * d} here, {d} in the run" in line
+    steps = sorted(p.name for p in (workdir / "checkpoints").iterdir())
+    rc, _, err = _run(["train", "--config", SMOKE, "--workdir", workdir, *args], capsys)
+    assert rc == 2 and "does not match the run" in _one_error_line(err)
+    assert sorted(p.name for p in (workdir / "checkpoints").iterdir()) == steps  # none taken for damaged and moved
+    assert not (workdir / "checkpoints_damaged").exists()
+
+
 # --- configuration errors, caught early ------------------------------------------------------------------
 
 @pytest.mark.parametrize("setting, key", [("max_objects=-1", "max_objects"), ("llm_every=0", "llm_every"),

@@ -9,6 +9,7 @@ damaged step directories are moved aside to `WORKDIR/checkpoints_damaged/`
 
 from __future__ import annotations
 
+import json
 import pathlib
 import shutil
 import sys
@@ -52,6 +53,40 @@ def require_trained(workdir) -> None:
     if missing or not saved_steps(workdir):
         what = f"{workdir / missing[0]}" if missing else f"a checkpoint in {checkpoint_dir(workdir)}"
         raise CheckpointError(f"workdir {workdir} is not trained (no {what}): run nsjax train --workdir {workdir} first")
+
+
+# What shapes a planner's parameters: a config that differs here from the run's cannot load its checkpoints.
+SHAPING_DATA_KEYS = ("num_future", "num_history", "max_agents", "max_polylines", "points_per_polyline")
+
+
+def _flat(tree: dict, prefix: str = "") -> dict:
+    out = {}
+    for k, v in tree.items():
+        if isinstance(v, dict):
+            out.update(_flat(v, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = v
+    return out
+
+
+def check_matches_run(config: ml_collections.ConfigDict, workdir) -> None:
+    """CheckpointError naming the keys where `config` differs from the run's own (WORKDIR/config.json) in what
+    shapes the planner (`model.*`, the data shapes), before any checkpoint is read: restoring into other
+    shapes fails deep in orbax with thousands of lines of tracebacks, and a training run would take its
+    checkpoints for damaged ones. A workdir without config.json is not checked."""
+    path = pathlib.Path(workdir) / "config.json"
+    try:
+        saved = _flat(json.loads(path.read_text()))
+    except (OSError, ValueError):
+        return
+    now = _flat(json.loads(config.to_json_best_effort()))
+    keys = [k for k in sorted(set(saved) | set(now))
+            if (k.startswith("model.") or k in {f"data.{d}" for d in SHAPING_DATA_KEYS}) and saved.get(k) != now.get(k)]
+    if keys:
+        shown = "; ".join(f"{k} {now.get(k)!r} here, {saved.get(k)!r} in the run" for k in keys[:4])
+        raise CheckpointError(f"the config does not match the run in {workdir} ({path.name}): {shown}"
+                              + (f"; {len(keys) - 4} more" if len(keys) > 4 else "")
+                              + "; use the run's config, or another --workdir")
 
 
 def make_manager(workdir, *, keep: int) -> ocp.CheckpointManager:
@@ -169,6 +204,7 @@ def load_planner(config: ml_collections.ConfigDict, workdir, *, abstract_model: 
     training run's `model.Initializer.abstract_model()`; default: traced here from `config` (~1 s)."""
     workdir = pathlib.Path(workdir)
     require_trained(workdir)
+    check_matches_run(config, workdir)
     if abstract_model is None:  # shapes only: the checkpoint holds the values
         abstract_model = model_lib.abstract_model(config, np.load(workdir / "anchors.npy"))
     tx = optim.make_optimizer(config.train)

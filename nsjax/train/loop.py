@@ -222,6 +222,7 @@ def train(config: ml_collections.ConfigDict, workdir, *, progress: bool = True) 
         state = step_lib.replicate(state, mesh)
         data_iter = make_data_iterator(config, prepared)
         if manager.latest_step() is not None:
+            checkpoint.check_matches_run(config, workdir)
             state = checkpoint.restore(manager, state, data_iter, move_damaged=True)
             print(f"nsjax train: resumed from {manager.directory} at step {int(state.step)}")
         elif config.train.init_from:
