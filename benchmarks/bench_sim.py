@@ -63,10 +63,10 @@ def run(*, quick: bool = False, tiny: bool = False) -> list[dict]:
     checks = [
         C.row("sim_planner_10_mini_vs_10s_target", PLANNER_TARGET_S / walls["planner"][0], "x",
               a="target for the checked planner on the 10 mini scenes, s", b="nsjax sim --policy planner, wall s after compiling",
-              a_value=PLANNER_TARGET_S, b_value=walls["planner"][0], first_run_wall_s=round(walls["planner"][1], 2), **detail),
+              a_value=PLANNER_TARGET_S, b_value=walls["planner"][0], **{**detail, "first_run_wall_s": round(walls["planner"][1], 2)}),
         C.row("sim_pdm_closed_10_mini_vs_30s_target", PDM_TARGET_S / walls["pdm-closed"][0], "x",
               a="target for pdm-closed on the 10 mini scenes, s", b="nsjax sim --policy pdm-closed, wall s after compiling",
-              a_value=PDM_TARGET_S, b_value=walls["pdm-closed"][0], first_run_wall_s=round(walls["pdm-closed"][1], 2), **detail),
+              a_value=PDM_TARGET_S, b_value=walls["pdm-closed"][0], **{**detail, "first_run_wall_s": round(walls["pdm-closed"][1], 2)}),
         C.row("sim_check_cost", walls["planner"][0] / walls["planner-unchecked"][0], "x",
               a="nsjax sim --policy planner (checked), wall s", b="--policy planner-unchecked, wall s",
               a_value=walls["planner"][0], b_value=walls["planner-unchecked"][0], **detail),
