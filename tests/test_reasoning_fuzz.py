@@ -151,3 +151,26 @@ def test_rule_clingo_cannot_parse_leaves_the_reasoner_usable():
     assert (out.action, out.speed, out.tier) == (base.action, base.speed, base.tier)
     good = r.decide(SCENES[2], "suggestion(yield, zero, safety) :- ego_speed(X), X > 3.")
     assert (good.action, good.speed, good.tier) == ("yield", "zero", "safety")
+
+
+def test_fuzzed_rules_never_pick_a_speed_the_axioms_forbid_at_that_speed():
+    """Issue 29's defect 1 under fuzzed rules: in random scenes with a hazard in the path, no decision asks for
+    a class above the current one that the axioms, re-run at that class's speed, would slow the ego below."""
+    from test_reasoning_target_speed import NOMINAL, RANK, axioms_bound
+
+    rng = random.Random(29)
+    reasoner = Reasoner(CFG, extractor=None)
+    raised = 0
+    for _ in range(200):
+        hazard = rng.choice([obj("pedestrian", rng.uniform(3, 55)), obj("cyclist", rng.uniform(3, 55), vx=rng.uniform(0, 4)),
+                             obj("vehicle", rng.uniform(3, 55)), obj("vehicle", rng.uniform(3, 55), vx=rng.uniform(1, 8))])
+        v = rng.choice([0.0, 1.5, 3.0, 4.0, 6.0, 8.3, 10.0])
+        sc = scene(v, [hazard], left_lane_free=rng.random() < 0.5)
+        rules = [_generated(rng) for _ in range(8)]
+        d = reasoner.decide(sc, rules)
+        current = F.speed_class(v, CFG)
+        r = RANK[current] if d.speed == "current" else RANK[d.speed]
+        if r > RANK[current]:
+            raised += 1
+            assert axioms_bound(reasoner, sc, NOMINAL[F.SPEED_CLASSES[r]]) >= r, (sc, rules, d.trace["winner"])
+    assert raised > 10  # speeding up happened, and each time was allowed at its own speed
