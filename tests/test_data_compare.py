@@ -84,7 +84,7 @@ def test_compare_command_on_two_synthetic_stores(tmp_path, capsys):
     assert result["wasserstein_to_reference"]["b"]["speed"] == pytest.approx(compare.wasserstein_1d(sa.values["speed"], sb.values["speed"]))
     assert result["stores"]["a"]["statistics"]["speed"]["q50"] == pytest.approx(float(np.median(sa.values["speed"])))
     assert (out / "histograms.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
-    assert cli.main(["data", "compare", "--store", str(a)]) == 1  # one store: a one-line error, exit 1
+    assert cli.main(["data", "compare", "--store", str(a)]) == 2  # one store: a one-line error, exit 2
     assert "at least two --store" in capsys.readouterr().err
 
 

@@ -505,7 +505,7 @@ def test_synthetic_store_helper_and_cli(tmp_path, capsys, shared_data):
     cli = store.open_store(tmp_path / "cli")
     assert len(cli) == 41 and cli.sample(0).agents.valid.shape == (16,) and cli.sample(0).future.valid.shape == (12,)
     assert "41 samples" in capsys.readouterr().out
-    assert main(["data", "convert", "--source", "scenarionet", "--input", str(tmp_path / "nope"), "--out", str(tmp_path / "x")]) == 1
+    assert main(["data", "convert", "--source", "scenarionet", "--input", str(tmp_path / "nope"), "--out", str(tmp_path / "x")]) == 2
     assert "ScenarioNet input not found" in capsys.readouterr().err
     assert main(["data", "info", str(tmp_path / "cli")]) == 0
 

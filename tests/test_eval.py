@@ -250,10 +250,10 @@ def test_counterfactual_without_an_axiom(evaluated):
 
 def test_unknown_or_protected_axiom_fails_before_planning(evaluated, capsys):
     workdir = evaluated["workdir"]
-    assert cli.main(["eval", *tiny_args(workdir), "--disable-axiom", "no_such_axiom"]) == 1
+    assert cli.main(["eval", *tiny_args(workdir), "--disable-axiom", "no_such_axiom"]) == 2
     err = capsys.readouterr().err
     assert "unknown axiom 'no_such_axiom'" in err and "default" not in err.split("defines:")[0]
-    assert cli.main(["eval", *tiny_args(workdir), "--disable-axiom", "default"]) == 1
+    assert cli.main(["eval", *tiny_args(workdir), "--disable-axiom", "default"]) == 2
     assert "axiom 'default' cannot be disabled" in capsys.readouterr().err
-    assert cli.main(["eval", *tiny_args(workdir), "--out", str(workdir / "x")]) == 1
+    assert cli.main(["eval", *tiny_args(workdir), "--out", str(workdir / "x")]) == 2
     assert "--out needs --store" in capsys.readouterr().err

@@ -427,9 +427,9 @@ def test_nsjax_explain_bad_sample(explained, capsys):
     from nsjax import cli
 
     n = len(explained["store"])
-    assert cli.main([*explained["base"], "--sample", str(n), *explained["over"]]) == 1
+    assert cli.main([*explained["base"], "--sample", str(n), *explained["over"]]) == 2
     assert f"--sample {n}: index out of range for a store of {n} samples" in capsys.readouterr().err
-    assert cli.main([*explained["base"], "--sample", "not-a-token", *explained["over"]]) == 1
+    assert cli.main([*explained["base"], "--sample", "not-a-token", *explained["over"]]) == 2
     assert "not-a-token" in capsys.readouterr().err
 
 

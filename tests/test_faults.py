@@ -186,23 +186,22 @@ def test_rule_answers_parse_in_linear_time_and_never_raise():
     (["--perception-preset", "light", "--perception-set", "pos_std=inf"], "value must be a finite number"),
     (["--perception-preset", "light", "--perception-set", "fp_rate=1e12"], "at most 100 false positives per sample"),
     (["--perception-preset", "light", "--perception-set", "miss_vehicle=2"], "a probability, at most 1"),
-    (["--perception-preset", "light", "--perception-score-threshold", "nan"], "expected a number in .0, 1."),
-    (["--perception-preset", "light", "--perception-seed", "-1"], "expected an integer >= 0"),
+    (["--perception-preset", "light", "--perception-score-threshold", "nan"], "threshold nan: expected a number in .0, 1."),
+    (["--perception-preset", "light", "--perception-seed", "-1"], "--perception-seed -1: expected an integer >= 0"),
 ])
 def test_sim_numbers_are_checked_where_they_enter(tmp_path, capsys, argv, pattern):
-    try:
-        rc, _, err = _run(["sim", "--store", tmp_path / "none", "--policy", "log-replay", *argv, "--out", tmp_path / "o"], capsys)
-    except SystemExit as e:  # argparse's own refusal of an option's type (usage, then one error line)
-        rc, err = e.code, capsys.readouterr().err.splitlines()[-1]
-    else:
-        err = _one_error_line(err)
-    assert rc == 2 and re.search(pattern, err) and "Traceback" not in err, err
+    rc, _, err = _run(["sim", "--store", tmp_path / "none", "--policy", "log-replay", *argv, "--out", tmp_path / "o"], capsys)
+    assert rc == 2 and re.search(pattern, _one_error_line(err)), err
     assert not (tmp_path / "o").exists()
 
 
 def test_label_and_perturb_numbers_are_checked(tmp_path):
-    from nsjax.data import perturb
+    from nsjax.data import perception, perturb
     from nsjax.reasoning import score
+
+    for bad in ("nan", "inf", "-0.1", "1.5"):
+        with pytest.raises(perception.PerceptionError, match="--score-threshold .*: expected a number in"):
+            perception.check_score_threshold(bad)
 
     with pytest.raises(score.ScoreError, match="stop_speed: 'nan' is not a finite number"):
         score.LabelConfig.from_overrides(["stop_speed=nan"])

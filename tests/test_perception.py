@@ -339,12 +339,12 @@ def test_perturb_cli_and_presets(gt, tmp_path, capsys):
     again = tmp_path / "again.json"
     perturb.perturb_store(gt.path, again, preset="heavy", seed=1)
     assert again.read_text() == out.read_text()  # seeded
-    assert cli.main(["data", "perturb", "--store", str(gt.path), "--out", str(out), "--preset", "wild"]) == 1
+    assert cli.main(["data", "perturb", "--store", str(gt.path), "--out", str(out), "--preset", "wild"]) == 2
     assert "unknown --preset 'wild'" in capsys.readouterr().err
-    assert cli.main(["data", "perturb", "--store", str(gt.path), "--out", str(out), "--set", "pos_sd=1"]) == 1
+    assert cli.main(["data", "perturb", "--store", str(gt.path), "--out", str(out), "--set", "pos_sd=1"]) == 2
     assert "--set 'pos_sd=1'" in capsys.readouterr().err
     (tmp_path / "file").write_text("")
-    assert cli.main(["data", "perturb", "--store", str(gt.path), "--out", str(tmp_path / "file" / "x.json")]) == 1
+    assert cli.main(["data", "perturb", "--store", str(gt.path), "--out", str(tmp_path / "file" / "x.json")]) == 2
     assert "cannot write" in capsys.readouterr().err
     # Presets get worse in order: fewer GT agents kept, more false positives.
     kept = []

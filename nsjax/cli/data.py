@@ -41,7 +41,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     c.add_argument("--no-progress", action="store_true")
     c.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="data config overrides, e.g. max_agents=32")
     c.add_argument("--perception", metavar="RESULTS.json", help="agents from a nuScenes detection/tracking results file (docs/perception.md)")
-    c.add_argument("--score-threshold", type=cli_types.score, default=0.0, help="with --perception: keep boxes with score >= S")
+    c.add_argument("--score-threshold", type=float, default=0.0, help="with --perception: keep boxes with score >= S")
     p = sub.add_parser("perturb", help="write a results file from a store's ground truth with seeded perception errors")
     p.add_argument("--store", required=True, help="ground-truth sample store")
     p.add_argument("--out", required=True, help="results JSON to write")

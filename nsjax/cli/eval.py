@@ -17,7 +17,6 @@ from __future__ import annotations
 import argparse
 import sys
 
-from nsjax.cli import types as cli_types
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -30,7 +29,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", help="output directory (default WORKDIR/eval)")
     parser.add_argument("--perception", metavar="RESULTS.json",
                         help="with --store: plan from a detection / tracking results file's boxes (decisions precomputed on it)")
-    parser.add_argument("--score-threshold", type=cli_types.score, default=0.0, metavar="S", help="with --perception: drop boxes below S")
+    parser.add_argument("--score-threshold", type=float, default=0.0, metavar="S", help="with --perception: drop boxes below S")
     parser.add_argument("overrides", nargs="*", help="config overrides, e.g. eval.batch_size=32")
 
 

@@ -25,7 +25,7 @@ def add_arguments(parser) -> None:
     p.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="reasoning config overrides, e.g. ttc_emergency=2.0")
     p.add_argument("--perception", metavar="RESULTS.json",
                    help="decide on a nuScenes detection / tracking results file's boxes instead of the store's agents (docs/perception.md)")
-    p.add_argument("--score-threshold", type=cli_types.score, default=0.0, metavar="S", help="with --perception: drop boxes scoring below S")
+    p.add_argument("--score-threshold", type=float, default=0.0, metavar="S", help="with --perception: drop boxes scoring below S")
     s = sub.add_parser("score", help="agreement of precomputed decisions with the driver's GT future")
     s.add_argument("--store", required=True, help="sample store directory (nsjax data convert)")
     s.add_argument("--decisions", required=True, help="decisions directory of --store (nsjax reason precompute)")

@@ -16,7 +16,6 @@ import pathlib
 import sys
 import time
 
-from nsjax.cli import types as cli_types
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -27,8 +26,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--reactive", action="store_true", help="vehicles keep their logged paths but brake for the ego (IDM)")
     parser.add_argument("--perception-preset", metavar="PRESET",
                         help="the policy sees perceived agents: none | light | medium | heavy (docs/perception.md); scored on the true ones")
-    parser.add_argument("--perception-seed", type=cli_types.seed, default=0, help="seed of the perception errors (per scene and step)")
-    parser.add_argument("--perception-score-threshold", type=cli_types.score, default=0.3, metavar="S",
+    parser.add_argument("--perception-seed", type=int, default=0, help="seed of the perception errors (per scene and step)")
+    parser.add_argument("--perception-score-threshold", type=float, default=0.3, metavar="S",
                         help="perceived boxes scoring below S are dropped (default 0.3, as the robustness study)")
     parser.add_argument("--perception-set", action="append", default=[], metavar="KEY=VALUE",
                         help="override a parameter of the perception preset (repeatable)")
@@ -68,6 +67,8 @@ def run(args: argparse.Namespace) -> int:
     if args.perception_set and args.perception_preset is None:
         raise perception_lib.PerceptionError("--perception-set needs --perception-preset (the preset it overrides)")
     model = perception_lib.noise_model(args.perception_preset, args.perception_set) if args.perception_preset else None
+    if model is not None:
+        perception_lib.check_options(args.perception_seed, args.perception_score_threshold)
     store = store_lib.open_store(args.store)
     perception = None
     if model is not None:

@@ -219,11 +219,22 @@ def _token_hint(results: Results) -> str:
     return f"; its tokens look like {example!r}" if example is not None else "; it has no samples"
 
 
+def check_score_threshold(value, option: str = "--score-threshold") -> float:
+    """The threshold as a float; PerceptionError unless it is a finite number in [0, 1] (NaN kept no box)."""
+    try:
+        v = float(value)
+    except (TypeError, ValueError):
+        raise PerceptionError(f"{option} {value!r}: expected a number in [0, 1]") from None
+    if not math.isfinite(v) or not 0.0 <= v <= 1.0:
+        raise PerceptionError(f"{option} {v}: expected a number in [0, 1]")
+    return v
+
+
 class PerceptionAgents:
     """Conversion hook: replaces the agents of each record of a scene by the results boxes of its sample token."""
 
     def __init__(self, results: Results, shapes: Shapes, score_threshold: float = 0.0):
-        self.results, self.shapes, self.score_threshold = results, shapes, float(score_threshold)
+        self.results, self.shapes, self.score_threshold = results, shapes, check_score_threshold(score_threshold)
 
     def scene_log(self, scene: SceneLog) -> tuple[SceneLog, list]:
         """The scene with its boxes replaced by the results boxes (score >= threshold), and each box's track id string."""
@@ -362,7 +373,7 @@ def perceived(store, perception, score_threshold: float = 0.0):
     """`store` (a SampleStore) as seen through the results file at `perception`; the store itself when None."""
     if perception is None:
         return store
-    return PerceivedStore(store, load_results(perception), score_threshold)
+    return PerceivedStore(store, load_results(perception), check_score_threshold(score_threshold))
 
 
 def unmatched_tokens(results: Results, store_tokens) -> list[str]:

@@ -67,13 +67,21 @@ class Counts:
     seen: int = 0
 
 
+def check_options(seed: int, score_threshold: float) -> None:
+    """PerceptionError unless the seed is >= 0 (numpy's generators refuse negative ones) and the threshold a
+    finite number in [0, 1]."""
+    if not np.isfinite(score_threshold) or not 0.0 <= score_threshold <= 1.0:
+        raise PerceptionError(f"--perception-score-threshold {score_threshold}: expected a number in [0, 1]")
+    if int(seed) < 0:
+        raise PerceptionError(f"--perception-seed {seed}: expected an integer >= 0")
+
+
 class SimPerception:
     """Perceives the agents of each simulated sample (`perceive`), scene by scene and step by step."""
 
     def __init__(self, model: perturb.NoiseModel, *, seed: int = 0, score_threshold: float = DEFAULT_SCORE_THRESHOLD,
                  agent_range: float, preset: str = "custom"):  # fmt: skip
-        if not np.isfinite(score_threshold) or not 0.0 <= score_threshold <= 1.0:
-            raise PerceptionError(f"--perception-score-threshold {score_threshold}: expected a number in [0, 1]")
+        check_options(seed, score_threshold)
         self.model, self.seed, self.score_threshold = model, int(seed), float(score_threshold)
         self.agent_range, self.preset = float(agent_range), preset
         self._ids: dict[str, dict] = {}  # scene token -> GT track -> (id string, switches), `perturb_frame`'s state
