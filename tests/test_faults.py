@@ -282,6 +282,25 @@ def test_a_config_that_does_not_match_the_checkpoint_is_one_line(tmp_path_factor
     assert not (workdir / "checkpoints_damaged").exists()
 
 
+def test_full_disk_in_convert_is_one_line_naming_the_shard(tmp_path, capsys, monkeypatch, shared_data):
+    from array_record.python import array_record_module
+
+    class FullDisk:
+        def __init__(self, path, options):
+            self.path = path
+
+        def write(self, data):
+            raise RuntimeError("INTERNAL: No space left on device")
+
+    monkeypatch.setattr(array_record_module, "ArrayRecordWriter", FullDisk)
+    out = tmp_path / "st"
+    rc, _, err = _run(["data", "convert", "--source", "scenarionet", "--input", shared_data / "nuscenes-mini-scenarionet",
+                       "--out", out, "--no-progress"], capsys)
+    line = _one_error_line(err)
+    assert rc == 2 and "part-00000.array_record" in line and "No space left on device" in line
+    assert not [p for p in out.iterdir() if p.name.startswith(".")]  # no temporary shard left
+
+
 # --- configuration errors, caught early ------------------------------------------------------------------
 
 @pytest.mark.parametrize("setting, key", [("max_objects=-1", "max_objects"), ("llm_every=0", "llm_every"),

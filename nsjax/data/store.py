@@ -24,6 +24,7 @@ the old store opens until then, whatever fails (a full disk, a bad input).
 from __future__ import annotations
 
 import dataclasses
+import errno
 import hashlib
 import json
 import os
@@ -78,6 +79,10 @@ def _write_unit(out: pathlib.Path, unit: int, records: list[dict], fp: str, scen
             writer.write(schema.encode(r))
         writer.close()
         os.replace(tmp, final)
+    except RuntimeError as e:  # the writer reports a failed write (a full disk) as a status, naming no file
+        full = "space" in str(e).lower()
+        raise OSError(errno.ENOSPC if full else errno.EIO, os.strerror(errno.ENOSPC) if full else f"cannot write ({e})",
+                      str(final)) from e
     finally:
         if tmp.exists():
             tmp.unlink()
