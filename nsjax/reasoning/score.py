@@ -1,7 +1,7 @@
 """Decision quality: how often the engine's decisions agree with what the human driver did.
 
 The driver's behaviour is labelled from each frame's ground-truth future
-(`label_driver`, thresholds in `LabelConfig`, defaults of issue 13):
+(`label_driver`, thresholds in `LabelConfig`, defaults below):
 
   longitudinal  stop        slowest speed over the next `stop_horizon` (2 s) below `stop_speed` (0.5 m/s);
                 decelerate  else mean acceleration over `accel_horizon` (2 s) below `decel_threshold` (-1.0 m/s^2);
@@ -65,7 +65,7 @@ class ScoreError(UserError, ValueError):
 
 @dataclasses.dataclass(frozen=True)
 class LabelConfig:
-    """Thresholds of the driver labels and the decision mapping (issue 13's defaults)."""
+    """Thresholds of the driver labels and the decision mapping (the defaults of the decisions study, RESULTS.md)."""
 
     stop_speed: float = 0.5  # m/s
     stop_horizon: float = 2.0  # s

@@ -20,8 +20,8 @@ from nsjax.data.schema import DataError
 from nsjax.sim import frames
 
 DT = kbm.DT  # s between keyframes (2 Hz, the planner's rate)
-# Lane connectors through junctions have no polygon in ScenarioNet's nuScenes maps (issue 14: only ~45 % of
-# LANE_SURFACE_STREET features carry one), so the drivable area adds the centre lines grown by half a lane.
+# Lane connectors through junctions have no polygon in ScenarioNet's nuScenes maps (only ~45 % of the mini
+# scenes' LANE_SURFACE_STREET features carry one), so the drivable area adds the centre lines grown by half a lane.
 CENTERLINE_BUFFER = 2.0  # m, docs/closed_loop.md
 CONNECTOR_TOUCH = 0.5  # m: a connector's end this close to an outlined lane's start or end joins that lane
 # A keyframe whose logged speed is zero although the ego moved into it faster than this is not a logged

@@ -53,7 +53,7 @@ def get_section() -> ml_collections.ConfigDict:
     return c
 
 
-# dotted key -> (kind, bound): checked by `check_config` before any data work (issue 11: num_steps=-5 used
+# dotted key -> (kind, bound): checked by `check_config` before any data work (num_steps=-5 used
 # to "train" and write a checkpoint line, log_every=0 failed with ZeroDivisionError after data preparation).
 _CHECKS = {
     "train.num_steps": "int>=1", "train.batch_size": "int>=1", "train.log_every": "int>=1",
