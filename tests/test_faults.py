@@ -301,6 +301,52 @@ def test_full_disk_in_convert_is_one_line_naming_the_shard(tmp_path, capsys, mon
     assert not [p for p in out.iterdir() if p.name.startswith(".")]  # no temporary shard left
 
 
+def test_full_disk_while_checkpointing_is_one_line(tmp_path, capsys, monkeypatch):
+    import errno
+
+    import orbax.checkpoint as ocp
+
+    from tests.test_eval import TINY
+
+    def full(self, *args, **kwargs):  # as orbax's write on a full disk: an OSError naming no file
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(ocp.CheckpointManager, "save", full)
+    workdir = tmp_path / "w"
+    rc, _, err = _run(["train", "--config", SMOKE, "--workdir", workdir, f"inputs.data_dir={str(workdir / 'data')!r}", *TINY],
+                      capsys)
+    errors = [line for line in err.replace("\r", "\n").splitlines() if "error" in line.lower() or "Traceback" in line]
+    assert rc == 2 and len(errors) == 1 and errors[0].endswith("nsjax train: error: No space left on device"), err[-2000:]
+
+
+def test_full_disk_in_eval_and_precompute_is_one_line(tmp_path_factory, tmp_path, capsys, monkeypatch):
+    import errno
+
+    from nsjax import io
+    from nsjax.data import store
+    from tests.test_data import SMALL, _scenes
+    from tests.test_eval import TINY, trained_run
+
+    workdir = trained_run(tmp_path_factory)
+    store.convert(tmp_path / "a", _scenes(1), shapes=SMALL, source={"name": "a"}, progress=False)
+    capsys.readouterr()
+    real = io.atomic_write
+
+    def full(path, write):
+        def failing(f):
+            raise OSError(errno.ENOSPC, "No space left on device")
+        return real(path, failing)
+
+    monkeypatch.setattr(io, "atomic_write", full)
+    rc, _, err = _run(["eval", "--config", SMOKE, "--workdir", workdir, f"inputs.data_dir={str(workdir / 'data')!r}", *TINY],
+                      capsys)
+    assert rc == 2 and _one_error_line(err).endswith("No space left on device") and "eval" in err
+    assert not list((workdir / "eval").glob(".*.tmp-*"))
+    rc, _, err = _run(["reason", "precompute", "--store", tmp_path / "a", "--out", tmp_path / "dec", "--no-progress"], capsys)
+    assert rc == 2 and _one_error_line(err).endswith("No space left on device")
+    assert not (tmp_path / "dec" / "manifest.json").exists()
+
+
 # --- configuration errors, caught early ------------------------------------------------------------------
 
 @pytest.mark.parametrize("setting, key", [("max_objects=-1", "max_objects"), ("llm_every=0", "llm_every"),
