@@ -117,7 +117,7 @@ def read_axiom(name: str) -> str:
 
 def constants(config) -> dict[str, int]:
     """#const values of the axioms (named k_<key> there), at the facts' resolution (m, deciseconds)."""
-    ds = lambda s: int(round(float(s) * 10))  # s -> ds
+    ds = facts_mod.deciseconds
     m = lambda x: int(round(float(x)))
     return {
         "ttc_emergency": ds(config.ttc_emergency),

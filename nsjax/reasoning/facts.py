@@ -68,7 +68,7 @@ headway at u to a lead the ego would close in on under `headway_min` (A5:
 slow). The arbitration caps a decision's speed below the slowest unsafe
 class (`speed_hazard`), whichever tier suggests it: the axioms check the
 speed a decision asks for, not only the one the ego drives at. Entering
-objects keep the entering test of the current speed.
+objects keep the entering test and the time to enter of the current speed.
 
 Objects kept: inside the range box (range_front ahead, range_rear behind,
 range_lateral either side), ranked in-path first, then entering, then by
@@ -493,9 +493,9 @@ def _entering(o: dict, box: tuple, gap_x: np.ndarray, v: float, reach: float, eg
 
 
 # One kept object's fact values before clipping (m, m/s, deg, s; closing: ego speed minus its speed along the path;
-# ahead: its far end is past the ego's front).
+# ahead: its far end is past the ego's front; t_enter: s until it enters the corridor, inf unless entering).
 Slot = collections.namedtuple("Slot", "dist speed heading rel_pos attr ttc in_path entering within_stop "
-                                      "passable_left passable_right gap_x closing ahead")
+                                      "passable_left passable_right gap_x closing ahead t_enter")
 
 
 def slot_values(g: dict, keep: np.ndarray, categories: list, P) -> list:
@@ -517,14 +517,8 @@ def slot_values(g: dict, keep: np.ndarray, categories: list, P) -> list:
         dist, gap_x, in_path, entering, t_enter, x0, x1, y0, y1, vx, speed, raw_vx, raw_vy, yaw, raw_speed = row
         in_path, entering = bool(in_path), bool(entering)
         closing = v - vx
-        ttc = gap_x / closing if closing > P.closing_min and x1 > ego_front else math.inf
-        if not in_path:
-            ttc = max(t_enter, min(ttc, gap_x / max(v, 0.1))) if entering else math.inf
-        # Relative stopping distance: what the ego needs to match the object's speed along the path, reacting
-        # first; a lead at the ego's speed or pulling away needs none (it brakes no harder than the ego could).
-        v_along = max(vx, 0.0)  # an oncoming object does not help
-        d_rel = max(v - v_along, 0.0) * P.reaction_time + max(v * v - v_along * v_along, 0.0) / (2.0 * P.comfort_decel)
-        within_stop = (in_path or entering) and (closing > P.closing_min or entering) and gap_x <= d_rel + P.stop_margin
+        ttc = _ttc(gap_x, closing, x1 > ego_front, in_path, entering, t_enter, v, P)
+        within_stop = (in_path or entering) and _within_stop(gap_x, closing, entering, v, vx, P)
         attr = 2 if category in STATIC_CATEGORIES else 0 if speed >= P.moving_speed else 1
         lat = 1 if y0 > hw else 2 if y1 < -hw else 0
         lon = 0 if x0 > ego_front else 2 if x1 < ego_rear else 1
@@ -532,8 +526,26 @@ def slot_values(g: dict, keep: np.ndarray, categories: list, P) -> list:
         heading = _heading(math.atan2(raw_vy, raw_vx) if raw_speed >= P.moving_speed else yaw)
         out.append(Slot(dist, speed, heading, _SECTORS[lon][lat], attr, ttc, in_path, entering, within_stop,
                         in_path and y1 + hw <= P.nudge_max, in_path and hw - y0 <= P.nudge_max, gap_x, closing,
-                        x1 > ego_front))
+                        x1 > ego_front, t_enter))
     return out
+
+
+def _ttc(gap_x: float, closing: float, ahead: bool, in_path: bool, entering: bool, t_enter: float, v: float, P) -> float:
+    """s (inf: none): an object's time to collision at ego speed v (module docstring), `closing` = v minus its
+    speed along the path, `ahead`: its far end past the ego's front."""
+    ttc = gap_x / closing if closing > P.closing_min and ahead else math.inf
+    if not in_path:
+        ttc = max(t_enter, min(ttc, gap_x / max(v, 0.1))) if entering else math.inf
+    return ttc
+
+
+def _within_stop(gap_x: float, closing: float, entering: bool, v: float, vx: float, P) -> bool:
+    """Whether an in-path or entering object lies within the relative stopping distance at ego speed v: what the
+    ego needs to match the object's speed along the path (vx), reacting first; a lead at the ego's speed or
+    pulling away needs none (it brakes no harder than the ego could)."""
+    v_along = max(vx, 0.0)  # an oncoming object does not help
+    d_rel = max(v - v_along, 0.0) * P.reaction_time + max(v * v - v_along * v_along, 0.0) / (2.0 * P.comfort_decel)
+    return (closing > P.closing_min or entering) and gap_x <= d_rel + P.stop_margin
 
 
 def _select(g: dict, k: int) -> np.ndarray:
@@ -637,28 +649,30 @@ def _bound_at(u: float, v: float, hazards: list, lead, config) -> int:
     its facts recomputed at u: `hazards` are (category, Slot) of the in-path / entering objects at the current
     speed v, `lead` the lead's Slot or None. len(SPEED_CLASSES): no bound."""
     P = _params(config)
-    ttc_emergency, ttc_safety = round(float(config.ttc_emergency) * 10), round(float(config.ttc_safety) * 10)
+    ttc_emergency, ttc_safety = deciseconds(config.ttc_emergency), deciseconds(config.ttc_safety)
     bound = len(SPEED_CLASSES)
     for cat, k in hazards:
         vx = v - k.closing  # the object's speed along the path
         closing = u - vx
-        v_along = max(vx, 0.0)
-        d_rel = max(u - v_along, 0.0) * P.reaction_time + max(u * u - v_along * v_along, 0.0) / (2.0 * P.comfort_decel)
-        within = (closing > P.closing_min or k.entering) and k.gap_x <= d_rel + P.stop_margin
-        if within and (cat in VRU_CATEGORIES or (cat == "vehicle" and k.in_path and k.attr == 1)):
+        if _within_stop(k.gap_x, closing, k.entering, u, vx, P) and (
+                cat in VRU_CATEGORIES or (cat == "vehicle" and k.in_path and k.attr == 1)):
             bound = min(bound, 1)  # A3 / A6: creep
-        ttc = k.gap_x / closing if closing > P.closing_min and k.ahead else math.inf
-        if not k.in_path:
-            ttc = max(k.ttc if math.isfinite(k.ttc) else 0.0, min(ttc, k.gap_x / max(u, 0.1)))
-        ds = math.floor(ttc * 10.0 + 1e-6) if math.isfinite(ttc) else math.inf
+        t = _ttc(k.gap_x, closing, k.ahead, k.in_path, k.entering, k.t_enter, u, P) * 10.0
+        ds = _clip_int(t, MAX_TTC) if t < MAX_TTC + 1 else math.inf  # as `encode` states it (none past 6 s)
         if ds < ttc_emergency:
             bound = 0  # A1
         elif ds < ttc_safety:
             bound = min(bound, 2)  # A4: slow
     if lead is not None and u > 0.0 and u - (v - lead.closing) > P.closing_min:
-        if math.floor(lead.gap_x / u * 10.0 + 1e-6) < round(float(config.headway_min) * 10):
+        h = lead.gap_x / u * 10.0
+        if h < MAX_HEADWAY + 1 and _clip_int(h, MAX_HEADWAY) < deciseconds(config.headway_min):
             bound = min(bound, 2)  # A5: slow
     return bound
+
+
+def deciseconds(seconds) -> int:
+    """A duration in the facts' resolution (ds), as the axioms' #const thresholds read it."""
+    return int(round(float(seconds) * 10))
 
 
 def unsafe_speeds(v: float, hazards: list, lead, config) -> list:
