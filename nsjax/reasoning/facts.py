@@ -336,15 +336,16 @@ def corridor_line(scene: dict, config) -> tuple[np.ndarray, str, tuple | None]:
     v = max(float(scene["ego"]["speed"]), 0.0)
     if path is not None and len(path["points"]) >= 2:
         pts = np.asarray(path["points"], np.float64)
-        line = _extend(pts, _params(config).line_length)
+        line = extend_line(pts, _params(config).line_length)
         return line, str(path.get("source", "scene")), prepare_line(line, _rear_reach(config))
     command = scene["ego"]["command"]
     line, prepared = command_arc(command, v, config)
     return line, "arc" if command != "straight" else "straight", prepared
 
 
-def _extend(pts: np.ndarray, length: float) -> np.ndarray:
-    """The polyline continued straight along its last segment until it is `length` m long."""
+def extend_line(pts: np.ndarray, length: float) -> np.ndarray:
+    """The polyline continued straight along its last segment until it is `length` m long (one PATH_STEP more:
+    past its end a point projects onto that straight continuation either way)."""
     seg = np.linalg.norm(np.diff(pts, axis=0), axis=1)
     total = float(seg.sum())
     if total >= length or seg[-1] <= 1e-9:

@@ -110,7 +110,7 @@ def route(record: dict, previous: np.ndarray | None = None) -> np.ndarray:
         line = _ahead_of_ego(frames.to_local(previous, np.asarray(record["ego_pose"], np.float64)))
     if line is None or len(line) < 2:
         return np.array([[0.0, 0.0], [ROUTE_LENGTH, 0.0]])
-    return _extended(line, ROUTE_LENGTH)
+    return facts_lib.extend_line(line, ROUTE_LENGTH)
 
 
 def _ahead_of_ego(line: np.ndarray) -> np.ndarray | None:
@@ -123,15 +123,6 @@ def _ahead_of_ego(line: np.ndarray) -> np.ndarray | None:
         return None
     ahead = np.arange(max(s[0], 0.0), end, 2.0)
     return along(line, ahead, np.zeros_like(ahead))
-
-
-def _extended(pts: np.ndarray, length: float) -> np.ndarray:
-    """The polyline continued straight along its last segment until it is `length` m long."""
-    seg = np.linalg.norm(np.diff(pts, axis=0), axis=1)
-    if seg.sum() >= length or seg[-1] <= 1e-9:
-        return pts
-    u = (pts[-1] - pts[-2]) / seg[-1]
-    return np.concatenate([pts, (pts[-1] + u * (length - seg.sum()))[None]], axis=0)
 
 
 # m in x and y of the ego frame where the map is known: the stores' crop (`data.map_range`, 40 m) less 2 m
