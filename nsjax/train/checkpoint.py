@@ -20,7 +20,7 @@ import jax
 import numpy as np
 import ml_collections
 import orbax.checkpoint as ocp
-from flax import nnx
+from flax import nnx, traverse_util
 
 from nsjax import model as model_lib
 from nsjax.errors import UserError, one_line
@@ -59,16 +59,6 @@ def require_trained(workdir) -> None:
 SHAPING_DATA_KEYS = ("num_future", "num_history", "max_agents", "max_polylines", "points_per_polyline")
 
 
-def _flat(tree: dict, prefix: str = "") -> dict:
-    out = {}
-    for k, v in tree.items():
-        if isinstance(v, dict):
-            out.update(_flat(v, f"{prefix}{k}."))
-        else:
-            out[f"{prefix}{k}"] = v
-    return out
-
-
 def check_matches_run(config: ml_collections.ConfigDict, workdir) -> None:
     """CheckpointError naming the keys where `config` differs from the run's own (WORKDIR/config.json) in what
     shapes the planner (`model.*`, the data shapes), before any checkpoint is read: restoring into other
@@ -76,10 +66,10 @@ def check_matches_run(config: ml_collections.ConfigDict, workdir) -> None:
     checkpoints for damaged ones. A workdir without config.json is not checked."""
     path = pathlib.Path(workdir) / "config.json"
     try:
-        saved = _flat(json.loads(path.read_text()))
+        saved = traverse_util.flatten_dict(json.loads(path.read_text()), sep=".")
     except (OSError, ValueError):
         return
-    now = _flat(json.loads(config.to_json_best_effort()))
+    now = traverse_util.flatten_dict(json.loads(config.to_json_best_effort()), sep=".")
     keys = [k for k in sorted(set(saved) | set(now))
             if (k.startswith("model.") or k in {f"data.{d}" for d in SHAPING_DATA_KEYS}) and saved.get(k) != now.get(k)]
     if keys:
@@ -180,8 +170,6 @@ def restore_params_from(directory, state: TrainState) -> TrainState:
     latest checkpoint, wherever path and shape match; the rest (e.g. the
     decision embedder a stage-1 model lacks) keeps its fresh initialisation,
     and the optimiser and step start afresh."""
-    from flax import traverse_util
-
     ckpt = pathlib.Path(directory) / "checkpoints"
     manager = make_manager(directory, keep=1) if ckpt.is_dir() else None
     if manager is None or manager.latest_step() is None:
