@@ -35,7 +35,7 @@ import hashlib
 import numpy as np
 
 from nsjax.data import perturb
-from nsjax.data.perception import TRACK_ID_KEY, PerceptionError
+from nsjax.data.perception import TRACK_ID_KEY, PerceptionError, check_score_threshold
 from nsjax.sim.metrics import scene_track_ids
 
 DEFAULT_SCORE_THRESHOLD = 0.3  # as the robustness study's results files (experiments/robustness.py)
@@ -70,8 +70,7 @@ class Counts:
 def check_options(seed: int, score_threshold: float) -> None:
     """PerceptionError unless the seed is >= 0 (numpy's generators refuse negative ones) and the threshold a
     finite number in [0, 1]."""
-    if not np.isfinite(score_threshold) or not 0.0 <= score_threshold <= 1.0:
-        raise PerceptionError(f"--perception-score-threshold {score_threshold}: expected a number in [0, 1]")
+    check_score_threshold(score_threshold, "--perception-score-threshold")
     if int(seed) < 0:
         raise PerceptionError(f"--perception-seed {seed}: expected an integer >= 0")
 
