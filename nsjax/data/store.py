@@ -229,10 +229,7 @@ def _remove_stale_units(out: pathlib.Path, n_units: int) -> None:
     unit, and that unit's shard); any other `part-*` file is the user's and stays."""
     for side in sorted(out.glob("part-*.json")):
         m = re.fullmatch(r"part-(\d{5})\.json", side.name)
-        if not m or int(m.group(1)) < n_units:
-            continue
-        info = _read_sidecar(side)
-        if not isinstance(info, dict) or info.get("unit") != int(m.group(1)) or "fingerprint" not in info:
+        if not m or int(m.group(1)) < n_units or not _owned(side):
             continue
         _part(out, int(m.group(1)), "array_record").unlink(missing_ok=True)
         side.unlink()
