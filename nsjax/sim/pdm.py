@@ -316,7 +316,7 @@ def choose(scores: dict) -> int:
     return int(np.argmin(scores["progress_m"]))
 
 
-class SceneAreas:
+class CheckMemory:
     """What a checking policy keeps per scene: the drivable area (`start`, called by the loop with its scenes:
     the map's lane polygons and centre lines, as the metric's; else the sample's own lane centre lines grown
     by 2 m) and the last route (global), kept through stretches where the ego is on no lane of the map."""
@@ -346,7 +346,7 @@ class SceneAreas:
         return out
 
 
-class PDMClosed(SceneAreas):
+class PDMClosed(CheckMemory):
     """The rule-based reference policy (`--policy pdm-closed`): module docstring."""
 
     name = "pdm-closed"

@@ -79,7 +79,7 @@ class StandStill:
         return np.zeros((len(records),) + records[0]["future.xy"].shape), [None] * len(records)
 
 
-class Planner(pdm.SceneAreas):
+class Planner(pdm.CheckMemory):
     """The trained planner of a workdir, conditioned on the reasoning engine's decision of every simulated frame;
     `checked`: its plan passes pdm's check or gives way to the best rule-based proposal (`checked_plans`)."""
 
