@@ -116,7 +116,7 @@ class Planner(pdm.CheckMemory):
         labels, codes, targets = [], [], []
         for r in records:
             d = self.reasoner.decide(scene_from_sample(r), trace_facts=False)
-            labels.append(f"{d.action}/{d.speed} ({d.tier})")
+            labels.append(decision_label(d))
             codes.append(d.codes)
             targets.append(self.target_speed(d.speed, float(r["ego_state.speed"])))
         codes = np.asarray(codes, np.int32)
@@ -127,6 +127,12 @@ class Planner(pdm.CheckMemory):
             return learned, labels
         plans, sources = checked_plans(records, learned, self.contexts(records), targets)
         return plans, [f"{label} [{source}]" for label, source in zip(labels, sources)]
+
+
+def decision_label(d) -> str:
+    """"action/speed (tier: winning source)", e.g. "stop/zero (safety: axiom:a1)": what an explanation of a
+    closed-loop step needs to name the rule that decided it."""
+    return f"{d.action}/{d.speed} ({d.tier}: {d.trace['winner']['source']})"
 
 
 def learned_proposals(plan: np.ndarray, ctx: "pdm.Context") -> np.ndarray:
