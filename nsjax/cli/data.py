@@ -35,6 +35,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     c.add_argument("--num-scenes", type=int, help="synthetic: number of scenes")
     c.add_argument("--seed", type=int, help="synthetic: seed")
     c.add_argument("--seconds", type=float, help="synthetic: seconds per scene")
+    c.add_argument("--suite", choices=("default", "longtail"), default="default",
+                   help="synthetic: the family schedule (longtail: the pre-crash suite, docs/long_tail.md)")
     c.add_argument("--num-future", type=int, choices=(6, 12), help="future keyframes T (6 -> 3 s, 12 -> 6 s)")
     c.add_argument("--shard", type=cli_types.shard, default=(0, 1), metavar="I/N", help="do conversion units u with u %% N == I")
     c.add_argument("--overwrite", action="store_true", help="replace a different complete store in --out")
@@ -110,9 +112,10 @@ def _convert(args) -> int:
     input_path = args.input
     if args.source == "synthetic":
         raw = pathlib.Path(args.dataroot) if args.dataroot else pathlib.Path(args.out).with_name(pathlib.Path(args.out).name + "-nuscenes")
+        default_seconds = config.synthetic_seconds if args.suite == "default" else synthetic.SUITE_SECONDS[args.suite]
         params = dict(num_scenes=args.num_scenes or config.synthetic_scenes, seed=config.synthetic_seed if args.seed is None else args.seed,
-                      seconds=args.seconds or config.synthetic_seconds)  # fmt: skip
-        if not synthetic.is_complete(raw, **params, val_every=5, families=synthetic.SCHEDULE):
+                      seconds=args.seconds or default_seconds, families=synthetic.SUITES[args.suite])  # fmt: skip
+        if not synthetic.is_complete(raw, **params, val_every=5):
             synthetic.generate(raw, progress=progress, **params)
         input_path = raw
     manifest = convert.convert_source(args.source, args.out, config=config, input_path=input_path, shard=args.shard,

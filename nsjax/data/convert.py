@@ -95,20 +95,21 @@ def convert_source(source: str, out_dir, *, config=None, input_path=None, shard=
 
 
 def synthetic_store(out_dir, *, num_scenes: int | None = None, seed: int | None = None, seconds: float | None = None,
-                    config=None, progress: bool = True) -> pathlib.Path:  # fmt: skip
+                    config=None, progress: bool = True, suite: str = "default") -> pathlib.Path:  # fmt: skip
     """Synthetic scenes -> nuScenes-format dataset (out_dir/nuscenes) -> store (out_dir/store); returns the store dir.
 
-    Both steps are skipped when already complete with the same parameters,
-    so `make train` can call this every time.
+    `suite`: the family schedule (`synthetic.SUITES`). Both steps are skipped
+    when already complete with the same parameters, so `make train` can call
+    this every time.
     """
     config = config if config is not None else data_config.get_section()
+    default_seconds = config.synthetic_seconds if suite == "default" else synthetic.SUITE_SECONDS[suite]
     params = dict(num_scenes=num_scenes if num_scenes is not None else config.synthetic_scenes,
                   seed=seed if seed is not None else config.synthetic_seed,
-                  seconds=seconds if seconds is not None else config.synthetic_seconds)  # fmt: skip
+                  seconds=seconds if seconds is not None else default_seconds, families=synthetic.SUITES[suite])  # fmt: skip
     out = pathlib.Path(out_dir)
     raw = out / "nuscenes"
-    full = dict(params, val_every=5, families=synthetic.SCHEDULE)
-    if not synthetic.is_complete(raw, **full):
+    if not synthetic.is_complete(raw, **params, val_every=5):
         synthetic.generate(raw, progress=progress, **params)
     convert_source("synthetic", out / "store", config=config, input_path=raw, progress=progress, overwrite=True)
     return out / "store"

@@ -28,7 +28,7 @@ import pathlib
 import numpy as np
 
 from nsjax import io
-from nsjax.data import geometry
+from nsjax.data import geometry, longtail
 from nsjax.data.synthetic_sim import (  # noqa: F401  (re-exported: the simulator's constants are part of this module's API)
     A_EMERGENCY, A_LAT_MAX, A_MAX, ARM, B_COMFORT, BOX, EGO_SIZE, FAMILIES, INNER, KEYFRAME_EVERY, LANE_WIDTH, OUTER,
     R_LEFT, R_RIGHT, ROAD_HALF, SIM_DT, SPEED_LIMIT, Scene, rotate_quarter, approach_geometry, lane_path, route,
@@ -40,6 +40,10 @@ from nsjax.data.synthetic_sim import (  # noqa: F401  (re-exported: the simulato
 # stop-and-go traffic and turns (fitted to the ego-train standing-still and |lateral at 3 s| > 2 m shares).
 SCHEDULE = FAMILIES + ("cruise", "turn_right", "follow_brake", "turn_left", "turn_right", "cruise", "turn_left", "follow_brake",
                       "turn_right", "turn_left")  # fmt: skip
+# Named family schedules (`nsjax data convert --source synthetic --suite NAME`): the default training data, and
+# the long-tail suite of pre-crash scenarios (nsjax.data.longtail), every family in turn.
+SUITES = {"default": SCHEDULE, "longtail": longtail.FAMILIES}
+SUITE_SECONDS = {"default": 20.0, "longtail": longtail.SECONDS}
 LOCATION = "singapore-onenorth"  # the devkit accepts only the four nuScenes map names
 VERSION = "v1.0-synthetic"
 GENERATOR_FILE = "generator.json"  # completion marker with the generate() parameters
@@ -180,7 +184,8 @@ PARALLEL_MIN_SCENES = 16
 
 def _simulate(family: str, seed: int, j: int, seconds: float) -> tuple[Scene, int]:
     """Scene j of `seed`, run to the end: (scene, steps). Deterministic from (seed, j), in any process."""
-    sim = Scene(family, np.random.default_rng([seed, j]), seconds)
+    scene_class = longtail.LongTailScene if family in longtail.FAMILIES else Scene
+    sim = scene_class(family, np.random.default_rng([seed, j]), seconds)
     return sim, sim.run()
 
 
@@ -252,7 +257,7 @@ def generate(out_dir, *, num_scenes: int = 24, seed: int = 0, seconds: float = 2
         base_us = 1_600_000_000_000_000 + j * 100_000_000
         ts = [base_us + int(round(st * SIM_DT * 1e6)) for st in keysteps]
         T["scene"].append({"token": scene_tok, "log_token": log_tok, "nbr_samples": len(keysteps), "first_sample_token": sample_toks[0],
-                           "last_sample_token": sample_toks[-1], "name": name, "description": f"synthetic family={family}"})  # fmt: skip
+                           "last_sample_token": sample_toks[-1], "name": name, "description": _describe(sim)})  # fmt: skip
         can = []
         for st, h in enumerate(sim.ego.history):
             x, y, yaw, v, a, yr = h
@@ -304,6 +309,22 @@ def generate(out_dir, *, num_scenes: int = 24, seed: int = 0, seconds: float = 2
     io.write_json(table_dir / GENERATOR_FILE, generator_params(num_scenes=num_scenes, seed=seed, seconds=seconds, val_every=val_every, families=families))
     print(f"wrote synthetic nuScenes-format dataset {out} ({num_scenes} scenes, version {VERSION})")
     return out
+
+
+def _describe(sim: Scene) -> str:
+    """The scene table's description: the family, and a long-tail variant's drawn parameters."""
+    params = getattr(sim, "params", None)
+    return f"synthetic family={sim.family}" + (f" params={json.dumps({k: round(v, 3) for k, v in params.items()})}" if params else "")
+
+
+def scene_families(generator: dict) -> dict[str, str]:
+    """{scene token: family} of a dataset written with these generate() parameters (a store manifest's
+    source.generator): scene j of seed has family families[(j + seed) % len(families)]."""
+    try:
+        seed, families, n = int(generator["seed"]), list(generator["families"]), int(generator["num_scenes"])
+    except (KeyError, TypeError, ValueError) as e:
+        raise ValueError(f"not a synthetic generator record (seed, families, num_scenes): {e}") from e
+    return {_token(seed, j, "scene"): families[(j + seed) % len(families)] for j in range(n)}
 
 
 def generator_params(**kw) -> dict:

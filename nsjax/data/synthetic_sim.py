@@ -207,7 +207,8 @@ class Actor:
     walk_from: float = 0.0  # s, pedestrians start walking then
     walk_until: float = 1e9  # s
     brake: tuple | None = None  # (t_start, decel m/s^2, duration s)
-    lane_shift: tuple | None = None  # (t_start, duration s, delta m): cut-in
+    lane_shift: tuple | None = None  # (t_start, duration s, delta m[, t_back s]): cut-in (and back from t_back)
+    ignores_ego: bool = False  # an inattentive driver (long-tail adversaries): does not brake for the ego
     dyaw: float = 0.0  # rad, heading relative to the path from lateral motion
     history: list = dataclasses.field(default_factory=list)  # per step: (x, y, yaw, v, a, yaw_rate) or None
 
@@ -451,7 +452,7 @@ class Scene:
         best, best_v = math.inf, 0.0
         for q, o in enumerate(objs):
             ahead = s_o[q] - me.s
-            if o is me or ahead <= 0 or ahead > 120:
+            if o is me or ahead <= 0 or ahead > 120 or (me.ignores_ego and o.kind == "ego"):
                 continue
             if abs(d_o[q] - offset_fn(s_o[q])) > me.size[1] / 2 + o.size[1] / 2 + 0.4:
                 continue
@@ -630,8 +631,8 @@ class Scene:
                 a.v = max(0.0, a.v + acc[id(a)] * dt)
                 a.s += a.v * dt
             if a.lane_shift is not None:
-                t0, dur, delta = a.lane_shift
-                a.d = delta * float(_smooth((t - t0) / dur))
+                t0, dur, delta, *back = a.lane_shift
+                a.d = delta * float(_smooth((t - t0) / dur) - (_smooth((t - back[0]) / dur) if back else 0.0))
             if a is ego:
                 a.d = self._ego_offset(a.s)
             if a.path is not None and a.s - s_old > 1e-3:  # heading follows lateral motion too
