@@ -182,6 +182,11 @@ def test_leaving_the_road_is_flagged():
     s_off = metrics.score_scene(off, r)
     assert s_off["drivable_area_compliance"] == 0.0 and s_off["score"] == 0.0
     assert r.ego[-1, 1] > 10.0  # it really drove off sideways
+    # the first step with a corner off the area (what the report marks), and none for the run that stays on
+    assert s_on["first_drivable_area_exit_s"] is None
+    k = round(s_off["first_drivable_area_exit_s"] / dynamics.SIM_DT)
+    inside = lambda m: metrics.drivable_compliance(r.ego[m : m + 1], off.drivable)[0]  # noqa: E731
+    assert 0 < k < len(r.ego) and inside(k - 1) == 1.0 and inside(k) == 0.0
 
 
 def test_same_run_same_result(mini):

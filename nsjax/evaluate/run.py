@@ -13,7 +13,8 @@ Writes under `WORKDIR/eval/` (or `out_dir`):
                     with the driver's GT future (`nsjax.reasoning.score`).
   predictions.npz   per frame: token, scene token, chosen plan (N, T, 2) m,
                     chosen mode, GT (N, T, 2) m and its mask, per-step L2
-                    (N, T) m, and the decision it was conditioned on
+                    (N, T) m, the stp3 collisions (N, T) bool (the plan's box
+                    hits an agent the GT's does not), and the decision it was conditioned on
                     (action / speed / tier codes of `nsjax.vocab`, found).
   rule_report.json  how often each axiom fired, won, was overridden (from the
                     decisions' traces.jsonl, when present).
@@ -164,6 +165,7 @@ def evaluate_store(config, workdir, *, store_dir, decisions_dir, out_dir=None, s
     plans, plan_seconds = plan_all(model, samples, decisions, batch_size=bs, forward=forward)
     result = score(config, samples, plans["chosen"])
     prov = result.pop("_provenance")
+    collided = result.pop("_per_frame")["collided"]
     result["throughput"] = {"planner_frames_per_s": len(store) / plan_seconds, "frames": len(store), "batch_size": bs,
                             "devices": [str(d) for d in jax.devices()]}
     if measure_reasoning and int(config.eval.throughput_frames) > 0:
@@ -193,7 +195,8 @@ def evaluate_store(config, workdir, *, store_dir, decisions_dir, out_dir=None, s
     io.write_text(out / "metrics.json", json.dumps(result, indent=2, default=str) + "\n")
     io.savez(out / "predictions.npz", token=np.asarray(store.tokens, str), scene_token=np.asarray(store.scene_tokens, str),
                   chosen=plans["chosen"], chosen_mode=plans["chosen_mode"], velocity_bias=plans["velocity_bias"],
-                  gt=np.asarray(samples.future.xy), gt_valid=gt_valid, l2=l2, command=np.asarray(samples.command),
+                  gt=np.asarray(samples.future.xy), gt_valid=gt_valid, l2=l2, collided=collided,
+                  command=np.asarray(samples.command),
                   action=decisions.action, speed=decisions.speed, tier=decisions.tier, decision_found=decisions.valid)
     if verbose:
         print(f"nsjax eval: {len(store)} {split} frames, checkpoint step {step} (stp3 protocol; TPC mode momad, "

@@ -91,6 +91,7 @@ def score(config, samples: types.Sample, pred) -> dict:
     result["per_step"] = {**stp3_momad["per_step"], "tpc_scene": stp3_scene["per_step"]["tpc"],
                           "uniad_l2": uniad["per_step"]["l2"], "uniad_col": uniad["per_step"]["col"]}
     result["feasibility"] = metrics.kinematic_feasibility(np.asarray(pred), config.data.dt, **config.metrics.feasibility.to_dict())
+    result["_per_frame"] = stp3_momad["per_frame"]  # (N, T) arrays: predictions.npz, not metrics.json
     result["_provenance"] = {"stp3": stp3_momad["provenance"], "stp3_scene_tpc": stp3_scene["provenance"],
                              "uniad": uniad["provenance"]}
     return result

@@ -259,7 +259,10 @@ def evaluate_planning(
     Returns:
       dict of floats `l2_{h}s` (m), `col_{h}s` (%), `tpc_{h}s` (m) for every
       whole second h <= T*dt, `l2_avg`, `col_avg`, `tpc_avg`; `per_step`
-      (the per-step curves before the horizon aggregation); `provenance`.
+      (the per-step curves before the horizon aggregation); `per_frame`
+      ({"collided": (N, T) bool, the plan's box hits an agent the GT's does not
+      at that step, False where not evaluated}: which frames the collision rate
+      counts, for reports that show them); `provenance`.
 
     Raises:
       MetricsInputError (a ValueError) naming the field and rule at fault.
@@ -316,6 +319,7 @@ def evaluate_planning(
             "col": (100.0 * curves["col"]).tolist(),
             "tpc": curves["tpc"].tolist(),
         }
+        result["per_frame"] = {"collided": collided & step_mask}
         result["provenance"] = {
             "protocol": protocol,
             "tpc_mode": tpc_mode,

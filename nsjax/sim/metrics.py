@@ -132,14 +132,16 @@ def time_to_collision_ok(ego, boxes, velocity, valid, contact) -> bool:
     return True
 
 
-def drivable_compliance(ego, drivable) -> tuple[float | None, float | None]:
-    """(DAC in {0, 1}, fraction of steps with all corners on the drivable area); (None, None) without a map."""
+def drivable_compliance(ego, drivable) -> tuple[float | None, float | None, float | None]:
+    """(DAC in {0, 1}, fraction of steps with all corners on the drivable area, the time in s of the first step
+    with a corner off it, None if none); (None, None, None) without a map. The time is what a report marks."""
     if drivable is None:
-        return None, None
+        return None, None, None
     corners = box_corners(ego_boxes(ego))
     inside = shapely.contains_xy(drivable, corners[..., 0].ravel(), corners[..., 1].ravel()).reshape(corners.shape[:2])
     ok = inside.all(axis=1)
-    return float(ok.all()), float(ok.mean())
+    first_exit = None if ok.all() else round(float(np.argmin(ok)) * SIM_DT, 3)
+    return float(ok.all()), float(ok.mean()), first_exit
 
 
 def ego_progress(ego, logged_xy) -> tuple[float, float, float]:
@@ -216,7 +218,7 @@ def score_scene(scene, rollout) -> dict:
     multipliers, contact = collisions(ego, boxes, velocity, valid, category, track_ids)
     nc = float(multipliers.min()) if multipliers.size else 1.0
     ttc = float(time_to_collision_ok(ego, boxes, velocity, valid, contact))
-    dac, dac_fraction = drivable_compliance(ego, scene.drivable)
+    dac, dac_fraction, first_exit = drivable_compliance(ego, scene.drivable)
     ep, sim_progress, log_progress = ego_progress(ego, scene.ego_pose[rollout.start : rollout.stop + 1, :2])
     c, extremes = comfort(ego, rollout.controls)
     score = nc * (1.0 if dac is None else dac) * (5 * ttc + 5 * ep + 2 * c) / 12
@@ -230,6 +232,7 @@ def score_scene(scene, rollout) -> dict:
         "no_at_fault_collision": nc,
         "drivable_area_compliance": dac,
         "drivable_area_step_fraction": dac_fraction,
+        "first_drivable_area_exit_s": first_exit,
         "ego_progress": ep,
         "time_to_collision": ttc,
         "comfort": c,
