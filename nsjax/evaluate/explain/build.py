@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -30,6 +32,31 @@ def _softmax(logits) -> np.ndarray:
 # --- the decision embedding's outputs (path 1 query offset, path 2 velocity bias) ----
 
 
+@functools.lru_cache(maxsize=8)
+def _embedding_outputs(graphdef):
+    """The compiled body of `decision_embedding_outputs`, one per planner structure: a report explaining a
+    dozen frames of one model compiles it once, not once a frame."""
+
+    @jax.jit
+    def run(state, sample, decision):
+        with jax.named_scope("decision_embedding_outputs"):
+            model = nnx.merge(graphdef, state)
+            q = model.encoder(sample, deterministic=True)[:, 0]
+            scene = jnp.mean(q, axis=1)
+            v0 = model.start_speed(scene, start_state(sample, use_ego_status=model.use_ego_status), sample.command)
+            d, b_v = model.decision_embedder(decision, v0, scene)
+            offset = model.condition(q, d) - q
+            return b_v, jnp.linalg.norm(offset, axis=-1), jnp.linalg.norm(q, axis=-1)
+
+    return run
+
+
+@functools.lru_cache(maxsize=8)
+def _forward(graphdef):
+    """The planner's compiled forward pass, one per planner structure (as `_embedding_outputs`)."""
+    return jax.jit(lambda st, s, d: nnx.merge(graphdef, st)(s, d, deterministic=True))
+
+
 def decision_embedding_outputs(planner, sample: types.Sample, decision: types.Decision) -> dict:
     """Per frame of a batch: what the decision embedder did to the planner's inputs.
 
@@ -50,19 +77,7 @@ def decision_embedding_outputs(planner, sample: types.Sample, decision: types.De
     if np.ndim(sample.command) != 1:
         raise ExplanationError(f"decision_embedding_outputs takes a batch (B,); sample.command has shape {np.shape(sample.command)}")
     graphdef, state = nnx.split(planner)
-
-    @jax.jit
-    def run(state, sample, decision):
-        with jax.named_scope("decision_embedding_outputs"):
-            model = nnx.merge(graphdef, state)
-            q = model.encoder(sample, deterministic=True)[:, 0]
-            scene = jnp.mean(q, axis=1)
-            v0 = model.start_speed(scene, start_state(sample, use_ego_status=model.use_ego_status), sample.command)
-            d, b_v = model.decision_embedder(decision, v0, scene)
-            offset = model.condition(q, d) - q
-            return b_v, jnp.linalg.norm(offset, axis=-1), jnp.linalg.norm(q, axis=-1)
-
-    b_v, offset, norm = jax.device_get(run(state, sample, decision))
+    b_v, offset, norm = jax.device_get(_embedding_outputs(graphdef)(state, sample, decision))
     return {"velocity_bias": np.asarray(b_v), "query_offset_norm": np.asarray(offset), "query_norm": np.asarray(norm)}
 
 
@@ -266,7 +281,7 @@ def explain_frame(planner, sample: types.Sample, decision_trace: dict, *, token:
     batch = jax.tree.map(lambda x: np.asarray(x)[None], sample)
     dec = jax.tree.map(lambda x: np.asarray(x)[None], decision)
     graphdef, state = nnx.split(planner)
-    plan = jax.jit(lambda st, s, d: nnx.merge(graphdef, st)(s, d, deterministic=True))(state, batch, dec)
+    plan = _forward(graphdef)(state, batch, dec)
     plan = jax.tree.map(lambda x: np.asarray(x)[0], jax.device_get(plan))
     use_asp = bool(getattr(planner, "use_asp", False))
     extras = dict(extras or {})

@@ -149,8 +149,9 @@ def rule_report(traces) -> dict:
 
 
 def write_explanation(explanation: dict, sample: types.Sample, plan: types.Plan, out_dir, *, stem: str | None = None,
-                      config=None) -> dict:
-    """Writes `<stem>.json` and `<stem>.png` (the explanation figure) atomically; prints and returns their paths."""
+                      config=None, quiet: bool = False) -> dict:
+    """Writes `<stem>.json` and `<stem>.png` (the explanation figure) atomically; prints (unless `quiet`: a report
+    writing dozens says so once) and returns their paths."""
     validate_explanation(explanation)
     out_dir = pathlib.Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -158,7 +159,8 @@ def write_explanation(explanation: dict, sample: types.Sample, plan: types.Plan,
     stem = stem or "explain_" + re.sub(r"[^A-Za-z0-9._-]", "_", explanation["token"])
     json_path = out_dir / f"{stem}.json"
     io.write_text(json_path, json.dumps(explanation, indent=1, allow_nan=False) + "\n")
-    print(f"wrote {json_path} (explanation of {explanation['token']}, schema {explanation['schema']})")
+    if not quiet:
+        print(f"wrote {json_path} (explanation of {explanation['token']}, schema {explanation['schema']})")
     fig = viz.explanation_figure(explanation, sample, plan, chain=describe(explanation), config=config)
-    png_path = viz.save_figure(fig, out_dir / f"{stem}.png")
+    png_path = viz.save_figure(fig, out_dir / f"{stem}.png", quiet=quiet)
     return {"json": json_path, "png": png_path}
