@@ -2,7 +2,7 @@
 
 Layers, bottom to top (README's layout table):
     vocab, types, errors, io -> config, configs -> kbm -> metrics -> data -> reasoning
-    -> model, losses -> train -> viz -> evaluate -> sim -> cli
+    -> model, losses -> train -> viz -> evaluate -> sim -> report -> cli
 A module may import its own package and any lower layer. viz draws the
 datatypes (it takes an explanation's text as an argument), so evaluate's
 explanations draw through it; `configs` assembles the sections by name at run
@@ -35,6 +35,7 @@ LAYERS = [
     {"viz"},
     {"evaluate"},
     {"sim"},
+    {"report"},
     {"cli"},
 ]
 RANK = {part: rank for rank, parts in enumerate(LAYERS) for part in parts}

@@ -9,12 +9,14 @@ change of each metric on the frames where it mattered. `--store S
 than the prepared split; `--out` writes elsewhere than DIR/eval; `--perception
 RESULTS.json` plans from a detector's boxes instead of the store's agents (GT
 boxes stay the collision reference), with decisions precomputed on the same
-file (`nsjax reason precompute --perception`).
+file (`nsjax reason precompute --perception`). The output folder's index.html
+is the evaluation's page (nsjax.report.eval; `--no-report` skips it).
 """
 
 from __future__ import annotations
 
 import argparse
+import pathlib
 import sys
 
 
@@ -30,7 +32,24 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--perception", metavar="RESULTS.json",
                         help="with --store: plan from a detection / tracking results file's boxes (decisions precomputed on it)")
     parser.add_argument("--score-threshold", type=float, default=0.0, metavar="S", help="with --perception: drop boxes below S")
+    parser.add_argument("--no-report", dest="report", action="store_false",
+                        help="skip OUT/index.html (metric table, per-step plots, the worst and colliding frames with "
+                             "their explanations, the rule report)")
     parser.add_argument("overrides", nargs="*", help="config overrides, e.g. eval.batch_size=32")
+
+
+def _report(args, config, out: pathlib.Path, result: dict) -> None:
+    """Writes OUT/index.html (nsjax.report.eval) unless --no-report, and says where and how long it took."""
+    if not args.report:
+        return
+    import time
+
+    from nsjax.report import eval as report_eval
+
+    t0 = time.perf_counter()
+    page = report_eval.write_eval_report(config, out, result, workdir=args.workdir, perception=args.perception,
+                                         score_threshold=args.score_threshold)
+    print(f"nsjax eval: wrote {page} ({time.perf_counter() - t0:.1f} s)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -47,17 +66,21 @@ def run(args: argparse.Namespace) -> int:
         if args.out and not args.store:
             raise run_lib.EvaluationError("--out needs --store (the prepared split always writes WORKDIR/eval)")
         if args.store and args.out:  # writes only --out: the workdir is only read
-            run_lib.evaluate_store(config, args.workdir, store_dir=args.store, decisions_dir=args.decisions,
-                                   out_dir=args.out, split=args.split or "store", disable_axiom=args.disable_axiom,
-                                   perception=args.perception, score_threshold=args.score_threshold)
+            result = run_lib.evaluate_store(config, args.workdir, store_dir=args.store, decisions_dir=args.decisions,
+                                            out_dir=args.out, split=args.split or "store",
+                                            disable_axiom=args.disable_axiom, perception=args.perception,
+                                            score_threshold=args.score_threshold)
+            _report(args, config, pathlib.Path(args.out), result)
             return 0
         with lock.hold(args.workdir, "nsjax eval"):  # WORKDIR/eval is written: one writer per workdir
             if args.store:
-                run_lib.evaluate_store(config, args.workdir, store_dir=args.store, decisions_dir=args.decisions,
-                                       split=args.split or "store", disable_axiom=args.disable_axiom,
-                                       perception=args.perception, score_threshold=args.score_threshold)
+                result = run_lib.evaluate_store(config, args.workdir, store_dir=args.store,
+                                                decisions_dir=args.decisions, split=args.split or "store",
+                                                disable_axiom=args.disable_axiom, perception=args.perception,
+                                                score_threshold=args.score_threshold)
             else:
-                run_lib.evaluate(config, args.workdir, split=args.split, disable_axiom=args.disable_axiom)
+                result = run_lib.evaluate(config, args.workdir, split=args.split, disable_axiom=args.disable_axiom)
+            _report(args, config, pathlib.Path(args.workdir) / "eval", result)
     except (ValueError, FileNotFoundError) as e:  # UserErrors that are not ValueErrors reach nsjax.cli
         print(f"nsjax eval: error: {e}", file=sys.stderr)
         return 2

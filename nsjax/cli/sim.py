@@ -1,8 +1,10 @@
-"""`nsjax sim --store DIR --policy NAME [--config FILE --workdir DIR] [--scenes N] [--lane-polygons DIR] [--gif] --out DIR`.
+"""`nsjax sim --store DIR --policy NAME [--config FILE --workdir DIR] [--scenes N] [--lane-polygons DIR] [--gif]
+[--no-report] --out DIR`.
 
 Simulates every scene of the store closed-loop (docs/closed_loop.md), prints
 the sub-scores per scene and their means, and writes DIR/metrics.json: the
 aggregate PDM sub-scores, `per_scene`, and the simulation speed; `--gif` adds DIR/gifs/SCENE.gif (nsjax.sim.animate);
+DIR/index.html is the run's page (nsjax.report.sim; `--no-report` skips it);
 `--reactive` lets the logged vehicles brake for the ego (nsjax.sim.reactive);
 `--perception-preset P --perception-seed N` lets the policy see the agents
 through the perception-noise model of `nsjax data perturb`, applied at every
@@ -35,7 +37,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--lane-polygons", metavar="DIR",
                         help="the ScenarioNet pickles the store was converted from: their lane polygons join the drivable area")
     parser.add_argument("--gif", action="store_true", help="also a bird's-eye GIF per scene in OUT/gifs/ (~10 s each)")
-    parser.add_argument("--out", required=True, help="output directory (metrics.json)")
+    parser.add_argument("--no-report", dest="report", action="store_false",
+                        help="skip OUT/index.html, the run's page (settings, scores beside the other policies' in OUT's "
+                             "parent folder, per-scene pictures and decision timelines; ~0.5 s a scene)")
+    parser.add_argument("--out", required=True, help="output directory (metrics.json, index.html)")
     parser.add_argument("overrides", nargs="*", help="config overrides of --config")
 
 
@@ -118,4 +123,10 @@ def run(args: argparse.Namespace) -> int:
         for i, (s, r) in enumerate(zip(scenes, rollouts)):
             gif = animate.save_gif(s, r, out / "gifs" / f"{s.scene_token}.gif")
             print(f"  [{i + 1}/{len(scenes)}] wrote {gif}", flush=True)
+    if args.report:
+        from nsjax.report import sim as report_sim
+
+        t0 = time.perf_counter()
+        page = report_sim.write_sim_report(out, report, scenes=scenes, rollouts=rollouts, gifs=args.gif)
+        print(f"wrote {page} ({time.perf_counter() - t0:.1f} s)")
     return 0
