@@ -404,13 +404,46 @@ def test_constraint_fields_per_server():
 def test_from_config_and_config_errors():
     cfg = llm_config.get_llm_section()
     ex = oa.OpenAIExtractor.from_config(cfg)
-    assert ex.limits.max_rules == cfg.max_rules and ex.timeout_s == cfg.openai.timeout_s
+    assert ex.limits.max_rules == cfg.max_rules and ex.settings.timeout_s == cfg.openai.timeout_s
     assert ex.fields["response_format"]["json_schema"]["schema"] == json.loads(lc.SCHEMA_FILE.read_text())
     cfg.openai.extra_body_json = "[1]"
     with pytest.raises(lc.LLMConfigError, match="extra_body_json must be a JSON object"):
         oa.OpenAIExtractor.from_config(cfg)
-    with pytest.raises(lc.LLMConfigError, match="timeout_s > 0"):
+    with pytest.raises(lc.LLMConfigError, match=r"reasoning\.llm\.openai\.timeout_s must be > 0, got 0"):
         oa.OpenAIExtractor(timeout_s=0)
+
+
+def test_settings_come_from_the_config_in_one_place_and_name_a_bad_key():
+    import dataclasses
+
+    from nsjax.reasoning.extractors import llamacpp
+
+    cfg = llm_config.get_llm_section()
+    cfg.openai.base_url = "http://127.0.0.1:9/v1/"
+    cfg.temperature = 0  # an int in the config: the settings (and so the prompt hash) hold the float
+    s = oa.OpenAISettings.from_config(cfg)
+    assert s == oa.OpenAIExtractor.from_config(cfg).settings
+    assert s.base_url == "http://127.0.0.1:9/v1" and isinstance(s.temperature, float) and s.limits.max_rules == cfg.max_rules
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        s.model = "other"
+    assert oa.OpenAIExtractor(s, model="m").settings == dataclasses.replace(s, model="m")
+    for section, key, bad, message in [
+        (cfg.openai, "max_retries", -1, r"reasoning\.llm\.openai\.max_retries must be >= 0, got -1"),
+        (cfg.openai, "server", "tgi", r"reasoning\.llm\.openai\.server must be one of"),
+        (cfg, "max_tokens", 0, r"reasoning\.llm\.max_tokens must be >= 1, got 0"),
+    ]:
+        bad_cfg = llm_config.get_llm_section()
+        target = bad_cfg.openai if section is cfg.openai else bad_cfg
+        target[key] = bad
+        with pytest.raises(lc.LLMConfigError, match=message):
+            oa.OpenAISettings.from_config(bad_cfg)
+    with pytest.raises(lc.LLMConfigError, match=r"reasoning\.llm\.seed must be a number, got 'x'"):
+        oa.OpenAISettings(seed="x")
+    bad_cfg = llm_config.get_llm_section()
+    bad_cfg.llamacpp.n_ctx = 128
+    with pytest.raises(lc.LLMConfigError, match=r"reasoning\.llm\.llamacpp\.n_ctx must be >= 256, got 128"):
+        llamacpp.LlamaCppSettings.from_config(bad_cfg)
+    assert llamacpp.LlamaCppSettings.from_config(llm_config.get_llm_section()) == llamacpp.LlamaCppSettings()
 
 
 def test_extractor_prompt_hash_for_the_precompute_cache(tmp_path):
@@ -443,7 +476,7 @@ def test_decide_through_the_registry_with_the_server_down():
     cfg.llm.openai.model = "m"
     cfg.llm.openai.max_retries = 0
     ex = registry.create("openai", cfg)
-    assert isinstance(ex, oa.OpenAIExtractor) and ex.base_url == cfg.llm.openai.base_url
+    assert isinstance(ex, oa.OpenAIExtractor) and ex.settings.base_url == cfg.llm.openai.base_url
     d = reasoning.decide(PEDESTRIAN_SCENE, extractor="openai", config=cfg)
     template = reasoning.decide(PEDESTRIAN_SCENE, extractor="template", config=cfg)
     assert d.trace["extractor"]["fallback"].startswith("server failed: connection refused")

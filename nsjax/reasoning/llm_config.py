@@ -36,7 +36,7 @@ def get_llm_section() -> ml_collections.ConfigDict:
     # openai | ollama | vllm | vllm_legacy | llamacpp | llama_cpp_python: where the constraint goes.
     o.server = "llamacpp"
     o.constraint = "json_schema"  # json_schema | grammar | none (works on every server: json_schema)
-    o.timeout_s = 30.0  # s, per socket operation of one request
+    o.timeout_s = 30.0  # s, bound on one whole request (connecting, headers, every byte of the answer)
     o.max_retries = 2  # retries after the first try, on refused / time-out / HTTP 408, 429, 5xx
     o.backoff_s = 0.5  # s, first retry delay; doubles per retry (capped at 8 s)
     o.api_key_env = ""  # name of an environment variable holding a bearer token; "" = none

@@ -24,6 +24,7 @@ decides with its fallback extractor (`reasoning.fallback_extractor`,
 
 from __future__ import annotations
 
+import dataclasses
 import ipaddress
 import json
 import os
@@ -33,9 +34,11 @@ import time
 import urllib.error
 import urllib.parse
 import urllib.request
+from typing import ClassVar
 
 from nsjax.reasoning.extractors import llm_common as lc
-from nsjax.reasoning.extractors.llm_base import CompletionError, LLMExtractor, common_kwargs, message_text
+from nsjax.reasoning.extractors.llm_base import (CompletionError, LLMExtractor, LLMSettings, message_text, require,
+                                                  shared_settings)
 
 SERVERS = ("openai", "ollama", "vllm", "vllm_legacy", "llamacpp", "llama_cpp_python")
 CONSTRAINTS = ("json_schema", "grammar", "none")
@@ -151,65 +154,49 @@ def http_json(url: str, body: dict | None, *, timeout_s: float, headers: dict | 
         raise ServerError(f"answer from {url} is not JSON: {snippet!r}", retryable=False) from None
 
 
-class OpenAIExtractor(LLMExtractor):
-    """Scene rules from an OpenAI-compatible chat server, with retries; a failure is recorded, not raised.
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class OpenAISettings(LLMSettings):
+    """Settings of `OpenAIExtractor`: the shared `LLMSettings` and the `reasoning.llm.openai` sub-section.
 
-    Keyword-only settings mirror `llm_config.get_llm_section()` (see there for
-    units). The pipeline around the completion call is `LLMExtractor`'s.
+    Attributes:
+      base_url: the OpenAI-compatible API root (".../v1"), kept without a trailing "/".
+      model: model id sent with each request; "" = the first id GET /models lists.
+      server: which server it is (one of SERVERS): decides where the constraint goes (module table).
+      constraint: json_schema | grammar | none.
+      timeout_s: s, bound on one whole request (connecting, headers and every byte of the answer).
+      max_retries: retries after the first try of a request, on refused / time-out / HTTP 408, 429, 5xx (>= 0).
+      backoff_s: s, delay before the first retry, doubled per retry (capped at 8 s) (>= 0).
+      api_key_env: name of an environment variable holding a bearer token; "" = none.
+      extra_body: JSON object merged into every request body (from llm.openai.extra_body_json).
     """
 
-    name = "openai"
+    SECTION: ClassVar[str] = "reasoning.llm.openai"
+    CONSTRAINTS: ClassVar[tuple[str, ...]] = CONSTRAINTS
+    _NUMBERS: ClassVar[dict] = {**LLMSettings._NUMBERS, "max_retries": int, "backoff_s": float}
 
-    def __init__(
-        self,
-        *,
-        base_url: str = "http://127.0.0.1:8080/v1",
-        model: str = "",
-        server: str = "llamacpp",
-        constraint: str = "json_schema",
-        timeout_s: float = 30.0,
-        max_retries: int = 2,
-        backoff_s: float = 0.5,
-        max_tokens: int = 128,
-        temperature: float = 0.0,
-        presence_penalty: float = 0.0,
-        seed: int = 0,
-        api_key_env: str = "",
-        extra_body: dict | None = None,
-        limits: lc.Limits = lc.Limits(),
-        conditions_file: str = "",
-        system_prompt_file: str = "",
-        user_prompt_file: str = "",
-        schema_file: str = "",
-        grammar_file: str = "",
-        max_fact_lines: int = 80,
-    ):
-        if timeout_s <= 0 or max_retries < 0 or backoff_s < 0 or max_tokens < 1:
-            raise lc.LLMConfigError(
-                f"llm.openai: need timeout_s > 0, max_retries >= 0, backoff_s >= 0, max_tokens >= 1 "
-                f"(got {timeout_s}, {max_retries}, {backoff_s}, {max_tokens})"
-            )
-        self.base_url = base_url.rstrip("/")
-        self.model = model
-        self.server = server
-        self.timeout_s = float(timeout_s)
-        self.max_retries = int(max_retries)
-        self.backoff_s = float(backoff_s)
-        self.max_tokens = int(max_tokens)
-        self.temperature = float(temperature)
-        self.presence_penalty = float(presence_penalty)
-        self.seed = int(seed)
-        self.api_key_env = api_key_env
-        self.extra_body = dict(extra_body or {})
-        self._init_prompts(constraint=constraint, limits=limits, conditions_file=conditions_file,
-                           system_prompt_file=system_prompt_file, user_prompt_file=user_prompt_file,
-                           schema_file=schema_file, grammar_file=grammar_file, max_fact_lines=max_fact_lines)
-        self.fields = constraint_fields(server, constraint, schema=self.schema, grammar=self.grammar)
-        self._resolved_model: str | None = model or None
-        self._failures, self._open_until, self._last_error = 0, 0.0, ""
+    base_url: str = "http://127.0.0.1:8080/v1"
+    model: str = ""
+    server: str = "llamacpp"
+    constraint: str = "json_schema"
+    timeout_s: float = 30.0
+    max_retries: int = 2
+    backoff_s: float = 0.5
+    api_key_env: str = ""
+    extra_body: dict = dataclasses.field(default_factory=dict)
+
+    def __post_init__(self):
+        object.__setattr__(self, "base_url", self.base_url.rstrip("/"))
+        object.__setattr__(self, "extra_body", dict(self.extra_body or {}))  # a copy: the caller's dict may change
+        super().__post_init__()
+
+    def check(self) -> None:
+        require(self.server in SERVERS, self.key("server"), f"one of {SERVERS}", self.server)
+        super().check()
+        require(self.max_retries >= 0, self.key("max_retries"), ">= 0", self.max_retries)
+        require(self.backoff_s >= 0, self.key("backoff_s"), ">= 0", self.backoff_s)
 
     @classmethod
-    def from_config(cls, llm) -> "OpenAIExtractor":
+    def from_config(cls, llm) -> "OpenAISettings":
         """From the `llm` config section (`llm_config.get_llm_section()`)."""
         o = llm.openai
         return cls(
@@ -224,8 +211,37 @@ class OpenAIExtractor(LLMExtractor):
             extra_body=parse_extra_body(o.extra_body_json),
             schema_file=o.schema_file,
             grammar_file=o.grammar_file,
-            **common_kwargs(llm),
+            **shared_settings(llm),
         )
+
+
+class OpenAIExtractor(LLMExtractor):
+    """Scene rules from an OpenAI-compatible chat server, with retries; a failure is recorded, not raised.
+
+    Built from `OpenAISettings` (`settings`, default all defaults), any of
+    whose fields a keyword argument of the same name replaces. The pipeline
+    around the completion call is `LLMExtractor`'s.
+    """
+
+    name = "openai"
+    settings: OpenAISettings
+
+    def __init__(self, settings: OpenAISettings | None = None, **overrides):
+        settings = OpenAISettings(**overrides) if settings is None else dataclasses.replace(settings, **overrides)
+        self._init_prompts(settings)
+        self.fields = constraint_fields(settings.server, settings.constraint, schema=self.schema, grammar=self.grammar)
+        self._resolved_model: str | None = settings.model or None
+        self._failures, self._open_until, self._last_error = 0, 0.0, ""
+
+    @classmethod
+    def from_config(cls, llm) -> "OpenAIExtractor":
+        """From the `llm` config section (`llm_config.get_llm_section()`)."""
+        return cls(OpenAISettings.from_config(llm))
+
+    @property
+    def model(self) -> str:
+        """The configured model id ("" = the server's first); precompute's cache key with `prompt_hash`."""
+        return self.settings.model
 
     @property
     def source(self) -> str:
@@ -235,18 +251,18 @@ class OpenAIExtractor(LLMExtractor):
     def prompt_hash(self) -> str:
         """Hash of everything but the frame that shapes an answer (precompute's cache key, with `model`)."""
         params = {k: v for k, v in self.request_body([], self.model).items() if k not in ("messages", "model")}
-        model = self.model or f"first model of {self.base_url}"
+        model = self.model or f"first model of {self.settings.base_url}"
         return self.static_prompt_hash(params, model)
 
     # -- requests ---------------------------------------------------------
 
     def _headers(self) -> dict:
-        key = os.environ.get(self.api_key_env, "") if self.api_key_env else ""
+        key = os.environ.get(self.settings.api_key_env, "") if self.settings.api_key_env else ""
         return {"Authorization": f"Bearer {key}"} if key else {}
 
     def _with_retries(self, call, attempts: list) -> object:
         last = None
-        for attempt in range(self.max_retries + 1):
+        for attempt in range(self.settings.max_retries + 1):
             t0 = time.perf_counter()
             try:
                 out = call()
@@ -255,42 +271,39 @@ class OpenAIExtractor(LLMExtractor):
             except ServerError as e:
                 last = e
                 attempts.append({"ok": False, "error": str(e), "ms": round((time.perf_counter() - t0) * 1e3, 1)})
-                if not e.retryable or attempt == self.max_retries:
+                if not e.retryable or attempt == self.settings.max_retries:
                     break
-                time.sleep(min(self.backoff_s * 2**attempt, _MAX_BACKOFF_S))
+                time.sleep(min(self.settings.backoff_s * 2**attempt, _MAX_BACKOFF_S))
         raise last
 
     def _model_name(self, attempts: list) -> str:
         if self._resolved_model:
             return self._resolved_model
         answer = self._with_retries(
-            lambda: http_json(f"{self.base_url}/models", None, timeout_s=self.timeout_s, headers=self._headers()),
+            lambda: http_json(f"{self.settings.base_url}/models", None, timeout_s=self.settings.timeout_s, headers=self._headers()),
             attempts,
         )
         try:
             self._resolved_model = str(answer["data"][0]["id"])
         except (KeyError, IndexError, TypeError):
-            raise ServerError(f"{self.base_url}/models lists no model", retryable=False) from None
+            raise ServerError(f"{self.settings.base_url}/models lists no model", retryable=False) from None
         return self._resolved_model
 
     def request_body(self, messages: list[dict], model: str) -> dict:
         body = {
             "model": model,
             "messages": messages,
-            "max_tokens": self.max_tokens,
-            "temperature": self.temperature,
-            "presence_penalty": self.presence_penalty,
-            "seed": self.seed,
+            **self.settings.sampling(),
             "stream": False,
         }
         body.update(self.fields)
-        body.update(self.extra_body)
+        body.update(self.settings.extra_body)
         return body
 
     # -- the interface ----------------------------------------------------
 
     def frame_meta(self, messages: list[dict]) -> dict:
-        return {"server": self.server, "constraint": self.constraint, "base_url": self.base_url, "attempts": []}
+        return {"server": self.settings.server, "constraint": self.constraint, "base_url": self.settings.base_url, "attempts": []}
 
     def _breaker_open(self) -> str | None:
         """Why the circuit is open (no request is sent), or None."""
@@ -309,7 +322,7 @@ class OpenAIExtractor(LLMExtractor):
         if self._failures >= BREAKER_FAILURES:
             self._open_until = time.monotonic() + BREAKER_COOLDOWN_S
             if self._failures == BREAKER_FAILURES:
-                print(f"nsjax: LLM server {self.base_url} failed {self._failures} frames in a row ({self._last_error}); "
+                print(f"nsjax: LLM server {self.settings.base_url} failed {self._failures} frames in a row ({self._last_error}); "
                       f"frames fall back to the fallback extractor without calling it for {BREAKER_COOLDOWN_S:.0f} s "
                       "at a time", file=sys.stderr, flush=True)
 
@@ -334,7 +347,7 @@ class OpenAIExtractor(LLMExtractor):
             params["conditions"] = lc.conditions_digest(self.conditions)
             meta.update(model=model, prompt_hash=lc.prompt_hash(messages, self.constraint, model, params))
             answer = self._with_retries(
-                lambda: http_json(f"{self.base_url}/chat/completions", body, timeout_s=self.timeout_s, headers=self._headers()),
+                lambda: http_json(f"{self.settings.base_url}/chat/completions", body, timeout_s=self.settings.timeout_s, headers=self._headers()),
                 attempts,
             )
             return message_text(answer), answer
