@@ -607,7 +607,7 @@ class Engine:
         if len(self.quarantined) > 4096:  # bounded memory in long runs; a forgotten rule is simply tried again
             self.quarantined.clear()
         for h, b in missing:
-            if not (h + b).isascii() or "\x00" in h + b:  # see validate._NOT_PRINTABLE_ASCII: never to Clingo
+            if not (h + b).isascii() or "\x00" in h + b:  # see validate.whitelist._NOT_PRINTABLE_ASCII: never to Clingo
                 self.quarantined[(h, b)] = "not ASCII text; decided without it"
         missing = [key for key in missing if key not in self.quarantined]
         if not missing:
