@@ -391,6 +391,98 @@ class Outcome:
     quarantined: list = dataclasses.field(default_factory=list)  # (rule id, reason): rules Clingo failed on
 
 
+# --- helpers of the Engine: functions of their arguments, no engine state ---
+def _declared_atoms(plan: InputPlan, split: frozenset) -> list:
+    """The input atoms a Control declares: every member of a split class, the first of any other."""
+    return [m for i, members in enumerate(plan.classes) for m in (members if i in split else members[:1])]
+
+
+def _lits_match(ctl, plan: InputPlan, split: frozenset, lits: dict) -> bool:
+    """Grounding the same base gives the same literals; check a spread of the declared atoms to be sure."""
+    declared = _declared_atoms(plan, split)
+    for key in declared[:: max(1, len(declared) // 16)]:
+        sa = ctl.symbolic_atoms[_symbol(key)]
+        if sa is None or sa.literal != lits[key]:
+            return False
+    return True
+
+
+def _literal_table(ctl, plan: InputPlan, split: frozenset) -> dict:
+    """Input atom -> the literal standing for it in `ctl` (0 when no ground rule reads it)."""
+    table = dict.fromkeys(plan.domain, 0)
+    for sa in ctl.symbolic_atoms:
+        if sa.is_external:
+            table[_key(sa.symbol)] = sa.literal
+    for i, members in enumerate(plan.classes):  # a class not split: its members set its first atom
+        if i not in split:
+            table.update(dict.fromkeys(members[1:], table[members[0]]))
+    return table
+
+
+def _classes_told_apart(plan: InputPlan, reads) -> set:
+    """Classes of interchangeable inputs (more than one member) whose atoms the rules' `reads` name."""
+    touched = {plan.class_of[a] for atoms in reads for a in atoms if a in plan.class_of}
+    return {i for i in touched if len(plan.classes[i]) > 1}
+
+
+def _inputs_under(body: list, defined: dict, by_literal: dict) -> set:
+    """The input atoms a ground body reads, directly or through the auxiliary atoms Clingo defines for the
+    probed rules (e.g. `not lead(_)` reads every lead(S) through one); base atoms are defined from inputs
+    the Control always declares, so the walk stops at them (the probe observes only the rules' steps)."""
+    out, seen, todo = set(), set(), list(body)
+    while todo:
+        atom = todo.pop()
+        if atom in seen:
+            continue
+        seen.add(atom)
+        if atom in by_literal:
+            out.add(by_literal[atom])
+        else:
+            for b in defined.get(atom, ()):
+                todo.extend(b)
+    return out
+
+
+def _reads_of_ground_rules(observer, use: dict, by_literal: dict) -> tuple[dict, dict]:
+    """(rule -> input atoms its ground bodies read, rule -> ground instances) from the probe's observed rules;
+    `use` maps the literal of each probed rule's use(g) to the rule."""
+    found: dict = {key: set() for key in use.values()}
+    instances = dict.fromkeys(use.values(), 0)
+    for _, body in observer.rules:  # each ground body of rule g holds use(g)
+        for lit in body:
+            if lit in use:
+                instances[use[lit]] += 1
+                found[use[lit]].update(_inputs_under(body, observer.defined, by_literal))
+    return found, instances
+
+
+def _unseen_rules(rules: tuple, pool: dict, quarantined: dict) -> list:
+    """(head, body) of the rules neither in the pool nor quarantined, each once, in order."""
+    return list(dict.fromkeys((h, b) for _, h, b in rules if (h, b) not in pool and (h, b) not in quarantined))
+
+
+def _clingo_safe_text(text: str) -> bool:
+    """ASCII without NUL (see validate.whitelist._NOT_PRINTABLE_ASCII): anything else never reaches Clingo."""
+    return text.isascii() and "\x00" not in text
+
+
+def _rule_id(local: dict, g) -> str:
+    """The frame's id of rule g (r1, r2, ...), or g<g> for a pool rule this frame did not pass."""
+    return local.get(str(g), f"g{g}")
+
+
+def _fails_alone(head: str, body: str) -> str | None:
+    """Why Clingo fails on one rule by itself (a small Control without the base), or None."""
+    messages: list[str] = []
+    try:
+        ctl = _control(messages)
+        ctl.add("r", [], _rule_text(0, head, body))
+        ctl.ground([("r", [])])
+    except RuntimeError as e:
+        return _failure(e, messages)
+    return None
+
+
 class Engine:
     """Grounds the base once; decides frames given facts and a compiled rule set.
 
@@ -429,15 +521,8 @@ class Engine:
         ctl.add("arbitrate", ["k"], read_axiom(ARBITRATION_FILE))
         ctl.ground([("base", [])])
         lits = self._lits_cache
-        if lits is None or lits[:2] != (plan, self._split) or not self._lits_match(ctl, lits[2]):
-            table = dict.fromkeys(plan.domain, 0)
-            for sa in ctl.symbolic_atoms:
-                if sa.is_external:
-                    table[_key(sa.symbol)] = sa.literal
-            for i, members in enumerate(plan.classes):  # a class not split: its members set its first atom
-                if i not in self._split:
-                    table.update(dict.fromkeys(members[1:], table[members[0]]))
-            lits = self._lits_cache = (plan, self._split, table)
+        if lits is None or lits[:2] != (plan, self._split) or not _lits_match(ctl, plan, self._split, lits[2]):
+            lits = self._lits_cache = (plan, self._split, _literal_table(ctl, plan, self._split))
         self._ctl = ctl
         self._lits = dict(lits[2])
         self._probe = None  # (control, observer, literal -> input atom, messages), built when a new rule needs it
@@ -450,16 +535,6 @@ class Engine:
         self.build_ms = (time.perf_counter() - t0) * 1e3
         self.builds += 1
         self.rebuilds += counted  # a regrounding to split classes is no rebuild of the pool limits
-
-    def _lits_match(self, ctl, lits) -> bool:
-        """Grounding the same base gives the same literals; check a spread of the declared atoms to be sure."""
-        plan = self._plan
-        declared = [m for i, members in enumerate(plan.classes) for m in (members if i in self._split else members[:1])]
-        for key in declared[:: max(1, len(declared) // 16)]:
-            sa = ctl.symbolic_atoms[_symbol(key)]
-            if sa is None or sa.literal != lits[key]:
-                return False
-        return True
 
     @property
     def num_rules(self) -> int:
@@ -489,8 +564,7 @@ class Engine:
             name = f"rules_{self._copies}"
             text = "\n".join(_rule_text(g, h, b) for (h, b), g in numbered.items())
             reads = self._rule_reads(numbered, text)
-            split = {self._plan.class_of[a] for key in numbered for a in reads[key] if a in self._plan.class_of}
-            split = {i for i in split if len(self._plan.classes[i]) > 1} - self._split
+            split = _classes_told_apart(self._plan, reads.values()) - self._split
             if split:  # these rules may tell the members of a class apart: reground with them atom by atom
                 self._split |= split
                 self._build(keep=list(self._pool) + list(numbered), counted=False)
@@ -530,13 +604,7 @@ class Engine:
                 self._probe = None  # not to be trusted after a failure
                 raise
             use = {ctl.symbolic_atoms[clingo.Function("use", [clingo.Number(numbered[key])])].literal: key for key in todo}
-            found: dict = {key: set() for key in todo}
-            instances = dict.fromkeys(todo, 0)
-            for _, body in observer.rules:  # each ground body of rule g holds use(g)
-                for lit in body:
-                    if lit in use:
-                        instances[use[lit]] += 1
-                        found[use[lit]].update(self._inputs_under(body, observer.defined, by_literal))
+            found, instances = _reads_of_ground_rules(observer, use, by_literal)
             if len(plan.reads) > 4096:  # bounded memory in long runs; a forgotten rule is simply probed again
                 plan.reads.clear()
                 plan.instances.clear()
@@ -545,43 +613,13 @@ class Engine:
                 plan.instances[key] = instances[key]
         return {key: plan.reads[key] for key in numbered}
 
-    @staticmethod
-    def _inputs_under(body: list, defined: dict, by_literal: dict) -> set:
-        """The input atoms a ground body reads, directly or through the auxiliary atoms Clingo defines for the
-        probed rules (e.g. `not lead(_)` reads every lead(S) through one); base atoms are defined from inputs
-        the Control always declares, so the walk stops at them (the probe observes only the rules' steps)."""
-        out, seen, todo = set(), set(), list(body)
-        while todo:
-            atom = todo.pop()
-            if atom in seen:
-                continue
-            seen.add(atom)
-            if atom in by_literal:
-                out.add(by_literal[atom])
-            else:
-                for b in defined.get(atom, ()):
-                    todo.extend(b)
-        return out
-
-    @staticmethod
-    def _check_alone(head: str, body: str) -> str | None:
-        """Why Clingo fails on one rule by itself (a small Control without the base), or None."""
-        messages: list[str] = []
-        try:
-            ctl = _control(messages)
-            ctl.add("r", [], _rule_text(0, head, body))
-            ctl.ground([("r", [])])
-        except RuntimeError as e:
-            return _failure(e, messages)
-        return None
-
     def _quarantine(self, keep: list, missing: list, error: Exception) -> None:
         """After a Clingo failure: a fresh Control with the rules that worked, then each new rule on its own."""
         first = _failure(error, list(self._messages))
         self._build(keep=keep)
         survivors = []
         for key in missing:
-            reason = self._check_alone(*key)
+            reason = _fails_alone(*key)
             if reason is None:
                 survivors.append(key)
             else:
@@ -602,16 +640,15 @@ class Engine:
         copies exist the Control is rebuilt with the whole pool under a single copy;
         past `rebuild_rules` pool rules it is rebuilt with the current rules only.
         """
-        missing = list(dict.fromkeys((h, b) for _, h, b in rules
-                                     if (h, b) not in self._pool and (h, b) not in self.quarantined))
+        missing = _unseen_rules(rules, self._pool, self.quarantined)
         if len(self.quarantined) > 4096:  # bounded memory in long runs; a forgotten rule is simply tried again
             self.quarantined.clear()
         for h, b in missing:
-            if not (h + b).isascii() or "\x00" in h + b:  # see validate.whitelist._NOT_PRINTABLE_ASCII: never to Clingo
+            if not _clingo_safe_text(h + b):
                 self.quarantined[(h, b)] = "not ASCII text; decided without it"
         missing = [key for key in missing if key not in self.quarantined]
         if not missing:
-            return [self._pool.get((h, b)) for _, h, b in rules], 0.0
+            return self._numbers(rules), 0.0
         t0 = time.perf_counter()
         pool_before = list(self._pool)
         try:
@@ -624,7 +661,11 @@ class Engine:
                 self._add_rules(missing)
         except RuntimeError as e:
             self._quarantine(pool_before, missing, e)
-        return [self._pool.get((h, b)) for _, h, b in rules], (time.perf_counter() - t0) * 1e3
+        return self._numbers(rules), (time.perf_counter() - t0) * 1e3
+
+    def _numbers(self, rules: tuple) -> list[int | None]:
+        """Each rule's global number g in the pool; None for a rule not grounded (quarantined)."""
+        return [self._pool.get((h, b)) for _, h, b in rules]
 
     def ground_instances(self, head: str, body: str) -> int | None:
         """Ground instances of a compiled rule over the full fact domains, as probed when it joined the pool;
@@ -705,14 +746,14 @@ class Engine:
             elif n == "ablocked":
                 blocked.append(("axiom", *args))
             elif n == "xs":
-                rsug.append((local.get(str(args[0]), f"g{args[0]}"), *args[1:]))
+                rsug.append((_rule_id(local, args[0]), *args[1:]))
             elif str(args[0]) != kk:
                 continue
             elif n == "rblocked":
-                blocked.append(("rule", local.get(str(args[1]), f"g{args[1]}"), *args[2:]))
+                blocked.append(("rule", _rule_id(local, args[1]), *args[2:]))
             elif n == "win":
                 src = args[1]
-                winners.append((src, local.get(str(args[2]), f"g{args[2]}") if src == "rule" else args[2], *args[3:]))
+                winners.append((src, _rule_id(local, args[2]) if src == "rule" else args[2], *args[3:]))
             elif n == "lowered_by":
                 lowered.append(args[1])
             elif n == "final_decision":
@@ -724,3 +765,4 @@ class Engine:
         return Outcome(action=final[0][0], speed=final[0][1], tier=tier, fired=sorted(fired),
                        axiom_suggestions=sorted(asug), rule_suggestions=sorted(rsug), blocked=sorted(blocked),
                        winners=sorted(winners), caps=sorted(caps), lowered_by=sorted(lowered), timing_ms={})
+
