@@ -39,6 +39,16 @@ def decide(r, s, rules=None):
     # a lead 12 m ahead at 8 m/s, ego 10 m/s: closing 2 m/s, headway 1.2 s < 1.5 s (TTC 6 s: no warning;
     # relative stopping distance 2 * 1 + (100 - 64) / 6 + 3 = 11 m < 12 m: not within it)
     ("safe_following", scene(10.0, [obj("vehicle", 12.0, vx=8.0)]), ("keep_lane", "slow", "safety"), {"safe_following"}),
+    # an oncoming car 15 m ahead at 10 m/s (closing 20 m/s: TTC 0.75 s), its centre 0.9 m left of the ego's: its
+    # right edge at 0.9 - 0.95 = -0.05 m needs a shift of hw 1.425 + 0.05 = 1.475 m <= evade_max 1.75 to the
+    # right (more than a nudge's 1 m): evade there at the current speed instead of braking (A1, A4, A5 stand down)
+    ("evade_oncoming", scene(10.0, [obj("vehicle", 15.0, 0.9, vx=-10.0, yaw=np.pi)]), ("nudge_right", "current", "emergency"),
+     {"evade_oncoming"}),
+    ("evade_oncoming_left", scene(10.0, [obj("vehicle", 15.0, -0.9, vx=-10.0, yaw=np.pi)]), ("nudge_left", "current", "emergency"),
+     {"evade_oncoming"}),
+    # head-on in the corridor's centre: a 2.375 m shift either way is more than evade_max: brake
+    ("oncoming_head_on", scene(10.0, [obj("vehicle", 15.0, 0.0, vx=-10.0, yaw=np.pi)]), ("emergency_stop", "zero", "emergency"),
+     {"emergency_brake"}),
     # stopped car 10 m ahead, ego 5 m/s: within 5 + 25/6 + 3 = 12.2 m: approach at creep
     ("queue_approach", scene(5.0, [obj("vehicle", 10.0)]), ("yield", "creep", "safety"), {"queue_approach", "ttc_warning"}),
     # cone in the right half of the corridor 12 m ahead: pass on the left (0.525 m shift <= 1 m)
@@ -66,6 +76,16 @@ def test_axiom(axioms_only, name, s, expected, fired):
     assert got == expected, trace
     assert fired <= set(trace["fired_axioms"]), trace["fired_axioms"]
     assert "default" in trace["fired_axioms"]
+
+
+def test_an_evasion_is_not_slowed_by_the_hazard_it_evades(axioms_only):
+    s = scene(10.0, [obj("vehicle", 15.0, 0.9, vx=-10.0, yaw=np.pi)])
+    got, trace = decide(axioms_only, s)
+    assert got == ("nudge_right", "current", "emergency")
+    assert not {"emergency_brake", "ttc_warning", "safe_following"} & set(trace["fired_axioms"]), trace["fired_axioms"]
+    # a vehicle coming the same way (a slower lead) is no evasion: the usual slow-down
+    got, _ = decide(axioms_only, scene(10.0, [obj("vehicle", 15.0, 0.9, vx=2.0)]))
+    assert got[0] != "nudge_right"
 
 
 def test_caps_record_what_lowered_the_speed(axioms_only):
@@ -129,8 +149,10 @@ def _proof_control(check: str) -> clingo.Control:
     "one :- 1 = #count{ A,S : final_decision(0,A,S) }. :- one.",
     # not exactly one final tier
     "one :- 1 = #count{ T : final_tier(0,T) }. :- one.",
-    # a final speed above the allowance of the caps and the emergency/safety/legal axioms
-    "bad :- final_decision(0,_,S), rank(S,R), aminlim(M), R > M. :- not bad.",
+    # a final speed above the allowance of the caps and the emergency/safety/legal axioms (an emergency winner:
+    # above that allowance without the ego's own trend, the efficiency-tier caps)
+    "bad :- final_decision(0,_,S), final_tier(0,T), T != emergency, rank(S,R), aminlim(M), R > M. :- not bad.",
+    "bad :- final_decision(0,_,S), final_tier(0,emergency), rank(S,R), eminlim(M), R > M. :- not bad.",
     # an extracted rule winning against an axiom of the same or a higher tier
     "bad :- win(0,rule,_,_,_,T), tier(T,TR), c0(0,axiom,_,_,_,T2), tier(T2,TR2), TR2 <= TR. :- not bad.",
     # a winner that is forbidden

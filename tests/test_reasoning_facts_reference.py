@@ -25,7 +25,7 @@ from nsjax.reasoning import facts as F
 from nsjax.reasoning.scene import validate_scene
 
 CFG = rconfig.get_section()
-SLOT_PREDICATES = ("object", "in_path", "entering_path", "within_stop", "passable", "lead", "lead_pulling_away",
+SLOT_PREDICATES = ("object", "in_path", "entering_path", "within_stop", "passable", "evadable", "lead", "lead_pulling_away",
                    "headway", "side_clear")
 
 
@@ -84,6 +84,8 @@ def _reference_object(o: dict, path_point: tuple, v: float, c) -> dict:
         t_enter=t_enter, t_exit=t_exit, d_rel=d_rel,
         speed=speed, pos=pos, attr=attr, heading=heading + 360 if heading <= -180 else heading, closing=closing,
         passable_left=in_path and y1 + hw <= c.nudge_max, passable_right=in_path and hw - y0 <= c.nudge_max,
+        # evadable: judged once `entering` is final (the crossing check below may set it)
+        shift_left=y1 + hw, shift_right=hw - y0,
         occupies_left=band and y1 > hw and y0 < hw + c.nudge_max + 0.5,
         occupies_right=band and -y0 > hw and -y1 < hw + c.nudge_max + 0.5)
 
@@ -136,6 +138,8 @@ def reference_slot_facts(scene: dict, c=CFG) -> list:
         lines += [f"{name}({slot})." for key, name in (("in_path", "in_path"), ("entering", "entering_path"),
                                                         ("within_stop", "within_stop")) if r[key]]
         lines += [f"passable({slot},{side})." for side in F.SIDES if r[f"passable_{side}"]]
+        lines += [f"evadable({slot},{side})." for side in F.SIDES
+                  if (r["in_path"] or r["entering"]) and r[f"shift_{side}"] <= CFG.evade_max]
         if (r["in_path"] and r["o"]["category"] in ("vehicle", "cyclist") and r["pos"] == "front"
                 and (lead is None or r["gap_x"] < lead[1]["gap_x"])):
             lead = (slot, r)

@@ -75,6 +75,7 @@ def get_section() -> ml_collections.ConfigDict:
     c.vru_near_distance = 10.0  # m: any VRU this close ahead or beside caps the speed at `slow`
     c.static_detect_distance = 15.0  # m: react to static obstacles in the path from this far (or the stopping distance)
     c.nudge_max = 1.0  # m: the largest lateral shift a nudge makes inside the lane
+    c.evade_max = 1.75  # m: the largest shift evading an oncoming vehicle makes: half a 3.5 m lane, to the lane's edge
     c.side_clear_length = 20.0  # m: a nudge side is clear if no object is in that side band over this length ahead
     c.free_path_distance = 30.0  # m: no in-path object this close -> cruise at `normal`
 

@@ -112,6 +112,7 @@ FACT_PREDICATES: dict[tuple[str, int], str] = {
     ("within_stop", 1): "within_stop(Id): in/entering the path within the stopping distance plus margin",
     ("lead", 1): "lead(Id): nearest in-path vehicle or cyclist ahead",
     ("passable", 2): "passable(Id, Side): an in-path obstacle can be passed on Side (left|right) by a nudge",
+    ("evadable", 2): "evadable(Id, Side): an object in or entering the path can be passed on Side by a shift of up to evade_max",
     ("ego_speed", 1): "ego_speed(V): ego speed, m/s",
     ("command", 1): "command(C): navigation command left|right|straight",
     ("current_speed", 1): "current_speed(S): the speed class the ego drives at now (zero..fast)",
@@ -178,7 +179,7 @@ class Corridor:
 
 _KEYS = ("ego_center_x", "ego_length", "ego_width", "path_margin", "path_length", "range_front", "range_rear",
          "range_lateral", "moving_speed", "closing_min", "reaction_time", "comfort_decel", "stop_margin",
-         "entering_horizon", "nudge_max", "side_clear_length", "max_objects", "turn_lateral_accel", "turn_min_radius",
+         "entering_horizon", "nudge_max", "evade_max", "side_clear_length", "max_objects", "turn_lateral_accel", "turn_min_radius",
          "trend_accel", "trend_brake", "trend_stop_time", "bend_heading", "bend_horizon", "speed_creep", "speed_slow",
          "speed_normal", "speed_fast")
 _NS: dict = {}
@@ -496,7 +497,7 @@ def _entering(o: dict, box: tuple, gap_x: np.ndarray, v: float, reach: float, eg
 # One kept object's fact values before clipping (m, m/s, deg, s; closing: ego speed minus its speed along the path;
 # ahead: its far end is past the ego's front; t_enter: s until it enters the corridor, inf unless entering).
 Slot = collections.namedtuple("Slot", "dist speed heading rel_pos attr ttc in_path entering within_stop "
-                                      "passable_left passable_right gap_x closing ahead t_enter")
+                                      "passable_left passable_right evadable_left evadable_right gap_x closing ahead t_enter")
 
 
 def slot_values(g: dict, keep: np.ndarray, categories: list, P) -> list:
@@ -526,7 +527,9 @@ def slot_values(g: dict, keep: np.ndarray, categories: list, P) -> list:
         # headings stay in the ego frame: the direction an object moves (or faces) relative to the ego
         heading = _heading(math.atan2(raw_vy, raw_vx) if raw_speed >= P.moving_speed else yaw)
         out.append(Slot(dist, speed, heading, _SECTORS[lon][lat], attr, ttc, in_path, entering, within_stop,
-                        in_path and y1 + hw <= P.nudge_max, in_path and hw - y0 <= P.nudge_max, gap_x, closing,
+                        in_path and y1 + hw <= P.nudge_max, in_path and hw - y0 <= P.nudge_max,
+                        (in_path or entering) and y1 + hw <= P.evade_max, (in_path or entering) and hw - y0 <= P.evade_max,
+                        gap_x, closing,
                         x1 > ego_front, t_enter))
     return out
 
@@ -599,6 +602,10 @@ def encode(scene: dict, config) -> Facts:
             if flag:
                 atoms.append(("passable", s, side))
                 text.append(f"passable({s},{side}).")
+        for flag, side in ((k.evadable_left, "left"), (k.evadable_right, "right")):
+            if flag:
+                atoms.append(("evadable", s, side))
+                text.append(f"evadable({s},{side}).")
         if k.in_path and cat in ("vehicle", "cyclist") and pos == "front" and k.gap_x < lead_gap:
             lead, lead_slot, lead_gap = k, s, k.gap_x
     if lead is not None:
@@ -718,6 +725,7 @@ def external_domains(config) -> str:
         "#external within_stop(S) : slot(S).",
         "#external lead(S) : slot(S).",
         "#external passable(S,D) : slot(S), D=(left;right).",
+        "#external evadable(S,D) : slot(S), D=(left;right).",
         f"#external ego_speed(0..{MAX_SPEED}).",
         f"#external command(({';'.join(vocab.COMMANDS)})).",
         f"#external current_speed(({';'.join(SPEED_CLASSES)})).",

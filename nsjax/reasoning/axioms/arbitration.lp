@@ -38,9 +38,12 @@ x4(k,V) :- v4(k,V), v4(k,V2), V2 < V.
 win(k,Src,N,A,S,T) :- c3(k,Src,N,A,S,T), rank(S,R), scode(S,SC), v4(k,R*10+SC), not x4(k,R*10+SC).
 
 wspeed(k,A,S,T) :- win(k,_,_,A,S,T).
-lowto(k,M) :- wspeed(k,_,S,_), rank(S,R), aminlim(M), M < R.
+% An emergency winner is bound by eminlim, the allowance without the ego's own trend (arbitration_base.lp).
+bound(k,M) :- wspeed(k,_,_,T), T != emergency, aminlim(M).
+bound(k,M) :- wspeed(k,_,_,emergency), eminlim(M).
+lowto(k,M) :- wspeed(k,_,S,_), rank(S,R), bound(k,M), M < R.
 % a bound of zero stops the ego, also when `current` names the zero class (the ego still rolls)
-lowto(k,0) :- wspeed(k,_,current,_), aminlim(0).
+lowto(k,0) :- wspeed(k,_,current,_), bound(k,0).
 lowered(k) :- lowto(k,_).
 lowered_by(k,N) :- lowto(k,R), alim(R,N).
 final_decision(k,A,S) :- wspeed(k,A,S,_), not lowered(k).

@@ -8,3 +8,10 @@ alim(R,N) :- acand(N,_,S,T), tier(T,TR), TR <= 2, rank(S,R).
 alim_rank(R) :- alim(R,_).
 alim_above(R) :- alim_rank(R), alim_rank(R2), R2 < R.
 aminlim(R) :- alim_rank(R), not alim_above(R).
+% The allowance of an emergency manoeuvre (a stop, an evasion): the ego's own trend (efficiency-tier caps:
+% it is braking into a stop) does not bind it; an evasion needs its speed to move sideways.
+trend_cap(N) :- cap(N,_), cap_tier(N,efficiency).
+elim(R,N) :- alim(R,N), not trend_cap(N).
+elim_rank(R) :- elim(R,_).
+elim_above(R) :- elim_rank(R), elim_rank(R2), R2 < R.
+eminlim(R) :- elim_rank(R), not elim_above(R).

@@ -28,9 +28,26 @@ give_way(A) :- route(A), A != keep_lane.
 standing :- current_speed(zero).
 
 % A1 emergency braking: an object in or entering the path closes in under
-% ttc_emergency (none, a constant, never compares below an integer).
-fired(emergency_brake) :- hazard(S), o_ttc(S,T), T < k_ttc_emergency.
+% ttc_emergency (none, a constant, never compares below an integer), unless
+% it is an oncoming vehicle that A1b evades.
+fired(emergency_brake) :- hazard(S), o_ttc(S,T), T < k_ttc_emergency, not evaded(S).
 acand(emergency_brake, emergency_stop, zero, emergency) :- fired(emergency_brake).
+
+% A1b evading an oncoming vehicle: braking alone does not avoid a vehicle that
+% comes head-on into or in the path (it keeps coming when the ego stands, and the
+% closing speed is both speeds), so under ttc_safety the ego nudges to the
+% side on which a shift of up to evade_max passes it (the encoder's
+% evadable) when that side's band is clear (right first), at its current
+% speed: a shift needs forward motion, and caps do not bind an emergency.
+oncoming(S) :- hazard(S), o_cat(S,vehicle), o_attr(S,moving), o_head(S,H), H >= 150.
+oncoming(S) :- hazard(S), o_cat(S,vehicle), o_attr(S,moving), o_head(S,H), H <= -150.
+evade(S,right) :- oncoming(S), o_ttc(S,T), T < k_ttc_safety, evadable(S,right), side_clear(right).
+evade(S,left) :- oncoming(S), o_ttc(S,T), T < k_ttc_safety, evadable(S,left), side_clear(left), not evade(S,right).
+evaded(S) :- evade(S,_).
+evades(right) :- evade(_,right).
+fired(evade_oncoming) :- evaded(S).
+acand(evade_oncoming, nudge_right, current, emergency) :- evades(right).
+acand(evade_oncoming, nudge_left, current, emergency) :- evade(_,left), not evades(right).
 
 % A2 standstill gap: something in the path closer than min_gap: hold still.
 fired(standstill_gap) :- in_path(S), o_dist(S,D), D < k_min_gap.
@@ -44,13 +61,14 @@ acand(yield_vru, A, creep, safety) :- fired(yield_vru), give_way(A).
 fired(yield_vru_stop) :- vru_hazard(S), o_dist(S,D), D < k_vru_stop.
 acand(yield_vru_stop, yield, zero, safety) :- fired(yield_vru_stop).
 
-% A4 TTC warning: closing in under ttc_safety: slow down before it is an emergency.
-fired(ttc_warning) :- hazard(S), o_ttc(S,T), T < k_ttc_safety.
+% A4 TTC warning: closing in under ttc_safety: slow down before it is an emergency (not
+% for a vehicle that A1b evades: slowing down does not avoid it; nor does A5 follow it).
+fired(ttc_warning) :- hazard(S), o_ttc(S,T), T < k_ttc_safety, not evaded(S).
 acand(ttc_warning, A, slow, safety) :- fired(ttc_warning), route(A).
 
 % A5 safe following: time headway to a closing lead vehicle under headway_min
 % (the encoder states a headway only while the ego gains on its lead).
-fired(safe_following) :- lead(S), headway(H), H < k_headway_min.
+fired(safe_following) :- lead(S), headway(H), H < k_headway_min, not evaded(S).
 acand(safe_following, A, slow, safety) :- fired(safe_following), route(A).
 
 % A6 queueing behind a stopped vehicle in the path: approach at creep within

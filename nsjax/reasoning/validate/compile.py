@@ -67,6 +67,7 @@ _SIGNATURES = {
     ("within_stop", 1): ("id",),
     ("lead", 1): ("id",),
     ("passable", 2): ("id", "side"),
+    ("evadable", 2): ("id", "side"),
     ("ego_speed", 1): ("speed",),
     ("command", 1): ("command",),
     ("current_speed", 1): ("speed_class",),
