@@ -17,7 +17,7 @@ from __future__ import annotations
 import jax
 import numpy as np
 
-from nsjax import types
+from nsjax import types, vocab
 from nsjax.errors import UserError
 from nsjax.evaluate import predict
 from nsjax.reasoning import Reasoner, scene_from_sample
@@ -26,6 +26,15 @@ from nsjax.train import checkpoint as checkpoint_lib
 
 POLICIES = ("log-replay", "constant-velocity", "stand-still", "pdm-closed", "planner", "planner-unchecked")
 LEARNED_POLICIES = ("planner", "planner-unchecked")
+
+
+# the check's lateral offsets (m, left +) where the decision names no side: pdm-closed's, and the centre line
+# again (as many as a nudge's four, which repeat it never wins: `pdm.choose` takes the first of equals)
+SIDE_FREE_OFFSETS = (*pdm.OFFSETS, 0.0)
+# fractions of the decided speed the check's IDM proposals aim at under an emergency evasion: it keeps its
+# speed (a shift needs forward motion, and braking to a stop does not avoid what it evades)
+EVADE_FRACTIONS = (1.0, 0.95, 0.9, 0.85, 0.8, 0.75)
+NUDGES = {"nudge_left": 1.0, "nudge_right": -1.0}  # the side (left +) each nudge moves to
 
 
 class PolicyError(UserError, ValueError):
@@ -80,13 +89,16 @@ class StandStill:
 
 
 class Planner(pdm.CheckMemory):
-    """The trained planner of a workdir, conditioned on the reasoning engine's decision of every simulated frame;
-    `checked`: its plan passes pdm's check or gives way to the best rule-based proposal (`checked_plans`)."""
+    """The trained planner of a workdir, conditioned on the reasoning engine's decision of every simulated frame
+    when it was trained with one (`model.use_asp`); `checked`: its plan passes pdm's check or gives way to the
+    best rule-based proposal (`checked_plans`), aimed at the decided target speed where there is a decision and
+    at pdm-closed's own speeds where there is none (so that a variant without the decision gets none of it)."""
 
     def __init__(self, model, config, *, checked: bool = True):
         super().__init__()
         self.model = model
         self.forward = predict.make_forward(model)
+        self.decides = bool(config.model.use_asp)
         self.reasoner = Reasoner(config.reasoning, config.inputs.extractor)
         self.checked = checked
         self.name = "planner" if checked else "planner-unchecked"
@@ -112,21 +124,48 @@ class Planner(pdm.CheckMemory):
             return max(current, 0.0)
         return 0.0 if speed == "zero" else float(self.reasoner.config[f"speed_{speed}"])
 
-    def plan(self, records):
-        labels, codes, targets = [], [], []
+    def side_offsets(self, action: str) -> tuple:
+        """m (left +) the lateral offsets of the check's IDM proposals under the decided action: a nudge moves
+        to its side, so its proposals shift that way by a quarter, half, three quarters and all of `evade_max`
+        (which covers a nudge's `nudge_max`); any other action keeps pdm's own (`SIDE_FREE_OFFSETS`)."""
+        if action not in NUDGES:
+            return SIDE_FREE_OFFSETS
+        return tuple(NUDGES[action] * float(self.reasoner.config["evade_max"]) * k / 4 for k in (1, 2, 3, 4))
+
+    def proposal_speeds(self, d, current: float) -> list:
+        """m/s the check's IDM proposals aim at under decision `d`: fractions of its target speed, down to a stop
+        (`pdm.SPEED_FRACTIONS`), or only a little below it under an emergency evasion (`EVADE_FRACTIONS`)."""
+        fractions = EVADE_FRACTIONS if (d.tier == "emergency" and d.action in NUDGES) else pdm.SPEED_FRACTIONS
+        return [f * self.target_speed(d.speed, current) for f in fractions]
+
+    def decide(self, records) -> tuple[types.Decision, list, list, list]:
+        """The engine's decision of every record, their labels, and the check's proposal speeds (m/s; None:
+        pdm's own) and lateral offsets (m); a planner trained without decisions gets an invalid placeholder, no
+        label and pdm's speeds and offsets."""
+        if not self.decides:
+            fill = lambda kind, name: np.full(len(records), vocab.code(kind, name), np.int32)  # noqa: E731
+            none = types.Decision(action=fill("action", "keep_lane"), speed=fill("speed", "current"),
+                                  tier=fill("rule_type", "comfort"), valid=np.zeros(len(records), bool))
+            return none, [None] * len(records), [None] * len(records), [SIDE_FREE_OFFSETS] * len(records)
+        labels, codes, targets, sides = [], [], [], []
         for r in records:
             d = self.reasoner.decide(scene_from_sample(r), trace_facts=False)
             labels.append(decision_label(d))
             codes.append(d.codes)
-            targets.append(self.target_speed(d.speed, float(r["ego_state.speed"])))
+            targets.append(self.proposal_speeds(d, float(r["ego_state.speed"])))
+            sides.append(self.side_offsets(d.action))
         codes = np.asarray(codes, np.int32)
         decision = types.Decision(action=codes[:, 0], speed=codes[:, 1], tier=codes[:, 2], valid=np.ones(len(records), bool))
+        return decision, labels, targets, sides
+
+    def plan(self, records):
+        decision, labels, targets, sides = self.decide(records)
         plan = self.forward(sample_lib.batch_sample(records, np.arange(len(records))), decision)
         learned = np.asarray(jax.device_get(plan.chosen), np.float64)
         if not self.checked:
             return learned, labels
-        plans, sources = checked_plans(records, learned, self.contexts(records), targets)
-        return plans, [f"{label} [{source}]" for label, source in zip(labels, sources)]
+        plans, sources = checked_plans(records, learned, self.contexts(records), targets, sides)
+        return plans, [f"{label} [{source}]" if label else f"[{source}]" for label, source in zip(labels, sources)]
 
 
 def decision_label(d) -> str:
@@ -145,13 +184,18 @@ def learned_proposals(plan: np.ndarray, ctx: "pdm.Context") -> np.ndarray:
     return np.stack([pdm.along(ctx.line, s, pdm.lateral(0.0, ctx.offset, s, ctx.speed)), raw])
 
 
-def checked_plans(records, learned: np.ndarray, contexts: list, targets: list) -> tuple[np.ndarray, list]:
+def checked_plans(records, learned: np.ndarray, contexts: list, targets: list, sides: list | None = None
+                  ) -> tuple[np.ndarray, list]:  # fmt: skip
     """(S, T, 2) plans and their sources: per scene the best by pdm's check of the learned plan laid on the
-    route ("learned"), the learned plan as it is ("learned path") and pdm-closed's proposals at fractions of
-    the decided target speed (`targets`, m/s) ("pdm k"), the learned ones first on a tie (`pdm.choose`)."""
+    route ("learned"), the learned plan as it is ("learned path") and pdm-closed's proposals at the decided
+    speeds (`targets`, m/s, `Planner.proposal_speeds`; None: pdm-closed's own) ("pdm k") at the decided lateral
+    offsets (`sides`, m left +, `Planner.side_offsets`; as many per scene, so the batched rollout compiles
+    once), the learned ones first on a tie (`pdm.choose`)."""
+    sides = [SIDE_FREE_OFFSETS] * len(records) if sides is None else sides
     props = [np.concatenate([learned_proposals(p, c), pdm.idm_proposals(
-        c.line, c.forecast, c.speed, c.offset, targets=[f * v for f in pdm.SPEED_FRACTIONS])])
-             for p, c, v in zip(learned, contexts, targets)]
+        c.line, c.forecast, c.speed, c.offset, offsets=offsets,
+        targets=v)])
+             for p, c, v, offsets in zip(learned, contexts, targets, sides)]
     picks, _ = pdm.check(contexts, props)
     chosen = [p[i] for p, i in zip(props, picks)]
     return pdm.plans_for(records, chosen), [("learned", "learned path")[i] if i < 2 else f"pdm {i - 2}" for i in picks]
