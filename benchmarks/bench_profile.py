@@ -115,7 +115,9 @@ def jax_profile(config, anchors, batches, *, repeats: int, pipeline_iter, rows_s
     from nsjax import losses, model as model_lib
     from nsjax.data import packing
     from nsjax.model import _rows
-    from nsjax.train import loop, optim, step as step_lib
+    from nsjax import optim
+    from nsjax.train import loop, step as step_lib
+    from nsjax.workdir import state as state_lib
 
     model = model_lib.build_model(config, anchors)
     graphdef, params, rest = nnx.split(model, nnx.Param, ...)
@@ -179,7 +181,7 @@ def jax_profile(config, anchors, batches, *, repeats: int, pipeline_iter, rows_s
     out["losses"] = t(loss, plan.replace(chosen_mode=None), (sample, decision, plan.chosen_mode))
 
     tx = optim.make_optimizer(config.train)
-    _, state = step_lib.init_state(model, tx)
+    _, state = state_lib.init_state(model, tx)
     loss_fn = loop.make_loss_fn(config)
 
     grad_fn = nnx.grad(lambda m: loss_fn(m, batch)[0], argnums=nnx.DiffState(0, nnx.Param))

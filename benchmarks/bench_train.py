@@ -87,12 +87,14 @@ class JaxTrainer:
 
         from nsjax import model as model_lib
         from nsjax.data import packing
-        from nsjax.train import loop, optim, step as step_lib
+        from nsjax import optim
+        from nsjax.train import loop, step as step_lib
+        from nsjax.workdir import state as state_lib
 
         mesh = step_lib.make_mesh(num_devices)
         model = model_lib.build_model(config, anchors)
         tx = optim.make_optimizer(config.train)
-        graphdef, state = step_lib.init_state(model, tx)
+        graphdef, state = state_lib.init_state(model, tx)
         self.state = jax.device_put(state, step_lib.replicated(mesh))
         train_step = step_lib.make_train_step(graphdef, tx, loop.make_loss_fn(config), mesh,
                                               sequential_scheduler=sequential_scheduler)

@@ -213,7 +213,8 @@ def main(argv=None) -> int:
         trained_runs(sets, shapes, cache_key, runs)
         return 0
     commit = git("rev-parse", "--short", "HEAD")
-    trained_at = git("log", "-1", "--format=%h", "--", "nsjax/data", "nsjax/train", "nsjax/model", "nsjax/losses", "nsjax/configs.py",
+    trained_at = git("log", "-1", "--format=%h", "--", "nsjax/data", "nsjax/workdir", "nsjax/train", "nsjax/model", "nsjax/losses",
+                     "nsjax/optim.py", "nsjax/configs.py",
                      *VARIANTS.values())
     lines = [BEGIN, "", f"Closed loop (commit {commit}; docs/closed_loop.md). Reference policies: deterministic, one run each, agents "
              "replayed from the log or reactive (IDM, `--reactive`). Trained planners: " + (

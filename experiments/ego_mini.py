@@ -41,7 +41,7 @@ import ego_references as refs  # noqa: E402
 from nsjax import configs, host_memory, io  # noqa: E402
 from nsjax.data import store as store_lib  # noqa: E402
 from nsjax.evaluate import scoring  # noqa: E402
-from nsjax.train import checkpoint  # noqa: E402
+from nsjax.workdir import checkpoint  # noqa: E402
 
 BEGIN, END = "<!-- ego-mini:begin -->", "<!-- ego-mini:end -->"
 KEYS = ablation.COMPACT_KEYS

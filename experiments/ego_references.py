@@ -44,7 +44,7 @@ from nsjax import configs, host_memory, io  # noqa: E402
 from nsjax.data import store as store_lib  # noqa: E402
 from nsjax.evaluate import run as evaluate_run  # noqa: E402
 from nsjax.model import _kinematics as kinematics  # noqa: E402
-from nsjax.train import inputs as inputs_lib  # noqa: E402
+from nsjax.workdir import inputs as inputs_lib  # noqa: E402
 
 BEGIN, END = "<!-- ego-results:begin -->", "<!-- ego-results:end -->"
 DT = 0.5

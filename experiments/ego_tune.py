@@ -32,7 +32,7 @@ import ego_references as refs  # noqa: E402
 
 from nsjax import configs, host_memory, io  # noqa: E402
 from nsjax.data import ego_trajectories, store as store_lib  # noqa: E402
-from nsjax.train import inputs as inputs_lib  # noqa: E402
+from nsjax.workdir import inputs as inputs_lib  # noqa: E402
 
 BEGIN, END = "<!-- ego-tune:begin -->", "<!-- ego-tune:end -->"
 HOLDOUT_SEED = 0

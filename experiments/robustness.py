@@ -63,7 +63,7 @@ from nsjax.data.decisions import load_decisions  # noqa: E402
 from nsjax.evaluate import predict, scoring  # noqa: E402
 from nsjax.sim import loop as sim_loop, metrics as sim_metrics, perception as sim_perception, policies as sim_policies  # noqa: E402
 from nsjax.sim import world as sim_world  # noqa: E402
-from nsjax.train import checkpoint  # noqa: E402
+from nsjax.workdir import checkpoint  # noqa: E402
 
 PRESETS = ("light", "medium", "heavy")
 RESULTS_JSON = REPO / "experiments" / "results" / "robustness.json"

@@ -21,7 +21,7 @@ SECTIONS: dict[str, str] = {
     "loss": "nsjax.losses.config",
     "reasoning": "nsjax.reasoning.config",
     "train": "nsjax.train.config",
-    "inputs": "nsjax.train.config:inputs_section",
+    "inputs": "nsjax.workdir.config",
     "eval": "nsjax.evaluate.config",
     "viz": "nsjax.viz.config",
 }

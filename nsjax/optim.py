@@ -1,4 +1,7 @@
-"""The optimiser: AdamW, warm-up + cosine schedule, global-norm clipping."""
+"""The optimiser: AdamW, warm-up + cosine schedule, global-norm clipping.
+
+Below the workdir: its state is part of every checkpoint, so restoring a planner (`nsjax.workdir.checkpoint`)
+builds it for the shapes as training does."""
 
 from __future__ import annotations
 

@@ -2,8 +2,10 @@
 
 Layers, bottom to top (README's layout table):
     vocab, types, errors, io -> config, configs -> kbm -> metrics -> data -> reasoning
-    -> model, losses -> train -> viz -> evaluate -> sim -> report -> cli
-A module may import its own package and any lower layer. viz draws the
+    -> model, losses, optim -> workdir -> train -> viz -> evaluate -> sim -> report -> cli
+A module may import its own package and any lower layer. `workdir` (inputs, checkpoints and the planner
+restored from them, the lock) sits below `train`, so the parts that only read a workdir (`WORKDIR_READERS`)
+import nothing of training although the table would let them. viz draws the
 datatypes (it takes an explanation's text as an argument), so evaluate's
 explanations draw through it; `configs` assembles the sections by name at run
 time (importlib), which this check does not follow. Function-level
@@ -30,7 +32,8 @@ LAYERS = [
     {"metrics"},
     {"data"},
     {"reasoning"},
-    {"model", "losses"},
+    {"model", "losses", "optim"},
+    {"workdir"},
     {"train"},
     {"viz"},
     {"evaluate"},
@@ -39,6 +42,8 @@ LAYERS = [
     {"cli"},
 ]
 RANK = {part: rank for rank, parts in enumerate(LAYERS) for part in parts}
+# Parts above train that restore a planner from a workdir (`nsjax.workdir.checkpoint`) and must not import train.
+WORKDIR_READERS = {"evaluate"}
 
 
 def _part(module: str) -> str:
@@ -91,6 +96,8 @@ def test_imports_go_downward_and_live_at_module_level(path):
             continue
         if target != own and RANK[target] >= RANK.get(own, -1):
             upward.append(f"{where}:{line} imports {module} ({own} is layer {RANK.get(own)}, {target} is {RANK[target]})")
+        if own in WORKDIR_READERS and target == "train":
+            upward.append(f"{where}:{line} imports {module} ({own} reads a workdir: nsjax.workdir, not nsjax.train)")
         if not top and own != "cli":
             local.append(f"{where}:{line} imports {module} inside a function")
     assert not upward, "imports that go up or across the layers: " + "; ".join(upward)
@@ -105,6 +112,15 @@ def test_the_check_sees_an_upward_and_a_hidden_import(tmp_path, monkeypatch):
     found = list(_imports(fake))
     assert [(line, module, top) for line, module, top in found] == [(1, "nsjax.train", True), (4, "nsjax.evaluate", False)]
     with pytest.raises(AssertionError, match="imports that go up"):
+        test_imports_go_downward_and_live_at_module_level(fake)
+
+
+def test_the_check_sees_a_workdir_reader_importing_train(monkeypatch):
+    """An evaluate module importing train goes down the table, yet fails: evaluation restores through the workdir."""
+    fake = PACKAGE / "evaluate" / "_architecture_probe.py"
+    source = "from nsjax.workdir import checkpoint\nfrom nsjax.train import loop\n"
+    monkeypatch.setattr(pathlib.Path, "read_text", lambda self, *a, **k: source if self == fake else _read(self, *a, **k))
+    with pytest.raises(AssertionError, match=r"_architecture_probe.py:2 imports nsjax.train .*reads a workdir"):
         test_imports_go_downward_and_live_at_module_level(fake)
 
 

@@ -8,7 +8,9 @@ import pytest
 from nsjax import config as config_lib, kbm, model as model_lib, vocab
 from nsjax.config import ConfigError
 from nsjax.data import augment, pipeline
-from nsjax.train import config as train_config, inputs, loop, optim, step as step_lib
+from nsjax import optim
+from nsjax.train import loop, step as step_lib
+from nsjax.workdir import config as workdir_config, inputs, state as state_lib
 from tests.conftest import REPO_ROOT
 
 SMOKE = REPO_ROOT / "experiments" / "smoke.py"
@@ -85,7 +87,7 @@ def test_train_step_mirrors_inside_the_step(prepared, batch):
     anchors = model_lib.fit_anchors(config, prep.train_store)
     tx = optim.make_optimizer(config.train)
     mesh = step_lib.make_mesh(1)
-    graphdef, state = step_lib.init_state(model_lib.build_model(config, anchors), tx)
+    graphdef, state = state_lib.init_state(model_lib.build_model(config, anchors), tx)
     key = jax.random.PRNGKey(0)
     always = config_lib.load_config(SMOKE, ["train.mirror_probability=1.0"])
     with_aug = step_lib.make_train_step(graphdef, tx, loop.make_loss_fn(config), mesh, augment=loop.make_augment(always))
@@ -104,4 +106,4 @@ def test_train_step_mirrors_inside_the_step(prepared, batch):
 def test_mirror_probability_outside_0_1_is_refused():
     config = config_lib.load_config(SMOKE, ["train.mirror_probability=1.5"])
     with pytest.raises(ConfigError, match="train.mirror_probability=1.5"):
-        train_config.check_config(config)
+        workdir_config.check_config(config)

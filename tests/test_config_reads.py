@@ -30,11 +30,11 @@ OTHER_MODES = {
     "reasoning.llm.": "nsjax/reasoning/extractors/llm_base.py",  # the LLM extractors' shared settings
     "reasoning.llm.openai.": "nsjax/reasoning/extractors/openai.py",
     "reasoning.llm.llamacpp.": "nsjax/reasoning/extractors/llamacpp.py",
-    "inputs.ego_dir": "nsjax/train/inputs.py",  # inputs.source = "ego-trajectories"
-    "inputs.train_store": "nsjax/train/inputs.py",  # inputs.source = "store"
-    "inputs.val_store": "nsjax/train/inputs.py",
-    "inputs.train_decisions": "nsjax/train/inputs.py",
-    "inputs.val_decisions": "nsjax/train/inputs.py",
+    "inputs.ego_dir": "nsjax/workdir/inputs.py",  # inputs.source = "ego-trajectories"
+    "inputs.train_store": "nsjax/workdir/inputs.py",  # inputs.source = "store"
+    "inputs.val_store": "nsjax/workdir/inputs.py",
+    "inputs.train_decisions": "nsjax/workdir/inputs.py",
+    "inputs.val_decisions": "nsjax/workdir/inputs.py",
     "viz.": "nsjax/viz/_figure.py",  # the explanation figure (`nsjax explain`)
 }
 

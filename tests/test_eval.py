@@ -57,7 +57,7 @@ def evaluated(tmp_path_factory):
     import contextlib
     import io
 
-    from nsjax.train import inputs
+    from nsjax.workdir import inputs
 
     workdir = trained_run(tmp_path_factory)
     config = tiny_config(workdir)

@@ -303,7 +303,7 @@ def explained(tmp_path_factory):
 
     from nsjax import cli
     from nsjax.data import store as store_lib
-    from nsjax.train import inputs
+    from nsjax.workdir import inputs
     from test_eval import TINY, load_traces, tiny_config, trained_run
 
     workdir = trained_run(tmp_path_factory)
@@ -340,7 +340,7 @@ def config_path():
 def test_nsjax_explain_every_field_of_the_chain(explained):
     from nsjax.evaluate import predict
     from nsjax.model import initial_speed
-    from nsjax.train import checkpoint
+    from nsjax.workdir import checkpoint
     from nsjax.data.decisions import load_decisions
 
     d = json.loads(explained["json"].read_text())

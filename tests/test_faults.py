@@ -18,7 +18,7 @@ from nsjax import cli
 from nsjax import config as config_lib
 from nsjax.cli import decide as commands_decide
 from nsjax.reasoning import config as rconfig
-from nsjax.train import checkpoint, lock
+from nsjax.workdir import checkpoint, lock
 from tests.conftest import REPO_ROOT
 
 SMOKE = REPO_ROOT / "experiments" / "smoke.py"
@@ -408,7 +408,7 @@ def test_internal_bugs_keep_their_traceback(monkeypatch, scene_file):
 
 # --- workdir lock --------------------------------------------------------------------------------------
 
-HOLDER = ("import sys; from nsjax.train import lock\n"
+HOLDER = ("import sys; from nsjax.workdir import lock\n"
           "with lock.hold(sys.argv[1], 'nsjax train'):\n"
           "    print('held', flush=True); sys.stdin.read()\n")
 

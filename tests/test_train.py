@@ -18,7 +18,9 @@ from nsjax import config as config_lib, model as model_lib
 from nsjax.cli.train import time_budget
 from nsjax.data import decisions as decisions_store, pipeline, store as store_lib
 from nsjax.model import build as build_lib
-from nsjax.train import checkpoint, inputs, logs, loop, optim, step as step_lib
+from nsjax import optim
+from nsjax.train import logs, loop, step as step_lib
+from nsjax.workdir import checkpoint, inputs, state as state_lib
 from tests.conftest import REPO_ROOT
 
 SMOKE = REPO_ROOT / "experiments" / "smoke.py"
@@ -265,9 +267,10 @@ TWO_DEVICE_SCRIPT = textwrap.dedent(
     """
     import json, sys
     import jax, numpy as np
-    from nsjax import config as config_lib, model as model_lib
+    from nsjax import config as config_lib, model as model_lib, optim
     from nsjax.data import pipeline
-    from nsjax.train import inputs, loop, optim, step as step_lib
+    from nsjax.train import loop, step as step_lib
+    from nsjax.workdir import inputs, state as state_lib
 
     assert jax.device_count() == 2, jax.devices()
     config = config_lib.load_config(sys.argv[1], [f"inputs.data_dir={sys.argv[2]!r}"])
@@ -280,7 +283,7 @@ TWO_DEVICE_SCRIPT = textwrap.dedent(
     out = {}
     for n in (1, 2):
         mesh = step_lib.make_mesh(n)
-        graphdef, state = step_lib.init_state(model_lib.build_model(config, anchors), tx)
+        graphdef, state = state_lib.init_state(model_lib.build_model(config, anchors), tx)
         state = jax.device_put(state, step_lib.replicated(mesh))
         train_step = step_lib.make_train_step(graphdef, tx, loop.make_loss_fn(config), mesh)
         losses = []
@@ -319,7 +322,7 @@ def test_train_step_counts_a_retrace_when_shapes_change(data_dir):
     anchors = model_lib.fit_anchors(config, prepared.train_store)
     tx = optim.make_optimizer(config.train)
     mesh = step_lib.make_mesh(1)
-    graphdef, state = step_lib.init_state(model_lib.build_model(config, anchors), tx)
+    graphdef, state = state_lib.init_state(model_lib.build_model(config, anchors), tx)
     state = jax.device_put(state, step_lib.replicated(mesh))
     train_step = step_lib.make_train_step(graphdef, tx, loop.make_loss_fn(config), mesh)
     it = iter(pipeline.make_dataset(prepared.train_store, decisions_dir=prepared.train_decisions,
@@ -347,7 +350,7 @@ def test_sequential_scheduler_option_is_known_and_changes_no_number(data_dir):
                                             batch_size=config.train.batch_size, seed=0)))
     metrics = []
     for sequential in (True, False):
-        graphdef, state = step_lib.init_state(model_lib.build_model(config, anchors), tx)
+        graphdef, state = state_lib.init_state(model_lib.build_model(config, anchors), tx)
         train_step = step_lib.make_train_step(graphdef, tx, loop.make_loss_fn(config), mesh,
                                               sequential_scheduler=sequential)
         _, m = train_step(jax.device_put(state, step_lib.replicated(mesh)), step_lib.shard_batch(batch, mesh),

@@ -55,7 +55,7 @@ def _report(args, config, out: pathlib.Path, result: dict) -> None:
 def run(args: argparse.Namespace) -> int:
     from nsjax import config as config_lib
     from nsjax.evaluate import run as run_lib
-    from nsjax.train import lock
+    from nsjax.workdir import lock
 
     try:
         config = config_lib.load_config(args.config, args.overrides)

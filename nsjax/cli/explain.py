@@ -44,7 +44,7 @@ def explain_sample(config, workdir, *, store_dir, decisions_dir, sample: str, ou
     from nsjax.data import store as store_lib
     from nsjax.evaluate import explain, run as run_lib
     from nsjax.reasoning import Reasoner, scene_from_sample
-    from nsjax.train import checkpoint
+    from nsjax.workdir import checkpoint
 
     store = store_lib.open_store(store_dir)
     i = resolve_sample(store, sample)
@@ -71,7 +71,7 @@ def explain_sample(config, workdir, *, store_dir, decisions_dir, sample: str, ou
 
 def run(args: argparse.Namespace) -> int:
     from nsjax import config as config_lib
-    from nsjax.train import checkpoint
+    from nsjax.workdir import checkpoint
 
     try:
         config = config_lib.load_config(args.config, args.overrides)
@@ -81,7 +81,7 @@ def run(args: argparse.Namespace) -> int:
         if args.store:
             store_dir, decisions_dir = args.store, args.decisions
         else:
-            from nsjax.train import inputs as inputs_lib
+            from nsjax.workdir import inputs as inputs_lib
 
             prepared = inputs_lib.prepare(config, args.workdir)
             split = args.split or config.eval.split

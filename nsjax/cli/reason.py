@@ -43,7 +43,7 @@ def run(args) -> int:
     from nsjax.reasoning.precompute import precompute
 
     # Errors of the user's making (nsjax.errors.UserError) become one line in nsjax.cli.
-    from nsjax.train import lock
+    from nsjax.workdir import lock
 
     config = check_section(apply_overrides(get_section(), args.set), prefix="--set ")
     # One writer per --out (two runs with other settings would each replace the other's decisions); the shards

@@ -26,7 +26,8 @@ def _remove_if_empty(workdir: pathlib.Path, created: bool) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from nsjax import config as config_lib
-    from nsjax.train import distributed, lock, logs, loop
+    from nsjax.train import distributed, logs, loop
+    from nsjax.workdir import lock
 
     workdir = pathlib.Path(args.workdir)
     created = not workdir.exists()

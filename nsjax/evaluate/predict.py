@@ -1,4 +1,4 @@
-"""Planning every sample of a store with a planner (restored by `nsjax.train.checkpoint.load_planner`)."""
+"""Planning every sample of a store with a planner (restored by `nsjax.workdir.checkpoint.load_planner`)."""
 
 from __future__ import annotations
 

@@ -38,8 +38,8 @@ from nsjax.data.decisions import read_traces
 from nsjax.evaluate import counterfactual as cf, explain, predict
 from nsjax.evaluate.scoring import EvaluationError, decisions_from_codes, load_decisions, plan_all, score, take
 from nsjax.reasoning import Reasoner, scene_from_sample, score as decision_score
-from nsjax.train import checkpoint, inputs as inputs_lib
-from nsjax.train.config import check_config
+from nsjax.workdir import checkpoint, inputs as inputs_lib
+from nsjax.workdir.config import check_config
 
 HORIZONS = (1, 2, 3)  # s, the columns of Table 1
 

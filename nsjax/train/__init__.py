@@ -1,4 +1,4 @@
-"""Training: optimiser (`optim`), data-parallel train step (`step`), checkpoints
-(`checkpoint`), logs (`logs`), input preparation (`inputs`) and the loop
-(`loop.train(config, workdir)`; `nsjax train` evaluates after it). Submodules are imported
+"""Training: data-parallel train step (`step`), logs (`logs`), multi-host start-up (`distributed`, `launch`)
+and the loop (`loop.train(config, workdir)`; `nsjax train` evaluates after it); the workdir it writes
+(inputs, checkpoints, lock) is `nsjax.workdir`'s, the optimiser `nsjax.optim`'s. Submodules are imported
 explicitly so that reading the config does not import the model."""

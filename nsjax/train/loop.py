@@ -1,6 +1,6 @@
 """`train(config, workdir)`: the whole training job, resumable (`nsjax train` evaluates after it).
 
-Inputs are prepared on first use (see `nsjax.train.inputs`), with
+Inputs are prepared on first use (see `nsjax.workdir.inputs`), with
 `train.pack_buckets` > 0 each batch is packed to the agents and polylines it
 holds (`nsjax.data.packing`: the step compiles once per bucket of shapes),
 with `train.pack_rows` the encoder works on the valid tokens only (one row
@@ -38,10 +38,11 @@ import ml_collections
 import numpy as np
 from flax import nnx
 
-from nsjax import losses, model as model_lib, types
+from nsjax import losses, model as model_lib, optim, types
 from nsjax.data import augment as augment_lib, packing, pipeline, store as store_lib
-from nsjax.train import checkpoint, distributed, inputs as inputs_lib, logs, optim, step as step_lib
-from nsjax.train.config import check_config
+from nsjax.train import distributed, logs, step as step_lib
+from nsjax.workdir import checkpoint, inputs as inputs_lib, state as state_lib
+from nsjax.workdir.config import check_config
 
 
 def make_loss_fn(config: ml_collections.ConfigDict):
@@ -164,7 +165,7 @@ def _lower_ahead(config: ml_collections.ConfigDict, store_dir, *, initializer: m
     `start` (the first this run takes) submitted to `compiler` (unless `start` is past the last step). The anchors
     are fitted once the compile runs: the lowering needs only their shape."""
     rows = fit_rows(config, store_dir, groups=int(mesh.devices.size))
-    graphdef, state = step_lib.abstract_state(initializer.abstract_model(), tx, step_lib.replicated(mesh))
+    graphdef, state = state_lib.abstract_state(initializer.abstract_model(), tx, step_lib.replicated(mesh))
     train_step = step_lib.make_train_step(graphdef, tx, make_loss_fn(config), mesh,
                                           schedule=optim.learning_rate_schedule(config.train), augment=make_augment(config))
     first_step = None
@@ -218,7 +219,7 @@ def train(config: ml_collections.ConfigDict, workdir, *, progress: bool = True) 
         seconds = {"inputs": time.perf_counter() - clock}  # where the wall time went (printed by `nsjax train`)
         clock = time.perf_counter()
         model = initializer.build(ahead.anchors, init.result())
-        graphdef, state = step_lib.init_state(model, tx)
+        graphdef, state = state_lib.init_state(model, tx)
         state = step_lib.replicate(state, mesh)
         data_iter = make_data_iterator(config, prepared)
         if manager.latest_step() is not None:
@@ -294,7 +295,7 @@ def _progress(start: int, total: int, *, enabled: bool):
     return tqdm(total=total, initial=start, desc="train", disable=not enabled, unit="step", dynamic_ncols=True)
 
 
-def local_model(graphdef: nnx.GraphDef, state: step_lib.TrainState) -> nnx.Module:
+def local_model(graphdef: nnx.GraphDef, state: state_lib.TrainState) -> nnx.Module:
     """The planner of a replicated `state` from this process's own copy (no collective needed)."""
     local = jax.tree.map(lambda x: x.addressable_data(0), (state.params, state.rest))
     return nnx.merge(graphdef, *local)

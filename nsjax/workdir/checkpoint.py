@@ -22,10 +22,10 @@ import ml_collections
 import orbax.checkpoint as ocp
 from flax import nnx, traverse_util
 
-from nsjax import model as model_lib
+from nsjax import model as model_lib, optim
 from nsjax.errors import UserError, one_line
-from nsjax.train import optim, step as step_lib
-from nsjax.train.step import TrainState
+from nsjax.workdir import state as state_lib
+from nsjax.workdir.state import TrainState
 
 DAMAGED_DIR = "checkpoints_damaged"
 
@@ -196,7 +196,7 @@ def load_planner(config: ml_collections.ConfigDict, workdir, *, abstract_model: 
     if abstract_model is None:  # shapes only: the checkpoint holds the values
         abstract_model = model_lib.abstract_model(config, np.load(workdir / "anchors.npy"))
     tx = optim.make_optimizer(config.train)
-    graphdef, abstract = step_lib.abstract_state(abstract_model, tx, jax.sharding.SingleDeviceSharding(jax.devices()[0]))
+    graphdef, abstract = state_lib.abstract_state(abstract_model, tx, jax.sharding.SingleDeviceSharding(jax.devices()[0]))
     manager = make_manager(workdir, keep=config.train.keep_checkpoints)
     state = restore(manager, abstract)
     return nnx.merge(graphdef, state.params, state.rest), int(state.step)
