@@ -123,7 +123,7 @@ def train_variant(config, workdir: pathlib.Path) -> dict:
 
     t0 = time.perf_counter()
     result = loop.train(config, workdir, progress=False)
-    return {"step": result["step"], "seconds": time.perf_counter() - t0, "final_loss": result["metrics"].get("loss")}
+    return {"step": result.step, "seconds": time.perf_counter() - t0, "final_loss": result.metrics.get("loss")}
 
 
 def feasible_fraction(feasibility: dict) -> float:

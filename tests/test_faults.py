@@ -479,10 +479,10 @@ def test_damaged_newest_checkpoint_falls_back_to_the_previous(tmp_path, capsys):
 
     resumed = loop.train(c, workdir, progress=False)
     err = capsys.readouterr().err
-    assert resumed["step"] == 2 and "using checkpoint" in err and "(step 1)" in err
+    assert resumed.step == 2 and "using checkpoint" in err and "(step 1)" in err
     assert checkpoint.saved_steps(workdir) == [1, 2]  # step 2 written again
     assert len(list((workdir / checkpoint.DAMAGED_DIR).iterdir())) == 1  # the damaged one kept aside
-    steps = [json.loads(line)["step"] for line in open(resumed["log"])]
+    steps = [json.loads(line)["step"] for line in open(resumed.log)]
     assert steps == [1, 2]  # no repeated steps after the resume
 
 

@@ -1,6 +1,7 @@
 """Training: schedule, one end-to-end run on the smoke config, resume after a crash,
 1-vs-2-device equality, and the evaluation it ends with."""
 
+import dataclasses
 import json
 import os
 import subprocess
@@ -55,10 +56,10 @@ class _Crash(RuntimeError):
 def test_train_resume_after_crash_continues_the_same_run(tmp_path, data_dir, monkeypatch):
     overrides = ("train.num_steps=4", "train.checkpoint_every=2")
     straight = loop.train(smoke_config(data_dir, *overrides), tmp_path / "straight", progress=False)
-    assert straight["step"] == 4
+    assert straight.step == 4
 
     # Every logged line has every loss term, finite, and the learning rate.
-    lines = [json.loads(l) for l in open(straight["log"])]
+    lines = [json.loads(l) for l in open(straight.log)]
     assert [l["step"] for l in lines] == [1, 2, 3, 4]
     for term in ("trajectory", "mode_cls", "residual", "smoothness", "action_cls"):
         assert all(np.isfinite(l[f"loss/{term}"]) for l in lines), term
@@ -77,14 +78,14 @@ def test_train_resume_after_crash_continues_the_same_run(tmp_path, data_dir, mon
         loop.train(smoke_config(data_dir, *overrides), tmp_path / "crashed", progress=False)
     monkeypatch.setattr(checkpoint, "save", real_save)
     resumed = loop.train(smoke_config(data_dir, *overrides), tmp_path / "crashed", progress=False)
-    assert resumed["step"] == 4
+    assert resumed.step == 4
     # Same data order (grain iterator restored) and the same dropout (fold_in by step).
     jax.tree.map(
         lambda a, b: np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=2e-5, atol=2e-6),
-        straight["state"].params,
-        resumed["state"].params,
+        straight.state.params,
+        resumed.state.params,
     )
-    np.testing.assert_allclose(resumed["metrics"]["loss"], straight["metrics"]["loss"], rtol=1e-5)
+    np.testing.assert_allclose(resumed.metrics["loss"], straight.metrics["loss"], rtol=1e-5)
 
 
 def test_evaluation_writes_metrics_and_table(tmp_path, data_dir, capsys):
@@ -124,7 +125,7 @@ def test_first_step_runs_the_executable_compiled_ahead(tmp_path, data_dir):
         if event == "/jax/core/compile/backend_compile_duration":
             compiles.append((info.get("fun_name", ""), threading.current_thread().name))
 
-    def run(steps: int) -> dict:
+    def run(steps: int) -> loop.TrainResult:
         compiles.clear()
         jax.monitoring.register_event_duration_secs_listener(listen)
         try:
@@ -132,18 +133,18 @@ def test_first_step_runs_the_executable_compiled_ahead(tmp_path, data_dir):
                                 progress=False)
         finally:
             jax.monitoring.unregister_event_duration_listener(listen)
-        assert result["step"] == steps
+        assert result.step == steps
         steps_compiled = [thread for name, thread in compiles if "train_step" in name]
         inits = [thread for name, thread in compiles if "initialize" in name]
         assert len(steps_compiled) == 1 and steps_compiled[0].startswith("nsjax-compile"), compiles
         assert len(inits) == 1 and inits[0].startswith("nsjax-compile"), compiles
-        assert set(result["compiled_ahead"]) == {"initialisation", "first step"}
-        assert min(result["compiled_ahead"].values()) > 0
+        assert set(result.compiled_ahead) == {"initialisation", "first step"}
+        assert min(result.compiled_ahead.values()) > 0
         return result
 
     run(3)
     # Resumed at step 3: lowered for batch 3 (the restored iterator's next), still one compile of the step.
-    assert run(5)["steps_run"] == 2
+    assert run(5).steps_run == 2
 
 
 def test_prepare_calls_on_train_store_once_the_train_store_exists_before_the_rest(tmp_path):
@@ -235,11 +236,13 @@ def test_load_planner_restores_the_trained_state_into_an_abstract_model(tmp_path
     result = loop.train(c, tmp_path, progress=False)
     wall = time.perf_counter() - t0
     # where the wall time went: each phase once, nothing counted twice
-    spent = result["seconds"]
+    spent = result.seconds
     assert set(spent) == {"inputs", "model", "first_step", "steps", "checkpoints"} and min(spent.values()) >= 0
-    assert result["steps_run"] == 2 and spent["first_step"] > 0 and spent["steps"] > 0
+    assert result.steps_run == 2 and spent["first_step"] > 0 and spent["steps"] > 0
+    with pytest.raises(dataclasses.FrozenInstanceError):  # a result, not a scratch pad
+        result.step = 0
     assert sum(spent.values()) <= wall
-    trained = loop.local_model(result["graphdef"], result["state"])
+    trained = loop.local_model(result.graphdef, result.state)
     restored, step = checkpoint.load_planner(c, tmp_path)
     assert step == 2
     want, got = nnx.state(trained), nnx.state(restored)
@@ -248,8 +251,8 @@ def test_load_planner_restores_the_trained_state_into_an_abstract_model(tmp_path
         assert a.dtype == b.dtype and a.shape == b.shape
         np.testing.assert_array_equal(a, b)  # the checkpoint's values, not a fresh initialisation's
     # Restored into the run's own abstract planner (what `nsjax train` evaluates): the same planner, leaf for leaf.
-    assert all(isinstance(x, jax.ShapeDtypeStruct) for x in jax.tree.leaves(nnx.state(result["abstract_model"])))
-    again, step = checkpoint.load_planner(c, tmp_path, abstract_model=result["abstract_model"])
+    assert all(isinstance(x, jax.ShapeDtypeStruct) for x in jax.tree.leaves(nnx.state(result.abstract_model)))
+    again, step = checkpoint.load_planner(c, tmp_path, abstract_model=result.abstract_model)
     assert step == 2 and nnx.graphdef(again) == nnx.graphdef(restored)
     for a, b in zip(_leaf_values(nnx.state(again)), _leaf_values(want), strict=True):
         assert a.dtype == b.dtype and a.shape == b.shape
@@ -364,10 +367,10 @@ def test_stage2_starts_from_stage1_parameters(tmp_path, data_dir):
     stage1 = loop.train(smoke_config(data_dir, "train.num_steps=2", "model.use_asp=False"), tmp_path / "s1", progress=False)
     c2 = smoke_config(data_dir, "train.num_steps=1", "train.learning_rate=0.0", f"train.init_from={str(tmp_path / 's1')!r}")
     stage2 = loop.train(c2, tmp_path / "s2", progress=False)
-    assert "decision_embedder" in stage2["state"].params and "decision_embedder" not in stage1["state"].params
+    assert "decision_embedder" in stage2.state.params and "decision_embedder" not in stage1.state.params
     # With a zero learning rate the shared parameters are exactly stage 1's.
-    shared = stage1["state"].params["heads"]
-    jax.tree.map(lambda a, b: np.testing.assert_array_equal(np.asarray(a), np.asarray(b)), shared, stage2["state"].params["heads"])
+    shared = stage1.state.params["heads"]
+    jax.tree.map(lambda a, b: np.testing.assert_array_equal(np.asarray(a), np.asarray(b)), shared, stage2.state.params["heads"])
 
 
 def test_a_quantity_set_in_one_section_reaches_the_others():

@@ -9,6 +9,10 @@ import pathlib
 import shutil
 import sys
 import time
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:  # the subcommand imports training when it runs (`nsjax --help` stays instant)
+    from nsjax.train import loop
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -36,7 +40,10 @@ def run(args: argparse.Namespace) -> int:
         # one writer per workdir (WorkdirLocked names the other); the processes of one multi-host run share it
         pid = distributed.settings(config).process_id
         with lock.hold(args.workdir, "nsjax train", name=lock.LOCK_NAME if pid == 0 else f".nsjax-p{pid}.lock"):
-            result = loop.train(config, args.workdir) if args.no_eval else train_and_evaluate(config, args.workdir)
+            if args.no_eval:
+                result, seconds = loop.train(config, args.workdir), None
+            else:
+                result, seconds = train_and_evaluate(config, args.workdir)
     except distributed.PeerError as e:
         print(f"\nnsjax train: error: {e}", file=sys.stderr, flush=True)  # on its own line, after any progress bar
         sys.stdout.flush()
@@ -50,19 +57,20 @@ def run(args: argparse.Namespace) -> int:
         _remove_if_empty(workdir, created)  # a refused run leaves no empty workdir behind
         print(f"nsjax train: error: {e}", file=sys.stderr)
         return 2
-    if not result["is_main"]:  # process 0 reports for all
+    if not result.is_main:  # process 0 reports for all
         return 0
-    last = {k: round(float(v), 4) for k, v in result["metrics"].items()}
-    print(f"nsjax train: final step {result['step']}: {json.dumps(last)}")
-    print(f"nsjax train: checkpoint {result['checkpoint_dir']}, log {result['log']}")
-    print(f"nsjax train: wall time {time_budget(result['seconds'], result['steps_run'], result['compiled_ahead'])}")
-    if "eval" in result:
+    last = {k: round(float(v), 4) for k, v in result.metrics.items()}
+    print(f"nsjax train: final step {result.step}: {json.dumps(last)}")
+    print(f"nsjax train: checkpoint {result.checkpoint_dir}, log {result.log}")
+    print(f"nsjax train: wall time {time_budget(seconds or result.seconds, result.steps_run, result.compiled_ahead)}")
+    if seconds is not None:
         print(f"nsjax train: metrics {pathlib.Path(args.workdir) / 'eval' / 'metrics.json'}")
     return 0
 
 
-def train_and_evaluate(config, workdir) -> dict:
-    """Trains, then evaluates the final checkpoint on the validation inputs.
+def train_and_evaluate(config, workdir) -> tuple[loop.TrainResult, dict[str, float]]:
+    """Trains, then evaluates the final checkpoint on the validation inputs; the training's result and where the
+    wall time went (its `seconds` and the evaluation's, s).
 
     With several processes only process 0 evaluates, with the model it holds;
     the others wait for it at a barrier.
@@ -76,20 +84,18 @@ def train_and_evaluate(config, workdir) -> dict:
     clock = time.perf_counter()
     if jax.process_count() == 1:
         # The checkpoint as saved, restored into the shapes the run lowered its initialisation for (not traced again)
-        result["eval"] = evaluate_run.evaluate(config, workdir, prepared=result["inputs"],
-                                               abstract_model=result["abstract_model"])
+        evaluate_run.evaluate(config, workdir, prepared=result.inputs, abstract_model=result.abstract_model)
     elif jax.process_index() == 0:
-        model = loop.local_model(result["graphdef"], result["state"])
-        result["eval"] = evaluate_run.evaluate(config, workdir, model=model, step=result["step"], prepared=result["inputs"])
+        model = loop.local_model(result.graphdef, result.state)
+        evaluate_run.evaluate(config, workdir, model=model, step=result.step, prepared=result.inputs)
     if jax.process_count() > 1:
         distributed.barrier("evaluated", int(config.train.prepare_timeout_s))
-    result["seconds"]["evaluation"] = time.perf_counter() - clock
-    return result
+    return result, {**result.seconds, "evaluation": time.perf_counter() - clock}
 
 
 def time_budget(seconds: dict, steps_run: int, compiled_ahead: dict | None = None) -> str:
-    """One line: where a run's wall time went (`loop.train`'s `seconds`, plus the evaluation's), and what was
-    compiled ahead on a worker thread (`loop.train`'s `compiled_ahead`: seconds overlapped, not in the sum)."""
+    """One line: where a run's wall time went (`TrainResult.seconds`, plus the evaluation's), and what was
+    compiled ahead on a worker thread (`TrainResult.compiled_ahead`: seconds overlapped, not in the sum)."""
     parts = [f"inputs {seconds['inputs']:.1f} s", f"model {seconds['model']:.1f} s"]
     if steps_run:
         parts.append(f"first step {seconds['first_step']:.1f} s")

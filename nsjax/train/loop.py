@@ -1,4 +1,4 @@
-"""`train(config, workdir)`: the whole training job, resumable (`nsjax train` evaluates after it).
+"""`train(config, workdir) -> TrainResult`: the whole training job, resumable (`nsjax train` evaluates after it).
 
 Inputs are prepared on first use (see `nsjax.workdir.inputs`), with
 `train.pack_buckets` > 0 each batch is packed to the agents and polylines it
@@ -21,11 +21,18 @@ lowered for the abstract state and the first batch's shapes, read from
 the train store without decisions (a Decision's shapes and dtypes do not
 depend on them); jit's cache then holds the executable, and the loop's first
 call of the same jitted step runs it without tracing or compiling again.
+
+`train` reads top to bottom: `_set_up` (config checks, processes, mesh,
+optimiser, checkpoint manager), the inputs, `_build` (the planner, resumed
+or started), `_train_steps`, and a frozen `TrainResult`. Compiling ahead
+(`_CompileAhead`) and where the wall time goes (`_WallTime`) wrap those
+parts without changing what they compute: a first reading can skip them.
 """
 
 from __future__ import annotations
 
 import concurrent.futures
+import contextlib
 import dataclasses
 import pathlib
 import time
@@ -36,6 +43,8 @@ import jax
 import jax.numpy as jnp
 import ml_collections
 import numpy as np
+import optax
+import orbax.checkpoint as ocp
 from flax import nnx
 
 from nsjax import losses, model as model_lib, optim, types
@@ -181,13 +190,61 @@ def _save_config(config, workdir: pathlib.Path) -> None:
     (workdir / "config.json").write_text(config.to_json_best_effort(indent=2))
 
 
-def train(config: ml_collections.ConfigDict, workdir, *, progress: bool = True) -> dict:
-    """Trains to `config.train.num_steps`; returns the last logged scalars, paths, the final state, the inputs,
-    `seconds`: wall seconds spent preparing inputs (the lowerings of the compiles ahead included), building (or
-    restoring) the model and waiting for those compiles, in the first step of this run, the other steps (host
-    pulls and logging included) and the checkpoint saves, and `compiled_ahead`: the seconds each compile took on
-    the worker thread, beside the inputs (overlapped: not part of the wall time), and `abstract_model`: the
-    planner's shapes (`checkpoint.load_planner` restores into them)."""
+@dataclasses.dataclass(frozen=True)
+class TrainResult:
+    """What `train` hands back; every process gets its own (process 0 reports for all).
+
+    Attributes:
+      step: updates applied in the final state (those of a resumed run included), = `train.num_steps`.
+      steps_run: updates this call applied (0 when the workdir was already trained to `train.num_steps`).
+      metrics: the last logged scalars, each the mean over the steps since the line before: `loss` and its terms
+        (`loss/...`, unitless), `norm/...`, `learning_rate`, `throughput/samples_per_s` (samples/s); {} when
+        no step ran.
+      checkpoint_dir: the workdir's orbax checkpoint directory (`WORKDIR/checkpoints`).
+      log: the metrics log, one JSON line per logged step (`WORKDIR/logs/metrics.jsonl`).
+      state: the final `TrainState`, replicated over the run's mesh.
+      graphdef: the planner's graph (`local_model(graphdef, state)` is the trained planner).
+      abstract_model: the planner's shapes, `jax.ShapeDtypeStruct` leaves (`checkpoint.load_planner` restores into
+        them without tracing the planner again).
+      inputs: the train and validation stores and their decisions.
+      is_main: whether this is process 0, the one that writes the workdir's files and reports.
+      seconds: wall seconds (s) per phase, each timed once: `inputs` (the lowerings of the compiles ahead
+        included), `model` (building or restoring it, waiting for those compiles), `first_step` (this run's
+        first), `steps` (the others, host pulls and logging included), `checkpoints` (the saves).
+      compiled_ahead: seconds (s) each compile ahead took on the worker thread (`initialisation`, `first step`),
+        beside the inputs: overlapped, so not part of `seconds`.
+    """
+
+    step: int
+    steps_run: int
+    metrics: dict[str, float]
+    checkpoint_dir: pathlib.Path
+    log: pathlib.Path
+    state: state_lib.TrainState
+    graphdef: nnx.GraphDef
+    abstract_model: nnx.Module
+    inputs: inputs_lib.Inputs
+    is_main: bool
+    seconds: dict[str, float]
+    compiled_ahead: dict[str, float]
+
+
+@dataclasses.dataclass(frozen=True)
+class _Run:
+    """What every part of a run shares, set up before any data work."""
+
+    config: ml_collections.ConfigDict
+    workdir: pathlib.Path
+    dist: distributed.Settings
+    mesh: jax.sharding.Mesh
+    tx: optax.GradientTransformation
+    key: jax.Array
+    manager: ocp.CheckpointManager
+    is_main: bool
+
+
+def _set_up(config: ml_collections.ConfigDict, workdir) -> _Run:
+    """Checks the config, joins the other processes (multi-host) and makes the mesh, optimiser and checkpoints."""
     workdir = pathlib.Path(workdir)
     check_config(config)  # bad values fail here, before any data work
     workdir.mkdir(parents=True, exist_ok=True)
@@ -197,96 +254,208 @@ def train(config: ml_collections.ConfigDict, workdir, *, progress: bool = True) 
     mesh = step_lib.make_mesh(config.train.num_devices)
     if config.train.batch_size % mesh.devices.size:
         raise ValueError(f"train.batch_size={config.train.batch_size} does not split over {mesh.devices.size} devices")
-    tx = optim.make_optimizer(config.train)
-    key = jax.random.PRNGKey(config.seed)
-    manager = checkpoint.make_manager(workdir, keep=config.train.keep_checkpoints)
-    clock = time.perf_counter()
-    compiled = {}  # seconds each compile took on the worker thread (beside the input preparation)
-    compiler = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="nsjax-compile")
-    try:
-        initializer = model_lib.lower_initialization(config)
-        init = compiler.submit(_timed(initializer.compile, compiled, "initialisation"))
-        ahead = []
+    return _Run(config=config, workdir=workdir, dist=dist, mesh=mesh, tx=optim.make_optimizer(config.train),
+                key=jax.random.PRNGKey(config.seed), is_main=is_main,
+                manager=checkpoint.make_manager(workdir, keep=config.train.keep_checkpoints))
 
-        def on_train_store(store_dir):
-            if is_main:
-                print("nsjax train: compiling the planner's initialisation and first train step beside the input preparation")
-            ahead.append(_lower_ahead(config, store_dir, initializer=initializer, tx=tx, mesh=mesh, key=key,
-                                      start=manager.latest_step() or 0, compiler=compiler, compiled=compiled))
 
-        prepared = prepare_inputs(config, workdir, dist, on_train_store=on_train_store)
-        (ahead,) = ahead
-        seconds = {"inputs": time.perf_counter() - clock}  # where the wall time went (printed by `nsjax train`)
+class _WallTime:
+    """Where a run's wall time goes: seconds per phase (`TrainResult.seconds`), each span counted once."""
+
+    PHASES = ("inputs", "model", "first_step", "steps", "checkpoints")
+
+    def __init__(self):
+        self.seconds = dict.fromkeys(self.PHASES, 0.0)
+
+    @contextlib.contextmanager
+    def phase(self, name: str):
         clock = time.perf_counter()
-        model = initializer.build(ahead.anchors, init.result())
-        graphdef, state = state_lib.init_state(model, tx)
-        state = step_lib.replicate(state, mesh)
-        data_iter = make_data_iterator(config, prepared)
-        if manager.latest_step() is not None:
-            checkpoint.check_matches_run(config, workdir)
-            state = checkpoint.restore(manager, state, data_iter, move_damaged=True)
-            print(f"nsjax train: resumed from {manager.directory} at step {int(state.step)}")
-        elif config.train.init_from:
-            state = checkpoint.restore_params_from(config.train.init_from, state)
-            state = step_lib.replicate(state, mesh)
-            print(f"nsjax train: initialised parameters from {config.train.init_from}")
-        if is_main:
-            _save_config(config, workdir)
-            np.save(workdir / "anchors.npy", np.asarray(ahead.anchors))
-        if ahead.first_step is not None:
-            ahead.first_step.result()  # before the first call: that call then finds the executable in jit's cache
-    finally:
-        compiler.shutdown(wait=False, cancel_futures=True)  # after an error: do not wait for a compile nobody needs
+        yield
+        self.seconds[name] += time.perf_counter() - clock
 
-    train_step, rows = ahead.train_step, ahead.rows
-    logger = logs.MetricsLogger(workdir, enabled=is_main, resume_step=int(state.step))
+
+class _CompileAhead:
+    """The compiles set going before the inputs are ready (see the module docstring), as a context manager around
+    the run's preparation: the planner's initialisation at `start()`, the first train step once the inputs report
+    the train store (`on_train_store`). Leaving the block, after an error too, does not wait for a compile nobody
+    needs."""
+
+    def __init__(self, run: _Run):
+        self._run = run
+        self.seconds: dict[str, float] = {}  # each compile's own time on the worker thread, beside the inputs
+        self._compiler = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="nsjax-compile")
+        self.initializer: model_lib.Initializer | None = None  # lowered at `start()`
+        self._init: concurrent.futures.Future | None = None
+        self._ahead: _Ahead | None = None
+
+    def __enter__(self) -> _CompileAhead:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._compiler.shutdown(wait=False, cancel_futures=True)
+
+    def start(self) -> None:
+        """Lowers the planner's initialisation here and compiles it on the worker thread."""
+        self.initializer = model_lib.lower_initialization(self._run.config)
+        self._init = self._compiler.submit(_timed(self.initializer.compile, self.seconds, "initialisation"))
+
+    def on_train_store(self, store_dir) -> None:
+        run = self._run
+        if run.is_main:
+            print("nsjax train: compiling the planner's initialisation and first train step beside the input preparation")
+        self._ahead = _lower_ahead(run.config, store_dir, initializer=self.initializer, tx=run.tx, mesh=run.mesh,
+                                   key=run.key, start=run.manager.latest_step() or 0, compiler=self._compiler,
+                                   compiled=self.seconds)
+
+    @property
+    def ahead(self) -> _Ahead:
+        """What was set going once the train store existed."""
+        if self._ahead is None:
+            raise RuntimeError("the inputs never reported their train store")
+        return self._ahead
+
+    def initialisation(self):
+        """The compiled initialisation (waits for its compile)."""
+        return self._init.result()
+
+    def wait_for_first_step(self) -> None:
+        """Before the first call: that call then finds the executable in jit's cache."""
+        if self.ahead.first_step is not None:
+            self.ahead.first_step.result()
+
+
+@dataclasses.dataclass(frozen=True)
+class _Ready:
+    """A run ready for its first step (this call's: a resumed run starts at its checkpoint's step)."""
+
+    graphdef: nnx.GraphDef
+    state: state_lib.TrainState
+    train_step: Callable
+    rows: types.RowCapacity | None
+    data_iter: object  # grain's iterator of this process's batches, positioned at `state.step`
+    inputs: inputs_lib.Inputs
+    abstract_model: nnx.Module
+
+
+def _resume_or_start(run: _Run, state: state_lib.TrainState, data_iter) -> state_lib.TrainState:
+    """The state to train from: the workdir's newest checkpoint that loads (the data iterator restored with it in
+    place), else `train.init_from`'s parameters, else `state` as initialised."""
+    config, manager = run.config, run.manager
+    if manager.latest_step() is not None:
+        checkpoint.check_matches_run(config, run.workdir)
+        state = checkpoint.restore(manager, state, data_iter, move_damaged=True)
+        print(f"nsjax train: resumed from {manager.directory} at step {int(state.step)}")
+    elif config.train.init_from:
+        state = checkpoint.restore_params_from(config.train.init_from, state)
+        state = step_lib.replicate(state, run.mesh)
+        print(f"nsjax train: initialised parameters from {config.train.init_from}")
+    return state
+
+
+def _build(run: _Run, prepared: inputs_lib.Inputs, compiles: _CompileAhead) -> _Ready:
+    """The planner built from the compiled initialisation, resumed or started, and the run's record in the
+    workdir (its config and anchors, which `checkpoint.load_planner` needs)."""
+    ahead = compiles.ahead
+    model = compiles.initializer.build(ahead.anchors, compiles.initialisation())
+    graphdef, state = state_lib.init_state(model, run.tx)
+    state = step_lib.replicate(state, run.mesh)
+    data_iter = make_data_iterator(run.config, prepared)
+    state = _resume_or_start(run, state, data_iter)
+    if run.is_main:
+        _save_config(run.config, run.workdir)
+        np.save(run.workdir / "anchors.npy", np.asarray(ahead.anchors))
+    compiles.wait_for_first_step()
+    return _Ready(graphdef=graphdef, state=state, train_step=ahead.train_step, rows=ahead.rows, data_iter=data_iter,
+                  inputs=prepared, abstract_model=compiles.initializer.abstract_model())
+
+
+@dataclasses.dataclass
+class _LogWindow:
+    """The steps since the last log line: their metrics (still on device) and the samples they took."""
+
+    pending: list = dataclasses.field(default_factory=list)
+    samples: int = 0
+    since: float = dataclasses.field(default_factory=time.perf_counter)
+
+
+def _log(done: int, window: _LogWindow, logger: logs.MetricsLogger, bar) -> dict[str, float]:
+    """The window's mean scalars, checked finite and written at step `done`."""
+    with distributed.peer_errors(f"step {done}"):
+        pulled = jax.device_get(window.pending)  # the only host pull: every log_every steps
+    last = {k: float(np.mean([m[k] for m in pulled])) for k in pulled[-1]}
+    logs.check_finite(done, last)
+    last["throughput/samples_per_s"] = window.samples / (time.perf_counter() - window.since)
+    logger.write(done, last)
+    bar.set_postfix(loss=f"{last['loss']:.3f}", sps=f"{last['throughput/samples_per_s']:.0f}")
+    return last
+
+
+def _train_steps(run: _Run, ready: _Ready, wall: _WallTime, *, progress: bool
+                 ) -> tuple[state_lib.TrainState, dict[str, float], pathlib.Path]:
+    """Steps from the ready state to `train.num_steps`, logging and checkpointing on the way; the final state,
+    the last logged scalars and the log's path."""
+    config = run.config
+    state, train_step, data_iter = ready.state, ready.train_step, ready.data_iter
+    logger = logs.MetricsLogger(run.workdir, enabled=run.is_main, resume_step=int(state.step))
     start, total = int(state.step), config.train.num_steps
-    bar = _progress(start, total, enabled=progress and is_main)
-    pending, last, t0, seen = [], {}, time.perf_counter(), 0
+    bar = _progress(start, total, enabled=progress and run.is_main)
+    window, last = _LogWindow(), {}
     buckets = _pack_buckets(config)
-    seconds["model"] = time.perf_counter() - clock
-    seconds.update(first_step=0.0, steps=0.0, checkpoints=0.0)
     shapes = set()  # the packed shapes (and row capacities) the step has been given
     for step in range(start, total):
-        clock = time.perf_counter()
-        host = _host_batch(next(data_iter), buckets, rows)
-        shapes.add((host.capacity,) + tuple(np.shape(x) for x in jax.tree.leaves(host)))
-        batch = step_lib.shard_batch(host, mesh)
-        with distributed.peer_errors(f"step {step + 1}"):
-            state, metrics = train_step(state, batch, key)
-            if step == start:  # its compile and run, apart from the steady steps (the one extra sync of a run)
-                jax.block_until_ready(metrics)
-                seconds["first_step"] = time.perf_counter() - clock
-                clock = time.perf_counter()
-        pending.append(metrics)
-        seen += config.train.batch_size
+        # the first step's compile and run apart from the steady steps (the one extra sync of a run)
+        with wall.phase("first_step" if step == start else "steps"):
+            host = _host_batch(next(data_iter), buckets, ready.rows)
+            shapes.add((host.capacity,) + tuple(np.shape(x) for x in jax.tree.leaves(host)))
+            batch = step_lib.shard_batch(host, run.mesh)
+            with distributed.peer_errors(f"step {step + 1}"):
+                state, metrics = train_step(state, batch, run.key)
+                if step == start:
+                    jax.block_until_ready(metrics)
         done = step + 1
-        if done % config.train.log_every == 0 or done == total:
-            with distributed.peer_errors(f"step {done}"):
-                pulled = jax.device_get(pending)  # the only host pull: every log_every steps
-            last = {k: float(np.mean([m[k] for m in pulled])) for k in pulled[-1]}
-            logs.check_finite(done, last)
-            elapsed = time.perf_counter() - t0
-            last["throughput/samples_per_s"] = seen / elapsed
-            logger.write(done, last)
-            bar.set_postfix(loss=f"{last['loss']:.3f}", sps=f"{last['throughput/samples_per_s']:.0f}")
-            pending, t0, seen = [], time.perf_counter(), 0
-        seconds["steps"] += time.perf_counter() - clock
+        with wall.phase("steps"):
+            window.pending.append(metrics)
+            window.samples += config.train.batch_size
+            if done % config.train.log_every == 0 or done == total:
+                last = _log(done, window, logger, bar)
+                window = _LogWindow()
         if done % config.train.checkpoint_every == 0 or done == total:
-            clock = time.perf_counter()
-            checkpoint.save(manager, state, data_iter)
-            seconds["checkpoints"] += time.perf_counter() - clock
+            with wall.phase("checkpoints"):
+                checkpoint.save(run.manager, state, data_iter)
         bar.update(1)
     bar.close()
     logger.close()
-    if train_step.num_traces() > len(shapes):  # compile once per packed shape
+    _check_one_trace_per_shape(train_step, shapes)
+    return state, last, logger.path
+
+
+def _check_one_trace_per_shape(train_step, shapes: set) -> None:
+    """RuntimeError where the step was traced more often than it was given batch shapes: a retrace per step
+    would compile every step."""
+    if train_step.num_traces() > len(shapes):
         raise RuntimeError(f"train step traced {train_step.num_traces()} times for {len(shapes)} batch shape(s); "
                            "dtypes or static arguments changed between steps")
-    if is_main:
-        print(f"nsjax train: checkpoints in {manager.directory} (step {int(state.step)}), logs in {logger.path}")
-    return {"step": int(state.step), "metrics": last, "checkpoint_dir": str(manager.directory), "log": str(logger.path),
-            "state": state, "graphdef": graphdef, "is_main": is_main, "inputs": prepared, "seconds": seconds,
-            "compiled_ahead": compiled, "steps_run": total - start, "abstract_model": initializer.abstract_model()}
+
+
+def train(config: ml_collections.ConfigDict, workdir, *, progress: bool = True) -> TrainResult:
+    """Trains to `config.train.num_steps` in `workdir` (resuming its latest checkpoint): set up, prepare the
+    inputs and the planner (compiling ahead beside them), step, report."""
+    run = _set_up(config, workdir)
+    wall = _WallTime()
+    with _CompileAhead(run) as compiles:
+        with wall.phase("inputs"):
+            compiles.start()
+            prepared = prepare_inputs(config, run.workdir, run.dist, on_train_store=compiles.on_train_store)
+        with wall.phase("model"):
+            ready = _build(run, prepared, compiles)
+    start = int(ready.state.step)
+    state, last, log = _train_steps(run, ready, wall, progress=progress)
+    if run.is_main:
+        print(f"nsjax train: checkpoints in {run.manager.directory} (step {int(state.step)}), logs in {log}")
+    return TrainResult(step=int(state.step), steps_run=config.train.num_steps - start, metrics=last,
+                       checkpoint_dir=pathlib.Path(run.manager.directory), log=log, state=state,
+                       graphdef=ready.graphdef, abstract_model=ready.abstract_model, inputs=prepared,
+                       is_main=run.is_main, seconds=wall.seconds, compiled_ahead=compiles.seconds)
 
 
 def _progress(start: int, total: int, *, enabled: bool):
