@@ -43,7 +43,7 @@ LAYERS = [
 ]
 RANK = {part: rank for rank, parts in enumerate(LAYERS) for part in parts}
 # Parts above train that restore a planner from a workdir (`nsjax.workdir.checkpoint`) and must not import train.
-WORKDIR_READERS = {"evaluate"}
+WORKDIR_READERS = {"evaluate", "sim"}
 
 
 def _part(module: str) -> str:

@@ -22,7 +22,7 @@ from nsjax.errors import UserError
 from nsjax.evaluate import predict
 from nsjax.reasoning import Reasoner, scene_from_sample
 from nsjax.sim import pdm, sample as sample_lib
-from nsjax.train import checkpoint as checkpoint_lib
+from nsjax.workdir import checkpoint as checkpoint_lib
 
 POLICIES = ("log-replay", "constant-velocity", "stand-still", "pdm-closed", "planner", "planner-unchecked")
 LEARNED_POLICIES = ("planner", "planner-unchecked")
