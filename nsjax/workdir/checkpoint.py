@@ -9,10 +9,14 @@ damaged step directories are moved aside to `WORKDIR/checkpoints_damaged/`
 
 from __future__ import annotations
 
+import contextlib
+import errno
 import json
+import logging
 import pathlib
 import shutil
 import sys
+import threading
 import time
 
 import grain
@@ -86,13 +90,54 @@ def make_manager(workdir, *, keep: int) -> ocp.CheckpointManager:
 
 
 def save(manager: ocp.CheckpointManager, state: TrainState, data_iterator=None, *, force: bool = False) -> bool:
+    """Writes the checkpoint of `state`'s step (and the data iterator's position); False when the manager's
+    interval skips it. A disk that fills up mid-write is one OSError (ENOSPC) naming the step's directory, the
+    half-written directory is removed, and the finished checkpoints stay as they were."""
     step = int(jax.device_get(state.step))
     items = {"state": ocp.args.StandardSave(state)}
     if data_iterator is not None:
         items["data"] = grain.checkpoint.CheckpointSave(data_iterator)
-    saved = manager.save(step, args=ocp.args.Composite(**items), force=force)
-    manager.wait_until_finished()
+    with _quiet_writer_threads():
+        try:
+            saved = manager.save(step, args=ocp.args.Composite(**items), force=force)
+            manager.wait_until_finished()
+        except (ValueError, OSError) as e:
+            if not _out_of_space(e):
+                raise
+            _remove_partial(pathlib.Path(manager.directory), step)
+            raise OSError(errno.ENOSPC, f"no space left on device writing checkpoint step {step}",
+                          str(pathlib.Path(manager.directory) / str(step))) from e
     return saved
+
+
+def _out_of_space(e: BaseException) -> bool:
+    """Whether a write failed for a full disk or quota: an OSError's errno, or tensorstore's status text (orbax
+    raises its RESOURCE_EXHAUSTED as a ValueError that carries the OS error code)."""
+    if isinstance(e, OSError) and e.errno in (errno.ENOSPC, errno.EDQUOT):
+        return True
+    text = str(e)
+    return "RESOURCE_EXHAUSTED" in text or "No space left on device" in text or "Disk quota exceeded" in text
+
+
+def _remove_partial(directory: pathlib.Path, step: int) -> None:
+    """Removes what a failed save of `step` left (orbax's temporary directory, never a finished step)."""
+    for p in directory.glob(f"{step}.orbax-checkpoint-tmp*"):
+        shutil.rmtree(p, ignore_errors=True)
+
+
+@contextlib.contextmanager
+def _quiet_writer_threads():
+    """Within: orbax's writer threads do not print their exception and absl's log does not repeat it (the
+    failure reaches the caller once, as the save's own exception; outside, both behave as before)."""
+    hook, absl_logger = threading.excepthook, logging.getLogger("absl")
+    level = absl_logger.level
+    threading.excepthook = lambda args: None
+    absl_logger.setLevel(logging.CRITICAL)
+    try:
+        yield
+    finally:
+        threading.excepthook = hook
+        absl_logger.setLevel(level)
 
 
 def _restore_step(manager, step: int, abstract_state: TrainState, data_iterator) -> TrainState:
