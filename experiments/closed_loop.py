@@ -255,8 +255,9 @@ def main(argv=None) -> int:
               "13.9 m/s x (1.0 ... 0.2) and offsets 0 / +-1 m plus 3 that brake to a stop, each rolled out 4 s by the "
               "simulator's tracker against constant-velocity forecasts and scored with these sub-scores). \"with pdm's "
               "check\" is `nsjax sim --policy planner`: the learned plan (laid on the route, and as it is) beside the same "
-              "IDM proposals aimed at the decision's target speed, the best by that check driven; \"unchecked\" is the "
-              "learned plan alone (`--policy planner-unchecked`).", ""]
+              "IDM proposals, for KBM + ASP aimed at the decision's target speed and side, for the variants trained without "
+              "the decision at pdm-closed's own speeds and offsets (they do not consult the engine), the best by that check "
+              "driven; \"unchecked\" is the learned plan alone (`--policy planner-unchecked`).", ""]
     lines += failures(trained, real)
     found = answer(trained, sets)
     if found:
