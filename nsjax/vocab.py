@@ -39,6 +39,9 @@ KEYFRAME_DT = 0.5  # s
 
 # nuScenes command rule: final GT lateral offset >= 2 m left / right, else straight.
 COMMAND_LATERAL_THRESHOLD = 2.0  # m
+# The rule reads the GT at most this many keyframes ahead (3 s), however long the plan: a 6 s plan's frame gets
+# the command of its 3 s one, so the horizon changes the target, not the inputs (nor the decisions made on them).
+COMMAND_STEPS = 6
 
 _TABLES = {
     "action": ACTIONS,

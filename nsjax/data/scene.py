@@ -269,8 +269,8 @@ def scene_records(scene: SceneLog, scene_index: int, shapes: Shapes) -> list[dic
         origin, yaw = scene.ego_xy[i], scene.ego_yaw[i]
         hist_xy, hist_yaw, hist_valid, hist_time = _local_poses(scene, np.arange(i - H, i), i)
         fut_xy, fut_yaw, fut_valid, fut_time = _local_poses(scene, np.arange(i + 1, i + 1 + T), i)
-        # nuScenes command rule on the last valid future position (straight without a future).
-        last = np.nonzero(fut_valid)[0]
+        # nuScenes command rule on the last valid future position within 3 s (straight without a future).
+        last = np.nonzero(fut_valid[: vocab.COMMAND_STEPS])[0]
         command = vocab.command_from_lateral_offset(fut_xy[last[-1], 1]) if len(last) else vocab.COMMANDS.index("straight")
 
         a_idx, a_xy = pick_boxes(scene, per_frame[i], origin, yaw, np.zeros(2), A, shapes.agent_range, shapes.min_lidar_points)
