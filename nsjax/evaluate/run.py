@@ -41,23 +41,34 @@ from nsjax.reasoning import Reasoner, scene_from_sample, score as decision_score
 from nsjax.workdir import checkpoint, inputs as inputs_lib
 from nsjax.workdir.config import check_config
 
-HORIZONS = (1, 2, 3)  # s, the columns of Table 1
+HORIZONS = (1, 2, 3)  # s, the columns of Table 1 (a 3 s plan); longer plans add their whole seconds (`horizons`)
+
+
+def horizons(result: dict) -> tuple[int, ...]:
+    """The whole seconds h = 1, 2, ... with an `l2_{h}s` value in `result`: (1, 2, 3) for a 3 s plan, 1-6 for a 6 s
+    one; `HORIZONS` where there is none."""
+    found = []
+    while f"l2_{len(found) + 1}s" in result:
+        found.append(len(found) + 1)
+    return tuple(found) or HORIZONS
 
 
 def table1(result: dict, *, tpc_key: str = "tpc", scene_tpc: bool = True) -> str:
-    """The paper's Table 1 layout: L2 (m) / Col. (%) / TPC (m) at 1, 2, 3 s and Avg.
+    """The paper's Table 1 layout: L2 (m) / Col. (%) / TPC (m) at 1, 2, 3 s (every whole second of the plan:
+    `horizons`) and Avg.
 
     The TPC row is MomAD's mode (what the paper reports); with `scene_tpc`
     and a `tpc_scene_*` entry a second row gives the scene-reset,
     ego-motion-compensated mode.
     """
-    head = f"{'':12}" + "".join(f"{f'{h}s':>8}" for h in HORIZONS) + f"{'Avg.':>8}"
+    seconds = horizons(result)
+    head = f"{'':12}" + "".join(f"{f'{h}s':>8}" for h in seconds) + f"{'Avg.':>8}"
     rows = [head]
     lines = [("L2 (m)", "l2"), ("Col. (%)", "col"), ("TPC (m)", tpc_key)]
     if scene_tpc and "tpc_scene_avg" in result:
         lines.append(("TPC-sc (m)", "tpc_scene"))
     for label, key in lines:
-        vals = [result.get(f"{key}_{h}s", float("nan")) for h in HORIZONS] + [result.get(f"{key}_avg", float("nan"))]
+        vals = [result.get(f"{key}_{h}s", float("nan")) for h in seconds] + [result.get(f"{key}_avg", float("nan"))]
         rows.append(f"{label:12}" + "".join(f"{v:8.3f}" for v in vals))
     return "\n".join(rows)
 
@@ -235,5 +246,5 @@ def evaluate(config, workdir, *, split: str | None = None, disable_axiom: str | 
                           abstract_model=abstract_model)
 
 
-__all__ = ["EvaluationError", "decisions_from_codes", "evaluate", "evaluate_store", "load_decisions", "plan_all",
-           "read_traces", "reasoning_throughput", "score", "table1", "take"]
+__all__ = ["EvaluationError", "decisions_from_codes", "evaluate", "evaluate_store", "horizons", "load_decisions",
+           "plan_all", "read_traces", "reasoning_throughput", "score", "table1", "take"]

@@ -1,7 +1,7 @@
 """The page of one open-loop evaluation (`nsjax eval`): WORKDIR/eval/index.html beside its metrics.json.
 
 The numbers of metrics.json say how good the planner is on average; the
-page adds where it is bad: the metric table (L2 / collision / TPC at 1-3 s),
+page adds where it is bad: the metric table (L2 / collision / TPC at 1-3 s, 1-6 s for a 6 s plan),
 the per-step curves behind it, the frames with the largest L2 and every
 frame whose plan collides, each as a bird's-eye thumbnail linking to the
 frame's whole `nsjax explain` chain (PNG + JSON in explain/), and the rule
@@ -23,6 +23,7 @@ from nsjax.data import perception as perception_lib
 from nsjax.data import store as store_lib
 from nsjax.data.decisions import read_traces
 from nsjax.evaluate import explain
+from nsjax.evaluate.run import horizons as plan_horizons
 from nsjax.evaluate.scoring import load_decisions
 from nsjax.reasoning import Reasoner, scene_from_sample
 from nsjax.report import html as H
@@ -101,12 +102,13 @@ def decision_name(pred: dict, i: int) -> str:
 
 def metric_table(metrics: dict) -> str:
     """The paper's Table 1 layout, plus the scene-reset TPC and the uniad protocol where present."""
+    columns = [f"{h}s" for h in plan_horizons(metrics)] + ["avg"]
     rows = []
     for label, key, digits in ROWS:
         if key not in REQUIRED_ROWS and f"{key}_avg" not in metrics:
             continue
-        rows.append([H.text(label), *(H.number(metrics.get(f"{key}_{h}"), digits) for h in HORIZONS)])
-    return H.table(["", "1 s", "2 s", "3 s", "Avg."], rows, table_id="metrics", sortable=False)
+        rows.append([H.text(label), *(H.number(metrics.get(f"{key}_{h}"), digits) for h in columns)])
+    return H.table(["", *(f"{h} s" for h in plan_horizons(metrics)), "Avg."], rows, table_id="metrics", sortable=False)
 
 
 def settings(metrics: dict, where: str) -> str:
@@ -139,7 +141,7 @@ def frames_table(pred: dict, chosen: list[tuple[int, list[str]]], links: dict[in
                      H.number(float(pred["l2"][i, -1]) if np.isfinite(pred["l2"][i, -1]) else None),
                      H.text(when, sort=float(len(hit)), css="fail" if len(hit) else None),
                      H.text(decision_name(pred, i)), H.text(", ".join(why)), H.Cell(chain)])
-    headers = ["view", "token", "scene", "mean L2 (m)", "L2 at 3 s (m)", "collides at", "decision", "shown for",
+    headers = ["view", "token", "scene", "mean L2 (m)", f"L2 at {pred['l2'].shape[1] * dt:g} s (m)", "collides at", "decision", "shown for",
                "nsjax explain"]
     return H.table(headers, rows, table_id="frames", caption="frames to look at (click a header to sort)")
 
