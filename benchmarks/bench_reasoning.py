@@ -115,7 +115,7 @@ def bench_latency(n_frames: int, seed: int, repeats: int = 1) -> dict:
             no_extract.append(times[0][2])
             best.append(min(c for _, c, _ in times))
         out[mode] = {"wall_ms": pct(wall), "cpu_ms": pct(cpu), "rebuilds": r.engine.rebuilds, "pool_rules": r.engine.num_rules}
-        if mode == "template_every_frame":  # the "facts + ground + solve": the extractor's own time left out
+        if mode == "template_every_frame":  # "facts + ground + solve": the extractor's own time left out
             out[mode]["facts_ground_solve_wall_ms"] = pct(no_extract)
         line = (f"latency {mode:22s} wall p50 {out[mode]['wall_ms']['p50']:.3f} p99 {out[mode]['wall_ms']['p99']:.3f} ms | "
                 f"cpu p50 {out[mode]['cpu_ms']['p50']:.3f} p99 {out[mode]['cpu_ms']['p99']:.3f} ms")

@@ -8,7 +8,7 @@ forward, 5 jitted bicycle-model substeps for all scenes (nsjax.sim). The
 planner is freshly initialised (its weights do not change the work); the
 mode anchors are fitted on the same store. The figure is simulated
 scene-seconds per wall second beside real time, and the wall time of
-10 scenes x 20 s beside issue 14's 60 s target; the first (compiling)
+10 scenes x 20 s beside the 60 s target; the first (compiling)
 run is reported separately. Beside it, the same scenes under the checked
 planner (`--policy planner`, the default), the unchecked one and pdm-closed:
 their wall times against the targets (10 s, 30 s) and the check's cost.
@@ -25,7 +25,7 @@ sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
 import _common as C  # noqa: E402
 
 MINI = C.REPO.parent / "shared" / "data" / "nuscenes-mini-scenarionet"
-TARGET_S = 60.0  # issue 14: 10 scenes x 20 s with the planner in the loop, decisions included
+TARGET_S = 60.0  # the closed loop's target: 10 scenes x 20 s with the planner in the loop, decisions included
 PLANNER_TARGET_S = 10.0  # the checked planner on the 10 mini scenes, after compiling
 PDM_TARGET_S = 30.0  # pdm-closed on the 10 mini scenes
 
@@ -74,7 +74,7 @@ def run(*, quick: bool = False, tiny: bool = False) -> list[dict]:
     return checks + [
         C.row("sim_planner_vs_realtime", simulated / wall, "x", a="nsjax sim, planner + decisions in the loop (scene-s / wall s)",
               b="real time (1 scene-s per s)", a_value=simulated / wall, b_value=1.0, **detail),
-        C.row("sim_10x20s_vs_60s_target", TARGET_S / wall_10x20, "x", a="issue 14's target for 10 scenes x 20 s, s",
+        C.row("sim_10x20s_vs_60s_target", TARGET_S / wall_10x20, "x", a="the target for 10 scenes x 20 s, s",
               b="nsjax sim wall time for 10 scenes x 20 s (scaled from the run), s", a_value=TARGET_S, b_value=wall_10x20, **detail),
     ]
 

@@ -1,4 +1,4 @@
-"""Decision quality of the reasoning engine on real frames, written into RESULTS.md (issue 13).
+"""Decision quality of the reasoning engine on real frames, written into RESULTS.md.
 
     python experiments/decisions.py --shared ../shared/data --work runs/decisions            # the engine of this tree
     python experiments/decisions.py --shared ../shared/data --work runs/decisions-before --tag before \

@@ -187,7 +187,8 @@ def decision_effect(runs: dict, scenes, shapes: dict, families: dict) -> list[st
 
 
 def verdict(rows: dict, policy: str, pdm_score: float) -> list[str]:
-    """The issue's targets, read off the overall rows of KBM and KBM + ASP under `policy`."""
+    """The targets (at most half of KBM's at-fault collisions beyond the seeds' spread, ego progress within 0.05 of
+    KBM's, score >= 0.85 and >= pdm-closed's), read off the overall rows of KBM and KBM + ASP under `policy`."""
     kbm, asp = rows.get(f"KBM, {policy}"), rows.get(f"KBM + ASP, {policy}")
     if not kbm or not asp:
         return []

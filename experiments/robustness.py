@@ -1,4 +1,4 @@
-"""How decisions degrade with perception errors, written into RESULTS.md (issue 12).
+"""How decisions degrade with perception errors, written into RESULTS.md.
 
     python experiments/robustness.py --shared ../shared/data --work runs/robustness            # 3 presets x 3 seeds
     python experiments/robustness.py --report                                                  # only rewrite RESULTS.md

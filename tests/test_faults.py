@@ -1,4 +1,4 @@
-"""Faults and bad input (issue 11): one-line user errors from the CLI, early checks, the workdir lock,
+"""Faults and bad input: one-line user errors from the CLI, early checks, the workdir lock,
 checkpoint fallback. The CLI runs in-process (`nsjax.cli.main`) with its output captured."""
 
 from __future__ import annotations
@@ -81,7 +81,7 @@ def test_block_comments_are_scanned_in_linear_time():
     from nsjax.reasoning import validate
 
     cfg = rconfig.get_section()
-    v = validate.validate_rules("%* " * 40_000, cfg)  # 120 KB; 30 s with the old regex (issue 11)
+    v = validate.validate_rules("%* " * 40_000, cfg)  # 120 KB; it backtracked for 30 s with the old regex
     assert v.rules == [] and len(v.rejected) == 1  # refused whole by the size cap, without scanning
     cfg.max_rule_text_chars = 200_000
     v = validate.validate_rules("%* " * 40_000, cfg)  # now scanned: one unterminated comment
@@ -593,7 +593,7 @@ def test_precompute_refuses_to_replace_other_decisions(tmp_path, capsys):
 # --- LLM extractor time per frame -----------------------------------------------------------------------
 
 class _SlowModel:
-    """Stands in for a loaded llama_cpp.Llama that takes `seconds` to answer (as under load, issue 11: 380 s)."""
+    """Stands in for a loaded llama_cpp.Llama that takes `seconds` to answer (a small model under load took 380 s)."""
 
     def __init__(self, seconds):
         self.seconds = seconds

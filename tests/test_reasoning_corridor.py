@@ -1,4 +1,4 @@
-"""The path corridor, closing speed, standing still and the composition of speed and route (issue 13)."""
+"""The path corridor, closing speed, standing still and the composition of speed and route."""
 
 from __future__ import annotations
 

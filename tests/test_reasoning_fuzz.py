@@ -1,6 +1,6 @@
 """Fuzzing the rule path: generated and mutated rules never escape as exceptions nor beat the axioms.
 
-Seeded, so a failure reproduces. Three properties per frame (issue 11):
+Seeded, so a failure reproduces. Three properties per frame:
   * no exception escapes `Reasoner.decide` (bad rules are rejected or quarantined);
   * no decision is faster than the axioms allow: the final speed ranks at most the
     lowest limit the axioms set (their caps and their emergency/safety/legal
