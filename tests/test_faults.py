@@ -318,7 +318,7 @@ def test_full_disk_while_checkpointing_is_one_line(tmp_path, capsys, monkeypatch
     errors = [line for line in err.replace("\r", "\n").splitlines() if "error" in line.lower() or "Traceback" in line]
     assert rc == 2 and len(errors) == 1, err[-2000:]
     assert errors[0].endswith("no space left on device writing checkpoint step 2"), errors  # the step, and where
-    assert f"nsjax train: error: {workdir.resolve() / 'checkpoints' / '10'}: " in errors[0], errors
+    assert f"nsjax train: error: {workdir.resolve() / 'checkpoints' / '2'}: " in errors[0], errors
 
 
 def test_full_disk_in_eval_and_precompute_is_one_line(tmp_path_factory, tmp_path, capsys, monkeypatch):

@@ -174,14 +174,19 @@ def decision_label(d) -> str:
     return f"{d.action}/{d.speed} ({d.tier}: {d.trace['winner']['source']})"
 
 
-def learned_proposals(plan: np.ndarray, ctx: "pdm.Context") -> np.ndarray:
-    """(2, pdm.PLAN_POINTS, 2) a learned plan (T, 2) as pdm proposals: its distance per step laid along the
-    route's centre line (the ego's offset fading out as pdm's), and the plan itself; both continued at their
-    last step's velocity up to pdm's horizon."""
-    raw = pdm.extend_to(plan, pdm.PLAN_POINTS)
-    pts = np.concatenate([np.zeros((1, 2)), raw], axis=0)
+def laid_on_route(plan: np.ndarray, ctx: "pdm.Context") -> np.ndarray:
+    """(N, 2) a plan's distance per step laid along the route's centre line (the ego's offset fading out as
+    pdm's)."""
+    pts = np.concatenate([np.zeros((1, 2)), plan], axis=0)
     s = np.cumsum(np.linalg.norm(np.diff(pts, axis=0), axis=1))
-    return np.stack([pdm.along(ctx.line, s, pdm.lateral(0.0, ctx.offset, s, ctx.speed)), raw])
+    return pdm.along(ctx.line, s, pdm.lateral(0.0, ctx.offset, s, ctx.speed))
+
+
+def learned_proposals(plan: np.ndarray, ctx: "pdm.Context") -> np.ndarray:
+    """(2, pdm.PLAN_POINTS, 2) a learned plan (T, 2) as pdm proposals: laid along the route, and the plan
+    itself; both cut or continued at their last step's velocity to pdm's horizon."""
+    raw = pdm.extend_to(plan, pdm.PLAN_POINTS)
+    return np.stack([laid_on_route(raw, ctx), raw])
 
 
 def checked_plans(records, learned: np.ndarray, contexts: list, targets: list, sides: list | None = None
@@ -197,7 +202,10 @@ def checked_plans(records, learned: np.ndarray, contexts: list, targets: list, s
         targets=v)])
              for p, c, v, offsets in zip(learned, contexts, targets, sides)]
     picks, _ = pdm.check(contexts, props)
-    chosen = [p[i] for p, i in zip(props, picks)]
+    # a learned pick is driven at its own length (a 6 s plan beyond the check's 4 s is the model's, not a
+    # straight continuation of the checked part)
+    full = [(laid_on_route(p, c), p) for p, c in zip(learned, contexts)]
+    chosen = [f[i] if i < 2 else q[i] for f, q, i in zip(full, props, picks)]
     return pdm.plans_for(records, chosen), [("learned", "learned path")[i] if i < 2 else f"pdm {i - 2}" for i in picks]
 
 
