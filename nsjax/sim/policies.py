@@ -169,7 +169,7 @@ class Planner(pdm.CheckMemory):
 
 
 def decision_label(d) -> str:
-    """"action/speed (tier: winning source)", e.g. "stop/zero (safety: axiom:a1)": what an explanation of a
+    """"action/speed (tier: winning source)", e.g. "yield/zero (safety: axiom:queue_stop)": what an explanation of a
     closed-loop step needs to name the rule that decided it."""
     return f"{d.action}/{d.speed} ({d.tier}: {d.trace['winner']['source']})"
 
