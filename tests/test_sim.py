@@ -481,3 +481,13 @@ def test_cli_perception_options(mini, tmp_path, capsys):
         err = capsys.readouterr().err.strip()
         assert err.count("\n") == 0 and message in err, err
     assert not (tmp_path / "x").exists()
+
+
+def test_every_rule_based_policy_is_a_loop_policy_and_only_pdm_reads_the_maps():
+    from nsjax.sim import loop as loop_lib, policies as policies_lib
+
+    for name in ("log-replay", "constant-velocity", "stand-still", "pdm-closed"):
+        policy = policies_lib.make_policy(name)
+        assert isinstance(policy, loop_lib.Policy) and policy.name == name
+        assert isinstance(policy, loop_lib.MapReadingPolicy) == (name == "pdm-closed")
+    assert not isinstance(object(), loop_lib.Policy)

@@ -73,7 +73,7 @@ def save_gif(scene, rollout, path, *, fps: int = 4, dpi: int = 70) -> pathlib.Pa
         ax.set_xlim(ego[0] - VIEW, ego[0] + VIEW)
         ax.set_ylim(ego[1] - VIEW, ego[1] + VIEW)
         decision = rollout.decisions[k] if k < len(rollout.decisions) and rollout.decisions[k] else ""
-        title.set_text(f"{scene.scene_token[:8]}  t = {k * 0.5:4.1f} s  v = {ego[2]:4.1f} m/s  {decision}")
+        title.set_text(f"{scene.scene_token[:8]}  t = {k * vocab.KEYFRAME_DT:4.1f} s  v = {ego[2]:4.1f} m/s  {decision}")
         return []
 
     anim = animation.FuncAnimation(fig, draw, frames=len(rollout.plans) + 1, blit=False)

@@ -15,13 +15,33 @@ through the noise model; the world and the metrics keep the true ones.
 from __future__ import annotations
 
 import dataclasses
+from typing import Protocol, runtime_checkable
 
 import numpy as np
 
-from nsjax import kbm
+from nsjax import kbm, vocab
 from nsjax.sim import dynamics, frames, reactive as reactive_lib
 from nsjax.sim.sample import sample_record
 from nsjax.sim.world import LoggedScene, SimInputError
+
+
+@runtime_checkable
+class Policy(Protocol):
+    """What the closed loop drives (as nuPlan's AbstractPlanner): `plan(records)` takes one sample record per
+    scene, in that scene's simulated ego frame (`nsjax.sim.sample.sample_record`), and returns (S, T, 2) plans,
+    point k at (k + 1) * vocab.KEYFRAME_DT s, and one decision label per scene (None where it does not decide).
+    The policies are `nsjax.sim.policies.POLICIES`."""
+
+    name: str
+
+    def plan(self, records: list) -> tuple[np.ndarray, list]: ...
+
+
+@runtime_checkable
+class MapReadingPolicy(Policy, Protocol):
+    """A policy that reads the scenes (their maps) once before the first step (pdm-closed's drivable area)."""
+
+    def start(self, scenes: list) -> None: ...
 
 
 @dataclasses.dataclass
@@ -58,13 +78,14 @@ def start_frame(scene: LoggedScene) -> int:
     return 0
 
 
-def simulate(scenes: list[LoggedScene], policy, *, reactive: bool = False, perception=None, progress=None) -> list[Rollout]:
+def simulate(scenes: list[LoggedScene], policy: Policy, *, reactive: bool = False, perception=None, progress=None
+             ) -> list[Rollout]:  # fmt: skip
     """Runs `policy` closed-loop on every scene, batched; `reactive`: vehicles brake for the ego
     (`nsjax.sim.reactive`); `perception`: what the policy sees of the agents (`nsjax.sim.perception`; None:
     the true agents); `progress(step, steps)` is called per replanning step."""
     if not scenes:
         raise SimInputError("no scenes to simulate")
-    if hasattr(policy, "start"):  # a policy that reads the scenes' maps (pdm-closed's drivable area)
+    if isinstance(policy, MapReadingPolicy):
         policy.start(scenes)
     starts = [start_frame(s) for s in scenes]
     steps = [len(s) - 1 - st for s, st in zip(scenes, starts)]
@@ -109,7 +130,7 @@ def simulate(scenes: list[LoggedScene], policy, *, reactive: bool = False, perce
             ego[i] += list(new_states)
             if reactive:
                 for j in range(dynamics.SUBSTEPS):
-                    agents[i].step(frame[i] + j * dynamics.SIM_DT / 0.5, new_states[j])
+                    agents[i].step(frame[i] + j * dynamics.SIM_DT / vocab.KEYFRAME_DT, new_states[j])
                     m = n * dynamics.SUBSTEPS + j + 1
                     snapshots[i].append(agents[i].snapshot(starts[i] + m // dynamics.SUBSTEPS, (m % dynamics.SUBSTEPS) * dynamics.SIM_DT))
             controls[i] += list(ctrl[i])

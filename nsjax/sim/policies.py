@@ -1,9 +1,10 @@
 """Ego policies of the closed loop: each turns the simulated samples of one replanning step into plans.
 
-A policy's `plan(records)` takes one sample record per scene (in the
-simulated ego's frame, `nsjax.sim.sample.sample_record`) and returns plans
-(S, T, 2) in those frames, point k at (k+1) * 0.5 s, and one decision label
-per scene (None where the policy does not decide).
+Each is a `nsjax.sim.loop.Policy`: `plan(records)` takes one sample record
+per scene (in the simulated ego's frame, `nsjax.sim.sample.sample_record`)
+and returns plans (S, T, 2) in those frames, point k at (k+1) *
+vocab.KEYFRAME_DT s, and one decision label per scene (None where the policy
+does not decide).
 
 `pdm-closed` is the rule-based reference (`nsjax.sim.pdm`); `planner` is
 the trained planner, conditioned on the engine's decision, whose plan is

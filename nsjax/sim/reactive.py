@@ -48,7 +48,7 @@ def associate(scene) -> np.ndarray:
     for f in range(1, k):
         prev, cur = np.flatnonzero(scene.agent_valid[f - 1]), np.flatnonzero(scene.agent_valid[f])
         if len(prev) and len(cur):
-            pred = scene.agent_boxes[f - 1, prev, :2] + 0.5 * scene.agent_velocity[f - 1, prev]
+            pred = scene.agent_boxes[f - 1, prev, :2] + vocab.KEYFRAME_DT * scene.agent_velocity[f - 1, prev]
             cost = np.linalg.norm(pred[:, None] - scene.agent_boxes[f, cur, :2][None], axis=-1)
             cost = np.where(scene.agent_category[f - 1, prev][:, None] == scene.agent_category[f, cur][None], cost, 1e6)
             rows, cols = linear_sum_assignment(cost)
@@ -119,10 +119,10 @@ class ReactiveAgents:
         ego_point = shapely.Point(ego[:2])
         for t in self.tracks:
             if time_frames < t.frames[0] or time_frames > t.frames[-1]:
-                t.s, t.v = t.logged(time_frames + SIM_DT / 0.5)
+                t.s, t.v = t.logged(time_frames + SIM_DT / vocab.KEYFRAME_DT)
                 continue
             s_log, v_log = t.logged(time_frames)
-            _, v_next = t.logged(time_frames + SIM_DT / 0.5)
+            _, v_next = t.logged(time_frames + SIM_DT / vocab.KEYFRAME_DT)
             # the log's own acceleration, plus corrections of the position and speed errors
             a = (v_next - v_log) / SIM_DT + LOG_GAIN * (s_log - t.s) + (v_log - t.v) / 1.0
             s_ego = t.path.project(ego_point)
