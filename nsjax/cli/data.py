@@ -112,9 +112,8 @@ def _convert(args) -> int:
     input_path = args.input
     if args.source == "synthetic":
         raw = pathlib.Path(args.dataroot) if args.dataroot else pathlib.Path(args.out).with_name(pathlib.Path(args.out).name + "-nuscenes")
-        default_seconds = config.synthetic_seconds if args.suite == "default" else synthetic.SUITE_SECONDS[args.suite]
-        params = dict(num_scenes=args.num_scenes or config.synthetic_scenes, seed=config.synthetic_seed if args.seed is None else args.seed,
-                      seconds=args.seconds or default_seconds, families=synthetic.SUITES[args.suite])  # fmt: skip
+        params = convert.synthetic_params(config, suite=args.suite, num_scenes=args.num_scenes or None, seed=args.seed,
+                                          seconds=args.seconds or None)  # fmt: skip
         if not synthetic.is_complete(raw, **params, val_every=5):
             synthetic.generate(raw, progress=progress, **params)
         input_path = raw

@@ -94,6 +94,16 @@ def convert_source(source: str, out_dir, *, config=None, input_path=None, shard=
     return manifest
 
 
+def synthetic_params(config, *, suite: str = "default", num_scenes: int | None = None, seed: int | None = None,
+                     seconds: float | None = None) -> dict:  # fmt: skip
+    """`synthetic.generate` parameters of a suite (`synthetic.SUITES`): the given values, else the data config's
+    (`config`, the data section), a suite's own scene length (`synthetic.SUITE_SECONDS`) before the config's."""
+    return dict(num_scenes=num_scenes if num_scenes is not None else config.synthetic_scenes,
+                seed=seed if seed is not None else config.synthetic_seed,
+                seconds=seconds if seconds is not None else synthetic.SUITE_SECONDS.get(suite, config.synthetic_seconds),
+                families=synthetic.SUITES[suite])
+
+
 def synthetic_store(out_dir, *, num_scenes: int | None = None, seed: int | None = None, seconds: float | None = None,
                     config=None, progress: bool = True, suite: str = "default") -> pathlib.Path:  # fmt: skip
     """Synthetic scenes -> nuScenes-format dataset (out_dir/nuscenes) -> store (out_dir/store); returns the store dir.
@@ -103,10 +113,7 @@ def synthetic_store(out_dir, *, num_scenes: int | None = None, seed: int | None 
     this every time.
     """
     config = config if config is not None else data_config.get_section()
-    default_seconds = config.synthetic_seconds if suite == "default" else synthetic.SUITE_SECONDS[suite]
-    params = dict(num_scenes=num_scenes if num_scenes is not None else config.synthetic_scenes,
-                  seed=seed if seed is not None else config.synthetic_seed,
-                  seconds=seconds if seconds is not None else default_seconds, families=synthetic.SUITES[suite])  # fmt: skip
+    params = synthetic_params(config, suite=suite, num_scenes=num_scenes, seed=seed, seconds=seconds)
     out = pathlib.Path(out_dir)
     raw = out / "nuscenes"
     if not synthetic.is_complete(raw, **params, val_every=5):

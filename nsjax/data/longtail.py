@@ -34,7 +34,7 @@ import math
 import numpy as np
 
 from nsjax.data.synthetic_sim import (ARM, BOX, CAR_SIZES, EGO_SIZE, INNER, LANE_WIDTH, OUTER, PED_SIZE, ROAD_HALF,
-                                      SPEED_LIMIT, Actor, Path, Scene, lane_path, route)  # fmt: skip
+                                      SPEED_LIMIT, Actor, Path, Scene, _line, lane_path, route)  # fmt: skip
 
 FAMILIES = ("lead_stopped", "lead_braking", "cut_in_close", "ped_behind_parked", "cyclist_swerve", "oncoming_drift",
             "junction_red_runner", "lane_closed")  # fmt: skip
@@ -161,7 +161,7 @@ class LongTailScene(Scene):
     def _setup_cyclist_swerve(self, s0, v):
         p = self.params
         edge = self._lane_y(self.lane) - (LANE_WIDTH / 2 + 0.05)  # the ego lane's kerb edge, beside its corridor
-        path = Path.from_points(np.stack([np.linspace(-ARM, ARM, 2 * int(ARM) + 1), np.full(2 * int(ARM) + 1, edge)], -1))
+        path = Path.from_points(_line((-ARM, edge), (ARM, edge)))
         s = s0 + EGO_SIZE[0] / 2 + p["behind"] + (v - p["bike_speed"]) * 3.0  # the ego `behind` m back at t = 3 s
         bike = Actor("vehicle", "vehicle.bicycle", (1.8, 0.6, 1.7), path=path, s=s, v=p["bike_speed"], v0=p["bike_speed"],
                      ignores_ego=True)  # fmt: skip

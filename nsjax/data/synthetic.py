@@ -43,7 +43,7 @@ SCHEDULE = FAMILIES + ("cruise", "turn_right", "follow_brake", "turn_left", "tur
 # Named family schedules (`nsjax data convert --source synthetic --suite NAME`): the default training data, and
 # the long-tail suite of pre-crash scenarios (nsjax.data.longtail), every family in turn.
 SUITES = {"default": SCHEDULE, "longtail": longtail.FAMILIES}
-SUITE_SECONDS = {"default": 20.0, "longtail": longtail.SECONDS}
+SUITE_SECONDS = {"longtail": longtail.SECONDS}  # a suite's own scene length (the default one's: the data config's)
 LOCATION = "singapore-onenorth"  # the devkit accepts only the four nuScenes map names
 VERSION = "v1.0-synthetic"
 GENERATOR_FILE = "generator.json"  # completion marker with the generate() parameters

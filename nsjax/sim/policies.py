@@ -190,14 +190,12 @@ def learned_proposals(plan: np.ndarray, ctx: "pdm.Context") -> np.ndarray:
     return np.stack([laid_on_route(raw, ctx), raw])
 
 
-def checked_plans(records, learned: np.ndarray, contexts: list, targets: list, sides: list | None = None
-                  ) -> tuple[np.ndarray, list]:  # fmt: skip
+def checked_plans(records, learned: np.ndarray, contexts: list, targets: list, sides: list) -> tuple[np.ndarray, list]:
     """(S, T, 2) plans and their sources: per scene the best by pdm's check of the learned plan laid on the
     route ("learned"), the learned plan as it is ("learned path") and pdm-closed's proposals at the decided
     speeds (`targets`, m/s, `Planner.proposal_speeds`; None: pdm-closed's own) ("pdm k") at the decided lateral
     offsets (`sides`, m left +, `Planner.side_offsets`; as many per scene, so the batched rollout compiles
     once), the learned ones first on a tie (`pdm.choose`)."""
-    sides = [SIDE_FREE_OFFSETS] * len(records) if sides is None else sides
     props = [np.concatenate([learned_proposals(p, c), pdm.idm_proposals(
         c.line, c.forecast, c.speed, c.offset, offsets=offsets,
         targets=v)])
@@ -205,9 +203,16 @@ def checked_plans(records, learned: np.ndarray, contexts: list, targets: list, s
     picks, _ = pdm.check(contexts, props)
     # a learned pick is driven at its own length (a 6 s plan beyond the check's 4 s is the model's, not a
     # straight continuation of the checked part)
-    full = [(laid_on_route(p, c), p) for p, c in zip(learned, contexts)]
-    chosen = [f[i] if i < 2 else q[i] for f, q, i in zip(full, props, picks)]
+    chosen = [_driven(p, c, q, i) for p, c, q, i in zip(learned, contexts, props, picks)]
     return pdm.plans_for(records, chosen), [("learned", "learned path")[i] if i < 2 else f"pdm {i - 2}" for i in picks]
+
+
+def _driven(learned: np.ndarray, ctx: "pdm.Context", proposals: np.ndarray, pick: int) -> np.ndarray:
+    """The plan to drive for check pick `pick` of `proposals` (`checked_plans`' order): a learned one at the
+    learned plan's own length, laid on the route (0) or as it is (1); a rule-based one as proposed."""
+    if pick == 0:
+        return laid_on_route(learned, ctx)
+    return learned if pick == 1 else proposals[pick]
 
 
 def make_policy(name: str, *, config=None, workdir=None, store_shapes: dict | None = None):
