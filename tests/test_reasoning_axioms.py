@@ -51,6 +51,11 @@ def decide(r, s, rules=None):
      {"emergency_brake"}),
     # stopped car 10 m ahead, ego 5 m/s: within 5 + 25/6 + 3 = 12.2 m: approach at creep
     ("queue_approach", scene(5.0, [obj("vehicle", 10.0)]), ("yield", "creep", "safety"), {"queue_approach", "ttc_warning"}),
+    # a car parked 10 m ahead with its centre 1.6 m right of the ego's: its left edge at -1.6 + 0.95 = -0.65 m
+    # reaches 1.225 - 0.65 = 0.575 m into the corridor (<= a nudge's 1 m): passed on the left as a cone is
+    ("pass_parked", scene(5.0, [obj("vehicle", 10.0, -1.6)]), ("nudge_left", "slow", "safety"), {"nudge_left"}),
+    # ... and when the ego stands beside one 1 m ahead: no standstill gap, no hold
+    ("pass_parked_standing", scene(0.0, [obj("vehicle", 1.0, -1.6)]), ("nudge_left", "slow", "safety"), {"nudge_left"}),
     # cone in the right half of the corridor 12 m ahead: pass on the left (0.525 m shift <= 1 m)
     ("nudge_left", scene(5.0, [obj("traffic_cone", 12.0, -0.9)]), ("nudge_left", "slow", "safety"), {"nudge_left", "ttc_warning"}),
     ("nudge_right", scene(5.0, [obj("traffic_cone", 12.0, 0.9)]), ("nudge_right", "slow", "safety"), {"nudge_right", "ttc_warning"}),
@@ -86,6 +91,18 @@ def test_an_evasion_is_not_slowed_by_the_hazard_it_evades(axioms_only):
     # a vehicle coming the same way (a slower lead) is no evasion: the usual slow-down
     got, _ = decide(axioms_only, scene(10.0, [obj("vehicle", 15.0, 0.9, vx=2.0)]))
     assert got[0] != "nudge_right"
+
+
+def test_a_parked_car_is_passed_not_queued_behind(axioms_only):
+    got, trace = decide(axioms_only, scene(8.0, [obj("vehicle", 6.0, -1.6)]))  # TTC 0.75 s: no emergency stop
+    assert got == ("nudge_left", "slow", "safety")
+    assert not {"emergency_brake", "ttc_warning", "queue_approach", "queue_stop", "standstill_gap"} & set(trace["fired_axioms"])
+    # the left band taken by a car beside the ego: no pass, it is queued behind
+    got, trace = decide(axioms_only, scene(5.0, [obj("vehicle", 10.0, -1.6), obj("vehicle", 0.0, 2.6)]))
+    assert got == ("yield", "creep", "safety") and "queue_approach" in trace["fired_axioms"]
+    # reaching 1.225 - (-1.1 + 0.95) = 1.375 m into the corridor (more than a nudge): queued behind
+    got, trace = decide(axioms_only, scene(5.0, [obj("vehicle", 10.0, -1.1)]))
+    assert got == ("yield", "creep", "safety") and "queue_approach" in trace["fired_axioms"]
 
 
 def test_caps_record_what_lowered_the_speed(axioms_only):

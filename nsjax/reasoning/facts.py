@@ -583,7 +583,7 @@ def encode(scene: dict, config) -> Facts:
     hazards = []  # (category, Slot) of the kept in-path / entering objects
     for s, (cat, k) in enumerate(zip(categories, slot_values(g, keep, categories, P)), start=1):
         slots.append(kept[s - 1]["id"])
-        if k.in_path or k.entering:
+        if (k.in_path or k.entering) and not parked(cat, k, g):
             hazards.append((cat, k))
         dist = _clip_int(k.dist, MAX_DISTANCE)
         spd = _clip_int(round(k.speed), MAX_SPEED)
@@ -618,7 +618,8 @@ def encode(scene: dict, config) -> Facts:
             h = _clip_int(lead_gap / v * 10.0, MAX_HEADWAY)
             atoms.append(("headway", h))
             text.append(f"headway({h}).")
-    for name in unsafe_speeds(v, hazards, lead, config):
+    bounding_lead = None if lead is None or parked(categories[lead_slot - 1], lead, g) else lead
+    for name in unsafe_speeds(v, hazards, bounding_lead, config):
         atoms.append(("unsafe_speed", name))
         text.append(f"unsafe_speed({name}).")
     ev = _clip_int(round(v), MAX_SPEED)
@@ -650,6 +651,13 @@ def encode(scene: dict, config) -> Facts:
         text += [f"speed_limit({lim}).", f"limit_class({lc})."]
     corridor = Corridor(source=g["source"], line=g["line"], s=g["s"][keep], d=g["d"][keep])
     return Facts(atoms=atoms, text=text, slots=slots, command=command, current_speed=cur, corridor=corridor)
+
+
+def parked(category: str, k: Slot, g: dict) -> bool:
+    """A stopped vehicle that reaches into the path by no more than a nudge on a side whose band is clear: the
+    axioms pass it as a static obstacle (safety.lp A6a), so no speed is unsafe for it."""
+    return category == "vehicle" and k.in_path and k.attr == 1 and (
+        (k.passable_left and g["side_clear_left"]) or (k.passable_right and g["side_clear_right"]))
 
 
 def _bound_at(u: float, v: float, hazards: list, lead, config) -> int:

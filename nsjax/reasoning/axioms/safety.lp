@@ -30,7 +30,7 @@ standing :- current_speed(zero).
 % A1 emergency braking: an object in or entering the path closes in under
 % ttc_emergency (none, a constant, never compares below an integer), unless
 % it is an oncoming vehicle that A1b evades.
-fired(emergency_brake) :- hazard(S), o_ttc(S,T), T < k_ttc_emergency, not evaded(S).
+fired(emergency_brake) :- hazard(S), o_ttc(S,T), T < k_ttc_emergency, not bypassed(S).
 acand(emergency_brake, emergency_stop, zero, emergency) :- fired(emergency_brake).
 
 % A1b evading an oncoming vehicle: braking alone does not avoid a vehicle that
@@ -44,13 +44,14 @@ oncoming(S) :- hazard(S), o_cat(S,vehicle), o_attr(S,moving), o_head(S,H), H <= 
 evade(S,right) :- oncoming(S), o_ttc(S,T), T < k_ttc_safety, evadable(S,right), side_clear(right).
 evade(S,left) :- oncoming(S), o_ttc(S,T), T < k_ttc_safety, evadable(S,left), side_clear(left), not evade(S,right).
 evaded(S) :- evade(S,_).
+bypassed(S) :- evaded(S).
 evades(right) :- evade(_,right).
 fired(evade_oncoming) :- evaded(S).
 acand(evade_oncoming, nudge_right, current, emergency) :- evades(right).
 acand(evade_oncoming, nudge_left, current, emergency) :- evade(_,left), not evades(right).
 
 % A2 standstill gap: something in the path closer than min_gap: hold still.
-fired(standstill_gap) :- in_path(S), o_dist(S,D), D < k_min_gap.
+fired(standstill_gap) :- in_path(S), o_dist(S,D), D < k_min_gap, not parked(S).
 acand(standstill_gap, yield, zero, safety) :- fired(standstill_gap).
 
 % A3 vulnerable road users in or entering the path within stopping distance:
@@ -63,17 +64,24 @@ acand(yield_vru_stop, yield, zero, safety) :- fired(yield_vru_stop).
 
 % A4 TTC warning: closing in under ttc_safety: slow down before it is an emergency (not
 % for a vehicle that A1b evades: slowing down does not avoid it; nor does A5 follow it).
-fired(ttc_warning) :- hazard(S), o_ttc(S,T), T < k_ttc_safety, not evaded(S).
+fired(ttc_warning) :- hazard(S), o_ttc(S,T), T < k_ttc_safety, not bypassed(S).
 acand(ttc_warning, A, slow, safety) :- fired(ttc_warning), route(A).
 
 % A5 safe following: time headway to a closing lead vehicle under headway_min
 % (the encoder states a headway only while the ego gains on its lead).
-fired(safe_following) :- lead(S), headway(H), H < k_headway_min, not evaded(S).
+fired(safe_following) :- lead(S), headway(H), H < k_headway_min, not bypassed(S).
 acand(safe_following, A, slow, safety) :- fired(safe_following), route(A).
 
+% A6a passing a parked vehicle: a stopped vehicle that reaches into the path by no more than a nudge
+% (the encoder's passable: parked at the kerb or standing in the next lane; one queued in the ego's lane
+% stands across it) on a side whose band is clear is passed as a static obstacle is (A7), not queued
+% behind: A1, A2, A4, A5, A6 and A6b stand down for it.
+parked(S) :- in_path(S), o_cat(S,vehicle), o_attr(S,stopped), passable(S,L), side_clear(L).
+bypassed(S) :- parked(S).
+
 % A6 queueing behind a stopped vehicle in the path: approach at creep within
-% the stopping distance, stop inside queue_gap. Vehicles are not nudged around.
-stopped_vehicle(S) :- in_path(S), o_cat(S,vehicle), o_attr(S,stopped).
+% the stopping distance, stop inside queue_gap.
+stopped_vehicle(S) :- in_path(S), o_cat(S,vehicle), o_attr(S,stopped), not parked(S).
 fired(queue_approach) :- stopped_vehicle(S), within_stop(S).
 acand(queue_approach, A, creep, safety) :- fired(queue_approach), give_way(A).
 fired(queue_stop) :- stopped_vehicle(S), o_dist(S,D), D < k_queue_gap.
@@ -82,7 +90,7 @@ acand(queue_stop, yield, zero, safety) :- fired(queue_stop).
 % A6b standing still: a standing ego stays standing while a non-moving
 % vehicle (a queue) or a vulnerable road user is in or entering its path
 % within hold_distance; it moves off once the way is clear.
-holds_ego(S) :- in_path(S), o_cat(S,vehicle), not o_attr(S,moving), o_dist(S,D), D < k_hold_distance.
+holds_ego(S) :- in_path(S), o_cat(S,vehicle), not o_attr(S,moving), o_dist(S,D), D < k_hold_distance, not parked(S).
 holds_ego(S) :- hazard(S), o_cat(S,C), vru(C), o_dist(S,D), D < k_hold_distance.
 fired(standstill_hold) :- standing, holds_ego(S).
 acand(standstill_hold, yield, zero, safety) :- fired(standstill_hold).
@@ -94,6 +102,7 @@ acand(standstill_hold, yield, zero, safety) :- fired(standstill_hold).
 near_path(S) :- in_path(S), o_dist(S,D), D < k_static_detect.
 near_path(S) :- in_path(S), within_stop(S).
 obstacle(S) :- near_path(S), o_cat(S,C), static_cat(C), not o_attr(S,moving).
+obstacle(S) :- near_path(S), parked(S).
 has_obstacle :- obstacle(S).
 side_blocked(L) :- obstacle(S), side(L), not passable(S,L).
 side_blocked(L) :- has_obstacle, side(L), not side_clear(L).
