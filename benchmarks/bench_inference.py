@@ -10,6 +10,11 @@ host. "Decide + plan" first turns the frame into the scene contract
 facts, rules, validation, Clingo), then plans with that decision. The
 budgets: nuScenes keyframes arrive at 2 Hz (500 ms), the paper reports
 10 FPS (100 ms); headroom = budget / p99.
+
+The batched online loop decides each frame of a batch, then plans the
+batch: its frames/s against planning the same batches alone. It is timed
+here, not in every `nsjax eval`, so an evaluation spends its time on the
+metrics and a throughput figure is measured beside the others it compares to.
 """
 
 from __future__ import annotations
@@ -47,6 +52,50 @@ def _one(tree):
     return jax.tree.map(lambda x: np.asarray(x)[None], tree)
 
 
+def loop_throughput(config, model, store, *, frames: int, batch_size: int) -> dict:
+    """Frames/s of the online loop on the first `frames` frames: decide each frame, then plan the batch.
+
+    The reasoner (config.reasoning, the template extractor) is warmed up on
+    one frame and the planner compiled before the clock starts.
+    """
+    from nsjax import types
+    from nsjax.evaluate import predict
+    from nsjax.evaluate.scoring import decisions_from_codes, plan_all, take
+    from nsjax.reasoning import Reasoner, scene_from_sample
+
+    n = min(int(frames), len(store))
+    reasoner = Reasoner(config.reasoning, "template")
+    samples = store.samples(np.arange(n))
+    reasoner.decide(scene_from_sample(store.sample(0)), trace_facts=False)
+    forward = predict.make_forward(model)
+    first = slice(0, min(n, batch_size))
+    dummy = types.Decision(*(np.zeros(n, np.int32),) * 3, valid=np.ones(n, bool))
+    plan_all(model, take(samples, first), take(dummy, first), batch_size=batch_size, forward=forward)  # compile
+    reason_s = plan_s = 0.0
+    for s in range(0, n, batch_size):
+        idx = np.arange(s, min(s + batch_size, n))
+        t0 = time.perf_counter()
+        scenes = [scene_from_sample(store.sample(int(i))) for i in idx]
+        codes = np.array([reasoner.decide(scene, trace_facts=False).codes for scene in scenes], np.int32).T
+        t1 = time.perf_counter()
+        for _ in predict.plan_batches(model, [(take(samples, idx), decisions_from_codes(codes))], batch_size=batch_size,
+                                      forward=forward):  # fmt: skip
+            pass
+        plan_s += time.perf_counter() - t1
+        reason_s += t1 - t0
+    return {"frames": n, "batch_size": batch_size, "loop_frames_per_s": n / (reason_s + plan_s),
+            "planner_frames_per_s": n / plan_s, "reasoning_ms_per_frame": 1e3 * reason_s / n}
+
+
+def loop_row(loop: dict) -> dict:
+    """The batched loop's frames/s against its planner's alone (a ratio below 1: the reasoning's share)."""
+    return C.row("inference_batched_loop_vs_planner", loop["loop_frames_per_s"] / loop["planner_frames_per_s"], "x",
+                 a=f"decide each frame, then plan the batch of {loop['batch_size']} (frames/s)",
+                 b="plan the same batches alone (frames/s)", a_value=loop["loop_frames_per_s"],
+                 b_value=loop["planner_frames_per_s"], unit_ab="frames/s",
+                 reasoning_ms_per_frame=loop["reasoning_ms_per_frame"], frames=loop["frames"])  # fmt: skip
+
+
 def run(*, quick: bool = False, tiny: bool = False) -> list[dict]:
     from nsjax import types
     from nsjax.data.store import open_store
@@ -60,7 +109,8 @@ def run(*, quick: bool = False, tiny: bool = False) -> list[dict]:
                                                   seconds=12.0 if tiny else C.SYNTH_SECONDS, config=config)  # fmt: skip
     store = open_store(store_dir)
     table = load_decisions(decisions_dir)
-    forward = make_forward(model_lib.build_model(config, model_lib.fit_anchors(config, store_dir)))
+    model = model_lib.build_model(config, model_lib.fit_anchors(config, store_dir))
+    forward = make_forward(model)
     samples = [store.sample(i % len(store)) for i in range(frames)]
     tokens = np.asarray(store.tokens)
     reasoner = Reasoner(config.reasoning, "template")
@@ -98,6 +148,10 @@ def run(*, quick: bool = False, tiny: bool = False) -> list[dict]:
     rows.append(C.row("inference_decide_plan_vs_planner", full["p50_ms"] / plan["p50_ms"], "x",
                       a="decide + plan p50 (ms)", b="planner alone p50 (ms)", a_value=full["p50_ms"], b_value=plan["p50_ms"],
                       unit_ab="ms"))  # fmt: skip
+    loop = loop_throughput(config, model, store, frames=16 if tiny else 256, batch_size=8 if tiny else 64)
+    C.log(f"inference: batched loop {loop['loop_frames_per_s']:.0f} frames/s, planner in it "
+          f"{loop['planner_frames_per_s']:.0f} frames/s, reasoning {loop['reasoning_ms_per_frame']:.2f} ms/frame")
+    rows.append(loop_row(loop))
     return rows
 
 

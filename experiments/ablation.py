@@ -131,14 +131,11 @@ def feasible_fraction(feasibility: dict) -> float:
     return 1.0 - feasibility["share_infeasible"]
 
 
-def evaluate_on(config, workdir, store, decisions, out_dir, *, throughput: bool) -> dict:
+def evaluate_on(config, workdir, store, decisions, out_dir) -> dict:
     from nsjax.evaluate import run as run_lib
 
-    c = config.copy_and_resolve_references()
-    if not throughput:
-        c.eval.throughput_frames = 0
-    r = run_lib.evaluate_store(c, workdir, store_dir=store, decisions_dir=decisions, out_dir=out_dir,
-                               split=pathlib.Path(store).name, measure_reasoning=throughput, verbose=False)
+    r = run_lib.evaluate_store(config, workdir, store_dir=store, decisions_dir=decisions, out_dir=out_dir,
+                               split=pathlib.Path(store).name, verbose=False)
     keep = {k: r[k] for k in TABLE_KEYS if k in r}
     keep["feasible_fraction"] = feasible_fraction(r["feasibility"])
     keep["throughput"] = r["throughput"]
@@ -263,7 +260,6 @@ def main(argv=None) -> int:
     out = pathlib.Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     base = budget_config(budget)
-    base.eval.throughput_frames = budget["throughput_frames"]
     t_start = time.perf_counter()
     transfer = [x for x in args.transfer_from.split(",") if x]
     data = prepare_data(base, budget, stores=pathlib.Path(args.stores), shared=pathlib.Path(args.shared), parts=parts,
@@ -296,11 +292,10 @@ def main(argv=None) -> int:
                     continue  # resumed: already trained and evaluated
                 c = run_config(base, variant, seed, train_store, train_dec, test_store, test_dec)
                 info = train_variant(c, wd)
-                first = seed == budget["seeds"][0]
                 if setting in parts:
-                    info["test"] = evaluate_on(c, wd, test_store, test_dec, wd / "eval-test", throughput=first)
+                    info["test"] = evaluate_on(c, wd, test_store, test_dec, wd / "eval-test")
                 if "mini" in parts:
-                    info["mini"] = evaluate_on(c, wd, data["mini"][2], data["mini"][3], wd / "eval-mini", throughput=False)
+                    info["mini"] = evaluate_on(c, wd, data["mini"][2], data["mini"][3], wd / "eval-mini")
                 results["runs"].setdefault(setting, {})[key] = info
                 print(f"ablation: {setting} {key}: trained {info['seconds']:.0f} s, loss {info['final_loss']:.3f}"
                       + (f", test L2 avg {info['test']['l2_avg']:.3f} m" if "test" in info else "")

@@ -90,7 +90,7 @@ def evaluated(config, workdir: pathlib.Path, out: pathlib.Path) -> tuple[dict, n
     """(metrics.json dict, chosen plans (N, T, 2), tokens (N,)) of `workdir`'s latest checkpoint on its val store."""
     data = workdir / "data" / "val"
     metrics = evaluate_run.evaluate_store(config, workdir, store_dir=data / "store", decisions_dir=data / "decisions",
-                                          out_dir=out, measure_reasoning=False, verbose=False)
+                                          out_dir=out, verbose=False)
     with np.load(out / "predictions.npz") as z:
         return metrics, z["chosen"], z["token"]
 

@@ -149,7 +149,7 @@ def mini_metrics(config, wd: pathlib.Path, mini_store, decisions) -> dict:
         m = json.loads(done.read_text())
         return {**{k: m[k] for k in ablation.TABLE_KEYS if k in m}, "feasible_fraction": ablation.feasible_fraction(m["feasibility"]),
                 "frames": m["provenance"]["stp3"]["samples_evaluated"]}  # fmt: skip
-    return ablation.evaluate_on(config, wd, mini_store, decisions, wd / "eval-mini", throughput=False)
+    return ablation.evaluate_on(config, wd, mini_store, decisions, wd / "eval-mini")
 
 
 def unseen_subset(runs: pathlib.Path, seeds, mini_store, shared: pathlib.Path) -> dict:

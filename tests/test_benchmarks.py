@@ -38,7 +38,7 @@ EXPECTED = {
                 "decoder_attention", "heads", "bicycle_model", "losses", "optimizer", "host", "step")},
     "inference": {"inference_planner_headroom_10fps", "inference_planner_headroom_2hz",
                   "inference_decide_plan_headroom_10fps", "inference_decide_plan_headroom_2hz",
-                  "inference_decide_plan_vs_planner"},
+                  "inference_decide_plan_vs_planner", "inference_batched_loop_vs_planner"},
     "reasoning": {"reasoning_fixed_rules_vs_paper_5ms", "reasoning_template_every_frame_vs_paper_5ms",
                   "reasoning_template_rules_solve_vs_paper_5ms",
                   "precompute_template_vs_2hz"},

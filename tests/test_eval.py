@@ -22,7 +22,7 @@ from tests.conftest import REPO_ROOT
 SMOKE = REPO_ROOT / "experiments" / "smoke.py"
 TINY = ("inputs.train_scenes=2", "inputs.val_scenes=1", "data.synthetic_seconds=10.0", "model.d_model=16",
         "model.num_heads=2", "train.num_steps=2", "train.warmup_steps=1", "train.log_every=1",
-        "train.checkpoint_every=2", "eval.batch_size=16", "eval.throughput_frames=8")
+        "train.checkpoint_every=2", "eval.batch_size=16")
 
 
 def tiny_args(workdir) -> list[str]:
@@ -137,12 +137,9 @@ def test_provenance_and_throughput(evaluated):
     assert p["stp3"]["samples_evaluated"] == int(evaluated["pred"]["gt_valid"].all(axis=1).sum())
     assert p["model"] == {"use_kbm": True, "use_asp": True}
     t = m["throughput"]
-    assert t["frames"] == len(store) and t["batch_size"] == config.eval.batch_size
-    assert t["planner_frames_per_s"] > 0 and t["extractor"] == "template" and t["loop_frames"] == min(8, len(store))
-    # The loop's frames/s is the harmonic combination of its two parts.
-    inv = 1 / t["reasoning_frames_per_s"] + 1 / t["planner_in_loop_frames_per_s"]
-    assert t["with_reasoning_frames_per_s"] == pytest.approx(1 / inv, rel=1e-6)
-    assert t["reasoning_ms_per_frame"] == pytest.approx(1e3 / t["reasoning_frames_per_s"], rel=1e-6)
+    assert t["frames"] == len(store) and t["batch_size"] == config.eval.batch_size and t["planner_frames_per_s"] > 0
+    # the online loop with the reasoning engine is timed by benchmarks/bench_inference.py, not by each evaluation
+    assert set(t) == {"planner_frames_per_s", "frames", "batch_size", "devices"}
 
 
 def test_predictions_carry_the_decisions_and_the_command_mode(evaluated):
@@ -173,7 +170,7 @@ def test_printed_table1(evaluated):
     for label, key in (("L2 (m)", "l2"), ("Col. (%)", "col"), ("TPC (m)", "tpc"), ("TPC-sc (m)", "tpc_scene")):
         np.testing.assert_allclose(rows[label], [m[f"{key}_1s"], m[f"{key}_2s"], m[f"{key}_3s"], m[f"{key}_avg"]],
                                    atol=5e-4)
-    assert "frames/s" in out and "with the reasoning engine" in out
+    assert "nsjax eval: planner" in out and "frames/s" in out and "with the reasoning engine" not in out
     assert f"wrote {evaluated['out'] / 'metrics.json'}" in out
 
 

@@ -9,8 +9,5 @@ def get_section() -> ml_collections.ConfigDict:
     c = ml_collections.ConfigDict()
     c.batch_size = 64  # planning batch; the last one is padded so the forward compiles once
     c.split = "val"  # which prepared inputs to evaluate: "val" | "train"
-    # Frames of the online-loop throughput test (reasoning engine decides each frame, then the planner
-    # plans the batch); 0 skips it. 256 frames take ~1-3 s of reasoning on one core.
-    c.throughput_frames = 256
     c.disable_axiom = ""  # counterfactual: re-decide and re-plan the split without this axiom ("" = none)
     return c

@@ -4,10 +4,10 @@ Writes under `WORKDIR/eval/` (or `out_dir`):
   metrics.json      the "stp3" protocol with both TPC modes (`tpc_*` MomAD's,
                     `tpc_scene_*` scene-reset), the "uniad" L2 and collision
                     values (`uniad_*`), the per-step curves behind them
-                    (`per_step`), kinematic feasibility, inference throughput
-                    (planner alone over the split, and the online loop with the
-                    reasoning engine deciding each frame first on `loop_frames`
-                    frames), provenance (checkpoint step, data manifest, each
+                    (`per_step`), kinematic feasibility, the planner's
+                    throughput over the split (the online loop with the
+                    reasoning engine is a benchmark: benchmarks/bench_inference.py),
+                    provenance (checkpoint step, data manifest, each
                     protocol's record), the rule report; with `disable_axiom`,
                     a `counterfactual` entry; `decisions`, how the decisions agree
                     with the driver's GT future (`nsjax.reasoning.score`).
@@ -26,18 +26,17 @@ from __future__ import annotations
 import json
 import os
 import pathlib
-import time
 
 import jax
 import numpy as np
 
-from nsjax import io, types
+from nsjax import io
 from nsjax.data import store as store_lib
 from nsjax.data import decisions as decisions_lib, perception as perception_lib
 from nsjax.data.decisions import read_traces
 from nsjax.evaluate import counterfactual as cf, explain, predict
 from nsjax.evaluate.scoring import EvaluationError, decisions_from_codes, load_decisions, plan_all, score, take
-from nsjax.reasoning import Reasoner, scene_from_sample, score as decision_score
+from nsjax.reasoning import score as decision_score
 from nsjax.workdir import checkpoint, inputs as inputs_lib
 from nsjax.workdir.config import check_config
 
@@ -71,40 +70,6 @@ def table1(result: dict, *, tpc_key: str = "tpc", scene_tpc: bool = True) -> str
         vals = [result.get(f"{key}_{h}s", float("nan")) for h in seconds] + [result.get(f"{key}_avg", float("nan"))]
         rows.append(f"{label:12}" + "".join(f"{v:8.3f}" for v in vals))
     return "\n".join(rows)
-
-
-def reasoning_throughput(config, model, store, *, frames: int, batch_size: int, forward=None) -> dict:
-    """Frames/s of the whole online loop on the first `frames` frames: decide each frame, then plan the batch.
-
-    The reasoner (config.reasoning, extractor config.inputs.extractor) is
-    built and warmed up on one frame before the clock starts; the planner's
-    compile is outside the clock too.
-    """
-    n = min(int(frames), len(store))
-    if n == 0:
-        raise EvaluationError("reasoning_throughput: the store is empty")
-    reasoner = Reasoner(config.reasoning, config.inputs.extractor)
-    samples = store.samples(np.arange(n))
-    reasoner.decide(scene_from_sample(store.sample(0)), trace_facts=False)
-    forward = forward if forward is not None else predict.make_forward(model)
-    dummy = types.Decision(*(np.zeros(n, np.int32),) * 3, valid=np.ones(n, bool))
-    plan_all(model, take(samples, slice(0, min(n, batch_size))), take(dummy, slice(0, min(n, batch_size))),
-             batch_size=batch_size, forward=forward)  # compile outside the clock
-    reason_s = plan_s = 0.0
-    for s in range(0, n, batch_size):
-        idx = np.arange(s, min(s + batch_size, n))
-        t0 = time.perf_counter()
-        codes = np.array([reasoner.decide(scene_from_sample(store.sample(int(i))), trace_facts=False).codes for i in idx],
-                         np.int32).T
-        t1 = time.perf_counter()
-        for _ in predict.plan_batches(model, [(take(samples, idx), decisions_from_codes(codes))], batch_size=batch_size,
-                                      forward=forward):
-            pass
-        plan_s += time.perf_counter() - t1
-        reason_s += t1 - t0
-    return {"loop_frames": n, "reasoning_frames_per_s": n / reason_s, "planner_in_loop_frames_per_s": n / plan_s,
-            "with_reasoning_frames_per_s": n / (reason_s + plan_s), "reasoning_ms_per_frame": 1e3 * reason_s / n,
-            "extractor": config.inputs.extractor}
 
 
 # --- evaluation ------------------------------------------------------------------------------
@@ -145,7 +110,7 @@ def _check_decided_on(store, decisions_dir) -> None:
 
 def evaluate_store(config, workdir, *, store_dir, decisions_dir, out_dir=None, split: str = "val",
                    disable_axiom: str | None = None, model=None, step: int | None = None,
-                   measure_reasoning: bool = True, verbose: bool = True, perception=None,
+                   verbose: bool = True, perception=None,
                    score_threshold: float = 0.0, abstract_model=None) -> dict:
     """Plans and scores every sample of the store at `store_dir` with the decisions in `decisions_dir`.
 
@@ -179,9 +144,6 @@ def evaluate_store(config, workdir, *, store_dir, decisions_dir, out_dir=None, s
     collided = result.pop("_per_frame")["collided"]
     result["throughput"] = {"planner_frames_per_s": len(store) / plan_seconds, "frames": len(store), "batch_size": bs,
                             "devices": [str(d) for d in jax.devices()]}
-    if measure_reasoning and int(config.eval.throughput_frames) > 0:
-        result["throughput"].update(reasoning_throughput(config, model, store, frames=config.eval.throughput_frames,
-                                                         batch_size=bs, forward=forward))
     result["provenance"] = {
         "checkpoint_step": step, "workdir": str(workdir), "split": split, "store": str(store_dir),
         "decisions": str(decisions_dir), "data_manifest": store.manifest, **prov,
@@ -213,12 +175,7 @@ def evaluate_store(config, workdir, *, store_dir, decisions_dir, out_dir=None, s
         print(f"nsjax eval: {len(store)} {split} frames, checkpoint step {step} (stp3 protocol; TPC mode momad, "
               "TPC-sc mode scene)")
         print(table1(result))
-        t = result["throughput"]
-        line = f"nsjax eval: planner {t['planner_frames_per_s']:.0f} frames/s"
-        if "with_reasoning_frames_per_s" in t:
-            line += (f", with the reasoning engine {t['with_reasoning_frames_per_s']:.0f} frames/s "
-                     f"({t['reasoning_ms_per_frame']:.2f} ms/frame reasoning, {t['loop_frames']} frames)")
-        print(line)
+        print(f"nsjax eval: planner {result['throughput']['planner_frames_per_s']:.0f} frames/s")
         print(f"nsjax eval: wrote {out / 'metrics.json'}, {out / 'predictions.npz'}"
               + (f", {out / 'rule_report.json'}" if traces is not None else ""))
     return result
@@ -247,4 +204,4 @@ def evaluate(config, workdir, *, split: str | None = None, disable_axiom: str | 
 
 
 __all__ = ["EvaluationError", "decisions_from_codes", "evaluate", "evaluate_store", "horizons", "load_decisions",
-           "plan_all", "read_traces", "reasoning_throughput", "score", "table1", "take"]
+           "plan_all", "read_traces", "score", "table1", "take"]
