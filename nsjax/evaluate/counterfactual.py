@@ -18,6 +18,7 @@ grounds, and `ablated_reasoner` installs it into a stock `Reasoner`.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import json
 import pathlib
@@ -149,47 +150,75 @@ def _delta(after: dict | None, before: dict | None, keys) -> dict | None:
     return {k: after[k] - before[k] for k in keys}
 
 
-def evaluate_disabled(config, model, store, samples, decisions, plans, traces, *, axiom: str, out_dir, batch_size: int,
-                      base: dict, forward=None) -> dict:
+@dataclasses.dataclass(frozen=True)
+class Counterfactual:
+    """The split re-decided and re-planned without one axiom, before anything is written (`write_counterfactual`).
+
+    Attributes:
+      summary: the JSON-ready `counterfactual` entry of metrics.json, less where its files went ("written").
+      tokens: (N,) sample tokens in store order.
+      codes: (3, N) int32 action / speed / tier codes of `nsjax.vocab` decided without the axiom.
+      traces: the N decision traces (`nsjax.reasoning.Decision.trace` dicts) of those decisions.
+      chosen: (N, T, 2) m, the plans conditioned on them; chosen_mode (N,) their modes.
+      changed: (N,) bool, the decision's action or speed differs from the original one.
+      plan_change_m: (N,) m, the largest change of each frame's plan.
+      extractor: the rule extractor the reasoner ran (recorded in the decisions' manifest).
+    """
+
+    summary: dict
+    tokens: list
+    codes: np.ndarray
+    traces: list
+    chosen: np.ndarray
+    chosen_mode: np.ndarray
+    changed: np.ndarray
+    plan_change_m: np.ndarray
+    extractor: str
+
+
+def _axiom_frames(traces, tokens, axiom: str) -> tuple[np.ndarray | None, np.ndarray | None]:
+    """(fired, won): (N,) bool where `axiom` fired / won in the original traces; (None, None) without traces."""
+    if traces is None:
+        return None, None
+    fired = np.array([axiom in traces.get(t, {}).get("fired_axioms", []) for t in tokens])
+    won = np.array([traces.get(t, {}).get("winner", {}).get("source") == f"axiom:{axiom}" for t in tokens])
+    return fired, won
+
+
+def _transitions(decisions, codes, changed) -> dict:
+    """{"action/speed -> action/speed": frames} of the changed decisions, most frequent first."""
+    counts: dict = {}
+    for i in np.flatnonzero(changed):
+        key = (f"{vocab.ACTIONS[decisions.action[i]]}/{vocab.SPEEDS[decisions.speed[i]]} -> "
+               f"{vocab.ACTIONS[codes[0, i]]}/{vocab.SPEEDS[codes[1, i]]}")
+        counts[key] = counts.get(key, 0) + 1
+    return dict(sorted(counts.items(), key=lambda kv: -kv[1]))
+
+
+def evaluate_disabled(config, model, store, samples, decisions, plans, traces, *, axiom: str, batch_size: int,
+                      base: dict, forward=None) -> Counterfactual:
     """Re-decides the split without `axiom`, re-plans it, and compares with the original decisions' plans.
 
     "Mattered" frames are those whose decision (action or speed) changed
     without the axiom; the metrics are compared there (L2 and collision
     per frame) and over the whole split (every metric, TPC included).
-    Writes `out_dir/counterfactual-<axiom>/` (decisions store with traces,
-    predictions.npz) and returns the JSON-ready summary.
+    Writes nothing: `write_counterfactual` writes its folder.
     """
     extractor = str(config.inputs.extractor)
     reasoner = ablated_reasoner(config.reasoning, axiom, extractor)
     t0 = time.perf_counter()
     codes, cf_traces = redecide(store, reasoner, extractor=extractor)
     decide_s = time.perf_counter() - t0
-    cf = decisions_from_codes(codes)
-    cf_plans, _ = plan_all(model, samples, cf, batch_size=batch_size, forward=forward)
+    cf_plans, _ = plan_all(model, samples, decisions_from_codes(codes), batch_size=batch_size, forward=forward)
     before, after = np.asarray(plans["chosen"]), np.asarray(cf_plans["chosen"])
     changed = (codes[0] != np.asarray(decisions.action)) | (codes[1] != np.asarray(decisions.speed))
     moved = np.abs(after - before).max(axis=(1, 2))  # m, largest change of each frame's plan
     tokens = [str(t) for t in store.tokens]
-    fired = won = None
-    if traces is not None:
-        fired = np.array([axiom in traces.get(t, {}).get("fired_axioms", []) for t in tokens])
-        won = np.array([traces.get(t, {}).get("winner", {}).get("source") == f"axiom:{axiom}" for t in tokens])
-    transitions: dict = {}
-    for i in np.flatnonzero(changed):
-        key = (f"{vocab.ACTIONS[decisions.action[i]]}/{vocab.SPEEDS[decisions.speed[i]]} -> "
-               f"{vocab.ACTIONS[codes[0, i]]}/{vocab.SPEEDS[codes[1, i]]}")
-        transitions[key] = transitions.get(key, 0) + 1
+    fired, won = _axiom_frames(traces, tokens, axiom)
     full_after = score(config, samples, after)
     full_after.pop("_provenance")
     sub_before = _subset_metrics(config, samples, before, changed)
     sub_after = _subset_metrics(config, samples, after, changed)
-    out = pathlib.Path(out_dir) / f"counterfactual-{axiom}"
-    dstore.write_decisions(out / "decisions", tokens, codes[0], codes[1], codes[2],
-                           manifest={"disabled_axiom": axiom, "extractor": extractor, "traces": "traces.jsonl"})
-    io.write_text(out / "decisions" / "traces.jsonl",
-                  "".join(json.dumps({"token": t, "trace": tr}, separators=(",", ":")) + "\n" for t, tr in zip(tokens, cf_traces)))
-    io.savez(out / "predictions.npz", token=np.asarray(tokens, str), chosen=after, chosen_mode=cf_plans["chosen_mode"],
-             action=codes[0], speed=codes[1], tier=codes[2], changed=changed, plan_change_m=moved)
     summary = {
         "axiom": axiom,
         "frames": len(tokens),
@@ -198,7 +227,7 @@ def evaluate_disabled(config, model, store, samples, decisions, plans, traces, *
         "mattered_frames": int(changed.sum()),  # the decision changed without the axiom
         "plan_changed_frames": int((moved > 1e-6).sum()),
         "mean_plan_change_m": float(moved[changed].mean()) if changed.any() else 0.0,
-        "decision_transitions": dict(sorted(transitions.items(), key=lambda kv: -kv[1])),
+        "decision_transitions": _transitions(decisions, codes, changed),
         "on_mattered_frames": {"with_axiom": sub_before, "without_axiom": sub_after,
                                "change": _delta(sub_after, sub_before, _COMPARED)},
         "split": {"without_axiom": {k: full_after[k] for k in _SPLIT_WIDE},
@@ -206,14 +235,44 @@ def evaluate_disabled(config, model, store, samples, decisions, plans, traces, *
         "rule_report_without_axiom": explain.rule_report(cf_traces),
         "decide_seconds": decide_s,
         "uses_decisions": bool(config.model.use_asp),
-        "written": str(out),
     }
-    print(f"nsjax eval: without axiom {axiom!r}: decision changed on {summary['mattered_frames']} of {len(tokens)} frames "
-          f"(fired on {summary['fired_frames']}), plans changed on {summary['plan_changed_frames']}; wrote {out}")
+    return Counterfactual(summary=summary, tokens=tokens, codes=codes, traces=cf_traces, chosen=after,
+                          chosen_mode=cf_plans["chosen_mode"], changed=changed, plan_change_m=moved,
+                          extractor=extractor)
+
+
+def folder(out_dir, axiom: str) -> pathlib.Path:
+    """Where the counterfactual without `axiom` is written beside the evaluation's own files."""
+    return pathlib.Path(out_dir) / f"counterfactual-{axiom}"
+
+
+def write_counterfactual(report: Counterfactual, out_dir) -> pathlib.Path:
+    """Writes `folder(out_dir, axiom)`: the decisions store with its traces, and predictions.npz; returns the folder."""
+    out = folder(out_dir, report.summary["axiom"])
+    tokens, codes = report.tokens, report.codes
+    dstore.write_decisions(out / "decisions", tokens, codes[0], codes[1], codes[2],
+                           manifest={"disabled_axiom": report.summary["axiom"], "extractor": report.extractor,
+                                     "traces": "traces.jsonl"})
+    io.write_text(out / "decisions" / "traces.jsonl",
+                  "".join(json.dumps({"token": t, "trace": tr}, separators=(",", ":")) + "\n"
+                          for t, tr in zip(tokens, report.traces)))
+    io.savez(out / "predictions.npz", token=np.asarray(tokens, str), chosen=report.chosen,
+             chosen_mode=report.chosen_mode, action=codes[0], speed=codes[1], tier=codes[2], changed=report.changed,
+             plan_change_m=report.plan_change_m)
+    return out
+
+
+def summary_lines(summary: dict, written) -> list[str]:
+    """What `nsjax eval` prints about a counterfactual: how many decisions and plans changed, and the change."""
+    lines = [f"nsjax eval: without axiom {summary['axiom']!r}: decision changed on {summary['mattered_frames']} of "
+             f"{summary['frames']} frames (fired on {summary['fired_frames']}), plans changed on "
+             f"{summary['plan_changed_frames']}; wrote {written}"]
     ch = summary["on_mattered_frames"]["change"]
     if ch is not None:
-        print("  change on those frames: " + ", ".join(f"{k} {v:+.3f}" for k, v in ch.items()))
-    return summary
+        lines.append("  change on those frames: " + ", ".join(f"{k} {v:+.3f}" for k, v in ch.items()))
+    return lines
 
-__all__ = ["AXIOM_HEADS", "AblatedEngine", "AxiomError", "ablate_program", "ablated_reasoner", "axiom_names", "check_axiom",
-           "evaluate_disabled", "redecide"]
+
+__all__ = ["AXIOM_HEADS", "AblatedEngine", "AxiomError", "Counterfactual", "ablate_program", "ablated_reasoner",
+           "axiom_names", "check_axiom", "evaluate_disabled", "folder", "redecide", "summary_lines",
+           "write_counterfactual"]
