@@ -491,3 +491,20 @@ def test_every_rule_based_policy_is_a_loop_policy_and_only_pdm_reads_the_maps():
         assert isinstance(policy, loop_lib.Policy) and policy.name == name
         assert isinstance(policy, loop_lib.MapReadingPolicy) == (name == "pdm-closed")
     assert not isinstance(object(), loop_lib.Policy)
+
+
+def test_scene_state_starts_on_the_log_and_advances_by_one_interval():
+    scene = straight_scene(speed=10.0, keyframes=8)
+    state = loop.initial_state(scene, num_history=4, reactive=False)
+    assert (state.start, state.steps, state.frame(0), state.frame(99)) == (4, 3, 4, 7)  # 2 s of history: keyframe 4
+    np.testing.assert_allclose(state.pose, [20.0, 0.0, 0.0], atol=1e-6)  # 10 m/s x 2 s
+    assert [p.valid for p in state.history] == [True] * 4 and np.isnan(state.last_control).all()
+    tracked = np.array([[1.0 * k, 0.0, 10.0, 0.0] for k in range(1, dynamics.SUBSTEPS + 1)])
+    controls = np.tile([0.5, 0.0], (dynamics.SUBSTEPS, 1))
+    loop.advance(state, 0, np.zeros((6, 2)), tracked, controls, "keep_lane/current")
+    np.testing.assert_allclose(state.pose, [20.0 + dynamics.SUBSTEPS, 0.0, 0.0], atol=1e-6)
+    assert (state.speed, state.acceleration, state.yaw_rate) == (10.0, 0.5, 0.0)
+    assert len(state.ego) == 1 + dynamics.SUBSTEPS and len(state.history) == 5
+    assert state.decisions == ["keep_lane/current"]
+    assert not state.finished(2) and state.finished(3)
+

@@ -61,7 +61,7 @@ def score_table(report: dict) -> list[str]:
 
 
 def run(args: argparse.Namespace) -> int:
-    from nsjax import config as config_lib, io
+    from nsjax import config as config_lib, io, vocab
     from nsjax.data import store as store_lib
     from nsjax.sim import loop, metrics, perception as perception_lib, policies, world
 
@@ -95,7 +95,7 @@ def run(args: argparse.Namespace) -> int:
 
     def progress(step, total):
         if step == total or step % 10 == 0:
-            print(f"  step {step}/{total} ({step * 0.5:.1f} s simulated per scene)", flush=True)
+            print(f"  step {step}/{total} ({step * vocab.KEYFRAME_DT:.1f} s simulated per scene)", flush=True)
 
     t0 = time.perf_counter()
     rollouts = loop.simulate(scenes, policy, reactive=args.reactive, perception=perception, progress=progress)

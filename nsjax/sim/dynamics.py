@@ -1,7 +1,7 @@
 """The simulated ego follows a plan for one replanning interval: a bounded tracker driving the RK2 bicycle model.
 
 The plan (T, 2) lies in the ego frame at the start of the interval, one
-point per 0.5 s. At every 10 Hz substep the tracker reads the plan's
+point per keyframe (`PLAN_DT`). At every 10 Hz substep the tracker reads the plan's
 position and velocity at the current time (a cubic Hermite curve through
 the origin, leaving it at the ego's velocity, and the plan points) and sets:
   - acceleration: towards the plan's speed one response time ahead plus a
@@ -22,11 +22,11 @@ import functools
 import jax
 import jax.numpy as jnp
 
-from nsjax import kbm
+from nsjax import kbm, vocab
 
 SIM_DT = 0.1  # s, the dynamics rate (10 Hz)
 PLAN_DT = kbm.DT  # s between plan points (one keyframe)
-SUBSTEPS = 5  # SIM_DT substeps per replanning interval
+SUBSTEPS = round(vocab.KEYFRAME_DT / SIM_DT)  # SIM_DT substeps per replanning interval (one keyframe)
 SPEED_RESPONSE = 0.5  # s, time constant of the speed loop
 LAG_GAIN = 1.0  # 1/s: m of along-track lag -> m/s of extra commanded speed
 LOOKAHEAD = 1.0  # s along the plan, pure pursuit
@@ -123,7 +123,7 @@ def track_interval(speed: jnp.ndarray, control: jnp.ndarray, plan: jnp.ndarray, 
       speed: (S,) m/s, the ego's speed at the interval start (its pose is the origin of its frame).
       control: (S, 2) the (a, delta) applied last, where the rate limits start from; NaN at the start of a
         run (no control applied yet): the rate limits start from the tracker's first command.
-      plan: (S, T, 2) m, the plan in that frame, point k at (k+1) * 0.5 s.
+      plan: (S, T, 2) m, the plan in that frame, point k at (k+1) * PLAN_DT s.
     Returns:
       states (S, SUBSTEPS, 4) (x, y, v, yaw) in that frame at 0.1 ... 0.5 s, and the
       controls (S, SUBSTEPS, 2) (a, delta) applied over each substep.
