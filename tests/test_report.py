@@ -20,7 +20,7 @@ from nsjax.data import convert
 from nsjax.report import html as H
 from nsjax.report import eval as report_eval
 from nsjax.report import sim as report_sim
-from nsjax.sim import animate, loop, metrics, policies
+from nsjax.sim import animate, loop, metrics, policies, results
 from tests import browser
 
 
@@ -112,8 +112,8 @@ def test_sim_page_animates_a_collision_and_marks_it(tmp_path, driver):
     rollout.decisions = ["keep_lane/normal (efficiency: axiom:cruise) [learned]"] * len(rollout.plans)
     entry = metrics.score_scene(scene, rollout)
     assert entry["first_at_fault_collision_s"] is not None
-    report = {"policy": "constant-velocity", "store": "hand-built <scene>", "reactive": False,
-              **metrics.aggregate([{**entry, "decisions": rollout.decisions}])}
+    report = results.sim_report([scene], [rollout], policy="constant-velocity", store="hand-built <scene>", reactive=False,
+                                polygons_given=False, perception=None, wall_seconds=1.0).to_json()
     animate.save_gif(scene, rollout, tmp_path / "gifs" / f"{scene.scene_token}.gif", dpi=30)
     page = report_sim.write_sim_report(tmp_path, report, scenes=[scene], rollouts=[rollout])
     state = browser.load(driver, page)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import numpy as np
@@ -11,7 +12,7 @@ from nsjax import cli, vocab
 from nsjax.data import convert, store
 from nsjax.data.scene import MapChunks, SceneLog, Shapes, scene_records
 from nsjax.metrics.geometry import EGO_FORWARD_OFFSET, EGO_LENGTH
-from nsjax.sim import animate, dynamics, loop, metrics, policies, reactive, world
+from nsjax.sim import animate, dynamics, loop, metrics, policies, reactive, results, world
 from nsjax.sim import perception as sim_perception_lib
 
 
@@ -236,6 +237,7 @@ def test_cli_writes_metrics_and_refuses_bad_input(mini, tmp_path, capsys):
         assert k in m
     assert m["scenes"] == 2 and len(m["per_scene"]) == 2
     assert m["score"] == pytest.approx(np.mean([s["score"] for s in m["per_scene"]]))
+    assert sorted(p.name for p in (tmp_path / "o").iterdir()) == ["index.html", "metrics.json", "stills"]  # no temporary left
     capsys.readouterr()
     assert cli.main(["sim", "--store", str(path), "--policy", "nope", "--out", str(tmp_path / "x")]) == 2
     err = capsys.readouterr().err.strip()
@@ -508,3 +510,39 @@ def test_scene_state_starts_on_the_log_and_advances_by_one_interval():
     assert state.decisions == ["keep_lane/current"]
     assert not state.finished(2) and state.finished(3)
 
+
+def test_sim_report_from_a_hand_built_run_without_files():
+    """Three replanning steps (keyframes 4 to 7) of 0.5 s each: 1.5 scene-seconds, 2.5 x real time in 0.6 s."""
+    scene = straight_scene(speed=10.0, keyframes=8)
+    rollouts = loop.simulate([scene], policies.make_policy("constant-velocity"))
+    report = results.sim_report([scene], rollouts, policy="constant-velocity", store="s", reactive=False,
+                                polygons_given=False, perception=None, wall_seconds=0.6)
+    assert report.simulated_scene_seconds == 1.5 and report.realtime_factor == 2.5
+    m = report.to_json()
+    assert list(m)[:6] == ["policy", "store", "reactive", "drivable_area", "perception", "scenes"]
+    assert list(m)[-2:] == ["per_scene", "speed"]
+    assert m["speed"] == {"wall_seconds": 0.6, "simulated_scene_seconds": 1.5, "simulated_seconds_per_wall_second": 2.5}
+    assert m["drivable_area"] == "centre lines buffered by 2 m" and m["scenes"] == 1
+    (entry,) = m["per_scene"]
+    assert (entry["start_frame"], entry["stop_frame"]) == (4, 7)
+    assert (entry["drivable_area"], entry["decisions"]) == ("centre lines", None)
+    assert m["score"] == entry["score"] == 1.0  # driving on along the log's lane at its speed
+    assert dataclasses.replace(report, wall_seconds=0.0).realtime_factor is None
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        report.policy = "other"  # type: ignore[misc]
+    assert results.drivable_area_note(1, 3, polygons_given=True) == (
+        "lane polygons + centre lines buffered by 2 m on 1 of 3 scenes, centre lines buffered by 2 m on the others")
+
+
+def test_sim_report_of_hand_written_scores():
+    """Two scenes: 10 s and 7.5 s simulated in 7 s of wall time; one at-fault collision in 0.5 km driven."""
+    first = {"simulated_seconds": 10.0, "driven_m": 400.0, "at_fault_collisions": 1, **dict.fromkeys(metrics.KEYS, 1.0)}
+    second = {"simulated_seconds": 7.5, "driven_m": 100.0, "at_fault_collisions": 0, **dict.fromkeys(metrics.KEYS, 0.5),
+              "drivable_area_compliance": None}
+    report = results.SimReport(policy="p", store="s", reactive=True, drivable_area=results.CENTRE_LINES, perception=None,
+                               scores=metrics.aggregate([first, second]), wall_seconds=7.0)
+    m = report.to_json()
+    assert m["speed"] == {"wall_seconds": 7.0, "simulated_scene_seconds": 17.5, "simulated_seconds_per_wall_second": 2.5}
+    assert (m["score"], m["drivable_area_compliance"], m["score_excludes_drivable_area"]) == (0.75, 1.0, True)
+    assert (m["driven_km"], m["at_fault_collisions"], m["at_fault_collisions_per_km"]) == (0.5, 1, 2.0)
+    assert (m["policy"], m["reactive"], m["scenes"]) == ("p", True, 2)

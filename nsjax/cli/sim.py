@@ -17,7 +17,10 @@ import argparse
 import pathlib
 import sys
 import time
+from typing import TYPE_CHECKING
 
+if TYPE_CHECKING:
+    from nsjax.sim.results import SimReport
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -61,9 +64,9 @@ def score_table(report: dict) -> list[str]:
 
 
 def run(args: argparse.Namespace) -> int:
-    from nsjax import config as config_lib, io, vocab
+    from nsjax import config as config_lib, vocab
     from nsjax.data import store as store_lib
-    from nsjax.sim import loop, metrics, perception as perception_lib, policies, world
+    from nsjax.sim import loop, perception as perception_lib, policies, results, world
 
     if args.policy not in policies.POLICIES:
         raise policies.PolicyError(f"unknown policy {args.policy!r}; known: {', '.join(policies.POLICIES)}")
@@ -100,33 +103,32 @@ def run(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
     rollouts = loop.simulate(scenes, policy, reactive=args.reactive, perception=perception, progress=progress)
     wall = time.perf_counter() - t0
-    report = metrics.aggregate([metrics.score_scene(s, r) for s, r in zip(scenes, rollouts)])
-    for entry, r, s in zip(report["per_scene"], rollouts, scenes):
-        entry["drivable_area"] = "lane polygons + centre lines" if s.lane_polygons else "centre lines"
-        entry["decisions"] = r.decisions if any(d is not None for d in r.decisions) else None
-    simulated = sum(e["simulated_seconds"] for e in report["per_scene"])
-    report = {"policy": args.policy, "store": str(args.store), "reactive": bool(args.reactive),
-              "drivable_area": f"lane polygons + centre lines buffered by 2 m on {outlined} of {len(scenes)} scenes, centre "
-                               "lines buffered by 2 m on the others" if polygons else "centre lines buffered by 2 m",
-              "perception": perception.describe() if perception else None,
-              **report,
-              "speed": {"wall_seconds": round(wall, 3), "simulated_scene_seconds": simulated,
-                        "simulated_seconds_per_wall_second": round(simulated / wall, 2) if wall > 0 else None}}
-    path = io.write_json(out / "metrics.json", report)
-    for line in score_table(report):
+    report = results.sim_report(scenes, rollouts, policy=args.policy, store=str(args.store), reactive=args.reactive,
+                                polygons_given=bool(polygons), perception=perception.describe() if perception else None,
+                                wall_seconds=wall)  # fmt: skip
+    summary = report.to_json()
+    for line in score_table(summary):
         print("  " + line)
-    print(f"  {simulated:.1f} scene-seconds in {wall:.1f} s wall ({report['speed']['simulated_seconds_per_wall_second']} x real time)")
-    print(f"wrote {path}")
-    if args.gif:
+    print(f"  {report.simulated_scene_seconds:.1f} scene-seconds in {wall:.1f} s wall ({report.realtime_factor} x real time)")
+    write_outputs(out, report, scenes, rollouts, gif=args.gif, page=args.report)
+    return 0
+
+
+def write_outputs(out: pathlib.Path, report: SimReport, scenes, rollouts, *, gif: bool, page: bool) -> None:
+    """Every file of a run, each through nsjax.io: OUT/metrics.json, OUT/gifs/ (`gif`), OUT/index.html (`page`)."""
+    from nsjax import io
+
+    summary = report.to_json()
+    print(f"wrote {io.write_json(out / 'metrics.json', summary)}")
+    if gif:
         from nsjax.sim import animate
 
         for i, (s, r) in enumerate(zip(scenes, rollouts)):
-            gif = animate.save_gif(s, r, out / "gifs" / f"{s.scene_token}.gif")
-            print(f"  [{i + 1}/{len(scenes)}] wrote {gif}", flush=True)
-    if args.report:
+            path = animate.save_gif(s, r, out / "gifs" / f"{s.scene_token}.gif")
+            print(f"  [{i + 1}/{len(scenes)}] wrote {path}", flush=True)
+    if page:
         from nsjax.report import sim as report_sim
 
         t0 = time.perf_counter()
-        page = report_sim.write_sim_report(out, report, scenes=scenes, rollouts=rollouts, gifs=args.gif)
-        print(f"wrote {page} ({time.perf_counter() - t0:.1f} s)")
-    return 0
+        path = report_sim.write_sim_report(out, summary, scenes=scenes, rollouts=rollouts, gifs=gif)
+        print(f"wrote {path} ({time.perf_counter() - t0:.1f} s)")

@@ -11,6 +11,7 @@ page shows it where no GIF was made: ~0.3 s a scene instead of ~10 s).
 from __future__ import annotations
 
 import pathlib
+import tempfile
 
 import matplotlib
 
@@ -21,7 +22,7 @@ import shapely  # noqa: E402
 from matplotlib import animation  # noqa: E402
 from matplotlib.patches import Polygon as PolygonPatch  # noqa: E402
 
-from nsjax import vocab  # noqa: E402
+from nsjax import io, vocab  # noqa: E402
 from nsjax.sim import metrics  # noqa: E402
 from nsjax.sim.dynamics import SIM_DT, SUBSTEPS  # noqa: E402
 
@@ -78,9 +79,10 @@ def save_gif(scene, rollout, path, *, fps: int = 4, dpi: int = 70) -> pathlib.Pa
 
     anim = animation.FuncAnimation(fig, draw, frames=len(rollout.plans) + 1, blit=False)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.stem}.tmp.gif")
-    anim.save(tmp, writer=animation.PillowWriter(fps=fps), dpi=dpi)
-    tmp.replace(path)
+    with tempfile.TemporaryDirectory() as scratch:  # matplotlib writes a GIF only to a named .gif file
+        drawn = pathlib.Path(scratch) / "anim.gif"
+        anim.save(drawn, writer=animation.PillowWriter(fps=fps), dpi=dpi)
+        io.write_bytes(path, drawn.read_bytes())
     plt.close(fig)
     return path
 
@@ -122,8 +124,6 @@ def save_png(scene, rollout, path, *, mark_s: float | None = None, dpi: int = 70
     when = "end" if mark_s is None else f"t = {mark_s:.1f} s"
     ax.set_title(f"{scene.scene_token[:8]}  {n * SIM_DT:.1f} s simulated, agents at {when}", fontsize=8)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.stem}.tmp.png")
-    fig.savefig(tmp, format="png", dpi=dpi)
-    tmp.replace(path)
+    io.atomic_write(path, lambda f: fig.savefig(f, format="png", dpi=dpi))
     plt.close(fig)
     return path
