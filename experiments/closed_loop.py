@@ -103,6 +103,12 @@ def planner_runs(ablation_out: pathlib.Path | None = None) -> dict:
     return out
 
 
+def policy_tree_key() -> str:
+    """The trees a trained planner's closed loop depends on besides its checkpoint: the simulator and the
+    reasoning engine (its decisions condition the plan and aim the check)."""
+    return " ".join(git("rev-parse", f"HEAD:nsjax/{tree}") for tree in ("sim", "reasoning"))
+
+
 def trained_runs(sets: dict, shapes: dict, cache_key: str, runs: dict) -> dict:
     """(variant, set label) -> per-seed aggregates of every run of `runs` (`planner_runs`), cached per run in
     RUN/closed_loop.json under `cache_key` (the simulator's tree and the sets' stores)."""
@@ -208,7 +214,7 @@ def main(argv=None) -> int:
     synth = convert.synthetic_store(args.synthetic, num_scenes=SYNTH_SCENES, seed=SYNTH_SEED, progress=False)
     sets[synth_label] = world.load_scenes(store_lib.open_store(synth))
     shapes = {real: store_lib.open_store(path).manifest.get("shapes", {}), synth_label: store_lib.open_store(synth).manifest.get("shapes", {})}
-    cache_key = f"{git('rev-parse', 'HEAD:nsjax/sim')} {SYNTH_SCENES}x{SYNTH_SEED}"
+    cache_key = f"{policy_tree_key()} {SYNTH_SCENES}x{SYNTH_SEED}"
     if args.runs_only:
         trained_runs(sets, shapes, cache_key, runs)
         return 0

@@ -281,7 +281,7 @@ def main(argv=None) -> int:
         results[name] = [{"seed": None, "per_scene": per_scene, "wall_s": wall}]
         print(f"  {name}: score {np.mean([e['score'] for e in per_scene]):.3f} ({wall:.0f} s)", flush=True)
     runs = closed_loop.planner_runs()
-    cache_key = f"{closed_loop.git('rev-parse', 'HEAD:nsjax/sim')} {closed_loop.git('rev-parse', 'HEAD:nsjax/data/longtail.py')} {SUITE_SCENES}x{args.seed}"
+    cache_key = f"{closed_loop.policy_tree_key()} {closed_loop.git('rev-parse', 'HEAD:nsjax/data/longtail.py')} {SUITE_SCENES}x{args.seed}"
     trained = trained_results(runs, scenes, shapes, cache_key)
     for name in TRAINED:
         for variant in closed_loop.VARIANTS:

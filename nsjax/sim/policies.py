@@ -75,7 +75,7 @@ class ConstantVelocity:
     name = "constant-velocity"
 
     def plan(self, records):
-        t = 0.5 * np.arange(1, records[0]["future.xy"].shape[0] + 1)
+        t = vocab.KEYFRAME_DT * np.arange(1, records[0]["future.xy"].shape[0] + 1)
         plans = [np.stack([float(r["ego_state.speed"]) * t, np.zeros_like(t)], axis=-1) for r in records]
         return np.stack(plans), [None] * len(records)
 
