@@ -136,6 +136,19 @@ def _json(doc: dict) -> str:
     return json.dumps(clean(doc), indent=1, default=str, allow_nan=False) + "\n"
 
 
+def rerun_lines(reruns: list) -> list[str]:
+    """One line naming the latest rerun of each section whose rows replace the full run's (git keeps the older
+    ones), or none."""
+    latest = {}
+    for r in reruns:
+        for section in r["sections"]:
+            latest[section] = r
+    if not latest:
+        return []
+    rows = [f"{s} on {r['date']} (load average {r['load_average_1m']})" for s, r in latest.items()]
+    return [f"Sections rerun since, whose rows replace the full run's: {'; '.join(rows)}."]
+
+
 def results_block(doc: dict) -> str:
     m = doc["machine"]
     return "\n".join([
@@ -144,8 +157,7 @@ def results_block(doc: dict) -> str:
         f"({', '.join(f'{k} {v:.0f} s' for k, v in doc['seconds'].items())}; CPU seconds, user + system with children: "
         f"{', '.join(f'{k} {v:.0f}' for k, v in doc.get('cpu_seconds', {}).items())}).",
         "",
-        *[f"Rerun on {r['date']} (load average {r['load_average_1m']}): {', '.join(r['sections'])}; its rows replace "
-          f"the full run's." for r in doc.get("reruns", [])],
+        *rerun_lines(doc.get("reruns", [])),
         "",
         table(doc["rows"]),
     ])  # fmt: skip
