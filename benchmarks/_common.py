@@ -19,10 +19,10 @@ import numpy as np
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
-from nsjax import host_memory  # noqa: E402
+from nsjax.runtime import host_memory  # noqa: E402
 
 # Every benchmark script re-executes itself once with huge pages for glibc's large blocks, as `nsjax` does
-# (nsjax/host_memory.py); both frameworks share the process, so both get them.
+# (nsjax/runtime/host_memory.py); both frameworks share the process, so both get them.
 reexec_with_huge_pages = host_memory.reexec_with_huge_pages
 
 SHARED = REPO.parent / "shared" / "data"

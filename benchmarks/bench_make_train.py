@@ -10,7 +10,7 @@ with PYTHONPATH on it, both with this venv's Python and packages. The
 environment is a fresh shell's: the forced device count of `run.py` and the
 huge-pages tunable are taken out, so each commit maps its memory as its own
 `make train` did (this checkout re-executes itself with the tunable,
-nsjax/host_memory.py; the base may predate that). Round k runs this checkout
+nsjax/runtime/host_memory.py; the base may predate that). Round k runs this checkout
 first when k is even and the base first when it is odd (this, base, base,
 this, ...), so a host whose speed drifts meets both alike; the figure is the
 median round's ratio of the base's wall time to this checkout's, with the
@@ -46,7 +46,7 @@ import numpy as np
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
 
 import _common as C  # noqa: E402
-from nsjax import host_memory  # noqa: E402
+from nsjax.runtime import host_memory  # noqa: E402
 
 BASE = "1b7e38b"
 TRAIN_ARGS = ("train", "--config", "experiments/default.py")  # what `make train` runs (Makefile), with --workdir

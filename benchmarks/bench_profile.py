@@ -116,13 +116,14 @@ def jax_profile(config, anchors, batches, *, repeats: int, pipeline_iter, rows_s
     from nsjax.data import packing
     from nsjax.model import _rows
     from nsjax import optim
+    from nsjax.runtime import tuning
     from nsjax.train import loop, step as step_lib
     from nsjax.workdir import state as state_lib
 
     model = model_lib.build_model(config, anchors)
     graphdef, params, rest = nnx.split(model, nnx.Param, ...)
     mesh = step_lib.make_mesh(1)
-    options = step_lib.compiler_options(mesh)  # the parts compile as the train step does
+    options = tuning.decide(config.runtime).step_compiler_options()  # the parts compile as the train step does
     buckets = config.train.pack_buckets
     host = packing.pack_batch(batches[0], buckets)  # as `nsjax train` packs it: shapes, then rows
     fitted = None if rows_store is None else loop.fit_rows(config, rows_store, groups=1)

@@ -17,10 +17,10 @@ decisions, prefetched so that only the step is timed):
   every JAX figure here uses them) against the same step on the store's
   padded shapes, alternating blocks;
 - the step as `nsjax train` compiles it (XLA:CPU's concurrency-optimised
-  scheduler off: `nsjax.train.step.compiler_options`) against the same step
+  scheduler off: `runtime.sequential_scheduler`) against the same step
   with XLA's default scheduling, alternating blocks;
 - the step with glibc's large blocks on transparent huge pages, as every
-  benchmark and `nsjax` command runs (`nsjax.host_memory`), against the same
+  benchmark and `nsjax` command runs (`nsjax.runtime.host_memory`), against the same
   step (and PyTorch eager) in a child process on glibc's default pages, the
   parent's blocks on either side of the child;
 - a 2-device data-parallel mesh against a 1-device one, in alternating
@@ -88,6 +88,7 @@ class JaxTrainer:
         from nsjax import model as model_lib
         from nsjax.data import packing
         from nsjax import optim
+        from nsjax.runtime import tuning
         from nsjax.train import loop, step as step_lib
         from nsjax.workdir import state as state_lib
 
@@ -96,8 +97,8 @@ class JaxTrainer:
         tx = optim.make_optimizer(config.train)
         graphdef, state = state_lib.init_state(model, tx)
         self.state = jax.device_put(state, step_lib.replicated(mesh))
-        train_step = step_lib.make_train_step(graphdef, tx, loop.make_loss_fn(config), mesh,
-                                              sequential_scheduler=sequential_scheduler)
+        options = tuning.decide(config.runtime).step_compiler_options() if sequential_scheduler else None
+        train_step = step_lib.make_train_step(graphdef, tx, loop.make_loss_fn(config), mesh, compiler_options=options)
         # Packed as `nsjax train` packs them (train.pack_buckets); all batches cut to the largest of their shapes,
         # so one executable serves them all.
         buckets = config.train.pack_buckets if pack_buckets is None else pack_buckets
@@ -150,10 +151,10 @@ class JaxTrainer:
 
 
 def step_compiler_options() -> dict | None:
-    """The compile options `make_train_step` uses on this machine's 1-device mesh."""
-    from nsjax.train import step as step_lib
+    """The compile options `nsjax train` gives the train step on this machine (`runtime.sequential_scheduler`)."""
+    from nsjax.runtime import tuning
 
-    return step_lib.compiler_options(step_lib.make_mesh(1))
+    return tuning.decide().step_compiler_options()
 
 
 def interleaved_devices(config, anchors, batches, *, steps: int, one: JaxTrainer | None = None, rows_store=None) -> dict:
@@ -506,7 +507,7 @@ def run(*, quick: bool = False, tiny: bool = False, torch_compile: bool | None =
               options=step_compiler_options(), timing="alternating blocks default, sequential, default, sequential"),
         C.row("train_step_huge_vs_small_host_pages", huge_rate["samples_per_s"] / default["jax"]["samples_per_s"], "x",
               a="nsjax train step, glibc's large blocks on transparent huge pages as every benchmark and nsjax command "
-              "runs (nsjax.host_memory) (samples/s)", b="the same step in a child process on glibc's default pages (samples/s)",
+              "runs (nsjax.runtime.host_memory) (samples/s)", b="the same step in a child process on glibc's default pages (samples/s)",
               a_value=huge_rate["samples_per_s"], b_value=default["jax"]["samples_per_s"], unit_ab="samples/s",
               host_memory=C.host_memory.status(), host_memory_default=default["host_memory"], minor_faults_per_step=(huge_faults + huge_faults_after) / 2,
               minor_faults_per_step_default=default["jax_faults_per_step"],

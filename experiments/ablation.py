@@ -36,7 +36,8 @@ import time
 import numpy as np
 
 from ablation_config import BUDGETS, VARIANTS, budget_config  # noqa: E402  (experiments/, beside this file)
-from nsjax import host_memory, io
+from nsjax import io
+from nsjax.runtime import host_memory
 
 SYNTH_TEST_SEED = 20_000  # data seed of the held-out synthetic test set (training data uses seed 0)
 TABLE_KEYS = ("l2_1s", "l2_2s", "l2_3s", "l2_avg", "col_1s", "col_2s", "col_3s", "col_avg",
@@ -402,5 +403,5 @@ def _write_tables(out: pathlib.Path, budget_name: str, results: dict, t_start: f
 
 
 if __name__ == "__main__":
-    host_memory.reexec_with_huge_pages()  # once, before anything starts (nsjax/host_memory.py)
+    host_memory.reexec_with_huge_pages()  # once, before anything starts (nsjax/runtime/host_memory.py)
     sys.exit(main())

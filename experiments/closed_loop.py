@@ -21,7 +21,8 @@ import numpy as np
 REPO = pathlib.Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from nsjax import config as config_lib, host_memory, io  # noqa: E402
+from nsjax import config as config_lib, io  # noqa: E402
+from nsjax.runtime import host_memory  # noqa: E402
 from nsjax.data import convert, store as store_lib  # noqa: E402
 from nsjax.sim import loop, metrics, policies, world  # noqa: E402
 
@@ -271,5 +272,5 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    host_memory.reexec_with_huge_pages()  # once, before anything starts (nsjax/host_memory.py)
+    host_memory.reexec_with_huge_pages()  # once, before anything starts (nsjax/runtime/host_memory.py)
     sys.exit(main())

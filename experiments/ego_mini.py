@@ -38,7 +38,8 @@ sys.path.insert(0, str(ROOT))
 import ablation  # noqa: E402
 import ego_references as refs  # noqa: E402
 
-from nsjax import configs, host_memory, io  # noqa: E402
+from nsjax import configs, io  # noqa: E402
+from nsjax.runtime import host_memory  # noqa: E402
 from nsjax.data import store as store_lib  # noqa: E402
 from nsjax.evaluate import scoring  # noqa: E402
 from nsjax.workdir import checkpoint  # noqa: E402
@@ -130,5 +131,5 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    host_memory.reexec_with_huge_pages()  # once, before anything starts (nsjax/host_memory.py)
+    host_memory.reexec_with_huge_pages()  # once, before anything starts (nsjax/runtime/host_memory.py)
     raise SystemExit(main())

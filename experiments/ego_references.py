@@ -40,7 +40,8 @@ import numpy as np
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from nsjax import configs, host_memory, io  # noqa: E402
+from nsjax import configs, io  # noqa: E402
+from nsjax.runtime import host_memory  # noqa: E402
 from nsjax.data import store as store_lib  # noqa: E402
 from nsjax.evaluate import run as evaluate_run  # noqa: E402
 from nsjax.model import _kinematics as kinematics  # noqa: E402
@@ -309,5 +310,5 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    host_memory.reexec_with_huge_pages()  # once, before anything starts (nsjax/host_memory.py)
+    host_memory.reexec_with_huge_pages()  # once, before anything starts (nsjax/runtime/host_memory.py)
     raise SystemExit(main())

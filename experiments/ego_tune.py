@@ -30,7 +30,8 @@ sys.path.insert(0, str(ROOT))
 
 import ego_references as refs  # noqa: E402
 
-from nsjax import configs, host_memory, io  # noqa: E402
+from nsjax import configs, io  # noqa: E402
+from nsjax.runtime import host_memory  # noqa: E402
 from nsjax.data import ego_trajectories, store as store_lib  # noqa: E402
 from nsjax.workdir import inputs as inputs_lib  # noqa: E402
 
@@ -167,5 +168,5 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    host_memory.reexec_with_huge_pages()  # once, before anything starts (nsjax/host_memory.py)
+    host_memory.reexec_with_huge_pages()  # once, before anything starts (nsjax/runtime/host_memory.py)
     raise SystemExit(main())

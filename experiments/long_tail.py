@@ -29,7 +29,8 @@ sys.path.insert(0, str(REPO))
 sys.path.insert(0, str(REPO / "experiments"))
 
 import closed_loop  # noqa: E402  (the trained runs and their naming are closed_loop.py's)
-from nsjax import host_memory, io, types, vocab  # noqa: E402
+from nsjax import io, types, vocab  # noqa: E402
+from nsjax.runtime import host_memory  # noqa: E402
 from nsjax.data import convert, longtail, synthetic  # noqa: E402
 from nsjax.data import store as store_lib  # noqa: E402
 from nsjax.reasoning import scene_from_sample  # noqa: E402
@@ -319,5 +320,5 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    host_memory.reexec_with_huge_pages()  # once, before anything starts (nsjax/host_memory.py)
+    host_memory.reexec_with_huge_pages()  # once, before anything starts (nsjax/runtime/host_memory.py)
     sys.exit(main())

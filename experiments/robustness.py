@@ -54,7 +54,8 @@ import decisions as D  # noqa: E402  (experiments/decisions.py: store conversion
 
 import ablation  # noqa: E402  (experiments/ablation.py: the constant-velocity reference)
 
-from nsjax import config as config_lib, host_memory, io  # noqa: E402
+from nsjax import config as config_lib, io  # noqa: E402
+from nsjax.runtime import host_memory  # noqa: E402
 from nsjax.data import convert, perturb  # noqa: E402
 from nsjax.data import store as store_lib  # noqa: E402
 from nsjax.reasoning import precompute  # noqa: E402
@@ -439,5 +440,5 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    host_memory.reexec_with_huge_pages()  # once, before anything starts (nsjax/host_memory.py)
+    host_memory.reexec_with_huge_pages()  # once, before anything starts (nsjax/runtime/host_memory.py)
     sys.exit(main())

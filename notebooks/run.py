@@ -103,7 +103,7 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    from nsjax import host_memory  # the kernel inherits the environment: it trains on huge host pages too
+    from nsjax.runtime import host_memory  # the kernel inherits the environment: it trains on huge host pages too
 
     host_memory.reexec_with_huge_pages()
     sys.exit(main())

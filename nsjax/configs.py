@@ -24,6 +24,7 @@ SECTIONS: dict[str, str] = {
     "inputs": "nsjax.workdir.config",
     "eval": "nsjax.evaluate.config",
     "viz": "nsjax.viz.config",
+    "runtime": "nsjax.runtime.config",
 }
 
 

@@ -1,7 +1,7 @@
 """The package layers import downward only, and only at module level.
 
 Layers, bottom to top (README's layout table):
-    vocab, types, errors, io -> config, configs -> kbm -> metrics -> data -> reasoning
+    vocab, types, errors, io -> config, configs -> runtime -> kbm -> metrics -> data -> reasoning
     -> model, losses, optim -> workdir -> train -> viz -> evaluate -> sim -> report -> cli
 A module may import its own package and any lower layer. `workdir` (inputs, checkpoints and the planner
 restored from them, the lock) sits below `train`, so the parts that only read a workdir (`WORKDIR_READERS`)
@@ -26,8 +26,9 @@ from tests.conftest import REPO_ROOT
 
 PACKAGE = REPO_ROOT / "nsjax"
 LAYERS = [
-    {"vocab", "types", "errors", "io", "host_memory"},
+    {"vocab", "types", "errors", "io"},
     {"config", "configs"},
+    {"runtime"},
     {"kbm"},
     {"metrics"},
     {"data"},

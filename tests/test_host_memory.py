@@ -1,4 +1,4 @@
-"""nsjax.host_memory: the re-executed process runs with glibc's huge-page tunable, and large blocks then fault in
+"""nsjax.runtime.host_memory: the re-executed process runs with glibc's huge-page tunable, and large blocks then fault in
 2 MiB at a time instead of 4 KiB.
 
 Each case runs in a fresh interpreter: glibc reads its tunables when a process starts.
@@ -14,7 +14,7 @@ import sys
 
 import pytest
 
-from nsjax import host_memory
+from nsjax.runtime import host_memory
 from tests.conftest import REPO_ROOT
 
 GLIBC = platform.libc_ver()[0] == "glibc"
@@ -65,7 +65,7 @@ def test_large_blocks_fault_in_huge_pages_under_the_tunable():
 
 _REEXEC = """
 import os, sys
-from nsjax import host_memory
+from nsjax.runtime import host_memory
 print(os.getpid(), os.environ.get("GLIBC_TUNABLES"), sys.argv[1:], flush=True)
 host_memory.reexec_with_huge_pages()
 print(os.getpid(), os.environ.get("GLIBC_TUNABLES"), sys.argv[1:], host_memory.status())

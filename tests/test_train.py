@@ -18,8 +18,8 @@ from flax import nnx
 from nsjax import config as config_lib, model as model_lib
 from nsjax.cli.train import time_budget
 from nsjax.data import decisions as decisions_store, pipeline, store as store_lib
-from nsjax.model import build as build_lib
 from nsjax import optim
+from nsjax.runtime import tuning
 from nsjax.train import logs, loop, step as step_lib
 from nsjax.workdir import checkpoint, inputs, state as state_lib
 from tests.conftest import REPO_ROOT
@@ -188,7 +188,7 @@ def test_the_validation_split_made_in_the_background_equals_the_one_made_here(tm
     c = smoke_config(tmp_path / "again" / "data", "inputs.val_scenes=1", "data.synthetic_seconds=8.0")
     with inputs.BackgroundSplit(c, tmp_path / "again" / "data", "val") as split:
         done = split.result()
-    assert done.pid != os.getpid() and done.niceness == min(os.nice(0) + inputs.BACKGROUND_NICENESS, 19)
+    assert done.pid != os.getpid() and done.niceness == min(os.nice(0) + tuning.BACKGROUND_NICENESS, 19)
     assert done.store == tmp_path / "again" / "data" / "val" / "store" and "wrote synthetic" in done.output
 
 
@@ -208,7 +208,7 @@ def test_initialization_lowered_ahead_builds_the_planner_nnx_jit_builds(data_dir
     anchors = np.random.default_rng(0).normal(size=(3 * c.model.modes_per_command, c.model.horizon, 2))
     initializer = model_lib.lower_initialization(c)
     assert initializer.anchors_shape == anchors.shape
-    assert jax.default_backend() == "cpu" and build_lib.CPU_INIT_COMPILER_OPTIONS == {"xla_backend_optimization_level": 1}
+    assert jax.default_backend() == "cpu" and initializer.compiler_options == {"xla_backend_optimization_level": 1}
     reference = nnx.jit(lambda: model_lib.Planner(c.model, anchors, rngs=nnx.Rngs(params=c.seed, dropout=c.seed + 1)))()
     for built in (initializer.build(anchors, initializer.lowered.compile()), initializer.build(anchors)):
         assert nnx.graphdef(built) == nnx.graphdef(reference)
@@ -342,9 +342,9 @@ def test_train_step_counts_a_retrace_when_shapes_change(data_dir):
 
 def test_sequential_scheduler_option_is_known_and_changes_no_number(data_dir):
     mesh = step_lib.make_mesh(1)
-    assert step_lib.compiler_options(mesh) == step_lib.CPU_SEQUENTIAL_SCHEDULER  # this XLA:CPU knows the option
-    assert step_lib.compiler_options(mesh, sequential_scheduler=False) is None
-    assert not step_lib._cpu_options_supported((("xla_cpu_no_such_option", True),))  # unknown: refused, no abort
+    on = tuning.decide(None, "cpu")
+    assert on.step_compiler_options() == tuning.SEQUENTIAL_SCHEDULER  # this XLA:CPU knows the option
+    assert not tuning.xla_knows((("xla_cpu_no_such_option", True),))  # unknown: refused, no abort
     config = smoke_config(data_dir)
     prepared = inputs.prepare(config, data_dir)
     anchors = model_lib.fit_anchors(config, prepared.train_store)
@@ -352,10 +352,9 @@ def test_sequential_scheduler_option_is_known_and_changes_no_number(data_dir):
     batch = next(iter(pipeline.make_dataset(prepared.train_store, decisions_dir=prepared.train_decisions,
                                             batch_size=config.train.batch_size, seed=0)))
     metrics = []
-    for sequential in (True, False):
+    for options in (on.step_compiler_options(), None):
         graphdef, state = state_lib.init_state(model_lib.build_model(config, anchors), tx)
-        train_step = step_lib.make_train_step(graphdef, tx, loop.make_loss_fn(config), mesh,
-                                              sequential_scheduler=sequential)
+        train_step = step_lib.make_train_step(graphdef, tx, loop.make_loss_fn(config), mesh, compiler_options=options)
         _, m = train_step(jax.device_put(state, step_lib.replicated(mesh)), step_lib.shard_batch(batch, mesh),
                           jax.random.PRNGKey(0))
         metrics.append({k: float(v) for k, v in m.items()})

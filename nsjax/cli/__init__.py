@@ -12,7 +12,9 @@ import importlib.util
 import os
 import sys
 
-from nsjax import errors, host_memory
+from nsjax import errors
+from nsjax.config import ConfigError
+from nsjax.runtime import config as runtime_config, host_memory
 
 COMPUTE_COMMANDS = ("train", "eval", "sim")  # the ones that run XLA for minutes: they say how host memory is set
 
@@ -40,10 +42,40 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+HUGE_PAGES_KEY = "runtime.huge_pages"
+
+
+def huge_pages_setting(argv) -> str:
+    """`runtime.huge_pages` as the command line's overrides set it ("auto" where they do not, or not validly).
+
+    Read from the command line, not the config file: glibc reads its tunables when a process starts, and loading
+    a config file imports jax, which the re-executed process would import again."""
+    setting = "auto"
+    for item in argv:
+        key, sep, value = item.partition("=")
+        if sep and key.strip().removeprefix("--").removeprefix("config.") == HUGE_PAGES_KEY:
+            setting = value.strip()
+    return setting if setting in runtime_config.SETTINGS else "auto"
+
+
+def check_huge_pages(config, args: argparse.Namespace) -> None:
+    """ConfigError where the config file sets `runtime.huge_pages` otherwise than the process started with (the
+    command line's, `args.huge_pages`): it would do nothing."""
+    section = config.get("runtime")
+    if section is None:  # a config from before the section: nothing set
+        return
+    runtime_config.check_section(section)
+    setting = section.huge_pages
+    if setting != getattr(args, "huge_pages", "auto"):
+        raise ConfigError(f"{HUGE_PAGES_KEY}={setting!r} in the config file comes too late (glibc reads its tunables "
+                          f"when the process starts): give {HUGE_PAGES_KEY}={setting} on the command line instead")
+
+
 def main(argv: list[str] | None = None) -> int:
-    if argv is None:  # run as the `nsjax` command (not called with arguments from Python): nothing has started yet
-        host_memory.reexec_with_huge_pages()
+    as_command = argv is None  # run as the `nsjax` command (not called with arguments from Python)
     argv = list(sys.argv[1:] if argv is None else argv)
+    if as_command:  # nothing has started yet
+        host_memory.reexec_with_huge_pages(huge_pages_setting(argv))
     parser = build_parser()
     if not argv or argv[0] not in _available():
         parser.parse_args(argv or ["--help"])
@@ -58,8 +90,9 @@ def main(argv: list[str] | None = None) -> int:
     sub = argparse.ArgumentParser(prog=f"nsjax {name}", description=help_)
     module.add_arguments(sub)
     args = sub.parse_args(rest)
+    args.huge_pages = huge_pages_setting(rest)
     if name in COMPUTE_COMMANDS:
-        print(f"nsjax {name}: {host_memory.status()}")
+        print(f"nsjax {name}: {host_memory.status(args.huge_pages)}")
     prog = " ".join(["nsjax", name] + ([args.action] if isinstance(getattr(args, "action", None), str) else []))
     try:
         return int(module.run(args) or 0)

@@ -53,12 +53,13 @@ def _report(args, config, out: pathlib.Path, result: dict) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from nsjax import config as config_lib
+    from nsjax import cli, config as config_lib
     from nsjax.evaluate import run as run_lib
     from nsjax.workdir import lock
 
     try:
         config = config_lib.load_config(args.config, args.overrides)
+        cli.check_huge_pages(config, args)
         if bool(args.store) != bool(args.decisions):
             raise run_lib.EvaluationError("--store and --decisions go together")
         if args.perception and not args.store:

@@ -70,11 +70,12 @@ def explain_sample(config, workdir, *, store_dir, decisions_dir, sample: str, ou
 
 
 def run(args: argparse.Namespace) -> int:
-    from nsjax import config as config_lib
+    from nsjax import cli, config as config_lib
     from nsjax.workdir import checkpoint
 
     try:
         config = config_lib.load_config(args.config, args.overrides)
+        cli.check_huge_pages(config, args)
         if bool(args.store) != bool(args.decisions):
             raise ValueError("--store and --decisions go together")
         checkpoint.require_trained(args.workdir)  # before preparing (maybe generating) any data

@@ -61,7 +61,7 @@ def score_table(report: dict) -> list[str]:
 
 
 def run(args: argparse.Namespace) -> int:
-    from nsjax import config as config_lib, io
+    from nsjax import cli, config as config_lib, io
     from nsjax.data import store as store_lib
     from nsjax.sim import loop, metrics, perception as perception_lib, policies, world
 
@@ -80,6 +80,8 @@ def run(args: argparse.Namespace) -> int:
         perception = perception_lib.SimPerception(model, seed=args.perception_seed, score_threshold=args.perception_score_threshold,
                                                   agent_range=store.shapes.agent_range, preset=args.perception_preset)
     config = config_lib.load_config(args.config, args.overrides) if args.config else None
+    if config is not None:
+        cli.check_huge_pages(config, args)
     policy = policies.make_policy(args.policy, config=config, workdir=args.workdir, store_shapes=store.manifest.get("shapes", {}))
     polygons = world.scenarionet_lane_polygons(args.lane_polygons) if args.lane_polygons else None
     scenes = world.load_scenes(store, scenes=args.scenes, lane_polygons=polygons)

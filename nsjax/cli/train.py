@@ -29,7 +29,7 @@ def _remove_if_empty(workdir: pathlib.Path, created: bool) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from nsjax import config as config_lib
+    from nsjax import cli, config as config_lib
     from nsjax.train import distributed, logs, loop
     from nsjax.workdir import lock
 
@@ -37,6 +37,7 @@ def run(args: argparse.Namespace) -> int:
     created = not workdir.exists()
     try:
         config = config_lib.load_config(args.config, args.overrides)
+        cli.check_huge_pages(config, args)
         # one writer per workdir (WorkdirLocked names the other); the processes of one multi-host run share it
         pid = distributed.settings(config).process_id
         with lock.hold(args.workdir, "nsjax train", name=lock.LOCK_NAME if pid == 0 else f".nsjax-p{pid}.lock"):

@@ -14,13 +14,9 @@ from nsjax import vocab
 from nsjax.data import store as store_lib
 from nsjax.model._anchors import fit_mode_anchors
 from nsjax.model._planner import Planner
+from nsjax.runtime import tuning
 
 ANCHOR_SAMPLES = 20000  # at most this many training futures feed the k-means anchors
-# The initialisation runs once, so its compile is what costs: on XLA:CPU, LLVM's level 1 instead of the default
-# compiles `make train`'s in 6.8-9.8 against 13.9-14.1 CPU seconds (first compile of a fresh process, 3 each,
-# alternating) and draws the same parameters to the bit (LLVM's levels do not reassociate float arithmetic; level 0
-# does change them). The train step keeps XLA's default: its compile did not get cheaper at level 1.
-CPU_INIT_COMPILER_OPTIONS = {"xla_backend_optimization_level": 1}
 
 
 def fit_anchors(config: ml_collections.ConfigDict, store_dir) -> np.ndarray:
@@ -43,27 +39,28 @@ def fit_anchors(config: ml_collections.ConfigDict, store_dir) -> np.ndarray:
 class Initializer:
     """The planner's jitted initialisation, traced and lowered but not yet compiled.
 
-    The compile (`compile()`, ~5 s at `make train`'s config) is XLA's, with the GIL released: it can run on a
+    The compile (`compile()`, seconds at `make train`'s config) is XLA's, with the GIL released: it can run on a
     worker thread while the caller goes on (`nsjax.train.loop` compiles it beside the input preparation).
 
     Attributes:
       graphdef: the planner's graph (static; captured while tracing).
       lowered: anchors (M, T, 2) float32 -> the planner's `nnx.State`, parameters drawn from `config.seed`.
       anchors_shape: (M, T, 2), what `lowered` takes.
+      compiler_options: XLA options of the compile, as the config's `runtime` section decides (None: XLA's defaults).
     """
 
     graphdef: nnx.GraphDef
     lowered: jax.stages.Lowered
     anchors_shape: tuple[int, ...]
+    compiler_options: dict | None = None
 
     def abstract_model(self) -> nnx.Module:
         """The planner with `jax.ShapeDtypeStruct` leaves (nothing compiled or drawn)."""
         return nnx.merge(self.graphdef, self.lowered.out_info)
 
     def compile(self) -> jax.stages.Compiled:
-        """`lowered` compiled, at `CPU_INIT_COMPILER_OPTIONS` on CPU (XLA's defaults elsewhere)."""
-        on_cpu = jax.default_backend() == "cpu"  # jit without a mesh: the initialisation runs on the default device
-        return self.lowered.compile(compiler_options=dict(CPU_INIT_COMPILER_OPTIONS) if on_cpu else None)
+        """`lowered` compiled with `compiler_options`."""
+        return self.lowered.compile(compiler_options=self.compiler_options)
 
     def build(self, anchors, compiled: jax.stages.Compiled | None = None) -> nnx.Module:
         """The planner with `anchors`, from `compiled` (this initialisation's compile; None: compiled here)."""
@@ -92,7 +89,8 @@ def lower_initialization(config: ml_collections.ConfigDict, anchors_shape: tuple
     # One compilation instead of one per initializer op (~40, seconds each on 2 busy cores).
     anchors_shape = tuple(anchors_shape)
     lowered = jax.jit(initialize).lower(jax.ShapeDtypeStruct(anchors_shape, jnp.float32))
-    return Initializer(graphdef=captured["graphdef"], lowered=lowered, anchors_shape=anchors_shape)
+    options = tuning.decide(config.get("runtime")).init_compiler_options()  # jit without a mesh: the default backend
+    return Initializer(graphdef=captured["graphdef"], lowered=lowered, anchors_shape=anchors_shape, compiler_options=options)
 
 
 def build_model(config: ml_collections.ConfigDict, anchors) -> nnx.Module:

@@ -10,15 +10,15 @@ checkpoint (model, optimiser, step, grain iterator) is written
 every `checkpoint_every` steps and at the end. Re-running with the same
 workdir resumes from the latest checkpoint and continues the same run.
 
-Compiling ahead: the planner's initialisation and the train step's first
+Compiling ahead (`runtime.compile_ahead`; off, they compile in turn at the
+same points): the planner's initialisation and the train step's first
 batch are compiled on a worker thread while the inputs are still being
 prepared. XLA compiles with the GIL released, and what follows the train
 store (its decisions, the validation store and its decisions) is Python on
-one core, so the compiles (~7 s and ~17 s at `make train`'s config) take
-the core it leaves idle. Tracing and lowering stay on the calling thread
-(Python: on a worker they would only contend for the GIL). The step is
-lowered for the abstract state and the first batch's shapes, read from
-the train store without decisions (a Decision's shapes and dtypes do not
+one core, so the compiles take the core it leaves idle. Tracing and
+lowering stay on the calling thread (Python: on a worker they would only
+contend for the GIL). The step is lowered for the abstract state and the
+first batch's shapes, read from the train store without decisions (a Decision's shapes and dtypes do not
 depend on them); jit's cache then holds the executable, and the loop's first
 call of the same jitted step runs it without tracing or compiling again.
 
@@ -49,6 +49,7 @@ from flax import nnx
 
 from nsjax import losses, model as model_lib, optim, types
 from nsjax.data import augment as augment_lib, packing, pipeline, store as store_lib
+from nsjax.runtime import tuning as tuning_lib
 from nsjax.train import distributed, logs, step as step_lib
 from nsjax.workdir import checkpoint, inputs as inputs_lib, state as state_lib
 from nsjax.workdir.config import check_config
@@ -91,16 +92,11 @@ def _train_dataset(config: ml_collections.ConfigDict, store_dir, decisions_dir):
     )
 
 
-# grain's default read-ahead (16 threads, 500 batches) is sized for remote disks: here it held ~580 MB of batches
-# (peak RSS of 100 steps at make train's config 2.11 -> 1.53 GiB with these) and ran 16 threads against the loop's
-# GIL. Two threads stay far ahead: a batch takes ~10 ms to read and join, a step ~180 ms.
-READ_OPTIONS = {"num_threads": 2, "prefetch_buffer_size": 8}
-
-
-def make_data_iterator(config: ml_collections.ConfigDict, prepared: inputs_lib.Inputs):
-    """This process's rows of every global batch (all processes draw the same global batches)."""
+def make_data_iterator(config: ml_collections.ConfigDict, prepared: inputs_lib.Inputs, *, read_options: dict):
+    """This process's rows of every global batch (all processes draw the same global batches), read ahead with
+    `read_options` (`grain.ReadOptions`' keywords, as `runtime.small_read_ahead` decides)."""
     dataset = _train_dataset(config, prepared.train_store, prepared.train_decisions)
-    return iter(dataset.to_iter_dataset(grain.ReadOptions(**READ_OPTIONS)))
+    return iter(dataset.to_iter_dataset(grain.ReadOptions(**read_options)))
 
 
 def prepare_inputs(config: ml_collections.ConfigDict, workdir, dist: distributed.Settings, *,
@@ -169,14 +165,15 @@ def _timed(fn: Callable, seconds: dict, name: str) -> Callable:
 
 
 def _lower_ahead(config: ml_collections.ConfigDict, store_dir, *, initializer: model_lib.Initializer, tx, mesh,
-                 key, start: int, compiler: concurrent.futures.Executor, compiled: dict) -> _Ahead:
+                 key, start: int, compiler: concurrent.futures.Executor, compiled: dict, options: dict | None) -> _Ahead:
     """Anchors and row capacity from the train store `store_dir`, the train step, and its lowering for batch
-    `start` (the first this run takes) submitted to `compiler` (unless `start` is past the last step). The anchors
-    are fitted once the compile runs: the lowering needs only their shape."""
+    `start` (the first this run takes) submitted to `compiler` (unless `start` is past the last step), compiled
+    with `options`. The anchors are fitted once the compile runs: the lowering needs only their shape."""
     rows = fit_rows(config, store_dir, groups=int(mesh.devices.size))
     graphdef, state = state_lib.abstract_state(initializer.abstract_model(), tx, step_lib.replicated(mesh))
     train_step = step_lib.make_train_step(graphdef, tx, make_loss_fn(config), mesh,
-                                          schedule=optim.learning_rate_schedule(config.train), augment=make_augment(config))
+                                          schedule=optim.learning_rate_schedule(config.train), augment=make_augment(config),
+                                          compiler_options=options)
     first_step = None
     if start < config.train.num_steps:
         host = _host_batch(_train_dataset(config, store_dir, decisions_dir=None)[start], _pack_buckets(config), rows)
@@ -241,6 +238,7 @@ class _Run:
     key: jax.Array
     manager: ocp.CheckpointManager
     is_main: bool
+    tuning: tuning_lib.Tuning
 
 
 def _set_up(config: ml_collections.ConfigDict, workdir) -> _Run:
@@ -255,7 +253,7 @@ def _set_up(config: ml_collections.ConfigDict, workdir) -> _Run:
     if config.train.batch_size % mesh.devices.size:
         raise ValueError(f"train.batch_size={config.train.batch_size} does not split over {mesh.devices.size} devices")
     return _Run(config=config, workdir=workdir, dist=dist, mesh=mesh, tx=optim.make_optimizer(config.train),
-                key=jax.random.PRNGKey(config.seed), is_main=is_main,
+                key=jax.random.PRNGKey(config.seed), is_main=is_main, tuning=tuning_lib.decide(config.runtime),
                 manager=checkpoint.make_manager(workdir, keep=config.train.keep_checkpoints))
 
 
@@ -274,6 +272,18 @@ class _WallTime:
         self.seconds[name] += time.perf_counter() - clock
 
 
+class _InTurn(concurrent.futures.Executor):
+    """An executor that runs each task when it is submitted, on the calling thread (`runtime.compile_ahead` off)."""
+
+    def submit(self, fn, /, *args, **kwargs) -> concurrent.futures.Future:
+        future = concurrent.futures.Future()
+        try:
+            future.set_result(fn(*args, **kwargs))
+        except BaseException as e:  # noqa: BLE001 - raised where the result is asked for, as a worker's would be
+            future.set_exception(e)
+        return future
+
+
 class _CompileAhead:
     """The compiles set going before the inputs are ready (see the module docstring), as a context manager around
     the run's preparation: the planner's initialisation at `start()`, the first train step once the inputs report
@@ -283,7 +293,8 @@ class _CompileAhead:
     def __init__(self, run: _Run):
         self._run = run
         self.seconds: dict[str, float] = {}  # each compile's own time on the worker thread, beside the inputs
-        self._compiler = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="nsjax-compile")
+        self._compiler = (concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="nsjax-compile")
+                          if run.tuning.compile_ahead else _InTurn())
         self.initializer: model_lib.Initializer | None = None  # lowered at `start()`
         self._init: concurrent.futures.Future | None = None
         self._ahead: _Ahead | None = None
@@ -301,11 +312,11 @@ class _CompileAhead:
 
     def on_train_store(self, store_dir) -> None:
         run = self._run
-        if run.is_main:
+        if run.is_main and run.tuning.compile_ahead:
             print("nsjax train: compiling the planner's initialisation and first train step beside the input preparation")
         self._ahead = _lower_ahead(run.config, store_dir, initializer=self.initializer, tx=run.tx, mesh=run.mesh,
                                    key=run.key, start=run.manager.latest_step() or 0, compiler=self._compiler,
-                                   compiled=self.seconds)
+                                   compiled=self.seconds, options=run.tuning.step_compiler_options())
 
     @property
     def ahead(self) -> _Ahead:
@@ -359,7 +370,7 @@ def _build(run: _Run, prepared: inputs_lib.Inputs, compiles: _CompileAhead) -> _
     model = compiles.initializer.build(ahead.anchors, compiles.initialisation())
     graphdef, state = state_lib.init_state(model, run.tx)
     state = step_lib.replicate(state, run.mesh)
-    data_iter = make_data_iterator(run.config, prepared)
+    data_iter = make_data_iterator(run.config, prepared, read_options=run.tuning.read_options())
     state = _resume_or_start(run, state, data_iter)
     if run.is_main:
         _save_config(run.config, run.workdir)

@@ -9,7 +9,6 @@ no host round-trips inside; metrics stay on device until the loop pulls them.
 
 from __future__ import annotations
 
-import functools
 from collections.abc import Callable
 
 import jax
@@ -91,41 +90,14 @@ def _global_norm(tree) -> jnp.ndarray:
     return optax.tree.norm(tree)
 
 
-# XLA:CPU's concurrency-optimised scheduler runs independent ops of a step side by side, and each of them asks the
-# same few cores for its own threads: a backward pass (many independent gradient contractions) then runs slower
-# than in sequence. Off, the train step ran 1.07x faster on 2 cores while glibc faulted the step's buffer in at
-# 4 KiB pages; with huge pages (nsjax/host_memory.py) it is 0.99x, within noise (benchmarks/bench_train.py,
-# train_step_sequential_vs_concurrent_scheduler). A compile option, not XLA_FLAGS: an option this XLA lacks is
-# then a catchable error (an unknown XLA flag aborts the process), and no other program's compilation changes.
-CPU_SEQUENTIAL_SCHEDULER = {"xla_cpu_enable_concurrency_optimized_scheduler": False}
-
-
-@functools.cache
-def _cpu_options_supported(options: tuple) -> bool:
-    """Whether this XLA:CPU compiles with `options` ((name, value) pairs), tried on a trivial program."""
-    try:
-        jax.jit(lambda x: x + 1, compiler_options=dict(options)).lower(np.float32(0)).compile()
-    except Exception:  # noqa: BLE001 - XLA reports an unknown option as an INVALID_ARGUMENT runtime error
-        return False
-    return True
-
-
-def compiler_options(mesh: Mesh, *, sequential_scheduler: bool = True) -> dict | None:
-    """XLA compile options of the train step on `mesh`: `CPU_SEQUENTIAL_SCHEDULER` on a CPU mesh whose XLA knows
-    the option (None otherwise, or with `sequential_scheduler` False: XLA's defaults)."""
-    if not sequential_scheduler or any(d.platform != "cpu" for d in mesh.devices.flat):
-        return None
-    return dict(CPU_SEQUENTIAL_SCHEDULER) if _cpu_options_supported(tuple(CPU_SEQUENTIAL_SCHEDULER.items())) else None
-
-
 def make_train_step(graphdef: nnx.GraphDef, tx: optax.GradientTransformation, loss_fn: LossFn, mesh: Mesh, *, schedule=None,
-                    augment=None, sequential_scheduler: bool = True):
+                    augment=None, compiler_options: dict | None = None):
     """Returns jitted `train_step(state, batch, key) -> (state, metrics)`.
 
     augment: optional `augment(batch, key) -> batch`, applied inside the step
     with its own key per step (fold_in(key, step), then 1).
-    sequential_scheduler: compile with `compiler_options(mesh)` (False: XLA's
-    default scheduling; the benchmark's reference).
+    compiler_options: XLA options of the step's compile (None: XLA's defaults;
+    `nsjax.train.loop` passes what the config's `runtime` section decides).
 
     The dropout stream is reseeded with fold_in(key, step) every step, so a
     resumed run draws the same randomness as an uninterrupted one.
@@ -161,7 +133,6 @@ def make_train_step(graphdef: nnx.GraphDef, tx: optax.GradientTransformation, lo
         return state.replace(step=state.step + 1, params=params, opt_state=opt_state), metrics
 
     rep = replicated(mesh)
-    jitted = jax.jit(train_step, out_shardings=(rep, rep), donate_argnums=(0,),
-                     compiler_options=compiler_options(mesh, sequential_scheduler=sequential_scheduler))
+    jitted = jax.jit(train_step, out_shardings=(rep, rep), donate_argnums=(0,), compiler_options=compiler_options)
     jitted.num_traces = lambda: traces[0]
     return jitted

@@ -10,6 +10,7 @@ import ml_collections
 
 from nsjax.config import ConfigError
 from nsjax.reasoning.config import check_section
+from nsjax.runtime import config as runtime_config
 
 
 def get_section() -> ml_collections.ConfigDict:
@@ -76,3 +77,5 @@ def check_config(config) -> None:
             raise ConfigError(f"{key}={v!r}: must be a number > 0")
     if "reasoning" in config:
         check_section(config.reasoning, prefix="reasoning.")
+    if "runtime" in config:
+        runtime_config.check_section(config.runtime)

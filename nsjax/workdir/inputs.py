@@ -10,11 +10,11 @@ decisions precomputed. `"store"`: use existing stores and decision
 directories named in the config. Every step is skipped when its output is
 complete, so re-running a job (or resuming it) does no work twice.
 
-The validation split is prepared in a background process at the lowest CPU
-priority (`os.nice` 19) while this one prepares the train split: it runs on
-what the train split leaves idle (a core while the train scenes are written,
-loaded and converted, one process at a time), and gives way where both cores
-are busy. Its store and decisions are the same as when made here; what it
+The validation split is prepared in a background process (at the lowest
+CPU priority where `runtime.nice_background_split` is on) while this one
+prepares the train split: it runs on what the train split leaves idle (a
+core while the train scenes are written, loaded and converted, one process
+at a time), and gives way where both cores are busy. Its store and decisions are the same as when made here; what it
 prints is printed here once it is done.
 """
 
@@ -31,6 +31,7 @@ import ml_collections
 
 from nsjax.data import convert, decisions as decisions_store
 from nsjax.reasoning import precompute
+from nsjax.runtime import tuning
 
 
 @dataclasses.dataclass(frozen=True)
@@ -98,16 +99,14 @@ def _prepare_split(config: ml_collections.ConfigDict, data_dir: pathlib.Path, sp
                      niceness=os.nice(0))  # fmt: skip
 
 
-BACKGROUND_NICENESS = 19  # the lowest priority: the background split runs only where a core would idle
-
-
 class BackgroundSplit:
-    """`_prepare_split` in one spawned process at `BACKGROUND_NICENESS`, as a context manager: `result()` waits for
-    it (and re-raises its error); leaving the block ends the process, done or not (after an error there, the split
-    is not waited for). Spawned, not forked: the caller may hold JAX's threads."""
+    """`_prepare_split` in one spawned process, its niceness raised as the config's `runtime` section decides, as a
+    context manager: `result()` waits for it (and re-raises its error); leaving the block ends the process, done or
+    not (after an error there, the split is not waited for). Spawned, not forked: the caller may hold JAX's threads."""
 
     def __init__(self, config: ml_collections.ConfigDict, data_dir: pathlib.Path, split: str):
-        self._pool = multiprocessing.get_context("spawn").Pool(1, initializer=os.nice, initargs=(BACKGROUND_NICENESS,))
+        niceness = tuning.decide(config.get("runtime")).background_niceness()
+        self._pool = multiprocessing.get_context("spawn").Pool(1, initializer=os.nice, initargs=(niceness,))
         self._job = self._pool.apply_async(_prepare_split, (config, data_dir, split))
 
     def __enter__(self) -> BackgroundSplit:
