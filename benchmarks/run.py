@@ -9,7 +9,8 @@
 Sections (each a module under benchmarks/ with `run(quick=, tiny=) -> rows`):
 metrics, train (JAX vs PyTorch, 1 vs 2 devices, FLOP/s, input pipeline),
 profile (the train step per part, both frameworks: its own table in BENCHMARKS.md), inference, reasoning, kbm, sim (closed loop), memory,
-and, only when named with --only, make_train (`make train` end to end against an earlier commit). A row is one named figure: value, unit,
+and, only when named with --only, make_train (`make train` end to end against an earlier commit) and runtime (each
+host-tuning knob of the `runtime` config section on against off). A row is one named figure: value, unit,
 the two things compared (`a` vs `b`, measured in this run) and details; the
 machine is recorded once per file and named on every row. A section that
 fails is recorded as an error row and the run exits non-zero.
@@ -44,10 +45,11 @@ SECTIONS = {  # name -> module
     "sim": "bench_sim",
     "memory": "bench_memory",
     "make_train": "bench_make_train",
+    "runtime": "bench_runtime",
 }
 # Asked for by name only (--only): `make train` end to end against an earlier commit, alternately, takes
 # ~40 minutes of runs on this 2-core machine (bench_make_train.py).
-OPT_IN_SECTIONS = ("make_train",)
+OPT_IN_SECTIONS = ("make_train", "runtime")  # runtime: each host-tuning knob on vs off (bench_runtime.py)
 DEFAULT_SECTIONS = tuple(s for s in SECTIONS if s not in OPT_IN_SECTIONS)
 # The quick mode's sections: memory runs `nsjax train` and `nsjax eval` over
 # 6,019 frames as children (minutes by nature), so only full and tiny runs do.
