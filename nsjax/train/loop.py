@@ -413,28 +413,30 @@ def _train_steps(run: _Run, ready: _Ready, wall: _WallTime, *, progress: bool
     window, last = _LogWindow(), {}
     buckets = _pack_buckets(config)
     shapes = set()  # the packed shapes (and row capacities) the step has been given
-    for step in range(start, total):
-        # the first step's compile and run apart from the steady steps (the one extra sync of a run)
-        with wall.phase("first_step" if step == start else "steps"):
-            host = _host_batch(next(data_iter), buckets, ready.rows)
-            shapes.add((host.capacity,) + tuple(np.shape(x) for x in jax.tree.leaves(host)))
-            batch = step_lib.shard_batch(host, run.mesh)
-            with distributed.peer_errors(f"step {step + 1}"):
-                state, metrics = train_step(state, batch, run.key)
-                if step == start:
-                    jax.block_until_ready(metrics)
-        done = step + 1
-        with wall.phase("steps"):
-            window.pending.append(metrics)
-            window.samples += config.train.batch_size
-            if done % config.train.log_every == 0 or done == total:
-                last = _log(done, window, logger, bar)
-                window = _LogWindow()
-        if done % config.train.checkpoint_every == 0 or done == total:
-            with wall.phase("checkpoints"):
-                checkpoint.save(run.manager, state, data_iter)
-        bar.update(1)
-    bar.close()
+    try:
+        for step in range(start, total):
+            # the first step's compile and run apart from the steady steps (the one extra sync of a run)
+            with wall.phase("first_step" if step == start else "steps"):
+                host = _host_batch(next(data_iter), buckets, ready.rows)
+                shapes.add((host.capacity,) + tuple(np.shape(x) for x in jax.tree.leaves(host)))
+                batch = step_lib.shard_batch(host, run.mesh)
+                with distributed.peer_errors(f"step {step + 1}"):
+                    state, metrics = train_step(state, batch, run.key)
+                    if step == start:
+                        jax.block_until_ready(metrics)
+            done = step + 1
+            with wall.phase("steps"):
+                window.pending.append(metrics)
+                window.samples += config.train.batch_size
+                if done % config.train.log_every == 0 or done == total:
+                    last = _log(done, window, logger, bar)
+                    window = _LogWindow()
+            if done % config.train.checkpoint_every == 0 or done == total:
+                with wall.phase("checkpoints"):
+                    checkpoint.save(run.manager, state, data_iter)
+            bar.update(1)
+    finally:  # a failed step's error line then starts on a line of its own, not after the bar
+        bar.close()
     logger.close()
     _check_one_trace_per_shape(train_step, shapes)
     return state, last, logger.path
