@@ -90,6 +90,9 @@ def test_check_scores_by_hand():
     st2, ct2 = pdm.rollouts(np.full(1, 10.0), cruise[None])
     assert pdm.score_proposals(st2, ct2, behind)["no_at_fault_collision"][0] == 1.0
     assert pdm.choose({"score": np.zeros(3), "progress_m": np.array([5.0, 1.0, 3.0])}) == 1
+    # stops 7.31 m and 7.28 m long are equally cautious: the first (the centre line's) is driven, not the one
+    # 3 cm shorter shifted towards the kerb
+    assert pdm.choose({"score": np.zeros(4), "progress_m": np.array([26.4, 7.31, 7.28, 7.80])}) == 1
     assert pdm.choose({"score": np.array([0.5, 0.9, 0.9]), "progress_m": np.zeros(3)}) == 1
 
 

@@ -63,6 +63,7 @@ IDM_ACCEL = 1.5  # m/s^2
 IDM_DECEL = 3.0  # m/s^2 (comfortable; the braking itself is bounded by the bicycle model's 6 m/s^2)
 LANE_MARGIN = 0.3  # m beside the ego's width within which an agent is in a proposal's lane
 ROUTE_LENGTH = TARGET_SPEED * HORIZON + 40.0  # m of route a proposal may need, agents ahead included
+PROGRESS_TIE = 0.5  # m: proposals that all fail and stop within this of each other are equally cautious
 TTC_TIMES = (0.3, 0.6, 1.0)  # s of constant-velocity projection (metrics.TTC_HORIZON = 1 s)
 TTC_EVERY = 5  # check TTC at every 5th step (0.5 s)
 STATIC = np.array([c in metrics.STATIC_CATEGORIES for c in vocab.CATEGORIES])
@@ -309,11 +310,13 @@ def _ttc_ok(states: np.ndarray, boxes: np.ndarray, fc: Forecast) -> np.ndarray:
 
 
 def choose(scores: dict) -> int:
-    """The best proposal: the highest score, the first one on a tie; where every score is 0, the one that
-    makes the least progress (the most cautious: it meets what it cannot avoid slowest, or not at fault)."""
+    """The best proposal: the highest score, the first one on a tie; where every score is 0, the first of those
+    that make the least progress within PROGRESS_TIE (the most cautious: it meets what it cannot avoid slowest,
+    or not at fault; the first: a stop on the centre line before one shifted towards the kerb by a few cm less)."""
     if scores["score"].max() > 0.0:
         return int(np.argmax(scores["score"]))
-    return int(np.argmin(scores["progress_m"]))
+    progress = scores["progress_m"]
+    return int(np.flatnonzero(progress <= progress.min() + PROGRESS_TIE)[0])
 
 
 class CheckMemory:
