@@ -657,14 +657,38 @@ def test_out_that_is_a_file_is_one_line_for_convert_and_precompute(tmp_path, cap
     assert target.read_text() == "mine"
 
 
-@pytest.mark.skipif(os.geteuid() == 0, reason="root writes into read-only directories: the refusal cannot be observed")
-def test_read_only_workdir_fails_at_once(tmp_path, capsys):
+# Run as root, a fresh interpreter gives up root's powers to write and search past file modes
+# (CAP_DAC_OVERRIDE, CAP_DAC_READ_SEARCH) from its bounding set, then execs the command, which so meets
+# file modes as any user does. (Done in a fresh process, not between fork and exec of this multithreaded one.)
+_AS_PLAIN_USER = """
+import ctypes, os, sys
+libc = ctypes.CDLL(None, use_errno=True)
+for cap in (1, 2):
+    if libc.prctl(24, cap, 0, 0, 0):  # PR_CAPBSET_DROP
+        sys.exit(97)
+os.execv(sys.executable, [sys.executable, *sys.argv[1:]])
+"""
+
+
+def _run_as_plain_user(argv):
+    """`nsjax ARGV` in a child that file modes bind: root writes into a read-only directory, so the refusal
+    under test would not happen in this process."""
+    wrap = ["-c", _AS_PLAIN_USER] if os.geteuid() == 0 else []
+    proc = subprocess.run([sys.executable, *wrap, "-m", "nsjax.cli", *map(str, argv)], capture_output=True, text=True,
+                          cwd=REPO_ROOT, timeout=300)
+    if proc.returncode == 97:
+        pytest.fail("could not drop CAP_DAC_OVERRIDE from the child's bounding set (PR_CAPBSET_DROP refused)")
+    return proc.returncode, proc.stdout, proc.stderr
+
+
+def test_read_only_workdir_fails_at_once(tmp_path):
     workdir = tmp_path / "w"
     workdir.mkdir()
     workdir.chmod(0o555)
     try:
-        rc, _, err = _run(["eval", "--config", SMOKE, "--workdir", workdir], capsys)
+        rc, _, err = _run_as_plain_user(["eval", "--config", SMOKE, "--workdir", workdir])
         assert rc == 2 and str(workdir) in _one_error_line(err) and "lock file" in err
+        assert not list(workdir.iterdir())
     finally:
         workdir.chmod(0o755)
 
