@@ -25,8 +25,11 @@ $(STAMP): pyproject.toml requirements/no-deps.txt
 	$(PY) -c "import jax, flax, optax, orbax.checkpoint, clingo, grain, array_record, nuscenes; print('nsjax setup: installed into $(VENV)/')"
 	touch $@
 
+# Two workers (pytest-xdist), a test file per worker at a time so that its module fixtures are built once;
+# the slowest files go first (tests/conftest.py). TEST_WORKERS=0 runs everything in this one process.
+TEST_WORKERS ?= 2
 test: setup
-	$(PY) -m pytest -q tests
+	$(PY) -m pytest -q $(if $(filter 0,$(TEST_WORKERS)),,-n $(TEST_WORKERS) --dist loadfile --no-loadscope-reorder) tests
 
 train: setup
 	$(VENV)/bin/nsjax train --config $(CONFIG) --workdir $(WORKDIR)

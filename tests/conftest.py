@@ -23,6 +23,19 @@ def shared_data() -> pathlib.Path:
     return SHARED_DATA
 
 
+# The files whose tests take longest, longest first (their setup and calls added up, as
+# `pytest --durations=0` reports them): under `make test`'s workers a file runs on one worker, so these
+# start first and the short files fill in around them. The other files keep their collection order.
+SLOWEST_FIRST = ("test_train_multihost", "test_benchmarks", "test_notebook", "test_train", "test_faults",
+                 "test_llm_extractors", "test_augment", "test_eval", "test_report", "test_config_reads")
+
+
+def pytest_collection_modifyitems(session, config, items):
+    rank = {name: i for i, name in enumerate(SLOWEST_FIRST)}
+    order = {id(item): n for n, item in enumerate(items)}
+    items.sort(key=lambda item: (rank.get(item.path.stem, len(rank)), order[id(item)]))
+
+
 def pytest_configure(config):
     # Identical programs (the same train step built again for a resumed run, or in
     # a subprocess) compile once per test session: JAX's persistent cache.
