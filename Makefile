@@ -6,7 +6,7 @@ STAMP := $(VENV)/.installed
 WORKDIR ?= runs/default
 CONFIG ?= experiments/default.py
 
-.PHONY: setup test train train-multihost eval sim bench notebook realism clean
+.PHONY: setup lint test train train-multihost eval sim bench notebook realism clean
 
 # Headless Chromium renders the report pages in the tests (tests/test_report.py): Debian's package, as root;
 # checked on every run (a command lookup), so a machine that lost it gets it back.
@@ -28,7 +28,12 @@ $(STAMP): pyproject.toml requirements/no-deps.txt
 # Two workers (pytest-xdist), a test file per worker at a time so that its module fixtures are built once;
 # the slowest files go first (tests/conftest.py). TEST_WORKERS=0 runs everything in this one process.
 TEST_WORKERS ?= 2
-test: setup
+# ruff's format and lint (pyproject.toml [tool.ruff]) first: a style slip fails in seconds, not after the suite.
+lint: setup
+	$(VENV)/bin/ruff format --check .
+	$(VENV)/bin/ruff check .
+
+test: setup lint
 	$(PY) -m pytest -q $(if $(filter 0,$(TEST_WORKERS)),,-n $(TEST_WORKERS) --dist loadfile --no-loadscope-reorder) tests
 
 train: setup

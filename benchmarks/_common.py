@@ -44,7 +44,9 @@ def plain_env(environ=None) -> dict:
     """`environ` (default os.environ) without the forced device count: for children that stand for what users run
     (`nsjax train`)."""
     env = dict(os.environ if environ is None else environ)
-    flags = " ".join(f for f in env.get("XLA_FLAGS", "").split() if not f.startswith("--xla_force_host_platform_device_count"))
+    flags = " ".join(
+        f for f in env.get("XLA_FLAGS", "").split() if not f.startswith("--xla_force_host_platform_device_count")
+    )
     if flags:
         env["XLA_FLAGS"] = flags
     else:
@@ -81,7 +83,9 @@ def machine() -> dict:
 
 
 def machine_label(m: dict) -> str:
-    return f"{m.get('cpu', '?')}, {m.get('cores', '?')} cores, {m.get('memory_gib', '?')} GiB, {m.get('jax_backend', '?')}"
+    return (
+        f"{m.get('cpu', '?')}, {m.get('cores', '?')} cores, {m.get('memory_gib', '?')} GiB, {m.get('jax_backend', '?')}"
+    )
 
 
 def times(fn, *, repeats: int, warmup: int = 1) -> np.ndarray:
@@ -131,7 +135,9 @@ def synthetic_inputs(work: pathlib.Path = WORK, *, scenes: int = SYNTH_SCENES, s
 
     config = config if config is not None else bench_config()
     root = pathlib.Path(work) / f"synth-{scenes}x{seconds:g}s-a{config.data.max_agents}-p{config.data.max_polylines}"
-    store = convert.synthetic_store(root, num_scenes=scenes, seed=0, seconds=seconds, config=config.data, progress=False)
+    store = convert.synthetic_store(
+        root, num_scenes=scenes, seed=0, seconds=seconds, config=config.data, progress=False
+    )
     decisions = root / "decisions"
     if not (decisions / dstore.DECISIONS_FILE).is_file():
         precompute.precompute(store, decisions, config=config.reasoning, progress=False)
@@ -152,7 +158,9 @@ def ego_val_inputs(work: pathlib.Path = WORK) -> tuple[pathlib.Path, pathlib.Pat
     except Exception:  # absent or incomplete: (re)convert
         cfg = data_config.get_section()
         cfg.split = "val"
-        convert.convert_source("ego-trajectories", store, config=cfg, input_path=EGO_VAL_JSON, progress=False, overwrite=True)
+        convert.convert_source(
+            "ego-trajectories", store, config=cfg, input_path=EGO_VAL_JSON, progress=False, overwrite=True
+        )
     if not (decisions / dstore.DECISIONS_FILE).is_file():
         precompute.precompute(store, decisions, progress=False)
     return store, decisions

@@ -55,7 +55,7 @@ def main() -> None:
     args = p.parse_args()
 
     from nsjax.data import config as data_config
-    from nsjax.data import pipeline, synthetic
+    from nsjax.data import synthetic
 
     results = []
     with tempfile.TemporaryDirectory() as tmp:
@@ -66,15 +66,45 @@ def main() -> None:
         cfg = data_config.get_section()
         cfg.version = synthetic.VERSION
         n, dt = _timed_convert("synthetic", tmp / "st-synth", config=cfg, input_path=raw)
-        results.append({"source": "synthetic (generate)", "samples": n, "seconds": round(gen, 2), "s_per_1000": round(1000 * gen / n, 2)})
-        results.append({"source": "synthetic (devkit convert)", "samples": n, "seconds": round(dt, 2), "s_per_1000": round(1000 * dt / n, 2)})
+        results.append(
+            {
+                "source": "synthetic (generate)",
+                "samples": n,
+                "seconds": round(gen, 2),
+                "s_per_1000": round(1000 * gen / n, 2),
+            }
+        )
+        results.append(
+            {
+                "source": "synthetic (devkit convert)",
+                "samples": n,
+                "seconds": round(dt, 2),
+                "s_per_1000": round(1000 * dt / n, 2),
+            }
+        )
         if SHARED.is_dir():
             n, dt = _timed_convert("scenarionet", tmp / "st-sn", input_path=SHARED / "nuscenes-mini-scenarionet")
-            results.append({"source": "scenarionet (mini, real)", "samples": n, "seconds": round(dt, 2), "s_per_1000": round(1000 * dt / n, 2)})
+            results.append(
+                {
+                    "source": "scenarionet (mini, real)",
+                    "samples": n,
+                    "seconds": round(dt, 2),
+                    "s_per_1000": round(1000 * dt / n, 2),
+                }
+            )
             cfg = data_config.get_section()
             cfg.split = "val"
-            n, dt = _timed_convert("ego-trajectories", tmp / "st-ego", config=cfg, input_path=SHARED / "nuscenes-ego-trajectories")
-            results.append({"source": "ego-trajectories (val, real)", "samples": n, "seconds": round(dt, 2), "s_per_1000": round(1000 * dt / n, 2)})
+            n, dt = _timed_convert(
+                "ego-trajectories", tmp / "st-ego", config=cfg, input_path=SHARED / "nuscenes-ego-trajectories"
+            )
+            results.append(
+                {
+                    "source": "ego-trajectories (val, real)",
+                    "samples": n,
+                    "seconds": round(dt, 2),
+                    "s_per_1000": round(1000 * dt / n, 2),
+                }
+            )
         for r in results:
             print(json.dumps(r))
         for name in ["st-synth"] + (["st-sn"] if SHARED.is_dir() else []):

@@ -83,8 +83,13 @@ def loop_throughput(config, model, store, *, frames: int, batch_size: int) -> di
             pass
         plan_s += time.perf_counter() - t1
         reason_s += t1 - t0
-    return {"frames": n, "batch_size": batch_size, "loop_frames_per_s": n / (reason_s + plan_s),
-            "planner_frames_per_s": n / plan_s, "reasoning_ms_per_frame": 1e3 * reason_s / n}
+    return {
+        "frames": n,
+        "batch_size": batch_size,
+        "loop_frames_per_s": n / (reason_s + plan_s),
+        "planner_frames_per_s": n / plan_s,
+        "reasoning_ms_per_frame": 1e3 * reason_s / n,
+    }
 
 
 def loop_row(loop: dict) -> dict:
@@ -137,8 +142,10 @@ def run(*, quick: bool = False, tiny: bool = False) -> list[dict]:
         forward(_one(sample), decide(sample))
         full_t[i] = time.perf_counter() - t0
     plan, full = C.pct_ms(plan_t), C.pct_ms(full_t)
-    C.log(f"inference: planner p50 {plan['p50_ms']:.2f} p99 {plan['p99_ms']:.2f} ms; decide+plan p50 {full['p50_ms']:.2f} "
-          f"p99 {full['p99_ms']:.2f} ms")
+    C.log(
+        f"inference: planner p50 {plan['p50_ms']:.2f} p99 {plan['p99_ms']:.2f} ms; decide+plan p50 {full['p50_ms']:.2f} "
+        f"p99 {full['p99_ms']:.2f} ms"
+    )
     rows = []
     for name, what, p in (("planner", "planner alone, batch 1", plan), ("decide_plan", "decide + plan, batch 1", full)):
         for budget, ms, label in (("10fps", BUDGET_PAPER_MS, "paper's 10 FPS budget (100 ms)"),
@@ -149,8 +156,10 @@ def run(*, quick: bool = False, tiny: bool = False) -> list[dict]:
                       a="decide + plan p50 (ms)", b="planner alone p50 (ms)", a_value=full["p50_ms"], b_value=plan["p50_ms"],
                       unit_ab="ms"))  # fmt: skip
     loop = loop_throughput(config, model, store, frames=16 if tiny else 256, batch_size=8 if tiny else 64)
-    C.log(f"inference: batched loop {loop['loop_frames_per_s']:.0f} frames/s, planner in it "
-          f"{loop['planner_frames_per_s']:.0f} frames/s, reasoning {loop['reasoning_ms_per_frame']:.2f} ms/frame")
+    C.log(
+        f"inference: batched loop {loop['loop_frames_per_s']:.0f} frames/s, planner in it "
+        f"{loop['planner_frames_per_s']:.0f} frames/s, reasoning {loop['reasoning_ms_per_frame']:.2f} ms/frame"
+    )
     rows.append(loop_row(loop))
     return rows
 

@@ -61,9 +61,25 @@ def start_server(model: str, threads: int) -> tuple[subprocess.Popen, str]:
     with __import__("socket").socket() as s:
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
-    cmd = [sys.executable, "-m", "nsjax.reasoning.extractors.llamacpp_server",  # llama_cpp.server, repacking off
-           "--model", model, "--model_alias", "smollm2", "--host",
-           "127.0.0.1", "--port", str(port), "--n_ctx", "4096", "--n_threads", str(threads), "--verbose", "False"]
+    cmd = [
+        sys.executable,
+        "-m",
+        "nsjax.reasoning.extractors.llamacpp_server",  # llama_cpp.server, repacking off
+        "--model",
+        model,
+        "--model_alias",
+        "smollm2",
+        "--host",
+        "127.0.0.1",
+        "--port",
+        str(port),
+        "--n_ctx",
+        "4096",
+        "--n_threads",
+        str(threads),
+        "--verbose",
+        "False",
+    ]
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     url = f"http://127.0.0.1:{port}/v1"
     opener = urllib.request.build_opener(urllib.request.ProxyHandler({}))
@@ -148,8 +164,14 @@ def main() -> None:
         for mode in args.modes.split(","):
             if args.server:
                 server = "llama_cpp_python"  # json_schema as json_object + schema; grammar as `grammar`
-                ex = oa.OpenAIExtractor(base_url=url, model="smollm2", server=server, constraint=mode,
-                                        max_tokens=args.max_tokens, timeout_s=300.0)
+                ex = oa.OpenAIExtractor(
+                    base_url=url,
+                    model="smollm2",
+                    server=server,
+                    constraint=mode,
+                    max_tokens=args.max_tokens,
+                    timeout_s=300.0,
+                )
             else:
                 ex = llamacpp.LlamaCppExtractor(constraint=mode, max_tokens=args.max_tokens, n_threads=args.threads)
             result = run_mode(ex, frames)

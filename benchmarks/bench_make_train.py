@@ -103,7 +103,9 @@ def _children_cpu_s() -> float:
     return r.ru_utime + r.ru_stime
 
 
-def run_once(contender: str, k: int, tree: pathlib.Path, *, train_args=TRAIN_ARGS, timeout: float = RUN_TIMEOUT_S) -> Run:
+def run_once(
+    contender: str, k: int, tree: pathlib.Path, *, train_args=TRAIN_ARGS, timeout: float = RUN_TIMEOUT_S
+) -> Run:
     """`python -m nsjax.cli <train_args> --workdir <fresh>` from `tree`, its nsjax first on the path."""
     env = fresh_env(os.environ)
     env["PYTHONPATH"] = os.pathsep.join([str(tree)] + [p for p in env.get("PYTHONPATH", "").split(os.pathsep) if p])
@@ -136,7 +138,9 @@ def worktree(rev: str, *, repo: pathlib.Path = C.REPO):
 
 
 def commit_of(rev: str, *, repo: pathlib.Path = C.REPO) -> str:
-    out = subprocess.run(["git", "-C", str(repo), "rev-parse", "--short", rev], check=True, capture_output=True, text=True)
+    out = subprocess.run(
+        ["git", "-C", str(repo), "rev-parse", "--short", rev], check=True, capture_output=True, text=True
+    )
     return out.stdout.strip()
 
 
@@ -157,7 +161,9 @@ def measure(*, base: str = BASE, rounds: int = ROUNDS, train_args=TRAIN_ARGS, re
         for k, contender in schedule(rounds):
             C.log(f"make_train: round {k + 1}/{rounds}, {contender} ...")
             runs.append(run_once(contender, k, trees[contender], train_args=train_args))
-            C.log(f"make_train: round {k + 1}/{rounds}, {contender}: {runs[-1].wall_s:.1f} s wall, {runs[-1].cpu_s:.0f} s CPU")
+            C.log(
+                f"make_train: round {k + 1}/{rounds}, {contender}: {runs[-1].wall_s:.1f} s wall, {runs[-1].cpu_s:.0f} s CPU"
+            )
     wall = {(r.round, r.contender): r.wall_s for r in runs}
     ratios = [wall[k, "base"] / wall[k, "checkout"] for k in range(rounds)]
     return {"base": commit_of(base, repo=repo), "checkout": checkout_label(repo), "rounds": rounds,
@@ -201,10 +207,14 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     result = measure(base=args.base, rounds=args.rounds)
     for r in result["runs"]:
-        print(f"round {r['round'] + 1} {r['contender']:8s} {r['wall_s']:8.1f} s wall {r['cpu_s']:7.0f} s CPU  load "
-              f"{r['load_before']}-{r['load_after']}  L2 Avg. {r['l2_avg_m']} m, Col. {r['collision_avg_pct']} %")
+        print(
+            f"round {r['round'] + 1} {r['contender']:8s} {r['wall_s']:8.1f} s wall {r['cpu_s']:7.0f} s CPU  load "
+            f"{r['load_before']}-{r['load_after']}  L2 Avg. {r['l2_avg_m']} m, Col. {r['collision_avg_pct']} %"
+        )
     for row in rows_of(result):
-        print(f"{row['name']}: {row['value']:.3f} {row['unit']} ({row['a_value']} vs {row['b_value']} {row['unit_ab']})")
+        print(
+            f"{row['name']}: {row['value']:.3f} {row['unit']} ({row['a_value']} vs {row['b_value']} {row['unit_ab']})"
+        )
     return 0
 
 

@@ -78,7 +78,7 @@ def run(*, quick: bool = False, tiny: bool = False, timeout: float = 1200) -> li
                                           seconds=12.0 if tiny else C.SYNTH_SECONDS, config=config)  # fmt: skip
     workdir = C.WORK / ("mem-train-tiny" if tiny else "mem-train")
     shutil.rmtree(workdir, ignore_errors=True)  # a fresh run, not a resume
-    overrides = [f"inputs.source=store", f"inputs.train_store={store}", f"inputs.val_store={store}",
+    overrides = ["inputs.source=store", f"inputs.train_store={store}", f"inputs.val_store={store}",
                  f"inputs.train_decisions={decisions}", f"inputs.val_decisions={decisions}", f"train.num_steps={steps}",
                  f"train.log_every={steps}", f"train.checkpoint_every={steps}", "train.warmup_steps=1",
                  "train.allow_pooled_anchors=True"]  # fmt: skip

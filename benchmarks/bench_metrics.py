@@ -35,9 +35,15 @@ def build_inputs(data_dir: pathlib.Path, agents: int, seed: int, spread: float =
     centre = val["gt"][:, :, None, :] + rng.uniform(-spread, spread, (n, t, agents, 2))
     size = np.stack([rng.uniform(0.5, 6.0, (n, t, agents)), rng.uniform(0.5, 2.5, (n, t, agents))], axis=-1)
     boxes = np.concatenate([centre, size, rng.uniform(-np.pi, np.pi, (n, t, agents, 1))], axis=-1)
-    return dict(pred=pred, gt=val["gt"], gt_valid=val["gt_valid"], agent_boxes=boxes,
-                agent_valid=rng.random((n, t, agents)) < 0.8, scene_index=val["scene_index"],
-                ego_pose=val["ego_pose"])
+    return dict(
+        pred=pred,
+        gt=val["gt"],
+        gt_valid=val["gt_valid"],
+        agent_boxes=boxes,
+        agent_valid=rng.random((n, t, agents)) < 0.8,
+        scene_index=val["scene_index"],
+        ego_pose=val["ego_pose"],
+    )
 
 
 def main() -> int:
@@ -60,9 +66,11 @@ def main() -> int:
             result = evaluate_planning(**inputs, tpc_mode=mode)
             times.append(time.perf_counter() - start)
         best = min(times)
-        print(f"evaluate_planning stp3/{mode}: best {best:.3f} s, median {np.median(times):.3f} s over "
-              f"{args.repeats} runs; l2_avg {result['l2_avg']:.4f} m col_avg {result['col_avg']:.3f} % "
-              f"tpc_avg {result['tpc_avg']:.4f} m; evaluated {result['provenance']['samples_evaluated']}")
+        print(
+            f"evaluate_planning stp3/{mode}: best {best:.3f} s, median {np.median(times):.3f} s over "
+            f"{args.repeats} runs; l2_avg {result['l2_avg']:.4f} m col_avg {result['col_avg']:.3f} % "
+            f"tpc_avg {result['tpc_avg']:.4f} m; evaluated {result['provenance']['samples_evaluated']}"
+        )
         if mode == "momad":
             fast = best
 
@@ -75,9 +83,11 @@ def main() -> int:
         slow = time.perf_counter() - start
         agree &= all(np.isclose(got[k], want[k]) for k in ("l2_avg", "col_avg", "tpc_avg"))
         per_sample = slow / args.subset
-        print(f"shapely reference ({label}): {slow:.2f} s on {args.subset} samples "
-              f"({1e3 * per_sample:.1f} ms/sample, ~{per_sample * n:.0f} s for N={n}); "
-              f"speed-up {per_sample * n / fast:.0f}x")
+        print(
+            f"shapely reference ({label}): {slow:.2f} s on {args.subset} samples "
+            f"({1e3 * per_sample:.1f} ms/sample, ~{per_sample * n:.0f} s for N={n}); "
+            f"speed-up {per_sample * n / fast:.0f}x"
+        )
     print(f"vectorised and reference agree on the subset: {agree}")
     return 0 if agree else 1
 

@@ -145,17 +145,26 @@ def jax_profile(config, anchors, batches, *, repeats: int, pipeline_iter, rows_s
         layout = jax.jit(lambda v: _rows.row_layout(v, groups=cap.groups, capacity=cap.tokens))(valid)
         tokens = jax.jit(_rows.gather_rows)(tokens, layout)
     mixed = run(lambda m, x, v, lay: m.encoder.mix_scene(x, v, deterministic=False, layout=lay), tokens, valid, layout)
-    q_plan = run(lambda m, e, x, v, lay: m.encoder.decode_modes(e, x, v, deterministic=False, layout=lay), ego, mixed, valid,
-                 layout)
+    q_plan = run(
+        lambda m, e, x, v, lay: m.encoder.decode_modes(e, x, v, deterministic=False, layout=lay),
+        ego,
+        mixed,
+        valid,
+        layout,
+    )
     start = model_lib.start_state(sample, use_ego_status=config.model.use_ego_status)
 
     out["ego_encoder"] = t(lambda m, a, s: m.encoder.ego_token(s), (), sample)
     out["agent_encoder"] = t(lambda m, a, s: m.encoder.agent_tokens(s.agents), (), sample)
     out["polyline_encoder"] = t(lambda m, a, s: m.encoder.polyline_tokens(s.map, cap)[0], (), sample)
-    out["scene_attention"] = t(lambda m, a, d: m.encoder.mix_scene(a, d[0], deterministic=False, layout=d[1]), tokens,
-                               (valid, layout))
-    out["decoder_attention"] = t(lambda m, a, d: m.encoder.decode_modes(a[0], a[1], d[0], deterministic=False, layout=d[1]),
-                                 (ego, mixed), (valid, layout))
+    out["scene_attention"] = t(
+        lambda m, a, d: m.encoder.mix_scene(a, d[0], deterministic=False, layout=d[1]), tokens, (valid, layout)
+    )
+    out["decoder_attention"] = t(
+        lambda m, a, d: m.encoder.decode_modes(a[0], a[1], d[0], deterministic=False, layout=d[1]),
+        (ego, mixed),
+        (valid, layout),
+    )
 
     def decode(m, q, d):
         return m.decode(q, *d).replace(chosen_mode=None)  # an int leaf: not differentiated
@@ -217,8 +226,12 @@ def jax_profile(config, anchors, batches, *, repeats: int, pipeline_iter, rows_s
     step_ms = _median_ms(whole, repeats)
     shape = f"A {sample.agents.valid.shape[1]}, P {sample.map.valid.shape[1]} x {sample.map.valid.shape[2]}"
     rows = f"valid tokens in rows ({cap.tokens} tokens, {cap.polylines} polylines)" if cap else "every padded token"
-    return {"parts": out, "step_ms": step_ms, "packed_shape": (shape if buckets > 0 else "not packed") + "; " + rows,
-            "method": "each part jit-compiled alone: forward, and forward + backward (a vector-Jacobian product)"}
+    return {
+        "parts": out,
+        "step_ms": step_ms,
+        "packed_shape": (shape if buckets > 0 else "not packed") + "; " + rows,
+        "method": "each part jit-compiled alone: forward, and forward + backward (a vector-Jacobian product)",
+    }
 
 
 # --- PyTorch ----------------------------------------------------------------------------------------
@@ -323,8 +336,11 @@ def markdown(result: dict) -> str:
                      f"{tp_['total_ms'] / tsum:.1%} |")  # fmt: skip
     lines.append(f"| sum of parts | | | {jsum:.2f} | 100% | | | {tsum:.2f} | 100% |")
     lines.append(f"| whole step, measured | | | {j['step_ms']:.2f} | | | | {t['step_ms']:.2f} | |")
-    lines += ["", f"nsjax: {j['method']}; heads is the decoder minus the bicycle model timed alone; the whole step is one "
-              f"compiled train step (host work excluded, batch on device). PyTorch: {t['method']}, host work included; the profiler's own overhead is in its figures."]
+    lines += [
+        "",
+        f"nsjax: {j['method']}; heads is the decoder minus the bicycle model timed alone; the whole step is one "
+        f"compiled train step (host work excluded, batch on device). PyTorch: {t['method']}, host work included; the profiler's own overhead is in its figures.",
+    ]
     return "\n".join(lines)
 
 
@@ -335,7 +351,7 @@ def profile(*, tiny: bool = False, repeats: int | None = None) -> dict:
     config = C.bench_config(tiny=tiny)
     if tiny:
         config.train.batch_size = 8
-    from bench_train import _inputs, host_batches
+    from bench_train import _inputs
 
     store, decisions, anchors, batches = _inputs(config, tiny=tiny, count=4)
     load_before = round(os.getloadavg()[0], 2)
@@ -345,7 +361,7 @@ def profile(*, tiny: bool = False, repeats: int | None = None) -> dict:
     C.log(f"profile: PyTorch eager steps under torch.profiler ({max(2, repeats // 2)} steps)")
     t = torch_profile(config, anchors, pipe, steps=max(2, repeats // 2))
     m = C.machine()
-    return {"date": datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC"), "machine": C.machine_label(m),
+    return {"date": datetime.datetime.now(datetime.UTC).strftime("%Y-%m-%d %H:%M UTC"), "machine": C.machine_label(m),
             "load_before": load_before, "load_after": round(os.getloadavg()[0], 2), "jax_version": jax.__version__,
             "shape": f"batch {config.train.batch_size}, D {config.model.d_model}, A {config.data.max_agents}, "
                      f"P {config.data.max_polylines} x {config.data.points_per_polyline}",
@@ -364,7 +380,11 @@ def rows_of(result: dict) -> list[dict]:
     for p in PARTS:
         a, b = result["torch"]["parts"][p]["total_ms"], result["jax"]["parts"][p]["total_ms"]
         # heads is a difference of two timings (decoder minus bicycle model): at tiny sizes it can come out <= 0
-        why = {} if b > 0 else {"skipped": f"nsjax's {p} time came out {b:.3f} ms: a difference of timings, below their noise"}
+        why = (
+            {}
+            if b > 0
+            else {"skipped": f"nsjax's {p} time came out {b:.3f} ms: a difference of timings, below their noise"}
+        )
         rows.append(C.row(f"profile_{p}_torch_vs_jax", a / b if b > 0 else float("nan"), "x",
                           a=f"PyTorch eager {p} ms per step (fwd + bwd)", b=f"nsjax {p} ms per step (fwd + bwd)",
                           a_value=a, b_value=b, unit_ab="ms", **why))  # fmt: skip
@@ -395,8 +415,12 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--tiny", action="store_true", help="tiny model and data (a smoke run; writes nothing)")
     p.add_argument("--repeats", type=int, default=None, help="timed calls per part (default 10)")
-    p.add_argument("--max-load", type=float, default=bench_run.MAX_LOAD,
-                   help=f"1-minute load average at the start above which nothing is written (default {bench_run.MAX_LOAD})")
+    p.add_argument(
+        "--max-load",
+        type=float,
+        default=bench_run.MAX_LOAD,
+        help=f"1-minute load average at the start above which nothing is written (default {bench_run.MAX_LOAD})",
+    )
     p.add_argument("--json", type=pathlib.Path, help="also write the raw result here")
     args = p.parse_args(argv)
     load = os.getloadavg()[0]

@@ -67,18 +67,39 @@ suggestion(keep_lane, normal, efficiency) :- command(straight), not lead(_), not
 def random_scene(rng, n: int) -> dict:
     objs = []
     for i in range(n):
-        objs.append({"id": f"o{i}", "category": str(rng.choice(vocab.CATEGORIES)), "x": float(rng.uniform(-15, 70)),
-                     "y": float(rng.uniform(-15, 15)), "vx": float(rng.normal(0, 4)), "vy": float(rng.normal(0, 1)),
-                     "length": float(rng.uniform(0.4, 5)), "width": float(rng.uniform(0.4, 2.5)), "yaw": float(rng.uniform(-3, 3))})
-    return {"ego": {"speed": float(rng.uniform(0, 15)), "command": str(rng.choice(vocab.COMMANDS))}, "objects": objs,
-            "map": {"left_lane_free": bool(rng.random() < 0.5), "right_lane_free": bool(rng.random() < 0.5),
-                    "speed_limit": float(rng.uniform(5, 20))}}
+        objs.append(
+            {
+                "id": f"o{i}",
+                "category": str(rng.choice(vocab.CATEGORIES)),
+                "x": float(rng.uniform(-15, 70)),
+                "y": float(rng.uniform(-15, 15)),
+                "vx": float(rng.normal(0, 4)),
+                "vy": float(rng.normal(0, 1)),
+                "length": float(rng.uniform(0.4, 5)),
+                "width": float(rng.uniform(0.4, 2.5)),
+                "yaw": float(rng.uniform(-3, 3)),
+            }
+        )
+    return {
+        "ego": {"speed": float(rng.uniform(0, 15)), "command": str(rng.choice(vocab.COMMANDS))},
+        "objects": objs,
+        "map": {
+            "left_lane_free": bool(rng.random() < 0.5),
+            "right_lane_free": bool(rng.random() < 0.5),
+            "speed_limit": float(rng.uniform(5, 20)),
+        },
+    }
 
 
 def pct(a) -> dict:
     a = np.asarray(a) * 1e3
-    return {"p50": round(float(np.median(a)), 3), "p90": round(float(np.percentile(a, 90)), 3),
-            "p99": round(float(np.percentile(a, 99)), 3), "max": round(float(a.max()), 3), "mean": round(float(a.mean()), 3)}
+    return {
+        "p50": round(float(np.median(a)), 3),
+        "p90": round(float(np.percentile(a, 90)), 3),
+        "p99": round(float(np.percentile(a, 99)), 3),
+        "max": round(float(a.max()), 3),
+        "mean": round(float(a.mean()), 3),
+    }
 
 
 def bench_latency(n_frames: int, seed: int, repeats: int = 1) -> dict:
@@ -114,16 +135,25 @@ def bench_latency(n_frames: int, seed: int, repeats: int = 1) -> dict:
             cpu.append(times[0][1])
             no_extract.append(times[0][2])
             best.append(min(c for _, c, _ in times))
-        out[mode] = {"wall_ms": pct(wall), "cpu_ms": pct(cpu), "rebuilds": r.engine.rebuilds, "pool_rules": r.engine.num_rules}
+        out[mode] = {
+            "wall_ms": pct(wall),
+            "cpu_ms": pct(cpu),
+            "rebuilds": r.engine.rebuilds,
+            "pool_rules": r.engine.num_rules,
+        }
         if mode == "template_every_frame":  # "facts + ground + solve": the extractor's own time left out
             out[mode]["facts_ground_solve_wall_ms"] = pct(no_extract)
-        line = (f"latency {mode:22s} wall p50 {out[mode]['wall_ms']['p50']:.3f} p99 {out[mode]['wall_ms']['p99']:.3f} ms | "
-                f"cpu p50 {out[mode]['cpu_ms']['p50']:.3f} p99 {out[mode]['cpu_ms']['p99']:.3f} ms")
+        line = (
+            f"latency {mode:22s} wall p50 {out[mode]['wall_ms']['p50']:.3f} p99 {out[mode]['wall_ms']['p99']:.3f} ms | "
+            f"cpu p50 {out[mode]['cpu_ms']['p50']:.3f} p99 {out[mode]['cpu_ms']['p99']:.3f} ms"
+        )
         if repeats > 1:
             out[mode]["cpu_best_of_repeats_ms"] = pct(best)
             out[mode]["repeats"] = repeats
-            line += (f" | cpu best of {repeats} p50 {out[mode]['cpu_best_of_repeats_ms']['p50']:.3f} "
-                     f"p99 {out[mode]['cpu_best_of_repeats_ms']['p99']:.3f} ms")
+            line += (
+                f" | cpu best of {repeats} p50 {out[mode]['cpu_best_of_repeats_ms']['p50']:.3f} "
+                f"p99 {out[mode]['cpu_best_of_repeats_ms']['p99']:.3f} ms"
+            )
         if "facts_ground_solve_wall_ms" in out[mode]:
             fgs = out[mode]["facts_ground_solve_wall_ms"]
             line += f" | without extraction + validation: wall p50 {fgs['p50']:.3f} p99 {fgs['p99']:.3f} ms"
@@ -148,6 +178,7 @@ def bench_phases(n_frames: int, seed: int) -> dict:
                 return f(*a, **k)
             finally:
                 spent[name] = spent.get(name, 0.0) + tt() - t0
+
         return wrapper
 
     saved = {name: getattr(E, name) for name in ("_assign_all", "_solve_shown") if hasattr(E, name)}
@@ -187,10 +218,15 @@ def bench_phases(n_frames: int, seed: int) -> dict:
                 acc["read"] += t4 - t3 - inner.get("switch_externals", 0.0) - inner.get("solve", 0.0)  # + bookkeeping
                 total.append(t4 - t0)
             whole = sum(total)
-            out[mode] = {"cpu_ms": pct(total), "share": {k: round(v / whole, 3) for k, v in acc.items()},
-                         "mean_ms": {k: round(v / n_frames * 1e3, 4) for k, v in acc.items()}}
-            print(f"phases {mode:22s} cpu p50 {out[mode]['cpu_ms']['p50']:.3f} ms | "
-                  + " ".join(f"{k} {100 * v:.0f}%" for k, v in out[mode]["share"].items()))
+            out[mode] = {
+                "cpu_ms": pct(total),
+                "share": {k: round(v / whole, 3) for k, v in acc.items()},
+                "mean_ms": {k: round(v / n_frames * 1e3, 4) for k, v in acc.items()},
+            }
+            print(
+                f"phases {mode:22s} cpu p50 {out[mode]['cpu_ms']['p50']:.3f} ms | "
+                + " ".join(f"{k} {100 * v:.0f}%" for k, v in out[mode]["share"].items())
+            )
     finally:
         for name, f in saved.items():
             setattr(E, name, f)
@@ -237,7 +273,9 @@ def open_real_store(path: str | None):
     return open_store(out)
 
 
-def bench_precompute(n_frames: int, store_path: str | None, workers: int, shard=(0, 1), out_dir: str | None = None) -> dict:
+def bench_precompute(
+    n_frames: int, store_path: str | None, workers: int, shard=(0, 1), out_dir: str | None = None
+) -> dict:
     from nsjax.reasoning.precompute import plan_units, precompute
 
     store = open_real_store(store_path)
@@ -255,10 +293,19 @@ def bench_precompute(n_frames: int, store_path: str | None, workers: int, shard=
             n = sum(b - a for u, (a, b) in enumerate(units) if u % shard[1] == shard[0])
         dt = time.perf_counter() - t0
         size = sum(p.stat().st_size for p in pathlib.Path(tmp).glob("*") if p.is_file())
-    out = {"frames": n, "seconds": round(dt, 2), "frames_per_s": round(n / dt, 1), "workers": workers,
-           "extrapolated_34149_s": round(34149 / (n / dt), 1), "output_bytes": size, "source": str(store.path)}
-    print(f"precompute template: {n} frames in {dt:.1f} s = {n / dt:.0f} frames/s (workers {workers}); "
-          f"34,149 frames -> {34149 / (n / dt):.0f} s")
+    out = {
+        "frames": n,
+        "seconds": round(dt, 2),
+        "frames_per_s": round(n / dt, 1),
+        "workers": workers,
+        "extrapolated_34149_s": round(34149 / (n / dt), 1),
+        "output_bytes": size,
+        "source": str(store.path),
+    }
+    print(
+        f"precompute template: {n} frames in {dt:.1f} s = {n / dt:.0f} frames/s (workers {workers}); "
+        f"34,149 frames -> {34149 / (n / dt):.0f} s"
+    )
     return out
 
 
@@ -276,11 +323,19 @@ def bench_fuzz(n_frames: int, seed: int) -> dict:
         r.decide(sc, rules)
         wall.append(time.perf_counter() - w0)
         cpu.append(time.thread_time() - c0)
-    out = {"frames": n_frames, "wall_ms": pct(wall), "cpu_ms": pct(cpu), "controls_built": r.engine.builds,
-           "rebuilds": r.engine.rebuilds, "load_average_1min": round(os.getloadavg()[0], 2)}
-    print(f"fuzz {n_frames} frames x 8 rules: wall p50 {out['wall_ms']['p50']:.1f} p99 {out['wall_ms']['p99']:.1f} "
-          f"max {out['wall_ms']['max']:.1f} ms | cpu p50 {out['cpu_ms']['p50']:.1f} p99 {out['cpu_ms']['p99']:.1f} "
-          f"max {out['cpu_ms']['max']:.1f} ms | {r.engine.builds} Controls built | load {out['load_average_1min']}")
+    out = {
+        "frames": n_frames,
+        "wall_ms": pct(wall),
+        "cpu_ms": pct(cpu),
+        "controls_built": r.engine.builds,
+        "rebuilds": r.engine.rebuilds,
+        "load_average_1min": round(os.getloadavg()[0], 2),
+    }
+    print(
+        f"fuzz {n_frames} frames x 8 rules: wall p50 {out['wall_ms']['p50']:.1f} p99 {out['wall_ms']['p99']:.1f} "
+        f"max {out['wall_ms']['max']:.1f} ms | cpu p50 {out['cpu_ms']['p50']:.1f} p99 {out['cpu_ms']['p99']:.1f} "
+        f"max {out['cpu_ms']['max']:.1f} ms | {r.engine.builds} Controls built | load {out['load_average_1min']}"
+    )
     return out
 
 
@@ -306,10 +361,17 @@ def bench_memory(n_frames: int, seed: int) -> dict:
             marks.append({"frame": i + 1, "rss_mb": round(rss_mb(), 1), "rebuilds": r.engine.rebuilds})
             print(f"memory: frame {i + 1:7d} rss {marks[-1]['rss_mb']:.1f} MB rebuilds {r.engine.rebuilds}")
     dt = time.perf_counter() - t0
-    print(f"memory: {n_frames} frames in {dt:.0f} s; rss {rss_start:.1f} MB before the engine, "
-          f"{marks[0]['rss_mb']:.1f} MB after frame 1, {marks[-1]['rss_mb']:.1f} MB after frame {n_frames}")
-    return {"frames": n_frames, "seconds": round(dt, 1), "rss_start_mb": round(rss_start, 1), "marks": marks,
-            "growth_mb_after_first_10pct": round(marks[-1]["rss_mb"] - marks[1]["rss_mb"], 1) if len(marks) > 1 else 0.0}
+    print(
+        f"memory: {n_frames} frames in {dt:.0f} s; rss {rss_start:.1f} MB before the engine, "
+        f"{marks[0]['rss_mb']:.1f} MB after frame 1, {marks[-1]['rss_mb']:.1f} MB after frame {n_frames}"
+    )
+    return {
+        "frames": n_frames,
+        "seconds": round(dt, 1),
+        "rss_start_mb": round(rss_start, 1),
+        "marks": marks,
+        "growth_mb_after_first_10pct": round(marks[-1]["rss_mb"] - marks[1]["rss_mb"], 1) if len(marks) > 1 else 0.0,
+    }
 
 
 def main() -> int:
@@ -317,14 +379,25 @@ def main() -> int:
     p.add_argument("--latency", type=int, default=1000, help="frames for the latency benchmark (0: skip)")
     p.add_argument("--precompute", type=int, default=2000, help="frames for the precompute benchmark (0: skip)")
     p.add_argument("--memory", type=int, default=20000, help="frames for the memory benchmark (0: skip)")
-    p.add_argument("--phases", type=int, default=0, help="frames for the per-phase CPU split of the latency path (0: skip)")
+    p.add_argument(
+        "--phases", type=int, default=0, help="frames for the per-phase CPU split of the latency path (0: skip)"
+    )
     p.add_argument("--fuzz", type=int, default=0, help="frames of fuzzed rules, 8 per frame (0: skip)")
-    p.add_argument("--store", help="sample store for the precompute benchmark (default: nuScenes-mini from ../shared/data)")
+    p.add_argument(
+        "--store", help="sample store for the precompute benchmark (default: nuScenes-mini from ../shared/data)"
+    )
     p.add_argument("--workers", type=int, default=1, help="precompute workers (>1 runs the whole store, not cycled)")
-    p.add_argument("--shard", default="0/1", metavar="I/N", help="precompute only this shard (run I = 0..N-1 in parallel)")
+    p.add_argument(
+        "--shard", default="0/1", metavar="I/N", help="precompute only this shard (run I = 0..N-1 in parallel)"
+    )
     p.add_argument("--precompute-out", help="precompute output directory (needed to run shards in parallel)")
-    p.add_argument("--repeats", type=int, default=1, help="latency: also time each frame this many times and keep "
-                   "the fastest (shared-machine interference taken out)")
+    p.add_argument(
+        "--repeats",
+        type=int,
+        default=1,
+        help="latency: also time each frame this many times and keep "
+        "the fastest (shared-machine interference taken out)",
+    )
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", help="write the results as JSON here")
     args = p.parse_args()

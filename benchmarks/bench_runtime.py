@@ -88,20 +88,39 @@ def _alternate(on, off, rounds: int) -> tuple[list, list]:
 
 
 def _knob_row(knob: str, value: float, unit: str, *, a: str, b: str, loads: tuple, **detail) -> dict:
-    return C.row(f"runtime_{knob}_on_vs_off", value, unit, a=a, b=b, knob=f"runtime.{knob}",
-                 load_average_1m=list(loads), timing="alternating on, off, on, off", **detail)
+    return C.row(
+        f"runtime_{knob}_on_vs_off",
+        value,
+        unit,
+        a=a,
+        b=b,
+        knob=f"runtime.{knob}",
+        load_average_1m=list(loads),
+        timing="alternating on, off, on, off",
+        **detail,
+    )
 
 
 def huge_pages(rounds: int, calls: int) -> dict:
     load = os.getloadavg()[0]
     ons, offs = _alternate(lambda: _child(True, calls), lambda: _child(False, calls), rounds)
     on_ms, off_ms = (float(np.median([r["ms_per_call"] for r in rs])) for rs in (ons, offs))
-    return _knob_row("huge_pages", off_ms / on_ms, "x", a="ms per call on glibc's default pages (off)",
-                     b="ms per call with large blocks on huge pages (on)", a_value=off_ms, b_value=on_ms, unit_ab="ms",
-                     loads=(load, os.getloadavg()[0]), temporary_mb=TEMP_MB,
-                     faults_per_call_on=float(np.median([r["faults_per_call"] for r in ons])),
-                     faults_per_call_off=float(np.median([r["faults_per_call"] for r in offs])),
-                     host_memory_on=ons[0]["host_memory"], host_memory_off=offs[0]["host_memory"])
+    return _knob_row(
+        "huge_pages",
+        off_ms / on_ms,
+        "x",
+        a="ms per call on glibc's default pages (off)",
+        b="ms per call with large blocks on huge pages (on)",
+        a_value=off_ms,
+        b_value=on_ms,
+        unit_ab="ms",
+        loads=(load, os.getloadavg()[0]),
+        temporary_mb=TEMP_MB,
+        faults_per_call_on=float(np.median([r["faults_per_call"] for r in ons])),
+        faults_per_call_off=float(np.median([r["faults_per_call"] for r in offs])),
+        host_memory_on=ons[0]["host_memory"],
+        host_memory_off=offs[0]["host_memory"],
+    )
 
 
 def init_compile(config, rounds: int) -> dict:
@@ -117,10 +136,21 @@ def init_compile(config, rounds: int) -> dict:
     load = os.getloadavg()[0]
     ons, offs = _alternate(lambda: compile_with(tuning.INIT_LEVEL_1), lambda: compile_with(None), rounds)
     on_s, off_s = float(np.median([w for w, _ in ons])), float(np.median([w for w, _ in offs]))
-    return _knob_row("init_compile_level_1", off_s / on_s, "x", a="initialisation compile at XLA's default level, wall s (off)",
-                     b="the same compile at LLVM level 1, wall s (on)", a_value=off_s, b_value=on_s, unit_ab="s",
-                     loads=(load, os.getloadavg()[0]), cpu_s_on=[c for _, c in ons], cpu_s_off=[c for _, c in offs],
-                     wall_s_on=[w for w, _ in ons], wall_s_off=[w for w, _ in offs])
+    return _knob_row(
+        "init_compile_level_1",
+        off_s / on_s,
+        "x",
+        a="initialisation compile at XLA's default level, wall s (off)",
+        b="the same compile at LLVM level 1, wall s (on)",
+        a_value=off_s,
+        b_value=on_s,
+        unit_ab="s",
+        loads=(load, os.getloadavg()[0]),
+        cpu_s_on=[c for _, c in ons],
+        cpu_s_off=[c for _, c in offs],
+        wall_s_on=[w for w, _ in ons],
+        wall_s_off=[w for w, _ in offs],
+    )
 
 
 def scheduler(seq, conc, *, rounds: int, steps: int) -> dict:
@@ -129,11 +159,19 @@ def scheduler(seq, conc, *, rounds: int, steps: int) -> dict:
     load = os.getloadavg()[0]
     ons, offs = _alternate(lambda: seq.run(steps), lambda: conc.run(steps), rounds)
     on_rate, off_rate = seq.rate(ons, steps)["samples_per_s"], conc.rate(offs, steps)["samples_per_s"]
-    return _knob_row("sequential_scheduler", on_rate / off_rate, "x",
-                     a="train-step samples/s, concurrency-optimised scheduler off (on)",
-                     b="the same step with XLA's default scheduling (off)", a_value=on_rate, b_value=off_rate,
-                     unit_ab="samples/s", loads=(load, os.getloadavg()[0]), steps_per_block=steps,
-                     options=bench_train.step_compiler_options())
+    return _knob_row(
+        "sequential_scheduler",
+        on_rate / off_rate,
+        "x",
+        a="train-step samples/s, concurrency-optimised scheduler off (on)",
+        b="the same step with XLA's default scheduling (off)",
+        a_value=on_rate,
+        b_value=off_rate,
+        unit_ab="samples/s",
+        loads=(load, os.getloadavg()[0]),
+        steps_per_block=steps,
+        options=bench_train.step_compiler_options(),
+    )
 
 
 def _rss_mb() -> float:
@@ -165,29 +203,57 @@ def read_ahead(trainer, config, prepared, *, rounds: int, steps: int) -> list[di
     from nsjax.runtime import tuning
 
     load = os.getloadavg()[0]
-    ons, offs = _alternate(lambda: _fed_steps(trainer, config, prepared, tuning.SMALL_READ_AHEAD, steps),
-                           lambda: _fed_steps(trainer, config, prepared, {}, steps), rounds)
+    ons, offs = _alternate(
+        lambda: _fed_steps(trainer, config, prepared, tuning.SMALL_READ_AHEAD, steps),
+        lambda: _fed_steps(trainer, config, prepared, {}, steps),
+        rounds,
+    )
     on_rate, off_rate = float(np.median([r for r, _ in ons])), float(np.median([r for r, _ in offs]))
     on_mb, off_mb = float(np.median([m for _, m in ons])), float(np.median([m for _, m in offs]))
     loads = (load, os.getloadavg()[0])
     return [
-        _knob_row("small_read_ahead", on_rate / off_rate, "x",
-                  a="train-step samples/s fed by grain reading 2 threads, 8 batches ahead (on)",
-                  b="fed with grain's default read-ahead (off)", a_value=on_rate, b_value=off_rate,
-                  unit_ab="samples/s", loads=loads, steps=steps, options=tuning.SMALL_READ_AHEAD),
-        C.row("runtime_small_read_ahead_memory_off_vs_on", off_mb / max(on_mb, 1.0), "x",
-              a="MB of resident memory added while feeding the steps, grain's default read-ahead (off)",
-              b="the same with 2 threads, 8 batches ahead (on; at least 1 MB counted)", a_value=off_mb, b_value=on_mb,
-              unit_ab="MB", knob="runtime.small_read_ahead", load_average_1m=list(loads),
-              timing="alternating on, off, on, off", steps=steps),
+        _knob_row(
+            "small_read_ahead",
+            on_rate / off_rate,
+            "x",
+            a="train-step samples/s fed by grain reading 2 threads, 8 batches ahead (on)",
+            b="fed with grain's default read-ahead (off)",
+            a_value=on_rate,
+            b_value=off_rate,
+            unit_ab="samples/s",
+            loads=loads,
+            steps=steps,
+            options=tuning.SMALL_READ_AHEAD,
+        ),
+        C.row(
+            "runtime_small_read_ahead_memory_off_vs_on",
+            off_mb / max(on_mb, 1.0),
+            "x",
+            a="MB of resident memory added while feeding the steps, grain's default read-ahead (off)",
+            b="the same with 2 threads, 8 batches ahead (on; at least 1 MB counted)",
+            a_value=off_mb,
+            b_value=on_mb,
+            unit_ab="MB",
+            knob="runtime.small_read_ahead",
+            load_average_1m=list(loads),
+            timing="alternating on, off, on, off",
+            steps=steps,
+        ),
     ]
 
 
 def _tiny_run_config(data_dir: pathlib.Path, **runtime):
     from nsjax import config as config_lib
 
-    overrides = [f"inputs.data_dir={str(data_dir)!r}", "inputs.train_scenes=1", "inputs.val_scenes=1",
-                 "data.synthetic_seconds=6.0", "train.num_steps=1", "train.log_every=1", "train.checkpoint_every=1"]
+    overrides = [
+        f"inputs.data_dir={str(data_dir)!r}",
+        "inputs.train_scenes=1",
+        "inputs.val_scenes=1",
+        "data.synthetic_seconds=6.0",
+        "train.num_steps=1",
+        "train.log_every=1",
+        "train.checkpoint_every=1",
+    ]
     overrides += [f"runtime.{k}={v}" for k, v in runtime.items()]
     return config_lib.load_config(C.REPO / "experiments" / "smoke.py", overrides)
 
@@ -207,11 +273,20 @@ def nice_background(rounds: int) -> dict:
     load = os.getloadavg()[0]
     ons, offs = _alternate(lambda: _prepare(True), lambda: _prepare(False), rounds)
     on_s, off_s = float(np.median(ons)), float(np.median(offs))
-    return _knob_row("nice_background_split", off_s / on_s, "x",
-                     a="s until the train store exists, validation split at the caller's priority (off)",
-                     b="the validation split's process at niceness 19 (on)", a_value=off_s, b_value=on_s, unit_ab="s",
-                     loads=(load, os.getloadavg()[0]), seconds_on=ons, seconds_off=offs,
-                     note="other sessions' processes outrank a niced one too")
+    return _knob_row(
+        "nice_background_split",
+        off_s / on_s,
+        "x",
+        a="s until the train store exists, validation split at the caller's priority (off)",
+        b="the validation split's process at niceness 19 (on)",
+        a_value=off_s,
+        b_value=on_s,
+        unit_ab="s",
+        loads=(load, os.getloadavg()[0]),
+        seconds_on=ons,
+        seconds_off=offs,
+        note="other sessions' processes outrank a niced one too",
+    )
 
 
 def _train(ahead: bool) -> float:
@@ -228,9 +303,19 @@ def compile_ahead(rounds: int) -> dict:
     load = os.getloadavg()[0]
     ons, offs = _alternate(lambda: _train(True), lambda: _train(False), rounds)
     on_s, off_s = float(np.median(ons)), float(np.median(offs))
-    return _knob_row("compile_ahead", off_s / on_s, "x", a="s of inputs + model, compiling in turn (off)",
-                     b="compiling the initialisation and first step beside the inputs (on)", a_value=off_s,
-                     b_value=on_s, unit_ab="s", loads=(load, os.getloadavg()[0]), seconds_on=ons, seconds_off=offs)
+    return _knob_row(
+        "compile_ahead",
+        off_s / on_s,
+        "x",
+        a="s of inputs + model, compiling in turn (off)",
+        b="compiling the initialisation and first step beside the inputs (on)",
+        a_value=off_s,
+        b_value=on_s,
+        unit_ab="s",
+        loads=(load, os.getloadavg()[0]),
+        seconds_on=ons,
+        seconds_off=offs,
+    )
 
 
 def run(*, quick: bool = False, tiny: bool = False) -> list[dict]:
@@ -246,11 +331,18 @@ def run(*, quick: bool = False, tiny: bool = False) -> list[dict]:
     rows = [huge_pages(rounds, calls=5 if tiny else 10)]
     seq = bench_train.JaxTrainer(config, anchors, batches)  # padded rows: the iterator's batches fit its executable
     conc = bench_train.JaxTrainer(config, anchors, batches, sequential_scheduler=False)
-    rows += [scheduler(seq, conc, rounds=rounds, steps=steps), *read_ahead(seq, config, prepared, rounds=rounds, steps=steps),
-             init_compile(config, rounds), nice_background(rounds), compile_ahead(rounds)]
+    rows += [
+        scheduler(seq, conc, rounds=rounds, steps=steps),
+        *read_ahead(seq, config, prepared, rounds=rounds, steps=steps),
+        init_compile(config, rounds),
+        nice_background(rounds),
+        compile_ahead(rounds),
+    ]
     for r in rows:
-        C.log(f"runtime: {r['name']} {r['value']:.3g} ({r['a_value']:.4g} vs {r['b_value']:.4g} {r['unit_ab']}), "
-              f"load {r['load_average_1m']}")
+        C.log(
+            f"runtime: {r['name']} {r['value']:.3g} ({r['a_value']:.4g} vs {r['b_value']:.4g} {r['unit_ab']}), "
+            f"load {r['load_average_1m']}"
+        )
     return rows
 
 

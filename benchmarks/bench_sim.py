@@ -44,8 +44,11 @@ def run(*, quick: bool = False, tiny: bool = False) -> list[dict]:
     scenes = world.load_scenes(store_lib.open_store(store_dir), scenes=3 if tiny else None)
     model = model_lib.build_model(config, model_lib.fit_anchors(config, store_dir))
     walls = {}
-    for name, policy in (("planner-unchecked", policies.Planner(model, config, checked=False)),
-                         ("planner", policies.Planner(model, config)), ("pdm-closed", policies.make_policy("pdm-closed"))):
+    for name, policy in (
+        ("planner-unchecked", policies.Planner(model, config, checked=False)),
+        ("planner", policies.Planner(model, config)),
+        ("pdm-closed", policies.make_policy("pdm-closed")),
+    ):
         t0 = time.perf_counter()
         loop.simulate(scenes, policy)
         first = time.perf_counter() - t0
@@ -57,26 +60,69 @@ def run(*, quick: bool = False, tiny: bool = False) -> list[dict]:
     simulated = sum((r.ego.shape[0] - 1) * 0.1 for r in rollouts)
     per_20s = wall * (20.0 * len(scenes)) / simulated
     C.log(f"sim: {simulated:.0f} scene-s in {wall:.1f} s ({simulated / wall:.1f} x real time; first run {first:.1f} s)")
-    detail = {"scenes": len(scenes), "simulated_scene_s": round(simulated, 1), "wall_s": round(wall, 2),
-              "first_run_wall_s": round(first, 2), "d_model": config.model.d_model}
+    detail = {
+        "scenes": len(scenes),
+        "simulated_scene_s": round(simulated, 1),
+        "wall_s": round(wall, 2),
+        "first_run_wall_s": round(first, 2),
+        "d_model": config.model.d_model,
+    }
     wall_10x20 = per_20s * 10 / len(scenes)
     checks = [
-        C.row("sim_planner_10_mini_vs_10s_target", PLANNER_TARGET_S / walls["planner"][0], "x",
-              a="target for the checked planner on the 10 mini scenes, s", b="nsjax sim --policy planner, wall s after compiling",
-              a_value=PLANNER_TARGET_S, b_value=walls["planner"][0], **{**detail, "first_run_wall_s": round(walls["planner"][1], 2)}),
-        C.row("sim_pdm_closed_10_mini_vs_30s_target", PDM_TARGET_S / walls["pdm-closed"][0], "x",
-              a="target for pdm-closed on the 10 mini scenes, s", b="nsjax sim --policy pdm-closed, wall s after compiling",
-              a_value=PDM_TARGET_S, b_value=walls["pdm-closed"][0], **{**detail, "first_run_wall_s": round(walls["pdm-closed"][1], 2)}),
-        C.row("sim_check_cost", walls["planner"][0] / walls["planner-unchecked"][0], "x",
-              a="nsjax sim --policy planner (checked), wall s", b="--policy planner-unchecked, wall s",
-              a_value=walls["planner"][0], b_value=walls["planner-unchecked"][0], **detail),
+        C.row(
+            "sim_planner_10_mini_vs_10s_target",
+            PLANNER_TARGET_S / walls["planner"][0],
+            "x",
+            a="target for the checked planner on the 10 mini scenes, s",
+            b="nsjax sim --policy planner, wall s after compiling",
+            a_value=PLANNER_TARGET_S,
+            b_value=walls["planner"][0],
+            **{**detail, "first_run_wall_s": round(walls["planner"][1], 2)},
+        ),
+        C.row(
+            "sim_pdm_closed_10_mini_vs_30s_target",
+            PDM_TARGET_S / walls["pdm-closed"][0],
+            "x",
+            a="target for pdm-closed on the 10 mini scenes, s",
+            b="nsjax sim --policy pdm-closed, wall s after compiling",
+            a_value=PDM_TARGET_S,
+            b_value=walls["pdm-closed"][0],
+            **{**detail, "first_run_wall_s": round(walls["pdm-closed"][1], 2)},
+        ),
+        C.row(
+            "sim_check_cost",
+            walls["planner"][0] / walls["planner-unchecked"][0],
+            "x",
+            a="nsjax sim --policy planner (checked), wall s",
+            b="--policy planner-unchecked, wall s",
+            a_value=walls["planner"][0],
+            b_value=walls["planner-unchecked"][0],
+            **detail,
+        ),
     ]
     return checks + [
-        C.row("sim_planner_vs_realtime", simulated / wall, "x", a="nsjax sim, planner + decisions in the loop (scene-s / wall s)",
-              b="real time (1 scene-s per s)", a_value=simulated / wall, b_value=1.0, **detail),
-        C.row("sim_10x20s_vs_60s_target", TARGET_S / wall_10x20, "x", a="the target for 10 scenes x 20 s, s",
-              b="nsjax sim wall time for 10 scenes x 20 s (scaled from the run), s", a_value=TARGET_S, b_value=wall_10x20, **detail),
+        C.row(
+            "sim_planner_vs_realtime",
+            simulated / wall,
+            "x",
+            a="nsjax sim, planner + decisions in the loop (scene-s / wall s)",
+            b="real time (1 scene-s per s)",
+            a_value=simulated / wall,
+            b_value=1.0,
+            **detail,
+        ),
+        C.row(
+            "sim_10x20s_vs_60s_target",
+            TARGET_S / wall_10x20,
+            "x",
+            a="the target for 10 scenes x 20 s, s",
+            b="nsjax sim wall time for 10 scenes x 20 s (scaled from the run), s",
+            a_value=TARGET_S,
+            b_value=wall_10x20,
+            **detail,
+        ),
     ]
+
 
 if __name__ == "__main__":
     sys.exit(C.section_main(run, __doc__))

@@ -81,8 +81,17 @@ class JaxTrainer:
     see the same machine load.
     """
 
-    def __init__(self, config, anchors, batches, *, num_devices: int = 1, pack_buckets: int | None = None,
-                 sequential_scheduler: bool = True, rows_store=None):
+    def __init__(
+        self,
+        config,
+        anchors,
+        batches,
+        *,
+        num_devices: int = 1,
+        pack_buckets: int | None = None,
+        sequential_scheduler: bool = True,
+        rows_store=None,
+    ):
         import jax
 
         from nsjax import model as model_lib
@@ -104,7 +113,9 @@ class JaxTrainer:
         buckets = config.train.pack_buckets if pack_buckets is None else pack_buckets
         sizes = [packing.packed_sizes(b.sample, buckets) for b in batches] if buckets > 0 else []
         if sizes:
-            largest = packing.PackedSizes(*(max(getattr(s, f) for s in sizes) for f in ("agents", "polylines", "points")))
+            largest = packing.PackedSizes(
+                *(max(getattr(s, f) for s in sizes) for f in ("agents", "polylines", "points"))
+            )
             batches = [b.replace(sample=packing.pack_sample(b.sample, largest)) for b in batches]
         # Valid tokens packed into rows as `nsjax train` packs them (train.pack_rows, the capacity fitted on the
         # store `rows_store`; None: padded rows); one capacity for all batches, so one executable serves them all.
@@ -157,7 +168,9 @@ def step_compiler_options() -> dict | None:
     return tuning.decide().step_compiler_options()
 
 
-def interleaved_devices(config, anchors, batches, *, steps: int, one: JaxTrainer | None = None, rows_store=None) -> dict:
+def interleaved_devices(
+    config, anchors, batches, *, steps: int, one: JaxTrainer | None = None, rows_store=None
+) -> dict:
     """1- vs 2-device samples/s, timed in alternating blocks (1, 2, 1, 2) on 2 host devices."""
     one = one or JaxTrainer(config, anchors, batches, num_devices=1, rows_store=rows_store)
     two = JaxTrainer(config, anchors, batches, num_devices=2, rows_store=rows_store)
@@ -292,8 +305,9 @@ def pipeline_rate(store, decisions, *, batch_size: int, batches: int) -> float:
     return pipeline_batches_per_s(store, batch_size=batch_size, batches=batches, decisions_dir=decisions)
 
 
-def devices_rates(config, anchors, batches, *, steps: int, tiny: bool, one: JaxTrainer, timeout: float = 900,
-                  rows_store=None) -> dict:
+def devices_rates(
+    config, anchors, batches, *, steps: int, tiny: bool, one: JaxTrainer, timeout: float = 900, rows_store=None
+) -> dict:
     """1- vs 2-device mesh samples/s on 2 forced host devices (`interleaved_devices`).
 
     `run.py` forces 2 host devices for the whole benchmark process (a
@@ -305,10 +319,14 @@ def devices_rates(config, anchors, batches, *, steps: int, tiny: bool, one: JaxT
     import jax
 
     if jax.device_count() >= 2:
-        return {**interleaved_devices(config, anchors, batches, steps=steps, one=one, rows_store=rows_store),
-                "where": "this process"}
+        return {
+            **interleaved_devices(config, anchors, batches, steps=steps, one=one, rows_store=rows_store),
+            "where": "this process",
+        }
     env = dict(os.environ, XLA_FLAGS=(os.environ.get("XLA_FLAGS", "") + " " + C.FORCE_2_DEVICES).strip())
-    cmd = [sys.executable, str(pathlib.Path(__file__).resolve()), "--devices-child", "--steps", str(steps)] + (["--tiny"] if tiny else [])
+    cmd = [sys.executable, str(pathlib.Path(__file__).resolve()), "--devices-child", "--steps", str(steps)] + (
+        ["--tiny"] if tiny else []
+    )
     out = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=timeout, cwd=C.REPO)
     if out.returncode:
         raise RuntimeError(f"devices child failed ({out.returncode}):\n{out.stderr[-3000:]}")
@@ -323,8 +341,9 @@ def ego_lean_vs_padded(config, *, steps: int, rounds: int = 2) -> dict:
     for lean in (True, False):
         store, decisions = C.ego_subset_inputs(lean=lean)
         anchors = model_lib.fit_anchors(config, store)
-        trainers[lean] = JaxTrainer(config, anchors, host_batches(store, decisions, batch_size=config.train.batch_size, count=4),
-                                    pack_buckets=0)  # the store's shapes as they are: that is the comparison
+        trainers[lean] = JaxTrainer(
+            config, anchors, host_batches(store, decisions, batch_size=config.train.batch_size, count=4), pack_buckets=0
+        )  # the store's shapes as they are: that is the comparison
     for _ in range(rounds):
         for lean in (False, True):
             trainers[lean].timed(steps)
@@ -343,7 +362,9 @@ def _inputs(config, *, tiny: bool, count: int):
 def default_malloc_rates(config, *, steps: int, tiny: bool, timeout: float = 900) -> dict:
     """JAX and PyTorch eager samples/s and minor page faults per step in a child on glibc's default pages."""
     env = C.host_memory.without_huge_pages(C.plain_env())
-    cmd = [sys.executable, str(pathlib.Path(__file__).resolve()), "--malloc-child", "--steps", str(steps)] + (["--tiny"] if tiny else [])
+    cmd = [sys.executable, str(pathlib.Path(__file__).resolve()), "--malloc-child", "--steps", str(steps)] + (
+        ["--tiny"] if tiny else []
+    )
     out = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=timeout, cwd=C.REPO)
     if out.returncode:
         raise RuntimeError(f"default-malloc child failed ({out.returncode}):\n{out.stderr[-3000:]}")
@@ -381,7 +402,9 @@ def _devices_child(args) -> int:
     return 0
 
 
-def run(*, quick: bool = False, tiny: bool = False, torch_compile: bool | None = None, devices: bool = True) -> list[dict]:
+def run(
+    *, quick: bool = False, tiny: bool = False, torch_compile: bool | None = None, devices: bool = True
+) -> list[dict]:
     """Rows of the train-step, devices, FLOP/s and pipeline figures (torch.compile: default only in full runs).
 
     The JAX step is timed in blocks of `steps // 2` on either side of each
@@ -407,8 +430,17 @@ def run(*, quick: bool = False, tiny: bool = False, torch_compile: bool | None =
         check = {"skipped": f"torch port does not match the planner: {e}"}
         C.log(f"train: {check['skipped']}; PyTorch rows skipped")
     jx = JaxTrainer(config, anchors, batches, rows_store=store)  # as `nsjax train` runs it: valid tokens in rows
-    C.log(f"train: jax compiled in {jx.compile_s:.1f} s (rows {jx.capacity}); {rounds} rounds of (JAX, PyTorch, JAX) blocks per contender")
-    skipped_nan = {"ratio": float("nan"), "jax": float("nan"), "other": float("nan"), "ratios": [], "spread": [], "rounds": 0}
+    C.log(
+        f"train: jax compiled in {jx.compile_s:.1f} s (rows {jx.capacity}); {rounds} rounds of (JAX, PyTorch, JAX) blocks per contender"
+    )
+    skipped_nan = {
+        "ratio": float("nan"),
+        "jax": float("nan"),
+        "other": float("nan"),
+        "ratios": [],
+        "spread": [],
+        "rounds": 0,
+    }
     if "skipped" in check:
         eager, te = dict(skipped_nan), {"first_step_s": float("nan"), "threads": 0}
     else:
@@ -416,7 +448,9 @@ def run(*, quick: bool = False, tiny: bool = False, torch_compile: bool | None =
         eager = alternating_ratio(jx, torch_eager, jax_steps=half, other_steps=torch_steps, rounds=rounds)
         te = {"first_step_s": torch_eager.first_step_s, "threads": torch_eager.threads}
         del torch_eager
-    C.log(f"train: torch eager {eager['other']:.1f} samples/s; jax around it {eager['jax']:.1f}; ratios {eager['ratios']}")
+    C.log(
+        f"train: torch eager {eager['other']:.1f} samples/s; jax around it {eager['jax']:.1f}; ratios {eager['ratios']}"
+    )
     if torch_compile and "skipped" not in check:
         torch_compiled = TorchTrainer(config, anchors, batches, compiled=True)
         compiled = alternating_ratio(jx, torch_compiled, jax_steps=half, other_steps=torch_steps, rounds=rounds)
@@ -439,8 +473,10 @@ def run(*, quick: bool = False, tiny: bool = False, torch_compile: bool | None =
     consume = jx.rate([jx.run(half)], half)["samples_per_s"] / bs  # the step right after the pipeline
     all_rows = JaxTrainer(config, anchors, batches)  # every padded token (train.pack_rows=False)
     rows_ratio = alternating_ratio(jx, all_rows, jax_steps=half, other_steps=half, rounds=rounds)
-    C.log(f"train: valid tokens in rows {rows_ratio['jax']:.1f} vs every padded token {rows_ratio['other']:.1f} samples/s; "
-          f"ratios {rows_ratio['ratios']}")
+    C.log(
+        f"train: valid tokens in rows {rows_ratio['jax']:.1f} vs every padded token {rows_ratio['other']:.1f} samples/s; "
+        f"ratios {rows_ratio['ratios']}"
+    )
     del all_rows
     padded = JaxTrainer(config, anchors, batches, pack_buckets=0)  # both without rows: the shapes alone
     packed = JaxTrainer(config, anchors, batches, pack_buckets=PACK_BUCKETS)
@@ -449,28 +485,38 @@ def run(*, quick: bool = False, tiny: bool = False, torch_compile: bool | None =
         padded_blocks.append(padded.run(half))
         packed_blocks.append(packed.run(half))
     packed_rate, padded_rate = packed.rate(packed_blocks, half), padded.rate(padded_blocks, half)
-    C.log(f"train: packed {packed_rate['samples_per_s']:.1f} vs padded {padded_rate['samples_per_s']:.1f} samples/s ({packed.shape})")
+    C.log(
+        f"train: packed {packed_rate['samples_per_s']:.1f} vs padded {padded_rate['samples_per_s']:.1f} samples/s ({packed.shape})"
+    )
     concurrent = JaxTrainer(config, anchors, batches, sequential_scheduler=False, rows_store=store)
     seq_blocks, conc_blocks = [], []
     for _ in range(2):  # alternating blocks: XLA's default scheduler, the step's, default, the step's
         conc_blocks.append(concurrent.run(half))
         seq_blocks.append(jx.run(half))
     seq_rate, conc_rate = jx.rate(seq_blocks, half), concurrent.rate(conc_blocks, half)
-    C.log(f"train: sequential scheduler {seq_rate['samples_per_s']:.1f} vs XLA's concurrent default "
-          f"{conc_rate['samples_per_s']:.1f} samples/s")
+    C.log(
+        f"train: sequential scheduler {seq_rate['samples_per_s']:.1f} vs XLA's concurrent default "
+        f"{conc_rate['samples_per_s']:.1f} samples/s"
+    )
     huge_before, huge_faults = faults_per_step(jx.run, half)
     default = default_malloc_rates(config, steps=half, tiny=tiny)
     huge_after, huge_faults_after = faults_per_step(jx.run, half)
     huge_rate = jx.rate([huge_before, huge_after], half)
-    C.log(f"train: huge host pages {huge_rate['samples_per_s']:.1f} ({(huge_faults + huge_faults_after) / 2:.0f} page faults/step) "
-          f"vs glibc's default {default['jax']['samples_per_s']:.1f} samples/s ({default['jax_faults_per_step']:.0f}/step); "
-          f"PyTorch eager on the default {default['torch_eager']['samples_per_s']:.1f}")
+    C.log(
+        f"train: huge host pages {huge_rate['samples_per_s']:.1f} ({(huge_faults + huge_faults_after) / 2:.0f} page faults/step) "
+        f"vs glibc's default {default['jax']['samples_per_s']:.1f} samples/s ({default['jax_faults_per_step']:.0f}/step); "
+        f"PyTorch eager on the default {default['torch_eager']['samples_per_s']:.1f}"
+    )
     nan = {"samples_per_s": float("nan")}
     dev = devices_rates(config, anchors, batches, steps=steps, tiny=tiny, one=jx, rows_store=store) if devices else \
         {"devices_1": nan, "devices_2": nan, "where": "skipped"}  # fmt: skip
-    C.log(f"train: 2 devices {dev['devices_2']['samples_per_s']:.1f} vs 1 device {dev['devices_1']['samples_per_s']:.1f} samples/s")
+    C.log(
+        f"train: 2 devices {dev['devices_2']['samples_per_s']:.1f} vs 1 device {dev['devices_1']['samples_per_s']:.1f} samples/s"
+    )
     ego = ego_lean_vs_padded(config, steps=half if tiny else max(half, 5), rounds=1 if tiny else 2)
-    C.log(f"train: ego-only step lean {ego['lean']['samples_per_s']:.1f} vs padded {ego['padded']['samples_per_s']:.1f} samples/s")
+    C.log(
+        f"train: ego-only step lean {ego['lean']['samples_per_s']:.1f} vs padded {ego['padded']['samples_per_s']:.1f} samples/s"
+    )
     shape = f"batch {bs}, D {config.model.d_model}, A {config.data.max_agents}, P {config.data.max_polylines}"
     return [
         C.row("train_step_jax_vs_torch_eager", eager["ratio"], "x",

@@ -29,11 +29,21 @@ from nsjax.reasoning import validate  # noqa: E402
 
 
 def _scene(rng: np.random.Generator) -> dict:
-    objects = [{"category": str(rng.choice(["vehicle", "pedestrian", "cyclist", "barrier"])),
-                "x": float(rng.uniform(-5, 50)), "y": float(rng.uniform(-8, 8)),
-                "vx": float(rng.uniform(-3, 10)), "vy": float(rng.uniform(-1, 1))} for _ in range(rng.integers(3, 20))]
-    return {"ego": {"speed": float(rng.uniform(0, 14)), "command": str(rng.choice(["left", "right", "straight"]))},
-            "objects": objects, "map": {}}
+    objects = [
+        {
+            "category": str(rng.choice(["vehicle", "pedestrian", "cyclist", "barrier"])),
+            "x": float(rng.uniform(-5, 50)),
+            "y": float(rng.uniform(-8, 8)),
+            "vx": float(rng.uniform(-3, 10)),
+            "vy": float(rng.uniform(-1, 1)),
+        }
+        for _ in range(rng.integers(3, 20))
+    ]
+    return {
+        "ego": {"speed": float(rng.uniform(0, 14)), "command": str(rng.choice(["left", "right", "straight"]))},
+        "objects": objects,
+        "map": {},
+    }
 
 
 def rule_sets(n: int) -> list[list[str]]:
@@ -71,10 +81,11 @@ def bounds() -> list[tuple[str, float, int]]:
     comments = "%* " * 40_000
     invalid = "suggestion(fly, fast, comfort) :- lead(I), zebra(I).\n" * 160_000  # 8.5 MB
     rows = []
-    for name, text, cfg in (("120 KB '%* ', caps lifted", comments, lifted),
-                            ("8.5 MB invalid rules, default caps", invalid, capped),
-                            ("8.5 MB invalid rules, caps lifted (scan only, first 64 parsed)", invalid,
-                             _statements_capped(lifted))):
+    for name, text, cfg in (
+        ("120 KB '%* ', caps lifted", comments, lifted),
+        ("8.5 MB invalid rules, default caps", invalid, capped),
+        ("8.5 MB invalid rules, caps lifted (scan only, first 64 parsed)", invalid, _statements_capped(lifted)),
+    ):
         t0 = time.perf_counter()
         v = validate.validate_rules(text, cfg)
         rows.append((name, time.perf_counter() - t0, len(v.rejected)))
@@ -92,8 +103,10 @@ def main() -> int:
     p.add_argument("--repeats", type=int, default=300)
     args = p.parse_args()
     c = cost(rule_sets(50), args.repeats)
-    print(f"validation per rule set ({c['rules_per_set']:.1f} template rules): cold {c['cold_ms']:.3f} ms "
-          f"(Clingo parser + whitelist), warm {c['warm_ms']:.3f} ms (memo); ratio {c['cold_ms'] / c['warm_ms']:.1f}x")
+    print(
+        f"validation per rule set ({c['rules_per_set']:.1f} template rules): cold {c['cold_ms']:.3f} ms "
+        f"(Clingo parser + whitelist), warm {c['warm_ms']:.3f} ms (memo); ratio {c['cold_ms'] / c['warm_ms']:.1f}x"
+    )
     for name, seconds, n in bounds():
         print(f"{name}: {seconds:.3f} s, {n} rejection(s) reported")
     return 0

@@ -83,7 +83,16 @@ def run_sections(names, *, quick: bool, tiny: bool = False, cpu: dict | None = N
             got = importlib.import_module(SECTIONS[name]).run(quick=quick, tiny=tiny)
         except Exception as e:  # record and go on: one broken section must not hide the others
             traceback.print_exc()
-            got = [{"name": f"{name}_error", "value": float("nan"), "unit": "", "a": "", "b": "", "error": f"{type(e).__name__}: {e}"}]
+            got = [
+                {
+                    "name": f"{name}_error",
+                    "value": float("nan"),
+                    "unit": "",
+                    "a": "",
+                    "b": "",
+                    "error": f"{type(e).__name__}: {e}",
+                }
+            ]
         seconds[name] = round(time.perf_counter() - t0, 1)
         if cpu is not None:
             cpu[name] = round(_cpu_s() - c0, 1)
@@ -201,16 +210,25 @@ def write_report(doc: dict) -> None:
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--quick", action="store_true",
-                   help=f"short runs of {','.join(QUICK_SECTIONS)} (no torch.compile, LLM or memory); writes results-quick.json")
+    p.add_argument(
+        "--quick",
+        action="store_true",
+        help=f"short runs of {','.join(QUICK_SECTIONS)} (no torch.compile, LLM or memory); writes results-quick.json",
+    )
     p.add_argument("--tiny", action="store_true", help="tiny sizes of every section, no files written (the rot test)")
     p.add_argument("--only", help=f"comma-separated sections of {','.join(SECTIONS)}")
     p.add_argument("--no-write", action="store_true", help="print only")
-    p.add_argument("--report", action="store_true", help="only rewrite BENCHMARKS.md's table from benchmarks/results.json")
+    p.add_argument(
+        "--report", action="store_true", help="only rewrite BENCHMARKS.md's table from benchmarks/results.json"
+    )
     p.add_argument("--out", type=pathlib.Path, help="write the results here instead (and leave BENCHMARKS.md alone)")
-    p.add_argument("--max-load", type=float, default=MAX_LOAD,
-                   help=f"1-minute load average at the start above which the machine counts as busy: its ratios are "
-                        f"printed, marked, but not written to BENCHMARKS.md or results.json (default {MAX_LOAD})")
+    p.add_argument(
+        "--max-load",
+        type=float,
+        default=MAX_LOAD,
+        help=f"1-minute load average at the start above which the machine counts as busy: its ratios are "
+        f"printed, marked, but not written to BENCHMARKS.md or results.json (default {MAX_LOAD})",
+    )
     args = p.parse_args(argv)
     if args.report:
         write_report(json.loads(RESULTS.read_text()))
@@ -224,8 +242,10 @@ def main(argv=None) -> int:
     m = C.machine()
     busy = m.get("load_average_1m", 0.0) > args.max_load
     if busy:
-        C.log(f"machine busy: load average {m['load_average_1m']} > {args.max_load} at the start; the ratios below "
-              "are marked and no ratio is written to BENCHMARKS.md or benchmarks/results.json")
+        C.log(
+            f"machine busy: load average {m['load_average_1m']} > {args.max_load} at the start; the ratios below "
+            "are marked and no ratio is written to BENCHMARKS.md or benchmarks/results.json"
+        )
     t0 = time.perf_counter()
     cpu: dict = {}
     rows, seconds = run_sections(names, quick=args.quick, tiny=args.tiny, cpu=cpu)
@@ -234,14 +254,16 @@ def main(argv=None) -> int:
     for r in rows:
         r["machine"] = label
     mode = "tiny" if args.tiny else ("quick" if args.quick else "full")
-    doc = {"date": datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC"), "mode": mode,
+    doc = {"date": datetime.datetime.now(datetime.UTC).strftime("%Y-%m-%d %H:%M UTC"), "mode": mode,
            "machine": m, "seconds": seconds, "seconds_total": round(time.perf_counter() - t0, 1), "cpu_seconds": cpu,
            "load_average_1m_end": round(os.getloadavg()[0], 2), "busy": busy, "max_load": args.max_load,
            "rows": rows}  # fmt: skip
     print(table(rows))
     if busy:
-        print(f"bench: MACHINE BUSY (load average {m['load_average_1m']} > {args.max_load} at the start): these ratios "
-              "measure the load as much as nsjax")
+        print(
+            f"bench: MACHINE BUSY (load average {m['load_average_1m']} > {args.max_load} at the start): these ratios "
+            "measure the load as much as nsjax"
+        )
     print(f"\nbench: {len(rows)} figures in {doc['seconds_total']:.0f} s on {label} (load average {m.get('load_average_1m')} at "
           f"the start, {doc['load_average_1m_end']} at the end); per section: "
           + ", ".join(f"{k} {seconds[k]:.0f} s wall / {cpu[k]:.0f} s CPU" for k in seconds))  # fmt: skip
@@ -249,8 +271,10 @@ def main(argv=None) -> int:
         io.write_text(args.out, _json(doc))
         print(f"bench: wrote {args.out}")
     elif busy and not (args.no_write or args.tiny or args.quick):
-        print("bench: wrote nothing (busy machine); rerun when the load average is below "
-              f"{args.max_load}, or pass --max-load to override")
+        print(
+            "bench: wrote nothing (busy machine); rerun when the load average is below "
+            f"{args.max_load}, or pass --max-load to override"
+        )
     elif not (args.no_write or args.tiny):
         out = QUICK_RESULTS if args.quick else RESULTS
         if not args.quick and args.only:  # a partial full run updates its rows in results.json
@@ -261,7 +285,10 @@ def main(argv=None) -> int:
             if "date" in old:  # the file stays the full run of its date, with these sections rerun later
                 doc["reruns"] = old.get("reruns", []) + [{"date": doc["date"], "sections": names,
                                                           "load_average_1m": m.get("load_average_1m")}]  # fmt: skip
-                doc["date"], doc["machine"] = old["date"], {**m, "load_average_1m": old["machine"].get("load_average_1m")}
+                doc["date"], doc["machine"] = (
+                    old["date"],
+                    {**m, "load_average_1m": old["machine"].get("load_average_1m")},
+                )
             doc["seconds_total"] = round(sum(doc["seconds"].values()), 1)
             order = list(SECTIONS)
             doc["rows"].sort(key=lambda r: order.index(r["section"]) if r.get("section") in order else len(order))

@@ -30,7 +30,9 @@ _LN_EPS = 1e-6  # flax LayerNorm's epsilon (torch's default is 1e-5)
 # The record_function scopes of one forward pass and loss, in order (the JAX model's named scopes).
 PARTS = ("ego_encoder", "agent_encoder", "polyline_encoder", "scene_attention", "decoder_attention", "heads",
          "bicycle_model", "losses")  # fmt: skip
-PROFILE_SCOPES = False  # True: `scope` opens record_function scopes (off for timing: no profiler hooks, no graph breaks)
+PROFILE_SCOPES = (
+    False  # True: `scope` opens record_function scopes (off for timing: no profiler hooks, no graph breaks)
+)
 
 
 def scope(name: str):
@@ -134,10 +136,18 @@ class TorchPlanner(nn.Module):
     def __init__(self, config, anchors):
         super().__init__()
         c = config
-        if not (c.use_kbm and c.use_asp and c.decision_fusion == "add" and not c.use_ego_status and c.use_history_kinematics
-                and c.ctra_prior):
-            raise ValueError("the torch port covers the default planner: use_kbm, use_asp, decision_fusion='add', no ego status, "
-                             "history kinematics and the CTRA prior on")
+        if not (
+            c.use_kbm
+            and c.use_asp
+            and c.decision_fusion == "add"
+            and not c.use_ego_status
+            and c.use_history_kinematics
+            and c.ctra_prior
+        ):
+            raise ValueError(
+                "the torch port covers the default planner: use_kbm, use_asp, decision_fusion='add', no ego status, "
+                "history kinematics and the CTRA prior on"
+            )
         d, hidden = c.d_model, c.mlp_ratio * c.d_model
         anchors = torch.as_tensor(np.array(anchors), dtype=torch.float32)
         self.num_modes, self.horizon = anchors.shape[0], anchors.shape[1]
@@ -146,7 +156,11 @@ class TorchPlanner(nn.Module):
         self.dt, self.wheelbase, self.substeps = float(c.dt), float(c.wheelbase), int(c.kbm_substeps)
         self.limits = (float(c.a_max), float(c.delta_max))
         self.residual_scale, self.max_bias = float(c.residual_scale), float(c.max_velocity_bias)
-        self.acs, self.ts, self.prior_accel = float(c.acceleration_scale), float(c.history_steps * c.dt), float(c.prior_acceleration_scale)
+        self.acs, self.ts, self.prior_accel = (
+            float(c.acceleration_scale),
+            float(c.history_steps * c.dt),
+            float(c.prior_acceleration_scale),
+        )
         targets = [0.0 if s == "current" else float(c.speed_targets[s]) for s in vocab.SPEEDS]
         self.register_buffer("speed_targets", torch.tensor(targets))
         self.register_buffer("anchors", anchors)
@@ -157,10 +171,14 @@ class TorchPlanner(nn.Module):
         self.map_kind = nn.Embedding(vocab.NUM_MAP_KINDS, d // 2)
         self.map_out = nn.Linear(d // 2, d)
         self.token_type = nn.Embedding(3, d)
-        self.scene_blocks = nn.ModuleList(Block(d, c.num_heads, hidden, c.dropout, False) for _ in range(c.scene_layers))
+        self.scene_blocks = nn.ModuleList(
+            Block(d, c.num_heads, hidden, c.dropout, False) for _ in range(c.scene_layers)
+        )
         self.anchor_mlp = MLP([self.horizon * 2, d, d])
         self.mode_embed = nn.Parameter(0.02 * torch.randn(self.num_modes, d))
-        self.decoder_blocks = nn.ModuleList(Block(d, c.num_heads, hidden, c.dropout, True) for _ in range(c.decoder_layers))
+        self.decoder_blocks = nn.ModuleList(
+            Block(d, c.num_heads, hidden, c.dropout, True) for _ in range(c.decoder_layers)
+        )
         self.out_norm = nn.LayerNorm(d, eps=_LN_EPS)
         self.action_head = MLP([d, d, vocab.NUM_ACTIONS])
         self.unknown_speed = MLP([d + vocab.NUM_COMMANDS, d, 1])  # scene summary + one-hot command
@@ -197,7 +215,9 @@ class TorchPlanner(nn.Module):
             pts, mv = b["map_points"], b["map_valid"]
             step = torch.cat([pts[..., 1:, :] - pts[..., :-1, :], torch.zeros_like(pts[..., :1, :])], -2)
             step_valid = torch.cat([mv[..., 1:] & mv[..., :-1], torch.zeros_like(mv[..., :1])], -1)
-            vf = torch.cat([pts / self.ps, torch.where(step_valid[..., None], step / self.ss, 0.0), mv[..., None].float()], -1)
+            vf = torch.cat(
+                [pts / self.ps, torch.where(step_valid[..., None], step / self.ss, 0.0), mv[..., None].float()], -1
+            )
             vert = self.vertex_mlp(torch.where(mv[..., None], vf, 0.0))
             poly_valid = mv.any(-1)
             pooled = torch.where(mv[..., None], vert, _NEG).amax(-2)
@@ -229,15 +249,21 @@ class TorchPlanner(nn.Module):
                               torch.sin(b["hist_yaw"])[..., None], hv.float(), steps], -1)  # fmt: skip
         speed, accel, yaw_rate, known = self.kinematics(b)
         kin = torch.stack([speed / self.vs, accel / self.acs, yaw_rate, known.float()], -1)
-        return self.ego_mlp(torch.cat([torch.where(hv, per_step, 0.0).flatten(1), torch.where(known[:, None], kin, 0.0)], -1))
+        return self.ego_mlp(
+            torch.cat([torch.where(hv, per_step, 0.0).flatten(1), torch.where(known[:, None], kin, 0.0)], -1)
+        )
 
     def ctra_controls(self, v0, accel, yaw_rate):
         k = torch.arange(self.horizon, dtype=v0.dtype, device=v0.device)
         v_start = (v0[:, None] + accel[:, None] * k * self.dt).clamp(min=0.0)
-        a_k = torch.maximum(accel[:, None].expand_as(v_start), -v_start / self.dt).clamp(-self.limits[0], self.limits[0])
+        a_k = torch.maximum(accel[:, None].expand_as(v_start), -v_start / self.dt).clamp(
+            -self.limits[0], self.limits[0]
+        )
         v_mid = v_start + 0.5 * a_k * self.dt
         moving = v_mid > 0.1
-        delta = torch.where(moving, torch.atan(yaw_rate[:, None] * self.wheelbase / torch.where(moving, v_mid, 1.0)), 0.0)
+        delta = torch.where(
+            moving, torch.atan(yaw_rate[:, None] * self.wheelbase / torch.where(moving, v_mid, 1.0)), 0.0
+        )
         return torch.stack([a_k, delta.clamp(-self.limits[1], self.limits[1])], -1)
 
     def forward(self, b):
@@ -260,7 +286,9 @@ class TorchPlanner(nn.Module):
             q = q + d[:, None]
             shape = q.shape[:-1] + (self.horizon, 2)
             limits = torch.tensor(self.limits, dtype=q.dtype, device=q.device)
-            prior = self.ctra_controls(v0 + b_v, torch.where(known, self.prior_accel * accel, 0.0), torch.where(known, yaw_rate, 0.0))
+            prior = self.ctra_controls(
+                v0 + b_v, torch.where(known, self.prior_accel * accel, 0.0), torch.where(known, yaw_rate, 0.0)
+            )
             eps = 1e-6
             prior_raw = torch.atanh((prior / limits).clamp(-1.0 + eps, 1.0 - eps))
             controls_raw = self.controls(q).reshape(shape) + prior_raw[:, None]
@@ -312,9 +340,12 @@ def _total_loss(plan, b, config, k):
     terms = {
         "trajectory": _masked_mean(traj, valid),
         "mode_cls": _masked_mean(-((1.0 - logp_t.exp()) ** c.focal_gamma) * logp_t, valid.any(-1)),
-        "residual": (c.residual_longitudinal_weight * r[..., 0].abs() + c.residual_lateral_weight * r[..., 1].abs()).mean(),
-        "smoothness": (c.smoothness_acceleration_weight * dctl[..., 0] ** 2
-                       + c.smoothness_steering_weight * dctl[..., 1] ** 2).mean(),  # fmt: skip
+        "residual": (
+            c.residual_longitudinal_weight * r[..., 0].abs() + c.residual_lateral_weight * r[..., 1].abs()
+        ).mean(),
+        "smoothness": (
+            c.smoothness_acceleration_weight * dctl[..., 0] ** 2 + c.smoothness_steering_weight * dctl[..., 1] ** 2
+        ).mean(),  # fmt: skip
         "action_cls": _masked_mean(ce, b["decision_valid"]),
     }
     weights = {n: float(wt) for n, wt in dict(c.weights).items() if float(wt) > 0}
@@ -355,7 +386,9 @@ def _attention(dst: Attention, src: dict) -> None:
     d = dst.attn.embed_dim
     w = [np.asarray(a[n]["kernel"]).reshape(d, d).T for n in ("query", "key", "value")]
     dst.attn.in_proj_weight.copy_(torch.as_tensor(np.concatenate(w, 0)))
-    dst.attn.in_proj_bias.copy_(torch.as_tensor(np.concatenate([np.asarray(a[n]["bias"]).reshape(d) for n in ("query", "key", "value")])))
+    dst.attn.in_proj_bias.copy_(
+        torch.as_tensor(np.concatenate([np.asarray(a[n]["bias"]).reshape(d) for n in ("query", "key", "value")]))
+    )
     dst.attn.out_proj.weight.copy_(torch.as_tensor(np.array(a["out"]["kernel"]).reshape(d, d).T))
     dst.attn.out_proj.bias.copy_(torch.as_tensor(np.array(a["out"]["bias"])))
 

@@ -40,8 +40,21 @@ from nsjax import io
 from nsjax.runtime import host_memory
 
 SYNTH_TEST_SEED = 20_000  # data seed of the held-out synthetic test set (training data uses seed 0)
-TABLE_KEYS = ("l2_1s", "l2_2s", "l2_3s", "l2_avg", "col_1s", "col_2s", "col_3s", "col_avg",
-              "tpc_1s", "tpc_2s", "tpc_3s", "tpc_avg", "tpc_scene_avg")
+TABLE_KEYS = (
+    "l2_1s",
+    "l2_2s",
+    "l2_3s",
+    "l2_avg",
+    "col_1s",
+    "col_2s",
+    "col_3s",
+    "col_avg",
+    "tpc_1s",
+    "tpc_2s",
+    "tpc_3s",
+    "tpc_avg",
+    "tpc_scene_avg",
+)
 
 
 # --- data -------------------------------------------------------------------------------------
@@ -53,7 +66,9 @@ def _decisions(config, store_dir: pathlib.Path) -> pathlib.Path:
 
     out = store_dir.with_name(store_dir.name + "-decisions")
     if not (out / dstore.DECISIONS_FILE).is_file():
-        precompute.precompute(store_dir, out, config=config.reasoning, extractor=config.inputs.extractor, progress=False)
+        precompute.precompute(
+            store_dir, out, config=config.reasoning, extractor=config.inputs.extractor, progress=False
+        )
     return out
 
 
@@ -71,8 +86,9 @@ def _real_store(config, stores: pathlib.Path, name: str, source: str, input_path
     return out
 
 
-def prepare_data(config, budget: dict, *, stores: pathlib.Path, shared: pathlib.Path, parts,
-                 transfer=("synthetic", "ego")) -> dict:
+def prepare_data(
+    config, budget: dict, *, stores: pathlib.Path, shared: pathlib.Path, parts, transfer=("synthetic", "ego")
+) -> dict:
     """{setting: (train_store, train_decisions, test_store, test_decisions)}, converting what is missing."""
     from nsjax.data import convert
 
@@ -80,11 +96,22 @@ def prepare_data(config, budget: dict, *, stores: pathlib.Path, shared: pathlib.
     data: dict = {}
     if "synthetic" in parts or ("mini" in parts and "synthetic" in transfer):
         tag = f"synth-{budget['synth_train']}x{budget['seconds']:g}s"
-        train = convert.synthetic_store(stores / f"{tag}-train-s0", num_scenes=budget["synth_train"], seed=0,
-                                        seconds=budget["seconds"], config=config.data, progress=False)
-        test = convert.synthetic_store(stores / f"synth-{budget['synth_test']}x{budget['seconds']:g}s-test-s{SYNTH_TEST_SEED}",
-                                       num_scenes=budget["synth_test"], seed=SYNTH_TEST_SEED, seconds=budget["seconds"],
-                                       config=config.data, progress=False)
+        train = convert.synthetic_store(
+            stores / f"{tag}-train-s0",
+            num_scenes=budget["synth_train"],
+            seed=0,
+            seconds=budget["seconds"],
+            config=config.data,
+            progress=False,
+        )
+        test = convert.synthetic_store(
+            stores / f"synth-{budget['synth_test']}x{budget['seconds']:g}s-test-s{SYNTH_TEST_SEED}",
+            num_scenes=budget["synth_test"],
+            seed=SYNTH_TEST_SEED,
+            seconds=budget["seconds"],
+            config=config.data,
+            progress=False,
+        )
         data["synthetic"] = (train, _decisions(config, train), test, _decisions(config, test))
     if "ego" in parts or ("mini" in parts and "ego" in transfer):
         ego = shared / "nuscenes-ego-trajectories"
@@ -135,8 +162,15 @@ def feasible_fraction(feasibility: dict) -> float:
 def evaluate_on(config, workdir, store, decisions, out_dir) -> dict:
     from nsjax.evaluate import run as run_lib
 
-    r = run_lib.evaluate_store(config, workdir, store_dir=store, decisions_dir=decisions, out_dir=out_dir,
-                               split=pathlib.Path(store).name, verbose=False)
+    r = run_lib.evaluate_store(
+        config,
+        workdir,
+        store_dir=store,
+        decisions_dir=decisions,
+        out_dir=out_dir,
+        split=pathlib.Path(store).name,
+        verbose=False,
+    )
     keep = {k: r[k] for k in TABLE_KEYS if k in r}
     keep["feasible_fraction"] = feasible_fraction(r["feasibility"])
     keep["throughput"] = r["throughput"]
@@ -190,8 +224,13 @@ def mini_unseen_table(base, results: dict, data: dict, out: pathlib.Path, shared
     if not keep.any():
         return None
     samples = s.samples(np.arange(len(s)))
-    table = {"cv": [score_subset(base, samples, constant_velocity(samples, dt=base.data.dt,
-                                                                   horizon=int(base.model.horizon)), keep)]}
+    table = {
+        "cv": [
+            score_subset(
+                base, samples, constant_velocity(samples, dt=base.data.dt, horizon=int(base.model.horizon)), keep
+            )
+        ]
+    }
     for setting in ("synthetic", "ego"):
         runs = results.get("runs", {}).get(setting, {})
         for variant in VARIANTS:
@@ -235,13 +274,22 @@ def main(argv=None) -> int:
     p.add_argument("--parts", default="synthetic,ego,mini")
     p.add_argument("--seeds", help="comma-separated training seeds (default: the budget's)")
     p.add_argument("--steps", type=int, help="override the budget's training steps")
-    p.add_argument("--transfer-from", default="synthetic,ego",
-                   help="settings whose models the mini part evaluates (each is trained when mini is in --parts)")
-    p.add_argument("--report", action="store_true",
-                   help="only rewrite RESULTS.md's section of --budget from experiments/results/ablation-BUDGET.json")
+    p.add_argument(
+        "--transfer-from",
+        default="synthetic,ego",
+        help="settings whose models the mini part evaluates (each is trained when mini is in --parts)",
+    )
+    p.add_argument(
+        "--report",
+        action="store_true",
+        help="only rewrite RESULTS.md's section of --budget from experiments/results/ablation-BUDGET.json",
+    )
     p.add_argument("--no-results-md", action="store_true", help="leave RESULTS.md and experiments/results/ alone")
-    p.add_argument("--jax-cache", default="runs/jax-cache",
-                   help="persistent compilation cache: every seed of a variant compiles the same programs ('' = off)")
+    p.add_argument(
+        "--jax-cache",
+        default="runs/jax-cache",
+        help="persistent compilation cache: every seed of a variant compiles the same programs ('' = off)",
+    )
     args = p.parse_args(argv)
     if args.report:
         write_results_md(args.budget, json.loads(results_json(args.budget).read_text()))
@@ -263,15 +311,28 @@ def main(argv=None) -> int:
     base = budget_config(budget)
     t_start = time.perf_counter()
     transfer = [x for x in args.transfer_from.split(",") if x]
-    data = prepare_data(base, budget, stores=pathlib.Path(args.stores), shared=pathlib.Path(args.shared), parts=parts,
-                        transfer=transfer)
-    print(f"ablation: data ready in {time.perf_counter() - t_start:.0f} s: "
-          + ", ".join(f"{k}: test {v[2]}" for k, v in data.items()), flush=True)
+    data = prepare_data(
+        base, budget, stores=pathlib.Path(args.stores), shared=pathlib.Path(args.shared), parts=parts, transfer=transfer
+    )
+    print(
+        f"ablation: data ready in {time.perf_counter() - t_start:.0f} s: "
+        + ", ".join(f"{k}: test {v[2]}" for k, v in data.items()),
+        flush=True,
+    )
     results_path = out / "results.json"
     results = json.loads(results_path.read_text()) if results_path.is_file() else {}
-    results.update({"budget": {k: list(v) if isinstance(v, tuple) else v for k, v in budget.items()}, "budget_name": args.budget,
-                    "machine": {"platform": platform.platform(), "processor": platform.processor() or platform.machine(),
-                                "cpus": os.cpu_count(), "python": sys.version.split()[0]}})
+    results.update(
+        {
+            "budget": {k: list(v) if isinstance(v, tuple) else v for k, v in budget.items()},
+            "budget_name": args.budget,
+            "machine": {
+                "platform": platform.platform(),
+                "processor": platform.processor() or platform.machine(),
+                "cpus": os.cpu_count(),
+                "python": sys.version.split()[0],
+            },
+        }
+    )
     tables = results.setdefault("tables", {})
 
     def save():
@@ -354,12 +415,15 @@ def _git_commit() -> str:
 def results_markdown(budget: str, results: dict) -> str:
     """The tables of one budget's run, as RESULTS.md carries them (every number from `results`)."""
     b = results["budget"]
-    lines = [f"Budget `{budget}` (`experiments/ablation_config.py`): {b['steps']} steps of batch {b['batch']}, d_model "
-             f"{b['d_model']}, {b['heads']} heads; synthetic setting {b['synth_train']} train / {b['synth_test']} test scenes of "
-             f"{b['seconds']:g} s; seeds {', '.join(map(str, b['seeds']))} (mean ± sample std, ddof 1). Commit "
-             f"{results.get('commit', '?')}, {results.get('date', '?')}, {results.get('elapsed_s', 0):.0f} s on "
-             f"{results['machine']['cpus']} CPUs. Written by `experiments/ablation.py` from "
-             f"`experiments/results/ablation-{budget}.json`.", ""]
+    lines = [
+        f"Budget `{budget}` (`experiments/ablation_config.py`): {b['steps']} steps of batch {b['batch']}, d_model "
+        f"{b['d_model']}, {b['heads']} heads; synthetic setting {b['synth_train']} train / {b['synth_test']} test scenes of "
+        f"{b['seconds']:g} s; seeds {', '.join(map(str, b['seeds']))} (mean ± sample std, ddof 1). Commit "
+        f"{results.get('commit', '?')}, {results.get('date', '?')}, {results.get('elapsed_s', 0):.0f} s on "
+        f"{results['machine']['cpus']} CPUs. Written by `experiments/ablation.py` from "
+        f"`experiments/results/ablation-{budget}.json`.",
+        "",
+    ]
     tables = results.get("tables", {})
     for setting in [*[k for k in SETTING_TITLES if k in tables], *[k for k in tables if k not in SETTING_TITLES]]:
         lines += [f"**{SETTING_TITLES.get(setting, setting)}**", "", compact_table(tables[setting]), ""]
@@ -367,14 +431,38 @@ def results_markdown(budget: str, results: dict) -> str:
 
 
 def write_results_md(budget: str, results: dict) -> None:
-    begin, end = f"<!-- ablation-{budget}:begin (written by experiments/ablation.py) -->", f"<!-- ablation-{budget}:end -->"
+    begin, end = (
+        f"<!-- ablation-{budget}:begin (written by experiments/ablation.py) -->",
+        f"<!-- ablation-{budget}:end -->",
+    )
     io.write_section(RESULTS_MD, begin, end, results_markdown(budget, results))
     print(f"ablation: wrote {RESULTS_MD} (between {begin!r} and {end!r})")
 
 
-COMPACT_KEYS = ("l2_1s", "l2_2s", "l2_3s", "l2_avg", "col_1s", "col_2s", "col_3s", "col_avg", "tpc_avg", "tpc_scene_avg")
-COMPACT_HEAD = ("L2 1s (m)", "L2 2s", "L2 3s", "L2 Avg.", "Col. 1s (%)", "Col. 2s", "Col. 3s", "Col. Avg.",
-                "TPC Avg. (m, momad)", "TPC Avg. (m, scene)")
+COMPACT_KEYS = (
+    "l2_1s",
+    "l2_2s",
+    "l2_3s",
+    "l2_avg",
+    "col_1s",
+    "col_2s",
+    "col_3s",
+    "col_avg",
+    "tpc_avg",
+    "tpc_scene_avg",
+)
+COMPACT_HEAD = (
+    "L2 1s (m)",
+    "L2 2s",
+    "L2 3s",
+    "L2 Avg.",
+    "Col. 1s (%)",
+    "Col. 2s",
+    "Col. 3s",
+    "Col. Avg.",
+    "TPC Avg. (m, momad)",
+    "TPC Avg. (m, scene)",
+)
 
 
 def compact_table(rows: dict) -> str:
@@ -382,17 +470,28 @@ def compact_table(rows: dict) -> str:
     lines = ["| variant (seeds) | " + " | ".join(COMPACT_HEAD) + " | frames |", "|" + "---|" * (len(COMPACT_HEAD) + 2)]
     for name, runs in rows.items():
         frames = sorted({r.get("frames") for r in runs})
-        lines.append(f"| {name} ({len(runs)}) | " + " | ".join(_fmt([r.get(k) for r in runs]) for k in COMPACT_KEYS)
-                     + f" | {', '.join(map(str, frames))} |")
+        lines.append(
+            f"| {name} ({len(runs)}) | "
+            + " | ".join(_fmt([r.get(k) for r in runs]) for k in COMPACT_KEYS)
+            + f" | {', '.join(map(str, frames))} |"
+        )
     return "\n".join(lines)
 
 
 def _write_tables(out: pathlib.Path, budget_name: str, results: dict, t_start: float) -> str:
-    md = [f"Budget `{budget_name}`: {json.dumps(results['budget'])}; elapsed {time.perf_counter() - t_start:.0f} s "
-          "(this invocation).\n"]
+    md = [
+        f"Budget `{budget_name}`: {json.dumps(results['budget'])}; elapsed {time.perf_counter() - t_start:.0f} s "
+        "(this invocation).\n"
+    ]
     for setting, table in results.get("tables", {}).items():
-        md += [f"### {setting}\n", compact_table(table), "", "<details><summary>every column</summary>\n",
-               markdown_table(table), "\n</details>\n"]
+        md += [
+            f"### {setting}\n",
+            compact_table(table),
+            "",
+            "<details><summary>every column</summary>\n",
+            markdown_table(table),
+            "\n</details>\n",
+        ]
     io.write_text(out / "tables.md", "\n".join(md) + "\n")
     return "\n".join(md)
 

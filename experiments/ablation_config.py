@@ -22,13 +22,37 @@ VARIANTS = {  # name -> (model.use_kbm, model.use_asp)
 # Model / training sizes, the synthetic data they use (train / test scenes of `seconds`), the seeds the ablation
 # averages over. "small" is RESULTS.md's size on 2 shared CPU cores.
 BUDGETS = {
-    "tiny": {"steps": 2, "batch": 8, "d_model": 16, "heads": 2, "synth_train": 2, "synth_test": 1, "seconds": 12.0,
-             "seeds": (0,)},
-    "small": {"steps": 150, "batch": 16, "d_model": 32, "heads": 2, "synth_train": 16, "synth_test": 6, "seconds": 20.0,
-              "seeds": (0, 1, 2)},
+    "tiny": {
+        "steps": 2,
+        "batch": 8,
+        "d_model": 16,
+        "heads": 2,
+        "synth_train": 2,
+        "synth_test": 1,
+        "seconds": 12.0,
+        "seeds": (0,),
+    },
+    "small": {
+        "steps": 150,
+        "batch": 16,
+        "d_model": 32,
+        "heads": 2,
+        "synth_train": 16,
+        "synth_test": 6,
+        "seconds": 20.0,
+        "seeds": (0, 1, 2),
+    },
     # "medium": more training on the real ego data (experiments/ablation.py --parts ego,mini --transfer-from ego).
-    "medium": {"steps": 500, "batch": 32, "d_model": 32, "heads": 2, "synth_train": 16, "synth_test": 6, "seconds": 20.0,
-               "seeds": (0, 1, 2)},
+    "medium": {
+        "steps": 500,
+        "batch": 32,
+        "d_model": 32,
+        "heads": 2,
+        "synth_train": 16,
+        "synth_test": 6,
+        "seconds": 20.0,
+        "seeds": (0, 1, 2),
+    },
 }
 
 

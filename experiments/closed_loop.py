@@ -34,7 +34,11 @@ SYNTH_SCENES, SYNTH_SEED = 20, 7
 # The trained planners: the ablation configs (configs.cpu_budget, i.e. `make train`'s, with the variant's flags)
 # at `make train`'s 800 steps, 3 variants x 3 seeds trained one after another on the shared 2 cores; the seed
 # also picks the synthetic training scenes (inputs: data seed = config.seed).
-VARIANTS = {"direct regression": "experiments/baseline.py", "KBM": "experiments/kbm_only.py", "KBM + ASP": "experiments/kbm_asp.py"}
+VARIANTS = {
+    "direct regression": "experiments/baseline.py",
+    "KBM": "experiments/kbm_only.py",
+    "KBM + ASP": "experiments/kbm_asp.py",
+}
 SEEDS = (0, 1, 2)
 TRAIN_STEPS = 800
 RUNS = REPO / "runs" / "closed-loop"
@@ -63,8 +67,22 @@ def train_all() -> None:
                 continue
             t0 = time.perf_counter()
             print(f"training {variant} seed {seed} -> {workdir}", flush=True)
-            subprocess.run([sys.executable, "-m", "nsjax.cli", "train", "--no-eval", "--config", str(REPO / config),
-                            "--workdir", str(workdir), *train_overrides(seed)], cwd=REPO, check=True)
+            subprocess.run(
+                [
+                    sys.executable,
+                    "-m",
+                    "nsjax.cli",
+                    "train",
+                    "--no-eval",
+                    "--config",
+                    str(REPO / config),
+                    "--workdir",
+                    str(workdir),
+                    *train_overrides(seed),
+                ],
+                cwd=REPO,
+                check=True,
+            )
             print(f"  {variant} seed {seed}: {time.perf_counter() - t0:.0f} s", flush=True)
 
 
@@ -81,7 +99,11 @@ def run_policy(scenes, policy, *, reactive: bool = False) -> tuple[dict, float]:
     return agg, sum(e["simulated_seconds"] for e in agg["per_scene"]) / wall
 
 
-ABLATION_VARIANTS = {"direct regression": "baseline", "KBM": "kbm", "KBM + ASP": "kbm_asp"}  # experiments/ablation_config.py
+ABLATION_VARIANTS = {
+    "direct regression": "baseline",
+    "KBM": "kbm",
+    "KBM + ASP": "kbm_asp",
+}  # experiments/ablation_config.py
 
 
 def planner_runs(ablation_out: pathlib.Path | None = None) -> dict:
@@ -91,14 +113,26 @@ def planner_runs(ablation_out: pathlib.Path | None = None) -> dict:
     for variant, config_file in VARIANTS.items():
         for seed in SEEDS:
             if ablation_out is None:
-                workdir, spec, overrides, steps = run_dir(variant, seed), REPO / config_file, train_overrides(seed), TRAIN_STEPS
+                workdir, spec, overrides, steps = (
+                    run_dir(variant, seed),
+                    REPO / config_file,
+                    train_overrides(seed),
+                    TRAIN_STEPS,
+                )
             else:
                 name = ABLATION_VARIANTS[variant]
                 workdir = ablation_out / "synthetic" / name / f"seed{seed}"
-                spec, overrides = f"{REPO / 'experiments' / 'ablation_config.py'}:variant={name},budget=small", [f"seed={seed}"]
+                spec, overrides = (
+                    f"{REPO / 'experiments' / 'ablation_config.py'}:variant={name},budget=small",
+                    [f"seed={seed}"],
+                )
                 steps = int(config_lib.load_config(spec).train.num_steps)
             if not (workdir / "checkpoints" / str(steps)).is_dir():
-                print(f"  {variant} seed {seed}: not trained ({workdir})" + ("; run with --train" if ablation_out is None else ""), flush=True)
+                print(
+                    f"  {variant} seed {seed}: not trained ({workdir})"
+                    + ("; run with --train" if ablation_out is None else ""),
+                    flush=True,
+                )
                 continue
             out[(variant, seed)] = (workdir, config_lib.load_config(spec, overrides))
     return out
@@ -125,10 +159,18 @@ def trained_runs(sets: dict, shapes: dict, cache_key: str, runs: dict) -> dict:
                     agg, speed = run_policy(scenes, policy, reactive=reactive)
                     keep = (*COLUMNS, "at_fault_collisions_per_km", "at_fault_collisions", "driven_km")
                     cached["sets"][f"{label} | {trained_label(name, reactive)}"] = {
-                        **{k: agg[k] for k in keep}, "sim_speed": speed,
-                        "per_scene": [{k: e[k] for k in ("scene_token", *COLUMNS, "first_at_fault_collision_s")} for e in agg["per_scene"]]}
-                    print(f"  {variant} seed {seed} {label} {trained_label(name, reactive)}: score {agg['score']:.3f}, "
-                          f"NC {agg['no_at_fault_collision']:.3f}, EP {agg['ego_progress']:.3f}", flush=True)
+                        **{k: agg[k] for k in keep},
+                        "sim_speed": speed,
+                        "per_scene": [
+                            {k: e[k] for k in ("scene_token", *COLUMNS, "first_at_fault_collision_s")}
+                            for e in agg["per_scene"]
+                        ],
+                    }
+                    print(
+                        f"  {variant} seed {seed} {label} {trained_label(name, reactive)}: score {agg['score']:.3f}, "
+                        f"NC {agg['no_at_fault_collision']:.3f}, EP {agg['ego_progress']:.3f}",
+                        flush=True,
+                    )
             io.write_json(cache, cached)
         for key, agg in cached["sets"].items():
             label, how = key.split(" | ")
@@ -151,7 +193,10 @@ def answer(trained: dict, labels) -> list[str]:
     """The paper's question in closed loop, from the KBM and KBM + ASP rows: at-fault collisions and progress."""
     out = []
     for label in labels:
-        kbm, asp = trained.get(("KBM", label, trained_label("planner", False))), trained.get(("KBM + ASP", label, trained_label("planner", False)))
+        kbm, asp = (
+            trained.get(("KBM", label, trained_label("planner", False))),
+            trained.get(("KBM + ASP", label, trained_label("planner", False))),
+        )
         if not kbm or not asp:
             continue
         mean = lambda runs, k: float(np.mean([r[k] for r in runs]))  # noqa: E731
@@ -172,9 +217,11 @@ def answer(trained: dict, labels) -> list[str]:
         if min(len(kbm), len(asp)) > 1:
             sd = max(float(np.std([r["no_at_fault_collision"] for r in runs], ddof=1)) for runs in (kbm, asp))
             spread = f"; the no-at-fault-collision difference is {'beyond' if abs(d_nc) > sd else 'within'} the seeds' spread ({sd:.3f})"
-        out.append(f"- {label}, with pdm's check: the ASP path {verdict} at-fault collisions (no-at-fault-collision {nc_k:.3f} -> {nc_a:.3f}, "
-                   f"at-fault collisions per km {km_k:.2f} -> {km_a:.2f}, KBM -> KBM + ASP, {len(kbm)} / {len(asp)} seeds{spread}); "
-                   f"ego progress {ep_k:.3f} -> {ep_a:.3f} ({ep_a - ep_k:+.3f}).")
+        out.append(
+            f"- {label}, with pdm's check: the ASP path {verdict} at-fault collisions (no-at-fault-collision {nc_k:.3f} -> {nc_a:.3f}, "
+            f"at-fault collisions per km {km_k:.2f} -> {km_a:.2f}, KBM -> KBM + ASP, {len(kbm)} / {len(asp)} seeds{spread}); "
+            f"ego progress {ep_k:.3f} -> {ep_a:.3f} ({ep_a - ep_k:+.3f})."
+        )
     return out
 
 
@@ -184,24 +231,38 @@ def failures(trained: dict, label: str) -> list[str]:
     runs = trained.get(("KBM + ASP", label, trained_label("planner", False)), [])
     if not runs or "per_scene" not in runs[0]:
         return []
-    out = [f"Per scene, KBM + ASP with pdm's check ({label}, {len(runs)} seeds): mean score, and the sub-scores "
-           "below 1 (the seeds where they are).", ""]
+    out = [
+        f"Per scene, KBM + ASP with pdm's check ({label}, {len(runs)} seeds): mean score, and the sub-scores "
+        "below 1 (the seeds where they are).",
+        "",
+    ]
     for i, first in enumerate(runs[0]["per_scene"]):
         scenes = [r["per_scene"][i] for r in runs]
         lost = {c: [r["seed"] for r, e in zip(runs, scenes) if e[c] is not None and e[c] < 1.0] for c in COLUMNS[1:]}
         lost = ", ".join(f"{c} (seed {', '.join(map(str, v))})" for c, v in lost.items() if v)
-        out.append(f"- {first['scene_token'][:8]}: {np.mean([e['score'] for e in scenes]):.3f}" + (f"; {lost}" if lost else ""))
+        out.append(
+            f"- {first['scene_token'][:8]}: {np.mean([e['score'] for e in scenes]):.3f}" + (f"; {lost}" if lost else "")
+        )
     return out + [""]
 
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__)
     p.add_argument("--store", default=str(REPO / "stores" / "sn-mini"))
-    p.add_argument("--synthetic", default=str(REPO / "stores" / "synth-heldout-7"), help="held-out synthetic scenes (made if absent)")
+    p.add_argument(
+        "--synthetic",
+        default=str(REPO / "stores" / "synth-heldout-7"),
+        help="held-out synthetic scenes (made if absent)",
+    )
     p.add_argument("--train", action="store_true", help="train the missing planner runs (runs/closed-loop/) first")
-    p.add_argument("--runs-only", action="store_true", help="only simulate the trained runs not yet cached; write no table")
-    p.add_argument("--ablation-out", metavar="DIR",
-                   help="the trained rows from `experiments/ablation.py --budget small --out DIR` (its synthetic setting) instead")
+    p.add_argument(
+        "--runs-only", action="store_true", help="only simulate the trained runs not yet cached; write no table"
+    )
+    p.add_argument(
+        "--ablation-out",
+        metavar="DIR",
+        help="the trained rows from `experiments/ablation.py --budget small --out DIR` (its synthetic setting) instead",
+    )
     args = p.parse_args(argv)
     runs = planner_runs(pathlib.Path(args.ablation_out) if args.ablation_out else None)
     if args.train:
@@ -214,61 +275,105 @@ def main(argv=None) -> int:
     sets = {real: world.load_scenes(store_lib.open_store(path), lane_polygons=world.scenarionet_lane_polygons(source))}
     synth = convert.synthetic_store(args.synthetic, num_scenes=SYNTH_SCENES, seed=SYNTH_SEED, progress=False)
     sets[synth_label] = world.load_scenes(store_lib.open_store(synth))
-    shapes = {real: store_lib.open_store(path).manifest.get("shapes", {}), synth_label: store_lib.open_store(synth).manifest.get("shapes", {})}
+    shapes = {
+        real: store_lib.open_store(path).manifest.get("shapes", {}),
+        synth_label: store_lib.open_store(synth).manifest.get("shapes", {}),
+    }
     cache_key = f"{policy_tree_key()} {SYNTH_SCENES}x{SYNTH_SEED}"
     if args.runs_only:
         trained_runs(sets, shapes, cache_key, runs)
         return 0
     commit = git("rev-parse", "--short", "HEAD")
-    trained_at = git("log", "-1", "--format=%h", "--", "nsjax/data", "nsjax/workdir", "nsjax/train", "nsjax/model", "nsjax/losses",
-                     "nsjax/optim.py", "nsjax/configs.py",
-                     *VARIANTS.values())
-    lines = [BEGIN, "", f"Closed loop (commit {commit}; docs/closed_loop.md). Reference policies: deterministic, one run each, agents "
-             "replayed from the log or reactive (IDM, `--reactive`). Trained planners: " + (
-                 "the ablation configs (`make train`'s "
-                 f"`configs.cpu_budget` with the variant's flags) at its {TRAIN_STEPS} steps "
-                 f"(one run at a time on the shared 2 cores) on today's synthetic generator (training code and generator as of "
-                 f"commit {trained_at})" if not args.ablation_out else
-                 "the synthetic-setting runs of `experiments/ablation.py --budget small` (`experiments/ablation_config.py`, budget "
-                 "small: d_model 32, 150 steps of batch 16 on 16 synthetic scenes; the runs of RESULTS.md's ablation section)"
-             ) + ", seeds {seeds} (model and synthetic training scenes), mean ± sample std over "
-             "seeds, agents replayed from the log, deciding every simulated frame (template extractor). Drivable area: lane polygons + "
-             "lane connectors at their lanes' width + centre lines buffered by 2 m on the real scenes, the map's lane centre lines "
-             "buffered by 2 m on the synthetic ones. Sim s per wall s: the first run of each set includes JIT compilation, "
-             "the trained rows include loading and compiling the checkpoint; all measured at the load of the shared machine.", "",
-             "| scenes | policy | " + " | ".join(COLUMNS) + " | at-fault collisions / km | sim s per wall s |",
-             "| --- | --- |" + " --- |" * (len(COLUMNS) + 2)]
+    trained_at = git(
+        "log",
+        "-1",
+        "--format=%h",
+        "--",
+        "nsjax/data",
+        "nsjax/workdir",
+        "nsjax/train",
+        "nsjax/model",
+        "nsjax/losses",
+        "nsjax/optim.py",
+        "nsjax/configs.py",
+        *VARIANTS.values(),
+    )
+    lines = [
+        BEGIN,
+        "",
+        f"Closed loop (commit {commit}; docs/closed_loop.md). Reference policies: deterministic, one run each, agents "
+        "replayed from the log or reactive (IDM, `--reactive`). Trained planners: "
+        + (
+            "the ablation configs (`make train`'s "
+            f"`configs.cpu_budget` with the variant's flags) at its {TRAIN_STEPS} steps "
+            f"(one run at a time on the shared 2 cores) on today's synthetic generator (training code and generator as of "
+            f"commit {trained_at})"
+            if not args.ablation_out
+            else "the synthetic-setting runs of `experiments/ablation.py --budget small` (`experiments/ablation_config.py`, budget "
+            "small: d_model 32, 150 steps of batch 16 on 16 synthetic scenes; the runs of RESULTS.md's ablation section)"
+        )
+        + ", seeds {seeds} (model and synthetic training scenes), mean ± sample std over "
+        "seeds, agents replayed from the log, deciding every simulated frame (template extractor). Drivable area: lane polygons + "
+        "lane connectors at their lanes' width + centre lines buffered by 2 m on the real scenes, the map's lane centre lines "
+        "buffered by 2 m on the synthetic ones. Sim s per wall s: the first run of each set includes JIT compilation, "
+        "the trained rows include loading and compiling the checkpoint; all measured at the load of the shared machine.",
+        "",
+        "| scenes | policy | " + " | ".join(COLUMNS) + " | at-fault collisions / km | sim s per wall s |",
+        "| --- | --- |" + " --- |" * (len(COLUMNS) + 2),
+    ]
     trained = trained_runs(sets, shapes, cache_key, runs)
     for label, scenes in sets.items():
         for name, is_reactive in [(p, False) for p in POLICIES] + [(p, True) for p in POLICIES]:
             agg, speed = run_policy(scenes, policies.make_policy(name), reactive=is_reactive)
-            lines.append(f"| {label} ({len(scenes)}) | {name}{' (reactive agents)' if is_reactive else ''} | " + " | ".join(_fmt(agg[c]) for c in COLUMNS)
-                         + f" | {_fmt(agg['at_fault_collisions_per_km'])} | {speed:.0f} |")
+            lines.append(
+                f"| {label} ({len(scenes)}) | {name}{' (reactive agents)' if is_reactive else ''} | "
+                + " | ".join(_fmt(agg[c]) for c in COLUMNS)
+                + f" | {_fmt(agg['at_fault_collisions_per_km'])} | {speed:.0f} |"
+            )
             print(lines[-1], flush=True)
         for name, reactive in TRAINED:
             for variant in VARIANTS:
                 runs = trained.get((variant, label, trained_label(name, reactive)), [])
                 if not runs:
                     continue
-                lines.append(f"| {label} ({len(scenes)}) | {variant}, {trained_label(name, reactive)} ({len(runs)} seed{'s' if len(runs) > 1 else ''}) | "
-                             + " | ".join(_mean_std([r[c] for r in runs]) for c in COLUMNS)
-                             + f" | {_mean_std([r['at_fault_collisions_per_km'] for r in runs])} | {np.mean([r['sim_speed'] for r in runs]):.0f} |")
+                lines.append(
+                    f"| {label} ({len(scenes)}) | {variant}, {trained_label(name, reactive)} ({len(runs)} seed{'s' if len(runs) > 1 else ''}) | "
+                    + " | ".join(_mean_std([r[c] for r in runs]) for c in COLUMNS)
+                    + f" | {_mean_std([r['at_fault_collisions_per_km'] for r in runs])} | {np.mean([r['sim_speed'] for r in runs]):.0f} |"
+                )
                 print(lines[-1], flush=True)
     seeds = sorted({r["seed"] for runs in trained.values() for r in runs})
     missing = [s for s in SEEDS if s not in seeds]
-    lines[2] = lines[2].replace("{seeds}", ", ".join(map(str, seeds)) + (f" (seed {', '.join(map(str, missing))} of the planned "
-                                f"{', '.join(map(str, SEEDS))} not trained: it did not fit the session)" if missing else ""))
-    lines += ["", "pdm-closed is the rule-based reference of `nsjax/sim/pdm.py` (route centre line, 15 IDM proposals at "
-              "13.9 m/s x (1.0 ... 0.2) and offsets 0 / +-1 m plus 3 that brake to a stop, each rolled out 4 s by the "
-              "simulator's tracker against constant-velocity forecasts and scored with these sub-scores). \"with pdm's "
-              "check\" is `nsjax sim --policy planner`: the learned plan (laid on the route, and as it is) beside the same "
-              "IDM proposals, for KBM + ASP aimed at the decision's target speed and side, for the variants trained without "
-              "the decision at pdm-closed's own speeds and offsets (they do not consult the engine), the best by that check "
-              "driven; \"unchecked\" is the learned plan alone (`--policy planner-unchecked`).", ""]
+    lines[2] = lines[2].replace(
+        "{seeds}",
+        ", ".join(map(str, seeds))
+        + (
+            f" (seed {', '.join(map(str, missing))} of the planned "
+            f"{', '.join(map(str, SEEDS))} not trained: it did not fit the session)"
+            if missing
+            else ""
+        ),
+    )
+    lines += [
+        "",
+        "pdm-closed is the rule-based reference of `nsjax/sim/pdm.py` (route centre line, 15 IDM proposals at "
+        "13.9 m/s x (1.0 ... 0.2) and offsets 0 / +-1 m plus 3 that brake to a stop, each rolled out 4 s by the "
+        "simulator's tracker against constant-velocity forecasts and scored with these sub-scores). \"with pdm's "
+        'check" is `nsjax sim --policy planner`: the learned plan (laid on the route, and as it is) beside the same '
+        "IDM proposals, for KBM + ASP aimed at the decision's target speed and side, for the variants trained without "
+        "the decision at pdm-closed's own speeds and offsets (they do not consult the engine), the best by that check "
+        'driven; "unchecked" is the learned plan alone (`--policy planner-unchecked`).',
+        "",
+    ]
     lines += failures(trained, real)
     found = answer(trained, sets)
     if found:
-        lines += ["", "Does the ASP path lower at-fault collisions in closed loop, and at what cost in progress?", "", *found]
+        lines += [
+            "",
+            "Does the ASP path lower at-fault collisions in closed loop, and at what cost in progress?",
+            "",
+            *found,
+        ]
     lines += ["", END]
     results = REPO / "RESULTS.md"
     assert lines[0] == BEGIN and lines[-1] == END

@@ -80,8 +80,20 @@ def tree_store(store: pathlib.Path, tree: pathlib.Path, source: str, input_path:
         return store
     own = store.with_name(store.name + "-tree")
     if not (own / "manifest.json").is_file():
-        cmd = [sys.executable, "-m", "nsjax.cli", "data", "convert", "--source", source, "--out", str(own.resolve()),
-               "--input", str(input_path.resolve()), "--no-progress"] + (["--split", split] if split else [])
+        cmd = [
+            sys.executable,
+            "-m",
+            "nsjax.cli",
+            "data",
+            "convert",
+            "--source",
+            source,
+            "--out",
+            str(own.resolve()),
+            "--input",
+            str(input_path.resolve()),
+            "--no-progress",
+        ] + (["--split", split] if split else [])
         subprocess.run(cmd, env=dict(os.environ, PYTHONPATH=str(tree)), cwd=tree, check=True)
     return own
 
@@ -93,9 +105,23 @@ def decide(store: pathlib.Path, out: pathlib.Path, tree: pathlib.Path) -> float:
         shutil.rmtree(out)  # the precompute's resume key does not cover code changes: start clean
     env = dict(os.environ, PYTHONPATH=str(tree))
     t0 = time.perf_counter()
-    subprocess.run([sys.executable, "-m", "nsjax.cli", "reason", "precompute", "--store", str(store.resolve()),
-                    "--out", str(out.resolve()),
-                    "--no-progress"], env=env, cwd=tree, check=True)  # cwd: `-m` puts it first on sys.path
+    subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "nsjax.cli",
+            "reason",
+            "precompute",
+            "--store",
+            str(store.resolve()),
+            "--out",
+            str(out.resolve()),
+            "--no-progress",
+        ],
+        env=env,
+        cwd=tree,
+        check=True,
+    )  # cwd: `-m` puts it first on sys.path
     return time.perf_counter() - t0
 
 
@@ -119,8 +145,9 @@ def score(store_dir: pathlib.Path, dec_dir: pathlib.Path, select_scenes=None, na
 
 def _git_commit() -> str:
     try:
-        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=REPO, capture_output=True, text=True,
-                              check=True).stdout.strip()
+        return subprocess.run(
+            ["git", "rev-parse", "--short", "HEAD"], cwd=REPO, capture_output=True, text=True, check=True
+        ).stdout.strip()
     except (OSError, subprocess.CalledProcessError):
         return "unknown"
 
@@ -129,31 +156,46 @@ def _row(name: str, lon: dict | None, lat: dict | None, extra: dict | None) -> s
     f = lambda d, k: f"{d[k]:.3f}" if d is not None else "-"
     fs = "-" if extra is None else str(extra.get("false_stops", "-"))
     ms = "-" if extra is None else str(extra.get("misses", "-"))
-    es = "-" if extra is None or "emergency_stops" not in extra else (
-        f"{extra['emergency_stops']} ({extra['emergency_stops_driver_kept_or_accelerated']})")
-    return (f"| {name} | {f(lon, 'accuracy')} | {f(lon, 'macro_recall')} | {f(lat, 'accuracy')} | "
-            f"{f(lat, 'macro_recall')} | {fs} | {ms} | {es} |")
+    es = (
+        "-"
+        if extra is None or "emergency_stops" not in extra
+        else (f"{extra['emergency_stops']} ({extra['emergency_stops_driver_kept_or_accelerated']})")
+    )
+    return (
+        f"| {name} | {f(lon, 'accuracy')} | {f(lon, 'macro_recall')} | {f(lat, 'accuracy')} | "
+        f"{f(lat, 'macro_recall')} | {fs} | {ms} | {es} |"
+    )
 
 
-SUBSETS = (("mini_all", "10 nuScenes-mini scenes"), ("mini_train6", "6 mini train scenes (tuned on)"),
-           ("mini_heldout4", "4 mini val scenes (held out)"), ("ego_val", "nuScenes ego-val keyframes (no agents, no map)"))
+SUBSETS = (
+    ("mini_all", "10 nuScenes-mini scenes"),
+    ("mini_train6", "6 mini train scenes (tuned on)"),
+    ("mini_heldout4", "4 mini val scenes (held out)"),
+    ("ego_val", "nuScenes ego-val keyframes (no agents, no map)"),
+)
 
 
 def markdown(results: dict) -> str:
-    lines = ["Agreement of the engine's decisions with what the human driver did (`nsjax reason score`; labels from the",
-             "GT future as defined in `nsjax/reasoning/score.py`: stop / decelerate / keep / accelerate, left / straight /",
-             "right). mR = macro recall; false stops = stop decisions where the driver kept speed or accelerated;",
-             "misses = the driver stopped or braked, the engine kept going; e-stops = `emergency_stop` decisions (in",
-             "brackets: where the driver kept speed or accelerated). Template extractor, default config; deterministic",
-             "(no seeds). Written by `experiments/decisions.py` from `experiments/results/decisions.json`.", ""]
+    lines = [
+        "Agreement of the engine's decisions with what the human driver did (`nsjax reason score`; labels from the",
+        "GT future as defined in `nsjax/reasoning/score.py`: stop / decelerate / keep / accelerate, left / straight /",
+        "right). mR = macro recall; false stops = stop decisions where the driver kept speed or accelerated;",
+        "misses = the driver stopped or braked, the engine kept going; e-stops = `emergency_stop` decisions (in",
+        "brackets: where the driver kept speed or accelerated). Template extractor, default config; deterministic",
+        "(no seeds). Written by `experiments/decisions.py` from `experiments/results/decisions.json`.",
+        "",
+    ]
     tags = [t for t in ("before", "now") if t in results] + [t for t in results if t not in ("before", "now")]
     for key, title in SUBSETS:
         first = next((results[t][key] for t in tags if key in results[t]), None)
         if first is None:
             continue
-        lines += [f"**{title}**: {first['labelled_frames']} labelled of {first['frames']} frames.", "",
-                  "| predictor | lon acc | lon mR | lat acc | lat mR | false stops | misses | e-stops |",
-                  "|---|---|---|---|---|---|---|---|"]
+        lines += [
+            f"**{title}**: {first['labelled_frames']} labelled of {first['frames']} frames.",
+            "",
+            "| predictor | lon acc | lon mR | lat acc | lat mR | false stops | misses | e-stops |",
+            "|---|---|---|---|---|---|---|---|",
+        ]
         for t in tags:
             r = results[t].get(key)
             if r is None:
@@ -181,8 +223,12 @@ def main(argv=None) -> int:
     p.add_argument("--tag", default="now", help="name of this run in decisions.json (before | now | ...)")
     p.add_argument("--parts", default="mini,ego", help="comma list of mini, ego")
     p.add_argument("--report", action="store_true", help="only rewrite RESULTS.md from decisions.json")
-    p.add_argument("--tree", default=str(REPO), help="source tree whose nsjax decides (e.g. an export of an older "
-                   "commit); the scores always come from this repository's nsjax.reasoning.score")
+    p.add_argument(
+        "--tree",
+        default=str(REPO),
+        help="source tree whose nsjax decides (e.g. an export of an older "
+        "commit); the scores always come from this repository's nsjax.reasoning.score",
+    )
     p.add_argument("--commit", default=None, help="commit recorded for --tree (default: this repository's HEAD)")
     args = p.parse_args(argv)
     sys.path.insert(0, str(REPO))  # this repository's nsjax scores (before the first nsjax import)

@@ -79,11 +79,17 @@ def rows_for(config, samples, preds: dict, keep) -> dict:
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--runs", type=pathlib.Path, default=ROOT / "runs" / "ego-ablation", help="RUNS/<variant>-s<seed> workdirs")
-    ap.add_argument("--data", type=pathlib.Path, default=ROOT / "runs" / "ego-data", help="DATA/train/store for the ridge fit")
+    ap.add_argument(
+        "--runs", type=pathlib.Path, default=ROOT / "runs" / "ego-ablation", help="RUNS/<variant>-s<seed> workdirs"
+    )
+    ap.add_argument(
+        "--data", type=pathlib.Path, default=ROOT / "runs" / "ego-data", help="DATA/train/store for the ridge fit"
+    )
     ap.add_argument("--variants", default="kbm_asp,kbm,regression,kbm_asp_no_kinematics")
     ap.add_argument("--seeds", default="0,1,2")
-    ap.add_argument("--stores", type=pathlib.Path, default=ROOT / "runs" / "ego-mini-stores", help="mini store + decisions")
+    ap.add_argument(
+        "--stores", type=pathlib.Path, default=ROOT / "runs" / "ego-mini-stores", help="mini store + decisions"
+    )
     ap.add_argument("--shared", type=pathlib.Path, default=pathlib.Path("../shared/data"))
     ap.add_argument("--out", type=pathlib.Path, default=None, help="results JSON (default RUNS/ego_mini.json)")
     ap.add_argument("--results", type=pathlib.Path, default=ROOT / "RESULTS.md")
@@ -114,7 +120,10 @@ def main(argv=None) -> int:
         for view, p in per.items():
             preds[f"{variant}, {view}"] = p
     unseen = ~np.isin(np.asarray(s.scene_tokens, str), sorted(ablation.ego_train_scene_tokens(args.shared)))
-    tables = {"all": rows_for(base, samples, preds, np.ones(len(s), bool)), "unseen": rows_for(base, samples, preds, unseen)}
+    tables = {
+        "all": rows_for(base, samples, preds, np.ones(len(s), bool)),
+        "unseen": rows_for(base, samples, preds, unseen),
+    }
     result = {"tables": tables, "checkpoint_steps": steps, "store": str(mini_store), "decisions": str(mini_dec),
               "frames": len(s), "unseen_scenes": int(len(np.unique(np.asarray(s.scene_tokens, str)[unseen])))}  # fmt: skip
     out_path = args.out or args.runs / "ego_mini.json"

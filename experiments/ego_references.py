@@ -165,9 +165,13 @@ def scores(pred, d: dict, config) -> dict:
     mine = l2_table(pred, d)
     if abs(mine["l2_avg"] - full["l2_avg"]) > 1e-4:  # the stp3 L2 here and nsjax.metrics must agree
         raise RuntimeError(f"L2 mismatch: {mine['l2_avg']} here vs {full['l2_avg']} from nsjax.metrics")
-    return {**mine, "l2_avg_past": l2_table(pred, d, d["has_past"])["l2_avg"],
-            "l2_avg_first": l2_table(pred, d, ~d["has_past"])["l2_avg"], "tpc_avg": full["tpc_avg"],
-            "tpc_scene_avg": full["tpc_scene_avg"]}
+    return {
+        **mine,
+        "l2_avg_past": l2_table(pred, d, d["has_past"])["l2_avg"],
+        "l2_avg_first": l2_table(pred, d, ~d["has_past"])["l2_avg"],
+        "tpc_avg": full["tpc_avg"],
+        "tpc_scene_avg": full["tpc_scene_avg"],
+    }
 
 
 def references(train: dict, val: dict, config) -> dict:
@@ -219,7 +223,9 @@ def trained(runs: pathlib.Path, val: dict, seeds, variants) -> dict:
                 chosen[[pos[str(t)] for t in z["token"]]] = z["chosen"]
             row = l2_table(chosen, val)
             if abs(row["l2_avg"] - m["l2_avg"]) > 1e-3:
-                raise RuntimeError(f"{ev}: predictions.npz gives L2 Avg. {row['l2_avg']:.4f}, metrics.json {m['l2_avg']:.4f}")
+                raise RuntimeError(
+                    f"{ev}: predictions.npz gives L2 Avg. {row['l2_avg']:.4f}, metrics.json {m['l2_avg']:.4f}"
+                )
             row.update(l2_avg_past=l2_table(chosen, val, val["has_past"])["l2_avg"],
                        l2_avg_first=l2_table(chosen, val, ~val["has_past"])["l2_avg"], tpc_avg=m["tpc_avg"],
                        tpc_scene_avg=m["tpc_scene_avg"], step=m.get("provenance", {}).get("checkpoint_step"))  # fmt: skip
@@ -248,7 +254,9 @@ def table(result: dict) -> str:
     for k, r in result["trained"].items():
         n = len(r["seeds"])
         cell = lambda c: f"{r['mean'][c]:.3f}" + (f" ± {r['std'][c]:.3f}" if r["std"][c] is not None else "")
-        rows.append(f"| {k} ({n}: seeds {', '.join(str(s) for s in r['seeds'])}) | " + " | ".join(cell(c) for c in cols) + " |")
+        rows.append(
+            f"| {k} ({n}: seeds {', '.join(str(s) for s in r['seeds'])}) | " + " | ".join(cell(c) for c in cols) + " |"
+        )
     f = result["frames"]
     note = (f"\n\n{f['evaluated']} of {f['val']} validation frames evaluated (a full 3 s future); {f['no_past']} of them are a "
             f"scene's first keyframe (no past pose: the column 'frame 0'; '>= 1 past pose' leaves them out: {f['with_past']} frames). "
@@ -263,8 +271,15 @@ def write_results_md(path: pathlib.Path, text: str, *, begin: str = BEGIN, end: 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--data", type=pathlib.Path, default=ROOT / "runs" / "ego" / "data", help="DATA/{train,val}/store (converted if missing)")
-    ap.add_argument("--runs", type=pathlib.Path, default=ROOT / "runs" / "ego-ablation", help="RUNS/<variant>-s<seed> workdirs")
+    ap.add_argument(
+        "--data",
+        type=pathlib.Path,
+        default=ROOT / "runs" / "ego" / "data",
+        help="DATA/{train,val}/store (converted if missing)",
+    )
+    ap.add_argument(
+        "--runs", type=pathlib.Path, default=ROOT / "runs" / "ego-ablation", help="RUNS/<variant>-s<seed> workdirs"
+    )
     ap.add_argument("--seeds", default="0,1,2")
     ap.add_argument("--variants", default=",".join(DEFAULT_VARIANTS), help=f"of {', '.join(VARIANTS)}")
     ap.add_argument("--train", action="store_true", help="train the missing variant x seed runs first (one at a time)")
@@ -272,7 +287,9 @@ def main(argv=None) -> int:
     ap.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="extra config overrides for --train")
     ap.add_argument("--ego-dir", default="../shared/data/nuscenes-ego-trajectories")
     ap.add_argument("--out", type=pathlib.Path, default=None, help="results JSON (default RUNS/ego_results.json)")
-    ap.add_argument("--results", type=pathlib.Path, default=ROOT / "RESULTS.md", help="markdown file to write the table into")
+    ap.add_argument(
+        "--results", type=pathlib.Path, default=ROOT / "RESULTS.md", help="markdown file to write the table into"
+    )
     args = ap.parse_args(argv)
     seeds = [int(s) for s in args.seeds.split(",") if s]
     variants = [v for v in args.variants.split(",") if v]
@@ -291,9 +308,13 @@ def main(argv=None) -> int:
     t0 = time.perf_counter()
     train, val = load(args.data / "train" / "store"), load(args.data / "val" / "store")
     result = {
-        "frames": {"val": len(val["full"]), "evaluated": int(val["full"].sum()),
-                   "no_past": int((val["full"] & ~val["has_past"]).sum()), "with_past": int((val["full"] & val["has_past"]).sum()),
-                   "train": len(train["full"])},  # fmt: skip
+        "frames": {
+            "val": len(val["full"]),
+            "evaluated": int(val["full"].sum()),
+            "no_past": int((val["full"] & ~val["has_past"]).sum()),
+            "with_past": int((val["full"] & val["has_past"]).sum()),
+            "train": len(train["full"]),
+        },  # fmt: skip
         "references": references(train, val, config),
         "trained": trained(args.runs, val, seeds, variants),
         "ridge_lambda": RIDGE_LAMBDA,

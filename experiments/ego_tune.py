@@ -69,7 +69,9 @@ def split_train_json(ego_dir: pathlib.Path, out: pathlib.Path, holdout: int) -> 
     data = ego_trajectories.load_json(ego_trajectories.default_file(ego_dir, "train"))
     tokens = sorted(str(e["scene_token"]) for lst in data["scenes"].values() for e in lst)
     if not 0 < holdout < len(tokens):
-        raise ValueError(f"--holdout {holdout}: must be between 1 and {len(tokens) - 1} (the train split has {len(tokens)} scenes)")
+        raise ValueError(
+            f"--holdout {holdout}: must be between 1 and {len(tokens) - 1} (the train split has {len(tokens)} scenes)"
+        )
     held = set(np.asarray(tokens)[np.random.default_rng(HOLDOUT_SEED).permutation(len(tokens))[:holdout]])
     for split, keep in (("train", lambda t: t not in held), ("val", lambda t: t in held)):
         scenes = {m: [e for e in lst if keep(str(e["scene_token"]))] for m, lst in data["scenes"].items()}
@@ -86,7 +88,9 @@ def merge_earlier(result: dict, holdout: int) -> dict:
         return result
     earlier = json.loads(RESULTS_JSON.read_text())
     if earlier.get("holdout") != holdout or earlier.get("frames") != result["frames"]:
-        print(f"ego_tune: {RESULTS_JSON} holds another split (holdout {earlier.get('holdout')}); its candidates are dropped")
+        print(
+            f"ego_tune: {RESULTS_JSON} holds another split (holdout {earlier.get('holdout')}); its candidates are dropped"
+        )
         return result
     merged = {k: v for k, v in earlier["candidates"].items() if k in CANDIDATES and k not in result["candidates"]}
     merged.update(result["candidates"])
@@ -125,12 +129,16 @@ def table(result: dict) -> str:
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--data", type=pathlib.Path, default=ROOT / "runs" / "ego-tune", help="holdout JSON, stores and runs go here")
+    ap.add_argument(
+        "--data", type=pathlib.Path, default=ROOT / "runs" / "ego-tune", help="holdout JSON, stores and runs go here"
+    )
     ap.add_argument("--holdout", type=int, default=100, help="train-split scenes held out for scoring")
     ap.add_argument("--candidates", default=",".join(CANDIDATES), help=f"of {', '.join(CANDIDATES)}")
     ap.add_argument("--no-train", action="store_true", help="only score the candidate runs that exist")
     ap.add_argument("--ego-dir", default="../shared/data/nuscenes-ego-trajectories")
-    ap.add_argument("--results", type=pathlib.Path, default=ROOT / "RESULTS.md", help="markdown file to write the table into")
+    ap.add_argument(
+        "--results", type=pathlib.Path, default=ROOT / "RESULTS.md", help="markdown file to write the table into"
+    )
     args = ap.parse_args(argv)
     names = [c for c in args.candidates.split(",") if c]
     unknown = set(names) - set(CANDIDATES)
@@ -145,13 +153,24 @@ def main(argv=None) -> int:
             inputs_lib.ego_store(config, split, data / split / "store")
     runs = args.data / "runs"
     if not args.no_train:
-        refs.train_missing(runs, data, [0], names, [f"inputs.ego_dir={json_dir}"], overrides={k: refs.VARIANTS["kbm_asp"] + CANDIDATES[k] for k in names})
+        refs.train_missing(
+            runs,
+            data,
+            [0],
+            names,
+            [f"inputs.ego_dir={json_dir}"],
+            overrides={k: refs.VARIANTS["kbm_asp"] + CANDIDATES[k] for k in names},
+        )
     t0 = time.perf_counter()
     train, held = refs.load(data / "train" / "store"), refs.load(data / "val" / "store")
     result = {
         "holdout": args.holdout,
-        "frames": {"train": len(train["full"]), "train_scenes": len(set(t.rsplit("-", 1)[0] for t in train["tokens"])),
-                   "evaluated": int(held["full"].sum()), "no_past": int((held["full"] & ~held["has_past"]).sum())},  # fmt: skip
+        "frames": {
+            "train": len(train["full"]),
+            "train_scenes": len(set(t.rsplit("-", 1)[0] for t in train["tokens"])),
+            "evaluated": int(held["full"].sum()),
+            "no_past": int((held["full"] & ~held["has_past"]).sum()),
+        },  # fmt: skip
         "references": refs.references(train, held, config),
         "candidates": refs.trained(runs, held, [0], names),
         "overrides": {k: CANDIDATES[k] for k in names},

@@ -9,4 +9,6 @@ from nsjax import config as config_lib
 
 
 def get_config():
-    return config_lib.load_config_file(pathlib.Path(__file__).with_name("ablation_config.py").as_posix() + ":variant=kbm")
+    return config_lib.load_config_file(
+        pathlib.Path(__file__).with_name("ablation_config.py").as_posix() + ":variant=kbm"
+    )

@@ -42,15 +42,23 @@ TUNE_SEED, SUITE_SEED, SUITE_SCENES = 100, 200, 80
 REFERENCES = ("log-replay", "stand-still", "constant-velocity", "pdm-closed")
 TRAINED = ("planner", "planner-unchecked")
 COLUMNS = ("score", "no_at_fault_collision", "time_to_collision", "ego_progress", "drivable_area_compliance", "comfort")
-SHORT = {"score": "score", "no_at_fault_collision": "NC", "time_to_collision": "TTC", "ego_progress": "EP",
-         "drivable_area_compliance": "DAC", "comfort": "C"}
+SHORT = {
+    "score": "score",
+    "no_at_fault_collision": "NC",
+    "time_to_collision": "TTC",
+    "ego_progress": "EP",
+    "drivable_area_compliance": "DAC",
+    "comfort": "C",
+}
 STEPS_BEFORE = 4  # replanning steps (2 s) before a contact whose decisions are attributed
 FIGURE = REPO / "docs" / "figures" / "long_tail_families.png"
 LABEL = re.compile(r"^(?P<action>\w+)/(?P<speed>\w+) \((?P<tier>\w+): (?P<source>[^)]+)\)")
 
 
 def suite_store(root: pathlib.Path, seed: int) -> pathlib.Path:
-    return convert.synthetic_store(root / f"longtail-s{seed}", num_scenes=SUITE_SCENES, seed=seed, suite="longtail", progress=False)
+    return convert.synthetic_store(
+        root / f"longtail-s{seed}", num_scenes=SUITE_SCENES, seed=seed, suite="longtail", progress=False
+    )
 
 
 def scene_results(scenes, policy) -> tuple[list[dict], float]:
@@ -61,8 +69,15 @@ def scene_results(scenes, policy) -> tuple[list[dict], float]:
     out = []
     for s, r in zip(scenes, rollouts):
         m = metrics.score_scene(s, r)
-        out.append({"scene_token": s.scene_token, **{k: m[k] for k in COLUMNS}, "at_fault_collisions": m["at_fault_collisions"],
-                    "first_at_fault_collision_s": m["first_at_fault_collision_s"], "decisions": r.decisions})
+        out.append(
+            {
+                "scene_token": s.scene_token,
+                **{k: m[k] for k in COLUMNS},
+                "at_fault_collisions": m["at_fault_collisions"],
+                "first_at_fault_collision_s": m["first_at_fault_collision_s"],
+                "decisions": r.decisions,
+            }
+        )
     return out, wall
 
 
@@ -78,8 +93,11 @@ def trained_results(runs: dict, scenes, shapes: dict, cache_key: str) -> dict:
                 policy = policies.make_policy(name, config=config, workdir=workdir, store_shapes=shapes)
                 per_scene, wall = scene_results(scenes, policy)
                 cached["policies"][name] = {"per_scene": per_scene, "wall_s": wall}
-                print(f"  {variant} seed {seed} {name}: score {np.mean([e['score'] for e in per_scene]):.3f}, "
-                      f"at-fault collisions {sum(e['at_fault_collisions'] for e in per_scene)} ({wall:.0f} s)", flush=True)
+                print(
+                    f"  {variant} seed {seed} {name}: score {np.mean([e['score'] for e in per_scene]):.3f}, "
+                    f"at-fault collisions {sum(e['at_fault_collisions'] for e in per_scene)} ({wall:.0f} s)",
+                    flush=True,
+                )
             io.write_json(cache, cached)
         for name, run in cached["policies"].items():
             out.setdefault((variant, name), []).append({"seed": seed, **run})
@@ -103,8 +121,13 @@ def table_rows(results: dict, families: dict) -> dict:
     """row label -> list over seeds of {"overall": summary, family: summary}."""
     out = {}
     for label, runs in results.items():
-        out[label] = [{"overall": summary(r["per_scene"], families), **{f: summary(r["per_scene"], families, f) for f in longtail.FAMILIES}}
-                      for r in runs]
+        out[label] = [
+            {
+                "overall": summary(r["per_scene"], families),
+                **{f: summary(r["per_scene"], families, f) for f in longtail.FAMILIES},
+            }
+            for r in runs
+        ]
     return out
 
 
@@ -112,15 +135,20 @@ def overall_table(rows: dict) -> list[str]:
     head = "| policy | seeds | " + " | ".join(SHORT[c] for c in COLUMNS) + " | at-fault collisions |"
     lines = [head, "|" + " --- |" * (len(COLUMNS) + 3)]
     for label, runs in rows.items():
-        lines.append(f"| {label} | {len(runs)} | " + " | ".join(_cell([r["overall"][c] for r in runs]) for c in COLUMNS)
-                     + f" | {_cell([r['overall']['at_fault_collisions'] for r in runs], 1)} |")
+        lines.append(
+            f"| {label} | {len(runs)} | "
+            + " | ".join(_cell([r["overall"][c] for r in runs]) for c in COLUMNS)
+            + f" | {_cell([r['overall']['at_fault_collisions'] for r in runs], 1)} |"
+        )
     return lines
 
 
 def family_table(rows: dict, key: str, digits: int) -> list[str]:
     lines = ["| policy | " + " | ".join(longtail.FAMILIES) + " |", "|" + " --- |" * (len(longtail.FAMILIES) + 1)]
     for label, runs in rows.items():
-        lines.append(f"| {label} | " + " | ".join(_cell([r[f][key] for r in runs], digits) for f in longtail.FAMILIES) + " |")
+        lines.append(
+            f"| {label} | " + " | ".join(_cell([r[f][key] for r in runs], digits) for f in longtail.FAMILIES) + " |"
+        )
     return lines
 
 
@@ -147,10 +175,12 @@ def attribution(trained: dict, families: dict, policy: str) -> list[str]:
                 n_avoided += 1
                 avoided.update(winners_before(e["decisions"], other["per_scene"][i]["first_at_fault_collision_s"]))
     fmt = lambda c: ", ".join(f"{k} {v}" for k, v in c.most_common()) or "none"  # noqa: E731
-    return [f"- KBM + ASP {policy}: {n_suffered} scene-runs with an at-fault contact; the rules that won the {STEPS_BEFORE} "
-            f"decisions (2 s) up to each: {fmt(suffered)}.",
-            f"- KBM + ASP {policy}: {n_avoided} scene-runs where KBM (same seed) had an at-fault contact and KBM + ASP had none; "
-            f"the rules that won KBM + ASP's decisions up to KBM's contact time: {fmt(avoided)}."]
+    return [
+        f"- KBM + ASP {policy}: {n_suffered} scene-runs with an at-fault contact; the rules that won the {STEPS_BEFORE} "
+        f"decisions (2 s) up to each: {fmt(suffered)}.",
+        f"- KBM + ASP {policy}: {n_avoided} scene-runs where KBM (same seed) had an at-fault contact and KBM + ASP had none; "
+        f"the rules that won KBM + ASP's decisions up to KBM's contact time: {fmt(avoided)}.",
+    ]
 
 
 def decision_effect(runs: dict, scenes, shapes: dict, families: dict) -> list[str]:
@@ -159,17 +189,23 @@ def decision_effect(runs: dict, scenes, shapes: dict, families: dict) -> list[st
     keep = (vocab.code("action", "keep_lane"), vocab.code("speed", "current"), vocab.code("rule_type", "efficiency"))
     per_family = collections.defaultdict(list)
     stops = collections.defaultdict(lambda: [0, 0])
-    for (variant, seed), (workdir, config) in sorted(runs.items()):
+    for (variant, _seed), (workdir, config) in sorted(runs.items()):
         if variant != "KBM + ASP":
             continue
         planner = policies.make_policy("planner-unchecked", config=config, workdir=workdir, store_shapes=shapes)
         for scene in scenes:
             records = scene.records
-            codes = np.array([planner.reasoner.decide(scene_from_sample(r), trace_facts=False).codes for r in records], np.int32)
+            codes = np.array(
+                [planner.reasoner.decide(scene_from_sample(r), trace_facts=False).codes for r in records], np.int32
+            )
             batch = sample_lib.batch_sample(records, np.arange(len(records)))
             ones = np.ones(len(records), bool)
-            decided = planner.forward(batch, types.Decision(action=codes[:, 0], speed=codes[:, 1], tier=codes[:, 2], valid=ones))
-            kept = planner.forward(batch, types.Decision(*(np.full(len(records), c, np.int32) for c in keep), valid=ones))
+            decided = planner.forward(
+                batch, types.Decision(action=codes[:, 0], speed=codes[:, 1], tier=codes[:, 2], valid=ones)
+            )
+            kept = planner.forward(
+                batch, types.Decision(*(np.full(len(records), c, np.int32) for c in keep), valid=ones)
+            )
             dist = lambda plan: np.linalg.norm(np.asarray(plan.chosen)[:, -1], axis=-1)  # noqa: E731
             differs = (codes != np.array(keep)).any(axis=1)
             delta = (dist(decided) - dist(kept))[differs]
@@ -178,12 +214,18 @@ def decision_effect(runs: dict, scenes, shapes: dict, families: dict) -> list[st
             slow = codes[:, 1] == vocab.code("speed", "zero")
             stops[fam][0] += int(slow.sum())
             stops[fam][1] += int(len(records))
-    lines = ["| family | frames decided otherwise than keep_lane / current | mean metres in 3 s, decided - keep_lane/current | "
-             "share of those planned shorter | decisions at target speed zero |", "| --- | --- | --- | --- | --- |"]
+    lines = [
+        "| family | frames decided otherwise than keep_lane / current | mean metres in 3 s, decided - keep_lane/current | "
+        "share of those planned shorter | decisions at target speed zero |",
+        "| --- | --- | --- | --- | --- |",
+    ]
     for fam in longtail.FAMILIES:
         d = np.asarray(per_family[fam], np.float64)
-        lines.append(f"| {fam} | {len(d)} | {d.mean():+.2f} | {(d < 0).mean():.2f} | {stops[fam][0]} of {stops[fam][1]} |" if len(d)
-                     else f"| {fam} | 0 | n/a | n/a | {stops[fam][0]} of {stops[fam][1]} |")
+        lines.append(
+            f"| {fam} | {len(d)} | {d.mean():+.2f} | {(d < 0).mean():.2f} | {stops[fam][0]} of {stops[fam][1]} |"
+            if len(d)
+            else f"| {fam} | 0 | n/a | n/a | {stops[fam][0]} of {stops[fam][1]} |"
+        )
     return lines
 
 
@@ -200,11 +242,13 @@ def verdict(rows: dict, policy: str, pdm_score: float) -> list[str]:
     ep = abs(col(asp, "ego_progress").mean() - col(kbm, "ego_progress").mean())
     s_a = col(asp, "score").mean()
     yes = lambda ok: "met" if ok else "NOT met"  # noqa: E731
-    return [f"- {policy}: at-fault collisions KBM {c_k.mean():.1f} -> KBM + ASP {c_a.mean():.1f} (mean over {len(c_a)} seeds; "
-            f"largest seed std {spread:.1f}): at most half and beyond the spread: {yes(half)}.",
-            f"- {policy}: ego progress KBM {col(kbm, 'ego_progress').mean():.3f} -> KBM + ASP {col(asp, 'ego_progress').mean():.3f} "
-            f"(|difference| {ep:.3f}): within 0.05: {yes(ep <= 0.05)}.",
-            f"- {policy}: KBM + ASP score {s_a:.3f} against >= 0.85 and >= pdm-closed's {pdm_score:.3f}: {yes(s_a >= 0.85 and s_a >= pdm_score)}."]
+    return [
+        f"- {policy}: at-fault collisions KBM {c_k.mean():.1f} -> KBM + ASP {c_a.mean():.1f} (mean over {len(c_a)} seeds; "
+        f"largest seed std {spread:.1f}): at most half and beyond the spread: {yes(half)}.",
+        f"- {policy}: ego progress KBM {col(kbm, 'ego_progress').mean():.3f} -> KBM + ASP {col(asp, 'ego_progress').mean():.3f} "
+        f"(|difference| {ep:.3f}): within 0.05: {yes(ep <= 0.05)}.",
+        f"- {policy}: KBM + ASP score {s_a:.3f} against >= 0.85 and >= pdm-closed's {pdm_score:.3f}: {yes(s_a >= 0.85 and s_a >= pdm_score)}.",
+    ]
 
 
 def draw_families(path: pathlib.Path, seed: int) -> None:
@@ -220,12 +264,18 @@ def draw_families(path: pathlib.Path, seed: int) -> None:
 
     fig, axes = plt.subplots(2, 4, figsize=(18, 6.2))
     for ax, family in zip(axes.ravel(), longtail.FAMILIES):
-        j = next(j for j in range(len(longtail.FAMILIES)) if longtail.FAMILIES[(j + seed) % len(longtail.FAMILIES)] == family)
+        j = next(
+            j for j in range(len(longtail.FAMILIES)) if longtail.FAMILIES[(j + seed) % len(longtail.FAMILIES)] == family
+        )
         scene, _ = synthetic._simulate(family, seed, j, longtail.SECONDS)
         ego = np.array(scene.ego.history)
         blockers = {id(b) for b in scene.blockers}
-        adversaries = [a for a in scene.actors if (a.ignores_ego or id(a) in blockers or (a.kind == "pedestrian" and not a.clutter))
-                       and any(h is not None for h in a.history)]
+        adversaries = [
+            a
+            for a in scene.actors
+            if (a.ignores_ego or id(a) in blockers or (a.kind == "pedestrian" and not a.clutter))
+            and any(h is not None for h in a.history)
+        ]
         marked = {id(a) for a in adversaries}
         track = lambda a: np.array([h if h is not None else [np.nan] * 6 for h in a.history])  # noqa: E731
         dist = np.stack([np.hypot(*(track(a)[:, :2] - ego[:, :2]).T) for a in adversaries])
@@ -244,7 +294,11 @@ def draw_families(path: pathlib.Path, seed: int) -> None:
                 continue
             l, w = a.size[0], a.size[1]
             c, s = np.cos(h[2]), np.sin(h[2])
-            pts = np.array([[l / 2, w / 2], [-l / 2, w / 2], [-l / 2, -w / 2], [l / 2, -w / 2]]) @ np.array([[c, s], [-s, c]]) + h[:2]
+            pts = (
+                np.array([[l / 2, w / 2], [-l / 2, w / 2], [-l / 2, -w / 2], [l / 2, -w / 2]])
+                @ np.array([[c, s], [-s, c]])
+                + h[:2]
+            )
             color = "tab:blue" if a is scene.ego else ("tab:red" if id(a) in marked else "0.55")
             ax.add_patch(Polygon(pts, closed=True, fc=color, ec="k", lw=0.4, alpha=0.9))
         for a in adversaries:
@@ -256,8 +310,11 @@ def draw_families(path: pathlib.Path, seed: int) -> None:
         ax.set_title(f"{family} (t = {k / 10:.1f} s)", fontsize=10)
         ax.tick_params(labelsize=7)
     axes[0, 0].legend(loc="upper left", fontsize=7)
-    fig.suptitle(f"The long-tail suite: the first scene of each family (seed {seed}); red: the family's adversary and its track, "
-                 "blue: the expert ego", fontsize=11)
+    fig.suptitle(
+        f"The long-tail suite: the first scene of each family (seed {seed}); red: the family's adversary and its track, "
+        "blue: the expert ego",
+        fontsize=11,
+    )
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=80)
@@ -292,27 +349,56 @@ def main(argv=None) -> int:
     pdm = rows["pdm-closed"][0]["overall"]["score"]
     seeds = sorted({r["seed"] for (v, n), rs in trained.items() for r in rs})
     commit = closed_loop.git("rev-parse", "--short", "HEAD")
-    lines = [BEGIN, "", f"Long-tail suite in closed loop (commit {commit}; docs/long_tail.md): {SUITE_SCENES} scenes of seed {args.seed} "
-             f"({SUITE_SCENES // len(longtail.FAMILIES)} per family; the families were tuned on seed {TUNE_SEED}), {longtail.SECONDS:.0f} s "
-             "each, agents replayed from the log (the adversaries are scripted and do not yield), drivable area from the map's lane "
-             f"centre lines buffered by 2 m. Trained planners: experiments/closed_loop.py's runs (`make train`-size ablation configs, "
-             f"{closed_loop.TRAIN_STEPS} steps, seeds {', '.join(map(str, seeds))}; mean ± sample std over seeds), deciding every frame "
-             "(template extractor); `planner` is with pdm's check, `planner-unchecked` the learned plan alone. At-fault collisions: "
-             "agents hit at fault, summed over the suite's scenes.", "", *overall_table(rows), "",
-             "Score per family:", "", *family_table(rows, "score", 3), "",
-             "At-fault collisions per family (of the family's scenes):", "", *family_table(rows, "at_fault_collisions", 1), "",
-             "Ego progress per family:", "", *family_table(rows, "ego_progress", 3), "",
-             "No-at-fault-collision (NC) per family:", "", *family_table(rows, "no_at_fault_collision", 3), "",
-             "Time-to-collision (TTC) per family:", "", *family_table(rows, "time_to_collision", 3), "",
-             "Targets (KBM + ASP against KBM):", ""]
+    lines = [
+        BEGIN,
+        "",
+        f"Long-tail suite in closed loop (commit {commit}; docs/long_tail.md): {SUITE_SCENES} scenes of seed {args.seed} "
+        f"({SUITE_SCENES // len(longtail.FAMILIES)} per family; the families were tuned on seed {TUNE_SEED}), {longtail.SECONDS:.0f} s "
+        "each, agents replayed from the log (the adversaries are scripted and do not yield), drivable area from the map's lane "
+        f"centre lines buffered by 2 m. Trained planners: experiments/closed_loop.py's runs (`make train`-size ablation configs, "
+        f"{closed_loop.TRAIN_STEPS} steps, seeds {', '.join(map(str, seeds))}; mean ± sample std over seeds), deciding every frame "
+        "(template extractor); `planner` is with pdm's check, `planner-unchecked` the learned plan alone. At-fault collisions: "
+        "agents hit at fault, summed over the suite's scenes.",
+        "",
+        *overall_table(rows),
+        "",
+        "Score per family:",
+        "",
+        *family_table(rows, "score", 3),
+        "",
+        "At-fault collisions per family (of the family's scenes):",
+        "",
+        *family_table(rows, "at_fault_collisions", 1),
+        "",
+        "Ego progress per family:",
+        "",
+        *family_table(rows, "ego_progress", 3),
+        "",
+        "No-at-fault-collision (NC) per family:",
+        "",
+        *family_table(rows, "no_at_fault_collision", 3),
+        "",
+        "Time-to-collision (TTC) per family:",
+        "",
+        *family_table(rows, "time_to_collision", 3),
+        "",
+        "Targets (KBM + ASP against KBM):",
+        "",
+    ]
     for name in TRAINED:
         lines += verdict(rows, name, pdm)
     lines += ["", "Which rule decided the frames before a collision (from the decisions' winning sources):", ""]
     for name in TRAINED:
         lines += attribution(trained, families, name)
-    lines += ["", "The decision's own effect on KBM + ASP's plan (open loop on the suite's logged frames, 3 seeds): the same frame "
-              "planned under the decided action and under keep_lane / current, over the frames where the decision differs.", "",
-              *decision_effect(runs, scenes, shapes, families), "", END]
+    lines += [
+        "",
+        "The decision's own effect on KBM + ASP's plan (open loop on the suite's logged frames, 3 seeds): the same frame "
+        "planned under the decided action and under keep_lane / current, over the frames where the decision differs.",
+        "",
+        *decision_effect(runs, scenes, shapes, families),
+        "",
+        END,
+    ]
     io.write_section(REPO / "RESULTS.md", BEGIN, END, "\n".join(lines[1:-1]))
     print("\n".join(lines))
     print(f"wrote {REPO / 'RESULTS.md'} (between {BEGIN!r} and {END!r})")

@@ -20,8 +20,10 @@ sys.path.insert(0, str(REPO))  # tests.browser: the same browser set-up as the t
 
 from tests import browser  # noqa: E402
 
-PAGES = {"sim": (REPO / "runs/sim/planner/index.html", "make sim POLICY=planner"),
-         "eval": (REPO / "runs/default/eval/index.html", "make eval")}
+PAGES = {
+    "sim": (REPO / "runs/sim/planner/index.html", "make sim POLICY=planner"),
+    "eval": (REPO / "runs/default/eval/index.html", "make eval"),
+}
 HEIGHT = {"sim": 1300, "eval": 1900}  # px kept of each page's top: the tables and a first scene / the first frames
 
 
@@ -32,8 +34,9 @@ def main(argv=None) -> int:
     parser.add_argument("--out", type=pathlib.Path, default=REPO / "docs" / "figures", help="folder of the PNGs")
     parser.add_argument("--height", type=int, help="pixels of each page's top to keep (default: sim 1300, eval 1900)")
     args = parser.parse_args(argv)
-    missing = [f"{getattr(args, n)} (made by `{how}`)" for n, (_, how) in PAGES.items()
-               if not getattr(args, n).is_file()]
+    missing = [
+        f"{getattr(args, n)} (made by `{how}`)" for n, (_, how) in PAGES.items() if not getattr(args, n).is_file()
+    ]
     if missing:
         print(f"report_screenshots: missing {'; '.join(missing)}", file=sys.stderr)
         return 2

@@ -69,8 +69,11 @@ from nsjax.workdir import checkpoint  # noqa: E402
 PRESETS = ("light", "medium", "heavy")
 RESULTS_JSON = REPO / "experiments" / "results" / "robustness.json"
 BEGIN, END = "<!-- robustness:begin (written by experiments/robustness.py) -->", "<!-- robustness:end -->"
-SUBSETS = (("mini_all", "10 nuScenes-mini scenes"), ("mini_heldout4", "4 mini val scenes (held out)"),
-           ("synth_all", "10 held-out synthetic scenes (seed 101; training data uses seed 0)"))
+SUBSETS = (
+    ("mini_all", "10 nuScenes-mini scenes"),
+    ("mini_heldout4", "4 mini val scenes (held out)"),
+    ("synth_all", "10 held-out synthetic scenes (seed 101; training data uses seed 0)"),
+)
 SYNTH_SCENES, SYNTH_SEED = 10, 101
 
 
@@ -83,7 +86,10 @@ def decide(store_dir: pathlib.Path, out: pathlib.Path) -> None:
 def condition(part: str, store_dir: pathlib.Path, dec_dir: pathlib.Path, names: dict) -> dict:
     if part == "synth":
         return {"synth_all": D.score(store_dir, dec_dir)}
-    return {"mini_all": D.score(store_dir, dec_dir), "mini_heldout4": D.score(store_dir, dec_dir, D.HELD_OUT_SCENES, names)}
+    return {
+        "mini_all": D.score(store_dir, dec_dir),
+        "mini_heldout4": D.score(store_dir, dec_dir, D.HELD_OUT_SCENES, names),
+    }
 
 
 def fired(dec_dir: pathlib.Path) -> dict[str, set]:
@@ -101,8 +107,16 @@ def same_decisions(a_dir: pathlib.Path, b_dir: pathlib.Path) -> float:
     return float(np.mean((a.action == b.action) & (a.speed == b.speed)))
 
 
-def run_part(part: str, gt: pathlib.Path, source: str, input_path: pathlib.Path, work: pathlib.Path, seeds: list[int],
-             threshold: float, names: dict) -> dict:
+def run_part(
+    part: str,
+    gt: pathlib.Path,
+    source: str,
+    input_path: pathlib.Path,
+    work: pathlib.Path,
+    seeds: list[int],
+    threshold: float,
+    names: dict,
+) -> dict:
     """GT and every preset x seed on one ground-truth store `gt` converted from (source, input_path)."""
     decide(gt, work / f"{part}-dec-gt")
     gt_fired = fired(work / f"{part}-dec-gt")
@@ -117,7 +131,9 @@ def run_part(part: str, gt: pathlib.Path, source: str, input_path: pathlib.Path,
             st = work / f"{part}-store-{preset}-{seed}"
             convert.convert_source(source, st, input_path=input_path, progress=False, perception=res, score_threshold=threshold,
                                    overwrite=True)  # fmt: skip
-            agents = sum(int(store_lib.open_store(st).record(i)["agents.valid"].sum()) for i in range(summary["samples"]))
+            agents = sum(
+                int(store_lib.open_store(st).record(i)["agents.valid"].sum()) for i in range(summary["samples"])
+            )
             dec = work / f"{part}-dec-{preset}-{seed}"
             decide(st, dec)
             f = fired(dec)
@@ -156,7 +172,7 @@ def planner_part(part: str, work: pathlib.Path, seeds: list[int], planners: dict
     """
     conds = conditions(part, work, seeds)
     frames = {}
-    for cond, pairs in conds.items():
+    for pairs in conds.values():
         for store_dir, dec_dir in pairs:
             st = store_lib.open_store(store_dir)
             frames[store_dir] = (st.samples(np.arange(len(st))), scoring.load_decisions(st.tokens, dec_dir))
@@ -175,13 +191,22 @@ def planner_part(part: str, work: pathlib.Path, seeds: list[int], planners: dict
                 vals = []
                 for store_dir, _ in pairs:
                     samples, decisions = frames[store_dir]
-                    plans, _ = scoring.plan_all(model, samples, decisions, batch_size=int(config.eval.batch_size), forward=forward)
+                    plans, _ = scoring.plan_all(
+                        model, samples, decisions, batch_size=int(config.eval.batch_size), forward=forward
+                    )
                     r = scoring.score(config, samples, plans["chosen"])
                     vals.append({k: r[k] for k in PLANNER_METRICS})
-                rows[cond].append({k: float(np.mean([v[k] for v in vals])) for k in PLANNER_METRICS} | {"run": pathlib.Path(wd).name, "step": step})
+                rows[cond].append(
+                    {k: float(np.mean([v[k] for v in vals])) for k in PLANNER_METRICS}
+                    | {"run": pathlib.Path(wd).name, "step": step}
+                )
             print(f"{part} planner {name} {wd}: " + ", ".join(f"{c} L2 {rows[c][-1]['l2_avg']:.3f} col {rows[c][-1]['col_avg']:.3f}"
                                                              for c in conds), flush=True)  # fmt: skip
-        out["planners"][name] = {"config": str(config_file), "runs": [pathlib.Path(w).name for w in workdirs], "conditions": rows}
+        out["planners"][name] = {
+            "config": str(config_file),
+            "runs": [pathlib.Path(w).name for w in workdirs],
+            "conditions": rows,
+        }
     return out
 
 
@@ -198,7 +223,9 @@ def closed_loop_scenes(part: str, work: pathlib.Path, shared: pathlib.Path):
         sn = shared / "nuscenes-mini-scenarionet"
         st = store_lib.open_store(D.ensure_store(work / "mini-gt", "scenarionet", sn, None))
         return sim_world.load_scenes(st, lane_polygons=sim_world.scenarionet_lane_polygons(sn)), st
-    st = store_lib.open_store(convert.synthetic_store(work / "synth", num_scenes=SYNTH_SCENES, seed=SYNTH_SEED, progress=False))
+    st = store_lib.open_store(
+        convert.synthetic_store(work / "synth", num_scenes=SYNTH_SCENES, seed=SYNTH_SEED, progress=False)
+    )
     return sim_world.load_scenes(st), st
 
 
@@ -208,14 +235,18 @@ def closed_loop_run(scenes, store, policy, perception: str, seed: int, threshold
     if perception != "gt":
         seen = sim_perception.SimPerception(sim_perception.noise_model(perception), seed=seed, score_threshold=threshold,
                                             agent_range=store.shapes.agent_range, preset=perception)  # fmt: skip
-    agg = sim_metrics.aggregate([sim_metrics.score_scene(s, r) for s, r in zip(scenes, sim_loop.simulate(scenes, policy, perception=seen))])
+    agg = sim_metrics.aggregate(
+        [sim_metrics.score_scene(s, r) for s, r in zip(scenes, sim_loop.simulate(scenes, policy, perception=seen))]
+    )
     out = {k: agg[k] for k in CLOSED_LOOP_KEPT}
     if seen is not None:
         out["perception"] = {k: v for k, v in seen.describe().items() if k != "model"}
     return out
 
 
-def closed_loop_part(part: str, work: pathlib.Path, shared: pathlib.Path, seeds: list[int], threshold: float, planners: dict) -> dict:
+def closed_loop_part(
+    part: str, work: pathlib.Path, shared: pathlib.Path, seeds: list[int], threshold: float, planners: dict
+) -> dict:
     """Closed-loop score / no-at-fault-collision / at-fault collisions per km of every trained run and of the
     reference policies, on GT perception and under every preset (a run's value per preset: the mean over the
     perception seeds). The reference policies plan without reading any agent: run on GT perception and, as the
@@ -237,27 +268,46 @@ def closed_loop_part(part: str, work: pathlib.Path, shared: pathlib.Path, seeds:
         rows = {c: [] for c in conds}
         for wd in workdirs:
             t0 = time.perf_counter()
-            policy = sim_policies.make_policy("planner", config=config, workdir=wd, store_shapes=st.manifest.get("shapes", {}))
+            policy = sim_policies.make_policy(
+                "planner", config=config, workdir=wd, store_shapes=st.manifest.get("shapes", {})
+            )
             for c in conds:
-                vals = [closed_loop_run(scenes, st, policy, c, seed, threshold) for seed in ([0] if c == "gt" else seeds)]
-                row = {k: None if any(v[k] is None for v in vals) else float(np.mean([v[k] for v in vals])) for k in CLOSED_LOOP_KEPT}
+                vals = [
+                    closed_loop_run(scenes, st, policy, c, seed, threshold) for seed in ([0] if c == "gt" else seeds)
+                ]
+                row = {
+                    k: None if any(v[k] is None for v in vals) else float(np.mean([v[k] for v in vals]))
+                    for k in CLOSED_LOOP_KEPT
+                }
                 rows[c].append(row | {"run": pathlib.Path(wd).name, "per_seed": vals})
             print(f"{part} closed loop {name} {wd}: " + ", ".join(f"{c} score {rows[c][-1]['score']:.3f} NC "
                   f"{rows[c][-1]['no_at_fault_collision']:.3f}" for c in conds) + f" ({time.perf_counter() - t0:.0f} s)", flush=True)  # fmt: skip
-        out["planners"][name] = {"config": str(config_file), "runs": [pathlib.Path(w).name for w in workdirs], "conditions": rows}
+        out["planners"][name] = {
+            "config": str(config_file),
+            "runs": [pathlib.Path(w).name for w in workdirs],
+            "conditions": rows,
+        }
     return out
 
 
 def run(shared: pathlib.Path, work: pathlib.Path, seeds: list[int], threshold: float, parts: list[str]) -> dict:
     names = D.scene_names(shared)
-    out = {"commit": D._git_commit(), "date": time.strftime("%Y-%m-%d"), "score_threshold": threshold, "seeds": seeds, "parts": {}}
+    out = {
+        "commit": D._git_commit(),
+        "date": time.strftime("%Y-%m-%d"),
+        "score_threshold": threshold,
+        "seeds": seeds,
+        "parts": {},
+    }
     if "mini" in parts:
         sn = shared / "nuscenes-mini-scenarionet"
         gt = D.ensure_store(work / "mini-gt", "scenarionet", sn, None)
         out["parts"]["mini"] = run_part("mini", gt, "scenarionet", sn, work, seeds, threshold, names)
     if "synth" in parts:
         gt = convert.synthetic_store(work / "synth", num_scenes=SYNTH_SCENES, seed=SYNTH_SEED, progress=False)
-        out["parts"]["synth"] = run_part("synth", gt, "synthetic", work / "synth" / "nuscenes", work, seeds, threshold, names)
+        out["parts"]["synth"] = run_part(
+            "synth", gt, "synthetic", work / "synth" / "nuscenes", work, seeds, threshold, names
+        )
     return out
 
 
@@ -279,25 +329,36 @@ def _subset_table(part: dict, key: str, title: str) -> list[str]:
         if not runs:
             continue
         get = lambda f: [f(x[key]["engine"]) for x in runs]
-        same = _ms([x["same_decision_as_gt"] for x in runs]) if key != "mini_heldout4" else "-"  # over all frames of the part
+        same = (
+            _ms([x["same_decision_as_gt"] for x in runs]) if key != "mini_heldout4" else "-"
+        )  # over all frames of the part
         lines.append(f"| {preset} | {_ms(get(lambda e: e['lon']['accuracy']))} | {_ms(get(lambda e: e['lon']['macro_recall']))} | "
                      f"{_ms(get(lambda e: e['lat']['accuracy']))} | {_ms(get(lambda e: e['lat']['macro_recall']))} | "
                      f"{_ms(get(lambda e: e['false_stops']), '{:.1f}')} | {_ms(get(lambda e: e['misses']), '{:.1f}')} | "
                      f"{_ms(get(lambda e: e['emergency_stops']), '{:.1f}')} | {same} |")  # fmt: skip
     ref = g["references"]
-    lines.append(f"| keep the current speed | {ref['keep_speed']['lon']['accuracy']:.3f} | {ref['keep_speed']['lon']['macro_recall']:.3f} "
-                 f"| - | - | {ref['keep_speed']['false_stops']} | {ref['keep_speed']['misses']} | - | - |")
-    lines.append(f"| follow the navigation command | - | - | {ref['follow_command']['lat']['accuracy']:.3f} | "
-                 f"{ref['follow_command']['lat']['macro_recall']:.3f} | - | - | - | - |")
+    lines.append(
+        f"| keep the current speed | {ref['keep_speed']['lon']['accuracy']:.3f} | {ref['keep_speed']['lon']['macro_recall']:.3f} "
+        f"| - | - | {ref['keep_speed']['false_stops']} | {ref['keep_speed']['misses']} | - | - |"
+    )
+    lines.append(
+        f"| follow the navigation command | - | - | {ref['follow_command']['lat']['accuracy']:.3f} | "
+        f"{ref['follow_command']['lat']['macro_recall']:.3f} | - | - | - | - |"
+    )
     return lines + [""]
 
 
 def _axiom_table(part: dict, title: str, n_seeds: int) -> list[str]:
     names = sorted({k for p in part["presets"].values() for x in p for k in x["axioms"]} | set(part["gt_fired"]))
     frames = next(iter(part["gt"].values()))["frames"]
-    lines = [f"**Axioms, {title}** ({frames} frames): frames where each fires on GT perception, and under each preset the "
-             f"frames where it fires but not on GT (false alarms, +) and fires on GT but not here (misses, -), mean over "
-             f"{n_seeds} seeds.", "", "| axiom | fires on GT | " + " | ".join(PRESETS) + " |", "|---|---|" + "---|" * len(PRESETS)]
+    lines = [
+        f"**Axioms, {title}** ({frames} frames): frames where each fires on GT perception, and under each preset the "
+        f"frames where it fires but not on GT (false alarms, +) and fires on GT but not here (misses, -), mean over "
+        f"{n_seeds} seeds.",
+        "",
+        "| axiom | fires on GT | " + " | ".join(PRESETS) + " |",
+        "|---|---|" + "---|" * len(PRESETS),
+    ]
     for name in names:
         cells = []
         for preset in PRESETS:
@@ -306,10 +367,20 @@ def _axiom_table(part: dict, title: str, n_seeds: int) -> list[str]:
             mi = np.mean([x["axioms"].get(name, {}).get("misses", 0) for x in runs]) if runs else 0
             cells.append(f"+{fa:.1f} / -{mi:.1f}")
         lines.append(f"| {name} | {part['gt_fired'].get(name, 0)} | " + " | ".join(cells) + " |")
-    kept = {p: np.mean([1 - x["perturb"]["missed"] / max(x["perturb"]["gt_agents"], 1) for x in v]) for p, v in part["presets"].items()}
+    kept = {
+        p: np.mean([1 - x["perturb"]["missed"] / max(x["perturb"]["gt_agents"], 1) for x in v])
+        for p, v in part["presets"].items()
+    }
     fps = {p: np.mean([x["perturb"]["false_positives"] for x in v]) for p, v in part["presets"].items()}
-    lines += ["", "GT agents detected before the threshold: " + ", ".join(f"{p} {kept[p]:.0%}" for p in kept)
-              + "; false positives before the threshold: " + ", ".join(f"{p} {fps[p]:.0f}" for p in fps) + ".", ""]
+    lines += [
+        "",
+        "GT agents detected before the threshold: "
+        + ", ".join(f"{p} {kept[p]:.0%}" for p in kept)
+        + "; false positives before the threshold: "
+        + ", ".join(f"{p} {fps[p]:.0f}" for p in fps)
+        + ".",
+        "",
+    ]
     return lines
 
 
@@ -322,10 +393,14 @@ def _planner_table(part: dict, title: str) -> list[str]:
         return []
     conds = ["gt", *PRESETS]
     head = ["ground truth" if c == "gt" else c for c in conds]
-    lines = [f"**Planners, {title}**: open-loop L2 Avg. (m) / collisions Avg. (%) against the GT future, planned from each "
-             "perception's agents with the decisions made on them; mean ± std over the trained runs (seeds), each run's value "
-             "the mean over the perception seeds.", "",
-             "| planner (runs) | " + " | ".join(head) + " |", "|---|" + "---|" * len(conds)]
+    lines = [
+        f"**Planners, {title}**: open-loop L2 Avg. (m) / collisions Avg. (%) against the GT future, planned from each "
+        "perception's agents with the decisions made on them; mean ± std over the trained runs (seeds), each run's value "
+        "the mean over the perception seeds.",
+        "",
+        "| planner (runs) | " + " | ".join(head) + " |",
+        "|---|" + "---|" * len(conds),
+    ]
     for name, v in p["planners"].items():
         cells = []
         for c in conds:
@@ -333,10 +408,20 @@ def _planner_table(part: dict, title: str) -> list[str]:
             cells.append(f"{_ms([r['l2_avg'] for r in rows])} / {_ms([r['col_avg'] for r in rows])}")
         lines.append(f"| {name} ({len(v['runs'])}) | " + " | ".join(cells) + " |")
     cv = p["constant_velocity"]
-    lines.append("| constant velocity | " + " | ".join([f"{cv['l2_avg']:.3f} / {cv['col_avg']:.3f}"] * len(conds)) + " |")
+    lines.append(
+        "| constant velocity | " + " | ".join([f"{cv['l2_avg']:.3f} / {cv['col_avg']:.3f}"] * len(conds)) + " |"
+    )
     configs = sorted({v["config"] for v in p["planners"].values()})
-    lines += ["", "Runs: " + "; ".join(f"{n}: `{v['config']}`, steps {sorted({r['step'] for r in v['conditions']['gt']})}"
-                                      for n, v in p["planners"].items()) + f" ({len(configs)} config files).", ""]
+    lines += [
+        "",
+        "Runs: "
+        + "; ".join(
+            f"{n}: `{v['config']}`, steps {sorted({r['step'] for r in v['conditions']['gt']})}"
+            for n, v in p["planners"].items()
+        )
+        + f" ({len(configs)} config files).",
+        "",
+    ]
     return lines
 
 
@@ -345,34 +430,49 @@ def _closed_loop_table(part: dict, title: str) -> list[str]:
     if not p:
         return []
     conds = ["gt", *PRESETS]
-    cell = lambda rows: " / ".join(_ms([r[k] for r in rows], "{:.2f}" if k.endswith("per_km") else "{:.3f}") for k in CLOSED_LOOP_METRICS)  # noqa: E731
-    lines = [f"**Closed loop, {title}** ({p['scenes']} scenes, `nsjax sim` with `--perception-preset`): score / "
-             "no-at-fault-collision / at-fault collisions per km, the policy seeing every simulated step's agents through the "
-             "preset's error models in the simulated ego's frame (seeded per perception seed, scene and step; same score "
-             "threshold), every metric scored on the true agents; agents replayed from the log. Planners: mean ± std over the "
-             f"trained runs, each run's value under a preset the mean over perception seed{'s' if len(p['seeds']) > 1 else ''} "
-             f"{', '.join(map(str, p['seeds']))}. Commit {p['commit']}, {p['date']}.", "",
-             "| policy (runs) | " + " | ".join("ground truth" if c == "gt" else c for c in conds) + " |", "|---|" + "---|" * len(conds)]
+    cell = lambda rows: " / ".join(
+        _ms([r[k] for r in rows], "{:.2f}" if k.endswith("per_km") else "{:.3f}") for k in CLOSED_LOOP_METRICS
+    )  # noqa: E731
+    lines = [
+        f"**Closed loop, {title}** ({p['scenes']} scenes, `nsjax sim` with `--perception-preset`): score / "
+        "no-at-fault-collision / at-fault collisions per km, the policy seeing every simulated step's agents through the "
+        "preset's error models in the simulated ego's frame (seeded per perception seed, scene and step; same score "
+        "threshold), every metric scored on the true agents; agents replayed from the log. Planners: mean ± std over the "
+        f"trained runs, each run's value under a preset the mean over perception seed{'s' if len(p['seeds']) > 1 else ''} "
+        f"{', '.join(map(str, p['seeds']))}. Commit {p['commit']}, {p['date']}.",
+        "",
+        "| policy (runs) | " + " | ".join("ground truth" if c == "gt" else c for c in conds) + " |",
+        "|---|" + "---|" * len(conds),
+    ]
     for name, v in p["planners"].items():
         lines.append(f"| {name} ({len(v['runs'])}) | " + " | ".join(cell(v["conditions"][c]) for c in conds) + " |")
     for name, ref in p["references"].items():
         note = "the same under heavy perception" if ref["unaffected_under_heavy"] else "CHANGED under heavy perception"
         lines.append(f"| {name} (plans read no agent; {note}) | " + " | ".join([cell([ref])] * len(conds)) + " |")
-    progress = [f"{name} " + " / ".join(_ms([r["ego_progress"] for r in v["conditions"][c]]) for c in conds)
-                for name, v in p["planners"].items() if all("ego_progress" in r for c in conds for r in v["conditions"][c])]
+    progress = [
+        f"{name} " + " / ".join(_ms([r["ego_progress"] for r in v["conditions"][c]]) for c in conds)
+        for name, v in p["planners"].items()
+        if all("ego_progress" in r for c in conds for r in v["conditions"][c])
+    ]
     if progress:
-        lines += ["", "Ego progress of the planners (ground truth / " + " / ".join(PRESETS) + "): " + "; ".join(progress) + "."]
+        lines += [
+            "",
+            "Ego progress of the planners (ground truth / " + " / ".join(PRESETS) + "): " + "; ".join(progress) + ".",
+        ]
     return lines + [""]
 
 
 def markdown(r: dict) -> str:
     n_seeds = len(r["seeds"])
-    lines = ["Decisions (template extractor, default config) on GT perception and on perturbed perception (`nsjax data perturb`,",
-             f"presets of docs/perception.md, tracking files, `--score-threshold {r['score_threshold']}`), scored against the driver",
-             "as in the decision-quality section (`nsjax reason score`). Presets: mean ± std over seeds "
-             f"{', '.join(map(str, r['seeds']))}. \"same as GT\": share of all frames whose (action, speed) equals the decision",
-             f"on GT perception. Commit {r['commit']}, {r['date']}. Written by `experiments/robustness.py` from",
-             "`experiments/results/robustness.json`.", ""]
+    lines = [
+        "Decisions (template extractor, default config) on GT perception and on perturbed perception (`nsjax data perturb`,",
+        f"presets of docs/perception.md, tracking files, `--score-threshold {r['score_threshold']}`), scored against the driver",
+        "as in the decision-quality section (`nsjax reason score`). Presets: mean ± std over seeds "
+        f'{", ".join(map(str, r["seeds"]))}. "same as GT": share of all frames whose (action, speed) equals the decision',
+        f"on GT perception. Commit {r['commit']}, {r['date']}. Written by `experiments/robustness.py` from",
+        "`experiments/results/robustness.json`.",
+        "",
+    ]
     for part_name, part in r["parts"].items():
         for key, title in SUBSETS:
             if key in part["gt"]:
@@ -390,20 +490,41 @@ def write_results_md(r: dict) -> None:
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--shared", default=str(REPO.parent / "shared" / "data"), help="folder with the real data")
-    p.add_argument("--work", default=str(REPO / "runs" / "robustness"), help="stores, results files and decisions go here")
+    p.add_argument(
+        "--work", default=str(REPO / "runs" / "robustness"), help="stores, results files and decisions go here"
+    )
     p.add_argument("--seeds", default="0,1,2")
     p.add_argument("--score-threshold", type=float, default=0.3)
-    p.add_argument("--parts", default="mini,synth", help="comma list of mini (nuScenes-mini), synth (held-out synthetic)")
+    p.add_argument(
+        "--parts", default="mini,synth", help="comma list of mini (nuScenes-mini), synth (held-out synthetic)"
+    )
     p.add_argument("--report", action="store_true", help="only rewrite RESULTS.md from robustness.json")
-    p.add_argument("--planner", action="append", default=[], metavar="NAME=CONFIG@RUN,RUN,...",
-                   help="also score this trained planner's runs (one per seed) under every perception condition")
-    p.add_argument("--planner-only", action="store_true",
-                   help="only the planner columns, on the stores and decisions an earlier run left in --work")
-    p.add_argument("--closed-loop", action="store_true",
-                   help="also the closed-loop column: the --planner runs and the reference policies simulated under each preset")
-    p.add_argument("--closed-loop-only", action="store_true",
-                   help="only the closed-loop column, added to the robustness.json of an earlier run")
-    p.add_argument("--closed-loop-seeds", help="perception seeds of the closed-loop column (default: --seeds, or the earlier run's)")
+    p.add_argument(
+        "--planner",
+        action="append",
+        default=[],
+        metavar="NAME=CONFIG@RUN,RUN,...",
+        help="also score this trained planner's runs (one per seed) under every perception condition",
+    )
+    p.add_argument(
+        "--planner-only",
+        action="store_true",
+        help="only the planner columns, on the stores and decisions an earlier run left in --work",
+    )
+    p.add_argument(
+        "--closed-loop",
+        action="store_true",
+        help="also the closed-loop column: the --planner runs and the reference policies simulated under each preset",
+    )
+    p.add_argument(
+        "--closed-loop-only",
+        action="store_true",
+        help="only the closed-loop column, added to the robustness.json of an earlier run",
+    )
+    p.add_argument(
+        "--closed-loop-seeds",
+        help="perception seeds of the closed-loop column (default: --seeds, or the earlier run's)",
+    )
     args = p.parse_args(argv)
     planners = {}
     for item in args.planner:
@@ -430,7 +551,9 @@ def main(argv=None) -> int:
         if args.closed_loop or args.closed_loop_only:
             for part in r["parts"]:
                 cl_seeds = [int(x) for x in args.closed_loop_seeds.split(",")] if args.closed_loop_seeds else seeds
-                r["parts"][part]["closed_loop"] = closed_loop_part(part, work, pathlib.Path(args.shared), cl_seeds, threshold, planners)
+                r["parts"][part]["closed_loop"] = closed_loop_part(
+                    part, work, pathlib.Path(args.shared), cl_seeds, threshold, planners
+                )
         io.write_text(RESULTS_JSON, json.dumps(r, indent=1) + "\n")
         print(f"wrote {RESULTS_JSON}")
     write_results_md(r)

@@ -1,7 +1,7 @@
 """The paper's stage 2: ASP conditioning fine-tuned from a stage-1 (kbm_only) run.
 
-    nsjax train --config experiments/kbm_only.py --workdir runs/stage1
-    nsjax train --config experiments/stage2.py --workdir runs/stage2 train.init_from=runs/stage1
+nsjax train --config experiments/kbm_only.py --workdir runs/stage1
+nsjax train --config experiments/stage2.py --workdir runs/stage2 train.init_from=runs/stage1
 """
 
 from nsjax import configs

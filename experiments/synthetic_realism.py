@@ -57,8 +57,12 @@ TARGETS = {"standing": 0.05, "median_speed": 1.0, "accel_q": 0.3, "turning": 0.0
 def real_stores(config, stores: pathlib.Path, shared: pathlib.Path) -> dict:
     """{"ego val": store, "mini": store}, converted into `stores` on first use."""
     return {
-        "ego val": ablation._real_store(config, stores, "ego-val", "ego-trajectories", shared / "nuscenes-ego-trajectories", "val"),
-        "mini": ablation._real_store(config, stores, "sn-mini", "scenarionet", shared / "nuscenes-mini-scenarionet", None),
+        "ego val": ablation._real_store(
+            config, stores, "ego-val", "ego-trajectories", shared / "nuscenes-ego-trajectories", "val"
+        ),
+        "mini": ablation._real_store(
+            config, stores, "sn-mini", "scenarionet", shared / "nuscenes-mini-scenarionet", None
+        ),
     }
 
 
@@ -105,7 +109,9 @@ def load_before(path: pathlib.Path = BEFORE_STATS) -> compare.StoreStats:
         return compare.StoreStats("synthetic before", {k: z[k] for k in z.files})
 
 
-def check_targets(after: compare.StoreStats, ego_val: compare.StoreStats, mini: compare.StoreStats) -> list[tuple[str, str, bool]]:
+def check_targets(
+    after: compare.StoreStats, ego_val: compare.StoreStats, mini: compare.StoreStats
+) -> list[tuple[str, str, bool]]:
     """(target, measured, met) for each target of issue 18."""
     a, v, m = compare.summary(after), compare.summary(ego_val), compare.summary(mini)
     out = []
@@ -115,14 +121,32 @@ def check_targets(after: compare.StoreStats, ego_val: compare.StoreStats, mini: 
     out.append(("median speed within 1.0 m/s of ego val's", f"{d:.2f} m/s", d <= TARGETS["median_speed"]))
     for q in ("q05", "q95"):
         d = abs(a["accel"][q] - v["accel"][q])
-        out.append((f"acceleration {q[1:]} % quantile within 0.3 m/s^2 of ego val's", f"{d:.2f} m/s^2", d <= TARGETS["accel_q"]))
+        out.append(
+            (
+                f"acceleration {q[1:]} % quantile within 0.3 m/s^2 of ego val's",
+                f"{d:.2f} m/s^2",
+                d <= TARGETS["accel_q"],
+            )
+        )
     d = abs(a["turning"]["mean"] - v["turning"]["mean"])
-    out.append(("\\|lateral at 3 s\\| > 2 m share within 3 points of ego val's", f"{100 * d:.1f} points", d <= TARGETS["turning"]))
+    out.append(
+        (
+            "\\|lateral at 3 s\\| > 2 m share within 3 points of ego val's",
+            f"{100 * d:.1f} points",
+            d <= TARGETS["turning"],
+        )
+    )
     for name in vocab.CATEGORIES:
         k = f"agents_{name}"
         if k in a and k in m and m[k]["mean"] > 0:
             rel = a[k]["mean"] / m[k]["mean"] - 1.0
-            out.append((f"{name} agents per frame within 25 % of mini's", f"{100 * rel:+.0f} %", abs(rel) <= TARGETS["agents_rel"]))
+            out.append(
+                (
+                    f"{name} agents per frame within 25 % of mini's",
+                    f"{100 * rel:+.0f} %",
+                    abs(rel) <= TARGETS["agents_rel"],
+                )
+            )
     return out
 
 
@@ -133,7 +157,9 @@ def zero_shot(runs: pathlib.Path, seeds, mini_store) -> dict:
     d = ego_references.load(mini_store)
     rows = {"cv": [ablation.evaluate_cv(base, mini_store)]}
     r = evaluate_run.score(base, d["samples"], np.asarray(ego_references.ctra(d), np.float32))
-    rows["ctra"] = [{**{k: r[k] for k in ablation.TABLE_KEYS if k in r}, "frames": r["_provenance"]["stp3"]["samples_evaluated"]}]
+    rows["ctra"] = [
+        {**{k: r[k] for k in ablation.TABLE_KEYS if k in r}, "frames": r["_provenance"]["stp3"]["samples_evaluated"]}
+    ]
     rows["make train model"] = []
     for seed in seeds:
         wd = runs / f"seed{seed}"
@@ -179,7 +205,11 @@ def zero_shot_table(rows: dict) -> str:
     lines = [head]
     for name, runs in rows.items():
         seeds = ",".join(str(r["seed"]) for r in runs) if "seed" in runs[0] else "-"
-        lines.append(f"| {name} ({seeds}) | " + " | ".join(_mean_std([r[k] for r in runs]) for k in keys) + f" | {runs[0]['frames']} |")
+        lines.append(
+            f"| {name} ({seeds}) | "
+            + " | ".join(_mean_std([r[k] for r in runs]) for k in keys)
+            + f" | {runs[0]['frames']} |"
+        )
     return "\n".join(lines)
 
 
@@ -217,7 +247,7 @@ def section(tables: dict, targets, zero: dict, timings: dict) -> str:
         "`make train` model (experiments/default.py: kbm_asp, D = 128, 800 steps) trained on the calibrated data,",
         "one run per seed (the seed sets the data too), beside constant velocity (as in section (1)) and CTRA",
         "(constant turn rate and halved acceleration from the timed history, `experiments/ego_references.py`).",
-        "Mean ± sample std over seeds. There is no \"before\" row: the uncalibrated data's `make train` model was",
+        'Mean ± sample std over seeds. There is no "before" row: the uncalibrated data\'s `make train` model was',
         "not evaluated on mini (section (1)'s synthetic-trained rows are smaller models: D = 32, 150 steps).",
         "",
         zero["table"],
@@ -225,7 +255,10 @@ def section(tables: dict, targets, zero: dict, timings: dict) -> str:
         f"The model: {verdict}.",
         "",
         "`make train` wall time per seed (2 shared cores): "
-        + ", ".join(f"seed {s}: {t / 60:.1f} min" for s, t in timings.items()) + "." if timings else "",
+        + ", ".join(f"seed {s}: {t / 60:.1f} min" for s, t in timings.items())
+        + "."
+        if timings
+        else "",
     ]
     return "\n".join(lines).rstrip() + "\n"
 
@@ -242,12 +275,21 @@ def write_results_md(path: pathlib.Path, text: str) -> None:
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--runs", type=pathlib.Path, default=ROOT / "runs" / "realism", help="RUNS/seed<S> workdirs of the default config")
-    ap.add_argument("--stores", type=pathlib.Path, default=ROOT / "runs" / "stores", help="where the real stores are converted")
+    ap.add_argument(
+        "--runs",
+        type=pathlib.Path,
+        default=ROOT / "runs" / "realism",
+        help="RUNS/seed<S> workdirs of the default config",
+    )
+    ap.add_argument(
+        "--stores", type=pathlib.Path, default=ROOT / "runs" / "stores", help="where the real stores are converted"
+    )
     ap.add_argument("--shared", type=pathlib.Path, default=ROOT.parent / "shared" / "data")
     ap.add_argument("--seeds", default="0,1,2")
     ap.add_argument("--train", action="store_true", help="train the missing seeds first (one at a time)")
-    ap.add_argument("--save-before", metavar="STORE", help="write BEFORE_STATS from a store of the uncalibrated generator and stop")
+    ap.add_argument(
+        "--save-before", metavar="STORE", help="write BEFORE_STATS from a store of the uncalibrated generator and stop"
+    )
     ap.add_argument("--results", type=pathlib.Path, default=ROOT / "RESULTS.md")
     args = ap.parse_args(argv)
     if args.save_before:
@@ -270,9 +312,15 @@ def main(argv=None) -> int:
     zero = zero_shot(args.runs, seeds, real["mini"])
     zero_rows = dict(zero)
     unseen = unseen_subset(args.runs, seeds, real["mini"], args.shared)
-    zero["table"] = zero_shot_table(zero_rows) + "\n\nThe 4 mini scenes that are nuScenes val scenes (0103, 0553, 0796, 0916):\n\n" + zero_shot_table(unseen)
+    zero["table"] = (
+        zero_shot_table(zero_rows)
+        + "\n\nThe 4 mini scenes that are nuScenes val scenes (0103, 0553, 0796, 0916):\n\n"
+        + zero_shot_table(unseen)
+    )
     timings = {s: t for s in seeds if (t := train_seconds(args.runs, s)) is not None}
-    text = section({"comparison": compare.format_table(stats, pairs=[(0, 2), (1, 2), (0, 3), (1, 3)])}, targets, zero, timings)
+    text = section(
+        {"comparison": compare.format_table(stats, pairs=[(0, 2), (1, 2), (0, 3), (1, 3)])}, targets, zero, timings
+    )
     out = args.runs / "synthetic_realism.json"
     out.write_text(json.dumps({"statistics": {s.name: compare.summary(s) for s in stats},
                                "wasserstein": {f"{a.name} vs {b.name}": compare.compare(a, b) for a in (before, after) for b in (ego_val, mini)},

@@ -25,7 +25,12 @@ NOTEBOOK = HERE / "ablations.ipynb"
 
 def _roots() -> dict[str, str]:
     """Paths of this machine -> what the page shows instead (longest first: the venv lies inside the repository)."""
-    roots = {sys.prefix: "$PYTHON_PREFIX", sys.base_prefix: "$PYTHON_BASE", str(HERE.parent): "..", str(pathlib.Path.home()): "~"}
+    roots = {
+        sys.prefix: "$PYTHON_PREFIX",
+        sys.base_prefix: "$PYTHON_BASE",
+        str(HERE.parent): "..",
+        str(pathlib.Path.home()): "~",
+    }
     return dict(sorted(((k, v) for k, v in roots.items() if k not in ("", "/")), key=lambda kv: -len(kv[0])))
 
 
@@ -58,7 +63,9 @@ def drop_progress_bars(nb) -> None:
         for out in cell.get("outputs", []):
             if out.get("output_type") == "stream":
                 text = out["text"] if isinstance(out["text"], str) else "".join(out["text"])
-                out["text"] = "".join(line for line in text.splitlines(keepends=True) if not _PROGRESS.match(line.strip()))
+                out["text"] = "".join(
+                    line for line in text.splitlines(keepends=True) if not _PROGRESS.match(line.strip())
+                )
         cell["outputs"] = [o for o in cell.get("outputs", []) if o.get("output_type") != "stream" or o["text"].strip()]
 
 
@@ -69,7 +76,12 @@ def machine_paths(nb) -> list[str]:
         for out in cell.get("outputs", []):
             for holder, key in _texts(out):
                 text = holder[key] if isinstance(holder[key], str) else "".join(holder[key])
-                found += [f"cell {i + 1}: {line.strip()[:160]}" for line in text.splitlines() for root in _roots() if root in line]
+                found += [
+                    f"cell {i + 1}: {line.strip()[:160]}"
+                    for line in text.splitlines()
+                    for root in _roots()
+                    if root in line
+                ]
     return found
 
 
@@ -82,23 +94,36 @@ def main(argv=None) -> int:
     os.environ["NSJAX_BUDGET"] = args.budget
     nb = nbformat.read(NOTEBOOK, as_version=4)
     t0 = time.perf_counter()
-    print(f"notebooks/run.py: executing {NOTEBOOK.name} at budget {args.budget!r} ({len(nb.cells)} cells) ...", flush=True)
-    client = NotebookClient(nb, timeout=args.timeout, kernel_name="python3", resources={"metadata": {"path": str(HERE)}},
-                            record_timing=False)
+    print(
+        f"notebooks/run.py: executing {NOTEBOOK.name} at budget {args.budget!r} ({len(nb.cells)} cells) ...", flush=True
+    )
+    client = NotebookClient(
+        nb,
+        timeout=args.timeout,
+        kernel_name="python3",
+        resources={"metadata": {"path": str(HERE)}},
+        record_timing=False,
+    )
     client.on_cell_executed = lambda cell, cell_index, execute_reply: print(
-        f"  cell {cell_index + 1}/{len(nb.cells)} done at {time.perf_counter() - t0:.0f} s", flush=True)
+        f"  cell {cell_index + 1}/{len(nb.cells)} done at {time.perf_counter() - t0:.0f} s", flush=True
+    )
     client.execute()
     scrub_machine_paths(nb)
     drop_progress_bars(nb)
     leaks = machine_paths(nb)
     if leaks:
-        print("notebooks/run.py: error: outputs name paths of this machine, not written: " + "; ".join(leaks[:5]), file=sys.stderr)
+        print(
+            "notebooks/run.py: error: outputs name paths of this machine, not written: " + "; ".join(leaks[:5]),
+            file=sys.stderr,
+        )
         return 1
     out = pathlib.Path(args.out)
     tmp = out.with_name(f".{out.name}.tmp-{os.getpid()}")
     nbformat.write(nb, tmp)
     os.replace(tmp, out)
-    print(f"notebooks/run.py: wrote {out} with the outputs of budget {args.budget!r} in {time.perf_counter() - t0:.0f} s")
+    print(
+        f"notebooks/run.py: wrote {out} with the outputs of budget {args.budget!r} in {time.perf_counter() - t0:.0f} s"
+    )
     return 0
 
 

@@ -66,7 +66,9 @@ def load_config_file(path: str | pathlib.Path) -> ml_collections.ConfigDict:
         raise ConfigError(f"config file not found: {path}")
     spec = importlib.util.spec_from_file_location(f"nsjax_config_{path.stem}", path) if path.suffix == ".py" else None
     if spec is None:
-        raise ConfigError(f"{path}: not a Python config file (a .py file defining get_config(), e.g. experiments/default.py)")
+        raise ConfigError(
+            f"{path}: not a Python config file (a .py file defining get_config(), e.g. experiments/default.py)"
+        )
     module = importlib.util.module_from_spec(spec)
     try:
         spec.loader.exec_module(module)

@@ -93,7 +93,7 @@ def replace_section(text: str, begin: str, end: str, block: str) -> str | None:
     j = text.find(end, i + len(begin)) if i >= 0 else -1
     if i < 0 or j < 0:
         return None
-    return text[:i] + begin + "\n" + block.strip("\n") + "\n" + end + text[j + len(end):]
+    return text[:i] + begin + "\n" + block.strip("\n") + "\n" + end + text[j + len(end) :]
 
 
 def write_section(path, begin: str, end: str, block: str) -> pathlib.Path:
@@ -104,5 +104,7 @@ def write_section(path, begin: str, end: str, block: str) -> pathlib.Path:
     text = path.read_text() if path.is_file() else ""
     new = replace_section(text, begin, end, block)
     if new is None:
-        new = text.rstrip("\n") + ("\n\n" if text.strip() else "") + begin + "\n" + block.strip("\n") + "\n" + end + "\n"
+        new = (
+            text.rstrip("\n") + ("\n\n" if text.strip() else "") + begin + "\n" + block.strip("\n") + "\n" + end + "\n"
+        )
     return write_text(path, new)

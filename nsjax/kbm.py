@@ -34,7 +34,6 @@ DT = vocab.KEYFRAME_DT  # s: one keyframe per bicycle-model step
 _MIN_SPEED = 1e-3  # m/s; below this the steering angle is unobservable
 
 
-
 def derivative(state: jnp.ndarray, control: jnp.ndarray, wheelbase: float) -> jnp.ndarray:
     """Time derivative of the state (..., 4) under control (..., 2)."""
     _, _, v, yaw = jnp.moveaxis(state, -1, 0)
@@ -93,13 +92,17 @@ def rollout(
     return jnp.moveaxis(states, 0, -2)
 
 
-def bound_controls(raw: jnp.ndarray, *, a_max: float = MAX_ACCELERATION, delta_max: float = MAX_STEERING) -> jnp.ndarray:
+def bound_controls(
+    raw: jnp.ndarray, *, a_max: float = MAX_ACCELERATION, delta_max: float = MAX_STEERING
+) -> jnp.ndarray:
     """Maps unbounded (..., 2) network outputs to |a| <= a_max, |delta| <= delta_max by tanh."""
     limits = jnp.asarray([a_max, delta_max], dtype=jnp.result_type(raw, jnp.float32))
     return limits * jnp.tanh(raw)
 
 
-def unbound_controls(controls: jnp.ndarray, *, a_max: float = MAX_ACCELERATION, delta_max: float = MAX_STEERING, eps: float = 1e-6) -> jnp.ndarray:
+def unbound_controls(
+    controls: jnp.ndarray, *, a_max: float = MAX_ACCELERATION, delta_max: float = MAX_STEERING, eps: float = 1e-6
+) -> jnp.ndarray:
     """Inverse of `bound_controls` (atanh), clipped just inside the bounds."""
     limits = jnp.asarray([a_max, delta_max], dtype=jnp.result_type(controls, jnp.float32))
     return jnp.arctanh(jnp.clip(controls / limits, -1.0 + eps, 1.0 - eps))
@@ -136,7 +139,9 @@ def controls_from_trajectory(
     dtype = jnp.result_type(state0, positions, jnp.float32)
     state0, positions = jnp.asarray(state0, dtype), jnp.asarray(positions, dtype)
     if positions.shape[:-2] != state0.shape[:-1] or positions.shape[-1] != 2:
-        raise ValueError(f"positions must be (..., T, 2) matching state0 (..., 4); got {positions.shape} and {state0.shape}")
+        raise ValueError(
+            f"positions must be (..., T, 2) matching state0 (..., 4); got {positions.shape} and {state0.shape}"
+        )
 
     def step(state, target):
         x, y, v, yaw = jnp.moveaxis(state, -1, 0)

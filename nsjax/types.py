@@ -101,7 +101,7 @@ class Controls:
         return jnp.stack([self.acceleration, self.steering], axis=-1)
 
     @classmethod
-    def from_array(cls, controls) -> "Controls":
+    def from_array(cls, controls) -> Controls:
         return cls(acceleration=controls[..., 0], steering=controls[..., 1])
 
 
@@ -126,7 +126,7 @@ class Boxes:
         return jnp.concatenate([self.center, self.size, self.yaw[..., None]], axis=-1)
 
     @classmethod
-    def from_array(cls, boxes, valid) -> "Boxes":
+    def from_array(cls, boxes, valid) -> Boxes:
         return cls(center=boxes[..., 0:2], size=boxes[..., 2:4], yaw=boxes[..., 4], valid=valid)
 
     def validate(self) -> None:
@@ -244,8 +244,14 @@ class Sample:
         self.future_boxes.validate()
         self.map.validate()
         batch = _shape(self.command)
-        _expect(_shape(self.future.valid)[:-1] == batch, "Sample", f"future batch dims {_shape(self.future.valid)[:-1]} != {batch}")
-        _expect(_shape(self.ego_pose) == batch + (3,), "Sample", f"ego_pose shape {_shape(self.ego_pose)} != {batch} + (3,)")
+        _expect(
+            _shape(self.future.valid)[:-1] == batch,
+            "Sample",
+            f"future batch dims {_shape(self.future.valid)[:-1]} != {batch}",
+        )
+        _expect(
+            _shape(self.ego_pose) == batch + (3,), "Sample", f"ego_pose shape {_shape(self.ego_pose)} != {batch} + (3,)"
+        )
 
 
 @struct.dataclass
@@ -292,9 +298,19 @@ class Plan:
         m = _shape(self.mode_logits)
         batch, t = m[:-1], _shape(self.chosen)[-2]
         for f in ("modes", "baseline", "residual"):
-            _expect(_shape(getattr(self, f)) == m + (t, 2), "Plan", f"{f} shape {_shape(getattr(self, f))} != {m} + ({t}, 2)")
-        _expect(_shape(self.controls.acceleration) == m + (t,), "Plan", f"controls shape {_shape(self.controls.acceleration)} != {m} + ({t},)")
-        _expect(_shape(self.chosen) == batch + (t, 2), "Plan", f"chosen shape {_shape(self.chosen)} != {batch} + ({t}, 2)")
+            _expect(
+                _shape(getattr(self, f)) == m + (t, 2),
+                "Plan",
+                f"{f} shape {_shape(getattr(self, f))} != {m} + ({t}, 2)",
+            )
+        _expect(
+            _shape(self.controls.acceleration) == m + (t,),
+            "Plan",
+            f"controls shape {_shape(self.controls.acceleration)} != {m} + ({t},)",
+        )
+        _expect(
+            _shape(self.chosen) == batch + (t, 2), "Plan", f"chosen shape {_shape(self.chosen)} != {batch} + ({t}, 2)"
+        )
         for f in ("chosen_mode", "initial_speed", "velocity_bias"):
             _expect(_shape(getattr(self, f)) == batch, "Plan", f"{f} shape {_shape(getattr(self, f))} != {batch}")
 
@@ -318,4 +334,6 @@ class RowCapacity:
     def __post_init__(self):
         for name in ("groups", "tokens", "polylines"):
             if not isinstance(getattr(self, name), int) or getattr(self, name) < (1 if name == "groups" else 0):
-                raise ValueError(f"RowCapacity.{name}={getattr(self, name)!r} must be an int >= {1 if name == 'groups' else 0}")
+                raise ValueError(
+                    f"RowCapacity.{name}={getattr(self, name)!r} must be an int >= {1 if name == 'groups' else 0}"
+                )

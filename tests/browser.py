@@ -17,9 +17,18 @@ import pathlib
 import shutil
 import tempfile
 
-OPTIONS = ("--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
-           "--disable-background-networking", "--disable-component-update", "--disable-sync",
-           "--disable-dev-shm-usage", "--hide-scrollbars")
+OPTIONS = (
+    "--headless",
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-quic",
+    "--no-first-run",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+    "--disable-dev-shm-usage",
+    "--hide-scrollbars",
+)
 
 # What the page looks like to a reader: every image (naturalWidth 0 = not loaded), the rows of every table.
 STATE_JS = """
@@ -47,8 +56,9 @@ def executables() -> tuple[str, str]:
         raise BrowserMissing("selenium is not installed: run `make setup` (it is in the dev extra)") from None
     if chromium is None or driver is None:
         missing = " and ".join(n for n, p in (("chromium", chromium), ("chromedriver", driver)) if p is None)
-        raise BrowserMissing(f"{missing} not found on PATH: run `make setup` (it installs Debian's chromium and "
-                             "chromium-driver)")
+        raise BrowserMissing(
+            f"{missing} not found on PATH: run `make setup` (it installs Debian's chromium and chromium-driver)"
+        )
     return chromium, driver
 
 
@@ -81,8 +91,11 @@ def load(driver, page: pathlib.Path) -> dict:
     from selenium.webdriver.support.ui import WebDriverWait
 
     driver.get(pathlib.Path(page).resolve().as_uri())
-    WebDriverWait(driver, 30).until(lambda d: d.execute_script(
-        "return document.readyState === 'complete' && Array.from(document.images).every(i => i.complete)"))
+    WebDriverWait(driver, 30).until(
+        lambda d: d.execute_script(
+            "return document.readyState === 'complete' && Array.from(document.images).every(i => i.complete)"
+        )
+    )
     state = driver.execute_script(STATE_JS)
     state["console"] = driver.get_log("browser")
     return state

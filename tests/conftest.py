@@ -26,8 +26,18 @@ def shared_data() -> pathlib.Path:
 # The files whose tests take longest, longest first (their setup and calls added up, as
 # `pytest --durations=0` reports them): under `make test`'s workers a file runs on one worker, so these
 # start first and the short files fill in around them. The other files keep their collection order.
-SLOWEST_FIRST = ("test_train_multihost", "test_benchmarks", "test_notebook", "test_train", "test_faults",
-                 "test_llm_extractors", "test_augment", "test_eval", "test_report", "test_config_reads")
+SLOWEST_FIRST = (
+    "test_train_multihost",
+    "test_benchmarks",
+    "test_notebook",
+    "test_train",
+    "test_faults",
+    "test_llm_extractors",
+    "test_augment",
+    "test_eval",
+    "test_report",
+    "test_config_reads",
+)
 
 
 def pytest_collection_modifyitems(session, config, items):
@@ -41,6 +51,8 @@ def pytest_configure(config):
     # a subprocess) compile once per test session: JAX's persistent cache.
     import jax
 
-    cache = os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", os.path.join(tempfile.gettempdir(), "nsjax-test-jax-cache"))
+    cache = os.environ.setdefault(
+        "JAX_COMPILATION_CACHE_DIR", os.path.join(tempfile.gettempdir(), "nsjax-test-jax-cache")
+    )
     jax.config.update("jax_compilation_cache_dir", cache)
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)

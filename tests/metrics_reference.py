@@ -83,8 +83,20 @@ def _hold_last(traj, valid):
     return out
 
 
-def reference_evaluate(pred, gt, gt_valid, agent_boxes, agent_valid, scene_index, *,
-                       protocol="stp3", tpc_mode="momad", ego_pose=None, dt=0.5, prefilter=True) -> dict:
+def reference_evaluate(
+    pred,
+    gt,
+    gt_valid,
+    agent_boxes,
+    agent_valid,
+    scene_index,
+    *,
+    protocol="stp3",
+    tpc_mode="momad",
+    ego_pose=None,
+    dt=0.5,
+    prefilter=True,
+) -> dict:
     n, t = len(pred), len(pred[0])
     k_tpc = t if tpc_mode == "momad" else t - 1
     l2, col, tpc = [0.0] * t, [0.0] * t, [0.0] * k_tpc
@@ -162,20 +174,31 @@ def random_inputs(rng: np.random.Generator, *, n=60, t=6, a=8, scenes=6, spread=
     agent_valid = rng.random((n, t, a)) < 0.7
     scene_index = np.sort(rng.integers(0, scenes, n))
     ego_pose = np.concatenate([rng.uniform(-500, 500, (n, 2)), rng.uniform(-math.pi, math.pi, (n, 1))], axis=1)
-    return dict(pred=pred, gt=gt, gt_valid=gt_valid, agent_boxes=boxes, agent_valid=agent_valid,
-                scene_index=scene_index, ego_pose=ego_pose)
+    return dict(
+        pred=pred,
+        gt=gt,
+        gt_valid=gt_valid,
+        agent_boxes=boxes,
+        agent_valid=agent_valid,
+        scene_index=scene_index,
+        ego_pose=ego_pose,
+    )
 
 
 # ----------------------------------------------------------------------------
 # Real data from ../shared/data.
 
+
 class _NumpyOnlyUnpickler(pickle.Unpickler):
     """Allows numpy array reconstruction and builtin containers; rejects every other global."""
 
     _ALLOWED = {
-        ("numpy.core.multiarray", "_reconstruct"), ("numpy._core.multiarray", "_reconstruct"),
-        ("numpy", "ndarray"), ("numpy", "dtype"),
-        ("numpy.core.multiarray", "scalar"), ("numpy._core.multiarray", "scalar"),
+        ("numpy.core.multiarray", "_reconstruct"),
+        ("numpy._core.multiarray", "_reconstruct"),
+        ("numpy", "ndarray"),
+        ("numpy", "dtype"),
+        ("numpy.core.multiarray", "scalar"),
+        ("numpy._core.multiarray", "scalar"),
     }
 
     def find_class(self, module, name):
@@ -223,8 +246,12 @@ def load_val_ego_samples(data_dir: pathlib.Path, t: int = 6) -> dict:
                 ok = np.arange(t) < len(fut)
                 gts.append(local), valids.append(ok), poses.append(pose), scenes.append(scene_id)
             scene_id += 1
-    return dict(gt=np.asarray(gts), gt_valid=np.asarray(valids), ego_pose=np.asarray(poses),
-                scene_index=np.asarray(scenes, dtype=np.int64))
+    return dict(
+        gt=np.asarray(gts),
+        gt_valid=np.asarray(valids),
+        ego_pose=np.asarray(poses),
+        scene_index=np.asarray(scenes, dtype=np.int64),
+    )
 
 
 def load_mini_scene_samples(path: pathlib.Path, t: int = 6) -> dict:
@@ -241,8 +268,13 @@ def load_mini_scene_samples(path: pathlib.Path, t: int = 6) -> dict:
     others = [tr for key, tr in tracks.items() if key != sdc]
     steps = len(ego["heading"])
     keys = list(range(0, steps, 5))
-    kinds = {"VEHICLE": "vehicle", "PEDESTRIAN": "pedestrian", "CYCLIST": "cyclist",
-             "TRAFFIC_BARRIER": "barrier", "TRAFFIC_CONE": "traffic_cone"}
+    kinds = {
+        "VEHICLE": "vehicle",
+        "PEDESTRIAN": "pedestrian",
+        "CYCLIST": "cyclist",
+        "TRAFFIC_BARRIER": "barrier",
+        "TRAFFIC_CONE": "traffic_cone",
+    }
     codes = [vocab.CATEGORIES.index(kinds.get(tr["type"], "other")) for tr in others]
     gts, valids, poses, boxes, bvalid, cats = [], [], [], [], [], []
     a = len(others)
@@ -268,6 +300,12 @@ def load_mini_scene_samples(path: pathlib.Path, t: int = 6) -> dict:
                 bok[k, j] = st["length"][s, 0] > 0 and st["width"][s, 0] > 0
         gts.append(gt), valids.append(ok), poses.append(pose), boxes.append(box), bvalid.append(bok)
         cats.append(np.broadcast_to(np.asarray(codes, dtype=np.int64), (t, a)))
-    return dict(gt=np.asarray(gts), gt_valid=np.asarray(valids), ego_pose=np.asarray(poses),
-                agent_boxes=np.asarray(boxes), agent_valid=np.asarray(bvalid),
-                scene_index=np.zeros(len(keys), dtype=np.int64), agent_category=np.asarray(cats))
+    return dict(
+        gt=np.asarray(gts),
+        gt_valid=np.asarray(valids),
+        ego_pose=np.asarray(poses),
+        agent_boxes=np.asarray(boxes),
+        agent_valid=np.asarray(bvalid),
+        scene_index=np.zeros(len(keys), dtype=np.int64),
+        agent_category=np.asarray(cats),
+    )

@@ -12,7 +12,16 @@ def obj(category, gap, y=0.0, *, vx=0.0, vy=0.0, length=None, width=None, yaw=0.
     L, W = DEFAULT_SIZE[category]
     L = length if length is not None else L
     W = width if width is not None else W
-    o = {"category": category, "x": EGO_FRONT + gap + L / 2, "y": y, "vx": vx, "vy": vy, "length": L, "width": W, "yaw": yaw}
+    o = {
+        "category": category,
+        "x": EGO_FRONT + gap + L / 2,
+        "y": y,
+        "vx": vx,
+        "vy": vy,
+        "length": L,
+        "width": W,
+        "yaw": yaw,
+    }
     if id is not None:
         o["id"] = id
     return o

@@ -67,7 +67,9 @@ def _imports(path: pathlib.Path):
         elif isinstance(node, ast.ImportFrom):
             base = node.module or ""
             if node.level:
-                base = ".".join(package.split(".")[: len(package.split(".")) - node.level + 1] + ([base] if base else []))
+                base = ".".join(
+                    package.split(".")[: len(package.split(".")) - node.level + 1] + ([base] if base else [])
+                )
             # `from nsjax import model` imports the module nsjax.model: resolve the names at the root
             modules = [f"{base}.{a.name}" for a in node.names] if base == "nsjax" else [base]
         else:
@@ -83,7 +85,9 @@ def _sources():
 
 def test_the_layer_table_names_every_part_of_the_package():
     parts = {p.stem if p.parent == PACKAGE else p.relative_to(PACKAGE).parts[0] for p in _sources()} - {"__init__"}
-    assert parts == set(RANK), f"parts without a layer: {sorted(parts - set(RANK))}; layers naming nothing: {sorted(set(RANK) - parts)}"
+    assert parts == set(RANK), (
+        f"parts without a layer: {sorted(parts - set(RANK))}; layers naming nothing: {sorted(set(RANK) - parts)}"
+    )
 
 
 @pytest.mark.parametrize("path", _sources(), ids=lambda p: str(p.relative_to(REPO_ROOT)))
@@ -96,7 +100,9 @@ def test_imports_go_downward_and_live_at_module_level(path):
         if not target:
             continue
         if target != own and RANK[target] >= RANK.get(own, -1):
-            upward.append(f"{where}:{line} imports {module} ({own} is layer {RANK.get(own)}, {target} is {RANK[target]})")
+            upward.append(
+                f"{where}:{line} imports {module} ({own} is layer {RANK.get(own)}, {target} is {RANK[target]})"
+            )
         if own in WORKDIR_READERS and target == "train":
             upward.append(f"{where}:{line} imports {module} ({own} reads a workdir: nsjax.workdir, not nsjax.train)")
         if not top and own != "cli":
@@ -109,9 +115,14 @@ def test_the_check_sees_an_upward_and_a_hidden_import(tmp_path, monkeypatch):
     """The check can fail: a data module importing train, once at the top and once inside a function."""
     fake = PACKAGE / "data" / "_architecture_probe.py"
     source = "from nsjax.train import loop\n\ndef f():\n    from nsjax.evaluate import run\n    return run\n"
-    monkeypatch.setattr(pathlib.Path, "read_text", lambda self, *a, **k: source if self == fake else _read(self, *a, **k))
+    monkeypatch.setattr(
+        pathlib.Path, "read_text", lambda self, *a, **k: source if self == fake else _read(self, *a, **k)
+    )
     found = list(_imports(fake))
-    assert [(line, module, top) for line, module, top in found] == [(1, "nsjax.train", True), (4, "nsjax.evaluate", False)]
+    assert [(line, module, top) for line, module, top in found] == [
+        (1, "nsjax.train", True),
+        (4, "nsjax.evaluate", False),
+    ]
     with pytest.raises(AssertionError, match="imports that go up"):
         test_imports_go_downward_and_live_at_module_level(fake)
 
@@ -120,7 +131,9 @@ def test_the_check_sees_a_workdir_reader_importing_train(monkeypatch):
     """An evaluate module importing train goes down the table, yet fails: evaluation restores through the workdir."""
     fake = PACKAGE / "evaluate" / "_architecture_probe.py"
     source = "from nsjax.workdir import checkpoint\nfrom nsjax.train import loop\n"
-    monkeypatch.setattr(pathlib.Path, "read_text", lambda self, *a, **k: source if self == fake else _read(self, *a, **k))
+    monkeypatch.setattr(
+        pathlib.Path, "read_text", lambda self, *a, **k: source if self == fake else _read(self, *a, **k)
+    )
     with pytest.raises(AssertionError, match=r"_architecture_probe.py:2 imports nsjax.train .*reads a workdir"):
         test_imports_go_downward_and_live_at_module_level(fake)
 
@@ -133,7 +146,12 @@ def test_no_test_skips_on_the_project_itself():
     found = []
     for path in sorted((REPO_ROOT / "tests").glob("*.py")):
         for node in ast.walk(python_source.parse(path)):
-            if (isinstance(node, ast.Call) and getattr(node.func, "attr", None) == "importorskip" and node.args
-                    and isinstance(node.args[0], ast.Constant) and str(node.args[0].value).startswith("nsjax")):
+            if (
+                isinstance(node, ast.Call)
+                and getattr(node.func, "attr", None) == "importorskip"
+                and node.args
+                and isinstance(node.args[0], ast.Constant)
+                and str(node.args[0].value).startswith("nsjax")
+            ):
                 found.append(f"{path.name}:{node.lineno}")
     assert not found, f"importorskip on nsjax modules: {found}"

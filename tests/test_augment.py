@@ -68,7 +68,10 @@ def test_mirrored_history_gives_mirrored_kinematics_and_reachable_future(batch):
     """Independent of the mirror code: the bicycle model with negated steering drives the mirrored path."""
     flip = jnp.ones(8, bool)
     s, _ = augment.mirror(batch.sample, batch.decision, flip)
-    k0, k1 = jax.jit(model_lib.history_kinematics)(batch.sample.ego_history), jax.jit(model_lib.history_kinematics)(s.ego_history)
+    k0, k1 = (
+        jax.jit(model_lib.history_kinematics)(batch.sample.ego_history),
+        jax.jit(model_lib.history_kinematics)(s.ego_history),
+    )
     np.testing.assert_allclose(np.asarray(k1.speed), np.asarray(k0.speed), atol=1e-6)
     np.testing.assert_allclose(np.asarray(k1.acceleration), np.asarray(k0.acceleration), atol=1e-6)
     np.testing.assert_allclose(np.asarray(k1.yaw_rate), -np.asarray(k0.yaw_rate), atol=1e-6)
@@ -90,7 +93,9 @@ def test_train_step_mirrors_inside_the_step(prepared, batch):
     graphdef, state = state_lib.init_state(model_lib.build_model(config, anchors), tx)
     key = jax.random.PRNGKey(0)
     always = config_lib.load_config(SMOKE, ["train.mirror_probability=1.0"])
-    with_aug = step_lib.make_train_step(graphdef, tx, loop.make_loss_fn(config), mesh, augment=loop.make_augment(always))
+    with_aug = step_lib.make_train_step(
+        graphdef, tx, loop.make_loss_fn(config), mesh, augment=loop.make_augment(always)
+    )
     plain = step_lib.make_train_step(graphdef, tx, loop.make_loss_fn(config), mesh)
     assert loop.make_augment(config) is None  # the default mirrors nothing
     sample, decision = augment.mirror(batch.sample, batch.decision, jnp.ones(8, bool))

@@ -56,7 +56,9 @@ def tiny_run(tmp_path_factory, shared_data):
     proc = subprocess.run([sys.executable, str(REPO_ROOT / "benchmarks" / "run.py"), "--tiny", "--out", str(out)],
                           cwd=REPO_ROOT, capture_output=True, text=True, timeout=900)  # fmt: skip
     if proc.returncode:
-        pytest.fail(f"benchmarks/run.py --tiny failed ({proc.returncode}):\n{proc.stdout[-3000:]}\n{proc.stderr[-5000:]}")
+        pytest.fail(
+            f"benchmarks/run.py --tiny failed ({proc.returncode}):\n{proc.stdout[-3000:]}\n{proc.stderr[-5000:]}"
+        )
     return json.loads(out.read_text())
 
 
@@ -152,8 +154,17 @@ def test_make_train_runs_in_a_fresh_shells_environment():
     bench = _bench_make_train()
     env = {"HOME": "/h", "XLA_FLAGS": "--xla_dump_to=/d --xla_force_host_platform_device_count=2",
            "GLIBC_TUNABLES": "glibc.malloc.hugetlb=1:glibc.malloc.arena_max=2", "NSJAX_SYSTEM_MALLOC": "1"}  # fmt: skip
-    assert bench.fresh_env(env) == {"HOME": "/h", "XLA_FLAGS": "--xla_dump_to=/d", "GLIBC_TUNABLES": "glibc.malloc.arena_max=2"}
-    assert bench.fresh_env({"XLA_FLAGS": "--xla_force_host_platform_device_count=2", "GLIBC_TUNABLES": "glibc.malloc.hugetlb=1"}) == {}
+    assert bench.fresh_env(env) == {
+        "HOME": "/h",
+        "XLA_FLAGS": "--xla_dump_to=/d",
+        "GLIBC_TUNABLES": "glibc.malloc.arena_max=2",
+    }
+    assert (
+        bench.fresh_env(
+            {"XLA_FLAGS": "--xla_force_host_platform_device_count=2", "GLIBC_TUNABLES": "glibc.malloc.hugetlb=1"}
+        )
+        == {}
+    )
 
 
 def test_make_train_alternates_which_contender_runs_first():
@@ -170,13 +181,20 @@ def test_make_train_reads_the_eval_table_and_wall_time_line():
             "TPC (m)        0.366   0.640   0.937   0.648\n"
             "nsjax train: wall time 216.3 s: inputs 46.9 s, model 2.3 s\n")  # fmt: skip
     assert _bench_make_train().read_output(text) == {
-        "l2_avg_m": 0.521, "collision_avg_pct": 0.410, "wall_time_line": "wall time 216.3 s: inputs 46.9 s, model 2.3 s"}
-    assert _bench_make_train().read_output("no table\n") == {"l2_avg_m": None, "collision_avg_pct": None, "wall_time_line": None}
+        "l2_avg_m": 0.521,
+        "collision_avg_pct": 0.410,
+        "wall_time_line": "wall time 216.3 s: inputs 46.9 s, model 2.3 s",
+    }
+    assert _bench_make_train().read_output("no table\n") == {
+        "l2_avg_m": None,
+        "collision_avg_pct": None,
+        "wall_time_line": None,
+    }
 
 
 # A stand-in `nsjax` package for a throwaway repository: its CLI prints an eval table whose L2 names the commit's
 # code, and the environment it was given.
-_FAKE_CLI = '''import os, sys
+_FAKE_CLI = """import os, sys
 assert sys.argv[1:4] == ["train", "--config", "experiments/default.py"] and sys.argv[4] == "--workdir", sys.argv
 assert os.path.isdir(sys.argv[5])
 sum(range(3_000_000))  # some CPU time for the CPU row to divide by
@@ -184,7 +202,7 @@ print("L2 (m)  0.1  0.2  0.3  {l2}")
 print("Col. (%)  0  0  0  {col}")
 print("nsjax train: wall time 0.1 s: GLIBC_TUNABLES=" + os.environ.get("GLIBC_TUNABLES", "-")
       + " XLA_FLAGS=" + os.environ.get("XLA_FLAGS", "-") + " cwd=" + os.path.basename(os.getcwd()))
-'''
+"""
 
 
 def test_make_train_runs_each_commits_own_code_from_its_own_tree(tmp_path, monkeypatch):

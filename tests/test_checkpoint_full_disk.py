@@ -30,7 +30,9 @@ def small_disk(tmp_path):
     """A 1 MiB tmpfs mounted at tmp_path/small (this machine's tests run as root, as CI's)."""
     mount = tmp_path / "small"
     mount.mkdir()
-    done = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=1M", "tmpfs", str(mount)], capture_output=True, text=True)
+    done = subprocess.run(
+        ["mount", "-t", "tmpfs", "-o", "size=1M", "tmpfs", str(mount)], capture_output=True, text=True
+    )
     if done.returncode != 0:
         pytest.skip(f"mounting a 1 MiB tmpfs needs root and mount rights: {done.stderr.strip()}")
     yield mount

@@ -104,7 +104,9 @@ def test_every_config_leaf_is_read(smoke_reads):
     config, reads = smoke_reads
     unread = [path for path, sig, key in _leaves(config) if (sig, key) not in reads]
     unexplained = [p for p in unread if _reader(p) is None]
-    assert not unexplained, f"config leaves nothing reads (delete them, or name their reader in OTHER_MODES): {unexplained}"
+    assert not unexplained, (
+        f"config leaves nothing reads (delete them, or name their reader in OTHER_MODES): {unexplained}"
+    )
     for path in unread:  # the named reader really names the key
         module = REPO_ROOT / _reader(path)
         assert path.rsplit(".", 1)[-1] in _names(module), f"{path}: {module.relative_to(REPO_ROOT)} does not read it"

@@ -141,17 +141,21 @@ def test_record_roundtrip_and_sample():
 def _scenes(n_scenes=3, bad=None):
     out = []
     for j in range(n_scenes):
+
         def load(j=j):
             sc = _straight_scene(name=f"scene-{j}", token_prefix=f"s{j}-")
             if j == bad:
                 sc.box_xy[3, 0] = np.nan
             return sc
+
         out.append((f"scene-{j}", load))
     return out
 
 
 def test_store_roundtrip(tmp_path):
-    m = store.convert(tmp_path / "st", _scenes(), shapes=SMALL, source={"name": "test"}, scenes_per_shard=2, progress=False)
+    m = store.convert(
+        tmp_path / "st", _scenes(), shapes=SMALL, source={"name": "test"}, scenes_per_shard=2, progress=False
+    )
     assert m["count"] == 36 and m["num_units"] == 2
     st = store.open_store(tmp_path / "st")
     assert len(st) == 36 and st.tokens[13] == "s1-01" and st.scene_tokens[13] == "tok-scene-1"
@@ -227,8 +231,12 @@ def test_pipeline_shuffle_repeat_and_shapes(small_store):
 def test_pipeline_decisions_join(small_store, tmp_path):
     st = store.open_store(small_store)
     tokens = st.tokens[::2]
-    write_decisions(tmp_path / "dec", tokens, np.arange(len(tokens)) % 9, np.full(len(tokens), 4), np.full(len(tokens), 2))
-    ds = pipeline.make_dataset(small_store, decisions_dir=tmp_path / "dec", batch_size=4, seed=0, shuffle=False, repeat=False)
+    write_decisions(
+        tmp_path / "dec", tokens, np.arange(len(tokens)) % 9, np.full(len(tokens), 4), np.full(len(tokens), 2)
+    )
+    ds = pipeline.make_dataset(
+        small_store, decisions_dir=tmp_path / "dec", batch_size=4, seed=0, shuffle=False, repeat=False
+    )
     with pytest.raises(pipeline.MissingDecisionError, match=r"no decision for sample token 's0-01'"):
         next(iter(ds))
     ds = pipeline.make_dataset(small_store, decisions_dir=tmp_path / "dec", batch_size=4, seed=0, shuffle=False, repeat=False,
@@ -303,7 +311,11 @@ def test_ego_trajectories_bad_json_and_empty_scene(tmp_path):
     with pytest.raises(DataError, match=r"ego\.json: malformed JSON"):
         ego_trajectories.load_json(bad)
     empty = tmp_path / "ego_empty.json"
-    empty.write_text(json.dumps({"scenes": {"m": [{"scene_token": "t", "scene_name": "scene-9999", "timestamps": [], "trajectory": []}]}}))
+    empty.write_text(
+        json.dumps(
+            {"scenes": {"m": [{"scene_token": "t", "scene_name": "scene-9999", "timestamps": [], "trajectory": []}]}}
+        )
+    )
     ((key, load),) = ego_trajectories.iter_scenes(empty)
     with pytest.raises(DataError, match=r"ego_empty\.json: scene scene-9999 \(t\) has no keyframes"):
         load()
@@ -347,13 +359,25 @@ def test_ego_only_store_has_no_agent_box_or_map_padding(tmp_path):
     path = tmp_path / "ego.json"
     t_us = (1_000_000 * np.array([0.0, 0.5, 0.95, 1.5, 2.0, 2.55, 3.0])).astype(int).tolist()
     traj = [[0.0, 8.0 * t / 1e6, 0.0] for t in t_us]
-    path.write_text(json.dumps({"scenes": {"m": [{"scene_token": "t", "scene_name": "scene-0001", "timestamps": t_us, "trajectory": traj}]}}))
+    path.write_text(
+        json.dumps(
+            {
+                "scenes": {
+                    "m": [{"scene_token": "t", "scene_name": "scene-0001", "timestamps": t_us, "trajectory": traj}]
+                }
+            }
+        )
+    )
     cfg = data_config.get_section()
     cfg.split = "val"
     m = convert.convert_source("ego-trajectories", tmp_path / "st", config=cfg, input_path=path, progress=False)
     assert (m["shapes"]["max_agents"], m["shapes"]["max_gt_boxes"], m["shapes"]["max_polylines"]) == (0, 0, 0)
     s = store.open_store(tmp_path / "st").samples(np.arange(7))
     s.validate()
-    assert s.agents.valid.shape == (7, 0) and s.future_boxes.valid.shape == (7, 6, 0) and s.map.points.shape == (7, 0, 20, 2)
+    assert (
+        s.agents.valid.shape == (7, 0)
+        and s.future_boxes.valid.shape == (7, 6, 0)
+        and s.map.points.shape == (7, 0, 20, 2)
+    )
     np.testing.assert_allclose(s.ego_history.time[3], [0, -1.5, -1.0, -0.55], atol=1e-6)
     assert not s.ego_history.valid[3, 0]

@@ -81,7 +81,9 @@ def test_compare_command_on_two_synthetic_stores(tmp_path, capsys):
     assert f"wrote {out / 'compare.md'}" in printed and "| frames standing still" in printed
     result = json.loads((out / "compare.json").read_text())
     sa, sb = compare.store_statistics(a), compare.store_statistics(b)
-    assert result["wasserstein_to_reference"]["b"]["speed"] == pytest.approx(compare.wasserstein_1d(sa.values["speed"], sb.values["speed"]))
+    assert result["wasserstein_to_reference"]["b"]["speed"] == pytest.approx(
+        compare.wasserstein_1d(sa.values["speed"], sb.values["speed"])
+    )
     assert result["stores"]["a"]["statistics"]["speed"]["q50"] == pytest.approx(float(np.median(sa.values["speed"])))
     assert (out / "histograms.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert cli.main(["data", "compare", "--store", str(a)]) == 2  # one store: a one-line error, exit 2

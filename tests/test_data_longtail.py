@@ -130,8 +130,24 @@ def test_expert_log_has_no_at_fault_collision_in_any_family(tmp_path):
     """The suite through the store and the closed loop: log replay of one variant per family is collision-free
     and every scene's family is recoverable from the store's manifest."""
     out = tmp_path / "lt"
-    cmd = [sys.executable, "-m", "nsjax.cli", "data", "convert", "--source", "synthetic", "--suite", "longtail",
-           "--num-scenes", "8", "--seed", str(SEED), "--out", str(out), "--no-progress"]
+    cmd = [
+        sys.executable,
+        "-m",
+        "nsjax.cli",
+        "data",
+        "convert",
+        "--source",
+        "synthetic",
+        "--suite",
+        "longtail",
+        "--num-scenes",
+        "8",
+        "--seed",
+        str(SEED),
+        "--out",
+        str(out),
+        "--no-progress",
+    ]
     subprocess.run(cmd, check=True, capture_output=True, text=True)
     store = store_lib.open_store(out)
     generator = store.manifest["source"]["generator"]

@@ -33,7 +33,10 @@ SYNTH_CLASS = {"vehicle.car": CAR, "vehicle.truck": CAR, "human.pedestrian.adult
 def _rot(v, yaw):
     """Global vector(s) into a frame with heading yaw, written out by hand."""
     v = np.asarray(v, float)
-    return np.stack([math.cos(yaw) * v[..., 0] + math.sin(yaw) * v[..., 1], -math.sin(yaw) * v[..., 0] + math.cos(yaw) * v[..., 1]], -1)
+    return np.stack(
+        [math.cos(yaw) * v[..., 0] + math.sin(yaw) * v[..., 1], -math.sin(yaw) * v[..., 0] + math.cos(yaw) * v[..., 1]],
+        -1,
+    )
 
 
 def _quat_yaw(q):
@@ -93,7 +96,9 @@ def test_synthetic_future_and_pose_by_hand(synth):
     np.testing.assert_allclose(r["ego_pose"], [o[0][0], o[0][1], yaw[0]], atol=1e-6)
     want = np.stack([_rot(o[k] - o[0], yaw[0]) for k in range(1, 7)])
     np.testing.assert_allclose(r["future.xy"], want, atol=1e-4)
-    np.testing.assert_allclose(r["future.yaw"], [math.remainder(yaw[k] - yaw[0], 2 * math.pi) for k in range(1, 7)], atol=1e-5)
+    np.testing.assert_allclose(
+        r["future.yaw"], [math.remainder(yaw[k] - yaw[0], 2 * math.pi) for k in range(1, 7)], atol=1e-5
+    )
     assert r["future.valid"].all()
     assert str(r["prev_token"]) == samples[i - 1]["token"] and str(r["next_token"]) == samples[i + 1]["token"]
     # Past the scene end: keyframe 22 of 25 has two valid future steps.
@@ -109,7 +114,9 @@ def test_synthetic_boxes_by_hand(synth):
     i = 8
     o, yaw = _lidar_frame(tables, samples[i])
     r = st.record(st.index_of([samples[i]["token"]])[0])
-    anns = [a for a in tables["sample_annotation"] if a["sample_token"] == samples[i]["token"] and a["num_lidar_pts"] >= 1]
+    anns = [
+        a for a in tables["sample_annotation"] if a["sample_token"] == samples[i]["token"] and a["num_lidar_pts"] >= 1
+    ]
     near = [a for a in anns if np.hypot(*(np.asarray(a["translation"][:2]) - o)) <= 60.0]
     assert r["agents.valid"].sum() == len(near) > 0
     for a in near:
@@ -117,7 +124,9 @@ def test_synthetic_boxes_by_hand(synth):
         j = int(np.argmin(np.linalg.norm(r["agents.boxes.center"] - c, axis=1)))
         np.testing.assert_allclose(r["agents.boxes.center"][j], c, atol=1e-4)
         np.testing.assert_allclose(r["agents.boxes.size"][j], [a["size"][1], a["size"][0]], atol=1e-5)  # wlh -> (l, w)
-        assert math.remainder(r["agents.boxes.yaw"][j] - (_quat_yaw(a["rotation"]) - yaw), 2 * math.pi) == pytest.approx(0, abs=1e-5)
+        assert math.remainder(
+            r["agents.boxes.yaw"][j] - (_quat_yaw(a["rotation"]) - yaw), 2 * math.pi
+        ) == pytest.approx(0, abs=1e-5)
         name = inst_cat[a["instance_token"]]
         assert r["agents.category"][j] == SYNTH_CLASS[name], name
     # Future GT boxes at step t: annotations of keyframe i+t+1 with >= 1 lidar point near the GT ego then.
@@ -127,7 +136,9 @@ def test_synthetic_boxes_by_hand(synth):
         cnt = sum(
             1
             for a in tables["sample_annotation"]
-            if a["sample_token"] == nxt and a["num_lidar_pts"] >= 1 and np.linalg.norm(_rot(np.asarray(a["translation"][:2]) - o, yaw) - ego_t) <= 60.0
+            if a["sample_token"] == nxt
+            and a["num_lidar_pts"] >= 1
+            and np.linalg.norm(_rot(np.asarray(a["translation"][:2]) - o, yaw) - ego_t) <= 60.0
         )
         assert r["future_boxes.valid"][t].sum() == cnt
 
@@ -174,15 +185,18 @@ def test_box_velocities_past_the_time_bound_and_beyond_the_scene(synth):
     late = {t: 1_200_000 for t in tokens[5:6]} | {t: 5_200_000 for t in tokens[9:]}
     for t, shift in late.items():
         nusc.get("sample", t)["timestamp"] += shift
-    stamps = np.array([nusc.get("sample", tokens[j])["timestamp"] for j in frames for _ in nusc.get("sample", tokens[j])["anns"]])
+    stamps = np.array(
+        [nusc.get("sample", tokens[j])["timestamp"] for j in frames for _ in nusc.get("sample", tokens[j])["anns"]]
+    )
     got = nuscenes_source.box_velocities(nusc, anns, stamps)
     want = np.array([_devkit_velocity(nusc, a["token"]) for a in anns])
     np.testing.assert_array_equal(got, want)
     moved, now = np.any(before != 0.0, axis=1), np.any(want != 0.0, axis=1)
     assert (moved & ~now).any()  # the bound cut some velocities
     assert (now & np.any(want != before, axis=1)).any()  # others span the late keyframe, slower but kept
-    assert any(a["prev"] and a["token"] and nusc.get("sample_annotation", a["prev"])["sample_token"] == tokens[2]
-               for a in anns)  # a neighbour outside the annotations given (keyframe 2)
+    assert any(
+        a["prev"] and a["token"] and nusc.get("sample_annotation", a["prev"])["sample_token"] == tokens[2] for a in anns
+    )  # a neighbour outside the annotations given (keyframe 2)
     assert nuscenes_source.box_velocities(nusc, [], np.zeros(0, np.int64)).shape == (0, 2)
 
 
@@ -215,7 +229,9 @@ def test_synthetic_commands_match_turns(synth):
             assert r["future.xy"][r["future.valid"]][-1, 1] >= 2.0
     right = commands("scene-0007")
     assert any(c == RIGHT for c, _ in right) and not any(c == LEFT for c, _ in right)
-    assert all(c == STRAIGHT for c, _ in commands("scene-0004"))  # pedestrian crossing: straight on (cruise may change lane)
+    assert all(
+        c == STRAIGHT for c, _ in commands("scene-0004")
+    )  # pedestrian crossing: straight on (cruise may change lane)
 
 
 def test_synthetic_map_through_devkit(synth):
@@ -249,7 +265,9 @@ def test_synthetic_scenes_simulated_in_worker_processes_write_the_same_dataset(s
     monkeypatch.setattr(synthetic, "PARALLEL_MIN_SCENES", 2)  # the workers' path for a few scenes
     spawned = []
     real_pool = concurrent.futures.ProcessPoolExecutor
-    monkeypatch.setattr(concurrent.futures, "ProcessPoolExecutor", lambda *a, **k: spawned.append(a) or real_pool(*a, **k))
+    monkeypatch.setattr(
+        concurrent.futures, "ProcessPoolExecutor", lambda *a, **k: spawned.append(a) or real_pool(*a, **k)
+    )
     parallel = synthetic.generate(tmp_path / "parallel", num_scenes=3, seed=0, seconds=12.0, workers=2)
     assert spawned == [(2,)]  # two processes simulated the scenes
     serial = synthetic.generate(tmp_path / "serial", num_scenes=3, seed=0, seconds=12.0, workers=1)
@@ -294,7 +312,7 @@ def test_devkit_malformed_json(tiny, tmp_path):
     mp = tiny / "maps" / "expansion" / f"{synthetic.LOCATION}.json"
     mp.write_text("{")
     with pytest.raises(DataError, match=r"singapore-onenorth\.json: malformed JSON"):
-            nuscenes_source.map_chunks(tiny, synthetic.LOCATION, points_per_polyline=5, chunk_length=20.0)
+        nuscenes_source.map_chunks(tiny, synthetic.LOCATION, points_per_polyline=5, chunk_length=20.0)
 
 
 def test_devkit_loads_only_when_a_scene_converts(tiny, tmp_path, monkeypatch):
@@ -379,7 +397,9 @@ def test_scenarionet_frame_by_hand(sn_store, shared_data):
     j, step = 10, 50  # keyframe 10 = 10 Hz step 50
     r = st.record(st.index_of([f"{sc['metadata']['scenario_token']}-{j:03d}"])[0])
     h = ego["heading"]
-    p = ego["position"][:, :2] + 0.943713 * np.stack([np.cos(h), np.sin(h)], -1)  # LIDAR_TOP, 0.94 m ahead of the ego pose
+    p = ego["position"][:, :2] + 0.943713 * np.stack(
+        [np.cos(h), np.sin(h)], -1
+    )  # LIDAR_TOP, 0.94 m ahead of the ego pose
     want = np.stack([_rot(p[step + 5 * k] - p[step], h[step]) for k in range(1, 7)])
     np.testing.assert_allclose(r["ego_pose"][:2], p[step], atol=1e-6)
     np.testing.assert_allclose(r["future.xy"], want, atol=1e-4)
@@ -400,8 +420,12 @@ def test_scenarionet_frame_by_hand(sn_store, shared_data):
     c, tr = best
     k = int(np.argmin(np.linalg.norm(r["agents.boxes.center"] - c, axis=1)))
     np.testing.assert_allclose(r["agents.boxes.center"][k], c, atol=1e-4)
-    np.testing.assert_allclose(r["agents.boxes.size"][k], [tr["state"]["length"][step, 0], tr["state"]["width"][step, 0]], atol=1e-5)
-    assert math.remainder(r["agents.boxes.yaw"][k] - (tr["state"]["heading"][step] - h[step]), 2 * math.pi) == pytest.approx(0, abs=1e-5)
+    np.testing.assert_allclose(
+        r["agents.boxes.size"][k], [tr["state"]["length"][step, 0], tr["state"]["width"][step, 0]], atol=1e-5
+    )
+    assert math.remainder(
+        r["agents.boxes.yaw"][k] - (tr["state"]["heading"][step] - h[step]), 2 * math.pi
+    ) == pytest.approx(0, abs=1e-5)
     np.testing.assert_allclose(r["agents.velocity"][k], _rot(tr["state"]["velocity"][step], h[step]), atol=1e-4)
     assert r["agents.category"][k] == CAR
     # The ego drives in a lane: a lane centre line passes within 1.5 m beside it.
@@ -423,7 +447,9 @@ def test_scenarionet_future_boxes_by_hand(shared_data):
         cnt = sum(
             1
             for tid, tr in sc["tracks"].items()
-            if tid != "ego" and tr["state"]["valid"][step] and np.linalg.norm(_rot(tr["state"]["position"][step, :2] - p[60], h[60]) - ego_t) <= 60
+            if tid != "ego"
+            and tr["state"]["valid"][step]
+            and np.linalg.norm(_rot(tr["state"]["position"][step, :2] - p[60], h[60]) - ego_t) <= 60
         )
         assert r["future_boxes.valid"][t].sum() == min(cnt, shapes.max_gt_boxes)
 
@@ -455,7 +481,12 @@ def test_ego_trajectories_counts_and_heading(shared_data, tmp_path):
     entry = sorted(first[next(iter(first))], key=lambda e: e["scene_name"])[0]
     r = st.record(st.index_of([f"{entry['scene_token']}-{k:03d}"])[0])
     xy = np.asarray(entry["trajectory"])[:, :2]
-    want = np.stack([_rot(xy[k + i] - xy[k], s_yaw) for i, s_yaw in zip(range(1, 7), [ego_trajectories.geometry.heading_from_motion(xy)[k]] * 6)])
+    want = np.stack(
+        [
+            _rot(xy[k + i] - xy[k], s_yaw)
+            for i, s_yaw in zip(range(1, 7), [ego_trajectories.geometry.heading_from_motion(xy)[k]] * 6)
+        ]
+    )
     np.testing.assert_allclose(r["future.xy"], want, atol=1e-4)
     assert not r["agents.valid"].any() and not r["map.valid"].any()
     assert m["count"] == sum(len(e["timestamps"]) for e in first[next(iter(first))])
@@ -483,7 +514,10 @@ def test_synthetic_expert_never_collides(synth):
                 assert not ego.intersects(box), (str(st.tokens[i]), t, g)
                 checked += 1
         # Nor do the other road users overlap one another (IDM gaps, spaced spawns, crosswalk yielding).
-        agents = [rect(*b.agents.boxes.center[i, a], b.agents.boxes.yaw[i, a], *b.agents.boxes.size[i, a]) for a in np.nonzero(b.agents.valid[i])[0]]
+        agents = [
+            rect(*b.agents.boxes.center[i, a], b.agents.boxes.yaw[i, a], *b.agents.boxes.size[i, a])
+            for a in np.nonzero(b.agents.valid[i])[0]
+        ]
         for a in range(len(agents)):
             for c in range(a + 1, len(agents)):
                 assert not agents[a].intersects(agents[c]), (str(st.tokens[i]), a, c)
@@ -505,7 +539,21 @@ def test_synthetic_store_helper_and_cli(tmp_path, capsys, shared_data):
     cli = store.open_store(tmp_path / "cli")
     assert len(cli) == 41 and cli.sample(0).agents.valid.shape == (16,) and cli.sample(0).future.valid.shape == (12,)
     assert "41 samples" in capsys.readouterr().out
-    assert main(["data", "convert", "--source", "scenarionet", "--input", str(tmp_path / "nope"), "--out", str(tmp_path / "x")]) == 2
+    assert (
+        main(
+            [
+                "data",
+                "convert",
+                "--source",
+                "scenarionet",
+                "--input",
+                str(tmp_path / "nope"),
+                "--out",
+                str(tmp_path / "x"),
+            ]
+        )
+        == 2
+    )
     assert "ScenarioNet input not found" in capsys.readouterr().err
     assert main(["data", "info", str(tmp_path / "cli")]) == 0
 
@@ -530,7 +578,11 @@ def test_synthetic_expert_limits_and_family_events(synth):
         yr = np.array([m["rotation_rate"][2] for m in can])
         xy = np.array([m["pos"][:2] for m in can])
         yaw = np.array([_quat_yaw(m["orientation"]) for m in can])
-        assert v.max() <= synthetic.SPEED_LIMIT + 1e-6 and a.min() >= -synthetic.A_EMERGENCY - 1e-6 and a.max() <= synthetic.A_MAX + 1e-6, fam
+        assert (
+            v.max() <= synthetic.SPEED_LIMIT + 1e-6
+            and a.min() >= -synthetic.A_EMERGENCY - 1e-6
+            and a.max() <= synthetic.A_MAX + 1e-6
+        ), fam
         assert np.abs(v * yr).max() <= synthetic.A_LAT_MAX + 0.3, fam  # lateral acceleration budget (10 Hz differences)
         lateral = _rot(xy[-1] - xy[0], yaw[0])[1]
         turn = math.remainder(yaw[-1] - yaw[0], 2 * math.pi)
@@ -540,7 +592,10 @@ def test_synthetic_expert_limits_and_family_events(synth):
             assert turn == pytest.approx(math.pi / 2, abs=0.2)
         elif fam == "turn_right":
             assert turn == pytest.approx(-math.pi / 2, abs=0.2)
-        elif fam in ("follow_brake", "cut_in"):  # reacts to the braking / cutting-in vehicle, or departs from a red-light queue
+        elif fam in (
+            "follow_brake",
+            "cut_in",
+        ):  # reacts to the braking / cutting-in vehicle, or departs from a red-light queue
             assert a.min() < -1.0 or (fam == "follow_brake" and v[0] == 0.0 and v.max() > 2.0)
         elif fam == "pedestrian_crossing":
             assert v.min() < 0.5 * v.max()  # slows to let the pedestrian cross

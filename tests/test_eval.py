@@ -20,9 +20,18 @@ from nsjax import config as config_lib
 from tests.conftest import REPO_ROOT
 
 SMOKE = REPO_ROOT / "experiments" / "smoke.py"
-TINY = ("inputs.train_scenes=2", "inputs.val_scenes=1", "data.synthetic_seconds=10.0", "model.d_model=16",
-        "model.num_heads=2", "train.num_steps=2", "train.warmup_steps=1", "train.log_every=1",
-        "train.checkpoint_every=2", "eval.batch_size=16")
+TINY = (
+    "inputs.train_scenes=2",
+    "inputs.val_scenes=1",
+    "data.synthetic_seconds=10.0",
+    "model.d_model=16",
+    "model.num_heads=2",
+    "train.num_steps=2",
+    "train.warmup_steps=1",
+    "train.log_every=1",
+    "train.checkpoint_every=2",
+    "eval.batch_size=16",
+)
 
 
 def tiny_args(workdir) -> list[str]:
@@ -75,9 +84,17 @@ def evaluated(tmp_path_factory):
         rc = cli.main(["eval", *tiny_args(workdir), "--disable-axiom", axiom])
     assert rc == 0, buf.getvalue()
     out = workdir / "eval"
-    return {"workdir": workdir, "config": config, "prepared": prepared, "traces": traces, "axiom": axiom,
-            "stdout": buf.getvalue(), "metrics": json.loads((out / "metrics.json").read_text()),
-            "pred": dict(np.load(out / "predictions.npz")), "out": out}
+    return {
+        "workdir": workdir,
+        "config": config,
+        "prepared": prepared,
+        "traces": traces,
+        "axiom": axiom,
+        "stdout": buf.getvalue(),
+        "metrics": json.loads((out / "metrics.json").read_text()),
+        "pred": dict(np.load(out / "predictions.npz")),
+        "out": out,
+    }
 
 
 def _samples(prepared):
@@ -105,9 +122,15 @@ def test_metrics_match_an_independent_recomputation(evaluated):
     assert np.isnan(pred["l2"][~pred["gt_valid"]]).all()
     # Every collision / TPC value equals evaluate_planning's on the written plans, for both TPC modes.
     boxes = samples.future_boxes
-    common = dict(pred=pred["chosen"], gt=pred["gt"], gt_valid=pred["gt_valid"], agent_boxes=np.asarray(boxes.as_array()),
-                  agent_valid=np.asarray(boxes.valid), scene_index=np.asarray(samples.scene_index),
-                  ego_pose=np.asarray(samples.ego_pose))
+    common = dict(
+        pred=pred["chosen"],
+        gt=pred["gt"],
+        gt_valid=pred["gt_valid"],
+        agent_boxes=np.asarray(boxes.as_array()),
+        agent_valid=np.asarray(boxes.valid),
+        scene_index=np.asarray(samples.scene_index),
+        ego_pose=np.asarray(samples.ego_pose),
+    )
     ref = metrics.evaluate_planning(**common, protocol="stp3", tpc_mode="momad")
     ref_scene = metrics.evaluate_planning(**common, protocol="stp3", tpc_mode="scene")
     ref_uniad = metrics.evaluate_planning(**common, protocol="uniad")
@@ -165,11 +188,12 @@ def test_printed_table1(evaluated):
     m, out = evaluated["metrics"], evaluated["stdout"]
     lines = out.splitlines()
     head = next(i for i, x in enumerate(lines) if x.split() == ["1s", "2s", "3s", "Avg."])
-    rows = {" ".join(x.split()[:-4]): [float(v) for v in x.split()[-4:]] for x in lines[head + 1: head + 5]}
+    rows = {" ".join(x.split()[:-4]): [float(v) for v in x.split()[-4:]] for x in lines[head + 1 : head + 5]}
     assert list(rows) == ["L2 (m)", "Col. (%)", "TPC (m)", "TPC-sc (m)"]
     for label, key in (("L2 (m)", "l2"), ("Col. (%)", "col"), ("TPC (m)", "tpc"), ("TPC-sc (m)", "tpc_scene")):
-        np.testing.assert_allclose(rows[label], [m[f"{key}_1s"], m[f"{key}_2s"], m[f"{key}_3s"], m[f"{key}_avg"]],
-                                   atol=5e-4)
+        np.testing.assert_allclose(
+            rows[label], [m[f"{key}_1s"], m[f"{key}_2s"], m[f"{key}_3s"], m[f"{key}_avg"]], atol=5e-4
+        )
     assert "nsjax eval: planner" in out and "frames/s" in out and "with the reasoning engine" not in out
     assert f"wrote {evaluated['out'] / 'metrics.json'}" in out
 
@@ -182,8 +206,9 @@ def test_rule_report_counts_the_traces(evaluated):
     for name, row in report["axioms"].items():
         assert row["fired"] == sum(name in t["fired_axioms"] for t in traces.values())
         assert row["won"] == sum(t["winner"]["source"] == f"axiom:{name}" for t in traces.values())
-        assert row["overridden"] == sum(any(o["suggestion"]["source"] == f"axiom:{name}" for o in t["overridden"])
-                                        for t in traces.values())
+        assert row["overridden"] == sum(
+            any(o["suggestion"]["source"] == f"axiom:{name}" for o in t["overridden"]) for t in traces.values()
+        )
     assert sum(report["winners"].values()) == len(traces) == sum(report["winner_tiers"].values())
     assert report["axioms"]["default"]["fired"] == len(traces)  # the default axiom always fires
 
@@ -196,8 +221,9 @@ def test_decisions_section_scores_the_decisions_against_the_driver(evaluated):
     pred = evaluated["pred"]
     # the same report as nsjax reason score's on these frames and the decisions the plans were conditioned on
     arrays = S.sample_arrays(samples, store.tokens, store.scene_tokens)
-    ref = S.score_arrays(arrays, (pred["action"], pred["speed"], pred["tier"]), evaluated["config"].reasoning,
-                         traces=evaluated["traces"])
+    ref = S.score_arrays(
+        arrays, (pred["action"], pred["speed"], pred["tier"]), evaluated["config"].reasoning, traces=evaluated["traces"]
+    )
     assert json.loads(json.dumps(ref)) == d
     assert d["labelled_frames"] == int(pred["gt_valid"].all(axis=1).sum())  # every frame with a full 3 s future
     assert sum(g["frames"] for g in d["per_winner"].values()) == d["labelled_frames"]
@@ -230,6 +256,7 @@ def test_counterfactual_without_an_axiom(evaluated):
     full = pred["gt_valid"].all(axis=1) & changed
     sub = cf["on_mattered_frames"]
     if full.any():
+
         def l2_3s(xy):
             return np.linalg.norm(xy[full] - pred["gt"][full], axis=-1).mean()
 

@@ -34,9 +34,14 @@ def test_feasible_fraction_reads_what_the_metric_writes():
 
 
 def test_tables_mean_and_sample_std_over_seeds():
-    runs = {"kbm": [{"l2_avg": 1.0, "col_avg": 0.0, "frames": 7}, {"l2_avg": 2.0, "col_avg": 1.0, "frames": 7},
-                    {"l2_avg": 3.0, "col_avg": 2.0, "frames": 7}],
-            "cv": [{"l2_avg": 0.5, "col_avg": None, "frames": 7}]}
+    runs = {
+        "kbm": [
+            {"l2_avg": 1.0, "col_avg": 0.0, "frames": 7},
+            {"l2_avg": 2.0, "col_avg": 1.0, "frames": 7},
+            {"l2_avg": 3.0, "col_avg": 2.0, "frames": 7},
+        ],
+        "cv": [{"l2_avg": 0.5, "col_avg": None, "frames": 7}],
+    }
     md = ablation.markdown_table(runs, keys=("l2_avg", "col_avg")).splitlines()
     assert md[2] == "| kbm (3) | 2.000 ± 1.000 | 1.000 ± 1.000 |"  # std with ddof 1: sqrt(((1)^2 + 0 + 1^2) / 2) = 1
     assert md[3] == "| cv (1) | 0.500 | n/a |"
@@ -45,12 +50,25 @@ def test_tables_mean_and_sample_std_over_seeds():
     assert compact[2].startswith("| kbm (3) | n/a | n/a | n/a | 2.000 ± 1.000 |") and compact[2].endswith("| 7 |")
 
 
-
 def test_results_section_is_written_from_the_committed_json(tmp_path, monkeypatch):
     runs = {"kbm": [{"l2_avg": 1.0, "frames": 7}, {"l2_avg": 3.0, "frames": 7}], "cv": [{"l2_avg": 0.5, "frames": 7}]}
-    results = {"budget": {"steps": 2, "batch": 8, "d_model": 16, "heads": 2, "synth_train": 2, "synth_test": 1, "seconds": 12.0,
-                          "seeds": [0, 1]}, "machine": {"cpus": 2}, "elapsed_s": 5.0, "commit": "abc1234", "date": "2026-12-16",
-               "tables": {"ego": runs}}
+    results = {
+        "budget": {
+            "steps": 2,
+            "batch": 8,
+            "d_model": 16,
+            "heads": 2,
+            "synth_train": 2,
+            "synth_test": 1,
+            "seconds": 12.0,
+            "seeds": [0, 1],
+        },
+        "machine": {"cpus": 2},
+        "elapsed_s": 5.0,
+        "commit": "abc1234",
+        "date": "2026-12-16",
+        "tables": {"ego": runs},
+    }
     md = tmp_path / "RESULTS.md"
     md.write_text("# Results\n\nprose\n")
     monkeypatch.setattr(ablation, "RESULTS_MD", md)
@@ -60,11 +78,23 @@ def test_results_section_is_written_from_the_committed_json(tmp_path, monkeypatc
     assert "Commit abc1234, 2026-12-16" in text and "**Real nuScenes ego-trajectory validation split" in text
     assert "| kbm (2) | n/a | n/a | n/a | 2.000 ± 1.414 |" in text and text.endswith("<!-- ablation-tiny:end -->\n")
     ablation.write_results_md("tiny", dict(results, commit="def5678"))  # rewritten in place, prose kept
-    assert md.read_text().count("ablation-tiny:begin") == 1 and "def5678" in md.read_text() and "prose" in md.read_text()
+    assert (
+        md.read_text().count("ablation-tiny:begin") == 1 and "def5678" in md.read_text() and "prose" in md.read_text()
+    )
 
 
-MINI = ("scene-0061", "scene-0103", "scene-0553", "scene-0655", "scene-0757", "scene-0796", "scene-0916",
-        "scene-1077", "scene-1094", "scene-1100")  # the 10 scenes of nuScenes v1.0-mini
+MINI = (
+    "scene-0061",
+    "scene-0103",
+    "scene-0553",
+    "scene-0655",
+    "scene-0757",
+    "scene-0796",
+    "scene-0916",
+    "scene-1077",
+    "scene-1094",
+    "scene-1100",
+)  # the 10 scenes of nuScenes v1.0-mini
 
 
 def test_mini_scenes_split_by_the_ego_training_scenes(shared_data):

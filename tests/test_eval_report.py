@@ -28,8 +28,12 @@ def three_frames() -> types.Sample:
     one = make_sample()
     frames = jax.tree.map(lambda x: np.stack([np.asarray(x)] * 3), one)
     future = frames.future.replace(valid=np.ones((3, T), bool))
-    return frames.replace(future=future, index=np.arange(3, dtype=np.int32), frame_index=np.arange(3, dtype=np.int32),
-                          timestamp=one.timestamp + 0.5 * np.arange(3))
+    return frames.replace(
+        future=future,
+        index=np.arange(3, dtype=np.int32),
+        frame_index=np.arange(3, dtype=np.int32),
+        timestamp=one.timestamp + 0.5 * np.arange(3),
+    )
 
 
 def hand_plans(samples) -> dict:
@@ -39,13 +43,21 @@ def hand_plans(samples) -> dict:
 
 
 def hand_decisions() -> types.Decision:
-    return types.Decision(action=np.array([0, 1, 2], np.int32), speed=np.array([1, 1, 0], np.int32),
-                          tier=np.array([0, 0, 1], np.int32), valid=np.ones(3, bool))
+    return types.Decision(
+        action=np.array([0, 1, 2], np.int32),
+        speed=np.array([1, 1, 0], np.int32),
+        tier=np.array([0, 0, 1], np.int32),
+        valid=np.ones(3, bool),
+    )
 
 
 def trace(winner: str) -> dict:
-    return {"fired_axioms": ["default", winner], "suggestions": [{"source": f"axiom:{winner}"}],
-            "winner": {"source": f"axiom:{winner}", "tier": vocab.RULE_TYPES[0]}, "overridden": []}
+    return {
+        "fired_axioms": ["default", winner],
+        "suggestions": [{"source": f"axiom:{winner}"}],
+        "winner": {"source": f"axiom:{winner}", "tier": vocab.RULE_TYPES[0]},
+        "overridden": [],
+    }
 
 
 @pytest.fixture(scope="module")
@@ -53,11 +65,25 @@ def report():
     config = config_lib.load_config(REPO_ROOT / "experiments" / "smoke.py", [])
     samples = three_frames()
     traces = {"a": trace("default"), "b": trace("keep_lane"), "c": trace("keep_lane")}
-    source = {"checkpoint_step": 7, "workdir": "w", "split": "val", "store": "st", "decisions": "d",
-              "data_manifest": {"count": 3}}
-    return run_lib.report_from_plans(config, samples, hand_decisions(), hand_plans(samples), tokens=TOKENS,
-                                     scene_tokens=SCENES, traces=traces, source=source,
-                                     throughput=run_lib.planner_throughput(3, PLAN_SECONDS, 16, ["cpu:0"]))
+    source = {
+        "checkpoint_step": 7,
+        "workdir": "w",
+        "split": "val",
+        "store": "st",
+        "decisions": "d",
+        "data_manifest": {"count": 3},
+    }
+    return run_lib.report_from_plans(
+        config,
+        samples,
+        hand_decisions(),
+        hand_plans(samples),
+        tokens=TOKENS,
+        scene_tokens=SCENES,
+        traces=traces,
+        source=source,
+        throughput=run_lib.planner_throughput(3, PLAN_SECONDS, 16, ["cpu:0"]),
+    )
 
 
 def test_report_holds_hand_derived_values_and_writes_nothing(report, tmp_path, monkeypatch):
@@ -108,9 +134,17 @@ def test_writer_lays_out_the_report(report, tmp_path):
 def test_without_traces_there_is_no_rule_report(tmp_path):
     config = config_lib.load_config(REPO_ROOT / "experiments" / "smoke.py", [])
     samples = three_frames()
-    r = run_lib.report_from_plans(config, samples, hand_decisions(), hand_plans(samples), tokens=TOKENS,
-                                  scene_tokens=SCENES, traces=None, source={},
-                                  throughput=run_lib.planner_throughput(3, PLAN_SECONDS, 16, []))
+    r = run_lib.report_from_plans(
+        config,
+        samples,
+        hand_decisions(),
+        hand_plans(samples),
+        tokens=TOKENS,
+        scene_tokens=SCENES,
+        traces=None,
+        source={},
+        throughput=run_lib.planner_throughput(3, PLAN_SECONDS, 16, []),
+    )
     assert r.rule_report is None and "rule_report" not in r.metrics
     run_lib.write_report(r, tmp_path)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["metrics.json", "predictions.npz"]

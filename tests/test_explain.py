@@ -38,18 +38,33 @@ def test_every_field_and_value(frame):
     for path in explain.REQUIRED_FIELDS:
         explain.field(d, path)
     assert d["schema"] == explain.SCHEMA_VERSION and d["token"] == "tok-7"
-    assert d["frame"] == {"index": 7, "scene_index": 2, "frame_index": 11, "timestamp": 1532402927.5,
-                          "command": "straight", "ego_speed": V0, "dt": DT}
+    assert d["frame"] == {
+        "index": 7,
+        "scene_index": 2,
+        "frame_index": 11,
+        "timestamp": 1532402927.5,
+        "command": "straight",
+        "ego_speed": V0,
+        "dt": DT,
+    }
     # Perception: the trace's facts, and the valid agents in the scene contract.
     assert d["perception"]["facts"] == trace["facts"] and any(f.startswith("in_path(") for f in trace["facts"])
     assert [a["category"] for a in d["perception"]["agents"]] == ["pedestrian", "vehicle", "traffic_cone"]
     # Reasoning and arbitration as the engine traced them: the pedestrian 9 m ahead at 5 m/s forces a stop.
     assert d["reasoning"]["fired_axioms"] == trace["fired_axioms"] and "emergency_brake" in trace["fired_axioms"]
     assert d["reasoning"]["suggestions"] == trace["suggestions"]
-    assert d["arbitration"]["winner"] == trace["winner"] == {
-        "source": "axiom:emergency_brake", "action": "emergency_stop", "speed": "zero", "tier": "emergency"}
+    assert (
+        d["arbitration"]["winner"]
+        == trace["winner"]
+        == {"source": "axiom:emergency_brake", "action": "emergency_stop", "speed": "zero", "tier": "emergency"}
+    )
     assert d["arbitration"]["overridden"] == trace["overridden"] and len(trace["overridden"]) >= 1
-    assert d["arbitration"]["decision"] == {"action": "emergency_stop", "speed": "zero", "tier": "emergency", "valid": True}
+    assert d["arbitration"]["decision"] == {
+        "action": "emergency_stop",
+        "speed": "zero",
+        "tier": "emergency",
+        "valid": True,
+    }
     # Decision embedding: b_v reported as given; v0 = v0' - b_v; the query offset and its share.
     e = d["decision_embedding"]
     assert e["used"] is True
@@ -192,8 +207,12 @@ def test_decision_embedding_outputs_match_the_planner(frame, tiny_planner):
     s, _, trace = frame
     batch = jax.tree.map(lambda x: np.stack([np.asarray(x)] * 2), s)
     speed = vocab.code("speed", "zero")
-    decision = types.Decision(action=np.array([8, 0], np.int32), speed=np.array([speed, speed], np.int32),
-                              tier=np.zeros(2, np.int32), valid=np.array([True, False]))
+    decision = types.Decision(
+        action=np.array([8, 0], np.int32),
+        speed=np.array([speed, speed], np.int32),
+        tier=np.zeros(2, np.int32),
+        valid=np.array([True, False]),
+    )
     planner = tiny_planner
     out = explain.decision_embedding_outputs(planner, batch, decision)
     # The hand history is 5 m/s exactly, so v0 = V0 (model.use_ego_status is off); the embedder run eagerly
@@ -208,7 +227,9 @@ def test_decision_embedding_outputs_match_the_planner(frame, tiny_planner):
     assert out["query_offset_norm"].shape == out["query_norm"].shape == (2, M) and (out["query_norm"] > 0).all()
     # Wired into an explanation of frame 0.
     p0 = make_plan()
-    p0 = p0.replace(velocity_bias=np.float32(out["velocity_bias"][0]), initial_speed=np.float32(V0 + out["velocity_bias"][0]))
+    p0 = p0.replace(
+        velocity_bias=np.float32(out["velocity_bias"][0]), initial_speed=np.float32(V0 + out["velocity_bias"][0])
+    )
     q = explain.frame_query_offset(out, 0, int(p0.chosen_mode))
     ex = explain.build_explanation(s, trace, p0, token="t", extras={"query_offset": q})
     e = ex["decision_embedding"]
@@ -220,8 +241,14 @@ def test_decision_embedding_outputs_match_the_planner(frame, tiny_planner):
 
 
 def _trace(winner, fired, suggestions, overridden, rejected=()):
-    return {"fired_axioms": fired, "suggestions": suggestions, "winner": winner, "overridden": overridden,
-            "rejected_rules": list(rejected), "demoted_rules": []}
+    return {
+        "fired_axioms": fired,
+        "suggestions": suggestions,
+        "winner": winner,
+        "overridden": overridden,
+        "rejected_rules": list(rejected),
+        "demoted_rules": [],
+    }
 
 
 def test_rule_report_hand_counts(frame):
@@ -229,9 +256,13 @@ def test_rule_report_hand_counts(frame):
     default = {"source": "axiom:default", "action": "keep_lane", "speed": "current", "tier": "comfort"}
     r1 = {"source": "rule:r1", "action": "keep_lane", "speed": "slow", "tier": "safety", "origin": "template"}
     r2 = {"source": "rule:r2", "action": "keep_lane", "speed": "slow", "tier": "comfort", "origin": "template"}
-    t1 = _trace(brake, ["default", "emergency_brake"], [default, brake, r1, r2],
-                [{"suggestion": s, "lost_to": brake["source"], "reason": "lower tier"} for s in (default, r1, r2)],
-                rejected=[{"rule": "x :- y.", "reason": "head", "source": "template"}])
+    t1 = _trace(
+        brake,
+        ["default", "emergency_brake"],
+        [default, brake, r1, r2],
+        [{"suggestion": s, "lost_to": brake["source"], "reason": "lower tier"} for s in (default, r1, r2)],
+        rejected=[{"rule": "x :- y.", "reason": "head", "source": "template"}],
+    )
     t2 = _trace(r1, ["default"], [default, r1], [{"suggestion": default, "lost_to": "rule:r1", "reason": "lower tier"}])
     rep = explain.rule_report([t1, t2, frame[2]])
     assert rep["frames"] == 3
@@ -266,8 +297,12 @@ def test_explain_frame_and_write(frame, tiny_planner, tmp_path, capsys):
     # The winner was "emergency_stop/zero": the bias pulls the 5 m/s ego toward 0.
     assert e["velocity_bias"] < 0 and e["measured_initial_speed"] == pytest.approx(V0, abs=1e-5)
     assert e["query_offset_norm"] > 0 and e["query_norm"] > 0
-    assert ex["arbitration"]["decision"] == {"action": "emergency_stop", "speed": "zero", "tier": "emergency",
-                                             "valid": True}
+    assert ex["arbitration"]["decision"] == {
+        "action": "emergency_stop",
+        "speed": "zero",
+        "tier": "emergency",
+        "valid": True,
+    }
     np.testing.assert_allclose(ex["trajectory"], plan.chosen, atol=1e-6)
     assert ex["controls"]["has_kbm"] is True and ex["provenance"] == {"checkpoint_step": 5}
     cfg = viz.get_section()
@@ -284,6 +319,7 @@ def test_explain_frame_and_write(frame, tiny_planner, tmp_path, capsys):
 
 def _midpoint_rollout(v0, acc, steer, *, dt, wheelbase, substeps):
     """Numpy reference of the KBM (explicit midpoint, `substeps` per dt) from (0, 0, v0, 0): (T, 4)."""
+
     def f(s, a, d):
         return np.array([s[2] * np.cos(s[3]), s[2] * np.sin(s[3]), a, s[2] * np.tan(d) / wheelbase])
 
@@ -315,8 +351,13 @@ def explained(tmp_path_factory):
     # A frame with a past pose: a scene's first keyframe starts from the learned speed (Planner.start_speed),
     # which the by-hand v0 below (from the history) does not model.
     has_past = [bool(np.asarray(store.sample(i).ego_history.valid)[-1]) for i in range(len(tokens))]
-    won = [i for i, t in enumerate(tokens) if traces[t]["winner"]["source"] not in ("axiom:default",)
-           and traces[t]["winner"]["source"].startswith("axiom:") and has_past[i]]
+    won = [
+        i
+        for i, t in enumerate(tokens)
+        if traces[t]["winner"]["source"] not in ("axiom:default",)
+        and traces[t]["winner"]["source"].startswith("axiom:")
+        and has_past[i]
+    ]
     i = won[0] if won else next(i for i in range(len(tokens)) if has_past[i])
     out = workdir / "explain"
     base = ["explain", "--config", str(config_path()), "--workdir", str(workdir), "--out", str(out)]
@@ -326,9 +367,20 @@ def explained(tmp_path_factory):
         rc = cli.main([*base, "--sample", tokens[i], *over])
     assert rc == 0, buf.getvalue()
     stem = "explain_" + tokens[i]
-    return {"workdir": workdir, "config": config, "store": store, "i": i, "token": tokens[i], "trace": traces[tokens[i]],
-            "prepared": prepared, "json": out / f"{stem}.json", "png": out / f"{stem}.png", "stdout": buf.getvalue(),
-            "base": base, "over": over}
+    return {
+        "workdir": workdir,
+        "config": config,
+        "store": store,
+        "i": i,
+        "token": tokens[i],
+        "trace": traces[tokens[i]],
+        "prepared": prepared,
+        "json": out / f"{stem}.json",
+        "png": out / f"{stem}.png",
+        "stdout": buf.getvalue(),
+        "base": base,
+        "over": over,
+    }
 
 
 def config_path():
@@ -360,10 +412,16 @@ def test_nsjax_explain_every_field_of_the_chain(explained):
     # 4. Arbitration: the winner of the trace; the decision the planner saw is the decisions store's entry.
     assert d["arbitration"]["winner"] == trace["winner"] and d["arbitration"]["overridden"] == trace["overridden"]
     action, speed, tier, found = load_decisions(explained["prepared"].val_decisions).lookup(np.array([tok]))
-    assert d["arbitration"]["decision"] == {"action": vocab.ACTIONS[action[0]], "speed": vocab.SPEEDS[speed[0]],
-                                            "tier": vocab.RULE_TYPES[tier[0]], "valid": bool(found[0])}
+    assert d["arbitration"]["decision"] == {
+        "action": vocab.ACTIONS[action[0]],
+        "speed": vocab.SPEEDS[speed[0]],
+        "tier": vocab.RULE_TYPES[tier[0]],
+        "valid": bool(found[0]),
+    }
     assert (d["arbitration"]["decision"]["action"], d["arbitration"]["decision"]["speed"]) == (
-        trace["winner"]["action"], trace["winner"]["speed"])
+        trace["winner"]["action"],
+        trace["winner"]["speed"],
+    )
     # 5. Decision embedding: b_v and ||d|| from the embedder run on its own (eagerly, no jit), v0 from the history.
     planner, step = checkpoint.load_planner(config, explained["workdir"])
     batch = jax.tree.map(lambda x: np.asarray(x)[None], sample)
@@ -373,7 +431,9 @@ def test_nsjax_explain_every_field_of_the_chain(explained):
     emb, b_v = planner.decision_embedder(dec, np.array([v0], np.float32), scene)
     e = d["decision_embedding"]
     assert e["used"] is True
-    assert e["velocity_bias"] == pytest.approx(float(b_v[0]), abs=1e-5) and abs(e["velocity_bias"]) <= mc.max_velocity_bias
+    assert (
+        e["velocity_bias"] == pytest.approx(float(b_v[0]), abs=1e-5) and abs(e["velocity_bias"]) <= mc.max_velocity_bias
+    )
     assert e["measured_initial_speed"] == pytest.approx(v0, abs=1e-4)
     assert e["initial_speed"] == pytest.approx(v0 + float(b_v[0]), abs=1e-4)
     assert e["query_offset_norm"] == pytest.approx(float(np.linalg.norm(emb[0])), rel=1e-4)  # "add" fusion: ||d||
@@ -384,7 +444,8 @@ def test_nsjax_explain_every_field_of_the_chain(explained):
     assert modes["chosen"] // k == int(sample.command) and modes["command"] == d["frame"]["command"]
     probs = np.asarray(modes["probabilities"])
     assert probs.sum() == pytest.approx(1.0) and modes["chosen"] == int(sample.command) * k + np.argmax(
-        probs[int(sample.command) * k:(int(sample.command) + 1) * k])
+        probs[int(sample.command) * k : (int(sample.command) + 1) * k]
+    )
     # 6. Controls within their bounds; the physics baseline is the KBM rollout of exactly these controls.
     c = d["controls"]
     acc, steer = np.asarray(c["acceleration"]), np.asarray(c["steering"])
@@ -410,7 +471,9 @@ def test_nsjax_explain_every_field_of_the_chain(explained):
     gt = d["ground_truth"]
     np.testing.assert_allclose(gt["xy"], np.asarray(sample.future.xy), atol=1e-6)
     valid = np.asarray(gt["valid"])
-    np.testing.assert_allclose(np.asarray(gt["l2"], float)[valid], np.linalg.norm(traj - gt["xy"], axis=-1)[valid], atol=1e-5)
+    np.testing.assert_allclose(
+        np.asarray(gt["l2"], float)[valid], np.linalg.norm(traj - gt["xy"], axis=-1)[valid], atol=1e-5
+    )
     ap = d["action_prediction"]
     assert ap["action"] == max(ap["probabilities"], key=ap["probabilities"].get)
     assert d["provenance"]["checkpoint_step"] == step == 2 and d["provenance"]["store_index"] == i
@@ -438,5 +501,7 @@ def test_the_schema_doc_is_generated_from_the_one_definition():
     from tests.conftest import REPO_ROOT
 
     doc = (REPO_ROOT / "docs" / "explanation.md").read_text()
-    assert doc == schema.schema_markdown(), "docs/explanation.md is stale: python -m nsjax.evaluate.explain.schema > docs/explanation.md"
+    assert doc == schema.schema_markdown(), (
+        "docs/explanation.md is stale: python -m nsjax.evaluate.explain.schema > docs/explanation.md"
+    )
     assert all(f"| `{f.path}` |" in doc for f in schema.FIELDS) and len(schema.FIELDS) == len(explain.REQUIRED_FIELDS)

@@ -22,8 +22,11 @@ from nsjax.workdir import checkpoint, lock
 from tests.conftest import REPO_ROOT
 
 SMOKE = REPO_ROOT / "experiments" / "smoke.py"
-SCENE = {"ego": {"speed": 8.0, "command": "straight"},
-         "objects": [{"category": "vehicle", "x": 25.0, "y": 0.0}], "map": {}}
+SCENE = {
+    "ego": {"speed": 8.0, "command": "straight"},
+    "objects": [{"category": "vehicle", "x": 25.0, "y": 0.0}],
+    "map": {},
+}
 
 
 def _run(argv, capsys):
@@ -47,6 +50,7 @@ def scene_file(tmp_path):
 
 
 # --- decide: rules files and scenes ---------------------------------------------------------------------
+
 
 def test_rule_clingo_cannot_parse_is_rejected_and_the_frame_decided(tmp_path, scene_file, capsys):
     rules = tmp_path / "r.lp"
@@ -74,7 +78,10 @@ def test_many_rejected_rules_are_summarised(tmp_path, scene_file, capsys):
     rc, _, err = _run(["decide", scene_file, "--rules", rules, "--extractor", "none"], capsys)
     lines = err.splitlines()
     assert rc == 0 and len(lines) == commands_decide.SHOW_REJECTED + 1
-    assert lines[-1] == f"... and {rconfig.get_section().max_statements + 1 - commands_decide.SHOW_REJECTED} more rejected rules (all of them: --json)"
+    assert (
+        lines[-1]
+        == f"... and {rconfig.get_section().max_statements + 1 - commands_decide.SHOW_REJECTED} more rejected rules (all of them: --json)"
+    )
 
 
 def test_block_comments_are_scanned_in_linear_time():
@@ -87,16 +94,26 @@ def test_block_comments_are_scanned_in_linear_time():
     v = validate.validate_rules("%* " * 40_000, cfg)  # now scanned: one unterminated comment
     assert [r["reason"] for r in v.rejected] == ["unterminated block comment: '%*' on line 1 has no '*%'"]
     text = "suggestion(yield, zero, safety). %* a *% suggestion(keep_lane, slow, safety) :- lead(I). % x\n" * 3
-    assert [s for s in validate.split_statements(text)][:2] == ["suggestion(yield, zero, safety).",
-                                                                "suggestion(keep_lane, slow, safety) :- lead(I)."]
+    assert [s for s in validate.split_statements(text)][:2] == [
+        "suggestion(yield, zero, safety).",
+        "suggestion(keep_lane, slow, safety) :- lead(I).",
+    ]
 
 
-@pytest.mark.parametrize("scene, field", [
-    ({"ego": {"speed": 1e308, "command": "straight"}}, "ego.speed"),
-    ({"ego": {"speed": 5.0, "command": "straight"}, "objects": [{"category": "vehicle", "x": 10.0, "y": 0.0,
-                                                                  "vx": -1e300}]}, "objects[0].vx"),
-    ({"ego": {"speed": 10 ** 400, "command": "straight"}}, "ego.speed"),
-])
+@pytest.mark.parametrize(
+    "scene, field",
+    [
+        ({"ego": {"speed": 1e308, "command": "straight"}}, "ego.speed"),
+        (
+            {
+                "ego": {"speed": 5.0, "command": "straight"},
+                "objects": [{"category": "vehicle", "x": 10.0, "y": 0.0, "vx": -1e300}],
+            },
+            "objects[0].vx",
+        ),
+        ({"ego": {"speed": 10**400, "command": "straight"}}, "ego.speed"),
+    ],
+)
 def test_huge_numbers_in_a_scene_are_one_line(tmp_path, capsys, scene, field):
     p = tmp_path / "s.json"
     p.write_text(json.dumps(scene))
@@ -114,8 +131,10 @@ def test_deeply_nested_json_is_one_line(tmp_path, capsys):
 def test_duplicate_keys_in_a_scene_are_refused_naming_the_key(tmp_path, capsys):
     # json keeps the last copy: a second, empty "objects" would hide the pedestrian 9 m ahead
     p = tmp_path / "dup.json"
-    p.write_text('{"ego": {"speed": 8.0, "command": "straight"}, "objects": [{"category": "pedestrian", "x": 11.5, '
-                 '"y": 0.0}], "objects": [], "map": {}}')
+    p.write_text(
+        '{"ego": {"speed": 8.0, "command": "straight"}, "objects": [{"category": "pedestrian", "x": 11.5, '
+        '"y": 0.0}], "objects": [], "map": {}}'
+    )
     rc, _, err = _run(["decide", p], capsys)
     line = _one_error_line(err)
     assert rc == 2 and str(p) in line and "duplicate key 'objects'" in line
@@ -139,8 +158,10 @@ def test_duplicate_keys_in_results_and_rule_answers_are_refused(tmp_path):
     assert "\n" not in str(e.value)
     table = lc.condition_table(lc.load_conditions())
     rule = '{"action": "keep_lane", "speed": "fast", "type": "efficiency", "conditions": ["pedestrian_in_path"]}'
-    for answer, key in [('{"rules": [' + rule + '], "rules": []}', "rules"),
-                        ('{"rules": [' + rule.replace('"speed": "fast"', '"speed": "slow", "speed": "fast"') + "]}", "speed")]:
+    for answer, key in [
+        ('{"rules": [' + rule + '], "rules": []}', "rules"),
+        ('{"rules": [' + rule.replace('"speed": "fast"', '"speed": "slow", "speed": "fast"') + "]}", "speed"),
+    ]:
         r = lc.parse_rules(answer, table)
         assert r.specs == [] and f"duplicate key '{key}'" in r.dropped[0]["reason"], r
     assert lc.parse_rules('{"rules": [' + rule + "]}", table).specs  # the same answer without the duplicate
@@ -150,9 +171,22 @@ def _pathological_answers(rng) -> list[str]:
     """Answers built to make a backtracking or recursive parser slow: long runs of what a rule pattern
     almost matches, deep nesting, repeated openers; random mixes of their pieces."""
     rule = "suggestion(keep_lane, fast, safety) :- "
-    fixed = [rule + " " * 4000, rule + " " * 8000, rule * 300, "suggestion(" * 700, "suggestion(a," * 600, ":- " * 2700,
-             " ." * 4000, "{" * 8000, '{"rules": [' * 2000, "[" * 8000, "<think>" * 1000, "```" * 2000,
-             rule + "pedestrian_in_path, " * 400, "x" * 1_000_000]
+    fixed = [
+        rule + " " * 4000,
+        rule + " " * 8000,
+        rule * 300,
+        "suggestion(" * 700,
+        "suggestion(a," * 600,
+        ":- " * 2700,
+        " ." * 4000,
+        "{" * 8000,
+        '{"rules": [' * 2000,
+        "[" * 8000,
+        "<think>" * 1000,
+        "```" * 2000,
+        rule + "pedestrian_in_path, " * 400,
+        "x" * 1_000_000,
+    ]
     pieces = [rule, " ", ",", "pedestrian_in_path", ":-", "(", ")", "{", '"rules": [', "<think>", "\n", "."]
     mixes = ["".join(rng.choice(pieces, size=int(rng.integers(500, 3000)))) for _ in range(30)]
     return fixed + mixes
@@ -181,16 +215,30 @@ def test_rule_answers_parse_in_linear_time_and_never_raise():
     assert [s.action for s in ok.specs] == ["yield"]
 
 
-@pytest.mark.parametrize("argv, pattern", [
-    (["--perception-preset", "light", "--perception-set", "pos_std=nan"], "pos_std=nan'. value must be a finite number"),
-    (["--perception-preset", "light", "--perception-set", "pos_std=inf"], "value must be a finite number"),
-    (["--perception-preset", "light", "--perception-set", "fp_rate=1e12"], "at most 100 false positives per sample"),
-    (["--perception-preset", "light", "--perception-set", "miss_vehicle=2"], "a probability, at most 1"),
-    (["--perception-preset", "light", "--perception-score-threshold", "nan"], "threshold nan: expected a number in .0, 1."),
-    (["--perception-preset", "light", "--perception-seed", "-1"], "--perception-seed -1: expected an integer >= 0"),
-])
+@pytest.mark.parametrize(
+    "argv, pattern",
+    [
+        (
+            ["--perception-preset", "light", "--perception-set", "pos_std=nan"],
+            "pos_std=nan'. value must be a finite number",
+        ),
+        (["--perception-preset", "light", "--perception-set", "pos_std=inf"], "value must be a finite number"),
+        (
+            ["--perception-preset", "light", "--perception-set", "fp_rate=1e12"],
+            "at most 100 false positives per sample",
+        ),
+        (["--perception-preset", "light", "--perception-set", "miss_vehicle=2"], "a probability, at most 1"),
+        (
+            ["--perception-preset", "light", "--perception-score-threshold", "nan"],
+            "threshold nan: expected a number in .0, 1.",
+        ),
+        (["--perception-preset", "light", "--perception-seed", "-1"], "--perception-seed -1: expected an integer >= 0"),
+    ],
+)
 def test_sim_numbers_are_checked_where_they_enter(tmp_path, capsys, argv, pattern):
-    rc, _, err = _run(["sim", "--store", tmp_path / "none", "--policy", "log-replay", *argv, "--out", tmp_path / "o"], capsys)
+    rc, _, err = _run(
+        ["sim", "--store", tmp_path / "none", "--policy", "log-replay", *argv, "--out", tmp_path / "o"], capsys
+    )
     assert rc == 2 and re.search(pattern, _one_error_line(err)), err
     assert not (tmp_path / "o").exists()
 
@@ -249,7 +297,9 @@ def test_full_disk_in_sim_is_one_line_and_leaves_no_temp_file(tmp_path, capsys, 
     from nsjax.data import convert
 
     store_dir = tmp_path / "st"
-    convert.convert_source("scenarionet", store_dir, input_path=shared_data / "nuscenes-mini-scenarionet", progress=False)
+    convert.convert_source(
+        "scenarionet", store_dir, input_path=shared_data / "nuscenes-mini-scenarionet", progress=False
+    )
     out = tmp_path / "o"
     real = io.atomic_write
 
@@ -257,6 +307,7 @@ def test_full_disk_in_sim_is_one_line_and_leaves_no_temp_file(tmp_path, capsys, 
         def failing(f):
             f.write(b"{")
             raise OSError(errno.ENOSPC, "No space left on device")  # as a write on a full disk: no file named
+
         return real(path, failing)
 
     monkeypatch.setattr(io, "atomic_write", full)
@@ -294,8 +345,20 @@ def test_full_disk_in_convert_is_one_line_naming_the_shard(tmp_path, capsys, mon
 
     monkeypatch.setattr(array_record_module, "ArrayRecordWriter", FullDisk)
     out = tmp_path / "st"
-    rc, _, err = _run(["data", "convert", "--source", "scenarionet", "--input", shared_data / "nuscenes-mini-scenarionet",
-                       "--out", out, "--no-progress"], capsys)
+    rc, _, err = _run(
+        [
+            "data",
+            "convert",
+            "--source",
+            "scenarionet",
+            "--input",
+            shared_data / "nuscenes-mini-scenarionet",
+            "--out",
+            out,
+            "--no-progress",
+        ],
+        capsys,
+    )
     line = _one_error_line(err)
     assert rc == 2 and "part-00000.array_record" in line and "No space left on device" in line
     assert not [p for p in out.iterdir() if p.name.startswith(".")]  # no temporary shard left
@@ -313,8 +376,9 @@ def test_full_disk_while_checkpointing_is_one_line(tmp_path, capsys, monkeypatch
 
     monkeypatch.setattr(ocp.CheckpointManager, "save", full)
     workdir = tmp_path / "w"
-    rc, _, err = _run(["train", "--config", SMOKE, "--workdir", workdir, f"inputs.data_dir={str(workdir / 'data')!r}", *TINY],
-                      capsys)
+    rc, _, err = _run(
+        ["train", "--config", SMOKE, "--workdir", workdir, f"inputs.data_dir={str(workdir / 'data')!r}", *TINY], capsys
+    )
     errors = [line for line in err.replace("\r", "\n").splitlines() if "error" in line.lower() or "Traceback" in line]
     assert rc == 2 and len(errors) == 1, err[-2000:]
     assert errors[0].endswith("no space left on device writing checkpoint step 2"), errors  # the step, and where
@@ -337,25 +401,32 @@ def test_full_disk_in_eval_and_precompute_is_one_line(tmp_path_factory, tmp_path
     def full(path, write):
         def failing(f):
             raise OSError(errno.ENOSPC, "No space left on device")
+
         return real(path, failing)
 
     monkeypatch.setattr(io, "atomic_write", full)
-    rc, _, err = _run(["eval", "--config", SMOKE, "--workdir", workdir, f"inputs.data_dir={str(workdir / 'data')!r}", *TINY],
-                      capsys)
+    rc, _, err = _run(
+        ["eval", "--config", SMOKE, "--workdir", workdir, f"inputs.data_dir={str(workdir / 'data')!r}", *TINY], capsys
+    )
     assert rc == 2 and _one_error_line(err).endswith("No space left on device") and "eval" in err
     assert not list((workdir / "eval").glob(".*.tmp-*"))
-    rc, _, err = _run(["reason", "precompute", "--store", tmp_path / "a", "--out", tmp_path / "dec", "--no-progress"], capsys)
+    rc, _, err = _run(
+        ["reason", "precompute", "--store", tmp_path / "a", "--out", tmp_path / "dec", "--no-progress"], capsys
+    )
     assert rc == 2 and _one_error_line(err).endswith("No space left on device")
     assert not (tmp_path / "dec" / "manifest.json").exists()
 
 
 # --- configuration errors, caught early ------------------------------------------------------------------
 
-@pytest.mark.parametrize("setting, key", [("max_objects=-1", "max_objects"), ("llm_every=0", "llm_every"),
-                                          ("no_such_key=1", "no_such_key")])
+
+@pytest.mark.parametrize(
+    "setting, key", [("max_objects=-1", "max_objects"), ("llm_every=0", "llm_every"), ("no_such_key=1", "no_such_key")]
+)
 def test_precompute_bad_set_is_one_line(tmp_path, capsys, setting, key):
-    rc, _, err = _run(["reason", "precompute", "--store", tmp_path / "none", "--out", tmp_path / "out",
-                       "--set", setting], capsys)
+    rc, _, err = _run(
+        ["reason", "precompute", "--store", tmp_path / "none", "--out", tmp_path / "out", "--set", setting], capsys
+    )
     assert rc == 2 and key in _one_error_line(err) and "UnboundLocalError" not in err
     assert not (tmp_path / "out").exists()
 
@@ -367,15 +438,21 @@ def test_config_whose_get_config_raises_is_one_line(tmp_path, capsys):
     assert rc == 2 and str(bad) in _one_error_line(err) and "KeyError" in err
 
 
-@pytest.mark.parametrize("override, key", [
-    ("train.num_steps=-5", "train.num_steps"), ("train.log_every=0", "train.log_every"),
-    ("train.checkpoint_every=0", "train.checkpoint_every"), ("train.batch_size=0", "train.batch_size"),
-    ("reasoning.max_objects=-1", "reasoning.max_objects"),
-])
+@pytest.mark.parametrize(
+    "override, key",
+    [
+        ("train.num_steps=-5", "train.num_steps"),
+        ("train.log_every=0", "train.log_every"),
+        ("train.checkpoint_every=0", "train.checkpoint_every"),
+        ("train.batch_size=0", "train.batch_size"),
+        ("reasoning.max_objects=-1", "reasoning.max_objects"),
+    ],
+)
 def test_bad_training_values_fail_before_any_data_work(tmp_path, capsys, override, key):
     data = tmp_path / "data"
-    rc, out, err = _run(["train", "--config", SMOKE, "--workdir", tmp_path / "w", f"inputs.data_dir={str(data)!r}",
-                         override], capsys)
+    rc, out, err = _run(
+        ["train", "--config", SMOKE, "--workdir", tmp_path / "w", f"inputs.data_dir={str(data)!r}", override], capsys
+    )
     assert rc == 2 and key in _one_error_line(err)
     assert not data.exists() and "checkpoint" not in out  # no data generated, nothing "trained"
 
@@ -384,8 +461,9 @@ def test_bad_training_values_fail_before_any_data_work(tmp_path, capsys, overrid
 def test_eval_and_explain_on_an_untrained_workdir_stop_at_once(tmp_path, capsys, command):
     data = tmp_path / "data"
     extra = ["--sample", "0", "--out", tmp_path / "x"] if command == "explain" else []
-    rc, _, err = _run([command, "--config", SMOKE, "--workdir", tmp_path / "w", *extra,
-                       f"inputs.data_dir={str(data)!r}"], capsys)
+    rc, _, err = _run(
+        [command, "--config", SMOKE, "--workdir", tmp_path / "w", *extra, f"inputs.data_dir={str(data)!r}"], capsys
+    )
     assert rc == 2 and "not trained" in _one_error_line(err)
     assert not data.exists()  # the synthetic data set was not generated first
 
@@ -393,8 +471,22 @@ def test_eval_and_explain_on_an_untrained_workdir_stop_at_once(tmp_path, capsys,
 def test_eval_out_that_is_a_file_fails_before_planning(tmp_path, capsys):
     out = tmp_path / "out.txt"
     out.write_text("mine")
-    rc, _, err = _run(["eval", "--config", SMOKE, "--workdir", tmp_path / "w", "--store", tmp_path / "s",
-                       "--decisions", tmp_path / "d", "--out", out], capsys)
+    rc, _, err = _run(
+        [
+            "eval",
+            "--config",
+            SMOKE,
+            "--workdir",
+            tmp_path / "w",
+            "--store",
+            tmp_path / "s",
+            "--decisions",
+            tmp_path / "d",
+            "--out",
+            out,
+        ],
+        capsys,
+    )
     assert rc == 2 and str(out) in _one_error_line(err) and "not writable" in err
     assert out.read_text() == "mine"
 
@@ -410,16 +502,19 @@ def test_internal_bugs_keep_their_traceback(monkeypatch, scene_file):
 
 # --- workdir lock --------------------------------------------------------------------------------------
 
-HOLDER = ("import sys; from nsjax.workdir import lock\n"
-          "with lock.hold(sys.argv[1], 'nsjax train'):\n"
-          "    print('held', flush=True); sys.stdin.read()\n")
+HOLDER = (
+    "import sys; from nsjax.workdir import lock\n"
+    "with lock.hold(sys.argv[1], 'nsjax train'):\n"
+    "    print('held', flush=True); sys.stdin.read()\n"
+)
 
 
 def test_second_run_on_a_workdir_refuses_naming_the_first(tmp_path, capsys):
     workdir = tmp_path / "w"
     env = dict(os.environ, PYTHONPATH=str(REPO_ROOT))
-    holder = subprocess.Popen([sys.executable, "-c", HOLDER, str(workdir)], stdin=subprocess.PIPE,
-                              stdout=subprocess.PIPE, text=True, env=env)
+    holder = subprocess.Popen(
+        [sys.executable, "-c", HOLDER, str(workdir)], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True, env=env
+    )
     try:
         assert holder.stdout.readline().strip() == "held"
         for command in ("train", "eval"):
@@ -440,8 +535,13 @@ def test_two_precomputes_into_one_out_refuse_the_second(tmp_path, capsys):
     store.convert(tmp_path / "a", _scenes(1), shapes=SMALL, source={"name": "a"}, progress=False)
     out = tmp_path / "dec"
     env = dict(os.environ, PYTHONPATH=str(REPO_ROOT))
-    holder = subprocess.Popen([sys.executable, "-c", HOLDER.replace("nsjax train", "nsjax reason precompute"), str(out)],
-                              stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True, env=env)
+    holder = subprocess.Popen(
+        [sys.executable, "-c", HOLDER.replace("nsjax train", "nsjax reason precompute"), str(out)],
+        stdin=subprocess.PIPE,
+        stdout=subprocess.PIPE,
+        text=True,
+        env=env,
+    )
     try:
         assert holder.stdout.readline().strip() == "held"
         rc, _, err = _run(["reason", "precompute", "--store", tmp_path / "a", "--out", out, "--no-progress"], capsys)
@@ -457,6 +557,7 @@ def test_two_precomputes_into_one_out_refuse_the_second(tmp_path, capsys):
 
 # --- checkpoint fallback and resume ---------------------------------------------------------------------
 
+
 def _largest_file(directory: pathlib.Path) -> pathlib.Path:
     return max((p for p in directory.rglob("*") if p.is_file()), key=lambda p: p.stat().st_size)
 
@@ -465,8 +566,15 @@ def test_damaged_newest_checkpoint_falls_back_to_the_previous(tmp_path, capsys):
     from nsjax.train import loop
 
     workdir = tmp_path / "w"
-    c = config_lib.load_config(SMOKE, [f"inputs.data_dir={str(tmp_path / 'data')!r}", "train.num_steps=2",
-                                       "train.log_every=1", "train.checkpoint_every=1"])
+    c = config_lib.load_config(
+        SMOKE,
+        [
+            f"inputs.data_dir={str(tmp_path / 'data')!r}",
+            "train.num_steps=2",
+            "train.log_every=1",
+            "train.checkpoint_every=1",
+        ],
+    )
     loop.train(c, workdir, progress=False)
     assert checkpoint.saved_steps(workdir) == [1, 2]
     victim = _largest_file(workdir / "checkpoints" / "2")
@@ -490,6 +598,7 @@ def test_damaged_newest_checkpoint_falls_back_to_the_previous(tmp_path, capsys):
 
 # --- own files only -------------------------------------------------------------------------------------
 
+
 def test_convert_removes_only_its_own_stale_units(tmp_path):
     from nsjax.data import store
     from tests.test_data import SMALL, _scenes
@@ -497,11 +606,12 @@ def test_convert_removes_only_its_own_stale_units(tmp_path):
     out = tmp_path / "st"
     store.convert(out, _scenes(3), shapes=SMALL, source={"name": "test"}, scenes_per_shard=1, progress=False)
     assert (out / "part-00002.json").is_file()
-    mine = {"part-00099.bak": "backup", "part-notes.txt": "notes", "part-00007.json": "{\"mine\": 1}"}
+    mine = {"part-00099.bak": "backup", "part-notes.txt": "notes", "part-00007.json": '{"mine": 1}'}
     for name, text in mine.items():
         (out / name).write_text(text)
-    store.convert(out, _scenes(2), shapes=SMALL, source={"name": "test"}, scenes_per_shard=1, overwrite=True,
-                  progress=False)
+    store.convert(
+        out, _scenes(2), shapes=SMALL, source={"name": "test"}, scenes_per_shard=1, overwrite=True, progress=False
+    )
     assert not (out / "part-00002.json").exists() and not (out / "part-00002.array_record").exists()
     assert {n: (out / n).read_text() for n in mine} == mine  # the user's files are untouched
     assert len(store.open_store(out)) == 24  # and the store is complete (2 scenes of 12 samples)
@@ -527,12 +637,15 @@ def test_failed_overwrite_leaves_the_old_store_complete(tmp_path, monkeypatch):
 
     monkeypatch.setattr(store, "_write_unit", full_disk)
     with pytest.raises(OSError, match="No space left"):
-        store.convert(out, _scenes(3), shapes=SMALL, source={"name": "new"}, scenes_per_shard=1, overwrite=True, progress=False)
+        store.convert(
+            out, _scenes(3), shapes=SMALL, source={"name": "new"}, scenes_per_shard=1, overwrite=True, progress=False
+        )
     assert {f.name: f.read_bytes() for f in out.iterdir()} == before  # not a byte of the old store changed
     assert len(store.open_store(out)) == 24
     monkeypatch.setattr(store, "_write_unit", real)  # space again: the rerun resumes beside it and swaps at the end
-    manifest = store.convert(out, _scenes(3), shapes=SMALL, source={"name": "new"}, scenes_per_shard=1, overwrite=True,
-                             progress=False)
+    manifest = store.convert(
+        out, _scenes(3), shapes=SMALL, source={"name": "new"}, scenes_per_shard=1, overwrite=True, progress=False
+    )
     assert manifest["source"]["name"] == "new" and len(store.open_store(out)) == 36
     assert sorted(p.name for p in tmp_path.iterdir()) == ["st"]  # no staging or old directory left behind
 
@@ -584,13 +697,15 @@ def test_precompute_refuses_to_replace_other_decisions(tmp_path, capsys):
     assert (out / "decisions.npz").read_bytes() == before
     assert precompute(tmp_path / "a", out, config=cfg, progress=False)["count"] == 12  # the same decisions: fine
     assert precompute(tmp_path / "b", out, config=cfg, progress=False, overwrite=True)["count"] == 24
-    rc, _, err = _run(["reason", "precompute", "--store", tmp_path / "a", "--out", tmp_path / "b", "--no-progress"],
-                      capsys)
+    rc, _, err = _run(
+        ["reason", "precompute", "--store", tmp_path / "a", "--out", tmp_path / "b", "--no-progress"], capsys
+    )
     assert rc == 2 and "is a sample store" in _one_error_line(err)
     assert len(store.open_store(tmp_path / "b")) == 24
 
 
 # --- LLM extractor time per frame -----------------------------------------------------------------------
+
 
 class _SlowModel:
     """Stands in for a loaded llama_cpp.Llama that takes `seconds` to answer (a small model under load took 380 s)."""
@@ -649,8 +764,24 @@ def test_damaged_array_record_shard_is_one_line_naming_it(tmp_path, capsys, dama
 def test_out_that_is_a_file_is_one_line_for_convert_and_precompute(tmp_path, capsys):
     target = tmp_path / "taken.txt"
     target.write_text("mine")
-    rc, _, err = _run(["data", "convert", "--source", "synthetic", "--num-scenes", "1", "--seconds", "8",
-                       "--dataroot", tmp_path / "raw", "--out", target, "--no-progress"], capsys)
+    rc, _, err = _run(
+        [
+            "data",
+            "convert",
+            "--source",
+            "synthetic",
+            "--num-scenes",
+            "1",
+            "--seconds",
+            "8",
+            "--dataroot",
+            tmp_path / "raw",
+            "--out",
+            target,
+            "--no-progress",
+        ],
+        capsys,
+    )
     assert rc == 2 and str(target) in _one_error_line(err)
     rc, _, err = _run(["reason", "precompute", "--store", tmp_path / "none", "--out", target], capsys)
     assert rc == 2 and str(target) in _one_error_line(err)
@@ -674,8 +805,13 @@ def _run_as_plain_user(argv):
     """`nsjax ARGV` in a child that file modes bind: root writes into a read-only directory, so the refusal
     under test would not happen in this process."""
     wrap = ["-c", _AS_PLAIN_USER] if os.geteuid() == 0 else []
-    proc = subprocess.run([sys.executable, *wrap, "-m", "nsjax.cli", *map(str, argv)], capture_output=True, text=True,
-                          cwd=REPO_ROOT, timeout=300)
+    proc = subprocess.run(
+        [sys.executable, *wrap, "-m", "nsjax.cli", *map(str, argv)],
+        capture_output=True,
+        text=True,
+        cwd=REPO_ROOT,
+        timeout=300,
+    )
     if proc.returncode == 97:
         pytest.fail("could not drop CAP_DAC_OVERRIDE from the child's bounding set (PR_CAPBSET_DROP refused)")
     return proc.returncode, proc.stdout, proc.stderr
@@ -698,27 +834,72 @@ def test_malformed_scenarionet_contents_are_one_line(tmp_path, capsys):
 
     import numpy as np
 
-    short = {"tracks": {"ego": {"type": "VEHICLE", "state": {"position": np.zeros((2, 3)), "heading": np.zeros(2),
-                                                             "velocity": np.zeros((2, 2)), "valid": np.ones(2)}}},
-             "metadata": {"sdc_id": "ego"}, "length": 10, "map_features": {}}  # 10 steps claimed, 2 given
+    short = {
+        "tracks": {
+            "ego": {
+                "type": "VEHICLE",
+                "state": {
+                    "position": np.zeros((2, 3)),
+                    "heading": np.zeros(2),
+                    "velocity": np.zeros((2, 2)),
+                    "valid": np.ones(2),
+                },
+            }
+        },
+        "metadata": {"sdc_id": "ego"},
+        "length": 10,
+        "map_features": {},
+    }  # 10 steps claimed, 2 given
     path = tmp_path / "sn" / "scene-0001.pkl"
     path.parent.mkdir()
     path.write_bytes(pickle.dumps(short))
-    rc, _, err = _run(["data", "convert", "--source", "scenarionet", "--input", path.parent, "--out", tmp_path / "st",
-                       "--no-progress"], capsys)
+    rc, _, err = _run(
+        [
+            "data",
+            "convert",
+            "--source",
+            "scenarionet",
+            "--input",
+            path.parent,
+            "--out",
+            tmp_path / "st",
+            "--no-progress",
+        ],
+        capsys,
+    )
     line = _one_error_line(err)
     assert rc == 2 and "scene-0001" in line and "malformed contents (IndexError" in line
 
 
-@pytest.mark.parametrize("contents, expected", [
-    ("[" * 100_000 + "]" * 100_000, "nested too deeply"),
-    (json.dumps({"scenes": {"boston": [1, 2]}}), "scenes['boston'] must be a list of scene objects"),
-    (json.dumps({"scenes": {"boston": [{"scene_token": "t", "scene_name": "scene-1", "timestamps": [0, 1],
-                                        "trajectory": [[0, "a"], [1, 2]]}]}}), "malformed contents (ValueError"),
-])
+@pytest.mark.parametrize(
+    "contents, expected",
+    [
+        ("[" * 100_000 + "]" * 100_000, "nested too deeply"),
+        (json.dumps({"scenes": {"boston": [1, 2]}}), "scenes['boston'] must be a list of scene objects"),
+        (
+            json.dumps(
+                {
+                    "scenes": {
+                        "boston": [
+                            {
+                                "scene_token": "t",
+                                "scene_name": "scene-1",
+                                "timestamps": [0, 1],
+                                "trajectory": [[0, "a"], [1, 2]],
+                            }
+                        ]
+                    }
+                }
+            ),
+            "malformed contents (ValueError",
+        ),
+    ],
+)
 def test_malformed_ego_trajectories_are_one_line(tmp_path, capsys, contents, expected):
     path = tmp_path / "ego.json"
     path.write_text(contents)
-    rc, _, err = _run(["data", "convert", "--source", "ego-trajectories", "--input", path, "--out", tmp_path / "st",
-                       "--no-progress"], capsys)
+    rc, _, err = _run(
+        ["data", "convert", "--source", "ego-trajectories", "--input", path, "--out", tmp_path / "st", "--no-progress"],
+        capsys,
+    )
     assert rc == 2 and expected in _one_error_line(err) and path.name in err

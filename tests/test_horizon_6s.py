@@ -29,8 +29,9 @@ def tiny_config():
 @pytest.fixture(scope="module")
 def store12(tmp_path_factory):
     c = tiny_config()
-    out = convert.synthetic_store(tmp_path_factory.mktemp("h6"), num_scenes=1, seed=0, seconds=SECONDS, config=c.data,
-                                  progress=False)
+    out = convert.synthetic_store(
+        tmp_path_factory.mktemp("h6"), num_scenes=1, seed=0, seconds=SECONDS, config=c.data, progress=False
+    )
     return store_lib.open_store(out)
 
 
@@ -62,8 +63,9 @@ def test_a_12_point_store_masks_the_steps_past_the_log(store12):
 def test_a_12_point_store_is_the_6_point_one_with_a_longer_future(store12, tmp_path):
     """The same log converted at T = 6: every field but the future's equal, the future's first 6 steps too."""
     six = configs.default().data
-    convert.convert_source("synthetic", tmp_path / "store6", config=six, input_path=store12.path.parent / "nuscenes",
-                           progress=False)
+    convert.convert_source(
+        "synthetic", tmp_path / "store6", config=six, input_path=store12.path.parent / "nuscenes", progress=False
+    )
     store6 = store_lib.open_store(tmp_path / "store6")
     a, b = (jax.tree_util.tree_leaves_with_path(s.samples(np.arange(len(s)))) for s in (store6, store12))
     assert len(store6) == len(store12) and len(a) == len(b)
@@ -81,9 +83,16 @@ def test_the_command_reads_the_gt_at_3_s_however_long_the_future():
     and at T = 12 (its 6 s pose, 6 m left, would say "left")."""
     k = 16
     y = np.where(np.arange(k) > 6, np.arange(k) - 6.0, 0.0)
-    log = SceneLog(scene_token="s", scene_name="s", source="test", sample_tokens=[f"s-{i}" for i in range(k)],
-                   timestamps=0.5 * np.arange(k), ego_xy=np.stack([5.0 * np.arange(k), y], axis=-1),
-                   ego_yaw=np.zeros(k), map=None)
+    log = SceneLog(
+        scene_token="s",
+        scene_name="s",
+        source="test",
+        sample_tokens=[f"s-{i}" for i in range(k)],
+        timestamps=0.5 * np.arange(k),
+        ego_xy=np.stack([5.0 * np.arange(k), y], axis=-1),
+        ego_yaw=np.zeros(k),
+        map=None,
+    )
     for steps in (6, 12):
         first = scene_records(log, 0, Shapes(num_future=steps))[0]
         assert int(first["command"]) == vocab.COMMANDS.index("straight"), steps
@@ -119,8 +128,14 @@ def constructed_case():
     boxes[0, 9, 0] = (plan[9, 0] + geometry.EGO_FORWARD_OFFSET, 0.0, 4.0, 1.85, 0.0)
     agent_valid = np.zeros((2, T, 1), bool)
     agent_valid[0, 9, 0] = True
-    return dict(pred=pred, gt=gt_xy, gt_valid=gt_valid, agent_boxes=boxes, agent_valid=agent_valid,
-                scene_index=np.zeros(2, np.int64))
+    return dict(
+        pred=pred,
+        gt=gt_xy,
+        gt_valid=gt_valid,
+        agent_boxes=boxes,
+        agent_valid=agent_valid,
+        scene_index=np.zeros(2, np.int64),
+    )
 
 
 def test_metrics_at_1_to_6_s_equal_the_hand_derived_values():
@@ -144,8 +159,9 @@ def test_metrics_at_1_to_6_s_equal_the_hand_derived_values():
     assert table.splitlines()[0].split() == ["1s", "2s", "3s", "4s", "5s", "6s", "Avg."]
     assert run.horizons(stp3) == (1, 2, 3, 4, 5, 6)
     # the same frames planned 3 s: the 1-3 s columns of before, both frames evaluated
-    short = metrics.evaluate_planning(**{k: v[:, :6] if k != "scene_index" else v for k, v in case.items()},
-                                      protocol="stp3")
+    short = metrics.evaluate_planning(
+        **{k: v[:, :6] if k != "scene_index" else v for k, v in case.items()}, protocol="stp3"
+    )
     assert run.horizons(short) == (1, 2, 3) and "l2_4s" not in short
     assert [short[f"l2_{h}s"] for h in (1, 2, 3)] == pytest.approx([0.75, 1.25, 1.75])
 

@@ -80,7 +80,9 @@ def test_reexec_runs_the_same_command_once_with_the_tunable_added():
     pid = lines[0].split()[0]
     assert lines[0] == f"{pid} glibc.malloc.arena_max=4 ['a b', '--flag']"
     assert lines[1].split(" ", 1)[1] == "glibc.malloc.arena_max=4:glibc.malloc.hugetlb=1 ['a b', '--flag']"
-    assert lines[2].startswith(f"{pid} glibc.malloc.arena_max=4:glibc.malloc.hugetlb=1 ['a b', '--flag'] host memory: huge pages")
+    assert lines[2].startswith(
+        f"{pid} glibc.malloc.arena_max=4:glibc.malloc.hugetlb=1 ['a b', '--flag'] host memory: huge pages"
+    )
 
 
 def test_opt_out_and_an_explicit_setting_are_left_alone():
@@ -92,6 +94,10 @@ def test_opt_out_and_an_explicit_setting_are_left_alone():
 
 
 def test_the_baseline_environment_drops_only_the_tunable():
-    env = host_memory.without_huge_pages({"GLIBC_TUNABLES": "glibc.malloc.arena_max=4:glibc.malloc.hugetlb=1", "X": "1"})
+    env = host_memory.without_huge_pages(
+        {"GLIBC_TUNABLES": "glibc.malloc.arena_max=4:glibc.malloc.hugetlb=1", "X": "1"}
+    )
     assert env == {"GLIBC_TUNABLES": "glibc.malloc.arena_max=4", "X": "1", host_memory.OPT_OUT_ENV: "1"}
-    assert host_memory.without_huge_pages({"GLIBC_TUNABLES": "glibc.malloc.hugetlb=1"}) == {host_memory.OPT_OUT_ENV: "1"}
+    assert host_memory.without_huge_pages({"GLIBC_TUNABLES": "glibc.malloc.hugetlb=1"}) == {
+        host_memory.OPT_OUT_ENV: "1"
+    }

@@ -60,7 +60,9 @@ def test_batch_dims_match_unbatched(batch):
     key = jax.random.PRNGKey(0)
     k1, k2 = jax.random.split(key)
     T = 6
-    state0 = jnp.concatenate([jax.random.normal(k1, batch + (2,)), 5 + jnp.zeros(batch + (1,)), jnp.zeros(batch + (1,))], -1)
+    state0 = jnp.concatenate(
+        [jax.random.normal(k1, batch + (2,)), 5 + jnp.zeros(batch + (1,)), jnp.zeros(batch + (1,))], -1
+    )
     controls = kbm.bound_controls(jax.random.normal(k2, batch + (T, 2)))
     out = jax.jit(kbm.rollout)(state0, controls)
     assert out.shape == batch + (T, 4)
@@ -93,7 +95,12 @@ def test_forward_of_inverse_reproduces_trajectory(batch):
     k1, k2 = jax.random.split(key)
     T = 8
     state0 = jnp.concatenate(
-        [jnp.zeros(batch + (2,)), 4 + 4 * jax.random.uniform(k1, batch + (1,)), 0.2 * jax.random.normal(k1, batch + (1,))], -1
+        [
+            jnp.zeros(batch + (2,)),
+            4 + 4 * jax.random.uniform(k1, batch + (1,)),
+            0.2 * jax.random.normal(k1, batch + (1,)),
+        ],
+        -1,
     )
     controls = kbm.bound_controls(jax.random.normal(k2, batch + (T, 2)), a_max=2.0, delta_max=0.3)
     states = kbm.rollout(state0, controls)

@@ -42,8 +42,14 @@ SERVER_START_TIMEOUT = 120.0  # s: model load is ~1 s, but 2 shared cores can be
 LLM_MAX_TOKENS = 48  # bounds a real generation (~1 s at ~45 tokens/s); one rule needs ~20 (line) to ~35 (JSON)
 # A short prompt for the real-model tests: the packaged one is ~1,200 tokens
 # (~5 s of prompt processing on 2 free cores, much more on shared ones).
-SMALL_CONDITIONS = ("pedestrian_in_path", "ttc_below_3s", "path_clear", "left_lane_free", "right_lane_free",
-                    "command_straight")
+SMALL_CONDITIONS = (
+    "pedestrian_in_path",
+    "ttc_below_3s",
+    "path_clear",
+    "left_lane_free",
+    "right_lane_free",
+    "command_straight",
+)
 SMALL_SYSTEM = """You write driving rules for a car's planner.
 Actions: $actions
 Speeds: $speeds
@@ -183,14 +189,26 @@ def test_conditions_use_only_fact_predicates_and_ground():
 def test_compile_rule_matches_hand_written_text():
     table = lc.condition_table(lc.load_conditions())
     cases = {
-        ("yield", "slow", "safety", ("pedestrian_in_path",)):
-            "suggestion(yield,slow,safety) :- object(LlmV1,pedestrian,_,_,_,_,_,_), in_path(LlmV1).",
-        ("change_lane_right", "current", "efficiency", ("lead_vehicle_slower", "right_lane_free")):
-            "suggestion(change_lane_right,current,efficiency) :- lead(LlmV1), object(LlmV1,_,_,LlmS1,_,_,_,_), "
-            "ego_speed(LlmE1), LlmS1 < LlmE1, right_lane_free.",
-        ("emergency_stop", "zero", "emergency", ("ttc_below_1_5s", "ego_fast", "left_lane_blocked")):
-            "suggestion(emergency_stop,zero,emergency) :- object(_,_,_,_,_,_,_,LlmT1), LlmT1 < 15, "
-            "current_speed(fast), not left_lane_free.",
+        (
+            "yield",
+            "slow",
+            "safety",
+            ("pedestrian_in_path",),
+        ): "suggestion(yield,slow,safety) :- object(LlmV1,pedestrian,_,_,_,_,_,_), in_path(LlmV1).",
+        (
+            "change_lane_right",
+            "current",
+            "efficiency",
+            ("lead_vehicle_slower", "right_lane_free"),
+        ): "suggestion(change_lane_right,current,efficiency) :- lead(LlmV1), object(LlmV1,_,_,LlmS1,_,_,_,_), "
+        "ego_speed(LlmE1), LlmS1 < LlmE1, right_lane_free.",
+        (
+            "emergency_stop",
+            "zero",
+            "emergency",
+            ("ttc_below_1_5s", "ego_fast", "left_lane_blocked"),
+        ): "suggestion(emergency_stop,zero,emergency) :- object(_,_,_,_,_,_,_,LlmT1), LlmT1 < 15, "
+        "current_speed(fast), not left_lane_free.",
         ("keep_lane", "normal", "comfort", ()): "suggestion(keep_lane,normal,comfort).",
     }
     for (a, s, t, conds), expected in cases.items():
@@ -219,8 +237,10 @@ def test_compiled_conditions_fire_on_encoded_facts():
     assert fires(EMPTY_SCENE, "path_clear", "command_left", "left_lane_free")
     assert not fires(EMPTY_SCENE, "ttc_below_3s")
     # Slower lead vehicle 15 m ahead: 3 m/s vs ego 8 m/s.
-    lead = {"ego": {"speed": 8.0, "command": "straight"},
-            "objects": [{"id": "v", "category": "vehicle", "x": 15.0, "y": 0.0, "vx": 3.0, "vy": 0.0}]}
+    lead = {
+        "ego": {"speed": 8.0, "command": "straight"},
+        "objects": [{"id": "v", "category": "vehicle", "x": 15.0, "y": 0.0, "vx": 3.0, "vy": 0.0}],
+    }
     assert fires(lead, "lead_vehicle_slower", "vehicle_in_path")
     assert not fires(lead, "lead_vehicle_stopped")
 
@@ -233,17 +253,23 @@ def test_every_condition_passes_the_engine_validator():
         v = rvalidate.validate_rules([rule], cfg)
         assert v.rejected == [] and len(v.rules) == 1, (name, v.rejected)
     # Compiled rules of a typical multi-condition pick are accepted too.
-    pick = lc.compile_rule(lc.RuleSpec("emergency_stop", "zero", "emergency",
-                                       ("pedestrian_in_path", "ttc_below_1_5s", "left_lane_blocked")), table)
+    pick = lc.compile_rule(
+        lc.RuleSpec(
+            "emergency_stop", "zero", "emergency", ("pedestrian_in_path", "ttc_below_1_5s", "left_lane_blocked")
+        ),
+        table,
+    )
     assert rvalidate.validate_rules([pick], cfg).rejected == []
 
 
 def test_shipped_schema_and_grammar_match_the_vocabulary():
     conditions = lc.load_conditions()
-    limits = lc.Limits(**{k: llm_config.get_llm_section()[k]
-                          for k in ("min_rules", "max_rules", "min_conditions", "max_conditions")})
+    limits = lc.Limits(
+        **{k: llm_config.get_llm_section()[k] for k in ("min_rules", "max_rules", "min_conditions", "max_conditions")}
+    )
     assert json.loads(lc.SCHEMA_FILE.read_text()) == lc.rule_schema(conditions, limits), (
-        "prompts/rules.schema.json is stale: run python -m nsjax.reasoning.extractors.llm_common")
+        "prompts/rules.schema.json is stale: run python -m nsjax.reasoning.extractors.llm_common"
+    )
     assert lc.GRAMMAR_FILE.read_text() == lc.rule_grammar(conditions, limits), "prompts/rules.gbnf is stale"
     schema = lc.rule_schema(conditions, limits)
     item = schema["properties"]["rules"]["items"]["properties"]
@@ -276,24 +302,46 @@ def test_grammar_is_accepted_by_llama_cpp():
 def test_parse_json_full_truncated_and_bad_items():
     table = lc.condition_table(lc.load_conditions())
     limits = lc.Limits(max_rules=3)
-    full = json.dumps({"rules": [
-        {"action": "yield", "speed": "slow", "type": "safety", "conditions": ["pedestrian_in_path"]},
-        {"action": "fly", "speed": "slow", "type": "safety", "conditions": ["pedestrian_in_path"]},
-        {"action": "yield", "speed": "slow", "type": "safety", "conditions": ["pedestrian_in_path"]},
-        {"action": "keep_lane", "speed": "normal", "type": "comfort", "conditions": ["made_up"]},
-        {"action": "keep_lane", "speed": "normal", "type": "comfort", "conditions": []},
-    ]})
+    full = json.dumps(
+        {
+            "rules": [
+                {"action": "yield", "speed": "slow", "type": "safety", "conditions": ["pedestrian_in_path"]},
+                {"action": "fly", "speed": "slow", "type": "safety", "conditions": ["pedestrian_in_path"]},
+                {"action": "yield", "speed": "slow", "type": "safety", "conditions": ["pedestrian_in_path"]},
+                {"action": "keep_lane", "speed": "normal", "type": "comfort", "conditions": ["made_up"]},
+                {"action": "keep_lane", "speed": "normal", "type": "comfort", "conditions": []},
+            ]
+        }
+    )
     r = lc.parse_rules("<think>hmm</think>```json\n" + full + "\n```", table, limits)
     assert r.format == "json" and not r.truncated
     assert r.specs == [lc.RuleSpec("yield", "slow", "safety", ("pedestrian_in_path",))]
     assert [d["reason"] for d in r.dropped] == [
-        "unknown action 'fly'", "duplicate rule", "unknown conditions ['made_up']", "0 conditions, allowed 1..3"]
+        "unknown action 'fly'",
+        "duplicate rule",
+        "unknown conditions ['made_up']",
+        "0 conditions, allowed 1..3",
+    ]
     cut = full[: full.index('{"action": "fly"') + 20]  # max_tokens hit inside the second rule
     r = lc.parse_rules(cut, table, limits, expect="json")
     assert r.truncated and len(r.specs) == 1 and r.attempted == 1
     # Three object literals in one rule exceed the validator's join cap.
-    r = lc.parse_rules(json.dumps({"rules": [{"action": "yield", "speed": "zero", "type": "safety", "conditions": [
-        "pedestrian_in_path", "cyclist_in_path", "vehicle_in_path"]}]}), table, limits)
+    r = lc.parse_rules(
+        json.dumps(
+            {
+                "rules": [
+                    {
+                        "action": "yield",
+                        "speed": "zero",
+                        "type": "safety",
+                        "conditions": ["pedestrian_in_path", "cyclist_in_path", "vehicle_in_path"],
+                    }
+                ]
+            }
+        ),
+        table,
+        limits,
+    )
     assert not r.specs and r.dropped[0]["reason"] == "3 object literals, allowed 2"
 
 
@@ -310,11 +358,15 @@ def test_parse_dsl_lines():
     )
     r = lc.parse_rules(text, table)
     assert r.format == "dsl"
-    assert r.specs == [lc.RuleSpec("yield", "slow", "safety", ("pedestrian_in_path", "ego_fast")),
-                       lc.RuleSpec("keep_lane", "normal", "comfort", ("path_clear",))]
+    assert r.specs == [
+        lc.RuleSpec("yield", "slow", "safety", ("pedestrian_in_path", "ego_fast")),
+        lc.RuleSpec("keep_lane", "normal", "comfort", ("path_clear",)),
+    ]
     assert [d["reason"] for d in r.dropped] == [
-        "unknown speed 'warp'", "emergency_stop must have speed zero, not slow",
-        "not of the form suggestion(A, S, T) :- cond, ... ."]
+        "unknown speed 'warp'",
+        "emergency_stop must have speed zero, not slow",
+        "not of the form suggestion(A, S, T) :- cond, ... .",
+    ]
     assert r.truncated and r.attempted == 5
     assert lc.parse_rules("I cannot help with that.", table).format == "none"
 
@@ -337,8 +389,10 @@ def test_prompt_building(tmp_path):
     cut = lc.build_messages(EMPTY_SCENE, many, conditions, output_format="dsl", max_fact_lines=10)[1]["content"]
     assert "in_path(9)." in cut and "in_path(10)." not in cut and "% ... 90 more facts omitted" in cut
     # The constant system message is identical across frames (prefix caching).
-    assert msgs[0] == lc.build_messages(EMPTY_SCENE, "", conditions, output_format="json",
-                                        limits=lc.Limits(max_rules=3))[0]
+    assert (
+        msgs[0]
+        == lc.build_messages(EMPTY_SCENE, "", conditions, output_format="json", limits=lc.Limits(max_rules=3))[0]
+    )
     bad = tmp_path / "user.txt"
     bad.write_text("facts: $facts, weather: $weather")
     with pytest.raises(lc.LLMConfigError, match=r"user.txt: unknown placeholder \$weather"):
@@ -349,18 +403,29 @@ def test_prompt_hash_changes_with_inputs():
     m = [{"role": "user", "content": "a"}]
     h = lc.prompt_hash(m, "grammar", "m1", {"max_tokens": 1})
     assert h == lc.prompt_hash(m, "grammar", "m1", {"max_tokens": 1}) and len(h) == 64
-    assert len({h, lc.prompt_hash(m, "grammar", "m2", {"max_tokens": 1}),
+    assert (
+        len(
+            {
+                h,
+                lc.prompt_hash(m, "grammar", "m2", {"max_tokens": 1}),
                 lc.prompt_hash(m, "json_schema", "m1", {"max_tokens": 1}),
-                lc.prompt_hash(m, "grammar", "m1", {"max_tokens": 2})}) == 4
+                lc.prompt_hash(m, "grammar", "m1", {"max_tokens": 2}),
+            }
+        )
+        == 4
+    )
 
 
-@pytest.mark.parametrize("entry, message", [
-    ({"name": "Bad", "asp": "in_path(_)", "description": "x"}, "not a lower-case identifier"),
-    ({"name": "x", "asp": "in_path(_). #script", "description": "x"}, "characters outside plain body"),
-    ({"name": "x", "asp": "{in_path(_)}", "description": "x"}, "characters outside plain body"),
-    ({"name": "x", "asp": "in_path(_)", "description": ""}, "description"),
-    ({"name": "x", "asp": "in_path(_)"}, "exactly the keys"),
-])
+@pytest.mark.parametrize(
+    "entry, message",
+    [
+        ({"name": "Bad", "asp": "in_path(_)", "description": "x"}, "not a lower-case identifier"),
+        ({"name": "x", "asp": "in_path(_). #script", "description": "x"}, "characters outside plain body"),
+        ({"name": "x", "asp": "{in_path(_)}", "description": "x"}, "characters outside plain body"),
+        ({"name": "x", "asp": "in_path(_)", "description": ""}, "description"),
+        ({"name": "x", "asp": "in_path(_)"}, "exactly the keys"),
+    ],
+)
 def test_bad_condition_tables_are_rejected(tmp_path, entry, message):
     path = tmp_path / "conditions.json"
     path.write_text(json.dumps({"conditions": [entry]}))
@@ -385,14 +450,16 @@ def test_condition_table_file_errors(tmp_path):
 
 
 def test_constraint_fields_per_server():
-    schema, grammar = {"type": "object"}, "root ::= \"a\""
+    schema, grammar = {"type": "object"}, 'root ::= "a"'
     f = oa.constraint_fields("vllm", "json_schema", schema=schema, grammar=grammar)
     assert f["response_format"]["type"] == "json_schema" and f["response_format"]["json_schema"]["schema"] is schema
     assert oa.constraint_fields("llama_cpp_python", "json_schema", schema=schema, grammar=grammar) == {
-        "response_format": {"type": "json_object", "schema": schema}}
+        "response_format": {"type": "json_object", "schema": schema}
+    }
     assert oa.constraint_fields("llamacpp", "grammar", schema=schema, grammar=grammar) == {"grammar": grammar}
     assert oa.constraint_fields("vllm", "grammar", schema=schema, grammar=grammar) == {
-        "structured_outputs": {"grammar": grammar}}
+        "structured_outputs": {"grammar": grammar}
+    }
     assert oa.constraint_fields("vllm_legacy", "grammar", schema=schema, grammar=grammar) == {"guided_grammar": grammar}
     assert oa.constraint_fields("ollama", "none", schema=schema, grammar=grammar) == {}
     with pytest.raises(lc.LLMConfigError, match="takes no GBNF grammar"):
@@ -423,7 +490,11 @@ def test_settings_come_from_the_config_in_one_place_and_name_a_bad_key():
     cfg.temperature = 0  # an int in the config: the settings (and so the prompt hash) hold the float
     s = oa.OpenAISettings.from_config(cfg)
     assert s == oa.OpenAIExtractor.from_config(cfg).settings
-    assert s.base_url == "http://127.0.0.1:9/v1" and isinstance(s.temperature, float) and s.limits.max_rules == cfg.max_rules
+    assert (
+        s.base_url == "http://127.0.0.1:9/v1"
+        and isinstance(s.temperature, float)
+        and s.limits.max_rules == cfg.max_rules
+    )
     with pytest.raises(dataclasses.FrozenInstanceError):
         s.model = "other"
     assert oa.OpenAIExtractor(s, model="m").settings == dataclasses.replace(s, model="m")
@@ -451,11 +522,13 @@ def test_extractor_prompt_hash_for_the_precompute_cache(tmp_path):
     assert a.prompt_hash == oa.OpenAIExtractor(model="m").prompt_hash
     other = tmp_path / "system.txt"
     other.write_text(lc.SYSTEM_FILE.read_text().replace("careful", "cautious"))
-    variants = [oa.OpenAIExtractor(model="m", constraint="grammar"),
-                oa.OpenAIExtractor(model="m2"),
-                oa.OpenAIExtractor(model="m", max_tokens=7),
-                oa.OpenAIExtractor(model="m", system_prompt_file=str(other)),
-                oa.OpenAIExtractor(model="m", limits=lc.Limits(max_rules=2))]
+    variants = [
+        oa.OpenAIExtractor(model="m", constraint="grammar"),
+        oa.OpenAIExtractor(model="m2"),
+        oa.OpenAIExtractor(model="m", max_tokens=7),
+        oa.OpenAIExtractor(model="m", system_prompt_file=str(other)),
+        oa.OpenAIExtractor(model="m", limits=lc.Limits(max_rules=2)),
+    ]
     assert len({a.prompt_hash} | {v.prompt_hash for v in variants}) == 1 + len(variants)
 
 
@@ -491,8 +564,9 @@ def test_decide_through_the_registry_with_the_server_down():
 def test_fallback_when_server_is_down():
     port = free_port()  # bound and released: nothing listens there
     fb = fallback_extractor()
-    ex = oa.OpenAIExtractor(base_url=f"http://127.0.0.1:{port}/v1", model="m", max_retries=2, backoff_s=0.05,
-                            timeout_s=2.0)
+    ex = oa.OpenAIExtractor(
+        base_url=f"http://127.0.0.1:{port}/v1", model="m", max_retries=2, backoff_s=0.05, timeout_s=2.0
+    )
     t0 = time.perf_counter()
     out = extract_with_fallback(ex, fb, PEDESTRIAN_SCENE, encode(PEDESTRIAN_SCENE))
     elapsed = time.perf_counter() - t0
@@ -578,7 +652,10 @@ def test_circuit_breaker_stops_calling_a_failing_server(capsys, monkeypatch):
         # the first BREAKER_FAILURES frames each try twice (one retry); the rest send nothing
         assert srv.requests == 2 * oa.BREAKER_FAILURES
         assert all(r.startswith("server failed: HTTP 503") for r in reasons[: oa.BREAKER_FAILURES])
-        assert all(r.startswith(f"circuit open: {oa.BREAKER_FAILURES} frames in a row failed") for r in reasons[oa.BREAKER_FAILURES:])
+        assert all(
+            r.startswith(f"circuit open: {oa.BREAKER_FAILURES} frames in a row failed")
+            for r in reasons[oa.BREAKER_FAILURES :]
+        )
         err = capsys.readouterr().err
         assert err.count("failed 3 frames in a row") == 1 and url in err  # said once
         # after the cool-down one frame tries again; a success closes the circuit
@@ -589,9 +666,19 @@ def test_circuit_breaker_stops_calling_a_failing_server(capsys, monkeypatch):
 
 
 def test_retry_after_503_then_rules_from_the_answer():
-    answer = json.dumps({"rules": [
-        {"action": "keep_lane", "speed": "normal", "type": "efficiency", "conditions": ["path_clear", "command_left"]},
-        {"action": "turn_left", "speed": "slow", "type": "legal", "conditions": ["command_left"]}]})
+    answer = json.dumps(
+        {
+            "rules": [
+                {
+                    "action": "keep_lane",
+                    "speed": "normal",
+                    "type": "efficiency",
+                    "conditions": ["path_clear", "command_left"],
+                },
+                {"action": "turn_left", "speed": "slow", "type": "legal", "conditions": ["command_left"]},
+            ]
+        }
+    )
     with scripted_server([(503, b"busy", 0.0), (200, chat_answer(answer), 0.0)]) as (srv, url):
         ex = oa.OpenAIExtractor(base_url=url, model="", backoff_s=0.01)
         out = ex.extract(EMPTY_SCENE, encode(EMPTY_SCENE))
@@ -619,8 +706,12 @@ def small_prompt(tmp_path_factory) -> dict:
     entries = [{"name": n, "asp": table[n].asp, "description": table[n].description} for n in SMALL_CONDITIONS]
     (d / "conditions.json").write_text(json.dumps({"conditions": entries}))
     (d / "system.txt").write_text(SMALL_SYSTEM)
-    return {"conditions_file": str(d / "conditions.json"), "system_prompt_file": str(d / "system.txt"),
-            "limits": lc.Limits(max_rules=1), "max_tokens": LLM_MAX_TOKENS}
+    return {
+        "conditions_file": str(d / "conditions.json"),
+        "system_prompt_file": str(d / "system.txt"),
+        "limits": lc.Limits(max_rules=1),
+        "max_tokens": LLM_MAX_TOKENS,
+    }
 
 
 def assert_constrained_parse(parse: dict, fmt: str) -> None:
@@ -639,9 +730,25 @@ def llm_server():
     model = smollm2_model_path()
     port = free_port()
     # llama_cpp.server behind nsjax's launcher, which switches off the weight repacking that crashes this build
-    cmd = [sys.executable, "-m", "nsjax.reasoning.extractors.llamacpp_server",
-           "--model", str(model), "--model_alias", "smollm2",
-           "--host", "127.0.0.1", "--port", str(port), "--n_ctx", "4096", "--n_threads", "2", "--verbose", "False"]
+    cmd = [
+        sys.executable,
+        "-m",
+        "nsjax.reasoning.extractors.llamacpp_server",
+        "--model",
+        str(model),
+        "--model_alias",
+        "smollm2",
+        "--host",
+        "127.0.0.1",
+        "--port",
+        str(port),
+        "--n_ctx",
+        "4096",
+        "--n_threads",
+        "2",
+        "--verbose",
+        "False",
+    ]
     log = open(os.devnull, "w")
     proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.PIPE, text=True)
     url = f"http://127.0.0.1:{port}/v1"
@@ -666,8 +773,9 @@ def llm_server():
 
 @pytest.mark.parametrize("constraint, server", [("json_schema", "llama_cpp_python"), ("grammar", "llamacpp")])
 def test_real_server_constrained_rules_parse_and_ground(llm_server, small_prompt, constraint, server):
-    ex = oa.OpenAIExtractor(base_url=llm_server, model="smollm2", server=server, constraint=constraint,
-                            timeout_s=120.0, **small_prompt)
+    ex = oa.OpenAIExtractor(
+        base_url=llm_server, model="smollm2", server=server, constraint=constraint, timeout_s=120.0, **small_prompt
+    )
     facts = encode(PEDESTRIAN_SCENE)
     out = ex.extract(PEDESTRIAN_SCENE, facts)
     assert out.fallback is None, out.meta
@@ -726,7 +834,9 @@ def test_llamacpp_missing_model_is_a_clear_error(tmp_path):
     from nsjax.reasoning.extractors import llamacpp
 
     ex = llamacpp.LlamaCppExtractor(model_path=str(tmp_path / "none.gguf"))
-    out = extract_with_fallback(ex, FixedRules(), EMPTY_SCENE, "")  # a missing file is recorded, and the frame still gets rules
+    out = extract_with_fallback(
+        ex, FixedRules(), EMPTY_SCENE, ""
+    )  # a missing file is recorded, and the frame still gets rules
     assert out.fallback.startswith("model failed: LLMConfigError: GGUF model not found") and out.source == "fixed"
     with pytest.raises(lc.LLMConfigError, match="constraint must be one of"):
         llamacpp.LlamaCppExtractor(constraint="regex")

@@ -55,7 +55,9 @@ def test_wta_regression_batched_commands():
     modes, target = hand_modes()
     b_modes = jnp.stack([modes, modes])
     b_target = jnp.stack([target, target])
-    values, mask = jit(losses.trajectory_regression)(b_modes, b_target, jnp.ones((2, T), bool), jnp.array([RIGHT, STRAIGHT]))
+    values, mask = jit(losses.trajectory_regression)(
+        b_modes, b_target, jnp.ones((2, T), bool), jnp.array([RIGHT, STRAIGHT])
+    )
     # straight: modes 4, 5 are 10 m off in x and y at each step -> L1 20.
     np.testing.assert_allclose(values, [[0.0, 0.5], [20.0, 20.0]])
 
@@ -92,7 +94,9 @@ def test_focal_mode_classification_hand_value():
     value2, _ = f(logits.at[0].set(100.0), 2.0)
     np.testing.assert_allclose(value2, -(0.25**2) * np.log(0.75), rtol=1e-5)
     # No valid future step: masked out.
-    value, mask = jit(lambda: losses.focal_mode_classification(logits, modes, target, jnp.zeros(T, bool), jnp.array(RIGHT)))()
+    value, mask = jit(
+        lambda: losses.focal_mode_classification(logits, modes, target, jnp.zeros(T, bool), jnp.array(RIGHT))
+    )()
     assert not bool(mask) and float(value) == 0.0
 
 
@@ -149,13 +153,22 @@ def hand_plan_sample_decision():
         initial_speed=jnp.array([2.0]),
         velocity_bias=jnp.array([0.0]),
     )
-    future = types.Trajectory(xy=target[None], yaw=jnp.zeros((1, T)), valid=jnp.ones((1, T), bool), time=0.5 * jnp.arange(1, T + 1)[None])
+    future = types.Trajectory(
+        xy=target[None], yaw=jnp.zeros((1, T)), valid=jnp.ones((1, T), bool), time=0.5 * jnp.arange(1, T + 1)[None]
+    )
     sample = types.Sample(
-        index=jnp.zeros(1, jnp.int32), scene_index=jnp.zeros(1, jnp.int32), frame_index=jnp.zeros(1, jnp.int32),
-        timestamp=jnp.zeros(1), ego_pose=jnp.zeros((1, 3)),
-        ego_history=future, ego_state=types.EgoState(*(jnp.zeros(1),) * 3, valid=jnp.zeros(1, bool)),
-        future=future, command=jnp.array([RIGHT]),
-        agents=None, future_boxes=None, map=None,
+        index=jnp.zeros(1, jnp.int32),
+        scene_index=jnp.zeros(1, jnp.int32),
+        frame_index=jnp.zeros(1, jnp.int32),
+        timestamp=jnp.zeros(1),
+        ego_pose=jnp.zeros((1, 3)),
+        ego_history=future,
+        ego_state=types.EgoState(*(jnp.zeros(1),) * 3, valid=jnp.zeros(1, bool)),
+        future=future,
+        command=jnp.array([RIGHT]),
+        agents=None,
+        future_boxes=None,
+        map=None,
     )
     decision = types.Decision(action=jnp.array([2]), speed=jnp.array([0]), tier=jnp.array([0]), valid=jnp.array([True]))
     return plan, sample, decision

@@ -78,8 +78,9 @@ def test_partially_valid_samples_are_skipped_in_stp3_and_masked_in_uniad():
     u = _run(pred, gt, gt_valid, protocol="uniad")
     # Steps 0..3 of sample 2 count with error 100; steps 4, 5 count as 0; N = 3.
     assert (u["l2_1s"], u["l2_2s"]) == pytest.approx(((2 + 2 + 100) / 3.0, (4 + 0 + 100) / 3.0))
-    assert u["per_step"]["l2"] == pytest.approx([(1 + 3 + 100) / 3, (2 + 2 + 100) / 3, (3 + 1 + 100) / 3,
-                                                 (4 + 0 + 100) / 3, (5 + 1) / 3, (6 + 2) / 3])
+    assert u["per_step"]["l2"] == pytest.approx(
+        [(1 + 3 + 100) / 3, (2 + 2 + 100) / 3, (3 + 1 + 100) / 3, (4 + 0 + 100) / 3, (5 + 1) / 3, (6 + 2) / 3]
+    )
     assert u["l2_3s"] == pytest.approx(8.0 / 3.0)
     assert u["provenance"]["samples_skipped"] == 0
 
@@ -250,8 +251,14 @@ def test_tpc_scene_resets_and_compensates_ego_motion():
 def test_bad_input_raises_value_error_naming_it(change, field):
     boxes, valid = _no_agents(3, a=2)
     valid[0, 0, 0] = True
-    args = dict(pred=_straight(3), gt=_straight(3), gt_valid=np.ones((3, T), dtype=bool), agent_boxes=boxes,
-                agent_valid=valid, scene_index=np.array([0, 0, 1]))
+    args = dict(
+        pred=_straight(3),
+        gt=_straight(3),
+        gt_valid=np.ones((3, T), dtype=bool),
+        agent_boxes=boxes,
+        agent_valid=valid,
+        scene_index=np.array([0, 0, 1]),
+    )
     kwargs = {k: change.pop(k) for k in list(change) if k not in args}
     args.update(change)
     with pytest.raises(ValueError, match=field) as info:

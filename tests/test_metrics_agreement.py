@@ -95,8 +95,15 @@ def test_real_scene_mode_tpc_of_logged_ego_is_small(shared_data):
     n = len(val["gt"])
     assert n == 6019
     no_agents = np.zeros((n, 6, 1, 5)), np.zeros((n, 6, 1), dtype=bool)
-    scene = evaluate_planning(val["gt"], val["gt"], val["gt_valid"], *no_agents, val["scene_index"],
-                              tpc_mode="scene", ego_pose=val["ego_pose"])
+    scene = evaluate_planning(
+        val["gt"],
+        val["gt"],
+        val["gt_valid"],
+        *no_agents,
+        val["scene_index"],
+        tpc_mode="scene",
+        ego_pose=val["ego_pose"],
+    )
     momad = evaluate_planning(val["gt"], val["gt"], val["gt_valid"], *no_agents, val["scene_index"])
     assert scene["provenance"]["samples_evaluated"] == 6019 - 150 * 6
     # Moved into the next frame and shifted one step, the logged future of a
@@ -125,8 +132,9 @@ def test_geometry_under_jit_matches_numpy_and_takes_batch_dims():
         near |= np.any(boxes_intersect(ego, moved) & valid, axis=-1) != want
     np.testing.assert_array_equal(got[~near], want[~near])
     assert near.mean() < 0.01
-    np.testing.assert_allclose(np.asarray(jax.jit(trajectory_headings)(jnp.asarray(traj))),
-                               trajectory_headings(traj), atol=1e-4)
+    np.testing.assert_allclose(
+        np.asarray(jax.jit(trajectory_headings)(jnp.asarray(traj))), trajectory_headings(traj), atol=1e-4
+    )
     # Batch dims () and (2, 1) give the same per-plan answers.
     single = np.asarray(f(jnp.asarray(traj[0]), jnp.asarray(boxes[0]), jnp.asarray(valid[0])))
     np.testing.assert_array_equal(single, got[0])

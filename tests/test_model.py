@@ -53,11 +53,17 @@ def random_sample(seed: int, batch: tuple[int, ...], first_without_history: bool
         frame_index=np.zeros(batch, np.int32),
         timestamp=np.zeros(batch, np.float32),
         ego_pose=f(3),
-        ego_history=types.Trajectory(xy=hist, yaw=0.02 * f(H), valid=hist_valid,
-                                     time=np.where(hist_valid, np.broadcast_to(times, batch + (H,)), 0.0).astype(np.float32)),
+        ego_history=types.Trajectory(
+            xy=hist,
+            yaw=0.02 * f(H),
+            valid=hist_valid,
+            time=np.where(hist_valid, np.broadcast_to(times, batch + (H,)), 0.0).astype(np.float32),
+        ),
         ego_state=types.EgoState(speed=speed, acceleration=f(), yaw_rate=0.1 * f(), valid=b()),
         future=types.Trajectory(
-            xy=np.cumsum(np.stack([np.abs(3 + f(T)), 0.3 * f(T)], -1), axis=-2), yaw=0.1 * f(T), valid=b(T, p=0.9),
+            xy=np.cumsum(np.stack([np.abs(3 + f(T)), 0.3 * f(T)], -1), axis=-2),
+            yaw=0.1 * f(T),
+            valid=b(T, p=0.9),
             time=np.broadcast_to(0.5 * np.arange(1, T + 1, dtype=np.float32), batch + (T,)),
         ),
         command=rng.integers(0, vocab.NUM_COMMANDS, batch).astype(np.int32),
@@ -69,7 +75,9 @@ def random_sample(seed: int, batch: tuple[int, ...], first_without_history: bool
         ),
         future_boxes=types.Boxes(center=10 * f(T, G, 2), size=np.abs(f(T, G, 2)) + 1, yaw=f(T, G), valid=b(T, G)),
         map=types.Polylines(
-            points=30 * f(P, V, 2), kind=rng.integers(0, vocab.NUM_MAP_KINDS, batch + (P,)).astype(np.int32), valid=b(P, V)
+            points=30 * f(P, V, 2),
+            kind=rng.integers(0, vocab.NUM_MAP_KINDS, batch + (P,)).astype(np.int32),
+            valid=b(P, V),
         ),
     )
 
@@ -89,7 +97,7 @@ def anchors(seed: int = 0) -> np.ndarray:
     return np.cumsum(np.abs(rng.normal(size=(M, T, 2))) * [3.0, 0.5], axis=1).astype(np.float32)
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _planner(seed: int, overrides: tuple) -> model.Planner:
     return model.Planner(small_config(**dict(overrides)), anchors(), rngs=nnx.Rngs(seed))
 
@@ -120,7 +128,9 @@ def test_default_planner_emits_q_plan_of_b_1_m_256():
         return nnx.merge(graphdef, state).encoder(sample, deterministic=True)
 
     assert jax.eval_shape(encode, state, sample).shape == (2, 1, 18, 256)
-    plan = jax.eval_shape(lambda st, s, d: nnx.merge(graphdef, st)(s, d, deterministic=True), state, sample, random_decision(0, (2,)))
+    plan = jax.eval_shape(
+        lambda st, s, d: nnx.merge(graphdef, st)(s, d, deterministic=True), state, sample, random_decision(0, (2,))
+    )
     assert plan.modes.shape == (2, 18, 6, 2)
 
 
@@ -191,7 +201,9 @@ def test_history_step_features_are_interval_velocities_over_real_gaps():
     hist = types.Trajectory(xy=xy, yaw=np.zeros(H, np.float32), valid=np.array([False, True, True, True]), time=t)
     f = np.asarray(jax.jit(lambda h: model.history_step_features(h, velocity_scale=10.0, time_scale=2.0))(hist))
     # Intervals 1-3 end at the next pose (the last at the origin): 8 m/s -> 0.8 each; times / 2 s; invalid rows 0.
-    np.testing.assert_allclose(f[1:], [[0.8, 0, -0.75, 1], [0.8, 0, -0.525, 1], [0.8, 0, -0.225, 1]], rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(
+        f[1:], [[0.8, 0, -0.75, 1], [0.8, 0, -0.525, 1], [0.8, 0, -0.225, 1]], rtol=1e-5, atol=1e-6
+    )
     np.testing.assert_array_equal(f[0], 0.0)
 
 
@@ -257,7 +269,9 @@ def test_no_history_start_speed_depends_on_the_command():
     start_speed = jax.jit(lambda st, q, cmd: nnx.merge(graphdef, st).start_speed(jnp.mean(q, 1), start, cmd))
     np.testing.assert_allclose(start_speed(state, q, blank.command), v0, rtol=1e-5)
     known = start.replace(known=jnp.ones(3, bool), speed=jnp.array([3.0, 5.0, 7.0]))
-    moved = jax.jit(lambda st, q, cmd: nnx.merge(graphdef, st).start_speed(jnp.mean(q, 1), known, cmd))(state, q, blank.command[::-1])
+    moved = jax.jit(lambda st, q, cmd: nnx.merge(graphdef, st).start_speed(jnp.mean(q, 1), known, cmd))(
+        state, q, blank.command[::-1]
+    )
     np.testing.assert_allclose(moved, [3.0, 5.0, 7.0])
 
 
@@ -271,7 +285,9 @@ def test_ego_status_flag_switches_v0_source():
     np.testing.assert_allclose(with_status, expect, rtol=1e-6)
     m = planner(use_ego_status=True)  # the encoder's ego-status features: traced only
     graphdef, state = nnx.split(m)
-    shapes = jax.eval_shape(lambda st, s, d: nnx.merge(graphdef, st)(s, d, deterministic=True), state, sample, random_decision(4, (5,)))
+    shapes = jax.eval_shape(
+        lambda st, s, d: nnx.merge(graphdef, st)(s, d, deterministic=True), state, sample, random_decision(4, (5,))
+    )
     assert shapes.modes.shape == (5, M, T, 2)
     assert m.encoder.ego_mlp.layers[0].in_features == 9 * H + 4 + 4  # history steps, derived kinematics, ego status
     assert planner(use_history_kinematics=False).encoder.ego_mlp.layers[0].in_features == 9 * H  # the paper's setting
@@ -284,7 +300,9 @@ def test_velocity_bias_hand_values():
     v0 = jnp.array([6.0, 1.0, 5.0, 10.0, 6.0])
     valid = jnp.array([True, True, True, True, False])
     gate = jnp.zeros(5)  # sigmoid(0) = 1/2
-    b = jax.jit(lambda g, sp, v, ok: model.velocity_bias(g, sp, v, ok, targets=targets, max_bias=4.0))(gate, speed, v0, valid)
+    b = jax.jit(lambda g, sp, v, ok: model.velocity_bias(g, sp, v, ok, targets=targets, max_bias=4.0))(
+        gate, speed, v0, valid
+    )
     # zero: clip(0 - 6) = -4 -> -2; creep: (1.5 - 1) / 2; current: 0; fast: (12 - 10) / 2; invalid: 0.
     np.testing.assert_allclose(b, [-2.0, 0.25, 0.0, 1.0, 0.0], rtol=1e-6)
     with pytest.raises(ValueError, match="speed_targets"):
@@ -299,7 +317,9 @@ def test_use_asp_flag_conditions_both_paths():
     p1, p2 = forward(with_asp, sample, d1), forward(with_asp, sample, d2)
     assert not np.allclose(p1.modes, p2.modes)
     assert np.all(np.asarray(p2.velocity_bias) < 0)  # "zero" pulls v0 down for a moving ego
-    np.testing.assert_allclose(p2.initial_speed, model.initial_speed(sample, use_ego_status=False) + p2.velocity_bias, rtol=1e-6)
+    np.testing.assert_allclose(
+        p2.initial_speed, model.initial_speed(sample, use_ego_status=False) + p2.velocity_bias, rtol=1e-6
+    )
     # Invalid decisions carry no information: the codes behind them do not matter.
     i1 = forward(with_asp, sample, d1.replace(valid=np.zeros(B2, bool)))
     i2 = forward(with_asp, sample, d2.replace(valid=np.zeros(B2, bool)))
@@ -397,6 +417,7 @@ def test_camera_style_encoder_can_be_swapped_in():
 def test_gradients_through_whole_decoder_are_correct():
     """check_grads (float64) on decision embedding -> fusion -> heads -> KBM -> residual, w.r.t.
     Q_plan, v0 and every decoder parameter."""
+
     class NoEncoder(nnx.Module):  # the check starts from Q_plan
         def __call__(self, sample, *, deterministic):
             raise AssertionError("not used")
@@ -412,14 +433,18 @@ def test_gradients_through_whole_decoder_are_correct():
         v0 = jnp.array([4.0, 7.5])
         command = jnp.array([0, 2])
         decision = types.Decision(
-            action=jnp.array([3, 5]), speed=jnp.array([vocab.code("speed", "slow"), vocab.code("speed", "fast")]),
-            tier=jnp.zeros(2, jnp.int32), valid=jnp.array([True, True]),
+            action=jnp.array([3, 5]),
+            speed=jnp.array([vocab.code("speed", "slow"), vocab.code("speed", "fast")]),
+            tier=jnp.zeros(2, jnp.int32),
+            valid=jnp.array([True, True]),
         )
 
         def decode(q, v0, dp):
             p = nnx.merge(graphdef, nnx.merge_state(params, nnx.State(dp)), rest)
             # The second frame has no measured speed: the learned one (and its head) is checked too.
-            start = model.StartState(speed=v0, acceleration=0.3 * v0 - 1.0, yaw_rate=0.02 * v0, known=jnp.array([True, False]))
+            start = model.StartState(
+                speed=v0, acceleration=0.3 * v0 - 1.0, yaw_rate=0.02 * v0, known=jnp.array([True, False])
+            )
             plan = p.decode(q, start, command, decision)
             return plan.modes, plan.action_logits, plan.mode_logits
 
@@ -441,7 +466,14 @@ def test_every_parameter_learns_from_the_total_loss():
         return losses.total_loss(plan, sample, decision, losses.get_section())
 
     (total, terms), grads = jax.value_and_grad(loss, has_aux=True)(params, sample, decision)
-    assert np.isfinite(float(total)) and set(terms) == {"trajectory", "mode_cls", "residual", "smoothness", "action_cls", "total"}
+    assert np.isfinite(float(total)) and set(terms) == {
+        "trajectory",
+        "mode_cls",
+        "residual",
+        "smoothness",
+        "action_cls",
+        "total",
+    }
     flat = jax.tree_util.tree_flatten_with_path(grads)[0]
     dead = [jax.tree_util.keystr(path) for path, g in flat if not np.any(np.asarray(g) != 0)]
     assert not dead, f"parameters without gradient: {dead}"

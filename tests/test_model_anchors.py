@@ -100,7 +100,9 @@ def test_anchors_of_real_nuscenes_train_futures(shared_data):
     anchors = model.fit_mode_anchors(xy, np.ones(xy.shape[:2], bool), cmd, modes_per_command=k, seed=0)
     left, right, straight = (anchors[vocab.code("command", c) * k :][:k] for c in ("left", "right", "straight"))
     # A centroid of futures ending >= 2 m left ends >= 2 m left (the set is convex), and so on.
-    assert np.all(left[:, -1, 1] >= 2.0) and np.all(right[:, -1, 1] <= -2.0) and np.all(np.abs(straight[:, -1, 1]) < 2.0)
+    assert (
+        np.all(left[:, -1, 1] >= 2.0) and np.all(right[:, -1, 1] <= -2.0) and np.all(np.abs(straight[:, -1, 1]) < 2.0)
+    )
     assert np.all(np.diff(straight[:, -1, 1]) >= 0)  # ordered by final lateral offset
     # Straight modes span standing still to ~urban speed over 3 s.
     assert straight[:, -1, 0].min() < 8.0 and straight[:, -1, 0].max() > 20.0

@@ -25,7 +25,9 @@ def test_v0_from_history_matches_measured_speed(real_samples):
     assert ok.sum() > 300
     measured = np.asarray(s.ego_state.speed)[ok]  # the logged velocity along the heading, not keyframe poses
     second = np.asarray(jax.jit(model.estimate_initial_speed)(s.ego_history))[ok]
-    first = -np.asarray(s.ego_history.xy)[ok, -1, 0] / -np.asarray(s.ego_history.time)[ok, -1]  # last interval's mean speed
+    first = (
+        -np.asarray(s.ego_history.xy)[ok, -1, 0] / -np.asarray(s.ego_history.time)[ok, -1]
+    )  # last interval's mean speed
     err2, err1 = np.abs(second - measured), np.abs(first - measured)
     # Measured on these 364 keyframes: mean 0.26 / median 0.09 m/s (second order) vs 0.30 / 0.11 (first order).
     assert err2.mean() < 0.35 and np.median(err2) < 0.15
@@ -44,8 +46,10 @@ def test_planner_and_losses_on_a_real_batch(real_samples):
     idx = np.flatnonzero(full)[:: max(1, full.sum() // 8)][:8]
     batch = jax.tree.map(lambda x: np.asarray(x)[idx], s)
     decision = types.Decision(
-        action=np.zeros(8, np.int32), speed=np.full(8, vocab.code("speed", "slow"), np.int32),
-        tier=np.zeros(8, np.int32), valid=np.ones(8, bool),
+        action=np.zeros(8, np.int32),
+        speed=np.full(8, vocab.code("speed", "slow"), np.int32),
+        tier=np.zeros(8, np.int32),
+        valid=np.ones(8, bool),
     )
     graphdef, params, rest = nnx.split(m, nnx.Param, ...)
 

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import os
 
 import nbformat
 import pytest
@@ -20,15 +19,20 @@ def test_committed_notebook_shows_a_small_run():
     nb = nbformat.read(NOTEBOOK, as_version=4)
     code = [c for c in nb.cells if c.cell_type == "code"]
     counts = [c.execution_count for c in code]
-    assert all(counts) and counts == sorted(counts), f"cells not run top to bottom in one kernel: {counts} (make notebook)"
+    assert all(counts) and counts == sorted(counts), (
+        f"cells not run top to bottom in one kernel: {counts} (make notebook)"
+    )
     outputs = [o for c in code for o in c.outputs]
     assert not [o for o in outputs if o.output_type == "error"]
     text = "".join(o.get("text", "") for o in outputs if o.output_type == "stream")
-    summary = json.loads(next(x for x in text.splitlines() if x.startswith("SUMMARY "))[len("SUMMARY "):])
+    summary = json.loads(next(x for x in text.splitlines() if x.startswith("SUMMARY "))[len("SUMMARY ") :])
     assert summary["budget"] == "small" and set(summary["status"]) == set(FLAGS)
     assert {n: summary["flags"][n] for n in FLAGS} == {n: {"use_kbm": k, "use_asp": a} for n, (k, a) in FLAGS.items()}
-    table = next(o for o in outputs if o.output_type == "display_data" and "text/markdown" in o.data
-                 and "L2 (m) Avg." in o.data["text/markdown"]).data["text/markdown"]
+    table = next(
+        o
+        for o in outputs
+        if o.output_type == "display_data" and "text/markdown" in o.data and "L2 (m) Avg." in o.data["text/markdown"]
+    ).data["text/markdown"]
     for name in FLAGS:  # the table on the page shows the run's numbers
         row = next(r for r in table.splitlines() if r.startswith(f"| {name} (n="))
         assert f"{summary['metrics'][name]['l2_avg']:.3f}" in row
@@ -40,12 +44,14 @@ def test_notebook_runs_at_the_tiny_budget(tmp_path, monkeypatch):
     monkeypatch.setenv("NSJAX_BUDGET", "tiny")
     monkeypatch.setenv("NSJAX_NOTEBOOK_WORKDIR", str(tmp_path / "runs"))
     nb = nbformat.read(NOTEBOOK, as_version=4)
-    NotebookClient(nb, timeout=240, kernel_name="python3", resources={"metadata": {"path": str(NOTEBOOK.parent)}}).execute()
+    NotebookClient(
+        nb, timeout=240, kernel_name="python3", resources={"metadata": {"path": str(NOTEBOOK.parent)}}
+    ).execute()
 
     outputs = [o for c in nb.cells if c.cell_type == "code" for o in c.outputs]
     assert not [o for o in outputs if o.output_type == "error"]
     text = "".join(o.get("text", "") for o in outputs if o.output_type == "stream")
-    summary = json.loads(next(x for x in text.splitlines() if x.startswith("SUMMARY "))[len("SUMMARY "):])
+    summary = json.loads(next(x for x in text.splitlines() if x.startswith("SUMMARY "))[len("SUMMARY ") :])
     assert summary["budget"] == "tiny" and summary["workdir"] == str(tmp_path / "runs")
     assert set(summary["status"]) == set(FLAGS) and all(s.startswith("trained") for s in summary["status"].values())
     slug = {"baseline": "baseline", "KBM only": "kbm", "KBM + ASP": "kbm_asp"}
@@ -56,8 +62,11 @@ def test_notebook_runs_at_the_tiny_budget(tmp_path, monkeypatch):
         for k, v in summary["metrics"][name].items():
             assert v == pytest.approx(written[k]), (name, k)
     # The table shows the written numbers (3 decimals), one row per variant.
-    table = next(o for o in outputs if o.output_type == "display_data" and "text/markdown" in o.data
-                 and "L2 (m) Avg." in o.data["text/markdown"]).data["text/markdown"]
+    table = next(
+        o
+        for o in outputs
+        if o.output_type == "display_data" and "text/markdown" in o.data and "L2 (m) Avg." in o.data["text/markdown"]
+    ).data["text/markdown"]
     for name in FLAGS:
         row = next(r for r in table.splitlines() if r.startswith(f"| {name} (n=1)"))
         assert f"{summary['metrics'][name]['l2_avg']:.3f}" in row

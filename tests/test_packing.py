@@ -57,7 +57,9 @@ def _padded_batch(seed: int, b: int = 8) -> pipeline.Batch:
     def pad(x, axis, n):  # n more entries of noise along `axis`
         shape = list(np.shape(x))
         shape[axis] = n
-        noise = rng.normal(size=shape).astype(np.asarray(x).dtype) if np.asarray(x).dtype != bool else np.zeros(shape, bool)
+        noise = (
+            rng.normal(size=shape).astype(np.asarray(x).dtype) if np.asarray(x).dtype != bool else np.zeros(shape, bool)
+        )
         if np.issubdtype(np.asarray(x).dtype, np.integer):
             noise = rng.integers(0, 3, size=shape).astype(np.asarray(x).dtype)
         return np.concatenate([np.asarray(x), noise], axis=axis)
@@ -94,7 +96,11 @@ def test_packed_batch_gives_the_same_loss_and_gradients_under_jit():
     want, want_grads = loss_and_grads(params, batch)
     got, got_grads = loss_and_grads(params, packed)
     np.testing.assert_allclose(float(got), float(want), rtol=1e-5)
-    jax.tree.map(lambda x, y: np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-4, atol=1e-6), got_grads, want_grads)
+    jax.tree.map(
+        lambda x, y: np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-4, atol=1e-6),
+        got_grads,
+        want_grads,
+    )
     assert packing.pack_batch(batch, buckets=0) is batch  # 0: off
 
 

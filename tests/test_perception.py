@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import copy
 import json
 
 import numpy as np
@@ -104,7 +103,9 @@ def test_box_into_the_ego_frame_by_hand(gt, sn_input, tmp_path):
     x, y, h = gt.record(i)["ego_pose"]
     fwd, left = np.array([np.cos(h), np.sin(h)]), np.array([-np.sin(h), np.cos(h)])
     boxes = [
-        _box(np.array([x, y]) + 10 * fwd + 2 * left, h + 0.3, 3 * fwd, "truck", 0.8, (2.5, 8.0, 3.0)),  # local (10, 2), yaw 0.3
+        _box(
+            np.array([x, y]) + 10 * fwd + 2 * left, h + 0.3, 3 * fwd, "truck", 0.8, (2.5, 8.0, 3.0)
+        ),  # local (10, 2), yaw 0.3
         _box(np.array([x, y]) - 5 * fwd, h - 1.0, -1 * left, "bicycle", 0.6),  # local (-5, 0), nearer: slot 0
         _box(np.array([x, y]) + 30 * left, h, [np.nan, np.nan], "pedestrian", 0.2),  # below the threshold
         _box(np.array([x, y]) + 70 * fwd, h, [0, 0], "barrier", 0.9),  # beyond agent_range (60 m)
@@ -112,7 +113,9 @@ def test_box_into_the_ego_frame_by_hand(gt, sn_input, tmp_path):
     path = tmp_path / "det.json"
     path.write_text(json.dumps(_results_for(gt, {i: boxes})))
     out = tmp_path / "st"
-    m = convert.convert_source("scenarionet", out, input_path=sn_input, progress=False, perception=path, score_threshold=0.5)
+    m = convert.convert_source(
+        "scenarionet", out, input_path=sn_input, progress=False, perception=path, score_threshold=0.5
+    )
     assert m["source"]["perception"] == {"file": "det.json", "sha256": m["source"]["perception"]["sha256"], "kind": "detection",
                                          "score_threshold": 0.5, "num_samples": len(gt)}  # fmt: skip
     r = store.open_store(out).record(i)
@@ -124,7 +127,9 @@ def test_box_into_the_ego_frame_by_hand(gt, sn_input, tmp_path):
     assert list(r["agents.category"][:2]) == [CYCLIST, VEHICLE]
     assert list(r[perception.TRACK_ID_KEY][:3]) == [-1, -1, -1]  # a detection file: no ids, no history
     gt_rec = gt.record(i)
-    np.testing.assert_array_equal(r["future_boxes.center"], gt_rec["future_boxes.center"])  # collisions still against GT
+    np.testing.assert_array_equal(
+        r["future_boxes.center"], gt_rec["future_boxes.center"]
+    )  # collisions still against GT
     assert store.open_store(out).record(0)["agents.valid"].sum() == 0
 
 
@@ -137,7 +142,9 @@ def test_devkit_source_matches_sample_tokens(tmp_path):
     tables = json.loads((raw / synthetic.VERSION / "sample.json").read_text())
     assert set(gt.tokens) == {s["token"] for s in tables}  # the devkit store's tokens are nuScenes sample tokens
     perturb.perturb_store(tmp_path / "gt", tmp_path / "det.json", preset="none", kind="detection")
-    convert.convert_source("nuscenes", tmp_path / "p", config=cfg, input_path=raw, progress=False, perception=tmp_path / "det.json")
+    convert.convert_source(
+        "nuscenes", tmp_path / "p", config=cfg, input_path=raw, progress=False, perception=tmp_path / "det.json"
+    )
     p = store.open_store(tmp_path / "p")
     assert sum(int(gt.record(i)["agents.valid"].sum()) for i in range(len(gt))) > 0
     for i in range(len(gt)):
@@ -194,13 +201,25 @@ def test_malformed_files_one_line(tmp_path):
     with pytest.raises(PerceptionError, match="perception results file not found"):
         perception.load_results(tmp_path / "missing.json")
     # a typo in a dotted class name is no class (it became `other`), and a sample listed twice is refused
-    box = {"translation": [0, 0, 0], "detection_name": "pedestrain.adult", "detection_score": 1.0, "size": [1, 1, 1],
-           "rotation": [1, 0, 0, 0], "velocity": [0, 0]}
-    with pytest.raises(PerceptionError, match=r"sample T box 0: field 'detection_name': unknown class 'pedestrain.adult'"):
+    box = {
+        "translation": [0, 0, 0],
+        "detection_name": "pedestrain.adult",
+        "detection_score": 1.0,
+        "size": [1, 1, 1],
+        "rotation": [1, 0, 0, 0],
+        "velocity": [0, 0],
+    }
+    with pytest.raises(
+        PerceptionError, match=r"sample T box 0: field 'detection_name': unknown class 'pedestrain.adult'"
+    ):
         perception.load_results(_bad({"results": {"T": [box]}}, tmp_path))
     assert perception.category_code("human.pedestrian.adult", "x") == perception.vocab.code("category", "pedestrian")
-    for field, value, pattern in [("size", [1e30, 1, 1], "field 'size' must be positive"), ("size", [1, 1, 0], "field 'size'"),
-                                  ("size", [1, 1, -1], "field 'size'"), ("velocity", [1e308, 0], "field 'velocity' beyond")]:
+    for field, value, pattern in [
+        ("size", [1e30, 1, 1], "field 'size' must be positive"),
+        ("size", [1, 1, 0], "field 'size'"),
+        ("size", [1, 1, -1], "field 'size'"),
+        ("velocity", [1e308, 0], "field 'velocity' beyond"),
+    ]:
         bad = dict(box, detection_name="pedestrian", **{field: value})
         with pytest.raises(PerceptionError, match=rf"bad\.json: sample T box 0: {pattern}"):
             perception.load_results(_bad({"results": {"T": [bad]}}, tmp_path))
@@ -214,12 +233,24 @@ def test_unknown_tokens_and_wrong_frame(gt, sn_input, tmp_path, capsys):
     other = {"meta": {}, "results": {"0123abcd": [_box([0, 0], 0, [0, 0])]}}
     with pytest.raises(PerceptionError, match=r"other\.json: no results for sample cc8c0bf57f984915a77078b10eb33198-000 "
                                               r"\(scene scene-0061, keyframe 0\).*tokens look like '0123abcd'"):  # fmt: skip
-        convert.convert_source("scenarionet", tmp_path / "a", input_path=sn_input, progress=False, perception=_bad(other, tmp_path, "other.json"))
+        convert.convert_source(
+            "scenarionet",
+            tmp_path / "a",
+            input_path=sn_input,
+            progress=False,
+            perception=_bad(other, tmp_path, "other.json"),
+        )
     # Boxes written in the ego frame (near the global origin) instead of the global frame.
     local = _results_for(gt, {0: [_box([10.0, 2.0], 0.0, [0, 0])]})
     with pytest.raises(PerceptionError, match=r"local\.json: sample cc8c0bf57f984915a77078b10eb33198-000: every box lies over "
                                               r"150 m from the ego .* must be in the global nuScenes frame"):  # fmt: skip
-        convert.convert_source("scenarionet", tmp_path / "b", input_path=sn_input, progress=False, perception=_bad(local, tmp_path, "local.json"))
+        convert.convert_source(
+            "scenarionet",
+            tmp_path / "b",
+            input_path=sn_input,
+            progress=False,
+            perception=_bad(local, tmp_path, "local.json"),
+        )
     # The command line: one line on stderr, status 1.
     rc = cli.main(["data", "convert", "--source", "scenarionet", "--input", str(sn_input), "--out", str(tmp_path / "c"),
                    "--no-progress", "--perception", str(tmp_path / "local.json")])  # fmt: skip
@@ -228,7 +259,13 @@ def test_unknown_tokens_and_wrong_frame(gt, sn_input, tmp_path, capsys):
     # Extra tokens (other splits) are reported, not an error.
     extra = _results_for(gt, {})
     extra["results"]["not-in-this-store"] = []
-    convert.convert_source("scenarionet", tmp_path / "d", input_path=sn_input, progress=False, perception=_bad(extra, tmp_path, "extra.json"))
+    convert.convert_source(
+        "scenarionet",
+        tmp_path / "d",
+        input_path=sn_input,
+        progress=False,
+        perception=_bad(extra, tmp_path, "extra.json"),
+    )
     assert "1 of 405 sample tokens" in capsys.readouterr().out
 
 
@@ -238,7 +275,9 @@ def test_unknown_tokens_and_wrong_frame(gt, sn_input, tmp_path, capsys):
 def _ring_frames(n_frames: int, ranges=(10.0, 40.0), per_ring: int = 12, category=VEHICLE) -> list[perturb.GTFrame]:
     """Frames with agents on rings around the ego, spread in bearing (no occlusion), tracks constant over frames."""
     ang = np.linspace(-np.pi, np.pi, per_ring, endpoint=False)
-    xy = np.concatenate([np.stack([r * np.cos(ang + 0.1 * k), r * np.sin(ang + 0.1 * k)], -1) for k, r in enumerate(ranges)])
+    xy = np.concatenate(
+        [np.stack([r * np.cos(ang + 0.1 * k), r * np.sin(ang + 0.1 * k)], -1) for k, r in enumerate(ranges)]
+    )
     n = len(xy)
     cat = np.full(n, category, np.int32) if np.isscalar(category) else np.resize(np.asarray(category, np.int32), n)
     return [perturb.GTFrame(token=f"t{i}", scene_token="s", ego_pose=np.array([100.0, 200.0, 0.4]), timestamp=0.5 * i, xy=xy,
@@ -287,17 +326,25 @@ def test_occlusion_proxy_adds_misses():
     xy = np.array([[10.0, 0.0], [25.0, 0.3], [10.0, 15.0]])
     size = np.array([[8.0, 2.5], [4.5, 1.9], [4.5, 1.9]])
     np.testing.assert_array_equal(perturb.occluded(xy, size), [False, True, False])
-    f = [perturb.GTFrame("t", "s", np.zeros(3), 0.0, xy, size, np.zeros(3), np.zeros((3, 2)), np.zeros(3, np.int32), np.arange(3))]
+    f = [
+        perturb.GTFrame(
+            "t", "s", np.zeros(3), 0.0, xy, size, np.zeros(3), np.zeros((3, 2)), np.zeros(3, np.int32), np.arange(3)
+        )
+    ]
     out = perturb.perturb_frames(f * 4000, perturb.NoiseModel(miss_occluded=0.3), seed=1)
     rate = np.stack([p.missed for p in out]).mean(axis=0)
     assert rate[0] == 0 and rate[2] == 0 and abs(rate[1] - 0.3) < 4 * np.sqrt(0.21 / 4000)
 
 
 def test_false_positives_count_placement_and_scores():
-    model = perturb.NoiseModel(fp_rate=2.0, fp_range=50.0, fp_score_a=2.0, fp_score_b=5.0, tp_score_a=8.0, tp_score_b=2.0)
+    model = perturb.NoiseModel(
+        fp_rate=2.0, fp_range=50.0, fp_score_a=2.0, fp_score_b=5.0, tp_score_a=8.0, tp_score_b=2.0
+    )
     out = perturb.perturb_frames(_ring_frames(2000, per_ring=2), model, seed=7)
     counts = np.array([(p.gt_index < 0).sum() for p in out])
-    assert abs(counts.mean() - 2.0) < 4 * np.sqrt(2.0 / 2000) and abs(counts.var() - 2.0) < 0.25  # Poisson: mean = variance
+    assert (
+        abs(counts.mean() - 2.0) < 4 * np.sqrt(2.0 / 2000) and abs(counts.var() - 2.0) < 0.25
+    )  # Poisson: mean = variance
     fp_xy = np.concatenate([p.xy[p.gt_index < 0] for p in out])
     r = np.linalg.norm(fp_xy, axis=-1)
     assert r.max() <= 50.0 and abs(r.mean() - 2 / 3 * 50.0) < 0.6  # uniform over the disc: E[r] = 2R/3
@@ -331,7 +378,10 @@ def test_association_recovers_identities():
 
 def test_perturb_cli_and_presets(gt, tmp_path, capsys):
     out = tmp_path / "heavy.json"
-    assert cli.main(["data", "perturb", "--store", str(gt.path), "--out", str(out), "--preset", "heavy", "--seed", "1"]) == 0
+    assert (
+        cli.main(["data", "perturb", "--store", str(gt.path), "--out", str(out), "--preset", "heavy", "--seed", "1"])
+        == 0
+    )
     assert f"wrote {out}: tracking results for {len(gt)} samples" in capsys.readouterr().out
     res = perception.load_results(out)
     assert res.kind == "tracking" and set(res.boxes) == set(gt.tokens)
@@ -360,7 +410,7 @@ def test_association_against_nuscenes_instances(gt, sn_input):
     scenario = scenarionet.load_pickle(sn_input / "sd_nuscenes_v1.0-mini_scene-0061.pkl")
     steps = np.arange(0, int(scenario["length"]), 5)
     inst_xy, inst_id = [], []  # per keyframe: global centres and instance tokens
-    for k, s in enumerate(steps):
+    for s in steps:
         xy, ids = [], []
         for tid, track in scenario["tracks"].items():
             if tid != "ego" and track["state"]["valid"][s] > 0:
@@ -403,8 +453,14 @@ def light_results(gt, tmp_path_factory):
 
 def test_perceived_store_reads_what_a_perception_conversion_writes(gt, sn_input, light_results, tmp_path):
     """The read-time view (precompute / eval --perception) and the conversion give the same records, ids included."""
-    convert.convert_source("scenarionet", tmp_path / "conv", input_path=sn_input, progress=False, perception=light_results,
-                           score_threshold=0.3)
+    convert.convert_source(
+        "scenarionet",
+        tmp_path / "conv",
+        input_path=sn_input,
+        progress=False,
+        perception=light_results,
+        score_threshold=0.3,
+    )
     conv = store.open_store(tmp_path / "conv")
     view = perception.perceived(gt, light_results, score_threshold=0.3)
     assert isinstance(view, perception.PerceivedStore) and len(view) == len(conv) == len(gt)
@@ -418,18 +474,37 @@ def test_perceived_store_reads_what_a_perception_conversion_writes(gt, sn_input,
         changed += not np.array_equal(a["agents.boxes.center"], gt.record(i)["agents.boxes.center"])
     assert changed > len(gt) // 2  # light noise moves the agents of most frames
     s = view.samples(np.arange(4))
-    np.testing.assert_array_equal(np.asarray(s.agents.boxes.center), np.stack([conv.record(i)["agents.boxes.center"] for i in range(4)]))
+    np.testing.assert_array_equal(
+        np.asarray(s.agents.boxes.center), np.stack([conv.record(i)["agents.boxes.center"] for i in range(4)])
+    )
     assert perception.perceived(gt, None) is gt
 
 
 def test_precompute_and_eval_take_perception_directly(gt, sn_input, light_results, tmp_path):
     from nsjax.evaluate import run as run_lib
 
-    convert.convert_source("scenarionet", tmp_path / "conv", input_path=sn_input, progress=False, perception=light_results)
+    convert.convert_source(
+        "scenarionet", tmp_path / "conv", input_path=sn_input, progress=False, perception=light_results
+    )
     d_conv, d_view, d_gt = tmp_path / "d-conv", tmp_path / "d-view", tmp_path / "d-gt"
     precompute.precompute(tmp_path / "conv", d_conv, traces=False, progress=False)
-    assert cli.main(["reason", "precompute", "--store", str(gt.path), "--out", str(d_view), "--perception", str(light_results),
-                     "--no-traces", "--no-progress"]) == 0
+    assert (
+        cli.main(
+            [
+                "reason",
+                "precompute",
+                "--store",
+                str(gt.path),
+                "--out",
+                str(d_view),
+                "--perception",
+                str(light_results),
+                "--no-traces",
+                "--no-progress",
+            ]
+        )
+        == 0
+    )
     precompute.precompute(gt, d_gt, traces=False, progress=False)
     x, y, z = load_decisions(d_conv), load_decisions(d_view), load_decisions(d_gt)
     for field in ("action", "speed", "tier"):
@@ -441,9 +516,13 @@ def test_precompute_and_eval_take_perception_directly(gt, sn_input, light_result
         precompute.precompute(gt, d_view, traces=False, progress=False)
     view = perception.perceived(gt, light_results)
     run_lib._check_decided_on(view, d_view)  # the same file and threshold: fine
-    with pytest.raises(run_lib.EvaluationError, match=r"decided on the store's own agents but planning from light.json \(score >= 0\)"):
+    with pytest.raises(
+        run_lib.EvaluationError, match=r"decided on the store's own agents but planning from light.json \(score >= 0\)"
+    ):
         run_lib._check_decided_on(view, d_gt)
-    with pytest.raises(run_lib.EvaluationError, match=r"decided on light.json \(score >= 0\) but planning from the store's own"):
+    with pytest.raises(
+        run_lib.EvaluationError, match=r"decided on light.json \(score >= 0\) but planning from the store's own"
+    ):
         run_lib._check_decided_on(gt, d_view)
     with pytest.raises(run_lib.EvaluationError, match="decided on light.json"):
         run_lib._check_decided_on(perception.perceived(gt, light_results, score_threshold=0.5), d_view)
@@ -455,5 +534,7 @@ def test_perceived_store_needs_every_token(gt, light_results, tmp_path):
     del obj["results"][dropped]
     path = tmp_path / "holes.json"
     path.write_text(json.dumps(obj))
-    with pytest.raises(PerceptionError, match=rf"holes.json: no results for 1 of {len(gt)} samples .* e.g. '{dropped}'"):
+    with pytest.raises(
+        PerceptionError, match=rf"holes.json: no results for 1 of {len(gt)} samples .* e.g. '{dropped}'"
+    ):
         perception.perceived(gt, path)

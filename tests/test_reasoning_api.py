@@ -15,10 +15,23 @@ from nsjax.reasoning.scene import SceneError
 from reasoning_helpers import obj, scene
 
 CFG = rconfig.get_section()
-ISSUE_SCENE = {"ego": {"speed": 6.9, "command": "straight"},
-               "objects": [{"id": "p1", "category": "pedestrian", "x": 4.5, "y": 0.3, "vx": 0.0, "vy": -1.2,
-                            "length": 0.7, "width": 0.7, "yaw": -1.57}],
-               "map": {"left_lane_free": True, "right_lane_free": False, "speed_limit": 13.9}}
+ISSUE_SCENE = {
+    "ego": {"speed": 6.9, "command": "straight"},
+    "objects": [
+        {
+            "id": "p1",
+            "category": "pedestrian",
+            "x": 4.5,
+            "y": 0.3,
+            "vx": 0.0,
+            "vy": -1.2,
+            "length": 0.7,
+            "width": 0.7,
+            "yaw": -1.57,
+        }
+    ],
+    "map": {"left_lane_free": True, "right_lane_free": False, "speed_limit": 13.9},
+}
 
 
 def test_decide_issue_scene_and_trace_fields():
@@ -55,8 +68,10 @@ def test_template_rules_are_scene_adaptive():
     ped = rules_for(scene(8.0, [obj("pedestrian", 12.0, 3.0, vy=-1.0)]))
     # the pedestrian enters the corridor (t_enter = (3 - 0.35 - 1.225) / 1 = 1.4 s) 12 m ahead, nearer than the
     # stopping distance 8 + 64/6 = 18.7 m (facts: 18) + 5 m: the rule is conditioned on entering_path
-    assert ("suggestion(keep_lane, slow, safety) :- command(straight), entering_path(I), "
-            "object(I, pedestrian, _, _, _, _, moving, _).") in ped
+    assert (
+        "suggestion(keep_lane, slow, safety) :- command(straight), entering_path(I), "
+        "object(I, pedestrian, _, _, _, _, moving, _)."
+    ) in ped
     # the same pedestrian standing still on the pavement (not entering) gets no rule
     assert not any("pedestrian" in x for x in rules_for(scene(8.0, [obj("pedestrian", 12.0, 3.0)])))
     # under a turn command every slow-down keeps the turn (on the left arc this pedestrian is in the corridor)

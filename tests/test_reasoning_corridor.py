@@ -12,7 +12,7 @@ from nsjax.reasoning import Reasoner
 from nsjax.reasoning import config as rconfig
 from nsjax.reasoning import facts as F
 from nsjax.reasoning.scene import SceneError, lane_path, validate_scene
-from reasoning_helpers import EGO_FRONT, obj, scene
+from reasoning_helpers import obj, scene
 
 CFG = rconfig.get_section()
 
@@ -61,21 +61,26 @@ def test_corridor_follows_the_scene_path_and_the_trace_names_it(axioms_only):
     assert "object(1,vehicle,7,0,30,front,stopped,14)." in f_curved.text  # TTC 7.16 / 5 = 1.43 s
     d = axioms_only.decide(curved)
     assert (d.action, d.speed) == ("emergency_stop", "zero")
-    assert d.trace["corridor"]["source"] == "map" and d.trace["corridor"]["slots"]["1"]["s"] == pytest.approx(12.0, abs=0.05)
+    assert d.trace["corridor"]["source"] == "map" and d.trace["corridor"]["slots"]["1"]["s"] == pytest.approx(
+        12.0, abs=0.05
+    )
     # the same car on a path that bends the other way is off the corridor
     away = dict(straight, path={"points": arc_points(20.0, 1.5, side=-1.0).tolist()})
     assert "in_path(1)." not in F.encode(validate_scene(away), CFG).text
 
 
-@pytest.mark.parametrize("path, field", [
-    ({"points": [[0, 0]]}, "path.points"),
-    ({"points": [[0, 0], [1, "a"]]}, r"path.points\[1\]\[1\]"),
-    ({"points": [[0, 0], [1, 0, 2]]}, r"path.points\[1\]"),
-    ({"points": [[0, 0], [0, 0]]}, r"path.points\[1\] repeats"),
-    ({"points": [[0, 0], [1, 0]], "kind": "lane"}, "path: unknown field 'kind'"),
-    ({"points": [[0, 0], [1, 0]], "source": "arc"}, "path.source"),
-    ([[0, 0], [1, 0]], "path must be an object"),
-])
+@pytest.mark.parametrize(
+    "path, field",
+    [
+        ({"points": [[0, 0]]}, "path.points"),
+        ({"points": [[0, 0], [1, "a"]]}, r"path.points\[1\]\[1\]"),
+        ({"points": [[0, 0], [1, 0, 2]]}, r"path.points\[1\]"),
+        ({"points": [[0, 0], [0, 0]]}, r"path.points\[1\] repeats"),
+        ({"points": [[0, 0], [1, 0]], "kind": "lane"}, "path: unknown field 'kind'"),
+        ({"points": [[0, 0], [1, 0]], "source": "arc"}, "path.source"),
+        ([[0, 0], [1, 0]], "path must be an object"),
+    ],
+)
 def test_malformed_path_names_the_field(path, field):
     with pytest.raises(SceneError, match=field):
         validate_scene({"ego": {"speed": 1.0, "command": "left"}, "path": path})

@@ -39,10 +39,20 @@ RULES = [
 
 
 def random_scene(rng) -> dict:
-    objs = [{"id": f"o{i}", "category": str(rng.choice(vocab.CATEGORIES)), "x": float(rng.uniform(-15, 70)),
-             "y": float(rng.uniform(-12, 12)), "vx": float(rng.normal(0, 4)), "vy": float(rng.normal(0, 1)),
-             "length": float(rng.uniform(0.4, 5)), "width": float(rng.uniform(0.4, 2.5)), "yaw": float(rng.uniform(-3, 3))}
-            for i in range(int(rng.integers(0, 40)))]
+    objs = [
+        {
+            "id": f"o{i}",
+            "category": str(rng.choice(vocab.CATEGORIES)),
+            "x": float(rng.uniform(-15, 70)),
+            "y": float(rng.uniform(-12, 12)),
+            "vx": float(rng.normal(0, 4)),
+            "vy": float(rng.normal(0, 1)),
+            "length": float(rng.uniform(0.4, 5)),
+            "width": float(rng.uniform(0.4, 2.5)),
+            "yaw": float(rng.uniform(-3, 3)),
+        }
+        for i in range(int(rng.integers(0, 40)))
+    ]
     m = {"left_lane_free": bool(rng.random() < 0.5), "right_lane_free": bool(rng.random() < 0.5)}
     if rng.random() < 0.7:
         m["speed_limit"] = float(rng.uniform(3, 25))
@@ -144,8 +154,13 @@ def test_inputs_a_rule_reads_only_through_a_projection_are_declared():
     assert eng.literal(("lead", 1)) == 0
     base = counterfactual.ablate_program(engine.base_program(CFG), disabled)
     reasoner = Reasoner(CFG, None)
-    rules = reasoner.validate(None, ["suggestion(keep_lane, normal, efficiency) :- command(straight), not lead(_).",
-                                     "suggestion(keep_lane, fast, comfort) :- not in_path(_), not entering_path(_)."]).compiled()
+    rules = reasoner.validate(
+        None,
+        [
+            "suggestion(keep_lane, normal, efficiency) :- command(straight), not lead(_).",
+            "suggestion(keep_lane, fast, comfort) :- not in_path(_), not entering_path(_).",
+        ],
+    ).compiled()
     rng = np.random.default_rng(4)
     leads = 0
     for _ in range(30):

@@ -19,31 +19,61 @@ def encode(s):
 
 
 def test_contract_example_validates_and_fills_defaults():
-    s = validate_scene({"ego": {"speed": 6.9, "command": "straight"},
-                        "objects": [{"id": "p1", "category": "pedestrian", "x": 4.5, "y": 0.3, "vx": 0.0, "vy": -1.2}],
-                        "map": {"left_lane_free": True, "right_lane_free": False, "speed_limit": 13.9}})
+    s = validate_scene(
+        {
+            "ego": {"speed": 6.9, "command": "straight"},
+            "objects": [{"id": "p1", "category": "pedestrian", "x": 4.5, "y": 0.3, "vx": 0.0, "vy": -1.2}],
+            "map": {"left_lane_free": True, "right_lane_free": False, "speed_limit": 13.9},
+        }
+    )
     o = s["objects"][0]
     assert (o["length"], o["width"]) == (0.7, 0.7)  # category default size
     assert o["yaw"] == pytest.approx(-math.pi / 2)  # direction of motion
     assert s["map"] == {"left_lane_free": True, "right_lane_free": False, "speed_limit": 13.9}
 
 
-@pytest.mark.parametrize("bad, field", [
-    ({"objects": []}, "ego"),
-    ({"ego": {"speed": 1.0}}, "ego.command"),
-    ({"ego": {"speed": "fast", "command": "straight"}}, "ego.speed"),
-    ({"ego": {"speed": 1.0, "command": "up"}}, "ego.command"),
-    ({"ego": {"speed": 1.0, "command": "left"}, "objects": [{"category": "car", "x": 1, "y": 0}]}, "objects[0].category"),
-    ({"ego": {"speed": 1.0, "command": "left"}, "objects": [{"category": "vehicle", "y": 0}]}, "objects[0].x"),
-    ({"ego": {"speed": 1.0, "command": "left"}, "objects": [{"category": "vehicle", "x": 1, "y": 0, "vel": 2}]}, "objects[0]: unknown field 'vel'"),
-    ({"ego": {"speed": 1.0, "command": "left"}, "objects": [{"category": "vehicle", "x": 1, "y": 0, "width": -1}]}, "objects[0].width"),
-    ({"ego": {"speed": 1.0, "command": "left"}, "objects": [{"category": "vehicle", "x": float("nan"), "y": 0}]}, "objects[0].x"),
-    ({"ego": {"speed": 1.0, "command": "left"}, "map": {"speed_limit": 0}}, "map.speed_limit"),
-    ({"ego": {"speed": 1.0, "command": "left"}, "map": {"left_lane_free": "yes"}}, "map.left_lane_free"),
-    ({"ego": {"speed": 1.0, "command": "left"}, "map": {"lanes": 2}}, "map: unknown field 'lanes'"),
-    ({"ego": {"speed": 1.0, "command": "left"}, "objects": [{"id": "a", "category": "vehicle", "x": 1, "y": 0},
-                                                            {"id": "a", "category": "vehicle", "x": 2, "y": 0}]}, "objects[1].id"),
-])
+@pytest.mark.parametrize(
+    "bad, field",
+    [
+        ({"objects": []}, "ego"),
+        ({"ego": {"speed": 1.0}}, "ego.command"),
+        ({"ego": {"speed": "fast", "command": "straight"}}, "ego.speed"),
+        ({"ego": {"speed": 1.0, "command": "up"}}, "ego.command"),
+        (
+            {"ego": {"speed": 1.0, "command": "left"}, "objects": [{"category": "car", "x": 1, "y": 0}]},
+            "objects[0].category",
+        ),
+        ({"ego": {"speed": 1.0, "command": "left"}, "objects": [{"category": "vehicle", "y": 0}]}, "objects[0].x"),
+        (
+            {"ego": {"speed": 1.0, "command": "left"}, "objects": [{"category": "vehicle", "x": 1, "y": 0, "vel": 2}]},
+            "objects[0]: unknown field 'vel'",
+        ),
+        (
+            {
+                "ego": {"speed": 1.0, "command": "left"},
+                "objects": [{"category": "vehicle", "x": 1, "y": 0, "width": -1}],
+            },
+            "objects[0].width",
+        ),
+        (
+            {"ego": {"speed": 1.0, "command": "left"}, "objects": [{"category": "vehicle", "x": float("nan"), "y": 0}]},
+            "objects[0].x",
+        ),
+        ({"ego": {"speed": 1.0, "command": "left"}, "map": {"speed_limit": 0}}, "map.speed_limit"),
+        ({"ego": {"speed": 1.0, "command": "left"}, "map": {"left_lane_free": "yes"}}, "map.left_lane_free"),
+        ({"ego": {"speed": 1.0, "command": "left"}, "map": {"lanes": 2}}, "map: unknown field 'lanes'"),
+        (
+            {
+                "ego": {"speed": 1.0, "command": "left"},
+                "objects": [
+                    {"id": "a", "category": "vehicle", "x": 1, "y": 0},
+                    {"id": "a", "category": "vehicle", "x": 2, "y": 0},
+                ],
+            },
+            "objects[1].id",
+        ),
+    ],
+)
 def test_malformed_scene_names_the_field(bad, field):
     with pytest.raises(SceneError, match=field.replace("[", r"\[").replace("]", r"\]")):
         validate_scene(bad)
@@ -58,11 +88,16 @@ def test_gap_ttc_and_in_path_hand_derived():
     assert "stop_distance(26)." in f.text and "headway(5)." in f.text
     assert "current_speed(normal)." in f.text  # 10 m/s is below the normal/fast midpoint (8.3 + 13.9) / 2 = 11.1
 
+
 def test_current_speed_classes():
     # midpoints: 0.75, 2.75, 6.15, 11.1 m/s
     for v, name in ((0.0, "zero"), (0.7, "zero"), (1.0, "creep"), (3.0, "slow"), (6.9, "normal"), (11.2, "fast")):
         assert F.speed_class(v, CFG) == name
-    assert F.limit_class(13.9, CFG) == "fast" and F.limit_class(8.33, CFG) == "normal" and F.limit_class(5.0, CFG) == "slow"
+    assert (
+        F.limit_class(13.9, CFG) == "fast"
+        and F.limit_class(8.33, CFG) == "normal"
+        and F.limit_class(5.0, CFG) == "slow"
+    )
 
 
 def test_lateral_gap_relative_position_and_entering():
@@ -76,8 +111,12 @@ def test_lateral_gap_relative_position_and_entering():
 
 
 def test_objects_far_or_behind_are_dropped_and_slots_ranked():
-    objs = [obj("vehicle", 70.0, id="far"), obj("vehicle", 20.0, 6.0, id="side"), obj("pedestrian", 8.0, id="ped"),
-            {"id": "behind", "category": "vehicle", "x": -30.0, "y": 0.0}]
+    objs = [
+        obj("vehicle", 70.0, id="far"),
+        obj("vehicle", 20.0, 6.0, id="side"),
+        obj("pedestrian", 8.0, id="ped"),
+        {"id": "behind", "category": "vehicle", "x": -30.0, "y": 0.0},
+    ]
     f = encode(scene(5.0, objs))
     assert f.slots == ["ped", "side"]  # in path first, then by distance; 70 m ahead and 30 m behind are out of range
 

@@ -25,8 +25,18 @@ from nsjax.reasoning import facts as F
 from nsjax.reasoning.scene import validate_scene
 
 CFG = rconfig.get_section()
-SLOT_PREDICATES = ("object", "in_path", "entering_path", "within_stop", "passable", "evadable", "lead", "lead_pulling_away",
-                   "headway", "side_clear")
+SLOT_PREDICATES = (
+    "object",
+    "in_path",
+    "entering_path",
+    "within_stop",
+    "passable",
+    "evadable",
+    "lead",
+    "lead_pulling_away",
+    "headway",
+    "side_clear",
+)
 
 
 def _path_points(prepared, xy: list) -> list:
@@ -60,8 +70,13 @@ def _reference_object(o: dict, path_point: tuple, v: float, c) -> dict:
         t_enter = ((y0 - hw) if left else (-hw - y1)) / speed_y
         t_exit = ((y1 + hw) if left else (hw - y0)) / speed_y
         t_arrive, t_pass = gap_x / max(v, 0.1), (gap_x + (x1 - x0) + c.ego_length) / max(v, 0.1)
-        entering = (x1 > front and t_enter <= c.entering_horizon and gap_x <= max(d_stop, v * c.entering_horizon)
-                    and t_exit >= t_arrive and t_enter <= t_pass)
+        entering = (
+            x1 > front
+            and t_enter <= c.entering_horizon
+            and gap_x <= max(d_stop, v * c.entering_horizon)
+            and t_exit >= t_arrive
+            and t_enter <= t_pass
+        )
         if entering:
             ttc = max(t_enter, min(ttc, t_arrive))
     if not in_path and not entering:
@@ -80,26 +95,42 @@ def _reference_object(o: dict, path_point: tuple, v: float, c) -> dict:
     heading = round(heading / F.HEADING_STEP) * F.HEADING_STEP
     band = x1 > rear and x0 < front + c.side_clear_length and not in_path
     return dict(
-        o=o, dist=float(np.hypot(gap_x, gap_y)), gap_x=gap_x, in_path=in_path, entering=entering, ttc=ttc,
-        t_enter=t_enter, t_exit=t_exit, d_rel=d_rel,
-        speed=speed, pos=pos, attr=attr, heading=heading + 360 if heading <= -180 else heading, closing=closing,
-        passable_left=in_path and y1 + hw <= c.nudge_max, passable_right=in_path and hw - y0 <= c.nudge_max,
+        o=o,
+        dist=float(np.hypot(gap_x, gap_y)),
+        gap_x=gap_x,
+        in_path=in_path,
+        entering=entering,
+        ttc=ttc,
+        t_enter=t_enter,
+        t_exit=t_exit,
+        d_rel=d_rel,
+        speed=speed,
+        pos=pos,
+        attr=attr,
+        heading=heading + 360 if heading <= -180 else heading,
+        closing=closing,
+        passable_left=in_path and y1 + hw <= c.nudge_max,
+        passable_right=in_path and hw - y0 <= c.nudge_max,
         # evadable: judged once `entering` is final (the crossing check below may set it)
-        shift_left=y1 + hw, shift_right=hw - y0,
+        shift_left=y1 + hw,
+        shift_right=hw - y0,
         occupies_left=band and y1 > hw and y0 < hw + c.nudge_max + 0.5,
-        occupies_right=band and -y0 > hw and -y1 < hw + c.nudge_max + 0.5)
+        occupies_right=band and -y0 > hw and -y1 < hw + c.nudge_max + 0.5,
+    )
 
 
 def _crossing_hits(refs: list, prepared, hw: float) -> list:
     """Of the entering objects, whether their footprint, moved on straight in the ego frame, overlaps the
     curved corridor laterally at the start, middle or end of the first 2 s of the predicted crossing."""
     times = [[r["t_enter"] + min(r["t_exit"] - r["t_enter"], 2.0) * f for f in F.ENTER_CHECK.tolist()] for r in refs]
-    points = _path_points(prepared, [(r["o"]["x"] + r["o"]["vx"] * t, r["o"]["y"] + r["o"]["vy"] * t)
-                                     for r, ts in zip(refs, times) for t in ts])
+    points = _path_points(
+        prepared,
+        [(r["o"]["x"] + r["o"]["vx"] * t, r["o"]["y"] + r["o"]["vy"] * t) for r, ts in zip(refs, times) for t in ts],
+    )
     out = []
     for k, r in enumerate(refs):
         o, hits = r["o"], []
-        for _, d, theta in points[k * len(F.ENTER_CHECK):(k + 1) * len(F.ENTER_CHECK)]:
+        for _, d, theta in points[k * len(F.ENTER_CHECK) : (k + 1) * len(F.ENTER_CHECK)]:
             rel = o["yaw"] - theta
             hits.append(abs(d) - 0.5 * (abs(math.sin(rel)) * o["length"] + abs(math.cos(rel)) * o["width"]) < hw)
         out.append(any(hits))
@@ -115,8 +146,11 @@ def reference_slot_facts(scene: dict, c=CFG) -> list:
     _, _, prepared = F.corridor_line(scene, c)
     v = max(scene["ego"]["speed"], 0.0)
     front = c.ego_center_x + 0.5 * c.ego_length
-    near = [o for o in scene["objects"] if front - c.ego_length - c.range_rear < o["x"] < front + c.range_front
-            and abs(o["y"]) <= c.range_lateral]
+    near = [
+        o
+        for o in scene["objects"]
+        if front - c.ego_length - c.range_rear < o["x"] < front + c.range_front and abs(o["y"]) <= c.range_lateral
+    ]
     centres = _path_points(prepared, [(o["x"], o["y"]) for o in near])
     refs = [_reference_object(o, p, v, c) for o, p in zip(near, centres)]
     crossing = [r for r in refs if r["entering"]]
@@ -125,23 +159,38 @@ def reference_slot_facts(scene: dict, c=CFG) -> list:
             r["entering"] = hit
             r["ttc"] = r["ttc"] if hit else math.inf
     for r in refs:
-        r["within_stop"] = ((r["in_path"] or r["entering"]) and (r["closing"] > c.closing_min or r["entering"])
-                            and r["gap_x"] <= r["d_rel"] + c.stop_margin)
+        r["within_stop"] = (
+            (r["in_path"] or r["entering"])
+            and (r["closing"] > c.closing_min or r["entering"])
+            and r["gap_x"] <= r["d_rel"] + c.stop_margin
+        )
     # in path first, then entering, then nearest; a stable sort keeps the scene order among ties
-    kept = sorted(refs, key=lambda r: (not r["in_path"], not r["entering"], r["dist"]))[:c.max_objects]
+    kept = sorted(refs, key=lambda r: (not r["in_path"], not r["entering"], r["dist"]))[: c.max_objects]
     lines, lead = [], None
     for slot, r in enumerate(kept, start=1):
         ttc = r["ttc"] * 10.0
         ttc = _clip(ttc, F.MAX_TTC) if ttc < F.MAX_TTC + 1 else "none"
-        lines.append(f"object({slot},{r['o']['category']},{_clip(r['dist'], F.MAX_DISTANCE)},"
-                     f"{_clip(round(r['speed']), F.MAX_SPEED)},{r['heading']},{r['pos']},{r['attr']},{ttc}).")
-        lines += [f"{name}({slot})." for key, name in (("in_path", "in_path"), ("entering", "entering_path"),
-                                                        ("within_stop", "within_stop")) if r[key]]
+        lines.append(
+            f"object({slot},{r['o']['category']},{_clip(r['dist'], F.MAX_DISTANCE)},"
+            f"{_clip(round(r['speed']), F.MAX_SPEED)},{r['heading']},{r['pos']},{r['attr']},{ttc})."
+        )
+        lines += [
+            f"{name}({slot})."
+            for key, name in (("in_path", "in_path"), ("entering", "entering_path"), ("within_stop", "within_stop"))
+            if r[key]
+        ]
         lines += [f"passable({slot},{side})." for side in F.SIDES if r[f"passable_{side}"]]
-        lines += [f"evadable({slot},{side})." for side in F.SIDES
-                  if (r["in_path"] or r["entering"]) and r[f"shift_{side}"] <= CFG.evade_max]
-        if (r["in_path"] and r["o"]["category"] in ("vehicle", "cyclist") and r["pos"] == "front"
-                and (lead is None or r["gap_x"] < lead[1]["gap_x"])):
+        lines += [
+            f"evadable({slot},{side})."
+            for side in F.SIDES
+            if (r["in_path"] or r["entering"]) and r[f"shift_{side}"] <= CFG.evade_max
+        ]
+        if (
+            r["in_path"]
+            and r["o"]["category"] in ("vehicle", "cyclist")
+            and r["pos"] == "front"
+            and (lead is None or r["gap_x"] < lead[1]["gap_x"])
+        ):
             lead = (slot, r)
     if lead is not None:
         slot, r = lead
@@ -160,11 +209,20 @@ def random_scene(rng, with_path: bool) -> dict:
     def num(x: float) -> float:
         return round(x * 2.0) / 2.0 if grid else x
 
-    objs = [{"id": f"o{i}", "category": str(rng.choice(vocab.CATEGORIES)), "x": num(rng.uniform(-25, 75)),
-             "y": num(rng.uniform(-15, 15)), "vx": num(rng.normal(0, 4)), "vy": num(rng.normal(0, 1.5)),
-             "length": num(rng.uniform(0.5, 5)), "width": num(rng.uniform(0.5, 2.5)),
-             "yaw": num(rng.uniform(-3.2, 3.2))}
-            for i in range(int(rng.integers(0, 50)))]
+    objs = [
+        {
+            "id": f"o{i}",
+            "category": str(rng.choice(vocab.CATEGORIES)),
+            "x": num(rng.uniform(-25, 75)),
+            "y": num(rng.uniform(-15, 15)),
+            "vx": num(rng.normal(0, 4)),
+            "vy": num(rng.normal(0, 1.5)),
+            "length": num(rng.uniform(0.5, 5)),
+            "width": num(rng.uniform(0.5, 2.5)),
+            "yaw": num(rng.uniform(-3.2, 3.2)),
+        }
+        for i in range(int(rng.integers(0, 50)))
+    ]
     out = {"ego": {"speed": num(rng.uniform(0, 16)), "command": str(rng.choice(vocab.COMMANDS))}, "objects": objs}
     if with_path:  # a lane centre line of slowly changing curvature, 2 m apart
         heading, pts = 0.0, [[0.0, 0.0]]

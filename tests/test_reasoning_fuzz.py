@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import random
 
-import pytest
 
 from nsjax import vocab
 from nsjax.reasoning import Reasoner
@@ -39,15 +38,74 @@ SCENES = [
 ]
 
 BODY_ATOMS = [
-    "lead(I)", "in_path(I)", "entering_path(I)", "within_stop(I)", "passable(I, left)", "side_clear(right)",
-    "ego_speed(V)", "V > 3", "V < 10", "command(left)", "current_speed(fast)", "headway(H)", "H < 15",
-    "stop_distance(D)", "D > 20", "left_lane_free", "right_lane_free", "speed_limit(L)", "limit_class(slow)",
-    "object(I, pedestrian, D, _, _, front, _, _)", "object(I, vehicle, _, S, _, _, moving, T)", "T < 30",
-    "not lead(I)", "not in_path(1)", "D + 2 < V * 3", "object(J, cyclist, _, _, _, _, _, _)", "I != J",
+    "lead(I)",
+    "in_path(I)",
+    "entering_path(I)",
+    "within_stop(I)",
+    "passable(I, left)",
+    "side_clear(right)",
+    "ego_speed(V)",
+    "V > 3",
+    "V < 10",
+    "command(left)",
+    "current_speed(fast)",
+    "headway(H)",
+    "H < 15",
+    "stop_distance(D)",
+    "D > 20",
+    "left_lane_free",
+    "right_lane_free",
+    "speed_limit(L)",
+    "limit_class(slow)",
+    "object(I, pedestrian, D, _, _, front, _, _)",
+    "object(I, vehicle, _, S, _, _, moving, T)",
+    "T < 30",
+    "not lead(I)",
+    "not in_path(1)",
+    "D + 2 < V * 3",
+    "object(J, cyclist, _, _, _, _, _, _)",
+    "I != J",
 ]
-JUNK = ["not", "..", ";", ":", "#", '"', "@f(1)", "{", "}", "|", "(", ")", ",", ".", ":-", ":~", "#script (python)",
-        "#include", "#const k=1.", "X", "_", "-", "1..3", "f(X)", "1/0", "\\", "#count{I:lead(I)}", "#sup", "%",
-        "%*", "*%", "\x00", "é", "9" * 30, "not not", "=", "!=", "suggestion(yield, zero, emergency)"]
+JUNK = [
+    "not",
+    "..",
+    ";",
+    ":",
+    "#",
+    '"',
+    "@f(1)",
+    "{",
+    "}",
+    "|",
+    "(",
+    ")",
+    ",",
+    ".",
+    ":-",
+    ":~",
+    "#script (python)",
+    "#include",
+    "#const k=1.",
+    "X",
+    "_",
+    "-",
+    "1..3",
+    "f(X)",
+    "1/0",
+    "\\",
+    "#count{I:lead(I)}",
+    "#sup",
+    "%",
+    "%*",
+    "*%",
+    "\x00",
+    "é",
+    "9" * 30,
+    "not not",
+    "=",
+    "!=",
+    "suggestion(yield, zero, emergency)",
+]
 
 
 def _generated(rng: random.Random) -> str:
@@ -64,10 +122,10 @@ def _mutated(rng: random.Random) -> str:
         if op < 0.4:
             text = text[:i] + rng.choice(JUNK) + text[i:]
         elif op < 0.7:
-            text = text[:i] + text[i + rng.randint(1, 6):]
+            text = text[:i] + text[i + rng.randint(1, 6) :]
         else:
             j = rng.randrange(len(text) + 1)
-            text = text[:i] + text[j:j + 8] + text[i:]
+            text = text[:i] + text[j : j + 8] + text[i:]
     return text
 
 
@@ -78,8 +136,11 @@ def _allowed_rank(reasoner: Reasoner, sc: dict):
     current = next((a[1] for a in facts.atoms if a[0] == "current_speed"), "normal")
     rank = lambda s: CRANK[current] if s == "current" else CRANK[s]
     limits = [CRANK[c["max_speed"]] for c in base.trace["caps"]]
-    limits += [rank(s["speed"]) for s in base.trace["suggestions"]
-               if s["source"].startswith("axiom:") and TIER[s["tier"]] <= TIER["legal"]]
+    limits += [
+        rank(s["speed"])
+        for s in base.trace["suggestions"]
+        if s["source"].startswith("axiom:") and TIER[s["tier"]] <= TIER["legal"]
+    ]
     return (min(limits) if limits else max(CRANK.values())), TIER[base.tier], rank
 
 
@@ -162,8 +223,14 @@ def test_fuzzed_rules_never_pick_a_speed_the_axioms_forbid_at_that_speed():
     reasoner = Reasoner(CFG, extractor=None)
     raised = 0
     for _ in range(200):
-        hazard = rng.choice([obj("pedestrian", rng.uniform(3, 55)), obj("cyclist", rng.uniform(3, 55), vx=rng.uniform(0, 4)),
-                             obj("vehicle", rng.uniform(3, 55)), obj("vehicle", rng.uniform(3, 55), vx=rng.uniform(1, 8))])
+        hazard = rng.choice(
+            [
+                obj("pedestrian", rng.uniform(3, 55)),
+                obj("cyclist", rng.uniform(3, 55), vx=rng.uniform(0, 4)),
+                obj("vehicle", rng.uniform(3, 55)),
+                obj("vehicle", rng.uniform(3, 55), vx=rng.uniform(1, 8)),
+            ]
+        )
         v = rng.choice([0.0, 1.5, 3.0, 4.0, 6.0, 8.3, 10.0])
         sc = scene(v, [hazard], left_lane_free=rng.random() < 0.5)
         rules = [_generated(rng) for _ in range(8)]

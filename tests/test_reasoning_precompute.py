@@ -32,7 +32,10 @@ class Head:
 
     def __init__(self, store, n):
         st = np.asarray(store.scene_tokens)
-        cut = int(np.flatnonzero(np.r_[st[1:] != st[:-1], True])[np.flatnonzero(np.r_[st[1:] != st[:-1], True]) < n][-1]) + 1
+        cut = (
+            int(np.flatnonzero(np.r_[st[1:] != st[:-1], True])[np.flatnonzero(np.r_[st[1:] != st[:-1], True]) < n][-1])
+            + 1
+        )
         self.store, self.tokens, self.scene_tokens = store, store.tokens[:cut], store.scene_tokens[:cut]
         self.path = f"{store.path}#head{cut}"
 
@@ -114,7 +117,12 @@ def test_shards_merge_into_the_same_store(head, tmp_path):
     assert not (out / "decisions.npz").exists()
     assert precompute(head, out, config=CFG, progress=False, unit_frames=30, shard=(1, 2), traces=False) is not None
     a, b = load_decisions(tmp_path / "whole"), load_decisions(out)
-    assert (a.tokens == b.tokens).all() and (a.action == b.action).all() and (a.speed == b.speed).all() and (a.tier == b.tier).all()
+    assert (
+        (a.tokens == b.tokens).all()
+        and (a.action == b.action).all()
+        and (a.speed == b.speed).all()
+        and (a.tier == b.tier).all()
+    )
 
 
 class Counting:
@@ -130,8 +138,10 @@ class Counting:
 
     def extract(self, scene, facts):
         Counting.calls += 1
-        return Extraction(rules=["suggestion(yield, creep, safety) :- lead(I), object(I, vehicle, D, _, _, _, _, _), D < 15."],
-                          source="counting")
+        return Extraction(
+            rules=["suggestion(yield, creep, safety) :- lead(I), object(I, vehicle, D, _, _, _, _, _), D < 15."],
+            source="counting",
+        )
 
 
 def test_dual_rate_and_extractor_cache(head, tmp_path):
@@ -173,7 +183,11 @@ def test_fallback_share_is_recorded_when_the_llm_is_unreachable(head, tmp_path, 
     cfg.llm.openai.model, cfg.llm.openai.max_retries = "m", 0
     manifest = precompute(head, tmp_path / "llm", config=cfg, extractor="openai", llm_every=1, progress=False)
     out = capsys.readouterr()
-    assert manifest["extractor"] == "openai" and manifest["fallback_frames"] == len(head) and manifest["fallback_share"] == 1.0
+    assert (
+        manifest["extractor"] == "openai"
+        and manifest["fallback_frames"] == len(head)
+        and manifest["fallback_share"] == 1.0
+    )
     assert f"{len(head)} frames (100.0%) fell back from openai" in out.out
     assert out.err.count("frames in a row") == 1  # the circuit opened once, and said so once
     plain = precompute(head, tmp_path / "tpl", config=CFG, progress=False)
@@ -190,8 +204,20 @@ def test_cli_precompute_with_workers(shared_data, tmp_path, capsys):
         (tmp_path / "in" / p.name).symlink_to(p)
     convert_source("scenarionet", tmp_path / "store", input_path=tmp_path / "in", progress=False)
     precompute(str(tmp_path / "store"), tmp_path / "seq", config=CFG, progress=False, traces=False, unit_frames=20)
-    rc = cli.main(["reason", "precompute", "--store", str(tmp_path / "store"), "--out", str(tmp_path / "par"), "--workers", "2",
-                   "--no-progress", "--no-traces"])
+    rc = cli.main(
+        [
+            "reason",
+            "precompute",
+            "--store",
+            str(tmp_path / "store"),
+            "--out",
+            str(tmp_path / "par"),
+            "--workers",
+            "2",
+            "--no-progress",
+            "--no-traces",
+        ]
+    )
     assert rc == 0
     assert "wrote decisions store" in capsys.readouterr().out
     a, b = load_decisions(tmp_path / "seq"), load_decisions(tmp_path / "par")

@@ -117,8 +117,18 @@ def test_report_counts_and_references():
     speed = np.array([vocab.SPEEDS.index(x) for x in ("zero", "zero", "current", "current")])
     ego = np.array([5.0, 5.0, 5.0, 0.2])
     command = np.array([vocab.COMMANDS.index(c) for c in ("straight", "straight", "left", "right")])
-    r = S.score_frames(lon=lon, lat=lat, labelled=np.ones(4, bool), action=action, speed=speed, tier=np.zeros(4, int),
-                       ego_speed=ego, command=command, reasoning_config=CFG, winners=["a", "b", "a", "c"])
+    r = S.score_frames(
+        lon=lon,
+        lat=lat,
+        labelled=np.ones(4, bool),
+        action=action,
+        speed=speed,
+        tier=np.zeros(4, int),
+        ego_speed=ego,
+        command=command,
+        reasoning_config=CFG,
+        winners=["a", "b", "a", "c"],
+    )
     e = r["engine"]
     # engine lon: stop, stop, keep, stop (current at 0.2 m/s): right on frames 0 and 2
     assert e["lon"]["accuracy"] == 0.5
@@ -126,12 +136,25 @@ def test_report_counts_and_references():
     assert e["lon"]["macro_recall"] == pytest.approx(0.5)
     assert e["false_stops"] == 2 and e["misses"] == 0  # frames 1 (keep) and 3 (accelerate) got stop
     assert e["emergency_stops"] == 1 and e["emergency_stops_driver_kept_or_accelerated"] == 0
-    assert e["lon"]["confusion"]["rows_driver_cols_predicted"] == [[1, 0, 0, 0], [0, 0, 0, 0], [1, 0, 1, 0], [1, 0, 0, 0]]
+    assert e["lon"]["confusion"]["rows_driver_cols_predicted"] == [
+        [1, 0, 0, 0],
+        [0, 0, 0, 0],
+        [1, 0, 1, 0],
+        [1, 0, 0, 0],
+    ]
     assert e["lat"]["accuracy"] == 1.0
     keep = r["references"]["keep_speed"]["lon"]  # keep / keep / keep / stop (0.2 m/s): right on frames 1 and 2
     assert keep["accuracy"] == 0.5
-    assert r["references"]["follow_command"]["lat"]["accuracy"] == 0.75  # straight, straight, left, right vs the driver's straight, straight, left, straight
-    assert r["per_winner"]["a"] == {"frames": 2, "lon_accuracy": 1.0, "lat_accuracy": 1.0, "false_stops": 0, "misses": 0}
+    assert (
+        r["references"]["follow_command"]["lat"]["accuracy"] == 0.75
+    )  # straight, straight, left, right vs the driver's straight, straight, left, straight
+    assert r["per_winner"]["a"] == {
+        "frames": 2,
+        "lon_accuracy": 1.0,
+        "lat_accuracy": 1.0,
+        "false_stops": 0,
+        "misses": 0,
+    }
 
 
 def test_future_times_use_real_timestamps_within_a_scene():

@@ -41,8 +41,11 @@ def axioms_bound(reasoner, s: dict, speed: float) -> int:
     """The lowest speed rank the axioms allow with the ego of scene `s` driving at `speed` (no rules)."""
     at = dict(s, ego=dict(s["ego"], speed=speed))
     trace = reasoner.decide(at).trace
-    ranks = [_rank(g["speed"], speed) for g in trace["suggestions"]
-             if g["source"].startswith("axiom:") and g["tier"] in BOUNDING_TIERS]
+    ranks = [
+        _rank(g["speed"], speed)
+        for g in trace["suggestions"]
+        if g["source"].startswith("axiom:") and g["tier"] in BOUNDING_TIERS
+    ]
     ranks += [RANK[c["max_speed"]] for c in trace["caps"]]
     return min(ranks, default=len(F.SPEED_CLASSES))
 

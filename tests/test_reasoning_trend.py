@@ -100,8 +100,12 @@ def test_trend_never_overrides_safety(axioms_only):
 
 def test_every_emitted_predicate_is_in_the_rule_vocabulary():
     # every predicate the encoder emits (object/8 as its o_* parts) is declared for rules and validated
-    s = with_accel(scene(10.0, [obj("vehicle", 8.0, vx=14.0), obj("traffic_cone", 30.0, 0.9)], speed_limit=12.0,
-                         left_lane_free=True), -2.0)
+    s = with_accel(
+        scene(
+            10.0, [obj("vehicle", 8.0, vx=14.0), obj("traffic_cone", 30.0, 0.9)], speed_limit=12.0, left_lane_free=True
+        ),
+        -2.0,
+    )
     # 20 m straight (the lead stays in the path), then a left bend of R = 8 m (10 m/s: 12.5 m/s^2 > 3: sharp)
     bend = [[20.0 + 8.0 * math.sin(k / 8), 8.0 * (1 - math.cos(k / 8))] for k in range(2, 12, 2)]
     s["path"] = {"points": [[2.0 * i, 0.0] for i in range(11)] + bend}

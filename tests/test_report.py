@@ -60,8 +60,9 @@ def test_sim_page_beside_a_reference_run(mini_store, tmp_path, driver):
     """stand-still beside log-replay on 2 real scenes: both in the mean table, stills per scene, EP flagged."""
     store = str(mini_store)
     run_cli(["sim", "--store", store, "--policy", "log-replay", "--scenes", "2", "--out", str(tmp_path / "log-replay")])
-    out = run_cli(["sim", "--store", store, "--policy", "stand-still", "--scenes", "2",
-                   "--out", str(tmp_path / "still")])
+    out = run_cli(
+        ["sim", "--store", store, "--policy", "stand-still", "--scenes", "2", "--out", str(tmp_path / "still")]
+    )
     page = tmp_path / "still" / "index.html"
     assert f"wrote {page}" in out
     state = browser.load(driver, page)
@@ -90,8 +91,21 @@ def test_sim_page_of_the_planner_has_its_decision_timeline(mini_store, tmp_path,
     workdir = trained_run(tmp_path_factory)
     argv = tiny_args(workdir)
     out = tmp_path / "planner"
-    run_cli(["sim", "--store", str(mini_store), "--policy", "planner", "--scenes", "1", *argv[:4], "--out", str(out),
-             *argv[4:]])
+    run_cli(
+        [
+            "sim",
+            "--store",
+            str(mini_store),
+            "--policy",
+            "planner",
+            "--scenes",
+            "1",
+            *argv[:4],
+            "--out",
+            str(out),
+            *argv[4:],
+        ]
+    )
     state = browser.load(driver, out / "index.html")
     assert_renders(state, images=1)
     m = json.loads((out / "metrics.json").read_text())
@@ -112,8 +126,16 @@ def test_sim_page_animates_a_collision_and_marks_it(tmp_path, driver):
     rollout.decisions = ["keep_lane/normal (efficiency: axiom:cruise) [learned]"] * len(rollout.plans)
     entry = metrics.score_scene(scene, rollout)
     assert entry["first_at_fault_collision_s"] is not None
-    report = results.sim_report([scene], [rollout], policy="constant-velocity", store="hand-built <scene>", reactive=False,
-                                polygons_given=False, perception=None, wall_seconds=1.0).to_json()
+    report = results.sim_report(
+        [scene],
+        [rollout],
+        policy="constant-velocity",
+        store="hand-built <scene>",
+        reactive=False,
+        polygons_given=False,
+        perception=None,
+        wall_seconds=1.0,
+    ).to_json()
     animate.save_gif(scene, rollout, tmp_path / "gifs" / f"{scene.scene_token}.gif", dpi=30)
     page = report_sim.write_sim_report(tmp_path, report, scenes=[scene], rollouts=[rollout])
     state = browser.load(driver, page)
@@ -157,10 +179,23 @@ def test_eval_page_shows_the_worst_and_colliding_frames(tmp_path_factory, driver
 def test_escaping_and_bad_input_name_the_file_and_field(tmp_path):
     assert H.esc('<script>"x"</script>') == "&lt;script&gt;&quot;x&quot;&lt;/script&gt;"
     assert H.href("gifs/a b#<c>.gif") == "gifs/a%20b%23%3Cc%3E.gif"
-    good = {"policy": "p", "store": "s", "reactive": False, "scenes": 1, "score": 1.0,
-            **{k: 1.0 for k in report_sim.SUBSCORES},
-            "per_scene": [{"scene_token": "<t>", "score": 1.0, **{k: 1.0 for k in report_sim.SUBSCORES},
-                           "simulated_seconds": 1.0, "first_at_fault_collision_s": None}]}
+    good = {
+        "policy": "p",
+        "store": "s",
+        "reactive": False,
+        "scenes": 1,
+        "score": 1.0,
+        **{k: 1.0 for k in report_sim.SUBSCORES},
+        "per_scene": [
+            {
+                "scene_token": "<t>",
+                "score": 1.0,
+                **{k: 1.0 for k in report_sim.SUBSCORES},
+                "simulated_seconds": 1.0,
+                "first_at_fault_collision_s": None,
+            }
+        ],
+    }
     page = report_sim.sim_page(good, references=[], media={}, where="m.json")
     assert "<t>" not in page and "&lt;t&gt;" in page
     bad = {**good, "per_scene": [{k: v for k, v in good["per_scene"][0].items() if k != "ego_progress"}]}
@@ -174,19 +209,32 @@ def test_escaping_and_bad_input_name_the_file_and_field(tmp_path):
     with pytest.raises(H.ReportInputError, match=r"broken/metrics\.json: field 'score' missing"):
         report_sim.reference_runs(tmp_path / "this")
     with pytest.raises(H.ReportInputError, match=r"m\.json: per_step: field 'tpc' missing"):
-        report_eval.check_metrics({**{f"{k}_{h}": 0.0 for k in ("l2", "col", "tpc") for h in report_eval.HORIZONS},
-                                   "per_step": {"time_s": [], "l2": [], "col": []}, "provenance": {}}, "m.json")
+        report_eval.check_metrics(
+            {
+                **{f"{k}_{h}": 0.0 for k in ("l2", "col", "tpc") for h in report_eval.HORIZONS},
+                "per_step": {"time_s": [], "l2": [], "col": []},
+                "provenance": {},
+            },
+            "m.json",
+        )
 
 
 def test_failing_subscore_and_frame_selection():
     base = {k: 1.0 for k in report_sim.SUBSCORES}
     assert report_sim.failing_subscore(base) is None
     assert report_sim.failing_subscore({**base, "ego_progress": 0.5, "comfort": 0.0}) == "ego_progress"  # 2.5 > 2
-    assert report_sim.failing_subscore({**base, "drivable_area_compliance": 0.0, "ego_progress": 0.0}) == \
-        "drivable_area_compliance"
+    assert (
+        report_sim.failing_subscore({**base, "drivable_area_compliance": 0.0, "ego_progress": 0.0})
+        == "drivable_area_compliance"
+    )
     assert report_sim.failing_subscore({**base, "drivable_area_compliance": None}) is None
     assert report_sim.parse_decision("stop/zero (safety: axiom:a1) [pdm 3]") == {
-        "action": "stop", "speed": "zero", "tier": "safety", "source": "axiom:a1", "plan": "pdm 3"}
+        "action": "stop",
+        "speed": "zero",
+        "tier": "safety",
+        "source": "axiom:a1",
+        "plan": "pdm 3",
+    }
     assert report_sim.parse_decision("keep_lane/current (comfort) [learned]")["source"] is None
     l2 = np.array([[1.0, 2.0], [5.0, np.nan], [np.nan, np.nan], [0.1, 0.1]])
     collided = np.array([[False, False], [False, False], [False, False], [False, True]])

@@ -127,14 +127,19 @@ def test_packed_rows_give_the_padded_loss_and_gradients_under_jit(groups, dropou
     n_agents, n_polys = s.agents.valid.sum(-1), s.map.valid.any(-1).sum(-1)
     tokens = (1 + n_agents + n_polys).reshape(groups, -1).sum(-1).max()
     grid = 1 + s.agents.valid.shape[1] + s.map.valid.shape[1]
-    cap = types.RowCapacity(groups=groups, tokens=int(tokens) + 1, polylines=int(n_polys.reshape(groups, -1).sum(-1).max()))
+    cap = types.RowCapacity(
+        groups=groups, tokens=int(tokens) + 1, polylines=int(n_polys.reshape(groups, -1).sum(-1).max())
+    )
     assert cap.tokens * groups < 0.8 * len(n_agents) * grid  # the padding really is cut
     want, want_grads = _loss_and_grads(config, batch, None, deterministic=deterministic)
     got, got_grads = _loss_and_grads(config, batch, cap, deterministic=deterministic)
     np.testing.assert_allclose(float(got), float(want), rtol=1e-5)
     scale = max(float(jnp.max(jnp.abs(g))) for g in jax.tree.leaves(want_grads))
-    jax.tree.map(lambda x, y: np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-4, atol=1e-6 * scale),
-                 got_grads, want_grads)
+    jax.tree.map(
+        lambda x, y: np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-4, atol=1e-6 * scale),
+        got_grads,
+        want_grads,
+    )
 
 
 class _Store:
@@ -154,8 +159,10 @@ def _counted_batch(agents_per_sample, polys_per_sample, *, a: int = 5, p: int = 
     """Samples (A = a <= 5, P = p <= 4) whose first agents / polylines are the valid ones, as many as given."""
     b = len(agents_per_sample)
     s = random_sample(0, (b,))
-    s = s.replace(agents=jax.tree.map(lambda x: np.asarray(x)[:, :a], s.agents),
-                  map=jax.tree.map(lambda x: np.asarray(x)[:, :p], s.map))
+    s = s.replace(
+        agents=jax.tree.map(lambda x: np.asarray(x)[:, :a], s.agents),
+        map=jax.tree.map(lambda x: np.asarray(x)[:, :p], s.map),
+    )
     agents_valid = np.arange(a)[None, :] < np.asarray(agents_per_sample)[:, None]
     points_valid = np.zeros((b, p, 3), bool)
     points_valid[..., 0] = np.arange(p)[None, :] < np.asarray(polys_per_sample)[:, None]
@@ -180,5 +187,7 @@ def test_a_batch_gets_the_capacity_only_where_every_group_fits():
     assert packing.row_capacity(_counted_batch([3, 3, 0, 0], [1, 2, 1, 1]), fitted) is None  # group 0: 11 tokens
     assert packing.row_capacity(_counted_batch([0, 0, 0, 0], [3, 3, 0, 0]), fitted) is None  # group 0: 6 polylines
     assert packing.row_capacity(_counted_batch([1, 2, 3, 0], [1, 2, 1, 1]), None) is None
-    small = packing.row_capacity(_counted_batch([1, 1], [1, 1], a=1, p=2), types.RowCapacity(groups=1, tokens=9, polylines=9))
+    small = packing.row_capacity(
+        _counted_batch([1, 1], [1, 1], a=1, p=2), types.RowCapacity(groups=1, tokens=9, polylines=9)
+    )
     assert small == types.RowCapacity(groups=1, tokens=8, polylines=4)  # cut to the grid: 2 * (1 + 1 + 2), 2 * 2

@@ -15,7 +15,9 @@ from nsjax.train import loop
 from nsjax.workdir.config import check_config
 
 
-@pytest.mark.parametrize("backend, on", [("cpu", True), ("gpu", False), ("cuda", False), ("rocm", False), ("tpu", False)])
+@pytest.mark.parametrize(
+    "backend, on", [("cpu", True), ("gpu", False), ("cuda", False), ("rocm", False), ("tpu", False)]
+)
 def test_auto_is_on_for_the_cpu_and_off_on_accelerators(backend, on):
     assert runtime_config.resolve("auto", backend) is on
 
@@ -67,24 +69,30 @@ def test_a_setting_other_than_auto_on_off_fails_naming_the_key():
         config_lib.apply_overrides(configs.default(), ["runtime.huge_pages=True"])  # a bool, not a setting
 
 
-@pytest.mark.parametrize("environ, plugins, backend", [
-    ({}, [], "cpu"),
-    ({"JAX_PLATFORMS": "cpu"}, ["xla_cuda12"], "cpu"),  # JAX_PLATFORMS wins over what is installed
-    ({"JAX_PLATFORMS": "cuda,cpu"}, [], "cuda"),
-    ({}, ["xla_cuda12"], "gpu"),
-    ({}, ["xla_rocm"], "gpu"),
-    ({}, ["libtpu"], "tpu"),
-])
+@pytest.mark.parametrize(
+    "environ, plugins, backend",
+    [
+        ({}, [], "cpu"),
+        ({"JAX_PLATFORMS": "cpu"}, ["xla_cuda12"], "cpu"),  # JAX_PLATFORMS wins over what is installed
+        ({"JAX_PLATFORMS": "cuda,cpu"}, [], "cuda"),
+        ({}, ["xla_cuda12"], "gpu"),
+        ({}, ["xla_rocm"], "gpu"),
+        ({}, ["libtpu"], "tpu"),
+    ],
+)
 def test_huge_pages_read_the_backend_before_jax_starts(environ, plugins, backend):
     assert host_memory.backend_before_start(environ, plugins) == backend
 
 
-@pytest.mark.parametrize("argv, setting", [
-    (["train", "--config", "c.py", "train.num_steps=2"], "auto"),
-    (["train", "runtime.huge_pages=off"], "off"),
-    (["train", "--config.runtime.huge_pages=on"], "on"),
-    (["train", "runtime.huge_pages=maybe"], "auto"),  # not a setting: the config check names it later
-])
+@pytest.mark.parametrize(
+    "argv, setting",
+    [
+        (["train", "--config", "c.py", "train.num_steps=2"], "auto"),
+        (["train", "runtime.huge_pages=off"], "off"),
+        (["train", "--config.runtime.huge_pages=on"], "on"),
+        (["train", "runtime.huge_pages=maybe"], "auto"),  # not a setting: the config check names it later
+    ],
+)
 def test_the_cli_reads_huge_pages_from_the_command_line(argv, setting):
     assert cli.huge_pages_setting(argv) == setting
 

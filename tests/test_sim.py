@@ -34,7 +34,9 @@ def mini_scores(mini):
     return out
 
 
-def straight_scene(*, speed=10.0, keyframes=16, parked_at=None, with_map=True, yaw=0.0, follower_at=None) -> world.LoggedScene:
+def straight_scene(
+    *, speed=10.0, keyframes=16, parked_at=None, with_map=True, yaw=0.0, follower_at=None
+) -> world.LoggedScene:
     """A logged ego driving along +x at `speed` on a straight lane (centre line y = 0), optionally a
     parked car centred at (parked_at, 0) or a car following the ego at its speed from (follower_at, 0),
     through the real conversion path (scene_records)."""
@@ -44,15 +46,32 @@ def straight_scene(*, speed=10.0, keyframes=16, parked_at=None, with_map=True, y
     if parked_at is not None or follower_at is not None:
         moving = follower_at is not None
         x = follower_at + speed * t if moving else np.full(keyframes, parked_at)
-        boxes = dict(box_frame=np.arange(keyframes), box_xy=np.stack([x, np.zeros(keyframes)], axis=-1),
-                     box_size=np.tile([4.5, 1.9], (keyframes, 1)), box_yaw=np.zeros(keyframes),
-                     box_velocity=np.tile([speed if moving else 0.0, 0.0], (keyframes, 1)),
-                     box_category=np.zeros(keyframes, np.int32), box_lidar_points=np.full(keyframes, 100, np.int32))
-    lane = MapChunks.from_polylines([("lane_centerline", np.array([[-50.0, 0.0], [speed * t[-1] + 100.0, 0.0]]))],
-                                    points_per_polyline=20, chunk_length=20.0)
-    log = SceneLog(scene_token="synthetic", scene_name="synthetic", source="test", sample_tokens=[f"s-{k}" for k in range(keyframes)],
-                   timestamps=t, ego_xy=xy, ego_yaw=np.full(keyframes, yaw), ego_status=np.tile([speed, 0.0, 0.0], (keyframes, 1)),
-                   map=lane if with_map else None, **boxes)
+        boxes = dict(
+            box_frame=np.arange(keyframes),
+            box_xy=np.stack([x, np.zeros(keyframes)], axis=-1),
+            box_size=np.tile([4.5, 1.9], (keyframes, 1)),
+            box_yaw=np.zeros(keyframes),
+            box_velocity=np.tile([speed if moving else 0.0, 0.0], (keyframes, 1)),
+            box_category=np.zeros(keyframes, np.int32),
+            box_lidar_points=np.full(keyframes, 100, np.int32),
+        )
+    lane = MapChunks.from_polylines(
+        [("lane_centerline", np.array([[-50.0, 0.0], [speed * t[-1] + 100.0, 0.0]]))],
+        points_per_polyline=20,
+        chunk_length=20.0,
+    )
+    log = SceneLog(
+        scene_token="synthetic",
+        scene_name="synthetic",
+        source="test",
+        sample_tokens=[f"s-{k}" for k in range(keyframes)],
+        timestamps=t,
+        ego_xy=xy,
+        ego_yaw=np.full(keyframes, yaw),
+        ego_status=np.tile([speed, 0.0, 0.0], (keyframes, 1)),
+        map=lane if with_map else None,
+        **boxes,
+    )
     return world.logged_scene(scene_records(log, 0, Shapes()), where="test")
 
 
@@ -71,7 +90,10 @@ def test_log_replay_on_every_mini_scene(mini_scores):
     for s in uncomfortable:
         ext = s["comfort_extremes"]
         assert ext["max_lon_accel"] < 2.6 and all(
-            ext[k] <= metrics.COMFORT_BOUNDS[k] for k in metrics.COMFORT_BOUNDS if k not in ("min_lon_accel", "max_lon_accel"))
+            ext[k] <= metrics.COMFORT_BOUNDS[k]
+            for k in metrics.COMFORT_BOUNDS
+            if k not in ("min_lon_accel", "max_lon_accel")
+        )
 
 
 def test_scenarionet_track_end_is_not_simulated(mini):
@@ -91,12 +113,21 @@ def test_scenarionet_track_end_is_not_simulated(mini):
 
 def test_track_end_artifact_rule_on_hand_built_records():
     def rec(x, speed):
-        return {"ego_pose": np.array([x, 0.0, 0.0]), "ego_state.valid": True, "ego_state.speed": speed,
-                "future.valid": np.ones(6, bool)}
+        return {
+            "ego_pose": np.array([x, 0.0, 0.0]),
+            "ego_state.valid": True,
+            "ego_state.speed": speed,
+            "future.valid": np.ones(6, bool),
+        }
+
     moving = [rec(4.0 * k, 8.0) for k in range(5)] + [rec(18.0, 0.0)]  # 2 m in 0.5 s, logged speed 0
     assert world.track_end_artifacts(moving) == 1
     kept = world.without_trailing(moving, 1)
-    assert len(kept) == 5 and kept[-1]["future.valid"].sum() == 0 and kept[-2]["future.valid"].tolist() == [True] + [False] * 5
+    assert (
+        len(kept) == 5
+        and kept[-1]["future.valid"].sum() == 0
+        and kept[-2]["future.valid"].tolist() == [True] + [False] * 5
+    )
     parked = [rec(0.0, 0.0) for _ in range(6)]  # a stopped log ends stopped: nothing to cut
     assert world.track_end_artifacts(parked) == 0
     stops = [rec(4.0 * k, 8.0) for k in range(5)] + [rec(16.0, 0.0)]  # a real stop: no displacement
@@ -105,8 +136,11 @@ def test_track_end_artifact_rule_on_hand_built_records():
 
 def test_connector_takes_the_width_of_its_lanes():
     """A 6 m wide outlined lane leads into a connector (centre line only): the connector is 6 m wide too."""
-    lane = {"type": "LANE_SURFACE_STREET", "polyline": np.array([[0.0, 0.0], [10.0, 0.0], [20.0, 0.0]]),
-            "polygon": np.array([[0.0, -3.0], [20.0, -3.0], [20.0, 3.0], [0.0, 3.0]])}
+    lane = {
+        "type": "LANE_SURFACE_STREET",
+        "polyline": np.array([[0.0, 0.0], [10.0, 0.0], [20.0, 0.0]]),
+        "polygon": np.array([[0.0, -3.0], [20.0, -3.0], [20.0, 3.0], [0.0, 3.0]]),
+    }
     connector = {"type": "LANE_SURFACE_STREET", "polyline": np.array([[20.0, 0.0], [30.0, 0.0], [40.0, 0.0]])}
     far = {"type": "LANE_SURFACE_STREET", "polyline": np.array([[50.0, 0.0], [60.0, 0.0]])}
     out = world.connector_surfaces({"map_features": {"a": lane, "b": connector, "c": far}})
@@ -126,8 +160,12 @@ def test_log_replay_tracks_the_log(mini, mini_scores):
     _, scenes = mini
     rollouts, _ = mini_scores["log-replay"]
     for scene, r in zip(scenes, rollouts):
-        err = np.linalg.norm(r.ego[::dynamics.SUBSTEPS, :2] - scene.ego_pose[r.start : r.stop + 1, :2], axis=-1)
-        assert err.mean() < 0.15 and err.max() < 0.5, (scene.scene_token, err.mean(), err.max())  # measured <= 0.12 / 0.26 m
+        err = np.linalg.norm(r.ego[:: dynamics.SUBSTEPS, :2] - scene.ego_pose[r.start : r.stop + 1, :2], axis=-1)
+        assert err.mean() < 0.15 and err.max() < 0.5, (
+            scene.scene_token,
+            err.mean(),
+            err.max(),
+        )  # measured <= 0.12 / 0.26 m
 
 
 def test_stand_still_makes_no_progress(mini_scores):
@@ -160,7 +198,9 @@ def test_driving_into_a_parked_car_collides():
 
 def test_hit_from_behind_is_not_at_fault():
     ego = np.array([[0.0, 0.0, 5.0, 0.0]])
-    behind = np.array([[[-3.5, 0.0, 4.5, 1.9, 0.0]]])  # its front (-1.25 m) overlaps the ego box rear edge (0.5 - 2.042 m)
+    behind = np.array(
+        [[[-3.5, 0.0, 4.5, 1.9, 0.0]]]
+    )  # its front (-1.25 m) overlaps the ego box rear edge (0.5 - 2.042 m)
     ahead = np.array([[[4.5, 0.0, 4.5, 1.9, 0.0]]])
     cat = np.zeros((1, 1), np.int32)
     for boxes, expect in ((behind, 1.0), (ahead, 0.0)):
@@ -230,14 +270,41 @@ def test_tracker_matches_a_constant_acceleration_plan():
 
 def test_cli_writes_metrics_and_refuses_bad_input(mini, tmp_path, capsys):
     path, _ = mini
-    assert cli.main(["sim", "--store", str(path), "--policy", "constant-velocity", "--scenes", "2", "--out", str(tmp_path / "o")]) == 0
+    assert (
+        cli.main(
+            [
+                "sim",
+                "--store",
+                str(path),
+                "--policy",
+                "constant-velocity",
+                "--scenes",
+                "2",
+                "--out",
+                str(tmp_path / "o"),
+            ]
+        )
+        == 0
+    )
     m = json.loads((tmp_path / "o" / "metrics.json").read_text())
-    for k in ("scenes", "score", "no_at_fault_collision", "drivable_area_compliance", "ego_progress", "time_to_collision",
-              "comfort", "per_scene"):
+    for k in (
+        "scenes",
+        "score",
+        "no_at_fault_collision",
+        "drivable_area_compliance",
+        "ego_progress",
+        "time_to_collision",
+        "comfort",
+        "per_scene",
+    ):
         assert k in m
     assert m["scenes"] == 2 and len(m["per_scene"]) == 2
     assert m["score"] == pytest.approx(np.mean([s["score"] for s in m["per_scene"]]))
-    assert sorted(p.name for p in (tmp_path / "o").iterdir()) == ["index.html", "metrics.json", "stills"]  # no temporary left
+    assert sorted(p.name for p in (tmp_path / "o").iterdir()) == [
+        "index.html",
+        "metrics.json",
+        "stills",
+    ]  # no temporary left
     capsys.readouterr()
     assert cli.main(["sim", "--store", str(path), "--policy", "nope", "--out", str(tmp_path / "x")]) == 2
     err = capsys.readouterr().err.strip()
@@ -248,7 +315,10 @@ def test_cli_writes_metrics_and_refuses_bad_input(mini, tmp_path, capsys):
     assert "manifest.json missing" in capsys.readouterr().err
     assert cli.main(["sim", "--store", str(path), "--policy", "planner", "--out", str(tmp_path / "x")]) == 2
     assert "needs --config" in capsys.readouterr().err
-    assert cli.main(["sim", "--store", str(path), "--policy", "log-replay", "--scenes", "0", "--out", str(tmp_path / "x")]) == 2
+    assert (
+        cli.main(["sim", "--store", str(path), "--policy", "log-replay", "--scenes", "0", "--out", str(tmp_path / "x")])
+        == 2
+    )
     assert "--scenes 0" in capsys.readouterr().err
     assert not (tmp_path / "x").exists()  # refused before anything was written
 
@@ -256,13 +326,30 @@ def test_cli_writes_metrics_and_refuses_bad_input(mini, tmp_path, capsys):
 def test_lane_polygons_of_some_scenes_are_reported_per_scene(mini, shared_data, tmp_path, capsys):
     path, scenes = mini
     one = sorted((shared_data / "nuscenes-mini-scenarionet").glob("*.pkl"))[0]  # a single scene's pickle
-    rc = cli.main(["sim", "--store", str(path), "--policy", "stand-still", "--scenes", "3", "--lane-polygons", str(one),
-                   "--out", str(tmp_path / "o")])
+    rc = cli.main(
+        [
+            "sim",
+            "--store",
+            str(path),
+            "--policy",
+            "stand-still",
+            "--scenes",
+            "3",
+            "--lane-polygons",
+            str(one),
+            "--out",
+            str(tmp_path / "o"),
+        ]
+    )
     err = capsys.readouterr().err
     assert rc == 0 and "outlines 1 of 3 scenes" in err
     m = json.loads((tmp_path / "o" / "metrics.json").read_text())
     assert m["drivable_area"].startswith("lane polygons + centre lines buffered by 2 m on 1 of 3 scenes")
-    assert sorted(e["drivable_area"] for e in m["per_scene"]) == ["centre lines", "centre lines", "lane polygons + centre lines"]
+    assert sorted(e["drivable_area"] for e in m["per_scene"]) == [
+        "centre lines",
+        "centre lines",
+        "lane polygons + centre lines",
+    ]
 
 
 def test_planner_in_the_loop(mini, tmp_path_factory):
@@ -343,15 +430,23 @@ class Cautious:
         for r in records:
             v = float(r["ego_state.speed"])
             xy, ok = np.asarray(r["agents.boxes.center"]), np.array(r["agents.valid"], bool)
-            ok &= np.isin(np.asarray(r["agents.category"]), [vocab.code("category", "vehicle"), vocab.code("category", "pedestrian")])
+            ok &= np.isin(
+                np.asarray(r["agents.category"]),
+                [vocab.code("category", "vehicle"), vocab.code("category", "pedestrian")],
+            )
             ahead = ok & (xy[:, 0] > 0) & (xy[:, 0] < 3 * v + 10) & (np.abs(xy[:, 1]) < 2.0)
             plans.append(np.zeros((len(t), 2)) if ahead.any() else np.stack([v * t, np.zeros_like(t)], axis=-1))
         return np.stack(plans), [None] * len(records)
 
 
 def sim_perception(preset, overrides=(), seed=0, threshold=0.3):
-    return sim_perception_lib.SimPerception(sim_perception_lib.noise_model(preset, overrides), seed=seed, score_threshold=threshold,
-                                            agent_range=60.0, preset=preset)
+    return sim_perception_lib.SimPerception(
+        sim_perception_lib.noise_model(preset, overrides),
+        seed=seed,
+        score_threshold=threshold,
+        agent_range=60.0,
+        preset=preset,
+    )
 
 
 def assert_same_rollouts(a, b):
@@ -369,19 +464,24 @@ def test_gt_perception_reproduces_the_closed_loop_exactly(mini, tmp_path_factory
 
     path, scenes = mini
     workdir = trained_run(tmp_path_factory)
-    planner = policies.make_policy("planner", config=tiny_config(workdir), workdir=workdir,
-                                   store_shapes=store.open_store(path).manifest["shapes"])
+    planner = policies.make_policy(
+        "planner", config=tiny_config(workdir), workdir=workdir, store_shapes=store.open_store(path).manifest["shapes"]
+    )
     true, seen = Recording(planner), Recording(planner)
     a = loop.simulate(scenes[:2], true)
     b = loop.simulate(scenes[:2], seen, perception=sim_perception("none"))
     assert_same_rollouts(a, b)
-    assert [metrics.score_scene(s, r) for s, r in zip(scenes, a)] == [metrics.score_scene(s, r) for s, r in zip(scenes, b)]
+    assert [metrics.score_scene(s, r) for s, r in zip(scenes, a)] == [
+        metrics.score_scene(s, r) for s, r in zip(scenes, b)
+    ]
     for step_true, step_seen in zip(true.seen, seen.seen, strict=True):
         for r, p in zip(step_true, step_seen):
             for k, v in r.items():
                 np.testing.assert_array_equal(p[k], v, err_msg=k)
     # and with the reference policy whose plan reads the agents
-    assert_same_rollouts(loop.simulate(scenes[:3], Cautious()), loop.simulate(scenes[:3], Cautious(), perception=sim_perception("none")))
+    assert_same_rollouts(
+        loop.simulate(scenes[:3], Cautious()), loop.simulate(scenes[:3], Cautious(), perception=sim_perception("none"))
+    )
 
 
 def test_same_perception_seed_same_closed_loop(mini):
@@ -391,7 +491,10 @@ def test_same_perception_seed_same_closed_loop(mini):
         rec = Recording(Cautious())
         runs.append((loop.simulate(scenes[:3], rec, perception=sim_perception("heavy", seed=seed)), rec))
     assert_same_rollouts(runs[0][0], runs[1][0])
-    agents = [[np.concatenate([r["agents.boxes.center"][r["agents.valid"]] for r in step]) for step in rec.seen] for _, rec in runs]
+    agents = [
+        [np.concatenate([r["agents.boxes.center"][r["agents.valid"]] for r in step]) for step in rec.seen]
+        for _, rec in runs
+    ]
     for x, y in zip(agents[0], agents[1], strict=True):
         np.testing.assert_array_equal(x, y)
     assert any(x.shape != z.shape or not np.array_equal(x, z) for x, z in zip(agents[0], agents[2]))
@@ -400,7 +503,9 @@ def test_same_perception_seed_same_closed_loop(mini):
     loop.simulate(scenes[1:2], alone, perception=sim_perception("heavy", seed=0))
     for step, (both, single) in enumerate(zip(runs[0][1].seen, alone.seen)):
         np.testing.assert_array_equal(both[1]["agents.valid"], single[0]["agents.valid"], err_msg=f"step {step}")
-        np.testing.assert_allclose(both[1]["agents.boxes.center"], single[0]["agents.boxes.center"], atol=1e-4, err_msg=f"step {step}")
+        np.testing.assert_allclose(
+            both[1]["agents.boxes.center"], single[0]["agents.boxes.center"], atol=1e-4, err_msg=f"step {step}"
+        )
 
 
 def test_heavy_perception_changes_what_the_policy_sees_not_what_is_scored(mini):
@@ -414,7 +519,9 @@ def test_heavy_perception_changes_what_the_policy_sees_not_what_is_scored(mini):
     a = loop.simulate(scenes[:3], true)
     b = loop.simulate(scenes[:3], seen, perception=perception)
     assert_same_rollouts(a, b)
-    assert [metrics.score_scene(s, r) for s, r in zip(scenes, a)] == [metrics.score_scene(s, r) for s, r in zip(scenes, b)]
+    assert [metrics.score_scene(s, r) for s, r in zip(scenes, a)] == [
+        metrics.score_scene(s, r) for s, r in zip(scenes, b)
+    ]
     for s, boxes in zip(scenes, before):
         np.testing.assert_array_equal(s.agent_boxes, boxes)
     changed, perceived = 0, 0
@@ -426,8 +533,12 @@ def test_heavy_perception_changes_what_the_policy_sees_not_what_is_scored(mini):
             if n >= rollout.stop - rollout.start:  # the scene has ended: its plan is discarded, its sample the true one
                 continue
             perceived += 1
-            changed += int(r["agents.valid"].sum() != p["agents.valid"].sum()
-                           or not np.array_equal(r["agents.boxes.center"][r["agents.valid"]], p["agents.boxes.center"][p["agents.valid"]]))
+            changed += int(
+                r["agents.valid"].sum() != p["agents.valid"].sum()
+                or not np.array_equal(
+                    r["agents.boxes.center"][r["agents.valid"]], p["agents.boxes.center"][p["agents.valid"]]
+                )
+            )
     assert changed == perceived > 90
     c = perception.counts
     assert c.missed > 0.3 * c.true_agents and c.false_positives > 0 and c.seen < c.true_agents
@@ -449,7 +560,9 @@ def test_perception_noise_grows_with_range_from_the_simulated_ego(mini):
     the range from the simulated ego, have std 0.02 per axis."""
     _, scenes = mini
     true, seen = Recording(policies.make_policy("log-replay")), Recording(policies.make_policy("log-replay"))
-    rollouts = loop.simulate(scenes[:3], true)  # log replay: the same path with and without perception, so the samples pair up
+    rollouts = loop.simulate(
+        scenes[:3], true
+    )  # log replay: the same path with and without perception, so the samples pair up
     loop.simulate(scenes[:3], seen, perception=sim_perception("none", ["pos_std_per_m=0.02"]))
     ratios = []
     for n, (step_true, step_seen) in enumerate(zip(true.seen, seen.seen)):
@@ -468,18 +581,53 @@ def test_perception_noise_grows_with_range_from_the_simulated_ego(mini):
 def test_cli_perception_options(mini, tmp_path, capsys):
     path, _ = mini
     out = tmp_path / "heavy"
-    assert cli.main(["sim", "--store", str(path), "--policy", "constant-velocity", "--scenes", "1", "--perception-preset", "heavy",
-                     "--perception-seed", "3", "--out", str(out)]) == 0
+    assert (
+        cli.main(
+            [
+                "sim",
+                "--store",
+                str(path),
+                "--policy",
+                "constant-velocity",
+                "--scenes",
+                "1",
+                "--perception-preset",
+                "heavy",
+                "--perception-seed",
+                "3",
+                "--out",
+                str(out),
+            ]
+        )
+        == 0
+    )
     m = json.loads((out / "metrics.json").read_text())
-    assert m["perception"]["preset"] == "heavy" and m["perception"]["seed"] == 3 and m["perception"]["score_threshold"] == 0.3
+    assert (
+        m["perception"]["preset"] == "heavy"
+        and m["perception"]["seed"] == 3
+        and m["perception"]["score_threshold"] == 0.3
+    )
     assert m["perception"]["missed"] > 0 and m["perception"]["true_agents"] > m["perception"]["missed"]
     assert "perceived through preset heavy" in capsys.readouterr().out
-    bad = [(["--perception-preset", "severe"], "unknown --perception-preset 'severe'; expected one of none, light, medium, heavy"),
-           (["--perception-preset", "light", "--perception-set", "noise=1"], "--perception-set 'noise=1': expected KEY=VALUE"),
-           (["--perception-set", "pos_std=1"], "--perception-set needs --perception-preset"),
-           (["--perception-preset", "light", "--perception-score-threshold", "2"], "--perception-score-threshold 2.0: expected")]
+    bad = [
+        (
+            ["--perception-preset", "severe"],
+            "unknown --perception-preset 'severe'; expected one of none, light, medium, heavy",
+        ),
+        (
+            ["--perception-preset", "light", "--perception-set", "noise=1"],
+            "--perception-set 'noise=1': expected KEY=VALUE",
+        ),
+        (["--perception-set", "pos_std=1"], "--perception-set needs --perception-preset"),
+        (
+            ["--perception-preset", "light", "--perception-score-threshold", "2"],
+            "--perception-score-threshold 2.0: expected",
+        ),
+    ]
     for extra, message in bad:
-        assert cli.main(["sim", "--store", str(path), "--policy", "log-replay", *extra, "--out", str(tmp_path / "x")]) == 2
+        assert (
+            cli.main(["sim", "--store", str(path), "--policy", "log-replay", *extra, "--out", str(tmp_path / "x")]) == 2
+        )
         err = capsys.readouterr().err.strip()
         assert err.count("\n") == 0 and message in err, err
     assert not (tmp_path / "x").exists()
@@ -515,8 +663,16 @@ def test_sim_report_from_a_hand_built_run_without_files():
     """Three replanning steps (keyframes 4 to 7) of 0.5 s each: 1.5 scene-seconds, 2.5 x real time in 0.6 s."""
     scene = straight_scene(speed=10.0, keyframes=8)
     rollouts = loop.simulate([scene], policies.make_policy("constant-velocity"))
-    report = results.sim_report([scene], rollouts, policy="constant-velocity", store="s", reactive=False,
-                                polygons_given=False, perception=None, wall_seconds=0.6)
+    report = results.sim_report(
+        [scene],
+        rollouts,
+        policy="constant-velocity",
+        store="s",
+        reactive=False,
+        polygons_given=False,
+        perception=None,
+        wall_seconds=0.6,
+    )
     assert report.simulated_scene_seconds == 1.5 and report.realtime_factor == 2.5
     m = report.to_json()
     assert list(m)[:6] == ["policy", "store", "reactive", "drivable_area", "perception", "scenes"]
@@ -531,18 +687,35 @@ def test_sim_report_from_a_hand_built_run_without_files():
     with pytest.raises(dataclasses.FrozenInstanceError):
         report.policy = "other"  # type: ignore[misc]
     assert results.drivable_area_note(1, 3, polygons_given=True) == (
-        "lane polygons + centre lines buffered by 2 m on 1 of 3 scenes, centre lines buffered by 2 m on the others")
+        "lane polygons + centre lines buffered by 2 m on 1 of 3 scenes, centre lines buffered by 2 m on the others"
+    )
 
 
 def test_sim_report_of_hand_written_scores():
     """Two scenes: 10 s and 7.5 s simulated in 7 s of wall time; one at-fault collision in 0.5 km driven."""
     first = {"simulated_seconds": 10.0, "driven_m": 400.0, "at_fault_collisions": 1, **dict.fromkeys(metrics.KEYS, 1.0)}
-    second = {"simulated_seconds": 7.5, "driven_m": 100.0, "at_fault_collisions": 0, **dict.fromkeys(metrics.KEYS, 0.5),
-              "drivable_area_compliance": None}
-    report = results.SimReport(policy="p", store="s", reactive=True, drivable_area=results.CENTRE_LINES, perception=None,
-                               scores=metrics.aggregate([first, second]), wall_seconds=7.0)
+    second = {
+        "simulated_seconds": 7.5,
+        "driven_m": 100.0,
+        "at_fault_collisions": 0,
+        **dict.fromkeys(metrics.KEYS, 0.5),
+        "drivable_area_compliance": None,
+    }
+    report = results.SimReport(
+        policy="p",
+        store="s",
+        reactive=True,
+        drivable_area=results.CENTRE_LINES,
+        perception=None,
+        scores=metrics.aggregate([first, second]),
+        wall_seconds=7.0,
+    )
     m = report.to_json()
-    assert m["speed"] == {"wall_seconds": 7.0, "simulated_scene_seconds": 17.5, "simulated_seconds_per_wall_second": 2.5}
+    assert m["speed"] == {
+        "wall_seconds": 7.0,
+        "simulated_scene_seconds": 17.5,
+        "simulated_seconds_per_wall_second": 2.5,
+    }
     assert (m["score"], m["drivable_area_compliance"], m["score_excludes_drivable_area"]) == (0.75, 1.0, True)
     assert (m["driven_km"], m["at_fault_collisions"], m["at_fault_collisions_per_km"]) == (0.5, 1, 2.0)
     assert (m["policy"], m["reactive"], m["scenes"]) == ("p", True, 2)

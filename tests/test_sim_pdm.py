@@ -36,7 +36,9 @@ def test_horizon_rollout_continues_the_interval_rollout_under_jit():
     # the accelerating plan, x = t^2 / 2: 1 m/s^2 from rest, 4 m/s after 4 s (the speed loop lags it by its
     # 0.5 s response time at most: 0.5 m/s)
     assert 3.5 < float(long[1, -1, 2]) <= 4.0
-    assert isinstance(jax.jit(lambda p: dynamics.track_horizon(speed, control, p, substeps=pdm.STEPS)[0])(plans), jax.Array)
+    assert isinstance(
+        jax.jit(lambda p: dynamics.track_horizon(speed, control, p, substeps=pdm.STEPS)[0])(plans), jax.Array
+    )
 
 
 def _context(agents=(), *, speed=10.0, area=True):
@@ -49,8 +51,9 @@ def _context(agents=(), *, speed=10.0, area=True):
     fc = pdm.Forecast(boxes=moved, velocity=vel, static=np.zeros(len(boxes), bool))
     line = np.array([[0.0, 0.0], [pdm.ROUTE_LENGTH, 0.0]])
     drivable = pdm.prepared_area(shapely.LineString([(-50, 0), (200, 0)]).buffer(2.0)) if area else None
-    return pdm.Context(line=line, forecast=fc, area=drivable, pose=np.zeros(3), speed=speed, offset=0.0,
-                       control=np.full(2, np.nan))
+    return pdm.Context(
+        line=line, forecast=fc, area=drivable, pose=np.zeros(3), speed=speed, offset=0.0, control=np.full(2, np.nan)
+    )
 
 
 def test_idm_proposals_stop_behind_a_standing_car():
@@ -101,7 +104,9 @@ def test_route_keeps_the_last_lane_where_the_ego_is_on_none():
     record = dict(scene.records[4])
     pose = np.asarray(record["ego_pose"], np.float64)
     assert pdm.route(record)[-1, 1] == 0.0  # no lane, no memory: straight ahead
-    arc = pose[:2] + np.stack([30.0 * np.sin(np.linspace(-0.2, 1.2, 40)), 30.0 * (1 - np.cos(np.linspace(-0.2, 1.2, 40)))], -1)
+    arc = pose[:2] + np.stack(
+        [30.0 * np.sin(np.linspace(-0.2, 1.2, 40)), 30.0 * (1 - np.cos(np.linspace(-0.2, 1.2, 40)))], -1
+    )
     kept = pdm.route(record, previous=arc)
     assert np.hypot(*kept[0]) < 1.0 and kept[10, 1] > 1.0  # from the ego on, bending left as the kept lane does
     far = arc + np.array([0.0, 10.0])  # a route 10 m away is not the ego's
@@ -123,7 +128,9 @@ def test_pdm_closed_stops_behind_a_parked_car_where_constant_velocity_hits_it():
 def test_pdm_closed_on_the_real_mini_scenes(mini):  # noqa: F811
     _, scenes = mini
     per = [metrics.score_scene(s, r) for s, r in zip(scenes, loop.simulate(scenes, policies.make_policy("pdm-closed")))]
-    still = [metrics.score_scene(s, r) for s, r in zip(scenes, loop.simulate(scenes, policies.make_policy("stand-still")))]
+    still = [
+        metrics.score_scene(s, r) for s, r in zip(scenes, loop.simulate(scenes, policies.make_policy("stand-still")))
+    ]
     assert all(p["drivable_area_compliance"] == 1.0 for p in per)  # the route and the check keep it on the road
     assert np.mean([p["ego_progress"] for p in per]) > 0.9 > np.mean([p["ego_progress"] for p in still])
     assert np.mean([p["score"] for p in per]) > np.mean([p["score"] for p in still])

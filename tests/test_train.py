@@ -37,7 +37,9 @@ def smoke_config(data_dir, *overrides):
 
 
 def test_schedule_warms_up_then_decays_to_the_floor():
-    c = config_lib.load_config(SMOKE, ["train.num_steps=100", "train.warmup_steps=10", "train.learning_rate=1e-3", "train.end_lr_factor=0.1"])
+    c = config_lib.load_config(
+        SMOKE, ["train.num_steps=100", "train.warmup_steps=10", "train.learning_rate=1e-3", "train.end_lr_factor=0.1"]
+    )
     lr = optim.learning_rate_schedule(c.train)
     np.testing.assert_allclose([lr(0), lr(5), lr(10), lr(100)], [0.0, 5e-4, 1e-3, 1e-4], rtol=1e-5)
     # Cosine half-way through the decay: floor + (peak - floor) / 2.
@@ -111,7 +113,8 @@ def test_time_budget_line_by_hand():
     ahead = {"initialisation": 7.0, "first step": 16.5}  # overlapped with the inputs: not in the sum
     assert time_budget(spent, 5, ahead) == (
         "12.0 s: inputs 1.0 s, model 2.0 s, first step 3.0 s, 4 more steps 4.0 s, checkpoints 0.5 s, evaluation 1.5 s; "
-        "compiled beside the inputs: initialisation 7.0 s, first step 16.5 s")
+        "compiled beside the inputs: initialisation 7.0 s, first step 16.5 s"
+    )
     resumed = dict(spent, first_step=0.0, steps=0.0, evaluation=0.0)
     assert time_budget(resumed, 0) == "3.5 s: inputs 1.0 s, model 2.0 s, checkpoints 0.5 s, evaluation 0.0 s"
 
@@ -129,8 +132,9 @@ def test_first_step_runs_the_executable_compiled_ahead(tmp_path, data_dir):
         compiles.clear()
         jax.monitoring.register_event_duration_secs_listener(listen)
         try:
-            result = loop.train(smoke_config(data_dir, f"train.num_steps={steps}", "train.checkpoint_every=3"), tmp_path,
-                                progress=False)
+            result = loop.train(
+                smoke_config(data_dir, f"train.num_steps={steps}", "train.checkpoint_every=3"), tmp_path, progress=False
+            )
         finally:
             jax.monitoring.unregister_event_duration_listener(listen)
         assert result.step == steps
@@ -154,8 +158,13 @@ def test_prepare_calls_on_train_store_once_the_train_store_exists_before_the_res
     seen = []
 
     def on_train_store(store_dir):
-        seen.append((store_dir, len(store_lib.open_store(store_dir)),
-                     (tmp_path / "data" / "train" / "decisions" / decisions_store.DECISIONS_FILE).exists()))
+        seen.append(
+            (
+                store_dir,
+                len(store_lib.open_store(store_dir)),
+                (tmp_path / "data" / "train" / "decisions" / decisions_store.DECISIONS_FILE).exists(),
+            )
+        )
 
     prepared = inputs.prepare(c, tmp_path, on_train_store=on_train_store)
     assert len(seen) == 1
@@ -172,13 +181,17 @@ def test_the_validation_split_made_in_the_background_equals_the_one_made_here(tm
     as preparing it after the train split does, and its printed lines reach this process's output."""
     made = {}
     for where in ("here", "background"):
-        c = smoke_config(tmp_path / where / "data", "inputs.train_scenes=2", "inputs.val_scenes=1", "data.synthetic_seconds=8.0")
+        c = smoke_config(
+            tmp_path / where / "data", "inputs.train_scenes=2", "inputs.val_scenes=1", "data.synthetic_seconds=8.0"
+        )
         made[where] = inputs.prepare(c, tmp_path / where, background=where == "background")
         out = capsys.readouterr().out
         assert f"wrote store {made[where].val_store}: " in out and f"{made[where].val_decisions}" in out
     a, b = (store_lib.open_store(made[w].val_store) for w in ("here", "background"))
     assert len(a) == len(b) > 0
-    for x, y in zip(jax.tree.leaves(a.samples(np.arange(len(a)))), jax.tree.leaves(b.samples(np.arange(len(b)))), strict=True):
+    for x, y in zip(
+        jax.tree.leaves(a.samples(np.arange(len(a)))), jax.tree.leaves(b.samples(np.arange(len(b)))), strict=True
+    ):
         np.testing.assert_array_equal(x, y)
     here, there = (np.load(made[w].val_decisions / decisions_store.DECISIONS_FILE) for w in ("here", "background"))
     assert sorted(here.files) == sorted(there.files)
@@ -217,13 +230,15 @@ def test_initialization_lowered_ahead_builds_the_planner_nnx_jit_builds(data_dir
             np.testing.assert_array_equal(a, b)
     abstract = initializer.abstract_model()
     assert [(x.shape, x.dtype) for x in jax.tree.leaves(nnx.state(abstract))] == [
-        (x.shape, x.dtype) for x in jax.tree.leaves(nnx.state(built))]
+        (x.shape, x.dtype) for x in jax.tree.leaves(nnx.state(built))
+    ]
     with pytest.raises(ValueError, match=r"anchors shape \(3, 6, 2\) != \(18, 6, 2\)"):
         initializer.build(anchors[:3])
 
 
 def _leaf_values(tree) -> list[np.ndarray]:
     """Every leaf as numpy (typed PRNG keys as their key data), in tree order."""
+
     def value(x):
         return np.asarray(jax.random.key_data(x) if jax.dtypes.issubdtype(x.dtype, jax.dtypes.prng_key) else x)
 
@@ -328,8 +343,11 @@ def test_train_step_counts_a_retrace_when_shapes_change(data_dir):
     graphdef, state = state_lib.init_state(model_lib.build_model(config, anchors), tx)
     state = jax.device_put(state, step_lib.replicated(mesh))
     train_step = step_lib.make_train_step(graphdef, tx, loop.make_loss_fn(config), mesh)
-    it = iter(pipeline.make_dataset(prepared.train_store, decisions_dir=prepared.train_decisions,
-                                    batch_size=config.train.batch_size, seed=0))
+    it = iter(
+        pipeline.make_dataset(
+            prepared.train_store, decisions_dir=prepared.train_decisions, batch_size=config.train.batch_size, seed=0
+        )
+    )
     batch = next(it)
     key = jax.random.PRNGKey(0)
     for _ in range(2):
@@ -349,27 +367,39 @@ def test_sequential_scheduler_option_is_known_and_changes_no_number(data_dir):
     prepared = inputs.prepare(config, data_dir)
     anchors = model_lib.fit_anchors(config, prepared.train_store)
     tx = optim.make_optimizer(config.train)
-    batch = next(iter(pipeline.make_dataset(prepared.train_store, decisions_dir=prepared.train_decisions,
-                                            batch_size=config.train.batch_size, seed=0)))
+    batch = next(
+        iter(
+            pipeline.make_dataset(
+                prepared.train_store, decisions_dir=prepared.train_decisions, batch_size=config.train.batch_size, seed=0
+            )
+        )
+    )
     metrics = []
     for options in (on.step_compiler_options(), None):
         graphdef, state = state_lib.init_state(model_lib.build_model(config, anchors), tx)
         train_step = step_lib.make_train_step(graphdef, tx, loop.make_loss_fn(config), mesh, compiler_options=options)
-        _, m = train_step(jax.device_put(state, step_lib.replicated(mesh)), step_lib.shard_batch(batch, mesh),
-                          jax.random.PRNGKey(0))
+        _, m = train_step(
+            jax.device_put(state, step_lib.replicated(mesh)), step_lib.shard_batch(batch, mesh), jax.random.PRNGKey(0)
+        )
         metrics.append({k: float(v) for k, v in m.items()})
     for k in metrics[0]:  # scheduling orders the same ops: the same numbers up to float reassociation
         np.testing.assert_allclose(metrics[0][k], metrics[1][k], rtol=1e-5, atol=1e-7, err_msg=k)
 
 
 def test_stage2_starts_from_stage1_parameters(tmp_path, data_dir):
-    stage1 = loop.train(smoke_config(data_dir, "train.num_steps=2", "model.use_asp=False"), tmp_path / "s1", progress=False)
-    c2 = smoke_config(data_dir, "train.num_steps=1", "train.learning_rate=0.0", f"train.init_from={str(tmp_path / 's1')!r}")
+    stage1 = loop.train(
+        smoke_config(data_dir, "train.num_steps=2", "model.use_asp=False"), tmp_path / "s1", progress=False
+    )
+    c2 = smoke_config(
+        data_dir, "train.num_steps=1", "train.learning_rate=0.0", f"train.init_from={str(tmp_path / 's1')!r}"
+    )
     stage2 = loop.train(c2, tmp_path / "s2", progress=False)
     assert "decision_embedder" in stage2.state.params and "decision_embedder" not in stage1.state.params
     # With a zero learning rate the shared parameters are exactly stage 1's.
     shared = stage1.state.params["heads"]
-    jax.tree.map(lambda a, b: np.testing.assert_array_equal(np.asarray(a), np.asarray(b)), shared, stage2.state.params["heads"])
+    jax.tree.map(
+        lambda a, b: np.testing.assert_array_equal(np.asarray(a), np.asarray(b)), shared, stage2.state.params["heads"]
+    )
 
 
 def test_a_quantity_set_in_one_section_reaches_the_others():

@@ -16,10 +16,10 @@ def test_crc32c_matches_the_standard_check_value():
 def _records(data: bytes):
     out, i = [], 0
     while i < len(data):
-        (n,) = struct.unpack("<Q", data[i:i + 8])
-        assert struct.unpack("<I", data[i + 8:i + 12])[0] == events.masked_crc32c(data[i:i + 8])
-        payload = data[i + 12:i + 12 + n]
-        assert struct.unpack("<I", data[i + 12 + n:i + 16 + n])[0] == events.masked_crc32c(payload)
+        (n,) = struct.unpack("<Q", data[i : i + 8])
+        assert struct.unpack("<I", data[i + 8 : i + 12])[0] == events.masked_crc32c(data[i : i + 8])
+        payload = data[i + 12 : i + 12 + n]
+        assert struct.unpack("<I", data[i + 12 + n : i + 16 + n])[0] == events.masked_crc32c(payload)
         out.append(payload)
         i += 16 + n
     return out

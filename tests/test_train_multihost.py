@@ -21,8 +21,15 @@ CPU.pop("XLA_FLAGS", None)
 
 
 def _train_cmd(workdir, data_dir, *extra):
-    return ["--config", str(SMOKE), "--workdir", str(workdir), f"inputs.data_dir={str(data_dir)!r}", "train.log_every=1",
-            *extra]
+    return [
+        "--config",
+        str(SMOKE),
+        "--workdir",
+        str(workdir),
+        f"inputs.data_dir={str(data_dir)!r}",
+        "train.log_every=1",
+        *extra,
+    ]
 
 
 def _losses(workdir):
@@ -36,15 +43,23 @@ def _error_lines(stderr: str) -> list[str]:
 
 
 def _nsjax(args, env, timeout=600):
-    return subprocess.run([sys.executable, "-m", "nsjax.cli", *args], capture_output=True, text=True, cwd=REPO_ROOT,
-                          env=env, timeout=timeout)
+    return subprocess.run(
+        [sys.executable, "-m", "nsjax.cli", *args],
+        capture_output=True,
+        text=True,
+        cwd=REPO_ROOT,
+        env=env,
+        timeout=timeout,
+    )
 
 
 @pytest.fixture(scope="module")
 def runs(tmp_path_factory):
     root = tmp_path_factory.mktemp("multihost")
     data = root / "data"
-    one = _nsjax(["train", *_train_cmd(root / "one", data)], dict(CPU, XLA_FLAGS="--xla_force_host_platform_device_count=2"))
+    one = _nsjax(
+        ["train", *_train_cmd(root / "one", data)], dict(CPU, XLA_FLAGS="--xla_force_host_platform_device_count=2")
+    )
     assert one.returncode == 0, one.stderr[-3000:]
     codes = launch.launch(_train_cmd(root / "two", data), 2, environ=CPU)
     assert codes == [0, 0]
@@ -62,7 +77,9 @@ def test_two_processes_train_exactly_as_one_process_with_two_devices(runs):
     two = json.loads((runs / "two" / "eval" / "metrics.json").read_text())
     assert two["provenance"]["checkpoint_step"] == one["provenance"]["checkpoint_step"] == 20
     np.testing.assert_allclose(two["l2_avg"], one["l2_avg"], rtol=1e-4)
-    assert sorted(p.name for p in (runs / "two" / "tensorboard").iterdir()).__len__() == 1  # one event file: process 0's
+    assert (
+        sorted(p.name for p in (runs / "two" / "tensorboard").iterdir()).__len__() == 1
+    )  # one event file: process 0's
 
 
 def test_two_process_checkpoint_evaluates_the_same_in_one_process(runs):
@@ -77,12 +94,28 @@ def test_two_process_checkpoint_evaluates_the_same_in_one_process(runs):
 
 
 def test_a_peer_that_dies_ends_the_other_with_one_line(runs, tmp_path):
-    env = {pid: dict(CPU, NSJAX_COORDINATOR_ADDRESS=f"127.0.0.1:{launch.free_port()}", NSJAX_NUM_PROCESSES="2",
-                     NSJAX_PROCESS_ID=str(pid)) for pid in (0, 1)}
+    env = {
+        pid: dict(
+            CPU,
+            NSJAX_COORDINATOR_ADDRESS=f"127.0.0.1:{launch.free_port()}",
+            NSJAX_NUM_PROCESSES="2",
+            NSJAX_PROCESS_ID=str(pid),
+        )
+        for pid in (0, 1)
+    }
     env[1]["NSJAX_COORDINATOR_ADDRESS"] = env[0]["NSJAX_COORDINATOR_ADDRESS"]
     args = ["train", *_train_cmd(tmp_path, runs / "data", "train.num_steps=400", "train.peer_timeout_s=10")]
-    procs = [subprocess.Popen([sys.executable, "-m", "nsjax.cli", *args], env=env[pid], cwd=REPO_ROOT, text=True,
-                              stdout=subprocess.PIPE, stderr=subprocess.PIPE) for pid in (0, 1)]
+    procs = [
+        subprocess.Popen(
+            [sys.executable, "-m", "nsjax.cli", *args],
+            env=env[pid],
+            cwd=REPO_ROOT,
+            text=True,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+        )
+        for pid in (0, 1)
+    ]
     log = tmp_path / "logs" / "metrics.jsonl"
     deadline = time.monotonic() + 400
     while not (log.is_file() and len(log.read_text().splitlines()) >= 2):
@@ -99,18 +132,25 @@ def test_a_peer_that_dies_ends_the_other_with_one_line(runs, tmp_path):
 
 
 def test_a_peer_that_never_joins_ends_the_run(tmp_path):
-    env = dict(CPU, NSJAX_COORDINATOR_ADDRESS=f"127.0.0.1:{launch.free_port()}", NSJAX_NUM_PROCESSES="2",
-               NSJAX_PROCESS_ID="0")
+    env = dict(
+        CPU, NSJAX_COORDINATOR_ADDRESS=f"127.0.0.1:{launch.free_port()}", NSJAX_NUM_PROCESSES="2", NSJAX_PROCESS_ID="0"
+    )
     t0 = time.monotonic()
     proc = _nsjax(["train", *_train_cmd(tmp_path, tmp_path / "data", "train.peer_timeout_s=3")], env, timeout=120)
     assert proc.returncode == 1 and time.monotonic() - t0 < 90
     errors = _error_lines(proc.stderr)
-    assert len(errors) == 1 and "process 0: the other 1 process(es) did not join" in errors[0] and "within 3 s" in errors[0], proc.stderr[-2000:]
+    assert (
+        len(errors) == 1
+        and "process 0: the other 1 process(es) did not join" in errors[0]
+        and "within 3 s" in errors[0]
+    ), proc.stderr[-2000:]
     assert not (tmp_path / "data").exists()  # failed before any data work
 
 
 def _train_section(**kw):
-    t = ml_collections.ConfigDict({"coordinator_address": "", "num_processes": 1, "process_id": 0, "peer_timeout_s": 60})
+    t = ml_collections.ConfigDict(
+        {"coordinator_address": "", "num_processes": 1, "process_id": 0, "peer_timeout_s": 60}
+    )
     t.update(kw)
     return ml_collections.ConfigDict({"train": t})
 

@@ -13,7 +13,20 @@ from matplotlib.figure import Figure
 
 from nsjax import viz
 from nsjax.viz import _bev
-from test_viz_frames import ACCEL, ARC_RADIUS, ARC_STEP, B_V, CHOSEN, DT, STEER, T, V0, WHEELBASE, make_plan, make_sample
+from test_viz_frames import (
+    ACCEL,
+    ARC_RADIUS,
+    ARC_STEP,
+    B_V,
+    CHOSEN,
+    DT,
+    STEER,
+    T,
+    V0,
+    WHEELBASE,
+    make_plan,
+    make_sample,
+)
 
 
 def _png_checks(path, size):
@@ -61,8 +74,18 @@ def test_bev_draws_forward_up_and_left_left():
     np.testing.assert_allclose(plan_line.get_ydata()[1:], p.chosen[:, 0])
     np.testing.assert_allclose(plan_line.get_xdata()[1:], p.chosen[:, 1])
     labels = set(ax.get_legend_handles_labels()[1])
-    assert {"pedestrian", "vehicle", "traffic_cone", "ego", "GT future", "other modes", "lane_centerline",
-            "lane_divider", "road_boundary", f"GT boxes at t={T * DT:g} s"} <= labels
+    assert {
+        "pedestrian",
+        "vehicle",
+        "traffic_cone",
+        "ego",
+        "GT future",
+        "other modes",
+        "lane_centerline",
+        "lane_divider",
+        "road_boundary",
+        f"GT boxes at t={T * DT:g} s",
+    } <= labels
     assert "other" not in labels  # the invalid agent is not drawn
     # Agents (3 valid) + GT boxes at one step (3) + the ego: two patches each (fill, edge).
     assert len(ax.patches) == 2 * (3 + 3 + 1)
@@ -192,8 +215,13 @@ def test_metric_bars_and_figure(tmp_path):
 
 
 def test_plot_rule_report():
-    report = {"frames": 4, "axioms": {"default": {"fired": 4, "suggested": 4, "won": 1, "overridden": 3},
-                                      "emergency_brake": {"fired": 1, "suggested": 1, "won": 1, "overridden": 0}}}
+    report = {
+        "frames": 4,
+        "axioms": {
+            "default": {"fired": 4, "suggested": 4, "won": 1, "overridden": 3},
+            "emergency_brake": {"fired": 1, "suggested": 1, "won": 1, "overridden": 0},
+        },
+    }
     ax = Figure().add_subplot()
     drawn = viz.plot_rule_report(ax, report)
     assert [b.get_width() for b in drawn["fired"]] == [100.0, 25.0]

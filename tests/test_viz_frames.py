@@ -32,12 +32,16 @@ def make_sample(*, ego_valid: bool = True) -> types.Sample:
     centers = np.array([[9.0, 0.2], [20.0, 3.5], [6.0, -4.0], [0.0, 0.0]])
     sizes = np.array([[0.7, 0.7], [4.6, 1.9], [0.4, 0.4], [1.0, 1.0]])
     agent_valid = np.array([True, True, True, False])
-    fut_centers = np.tile(centers[None], (T, 1, 1)) + np.array([0.0, -0.6])[None, None] * np.arange(1, T + 1)[:, None, None]
-    lanes = np.stack([
-        np.stack([np.linspace(-10, 40, 5), np.zeros(5)], -1),  # centreline
-        np.stack([np.linspace(-10, 40, 5), np.full(5, 1.75)], -1),  # divider
-        np.stack([np.linspace(-10, 40, 5), np.full(5, -5.25)], -1),  # boundary
-    ])
+    fut_centers = (
+        np.tile(centers[None], (T, 1, 1)) + np.array([0.0, -0.6])[None, None] * np.arange(1, T + 1)[:, None, None]
+    )
+    lanes = np.stack(
+        [
+            np.stack([np.linspace(-10, 40, 5), np.zeros(5)], -1),  # centreline
+            np.stack([np.linspace(-10, 40, 5), np.full(5, 1.75)], -1),  # divider
+            np.stack([np.linspace(-10, 40, 5), np.full(5, -5.25)], -1),  # boundary
+        ]
+    )
     pvalid = np.ones((3, 5), bool)
     pvalid[2, 4] = False
     return types.Sample(
@@ -46,21 +50,33 @@ def make_sample(*, ego_valid: bool = True) -> types.Sample:
         frame_index=np.int32(11),
         timestamp=np.float64(1532402927.5),
         ego_pose=np.array([100.0, 200.0, 0.3]),
-        ego_history=types.Trajectory(xy=np.stack([hist_x, np.zeros(H)], -1), yaw=np.zeros(H), valid=np.ones(H, bool),
-                                     time=-0.5 * np.arange(H, 0, -1)),
-        ego_state=types.EgoState(speed=np.float32(V0), acceleration=np.float32(0.0), yaw_rate=np.float32(0.0),
-                                 valid=np.bool_(ego_valid)),
-        future=types.Trajectory(xy=xy, yaw=yaw, valid=np.array([True] * 5 + [False]), time=0.5 * np.arange(1, len(xy) + 1)),
+        ego_history=types.Trajectory(
+            xy=np.stack([hist_x, np.zeros(H)], -1),
+            yaw=np.zeros(H),
+            valid=np.ones(H, bool),
+            time=-0.5 * np.arange(H, 0, -1),
+        ),
+        ego_state=types.EgoState(
+            speed=np.float32(V0), acceleration=np.float32(0.0), yaw_rate=np.float32(0.0), valid=np.bool_(ego_valid)
+        ),
+        future=types.Trajectory(
+            xy=xy, yaw=yaw, valid=np.array([True] * 5 + [False]), time=0.5 * np.arange(1, len(xy) + 1)
+        ),
         command=np.int32(vocab.code("command", "straight")),
         agents=types.Agents(
             boxes=types.Boxes(center=centers, size=sizes, yaw=np.array([-1.57, 0.0, 0.0, 0.0]), valid=agent_valid),
             velocity=np.array([[0.0, -1.2], [5.0, 0.0], [0.0, 0.0], [0.0, 0.0]]),
-            category=np.array([vocab.code("category", c) for c in ("pedestrian", "vehicle", "traffic_cone", "other")],
-                              np.int32),
+            category=np.array(
+                [vocab.code("category", c) for c in ("pedestrian", "vehicle", "traffic_cone", "other")], np.int32
+            ),
             valid=agent_valid,
         ),
-        future_boxes=types.Boxes(center=fut_centers, size=np.tile(sizes[None], (T, 1, 1)), yaw=np.zeros((T, 4)),
-                                 valid=np.tile(agent_valid[None], (T, 1))),
+        future_boxes=types.Boxes(
+            center=fut_centers,
+            size=np.tile(sizes[None], (T, 1, 1)),
+            yaw=np.zeros((T, 4)),
+            valid=np.tile(agent_valid[None], (T, 1)),
+        ),
         map=types.Polylines(points=lanes, kind=np.arange(3, dtype=np.int32), valid=pvalid),
     )
 

@@ -40,9 +40,16 @@ def physics_plan(sample: types.Sample, decision: types.Decision) -> types.Plan:
     controls = jnp.stack([jnp.zeros((18, 6)), jnp.broadcast_to(steer[:, None], (18, 6))], -1)
     state0 = jnp.broadcast_to(jnp.stack([0.0, 0.0, v0 + b_v, 0.0]), (18, 4))
     baseline = kbm.rollout(state0, controls, dt=DT)[..., :2]
-    return model.make_plan(controls=controls, baseline=baseline, residual=jnp.zeros_like(baseline),
-                           mode_logits=-jnp.abs(steer), action_logits=jnp.zeros(vocab.NUM_ACTIONS),
-                           command=sample.command, initial_speed=v0 + b_v, velocity_bias=b_v)
+    return model.make_plan(
+        controls=controls,
+        baseline=baseline,
+        residual=jnp.zeros_like(baseline),
+        mode_logits=-jnp.abs(steer),
+        action_logits=jnp.zeros(vocab.NUM_ACTIONS),
+        command=sample.command,
+        initial_speed=v0 + b_v,
+        velocity_bias=b_v,
+    )
 
 
 def test_real_frame_explanation_and_figure(real_frame, tmp_path):
@@ -76,7 +83,11 @@ def test_real_frame_explanation_and_figure(real_frame, tmp_path):
 
     cfg = viz.get_section()
     cfg.dpi = 50
-    path = viz.save_figure(viz.explanation_figure(ex, sample, plan, chain=explain.describe(ex), config=cfg), tmp_path / "explain.png", quiet=True)
+    path = viz.save_figure(
+        viz.explanation_figure(ex, sample, plan, chain=explain.describe(ex), config=cfg),
+        tmp_path / "explain.png",
+        quiet=True,
+    )
     img = mpimg.imread(path)[..., :3]
     assert img.shape == (450, 900, 3)
     close = lambda c, tol: bool((np.abs(img - np.asarray(to_rgb(c))).max(axis=-1) < tol).any())  # noqa: E731

@@ -37,7 +37,7 @@ def _available() -> dict[str, tuple[str, str]]:
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="nsjax", description="Neuro-symbolic trajectory planning in JAX.")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
-    for name, (module, help_) in _available().items():
+    for name, (_module, help_) in _available().items():
         sub.add_parser(name, help=help_, add_help=False)
     return parser
 
@@ -67,8 +67,10 @@ def check_huge_pages(config, args: argparse.Namespace) -> None:
     runtime_config.check_section(section)
     setting = section.huge_pages
     if setting != getattr(args, "huge_pages", "auto"):
-        raise ConfigError(f"{HUGE_PAGES_KEY}={setting!r} in the config file comes too late (glibc reads its tunables "
-                          f"when the process starts): give {HUGE_PAGES_KEY}={setting} on the command line instead")
+        raise ConfigError(
+            f"{HUGE_PAGES_KEY}={setting!r} in the config file comes too late (glibc reads its tunables "
+            f"when the process starts): give {HUGE_PAGES_KEY}={setting} on the command line instead"
+        )
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -111,4 +113,3 @@ def main(argv: list[str] | None = None) -> int:
         where = f"{e.filename}: " if e.filename is not None else ""
         print(f"{prog}: error: {where}{e.strerror or e}", file=sys.stderr)
         return 2
-

@@ -35,22 +35,41 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     c.add_argument("--num-scenes", type=int, help="synthetic: number of scenes")
     c.add_argument("--seed", type=int, help="synthetic: seed")
     c.add_argument("--seconds", type=float, help="synthetic: seconds per scene")
-    c.add_argument("--suite", choices=("default", "longtail"), default="default",
-                   help="synthetic: the family schedule (longtail: the pre-crash suite, docs/long_tail.md)")
+    c.add_argument(
+        "--suite",
+        choices=("default", "longtail"),
+        default="default",
+        help="synthetic: the family schedule (longtail: the pre-crash suite, docs/long_tail.md)",
+    )
     c.add_argument("--num-future", type=int, choices=(6, 12), help="future keyframes T (6 -> 3 s, 12 -> 6 s)")
-    c.add_argument("--shard", type=cli_types.shard, default=(0, 1), metavar="I/N", help="do conversion units u with u %% N == I")
+    c.add_argument(
+        "--shard", type=cli_types.shard, default=(0, 1), metavar="I/N", help="do conversion units u with u %% N == I"
+    )
     c.add_argument("--overwrite", action="store_true", help="replace a different complete store in --out")
     c.add_argument("--no-progress", action="store_true")
-    c.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="data config overrides, e.g. max_agents=32")
-    c.add_argument("--perception", metavar="RESULTS.json", help="agents from a nuScenes detection/tracking results file (docs/perception.md)")
+    c.add_argument(
+        "--set", nargs="*", default=[], metavar="KEY=VALUE", help="data config overrides, e.g. max_agents=32"
+    )
+    c.add_argument(
+        "--perception",
+        metavar="RESULTS.json",
+        help="agents from a nuScenes detection/tracking results file (docs/perception.md)",
+    )
     c.add_argument("--score-threshold", type=float, default=0.0, help="with --perception: keep boxes with score >= S")
     p = sub.add_parser("perturb", help="write a results file from a store's ground truth with seeded perception errors")
     p.add_argument("--store", required=True, help="ground-truth sample store")
     p.add_argument("--out", required=True, help="results JSON to write")
     p.add_argument("--preset", default="medium", help="none, light, medium or heavy (docs/perception.md)")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--kind", choices=("tracking", "detection"), default="tracking", help="tracking (with track ids) or detection file")
-    p.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="error model parameters, e.g. fp_rate=2 pos_std=0.3")
+    p.add_argument(
+        "--kind",
+        choices=("tracking", "detection"),
+        default="tracking",
+        help="tracking (with track ids) or detection file",
+    )
+    p.add_argument(
+        "--set", nargs="*", default=[], metavar="KEY=VALUE", help="error model parameters, e.g. fp_rate=2 pos_std=0.3"
+    )
     g = sub.add_parser("generate", help="write a synthetic nuScenes-format dataset")
     g.add_argument("--out", required=True)
     g.add_argument("--num-scenes", type=int, default=24)
@@ -58,8 +77,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--seconds", type=float, default=20.0)
     i = sub.add_parser("info", help="print a store's manifest")
     i.add_argument("store")
-    m = sub.add_parser("compare", help="driving statistics of stores side by side: quantiles, 1-D Wasserstein distances, histograms")
-    m.add_argument("--store", action="append", required=True, metavar="DIR", help="a sample store (give two or more; distances are to the first)")
+    m = sub.add_parser(
+        "compare", help="driving statistics of stores side by side: quantiles, 1-D Wasserstein distances, histograms"
+    )
+    m.add_argument(
+        "--store",
+        action="append",
+        required=True,
+        metavar="DIR",
+        help="a sample store (give two or more; distances are to the first)",
+    )
     m.add_argument("--out", metavar="DIR", help="write compare.md, compare.json and histograms.png here")
 
 
@@ -83,7 +110,9 @@ def run(args) -> int:
         if args.action == "generate":
             from nsjax.data import synthetic
 
-            synthetic.generate(args.out, num_scenes=args.num_scenes, seed=args.seed, seconds=args.seconds, progress=True)
+            synthetic.generate(
+                args.out, num_scenes=args.num_scenes, seed=args.seed, seconds=args.seconds, progress=True
+            )
             return 0
         if args.action == "perturb":
             from nsjax.data import perturb
@@ -111,7 +140,11 @@ def _convert(args) -> int:
     progress = not args.no_progress
     input_path = args.input
     if args.source == "synthetic":
-        raw = pathlib.Path(args.dataroot) if args.dataroot else pathlib.Path(args.out).with_name(pathlib.Path(args.out).name + "-nuscenes")
+        raw = (
+            pathlib.Path(args.dataroot)
+            if args.dataroot
+            else pathlib.Path(args.out).with_name(pathlib.Path(args.out).name + "-nuscenes")
+        )
         params = convert.synthetic_params(config, suite=args.suite, num_scenes=args.num_scenes or None, seed=args.seed,
                                           seconds=args.seconds or None)  # fmt: skip
         if not synthetic.is_complete(raw, **params, val_every=5):
@@ -141,7 +174,10 @@ def _compare(args) -> int:
         io.write_text(out / "compare.md", table + "\n")
         summaries = {s.name: {"store": str(p), "statistics": compare.summary(s)} for s, p in zip(stats, args.store)}
         distances = {s.name: compare.compare(s, stats[0]) for s in stats[1:]}
-        io.write_json(out / "compare.json", {"reference": stats[0].name, "stores": summaries, "wasserstein_to_reference": distances})
+        io.write_json(
+            out / "compare.json",
+            {"reference": stats[0].name, "stores": summaries, "wasserstein_to_reference": distances},
+        )
         png = compare.plot_histograms(stats, out / "histograms.png")
         print(f"wrote {out / 'compare.md'}, {out / 'compare.json'} and {png}")
     return 0

@@ -18,8 +18,11 @@ class RulesFileError(UserError):
 def add_arguments(parser) -> None:
     parser.add_argument("scene", help="scene JSON file (the scene contract of nsjax.reasoning.scene)")
     parser.add_argument("--rules", help="extra ASP rules file, validated like extracted rules")
-    parser.add_argument("--extractor", default=None,
-                        help="rule extractor: template, openai, llamacpp, or none (default: the config's, template)")
+    parser.add_argument(
+        "--extractor",
+        default=None,
+        help="rule extractor: template, openai, llamacpp, or none (default: the config's, template)",
+    )
     parser.add_argument("--json", action="store_true", help="print {action, speed, tier, trace} as JSON")
 
 
@@ -53,7 +56,10 @@ def run(args) -> int:
             print(f"speed lowered by: {', '.join(t['lowered_by'])}")
         ex = t["extractor"]
         if ex:
-            print(f"extractor: {ex['source']} ({ex['rules']} rules)" + (f"; fallback: {ex['fallback']}" if ex["fallback"] else ""))
+            print(
+                f"extractor: {ex['source']} ({ex['rules']} rules)"
+                + (f"; fallback: {ex['fallback']}" if ex["fallback"] else "")
+            )
         for d in t["demoted_rules"]:
             print(f"demoted ({d['claimed']} -> {d['type']}): {d['rule']}")
         timing = t["timing_ms"]
@@ -79,4 +85,6 @@ def read_rules_file(path, max_chars: int) -> str:
     try:
         return raw.decode("utf-8")
     except UnicodeDecodeError as e:
-        raise RulesFileError(f"rules file {p}: not UTF-8 text (byte {e.start}: {raw[e.start:e.start + 1]!r})") from None
+        raise RulesFileError(
+            f"rules file {p}: not UTF-8 text (byte {e.start}: {raw[e.start : e.start + 1]!r})"
+        ) from None

@@ -20,7 +20,6 @@ import pathlib
 import sys
 
 
-
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--config", required=True, help="experiment config file (experiments/*.py)")
     parser.add_argument("--workdir", required=True, help="run directory with checkpoints (nsjax train)")
@@ -29,12 +28,21 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--store", help="evaluate this sample store instead of the prepared split")
     parser.add_argument("--decisions", help="decisions directory of --store (nsjax reason precompute)")
     parser.add_argument("--out", help="output directory (default WORKDIR/eval)")
-    parser.add_argument("--perception", metavar="RESULTS.json",
-                        help="with --store: plan from a detection / tracking results file's boxes (decisions precomputed on it)")
-    parser.add_argument("--score-threshold", type=float, default=0.0, metavar="S", help="with --perception: drop boxes below S")
-    parser.add_argument("--no-report", dest="report", action="store_false",
-                        help="skip OUT/index.html (metric table, per-step plots, the worst and colliding frames with "
-                             "their explanations, the rule report)")
+    parser.add_argument(
+        "--perception",
+        metavar="RESULTS.json",
+        help="with --store: plan from a detection / tracking results file's boxes (decisions precomputed on it)",
+    )
+    parser.add_argument(
+        "--score-threshold", type=float, default=0.0, metavar="S", help="with --perception: drop boxes below S"
+    )
+    parser.add_argument(
+        "--no-report",
+        dest="report",
+        action="store_false",
+        help="skip OUT/index.html (metric table, per-step plots, the worst and colliding frames with "
+        "their explanations, the rule report)",
+    )
     parser.add_argument("overrides", nargs="*", help="config overrides, e.g. eval.batch_size=32")
 
 
@@ -47,8 +55,9 @@ def _report(args, config, out: pathlib.Path, result: dict) -> None:
     from nsjax.report import eval as report_eval
 
     t0 = time.perf_counter()
-    page = report_eval.write_eval_report(config, out, result, workdir=args.workdir, perception=args.perception,
-                                         score_threshold=args.score_threshold)
+    page = report_eval.write_eval_report(
+        config, out, result, workdir=args.workdir, perception=args.perception, score_threshold=args.score_threshold
+    )
     print(f"nsjax eval: wrote {page} ({time.perf_counter() - t0:.1f} s)")
 
 
@@ -67,18 +76,31 @@ def run(args: argparse.Namespace) -> int:
         if args.out and not args.store:
             raise run_lib.EvaluationError("--out needs --store (the prepared split always writes WORKDIR/eval)")
         if args.store and args.out:  # writes only --out: the workdir is only read
-            result = run_lib.evaluate_store(config, args.workdir, store_dir=args.store, decisions_dir=args.decisions,
-                                            out_dir=args.out, split=args.split or "store",
-                                            disable_axiom=args.disable_axiom, perception=args.perception,
-                                            score_threshold=args.score_threshold)
+            result = run_lib.evaluate_store(
+                config,
+                args.workdir,
+                store_dir=args.store,
+                decisions_dir=args.decisions,
+                out_dir=args.out,
+                split=args.split or "store",
+                disable_axiom=args.disable_axiom,
+                perception=args.perception,
+                score_threshold=args.score_threshold,
+            )
             _report(args, config, pathlib.Path(args.out), result)
             return 0
         with lock.hold(args.workdir, "nsjax eval"):  # WORKDIR/eval is written: one writer per workdir
             if args.store:
-                result = run_lib.evaluate_store(config, args.workdir, store_dir=args.store,
-                                                decisions_dir=args.decisions, split=args.split or "store",
-                                                disable_axiom=args.disable_axiom, perception=args.perception,
-                                                score_threshold=args.score_threshold)
+                result = run_lib.evaluate_store(
+                    config,
+                    args.workdir,
+                    store_dir=args.store,
+                    decisions_dir=args.decisions,
+                    split=args.split or "store",
+                    disable_axiom=args.disable_axiom,
+                    perception=args.perception,
+                    score_threshold=args.score_threshold,
+                )
             else:
                 result = run_lib.evaluate(config, args.workdir, split=args.split, disable_axiom=args.disable_axiom)
             _report(args, config, pathlib.Path(args.workdir) / "eval", result)

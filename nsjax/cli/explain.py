@@ -57,13 +57,25 @@ def explain_sample(config, workdir, *, store_dir, decisions_dir, sample: str, ou
         trace = Reasoner(config.reasoning, config.inputs.extractor).decide(scene_from_sample(frame)).trace
     one = None
     if bool(decision.valid[0]):
-        one = type(decision)(*(np.asarray(x)[0] for x in (decision.action, decision.speed, decision.tier, decision.valid)))
+        one = type(decision)(
+            *(np.asarray(x)[0] for x in (decision.action, decision.speed, decision.tier, decision.valid))
+        )
     planner, step = checkpoint.load_planner(config, workdir)
-    ex, plan = explain.explain_frame(planner, frame, trace, token=token, decision=one, extras={
-        "checkpoint_step": step, "store": str(store_dir), "decisions": str(decisions_dir), "store_index": i,
-        "config": {"use_kbm": bool(config.model.use_kbm), "use_asp": bool(config.model.use_asp)},
-        "data_source": store.manifest.get("source"),
-    })
+    ex, plan = explain.explain_frame(
+        planner,
+        frame,
+        trace,
+        token=token,
+        decision=one,
+        extras={
+            "checkpoint_step": step,
+            "store": str(store_dir),
+            "decisions": str(decisions_dir),
+            "store_index": i,
+            "config": {"use_kbm": bool(config.model.use_kbm), "use_asp": bool(config.model.use_asp)},
+            "data_source": store.manifest.get("source"),
+        },
+    )
     paths = explain.write_explanation(ex, frame, plan, out_dir, config=config.get("viz"))
     print("\n".join(explain.describe(ex)))
     return {"explanation": ex, **paths}
@@ -86,10 +98,18 @@ def run(args: argparse.Namespace) -> int:
 
             prepared = inputs_lib.prepare(config, args.workdir)
             split = args.split or config.eval.split
-            store_dir, decisions_dir = {"val": (prepared.val_store, prepared.val_decisions),
-                                        "train": (prepared.train_store, prepared.train_decisions)}[split]
-        explain_sample(config, args.workdir, store_dir=store_dir, decisions_dir=decisions_dir, sample=args.sample,
-                       out_dir=pathlib.Path(args.out))
+            store_dir, decisions_dir = {
+                "val": (prepared.val_store, prepared.val_decisions),
+                "train": (prepared.train_store, prepared.train_decisions),
+            }[split]
+        explain_sample(
+            config,
+            args.workdir,
+            store_dir=store_dir,
+            decisions_dir=decisions_dir,
+            sample=args.sample,
+            out_dir=pathlib.Path(args.out),
+        )
     except (ValueError, FileNotFoundError) as e:
         print(f"nsjax explain: error: {e}", file=sys.stderr)
         return 2

@@ -17,14 +17,20 @@ if TYPE_CHECKING:  # the subcommand imports training when it runs (`nsjax --help
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--config", required=True, help="experiment config file (experiments/*.py)")
-    parser.add_argument("--workdir", required=True, help="run directory: checkpoints, logs, evaluation; resumed if present")
+    parser.add_argument(
+        "--workdir", required=True, help="run directory: checkpoints, logs, evaluation; resumed if present"
+    )
     parser.add_argument("--no-eval", action="store_true", help="skip the evaluation after training")
     parser.add_argument("overrides", nargs="*", help="config overrides, e.g. train.num_steps=100 model.use_asp=False")
 
 
 def _remove_if_empty(workdir: pathlib.Path, created: bool) -> None:
     """Removes a workdir this run created where it holds nothing but lock files (a refused run)."""
-    if created and workdir.is_dir() and all(p.name.startswith(".nsjax") and p.name.endswith(".lock") for p in workdir.iterdir()):
+    if (
+        created
+        and workdir.is_dir()
+        and all(p.name.startswith(".nsjax") and p.name.endswith(".lock") for p in workdir.iterdir())
+    ):
         shutil.rmtree(workdir, ignore_errors=True)
 
 

@@ -14,4 +14,3 @@ def shard(text: str) -> tuple[int, int]:
     if n < 1 or not 0 <= i < n:
         raise argparse.ArgumentTypeError(f"--shard {text}: need 0 <= I < N")
     return i, n
-

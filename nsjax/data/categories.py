@@ -21,14 +21,33 @@ from __future__ import annotations
 from nsjax import vocab
 
 # The 23 annotation classes of nuScenes (its category.json), the names `from_nuscenes` reads.
-NUSCENES_CATEGORIES = frozenset({
-    "animal", "human.pedestrian.adult", "human.pedestrian.child", "human.pedestrian.construction_worker",
-    "human.pedestrian.personal_mobility", "human.pedestrian.police_officer", "human.pedestrian.stroller",
-    "human.pedestrian.wheelchair", "movable_object.barrier", "movable_object.debris", "movable_object.pushable_pullable",
-    "movable_object.trafficcone", "static_object.bicycle_rack", "vehicle.bicycle", "vehicle.bus.bendy", "vehicle.bus.rigid",
-    "vehicle.car", "vehicle.construction", "vehicle.emergency.ambulance", "vehicle.emergency.police", "vehicle.motorcycle",
-    "vehicle.trailer", "vehicle.truck",
-})
+NUSCENES_CATEGORIES = frozenset(
+    {
+        "animal",
+        "human.pedestrian.adult",
+        "human.pedestrian.child",
+        "human.pedestrian.construction_worker",
+        "human.pedestrian.personal_mobility",
+        "human.pedestrian.police_officer",
+        "human.pedestrian.stroller",
+        "human.pedestrian.wheelchair",
+        "movable_object.barrier",
+        "movable_object.debris",
+        "movable_object.pushable_pullable",
+        "movable_object.trafficcone",
+        "static_object.bicycle_rack",
+        "vehicle.bicycle",
+        "vehicle.bus.bendy",
+        "vehicle.bus.rigid",
+        "vehicle.car",
+        "vehicle.construction",
+        "vehicle.emergency.ambulance",
+        "vehicle.emergency.police",
+        "vehicle.motorcycle",
+        "vehicle.trailer",
+        "vehicle.truck",
+    }
+)
 
 _SCENARIONET = {
     "VEHICLE": "vehicle",

@@ -75,7 +75,9 @@ def frame_statistics(arrays: dict) -> dict:
     mid = 0.5 * (times[:, 1:] + times[:, :-1])
     accel = (step_speed[:, -1] - step_speed[:, 0]) / np.maximum(mid[:, -1] - mid[:, 0], 1e-3)
     lateral = np.abs(fut_xy[:, LATERAL_STEP, 1])
-    yaw_rate = np.abs(np.arctan2(np.sin(fut_yaw[:, LATERAL_STEP]), np.cos(fut_yaw[:, LATERAL_STEP]))) / np.maximum(fut_t[:, LATERAL_STEP], 1e-3)
+    yaw_rate = np.abs(np.arctan2(np.sin(fut_yaw[:, LATERAL_STEP]), np.cos(fut_yaw[:, LATERAL_STEP]))) / np.maximum(
+        fut_t[:, LATERAL_STEP], 1e-3
+    )
     out = {"speed": speed, "standing": (speed < STANDING_SPEED).astype(np.float64), "accel": accel, "lateral": lateral,
            "turning": (lateral > LATERAL_TURN).astype(np.float64), "yaw_rate": yaw_rate}  # fmt: skip
     if arrays["agents.valid"].shape[-1] > 0:
@@ -126,7 +128,11 @@ def summary(stats: StoreStats) -> dict:
     out = {}
     for k, v in stats.values.items():
         q = np.quantile(v, QUANTILES)
-        out[k] = {"mean": float(v.mean()), "n": int(len(v)), **{f"q{round(p * 100):02d}": float(x) for p, x in zip(QUANTILES, q)}}
+        out[k] = {
+            "mean": float(v.mean()),
+            "n": int(len(v)),
+            **{f"q{round(p * 100):02d}": float(x) for p, x in zip(QUANTILES, q)},
+        }
     return out
 
 
@@ -140,7 +146,13 @@ def format_table(stats: list[StoreStats], pairs=None) -> str:
     store indices (default: every store against the first)."""
     pairs = [(i, 0) for i in range(1, len(stats))] if pairs is None else list(pairs)
     sums = [summary(s) for s in stats]
-    head = "| statistic | " + " | ".join(s.name for s in stats) + " | " + " | ".join(f"W1 {stats[i].name} vs {stats[j].name}" for i, j in pairs) + " |"
+    head = (
+        "| statistic | "
+        + " | ".join(s.name for s in stats)
+        + " | "
+        + " | ".join(f"W1 {stats[i].name} vs {stats[j].name}" for i, j in pairs)
+        + " |"
+    )
     lines = [head, "|" + "---|" * (1 + len(stats) + len(pairs))]
     keys = list(dict.fromkeys(k for s in stats for k in s.values))  # every statistic any store has, first seen first
     for k in keys:
@@ -150,9 +162,12 @@ def format_table(stats: list[StoreStats], pairs=None) -> str:
                      "turning": f"frames with \\|lateral at 3 s\\| > {LATERAL_TURN:g} m"}[k]  # fmt: skip
         elif k.startswith("agents_"):
             cells = [f"{s[k]['mean']:.2f} (median {s[k]['q50']:.0f})" if k in s else "-" for s in sums]
-            label = f"{k[len('agents_'):]} agents per frame, mean"
+            label = f"{k[len('agents_') :]} agents per frame, mean"
         else:
-            cells = [" / ".join(f"{s[k][q]:.2f}" for q in ("q05", "q25", "q50", "q75", "q95")) if k in s else "-" for s in sums]
+            cells = [
+                " / ".join(f"{s[k][q]:.2f}" for q in ("q05", "q25", "q50", "q75", "q95")) if k in s else "-"
+                for s in sums
+            ]
             label = f"{k} ({UNITS[k]}), 5 / 25 / 50 / 75 / 95 %"
         dists = [f"{wasserstein_1d(stats[i].values[k], stats[j].values[k]):.3f}" if k in stats[i].values and k in stats[j].values else "-"
                  for i, j in pairs]  # fmt: skip
@@ -183,9 +198,16 @@ def plot_histograms(stats: list[StoreStats], path) -> pathlib.Path:
             if k not in s.values:
                 ax.plot([], [], label=s.name)  # keeps each store's colour the same in every panel
                 continue
-            ax.hist(np.clip(s.values[k], bins[0], bins[-1]), bins=bins, density=True, histtype="step", linewidth=1.5, label=s.name)
+            ax.hist(
+                np.clip(s.values[k], bins[0], bins[-1]),
+                bins=bins,
+                density=True,
+                histtype="step",
+                linewidth=1.5,
+                label=s.name,
+            )
         ax.set_title(k + (f" ({UNITS[k]})" if k in UNITS else " (per frame)"), fontsize=9)
-    for ax in list(axes.flat)[len(keys):]:
+    for ax in list(axes.flat)[len(keys) :]:
         ax.axis("off")
     axes.flat[0].legend(fontsize=8)
     fig.tight_layout()

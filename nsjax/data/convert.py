@@ -33,7 +33,9 @@ def scenes_for(source: str, config, input_path=None) -> tuple[list, dict]:
     elif source == "scenarionet":
         if input_path is None:
             raise DataError("scenarionet source needs --input (a .pkl file or a folder of them)")
-        scenes = list(scenarionet.iter_scenes(input_path, points_per_polyline=V, chunk_length=L, use_map=config.use_map))
+        scenes = list(
+            scenarionet.iter_scenes(input_path, points_per_polyline=V, chunk_length=L, use_map=config.use_map)
+        )
         if config.split != "all":
             from nuscenes.utils.splits import create_splits_scenes
 
@@ -98,10 +100,12 @@ def synthetic_params(config, *, suite: str = "default", num_scenes: int | None =
                      seconds: float | None = None) -> dict:  # fmt: skip
     """`synthetic.generate` parameters of a suite (`synthetic.SUITES`): the given values, else the data config's
     (`config`, the data section), a suite's own scene length (`synthetic.SUITE_SECONDS`) before the config's."""
-    return dict(num_scenes=num_scenes if num_scenes is not None else config.synthetic_scenes,
-                seed=seed if seed is not None else config.synthetic_seed,
-                seconds=seconds if seconds is not None else synthetic.SUITE_SECONDS.get(suite, config.synthetic_seconds),
-                families=synthetic.SUITES[suite])
+    return dict(
+        num_scenes=num_scenes if num_scenes is not None else config.synthetic_scenes,
+        seed=seed if seed is not None else config.synthetic_seed,
+        seconds=seconds if seconds is not None else synthetic.SUITE_SECONDS.get(suite, config.synthetic_seconds),
+        families=synthetic.SUITES[suite],
+    )
 
 
 def synthetic_store(out_dir, *, num_scenes: int | None = None, seed: int | None = None, seconds: float | None = None,

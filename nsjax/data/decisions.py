@@ -29,7 +29,6 @@ class DecisionStoreError(UserError, ValueError):
     """A decisions store is missing, malformed, or lacks a requested token."""
 
 
-
 def write_decisions(out_dir, tokens, action, speed, tier, manifest: dict | None = None) -> pathlib.Path:
     """Writes a decisions store; returns the path of decisions.npz."""
     out_dir = pathlib.Path(out_dir)
@@ -48,7 +47,10 @@ def write_decisions(out_dir, tokens, action, speed, tier, manifest: dict | None 
     order = np.argsort(tokens)
     path = out_dir / DECISIONS_FILE
     io.atomic_write(path, lambda f: np.savez(f, token=tokens[order], **{k: v[order] for k, v in arrays.items()}))
-    info = {"count": int(len(tokens)), "vocab": {"actions": vocab.ACTIONS, "speeds": vocab.SPEEDS, "rule_types": vocab.RULE_TYPES}}
+    info = {
+        "count": int(len(tokens)),
+        "vocab": {"actions": vocab.ACTIONS, "speeds": vocab.SPEEDS, "rule_types": vocab.RULE_TYPES},
+    }
     info.update(manifest or {})
     io.write_text(out_dir / MANIFEST_FILE, json.dumps(info, indent=2))
     return path
@@ -71,7 +73,11 @@ class DecisionTable:
         tokens = np.asarray(tokens, dtype=str)
         pos = np.searchsorted(self.tokens, tokens)
         pos_c = np.minimum(pos, max(len(self.tokens) - 1, 0))
-        found = (len(self.tokens) > 0) & (self.tokens[pos_c] == tokens) if len(self.tokens) else np.zeros(tokens.shape, bool)
+        found = (
+            (len(self.tokens) > 0) & (self.tokens[pos_c] == tokens)
+            if len(self.tokens)
+            else np.zeros(tokens.shape, bool)
+        )
         pick = lambda a: np.where(found, a[pos_c], 0).astype(np.int32) if len(a) else np.zeros(tokens.shape, np.int32)
         return pick(self.action), pick(self.speed), pick(self.tier), found
 
@@ -101,9 +107,11 @@ def check_decided_on(decisions_dir, store) -> None:
         raise DecisionStoreError(f"{path}: unreadable decisions manifest ({e})") from None
     want, have = decided.get("store_fingerprint"), (getattr(store, "manifest", None) or {}).get("fingerprint")
     if want is not None and have is not None and want != have:
-        raise DecisionStoreError(f"{decisions_dir}: decided on another store ({decided.get('source_store') or 'unnamed'}, "
-                                 f"fingerprint {want}), not {getattr(store, 'path', 'this store')} ({have}); run nsjax "
-                                 "reason precompute for this store")
+        raise DecisionStoreError(
+            f"{decisions_dir}: decided on another store ({decided.get('source_store') or 'unnamed'}, "
+            f"fingerprint {want}), not {getattr(store, 'path', 'this store')} ({have}); run nsjax "
+            "reason precompute for this store"
+        )
 
 
 def read_traces(decisions_dir) -> dict[str, dict] | None:

@@ -55,7 +55,9 @@ def scene_from_entry(entry: dict, *, map_name: str, where: str) -> SceneLog:
     tokens = [f"{entry['scene_token']}-{k:03d}" for k in range(len(ts))]
     bad = ~np.isfinite(xyz[:, :2]).all(axis=1)
     if bad.any():
-        raise DataError(f"{where}: scene {name} sample {tokens[int(np.argmax(bad))]}: non-finite ego pose field trajectory")
+        raise DataError(
+            f"{where}: scene {name} sample {tokens[int(np.argmax(bad))]}: non-finite ego pose field trajectory"
+        )
     xy = xyz[:, :2]
     return SceneLog(
         scene_token=str(entry["scene_token"]),
@@ -74,7 +76,10 @@ def iter_scenes(path):
     data = load_json(path)
     entries = [(m, e) for m, lst in data["scenes"].items() for e in lst]
     entries.sort(key=lambda me: str(me[1].get("scene_name", "")))
-    return [(str(e.get("scene_name")), (lambda m=m, e=e: scene_from_entry(e, map_name=m, where=str(path)))) for m, e in entries]
+    return [
+        (str(e.get("scene_name")), (lambda m=m, e=e: scene_from_entry(e, map_name=m, where=str(path))))
+        for m, e in entries
+    ]
 
 
 def default_file(root, split: str) -> pathlib.Path:

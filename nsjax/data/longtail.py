@@ -44,16 +44,41 @@ SECONDS = 16.0  # s per scene: 2 s of history, then the event within the next 3-
 RANGES = {
     "lead_stopped": {"ego_speed": (8.0, 13.0), "distance": (45.0, 85.0), "reveal_gap": (18.0, 32.0)},
     "lead_braking": {"ego_speed": (8.0, 13.0), "gap": (12.0, 24.0), "brake_at": (3.0, 6.0), "decel": (4.0, 7.0)},
-    "cut_in_close": {"ego_speed": (8.0, 13.0), "ahead": (3.0, 9.0), "slower": (0.0, 3.0), "cut_at": (2.5, 5.0),
-                     "duration": (1.2, 2.5)},
-    "ped_behind_parked": {"ego_speed": (6.0, 10.0), "walk_speed": (1.2, 2.2), "walk_at": (3.0, 6.0),
-                          "warning": (1.4, 2.6)},
-    "cyclist_swerve": {"ego_speed": (8.0, 12.0), "bike_speed": (3.0, 5.0), "behind": (15.0, 30.0),
-                       "swerve": (1.2, 2.2), "duration": (1.0, 2.0)},
-    "oncoming_drift": {"ego_speed": (8.0, 13.0), "oncoming_speed": (8.0, 13.0), "drift_gap": (35.0, 60.0),
-                       "drift": (1.7, 2.7), "duration": (1.2, 2.2), "hold": (1.5, 3.0), "meet_at": (5.0, 8.0)},
-    "junction_red_runner": {"ego_speed": (8.0, 12.0), "runner_speed": (9.0, 14.0), "arrive_at": (5.0, 8.0),
-                            "offset": (-0.8, 0.8)},
+    "cut_in_close": {
+        "ego_speed": (8.0, 13.0),
+        "ahead": (3.0, 9.0),
+        "slower": (0.0, 3.0),
+        "cut_at": (2.5, 5.0),
+        "duration": (1.2, 2.5),
+    },
+    "ped_behind_parked": {
+        "ego_speed": (6.0, 10.0),
+        "walk_speed": (1.2, 2.2),
+        "walk_at": (3.0, 6.0),
+        "warning": (1.4, 2.6),
+    },
+    "cyclist_swerve": {
+        "ego_speed": (8.0, 12.0),
+        "bike_speed": (3.0, 5.0),
+        "behind": (15.0, 30.0),
+        "swerve": (1.2, 2.2),
+        "duration": (1.0, 2.0),
+    },
+    "oncoming_drift": {
+        "ego_speed": (8.0, 13.0),
+        "oncoming_speed": (8.0, 13.0),
+        "drift_gap": (35.0, 60.0),
+        "drift": (1.7, 2.7),
+        "duration": (1.2, 2.2),
+        "hold": (1.5, 3.0),
+        "meet_at": (5.0, 8.0),
+    },
+    "junction_red_runner": {
+        "ego_speed": (8.0, 12.0),
+        "runner_speed": (9.0, 14.0),
+        "arrive_at": (5.0, 8.0),
+        "offset": (-0.8, 0.8),
+    },
     "lane_closed": {"ego_speed": (8.0, 13.0), "distance": (45.0, 85.0), "taper": (12.0, 20.0), "closed": (20.0, 40.0)},
 }
 OTHER_LANE_TRAFFIC = 0.5  # share of scenes with a faster car in the other lane that delays a lane change
@@ -102,7 +127,9 @@ class LongTailScene(Scene):
             for s in np.sort(r.uniform(0, ARM * 2 - 20, size=int(r.integers(1, 3)))):
                 self._car(lane_path(2, ln), float(s), r.uniform(6, 12))
         x_reach = -ARM + s0 + self.v_cruise * self.seconds
-        self._clutter(max(-ARM, -ARM + s0 - 70.0), min(ARM, x_reach + 70.0), cross=x_reach > -70.0, keep_clear=keep_clear)
+        self._clutter(
+            max(-ARM, -ARM + s0 - 70.0), min(ARM, x_reach + 70.0), cross=x_reach > -70.0, keep_clear=keep_clear
+        )
 
     def _other_lane(self) -> str:
         return "inner" if self.lane == "outer" else "outer"
@@ -112,7 +139,9 @@ class LongTailScene(Scene):
 
     def _other_lane_traffic(self, s0, v):
         if self.rng.random() < OTHER_LANE_TRAFFIC:  # faster, from behind: the lane change has to wait for it
-            self._car(lane_path(0, self._other_lane()), s0 - self.rng.uniform(5.0, 25.0), v + self.rng.uniform(2.0, 4.0))
+            self._car(
+                lane_path(0, self._other_lane()), s0 - self.rng.uniform(5.0, 25.0), v + self.rng.uniform(2.0, 4.0)
+            )
 
     def _setup_lead_stopped(self, s0, v):
         p = self.params
@@ -122,7 +151,10 @@ class LongTailScene(Scene):
             lead_s = s0 + self.rng.uniform(15.0, 25.0)
             lead = self._car(lane_path(0, self.lane), lead_s, v, v0=v)
             t_cut = max(0.5, (s0 + p["distance"] - p["reveal_gap"] - lead_s) / max(v, 1.0) - 1.0)
-            lead.lane_shift, lead.ignores_ego = (t_cut, 2.0, self._lane_y(self._other_lane()) - self._lane_y(self.lane)), True
+            lead.lane_shift, lead.ignores_ego = (
+                (t_cut, 2.0, self._lane_y(self._other_lane()) - self._lane_y(self.lane)),
+                True,
+            )
         else:
             self._other_lane_traffic(s0, v)
         return [(x - 20.0, x + 10.0)]
@@ -191,7 +223,9 @@ class LongTailScene(Scene):
         x_c = -self._lane_y(runner_lane)  # its lane's x; the ego's lane is at y = lane_y
         t_ego = (ARM + x_c - s0) / v  # the ego at the conflict point at constant speed
         s_c = ARM + self._lane_y(self.lane)  # the runner's arc length at the ego lane
-        runner = self._car(path, s_c - p["runner_speed"] * (t_ego + p["offset"]), p["runner_speed"], v0=p["runner_speed"])
+        runner = self._car(
+            path, s_c - p["runner_speed"] * (t_ego + p["offset"]), p["runner_speed"], v0=p["runner_speed"]
+        )
         runner.ignores_ego = True
         for ln in ("inner", "outer"):  # the cross road's other side waits at its red light
             queue = lane_path(3, ln, through=False)
@@ -209,13 +243,21 @@ class LongTailScene(Scene):
         n_taper = 6
         for k in range(n_taper):  # diagonally across the lane
             u = k / (n_taper - 1)
-            cone = self._static("movable_object.trafficcone", (0.4, 0.4, 0.8),
-                                (x0 + u * p["taper"], y + side * (LANE_WIDTH / 2 - 0.3) * (1 - 2 * u)))
+            cone = self._static(
+                "movable_object.trafficcone",
+                (0.4, 0.4, 0.8),
+                (x0 + u * p["taper"], y + side * (LANE_WIDTH / 2 - 0.3) * (1 - 2 * u)),
+            )
             self.blockers.append(cone)
         n_row = int(p["closed"] // 4.0)
         for k in range(1, n_row + 1):  # along the closed lane's far side
-            self.blockers.append(self._static("movable_object.trafficcone", (0.4, 0.4, 0.8),
-                                              (x0 + p["taper"] + 4.0 * k, y - side * (LANE_WIDTH / 2 - 0.3))))
+            self.blockers.append(
+                self._static(
+                    "movable_object.trafficcone",
+                    (0.4, 0.4, 0.8),
+                    (x0 + p["taper"] + 4.0 * k, y - side * (LANE_WIDTH / 2 - 0.3)),
+                )
+            )
         if self.rng.random() < STALLED_SHARE:
             self.blockers.append(self._static("vehicle.car", CAR_SIZES[0], (x0 + p["taper"] + 6.0, y)))
         self._other_lane_traffic(s0, v)
@@ -243,7 +285,9 @@ class LongTailScene(Scene):
             course = np.array(now[:2]) + taus[:, None] * vel[None]
             s_o, d_o = self.route.project(course, ego.s - 5.0, ego.s + 90.0)
             half = ego.size[1] / 2 + min(o.size[:2]) / 2 + 0.5
-            inside = (np.abs(d_o - np.array([self._ego_offset(s) for s in s_o])) < half) & (s_o - ego.s > ego.size[0] / 2)
+            inside = (np.abs(d_o - np.array([self._ego_offset(s) for s in s_o])) < half) & (
+                s_o - ego.s > ego.size[0] / 2
+            )
             for k in np.flatnonzero(inside):
                 reach = (s_o[k] - ego.s - ego.size[0] / 2 - o.size[0] / 2) / v_ego
                 if abs(reach - taus[k]) < YIELD_WINDOW:
@@ -259,7 +303,11 @@ class LongTailScene(Scene):
         """Change lane around a static blockage of the ego lane ahead when the other lane is clear; swerve half a
         lane to the right (and back) from an oncoming object coming over from the left."""
         ego = self.ego
-        if self.ego_offset is None and getattr(self, "oncoming_threat", False) and self._target_lane_clear(-LANE_WIDTH / 2):
+        if (
+            self.ego_offset is None
+            and getattr(self, "oncoming_threat", False)
+            and self._target_lane_clear(-LANE_WIDTH / 2)
+        ):
             ramp = 2.0 * max(ego.v, 2.0)  # ~2 s to the side: lateral acceleration below 3 m/s^2
             self.ego_offset = (ego.s, ramp, -LANE_WIDTH / 2, ego.s + ramp + 25.0)
         if self.ego_offset is not None or not self.blockers:
@@ -274,4 +322,3 @@ class LongTailScene(Scene):
             return
         ramp = 3.0 * (max(self.v_cruise, ego.v) + 1.0)
         self.ego_offset = (ego.s + max(0.0, float(ahead[near].min()) - ramp - 8.0), ramp, delta, None)
-

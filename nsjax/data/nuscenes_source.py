@@ -297,7 +297,9 @@ def iter_scenes(dataroot, version: str, split: str = "all", *, points_per_polyli
         scene = by_name[name]
         location = nusc.get("log", scene["log_token"])["location"]
         if use_map and location not in maps:
-            maps[location] = map_chunks(dataroot, location, points_per_polyline=points_per_polyline, chunk_length=chunk_length)
+            maps[location] = map_chunks(
+                dataroot, location, points_per_polyline=points_per_polyline, chunk_length=chunk_length
+            )
         return scene_log(nusc, scene, chunks=maps.get(location), can=can)
 
     return [(n, (lambda n=n: load(n))) for n in names]

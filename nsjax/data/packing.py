@@ -92,7 +92,9 @@ def pack_sample(sample: types.Sample, sizes: PackedSizes) -> types.Sample:
     order = _valid_first(np.asarray(ag.valid))
     cut = lambda x: _take(x, order, sizes.agents)  # noqa: E731
     agents = types.Agents(
-        boxes=types.Boxes(center=cut(ag.boxes.center), size=cut(ag.boxes.size), yaw=cut(ag.boxes.yaw), valid=cut(ag.boxes.valid)),
+        boxes=types.Boxes(
+            center=cut(ag.boxes.center), size=cut(ag.boxes.size), yaw=cut(ag.boxes.yaw), valid=cut(ag.boxes.valid)
+        ),
         velocity=cut(ag.velocity),
         category=cut(ag.category),
         valid=cut(ag.valid),
@@ -124,8 +126,9 @@ def _sample_counts(agents_valid: np.ndarray, points_valid: np.ndarray) -> tuple[
     return 1 + agents_valid.sum(-1) + polys, polys
 
 
-def fit_row_capacity(store, *, batch_size: int, groups: int, probe: int = 512, sigmas: float = 4.0,
-                     align: int = 8) -> types.RowCapacity | None:
+def fit_row_capacity(
+    store, *, batch_size: int, groups: int, probe: int = 512, sigmas: float = 4.0, align: int = 8
+) -> types.RowCapacity | None:
     """The row capacity of a run on `store`: per group of batch_size / groups samples, mean + `sigmas` standard
     deviations of its valid tokens and polylines (from `probe` samples spread over the store), rounded up to
     `align`. None where it would save less than a tenth of the padded rows, or the store has no agents and no map.
@@ -170,5 +173,6 @@ def row_capacity(batch, fitted: types.RowCapacity | None) -> types.RowCapacity |
         return None
     per = b // fitted.groups
     size_tokens = per * (1 + agents_valid.shape[-1] + points_valid.shape[-2])
-    return dataclasses.replace(fitted, tokens=min(fitted.tokens, size_tokens),
-                               polylines=min(fitted.polylines, per * points_valid.shape[-2]))
+    return dataclasses.replace(
+        fitted, tokens=min(fitted.tokens, size_tokens), polylines=min(fitted.polylines, per * points_valid.shape[-2])
+    )

@@ -118,7 +118,11 @@ def _numbers(box: dict, field: str, n: int, where: str, finite: bool = True) -> 
     if field not in box:
         raise PerceptionError(f"{where}: missing field {field!r}")
     v = box[field]
-    if not isinstance(v, (list, tuple)) or len(v) != n or not all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in v):
+    if (
+        not isinstance(v, (list, tuple))
+        or len(v) != n
+        or not all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in v)
+    ):
         raise PerceptionError(f"{where}: field {field!r} must be a list of {n} numbers, got {json.dumps(v)[:80]}")
     out = [float(x) for x in v]
     if finite and not all(math.isfinite(x) for x in out):
@@ -138,8 +142,9 @@ def _sample_boxes(boxes, kind: str, where: str) -> SampleBoxes:
         t = _numbers(box, "translation", 3, at)
         w, l, h = _numbers(box, "size", 3, at)
         if not (0 < w <= MAX_BOX_SIZE and 0 < l <= MAX_BOX_SIZE and 0 < h <= MAX_BOX_SIZE):
-            raise PerceptionError(f"{at}: field 'size' must be positive [w, l, h], each at most {MAX_BOX_SIZE:g} m, "
-                                  f"got {box['size']}")
+            raise PerceptionError(
+                f"{at}: field 'size' must be positive [w, l, h], each at most {MAX_BOX_SIZE:g} m, got {box['size']}"
+            )
         q = _numbers(box, "rotation", 4, at)
         if abs(math.sqrt(sum(x * x for x in q)) - 1.0) > 1e-2:
             raise PerceptionError(f"{at}: field 'rotation' is not a unit quaternion [w, x, y, z]: {q}")
@@ -188,7 +193,9 @@ def parse_results(obj, path: str, sha256: str = "") -> Results:
         raise PerceptionError(f"{path}: missing field 'results' (a nuScenes detection or tracking results file)")
     results = obj["results"]
     if not isinstance(results, dict):
-        raise PerceptionError(f"{path}: field 'results' must map sample tokens to box lists, got {type(results).__name__}")
+        raise PerceptionError(
+            f"{path}: field 'results' must map sample tokens to box lists, got {type(results).__name__}"
+        )
     meta = obj.get("meta") or {}
     if not isinstance(meta, dict):
         raise PerceptionError(f"{path}: field 'meta' must be an object, got {type(meta).__name__}")
@@ -272,8 +279,18 @@ class PerceptionAgents:
         per_frame = frame_slices(log)
         for i, rec in enumerate(records):
             idx = per_frame[i]
-            rec.update(agent_fields(log.box_xy[idx], log.box_size[idx], log.box_yaw[idx], log.box_velocity[idx],
-                                    log.box_category[idx], track_code[idx], (log.ego_xy[i], log.ego_yaw[i]), self.shapes))
+            rec.update(
+                agent_fields(
+                    log.box_xy[idx],
+                    log.box_size[idx],
+                    log.box_yaw[idx],
+                    log.box_velocity[idx],
+                    log.box_category[idx],
+                    track_code[idx],
+                    (log.ego_xy[i], log.ego_yaw[i]),
+                    self.shapes,
+                )
+            )
         return records
 
 
@@ -328,7 +345,12 @@ class PerceivedStore(RecordReader):
             raise PerceptionError(f"{results.path}: no results for {len(missing)} of {len(store)} samples of {store.path}, "
                                   f"e.g. {missing[0]!r}; a results file lists every sample ([] when nothing was detected)"
                                   f"{_token_hint(results)}")  # fmt: skip
-        self.tokens, self.scene_tokens, self.shapes, self.path = store.tokens, store.scene_tokens, store.shapes, store.path
+        self.tokens, self.scene_tokens, self.shapes, self.path = (
+            store.tokens,
+            store.scene_tokens,
+            store.shapes,
+            store.path,
+        )
         self.manifest = {**store.manifest, "perception": results.describe(score_threshold)}
         self.perception_id = f"{results.sha256[:16]}@{self.score_threshold:g}"
         self._codes = self._scene_track_codes()
@@ -355,8 +377,18 @@ class PerceivedStore(RecordReader):
         scene = self._codes[str(self.scene_tokens[i])]
         track = np.asarray([-1 if b.track is None else scene[b.track[k]] for k in keep], np.int32)
         x, y, yaw = (float(v) for v in rec["ego_pose"])
-        rec.update(agent_fields(b.xy[keep], b.size[keep], b.yaw[keep], b.velocity[keep], b.category[keep], track,
-                                ((x, y), yaw), self.shapes))
+        rec.update(
+            agent_fields(
+                b.xy[keep],
+                b.size[keep],
+                b.yaw[keep],
+                b.velocity[keep],
+                b.category[keep],
+                track,
+                ((x, y), yaw),
+                self.shapes,
+            )
+        )
         return rec
 
     def record(self, i: int) -> dict[str, np.ndarray]:

@@ -166,7 +166,11 @@ def associate(prev: GTFrame, cur: GTFrame, next_id: int) -> int:
     dt = cur.timestamp - prev.timestamp
     pred = _to_global(prev.ego_pose, prev.xy) + _rotate_global(prev.ego_pose, prev.velocity) * dt
     here = _to_global(cur.ego_pose, cur.xy)
-    d = np.linalg.norm(pred[:, None] - here[None], axis=-1) if len(pred) and len(here) else np.zeros((len(pred), len(here)))
+    d = (
+        np.linalg.norm(pred[:, None] - here[None], axis=-1)
+        if len(pred) and len(here)
+        else np.zeros((len(pred), len(here)))
+    )
     d = np.where(prev.category[:, None] == cur.category[None], d, np.inf)
     cur.track = np.full(len(here), -1, np.int64)
     used = np.zeros(len(pred), bool)
@@ -238,7 +242,9 @@ class PerturbedFrame:
     missed: np.ndarray
 
 
-def perturb_frame(f: GTFrame, model: NoiseModel, rng: np.random.Generator, ids: dict, first_fp: int = 0) -> PerturbedFrame:
+def perturb_frame(
+    f: GTFrame, model: NoiseModel, rng: np.random.Generator, ids: dict, first_fp: int = 0
+) -> PerturbedFrame:
     """Applies every error model to one frame's GT agents (the one implementation of the error models).
 
     `ids` maps a GT track to the (id string, switch count) it was last detected
@@ -252,7 +258,11 @@ def perturb_frame(f: GTFrame, model: NoiseModel, rng: np.random.Generator, ids: 
     fp_p = np.asarray([p for _, p in FP_CLASSES])
     n = len(f.xy)
     r = np.linalg.norm(f.xy, axis=-1)
-    p_miss = miss_base[f.category] + model.miss_per_m * r + model.miss_occluded * occluded(f.xy, f.size) if n else np.zeros(0)
+    p_miss = (
+        miss_base[f.category] + model.miss_per_m * r + model.miss_occluded * occluded(f.xy, f.size)
+        if n
+        else np.zeros(0)
+    )
     missed = rng.random(n) < np.clip(p_miss, 0.0, 1.0)
     sp = (model.pos_std + model.pos_std_per_m * r)[:, None]
     sv = (model.vel_std + model.vel_std_per_m * r)[:, None]
@@ -347,7 +357,9 @@ def write_results(path, obj) -> pathlib.Path:
     return path
 
 
-def perturb_store(store_dir, out, *, preset: str = "medium", seed: int = 0, kind: str = "tracking", overrides=()) -> dict:
+def perturb_store(
+    store_dir, out, *, preset: str = "medium", seed: int = 0, kind: str = "tracking", overrides=()
+) -> dict:
     """Writes the perturbed results file of a store; returns a summary."""
     model = noise_model(preset, overrides)
     store = open_store(store_dir)

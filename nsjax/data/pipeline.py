@@ -92,7 +92,7 @@ class _ReadRows:
         positions = np.asarray(positions)
         n = len(positions) // self.process_count
         records = []
-        for i in positions[self.process_index * n:(self.process_index + 1) * n]:
+        for i in positions[self.process_index * n : (self.process_index + 1) * n]:
             r = self.store.record(int(i))
             r["_index"] = np.asarray(i, np.int32)
             records.append(r)
@@ -114,8 +114,9 @@ def make_dataset(store_dir, *, decisions_dir=None, batch_size: int, seed: int, s
     if batch_size < 1:
         raise ValueError(f"batch_size must be >= 1, got {batch_size}")
     if not 0 <= process_index < process_count or batch_size % process_count:
-        raise ValueError(f"batch_size {batch_size} must split evenly over {process_count} processes "
-                         f"(process_index {process_index})")
+        raise ValueError(
+            f"batch_size {batch_size} must split evenly over {process_count} processes (process_index {process_index})"
+        )
     if process_count > 1 and not drop_remainder:
         raise ValueError("a batch split over processes needs drop_remainder=True (equal rows per process)")
     store = open_store(store_dir)

@@ -156,7 +156,13 @@ def lane_polygons(scenario: dict) -> list[np.ndarray]:
 
 
 def scene_from_scenario(
-    scenario: dict, *, where: str, keyframe_every: int = 5, points_per_polyline: int = 20, chunk_length: float = 20.0, use_map: bool = True
+    scenario: dict,
+    *,
+    where: str,
+    keyframe_every: int = 5,
+    points_per_polyline: int = 20,
+    chunk_length: float = 20.0,
+    use_map: bool = True,
 ) -> SceneLog:
     """One SceneLog from a loaded scenario dict (`where` names the file in errors)."""
     meta = scenario["metadata"]
@@ -197,7 +203,12 @@ def scene_from_scenario(
         s = steps[j]
         frame.append(j)
         xy.append(_state(track, "position", where, tid)[s, :2])
-        size.append(np.stack([_state(track, "length", where, tid).reshape(-1)[s], _state(track, "width", where, tid).reshape(-1)[s]], -1))
+        size.append(
+            np.stack(
+                [_state(track, "length", where, tid).reshape(-1)[s], _state(track, "width", where, tid).reshape(-1)[s]],
+                -1,
+            )
+        )
         yaw.append(_state(track, "heading", where, tid).reshape(-1)[s])
         velo.append(_state(track, "velocity", where, tid)[s, :2])
         code = categories.from_scenarionet(str(track.get("type", "")), (track.get("metadata") or {}).get("type"))
@@ -205,7 +216,9 @@ def scene_from_scenario(
     cat_ = lambda parts, shape, dt=np.float64: np.concatenate(parts).astype(dt) if parts else np.zeros(shape, dt)
     chunks = None
     if use_map:
-        chunks = map_chunks(scenario["map_features"], points_per_polyline=points_per_polyline, chunk_length=chunk_length, where=where)
+        chunks = map_chunks(
+            scenario["map_features"], points_per_polyline=points_per_polyline, chunk_length=chunk_length, where=where
+        )
     return SceneLog(
         scene_token=scene_token,
         scene_name=name,
@@ -226,7 +239,9 @@ def scene_from_scenario(
     )
 
 
-def iter_scenes(root, *, points_per_polyline: int = 20, chunk_length: float = 20.0, use_map: bool = True, keyframe_every: int = 5):
+def iter_scenes(
+    root, *, points_per_polyline: int = 20, chunk_length: float = 20.0, use_map: bool = True, keyframe_every: int = 5
+):
     """(scene key, loader) pairs, one per file, loading lazily."""
     for path in list_files(root):
         yield path.stem, (

@@ -40,7 +40,7 @@ class MapChunks:
     radius: np.ndarray
 
     @classmethod
-    def from_polylines(cls, polylines, *, points_per_polyline: int, chunk_length: float) -> "MapChunks":
+    def from_polylines(cls, polylines, *, points_per_polyline: int, chunk_length: float) -> MapChunks:
         """`polylines`: iterable of (kind_name, (N, >=2) array); NaN/inf vertices raise."""
         pts, kinds = [], []
         for kind_name, line in polylines:
@@ -58,7 +58,7 @@ class MapChunks:
         return cls(points=points, kind=np.asarray(kinds, np.int32), center=center, radius=radius)
 
     @classmethod
-    def empty(cls, points_per_polyline: int) -> "MapChunks":
+    def empty(cls, points_per_polyline: int) -> MapChunks:
         return cls(np.zeros((0, points_per_polyline, 2)), np.zeros(0, np.int32), np.zeros((0, 2)), np.zeros(0))
 
     def __len__(self) -> int:
@@ -120,7 +120,9 @@ class SceneLog:
         ):
             arr = np.asarray(arr)
             if arr.shape != shape:
-                raise DataError(f"{self.source}: scene {self.scene_name!r}: {name} has shape {arr.shape}, expected {shape}")
+                raise DataError(
+                    f"{self.source}: scene {self.scene_name!r}: {name} has shape {arr.shape}, expected {shape}"
+                )
             bad = ~np.isfinite(arr.reshape(k, -1)).all(axis=1)
             if bad.any():
                 i = int(np.argmax(bad))
@@ -129,21 +131,29 @@ class SceneLog:
                 )
         if np.any(np.diff(self.timestamps) <= 0):
             i = int(np.argmax(np.diff(self.timestamps) <= 0)) + 1
-            raise DataError(f"{self.source}: scene {self.scene_name!r} sample {self.sample_tokens[i]}: timestamps not increasing")
+            raise DataError(
+                f"{self.source}: scene {self.scene_name!r} sample {self.sample_tokens[i]}: timestamps not increasing"
+            )
         if self.ego_status is not None and not np.isfinite(self.ego_status).all():
             i = int(np.argmax(~np.isfinite(self.ego_status).all(axis=1)))
-            raise DataError(f"{self.source}: scene {self.scene_name!r} sample {self.sample_tokens[i]}: non-finite ego status")
+            raise DataError(
+                f"{self.source}: scene {self.scene_name!r} sample {self.sample_tokens[i]}: non-finite ego status"
+            )
         n = len(self.box_frame)
         for name in ("box_xy", "box_size", "box_yaw", "box_velocity"):
             arr = np.asarray(getattr(self, name), np.float64)
             if arr.shape[:1] != (n,):
-                raise DataError(f"{self.source}: scene {self.scene_name!r}: {name} has {arr.shape[:1]} rows, box_frame {n}")
+                raise DataError(
+                    f"{self.source}: scene {self.scene_name!r}: {name} has {arr.shape[:1]} rows, box_frame {n}"
+                )
             arr = arr.reshape(n, -1) if n else arr.reshape(0, 1)
             bad = ~np.isfinite(arr).all(axis=1)
             if bad.any():
                 j = int(np.argmax(bad))
                 token = self.sample_tokens[int(self.box_frame[j])]
-                raise DataError(f"{self.source}: scene {self.scene_name!r} sample {token}: non-finite box field {name} (box {j})")
+                raise DataError(
+                    f"{self.source}: scene {self.scene_name!r} sample {token}: non-finite box field {name} (box {j})"
+                )
         if n and (self.box_frame.min() < 0 or self.box_frame.max() >= k):
             raise DataError(f"{self.source}: scene {self.scene_name!r}: box_frame outside [0, {k})")
 
@@ -164,7 +174,7 @@ class Shapes:
     min_lidar_points: int = 1
 
     @classmethod
-    def from_config(cls, config) -> "Shapes":
+    def from_config(cls, config) -> Shapes:
         return cls(**{f.name: config[f.name] for f in dataclasses.fields(cls)})
 
 
@@ -271,16 +281,25 @@ def scene_records(scene: SceneLog, scene_index: int, shapes: Shapes) -> list[dic
         fut_xy, fut_yaw, fut_valid, fut_time = _local_poses(scene, np.arange(i + 1, i + 1 + T), i)
         # nuScenes command rule on the last valid future position within 3 s (straight without a future).
         last = np.nonzero(fut_valid[: vocab.COMMAND_STEPS])[0]
-        command = vocab.command_from_lateral_offset(fut_xy[last[-1], 1]) if len(last) else vocab.COMMANDS.index("straight")
+        command = (
+            vocab.command_from_lateral_offset(fut_xy[last[-1], 1]) if len(last) else vocab.COMMANDS.index("straight")
+        )
 
-        a_idx, a_xy = pick_boxes(scene, per_frame[i], origin, yaw, np.zeros(2), A, shapes.agent_range, shapes.min_lidar_points)
+        a_idx, a_xy = pick_boxes(
+            scene, per_frame[i], origin, yaw, np.zeros(2), A, shapes.agent_range, shapes.min_lidar_points
+        )
         a_center, a_size, a_yaw, a_valid = boxes_block(scene, a_idx, a_xy, yaw, A)
         a_vel = np.zeros((A, 2), np.float32)
         a_vel[: len(a_idx)] = geometry.rotate_to_local(scene.box_velocity[a_idx], yaw)
         a_cat = np.zeros(A, np.int32)
         a_cat[: len(a_idx)] = scene.box_category[a_idx]
 
-        fb = [np.zeros((T, G, 2), np.float32), np.zeros((T, G, 2), np.float32), np.zeros((T, G), np.float32), np.zeros((T, G), bool)]
+        fb = [
+            np.zeros((T, G, 2), np.float32),
+            np.zeros((T, G, 2), np.float32),
+            np.zeros((T, G), np.float32),
+            np.zeros((T, G), bool),
+        ]
         for t in range(T):
             if not fut_valid[t]:
                 continue

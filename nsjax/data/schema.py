@@ -45,7 +45,10 @@ def encode(record: dict[str, np.ndarray]) -> bytes:
 @functools.lru_cache(maxsize=256)
 def _parse_header(head: bytes) -> tuple:
     # Records of one store share a header (same keys, dtypes, shapes), so it is parsed once.
-    return tuple((k, np.dtype(dt), int(np.prod(shape, dtype=np.int64)), tuple(shape), off) for k, dt, shape, off, _ in json.loads(head))
+    return tuple(
+        (k, np.dtype(dt), int(np.prod(shape, dtype=np.int64)), tuple(shape), off)
+        for k, dt, shape, off, _ in json.loads(head)
+    )
 
 
 def decode(blob: bytes) -> dict[str, np.ndarray]:

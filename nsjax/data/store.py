@@ -51,8 +51,6 @@ class StoreError(DataError):
     """A store directory is missing, incomplete, or inconsistent."""
 
 
-
-
 def _part(out: pathlib.Path, unit: int, ext: str) -> pathlib.Path:
     return out / f"part-{unit:05d}.{ext}"
 
@@ -81,8 +79,11 @@ def _write_unit(out: pathlib.Path, unit: int, records: list[dict], fp: str, scen
         os.replace(tmp, final)
     except RuntimeError as e:  # the writer reports a failed write (a full disk) as a status, naming no file
         full = "space" in str(e).lower()
-        raise OSError(errno.ENOSPC if full else errno.EIO, os.strerror(errno.ENOSPC) if full else f"cannot write ({e})",
-                      str(final)) from e
+        raise OSError(
+            errno.ENOSPC if full else errno.EIO,
+            os.strerror(errno.ENOSPC) if full else f"cannot write ({e})",
+            str(final),
+        ) from e
     finally:
         if tmp.exists():
             tmp.unlink()
@@ -141,17 +142,31 @@ def convert(
             print(f"store already complete: {out} ({old.get('count')} samples)")
             return old
         if "schema" not in old or "units" not in old:
-            raise StoreError(f"{out} is not a sample store (its {MANIFEST_FILE} has no schema and units: decisions, or "
-                             "another program's); choose another --out")
+            raise StoreError(
+                f"{out} is not a sample store (its {MANIFEST_FILE} has no schema and units: decisions, or "
+                "another program's); choose another --out"
+            )
         if not overwrite:
-            was = {k: v for k, v in (old.get("source") or {}).items() if k in ("name", "version", "split", "dataroot", "input")}
+            was = {
+                k: v
+                for k, v in (old.get("source") or {}).items()
+                if k in ("name", "version", "split", "dataroot", "input")
+            }
             raise StoreError(f"{out} holds a different complete store ({was}, {old.get('count')} samples, other settings); "
                              "choose another --out or pass --overwrite")  # fmt: skip
         # The old store stays complete until the new one is: written beside it (resumable, shared by shards),
         # swapped in at the end.
         staging = out.parent / f".{out.name}.new-{fp}"
-        manifest = convert(staging, scenes, shapes=shapes, source=source, scenes_per_shard=scenes_per_shard, shard=shard,
-                           progress=progress, records_hook=records_hook)
+        manifest = convert(
+            staging,
+            scenes,
+            shapes=shapes,
+            source=source,
+            scenes_per_shard=scenes_per_shard,
+            shard=shard,
+            progress=progress,
+            records_hook=records_hook,
+        )
         if manifest is None:
             return None
         _swap_in(staging, out)
@@ -164,7 +179,9 @@ def convert(
     todo = [u for u in mine if (_read_sidecar(_part(out, u, "json")) or {}).get("fingerprint") != fp]
     if len(todo) < len(mine):
         print(f"resuming: {len(mine) - len(todo)} of {len(mine)} units already written in {out}")
-    bar = tqdm(total=sum(len(units[u]) for u in todo), desc=f"convert {source.get('name')}", unit="scene", disable=not progress)
+    bar = tqdm(
+        total=sum(len(units[u]) for u in todo), desc=f"convert {source.get('name')}", unit="scene", disable=not progress
+    )
     t0 = time.perf_counter()
     for u in todo:
         records = []
@@ -244,7 +261,9 @@ def _finalize(out: pathlib.Path, sidecars: list[dict], fp: str, settings: dict, 
     if dup.any():
         raise StoreError(f"{out}: duplicate sample token {tokens[order][1:][dup][0]!r}")
     _remove_stale_units(out, len(sidecars))
-    io.atomic_write(out / INDEX_FILE, lambda f: np.savez(f, token=tokens, scene_token=scene_tokens, unit=unit, order=order))
+    io.atomic_write(
+        out / INDEX_FILE, lambda f: np.savez(f, token=tokens, scene_token=scene_tokens, unit=unit, order=order)
+    )
     manifest = {
         "fingerprint": fp,
         "source": settings["source"],
@@ -260,7 +279,9 @@ def _finalize(out: pathlib.Path, sidecars: list[dict], fp: str, settings: dict, 
         "last_convert_seconds": round(elapsed, 3),
     }
     io.write_json(out / MANIFEST_FILE, manifest)
-    print(f"wrote store {out}: {manifest['count']} samples from {manifest['num_scenes']} scenes in {len(sidecars)} units")
+    print(
+        f"wrote store {out}: {manifest['count']} samples from {manifest['num_scenes']} scenes in {len(sidecars)} units"
+    )
     return manifest
 
 
@@ -273,8 +294,10 @@ def _open_shards(grain, files: list[pathlib.Path]):
             try:
                 grain.sources.ArrayRecordDataSource([str(f)])
             except RuntimeError as e1:
-                raise StoreError(f"{f}: damaged shard ({str(e1).strip()[:200] or 'unreadable'}); delete it and its "
-                                 ".json sidecar, then run data convert again (the other units are reused)") from None
+                raise StoreError(
+                    f"{f}: damaged shard ({str(e1).strip()[:200] or 'unreadable'}); delete it and its "
+                    ".json sidecar, then run data convert again (the other units are reused)"
+                ) from None
         raise StoreError(f"{files[0].parent}: shards unreadable ({str(e).strip()[:200]})") from None
 
 
@@ -309,14 +332,17 @@ class SampleStore(RecordReader):
         except ValueError as e:
             raise StoreError(f"{manifest_path}: malformed JSON ({e})") from e
         if self.manifest.get("schema") != schema.SCHEMA_VERSION:
-            raise StoreError(f"{manifest_path}: store schema {self.manifest.get('schema')} != supported {schema.SCHEMA_VERSION} "
-                             "(written by an older nsjax: convert it again with --overwrite)")
+            raise StoreError(
+                f"{manifest_path}: store schema {self.manifest.get('schema')} != supported {schema.SCHEMA_VERSION} "
+                "(written by an older nsjax: convert it again with --overwrite)"
+            )
         try:
             with np.load(self.path / INDEX_FILE, allow_pickle=False) as z:
                 self.tokens, self.scene_tokens, self._order = z["token"], z["scene_token"], z["order"]
         except (OSError, KeyError, ValueError, zipfile.BadZipFile, EOFError) as e:  # np.load's damaged-file errors
-            raise StoreError(f"{self.path / INDEX_FILE}: unreadable index ({e}); convert the store again (its units "
-                             "are reused)") from e
+            raise StoreError(
+                f"{self.path / INDEX_FILE}: unreadable index ({e}); convert the store again (its units are reused)"
+            ) from e
         files = [self.path / u for u in self.manifest["units"]]
         for f in files:
             if not f.is_file():
@@ -352,8 +378,9 @@ class SampleStore(RecordReader):
         try:
             return read()
         except RuntimeError as e:  # ArrayRecord/Riegeli report damage as RuntimeError
-            raise StoreError(f"{self.path}: a shard is damaged ({str(e).strip() or 'unreadable'}); "
-                             "convert the store again") from None
+            raise StoreError(
+                f"{self.path}: a shard is damaged ({str(e).strip() or 'unreadable'}); convert the store again"
+            ) from None
 
     def __repr__(self) -> str:
         return f"SampleStore({self.path}, {len(self)} samples, source={self.manifest['source'].get('name')})"

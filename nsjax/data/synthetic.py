@@ -30,8 +30,28 @@ import numpy as np
 from nsjax import io
 from nsjax.data import geometry, longtail
 from nsjax.data.synthetic_sim import (  # noqa: F401  (re-exported: the simulator's constants are part of this module's API)
-    A_EMERGENCY, A_LAT_MAX, A_MAX, ARM, B_COMFORT, BOX, EGO_SIZE, FAMILIES, INNER, KEYFRAME_EVERY, LANE_WIDTH, OUTER,
-    R_LEFT, R_RIGHT, ROAD_HALF, SIM_DT, SPEED_LIMIT, Scene, rotate_quarter, approach_geometry, lane_path, route,
+    A_EMERGENCY,
+    A_LAT_MAX,
+    A_MAX,
+    ARM,
+    B_COMFORT,
+    BOX,
+    EGO_SIZE,
+    FAMILIES,
+    INNER,
+    KEYFRAME_EVERY,
+    LANE_WIDTH,
+    OUTER,
+    R_LEFT,
+    R_RIGHT,
+    ROAD_HALF,
+    SIM_DT,
+    SPEED_LIMIT,
+    Scene,
+    rotate_quarter,
+    approach_geometry,
+    lane_path,
+    route,
 )
 
 # The families in the proportions of real driving (docs/synthetic_calibration.md): scene j gets
@@ -91,7 +111,12 @@ class _MapWriter:
         return tok
 
     def to_json(self, canvas) -> dict:
-        out = {"version": "1.3", "canvas_edge": list(canvas), "arcline_path_3": self.arcline, "connectivity": self.connectivity}
+        out = {
+            "version": "1.3",
+            "canvas_edge": list(canvas),
+            "arcline_path_3": self.arcline,
+            "connectivity": self.connectivity,
+        }
         out.update(self.layers)
         return out
 
@@ -142,8 +167,15 @@ def write_scene_map(mw: _MapWriter, origin, key, crosswalks) -> None:
             for name, pts, turn in conn:
                 tok = _token(key, "connector", k, ln, name)
                 pts_w = sh(rotate_quarter(pts, k))
-                mw.layers["lane_connector"].append({"token": tok, "polygon_token": mw.polygon(pts_w[[0, len(pts_w) // 2, -1]], (key, "connpoly", k, ln, name))})
-                mw.arcline[tok] = [_arcline_straight(pts_w[0], pts_w[-1]) if turn is None else _arcline_turn(pts_w, *turn)]
+                mw.layers["lane_connector"].append(
+                    {
+                        "token": tok,
+                        "polygon_token": mw.polygon(pts_w[[0, len(pts_w) // 2, -1]], (key, "connpoly", k, ln, name)),
+                    }
+                )
+                mw.arcline[tok] = [
+                    _arcline_straight(pts_w[0], pts_w[-1]) if turn is None else _arcline_turn(pts_w, *turn)
+                ]
                 mw.connectivity[tok] = {"incoming": [], "outgoing": []}
         # Dashed divider between the two lanes of a direction, on both arms; centre divider of the road.
         for part, (xa, xb) in (("in", (-ARM, -BOX)), ("out", (BOX, ARM))):
@@ -164,7 +196,6 @@ def write_scene_map(mw: _MapWriter, origin, key, crosswalks) -> None:
 def _write_mask_png(path: pathlib.Path) -> None:
     """The semantic-prior raster the devkit insists exists (it only renders it; 1 px blank)."""
     from PIL import Image
-
 
     path.parent.mkdir(parents=True, exist_ok=True)
     io.atomic_write(path, lambda f: Image.new("L", (1, 1), 0).save(f, format="PNG"))
@@ -217,7 +248,6 @@ def generate(out_dir, *, num_scenes: int = 24, seed: int = 0, seconds: float = 2
     """
     from tqdm.auto import tqdm
 
-
     if num_scenes < 1:
         raise ValueError(f"num_scenes must be >= 1, got {num_scenes}")
     out = pathlib.Path(out_dir)
@@ -231,7 +261,9 @@ def generate(out_dir, *, num_scenes: int = 24, seed: int = 0, seconds: float = 2
         cat_tok[name] = _token("category", name)
         T["category"].append({"token": cat_tok[name], "name": name, "description": f"synthetic {name}"})
     vis_tok = _token("visibility", 4)
-    T["visibility"].append({"token": vis_tok, "level": "v80-100", "description": "visibility of whole object is between 80 and 100%"})
+    T["visibility"].append(
+        {"token": vis_tok, "level": "v80-100", "description": "visibility of whole object is between 80 and 100%"}
+    )
     sensor_tok = _token("sensor", "LIDAR_TOP")
     T["sensor"].append({"token": sensor_tok, "channel": "LIDAR_TOP", "modality": "lidar"})
     cs_tok = _token("calibrated_sensor", "LIDAR_TOP")
@@ -241,8 +273,9 @@ def generate(out_dir, *, num_scenes: int = 24, seed: int = 0, seconds: float = 2
     splits = {"train": [], "val": []}
     log_tokens = []
     simulations = _simulations(families, seed, num_scenes, seconds, default_workers() if workers is None else workers)
-    for j, (sim, n_steps) in enumerate(tqdm(simulations, total=num_scenes, desc="synthetic scenes", disable=not progress)):
-        family = sim.family
+    for j, (sim, n_steps) in enumerate(
+        tqdm(simulations, total=num_scenes, desc="synthetic scenes", disable=not progress)
+    ):
         origin = (500.0 + j * SCENE_SPACING, 500.0)
         write_scene_map(mw, origin, ("scene", seed, j), sim.crosswalks)
         name = f"scene-{j:04d}"
@@ -304,9 +337,16 @@ def generate(out_dir, *, num_scenes: int = 24, seed: int = 0, seconds: float = 2
     for name, rows in T.items():
         io.write_json(table_dir / f"{name}.json", rows, indent=None)
     io.write_json(table_dir / "splits.json", splits)
-    io.write_json(out / "maps" / "expansion" / f"{LOCATION}.json", mw.to_json((1000.0 + num_scenes * SCENE_SPACING, 1000.0 + ARM * 2)), indent=None)
+    io.write_json(
+        out / "maps" / "expansion" / f"{LOCATION}.json",
+        mw.to_json((1000.0 + num_scenes * SCENE_SPACING, 1000.0 + ARM * 2)),
+        indent=None,
+    )
     # Written last: a dataset without it is incomplete and is regenerated.
-    io.write_json(table_dir / GENERATOR_FILE, generator_params(num_scenes=num_scenes, seed=seed, seconds=seconds, val_every=val_every, families=families))
+    io.write_json(
+        table_dir / GENERATOR_FILE,
+        generator_params(num_scenes=num_scenes, seed=seed, seconds=seconds, val_every=val_every, families=families),
+    )
     print(f"wrote synthetic nuScenes-format dataset {out} ({num_scenes} scenes, version {VERSION})")
     return out
 
@@ -314,7 +354,9 @@ def generate(out_dir, *, num_scenes: int = 24, seed: int = 0, seconds: float = 2
 def _describe(sim: Scene) -> str:
     """The scene table's description: the family, and a long-tail variant's drawn parameters."""
     params = getattr(sim, "params", None)
-    return f"synthetic family={sim.family}" + (f" params={json.dumps({k: round(v, 3) for k, v in params.items()})}" if params else "")
+    return f"synthetic family={sim.family}" + (
+        f" params={json.dumps({k: round(v, 3) for k, v in params.items()})}" if params else ""
+    )
 
 
 def scene_families(generator: dict) -> dict[str, str]:
@@ -328,7 +370,11 @@ def scene_families(generator: dict) -> dict[str, str]:
 
 
 def generator_params(**kw) -> dict:
-    return {"generator": "nsjax.data.synthetic", "format": 2, **{k: list(v) if isinstance(v, tuple) else v for k, v in kw.items()}}
+    return {
+        "generator": "nsjax.data.synthetic",
+        "format": 2,
+        **{k: list(v) if isinstance(v, tuple) else v for k, v in kw.items()},
+    }
 
 
 def is_complete(out_dir, **params) -> bool:

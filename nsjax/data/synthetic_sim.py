@@ -92,7 +92,7 @@ class Path:
     kappa: np.ndarray  # (M,) 1/m
 
     @classmethod
-    def from_points(cls, xy) -> "Path":
+    def from_points(cls, xy) -> Path:
         xy = np.asarray(xy, np.float64)
         keep = np.concatenate([[True], np.linalg.norm(np.diff(xy, axis=0), axis=1) > 1e-6])
         xy = xy[keep]
@@ -251,7 +251,9 @@ class Scene:
         self.family, self.rng, self.seconds = family, rng, seconds
         self.t = 0.0
         self.actors: list[Actor] = []
-        self.crosswalks = [(rotate_quarter(np.array([[-BOX - 4.5, -ROAD_HALF], [-BOX - 0.5, ROAD_HALF]]), k)) for k in range(4)]
+        self.crosswalks = [
+            (rotate_quarter(np.array([[-BOX - 4.5, -ROAD_HALF], [-BOX - 0.5, ROAD_HALF]]), k)) for k in range(4)
+        ]
         self.ego_offset = None  # (s_start, ramp m, delta m, s_end or None): lane change / nudge profile
         self._setup()
 
@@ -260,7 +262,9 @@ class Scene:
         l, w, h = CAR_SIZES[int(self.rng.integers(len(CAR_SIZES)))]
         cat = "vehicle.truck" if l > 8 else "vehicle.car"
         kw.setdefault("signal", bool(abs(path.xy[0, 0] + ARM) < 1.0 and path.xy[0, 1] < 0.0))  # on the ego's approach
-        a = Actor("vehicle", cat, (l, w, h), path=path, s=s, v=v, v0=kw.pop("v0", self.rng.uniform(*TRAFFIC_CRUISE)), **kw)
+        a = Actor(
+            "vehicle", cat, (l, w, h), path=path, s=s, v=v, v0=kw.pop("v0", self.rng.uniform(*TRAFFIC_CRUISE)), **kw
+        )
         self.actors.append(a)
         return a
 
@@ -296,17 +300,33 @@ class Scene:
                 for x0 in self._kerb_positions(lo, hi, CONE_GROUPS_PER_M, 30.0, clear):
                     n = int(r.integers(CONE_GROUP[0], CONE_GROUP[1] + 1))
                     for k in range(n):
-                        self._static("movable_object.trafficcone", CONE_SIZE, rotate_quarter(np.array([x0 + 1.5 * k, side * (ROAD_HALF + 0.3)]), rot))
+                        self._static(
+                            "movable_object.trafficcone",
+                            CONE_SIZE,
+                            rotate_quarter(np.array([x0 + 1.5 * k, side * (ROAD_HALF + 0.3)]), rot),
+                        )
                     clear.append((x0 - 4.0, x0 + 1.5 * n + 4.0))
                 for x0 in self._kerb_positions(lo, hi, BARRIER_ROWS_PER_M, 60.0):
                     n = int(r.integers(BARRIER_ROW[0], BARRIER_ROW[1] + 1))
                     for k in range(n):
-                        self._static("movable_object.barrier", BARRIER_SIZE, rotate_quarter(np.array([x0 + 2.5 * k, side * (SIDEWALK + 5.5)]), rot), yaw=yaw)
+                        self._static(
+                            "movable_object.barrier",
+                            BARRIER_SIZE,
+                            rotate_quarter(np.array([x0 + 2.5 * k, side * (SIDEWALK + 5.5)]), rot),
+                            yaw=yaw,
+                        )
                 for x in self._kerb_positions(lo, hi, PARKED_PER_M, 6.5, clear):
                     l, w, h = CAR_SIZES[int(r.integers(3))]
-                    self._static("vehicle.car", (l, w, h), rotate_quarter(np.array([x, side * (ROAD_HALF + 1.1)]), rot), yaw=yaw)
+                    self._static(
+                        "vehicle.car", (l, w, h), rotate_quarter(np.array([x, side * (ROAD_HALF + 1.1)]), rot), yaw=yaw
+                    )
                 for x in self._kerb_positions(lo, hi, BIKES_PER_M, 1.0):
-                    self._static("vehicle.bicycle", BICYCLE_SIZE, rotate_quarter(np.array([x, side * (SIDEWALK + 4.0)]), rot), yaw=yaw + math.pi / 2)
+                    self._static(
+                        "vehicle.bicycle",
+                        BICYCLE_SIZE,
+                        rotate_quarter(np.array([x, side * (SIDEWALK + 4.0)]), rot),
+                        yaw=yaw + math.pi / 2,
+                    )
                 # Strip 0 of the sidewalk: people standing; strips 1-3: walkers at one speed per strip, away from the
                 # intersection (so no one overtakes another, nor walks into the intersection's traffic).
                 away = 1.0 if lo >= 0 else -1.0
@@ -387,9 +407,15 @@ class Scene:
                     back += car.size[0] + 2.0
         # Clear of the family's event on the ego's kerb: the stopped car, the mid-block crosswalk.
         x_event = -ARM + s_event
-        keep_clear = [(x_event - 20.0, x_event + 25.0)] if fam in ("stopped_lane_change", "stopped_nudge", "pedestrian_crossing") else []
+        keep_clear = (
+            [(x_event - 20.0, x_event + 25.0)]
+            if fam in ("stopped_lane_change", "stopped_nudge", "pedestrian_crossing")
+            else []
+        )
         x_reach = -ARM + s0 + self.v_cruise * self.seconds  # the farthest the ego can get along its road
-        self._clutter(max(-ARM, -ARM + s0 - NEAR), min(ARM, x_reach + NEAR), cross=x_reach > -NEAR, keep_clear=keep_clear)
+        self._clutter(
+            max(-ARM, -ARM + s0 - NEAR), min(ARM, x_reach + NEAR), cross=x_reach > -NEAR, keep_clear=keep_clear
+        )
         if fam in ("cruise", "turn_left", "turn_right"):
             if r.random() < 0.6 and kind == "straight":
                 self._car(ego_lane_path, s0 + r.uniform(40, 80), v_init)
@@ -422,7 +448,9 @@ class Scene:
                                      walk_until=t_walk + (2 * ROAD_HALF + 2.0) / v))  # fmt: skip
         elif fam == "cut_in":
             # Barely faster than the ego and close: it cuts in 6-12 m ahead, inside the ego's headway.
-            c = self._car(lane_path(0, other_lane), s0 + r.uniform(8, 14), v_init + r.uniform(0.0, 1.0), v0=self.v_cruise)
+            c = self._car(
+                lane_path(0, other_lane), s0 + r.uniform(8, 14), v_init + r.uniform(0.0, 1.0), v0=self.v_cruise
+            )
             c.lane_shift = (r.uniform(1.0, 3.0), r.uniform(2.0, 3.5), OUTER - INNER)
         elif fam == "emergency_obstacle":
             self.obstacle_time = t_event
@@ -472,7 +500,11 @@ class Scene:
 
     def _occupied_crosswalks(self):
         """(bounds, pedestrians on it) for each crosswalk with someone on it now (computed once per step)."""
-        peds = [o for o in self.actors if o.kind == "pedestrian" and not o.clutter and o.history and o.history[-1] is not None]
+        peds = [
+            o
+            for o in self.actors
+            if o.kind == "pedestrian" and not o.clutter and o.history and o.history[-1] is not None
+        ]
         out = []
         for cw in self.crosswalks:
             (x0, y0), (x1, y1) = cw.min(0), cw.max(0)
@@ -578,7 +610,13 @@ class Scene:
                 continue
             xy, yaw = a.position()
             prev = next((h for h in reversed(a.history) if h is not None), None)
-            v = a.v if a.path is not None else (float(np.linalg.norm(a.vel)) if a.vel is not None and a.walk_from <= self.t < a.walk_until else 0.0)
+            v = (
+                a.v
+                if a.path is not None
+                else (
+                    float(np.linalg.norm(a.vel)) if a.vel is not None and a.walk_from <= self.t < a.walk_until else 0.0
+                )
+            )
             acc = 0.0 if prev is None else (v - prev[3]) / SIM_DT
             yr = 0.0 if prev is None else float(geometry.wrap_angle(yaw - prev[2])) / SIM_DT
             a.history.append((float(xy[0]), float(xy[1]), float(yaw), float(v), float(acc), yr))
@@ -619,9 +657,11 @@ class Scene:
             if a.brake is not None and a.brake[0] <= t < a.brake[0] + a.brake[2]:
                 acc[id(a)] = -a.brake[1]
                 continue
-            off = (lambda s, a=a: a.d)
+            off = lambda s, a=a: a.d
             g, vl = self._corridor_gap(a, a.path, off, present)
-            for s_stop in self._crosswalk_stops(a, a.path) + (self._signal_stops(a) if a.signal else []):  # crosswalks, red light
+            for s_stop in self._crosswalk_stops(a, a.path) + (
+                self._signal_stops(a) if a.signal else []
+            ):  # crosswalks, red light
                 if s_stop - a.s - a.size[0] / 2 < g:
                     g, vl = s_stop - a.s - a.size[0] / 2, 0.0
             acc[id(a)] = idm_accel(a.v, a.v0, g, a.v - vl, DRIVER_ACCEL, DRIVER_DECEL)

@@ -119,10 +119,10 @@ def redecide(store, reasoner, *, extractor: str = "template", progress: bool = T
 
     settings = precompute.Settings(extractor=extractor, traces=True)
     with tqdm(total=len(store), desc="counterfactual decide", unit="frame", disable=not progress) as bar:
-        codes, _, lines = precompute.run_unit(store, reasoner, 0, len(store), settings, None, on_frame=lambda: bar.update(1))
+        codes, _, lines = precompute.run_unit(
+            store, reasoner, 0, len(store), settings, None, on_frame=lambda: bar.update(1)
+        )
     return codes, [json.loads(line)["trace"] for line in lines]
-
-
 
 
 # --- counterfactual evaluation ------------------------------------------------------------------
@@ -189,14 +189,17 @@ def _transitions(decisions, codes, changed) -> dict:
     """{"action/speed -> action/speed": frames} of the changed decisions, most frequent first."""
     counts: dict = {}
     for i in np.flatnonzero(changed):
-        key = (f"{vocab.ACTIONS[decisions.action[i]]}/{vocab.SPEEDS[decisions.speed[i]]} -> "
-               f"{vocab.ACTIONS[codes[0, i]]}/{vocab.SPEEDS[codes[1, i]]}")
+        key = (
+            f"{vocab.ACTIONS[decisions.action[i]]}/{vocab.SPEEDS[decisions.speed[i]]} -> "
+            f"{vocab.ACTIONS[codes[0, i]]}/{vocab.SPEEDS[codes[1, i]]}"
+        )
         counts[key] = counts.get(key, 0) + 1
     return dict(sorted(counts.items(), key=lambda kv: -kv[1]))
 
 
-def evaluate_disabled(config, model, store, samples, decisions, plans, traces, *, axiom: str, batch_size: int,
-                      base: dict, forward=None) -> Counterfactual:
+def evaluate_disabled(
+    config, model, store, samples, decisions, plans, traces, *, axiom: str, batch_size: int, base: dict, forward=None
+) -> Counterfactual:
     """Re-decides the split without `axiom`, re-plans it, and compares with the original decisions' plans.
 
     "Mattered" frames are those whose decision (action or speed) changed
@@ -228,17 +231,30 @@ def evaluate_disabled(config, model, store, samples, decisions, plans, traces, *
         "plan_changed_frames": int((moved > 1e-6).sum()),
         "mean_plan_change_m": float(moved[changed].mean()) if changed.any() else 0.0,
         "decision_transitions": _transitions(decisions, codes, changed),
-        "on_mattered_frames": {"with_axiom": sub_before, "without_axiom": sub_after,
-                               "change": _delta(sub_after, sub_before, _COMPARED)},
-        "split": {"without_axiom": {k: full_after[k] for k in _SPLIT_WIDE},
-                  "change": _delta(full_after, base, _SPLIT_WIDE)},
+        "on_mattered_frames": {
+            "with_axiom": sub_before,
+            "without_axiom": sub_after,
+            "change": _delta(sub_after, sub_before, _COMPARED),
+        },
+        "split": {
+            "without_axiom": {k: full_after[k] for k in _SPLIT_WIDE},
+            "change": _delta(full_after, base, _SPLIT_WIDE),
+        },
         "rule_report_without_axiom": explain.rule_report(cf_traces),
         "decide_seconds": decide_s,
         "uses_decisions": bool(config.model.use_asp),
     }
-    return Counterfactual(summary=summary, tokens=tokens, codes=codes, traces=cf_traces, chosen=after,
-                          chosen_mode=cf_plans["chosen_mode"], changed=changed, plan_change_m=moved,
-                          extractor=extractor)
+    return Counterfactual(
+        summary=summary,
+        tokens=tokens,
+        codes=codes,
+        traces=cf_traces,
+        chosen=after,
+        chosen_mode=cf_plans["chosen_mode"],
+        changed=changed,
+        plan_change_m=moved,
+        extractor=extractor,
+    )
 
 
 def folder(out_dir, axiom: str) -> pathlib.Path:
@@ -250,29 +266,59 @@ def write_counterfactual(report: Counterfactual, out_dir) -> pathlib.Path:
     """Writes `folder(out_dir, axiom)`: the decisions store with its traces, and predictions.npz; returns the folder."""
     out = folder(out_dir, report.summary["axiom"])
     tokens, codes = report.tokens, report.codes
-    dstore.write_decisions(out / "decisions", tokens, codes[0], codes[1], codes[2],
-                           manifest={"disabled_axiom": report.summary["axiom"], "extractor": report.extractor,
-                                     "traces": "traces.jsonl"})
-    io.write_text(out / "decisions" / "traces.jsonl",
-                  "".join(json.dumps({"token": t, "trace": tr}, separators=(",", ":")) + "\n"
-                          for t, tr in zip(tokens, report.traces)))
-    io.savez(out / "predictions.npz", token=np.asarray(tokens, str), chosen=report.chosen,
-             chosen_mode=report.chosen_mode, action=codes[0], speed=codes[1], tier=codes[2], changed=report.changed,
-             plan_change_m=report.plan_change_m)
+    dstore.write_decisions(
+        out / "decisions",
+        tokens,
+        codes[0],
+        codes[1],
+        codes[2],
+        manifest={"disabled_axiom": report.summary["axiom"], "extractor": report.extractor, "traces": "traces.jsonl"},
+    )
+    io.write_text(
+        out / "decisions" / "traces.jsonl",
+        "".join(
+            json.dumps({"token": t, "trace": tr}, separators=(",", ":")) + "\n" for t, tr in zip(tokens, report.traces)
+        ),
+    )
+    io.savez(
+        out / "predictions.npz",
+        token=np.asarray(tokens, str),
+        chosen=report.chosen,
+        chosen_mode=report.chosen_mode,
+        action=codes[0],
+        speed=codes[1],
+        tier=codes[2],
+        changed=report.changed,
+        plan_change_m=report.plan_change_m,
+    )
     return out
 
 
 def summary_lines(summary: dict, written) -> list[str]:
     """What `nsjax eval` prints about a counterfactual: how many decisions and plans changed, and the change."""
-    lines = [f"nsjax eval: without axiom {summary['axiom']!r}: decision changed on {summary['mattered_frames']} of "
-             f"{summary['frames']} frames (fired on {summary['fired_frames']}), plans changed on "
-             f"{summary['plan_changed_frames']}; wrote {written}"]
+    lines = [
+        f"nsjax eval: without axiom {summary['axiom']!r}: decision changed on {summary['mattered_frames']} of "
+        f"{summary['frames']} frames (fired on {summary['fired_frames']}), plans changed on "
+        f"{summary['plan_changed_frames']}; wrote {written}"
+    ]
     ch = summary["on_mattered_frames"]["change"]
     if ch is not None:
         lines.append("  change on those frames: " + ", ".join(f"{k} {v:+.3f}" for k, v in ch.items()))
     return lines
 
 
-__all__ = ["AXIOM_HEADS", "AblatedEngine", "AxiomError", "Counterfactual", "ablate_program", "ablated_reasoner",
-           "axiom_names", "check_axiom", "evaluate_disabled", "folder", "redecide", "summary_lines",
-           "write_counterfactual"]
+__all__ = [
+    "AXIOM_HEADS",
+    "AblatedEngine",
+    "AxiomError",
+    "Counterfactual",
+    "ablate_program",
+    "ablated_reasoner",
+    "axiom_names",
+    "check_axiom",
+    "evaluate_disabled",
+    "folder",
+    "redecide",
+    "summary_lines",
+    "write_counterfactual",
+]

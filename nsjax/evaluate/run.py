@@ -108,8 +108,10 @@ def _check_decided_on(store, decisions_dir) -> None:
         return "the store's own agents" if p is None else f"{p['file']} (score >= {p['score_threshold']:g})"
 
     if key(decided) != key(planned):
-        raise EvaluationError(f"{decisions_dir}: decided on {name(decided)} but planning from {name(planned)}; "
-                              "precompute the decisions with the same --perception and --score-threshold")
+        raise EvaluationError(
+            f"{decisions_dir}: decided on {name(decided)} but planning from {name(planned)}; "
+            "precompute the decisions with the same --perception and --score-threshold"
+        )
 
 
 @dataclasses.dataclass(frozen=True)
@@ -141,8 +143,12 @@ class EvalReport:
 
 def planner_throughput(frames: int, seconds: float, batch_size: int, devices) -> dict:
     """metrics.json's `throughput`: frames/s of planning the whole split (compilation excluded)."""
-    return {"planner_frames_per_s": frames / seconds, "frames": frames, "batch_size": batch_size,
-            "devices": [str(d) for d in devices]}
+    return {
+        "planner_frames_per_s": frames / seconds,
+        "frames": frames,
+        "batch_size": batch_size,
+        "devices": [str(d) for d in devices],
+    }
 
 
 def frame_l2(chosen, gt_xy, gt_valid) -> np.ndarray:
@@ -150,8 +156,9 @@ def frame_l2(chosen, gt_xy, gt_valid) -> np.ndarray:
     return np.where(gt_valid, np.linalg.norm(np.asarray(chosen) - np.asarray(gt_xy), axis=-1), np.nan)
 
 
-def report_from_plans(config, samples, decisions, plans, *, tokens, scene_tokens, traces, throughput: dict,
-                      source: dict) -> EvalReport:
+def report_from_plans(
+    config, samples, decisions, plans, *, tokens, scene_tokens, traces, throughput: dict, source: dict
+) -> EvalReport:
     """Scores `plans` of `samples` (N,) planned with `decisions` and assembles the report; reads and writes no file.
 
     `plans`: `plan_all`'s dict; `traces`: {token: trace} of the decisions, or None; `source`: the
@@ -162,26 +169,44 @@ def report_from_plans(config, samples, decisions, plans, *, tokens, scene_tokens
     protocols = metrics.pop("_provenance")
     collided = metrics.pop("_per_frame")["collided"]
     metrics["throughput"] = throughput
-    metrics["provenance"] = {**source, **protocols, "model": {"use_kbm": bool(config.model.use_kbm),
-                                                              "use_asp": bool(config.model.use_asp)}}
+    metrics["provenance"] = {
+        **source,
+        **protocols,
+        "model": {"use_kbm": bool(config.model.use_kbm), "use_asp": bool(config.model.use_asp)},
+    }
     rules = None
     if traces is not None:
         rules = explain.rule_report(traces[str(t)] for t in tokens if str(t) in traces)
         metrics["rule_report"] = rules
     metrics["decisions"] = decision_score.score_arrays(
         decision_score.sample_arrays(samples, tokens, scene_tokens),
-        (decisions.action, decisions.speed, decisions.tier), config.reasoning, traces=traces)
+        (decisions.action, decisions.speed, decisions.tier),
+        config.reasoning,
+        traces=traces,
+    )
     gt, gt_valid = np.asarray(samples.future.xy), np.asarray(samples.future.valid)
-    predictions = dict(token=np.asarray(tokens, str), scene_token=np.asarray(scene_tokens, str), chosen=plans["chosen"],
-                       chosen_mode=plans["chosen_mode"], velocity_bias=plans["velocity_bias"], gt=gt, gt_valid=gt_valid,
-                       l2=frame_l2(plans["chosen"], gt, gt_valid), collided=collided,
-                       command=np.asarray(samples.command), action=decisions.action, speed=decisions.speed,
-                       tier=decisions.tier, decision_found=decisions.valid)
+    predictions = dict(
+        token=np.asarray(tokens, str),
+        scene_token=np.asarray(scene_tokens, str),
+        chosen=plans["chosen"],
+        chosen_mode=plans["chosen_mode"],
+        velocity_bias=plans["velocity_bias"],
+        gt=gt,
+        gt_valid=gt_valid,
+        l2=frame_l2(plans["chosen"], gt, gt_valid),
+        collided=collided,
+        command=np.asarray(samples.command),
+        action=decisions.action,
+        speed=decisions.speed,
+        tier=decisions.tier,
+        decision_found=decisions.valid,
+    )
     return EvalReport(metrics=metrics, predictions=predictions, rule_report=rules)
 
 
-def evaluate_planner(config, model, store, decisions, traces, *, source: dict,
-                     disable_axiom: str | None = None) -> EvalReport:
+def evaluate_planner(
+    config, model, store, decisions, traces, *, source: dict, disable_axiom: str | None = None
+) -> EvalReport:
     """Plans every sample of the opened `store` with `decisions` (N,), scores it and, with `disable_axiom`,
     adds the counterfactual without that axiom; writes no file."""
     samples = store.samples(np.arange(len(store)))
@@ -189,12 +214,32 @@ def evaluate_planner(config, model, store, decisions, traces, *, source: dict,
     forward = predict.make_forward(model)  # compiled once for the split and its counterfactual
     plans, plan_seconds = plan_all(model, samples, decisions, batch_size=bs, forward=forward)
     throughput = planner_throughput(len(store), plan_seconds, bs, jax.devices())
-    report = report_from_plans(config, samples, decisions, plans, tokens=store.tokens, scene_tokens=store.scene_tokens,
-                               traces=traces, throughput=throughput, source=source)
+    report = report_from_plans(
+        config,
+        samples,
+        decisions,
+        plans,
+        tokens=store.tokens,
+        scene_tokens=store.scene_tokens,
+        traces=traces,
+        throughput=throughput,
+        source=source,
+    )
     if not disable_axiom:
         return report
-    without = cf.evaluate_disabled(config, model, store, samples, decisions, plans, traces, axiom=disable_axiom,
-                                   batch_size=bs, base=report.metrics, forward=forward)
+    without = cf.evaluate_disabled(
+        config,
+        model,
+        store,
+        samples,
+        decisions,
+        plans,
+        traces,
+        axiom=disable_axiom,
+        batch_size=bs,
+        base=report.metrics,
+        forward=forward,
+    )
     metrics = {**report.metrics, "counterfactual": without.summary}
     return dataclasses.replace(report, metrics=metrics, counterfactual=without)
 
@@ -240,8 +285,10 @@ def summary_lines(report: EvalReport, out) -> list[str]:
     m, paths = report.metrics, output_paths(report, out)
     p = m["provenance"]
     lines = cf.summary_lines(m["counterfactual"], paths["counterfactual"]) if report.counterfactual is not None else []
-    lines.append(f"nsjax eval: {m['throughput']['frames']} {p['split']} frames, checkpoint step {p['checkpoint_step']} "
-                 "(stp3 protocol; TPC mode momad, TPC-sc mode scene)")
+    lines.append(
+        f"nsjax eval: {m['throughput']['frames']} {p['split']} frames, checkpoint step {p['checkpoint_step']} "
+        "(stp3 protocol; TPC mode momad, TPC-sc mode scene)"
+    )
     lines.append(table1(m))
     lines.append(f"nsjax eval: planner {m['throughput']['planner_frames_per_s']:.0f} frames/s")
     files = [paths[k] for k in ("metrics", "predictions", "rule_report") if k in paths]
@@ -249,9 +296,22 @@ def summary_lines(report: EvalReport, out) -> list[str]:
     return lines
 
 
-def evaluate_store(config, workdir, *, store_dir, decisions_dir, out_dir=None, split: str = "val",
-                   disable_axiom: str | None = None, model=None, step: int | None = None, verbose: bool = True,
-                   perception=None, score_threshold: float = 0.0, abstract_model=None) -> dict:
+def evaluate_store(
+    config,
+    workdir,
+    *,
+    store_dir,
+    decisions_dir,
+    out_dir=None,
+    split: str = "val",
+    disable_axiom: str | None = None,
+    model=None,
+    step: int | None = None,
+    verbose: bool = True,
+    perception=None,
+    score_threshold: float = 0.0,
+    abstract_model=None,
+) -> dict:
     """Plans and scores every sample of the store at `store_dir` with the decisions in `decisions_dir`.
 
     `perception`: a nuScenes detection / tracking results file whose boxes are
@@ -275,18 +335,40 @@ def evaluate_store(config, workdir, *, store_dir, decisions_dir, out_dir=None, s
     _check_decided_on(store, decisions_dir)
     if len(store) == 0:
         raise EvaluationError(f"{store_dir}: the store has no samples")
-    source = {"checkpoint_step": step, "workdir": str(workdir), "split": split, "store": str(store_dir),
-              "decisions": str(decisions_dir), "data_manifest": store.manifest}
-    report = evaluate_planner(config, model, store, load_decisions(store.tokens, decisions_dir),
-                              read_traces(decisions_dir), source=source, disable_axiom=disable_axiom)
+    source = {
+        "checkpoint_step": step,
+        "workdir": str(workdir),
+        "split": split,
+        "store": str(store_dir),
+        "decisions": str(decisions_dir),
+        "data_manifest": store.manifest,
+    }
+    report = evaluate_planner(
+        config,
+        model,
+        store,
+        load_decisions(store.tokens, decisions_dir),
+        read_traces(decisions_dir),
+        source=source,
+        disable_axiom=disable_axiom,
+    )
     doc = write_report(report, out)
     if verbose:
         print("\n".join(summary_lines(report, out)))
     return doc
 
 
-def evaluate(config, workdir, *, split: str | None = None, disable_axiom: str | None = None, model=None,
-             step: int | None = None, prepared: inputs_lib.Inputs | None = None, abstract_model=None) -> dict:
+def evaluate(
+    config,
+    workdir,
+    *,
+    split: str | None = None,
+    disable_axiom: str | None = None,
+    model=None,
+    step: int | None = None,
+    prepared: inputs_lib.Inputs | None = None,
+    abstract_model=None,
+) -> dict:
     """Evaluates the latest checkpoint of `workdir` (or `model` at `step`) on the prepared `split` ("val" | "train").
 
     `prepared`: the inputs the training run of this process prepared (default: `inputs.prepare`, which finds
@@ -302,12 +384,38 @@ def evaluate(config, workdir, *, split: str | None = None, disable_axiom: str | 
         "val": (prepared.val_store, prepared.val_decisions),
         "train": (prepared.train_store, prepared.train_decisions),
     }[split]
-    return evaluate_store(config, workdir, store_dir=store_dir, decisions_dir=decisions_dir, split=split,
-                          disable_axiom=disable_axiom or config.eval.disable_axiom or None, model=model, step=step,
-                          abstract_model=abstract_model)
+    return evaluate_store(
+        config,
+        workdir,
+        store_dir=store_dir,
+        decisions_dir=decisions_dir,
+        split=split,
+        disable_axiom=disable_axiom or config.eval.disable_axiom or None,
+        model=model,
+        step=step,
+        abstract_model=abstract_model,
+    )
 
 
-__all__ = ["EvalReport", "EvaluationError", "decisions_from_codes", "evaluate", "evaluate_planner", "evaluate_store",
-           "frame_l2", "horizons", "load_decisions", "metrics_document", "output_paths", "plan_all",
-           "planner_throughput", "read_traces", "report_from_plans", "score", "summary_lines", "table1", "take",
-           "write_report"]
+__all__ = [
+    "EvalReport",
+    "EvaluationError",
+    "decisions_from_codes",
+    "evaluate",
+    "evaluate_planner",
+    "evaluate_store",
+    "frame_l2",
+    "horizons",
+    "load_decisions",
+    "metrics_document",
+    "output_paths",
+    "plan_all",
+    "planner_throughput",
+    "read_traces",
+    "report_from_plans",
+    "score",
+    "summary_lines",
+    "table1",
+    "take",
+    "write_report",
+]

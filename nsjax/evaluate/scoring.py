@@ -29,8 +29,10 @@ def load_decisions(tokens, decisions_dir, *, allow_missing: bool = False) -> typ
     action, speed, tier, found = load_table(decisions_dir).lookup(np.asarray(tokens, dtype=str))
     if not allow_missing and not found.all():
         missing = np.asarray(tokens)[~found]
-        raise EvaluationError(f"{decisions_dir}: no decision for sample token {str(missing[0])!r} "
-                              f"({len(missing)} of {len(found)}); run nsjax reason precompute for this store")
+        raise EvaluationError(
+            f"{decisions_dir}: no decision for sample token {str(missing[0])!r} "
+            f"({len(missing)} of {len(found)}); run nsjax reason precompute for this store"
+        )
     return types.Decision(action=action, speed=speed, tier=tier, valid=found)
 
 
@@ -38,7 +40,6 @@ def decisions_from_codes(codes) -> types.Decision:
     """(3, N) action / speed / tier codes -> Decision (N,), all valid."""
     codes = np.asarray(codes, np.int32)
     return types.Decision(action=codes[0], speed=codes[1], tier=codes[2], valid=np.ones(codes.shape[1], bool))
-
 
 
 # --- planning and scoring --------------------------------------------------------------------
@@ -49,7 +50,9 @@ def take(tree, idx):
     return jax.tree.map(lambda x: np.asarray(x)[idx], tree)
 
 
-def plan_all(model, samples: types.Sample, decisions: types.Decision, *, batch_size: int, forward=None) -> tuple[dict, float]:
+def plan_all(
+    model, samples: types.Sample, decisions: types.Decision, *, batch_size: int, forward=None
+) -> tuple[dict, float]:
     """Plans every frame in order: ({chosen (N, T, 2), chosen_mode (N,), velocity_bias (N,)}, warm seconds).
 
     The first batch is planned once before the clock starts, so the time is
@@ -88,10 +91,19 @@ def score(config, samples: types.Sample, pred) -> dict:
     result.update({f"tpc_scene_{k[4:]}": v for k, v in stp3_scene.items() if k.startswith("tpc_")})
     result.update({f"uniad_{k}": v for k, v in uniad.items() if k.startswith(("l2_", "col_"))})
     # The per-step curves behind the horizon values (stp3 L2 / collision % / TPC, and the scene-mode TPC).
-    result["per_step"] = {**stp3_momad["per_step"], "tpc_scene": stp3_scene["per_step"]["tpc"],
-                          "uniad_l2": uniad["per_step"]["l2"], "uniad_col": uniad["per_step"]["col"]}
-    result["feasibility"] = metrics.kinematic_feasibility(np.asarray(pred), config.data.dt, **config.metrics.feasibility.to_dict())
+    result["per_step"] = {
+        **stp3_momad["per_step"],
+        "tpc_scene": stp3_scene["per_step"]["tpc"],
+        "uniad_l2": uniad["per_step"]["l2"],
+        "uniad_col": uniad["per_step"]["col"],
+    }
+    result["feasibility"] = metrics.kinematic_feasibility(
+        np.asarray(pred), config.data.dt, **config.metrics.feasibility.to_dict()
+    )
     result["_per_frame"] = stp3_momad["per_frame"]  # (N, T) arrays: predictions.npz, not metrics.json
-    result["_provenance"] = {"stp3": stp3_momad["provenance"], "stp3_scene_tpc": stp3_scene["provenance"],
-                             "uniad": uniad["provenance"]}
+    result["_provenance"] = {
+        "stp3": stp3_momad["provenance"],
+        "stp3_scene_tpc": stp3_scene["provenance"],
+        "uniad": uniad["provenance"],
+    }
     return result

@@ -1,6 +1,6 @@
 """Composable loss terms of the planner.
 
-    total, metrics = total_loss(plan, sample, decision, config.loss)
+total, metrics = total_loss(plan, sample, decision, config.loss)
 """
 
 from nsjax.losses._combine import TERMS, LossTerm, UnknownLossTermError, check_weights, combine, register, total_loss

@@ -38,7 +38,12 @@ def _trajectory(plan: types.Plan, sample: types.Sample, decision, config):
     # No past pose (a scene's first keyframe): no input tells the modes apart.
     no_past = ~sample.ego_history.valid[..., -1] if config.get("no_history_all_modes", False) else None
     return _terms.trajectory_regression(
-        plan.modes, sample.future.xy, sample.future.valid, sample.command, norm=config.trajectory_norm, all_modes=no_past
+        plan.modes,
+        sample.future.xy,
+        sample.future.valid,
+        sample.command,
+        norm=config.trajectory_norm,
+        all_modes=no_past,
     )
 
 
@@ -50,7 +55,9 @@ def _mode_cls(plan: types.Plan, sample: types.Sample, decision, config):
 
 def _residual(plan: types.Plan, sample, decision, config):
     return _terms.anisotropic_residual(
-        plan.residual, longitudinal_weight=config.residual_longitudinal_weight, lateral_weight=config.residual_lateral_weight
+        plan.residual,
+        longitudinal_weight=config.residual_longitudinal_weight,
+        lateral_weight=config.residual_lateral_weight,
     )
 
 
@@ -112,6 +119,8 @@ def combine(config: ml_collections.ConfigDict) -> Callable:
     return loss_fn
 
 
-def total_loss(plan: types.Plan, sample: types.Sample, decision: types.Decision | None, config: ml_collections.ConfigDict):
+def total_loss(
+    plan: types.Plan, sample: types.Sample, decision: types.Decision | None, config: ml_collections.ConfigDict
+):
     """Weighted sum of the configured terms -> (scalar, {name: unweighted mean, "total": scalar})."""
     return combine(config)(plan, sample, decision)

@@ -114,9 +114,7 @@ def feasibility_violations(
             "yaw_rate": max_yaw_rate,
             "jerk": max_jerk,
         }
-        out = {
-            name: xp.any(q[f"{name}_valid"] & (xp.abs(q[name]) > limit), axis=-1) for name, limit in limits.items()
-        }
+        out = {name: xp.any(q[f"{name}_valid"] & (xp.abs(q[name]) > limit), axis=-1) for name, limit in limits.items()}
         out["infeasible"] = out["acceleration"] | out["curvature"] | out["yaw_rate"] | out["jerk"]
         return out
 

@@ -34,6 +34,7 @@ TOUCH_TOLERANCE = 1e-9  # m
 
 def _scoped(fn):
     """Runs `fn` inside `jax.named_scope(fn.__name__)` so profiles read by name."""
+
     @functools.wraps(fn)
     def wrapper(*args, **kwargs):
         with jax.named_scope(fn.__name__):

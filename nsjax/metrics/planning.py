@@ -291,7 +291,9 @@ def evaluate_planning(
         l2 = np.linalg.norm(pred - gt, axis=-1)
         # Only evaluated samples need the box tests (skipped ones never count).
         box_kw = dict(
-            length=ego_length, width=ego_width, forward_offset=ego_forward_offset,
+            length=ego_length,
+            width=ego_width,
+            forward_offset=ego_forward_offset,
             stationary_distance=stationary_distance,
         )
         rows = np.flatnonzero(evaluated)

@@ -33,7 +33,14 @@ from nsjax.model._encoder import ModeAnchors, VectorEncoder
 from nsjax.model._heads import PlanHeads, kbm_trajectories, make_plan, mode_commands, select_mode
 from nsjax.model._kinematics import HistoryKinematics, ctra_controls, history_kinematics, history_step_features
 from nsjax.model._planner import Planner, StartState, estimate_initial_speed, initial_speed, start_state
-from nsjax.model.build import ANCHOR_SAMPLES, Initializer, abstract_model, build_model, fit_anchors, lower_initialization
+from nsjax.model.build import (
+    ANCHOR_SAMPLES,
+    Initializer,
+    abstract_model,
+    build_model,
+    fit_anchors,
+    lower_initialization,
+)
 from nsjax.model.config import SPEED_TARGETS, get_section
 
 __all__ = [

@@ -31,7 +31,9 @@ def _kmeans_pp_init(x: np.ndarray, k: int, rng: np.random.Generator) -> np.ndarr
     return np.stack(centres)
 
 
-def kmeans(x: np.ndarray, k: int, *, seed: int | tuple[int, ...], num_iters: int = 100, tol: float = 1e-7) -> np.ndarray:
+def kmeans(
+    x: np.ndarray, k: int, *, seed: int | tuple[int, ...], num_iters: int = 100, tol: float = 1e-7
+) -> np.ndarray:
     """Lloyd's k-means with k-means++ seeding. x (N, F) -> centres (k, F), deterministic given seed."""
     if len(x) < k:
         raise AnchorFitError(f"k-means needs at least k={k} points, got {len(x)}")
@@ -98,7 +100,9 @@ def fit_mode_anchors(
         raise AnchorFitError(f"modes_per_command must be >= 1; got {modes_per_command}")
     bad = ~np.isin(cmd, np.arange(vocab.NUM_COMMANDS))
     if bad.any():
-        raise AnchorFitError(f"command codes must lie in [0, {vocab.NUM_COMMANDS}); found {np.unique(cmd[bad]).tolist()}")
+        raise AnchorFitError(
+            f"command codes must lie in [0, {vocab.NUM_COMMANDS}); found {np.unique(cmd[bad]).tolist()}"
+        )
     n, t = xy.shape[:2]
     full = valid.all(axis=-1) & np.isfinite(xy).all(axis=(1, 2))
     flat = xy.reshape(n, t * 2)

@@ -33,9 +33,7 @@ def speed_target_table(speed_targets) -> tuple[float, ...]:
     targets = dict(speed_targets)
     expected = set(vocab.SPEEDS) - {"current"}
     if set(targets) != expected:
-        raise ValueError(
-            f"model.speed_targets must name exactly {sorted(expected)}; got {sorted(targets)}"
-        )
+        raise ValueError(f"model.speed_targets must name exactly {sorted(expected)}; got {sorted(targets)}")
     return tuple(0.0 if s == "current" else float(targets[s]) for s in vocab.SPEEDS)
 
 
@@ -64,14 +62,23 @@ class DecisionEmbedder(nnx.Module):
         last = self.gate.layers[-1]
         last.bias[...] = jnp.full_like(last.bias[...], GATE_BIAS_INIT)
 
-    def __call__(self, decision: types.Decision, v0: jnp.ndarray, scene: jnp.ndarray) -> tuple[jnp.ndarray, jnp.ndarray]:
+    def __call__(
+        self, decision: types.Decision, v0: jnp.ndarray, scene: jnp.ndarray
+    ) -> tuple[jnp.ndarray, jnp.ndarray]:
         with jax.named_scope("decision_embedder"):
             action = jnp.clip(decision.action, 0, vocab.NUM_ACTIONS - 1)
             speed = jnp.clip(decision.speed, 0, vocab.NUM_SPEEDS - 1)
             d = self.mlp(self.action(action) + self.speed(speed))
             d = jnp.where(decision.valid[..., None], d, 0.0)
-            gate_in = jnp.concatenate([d, scene.astype(d.dtype), (v0 / self.velocity_scale)[..., None].astype(d.dtype)], axis=-1)
+            gate_in = jnp.concatenate(
+                [d, scene.astype(d.dtype), (v0 / self.velocity_scale)[..., None].astype(d.dtype)], axis=-1
+            )
             b_v = velocity_bias(
-                self.gate(gate_in)[..., 0], decision.speed, v0, decision.valid, targets=self.targets, max_bias=self.max_bias
+                self.gate(gate_in)[..., 0],
+                decision.speed,
+                v0,
+                decision.valid,
+                targets=self.targets,
+                max_bias=self.max_bias,
             )
             return d, b_v

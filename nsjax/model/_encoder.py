@@ -44,8 +44,16 @@ class _Block(nnx.Module):
         self.cross_attn = Attention(d, num_heads, dropout, cross=True, rngs=rngs) if cross else None
         self.ffn = FeedForward(d, hidden, dropout, rngs=rngs)
 
-    def __call__(self, x, x_valid, memory=None, memory_valid=None, *, deterministic: bool,
-                 memory_layout: _rows.RowLayout | None = None):
+    def __call__(
+        self,
+        x,
+        x_valid,
+        memory=None,
+        memory_valid=None,
+        *,
+        deterministic: bool,
+        memory_layout: _rows.RowLayout | None = None,
+    ):
         """x (B, Q, D); memory (B, N, D), or its packed rows (R, D) with their `memory_layout`."""
         x = self.self_attn(x, None, x_valid, deterministic=deterministic)
         if self.cross_attn is not None and memory_layout is None:
@@ -60,7 +68,9 @@ class _Block(nnx.Module):
         return self.ffn.packed(rows, layout, deterministic=deterministic)
 
 
-def agent_features(agents: types.Agents, *, position_scale: float, size_scale: float, velocity_scale: float) -> jnp.ndarray:
+def agent_features(
+    agents: types.Agents, *, position_scale: float, size_scale: float, velocity_scale: float
+) -> jnp.ndarray:
     """(B, A, AGENT_FEATURES), zero where the agent is invalid."""
     b = agents.boxes
     feats = jnp.concatenate(
@@ -82,7 +92,11 @@ def vertex_features(polylines: types.Polylines, *, position_scale: float, size_s
     step = jnp.concatenate([pts[..., 1:, :] - pts[..., :-1, :], jnp.zeros_like(pts[..., :1, :])], axis=-2)
     step_valid = jnp.concatenate([valid[..., 1:] & valid[..., :-1], jnp.zeros_like(valid[..., :1])], axis=-1)
     feats = jnp.concatenate(
-        [pts / position_scale, jnp.where(step_valid[..., None], step / size_scale, 0.0), valid[..., None].astype(pts.dtype)],
+        [
+            pts / position_scale,
+            jnp.where(step_valid[..., None], step / size_scale, 0.0),
+            valid[..., None].astype(pts.dtype),
+        ],
         axis=-1,
     )
     return jnp.where(valid[..., None], feats, 0.0)
@@ -176,13 +190,19 @@ class VectorEncoder(nnx.Module):
         self.map_out = nnx.Linear(d // 2, d, rngs=rngs)
         self.token_type = Embedding(3, d, rngs=rngs)  # ego, agent, map
         self.scene_blocks = nnx.List(
-            [_Block(d, config.num_heads, hidden, config.dropout, cross=False, rngs=rngs) for _ in range(config.scene_layers)]
+            [
+                _Block(d, config.num_heads, hidden, config.dropout, cross=False, rngs=rngs)
+                for _ in range(config.scene_layers)
+            ]
         )
         self.anchors = ModeAnchors(anchors)
         self.anchor_mlp = MLP([self.horizon * 2, d, d], rngs=rngs)
         self.mode_embed = nnx.Param(nnx.initializers.normal(0.02)(rngs.params(), (self.num_modes, d)))
         self.decoder_blocks = nnx.List(
-            [_Block(d, config.num_heads, hidden, config.dropout, cross=True, rngs=rngs) for _ in range(config.decoder_layers)]
+            [
+                _Block(d, config.num_heads, hidden, config.dropout, cross=True, rngs=rngs)
+                for _ in range(config.decoder_layers)
+            ]
         )
         self.out_norm = nnx.LayerNorm(d, rngs=rngs)
 
@@ -216,12 +236,16 @@ class VectorEncoder(nnx.Module):
         """agents (B, A) -> agent tokens (B, A, D), token type included."""
         with jax.named_scope("agent_encoder"):
             feats = agent_features(
-                agents, position_scale=self.position_scale, size_scale=self.size_scale, velocity_scale=self.velocity_scale
+                agents,
+                position_scale=self.position_scale,
+                size_scale=self.size_scale,
+                velocity_scale=self.velocity_scale,
             )
             return self.agent_mlp(feats) + self.token_type(jnp.ones((1,), jnp.int32))
 
-    def polyline_tokens(self, polylines: types.Polylines, capacity: types.RowCapacity | None = None
-                        ) -> tuple[jnp.ndarray, jnp.ndarray]:
+    def polyline_tokens(
+        self, polylines: types.Polylines, capacity: types.RowCapacity | None = None
+    ) -> tuple[jnp.ndarray, jnp.ndarray]:
         """polylines (B, P, V) -> polyline tokens (B, P, D), token type included, and their valid mask (B, P).
 
         With a `capacity`, only the valid polylines are encoded (packed rows); an invalid one's token is then
@@ -241,8 +265,9 @@ class VectorEncoder(nnx.Module):
                 polys = _rows.scatter_rows(polys, layout)
             return polys + self.token_type(jnp.full((1,), 2, jnp.int32)), poly_valid
 
-    def mix_scene(self, tokens: jnp.ndarray, valid: jnp.ndarray, *, deterministic: bool,
-                  layout: _rows.RowLayout | None = None) -> jnp.ndarray:
+    def mix_scene(
+        self, tokens: jnp.ndarray, valid: jnp.ndarray, *, deterministic: bool, layout: _rows.RowLayout | None = None
+    ) -> jnp.ndarray:
         """Scene self-attention: tokens (B, N, D), valid (B, N) -> tokens (B, N, D); with a `layout`, the tokens'
         packed rows (R, D) -> (R, D)."""
         with jax.named_scope("scene_attention"):
@@ -253,8 +278,15 @@ class VectorEncoder(nnx.Module):
                     tokens = block.packed(tokens, layout, valid, deterministic=deterministic)
             return tokens
 
-    def decode_modes(self, ego: jnp.ndarray, tokens: jnp.ndarray, valid: jnp.ndarray, *, deterministic: bool,
-                     layout: _rows.RowLayout | None = None) -> jnp.ndarray:
+    def decode_modes(
+        self,
+        ego: jnp.ndarray,
+        tokens: jnp.ndarray,
+        valid: jnp.ndarray,
+        *,
+        deterministic: bool,
+        layout: _rows.RowLayout | None = None,
+    ) -> jnp.ndarray:
         """Mode queries from the anchors and the ego token (B, D), attending to the scene tokens (B, N, D) -> Q_plan (B, 1, M, D).
 
         With a `layout`, tokens are the scene's packed rows (R, D)."""
@@ -267,13 +299,16 @@ class VectorEncoder(nnx.Module):
                 q = block(q, q_valid, tokens, valid, deterministic=deterministic, memory_layout=layout)
             return self.out_norm(q)[:, None]
 
-    def scene_tokens(self, sample: types.Sample, *, deterministic: bool) -> tuple[jnp.ndarray, jnp.ndarray, jnp.ndarray]:
+    def scene_tokens(
+        self, sample: types.Sample, *, deterministic: bool
+    ) -> tuple[jnp.ndarray, jnp.ndarray, jnp.ndarray]:
         """-> ego token (B, D), scene tokens (B, 1 + A + P, D) after the scene attention, and their valid mask."""
         ego, tokens, valid = self.input_tokens(sample)
         return ego, self.mix_scene(tokens, valid, deterministic=deterministic), valid
 
-    def input_tokens(self, sample: types.Sample, capacity: types.RowCapacity | None = None
-                     ) -> tuple[jnp.ndarray, jnp.ndarray, jnp.ndarray]:
+    def input_tokens(
+        self, sample: types.Sample, capacity: types.RowCapacity | None = None
+    ) -> tuple[jnp.ndarray, jnp.ndarray, jnp.ndarray]:
         """-> ego token (B, D), scene tokens (B, 1 + A + P, D) before the scene attention, and their valid mask.
 
         A store without agents (A = 0) or without a map (P = 0), such as the
@@ -293,7 +328,9 @@ class VectorEncoder(nnx.Module):
             valid.append(poly_valid)
         return ego, jnp.concatenate(tokens, axis=1), jnp.concatenate(valid, axis=1)
 
-    def __call__(self, sample: types.Sample, *, deterministic: bool, capacity: types.RowCapacity | None = None) -> jnp.ndarray:
+    def __call__(
+        self, sample: types.Sample, *, deterministic: bool, capacity: types.RowCapacity | None = None
+    ) -> jnp.ndarray:
         """sample with batch dims (B,) -> Q_plan (B, 1, M, D).
 
         capacity: encode only the valid tokens, packed into that many rows per batch group (`nsjax.model._rows`):

@@ -26,7 +26,9 @@ def select_mode(mode_logits: jnp.ndarray, command: jnp.ndarray) -> jnp.ndarray:
 
 
 @jax.named_scope("kbm_decode")
-def kbm_trajectories(controls_raw, residual_raw, v0, *, a_max, delta_max, residual_scale, dt, wheelbase, substeps, prior=None):
+def kbm_trajectories(
+    controls_raw, residual_raw, v0, *, a_max, delta_max, residual_scale, dt, wheelbase, substeps, prior=None
+):
     """Bounded controls -> KBM baseline -> + lambda tanh(r).
 
     Args:
@@ -104,7 +106,11 @@ class PlanHeads(nnx.Module):
             logits = self.score(q)[..., 0]
             if self.use_kbm:
                 controls, baseline, residual = kbm_trajectories(
-                    self.controls(q).reshape(shape), self.residual(q).reshape(shape), v0, prior=prior, **dict(self.kbm_kwargs)
+                    self.controls(q).reshape(shape),
+                    self.residual(q).reshape(shape),
+                    v0,
+                    prior=prior,
+                    **dict(self.kbm_kwargs),
                 )
             else:
                 # Per-step displacements summed into positions (SparseDrive's plan_reg).

@@ -95,7 +95,9 @@ def history_step_features(history: types.Trajectory, *, velocity_scale: float, t
 
 
 @jax.named_scope("ctra_controls")
-def ctra_controls(v0, acceleration, yaw_rate, *, horizon: int, dt: float, wheelbase: float, a_max: float, delta_max: float):
+def ctra_controls(
+    v0, acceleration, yaw_rate, *, horizon: int, dt: float, wheelbase: float, a_max: float, delta_max: float
+):
     """(..., T, 2) bicycle-model controls of constant turn rate and acceleration from v0 (...).
 
     Step k applies a_k = acceleration, limited so the speed stays >= 0 at the

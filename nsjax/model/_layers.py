@@ -78,8 +78,9 @@ class FeedForward(nnx.Module):
 MASKED_LOGIT = -1e9
 
 
-def heads_major_attention(query, key, value, mask, *, dropout_rng, dropout_rate: float, broadcast_dropout: bool,
-                          deterministic: bool):
+def heads_major_attention(
+    query, key, value, mask, *, dropout_rng, dropout_rate: float, broadcast_dropout: bool, deterministic: bool
+):
     """What `nnx.dot_product_attention` computes (same numbers, same dropout mask) with the heads axis moved in
     front of the positions first: query (..., Q, H, d), key / value (..., K, H, d), mask broadcastable to
     (..., H, Q, K) bool -> (..., Q, H, d).
@@ -149,8 +150,10 @@ class Attention(nnx.Module):
         projections on 2-D rows (`_as_rows`: their gradients contract one axis, not batch and positions)."""
         a = self.attn
         heads = (a.num_heads, a.head_dim)
-        q, k, v = (jnp.reshape(proj(_as_rows(x)), x.shape[:-1] + heads)
-                   for proj, x in ((a.query, qn), (a.key, kvn), (a.value, kvn)))
+        q, k, v = (
+            jnp.reshape(proj(_as_rows(x)), x.shape[:-1] + heads)
+            for proj, x in ((a.query, qn), (a.key, kvn), (a.value, kvn))
+        )
         x = self._weigh(q, k, v, mask, deterministic=deterministic)
         return jnp.reshape(a.out(jnp.reshape(x, (-1,) + heads)), qn.shape)
 
@@ -158,9 +161,17 @@ class Attention(nnx.Module):
         """Projected q (..., Q, H, d), k / v (..., K, H, d) -> (..., Q, H, d), `self.attn`'s dropout."""
         a = self.attn
         dropout = not deterministic and a.dropout_rate > 0.0
-        return heads_major_attention(q, k, v, mask, dropout_rng=a.rngs() if dropout else None,
-                                     dropout_rate=a.dropout_rate, broadcast_dropout=a.broadcast_dropout,
-                                     deterministic=not dropout)
+        return heads_major_attention(
+            q,
+            k,
+            v,
+            mask,
+            dropout_rng=a.rngs() if dropout else None,
+            dropout_rate=a.dropout_rate,
+            broadcast_dropout=a.broadcast_dropout,
+            deterministic=not dropout,
+        )
+
 
 class Embedding(nnx.Module):
     """Lookup table (num, d); lookups keep the table's dtype (float64 under x64 gradient checks)."""

@@ -105,7 +105,9 @@ class Planner(nnx.Module):
         default `VectorEncoder(config, anchors)`.
     """
 
-    def __init__(self, config: ml_collections.ConfigDict, anchors, *, rngs: nnx.Rngs, encoder: nnx.Module | None = None):
+    def __init__(
+        self, config: ml_collections.ConfigDict, anchors, *, rngs: nnx.Rngs, encoder: nnx.Module | None = None
+    ):
         _check_config(config, anchors)
         d = config.d_model
         self.num_modes = vocab.NUM_COMMANDS * config.modes_per_command
@@ -150,7 +152,9 @@ class Planner(nnx.Module):
         learned = jax.nn.softplus(self.unknown_speed(jnp.concatenate([scene, cmd], axis=-1))[..., 0])
         return jnp.where(start.known, start.speed, learned)
 
-    def decode(self, q_plan: jnp.ndarray, start: StartState, command: jnp.ndarray, decision: types.Decision | None) -> types.Plan:
+    def decode(
+        self, q_plan: jnp.ndarray, start: StartState, command: jnp.ndarray, decision: types.Decision | None
+    ) -> types.Plan:
         """Q_plan (B, 1, M, D), start state (B,), command (B,), decision (B,) -> Plan (B, ...).
 
         The decoder behind any encoder: auxiliary action head, the learned
@@ -174,11 +178,14 @@ class Planner(nnx.Module):
         prior = None
         if self.use_kbm and self.ctra_prior:
             accel = jnp.where(start.known, self.prior_acceleration_scale * start.acceleration, 0.0)
-            prior = ctra_controls(v0 + b_v, accel, jnp.where(start.known, start.yaw_rate, 0.0), **dict(self.prior_kwargs))
+            prior = ctra_controls(
+                v0 + b_v, accel, jnp.where(start.known, start.yaw_rate, 0.0), **dict(self.prior_kwargs)
+            )
         return self.heads(q, v0 + b_v, command, action_logits=action_logits, velocity_bias=b_v, prior=prior)
 
-    def __call__(self, sample: types.Sample, decision: types.Decision | None = None, *, deterministic: bool,
-                 capacity=None) -> types.Plan:
+    def __call__(
+        self, sample: types.Sample, decision: types.Decision | None = None, *, deterministic: bool, capacity=None
+    ) -> types.Plan:
         """sample, decision with batch dims (...) -> Plan (...).
 
         capacity: a `RowCapacity` (batch dims (B,)): the encoder encodes only valid tokens (see

@@ -151,4 +151,3 @@ def dropout_rows(rows: jnp.ndarray, layout: RowLayout, *, rate: float, key) -> j
     keep = jax.random.bernoulli(key, p=keep_prob, shape=layout.grid + rows.shape[1:])
     keep = gather_rows(keep, layout)
     return jax.lax.select(keep, rows / keep_prob, jnp.zeros_like(rows))
-

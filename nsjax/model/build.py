@@ -23,7 +23,11 @@ def fit_anchors(config: ml_collections.ConfigDict, store_dir) -> np.ndarray:
     """Mode anchors from k-means over the training GT futures, per command."""
     store = store_lib.open_store(store_dir)
     n = len(store)
-    idx = np.arange(n) if n <= ANCHOR_SAMPLES else np.random.default_rng(config.seed).choice(n, ANCHOR_SAMPLES, replace=False)
+    idx = (
+        np.arange(n)
+        if n <= ANCHOR_SAMPLES
+        else np.random.default_rng(config.seed).choice(n, ANCHOR_SAMPLES, replace=False)
+    )
     samples = store.samples(np.sort(idx))
     return fit_mode_anchors(
         np.asarray(samples.future.xy),
@@ -66,13 +70,17 @@ class Initializer:
         """The planner with `anchors`, from `compiled` (this initialisation's compile; None: compiled here)."""
         anchors = np.asarray(anchors, np.float32)
         if anchors.shape != self.anchors_shape:
-            raise ValueError(f"anchors shape {anchors.shape} != {self.anchors_shape}, the shape this initialisation was "
-                             "lowered for (3 * model.modes_per_command, model.horizon, 2)")
+            raise ValueError(
+                f"anchors shape {anchors.shape} != {self.anchors_shape}, the shape this initialisation was "
+                "lowered for (3 * model.modes_per_command, model.horizon, 2)"
+            )
         compiled = self.compile() if compiled is None else compiled
         return nnx.merge(self.graphdef, compiled(jnp.asarray(anchors)))
 
 
-def lower_initialization(config: ml_collections.ConfigDict, anchors_shape: tuple[int, ...] | None = None) -> Initializer:
+def lower_initialization(
+    config: ml_collections.ConfigDict, anchors_shape: tuple[int, ...] | None = None
+) -> Initializer:
     """`build_model`'s initialisation for anchors of `anchors_shape` (default: the config's (3 K, T, 2)), lowered.
 
     Anchors are an argument, not a constant, so the initialisation can be lowered (and compiled) before they are
@@ -90,7 +98,9 @@ def lower_initialization(config: ml_collections.ConfigDict, anchors_shape: tuple
     anchors_shape = tuple(anchors_shape)
     lowered = jax.jit(initialize).lower(jax.ShapeDtypeStruct(anchors_shape, jnp.float32))
     options = tuning.decide(config.get("runtime")).init_compiler_options()  # jit without a mesh: the default backend
-    return Initializer(graphdef=captured["graphdef"], lowered=lowered, anchors_shape=anchors_shape, compiler_options=options)
+    return Initializer(
+        graphdef=captured["graphdef"], lowered=lowered, anchors_shape=anchors_shape, compiler_options=options
+    )
 
 
 def build_model(config: ml_collections.ConfigDict, anchors) -> nnx.Module:

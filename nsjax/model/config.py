@@ -24,11 +24,15 @@ def get_section() -> ml_collections.ConfigDict:
     # Flags of the ablations.
     c.use_kbm = True  # False: direct per-step displacement regression (SparseDrive/MomAD baseline)
     c.use_asp = True  # False: the decision is not an input
-    c.use_ego_status = False  # True: feed the source's ego_state (CAN bus where there is one) to the encoder and start the KBM from it
+    c.use_ego_status = (
+        False  # True: feed the source's ego_state (CAN bus where there is one) to the encoder and start the KBM from it
+    )
     # Speed / acceleration / yaw rate derived from the timed past poses as ego-token features: they reveal
     # nothing the history does not hold. False: the paper's setting (no ego status of any kind).
     c.use_history_kinematics = True
-    c.ctra_prior = True  # KBM controls start from constant turn rate and acceleration (an untrained head rolls out CTRA)
+    c.ctra_prior = (
+        True  # KBM controls start from constant turn rate and acceleration (an untrained head rolls out CTRA)
+    )
     # The prior's acceleration is this fraction of the one measured from three poses: that estimate is noisy
     # and decays over 3 s (on the ego train split, CTRA with the halved acceleration is the better physics
     # reference; experiments/ego_references.py).

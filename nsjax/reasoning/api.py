@@ -35,7 +35,9 @@ class Decision:
         return {"action": self.action, "speed": self.speed, "tier": self.tier, "trace": self.trace}
 
 
-def extract_with_fallback(extractor, fallback, scene: dict, facts_text: str, *, build_error: str | None = None) -> Extraction:
+def extract_with_fallback(
+    extractor, fallback, scene: dict, facts_text: str, *, build_error: str | None = None
+) -> Extraction:
     """Runs the extractor; when it fails (raises, cannot be built, or reports no usable rule in
     `Extraction.fallback`), `fallback`'s rules are used and the reason recorded (never raises).
 
@@ -58,10 +60,16 @@ def extract_with_fallback(extractor, fallback, scene: dict, facts_text: str, *, 
         reason = build_error
     fb = fallback.extract(scene, facts_text)
     if failed is None:
-        return Extraction(rules=list(fb.rules), source=fb.source, fallback=reason, elapsed_ms=fb.elapsed_ms, meta=fb.meta)
-    return Extraction(rules=list(fb.rules), source=fb.source, fallback=reason, elapsed_ms=failed.elapsed_ms + fb.elapsed_ms,
-                      meta={**failed.meta, "failed_source": failed.source, "fallback_source": fb.source,
-                            "fallback_meta": fb.meta})
+        return Extraction(
+            rules=list(fb.rules), source=fb.source, fallback=reason, elapsed_ms=fb.elapsed_ms, meta=fb.meta
+        )
+    return Extraction(
+        rules=list(fb.rules),
+        source=fb.source,
+        fallback=reason,
+        elapsed_ms=failed.elapsed_ms + fb.elapsed_ms,
+        meta={**failed.meta, "failed_source": failed.source, "fallback_source": fb.source, "fallback_meta": fb.meta},
+    )
 
 
 class Reasoner:
@@ -81,7 +89,9 @@ class Reasoner:
         if isinstance(extractor, str):
             self.extractor_name = extractor
             if extractor not in extractors.names():
-                raise extractors.ExtractorError(f"unknown extractor {extractor!r}; known: {', '.join(extractors.names())}")
+                raise extractors.ExtractorError(
+                    f"unknown extractor {extractor!r}; known: {', '.join(extractors.names())}"
+                )
             try:
                 self.extractor = extractors.create(extractor, self.config)
             except extractors.ExtractorError as e:
@@ -101,7 +111,9 @@ class Reasoner:
     def extract(self, scene: dict, facts: facts_mod.Facts) -> Extraction | None:
         if self.extractor is None and self.build_error is None:
             return None
-        return extract_with_fallback(self.extractor, self.fallback, scene, facts.program(), build_error=self.build_error)
+        return extract_with_fallback(
+            self.extractor, self.fallback, scene, facts.program(), build_error=self.build_error
+        )
 
     def _validate_cached(self, rules, source: str, start: int) -> validate_mod.Validation:
         # Validation is a pure function of (rules, source, start, config): memoise it, rules repeat across frames.
@@ -115,8 +127,10 @@ class Reasoner:
 
     def validate(self, extraction: Extraction | None, user_rules=None) -> validate_mod.Validation:
         out = validate_mod.Validation(rules=[], rejected=[], demoted=[])
-        for rules, source in ((extraction.rules if extraction else None, extraction.source if extraction else None),
-                              (user_rules, "user")):
+        for rules, source in (
+            (extraction.rules if extraction else None, extraction.source if extraction else None),
+            (user_rules, "user"),
+        ):
             if rules is None:
                 continue
             try:
@@ -128,9 +142,18 @@ class Reasoner:
             out.demoted += [dict(d, source=source) for d in v.demoted]
         return out
 
-    def decide(self, scene, rules=None, *, extraction: Extraction | None = None, validated: bool = False,
-               use_extractor: bool = True, trace_facts: bool = True, facts: facts_mod.Facts | None = None,
-               encode_ms: float = 0.0) -> Decision:
+    def decide(
+        self,
+        scene,
+        rules=None,
+        *,
+        extraction: Extraction | None = None,
+        validated: bool = False,
+        use_extractor: bool = True,
+        trace_facts: bool = True,
+        facts: facts_mod.Facts | None = None,
+        encode_ms: float = 0.0,
+    ) -> Decision:
         """One frame. `extraction` reuses earlier extracted rules (dual-rate mode); `facts` reuses an encoding."""
         t0 = time.perf_counter()
         if not validated:
@@ -145,8 +168,13 @@ class Reasoner:
         validation = self.validate(extraction, rules)
         t4 = time.perf_counter()
         out = self.engine.decide(facts.atoms, validation.compiled())
-        timing = {"validate_scene": (t1 - t0) * 1e3, "encode": (t2 - t1) * 1e3 + encode_ms, "extract": (t3 - t2) * 1e3,
-                  "validate_rules": (t4 - t3) * 1e3, **out.timing_ms}
+        timing = {
+            "validate_scene": (t1 - t0) * 1e3,
+            "encode": (t2 - t1) * 1e3 + encode_ms,
+            "extract": (t3 - t2) * 1e3,
+            "validate_rules": (t4 - t3) * 1e3,
+            **out.timing_ms,
+        }
         trace = build_trace(facts, extraction, validation, out, timing, trace_facts=trace_facts)
         return Decision(action=out.action, speed=out.speed, tier=out.tier, trace=trace)
 
@@ -158,14 +186,16 @@ def _sugg(src, name, action, speed, tier, text=None):
     return d
 
 
-def build_trace(facts, extraction, validation, out: engine_mod.Outcome, timing: dict, *, trace_facts: bool = True) -> dict:
+def build_trace(
+    facts, extraction, validation, out: engine_mod.Outcome, timing: dict, *, trace_facts: bool = True
+) -> dict:
     """The JSON-ready trace of one decision."""
     by_id = {r.rule_id: r for r in validation.rules}
     quarantined = dict(out.quarantined)
     suggestions = [_sugg("axiom", n, a, s, t) for n, a, s, t in out.axiom_suggestions]
     for rid, a, s, t in out.rule_suggestions:
         r = by_id.get(rid)
-        suggestions.append(_sugg(f"rule", rid, a, s, t, r.text if r else None) | ({"origin": r.source} if r else {}))
+        suggestions.append(_sugg("rule", rid, a, s, t, r.text if r else None) | ({"origin": r.source} if r else {}))
     win = out.winners[0]
     winner = {"source": f"{win[0]}:{win[1]}", "action": win[2], "speed": win[3], "tier": win[4]}
     blocked = {(f"{b[0]}:{b[1]}", b[2], b[3], b[4]) for b in out.blocked}
@@ -189,21 +219,34 @@ def build_trace(facts, extraction, validation, out: engine_mod.Outcome, timing: 
         "objects": {str(i + 1): oid for i, oid in enumerate(facts.slots)},
         "corridor": facts.corridor.to_json() if facts.corridor is not None else None,
         "fired_axioms": out.fired,
-        "rules": [{"id": r.rule_id, "rule": r.text, "tier": r.tier, "origin": r.source} for r in validation.rules
-                  if r.rule_id not in quarantined],
+        "rules": [
+            {"id": r.rule_id, "rule": r.text, "tier": r.tier, "origin": r.source}
+            for r in validation.rules
+            if r.rule_id not in quarantined
+        ],
         "suggestions": suggestions,
         "winner": winner,
         "caps": [{"axiom": n, "max_speed": facts_mod.SPEED_CLASSES[r]} for n, r in out.caps],
         "lowered_by": out.lowered_by,
         "overridden": overridden,
-        "rejected_rules": [{"rule": r["rule"], "reason": r["reason"]} | ({"source": r["source"]} if "source" in r else {})
-                           for r in validation.rejected]
-                          + [{"rule": by_id[rid].text, "reason": f"quarantined: {reason}", "source": by_id[rid].source}
-                             for rid, reason in out.quarantined if rid in by_id],
+        "rejected_rules": [
+            {"rule": r["rule"], "reason": r["reason"]} | ({"source": r["source"]} if "source" in r else {})
+            for r in validation.rejected
+        ]
+        + [
+            {"rule": by_id[rid].text, "reason": f"quarantined: {reason}", "source": by_id[rid].source}
+            for rid, reason in out.quarantined
+            if rid in by_id
+        ],
         "demoted_rules": validation.demoted,
-        "extractor": None if extraction is None else {
-            "source": extraction.source, "fallback": extraction.fallback, "elapsed_ms": extraction.elapsed_ms,
-            "rules": len(extraction.rules)},
+        "extractor": None
+        if extraction is None
+        else {
+            "source": extraction.source,
+            "fallback": extraction.fallback,
+            "elapsed_ms": extraction.elapsed_ms,
+            "rules": len(extraction.rules),
+        },
         "timing_ms": {k: round(v, 4) for k, v in timing.items()},
     }
     if not trace_facts:

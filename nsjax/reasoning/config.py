@@ -114,11 +114,34 @@ def get_section() -> ml_collections.ConfigDict:
 
 
 # Keys that must be >= 1 (counts and caps) and > 0 (physical quantities that divide or scale).
-_POSITIVE_INTS = ("max_objects", "llm_every", "max_rules", "max_rule_chars", "max_body_literals", "max_object_literals",
-                  "max_ground_estimate", "max_rule_text_chars", "max_statements", "rebuild_rules", "rebuild_parts")
-_POSITIVE_FLOATS = ("ego_length", "ego_width", "range_front", "path_length", "comfort_decel", "speed_creep",
-                    "speed_slow", "speed_normal", "speed_fast", "entering_horizon", "trend_accel", "trend_brake",
-                    "trend_stop_time")
+_POSITIVE_INTS = (
+    "max_objects",
+    "llm_every",
+    "max_rules",
+    "max_rule_chars",
+    "max_body_literals",
+    "max_object_literals",
+    "max_ground_estimate",
+    "max_rule_text_chars",
+    "max_statements",
+    "rebuild_rules",
+    "rebuild_parts",
+)
+_POSITIVE_FLOATS = (
+    "ego_length",
+    "ego_width",
+    "range_front",
+    "path_length",
+    "comfort_decel",
+    "speed_creep",
+    "speed_slow",
+    "speed_normal",
+    "speed_fast",
+    "entering_horizon",
+    "trend_accel",
+    "trend_brake",
+    "trend_stop_time",
+)
 
 
 def check_section(c: ml_collections.ConfigDict, *, prefix: str = "reasoning.") -> ml_collections.ConfigDict:

@@ -59,8 +59,9 @@ try:  # the C entry points behind Control.assign_external and Control.solve: far
         """
         handle = _ffi.new("clingo_solve_handle_t**")
         model = _ffi.new("clingo_model_t**")
-        if not _lib.clingo_control_solve(ctl._rep, _lib.clingo_solve_mode_yield, _ffi.NULL, 0, _ffi.NULL, _ffi.NULL,
-                                         handle):
+        if not _lib.clingo_control_solve(
+            ctl._rep, _lib.clingo_solve_mode_yield, _ffi.NULL, 0, _ffi.NULL, _ffi.NULL, handle
+        ):
             _handle_error(False)
         try:
             if not _lib.clingo_solve_handle_model(handle[0], model):
@@ -81,6 +82,7 @@ try:  # the C entry points behind Control.assign_external and Control.solve: far
     def _symbol_text(rep) -> str:
         return str(clingo.Symbol(rep))
 except ImportError:  # another clingo build: the public API
+
     def _assign_all(ctl, off, on) -> None:
         for lit in off:
             ctl.assign_external(lit, False)
@@ -94,6 +96,7 @@ except ImportError:  # another clingo build: the public API
 
     def _symbol_text(sym) -> str:
         return str(sym)
+
 
 from nsjax import vocab
 from nsjax.reasoning import facts as facts_mod
@@ -162,8 +165,9 @@ def _py(sym: clingo.Symbol):
 
 def _control(messages: list) -> clingo.Control:
     """A Control whose messages go to `messages` (not to stderr), to be quoted in a quarantine reason."""
-    return clingo.Control(["--warn=none", *CLASP_OPTIONS], logger=lambda _code, msg: messages.append(msg),
-                          message_limit=20)
+    return clingo.Control(
+        ["--warn=none", *CLASP_OPTIONS], logger=lambda _code, msg: messages.append(msg), message_limit=20
+    )
 
 
 def _rule_text(g: int, head: str, body: str) -> str:
@@ -188,14 +192,15 @@ def _key(sym: clingo.Symbol) -> tuple:
 def _parse_shown(text: str) -> tuple:
     """(name, args) of a shown atom's text; integer arguments as ints."""
     i = text.find("(")
-    return text[:i], tuple(int(a) if a.isdigit() else a for a in text[i + 1:-1].split(","))
+    return text[:i], tuple(int(a) if a.isdigit() else a for a in text[i + 1 : -1].split(","))
 
 
 def without_externals(program: str) -> str:
     """`program` with its `#external` statements cut out (located by Clingo's parser; the rest kept as written)."""
     spans = []
-    clingo.ast.parse_string(program, lambda st: spans.append(st.location)
-                            if st.ast_type == clingo.ast.ASTType.External else None)
+    clingo.ast.parse_string(
+        program, lambda st: spans.append(st.location) if st.ast_type == clingo.ast.ASTType.External else None
+    )
     starts = [0]
     for line in program.split("\n"):
         starts.append(starts[-1] + len(line) + 1)
@@ -603,7 +608,9 @@ class Engine:
                 self._messages.extend(messages)
                 self._probe = None  # not to be trusted after a failure
                 raise
-            use = {ctl.symbolic_atoms[clingo.Function("use", [clingo.Number(numbered[key])])].literal: key for key in todo}
+            use = {
+                ctl.symbolic_atoms[clingo.Function("use", [clingo.Number(numbered[key])])].literal: key for key in todo
+            }
             found, instances = _reads_of_ground_rules(observer, use, by_literal)
             if len(plan.reads) > 4096:  # bounded memory in long runs; a forgotten rule is simply probed again
                 plan.reads.clear()
@@ -762,7 +769,16 @@ class Engine:
                 tier = args[1]
         if len(final) != 1 or tier is None:
             raise EngineError(f"expected exactly one final_decision, got {final}: this is a bug in the axioms")
-        return Outcome(action=final[0][0], speed=final[0][1], tier=tier, fired=sorted(fired),
-                       axiom_suggestions=sorted(asug), rule_suggestions=sorted(rsug), blocked=sorted(blocked),
-                       winners=sorted(winners), caps=sorted(caps), lowered_by=sorted(lowered), timing_ms={})
-
+        return Outcome(
+            action=final[0][0],
+            speed=final[0][1],
+            tier=tier,
+            fired=sorted(fired),
+            axiom_suggestions=sorted(asug),
+            rule_suggestions=sorted(rsug),
+            blocked=sorted(blocked),
+            winners=sorted(winners),
+            caps=sorted(caps),
+            lowered_by=sorted(lowered),
+            timing_ms={},
+        )

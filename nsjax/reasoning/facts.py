@@ -112,7 +112,10 @@ FACT_PREDICATES: dict[tuple[str, int], str] = {
     ("within_stop", 1): "within_stop(Id): in/entering the path within the stopping distance plus margin",
     ("lead", 1): "lead(Id): nearest in-path vehicle or cyclist ahead",
     ("passable", 2): "passable(Id, Side): an in-path obstacle can be passed on Side (left|right) by a nudge",
-    ("evadable", 2): "evadable(Id, Side): an object in or entering the path can be passed on Side by a shift of up to evade_max",
+    (
+        "evadable",
+        2,
+    ): "evadable(Id, Side): an object in or entering the path can be passed on Side by a shift of up to evade_max",
     ("ego_speed", 1): "ego_speed(V): ego speed, m/s",
     ("command", 1): "command(C): navigation command left|right|straight",
     ("current_speed", 1): "current_speed(S): the speed class the ego drives at now (zero..fast)",
@@ -154,7 +157,7 @@ class Facts:
     slots: list
     command: str
     current_speed: str
-    corridor: "Corridor | None" = None
+    corridor: Corridor | None = None
 
     def program(self) -> str:
         return "\n".join(self.text)
@@ -173,15 +176,47 @@ class Corridor:
     def to_json(self, points: int = 9) -> dict:
         step = max(1, (len(self.line) - 1) // (points - 1))
         pts = self.line[::step]
-        return {"source": self.source, "points": np.round(pts, 2).tolist(),
-                "slots": {str(i + 1): {"s": round(float(a), 2), "d": round(float(b), 2)} for i, (a, b) in enumerate(zip(self.s, self.d))}}
+        return {
+            "source": self.source,
+            "points": np.round(pts, 2).tolist(),
+            "slots": {
+                str(i + 1): {"s": round(float(a), 2), "d": round(float(b), 2)}
+                for i, (a, b) in enumerate(zip(self.s, self.d))
+            },
+        }
 
 
-_KEYS = ("ego_center_x", "ego_length", "ego_width", "path_margin", "path_length", "range_front", "range_rear",
-         "range_lateral", "moving_speed", "closing_min", "reaction_time", "comfort_decel", "stop_margin",
-         "entering_horizon", "nudge_max", "evade_max", "side_clear_length", "max_objects", "turn_lateral_accel", "turn_min_radius",
-         "trend_accel", "trend_brake", "trend_stop_time", "bend_heading", "bend_horizon", "speed_creep", "speed_slow",
-         "speed_normal", "speed_fast")
+_KEYS = (
+    "ego_center_x",
+    "ego_length",
+    "ego_width",
+    "path_margin",
+    "path_length",
+    "range_front",
+    "range_rear",
+    "range_lateral",
+    "moving_speed",
+    "closing_min",
+    "reaction_time",
+    "comfort_decel",
+    "stop_margin",
+    "entering_horizon",
+    "nudge_max",
+    "evade_max",
+    "side_clear_length",
+    "max_objects",
+    "turn_lateral_accel",
+    "turn_min_radius",
+    "trend_accel",
+    "trend_brake",
+    "trend_stop_time",
+    "bend_heading",
+    "bend_horizon",
+    "speed_creep",
+    "speed_slow",
+    "speed_normal",
+    "speed_fast",
+)
 _NS: dict = {}
 
 
@@ -312,7 +347,7 @@ BEND_MIN_REACH = 6.0  # m: below one curvature window of driving the path's head
 
 
 def path_bend(line: np.ndarray, v: float, P) -> str | None:
-    """"left" / "right" when the centre line (M, 2), from the ego origin heading +x, heads at least
+    """ "left" / "right" when the centre line (M, 2), from the ego origin heading +x, heads at least
     `bend_heading` to that side at the arc length the ego drives in `bend_horizon` s, else None."""
     reach = v * P.bend_horizon
     if reach < BEND_MIN_REACH or len(line) < 2:
@@ -366,8 +401,14 @@ def prepare_line(line: np.ndarray, rear: float) -> tuple:
     s0 = np.concatenate([[0.0], np.cumsum(seg_len)[:-1]]) - rear
     ends = np.zeros(len(a), bool)
     ends[[0, -1]] = True
-    return (np.concatenate([u.T, normal.T], axis=1), np.concatenate([(a * u).sum(1), (a * normal).sum(1)]), seg_len, s0,
-            ends, np.arctan2(u[:, 1], u[:, 0]))
+    return (
+        np.concatenate([u.T, normal.T], axis=1),
+        np.concatenate([(a * u).sum(1), (a * normal).sum(1)]),
+        seg_len,
+        s0,
+        ends,
+        np.arctan2(u[:, 1], u[:, 0]),
+    )
 
 
 def to_path_frame(prepared: tuple, xy: np.ndarray):
@@ -459,11 +500,25 @@ def geometry(scene: dict, config) -> dict:
     occ_left = band_x & (ymax > side_band[0]) & (ymin < side_band[1])
     occ_right = band_x & (-ymin > side_band[0]) & (-ymax < side_band[1])
     return dict(
-        dist=np.hypot(gap_x, gap_y), gap_x=gap_x, in_path=in_path, entering=entering,
-        t_enter=times[0], box=box, raw=raw, path=o, index=index, side_clear_left=not np.count_nonzero(occ_left),
-        side_clear_right=not np.count_nonzero(occ_right), d_stop=d_stop, v=v, s=o["x"], d=o["y"],
+        dist=np.hypot(gap_x, gap_y),
+        gap_x=gap_x,
+        in_path=in_path,
+        entering=entering,
+        t_enter=times[0],
+        box=box,
+        raw=raw,
+        path=o,
+        index=index,
+        side_clear_left=not np.count_nonzero(occ_left),
+        side_clear_right=not np.count_nonzero(occ_right),
+        d_stop=d_stop,
+        v=v,
+        s=o["x"],
+        d=o["y"],
         # the arc of a command without a map is the bend the ego's speed allows: never sharp
-        line=line, source=source, sharp=source not in ("arc", "straight") and sharp_curve(line, v, config),
+        line=line,
+        source=source,
+        sharp=source not in ("arc", "straight") and sharp_curve(line, v, config),
         bend=None if source in ("arc", "straight") else path_bend(line, v, P),
     )
 
@@ -496,8 +551,11 @@ def _entering(o: dict, box: tuple, gap_x: np.ndarray, v: float, reach: float, eg
 
 # One kept object's fact values before clipping (m, m/s, deg, s; closing: ego speed minus its speed along the path;
 # ahead: its far end is past the ego's front; t_enter: s until it enters the corridor, inf unless entering).
-Slot = collections.namedtuple("Slot", "dist speed heading rel_pos attr ttc in_path entering within_stop "
-                                      "passable_left passable_right evadable_left evadable_right gap_x closing ahead t_enter")
+Slot = collections.namedtuple(
+    "Slot",
+    "dist speed heading rel_pos attr ttc in_path entering within_stop "
+    "passable_left passable_right evadable_left evadable_right gap_x closing ahead t_enter",
+)
 
 
 def slot_values(g: dict, keep: np.ndarray, categories: list, P) -> list:
@@ -508,8 +566,23 @@ def slot_values(g: dict, keep: np.ndarray, categories: list, P) -> list:
     if len(keep) == 0:
         return []
     o, raw, (xmin, xmax, ymin, ymax) = g["path"], g["raw"], g["box"]
-    cols = (g["dist"], g["gap_x"], g["in_path"], g["entering"], g["t_enter"], xmin, xmax, ymin, ymax,
-            o["vx"], np.hypot(o["vx"], o["vy"]), raw["vx"], raw["vy"], raw["yaw"], np.hypot(raw["vx"], raw["vy"]))
+    cols = (
+        g["dist"],
+        g["gap_x"],
+        g["in_path"],
+        g["entering"],
+        g["t_enter"],
+        xmin,
+        xmax,
+        ymin,
+        ymax,
+        o["vx"],
+        np.hypot(o["vx"], o["vy"]),
+        raw["vx"],
+        raw["vy"],
+        raw["yaw"],
+        np.hypot(raw["vx"], raw["vy"]),
+    )
     v = g["v"]
     ego_front = P.ego_center_x + 0.5 * P.ego_length
     ego_rear = ego_front - P.ego_length
@@ -526,15 +599,33 @@ def slot_values(g: dict, keep: np.ndarray, categories: list, P) -> list:
         lon = 0 if x0 > ego_front else 2 if x1 < ego_rear else 1
         # headings stay in the ego frame: the direction an object moves (or faces) relative to the ego
         heading = _heading(math.atan2(raw_vy, raw_vx) if raw_speed >= P.moving_speed else yaw)
-        out.append(Slot(dist, speed, heading, _SECTORS[lon][lat], attr, ttc, in_path, entering, within_stop,
-                        in_path and y1 + hw <= P.nudge_max, in_path and hw - y0 <= P.nudge_max,
-                        (in_path or entering) and y1 + hw <= P.evade_max, (in_path or entering) and hw - y0 <= P.evade_max,
-                        gap_x, closing,
-                        x1 > ego_front, t_enter))
+        out.append(
+            Slot(
+                dist,
+                speed,
+                heading,
+                _SECTORS[lon][lat],
+                attr,
+                ttc,
+                in_path,
+                entering,
+                within_stop,
+                in_path and y1 + hw <= P.nudge_max,
+                in_path and hw - y0 <= P.nudge_max,
+                (in_path or entering) and y1 + hw <= P.evade_max,
+                (in_path or entering) and hw - y0 <= P.evade_max,
+                gap_x,
+                closing,
+                x1 > ego_front,
+                t_enter,
+            )
+        )
     return out
 
 
-def _ttc(gap_x: float, closing: float, ahead: bool, in_path: bool, entering: bool, t_enter: float, v: float, P) -> float:
+def _ttc(
+    gap_x: float, closing: float, ahead: bool, in_path: bool, entering: bool, t_enter: float, v: float, P
+) -> float:
     """s (inf: none): an object's time to collision at ego speed v (module docstring), `closing` = v minus its
     speed along the path, `ahead`: its far end past the ego's front."""
     ttc = gap_x / closing if closing > P.closing_min and ahead else math.inf
@@ -591,8 +682,15 @@ def encode(scene: dict, config) -> Facts:
         attr = ATTRIBUTES[k.attr]
         t = k.ttc * 10.0
         ttc = _clip_int(t, MAX_TTC) if t < MAX_TTC + 1 else "none"
-        atoms += [("o_cat", s, cat), ("o_dist", s, dist), ("o_speed", s, spd), ("o_head", s, k.heading),
-                  ("o_pos", s, pos), ("o_attr", s, attr), ("o_ttc", s, ttc)]
+        atoms += [
+            ("o_cat", s, cat),
+            ("o_dist", s, dist),
+            ("o_speed", s, spd),
+            ("o_head", s, k.heading),
+            ("o_pos", s, pos),
+            ("o_attr", s, attr),
+            ("o_ttc", s, ttc),
+        ]
         text.append(f"object({s},{cat},{dist},{spd},{k.heading},{pos},{attr},{ttc}).")
         for flag, name in ((k.in_path, "in_path"), (k.entering, "entering_path"), (k.within_stop, "within_stop")):
             if flag:
@@ -656,8 +754,12 @@ def encode(scene: dict, config) -> Facts:
 def parked(category: str, k: Slot, g: dict) -> bool:
     """A stopped vehicle that reaches into the path by no more than a nudge on a side whose band is clear: the
     axioms pass it as a static obstacle (safety.lp A6a), so no speed is unsafe for it."""
-    return category == "vehicle" and k.in_path and k.attr == 1 and (
-        (k.passable_left and g["side_clear_left"]) or (k.passable_right and g["side_clear_right"]))
+    return (
+        category == "vehicle"
+        and k.in_path
+        and k.attr == 1
+        and ((k.passable_left and g["side_clear_left"]) or (k.passable_right and g["side_clear_right"]))
+    )
 
 
 def _bound_at(u: float, v: float, hazards: list, lead, config) -> int:
@@ -671,7 +773,8 @@ def _bound_at(u: float, v: float, hazards: list, lead, config) -> int:
         vx = v - k.closing  # the object's speed along the path
         closing = u - vx
         if _within_stop(k.gap_x, closing, k.entering, u, vx, P) and (
-                cat in VRU_CATEGORIES or (cat == "vehicle" and k.in_path and k.attr == 1)):
+            cat in VRU_CATEGORIES or (cat == "vehicle" and k.in_path and k.attr == 1)
+        ):
             bound = min(bound, 1)  # A3 / A6: creep
         t = _ttc(k.gap_x, closing, k.ahead, k.in_path, k.entering, k.t_enter, u, P) * 10.0
         ds = _clip_int(t, MAX_TTC) if t < MAX_TTC + 1 else math.inf  # as `encode` states it (none past 6 s)
@@ -696,8 +799,11 @@ def unsafe_speeds(v: float, hazards: list, lead, config) -> list:
     bound below that class (`_bound_at`)."""
     nominal = _params(config).nominal
     current = SPEED_CLASSES.index(speed_class(v, config))
-    return [SPEED_CLASSES[r] for r in range(current + 1, len(SPEED_CLASSES))
-            if _bound_at(nominal[r], v, hazards, lead, config) < r]
+    return [
+        SPEED_CLASSES[r]
+        for r in range(current + 1, len(SPEED_CLASSES))
+        if _bound_at(nominal[r], v, hazards, lead, config) < r
+    ]
 
 
 def trend_facts(v: float, accel: float | None, P) -> tuple:

@@ -41,8 +41,6 @@ class PrecomputeError(UserError, ValueError):
     """Bad arguments or an inconsistent output directory."""
 
 
-
-
 def plan_units(scene_tokens, unit_frames: int = UNIT_FRAMES) -> list[tuple[int, int]]:
     """(start, stop) store ranges of the work units; a scene (a run of equal scene tokens) is never split."""
     st = np.asarray(scene_tokens)
@@ -80,8 +78,13 @@ class ExtractionCache:
     def get(self, key: str) -> Extraction | None:
         try:
             d = json.loads(self._path(key).read_text())
-            ex = Extraction(rules=list(d["rules"]), source=d["source"], fallback=d.get("fallback"),
-                            elapsed_ms=float(d.get("elapsed_ms", 0.0)), meta=dict(d.get("meta", {}), cached=True))
+            ex = Extraction(
+                rules=list(d["rules"]),
+                source=d["source"],
+                fallback=d.get("fallback"),
+                elapsed_ms=float(d.get("elapsed_ms", 0.0)),
+                meta=dict(d.get("meta", {}), cached=True),
+            )
         except (OSError, ValueError, KeyError, TypeError):
             self.misses += 1
             return None
@@ -93,8 +96,19 @@ class ExtractionCache:
             return
         path = self._path(key)
         path.parent.mkdir(parents=True, exist_ok=True)
-        io.write_text(path, json.dumps({"rules": ex.rules, "source": ex.source, "fallback": ex.fallback,
-                                             "elapsed_ms": ex.elapsed_ms, "meta": ex.meta}, default=str))
+        io.write_text(
+            path,
+            json.dumps(
+                {
+                    "rules": ex.rules,
+                    "source": ex.source,
+                    "fallback": ex.fallback,
+                    "elapsed_ms": ex.elapsed_ms,
+                    "meta": ex.meta,
+                },
+                default=str,
+            ),
+        )
 
 
 @dataclasses.dataclass
@@ -109,9 +123,17 @@ class Settings:
 
 
 def _fingerprint(store, settings: Settings, config) -> str:
-    info = {"store": str(getattr(store, "path", "")), "perception": getattr(store, "perception_id", None), "count": len(store), "first": str(store.tokens[0]) if len(store) else "",
-            "last": str(store.tokens[-1]) if len(store) else "", "extractor": settings.extractor,
-            "llm_every": settings.llm_every, "traces": settings.traces, "config": config.to_json_best_effort(sort_keys=True)}
+    info = {
+        "store": str(getattr(store, "path", "")),
+        "perception": getattr(store, "perception_id", None),
+        "count": len(store),
+        "first": str(store.tokens[0]) if len(store) else "",
+        "last": str(store.tokens[-1]) if len(store) else "",
+        "extractor": settings.extractor,
+        "llm_every": settings.llm_every,
+        "traces": settings.traces,
+        "config": config.to_json_best_effort(sort_keys=True),
+    }
     return hashlib.sha256(json.dumps(info, sort_keys=True).encode()).hexdigest()[:16]
 
 
@@ -119,7 +141,11 @@ def _extract_cached(reasoner, cache, scene, facts, token):
     ex_obj = reasoner.extractor
     if cache is None or ex_obj is None:
         return reasoner.extract(scene, facts)
-    key = cache.key(f"{token}|{cache.perception_id}" if cache.perception_id else token, str(getattr(ex_obj, "prompt_hash", "")), str(getattr(ex_obj, "model", getattr(ex_obj, "name", ""))))
+    key = cache.key(
+        f"{token}|{cache.perception_id}" if cache.perception_id else token,
+        str(getattr(ex_obj, "prompt_hash", "")),
+        str(getattr(ex_obj, "model", getattr(ex_obj, "name", ""))),
+    )
     hit = cache.get(key)
     if hit is not None:
         return hit
@@ -149,14 +175,25 @@ def run_unit(store, reasoner, start: int, stop: int, settings: Settings, cache, 
         refresh = frame_in_scene % k == 0 or extraction is None
         if refresh:
             extraction = _extract_cached(reasoner, cache, scene, facts, token)
-        d = reasoner.decide(scene, validated=True, extraction=extraction, use_extractor=False, trace_facts=settings.traces,
-                            facts=facts, encode_ms=encode_ms)
+        d = reasoner.decide(
+            scene,
+            validated=True,
+            extraction=extraction,
+            use_extractor=False,
+            trace_facts=settings.traces,
+            facts=facts,
+            encode_ms=encode_ms,
+        )
         d.trace["rules_refreshed"] = bool(refresh)
         codes[:, j] = d.codes
         fell_back[j] = extraction is not None and extraction.fallback is not None
         if settings.traces:
-            lines.append(json.dumps({"token": token, "action": d.action, "speed": d.speed, "tier": d.tier, "trace": d.trace},
-                                    separators=(",", ":")))
+            lines.append(
+                json.dumps(
+                    {"token": token, "action": d.action, "speed": d.speed, "tier": d.tier, "trace": d.trace},
+                    separators=(",", ":"),
+                )
+            )
         if on_frame is not None:
             on_frame()
     return codes, fell_back, lines
@@ -171,8 +208,14 @@ def _do_unit(store, reasoner, units_dir, u, start, stop, settings, cache, on_fra
     npz, jsonl = _unit_paths(units_dir, u)
     if settings.traces:
         io.write_text(jsonl, "".join(line + "\n" for line in lines))
-    io.savez(npz, token=np.asarray(store.tokens[start:stop], dtype=str), action=codes[0], speed=codes[1], tier=codes[2],
-             fallback=fell_back)
+    io.savez(
+        npz,
+        token=np.asarray(store.tokens[start:stop], dtype=str),
+        action=codes[0],
+        speed=codes[1],
+        tier=codes[2],
+        fallback=fell_back,
+    )
 
 
 # --- worker processes (each opens the store and builds its own engine) ---
@@ -182,8 +225,13 @@ _W: dict = {}
 def _worker_init(store_path, perception_file, score_threshold, config_json, settings, units_dir, cache_dir):
     config = ml_collections.ConfigDict(json.loads(config_json))
     store = perception_lib.perceived(open_store(store_path), perception_file, score_threshold)
-    _W.update(store=store, reasoner=Reasoner(config, settings.extractor), settings=settings,
-              units_dir=pathlib.Path(units_dir), cache=_cache(cache_dir, store) if settings.use_cache() else None)
+    _W.update(
+        store=store,
+        reasoner=Reasoner(config, settings.extractor),
+        settings=settings,
+        units_dir=pathlib.Path(units_dir),
+        cache=_cache(cache_dir, store) if settings.use_cache() else None,
+    )
 
 
 def _cache(cache_dir, store) -> ExtractionCache:
@@ -196,10 +244,23 @@ def _worker_unit(job):
     return u, stop - start
 
 
-def precompute(store, out_dir, *, config=None, extractor: str = "template", llm_every: int | None = None, workers: int = 1,
-               shard: tuple[int, int] = (0, 1), traces: bool = True, cache: bool | None = None, progress: bool = True,
-               unit_frames: int = UNIT_FRAMES, overwrite: bool = False, perception=None,
-               score_threshold: float = 0.0) -> dict | None:
+def precompute(
+    store,
+    out_dir,
+    *,
+    config=None,
+    extractor: str = "template",
+    llm_every: int | None = None,
+    workers: int = 1,
+    shard: tuple[int, int] = (0, 1),
+    traces: bool = True,
+    cache: bool | None = None,
+    progress: bool = True,
+    unit_frames: int = UNIT_FRAMES,
+    overwrite: bool = False,
+    perception=None,
+    score_threshold: float = 0.0,
+) -> dict | None:
     """Decides every sample of `store` (a path or an open store) into `out_dir`.
 
     `perception`: a nuScenes detection / tracking results file whose boxes
@@ -225,8 +286,12 @@ def precompute(store, out_dir, *, config=None, extractor: str = "template", llm_
         raise PrecomputeError(f"shard {i_shard}/{n_shard}: need 0 <= I < N")
     if workers < 1:
         raise PrecomputeError(f"workers must be >= 1, got {workers}")
-    settings = Settings(extractor=extractor, llm_every=int(llm_every if llm_every is not None else config.llm_every),
-                        traces=traces, cache=cache)
+    settings = Settings(
+        extractor=extractor,
+        llm_every=int(llm_every if llm_every is not None else config.llm_every),
+        traces=traces,
+        cache=cache,
+    )
     if settings.llm_every < 1:
         raise PrecomputeError(f"llm_every must be >= 1, got {settings.llm_every}")
     out = pathlib.Path(out_dir)
@@ -257,7 +322,15 @@ def precompute(store, out_dir, *, config=None, extractor: str = "template", llm_
         # spawn, not fork: forked workers deadlock on locks the parent's store readers / JAX hold.
         ctx = mp.get_context("spawn")
         perception_file = None if perception is None else str(pathlib.Path(perception).resolve())
-        args = (str(store.path), perception_file, score_threshold, config.to_json(), settings, str(units_dir), str(cache_dir))
+        args = (
+            str(store.path),
+            perception_file,
+            score_threshold,
+            config.to_json(),
+            settings,
+            str(units_dir),
+            str(cache_dir),
+        )
         with ctx.Pool(workers, initializer=_worker_init, initargs=args) as pool:
             for _, n in pool.imap_unordered(_worker_unit, [(u, *units[u]) for u in todo]):
                 bar.update(n)
@@ -282,12 +355,16 @@ def _check_out(out: pathlib.Path, fp: str, overwrite: bool) -> None:
     except (OSError, ValueError):
         old = {}
     if isinstance(old, dict) and "schema" in old and "units" in old:
-        raise PrecomputeError(f"--out {out} is a sample store (its {path.name}); decisions go in a directory of their own")
+        raise PrecomputeError(
+            f"--out {out} is a sample store (its {path.name}); decisions go in a directory of their own"
+        )
     if not isinstance(old, dict) or old.get("fingerprint") == fp or overwrite:
         return
-    raise PrecomputeError(f"--out {out} holds other decisions ({old.get('count')} samples from "
-                          f"{old.get('source_store') or 'another store'}, extractor {old.get('extractor')}, other "
-                          "settings); choose another --out or pass --overwrite")
+    raise PrecomputeError(
+        f"--out {out} holds other decisions ({old.get('count')} samples from "
+        f"{old.get('source_store') or 'another store'}, extractor {old.get('extractor')}, other "
+        "settings); choose another --out or pass --overwrite"
+    )
 
 
 def _merge(out, units_dir, n_units, store, settings, fp, elapsed, frames) -> dict:
@@ -297,23 +374,48 @@ def _merge(out, units_dir, n_units, store, settings, fp, elapsed, frames) -> dic
         with np.load(npz, allow_pickle=False) as z:
             parts.append({k: z[k] for k in ("token", "action", "speed", "tier")})
             parts[-1]["fallback"] = z["fallback"] if "fallback" in z.files else np.zeros(len(z["token"]), bool)
-    cat = {k: np.concatenate([p[k] for p in parts]) if parts else np.zeros(0) for k in ("token", "action", "speed", "tier", "fallback")}
+    cat = {
+        k: np.concatenate([p[k] for p in parts]) if parts else np.zeros(0)
+        for k in ("token", "action", "speed", "tier", "fallback")
+    }
     n_fallback = int(np.count_nonzero(cat["fallback"]))
     share = n_fallback / max(len(cat["token"]), 1)
     if settings.traces:
-        io.atomic_write(out / "traces.jsonl",
-                        lambda f: [f.write(_unit_paths(units_dir, u)[1].read_bytes()) for u in range(n_units)])
-    counts = {name: {vocab.name(kind, int(c)): int(n) for c, n in zip(*np.unique(cat[key], return_counts=True))}
-              for name, kind, key in (("actions", "action", "action"), ("speeds", "speed", "speed"), ("tiers", "rule_type", "tier"))}
-    manifest = {"extractor": settings.extractor, "llm_every": settings.llm_every, "source_store": str(getattr(store, "path", "")),
-                "store_fingerprint": (getattr(store, "manifest", None) or {}).get("fingerprint"),
-                "perception": store.manifest.get("perception") if isinstance(store, perception_lib.PerceivedStore) else None,
-                "fingerprint": fp, "traces": "traces.jsonl" if settings.traces else None, "counts": counts,
-                "last_run_seconds": round(elapsed, 3), "last_run_frames": frames,
-                # frames whose extractor failed and whose rules are the fallback extractor's: `extractor` names
-                # what was asked, this says how often it answered
-                "fallback_frames": n_fallback, "fallback_share": round(share, 4)}
+        io.atomic_write(
+            out / "traces.jsonl", lambda f: [f.write(_unit_paths(units_dir, u)[1].read_bytes()) for u in range(n_units)]
+        )
+    counts = {
+        name: {vocab.name(kind, int(c)): int(n) for c, n in zip(*np.unique(cat[key], return_counts=True))}
+        for name, kind, key in (
+            ("actions", "action", "action"),
+            ("speeds", "speed", "speed"),
+            ("tiers", "rule_type", "tier"),
+        )
+    }
+    manifest = {
+        "extractor": settings.extractor,
+        "llm_every": settings.llm_every,
+        "source_store": str(getattr(store, "path", "")),
+        "store_fingerprint": (getattr(store, "manifest", None) or {}).get("fingerprint"),
+        "perception": store.manifest.get("perception") if isinstance(store, perception_lib.PerceivedStore) else None,
+        "fingerprint": fp,
+        "traces": "traces.jsonl" if settings.traces else None,
+        "counts": counts,
+        "last_run_seconds": round(elapsed, 3),
+        "last_run_frames": frames,
+        # frames whose extractor failed and whose rules are the fallback extractor's: `extractor` names
+        # what was asked, this says how often it answered
+        "fallback_frames": n_fallback,
+        "fallback_share": round(share, 4),
+    }
     path = dstore.write_decisions(out, cat["token"], cat["action"], cat["speed"], cat["tier"], manifest=manifest)
-    print(f"wrote decisions store {path} ({len(cat['token'])} samples)" + (f" and traces {out / 'traces.jsonl'}" if settings.traces else "")
-          + (f"; {n_fallback} frames ({share:.1%}) fell back from {settings.extractor} to the fallback extractor" if n_fallback else ""))
+    print(
+        f"wrote decisions store {path} ({len(cat['token'])} samples)"
+        + (f" and traces {out / 'traces.jsonl'}" if settings.traces else "")
+        + (
+            f"; {n_fallback} frames ({share:.1%}) fell back from {settings.extractor} to the fallback extractor"
+            if n_fallback
+            else ""
+        )
+    )
     return json.loads((out / dstore.MANIFEST_FILE).read_text())

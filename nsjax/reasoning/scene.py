@@ -32,7 +32,6 @@ animal, debris, pushable_pullable, bicycle_rack and anything else -> other.
 
 from __future__ import annotations
 
-import json
 import math
 import pathlib
 
@@ -72,7 +71,9 @@ def _number(value, where: str, *, positive: bool = False) -> float:
     try:
         v = float(value)
     except OverflowError:  # an integer too large for a float
-        raise SceneError(f"{where} must be within +-{NUMBER_LIMIT:g}, got an integer of {len(str(value))} digits") from None
+        raise SceneError(
+            f"{where} must be within +-{NUMBER_LIMIT:g}, got an integer of {len(str(value))} digits"
+        ) from None
     if not math.isfinite(v):
         raise SceneError(f"{where} must be finite, got {value!r}")
     if abs(v) > NUMBER_LIMIT:
@@ -106,7 +107,10 @@ def validate_scene(scene) -> dict:
     for f in ("speed", "command"):
         if f not in ego:
             raise SceneError(f"ego.{f} is required")
-    out_ego = {"speed": _number(ego["speed"], "ego.speed"), "command": _choice(ego["command"], vocab.COMMANDS, "ego.command")}
+    out_ego = {
+        "speed": _number(ego["speed"], "ego.speed"),
+        "command": _choice(ego["command"], vocab.COMMANDS, "ego.command"),
+    }
     if ego.get("acceleration") is not None:
         out_ego["acceleration"] = _number(ego["acceleration"], "ego.acceleration")
 
@@ -174,8 +178,10 @@ def _validate_path(path) -> dict:
     _unknown(path, _PATH_FIELDS, "path")
     pts = path.get("points")
     if not isinstance(pts, list) or not 2 <= len(pts) <= MAX_PATH_POINTS:
-        raise SceneError(f"path.points must be a list of 2 to {MAX_PATH_POINTS} [x, y] points, got "
-                         f"{len(pts) if isinstance(pts, list) else type(pts).__name__}")
+        raise SceneError(
+            f"path.points must be a list of 2 to {MAX_PATH_POINTS} [x, y] points, got "
+            f"{len(pts) if isinstance(pts, list) else type(pts).__name__}"
+        )
     out = []
     for i, p in enumerate(pts):
         if not isinstance(p, (list, tuple)) or len(p) != 2:
@@ -229,11 +235,13 @@ def _lane_present(points: np.ndarray, valid: np.ndarray, kind: np.ndarray, side:
 def _leaves(sample):
     """Getter of a sample's leaves by dotted key: an `nsjax.types.Sample`, or a store record dict of them."""
     if isinstance(sample, dict):
+
         def get(key):
             try:
                 return sample[key]
             except KeyError:
                 raise SceneError(f"store record lacks field {key!r}") from None
+
         return get
 
     def get(key):
@@ -241,6 +249,7 @@ def _leaves(sample):
         for part in key.split("."):
             v = getattr(v, part)
         return v
+
     return get
 
 
@@ -251,7 +260,9 @@ def _optional(get, key):
         return None
 
 
-HISTORY_DT = vocab.KEYFRAME_DT  # s: the last history pose lies one keyframe (2 Hz) back (where the sample has no pose times)
+HISTORY_DT = (
+    vocab.KEYFRAME_DT
+)  # s: the last history pose lies one keyframe (2 Hz) back (where the sample has no pose times)
 
 
 def _history_dt(history_time, history_valid):
@@ -273,7 +284,9 @@ def ego_speed(speed, speed_valid, history_xy, history_valid, history_time=None) 
     hx = np.asarray(history_xy, np.float64)
     dt = _history_dt(history_time, history_valid)
     from_history = np.hypot(hx[..., -1, 0], hx[..., -1, 1]) / dt[..., -1]
-    out = np.where(np.asarray(speed_valid, bool), speed, np.where(np.asarray(history_valid, bool)[..., -1], from_history, 0.0))
+    out = np.where(
+        np.asarray(speed_valid, bool), speed, np.where(np.asarray(history_valid, bool)[..., -1], from_history, 0.0)
+    )
     out = np.where(np.isfinite(out), out, 0.0)
     return float(out) if out.ndim == 0 else out
 
@@ -329,18 +342,36 @@ def scene_from_sample(sample) -> dict:
     vel = np.asarray(get("agents.velocity"), np.float64)
     cat = np.asarray(get("agents.category"))
     # an agent with any non-finite field is dropped rather than failing the frame
-    valid = valid & np.isfinite(centre).all(-1) & np.isfinite(size).all(-1) & np.isfinite(yaw) & np.isfinite(vel).all(-1)
+    valid = (
+        valid & np.isfinite(centre).all(-1) & np.isfinite(size).all(-1) & np.isfinite(yaw) & np.isfinite(vel).all(-1)
+    )
     idx = np.flatnonzero(valid)
     centre, size, yaw, vel, cat = centre[idx], np.maximum(size[idx], 0.1), yaw[idx], vel[idx], cat[idx]
     names = [vocab.CATEGORIES[int(c)] if 0 <= int(c) < len(vocab.CATEGORIES) else "other" for c in cat]
     table = np.concatenate([centre, vel, size, yaw[:, None]], axis=1).tolist()
     # Built directly in the normalised form of validate_scene (every value is a finite float by construction).
-    objects = [{"id": str(int(j)), "category": n, "x": r[0], "y": r[1], "vx": r[2], "vy": r[3], "length": r[4],
-                "width": r[5], "yaw": r[6]} for j, n, r in zip(idx, names, table)]
+    objects = [
+        {
+            "id": str(int(j)),
+            "category": n,
+            "x": r[0],
+            "y": r[1],
+            "vx": r[2],
+            "vy": r[3],
+            "length": r[4],
+            "width": r[5],
+            "yaw": r[6],
+        }
+        for j, n, r in zip(idx, names, table)
+    ]
     hxy, hvalid, htime = get("ego_history.xy"), get("ego_history.valid"), _optional(get, "ego_history.time")
     speed = ego_speed(get("ego_state.speed"), get("ego_state.valid"), hxy, hvalid, htime)
     accel = ego_acceleration(hxy, hvalid, htime)
-    points, pvalid, kind = np.asarray(get("map.points")), np.asarray(get("map.valid"), bool), np.asarray(get("map.kind"))
+    points, pvalid, kind = (
+        np.asarray(get("map.points")),
+        np.asarray(get("map.valid"), bool),
+        np.asarray(get("map.kind")),
+    )
     in_x = (centre[:, 0] > LANE_FREE_SPAN[0]) & (centre[:, 0] < LANE_FREE_SPAN[1])
     free = {}
     for name, side in (("left_lane_free", 1.0), ("right_lane_free", -1.0)):

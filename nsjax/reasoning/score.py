@@ -79,7 +79,7 @@ class LabelConfig:
     dt: float = 0.5  # s between future poses where the store has no timestamps
 
     @classmethod
-    def from_overrides(cls, pairs) -> "LabelConfig":
+    def from_overrides(cls, pairs) -> LabelConfig:
         """`KEY=VALUE` strings -> a LabelConfig; ScoreError naming an unknown key or a bad value."""
         known = {f.name for f in dataclasses.fields(cls)}
         values = {}
@@ -150,10 +150,16 @@ def label_driver(future_xy, future_yaw, future_valid, speed, speed_valid, times,
     k = _index_at(t, cfg.accel_horizon) + 1  # index into pts
     k_next = np.minimum(k + 1, steps)
     has_next = (k_next > k) & valid[rows, k_next - 1]
-    v_h = np.where(has_next, (seg[rows, k - 1] * (tt[rows, k] - tt[rows, k - 1]) + seg[rows, k_next - 1] * (tt[rows, k_next] - tt[rows, k]))
-                   / np.maximum(tt[rows, k_next] - tt[rows, k - 1], 1e-3), seg[rows, k - 1])
+    v_h = np.where(
+        has_next,
+        (seg[rows, k - 1] * (tt[rows, k] - tt[rows, k - 1]) + seg[rows, k_next - 1] * (tt[rows, k_next] - tt[rows, k]))
+        / np.maximum(tt[rows, k_next] - tt[rows, k - 1], 1e-3),
+        seg[rows, k - 1],
+    )
     accel = (v_h - v0) / np.maximum(tt[rows, k], 1e-3)
-    lon = np.where(vmin < cfg.stop_speed, 0, np.where(accel < cfg.decel_threshold, 1, np.where(accel > cfg.accel_threshold, 3, 2)))
+    lon = np.where(
+        vmin < cfg.stop_speed, 0, np.where(accel < cfg.decel_threshold, 1, np.where(accel > cfg.accel_threshold, 3, 2))
+    )
     dyaw = np.degrees(np.arctan2(np.sin(yaw[rows, i_lat]), np.cos(yaw[rows, i_lat])))
     dy = xy[rows, i_lat, 1]
     by_heading = np.abs(dyaw) >= cfg.turn_heading_deg
@@ -187,8 +193,13 @@ def map_decision(action, speed, ego_speed, reasoning_config, cfg: LabelConfig = 
     stop = (action == vocab.ACTIONS.index("emergency_stop")) | (speed == vocab.SPEEDS.index("zero"))
     lon = np.where(stop, 0, np.where(is_current, current, change))
     names = np.array(vocab.ACTIONS)[action]
-    lat = np.array([0 if a in ("turn_left", "change_lane_left") else 2 if a in ("turn_right", "change_lane_right") else 1
-                    for a in names], np.int64).reshape(action.shape)
+    lat = np.array(
+        [
+            0 if a in ("turn_left", "change_lane_left") else 2 if a in ("turn_right", "change_lane_right") else 1
+            for a in names
+        ],
+        np.int64,
+    ).reshape(action.shape)
     return lon.astype(np.int64), lat
 
 
@@ -220,10 +231,14 @@ def summary(truth, pred, labels) -> dict:
     support = m.sum(axis=1)
     recall = {lab: (float(m[i, i] / support[i]) if support[i] else None) for i, lab in enumerate(labels)}
     present = [r for r in recall.values() if r is not None]
-    return {"frames": int(len(truth)), "accuracy": float((truth == pred).mean()) if len(truth) else float("nan"),
-            "macro_recall": float(np.mean(present)) if present else float("nan"), "recall": recall,
-            "support": {lab: int(s) for lab, s in zip(labels, support)},
-            "confusion": {"labels": list(labels), "rows_driver_cols_predicted": m.tolist()}}
+    return {
+        "frames": int(len(truth)),
+        "accuracy": float((truth == pred).mean()) if len(truth) else float("nan"),
+        "macro_recall": float(np.mean(present)) if present else float("nan"),
+        "recall": recall,
+        "support": {lab: int(s) for lab, s in zip(labels, support)},
+        "confusion": {"labels": list(labels), "rows_driver_cols_predicted": m.tolist()},
+    }
 
 
 def _false_stops(truth, pred) -> int:
@@ -238,14 +253,30 @@ def _groups(names, truth_lon, pred_lon, truth_lat, pred_lat) -> dict:
     out = {}
     for name in sorted(set(names)):
         sel = np.asarray([x == name for x in names], bool)
-        out[name] = {"frames": int(sel.sum()), "lon_accuracy": float((truth_lon[sel] == pred_lon[sel]).mean()),
-                     "lat_accuracy": float((truth_lat[sel] == pred_lat[sel]).mean()),
-                     "false_stops": _false_stops(truth_lon[sel], pred_lon[sel]), "misses": _misses(truth_lon[sel], pred_lon[sel])}
+        out[name] = {
+            "frames": int(sel.sum()),
+            "lon_accuracy": float((truth_lon[sel] == pred_lon[sel]).mean()),
+            "lat_accuracy": float((truth_lat[sel] == pred_lat[sel]).mean()),
+            "false_stops": _false_stops(truth_lon[sel], pred_lon[sel]),
+            "misses": _misses(truth_lon[sel], pred_lon[sel]),
+        }
     return out
 
 
-def score_frames(*, lon, lat, labelled, action, speed, tier, ego_speed, command, reasoning_config,
-                 winners=None, cfg: LabelConfig = LabelConfig()) -> dict:
+def score_frames(
+    *,
+    lon,
+    lat,
+    labelled,
+    action,
+    speed,
+    tier,
+    ego_speed,
+    command,
+    reasoning_config,
+    winners=None,
+    cfg: LabelConfig = LabelConfig(),
+) -> dict:
     """The decision-quality report of N frames (arrays (N,); `winners` the winning rule name per frame, or None)."""
     sel = np.asarray(labelled, bool)
     e_lon, e_lat = map_decision(action, speed, ego_speed, reasoning_config, cfg)
@@ -255,19 +286,30 @@ def score_frames(*, lon, lat, labelled, action, speed, tier, ego_speed, command,
     el, ea = e_lon[sel], e_lat[sel]
     act = np.asarray(action, np.int64)[sel]
     estop = act == vocab.ACTIONS.index("emergency_stop")
-    engine = {"lon": summary(tl, el, LON_LABELS), "lat": summary(ta, ea, LAT_LABELS),
-              "false_stops": _false_stops(tl, el), "misses": _misses(tl, el),
-              "emergency_stops": int(estop.sum()), "emergency_stops_driver_kept_or_accelerated": int((estop & (tl >= 2)).sum())}
+    engine = {
+        "lon": summary(tl, el, LON_LABELS),
+        "lat": summary(ta, ea, LAT_LABELS),
+        "false_stops": _false_stops(tl, el),
+        "misses": _misses(tl, el),
+        "emergency_stops": int(estop.sum()),
+        "emergency_stops_driver_kept_or_accelerated": int((estop & (tl >= 2)).sum()),
+    }
     tiers = [vocab.RULE_TYPES[int(t)] for t in np.asarray(tier, np.int64)[sel]]
     report = {
-        "frames": int(len(sel)), "labelled_frames": int(sel.sum()),
+        "frames": int(len(sel)),
+        "labelled_frames": int(sel.sum()),
         "labels": dataclasses.asdict(cfg),
-        "driver": {"lon": {lab: int((tl == i).sum()) for i, lab in enumerate(LON_LABELS)},
-                   "lat": {lab: int((ta == i).sum()) for i, lab in enumerate(LAT_LABELS)}},
+        "driver": {
+            "lon": {lab: int((tl == i).sum()) for i, lab in enumerate(LON_LABELS)},
+            "lat": {lab: int((ta == i).sum()) for i, lab in enumerate(LAT_LABELS)},
+        },
         "engine": engine,
         "references": {
-            "keep_speed": {"lon": summary(tl, k_lon[sel], LON_LABELS), "false_stops": _false_stops(tl, k_lon[sel]),
-                           "misses": _misses(tl, k_lon[sel])},
+            "keep_speed": {
+                "lon": summary(tl, k_lon[sel], LON_LABELS),
+                "false_stops": _false_stops(tl, k_lon[sel]),
+                "misses": _misses(tl, k_lon[sel]),
+            },
             "follow_command": {"lat": summary(ta, c_lat[sel], LAT_LABELS)},
         },
         "per_tier": _groups(tiers, tl, el, ta, ea),
@@ -288,9 +330,19 @@ def winner_names(tokens, traces: dict | None):
     return out
 
 
-
-FIELDS = ("future.xy", "future.yaw", "future.valid", "ego_state.speed", "ego_state.valid", "ego_history.xy",
-          "ego_history.valid", "ego_history.time", "command", "timestamp", "frame_index")
+FIELDS = (
+    "future.xy",
+    "future.yaw",
+    "future.valid",
+    "ego_state.speed",
+    "ego_state.valid",
+    "ego_history.xy",
+    "ego_history.valid",
+    "ego_history.time",
+    "command",
+    "timestamp",
+    "frame_index",
+)
 
 
 def store_arrays(store, indices=None) -> dict:
@@ -310,13 +362,21 @@ def store_arrays(store, indices=None) -> dict:
 
 def sample_arrays(samples, tokens, scene_tokens) -> dict:
     """The fields of `store_arrays` from stacked samples (`nsjax.types.Sample` (N,), numpy leaves)."""
-    return {"future.xy": np.asarray(samples.future.xy), "future.yaw": np.asarray(samples.future.yaw),
-            "future.valid": np.asarray(samples.future.valid), "ego_state.speed": np.asarray(samples.ego_state.speed),
-            "ego_state.valid": np.asarray(samples.ego_state.valid), "ego_history.xy": np.asarray(samples.ego_history.xy),
-            "ego_history.valid": np.asarray(samples.ego_history.valid), "ego_history.time": np.asarray(samples.ego_history.time),
-            "command": np.asarray(samples.command),
-            "timestamp": np.asarray(samples.timestamp), "frame_index": np.asarray(samples.frame_index),
-            "token": np.asarray(tokens, str), "scene_token": np.asarray(scene_tokens, str)}
+    return {
+        "future.xy": np.asarray(samples.future.xy),
+        "future.yaw": np.asarray(samples.future.yaw),
+        "future.valid": np.asarray(samples.future.valid),
+        "ego_state.speed": np.asarray(samples.ego_state.speed),
+        "ego_state.valid": np.asarray(samples.ego_state.valid),
+        "ego_history.xy": np.asarray(samples.ego_history.xy),
+        "ego_history.valid": np.asarray(samples.ego_history.valid),
+        "ego_history.time": np.asarray(samples.ego_history.time),
+        "command": np.asarray(samples.command),
+        "timestamp": np.asarray(samples.timestamp),
+        "frame_index": np.asarray(samples.frame_index),
+        "token": np.asarray(tokens, str),
+        "scene_token": np.asarray(scene_tokens, str),
+    }
 
 
 def lookup_codes(decisions, tokens) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -324,12 +384,16 @@ def lookup_codes(decisions, tokens) -> tuple[np.ndarray, np.ndarray, np.ndarray]
     action, speed, tier, found = decisions.lookup(np.asarray(tokens, str))
     if not found.all():
         missing = np.asarray(tokens, str)[~found]
-        raise ScoreError(f"no decision for sample token {str(missing[0])!r} ({len(missing)} of {len(found)}); "
-                         "run nsjax reason precompute for this store")
+        raise ScoreError(
+            f"no decision for sample token {str(missing[0])!r} ({len(missing)} of {len(found)}); "
+            "run nsjax reason precompute for this store"
+        )
     return action, speed, tier
 
 
-def score_arrays(arr: dict, codes, reasoning_config, *, traces=None, cfg: LabelConfig = LabelConfig(), select=None) -> dict:
+def score_arrays(
+    arr: dict, codes, reasoning_config, *, traces=None, cfg: LabelConfig = LabelConfig(), select=None
+) -> dict:
     """Report for the frames of `arr` (`store_arrays` / `sample_arrays`) decided as `codes` = (action, speed, tier) (N,).
 
     `select` (N,) bool restricts the scored frames (the labels still use the whole scene's timestamps).
@@ -338,36 +402,59 @@ def score_arrays(arr: dict, codes, reasoning_config, *, traces=None, cfg: LabelC
     steps = arr["future.valid"].shape[1]
     times = future_times(arr["timestamp"], arr["scene_token"], arr["frame_index"], steps, cfg.dt)
     # the engine's own view of the ego speed (scene_from_sample), for the mapping and the keep-speed reference
-    speed_now = ego_speed(arr["ego_state.speed"], arr["ego_state.valid"], arr["ego_history.xy"], arr["ego_history.valid"],
-                          arr.get("ego_history.time"))
+    speed_now = ego_speed(
+        arr["ego_state.speed"],
+        arr["ego_state.valid"],
+        arr["ego_history.xy"],
+        arr["ego_history.valid"],
+        arr.get("ego_history.time"),
+    )
     known = ego_speed_known(arr["ego_state.valid"], arr["ego_history.valid"])
-    lon, lat, labelled = label_driver(arr["future.xy"], arr["future.yaw"], arr["future.valid"], speed_now, known, times, cfg)
+    lon, lat, labelled = label_driver(
+        arr["future.xy"], arr["future.yaw"], arr["future.valid"], speed_now, known, times, cfg
+    )
     sel = labelled if select is None else labelled & np.asarray(select, bool)
-    return score_frames(lon=lon, lat=lat, labelled=sel, action=action, speed=speed, tier=tier, ego_speed=speed_now,
-                        command=arr["command"], reasoning_config=reasoning_config,
-                        winners=winner_names(arr["token"], traces), cfg=cfg)
+    return score_frames(
+        lon=lon,
+        lat=lat,
+        labelled=sel,
+        action=action,
+        speed=speed,
+        tier=tier,
+        ego_speed=speed_now,
+        command=arr["command"],
+        reasoning_config=reasoning_config,
+        winners=winner_names(arr["token"], traces),
+        cfg=cfg,
+    )
 
 
 def table(report: dict, title: str = "") -> str:
     """Plain-text table: engine and references, accuracy / macro recall, false stops and misses."""
     e, r = report["engine"], report["references"]
-    lines = [f"{title}{report['labelled_frames']} labelled of {report['frames']} frames",
-             f"{'predictor':32}{'lon acc':>9}{'lon mR':>8}{'lat acc':>9}{'lat mR':>8}{'false stops':>13}{'misses':>8}",
-             f"{'engine':32}{e['lon']['accuracy']:9.3f}{e['lon']['macro_recall']:8.3f}{e['lat']['accuracy']:9.3f}"
-             f"{e['lat']['macro_recall']:8.3f}{e['false_stops']:13d}{e['misses']:8d}",
-             f"{'keep the current speed':32}{r['keep_speed']['lon']['accuracy']:9.3f}{r['keep_speed']['lon']['macro_recall']:8.3f}"
-             f"{'-':>9}{'-':>8}{r['keep_speed']['false_stops']:13d}{r['keep_speed']['misses']:8d}",
-             f"{'follow the navigation command':32}{'-':>9}{'-':>8}{r['follow_command']['lat']['accuracy']:9.3f}"
-             f"{r['follow_command']['lat']['macro_recall']:8.3f}{'-':>13}{'-':>8}",
-             f"emergency stops: {e['emergency_stops']} ({e['emergency_stops_driver_kept_or_accelerated']} where the driver "
-             "kept speed or accelerated)"]
+    lines = [
+        f"{title}{report['labelled_frames']} labelled of {report['frames']} frames",
+        f"{'predictor':32}{'lon acc':>9}{'lon mR':>8}{'lat acc':>9}{'lat mR':>8}{'false stops':>13}{'misses':>8}",
+        f"{'engine':32}{e['lon']['accuracy']:9.3f}{e['lon']['macro_recall']:8.3f}{e['lat']['accuracy']:9.3f}"
+        f"{e['lat']['macro_recall']:8.3f}{e['false_stops']:13d}{e['misses']:8d}",
+        f"{'keep the current speed':32}{r['keep_speed']['lon']['accuracy']:9.3f}{r['keep_speed']['lon']['macro_recall']:8.3f}"
+        f"{'-':>9}{'-':>8}{r['keep_speed']['false_stops']:13d}{r['keep_speed']['misses']:8d}",
+        f"{'follow the navigation command':32}{'-':>9}{'-':>8}{r['follow_command']['lat']['accuracy']:9.3f}"
+        f"{r['follow_command']['lat']['macro_recall']:8.3f}{'-':>13}{'-':>8}",
+        f"emergency stops: {e['emergency_stops']} ({e['emergency_stops_driver_kept_or_accelerated']} where the driver "
+        "kept speed or accelerated)",
+    ]
     for dim, labels in (("lon", LON_LABELS), ("lat", LAT_LABELS)):
         m = e[dim]["confusion"]["rows_driver_cols_predicted"]
-        lines.append(f"{dim} confusion (rows driver, columns engine): " + "  ".join(
-            f"{lab}: {row}" for lab, row in zip(labels, m)))
+        lines.append(
+            f"{dim} confusion (rows driver, columns engine): "
+            + "  ".join(f"{lab}: {row}" for lab, row in zip(labels, m))
+        )
     if "per_winner" in report:
         lines.append(f"{'winning rule':40}{'frames':>7}{'lon acc':>9}{'lat acc':>9}{'false stops':>13}{'misses':>8}")
         for name, g in sorted(report["per_winner"].items(), key=lambda kv: -kv[1]["frames"]):
-            lines.append(f"{name[:40]:40}{g['frames']:7d}{g['lon_accuracy']:9.3f}{g['lat_accuracy']:9.3f}"
-                         f"{g['false_stops']:13d}{g['misses']:8d}")
+            lines.append(
+                f"{name[:40]:40}{g['frames']:7d}{g['lon_accuracy']:9.3f}{g['lat_accuracy']:9.3f}"
+                f"{g['false_stops']:13d}{g['misses']:8d}"
+            )
     return "\n".join(lines)

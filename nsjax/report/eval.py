@@ -31,8 +31,14 @@ from nsjax.train import checkpoint
 
 PAGE = "index.html"
 HORIZONS = ("1s", "2s", "3s", "avg")
-ROWS = (("L2 (m)", "l2", 3), ("Col. (%)", "col", 2), ("TPC (m)", "tpc", 3), ("TPC-sc (m)", "tpc_scene", 3),
-        ("L2 uniad (m)", "uniad_l2", 3), ("Col. uniad (%)", "uniad_col", 2))
+ROWS = (
+    ("L2 (m)", "l2", 3),
+    ("Col. (%)", "col", 2),
+    ("TPC (m)", "tpc", 3),
+    ("TPC-sc (m)", "tpc_scene", 3),
+    ("L2 uniad (m)", "uniad_l2", 3),
+    ("Col. uniad (%)", "uniad_col", 2),
+)
 REQUIRED_ROWS = ("l2", "col", "tpc")  # the paper's Table 1; the others are shown where present
 PER_STEP = ("time_s", "l2", "col", "tpc")
 PREDICTIONS = ("token", "scene_token", "l2", "collided", "action", "speed", "tier", "decision_found")
@@ -56,8 +62,9 @@ def load_predictions(path: pathlib.Path) -> dict:
         with np.load(path, allow_pickle=False) as z:
             missing = [k for k in PREDICTIONS if k not in z.files]
             if missing:
-                raise H.ReportInputError(f"{path}: array {missing[0]!r} missing (written by an older nsjax eval? "
-                                         "run nsjax eval again)")
+                raise H.ReportInputError(
+                    f"{path}: array {missing[0]!r} missing (written by an older nsjax eval? run nsjax eval again)"
+                )
             return {k: z[k] for k in PREDICTIONS}
     except FileNotFoundError:
         raise H.ReportInputError(f"{path}: file missing") from None
@@ -96,8 +103,10 @@ def decision_name(pred: dict, i: int) -> str:
     """The decision frame `i` was conditioned on, in words."""
     if not bool(pred["decision_found"][i]):
         return "none found"
-    return (f"{vocab.ACTIONS[int(pred['action'][i])]}/{vocab.SPEEDS[int(pred['speed'][i])]} "
-            f"[{vocab.RULE_TYPES[int(pred['tier'][i])]}]")
+    return (
+        f"{vocab.ACTIONS[int(pred['action'][i])]}/{vocab.SPEEDS[int(pred['speed'][i])]} "
+        f"[{vocab.RULE_TYPES[int(pred['tier'][i])]}]"
+    )
 
 
 def metric_table(metrics: dict) -> str:
@@ -116,11 +125,17 @@ def settings(metrics: dict, where: str) -> str:
     p = metrics["provenance"]
     model = p.get("model") or {}
     t = metrics.get("throughput") or {}
-    items = [("checkpoint step", p.get("checkpoint_step")), ("workdir", p.get("workdir")), ("split", p.get("split")),
-             ("store", p.get("store")), ("decisions", p.get("decisions")),
-             ("model", ", ".join(f"{k}={v}" for k, v in model.items()) or "n/a"),
-             ("frames", t.get("frames")), ("planner frames/s", t.get("planner_frames_per_s")),
-             ("metrics", where)]
+    items = [
+        ("checkpoint step", p.get("checkpoint_step")),
+        ("workdir", p.get("workdir")),
+        ("split", p.get("split")),
+        ("store", p.get("store")),
+        ("decisions", p.get("decisions")),
+        ("model", ", ".join(f"{k}={v}" for k, v in model.items()) or "n/a"),
+        ("frames", t.get("frames")),
+        ("planner frames/s", t.get("planner_frames_per_s")),
+        ("metrics", where),
+    ]
     return H.definitions(items)
 
 
@@ -134,15 +149,36 @@ def frames_table(pred: dict, chosen: list[tuple[int, list[str]]], links: dict[in
         hit = np.flatnonzero(pred["collided"][i])
         when = ", ".join(f"{(k + 1) * dt:.1f} s" for k in hit) if len(hit) else "-"
         files = links.get(i, {})
-        thumb = (H.link(files["png"], H.image(files["thumb"], f"bird's-eye view of {token}", width=150, css="thumb"))
-                 if "thumb" in files else "-")
+        thumb = (
+            H.link(files["png"], H.image(files["thumb"], f"bird's-eye view of {token}", width=150, css="thumb"))
+            if "thumb" in files
+            else "-"
+        )
         chain = (H.link(files["png"], "figure") + " / " + H.link(files["json"], "JSON")) if "png" in files else "-"
-        rows.append([H.Cell(thumb, i), H.text(token), H.text(pred["scene_token"][i]), H.number(float(mean[i])),
-                     H.number(float(pred["l2"][i, -1]) if np.isfinite(pred["l2"][i, -1]) else None),
-                     H.text(when, sort=float(len(hit)), css="fail" if len(hit) else None),
-                     H.text(decision_name(pred, i)), H.text(", ".join(why)), H.Cell(chain)])
-    headers = ["view", "token", "scene", "mean L2 (m)", f"L2 at {pred['l2'].shape[1] * dt:g} s (m)", "collides at", "decision", "shown for",
-               "nsjax explain"]
+        rows.append(
+            [
+                H.Cell(thumb, i),
+                H.text(token),
+                H.text(pred["scene_token"][i]),
+                H.number(float(mean[i])),
+                H.number(float(pred["l2"][i, -1]) if np.isfinite(pred["l2"][i, -1]) else None),
+                H.text(when, sort=float(len(hit)), css="fail" if len(hit) else None),
+                H.text(decision_name(pred, i)),
+                H.text(", ".join(why)),
+                H.Cell(chain),
+            ]
+        )
+    headers = [
+        "view",
+        "token",
+        "scene",
+        "mean L2 (m)",
+        f"L2 at {pred['l2'].shape[1] * dt:g} s (m)",
+        "collides at",
+        "decision",
+        "shown for",
+        "nsjax explain",
+    ]
     return H.table(headers, rows, table_id="frames", caption="frames to look at (click a header to sort)")
 
 
@@ -153,35 +189,53 @@ def rule_report(report: dict | None, where: str) -> str:
     frames = H.require(report, "frames", where)
     axioms = H.require(report, "axioms", where)
     cols = ("fired", "suggested", "won", "overridden")
-    rows = [[H.text(name), *(H.number(H.require(c, k, f"{where}: axioms.{name}"), 0) for k in cols)]
-            for name, c in sorted(axioms.items())]
+    rows = [
+        [H.text(name), *(H.number(H.require(c, k, f"{where}: axioms.{name}"), 0) for k in cols)]
+        for name, c in sorted(axioms.items())
+    ]
     out = [f'<p class="note">over {H.esc(frames)} frames</p>', H.table(["axiom", *cols], rows, table_id="axioms")]
     extracted = report.get("extracted_rules") or {}
     if extracted:
         keys = sorted({k for c in extracted.values() for k in c})
-        out.append(H.table(["extracted rules", *keys],
-                           [[H.text(n), *(H.number(c.get(k), 0) for k in keys)] for n, c in sorted(extracted.items())],
-                           table_id="extracted"))
+        out.append(
+            H.table(
+                ["extracted rules", *keys],
+                [[H.text(n), *(H.number(c.get(k), 0) for k in keys)] for n, c in sorted(extracted.items())],
+                table_id="extracted",
+            )
+        )
     tiers = report.get("winner_tiers") or {}
     if tiers:
-        out.append(H.table(["winning tier", "frames"], [[H.text(t), H.number(n, 0)] for t, n in tiers.items()],
-                           table_id="tiers"))
+        out.append(
+            H.table(
+                ["winning tier", "frames"], [[H.text(t), H.number(n, 0)] for t, n in tiers.items()], table_id="tiers"
+            )
+        )
     return "\n".join(out)
 
 
-def eval_page(metrics: dict, pred: dict, chosen: list[tuple[int, list[str]]], links: dict[int, dict], *,
-              per_step_png: str, where: str) -> str:
+def eval_page(
+    metrics: dict,
+    pred: dict,
+    chosen: list[tuple[int, list[str]]],
+    links: dict[int, dict],
+    *,
+    per_step_png: str,
+    where: str,
+) -> str:
     """The whole page; `links`: {frame index: {"thumb", "png", "json"} paths relative to the page}."""
     check_metrics(metrics, where)
     p = metrics["provenance"]
     n_hit = int(np.asarray(pred["collided"]).any(axis=1).sum())
-    body = [f"<h2>Settings</h2>\n{settings(metrics, where)}",
-            f"<h2>Metrics (stp3 protocol)</h2>\n{metric_table(metrics)}",
-            f"<h2>Per step</h2>\n{H.image(per_step_png, 'per-step L2, collision rate and TPC')}",
-            f"<h2>Frames</h2>\n<p class=\"note\">the {min(WORST, len(pred['token']))} frames with the largest mean L2 "
-            f"and all {n_hit} frames whose plan collides (of {len(pred['token'])}); a thumbnail opens the frame's "
-            "whole explanation chain</p>\n" + frames_table(pred, chosen, links),
-            f"<h2>Rule report</h2>\n{rule_report(metrics.get('rule_report'), where + ': rule_report')}"]
+    body = [
+        f"<h2>Settings</h2>\n{settings(metrics, where)}",
+        f"<h2>Metrics (stp3 protocol)</h2>\n{metric_table(metrics)}",
+        f"<h2>Per step</h2>\n{H.image(per_step_png, 'per-step L2, collision rate and TPC')}",
+        f'<h2>Frames</h2>\n<p class="note">the {min(WORST, len(pred["token"]))} frames with the largest mean L2 '
+        f"and all {n_hit} frames whose plan collides (of {len(pred['token'])}); a thumbnail opens the frame's "
+        "whole explanation chain</p>\n" + frames_table(pred, chosen, links),
+        f"<h2>Rule report</h2>\n{rule_report(metrics.get('rule_report'), where + ': rule_report')}",
+    ]
     return H.page(f"nsjax eval: checkpoint {p.get('checkpoint_step')} on {p.get('split')}", "\n".join(body))
 
 
@@ -237,21 +291,35 @@ def explain_frames(config, workdir, store, decisions_dir, indices: list[int], ou
             trace = reasoner.decide(scene_from_sample(frame)).trace
         one = None
         if bool(decisions.valid[j]):
-            one = type(decisions)(*(np.asarray(x)[j] for x in (decisions.action, decisions.speed, decisions.tier,
-                                                                decisions.valid)))
-        ex, plan = explain.explain_frame(planner, frame, trace, token=token, decision=one, extras={
-            "checkpoint_step": step, "store_index": int(i),
-            "config": {"use_kbm": bool(config.model.use_kbm), "use_asp": bool(config.model.use_asp)}})
+            one = type(decisions)(
+                *(np.asarray(x)[j] for x in (decisions.action, decisions.speed, decisions.tier, decisions.valid))
+            )
+        ex, plan = explain.explain_frame(
+            planner,
+            frame,
+            trace,
+            token=token,
+            decision=one,
+            extras={
+                "checkpoint_step": step,
+                "store_index": int(i),
+                "config": {"use_kbm": bool(config.model.use_kbm), "use_asp": bool(config.model.use_asp)},
+            },
+        )
         stem = "explain_" + safe_stem(token)
         explain.write_explanation(ex, frame, plan, out_dir / "explain", stem=stem, config=config.get("viz"), quiet=True)
         viz.save_figure(thumbnail(frame, plan, token), out_dir / "thumbs" / f"{safe_stem(token)}.png", quiet=True)
-        links[i] = {"png": f"explain/{stem}.png", "json": f"explain/{stem}.json",
-                    "thumb": f"thumbs/{safe_stem(token)}.png"}
+        links[i] = {
+            "png": f"explain/{stem}.png",
+            "json": f"explain/{stem}.json",
+            "thumb": f"thumbs/{safe_stem(token)}.png",
+        }
     return links
 
 
-def write_eval_report(config, out_dir, metrics: dict, *, workdir, perception=None, score_threshold: float = 0.0,
-                      worst: int = WORST) -> pathlib.Path:
+def write_eval_report(
+    config, out_dir, metrics: dict, *, workdir, perception=None, score_threshold: float = 0.0, worst: int = WORST
+) -> pathlib.Path:
     """Writes OUT/index.html with its plots, thumbnails and explanations for the evaluation whose metrics are
     `metrics` (its store and decisions named in their provenance, its predictions in OUT/predictions.npz);
     `perception`/`score_threshold`: the detector results it planned from, if any. Returns the page's path."""

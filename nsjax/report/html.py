@@ -96,8 +96,14 @@ def number(value, digits: int = 3, *, css: str | None = None, title: str | None 
     return Cell(esc(fmt(value, digits)), sort, css, title)
 
 
-def table(headers: Sequence[str], rows: Iterable[Sequence[Cell]], *, table_id: str, sortable: bool = True,
-          caption: str | None = None) -> str:
+def table(
+    headers: Sequence[str],
+    rows: Iterable[Sequence[Cell]],
+    *,
+    table_id: str,
+    sortable: bool = True,
+    caption: str | None = None,
+) -> str:
     """An HTML table; with `sortable` a click on a header sorts the rows by that column (`SORT_JS`)."""
     out = [f'<table id="{esc(table_id)}"{" class=sortable" if sortable else ""}>']
     if caption:
@@ -177,9 +183,11 @@ document.querySelectorAll("table.sortable").forEach(function (t) {
 
 def page(title: str, body: str) -> str:
     """The whole HTML document: `body` (already escaped HTML) in the shared style, with the table sorter."""
-    return (f'<!DOCTYPE html>\n<html lang="en"><head><meta charset="utf-8">\n<title>{esc(title)}</title>\n'
-            f'<meta name="viewport" content="width=device-width, initial-scale=1">\n<style>{CSS}</style></head>\n'
-            f"<body>\n<h1>{esc(title)}</h1>\n{body}\n<script>{SORT_JS}</script>\n</body></html>\n")
+    return (
+        f'<!DOCTYPE html>\n<html lang="en"><head><meta charset="utf-8">\n<title>{esc(title)}</title>\n'
+        f'<meta name="viewport" content="width=device-width, initial-scale=1">\n<style>{CSS}</style></head>\n'
+        f"<body>\n<h1>{esc(title)}</h1>\n{body}\n<script>{SORT_JS}</script>\n</body></html>\n"
+    )
 
 
 def write_page(path, document: str) -> pathlib.Path:

@@ -22,18 +22,34 @@ from nsjax.sim.dynamics import SIM_DT, SUBSTEPS
 PAGE = "index.html"
 REPLAN_S = SIM_DT * SUBSTEPS  # s between replanning steps: one timeline cell each
 SUBSCORES = tuple(k for k in sim_metrics.KEYS if k != "score")  # NC, DAC, EP, TTC, C
-SHORT = {"score": "score", "no_at_fault_collision": "NC", "drivable_area_compliance": "DAC", "ego_progress": "EP",
-         "time_to_collision": "TTC", "comfort": "C"}
+SHORT = {
+    "score": "score",
+    "no_at_fault_collision": "NC",
+    "drivable_area_compliance": "DAC",
+    "ego_progress": "EP",
+    "time_to_collision": "TTC",
+    "comfort": "C",
+}
 # Weights of the PDM score's weighted mean: the sub-score losing most of them is the one to look at first.
 WEIGHTS = {"time_to_collision": 5.0, "ego_progress": 5.0, "comfort": 2.0}
 RUN_FIELDS = ("policy", "store", "reactive", "scenes", "per_scene", "score", *SUBSCORES)
 SCENE_FIELDS = ("scene_token", "score", *SUBSCORES, "simulated_seconds", "first_at_fault_collision_s")
-TIER_COLOURS = {"emergency": "#d62728", "safety": "#ff7f0e", "legal": "#9467bd", "efficiency": "#2ca02c",
-                "comfort": "#1f77b4", "default": "#7f7f7f"}
-EVENTS = {"first_at_fault_collision_s": "first at-fault contact",
-          "first_drivable_area_exit_s": "first drivable-area exit"}
-LABEL = re.compile(r"^(?P<action>[^/\s]+)/(?P<speed>\S+) \((?P<tier>[^:)]+)(?:: (?P<source>[^)]*))?\)"
-                   r"(?: \[(?P<plan>[^\]]+)\])?$")
+TIER_COLOURS = {
+    "emergency": "#d62728",
+    "safety": "#ff7f0e",
+    "legal": "#9467bd",
+    "efficiency": "#2ca02c",
+    "comfort": "#1f77b4",
+    "default": "#7f7f7f",
+}
+EVENTS = {
+    "first_at_fault_collision_s": "first at-fault contact",
+    "first_drivable_area_exit_s": "first drivable-area exit",
+}
+LABEL = re.compile(
+    r"^(?P<action>[^/\s]+)/(?P<speed>\S+) \((?P<tier>[^:)]+)(?:: (?P<source>[^)]*))?\)"
+    r"(?: \[(?P<plan>[^\]]+)\])?$"
+)
 
 
 def check_run(report: dict, where: str) -> None:
@@ -120,48 +136,68 @@ def timeline(entry: dict) -> str:
         css = "step event" if k in marks else "step"
         cells.append(f'<span class="{css}" style="background:{colour}" title="{H.esc(tip)}"></span>')
     used = sorted({parse_decision(x)["tier"] for x in decisions if x} - {None})
-    legend = "".join(f'<span style="background:{TIER_COLOURS.get(t, "#bbbbbb")};color:#fff">{H.esc(t)}</span>'
-                     for t in used)
+    legend = "".join(
+        f'<span style="background:{TIER_COLOURS.get(t, "#bbbbbb")};color:#fff">{H.esc(t)}</span>' for t in used
+    )
     wins: dict[str, int] = {}
     for x in decisions:
         d = parse_decision(x)
         key = f"{d['action']}/{d['speed']} ({d['tier']}: {d['source']})" if d["tier"] else str(d["action"])
         wins[key] = wins.get(key, 0) + 1
     rows = [[H.text(k), H.number(n, 0)] for k, n in sorted(wins.items(), key=lambda kv: -kv[1])]
-    return (f'<div class="legend">tier: {legend} <span class="note">one cell per {REPLAN_S:g} s step; hover for '
-            f"the decision; red outline: {H.esc(said)}</span></div>\n"
-            f'<div class="timeline">{"".join(cells)}</div>\n'
-            f'<div class="note">0 s &rarr; {len(decisions) * REPLAN_S:.1f} s</div>\n'
-            + H.table(["decision (tier: winning rule)", "steps"], rows,
-                      table_id=H.anchor(entry["scene_token"]) + "-dec", sortable=False))
+    return (
+        f'<div class="legend">tier: {legend} <span class="note">one cell per {REPLAN_S:g} s step; hover for '
+        f"the decision; red outline: {H.esc(said)}</span></div>\n"
+        f'<div class="timeline">{"".join(cells)}</div>\n'
+        f'<div class="note">0 s &rarr; {len(decisions) * REPLAN_S:.1f} s</div>\n'
+        + H.table(
+            ["decision (tier: winning rule)", "steps"],
+            rows,
+            table_id=H.anchor(entry["scene_token"]) + "-dec",
+            sortable=False,
+        )
+    )
 
 
 def settings(report: dict, where: str) -> str:
     """The run's settings as a definition list."""
     speed = report.get("speed") or {}
-    items = [("policy", report["policy"]), ("store", report["store"]), ("scenes", report["scenes"]),
-             ("agents", "reactive (IDM braking)" if report["reactive"] else "replayed from the log"),
-             ("drivable area", report.get("drivable_area", "n/a")),
-             ("perception", report.get("perception") or "ground truth"),
-             ("metrics", f"{where}")]
+    items = [
+        ("policy", report["policy"]),
+        ("store", report["store"]),
+        ("scenes", report["scenes"]),
+        ("agents", "reactive (IDM braking)" if report["reactive"] else "replayed from the log"),
+        ("drivable area", report.get("drivable_area", "n/a")),
+        ("perception", report.get("perception") or "ground truth"),
+        ("metrics", f"{where}"),
+    ]
     if speed:
-        items.append(("speed", f"{speed.get('simulated_scene_seconds')} scene-seconds in {speed.get('wall_seconds')} s "
-                               f"wall ({speed.get('simulated_seconds_per_wall_second')} x real time)"))
+        items.append(
+            (
+                "speed",
+                f"{speed.get('simulated_scene_seconds')} scene-seconds in {speed.get('wall_seconds')} s "
+                f"wall ({speed.get('simulated_seconds_per_wall_second')} x real time)",
+            )
+        )
     return H.definitions(items)
 
 
 def aggregate_table(report: dict, references: list[tuple[str, dict]]) -> str:
     """This run's mean sub-scores (bold) beside each reference run's."""
     keys = ("score", *SUBSCORES)
-    rows = [[H.text(f"{report['policy']} (this run)"), H.number(report["scenes"], 0),
-             *(H.number(report[k]) for k in keys)]]
+    rows = [
+        [H.text(f"{report['policy']} (this run)"), H.number(report["scenes"], 0), *(H.number(report[k]) for k in keys)]
+    ]
     for name, ref in references:
-        rows.append([H.text(f"{ref['policy']} ({name}/)"), H.number(ref["scenes"], 0),
-                     *(H.number(ref[k]) for k in keys)])
+        rows.append(
+            [H.text(f"{ref['policy']} ({name}/)"), H.number(ref["scenes"], 0), *(H.number(ref[k]) for k in keys)]
+        )
     out = H.table(["policy", "scenes", *(SHORT[k] for k in keys)], rows, table_id="aggregate")
     if not references:
-        out += ('<p class="note">No other policy was simulated into the same parent folder; '
-                "run e.g. <code>make sim POLICY=log-replay</code> to see its scores here.</p>")
+        out += (
+            '<p class="note">No other policy was simulated into the same parent folder; '
+            "run e.g. <code>make sim POLICY=log-replay</code> to see its scores here.</p>"
+        )
     return out.replace("<tr><td", '<tr class="this"><td', 1)  # the first body row: this run, in bold
 
 
@@ -173,15 +209,26 @@ def scene_table(per_scene: list[dict]) -> str:
         token = entry["scene_token"]
         cells = [H.Cell(H.link("#" + H.anchor(token), H.esc(token)), token), H.number(entry["score"])]
         for k in SUBSCORES:
-            cells.append(H.number(entry[k], css="fail" if k == bad else None,
-                                  title=f"{SHORT[k]} cost this scene most" if k == bad else None))
+            cells.append(
+                H.number(
+                    entry[k],
+                    css="fail" if k == bad else None,
+                    title=f"{SHORT[k]} cost this scene most" if k == bad else None,
+                )
+            )
         for key in EVENTS:
             t = entry.get(key)
             cells.append(H.text("-" if t is None else f"{t:.1f} s", sort=-1.0 if t is None else t))
         cells.append(H.text(SHORT[bad] if bad else "-"))
         rows.append(cells)
-    headers = ["scene", "score", *(SHORT[k] for k in SUBSCORES), "first at-fault contact", "first drivable-area exit",
-               "costs most"]
+    headers = [
+        "scene",
+        "score",
+        *(SHORT[k] for k in SUBSCORES),
+        "first at-fault contact",
+        "first drivable-area exit",
+        "costs most",
+    ]
     return H.table(headers, rows, table_id="scenes", caption="per scene (click a header to sort)")
 
 
@@ -189,27 +236,35 @@ def scene_section(entry: dict, media: str | None) -> str:
     """One scene: its animation or still, its sub-scores in words and its decision timeline."""
     token = entry["scene_token"]
     picture = H.image(media, f"scene {token}", css="anim") if media else '<p class="note">no image</p>'
-    facts = [("score", entry["score"]), *((SHORT[k], entry[k]) for k in SUBSCORES),
-             ("simulated", f"{entry['simulated_seconds']:.1f} s"),
-             ("drivable area", entry.get("drivable_area", "n/a"))]
-    return (f'<section id="{H.anchor(token)}"><h3>{H.esc(token)}</h3>\n<div class="scene">{picture}'
-            f"<div>{H.definitions(facts)}</div></div>\n{timeline(entry)}</section>")
+    facts = [
+        ("score", entry["score"]),
+        *((SHORT[k], entry[k]) for k in SUBSCORES),
+        ("simulated", f"{entry['simulated_seconds']:.1f} s"),
+        ("drivable area", entry.get("drivable_area", "n/a")),
+    ]
+    return (
+        f'<section id="{H.anchor(token)}"><h3>{H.esc(token)}</h3>\n<div class="scene">{picture}'
+        f"<div>{H.definitions(facts)}</div></div>\n{timeline(entry)}</section>"
+    )
 
 
 def sim_page(report: dict, *, references: list[tuple[str, dict]], media: dict[str, str], where: str) -> str:
     """The whole page. `media`: {scene token: the GIF or PNG's path relative to the page}; `where`: the
     metrics file's name, for errors and the settings."""
     check_run(report, where)
-    body = [f"<h2>Settings</h2>\n{settings(report, where)}",
-            f"<h2>Mean sub-scores</h2>\n{aggregate_table(report, references)}",
-            '<p class="note">score = NC * DAC * (5 TTC + 5 EP + 2 C) / 12 (docs/closed_loop.md)</p>',
-            f"<h2>Scenes</h2>\n{scene_table(report['per_scene'])}"]
+    body = [
+        f"<h2>Settings</h2>\n{settings(report, where)}",
+        f"<h2>Mean sub-scores</h2>\n{aggregate_table(report, references)}",
+        '<p class="note">score = NC * DAC * (5 TTC + 5 EP + 2 C) / 12 (docs/closed_loop.md)</p>',
+        f"<h2>Scenes</h2>\n{scene_table(report['per_scene'])}",
+    ]
     body += [scene_section(e, media.get(e["scene_token"])) for e in report["per_scene"]]
     return H.page(f"nsjax sim: {report['policy']} on {report['scenes']} scenes", "\n".join(body))
 
 
-def scene_media(out_dir: pathlib.Path, per_scene: list[dict], scenes=None, rollouts=None, *,
-                gifs: bool = True) -> dict[str, str]:
+def scene_media(
+    out_dir: pathlib.Path, per_scene: list[dict], scenes=None, rollouts=None, *, gifs: bool = True
+) -> dict[str, str]:
     """{token: relative path} of each scene's picture: gifs/TOKEN.gif where `--gif` wrote it (with `gifs`; a
     run without --gif passes False, so an earlier run's GIF is not shown as this one's), else a still
     stills/TOKEN.png drawn now from the rollout (marked at the scene's first event) when the rollouts are given,
@@ -241,4 +296,3 @@ def write_sim_report(out_dir, report: dict, *, scenes=None, rollouts=None, gifs:
     media = scene_media(out_dir, report["per_scene"], scenes, rollouts, gifs=gifs)
     references = reference_runs(out_dir)
     return H.write_page(out_dir / PAGE, sim_page(report, references=references, media=media, where=where))
-

@@ -70,11 +70,15 @@ def save_gif(scene, rollout, path, *, fps: int = 4, dpi: int = 70) -> pathlib.Pa
         dynamic.append(ax.add_patch(PolygonPatch(log_box, closed=True, fill=False, edgecolor="k", lw=0.8, zorder=5)))
         for b, c in zip(boxes[m][valid[m]], category[m][valid[m]]):
             colour = "tab:brown" if c in STATIC else "tab:red"
-            dynamic.append(ax.add_patch(PolygonPatch(metrics.box_corners(b), closed=True, facecolor=colour, alpha=0.6, zorder=2)))
+            dynamic.append(
+                ax.add_patch(PolygonPatch(metrics.box_corners(b), closed=True, facecolor=colour, alpha=0.6, zorder=2))
+            )
         ax.set_xlim(ego[0] - VIEW, ego[0] + VIEW)
         ax.set_ylim(ego[1] - VIEW, ego[1] + VIEW)
         decision = rollout.decisions[k] if k < len(rollout.decisions) and rollout.decisions[k] else ""
-        title.set_text(f"{scene.scene_token[:8]}  t = {k * vocab.KEYFRAME_DT:4.1f} s  v = {ego[2]:4.1f} m/s  {decision}")
+        title.set_text(
+            f"{scene.scene_token[:8]}  t = {k * vocab.KEYFRAME_DT:4.1f} s  v = {ego[2]:4.1f} m/s  {decision}"
+        )
         return []
 
     anim = animation.FuncAnimation(fig, draw, frames=len(rollout.plans) + 1, blit=False)
@@ -102,15 +106,30 @@ def save_png(scene, rollout, path, *, mark_s: float | None = None, dpi: int = 70
     ax.plot(rollout.ego[:, 0], rollout.ego[:, 1], color="tab:blue", lw=1.2, zorder=3, label="simulated ego")
     k = min(m // SUBSTEPS, len(rollout.plans) - 1)
     if k >= 0:
-        ax.plot(rollout.plans[k][:, 0], rollout.plans[k][:, 1], "o-", color="tab:orange", ms=2.5, lw=1.0, zorder=4,
-                label="plan")
+        ax.plot(
+            rollout.plans[k][:, 0],
+            rollout.plans[k][:, 1],
+            "o-",
+            color="tab:orange",
+            ms=2.5,
+            lw=1.0,
+            zorder=4,
+            label="plan",
+        )
     boxes, _, valid, category = metrics.agents_at_sim_steps(scene, rollout.start, len(rollout.ego))
     for b, c in zip(boxes[m][valid[m]], category[m][valid[m]]):
         colour = "tab:brown" if c in STATIC else "tab:red"
         ax.add_patch(PolygonPatch(metrics.box_corners(b), closed=True, facecolor=colour, alpha=0.6, zorder=2))
     ego = rollout.ego[m]
-    ax.add_patch(PolygonPatch(metrics.box_corners(metrics.ego_boxes(rollout.ego[m : m + 1]))[0], closed=True,
-                              facecolor="tab:blue", alpha=0.8, zorder=5))
+    ax.add_patch(
+        PolygonPatch(
+            metrics.box_corners(metrics.ego_boxes(rollout.ego[m : m + 1]))[0],
+            closed=True,
+            facecolor="tab:blue",
+            alpha=0.8,
+            zorder=5,
+        )
+    )
     if mark_s is not None:
         ax.plot([ego[0]], [ego[1]], marker="*", color="red", ms=14, zorder=6, label=f"event at {mark_s:.1f} s")
     xy = np.concatenate([rollout.ego[:, :2], logged[:, :2]])

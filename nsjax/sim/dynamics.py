@@ -95,7 +95,11 @@ def rate_limited(control, previous):
     """`control` (a, delta) moved at most MAX_JERK / MAX_STEERING_RATE * SIM_DT from `previous`, within the KBM bounds."""
     step = jnp.asarray([MAX_JERK, MAX_STEERING_RATE], control.dtype) * SIM_DT
     out = jnp.clip(control, previous - step, previous + step)
-    return jnp.clip(out, -jnp.asarray([kbm.MAX_ACCELERATION, kbm.MAX_STEERING]), jnp.asarray([kbm.MAX_ACCELERATION, kbm.MAX_STEERING]))
+    return jnp.clip(
+        out,
+        -jnp.asarray([kbm.MAX_ACCELERATION, kbm.MAX_STEERING]),
+        jnp.asarray([kbm.MAX_ACCELERATION, kbm.MAX_STEERING]),
+    )
 
 
 def _track_one(speed, control0, plan, wheelbase, substeps=SUBSTEPS):
@@ -111,7 +115,9 @@ def _track_one(speed, control0, plan, wheelbase, substeps=SUBSTEPS):
         new = kbm.rk2_step(state, control, SIM_DT, wheelbase)
         return (new, control), (new, control)
 
-    _, (states, controls) = jax.lax.scan(step, (state0, control0.astype(jnp.float32)), jnp.arange(substeps, dtype=jnp.float32))
+    _, (states, controls) = jax.lax.scan(
+        step, (state0, control0.astype(jnp.float32)), jnp.arange(substeps, dtype=jnp.float32)
+    )
     return states, controls
 
 
@@ -129,12 +135,14 @@ def track_interval(speed: jnp.ndarray, control: jnp.ndarray, plan: jnp.ndarray, 
       controls (S, SUBSTEPS, 2) (a, delta) applied over each substep.
     """
     return jax.vmap(_track_one, in_axes=(0, 0, 0, None))(
-        jnp.asarray(speed, jnp.float32), jnp.asarray(control, jnp.float32), jnp.asarray(plan, jnp.float32), wheelbase)
+        jnp.asarray(speed, jnp.float32), jnp.asarray(control, jnp.float32), jnp.asarray(plan, jnp.float32), wheelbase
+    )
 
 
 @functools.partial(jax.jit, static_argnames=("substeps", "wheelbase"))
-def track_horizon(speed: jnp.ndarray, control: jnp.ndarray, plan: jnp.ndarray, *, substeps: int,
-                  wheelbase: float = kbm.WHEELBASE):
+def track_horizon(
+    speed: jnp.ndarray, control: jnp.ndarray, plan: jnp.ndarray, *, substeps: int, wheelbase: float = kbm.WHEELBASE
+):
     """`track_interval` over `substeps` SIM_DT steps instead of one interval: how the simulated ego would
     drive a whole plan if it were never replanned (a planner's check of its proposals).
 
@@ -142,5 +150,9 @@ def track_horizon(speed: jnp.ndarray, control: jnp.ndarray, plan: jnp.ndarray, *
     Returns: states (S, substeps, 4) and controls (S, substeps, 2).
     """
     return jax.vmap(_track_one, in_axes=(0, 0, 0, None, None))(
-        jnp.asarray(speed, jnp.float32), jnp.asarray(control, jnp.float32), jnp.asarray(plan, jnp.float32), wheelbase,
-        substeps)
+        jnp.asarray(speed, jnp.float32),
+        jnp.asarray(control, jnp.float32),
+        jnp.asarray(plan, jnp.float32),
+        wheelbase,
+        substeps,
+    )

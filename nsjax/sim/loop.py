@@ -147,7 +147,9 @@ def initial_state(scene: LoggedScene, num_history: int, *, reactive: bool) -> Sc
     start = start_frame(scene)
     steps = len(scene) - 1 - start
     if steps < 1:
-        raise SimInputError(f"scene {scene.scene_token}: {len(scene)} keyframes leave no replanning step after the 2 s history")
+        raise SimInputError(
+            f"scene {scene.scene_token}: {len(scene)} keyframes leave no replanning step after the 2 s history"
+        )
     pose = scene.ego_pose[start].copy()
     speed = scene.ego_speed[start]
     record = scene.records[start]
@@ -169,8 +171,15 @@ def observe(state: SceneState, step: int, num_history: int) -> dict:
     if state.agents is not None:
         logged = reactive_lib.record_with_agents(logged, *state.agents.snapshot(state.frame(step), 0.0))
     past = state.history[-num_history:]
-    return sample_record(logged, state.pose, np.stack([p.pose for p in past]), np.array([p.valid for p in past]),
-                         state.speed, state.acceleration, state.yaw_rate)
+    return sample_record(
+        logged,
+        state.pose,
+        np.stack([p.pose for p in past]),
+        np.array([p.valid for p in past]),
+        state.speed,
+        state.acceleration,
+        state.yaw_rate,
+    )
 
 
 def advance(state: SceneState, step: int, plan: np.ndarray, tracked: np.ndarray, controls: np.ndarray, label) -> None:
@@ -235,7 +244,9 @@ def simulate(scenes: list[LoggedScene], policy: Policy, *, reactive: bool = Fals
     for n in range(total):
         records = [observe(s, n, num_history) for s in states]
         if perception is not None:  # a finished scene's plan is discarded: it keeps its true sample
-            records = [r if s.finished(n) else perception.perceive(s.scene, s.frame(n), n, r) for s, r in zip(states, records)]
+            records = [
+                r if s.finished(n) else perception.perceive(s.scene, s.frame(n), n, r) for s, r in zip(states, records)
+            ]
         plan, labels = policy.plan(records)
         # every scene in one jitted call, the finished ones too (their result is dropped): one compiled shape
         speed = np.array([s.speed for s in states])

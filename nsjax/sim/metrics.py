@@ -60,7 +60,9 @@ KEYS = ("no_at_fault_collision", "drivable_area_compliance", "ego_progress", "ti
 def ego_boxes(ego: np.ndarray) -> np.ndarray:
     """(N, 5) ego boxes (x, y, length, width, yaw) of the (N, 4) states, centre ahead of the reference point."""
     c = ego[:, :2] + EGO_FORWARD_OFFSET * np.stack([np.cos(ego[:, 3]), np.sin(ego[:, 3])], axis=-1)
-    return np.concatenate([c, np.full((len(ego), 1), EGO_LENGTH), np.full((len(ego), 1), EGO_WIDTH), ego[:, 3:4]], axis=-1)
+    return np.concatenate(
+        [c, np.full((len(ego), 1), EGO_LENGTH), np.full((len(ego), 1), EGO_WIDTH), ego[:, 3:4]], axis=-1
+    )
 
 
 def box_corners(boxes: np.ndarray) -> np.ndarray:
@@ -241,7 +243,9 @@ def score_scene(scene, rollout) -> dict:
         "logged_progress_m": log_progress,
         "driven_m": driven,
         "at_fault_collisions": int((multipliers < 1).sum()),  # agents hit at fault (each judged once)
-        "first_at_fault_collision_s": None if not at_fault_steps.any() else round(float(np.argmax(at_fault_steps)) * SIM_DT, 3),
+        "first_at_fault_collision_s": None
+        if not at_fault_steps.any()
+        else round(float(np.argmax(at_fault_steps)) * SIM_DT, 3),
         "comfort_extremes": extremes,
     }
 

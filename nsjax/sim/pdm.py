@@ -96,7 +96,9 @@ def forecast(record: dict) -> Forecast:
     centre, size, yaw, vel, cat = centre[ok], size[ok], yaw[ok], vel[ok], cat[ok]
     t = dynamics.SIM_DT * np.arange(STEPS + 1)[:, None, None]
     xy = centre[None] + vel[None] * t
-    boxes = np.concatenate([xy, np.broadcast_to(size, xy.shape), np.broadcast_to(yaw[None, :, None], xy.shape[:2] + (1,))], -1)
+    boxes = np.concatenate(
+        [xy, np.broadcast_to(size, xy.shape), np.broadcast_to(yaw[None, :, None], xy.shape[:2] + (1,))], -1
+    )
     return Forecast(boxes=boxes, velocity=vel, static=STATIC[cat])
 
 
@@ -105,8 +107,9 @@ def route(record: dict, previous: np.ndarray | None = None) -> np.ndarray:
     line for the command; where the ego is on no lane of the sample's map (a junction without connectors), the
     `previous` step's route (global (M, 2)) from the ego's projection on; else straight ahead."""
     command = vocab.COMMANDS[int(np.asarray(record["command"]))]
-    line = lane_centerline(np.asarray(record["map.points"]), np.asarray(record["map.valid"], bool),
-                           np.asarray(record["map.kind"]), command)
+    line = lane_centerline(
+        np.asarray(record["map.points"]), np.asarray(record["map.valid"], bool), np.asarray(record["map.kind"]), command
+    )
     if (line is None or len(line) < 2) and previous is not None:
         line = _ahead_of_ego(frames.to_local(previous, np.asarray(record["ego_pose"], np.float64)))
     if line is None or len(line) < 2:
@@ -173,8 +176,9 @@ def _agents_on_route(line: np.ndarray, fc: Forecast):
     return s, d, half_s, half_d, v_along
 
 
-def idm_proposals(line: np.ndarray, fc: Forecast, speed: float, ego_offset: float, *, offsets=OFFSETS,
-                  targets=None) -> np.ndarray:
+def idm_proposals(
+    line: np.ndarray, fc: Forecast, speed: float, ego_offset: float, *, offsets=OFFSETS, targets=None
+) -> np.ndarray:
     """(P, PLAN_POINTS, 2) proposals along `line`: every target speed (m/s; default SPEED_FRACTIONS x
     TARGET_SPEED) crossed with every lateral offset, in that order (offset-major), each IDM-driven behind
     the nearest forecast agent in its lane ahead."""
@@ -258,10 +262,12 @@ def comfortable(states: np.ndarray, controls: np.ndarray, speeds: np.ndarray) ->
     (N, STEPS, 2) started at speeds (N,) from the origin (one filter call for all: its cost is per call)."""
     start = np.zeros((len(states), 1, 4))
     start[:, 0, 2] = speeds
-    return metrics.within_comfort(metrics.comfort_extremes(np.concatenate([start, states], axis=1), controls)).astype(np.float64)
+    return metrics.within_comfort(metrics.comfort_extremes(np.concatenate([start, states], axis=1), controls)).astype(
+        np.float64
+    )
 
 
-def score_proposals(states: np.ndarray, controls: np.ndarray, ctx: "Context", comfort: np.ndarray | None = None) -> dict:
+def score_proposals(states: np.ndarray, controls: np.ndarray, ctx: Context, comfort: np.ndarray | None = None) -> dict:
     """PDM sub-scores (P,) of the rollouts (P, STEPS, 4) / (P, STEPS, 2) in the sample's ego frame: NC, DAC,
     EP, TTC, C and the score (module docstring); `comfort` (P,): C computed already (`comfortable`)."""
     P, line, fc, area = len(states), ctx.line, ctx.forecast, ctx.area
@@ -286,8 +292,15 @@ def score_proposals(states: np.ndarray, controls: np.ndarray, ctx: "Context", co
     if fc.boxes.shape[1]:
         ttc = _ttc_ok(states, boxes, fc).astype(np.float64)
     c = comfortable(states, controls, np.full(P, ctx.speed)) if comfort is None else comfort
-    return {"progress_m": s_end, "no_at_fault_collision": nc, "drivable_area_compliance": dac, "ego_progress": ep,
-            "time_to_collision": ttc, "comfort": c, "score": nc * dac * (5 * ttc + 5 * ep + 2 * c) / 12}
+    return {
+        "progress_m": s_end,
+        "no_at_fault_collision": nc,
+        "drivable_area_compliance": dac,
+        "ego_progress": ep,
+        "time_to_collision": ttc,
+        "comfort": c,
+        "score": nc * dac * (5 * ttc + 5 * ep + 2 * c) / 12,
+    }
 
 
 def _ttc_ok(states: np.ndarray, boxes: np.ndarray, fc: Forecast) -> np.ndarray:
@@ -389,9 +402,15 @@ def context(record: dict, area, previous_route: np.ndarray | None = None, *, fir
     the scene's first replanning step, where the simulator has applied no control yet and its ego status is
     the log's)."""
     line = route(record, previous_route)
-    return Context(line=line, forecast=forecast(record), area=area, pose=np.asarray(record["ego_pose"], np.float64),
-                   speed=max(float(record["ego_state.speed"]), 0.0), offset=ego_offset(line),
-                   control=np.full(2, np.nan) if first else last_control(record))
+    return Context(
+        line=line,
+        forecast=forecast(record),
+        area=area,
+        pose=np.asarray(record["ego_pose"], np.float64),
+        speed=max(float(record["ego_state.speed"]), 0.0),
+        offset=ego_offset(line),
+        control=np.full(2, np.nan) if first else last_control(record),
+    )
 
 
 def check(contexts: list, proposals: list) -> tuple[list, list]:
@@ -404,7 +423,7 @@ def check(contexts: list, proposals: list) -> tuple[list, list]:
     comfort = comfortable(states, controls, speeds)
     picks, scores, at = [], [], 0
     for n, c in zip(sizes, contexts):
-        sc = score_proposals(states[at:at + n], controls[at:at + n], c, comfort[at:at + n])
+        sc = score_proposals(states[at : at + n], controls[at : at + n], c, comfort[at : at + n])
         picks.append(choose(sc))
         scores.append(sc)
         at += n

@@ -105,17 +105,22 @@ class Planner(pdm.CheckMemory):
         self.name = "planner" if checked else "planner-unchecked"
 
     @classmethod
-    def from_workdir(cls, config, workdir, store_shapes: dict, *, checked: bool = True) -> "Planner":
+    def from_workdir(cls, config, workdir, store_shapes: dict, *, checked: bool = True) -> Planner:
         """The latest checkpoint of `workdir`; PolicyError unless the store's samples have the run's shapes."""
-        want = {k: config.data[k] for k in ("num_future", "num_history", "max_agents", "max_polylines", "points_per_polyline")
-                if k in config.data}
+        want = {
+            k: config.data[k]
+            for k in ("num_future", "num_history", "max_agents", "max_polylines", "points_per_polyline")
+            if k in config.data
+        }
         have = {k: store_shapes.get(k) for k in want}
         if want != have:
             raise PolicyError(f"checkpoint of {workdir} was configured for samples {want}; the store has {have}")
         try:
             model, _ = checkpoint_lib.load_planner(config, workdir)
         except (ValueError, KeyError, TypeError) as e:
-            raise PolicyError(f"{workdir}: the checkpoint does not match the config ({type(e).__name__}: {str(e)[:200]})") from e
+            raise PolicyError(
+                f"{workdir}: the checkpoint does not match the config ({type(e).__name__}: {str(e)[:200]})"
+            ) from e
         return cls(model, config, checked=checked)
 
     def target_speed(self, speed: str, current: float) -> float:
@@ -145,8 +150,12 @@ class Planner(pdm.CheckMemory):
         label and pdm's speeds and offsets."""
         if not self.decides:
             fill = lambda kind, name: np.full(len(records), vocab.code(kind, name), np.int32)  # noqa: E731
-            none = types.Decision(action=fill("action", "keep_lane"), speed=fill("speed", "current"),
-                                  tier=fill("rule_type", "comfort"), valid=np.zeros(len(records), bool))
+            none = types.Decision(
+                action=fill("action", "keep_lane"),
+                speed=fill("speed", "current"),
+                tier=fill("rule_type", "comfort"),
+                valid=np.zeros(len(records), bool),
+            )
             return none, [None] * len(records), [None] * len(records), [SIDE_FREE_OFFSETS] * len(records)
         labels, codes, targets, sides = [], [], [], []
         for r in records:
@@ -156,7 +165,9 @@ class Planner(pdm.CheckMemory):
             targets.append(self.proposal_speeds(d, float(r["ego_state.speed"])))
             sides.append(self.side_offsets(d.action))
         codes = np.asarray(codes, np.int32)
-        decision = types.Decision(action=codes[:, 0], speed=codes[:, 1], tier=codes[:, 2], valid=np.ones(len(records), bool))
+        decision = types.Decision(
+            action=codes[:, 0], speed=codes[:, 1], tier=codes[:, 2], valid=np.ones(len(records), bool)
+        )
         return decision, labels, targets, sides
 
     def plan(self, records):
@@ -170,12 +181,12 @@ class Planner(pdm.CheckMemory):
 
 
 def decision_label(d) -> str:
-    """"action/speed (tier: winning source)", e.g. "yield/zero (safety: axiom:queue_stop)": what an explanation of a
+    """ "action/speed (tier: winning source)", e.g. "yield/zero (safety: axiom:queue_stop)": what an explanation of a
     closed-loop step needs to name the rule that decided it."""
     return f"{d.action}/{d.speed} ({d.tier}: {d.trace['winner']['source']})"
 
 
-def laid_on_route(plan: np.ndarray, ctx: "pdm.Context") -> np.ndarray:
+def laid_on_route(plan: np.ndarray, ctx: pdm.Context) -> np.ndarray:
     """(N, 2) a plan's distance per step laid along the route's centre line (the ego's offset fading out as
     pdm's)."""
     pts = np.concatenate([np.zeros((1, 2)), plan], axis=0)
@@ -183,7 +194,7 @@ def laid_on_route(plan: np.ndarray, ctx: "pdm.Context") -> np.ndarray:
     return pdm.along(ctx.line, s, pdm.lateral(0.0, ctx.offset, s, ctx.speed))
 
 
-def learned_proposals(plan: np.ndarray, ctx: "pdm.Context") -> np.ndarray:
+def learned_proposals(plan: np.ndarray, ctx: pdm.Context) -> np.ndarray:
     """(2, pdm.PLAN_POINTS, 2) a learned plan (T, 2) as pdm proposals: laid along the route, and the plan
     itself; both cut or continued at their last step's velocity to pdm's horizon."""
     raw = pdm.extend_to(plan, pdm.PLAN_POINTS)
@@ -196,10 +207,15 @@ def checked_plans(records, learned: np.ndarray, contexts: list, targets: list, s
     speeds (`targets`, m/s, `Planner.proposal_speeds`; None: pdm-closed's own) ("pdm k") at the decided lateral
     offsets (`sides`, m left +, `Planner.side_offsets`; as many per scene, so the batched rollout compiles
     once), the learned ones first on a tie (`pdm.choose`)."""
-    props = [np.concatenate([learned_proposals(p, c), pdm.idm_proposals(
-        c.line, c.forecast, c.speed, c.offset, offsets=offsets,
-        targets=v)])
-             for p, c, v, offsets in zip(learned, contexts, targets, sides)]
+    props = [
+        np.concatenate(
+            [
+                learned_proposals(p, c),
+                pdm.idm_proposals(c.line, c.forecast, c.speed, c.offset, offsets=offsets, targets=v),
+            ]
+        )
+        for p, c, v, offsets in zip(learned, contexts, targets, sides)
+    ]
     picks, _ = pdm.check(contexts, props)
     # a learned pick is driven at its own length (a 6 s plan beyond the check's 4 s is the model's, not a
     # straight continuation of the checked part)
@@ -207,7 +223,7 @@ def checked_plans(records, learned: np.ndarray, contexts: list, targets: list, s
     return pdm.plans_for(records, chosen), [("learned", "learned path")[i] if i < 2 else f"pdm {i - 2}" for i in picks]
 
 
-def _driven(learned: np.ndarray, ctx: "pdm.Context", proposals: np.ndarray, pick: int) -> np.ndarray:
+def _driven(learned: np.ndarray, ctx: pdm.Context, proposals: np.ndarray, pick: int) -> np.ndarray:
     """The plan to drive for check pick `pick` of `proposals` (`checked_plans`' order): a learned one at the
     learned plan's own length, laid on the route (0) or as it is (1); a rule-based one as proposed."""
     if pick == 0:
@@ -217,8 +233,12 @@ def _driven(learned: np.ndarray, ctx: "pdm.Context", proposals: np.ndarray, pick
 
 def make_policy(name: str, *, config=None, workdir=None, store_shapes: dict | None = None):
     """The policy called `name` (`POLICIES`); the planner needs a config and a trained workdir."""
-    simple = {"log-replay": LogReplay, "constant-velocity": ConstantVelocity, "stand-still": StandStill,
-              "pdm-closed": pdm.PDMClosed}
+    simple = {
+        "log-replay": LogReplay,
+        "constant-velocity": ConstantVelocity,
+        "stand-still": StandStill,
+        "pdm-closed": pdm.PDMClosed,
+    }
     if name in simple:
         return simple[name]()
     if name not in LEARNED_POLICIES:
@@ -226,4 +246,3 @@ def make_policy(name: str, *, config=None, workdir=None, store_shapes: dict | No
     if config is None or workdir is None:
         raise PolicyError(f"policy {name} needs --config FILE and --workdir DIR (a trained run)")
     return Planner.from_workdir(config, workdir, store_shapes or {}, checked=name == "planner")
-

@@ -95,8 +95,16 @@ def tracks(scene) -> list[Track]:
         heading = scene.agent_boxes[f[-1], slot[-1], 4]
         last = xy[-1] - xy[-2] if step[-1] > 1e-3 else np.array([np.cos(heading), np.sin(heading)])
         ext = xy[-1] + 50.0 * last / max(np.linalg.norm(last), 1e-9)
-        out.append(Track(frames=f.astype(np.float64), slots=slot, path=shapely.LineString(np.vstack([xy, ext])),
-                         s_log=s_log, v_log=v_log, length=float(scene.agent_boxes[f[0], slot[0], 2])))
+        out.append(
+            Track(
+                frames=f.astype(np.float64),
+                slots=slot,
+                path=shapely.LineString(np.vstack([xy, ext])),
+                s_log=s_log,
+                v_log=v_log,
+                length=float(scene.agent_boxes[f[0], slot[0], 2]),
+            )
+        )
     return out
 
 
@@ -162,4 +170,3 @@ def record_with_agents(record: dict, boxes: np.ndarray, velocity: np.ndarray) ->
     out["agents.boxes.yaw"] = np.where(valid, frames.wrap(boxes[:, 4] - pose[2]), 0.0).astype(np.float32)
     out["agents.velocity"] = np.where(valid[:, None], frames.rotate(velocity, -pose[2]), 0.0).astype(np.float32)
     return out
-

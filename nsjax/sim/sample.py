@@ -27,7 +27,9 @@ def _yaw(record, key, valid, log_pose, sim_pose):
     return np.where(np.asarray(valid, bool), out, 0.0).astype(np.float32)
 
 
-def sample_record(record: dict, sim_pose, history_pose, history_valid, speed: float, acceleration: float, yaw_rate: float) -> dict:
+def sample_record(
+    record: dict, sim_pose, history_pose, history_valid, speed: float, acceleration: float, yaw_rate: float
+) -> dict:
     """The record of the current keyframe as seen from the simulated ego.
 
     Args:
@@ -59,7 +61,9 @@ def sample_record(record: dict, sim_pose, history_pose, history_valid, speed: fl
     out["agents.boxes.yaw"] = _yaw(record, "agents.boxes.yaw", record["agents.valid"], log_pose, sim_pose)
     vel = frames.rotate(np.asarray(record["agents.velocity"], np.float64), log_pose[2] - sim_pose[2])
     out["agents.velocity"] = np.where(np.asarray(record["agents.valid"], bool)[:, None], vel, 0.0).astype(np.float32)
-    out["future_boxes.center"] = _points(record, "future_boxes.center", record["future_boxes.valid"], log_pose, sim_pose)
+    out["future_boxes.center"] = _points(
+        record, "future_boxes.center", record["future_boxes.valid"], log_pose, sim_pose
+    )
     out["future_boxes.yaw"] = _yaw(record, "future_boxes.yaw", record["future_boxes.valid"], log_pose, sim_pose)
     out["map.points"] = _points(record, "map.points", record["map.valid"], log_pose, sim_pose)
     return out
@@ -67,5 +71,7 @@ def sample_record(record: dict, sim_pose, history_pose, history_valid, speed: fl
 
 def batch_sample(records: list[dict], indices):
     """A batched `nsjax.types.Sample` (leading S) from per-scene sample records."""
-    return schema.sample_from_arrays(schema.stack([{k: v for k, v in r.items() if k not in schema.STRING_KEYS} for r in records]),
-                                     np.asarray(indices, np.int32))
+    return schema.sample_from_arrays(
+        schema.stack([{k: v for k, v in r.items() if k not in schema.STRING_KEYS} for r in records]),
+        np.asarray(indices, np.int32),
+    )

@@ -94,8 +94,13 @@ def track_end_artifacts(records) -> int:
     n = 0
     for k in range(len(records) - 1, 0, -1):
         r, prev = records[k], records[k - 1]
-        step = np.linalg.norm(np.asarray(r["ego_pose"], np.float64)[:2] - np.asarray(prev["ego_pose"], np.float64)[:2]) / DT
-        if not (bool(r["ego_state.valid"]) and abs(float(r["ego_state.speed"])) < STOPPED_SPEED and step > MOVING_SPEED):
+        step = (
+            np.linalg.norm(np.asarray(r["ego_pose"], np.float64)[:2] - np.asarray(prev["ego_pose"], np.float64)[:2])
+            / DT
+        )
+        if not (
+            bool(r["ego_state.valid"]) and abs(float(r["ego_state.speed"])) < STOPPED_SPEED and step > MOVING_SPEED
+        ):
             break
         n += 1
     return n
@@ -109,7 +114,7 @@ def without_trailing(records, drop: int) -> list:
     out = []
     for j, r in enumerate(records[:keep]):
         valid = np.asarray(r["future.valid"], bool).copy()
-        valid[max(keep - 1 - j, 0):] = False  # future point m (0-based) is keyframe j + m + 1
+        valid[max(keep - 1 - j, 0) :] = False  # future point m (0-based) is keyframe j + m + 1
         out.append({**r, "future.valid": valid})
     return out
 
@@ -175,8 +180,11 @@ def connector_surfaces(scenario: dict, *, touch: float = CONNECTOR_TOUCH) -> lis
             connectors.append(line)
     out = []
     for line in connectors:
-        halves = [h for start, end, h in outlined
-                  if np.linalg.norm(line[0] - end) < touch or np.linalg.norm(line[-1] - start) < touch]
+        halves = [
+            h
+            for start, end, h in outlined
+            if np.linalg.norm(line[0] - end) < touch or np.linalg.norm(line[-1] - start) < touch
+        ]
         if halves and max(halves) > CENTERLINE_BUFFER:
             surface = shapely.LineString(line).buffer(max(halves), cap_style="flat")
             out += [np.asarray(g.exterior.coords) for g in getattr(surface, "geoms", [surface]) if not g.is_empty]
@@ -189,7 +197,9 @@ def scenarionet_lane_polygons(input_dir) -> dict[str, list[np.ndarray]]:
     out = {}
     for path in scenarionet.list_files(input_dir):
         scenario = scenarionet.load_pickle(path)
-        out[scenarionet.scenario_token(scenario, str(path))] = scenarionet.lane_polygons(scenario) + connector_surfaces(scenario)
+        out[scenarionet.scenario_token(scenario, str(path))] = scenarionet.lane_polygons(scenario) + connector_surfaces(
+            scenario
+        )
     return out
 
 

@@ -28,8 +28,11 @@ import jax
 import ml_collections
 from jax._src import distributed as jax_distributed  # the runtime's client: barriers with timeouts, live nodes
 
-ENV = {"coordinator_address": "NSJAX_COORDINATOR_ADDRESS", "num_processes": "NSJAX_NUM_PROCESSES",
-       "process_id": "NSJAX_PROCESS_ID"}
+ENV = {
+    "coordinator_address": "NSJAX_COORDINATOR_ADDRESS",
+    "num_processes": "NSJAX_NUM_PROCESSES",
+    "process_id": "NSJAX_PROCESS_ID",
+}
 
 
 class PeerError(RuntimeError):
@@ -74,8 +77,10 @@ def initialize(s: Settings) -> None:
         return
     jax.config.update("jax_cpu_collectives_implementation", "gloo")  # CPU only; GPUs/TPUs use their own
     who = "the coordinator (process 0)" if s.process_id else f"the other {s.num_processes - 1} process(es)"
-    message = (f"nsjax train: error: process {s.process_id}: {who} did not join: could not join {s.num_processes} "
-               f"processes at {s.coordinator_address} within {s.timeout_s} s")
+    message = (
+        f"nsjax train: error: process {s.process_id}: {who} did not join: could not join {s.num_processes} "
+        f"processes at {s.coordinator_address} within {s.timeout_s} s"
+    )
     watchdog = threading.Timer(s.timeout_s, _exit_with, args=(message,))
     watchdog.daemon = True
     watchdog.start()
@@ -84,8 +89,12 @@ def initialize(s: Settings) -> None:
         if s.coordinator_address == "auto":
             jax.distributed.initialize(**kwargs)
         else:
-            jax.distributed.initialize(coordinator_address=s.coordinator_address, num_processes=s.num_processes,
-                                       process_id=s.process_id, **kwargs)
+            jax.distributed.initialize(
+                coordinator_address=s.coordinator_address,
+                num_processes=s.num_processes,
+                process_id=s.process_id,
+                **kwargs,
+            )
     except Exception as e:  # the runtime raises its own error types for refused connections
         raise PeerError(f"{message.removeprefix('nsjax train: error: ')} ({_first_line(e)})") from e
     finally:
@@ -121,8 +130,10 @@ def missing_processes() -> list[int]:
 def peer_error(what: str, e: BaseException) -> PeerError:
     gone = missing_processes()
     who = f"process {', '.join(map(str, gone))} stopped" if gone else "a peer process stopped or is unreachable"
-    return PeerError(f"process {jax.process_index()}: {who} during {what} ({_first_line(e)}); "
-                     "restart all processes with the same command to resume from the last checkpoint")
+    return PeerError(
+        f"process {jax.process_index()}: {who} during {what} ({_first_line(e)}); "
+        "restart all processes with the same command to resume from the last checkpoint"
+    )
 
 
 def is_peer_failure(e: BaseException) -> bool:

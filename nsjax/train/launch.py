@@ -39,10 +39,19 @@ def launch(train_args: list[str], processes: int, *, port: int | None = None, en
     address = f"127.0.0.1:{port or free_port()}"
     procs, pumps = [], []
     for pid in range(processes):
-        env = dict(os.environ if environ is None else environ, NSJAX_COORDINATOR_ADDRESS=address,
-                   NSJAX_NUM_PROCESSES=str(processes), NSJAX_PROCESS_ID=str(pid))
-        proc = subprocess.Popen([sys.executable, "-m", "nsjax.cli", "train", *train_args], env=env,
-                                stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        env = dict(
+            os.environ if environ is None else environ,
+            NSJAX_COORDINATOR_ADDRESS=address,
+            NSJAX_NUM_PROCESSES=str(processes),
+            NSJAX_PROCESS_ID=str(pid),
+        )
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "nsjax.cli", "train", *train_args],
+            env=env,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
+        )
         pump = threading.Thread(target=_pump, args=(proc.stdout, f"[p{pid}]"), daemon=True)
         pump.start()
         procs.append(proc)

@@ -40,7 +40,9 @@ class MetricsLogger:
             return
         clean = {k: float(v) for k, v in scalars.items()}
         with open(self.path, "a") as f:
-            f.write(json.dumps({"step": step, **{k: (v if math.isfinite(v) else str(v)) for k, v in clean.items()}}) + "\n")
+            f.write(
+                json.dumps({"step": step, **{k: (v if math.isfinite(v) else str(v)) for k, v in clean.items()}}) + "\n"
+            )
         self._tb.add_scalars(step, clean)
         self._tb.flush()
 

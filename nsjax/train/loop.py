@@ -99,8 +99,9 @@ def make_data_iterator(config: ml_collections.ConfigDict, prepared: inputs_lib.I
     return iter(dataset.to_iter_dataset(grain.ReadOptions(**read_options)))
 
 
-def prepare_inputs(config: ml_collections.ConfigDict, workdir, dist: distributed.Settings, *,
-                   on_train_store=None) -> inputs_lib.Inputs:
+def prepare_inputs(
+    config: ml_collections.ConfigDict, workdir, dist: distributed.Settings, *, on_train_store=None
+) -> inputs_lib.Inputs:
     """Process 0 prepares data and decisions; the others wait, then find them complete. `on_train_store(path)` is
     called in every process once the train store exists (`inputs.prepare`)."""
     if jax.process_index() == 0:
@@ -130,9 +131,15 @@ def fit_rows(config: ml_collections.ConfigDict, store_dir, *, groups: int) -> ty
         return None
     rows = packing.fit_row_capacity(store_lib.open_store(store_dir), batch_size=config.train.batch_size, groups=groups)
     if jax.process_index() == 0:
-        print("nsjax train: packing valid tokens into rows: "
-              + (f"{rows.tokens} scene tokens, {rows.polylines} polylines per group of "
-                 f"{config.train.batch_size // rows.groups} samples" if rows else "no (too little padding to pay)"))
+        print(
+            "nsjax train: packing valid tokens into rows: "
+            + (
+                f"{rows.tokens} scene tokens, {rows.polylines} polylines per group of "
+                f"{config.train.batch_size // rows.groups} samples"
+                if rows
+                else "no (too little padding to pay)"
+            )
+        )
     return rows
 
 
@@ -164,16 +171,33 @@ def _timed(fn: Callable, seconds: dict, name: str) -> Callable:
     return run
 
 
-def _lower_ahead(config: ml_collections.ConfigDict, store_dir, *, initializer: model_lib.Initializer, tx, mesh,
-                 key, start: int, compiler: concurrent.futures.Executor, compiled: dict, options: dict | None) -> _Ahead:
+def _lower_ahead(
+    config: ml_collections.ConfigDict,
+    store_dir,
+    *,
+    initializer: model_lib.Initializer,
+    tx,
+    mesh,
+    key,
+    start: int,
+    compiler: concurrent.futures.Executor,
+    compiled: dict,
+    options: dict | None,
+) -> _Ahead:
     """Anchors and row capacity from the train store `store_dir`, the train step, and its lowering for batch
     `start` (the first this run takes) submitted to `compiler` (unless `start` is past the last step), compiled
     with `options`. The anchors are fitted once the compile runs: the lowering needs only their shape."""
     rows = fit_rows(config, store_dir, groups=int(mesh.devices.size))
     graphdef, state = state_lib.abstract_state(initializer.abstract_model(), tx, step_lib.replicated(mesh))
-    train_step = step_lib.make_train_step(graphdef, tx, make_loss_fn(config), mesh,
-                                          schedule=optim.learning_rate_schedule(config.train), augment=make_augment(config),
-                                          compiler_options=options)
+    train_step = step_lib.make_train_step(
+        graphdef,
+        tx,
+        make_loss_fn(config),
+        mesh,
+        schedule=optim.learning_rate_schedule(config.train),
+        augment=make_augment(config),
+        compiler_options=options,
+    )
     first_step = None
     if start < config.train.num_steps:
         host = _host_batch(_train_dataset(config, store_dir, decisions_dir=None)[start], _pack_buckets(config), rows)
@@ -252,9 +276,17 @@ def _set_up(config: ml_collections.ConfigDict, workdir) -> _Run:
     mesh = step_lib.make_mesh(config.train.num_devices)
     if config.train.batch_size % mesh.devices.size:
         raise ValueError(f"train.batch_size={config.train.batch_size} does not split over {mesh.devices.size} devices")
-    return _Run(config=config, workdir=workdir, dist=dist, mesh=mesh, tx=optim.make_optimizer(config.train),
-                key=jax.random.PRNGKey(config.seed), is_main=is_main, tuning=tuning_lib.decide(config.runtime),
-                manager=checkpoint.make_manager(workdir, keep=config.train.keep_checkpoints))
+    return _Run(
+        config=config,
+        workdir=workdir,
+        dist=dist,
+        mesh=mesh,
+        tx=optim.make_optimizer(config.train),
+        key=jax.random.PRNGKey(config.seed),
+        is_main=is_main,
+        tuning=tuning_lib.decide(config.runtime),
+        manager=checkpoint.make_manager(workdir, keep=config.train.keep_checkpoints),
+    )
 
 
 class _WallTime:
@@ -293,8 +325,11 @@ class _CompileAhead:
     def __init__(self, run: _Run):
         self._run = run
         self.seconds: dict[str, float] = {}  # each compile's own time on the worker thread, beside the inputs
-        self._compiler = (concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="nsjax-compile")
-                          if run.tuning.compile_ahead else _InTurn())
+        self._compiler = (
+            concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="nsjax-compile")
+            if run.tuning.compile_ahead
+            else _InTurn()
+        )
         self.initializer: model_lib.Initializer | None = None  # lowered at `start()`
         self._init: concurrent.futures.Future | None = None
         self._ahead: _Ahead | None = None
@@ -313,10 +348,21 @@ class _CompileAhead:
     def on_train_store(self, store_dir) -> None:
         run = self._run
         if run.is_main and run.tuning.compile_ahead:
-            print("nsjax train: compiling the planner's initialisation and first train step beside the input preparation")
-        self._ahead = _lower_ahead(run.config, store_dir, initializer=self.initializer, tx=run.tx, mesh=run.mesh,
-                                   key=run.key, start=run.manager.latest_step() or 0, compiler=self._compiler,
-                                   compiled=self.seconds, options=run.tuning.step_compiler_options())
+            print(
+                "nsjax train: compiling the planner's initialisation and first train step beside the input preparation"
+            )
+        self._ahead = _lower_ahead(
+            run.config,
+            store_dir,
+            initializer=self.initializer,
+            tx=run.tx,
+            mesh=run.mesh,
+            key=run.key,
+            start=run.manager.latest_step() or 0,
+            compiler=self._compiler,
+            compiled=self.seconds,
+            options=run.tuning.step_compiler_options(),
+        )
 
     @property
     def ahead(self) -> _Ahead:
@@ -376,8 +422,15 @@ def _build(run: _Run, prepared: inputs_lib.Inputs, compiles: _CompileAhead) -> _
         _save_config(run.config, run.workdir)
         np.save(run.workdir / "anchors.npy", np.asarray(ahead.anchors))
     compiles.wait_for_first_step()
-    return _Ready(graphdef=graphdef, state=state, train_step=ahead.train_step, rows=ahead.rows, data_iter=data_iter,
-                  inputs=prepared, abstract_model=compiles.initializer.abstract_model())
+    return _Ready(
+        graphdef=graphdef,
+        state=state,
+        train_step=ahead.train_step,
+        rows=ahead.rows,
+        data_iter=data_iter,
+        inputs=prepared,
+        abstract_model=compiles.initializer.abstract_model(),
+    )
 
 
 @dataclasses.dataclass
@@ -401,8 +454,9 @@ def _log(done: int, window: _LogWindow, logger: logs.MetricsLogger, bar) -> dict
     return last
 
 
-def _train_steps(run: _Run, ready: _Ready, wall: _WallTime, *, progress: bool
-                 ) -> tuple[state_lib.TrainState, dict[str, float], pathlib.Path]:
+def _train_steps(
+    run: _Run, ready: _Ready, wall: _WallTime, *, progress: bool
+) -> tuple[state_lib.TrainState, dict[str, float], pathlib.Path]:
     """Steps from the ready state to `train.num_steps`, logging and checkpointing on the way; the final state,
     the last logged scalars and the log's path."""
     config = run.config
@@ -446,8 +500,10 @@ def _check_one_trace_per_shape(train_step, shapes: set) -> None:
     """RuntimeError where the step was traced more often than it was given batch shapes: a retrace per step
     would compile every step."""
     if train_step.num_traces() > len(shapes):
-        raise RuntimeError(f"train step traced {train_step.num_traces()} times for {len(shapes)} batch shape(s); "
-                           "dtypes or static arguments changed between steps")
+        raise RuntimeError(
+            f"train step traced {train_step.num_traces()} times for {len(shapes)} batch shape(s); "
+            "dtypes or static arguments changed between steps"
+        )
 
 
 def train(config: ml_collections.ConfigDict, workdir, *, progress: bool = True) -> TrainResult:
@@ -465,10 +521,20 @@ def train(config: ml_collections.ConfigDict, workdir, *, progress: bool = True) 
     state, last, log = _train_steps(run, ready, wall, progress=progress)
     if run.is_main:
         print(f"nsjax train: checkpoints in {run.manager.directory} (step {int(state.step)}), logs in {log}")
-    return TrainResult(step=int(state.step), steps_run=config.train.num_steps - start, metrics=last,
-                       checkpoint_dir=pathlib.Path(run.manager.directory), log=log, state=state,
-                       graphdef=ready.graphdef, abstract_model=ready.abstract_model, inputs=prepared,
-                       is_main=run.is_main, seconds=wall.seconds, compiled_ahead=compiles.seconds)
+    return TrainResult(
+        step=int(state.step),
+        steps_run=config.train.num_steps - start,
+        metrics=last,
+        checkpoint_dir=pathlib.Path(run.manager.directory),
+        log=log,
+        state=state,
+        graphdef=ready.graphdef,
+        abstract_model=ready.abstract_model,
+        inputs=prepared,
+        is_main=run.is_main,
+        seconds=wall.seconds,
+        compiled_ahead=compiles.seconds,
+    )
 
 
 def _progress(start: int, total: int, *, enabled: bool):

@@ -83,15 +83,25 @@ def abstract_batch(batch, mesh: Mesh):
     sharding = batch_sharded(mesh)
     n = jax.process_count()  # each process holds an equal share of the global batch
     return jax.tree.map(
-        lambda x: jax.ShapeDtypeStruct((np.shape(x)[0] * n,) + np.shape(x)[1:], np.asarray(x).dtype, sharding=sharding), batch)
+        lambda x: jax.ShapeDtypeStruct((np.shape(x)[0] * n,) + np.shape(x)[1:], np.asarray(x).dtype, sharding=sharding),
+        batch,
+    )
 
 
 def _global_norm(tree) -> jnp.ndarray:
     return optax.tree.norm(tree)
 
 
-def make_train_step(graphdef: nnx.GraphDef, tx: optax.GradientTransformation, loss_fn: LossFn, mesh: Mesh, *, schedule=None,
-                    augment=None, compiler_options: dict | None = None):
+def make_train_step(
+    graphdef: nnx.GraphDef,
+    tx: optax.GradientTransformation,
+    loss_fn: LossFn,
+    mesh: Mesh,
+    *,
+    schedule=None,
+    augment=None,
+    compiler_options: dict | None = None,
+):
     """Returns jitted `train_step(state, batch, key) -> (state, metrics)`.
 
     augment: optional `augment(batch, key) -> batch`, applied inside the step

@@ -86,9 +86,7 @@ def to_page(xy) -> np.ndarray:
 
 def _draw_box(ax, corners, *, color, fill_alpha, lw=1.0, ls="-", zorder=3, heading=True, label=None):
     page = to_page(corners)
-    ax.add_patch(
-        patches.Polygon(page, closed=True, facecolor=color, alpha=fill_alpha, edgecolor="none", zorder=zorder)
-    )
+    ax.add_patch(patches.Polygon(page, closed=True, facecolor=color, alpha=fill_alpha, edgecolor="none", zorder=zorder))
     # Outlines above the trajectories (z 7-9), so a plan never hides what it drives past.
     ax.add_patch(
         patches.Polygon(page, closed=True, fill=False, edgecolor=color, lw=lw, ls=ls, zorder=zorder + 7, label=label)
@@ -135,7 +133,9 @@ def draw_agents(ax, boxes: types.Boxes, category, *, alpha=0.35, ls="-", lw=1.0,
     for i in np.flatnonzero(valid):
         name = vocab.CATEGORIES[category[i]] if 0 <= category[i] < vocab.NUM_CATEGORIES else "other"
         label = None if name in drawn else name + label_suffix
-        _draw_box(ax, corners[i], color=CATEGORY_COLORS[name], fill_alpha=alpha, lw=lw, ls=ls, zorder=zorder, label=label)
+        _draw_box(
+            ax, corners[i], color=CATEGORY_COLORS[name], fill_alpha=alpha, lw=lw, ls=ls, zorder=zorder, label=label
+        )
         drawn.add(name)
     return drawn
 
@@ -148,8 +148,13 @@ def draw_velocities(ax, agents: types.Agents, *, seconds: float = 1.0) -> None:
     moving = np.hypot(v[:, 0], v[:, 1]) > 0.25  # m: shorter arrows are noise
     for ci, vi in zip(c[moving], v[moving]):
         a, b = to_page(ci), to_page(vi)
-        ax.annotate("", xy=(a[0] + b[0], a[1] + b[1]), xytext=(a[0], a[1]),
-                    arrowprops=dict(arrowstyle="->", color="#555555", lw=0.8), zorder=4)
+        ax.annotate(
+            "",
+            xy=(a[0] + b[0], a[1] + b[1]),
+            xytext=(a[0], a[1]),
+            arrowprops=dict(arrowstyle="->", color="#555555", lw=0.8),
+            zorder=4,
+        )
 
 
 def draw_ego(ax) -> None:
@@ -212,12 +217,32 @@ def plot_bev(
         # Future GT boxes carry no category in the sample: draw them in one neutral colour.
         for j, i in enumerate(np.flatnonzero(_np(pick.valid, bool))):
             corners = box_corners(pick.center[i], pick.size[i], pick.yaw[i])
-            _draw_box(ax, corners, color="#444444", fill_alpha=0.0, lw=0.8, ls="--", zorder=2, heading=False,
-                      label=f"GT boxes at t={(k + 1) * dt:g} s" if j == 0 else None)
+            _draw_box(
+                ax,
+                corners,
+                color="#444444",
+                fill_alpha=0.0,
+                lw=0.8,
+                ls="--",
+                zorder=2,
+                heading=False,
+                label=f"GT boxes at t={(k + 1) * dt:g} s" if j == 0 else None,
+            )
     draw_ego(ax)
     hist = sample.ego_history
-    _line(ax, hist.xy, hist.valid, start_origin=False, color=GT_COLOR, lw=1.0, ls=":", marker=".", ms=3,
-          zorder=7, label="ego history")
+    _line(
+        ax,
+        hist.xy,
+        hist.valid,
+        start_origin=False,
+        color=GT_COLOR,
+        lw=1.0,
+        ls=":",
+        marker=".",
+        ms=3,
+        zorder=7,
+        label="ego history",
+    )
     fut = sample.future
     _line(ax, fut.xy, fut.valid, color=GT_COLOR, lw=2.0, marker="o", ms=3.5, zorder=8, label="GT future")
     if plan is not None:
@@ -227,10 +252,16 @@ def plot_bev(
             for m in range(modes.shape[0]):
                 if m == chosen_mode:
                     continue
-                _line(ax, modes[m], color=MODE_COLOR, lw=0.7, alpha=0.35, zorder=8,
-                      label="other modes" if m == (1 if chosen_mode == 0 else 0) else None)
-        _line(ax, plan.chosen, color=PLAN_COLOR, lw=3.0, marker="o", ms=4, zorder=9,
-              label=f"plan (mode {chosen_mode})")
+                _line(
+                    ax,
+                    modes[m],
+                    color=MODE_COLOR,
+                    lw=0.7,
+                    alpha=0.35,
+                    zorder=8,
+                    label="other modes" if m == (1 if chosen_mode == 0 else 0) else None,
+                )
+        _line(ax, plan.chosen, color=PLAN_COLOR, lw=3.0, marker="o", ms=4, zorder=9, label=f"plan (mode {chosen_mode})")
     if title:
         ax.set_title(title)
     if legend:  # below the axes, clear of the scene

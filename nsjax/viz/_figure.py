@@ -30,8 +30,9 @@ def chain_text(chain: list[str], *, width: int = 78, max_lines: int = 64) -> str
     return "\n".join(lines)
 
 
-def explanation_figure(explanation: dict, sample: types.Sample, plan: types.Plan, *, chain: list[str],
-                       config=None) -> Figure:
+def explanation_figure(
+    explanation: dict, sample: types.Sample, plan: types.Plan, *, chain: list[str], config=None
+) -> Figure:
     """BEV (left), speed/acceleration/steering profiles (middle), the reasoning chain in words (right).
 
     Args:
@@ -43,8 +44,9 @@ def explanation_figure(explanation: dict, sample: types.Sample, plan: types.Plan
     """
     c = config if config is not None else get_section()
     fig = Figure(figsize=tuple(c.explanation_size), dpi=c.dpi)
-    grid = fig.add_gridspec(3, 3, width_ratios=(1.1, 1.0, 1.35), left=0.04, right=0.995, top=0.93, bottom=0.07,
-                            wspace=0.22, hspace=0.28)
+    grid = fig.add_gridspec(
+        3, 3, width_ratios=(1.1, 1.0, 1.35), left=0.04, right=0.995, top=0.93, bottom=0.07, wspace=0.22, hspace=0.28
+    )
     ax_bev = fig.add_subplot(grid[:, 0])
     axes = [fig.add_subplot(grid[i, 1]) for i in range(3)]
     for ax in axes[1:]:
@@ -54,15 +56,32 @@ def explanation_figure(explanation: dict, sample: types.Sample, plan: types.Plan
 
     w, dec = explanation["arbitration"]["winner"], explanation["arbitration"]["decision"]
     step = c.future_box_step
-    plot_bev(ax_bev, sample, plan, future_box_step=None if step is None else int(step),
-             forward=tuple(c.bev_forward), lateral=float(c.bev_lateral), dt=float(explanation["frame"]["dt"]),
-             title=f"bird's-eye view, ego frame (command {explanation['frame']['command']})")
+    plot_bev(
+        ax_bev,
+        sample,
+        plan,
+        future_box_step=None if step is None else int(step),
+        forward=tuple(c.bev_forward),
+        lateral=float(c.bev_lateral),
+        dt=float(explanation["frame"]["dt"]),
+        title=f"bird's-eye view, ego frame (command {explanation['frame']['command']})",
+    )
     plot_profiles(axes, plan, sample, explanation["frame"]["dt"], has_kbm=explanation["controls"]["has_kbm"])
-    ax_text.text(0.0, 1.0, chain_text(chain, width=int(c.text_wrap), max_lines=int(c.text_lines)),
-                 transform=ax_text.transAxes, va="top", ha="left", family="monospace", fontsize=7.6)
-    fig.suptitle(f"{explanation['token']}: decision {dec['action']}/{dec['speed']} [{dec['tier']}] "
-                 f"by {w['source']}; b_v = {explanation['decision_embedding']['velocity_bias']:+.2f} m/s",
-                 fontsize=12)
+    ax_text.text(
+        0.0,
+        1.0,
+        chain_text(chain, width=int(c.text_wrap), max_lines=int(c.text_lines)),
+        transform=ax_text.transAxes,
+        va="top",
+        ha="left",
+        family="monospace",
+        fontsize=7.6,
+    )
+    fig.suptitle(
+        f"{explanation['token']}: decision {dec['action']}/{dec['speed']} [{dec['tier']}] "
+        f"by {w['source']}; b_v = {explanation['decision_embedding']['velocity_bias']:+.2f} m/s",
+        fontsize=12,
+    )
     return fig
 
 

@@ -86,7 +86,9 @@ def plot_metrics_table(ax, results: dict, *, metrics=METRICS, horizons=HORIZONS,
     header, rows = metrics_table_rows(results, metrics=metrics, horizons=horizons, digits=digits)
     ax.axis("off")
     # Two header lines: metric over horizon, so the columns stay narrow.
-    col_labels = ["variant"] + [f"{METRIC_LABELS.get(m, m)}\n{HORIZON_LABELS.get(h, h)}" for m in metrics for h in horizons]
+    col_labels = ["variant"] + [
+        f"{METRIC_LABELS.get(m, m)}\n{HORIZON_LABELS.get(h, h)}" for m in metrics for h in horizons
+    ]
     table = ax.table(cellText=rows, colLabels=col_labels, loc="center", cellLoc="center")
     table.auto_set_font_size(False)
     table.set_fontsize(8)
@@ -118,8 +120,15 @@ def plot_metric_bars(axes, results: dict, *, metrics=METRICS, horizons=HORIZONS)
             mean = [summary[name][f"{metric}_{h}"]["mean"] for h in horizons]
             std = [summary[name][f"{metric}_{h}"]["std"] for h in horizons]
             n = summary[name][f"{metric}_{horizons[0]}"]["n"]
-            bars = ax.bar(x + (j - (len(names) - 1) / 2) * width, mean, width, yerr=std if n > 1 else None,
-                          capsize=3, label=name, color=f"C{j}")
+            bars = ax.bar(
+                x + (j - (len(names) - 1) / 2) * width,
+                mean,
+                width,
+                yerr=std if n > 1 else None,
+                capsize=3,
+                label=name,
+                color=f"C{j}",
+            )
             drawn[metric].append(bars)
         ax.set_xticks(x, [HORIZON_LABELS.get(h, h) for h in horizons])
         ax.set_ylabel(METRIC_LABELS.get(metric, metric))
@@ -131,13 +140,16 @@ def plot_metric_bars(axes, results: dict, *, metrics=METRICS, horizons=HORIZONS)
 def metrics_figure(results: dict, *, title: str | None = None, dpi: int = 100) -> Figure:
     """The table above bar plots of L2, Col. and TPC (error bars: std over seeds)."""
     fig = Figure(figsize=(14.0, 7.5), dpi=dpi)
-    grid = fig.add_gridspec(2, 3, height_ratios=(1.0, 1.5), left=0.06, right=0.98, top=0.9, bottom=0.07, hspace=0.25,
-                            wspace=0.25)
+    grid = fig.add_gridspec(
+        2, 3, height_ratios=(1.0, 1.5), left=0.06, right=0.98, top=0.9, bottom=0.07, hspace=0.25, wspace=0.25
+    )
     plot_metrics_table(fig.add_subplot(grid[0, :]), results)
     plot_metric_bars([fig.add_subplot(grid[1, i]) for i in range(3)], results)
     n = {name: len(runs) for name, runs in _seeds(results).items()}
-    fig.suptitle(title or f"ablation variants (mean \u00b1 std over seeds: {', '.join(f'{k} {v}' for k, v in n.items())})",
-                 fontsize=11)
+    fig.suptitle(
+        title or f"ablation variants (mean \u00b1 std over seeds: {', '.join(f'{k} {v}' for k, v in n.items())})",
+        fontsize=11,
+    )
     return fig
 
 

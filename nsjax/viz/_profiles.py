@@ -49,8 +49,14 @@ def implied_steering(xy, yaw, valid, *, dt: float, wheelbase: float = kbm.WHEELB
     return np.where(ok, np.arctan(wheelbase * dyaw / np.where(ok, ds, 1.0)), np.nan)
 
 
-def profiles(plan: types.Plan, sample: types.Sample | None, *, dt: float, wheelbase: float = kbm.WHEELBASE,
-             has_kbm: bool | None = None) -> dict:
+def profiles(
+    plan: types.Plan,
+    sample: types.Sample | None,
+    *,
+    dt: float,
+    wheelbase: float = kbm.WHEELBASE,
+    has_kbm: bool | None = None,
+) -> dict:
     """The numbers `plot_profiles` draws, for one frame (no batch dims).
 
     Returns a dict of numpy arrays:
@@ -101,8 +107,15 @@ def _step_line(ax, t_nodes, values, **kw):
     return ax.step(t_nodes, np.concatenate([values, values[-1:]]), where="post", **kw)
 
 
-def plot_profiles(axes, plan: types.Plan, sample: types.Sample | None, dt: float, *, wheelbase: float = kbm.WHEELBASE,
-                  has_kbm: bool | None = None):
+def plot_profiles(
+    axes,
+    plan: types.Plan,
+    sample: types.Sample | None,
+    dt: float,
+    *,
+    wheelbase: float = kbm.WHEELBASE,
+    has_kbm: bool | None = None,
+):
     """Speed, acceleration and steering over time for the chosen mode, on three Axes.
 
     Speed: the KBM's v0' + integral of a (the physics the plan obeys), the
@@ -117,20 +130,37 @@ def plot_profiles(axes, plan: types.Plan, sample: types.Sample | None, dt: float
     p = profiles(plan, sample, dt=dt, wheelbase=wheelbase, has_kbm=has_kbm)
     ax_v, ax_a, ax_d = axes
     if p["has_kbm"]:
-        ax_v.plot(p["t_nodes"], p["kbm_speed"], color=PLAN_COLOR, lw=2.0, marker="o", ms=3,
-                  label=f"KBM v0'+\u222ba dt (v0'={p['initial_speed']:.2f}, b_v={p['velocity_bias']:+.2f})")
-    ax_v.plot(p["t_mid"], p["plan_speed"], color=PLAN_COLOR, lw=1.0, ls="--", marker="s", ms=3,
-              label="plan, finite diff.")
+        ax_v.plot(
+            p["t_nodes"],
+            p["kbm_speed"],
+            color=PLAN_COLOR,
+            lw=2.0,
+            marker="o",
+            ms=3,
+            label=f"KBM v0'+\u222ba dt (v0'={p['initial_speed']:.2f}, b_v={p['velocity_bias']:+.2f})",
+        )
+    ax_v.plot(
+        p["t_mid"], p["plan_speed"], color=PLAN_COLOR, lw=1.0, ls="--", marker="s", ms=3, label="plan, finite diff."
+    )
     if sample is not None:
         ax_v.plot(p["t_mid"], p["gt_speed"], color=GT_COLOR, lw=1.2, marker=".", label="GT, finite diff.")
     ax_v.set_ylabel("speed (m/s)")
-    ax_v.set_title(f"profiles of the chosen mode {p['mode']}" + ("" if p["has_kbm"] else " (no KBM: no controls)"),
-                   fontsize=9)
+    ax_v.set_title(
+        f"profiles of the chosen mode {p['mode']}" + ("" if p["has_kbm"] else " (no KBM: no controls)"), fontsize=9
+    )
 
     if p["has_kbm"]:
         _step_line(ax_a, p["t_nodes"], p["acceleration"], color=PLAN_COLOR, lw=2.0, label="control a")
-    ax_a.plot(p["t_steps"][:-1], p["plan_acceleration"], color=PLAN_COLOR, lw=1.0, ls="--", marker="s", ms=3,
-              label="plan, finite diff.")
+    ax_a.plot(
+        p["t_steps"][:-1],
+        p["plan_acceleration"],
+        color=PLAN_COLOR,
+        lw=1.0,
+        ls="--",
+        marker="s",
+        ms=3,
+        label="plan, finite diff.",
+    )
     if sample is not None:
         ax_a.plot(p["t_steps"][:-1], p["gt_acceleration"], color=GT_COLOR, lw=1.2, marker=".", label="GT, finite diff.")
     ax_a.set_ylabel("accel. (m/s\u00b2)")
@@ -138,8 +168,14 @@ def plot_profiles(axes, plan: types.Plan, sample: types.Sample | None, dt: float
     if p["has_kbm"]:
         _step_line(ax_d, p["t_nodes"], np.degrees(p["steering"]), color=PLAN_COLOR, lw=2.0, label="control \u03b4")
     if sample is not None:
-        ax_d.plot(p["t_mid"], np.degrees(p["gt_steering"]), color=GT_COLOR, lw=1.2, marker=".",
-                  label="GT, implied atan(L\u0394yaw/\u0394s)")
+        ax_d.plot(
+            p["t_mid"],
+            np.degrees(p["gt_steering"]),
+            color=GT_COLOR,
+            lw=1.2,
+            marker=".",
+            label="GT, implied atan(L\u0394yaw/\u0394s)",
+        )
     ax_d.set_ylabel("steering (deg, +left)")
     ax_d.set_xlabel("time (s)")
     for ax in axes:

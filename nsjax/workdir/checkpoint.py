@@ -56,7 +56,9 @@ def require_trained(workdir) -> None:
     missing = [n for n in ("anchors.npy",) if not (workdir / n).is_file()]
     if missing or not saved_steps(workdir):
         what = f"{workdir / missing[0]}" if missing else f"a checkpoint in {checkpoint_dir(workdir)}"
-        raise CheckpointError(f"workdir {workdir} is not trained (no {what}): run nsjax train --workdir {workdir} first")
+        raise CheckpointError(
+            f"workdir {workdir} is not trained (no {what}): run nsjax train --workdir {workdir} first"
+        )
 
 
 # What shapes a planner's parameters: a config that differs here from the run's cannot load its checkpoints.
@@ -74,13 +76,18 @@ def check_matches_run(config: ml_collections.ConfigDict, workdir) -> None:
     except (OSError, ValueError):
         return
     now = traverse_util.flatten_dict(json.loads(config.to_json_best_effort()), sep=".")
-    keys = [k for k in sorted(set(saved) | set(now))
-            if (k.startswith("model.") or k in {f"data.{d}" for d in SHAPING_DATA_KEYS}) and saved.get(k) != now.get(k)]
+    keys = [
+        k
+        for k in sorted(set(saved) | set(now))
+        if (k.startswith("model.") or k in {f"data.{d}" for d in SHAPING_DATA_KEYS}) and saved.get(k) != now.get(k)
+    ]
     if keys:
         shown = "; ".join(f"{k} {now.get(k)!r} here, {saved.get(k)!r} in the run" for k in keys[:4])
-        raise CheckpointError(f"the config does not match the run in {workdir} ({path.name}): {shown}"
-                              + (f"; {len(keys) - 4} more" if len(keys) > 4 else "")
-                              + "; use the run's config, or another --workdir")
+        raise CheckpointError(
+            f"the config does not match the run in {workdir} ({path.name}): {shown}"
+            + (f"; {len(keys) - 4} more" if len(keys) > 4 else "")
+            + "; use the run's config, or another --workdir"
+        )
 
 
 def make_manager(workdir, *, keep: int) -> ocp.CheckpointManager:
@@ -105,8 +112,11 @@ def save(manager: ocp.CheckpointManager, state: TrainState, data_iterator=None, 
             if not _out_of_space(e):
                 raise
             _remove_partial(pathlib.Path(manager.directory), step)
-            raise OSError(errno.ENOSPC, f"no space left on device writing checkpoint step {step}",
-                          str(pathlib.Path(manager.directory) / str(step))) from e
+            raise OSError(
+                errno.ENOSPC,
+                f"no space left on device writing checkpoint step {step}",
+                str(pathlib.Path(manager.directory) / str(step)),
+            ) from e
     return saved
 
 
@@ -147,8 +157,14 @@ def _restore_step(manager, step: int, abstract_state: TrainState, data_iterator)
     return manager.restore(step, args=ocp.args.Composite(**items))["state"]
 
 
-def restore(manager: ocp.CheckpointManager, abstract_state: TrainState, data_iterator=None, *, step: int | None = None,
-            move_damaged: bool = False) -> TrainState:
+def restore(
+    manager: ocp.CheckpointManager,
+    abstract_state: TrainState,
+    data_iterator=None,
+    *,
+    step: int | None = None,
+    move_damaged: bool = False,
+) -> TrainState:
     """Restores the newest checkpoint that loads (or exactly `step`) into the shapes/shardings of
     `abstract_state`; the data iterator, when given, is restored in place.
 
@@ -166,12 +182,18 @@ def restore(manager: ocp.CheckpointManager, abstract_state: TrainState, data_ite
             state = _restore_step(manager, s, abstract_state, data_iterator)
         except Exception as e:  # orbax/tensorstore/grain raise many types for a damaged file: the step is unusable
             damaged.append((s, f"{type(e).__name__}: {one_line(e)[:300]}"))
-            print(f"nsjax: warning: checkpoint {directory / str(s)} does not load ({damaged[-1][1]})"
-                  + ("; trying the previous one" if s != steps[-1] else ""), file=sys.stderr)
+            print(
+                f"nsjax: warning: checkpoint {directory / str(s)} does not load ({damaged[-1][1]})"
+                + ("; trying the previous one" if s != steps[-1] else ""),
+                file=sys.stderr,
+            )
             continue
         if damaged:
-            print(f"nsjax: warning: using checkpoint {directory / str(s)} (step {s}) instead of the damaged "
-                  f"{', '.join(str(d) for d, _ in damaged)}", file=sys.stderr)
+            print(
+                f"nsjax: warning: using checkpoint {directory / str(s)} (step {s}) instead of the damaged "
+                f"{', '.join(str(d) for d, _ in damaged)}",
+                file=sys.stderr,
+            )
             if move_damaged:
                 _move_aside(manager, [d for d, _ in damaged])
         return state
@@ -225,12 +247,15 @@ def restore_params_from(directory, state: TrainState) -> TrainState:
         raise ValueError(f"train.init_from={directory!s}: no parameter of that checkpoint matches this model")
     rest, _, _ = _overlay(state.rest, traverse_util.flatten_dict(raw["rest"]), skip=("rngs",))
     modules = sorted({f.split("/")[0] for f in fresh})
-    print(f"nsjax train: {len(copied)} parameter arrays from {ckpt}; {len(fresh)} initialised fresh ({', '.join(modules) or 'none'})")
+    print(
+        f"nsjax train: {len(copied)} parameter arrays from {ckpt}; {len(fresh)} initialised fresh ({', '.join(modules) or 'none'})"
+    )
     return state.replace(params=params, rest=rest)
 
 
-def load_planner(config: ml_collections.ConfigDict, workdir, *, abstract_model: nnx.Module | None = None
-                 ) -> tuple[nnx.Module, int]:
+def load_planner(
+    config: ml_collections.ConfigDict, workdir, *, abstract_model: nnx.Module | None = None
+) -> tuple[nnx.Module, int]:
     """The planner of the latest checkpoint in `workdir`, and its step.
 
     `abstract_model`: the planner's shapes (`jax.ShapeDtypeStruct` leaves) where the caller has them, e.g. the
@@ -241,7 +266,9 @@ def load_planner(config: ml_collections.ConfigDict, workdir, *, abstract_model: 
     if abstract_model is None:  # shapes only: the checkpoint holds the values
         abstract_model = model_lib.abstract_model(config, np.load(workdir / "anchors.npy"))
     tx = optim.make_optimizer(config.train)
-    graphdef, abstract = state_lib.abstract_state(abstract_model, tx, jax.sharding.SingleDeviceSharding(jax.devices()[0]))
+    graphdef, abstract = state_lib.abstract_state(
+        abstract_model, tx, jax.sharding.SingleDeviceSharding(jax.devices()[0])
+    )
     manager = make_manager(workdir, keep=config.train.keep_checkpoints)
     state = restore(manager, abstract)
     return nnx.merge(graphdef, state.params, state.rest), int(state.step)

@@ -35,13 +35,27 @@ def get_section() -> ml_collections.ConfigDict:
 # dotted key -> (kind, bound): checked by `check_config` before any data work (num_steps=-5 used
 # to "train" and write a checkpoint line, log_every=0 failed with ZeroDivisionError after data preparation).
 _CHECKS = {
-    "train.num_steps": "int>=1", "train.batch_size": "int>=1", "train.log_every": "int>=1",
-    "train.checkpoint_every": "int>=1", "train.keep_checkpoints": "int>=1", "train.warmup_steps": "int>=0",
-    "train.learning_rate": ">=0", "train.num_devices": "int>=0", "train.pack_buckets": "int>=0",
-    "data.num_future": "int>=1", "data.num_history": "int>=1", "data.dt": ">0", "data.max_agents": "int>=1",
-    "data.max_gt_boxes": "int>=1", "data.max_polylines": "int>=1", "data.points_per_polyline": "int>=2",
-    "data.scenes_per_shard": "int>=1", "data.synthetic_scenes": "int>=1", "data.synthetic_seconds": ">0",
-    "eval.batch_size": "int>=1", "train.mirror_probability": "0..1",
+    "train.num_steps": "int>=1",
+    "train.batch_size": "int>=1",
+    "train.log_every": "int>=1",
+    "train.checkpoint_every": "int>=1",
+    "train.keep_checkpoints": "int>=1",
+    "train.warmup_steps": "int>=0",
+    "train.learning_rate": ">=0",
+    "train.num_devices": "int>=0",
+    "train.pack_buckets": "int>=0",
+    "data.num_future": "int>=1",
+    "data.num_history": "int>=1",
+    "data.dt": ">0",
+    "data.max_agents": "int>=1",
+    "data.max_gt_boxes": "int>=1",
+    "data.max_polylines": "int>=1",
+    "data.points_per_polyline": "int>=2",
+    "data.scenes_per_shard": "int>=1",
+    "data.synthetic_scenes": "int>=1",
+    "data.synthetic_seconds": ">0",
+    "eval.batch_size": "int>=1",
+    "train.mirror_probability": "0..1",
 }
 
 

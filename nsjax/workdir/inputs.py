@@ -42,11 +42,14 @@ class Inputs:
     val_decisions: pathlib.Path
 
 
-def _decisions(config: ml_collections.ConfigDict, store_dir: pathlib.Path, out_dir: pathlib.Path, *,
-               progress: bool = True) -> pathlib.Path:
+def _decisions(
+    config: ml_collections.ConfigDict, store_dir: pathlib.Path, out_dir: pathlib.Path, *, progress: bool = True
+) -> pathlib.Path:
     if (out_dir / decisions_store.DECISIONS_FILE).is_file():
         return out_dir
-    precompute.precompute(store_dir, out_dir, config=config.reasoning, extractor=config.inputs.extractor, progress=progress)
+    precompute.precompute(
+        store_dir, out_dir, config=config.reasoning, extractor=config.inputs.extractor, progress=progress
+    )
     return out_dir
 
 
@@ -54,20 +57,25 @@ def ego_store(config: ml_collections.ConfigDict, split: str, out: pathlib.Path) 
     """The ego trajectories of one split as a store at `out` (converted on first use; complete stores are kept)."""
     ego_dir = pathlib.Path(config.inputs.ego_dir)
     if not ego_dir.exists():
-        raise FileNotFoundError(f"inputs.ego_dir={str(ego_dir)!r} does not exist (run from the repository root, or set it)")
+        raise FileNotFoundError(
+            f"inputs.ego_dir={str(ego_dir)!r} does not exist (run from the repository root, or set it)"
+        )
     data = config.data.copy_and_resolve_references()
     data.split = split
     convert.convert_source("ego-trajectories", out, config=data, input_path=ego_dir, progress=False)
     return out
 
 
-def _make_store(config: ml_collections.ConfigDict, data_dir: pathlib.Path, split: str, *, progress: bool = True
-                ) -> pathlib.Path:
+def _make_store(
+    config: ml_collections.ConfigDict, data_dir: pathlib.Path, split: str, *, progress: bool = True
+) -> pathlib.Path:
     """The store of `split` ("train" or "val") under `data_dir` (made on first use)."""
     c = config.inputs
     if c.source == "ego-trajectories":
         return ego_store(config, split, data_dir / split / "store")
-    scenes, seed = (c.train_scenes, config.seed) if split == "train" else (c.val_scenes, config.seed + c.val_seed_offset)
+    scenes, seed = (
+        (c.train_scenes, config.seed) if split == "train" else (c.val_scenes, config.seed + c.val_seed_offset)
+    )
     return convert.synthetic_store(data_dir / split, num_scenes=scenes, seed=seed, seconds=config.data.synthetic_seconds,
                                    config=config.data, progress=progress)  # fmt: skip
 
@@ -83,8 +91,9 @@ class SplitDone:
     niceness: int
 
 
-def _split(config: ml_collections.ConfigDict, data_dir: pathlib.Path, split: str, *, progress: bool = True
-           ) -> tuple[pathlib.Path, pathlib.Path]:
+def _split(
+    config: ml_collections.ConfigDict, data_dir: pathlib.Path, split: str, *, progress: bool = True
+) -> tuple[pathlib.Path, pathlib.Path]:
     """(store, decisions) of a split under `data_dir`, each made on first use."""
     store_dir = _make_store(config, data_dir, split, progress=progress)
     return store_dir, _decisions(config, store_dir, data_dir / split / "decisions", progress=progress)
@@ -134,7 +143,9 @@ def prepare(config: ml_collections.ConfigDict, workdir, *, on_train_store=None, 
         missing = [k for k in ("train_store", "val_store", "train_decisions", "val_decisions") if not c[k]]
         if missing:
             raise ValueError(f"inputs.source='store' needs inputs.{', inputs.'.join(missing)}")
-        prepared = Inputs(*(pathlib.Path(c[k]) for k in ("train_store", "val_store", "train_decisions", "val_decisions")))
+        prepared = Inputs(
+            *(pathlib.Path(c[k]) for k in ("train_store", "val_store", "train_decisions", "val_decisions"))
+        )
         notify(prepared.train_store)
         return prepared
     if c.source not in ("synthetic", "ego-trajectories"):

@@ -61,8 +61,9 @@ def hold(workdir, command: str, *, name: str = LOCK_NAME, option: str = "--workd
         fcntl.flock(f.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
     except BlockingIOError:
         f.close()
-        raise WorkdirLocked(f"{option} {workdir} is in use by {_holder(path)}: wait for it to finish or use "
-                            f"another {option}") from None
+        raise WorkdirLocked(
+            f"{option} {workdir} is in use by {_holder(path)}: wait for it to finish or use another {option}"
+        ) from None
     try:
         f.seek(0)
         f.truncate()

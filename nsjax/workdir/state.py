@@ -29,13 +29,16 @@ class TrainState:
 
 def init_state(model: nnx.Module, tx: optax.GradientTransformation) -> tuple[nnx.GraphDef, TrainState]:
     graphdef, params, rest = nnx.split(model, nnx.Param, ...)
-    return graphdef, TrainState(step=jnp.zeros((), jnp.int32), params=params, rest=rest, opt_state=jax.jit(tx.init)(params))
+    return graphdef, TrainState(
+        step=jnp.zeros((), jnp.int32), params=params, rest=rest, opt_state=jax.jit(tx.init)(params)
+    )
 
 
 def abstract_state(model: nnx.Module, tx: optax.GradientTransformation, sharding) -> tuple[nnx.GraphDef, TrainState]:
     """`init_state` of a model of `jax.ShapeDtypeStruct` leaves (`model.abstract_model`), each leaf placed on
     `sharding`: the target a checkpoint restores into, with nothing computed."""
     graphdef, params, rest = nnx.split(model, nnx.Param, ...)
-    state = TrainState(step=jax.ShapeDtypeStruct((), jnp.int32), params=params, rest=rest,
-                       opt_state=jax.eval_shape(tx.init, params))
+    state = TrainState(
+        step=jax.ShapeDtypeStruct((), jnp.int32), params=params, rest=rest, opt_state=jax.eval_shape(tx.init, params)
+    )
     return graphdef, jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=sharding), state)

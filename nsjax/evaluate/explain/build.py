@@ -73,9 +73,13 @@ def decision_embedding_outputs(planner, sample: types.Sample, decision: types.De
     query_norm (B, M) (L2 norms over the D features).
     """
     if not getattr(planner, "use_asp", False):
-        raise ExplanationError("decision_embedding_outputs: the planner has model.use_asp = False (no decision embedder)")
+        raise ExplanationError(
+            "decision_embedding_outputs: the planner has model.use_asp = False (no decision embedder)"
+        )
     if np.ndim(sample.command) != 1:
-        raise ExplanationError(f"decision_embedding_outputs takes a batch (B,); sample.command has shape {np.shape(sample.command)}")
+        raise ExplanationError(
+            f"decision_embedding_outputs takes a batch (B,); sample.command has shape {np.shape(sample.command)}"
+        )
     graphdef, state = nnx.split(planner)
     b_v, offset, norm = jax.device_get(_embedding_outputs(graphdef)(state, sample, decision))
     return {"velocity_bias": np.asarray(b_v), "query_offset_norm": np.asarray(offset), "query_norm": np.asarray(norm)}
@@ -83,8 +87,10 @@ def decision_embedding_outputs(planner, sample: types.Sample, decision: types.De
 
 def frame_query_offset(outputs: dict, i: int, mode: int) -> dict:
     """`extras["query_offset"]` for frame i of `decision_embedding_outputs` and its chosen mode."""
-    return {"query_offset_norm": float(outputs["query_offset_norm"][i, mode]),
-            "query_norm": float(outputs["query_norm"][i, mode])}
+    return {
+        "query_offset_norm": float(outputs["query_offset_norm"][i, mode]),
+        "query_norm": float(outputs["query_norm"][i, mode]),
+    }
 
 
 # --- building the explanation -------------------------------------------------------
@@ -92,8 +98,10 @@ def frame_query_offset(outputs: dict, i: int, mode: int) -> dict:
 
 def _check_single(sample: types.Sample, plan: types.Plan) -> None:
     if np.ndim(sample.command) != 0:
-        raise ExplanationError(f"sample.command has shape {np.shape(sample.command)}: explain one frame "
-                               "(index a batch with jax.tree.map(lambda x: x[i], batch))")
+        raise ExplanationError(
+            f"sample.command has shape {np.shape(sample.command)}: explain one frame "
+            "(index a batch with jax.tree.map(lambda x: x[i], batch))"
+        )
     if np.ndim(plan.chosen_mode) != 0:
         raise ExplanationError(f"plan.chosen_mode has shape {np.shape(plan.chosen_mode)}: explain one plan")
 
@@ -152,8 +160,9 @@ def _decision(extras: dict, winner: dict) -> dict:
     return out
 
 
-def build_explanation(sample: types.Sample, decision_trace: dict, plan: types.Plan, *, token: str,
-                      extras: dict | None = None) -> dict:
+def build_explanation(
+    sample: types.Sample, decision_trace: dict, plan: types.Plan, *, token: str, extras: dict | None = None
+) -> dict:
     """The JSON-ready explanation of one frame (schema in the module docstring).
 
     Args:
@@ -264,12 +273,23 @@ def build_explanation(sample: types.Sample, decision_trace: dict, plan: types.Pl
 def decision_from_trace(trace: dict) -> types.Decision:
     """The arbitrated Decision (no batch dims) of a trace's winner, in `vocab` codes."""
     w = trace["winner"]
-    return types.Decision(action=np.int32(vocab.code("action", w["action"])), speed=np.int32(vocab.code("speed", w["speed"])),
-                          tier=np.int32(vocab.code("rule_type", w["tier"])), valid=np.bool_(True))
+    return types.Decision(
+        action=np.int32(vocab.code("action", w["action"])),
+        speed=np.int32(vocab.code("speed", w["speed"])),
+        tier=np.int32(vocab.code("rule_type", w["tier"])),
+        valid=np.bool_(True),
+    )
 
 
-def explain_frame(planner, sample: types.Sample, decision_trace: dict, *, token: str,
-                  decision: types.Decision | None = None, extras: dict | None = None) -> tuple[dict, types.Plan]:
+def explain_frame(
+    planner,
+    sample: types.Sample,
+    decision_trace: dict,
+    *,
+    token: str,
+    decision: types.Decision | None = None,
+    extras: dict | None = None,
+) -> tuple[dict, types.Plan]:
     """Plans one frame with `planner` and explains it: (explanation, Plan with numpy leaves, no batch dims).
 
     `decision` defaults to the trace's winner (`decision_from_trace`); with
@@ -288,8 +308,15 @@ def explain_frame(planner, sample: types.Sample, decision_trace: dict, *, token:
     extras.setdefault("dt", float(planner.dt))
     extras.setdefault("use_asp", use_asp)
     extras.setdefault("use_kbm", bool(planner.heads.use_kbm))
-    extras.setdefault("decision", {"action": int(decision.action), "speed": int(decision.speed),
-                                   "tier": int(decision.tier), "valid": bool(decision.valid)})
+    extras.setdefault(
+        "decision",
+        {
+            "action": int(decision.action),
+            "speed": int(decision.speed),
+            "tier": int(decision.tier),
+            "valid": bool(decision.valid),
+        },
+    )
     if use_asp:
         out = decision_embedding_outputs(planner, batch, dec)
         extras.setdefault("query_offset", frame_query_offset(out, 0, int(plan.chosen_mode)))

@@ -21,7 +21,9 @@ def _fact_words(atom: str, objects: dict) -> str:
     slot, cat, dist, speed, heading, rel, attr, ttc = m.groups()
     name = objects.get(slot, slot)
     ttc_s = "no TTC" if ttc == "none" else f"TTC {int(ttc) / 10:.1f} s"
-    return f"#{slot} ({name}): {cat} {dist} m {rel.replace('_', '-')}, {speed} m/s, heading {heading} deg, {attr}, {ttc_s}"
+    return (
+        f"#{slot} ({name}): {cat} {dist} m {rel.replace('_', '-')}, {speed} m/s, heading {heading} deg, {attr}, {ttc_s}"
+    )
 
 
 def _suggestion_words(s: dict) -> str:
@@ -31,11 +33,20 @@ def _suggestion_words(s: dict) -> str:
 def describe(explanation: dict, *, max_facts: int = 12) -> list[str]:
     """The reasoning chain in words, one line per item (headings end with ':')."""
     d = explanation
-    f, p, r, a, e, c = (d["frame"], d["perception"], d["reasoning"], d["arbitration"], d["decision_embedding"],
-                        d["controls"])
+    f, p, r, a, e, c = (
+        d["frame"],
+        d["perception"],
+        d["reasoning"],
+        d["arbitration"],
+        d["decision_embedding"],
+        d["controls"],
+    )
     ego = "unknown (no ego status)" if f["ego_speed"] is None else f"{f['ego_speed']:.2f} m/s"
-    lines = [f"Frame {d['token']} (scene {f['scene_index']}, frame {f['frame_index']}); "
-             f"command {f['command']}; ego speed {ego}.", ""]
+    lines = [
+        f"Frame {d['token']} (scene {f['scene_index']}, frame {f['frame_index']}); "
+        f"command {f['command']}; ego speed {ego}.",
+        "",
+    ]
     facts = p["facts"]
     lines.append(f"1. PERCEIVED: {len(p['agents'])} agents, {len(facts)} facts:")
     lines += ["   " + _fact_words(x, p["objects"]) for x in facts[:max_facts]]
@@ -53,31 +64,48 @@ def describe(explanation: dict, *, max_facts: int = 12) -> list[str]:
     for x in r["demoted_rules"]:
         lines.append(f"   demoted rule: {x.get('rule', x)}")
     w, dec = a["winner"], a["decision"]
-    lines.append(f"4. WINNER: {_suggestion_words(w)}; decision {dec['action']}/{dec['speed']} [{dec['tier']}]"
-                 + ("" if dec["valid"] else " (invalid: not used)"))
+    lines.append(
+        f"4. WINNER: {_suggestion_words(w)}; decision {dec['action']}/{dec['speed']} [{dec['tier']}]"
+        + ("" if dec["valid"] else " (invalid: not used)")
+    )
     for o in a["overridden"]:
         lines.append(f"   overrode {_suggestion_words(o['suggestion'])}: {o['reason']}")
     if e["used"]:
-        q = ("n/a" if e["query_offset_norm"] is None else
-             f"{e['query_offset_norm']:.3f}" + ("" if e["relative_query_offset"] is None
-                                                  else f" ({100 * e['relative_query_offset']:.1f}% of ||Q_plan||)"))
-        lines.append(f"5. DECISION EMBEDDING: velocity bias b_v = {e['velocity_bias']:+.2f} m/s "
-                     f"(v0 {e['measured_initial_speed']:.2f} -> v0' {e['initial_speed']:.2f} m/s); "
-                     f"query offset ||d|| = {q}")
+        q = (
+            "n/a"
+            if e["query_offset_norm"] is None
+            else f"{e['query_offset_norm']:.3f}"
+            + (
+                ""
+                if e["relative_query_offset"] is None
+                else f" ({100 * e['relative_query_offset']:.1f}% of ||Q_plan||)"
+            )
+        )
+        lines.append(
+            f"5. DECISION EMBEDDING: velocity bias b_v = {e['velocity_bias']:+.2f} m/s "
+            f"(v0 {e['measured_initial_speed']:.2f} -> v0' {e['initial_speed']:.2f} m/s); "
+            f"query offset ||d|| = {q}"
+        )
     else:
         lines.append(f"5. DECISION EMBEDDING: not used (model.use_asp off); v0' = {e['initial_speed']:.2f} m/s")
     pm = d["modes"]["probabilities"][d["modes"]["chosen"]]
     if c["has_kbm"]:
-        lines.append(f"6. CONTROLS (mode {c['mode']}, p={pm:.2f}): a in [{c['min_acceleration']:+.2f}, "
-                     f"{c['max_acceleration']:+.2f}] m/s^2, |delta| <= {np.degrees(c['max_abs_steering']):.1f} deg, "
-                     f"speed at horizon {c['final_speed']:.2f} m/s")
+        lines.append(
+            f"6. CONTROLS (mode {c['mode']}, p={pm:.2f}): a in [{c['min_acceleration']:+.2f}, "
+            f"{c['max_acceleration']:+.2f}] m/s^2, |delta| <= {np.degrees(c['max_abs_steering']):.1f} deg, "
+            f"speed at horizon {c['final_speed']:.2f} m/s"
+        )
     else:
         lines.append(f"6. CONTROLS: none (model.use_kbm off: direct regression, mode {c['mode']}, p={pm:.2f})")
     rs = d["residual"]
     end = d["trajectory"][-1]
     lines.append(f"7. RESIDUAL: max {rs['max_norm']:.3f} m, mean {rs['mean_norm']:.3f} m over the horizon")
     l2 = [x for x in d["ground_truth"]["l2"] if x is not None]
-    gt = f"; L2 to GT mean {np.mean(l2):.2f} m, final {d['ground_truth']['l2'][-1]:.2f} m" if l2 and d["ground_truth"]["l2"][-1] is not None else ""
+    gt = (
+        f"; L2 to GT mean {np.mean(l2):.2f} m, final {d['ground_truth']['l2'][-1]:.2f} m"
+        if l2 and d["ground_truth"]["l2"][-1] is not None
+        else ""
+    )
     lines.append(f"8. FINAL TRAJECTORY: ends at x {end[0]:.1f} m, y {end[1]:+.1f} m{gt}")
     ap = d["action_prediction"]
     lines.append(f"   auxiliary action head: {ap['action']} (p={ap['probabilities'][ap['action']]:.2f})")
@@ -141,15 +169,28 @@ def rule_report(traces) -> dict:
         w = f"axiom:{key}" if kind == "axioms" else f"rule:{key}"
         winners[w] = winners.get(w, 0) + 1
         tiers[trace["winner"]["tier"]] = tiers.get(trace["winner"]["tier"], 0) + 1
-    return {"frames": n, "axioms": dict(sorted(axioms.items())), "extracted_rules": dict(sorted(rules.items())),
-            "winners": dict(sorted(winners.items(), key=lambda kv: -kv[1])), "winner_tiers": tiers}
+    return {
+        "frames": n,
+        "axioms": dict(sorted(axioms.items())),
+        "extracted_rules": dict(sorted(rules.items())),
+        "winners": dict(sorted(winners.items(), key=lambda kv: -kv[1])),
+        "winner_tiers": tiers,
+    }
 
 
 # --- one frame end to end, and writing it ------------------------------------------------------
 
 
-def write_explanation(explanation: dict, sample: types.Sample, plan: types.Plan, out_dir, *, stem: str | None = None,
-                      config=None, quiet: bool = False) -> dict:
+def write_explanation(
+    explanation: dict,
+    sample: types.Sample,
+    plan: types.Plan,
+    out_dir,
+    *,
+    stem: str | None = None,
+    config=None,
+    quiet: bool = False,
+) -> dict:
     """Writes `<stem>.json` and `<stem>.png` (the explanation figure) atomically; prints (unless `quiet`: a report
     writing dozens says so once) and returns their paths."""
     validate_explanation(explanation)

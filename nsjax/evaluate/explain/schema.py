@@ -18,7 +18,16 @@ from nsjax import vocab
 from nsjax.errors import UserError
 
 SCHEMA_VERSION = "nsjax.explanation/1"
-TRACE_FIELDS = ("facts", "objects", "fired_axioms", "suggestions", "winner", "overridden", "rejected_rules", "timing_ms")
+TRACE_FIELDS = (
+    "facts",
+    "objects",
+    "fired_axioms",
+    "suggestions",
+    "winner",
+    "overridden",
+    "rejected_rules",
+    "timing_ms",
+)
 # Consistency tolerance between Plan.chosen and baseline + residual of the chosen mode.
 TRAJECTORY_ATOL = 1e-4  # m
 
@@ -51,7 +60,11 @@ FIELDS: tuple[Field, ...] = (
     Field("perception", (dict,), "what the reasoning engine was given"),
     Field("perception.facts", (list,), "ASP atoms given to Clingo"),
     Field("perception.objects", (dict,), "fact slot -> object id"),
-    Field("perception.agents", (list,), "[{id, category, x, y, vx, vy, length, width, yaw}], the scene contract of nsjax.reasoning.scene"),
+    Field(
+        "perception.agents",
+        (list,),
+        "[{id, category, x, y, vx, vy, length, width, yaw}], the scene contract of nsjax.reasoning.scene",
+    ),
     Field("perception.map", (dict,), "{left_lane_free, right_lane_free: bool}"),
     Field("reasoning", (dict,), "what the engine derived"),
     Field("reasoning.fired_axioms", (list,), "names of the axioms whose bodies held"),
@@ -79,7 +92,11 @@ FIELDS: tuple[Field, ...] = (
     Field("decision_embedding.velocity_bias", NUMBER, "m/s, b_v (Plan.velocity_bias)"),
     Field("decision_embedding.measured_initial_speed", NUMBER, "m/s, v0"),
     Field("decision_embedding.initial_speed", NUMBER, "m/s, v0' = v0 + b_v"),
-    Field("decision_embedding.query_offset_norm", NUMBER + (NONE,), "||Q'_plan - Q_plan||_2 of the chosen mode's query (path 1), or None"),
+    Field(
+        "decision_embedding.query_offset_norm",
+        NUMBER + (NONE,),
+        "||Q'_plan - Q_plan||_2 of the chosen mode's query (path 1), or None",
+    ),
     Field("decision_embedding.query_norm", NUMBER + (NONE,), "||Q_plan||_2 of that query, or None"),
     Field("decision_embedding.relative_query_offset", NUMBER + (NONE,), "their ratio, or None"),
     Field("modes", (dict,), "the planner's modes"),
@@ -109,7 +126,9 @@ FIELDS: tuple[Field, ...] = (
     Field("action_prediction", (dict,), "the auxiliary action head"),
     Field("action_prediction.action", (str,), "vocab.ACTIONS"),
     Field("action_prediction.probabilities", (dict,), "action -> probability"),
-    Field("provenance", (dict,), "every `extras` entry not consumed (checkpoint step, config flags, data manifest, ...)"),
+    Field(
+        "provenance", (dict,), "every `extras` entry not consumed (checkpoint step, config flags, data manifest, ...)"
+    ),
 )
 REQUIRED_FIELDS = tuple(f.path for f in FIELDS)
 
@@ -176,11 +195,17 @@ def validate_explanation(d: dict) -> dict:
             raise ExplanationError(f"explanation field {f.path!r} must be {names}, got {type(v).__name__}")
     if d["schema"] != SCHEMA_VERSION:
         raise ExplanationError(f"explanation field 'schema' is {d['schema']!r}; expected {SCHEMA_VERSION!r}")
-    for path, kind in (("frame.command", "command"), ("modes.command", "command"),
-                       ("arbitration.winner.action", "action"), ("arbitration.winner.speed", "speed"),
-                       ("arbitration.winner.tier", "rule_type"), ("arbitration.decision.action", "action"),
-                       ("arbitration.decision.speed", "speed"), ("arbitration.decision.tier", "rule_type"),
-                       ("action_prediction.action", "action")):
+    for path, kind in (
+        ("frame.command", "command"),
+        ("modes.command", "command"),
+        ("arbitration.winner.action", "action"),
+        ("arbitration.winner.speed", "speed"),
+        ("arbitration.winner.tier", "rule_type"),
+        ("arbitration.decision.action", "action"),
+        ("arbitration.decision.speed", "speed"),
+        ("arbitration.decision.tier", "rule_type"),
+        ("action_prediction.action", "action"),
+    ):
         try:
             vocab.code(kind, field(d, path))
         except ValueError as e:
@@ -198,7 +223,9 @@ def validate_explanation(d: dict) -> dict:
     m = len(d["modes"]["probabilities"])
     trajs = np.asarray(d["modes"]["trajectories"], np.float64)
     if trajs.shape != (m, t, 2):
-        raise ExplanationError(f"explanation field 'modes.trajectories' has shape {trajs.shape}; expected (M={m}, T={t}, 2)")
+        raise ExplanationError(
+            f"explanation field 'modes.trajectories' has shape {trajs.shape}; expected (M={m}, T={t}, 2)"
+        )
     if not 0 <= d["modes"]["chosen"] < m:
         raise ExplanationError(f"explanation field 'modes.chosen' = {d['modes']['chosen']} out of range [0, {m})")
     for i, s in enumerate(d["reasoning"]["suggestions"]):
@@ -212,19 +239,35 @@ def validate_explanation(d: dict) -> dict:
 
 
 def _type_names(types: tuple) -> str:
-    return " | ".join("null" if t is NONE else {"str": "string", "int": "integer", "float": "number", "bool": "boolean",
-                                                 "dict": "object", "list": "array"}[t.__name__] for t in types)
+    return " | ".join(
+        "null"
+        if t is NONE
+        else {
+            "str": "string",
+            "int": "integer",
+            "float": "number",
+            "bool": "boolean",
+            "dict": "object",
+            "list": "array",
+        }[t.__name__]
+        for t in types
+    )
 
 
 def schema_markdown() -> str:
     """docs/explanation.md: the schema's fields as a table, generated from `FIELDS`."""
-    lines = ["# The explanation JSON (`nsjax explain`)", "",
-             f"Schema `{SCHEMA_VERSION}`, one JSON object per explained frame (`nsjax/evaluate/explain/`). Generated from",
-             "`nsjax.evaluate.explain.schema.FIELDS`, which `validate_explanation` checks against; do not edit by hand",
-             "(`python -m nsjax.evaluate.explain.schema > docs/explanation.md`). Units: ego frame metres, m/s, m/s^2,",
-             "rad, seconds; NaN is written as null. Beyond the fields' presence and types, validation checks the schema",
-             "version, vocabulary names, the T steps and M modes of every trajectory, and trajectory = baseline + residual.",
-             "", "| field | type | what |", "| --- | --- | --- |"]
+    lines = [
+        "# The explanation JSON (`nsjax explain`)",
+        "",
+        f"Schema `{SCHEMA_VERSION}`, one JSON object per explained frame (`nsjax/evaluate/explain/`). Generated from",
+        "`nsjax.evaluate.explain.schema.FIELDS`, which `validate_explanation` checks against; do not edit by hand",
+        "(`python -m nsjax.evaluate.explain.schema > docs/explanation.md`). Units: ego frame metres, m/s, m/s^2,",
+        "rad, seconds; NaN is written as null. Beyond the fields' presence and types, validation checks the schema",
+        "version, vocabulary names, the T steps and M modes of every trajectory, and trajectory = baseline + residual.",
+        "",
+        "| field | type | what |",
+        "| --- | --- | --- |",
+    ]
     lines += [f"| `{f.path}` | {_type_names(f.types)} | {f.doc} |" for f in FIELDS]
     return "\n".join(lines) + "\n"
 

@@ -62,8 +62,16 @@ def answer_stats(answer: dict) -> dict:
 
 # Keys of the settings every LLM extractor reads from `reasoning.llm` itself; the rest (its constraint, time-out,
 # schema and grammar files, and its own fields) live in the extractor's sub-section.
-SHARED_KEYS = ("max_tokens", "temperature", "presence_penalty", "seed", "conditions_file", "system_prompt_file",
-               "user_prompt_file", "max_fact_lines")
+SHARED_KEYS = (
+    "max_tokens",
+    "temperature",
+    "presence_penalty",
+    "seed",
+    "conditions_file",
+    "system_prompt_file",
+    "user_prompt_file",
+    "max_fact_lines",
+)
 
 
 def shared_settings(llm) -> dict:
@@ -120,8 +128,14 @@ class LLMSettings:
 
     SECTION: ClassVar[str] = "reasoning.llm"  # config path of the extractor's own sub-section
     CONSTRAINTS: ClassVar[tuple[str, ...]] = ()
-    _NUMBERS: ClassVar[dict] = {"timeout_s": float, "max_tokens": int, "temperature": float,
-                                "presence_penalty": float, "seed": int, "max_fact_lines": int}
+    _NUMBERS: ClassVar[dict] = {
+        "timeout_s": float,
+        "max_tokens": int,
+        "temperature": float,
+        "presence_penalty": float,
+        "seed": int,
+        "max_fact_lines": int,
+    }
 
     constraint: str
     timeout_s: float
@@ -139,8 +153,12 @@ class LLMSettings:
 
     def sampling(self) -> dict:
         """The sampling parameters of a completion call (request body, prompt hash and trace alike)."""
-        return {"max_tokens": self.max_tokens, "temperature": self.temperature,
-                "presence_penalty": self.presence_penalty, "seed": self.seed}
+        return {
+            "max_tokens": self.max_tokens,
+            "temperature": self.temperature,
+            "presence_penalty": self.presence_penalty,
+            "seed": self.seed,
+        }
 
     def key(self, field: str) -> str:
         """The config key a field is read from, for error messages."""
@@ -157,8 +175,9 @@ class LLMSettings:
 
     def check(self) -> None:
         """LLMConfigError naming the config key of the first bad value (a subclass extends it)."""
-        require(self.constraint in self.CONSTRAINTS, self.key("constraint"), f"one of {self.CONSTRAINTS}",
-                self.constraint)
+        require(
+            self.constraint in self.CONSTRAINTS, self.key("constraint"), f"one of {self.CONSTRAINTS}", self.constraint
+        )
         require(self.timeout_s > 0, self.key("timeout_s"), "> 0", self.timeout_s)
         require(self.max_tokens >= 1, self.key("max_tokens"), ">= 1", self.max_tokens)
 
@@ -214,8 +233,9 @@ class LLMExtractor:
         self.user_prompt_file = settings.user_prompt_file or lc.USER_FILE
         self.conditions = lc.load_conditions(settings.conditions_file or None)
         self.table = lc.condition_table(self.conditions)
-        self.schema, self.grammar = load_constraints(self.conditions, settings.limits, settings.schema_file,
-                                                     settings.grammar_file)
+        self.schema, self.grammar = load_constraints(
+            self.conditions, settings.limits, settings.schema_file, settings.grammar_file
+        )
         self.output_format = "json" if settings.constraint == "json_schema" else "dsl"
         self._empty_frame_messages()  # a bad prompt template fails here, not on every frame
 
@@ -234,14 +254,23 @@ class LLMExtractor:
                                  max_fact_lines=self.settings.max_fact_lines)  # fmt: skip
 
     def _empty_frame_messages(self) -> list[dict]:
-        return lc.build_messages({}, "", self.conditions, output_format=self.output_format, limits=self.limits,
-                                 system_file=self.system_prompt_file, user_file=self.user_prompt_file)
+        return lc.build_messages(
+            {},
+            "",
+            self.conditions,
+            output_format=self.output_format,
+            limits=self.limits,
+            system_file=self.system_prompt_file,
+            user_file=self.user_prompt_file,
+        )
 
     def static_prompt_hash(self, params: dict, model: str) -> str:
         """Content hash of the constant prompt parts, constraint, sampling and condition table (precompute's cache key)."""
         system = self._empty_frame_messages()[0]
         user_template = {"role": "user-template", "content": lc.read_prompt_file(self.user_prompt_file)}
-        params = dict(params, conditions=lc.conditions_digest(self.conditions), max_fact_lines=self.settings.max_fact_lines)
+        params = dict(
+            params, conditions=lc.conditions_digest(self.conditions), max_fact_lines=self.settings.max_fact_lines
+        )
         return lc.prompt_hash([system, user_template], self.constraint, model, params)
 
     # -- what a subclass implements ----------------------------------------
@@ -273,8 +302,9 @@ class LLMExtractor:
 
     def no_rules(self, reason: str, meta: dict, t0: float) -> Extraction:
         """No usable rule, and why: the Reasoner's fallback extractor takes over and keeps the reason."""
-        return Extraction(rules=[], source=self.source, fallback=reason, elapsed_ms=(time.perf_counter() - t0) * 1e3,
-                          meta=meta)
+        return Extraction(
+            rules=[], source=self.source, fallback=reason, elapsed_ms=(time.perf_counter() - t0) * 1e3, meta=meta
+        )
 
     def parsed(self, text: str, meta: dict, t0: float) -> Extraction:
         """Parses a model answer into compiled rules; none usable means a recorded failure."""
@@ -290,5 +320,6 @@ class LLMExtractor:
         if len(rejected) == len(rules):
             why = "; ".join(sorted({r["reason"] for r in rejected}))[:300]
             return self.no_rules(f"no rule passed validation: {why}", meta, t0)
-        return Extraction(rules=rules, source=self.source, fallback=None, elapsed_ms=(time.perf_counter() - t0) * 1e3,
-                          meta=meta)
+        return Extraction(
+            rules=rules, source=self.source, fallback=None, elapsed_ms=(time.perf_counter() - t0) * 1e3, meta=meta
+        )

@@ -317,7 +317,9 @@ def _json_items(text: str) -> tuple[list | None, bool]:
     return (items, True) if items else (None, False)
 
 
-def parse_rules(text: str, table: dict[str, Condition], limits: Limits = Limits(), *, expect: str = "any") -> ParseResult:
+def parse_rules(
+    text: str, table: dict[str, Condition], limits: Limits = Limits(), *, expect: str = "any"
+) -> ParseResult:
     """Rules in a model answer (JSON per the schema, or `suggestion(...)` lines).
 
     expect: "json", "dsl" or "any" (JSON first, then lines). Never raises on
@@ -326,8 +328,12 @@ def parse_rules(text: str, table: dict[str, Condition], limits: Limits = Limits(
     text = text or ""
     specs, dropped, seen = [], [], set()
     if len(text) > MAX_ANSWER_CHARS:  # bounded before any pattern sees it
-        dropped.append({"item": text[MAX_ANSWER_CHARS:MAX_ANSWER_CHARS + 80],
-                        "reason": f"answer of {len(text)} characters: parsed up to {MAX_ANSWER_CHARS}"})
+        dropped.append(
+            {
+                "item": text[MAX_ANSWER_CHARS : MAX_ANSWER_CHARS + 80],
+                "reason": f"answer of {len(text)} characters: parsed up to {MAX_ANSWER_CHARS}",
+            }
+        )
         text = text[:MAX_ANSWER_CHARS]
     text = _clean(text)
 

@@ -37,8 +37,14 @@ import urllib.request
 from typing import ClassVar
 
 from nsjax.reasoning.extractors import llm_common as lc
-from nsjax.reasoning.extractors.llm_base import (CompletionError, LLMExtractor, LLMSettings, message_text, require,
-                                                  shared_settings)
+from nsjax.reasoning.extractors.llm_base import (
+    CompletionError,
+    LLMExtractor,
+    LLMSettings,
+    message_text,
+    require,
+    shared_settings,
+)
 
 SERVERS = ("openai", "ollama", "vllm", "vllm_legacy", "llamacpp", "llama_cpp_python")
 CONSTRAINTS = ("json_schema", "grammar", "none")
@@ -143,7 +149,7 @@ def http_json(url: str, body: dict | None, *, timeout_s: float, headers: dict | 
         if isinstance(reason, ConnectionRefusedError):
             raise ServerError(f"connection refused: {url}", retryable=True) from None
         raise ServerError(f"cannot reach {url}: {reason}", retryable=True) from None
-    except (TimeoutError, socket.timeout):
+    except TimeoutError:
         raise ServerError(f"timeout after {timeout_s} s: {url}", retryable=True) from None
     except (ConnectionError, OSError) as e:  # reset or closed mid-answer
         raise ServerError(f"connection failed: {url}: {e}", retryable=True) from None
@@ -196,7 +202,7 @@ class OpenAISettings(LLMSettings):
         require(self.backoff_s >= 0, self.key("backoff_s"), ">= 0", self.backoff_s)
 
     @classmethod
-    def from_config(cls, llm) -> "OpenAISettings":
+    def from_config(cls, llm) -> OpenAISettings:
         """From the `llm` config section (`llm_config.get_llm_section()`)."""
         o = llm.openai
         return cls(
@@ -234,7 +240,7 @@ class OpenAIExtractor(LLMExtractor):
         self._failures, self._open_until, self._last_error = 0, 0.0, ""
 
     @classmethod
-    def from_config(cls, llm) -> "OpenAIExtractor":
+    def from_config(cls, llm) -> OpenAIExtractor:
         """From the `llm` config section (`llm_config.get_llm_section()`)."""
         return cls(OpenAISettings.from_config(llm))
 
@@ -280,7 +286,9 @@ class OpenAIExtractor(LLMExtractor):
         if self._resolved_model:
             return self._resolved_model
         answer = self._with_retries(
-            lambda: http_json(f"{self.settings.base_url}/models", None, timeout_s=self.settings.timeout_s, headers=self._headers()),
+            lambda: http_json(
+                f"{self.settings.base_url}/models", None, timeout_s=self.settings.timeout_s, headers=self._headers()
+            ),
             attempts,
         )
         try:
@@ -303,13 +311,20 @@ class OpenAIExtractor(LLMExtractor):
     # -- the interface ----------------------------------------------------
 
     def frame_meta(self, messages: list[dict]) -> dict:
-        return {"server": self.settings.server, "constraint": self.constraint, "base_url": self.settings.base_url, "attempts": []}
+        return {
+            "server": self.settings.server,
+            "constraint": self.constraint,
+            "base_url": self.settings.base_url,
+            "attempts": [],
+        }
 
     def _breaker_open(self) -> str | None:
         """Why the circuit is open (no request is sent), or None."""
         if time.monotonic() < self._open_until:
-            return (f"circuit open: {self._failures} frames in a row failed (last: {self._last_error}); the server "
-                    f"is tried again in {self._open_until - time.monotonic():.0f} s")
+            return (
+                f"circuit open: {self._failures} frames in a row failed (last: {self._last_error}); the server "
+                f"is tried again in {self._open_until - time.monotonic():.0f} s"
+            )
         return None
 
     def _record(self, error: str | None) -> None:
@@ -322,9 +337,13 @@ class OpenAIExtractor(LLMExtractor):
         if self._failures >= BREAKER_FAILURES:
             self._open_until = time.monotonic() + BREAKER_COOLDOWN_S
             if self._failures == BREAKER_FAILURES:
-                print(f"nsjax: LLM server {self.settings.base_url} failed {self._failures} frames in a row ({self._last_error}); "
-                      f"frames fall back to the fallback extractor without calling it for {BREAKER_COOLDOWN_S:.0f} s "
-                      "at a time", file=sys.stderr, flush=True)
+                print(
+                    f"nsjax: LLM server {self.settings.base_url} failed {self._failures} frames in a row ({self._last_error}); "
+                    f"frames fall back to the fallback extractor without calling it for {BREAKER_COOLDOWN_S:.0f} s "
+                    "at a time",
+                    file=sys.stderr,
+                    flush=True,
+                )
 
     def complete(self, messages: list[dict], meta: dict) -> tuple[str, dict]:
         attempts = meta["attempts"]
@@ -347,7 +366,12 @@ class OpenAIExtractor(LLMExtractor):
             params["conditions"] = lc.conditions_digest(self.conditions)
             meta.update(model=model, prompt_hash=lc.prompt_hash(messages, self.constraint, model, params))
             answer = self._with_retries(
-                lambda: http_json(f"{self.settings.base_url}/chat/completions", body, timeout_s=self.settings.timeout_s, headers=self._headers()),
+                lambda: http_json(
+                    f"{self.settings.base_url}/chat/completions",
+                    body,
+                    timeout_s=self.settings.timeout_s,
+                    headers=self._headers(),
+                ),
                 attempts,
             )
             return message_text(answer), answer
@@ -365,5 +389,3 @@ def parse_extra_body(text: str) -> dict:
     if not isinstance(value, dict):
         raise lc.LLMConfigError("llm.openai.extra_body_json must be a JSON object")
     return value
-
-

@@ -46,7 +46,7 @@ def _scalar(facts_text: str, name: str):
     key = name + "("
     for line in facts_text.splitlines():
         if line.startswith(key):
-            v = line[len(key):-2]
+            v = line[len(key) : -2]
             return int(v) if v.lstrip("-").isdigit() else v
     return None
 
@@ -75,14 +75,15 @@ def template_rules(scene: dict, facts_text: str) -> list[str]:
     if command == "straight":  # a lane that turns is driven as the turn (axioms: lane_turn)
         route = next((f"turn_{side}" for side in ("left", "right") if f"path_bends({side})." in facts_text), route)
     when = f"command({command}), "
-    entering = {int(line[len("entering_path("):-2]) for line in flags if line.startswith("entering_path(")}
+    entering = {int(line[len("entering_path(") : -2]) for line in flags if line.startswith("entering_path(")}
     rules = []
     for cat in ("pedestrian", "cyclist"):
         # a moving VRU crossing into the corridor ahead (entering: it is there while the ego arrives, within
         # the ego's stopping distance or 3 s of driving): slow down, on the route
         if any(o[1] == cat and o[5] == "moving" and o[0] in entering for o in objs):
-            rules.append(f"suggestion({route}, slow, safety) :- {when}entering_path(I), "
-                         f"object(I, {cat}, _, _, _, _, moving, _).")
+            rules.append(
+                f"suggestion({route}, slow, safety) :- {when}entering_path(I), object(I, {cat}, _, _, _, _, moving, _)."
+            )
     lead_obj = next((o for o in objs if o[0] == lead), None)
     if lead_obj is not None:
         # a lead moving at under half the ego's speed is worth passing when a lane beside is free
@@ -90,20 +91,26 @@ def template_rules(scene: dict, facts_text: str) -> list[str]:
             slower = _bucket(ego_v - 2, SLOWER_LEVELS)  # m/s: the lead is ~2+ m/s slower than the ego
             for side in ("left", "right"):
                 if f"{side}_lane_free." in flags:
-                    rules.append(f"suggestion(change_lane_{side}, normal, efficiency) :- lead(I), "
-                                 f"object(I, vehicle, _, V, _, _, moving, _), V < {slower}, {side}_lane_free.")
+                    rules.append(
+                        f"suggestion(change_lane_{side}, normal, efficiency) :- lead(I), "
+                        f"object(I, vehicle, _, V, _, _, moving, _), V < {slower}, {side}_lane_free."
+                    )
                     break
         if lead_obj[5] == "stopped" and lead_obj[1] == "vehicle" and lead_obj[2] < 40:
             # a queue ahead beyond the stopping distance: approach it at `slow` (the axioms take over nearer)
-            rules.append(f"suggestion({route}, slow, efficiency) :- {when}lead(I), "
-                         "object(I, vehicle, _, _, _, _, stopped, _), not current_speed(zero).")
+            rules.append(
+                f"suggestion({route}, slow, efficiency) :- {when}lead(I), "
+                "object(I, vehicle, _, _, _, _, stopped, _), not current_speed(zero)."
+            )
         if "headway(" in facts_text:  # stated only while the ego closes in on its lead
             rules.append(f"suggestion({route}, slow, safety) :- {when}lead(I), headway(H), H < 20.")
     if command in ("left", "right"):
         for cat in ("vehicle", "cyclist", "pedestrian"):
             if any(o[1] == cat and o[5] == "moving" and o[2] < 20 and o[0] in entering for o in objs):
-                rules.append(f"suggestion(turn_{command}, creep, safety) :- command({command}), "
-                             f"entering_path(I), object(I, {cat}, _, _, _, _, moving, _).")
+                rules.append(
+                    f"suggestion(turn_{command}, creep, safety) :- command({command}), "
+                    f"entering_path(I), object(I, {cat}, _, _, _, _, moving, _)."
+                )
     generic = [
         "suggestion(keep_lane, normal, efficiency) :- command(straight), not lead(_), not entering_path(_), "
         "not current_speed(zero).",
@@ -128,11 +135,15 @@ class TemplateExtractor:
         self.config = config
 
     @classmethod
-    def from_config(cls, config) -> "TemplateExtractor":
+    def from_config(cls, config) -> TemplateExtractor:
         return cls(config)
 
     def extract(self, scene: dict, facts: str) -> Extraction:
         t0 = time.perf_counter()
         rules = template_rules(scene, facts)
-        return Extraction(rules=rules, source="template", elapsed_ms=(time.perf_counter() - t0) * 1e3,
-                          meta={"model": TEMPLATE_VERSION})
+        return Extraction(
+            rules=rules,
+            source="template",
+            elapsed_ms=(time.perf_counter() - t0) * 1e3,
+            meta={"model": TEMPLATE_VERSION},
+        )

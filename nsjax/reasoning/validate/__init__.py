@@ -19,7 +19,7 @@ the entry point; docs/guarantees.md states what it guarantees.
 """
 
 from nsjax.reasoning.validate.compile import (
-    _SIGNATURES,
+    _SIGNATURES,  # noqa: F401
     CAUTIOUS_SPEEDS,
     LANE_CHANGES,
     Rule,
@@ -29,9 +29,18 @@ from nsjax.reasoning.validate.compile import (
     validate_rules,
 )
 from nsjax.reasoning.validate.scan import split_statements
-from nsjax.reasoning.validate.whitelist import _PARSED, RuleError
+from nsjax.reasoning.validate.whitelist import _PARSED, RuleError  # noqa: F401
 
 # _PARSED (the parse memo a benchmark clears) and _SIGNATURES (checked against the fact predicates by a test)
 # are the same objects as in their modules.
-__all__ = ["CAUTIOUS_SPEEDS", "LANE_CHANGES", "Rule", "RuleError", "Validation", "is_cautious", "parse_rule",
-           "split_statements", "validate_rules"]
+__all__ = [
+    "CAUTIOUS_SPEEDS",
+    "LANE_CHANGES",
+    "Rule",
+    "RuleError",
+    "Validation",
+    "is_cautious",
+    "parse_rule",
+    "split_statements",
+    "validate_rules",
+]

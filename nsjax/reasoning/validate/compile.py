@@ -89,8 +89,6 @@ _SIGNATURES = {
 assert set(_SIGNATURES) == set(F.FACT_PREDICATES)
 
 
-
-
 @dataclasses.dataclass(frozen=True)
 class Rule:
     """An accepted rule.
@@ -131,7 +129,6 @@ class Validation:
 
     def compiled(self) -> tuple:
         return tuple(r.compiled() for r in self.rules)
-
 
 
 def parse_rule(text: str, config) -> tuple[str, str, str, str, str]:
@@ -244,7 +241,7 @@ def _narrow(lits, var_size) -> None:
 def _compile_body(lits, dom, config) -> str:
     ren = lambda name: "U" + name  # user variables can never equal the axioms' or the engine's names
     lits = _singletons_to_anonymous(lits)
-    bound, positive_vars, parts = set(), {}, []
+    bound, parts = set(), []
     n_objects, fresh = 0, 0
     var_size: dict[str, int] = {}
 
@@ -338,12 +335,14 @@ def _compile_body(lits, dom, config) -> str:
             parts.append(f"not {name}({','.join(terms)})" if terms else f"not {name}")
     _narrow(lits, var_size)
     estimate = 1
-    for var, size in var_size.items():
+    for size in var_size.values():
         estimate *= size
     estimate *= int(config.max_objects) ** fresh
     if estimate > int(config.max_ground_estimate):
-        raise RuleError(f"about {estimate} ground instances, over the cap of {int(config.max_ground_estimate)}: "
-                        "use fewer free variables or fewer object literals")
+        raise RuleError(
+            f"about {estimate} ground instances, over the cap of {int(config.max_ground_estimate)}: "
+            "use fewer free variables or fewer object literals"
+        )
     return ", ".join(parts)
 
 
@@ -363,8 +362,9 @@ def validate_rules(rules, config, *, source: str = "rules", start: int = 1) -> V
     total = sum(len(t) for t in texts if isinstance(t, str))
     if total > text_cap:
         reason = f"{total} characters of rules, over the cap of {text_cap} (reasoning.max_rule_text_chars)"
-        return Validation(rules=[], rejected=[{"rule": f"<{len(texts)} text(s), {total} characters>", "reason": reason}],
-                          demoted=[])
+        return Validation(
+            rules=[], rejected=[{"rule": f"<{len(texts)} text(s), {total} characters>", "reason": reason}], demoted=[]
+        )
     statements = []
     for t in texts:
         if not isinstance(t, str):
@@ -374,8 +374,13 @@ def validate_rules(rules, config, *, source: str = "rules", start: int = 1) -> V
     accepted, rejected, demoted, seen = [], [], [], set()
     for i, (text, early) in enumerate(statements):
         if i >= statement_cap:
-            rejected.append({"rule": text[:80], "reason": f"and {len(statements) - i} more statements, not examined: "
-                             f"over the cap of {statement_cap} statements per frame (reasoning.max_statements)"})
+            rejected.append(
+                {
+                    "rule": text[:80],
+                    "reason": f"and {len(statements) - i} more statements, not examined: "
+                    f"over the cap of {statement_cap} statements per frame (reasoning.max_statements)",
+                }
+            )
             break
         if early:
             rejected.append({"rule": text, "reason": early})
@@ -393,10 +398,24 @@ def validate_rules(rules, config, *, source: str = "rules", start: int = 1) -> V
             rejected.append({"rule": text, "reason": "duplicate of an accepted rule"})
             continue
         seen.add(key)
-        rule = Rule(text=text, rule_id=f"r{start + len(accepted)}", action=action, speed=speed, tier=tier,
-                    claimed=claimed, body=body, source=source)
+        rule = Rule(
+            text=text,
+            rule_id=f"r{start + len(accepted)}",
+            action=action,
+            speed=speed,
+            tier=tier,
+            claimed=claimed,
+            body=body,
+            source=source,
+        )
         accepted.append(rule)
         if tier != claimed:
-            demoted.append({"rule": text, "claimed": claimed, "type": tier,
-                            "reason": f"a rule typed {claimed} must be cautious; {action} at {speed} is not"})
+            demoted.append(
+                {
+                    "rule": text,
+                    "claimed": claimed,
+                    "type": tier,
+                    "reason": f"a rule typed {claimed} must be cautious; {action} at {speed} is not",
+                }
+            )
     return Validation(rules=accepted, rejected=rejected, demoted=demoted)

@@ -48,18 +48,20 @@ def scan(text: str) -> list[tuple[str, str | None]]:
             buf.append(text[pos:])
             break
         tok = m.group(0)
-        buf.append(text[pos:m.start()])
+        buf.append(text[pos : m.start()])
         if tok == '"':
             e = _STRING_END.match(text, m.end())
             end = e.end() if e else n if (nl := text.find("\n", m.end())) < 0 else nl  # unterminated: Clingo says so
-            buf.append(text[m.start():end])
+            buf.append(text[m.start() : end])
             pos = end
         elif tok == "%*":
             close = text.find("*%", m.end())
             if close < 0:
                 flush()
                 line = text.count("\n", 0, m.start()) + 1
-                out.append((text[m.start():m.start() + 40], f"unterminated block comment: '%*' on line {line} has no '*%'"))
+                out.append(
+                    (text[m.start() : m.start() + 40], f"unterminated block comment: '%*' on line {line} has no '*%'")
+                )
                 return out
             buf.append(" ")
             pos = close + 2
@@ -74,7 +76,7 @@ def scan(text: str) -> list[tuple[str, str | None]]:
             flush()
             e = _SCRIPT_END.search(text, m.end())
             end = e.end() if e else n
-            out.append((text[m.start():end].strip(), None))
+            out.append((text[m.start() : end].strip(), None))
             pos = end
         else:  # '.': the end of a statement (weak-constraint / heuristic weights belong to it)
             end = m.end()
@@ -82,7 +84,7 @@ def scan(text: str) -> list[tuple[str, str | None]]:
             if w:
                 close = text.find("]", w.end())
                 end = n if close < 0 else close + 1
-            buf.append(text[m.start():end])
+            buf.append(text[m.start() : end])
             flush()
             pos = end
     flush()

@@ -75,12 +75,21 @@ _STATEMENT_REASONS = {  # clingo.ast statement type -> why it is refused
     "TheoryDefinition": _DIRECTIVE_REASONS["#theory"],
 }
 # clingo.ast stores operators and signs as plain ints: compare with the enums' values.
-_AGGREGATE_NAMES = {cast.AggregateFunction.Count: "#count", cast.AggregateFunction.Sum: "#sum",
-                    cast.AggregateFunction.SumPlus: "#sum+", cast.AggregateFunction.Min: "#min",
-                    cast.AggregateFunction.Max: "#max"}
-_COMPARISONS = {cast.ComparisonOperator.LessThan: "<", cast.ComparisonOperator.LessEqual: "<=",
-                cast.ComparisonOperator.GreaterThan: ">", cast.ComparisonOperator.GreaterEqual: ">=",
-                cast.ComparisonOperator.Equal: "=", cast.ComparisonOperator.NotEqual: "!="}
+_AGGREGATE_NAMES = {
+    cast.AggregateFunction.Count: "#count",
+    cast.AggregateFunction.Sum: "#sum",
+    cast.AggregateFunction.SumPlus: "#sum+",
+    cast.AggregateFunction.Min: "#min",
+    cast.AggregateFunction.Max: "#max",
+}
+_COMPARISONS = {
+    cast.ComparisonOperator.LessThan: "<",
+    cast.ComparisonOperator.LessEqual: "<=",
+    cast.ComparisonOperator.GreaterThan: ">",
+    cast.ComparisonOperator.GreaterEqual: ">=",
+    cast.ComparisonOperator.Equal: "=",
+    cast.ComparisonOperator.NotEqual: "!=",
+}
 _ARITHMETIC = {cast.BinaryOperator.Plus: "+", cast.BinaryOperator.Minus: "-", cast.BinaryOperator.Multiplication: "*"}
 
 
@@ -95,7 +104,7 @@ def _clingo_reason(messages: list[str]) -> str:
     first = messages[0].strip().splitlines()[0]
     m = _CLINGO_MESSAGE.match(first)
     where = f" (column {m.group(2)})" if m else ""
-    return f"Clingo cannot parse it: {first[m.end():] if m else first}{where}"
+    return f"Clingo cannot parse it: {first[m.end() :] if m else first}{where}"
 
 
 def _symbol_term(sym: clingo.Symbol):
@@ -134,8 +143,12 @@ def _simple_term(t):
         return _symbol_term(t.symbol)
     if kind == "Function" and not t.arguments and not t.external and t.name:
         return ("id", t.name)
-    if (kind == "UnaryOperation" and t.operator_type == cast.UnaryOperator.Minus and _type(t.argument) == "SymbolicTerm"
-            and t.argument.symbol.type == clingo.SymbolType.Number):
+    if (
+        kind == "UnaryOperation"
+        and t.operator_type == cast.UnaryOperator.Minus
+        and _type(t.argument) == "SymbolicTerm"
+        and t.argument.symbol.type == clingo.SymbolType.Number
+    ):
         return ("num", -t.argument.symbol.number)
     _refuse_term(t, "as an argument")
 
@@ -222,7 +235,9 @@ def _head(head) -> tuple[str, list]:
     if kind != "Literal":
         raise RuleError(f"a {kind} head is not allowed")
     if _type(head.atom) == "BooleanConstant":
-        raise RuleError("integrity constraints (rules without a head) are not allowed: they can make a frame unsatisfiable")
+        raise RuleError(
+            "integrity constraints (rules without a head) are not allowed: they can make a frame unsatisfiable"
+        )
     if head.sign != cast.Sign.NoSign or _type(head.atom) != "SymbolicAtom":
         raise RuleError("head must be suggestion(Action, Speed, Type)")
     return _atom(head.atom, "in the head")
