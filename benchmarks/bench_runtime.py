@@ -78,18 +78,21 @@ def _child(huge: bool, calls: int) -> dict:
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
-def _alternate(on, off, rounds: int) -> tuple[list, list]:
-    """`on()` and `off()` results in rounds of (on, off), so both see the same drift of the machine's load."""
-    ons, offs = [], []
+def _alternate(on, off, rounds: int) -> tuple[list, list, tuple]:
+    """`on()` and `off()` results in rounds of (on, off), so both see the same drift of the machine's load, and
+    the 1-minute load average before and after."""
+    ons, offs, before = [], [], os.getloadavg()[0]
     for _ in range(rounds):
         ons.append(on())
         offs.append(off())
-    return ons, offs
+    return ons, offs, (before, os.getloadavg()[0])
 
 
-def _knob_row(knob: str, value: float, unit: str, *, a: str, b: str, loads: tuple, **detail) -> dict:
+def _knob_row(knob: str, value: float, unit: str, *, a: str, b: str, loads: tuple, name: str | None = None,
+              **detail) -> dict:  # fmt: skip
+    """A row of knob `knob` (named `runtime_<knob>_on_vs_off` unless `name` is given)."""
     return C.row(
-        f"runtime_{knob}_on_vs_off",
+        name or f"runtime_{knob}_on_vs_off",
         value,
         unit,
         a=a,
@@ -101,9 +104,16 @@ def _knob_row(knob: str, value: float, unit: str, *, a: str, b: str, loads: tupl
     )
 
 
+def _seconds_row(knob: str, on, off, rounds: int, *, a: str, b: str, **detail) -> dict:
+    """The row of a knob whose `on()` / `off()` return seconds (fewer is better): off / on of their medians."""
+    ons, offs, loads = _alternate(on, off, rounds)
+    on_s, off_s = float(np.median(ons)), float(np.median(offs))
+    return _knob_row(knob, off_s / on_s, "x", a=a, b=b, a_value=off_s, b_value=on_s, unit_ab="s", loads=loads,
+                     seconds_on=ons, seconds_off=offs, **detail)  # fmt: skip
+
+
 def huge_pages(rounds: int, calls: int) -> dict:
-    load = os.getloadavg()[0]
-    ons, offs = _alternate(lambda: _child(True, calls), lambda: _child(False, calls), rounds)
+    ons, offs, loads = _alternate(lambda: _child(True, calls), lambda: _child(False, calls), rounds)
     on_ms, off_ms = (float(np.median([r["ms_per_call"] for r in rs])) for rs in (ons, offs))
     return _knob_row(
         "huge_pages",
@@ -114,7 +124,7 @@ def huge_pages(rounds: int, calls: int) -> dict:
         a_value=off_ms,
         b_value=on_ms,
         unit_ab="ms",
-        loads=(load, os.getloadavg()[0]),
+        loads=loads,
         temporary_mb=TEMP_MB,
         faults_per_call_on=float(np.median([r["faults_per_call"] for r in ons])),
         faults_per_call_off=float(np.median([r["faults_per_call"] for r in offs])),
@@ -133,8 +143,7 @@ def init_compile(config, rounds: int) -> dict:
         lowered.compile(compiler_options=options)
         return time.perf_counter() - wall, time.process_time() - cpu
 
-    load = os.getloadavg()[0]
-    ons, offs = _alternate(lambda: compile_with(tuning.INIT_LEVEL_1), lambda: compile_with(None), rounds)
+    ons, offs, loads = _alternate(lambda: compile_with(tuning.INIT_LEVEL_1), lambda: compile_with(None), rounds)
     on_s, off_s = float(np.median([w for w, _ in ons])), float(np.median([w for w, _ in offs]))
     return _knob_row(
         "init_compile_level_1",
@@ -145,7 +154,7 @@ def init_compile(config, rounds: int) -> dict:
         a_value=off_s,
         b_value=on_s,
         unit_ab="s",
-        loads=(load, os.getloadavg()[0]),
+        loads=loads,
         cpu_s_on=[c for _, c in ons],
         cpu_s_off=[c for _, c in offs],
         wall_s_on=[w for w, _ in ons],
@@ -156,8 +165,7 @@ def init_compile(config, rounds: int) -> dict:
 def scheduler(seq, conc, *, rounds: int, steps: int) -> dict:
     import bench_train
 
-    load = os.getloadavg()[0]
-    ons, offs = _alternate(lambda: seq.run(steps), lambda: conc.run(steps), rounds)
+    ons, offs, loads = _alternate(lambda: seq.run(steps), lambda: conc.run(steps), rounds)
     on_rate, off_rate = seq.rate(ons, steps)["samples_per_s"], conc.rate(offs, steps)["samples_per_s"]
     return _knob_row(
         "sequential_scheduler",
@@ -168,7 +176,7 @@ def scheduler(seq, conc, *, rounds: int, steps: int) -> dict:
         a_value=on_rate,
         b_value=off_rate,
         unit_ab="samples/s",
-        loads=(load, os.getloadavg()[0]),
+        loads=loads,
         steps_per_block=steps,
         options=bench_train.step_compiler_options(),
     )
@@ -202,15 +210,13 @@ def _fed_steps(trainer, config, prepared, read_options: dict, steps: int) -> tup
 def read_ahead(trainer, config, prepared, *, rounds: int, steps: int) -> list[dict]:
     from nsjax.runtime import tuning
 
-    load = os.getloadavg()[0]
-    ons, offs = _alternate(
+    ons, offs, loads = _alternate(
         lambda: _fed_steps(trainer, config, prepared, tuning.SMALL_READ_AHEAD, steps),
         lambda: _fed_steps(trainer, config, prepared, {}, steps),
         rounds,
     )
     on_rate, off_rate = float(np.median([r for r, _ in ons])), float(np.median([r for r, _ in offs]))
     on_mb, off_mb = float(np.median([m for _, m in ons])), float(np.median([m for _, m in offs]))
-    loads = (load, os.getloadavg()[0])
     return [
         _knob_row(
             "small_read_ahead",
@@ -225,18 +231,17 @@ def read_ahead(trainer, config, prepared, *, rounds: int, steps: int) -> list[di
             steps=steps,
             options=tuning.SMALL_READ_AHEAD,
         ),
-        C.row(
-            "runtime_small_read_ahead_memory_off_vs_on",
+        _knob_row(
+            "small_read_ahead",
             off_mb / max(on_mb, 1.0),
             "x",
+            name="runtime_small_read_ahead_memory_off_vs_on",
             a="MB of resident memory added while feeding the steps, grain's default read-ahead (off)",
             b="the same with 2 threads, 8 batches ahead (on; at least 1 MB counted)",
             a_value=off_mb,
             b_value=on_mb,
             unit_ab="MB",
-            knob="runtime.small_read_ahead",
-            load_average_1m=list(loads),
-            timing="alternating on, off, on, off",
+            loads=loads,
             steps=steps,
         ),
     ]
@@ -270,21 +275,13 @@ def _prepare(niced: bool) -> float:
 
 
 def nice_background(rounds: int) -> dict:
-    load = os.getloadavg()[0]
-    ons, offs = _alternate(lambda: _prepare(True), lambda: _prepare(False), rounds)
-    on_s, off_s = float(np.median(ons)), float(np.median(offs))
-    return _knob_row(
+    return _seconds_row(
         "nice_background_split",
-        off_s / on_s,
-        "x",
+        lambda: _prepare(True),
+        lambda: _prepare(False),
+        rounds,
         a="s until the train store exists, validation split at the caller's priority (off)",
         b="the validation split's process at niceness 19 (on)",
-        a_value=off_s,
-        b_value=on_s,
-        unit_ab="s",
-        loads=(load, os.getloadavg()[0]),
-        seconds_on=ons,
-        seconds_off=offs,
         note="other sessions' processes outrank a niced one too",
     )
 
@@ -300,21 +297,13 @@ def _train(ahead: bool) -> float:
 
 
 def compile_ahead(rounds: int) -> dict:
-    load = os.getloadavg()[0]
-    ons, offs = _alternate(lambda: _train(True), lambda: _train(False), rounds)
-    on_s, off_s = float(np.median(ons)), float(np.median(offs))
-    return _knob_row(
+    return _seconds_row(
         "compile_ahead",
-        off_s / on_s,
-        "x",
+        lambda: _train(True),
+        lambda: _train(False),
+        rounds,
         a="s of inputs + model, compiling in turn (off)",
         b="compiling the initialisation and first step beside the inputs (on)",
-        a_value=off_s,
-        b_value=on_s,
-        unit_ab="s",
-        loads=(load, os.getloadavg()[0]),
-        seconds_on=ons,
-        seconds_off=offs,
     )
 
 
