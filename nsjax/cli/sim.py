@@ -88,14 +88,7 @@ SHORT = {
 def score_table(report: dict) -> list[str]:
     """The per-scene sub-scores and their means as a plain-text table (the lines `nsjax sim` prints)."""
     fmt = lambda v: "  n/a" if v is None else f"{v:5.3f}"  # noqa: E731
-    keys = (
-        "score",
-        "no_at_fault_collision",
-        "drivable_area_compliance",
-        "ego_progress",
-        "time_to_collision",
-        "comfort",
-    )
+    keys = tuple(SHORT)
     lines = [f"{'scene':<34} " + " ".join(f"{SHORT[k]:>5}" for k in keys) + "  first at-fault contact"]
     for e in report["per_scene"]:
         hit = e.get("first_at_fault_collision_s")
@@ -169,8 +162,7 @@ def run(args: argparse.Namespace) -> int:
     report = results.sim_report(scenes, rollouts, policy=args.policy, store=str(args.store), reactive=args.reactive,
                                 polygons_given=bool(polygons), perception=perception.describe() if perception else None,
                                 wall_seconds=wall)  # fmt: skip
-    summary = report.to_json()
-    for line in score_table(summary):
+    for line in score_table(report.scores):
         print("  " + line)
     print(
         f"  {report.simulated_scene_seconds:.1f} scene-seconds in {wall:.1f} s wall ({report.realtime_factor} x real time)"
