@@ -39,7 +39,6 @@ def resolve_sample(store, sample: str) -> int:
 
 def explain_sample(config, workdir, *, store_dir, decisions_dir, sample: str, out_dir) -> dict:
     """Explains one frame; returns {"explanation", "json", "png"}."""
-    import numpy as np
 
     from nsjax.data import store as store_lib
     from nsjax.evaluate import explain, run as run_lib
@@ -55,11 +54,7 @@ def explain_sample(config, workdir, *, store_dir, decisions_dir, sample: str, ou
     trace = traces.get(token) if traces is not None else None
     if trace is None or trace.get("facts") is None:
         trace = Reasoner(config.reasoning, config.inputs.extractor).decide(scene_from_sample(frame)).trace
-    one = None
-    if bool(decision.valid[0]):
-        one = type(decision)(
-            *(np.asarray(x)[0] for x in (decision.action, decision.speed, decision.tier, decision.valid))
-        )
+    one = explain.decision_at(decision, 0)
     planner, step = checkpoint.load_planner(config, workdir)
     ex, plan = explain.explain_frame(
         planner,

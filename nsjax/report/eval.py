@@ -289,11 +289,7 @@ def explain_frames(config, workdir, store, decisions_dir, indices: list[int], ou
         if trace is None or trace.get("facts") is None:
             reasoner = reasoner or Reasoner(config.reasoning, config.inputs.extractor)
             trace = reasoner.decide(scene_from_sample(frame)).trace
-        one = None
-        if bool(decisions.valid[j]):
-            one = type(decisions)(
-                *(np.asarray(x)[j] for x in (decisions.action, decisions.speed, decisions.tier, decisions.valid))
-            )
+        one = explain.decision_at(decisions, j)
         ex, plan = explain.explain_frame(
             planner,
             frame,

@@ -24,6 +24,7 @@ else is copied under `provenance`.
 
 from nsjax.evaluate.explain.build import (
     build_explanation,
+    decision_at,
     decision_embedding_outputs,
     decision_from_trace,
     explain_frame,
@@ -46,6 +47,7 @@ __all__ = [
     "TRACE_FIELDS",
     "ExplanationError",
     "build_explanation",
+    "decision_at",
     "decision_embedding_outputs",
     "decision_from_trace",
     "describe",

@@ -281,6 +281,16 @@ def decision_from_trace(trace: dict) -> types.Decision:
     )
 
 
+def decision_at(decisions: types.Decision, j: int) -> types.Decision | None:
+    """Frame j's Decision (no batch dims) of `decisions` (N,), None where it has none (`explain_frame` then
+    explains the trace's winner)."""
+    if not bool(decisions.valid[j]):
+        return None
+    return types.Decision(
+        *(np.asarray(x)[j] for x in (decisions.action, decisions.speed, decisions.tier, decisions.valid))
+    )
+
+
 def explain_frame(
     planner,
     sample: types.Sample,
