@@ -44,7 +44,7 @@ LAYERS = [
 ]
 RANK = {part: rank for rank, parts in enumerate(LAYERS) for part in parts}
 # Parts above train that restore a planner from a workdir (`nsjax.workdir.checkpoint`) and must not import train.
-WORKDIR_READERS = {"evaluate", "sim"}
+WORKDIR_READERS = {"evaluate", "sim", "report"}
 
 
 def _part(module: str) -> str:

@@ -27,7 +27,7 @@ from nsjax.evaluate.run import horizons as plan_horizons
 from nsjax.evaluate.scoring import load_decisions
 from nsjax.reasoning import Reasoner, scene_from_sample
 from nsjax.report import html as H
-from nsjax.train import checkpoint
+from nsjax.workdir import checkpoint
 
 PAGE = "index.html"
 HORIZONS = ("1s", "2s", "3s", "avg")
