@@ -21,7 +21,7 @@ import numpy as np
 from nsjax import types, vocab
 from nsjax.errors import UserError
 from nsjax.evaluate import predict
-from nsjax.reasoning import Reasoner, scene_from_sample
+from nsjax.reasoning import Reasoner, facts as facts_lib, scene_from_sample
 from nsjax.sim import pdm, sample as sample_lib
 from nsjax.workdir import checkpoint as checkpoint_lib
 
@@ -97,12 +97,17 @@ class Planner(pdm.CheckMemory):
 
     def __init__(self, model, config, *, checked: bool = True):
         super().__init__()
+        self.past_speeds: dict = {}  # scene token -> the speed classes of its decisions so far
         self.model = model
         self.forward = predict.make_forward(model)
         self.decides = bool(config.model.use_asp)
         self.reasoner = Reasoner(config.reasoning, config.inputs.extractor)
         self.checked = checked
         self.name = "planner" if checked else "planner-unchecked"
+
+    def start(self, scenes) -> None:
+        super().start(scenes)
+        self.past_speeds = {}
 
     @classmethod
     def from_workdir(cls, config, workdir, store_shapes: dict, *, checked: bool = True) -> Planner:
@@ -130,6 +135,21 @@ class Planner(pdm.CheckMemory):
             return max(current, 0.0)
         return 0.0 if speed == "zero" else float(self.reasoner.config[f"speed_{speed}"])
 
+    def moves_off(self, d, current: float, past: tuple = ()) -> bool:
+        """Whether decision `d` moves a crawling ego off, after the scene's earlier decided speed classes `past`.
+
+        The engine keeps a crawling ego's speed where nothing asks it to change: it drives off when the driver
+        does (A8, A9). In closed loop the ego is the driver, so where `d` keeps the `current` speed on a free
+        road (an efficiency decision: cruise, the turns) a rolling ego (`creep`) moves off, and a standing one
+        (`zero`) does where the engine stopped it earlier and has released it (a standing start is the
+        driver's wait for what the scene does not show: a signal); never in the step right after a stop (a
+        stop for crossing traffic is released and renewed as it approaches). The check then aims at `slow`,
+        and the engine's own A11 (departing) takes the ego a class up from there."""
+        if d.speed != "current" or d.tier != "efficiency" or (past and past[-1] == "zero"):
+            return False
+        crawl = facts_lib.speed_class(current, self.reasoner.config)
+        return crawl == "creep" or (crawl == "zero" and "zero" in past)
+
     def side_offsets(self, action: str) -> tuple:
         """m (left +) the lateral offsets of the check's IDM proposals under the decided action: a nudge moves
         to its side, so its proposals shift that way by a quarter, half, three quarters and all of `evade_max`
@@ -138,16 +158,20 @@ class Planner(pdm.CheckMemory):
             return SIDE_FREE_OFFSETS
         return tuple(NUDGES[action] * float(self.reasoner.config["evade_max"]) * k / 4 for k in (1, 2, 3, 4))
 
-    def proposal_speeds(self, d, current: float) -> list:
+    def proposal_speeds(self, d, current: float, *, moving_off: bool = False) -> list:
         """m/s the check's IDM proposals aim at under decision `d`: fractions of its target speed, down to a stop
-        (`pdm.SPEED_FRACTIONS`), or only a little below it under an emergency evasion (`EVADE_FRACTIONS`)."""
+        (`pdm.SPEED_FRACTIONS`), or only a little below it under an emergency evasion (`EVADE_FRACTIONS`); at
+        least `slow`'s where the ego moves off (`moves_off`)."""
         fractions = EVADE_FRACTIONS if (d.tier == "emergency" and d.action in NUDGES) else pdm.SPEED_FRACTIONS
-        return [f * self.target_speed(d.speed, current) for f in fractions]
+        target = self.target_speed(d.speed, current)
+        if moving_off:
+            target = max(target, self.target_speed("slow", current))
+        return [f * target for f in fractions]
 
-    def decide(self, records) -> tuple[types.Decision, list, list, list]:
-        """The engine's decision of every record, their labels, and the check's proposal speeds (m/s; None:
-        pdm's own) and lateral offsets (m); a planner trained without decisions gets an invalid placeholder, no
-        label and pdm's speeds and offsets."""
+    def decide(self, records) -> tuple[types.Decision, list, list, list, list]:
+        """The engine's decision of every record, their labels, the check's proposal speeds (m/s; None: pdm's
+        own) and lateral offsets (m), and whether each moves the ego off (`moves_off`); a planner trained
+        without decisions gets an invalid placeholder, no label, pdm's speeds and offsets and no moving off."""
         if not self.decides:
             fill = lambda kind, name: np.full(len(records), vocab.code(kind, name), np.int32)  # noqa: E731
             none = types.Decision(
@@ -156,27 +180,33 @@ class Planner(pdm.CheckMemory):
                 tier=fill("rule_type", "comfort"),
                 valid=np.zeros(len(records), bool),
             )
-            return none, [None] * len(records), [None] * len(records), [SIDE_FREE_OFFSETS] * len(records)
-        labels, codes, targets, sides = [], [], [], []
+            n = len(records)
+            return none, [None] * n, [None] * n, [SIDE_FREE_OFFSETS] * n, [False] * n
+        labels, codes, targets, sides, moving = [], [], [], [], []
         for r in records:
             d = self.reasoner.decide(scene_from_sample(r), trace_facts=False)
+            token = str(r.get("scene_token", ""))
             labels.append(decision_label(d))
             codes.append(d.codes)
-            targets.append(self.proposal_speeds(d, float(r["ego_state.speed"])))
+            past, speed = self.past_speeds.setdefault(token, []), float(r["ego_state.speed"])
+            moving.append(self.moves_off(d, speed, tuple(past)))
+            targets.append(self.proposal_speeds(d, speed, moving_off=moving[-1]))
+            past.append(d.speed)
             sides.append(self.side_offsets(d.action))
         codes = np.asarray(codes, np.int32)
         decision = types.Decision(
             action=codes[:, 0], speed=codes[:, 1], tier=codes[:, 2], valid=np.ones(len(records), bool)
         )
-        return decision, labels, targets, sides
+        return decision, labels, targets, sides, moving
 
     def plan(self, records):
-        decision, labels, targets, sides = self.decide(records)
+        decision, labels, targets, sides, moving = self.decide(records)
         plan = self.forward(sample_lib.batch_sample(records, np.arange(len(records))), decision)
         learned = np.asarray(jax.device_get(plan.chosen), np.float64)
         if not self.checked:
             return learned, labels
         plans, sources = checked_plans(records, learned, self.contexts(records), targets, sides)
+        sources = [f"{source}, moving off" if m else source for source, m in zip(sources, moving)]
         return plans, [f"{label} [{source}]" if label else f"[{source}]" for label, source in zip(labels, sources)]
 
 
