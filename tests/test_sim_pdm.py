@@ -3,12 +3,15 @@
 from __future__ import annotations
 
 import math
+from types import SimpleNamespace
 
 import jax
 import numpy as np
 import pytest
 import shapely
 
+from nsjax.reasoning.api import Decision
+from nsjax.reasoning.config import get_section
 from nsjax.sim import dynamics, loop, metrics, pdm, policies
 from tests.test_sim import mini, straight_scene  # noqa: F401  (the real mini scenes' fixture)
 
@@ -158,11 +161,6 @@ def test_checked_planner_labels_its_source_and_unchecked_is_the_raw_plan(mini, t
 
 
 def test_a_crawling_ego_moves_off_on_a_free_road_and_after_a_released_stop_only():
-    from types import SimpleNamespace
-
-    from nsjax.reasoning.api import Decision
-    from nsjax.reasoning.config import get_section
-
     planner = object.__new__(policies.Planner)  # moves_off and proposal_speeds read only the reasoning config
     planner.reasoner = SimpleNamespace(config=get_section())
     keep = lambda speed, tier: Decision(action="keep_lane", speed=speed, tier=tier, trace={})  # noqa: E731

@@ -332,6 +332,11 @@ def choose(scores: dict) -> int:
     return int(np.flatnonzero(progress <= progress.min() + PROGRESS_TIE)[0])
 
 
+def scene_key(record: dict) -> str:
+    """The key of a sample's scene in a policy's per-scene memory (`CheckMemory`, the planner's decisions)."""
+    return str(record.get("scene_token", ""))
+
+
 class CheckMemory:
     """What a checking policy keeps per scene: the drivable area (`start`, called by the loop with its scenes:
     the map's lane polygons and centre lines, as the metric's; else the sample's own lane centre lines grown
@@ -346,7 +351,7 @@ class CheckMemory:
         self.routes = {}
 
     def area(self, record: dict):
-        token = str(record.get("scene_token", ""))
+        token = scene_key(record)
         if token in self.areas:
             return self.areas[token]
         return prepared_area(world.drivable_area([record]))
@@ -355,7 +360,7 @@ class CheckMemory:
         """The check's `Context` of every record, remembering each scene's route."""
         out = []
         for r in records:
-            token = str(r.get("scene_token", ""))
+            token = scene_key(r)
             c = context(r, self.area(r), self.routes.get(token), first=token not in self.routes)
             self.routes[token] = frames.to_global(c.line, c.pose)
             out.append(c)

@@ -185,7 +185,7 @@ class Planner(pdm.CheckMemory):
         labels, codes, targets, sides, moving = [], [], [], [], []
         for r in records:
             d = self.reasoner.decide(scene_from_sample(r), trace_facts=False)
-            token = str(r.get("scene_token", ""))
+            token = pdm.scene_key(r)
             labels.append(decision_label(d))
             codes.append(d.codes)
             past, speed = self.past_speeds.setdefault(token, []), float(r["ego_state.speed"])
