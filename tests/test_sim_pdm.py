@@ -160,25 +160,32 @@ def test_checked_planner_labels_its_source_and_unchecked_is_the_raw_plan(mini, t
     assert plans.shape == (2, records[0]["future.xy"].shape[0], 2) and all("[" not in lab for lab in labels)
 
 
-def test_a_crawling_ego_moves_off_on_a_free_road_and_after_a_released_stop_only():
+def test_a_crawling_ego_moves_off_where_nothing_hazardous_is_decided_and_after_a_released_stop_only():
     planner = object.__new__(policies.Planner)  # moves_off and proposal_speeds read only the reasoning config
     planner.reasoner = SimpleNamespace(config=get_section())
     keep = lambda speed, tier: Decision(action="keep_lane", speed=speed, tier=tier, trace={})  # noqa: E731
-    cruise = keep("current", "efficiency")
-    # rolling at creep (0.75-2.75 m/s) on a free road: moves off; not on a default (comfort), a hazard's
-    # (safety) or a decided speed, nor at `slow` and above, nor in the step right after a stop
-    assert planner.moves_off(cruise, 1.5, ("current",))
-    assert not planner.moves_off(keep("current", "comfort"), 1.5)
+    cruise, default = keep("current", "efficiency"), keep("current", "comfort")
+    kept, stop, alarm = ("current", "efficiency"), ("zero", "safety"), ("zero", "emergency")
+    # rolling at creep (0.75-2.75 m/s): moves off under cruise and the default; not under a hazard's decision
+    # (safety, emergency) or a decided speed, nor at `slow` and above, nor in the step right after a stop
+    assert planner.moves_off(cruise, 1.5, (kept,))
+    assert planner.moves_off(default, 1.5)
     assert not planner.moves_off(keep("current", "safety"), 1.5)
+    assert not planner.moves_off(keep("current", "emergency"), 1.5)
     assert not planner.moves_off(keep("creep", "efficiency"), 1.5)
     assert not planner.moves_off(cruise, 3.0)
-    assert not planner.moves_off(cruise, 1.5, ("current", "zero"))
+    assert not planner.moves_off(cruise, 1.5, (kept, stop))
     # standing (< 0.75 m/s): only where the engine stopped it earlier and released it a step ago or more
     assert not planner.moves_off(cruise, 0.0)
-    assert not planner.moves_off(cruise, 0.0, ("current", "current"))
-    assert not planner.moves_off(cruise, 0.0, ("zero",))
-    assert planner.moves_off(cruise, 0.0, ("zero", "current"))
-    # moving off aims the check's proposals at `slow` (4 m/s) x pdm's fractions; else at the ego's own speed
+    assert not planner.moves_off(cruise, 0.0, (kept, kept))
+    assert not planner.moves_off(cruise, 0.0, (stop,))
+    assert planner.moves_off(cruise, 0.0, (stop, kept))
+    assert planner.moves_off(default, 0.0, (stop, kept))
+    # an emergency decision holds it for EMERGENCY_WAIT = 3 s (6 replanning steps of 0.5 s), then it moves off
+    assert policies.EMERGENCY_WAIT == 3.0
+    assert not planner.moves_off(default, 0.0, (alarm,) + (kept,) * 5)
+    assert planner.moves_off(default, 0.0, (alarm,) + (kept,) * 6)
+    assert not planner.moves_off(cruise, 1.5, (kept, ("current", "emergency"), kept))
     assert planner.proposal_speeds(cruise, 1.5, moving_off=True) == pytest.approx([4.0, 3.2, 2.4, 1.6, 0.8, 0.0])
     assert planner.proposal_speeds(cruise, 1.5) == pytest.approx([1.5, 1.2, 0.9, 0.6, 0.3, 0.0])
     assert planner.proposal_speeds(keep("zero", "safety"), 1.5, moving_off=False) == [0.0] * 6

@@ -36,6 +36,11 @@ SIDE_FREE_OFFSETS = (*pdm.OFFSETS, 0.0)
 # speed (a shift needs forward motion, and braking to a stop does not avoid what it evades)
 EVADE_FRACTIONS = (1.0, 0.95, 0.9, 0.85, 0.8, 0.75)
 NUDGES = {"nudge_left": 1.0, "nudge_right": -1.0}  # the side (left +) each nudge moves to
+# the decision tiers under which a crawling ego moves off (`Planner.moves_off`): none that decides a hazard
+MOVE_OFF_TIERS = ("efficiency", "comfort")
+# s after an emergency decision before a crawling ego moves off (`Planner.moves_off`): crossing traffic that the
+# engine brakes for keeps coming (docs/closed_loop.md, "Moving off")
+EMERGENCY_WAIT = 3.0
 
 
 class PolicyError(UserError, ValueError):
@@ -97,7 +102,7 @@ class Planner(pdm.CheckMemory):
 
     def __init__(self, model, config, *, checked: bool = True):
         super().__init__()
-        self.past_speeds: dict = {}  # scene token -> the speed classes of its decisions so far
+        self.past: dict = {}  # scene token -> (speed class, tier) of its decisions so far
         self.model = model
         self.forward = predict.make_forward(model)
         self.decides = bool(config.model.use_asp)
@@ -107,7 +112,7 @@ class Planner(pdm.CheckMemory):
 
     def start(self, scenes) -> None:
         super().start(scenes)
-        self.past_speeds = {}
+        self.past = {}
 
     @classmethod
     def from_workdir(cls, config, workdir, store_shapes: dict, *, checked: bool = True) -> Planner:
@@ -136,19 +141,24 @@ class Planner(pdm.CheckMemory):
         return 0.0 if speed == "zero" else float(self.reasoner.config[f"speed_{speed}"])
 
     def moves_off(self, d, current: float, past: tuple = ()) -> bool:
-        """Whether decision `d` moves a crawling ego off, after the scene's earlier decided speed classes `past`.
+        """Whether decision `d` moves a crawling ego off, after the scene's earlier decisions `past` ((speed
+        class, tier) pairs, one per replanning step, oldest first).
 
         The engine keeps a crawling ego's speed where nothing asks it to change: it drives off when the driver
-        does (A8, A9). In closed loop the ego is the driver, so where `d` keeps the `current` speed on a free
-        road (an efficiency decision: cruise, the turns) a rolling ego (`creep`) moves off, and a standing one
-        (`zero`) does where the engine stopped it earlier and has released it (a standing start is the
-        driver's wait for what the scene does not show: a signal); never in the step right after a stop (a
-        stop for crossing traffic is released and renewed as it approaches). The check then aims at `slow`,
-        and the engine's own A11 (departing) takes the ego a class up from there."""
-        if d.speed != "current" or d.tier != "efficiency" or (past and past[-1] == "zero"):
+        does (A8, A9). In closed loop the ego is the driver, so where `d` keeps the `current` speed and nothing
+        hazardous is decided (an efficiency or comfort decision: cruise, the turns, the default), a rolling ego
+        (`creep`) moves off, and a standing one (`zero`) does where the engine stopped it earlier and has
+        released it (a standing start is the driver's wait for what the scene does not show: a signal). Never
+        in the step right after a stop, nor within `EMERGENCY_WAIT` s of an emergency decision (a stop for
+        crossing traffic is released and renewed as it passes). The check then aims at `slow`, and the
+        engine's own A11 (departing) takes the ego a class up from there."""
+        if d.speed != "current" or d.tier not in MOVE_OFF_TIERS or (past and past[-1][0] == "zero"):
+            return False
+        recent = past[len(past) - int(round(EMERGENCY_WAIT / vocab.KEYFRAME_DT)) :]
+        if any(tier == "emergency" for _, tier in recent):
             return False
         crawl = facts_lib.speed_class(current, self.reasoner.config)
-        return crawl == "creep" or (crawl == "zero" and "zero" in past)
+        return crawl == "creep" or (crawl == "zero" and any(speed == "zero" for speed, _ in past))
 
     def side_offsets(self, action: str) -> tuple:
         """m (left +) the lateral offsets of the check's IDM proposals under the decided action: a nudge moves
@@ -188,10 +198,10 @@ class Planner(pdm.CheckMemory):
             token = pdm.scene_key(r)
             labels.append(decision_label(d))
             codes.append(d.codes)
-            past, speed = self.past_speeds.setdefault(token, []), float(r["ego_state.speed"])
+            past, speed = self.past.setdefault(token, []), float(r["ego_state.speed"])
             moving.append(self.moves_off(d, speed, tuple(past)))
             targets.append(self.proposal_speeds(d, speed, moving_off=moving[-1]))
-            past.append(d.speed)
+            past.append((d.speed, d.tier))
             sides.append(self.side_offsets(d.action))
         codes = np.asarray(codes, np.int32)
         decision = types.Decision(
