@@ -3,8 +3,6 @@
 from __future__ import annotations
 
 import math
-import pathlib
-import re
 from types import SimpleNamespace
 
 import jax
@@ -154,32 +152,12 @@ def test_checked_planner_labels_its_source_and_unchecked_is_the_raw_plan(mini, t
     raw = policies.make_policy("planner-unchecked", config=config, workdir=workdir, store_shapes=shapes)
     assert (checked.name, raw.name) == ("planner", "planner-unchecked")
     r = loop.simulate(scenes[:2], checked)
-    # "learned", "learned path" or "pdm k", each with its notes (", moving off", ", past the ego's trend")
+    # "learned", "learned path" or "pdm k", each with ", moving off" where the ego moves off
     sources = {d.rsplit("[", 1)[1].rstrip("]").split(",")[0].split()[0] for x in r for d in x.decisions}
     assert sources and sources <= {"learned", "pdm"}
     records = [s.records[loop.start_frame(s)] for s in scenes[:2]]
     plans, labels = raw.plan(records)
     assert plans.shape == (2, records[0]["future.xy"].shape[0], 2) and all("[" not in lab for lab in labels)
-
-
-def test_the_check_aims_past_a_stop_that_only_the_egos_own_trend_decided():
-    # the trend caps are the engine's efficiency-tier caps, read from the axioms themselves
-    axioms = (pathlib.Path(policies.__file__).parents[1] / "reasoning" / "axioms" / "safety.lp").read_text()
-    assert policies.TREND_CAPS == set(re.findall(r"^cap_tier\((\w+), *efficiency\)\.", axioms, re.M))
-    cruise = {"source": "axiom:cruise", "action": "keep_lane", "speed": "current", "tier": "efficiency"}
-
-    def decided(speed, lowered_by):
-        return Decision("keep_lane", speed, "efficiency", {"winner": cruise, "lowered_by": lowered_by})
-
-    # cruise lowered to zero by ego_stopping alone: the check aims at cruise's own `current`, the rest kept
-    stopping = decided("zero", ["ego_stopping"])
-    aimed = policies.Planner.checked_decision(stopping)
-    assert (aimed.action, aimed.speed, aimed.tier) == ("keep_lane", "current", "efficiency")
-    assert stopping.speed == "zero"  # the decision itself (what conditions the learned plan) is not changed
-    assert policies.Planner.checked_decision(decided("creep", ["ego_braking"])).speed == "current"
-    # a hazard's bound beside the trend, a hazard's alone, or nothing lowered: the decision as it is
-    for lowered in (["ego_stopping", "queue_stop"], ["vru_near"], []):
-        assert policies.Planner.checked_decision(decided("zero", lowered)).speed == "zero"
 
 
 def test_a_crawling_ego_moves_off_where_nothing_hazardous_is_decided_and_after_a_released_stop_only():

@@ -15,8 +15,6 @@ trained planner's plan as it is).
 
 from __future__ import annotations
 
-import dataclasses
-
 import jax
 import numpy as np
 
@@ -40,8 +38,6 @@ EVADE_FRACTIONS = (1.0, 0.95, 0.9, 0.85, 0.8, 0.75)
 NUDGES = {"nudge_left": 1.0, "nudge_right": -1.0}  # the side (left +) each nudge moves to
 # the decision tiers under which a crawling ego moves off (`Planner.moves_off`): none that decides a hazard
 MOVE_OFF_TIERS = ("efficiency", "comfort")
-# the engine's caps from the ego's own trend (A11, `cap_tier(_, efficiency)` in nsjax/reasoning/axioms/safety.lp)
-TREND_CAPS = frozenset({"ego_stopping", "ego_braking"})
 # s after an emergency decision before a crawling ego moves off (`Planner.moves_off`): crossing traffic that the
 # engine brakes for keeps coming (docs/closed_loop.md, "Moving off")
 EMERGENCY_WAIT = 3.0
@@ -164,17 +160,6 @@ class Planner(pdm.CheckMemory):
         crawl = facts_lib.speed_class(current, self.reasoner.config)
         return crawl == "creep" or (crawl == "zero" and any(speed == "zero" for speed, _ in past))
 
-    @staticmethod
-    def checked_decision(d):
-        """Decision `d` as the check aims its proposals: where only the ego's own trend lowered the winner's
-        speed (A11's caps, `TREND_CAPS`: a driver braking into a stop stands), the winner's speed. In closed
-        loop the trend is the policy's own last plan, not a driver's intent the scene does not show: capping
-        by it would stop an ego for no more reason than that the check slowed it a step ago."""
-        lowered = set(d.trace.get("lowered_by") or ())
-        if not lowered or not lowered <= TREND_CAPS:
-            return d
-        return dataclasses.replace(d, speed=d.trace["winner"]["speed"])
-
     def side_offsets(self, action: str) -> tuple:
         """m (left +) the lateral offsets of the check's IDM proposals under the decided action: a nudge moves
         to its side, so its proposals shift that way by a quarter, half, three quarters and all of `evade_max`
@@ -195,9 +180,8 @@ class Planner(pdm.CheckMemory):
 
     def decide(self, records) -> tuple[types.Decision, list, list, list, list]:
         """The engine's decision of every record, their labels, the check's proposal speeds (m/s; None: pdm's
-        own) and lateral offsets (m), and the notes on how the check aimed (a tuple per record: "past the
-        ego's trend" (`checked_decision`), "moving off" (`moves_off`)); a planner trained without decisions
-        gets an invalid placeholder, no label, pdm's speeds and offsets and no notes."""
+        own) and lateral offsets (m), and whether each moves the ego off (`moves_off`); a planner trained
+        without decisions gets an invalid placeholder, no label, pdm's speeds and offsets and no moving off."""
         if not self.decides:
             fill = lambda kind, name: np.full(len(records), vocab.code(kind, name), np.int32)  # noqa: E731
             none = types.Decision(
@@ -207,34 +191,32 @@ class Planner(pdm.CheckMemory):
                 valid=np.zeros(len(records), bool),
             )
             n = len(records)
-            return none, [None] * n, [None] * n, [SIDE_FREE_OFFSETS] * n, [()] * n
-        labels, codes, targets, sides, notes = [], [], [], [], []
+            return none, [None] * n, [None] * n, [SIDE_FREE_OFFSETS] * n, [False] * n
+        labels, codes, targets, sides, moving = [], [], [], [], []
         for r in records:
             d = self.reasoner.decide(scene_from_sample(r), trace_facts=False)
             token = pdm.scene_key(r)
             labels.append(decision_label(d))
             codes.append(d.codes)
             past, speed = self.past.setdefault(token, []), float(r["ego_state.speed"])
-            aimed = self.checked_decision(d)
-            moving = self.moves_off(aimed, speed, tuple(past))
-            targets.append(self.proposal_speeds(aimed, speed, moving_off=moving))
-            past.append((aimed.speed, d.tier))
+            moving.append(self.moves_off(d, speed, tuple(past)))
+            targets.append(self.proposal_speeds(d, speed, moving_off=moving[-1]))
+            past.append((d.speed, d.tier))
             sides.append(self.side_offsets(d.action))
-            notes.append(("past the ego's trend",) * (aimed is not d) + ("moving off",) * moving)
         codes = np.asarray(codes, np.int32)
         decision = types.Decision(
             action=codes[:, 0], speed=codes[:, 1], tier=codes[:, 2], valid=np.ones(len(records), bool)
         )
-        return decision, labels, targets, sides, notes
+        return decision, labels, targets, sides, moving
 
     def plan(self, records):
-        decision, labels, targets, sides, notes = self.decide(records)
+        decision, labels, targets, sides, moving = self.decide(records)
         plan = self.forward(sample_lib.batch_sample(records, np.arange(len(records))), decision)
         learned = np.asarray(jax.device_get(plan.chosen), np.float64)
         if not self.checked:
             return learned, labels
         plans, sources = checked_plans(records, learned, self.contexts(records), targets, sides)
-        sources = [", ".join((source, *note)) for source, note in zip(sources, notes)]
+        sources = [f"{source}, moving off" if m else source for source, m in zip(sources, moving)]
         return plans, [f"{label} [{source}]" if label else f"[{source}]" for label, source in zip(labels, sources)]
 
 
