@@ -280,6 +280,23 @@ def test_rule_report_hand_counts(frame):
         explain.rule_report([{"fired_axioms": [], "suggestions": [], "overridden": []}])
 
 
+def test_a_trace_without_facts_is_decided_afresh_on_the_frame(frame):
+    s, _, trace = frame
+    scenes = []
+
+    def decide(scene):
+        scenes.append(scene)
+        return Reasoner().decide(scene)
+
+    # a trace with its facts is used as it is, nothing decided
+    assert explain.trace_with_facts(trace, s, decide) is trace and scenes == []
+    # none, or one precomputed without facts: the frame's own scene decided, the facts of its encoding
+    for given in (None, {**trace, "facts": None}):
+        got = explain.trace_with_facts(given, s, decide)
+        assert got["facts"] == trace["facts"] and got["winner"] == trace["winner"]
+    assert len(scenes) == 2 and all(sc == scene_from_sample(s) for sc in scenes)
+
+
 def test_use_kbm_extra(frame):
     d = _build(frame, use_kbm=False)
     assert d["controls"]["has_kbm"] is False

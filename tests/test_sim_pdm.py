@@ -10,9 +10,11 @@ import numpy as np
 import pytest
 import shapely
 
+from nsjax.data import store
 from nsjax.reasoning.api import Decision
 from nsjax.reasoning.config import get_section
 from nsjax.sim import dynamics, loop, metrics, pdm, policies
+from tests.test_eval import tiny_config, trained_run
 from tests.test_sim import mini, straight_scene  # noqa: F401  (the real mini scenes' fixture)
 
 
@@ -140,13 +142,9 @@ def test_pdm_closed_on_the_real_mini_scenes(mini):  # noqa: F811
 
 
 def test_checked_planner_labels_its_source_and_unchecked_is_the_raw_plan(mini, tmp_path_factory):  # noqa: F811
-    from tests.test_eval import tiny_config, trained_run
-
     path, scenes = mini
     workdir = trained_run(tmp_path_factory)
     config = tiny_config(workdir)
-    from nsjax.data import store
-
     shapes = store.open_store(path).manifest["shapes"]
     checked = policies.make_policy("planner", config=config, workdir=workdir, store_shapes=shapes)
     raw = policies.make_policy("planner-unchecked", config=config, workdir=workdir, store_shapes=shapes)

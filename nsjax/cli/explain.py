@@ -42,7 +42,7 @@ def explain_sample(config, workdir, *, store_dir, decisions_dir, sample: str, ou
 
     from nsjax.data import store as store_lib
     from nsjax.evaluate import explain, run as run_lib
-    from nsjax.reasoning import Reasoner, scene_from_sample
+    from nsjax.reasoning import Reasoner
     from nsjax.workdir import checkpoint
 
     store = store_lib.open_store(store_dir)
@@ -51,9 +51,11 @@ def explain_sample(config, workdir, *, store_dir, decisions_dir, sample: str, ou
     frame = store.sample(i)
     decision = run_lib.load_decisions([token], decisions_dir, allow_missing=True)
     traces = run_lib.read_traces(decisions_dir)
-    trace = traces.get(token) if traces is not None else None
-    if trace is None or trace.get("facts") is None:
-        trace = Reasoner(config.reasoning, config.inputs.extractor).decide(scene_from_sample(frame)).trace
+    trace = explain.trace_with_facts(
+        traces.get(token) if traces is not None else None,
+        frame,
+        lambda scene: Reasoner(config.reasoning, config.inputs.extractor).decide(scene),
+    )
     one = explain.decision_at(decision, 0)
     planner, step = checkpoint.load_planner(config, workdir)
     ex, plan = explain.explain_frame(

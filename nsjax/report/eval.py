@@ -25,7 +25,7 @@ from nsjax.data.decisions import read_traces
 from nsjax.evaluate import explain
 from nsjax.evaluate.run import horizons as plan_horizons
 from nsjax.evaluate.scoring import load_decisions
-from nsjax.reasoning import Reasoner, scene_from_sample
+from nsjax.reasoning import Reasoner
 from nsjax.report import html as H
 from nsjax.workdir import checkpoint
 
@@ -282,13 +282,16 @@ def explain_frames(config, workdir, store, decisions_dir, indices: list[int], ou
     tokens = [str(store.tokens[i]) for i in indices]
     decisions = load_decisions(tokens, decisions_dir, allow_missing=True)
     reasoner = None
+
+    def decide(scene):
+        nonlocal reasoner  # built once, and only where a trace lacks its facts
+        reasoner = reasoner or Reasoner(config.reasoning, config.inputs.extractor)
+        return reasoner.decide(scene)
+
     links = {}
     for j, (i, token) in enumerate(zip(indices, tokens)):
         frame = store.sample(int(i))
-        trace = traces.get(token)
-        if trace is None or trace.get("facts") is None:
-            reasoner = reasoner or Reasoner(config.reasoning, config.inputs.extractor)
-            trace = reasoner.decide(scene_from_sample(frame)).trace
+        trace = explain.trace_with_facts(traces.get(token), frame, decide)
         one = explain.decision_at(decisions, j)
         ex, plan = explain.explain_frame(
             planner,

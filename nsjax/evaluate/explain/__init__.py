@@ -29,6 +29,7 @@ from nsjax.evaluate.explain.build import (
     decision_from_trace,
     explain_frame,
     frame_query_offset,
+    trace_with_facts,
 )
 from nsjax.evaluate.explain.report import describe, rule_report, write_explanation
 from nsjax.evaluate.explain.schema import (
@@ -56,6 +57,7 @@ __all__ = [
     "frame_query_offset",
     "rule_report",
     "to_json_value",
+    "trace_with_facts",
     "validate_explanation",
     "write_explanation",
 ]

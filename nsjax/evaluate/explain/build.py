@@ -281,6 +281,14 @@ def decision_from_trace(trace: dict) -> types.Decision:
     )
 
 
+def trace_with_facts(trace: dict | None, frame, decide) -> dict:
+    """A frame's trace with the facts an explanation shows: `trace` (a precomputed one, or None) where it
+    has them, else `decide(scene)`'s afresh on the frame's scene (precomputed traces may omit the facts)."""
+    if trace is not None and trace.get("facts") is not None:
+        return trace
+    return decide(scene_from_sample(frame)).trace
+
+
 def decision_at(decisions: types.Decision, j: int) -> types.Decision | None:
     """Frame j's Decision (no batch dims) of `decisions` (N,), None where it has none (`explain_frame` then
     explains the trace's winner)."""
