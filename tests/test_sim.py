@@ -13,7 +13,7 @@ from nsjax.data import convert, store
 from nsjax.data.scene import MapChunks, SceneLog, Shapes, scene_records
 from nsjax.metrics.geometry import EGO_FORWARD_OFFSET, EGO_LENGTH
 from nsjax.sim import animate, dynamics, loop, metrics, policies, reactive, results, world
-from nsjax.sim import perception as sim_perception_lib
+from nsjax.sim import perception as sim_perception_lib, sample as sample_lib
 
 
 @pytest.fixture(scope="module")
@@ -719,3 +719,46 @@ def test_sim_report_of_hand_written_scores():
     assert (m["score"], m["drivable_area_compliance"], m["score_excludes_drivable_area"]) == (0.75, 1.0, True)
     assert (m["driven_km"], m["at_fault_collisions"], m["at_fault_collisions_per_km"]) == (0.5, 1, 2.0)
     assert (m["policy"], m["reactive"], m["scenes"]) == ("p", True, 2)
+
+
+def _corner_route():
+    """Keyframe poses of a log that drives east 5 m per keyframe (10 m/s) to x = 40 m, then turns north."""
+    east = [(5.0 * k, 0.0, 0.0) for k in range(9)]
+    north = [(40.0, 5.0 * k, np.pi / 2) for k in range(1, 7)]
+    return np.array(east + north)
+
+
+def test_route_command_comes_from_the_route_where_the_ego_is():
+    route, cmd = _corner_route(), lambda xy, v: vocab.COMMANDS[sample_lib.route_command(_corner_route(), xy, v)]
+    # on the log, at its speed: the store's rule (the lateral offset 3 s on): 30 m on from x = 0 is (30, 0)
+    assert cmd((0.0, 0.0), 10.0) == "straight"
+    # 30 m on from x = 15 is 45 m along the route, 5 m round the corner: 5 m to the left
+    assert cmd((15.0, 0.0), 10.0) == "left"
+    # 3 m right of the log's path the place is the same: the ego's own offset is no turn (from the ego's frame
+    # the point 30 m on from x = 5, (35, 0), lies 3 m to its left)
+    assert cmd((15.0, -3.0), 10.0) == "left"
+    assert cmd((5.0, -3.0), 10.0) == "straight"
+    # behind the log's first pose the route starts where the log did
+    assert cmd((-10.0, 0.0), 10.0) == "straight"
+    # a faster ego hears of the turn as many seconds ahead as the log did: at x = 10, 3 s of 20 m/s reach
+    # (40, 30), the log's own 3 s (30 m) end at the corner
+    assert cmd((10.0, 0.0), 10.0) == "straight"
+    assert cmd((10.0, 0.0), 20.0) == "left"
+    # a log standing 3 keyframes at the start, then east to x = 25 and north: the place's time is its last
+    # standing keyframe (where it moves off), whose 3 s end 5 m round the corner (from the first one's, at
+    # (20, 0), a standing ego would hear `straight` until the log's own turn)
+    standing = np.array([(0.0, 0.0, 0.0)] * 3 + [(5.0 * k, 0.0, 0.0) for k in range(1, 6)])
+    standing = np.concatenate([standing, [(25.0, 5.0 * k, np.pi / 2) for k in range(1, 7)]])
+    assert vocab.COMMANDS[sample_lib.route_command(standing, (0.0, 0.0), 0.0)] == "left"
+    assert vocab.COMMANDS[sample_lib.route_command(route, (0.0, 0.0), 0.0)] == "straight"
+
+
+def test_route_command_at_the_logged_poses_is_the_stores(mini):
+    _, scenes = mini
+    same = [
+        sample_lib.route_command(s.ego_pose, s.ego_pose[k, :2], float(r["ego_state.speed"])) == int(r["command"])
+        for s in scenes
+        for k, r in enumerate(s.records)
+    ]
+    # 393 of the 397 keyframes: the others differ where the logged speed is not the next 3 s' mean
+    assert len(same) == 397 and sum(same) >= 390

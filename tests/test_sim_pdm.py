@@ -187,3 +187,62 @@ def test_a_crawling_ego_moves_off_where_nothing_hazardous_is_decided_and_after_a
     assert planner.proposal_speeds(cruise, 1.5, moving_off=True) == pytest.approx([4.0, 3.2, 2.4, 1.6, 0.8, 0.0])
     assert planner.proposal_speeds(cruise, 1.5) == pytest.approx([1.5, 1.2, 0.9, 0.6, 0.3, 0.0])
     assert planner.proposal_speeds(keep("zero", "safety"), 1.5, moving_off=False) == [0.0] * 6
+
+
+def test_idm_slows_to_a_lower_target_at_the_comfortable_deceleration_at_most():
+    # 9 m/s towards 4 m/s on a free road: IDM's own 1.5 * (1 - (9 / 4)^4) = -36.9 m/s^2, bounded at IDM_DECEL
+    assert float(pdm.idm_accel(np.array(9.0), 4.0, np.inf, 0.0)) == pytest.approx(-pdm.IDM_DECEL)
+    # a leader still brakes it harder: the same plus the interaction term of a standing car 10 m ahead
+    s_star = 1 + 9 * 1.5 + 81 / (2 * math.sqrt(4.5))
+    assert float(pdm.idm_accel(np.array(9.0), 4.0, 10.0, 0.0)) == pytest.approx(-3.0 - 1.5 * (s_star / 10.0) ** 2)
+
+
+def _ramped_reference(speed, target, accel, steps=pdm.STEPS, dt=dynamics.SIM_DT):
+    """Distance (m) at every 0.5 s of a free-road IDM ramped at IDM_JERK from `accel`, written out step by step."""
+    s, v, prev, out = 0.0, speed, accel, []
+    for k in range(steps):
+        free = 1.5 * max(1.0 - (v / target) ** 4, -2.0)
+        free = min(max(free, prev - 2.0 * dt), prev + 2.0 * dt)
+        prev = free
+        a = min(max(free, -6.0), 1.5)
+        v_new = max(v + a * dt, 0.0)
+        s += 0.5 * (v + v_new) * dt
+        v = v_new
+        if (k + 1) % dynamics.SUBSTEPS == 0:
+            out.append(s)
+    return np.array(out)
+
+
+def test_ramped_idm_proposals_change_their_acceleration_at_the_jerk_bound():
+    free = _context(speed=9.0)
+    ramped = pdm.idm_proposals(free.line, free.forecast, 9.0, 0.0, offsets=(0.0,), targets=[4.0], accel=0.0)[0]
+    np.testing.assert_allclose(ramped[:, 0], _ramped_reference(9.0, 4.0, 0.0), atol=1e-9)
+    np.testing.assert_allclose(ramped[:, 1], 0.0, atol=1e-9)
+    # unramped, the same slow-down brakes at IDM_DECEL from the first step: it is 0.5 s on 4.5 - 0.375 m
+    plain = pdm.idm_proposals(free.line, free.forecast, 9.0, 0.0, offsets=(0.0,), targets=[4.0])[0]
+    assert plain[0, 0] == pytest.approx(4.5 - 0.5 * 3.0 * 0.25, abs=1e-9)
+    assert ramped[0, 0] > plain[0, 0] + 0.2
+    # the leader's part is not ramped: behind a standing car 30 m ahead the ramped proposals stop short of it
+    car = _context([(30.0, 0.0, 0.0, 4.5, 1.9)], speed=10.0)
+    stops = pdm.idm_proposals(car.line, car.forecast, 10.0, 0.0, offsets=(0.0,), targets=[10.0, 5.0], accel=0.0)
+    front = stops[:, -1, 0] + metrics.EGO_FORWARD_OFFSET + metrics.EGO_LENGTH / 2
+    assert (front <= 30.0 - 2.25).all()
+
+
+def test_the_planner_reads_its_own_braking_only_after_a_hazard_decision(monkeypatch):
+    planner = object.__new__(policies.Planner)
+    planner.reasoner, planner.decides, planner.past = policies.Reasoner(get_section(), "template"), True, {}
+    # 6 m/s braking at 3 m/s^2 stands within 2 s < trend_stop_time (2.5 s): A11's ego_stopping caps at zero
+    braking = {"ego": {"speed": 6.0, "command": "straight", "acceleration": -3.0}, "objects": []}
+    monkeypatch.setattr(policies, "scene_from_sample", lambda record: braking)
+    record = {"scene_token": "s", "ego_state.speed": np.float32(6.0)}
+    speed = lambda: planner.decide([record])[1][0].split(" ")[0]  # noqa: E731
+    assert speed() == "keep_lane/zero"  # the scene's first step: the logged ego's braking is the driver's
+    planner.past["s"] = [("current", "efficiency")]
+    assert speed() == "keep_lane/current"  # after cruising: the check's own braking, left out
+    planner.past["s"] = [("zero", "safety")]
+    assert speed() == "keep_lane/zero"  # after a hazard's stop: the engine's own, it holds
+    assert policies.without_own_braking(braking)["ego"]["acceleration"] == 0.0
+    assert braking["ego"]["acceleration"] == -3.0  # not modified in place
+    speeding_up = {"ego": {"speed": 2.0, "command": "straight", "acceleration": 1.0}, "objects": []}
+    assert policies.without_own_braking(speeding_up) is speeding_up

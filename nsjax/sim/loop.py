@@ -22,7 +22,7 @@ import numpy as np
 
 from nsjax import kbm, vocab
 from nsjax.sim import dynamics, frames, reactive as reactive_lib
-from nsjax.sim.sample import sample_record
+from nsjax.sim.sample import route_command, sample_record
 from nsjax.sim.world import LoggedScene, SimInputError
 
 
@@ -171,7 +171,7 @@ def observe(state: SceneState, step: int, num_history: int) -> dict:
     if state.agents is not None:
         logged = reactive_lib.record_with_agents(logged, *state.agents.snapshot(state.frame(step), 0.0))
     past = state.history[-num_history:]
-    return sample_record(
+    record = sample_record(
         logged,
         state.pose,
         np.stack([p.pose for p in past]),
@@ -180,6 +180,9 @@ def observe(state: SceneState, step: int, num_history: int) -> dict:
         state.acceleration,
         state.yaw_rate,
     )
+    # the command of the route where the simulated ego is, not where the log was at this time
+    record["command"] = np.asarray(route_command(state.scene.ego_pose, state.pose[:2], state.speed), np.int32)
+    return record
 
 
 def advance(state: SceneState, step: int, plan: np.ndarray, tracked: np.ndarray, controls: np.ndarray, label) -> None:

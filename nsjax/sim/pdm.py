@@ -61,6 +61,9 @@ IDM_MIN_GAP = 1.0  # m
 IDM_HEADWAY = 1.5  # s
 IDM_ACCEL = 1.5  # m/s^2
 IDM_DECEL = 3.0  # m/s^2 (comfortable; the braking itself is bounded by the bicycle model's 6 m/s^2)
+# m/s^3: the IDM's acceleration changes at most this fast within the comfortable range (a step from cruising
+# to IDM_DECEL reads as 6 m/s^3 of jerk after the metric's filter, past nuPlan's 4.13)
+IDM_JERK = 2.0
 LANE_MARGIN = 0.3  # m beside the ego's width within which an agent is in a proposal's lane
 ROUTE_LENGTH = TARGET_SPEED * HORIZON + 40.0  # m of route a proposal may need, agents ahead included
 PROGRESS_TIE = 0.5  # m: proposals that all fail and stop within this of each other are equally cautious
@@ -153,9 +156,11 @@ def along(line: np.ndarray, s: np.ndarray, d: np.ndarray) -> np.ndarray:
 
 def idm_accel(v, v0, gap, v_lead):
     """The intelligent driver model's acceleration (m/s^2) at speed v towards v0 behind a leader `gap` m
-    ahead at v_lead (gap inf: a free road)."""
+    ahead at v_lead (gap inf: a free road). Above v0 the free-road term slows the ego at most at the comfortable
+    IDM_DECEL (IDM's own (v / v0)^4 brakes a slow-down from 9 to 4 m/s at 34 m/s^2, which only the bicycle
+    model's bound would cut, past every comfort bound); only a leader brakes it harder."""
     s_star = IDM_MIN_GAP + np.maximum(v * IDM_HEADWAY + v * (v - v_lead) / (2.0 * np.sqrt(IDM_ACCEL * IDM_DECEL)), 0.0)
-    free = 1.0 - (v / np.maximum(v0, 0.1)) ** 4
+    free = np.maximum(1.0 - (v / np.maximum(v0, 0.1)) ** 4, -IDM_DECEL / IDM_ACCEL)
     return IDM_ACCEL * (free - (s_star / np.maximum(gap, 0.1)) ** 2)
 
 
@@ -177,11 +182,20 @@ def _agents_on_route(line: np.ndarray, fc: Forecast):
 
 
 def idm_proposals(
-    line: np.ndarray, fc: Forecast, speed: float, ego_offset: float, *, offsets=OFFSETS, targets=None
+    line: np.ndarray,
+    fc: Forecast,
+    speed: float,
+    ego_offset: float,
+    *,
+    offsets=OFFSETS,
+    targets=None,
+    accel: float | None = None,
 ) -> np.ndarray:
     """(P, PLAN_POINTS, 2) proposals along `line`: every target speed (m/s; default SPEED_FRACTIONS x
     TARGET_SPEED) crossed with every lateral offset, in that order (offset-major), each IDM-driven behind
-    the nearest forecast agent in its lane ahead."""
+    the nearest forecast agent in its lane ahead. Given the ego's acceleration `accel` (m/s^2; None: IDM as
+    it is), the IDM's free-road part (speeding up or slowing to the target) changes from it at most at
+    IDM_JERK (the leader's part brakes at once): a slow-down for a turn within nuPlan's comfort bounds."""
     targets = np.asarray([f * TARGET_SPEED for f in SPEED_FRACTIONS] if targets is None else targets, np.float64)
     v0 = np.repeat(targets[None], len(offsets), 0).ravel()  # (P,)
     off = np.repeat(np.asarray(offsets, np.float64), len(targets))
@@ -190,6 +204,8 @@ def idm_proposals(
     s = np.zeros(len(v0))
     v = np.full(len(v0), max(float(speed), 0.0))
     dt = dynamics.SIM_DT
+    ramp = accel is not None
+    a_prev = np.full(len(v0), np.clip(float(accel), -IDM_DECEL, IDM_ACCEL) if ramp and np.isfinite(accel) else 0.0)
     s_hist = [s.copy()]
     for k in range(STEPS):
         d_k = lateral(off, ego_offset, s, speed)
@@ -199,7 +215,12 @@ def idm_proposals(
         j = np.argmin(gap, axis=1) if gap.shape[1] else np.zeros(len(v0), int)
         g = gap[np.arange(len(v0)), j] if gap.shape[1] else np.full(len(v0), np.inf)
         vl = v_lead_all[j] if gap.shape[1] else np.zeros(len(v0))
-        a = np.clip(idm_accel(v, v0, g, np.maximum(vl, 0.0)), -kbm.MAX_ACCELERATION, IDM_ACCEL)
+        free = idm_accel(v, v0, np.inf, 0.0)
+        if ramp:
+            free = np.clip(free, a_prev - IDM_JERK * dt, a_prev + IDM_JERK * dt)
+        behind = idm_accel(v, v0, g, np.maximum(vl, 0.0)) - idm_accel(v, v0, np.inf, 0.0)  # the leader's
+        a_prev = free
+        a = np.clip(free + behind, -kbm.MAX_ACCELERATION, IDM_ACCEL)
         a = np.where(v0 > 0.0, a, np.minimum(a, -IDM_DECEL))  # the stopping proposals
         v_new = np.maximum(v + a * dt, 0.0)
         s = s + 0.5 * (v + v_new) * dt

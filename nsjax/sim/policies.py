@@ -194,11 +194,13 @@ class Planner(pdm.CheckMemory):
             return none, [None] * n, [None] * n, [SIDE_FREE_OFFSETS] * n, [False] * n
         labels, codes, targets, sides, moving = [], [], [], [], []
         for r in records:
-            d = self.reasoner.decide(scene_from_sample(r), trace_facts=False)
-            token = pdm.scene_key(r)
+            past, speed = self.past.setdefault(pdm.scene_key(r), []), float(r["ego_state.speed"])
+            scene = scene_from_sample(r)
+            if past and past[-1][1] in MOVE_OFF_TIERS:
+                scene = without_own_braking(scene)
+            d = self.reasoner.decide(scene, trace_facts=False)
             labels.append(decision_label(d))
             codes.append(d.codes)
-            past, speed = self.past.setdefault(token, []), float(r["ego_state.speed"])
             moving.append(self.moves_off(d, speed, tuple(past)))
             targets.append(self.proposal_speeds(d, speed, moving_off=moving[-1]))
             past.append((d.speed, d.tier))
@@ -218,6 +220,22 @@ class Planner(pdm.CheckMemory):
         plans, sources = checked_plans(records, learned, self.contexts(records), targets, sides)
         sources = [f"{source}, moving off" if m else source for source, m in zip(sources, moving)]
         return plans, [f"{label} [{source}]" if label else f"[{source}]" for label, source in zip(labels, sources)]
+
+
+def without_own_braking(scene: dict) -> dict:
+    """The engine's scene without the ego's braking (its acceleration, where negative, as 0).
+
+    On a log the ego's braking is the driver's intent and the engine follows it (A11: ego_braking,
+    ego_stopping cap the speed). In closed loop the ego's braking is the policy's own; `Planner.decide`
+    leaves it out where the step before decided no hazard (efficiency, comfort): then it is the check's
+    choice among proposals, and read back as a driver's intent it locks a brake in (a check that brakes once
+    for a slower proposal leaves ego_stopping to cap every later decision at zero, and the ego stops in
+    the middle of a turn). After a hazard decision the braking is the engine's own stop, and it holds.
+    Speeding up from low speed stays in (A11's departing moves the ego off)."""
+    accel = scene["ego"].get("acceleration")
+    if accel is None or accel >= 0.0:
+        return scene
+    return {**scene, "ego": {**scene["ego"], "acceleration": 0.0}}
 
 
 def decision_label(d) -> str:
@@ -252,6 +270,9 @@ def checked_plans(records, learned: np.ndarray, contexts: list, targets: list, s
             [
                 learned_proposals(p, c),
                 pdm.idm_proposals(c.line, c.forecast, c.speed, c.offset, offsets=offsets, targets=v),
+                pdm.idm_proposals(
+                    c.line, c.forecast, c.speed, c.offset, offsets=offsets[:1], targets=v, accel=c.control[0]
+                ),
             ]
         )
         for p, c, v, offsets in zip(learned, contexts, targets, sides)

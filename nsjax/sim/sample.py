@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from nsjax import vocab
 from nsjax.data import schema
 from nsjax.sim import frames
 
@@ -67,6 +68,44 @@ def sample_record(
     out["future_boxes.yaw"] = _yaw(record, "future_boxes.yaw", record["future_boxes.valid"], log_pose, sim_pose)
     out["map.points"] = _points(record, "map.points", record["map.valid"], log_pose, sim_pose)
     return out
+
+
+def route_command(logged_pose: np.ndarray, sim_xy, speed: float) -> int:
+    """The nuScenes command (`vocab.command_from_lateral_offset`) of the simulated ego from the logged route
+    at its own place.
+
+    The route is the polyline of the log's keyframe poses (K, 3) global (x, y, yaw). The ego's place is its
+    projection onto it; the command's point lies ahead of that place along the route by the distance the
+    log covered in its next COMMAND_STEPS keyframes from there, or by the ego's own `speed` (m/s) over that
+    time where that is further; its lateral offset is taken in the log's frame at the place (so the ego's
+    own offset from the log's path does not read as a turn). At a logged pose at the logged speed this is
+    the store's command (the rule on the 3 s future); an ego that falls behind or runs ahead of the log gets
+    the route where it is, not where the log was at the same time (the command the log had 3 s before a
+    junction it reached earlier is no instruction for an ego 20 m short of it; NAVSIM's commands come
+    from the route at the ego's position), and a faster one hears of a turn as early in time as the log did."""
+    pose = np.asarray(logged_pose, np.float64)
+    xy = pose[:, :2]
+    if len(xy) == 1:
+        return vocab.COMMANDS.index("straight")
+    seg = np.diff(xy, axis=0)  # (K-1, 2)
+    length = np.linalg.norm(seg, axis=1)
+    arc = np.r_[0.0, np.cumsum(length)]  # (K,) m along the route at each keyframe
+    rel = np.asarray(sim_xy, np.float64)[:2] - xy[:-1]
+    t = np.clip((rel * seg).sum(1) / np.maximum(length**2, 1e-12), 0.0, 1.0)
+    j = int(np.argmin(np.linalg.norm(rel - t[:, None] * seg, axis=1)))
+    s = arc[j] + t[j] * length[j]
+    # the log's time at the place: of keyframes standing at it, the last (where the log moves off)
+    frame = float(np.interp(s, arc, np.arange(len(arc)))) if arc[-1] > arc[0] else 0.0
+    at = np.flatnonzero(np.abs(arc - s) < 1e-6)
+    if len(at):
+        frame = float(at[-1])
+    ahead_logged = float(np.interp(min(frame + vocab.COMMAND_STEPS, len(arc) - 1), np.arange(len(arc)), arc)) - s
+    ahead = max(ahead_logged, max(float(speed), 0.0) * vocab.COMMAND_STEPS * vocab.KEYFRAME_DT)
+    target = np.array([np.interp(min(s + ahead, arc[-1]), arc, xy[:, k]) for k in range(2)])
+    base = xy[j] + t[j] * seg[j]
+    yaw = pose[int(round(frame)), 2]
+    lateral = -np.sin(yaw) * (target[0] - base[0]) + np.cos(yaw) * (target[1] - base[1])
+    return int(vocab.command_from_lateral_offset(lateral))
 
 
 def batch_sample(records: list[dict], indices):
