@@ -102,6 +102,9 @@ def test_check_scores_by_hand():
     # 3 cm shorter shifted towards the kerb
     assert pdm.choose({"score": np.zeros(4), "progress_m": np.array([26.4, 7.31, 7.28, 7.80])}) == 1
     assert pdm.choose({"score": np.array([0.5, 0.9, 0.9]), "progress_m": np.zeros(3)}) == 1
+    # under a decided stop a tie goes to the least progress (a learned plan creeping on comes first)
+    creeping = {"score": np.array([1.0, 1.0, 1.0, 0.8]), "progress_m": np.array([1.2, 0.9, 0.0, -1.0])}
+    assert pdm.choose(creeping) == 0 and pdm.choose(creeping, stopping=True) == 2
 
 
 def test_route_keeps_the_last_lane_where_the_ego_is_on_none():
@@ -189,14 +192,6 @@ def test_a_crawling_ego_moves_off_where_nothing_hazardous_is_decided_and_after_a
     assert planner.proposal_speeds(keep("zero", "safety"), 1.5, moving_off=False) == [0.0] * 6
 
 
-def test_idm_slows_to_a_lower_target_at_the_comfortable_deceleration_at_most():
-    # 9 m/s towards 4 m/s on a free road: IDM's own 1.5 * (1 - (9 / 4)^4) = -36.9 m/s^2, bounded at IDM_DECEL
-    assert float(pdm.idm_accel(np.array(9.0), 4.0, np.inf, 0.0)) == pytest.approx(-pdm.IDM_DECEL)
-    # a leader still brakes it harder: the same plus the interaction term of a standing car 10 m ahead
-    s_star = 1 + 9 * 1.5 + 81 / (2 * math.sqrt(4.5))
-    assert float(pdm.idm_accel(np.array(9.0), 4.0, 10.0, 0.0)) == pytest.approx(-3.0 - 1.5 * (s_star / 10.0) ** 2)
-
-
 def _ramped_reference(speed, target, accel, steps=pdm.STEPS, dt=dynamics.SIM_DT):
     """Distance (m) at every 0.5 s of a free-road IDM ramped at IDM_JERK from `accel`, written out step by step."""
     s, v, prev, out = 0.0, speed, accel, []
@@ -218,10 +213,12 @@ def test_ramped_idm_proposals_change_their_acceleration_at_the_jerk_bound():
     ramped = pdm.idm_proposals(free.line, free.forecast, 9.0, 0.0, offsets=(0.0,), targets=[4.0], accel=0.0)[0]
     np.testing.assert_allclose(ramped[:, 0], _ramped_reference(9.0, 4.0, 0.0), atol=1e-9)
     np.testing.assert_allclose(ramped[:, 1], 0.0, atol=1e-9)
-    # unramped, the same slow-down brakes at IDM_DECEL from the first step: it is 0.5 s on 4.5 - 0.375 m
+    # unramped, IDM's own (v / v0)^4 brakes at the bicycle model's 6 m/s^2 from the first step: 0.5 s on it is
+    # at 4.5 - 6 * 0.5^2 / 2 = 3.75 m
     plain = pdm.idm_proposals(free.line, free.forecast, 9.0, 0.0, offsets=(0.0,), targets=[4.0])[0]
-    assert plain[0, 0] == pytest.approx(4.5 - 0.5 * 3.0 * 0.25, abs=1e-9)
-    assert ramped[0, 0] > plain[0, 0] + 0.2
+    assert float(pdm.idm_accel(np.array(9.0), 4.0, np.inf, 0.0)) == pytest.approx(1.5 * (1 - 2.25**4))
+    assert plain[0, 0] == pytest.approx(4.5 - 0.5 * 6.0 * 0.25, abs=1e-9)
+    assert ramped[0, 0] > plain[0, 0] + 0.5
     # the leader's part is not ramped: behind a standing car 30 m ahead the ramped proposals stop short of it
     car = _context([(30.0, 0.0, 0.0, 4.5, 1.9)], speed=10.0)
     stops = pdm.idm_proposals(car.line, car.forecast, 10.0, 0.0, offsets=(0.0,), targets=[10.0, 5.0], accel=0.0)

@@ -156,11 +156,9 @@ def along(line: np.ndarray, s: np.ndarray, d: np.ndarray) -> np.ndarray:
 
 def idm_accel(v, v0, gap, v_lead):
     """The intelligent driver model's acceleration (m/s^2) at speed v towards v0 behind a leader `gap` m
-    ahead at v_lead (gap inf: a free road). Above v0 the free-road term slows the ego at most at the comfortable
-    IDM_DECEL (IDM's own (v / v0)^4 brakes a slow-down from 9 to 4 m/s at 34 m/s^2, which only the bicycle
-    model's bound would cut, past every comfort bound); only a leader brakes it harder."""
+    ahead at v_lead (gap inf: a free road)."""
     s_star = IDM_MIN_GAP + np.maximum(v * IDM_HEADWAY + v * (v - v_lead) / (2.0 * np.sqrt(IDM_ACCEL * IDM_DECEL)), 0.0)
-    free = np.maximum(1.0 - (v / np.maximum(v0, 0.1)) ** 4, -IDM_DECEL / IDM_ACCEL)
+    free = 1.0 - (v / np.maximum(v0, 0.1)) ** 4
     return IDM_ACCEL * (free - (s_star / np.maximum(gap, 0.1)) ** 2)
 
 
@@ -194,8 +192,10 @@ def idm_proposals(
     """(P, PLAN_POINTS, 2) proposals along `line`: every target speed (m/s; default SPEED_FRACTIONS x
     TARGET_SPEED) crossed with every lateral offset, in that order (offset-major), each IDM-driven behind
     the nearest forecast agent in its lane ahead. Given the ego's acceleration `accel` (m/s^2; None: IDM as
-    it is), the IDM's free-road part (speeding up or slowing to the target) changes from it at most at
-    IDM_JERK (the leader's part brakes at once): a slow-down for a turn within nuPlan's comfort bounds."""
+    it is), the IDM's free-road part (speeding up or slowing to the target) starts from it, changes at most
+    at IDM_JERK and slows at IDM_DECEL at most (the leader's part brakes at once): a slow-down for a turn
+    within nuPlan's comfort bounds (IDM's own (v / v0)^4 brakes from 9 to 4 m/s at 37 m/s^2, cut only by
+    the bicycle model's 6, from the first step)."""
     targets = np.asarray([f * TARGET_SPEED for f in SPEED_FRACTIONS] if targets is None else targets, np.float64)
     v0 = np.repeat(targets[None], len(offsets), 0).ravel()  # (P,)
     off = np.repeat(np.asarray(offsets, np.float64), len(targets))
@@ -217,7 +217,7 @@ def idm_proposals(
         vl = v_lead_all[j] if gap.shape[1] else np.zeros(len(v0))
         free = idm_accel(v, v0, np.inf, 0.0)
         if ramp:
-            free = np.clip(free, a_prev - IDM_JERK * dt, a_prev + IDM_JERK * dt)
+            free = np.clip(np.maximum(free, -IDM_DECEL), a_prev - IDM_JERK * dt, a_prev + IDM_JERK * dt)
         behind = idm_accel(v, v0, g, np.maximum(vl, 0.0)) - idm_accel(v, v0, np.inf, 0.0)  # the leader's
         a_prev = free
         a = np.clip(free + behind, -kbm.MAX_ACCELERATION, IDM_ACCEL)
@@ -343,11 +343,17 @@ def _ttc_ok(states: np.ndarray, boxes: np.ndarray, fc: Forecast) -> np.ndarray:
     return ~(meet.any(axis=(0, 3)) & moving).any(axis=1)
 
 
-def choose(scores: dict) -> int:
+def choose(scores: dict, *, stopping: bool = False) -> int:
     """The best proposal: the highest score, the first one on a tie; where every score is 0, the first of those
     that make the least progress within PROGRESS_TIE (the most cautious: it meets what it cannot avoid slowest,
-    or not at fault; the first: a stop on the centre line before one shifted towards the kerb by a few cm less)."""
-    if scores["score"].max() > 0.0:
+    or not at fault; the first: a stop on the centre line before one shifted towards the kerb by a few cm less).
+    `stopping` (a decision to stop): a tie goes to the least progress as well (below MIN_PROGRESS every
+    proposal has EP 1, and a plan that creeps on would win it by coming first)."""
+    best = scores["score"].max()
+    if best > 0.0 and stopping:
+        tied = np.flatnonzero(scores["score"] >= best - 1e-9)
+        return int(tied[np.argmin(scores["progress_m"][tied])])
+    if best > 0.0:
         return int(np.argmax(scores["score"]))
     progress = scores["progress_m"]
     return int(np.flatnonzero(progress <= progress.min() + PROGRESS_TIE)[0])
@@ -439,18 +445,20 @@ def context(record: dict, area, previous_route: np.ndarray | None = None, *, fir
     )
 
 
-def check(contexts: list, proposals: list) -> tuple[list, list]:
+def check(contexts: list, proposals: list, stopping: list | None = None) -> tuple[list, list]:
     """(index of the chosen proposal, sub-scores) per sample: `proposals[i]` (P_i, PLAN_POINTS, 2) rolled out
-    in one batched tracker call and scored against sample i's forecast."""
+    in one batched tracker call and scored against sample i's forecast; `stopping[i]`: sample i's decision is
+    a stop (`choose`)."""
+    stopping = [False] * len(contexts) if stopping is None else stopping
     sizes = [len(p) for p in proposals]
     speeds = np.concatenate([np.full(n, c.speed) for n, c in zip(sizes, contexts)])
     control = np.concatenate([np.broadcast_to(c.control, (n, 2)) for n, c in zip(sizes, contexts)])
     states, controls = rollouts(speeds, np.concatenate(proposals, axis=0), control)
     comfort = comfortable(states, controls, speeds)
     picks, scores, at = [], [], 0
-    for n, c in zip(sizes, contexts):
+    for n, c, stop in zip(sizes, contexts, stopping):
         sc = score_proposals(states[at : at + n], controls[at : at + n], c, comfort[at : at + n])
-        picks.append(choose(sc))
+        picks.append(choose(sc, stopping=stop))
         scores.append(sc)
         at += n
     return picks, scores
