@@ -210,18 +210,19 @@ def _ramped_reference(speed, target, accel, steps=pdm.STEPS, dt=dynamics.SIM_DT)
 
 def test_ramped_idm_proposals_change_their_acceleration_at_the_jerk_bound():
     free = _context(speed=9.0)
-    ramped = pdm.idm_proposals(free.line, free.forecast, 9.0, 0.0, offsets=(0.0,), targets=[4.0], accel=0.0)[0]
+    both = pdm.idm_proposals(free.line, free.forecast, 9.0, 0.0, offsets=(0.0,), targets=[4.0], ramped_offsets=(0.0,))
+    plain, ramped = both
     np.testing.assert_allclose(ramped[:, 0], _ramped_reference(9.0, 4.0, 0.0), atol=1e-9)
     np.testing.assert_allclose(ramped[:, 1], 0.0, atol=1e-9)
     # unramped, IDM's own (v / v0)^4 brakes at the bicycle model's 6 m/s^2 from the first step: 0.5 s on it is
     # at 4.5 - 6 * 0.5^2 / 2 = 3.75 m
-    plain = pdm.idm_proposals(free.line, free.forecast, 9.0, 0.0, offsets=(0.0,), targets=[4.0])[0]
     assert float(pdm.idm_accel(np.array(9.0), 4.0, np.inf, 0.0)) == pytest.approx(1.5 * (1 - 2.25**4))
     assert plain[0, 0] == pytest.approx(4.5 - 0.5 * 6.0 * 0.25, abs=1e-9)
     assert ramped[0, 0] > plain[0, 0] + 0.5
     # the leader's part is not ramped: behind a standing car 30 m ahead the ramped proposals stop short of it
     car = _context([(30.0, 0.0, 0.0, 4.5, 1.9)], speed=10.0)
-    stops = pdm.idm_proposals(car.line, car.forecast, 10.0, 0.0, offsets=(0.0,), targets=[10.0, 5.0], accel=0.0)
+    stops = pdm.idm_proposals(car.line, car.forecast, 10.0, 0.0, offsets=(), targets=[10.0, 5.0], ramped_offsets=(0.0,))
+    assert stops.shape == (2, pdm.PLAN_POINTS, 2)
     front = stops[:, -1, 0] + metrics.EGO_FORWARD_OFFSET + metrics.EGO_LENGTH / 2
     assert (front <= 30.0 - 2.25).all()
 
@@ -243,3 +244,23 @@ def test_the_planner_reads_its_own_braking_only_after_a_hazard_decision(monkeypa
     assert braking["ego"]["acceleration"] == -3.0  # not modified in place
     speeding_up = {"ego": {"speed": 2.0, "command": "straight", "acceleration": 1.0}, "objects": []}
     assert policies.without_own_braking(speeding_up) is speeding_up
+
+
+def test_agents_out_of_every_rollouts_reach_are_left_out_of_the_check_and_change_nothing():
+    near, far = (30.0, 0.0, 0.0, 4.5, 1.9), (150.0, 40.0, -5.0, 4.5, 1.9)  # the far one closes at 5 m/s
+    ctx, ctx_far = _context([near]), _context([near, far])
+    props = pdm.idm_proposals(ctx.line, ctx.forecast, ctx.speed, ctx.offset)
+    np.testing.assert_allclose(props, pdm.idm_proposals(ctx_far.line, ctx_far.forecast, ctx.speed, ctx.offset))
+    states, controls = pdm.rollouts(
+        np.full(len(props), ctx.speed), props, np.broadcast_to(ctx.control, (len(props), 2))
+    )
+    states, controls = np.asarray(states), np.asarray(controls)
+    # 4 s from 10 m/s reach ~55 m of the origin; the far car's nearest is 150 - 20 m along and 40 m beside
+    kept = pdm.within_reach(ctx_far.forecast, states)
+    assert kept.boxes.shape[1] == 1 and kept.boxes[0, 0, 0] == 30.0
+    with_far, without = pdm.score_proposals(states, controls, ctx_far), pdm.score_proposals(states, controls, ctx)
+    for key in with_far:
+        np.testing.assert_array_equal(with_far[key], without[key])
+    # a car that does come within reach stays in
+    close = _context([near, (60.0, 3.5, -10.0, 4.5, 1.9)])
+    assert pdm.within_reach(close.forecast, states).boxes.shape[1] == 2

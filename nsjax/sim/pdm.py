@@ -157,9 +157,18 @@ def along(line: np.ndarray, s: np.ndarray, d: np.ndarray) -> np.ndarray:
 def idm_accel(v, v0, gap, v_lead):
     """The intelligent driver model's acceleration (m/s^2) at speed v towards v0 behind a leader `gap` m
     ahead at v_lead (gap inf: a free road)."""
+    return _idm_free(v, v0) + _idm_behind(v, gap, v_lead)
+
+
+def _idm_free(v, v0):
+    """IDM's free-road part (m/s^2): towards v0."""
+    return IDM_ACCEL * (1.0 - (v / np.maximum(v0, 0.1)) ** 4)
+
+
+def _idm_behind(v, gap, v_lead):
+    """IDM's leader part (m/s^2, <= 0): behind a leader `gap` m ahead at v_lead."""
     s_star = IDM_MIN_GAP + np.maximum(v * IDM_HEADWAY + v * (v - v_lead) / (2.0 * np.sqrt(IDM_ACCEL * IDM_DECEL)), 0.0)
-    free = 1.0 - (v / np.maximum(v0, 0.1)) ** 4
-    return IDM_ACCEL * (free - (s_star / np.maximum(gap, 0.1)) ** 2)
+    return -IDM_ACCEL * (s_star / np.maximum(gap, 0.1)) ** 2
 
 
 def _agents_on_route(line: np.ndarray, fc: Forecast):
@@ -187,40 +196,52 @@ def idm_proposals(
     *,
     offsets=OFFSETS,
     targets=None,
-    accel: float | None = None,
+    ramped_offsets=(),
+    accel: float = 0.0,
 ) -> np.ndarray:
     """(P, PLAN_POINTS, 2) proposals along `line`: every target speed (m/s; default SPEED_FRACTIONS x
     TARGET_SPEED) crossed with every lateral offset, in that order (offset-major), each IDM-driven behind
-    the nearest forecast agent in its lane ahead. Given the ego's acceleration `accel` (m/s^2; None: IDM as
-    it is), the IDM's free-road part (speeding up or slowing to the target) starts from it, changes at most
-    at IDM_JERK and slows at IDM_DECEL at most (the leader's part brakes at once): a slow-down for a turn
-    within nuPlan's comfort bounds (IDM's own (v / v0)^4 brakes from 9 to 4 m/s at 37 m/s^2, cut only by
-    the bicycle model's 6, from the first step)."""
+    the nearest forecast agent in its lane ahead; then every target at each of `ramped_offsets`, whose
+    IDM's free-road part (speeding up or slowing to the target) starts from the ego's acceleration `accel`
+    (m/s^2), changes at most at IDM_JERK and slows at IDM_DECEL at most (the leader's part brakes at once):
+    a slow-down for a turn within nuPlan's comfort bounds (IDM's own (v / v0)^4 brakes from 9 to 4 m/s at
+    37 m/s^2, cut only by the bicycle model's 6, from the first step)."""
     targets = np.asarray([f * TARGET_SPEED for f in SPEED_FRACTIONS] if targets is None else targets, np.float64)
-    v0 = np.repeat(targets[None], len(offsets), 0).ravel()  # (P,)
-    off = np.repeat(np.asarray(offsets, np.float64), len(targets))
+    every = (*offsets, *ramped_offsets)
+    v0 = np.tile(targets, len(every))  # (P,)
+    off = np.repeat(np.asarray(every, np.float64), len(targets))
+    ramp = np.arange(len(v0)) >= len(offsets) * len(targets)
     s_a, d_a, half_s, half_d, v_lead_all = _agents_on_route(line, fc)
     front = EGO_FORWARD_OFFSET + 0.5 * EGO_LENGTH
+    # (STEPS + 1, A) an agent's lane band, rear and front along the route; only those that some proposal's
+    # lane (between its offsets and the ego's own) meets ahead of the ego's front can lead one (the rest
+    # never would: same proposals, fewer pairs)
+    band, rear, head = half_d + 0.5 * EGO_WIDTH + LANE_MARGIN, s_a - half_s, s_a + half_s
+    widest = max(np.abs(off).max(initial=0.0), abs(float(ego_offset)))
+    lead = ((np.abs(d_a) - band < widest) & (head > front)).any(axis=0)
+    band, rear, head, d_a, v_lead_all = band[:, lead], rear[:, lead], head[:, lead], d_a[:, lead], v_lead_all[lead]
+    rows = np.arange(len(v0))
     s = np.zeros(len(v0))
     v = np.full(len(v0), max(float(speed), 0.0))
     dt = dynamics.SIM_DT
-    ramp = accel is not None
-    a_prev = np.full(len(v0), np.clip(float(accel), -IDM_DECEL, IDM_ACCEL) if ramp and np.isfinite(accel) else 0.0)
+    a_prev = np.full(len(v0), np.clip(float(accel), -IDM_DECEL, IDM_ACCEL) if np.isfinite(accel) else 0.0)
     s_hist = [s.copy()]
     for k in range(STEPS):
-        d_k = lateral(off, ego_offset, s, speed)
-        in_lane = np.abs(d_a[k][None] - d_k[:, None]) < half_d[k][None] + 0.5 * EGO_WIDTH + LANE_MARGIN  # (P, A)
-        gap = s_a[k][None] - half_s[k][None] - (s[:, None] + front)
-        gap = np.where(in_lane & (s_a[k][None] + half_s[k][None] > s[:, None] + front), gap, np.inf)
-        j = np.argmin(gap, axis=1) if gap.shape[1] else np.zeros(len(v0), int)
-        g = gap[np.arange(len(v0)), j] if gap.shape[1] else np.full(len(v0), np.inf)
-        vl = v_lead_all[j] if gap.shape[1] else np.zeros(len(v0))
-        free = idm_accel(v, v0, np.inf, 0.0)
-        if ramp:
-            free = np.clip(np.maximum(free, -IDM_DECEL), a_prev - IDM_JERK * dt, a_prev + IDM_JERK * dt)
-        behind = idm_accel(v, v0, g, np.maximum(vl, 0.0)) - idm_accel(v, v0, np.inf, 0.0)  # the leader's
+        if lead.any():
+            d_k = lateral(off, ego_offset, s, speed)
+            ahead = s[:, None] + front
+            in_lane = np.abs(d_a[k][None] - d_k[:, None]) < band[k][None]  # (P, A)
+            gap = np.where(in_lane & (head[k][None] > ahead), rear[k][None] - ahead, np.inf)
+            j = np.argmin(gap, axis=1)
+            g, vl = gap[rows, j], v_lead_all[j]
+        else:
+            g, vl = np.full(len(v0), np.inf), np.zeros(len(v0))
+        free = _idm_free(v, v0)
+        free = np.where(
+            ramp, np.clip(np.maximum(free, -IDM_DECEL), a_prev - IDM_JERK * dt, a_prev + IDM_JERK * dt), free
+        )
         a_prev = free
-        a = np.clip(free + behind, -kbm.MAX_ACCELERATION, IDM_ACCEL)
+        a = np.clip(free + _idm_behind(v, g, np.maximum(vl, 0.0)), -kbm.MAX_ACCELERATION, IDM_ACCEL)
         a = np.where(v0 > 0.0, a, np.minimum(a, -IDM_DECEL))  # the stopping proposals
         v_new = np.maximum(v + a * dt, 0.0)
         s = s + 0.5 * (v + v_new) * dt
@@ -291,7 +312,8 @@ def comfortable(states: np.ndarray, controls: np.ndarray, speeds: np.ndarray) ->
 def score_proposals(states: np.ndarray, controls: np.ndarray, ctx: Context, comfort: np.ndarray | None = None) -> dict:
     """PDM sub-scores (P,) of the rollouts (P, STEPS, 4) / (P, STEPS, 2) in the sample's ego frame: NC, DAC,
     EP, TTC, C and the score (module docstring); `comfort` (P,): C computed already (`comfortable`)."""
-    P, line, fc, area = len(states), ctx.line, ctx.forecast, ctx.area
+    P, line, area = len(states), ctx.line, ctx.area
+    fc = within_reach(ctx.forecast, states)
     boxes = metrics.ego_boxes(states.reshape(-1, 4)).reshape(P, STEPS, 5)
     nc = np.ones(P)
     if fc.boxes.shape[1]:
@@ -322,6 +344,24 @@ def score_proposals(states: np.ndarray, controls: np.ndarray, ctx: Context, comf
         "comfort": c,
         "score": nc * dac * (5 * ttc + 5 * ep + 2 * c) / 12,
     }
+
+
+def within_reach(fc: Forecast, states: np.ndarray) -> Forecast:
+    """The forecast without the agents that no rollout (P, STEPS, 4) can touch, nor its TTC projections: at
+    every step the agent's centre lies farther from the ego's start than any rollout's box reaches, plus the
+    agent's half diagonal and both projected TTC_TIMES moves (the sub-scores are the same; the box tests,
+    the check's largest cost, run on fewer pairs)."""
+    if not fc.boxes.shape[1]:
+        return fc
+    project = max(TTC_TIMES)
+    ego_half = math.hypot(EGO_FORWARD_OFFSET + 0.5 * EGO_LENGTH, 0.5 * EGO_WIDTH)
+    reach = float(np.hypot(states[..., 0], states[..., 1]).max()) + ego_half + float(states[..., 2].max()) * project
+    half = 0.5 * np.hypot(fc.boxes[0, :, 2], fc.boxes[0, :, 3])  # (A,)
+    moved = np.hypot(fc.velocity[:, 0], fc.velocity[:, 1]) * project
+    near = (np.hypot(fc.boxes[..., 0], fc.boxes[..., 1]) - half - moved <= reach + 1.0).any(axis=0)  # 1 m spare
+    if near.all():
+        return fc
+    return Forecast(boxes=fc.boxes[:, near], velocity=fc.velocity[near], static=fc.static[near])
 
 
 def _ttc_ok(states: np.ndarray, boxes: np.ndarray, fc: Forecast) -> np.ndarray:

@@ -269,9 +269,15 @@ def checked_plans(records, learned: np.ndarray, contexts: list, targets: list, s
         np.concatenate(
             [
                 learned_proposals(p, c),
-                pdm.idm_proposals(c.line, c.forecast, c.speed, c.offset, offsets=offsets, targets=v),
                 pdm.idm_proposals(
-                    c.line, c.forecast, c.speed, c.offset, offsets=offsets[:1], targets=v, accel=c.control[0]
+                    c.line,
+                    c.forecast,
+                    c.speed,
+                    c.offset,
+                    offsets=offsets,
+                    targets=v,
+                    ramped_offsets=offsets[:1],
+                    accel=c.control[0],
                 ),
             ]
         )
