@@ -20,14 +20,16 @@ from tests.test_sim import mini, straight_scene  # noqa: F401  (the real mini sc
 
 def test_idm_acceleration_by_hand():
     # free road, 10 m/s towards 13.9 m/s: 1.5 * (1 - (10 / 13.9)^4)
-    free = pdm.idm_accel(np.array(10.0), 13.9, np.inf, 0.0)
+    free = pdm.idm_free(np.array(10.0), 13.9) + pdm.idm_behind(np.array(10.0), np.inf, 0.0)
     assert float(free) == pytest.approx(1.5 * (1 - (10 / 13.9) ** 4))
     # a standing car 20 m ahead: s* = 1 + 10 * 1.5 + 10 * 10 / (2 sqrt(1.5 * 3)) = 39.57 m
     s_star = 1 + 15 + 100 / (2 * math.sqrt(4.5))
-    behind = pdm.idm_accel(np.array(10.0), 13.9, 20.0, 0.0)
+    behind = pdm.idm_free(np.array(10.0), 13.9) + pdm.idm_behind(np.array(10.0), 20.0, 0.0)
     assert float(behind) == pytest.approx(1.5 * (1 - (10 / 13.9) ** 4 - (s_star / 20.0) ** 2))
     # at the leader's speed and exactly the desired gap, without the free term: zero
-    assert float(pdm.idm_accel(np.array(5.0), 1e9, 1 + 7.5, 5.0)) == pytest.approx(0.0, abs=1e-9)
+    assert float(pdm.idm_free(np.array(5.0), 1e9) + pdm.idm_behind(np.array(5.0), 1 + 7.5, 5.0)) == pytest.approx(
+        0.0, abs=1e-9
+    )
 
 
 def test_horizon_rollout_continues_the_interval_rollout_under_jit():
@@ -216,7 +218,7 @@ def test_ramped_idm_proposals_change_their_acceleration_at_the_jerk_bound():
     np.testing.assert_allclose(ramped[:, 1], 0.0, atol=1e-9)
     # unramped, IDM's own (v / v0)^4 brakes at the bicycle model's 6 m/s^2 from the first step: 0.5 s on it is
     # at 4.5 - 6 * 0.5^2 / 2 = 3.75 m
-    assert float(pdm.idm_accel(np.array(9.0), 4.0, np.inf, 0.0)) == pytest.approx(1.5 * (1 - 2.25**4))
+    assert float(pdm.idm_free(np.array(9.0), 4.0)) == pytest.approx(1.5 * (1 - 2.25**4))
     assert plain[0, 0] == pytest.approx(4.5 - 0.5 * 6.0 * 0.25, abs=1e-9)
     assert ramped[0, 0] > plain[0, 0] + 0.5
     # the leader's part is not ramped: behind a standing car 30 m ahead the ramped proposals stop short of it

@@ -61,8 +61,8 @@ IDM_MIN_GAP = 1.0  # m
 IDM_HEADWAY = 1.5  # s
 IDM_ACCEL = 1.5  # m/s^2
 IDM_DECEL = 3.0  # m/s^2 (comfortable; the braking itself is bounded by the bicycle model's 6 m/s^2)
-# m/s^3: the IDM's acceleration changes at most this fast within the comfortable range (a step from cruising
-# to IDM_DECEL reads as 6 m/s^3 of jerk after the metric's filter, past nuPlan's 4.13)
+# m/s^3: a ramped proposal's free-road acceleration changes at most this fast (`idm_proposals`; a step from
+# cruising to IDM_DECEL reads as 6 m/s^3 of jerk after the metric's filter, past nuPlan's 4.13)
 IDM_JERK = 2.0
 LANE_MARGIN = 0.3  # m beside the ego's width within which an agent is in a proposal's lane
 ROUTE_LENGTH = TARGET_SPEED * HORIZON + 40.0  # m of route a proposal may need, agents ahead included
@@ -154,19 +154,16 @@ def along(line: np.ndarray, s: np.ndarray, d: np.ndarray) -> np.ndarray:
     return base + normal * d[..., None]
 
 
-def idm_accel(v, v0, gap, v_lead):
-    """The intelligent driver model's acceleration (m/s^2) at speed v towards v0 behind a leader `gap` m
-    ahead at v_lead (gap inf: a free road)."""
-    return _idm_free(v, v0) + _idm_behind(v, gap, v_lead)
-
-
-def _idm_free(v, v0):
-    """IDM's free-road part (m/s^2): towards v0."""
+def idm_free(v, v0):
+    """The free-road part (m/s^2) of the intelligent driver model's acceleration at speed v towards v0; the
+    model's acceleration is `idm_free(v, v0) + idm_behind(v, gap, v_lead)` (`idm_proposals` ramps the first
+    part alone)."""
     return IDM_ACCEL * (1.0 - (v / np.maximum(v0, 0.1)) ** 4)
 
 
-def _idm_behind(v, gap, v_lead):
-    """IDM's leader part (m/s^2, <= 0): behind a leader `gap` m ahead at v_lead."""
+def idm_behind(v, gap, v_lead):
+    """The leader part (m/s^2, <= 0) of the intelligent driver model's acceleration at speed v behind a leader
+    `gap` m ahead at v_lead (gap inf: a free road, 0)."""
     s_star = IDM_MIN_GAP + np.maximum(v * IDM_HEADWAY + v * (v - v_lead) / (2.0 * np.sqrt(IDM_ACCEL * IDM_DECEL)), 0.0)
     return -IDM_ACCEL * (s_star / np.maximum(gap, 0.1)) ** 2
 
@@ -236,12 +233,12 @@ def idm_proposals(
             g, vl = gap[rows, j], v_lead_all[j]
         else:
             g, vl = np.full(len(v0), np.inf), np.zeros(len(v0))
-        free = _idm_free(v, v0)
+        free = idm_free(v, v0)
         free = np.where(
             ramp, np.clip(np.maximum(free, -IDM_DECEL), a_prev - IDM_JERK * dt, a_prev + IDM_JERK * dt), free
         )
         a_prev = free
-        a = np.clip(free + _idm_behind(v, g, np.maximum(vl, 0.0)), -kbm.MAX_ACCELERATION, IDM_ACCEL)
+        a = np.clip(free + idm_behind(v, g, np.maximum(vl, 0.0)), -kbm.MAX_ACCELERATION, IDM_ACCEL)
         a = np.where(v0 > 0.0, a, np.minimum(a, -IDM_DECEL))  # the stopping proposals
         v_new = np.maximum(v + a * dt, 0.0)
         s = s + 0.5 * (v + v_new) * dt
@@ -390,11 +387,11 @@ def choose(scores: dict, *, stopping: bool = False) -> int:
     `stopping` (a decision to stop): a tie goes to the least progress as well (below MIN_PROGRESS every
     proposal has EP 1, and a plan that creeps on would win it by coming first)."""
     best = scores["score"].max()
-    if best > 0.0 and stopping:
+    if best > 0.0:
+        if not stopping:
+            return int(np.argmax(scores["score"]))
         tied = np.flatnonzero(scores["score"] >= best - 1e-9)
         return int(tied[np.argmin(scores["progress_m"][tied])])
-    if best > 0.0:
-        return int(np.argmax(scores["score"]))
     progress = scores["progress_m"]
     return int(np.flatnonzero(progress <= progress.min() + PROGRESS_TIE)[0])
 
