@@ -117,3 +117,34 @@ def test_drivers_may_skip_the_clutter(family):
     fast.run()
     full.run()
     assert [a.history for a in fast.actors] == [a.history for a in full.actors]
+
+
+def test_kerb_clutter_stays_on_its_kerb_segment():
+    """Barrier rows and cone groups end with their kerb segment: none reaches into the intersection box or its
+    crosswalks (|x| and |y| both under BOX + 8), nor onto either road's carriageway (|x| or |y| under ROAD_HALF).
+
+    Held-out synthetic scene 12 of data seed 7 drew a 20-barrier row (47.5 m) 4 m before the box, which ran on
+    across the cross road and touched the ego at its start."""
+    free = synthetic_sim.BOX + 8.0
+    seen = 0
+    for seed, j, family in [
+        (7, 12, "cruise"),
+        *((0, j, "turn_right") for j in range(6)),
+        *((1, j, "turn_left") for j in range(6)),
+    ]:
+        sim = synthetic_sim.Scene(family, np.random.default_rng([seed, j]), 20.0)
+        for a in sim.actors:
+            if a.category in ("movable_object.barrier", "movable_object.trafficcone"):
+                x, y = np.abs(a.xy)
+                seen += 1
+                assert max(x, y) >= free - 1e-9, (seed, j, a.category, a.xy)
+                assert min(x, y) > synthetic_sim.ROAD_HALF, (seed, j, a.category, a.xy)
+    assert seen > 50  # the draws do place rows near the box
+
+
+def test_a_row_is_cut_at_its_segment_end():
+    """By hand: 20 barriers 2.5 m apart from x0 = -24 fit 2 centres up to hi = -20 (-24, -21.5); a row far from
+    the end keeps all of its objects; a row that starts at the end keeps its first."""
+    assert synthetic_sim._within(20, -24.0, -20.0, 2.5) == 2
+    assert synthetic_sim._within(8, -100.0, -20.0, 2.5) == 8
+    assert synthetic_sim._within(8, -20.0, -20.0, 2.5) == 1

@@ -372,7 +372,9 @@ def scene_families(generator: dict) -> dict[str, str]:
 def generator_params(**kw) -> dict:
     return {
         "generator": "nsjax.data.synthetic",
-        "format": 2,
+        # Bumped whenever the same parameters write different scenes, so finished datasets are made again
+        # (3: barrier rows and cone groups cut at their kerb segment's end).
+        "format": 3,
         **{k: list(v) if isinstance(v, tuple) else v for k, v in kw.items()},
     }
 

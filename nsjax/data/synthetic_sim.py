@@ -72,9 +72,11 @@ PARKED_PER_M = 1 / 12.0  # parked cars per metre of kerb near the ego: mini-trai
 WALKERS_PER_M = 1 / 23.0  # pedestrians per metre of sidewalk near the ego: mini-train pedestrians per frame (10.8)
 BIKES_PER_M = 1 / 175.0  # parked bicycles per metre of sidewalk: mini-train cyclists per frame (1.3)
 BARRIER_ROWS_PER_M = 1 / 1250.0  # roadside barrier rows per metre of kerb: mini-train barriers per frame (3.9)
-BARRIER_ROW = (8, 20)  # barriers in a row (uniform integer), 2.5 m apart
+BARRIER_ROW = (8, 20)  # barriers in a row (uniform integer), BARRIER_SPACING apart
+BARRIER_SPACING = 2.5  # m between barrier centres along a row
 CONE_GROUPS_PER_M = 1 / 520.0  # kerbside cone groups per metre of kerb: mini-train traffic cones per frame (3.2)
-CONE_GROUP = (4, 10)  # cones in a group, 1.5 m apart
+CONE_GROUP = (4, 10)  # cones in a group, CONE_SPACING apart
+CONE_SPACING = 1.5  # m between cone centres along a group
 LANE_CHANGE_SHARE = 0.9  # share of cruise / follow scenes with a lane change: ego-train |lateral at 3 s| > 2 m (12.7 %)
 NEAR = 70.0  # m, clutter is placed within this distance of the ego's route over the scene
 
@@ -228,6 +230,15 @@ def _spaced(values, gap: float) -> list:
     return out
 
 
+def _within(n: int, x0: float, hi: float, spacing: float) -> int:
+    """How many of a row's n objects, `spacing` apart from x0 on, stay on its kerb segment [.., hi].
+
+    A row drawn near a segment's end would otherwise run on past it: across the intersection box and the cross
+    road's lanes (a 20-barrier row is 47.5 m long; the box and its crosswalks keep 20 m free).
+    """
+    return max(1, min(n, int((hi - x0) // spacing) + 1))
+
+
 def _smooth(u):
     u = np.clip(u, 0.0, 1.0)
     return u * u * (3 - 2 * u)
@@ -298,21 +309,21 @@ class Scene:
                 clear = list(keep_clear) if (rot == 0 and side < 0) else []
                 yaw = rot * math.pi / 2 + (0.0 if side < 0 else math.pi)
                 for x0 in self._kerb_positions(lo, hi, CONE_GROUPS_PER_M, 30.0, clear):
-                    n = int(r.integers(CONE_GROUP[0], CONE_GROUP[1] + 1))
+                    n = _within(int(r.integers(CONE_GROUP[0], CONE_GROUP[1] + 1)), x0, hi, CONE_SPACING)
                     for k in range(n):
                         self._static(
                             "movable_object.trafficcone",
                             CONE_SIZE,
-                            rotate_quarter(np.array([x0 + 1.5 * k, side * (ROAD_HALF + 0.3)]), rot),
+                            rotate_quarter(np.array([x0 + CONE_SPACING * k, side * (ROAD_HALF + 0.3)]), rot),
                         )
-                    clear.append((x0 - 4.0, x0 + 1.5 * n + 4.0))
+                    clear.append((x0 - 4.0, x0 + CONE_SPACING * n + 4.0))
                 for x0 in self._kerb_positions(lo, hi, BARRIER_ROWS_PER_M, 60.0):
-                    n = int(r.integers(BARRIER_ROW[0], BARRIER_ROW[1] + 1))
+                    n = _within(int(r.integers(BARRIER_ROW[0], BARRIER_ROW[1] + 1)), x0, hi, BARRIER_SPACING)
                     for k in range(n):
                         self._static(
                             "movable_object.barrier",
                             BARRIER_SIZE,
-                            rotate_quarter(np.array([x0 + 2.5 * k, side * (SIDEWALK + 5.5)]), rot),
+                            rotate_quarter(np.array([x0 + BARRIER_SPACING * k, side * (SIDEWALK + 5.5)]), rot),
                             yaw=yaw,
                         )
                 for x in self._kerb_positions(lo, hi, PARKED_PER_M, 6.5, clear):
