@@ -264,9 +264,9 @@ def main(argv=None) -> int:
         help="the trained rows from `experiments/ablation.py --budget small --out DIR` (its synthetic setting) instead",
     )
     args = p.parse_args(argv)
-    runs = planner_runs(pathlib.Path(args.ablation_out) if args.ablation_out else None)
     if args.train:
         train_all()
+    runs = planner_runs(pathlib.Path(args.ablation_out) if args.ablation_out else None)  # after training: its runs too
     path = pathlib.Path(args.store)
     source = REPO.parent / "shared" / "data" / "nuscenes-mini-scenarionet"
     if not (path / "manifest.json").is_file():
