@@ -107,6 +107,25 @@ def test_check_scores_by_hand():
     # under a decided stop a tie goes to the least progress (a learned plan creeping on comes first)
     creeping = {"score": np.array([1.0, 1.0, 1.0, 0.8]), "progress_m": np.array([1.2, 0.9, 0.0, -1.0])}
     assert pdm.choose(creeping) == 0 and pdm.choose(creeping, stopping=True) == 2
+    # only the allowed ones compete (the best allowed, by score; all zero: the least progress allowed); none
+    # allowed: all do
+    assert pdm.choose(creeping, stopping=True, allowed=np.array([True, True, False, True])) == 1
+    zeros = {"score": np.zeros(3), "progress_m": np.array([5.0, 1.0, 3.0])}
+    assert pdm.choose(zeros, allowed=np.array([True, False, True])) == 2
+    assert pdm.choose(zeros, allowed=np.zeros(3, bool)) == 1
+
+
+def test_a_decided_stop_leaves_out_the_plans_that_speed_up():
+    """Rolled out by the tracker from 0.4 m/s: a plan that creeps on at +0.5 m/s^2 exceeds 0.4 m/s and cannot
+    carry out a stop; one that brakes to a standstill, or one that stands from standing, can."""
+    t = dynamics.PLAN_DT * np.arange(1, pdm.PLAN_POINTS + 1)
+    creep = np.stack([0.4 * t + 0.25 * t**2, np.zeros_like(t)], -1)  # x = v0 t + a t^2 / 2, a = 0.5
+    stop = np.stack([np.minimum(0.4 * t - 0.5 * t**2, 0.08), np.zeros_like(t)], -1)  # a = -1 to 0 at 0.4 s
+    states, _ = pdm.rollouts(np.full(2, 0.4), np.stack([creep, stop]))
+    assert states[0, :, 2].max() > 0.5 and states[1, -1, 2] < metrics.STOPPED_SPEED
+    assert pdm.not_speeding_up(states, 0.4).tolist() == [False, True]
+    standing, _ = pdm.rollouts(np.zeros(1), np.zeros((1, pdm.PLAN_POINTS, 2)))
+    assert pdm.not_speeding_up(standing, 0.0).tolist() == [True]
 
 
 def test_route_keeps_the_last_lane_where_the_ego_is_on_none():

@@ -380,20 +380,29 @@ def _ttc_ok(states: np.ndarray, boxes: np.ndarray, fc: Forecast) -> np.ndarray:
     return ~(meet.any(axis=(0, 3)) & moving).any(axis=1)
 
 
-def choose(scores: dict, *, stopping: bool = False) -> int:
+def choose(scores: dict, *, stopping: bool = False, allowed: np.ndarray | None = None) -> int:
     """The best proposal: the highest score, the first one on a tie; where every score is 0, the first of those
     that make the least progress within PROGRESS_TIE (the most cautious: it meets what it cannot avoid slowest,
     or not at fault; the first: a stop on the centre line before one shifted towards the kerb by a few cm less).
     `stopping` (a decision to stop): a tie goes to the least progress as well (below MIN_PROGRESS every
-    proposal has EP 1, and a plan that creeps on would win it by coming first)."""
-    best = scores["score"].max()
+    proposal has EP 1, and a plan that creeps on would win it by coming first). `allowed` (P,) bool: the
+    proposals to choose from (None or none allowed: all)."""
+    allowed = np.ones(len(scores["score"]), bool) if allowed is None or not np.any(allowed) else allowed
+    score = np.where(allowed, scores["score"], -1.0)
+    best = score.max()
     if best > 0.0:
         if not stopping:
-            return int(np.argmax(scores["score"]))
-        tied = np.flatnonzero(scores["score"] >= best - 1e-9)
+            return int(np.argmax(score))
+        tied = np.flatnonzero(score >= best - 1e-9)
         return int(tied[np.argmin(scores["progress_m"][tied])])
-    progress = scores["progress_m"]
+    progress = np.where(allowed, scores["progress_m"], np.inf)
     return int(np.flatnonzero(progress <= progress.min() + PROGRESS_TIE)[0])
+
+
+def not_speeding_up(states: np.ndarray, speed: float) -> np.ndarray:
+    """(P,) bool: the rollouts (P, STEPS, 4) that stay no faster than the ego's speed now (or than standing,
+    metrics.STOPPED_SPEED): the plans that can carry out a decided stop."""
+    return states[:, :, 2].max(axis=1) <= max(speed, metrics.STOPPED_SPEED) + 1e-6
 
 
 def scene_key(record: dict) -> str:
@@ -485,7 +494,7 @@ def context(record: dict, area, previous_route: np.ndarray | None = None, *, fir
 def check(contexts: list, proposals: list, stopping: list | None = None) -> tuple[list, list]:
     """(index of the chosen proposal, sub-scores) per sample: `proposals[i]` (P_i, PLAN_POINTS, 2) rolled out
     in one batched tracker call and scored against sample i's forecast; `stopping[i]`: sample i's decision is
-    a stop (`choose`)."""
+    a stop (`choose`, among the proposals that do not speed up)."""
     stopping = [False] * len(contexts) if stopping is None else stopping
     sizes = [len(p) for p in proposals]
     speeds = np.concatenate([np.full(n, c.speed) for n, c in zip(sizes, contexts)])
@@ -495,7 +504,10 @@ def check(contexts: list, proposals: list, stopping: list | None = None) -> tupl
     picks, scores, at = [], [], 0
     for n, c, stop in zip(sizes, contexts, stopping):
         sc = score_proposals(states[at : at + n], controls[at : at + n], c, comfort[at : at + n])
-        picks.append(choose(sc, stopping=stop))
+        # Under a decided stop a plan that speeds up is left out: it would win on comfort over the braking
+        # ones (a learned plan creeping on at +0.5 m/s^2 under emergency_stop, into crossing traffic).
+        allowed = not_speeding_up(states[at : at + n], c.speed) if stop else None
+        picks.append(choose(sc, stopping=stop, allowed=allowed))
         scores.append(sc)
         at += n
     return picks, scores
