@@ -72,6 +72,7 @@ def run_config(seed: int):
 
 def train_missing(runs: pathlib.Path, seeds) -> None:
     """`nsjax train --config experiments/default.py --workdir RUNS/seedS seed=S` (what `make train` runs), timed."""
+    runs.mkdir(parents=True, exist_ok=True)  # the seeds' logs sit beside their workdirs
     for seed in seeds:
         wd = runs / f"seed{seed}"
         if (wd / "eval" / "metrics.json").is_file():
