@@ -45,3 +45,17 @@ def test_write_section_replaces_only_between_its_markers(tmp_path):
     assert path.read_text() == f"# Results\n\nno markers\n\n{b}\nx\n{e}\n"  # appended
     assert io.replace_section(f"{e} then {b}", b, e, "x") is None  # out of order: the caller decides
     assert not list(tmp_path.glob(".*tmp*"))
+
+
+def test_results_sections_do_not_overlap():
+    """Every generated section of RESULTS.md ends before the next begins: a begin marker left above another
+    section would let its script's next run replace that section too (the synthetic-realism marker once sat
+    above the long-tail section)."""
+    import pathlib
+    import re
+
+    text = (pathlib.Path(__file__).resolve().parents[1] / "RESULTS.md").read_text()
+    markers = re.findall(r"<!-- ([\w-]+):(begin|end)\b", text)
+    names = [n for n, kind in markers if kind == "begin"]
+    assert len(names) >= 8 and len(set(names)) == len(names)
+    assert markers == [(n, kind) for n in names for kind in ("begin", "end")]
