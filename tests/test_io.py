@@ -1,6 +1,8 @@
 """nsjax.io: atomic writes leave the old file or the new one, never a partial one, and no temporary file."""
 
 import json
+import pathlib
+import re
 
 import numpy as np
 import pytest
@@ -51,9 +53,6 @@ def test_results_sections_do_not_overlap():
     """Every generated section of RESULTS.md ends before the next begins: a begin marker left above another
     section would let its script's next run replace that section too (the synthetic-realism marker once sat
     above the long-tail section)."""
-    import pathlib
-    import re
-
     text = (pathlib.Path(__file__).resolve().parents[1] / "RESULTS.md").read_text()
     markers = re.findall(r"<!-- ([\w-]+):(begin|end)\b", text)
     names = [n for n, kind in markers if kind == "begin"]
