@@ -129,7 +129,7 @@ def bench_config(*, tiny: bool = False):
 def synthetic_inputs(work: pathlib.Path = WORK, *, scenes: int = SYNTH_SCENES, seconds: float = SYNTH_SECONDS,
                      config=None) -> tuple[pathlib.Path, pathlib.Path]:  # fmt: skip
     """(store dir, decisions dir) of a small synthetic set with template decisions; cached under `work`."""
-    from nsjax.data import convert
+    from nsjax.data import convert, store as store_lib
     from nsjax.data import decisions as dstore
     from nsjax.reasoning import precompute
 
@@ -139,8 +139,8 @@ def synthetic_inputs(work: pathlib.Path = WORK, *, scenes: int = SYNTH_SCENES, s
         root, num_scenes=scenes, seed=0, seconds=seconds, config=config.data, progress=False
     )
     decisions = root / "decisions"
-    if not (decisions / dstore.DECISIONS_FILE).is_file():
-        precompute.precompute(store, decisions, config=config.reasoning, progress=False)
+    if not dstore.decided_on(decisions, store_lib.open_store(store)):  # absent, or of a store written since
+        precompute.precompute(store, decisions, config=config.reasoning, progress=False, overwrite=True)
     return store, decisions
 
 
@@ -161,8 +161,8 @@ def ego_val_inputs(work: pathlib.Path = WORK) -> tuple[pathlib.Path, pathlib.Pat
         convert.convert_source(
             "ego-trajectories", store, config=cfg, input_path=EGO_VAL_JSON, progress=False, overwrite=True
         )
-    if not (decisions / dstore.DECISIONS_FILE).is_file():
-        precompute.precompute(store, decisions, progress=False)
+    if not dstore.decided_on(decisions, store_lib.open_store(store)):  # absent, or of a store written since
+        precompute.precompute(store, decisions, progress=False, overwrite=True)
     return store, decisions
 
 
@@ -190,8 +190,8 @@ def ego_subset_inputs(work: pathlib.Path = WORK, *, lean: bool, scenes: int = 24
         units = ego_trajectories.iter_scenes(EGO_VAL_JSON)[:scenes]
         store_lib.convert(store, units, shapes=shapes, source=desc, scenes_per_shard=cfg.scenes_per_shard, overwrite=True,
                           progress=False)  # fmt: skip
-    if not (decisions / dstore.DECISIONS_FILE).is_file():
-        precompute.precompute(store, decisions, progress=False)
+    if not dstore.decided_on(decisions, store_lib.open_store(store)):  # absent, or of a store written since
+        precompute.precompute(store, decisions, progress=False, overwrite=True)
     return store, decisions
 
 

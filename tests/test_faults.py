@@ -680,6 +680,27 @@ def test_decisions_of_another_store_are_refused_even_when_tokens_coincide(tmp_pa
     assert rc == 0 and (tmp_path / "dec" / "score.json").is_file()
 
 
+def test_training_inputs_decide_again_on_a_store_written_anew(tmp_path):
+    """A workdir's dataset written again (a new generator format, say) leaves decisions of the old store
+    beside the new one: the inputs replace them rather than stopping at "decided on another store"."""
+    from nsjax.data import decisions as dstore
+    from nsjax.data import store
+    from nsjax.reasoning.precompute import precompute
+    from nsjax.workdir import inputs
+    from tests.test_data import SMALL, _scenes
+
+    config = config_lib.load_config(str(REPO_ROOT / "experiments" / "default.py"))
+    store.convert(tmp_path / "s", _scenes(1), shapes=SMALL, source={"name": "old"}, progress=False)
+    precompute(tmp_path / "s", tmp_path / "dec", config=config.reasoning, progress=False)
+    assert dstore.decided_on(tmp_path / "dec", store.open_store(tmp_path / "s"))
+    store.convert(tmp_path / "s", _scenes(1), shapes=SMALL, source={"name": "new"}, overwrite=True, progress=False)
+    new = store.open_store(tmp_path / "s")
+    assert not dstore.decided_on(tmp_path / "dec", new)  # the old decisions, another store's
+    assert inputs._decisions(config, tmp_path / "s", tmp_path / "dec", progress=False) == tmp_path / "dec"
+    dstore.check_decided_on(tmp_path / "dec", new)  # decided again, on the new store
+    assert not dstore.decided_on(tmp_path / "absent", new)
+
+
 def test_precompute_refuses_to_replace_other_decisions(tmp_path, capsys):
     from nsjax.data import store
     from nsjax.reasoning.precompute import PrecomputeError, precompute

@@ -114,6 +114,18 @@ def check_decided_on(decisions_dir, store) -> None:
         )
 
 
+def decided_on(decisions_dir, store) -> bool:
+    """Whether `decisions_dir` holds finished decisions precomputed on `store` (`check_decided_on`): False where
+    they are absent or were made on another store, such as the one a regenerated dataset replaced."""
+    if not (pathlib.Path(decisions_dir) / DECISIONS_FILE).is_file():
+        return False
+    try:
+        check_decided_on(decisions_dir, store)
+    except DecisionStoreError:
+        return False
+    return True
+
+
 def read_traces(decisions_dir) -> dict[str, dict] | None:
     """token -> trace of `decisions_dir/traces.jsonl` (None when there is none); a bad line is an error naming it."""
     path = pathlib.Path(decisions_dir) / "traces.jsonl"

@@ -30,6 +30,7 @@ import pathlib
 import ml_collections
 
 from nsjax.data import convert, decisions as decisions_store
+from nsjax.data import store as store_lib
 from nsjax.reasoning import precompute
 from nsjax.runtime import tuning
 
@@ -45,10 +46,17 @@ class Inputs:
 def _decisions(
     config: ml_collections.ConfigDict, store_dir: pathlib.Path, out_dir: pathlib.Path, *, progress: bool = True
 ) -> pathlib.Path:
-    if (out_dir / decisions_store.DECISIONS_FILE).is_file():
+    if decisions_store.decided_on(out_dir, store_lib.open_store(store_dir)):
         return out_dir
+    # decisions of an older store (the dataset was written again) are replaced, not joined to the new one
+    stale = (out_dir / decisions_store.DECISIONS_FILE).is_file()
     precompute.precompute(
-        store_dir, out_dir, config=config.reasoning, extractor=config.inputs.extractor, progress=progress
+        store_dir,
+        out_dir,
+        config=config.reasoning,
+        extractor=config.inputs.extractor,
+        progress=progress,
+        overwrite=stale,
     )
     return out_dir
 
