@@ -128,6 +128,17 @@ def test_a_decided_stop_leaves_out_the_plans_that_speed_up():
     assert pdm.not_speeding_up(standing, 0.0).tolist() == [True]
 
 
+def test_a_decided_slower_speed_leaves_out_the_plans_that_keep_theirs():
+    """By hand, from 8.1 m/s under a decided 2.8 m/s: the cap is max(2.8, 8.1 - 1.5 x 4 = 2.1) = 2.8 m/s, met within
+    0.5 m/s; a rollout ending at 7.3 m/s (-0.2 m/s^2) or 3.4 m/s does not slow to it, one ending at 3.2 m/s does.
+    From 14 m/s under a decided 2.8 m/s the cap is 14 - 6 = 8 m/s (the least slowing asked for: 1.5 m/s^2)."""
+    states = np.zeros((3, pdm.STEPS, 4))
+    states[:, -1, 2] = [7.3, 3.4, 3.2]
+    assert pdm.slows_to(states, 8.1, 2.8).tolist() == [False, False, True]
+    states[:, -1, 2] = [8.6, 8.4, 2.0]
+    assert pdm.slows_to(states, 14.0, 2.8).tolist() == [False, True, True]
+
+
 def test_route_keeps_the_last_lane_where_the_ego_is_on_none():
     scene = straight_scene(speed=8.0, with_map=False)
     record = dict(scene.records[4])

@@ -61,6 +61,10 @@ IDM_MIN_GAP = 1.0  # m
 IDM_HEADWAY = 1.5  # s
 IDM_ACCEL = 1.5  # m/s^2
 IDM_DECEL = 3.0  # m/s^2 (comfortable; the braking itself is bounded by the bicycle model's 6 m/s^2)
+# A decided slower speed is carried out by a rollout that ends within DECIDED_SPEED_TOL of it, or, where it lies
+# further below, that slows by at least SLOWING_DECEL on average over the horizon (IDM's a: half its b).
+DECIDED_SPEED_TOL = 0.5  # m/s
+SLOWING_DECEL = 1.5  # m/s^2
 # m/s^3: a ramped proposal's free-road acceleration changes at most this fast (`idm_proposals`; a step from
 # cruising to IDM_DECEL reads as 6 m/s^3 of jerk after the metric's filter, past nuPlan's 4.13)
 IDM_JERK = 2.0
@@ -405,6 +409,13 @@ def not_speeding_up(states: np.ndarray, speed: float) -> np.ndarray:
     return states[:, :, 2].max(axis=1) <= max(speed, metrics.STOPPED_SPEED) + 1e-6
 
 
+def slows_to(states: np.ndarray, speed: float, target: float) -> np.ndarray:
+    """(P,) bool: the rollouts (P, STEPS, 4) that carry out a decided speed `target` below the ego's `speed` now:
+    at the horizon's end no faster than it, or than SLOWING_DECEL of slowing allows, within DECIDED_SPEED_TOL."""
+    cap = max(target, speed - SLOWING_DECEL * HORIZON)
+    return states[:, -1, 2] <= cap + DECIDED_SPEED_TOL
+
+
 def scene_key(record: dict) -> str:
     """The key of a sample's scene in a policy's per-scene memory (`CheckMemory`, the planner's decisions)."""
     return str(record.get("scene_token", ""))
@@ -491,22 +502,33 @@ def context(record: dict, area, previous_route: np.ndarray | None = None, *, fir
     )
 
 
-def check(contexts: list, proposals: list, stopping: list | None = None) -> tuple[list, list]:
+def check(
+    contexts: list, proposals: list, stopping: list | None = None, slowing: list | None = None
+) -> tuple[list, list]:
     """(index of the chosen proposal, sub-scores) per sample: `proposals[i]` (P_i, PLAN_POINTS, 2) rolled out
     in one batched tracker call and scored against sample i's forecast; `stopping[i]`: sample i's decision is
-    a stop (`choose`, among the proposals that do not speed up)."""
+    a stop (`choose`, among the proposals that do not speed up); `slowing[i]`: the speed (m/s) it decided, or
+    None (where it is below the ego's, among the proposals that slow to it: `slows_to`)."""
     stopping = [False] * len(contexts) if stopping is None else stopping
+    slowing = [None] * len(contexts) if slowing is None else slowing
     sizes = [len(p) for p in proposals]
     speeds = np.concatenate([np.full(n, c.speed) for n, c in zip(sizes, contexts)])
     control = np.concatenate([np.broadcast_to(c.control, (n, 2)) for n, c in zip(sizes, contexts)])
     states, controls = rollouts(speeds, np.concatenate(proposals, axis=0), control)
     comfort = comfortable(states, controls, speeds)
     picks, scores, at = [], [], 0
-    for n, c, stop in zip(sizes, contexts, stopping):
+    for n, c, stop, target in zip(sizes, contexts, stopping, slowing):
         sc = score_proposals(states[at : at + n], controls[at : at + n], c, comfort[at : at + n])
-        # Under a decided stop a plan that speeds up is left out: it would win on comfort over the braking
-        # ones (a learned plan creeping on at +0.5 m/s^2 under emergency_stop, into crossing traffic).
-        allowed = not_speeding_up(states[at : at + n], c.speed) if stop else None
+        # The decided speed conditions the choice: under a stop a plan that speeds up is left out (it would win on
+        # comfort over the braking ones: a learned plan creeping on at +0.5 m/s^2 under emergency_stop, into
+        # crossing traffic), under a slower speed one that keeps its speed (a learned plan at -0.2 m/s^2 under a
+        # decided `slow` for a car pulling in, judged safe against the constant-velocity forecast, until the
+        # emergency brake three steps later).
+        allowed = None
+        if stop:
+            allowed = not_speeding_up(states[at : at + n], c.speed)
+        elif target is not None and target < c.speed - DECIDED_SPEED_TOL:
+            allowed = slows_to(states[at : at + n], c.speed, target)
         picks.append(choose(sc, stopping=stop, allowed=allowed))
         scores.append(sc)
         at += n

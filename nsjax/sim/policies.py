@@ -264,7 +264,8 @@ def checked_plans(records, learned: np.ndarray, contexts: list, targets: list, s
     route ("learned"), the learned plan as it is ("learned path") and pdm-closed's proposals at the decided
     speeds (`targets`, m/s, `Planner.proposal_speeds`; None: pdm-closed's own) ("pdm k") at the decided lateral
     offsets (`sides`, m left +, `Planner.side_offsets`; as many per scene, so the batched rollout compiles
-    once), the learned ones first on a tie (`pdm.choose`; under a decided stop the least progress)."""
+    once), the learned ones first on a tie (`pdm.choose`; under a decided stop the least progress), among those
+    that carry out a decided stop or slower speed (`pdm.check`)."""
     props = [
         np.concatenate(
             [
@@ -285,7 +286,7 @@ def checked_plans(records, learned: np.ndarray, contexts: list, targets: list, s
     ]
     # a decided stop (every proposal speed 0): equals go to the least progress, not to the learned plan first
     stopping = [v is not None and max(v) == 0.0 for v in targets]
-    picks, _ = pdm.check(contexts, props, stopping)
+    picks, _ = pdm.check(contexts, props, stopping, slowing=[None if v is None else max(v) for v in targets])
     # a learned pick is driven at its own length (a 6 s plan beyond the check's 4 s is the model's, not a
     # straight continuation of the checked part)
     chosen = [_driven(p, c, q, i) for p, c, q, i in zip(learned, contexts, props, picks)]
