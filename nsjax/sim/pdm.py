@@ -502,29 +502,26 @@ def context(record: dict, area, previous_route: np.ndarray | None = None, *, fir
     )
 
 
-def check(
-    contexts: list, proposals: list, stopping: list | None = None, slowing: list | None = None
-) -> tuple[list, list]:
+def check(contexts: list, proposals: list, decided: list | None = None) -> tuple[list, list]:
     """(index of the chosen proposal, sub-scores) per sample: `proposals[i]` (P_i, PLAN_POINTS, 2) rolled out
-    in one batched tracker call and scored against sample i's forecast; `stopping[i]`: sample i's decision is
-    a stop (`choose`, among the proposals that do not speed up); `slowing[i]`: the speed (m/s) it decided, or
-    None (where it is below the ego's, among the proposals that slow to it: `slows_to`)."""
-    stopping = [False] * len(contexts) if stopping is None else stopping
-    slowing = [None] * len(contexts) if slowing is None else slowing
+    in one batched tracker call and scored against sample i's forecast; `decided[i]`: the speed (m/s) sample
+    i's decision asks for, or None. A decided stop (0) chooses among the proposals that do not speed up
+    (`choose` with `stopping`), a decided speed below the ego's among those that slow to it (`slows_to`)."""
+    decided = [None] * len(contexts) if decided is None else decided
     sizes = [len(p) for p in proposals]
     speeds = np.concatenate([np.full(n, c.speed) for n, c in zip(sizes, contexts)])
     control = np.concatenate([np.broadcast_to(c.control, (n, 2)) for n, c in zip(sizes, contexts)])
     states, controls = rollouts(speeds, np.concatenate(proposals, axis=0), control)
     comfort = comfortable(states, controls, speeds)
     picks, scores, at = [], [], 0
-    for n, c, stop, target in zip(sizes, contexts, stopping, slowing):
+    for n, c, target in zip(sizes, contexts, decided):
         sc = score_proposals(states[at : at + n], controls[at : at + n], c, comfort[at : at + n])
         # The decided speed conditions the choice: under a stop a plan that speeds up is left out (it would win on
         # comfort over the braking ones: a learned plan creeping on at +0.5 m/s^2 under emergency_stop, into
         # crossing traffic), under a slower speed one that keeps its speed (a learned plan at -0.2 m/s^2 under a
         # decided `slow` for a car pulling in, judged safe against the constant-velocity forecast, until the
         # emergency brake three steps later).
-        allowed = None
+        stop, allowed = target == 0.0, None
         if stop:
             allowed = not_speeding_up(states[at : at + n], c.speed)
         elif target is not None and target < c.speed - DECIDED_SPEED_TOL:

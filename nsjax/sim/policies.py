@@ -284,9 +284,9 @@ def checked_plans(records, learned: np.ndarray, contexts: list, targets: list, s
         )
         for p, c, v, offsets in zip(learned, contexts, targets, sides)
     ]
-    # a decided stop (every proposal speed 0): equals go to the least progress, not to the learned plan first
-    stopping = [v is not None and max(v) == 0.0 for v in targets]
-    picks, _ = pdm.check(contexts, props, stopping, slowing=[None if v is None else max(v) for v in targets])
+    # the decided speed (the fastest proposal's; 0: a stop, where equals go to the least progress, not to the
+    # learned plan first) bounds which proposals may be chosen
+    picks, _ = pdm.check(contexts, props, [None if v is None else max(v) for v in targets])
     # a learned pick is driven at its own length (a 6 s plan beyond the check's 4 s is the model's, not a
     # straight continuation of the checked part)
     chosen = [_driven(p, c, q, i) for p, c, q, i in zip(learned, contexts, props, picks)]
