@@ -7,6 +7,7 @@ import math
 import pytest
 
 from nsjax.reasoning import config as rconfig
+from nsjax.reasoning import Reasoner
 from nsjax.reasoning import facts as F
 from nsjax.reasoning.scene import SceneError, validate_scene
 from reasoning_helpers import obj, scene
@@ -108,6 +109,28 @@ def test_lateral_gap_relative_position_and_entering():
     # t_enter = (3.65 - 1.225) / 1.5 = 1.617 s <= 3 s; gap 10 <= max(12, 18): entering. TTC = max(1.617, 10/6) = 1.667 s
     assert "entering_path(1)." in f.text and "in_path(1)." not in f.text
     assert "within_stop(1)." in f.text  # 10 <= 6 + 36/6 + 3 = 15
+
+
+def test_an_oncoming_car_drifting_into_the_lane_is_entering_at_the_closing_speed():
+    # Ego at 12 m/s; an oncoming car (4.5 x 1.9 m) 38 m ahead at 12 m/s, its centre 2.84 m left, drifting right
+    # at 1.7 m/s. Corridor half width hw = 0.925 + 0.3 = 1.225; the car spans y in [1.89, 3.79]:
+    # t_enter = (1.89 - 1.225) / 1.7 = 0.391 s, t_exit = (3.79 + 1.225) / 1.7 = 2.950 s.
+    car = obj("vehicle", 38.0, 2.84, vx=-12.0, vy=-1.7, length=4.5, width=1.9, yaw=math.pi)
+    s = validate_scene(scene(12.0, [car]))
+    t_exit = (2.84 + 0.95 + 1.225) / 1.7
+    # by the ego's speed alone it would arrive at 38 / 12 = 3.17 s, after the drift had crossed the corridor:
+    # they meet at both speeds, 38 / 24 = 1.58 s (the rear passes at (38 + 4.5 + 4.084) / 24 = 1.94 s)
+    assert 38.0 / 12.0 > t_exit >= 38.0 / 24.0
+    g = F.geometry(s, CFG)
+    assert g["entering"][0] and g["t_enter"][0] == pytest.approx((1.89 - 1.225) / 1.7)
+    slot = F.slot_values(g, [0], ["vehicle"], F._params(CFG))[0]
+    # TTC = max(t_enter, min(38 / 24, 38 / 12)) = 1.583 s: under ttc_safety (3 s), so A1b evades to the right
+    assert slot.ttc == pytest.approx(38.0 / 24.0) and slot.evadable_right
+    d = Reasoner(CFG, None).decide(s, validated=True)
+    assert (d.action, d.speed, d.tier) == ("nudge_right", "current", "emergency"), d.trace["fired_axioms"]
+    # the same car drifting at the ego's speed in the ego's direction has crossed before the ego gets there
+    away = obj("vehicle", 38.0, 2.84, vx=12.0, vy=-1.7, length=4.5, width=1.9)
+    assert not F.geometry(validate_scene(scene(12.0, [away])), CFG)["entering"][0]
 
 
 def test_objects_far_or_behind_are_dropped_and_slots_ranked():

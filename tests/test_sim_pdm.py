@@ -79,6 +79,26 @@ def test_idm_proposals_stop_behind_a_standing_car():
     assert pdm.blend_length(0.0) == pdm.BLEND_MIN  # standing: never sideways on the spot
 
 
+def test_an_oncoming_car_leads_no_idm_proposal_a_slow_one_ahead_does():
+    # a car in the ego's lane 40 m ahead coming at 10 m/s: the car-following model keeps no gap to it, so every
+    # proposal is the free road's (the stopping ones brake as they do anyway); one creeping towards the ego at
+    # 0.3 m/s (under ONCOMING_SPEED) or standing is followed
+    free = _context()
+    expect = pdm.idm_proposals(free.line, free.forecast, 10.0, 0.0)
+    oncoming = _context([(40.0, 0.0, -10.0, 4.5, 1.9)])
+    np.testing.assert_array_equal(pdm.idm_proposals(oncoming.line, oncoming.forecast, 10.0, 0.0), expect)
+    creeping = _context([(40.0, 0.0, -0.3, 4.5, 1.9)])
+    assert (pdm.idm_proposals(creeping.line, creeping.forecast, 10.0, 0.0)[0, -1, 0] < expect[0, -1, 0] - 5.0).all()
+
+
+def test_the_blend_sets_how_soon_a_proposal_reaches_its_offset():
+    # at 10 m/s over 1 s of driving (10 m) instead of OFFSET_BLEND's 2 s (20 m): y = min(x / 10, 1)
+    free = _context()
+    left = pdm.idm_proposals(free.line, free.forecast, 10.0, 0.0, offsets=(1.0,), targets=[10.0], blend=1.0)[0]
+    np.testing.assert_allclose(left[:, 1], np.minimum(left[:, 0] / 10.0, 1.0), atol=1e-9)
+    assert pdm.blend_length(10.0, 1.0) == 10.0 and pdm.blend_length(1.0, 1.0) == pdm.BLEND_MIN
+
+
 def test_check_scores_by_hand():
     # constant 10 m/s straight on into a car standing 30 m ahead, against braking to a stop at 3 m/s^2
     ctx = _context([(30.0, 0.0, 0.0, 4.5, 1.9)])
@@ -113,6 +133,15 @@ def test_check_scores_by_hand():
     zeros = {"score": np.zeros(3), "progress_m": np.array([5.0, 1.0, 3.0])}
     assert pdm.choose(zeros, allowed=np.array([True, False, True])) == 2
     assert pdm.choose(zeros, allowed=np.zeros(3, bool)) == 1
+    # every score 0: the latest first contact first (none: latest), then the least progress among those
+    assert pdm.choose({**zeros, "first_contact_s": np.array([2.0, 1.5, 2.0])}) == 2
+    assert pdm.choose({**zeros, "first_contact_s": np.array([np.inf, 1.5, 2.0])}) == 0
+    assert pdm.choose({**zeros, "first_contact_s": np.array([2.0, 1.5, 2.0])}, allowed=np.array([0, 1, 0], bool)) == 1
+    # the cruise meets the car's rear (27.75 m) with its front (EGO_FORWARD_OFFSET + EGO_LENGTH / 2 ahead of the
+    # origin) at 10 m/s, within the 0.1 s step; the brake and the one off the road meet nothing
+    front = metrics.EGO_FORWARD_OFFSET + metrics.EGO_LENGTH / 2
+    assert abs(sc["first_contact_s"][0] - (27.75 - front) / 10.0) <= dynamics.SIM_DT + 1e-9
+    assert np.isinf(sc["first_contact_s"][1:]).all()
 
 
 def test_a_decided_stop_leaves_out_the_plans_that_speed_up():
@@ -222,6 +251,19 @@ def test_a_crawling_ego_moves_off_where_nothing_hazardous_is_decided_and_after_a
     assert planner.proposal_speeds(cruise, 1.5, moving_off=True) == pytest.approx([4.0, 3.2, 2.4, 1.6, 0.8, 0.0])
     assert planner.proposal_speeds(cruise, 1.5) == pytest.approx([1.5, 1.2, 0.9, 0.6, 0.3, 0.0])
     assert planner.proposal_speeds(keep("zero", "safety"), 1.5, moving_off=False) == [0.0] * 6
+
+
+def test_a_nudge_proposes_the_widest_shift_first_and_an_evasion_reaches_it_in_half_the_time():
+    planner = object.__new__(policies.Planner)  # side_offsets reads only the reasoning config (evade_max 1.75 m)
+    planner.reasoner = SimpleNamespace(config=get_section())
+    assert planner.side_offsets("nudge_right") == pytest.approx((-1.75, -1.3125, -0.875, -0.4375))
+    assert planner.side_offsets("nudge_left") == pytest.approx((1.75, 1.3125, 0.875, 0.4375))
+    assert planner.side_offsets("keep_lane") == policies.SIDE_FREE_OFFSETS
+    nudge = lambda tier: Decision(action="nudge_right", speed="current", tier=tier, trace={})  # noqa: E731
+    assert policies.Planner.side_blend(nudge("emergency")) == policies.EVADE_BLEND == 1.0
+    assert policies.Planner.side_blend(nudge("safety")) == pdm.OFFSET_BLEND == 2.0
+    keep = Decision(action="keep_lane", speed="current", tier="emergency", trace={})
+    assert policies.Planner.side_blend(keep) == pdm.OFFSET_BLEND
 
 
 def _ramped_reference(speed, target, accel, steps=pdm.STEPS, dt=dynamics.SIM_DT):

@@ -26,9 +26,10 @@ to collision (TTC) of an in-path object ahead: gap_x / closing speed when
 the closing speed exceeds `closing_min`, else none. An object outside the
 corridor ahead is *entering* the path when its lateral velocity brings its
 near edge into the corridor within `entering_horizon` s while the ego gets
-there in that time (gap_x <= max(stopping distance, v_ego * horizon)) and it
-is still inside the corridor when the ego arrives (its far edge leaves no
-earlier than gap_x / v_ego, and it enters before the ego has passed it); its
+there in that time (gap_x <= max(stopping distance, v_ego * horizon) + w * horizon)
+and it is still inside the corridor when the ego arrives (its far edge leaves no
+earlier than gap_x / (v_ego + w), and it enters before the ego has passed it),
+w = max(-v_s, 0) the speed at which it comes towards the ego (0 unless oncoming); its
 TTC is max(time to enter, min(gap_x / closing speed, gap_x / v_ego)). On a curved corridor the
 lateral velocity is read in the path frame at the object's arc length, a linearisation: an entering
 object must also overlap the corridor laterally when moved on straight in the ego frame at the start,
@@ -526,22 +527,28 @@ def geometry(scene: dict, config) -> dict:
 def _entering(o: dict, box: tuple, gap_x: np.ndarray, v: float, reach: float, ego_front: float, hw: float, P):
     """(entering (n,) bool, (t_enter, t_exit) (n,) s) by the objects' path-frame lateral velocity: the near edge
     of an object beside the corridor ahead reaches it within the horizon, the ego gets there within it too
-    (gap_x <= `reach`), and the object is still inside while the ego passes (a crossing that is over before
-    the ego arrives is not). The few candidates are tested in plain Python (the same float operations)."""
+    (gap_x <= `reach`, and the object's own approach over the horizon where it comes towards the ego), and
+    the object is still inside while the ego passes (a crossing that is over before the ego arrives is not),
+    the ego arriving at its speed plus the object's speed towards it (an oncoming car drifting over the centre
+    line meets the ego at both speeds: by the ego's alone its drift would seem over before they meet). The
+    few candidates are tested in plain Python (the same float operations)."""
     xmin, xmax, ymin, ymax = box
     vy = o["vy"]
+    # an object coming towards the ego meets it at both speeds: the ego "gets there" at the approach speed
+    approach = v + np.maximum(-o["vx"], 0.0)
+    reach = reach + (approach - v) * P.entering_horizon
     from_left = (ymin > hw) & (vy < -0.1)
     candidate = ((from_left | ((ymax < -hw) & (vy > 0.1))) & (xmax > ego_front) & (gap_x <= reach)).nonzero()[0]
     entering = np.zeros(len(gap_x), bool)
     times = np.full((2, len(gap_x)), np.inf)
     if len(candidate) == 0:
         return entering, times
-    rows = np.array([ymin, ymax, vy, gap_x, xmax - xmin, from_left]).T[candidate].tolist()  # np.stack is slower
-    speed = max(v, 0.1)
-    for i, (lo, hi, lat_v, gap, length, left) in zip(candidate.tolist(), rows):
+    rows = np.array([ymin, ymax, vy, gap_x, xmax - xmin, from_left, approach]).T[candidate].tolist()  # np.stack: slower
+    for i, (lo, hi, lat_v, gap, length, left, closing) in zip(candidate.tolist(), rows):
         # time for the near edge to reach the corridor, and for the far edge to leave it on the other side
         t_enter, t_exit = ((lo - hw) / -lat_v, (hi + hw) / -lat_v) if left else ((-hw - hi) / lat_v, (hw - lo) / lat_v)
         # the ego's front reaches the object's near end, and its rear passes the far end
+        speed = max(closing, 0.1)
         t_arrive, t_pass = gap / speed, (gap + length + P.ego_length) / speed
         if t_enter <= P.entering_horizon and t_exit >= t_arrive and t_enter <= t_pass:
             entering[i] = True

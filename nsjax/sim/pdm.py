@@ -56,6 +56,10 @@ OFFSETS = (0.0, -1.0, 1.0)  # m, left +
 # the ego's own offset from the lane centre fades into a proposal's over the distance it drives in this time
 # (at least BLEND_MIN m): by distance, not time, so that a slow proposal never asks to move sideways on the spot
 OFFSET_BLEND = 2.0  # s
+# an agent coming towards the ego along the route faster than this leads no IDM proposal: the car-following
+# model slows for a leader it can keep a gap to, and braking keeps none to an oncoming car (a stop is
+# the stopping proposals' and the check's: they brake for it where it is in the way)
+ONCOMING_SPEED = 0.5  # m/s
 BLEND_MIN = 2.0  # m
 IDM_MIN_GAP = 1.0  # m
 IDM_HEADWAY = 1.5  # s
@@ -199,6 +203,7 @@ def idm_proposals(
     targets=None,
     ramped_offsets=(),
     accel: float = 0.0,
+    blend: float = OFFSET_BLEND,
 ) -> np.ndarray:
     """(P, PLAN_POINTS, 2) proposals along `line`: every target speed (m/s; default SPEED_FRACTIONS x
     TARGET_SPEED) crossed with every lateral offset, in that order (offset-major), each IDM-driven behind
@@ -206,7 +211,9 @@ def idm_proposals(
     IDM's free-road part (speeding up or slowing to the target) starts from the ego's acceleration `accel`
     (m/s^2), changes at most at IDM_JERK and slows at IDM_DECEL at most (the leader's part brakes at once):
     a slow-down for a turn within nuPlan's comfort bounds (IDM's own (v / v0)^4 brakes from 9 to 4 m/s at
-    37 m/s^2, cut only by the bicycle model's 6, from the first step)."""
+    37 m/s^2, cut only by the bicycle model's 6, from the first step). The ego's offset fades into each
+    proposal's over `blend` s of driving (`blend_length`). An agent coming towards the ego leads none
+    (ONCOMING_SPEED)."""
     targets = np.asarray([f * TARGET_SPEED for f in SPEED_FRACTIONS] if targets is None else targets, np.float64)
     every = (*offsets, *ramped_offsets)
     v0 = np.tile(targets, len(every))  # (P,)
@@ -219,7 +226,7 @@ def idm_proposals(
     # never would: same proposals, fewer pairs)
     band, rear, head = half_d + 0.5 * EGO_WIDTH + LANE_MARGIN, s_a - half_s, s_a + half_s
     widest = max(np.abs(off).max(initial=0.0), abs(float(ego_offset)))
-    lead = ((np.abs(d_a) - band < widest) & (head > front)).any(axis=0)
+    lead = ((np.abs(d_a) - band < widest) & (head > front)).any(axis=0) & (v_lead_all >= -ONCOMING_SPEED)
     band, rear, head, d_a, v_lead_all = band[:, lead], rear[:, lead], head[:, lead], d_a[:, lead], v_lead_all[lead]
     rows = np.arange(len(v0))
     s = np.zeros(len(v0))
@@ -229,7 +236,7 @@ def idm_proposals(
     s_hist = [s.copy()]
     for k in range(STEPS):
         if lead.any():
-            d_k = lateral(off, ego_offset, s, speed)
+            d_k = lateral(off, ego_offset, s, speed, blend)
             ahead = s[:, None] + front
             in_lane = np.abs(d_a[k][None] - d_k[:, None]) < band[k][None]  # (P, A)
             gap = np.where(in_lane & (head[k][None] > ahead), rear[k][None] - ahead, np.inf)
@@ -250,18 +257,18 @@ def idm_proposals(
         s_hist.append(s.copy())
     s_hist = np.stack(s_hist, axis=1)  # (P, STEPS + 1)
     idx = np.arange(1, PLAN_POINTS + 1) * dynamics.SUBSTEPS
-    return along(line, s_hist[:, idx], lateral(off[:, None], ego_offset, s_hist[:, idx], speed))
+    return along(line, s_hist[:, idx], lateral(off[:, None], ego_offset, s_hist[:, idx], speed, blend))
 
 
-def blend_length(speed: float) -> float:
-    """m over which a proposal leaves the ego's offset from the route for its own: OFFSET_BLEND s of driving."""
-    return max(OFFSET_BLEND * float(speed), BLEND_MIN)
+def blend_length(speed: float, blend: float = OFFSET_BLEND) -> float:
+    """m over which a proposal leaves the ego's offset from the route for its own: `blend` s of driving."""
+    return max(blend * float(speed), BLEND_MIN)
 
 
-def lateral(offset, ego_offset: float, s, speed: float):
+def lateral(offset, ego_offset: float, s, speed: float, blend: float = OFFSET_BLEND):
     """The left offset from the route at arc length s (m from the ego's projection) of a proposal at `offset`:
-    the ego's own `ego_offset` fading linearly into it over `blend_length(speed)`."""
-    return offset + (ego_offset - offset) * np.maximum(0.0, 1.0 - np.asarray(s) / blend_length(speed))
+    the ego's own `ego_offset` fading linearly into it over `blend_length(speed, blend)`."""
+    return offset + (ego_offset - offset) * np.maximum(0.0, 1.0 - np.asarray(s) / blend_length(speed, blend))
 
 
 def ego_offset(line: np.ndarray) -> float:
@@ -312,14 +319,19 @@ def comfortable(states: np.ndarray, controls: np.ndarray, speeds: np.ndarray) ->
 
 def score_proposals(states: np.ndarray, controls: np.ndarray, ctx: Context, comfort: np.ndarray | None = None) -> dict:
     """PDM sub-scores (P,) of the rollouts (P, STEPS, 4) / (P, STEPS, 2) in the sample's ego frame: NC, DAC,
-    EP, TTC, C and the score (module docstring); `comfort` (P,): C computed already (`comfortable`)."""
+    EP, TTC, C and the score (module docstring), the progress (m) and the time (s) of the first at-fault
+    contact with a vehicle or vulnerable road user (inf: none); `comfort` (P,): C computed already
+    (`comfortable`)."""
     P, line, area = len(states), ctx.line, ctx.area
     fc = within_reach(ctx.forecast, states)
     boxes = metrics.ego_boxes(states.reshape(-1, 4)).reshape(P, STEPS, 5)
-    nc = np.ones(P)
+    nc, first = np.ones(P), np.full(P, np.inf)
     if fc.boxes.shape[1]:
-        hit = _contacts(boxes, states[..., 2] > metrics.STOPPED_SPEED, fc).any(axis=1)  # (P, A)
+        contact = _contacts(boxes, states[..., 2] > metrics.STOPPED_SPEED, fc)  # (P, STEPS, A)
+        hit = contact.any(axis=1)  # (P, A)
         nc = np.where((hit & ~fc.static[None]).any(1), 0.0, np.where((hit & fc.static[None]).any(1), 0.5, 1.0))
+        at_fault = (contact & ~fc.static[None, None]).any(axis=2)  # (P, STEPS)
+        first = np.where(at_fault.any(axis=1), (at_fault.argmax(axis=1) + 1) * dynamics.SIM_DT, np.inf)
     dac = np.ones(P)
     if area is not None:
         local = metrics.box_corners(boxes).reshape(-1, 2)
@@ -338,6 +350,7 @@ def score_proposals(states: np.ndarray, controls: np.ndarray, ctx: Context, comf
     c = comfortable(states, controls, np.full(P, ctx.speed)) if comfort is None else comfort
     return {
         "progress_m": s_end,
+        "first_contact_s": first,
         "no_at_fault_collision": nc,
         "drivable_area_compliance": dac,
         "ego_progress": ep,
@@ -385,9 +398,12 @@ def _ttc_ok(states: np.ndarray, boxes: np.ndarray, fc: Forecast) -> np.ndarray:
 
 
 def choose(scores: dict, *, stopping: bool = False, allowed: np.ndarray | None = None) -> int:
-    """The best proposal: the highest score, the first one on a tie; where every score is 0, the first of those
-    that make the least progress within PROGRESS_TIE (the most cautious: it meets what it cannot avoid slowest,
-    or not at fault; the first: a stop on the centre line before one shifted towards the kerb by a few cm less).
+    """The best proposal: the highest score, the first one on a tie; where every score is 0, of those whose
+    first at-fault contact comes latest (`first_contact_s`, none: the latest; absent: all alike), the first of
+    those that make the least progress within PROGRESS_TIE (the most cautious: it meets what it cannot avoid
+    latest and slowest, or not at fault; the first: a stop on the centre line before one shifted towards the
+    kerb by a few cm less; latest: under a swerve from an oncoming car that the forecast drives on sideways
+    across every proposal, the slowest is not the one that passes it, the widest is).
     `stopping` (a decision to stop): a tie goes to the least progress as well (below MIN_PROGRESS every
     proposal has EP 1, and a plan that creeps on would win it by coming first). `allowed` (P,) bool: the
     proposals to choose from (None or none allowed: all)."""
@@ -399,7 +415,10 @@ def choose(scores: dict, *, stopping: bool = False, allowed: np.ndarray | None =
             return int(np.argmax(score))
         tied = np.flatnonzero(score >= best - 1e-9)
         return int(tied[np.argmin(scores["progress_m"][tied])])
-    progress = np.where(allowed, scores["progress_m"], np.inf)
+    contact = np.asarray(scores.get("first_contact_s", np.full(len(allowed), np.inf)), np.float64)
+    contact = np.where(allowed, contact, -np.inf)
+    latest = allowed & (contact >= contact.max())
+    progress = np.where(latest, scores["progress_m"], np.inf)
     return int(np.flatnonzero(progress <= progress.min() + PROGRESS_TIE)[0])
 
 

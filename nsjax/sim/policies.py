@@ -15,6 +15,8 @@ trained planner's plan as it is).
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import jax
 import numpy as np
 
@@ -36,6 +38,9 @@ SIDE_FREE_OFFSETS = (*pdm.OFFSETS, 0.0)
 # speed (a shift needs forward motion, and braking to a stop does not avoid what it evades)
 EVADE_FRACTIONS = (1.0, 0.95, 0.9, 0.85, 0.8, 0.75)
 NUDGES = {"nudge_left": 1.0, "nudge_right": -1.0}  # the side (left +) each nudge moves to
+# s of driving over which an emergency evasion's proposals reach their shift (pdm's OFFSET_BLEND is a lane
+# keeper's 2 s: from 1.5 s before meeting an oncoming car that drifts into the lane, it shifts 0.9 m of 1.75)
+EVADE_BLEND = 1.0
 # the decision tiers under which a crawling ego moves off (`Planner.moves_off`): none that decides a hazard
 MOVE_OFF_TIERS = ("efficiency", "comfort")
 # s after an emergency decision before a crawling ego moves off (`Planner.moves_off`): crossing traffic that the
@@ -45,6 +50,21 @@ EMERGENCY_WAIT = 3.0
 
 class PolicyError(UserError, ValueError):
     """An unknown policy, or a planner that cannot run on this store."""
+
+
+class CheckAim(NamedTuple):
+    """What the check's IDM proposals of one sample aim at under its decision (`Planner.decide`).
+
+    Attributes:
+      speeds: m/s the target speeds (`Planner.proposal_speeds`), or None: pdm-closed's own.
+      offsets: m (left +) the lateral offsets (`Planner.side_offsets`; as many for every decision, so that
+        the batched rollout compiles once).
+      blend: s of driving over which a proposal reaches its offset (`Planner.side_blend`).
+    """
+
+    speeds: list | None
+    offsets: tuple
+    blend: float
 
 
 def extend_plan(xy: np.ndarray, valid: np.ndarray) -> np.ndarray:
@@ -162,11 +182,18 @@ class Planner(pdm.CheckMemory):
 
     def side_offsets(self, action: str) -> tuple:
         """m (left +) the lateral offsets of the check's IDM proposals under the decided action: a nudge moves
-        to its side, so its proposals shift that way by a quarter, half, three quarters and all of `evade_max`
-        (which covers a nudge's `nudge_max`); any other action keeps pdm's own (`SIDE_FREE_OFFSETS`)."""
+        to its side, so its proposals shift that way by all, three quarters, half and a quarter of `evade_max`
+        (which covers a nudge's `nudge_max`), the widest first (equals go to the first: the most room from
+        what it moves away from); any other action keeps pdm's own (`SIDE_FREE_OFFSETS`)."""
         if action not in NUDGES:
             return SIDE_FREE_OFFSETS
-        return tuple(NUDGES[action] * float(self.reasoner.config["evade_max"]) * k / 4 for k in (1, 2, 3, 4))
+        return tuple(NUDGES[action] * float(self.reasoner.config["evade_max"]) * k / 4 for k in (4, 3, 2, 1))
+
+    @staticmethod
+    def side_blend(d) -> float:
+        """s of driving over which the check's proposals reach their offsets: EVADE_BLEND under an emergency
+        nudge (A1b's evasion of an oncoming car), else pdm's own OFFSET_BLEND."""
+        return EVADE_BLEND if (d.tier == "emergency" and d.action in NUDGES) else pdm.OFFSET_BLEND
 
     def proposal_speeds(self, d, current: float, *, moving_off: bool = False) -> list:
         """m/s the check's IDM proposals aim at under decision `d`: fractions of its target speed, down to a stop
@@ -178,10 +205,10 @@ class Planner(pdm.CheckMemory):
             target = max(target, self.target_speed("slow", current))
         return [f * target for f in fractions]
 
-    def decide(self, records) -> tuple[types.Decision, list, list, list, list]:
-        """The engine's decision of every record, their labels, the check's proposal speeds (m/s; None: pdm's
-        own) and lateral offsets (m), and whether each moves the ego off (`moves_off`); a planner trained
-        without decisions gets an invalid placeholder, no label, pdm's speeds and offsets and no moving off."""
+    def decide(self, records) -> tuple[types.Decision, list, list, list]:
+        """The engine's decision of every record, their labels, what the check's proposals aim at (`CheckAim`)
+        and whether each moves the ego off (`moves_off`); a planner trained without decisions gets an invalid
+        placeholder, no label, pdm's own speeds, offsets and blend and no moving off."""
         if not self.decides:
             fill = lambda kind, name: np.full(len(records), vocab.code(kind, name), np.int32)  # noqa: E731
             none = types.Decision(
@@ -191,8 +218,8 @@ class Planner(pdm.CheckMemory):
                 valid=np.zeros(len(records), bool),
             )
             n = len(records)
-            return none, [None] * n, [None] * n, [SIDE_FREE_OFFSETS] * n, [False] * n
-        labels, codes, targets, sides, moving = [], [], [], [], []
+            return none, [None] * n, [CheckAim(None, SIDE_FREE_OFFSETS, pdm.OFFSET_BLEND)] * n, [False] * n
+        labels, codes, aims, moving = [], [], [], []
         for r in records:
             past, speed = self.past.setdefault(pdm.scene_key(r), []), float(r["ego_state.speed"])
             scene = scene_from_sample(r)
@@ -202,22 +229,22 @@ class Planner(pdm.CheckMemory):
             labels.append(decision_label(d))
             codes.append(d.codes)
             moving.append(self.moves_off(d, speed, tuple(past)))
-            targets.append(self.proposal_speeds(d, speed, moving_off=moving[-1]))
+            speeds = self.proposal_speeds(d, speed, moving_off=moving[-1])
+            aims.append(CheckAim(speeds, self.side_offsets(d.action), self.side_blend(d)))
             past.append((d.speed, d.tier))
-            sides.append(self.side_offsets(d.action))
         codes = np.asarray(codes, np.int32)
         decision = types.Decision(
             action=codes[:, 0], speed=codes[:, 1], tier=codes[:, 2], valid=np.ones(len(records), bool)
         )
-        return decision, labels, targets, sides, moving
+        return decision, labels, aims, moving
 
     def plan(self, records):
-        decision, labels, targets, sides, moving = self.decide(records)
+        decision, labels, aims, moving = self.decide(records)
         plan = self.forward(sample_lib.batch_sample(records, np.arange(len(records))), decision)
         learned = np.asarray(jax.device_get(plan.chosen), np.float64)
         if not self.checked:
             return learned, labels
-        plans, sources = checked_plans(records, learned, self.contexts(records), targets, sides)
+        plans, sources = checked_plans(records, learned, self.contexts(records), aims)
         sources = [f"{source}, moving off" if m else source for source, m in zip(sources, moving)]
         return plans, [f"{label} [{source}]" if label else f"[{source}]" for label, source in zip(labels, sources)]
 
@@ -259,13 +286,12 @@ def learned_proposals(plan: np.ndarray, ctx: pdm.Context) -> np.ndarray:
     return np.stack([laid_on_route(raw, ctx), raw])
 
 
-def checked_plans(records, learned: np.ndarray, contexts: list, targets: list, sides: list) -> tuple[np.ndarray, list]:
+def checked_plans(records, learned: np.ndarray, contexts: list, aims: list) -> tuple[np.ndarray, list]:
     """(S, T, 2) plans and their sources: per scene the best by pdm's check of the learned plan laid on the
-    route ("learned"), the learned plan as it is ("learned path") and pdm-closed's proposals at the decided
-    speeds (`targets`, m/s, `Planner.proposal_speeds`; None: pdm-closed's own) ("pdm k") at the decided lateral
-    offsets (`sides`, m left +, `Planner.side_offsets`; as many per scene, so the batched rollout compiles
-    once), the learned ones first on a tie (`pdm.choose`; under a decided stop the least progress), among those
-    that carry out a decided stop or slower speed (`pdm.check`)."""
+    route ("learned"), the learned plan as it is ("learned path") and pdm-closed's proposals ("pdm k") at the
+    decided speeds, lateral offsets and blend (`aims`, a `CheckAim` per scene), the learned ones first on a
+    tie (`pdm.choose`; under a decided stop the least progress), among those that carry out a decided stop or
+    slower speed (`pdm.check`)."""
     props = [
         np.concatenate(
             [
@@ -275,18 +301,19 @@ def checked_plans(records, learned: np.ndarray, contexts: list, targets: list, s
                     c.forecast,
                     c.speed,
                     c.offset,
-                    offsets=offsets,
-                    targets=v,
-                    ramped_offsets=offsets[:1],
+                    offsets=aim.offsets,
+                    targets=aim.speeds,
+                    ramped_offsets=aim.offsets[:1],
                     accel=c.control[0],
+                    blend=aim.blend,
                 ),
             ]
         )
-        for p, c, v, offsets in zip(learned, contexts, targets, sides)
+        for p, c, aim in zip(learned, contexts, aims)
     ]
     # the decided speed (the fastest proposal's; 0: a stop, where equals go to the least progress, not to the
     # learned plan first) bounds which proposals may be chosen
-    picks, _ = pdm.check(contexts, props, [None if v is None else max(v) for v in targets])
+    picks, _ = pdm.check(contexts, props, [None if aim.speeds is None else max(aim.speeds) for aim in aims])
     # a learned pick is driven at its own length (a 6 s plan beyond the check's 4 s is the model's, not a
     # straight continuation of the checked part)
     chosen = [_driven(p, c, q, i) for p, c, q, i in zip(learned, contexts, props, picks)]
