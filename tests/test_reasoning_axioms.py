@@ -187,6 +187,26 @@ def test_a_parked_car_is_passed_not_queued_behind(axioms_only):
     assert got == ("yield", "creep", "safety") and "queue_approach" in trace["fired_axioms"]
 
 
+def test_a_stalled_car_is_passed_in_a_free_lane_beside_else_queued_behind(axioms_only):
+    # a car standing in the ego's lane 12 m ahead (within static_detect 15 m), ego at 8 m/s: queued behind
+    # (A6, with A4's slow-down: TTC 1.5 s) where no lane beside is free ...
+    stalled = obj("vehicle", 12.0)
+    got, trace = decide(axioms_only, scene(8.0, [stalled]))
+    assert got[0] == "yield" and "queue_approach" in trace["fired_axioms"]
+    # ... changed round in the free lane at the current speed where one is, left first; A1, A4, A6 stand down
+    got, trace = decide(axioms_only, scene(8.0, [stalled], right_lane_free=True))
+    assert got == ("change_lane_right", "current", "safety")
+    assert not {"queue_approach", "queue_stop", "ttc_warning", "emergency_brake"} & set(trace["fired_axioms"])
+    got, _ = decide(axioms_only, scene(8.0, [stalled], left_lane_free=True, right_lane_free=True))
+    assert got == ("change_lane_left", "current", "safety")
+    # beyond reach (40 m ahead, outside both static_detect and the stopping distance 8 + 64 / 6 + 3 = 21.7 m): no
+    # change yet; within the standstill gap A2 still holds the ego
+    got, trace = decide(axioms_only, scene(8.0, [obj("vehicle", 40.0)], right_lane_free=True))
+    assert got[0] != "change_lane_right" and "change_lane_round" not in trace["fired_axioms"]
+    got, trace = decide(axioms_only, scene(0.0, [obj("vehicle", 1.0)], right_lane_free=True))
+    assert got == ("yield", "zero", "safety") and "standstill_gap" in trace["fired_axioms"]
+
+
 def test_caps_record_what_lowered_the_speed(axioms_only):
     _, trace = decide(axioms_only, scene(10.0, speed_limit=5.0))
     assert trace["lowered_by"] == ["speed_limit"]
@@ -217,7 +237,9 @@ def test_rules_never_outrank_axioms_of_their_tier(axioms_only):
 
 
 def test_rule_never_faster_than_the_axioms_allow(axioms_only):
-    s = scene(10.0, [obj("vehicle", 22.0)], left_lane_free=True)  # stopped car within the stopping distance
+    # a car standing across the path (crossing traffic: queued behind, not changed round, A6c) within the
+    # stopping distance, a free lane on the left
+    s = scene(10.0, [obj("vehicle", 22.0, yaw=np.pi / 2)], left_lane_free=True)
     alone, _ = decide(axioms_only, s)
     assert alone == ("yield", "creep", "safety")
     for rule in (

@@ -69,16 +69,19 @@ def _reference_object(o: dict, path_point: tuple, v: float, c) -> dict:
     if (left and vy < -0.1) or (right and vy > 0.1):
         t_enter = ((y0 - hw) if left else (-hw - y1)) / speed_y
         t_exit = ((y1 + hw) if left else (hw - y0)) / speed_y
-        t_arrive, t_pass = gap_x / max(v, 0.1), (gap_x + (x1 - x0) + c.ego_length) / max(v, 0.1)
+        # the ego meets it at its own speed plus the object's towards it (oncoming: w > 0)
+        w = max(-vx, 0.0)
+        approach = max(v + w, 0.1)
+        t_arrive, t_pass = gap_x / approach, (gap_x + (x1 - x0) + c.ego_length) / approach
         entering = (
             x1 > front
             and t_enter <= c.entering_horizon
-            and gap_x <= max(d_stop, v * c.entering_horizon)
+            and gap_x <= max(d_stop, v * c.entering_horizon) + w * c.entering_horizon
             and t_exit >= t_arrive
             and t_enter <= t_pass
         )
         if entering:
-            ttc = max(t_enter, min(ttc, t_arrive))
+            ttc = max(t_enter, min(ttc, gap_x / max(v, 0.1)))
     if not in_path and not entering:
         ttc = math.inf
     v_along = max(vx, 0.0)

@@ -264,6 +264,37 @@ def test_a_nudge_proposes_the_widest_shift_first_and_an_evasion_reaches_it_in_ha
     assert policies.Planner.side_blend(nudge("safety")) == pdm.OFFSET_BLEND == 2.0
     keep = Decision(action="keep_lane", speed="current", tier="emergency", trace={})
     assert policies.Planner.side_blend(keep) == pdm.OFFSET_BLEND
+    # a lane change: to the next lane's centre (3.5 m), three quarters, half, and its own lane, over 3 s
+    assert planner.side_offsets("change_lane_right") == pytest.approx((-3.5, -2.625, -1.75, 0.0))
+    assert planner.side_offsets("change_lane_left") == pytest.approx((3.5, 2.625, 1.75, 0.0))
+    change = Decision(action="change_lane_left", speed="current", tier="safety", trace={})
+    assert policies.Planner.side_blend(change) == policies.LANE_CHANGE_BLEND == 3.0
+
+
+def test_after_braking_for_a_hazard_the_ego_resumes_the_speed_it_drove_at():
+    planner = object.__new__(policies.Planner)
+    planner.reasoner, planner.resume = SimpleNamespace(config=get_section()), {}
+    d = lambda speed, tier: Decision(action="keep_lane", speed=speed, tier=tier, trace={})  # noqa: E731
+    cruise, queue = d("current", "efficiency"), d("creep", "safety")
+    # cruising at 9 m/s: nothing to resume
+    assert planner.resumes("s", cruise, 9.0, ()) == 0.0
+    # a hazard run begins at 9 m/s (remembered), goes on at 5 (not: the run began earlier); no target under it
+    assert planner.resumes("s", queue, 9.0, (("current", "efficiency"),)) == 0.0
+    assert planner.resumes("s", queue, 5.0, (("creep", "safety"),)) == 0.0 and planner.resume["s"] == 9.0
+    # cruising again at 3.5 m/s: the proposals aim at 9 m/s, not at 3.5
+    assert planner.resumes("s", cruise, 3.5, (("creep", "safety"),)) == 9.0
+    assert planner.proposal_speeds(cruise, 3.5, resume=9.0) == pytest.approx([9.0, 7.2, 5.4, 3.6, 1.8, 0.0])
+    # a decided class other than `current` is not raised; back within 0.5 m/s of it, it is forgotten
+    assert planner.proposal_speeds(d("slow", "efficiency"), 3.5, resume=9.0)[0] == pytest.approx(4.0)
+    assert planner.resumes("s", cruise, 8.7, (("current", "efficiency"),)) == 0.0 and "s" not in planner.resume
+    assert planner.resumes("s", cruise, 5.0, (("current", "efficiency"),)) == 0.0
+    # not within EMERGENCY_WAIT (3 s, 6 steps) of an emergency decision; a crawling ego only where it moves off
+    planner.resume["s"] = 9.0
+    alarm, kept = ("zero", "emergency"), ("current", "efficiency")
+    assert planner.resumes("s", cruise, 5.0, (alarm,) + (kept,) * 5) == 0.0
+    assert planner.resumes("s", cruise, 5.0, (alarm,) + (kept,) * 6) == 9.0
+    assert planner.resumes("s", cruise, 0.0, (kept,) * 7) == 0.0
+    assert planner.resumes("s", cruise, 0.0, (kept,) * 7, moving_off=True) == 9.0
 
 
 def _ramped_reference(speed, target, accel, steps=pdm.STEPS, dt=dynamics.SIM_DT):
@@ -303,7 +334,8 @@ def test_ramped_idm_proposals_change_their_acceleration_at_the_jerk_bound():
 
 def test_the_planner_reads_its_own_braking_only_after_a_hazard_decision(monkeypatch):
     planner = object.__new__(policies.Planner)
-    planner.reasoner, planner.decides, planner.past = policies.Reasoner(get_section(), "template"), True, {}
+    planner.reasoner, planner.decides = policies.Reasoner(get_section(), "template"), True
+    planner.past, planner.resume = {}, {}
     # 6 m/s braking at 3 m/s^2 stands within 2 s < trend_stop_time (2.5 s): A11's ego_stopping caps at zero
     braking = {"ego": {"speed": 6.0, "command": "straight", "acceleration": -3.0}, "objects": []}
     monkeypatch.setattr(policies, "scene_from_sample", lambda record: braking)

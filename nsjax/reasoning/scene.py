@@ -219,17 +219,25 @@ def load_scene(path) -> dict:
 
 LANE_BAND = (1.8, 5.4)  # m: |y| band of the adjacent lane (3.6 m lanes) for lane-free tests
 LANE_FREE_SPAN = (-10.0, 30.0)  # m: x span that must be empty for the adjacent lane to count as free
+LANE_CLEAR_AHEAD = 10.0  # m: a car this far ahead in the next lane, at least as fast as the ego, leaves it free
+LANE_BESIDE = (1.75, 5.25)  # m: |y| of the centre line of a lane beside the ego (half a lane to one and a half)
 
 
 def _lane_present(points: np.ndarray, valid: np.ndarray, kind: np.ndarray, side: float) -> bool:
-    """Whether a lane centreline runs beside the ego on `side` (+1 left, -1 right)."""
+    """Whether a lane centreline of the ego's direction runs beside the ego on `side` (+1 left, -1 right): a
+    segment of one (points in driving order) LANE_BESIDE m to that side, from 5 m behind to 15 m ahead, heading
+    within 60 deg of the ego (the oncoming lane beside the ego is no lane to change into). From half a lane:
+    halfway through a lane change the lane it moves to is still beside it."""
     centre = kind == vocab.MAP_KINDS.index("lane_centerline")
-    pts = points[centre][valid[centre]]
-    if len(pts) == 0:
+    pts, ok = points[centre][..., :2], valid[centre]
+    if pts.shape[1] < 2:
         return False
-    y = pts[:, 1] * side
-    near = (pts[:, 0] > -5.0) & (pts[:, 0] < 15.0) & (y > 2.5) & (y < 5.0)
-    return bool(near.any())
+    seg = pts[:, 1:] - pts[:, :-1]  # (L, N - 1, 2)
+    mid = 0.5 * (pts[:, 1:] + pts[:, :-1])
+    y = mid[..., 1] * side
+    ahead = seg[..., 0] > 0.5 * np.hypot(seg[..., 0], seg[..., 1])  # cos(heading) > cos(60 deg)
+    near = (mid[..., 0] > -5.0) & (mid[..., 0] < 15.0) & (y > LANE_BESIDE[0]) & (y < LANE_BESIDE[1])
+    return bool((near & ahead & ok[:, 1:] & ok[:, :-1]).any())
 
 
 def _leaves(sample):
@@ -324,9 +332,10 @@ def scene_from_sample(sample) -> dict:
     `sample` may also be the store's raw record (`SampleStore.record(i)`, a
     dict keyed "agents.valid", ...), which skips building the dataclass (the
     precompute's hot path). Objects are the sample's valid agents. The map part is derived: an
-    adjacent lane is free when a lane centreline runs beside the ego on that
-    side (3.6 m lanes: 2.5-5 m off, from 5 m behind to 15 m ahead) and no
-    agent occupies that lane band from 10 m behind to 30 m ahead. nuScenes
+    adjacent lane is free when a lane centreline of the ego's direction runs beside the ego on that
+    side (`_lane_present`: 1.75-5.25 m off, from 5 m behind to 15 m ahead) and no
+    agent occupies that lane band from 10 m behind to 30 m ahead (one more than 10 m ahead that
+    drives away at least as fast as the ego does not). nuScenes
     has no speed limits, so `speed_limit` is left out. The ego speed is
     `ego_speed`'s, its acceleration `ego_acceleration`'s (left out with
     fewer than two past poses); `path` is `lane_path`'s for the command
@@ -373,6 +382,9 @@ def scene_from_sample(sample) -> dict:
         np.asarray(get("map.kind")),
     )
     in_x = (centre[:, 0] > LANE_FREE_SPAN[0]) & (centre[:, 0] < LANE_FREE_SPAN[1])
+    # ... but for one ahead by more than LANE_CLEAR_AHEAD that drives away from the ego at least as fast: the
+    # gap it leaves only grows (a faster car passing in the next lane does not hold a lane change for 30 m)
+    in_x &= ~((centre[:, 0] > LANE_CLEAR_AHEAD) & (vel[:, 0] >= speed))
     free = {}
     for name, side in (("left_lane_free", 1.0), ("right_lane_free", -1.0)):
         y = centre[:, 1] * side

@@ -38,6 +38,11 @@ SIDE_FREE_OFFSETS = (*pdm.OFFSETS, 0.0)
 # speed (a shift needs forward motion, and braking to a stop does not avoid what it evades)
 EVADE_FRACTIONS = (1.0, 0.95, 0.9, 0.85, 0.8, 0.75)
 NUDGES = {"nudge_left": 1.0, "nudge_right": -1.0}  # the side (left +) each nudge moves to
+# the decided lane changes and the side (left +) each moves to, by LANE_WIDTH m (a lane of the synthetic world
+# and of nuScenes' urban roads), over LANE_CHANGE_BLEND s of driving (a lane change takes drivers 3-5 s)
+LANE_CHANGES = {"change_lane_left": 1.0, "change_lane_right": -1.0}
+LANE_WIDTH = 3.5  # m
+LANE_CHANGE_BLEND = 3.0  # s
 # s of driving over which an emergency evasion's proposals reach their shift (pdm's OFFSET_BLEND is a lane
 # keeper's 2 s: from 1.5 s before meeting an oncoming car that drifts into the lane, it shifts 0.9 m of 1.75)
 EVADE_BLEND = 1.0
@@ -123,6 +128,7 @@ class Planner(pdm.CheckMemory):
     def __init__(self, model, config, *, checked: bool = True):
         super().__init__()
         self.past: dict = {}  # scene token -> (speed class, tier) of its decisions so far
+        self.resume: dict = {}  # scene token -> m/s the ego drove at before its last hazard decisions (`resumes`)
         self.model = model
         self.forward = predict.make_forward(model)
         self.decides = bool(config.model.use_asp)
@@ -132,7 +138,7 @@ class Planner(pdm.CheckMemory):
 
     def start(self, scenes) -> None:
         super().start(scenes)
-        self.past = {}
+        self.past, self.resume = {}, {}
 
     @classmethod
     def from_workdir(cls, config, workdir, store_shapes: dict, *, checked: bool = True) -> Planner:
@@ -174,8 +180,7 @@ class Planner(pdm.CheckMemory):
         engine's own A11 (departing) takes the ego a class up from there."""
         if d.speed != "current" or d.tier not in MOVE_OFF_TIERS or (past and past[-1][0] == "zero"):
             return False
-        recent = past[len(past) - int(round(EMERGENCY_WAIT / vocab.KEYFRAME_DT)) :]
-        if any(tier == "emergency" for _, tier in recent):
+        if _emergency_within(past):
             return False
         crawl = facts_lib.speed_class(current, self.reasoner.config)
         return crawl == "creep" or (crawl == "zero" and any(speed == "zero" for speed, _ in past))
@@ -184,7 +189,11 @@ class Planner(pdm.CheckMemory):
         """m (left +) the lateral offsets of the check's IDM proposals under the decided action: a nudge moves
         to its side, so its proposals shift that way by all, three quarters, half and a quarter of `evade_max`
         (which covers a nudge's `nudge_max`), the widest first (equals go to the first: the most room from
-        what it moves away from); any other action keeps pdm's own (`SIDE_FREE_OFFSETS`)."""
+        what it moves away from); a lane change moves them to the next lane's centre (LANE_WIDTH), then by three
+        quarters and half of it, and keeps one in its own lane (a change the check rejects brakes there); any
+        other action keeps pdm's own (`SIDE_FREE_OFFSETS`)."""
+        if action in LANE_CHANGES:
+            return tuple(LANE_CHANGES[action] * LANE_WIDTH * k / 4 for k in (4, 3, 2, 0))
         if action not in NUDGES:
             return SIDE_FREE_OFFSETS
         return tuple(NUDGES[action] * float(self.reasoner.config["evade_max"]) * k / 4 for k in (4, 3, 2, 1))
@@ -192,18 +201,44 @@ class Planner(pdm.CheckMemory):
     @staticmethod
     def side_blend(d) -> float:
         """s of driving over which the check's proposals reach their offsets: EVADE_BLEND under an emergency
-        nudge (A1b's evasion of an oncoming car), else pdm's own OFFSET_BLEND."""
+        nudge (A1b's evasion of an oncoming car), LANE_CHANGE_BLEND under a lane change, else pdm's own
+        OFFSET_BLEND."""
+        if d.action in LANE_CHANGES:
+            return LANE_CHANGE_BLEND
         return EVADE_BLEND if (d.tier == "emergency" and d.action in NUDGES) else pdm.OFFSET_BLEND
 
-    def proposal_speeds(self, d, current: float, *, moving_off: bool = False) -> list:
+    def proposal_speeds(self, d, current: float, *, moving_off: bool = False, resume: float = 0.0) -> list:
         """m/s the check's IDM proposals aim at under decision `d`: fractions of its target speed, down to a stop
         (`pdm.SPEED_FRACTIONS`), or only a little below it under an emergency evasion (`EVADE_FRACTIONS`); at
-        least `slow`'s where the ego moves off (`moves_off`)."""
+        least `slow`'s where the ego moves off (`moves_off`), at least `resume` (m/s, `resumes`) under a
+        `current` speed."""
         fractions = EVADE_FRACTIONS if (d.tier == "emergency" and d.action in NUDGES) else pdm.SPEED_FRACTIONS
         target = self.target_speed(d.speed, current)
         if moving_off:
             target = max(target, self.target_speed("slow", current))
+        if d.speed == "current":
+            target = max(target, resume)
         return [f * target for f in fractions]
+
+    def resumes(self, token: str, d, speed: float, past: tuple, *, moving_off: bool = False) -> float:
+        """m/s the ego resumes under decision `d` at `speed` after the scene's decisions `past`: the speed it drove
+        at when the last run of hazard decisions (safety, emergency) began, once a decision keeps the `current`
+        speed and decides no hazard again (0: none). The engine keeps a driver's speed; in closed loop the ego's
+        speed after braking for a hazard is the policy's own, and kept it would crawl on past a stalled car it
+        slowed for. Forgotten once the ego is back at it. Not within EMERGENCY_WAIT s of an emergency decision
+        (crossing traffic that the engine braked for keeps coming), and a crawling ego (zero, creep) only where
+        it moves off (`moves_off`)."""
+        hazard = d.tier not in MOVE_OFF_TIERS
+        if hazard and (not past or past[-1][1] in MOVE_OFF_TIERS):
+            self.resume[token] = max(self.resume.get(token, 0.0), speed)
+        resume = self.resume.get(token, 0.0)
+        crawling = facts_lib.speed_class(speed, self.reasoner.config) in ("zero", "creep")
+        if hazard or d.speed != "current" or (crawling and not moving_off) or _emergency_within(past):
+            return 0.0
+        if speed >= resume - pdm.DECIDED_SPEED_TOL:
+            self.resume.pop(token, None)
+            return 0.0
+        return resume
 
     def decide(self, records) -> tuple[types.Decision, list, list, list]:
         """The engine's decision of every record, their labels, what the check's proposals aim at (`CheckAim`)
@@ -229,7 +264,8 @@ class Planner(pdm.CheckMemory):
             labels.append(decision_label(d))
             codes.append(d.codes)
             moving.append(self.moves_off(d, speed, tuple(past)))
-            speeds = self.proposal_speeds(d, speed, moving_off=moving[-1])
+            resume = self.resumes(pdm.scene_key(r), d, speed, tuple(past), moving_off=moving[-1])
+            speeds = self.proposal_speeds(d, speed, moving_off=moving[-1], resume=resume)
             aims.append(CheckAim(speeds, self.side_offsets(d.action), self.side_blend(d)))
             past.append((d.speed, d.tier))
         codes = np.asarray(codes, np.int32)
@@ -247,6 +283,12 @@ class Planner(pdm.CheckMemory):
         plans, sources = checked_plans(records, learned, self.contexts(records), aims)
         sources = [f"{source}, moving off" if m else source for source, m in zip(sources, moving)]
         return plans, [f"{label} [{source}]" if label else f"[{source}]" for label, source in zip(labels, sources)]
+
+
+def _emergency_within(past: tuple) -> bool:
+    """Whether one of the last EMERGENCY_WAIT s of decisions `past` ((speed class, tier) pairs) was an emergency."""
+    recent = past[len(past) - int(round(EMERGENCY_WAIT / vocab.KEYFRAME_DT)) :]
+    return any(tier == "emergency" for _, tier in recent)
 
 
 def without_own_braking(scene: dict) -> dict:

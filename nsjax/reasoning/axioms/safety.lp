@@ -79,9 +79,31 @@ acand(safe_following, A, slow, safety) :- fired(safe_following), route(A).
 parked(S) :- in_path(S), o_cat(S,vehicle), o_attr(S,stopped), passable(S,L), side_clear(L).
 bypassed(S) :- parked(S).
 
+% A6c changing lane round a blockage: a vehicle stopped in the path within reach (static_detect or the
+% stopping distance, A7's near_path), facing the ego's way (within 30 deg: one standing across the path is
+% crossing traffic, not a car stalled in the lane) and not passable by a nudge, or a lane closed by static
+% obstacles that no nudge passes (A7's stop_for_obstacle), is left for a lane of the ego's direction beside
+% it that is free (the encoder's left_lane_free / right_lane_free: a lane that runs the ego's way, empty from
+% 10 m behind to 30 m ahead), at the current speed (left first, as passing is), instead of queueing or
+% stopping: A1, A4, A5, A6, A6b and A7's stop stand down for what blocks the lane (A2 does not; a lane
+% change the planner cannot make is checked and braked by its proposals). No lane beside free: A6 / A7.
+stalled(S) :- near_path(S), o_cat(S,vehicle), o_attr(S,stopped), not parked(S), o_head(S,H), H > -30, H < 30.
+lane_closed :- has_obstacle, side_blocked(left), side_blocked(right).
+leaves_lane :- stalled(_).
+leaves_lane :- lane_closed.
+pass_by(left) :- leaves_lane, left_lane_free.
+pass_by(right) :- leaves_lane, right_lane_free, not left_lane_free.
+changes_lane :- pass_by(_).
+overtaken(S) :- stalled(S), changes_lane.
+overtaken(S) :- obstacle(S), lane_closed, changes_lane.
+bypassed(S) :- overtaken(S).
+fired(change_lane_round) :- changes_lane.
+acand(change_lane_round, change_lane_left, current, safety) :- pass_by(left).
+acand(change_lane_round, change_lane_right, current, safety) :- pass_by(right).
+
 % A6 queueing behind a stopped vehicle in the path: approach at creep within
 % the stopping distance, stop inside queue_gap.
-stopped_vehicle(S) :- in_path(S), o_cat(S,vehicle), o_attr(S,stopped), not parked(S).
+stopped_vehicle(S) :- in_path(S), o_cat(S,vehicle), o_attr(S,stopped), not parked(S), not overtaken(S).
 fired(queue_approach) :- stopped_vehicle(S), within_stop(S).
 acand(queue_approach, A, creep, safety) :- fired(queue_approach), give_way(A).
 fired(queue_stop) :- stopped_vehicle(S), o_dist(S,D), D < k_queue_gap.
@@ -90,7 +112,7 @@ acand(queue_stop, yield, zero, safety) :- fired(queue_stop).
 % A6b standing still: a standing ego stays standing while a non-moving
 % vehicle (a queue) or a vulnerable road user is in or entering its path
 % within hold_distance; it moves off once the way is clear.
-holds_ego(S) :- in_path(S), o_cat(S,vehicle), not o_attr(S,moving), o_dist(S,D), D < k_hold_distance, not parked(S).
+holds_ego(S) :- in_path(S), o_cat(S,vehicle), not o_attr(S,moving), o_dist(S,D), D < k_hold_distance, not bypassed(S).
 holds_ego(S) :- hazard(S), o_cat(S,C), vru(C), o_dist(S,D), D < k_hold_distance.
 fired(standstill_hold) :- standing, holds_ego(S).
 acand(standstill_hold, yield, zero, safety) :- fired(standstill_hold).
@@ -110,7 +132,7 @@ fired(nudge_left) :- has_obstacle, not side_blocked(left).
 acand(nudge_left, nudge_left, slow, safety) :- fired(nudge_left).
 fired(nudge_right) :- has_obstacle, side_blocked(left), not side_blocked(right).
 acand(nudge_right, nudge_right, slow, safety) :- fired(nudge_right).
-fired(stop_for_obstacle) :- has_obstacle, side_blocked(left), side_blocked(right).
+fired(stop_for_obstacle) :- lane_closed, not changes_lane.
 acand(stop_for_obstacle, yield, zero, safety) :- fired(stop_for_obstacle).
 
 % A8 turning per command or along a lane that turns (route following is an efficiency matter). The
