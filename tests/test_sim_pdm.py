@@ -79,16 +79,19 @@ def test_idm_proposals_stop_behind_a_standing_car():
     assert pdm.blend_length(0.0) == pdm.BLEND_MIN  # standing: never sideways on the spot
 
 
-def test_an_oncoming_car_leads_no_idm_proposal_a_slow_one_ahead_does():
-    # a car in the ego's lane 40 m ahead coming at 10 m/s: the car-following model keeps no gap to it, so every
-    # proposal is the free road's (the stopping ones brake as they do anyway); one creeping towards the ego at
-    # 0.3 m/s (under ONCOMING_SPEED) or standing is followed
+def test_an_evasion_follows_no_oncoming_car_other_proposals_do():
+    # a car in the ego's lane 40 m ahead coming at 10 m/s: without follow_oncoming (an evasion's) every proposal
+    # is the free road's (the stopping ones brake as they do anyway); one creeping towards the ego at 0.3 m/s
+    # (under ONCOMING_SPEED) is followed, and by default the oncoming one is too (braked for as if standing)
     free = _context()
     expect = pdm.idm_proposals(free.line, free.forecast, 10.0, 0.0)
     oncoming = _context([(40.0, 0.0, -10.0, 4.5, 1.9)])
-    np.testing.assert_array_equal(pdm.idm_proposals(oncoming.line, oncoming.forecast, 10.0, 0.0), expect)
+    evading = pdm.idm_proposals(oncoming.line, oncoming.forecast, 10.0, 0.0, follow_oncoming=False)
+    np.testing.assert_array_equal(evading, expect)
     creeping = _context([(40.0, 0.0, -0.3, 4.5, 1.9)])
-    assert (pdm.idm_proposals(creeping.line, creeping.forecast, 10.0, 0.0)[0, -1, 0] < expect[0, -1, 0] - 5.0).all()
+    slowed = pdm.idm_proposals(creeping.line, creeping.forecast, 10.0, 0.0, follow_oncoming=False)
+    assert slowed[0, -1, 0] < expect[0, -1, 0] - 5.0
+    assert pdm.idm_proposals(oncoming.line, oncoming.forecast, 10.0, 0.0)[0, -1, 0] < expect[0, -1, 0] - 5.0
 
 
 def test_the_blend_sets_how_soon_a_proposal_reaches_its_offset():
@@ -262,6 +265,7 @@ def test_a_nudge_proposes_the_widest_shift_first_and_an_evasion_reaches_it_in_ha
     nudge = lambda tier: Decision(action="nudge_right", speed="current", tier=tier, trace={})  # noqa: E731
     assert policies.Planner.side_blend(nudge("emergency")) == policies.EVADE_BLEND == 1.0
     assert policies.Planner.side_blend(nudge("safety")) == pdm.OFFSET_BLEND == 2.0
+    assert policies.Planner.evades(nudge("emergency")) and not policies.Planner.evades(nudge("safety"))
     keep = Decision(action="keep_lane", speed="current", tier="emergency", trace={})
     assert policies.Planner.side_blend(keep) == pdm.OFFSET_BLEND
     # a lane change: to the next lane's centre (3.5 m), three quarters, half, and its own lane, over 3 s

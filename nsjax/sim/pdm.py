@@ -56,9 +56,10 @@ OFFSETS = (0.0, -1.0, 1.0)  # m, left +
 # the ego's own offset from the lane centre fades into a proposal's over the distance it drives in this time
 # (at least BLEND_MIN m): by distance, not time, so that a slow proposal never asks to move sideways on the spot
 OFFSET_BLEND = 2.0  # s
-# an agent coming towards the ego along the route faster than this leads no IDM proposal: the car-following
-# model slows for a leader it can keep a gap to, and braking keeps none to an oncoming car (a stop is
-# the stopping proposals' and the check's: they brake for it where it is in the way)
+# where proposals do not follow oncoming agents (`idm_proposals`' follow_oncoming, an evasion's), an agent coming
+# towards the ego along the route faster than this leads none: braking keeps no gap to an oncoming car, and an
+# evasion braking behind the car it swerves from does not swerve (elsewhere the IDM brakes for one in its lane
+# as for a standing car: without it a car of the cross road coming round met a KBM plan in mini 6f83169d)
 ONCOMING_SPEED = 0.5  # m/s
 BLEND_MIN = 2.0  # m
 IDM_MIN_GAP = 1.0  # m
@@ -204,6 +205,7 @@ def idm_proposals(
     ramped_offsets=(),
     accel: float = 0.0,
     blend: float = OFFSET_BLEND,
+    follow_oncoming: bool = True,
 ) -> np.ndarray:
     """(P, PLAN_POINTS, 2) proposals along `line`: every target speed (m/s; default SPEED_FRACTIONS x
     TARGET_SPEED) crossed with every lateral offset, in that order (offset-major), each IDM-driven behind
@@ -212,8 +214,8 @@ def idm_proposals(
     (m/s^2), changes at most at IDM_JERK and slows at IDM_DECEL at most (the leader's part brakes at once):
     a slow-down for a turn within nuPlan's comfort bounds (IDM's own (v / v0)^4 brakes from 9 to 4 m/s at
     37 m/s^2, cut only by the bicycle model's 6, from the first step). The ego's offset fades into each
-    proposal's over `blend` s of driving (`blend_length`). An agent coming towards the ego leads none
-    (ONCOMING_SPEED)."""
+    proposal's over `blend` s of driving (`blend_length`). Without `follow_oncoming` an agent coming towards
+    the ego leads none (ONCOMING_SPEED)."""
     targets = np.asarray([f * TARGET_SPEED for f in SPEED_FRACTIONS] if targets is None else targets, np.float64)
     every = (*offsets, *ramped_offsets)
     v0 = np.tile(targets, len(every))  # (P,)
@@ -226,7 +228,9 @@ def idm_proposals(
     # never would: same proposals, fewer pairs)
     band, rear, head = half_d + 0.5 * EGO_WIDTH + LANE_MARGIN, s_a - half_s, s_a + half_s
     widest = max(np.abs(off).max(initial=0.0), abs(float(ego_offset)))
-    lead = ((np.abs(d_a) - band < widest) & (head > front)).any(axis=0) & (v_lead_all >= -ONCOMING_SPEED)
+    lead = ((np.abs(d_a) - band < widest) & (head > front)).any(axis=0)
+    if not follow_oncoming:
+        lead &= v_lead_all >= -ONCOMING_SPEED
     band, rear, head, d_a, v_lead_all = band[:, lead], rear[:, lead], head[:, lead], d_a[:, lead], v_lead_all[lead]
     rows = np.arange(len(v0))
     s = np.zeros(len(v0))

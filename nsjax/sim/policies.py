@@ -65,11 +65,14 @@ class CheckAim(NamedTuple):
       offsets: m (left +) the lateral offsets (`Planner.side_offsets`; as many for every decision, so that
         the batched rollout compiles once).
       blend: s of driving over which a proposal reaches its offset (`Planner.side_blend`).
+      follow_oncoming: whether an oncoming agent in a proposal's lane leads its IDM (not under an evasion of
+        one: `Planner.evades`).
     """
 
     speeds: list | None
     offsets: tuple
     blend: float
+    follow_oncoming: bool = True
 
 
 def extend_plan(xy: np.ndarray, valid: np.ndarray) -> np.ndarray:
@@ -205,14 +208,20 @@ class Planner(pdm.CheckMemory):
         OFFSET_BLEND."""
         if d.action in LANE_CHANGES:
             return LANE_CHANGE_BLEND
-        return EVADE_BLEND if (d.tier == "emergency" and d.action in NUDGES) else pdm.OFFSET_BLEND
+        return EVADE_BLEND if Planner.evades(d) else pdm.OFFSET_BLEND
+
+    @staticmethod
+    def evades(d) -> bool:
+        """Whether decision `d` is an emergency nudge (A1b's evasion of an oncoming car): its proposals keep
+        their speed, shift within EVADE_BLEND s and do not brake behind the car they swerve from."""
+        return d.tier == "emergency" and d.action in NUDGES
 
     def proposal_speeds(self, d, current: float, *, moving_off: bool = False, resume: float = 0.0) -> list:
         """m/s the check's IDM proposals aim at under decision `d`: fractions of its target speed, down to a stop
         (`pdm.SPEED_FRACTIONS`), or only a little below it under an emergency evasion (`EVADE_FRACTIONS`); at
         least `slow`'s where the ego moves off (`moves_off`), at least `resume` (m/s, `resumes`) under a
         `current` speed."""
-        fractions = EVADE_FRACTIONS if (d.tier == "emergency" and d.action in NUDGES) else pdm.SPEED_FRACTIONS
+        fractions = EVADE_FRACTIONS if self.evades(d) else pdm.SPEED_FRACTIONS
         target = self.target_speed(d.speed, current)
         if moving_off:
             target = max(target, self.target_speed("slow", current))
@@ -266,7 +275,7 @@ class Planner(pdm.CheckMemory):
             moving.append(self.moves_off(d, speed, tuple(past)))
             resume = self.resumes(pdm.scene_key(r), d, speed, tuple(past), moving_off=moving[-1])
             speeds = self.proposal_speeds(d, speed, moving_off=moving[-1], resume=resume)
-            aims.append(CheckAim(speeds, self.side_offsets(d.action), self.side_blend(d)))
+            aims.append(CheckAim(speeds, self.side_offsets(d.action), self.side_blend(d), not self.evades(d)))
             past.append((d.speed, d.tier))
         codes = np.asarray(codes, np.int32)
         decision = types.Decision(
@@ -348,6 +357,7 @@ def checked_plans(records, learned: np.ndarray, contexts: list, aims: list) -> t
                     ramped_offsets=aim.offsets[:1],
                     accel=c.control[0],
                     blend=aim.blend,
+                    follow_oncoming=aim.follow_oncoming,
                 ),
             ]
         )
