@@ -199,6 +199,12 @@ def test_a_stalled_car_is_passed_in_a_free_lane_beside_else_queued_behind(axioms
     assert not {"queue_approach", "queue_stop", "ttc_warning", "emergency_brake"} & set(trace["fired_axioms"])
     got, _ = decide(axioms_only, scene(8.0, [stalled], left_lane_free=True, right_lane_free=True))
     assert got == ("change_lane_left", "current", "safety")
+    # seen from an ego yawed 25 deg into its change (the car's heading 30 deg in the facts' 30 deg steps): still a
+    # car stalled in the lane, passed; one standing across the path (90 deg) is crossing traffic, not passed
+    got, _ = decide(axioms_only, scene(8.0, [obj("vehicle", 12.0, yaw=np.radians(-25.0))], right_lane_free=True))
+    assert got == ("change_lane_right", "current", "safety")
+    got, _ = decide(axioms_only, scene(8.0, [obj("vehicle", 12.0, yaw=np.radians(90.0))], right_lane_free=True))
+    assert got[0] != "change_lane_right"
     # beyond reach (40 m ahead, outside both static_detect and the stopping distance 8 + 64 / 6 + 3 = 21.7 m): no
     # change yet; within the standstill gap A2 still holds the ego
     got, trace = decide(axioms_only, scene(8.0, [obj("vehicle", 40.0)], right_lane_free=True))

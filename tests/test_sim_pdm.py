@@ -268,11 +268,11 @@ def test_a_nudge_proposes_the_widest_shift_first_and_an_evasion_reaches_it_in_ha
     assert policies.Planner.evades(nudge("emergency")) and not policies.Planner.evades(nudge("safety"))
     keep = Decision(action="keep_lane", speed="current", tier="emergency", trace={})
     assert policies.Planner.side_blend(keep) == pdm.OFFSET_BLEND
-    # a lane change: to the next lane's centre (3.5 m), three quarters, half, and its own lane, over 3 s
+    # a lane change: to the next lane's centre (3.5 m), three quarters, half, and its own lane, over 2 s
     assert planner.side_offsets("change_lane_right") == pytest.approx((-3.5, -2.625, -1.75, 0.0))
     assert planner.side_offsets("change_lane_left") == pytest.approx((3.5, 2.625, 1.75, 0.0))
     change = Decision(action="change_lane_left", speed="current", tier="safety", trace={})
-    assert policies.Planner.side_blend(change) == policies.LANE_CHANGE_BLEND == 3.0
+    assert policies.Planner.side_blend(change) == policies.LANE_CHANGE_BLEND == 2.0
 
 
 def test_after_braking_for_a_hazard_the_ego_resumes_the_speed_it_drove_at():
@@ -299,6 +299,41 @@ def test_after_braking_for_a_hazard_the_ego_resumes_the_speed_it_drove_at():
     assert planner.resumes("s", cruise, 5.0, (alarm,) + (kept,) * 6) == 9.0
     assert planner.resumes("s", cruise, 0.0, (kept,) * 7) == 0.0
     assert planner.resumes("s", cruise, 0.0, (kept,) * 7, moving_off=True) == 9.0
+    # a run of slower decided speeds (the template's `slow` for a stalled car ahead, efficiency) is remembered from
+    # its start as a hazard run is; a lane change round the car (A6c, safety, at `current`) resumes it
+    planner.resume = {}
+    slow, change = (
+        d("slow", "efficiency"),
+        Decision(action="change_lane_right", speed="current", tier="safety", trace={}),
+    )
+    assert planner.resumes("s", slow, 8.0, (kept,)) == 0.0 and planner.resume["s"] == 8.0
+    assert planner.resumes("s", change, 3.8, (("slow", "efficiency"),)) == 8.0
+
+
+def test_a_lane_change_under_way_keeps_its_side_and_a_nudge_to_it_goes_on_as_the_change():
+    free = {
+        "ego": {"speed": 4.0, "command": "straight"},
+        "objects": [],
+        "map": {"left_lane_free": True, "right_lane_free": True},
+    }
+    # begun to the right: the left lane is not offered to the engine; to the left, the right one; none: as it is
+    held = policies.holding_lane_change(free, "change_lane_right")
+    assert held["map"] == {"left_lane_free": False, "right_lane_free": True} and free["map"]["left_lane_free"]
+    assert policies.holding_lane_change(free, "change_lane_left")["map"]["right_lane_free"] is False
+    assert policies.holding_lane_change(free, None) is free
+    # halfway over, the car it passes is a nudge away: a nudge to the change's side is carried out as the change
+    # (its offsets, blend and speed), one to the other side, an emergency evasion or no change under way as decided
+    nudge = lambda action, tier="safety": Decision(action=action, speed="slow", tier=tier, trace={})  # noqa: E731
+    carried = policies.carried_out_as(nudge("nudge_right"), "change_lane_right")
+    assert (carried.action, carried.speed, carried.tier) == ("change_lane_right", "current", "safety")
+    assert policies.carried_out_as(nudge("nudge_left"), "change_lane_right").action == "nudge_left"
+    assert policies.carried_out_as(nudge("nudge_right", "emergency"), "change_lane_right").action == "nudge_right"
+    assert policies.carried_out_as(nudge("nudge_right"), None).action == "nudge_right"
+    # a lane change moves a crawling ego off (it leaves the blockage it crawled behind), as cruise does
+    planner = object.__new__(policies.Planner)
+    planner.reasoner = SimpleNamespace(config=get_section())
+    assert planner.moves_off(carried, 1.5, (("creep", "safety"),))
+    assert not planner.moves_off(nudge("nudge_right"), 1.5, (("creep", "safety"),))
 
 
 def _ramped_reference(speed, target, accel, steps=pdm.STEPS, dt=dynamics.SIM_DT):
@@ -339,7 +374,7 @@ def test_ramped_idm_proposals_change_their_acceleration_at_the_jerk_bound():
 def test_the_planner_reads_its_own_braking_only_after_a_hazard_decision(monkeypatch):
     planner = object.__new__(policies.Planner)
     planner.reasoner, planner.decides = policies.Reasoner(get_section(), "template"), True
-    planner.past, planner.resume = {}, {}
+    planner.past, planner.resume, planner.changing = {}, {}, {}
     # 6 m/s braking at 3 m/s^2 stands within 2 s < trend_stop_time (2.5 s): A11's ego_stopping caps at zero
     braking = {"ego": {"speed": 6.0, "command": "straight", "acceleration": -3.0}, "objects": []}
     monkeypatch.setattr(policies, "scene_from_sample", lambda record: braking)
@@ -350,6 +385,9 @@ def test_the_planner_reads_its_own_braking_only_after_a_hazard_decision(monkeypa
     assert speed() == "keep_lane/current"  # after cruising: the check's own braking, left out
     planner.past["s"] = [("zero", "safety")]
     assert speed() == "keep_lane/zero"  # after a hazard's stop: the engine's own, it holds
+    planner.past["s"], planner.changing["s"] = [("current", "safety")], "change_lane_right"
+    assert speed() == "keep_lane/current"  # during a lane change: braking for what it leaves, left out
+    assert planner.changing["s"] is None  # the change is over (nothing to change lane round)
     assert policies.without_own_braking(braking)["ego"]["acceleration"] == 0.0
     assert braking["ego"]["acceleration"] == -3.0  # not modified in place
     speeding_up = {"ego": {"speed": 2.0, "command": "straight", "acceleration": 1.0}, "objects": []}

@@ -217,9 +217,10 @@ def load_scene(path) -> dict:
 
 # --- from a store sample -------------------------------------------------------
 
-LANE_BAND = (1.8, 5.4)  # m: |y| band of the adjacent lane (3.6 m lanes) for lane-free tests
+LANE_BAND = (1.8, 5.4)  # m: band of the adjacent lane (3.6 m lanes) beside the ego's lane centre, for lane-free tests
 LANE_FREE_SPAN = (-10.0, 30.0)  # m: x span that must be empty for the adjacent lane to count as free
 LANE_CLEAR_AHEAD = 10.0  # m: a car this far ahead in the next lane, at least as fast as the ego, leaves it free
+LANE_GAP_TIME = 3.0  # s: behind, the lane must also be empty of cars that would close in on the ego within this
 LANE_BESIDE = (1.75, 5.25)  # m: |y| of the centre line of a lane beside the ego (half a lane to one and a half)
 
 
@@ -334,7 +335,8 @@ def scene_from_sample(sample) -> dict:
     precompute's hot path). Objects are the sample's valid agents. The map part is derived: an
     adjacent lane is free when a lane centreline of the ego's direction runs beside the ego on that
     side (`_lane_present`: 1.75-5.25 m off, from 5 m behind to 15 m ahead) and no
-    agent occupies that lane band from 10 m behind to 30 m ahead (one more than 10 m ahead that
+    agent occupies that lane band (1.8-5.4 m beside the centre line of the ego's lane, in its frame:
+    `_in_lane_frame`) from 10 m behind (and 3 s of closing in behind: `LANE_GAP_TIME`) to 30 m ahead (one more than 10 m ahead that
     drives away at least as fast as the ego does not). nuScenes
     has no speed limits, so `speed_limit` is left out. The ego speed is
     `ego_speed`'s, its acceleration `ego_acceleration`'s (left out with
@@ -381,25 +383,46 @@ def scene_from_sample(sample) -> dict:
         np.asarray(get("map.valid"), bool),
         np.asarray(get("map.kind")),
     )
-    in_x = (centre[:, 0] > LANE_FREE_SPAN[0]) & (centre[:, 0] < LANE_FREE_SPAN[1])
-    # ... but for one ahead by more than LANE_CLEAR_AHEAD that drives away from the ego at least as fast: the
-    # gap it leaves only grows (a faster car passing in the next lane does not hold a lane change for 30 m)
-    in_x &= ~((centre[:, 0] > LANE_CLEAR_AHEAD) & (vel[:, 0] >= speed))
-    free = {}
-    for name, side in (("left_lane_free", 1.0), ("right_lane_free", -1.0)):
-        y = centre[:, 1] * side
-        occupied = bool((in_x & (y > LANE_BAND[0]) & (y < LANE_BAND[1])).any())
-        free[name] = _lane_present(points, pvalid, kind, side) and not occupied
     command = int(np.asarray(get("command")))
     if not 0 <= command < len(vocab.COMMANDS):
         raise SceneError(f"sample command code {command} out of range")
+    route = lane_route(points, pvalid, kind, vocab.COMMANDS[command])
+    along, across, v_along = _in_lane_frame(centre[:, :2], vel[:, :2], route)
+    # from behind, also one that closes in on the ego within LANE_GAP_TIME (a car coming up the next lane at
+    # 7 m/s, 11.6 m behind an ego at 3.8 m/s, met it halfway through its change)
+    rear = LANE_FREE_SPAN[0] - LANE_GAP_TIME * np.maximum(v_along - speed, 0.0)
+    in_x = (along > rear) & (along < LANE_FREE_SPAN[1])
+    # ... but for one ahead by more than LANE_CLEAR_AHEAD that drives away from the ego at least as fast: the
+    # gap it leaves only grows (a faster car passing in the next lane does not hold a lane change for 30 m)
+    in_x &= ~((along > LANE_CLEAR_AHEAD) & (v_along >= speed))
+    free = {}
+    for name, side in (("left_lane_free", 1.0), ("right_lane_free", -1.0)):
+        y = across * side
+        occupied = bool((in_x & (y > LANE_BAND[0]) & (y < LANE_BAND[1])).any())
+        free[name] = _lane_present(points, pvalid, kind, side) and not occupied
     out = {"ego": {"speed": speed, "command": vocab.COMMANDS[command]}, "objects": objects, "map": free}
     if math.isfinite(accel):
         out["ego"]["acceleration"] = accel
-    path = lane_path(points, pvalid, kind, vocab.COMMANDS[command])
-    if path is not None:
-        out["path"] = {"points": path.tolist(), "source": "map"}
+    if route is not None:
+        out["path"] = {"points": _offset_line(*route).tolist(), "source": "map"}
     return out
+
+
+def _in_lane_frame(xy: np.ndarray, vel: np.ndarray, route) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(along, across) m of points (N, 2) of the ego frame and the speed along (N,) of velocities (N, 2), in the
+    frame of the lane the ego is on: from the ego's projection on its centre line (`lane_route`), along the
+    lane's heading there and to its left; without a lane, the ego frame's own. The adjacent lanes' bands are the
+    lane's, not the ego's: an ego halfway through a lane change, or yawed towards the next lane, would see the
+    car it passes, or one parked at the kerb, in the lane it moves to."""
+    line = None if route is None else route[0]
+    step = None if line is None else np.linalg.norm(line[1:] - line[0], axis=1)
+    if step is None or not (step > 1e-6).any():
+        return xy[:, 0], xy[:, 1], vel[:, 0]
+    ahead = line[1 + int(np.argmax(step > 1e-6))]  # the line may start with the ego's projection twice
+    heading = math.atan2(ahead[1] - line[0, 1], ahead[0] - line[0, 0])
+    c, s = math.cos(heading), math.sin(heading)
+    rel = xy - line[0]
+    return rel[:, 0] * c + rel[:, 1] * s, rel[:, 1] * c - rel[:, 0] * s, vel[:, 0] * c + vel[:, 1] * s
 
 
 # --- the commanded path along the lane centre lines ----------------------------------------------

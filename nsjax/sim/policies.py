@@ -15,6 +15,8 @@ trained planner's plan as it is).
 
 from __future__ import annotations
 
+import dataclasses
+
 from typing import NamedTuple
 
 import jax
@@ -39,10 +41,12 @@ SIDE_FREE_OFFSETS = (*pdm.OFFSETS, 0.0)
 EVADE_FRACTIONS = (1.0, 0.95, 0.9, 0.85, 0.8, 0.75)
 NUDGES = {"nudge_left": 1.0, "nudge_right": -1.0}  # the side (left +) each nudge moves to
 # the decided lane changes and the side (left +) each moves to, by LANE_WIDTH m (a lane of the synthetic world
-# and of nuScenes' urban roads), over LANE_CHANGE_BLEND s of driving (a lane change takes drivers 3-5 s)
+# and of nuScenes' urban roads), over LANE_CHANGE_BLEND s of driving (a lane change takes drivers 3-5 s; the
+# tracker follows a proposal's shift about a second late, and over 3 s of blend a change begun at 4 m/s behind
+# a stalled car 13 m ahead had not left the lane when it got there)
 LANE_CHANGES = {"change_lane_left": 1.0, "change_lane_right": -1.0}
 LANE_WIDTH = 3.5  # m
-LANE_CHANGE_BLEND = 3.0  # s
+LANE_CHANGE_BLEND = 2.0  # s
 # s of driving over which an emergency evasion's proposals reach their shift (pdm's OFFSET_BLEND is a lane
 # keeper's 2 s: from 1.5 s before meeting an oncoming car that drifts into the lane, it shifts 0.9 m of 1.75)
 EVADE_BLEND = 1.0
@@ -132,6 +136,7 @@ class Planner(pdm.CheckMemory):
         super().__init__()
         self.past: dict = {}  # scene token -> (speed class, tier) of its decisions so far
         self.resume: dict = {}  # scene token -> m/s the ego drove at before its last hazard decisions (`resumes`)
+        self.changing: dict = {}  # scene token -> the lane change its last decision began (`holding_lane_change`)
         self.model = model
         self.forward = predict.make_forward(model)
         self.decides = bool(config.model.use_asp)
@@ -141,7 +146,7 @@ class Planner(pdm.CheckMemory):
 
     def start(self, scenes) -> None:
         super().start(scenes)
-        self.past, self.resume = {}, {}
+        self.past, self.resume, self.changing = {}, {}, {}
 
     @classmethod
     def from_workdir(cls, config, workdir, store_shapes: dict, *, checked: bool = True) -> Planner:
@@ -175,13 +180,13 @@ class Planner(pdm.CheckMemory):
 
         The engine keeps a crawling ego's speed where nothing asks it to change: it drives off when the driver
         does (A8, A9). In closed loop the ego is the driver, so where `d` keeps the `current` speed and nothing
-        hazardous is decided (an efficiency or comfort decision: cruise, the turns, the default), a rolling ego
-        (`creep`) moves off, and a standing one (`zero`) does where the engine stopped it earlier and has
+        hazardous is decided (an efficiency or comfort decision: cruise, the turns, the default; or a lane change,
+        which leaves what the ego crawled behind: `_releases`), a rolling ego (`creep`) moves off, and a standing one (`zero`) does where the engine stopped it earlier and has
         released it (a standing start is the driver's wait for what the scene does not show: a signal). Never
         in the step right after a stop, nor within `EMERGENCY_WAIT` s of an emergency decision (a stop for
         crossing traffic is released and renewed as it passes). The check then aims at `slow`, and the
         engine's own A11 (departing) takes the ego a class up from there."""
-        if d.speed != "current" or d.tier not in MOVE_OFF_TIERS or (past and past[-1][0] == "zero"):
+        if d.speed != "current" or not _releases(d) or (past and past[-1][0] == "zero"):
             return False
         if _emergency_within(past):
             return False
@@ -231,18 +236,18 @@ class Planner(pdm.CheckMemory):
 
     def resumes(self, token: str, d, speed: float, past: tuple, *, moving_off: bool = False) -> float:
         """m/s the ego resumes under decision `d` at `speed` after the scene's decisions `past`: the speed it drove
-        at when the last run of hazard decisions (safety, emergency) began, once a decision keeps the `current`
-        speed and decides no hazard again (0: none). The engine keeps a driver's speed; in closed loop the ego's
+        at when the last run of hazard decisions (safety, emergency) or slower decided speeds began, once a
+        decision keeps the `current` speed and decides no hazard again, or changes lane (`_releases`) (0: none). The engine keeps a driver's speed; in closed loop the ego's
         speed after braking for a hazard is the policy's own, and kept it would crawl on past a stalled car it
         slowed for. Forgotten once the ego is back at it. Not within EMERGENCY_WAIT s of an emergency decision
         (crossing traffic that the engine braked for keeps coming), and a crawling ego (zero, creep) only where
         it moves off (`moves_off`)."""
-        hazard = d.tier not in MOVE_OFF_TIERS
-        if hazard and (not past or past[-1][1] in MOVE_OFF_TIERS):
+        kept = d.speed == "current" and _releases(d)
+        if not kept and (not past or _plain(past[-1])):
             self.resume[token] = max(self.resume.get(token, 0.0), speed)
         resume = self.resume.get(token, 0.0)
         crawling = facts_lib.speed_class(speed, self.reasoner.config) in ("zero", "creep")
-        if hazard or d.speed != "current" or (crawling and not moving_off) or _emergency_within(past):
+        if not kept or (crawling and not moving_off) or _emergency_within(past):
             return 0.0
         if speed >= resume - pdm.DECIDED_SPEED_TOL:
             self.resume.pop(token, None)
@@ -265,18 +270,28 @@ class Planner(pdm.CheckMemory):
             return none, [None] * n, [CheckAim(None, SIDE_FREE_OFFSETS, pdm.OFFSET_BLEND)] * n, [False] * n
         labels, codes, aims, moving = [], [], [], []
         for r in records:
-            past, speed = self.past.setdefault(pdm.scene_key(r), []), float(r["ego_state.speed"])
+            key, speed = pdm.scene_key(r), float(r["ego_state.speed"])
+            past, change = self.past.setdefault(key, []), self.changing.get(key)
             scene = scene_from_sample(r)
-            if past and past[-1][1] in MOVE_OFF_TIERS:
+            # the ego's own braking is its intent after a step that decided no hazard, and not during a lane
+            # change either: it braked for what the change leaves behind (its A11 cap held a change round a
+            # stalled car at zero)
+            if (past and past[-1][1] in MOVE_OFF_TIERS) or change is not None:
                 scene = without_own_braking(scene)
-            d = self.reasoner.decide(scene, trace_facts=False)
+            d = self.reasoner.decide(holding_lane_change(scene, change), trace_facts=False)
+            if d.action in LANE_CHANGES and d.speed != "current" and without_own_braking(scene) is not scene:
+                d = self.reasoner.decide(holding_lane_change(without_own_braking(scene), change), trace_facts=False)
+            carried = carried_out_as(d, change)
             labels.append(decision_label(d))
             codes.append(d.codes)
-            moving.append(self.moves_off(d, speed, tuple(past)))
-            resume = self.resumes(pdm.scene_key(r), d, speed, tuple(past), moving_off=moving[-1])
-            speeds = self.proposal_speeds(d, speed, moving_off=moving[-1], resume=resume)
-            aims.append(CheckAim(speeds, self.side_offsets(d.action), self.side_blend(d), not self.evades(d)))
+            moving.append(self.moves_off(carried, speed, tuple(past)))
+            resume = self.resumes(key, carried, speed, tuple(past), moving_off=moving[-1])
+            speeds = self.proposal_speeds(carried, speed, moving_off=moving[-1], resume=resume)
+            aims.append(
+                CheckAim(speeds, self.side_offsets(carried.action), self.side_blend(carried), not self.evades(d))
+            )
             past.append((d.speed, d.tier))
+            self.changing[key] = carried.action if carried.action in LANE_CHANGES else None
         codes = np.asarray(codes, np.int32)
         decision = types.Decision(
             action=codes[:, 0], speed=codes[:, 1], tier=codes[:, 2], valid=np.ones(len(records), bool)
@@ -292,6 +307,18 @@ class Planner(pdm.CheckMemory):
         plans, sources = checked_plans(records, learned, self.contexts(records), aims)
         sources = [f"{source}, moving off" if m else source for source, m in zip(sources, moving)]
         return plans, [f"{label} [{source}]" if label else f"[{source}]" for label, source in zip(labels, sources)]
+
+
+def _releases(d) -> bool:
+    """Whether decision `d` decides no hazard to brake for: an efficiency or comfort decision, or a lane change
+    (A6c's round a stalled car or a closed lane, an extracted rule's past a slow lead): it leaves for a free
+    lane what the ego braked for, and crawling on past it is no driver's way."""
+    return d.tier in MOVE_OFF_TIERS or d.action in LANE_CHANGES
+
+
+def _plain(step: tuple) -> bool:
+    """Whether a past step ((speed class, tier)) kept the current speed and decided no hazard."""
+    return step[0] == "current" and step[1] in MOVE_OFF_TIERS
 
 
 def _emergency_within(past: tuple) -> bool:
@@ -314,6 +341,32 @@ def without_own_braking(scene: dict) -> dict:
     if accel is None or accel >= 0.0:
         return scene
     return {**scene, "ego": {**scene["ego"], "acceleration": 0.0}}
+
+
+def holding_lane_change(scene: dict, change: str | None) -> dict:
+    """The engine's scene with the lane on the other side of a lane change under way (`change`, the last
+    step's decided change_lane_left / change_lane_right; None: none) not free.
+
+    The engine decides each frame afresh and passes a blockage on the left first (A6c): a change to the right,
+    begun because the left lane was taken, turned back to the left when that lane freed up half a second later
+    (the car in it drove on), and the ego, between the two, stopped behind the stalled car. A driver who has
+    begun a lane change finishes it while its lane stays free; where it does not, the engine brakes as before."""
+    if change not in LANE_CHANGES:
+        return scene
+    other = "right_lane_free" if LANE_CHANGES[change] > 0 else "left_lane_free"
+    if not scene.get("map", {}).get(other, False):
+        return scene
+    return {**scene, "map": {**scene["map"], other: False}}
+
+
+def carried_out_as(d, change: str | None):
+    """Decision `d` as the check carries it out during a lane change under way (`change`, the last step's):
+    a nudge to the change's side is the change going on (halfway over, the car it passes reaches into its path
+    by no more than a nudge, and A6a / A7 pass it at `slow`: the ego stopped beside it), so it keeps the
+    change's offsets, blend and speed rules; anything else as decided."""
+    if change in LANE_CHANGES and NUDGES.get(d.action) == LANE_CHANGES[change] and d.tier != "emergency":
+        return dataclasses.replace(d, action=change, speed="current")
+    return d
 
 
 def decision_label(d) -> str:
