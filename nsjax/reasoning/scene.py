@@ -38,6 +38,7 @@ import pathlib
 import numpy as np
 
 from nsjax import io, vocab
+from nsjax.data import geometry
 from nsjax.errors import UserError
 
 
@@ -336,8 +337,8 @@ def scene_from_sample(sample) -> dict:
     adjacent lane is free when a lane centreline of the ego's direction runs beside the ego on that
     side (`_lane_present`: 1.75-5.25 m off, from 5 m behind to 15 m ahead) and no
     agent occupies that lane band (1.8-5.4 m beside the centre line of the ego's lane, in its frame:
-    `_in_lane_frame`) from 10 m behind (and 3 s of closing in behind: `LANE_GAP_TIME`) to 30 m ahead (one more than 10 m ahead that
-    drives away at least as fast as the ego does not). nuScenes
+    `_in_lane_frame`) from 10 m behind (further for one closing in: `LANE_GAP_TIME`) to 30 m ahead
+    (one more than 10 m ahead that drives away at least as fast as the ego does not). nuScenes
     has no speed limits, so `speed_limit` is left out. The ego speed is
     `ego_speed`'s, its acceleration `ego_acceleration`'s (left out with
     fewer than two past poses); `path` is `lane_path`'s for the command
@@ -420,9 +421,8 @@ def _in_lane_frame(xy: np.ndarray, vel: np.ndarray, route) -> tuple[np.ndarray, 
         return xy[:, 0], xy[:, 1], vel[:, 0]
     ahead = line[1 + int(np.argmax(step > 1e-6))]  # the line may start with the ego's projection twice
     heading = math.atan2(ahead[1] - line[0, 1], ahead[0] - line[0, 0])
-    c, s = math.cos(heading), math.sin(heading)
-    rel = xy - line[0]
-    return rel[:, 0] * c + rel[:, 1] * s, rel[:, 1] * c - rel[:, 0] * s, vel[:, 0] * c + vel[:, 1] * s
+    local = geometry.to_local(xy, line[0], heading)
+    return local[:, 0], local[:, 1], geometry.rotate_to_local(vel, heading)[:, 0]
 
 
 # --- the commanded path along the lane centre lines ----------------------------------------------

@@ -181,9 +181,10 @@ class Planner(pdm.CheckMemory):
         The engine keeps a crawling ego's speed where nothing asks it to change: it drives off when the driver
         does (A8, A9). In closed loop the ego is the driver, so where `d` keeps the `current` speed and nothing
         hazardous is decided (an efficiency or comfort decision: cruise, the turns, the default; or a lane change,
-        which leaves what the ego crawled behind: `_releases`), a rolling ego (`creep`) moves off, and a standing one (`zero`) does where the engine stopped it earlier and has
-        released it (a standing start is the driver's wait for what the scene does not show: a signal). Never
-        in the step right after a stop, nor within `EMERGENCY_WAIT` s of an emergency decision (a stop for
+        which leaves what the ego crawled behind: `_releases`), a rolling ego (`creep`) moves off, and a
+        standing one (`zero`) does where the engine stopped it earlier and has released it (a standing start
+        is the driver's wait for what the scene does not show: a signal). Never in the step right after a
+        stop, nor within `EMERGENCY_WAIT` s of an emergency decision (a stop for
         crossing traffic is released and renewed as it passes). The check then aims at `slow`, and the
         engine's own A11 (departing) takes the ego a class up from there."""
         if d.speed != "current" or not _releases(d) or (past and past[-1][0] == "zero"):
@@ -237,11 +238,11 @@ class Planner(pdm.CheckMemory):
     def resumes(self, token: str, d, speed: float, past: tuple, *, moving_off: bool = False) -> float:
         """m/s the ego resumes under decision `d` at `speed` after the scene's decisions `past`: the speed it drove
         at when the last run of hazard decisions (safety, emergency) or slower decided speeds began, once a
-        decision keeps the `current` speed and decides no hazard again, or changes lane (`_releases`) (0: none). The engine keeps a driver's speed; in closed loop the ego's
-        speed after braking for a hazard is the policy's own, and kept it would crawl on past a stalled car it
-        slowed for. Forgotten once the ego is back at it. Not within EMERGENCY_WAIT s of an emergency decision
-        (crossing traffic that the engine braked for keeps coming), and a crawling ego (zero, creep) only where
-        it moves off (`moves_off`)."""
+        decision keeps the `current` speed and decides no hazard again, or changes lane (`_releases`) (0: none).
+        The engine keeps a driver's speed; in closed loop the ego's speed after braking for a hazard is the
+        policy's own, and kept it would crawl on past a stalled car it slowed for. Forgotten once the ego is
+        back at it. Not within EMERGENCY_WAIT s of an emergency decision (crossing traffic that the engine
+        braked for keeps coming), and a crawling ego (zero, creep) only where it moves off (`moves_off`)."""
         kept = d.speed == "current" and _releases(d)
         if not kept and (not past or _plain(past[-1])):
             self.resume[token] = max(self.resume.get(token, 0.0), speed)
@@ -273,14 +274,15 @@ class Planner(pdm.CheckMemory):
             key, speed = pdm.scene_key(r), float(r["ego_state.speed"])
             past, change = self.past.setdefault(key, []), self.changing.get(key)
             scene = scene_from_sample(r)
-            # the ego's own braking is its intent after a step that decided no hazard, and not during a lane
-            # change either: it braked for what the change leaves behind (its A11 cap held a change round a
-            # stalled car at zero)
+            unbraked = without_own_braking(scene)
+            # the ego's own braking is no driver's intent after a step that decided no hazard, nor during a lane
+            # change: it braked for what the change leaves behind (its A11 cap held a change round a stalled
+            # car at zero), so a change begun now is decided again without it
             if (past and past[-1][1] in MOVE_OFF_TIERS) or change is not None:
-                scene = without_own_braking(scene)
+                scene = unbraked
             d = self.reasoner.decide(holding_lane_change(scene, change), trace_facts=False)
-            if d.action in LANE_CHANGES and d.speed != "current" and without_own_braking(scene) is not scene:
-                d = self.reasoner.decide(holding_lane_change(without_own_braking(scene), change), trace_facts=False)
+            if d.action in LANE_CHANGES and d.speed != "current" and unbraked is not scene:
+                d = self.reasoner.decide(unbraked, trace_facts=False)  # change is None: nothing to hold
             carried = carried_out_as(d, change)
             labels.append(decision_label(d))
             codes.append(d.codes)

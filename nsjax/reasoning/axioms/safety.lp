@@ -82,10 +82,11 @@ bypassed(S) :- parked(S).
 % A6c changing lane round a blockage: a vehicle stopped in the path within reach (static_detect or the
 % stopping distance, A7's near_path), facing the ego's way (its heading within one 30 deg step of the ego's,
 % i.e. within 45 deg: an ego yawed 20-25 deg into its change still sees the car it passes as one stalled in
-% the lane; one standing across the path is crossing traffic) and not passable by a nudge, or a lane closed by static
-% obstacles that no nudge passes (A7's stop_for_obstacle), is left for a lane of the ego's direction beside
-% it that is free (the encoder's left_lane_free / right_lane_free: a lane that runs the ego's way, empty from
-% 10 m behind to 30 m ahead), at the current speed (left first, as passing is), instead of queueing or
+% the lane; one standing across the path is crossing traffic) and not passable by a nudge, or a lane closed
+% by static obstacles that no nudge passes (A7's stop_for_obstacle), is left for a lane of the ego's
+% direction beside it that is free (the encoder's left_lane_free / right_lane_free: a lane that runs the
+% ego's way, empty from 10 m behind, further for a car closing in, to 30 m ahead, judged in the frame of the
+% ego's lane: nsjax/reasoning/scene.py), at the current speed (left first, as passing is), instead of queueing or
 % stopping: A1, A4, A5, A6, A6b and A7's stop stand down for what blocks the lane (A2 does not; a lane
 % change the planner cannot make is checked and braked by its proposals). No lane beside free: A6 / A7.
 stalled(S) :- near_path(S), o_cat(S,vehicle), o_attr(S,stopped), not parked(S), o_head(S,H), H >= -30, H <= 30.
