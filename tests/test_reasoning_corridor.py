@@ -202,6 +202,19 @@ def test_lane_path_picks_the_branch_of_the_command():
     assert lane_path(pts, valid, kind, "straight") is None
 
 
+def test_an_ego_past_a_fork_and_off_centre_towards_its_turn_lane_still_drives_straight_on():
+    # the fork lies 5 m behind the ego; the ego is 1 m left of the straight lane's centre line (y = -1), and the
+    # left-turn connector (R = 10 m about (-5, 9)) passes 0.2 m from it: the nearest piece alone is the turn,
+    # the straight lane (1 m away, within 0.5 m of the nearest) would be left out; as a branch of the same fork
+    # it is kept, and `straight` takes it
+    phi = np.linspace(0, math.pi / 2, 16)
+    left = np.stack([-5 + 10 * np.sin(phi), -1 + 10 * (1 - np.cos(phi))], axis=1).tolist() + [[5, 30]]
+    pts, kind, valid = _lanes([[[-25, -1.0], [-5, -1.0]], [[-5, -1.0], [40, -1.0]], left])
+    straight = lane_path(pts, valid, kind, "straight")
+    assert straight[-1][1] == pytest.approx(0.0, abs=1e-3) and straight[-1][0] > 35  # straight on, 1 m left of it
+    assert lane_path(pts, valid, kind, "left")[-1][1] > 20  # the command still picks the turn
+
+
 def bend_points(straight, radius, angle):
     """A path `straight` m ahead, then a left arc of `radius` through `angle` rad (points every ~2 m)."""
     pts = [[x, 0.0] for x in np.arange(0.0, straight + 1e-9, 2.0)]

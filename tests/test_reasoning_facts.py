@@ -164,3 +164,22 @@ def test_every_emitted_atom_is_declared():
     for atom in f.atoms:
         eng.literal(atom)  # raises EngineError when outside the declared domains
     assert ("ego_speed", F.MAX_SPEED) in f.atoms and ("speed_limit", F.MAX_SPEED) in f.atoms
+
+
+def test_crossing_traffic_that_clears_the_corridor_before_the_ego_arrives_is_not_in_its_path():
+    # A 9 m truck crossing from the right at 9 m/s, 17 m ahead (gap), its front 0.7 m right of the ego's centre
+    # line: it spans y in [-9.7, -0.7] and overlaps the corridor (hw = 1.225). Its rear leaves the corridor
+    # after (1.225 + 9.7) / 9 = 1.214 s; the ego at 9 m/s gets there after 17 / 9 = 1.889 s >= 1.214 + 0.5 s
+    # (obj places the rear edge by the length; turned across, the truck's extent along x is its half width)
+    truck = obj("vehicle", 17.0 - 4.5 + 1.25, -5.2, vy=9.0, length=9.0, width=2.5, yaw=math.pi / 2)
+    f = encode(scene(9.0, [truck]))
+    assert "in_path(1)." not in f.text and "lead(1)." not in f.text
+    assert Reasoner(CFG, None).decide(validate_scene(scene(9.0, [truck])), validated=True).speed == "current"
+    # at 12 m/s the ego gets there after 1.417 s < 1.714 s: it is still in the path, and the TTC of 17 / 12 s
+    # is an emergency (under ttc_emergency 1.5 s)
+    g = F.geometry(validate_scene(scene(12.0, [truck])), CFG)
+    assert g["in_path"][0]
+    assert F.slot_values(g, [0], ["vehicle"], F._params(CFG))[0].ttc == pytest.approx(17.0 / 12.0)
+    # a car changing lane into the corridor (across at 1 m/s, along at 8 m/s) is not crossing it: in the path
+    merging = obj("vehicle", 17.0, -1.5, vx=8.0, vy=1.0)
+    assert F.geometry(validate_scene(scene(9.0, [merging])), CFG)["in_path"][0]

@@ -61,6 +61,11 @@ def _reference_object(o: dict, path_point: tuple, v: float, c) -> dict:
     gap_x, gap_y = max(x0 - front, rear - x1, 0.0), max(y0 - hw_ego, -hw_ego - y1, 0.0)
     left, right = y0 > hw, y1 < -hw
     in_path = not left and not right and x1 > rear and x0 < front + c.path_length
+    # crossing ahead (across more than twice as fast as along) and out of the corridor by
+    # crossing_clear_margin s before the ego's front gets there at the ego's speed: not in its path
+    if in_path and abs(vy) >= c.moving_speed and abs(vy) > 2.0 * abs(vx) and x0 > front:
+        t_out = (hw - y0) / vy if vy > 0 else (y1 + hw) / -vy
+        in_path = t_out + c.crossing_clear_margin > gap_x / max(v, 0.1)
     closing = v - vx
     ttc = gap_x / closing if closing > c.closing_min and x1 > front else math.inf
     d_stop = v * c.reaction_time + v * v / (2.0 * c.comfort_decel)

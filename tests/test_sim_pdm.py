@@ -310,6 +310,24 @@ def test_after_braking_for_a_hazard_the_ego_resumes_the_speed_it_drove_at():
     assert planner.resumes("s", change, 3.8, (("slow", "efficiency"),)) == 8.0
 
 
+def test_after_the_checks_own_braking_a_proposal_aims_back_at_the_speed_cruised():
+    planner = object.__new__(policies.Planner)
+    planner.reasoner, planner.cruise = SimpleNamespace(config=get_section()), {}
+    d = lambda speed, tier: Decision(action="keep_lane", speed=speed, tier=tier, trace={})  # noqa: E731
+    cruise, kept = d("current", "efficiency"), ("current", "efficiency")
+    # cruising at 8.3 m/s: remembered, nothing further to offer
+    assert planner.cruises("s", cruise, 8.3, (kept,)) == 0.0 and planner.cruise["s"] == 8.3
+    # the check braked to 3.2 m/s for crossing traffic the engine saw clear (every decision plain): 8.3 again
+    assert planner.cruises("s", cruise, 3.2, (kept,) * 8) == 8.3
+    # within DECIDED_SPEED_TOL (0.5 m/s) of it, none; a hazard decision (`slow`, safety) neither offers nor raises
+    # it; nor within EMERGENCY_WAIT (3 s) of an emergency, nor for a crawling ego that does not move off
+    assert planner.cruises("s", cruise, 7.9, (kept,)) == 0.0
+    assert planner.cruises("s", d("slow", "safety"), 9.5, (kept,)) == 0.0 and planner.cruise["s"] == 8.3
+    assert planner.cruises("s", cruise, 3.2, (("zero", "emergency"),) + (kept,) * 5) == 0.0
+    assert planner.cruises("s", cruise, 0.5, (kept,) * 8) == 0.0
+    assert planner.cruises("s", cruise, 0.5, (kept,) * 8, moving_off=True) == 8.3
+
+
 def test_a_lane_change_under_way_keeps_its_side_and_a_nudge_to_it_goes_on_as_the_change():
     free = {
         "ego": {"speed": 4.0, "command": "straight"},
@@ -371,10 +389,10 @@ def test_ramped_idm_proposals_change_their_acceleration_at_the_jerk_bound():
     assert (front <= 30.0 - 2.25).all()
 
 
-def test_the_planner_reads_its_own_braking_only_after_a_hazard_decision(monkeypatch):
+def test_the_planner_reads_its_own_braking_only_after_a_stop_of_the_engine(monkeypatch):
     planner = object.__new__(policies.Planner)
     planner.reasoner, planner.decides = policies.Reasoner(get_section(), "template"), True
-    planner.past, planner.resume, planner.changing = {}, {}, {}
+    planner.past, planner.resume, planner.changing, planner.cruise, planner.stopped = {}, {}, {}, {}, {}
     # 6 m/s braking at 3 m/s^2 stands within 2 s < trend_stop_time (2.5 s): A11's ego_stopping caps at zero
     braking = {"ego": {"speed": 6.0, "command": "straight", "acceleration": -3.0}, "objects": []}
     monkeypatch.setattr(policies, "scene_from_sample", lambda record: braking)
@@ -383,8 +401,15 @@ def test_the_planner_reads_its_own_braking_only_after_a_hazard_decision(monkeypa
     assert speed() == "keep_lane/zero"  # the scene's first step: the logged ego's braking is the driver's
     planner.past["s"] = [("current", "efficiency")]
     assert speed() == "keep_lane/current"  # after cruising: the check's own braking, left out
-    planner.past["s"] = [("zero", "safety")]
-    assert speed() == "keep_lane/zero"  # after a hazard's stop: the engine's own, it holds
+    planner.past["s"] = [("current", "efficiency")]
+    assert speed() == "keep_lane/current"  # after cruising: the check's own braking, left out
+    assert planner.stopped["s"] is False  # what the rule decided, not A11's cap
+    planner.past["s"], planner.stopped["s"] = [("zero", "safety")], True
+    assert speed() == "keep_lane/zero"  # after a hazard rule's stop: the engine's own, it holds
+    # after a hazard rule's `slow` (a nudge past cones) the braking is the approach to it: read back as the
+    # driver's, A11 capped every later nudge at zero and the ego crawled behind the cones; left out
+    planner.past["s"], planner.stopped["s"] = [("zero", "safety")], False
+    assert speed() == "keep_lane/current"
     planner.past["s"], planner.changing["s"] = [("current", "safety")], "change_lane_right"
     assert speed() == "keep_lane/current"  # during a lane change: braking for what it leaves, left out
     assert planner.changing["s"] is None  # the change is over (nothing to change lane round)

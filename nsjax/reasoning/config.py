@@ -49,6 +49,9 @@ def get_section() -> ml_collections.ConfigDict:
     c.ttc_safety = 3.0  # s: the usual forward-collision-warning threshold; slow down before it becomes an emergency
     c.headway_min = 1.5  # s: time gap to the lead vehicle; under 1.5 s (urban "2-second rule" relaxed) keep back
     c.entering_horizon = 3.0  # s: a crossing object counts as entering the path if it gets there within this
+    # An object crossing the corridor ahead whose far edge leaves it this long before the ego gets there is not
+    # in its path: crossing traffic that is gone by then needs no braking (0.5 s: a car length at urban speed).
+    c.crossing_clear_margin = 0.5  # s
     # Closing speed: below this the ego is not gaining on an object (annotation velocity noise ~0.2 m/s):
     # no TTC, no headway concern, no stopping-distance concern for a lead at the ego's speed or pulling away.
     c.closing_min = 0.5  # m/s
@@ -138,6 +141,7 @@ _POSITIVE_FLOATS = (
     "speed_normal",
     "speed_fast",
     "entering_horizon",
+    "crossing_clear_margin",
     "trend_accel",
     "trend_brake",
     "trend_stop_time",

@@ -19,7 +19,10 @@ length s along the centre line (the ego origin at 0; behind the ego the line
 runs straight back), lateral offset d (left +), and its yaw and velocity
 relative to the path heading at s. All the tests below then read x as s and
 y as d. An object is *in path* when its lateral extent overlaps the corridor
-and it lies in that span.
+and it lies in that span, unless it crosses the corridor ahead (moving across
+it more than twice as fast as along it) and its far edge leaves it at least
+`crossing_clear_margin` s before the ego's front gets to it at the ego's speed
+(`_clears_crossing`): crossing traffic that is gone by then needs no braking.
 
 Closing speed: v_ego - v_s (v_s the object's velocity along the path). Time
 to collision (TTC) of an in-path object ahead: gap_x / closing speed when
@@ -188,6 +191,7 @@ class Corridor:
 
 
 _KEYS = (
+    "crossing_clear_margin",
     "ego_center_x",
     "ego_length",
     "ego_width",
@@ -491,6 +495,7 @@ def geometry(scene: dict, config) -> dict:
     ego_lo, ego_hi = np.array([[ego_rear], [-hw_ego]]), np.array([[ego_front], [hw_ego]])
     gap_x, gap_y = np.maximum(np.maximum(lo - ego_hi, ego_lo - hi), 0.0)
     in_path = (ymin <= hw) & (ymax >= -hw) & (xmax > ego_rear) & (xmin < ego_front + P.path_length)
+    in_path &= ~_clears_crossing(o, lo, hi, gap_x, v, ego_front, hw, P)
     d_stop = stopping_distance(v, config)
     box = (xmin, xmax, ymin, ymax)
     entering, times = _entering(o, box, gap_x, v, max(d_stop, v * P.entering_horizon), ego_front, hw, P)
@@ -522,6 +527,17 @@ def geometry(scene: dict, config) -> dict:
         sharp=source not in ("arc", "straight") and sharp_curve(line, v, config),
         bend=None if source in ("arc", "straight") else path_bend(line, v, P),
     )
+
+
+def _clears_crossing(o: dict, lo: np.ndarray, hi: np.ndarray, gap_x: np.ndarray, v: float, ego_front, hw, P):
+    """(n,) bool: an object crossing the corridor ahead (moving across it more than twice as fast as along it)
+    whose far edge leaves the corridor `crossing_clear_margin` s before the ego's front gets to it at the ego's
+    speed: a crossing that will be over (a red-light runner 17 m ahead at 9 m/s across, the ego at 9 m/s)."""
+    vx, vy = o["vx"], o["vy"]
+    crossing = (np.abs(vy) >= P.moving_speed) & (np.abs(vy) > 2.0 * np.abs(vx)) & (lo[0] > ego_front)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t_exit = np.where(vy > 0, (hw - lo[1]) / vy, (hi[1] + hw) / -vy)
+    return crossing & (t_exit + P.crossing_clear_margin <= gap_x / max(v, 0.1))
 
 
 def _entering(o: dict, box: tuple, gap_x: np.ndarray, v: float, reach: float, ego_front: float, hw: float, P):

@@ -472,8 +472,14 @@ def _starts_on(pieces) -> list[tuple[int, int, np.ndarray, float]]:
     if not ok.any():
         return []
     best = dj[ok].min()
+    keep = ok & (dj <= best + 0.5)
+    # a fork's branches share their start: an ego off-centre toward a turn lane sits nearer to it than to the
+    # straight lane it drives on, and the nearest piece alone turned it at a junction it meant to cross
+    start = pts[:, 0]
+    forks = np.hypot(*(start[:, None] - start[None, keep]).transpose(2, 0, 1)).min(axis=1) < LANE_JOIN
+    keep |= ok & forks
     out = []
-    for i in np.flatnonzero(ok & (dj <= best + 0.5)):
+    for i in np.flatnonzero(keep):
         k = j[i]
         offset = float((d[i, k, 1] * fx[i, k] - d[i, k, 0] * fy[i, k]) / math.sqrt(L2[i, k]))  # origin left of lane: +
         out.append((int(i), int(k) + 1, np.array([fx[i, k], fy[i, k]]), offset))

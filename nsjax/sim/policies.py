@@ -136,6 +136,8 @@ class Planner(pdm.CheckMemory):
         super().__init__()
         self.past: dict = {}  # scene token -> (speed class, tier) of its decisions so far
         self.resume: dict = {}  # scene token -> m/s the ego drove at before its last hazard decisions (`resumes`)
+        self.cruise: dict = {}  # scene token -> m/s the fastest it drove under plain decisions (`cruises`)
+        self.stopped: dict = {}  # scene token -> whether the last decision's own rule stopped the ego
         self.changing: dict = {}  # scene token -> the lane change its last decision began (`holding_lane_change`)
         self.model = model
         self.forward = predict.make_forward(model)
@@ -146,7 +148,7 @@ class Planner(pdm.CheckMemory):
 
     def start(self, scenes) -> None:
         super().start(scenes)
-        self.past, self.resume, self.changing = {}, {}, {}
+        self.past, self.resume, self.changing, self.cruise, self.stopped = {}, {}, {}, {}, {}
 
     @classmethod
     def from_workdir(cls, config, workdir, store_shapes: dict, *, checked: bool = True) -> Planner:
@@ -255,6 +257,22 @@ class Planner(pdm.CheckMemory):
             return 0.0
         return resume
 
+    def cruises(self, token: str, d, speed: float, past: tuple, *, moving_off: bool = False) -> float:
+        """m/s a further proposal of the check aims at under a plain decision `d` (`current` speed, no hazard) at
+        `speed`: the fastest the ego drove under plain decisions so far, where it is now slower (0: none). The
+        check's own braking (for an agent the engine does not see as a hazard: crossing traffic it forecasts
+        closer) is the policy's, not a driver's intent; the fractions of a `current` speed alone never take
+        the ego back up after it, and it crawled on over an empty junction. Offered beside them, not in their
+        place: the check takes it when it is safe and makes progress. Not within EMERGENCY_WAIT s of an
+        emergency decision, nor for a crawling ego that does not move off (`moves_off`)."""
+        if not _plain((d.speed, d.tier)):
+            return 0.0
+        cruise = self.cruise[token] = max(self.cruise.get(token, 0.0), speed)
+        crawling = facts_lib.speed_class(speed, self.reasoner.config) in ("zero", "creep")
+        if (crawling and not moving_off) or _emergency_within(past) or speed >= cruise - pdm.DECIDED_SPEED_TOL:
+            return 0.0
+        return cruise
+
     def decide(self, records) -> tuple[types.Decision, list, list, list]:
         """The engine's decision of every record, their labels, what the check's proposals aim at (`CheckAim`)
         and whether each moves the ego off (`moves_off`); a planner trained without decisions gets an invalid
@@ -275,10 +293,10 @@ class Planner(pdm.CheckMemory):
             past, change = self.past.setdefault(key, []), self.changing.get(key)
             scene = scene_from_sample(r)
             unbraked = without_own_braking(scene)
-            # the ego's own braking is no driver's intent after a step that decided no hazard, nor during a lane
-            # change: it braked for what the change leaves behind (its A11 cap held a change round a stalled
-            # car at zero), so a change begun now is decided again without it
-            if (past and past[-1][1] in MOVE_OFF_TIERS) or change is not None:
+            # the ego's own braking is no driver's intent unless the step before stopped it by a rule of its own,
+            # nor during a lane change: it braked for what the change leaves behind (its A11 cap held a change
+            # round a stalled car at zero), so a change begun now is decided again without it
+            if (past and not self.stopped.get(key)) or change is not None:
                 scene = unbraked
             d = self.reasoner.decide(holding_lane_change(scene, change), trace_facts=False)
             if d.action in LANE_CHANGES and d.speed != "current" and unbraked is not scene:
@@ -289,10 +307,14 @@ class Planner(pdm.CheckMemory):
             moving.append(self.moves_off(carried, speed, tuple(past)))
             resume = self.resumes(key, carried, speed, tuple(past), moving_off=moving[-1])
             speeds = self.proposal_speeds(carried, speed, moving_off=moving[-1], resume=resume)
+            cruise = self.cruises(key, carried, speed, tuple(past), moving_off=moving[-1])
+            if cruise > max(speeds) + pdm.DECIDED_SPEED_TOL:
+                speeds.append(cruise)
             aims.append(
                 CheckAim(speeds, self.side_offsets(carried.action), self.side_blend(carried), not self.evades(d))
             )
             past.append((d.speed, d.tier))
+            self.stopped[key] = d.trace["winner"]["speed"] == "zero" and d.tier not in MOVE_OFF_TIERS
             self.changing[key] = carried.action if carried.action in LANE_CHANGES else None
         codes = np.asarray(codes, np.int32)
         decision = types.Decision(
@@ -334,10 +356,11 @@ def without_own_braking(scene: dict) -> dict:
 
     On a log the ego's braking is the driver's intent and the engine follows it (A11: ego_braking,
     ego_stopping cap the speed). In closed loop the ego's braking is the policy's own; `Planner.decide`
-    leaves it out where the step before decided no hazard (efficiency, comfort): then it is the check's
-    choice among proposals, and read back as a driver's intent it locks a brake in (a check that brakes once
-    for a slower proposal leaves ego_stopping to cap every later decision at zero, and the ego stops in
-    the middle of a turn). After a hazard decision the braking is the engine's own stop, and it holds.
+    leaves it out unless the step before stopped the ego by a hazard rule of its own: otherwise it is the
+    check's choice among proposals or the approach to a decided `slow`, and read back as a driver's intent
+    it locks a brake in (a check that brakes once for a slower proposal leaves ego_stopping to cap every
+    later decision at zero, and the ego stops in the middle of a turn). After a rule's stop the braking is
+    the engine's own, and it holds.
     Speeding up from low speed stays in (A11's departing moves the ego off)."""
     accel = scene["ego"].get("acceleration")
     if accel is None or accel >= 0.0:
