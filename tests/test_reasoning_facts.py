@@ -183,3 +183,19 @@ def test_crossing_traffic_that_clears_the_corridor_before_the_ego_arrives_is_not
     # a car changing lane into the corridor (across at 1 m/s, along at 8 m/s) is not crossing it: in the path
     merging = obj("vehicle", 17.0, -1.5, vx=8.0, vy=1.0)
     assert F.geometry(validate_scene(scene(9.0, [merging])), CFG)["in_path"][0]
+
+
+def test_a_vehicle_standing_into_the_ego_lane_hides_the_kerb_and_caps_the_speed_at_slow():
+    # A van (5.2 x 2.0 m) parked half on the lane, its centre 2.5 m right: its near edge is 2.5 - 1.0 - 1.225
+    # = 0.275 m from the corridor (<= occlusion_gap 0.5 m: into a 3.5 m lane). Ego at 9 m/s: stopping distance
+    # 9 * 1.0 + 81 / 6 = 22.5 m, plus stop_margin 3 m: a van 20 m ahead occludes, one 30 m ahead not yet
+    van = lambda gap, y=-2.5, vx=0.0: obj("vehicle", gap, y, vx=vx, length=5.2, width=2.0)  # noqa: E731
+    assert F.stopping_distance(9.0, CFG) == pytest.approx(22.5)
+    assert "occluding(1)." in encode(scene(9.0, [van(20.0)])).text
+    d = Reasoner(CFG, None).decide(validate_scene(scene(9.0, [van(20.0)])), validated=True)
+    assert (d.action, d.speed) == ("keep_lane", "slow") and "occluded_kerb" in d.trace["fired_axioms"]
+    # farther than that, parked at the kerb (3.3 m right: near edge 1.075 m off the corridor), moving, or
+    # already passed (its front end behind the ego's front): no occluder, cruise keeps the speed
+    for far in (van(30.0), van(20.0, y=-3.3), van(20.0, vx=5.0), obj("vehicle", -6.0, -2.5, length=5.2, width=2.0)):
+        assert "occluding" not in " ".join(encode(scene(9.0, [far])).text)
+    assert Reasoner(CFG, None).decide(validate_scene(scene(9.0, [van(30.0)])), validated=True).speed == "current"

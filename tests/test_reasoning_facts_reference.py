@@ -30,6 +30,7 @@ SLOT_PREDICATES = (
     "in_path",
     "entering_path",
     "within_stop",
+    "occluding",
     "passable",
     "evadable",
     "lead",
@@ -122,6 +123,10 @@ def _reference_object(o: dict, path_point: tuple, v: float, c) -> dict:
         # evadable: judged once `entering` is final (the crossing check below may set it)
         shift_left=y1 + hw,
         shift_right=hw - y0,
+        near_edge=max(y0 - hw, -y1 - hw),
+        still=speed < c.moving_speed,
+        front_ahead=x1 > front,
+        d_stop=d_stop,
         occupies_left=band and y1 > hw and y0 < hw + c.nudge_max + 0.5,
         occupies_right=band and -y0 > hw and -y1 < hw + c.nudge_max + 0.5,
     )
@@ -172,6 +177,17 @@ def reference_slot_facts(scene: dict, c=CFG) -> list:
             and (r["closing"] > c.closing_min or r["entering"])
             and r["gap_x"] <= r["d_rel"] + c.stop_margin
         )
+        # a stopped vehicle beside the corridor, its near edge within occlusion_gap of it, its front end ahead
+        # within the (absolute) stopping distance plus stop_margin
+        r["occluding"] = (
+            r["o"]["category"] == "vehicle"
+            and r["still"]
+            and not r["in_path"]
+            and not r["entering"]
+            and r["near_edge"] <= c.occlusion_gap
+            and r["front_ahead"]
+            and r["gap_x"] <= r["d_stop"] + c.stop_margin
+        )
     # in path first, then entering, then nearest; a stable sort keeps the scene order among ties
     kept = sorted(refs, key=lambda r: (not r["in_path"], not r["entering"], r["dist"]))[: c.max_objects]
     lines, lead = [], None
@@ -184,7 +200,12 @@ def reference_slot_facts(scene: dict, c=CFG) -> list:
         )
         lines += [
             f"{name}({slot})."
-            for key, name in (("in_path", "in_path"), ("entering", "entering_path"), ("within_stop", "within_stop"))
+            for key, name in (
+                ("in_path", "in_path"),
+                ("entering", "entering_path"),
+                ("within_stop", "within_stop"),
+                ("occluding", "occluding"),
+            )
             if r[key]
         ]
         lines += [f"passable({slot},{side})." for side in F.SIDES if r[f"passable_{side}"]]
@@ -231,6 +252,12 @@ def random_scene(rng, with_path: bool) -> dict:
         }
         for i in range(int(rng.integers(0, 50)))
     ]
+    for o in objs:  # a quarter stand still, half of them at the corridor's edges (parked cars: `occluding`)
+        if rng.random() < 0.25:
+            o["vx"] = o["vy"] = 0.0
+            if rng.random() < 0.5:
+                o["y"] = num(float(rng.choice([-1.0, 1.0]) * rng.uniform(1.2, 3.5)))
+                o["category"] = "vehicle"
     out = {"ego": {"speed": num(rng.uniform(0, 16)), "command": str(rng.choice(vocab.COMMANDS))}, "objects": objs}
     if with_path:  # a lane centre line of slowly changing curvature, 2 m apart
         heading, pts = 0.0, [[0.0, 0.0]]
@@ -245,10 +272,12 @@ def random_scene(rng, with_path: bool) -> dict:
 @pytest.mark.parametrize("with_path", [False, True])
 def test_object_facts_match_the_object_by_object_reference(with_path):
     rng = np.random.default_rng(11 + with_path)
-    entering = 0
+    entering = occluding = 0
     for _ in range(300):
         scene = random_scene(rng, with_path)
         facts = [line for line in F.encode(scene, CFG).text if line.split("(")[0].rstrip(".") in SLOT_PREDICATES]
         assert facts == reference_slot_facts(scene), scene
         entering += any(line.startswith("entering_path") for line in facts)
+        occluding += any(line.startswith("occluding") for line in facts)
     assert entering > 30  # the entering tests (and on curves their straight-motion check) were exercised
+    assert occluding >= 10, occluding  # and the encoder said no where the reference does, in every scene

@@ -76,6 +76,9 @@ def get_section() -> ml_collections.ConfigDict:
     # --- vulnerable road users and static obstacles ---
     c.vru_stop_distance = 8.0  # m: a pedestrian/cyclist in the path closer than this: stop, do not creep
     c.vru_near_distance = 10.0  # m: any VRU this close ahead or beside caps the speed at `slow`
+    # A vehicle standing this close beside the corridor (its near edge within a 3.5 m lane: 1.75 - 1.225 m)
+    # hides the kerb behind it from the ego: within the stopping distance it caps the speed at `slow`
+    c.occlusion_gap = 0.5  # m
     c.static_detect_distance = 15.0  # m: react to static obstacles in the path from this far (or the stopping distance)
     c.nudge_max = 1.0  # m: the largest lateral shift a nudge makes inside the lane
     c.evade_max = 1.75  # m: the largest shift evading an oncoming vehicle makes: half a 3.5 m lane, to the lane's edge
@@ -142,6 +145,7 @@ _POSITIVE_FLOATS = (
     "speed_fast",
     "entering_horizon",
     "crossing_clear_margin",
+    "occlusion_gap",
     "trend_accel",
     "trend_brake",
     "trend_stop_time",

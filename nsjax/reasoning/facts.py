@@ -23,6 +23,11 @@ and it lies in that span, unless it crosses the corridor ahead (moving across
 it more than twice as fast as along it) and its far edge leaves it at least
 `crossing_clear_margin` s before the ego's front gets to it at the ego's speed
 (`_clears_crossing`): crossing traffic that is gone by then needs no braking.
+A vehicle standing still beside the corridor whose near edge is within
+`occlusion_gap` of it (into the ego's lane: double-parked, a van half on the
+kerb) and whose front end is ahead within the stopping distance plus margin
+is *occluding*: whoever stands in front of it is hidden from the ego, and
+`axioms/safety.lp` caps the speed past it at `slow` (`occluded_kerb`).
 
 Closing speed: v_ego - v_s (v_s the object's velocity along the path). Time
 to collision (TTC) of an in-path object ahead: gap_x / closing speed when
@@ -115,6 +120,8 @@ FACT_PREDICATES: dict[tuple[str, int], str] = {
     ("entering_path", 1): "entering_path(Id): the object will enter the corridor within the horizon",
     ("within_stop", 1): "within_stop(Id): in/entering the path within the stopping distance plus margin",
     ("lead", 1): "lead(Id): nearest in-path vehicle or cyclist ahead",
+    ("occluding", 1): "occluding(Id): a stopped vehicle beside the corridor, into the ego's lane, within the "
+    "stopping distance: it hides what stands in front of it",
     ("passable", 2): "passable(Id, Side): an in-path obstacle can be passed on Side (left|right) by a nudge",
     (
         "evadable",
@@ -192,6 +199,7 @@ class Corridor:
 
 _KEYS = (
     "crossing_clear_margin",
+    "occlusion_gap",
     "ego_center_x",
     "ego_length",
     "ego_width",
@@ -502,6 +510,13 @@ def geometry(scene: dict, config) -> dict:
     if prepared is not None and np.count_nonzero(entering):  # count_nonzero: faster than .any()
         entering &= _enters_curved(raw, prepared, entering, times[0], times[1], hw)
     band_x = (xmax > ego_rear) & (xmin < ego_front + P.side_clear_length) & ~in_path
+    # a stopped vehicle beside the corridor, into the ego's lane, whose front end is still ahead within the
+    # stopping distance: what stands in front of it (a pedestrian about to cross) is hidden from the ego
+    near_edge = np.maximum(ymin - hw, -ymax - hw)
+    vehicle = np.array([objects[i]["category"] == "vehicle" for i in index.tolist()], bool)
+    still = np.hypot(o["vx"], o["vy"]) < P.moving_speed
+    occluding = vehicle & still & ~in_path & ~entering & (near_edge <= P.occlusion_gap)
+    occluding &= (xmax > ego_front) & (gap_x <= d_stop + P.stop_margin)
     side_band = (hw, hw + P.nudge_max + 0.5)
     occ_left = band_x & (ymax > side_band[0]) & (ymin < side_band[1])
     occ_right = band_x & (-ymin > side_band[0]) & (-ymax < side_band[1])
@@ -510,6 +525,7 @@ def geometry(scene: dict, config) -> dict:
         gap_x=gap_x,
         in_path=in_path,
         entering=entering,
+        occluding=occluding,
         t_enter=times[0],
         box=box,
         raw=raw,
@@ -577,7 +593,7 @@ def _entering(o: dict, box: tuple, gap_x: np.ndarray, v: float, reach: float, eg
 Slot = collections.namedtuple(
     "Slot",
     "dist speed heading rel_pos attr ttc in_path entering within_stop "
-    "passable_left passable_right evadable_left evadable_right gap_x closing ahead t_enter",
+    "passable_left passable_right evadable_left evadable_right gap_x closing ahead t_enter occluding",
 )
 
 
@@ -595,6 +611,7 @@ def slot_values(g: dict, keep: np.ndarray, categories: list, P) -> list:
         g["in_path"],
         g["entering"],
         g["t_enter"],
+        g["occluding"],
         xmin,
         xmax,
         ymin,
@@ -612,7 +629,24 @@ def slot_values(g: dict, keep: np.ndarray, categories: list, P) -> list:
     hw = 0.5 * P.ego_width + P.path_margin
     out = []
     for category, row in zip(categories, np.array(cols).T[keep].tolist()):
-        dist, gap_x, in_path, entering, t_enter, x0, x1, y0, y1, vx, speed, raw_vx, raw_vy, yaw, raw_speed = row
+        (
+            dist,
+            gap_x,
+            in_path,
+            entering,
+            t_enter,
+            occluding,
+            x0,
+            x1,
+            y0,
+            y1,
+            vx,
+            speed,
+            raw_vx,
+            raw_vy,
+            yaw,
+            raw_speed,
+        ) = row
         in_path, entering = bool(in_path), bool(entering)
         closing = v - vx
         ttc = _ttc(gap_x, closing, x1 > ego_front, in_path, entering, t_enter, v, P)
@@ -641,6 +675,7 @@ def slot_values(g: dict, keep: np.ndarray, categories: list, P) -> list:
                 closing,
                 x1 > ego_front,
                 t_enter,
+                bool(occluding),
             )
         )
     return out
@@ -715,7 +750,12 @@ def encode(scene: dict, config) -> Facts:
             ("o_ttc", s, ttc),
         ]
         text.append(f"object({s},{cat},{dist},{spd},{k.heading},{pos},{attr},{ttc}).")
-        for flag, name in ((k.in_path, "in_path"), (k.entering, "entering_path"), (k.within_stop, "within_stop")):
+        for flag, name in (
+            (k.in_path, "in_path"),
+            (k.entering, "entering_path"),
+            (k.within_stop, "within_stop"),
+            (k.occluding, "occluding"),
+        ):
             if flag:
                 atoms.append((name, s))
                 text.append(f"{name}({s}).")
@@ -860,6 +900,7 @@ def external_domains(config) -> str:
         "#external in_path(S) : slot(S).",
         "#external entering_path(S) : slot(S).",
         "#external within_stop(S) : slot(S).",
+        "#external occluding(S) : slot(S).",
         "#external lead(S) : slot(S).",
         "#external passable(S,D) : slot(S), D=(left;right).",
         "#external evadable(S,D) : slot(S), D=(left;right).",

@@ -207,6 +207,10 @@ cap(speed_limit, R) :- limit_class(C), crank(C,R).
 % vru_near caps the speed at `slow` (one beside the corridor, not entering
 % it, does not: drivers pass people on the pavement at their speed).
 cap(vru_near, 2) :- hazard(S), o_cat(S,C), vru(C), o_dist(S,D), D < k_vru_near.
+% occluded_kerb: a vehicle standing beside the corridor and into the ego's lane within the stopping
+% distance (the encoder's occluding: double-parked, a van half on the kerb) hides whoever may step out in
+% front of it: passed at `slow` (drive no faster than lets the ego stop within what it can see).
+cap(occluded_kerb, 2) :- occluding(S).
 % speed_hazard: a speed above the current one at which the hazard axioms would slow the ego down (the
 % encoder's unsafe_speed(Class), A1 / A3 / A4 / A5 / A6 at that class's speed) is never decided: the
 % speed is capped below the slowest such class, whichever tier suggests the faster one.
@@ -214,6 +218,7 @@ cap(speed_hazard, R - 1) :- unsafe_speed(C), crank(C,R).
 fired(N) :- cap(N,_).
 cap_tier(speed_limit, legal).
 cap_tier(vru_near, safety).
+cap_tier(occluded_kerb, safety).
 cap_tier(speed_hazard, safety).
 cap_tier(ego_stopping, efficiency).
 cap_tier(ego_braking, efficiency).

@@ -66,6 +66,7 @@ _SIGNATURES = {
     ("entering_path", 1): ("id",),
     ("within_stop", 1): ("id",),
     ("lead", 1): ("id",),
+    ("occluding", 1): ("id",),
     ("passable", 2): ("id", "side"),
     ("evadable", 2): ("id", "side"),
     ("ego_speed", 1): ("speed",),
