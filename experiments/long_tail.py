@@ -75,6 +75,7 @@ def scene_results(scenes, policy) -> tuple[list[dict], float]:
                 **{k: m[k] for k in COLUMNS},
                 "at_fault_collisions": m["at_fault_collisions"],
                 "first_at_fault_collision_s": m["first_at_fault_collision_s"],
+                "comfort_failed": metrics.failed_comfort_bounds(m["comfort_extremes"]) if m["comfort_extremes"] else [],
                 "decisions": r.decisions,
             }
         )
@@ -251,6 +252,56 @@ def verdict(rows: dict, policy: str, pdm_score: float) -> list[str]:
     ]
 
 
+def rescored(e: dict, **perfect) -> float:
+    """A scene's score (`nsjax.sim.metrics.score_scene`'s formula) with the sub-scores named in `perfect` set to 1."""
+    get = lambda k: 1.0 if perfect.get(k) else (1.0 if e[k] is None else e[k])  # noqa: E731
+    sub = 5 * get("time_to_collision") + 5 * get("ego_progress") + 2 * get("comfort")
+    return get("no_at_fault_collision") * get("drivable_area_compliance") * sub / 12
+
+
+LOSS_SUBSCORES = ("no_at_fault_collision", "time_to_collision", "ego_progress", "comfort")
+
+
+def score_losses(results: dict, families: dict, labels: tuple) -> list[str]:
+    """Where each policy's score is lost: the mean score with each sub-score of LOSS_SUBSCORES set to 1 in every
+    scene (one at a time, then TTC and comfort together), and which of nuPlan's comfort bounds the scenes that
+    fail comfort break, per family."""
+    lines = [
+        "| policy | score | NC = 1 | TTC = 1 | EP = 1 | C = 1 | TTC = C = 1 |",
+        "| --- | --- | --- | --- | --- | --- | --- |",
+    ]
+    for label in labels:
+        runs = results.get(label, [])
+        if not runs:
+            continue
+        cells = [[np.mean([e["score"] for e in r["per_scene"]]) for r in runs]]
+        for k in LOSS_SUBSCORES:
+            cells.append([np.mean([rescored(e, **{k: True}) for e in r["per_scene"]]) for r in runs])
+        both = {"time_to_collision": True, "comfort": True}
+        cells.append([np.mean([rescored(e, **both) for e in r["per_scene"]]) for r in runs])
+        lines.append(f"| {label} | " + " | ".join(_cell(c) for c in cells) + " |")
+    lines += [
+        "",
+        "Comfort bounds broken (scene-runs failing comfort, per family; each bound they break, summed over seeds):",
+        "",
+    ]
+    for label in labels:
+        per_family = collections.defaultdict(collections.Counter)
+        fails = collections.Counter()
+        for r in results.get(label, []):
+            for e in r["per_scene"]:
+                if e["comfort"] < 1:
+                    fails[families[e["scene_token"]]] += 1
+                    per_family[families[e["scene_token"]]].update(e.get("comfort_failed", []))
+        parts = [
+            f"{f} {fails[f]} ({', '.join(f'{k} {n}' for k, n in per_family[f].most_common())})"
+            for f in longtail.FAMILIES
+            if fails[f]
+        ]
+        lines.append(f"- {label}: {'; '.join(parts) or 'none'}.")
+    return lines
+
+
 def draw_families(path: pathlib.Path, seed: int) -> None:
     """One scene per family (the first of `seed`), bird's-eye at the moment the ego gets closest to the family's
     adversary: lanes, the expert ego's path, every object then, the adversary's track."""
@@ -387,6 +438,13 @@ def main(argv=None) -> int:
     ]
     for name in TRAINED:
         lines += verdict(rows, name, pdm)
+    lines += [
+        "",
+        "Where the score is lost (mean score with one sub-score set to 1 in every scene; the score's weights: "
+        "NC x DAC x (5 TTC + 5 EP + 2 C) / 12):",
+        "",
+        *score_losses(results, families, ("log-replay", "pdm-closed", "KBM, planner", "KBM + ASP, planner")),
+    ]
     lines += ["", "Which rule decided the frames before a collision (from the decisions' winning sources):", ""]
     for name in TRAINED:
         lines += attribution(trained, families, name)

@@ -14,6 +14,7 @@ from nsjax.data import longtail, synthetic
 from nsjax.data import store as store_lib
 from nsjax.data.synthetic_sim import INNER, LANE_WIDTH, OUTER, ROAD_HALF
 from nsjax.sim import loop, metrics, policies, world
+from tests.conftest import REPO_ROOT
 
 SEED = 100  # the tuning seed range of experiments/long_tail.py
 
@@ -170,3 +171,39 @@ def test_scene_families_refuses_a_record_that_is_not_a_generator():
         synthetic.scene_families({"name": "scenarionet"})
     fam = synthetic.scene_families({"seed": 3, "families": ["a", "b"], "num_scenes": 3})
     assert list(fam.values()) == ["b", "a", "b"]  # scene j of seed 3: families[(j + 3) % 2]
+
+
+def test_score_losses_rescore_each_subscore_by_hand():
+    """experiments/long_tail.py's score decomposition: the score's formula with one sub-score set to 1."""
+    sys.path.insert(0, str(REPO_ROOT / "experiments"))
+    import long_tail
+
+    e = {"no_at_fault_collision": 1.0, "drivable_area_compliance": None, "time_to_collision": 0.0, "ego_progress": 0.5,
+         "comfort": 0.0, "score": 2.5 / 12, "scene_token": "a", "comfort_failed": ["min_lon_accel"]}  # fmt: skip
+    hit = {
+        **e,
+        "no_at_fault_collision": 0.0,
+        "time_to_collision": 1.0,
+        "comfort": 1.0,
+        "score": 0.0,
+        "scene_token": "b",
+    }
+    assert long_tail.rescored(e) == pytest.approx(2.5 / 12)  # 5 * 0 + 5 * 0.5 + 2 * 0
+    assert long_tail.rescored(e, time_to_collision=True) == pytest.approx(7.5 / 12)
+    assert long_tail.rescored(e, comfort=True) == pytest.approx(4.5 / 12)
+    assert long_tail.rescored(hit) == 0.0 and long_tail.rescored(hit, no_at_fault_collision=True) == pytest.approx(
+        9.5 / 12
+    )
+    lines = long_tail.score_losses({"p": [{"per_scene": [e, hit]}]}, {"a": "lead_braking", "b": "lane_closed"}, ("p",))
+    # mean over the two scenes: score (2.5 + 0) / 24; NC = 1 (2.5 + 9.5) / 24; TTC = 1 (7.5 + 0) / 24; EP = 1
+    # (5 + 0) / 24; C = 1 (4.5 + 0) / 24; TTC = C = 1 (9.5 + 0) / 24
+    assert lines[2] == "| p | 0.104 | 0.500 | 0.312 | 0.208 | 0.188 | 0.396 |"
+    assert lines[-1] == "- p: lead_braking 1 (min_lon_accel 1)."
+
+
+def test_failed_comfort_bounds_names_each_broken_bound():
+    inside = {k: (b + 0.5 if k.startswith("min") else b - 0.5) for k, b in metrics.COMFORT_BOUNDS.items()}
+    assert metrics.failed_comfort_bounds(inside) == [] and metrics.within_comfort(inside)
+    broken = {**inside, "min_lon_accel": -4.06, "max_abs_lon_jerk": 4.2}
+    assert metrics.failed_comfort_bounds(broken) == ["min_lon_accel", "max_abs_lon_jerk"]
+    assert not metrics.within_comfort(broken)

@@ -89,6 +89,7 @@ def test_log_replay_on_every_mini_scene(mini_scores):
     assert len(uncomfortable) <= 1, [(s["scene_token"], s["comfort_extremes"]) for s in uncomfortable]
     for s in uncomfortable:
         ext = s["comfort_extremes"]
+        assert metrics.failed_comfort_bounds(ext) == ["max_lon_accel"]
         assert ext["max_lon_accel"] < 2.6 and all(
             ext[k] <= metrics.COMFORT_BOUNDS[k]
             for k in metrics.COMFORT_BOUNDS

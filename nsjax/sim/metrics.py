@@ -186,9 +186,19 @@ def comfort_extremes(ego, controls, *, wheelbase: float = WHEELBASE) -> dict:
 def within_comfort(ext: dict):
     """(...,) bool: every extreme of `comfort_extremes` within nuPlan's bounds."""
     ok = True
-    for k, b in COMFORT_BOUNDS.items():
-        ok = ok & (ext[k] >= b if k.startswith("min") else ext[k] <= b)
+    for k in COMFORT_BOUNDS:
+        ok = ok & _within_bound(ext, k)
     return ok
+
+
+def failed_comfort_bounds(ext: dict) -> list[str]:
+    """The names of the `COMFORT_BOUNDS` that one trajectory's extremes (`comfort_extremes`, scalars) break."""
+    return [k for k in COMFORT_BOUNDS if not bool(_within_bound(ext, k))]
+
+
+def _within_bound(ext: dict, name: str):
+    bound = COMFORT_BOUNDS[name]
+    return ext[name] >= bound if name.startswith("min") else ext[name] <= bound
 
 
 def comfort(ego, controls, *, wheelbase: float = WHEELBASE) -> tuple[float, dict]:
