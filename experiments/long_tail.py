@@ -253,10 +253,10 @@ def verdict(rows: dict, policy: str, pdm_score: float) -> list[str]:
 
 
 def rescored(e: dict, **perfect) -> float:
-    """A scene's score (`nsjax.sim.metrics.score_scene`'s formula) with the sub-scores named in `perfect` set to 1."""
-    get = lambda k: 1.0 if perfect.get(k) else (1.0 if e[k] is None else e[k])  # noqa: E731
-    sub = 5 * get("time_to_collision") + 5 * get("ego_progress") + 2 * get("comfort")
-    return get("no_at_fault_collision") * get("drivable_area_compliance") * sub / 12
+    """A scene's score (`nsjax.sim.metrics.combined_score`) with the sub-scores named in `perfect` set to 1."""
+    get = lambda k: 1.0 if perfect.get(k) else e[k]  # noqa: E731
+    subscores = ("no_at_fault_collision", "drivable_area_compliance", "time_to_collision", "ego_progress", "comfort")
+    return metrics.combined_score(*(get(k) for k in subscores))
 
 
 LOSS_SUBSCORES = ("no_at_fault_collision", "time_to_collision", "ego_progress", "comfort")

@@ -219,6 +219,12 @@ def scene_track_ids(scene) -> np.ndarray:
     return scene.track_ids
 
 
+def combined_score(nc, dac, ttc, ep, c):
+    """The score of the module docstring from its sub-scores (scalars or arrays): NC * DAC * (5 TTC + 5 EP + 2 C)
+    / 12, DAC left out where None."""
+    return nc * (1.0 if dac is None else dac) * (5 * ttc + 5 * ep + 2 * c) / 12
+
+
 def score_scene(scene, rollout) -> dict:
     """Every sub-score of one simulated scene, and the evidence behind them."""
     ego = rollout.ego
@@ -233,7 +239,7 @@ def score_scene(scene, rollout) -> dict:
     dac, dac_fraction, first_exit = drivable_compliance(ego, scene.drivable)
     ep, sim_progress, log_progress = ego_progress(ego, scene.ego_pose[rollout.start : rollout.stop + 1, :2])
     c, extremes = comfort(ego, rollout.controls)
-    score = nc * (1.0 if dac is None else dac) * (5 * ttc + 5 * ep + 2 * c) / 12
+    score = combined_score(nc, dac, ttc, ep, c)
     driven = float(np.linalg.norm(np.diff(ego[:, :2], axis=0), axis=-1).sum())
     at_fault_steps = (multipliers < 1).any(axis=1)
     return {

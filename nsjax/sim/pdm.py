@@ -360,7 +360,7 @@ def score_proposals(states: np.ndarray, controls: np.ndarray, ctx: Context, comf
         "ego_progress": ep,
         "time_to_collision": ttc,
         "comfort": c,
-        "score": nc * dac * (5 * ttc + 5 * ep + 2 * c) / 12,
+        "score": metrics.combined_score(nc, dac, ttc, ep, c),
     }
 
 
